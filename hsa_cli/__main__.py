@@ -1,0 +1,3 @@
+from hsa_cli.cli.app import main
+
+main()

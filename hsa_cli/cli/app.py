@@ -1,0 +1,101 @@
+"""The ``hsa`` Typer application: wires one module per command and maps errors to exits.
+
+Each command module exposes ``register(app)``. Domain errors (``HsaError``) raised anywhere
+below a command become one line on stderr and the error's exit code here, and only here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import Annotated
+
+import click
+import typer
+from typer.core import TyperGroup
+
+from hsa_cli import __version__
+from hsa_cli.errors import HsaError
+
+# Command modules in the order `hsa --help` lists them (the lab's workflow order).
+COMMAND_MODULES = [
+    "demo",
+    "calibrate",
+    "sweep",
+    "fit",
+    "play",
+    "evaluate",
+    "log",
+    "predict",
+    "solve",
+    "workspace",
+    "ports",
+    "move",
+    "sim",
+    "info",
+    "recover",
+    "export",
+    "import_",
+]
+
+
+class HsaGroup(TyperGroup):
+    """Turns HsaError into a one-line message and exit code; keeps workflow order in help."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(self.commands)
+
+    def invoke(self, ctx: click.Context):  # type: ignore[override]
+        try:
+            return super().invoke(ctx)
+        except HsaError as exc:
+            click.echo(f"error: {exc}", err=True)
+            raise typer.Exit(exc.exit_code) from None
+
+
+app = typer.Typer(
+    cls=HsaGroup,
+    name="hsa",
+    help="Calibrate, sweep, fit and evaluate a 2x2 HSA soft-robot platform "
+    "(Pololu Maestro servos + OptiTrack NatNet), or its simulated twin.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"hsa {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True,
+                     help="Print the version and exit."),
+    ] = False,
+) -> None:
+    """Calibrate, sweep, fit and evaluate a 2x2 HSA platform, on hardware or the sim."""
+
+
+for _name in COMMAND_MODULES:
+    try:
+        _mod = importlib.import_module(f"hsa_cli.cli.{_name}")
+    except ModuleNotFoundError as _exc:  # a command whose module is not written yet
+        if _exc.name != f"hsa_cli.cli.{_name}":
+            raise
+        continue
+    _mod.register(app)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        app()
+    except HsaError as exc:  # raised outside a command (e.g. while parsing)
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(exc.exit_code)

@@ -1,0 +1,46 @@
+"""Options and helpers shared by the command modules."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", help="Rig config TOML (default: ./configs/rig.toml if "
+                 "present, else the built-in rig).", show_default=False),
+]
+ModelOpt = Annotated[
+    Path | None,
+    typer.Option("--model", "-m", help="Model TOML (default: ./configs/model.toml if present, "
+                 "else the built-in uncoupled model).", show_default=False),
+]
+JsonOpt = Annotated[
+    bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")
+]
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _clean(value: Any) -> Any:
+    """numpy scalars/arrays to plain JSON; non-finite floats to null."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def print_json(obj: Any) -> None:
+    """Write one JSON object to stdout (nothing else may go to stdout with --json)."""
+    typer.echo(json.dumps(_clean(obj), indent=2))

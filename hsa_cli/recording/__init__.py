@@ -1,0 +1,1 @@
+"""Recordings: MCAP writer/reader and the CSV samples table."""

@@ -1,0 +1,1 @@
+"""The simulated rig: physical twin, Maestro emulator, NatNet server emulator, clocks."""
