@@ -1,0 +1,182 @@
+"""`hsa predict`: forward kinematics of the model for four servo angles or a CSV of them."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
+from hsa_cli.errors import InputError
+from hsa_cli.kinematics import Prediction, predict
+from hsa_cli.model import HSA_NAMES, load_model, load_rig
+
+THETA_COLUMNS = [f"theta_{n}_deg" for n in HSA_NAMES]
+OUTPUT_COLUMNS = THETA_COLUMNS + [f"length_{n}_mm" for n in HSA_NAMES] + [
+    "kappa_per_mm", "phi_deg", "arc_length_mm", "x_mm", "y_mm", "z_mm", "alpha_deg"]
+
+
+def check_angles(theta_deg: np.ndarray, lo: float, hi: float, where: str) -> None:
+    """Refuse NaN/inf and angles outside the rig's servo range, naming the culprit."""
+    theta = np.atleast_2d(theta_deg)
+    for row_i, row in enumerate(theta):
+        for name, value in zip(HSA_NAMES, row, strict=True):
+            if not math.isfinite(value):
+                raise InputError(f"{where(row_i) if callable(where) else where}: theta_{name} "
+                                 f"= {value}, expected a finite angle in degrees")
+            if not lo <= value <= hi:
+                raise InputError(f"{where(row_i) if callable(where) else where}: theta_{name} "
+                                 f"= {value:g} deg is outside the servo range {lo:g}..{hi:g} deg")
+
+
+def read_theta_csv(path: Path) -> np.ndarray:
+    """(N, 4) angles from a CSV with columns theta_A_deg..theta_D_deg (others ignored)."""
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            header = reader.fieldnames or []
+            missing = [c for c in THETA_COLUMNS if c not in header]
+            if missing:
+                raise InputError(f"{path}: missing column(s) {', '.join(missing)} (expected "
+                                 f"{','.join(THETA_COLUMNS)})")
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                vals = []
+                for c in THETA_COLUMNS:
+                    cell = (row.get(c) or "").strip()
+                    try:
+                        v = float(cell)
+                    except ValueError:
+                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r} is not a "
+                                         "number") from None
+                    vals.append(v)
+                rows.append(vals)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    if not rows:
+        raise InputError(f"{path}: no data rows (expected one row of angles per sample)")
+    return np.array(rows)
+
+
+def prediction_rows(pr: Prediction) -> np.ndarray:
+    """(N, 18) table in OUTPUT_COLUMNS order."""
+    return np.column_stack([pr.theta_deg, pr.lengths_mm, pr.kappa_per_mm,
+                            np.rad2deg(pr.phi_rad), pr.s_mm, pr.position_mm,
+                            np.rad2deg(pr.alpha_rad)])
+
+
+def write_csv_atomic(path: Path, header: list[str], rows: np.ndarray) -> None:
+    """Write a CSV through a temp file and rename, so a failure leaves no half file."""
+    path = Path(path)
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise InputError(f"{path}: directory {directory} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write ({exc.strerror})") from None
+    try:
+        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
+            w = csv.writer(fh)
+            w.writerow(header)
+            for row in rows:
+                w.writerow([repr(float(x)) for x in row])
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def prediction_json(pr: Prediction, i: int = 0) -> dict:
+    return {
+        "theta_deg": pr.theta_deg[i].tolist(),
+        "lengths_mm": pr.lengths_mm[i].tolist(),
+        "kappa_per_mm": float(pr.kappa_per_mm[i]),
+        "phi_deg": float(np.rad2deg(pr.phi_rad[i])),
+        "arc_length_mm": float(pr.s_mm[i]),
+        "position_mm": pr.position_mm[i].tolist(),
+        "alpha_deg": float(np.rad2deg(pr.alpha_rad[i])),
+    }
+
+
+def render(pr: Prediction, model_source: str) -> None:
+    t = Table(title=f"Prediction ({model_source})", show_header=True)
+    t.add_column("quantity")
+    t.add_column("A", justify="right")
+    t.add_column("B", justify="right")
+    t.add_column("C", justify="right")
+    t.add_column("D", justify="right")
+    t.add_row("theta (deg)", *[f"{v:.2f}" for v in pr.theta_deg[0]])
+    t.add_row("length (mm)", *[f"{v:.3f}" for v in pr.lengths_mm[0]])
+    console.print(t)
+    a = Table(show_header=True, title="Arc and platform pose (frame B)")
+    a.add_column("quantity")
+    a.add_column("value", justify="right")
+    a.add_row("curvature kappa (1/mm)", f"{pr.kappa_per_mm[0]:.6f}")
+    a.add_row("bending direction phi (deg)", f"{np.rad2deg(pr.phi_rad[0]):.2f}")
+    a.add_row("arc length s (mm)", f"{pr.s_mm[0]:.3f}")
+    x, y, z = pr.position_mm[0]
+    a.add_row("position x, y, z (mm)", f"{x:.3f}, {y:.3f}, {z:.3f}")
+    a.add_row("bending angle alpha (deg)", f"{np.rad2deg(pr.alpha_rad[0]):.3f}")
+    console.print(a)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("predict")
+    def predict_cmd(
+        theta: Annotated[
+            list[float] | None,
+            typer.Argument(metavar="THETA_A THETA_B THETA_C THETA_D",
+                           help="Servo angles of HSAs A, B, C, D in degrees.",
+                           show_default=False),
+        ] = None,
+        model_path: ModelOpt = None,
+        config: ConfigOpt = None,
+        input_csv: Annotated[
+            Path | None,
+            typer.Option("--input", "-i", help="CSV with columns theta_A_deg..theta_D_deg: "
+                         "predict every row.", show_default=False),
+        ] = None,
+        output_csv: Annotated[
+            Path | None,
+            typer.Option("--output", "-o", help="Write the predictions to this CSV.",
+                         show_default=False),
+        ] = None,
+        as_json: JsonOpt = False,
+    ) -> None:
+        """Forward kinematics: HSA lengths, arc (kappa, phi, s), platform position and alpha."""
+        model = load_model(model_path)
+        rig = load_rig(config)
+        if input_csv is not None:
+            if theta:
+                raise InputError("give either four angles or --input FILE.csv, not both")
+            angles = read_theta_csv(input_csv)
+            check_angles(angles, rig.theta_min_deg, rig.theta_max_deg,
+                         lambda i: f"{input_csv}: row {i + 2}")
+        else:
+            if not theta or len(theta) != 4:
+                n = len(theta or [])
+                raise InputError(f"expected 4 servo angles THETA_A THETA_B THETA_C THETA_D in "
+                                 f"degrees, got {n}")
+            angles = np.array([theta])
+            check_angles(angles, rig.theta_min_deg, rig.theta_max_deg, "argument")
+        pr = predict(angles, model)
+        if output_csv is not None:
+            write_csv_atomic(output_csv, OUTPUT_COLUMNS, prediction_rows(pr))
+        if as_json:
+            if len(angles) == 1:
+                print_json(prediction_json(pr))
+            else:
+                print_json({"predictions": [prediction_json(pr, i) for i in range(len(angles))]})
+        elif len(angles) == 1:
+            render(pr, model.source)
+        else:
+            console.print(f"predicted {len(angles)} samples with {model.source}"
+                          + (f" -> {output_csv}" if output_csv else ""))

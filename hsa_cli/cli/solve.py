@@ -1,0 +1,88 @@
+"""`hsa solve`: inverse kinematics, the servo angles that point the platform at (alpha, phi)."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
+from hsa_cli.errors import InputError
+from hsa_cli.kinematics import angles_from_pointing
+from hsa_cli.model import HSA_NAMES, load_model, load_rig
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("solve")
+    def solve_cmd(
+        alpha_deg: Annotated[
+            float, typer.Option("--alpha", help="Wanted bending angle alpha: tilt of the "
+                                "platform normal from the base's z, degrees (0 <= alpha < 180).")
+        ],
+        phi_deg: Annotated[
+            float, typer.Option("--phi", help="Wanted bending direction phi about z, degrees "
+                                "(0 = towards the A-B midpoint, +45 = towards A).")
+        ] = 0.0,
+        height_mm: Annotated[
+            float | None,
+            typer.Option("--height", help="Wanted height z of the platform centre, mm "
+                         "(default: the height with the most servo margin).",
+                         show_default=False),
+        ] = None,
+        model_path: ModelOpt = None,
+        config: ConfigOpt = None,
+        as_json: JsonOpt = False,
+    ) -> None:
+        """Inverse kinematics: four servo angles in range that point the platform."""
+        for name, v in (("--alpha", alpha_deg), ("--phi", phi_deg), ("--height", height_mm)):
+            if v is not None and not math.isfinite(v):
+                raise InputError(f"{name} = {v}, expected a finite number")
+        if not 0.0 <= alpha_deg < 180.0:
+            raise InputError(f"--alpha = {alpha_deg:g}, expected 0 <= alpha < 180 degrees")
+        if height_mm is not None and height_mm <= 0:
+            raise InputError(f"--height = {height_mm:g}, expected a positive height in mm")
+        model = load_model(model_path)
+        rig = load_rig(config)
+        if abs(np.linalg.det(model.beta0_mm_per_deg)) < 1e-12:
+            raise InputError(f"{model.source}: coupling.beta0_mm_per_deg is singular, expected "
+                             "an invertible 4x4 matrix")
+        sol = angles_from_pointing(np.deg2rad(alpha_deg), np.deg2rad(phi_deg), model,
+                                   rig.theta_min_deg, rig.theta_max_deg, height_mm)
+        residual = {"pointing_deg": float(np.rad2deg(sol.pointing_error_rad)),
+                    "height_mm": float(sol.height_error_mm)}
+        if as_json:
+            print_json({
+                "theta_deg": sol.theta_deg.tolist(),
+                "alpha_deg": float(np.rad2deg(sol.alpha_rad)),
+                "phi_deg": float(np.rad2deg(sol.phi_rad)),
+                "position_mm": sol.position_mm.tolist(),
+                "reachable": bool(sol.reachable),
+                "residual": residual,
+                "height_range_mm": list(sol.height_range_mm) if sol.height_range_mm else None,
+                "margin_deg": sol.margin_deg,
+            })
+            return
+        t = Table(title=f"Servo angles for alpha {alpha_deg:g} deg, phi {phi_deg:g} deg"
+                  + (f", height {height_mm:g} mm" if height_mm is not None else ""))
+        for n in HSA_NAMES:
+            t.add_column(f"theta_{n} (deg)", justify="right")
+        t.add_row(*[f"{v:.2f}" for v in sol.theta_deg])
+        console.print(t)
+        x, y, z = sol.position_mm
+        console.print(f"achieved: alpha {np.rad2deg(sol.alpha_rad):.3f} deg, phi "
+                      f"{np.rad2deg(sol.phi_rad):.3f} deg, position ({x:.2f}, {y:.2f}, {z:.2f}) mm")
+        if sol.height_range_mm:
+            lo, hi = sol.height_range_mm
+            console.print(f"reachable heights for this pointing: {lo:.2f} .. {hi:.2f} mm; "
+                          f"smallest servo margin {sol.margin_deg:.1f} deg")
+        if sol.reachable:
+            console.print("[green]reachable[/green]: residual "
+                          f"{residual['pointing_deg']:.2e} deg, {residual['height_mm']:.2e} mm")
+        else:
+            console.print("[yellow]not reachable[/yellow]: closest reachable pointing is off by "
+                          f"{residual['pointing_deg']:.3f} deg"
+                          + (f", height by {residual['height_mm']:.2f} mm"
+                             if height_mm is not None else ""))

@@ -1,0 +1,93 @@
+"""`hsa workspace`: the reachable alpha per bending direction and the height range."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
+from hsa_cli.errors import InputError
+from hsa_cli.kinematics import predict
+from hsa_cli.model import load_model, load_rig
+
+
+def workspace_table(model, theta_min_deg: float, theta_max_deg: float, step_deg: float,
+                    phi_bin_deg: float) -> dict:
+    """Sweep the servo grid through the model; summarise alpha per phi bin and heights."""
+    axis = np.arange(theta_min_deg, theta_max_deg + 1e-9, step_deg)
+    if axis[-1] < theta_max_deg - 1e-9:
+        axis = np.append(axis, theta_max_deg)
+    grid = np.stack(np.meshgrid(axis, axis, axis, axis, indexing="ij"), -1).reshape(-1, 4)
+    pr = predict(grid, model)
+    alpha = np.rad2deg(pr.alpha_rad)
+    phi = np.rad2deg(pr.phi_rad)
+    z = pr.position_mm[:, 2]
+    edges = np.arange(-180.0, 180.0 + 1e-9, phi_bin_deg)
+    bins = []
+    bent = alpha > 1e-9  # phi is meaningless for a straight platform
+    which = np.clip(np.digitize(phi, edges) - 1, 0, len(edges) - 2)
+    for i in range(len(edges) - 1):
+        m = bent & (which == i)
+        bins.append({
+            "phi_from_deg": float(edges[i]), "phi_to_deg": float(edges[i + 1]),
+            "n_states": int(m.sum()),
+            "alpha_max_deg": float(alpha[m].max()) if m.any() else None,
+            "alpha_min_deg": float(alpha[m].min()) if m.any() else None,
+        })
+    return {
+        "n_states": int(len(grid)),
+        "step_deg": float(step_deg),
+        "alpha_max_deg": float(alpha.max()),
+        "height_mm": {"min": float(z.min()), "max": float(z.max())},
+        "radial_mm_max": float(np.hypot(pr.position_mm[:, 0], pr.position_mm[:, 1]).max()),
+        "by_phi": bins,
+    }
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("workspace")
+    def workspace_cmd(
+        model_path: ModelOpt = None,
+        config: ConfigOpt = None,
+        step_deg: Annotated[
+            float, typer.Option("--step", help="Servo grid step in degrees (each servo swept "
+                                "over the rig's range).")
+        ] = 10.0,
+        phi_bin_deg: Annotated[
+            float, typer.Option("--phi-bin", help="Width of the bending-direction bins, deg.")
+        ] = 15.0,
+        as_json: JsonOpt = False,
+    ) -> None:
+        """Reachable bending angle per direction and height range, from the servo grid."""
+        rig = load_rig(config)
+        span = rig.theta_max_deg - rig.theta_min_deg
+        if not 0 < step_deg <= span:
+            raise InputError(f"--step = {step_deg:g}, expected 0 < step <= {span:g} degrees")
+        if (span / step_deg + 1) ** 4 > 5e6:
+            raise InputError(f"--step = {step_deg:g} makes more than 5 million states; expected "
+                             f"a step of at least {span / (5e6 ** 0.25 - 1):.1f} degrees")
+        if not 0 < phi_bin_deg <= 360:
+            raise InputError(f"--phi-bin = {phi_bin_deg:g}, expected 0 < width <= 360 degrees")
+        model = load_model(model_path)
+        ws = workspace_table(model, rig.theta_min_deg, rig.theta_max_deg, step_deg, phi_bin_deg)
+        if as_json:
+            print_json(ws)
+            return
+        t = Table(title=f"Workspace of {model.source} ({ws['n_states']} servo states, "
+                  f"{step_deg:g} deg grid)")
+        t.add_column("phi (deg)")
+        t.add_column("alpha min (deg)", justify="right")
+        t.add_column("alpha max (deg)", justify="right")
+        t.add_column("states", justify="right")
+        for b in ws["by_phi"]:
+            fmt = (lambda v: "-" if v is None else f"{v:.2f}")  # noqa: E731
+            t.add_row(f"{b['phi_from_deg']:.0f} .. {b['phi_to_deg']:.0f}",
+                      fmt(b["alpha_min_deg"]), fmt(b["alpha_max_deg"]), str(b["n_states"]))
+        console.print(t)
+        h = ws["height_mm"]
+        console.print(f"height z: {h['min']:.2f} .. {h['max']:.2f} mm; largest alpha "
+                      f"{ws['alpha_max_deg']:.2f} deg; largest sideways offset "
+                      f"{ws['radial_mm_max']:.2f} mm")
