@@ -1,0 +1,482 @@
+"""How well a model predicts the platform: time alignment, per-sample errors, statistics.
+
+Pure numpy: arrays in, arrays and small dataclasses out; no files, no printing. The CLI
+(``hsa evaluate``) reads recordings into :class:`Samples` and renders what comes back.
+
+Conventions (DESIGN.md "Geometry" and "The model"):
+
+* every error is *estimated - observed*;
+* lengths per HSA in mm (A, B, C, D) and pooled over the four;
+* position error is the Euclidean distance between the predicted and observed platform
+  centre in frame B, in mm and in % of the model's rest length (``Model.rest_length_mm``);
+* alpha (bending angle) error in degrees;
+* phi (bending direction) error in degrees wrapped to (-180, 180], computed only where the
+  *observed* alpha exceeds ``phi_min_alpha_deg`` (phi is undefined for a straight
+  platform); the number of samples left out is reported.
+
+Statistics (:class:`Stats`): mean, sample standard deviation (ddof=1; NaN for fewer than
+two samples), min, max, root mean square, and p95 = the 95th percentile of the *absolute*
+error (linear interpolation): 95 % of samples are at most this far off.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hsa_cli.errors import InputError, RecordingError
+from hsa_cli.model import HSA_NAMES, Model, Offset
+
+DEFAULT_PHI_MIN_ALPHA_DEG = 2.0
+UNKNOWN_SPEED = "unknown"
+
+# ---------------------------------------------------------------------------------------
+# Statistics
+
+
+@dataclass(frozen=True)
+class Stats:
+    """Summary of one error quantity over n samples (units of the quantity)."""
+
+    mean: float
+    sd: float
+    min: float
+    max: float
+    rmse: float
+    p95: float
+    n: int
+
+    def as_dict(self) -> dict[str, float]:
+        """The JSON ``S`` object: mean, sd, min, max, rmse, p95 (NaN stays NaN -> null)."""
+        return {"mean": self.mean, "sd": self.sd, "min": self.min, "max": self.max,
+                "rmse": self.rmse, "p95": self.p95}
+
+
+def stats_of(values: np.ndarray) -> Stats:
+    """Statistics of a flat array of errors; NaN everywhere when it is empty.
+
+    values: any shape, flattened; must be finite (callers drop undefined samples first).
+    """
+    x = np.asarray(values, dtype=float).ravel()
+    n = int(x.size)
+    if n == 0:
+        nan = math.nan
+        return Stats(nan, nan, nan, nan, nan, nan, 0)
+    return Stats(
+        mean=float(np.mean(x)),
+        sd=float(np.std(x, ddof=1)) if n > 1 else math.nan,
+        min=float(np.min(x)),
+        max=float(np.max(x)),
+        rmse=float(np.sqrt(np.mean(x * x))),
+        p95=float(np.percentile(np.abs(x), 95.0)),
+        n=n,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Time alignment
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Servo angles at motion-capture sample times.
+
+    theta_deg: (K, 4) angles at the kept samples; kept: (N,) bool mask over the input
+    samples; n_dropped: samples outside the servo time range (N - K).
+    """
+
+    theta_deg: np.ndarray
+    kept: np.ndarray
+    n_dropped: int
+
+
+def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
+                   servo_theta_deg: np.ndarray, lag_s: float = 0.0) -> Alignment:
+    """Servo angles linearly interpolated to each motion-capture sample time.
+
+    sample_time_s: (N,) mocap sample times (s, the recorder's clock); servo_time_s: (M,)
+    servo-state times on the same clock; servo_theta_deg: (M, 4).
+    lag_s: known delay of the motion capture behind the servo log: the mocap sample stamped
+    t shows the platform as it was at t - lag_s, so it is paired with theta(t - lag_s).
+    Samples whose t - lag_s lies outside [servo_time_s[0], servo_time_s[-1]] are dropped
+    (no extrapolation) and counted. Raises RecordingError when nothing overlaps.
+    """
+    t = np.asarray(sample_time_s, dtype=float).ravel()
+    ts = np.asarray(servo_time_s, dtype=float).ravel()
+    th = np.asarray(servo_theta_deg, dtype=float).reshape(-1, 4)
+    if ts.size == 0:
+        raise RecordingError("no servo angles (hsa.ServoState) to align the poses with; "
+                             "expected a recording made with the servos logged")
+    if th.shape[0] != ts.size:
+        raise InputError(f"servo times ({ts.size}) and angles ({th.shape[0]}) differ in length")
+    order = np.argsort(ts, kind="stable")
+    if np.any(order[1:] < order[:-1]):  # out-of-order log: interp needs increasing times
+        ts, th = ts[order], th[order]
+    tq = t - float(lag_s)
+    kept = (tq >= ts[0]) & (tq <= ts[-1])
+    n_kept = int(np.count_nonzero(kept))
+    if t.size and n_kept == 0:
+        raise RecordingError(
+            f"time ranges do not overlap: poses span {t.min():.3f}..{t.max():.3f} s, servo "
+            f"angles {ts[0]:.3f}..{ts[-1]:.3f} s (lag {lag_s:g} s); expected poses logged "
+            "while the servos were")
+    tk = tq[kept]
+    if ts.size == 1:
+        out = np.repeat(th, tk.size, axis=0)
+    else:
+        # One searchsorted for all four channels (np.interp would search four times).
+        i = np.clip(np.searchsorted(ts, tk, side="right") - 1, 0, ts.size - 2)
+        span = ts[i + 1] - ts[i]
+        w = np.divide(tk - ts[i], span, out=np.zeros_like(tk), where=span > 0)
+        out = th[i] + w[:, None] * (th[i + 1] - th[i])
+    return Alignment(out, kept, int(t.size - n_kept))
+
+
+def paired_indices(base_key: np.ndarray, platform_key: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (ib, ip) of the samples both bodies have (same frame number), in order.
+
+    base_key: (Nb,), platform_key: (Np,) integer frame numbers (or exact times).
+    """
+    b = np.asarray(base_key)
+    p = np.asarray(platform_key)
+    if b.shape == p.shape and np.array_equal(b, p):  # the usual case: every frame has both
+        idx = np.arange(b.size)
+        return idx, idx
+    _common, ib, ip = np.intersect1d(b, p, assume_unique=False, return_indices=True)
+    return ib, ip
+
+
+# ---------------------------------------------------------------------------------------
+# Samples
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Evaluation input: one row per motion-capture sample (or per settled sweep state).
+
+    time_s (N,) s; theta_deg (N, 4) servo angles aligned to the sample; base/platform
+    positions (N, 3) in mm and quaternions (N, 4) xyzw, mocap world frame; speed_rpm (N,)
+    the run's servo speed (NaN when unknown); source (N,) int index of the recording.
+    """
+
+    time_s: np.ndarray
+    theta_deg: np.ndarray
+    base_position_mm: np.ndarray
+    base_quat_xyzw: np.ndarray
+    platform_position_mm: np.ndarray
+    platform_quat_xyzw: np.ndarray
+    speed_rpm: np.ndarray
+    source: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.time_s.size)
+
+    def take(self, index: np.ndarray) -> Samples:
+        """The rows selected by a bool mask or integer index array."""
+        return Samples(*(getattr(self, f)[index] for f in _SAMPLE_FIELDS))
+
+    @classmethod
+    def concat(cls, parts: Sequence[Samples]) -> Samples:
+        """Rows of several recordings stacked in order."""
+        if not parts:
+            raise InputError("no samples to evaluate")
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _SAMPLE_FIELDS))
+
+
+_SAMPLE_FIELDS = ("time_s", "theta_deg", "base_position_mm", "base_quat_xyzw",
+                  "platform_position_mm", "platform_quat_xyzw", "speed_rpm", "source")
+
+
+@dataclass(frozen=True)
+class SampleCounts:
+    """Why samples were left out while building :class:`Samples` from one recording."""
+
+    paired: int = 0  # frames with both bodies
+    untracked: int = 0  # either body's tracking_valid False or a non-finite pose
+    outside_servo_range: int = 0  # no servo angle at that time (alignment)
+
+
+def samples_from_streams(
+    base_time_s: np.ndarray, base_frame: np.ndarray, base_position_m: np.ndarray,
+    base_quat_xyzw: np.ndarray, base_valid: np.ndarray,
+    platform_frame: np.ndarray, platform_position_m: np.ndarray,
+    platform_quat_xyzw: np.ndarray, platform_valid: np.ndarray,
+    servo_time_s: np.ndarray, servo_theta_deg: np.ndarray,
+    *, speed_rpm: float = math.nan, source: int = 0, lag_s: float = 0.0,
+) -> tuple[Samples, SampleCounts]:
+    """Samples of one continuous recording (a play or log run).
+
+    Pairs base and platform by frame number, drops untracked or non-finite poses, aligns
+    the servo angles to each sample time (see :func:`aligned_angles`) and converts the
+    recording's metres to mm. Shapes: per body (N,), (N,), (N, 3), (N, 4), (N,) bool;
+    servo (M,), (M, 4).
+    """
+    ib, ip = paired_indices(base_frame, platform_frame)
+    t = np.asarray(base_time_s, dtype=float)[ib]
+    bp = np.asarray(base_position_m, dtype=float)[ib]
+    bq = np.asarray(base_quat_xyzw, dtype=float)[ib]
+    pp = np.asarray(platform_position_m, dtype=float)[ip]
+    pq = np.asarray(platform_quat_xyzw, dtype=float)[ip]
+    good = (np.asarray(base_valid, dtype=bool)[ib] & np.asarray(platform_valid, dtype=bool)[ip]
+            & np.isfinite(bp).all(1) & np.isfinite(bq).all(1) & np.isfinite(pp).all(1)
+            & np.isfinite(pq).all(1) & np.isfinite(t))
+    n_untracked = int(good.size - np.count_nonzero(good))
+    if not good.all():
+        t, bp, bq, pp, pq = t[good], bp[good], bq[good], pp[good], pq[good]
+    if t.size == 0:
+        raise RecordingError("no sample with both bodies tracked; expected the base and "
+                             "platform rigid bodies in the same frames")
+    al = aligned_angles(t, servo_time_s, servo_theta_deg, lag_s)
+    k = al.kept
+    if al.n_dropped:
+        t, bp, bq, pp, pq = t[k], bp[k], bq[k], pp[k], pq[k]
+    n = t.size
+    samples = Samples(t, al.theta_deg, bp * 1000.0, bq, pp * 1000.0, pq,
+                      np.full(n, float(speed_rpm)), np.full(n, int(source), dtype=np.int64))
+    return samples, SampleCounts(int(ib.size), n_untracked, al.n_dropped)
+
+
+def samples_from_states(time_s: np.ndarray, theta_deg: np.ndarray,
+                        base_position_m: np.ndarray, base_quat_xyzw: np.ndarray,
+                        platform_position_m: np.ndarray, platform_quat_xyzw: np.ndarray,
+                        *, speed_rpm: float = math.nan, source: int = 0) -> Samples:
+    """Samples of a sweep: one per settled state, its commanded angles and mean poses.
+
+    Shapes (S,), (S, 4), (S, 3), (S, 4), (S, 3), (S, 4); positions in metres.
+    """
+    n = int(np.asarray(time_s).size)
+    if n == 0:
+        raise RecordingError("no settled sweep state to evaluate")
+    return Samples(np.asarray(time_s, dtype=float),
+                   np.asarray(theta_deg, dtype=float).reshape(n, 4),
+                   np.asarray(base_position_m, dtype=float).reshape(n, 3) * 1000.0,
+                   np.asarray(base_quat_xyzw, dtype=float).reshape(n, 4),
+                   np.asarray(platform_position_m, dtype=float).reshape(n, 3) * 1000.0,
+                   np.asarray(platform_quat_xyzw, dtype=float).reshape(n, 4),
+                   np.full(n, float(speed_rpm)), np.full(n, int(source), dtype=np.int64))
+
+
+# ---------------------------------------------------------------------------------------
+# Observed, predicted, errors
+
+
+@dataclass(frozen=True)
+class Quantities:
+    """Lengths (N, 4) mm, platform position (N, 3) mm in frame B, alpha and phi (N,) deg."""
+
+    lengths_mm: np.ndarray
+    position_mm: np.ndarray
+    alpha_deg: np.ndarray
+    phi_deg: np.ndarray
+
+
+def observed_quantities(samples: Samples, d_mm: float, base_offset: Offset | None = None,
+                        platform_offset: Offset | None = None) -> Quantities:
+    """What the motion capture says: T = T_base^-1 T_platform, per DESIGN.md."""
+    from hsa_cli import kinematics
+
+    obs = kinematics.observed_from_poses(
+        samples.base_position_mm, samples.base_quat_xyzw, samples.platform_position_mm,
+        samples.platform_quat_xyzw, d_mm, base_offset=base_offset,
+        platform_offset=platform_offset)
+    return Quantities(np.asarray(obs.lengths_mm), np.asarray(obs.position_mm),
+                      np.degrees(obs.alpha_rad), np.degrees(obs.phi_rad))
+
+
+def predicted_quantities(theta_deg: np.ndarray, model: Model) -> Quantities:
+    """What the model predicts from the servo angles theta_deg (N, 4)."""
+    from hsa_cli import kinematics
+
+    pred = kinematics.predict(theta_deg, model)
+    return Quantities(np.asarray(pred.lengths_mm), np.asarray(pred.position_mm),
+                      np.degrees(pred.alpha_rad), np.degrees(pred.phi_rad))
+
+
+def wrapped_deg(x_deg: np.ndarray) -> np.ndarray:
+    """Angles wrapped to (-180, 180] degrees."""
+    x = np.asarray(x_deg, dtype=float)
+    return 180.0 - np.mod(180.0 - x, 360.0)
+
+
+@dataclass(frozen=True)
+class Errors:
+    """Per-sample errors, estimated - observed.
+
+    length_mm (N, 4); position_mm (N,) distance; position_pct (N,) distance in % of the
+    model's rest length; alpha_deg (N,); phi_deg (N,) wrapped, NaN where not evaluated;
+    phi_valid (N,) bool (observed alpha > threshold).
+    """
+
+    length_mm: np.ndarray
+    position_mm: np.ndarray
+    position_pct: np.ndarray
+    alpha_deg: np.ndarray
+    phi_deg: np.ndarray
+    phi_valid: np.ndarray
+
+    def take(self, index: np.ndarray) -> Errors:
+        return Errors(self.length_mm[index], self.position_mm[index],
+                      self.position_pct[index], self.alpha_deg[index], self.phi_deg[index],
+                      self.phi_valid[index])
+
+
+def errors_of(predicted: Quantities, observed: Quantities, rest_length_mm: float,
+              phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG) -> Errors:
+    """Per-sample errors of one model's prediction against the observation."""
+    if not rest_length_mm > 0:
+        raise InputError(f"rest length {rest_length_mm} mm, expected a positive length")
+    dist = np.linalg.norm(predicted.position_mm - observed.position_mm, axis=1)
+    valid = observed.alpha_deg > float(phi_min_alpha_deg)
+    phi = np.where(valid, wrapped_deg(predicted.phi_deg - observed.phi_deg), np.nan)
+    return Errors(predicted.lengths_mm - observed.lengths_mm, dist,
+                  dist * (100.0 / rest_length_mm), predicted.alpha_deg - observed.alpha_deg,
+                  phi, valid)
+
+
+@dataclass(frozen=True)
+class ModelReport:
+    """Statistics of one model's errors over a set of samples."""
+
+    length_error_mm: Stats  # pooled over the four HSAs
+    length_error_by_hsa_mm: dict[str, Stats]
+    position_error_mm: Stats
+    position_error_pct: Stats
+    alpha_error_deg: Stats
+    phi_error_deg: Stats
+    n_samples: int
+    n_phi_excluded: int  # samples with observed alpha <= threshold
+
+    def as_dict(self) -> dict:
+        """The JSON model object of ``hsa evaluate --json`` (issue 8), plus two additions:
+        per-HSA length statistics and the number of samples left out of phi."""
+        return {
+            "length_error_mm": self.length_error_mm.as_dict(),
+            "position_error_mm": self.position_error_mm.as_dict(),
+            "position_error_pct": self.position_error_pct.as_dict(),
+            "alpha_error_deg": self.alpha_error_deg.as_dict(),
+            "phi_error_deg": self.phi_error_deg.as_dict(),
+            "n_samples": self.n_samples,
+            "length_error_by_hsa_mm": {k: v.as_dict()
+                                       for k, v in self.length_error_by_hsa_mm.items()},
+            "n_phi_excluded": self.n_phi_excluded,
+        }
+
+
+def report_of(errors: Errors) -> ModelReport:
+    """Statistics of per-sample errors (all samples; phi over its valid samples)."""
+    n = int(errors.position_mm.size)
+    n_phi = int(np.count_nonzero(errors.phi_valid))
+    return ModelReport(
+        length_error_mm=stats_of(errors.length_mm),
+        length_error_by_hsa_mm={name: stats_of(errors.length_mm[:, j])
+                                for j, name in enumerate(HSA_NAMES)},
+        position_error_mm=stats_of(errors.position_mm),
+        position_error_pct=stats_of(errors.position_pct),
+        alpha_error_deg=stats_of(errors.alpha_deg),
+        phi_error_deg=stats_of(errors.phi_deg[errors.phi_valid]),
+        n_samples=n,
+        n_phi_excluded=n - n_phi,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Grouping and the whole evaluation
+
+
+def speed_label(speed_rpm: float) -> str:
+    """Group key of a servo speed: '0.15', '1', '30'; 'unknown' for NaN."""
+    return UNKNOWN_SPEED if not math.isfinite(speed_rpm) else f"{speed_rpm:g}"
+
+
+def speed_groups(speed_rpm: np.ndarray) -> dict[str, np.ndarray]:
+    """Sample indices per speed, slowest first (unknown last): label -> (k,) int indices."""
+    s = np.asarray(speed_rpm, dtype=float)
+    out: dict[str, np.ndarray] = {}
+    finite = np.isfinite(s)
+    for v in np.unique(s[finite]):
+        out[speed_label(float(v))] = np.flatnonzero(s == v)
+    if not finite.all():
+        out[UNKNOWN_SPEED] = np.flatnonzero(~finite)
+    return out
+
+
+def check_geometry(model: Model, rig_spacing_mm: float, tol_mm: float = 1e-6) -> None:
+    """Refuse a model made for another platform (different HSA spacing than the rig's)."""
+    if abs(model.hsa_spacing_mm - rig_spacing_mm) > tol_mm:
+        raise InputError(
+            f"{model.source}: model is for hsa_spacing_mm = {model.hsa_spacing_mm:g}, the rig "
+            f"has {rig_spacing_mm:g}; expected a model fitted on this rig's geometry")
+
+
+@dataclass
+class Evaluation:
+    """Everything ``hsa evaluate`` reports: the samples, what was observed, and per model
+    (``model``, ``baseline``, ...) its prediction and per-sample errors."""
+
+    samples: Samples
+    observed: Quantities
+    predicted: dict[str, Quantities]
+    errors: dict[str, Errors]
+    rest_length_mm: dict[str, float]
+    phi_min_alpha_deg: float
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def reports(self, index: np.ndarray | None = None) -> dict[str, ModelReport]:
+        """Statistics per model over all samples, or over the selected ones."""
+        return {name: report_of(e if index is None else e.take(index))
+                for name, e in self.errors.items()}
+
+    def as_dict(self, by_speed: bool = False) -> dict:
+        """The ``--json`` object: {"models": {NAME: M}, "by_speed": {SPEED: {"speed_rpm",
+        "n_samples", "models": {NAME: M}}}}; by_speed is {} unless requested."""
+        groups: dict[str, dict] = {}
+        if by_speed:
+            for label, idx in speed_groups(self.samples.speed_rpm).items():
+                groups[label] = {
+                    "speed_rpm": None if label == UNKNOWN_SPEED else float(label),
+                    "n_samples": int(idx.size),
+                    "models": {k: r.as_dict() for k, r in self.reports(idx).items()},
+                }
+        return {"models": {k: r.as_dict() for k, r in self.reports().items()},
+                "by_speed": groups}
+
+
+def evaluate(samples: Samples, models: Mapping[str, Model], d_mm: float,
+             base_offset: Offset | None = None, platform_offset: Offset | None = None,
+             phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG) -> Evaluation:
+    """Observe the samples once, predict with every model, and compute their errors."""
+    if len(samples) == 0:
+        raise InputError("no samples to evaluate")
+    if not math.isfinite(phi_min_alpha_deg) or phi_min_alpha_deg < 0:
+        raise InputError(f"phi threshold {phi_min_alpha_deg} deg, expected >= 0 degrees")
+    observed = observed_quantities(samples, d_mm, base_offset, platform_offset)
+    predicted = {name: predicted_quantities(samples.theta_deg, m) for name, m in models.items()}
+    errors = {name: errors_of(predicted[name], observed, m.rest_length_mm, phi_min_alpha_deg)
+              for name, m in models.items()}
+    return Evaluation(samples, observed, predicted, errors,
+                      {name: m.rest_length_mm for name, m in models.items()},
+                      float(phi_min_alpha_deg))
+
+
+def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
+    """Per-sample table for ``--csv``: header names and an (N, C) float array.
+
+    Columns: source, time_s, speed_rpm, theta_A..D_deg, then per model NAME:
+    NAME_length_A..D_error_mm, NAME_position_error_mm, NAME_position_error_pct,
+    NAME_alpha_error_deg, NAME_phi_error_deg (NaN where phi was not evaluated).
+    """
+    s = evaluation.samples
+    names = ["source", "time_s", "speed_rpm"] + [f"theta_{h}_deg" for h in HSA_NAMES]
+    cols = [s.source.astype(float)[:, None], s.time_s[:, None], s.speed_rpm[:, None],
+            s.theta_deg]
+    for name, e in evaluation.errors.items():
+        names += [f"{name}_length_{h}_error_mm" for h in HSA_NAMES]
+        names += [f"{name}_position_error_mm", f"{name}_position_error_pct",
+                  f"{name}_alpha_error_deg", f"{name}_phi_error_deg"]
+        cols += [e.length_mm, e.position_mm[:, None], e.position_pct[:, None],
+                 e.alpha_deg[:, None], e.phi_deg[:, None]]
+    return names, np.hstack(cols)
