@@ -1,0 +1,352 @@
+"""The rig's four calibrated servos (A..D) over one Maestro, with safety first.
+
+Safety rules (the HS-785HB is a multi-turn winch: a pulse past its range can make it spin
+without stopping):
+
+* every requested angle is checked against ``rig.theta_min_deg..theta_max_deg`` and every
+  resulting pulse (rounded to the Maestro's quarter-microseconds) against that servo's
+  ``pulse_min_us..pulse_max_us`` *before any byte is sent*; a violation is a SafetyError and
+  nothing at all goes out;
+* Ctrl-C (KeyboardInterrupt) during a motion stops cleanly per ``rig.on_interrupt``
+  ("hold": targets set to where the outputs are now; "home": Maestro Go Home), then the
+  interrupt is re-raised;
+* the Maestro's error register is read after every motion; any bit set stops the work with
+  a MaestroError naming the bits.
+
+Speed. Servo speed in RPM of the shaft maps to Maestro speed units through the calibration:
+``units = rpm * 6 deg/s * |us_per_deg| / 25 us/s`` (one unit is 0.25 us per 10 ms). With the
+nominal 0.64 us/deg one unit is about 39 deg/s = 6.5 RPM, so slow speeds (the paper's 0.15 to
+5 RPM) cannot come from the Maestro's speed limit. When the wanted speed is below one unit,
+or rounding it to whole units would be off by more than ``SPEED_TOLERANCE`` (5 %), the array
+moves by *host-side stepping*: it streams linearly interpolated targets at ``step_hz``
+(default 50 Hz) on the injected clock, with the Maestro's own limit off. A host-stepped move
+always blocks until the motion is done (nothing else would stream the targets).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Any
+
+import numpy as np
+
+from hsa_cli.errors import HardwareError, HsaError, InputError, MaestroError, SafetyError
+from hsa_cli.hardware.maestro import US_PER_S_PER_SPEED_UNIT, Maestro, MaestroErrors
+from hsa_cli.model import Rig
+from hsa_cli.sim.clock import Clock
+
+SPEED_TOLERANCE = 0.05
+DEFAULT_STEP_HZ = 50.0
+POLL_S = 0.02
+MAX_SPEED_UNITS = 3968  # beyond this the Maestro is effectively unlimited anyway
+
+
+def speed_units_exact(speed_rpm: float, us_per_deg: np.ndarray) -> np.ndarray:
+    """Unrounded Maestro speed units (0.25 us / 10 ms) for a shaft speed in RPM.
+
+    us_per_deg: (4,) calibration slopes; returns (4,).
+    """
+    deg_per_s = float(speed_rpm) * 6.0
+    return deg_per_s * np.abs(np.asarray(us_per_deg, dtype=float)) / US_PER_S_PER_SPEED_UNIT
+
+
+def rpm_from_speed_units(units: np.ndarray, us_per_deg: np.ndarray) -> np.ndarray:
+    """Shaft speed in RPM that whole Maestro speed units give, (4,) -> (4,)."""
+    us_per_s = np.asarray(units, dtype=float) * US_PER_S_PER_SPEED_UNIT
+    return us_per_s / np.abs(np.asarray(us_per_deg, dtype=float)) / 6.0
+
+
+def plan_speed(speed_rpm: float | None, us_per_deg: np.ndarray,
+               tolerance: float = SPEED_TOLERANCE) -> tuple[str, np.ndarray]:
+    """How to make ``speed_rpm``: ("unlimited"|"maestro"|"host", speed units (4,) int).
+
+    "maestro": whole units within ``tolerance`` of the wanted speed on every servo;
+    "host": host-side stepping (units all 0: the Maestro's limit off).
+    """
+    n = len(us_per_deg)
+    if speed_rpm is None:
+        return "unlimited", np.zeros(n, dtype=int)
+    exact = speed_units_exact(speed_rpm, us_per_deg)
+    units = np.rint(exact).astype(int)
+    if np.any(units > MAX_SPEED_UNITS):
+        return "unlimited", np.zeros(n, dtype=int)
+    if np.any(units < 1) or np.any(np.abs(units - exact) > tolerance * exact):
+        return "host", np.zeros(n, dtype=int)
+    return "maestro", units
+
+
+def _check_rpm(speed_rpm: float | None) -> float | None:
+    if speed_rpm is None:
+        return None
+    if isinstance(speed_rpm, bool) or not isinstance(speed_rpm, int | float) or \
+            not math.isfinite(speed_rpm) or speed_rpm <= 0:
+        raise InputError(f"servo speed {speed_rpm!r} RPM, expected a positive number "
+                         "(or none for the Maestro's full speed)")
+    return float(speed_rpm)
+
+
+class ServoArray:
+    """Servos A, B, C, D of ``rig`` on ``maestro``; every wait goes through ``clock``."""
+
+    def __init__(self, maestro: Maestro, rig: Rig, clock: Clock, *,
+                 step_hz: float = DEFAULT_STEP_HZ) -> None:
+        self.maestro = maestro
+        self.rig = rig
+        self.clock = clock
+        self.step_hz = float(step_hz)
+        self.names = tuple(s.name for s in rig.servos)
+        self.channels = np.array([s.channel for s in rig.servos], dtype=int)
+        self.pulse_at_0deg_us = np.array([s.pulse_at_0deg_us for s in rig.servos])
+        self.us_per_deg = np.array([s.us_per_deg for s in rig.servos])
+        self.pulse_min_us = np.array([s.pulse_min_us for s in rig.servos])
+        self.pulse_max_us = np.array([s.pulse_max_us for s in rig.servos])
+        self.speed_rpm: float | None = None
+        self.emulator: Any = None  # set by open_servos("sim"): the in-process Maestro
+        self.last_mode = "none"  # how the last move was made (for logs and tests)
+        self.target_deg: np.ndarray | None = None  # last commanded angles (4,)
+        self._sent_speed: list[int | None] = [None] * len(self.names)
+        self._accel_cleared = False
+        order = np.argsort(self.channels)
+        self._order = order
+        ch = self.channels[order]
+        self._contiguous = bool(np.all(np.diff(ch) == 1))
+
+    # -- safety --------------------------------------------------------------------------
+
+    def pulses_for(self, theta_deg: Any) -> np.ndarray:
+        """Pulses (4,) in us for angles (4,) in deg, rounded to quarter-us; SafetyError if
+        any angle is outside the rig's range or any pulse outside its servo's window."""
+        try:
+            theta = np.asarray(theta_deg, dtype=float)
+        except (TypeError, ValueError):
+            raise SafetyError(f"servo angles {theta_deg!r} are not 4 numbers (A, B, C, D "
+                              "in degrees); nothing was sent") from None
+        if theta.shape != (len(self.names),):
+            raise SafetyError(f"servo angles have shape {theta.shape}, expected "
+                              f"({len(self.names)},) for A, B, C, D; nothing was sent")
+        lo, hi = self.rig.theta_min_deg, self.rig.theta_max_deg
+        for name, t in zip(self.names, theta, strict=True):
+            if not math.isfinite(t) or not lo - 1e-9 <= t <= hi + 1e-9:
+                raise SafetyError(
+                    f"servo {name}: {t} deg is outside servos.theta_min_deg..theta_max_deg "
+                    f"= {lo:g}..{hi:g} deg ({self.rig.source}); nothing was sent")
+        pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
+        self._check_window(pulses, theta)
+        return pulses
+
+    def _check_window(self, pulses: np.ndarray, theta: np.ndarray | None = None) -> None:
+        for i, name in enumerate(self.names):
+            p = pulses[i]
+            if not self.pulse_min_us[i] <= p <= self.pulse_max_us[i]:
+                what = f"{theta[i]:g} deg -> " if theta is not None else ""
+                raise SafetyError(
+                    f"servo {name}: {what}{p:g} us is outside its pulse window "
+                    f"servos.{name}.pulse_min_us..pulse_max_us = {self.pulse_min_us[i]:g}.."
+                    f"{self.pulse_max_us[i]:g} us ({self.rig.source}); nothing was sent")
+
+    # -- low-level sends -----------------------------------------------------------------
+
+    def _send_pulses(self, pulses_us: np.ndarray) -> None:
+        """Already-checked pulses (4,) in A..D order, in one packet when channels allow."""
+        if self._contiguous:
+            self.maestro.set_multiple_targets(int(self.channels[self._order[0]]),
+                                              [float(pulses_us[i]) for i in self._order])
+        else:
+            for ch, p in zip(self.channels, pulses_us, strict=True):
+                self.maestro.set_target(int(ch), float(p))
+
+    def _apply_speed_units(self, units: np.ndarray) -> None:
+        if not self._accel_cleared:
+            # A saved acceleration limit would distort every speed below; RPM means steady.
+            for ch in self.channels:
+                self.maestro.set_acceleration(int(ch), 0)
+            self._accel_cleared = True
+        for i, ch in enumerate(self.channels):
+            u = int(units[i])
+            if self._sent_speed[i] != u:
+                self.maestro.set_speed(int(ch), u)
+                self._sent_speed[i] = u
+
+    def jog_pulse(self, name: str, pulse_us: float) -> float:
+        """Set one servo's raw pulse (calibration jogging), checked against its window only.
+
+        Returns the pulse sent (rounded to quarter-us)."""
+        i = self.names.index(name)
+        p = round(float(pulse_us) * 4.0) / 4.0
+        if not self.pulse_min_us[i] <= p <= self.pulse_max_us[i]:
+            raise SafetyError(
+                f"servo {name}: {p:g} us is outside its pulse window servos.{name}.pulse_min_us"
+                f"..pulse_max_us = {self.pulse_min_us[i]:g}..{self.pulse_max_us[i]:g} us "
+                f"({self.rig.source}); nothing was sent")
+        try:
+            self._apply_speed_units(np.zeros(len(self.names), dtype=int))
+            self.maestro.set_target(int(self.channels[i]), p)
+        except KeyboardInterrupt:
+            self._interrupted()
+            raise
+        return p
+
+    # -- motion --------------------------------------------------------------------------
+
+    def set_speed_rpm(self, speed_rpm: float | None) -> None:
+        """Default speed for later moves (None: the Maestro's full speed)."""
+        self.speed_rpm = _check_rpm(speed_rpm)
+
+    def move(self, theta_deg: Any, speed_rpm: float | None = None,
+             wait: bool = False) -> np.ndarray:
+        """Move to angles (4,) deg (A..D) at ``speed_rpm`` (None: the default speed).
+
+        Returns the pulses (4,) in us that the final targets are. Raises SafetyError before
+        any byte for a bad request, MaestroError if the error register shows anything after
+        the motion (after the targets are sent, or after the servos stop when ``wait``).
+        """
+        target_pulses = self.pulses_for(theta_deg)  # before anything is sent
+        theta = np.asarray(theta_deg, dtype=float)
+        rpm = _check_rpm(speed_rpm) if speed_rpm is not None else self.speed_rpm
+        mode, units = plan_speed(rpm, self.us_per_deg)
+        try:
+            self._apply_speed_units(units)
+            if mode == "host":
+                self._host_step(theta, float(rpm))  # type: ignore[arg-type]
+            else:
+                self._send_pulses(target_pulses)
+                if wait:
+                    self.wait_until_still(self._expected_duration_s(target_pulses, units)
+                                          * 1.5 + 2.0)
+        except KeyboardInterrupt:
+            self._interrupted()
+            raise
+        self.last_mode = mode
+        self.target_deg = theta.copy()
+        self.check_errors()
+        return target_pulses
+
+    def _expected_duration_s(self, target_pulses: np.ndarray, units: np.ndarray) -> float:
+        if not np.any(units):
+            return 0.5
+        now = self.pulses_us()
+        dist = np.abs(target_pulses - np.where(now > 0, now, target_pulses))
+        rate = np.where(units > 0, units * US_PER_S_PER_SPEED_UNIT, np.inf)
+        return float(np.max(dist / rate))
+
+    def _host_step(self, theta_target: np.ndarray, speed_rpm: float) -> None:
+        """Stream interpolated targets at step_hz until every servo reaches its target."""
+        lo, hi = self.rig.theta_min_deg, self.rig.theta_max_deg
+        start = self.positions_deg()
+        # An off channel has no position; one parked outside the range starts from the
+        # nearest in-range angle (a jump toward safety, never a ramp outside the window).
+        start = np.where(np.isfinite(start), np.clip(start, lo, hi), theta_target)
+        delta = theta_target - start
+        omega_deg_s = speed_rpm * 6.0
+        duration_s = float(np.max(np.abs(delta))) / omega_deg_s
+        dt = 1.0 / self.step_hz
+        n_steps = max(1, math.ceil(duration_s / dt - 1e-9))
+        t0 = self.clock.now()
+        for k in range(1, n_steps + 1):
+            if k == n_steps:
+                theta = theta_target
+            else:
+                reach = np.minimum(np.abs(delta), omega_deg_s * k * dt)
+                theta = start + np.sign(delta) * reach
+            pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
+            self._check_window(pulses, theta)
+            self._send_pulses(pulses)
+            if k < n_steps:
+                wait_s = t0 + k * dt - self.clock.now()
+                if wait_s > 0:
+                    self.clock.sleep(wait_s)
+
+    def wait_until_still(self, timeout_s: float = 30.0) -> None:
+        """Poll Get Moving State on the clock until no servo ramps; HardwareError on timeout."""
+        deadline = self.clock.now() + float(timeout_s)
+        try:
+            while self.maestro.get_moving_state():
+                if self.clock.now() >= deadline:
+                    raise HardwareError(f"servos still moving after {timeout_s:g} s "
+                                        f"(Maestro on {self.maestro.url!r})")
+                self.clock.sleep(POLL_S)
+        except KeyboardInterrupt:
+            self._interrupted()
+            raise
+
+    def _interrupted(self) -> None:
+        """Ctrl-C during a motion: stop per rig.on_interrupt, best effort."""
+        # The port may be the reason for the interrupt; the interrupt wins.
+        with contextlib.suppress(HsaError, KeyboardInterrupt):
+            self.stop(self.rig.on_interrupt)
+
+    def stop(self, mode: str = "hold") -> None:
+        """"hold": targets := current outputs (stops any ramp); "home": Maestro Go Home."""
+        if mode == "home":
+            self.maestro.go_home()
+        elif mode == "hold":
+            for ch in self.channels:
+                p = self.maestro.get_position(int(ch))
+                if p > 0:  # an off channel stays off
+                    self.maestro.set_target(int(ch), p)
+        else:
+            raise InputError(f"stop mode {mode!r}, expected 'hold' or 'home'")
+
+    # -- state ---------------------------------------------------------------------------
+
+    def pulses_us(self) -> np.ndarray:
+        """Current output pulses (4,) in us (0 for a channel that is off)."""
+        return np.array([self.maestro.get_position(int(ch)) for ch in self.channels])
+
+    def positions_deg(self) -> np.ndarray:
+        """Current output angles (4,) in deg through the calibration (NaN when off)."""
+        p = self.pulses_us()
+        theta = (p - self.pulse_at_0deg_us) / self.us_per_deg
+        return np.where(p > 0, theta, np.nan)
+
+    def is_moving(self) -> bool:
+        return self.maestro.get_moving_state()
+
+    def check_errors(self) -> MaestroErrors:
+        """Read the error register; MaestroError naming the bits if any is set."""
+        errors = self.maestro.get_errors()
+        if errors:
+            raise MaestroError(f"Maestro on {self.maestro.url!r} reported {errors.describe()}; "
+                               "it has sent the servos to their home settings")
+        return errors
+
+    # -- lifetime ------------------------------------------------------------------------
+
+    def close(self) -> None:
+        self.maestro.close()
+
+    def __enter__(self) -> ServoArray:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def sim_home_us(rig: Rig, n_channels: int = 12) -> list[float | None]:
+    """Home settings for the simulated Maestro: the rig's servos at theta_min, others off."""
+    homes: list[float | None] = [0.0] * n_channels
+    for s in rig.servos:
+        homes[s.channel] = float(s.pulse_from_theta(rig.theta_min_deg))
+    return homes
+
+
+def open_servos(port: str, rig: Rig, clock: Clock) -> ServoArray:
+    """Open the servo array on ``port``: a device path, any pyserial URL, or ``"sim"`` (a
+    fresh in-process Maestro emulator on ``clock``, reachable as ``hsasim://...``)."""
+    emulator = None
+    url = port
+    if port == "sim":
+        from hsa_cli.sim.maestro_emulator import MaestroEmulator
+        from hsa_cli.sim.serial_sim import register_emulator
+
+        n = max(12, max(rig.channels) + 1)
+        emulator = MaestroEmulator(clock, n_channels=n, device_number=rig.maestro_device_number,
+                                   crc=rig.maestro_crc, home_us=sim_home_us(rig, n))
+        url = register_emulator(emulator)
+    maestro = Maestro(url, protocol=rig.maestro_protocol,
+                      device_number=rig.maestro_device_number, crc=rig.maestro_crc,
+                      timeout_s=rig.maestro_timeout_s)
+    servos = ServoArray(maestro, rig, clock)
+    servos.emulator = emulator
+    return servos
