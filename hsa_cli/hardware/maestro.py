@@ -31,6 +31,14 @@ import serial
 
 from hsa_cli.errors import HardwareError, InputError, SerialTimeoutError
 
+try:  # pyserial's POSIX back-end lets termios.error (not an OSError) escape from flush()
+    import termios
+
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError,
+                                                     termios.error)
+except ImportError:  # pragma: no cover - Windows
+    _PORT_ERRORS = (serial.SerialException, OSError)
+
 # ---------------------------------------------------------------------------------------
 # Command bytes (compact protocol; the Pololu protocol sends them with the MSB cleared)
 
@@ -283,7 +291,7 @@ class Maestro:
             except serial.SerialTimeoutException:
                 raise SerialTimeoutError(f"Maestro {name}: write to {self.url!r} timed out "
                                          f"after {self.timeout_s} s") from None
-            except (serial.SerialException, OSError) as exc:
+            except _PORT_ERRORS as exc:
                 raise HardwareError(f"Maestro {name}: port {self.url!r} failed ({exc})"
                                     ) from None
             if len(reply) != reply_len:
@@ -338,7 +346,7 @@ class Maestro:
                 return
             self._closed = True
             # A vanished port is closed enough.
-            with contextlib.suppress(serial.SerialException, OSError):
+            with contextlib.suppress(*_PORT_ERRORS):
                 self._port.close()
 
     @property

@@ -1,0 +1,103 @@
+"""The emulator reached by the real driver: hsasim:// URLs and a pseudo-terminal."""
+
+from __future__ import annotations
+
+import pytest
+import serial
+
+from hsa_cli.errors import HardwareError, SerialTimeoutError
+from hsa_cli.hardware.maestro import Maestro
+from hsa_cli.sim.clock import FastClock
+from hsa_cli.sim.maestro_emulator import MaestroEmulator
+from hsa_cli.sim.serial_sim import PtyBridge, register_emulator, unregister_emulator
+
+
+def test_url_handler_with_plain_pyserial():
+    emu = MaestroEmulator(FastClock())
+    url = register_emulator(emu, name="plain-test")
+    assert url == "hsasim://plain-test"
+    port = serial.serial_for_url(url, timeout=0.1)
+    port.write(bytes.fromhex("84 00 70 2E 90 00"))
+    assert port.in_waiting == 2
+    assert port.read(2) == bytes.fromhex("70 17")
+    assert port.read(1) == b""  # nothing more will come: no wall-clock wait
+    port.close()
+
+
+def test_registered_names_are_unique_and_unregister():
+    a = register_emulator(MaestroEmulator(FastClock()))
+    b = register_emulator(MaestroEmulator(FastClock()))
+    assert a != b
+    unregister_emulator(a)
+    with pytest.raises(serial.SerialException, match="no simulated Maestro"):
+        serial.serial_for_url(a)
+    with pytest.raises(HardwareError, match="cannot open"):
+        Maestro("hsasim://never-registered")
+
+
+def test_dropped_reply_is_timeout_through_url():
+    emu = MaestroEmulator(FastClock())
+    mae = Maestro(register_emulator(emu))
+    emu.drop_replies(1)
+    with pytest.raises(SerialTimeoutError, match="Get Moving State: got 0 of 1"):
+        mae.get_moving_state()
+    assert mae.get_moving_state() is False  # the link recovers
+
+
+def test_vanished_port_through_url():
+    emu = MaestroEmulator(FastClock())
+    mae = Maestro(register_emulator(emu))
+    emu.vanish()
+    with pytest.raises(HardwareError, match="Set Target: port .* failed"):
+        mae.set_target(0, 1500)
+    mae.close()
+    mae.close()
+
+
+def test_connect_clears_stale_bytes():
+    emu = MaestroEmulator(FastClock())
+    url = register_emulator(emu)
+    port = serial.serial_for_url(url)
+    port.write(bytes.fromhex("A1"))  # an unread reply sits in the buffer
+    port.close()
+    mae = Maestro(url)
+    mae.set_target(0, 1500)
+    assert mae.get_position(0) == 1500.0
+
+
+def test_pty_bridge_real_device_path_both_protocols():
+    clock = FastClock()
+    emu = MaestroEmulator(clock, crc=True)
+    with PtyBridge(emu) as bridge:
+        assert bridge.port.startswith("/dev/")
+        with Maestro(bridge.port, protocol="pololu", crc=True, timeout_s=2.0) as mae:
+            mae.set_target(0, 1500)
+            mae.set_speed(0, 10)
+            mae.set_target(0, 1600)
+            # Commands without a reply are applied when the bridge reads them: a query is
+            # the barrier that makes sure the emulator has seen them before time moves.
+            assert mae.get_moving_state()
+            clock.sleep(0.1)
+            assert mae.get_position(0) == pytest.approx(1525.0)
+            assert mae.get_moving_state()
+            assert not mae.get_errors()
+        # The bridge keeps serving after a client closes.
+        with Maestro(bridge.port, crc=True, timeout_s=2.0) as mae:
+            assert mae.get_position(0) == pytest.approx(1525.0)
+
+
+def test_pty_bridge_dropped_reply_times_out():
+    emu = MaestroEmulator(FastClock())
+    with PtyBridge(emu) as bridge, Maestro(bridge.port, timeout_s=0.05) as mae:
+        emu.drop_replies(1)
+        with pytest.raises(SerialTimeoutError, match="Get Errors"):
+            mae.get_errors()
+
+
+def test_pty_bridge_vanish_closes_line():
+    emu = MaestroEmulator(FastClock())
+    with PtyBridge(emu) as bridge, Maestro(bridge.port, timeout_s=0.5) as mae:
+        emu.vanish()
+        with pytest.raises(HardwareError):  # a short read or an I/O error
+            mae.get_errors()
+        assert isinstance(bridge.error, serial.SerialException)
