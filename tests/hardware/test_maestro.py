@@ -84,8 +84,8 @@ def test_14bit_split_and_quarter_us():
 
 
 def test_speed_unit_conversions():
-    assert m.US_PER_S_PER_SPEED_UNIT == pytest.approx(25.0)
-    assert m.US_PER_S2_PER_ACCEL_UNIT == pytest.approx(312.5)
+    assert abs(m.US_PER_S_PER_SPEED_UNIT - 25.0) < 1e-9
+    assert abs(m.US_PER_S2_PER_ACCEL_UNIT - 312.5) < 1e-9
     assert m.speed_units_from_us_per_s(50.0) == pytest.approx(2.0)
     assert m.us_per_s_from_speed_units(4) == pytest.approx(100.0)
 
