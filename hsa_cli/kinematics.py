@@ -10,8 +10,8 @@ A-B midpoint; HSA azimuths A +45, B -45, C -135, D +135 deg at radius d = spacin
 The platform frame P sits at the centre of the HSA tops.
 
 The paper's formulas are used in forms that are exact at kappa = 0 and stable near it:
-(1 - cos(kappa s)) / kappa is written s * (a/2) * sinc(a/2)^2 with a = kappa s, and
-(2/kappa) asin(kappa l_S / 2) is written l_S * asin(u)/u with a series for small u. With
+(1 - cos(kappa s)) / kappa is written s sin(a/2) sinc(a/2) with a = kappa s, and
+(2/kappa) asin(kappa l_S / 2) is written l_S asin(u)/u, both exact limits at 0. With
 this geometry the arc formulas invert the corner-to-corner chords of a constant-curvature
 deformation exactly (``lengths_from_arc``), which the tests check to 1e-9.
 """
@@ -33,17 +33,16 @@ _SIGN_DIAGONAL = np.array([1.0, -1.0, 1.0, -1.0])  # A, C vs B, D (the two diago
 
 
 def _sinc(x: np.ndarray) -> np.ndarray:
-    """sin(x)/x, exactly 1 at 0 (numpy's sinc is the normalised sin(pi x)/(pi x))."""
-    return np.sinc(np.asarray(x) / np.pi)
+    """sin(x)/x, exactly 1 at 0. No cancellation: sin(x) keeps full relative precision
+    near 0, so the plain ratio is accurate; only x == 0 needs the limit."""
+    x = np.asarray(x, dtype=float)
+    return np.divide(np.sin(x), x, out=np.ones_like(x), where=x != 0)
 
 
 def _asin_over_x(u: np.ndarray) -> np.ndarray:
-    """asin(u)/u for u in [0, 1], with its series near 0 where the ratio cancels."""
+    """asin(u)/u for u in [0, 1] (-> 1 at 0; asin keeps full relative precision near 0)."""
     u = np.asarray(u, dtype=float)
-    small = np.abs(u) < 1e-4
-    safe = np.where(small, 1.0, u)
-    series = 1.0 + u * u / 6.0 + 3.0 * u**4 / 40.0
-    return np.where(small, series, np.arcsin(np.clip(safe, -1.0, 1.0)) / safe)
+    return np.divide(np.arcsin(u), u, out=np.ones_like(u), where=u != 0)
 
 
 def wrap_angle_rad(angle_rad: np.ndarray | float) -> np.ndarray:
@@ -79,7 +78,11 @@ def lengths_from_angles(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
     Returns (N, 4) lengths in mm, order A, B, C, D.
     """
     theta = _as_samples(theta_deg, 4, "theta_deg")
-    return theta @ np.asarray(beta0_mm_per_deg, float).T + np.asarray(beta1_mm, float)
+    # (4,4) @ (4,N) is one large GEMM, and its transpose keeps each HSA's column contiguous
+    # for arc_from_lengths; both several times faster than (N,4) @ (4,4) on big N.
+    lengths_t = np.asarray(beta0_mm_per_deg, float) @ theta.T
+    lengths_t += np.asarray(beta1_mm, float)[:, None]
+    return lengths_t.T
 
 
 def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float
@@ -96,14 +99,21 @@ def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float
     are clipped to the half circle.
     """
     L = _as_samples(lengths_mm, 4, "lengths_mm")
-    lA, lB, lC, lD = L[:, 0], L[:, 1], L[:, 2], L[:, 3]
+    lA, lB, lC, lD = np.ascontiguousarray(L.T)  # contiguous rows: no strided arithmetic
     a = (lC - lA) / (lC + lA)
     b = (lD - lB) / (lD + lB)
-    kappa = np.hypot(a, b) / d_mm
+    kappa = np.hypot(a, b)
+    kappa /= d_mm
     phi = np.arctan2(a - b, a + b)
-    l_s = L.mean(axis=1)  # == (lA + lC)/2 == (lB + lD)/2 for consistent chords
-    u = np.clip(kappa * l_s / 2.0, 0.0, 1.0)
-    s = l_s * _asin_over_x(u)
+    l_s = lA + lB
+    l_s += lC
+    l_s += lD
+    l_s *= 0.25  # == (lA + lC)/2 == (lB + lD)/2 for consistent chords
+    u = kappa * l_s
+    u *= 0.5
+    np.clip(u, 0.0, 1.0, out=u)
+    s = _asin_over_x(u)
+    s *= l_s
     return kappa, phi, s
 
 
@@ -121,10 +131,18 @@ def position_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.nd
     kappa = np.atleast_1d(np.asarray(kappa_per_mm, float))
     phi = np.atleast_1d(np.asarray(phi_rad, float))
     s = np.atleast_1d(np.asarray(s_mm, float))
-    alpha = kappa * s
-    radial = s * (alpha / 2.0) * _sinc(alpha / 2.0) ** 2  # (1 - cos a)/k without cancellation
-    z = s * _sinc(alpha)  # sin(a)/k
-    return np.stack([radial * np.cos(phi), radial * np.sin(phi), z], axis=-1)
+    half = kappa * s
+    half *= 0.5
+    sin_h, cos_h = np.sin(half), np.cos(half)
+    s_sinc = np.divide(sin_h, half, out=np.ones_like(half), where=half != 0)
+    s_sinc *= s
+    # (1 - cos a)/k = s sin(a/2) sinc(a/2) and sin(a)/k = s sinc(a/2) cos(a/2): no 1 - cos
+    radial = s_sinc * sin_h
+    out = np.empty((3,) + half.shape)
+    np.multiply(radial, np.cos(phi), out=out[0])
+    np.multiply(radial, np.sin(phi), out=out[1])
+    np.multiply(s_sinc, cos_h, out=out[2])
+    return out.T
 
 
 def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray
@@ -136,11 +154,11 @@ def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.nd
     c, s_, cp, sp = np.cos(alpha), np.sin(alpha), np.cos(phi), np.sin(phi)
     v = 1.0 - c
     R = np.empty(alpha.shape + (3, 3))
-    R[:, 0, 0] = c + v * cp * cp
-    R[:, 0, 1] = v * cp * sp
+    R[:, 0, 0] = c + v * sp * sp
+    R[:, 0, 1] = -v * cp * sp
     R[:, 0, 2] = s_ * cp
-    R[:, 1, 0] = v * cp * sp
-    R[:, 1, 1] = c + v * sp * sp
+    R[:, 1, 0] = -v * cp * sp
+    R[:, 1, 1] = c + v * cp * cp
     R[:, 1, 2] = s_ * sp
     R[:, 2, 0] = -s_ * cp
     R[:, 2, 1] = -s_ * sp

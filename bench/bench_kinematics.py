@@ -1,0 +1,79 @@
+"""Forward kinematics theta -> position: vectorised samples/s against a per-sample loop.
+
+Run: python bench/bench_kinematics.py [N]   (target: >= 5 million samples/s on one core)
+Pins BLAS to one thread so the figure is per core.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from hsa_cli.kinematics import arc_from_lengths, lengths_from_angles, position_from_arc  # noqa: E402
+from hsa_cli.model import load_model  # noqa: E402
+
+
+def per_sample(theta_deg: np.ndarray, beta0: np.ndarray, beta1: np.ndarray, d: float) -> list:
+    """The same formulas written the obvious way, one sample at a time (the baseline)."""
+    out = []
+    for th in theta_deg.tolist():
+        lA, lB, lC, lD = (sum(beta0[i][j] * th[j] for j in range(4)) + beta1[i] for i in range(4))
+        a, b = (lC - lA) / (lC + lA), (lD - lB) / (lD + lB)
+        kappa = math.hypot(a, b) / d
+        phi = math.atan2(a - b, a + b)
+        ls = (lA + lB + lC + lD) / 4
+        if kappa < 1e-12:
+            out.append((0.0, 0.0, ls))
+            continue
+        s = 2 / kappa * math.asin(kappa * ls / 2)
+        r = (1 - math.cos(kappa * s)) / kappa
+        out.append((r * math.cos(phi), r * math.sin(phi), math.sin(kappa * s) / kappa))
+    return out
+
+
+def best_of(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def main() -> None:
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 2_000_000
+    model = load_model()
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(0, 180, (n, 4))
+
+    def vectorised():
+        L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
+        k, p, s = arc_from_lengths(L, model.d_mm)
+        return position_from_arc(k, p, s)
+
+    n_loop = min(n, 100_000)
+    b0, b1 = model.beta0_mm_per_deg.tolist(), model.beta1_mm.tolist()
+    t_vec = best_of(vectorised, 3)
+    t_loop = best_of(lambda: per_sample(theta[:n_loop], b0, b1, model.d_mm), 1)
+    ref = np.array(per_sample(theta[:1000], b0, b1, model.d_mm))
+    assert np.allclose(vectorised()[:1000], ref, atol=1e-9), "vectorised and loop disagree"
+    vec_rate, loop_rate = n / t_vec, n_loop / t_loop
+    print(f"forward kinematics theta -> position, {n:,} samples (loop: {n_loop:,})")
+    print(f"  vectorised : {vec_rate / 1e6:8.2f} M samples/s  ({t_vec * 1e3:.0f} ms)")
+    print(f"  per-sample : {loop_rate / 1e6:8.2f} M samples/s  ({t_loop * 1e3:.0f} ms)")
+    print(f"  ratio      : {vec_rate / loop_rate:8.1f} x")
+    target = 5e6
+    print(f"  target     : >= {target / 1e6:.0f} M samples/s -> "
+          f"{'MET' if vec_rate >= target else 'NOT MET'}")
+
+
+if __name__ == "__main__":
+    main()
