@@ -17,15 +17,26 @@ and lex order (or resumed in pieces) name the same state by the same number.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 from collections import deque
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from hsa_cli.errors import InputError
+from hsa_cli.errors import (
+    HardwareError,
+    HsaError,
+    InputError,
+    MaestroError,
+    MocapError,
+    RecordingError,
+    SerialTimeoutError,
+)
+from hsa_cli.mocap import MocapFrame
 
 ORDERS = ("gray", "lex")
 
@@ -559,3 +570,384 @@ class SettleDetector:
         self._p_ref = self._q_ref = None
         self._t_window_from_s = t  # the next settle window starts now
         return None
+
+
+# ---------------------------------------------------------------------------------------
+# Per-state summary (hsa.SweepState)
+
+
+def _quat_mean_xyzw(q: np.ndarray) -> np.ndarray:
+    """Eigenvector mean (4,) of unit quaternions (N, 4) xyzw, sign with w >= 0."""
+    m = q.T @ q
+    _w, v = np.linalg.eigh(m)
+    mean = v[:, -1]
+    return -mean if mean[3] < 0 else mean
+
+
+def pose_summary(frames: Sequence[MocapFrame], body: str) -> dict[str, Any]:
+    """Mean and spread of one body over ``frames`` (valid samples only), SI units.
+
+    Returns the hsa.SweepState body object: position_m (3,), quat_xyzw (4,),
+    position_sd_m (3,), rotation_sd_rad, valid_fraction; None entries when nothing valid.
+    """
+    poses = [f.bodies.get(body) for f in frames]
+    ok = [p for p in poses if p is not None and p.tracking_valid
+          and all(math.isfinite(v) for v in (*p.position_m, *p.quat_xyzw))]
+    frac = len(ok) / len(frames) if frames else 0.0
+    if not ok:
+        return {"position_m": [None] * 3, "quat_xyzw": [None] * 4,
+                "position_sd_m": [None] * 3, "rotation_sd_rad": None, "valid_fraction": frac}
+    pos = np.array([p.position_m for p in ok])
+    q = np.array([p.quat_xyzw for p in ok])
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    qm = _quat_mean_xyzw(q)
+    ang = 2.0 * np.arccos(np.clip(np.abs(q @ qm), 0.0, 1.0))  # angle of each from the mean
+    return {"position_m": pos.mean(axis=0).tolist(), "quat_xyzw": qm.tolist(),
+            "position_sd_m": pos.std(axis=0).tolist(),
+            "rotation_sd_rad": float(np.sqrt(np.mean(ang ** 2))), "valid_fraction": frac}
+
+
+def state_summary(index: int, theta_deg: np.ndarray, frames: Sequence[MocapFrame], *,
+                  base_body: str, platform_body: str, status: str, reason: str,
+                  attempts: int, t_start_s: float | None, t_settled_s: float | None,
+                  t_end_s: float | None, **extra: Any) -> dict[str, Any]:
+    """The hsa.SweepState message for one state from its recorded window ``frames``."""
+    return {"index": int(index), "theta_deg": [float(x) for x in theta_deg],
+            "status": status, "reason": reason, "attempts": int(attempts),
+            "t_start_s": t_start_s, "t_settled_s": t_settled_s, "t_end_s": t_end_s,
+            "n_samples": len(frames), "base": pose_summary(frames, base_body),
+            "platform": pose_summary(frames, platform_body), **extra}
+
+
+# ---------------------------------------------------------------------------------------
+# Runner
+
+
+@dataclass(frozen=True)
+class RunnerSettings:
+    """How the runner drives the rig (see SettleSettings for the settle criterion).
+
+    retries: extra attempts for a faulty state before it is marked bad (or timeout).
+    servo_state_hz: servo-state sampling rate while the Maestro reports motion (servo state
+      is also written at every state change). motion_timeout_s: extra time allowed over
+      the expected move time before "still moving" is a fault. mocap_timeout_s: silence
+      of the whole mocap stream that is a fault. max_consecutive_bad: that many bad states
+      in a row end the run (the rig is broken, not the states).
+    """
+
+    speed_rpm: float | None = None
+    retries: int = 2
+    servo_state_hz: float = 50.0
+    motion_timeout_s: float = 5.0
+    mocap_timeout_s: float = 2.0
+    max_consecutive_bad: int = 5
+
+    def __post_init__(self) -> None:
+        if self.retries < 0:
+            raise InputError(f"--retries {self.retries}: expected 0 or more")
+        if self.speed_rpm is not None and not (math.isfinite(self.speed_rpm)
+                                               and self.speed_rpm > 0):
+            raise InputError(f"--speed-rpm {self.speed_rpm}: expected a positive number")
+        if self.max_consecutive_bad < 1:
+            raise InputError("max_consecutive_bad: expected 1 or more")
+
+
+class _Fault(Exception):
+    """A per-state fault that is retried (not an HsaError: never leaves the runner)."""
+
+
+@dataclass
+class SweepResult:
+    """What a run did: every summary written, in order, and why it stopped early if so."""
+
+    summaries: list[dict[str, Any]] = field(default_factory=list)
+    planned: int = 0
+    t_start_s: float = math.nan
+    t_end_s: float = math.nan
+    interrupted: bool = False  # Ctrl-C
+    error: Exception | None = None  # a fatal error that ended the run
+
+    def count(self, status: str) -> int:
+        return sum(1 for s in self.summaries if s["status"] == status)
+
+    @property
+    def retried(self) -> int:
+        return sum(1 for s in self.summaries if s["attempts"] > 1)
+
+    @property
+    def complete(self) -> bool:
+        return len(self.summaries) == self.planned and self.error is None \
+            and not self.interrupted
+
+    def timing(self) -> dict[str, float]:
+        """Per-state dwell statistics (s) over settled states: motion-stop to settled and
+        whole state time."""
+        st = [s for s in self.summaries if s["status"] == "settled"]
+        settle = np.array([s["t_settled_s"] - s["t_still_s"] for s in st
+                           if s.get("t_still_s") is not None]) if st else np.zeros(0)
+        total = np.array([s["t_end_s"] - s["t_start_s"] for s in self.summaries
+                          if s["t_end_s"] is not None and s["t_start_s"] is not None])
+        out = {"elapsed_s": self.t_end_s - self.t_start_s}
+        if len(settle):
+            out |= {"settle_mean_s": float(settle.mean()), "settle_max_s": float(settle.max())}
+        if len(total):
+            out |= {"state_mean_s": float(total.mean()), "state_max_s": float(total.max())}
+        return out
+
+
+class SweepProgress:
+    """Hooks the runner calls (the CLI draws a progress bar from them); all no-ops here."""
+
+    def state_started(self, k: int, index: int, theta_deg: np.ndarray, attempt: int) -> None:
+        pass
+
+    def state_done(self, k: int, summary: dict[str, Any]) -> None:
+        pass
+
+
+class SweepRunner:
+    """Drive ``plan`` on injected ``servos`` (a ServoArray or anything with its methods),
+    ``mocap`` (a MocapSource), ``writer`` (a RecordingWriter) and ``clock``.
+
+    For each state: command the targets, sample servo state until the Maestro reports no
+    motion, feed the live mocap frames to a SettleDetector, write the hsa.SweepState
+    summary and flush. Every mocap frame received is written. Faults (Maestro error bits,
+    serial timeouts, lost tracking, no settling, a silent stream) are retried
+    ``settings.retries`` times, then the state is written as "bad" (or "timeout") with the
+    reason. A port that fails outright (HardwareError other than a timeout or error bits)
+    and Ctrl-C end the run at once: the state in flight gets no summary, so ``--resume``
+    does it again; every completed state is already on disk.
+    """
+
+    def __init__(self, plan: SweepPlan, *, servos: Any, mocap: Any, writer: Any, clock: Any,
+                 base_body: str, platform_body: str, settle: SettleSettings | None = None,
+                 settings: RunnerSettings | None = None, progress: SweepProgress | None = None,
+                 pulse_to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
+                 on_interrupt: str = "hold") -> None:
+        self.plan = plan
+        self.servos = servos
+        self.mocap = mocap
+        self.writer = writer
+        self.clock = clock
+        self.base_body = base_body
+        self.platform_body = platform_body
+        self.settle = settle or SettleSettings()
+        self.settings = settings or RunnerSettings()
+        self.progress = progress or SweepProgress()
+        self.pulse_to_theta = pulse_to_theta
+        self.on_interrupt = on_interrupt
+        self._last_servo_t = -math.inf
+        self._last_frame_t = math.nan
+        self.frames_written = 0
+
+    # -- I/O helpers ---------------------------------------------------------------------
+
+    def _servo_sample(self, moving: bool | None = None) -> bool:
+        """Write one servo-state sample; returns the moving flag."""
+        t = self.clock.now()
+        pulses = np.asarray(self.servos.pulses_us(), dtype=float)
+        if self.pulse_to_theta is not None:
+            theta = self.pulse_to_theta(pulses)
+        else:
+            theta = np.asarray(self.servos.positions_deg(), dtype=float)
+        if moving is None:
+            moving = bool(self.servos.is_moving())
+        self.writer.write_servo_state(t, theta, pulses, moving)
+        self._last_servo_t = t
+        return moving
+
+    def _poll(self, timeout_s: float) -> list:
+        """Frames since the last poll, all written to the recording; never spins: if the
+        source returned nothing and the clock did not move, sleep the timeout."""
+        t0 = self.clock.now()
+        frames = self.mocap.poll(timeout_s)
+        for f in frames:
+            self.writer.write_mocap_frame(f)
+        self.frames_written += len(frames)
+        if frames:
+            self._last_frame_t = self.clock.now()
+        elif self.clock.now() <= t0:
+            self.clock.sleep(timeout_s)
+        return frames
+
+    def _check_stream(self, what: str) -> None:
+        silent_s = self.clock.now() - self._last_frame_t
+        if silent_s > self.settings.mocap_timeout_s:
+            raise _Fault(f"no motion-capture frames for {silent_s:.1f} s ({what})")
+
+    # -- one attempt ---------------------------------------------------------------------
+
+    def _attempt(self, theta: np.ndarray, expected_move_s: float
+                 ) -> tuple[SettleOutcome, float]:
+        st = self.settings
+        t_cmd = self.clock.now()
+        self._last_frame_t = t_cmd
+        try:
+            pulses = self.servos.move(theta, speed_rpm=st.speed_rpm, wait=False)
+        except (MaestroError, SerialTimeoutError) as exc:
+            raise _Fault(str(exc)) from None
+        self.writer.write_servo_targets(t_cmd, theta, pulses, st.speed_rpm)
+        # Wait for the Maestro to report no motion, recording as we go.
+        deadline = self.clock.now() + expected_move_s * 1.5 + st.motion_timeout_s
+        dt = 1.0 / st.servo_state_hz
+        try:
+            self._servo_sample()
+            while self.servos.is_moving():
+                if self.clock.now() >= deadline:
+                    raise _Fault(f"servos still moving {self.clock.now() - t_cmd:.1f} s after "
+                                 "the command (expected "
+                                 f"{expected_move_s:.1f} s)")
+                due = self._last_servo_t + dt
+                self._poll(max(1e-3, due - self.clock.now()))
+                self._check_stream("while moving")
+                if self.clock.now() >= due - 1e-6:
+                    self._servo_sample(True)
+            t_still = self.clock.now()
+            self._servo_sample(False)
+            self.servos.check_errors()
+            det = SettleDetector(self.settle, self.base_body, self.platform_body, t_still)
+            self._last_frame_t = t_still
+            while True:
+                for f in self._poll(0.05):
+                    out = det.feed(f)
+                    if out is not None:
+                        self._servo_sample()
+                        if out.status == "settled":
+                            self.servos.check_errors()  # bits raised while we dwelt
+                        return out, t_still
+                self._check_stream("while settling")
+        except (MaestroError, SerialTimeoutError, MocapError) as exc:
+            raise _Fault(str(exc)) from None
+
+    def _run_state(self, k: int, index: int, theta: np.ndarray, expected_move_s: float
+                   ) -> dict[str, Any]:
+        faults: list[str] = []
+        attempt = 0
+        while True:
+            attempt += 1
+            self.progress.state_started(k, index, theta, attempt)
+            t_start = self.clock.now()
+            try:
+                out, t_still = self._attempt(theta, expected_move_s)
+            except _Fault as exc:
+                out, t_still = None, None
+                status, reason, frames = "bad", str(exc), []
+                t_settled, t_end = None, self.clock.now()
+                rates = (math.nan, math.nan)
+            else:
+                status = {"settled": "settled", "timeout": "timeout"}.get(out.status, "bad")
+                reason, frames = out.reason, out.frames
+                t_settled, t_end = out.t_settled_s, out.t_end_s
+                rates = (out.position_rate_mm_s, out.rotation_rate_deg_s)
+            if status == "settled" or attempt > self.settings.retries:
+                if status != "settled" and faults:
+                    reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
+                return state_summary(
+                    index, theta, frames, base_body=self.base_body,
+                    platform_body=self.platform_body, status=status, reason=reason,
+                    attempts=attempt, t_start_s=t_start, t_settled_s=t_settled,
+                    t_end_s=t_end, step=k, t_still_s=t_still, faults=faults,
+                    position_rate_mm_s=None if math.isnan(rates[0]) else rates[0],
+                    rotation_rate_deg_s=None if math.isnan(rates[1]) else rates[1])
+            faults.append(f"attempt {attempt}: {reason}")
+
+    # -- the run -------------------------------------------------------------------------
+
+    def run(self) -> SweepResult:
+        """Run the plan; returns what happened (never raises for a per-state fault)."""
+        plan = self.plan
+        result = SweepResult(planned=plan.n_states, t_start_s=self.clock.now())
+        if self.settings.speed_rpm is not None:
+            self.servos.set_speed_rpm(self.settings.speed_rpm)
+        consecutive_bad = 0
+        try:
+            start = np.asarray(self.servos.positions_deg(), dtype=float)
+            start = np.where(np.isfinite(start), start, plan.theta_deg[0]) \
+                if plan.n_states else start
+            moves = move_times_s(plan.theta_deg, self.settings.speed_rpm, start) \
+                if plan.n_states else np.zeros(0)
+            for k in range(plan.n_states):
+                summary = self._run_state(k, int(plan.indices[k]), plan.theta_deg[k],
+                                          float(moves[k]))
+                self.writer.write_sweep_state(summary)
+                self.writer.flush()  # a completed state survives even a kill -9
+                result.summaries.append(summary)
+                self.progress.state_done(k, summary)
+                consecutive_bad = consecutive_bad + 1 if summary["status"] == "bad" else 0
+                if consecutive_bad >= self.settings.max_consecutive_bad:
+                    raise HardwareError(
+                        f"{consecutive_bad} states in a row were bad (last: "
+                        f"{summary['reason']}); stopping the sweep: check the rig, then "
+                        "--resume")
+        except KeyboardInterrupt:
+            result.interrupted = True
+            with contextlib.suppress(Exception):
+                self.servos.stop(self.on_interrupt)
+        except HsaError as exc:  # the port vanished, a safety refusal...: stop here
+            result.error = exc
+            with contextlib.suppress(Exception):
+                self.servos.stop(self.on_interrupt)
+        result.t_end_s = self.clock.now()
+        return result
+
+
+# ---------------------------------------------------------------------------------------
+# Resume
+
+
+def completed_states(recordings: Sequence[Any], grid: Grid, *,
+                     redo_bad: bool = False, labels: Sequence[str] | None = None
+                     ) -> dict[int, dict[str, Any]]:
+    """Grid index -> summary of every state done in earlier recordings (``read_recording``
+    results), checked against ``grid``: a summary whose angles are not that grid state's
+    is a RecordingError. With ``redo_bad`` only settled states count as done."""
+    done: dict[int, dict[str, Any]] = {}
+    labels = labels or [str(getattr(r, "path", f"recording {i}"))
+                        for i, r in enumerate(recordings)]
+    want = grid.describe()["values_deg"]
+    for rec, label in zip(recordings, labels, strict=True):
+        meta = getattr(rec, "metadata", {}) or {}
+        if "sweep_grid" in meta:
+            try:
+                theirs = json.loads(meta["sweep_grid"])["values_deg"]
+            except (ValueError, KeyError, TypeError):
+                raise RecordingError(f"{label}: metadata sweep_grid is not valid JSON") from None
+            if not _same_grid(theirs, want):
+                raise InputError(f"{label}: recorded with a different grid "
+                                 f"({_grid_text(theirs)}); expected {_grid_text(want)}: "
+                                 "give the same --min/--max/--step to resume")
+        states = list(getattr(rec, "sweep_states", []))
+        if not states and "sweep_grid" not in meta:
+            raise RecordingError(f"{label}: not a sweep recording (no /sweep/state messages "
+                                 "and no sweep metadata)")
+        for s in states:
+            idx = int(s["index"])
+            if not 0 <= idx < grid.n_states or not np.allclose(
+                    grid.theta_from_index(idx)[0], np.asarray(s["theta_deg"], dtype=float)):
+                raise RecordingError(f"{label}: state {idx} at {s['theta_deg']} deg is not "
+                                     "on this sweep's grid (expected the same --min/--max/"
+                                     "--step)")
+            if redo_bad and s["status"] != "settled":
+                continue
+            if idx in done and done[idx]["status"] == "settled":
+                continue
+            done[idx] = s
+    return done
+
+
+def _same_grid(a: Any, b: Sequence[Sequence[float]]) -> bool:
+    try:
+        return len(a) == len(b) and all(
+            len(x) == len(y) and np.allclose(np.asarray(x, float), y)
+            for x, y in zip(a, b, strict=True))
+    except (TypeError, ValueError):
+        return False
+
+
+def _grid_text(values_deg: Sequence[Sequence[float]]) -> str:
+    v = values_deg
+    if all(list(a) == list(v[0]) for a in v):
+        a = v[0]
+        step = a[1] - a[0] if len(a) > 1 else 0
+        return f"{a[0]:g}..{a[-1]:g} step {step:g}, {len(a)}^4 states"
+    return "; ".join(f"{n}: {len(a)} angles" for n, a in zip("ABCD", v, strict=False))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hsa_cli.errors import InputError
+from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.sweep import (
     Grid,
@@ -310,3 +311,353 @@ def test_frames_before_still_are_ignored():
 
 def test_grid_type_exposed():
     assert isinstance(grid_from_range(), Grid)
+
+
+# ---------------------------------------------------------------------------------------
+# Runner with fakes on a FastClock
+
+from hsa_cli.errors import HardwareError, MaestroError, SafetyError, SerialTimeoutError  # noqa: E402
+from hsa_cli.sim.clock import FastClock  # noqa: E402
+from hsa_cli.sweep import (  # noqa: E402
+    RunnerSettings,
+    SweepProgress,
+    SweepRunner,
+    completed_states,
+)
+
+
+class FakeServos:
+    """Four servos slewing at a fixed rate; faults injected by move number (1-based)."""
+
+    def __init__(self, clock, deg_per_s=600.0):
+        self.clock = clock
+        self.deg_per_s = deg_per_s
+        self.theta0 = np.zeros(4)
+        self.target = np.zeros(4)
+        self.t0 = clock.now()
+        self.t1 = clock.now()
+        self.moves = []  # commanded targets in order
+        self.move_faults = {}  # move number -> exception raised by move()
+        self.error_bits = set()  # move numbers after which check_errors raises
+        self.vanish_at = None  # move number at which the port disappears
+        self.stops = []
+        self.speed_rpm = None
+
+    def positions_deg(self):
+        now = self.clock.now()
+        if now >= self.t1:
+            return self.target.copy()
+        f = (now - self.t0) / (self.t1 - self.t0)
+        return self.theta0 + f * (self.target - self.theta0)
+
+    def pulses_us(self):
+        return 1442.4 + 0.64 * self.positions_deg()
+
+    def set_speed_rpm(self, rpm):
+        self.speed_rpm = rpm
+
+    def move(self, theta_deg, speed_rpm=None, wait=False):
+        theta = np.asarray(theta_deg, dtype=float)
+        if np.any(theta < 0) or np.any(theta > 180):
+            raise SafetyError("out of range")
+        n = len(self.moves) + 1
+        if self.vanish_at is not None and n >= self.vanish_at:
+            raise HardwareError("Maestro Set Target: port 'fake' failed (device gone)")
+        self.moves.append(theta.copy())
+        if n in self.move_faults:
+            raise self.move_faults[n]
+        rate = self.deg_per_s if speed_rpm is None else speed_rpm * 6.0
+        self.theta0 = self.positions_deg()
+        self.target = theta.copy()
+        self.t0 = self.clock.now()
+        self.t1 = self.t0 + float(np.max(np.abs(theta - self.theta0))) / rate
+        return 1442.4 + 0.64 * theta
+
+    def is_moving(self):
+        return self.clock.now() < self.t1
+
+    def check_errors(self):
+        if len(self.moves) in self.error_bits:
+            self.error_bits.discard(len(self.moves))
+            raise MaestroError("Maestro on 'fake' reported Serial signal error (bit 0)")
+
+    def stop(self, mode="hold"):
+        self.stops.append(mode)
+
+
+class FakeMocap:
+    """100 Hz frames of a platform whose height follows the servos with a first-order lag.
+
+    ``lost`` (t_from, t_to, body) drop intervals; ``creep_theta``: while the servos sit at
+    this target the platform keeps creeping at 2 mm/s (never settles); ``interrupt_after``
+    raises KeyboardInterrupt once that many frames were made (a kill at a random point).
+    """
+
+    def __init__(self, clock, servos, tau_s=0.05, rate_hz=100.0, seed=0):
+        self.clock, self.servos, self.tau_s, self.dt = clock, servos, tau_s, 1.0 / rate_hz
+        self.t_last = clock.now()
+        self.z_m = 0.12
+        self.n = 0
+        self.rng = np.random.default_rng(seed)
+        self.lost = []
+        self.creep_theta = None
+        self.interrupt_after = None
+
+    def _frame(self, t):
+        theta = self.servos.positions_deg()
+        z_eq = 0.12 + 1e-4 * theta.mean()
+        self.z_m = z_eq + (self.z_m - z_eq) * math.exp(-self.dt / self.tau_s)
+        z = self.z_m
+        if self.creep_theta is not None and np.allclose(self.servos.target, self.creep_theta):
+            z += 0.002 * (t - self.servos.t1)
+        x = 1e-5 * theta[0] + self.rng.normal(0, 2e-5)
+        self.n += 1
+        bodies = {}
+        for name, pos in (("base", (0.0, 0.0, 0.0)), ("platform", (x, 0.0, z))):
+            if any(a <= t < b and body == name for a, b, body in self.lost):
+                continue
+            bodies[name] = BodyPose(name, 1, pos, (0.0, 0.0, 0.0, 1.0), True)
+        return MocapFrame(self.n, t, t, bodies)
+
+    def poll(self, timeout_s=0.0):
+        if self.interrupt_after is not None and self.n >= self.interrupt_after:
+            self.interrupt_after = None
+            raise KeyboardInterrupt
+        nxt = self.t_last + self.dt
+        if nxt > self.clock.now():
+            if nxt > self.clock.now() + timeout_s:
+                self.clock.sleep(timeout_s)
+                return []
+            self.clock.advance_to(nxt)
+        frames = []
+        while self.t_last + self.dt <= self.clock.now() + 1e-12:
+            self.t_last += self.dt
+            frames.append(self._frame(self.t_last))
+        return frames
+
+
+class FakeWriter:
+    def __init__(self):
+        self.frames, self.servo_state, self.targets, self.states = [], [], [], []
+        self.flushes = 0
+
+    def write_mocap_frame(self, f):
+        self.frames.append(f)
+
+    def write_servo_state(self, t, theta, pulse, moving):
+        self.servo_state.append((t, np.asarray(theta), np.asarray(pulse), moving))
+
+    def write_servo_targets(self, t, theta, pulse, speed):
+        self.targets.append((t, np.asarray(theta), speed))
+
+    def write_sweep_state(self, summary):
+        self.states.append(summary)
+
+    def flush(self):
+        self.flushes += 1
+
+
+FAST_SETTLE = SettleSettings(window_s=0.2, position_rate_mm_s=0.5, rotation_rate_deg_s=0.5,
+                             record_window_s=0.2, max_dwell_s=2.0, lost_tracking_s=0.3)
+
+
+def _rig(seed=0):
+    clock = FastClock()
+    servos = FakeServos(clock)
+    return clock, servos, FakeMocap(clock, servos, seed=seed), FakeWriter()
+
+
+def _runner(plan, clock, servos, mocap, writer, **kw):
+    settings = RunnerSettings(**{"retries": 2, **kw})
+    return SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
+                       base_body="base", platform_body="platform", settle=FAST_SETTLE,
+                       settings=settings)
+
+
+SMALL = grid_from_range(0, 60, 30)  # 81 states
+
+
+def test_runner_visits_every_state_once_in_gray_order_and_records_everything():
+    clock, servos, mocap, writer = _rig()
+    plan = plan_sweep(SMALL, "gray")
+    result = _runner(plan, clock, servos, mocap, writer).run()
+    assert result.complete and result.count("settled") == 81 and result.retried == 0
+    assert [s["index"] for s in writer.states] == plan.indices.tolist()
+    assert [s["step"] for s in writer.states] == list(range(81))
+    assert np.array_equal(np.array(servos.moves), plan.theta_deg)
+    assert writer.flushes >= 81  # flushed after every state
+    assert len(writer.frames) == mocap.n  # every frame received is written
+    t_prev = -math.inf
+    for s in writer.states:
+        assert s["status"] == "settled" and s["reason"] == "" and s["attempts"] == 1
+        assert t_prev <= s["t_start_s"] <= s["t_still_s"] < s["t_settled_s"] < s["t_end_s"]
+        t_prev = s["t_end_s"]
+        assert s["t_end_s"] - s["t_settled_s"] == pytest.approx(0.2, abs=0.011)
+        assert s["n_samples"] == pytest.approx(20, abs=1)
+        assert s["platform"]["valid_fraction"] == 1.0
+        # the mean platform height is the settled one for this state's angles
+        z = 0.12 + 1e-4 * np.mean(s["theta_deg"])
+        assert s["platform"]["position_m"][2] == pytest.approx(z, abs=2e-6)
+    # servo state: >= 50 Hz while moving, plus every state change
+    times = np.array([x[0] for x in writer.servo_state])
+    assert len(times) >= 3 * 81
+    moving_t = np.array([x[0] for x in writer.servo_state if x[3]])
+    gaps = np.diff(moving_t)
+    assert np.all(gaps[gaps < 0.1] <= 0.02 + 1e-9)
+
+
+def test_runner_progress_hooks_and_result_timing():
+    clock, servos, mocap, writer = _rig()
+    seen = []
+
+    class P(SweepProgress):
+        def state_started(self, k, index, theta, attempt):
+            seen.append(("start", k, attempt))
+
+        def state_done(self, k, summary):
+            seen.append(("done", k, summary["status"]))
+
+    plan = plan_sweep(grid_from_range(0, 30, 30), "lex")
+    r = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
+                    base_body="base", platform_body="platform", settle=FAST_SETTLE,
+                    progress=P()).run()
+    assert seen[:2] == [("start", 0, 1), ("done", 0, "settled")] and len(seen) == 32
+    timing = r.timing()
+    assert 0.2 <= timing["settle_mean_s"] < 0.5 and timing["elapsed_s"] > 16 * 0.4
+
+
+def test_maestro_error_bits_are_retried_and_the_state_still_settles():
+    clock, servos, mocap, writer = _rig()
+    servos.error_bits = {3}
+    result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer).run()
+    s = writer.states[2]
+    assert s["status"] == "settled" and s["attempts"] == 2
+    assert "Serial signal error" in s["faults"][0]
+    assert result.retried == 1 and result.count("settled") == 81
+
+
+def test_serial_timeouts_exhaust_retries_and_mark_bad_never_good():
+    clock, servos, mocap, writer = _rig()
+    servos.move_faults = {n: SerialTimeoutError("Maestro Get Position: timed out")
+                          for n in (5, 6, 7)}
+    result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer).run()
+    s = writer.states[4]
+    assert s["status"] == "bad" and s["attempts"] == 3 and "timed out" in s["reason"]
+    assert "earlier" in s["reason"] and s["n_samples"] == 0
+    assert s["platform"]["position_m"] == [None, None, None]
+    assert result.count("bad") == 1 and result.count("settled") == 80 and result.complete
+
+
+def test_lost_tracking_of_platform_is_retried():
+    clock, servos, mocap, writer = _rig()
+    t0 = clock.now()
+    mocap.lost = [(t0 + 0.05, t0 + 1.5, "platform")]  # hides the first state's attempts
+    _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer, retries=5).run()
+    s = writer.states[0]
+    assert s["status"] == "settled" and s["attempts"] > 1
+    assert all("lost tracking of body 'platform'" in f for f in s["faults"])
+    assert s["t_settled_s"] > t0 + 1.5
+
+
+def test_lost_tracking_of_base_for_good_marks_bad_and_run_stops_after_many():
+    clock, servos, mocap, writer = _rig()
+    mocap.lost = [(clock.now() + 10.0, math.inf, "base")]
+    result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer, retries=1,
+                     max_consecutive_bad=3).run()
+    bad = [s for s in writer.states if s["status"] == "bad"]
+    assert len(bad) == 3 and all("'base'" in s["reason"] for s in bad)
+    assert isinstance(result.error, HardwareError) and "3 states in a row" in str(result.error)
+    assert not result.complete
+    # the good ones before are good; nothing after the stop
+    assert all(s["status"] == "settled" for s in writer.states[:-3])
+
+
+def test_never_settling_state_times_out_after_retries():
+    clock, servos, mocap, writer = _rig()
+    plan = plan_sweep(SMALL, "gray")
+    mocap.creep_theta = plan.theta_deg[7]
+    _runner(plan, clock, servos, mocap, writer, retries=1).run()
+    s = writer.states[7]
+    assert s["status"] == "timeout" and s["attempts"] == 2 and "max dwell" in s["reason"]
+    assert s["t_settled_s"] is None
+    assert s["position_rate_mm_s"] == pytest.approx(2.0, rel=0.05)
+    assert [x["status"] for x in writer.states].count("settled") == 80
+
+
+def test_silent_mocap_stream_is_a_fault():
+    clock, servos, mocap, writer = _rig()
+
+    class Silent(FakeMocap):
+        def poll(self, timeout_s=0.0):
+            self.clock.sleep(timeout_s)
+            return []
+
+    mocap = Silent(clock, servos)
+    r = _runner(plan_sweep(grid_from_range(0, 30, 30), "gray"), clock, servos, mocap, writer,
+                retries=0, max_consecutive_bad=2).run()
+    assert [s["status"] for s in writer.states] == ["bad", "bad"]
+    assert "no motion-capture frames" in writer.states[0]["reason"]
+    assert r.error is not None
+
+
+def test_vanished_port_ends_run_without_summary_for_the_state_in_flight():
+    clock, servos, mocap, writer = _rig()
+    servos.vanish_at = 10
+    result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer).run()
+    assert isinstance(result.error, HardwareError) and "device gone" in str(result.error)
+    assert len(writer.states) == 9 and all(s["status"] == "settled" for s in writer.states)
+
+
+def test_safety_refusal_ends_the_run():
+    clock, servos, mocap, writer = _rig()
+    plan = plan_sweep(grid_from_range(150, 210, 30), "gray")  # past the fake's 180 limit
+    result = _runner(plan, clock, servos, mocap, writer).run()
+    assert isinstance(result.error, SafetyError)
+    assert all(s["status"] == "settled" for s in writer.states)
+
+
+def test_ctrl_c_stops_servos_and_keeps_completed_states():
+    clock, servos, mocap, writer = _rig()
+    mocap.interrupt_after = 500
+    result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer).run()
+    assert result.interrupted and servos.stops == ["hold"]
+    assert 0 < len(writer.states) < 81
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kill_and_resume_at_random_points_never_repeats_or_loses_a_state(seed):
+    rng = np.random.default_rng(seed)
+    plan = plan_sweep(SMALL, "gray")
+    done_recs = []
+    clock, servos, mocap, writer = _rig(seed)
+    for _piece in range(3):  # up to two interruptions, then run to the end
+        completed = completed_states(
+            [type("R", (), {"sweep_states": w.states, "metadata": {}})() for w in done_recs],
+            SMALL)
+        piece_plan = plan_sweep(SMALL, "gray", completed)
+        writer = FakeWriter()
+        mocap.interrupt_after = mocap.n + int(rng.integers(50, 3000)) if _piece < 2 else None
+        _runner(piece_plan, clock, servos, mocap, writer).run()
+        done_recs.append(writer)
+    all_idx = [s["index"] for w in done_recs for s in w.states]
+    assert sorted(all_idx) == list(range(81))  # every state exactly once
+    # and still in Gray order across the pieces
+    assert all_idx == plan.indices.tolist()
+
+
+def test_completed_states_checks_grid_and_redo_bad():
+    grid = SMALL
+    good = {"index": 5, "theta_deg": grid.theta_from_index(5)[0].tolist(), "status": "settled"}
+    bad = {"index": 6, "theta_deg": grid.theta_from_index(6)[0].tolist(), "status": "bad"}
+    rec = type("R", (), {"sweep_states": [good, bad], "metadata": {
+        "sweep_grid": json.dumps(grid.describe())}})()
+    assert set(completed_states([rec], grid)) == {5, 6}
+    assert set(completed_states([rec], grid, redo_bad=True)) == {5}
+    with pytest.raises(InputError, match="different grid"):
+        completed_states([rec], grid_from_range(0, 90, 30))
+    wrong = type("R", (), {"sweep_states": [{**good, "theta_deg": [1, 2, 3, 4]}],
+                           "metadata": {}})()
+    with pytest.raises(RecordingError, match="not on this sweep's grid"):
+        completed_states([wrong], grid)
+    with pytest.raises(RecordingError, match="not a sweep recording"):
+        completed_states([type("R", (), {"sweep_states": [], "metadata": {}})()], grid)
