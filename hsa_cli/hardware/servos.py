@@ -244,6 +244,10 @@ class ServoArray:
         n_steps = max(1, math.ceil(duration_s / dt - 1e-9))
         t0 = self.clock.now()
         for k in range(1, n_steps + 1):
+            # Step k is the ramp's position at k * dt: sent at that time, not early.
+            wait_s = t0 + k * dt - self.clock.now()
+            if wait_s > 0:
+                self.clock.sleep(wait_s)
             if k == n_steps:
                 theta = theta_target
             else:
@@ -252,10 +256,6 @@ class ServoArray:
             pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
             self._check_window(pulses, theta)
             self._send_pulses(pulses)
-            if k < n_steps:
-                wait_s = t0 + k * dt - self.clock.now()
-                if wait_s > 0:
-                    self.clock.sleep(wait_s)
 
     def wait_until_still(self, timeout_s: float = 30.0) -> None:
         """Poll Get Moving State on the clock until no servo ramps; HardwareError on timeout."""

@@ -327,7 +327,9 @@ class MaestroEmulator:
             self._target_q[ch] = self._pos_q[ch] = self._vel_q[ch] = 0.0
             return
         q = min(max(q, self.min_q), self.max_q)
-        if self._pos_q[ch] == 0.0:  # channel was off: no ramp from an unknown position
+        # Off before (no ramp from an unknown position) or no limits: the output follows at
+        # once, and Get Position reports the target, as the guide describes.
+        if self._pos_q[ch] == 0.0 or not (self._speed[ch] or self._accel[ch]):
             self._pos_q[ch] = float(q)
             self._vel_q[ch] = 0.0
         self._target_q[ch] = float(q)

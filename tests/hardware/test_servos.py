@@ -1,0 +1,247 @@
+"""ServoArray: safety before any byte, speed planning, host stepping, Ctrl-C, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hsa_cli.errors import HardwareError, InputError, MaestroError, SafetyError
+from hsa_cli.hardware import maestro as m
+from hsa_cli.hardware.servos import (
+    ServoArray,
+    open_servos,
+    plan_speed,
+    rpm_from_speed_units,
+    sim_home_us,
+    speed_units_exact,
+)
+from hsa_cli.model import load_rig
+from hsa_cli.sim.clock import FastClock
+from hsa_cli.sim.maestro_emulator import MaestroEmulator
+from hsa_cli.sim.serial_sim import register_emulator
+
+
+@pytest.fixture
+def rig():
+    return load_rig(None)
+
+
+@pytest.fixture
+def clock():
+    return FastClock()
+
+
+@pytest.fixture
+def servos(rig, clock):
+    s = open_servos("sim", rig, clock)
+    yield s
+    s.close()
+
+
+def with_servo(rig, name, **changes):
+    servos = tuple(dataclasses.replace(s, **changes) if s.name == name else s
+                   for s in rig.servos)
+    return dataclasses.replace(rig, servos=servos)
+
+
+# -- safety -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("theta", [
+    [0, 0, 0, 181], [-0.5, 0, 0, 0], [0, float("nan"), 0, 0], [0, 0, 0], "abc",
+    [[0, 0], [0, 0]],
+])
+def test_bad_angles_refused_before_any_byte(servos, theta):
+    with pytest.raises(SafetyError, match="nothing was sent"):
+        servos.move(theta)
+    assert bytes(servos.emulator.rx_log) == b""
+
+
+def test_out_of_window_pulse_refused_before_any_byte(rig, clock):
+    tight = with_servo(rig, "C", pulse_max_us=1500.0)  # C reaches 1500 us at ~90 deg
+    s = open_servos("sim", tight, clock)
+    s.move([100, 100, 90, 100])
+    sent = len(s.emulator.rx_log)
+    with pytest.raises(SafetyError, match=r"servo C: 100 deg -> 1506.5 us is outside"):
+        s.move([0, 0, 100, 0])
+    assert len(s.emulator.rx_log) == sent
+    with pytest.raises(SafetyError, match="servo C"):
+        s.jog_pulse("C", 1500.5)
+    assert len(s.emulator.rx_log) == sent
+
+
+def test_pulses_follow_calibration(servos, rig):
+    pulses = servos.move([0, 90, 45, 180])
+    expect = [rig.servos[i].pulse_from_theta(t) for i, t in enumerate([0, 90, 45, 180])]
+    assert np.allclose(pulses, np.round(np.array(expect) * 4) / 4)
+    for s, p in zip(rig.servos, pulses, strict=True):
+        assert servos.emulator.target_us(s.channel) == p
+    assert np.allclose(servos.positions_deg(), [0, 90, 45, 180], atol=0.2)
+
+
+def test_positions_nan_while_channels_off(servos):
+    assert np.all(np.isnan(servos.positions_deg()))
+    assert np.all(servos.pulses_us() == 0)
+
+
+# -- speed --------------------------------------------------------------------------------
+
+
+def test_speed_unit_mapping_and_plan():
+    slope = np.array([0.64, -0.64, 0.64, -0.64])
+    one_unit_rpm = rpm_from_speed_units(np.ones(4), slope)
+    assert np.allclose(one_unit_rpm, 25.0 / 0.64 / 6.0)  # ~6.5 RPM
+    assert np.allclose(speed_units_exact(one_unit_rpm[0], slope), 1.0)
+    assert plan_speed(None, slope)[0] == "unlimited"
+    mode, units = plan_speed(2 * one_unit_rpm[0], slope)
+    assert mode == "maestro" and list(units) == [2, 2, 2, 2]
+    assert plan_speed(0.15, slope)[0] == "host"  # below one unit
+    assert plan_speed(30.0, slope)[0] == "host"  # 4.6 units: 8 % off after rounding
+    mode, units = plan_speed(100 * one_unit_rpm[0] * 1.04, slope)
+    assert mode == "maestro" and units[0] == 104
+    assert plan_speed(1e6, slope)[0] == "unlimited"
+
+
+def test_maestro_speed_mode_moves_at_rpm(servos, clock):
+    servos.move([0, 0, 0, 0])
+    rpm = 2 * 25.0 / 0.64 / 6.0  # exactly 2 units
+    t0 = clock.now()
+    servos.move([90, 90, 90, 90], speed_rpm=rpm, wait=True)
+    assert servos.last_mode == "maestro"
+    assert all(servos.emulator.speed_units(ch) == 2 for ch in range(4))
+    assert np.allclose(servos.positions_deg(), 90, atol=0.2)
+    # 90 deg at rpm*6 deg/s, measured on the virtual clock (not wall time).
+    assert clock.now() - t0 == pytest.approx(90 / (rpm * 6), abs=0.05)
+
+
+def test_host_stepping_streams_interpolated_targets(servos, clock):
+    servos.move([0, 0, 0, 0])
+    n_before = servos.emulator.commands.count(m.CMD_SET_MULTIPLE_TARGETS)
+    seen: list[float] = []
+    clock.on_advance(lambda a, b: seen.append(servos.emulator.target_us(0)))
+    t0 = clock.now()
+    servos.move([18, 9, 0, 18], speed_rpm=1.0)  # 18 deg at 6 deg/s = 3 s
+    assert servos.last_mode == "host"
+    assert clock.now() - t0 == pytest.approx(3.0, abs=0.021)
+    n_packets = servos.emulator.commands.count(m.CMD_SET_MULTIPLE_TARGETS) - n_before
+    assert n_packets == pytest.approx(3.0 * 50, abs=2)  # 50 Hz
+    assert all(b >= a for a, b in zip(seen, seen[1:], strict=False))  # monotonic ramp
+    assert seen[len(seen) // 2] == pytest.approx(1442.4 + 0.64 * 9, abs=0.3)
+    assert np.allclose(servos.positions_deg(), [18, 9, 0, 18], atol=0.2)
+    assert all(servos.emulator.speed_units(ch) == 0 for ch in range(4))
+
+
+def test_default_speed_and_bad_speed(servos):
+    servos.set_speed_rpm(3.0)
+    servos.move([0, 0, 0, 0])
+    servos.move([6, 6, 6, 6])
+    assert servos.last_mode == "host"
+    servos.set_speed_rpm(None)
+    servos.move([0, 0, 0, 0])
+    assert servos.last_mode == "unlimited"
+    for bad in (0, -1, float("inf"), "fast"):
+        with pytest.raises(InputError):
+            servos.set_speed_rpm(bad)
+
+
+def test_wait_until_still_timeout(servos):
+    servos.move([0, 0, 0, 0])
+    servos.maestro.set_speed(0, 1)
+    servos.maestro.set_target(0, 1550.0)
+    with pytest.raises(HardwareError, match="still moving after 0.1 s"):
+        servos.wait_until_still(0.1)
+
+
+# -- interrupts and errors ----------------------------------------------------------------
+
+
+class InterruptingClock(FastClock):
+    """Raises KeyboardInterrupt on the n-th sleep, like Ctrl-C in the middle of a motion."""
+
+    def __init__(self, after: int):
+        super().__init__()
+        self.after = after
+
+    def sleep(self, dt_s):
+        self.after -= 1
+        if self.after == 0:
+            raise KeyboardInterrupt
+        super().sleep(dt_s)
+
+
+@pytest.mark.parametrize("mode", ["hold", "home"])
+def test_ctrl_c_during_host_stepped_motion(rig, mode):
+    clock = InterruptingClock(after=60)
+    r = dataclasses.replace(rig, on_interrupt=mode)
+    s = open_servos("sim", r, clock)
+    s.move([0, 0, 0, 0])
+    with pytest.raises(KeyboardInterrupt):
+        s.move([180, 180, 180, 180], speed_rpm=1.0)
+    emu = s.emulator
+    if mode == "hold":
+        theta = s.positions_deg()
+        assert np.all((theta > 1) & (theta < 30))  # stopped part-way
+        assert all(emu.target_us(ch) == emu.position_us(ch) for ch in range(4))
+        assert m.CMD_SET_TARGET in emu.commands  # the hold (moves use Set Multiple Targets)
+    else:
+        assert m.CMD_GO_HOME in emu.commands
+        assert np.allclose([emu.target_us(ch) for ch in range(4)], sim_home_us(r)[:4], atol=0.125)
+
+
+def test_ctrl_c_while_waiting_on_maestro_ramp(rig):
+    clock = InterruptingClock(after=10)
+    s = open_servos("sim", rig, clock)
+    s.move([0, 0, 0, 0])
+    rpm = 25.0 / 0.64 / 6.0
+    with pytest.raises(KeyboardInterrupt):
+        s.move([90, 90, 90, 90], speed_rpm=rpm, wait=True)
+    emu = s.emulator
+    assert all(emu.target_us(ch) == emu.position_us(ch) for ch in range(4))
+    assert not emu.moving
+
+
+def test_error_register_checked_after_motion(servos):
+    servos.move([0, 0, 0, 0])
+    servos.emulator.inject_errors(m.ERR_SERIAL_OVERRUN | m.ERR_SCRIPT_STACK)
+    with pytest.raises(MaestroError, match=r"serial overrun error \(bit 1\).*script stack "
+                       r"error \(bit 6\)"):
+        servos.move([10, 10, 10, 10])
+    servos.check_errors()  # the read cleared it
+
+
+def test_protocol_error_seen_as_maestro_error(servos):
+    servos.move([0, 0, 0, 0])
+    servos.emulator.garble_input(1, mask=0x80)  # first byte loses its command bit
+    with pytest.raises(MaestroError, match="serial protocol error"):
+        servos.move([10, 10, 10, 10])
+
+
+def test_stop_modes(servos):
+    servos.move([30, 30, 30, 30])
+    servos.stop("home")
+    assert servos.emulator.commands[-1] == m.CMD_GO_HOME
+    with pytest.raises(InputError):
+        servos.stop("coast")
+
+
+def test_non_contiguous_channels_use_set_target(rig, clock):
+    servos = tuple(dataclasses.replace(s, channel=c) for s, c in zip(rig.servos, (0, 2, 5, 7),
+                                                                      strict=True))
+    r = dataclasses.replace(rig, servos=servos)
+    s = open_servos("sim", r, clock)
+    s.move([0, 0, 0, 0])
+    assert m.CMD_SET_MULTIPLE_TARGETS not in s.emulator.commands
+    assert s.emulator.target_us(7) == 1557.5
+
+
+def test_open_servos_on_url_pololu_crc(rig, clock):
+    r = dataclasses.replace(rig, maestro_protocol="pololu", maestro_crc=True)
+    emu = MaestroEmulator(clock, crc=True)
+    with open_servos(register_emulator(emu), r, clock) as s:
+        assert isinstance(s, ServoArray)
+        s.move([45, 45, 45, 45])
+        assert emu.target_us(0) == pytest.approx(1442.4 + 0.64 * 45, abs=0.125)
+        assert emu.rx_log[0] == 0xAA
+    assert s.maestro.closed
