@@ -476,6 +476,53 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
 
 
 # ---------------------------------------------------------------------------------------
+# Recomputing a state from raw samples (``hsa fit --raw``)
+
+
+def mean_quat_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Mean orientation of (N, 4) unit quaternions x, y, z, w: the principal eigenvector of
+    sum q q^T (Markley's mean; immune to the q / -q ambiguity), sign-aligned to w >= 0.
+    -> (4,)."""
+    q = np.asarray(quat_xyzw, dtype=float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(q.T @ q)
+    m = vecs[:, -1]
+    return m if m[3] >= 0 else -m
+
+
+@dataclass(frozen=True)
+class WindowPose:
+    """One body's pose over a state's settled window: mean position (3,) m, mean
+    quaternion (4,) xyzw, number of valid samples used and the valid fraction."""
+
+    position_m: np.ndarray
+    quat_xyzw: np.ndarray
+    n_valid: int
+    valid_fraction: float
+
+
+def window_pose(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray,
+                tracking_valid: np.ndarray, t_from_s: float, t_to_s: float) -> WindowPose:
+    """Mean pose of the samples with ``t_from_s <= time_s <= t_to_s`` that are tracked.
+
+    time_s (N,), position_m (N, 3), quat_xyzw (N, 4), tracking_valid (N,) bool. With no valid
+    sample in the window the pose is NaN and n_valid 0 (the caller leaves the state out).
+    """
+    t = np.asarray(time_s, dtype=float)
+    inside = (t >= t_from_s) & (t <= t_to_s)
+    pos = np.asarray(position_m, dtype=float)[inside]
+    quat = np.asarray(quat_xyzw, dtype=float)[inside]
+    ok = (np.asarray(tracking_valid, dtype=bool)[inside] & np.all(np.isfinite(pos), axis=1)
+          & np.all(np.isfinite(quat), axis=1))
+    n_in = int(inside.sum())
+    n_ok = int(ok.sum())
+    frac = n_ok / n_in if n_in else 0.0
+    if n_ok == 0:
+        return WindowPose(np.full(3, np.nan), np.full(4, np.nan), 0, frac)
+    return WindowPose(pos[ok].mean(axis=0), mean_quat_xyzw(quat[ok]), n_ok, frac)
+
+
+# ---------------------------------------------------------------------------------------
 # Single-HSA characterisation (Instron force-displacement at several servo angles)
 
 

@@ -396,3 +396,29 @@ def test_hsa_length_bad_inputs():
     x[3] = np.nan
     with pytest.raises(FitError, match="NaN"):
         fitting.fit_hsa_length(a, x, f)
+
+
+# ---------------------------------------------------------------------------------------
+# Raw-window averaging
+
+
+def test_mean_quat_handles_sign_flips_and_small_spread():
+    ang = np.array([0.09, 0.1, 0.11])
+    q = np.column_stack([np.zeros(3), np.sin(ang / 2), np.zeros(3), np.cos(ang / 2)])
+    q[1] *= -1.0  # same rotation, opposite sign
+    m = fitting.mean_quat_xyzw(q)
+    assert m[3] > 0
+    np.testing.assert_allclose(m, [0.0, np.sin(0.05), 0.0, np.cos(0.05)], atol=1e-5)
+
+
+def test_window_pose_uses_only_tracked_samples_inside_the_window():
+    t = np.arange(10.0)
+    pos = np.column_stack([t, np.zeros(10), np.zeros(10)])
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (10, 1))
+    valid = np.ones(10, bool)
+    valid[5] = False
+    w = fitting.window_pose(t, pos, quat, valid, 3.0, 6.0)  # samples 3, 4, (5), 6
+    assert w.n_valid == 3 and w.valid_fraction == pytest.approx(0.75)
+    np.testing.assert_allclose(w.position_m, [13.0 / 3.0, 0.0, 0.0])
+    empty = fitting.window_pose(t, pos, quat, valid, 20.0, 30.0)
+    assert empty.n_valid == 0 and np.isnan(empty.position_m).all()

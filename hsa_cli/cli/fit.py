@@ -1,0 +1,604 @@
+"""`hsa fit`: the coupling model from sweep recordings, and `hsa fit hsa-length` (the
+single-HSA characterisation from an Instron force-displacement CSV).
+
+Two forms share the name: ``hsa fit REC.mcap...`` (recordings) and ``hsa fit hsa-length
+CSV``. ``fit`` is a command group whose first argument selects ``hsa-length`` only when it is
+literally that word; anything else (a path, an option) goes to the ``recordings`` command,
+which can also be named explicitly (``hsa fit recordings REC.mcap``). A recording file that
+is itself called ``hsa-length`` is reached as ``./hsa-length``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+import os
+import tempfile
+import tomllib
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Annotated, Any
+
+import click
+import numpy as np
+import typer
+from rich.table import Table
+from typer.core import TyperGroup
+
+from hsa_cli import __version__, fitting
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.errors import ConfigError, FitError, InputError, RecordingError
+from hsa_cli.model import HSA_NAMES, Model, Rig, load_rig
+
+DEFAULT_COMMAND = "recordings"
+
+
+class FitGroup(TyperGroup):
+    """Routes ``hsa fit ARGS`` to the ``recordings`` command unless ARGS starts with a
+    sub-command name (``hsa-length``, ``recordings``) or asks for help."""
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
+            args = [DEFAULT_COMMAND, *args]
+        return super().parse_args(ctx, args)
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(self.commands)
+
+
+fit_app = typer.Typer(
+    cls=FitGroup,
+    name="fit",
+    help="Fit the coupling L = beta0 theta + beta1 from sweep recordings "
+    "(`hsa fit REC.mcap... \\[OPTIONS]`, the same as `hsa fit recordings ...`), or the "
+    "single-HSA alpha0/alpha1 from an Instron CSV (`hsa fit hsa-length CSV`).",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(fit_app, name="fit")
+
+
+# ---------------------------------------------------------------------------------------
+# Helpers
+
+
+def _fmt(x: float, digits: int = 4) -> str:
+    return "nan" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write through a temp file in the same directory and rename: never a half file."""
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise InputError(f"--out {path}: directory {directory} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise InputError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------
+# hsa fit hsa-length
+
+X_COLUMNS = ("displacement_mm", "length_mm")
+
+
+def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """(angle_deg, x_mm, force_N, x column name) from an Instron CSV.
+
+    Columns: ``angle_deg``, ``force_N`` and exactly one of ``displacement_mm`` /
+    ``length_mm``; other columns are ignored; rows of one angle in test order.
+    """
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            reader.fieldnames = header
+            xs = [c for c in X_COLUMNS if c in header]
+            missing = [c for c in ("angle_deg", "force_N") if c not in header]
+            if missing or len(xs) != 1:
+                what = (f"missing column(s) {', '.join(missing)}" if missing else
+                        "both displacement_mm and length_mm" if xs else
+                        "no displacement_mm or length_mm column")
+                raise InputError(f"{path}: {what} (expected columns angle_deg, "
+                                 "displacement_mm or length_mm, force_N)")
+            cols = ("angle_deg", xs[0], "force_N")
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                vals = []
+                for c in cols:
+                    cell = (row.get(c) or "").strip()
+                    try:
+                        v = float(cell)
+                    except ValueError:
+                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r} is not "
+                                         "a number") from None
+                    if not math.isfinite(v):
+                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r}, "
+                                         "expected a finite number")
+                    vals.append(v)
+                rows.append(vals)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text CSV file (expected UTF-8 text)") from None
+    except csv.Error as exc:
+        raise InputError(f"{path}: malformed CSV ({exc})") from None
+    if not rows:
+        raise InputError(f"{path}: no data rows (expected force-displacement samples)")
+    arr = np.array(rows)
+    return arr[:, 0], arr[:, 1], arr[:, 2], xs[0]
+
+
+@fit_app.command("hsa-length")
+def hsa_length(
+    csv_path: Annotated[Path, typer.Argument(
+        metavar="INSTRON.csv", show_default=False,
+        help="Force-displacement CSV: columns angle_deg, displacement_mm (or length_mm), "
+        "force_N; one block of rows per servo angle, in test order.")],
+    json_out: JsonOpt = False,
+) -> None:
+    """Single-HSA characterisation: zero-force length per servo angle, then alpha0, alpha1, R^2.
+
+    The zero-force point is interpolated linearly where the force changes sign.
+
+    The paper found alpha0 = 0.124 mm/deg, alpha1 = 0.119 mm, R^2 = 0.99.
+    """
+    if not csv_path.is_file():
+        raise InputError(f"{csv_path}: no such file (expected an Instron force-displacement "
+                         "CSV)")
+    angle, x, force, xcol = read_instron_csv(csv_path)
+    try:
+        res = fitting.fit_hsa_length(angle, x, force)
+    except FitError as exc:
+        raise FitError(f"{csv_path}: {exc}") from None
+    points = [{"angle_deg": float(a), "zero_force_mm": float(z), "n_crossings": int(n),
+               "fitted_mm": float(z + r), "residual_mm": float(r)}
+              for a, z, n, r in zip(res.angle_deg, res.zero_force_mm, res.n_crossings,
+                                    res.residual_mm, strict=True)]
+    if json_out:
+        print_json({"input": str(csv_path), "x_column": xcol, "n_samples": int(angle.size),
+                    "alpha0_mm_per_deg": res.alpha0_mm_per_deg, "alpha1_mm": res.alpha1_mm,
+                    "r2": res.r2, "points": points})
+        return
+    t = Table(title=f"zero-force {xcol.removesuffix('_mm')} per servo angle ({csv_path.name})")
+    for col in ("angle deg", "zero-force mm", "crossings", "fitted mm", "residual mm"):
+        t.add_column(col, justify="right")
+    for p in points:
+        t.add_row(f"{p['angle_deg']:g}", _fmt(p["zero_force_mm"]), str(p["n_crossings"]),
+                  _fmt(p["fitted_mm"]), _fmt(p["residual_mm"]))
+    console.print(t)
+    console.print(f"alpha0 = {res.alpha0_mm_per_deg:.5f} mm/deg   alpha1 = {res.alpha1_mm:.4f} "
+                  f"mm   R^2 = {_fmt(res.r2, 5)}   ({angle.size} samples, "
+                  f"{res.angle_deg.size} angles)")
+    console.print("[dim]Put alpha0/alpha1 in rig.toml \\[hsa] to use them as the uncoupled "
+                  "baseline.[/dim]")
+
+
+# ---------------------------------------------------------------------------------------
+# hsa fit REC.mcap... : gathering states
+
+
+def rig_fingerprint(rig: Rig) -> dict[str, Any]:
+    """What must agree between recordings fitted together: geometry, calibration, bodies
+    and offsets (comments, sources and safety windows may differ)."""
+    return {
+        "geometry.hsa_spacing_mm": rig.hsa_spacing_mm,
+        **{f"servos.{s.name}.channel": s.channel for s in rig.servos},
+        **{f"servos.{s.name}.pulse_at_0deg_us": s.pulse_at_0deg_us for s in rig.servos},
+        **{f"servos.{s.name}.us_per_deg": s.us_per_deg for s in rig.servos},
+        "mocap.base_body": rig.base_body,
+        "mocap.platform_body": rig.platform_body,
+        "mocap.base_offset.position_mm": tuple(rig.base_offset.position_mm.tolist()),
+        "mocap.base_offset.quat_xyzw": tuple(np.round(rig.base_offset.quat_xyzw, 9).tolist()),
+        "mocap.platform_offset.position_mm": tuple(rig.platform_offset.position_mm.tolist()),
+        "mocap.platform_offset.quat_xyzw": tuple(
+            np.round(rig.platform_offset.quat_xyzw, 9).tolist()),
+    }
+
+
+@dataclass
+class StateCounts:
+    """How many sweep-state records were seen and why some were left out."""
+
+    records: int = 0  # sweep-state messages in all files
+    duplicates_replaced: int = 0  # earlier records of an index re-recorded later
+    unique: int = 0
+    not_settled: int = 0  # status timeout / bad
+    low_tracking: int = 0  # valid_fraction below the threshold or no pose
+    used: int = 0
+    by_status: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"records": self.records, "duplicates_replaced": self.duplicates_replaced,
+                "unique": self.unique, "not_settled": self.not_settled,
+                "low_tracking": self.low_tracking, "used": self.used,
+                "by_status": dict(self.by_status)}
+
+
+@dataclass
+class SweepData:
+    """The usable states, in index order: theta (N, 4) deg, observed lengths (N, 4) mm and
+    platform positions (N, 3) mm in frame B."""
+
+    index: np.ndarray
+    theta_deg: np.ndarray
+    lengths_mm: np.ndarray
+    position_mm: np.ndarray
+    counts: StateCounts
+    rig: Rig
+    rig_origin: str
+    inputs: list[dict[str, Any]]
+
+
+def _rig_of(path: Path, rec: Any, config: Path | None) -> tuple[Rig, str]:
+    text = rec.rig_toml
+    if text:
+        label = f"{path} (attached rig.toml)"
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise RecordingError(f"{label}: not valid TOML ({exc})") from None
+        try:
+            return Rig.from_dict(data, label, text), label
+        except ConfigError as exc:
+            raise RecordingError(str(exc)) from None
+    rig = load_rig(config)
+    return rig, f"{rig.source} (--config; {path} has no attached rig.toml)"
+
+
+def _check_same_rig(rigs: list[tuple[Path, Rig]]) -> None:
+    first_path, first = rigs[0]
+    want = rig_fingerprint(first)
+    for path, rig in rigs[1:]:
+        got = rig_fingerprint(rig)
+        diff = [k for k in want if want[k] != got[k]]
+        if diff:
+            k = diff[0]
+            raise FitError(f"mixed rigs: {first_path} and {path} were made with different rig "
+                           f"configurations ({k} = {want[k]} vs {got[k]}"
+                           f"{f', and {len(diff) - 1} more key(s)' if len(diff) > 1 else ''});"
+                           " expected recordings of one rig, fit them separately")
+
+
+def _vec(d: Any, key: str, n: int) -> np.ndarray:
+    v = d.get(key) if isinstance(d, dict) else None
+    if not isinstance(v, list) or len(v) != n:
+        return np.full(n, np.nan)
+    return np.array([np.nan if x is None else float(x) for x in v])
+
+
+def _summary_pose(state: dict[str, Any], body: str) -> tuple[np.ndarray, np.ndarray, float]:
+    d = state.get(body) or {}
+    vf = d.get("valid_fraction") if isinstance(d, dict) else None
+    return (_vec(d, "position_m", 3), _vec(d, "quat_xyzw", 4),
+            float(vf) if isinstance(vf, int | float) else 0.0)
+
+
+def gather_states(paths: list[Path], config: Path | None, raw: bool,
+                  min_valid_fraction: float) -> SweepData:
+    """Read every recording, merge a resumed sweep by state index (the later file wins; a
+    re-recorded index with other angles is an error), leave out and count states that are
+    not settled or poorly tracked, and compute observed lengths/positions in frame B."""
+    from hsa_cli import kinematics
+    from hsa_cli.recording import read_recording
+
+    rigs: list[tuple[Path, Rig]] = []
+    origins: list[str] = []
+    inputs: list[dict[str, Any]] = []
+    merged: dict[int, tuple[dict[str, Any], int]] = {}  # index -> (state, file number)
+    counts = StateCounts()
+    recs = []
+    for fi, path in enumerate(paths):
+        if not path.is_file():
+            raise InputError(f"{path}: no such file (expected a sweep recording .mcap)")
+        rec = read_recording(path)
+        rig, origin = _rig_of(path, rec, config)
+        rigs.append((path, rig))
+        origins.append(origin)
+        states = rec.sweep_states
+        if not states:
+            raise RecordingError(f"{path}: no sweep-state messages on /sweep/state (expected "
+                                 "a recording made by `hsa sweep`, or by `hsa import csv` "
+                                 "from a table with a state column)")
+        inputs.append({"path": str(path), "sha256": sha256_file(path),
+                       "sweep_states": len(states)})
+        recs.append(rec)
+        for st in states:
+            counts.records += 1
+            idx = st.get("index")
+            theta = _vec(st, "theta_deg", 4)
+            if not isinstance(idx, int) or not np.all(np.isfinite(theta)):
+                raise RecordingError(f"{path}: sweep state {idx!r} has no index or no finite "
+                                     "theta_deg (expected an hsa.SweepState)")
+            if idx in merged:
+                old, old_fi = merged[idx]
+                if not np.allclose(_vec(old, "theta_deg", 4), theta, atol=1e-6):
+                    raise FitError(
+                        f"state {idx} is at {_vec(old, 'theta_deg', 4).tolist()} deg in "
+                        f"{paths[old_fi]} but at {theta.tolist()} deg in {path}: expected "
+                        "the files of one (resumed) sweep over the same grid")
+                counts.duplicates_replaced += 1
+            merged[idx] = (st, fi)
+    _check_same_rig(rigs)
+    rig = rigs[0][1]
+    counts.unique = len(merged)
+
+    keep_idx, keep_theta, poses = [], [], []
+    pose_cache: dict[tuple[int, str], Any] = {}
+    for idx in sorted(merged):
+        st, fi = merged[idx]
+        status = str(st.get("status"))
+        counts.by_status[status] = counts.by_status.get(status, 0) + 1
+        if status != "settled":
+            counts.not_settled += 1
+            continue
+        if raw:
+            t0, t1 = st.get("t_settled_s"), st.get("t_end_s")
+            if not (isinstance(t0, int | float) and isinstance(t1, int | float)):
+                counts.low_tracking += 1
+                continue
+            got = []
+            for body in (rig.base_body, rig.platform_body):
+                key = (fi, body)
+                if key not in pose_cache:
+                    if body not in recs[fi].bodies():
+                        raise RecordingError(
+                            f"{paths[fi]}: no pose samples of rigid body '{body}' for --raw "
+                            f"(found {', '.join(recs[fi].bodies()) or 'none'})")
+                    pose_cache[key] = recs[fi].pose(body)
+                pa = pose_cache[key]
+                w = fitting.window_pose(pa.time_s, pa.position_m, pa.quat_xyzw,
+                                        pa.tracking_valid, float(t0), float(t1))
+                got.append((w.position_m, w.quat_xyzw, w.valid_fraction))
+        else:
+            got = [_summary_pose(st, "base"), _summary_pose(st, "platform")]
+        finite = all(np.all(np.isfinite(p)) and np.all(np.isfinite(q)) for p, q, _ in got)
+        if not finite or min(vf for _, _, vf in got) < min_valid_fraction:
+            counts.low_tracking += 1
+            continue
+        keep_idx.append(idx)
+        keep_theta.append(_vec(st, "theta_deg", 4))
+        poses.append(got)
+    counts.used = len(keep_idx)
+    if not keep_idx:
+        raise FitError(f"no usable states in {len(paths)} file(s): {counts.unique} state(s), "
+                       f"{counts.not_settled} not settled, {counts.low_tracking} with tracking "
+                       f"valid below {min_valid_fraction:g}; expected settled, tracked states")
+    bp = np.array([g[0][0] for g in poses]) * 1000.0
+    bq = np.array([g[0][1] for g in poses])
+    pp = np.array([g[1][0] for g in poses]) * 1000.0
+    pq = np.array([g[1][1] for g in poses])
+    obs = kinematics.observed_from_poses(bp, bq, pp, pq, rig.d_mm, rig.base_offset,
+                                         rig.platform_offset)
+    return SweepData(np.array(keep_idx), np.array(keep_theta), np.asarray(obs.lengths_mm),
+                     np.asarray(obs.position_mm), counts, rig, origins[0], inputs)
+
+
+# ---------------------------------------------------------------------------------------
+# hsa fit REC.mcap... : results, model file, report
+
+
+def _fit_dict(res: fitting.FitResult) -> dict[str, Any]:
+    return {"structure": res.structure, "n_params": res.n_params, "r2": res.r2.tolist(),
+            "residual_mm": res.residuals.pooled(),
+            "residual_per_hsa_mm": res.residuals.per_hsa(),
+            "condition_number": res.condition_number,
+            "beta0_mm_per_deg": res.beta0_mm_per_deg.tolist(),
+            "beta1_mm": res.beta1_mm.tolist(), **res.extra}
+
+
+def _toml_safe(value: Any) -> Any:
+    """TOML has no null: drop None entries (NaN stays, TOML spells it nan)."""
+    if isinstance(value, dict):
+        return {k: _toml_safe(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [_toml_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def model_text(data: SweepData, chosen: fitting.FitResult, fits: dict[str, fitting.FitResult],
+               cv: fitting.CrossValidation | None, raw: bool, min_valid: float) -> str:
+    provenance = {
+        "structure": chosen.structure,
+        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "tool": f"hsa {__version__}",
+        "rig": data.rig_origin,
+        "from_raw_samples": raw,
+        "min_valid_fraction": min_valid,
+        "inputs": data.inputs,
+        "states": data.counts.as_dict(),
+    }
+    fit_section: dict[str, Any] = {
+        "structure": chosen.structure,
+        "n_states": chosen.n_states,
+        "n_params": chosen.n_params,
+        "r2": chosen.r2.tolist(),
+        "residual_mm": chosen.residuals.pooled(),
+        "residual_per_hsa_mm": chosen.residuals.per_hsa(),
+        "condition_number": chosen.condition_number,
+        "beta0_regression_mm_per_deg": chosen.beta0_regression.tolist(),
+        "beta1_regression_mm": chosen.beta1_regression.tolist(),
+        "structures": {s: {"r2": f.r2.tolist(), "residual_rms_mm": f.residuals.pooled_rms_mm,
+                           "condition_number": f.condition_number, "n_params": f.n_params}
+                       for s, f in fits.items()},
+    }
+    if cv is not None:
+        fit_section["cv"] = cv.summary()
+    model = Model(data.rig.hsa_spacing_mm, chosen.beta0_mm_per_deg, chosen.beta1_mm,
+                  {"provenance": _toml_safe(provenance), "fit": _toml_safe(fit_section)})
+    text = model.to_toml(header=(
+        "hsa model fitted by `hsa fit` (L = beta0 @ theta + beta1, theta deg, L mm, order A-D).\n"
+        f"Structure: {chosen.structure}. [provenance] says from what; [fit] how well."))
+    try:  # the file must load back as a model before it replaces anything
+        Model.from_dict(tomllib.loads(text), "<fitted model>")
+    except (ConfigError, tomllib.TOMLDecodeError) as exc:
+        raise FitError(f"the fitted model is not a valid model file ({exc})") from None
+    return text
+
+
+def _matrix_table(title: str, b0: np.ndarray, b1: np.ndarray) -> Table:
+    t = Table(title=title)
+    t.add_column("HSA")
+    for n in HSA_NAMES:
+        t.add_column(f"theta_{n}", justify="right")
+    t.add_column("beta1 mm", justify="right")
+    for i, n in enumerate(HSA_NAMES):
+        t.add_row(n, *(_fmt(v, 5) for v in b0[i]), _fmt(b1[i], 3))
+    return t
+
+
+def render_report(data: SweepData, chosen: fitting.FitResult,
+                  fits: dict[str, fitting.FitResult], cv: fitting.CrossValidation | None,
+                  out: Path | None) -> None:
+    c = data.counts
+    console.print(f"[bold]hsa fit[/bold]: {len(data.inputs)} file(s), {c.records} state "
+                  f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded, later "
+                  f"file kept); used {c.used}, left out {c.not_settled} not settled and "
+                  f"{c.low_tracking} with lost tracking")
+    console.print(f"rig: {data.rig_origin}")
+    console.print(_matrix_table("beta0,regression (mm/deg) and beta1,regression (full "
+                                "least squares)", chosen.beta0_regression,
+                                chosen.beta1_regression))
+    if chosen.structure != "full":
+        console.print(_matrix_table(f"chosen: {chosen.structure}", chosen.beta0_mm_per_deg,
+                                    chosen.beta1_mm))
+    r = chosen.residuals
+    t = Table(title=f"{chosen.structure}: fit per HSA (residual = estimated - observed, mm)")
+    for col in ("HSA", "R^2", "mean", "sd", "min", "max", "rms"):
+        t.add_column(col, justify="right")
+    for i, n in enumerate(HSA_NAMES):
+        t.add_row(n, _fmt(chosen.r2[i], 5), _fmt(r.mean_mm[i]), _fmt(r.sd_mm[i]),
+                  _fmt(r.min_mm[i]), _fmt(r.max_mm[i]), _fmt(r.rms_mm[i]))
+    t.add_row("all", "", _fmt(r.pooled_mean_mm), _fmt(r.pooled_sd_mm), _fmt(r.pooled_min_mm),
+              _fmt(r.pooled_max_mm), _fmt(r.pooled_rms_mm))
+    console.print(t)
+    t = Table(title="structures on all states (in-sample)")
+    for col in ("structure", "params", "R^2 A", "R^2 B", "R^2 C", "R^2 D", "rms mm", "cond"):
+        t.add_column(col, justify="right")
+    for s, f in fits.items():
+        t.add_row(s, str(f.n_params), *(_fmt(v, 4) for v in f.r2),
+                  _fmt(f.residuals.pooled_rms_mm), f"{f.condition_number:.3g}")
+    console.print(t)
+    if cv is not None:
+        t = Table(title=f"{cv.k}-fold cross-validation (seed {cv.seed}): held-out errors")
+        for col in ("structure", "params", "length rms mm", "position mean mm",
+                    "position sd mm", "position max mm", "SE mm"):
+            t.add_column(col, justify="right")
+        for s, res in cv.results.items():
+            mark = " *" if s == cv.recommended else ""
+            t.add_row(s + mark, str(res.n_params), _fmt(res.length_rmse_mm),
+                      _fmt(res.position_mean_mm), _fmt(res.position_sd_mm),
+                      _fmt(res.position_max_mm), _fmt(res.position_se_mm))
+        console.print(t)
+        console.print(f"recommended: [bold]{cv.recommended}[/bold] (lowest held-out position "
+                      f"error: {cv.best}; rule: {cv.rule})")
+    console.print(f"wrote {out}" if out else "[dim]no --out given: nothing written[/dim]")
+
+
+@fit_app.command(DEFAULT_COMMAND)
+def fit_recordings(
+    recordings: Annotated[list[Path], typer.Argument(
+        metavar="REC.mcap...", show_default=False,
+        help="Sweep recordings (hsa sweep, or hsa import csv with a state column); several "
+        "files of one resumed sweep are merged by state index, the later file winning.")],
+    config: ConfigOpt = None,
+    structure: Annotated[str, typer.Option(
+        "--structure", "-s", help="Model structure to write: paper (regression made "
+        "circulant, beta1 averaged), full (per-HSA regression), circulant (5 parameters "
+        "fitted directly), uncoupled (alpha0*I and one rest length).")] = "paper",
+    cv_folds: Annotated[int | None, typer.Option(
+        "--cv", metavar="K", show_default=False,
+        help="K-fold cross-validation of every structure (held-out length and position "
+        "errors) and a recommended structure.")] = None,
+    seed: Annotated[int, typer.Option(
+        "--seed", help="Seed of the cross-validation fold assignment.")] = 0,
+    raw: Annotated[bool, typer.Option(
+        "--raw", help="Recompute each state from the raw pose samples in its [t_settled_s, "
+        "t_end_s] window instead of the recorded per-state summary.")] = False,
+    min_valid: Annotated[float, typer.Option(
+        "--min-valid", metavar="FRACTION",
+        help="Leave out states whose base or platform tracking-valid fraction is below "
+        "this.")] = 0.9,
+    out: Annotated[Path | None, typer.Option(
+        "--out", "-o", metavar="MODEL.toml", show_default=False,
+        help="Write the fitted model (with [provenance] and [fit]) here, atomically.")] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Fit L = beta0 theta + beta1 to the settled states of sweep recordings."""
+    if structure not in fitting.STRUCTURES:
+        raise InputError(f"--structure {structure!r}: expected one of "
+                         f"{', '.join(fitting.STRUCTURES)}")
+    if not 0.0 <= min_valid <= 1.0:
+        raise InputError(f"--min-valid {min_valid:g}: expected a fraction between 0 and 1")
+    if cv_folds is not None and cv_folds < 2:
+        raise InputError(f"--cv {cv_folds}: expected at least 2 folds")
+    if out is not None and out.exists() and out.is_dir():
+        raise InputError(f"--out {out}: is a directory, expected a model TOML file path")
+    data = gather_states(list(recordings), config, raw, min_valid)
+    chosen = fitting.fit_structure(data.theta_deg, data.lengths_mm, structure)
+    fits: dict[str, fitting.FitResult] = {}
+    for s in fitting.STRUCTURES:  # the comparison shows what can be fitted here
+        try:
+            fits[s] = chosen if s == structure else fitting.fit_structure(
+                data.theta_deg, data.lengths_mm, s)
+        except FitError:
+            continue
+    cv = None
+    if cv_folds is not None:
+        cv = fitting.cross_validate(data.theta_deg, data.lengths_mm, data.position_mm,
+                                    data.rig.hsa_spacing_mm, cv_folds, seed, tuple(fits))
+    if np.any(chosen.beta1_mm <= 0):
+        raise FitError(f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
+                       "HSA rest lengths (check the mocap offsets and body names)")
+    if out is not None:
+        write_text_atomic(out, model_text(data, chosen, fits, cv, raw, min_valid))
+    if json_out:
+        obj: dict[str, Any] = {
+            "structure": structure,
+            "beta0": chosen.beta0_mm_per_deg.tolist(),
+            "beta1": chosen.beta1_mm.tolist(),
+            "beta0_regression": chosen.beta0_regression.tolist(),
+            "beta1_regression": chosen.beta1_regression.tolist(),
+            "r2": chosen.r2.tolist(),
+            "residual_mm": chosen.residuals.pooled(),
+            "residual_per_hsa_mm": chosen.residuals.per_hsa(),
+            "condition_number": chosen.condition_number,
+            "n_params": chosen.n_params,
+            "n_states": chosen.n_states,
+            "states": data.counts.as_dict(),
+            "structures": {s: _fit_dict(f) for s, f in fits.items()},
+            "inputs": data.inputs,
+            "rig": data.rig_origin,
+            "raw": raw,
+            "out": str(out) if out else None,
+        }
+        if cv is not None:
+            obj["cv"] = cv.summary()
+        print_json(obj)
+        return
+    render_report(data, chosen, fits, cv, out)
