@@ -1,1 +1,33 @@
-"""Recordings: MCAP writer/reader and the CSV samples table."""
+"""Recordings: MCAP writer/reader (numpy arrays out), sweep-state summaries, CSV table.
+
+The public API is the contract in docs/architecture.md ("Recording API"); the file layout
+is docs/recording-format.md.
+"""
+
+from hsa_cli.recording.mcap_io import (
+    RECORDING_FORMAT,
+    PoseArrays,
+    Recording,
+    RecordingWriter,
+    RecoveryInfo,
+    ServoArrays,
+    pose_topic,
+    read_recording,
+    read_recordings,
+    rewrite_recording,
+    tracking_topic,
+)
+
+__all__ = [
+    "RECORDING_FORMAT",
+    "PoseArrays",
+    "Recording",
+    "RecordingWriter",
+    "RecoveryInfo",
+    "ServoArrays",
+    "pose_topic",
+    "read_recording",
+    "read_recordings",
+    "rewrite_recording",
+    "tracking_topic",
+]

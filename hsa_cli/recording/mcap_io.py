@@ -1,0 +1,1089 @@
+"""MCAP recordings: a crash-safe writer and a fast, truncation-tolerant reader.
+
+Layout (docs/recording-format.md is the reference): JSON messages with ``jsonschema``
+schemas, zstd chunks closed at least every ``flush_interval_s`` (so a ``kill -9`` loses at
+most that much), poses in Foxglove's own schemas so the file opens in Foxglove's 3D panel.
+``log_time`` is the host receive time in ns since the Unix epoch; Motive's own timestamp
+is kept in ``hsa.Tracking``.
+
+The reader does not use the mcap library's per-message iterator: it walks the records
+itself, decompresses each chunk once, and decodes every topic's message bodies in bulk
+(one regex pass over the joined bodies for the fixed key order this writer uses, with a
+``json.loads`` fallback for anything else), handing back numpy arrays per topic.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import struct
+import sys
+import threading
+import time
+import zlib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+from mcap.writer import CompressionType, IndexType, Writer
+
+from hsa_cli import __version__
+from hsa_cli.errors import RecordingError
+from hsa_cli.mocap import MocapFrame
+from hsa_cli.sim.clock import Clock, RealClock
+
+RECORDING_FORMAT = "1"
+WORLD_FRAME = "world"  # frame_id of every pose: Motive's world frame
+TF_TOPIC = "/tf"
+SERVO_STATE_TOPIC = "/servo/state"
+SERVO_TARGETS_TOPIC = "/servo/targets"
+SWEEP_STATE_TOPIC = "/sweep/state"
+META_NAME = "hsa"  # the metadata record that says what made the file
+MAGIC = b"\x89MCAP0\r\n"
+
+SCHEMA_NAMES = ("foxglove.PoseInFrame", "foxglove.FrameTransform", "hsa.Tracking",
+                "hsa.ServoState", "hsa.ServoTargets", "hsa.SweepState")
+
+
+@cache
+def schema_text(name: str) -> str:
+    """The JSON schema text shipped for ``name`` (e.g. ``"hsa.SweepState"``)."""
+    return resources.files("hsa_cli.recording").joinpath("schemas", f"{name}.json").read_text(
+        encoding="utf-8")
+
+
+@cache
+def schema(name: str) -> dict[str, Any]:
+    return json.loads(schema_text(name))
+
+
+def pose_topic(body: str) -> str:
+    return f"/mocap/{body}/pose"
+
+
+def tracking_topic(body: str) -> str:
+    return f"/mocap/{body}/tracking"
+
+
+# ---------------------------------------------------------------------------------------
+# JSON encoding: f-strings with a fixed key order (fast, and what the reader's bulk path
+# expects). repr(float) is the shortest round-trip form and valid JSON for finite values.
+
+_frepr = float.__repr__
+
+
+def _num(x: float) -> str:
+    x = float(x)
+    return _frepr(x) if math.isfinite(x) else "null"
+
+
+def _stamp(t_ns: int) -> str:
+    return f'{{"sec":{t_ns // 1_000_000_000},"nsec":{t_ns % 1_000_000_000}}}'
+
+
+def _time_ns(time_s: float) -> int:
+    t = float(time_s)
+    if not math.isfinite(t) or t < 0:
+        raise RecordingError(f"message time {time_s!r} s, expected a finite epoch time >= 0")
+    return round(t * 1e9)
+
+
+def _clean(value: Any) -> Any:
+    """numpy to plain Python; non-finite floats to None (JSON null)."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _four(values: Any, what: str) -> list[float]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (4,):
+        raise RecordingError(f"{what} has {arr.size} values, expected 4 (A, B, C, D)")
+    return arr.tolist()
+
+
+# ---------------------------------------------------------------------------------------
+# Writer
+
+
+class RecordingWriter:
+    """Write one recording; a context manager (the file is finished on exit, even on error).
+
+    path: output .mcap, written in place so a crash leaves a readable prefix (every chunk
+      up to the last flush). rig: a ``Rig`` whose TOML text is attached and whose source
+      goes into the metadata. command: the command line (default: ``sys.argv``).
+    metadata: extra key/values (stored in the ``hsa`` metadata record, values as strings;
+      dicts and lists JSON-encoded). clock: timestamps nothing itself, but decides when the
+      open chunk is closed (every ``flush_interval_s`` of clock time, and also of wall time
+      by a background thread while the writer is idle).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        rig: Any = None,
+        command: str | None = None,
+        metadata: dict[str, Any] | None = None,
+        simulated: bool = False,
+        seed: int | None = None,
+        speed_rpm: float | None = None,
+        source: str | None = None,
+        clock: Clock | None = None,
+        flush_interval_s: float = 0.5,
+        chunk_bytes: int = 1 << 20,
+        background_flush: bool = True,
+    ) -> None:
+        self.path = Path(path)
+        self._clock: Clock = clock or RealClock()
+        self._flush_interval_s = float(flush_interval_s)
+        self._chunk_bytes = int(chunk_bytes)
+        self._lock = threading.RLock()
+        self._closed = False
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot write the recording "
+                                 f"({exc.strerror or exc})") from None
+        # Chunks are closed only by this class (size or time, always between message
+        # groups), so the library's own size trigger is disabled.
+        self._mcap = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD,
+                            index_types=IndexType.ALL)
+        self._mcap.start(profile="", library=f"hsa/{__version__}")
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._counts: dict[str, int] = {}
+        self._pending_bytes = 0
+        self._last_flush_clock_s = self._clock.now()
+        self._last_flush_mono_s = time.monotonic()
+        self._body_json: dict[str, tuple[str, str]] = {}
+
+        meta: dict[str, str] = {
+            "recording_format": RECORDING_FORMAT,
+            "tool": "hsa",
+            "tool_version": __version__,
+            "command": command if command is not None else " ".join(
+                [Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "simulated": "true" if simulated else "false",
+            "python": sys.version.split()[0],
+        }
+        if seed is not None:
+            meta["seed"] = str(seed)
+        if speed_rpm is not None:
+            meta["speed_rpm"] = _num(speed_rpm)
+        if source is not None:
+            meta["source"] = source
+        if rig is not None:
+            meta["rig_config"] = str(getattr(rig, "source", ""))
+            meta["base_body"] = str(getattr(rig, "base_body", ""))
+            meta["platform_body"] = str(getattr(rig, "platform_body", ""))
+        for key, value in (metadata or {}).items():
+            meta[str(key)] = value if isinstance(value, str) else json.dumps(_clean(value))
+        self.metadata = meta
+        self._mcap.add_metadata(META_NAME, meta)
+        rig_text = getattr(rig, "text", "") if rig is not None else ""
+        if rig_text:
+            now_ns = _time_ns(self._clock.now())
+            self._mcap.add_attachment(now_ns, now_ns, "rig.toml", "application/toml",
+                                      rig_text.encode("utf-8"))
+        self._file.flush()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if background_flush:
+            self._thread = threading.Thread(target=self._flush_loop, name="mcap-flush",
+                                            daemon=True)
+            self._thread.start()
+
+    # -- context manager -----------------------------------------------------------------
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- channels ------------------------------------------------------------------------
+    def _channel(self, topic: str, schema_name: str) -> int:
+        cid = self._channel_ids.get(topic)
+        if cid is None:
+            sid = self._schema_ids.get(schema_name)
+            if sid is None:
+                sid = self._mcap.register_schema(schema_name, "jsonschema",
+                                                 schema_text(schema_name).encode("utf-8"))
+                self._schema_ids[schema_name] = sid
+            cid = self._mcap.register_channel(topic, "json", sid)
+            self._channel_ids[topic] = cid
+            self._counts[topic] = 0
+        return cid
+
+    def _add(self, topic: str, schema_name: str, t_ns: int, data: str) -> None:
+        raw = data.encode("utf-8")
+        cid = self._channel(topic, schema_name)
+        seq = self._counts[topic]
+        self._counts[topic] = seq + 1
+        self._mcap.add_message(cid, t_ns, raw, t_ns, seq & 0xFFFFFFFF)
+        self._pending_bytes += len(raw) + 31  # record + message-index overhead
+
+    def _after_group(self) -> None:
+        """Close the chunk when it is big or old: only between message groups, so a frame's
+        pose, tf and tracking messages always land in the same chunk."""
+        if self._pending_bytes >= self._chunk_bytes or (
+                self._clock.now() - self._last_flush_clock_s >= self._flush_interval_s):
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        if self._pending_bytes:
+            self._mcap.flush()
+            self._pending_bytes = 0
+        self._last_flush_clock_s = self._clock.now()
+        self._last_flush_mono_s = time.monotonic()
+
+    def _flush_loop(self) -> None:
+        period = max(0.02, self._flush_interval_s / 4)
+        while not self._stop.wait(period):
+            with self._lock:
+                if self._closed:
+                    return
+                if self._pending_bytes and (
+                        time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s
+                        or self._clock.now() - self._last_flush_clock_s
+                        >= self._flush_interval_s):
+                    self._flush_locked()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RecordingError(f"{self.path}: recording already closed")
+
+    # -- public writes -------------------------------------------------------------------
+    def write_mocap_frame(self, frame: MocapFrame) -> None:
+        """Every body of ``frame``: foxglove.PoseInFrame on /mocap/<body>/pose,
+        foxglove.FrameTransform on /tf and hsa.Tracking on /mocap/<body>/tracking, all at
+        log_time = ``frame.host_time_s``. A non-finite pose is written as the origin with
+        identity rotation and tracking valid = false (JSON has no NaN)."""
+        with self._lock:
+            self._check_open()
+            t_ns = _time_ns(frame.host_time_s)
+            stamp = _stamp(t_ns)
+            motive = _num(frame.motive_time_s)
+            fnum = int(frame.frame_number)
+            for name, body in frame.bodies.items():
+                enc = self._body_json.get(name)
+                if enc is None:
+                    enc = (json.dumps(name), json.dumps(WORLD_FRAME))
+                    self._body_json[name] = enc
+                jname, jworld = enc
+                p = [float(v) for v in body.position_m]
+                q = [float(v) for v in body.quat_xyzw]
+                valid = bool(body.tracking_valid)
+                if not all(math.isfinite(v) for v in (*p, *q)):
+                    p, q, valid = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], False
+                px, py, pz = (_frepr(v) for v in p)
+                qx, qy, qz, qw = (_frepr(v) for v in q)
+                pos = f'{{"x":{px},"y":{py},"z":{pz}}}'
+                rot = f'{{"x":{qx},"y":{qy},"z":{qz},"w":{qw}}}'
+                self._add(pose_topic(name), "foxglove.PoseInFrame", t_ns,
+                          f'{{"timestamp":{stamp},"frame_id":{jworld},'
+                          f'"pose":{{"position":{pos},"orientation":{rot}}}}}')
+                self._add(TF_TOPIC, "foxglove.FrameTransform", t_ns,
+                          f'{{"timestamp":{stamp},"parent_frame_id":{jworld},'
+                          f'"child_frame_id":{jname},"translation":{pos},"rotation":{rot}}}')
+                err = float(body.mean_error_m)
+                err_s = _frepr(err) if math.isfinite(err) and err >= 0 else "0.0"
+                self._add(tracking_topic(name), "hsa.Tracking", t_ns,
+                          f'{{"timestamp":{stamp},"body":{jname},"body_id":{int(body.body_id)},'
+                          f'"valid":{"true" if valid else "false"},"mean_error_m":{err_s},'
+                          f'"frame_number":{fnum},"motive_time_s":{motive}}}')
+            self._after_group()
+
+    def write_servo_state(self, time_s: float, theta_deg: Sequence[float],
+                          pulse_us: Sequence[float], moving: bool) -> None:
+        """hsa.ServoState on /servo/state: measured angles (4,) deg, pulses (4,) us."""
+        with self._lock:
+            self._check_open()
+            t_ns = _time_ns(time_s)
+            th = ",".join(_num(v) for v in _four(theta_deg, "theta_deg"))
+            pu = ",".join(_num(v) for v in _four(pulse_us, "pulse_us"))
+            self._add(SERVO_STATE_TOPIC, "hsa.ServoState", t_ns,
+                      f'{{"timestamp":{_stamp(t_ns)},"theta_deg":[{th}],"pulse_us":[{pu}],'
+                      f'"moving":{"true" if moving else "false"}}}')
+            self._after_group()
+
+    def write_servo_targets(self, time_s: float, theta_deg: Sequence[float],
+                            pulse_us: Sequence[float], speed_rpm: float | None = None) -> None:
+        """hsa.ServoTargets on /servo/targets: commanded angles/pulses (4,), speed (RPM or
+        None for unlimited)."""
+        with self._lock:
+            self._check_open()
+            t_ns = _time_ns(time_s)
+            th = ",".join(_num(v) for v in _four(theta_deg, "theta_deg"))
+            pu = ",".join(_num(v) for v in _four(pulse_us, "pulse_us"))
+            sp = "null" if speed_rpm is None else _num(speed_rpm)
+            self._add(SERVO_TARGETS_TOPIC, "hsa.ServoTargets", t_ns,
+                      f'{{"timestamp":{_stamp(t_ns)},"theta_deg":[{th}],"pulse_us":[{pu}],'
+                      f'"speed_rpm":{sp}}}')
+            self._after_group()
+
+    def write_sweep_state(self, summary: dict[str, Any], time_s: float | None = None) -> None:
+        """hsa.SweepState on /sweep/state (see ``summary.sweep_state_summary``), checked
+        against the schema; log_time = ``time_s`` or the summary's t_end_s."""
+        import jsonschema
+
+        msg = _clean(dict(summary))
+        try:
+            jsonschema.validate(msg, schema("hsa.SweepState"))
+        except jsonschema.ValidationError as exc:
+            where = "/".join(str(p) for p in exc.absolute_path) or "(message)"
+            raise RecordingError(f"sweep state {where}: {exc.message} "
+                                 "(expected an hsa.SweepState)") from None
+        t = time_s if time_s is not None else msg.get("t_end_s")
+        if t is None:
+            t = self._clock.now()
+        with self._lock:
+            self._check_open()
+            t_ns = _time_ns(t)
+            self._add(SWEEP_STATE_TOPIC, "hsa.SweepState", t_ns,
+                      json.dumps(msg, separators=(",", ":"), allow_nan=False))
+            self._after_group()
+
+    def write_json(self, topic: str, schema_name: str, time_s: float, message: dict[str, Any]
+                   ) -> None:
+        """Any other JSON message (schema ``schema_name`` must be one shipped in schemas/)."""
+        schema_text(schema_name)  # fails loudly for an unknown schema
+        with self._lock:
+            self._check_open()
+            self._add(topic, schema_name, _time_ns(time_s),
+                      json.dumps(_clean(message), separators=(",", ":"), allow_nan=False))
+            self._after_group()
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        """An extra metadata record (values stored as strings)."""
+        with self._lock:
+            self._check_open()
+            self._mcap.add_metadata(name, {str(k): v if isinstance(v, str) else
+                                           json.dumps(_clean(v)) for k, v in data.items()})
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        return dict(self._counts)
+
+    def flush(self) -> None:
+        """Close the open chunk now and hand it to the OS (survives a kill -9)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+                self._file.flush()
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes, footer). Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._stop.set()
+            try:
+                self._mcap.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+
+# ---------------------------------------------------------------------------------------
+# Reader data types
+
+
+@dataclass(frozen=True)
+class PoseArrays:
+    """One rigid body's samples, oldest first. N samples.
+
+    time_s (N,) host receive time, epoch s; motive_time_s (N,) Motive's clock, s (NaN when
+    the file has no tracking topic); frame_number (N,) int64 (-1 when unknown);
+    position_m (N, 3); quat_xyzw (N, 4); tracking_valid (N,) bool; mean_error_m (N,).
+    """
+
+    time_s: np.ndarray
+    motive_time_s: np.ndarray
+    frame_number: np.ndarray
+    position_m: np.ndarray
+    quat_xyzw: np.ndarray
+    tracking_valid: np.ndarray
+    mean_error_m: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.time_s.shape[0])
+
+    def select(self, mask: np.ndarray) -> PoseArrays:
+        """The samples where ``mask`` (N,) bool or an index array selects."""
+        return PoseArrays(*(getattr(self, f)[mask] for f in _POSE_FIELDS))
+
+    @classmethod
+    def empty(cls) -> PoseArrays:
+        return cls(np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)),
+                   np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0))
+
+
+_POSE_FIELDS = ("time_s", "motive_time_s", "frame_number", "position_m", "quat_xyzw",
+                "tracking_valid", "mean_error_m")
+
+
+@dataclass(frozen=True)
+class ServoArrays:
+    """Servo samples, oldest first. M samples, order A, B, C, D.
+
+    time_s (M,) epoch s; theta_deg (M, 4); pulse_us (M, 4); moving (M,) bool (always False
+    for targets); speed_rpm (M,) commanded speed limit (NaN = unlimited / not a target).
+    """
+
+    time_s: np.ndarray
+    theta_deg: np.ndarray
+    pulse_us: np.ndarray
+    moving: np.ndarray
+    speed_rpm: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.time_s.shape[0])
+
+    @classmethod
+    def empty(cls) -> ServoArrays:
+        return cls(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0, bool),
+                   np.zeros(0))
+
+
+@dataclass(frozen=True)
+class RecoveryInfo:
+    """What the reader salvaged from a file that was not finished (crash, kill -9).
+
+    bytes_total: file size; bytes_used: bytes up to the end of the last complete record;
+    chunks: complete chunks recovered; chunks_skipped: corrupt chunks (CRC or
+    decompression failure) skipped; messages: messages recovered; last_time_s: log time
+    of the last recovered message (epoch s, NaN if none); reason: what ended the file.
+    """
+
+    bytes_total: int
+    bytes_used: int
+    chunks: int
+    chunks_skipped: int
+    messages: int
+    last_time_s: float
+    reason: str
+
+    @property
+    def bytes_lost(self) -> int:
+        return self.bytes_total - self.bytes_used
+
+    def describe(self) -> str:
+        return (f"recovered {self.messages} messages in {self.chunks} chunks "
+                f"({self.bytes_used} of {self.bytes_total} bytes; {self.bytes_lost} lost"
+                + (f", {self.chunks_skipped} corrupt chunks skipped" if self.chunks_skipped
+                   else "") + f"): {self.reason}")
+
+
+@dataclass
+class TopicInfo:
+    topic: str
+    schema_name: str
+    message_encoding: str
+    count: int
+    time_s: np.ndarray  # (count,) log times, epoch s, sorted
+
+
+class _Channel:
+    """Messages of one channel, kept as spans of the decompressed chunks they live in.
+
+    segs: (buf, start (k,), end (k,), log_ns (k,)); message i's body is buf[start:end].
+    The byte at start-1 always exists (it is the last byte of the message header), which
+    lets ``joined`` build a newline-separated copy of all bodies without a Python loop.
+    """
+
+    def __init__(self, topic: str, schema_name: str, encoding: str) -> None:
+        self.topic = topic
+        self.schema_name = schema_name
+        self.encoding = encoding
+        self.segs: list[tuple[bytes, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.count = 0
+
+    def add(self, buf: bytes, start: np.ndarray, end: np.ndarray, log_ns: np.ndarray) -> None:
+        self.segs.append((buf, start, end, log_ns))
+        self.count += int(start.shape[0])
+
+    def drop_after(self, n_segs: int) -> None:
+        for _buf, s, _e, _t in self.segs[n_segs:]:
+            self.count -= int(s.shape[0])
+        del self.segs[n_segs:]
+
+    def times_ns(self) -> np.ndarray:
+        if not self.segs:
+            return np.zeros(0, np.int64)
+        return np.concatenate([s[3] for s in self.segs]).astype(np.int64)
+
+    def datas(self) -> list[bytes]:
+        out: list[bytes] = []
+        for buf, start, end, _t in self.segs:
+            out.extend(buf[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True))
+        return out
+
+    def joined(self) -> bytes:
+        """All bodies in file order, each preceded by b'\\n' (bodies never contain a raw
+        newline: JSON strings escape it)."""
+        parts = []
+        for buf, start, end, _t in self.segs:
+            parts.append(b"\n")
+            spans = zip(start.tolist(), end.tolist(), strict=True)
+            parts.append(b"\n".join([buf[a:b] for a, b in spans]))
+        return b"".join(parts)
+
+
+# ---------------------------------------------------------------------------------------
+# Bulk decoding
+
+_V = rb"([^,}\]]*)"  # one value; float() of the captures decides whether they were numbers
+_POSE_RE = re.compile(
+    rb'"position":\{"x":' + _V + rb',"y":' + _V + rb',"z":' + _V + rb'\},"orientation":\{"x":'
+    + _V + rb',"y":' + _V + rb',"z":' + _V + rb',"w":' + _V + rb"\}")
+_TRACK_RE = re.compile(
+    rb'"valid":(true|false),"mean_error_m":' + _V + rb',"frame_number":' + _V
+    + rb',"motive_time_s":' + _V + rb"\}")
+
+
+def _parse_floats(caps: list[tuple[bytes, ...]], k: int) -> np.ndarray | None:
+    """Regex captures (n tuples of k byte strings) to an (n, k) float array (numpy parses
+    them in C), or None when one of them is not a number."""
+    if not caps:
+        return np.zeros((0, k))
+    try:
+        arr = np.array(caps, dtype=np.float64)
+    except (ValueError, TypeError):
+        return None
+    return arr if arr.shape == (len(caps), k) else None
+
+
+def _bulk_json(datas: list[bytes]) -> list[Any]:
+    try:
+        return json.loads(b"[" + b",".join(datas) + b"]")
+    except (ValueError, UnicodeDecodeError):
+        out = []
+        for d in datas:  # find which one is bad, decode the rest
+            try:
+                out.append(json.loads(d))
+            except (ValueError, UnicodeDecodeError):
+                out.append(None)
+        return out
+
+
+def _num_or_nan(v: Any) -> float:
+    return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+
+
+def _decode_poses(ch: _Channel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position (N,3), quaternion (N,4), ok (N,) bool from PoseInFrame bodies."""
+    n = ch.count
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool)
+    caps = _POSE_RE.findall(ch.joined())
+    if len(caps) == n:  # one match per body: the fixed layout this writer uses
+        arr = _parse_floats(caps, 7)
+        if arr is not None:
+            ok = np.all(np.isfinite(arr), axis=1)
+            return arr[:, :3], arr[:, 3:], ok
+    pos = np.full((n, 3), np.nan)
+    quat = np.full((n, 4), np.nan)
+    for i, m in enumerate(_bulk_json(ch.datas())):
+        try:
+            p, o = m["pose"]["position"], m["pose"]["orientation"]
+            pos[i] = [_num_or_nan(p.get(k, 0.0)) for k in "xyz"]
+            quat[i] = [_num_or_nan(o.get(k, 1.0 if k == "w" else 0.0)) for k in "xyzw"]
+        except (TypeError, KeyError, AttributeError):
+            pass
+    ok = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(quat), axis=1)
+    return pos, quat, ok
+
+
+def _decode_tracking(ch: _Channel) -> tuple[np.ndarray, ...]:
+    """valid (N,) bool, mean_error_m (N,), frame_number (N,) int64, motive_time_s (N,)."""
+    n = ch.count
+    caps = _TRACK_RE.findall(ch.joined()) if n else []
+    if len(caps) == n and n:
+        valid = np.array([c[0] == b"true" for c in caps])
+        arr = _parse_floats([c[1:] for c in caps], 3)
+        if arr is not None:
+            return valid, arr[:, 0], arr[:, 1].astype(np.int64), arr[:, 2]
+    valid = np.zeros(n, bool)
+    err = np.full(n, np.nan)
+    fnum = np.full(n, -1, np.int64)
+    motive = np.full(n, np.nan)
+    for i, m in enumerate(_bulk_json(ch.datas()) if n else []):
+        if not isinstance(m, dict):
+            continue
+        valid[i] = bool(m.get("valid", False))
+        err[i] = _num_or_nan(m.get("mean_error_m"))
+        f = m.get("frame_number")
+        fnum[i] = f if isinstance(f, int) and not isinstance(f, bool) else -1
+        motive[i] = _num_or_nan(m.get("motive_time_s"))
+    return valid, err, fnum, motive
+
+
+def _vector_rows(msgs: list[Any], key: str, n: int) -> np.ndarray:
+    out = np.full((len(msgs), n), np.nan)
+    for i, m in enumerate(msgs):
+        v = m.get(key) if isinstance(m, dict) else None
+        if isinstance(v, list) and len(v) == n:
+            out[i] = [_num_or_nan(x) for x in v]
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Recording (reader result)
+
+
+class Recording:
+    """Everything in one recording, decoded lazily per topic into numpy arrays."""
+
+    def __init__(self, path: Path, channels: dict[int, _Channel], metadata_records:
+                 dict[str, dict[str, str]], attachments: dict[str, bytes], header_library: str,
+                 recovered: RecoveryInfo | None) -> None:
+        self.path = path
+        self._by_topic: dict[str, _Channel] = {}
+        for ch in channels.values():
+            prev = self._by_topic.get(ch.topic)
+            if prev is None:
+                self._by_topic[ch.topic] = ch
+            else:  # same topic on two channels: one stream
+                for seg in ch.segs:
+                    prev.add(*seg)
+        self._by_topic = {t: self._sorted_channel(ch) for t, ch in self._by_topic.items()}
+        self.metadata_records = metadata_records
+        self.metadata: dict[str, str] = dict(metadata_records.get(META_NAME, {}))
+        self.attachments = attachments
+        self.header_library = header_library
+        self.recovered = recovered
+        self._pose_cache: dict[str, PoseArrays] = {}
+
+    @staticmethod
+    def _sorted_channel(ch: _Channel) -> _Channel:
+        """The channel with its messages in log-time order (stable), which is file order
+        for every file hsa writes; otherwise re-spanned into one sorted segment."""
+        t = ch.times_ns()
+        if t.size < 2 or not np.any(np.diff(t) < 0):
+            return ch
+        order = np.argsort(t, kind="stable")
+        datas = ch.datas()
+        buf = b"".join(b"\n" + datas[i] for i in order)
+        lens = np.array([len(datas[i]) + 1 for i in order], np.int64)
+        end = np.cumsum(lens)
+        out = _Channel(ch.topic, ch.schema_name, ch.encoding)
+        out.add(buf, end - lens + 1, end, t[order])
+        return out
+
+    # -- raw access ------------------------------------------------------------------------
+    @property
+    def rig_toml(self) -> str | None:
+        raw = self.attachments.get("rig.toml")
+        return raw.decode("utf-8", "replace") if raw is not None else None
+
+    @property
+    def is_hsa(self) -> bool:
+        return "recording_format" in self.metadata
+
+    def topics(self) -> list[TopicInfo]:
+        return [TopicInfo(t, ch.schema_name, ch.encoding, ch.count, ch.times_ns() * 1e-9)
+                for t, ch in sorted(self._by_topic.items())]
+
+    def has_topic(self, topic: str) -> bool:
+        return topic in self._by_topic
+
+    def raw_messages(self, topic: str) -> tuple[np.ndarray, list[bytes]]:
+        """(log_time_ns (n,) int64, message bodies) of a topic, oldest first."""
+        ch = self._by_topic.get(topic)
+        if ch is None:
+            return np.zeros(0, np.int64), []
+        return ch.times_ns(), ch.datas()
+
+    def messages(self, topic: str) -> list[Any]:
+        """Every message of ``topic`` as decoded JSON, oldest first."""
+        return _bulk_json(self.raw_messages(topic)[1])
+
+    def times_s(self, topic: str) -> np.ndarray:
+        """Log times (n,) epoch s of ``topic``."""
+        ch = self._by_topic.get(topic)
+        return ch.times_ns() * 1e-9 if ch is not None else np.zeros(0)
+
+    # -- typed views -------------------------------------------------------------------------
+    def bodies(self) -> list[str]:
+        """Rigid bodies with a pose topic (/mocap/<body>/pose), sorted."""
+        return sorted(t[len("/mocap/"):-len("/pose")] for t in self._by_topic
+                      if t.startswith("/mocap/") and t.endswith("/pose"))
+
+    def pose(self, name: str) -> PoseArrays:
+        """Samples of rigid body ``name``: pose joined with its tracking by log time."""
+        if name in self._pose_cache:
+            return self._pose_cache[name]
+        ch = self._by_topic.get(pose_topic(name))
+        if ch is None:
+            raise RecordingError(
+                f"{self.path}: no rigid body '{name}' (expected one of: "
+                f"{', '.join(self.bodies()) or 'none, the file has no poses'})")
+        t_ns = ch.times_ns()
+        pos, quat, ok = _decode_poses(ch)
+        n = ch.count
+        valid = ok.copy()
+        err = np.full(n, np.nan)
+        fnum = np.full(n, -1, np.int64)
+        motive = np.full(n, np.nan)
+        tch = self._by_topic.get(tracking_topic(name))
+        if tch is not None and tch.count:
+            tt_ns = tch.times_ns()
+            tv, terr, tf, tm = _decode_tracking(tch)
+            if tt_ns.shape == t_ns.shape and np.array_equal(tt_ns, t_ns):
+                idx = np.arange(n)
+                have = np.ones(n, bool)
+            else:  # pair by log time (a foreign or partial file)
+                idx = np.clip(np.searchsorted(tt_ns, t_ns), 0, len(tt_ns) - 1)
+                have = tt_ns[idx] == t_ns
+            valid = ok & have & tv[idx]
+            err = np.where(have, terr[idx], np.nan)
+            fnum = np.where(have, tf[idx], -1)
+            motive = np.where(have, tm[idx], np.nan)
+        out = PoseArrays(t_ns * 1e-9, motive, fnum, pos, quat, valid, err)
+        self._pose_cache[name] = out
+        return out
+
+    def _servo(self, topic: str, targets: bool) -> ServoArrays:
+        t_ns, datas = self.raw_messages(topic)
+        if not datas:
+            return ServoArrays.empty()
+        msgs = _bulk_json(datas)
+        theta = _vector_rows(msgs, "theta_deg", 4)
+        pulse = _vector_rows(msgs, "pulse_us", 4)
+        if targets:
+            moving = np.zeros(len(msgs), bool)
+            speed = np.array([_num_or_nan(m.get("speed_rpm")) if isinstance(m, dict)
+                              else math.nan for m in msgs])
+        else:
+            moving = np.array([bool(m.get("moving")) if isinstance(m, dict) else False
+                               for m in msgs])
+            speed = np.full(len(msgs), np.nan)
+        return ServoArrays(t_ns * 1e-9, theta, pulse, moving, speed)
+
+    @property
+    def servo_state(self) -> ServoArrays:
+        return self._servo(SERVO_STATE_TOPIC, targets=False)
+
+    @property
+    def servo_targets(self) -> ServoArrays:
+        return self._servo(SERVO_TARGETS_TOPIC, targets=True)
+
+    @property
+    def sweep_states(self) -> list[dict[str, Any]]:
+        return [m for m in self.messages(SWEEP_STATE_TOPIC) if isinstance(m, dict)]
+
+    @property
+    def message_count(self) -> int:
+        return sum(ch.count for ch in self._by_topic.values())
+
+    @property
+    def time_range_s(self) -> tuple[float, float]:
+        """(first, last) log time over all topics, epoch s (NaN, NaN when empty)."""
+        lo, hi = math.inf, -math.inf
+        for ch in self._by_topic.values():
+            if ch.count:
+                t = ch.times_ns()
+                lo, hi = min(lo, int(t[0])), max(hi, int(t[-1]))
+        return (lo * 1e-9, hi * 1e-9) if lo <= hi else (math.nan, math.nan)
+
+
+# ---------------------------------------------------------------------------------------
+# Record walking
+
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_HDR = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK = struct.Struct("<QQQI")
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
+OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 9, 12, 15
+
+
+class _Bad(Exception):
+    """A record that does not parse (truncated or corrupt)."""
+
+
+def _str(buf: bytes | memoryview, off: int, end: int) -> tuple[str, int]:
+    if off + 4 > end:
+        raise _Bad("string length past record end")
+    (n,) = _U32.unpack_from(buf, off)
+    off += 4
+    if off + n > end:
+        raise _Bad("string past record end")
+    return bytes(buf[off:off + n]).decode("utf-8"), off + n
+
+
+def _strmap(buf: bytes | memoryview, off: int, end: int) -> tuple[dict[str, str], int]:
+    if off + 4 > end:
+        raise _Bad("map length past record end")
+    (n,) = _U32.unpack_from(buf, off)
+    off += 4
+    stop = off + n
+    if stop > end:
+        raise _Bad("map past record end")
+    out: dict[str, str] = {}
+    while off < stop:
+        k, off = _str(buf, off, stop)
+        v, off = _str(buf, off, stop)
+        out[k] = v
+    return out, stop
+
+
+def _gather(arr: np.ndarray, offs: np.ndarray, dtype: str) -> np.ndarray:
+    """Little-endian integers of ``dtype`` at byte offsets ``offs`` of ``arr`` (uint8)."""
+    size = np.dtype(dtype).itemsize
+    return arr[offs[:, None] + np.arange(size)].copy().view(dtype).ravel()
+
+
+class _State:
+    def __init__(self) -> None:
+        self.schemas: dict[int, str] = {}
+        self.channels: dict[int, _Channel] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.attachments: dict[str, bytes] = {}
+        self.messages = 0
+        self.chunks = 0
+        self.chunks_skipped = 0
+        self.last_ns = -1
+
+    def schema(self, buf: bytes, off: int, end: int) -> None:
+        (sid,) = _U16.unpack_from(buf, off)
+        name, _ = _str(buf, off + 2, end)
+        self.schemas[sid] = name
+
+    def channel(self, buf: bytes, off: int, end: int) -> None:
+        cid, sid = struct.unpack_from("<HH", buf, off)
+        topic, o = _str(buf, off + 4, end)
+        enc, o = _str(buf, o, end)
+        if cid not in self.channels:
+            self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""), enc)
+
+    def records(self, buf: bytes, start: int, stop: int) -> None:
+        """Schema/channel/message records of ``buf[start:stop]`` (a decompressed chunk, or
+        one top-level record). All-or-nothing: a bad record raises before anything is
+        added. The loop only finds record boundaries; message fields are gathered by numpy.
+        """
+        off = start
+        hdr = _HDR.unpack_from
+        offs: list[int] = []
+        append = offs.append
+        while off < stop:
+            if off + 9 > stop:
+                raise _Bad("record header past chunk end")
+            op, length = hdr(buf, off)
+            nxt = off + 9 + length
+            if nxt > stop:
+                raise _Bad("record past chunk end")
+            if op == OP_MESSAGE:
+                if length < 22:
+                    raise _Bad("message record too short")
+                append(off)
+            elif op == OP_SCHEMA:
+                self.schema(buf, off + 9, nxt)
+            elif op == OP_CHANNEL:
+                self.channel(buf, off + 9, nxt)
+            off = nxt
+        if not offs:
+            return
+        o = np.array(offs, np.int64)
+        arr = np.frombuffer(buf, np.uint8)
+        length = _gather(arr, o + 1, "<u8").astype(np.int64)
+        cid = _gather(arr, o + 9, "<u2")
+        log_ns = _gather(arr, o + 15, "<u8").astype(np.int64)
+        body_start = o + 31
+        body_end = o + 9 + length
+        adds = []
+        for c in np.unique(cid).tolist():
+            ch = self.channels.get(c)
+            if ch is None:
+                raise _Bad(f"message on unknown channel {c}")
+            sel = cid == c
+            adds.append((ch, body_start[sel], body_end[sel], log_ns[sel]))
+        for ch, s, e, t in adds:
+            ch.add(buf, s, e, t)
+        self.messages += len(offs)
+        self.last_ns = max(self.last_ns, int(log_ns.max()))
+
+
+def _decompress_chunk(buf: bytes, off: int, end: int) -> bytes:
+    _start, _end, usize, crc = _CHUNK.unpack_from(buf, off)
+    comp, o = _str(buf, off + 28, end)
+    (rlen,) = _U64.unpack_from(buf, o)
+    o += 8
+    if o + rlen > end:
+        raise _Bad("chunk records past record end")
+    data = buf[o:o + rlen]
+    if comp == "zstd":
+        try:
+            raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+        except zstandard.ZstdError as exc:
+            raise _Bad(f"zstd: {exc}") from None
+    elif comp == "":
+        raw = bytes(data)
+    else:
+        raise _Bad(f"unsupported chunk compression '{comp}'")
+    if len(raw) != usize:
+        raise _Bad("chunk size mismatch")
+    if crc and zlib.crc32(raw) != crc:
+        raise _Bad("chunk CRC mismatch")
+    return raw
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Read an MCAP recording (finished or truncated by a crash) into a ``Recording``.
+
+    Raises RecordingError (one line) for a missing file or one that is not MCAP.
+    ``rec.recovered`` is a ``RecoveryInfo`` when the file was not finished (or had corrupt
+    chunks that were skipped).
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise RecordingError(f"{p}: is a directory (expected an .mcap recording)")
+    try:
+        buf = p.read_bytes()
+    except FileNotFoundError:
+        raise RecordingError(f"{p}: no such file (expected an .mcap recording)") from None
+    except OSError as exc:
+        raise RecordingError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    if len(buf) < 8 or buf[:8] != MAGIC:
+        raise RecordingError(f"{p}: not an MCAP file (bad magic; expected an .mcap recording "
+                             "written by hsa log, sweep or play)")
+    st = _State()
+    library = ""
+    off = 8
+    size = len(buf)
+    finished = False
+    reason = ""
+    while True:
+        if off == size:
+            reason = "file ends without a footer (the writer did not finish: crash or kill)"
+            break
+        if off + 9 > size:
+            reason = "file ends inside a record header"
+            break
+        op, length = _HDR.unpack_from(buf, off)
+        body = off + 9
+        end = body + length
+        if end > size:
+            reason = f"last record (opcode 0x{op:02x}) is cut off"
+            break
+        try:
+            if op == OP_CHUNK:
+                try:
+                    raw = _decompress_chunk(buf, body, end)
+                    st.records(raw, 0, len(raw))
+                except _Bad:  # corrupt chunk: skip it, the records after it may be fine
+                    st.chunks_skipped += 1
+                else:
+                    st.chunks += 1
+            elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):  # unchunked file
+                st.records(buf[off:end], 0, end - off)
+            elif op == OP_METADATA:
+                name, o = _str(buf, body, end)
+                data, _ = _strmap(buf, o, end)
+                st.metadata.setdefault(name, {}).update(data)
+            elif op == OP_ATTACHMENT:
+                o = body + 16
+                name, o = _str(buf, o, end)
+                _media, o = _str(buf, o, end)
+                (dlen,) = _U64.unpack_from(buf, o)
+                st.attachments[name] = buf[o + 8:o + 8 + dlen]
+            elif op == OP_HEADER:
+                _profile, o = _str(buf, body, end)
+                library, _ = _str(buf, o, end)
+            elif op == OP_FOOTER:
+                finished = end + 8 <= size and buf[end:end + 8] == MAGIC
+                if not finished:
+                    reason = "footer not followed by the closing magic"
+                break
+            elif op == 0 or 0x0F < op < 0x80:
+                reason = f"unknown record opcode 0x{op:02x} at byte {off} (corrupt data)"
+                break
+        except (_Bad, struct.error, UnicodeDecodeError) as exc:
+            reason = f"corrupt record (opcode 0x{op:02x}) at byte {off}: {exc}"
+            break
+        off = end
+    if off <= 8 and not finished:
+        raise RecordingError(f"{p}: MCAP magic but no readable records ({reason})")
+    recovered = None
+    if not finished or st.chunks_skipped:
+        recovered = RecoveryInfo(
+            bytes_total=size, bytes_used=size if finished else off, chunks=st.chunks,
+            chunks_skipped=st.chunks_skipped, messages=st.messages,
+            last_time_s=st.last_ns * 1e-9 if st.last_ns >= 0 else math.nan,
+            reason=reason or "corrupt chunks skipped")
+    return Recording(p, st.channels, st.metadata, st.attachments, library, recovered)
+
+
+def read_recordings(paths: Iterable[str | Path]) -> list[Recording]:
+    """Read several recordings (e.g. a sweep resumed across files), in the given order."""
+    return [read_recording(p) for p in paths]
+
+
+def rewrite_recording(rec: Recording, out: str | Path) -> int:
+    """Write every message, metadata record and attachment of ``rec`` into a finished file
+    at ``out`` (temp file + rename). Returns the number of messages written."""
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    n = 0
+    try:
+        with open(tmp, "wb") as fh:
+            w = Writer(fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+            w.start(profile="", library=rec.header_library or f"hsa/{__version__}")
+            for name, data in rec.metadata_records.items():
+                w.add_metadata(name, data)
+            if rec.recovered is not None:
+                w.add_metadata("hsa.recovered", {
+                    "from": str(rec.path), "bytes_total": str(rec.recovered.bytes_total),
+                    "bytes_used": str(rec.recovered.bytes_used),
+                    "messages": str(rec.recovered.messages),
+                    "chunks_skipped": str(rec.recovered.chunks_skipped),
+                    "reason": rec.recovered.reason})
+            for name, data in rec.attachments.items():
+                w.add_attachment(0, 0, name, "application/toml" if name.endswith(".toml")
+                                 else "application/octet-stream", bytes(data))
+            schema_ids: dict[str, int] = {}
+            merged: list[tuple[int, int, bytes]] = []
+            for topic, ch in sorted(rec._by_topic.items()):
+                if ch.schema_name not in schema_ids:
+                    if ch.schema_name in SCHEMA_NAMES:
+                        schema_ids[ch.schema_name] = w.register_schema(
+                            ch.schema_name, "jsonschema", schema_text(ch.schema_name).encode())
+                    else:  # a foreign schema whose text we did not keep
+                        schema_ids[ch.schema_name] = 0
+                cid = w.register_channel(topic, ch.encoding, schema_ids[ch.schema_name])
+                t_ns, datas = rec.raw_messages(topic)
+                merged.extend(zip(t_ns.tolist(), [cid] * len(datas), datas, strict=True))
+            merged.sort(key=lambda m: m[0])
+            for t, cid, data in merged:
+                w.add_message(cid, t, data, t)
+                n += 1
+            w.finish()
+        os.replace(tmp, out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise RecordingError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    return n

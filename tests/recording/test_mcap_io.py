@@ -1,0 +1,293 @@
+"""MCAP writer/reader: round trip, Foxglove schema conformance, metadata, bad files."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from hsa_cli.errors import RecordingError
+from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.model import load_rig
+from hsa_cli.recording import (
+    RecordingWriter,
+    read_recording,
+    read_recordings,
+    rewrite_recording,
+)
+from hsa_cli.recording.mcap_io import SCHEMA_NAMES, schema
+from hsa_cli.sim.clock import FastClock
+
+# ---------------------------------------------------------------------------------------
+# Foxglove's official JSON schemas (github.com/foxglove/schemas, schemas/jsonschema/
+# PoseInFrame.json at 1660613, FrameTransform.json at ad820c5), restated here field for
+# field (types, bounds, nesting) so the test needs no network.
+
+
+def _time() -> dict:
+    return {"type": "object", "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+
+
+def _obj(keys: str) -> dict:
+    return {"type": "object", "properties": {k: {"type": "number"} for k in keys}}
+
+
+OFFICIAL = {
+    "foxglove.PoseInFrame": {"type": "object", "properties": {
+        "timestamp": _time(), "frame_id": {"type": "string"},
+        "pose": {"type": "object", "properties": {
+            "position": _obj("xyz"), "orientation": _obj("xyzw")}}}},
+    "foxglove.FrameTransform": {"type": "object", "properties": {
+        "timestamp": _time(), "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _obj("xyz"), "rotation": _obj("xyzw")}},
+}
+
+
+def _strict(s: dict) -> dict:
+    """The official schema with every property required and nothing else allowed: a
+    message that passes has exactly Foxglove's fields with Foxglove's types."""
+    s = dict(s)
+    if "properties" in s:
+        s["properties"] = {k: _strict(v) for k, v in s["properties"].items()}
+        s["required"] = list(s["properties"])
+        s["additionalProperties"] = False
+    return s
+
+
+def _tree(s: dict) -> dict:
+    """Property names, types and bounds of a schema, ignoring titles/descriptions."""
+    out = {k: s[k] for k in ("type", "minimum", "maximum") if k in s}
+    if "properties" in s:
+        out["properties"] = {k: _tree(v) for k, v in s["properties"].items()}
+    return out
+
+
+def _frame(i: int, t_s: float, valid: bool = True) -> MocapFrame:
+    a = 1e-3 * i
+    return MocapFrame(
+        frame_number=100 + i, motive_time_s=5.0 + i / 240, host_time_s=t_s,
+        bodies={
+            "base": BodyPose("base", 1, (0.01 * i, -0.02, 0.3), (0.0, 0.0, 0.0, 1.0), True,
+                             1.5e-4),
+            "platform": BodyPose("platform", 2, (0.0, 0.001 * i, 0.45 + 1e-7 * i),
+                                 (math.sin(a), 0.0, 0.0, math.cos(a)), valid, 2.5e-4),
+        })
+
+
+@pytest.fixture()
+def rec_path(tmp_path):
+    clock = FastClock()
+    rig = load_rig()
+    p = tmp_path / "r.mcap"
+    with RecordingWriter(p, rig=rig, command="hsa test", metadata={"note": "x", "d": {"a": 1}},
+                         simulated=True, seed=7, speed_rpm=3.0, source="sim",
+                         clock=clock, flush_interval_s=0.05) as w:
+        for i in range(300):
+            clock.sleep(1 / 240)
+            w.write_mocap_frame(_frame(i, clock.now(), valid=(i % 7 != 0)))
+            if i % 5 == 0:
+                w.write_servo_state(clock.now(), [i, 2, 3, 4], [1500 + i, 1501, 1502, 1503],
+                                    moving=i % 2 == 0)
+            if i % 50 == 0:
+                w.write_servo_targets(clock.now(), [10, 20, 30, 40], [1, 2, 3, 4],
+                                      None if i == 0 else 2.5)
+        w.write_sweep_state({
+            "index": 3, "theta_deg": [0, 30, 60, 90], "status": "settled", "reason": "",
+            "attempts": 1, "t_start_s": 1.0, "t_settled_s": 2.0, "t_end_s": clock.now(),
+            "n_samples": 10,
+            "base": {"position_m": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1],
+                     "position_sd_m": [0, 0, 0], "rotation_sd_rad": 0.0, "valid_fraction": 1},
+            "platform": {"position_m": [0, 0, 0.1], "quat_xyzw": [0, 0, 0, 1],
+                         "position_sd_m": [float("nan")] * 3, "rotation_sd_rad": 0.0,
+                         "valid_fraction": 0.5}})
+    return p
+
+
+def test_round_trip_arrays(rec_path):
+    rec = read_recording(rec_path)
+    assert rec.recovered is None
+    assert rec.bodies() == ["base", "platform"]
+    p = rec.pose("platform")
+    assert len(p) == 300
+    i = np.arange(300)
+    t0 = 1_767_225_600.0
+    np.testing.assert_allclose(p.time_s, t0 + (i + 1) / 240, atol=1e-6)
+    np.testing.assert_allclose(p.motive_time_s, 5.0 + i / 240)
+    np.testing.assert_array_equal(p.frame_number, 100 + i)
+    np.testing.assert_allclose(p.position_m[:, 1], 0.001 * i)
+    np.testing.assert_allclose(p.position_m[:, 2], 0.45 + 1e-7 * i)
+    np.testing.assert_allclose(p.quat_xyzw[:, 0], np.sin(1e-3 * i))
+    np.testing.assert_array_equal(p.tracking_valid, i % 7 != 0)
+    np.testing.assert_allclose(p.mean_error_m, 2.5e-4)
+    b = rec.pose("base")
+    np.testing.assert_allclose(b.position_m[:, 0], 0.01 * i)
+    assert b.tracking_valid.all()
+
+    s = rec.servo_state
+    assert len(s) == 60 and s.theta_deg.shape == (60, 4)
+    np.testing.assert_allclose(s.theta_deg[:, 0], np.arange(0, 300, 5))
+    np.testing.assert_allclose(s.pulse_us[:, 0], 1500 + np.arange(0, 300, 5))
+    np.testing.assert_array_equal(s.moving, np.arange(0, 300, 5) % 2 == 0)
+    tg = rec.servo_targets
+    assert len(tg) == 6
+    assert math.isnan(tg.speed_rpm[0]) and tg.speed_rpm[1] == 2.5
+    (st,) = rec.sweep_states
+    assert st["index"] == 3 and st["platform"]["position_sd_m"] == [None] * 3
+    with pytest.raises(RecordingError, match="no rigid body 'tool'.*base, platform"):
+        rec.pose("tool")
+
+
+def test_metadata_and_attachment(rec_path):
+    rec = read_recording(rec_path)
+    md = rec.metadata
+    assert md["recording_format"] == "1"
+    assert md["command"] == "hsa test"
+    assert md["simulated"] == "true" and md["seed"] == "7" and md["speed_rpm"] == "3.0"
+    assert md["source"] == "sim" and md["note"] == "x" and json.loads(md["d"]) == {"a": 1}
+    assert md["base_body"] == "base" and md["platform_body"] == "platform"
+    assert rec.rig_toml == load_rig().text
+
+
+def test_library_reader_agrees(rec_path):
+    """The mcap library reads the file as a valid, finished MCAP with the same data."""
+    with open(rec_path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == read_recording(rec_path).message_count
+        assert summary.statistics.chunk_count > 3  # flushed on the clock, not at the end
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "json"
+            assert summary.schemas[ch.schema_id].encoding == "jsonschema"
+        zs = [json.loads(m.data)["pose"]["position"]["z"]
+              for _s, _c, m in reader.iter_messages(topics=["/mocap/platform/pose"])]
+    np.testing.assert_allclose(zs, read_recording(rec_path).pose("platform").position_m[:, 2])
+
+
+def test_messages_validate_against_foxglove_and_own_schemas(rec_path):
+    rec = read_recording(rec_path)
+    checked = set()
+    for ti in rec.topics():
+        own = schema(ti.schema_name)
+        official = OFFICIAL.get(ti.schema_name)
+        for msg in rec.messages(ti.topic):
+            jsonschema.validate(msg, own)
+            if official is not None:
+                jsonschema.validate(msg, _strict(official))
+        checked.add(ti.schema_name)
+    assert checked == set(SCHEMA_NAMES)
+    tf = rec.messages("/tf")
+    assert {m["child_frame_id"] for m in tf} == {"base", "platform"}
+    assert all(m["parent_frame_id"] == "world" for m in tf)
+
+
+@pytest.mark.parametrize("name", sorted(OFFICIAL))
+def test_shipped_foxglove_schema_matches_official(name):
+    assert _tree(schema(name)) == _tree(OFFICIAL[name])
+    assert schema(name)["title"] == name
+
+
+def test_strict_check_can_fail():
+    bad = {"timestamp": {"sec": 1, "nsec": 2}, "frame_id": "world",
+           "pose": {"position": {"x": 0, "y": 0}, "orientation": {"x": 0, "y": 0, "z": 0,
+                                                                   "w": 1}}}
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, _strict(OFFICIAL["foxglove.PoseInFrame"]))
+
+
+def test_nonfinite_pose_is_invalid_not_nan_json(tmp_path):
+    p = tmp_path / "n.mcap"
+    with RecordingWriter(p, clock=FastClock()) as w:
+        w.write_mocap_frame(MocapFrame(1, 0.5, 1e9, {"b": BodyPose(
+            "b", 1, (float("nan"), 0, 0), (0, 0, 0, 1))}))
+    pose = read_recording(p).pose("b")
+    assert not pose.tracking_valid[0]
+    np.testing.assert_array_equal(pose.quat_xyzw[0], [0, 0, 0, 1])
+
+
+def test_bad_sweep_state_is_refused(tmp_path):
+    with RecordingWriter(tmp_path / "s.mcap", clock=FastClock()) as w, \
+            pytest.raises(RecordingError, match="status"):
+        w.write_sweep_state({"index": 1, "theta_deg": [0, 0, 0, 0], "status": "great",
+                             "reason": "", "attempts": 1, "t_start_s": 0, "t_settled_s": None,
+                             "t_end_s": 1, "n_samples": 0, "base": {}, "platform": {}})
+
+
+def test_foreign_json_layout_uses_fallback(tmp_path):
+    """A file from another tool (different key order, pretty JSON) reads the same."""
+    from mcap.writer import Writer
+    p = tmp_path / "f.mcap"
+    with open(p, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("foxglove.PoseInFrame", "jsonschema", b"{}")
+        cid = w.register_channel("/mocap/tool/pose", "json", sid)
+        for i in range(3):
+            msg = {"pose": {"orientation": {"w": 1.0, "x": 0, "y": 0, "z": 0},
+                            "position": {"z": i * 0.5, "y": 0, "x": 1}},
+                   "frame_id": "w", "timestamp": {"sec": i, "nsec": 0}}
+            w.add_message(cid, (3 - i) * 10**9, json.dumps(msg, indent=1).encode(), 0)
+        w.finish()
+    rec = read_recording(p)
+    pose = rec.pose("tool")
+    np.testing.assert_allclose(pose.time_s, [1, 2, 3])  # sorted by log time
+    np.testing.assert_allclose(pose.position_m[:, 2], [1.0, 0.5, 0.0])
+    assert pose.tracking_valid.all() and (pose.frame_number == -1).all()
+    assert not rec.is_hsa and rec.recovered is None
+
+
+@pytest.mark.parametrize("content,match", [
+    (None, "no such file"),
+    (b"", "not an MCAP file"),
+    (b"time_s,theta_A_deg\n1,2\n", "not an MCAP file"),
+    (b"\x89MCAP0\r\n\xff\xff", "no readable records"),
+])
+def test_bad_files(tmp_path, content, match):
+    p = tmp_path / "x.mcap"
+    if content is not None:
+        p.write_bytes(content)
+    with pytest.raises(RecordingError, match=match):
+        read_recording(p)
+
+
+def test_unwritable_output(tmp_path):
+    (tmp_path / "ro").write_text("a file, not a directory")
+    with pytest.raises(RecordingError, match="cannot write"):
+        RecordingWriter(tmp_path / "ro" / "x.mcap")
+
+
+def test_corrupt_chunk_skipped_and_rewrite(rec_path, tmp_path):
+    data = bytearray(rec_path.read_bytes())
+    # flip bytes inside the third chunk's compressed payload
+    from hsa_cli.recording.mcap_io import _HDR, OP_CHUNK
+    off, seen = 8, 0
+    while True:
+        op, length = _HDR.unpack_from(data, off)
+        if op == OP_CHUNK:
+            seen += 1
+            if seen == 3:
+                data[off + 9 + length - 20: off + 9 + length - 10] = b"\x00" * 10
+                break
+        off += 9 + length
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rec = read_recording(bad)
+    assert rec.recovered is not None and rec.recovered.chunks_skipped == 1
+    full = read_recording(rec_path)
+    assert 0 < len(rec.pose("platform")) < len(full.pose("platform"))
+    out = tmp_path / "fixed.mcap"
+    n = rewrite_recording(rec, out)
+    again = read_recording(out)
+    assert again.recovered is None and again.message_count == n == rec.message_count
+    assert "hsa.recovered" in again.metadata_records
+
+
+def test_read_recordings(rec_path):
+    a, b = read_recordings([rec_path, rec_path])
+    assert len(a.pose("base")) == len(b.pose("base")) == 300
