@@ -1,0 +1,326 @@
+"""`hsa evaluate`: the paper's error statistics for a model (and a baseline) on recordings.
+
+Reads play/log recordings (servo angles aligned to every motion-capture sample) and sweep
+recordings (one sample per settled state), predicts with ``--model`` and ``--baseline``,
+and reports estimated - observed statistics side by side; see docs/evaluation.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich import box
+from rich.table import Table
+
+from hsa_cli import evaluation as ev
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, err_console, print_json
+from hsa_cli.errors import ConfigError, HsaError, InputError, NotBuiltError, RecordingError
+from hsa_cli.model import HSA_NAMES, Model, Rig, load_model, load_rig
+
+
+def _read_recording(path: Path) -> Any:
+    try:
+        from hsa_cli.recording import read_recording
+    except ImportError:
+        try:
+            from hsa_cli.recording.mcap_io import read_recording
+        except ImportError:
+            raise NotBuiltError("reading recordings (hsa_cli.recording) is not built yet") \
+                from None
+    return read_recording(path)
+
+
+def recording_paths(inputs: list[Path]) -> tuple[list[Path], bool]:
+    """Expand folders to their *.mcap files (sorted); returns (paths, any folder given)."""
+    paths: list[Path] = []
+    folder = False
+    for p in inputs:
+        if p.is_dir():
+            folder = True
+            found = sorted(q for q in p.iterdir() if q.suffix == ".mcap" and q.is_file())
+            if not found:
+                raise InputError(f"{p}: folder holds no .mcap recordings")
+            paths += found
+        elif p.is_file():
+            paths.append(p)
+        else:
+            raise InputError(f"{p}: no such recording file or folder")
+    return paths, folder
+
+
+def _speed_of(rec: Any) -> float:
+    raw = rec.metadata.get("speed_rpm")
+    if raw in (None, "", "null", "none"):
+        return math.nan
+    try:
+        v = float(raw)
+    except ValueError:
+        return math.nan
+    return v if v > 0 else math.nan
+
+
+def _state_samples(rec: Any, speed: float, source: int) -> ev.Samples:
+    """A sweep recording: every settled state with complete mean poses is one sample."""
+    rows = []
+    for st in rec.sweep_states:
+        if st.get("status") != "settled":
+            continue
+        try:
+            vals = (st["theta_deg"], st["base"]["position_m"], st["base"]["quat_xyzw"],
+                    st["platform"]["position_m"], st["platform"]["quat_xyzw"])
+            arr = [np.array(v, dtype=float) for v in vals]
+        except (KeyError, TypeError, ValueError):
+            continue
+        if all(np.all(np.isfinite(a)) for a in arr):
+            t = st.get("t_settled_s") or st.get("t_start_s") or float(st.get("index", 0))
+            rows.append((float(t), *arr))
+    if not rows:
+        raise RecordingError(f"{rec.path}: sweep recording without a settled state with "
+                             "both bodies' mean poses")
+    cols = list(zip(*rows, strict=True))
+    return ev.samples_from_states(np.array(cols[0]), np.stack(cols[1]), np.stack(cols[2]),
+                                  np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]),
+                                  speed_rpm=speed, source=source)
+
+
+def samples_from_recording(rec: Any, rig: Rig, source: int, lag_s: float = 0.0
+                           ) -> tuple[ev.Samples, ev.SampleCounts, str]:
+    """Samples of one recording and how many were left out; kind is 'sweep' or 'run'."""
+    speed = _speed_of(rec)
+    if rec.sweep_states:
+        s = _state_samples(rec, speed, source)
+        return s, ev.SampleCounts(paired=len(s)), "sweep"
+    for body in (rig.base_body, rig.platform_body):
+        if body not in rec.bodies():
+            raise RecordingError(
+                f"{rec.path}: no poses of rigid body '{body}' (has: "
+                f"{', '.join(rec.bodies()) or 'none'}); expected both the base and the "
+                "platform bodies named in the rig's [mocap]")
+    servo = rec.servo_state
+    if len(servo) == 0:
+        raise RecordingError(f"{rec.path}: no servo angles (hsa.ServoState on /servo/state); "
+                             "expected a recording made by hsa play, or hsa log with --port")
+    b, p = rec.pose(rig.base_body), rec.pose(rig.platform_body)
+    bkey, pkey = b.frame_number, p.frame_number
+    if np.any(bkey < 0) or np.any(pkey < 0):  # no frame numbers: pair by receive time
+        bkey, pkey = np.round(b.time_s * 1e6), np.round(p.time_s * 1e6)
+    try:
+        s, counts = ev.samples_from_streams(
+            b.time_s, bkey, b.position_m, b.quat_xyzw, b.tracking_valid, pkey,
+            p.position_m, p.quat_xyzw, p.tracking_valid, servo.time_s, servo.theta_deg,
+            speed_rpm=speed, source=source, lag_s=lag_s)
+    except HsaError as exc:
+        raise type(exc)(f"{rec.path}: {exc}") from None
+    return s, counts, "run"
+
+
+def _rig_for(config: Path | None, first: Any) -> Rig:
+    """--config, else the rig attached to the first recording, else the lookup order."""
+    if config is not None or first is None or not first.rig_toml:
+        return load_rig(config)
+    import tomllib
+
+    label = f"{first.path} (attached rig.toml)"
+    try:
+        return Rig.from_dict(tomllib.loads(first.rig_toml), label, first.rig_toml)
+    except (tomllib.TOMLDecodeError, ConfigError):
+        return load_rig(None)
+
+
+def _baseline(spec: str, rig: Rig) -> Model:
+    if spec == "uncoupled":
+        return rig.uncoupled_model()
+    p = Path(spec)
+    if not p.is_file():
+        raise InputError(f"--baseline {spec}: expected 'uncoupled' or a model TOML file")
+    return load_model(p)
+
+
+def _fmt(x: float, digits: int = 2) -> str:
+    return "-" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+QUANTITIES = [("length_error_mm", "length mm")] + [
+    (f"length_{h}", f"  HSA {h} mm") for h in HSA_NAMES] + [
+    ("position_error_mm", "position mm"),
+    ("position_error_pct", "position %"),
+    ("alpha_error_deg", "alpha deg"),
+    ("phi_error_deg", "phi deg")]
+
+
+def _stats_for(report: ev.ModelReport, key: str) -> ev.Stats:
+    if key.startswith("length_") and key[-1] in HSA_NAMES and len(key) == 8:
+        return report.length_error_by_hsa_mm[key[-1]]
+    return getattr(report, key)
+
+
+def _model_table(title: str, reports: dict[str, ev.ModelReport]) -> Table:
+    """One row per quantity and model, the models of a quantity next to each other."""
+    t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    t.add_column("estimated - observed")
+    t.add_column("model")
+    for stat in ("mean", "sd", "min", "max", "rmse", "p95 |e|"):
+        t.add_column(stat, justify="right")
+    names = list(reports)
+    for key, label in QUANTITIES:
+        for i, name in enumerate(names):
+            s = _stats_for(reports[name], key)
+            t.add_row(label if i == 0 else "", name, _fmt(s.mean), _fmt(s.sd), _fmt(s.min),
+                      _fmt(s.max), _fmt(s.rmse), _fmt(s.p95),
+                      end_section=i == len(names) - 1)
+    return t
+
+
+def _speed_table(result: ev.Evaluation) -> Table:
+    t = Table(title="By servo speed", title_justify="left", box=box.SIMPLE_HEAD,
+              pad_edge=False)
+    t.add_column("rpm", justify="right")
+    t.add_column("samples", justify="right")
+    t.add_column("model")
+    t.add_column("position mm\nmean ± sd", justify="right")
+    t.add_column("position mm\np95", justify="right")
+    t.add_column("length mm\nrmse", justify="right")
+    t.add_column("alpha deg\nmean", justify="right")
+    t.add_column("phi deg\nmean", justify="right")
+    for label, idx in ev.speed_groups(result.samples.speed_rpm).items():
+        reps = result.reports(idx)
+        for i, (name, r) in enumerate(reps.items()):
+            t.add_row(label if i == 0 else "", str(idx.size) if i == 0 else "", name,
+                      f"{_fmt(r.position_error_mm.mean)} ± {_fmt(r.position_error_mm.sd)}",
+                      _fmt(r.position_error_mm.p95), _fmt(r.length_error_mm.rmse),
+                      _fmt(r.alpha_error_deg.mean), _fmt(r.phi_error_deg.mean),
+                      end_section=i == len(reps) - 1)
+    return t
+
+
+def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str]) -> None:
+    """Per-sample errors (evaluation.error_columns) plus the recording's file name; written
+    to a temp file and renamed. Empty cells where phi was not evaluated."""
+    names, table = ev.error_columns(result)
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise InputError(f"--csv {path}: directory {directory} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(",".join(["recording", *names[1:]]) + "\n")
+            src = np.asarray(sources, dtype=object)[result.samples.source]
+            body = np.char.mod("%.9g", table[:, 1:])
+            body[np.isnan(table[:, 1:])] = ""
+            rows = np.column_stack([src.astype(str), body])
+            fh.writelines(",".join(r) + "\n" for r in rows.tolist())
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise InputError(f"--csv {path}: cannot write ({exc.strerror or exc})") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: str,
+                   config: Path | None, phi_min_alpha_deg: float, lag_s: float
+                   ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
+    """Read, align and evaluate; returns (result, folder given, source names, counts)."""
+    paths, folder = recording_paths(recordings)
+    recs = [_read_recording(p) for p in paths]
+    rig = _rig_for(config, recs[0] if recs else None)
+    model = load_model(model_path)
+    base = _baseline(baseline, rig)
+    ev.check_geometry(model, rig.hsa_spacing_mm)
+    ev.check_geometry(base, rig.hsa_spacing_mm)
+    parts, totals = [], {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0,
+                         "outside_servo_range": 0}
+    for i, rec in enumerate(recs):
+        s, c, kind = samples_from_recording(rec, rig, i, lag_s)
+        parts.append(s)
+        totals["sweep_recordings"] += kind == "sweep"
+        totals["untracked"] += c.untracked
+        totals["outside_servo_range"] += c.outside_servo_range
+    samples = ev.Samples.concat(parts)
+    result = ev.evaluate(samples, {"model": model, "baseline": base}, rig.d_mm,
+                         rig.base_offset, rig.platform_offset, phi_min_alpha_deg)
+    result.counts.update(totals)
+    totals["model_source"] = model.source  # type: ignore[assignment]
+    return result, folder, [p.name for p in paths], totals
+
+
+def evaluate_command(
+    recordings: Annotated[list[Path], typer.Argument(
+        help="Recordings (.mcap) or folders of them; a folder means every .mcap in it, "
+        "grouped by the speed_rpm in each recording's metadata.", show_default=False)],
+    model: ModelOpt = None,
+    baseline: Annotated[str, typer.Option(
+        "--baseline", help="Model to compare with: 'uncoupled' (the rig's paper baseline) "
+        "or a model TOML file.")] = "uncoupled",
+    by: Annotated[str | None, typer.Option(
+        "--by", help="Also report per group: 'speed' (the run's servo speed, rpm). Implied "
+        "when a folder is given.", show_default=False)] = None,
+    json_out: JsonOpt = False,
+    csv_path: Annotated[Path | None, typer.Option(
+        "--csv", help="Write per-sample errors (both models) to this CSV file.",
+        show_default=False)] = None,
+    plot_dir: Annotated[Path | None, typer.Option(
+        "--plot", help="Write PNG figures like the paper's into this folder (needs "
+        "matplotlib: pip install 'hsa[plot]').", show_default=False)] = None,
+    config: ConfigOpt = None,
+    phi_min_alpha: Annotated[float, typer.Option(
+        "--phi-min-alpha", help="Use only samples whose observed bending angle alpha "
+        "exceeds this (deg) for phi statistics; phi is undefined for a straight platform.")
+    ] = ev.DEFAULT_PHI_MIN_ALPHA_DEG,
+    lag_s: Annotated[float, typer.Option(
+        "--lag", help="Known delay (s) of the motion capture behind the servo log: the "
+        "sample stamped t is paired with the servo angles at t - lag.")] = 0.0,
+) -> None:
+    """Error statistics (estimated - observed) of a model and a baseline on recordings."""
+    if by not in (None, "speed"):
+        raise InputError(f"--by {by}: expected 'speed'")
+    if plot_dir is not None:
+        from hsa_cli import plots
+
+        plots.require_matplotlib()  # fail before the work, with the install hint
+    result, folder, sources, counts = run_evaluation(recordings, model, baseline, config,
+                                                     phi_min_alpha, lag_s)
+    by_speed = by == "speed" or folder
+    if csv_path is not None:
+        write_error_csv(csv_path, result, sources)
+    written: list[Path] = []
+    if plot_dir is not None:
+        written = plots.write_figures(plot_dir, result, sources)
+    if json_out:
+        print_json(result.as_dict(by_speed=by_speed))
+        return
+    n = len(result.samples)
+    reports = result.reports()
+    excluded = next(iter(reports.values())).n_phi_excluded
+    console.print(_model_table(
+        f"{n} samples from {counts['recordings']} recording(s)\nmodel = "
+        f"{counts['model_source']}\nbaseline = {baseline}", reports))
+    notes = [f"phi: {excluded} of {n} samples left out (observed alpha <= "
+             f"{result.phi_min_alpha_deg:g} deg)"]
+    if counts["outside_servo_range"]:
+        notes.append(f"{counts['outside_servo_range']} mocap samples outside the servo log's "
+                     "time range dropped")
+    if counts["untracked"]:
+        notes.append(f"{counts['untracked']} samples with a body untracked dropped")
+    if counts["sweep_recordings"]:
+        notes.append(f"{counts['sweep_recordings']} sweep recording(s): one sample per "
+                     "settled state")
+    for line in notes:
+        console.print(f"[dim]{line}[/dim]")
+    if by_speed:
+        console.print(_speed_table(result))
+    if csv_path is not None:
+        err_console.print(f"per-sample errors written to {csv_path}")
+    for p in written:
+        err_console.print(f"figure written to {p}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("evaluate")(evaluate_command)

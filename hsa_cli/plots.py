@@ -1,0 +1,169 @@
+"""PNG figures like the paper's for ``hsa evaluate --plot DIR`` (matplotlib, Agg backend).
+
+matplotlib is an optional extra (``pip install 'hsa[plot]'``); it is imported only here and
+only when figures are asked for, so the rest of the tool works without it.
+
+Figures written:
+
+* ``length_error.png`` — histograms of the per-HSA length error (estimated - observed) of
+  the baseline (uncoupled) and the model (coupled), the paper's Fig. "coupled_errorl";
+* ``comparison_<recording>.png`` — per recording, over time: (a) servo angles, (b) observed
+  vs estimated platform position, (c) observed vs estimated HSA lengths, (d) observed vs
+  estimated alpha and phi; the paper's Fig. "comparison";
+* ``position_error_by_speed.png`` — distribution of the position error per servo speed
+  (box plot), the paper's Fig. "position_error".
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hsa_cli import evaluation as ev
+from hsa_cli.errors import InputError
+from hsa_cli.model import HSA_NAMES
+
+MAX_POINTS = 20_000  # per line: enough for a readable figure, fast for hour-long runs
+COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+
+
+def require_matplotlib() -> Any:
+    """The pyplot module on the Agg backend, or a one-line InputError saying how to get it."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise InputError("--plot needs matplotlib, which is not installed (install the "
+                         "optional extra: pip install 'hsa[plot]')") from None
+    matplotlib.use("Agg", force=True)  # files only: never needs a display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path) -> None:
+    """Save through a temp file and rename: no half-written PNG on failure."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=120, format="png")
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def _every(n: int) -> slice:
+    return slice(None, None, max(1, -(-n // MAX_POINTS)))
+
+
+def length_error_figure(plt: Any, result: ev.Evaluation) -> Any:
+    names = list(result.errors)
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.8), sharey=True,
+                             squeeze=False)
+    all_err = np.concatenate([result.errors[n].length_mm.ravel() for n in names])
+    lo, hi = np.percentile(all_err, [0.5, 99.5]) if all_err.size else (-1.0, 1.0)
+    bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 41)
+    for ax, name in zip(axes[0], reversed(names), strict=True):  # baseline first, as the paper
+        e = result.errors[name].length_mm
+        for j, h in enumerate(HSA_NAMES):
+            ax.hist(e[:, j], bins=bins, histtype="step", color=COLOURS[j], label=f"L{h}")
+        s = ev.stats_of(e)
+        ax.set_title(f"{name}: mean {s.mean:.2f} mm, sd {s.sd:.2f} mm")
+        ax.set_xlabel("length error, estimated - observed (mm)")
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("samples")
+    fig.tight_layout()
+    return fig
+
+
+def comparison_figure(plt: Any, result: ev.Evaluation, index: np.ndarray, title: str,
+                      model: str = "model") -> Any:
+    s = result.samples
+    sl = _every(index.size)
+    idx = index[sl]
+    t = s.time_s[idx] - s.time_s[index[0]]
+    obs, pred = result.observed, result.predicted[model]
+    fig, ax = plt.subplots(4, 1, figsize=(10, 11), sharex=True)
+    for j, h in enumerate(HSA_NAMES):
+        ax[0].plot(t, s.theta_deg[idx, j], color=COLOURS[j], label=f"theta {h}")
+    ax[0].set_ylabel("servo angle (deg)")
+    ax[0].set_title(f"(a) inputs — {title}")
+    for j, axis in enumerate("xyz"):
+        ax[1].plot(t, obs.position_mm[idx, j], color=COLOURS[j], label=f"{axis} observed")
+        ax[1].plot(t, pred.position_mm[idx, j], color=COLOURS[j], ls="--",
+                   label=f"{axis} estimated")
+    ax[1].set_ylabel("position (mm)")
+    ax[1].set_title("(b) platform centre in frame B")
+    for j, h in enumerate(HSA_NAMES):
+        ax[2].plot(t, obs.lengths_mm[idx, j], color=COLOURS[j], label=f"L{h} observed")
+        ax[2].plot(t, pred.lengths_mm[idx, j], color=COLOURS[j], ls="--",
+                   label=f"L{h} estimated")
+    ax[2].set_ylabel("length (mm)")
+    ax[2].set_title("(c) HSA lengths")
+    ax[3].plot(t, obs.alpha_deg[idx], color=COLOURS[0], label="alpha observed")
+    ax[3].plot(t, pred.alpha_deg[idx], color=COLOURS[0], ls="--", label="alpha estimated")
+    valid = result.errors[model].phi_valid[idx]
+    ax[3].plot(t[valid], obs.phi_deg[idx][valid], ".", ms=2, color=COLOURS[1],
+               label="phi observed")
+    ax[3].plot(t[valid], pred.phi_deg[idx][valid], ".", ms=2, color=COLOURS[3],
+               label="phi estimated")
+    ax[3].set_ylabel("angle (deg)")
+    ax[3].set_title(f"(d) orientation (phi where observed alpha > "
+                    f"{result.phi_min_alpha_deg:g} deg)")
+    ax[3].set_xlabel("time (s)")
+    for a in ax:
+        a.legend(fontsize=7, ncol=4, loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def position_by_speed_figure(plt: Any, result: ev.Evaluation, model: str = "model") -> Any:
+    groups = ev.speed_groups(result.samples.speed_rpm)
+    err = result.errors[model].position_mm
+    fig, ax = plt.subplots(figsize=(max(5, 1.3 * len(groups) + 2), 4))
+    data = [err[idx] for idx in groups.values()]
+    ax.boxplot(data, showfliers=False)
+    ax.set_xticks(range(1, len(groups) + 1), list(groups))
+    ax.plot(range(1, len(groups) + 1), [d.mean() for d in data], "o", color="tab:red",
+            label="mean")
+    ax.set_xlabel("servo speed (rpm)")
+    ax.set_ylabel("position error (mm)")
+    ax.set_title(f"Position error by speed ({model})")
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def write_figures(folder: Path, result: ev.Evaluation, sources: list[str]) -> list[Path]:
+    """Write every figure into ``folder`` (created); returns the paths written."""
+    plt = require_matplotlib()
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--plot {folder}: cannot create the folder "
+                         f"({exc.strerror or exc})") from None
+    written: list[Path] = []
+
+    def emit(fig: Any, name: str) -> None:
+        path = folder / name
+        try:
+            _save(fig, path)
+        except OSError as exc:
+            raise InputError(f"--plot {path}: cannot write ({exc.strerror or exc})") from None
+        finally:
+            plt.close(fig)
+        written.append(path)
+
+    emit(length_error_figure(plt, result), "length_error.png")
+    for i, name in enumerate(sources):
+        index = np.flatnonzero(result.samples.source == i)
+        if index.size:
+            stem = Path(name).stem
+            emit(comparison_figure(plt, result, index, name), f"comparison_{stem}.png")
+    emit(position_by_speed_figure(plt, result), "position_error_by_speed.png")
+    return written

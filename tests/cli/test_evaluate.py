@@ -1,0 +1,248 @@
+"""`hsa evaluate` on small synthetic recordings whose truth is known exactly."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from hsa_cli import kinematics
+from hsa_cli.cli.app import app
+from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.model import Model, load_rig
+
+try:
+    from hsa_cli.recording import RecordingWriter
+except ImportError:  # the package __init__ re-exports it once the recording issue lands
+    from hsa_cli.recording.mcap_io import RecordingWriter
+
+RIG = load_rig(None)
+T0 = 1_767_225_600.0
+# The "true" platform: a coupled model the synthetic poses are made from.
+TRUTH = Model(RIG.hsa_spacing_mm,
+              0.11 * np.eye(4) + 0.004 * (np.ones((4, 4)) - np.eye(4)),
+              np.array([121.0, 121.5, 121.2, 120.8]), source="<truth>")
+BASE_Q = np.array([0.0, 0.0, math.sin(math.pi / 8), math.cos(math.pi / 8)])  # 45 deg about z
+BASE_P_M = np.array([0.2, -0.1, 0.8])
+
+
+def _theta(t):
+    """(N, 4) a bend that turns round while extending: exercises alpha and phi."""
+    t = np.atleast_1d(t)
+    az = np.radians([45, -45, -135, 135])
+    return 90 - 60 * np.cos(2 * math.pi * t[:, None] / 4.0 - az[None, :])
+
+
+def _platform_world(theta):
+    pred = kinematics.predict(theta, TRUTH)
+    R = kinematics.rotation_from_arc(pred.kappa_per_mm, pred.phi_rad, pred.s_mm)
+    Rb = kinematics.matrix_from_quat(BASE_Q[None, :])[0]
+    pos_m = BASE_P_M + (pred.position_mm @ Rb.T) / 1000.0
+    quat = kinematics.quat_from_matrix(Rb[None] @ R)
+    return pos_m, quat
+
+
+def write_run(path: Path, speed_rpm: float | None = 15.0, duration_s: float = 4.0,
+              lag_s: float = 0.0, servo: bool = True, bodies=("base", "platform"),
+              servo_offset_s: float = 0.0):
+    """A play-like recording: mocap at 100 Hz, servo states at 50 Hz. The platform shows
+    the truth model at theta(t - lag_s)."""
+    t_m = T0 + np.arange(0.0, duration_s, 0.01)
+    t_s = T0 + servo_offset_s + np.arange(-0.5, duration_s + 0.5, 0.02)
+    pos, quat = _platform_world(_theta(t_m - T0 - lag_s))
+    meta = {} if speed_rpm is None else {"speed_rpm": speed_rpm}
+    with RecordingWriter(path, rig=RIG, command="test", metadata=meta, simulated=True,
+                         background_flush=False) as w:
+        if servo:
+            for ts, th in zip(t_s, _theta(t_s - T0), strict=True):
+                w.write_servo_state(ts, th, RIG.servos[0].pulse_from_theta(th), True)
+        for i, tm in enumerate(t_m):
+            poses = {"base": BodyPose("base", 1, tuple(BASE_P_M), tuple(BASE_Q)),
+                     "platform": BodyPose("platform", 2, tuple(pos[i]), tuple(quat[i]))}
+            w.write_mocap_frame(MocapFrame(i, tm - T0, tm,
+                                           {k: v for k, v in poses.items() if k in bodies}))
+
+
+def write_sweep(path: Path):
+    """A sweep-like recording: 9 settled states (+1 timed out) with mean poses."""
+    thetas = np.array([[a, b, 180 - a, 180 - b] for a in (0, 90, 180) for b in (0, 90, 180)],
+                      float)
+    pos, quat = _platform_world(thetas)
+    with RecordingWriter(path, rig=RIG, command="test sweep", simulated=True,
+                         background_flush=False) as w:
+        for i, th in enumerate([*thetas, thetas[0]]):
+            k = min(i, len(thetas) - 1)
+            pose = {"position_sd_m": [0.0] * 3, "rotation_sd_rad": 0.0, "valid_fraction": 1.0}
+            w.write_sweep_state({
+                "index": i, "theta_deg": th.tolist(),
+                "status": "settled" if i < len(thetas) else "timeout", "reason": "",
+                "attempts": 1, "t_start_s": T0 + i, "t_settled_s": T0 + i + 0.5,
+                "t_end_s": T0 + i + 0.9, "n_samples": 30,
+                "base": {**pose, "position_m": BASE_P_M.tolist(), "quat_xyzw": BASE_Q.tolist()},
+                "platform": {**pose, "position_m": pos[k].tolist(),
+                             "quat_xyzw": quat[k].tolist()}})
+
+
+@pytest.fixture()
+def truth_model(tmp_path):
+    p = tmp_path / "truth.toml"
+    p.write_text(TRUTH.to_toml("synthetic truth"))
+    return p
+
+
+def _run(*args):
+    r = CliRunner().invoke(app, ["evaluate", *map(str, args)])
+    return r
+
+
+def test_json_truth_model_is_exact_and_baseline_is_not(tmp_path, truth_model):
+    rec = tmp_path / "run.mcap"
+    write_run(rec)
+    r = _run(rec, "--model", truth_model, "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert set(d) == {"models", "by_speed"} and d["by_speed"] == {}
+    m, b = d["models"]["model"], d["models"]["baseline"]
+    assert m["n_samples"] == b["n_samples"] == 400
+    for key in ("length_error_mm", "position_error_mm", "position_error_pct",
+                "alpha_error_deg", "phi_error_deg"):
+        assert set(m[key]) == {"mean", "sd", "min", "max", "rmse", "p95"}
+        # Servo log at 50 Hz, linear interpolation of a smooth input: tiny errors only.
+        assert m[key]["rmse"] < 0.05, key
+    assert b["length_error_mm"]["rmse"] > 1.0  # the uncoupled 122 mm baseline is off
+    assert b["position_error_pct"]["mean"] == pytest.approx(
+        b["position_error_mm"]["mean"] * 100 / RIG.uncoupled_model().rest_length_mm)
+
+
+def test_known_lag_is_recovered_with_lag_option(tmp_path, truth_model):
+    rec = tmp_path / "lagged.mcap"
+    write_run(rec, lag_s=0.2)
+    off = json.loads(_run(rec, "--model", truth_model, "--json").stdout)
+    on = json.loads(_run(rec, "--model", truth_model, "--json", "--lag", "0.2").stdout)
+    assert off["models"]["model"]["position_error_mm"]["mean"] > 1.0
+    assert on["models"]["model"]["position_error_mm"]["rmse"] < 0.05
+
+
+def test_folder_groups_by_speed_and_tables(tmp_path, truth_model):
+    folder = tmp_path / "recordings"
+    folder.mkdir()
+    for speed in (0.15, 5, 30):
+        write_run(folder / f"run_{speed}rpm.mcap", speed_rpm=speed, duration_s=1.0)
+    d = json.loads(_run(folder, "--model", truth_model, "--json").stdout)
+    assert list(d["by_speed"]) == ["0.15", "5", "30"]
+    for g in d["by_speed"].values():
+        assert g["n_samples"] == 100 and set(g["models"]) == {"model", "baseline"}
+    assert d["models"]["model"]["n_samples"] == 300
+    r = _run(folder, "--model", truth_model)
+    assert r.exit_code == 0, r.output
+    for text in ("position mm", "HSA A mm", "phi deg", "By servo speed", "0.15",
+                 "samples left out"):
+        assert text in r.stdout
+
+
+def test_sweep_recording_each_settled_state_is_a_sample(tmp_path, truth_model):
+    rec = tmp_path / "sweep.mcap"
+    write_sweep(rec)
+    d = json.loads(_run(rec, "--model", truth_model, "--json", "--by", "speed").stdout)
+    m = d["models"]["model"]
+    assert m["n_samples"] == 9  # the timed-out state is not a sample
+    assert m["position_error_mm"]["max"] < 1e-6 and m["alpha_error_deg"]["rmse"] < 1e-6
+    # Four model lengths need not lie exactly on a constant-curvature arc (3 dof), so the
+    # observed chords differ from them by that small inconsistency only.
+    assert m["length_error_mm"]["rmse"] < 0.1
+    assert list(d["by_speed"]) == ["unknown"]
+
+
+def test_csv_per_sample_errors(tmp_path, truth_model):
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=1.0)
+    out = tmp_path / "errors.csv"
+    r = _run(rec, "--model", truth_model, "--csv", out)
+    assert r.exit_code == 0, r.output
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 100
+    assert rows[0]["recording"] == "run.mcap" and float(rows[0]["speed_rpm"]) == 15
+    for key in ("model_length_A_error_mm", "baseline_position_error_pct",
+                "model_phi_error_deg", "theta_D_deg"):
+        assert key in rows[0]
+    assert abs(float(rows[50]["model_position_error_mm"])) < 0.05
+    assert not list(tmp_path.glob(".errors.csv.*"))
+
+
+def test_plots_written(tmp_path, truth_model):
+    folder = tmp_path / "recs"
+    folder.mkdir()
+    for speed in (1, 30):
+        write_run(folder / f"r{speed}.mcap", speed_rpm=speed, duration_s=1.0)
+    out = tmp_path / "figs"
+    r = _run(folder, "--model", truth_model, "--plot", out)
+    assert r.exit_code == 0, r.output
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["comparison_r1.png", "comparison_r30.png", "length_error.png",
+                     "position_error_by_speed.png"]
+    for p in out.iterdir():
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_without_matplotlib_is_one_line(tmp_path, monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def fake(name, *a, **kw):
+        if name == "matplotlib" or name.startswith("matplotlib."):
+            raise ImportError(name)
+        return real(name, *a, **kw)
+
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=0.5)
+    monkeypatch.setattr(builtins, "__import__", fake)
+    r = _run(rec, "--plot", tmp_path / "figs")
+    assert r.exit_code == 2
+    assert "matplotlib" in r.stderr and "hsa[plot]" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "figs").exists()
+
+
+@pytest.mark.parametrize(("kind", "match"), [
+    ("no_servo", "no servo angles"),
+    ("no_platform", "no poses of rigid body 'platform'"),
+    ("no_overlap", "time ranges do not overlap"),
+    ("missing", "no such recording"),
+])
+def test_bad_recordings_one_line(tmp_path, kind, match):
+    rec = tmp_path / "bad.mcap"
+    if kind == "no_servo":
+        write_run(rec, duration_s=0.5, servo=False)
+    elif kind == "no_platform":
+        write_run(rec, duration_s=0.5, bodies=("base",))
+    elif kind == "no_overlap":
+        write_run(rec, duration_s=0.5, servo_offset_s=100.0)
+    r = _run(rec)
+    assert r.exit_code == 2, r.output
+    assert match in r.stderr and "Traceback" not in r.output
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_model_for_another_geometry(tmp_path):
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=0.5)
+    other = tmp_path / "other.toml"
+    other.write_text(Model(50.0, TRUTH.beta0_mm_per_deg, TRUTH.beta1_mm).to_toml())
+    for args in (["--model", other], ["--baseline", other]):
+        r = _run(rec, *args)
+        assert r.exit_code == 2
+        assert "hsa_spacing_mm = 50" in r.stderr and "43.68" in r.stderr
+    r = _run(rec, "--baseline", "coupled-ish")
+    assert r.exit_code == 2 and "expected 'uncoupled' or a model TOML" in r.stderr
+
+
+def test_folder_without_recordings(tmp_path):
+    (tmp_path / "empty").mkdir()
+    r = _run(tmp_path / "empty")
+    assert r.exit_code == 2 and "no .mcap" in r.stderr
