@@ -34,6 +34,7 @@ from hsa_cli.errors import (
     MaestroError,
     MocapError,
     RecordingError,
+    SafetyError,
     SerialTimeoutError,
 )
 from hsa_cli.mocap import MocapFrame
@@ -131,14 +132,24 @@ def grid_from_range(min_deg: float | Sequence[float] = 0.0,
     return Grid(tuple(values))  # type: ignore[arg-type]
 
 
-def check_grid_within(grid: Grid, theta_min_deg: float, theta_max_deg: float) -> None:
-    """Raise InputError if any grid angle lies outside the rig's allowed servo range."""
-    for j, name in enumerate("ABCD"):
+def check_grid_safe(grid: Grid, rig: Any) -> None:
+    """Refuse (SafetyError) a grid any of whose angles is outside the rig's allowed range
+    or whose pulse (through the calibration) leaves that servo's pulse window: checked
+    for the whole plan before the first byte, so a sweep never stops half-way on it."""
+    for j, servo in enumerate(rig.servos):
         v = grid.values_deg[j]
-        if v[0] < theta_min_deg - 1e-9 or v[-1] > theta_max_deg + 1e-9:
-            raise InputError(f"servo {name} grid {v[0]:g}..{v[-1]:g} deg leaves the rig's "
-                             f"allowed range {theta_min_deg:g}..{theta_max_deg:g} deg "
-                             "(servos.theta_min_deg/theta_max_deg in rig.toml)")
+        if v[0] < rig.theta_min_deg - 1e-9 or v[-1] > rig.theta_max_deg + 1e-9:
+            raise SafetyError(f"servo {servo.name}: grid {v[0]:g}..{v[-1]:g} deg leaves "
+                              f"servos.theta_min_deg..theta_max_deg = {rig.theta_min_deg:g}.."
+                              f"{rig.theta_max_deg:g} deg ({rig.source}); nothing was sent")
+        pulses = np.round(servo.pulse_from_theta(v) * 4.0) / 4.0
+        bad = (pulses < servo.pulse_min_us) | (pulses > servo.pulse_max_us)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise SafetyError(f"servo {servo.name}: grid angle {v[k]:g} deg -> {pulses[k]:g} us "
+                              f"is outside servos.{servo.name}.pulse_min_us..pulse_max_us = "
+                              f"{servo.pulse_min_us:g}..{servo.pulse_max_us:g} us "
+                              f"({rig.source}); nothing was sent")
 
 
 # ---------------------------------------------------------------------------------------

@@ -1,0 +1,431 @@
+"""`hsa sweep`: drive every state of the servo-angle grid, wait for each to settle, record.
+
+Thin: parse the options, build the plan and the settle criterion (hsa_cli.sweep), open the
+rig back-ends (hsa_cli.backends), run ``SweepRunner`` with a progress bar, print what
+happened. ``--dry-run`` prints the plan, its servo travel and expected duration, and opens
+nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, err_console, print_json
+from hsa_cli.errors import InputError, NotBuiltError
+from hsa_cli.model import load_rig
+from hsa_cli.sweep import (
+    NOMINAL_FULL_SPEED_RPM,
+    ORDERS,
+    RunnerSettings,
+    SettleSettings,
+    SweepPlan,
+    SweepProgress,
+    SweepResult,
+    SweepRunner,
+    check_grid_safe,
+    completed_states,
+    dwell_settings,
+    grid_from_range,
+    order_indices,
+    plan_sweep,
+    travel_deg,
+)
+
+MAX_BAD_ROWS = 20
+
+
+def _hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "-"
+    s = int(round(seconds))
+    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _theta_text(theta: Any) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in theta) + ")"
+
+
+def settle_from_options(dwell: str | None, settle_window: float | None,
+                        record_window: float | None, max_dwell: float | None,
+                        position_rate: float | None, rotation_rate: float | None
+                        ) -> SettleSettings:
+    """Defaults, then ``--dwell MIN:MAX``, then the individual options (which win)."""
+    settle = SettleSettings()
+    if dwell is not None:
+        settle = dwell_settings(dwell, settle)
+    changes = {k: v for k, v in (("window_s", settle_window), ("record_window_s", record_window),
+                                 ("max_dwell_s", max_dwell),
+                                 ("position_rate_mm_s", position_rate),
+                                 ("rotation_rate_deg_s", rotation_rate)) if v is not None}
+    return dataclasses.replace(settle, **changes) if changes else settle
+
+
+def plan_report(plan: SweepPlan, speed_rpm: float | None, settle: SettleSettings
+                ) -> dict[str, Any]:
+    """What --dry-run prints (and --json returns): the plan, travel, expected duration."""
+    grid = plan.grid
+    lo, hi = plan.duration_bounds_s(speed_rpm, settle)
+    other = "lex" if plan.order == "gray" else "gray"
+    other_travel = travel_deg(grid.theta_from_index(order_indices(grid, other))) \
+        if grid.n_states > 1 else np.zeros(4)
+    travel = plan.travel_deg()
+    return {
+        "grid_values_deg": {n: v.tolist() for n, v in zip("ABCD", grid.values_deg, strict=True)},
+        "grid_states": grid.n_states,
+        "order": plan.order,
+        "states": plan.n_states,
+        "skipped_completed": plan.skipped,
+        "travel_deg": {n: float(t) for n, t in zip("ABCD", travel, strict=True)},
+        "travel_total_deg": float(travel.sum()),
+        f"travel_total_deg_{other}_full_grid": float(other_travel.sum()),
+        "speed_rpm": speed_rpm,
+        "planning_speed_rpm": NOMINAL_FULL_SPEED_RPM if speed_rpm is None else speed_rpm,
+        "expected_duration_s": {"min": lo, "max": hi},
+        "settle": dataclasses.asdict(settle),
+        "first_states": [{"index": int(i), "theta_deg": t.tolist()}
+                         for i, t in zip(plan.indices[:5], plan.theta_deg[:5], strict=True)],
+    }
+
+
+def _print_plan(rep: dict[str, Any]) -> None:
+    t = Table(title="hsa sweep plan (dry run: nothing moves)", show_header=False)
+    t.add_column("what", style="bold")
+    t.add_column("value")
+    vals = rep["grid_values_deg"]
+    if all(v == vals["A"] for v in vals.values()):
+        a = vals["A"]
+        step = f" step {a[1] - a[0]:g}" if len(a) > 1 else ""
+        t.add_row("grid", f"{a[0]:g}..{a[-1]:g} deg{step} on each servo ({len(a)}^4 = "
+                  f"{rep['grid_states']} states)")
+    else:
+        for n, v in vals.items():
+            t.add_row(f"grid {n}", ", ".join(f"{x:g}" for x in v) + " deg")
+    t.add_row("order", rep["order"])
+    t.add_row("states to run", f"{rep['states']}" + (
+        f" ({rep['skipped_completed']} already completed, skipped)"
+        if rep["skipped_completed"] else ""))
+    tr = rep["travel_deg"]
+    t.add_row("servo travel", f"{rep['travel_total_deg']:,.0f} deg  (A {tr['A']:,.0f}, B "
+              f"{tr['B']:,.0f}, C {tr['C']:,.0f}, D {tr['D']:,.0f})")
+    other = [k for k in rep if k.startswith("travel_total_deg_")][0]
+    t.add_row(f"travel in {other.split('_')[3]} order", f"{rep[other]:,.0f} deg (full grid)")
+    sp = rep["speed_rpm"]
+    t.add_row("speed", f"{sp:g} rpm" if sp is not None else
+              f"full speed (planned at {rep['planning_speed_rpm']:g} rpm, HS-785HB nominal)")
+    s = rep["settle"]
+    t.add_row("settle", f"drift < {s['position_rate_mm_s']:g} mm/s and "
+              f"{s['rotation_rate_deg_s']:g} deg/s over {s['window_s']:g} s; record "
+              f"{s['record_window_s']:g} s; max dwell {s['max_dwell_s']:g} s")
+    d = rep["expected_duration_s"]
+    t.add_row("expected duration", f"{_hms(d['min'])} (every state settles at once) .. "
+              f"{_hms(d['max'])} (every state times out); retries not included")
+    for st in rep["first_states"][:3]:
+        t.add_row(f"state #{st['index']}", _theta_text(st["theta_deg"]) + " deg")
+    console.print(t)
+
+
+class RichProgress(SweepProgress):
+    """A rich progress bar on stderr: states done, elapsed, ETA, the current state."""
+
+    def __init__(self, plan: SweepPlan, enabled: bool) -> None:
+        self.plan = plan
+        self.counts = {"settled": 0, "timeout": 0, "bad": 0, "retried": 0}
+        self.progress = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+            TextColumn("{task.fields[status]}"), console=err_console, disable=not enabled)
+        self.task = self.progress.add_task("sweep", total=plan.n_states, status="")
+
+    def __enter__(self) -> RichProgress:
+        self.progress.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.progress.stop()
+
+    def _status(self) -> str:
+        c = self.counts
+        return (f"settled {c['settled']}  retried {c['retried']}  timeout {c['timeout']}  "
+                f"bad {c['bad']}")
+
+    def state_started(self, k: int, index: int, theta_deg: np.ndarray, attempt: int) -> None:
+        again = f" try {attempt}" if attempt > 1 else ""
+        self.progress.update(self.task, description=f"#{index} {_theta_text(theta_deg)}{again}",
+                             status=self._status())
+
+    def state_done(self, k: int, summary: dict[str, Any]) -> None:
+        self.counts[summary["status"]] += 1
+        self.counts["retried"] += summary["attempts"] > 1
+        self.progress.update(self.task, advance=1, status=self._status())
+
+
+def result_report(result: SweepResult, plan: SweepPlan, out: Path) -> dict[str, Any]:
+    """What happened, as plain data (the final table, or --json)."""
+    travel = travel_deg(np.array([s["theta_deg"] for s in result.summaries])) \
+        if len(result.summaries) > 1 else np.zeros(4)
+    not_good = [{"index": s["index"], "theta_deg": s["theta_deg"], "status": s["status"],
+                 "attempts": s["attempts"], "reason": s["reason"]}
+                for s in result.summaries if s["status"] != "settled"]
+    return {
+        "out": str(out), "planned": plan.n_states, "skipped_completed": plan.skipped,
+        "done": len(result.summaries), "settled": result.count("settled"),
+        "retried": result.retried, "timeout": result.count("timeout"),
+        "bad": result.count("bad"), "complete": result.complete,
+        "interrupted": result.interrupted,
+        "error": str(result.error) if result.error is not None else None,
+        "timing_s": result.timing(), "travel_total_deg": float(travel.sum()),
+        "not_settled": not_good,
+    }
+
+
+def _print_result(rep: dict[str, Any]) -> None:
+    t = Table(title=f"hsa sweep: {rep['out']}", show_header=False)
+    t.add_column("what", style="bold")
+    t.add_column("value", justify="right")
+    t.add_row("states planned", str(rep["planned"]) + (
+        f" (+{rep['skipped_completed']} done before)" if rep["skipped_completed"] else ""))
+    t.add_row("states done", str(rep["done"]))
+    t.add_row("settled", f"[green]{rep['settled']}[/]")
+    t.add_row("retried (any outcome)", str(rep["retried"]))
+    t.add_row("timed out", f"[yellow]{rep['timeout']}[/]" if rep["timeout"] else "0")
+    t.add_row("bad", f"[red]{rep['bad']}[/]" if rep["bad"] else "0")
+    tm = rep["timing_s"]
+    t.add_row("elapsed (rig clock)", _hms(tm.get("elapsed_s", math.nan)))
+    if "settle_mean_s" in tm:
+        t.add_row("settle time after motion, mean / max",
+                  f"{tm['settle_mean_s']:.2f} / {tm['settle_max_s']:.2f} s")
+    if "state_mean_s" in tm:
+        t.add_row("time per state, mean / max",
+                  f"{tm['state_mean_s']:.2f} / {tm['state_max_s']:.2f} s")
+    t.add_row("servo travel", f"{rep['travel_total_deg']:,.0f} deg")
+    console.print(t)
+    if rep["not_settled"]:
+        b = Table(title="states not settled (fit ignores them)")
+        for col in ("index", "theta deg", "status", "tries", "reason"):
+            b.add_column(col)
+        for s in rep["not_settled"][:MAX_BAD_ROWS]:
+            b.add_row(str(s["index"]), _theta_text(s["theta_deg"]), s["status"],
+                      str(s["attempts"]), s["reason"])
+        if len(rep["not_settled"]) > MAX_BAD_ROWS:
+            b.add_row("...", "", "", "", f"{len(rep['not_settled']) - MAX_BAD_ROWS} more "
+                      "(hsa info shows all)")
+        console.print(b)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (kill) stops like Ctrl-C: servos held, recording finished cleanly."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _open_rig(**kwargs: Any) -> Any:
+    try:
+        from hsa_cli.backends import open_rig
+    except ModuleNotFoundError as exc:
+        if exc.name != "hsa_cli.backends":
+            raise
+        raise NotBuiltError("hsa sweep needs the rig back-ends (hsa_cli.backends), which are "
+                            "not built yet; --dry-run works without them") from None
+    return open_rig(**kwargs)
+
+
+def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
+              settings: RunnerSettings, out: Path, resume: list[Path], seed: int | None,
+              show_progress: bool = True) -> SweepResult:
+    """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``."""
+    from hsa_cli.recording.mcap_io import RecordingWriter
+
+    servos, mocap, clock = handle.servos, handle.mocap, handle.clock
+    metadata = {"sweep_grid": plan.grid.describe(), "sweep_order": plan.order,
+                "sweep_settle": dataclasses.asdict(settle),
+                "sweep_retries": settings.retries,
+                "sweep_states_planned": plan.n_states,
+                "sweep_states_skipped": plan.skipped,
+                "resumed_from": [str(p) for p in resume]}
+    slopes = np.array([s.us_per_deg for s in rig.servos])
+    zeros = np.array([s.pulse_at_0deg_us for s in rig.servos])
+
+    def pulse_to_theta(pulses_us: np.ndarray) -> np.ndarray:
+        return np.where(pulses_us > 0, (pulses_us - zeros) / slopes, np.nan)
+
+    try:
+        with RecordingWriter(out, rig=rig, metadata=metadata,
+                             simulated=getattr(handle, "sim", None) is not None, seed=seed,
+                             speed_rpm=settings.speed_rpm, clock=clock) as writer, \
+                RichProgress(plan, show_progress) as progress, _sigterm_as_interrupt():
+            runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
+                                 base_body=rig.base_body, platform_body=rig.platform_body,
+                                 settle=settle, settings=settings, progress=progress,
+                                 pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
+            return runner.run()
+    finally:
+        for closeable in (servos, mocap, getattr(handle, "sim", None)):
+            close = getattr(closeable, "close", None)
+            if close is not None:
+                with contextlib.suppress(Exception):
+                    close()
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("sweep")
+    def sweep_cmd(
+        out: Annotated[Path | None, typer.Option(
+            "--out", "-o", help="Output recording (.mcap). Written as the sweep runs, flushed "
+            "after every state, so an interrupted sweep keeps every completed state.",
+            show_default=False)] = None,
+        rig_flag: Annotated[str | None, typer.Option(
+            "--rig", help="'sim': the simulated rig (servos and motion capture of one twin, "
+            "on a fast virtual clock).", show_default=False)] = None,
+        port: Annotated[str | None, typer.Option(
+            "--port", help="Maestro serial port: a device path, a pyserial URL, or 'sim'.",
+            show_default=False)] = None,
+        mocap: Annotated[str | None, typer.Option(
+            "--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.",
+            show_default=False)] = None,
+        config: ConfigOpt = None,
+        min_deg: Annotated[float, typer.Option(
+            "--min", help="Lowest servo angle of the grid, deg (every servo).")] = 0.0,
+        max_deg: Annotated[float, typer.Option(
+            "--max", help="Highest servo angle of the grid, deg (never exceeded).")] = 180.0,
+        step_deg: Annotated[float, typer.Option(
+            "--step", help="Grid step, deg (0..180 in 30 = 7 angles: 7^4 = 2401 states).")
+        ] = 30.0,
+        order: Annotated[str, typer.Option(
+            "--order", metavar="|".join(ORDERS),
+            help="Visiting order: 'gray' (each move turns one servo one step: least "
+            "travel) or 'lex'.")] = "gray",
+        speed_rpm: Annotated[float | None, typer.Option(
+            "--speed-rpm", help="Servo speed, rpm of the shaft (default: full speed).",
+            show_default=False)] = None,
+        dwell: Annotated[str | None, typer.Option(
+            "--dwell", metavar="MIN:MAX", help="Dwell per state after motion stops, s: MIN "
+            "is split evenly into the settle window and the record window, MAX is the "
+            "max dwell (default 1.5:10).", show_default=False)] = None,
+        settle_window: Annotated[float | None, typer.Option(
+            "--settle-window", help="Window the platform must be still across, s "
+            "(default 0.5).", show_default=False)] = None,
+        record_window: Annotated[float | None, typer.Option(
+            "--record-window", help="Samples recorded per settled state, s (default 1).",
+            show_default=False)] = None,
+        max_dwell: Annotated[float | None, typer.Option(
+            "--max-dwell", help="Give up settling after this long, s (default 10).",
+            show_default=False)] = None,
+        position_rate: Annotated[float | None, typer.Option(
+            "--settle-position-rate", help="Settled: platform position drift below this, "
+            "mm/s (default 0.5).", show_default=False)] = None,
+        rotation_rate: Annotated[float | None, typer.Option(
+            "--settle-rotation-rate", help="Settled: platform rotation drift below this, "
+            "deg/s (default 0.25).", show_default=False)] = None,
+        retries: Annotated[int, typer.Option(
+            "--retries", help="Extra attempts for a faulty state before it is marked bad.")
+        ] = 2,
+        dry_run: Annotated[bool, typer.Option(
+            "--dry-run", help="Print the plan, servo travel and expected duration; move "
+            "nothing.")] = False,
+        resume: Annotated[list[Path] | None, typer.Option(
+            "--resume", help="Earlier (possibly interrupted) recording(s) of this sweep: "
+            "their completed states are skipped; the rest go to --out, a new file. "
+            "Repeatable.", show_default=False)] = None,
+        redo_bad: Annotated[bool, typer.Option(
+            "--redo-bad", help="With --resume: run again the states that ended bad or "
+            "timed out (default: only states with no summary are run).")] = False,
+        force: Annotated[bool, typer.Option(
+            "--force", help="Overwrite --out if it exists.")] = False,
+        seed: Annotated[int | None, typer.Option(
+            "--seed", help="Seed of the simulated rig (noise, per-unit variation).",
+            show_default=False)] = None,
+        json_out: JsonOpt = False,
+    ) -> None:
+        """Sweep the servo-angle grid: hold each state until the platform settles, record
+        the motion capture and a per-state summary (hsa.SweepState) to MCAP."""
+        rig = load_rig(config)
+        grid = grid_from_range(min_deg, max_deg, step_deg)
+        check_grid_safe(grid, rig)
+        settle = settle_from_options(dwell, settle_window, record_window, max_dwell,
+                                     position_rate, rotation_rate)
+        settings = RunnerSettings(speed_rpm=speed_rpm, retries=retries)
+        resume = list(resume or [])
+        completed: dict[int, dict[str, Any]] = {}
+        if resume:
+            from hsa_cli.recording.mcap_io import read_recording
+
+            completed = completed_states([read_recording(p) for p in resume], grid,
+                                         redo_bad=redo_bad, labels=[str(p) for p in resume])
+        plan = plan_sweep(grid, order, completed)
+
+        if dry_run:
+            rep = plan_report(plan, speed_rpm, settle)
+            if json_out:
+                print_json({"dry_run": True, "plan": rep})
+            else:
+                _print_plan(rep)
+            return
+
+        if out is None:
+            raise InputError("--out: missing, expected the output recording path (.mcap)")
+        if any(out.resolve() == p.resolve() for p in resume):
+            raise InputError(f"--out {out}: is also a --resume recording; expected a new file "
+                             "(fit reads the recordings together)")
+        if out.exists() and not force:
+            raise InputError(f"--out {out}: exists; expected a new file (or --force to "
+                             "overwrite)")
+        if out.exists() and out.is_dir():
+            raise InputError(f"--out {out}: is a directory, expected an .mcap file path")
+        if rig_flag is not None:
+            if rig_flag != "sim":
+                raise InputError(f"--rig {rig_flag!r}: expected 'sim' (or --port and --mocap)")
+            if port is not None or mocap is not None:
+                raise InputError("--rig sim: drives both servos and motion capture; expected "
+                                 "no --port/--mocap with it")
+        elif port is None or mocap is None:
+            raise InputError("expected --rig sim, or both --port PORT and --mocap URL "
+                             f"(got --port {port!r}, --mocap {mocap!r})")
+        if plan.n_states == 0:
+            err_console.print("nothing to do: every state of the grid is already completed "
+                              "in the --resume recording(s)")
+            return
+
+        handle = _open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed)
+        result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
+                           show_progress=not json_out)
+        report = result_report(result, plan, out)
+        if json_out:
+            print_json({"plan": plan_report(plan, speed_rpm, settle), "result": report})
+        else:
+            _print_result(report)
+        if result.error is not None:
+            raise result.error
+        if result.interrupted:
+            err_console.print(f"interrupted after {report['done']} of {report['planned']} "
+                              f"states; every completed state is in {out}. Continue with: "
+                              f"hsa sweep ... --resume {out} --out NEW.mcap")
+            raise typer.Exit(130)
