@@ -1,0 +1,749 @@
+"""The physical twin of the 2x2 HSA platform: servos, compliant HSAs, a rigid platform, mocap.
+
+The twin is a model of the physics, not a replay of the paper's equations (see
+docs/simulator.md for the derivation):
+
+* Servos: each unit's TRUE pulse->angle map differs from the nominal one (offset, slope);
+  the shaft slews at the HS-785HB's rate and ignores commands inside its deadband.
+* HSAs: the free (zero-force) length of HSA J follows its shaft angle,
+  ``x_J = rest_J + offset_J + slope_J * theta_J``, through a play operator (hysteresis) and
+  a first-order lag (creep). Axial stiffness ``k_J = k0_J (1 + gain theta_J / 180)``.
+* Platform: rigid, of weight W with its centre of mass at ``c`` in P. Its configuration is
+  the constant-curvature family ``(a, b, sigma) = (s kappa_x, s kappa_y, s)`` plus a small
+  twist ``psi`` about its own z. Fibre J (offset ``delta_J = b_J . (cos phi, sin phi)`` from
+  the centre line) has arc length ``s_J = s (1 - kappa delta_J) = sigma - a bx_J - b by_J``,
+  linear in the configuration, so the elastic energy is exactly quadratic.
+* Pose: the elastic equilibrium, the minimum over (a, b, sigma) of
+  ``E = sum_J k_J/2 (s_J - F_J)^2 + W z_com + K_b/2 kappa^2 s``. Four springs, three degrees
+  of freedom: the coupling between HSAs emerges from that over-constraint, the weight and
+  the stiffness that varies with twist.
+* Mocap: base and platform rigid bodies in a Y-up world, noise, latency (applied by the
+  rig), dropped frames and untracked samples (:class:`MocapModel`).
+
+The hot path (:meth:`Twin.step`, :func:`solve_equilibrium`) is plain Python floats: a
+warm-started Newton on the 3-DOF problem, skipped while the free lengths do not move.
+:func:`solve_equilibrium_scipy` is the independent reference (scipy on an energy written
+from the pose geometry) that tests compare it with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hsa_cli.errors import InputError
+from hsa_cli.mocap import BodyPose
+from hsa_cli.sim.config import SimConfig
+
+HSA_AZIMUTH_DEG = (45.0, -45.0, -135.0, 135.0)  # A, B, C, D about z of B
+HANDEDNESS = (1.0, -1.0, 1.0, -1.0)  # A/C one hand, B/D the other
+
+
+# BodyPose is a frozen dataclass whose __init__ costs ~4 us; at 120 Hz over a 2401-state
+# sweep that is a large share of the budget. Its slots' descriptors fill it in ~1 us with
+# exactly the same result (frozenness only guards __setattr__).
+def _make_body_pose_factory():
+    names = ("name", "body_id", "position_m", "quat_xyzw", "tracking_valid", "mean_error_m")
+    try:
+        setters = [getattr(BodyPose, n).__set__ for n in names]
+    except AttributeError:  # not slotted: use the constructor
+        return BodyPose
+    s0, s1, s2, s3, s4, s5 = setters
+    new = object.__new__
+
+    def make(name, body_id, position_m, quat_xyzw, tracking_valid=True, mean_error_m=0.0):
+        o = new(BodyPose)
+        s0(o, name)
+        s1(o, body_id)
+        s2(o, position_m)
+        s3(o, quat_xyzw)
+        s4(o, tracking_valid)
+        s5(o, mean_error_m)
+        return o
+
+    return make
+
+
+_body_pose = _make_body_pose_factory()
+
+# ---------------------------------------------------------------------------------------
+# Series of the functions of w = alpha^2 the pose needs; smooth at alpha = 0 (no NaN), and
+# accurate to < 1e-9 for alpha below 90 deg, far beyond this platform's reach.
+#   f(w) = sin(alpha)/alpha, g(w) = cos(alpha), h(w) = (1 - cos(alpha))/alpha^2
+
+
+def _f012(w: float) -> tuple[float, float, float]:
+    f = 1 + w * (-1 / 6 + w * (1 / 120 + w * (-1 / 5040 + w * (1 / 362880 + w * (
+        -1 / 39916800 + w / 6227020800)))))
+    f1 = -1 / 6 + w * (2 / 120 + w * (-3 / 5040 + w * (4 / 362880 + w * (
+        -5 / 39916800 + w * 6 / 6227020800))))
+    f2 = 2 / 120 + w * (-6 / 5040 + w * (12 / 362880 + w * (-20 / 39916800
+                                                             + w * 30 / 6227020800)))
+    return f, f1, f2
+
+
+def _g12(w: float) -> tuple[float, float]:
+    g1 = -1 / 2 + w * (2 / 24 + w * (-3 / 720 + w * (4 / 40320 + w * (
+        -5 / 3628800 + w * 6 / 479001600))))
+    g2 = 2 / 24 + w * (-6 / 720 + w * (12 / 40320 + w * (-20 / 3628800 + w * 30 / 479001600)))
+    return g1, g2
+
+
+def _h(w: float) -> float:
+    return 1 / 2 + w * (-1 / 24 + w * (1 / 720 + w * (-1 / 40320 + w * (
+        1 / 3628800 + w * (-1 / 479001600)))))
+
+
+# ---------------------------------------------------------------------------------------
+# Equilibrium
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """What the energy needs besides free lengths and stiffnesses (mm, N)."""
+
+    bx_mm: tuple[float, float, float, float]  # HSA axis positions in B (radius d)
+    by_mm: tuple[float, float, float, float]
+    weight_n: float
+    com_mm: tuple[float, float, float]  # centre of mass in P (after the twist)
+    bending_n_mm2: float
+
+
+def geometry_from_config(cfg: SimConfig, com_mm: tuple[float, float, float] | None = None
+                         ) -> Geometry:
+    d = cfg.d_mm
+    az = [math.radians(a) for a in HSA_AZIMUTH_DEG]
+    com = com_mm if com_mm is not None else tuple(float(x) for x in cfg.com_offset_mm)
+    return Geometry(tuple(d * math.cos(a) for a in az), tuple(d * math.sin(a) for a in az),
+                    cfg.mass_kg * cfg.gravity_m_s2, com, cfg.bending_stiffness_n_mm2)
+
+
+class EquilibriumError(InputError):
+    """The energy has no stable minimum near the start (parameters make the platform buckle)."""
+
+
+def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
+                      start: tuple[float, float, float] | None = None,
+                      tol: float = 1e-10, max_iter: int = 30, accept: float = 0.0
+                      ) -> tuple[float, float, float]:
+    """Configuration (a, b, sigma) = (s kappa_x, s kappa_y, s) minimising the energy.
+
+    free_mm, stiffness_n_per_mm: 4 floats (A, B, C, D). Newton with the analytic Hessian,
+    warm-started from ``start`` (typically the previous solution): 1-3 iterations per call.
+    Units: a, b dimensionless (they are kappa*s components, radians), sigma in mm.
+    Stops when a step is below ``tol`` (sigma: 100 tol), or, with ``accept`` > 0, after any
+    step smaller than ``accept`` mm in sigma and ``accept``/100 in a, b: the energy is
+    quadratic up to the small weight terms, so the error left after such a Newton step is
+    many orders below it (the hot path uses accept = 0.1 and one iteration).
+    """
+    F0, F1, F2, F3 = free_mm
+    k0, k1, k2, k3 = stiffness_n_per_mm
+    bx0, bx1, bx2, bx3 = geo.bx_mm
+    by0, by1, by2, by3 = geo.by_mm
+    W = geo.weight_n
+    cx, cy, h = geo.com_mm
+    Kb = geo.bending_n_mm2
+    # Elastic sums depend on k only: the elastic part of the Hessian is constant.
+    S0 = k0 + k1 + k2 + k3
+    Sx = k0 * bx0 + k1 * bx1 + k2 * bx2 + k3 * bx3
+    Sy = k0 * by0 + k1 * by1 + k2 * by2 + k3 * by3
+    Sxx = k0 * bx0 * bx0 + k1 * bx1 * bx1 + k2 * bx2 * bx2 + k3 * bx3 * bx3
+    Syy = k0 * by0 * by0 + k1 * by1 * by1 + k2 * by2 * by2 + k3 * by3 * by3
+    Sxy = k0 * bx0 * by0 + k1 * bx1 * by1 + k2 * bx2 * by2 + k3 * bx3 * by3
+    SF = k0 * F0 + k1 * F1 + k2 * F2 + k3 * F3
+    SFx = k0 * F0 * bx0 + k1 * F1 * bx1 + k2 * F2 * bx2 + k3 * F3 * bx3
+    SFy = k0 * F0 * by0 + k1 * F1 * by1 + k2 * F2 * by2 + k3 * F3 * by3
+    if start is None:
+        a, b, s = 0.0, 0.0, (SF - W) / S0
+    else:
+        a, b, s = start
+    for _ in range(max_iter):
+        kr = S0 * s - Sx * a - Sy * b - SF  # sum k_J r_J, r_J = s_J - F_J
+        krx = Sx * s - Sxx * a - Sxy * b - SFx
+        kry = Sy * s - Sxy * a - Syy * b - SFy
+        w = a * a + b * b
+        f, f1, f2 = _f012(w)
+        g1, g2 = _g12(w)
+        u = s - cx * a - cy * b
+        p1 = u * f1 + h * g1
+        p2 = u * f2 + h * g2
+        inv_s = 1.0 / s
+        ga = -krx + W * (-cx * f + 2 * a * p1) + Kb * a * inv_s
+        gb = -kry + W * (-cy * f + 2 * b * p1) + Kb * b * inv_s
+        gs = kr + W * f - 0.5 * Kb * w * inv_s * inv_s
+        Haa = Sxx + W * (-4 * cx * a * f1 + 4 * a * a * p2 + 2 * p1) + Kb * inv_s
+        Hbb = Syy + W * (-4 * cy * b * f1 + 4 * b * b * p2 + 2 * p1) + Kb * inv_s
+        Hab = Sxy + W * (-2 * (cx * b + cy * a) * f1 + 4 * a * b * p2)
+        Has = -Sx + W * 2 * a * f1 - Kb * a * inv_s * inv_s
+        Hbs = -Sy + W * 2 * b * f1 - Kb * b * inv_s * inv_s
+        Hss = S0 + Kb * w * inv_s * inv_s * inv_s
+        c00 = Hbb * Hss - Hbs * Hbs
+        c01 = Has * Hbs - Hab * Hss
+        c02 = Hab * Hbs - Hbb * Has
+        c11 = Haa * Hss - Has * Has
+        c12 = Hab * Has - Haa * Hbs
+        c22 = Haa * Hbb - Hab * Hab
+        det = Haa * c00 + Hab * c01 + Has * c02
+        if Haa <= 0 or c22 <= 0 or det <= 0:
+            raise EquilibriumError(
+                "simulated platform has no stable equilibrium (Hessian not positive definite); "
+                "check sim.toml platform.mass_kg, hsa.stiffness_n_per_mm, "
+                "hsa.bending_stiffness_n_mm2")
+        da = (c00 * ga + c01 * gb + c02 * gs) / det
+        db = (c01 * ga + c11 * gb + c12 * gs) / det
+        ds = (c02 * ga + c12 * gb + c22 * gs) / det
+        a -= da
+        b -= db
+        s -= ds
+        if abs(da) < tol and abs(db) < tol and abs(ds) < tol * 100:
+            return a, b, s
+        if abs(ds) < accept and abs(da) < accept * 0.01 and abs(db) < accept * 0.01:
+            return a, b, s
+    raise EquilibriumError("simulated platform equilibrium did not converge")
+
+
+def energy_reference(q, free_mm, stiffness_n_per_mm, geo: Geometry) -> float:
+    """Total energy (N mm) written from the pose geometry with closed-form trigonometry:
+    an implementation independent of :func:`solve_equilibrium`'s series and Hessian."""
+    a, b, s = (float(x) for x in q)
+    alpha = math.hypot(a, b)
+    kappa = alpha / s
+    phi = math.atan2(b, a)
+    bx = np.array(geo.bx_mm)
+    by = np.array(geo.by_mm)
+    delta = bx * math.cos(phi) + by * math.sin(phi)
+    arcs = s * (1.0 - kappa * delta)
+    T = transform_from_arc(kappa, phi, s)
+    com = T[:3, :3] @ np.array(geo.com_mm) + T[:3, 3]
+    elastic = 0.5 * float(np.sum(np.asarray(stiffness_n_per_mm) * (arcs - free_mm) ** 2))
+    return elastic + geo.weight_n * float(com[2]) + 0.5 * geo.bending_n_mm2 * kappa ** 2 * s
+
+
+def solve_equilibrium_scipy(free_mm, stiffness_n_per_mm, geo: Geometry
+                            ) -> tuple[float, float, float]:
+    """Reference solution: scipy.optimize.minimize on :func:`energy_reference`."""
+    from scipy.optimize import minimize
+
+    free = np.asarray(free_mm, dtype=float)
+    k = np.asarray(stiffness_n_per_mm, dtype=float)
+    x0 = np.array([1e-3, 1e-3, float(np.mean(free))])
+    scale = np.array([1e-2, 1e-2, 1.0])  # a, b ~ 0.1 rad; sigma ~ 100 mm
+    res = minimize(lambda z: energy_reference(z * scale, free, k, geo), x0 / scale,
+                   method="Nelder-Mead",
+                   options={"xatol": 1e-9, "fatol": 1e-13, "maxiter": 20000, "maxfev": 40000})
+    res = minimize(lambda z: energy_reference(z * scale, free, k, geo), res.x, method="BFGS",
+                   options={"gtol": 1e-10})
+    a, b, s = res.x * scale
+    return float(a), float(b), float(s)
+
+
+def transform_from_arc(kappa: float, phi: float, s_mm: float, psi: float = 0.0) -> np.ndarray:
+    """4x4 T_BP (mm) of the constant-curvature pose (DESIGN.md), then a twist psi about P's z."""
+    ks = kappa * s_mm
+    if kappa * s_mm < 1e-9:
+        p = np.array([0.0, 0.0, s_mm])
+    else:
+        p = np.array([math.cos(phi) * (1 - math.cos(ks)) / kappa,
+                      math.sin(phi) * (1 - math.cos(ks)) / kappa, math.sin(ks) / kappa])
+    T = np.eye(4)
+    T[:3, :3] = _rz(phi) @ _ry(ks) @ _rz(-phi) @ _rz(psi)
+    T[:3, 3] = p
+    return T
+
+
+def _rz(t: float) -> np.ndarray:
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _ry(t: float) -> np.ndarray:
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rx(t: float) -> np.ndarray:
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def pose_from_configuration(a: float, b: float, s: float, psi: float
+                            ) -> tuple[tuple[float, float, float],
+                                       tuple[float, float, float, float]]:
+    """Platform pose in B: position (mm) and quaternion (x, y, z, w) from (a, b, sigma, psi).
+
+    Bending is a rotation by alpha = |(a, b)| about (-sin phi, cos phi, 0), then psi about z.
+    """
+    w = a * a + b * b
+    hw = _h(w)
+    f, _, _ = _f012(w)
+    pos = (a * s * hw, b * s * hw, s * f)
+    alpha = math.sqrt(w)
+    if alpha > 1e-12:
+        k = math.sin(0.5 * alpha) / alpha
+        cw = math.cos(0.5 * alpha)
+    else:
+        k, cw = 0.5, 1.0
+    bx_, by_, bw = -b * k, a * k, cw  # bending quaternion (z component 0)
+    tz, tw = math.sin(0.5 * psi), math.cos(0.5 * psi)
+    # q_bend * q_twist
+    quat = (bx_ * tw + by_ * tz, by_ * tw - bx_ * tz, bw * tz, bw * tw)
+    return pos, quat
+
+
+# ---------------------------------------------------------------------------------------
+# Small quaternion helpers on plain tuples (x, y, z, w)
+
+
+def quat_mul(p, q):
+    px, py, pz, pw = p
+    qx, qy, qz, qw = q
+    return (pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+            pw * qw - px * qx - py * qy - pz * qz)
+
+
+def quat_rotate(q, v):
+    x, y, z, w = q
+    vx, vy, vz = v
+    # v + 2 w (q x v) + 2 q x (q x v)
+    tx = 2 * (y * vz - z * vy)
+    ty = 2 * (z * vx - x * vz)
+    tz = 2 * (x * vy - y * vx)
+    return (vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
+            vz + w * tz + x * ty - y * tx)
+
+
+def quat_conj(q):
+    return (-q[0], -q[1], -q[2], q[3])
+
+
+def quat_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    return float(x), float(y), float(z), float(w)
+
+
+def matrix_from_quat(q) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+# ---------------------------------------------------------------------------------------
+# The twin
+
+
+class Twin:
+    """Servos, HSAs and platform of one simulated rig; advanced by :meth:`step`.
+
+    ``channels`` are the Maestro channels of servos A, B, C, D (from the rig). Per-unit
+    variation is drawn once from ``cfg.seed``. All state is plain floats in HSA order.
+    """
+
+    def __init__(self, cfg: SimConfig, channels: tuple[int, ...] = (0, 1, 2, 3)) -> None:
+        if len(channels) != 4 or len(set(channels)) != 4:
+            raise InputError(f"twin needs four different servo channels, got {channels}")
+        self.cfg = cfg
+        self.channels = tuple(int(c) for c in channels)
+        rng = np.random.default_rng([cfg.seed, 0])  # unit variation: its own stream
+        n = rng.standard_normal((7, 4))
+        self.rest_mm = (cfg.rest_length_mm + cfg.rest_length_sd_mm * n[0]).tolist()
+        self.slope_mm_per_deg = (cfg.slope_mm_per_deg * (1 + cfg.slope_rel_sd * n[1])).tolist()
+        self.offset_mm = (cfg.offset_mm + cfg.offset_sd_mm * n[2]).tolist()
+        self.k0_n_per_mm = (cfg.stiffness_n_per_mm
+                            * np.clip(1 + cfg.stiffness_rel_sd * n[3], 0.5, 1.5)).tolist()
+        self.servo_pulse_at_0deg_us = (cfg.servo_pulse_at_0deg_us
+                                       + cfg.servo_pulse_offset_sd_us * n[4]).tolist()
+        self.servo_us_per_deg = (cfg.servo_us_per_deg
+                                 * np.clip(1 + cfg.servo_slope_rel_sd * n[5], 0.5, 1.5)).tolist()
+        self.geometry = geometry_from_config(cfg)
+        self._com_p = tuple(float(x) for x in cfg.com_offset_mm)
+        self._rate_deg_s = 360.0 / cfg.servo_seconds_per_turn
+        self._half_db_us = 0.5 * cfg.servo_deadband_us
+        self._theta_lo, self._theta_hi = (float(x) for x in cfg.servo_theta_limits_deg)
+        self._half_play = 0.5 * cfg.hysteresis_mm
+        self._tau = cfg.creep_time_constant_s
+        self._gain = cfg.stiffness_gain / 180.0
+        self._twist_rad_per_mm = math.radians(cfg.twist_deg_per_mm)
+        self._tol = cfg.resolve_tolerance_mm
+        self._accept = 0.1
+        self._lag_dt = -1.0
+        self._lag_c = 1.0
+        th0 = min(max(cfg.servo_initial_theta_deg, self._theta_lo), self._theta_hi)
+        self.theta_deg = [th0] * 4
+        self.moving = [False] * 4
+        self.time_s = 0.0
+        x = self._free_target(self.theta_deg)
+        self.play_mm = list(x)
+        self.free_mm = list(x)
+        self._free_ref = [r + o for r, o in zip(self.rest_mm, self.offset_mm, strict=True)]
+        self.solves = 0
+        self._q: tuple[float, float, float] | None = None
+        self._resolve()
+
+    # -- parameters -------------------------------------------------------------------
+    def _free_target(self, theta_deg) -> list[float]:
+        return [r + o + m * t for r, o, m, t in zip(self.rest_mm, self.offset_mm,
+                                                    self.slope_mm_per_deg, theta_deg,
+                                                    strict=True)]
+
+    def _stiffness(self, theta_deg) -> list[float]:
+        g = self._gain
+        return [k * (1.0 + g * t) for k, t in zip(self.k0_n_per_mm, theta_deg, strict=True)]
+
+    def true_theta_from_pulse(self, hsa: int, pulse_us: float) -> float:
+        """The angle (deg, unclamped) the shaft of HSA index ``hsa`` goes to for a pulse."""
+        return (pulse_us - self.servo_pulse_at_0deg_us[hsa]) / self.servo_us_per_deg[hsa]
+
+    def true_pulse_from_theta(self, hsa: int, theta_deg: float) -> float:
+        return self.servo_pulse_at_0deg_us[hsa] + self.servo_us_per_deg[hsa] * theta_deg
+
+    def hsa_index(self, channel: int) -> int:
+        try:
+            return self.channels.index(int(channel))
+        except ValueError:
+            raise InputError(f"channel {channel} drives no HSA of the simulated rig "
+                             f"(channels {list(self.channels)})") from None
+
+    def true_shaft_angle_deg(self, channel: int) -> float:
+        """Ground truth: the shaft angle (deg, the rig's theta convention) of a channel."""
+        return self.theta_deg[self.hsa_index(channel)]
+
+    # -- dynamics ---------------------------------------------------------------------
+    def step(self, dt_s: float, pulse_us) -> None:
+        """Advance by ``dt_s`` with the 4 pulses (us, HSA order; 0 = no pulse) as inputs."""
+        th = self.theta_deg
+        mv = self.moving
+        max_step = self._rate_deg_s * dt_s
+        hdb = self._half_db_us
+        lo, hi = self._theta_lo, self._theta_hi
+        p0 = self.servo_pulse_at_0deg_us
+        upd = self.servo_us_per_deg
+        for j in range(4):
+            p = pulse_us[j]
+            if p <= 0:  # no pulse: the servo is limp and stays where it is
+                mv[j] = False
+                continue
+            tgt = (p - p0[j]) / upd[j]
+            tgt = lo if tgt < lo else (hi if tgt > hi else tgt)
+            err = tgt - th[j]
+            if mv[j] or abs(err * upd[j]) > hdb:
+                if abs(err) <= max_step:
+                    th[j] = tgt
+                    mv[j] = False
+                else:
+                    th[j] += max_step if err > 0 else -max_step
+                    mv[j] = True
+        if dt_s != self._lag_dt:
+            self._lag_dt = dt_s
+            self._lag_c = 1.0 - math.exp(-dt_s / self._tau) if self._tau > 0 else 1.0
+        c = self._lag_c
+        r = self._half_play
+        y = self.play_mm
+        F = self.free_mm
+        for j in range(4):
+            x = self.rest_mm[j] + self.offset_mm[j] + self.slope_mm_per_deg[j] * th[j]
+            yj = y[j]
+            if yj < x - r:
+                yj = x - r
+            elif yj > x + r:
+                yj = x + r
+            y[j] = yj
+            F[j] += (yj - F[j]) * c
+        self.time_s += dt_s
+        Fs = self._F_solved
+        tol = self._tol
+        if (abs(F[0] - Fs[0]) > tol or abs(F[1] - Fs[1]) > tol or abs(F[2] - Fs[2]) > tol
+                or abs(F[3] - Fs[3]) > tol or abs(th[0] - self._th_solved[0]) > tol
+                or abs(th[1] - self._th_solved[1]) > tol or abs(th[2] - self._th_solved[2]) > tol
+                or abs(th[3] - self._th_solved[3]) > tol):
+            self._resolve()
+
+    def settle_to_pulses(self, pulse_us) -> None:
+        """Jump to the fully settled state for these pulses (no creep left, play centred on
+        the approach from the current side). For tests and quick ground truth."""
+        for j in range(4):
+            if pulse_us[j] > 0:
+                t = self.true_theta_from_pulse(j, pulse_us[j])
+                self.theta_deg[j] = min(max(t, self._theta_lo), self._theta_hi)
+            self.moving[j] = False
+        r = self._half_play
+        for j, x in enumerate(self._free_target(self.theta_deg)):
+            self.play_mm[j] = min(max(self.play_mm[j], x - r), x + r)
+            self.free_mm[j] = self.play_mm[j]
+        self._resolve()
+
+    def _resolve(self) -> None:
+        F = tuple(self.free_mm)
+        th = tuple(self.theta_deg)
+        k = self._stiffness(th)
+        psi = self._twist_rad_per_mm * sum(
+            h * (f - f0) for h, f, f0 in zip(HANDEDNESS, F, self._free_ref, strict=True))
+        cz, sz = math.cos(psi), math.sin(psi)
+        cx, cy, cz_ = self._com_p
+        geo = self.geometry
+        com = (cz * cx - sz * cy, sz * cx + cz * cy, cz_)
+        if com != geo.com_mm:
+            geo = self.geometry = Geometry(geo.bx_mm, geo.by_mm, geo.weight_n, com,
+                                           geo.bending_n_mm2)
+        self._q = solve_equilibrium(F, k, geo, self._q, accept=self._accept)
+        self._psi = psi
+        self._F_solved = F
+        self._th_solved = th
+        self.solves += 1
+        self.pose_version = self.solves
+        self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi)
+
+    # -- ground truth -----------------------------------------------------------------
+    @property
+    def configuration(self) -> tuple[float, float, float, float]:
+        """(a, b, sigma_mm, psi_rad) of the current equilibrium."""
+        a, b, s = self._q  # type: ignore[misc]
+        return a, b, s, self._psi
+
+    def pose_in_base(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+        """Platform frame P in base frame B: position (mm), quaternion (x, y, z, w)."""
+        return self._pose
+
+    def platform_transform(self) -> np.ndarray:
+        """4x4 T_BP (mm)."""
+        pos, q = self._pose
+        T = np.eye(4)
+        T[:3, :3] = matrix_from_quat(q)
+        T[:3, 3] = pos
+        return T
+
+    def arc_parameters(self) -> tuple[float, float, float]:
+        """(kappa 1/mm, phi rad, s mm) of the equilibrium (phi 0 when straight)."""
+        a, b, s = self._q  # type: ignore[misc]
+        alpha = math.hypot(a, b)
+        return alpha / s, (math.atan2(b, a) if alpha > 0 else 0.0), s
+
+    def free_lengths_mm(self) -> np.ndarray:
+        return np.array(self.free_mm)
+
+    def stiffness_n_per_mm(self) -> np.ndarray:
+        return np.array(self._stiffness(self.theta_deg))
+
+    def arc_lengths_mm(self) -> np.ndarray:
+        """Axial (fibre arc) length of each HSA (4,), what its spring feels."""
+        a, b, s = self._q  # type: ignore[misc]
+        return np.array([s - a * bx - b * by
+                         for bx, by in zip(self.geometry.bx_mm, self.geometry.by_mm,
+                                           strict=True)])
+
+    def bottom_corners_mm(self) -> np.ndarray:
+        """(4, 3) HSA bottoms in B (radius d at the azimuths)."""
+        g = self.geometry
+        return np.column_stack([g.bx_mm, g.by_mm, np.zeros(4)])
+
+    def true_lengths_mm(self) -> np.ndarray:
+        """Observed-style lengths (4,): distance from each HSA's bottom (in B) to its top (in
+        P), as DESIGN.md defines the mocap-observed length."""
+        T = self.platform_transform()
+        bottoms = self.bottom_corners_mm()
+        tops = bottoms @ T[:3, :3].T + T[:3, 3]
+        return np.linalg.norm(tops - bottoms, axis=1)
+
+    def settled_lengths_mm(self, theta_deg: np.ndarray) -> np.ndarray:
+        """Quasi-static observed lengths (N, 4) for true shaft angles (N, 4) in degrees, with
+        no creep or hysteresis left: the twin's static map theta -> L (for fits and tests).
+        Leaves the twin's state as it was."""
+        theta = np.atleast_2d(np.asarray(theta_deg, dtype=float))
+        if theta.shape[-1] != 4:
+            raise InputError(f"theta_deg must have 4 columns (A, B, C, D), got {theta.shape}")
+        saved = (list(self.theta_deg), list(self.play_mm), list(self.free_mm), self._q,
+                 self._psi, self._F_solved, self._th_solved, self._pose, self.solves)
+        out = np.empty_like(theta)
+        try:
+            for i, row in enumerate(theta.tolist()):
+                self.theta_deg[:] = row
+                self.free_mm[:] = self._free_target(row)
+                self._resolve()
+                out[i] = self.true_lengths_mm()
+        finally:
+            (self.theta_deg[:], self.play_mm[:], self.free_mm[:], self._q, self._psi,
+             self._F_solved, self._th_solved, self._pose, self.solves) = saved
+            self.pose_version = self.solves
+        return out
+
+
+# ---------------------------------------------------------------------------------------
+# Motion capture
+
+
+class MocapModel:
+    """Turns the twin's pose into rigid-body samples as OptiTrack would report them.
+
+    World: Motive's Y-up frame. Frame B sits at ``base_position_m`` with its z along the
+    world's +y, yawed about the world's y and slightly tilted. The rigid bodies are frames B
+    and P (``frames = "model"``) or Motive-created bodies (``"motive"``: pivot at the marker
+    centroid, axes of the world at creation, i.e. at the twin's start pose).
+    Noise and dropouts come from their own random stream (``[seed, 1]``), one block of
+    random numbers per frame index, so they do not depend on how often anyone polls.
+    """
+
+    _BLOCK = 2048
+
+    def __init__(self, cfg: SimConfig, twin: Twin, base_name: str = "base",
+                 platform_name: str = "platform") -> None:
+        self.cfg = cfg
+        self.base_name = base_name
+        self.platform_name = platform_name
+        R0 = _rx(-math.pi / 2)  # B's z (up the HSAs) -> the world's +y
+        tilt_x, tilt_z = (math.radians(float(t)) for t in cfg.base_tilt_deg)
+        R_wb = _rz(tilt_z) @ _rx(tilt_x) @ _ry(math.radians(cfg.base_yaw_deg)) @ R0
+        self.q_wb = quat_from_matrix(R_wb)
+        self.t_wb_mm = tuple(float(x) * 1000.0 for x in cfg.base_position_m)
+        if cfg.frames == "model":
+            self.q_b_body = (0.0, 0.0, 0.0, 1.0)
+            self.t_b_body_mm = (0.0, 0.0, 0.0)
+            self.q_p_body = (0.0, 0.0, 0.0, 1.0)
+            self.t_p_body_mm = (0.0, 0.0, 0.0)
+        else:
+            # Body axes = world axes at creation, pivot at the marker centroid.
+            self.q_b_body = quat_conj(self.q_wb)  # R_B_body = R_WB^T
+            self.t_b_body_mm = tuple(float(x) for x in cfg.base_markers_centroid_mm)
+            pos_p, q_p = twin.pose_in_base()
+            q_wp0 = quat_mul(self.q_wb, q_p)
+            self.q_p_body = quat_conj(q_wp0)
+            self.t_p_body_mm = tuple(float(x) for x in cfg.platform_markers_centroid_mm)
+        self.base_world = self._to_world((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0),
+                                         self.t_b_body_mm, self.q_b_body)
+        self._rng = np.random.default_rng([cfg.seed, 1])
+        self._block_start = -self._BLOCK
+        self._block: list[list[float]] = []
+        self._sig_p = cfg.position_noise_mm / 1000.0
+        self._sig_r = math.radians(cfg.rotation_noise_deg)
+        self._drop = cfg.frame_drop_rate
+        p_end = 1.0 / cfg.untracked_mean_frames
+        f = cfg.untracked_fraction
+        self._p_end = p_end
+        self._p_start = f * p_end / (1.0 - f) if f > 0 else 0.0
+        self._untracked = [False, False]
+        self._last = [None, None]
+        self._err_m = cfg.mean_error_mm / 1000.0
+        self._cache_version = -1
+        self._plat_world = self.base_world
+
+    def _to_world(self, pos_mm, quat, t_body_mm, q_body):
+        """World pose (m, quat) of a body whose frame is (t_body, q_body) in a model frame
+        that sits at (pos_mm, quat) in B."""
+        p = quat_rotate(quat, t_body_mm)
+        p = (pos_mm[0] + p[0], pos_mm[1] + p[1], pos_mm[2] + p[2])
+        pw = quat_rotate(self.q_wb, p)
+        q = quat_mul(quat_mul(self.q_wb, quat), q_body)
+        t = self.t_wb_mm
+        return ((t[0] + pw[0]) / 1000.0, (t[1] + pw[1]) / 1000.0, (t[2] + pw[2]) / 1000.0), q
+
+    def rigid_body_offsets(self) -> dict[str, dict[str, list[float]]]:
+        """The rig.toml ``[mocap.base_offset]``/``[mocap.platform_offset]`` values (pose of B
+        in the base body, of P in the platform body: mm, quaternion xyzw) for this
+        placement."""
+        out = {}
+        for key, t, q in (("base_offset", self.t_b_body_mm, self.q_b_body),
+                          ("platform_offset", self.t_p_body_mm, self.q_p_body)):
+            qi = quat_conj(q)
+            ti = quat_rotate(qi, t)
+            out[key] = {"position_mm": [-ti[0], -ti[1], -ti[2]], "quat_xyzw": list(qi)}
+        return out
+
+    def world_poses(self, twin: Twin):
+        """Noise-free world poses (position m, quat xyzw) of the base and platform bodies."""
+        if twin.pose_version != self._cache_version:
+            pos, q = twin.pose_in_base()
+            self._plat_world = self._to_world(pos, q, self.t_p_body_mm, self.q_p_body)
+            self._cache_version = twin.pose_version
+        return self.base_world, self._plat_world
+
+    def _row(self, frame_index: int) -> list:
+        i = frame_index - self._block_start
+        if i < 0 or i >= self._BLOCK:
+            if frame_index < self._block_start:
+                raise InputError("mocap frames must be sampled in increasing order")
+            self._block_start += self._BLOCK * ((frame_index - self._block_start)
+                                                // self._BLOCK)
+            self._block = self._make_block()
+            i = frame_index - self._block_start
+        return self._block[i]
+
+    def _make_block(self) -> list:
+        """Random numbers of the next block of frames, vectorised: per frame the noisy base
+        pose (it never moves), the platform's position noise and unit noise quaternion, and
+        three uniforms (frame drop, occlusion of each body)."""
+        n = self._rng.standard_normal((self._BLOCK, 12))
+        u = self._rng.random((self._BLOCK, 3))
+        half = 0.5 * self._sig_r
+
+        def noise_quat(v: np.ndarray) -> np.ndarray:
+            q = np.column_stack([half * v, np.ones(len(v))])
+            return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+        (bx, by, bz), bq = self.base_world
+        base_pos = np.array([bx, by, bz]) + self._sig_p * n[:, 0:3]
+        base_q = _quat_mul_arrays(np.array(bq), noise_quat(n[:, 3:6]))
+        base_q *= np.where(base_q[:, 3:4] < 0, -1.0, 1.0)
+        rows = np.concatenate([base_pos, base_q, self._sig_p * n[:, 6:9],
+                               noise_quat(n[:, 9:12]), u], axis=1)
+        return rows.tolist()
+
+    def sample(self, frame_index: int, twin: Twin) -> tuple[BodyPose, BodyPose] | None:
+        """The two body samples of frame ``frame_index`` (None when the frame is dropped)."""
+        row = self._row(frame_index)
+        # Occlusion episodes advance even on dropped frames (they are physical).
+        unt = self._untracked
+        for i in (0, 1):
+            if unt[i]:
+                if row[15 + i] < self._p_end:
+                    unt[i] = False
+            elif row[15 + i] < self._p_start:
+                unt[i] = True
+        if row[14] < self._drop:
+            return None
+        if unt[0] and self._last[0] is not None:
+            base = _body_pose(self.base_name, 1, self._last[0].position_m,
+                            self._last[0].quat_xyzw, False, 0.0)
+        else:
+            base = _body_pose(self.base_name, 1, (row[0], row[1], row[2]),
+                            (row[3], row[4], row[5], row[6]), not unt[0], self._err_m)
+            if not unt[0]:
+                self._last[0] = base
+        if unt[1] and self._last[1] is not None:
+            plat = _body_pose(self.platform_name, 2, self._last[1].position_m,
+                            self._last[1].quat_xyzw, False, 0.0)
+        else:
+            if twin.pose_version != self._cache_version:
+                self.world_poses(twin)
+            (px, py, pz), (x, y, z, w) = self._plat_world
+            qx, qy, qz, qw = row[10], row[11], row[12], row[13]
+            rx = w * qx + x * qw + y * qz - z * qy
+            ry = w * qy - x * qz + y * qw + z * qx
+            rz = w * qz + x * qy - y * qx + z * qw
+            rw = w * qw - x * qx - y * qy - z * qz
+            if rw < 0:
+                rx, ry, rz, rw = -rx, -ry, -rz, -rw
+            plat = _body_pose(self.platform_name, 2, (px + row[7], py + row[8], pz + row[9]),
+                            (rx, ry, rz, rw), not unt[1], self._err_m)
+            if not unt[1]:
+                self._last[1] = plat
+        return base, plat
+
+
+def _quat_mul_arrays(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions (..., 4) xyzw, broadcast."""
+    px, py, pz, pw = np.moveaxis(np.broadcast_to(p, np.broadcast_shapes(p.shape, q.shape)),
+                                 -1, 0)
+    qx, qy, qz, qw = np.moveaxis(q, -1, 0)
+    return np.stack([pw * qx + px * qw + py * qz - pz * qy,
+                     pw * qy - px * qz + py * qw + pz * qx,
+                     pw * qz + px * qy - py * qx + pz * qw,
+                     pw * qw - px * qx - py * qy - pz * qz], axis=-1)
