@@ -1,0 +1,82 @@
+"""``hsa move`` end to end: in-process sim and a real pseudo-terminal to the emulator."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from hsa_cli.cli.app import app
+from hsa_cli.hardware import maestro as m
+from hsa_cli.sim.clock import RealClock
+from hsa_cli.sim.maestro_emulator import MaestroEmulator
+from hsa_cli.sim.serial_sim import PtyBridge
+
+runner = CliRunner()
+
+
+def test_move_sim_prints_pulses():
+    result = runner.invoke(app, ["move", "10", "20", "30", "40", "--port", "sim"])
+    assert result.exit_code == 0, result.output
+    assert "1448.75" in result.output and "1532.00" in result.output
+    assert "no errors" in result.output
+
+
+def test_move_over_pty_sends_exact_frame():
+    emu = MaestroEmulator(RealClock())
+    with PtyBridge(emu) as bridge:
+        result = runner.invoke(app, ["move", "0", "90", "45", "180", "--port", bridge.port,
+                                     "--json"])
+        assert result.exit_code == 0, result.output
+        data = json.loads(result.output)
+        assert data["pulse_us"] == [1442.5, 1500.0, 1471.25, 1442.5]
+        assert [emu.target_us(c) for c in range(4)] == data["pulse_us"]
+    # The motion went out as one Set Multiple Targets packet, byte for byte.
+    expect = m.set_multiple_targets_frame(0, data["pulse_us"])
+    assert expect in bytes(emu.rx_log)
+
+
+def test_move_over_pty_with_wait_and_speed():
+    emu = MaestroEmulator(RealClock())
+    with PtyBridge(emu) as bridge:
+        rpm = 200 * 25.0 / 0.64 / 6.0  # exactly 200 Maestro units: a fast, real-time move
+        result = runner.invoke(app, ["move", "0", "0", "0", "0", "--port", bridge.port])
+        assert result.exit_code == 0, result.output
+        result = runner.invoke(app, ["move", "30", "30", "30", "30", "--port", bridge.port,
+                                     "--speed-rpm", str(rpm), "--wait"])
+        assert result.exit_code == 0, result.output
+        assert "Maestro speed limit" in result.output
+        assert emu.speed_units(0) == 200
+        assert not emu.moving
+
+
+def test_move_refused_outside_range_sends_nothing():
+    emu = MaestroEmulator(RealClock())
+    with PtyBridge(emu) as bridge:
+        result = runner.invoke(app, ["move", "0", "0", "0", "190", "--port", bridge.port])
+        assert result.exit_code == 2
+        assert "servo D: 190.0 deg is outside" in result.output
+        assert bytes(emu.rx_log) == b""
+
+
+@pytest.mark.parametrize("fault,needle,code", [
+    ("errors", "serial protocol error (bit 4)", 1),
+    ("drop", "Get Errors: got 0 of 2", 1),
+])
+def test_move_maestro_faults_exit_nonzero(fault, needle, code):
+    emu = MaestroEmulator(RealClock())
+    if fault == "errors":
+        emu.process(b"\x05")  # a stray byte earlier: protocol error latched
+    else:
+        emu.drop_replies(1)
+    with PtyBridge(emu) as bridge:
+        result = runner.invoke(app, ["move", "10", "10", "10", "10", "--port", bridge.port])
+    assert result.exit_code == code
+    assert needle in result.output
+
+
+def test_move_bad_port():
+    result = runner.invoke(app, ["move", "1", "1", "1", "1", "--port", "/dev/no-such-tty"])
+    assert result.exit_code == 1
+    assert "cannot open Maestro port" in result.output
