@@ -1,0 +1,303 @@
+"""The simulated rig: ONE twin wired to a Maestro emulator and an in-process mocap source.
+
+``SimRig(rig, sim_config, clock)``:
+
+* ``sim_rig.port_url`` is the ``hsasim://`` pyserial URL of its Maestro emulator, so the real
+  driver (``open_servos(sim_rig.port_url, rig, clock)``) commands the twin's servos;
+* ``sim_rig.mocap`` is a :class:`~hsa_cli.mocap.MocapSource` of the twin's base and platform
+  rigid bodies (frames named ``rig.base_body`` / ``rig.platform_body``).
+
+On a :class:`~hsa_cli.sim.clock.FastClock` the physics is stepped by a clock listener, at a
+fixed tick, whenever anyone sleeps; ``mocap.poll(timeout_s)`` itself advances the clock until
+a frame has arrived (or the timeout passed), so consumer loops are the same for sim and
+hardware. On any other clock (the wall clock) a background thread steps the physics in real
+time.
+
+Timing: physics ticks at ``physics.tick_hz``; mocap frame ``n`` is exposed at
+``t0 + n / rate_hz`` (``motive_time_s = n / rate_hz``) from the latest physics state, and
+becomes available to ``poll`` at ``host_time_s = exposure + latency_s``. On the fast clock
+the emulator's output pulse is read at each tick's own time (through a clock view), so
+Maestro speed/acceleration ramps reach the servos as they would in real time.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import math
+import threading
+from typing import Any
+
+from hsa_cli.errors import InputError
+from hsa_cli.mocap import MocapFrame, MocapStats
+from hsa_cli.model import Rig
+from hsa_cli.sim.clock import Clock, FastClock, RealClock
+from hsa_cli.sim.config import SimConfig, load_sim_config
+from hsa_cli.sim.twin import MocapModel, Twin
+
+# Frames kept for a consumer that does not poll (about two minutes at 120 Hz); older ones
+# are dropped and counted, like a socket buffer overflowing.
+MAX_QUEUED_FRAMES = 15_000
+
+
+class _TickClock:
+    """The emulator's view of time: the rig's clock, or a tick's own time while the fast
+    clock's listener steps the physics through an interval."""
+
+    def __init__(self, clock: Clock) -> None:
+        self.base = clock
+        self.override: float | None = None
+
+    def now(self) -> float:
+        o = self.override
+        return self.base.now() if o is None else o
+
+    def sleep(self, dt_s: float) -> None:
+        self.base.sleep(dt_s)
+
+
+class SimMocapSource:
+    """The twin's motion capture as a MocapSource (see module doc for timing)."""
+
+    def __init__(self, sim: SimRig) -> None:
+        self._sim = sim
+        self.stats = MocapStats()
+        self.closed = False
+
+    def body_names(self) -> list[str]:
+        return [self._sim.rig.base_body, self._sim.rig.platform_body]
+
+    def poll(self, timeout_s: float = 0.0) -> list[MocapFrame]:
+        """Frames that arrived since the last call, oldest first; waits (on the rig's clock)
+        up to ``timeout_s`` for at least one."""
+        return self._sim._poll(max(0.0, float(timeout_s)))
+
+    def close(self) -> None:
+        self.closed = True
+
+    def __enter__(self) -> SimMocapSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SimRig:
+    """One simulated rig (twin + Maestro emulator + mocap source) on one clock."""
+
+    def __init__(self, rig: Rig, sim_config: SimConfig | None = None,
+                 clock: Clock | None = None, *, frames: str | None = None) -> None:
+        from hsa_cli.hardware.servos import sim_home_us
+        from hsa_cli.sim.maestro_emulator import MaestroEmulator
+        from hsa_cli.sim.serial_sim import register_emulator
+
+        cfg = sim_config if sim_config is not None else load_sim_config()
+        if frames is not None:
+            if frames not in ("model", "motive"):
+                raise InputError(f"sim rigid-body frames {frames!r}, expected 'model' or "
+                                 "'motive'")
+            cfg = cfg.replace(frames=frames)
+        self.rig = rig
+        self.config = cfg
+        self.clock: Clock = clock if clock is not None else FastClock()
+        self.fast = isinstance(self.clock, FastClock)
+        self.twin = Twin(cfg, rig.channels)
+        self.mocap_model = MocapModel(cfg, self.twin, rig.base_body, rig.platform_body)
+        self._view = _TickClock(self.clock)
+        n = max(12, max(rig.channels) + 1)
+        self.emulator = MaestroEmulator(self._view, n_channels=n,
+                                        device_number=rig.maestro_device_number,
+                                        crc=rig.maestro_crc, home_us=sim_home_us(rig, n))
+        self.port_url = register_emulator(self.emulator)
+        self.mocap = SimMocapSource(self)
+        self._channels = rig.channels
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)
+        self.t0_s = self.clock.now()
+        self._tick_dt = 1.0 / cfg.tick_hz
+        self._frame_dt = 1.0 / cfg.mocap_rate_hz
+        self._latency = cfg.mocap_latency_s
+        self._ticks = 0
+        self._frames = 0  # next frame index to expose
+        self._pending: collections.deque[MocapFrame] = collections.deque()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        if self.fast:
+            self.clock.on_advance(self._on_advance)  # type: ignore[union-attr]
+            self._advance(self.t0_s)  # frame 0 exists at the start
+        else:
+            self._stop = threading.Event()
+            self._advance(self.t0_s)
+            self._thread = threading.Thread(target=self._run_real_time, name="hsa-sim-rig",
+                                            daemon=True)
+            self._thread.start()
+
+    # -- ground truth -----------------------------------------------------------------
+    def true_shaft_angle_deg(self, channel: int) -> float:
+        """Ground truth: the shaft angle (deg) of the servo on Maestro ``channel``."""
+        with self._lock:
+            return self.twin.true_shaft_angle_deg(channel)
+
+    def ground_truth(self) -> dict[str, Any]:
+        """Current true state: shaft angles, free/arc/observed lengths (mm), pose of P in B
+        (mm, quaternion xyzw), arc parameters and the sim time (s since start)."""
+        with self._lock:
+            t = self.twin
+            pos, q = t.pose_in_base()
+            kappa, phi, s = t.arc_parameters()
+            return {"time_s": t.time_s, "theta_deg": list(t.theta_deg),
+                    "free_lengths_mm": t.free_lengths_mm(), "arc_lengths_mm":
+                    t.arc_lengths_mm(), "lengths_mm": t.true_lengths_mm(),
+                    "position_mm": pos, "quat_xyzw": q, "kappa_per_mm": kappa,
+                    "phi_rad": phi, "s_mm": s, "moving": any(t.moving)}
+
+    def rigid_body_offsets(self) -> dict[str, dict[str, list[float]]]:
+        """The [mocap.base_offset]/[mocap.platform_offset] values rig.toml needs for the
+        configured rigid-body placement (zero/identity for frames = "model")."""
+        return self.mocap_model.rigid_body_offsets()
+
+    # -- stepping ---------------------------------------------------------------------
+    def _on_advance(self, t_from_s: float, t_to_s: float) -> None:
+        self._advance(t_to_s)
+
+    def _advance(self, t_to_s: float) -> None:
+        """Step physics ticks and expose frames, in time order, up to ``t_to_s``."""
+        with self._lock:
+            if self._closed:
+                return
+            twin = self.twin
+            emu = self.emulator
+            chans = self._channels
+            t0, tdt, fdt = self.t0_s, self._tick_dt, self._frame_dt
+            view = self._view
+            try:
+                while True:
+                    t_tick = t0 + (self._ticks + 1) * tdt
+                    t_frame = t0 + self._frames * fdt
+                    if t_tick <= t_frame:
+                        if t_tick > t_to_s:
+                            break
+                        if self.fast:
+                            view.override = t_tick
+                        pulses = [emu.position_us(c) for c in chans]
+                        twin.step(tdt, pulses)
+                        self._ticks += 1
+                    else:
+                        if t_frame > t_to_s:
+                            break
+                        self._expose(self._frames, t_frame)
+                        self._frames += 1
+            finally:
+                view.override = None
+            if self._pending:
+                self._cond.notify_all()
+
+    def _expose(self, index: int, t_frame_s: float) -> None:
+        sample = self.mocap_model.sample(index, self.twin)
+        stats = self.mocap.stats
+        if sample is None:
+            stats.dropped_frames += 1
+            return
+        base, plat = sample
+        if not base.tracking_valid:
+            stats.untracked_samples += 1
+        if not plat.tracking_valid:
+            stats.untracked_samples += 1
+        self._pending.append(MocapFrame(index, index * self._frame_dt,
+                                        t_frame_s + self._latency,
+                                        {base.name: base, plat.name: plat}))
+        if len(self._pending) > MAX_QUEUED_FRAMES:
+            self._pending.popleft()
+            stats.dropped_frames += 1
+
+    def _ready(self, now: float) -> list[MocapFrame]:
+        out = []
+        p = self._pending
+        while p and p[0].host_time_s <= now:
+            out.append(p.popleft())
+        self.mocap.stats.frames += len(out)
+        return out
+
+    def _poll(self, timeout_s: float) -> list[MocapFrame]:
+        clock = self.clock
+        deadline = clock.now() + timeout_s
+        if self.fast:
+            while True:
+                with self._lock:
+                    now = clock.now()
+                    ready = self._ready(now)
+                    if ready or now >= deadline or self._closed:
+                        return ready
+                    if self._pending:
+                        nxt = self._pending[0].host_time_s
+                    else:
+                        nxt = self.t0_s + self._frames * self._frame_dt + self._latency
+                clock.advance_to(min(max(nxt, now), deadline))  # type: ignore[union-attr]
+        with self._cond:
+            while True:
+                if self.error is not None:
+                    raise self.error
+                now = clock.now()
+                ready = self._ready(now)
+                if ready or now >= deadline or self._closed:
+                    return ready
+                wait = deadline - now
+                if self._pending:
+                    wait = min(wait, max(self._pending[0].host_time_s - now, 0.0005))
+                self._cond.wait(wait)
+
+    def _run_real_time(self) -> None:
+        clock = self.clock
+        try:
+            while not self._stop.is_set():
+                self._advance(clock.now())
+                with self._lock:
+                    t_next = min(self.t0_s + (self._ticks + 1) * self._tick_dt,
+                                 self.t0_s + self._frames * self._frame_dt)
+                    if self._pending:
+                        t_next = min(t_next, self._pending[0].host_time_s)
+                    self._cond.notify_all()
+                delay = t_next - clock.now()
+                if delay > 0:
+                    self._stop.wait(min(delay, 0.05))
+        except BaseException as exc:  # surface it to the consumer instead of dying silently
+            self.error = exc
+            with self._cond:
+                self._cond.notify_all()
+
+    # -- lifetime ---------------------------------------------------------------------
+    @property
+    def sim_time_s(self) -> float:
+        """Seconds of simulated physics since the start."""
+        return self._ticks * self._tick_dt
+
+    def close(self) -> None:
+        from hsa_cli.sim.serial_sim import unregister_emulator
+
+        if self._closed:
+            return
+        with self._lock:
+            self._closed = True
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=2.0)
+        with contextlib.suppress(Exception):
+            unregister_emulator(self.port_url)
+        self.mocap.close()
+
+    def __enter__(self) -> SimRig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def real_time_ratio(sim: SimRig, wall_start_s: float, wall_now_s: float) -> float:
+    """Simulated seconds per wall second since ``wall_start_s`` (for checks and status)."""
+    dt = wall_now_s - wall_start_s
+    return math.nan if dt <= 0 else sim.sim_time_s / dt
+
+
+__all__ = ["SimRig", "SimMocapSource", "RealClock", "FastClock", "real_time_ratio"]
