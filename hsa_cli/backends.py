@@ -1,0 +1,154 @@
+"""Choose and open the rig's back-ends from the command line's URLs.
+
+Every hardware command calls :func:`open_rig` with its ``--port``, ``--mocap`` and ``--rig``
+values and gets one handle::
+
+    with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig) as h:
+        h.servos   # ServoArray or None
+        h.mocap    # MocapSource or None
+        h.sim      # SimRig or None (ground truth for simulated runs)
+        h.clock    # the clock every wait must use
+
+Back-ends by value:
+
+* ``--rig sim``: one simulated rig (one twin) behind both the Maestro emulator and the mocap
+  source, on a FastClock (as fast as the CPU allows) unless ``real_time=True``;
+* ``--port sim`` alone: a Maestro emulator only (no physics), on a FastClock;
+* ``--mocap sim`` alone: a simulated rig used for its motion capture;
+* ``--port sim --mocap sim``: the same as ``--rig sim`` (one twin behind both);
+* ``--mocap natnet://...``: :class:`hsa_cli.hardware.natnet.NatNetClient`;
+* any other ``--port`` (device path, pyserial URL): :func:`hsa_cli.hardware.servos.open_servos`.
+Real hardware always runs on the wall clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any
+
+from hsa_cli.errors import InputError
+from hsa_cli.model import Rig
+from hsa_cli.sim.clock import Clock, FastClock, RealClock
+
+
+class RigHandle:
+    """The opened back-ends of one command; closes all of them (also as a context manager)."""
+
+    def __init__(self, servos: Any, mocap: Any, sim: Any, clock: Clock,
+                 emulator: Any = None) -> None:
+        self.servos = servos
+        self.mocap = mocap
+        self.sim = sim
+        self.clock = clock
+        # The Maestro emulator behind the servos when there is one (fault injection, tests).
+        self.emulator = emulator if emulator is not None else getattr(sim, "emulator", None)
+        self._closed = False
+
+    @property
+    def simulated(self) -> bool:
+        """True when any part of the rig is simulated (recordings say so)."""
+        return self.sim is not None or self.emulator is not None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for part in (self.servos, self.mocap, self.sim):
+            if part is not None:
+                with contextlib.suppress(Exception):
+                    part.close()
+
+    def __enter__(self) -> RigHandle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _sim_config(sim_config: Any, seed: int | None):
+    from hsa_cli.sim.config import SimConfig, load_sim_config
+
+    cfg = sim_config if isinstance(sim_config, SimConfig) else load_sim_config(
+        sim_config if isinstance(sim_config, str | Path) else None)
+    if seed is not None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise InputError(f"--seed {seed!r}: expected a non-negative integer")
+        cfg = cfg.replace(seed=seed)
+    return cfg
+
+
+def open_rig(*, port: str | None = None, mocap: str | None = None,
+             rig_flag: str | None = None, rig: Rig, clock: Clock | None = None,
+             sim_config: Any = None, seed: int | None = None, real_time: bool = False,
+             frames: str | None = None, need_servos: bool = True,
+             need_mocap: bool = True) -> RigHandle:
+    """Open servos and/or motion capture for a command (see the module doc for the values).
+
+    ``sim_config``: a SimConfig, a path to a sim TOML, or None (./configs/sim.toml or the
+    built-in); ``seed`` overrides its seed; ``frames`` its rigid-body placement ("model" or
+    "motive"). ``need_servos``/``need_mocap``: whether the command cannot run without that
+    part (an InputError names the missing option); a part that is given is opened even when
+    not needed (e.g. ``hsa log`` records servo states when a port is given).
+    """
+    if rig_flag is not None and rig_flag != "sim":
+        raise InputError(f"--rig {rig_flag!r}: expected 'sim' (or give --port and --mocap)")
+    if rig_flag == "sim":
+        bad = []
+        if port not in (None, "sim"):
+            bad.append(f"--port {port}")
+        if mocap not in (None, "sim"):
+            bad.append(f"--mocap {mocap}")
+        if bad:
+            raise InputError(f"--rig sim drives both the servos and the motion capture of one "
+                             f"simulated rig; expected no {' or '.join(bad)} with it")
+    both_sim = rig_flag == "sim" or (port == "sim" and mocap == "sim")
+    if not both_sim:
+        if need_servos and port is None:
+            raise InputError("this command drives the servos: expected --port PORT (device "
+                             "path, pyserial URL or 'sim') or --rig sim")
+        if need_mocap and mocap is None:
+            raise InputError("this command needs motion capture: expected --mocap "
+                             "natnet://SERVER?... or 'sim', or --rig sim")
+        if mocap is not None and mocap != "sim" and not mocap.startswith("natnet://"):
+            raise InputError(f"--mocap {mocap!r}: expected natnet://SERVER?local=IP&... or "
+                             "'sim'")
+    hardware = (port is not None and port != "sim") or (
+        mocap is not None and mocap != "sim")
+    if clock is None:
+        clock = RealClock() if hardware or real_time else FastClock()
+    elif hardware and isinstance(clock, FastClock):
+        raise InputError("real hardware cannot run on the simulated fast clock; drop the fast "
+                         "clock or use --rig sim")
+
+    servos = mocap_source = sim = emulator = None
+    try:
+        if both_sim:
+            from hsa_cli.hardware.servos import open_servos
+            from hsa_cli.sim.rig import SimRig
+
+            sim = SimRig(rig, _sim_config(sim_config, seed), clock, frames=frames)
+            servos = open_servos(sim.port_url, rig, clock)
+            mocap_source = sim.mocap
+            return RigHandle(servos, mocap_source, sim, clock)
+        if port is not None:
+            from hsa_cli.hardware.servos import open_servos
+
+            servos = open_servos(port, rig, clock)
+            emulator = getattr(servos, "emulator", None)
+        if mocap == "sim":
+            from hsa_cli.sim.rig import SimRig
+
+            sim = SimRig(rig, _sim_config(sim_config, seed), clock, frames=frames)
+            mocap_source = sim.mocap
+        elif mocap is not None:
+            from hsa_cli.hardware.natnet import NatNetClient
+
+            mocap_source = NatNetClient.from_url(mocap, clock=clock)
+        return RigHandle(servos, mocap_source, sim, clock, emulator)
+    except BaseException:
+        for part in (servos, mocap_source, sim):
+            if part is not None:
+                with contextlib.suppress(Exception):
+                    part.close()
+        raise
