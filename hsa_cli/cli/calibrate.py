@@ -1,0 +1,371 @@
+"""``hsa calibrate``: map pulse width to servo angle per servo and write it into the rig file.
+
+Three ways to get the points (servo, angle, pulse), then one least-squares fit per servo:
+
+* interactive (the paper's method): for each servo, jog its pulse with the keys until the rod
+  on the horn points at the 0 deg mark, Enter; again at 90 deg (``--angles`` adds more);
+* ``--point A:0=1420.5 --point A:90=1478.0 ...``: points measured elsewhere (no port needed);
+* ``--reference sim``: the simulated rig reports the true shaft angle, and the pulse for each
+  angle is found by iteration (``hsa demo`` calibrates itself this way).
+
+The reference is a small interface: any callable ``channel -> true shaft angle (deg)``.
+Jogging is confined to each servo's configured pulse window, like every other motion.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from hsa_cli.calibration import (
+    CalibrationFit,
+    CalPoint,
+    ServoCalibration,
+    calibration_from_fit,
+    fit_pulse_vs_angle,
+    group_points,
+    parse_channels,
+    parse_point,
+    write_rig_calibration,
+)
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.errors import HsaError, InputError, NotBuiltError
+from hsa_cli.model import HSA_NAMES, Rig, load_rig
+from hsa_cli.sim.clock import Clock, RealClock
+
+Reference = Callable[[int], float]  # Maestro channel -> true shaft angle in deg
+KeyReader = Callable[[], str]
+
+# Tests (and other front-ends) may set this to a function returning key names.
+KEY_READER: KeyReader | None = None
+
+FINE_KEYS = {"right": 1, "+": 1, "=": 1, "d": 1, "left": -1, "-": -1, "a": -1}
+COARSE_KEYS = {"up": 1, "w": 1, "]": 1, "down": -1, "s": -1, "[": -1}
+ABORT_KEYS = {"q", "escape"}
+
+
+class CalibrationAborted(HsaError):
+    """The user left the interactive calibration; nothing was written."""
+
+
+# ---------------------------------------------------------------------------------------
+# Keys
+
+
+_ESCAPES = {b"[A": "up", b"[B": "down", b"[C": "right", b"[D": "left",
+            b"OA": "up", b"OB": "down", b"OC": "right", b"OD": "left"}
+
+
+def read_key_tty(fd: int | None = None) -> str:
+    """One key press from a terminal: a character, or "up"/"down"/"left"/"right"/"enter"/
+    "escape"/"backspace". Ctrl-C raises KeyboardInterrupt (the terminal is in raw mode)."""
+    import termios
+    import tty
+
+    fd = sys.stdin.fileno() if fd is None else fd
+    old = termios.tcgetattr(fd)
+    try:
+        tty.setraw(fd)
+        ch = os.read(fd, 1)
+        if ch == b"\x1b":
+            seq = b""
+            while len(seq) < 2 and select.select([fd], [], [], 0.05)[0]:
+                seq += os.read(fd, 1)
+            return _ESCAPES.get(seq, "escape")
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, old)
+    if ch in (b"\r", b"\n"):
+        return "enter"
+    if ch == b"\x03":
+        raise KeyboardInterrupt
+    if ch in (b"\x7f", b"\x08"):
+        return "backspace"
+    return ch.decode("utf-8", "replace")
+
+
+# ---------------------------------------------------------------------------------------
+# Point acquisition
+
+
+def _view(rig: Rig, name: str, angle: float, pulse: float, fine: float, coarse: float,
+          note: str) -> Any:
+    from rich.panel import Panel
+    from rich.table import Table
+
+    s = rig.servo(name)
+    t = Table.grid(padding=(0, 2))
+    t.add_row("servo", f"[bold]{name}[/] (channel {s.channel})")
+    t.add_row("wanted angle", f"[bold]{angle:g} deg[/]  - point the rod at this mark")
+    t.add_row("pulse", f"[bold cyan]{pulse:.2f} us[/]  (window {s.pulse_min_us:g}.."
+              f"{s.pulse_max_us:g})")
+    t.add_row("estimated angle", f"{float(s.theta_from_pulse(pulse)):.2f} deg (current "
+              "calibration)")
+    t.add_row("keys", f"left/right or a/d: -/+{fine:g} us   down/up or s/w: -/+{coarse:g} us"
+              "   Enter: accept   q: quit")
+    if note:
+        t.add_row("", f"[yellow]{note}[/]")
+    return Panel(t, title="hsa calibrate", expand=False)
+
+
+def interactive_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequence[float],
+                       read_key: KeyReader, *, fine_us: float = 0.25,
+                       coarse_us: float = 5.0, out: Any = None) -> list[CalPoint]:
+    """Jog each servo to each angle with keys; returns the accepted points."""
+    from rich.live import Live
+
+    out = out or console
+    points: list[CalPoint] = []
+    for name in names:
+        s = rig.servo(name)
+        for angle in angles:
+            pulse = float(np.clip(s.pulse_from_theta(angle), s.pulse_min_us, s.pulse_max_us))
+            pulse = servos.jog_pulse(name, pulse)
+            note = ""
+            with Live(_view(rig, name, angle, pulse, fine_us, coarse_us, note), console=out,
+                      auto_refresh=False, transient=True) as live:
+                while True:
+                    key = read_key()
+                    if key == "enter":
+                        break
+                    if key in ABORT_KEYS:
+                        raise CalibrationAborted("calibration aborted by the user; nothing "
+                                                 "was written")
+                    step = FINE_KEYS.get(key, 0) * fine_us + COARSE_KEYS.get(key, 0) * coarse_us
+                    if not step:
+                        continue
+                    wanted = pulse + step
+                    clipped = float(np.clip(wanted, s.pulse_min_us, s.pulse_max_us))
+                    note = "" if clipped == wanted else (
+                        f"at the pulse window's edge ({clipped:g} us); widen "
+                        f"servos.{name}.pulse_min_us/pulse_max_us in the rig file if needed")
+                    pulse = servos.jog_pulse(name, clipped)
+                    live.update(_view(rig, name, angle, pulse, fine_us, coarse_us, note),
+                                refresh=True)
+            points.append(CalPoint(name, float(angle), pulse))
+            out.print(f"servo {name}: {angle:g} deg at {pulse:.2f} us")
+    return points
+
+
+def reference_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequence[float],
+                     reference: Reference, clock: Clock, *, settle_s: float = 1.0,
+                     max_iterations: int = 12) -> list[CalPoint]:
+    """Find, by secant iteration on the pulse, where each servo's true angle (from
+    ``reference``) meets each wanted angle; record (true angle, pulse) points."""
+    points: list[CalPoint] = []
+    for name in names:
+        s = rig.servo(name)
+        tol_deg = 0.125 / abs(s.us_per_deg)  # half a quarter-us
+        for angle in angles:
+            slope = s.us_per_deg
+            pulse = float(np.clip(s.pulse_from_theta(angle), s.pulse_min_us, s.pulse_max_us))
+            prev: tuple[float, float] | None = None
+            for _ in range(max_iterations):
+                sent = servos.jog_pulse(name, pulse)
+                servos.wait_until_still(30.0)
+                clock.sleep(settle_s)  # let the shaft itself arrive
+                true_deg = float(reference(s.channel))
+                if abs(true_deg - angle) <= tol_deg:
+                    break
+                if prev is not None and prev[1] != true_deg and prev[0] != sent:
+                    secant = (sent - prev[0]) / (true_deg - prev[1])
+                    if np.sign(secant) == np.sign(s.us_per_deg):
+                        slope = secant
+                prev = (sent, true_deg)
+                pulse = float(np.clip(sent + (angle - true_deg) * slope, s.pulse_min_us,
+                                      s.pulse_max_us))
+                if round(pulse * 4) == round(sent * 4):
+                    break  # a quarter-us is the Maestro's resolution
+            # The point is what was measured at the pulse last sent, wherever it landed.
+            points.append(CalPoint(name, true_deg, sent))
+    return points
+
+
+def sim_reference(rig: Rig, port: str | None) -> tuple[Any, Reference, Any, Clock]:
+    """Open the simulated rig: (servos, reference, handle to close, clock)."""
+    if port not in (None, "sim"):
+        raise InputError(f"--reference sim reads the simulated rig's true shaft angles, so "
+                         f"--port must be 'sim' or left out, not {port!r}")
+    try:
+        from hsa_cli.backends import open_rig
+        from hsa_cli.sim.rig import SimRig  # noqa: F401  (the reference needs the twin)
+    except ImportError as exc:
+        raise NotBuiltError("--reference sim needs the simulated rig (hsa_cli/sim/rig.py and "
+                            f"hsa_cli/backends.py), which is not available ({exc}); use the "
+                            "keys or --point") from None
+    handle = open_rig(port="sim", rig_flag="sim", rig=rig, need_mocap=False)
+    sim = handle.sim
+    return handle.servos, sim.true_shaft_angle_deg, handle, handle.clock
+
+
+# ---------------------------------------------------------------------------------------
+# The command
+
+
+def _parse_angles(text: str) -> list[float]:
+    try:
+        angles = [float(a) for a in text.split(",") if a.strip()]
+    except ValueError:
+        raise InputError(f"--angles {text!r}: expected angles in degrees separated by commas, "
+                         "e.g. 0,90") from None
+    if len(set(angles)) < 2:
+        raise InputError(f"--angles {text!r}: expected at least 2 different angles (e.g. 0,90)")
+    return angles
+
+
+def _output_path(out: Path | None, config: Path | None) -> Path:
+    from importlib import resources
+
+    path = out or config or Path("configs") / "rig.toml"
+    builtin = Path(str(resources.files("hsa_cli").joinpath("data", "rig.toml")))
+    if path.resolve() == builtin.resolve():
+        raise InputError(f"--out {path}: that is the built-in rig; write to your own file, "
+                         "e.g. ./configs/rig.toml")
+    return path
+
+
+def fits_and_calibrations(points: Sequence[CalPoint], names: Sequence[str], rig: Rig,
+                          margin_deg: float, keep_window: bool
+                          ) -> tuple[dict[str, CalibrationFit], dict[str, ServoCalibration]]:
+    grouped = group_points(points)
+    fits: dict[str, CalibrationFit] = {}
+    cals: dict[str, ServoCalibration] = {}
+    for name in names:
+        pts = grouped.get(name, [])
+        fit = fit_pulse_vs_angle([p.theta_deg for p in pts], [p.pulse_us for p in pts], name)
+        s = rig.servo(name)
+        window = (s.pulse_min_us, s.pulse_max_us) if keep_window else None
+        fits[name] = fit
+        cals[name] = calibration_from_fit(fit, rig.theta_min_deg, rig.theta_max_deg,
+                                          margin_deg, window)
+    return fits, cals
+
+
+def calibrate(
+    port: Annotated[
+        str | None,
+        typer.Option("--port", "-p", help="Maestro Command Port (device path, pyserial URL, or "
+                     "'sim'); needed for interactive jogging.", show_default=False),
+    ] = None,
+    config: ConfigOpt = None,
+    channels: Annotated[
+        str | None,
+        typer.Option("--channels", help="Servos to calibrate, e.g. A,B,C,D (default: all, or "
+                     "those named in --point).", show_default=False),
+    ] = None,
+    point: Annotated[
+        list[str] | None,
+        typer.Option("--point", help="A measured point SERVO:ANGLE_DEG=PULSE_US, e.g. "
+                     "A:0=1420.5; repeat it (2+ angles per servo). No port is used.",
+                     show_default=False),
+    ] = None,
+    angles: Annotated[
+        str, typer.Option("--angles", help="Angles (deg) to visit per servo when jogging or "
+                          "with --reference, comma-separated (more than two shows residuals).")
+    ] = "0,90",
+    reference: Annotated[
+        str | None,
+        typer.Option("--reference", help="'sim': the simulated rig reports the true shaft "
+                     "angle and the pulses are found automatically.", show_default=False),
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", "-o", help="Rig file to write (default: the --config file, else "
+                     "./configs/rig.toml; never the built-in).", show_default=False),
+    ] = None,
+    fine_us: Annotated[float, typer.Option("--fine-us", help="Fine jog step in us.")] = 0.25,
+    coarse_us: Annotated[float, typer.Option("--coarse-us", help="Coarse jog step in us.")
+                         ] = 5.0,
+    margin_deg: Annotated[
+        float, typer.Option("--margin-deg", help="New pulse window: the fitted pulses of the "
+                            "rig's angle range widened by this many degrees each side.")
+    ] = 5.0,
+    keep_window: Annotated[bool, typer.Option("--keep-window", help="Keep each servo's "
+                                              "existing pulse window.")] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Fit pulse <-> angle per servo (the paper's rod method) and write it to the rig file.
+
+    The file keeps its comments; only the [servos.X] keys pulse_at_0deg_us, us_per_deg,
+    pulse_min_us and pulse_max_us change.
+    """
+    rig = load_rig(config)
+    names = parse_channels(channels) if channels else None
+    points = [parse_point(p) for p in point or []]
+    if points and reference is not None:
+        raise InputError("give either --point or --reference, not both")
+    if reference is not None and reference != "sim":
+        raise InputError(f"--reference {reference!r}: expected 'sim'")
+    out_path = _output_path(out, config)
+
+    if points:
+        names = names or tuple(group_points(points))
+        missing = [n for n in names if n not in group_points(points)]
+        if missing:
+            raise InputError(f"--channels names {', '.join(missing)} but no --point is given "
+                             "for it (expected e.g. --point " + missing[0] + ":0=1442.4)")
+    else:
+        names = names or HSA_NAMES
+        wanted = _parse_angles(angles)
+        if reference == "sim":
+            servos, ref, handle, clock = sim_reference(rig, port)
+            with handle:
+                points = reference_points(servos, rig, names, wanted, ref, clock)
+                servos.check_errors()
+        else:
+            read_key = KEY_READER
+            if read_key is None:
+                if not sys.stdin.isatty():
+                    raise InputError("interactive calibration needs a terminal for the keys; "
+                                     "give the points with --point A:0=1442.4 ... instead")
+                read_key = read_key_tty
+            if port is None:
+                raise InputError("interactive calibration jogs the servos: expected --port "
+                                 "PORT (device path, pyserial URL or 'sim')")
+            from hsa_cli.hardware.servos import open_servos
+
+            with open_servos(port, rig, RealClock()) as servos:
+                try:
+                    points = interactive_points(servos, rig, names, wanted, read_key,
+                                                fine_us=fine_us, coarse_us=coarse_us)
+                except KeyboardInterrupt:
+                    servos.stop(rig.on_interrupt)
+                    raise
+                servos.check_errors()
+
+    fits, cals = fits_and_calibrations(points, names, rig, margin_deg, keep_window)
+    write_rig_calibration(rig.text, out_path, cals, rig.source)
+
+    if json_out:
+        print_json({"out": str(out_path), "servos": {
+            n: {"pulse_at_0deg_us": cals[n].pulse_at_0deg_us, "us_per_deg": cals[n].us_per_deg,
+                "pulse_min_us": cals[n].pulse_min_us, "pulse_max_us": cals[n].pulse_max_us,
+                "theta_deg": fits[n].theta_deg, "pulse_us": fits[n].pulse_us,
+                "residuals_us": fits[n].residuals_us} for n in names}})
+        return
+    from rich.table import Table
+
+    table = Table("servo", "points", "pulse at 0 deg (us)", "us per deg", "window (us)",
+                  "residual rms / max (us)")
+    for n in names:
+        f, c = fits[n], cals[n]
+        res = (f"{f.rms_residual_us:.3f} / {f.max_abs_residual_us:.3f}" if f.n_points > 2
+               else "- (2 points: exact)")
+        table.add_row(n, str(f.n_points), f"{c.pulse_at_0deg_us:.3f}", f"{c.us_per_deg:.5f}",
+                      f"{c.pulse_min_us:g}..{c.pulse_max_us:g}", res)
+    console.print(table)
+    console.print(f"wrote the calibration of {', '.join(names)} to {out_path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("calibrate")(calibrate)
+
+
+__all__ = ["CalibrationAborted", "interactive_points", "read_key_tty",
+           "reference_points", "register", "sim_reference"]
