@@ -1,0 +1,473 @@
+"""The project's own NatNet client: a ``MocapSource`` over OptiTrack Motive's UDP stream.
+
+    with NatNetClient.from_url("natnet://192.168.1.10?mode=unicast") as mocap:
+        mocap.require_bodies(["base", "platform"])
+        frames = mocap.poll(timeout_s=0.1)
+
+URL: ``natnet://SERVER?local=IP&mode=unicast|multicast&group=239.255.42.99&command_port=1510&data_port=1511``
+(defaults as shown, ``local`` defaults to any interface, multicast is Motive's default).
+
+Connection: CONNECT -> SERVERINFO (application, NatNet version, clock frequency; the parser
+follows the server's version), REQUEST_MODELDEF -> MODELDEF (rigid-body names <-> ids,
+requested again when a frame says "tracked models changed" or carries an unknown id).
+A background thread receives datagrams into a queue. In unicast Motive sends frames to the
+client's command socket and forgets clients that fall silent, so KEEPALIVE is sent
+periodically from that socket; in multicast the data socket joins the group on the data port.
+
+Frames come out of ``poll`` as ``MocapFrame`` with bodies keyed by name; ``host_time_s`` is the
+injected clock at receipt, ``motive_time_s`` the frame's own timestamp. ``stats`` counts
+frames, frames lost (gaps in frame numbers, queue overflow), malformed packets (a NatNet id
+whose body does not parse) and foreign packets (not NatNet at all). Socket deadlines use the
+wall clock (``time.monotonic``) because the network runs in real time whatever clock is
+injected for timestamps.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import ipaddress
+import selectors
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from urllib.parse import parse_qsl, urlsplit
+
+from hsa_cli.errors import InputError, MocapError
+from hsa_cli.hardware import natnet_packets as P
+from hsa_cli.mocap import BodyPose, MocapFrame, MocapStats
+from hsa_cli.sim.clock import Clock, RealClock
+
+DEFAULT_GROUP = "239.255.42.99"
+DEFAULT_COMMAND_PORT = 1510
+DEFAULT_DATA_PORT = 1511
+_URL_KEYS = ("local", "mode", "group", "command_port", "data_port")
+_RESEND_S = 0.25  # CONNECT / REQUEST_MODELDEF are UDP: resend until answered
+_MODELDEF_RETRY_S = 0.5  # after "tracked models changed", at most two requests per second
+
+
+@dataclass(frozen=True, slots=True)
+class NatNetUrl:
+    """A parsed natnet:// URL (``local`` "" means any interface)."""
+
+    server: str
+    local: str = ""
+    mode: str = "multicast"
+    group: str = DEFAULT_GROUP
+    command_port: int = DEFAULT_COMMAND_PORT
+    data_port: int = DEFAULT_DATA_PORT
+
+    @property
+    def unicast(self) -> bool:
+        return self.mode == "unicast"
+
+
+def parse_natnet_url(url: str) -> NatNetUrl:
+    """Parse and check a natnet:// URL; InputError naming the part that is wrong."""
+    form = "natnet://SERVER?local=IP&mode=unicast|multicast&group=IP&command_port=N&data_port=N"
+    try:
+        parts = urlsplit(url)
+    except ValueError as exc:
+        raise InputError(f"mocap URL {url!r} is not a URL ({exc}); expected {form}") from exc
+    if parts.scheme != "natnet":
+        raise InputError(f"mocap URL {url!r} must start with natnet://; expected {form}")
+    server = parts.hostname or ""
+    if not server:
+        raise InputError(f"mocap URL {url!r} has no server address; expected {form}")
+    if parts.port is not None or parts.path not in ("", "/"):
+        raise InputError(
+            f"mocap URL {url!r}: give ports as command_port=/data_port= options, not in the "
+            "address or path"
+        )
+    opts: dict[str, str] = {}
+    for key, value in parse_qsl(parts.query, keep_blank_values=True):
+        if key not in _URL_KEYS:
+            raise InputError(
+                f"mocap URL {url!r}: unknown option {key!r} (expected {', '.join(_URL_KEYS)})"
+            )
+        if key in opts:
+            raise InputError(f"mocap URL {url!r}: option {key!r} given twice")
+        opts[key] = value
+    mode = opts.get("mode", "multicast")
+    if mode not in ("unicast", "multicast"):
+        raise InputError(f"mocap URL {url!r}: mode={mode!r} must be unicast or multicast")
+    local = opts.get("local", "")
+    if local:
+        try:
+            ipaddress.IPv4Address(local)
+        except ValueError as exc:
+            raise InputError(f"mocap URL {url!r}: local={local!r} is not an IPv4 address") from exc
+    group = opts.get("group", DEFAULT_GROUP)
+    try:
+        ok = ipaddress.IPv4Address(group).is_multicast
+    except ValueError:
+        ok = False
+    if not ok:
+        raise InputError(
+            f"mocap URL {url!r}: group={group!r} is not an IPv4 multicast address (224.0.0.0/4)"
+        )
+    ports = {}
+    for key, default in (("command_port", DEFAULT_COMMAND_PORT), ("data_port", DEFAULT_DATA_PORT)):
+        raw = opts.get(key, str(default))
+        try:
+            port = int(raw)
+        except ValueError:
+            port = -1
+        if not 1 <= port <= 65535:
+            raise InputError(f"mocap URL {url!r}: {key}={raw!r} is not a port number 1-65535")
+        ports[key] = port
+    return NatNetUrl(server, local, mode, group, ports["command_port"], ports["data_port"])
+
+
+class NatNetClient:
+    """NatNet client implementing ``hsa_cli.mocap.MocapSource``.
+
+    ``NatNetClient(config, ...)`` only stores settings; ``connect()`` (or ``from_url``, or
+    ``with``) opens sockets, does the handshake and starts the receiver thread.
+    """
+
+    def __init__(
+        self,
+        config: NatNetUrl,
+        *,
+        clock: Clock | None = None,
+        timeout_s: float = 3.0,
+        keepalive_interval_s: float = 1.0,
+        max_queue: int = 100_000,
+    ) -> None:
+        self.config = config
+        self.clock: Clock = clock or RealClock()
+        self.timeout_s = float(timeout_s)
+        self.keepalive_interval_s = float(keepalive_interval_s)
+        self.stats = MocapStats()
+        self.server_info: P.ServerInfo | None = None
+        self.model_def: P.ModelDef | None = None
+        self.warnings: list[str] = []
+        self.last_malformed: str | None = None  # reason of the latest malformed packet
+        self.keepalives_sent = 0
+        self.modeldef_requests = 0
+        self.overflowed_frames = 0
+
+        self._server_addr: tuple[str, int] | None = None
+        self._version: tuple[int, int] | None = None
+        self._names_by_id: dict[int, str] = {}
+        self._queue: deque[MocapFrame] = deque()
+        self._max_queue = max_queue
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._got_info = threading.Event()
+        self._got_model = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._cmd_sock: socket.socket | None = None
+        self._data_sock: socket.socket | None = None
+        self._last_frame_number: int | None = None
+        self._next_keepalive_s = 0.0
+        self._modeldef_wanted = False
+        self._last_modeldef_request_s = -1e9
+        self._fatal: str | None = None
+        self._closed = False
+        self._connected = False
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_url(
+        cls, url: str, clock: Clock | None = None, timeout_s: float = 3.0, **kwargs: object
+    ) -> NatNetClient:
+        """Parse ``url``, connect and return a streaming client (MocapError if no server)."""
+        return cls(parse_natnet_url(url), clock=clock, timeout_s=timeout_s, **kwargs).connect()  # type: ignore[arg-type]
+
+    def connect(self) -> NatNetClient:
+        if self._closed:
+            raise MocapError("NatNet client is closed; create a new one")
+        if self._connected:
+            return self
+        cfg = self.config
+        try:
+            server_ip = socket.gethostbyname(cfg.server)
+        except OSError as exc:
+            raise InputError(
+                f"mocap URL: cannot resolve NatNet server {cfg.server!r} ({exc})"
+            ) from exc
+        self._server_addr = (server_ip, cfg.command_port)
+        try:
+            self._open_sockets()
+            self._thread = threading.Thread(
+                target=self._receive_loop, name="natnet-client", daemon=True
+            )
+            self._thread.start()
+            self._handshake()
+        except BaseException:
+            self.close()
+            raise
+        self._connected = True
+        return self
+
+    def _open_sockets(self) -> None:
+        cfg = self.config
+        cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._cmd_sock = cmd
+        try:
+            cmd.bind((cfg.local, 0))
+        except OSError as exc:
+            raise _bind_error(exc, cfg.local, 0, "command") from exc
+        cmd.setblocking(False)
+        if cfg.unicast:
+            return
+        data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._data_sock = data
+        # Several NatNet clients on one host share the data port, as NatNetLib allows.
+        data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            data.bind(("", cfg.data_port))
+        except OSError as exc:
+            raise _bind_error(exc, "", cfg.data_port, "data") from exc
+        mreq = socket.inet_aton(cfg.group) + socket.inet_aton(cfg.local or "0.0.0.0")
+        try:
+            data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        except OSError as exc:
+            raise MocapError(
+                f"cannot join multicast group {cfg.group} on interface {cfg.local or 'default'}: "
+                f"{exc.strerror or exc}; set local= to the interface facing Motive or use "
+                "mode=unicast"
+            ) from exc
+        data.setblocking(False)
+
+    def _handshake(self) -> None:
+        cfg = self.config
+        deadline = time.monotonic() + self.timeout_s
+        connect_pkt = P.build_connect(P.ConnectRequest("hsa", (0, 1, 0, 0), (4, 2, 0, 0)))
+        while not self._got_info.is_set():
+            self._check_fatal()
+            if time.monotonic() >= deadline:
+                raise MocapError(
+                    f"no NatNet server answered at {cfg.server}:{cfg.command_port} within "
+                    f"{self.timeout_s:g} s (is Motive streaming, in {cfg.mode} mode, and is "
+                    f"local={cfg.local or 'any'} the interface facing it?)"
+                )
+            self._send(connect_pkt)
+            self._got_info.wait(min(_RESEND_S, max(deadline - time.monotonic(), 0.0)))
+        info = self.server_info
+        assert info is not None
+        while not self._got_model.is_set():
+            self._check_fatal()
+            if time.monotonic() >= deadline:
+                raise MocapError(
+                    f"NatNet server {info.app_name} at {cfg.server}:{cfg.command_port} sent "
+                    f"SERVERINFO but no MODELDEF within {self.timeout_s:g} s"
+                )
+            self._request_modeldef()
+            self._got_model.wait(min(_RESEND_S, max(deadline - time.monotonic(), 0.0)))
+
+    # ------------------------------------------------------------------ MocapSource
+
+    def poll(self, timeout_s: float = 0.0) -> list[MocapFrame]:
+        """Frames received since the last call, oldest first; waits up to ``timeout_s`` for
+        at least one. MocapError if the receiver stopped on an error."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        with self._cond:
+            while not self._queue and not self._closed and self._fatal is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._cond.wait(remaining)
+            frames = list(self._queue)
+            self._queue.clear()
+        self._check_fatal()
+        return frames
+
+    def body_names(self) -> list[str]:
+        """Rigid-body names in the server's MODELDEF, by id."""
+        return [self._names_by_id[i] for i in sorted(self._names_by_id)]
+
+    def require_bodies(self, names: list[str] | tuple[str, ...]) -> None:
+        """MocapError naming any of ``names`` absent from MODELDEF, listing those present."""
+        present = self.body_names()
+        missing = [n for n in names if n not in present]
+        if missing:
+            which = ", ".join(repr(n) for n in missing)
+            raise MocapError(
+                f"rigid bod{'y' if len(missing) == 1 else 'ies'} {which} not in the NatNet "
+                f"server's MODELDEF (present: {', '.join(present) or 'none'}); create "
+                "it in Motive or fix the body names in the rig config"
+            )
+
+    @property
+    def natnet_version(self) -> tuple[int, int] | None:
+        return self._version
+
+    def close(self) -> None:
+        """Stop the receiver, say DISCONNECT (unicast), close sockets. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._connected and self.config.unicast:
+            self._send(P.build_disconnect())
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        for s in (self._cmd_sock, self._data_sock):
+            if s is not None:
+                s.close()
+        with self._cond:
+            self._cond.notify_all()
+
+    def __enter__(self) -> NatNetClient:
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # ------------------------------------------------------------------ receiver
+
+    def _send(self, packet: bytes) -> None:
+        if self._cmd_sock is None or self._server_addr is None:
+            return
+        with contextlib.suppress(OSError):  # UDP: a failed send looks like a lost datagram
+            self._cmd_sock.sendto(packet, self._server_addr)
+
+    def _request_modeldef(self) -> None:
+        self._last_modeldef_request_s = time.monotonic()
+        self.modeldef_requests += 1
+        self._send(P.build_request_modeldef())
+
+    def _check_fatal(self) -> None:
+        if self._fatal is not None:
+            raise MocapError(self._fatal)
+
+    def _receive_loop(self) -> None:
+        sel = selectors.DefaultSelector()
+        try:
+            for s in (self._cmd_sock, self._data_sock):
+                if s is not None:
+                    sel.register(s, selectors.EVENT_READ)
+            while not self._stop.is_set():
+                for key, _ in sel.select(timeout=0.05):
+                    self._drain(key.fileobj)  # type: ignore[arg-type]
+                self._housekeeping()
+        except Exception as exc:  # noqa: BLE001 - reported to the caller through poll()
+            self._fatal = f"NatNet receiver stopped: {type(exc).__name__}: {exc}"
+            with self._cond:
+                self._cond.notify_all()
+        finally:
+            sel.close()
+
+    def _drain(self, sock: socket.socket) -> None:
+        for _ in range(1000):  # bounded, so housekeeping (KEEPALIVE) still runs under a flood
+            try:
+                data, _addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                if self._stop.is_set():
+                    return
+                continue  # e.g. ICMP port unreachable reported on the socket: keep going
+            self._handle(data, self.clock.now())
+
+    def _housekeeping(self) -> None:
+        now = time.monotonic()
+        if self.config.unicast and self._got_info.is_set() and now >= self._next_keepalive_s:
+            self._send(P.build_keepalive())
+            self.keepalives_sent += 1
+            self._next_keepalive_s = now + self.keepalive_interval_s
+        if self._modeldef_wanted and now - self._last_modeldef_request_s >= _MODELDEF_RETRY_S:
+            self._request_modeldef()
+
+    def _handle(self, data: bytes, host_time_s: float) -> None:
+        msg_id = P.peek_message_id(data)
+        if msg_id is None or msg_id not in P.MESSAGE_NAMES:
+            self.stats.foreign_packets += 1
+            return
+        if msg_id in (P.NAT_FRAMEOFDATA, P.NAT_MODELDEF) and self._version is None:
+            return  # before SERVERINFO the layout is unknown; Motive resends both anyway
+        try:
+            msg = P.parse_message(data, self._version or (4, 1))
+        except P.NatNetParseError as exc:
+            self.stats.malformed_packets += 1
+            self.last_malformed = f"{P.MESSAGE_NAMES[msg_id]}: {exc}"
+            return
+        if msg.message_id == P.NAT_FRAMEOFDATA:
+            self._on_frame(msg.body, host_time_s)  # type: ignore[arg-type]
+        elif msg.message_id == P.NAT_MODELDEF:
+            model: P.ModelDef = msg.body  # type: ignore[assignment]
+            self.model_def = model
+            self._names_by_id = model.body_names_by_id()
+            self._modeldef_wanted = False
+            self._got_model.set()
+        elif msg.message_id == P.NAT_SERVERINFO:
+            self._on_serverinfo(msg.body)  # type: ignore[arg-type]
+
+    def _on_serverinfo(self, info: P.ServerInfo) -> None:
+        v = P.version_tuple(info.natnet_version)
+        if v < (3, 0) or v[0] > 4:
+            self._fatal = (
+                f"NatNet server {info.app_name} {'.'.join(map(str, info.app_version))} streams "
+                f"NatNet {v[0]}.{v[1]}; this client reads 3.0 to 4.2 (update Motive, or set "
+                "its streaming bitstream version)"
+            )
+        else:
+            self._version = min(v, (4, 2)) if v[0] == 4 else v  # later 4.x: 4.2's layout
+        if not self.config.unicast and info.multicast and info.multicast_group != self.config.group:
+            self.warnings.append(
+                f"Motive streams to multicast group {info.multicast_group}, "
+                f"URL says {self.config.group}"
+            )
+        self.server_info = info
+        self._got_info.set()
+        with self._cond:
+            self._cond.notify_all()
+
+    def _on_frame(self, f: P.FrameOfData, host_time_s: float) -> None:
+        if not self._got_model.is_set():
+            return  # names not known yet: frames before MODELDEF are not handed out
+        last = self._last_frame_number
+        if last is not None:
+            if f.frame_number == last:
+                return  # duplicate (unicast and multicast both delivering)
+            if f.frame_number > last + 1:
+                self.stats.dropped_frames += f.frame_number - last - 1
+        self._last_frame_number = f.frame_number
+        if f.tracked_models_changed:
+            self._modeldef_wanted = True
+        bodies: dict[str, BodyPose] = {}
+        for rb in f.rigid_bodies:
+            name = self._names_by_id.get(rb.body_id)
+            if name is None:
+                name = f"body_{rb.body_id}"
+                self._modeldef_wanted = True
+            valid = rb.tracking_valid
+            if not valid:
+                self.stats.untracked_samples += 1
+            bodies[name] = BodyPose(
+                name, rb.body_id, rb.position_m, rb.quat_xyzw, valid, rb.mean_error_m
+            )
+        frame = MocapFrame(f.frame_number, f.timestamp_s, host_time_s, bodies)
+        self.stats.frames += 1
+        with self._cond:
+            if len(self._queue) >= self._max_queue:
+                self._queue.popleft()  # the consumer is not keeping up: lose the oldest
+                self.overflowed_frames += 1
+                self.stats.dropped_frames += 1
+            self._queue.append(frame)
+            self._cond.notify_all()
+
+
+def _bind_error(exc: OSError, host: str, port: int, which: str) -> HsaErrorType:
+    where = f"{host or 'any interface'}:{port}"
+    if exc.errno == errno.EADDRINUSE:
+        return MocapError(
+            f"NatNet {which} port {port} on {where} is in use by another program (another "
+            "NatNet client or Motive itself on this machine?); close it or choose another port"
+        )
+    if exc.errno == errno.EADDRNOTAVAIL:
+        return InputError(f"mocap URL: local={host} is not an address of this machine")
+    return MocapError(f"cannot open NatNet {which} socket on {where}: {exc.strerror or exc}")
+
+
+HsaErrorType = MocapError | InputError
