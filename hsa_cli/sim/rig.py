@@ -38,6 +38,8 @@ from hsa_cli.sim.twin import MocapModel, Twin
 # Frames kept for a consumer that does not poll (about two minutes at 120 Hz); older ones
 # are dropped and counted, like a socket buffer overflowing.
 MAX_QUEUED_FRAMES = 15_000
+# Re-read the emulator's outputs at least this often even when no byte arrived (ticks).
+REREAD_TICKS = 12
 
 
 class _TickClock:
@@ -120,6 +122,10 @@ class SimRig:
         self._ticks = 0
         self._frames = 0  # next frame index to expose
         self._pending: collections.deque[MocapFrame] = collections.deque()
+        self._pulses = [0.0] * 4
+        self._rx_seen = -1
+        self._ramping = True
+        self._read_tick = 0
         self._closed = False
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -180,8 +186,7 @@ class SimRig:
                             break
                         if self.fast:
                             view.override = t_tick
-                        pulses = [emu.position_us(c) for c in chans]
-                        twin.step(tdt, pulses)
+                        twin.step(tdt, self._read_pulses(emu, chans))
                         self._ticks += 1
                     else:
                         if t_frame > t_to_s:
@@ -192,6 +197,22 @@ class SimRig:
                 view.override = None
             if self._pending:
                 self._cond.notify_all()
+
+    def _read_pulses(self, emu: Any, chans: tuple[int, ...]) -> list[float]:
+        """The emulator's output pulses now. Reading four channels costs more than the rest
+        of a tick, so it is skipped while nothing can have changed them: no byte arrived,
+        no ramp is running, and less than REREAD_TICKS since the last read (a bound for
+        changes without bytes, e.g. injected errors sending channels home)."""
+        rx = len(emu.rx_log)
+        if (rx == self._rx_seen and not self._ramping
+                and self._ticks - self._read_tick < REREAD_TICKS):
+            return self._pulses
+        pulses = [emu.position_us(c) for c in chans]
+        self._ramping = pulses != self._pulses or emu.moving
+        self._pulses = pulses
+        self._rx_seen = rx
+        self._read_tick = self._ticks
+        return pulses
 
     def _expose(self, index: int, t_frame_s: float) -> None:
         sample = self.mocap_model.sample(index, self.twin)

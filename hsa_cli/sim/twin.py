@@ -126,12 +126,14 @@ class EquilibriumError(InputError):
 
 def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
                       start: tuple[float, float, float] | None = None,
+                      com_mm: tuple[float, float, float] | None = None,
                       tol: float = 1e-10, max_iter: int = 30, accept: float = 0.0
                       ) -> tuple[float, float, float]:
     """Configuration (a, b, sigma) = (s kappa_x, s kappa_y, s) minimising the energy.
 
     free_mm, stiffness_n_per_mm: 4 floats (A, B, C, D). Newton with the analytic Hessian,
     warm-started from ``start`` (typically the previous solution): 1-3 iterations per call.
+    ``com_mm`` overrides ``geo.com_mm`` (the twin rotates it by the twist each tick).
     Units: a, b dimensionless (they are kappa*s components, radians), sigma in mm.
     Stops when a step is below ``tol`` (sigma: 100 tol), or, with ``accept`` > 0, after any
     step smaller than ``accept`` mm in sigma and ``accept``/100 in a, b: the energy is
@@ -143,7 +145,7 @@ def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
     bx0, bx1, bx2, bx3 = geo.bx_mm
     by0, by1, by2, by3 = geo.by_mm
     W = geo.weight_n
-    cx, cy, h = geo.com_mm
+    cx, cy, h = geo.com_mm if com_mm is None else com_mm
     Kb = geo.bending_n_mm2
     # Elastic sums depend on k only: the elastic part of the Hessian is constant.
     S0 = k0 + k1 + k2 + k3
@@ -461,11 +463,12 @@ class Twin:
             F[j] += (yj - F[j]) * c
         self.time_s += dt_s
         Fs = self._F_solved
+        ts = self._th_solved
         tol = self._tol
+        # a shaft move changes stiffness; a tol-sized angle change is far below anything seen
         if (abs(F[0] - Fs[0]) > tol or abs(F[1] - Fs[1]) > tol or abs(F[2] - Fs[2]) > tol
-                or abs(F[3] - Fs[3]) > tol or abs(th[0] - self._th_solved[0]) > tol
-                or abs(th[1] - self._th_solved[1]) > tol or abs(th[2] - self._th_solved[2]) > tol
-                or abs(th[3] - self._th_solved[3]) > tol):
+                or abs(F[3] - Fs[3]) > tol or th[0] != ts[0] or th[1] != ts[1]
+                or th[2] != ts[2] or th[3] != ts[3]):
             self._resolve()
 
     def settle_to_pulses(self, pulse_us) -> None:
@@ -485,17 +488,19 @@ class Twin:
     def _resolve(self) -> None:
         F = tuple(self.free_mm)
         th = tuple(self.theta_deg)
-        k = self._stiffness(th)
-        psi = self._twist_rad_per_mm * sum(
-            h * (f - f0) for h, f, f0 in zip(HANDEDNESS, F, self._free_ref, strict=True))
+        g = self._gain
+        k0 = self.k0_n_per_mm
+        k = (k0[0] * (1.0 + g * th[0]), k0[1] * (1.0 + g * th[1]),
+             k0[2] * (1.0 + g * th[2]), k0[3] * (1.0 + g * th[3]))
+        r = self._free_ref
+        # net free-length imbalance of the two handed pairs twists the platform
+        psi = self._twist_rad_per_mm * ((F[0] - r[0]) - (F[1] - r[1]) + (F[2] - r[2])
+                                        - (F[3] - r[3]))
         cz, sz = math.cos(psi), math.sin(psi)
-        cx, cy, cz_ = self._com_p
-        geo = self.geometry
-        com = (cz * cx - sz * cy, sz * cx + cz * cy, cz_)
-        if com != geo.com_mm:
-            geo = self.geometry = Geometry(geo.bx_mm, geo.by_mm, geo.weight_n, com,
-                                           geo.bending_n_mm2)
-        self._q = solve_equilibrium(F, k, geo, self._q, accept=self._accept)
+        cx, cy, h = self._com_p
+        com = (cz * cx - sz * cy, sz * cx + cz * cy, h)
+        self._com = com
+        self._q = solve_equilibrium(F, k, self.geometry, self._q, com, accept=self._accept)
         self._psi = psi
         self._F_solved = F
         self._th_solved = th
@@ -504,6 +509,11 @@ class Twin:
         self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi)
 
     # -- ground truth -----------------------------------------------------------------
+    @property
+    def com_mm(self) -> tuple[float, float, float]:
+        """Centre of mass in P (mm) as the last solve used it (rotated by the twist)."""
+        return self._com
+
     @property
     def configuration(self) -> tuple[float, float, float, float]:
         """(a, b, sigma_mm, psi_rad) of the current equilibrium."""

@@ -85,7 +85,8 @@ def test_hot_path_stays_on_the_equilibrium(cfg):
     for _ in range(90):  # mid-transient: servos slewing, creep running
         twin.step(1 / 120, pulses)
     a, b, s, _ = twin.configuration
-    ref = solve_equilibrium(twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry)
+    ref = solve_equilibrium(twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry,
+                            com_mm=twin.com_mm)
     np.testing.assert_allclose((a, b, s), ref, atol=1e-6)
 
 
