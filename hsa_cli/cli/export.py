@@ -1,0 +1,64 @@
+"""``hsa export csv REC.mcap -o FILE.csv``: a recording as the samples table (DESIGN.md).
+
+One row per platform sample that has a base sample at the same time, both tracked, and
+lies inside the servo time range; servo angles linearly interpolated to the sample time.
+mm and quaternions x y z w; ``time_s`` in epoch seconds. ``state`` is added for sweep
+recordings (rows inside a settled state's window), ``speed_rpm`` when servo targets carry
+a speed. See docs/recording-format.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+
+export_app = typer.Typer(name="export", help="Export a recording to another format "
+                         "(`hsa export csv REC.mcap -o FILE.csv`).", no_args_is_help=True,
+                         add_completion=False)
+
+
+@export_app.command("csv")
+def export_csv(
+    recording: Annotated[Path, typer.Argument(help="Recording (.mcap) to export.",
+                                              show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="CSV file to write (samples "
+                                      "table: mm, quaternions, epoch seconds).",
+                                      show_default=False)],
+    config: ConfigOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Write the samples table: one row per motion-capture sample, servo angles
+    interpolated to it; base/platform bodies from the rig (--config, else the rig attached
+    to the recording)."""
+    from hsa_cli.recording import read_recording
+    from hsa_cli.recording.csv_table import export_samples_csv, rig_for_recording
+
+    rec = read_recording(recording)
+    rig = rig_for_recording(rec, config)
+    rep = export_samples_csv(rec, out, rig.base_body, rig.platform_body)
+    result = {"input": str(recording), "output": str(out), "rows": rep.rows,
+              "columns": list(rep.columns), "left_out": {
+                  "outside_servo_range": rep.outside_servo_range,
+                  "not_tracked": rep.not_tracked, "unpaired": rep.unpaired},
+              "base_body": rig.base_body, "platform_body": rig.platform_body,
+              "recovered": rec.recovered is not None}
+    if json_out:
+        print_json(result)
+        return
+    console.print(f"wrote {rep.rows} rows to {out} (bodies {rig.base_body}/"
+                  f"{rig.platform_body})")
+    left = result["left_out"]
+    if any(left.values()):
+        console.print(f"left out: {left['outside_servo_range']} outside the servo time range, "
+                      f"{left['not_tracked']} not tracked, {left['unpaired']} without a "
+                      "base sample")
+    if rec.recovered is not None:
+        console.print(f"note: input was not finished ({rec.recovered.describe()})")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(export_app, name="export")

@@ -1,0 +1,158 @@
+"""CSV samples table: export interpolation and left-out rows, import with states, errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hsa_cli.errors import RecordingError
+from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.model import load_rig
+from hsa_cli.recording import RecordingWriter, read_recording
+from hsa_cli.recording.csv_table import (
+    HEADER,
+    export_samples_csv,
+    import_samples_csv,
+    read_samples_csv,
+)
+from hsa_cli.recording.summary import sweep_state_summary
+from hsa_cli.sim.clock import FastClock
+
+T0 = 1_767_225_600.0
+
+
+def make_recording(path, n=200, rate_hz=100.0, servo_every=4, states=True, untracked=()):
+    """A recording like a sweep's: two bodies at ``rate_hz``, servo states every
+    ``servo_every`` frames starting at frame 2 (so frames 0..1 precede the servo data),
+    servo angle A ramping 0.5 deg per frame, and two settled sweep states."""
+    clock = FastClock(T0)
+    rig = load_rig()
+    with RecordingWriter(path, rig=rig, clock=clock, simulated=True, seed=1,
+                         command="test") as w:
+        for i in range(n):
+            t = T0 + i / rate_hz
+            clock.advance_to(t)
+            w.write_mocap_frame(MocapFrame(i, i / rate_hz, t, {
+                "base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+                "platform": BodyPose("platform", 2, (0.001 * i, 0.0, 0.12),
+                                     (0.0, 0.0, 0.0, 1.0), i not in untracked, 1e-4)}))
+            if i >= 2 and (i - 2) % servo_every == 0:
+                th = [0.5 * i, 10.0, 20.0, 30.0]
+                w.write_servo_state(t, th, [1500 + x for x in th], False)
+        if states:
+            rec_clock_end = T0 + (n - 1) / rate_hz
+            for idx, (a, b) in enumerate([(10, 40), (100, 150)]):
+                from hsa_cli.recording import PoseArrays
+                k = np.arange(a, b)
+                pa = PoseArrays(T0 + k / rate_hz, k / rate_hz, k, np.zeros((len(k), 3)),
+                                np.tile([0, 0, 0, 1.0], (len(k), 1)), np.ones(len(k), bool),
+                                np.zeros(len(k)))
+                w.write_sweep_state(sweep_state_summary(
+                    idx, [0, 0, 0, 0], pa, pa, t_settled_s=T0 + a / rate_hz,
+                    t_end_s=T0 + (b - 1) / rate_hz), time_s=rec_clock_end)
+    return path
+
+
+def test_export_interpolates_and_leaves_out(tmp_path):
+    rec = read_recording(make_recording(tmp_path / "r.mcap", untracked={50, 51}))
+    out = tmp_path / "r.csv"
+    rep = export_samples_csv(rec, out, "base", "platform")
+    lines = out.read_text().splitlines()
+    assert lines[0].split(",") == [*HEADER, "state"]
+    # servo data spans frames 2..198; frames 0, 1 and 199 are outside; 50, 51 untracked
+    assert rep.outside_servo_range == 3 and rep.not_tracked == 2 and rep.unpaired == 0
+    assert rep.rows == 200 - 5 == len(lines) - 1
+    cols = read_samples_csv(out)
+    frames = np.round((cols["time_s"] - T0) * 100).astype(int)
+    assert 50 not in frames and 0 not in frames and 199 not in frames
+    # theta_A = 0.5 deg per frame exactly, also between servo samples (linear interpolation)
+    # (float64 epoch seconds resolve ~0.24 us, hence 1e-4 deg)
+    np.testing.assert_allclose(cols["theta_A_deg"], 0.5 * frames, atol=1e-4)
+    np.testing.assert_allclose(cols["platform_x_mm"], frames * 1.0, atol=1e-5)
+    np.testing.assert_allclose(cols["platform_z_mm"], 120.0)
+    st = cols["state"]
+    assert set(st[(frames >= 10) & (frames < 40)]) == {0}
+    assert set(st[(frames >= 100) & (frames < 150)]) == {1}
+    assert set(st[(frames > 40) & (frames < 100)]) == {-1}
+
+
+def test_export_needs_servo_data(tmp_path):
+    p = tmp_path / "n.mcap"
+    with RecordingWriter(p, clock=FastClock()) as w:
+        w.write_mocap_frame(MocapFrame(0, 0, T0, {
+            "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
+            "platform": BodyPose("platform", 2, (0, 0, 0), (0, 0, 0, 1))}))
+    with pytest.raises(RecordingError, match="no /servo/state"):
+        export_samples_csv(read_recording(p), tmp_path / "x.csv", "base", "platform")
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_round_trip_import(tmp_path):
+    rec = read_recording(make_recording(tmp_path / "r.mcap"))
+    csv_path = tmp_path / "r.csv"
+    export_samples_csv(rec, csv_path, "base", "platform")
+    rig = load_rig()
+    out = tmp_path / "back.mcap"
+    rep = import_samples_csv(csv_path, out, rig)
+    assert rep.states == 2
+    back = read_recording(out)
+    assert back.recovered is None and back.metadata["source"] == "csv import"
+    p = back.pose("platform")
+    assert len(p) == rep.rows == 197
+    np.testing.assert_allclose(p.position_m[:, 0], rec.pose("platform").position_m[2:199, 0],
+                               atol=1e-9)
+    np.testing.assert_allclose(p.time_s, rec.pose("platform").time_s[2:199], atol=1e-6)
+    s = back.servo_state
+    np.testing.assert_allclose(s.theta_deg[:, 0], 0.5 * np.arange(2, 199), atol=1e-4)
+    np.testing.assert_allclose(s.pulse_us[:, 0], rig.servos[0].pulse_from_theta(
+        s.theta_deg[:, 0]))
+    states = back.sweep_states
+    assert [x["index"] for x in states] == [0, 1]
+    assert states[0]["n_samples"] == 30 and states[1]["n_samples"] == 50
+    assert states[0]["status"] == "settled"
+    np.testing.assert_allclose(states[1]["platform"]["position_m"],
+                               [np.mean(np.arange(100, 150)) * 1e-3, 0, 0.12], atol=1e-9)
+
+
+def _write_csv(tmp_path, text):
+    p = tmp_path / "in.csv"
+    p.write_text(text)
+    return p
+
+
+GOOD_ROW = "1.0,0,0,0,0,0,0,0,0,0,0,1,0,0,120,0,0,0,1"
+
+
+@pytest.mark.parametrize("text,match", [
+    ("", "empty file"),
+    (",".join(HEADER[:-2]) + "\n" + GOOD_ROW + "\n", "missing column.*platform_qz, platform_qw"),
+    (",".join(HEADER) + "\n", "no data rows"),
+    (",".join(HEADER) + "\n" + GOOD_ROW + "\n" + GOOD_ROW.replace("0,0,0,0,0,0", "0,abc,0,0,0,0", 1)
+     + "\n", r"line 3, column theta_A_deg: 'abc' is not a number"),
+    (",".join(HEADER) + "\n" + GOOD_ROW + ",7\n", "line 2 has 20 cells, expected 19"),
+    (",".join(HEADER) + "\n2.0" + GOOD_ROW[3:] + "\n" + GOOD_ROW + "\n",
+     "line 3, column time_s.*earlier"),
+    (",".join([*HEADER, "state"]) + "\n" + GOOD_ROW + ",1.5\n", "line 2, column state"),
+    (",".join(HEADER) + "\n" + "nan" + GOOD_ROW[3:] + "\n", "line 2, column time_s: 'nan'"),
+])
+def test_import_errors(tmp_path, text, match):
+    p = _write_csv(tmp_path, text)
+    out = tmp_path / "o.mcap"
+    with pytest.raises(RecordingError, match=match):
+        import_samples_csv(p, out, load_rig())
+    assert not out.exists() and not (tmp_path / "o.mcap.tmp").exists()
+
+
+def test_import_empty_pose_cells_are_untracked(tmp_path):
+    row2 = "2.0,0,0,0,0,,,,,,,,0,0,120,0,0,0,1"
+    p = _write_csv(tmp_path, ",".join([*HEADER, "speed_rpm"]) + "\n" + GOOD_ROW + ",3\n"
+                   + row2 + ",3\n")
+    out = tmp_path / "o.mcap"
+    import_samples_csv(p, out, load_rig())
+    rec = read_recording(out)
+    np.testing.assert_array_equal(rec.pose("base").tracking_valid, [True, False])
+    assert rec.pose("platform").tracking_valid.all()
+    assert rec.metadata["speed_rpm"] == "3.0"
+    assert not math.isnan(rec.pose("platform").position_m[1, 2])
