@@ -497,6 +497,8 @@ def render_report(data: SweepData, chosen: fitting.FitResult,
     t.add_row("all", "", _fmt(r.pooled_mean_mm), _fmt(r.pooled_sd_mm), _fmt(r.pooled_min_mm),
               _fmt(r.pooled_max_mm), _fmt(r.pooled_rms_mm))
     console.print(t)
+    console.print(f"condition number of the {chosen.structure} design: "
+                  f"{chosen.condition_number:.4g} (angles in deg and a column of ones)")
     t = Table(title="structures on all states (in-sample)")
     for col in ("structure", "params", "R^2 A", "R^2 B", "R^2 C", "R^2 D", "rms mm", "cond"):
         t.add_column(col, justify="right")

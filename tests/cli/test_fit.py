@@ -92,3 +92,317 @@ def test_fit_without_arguments_shows_both_forms():
     assert "hsa-length" in r.output and "recordings" in r.output
     r = run("fit", "--help")
     assert r.exit_code == 0 and "hsa-length" in r.output
+
+
+# ---------------------------------------------------------------------------------------
+# Synthetic sweep recordings (exact poses from known lengths through the kinematics)
+
+import itertools  # noqa: E402
+import tomllib  # noqa: E402
+
+from hsa_cli import fitting, kinematics  # noqa: E402
+from hsa_cli.mocap import BodyPose, MocapFrame  # noqa: E402
+from hsa_cli.model import Rig, load_model, load_rig  # noqa: E402
+from hsa_cli.recording import RecordingWriter  # noqa: E402
+
+
+def true_beta0() -> np.ndarray:
+    """Coupled, non-circulant and arc-consistent (lA + lC == lB + lD for every theta)."""
+    b = np.array([[0.124, 0.020, -0.010, 0.015],
+                  [0.030, 0.118, 0.025, -0.005],
+                  [-0.012, 0.018, 0.130, 0.022],
+                  [0.0, 0.0, 0.0, 0.0]])
+    b[3] = b[0] + b[2] - b[1]
+    return b
+
+
+BETA1 = np.array([121.8, 122.3, 122.2, 121.7])
+# 3^4 = 81 states keeps the files small (the writer validates every sweep-state message).
+GRID = np.array(list(itertools.product((0.0, 90.0, 180.0), repeat=4)))
+BASE_T_MM = np.array([120.0, -35.0, 40.0])
+ANG = 0.4  # base tilted about world x: observed_from_poses must undo it
+
+
+def base_rotation() -> np.ndarray:
+    c, s = np.cos(ANG), np.sin(ANG)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def world_poses(theta, beta0, beta1, d_mm):
+    """(base_pos_m (3,), base_q (4,), plat_pos_m (N, 3), plat_q (N, 4))."""
+    lengths = kinematics.lengths_from_angles(theta, beta0, beta1)
+    kappa, phi, s = kinematics.arc_from_lengths(lengths, d_mm)
+    r_w = base_rotation()
+    p = BASE_T_MM + kinematics.position_from_arc(kappa, phi, s) @ r_w.T
+    q = kinematics.quat_from_matrix(r_w[None] @ kinematics.rotation_from_arc(kappa, phi, s))
+    bq = kinematics.quat_from_matrix(r_w[None])[0]
+    return BASE_T_MM / 1000.0, bq, p / 1000.0, q
+
+
+def _body(name, i, pos, q, valid=True):
+    return BodyPose(name, i, tuple(float(v) for v in pos), tuple(float(v) for v in q), valid)
+
+
+def write_sweep(path: Path, *, theta=GRID, beta0=None, beta1=BETA1, rig: Rig | None = None,
+                attach_rig=True, status=None, valid_fraction=None, index_offset=0,
+                samples=4, summary_shift_m=0.0, metadata=None) -> Path:
+    """A sweep recording: per state `samples` mocap frames in its settled window plus the
+    hsa.SweepState summary. status / valid_fraction: {state number: value} overrides.
+    summary_shift_m moves the summary's platform position (not the raw samples) so that a
+    test can tell --raw from the summaries."""
+    rig = rig or load_rig()
+    beta0 = true_beta0() if beta0 is None else beta0
+    status = status or {}
+    valid_fraction = valid_fraction or {}
+    bp, bq, pp, pq = world_poses(theta, beta0, beta1, rig.d_mm)
+    t0 = 1_700_000_000.0
+    frame = 0
+    with RecordingWriter(path, rig=rig if attach_rig else None, command="test sweep",
+                         metadata=metadata or {}, simulated=True, seed=1,
+                         background_flush=False) as w:
+        for i, th in enumerate(theta):
+            ts = t0 + 2.0 * i
+            t_set, t_end = ts + 0.5, ts + 0.5 + 0.1 * (samples - 1)
+            for k in range(samples):
+                frame += 1
+                tk = t_set + 0.1 * k
+                w.write_mocap_frame(MocapFrame(frame, tk - t0, tk, {
+                    rig.base_body: _body(rig.base_body, 1, bp, bq),
+                    rig.platform_body: _body(rig.platform_body, 2, pp[i], pq[i])}))
+            w.write_servo_state(t_end, th, [1500.0] * 4, False)
+            vf = valid_fraction.get(i, 1.0)
+
+            def summ(pos, q, vf=vf):
+                return {"position_m": list(pos), "quat_xyzw": list(q),
+                        "position_sd_m": [0.0, 0.0, 0.0], "rotation_sd_rad": 0.0,
+                        "valid_fraction": vf}
+
+            st = status.get(i, "settled")
+            w.write_sweep_state({
+                "index": index_offset + i, "theta_deg": list(th), "status": st,
+                "reason": "" if st == "settled" else "did not settle", "attempts": 1,
+                "t_start_s": ts, "t_settled_s": t_set if st == "settled" else None,
+                "t_end_s": t_end, "n_samples": samples,
+                "base": summ(bp, bq), "platform": summ(pp[i] + summary_shift_m, pq[i])})
+    return path
+
+
+@pytest.fixture(scope="module")
+def default_sweep(tmp_path_factory):
+    """The noise-free 81-state sweep, written once for the tests that only read it."""
+    return write_sweep(tmp_path_factory.mktemp("sweep") / "sweep.mcap")
+
+
+def test_fit_recovers_known_beta0_from_recording_json(default_sweep):
+    rec = default_sweep
+    r = run("fit", rec, "--structure", "full", "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    for key in ("beta0_regression", "beta1_regression", "beta0", "beta1", "structure", "r2",
+                "residual_mm", "n_states"):
+        assert key in obj
+    assert "cv" not in obj
+    assert obj["structure"] == "full" and obj["n_states"] == 81
+    np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
+    np.testing.assert_allclose(obj["beta0_regression"], true_beta0(), atol=1e-6)
+    np.testing.assert_allclose(obj["beta1"], BETA1, atol=1e-4)
+    assert np.array(obj["beta0"]).shape == (4, 4) and len(obj["r2"]) == 4
+    assert set(obj["residual_mm"]) >= {"mean", "sd", "min", "max"}
+    assert max(abs(obj["residual_mm"]["min"]), abs(obj["residual_mm"]["max"])) < 1e-4
+    np.testing.assert_allclose(obj["r2"], 1.0, atol=1e-9)
+
+
+def _states(obj):
+    return obj["states"]
+
+
+def test_fit_paper_with_cv_writes_model_with_provenance(tmp_path, default_sweep):
+    import hashlib
+
+    rec = default_sweep
+    out = tmp_path / "model.toml"
+    r = run("fit", rec, "--cv", "4", "--out", out, "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    want0, want1 = fitting.symmetrise(true_beta0(), BETA1)
+    assert obj["structure"] == "paper"
+    np.testing.assert_allclose(obj["beta0"], want0, atol=1e-6)
+    np.testing.assert_allclose(obj["beta1"], want1, atol=1e-4)
+    cv = obj["cv"]
+    assert cv["k"] == 4 and sum(cv["fold_sizes"]) == 81
+    assert set(cv["structures"]) == {"paper", "full", "circulant", "uncoupled"}
+    assert cv["structures"]["full"]["position_mean_mm"] < 1e-4
+    assert cv["recommended"] == "full"  # the truth is coupled and not circulant
+
+    model = load_model(out)
+    np.testing.assert_allclose(model.beta0_mm_per_deg, want0, atol=1e-6)
+    assert model.hsa_spacing_mm == pytest.approx(43.68)
+    data = tomllib.loads(out.read_text())
+    prov = data["provenance"]
+    assert prov["structure"] == "paper"
+    assert prov["inputs"][0]["sha256"] == hashlib.sha256(rec.read_bytes()).hexdigest()
+    assert prov["states"]["used"] == 81 and "date_utc" in prov
+    fit = data["fit"]
+    assert fit["n_states"] == 81 and len(fit["r2"]) == 4
+    assert fit["cv"]["recommended"] == "full"
+    np.testing.assert_allclose(fit["beta0_regression_mm_per_deg"], true_beta0(), atol=1e-6)
+    assert not list(tmp_path.glob(".model.toml.*"))  # no temp file left behind
+
+
+def test_fit_report_tables(default_sweep):
+    rec = default_sweep
+    r = run("fit", rec, "--cv", "3", "--structure", "circulant")
+    assert r.exit_code == 0, r.output
+    for text in ("beta0,regression", "chosen: circulant", "R^2", "condition", "cond",
+                 "cross-validation", "recommended:", "nothing written"):
+        assert text in r.stdout, text
+
+
+def test_bad_and_untracked_states_are_left_out_and_counted(tmp_path):
+    rec = write_sweep(tmp_path / "sweep.mcap", status={3: "timeout", 7: "bad", 9: "timeout"},
+                      valid_fraction={10: 0.5, 11: 0.89, 12: 0.95})
+    r = run("fit", rec, "--structure", "full", "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    st = _states(obj)
+    assert st["not_settled"] == 3 and st["low_tracking"] == 2 and st["used"] == 76
+    assert st["by_status"] == {"settled": 78, "timeout": 2, "bad": 1}
+    assert obj["n_states"] == 76
+    np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
+    r = run("fit", rec, "--min-valid", "0.4", "--json")
+    assert _states(json.loads(r.stdout))["low_tracking"] == 0
+
+
+def test_resumed_sweep_later_file_wins(tmp_path):
+    # first file: states 0..49, the last ten timed out (the sweep was interrupted)
+    a = write_sweep(tmp_path / "a.mcap", theta=GRID[:50],
+                    status={i: "timeout" for i in range(40, 50)})
+    # resumed: re-records 40..80
+    b = write_sweep(tmp_path / "b.mcap", theta=GRID[40:], index_offset=40)
+    r = run("fit", a, b, "--structure", "full", "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    st = _states(obj)
+    assert st["records"] == 91 and st["duplicates_replaced"] == 10 and st["unique"] == 81
+    assert st["not_settled"] == 0 and st["used"] == 81
+    assert len(obj["inputs"]) == 2
+    np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
+    # the other order: the timed-out records win and are left out
+    obj = json.loads(run("fit", b, a, "--structure", "full", "--json").stdout)
+    assert _states(obj)["not_settled"] == 10 and _states(obj)["used"] == 71
+
+
+def test_raw_recomputes_states_from_samples(tmp_path):
+    rec = write_sweep(tmp_path / "sweep.mcap", summary_shift_m=0.002)
+    summ = json.loads(run("fit", rec, "--structure", "full", "--json").stdout)
+    assert np.max(np.abs(np.array(summ["beta1"]) - BETA1)) > 0.5  # the summaries are off
+    r = run("fit", rec, "--structure", "full", "--raw", "--json")
+    assert r.exit_code == 0, r.output
+    raw = json.loads(r.stdout)
+    assert raw["raw"] is True
+    np.testing.assert_allclose(raw["beta0"], true_beta0(), atol=1e-6)
+    np.testing.assert_allclose(raw["beta1"], BETA1, atol=1e-4)
+
+
+def test_recording_without_rig_uses_config(tmp_path):
+    text = load_rig().text.replace("hsa_spacing_mm = 43.68", "hsa_spacing_mm = 46.0")
+    rig_path = tmp_path / "rig46.toml"
+    rig_path.write_text(text)
+    rig46 = Rig.from_dict(tomllib.loads(text), str(rig_path), text)
+    rec = write_sweep(tmp_path / "sweep.mcap", rig=rig46, attach_rig=False)
+    good = json.loads(run("fit", rec, "--config", rig_path, "--structure", "full",
+                          "--json").stdout)
+    np.testing.assert_allclose(good["beta0"], true_beta0(), atol=1e-6)
+    assert "rig46.toml" in good["rig"]
+    wrong = json.loads(run("fit", rec, "--structure", "full", "--json").stdout)
+    assert not np.allclose(wrong["beta0"], true_beta0(), atol=1e-4)
+
+
+def test_recording_named_like_the_subcommand(tmp_path, monkeypatch, default_sweep):
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    shutil.copy(default_sweep, tmp_path / "hsa-length")
+    r = run("fit", "./hsa-length", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["n_states"] == 81
+    r = run("fit", "recordings", "hsa-length", "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["structure"] == "paper"
+    r = run("fit", "--json", str(tmp_path / "hsa-length"))  # options first, absolute path
+    assert r.exit_code == 0 and json.loads(r.stdout)["n_states"] == 81
+
+
+# ---------------------------------------------------------------------------------------
+# Bad inputs: exit 2, one line, nothing written
+
+
+def _refused(tmp_path, *args, match):
+    out = tmp_path / "out" / "model.toml"
+    out.parent.mkdir(exist_ok=True)
+    r = run("fit", *args, "--out", out)
+    assert r.exit_code == 2, r.output
+    assert match in r.output, r.output
+    assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
+    assert list(out.parent.iterdir()) == []
+    return r
+
+
+def test_mixed_rigs_refused(tmp_path):
+    text = load_rig().text.replace("us_per_deg = 0.64", "us_per_deg = 0.66", 1)
+    other = Rig.from_dict(tomllib.loads(text), "other.toml", text)
+    a = write_sweep(tmp_path / "a.mcap", theta=GRID[:40])
+    b = write_sweep(tmp_path / "b.mcap", theta=GRID[40:], index_offset=40, rig=other)
+    _refused(tmp_path, a, b, match="mixed rigs")
+    _refused(tmp_path, a, b, match="servos.A.us_per_deg")
+
+
+def test_same_index_other_angles_refused(tmp_path):
+    a = write_sweep(tmp_path / "a.mcap", theta=GRID[:20])
+    b = write_sweep(tmp_path / "b.mcap", theta=GRID[20:40])  # indices 0..19 again
+    _refused(tmp_path, a, b, match="expected the files of one (resumed) sweep")
+
+
+def test_too_few_states_refused(tmp_path):
+    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[:8], status={0: "bad", 1: "bad",
+                                                                    2: "timeout"})
+    _refused(tmp_path, rec, match="only 5 usable state")
+
+
+def test_servo_that_never_moves_refused(tmp_path):
+    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[GRID[:, 2] == 90.0])
+    _refused(tmp_path, rec, match="servo C never moves")
+
+
+def test_all_states_lost_refused(tmp_path):
+    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[:10],
+                      valid_fraction={i: 0.1 for i in range(10)})
+    _refused(tmp_path, rec, match="no usable states")
+
+
+def test_not_a_sweep_recording_refused(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    _refused(tmp_path, junk, match="junk.mcap")
+    log = tmp_path / "log.mcap"
+    with RecordingWriter(log, rig=load_rig(), command="test", background_flush=False) as w:
+        w.write_servo_state(1.0, [0.0] * 4, [1500.0] * 4, False)
+    _refused(tmp_path, log, match="no sweep-state messages")
+    _refused(tmp_path, tmp_path / "missing.mcap", match="no such file")
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (("--structure", "symmetric"), "--structure 'symmetric'"),
+    (("--cv", "1"), "--cv 1"),
+    (("--cv", "300"), "more folds than"),
+    (("--min-valid", "1.5"), "--min-valid 1.5"),
+])
+def test_bad_options_refused(tmp_path, args, match):
+    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[::5])
+    _refused(tmp_path, rec, *args, match=match)
+
+
+def test_out_in_missing_directory_refused(tmp_path):
+    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[::5])
+    r = run("fit", rec, "--out", tmp_path / "nodir" / "m.toml")
+    assert r.exit_code == 2 and "does not exist" in r.output
+    assert not (tmp_path / "nodir").exists()
