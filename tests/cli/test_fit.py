@@ -406,3 +406,27 @@ def test_out_in_missing_directory_refused(tmp_path):
     r = run("fit", rec, "--out", tmp_path / "nodir" / "m.toml")
     assert r.exit_code == 2 and "does not exist" in r.output
     assert not (tmp_path / "nodir").exists()
+
+
+def test_fit_a_recording_made_by_import_csv(tmp_path):
+    rig = load_rig()
+    bp, bq, pp, pq = world_poses(GRID, true_beta0(), BETA1, rig.d_mm)
+    head = ("time_s,theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,base_x_mm,base_y_mm,"
+            "base_z_mm,base_qx,base_qy,base_qz,base_qw,platform_x_mm,platform_y_mm,"
+            "platform_z_mm,platform_qx,platform_qy,platform_qz,platform_qw,state")
+    lines = [head]
+    for i, th in enumerate(GRID):
+        for k in range(2):
+            row = [1000.0 + i + 0.1 * k, *th, *(bp * 1000.0), *bq, *(pp[i] * 1000.0), *pq[i], i]
+            lines.append(",".join(repr(float(v)) for v in row[:-1]) + f",{i}")
+    csv_path = tmp_path / "samples.csv"
+    csv_path.write_text("\n".join(lines) + "\n")
+    rec = tmp_path / "imported.mcap"
+    r = run("import", "csv", csv_path, "-o", rec)
+    assert r.exit_code == 0, r.output
+    for extra in ((), ("--raw",)):
+        r = run("fit", rec, "--structure", "full", "--json", *extra)
+        assert r.exit_code == 0, r.output
+        obj = json.loads(r.stdout)
+        assert obj["n_states"] == 81
+        np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
