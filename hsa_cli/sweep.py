@@ -38,13 +38,15 @@ from hsa_cli.errors import (
     SerialTimeoutError,
 )
 from hsa_cli.mocap import MocapFrame
+from hsa_cli.recording.mcap_io import PoseArrays
+from hsa_cli.recording.summary import sweep_state_summary
 
 ORDERS = ("gray", "lex")
 
 # Speed assumed for planning when no --speed-rpm is given (the Maestro then does not limit
 # the pulse ramp and the servo moves at its own top speed). Hitec HS-785HB at 6 V:
-# about 1.14 s per 360 deg, i.e. ~53 rpm.
-NOMINAL_FULL_SPEED_RPM = 52.6
+# 1.38 s per 360 deg, i.e. ~43.5 rpm.
+NOMINAL_FULL_SPEED_RPM = 60.0 / 1.38
 
 DEG_PER_S_PER_RPM = 6.0  # 1 rpm = 360 deg / 60 s
 
@@ -483,7 +485,8 @@ class SettleDetector:
         pose = frame.bodies.get(name)
         if pose is None or not pose.tracking_valid:
             return None
-        if not all(math.isfinite(v) for v in (*pose.position_m, *pose.quat_xyzw)):
+        p, q = pose.position_m, pose.quat_xyzw
+        if not math.isfinite(p[0] + p[1] + p[2] + q[0] + q[1] + q[2] + q[3]):  # NaN or inf
             return None
         return pose
 
@@ -587,47 +590,31 @@ class SettleDetector:
 # Per-state summary (hsa.SweepState)
 
 
-def _quat_mean_xyzw(q: np.ndarray) -> np.ndarray:
-    """Eigenvector mean (4,) of unit quaternions (N, 4) xyzw, sign with w >= 0."""
-    m = q.T @ q
-    _w, v = np.linalg.eigh(m)
-    mean = v[:, -1]
-    return -mean if mean[3] < 0 else mean
-
-
-def pose_summary(frames: Sequence[MocapFrame], body: str) -> dict[str, Any]:
-    """Mean and spread of one body over ``frames`` (valid samples only), SI units.
-
-    Returns the hsa.SweepState body object: position_m (3,), quat_xyzw (4,),
-    position_sd_m (3,), rotation_sd_rad, valid_fraction; None entries when nothing valid.
-    """
-    poses = [f.bodies.get(body) for f in frames]
-    ok = [p for p in poses if p is not None and p.tracking_valid
-          and all(math.isfinite(v) for v in (*p.position_m, *p.quat_xyzw))]
-    frac = len(ok) / len(frames) if frames else 0.0
-    if not ok:
-        return {"position_m": [None] * 3, "quat_xyzw": [None] * 4,
-                "position_sd_m": [None] * 3, "rotation_sd_rad": None, "valid_fraction": frac}
-    pos = np.array([p.position_m for p in ok])
-    q = np.array([p.quat_xyzw for p in ok])
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    qm = _quat_mean_xyzw(q)
-    ang = 2.0 * np.arccos(np.clip(np.abs(q @ qm), 0.0, 1.0))  # angle of each from the mean
-    return {"position_m": pos.mean(axis=0).tolist(), "quat_xyzw": qm.tolist(),
-            "position_sd_m": pos.std(axis=0).tolist(),
-            "rotation_sd_rad": float(np.sqrt(np.mean(ang ** 2))), "valid_fraction": frac}
+def pose_arrays(frames: Sequence[MocapFrame], body: str) -> PoseArrays:
+    """One body's samples in ``frames`` as PoseArrays (a frame without the body is an
+    untracked NaN sample, so it counts against the valid fraction)."""
+    n = len(frames)
+    pos = np.full((n, 3), np.nan)
+    quat = np.full((n, 4), np.nan)
+    valid = np.zeros(n, bool)
+    err = np.full(n, np.nan)
+    for i, f in enumerate(frames):
+        p = f.bodies.get(body)
+        if p is not None:
+            pos[i], quat[i], valid[i], err[i] = (p.position_m, p.quat_xyzw, p.tracking_valid,
+                                                 p.mean_error_m)
+    return PoseArrays(np.array([f.host_time_s for f in frames], float),
+                      np.array([f.motive_time_s for f in frames], float),
+                      np.array([f.frame_number for f in frames], np.int64), pos, quat, valid,
+                      err)
 
 
 def state_summary(index: int, theta_deg: np.ndarray, frames: Sequence[MocapFrame], *,
-                  base_body: str, platform_body: str, status: str, reason: str,
-                  attempts: int, t_start_s: float | None, t_settled_s: float | None,
-                  t_end_s: float | None, **extra: Any) -> dict[str, Any]:
-    """The hsa.SweepState message for one state from its recorded window ``frames``."""
-    return {"index": int(index), "theta_deg": [float(x) for x in theta_deg],
-            "status": status, "reason": reason, "attempts": int(attempts),
-            "t_start_s": t_start_s, "t_settled_s": t_settled_s, "t_end_s": t_end_s,
-            "n_samples": len(frames), "base": pose_summary(frames, base_body),
-            "platform": pose_summary(frames, platform_body), **extra}
+                  base_body: str, platform_body: str, **fields: Any) -> dict[str, Any]:
+    """The hsa.SweepState message for one state from its recorded window ``frames``
+    (``fields``: status, reason, attempts, t_start_s, t_settled_s, t_end_s and extras)."""
+    return sweep_state_summary(index, theta_deg, pose_arrays(frames, base_body),
+                               pose_arrays(frames, platform_body), **fields)
 
 
 # ---------------------------------------------------------------------------------------

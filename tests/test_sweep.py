@@ -544,7 +544,7 @@ def test_serial_timeouts_exhaust_retries_and_mark_bad_never_good():
     s = writer.states[4]
     assert s["status"] == "bad" and s["attempts"] == 3 and "timed out" in s["reason"]
     assert "earlier" in s["reason"] and s["n_samples"] == 0
-    assert s["platform"]["position_m"] == [None, None, None]
+    assert np.all(np.isnan(s["platform"]["position_m"]))  # no data, never a fake mean
     assert result.count("bad") == 1 and result.count("settled") == 80 and result.complete
 
 
@@ -661,3 +661,113 @@ def test_completed_states_checks_grid_and_redo_bad():
         completed_states([wrong], grid)
     with pytest.raises(RecordingError, match="not a sweep recording"):
         completed_states([type("R", (), {"sweep_states": [], "metadata": {}})()], grid)
+
+
+# ---------------------------------------------------------------------------------------
+# The runner on the simulated rig: the real Maestro driver against the byte-level
+# emulator, the twin's mocap, a real MCAP file. A quick twin (short creep, 30 Hz mocap) so
+# these stay fast; the physics is the same code.
+
+from hsa_cli.hardware.servos import open_servos  # noqa: E402
+from hsa_cli.model import load_rig  # noqa: E402
+from hsa_cli.recording.mcap_io import RecordingWriter, read_recording  # noqa: E402
+from hsa_cli.sim.config import load_sim_config  # noqa: E402
+from hsa_cli.sim.rig import SimRig  # noqa: E402
+
+SIM_SETTLE = SettleSettings(window_s=0.3, record_window_s=0.2, position_rate_mm_s=1.0,
+                            rotation_rate_deg_s=0.5, max_dwell_s=3.0)
+
+
+def _sim(seed=1):
+    rig = load_rig()
+    clock = FastClock()
+    cfg = load_sim_config().replace(seed=seed, mocap_rate_hz=30.0, tick_hz=60.0,
+                                    creep_time_constant_s=0.05, position_noise_mm=0.02,
+                                    rotation_noise_deg=0.01)
+    sim = SimRig(rig, cfg, clock=clock)
+    return rig, clock, sim, open_servos(sim.port_url, rig, clock)
+
+
+def _sim_run(path, plan, rig, clock, sim, servos, progress=None, retries=2):
+    with RecordingWriter(path, rig=rig, simulated=True, clock=clock,
+                         metadata={"sweep_grid": plan.grid.describe()}) as w:
+        return SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w, clock=clock,
+                           base_body=rig.base_body, platform_body=rig.platform_body,
+                           settle=SIM_SETTLE, settings=RunnerSettings(retries=retries),
+                           progress=progress).run()
+
+
+GRID90 = grid_from_range(0, 180, 90)  # 81 states
+
+
+def test_sim_sweep_writes_every_state_in_gray_order_to_mcap(tmp_path):
+    rig, clock, sim, servos = _sim()
+    plan = plan_sweep(GRID90, "gray")
+    result = _sim_run(tmp_path / "s.mcap", plan, rig, clock, sim, servos)
+    assert result.complete and result.count("settled") == 81
+    rec = read_recording(tmp_path / "s.mcap")
+    states = rec.sweep_states
+    assert [s["index"] for s in states] == plan.indices.tolist()
+    assert all(s["status"] == "settled" and s["n_samples"] >= 5 for s in states)
+    # every frame the source delivered is in the file; servo state too
+    assert len(rec.pose(rig.platform_body)) == sim.mocap.stats.frames
+    assert len(rec.servo_state) >= 3 * 81 and len(rec.servo_targets) == 81
+    # the recorded servo angles at the end of each state are the commanded ones
+    # (quarter-us rounding: within 0.4 deg)
+    st = rec.servo_state
+    for s in states[::10]:
+        i = np.searchsorted(st.time_s, s["t_end_s"]) - 1
+        assert np.allclose(st.theta_deg[i], s["theta_deg"], atol=0.4)
+    # the platform really moved with the angles: extending all four raises it (world +y)
+    z = {tuple(s["theta_deg"]): s["platform"]["position_m"][1] for s in states}
+    assert z[(180.0,) * 4] - z[(0.0,) * 4] > 0.015
+
+
+def test_sim_faults_injected_through_the_emulator(tmp_path):
+    rig, clock, sim, servos = _sim()
+    emu = sim.emulator
+
+    class Inject(SweepProgress):
+        def state_started(self, k, index, theta, attempt):
+            if attempt == 1 and k == 3:
+                emu.inject_errors(0x0001)  # serial signal error bit
+            if attempt == 1 and k == 6:
+                emu.drop_replies(1)  # a reply lost on the wire -> serial timeout
+            if k == 9:
+                emu.vanish()  # the USB cable is pulled
+
+    result = _sim_run(tmp_path / "f.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim,
+                      servos, progress=Inject())
+    rec = read_recording(tmp_path / "f.mcap")
+    states = rec.sweep_states
+    assert len(states) == 9  # state 9 in flight when the port vanished: no summary
+    assert isinstance(result.error, HardwareError)
+    assert states[3]["attempts"] == 2 and "error" in states[3]["faults"][0].lower()
+    assert states[6]["attempts"] == 2 and "reply" in states[6]["faults"][0]
+    assert all(s["status"] == "settled" for s in states)
+    assert sum(s["attempts"] > 1 for s in states) == 2
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_sim_interrupt_and_resume_from_the_file(tmp_path, seed):
+    rng = np.random.default_rng(seed)
+    stop_at = int(rng.integers(1, 80))
+    rig, clock, sim, servos = _sim(seed)
+
+    class CtrlC(SweepProgress):
+        def state_started(self, k, index, theta, attempt):
+            if k == stop_at:
+                raise KeyboardInterrupt
+
+    first = _sim_run(tmp_path / "a.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim, servos,
+                     progress=CtrlC())
+    assert first.interrupted and len(first.summaries) == stop_at
+    rec_a = read_recording(tmp_path / "a.mcap")
+    done = completed_states([rec_a], GRID90)
+    rest = plan_sweep(GRID90, "gray", done)
+    assert rest.skipped == stop_at
+    second = _sim_run(tmp_path / "b.mcap", rest, rig, clock, sim, servos)
+    assert second.complete
+    idx = [s["index"] for r in (rec_a, read_recording(tmp_path / "b.mcap"))
+           for s in r.sweep_states]
+    assert sorted(idx) == list(range(81)) and idx == plan_sweep(GRID90).indices.tolist()
