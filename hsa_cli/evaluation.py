@@ -101,8 +101,9 @@ def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
     servo-state times on the same clock; servo_theta_deg: (M, 4).
     lag_s: known delay of the motion capture behind the servo log: the mocap sample stamped
     t shows the platform as it was at t - lag_s, so it is paired with theta(t - lag_s).
-    Samples whose t - lag_s lies outside [servo_time_s[0], servo_time_s[-1]] are dropped
-    (no extrapolation) and counted. Raises RecordingError when nothing overlaps.
+    Servo states with an unknown angle (NaN: channel off) are ignored. Samples whose
+    t - lag_s lies outside [servo_time_s[0], servo_time_s[-1]] are dropped (no
+    extrapolation) and counted. Raises RecordingError when nothing overlaps.
     """
     t = np.asarray(sample_time_s, dtype=float).ravel()
     ts = np.asarray(servo_time_s, dtype=float).ravel()
@@ -112,6 +113,12 @@ def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
                              "expected a recording made with the servos logged")
     if th.shape[0] != ts.size:
         raise InputError(f"servo times ({ts.size}) and angles ({th.shape[0]}) differ in length")
+    finite = np.isfinite(ts) & np.isfinite(th).all(axis=1)
+    if not finite.all():  # e.g. a channel still off (0 us) before the first target
+        ts, th = ts[finite], th[finite]
+        if ts.size == 0:
+            raise RecordingError("no servo state with all four angles known (every "
+                                 "hsa.ServoState has a channel off or a NaN angle)")
     order = np.argsort(ts, kind="stable")
     if np.any(order[1:] < order[:-1]):  # out-of-order log: interp needs increasing times
         ts, th = ts[order], th[order]

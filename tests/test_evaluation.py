@@ -118,6 +118,16 @@ def test_alignment_drops_samples_after_servo_log_and_sorts():
     assert al.n_dropped == 2
 
 
+def test_alignment_ignores_servo_states_with_unknown_angles():
+    servo_t = np.array([0.0, 1.0, 2.0, 3.0])
+    servo_theta = np.array([[np.nan] * 4, [10.0] * 4, [20.0] * 4, [30.0] * 4])
+    al = ev.aligned_angles(np.array([0.5, 1.5, 2.5]), servo_t, servo_theta)
+    np.testing.assert_array_equal(al.kept, [False, True, True])
+    np.testing.assert_allclose(al.theta_deg[:, 2], [15.0, 25.0])
+    with pytest.raises(RecordingError, match="all four angles"):
+        ev.aligned_angles(np.array([0.5]), servo_t[:1], servo_theta[:1])
+
+
 def test_alignment_errors():
     with pytest.raises(RecordingError, match="do not overlap"):
         ev.aligned_angles(np.array([10.0, 11.0]), np.array([0.0, 1.0]), np.zeros((2, 4)))

@@ -1,0 +1,125 @@
+"""`hsa play` on the simulated rig (fast clock): short trajectories, fast speeds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from hsa_cli.cli.app import app
+from hsa_cli.cli.play import output_paths, parse_speeds
+from hsa_cli.errors import InputError
+from hsa_cli.recording import read_recording
+
+SHORT = """name = "short"
+[[keyframe]]
+label = "start"
+theta_deg = [90, 90, 90, 90]
+duration_s = 0.5
+[[keyframe]]
+label = "bend A"
+theta_deg = [30, 90, 150, 90]
+duration_s = 0.5
+hold_s = 0.3
+[[keyframe]]
+label = "extend"
+theta_deg = [150, 150, 150, 150]
+duration_s = 0.5
+"""
+
+
+@pytest.fixture()
+def short(tmp_path) -> Path:
+    p = tmp_path / "short.toml"
+    p.write_text(SHORT)
+    return p
+
+
+def _play(*args):
+    return CliRunner().invoke(app, ["play", *map(str, args)])
+
+
+def test_play_sim_records_poses_servo_log_and_speed(tmp_path, short):
+    out = tmp_path / "run.mcap"
+    r = _play(short, "--rig", "sim", "--out", out, "--speed-rpm", 30, "--json")
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)["runs"][0]
+    assert summary["keyframes"] == 3 and summary["servo_rate_hz"] >= 50
+    rec = read_recording(out)
+    assert rec.metadata["speed_rpm"] in ("30", "30.0")
+    assert rec.metadata["simulated"] == "true" and rec.metadata["trajectory"] == "short"
+    assert {"base", "platform"} <= set(rec.bodies())
+    servo = rec.servo_state
+    span = servo.time_s[-1] - servo.time_s[0]
+    assert len(servo) / span >= 50  # polled and logged at 50 Hz or more
+    assert np.max(np.diff(servo.time_s)) < 0.05
+    # The log covers every pose sample, and it reaches each keyframe.
+    plat = rec.pose("platform")
+    assert servo.time_s[0] <= plat.time_s[0] and servo.time_s[-1] >= plat.time_s[-1]
+    np.testing.assert_allclose(servo.theta_deg[-1], [150, 150, 150, 150], atol=0.5)
+    bend = np.all(np.abs(servo.theta_deg - [30, 90, 150, 90]) < 0.5, axis=1)
+    assert bend.any()
+    targets = rec.servo_targets
+    assert len(targets) == 3 and np.all(targets.speed_rpm == 30)
+    # At 30 rpm (180 deg/s) the 60 deg bend takes about 1/3 s: speed-limited, not a jump.
+    i0 = np.searchsorted(servo.time_s, targets.time_s[1])
+    moving = servo.theta_deg[i0:i0 + 40, 0]
+    steps = np.abs(np.diff(moving))
+    assert steps.max() < 180 * 0.05 and (moving < 89).any() and (moving > 31).any()
+
+
+def test_speeds_make_one_recording_each_and_evaluate_groups_them(tmp_path, short):
+    folder = tmp_path / "recordings"
+    r = _play(short, "--rig", "sim", "--out", folder, "--speeds", "20,30")
+    assert r.exit_code == 0, r.output
+    names = sorted(p.name for p in folder.iterdir())
+    assert names == ["short_20rpm.mcap", "short_30rpm.mcap"]
+    r = CliRunner().invoke(app, ["evaluate", str(folder), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert list(d["by_speed"]) == ["20", "30"]
+    pos = d["models"]["model"]["position_error_mm"]
+    assert 0 < pos["mean"] < 30  # the simulated twin is close to, not equal to, the model
+
+
+def test_output_naming():
+    assert output_paths(Path("a/run.mcap"), [0.15, 30], "composite", True) == [
+        Path("a/run_0.15rpm.mcap"), Path("a/run_30rpm.mcap")]
+    assert output_paths(Path("a/run.mcap"), [5], "composite", False) == [Path("a/run.mcap")]
+    assert output_paths(Path("recs"), [1], "composite", True) == [
+        Path("recs/composite_1rpm.mcap")]
+
+
+def test_parse_speeds():
+    assert parse_speeds(None, None) == [15.0]
+    assert parse_speeds(2.5, None) == [2.5]
+    assert parse_speeds(None, "0.15, 1,5,15,30") == [0.15, 1, 5, 15, 30]
+    for args, match in (((1.0, "1,2"), "one of the two"), ((None, "1,x"), "'x' is not"),
+                        ((None, "1,-2"), "positive"), ((None, "5,5"), "repeated")):
+        with pytest.raises(InputError, match=match):
+            parse_speeds(*args)
+
+
+def test_bad_inputs_one_line_and_no_file(tmp_path, short):
+    out = tmp_path / "run.mcap"
+    far = tmp_path / "far.toml"
+    far.write_text('[[keyframe]]\ntheta_deg = [0, 0, 200, 0]\ntime_s = 0\n')
+    cases = [
+        ([far, "--rig", "sim", "--out", out], "theta_deg[2] = 200"),
+        (["nonesuch", "--rig", "sim", "--out", out], "no such file or built-in"),
+        ([short, "--out", out], "--port"),
+        ([short, "--rig", "sim", "--out", out, "--speeds", "1,a"], "not a number"),
+        ([short, "--rig", "sim", "--out", out, "--servo-hz", "10"], "--servo-hz"),
+        ([short, "--rig", "sim", "--out", tmp_path / "no" / "x.mcap"], "does not exist"),
+    ]
+    for args, match in cases:
+        r = _play(*args)
+        assert r.exit_code == 2, (args, r.output)
+        assert match in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        assert not out.exists()
+    out.write_bytes(b"keep me")
+    r = _play(short, "--rig", "sim", "--out", out)
+    assert r.exit_code == 2 and "exists" in r.stderr and out.read_bytes() == b"keep me"
