@@ -164,6 +164,7 @@ class NatNetClient:
         self._data_sock: socket.socket | None = None
         self._last_frame_number: int | None = None
         self._next_keepalive_s = 0.0
+        self._send_keepalives = config.unicast
         self._modeldef_wanted = False
         self._last_modeldef_request_s = -1e9
         self._fatal: str | None = None
@@ -372,7 +373,7 @@ class NatNetClient:
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
-        if self.config.unicast and self._got_info.is_set() and now >= self._next_keepalive_s:
+        if self._send_keepalives and self._got_info.is_set() and now >= self._next_keepalive_s:
             self._send(P.build_keepalive())
             self.keepalives_sent += 1
             self._next_keepalive_s = now + self.keepalive_interval_s
@@ -413,11 +414,27 @@ class NatNetClient:
             )
         else:
             self._version = min(v, (4, 2)) if v[0] == 4 else v  # later 4.x: 4.2's layout
-        if not self.config.unicast and info.multicast and info.multicast_group != self.config.group:
-            self.warnings.append(
-                f"Motive streams to multicast group {info.multicast_group}, "
-                f"URL says {self.config.group}"
-            )
+        # SERVERINFO says how Motive transmits; note disagreements with the URL (once).
+        cfg = self.config
+        if self.server_info is None:
+            if not cfg.unicast and not info.multicast:
+                # Frames will come to the command socket, which we read anyway; keep the
+                # subscription alive as a unicast client must.
+                self._send_keepalives = True
+                self.warnings.append(
+                    "Motive streams unicast but the URL says mode=multicast: reading frames "
+                    "from the command socket and sending KEEPALIVE"
+                )
+            elif cfg.unicast and info.multicast:
+                self.warnings.append(
+                    f"Motive streams multicast to {info.multicast_group}:{info.data_port} but "
+                    "the URL says mode=unicast: frames may not arrive; use mode=multicast"
+                )
+            elif not cfg.unicast and info.multicast_group != cfg.group:
+                self.warnings.append(
+                    f"Motive streams to multicast group {info.multicast_group}, "
+                    f"URL says {cfg.group}"
+                )
         self.server_info = info
         self._got_info.set()
         with self._cond:

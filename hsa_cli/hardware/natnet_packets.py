@@ -912,7 +912,9 @@ def parse_frame(payload: bytes, version: tuple[int, ...]) -> FrameOfData:
         frame.stamp_data_received,
         frame.stamp_transmit,
     ) = r.unpack(_SUFFIX_30, "frame suffix")
-    if v >= (4, 1):
+    # The SDK's samples disagree on whether 4.0 carries the precision timestamp; the bytes
+    # left tell: params + end tag (6) without it, 8 more with it.
+    if v >= (4, 1) or (v == (4, 0) and r.remaining == _PREC.size + 6):
         frame.precision_timestamp_s, frame.precision_timestamp_frac = r.unpack(
             _PREC, "precision timestamp"
         )

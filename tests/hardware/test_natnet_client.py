@@ -191,6 +191,25 @@ def test_multicast_round_trip_or_skip():
             assert client.keepalives_sent == 0  # multicast clients need no KEEPALIVE
 
 
+def test_multicast_url_against_unicast_motive_still_streams_with_keepalive():
+    with NatNetServer(poses, rate_hz=200.0) as server:  # unicast server
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.bind(("", 0))
+            free_port = probe.getsockname()[1]
+        url = (
+            f"natnet://127.0.0.1?mode=multicast&command_port={server.command_port}"
+            f"&data_port={free_port}"
+        )
+        try:
+            client = NatNetClient.from_url(url, keepalive_interval_s=0.05)
+        except MocapError as exc:
+            pytest.skip(f"cannot open a multicast data socket here: {exc}")
+        with client:
+            assert any("streams unicast" in w for w in client.warnings)
+            assert len(collect(client, 3)) >= 3
+            assert wait_until(lambda: server.keepalives >= 2)
+
+
 # --------------------------------------------------------------------------- bad streams
 
 

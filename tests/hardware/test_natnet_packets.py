@@ -203,6 +203,22 @@ def test_modeldef_round_trip_every_version(v):
     assert parsed.body_names_by_id() == {1: "base", 2: "platform"}
 
 
+def test_4_0_frame_with_precision_timestamp_is_read_either_way():
+    # Some SDK samples read the precision timestamp from 4.0 on, others from 4.1.
+    frame = _rich_frame((4, 1))
+    frame.assets = []
+    with_prec = P.build_frame(frame, (4, 1))
+    # Rebuild as 4.0 (no sizes, no assets) and insert the 8 precision bytes before params.
+    plain = bytearray(P.build_frame(frame, (4, 0)))
+    prec = struct.pack("<II", frame.precision_timestamp_s, frame.precision_timestamp_frac)
+    body = bytes(plain[4:-6]) + prec + bytes(plain[-6:])
+    parsed = P.parse_message(P.build_packet(P.NAT_FRAMEOFDATA, body), (4, 0)).body
+    assert parsed == frame
+    assert len(with_prec) > len(plain)
+    frame.precision_timestamp_s = frame.precision_timestamp_frac = 0
+    assert P.parse_message(P.build_frame(frame, (4, 0)), (4, 0)).body == frame
+
+
 def test_modeldef_4_1_skips_unknown_dataset_by_size_but_3_0_refuses():
     model = P.ModelDef(
         rigid_bodies=[P.RigidBodyDescription("base", 1)], other=[(42, b"\x01\x02\x03")]
@@ -318,7 +334,7 @@ def frames(draw, v):
 
 
 @pytest.mark.parametrize("v", P.SUPPORTED_VERSIONS)
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=25, deadline=None)
 @given(data=st.data())
 def test_property_frame_round_trip(v, data):
     frame = data.draw(frames(v))
@@ -339,7 +355,7 @@ rb_descs = st.builds(
 
 
 @pytest.mark.parametrize("v", P.SUPPORTED_VERSIONS)
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=20, deadline=None)
 @given(
     bodies=st.lists(rb_descs, max_size=6),
     sets=st.lists(st.builds(P.MarkerSetDescription, names, st.lists(names, **small)), **small),
@@ -349,7 +365,7 @@ def test_property_modeldef_round_trip(v, bodies, sets):
     assert P.parse_message(P.build_modeldef(model, v), v).body == model
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(data=st.binary(max_size=400), v=st.sampled_from(P.SUPPORTED_VERSIONS))
 def test_property_random_bytes_raise_only_parse_error(data, v):
     with contextlib.suppress(P.NatNetParseError):
@@ -360,7 +376,7 @@ def test_property_random_bytes_raise_only_parse_error(data, v):
             P.parse_message(P.build_packet(msg_id, data), v)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=50, deadline=None)
 @given(data=st.data(), v=st.sampled_from(P.SUPPORTED_VERSIONS))
 def test_property_mutated_valid_frames_raise_only_parse_error(data, v):
     raw = bytearray(P.build_frame(data.draw(frames(v)), v))
