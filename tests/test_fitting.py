@@ -422,3 +422,23 @@ def test_window_pose_uses_only_tracked_samples_inside_the_window():
     np.testing.assert_allclose(w.position_m, [13.0 / 3.0, 0.0, 0.0])
     empty = fitting.window_pose(t, pos, quat, valid, 20.0, 30.0)
     assert empty.n_valid == 0 and np.isnan(empty.position_m).all()
+
+
+def test_paper_equals_direct_circulant_on_a_full_factorial_grid_only():
+    # On a balanced full grid the servo columns are orthogonal with equal variance, so the
+    # mean of each wrapped diagonal of the regression IS the least-squares circulant.
+    rng = np.random.default_rng(7)
+    theta = grid_deg()
+    obs = fitting.lengths_from_coupling(theta, B_HAND, BETA1_MM) + rng.normal(0, 0.3,
+                                                                              theta.shape)
+    paper = fitting.fit_structure(theta, obs, "paper")
+    circ = fitting.fit_structure(theta, obs, "circulant")
+    np.testing.assert_allclose(paper.beta0_mm_per_deg, circ.beta0_mm_per_deg, atol=1e-12)
+    np.testing.assert_allclose(paper.beta1_mm, circ.beta1_mm, atol=1e-9)
+    # Drop states unevenly: the two estimators part.
+    keep = rng.random(len(theta)) < 0.6
+    keep &= ~((theta[:, 0] == 180.0) & (theta[:, 1] > 0))
+    paper = fitting.fit_structure(theta[keep], obs[keep], "paper")
+    circ = fitting.fit_structure(theta[keep], obs[keep], "circulant")
+    assert np.max(np.abs(paper.beta0_mm_per_deg - circ.beta0_mm_per_deg)) > 1e-4
+    assert circ.residuals.pooled_rms_mm <= paper.residuals.pooled_rms_mm + 1e-12

@@ -323,7 +323,8 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
             raise RecordingError(f"{path}: no sweep-state messages on /sweep/state (expected "
                                  "a recording made by `hsa sweep`, or by `hsa import csv` "
                                  "from a table with a state column)")
-        inputs.append({"path": str(path), "sha256": sha256_file(path),
+        inputs.append({"path": str(path), "abs_path": str(path.resolve()),
+                       "sha256": sha256_file(path),
                        "sweep_states": len(states)})
         recs.append(rec)
         for st in states:
