@@ -1,0 +1,190 @@
+"""``hsa calibrate``: --point, interactive keys over a pty, the sim reference, errors."""
+
+from __future__ import annotations
+
+import builtins
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from hsa_cli.cli import calibrate as cal_mod
+from hsa_cli.cli.app import app
+from hsa_cli.hardware.servos import open_servos
+from hsa_cli.model import builtin_text, load_rig
+from hsa_cli.sim.clock import FastClock, RealClock
+from hsa_cli.sim.maestro_emulator import MaestroEmulator
+from hsa_cli.sim.serial_sim import PtyBridge
+
+runner = CliRunner()
+
+
+def keys(*seq):
+    it = iter(seq)
+
+    def read_key():
+        k = next(it)
+        if isinstance(k, BaseException):
+            raise k
+        return k
+    return read_key
+
+
+def test_points_write_default_configs_rig_keeping_comments():
+    result = runner.invoke(app, ["calibrate", "--point", "A:0=1420.5", "--point",
+                                 "A:90=1478.0", "--point", "B:0=1560", "--point", "B:90=1502"])
+    assert result.exit_code == 0, result.output
+    out = Path("configs/rig.toml")
+    text = out.read_text()
+    assert "# `hsa calibrate` rewrites the [servos.X] calibration keys" in text
+    rig = load_rig(out)
+    assert rig.servo("A").pulse_at_0deg_us == pytest.approx(1420.5)
+    assert rig.servo("A").us_per_deg == pytest.approx(57.5 / 90, abs=1e-6)
+    assert rig.servo("B").us_per_deg == pytest.approx(-58 / 90, abs=1e-6)
+    assert rig.servo("C") == load_rig(None).servo("C")  # untouched
+    assert "exact" in result.output  # two points: no residuals to show
+
+
+def test_points_json_residuals_and_out(tmp_path):
+    src = tmp_path / "mine.toml"
+    src.write_text(builtin_text("rig.toml"))
+    out = tmp_path / "calibrated.toml"
+    result = runner.invoke(app, ["calibrate", "--config", str(src), "--out", str(out),
+                                 "--json", "--keep-window", "--point", "C:0=1440",
+                                 "--point", "C:90=1498", "--point", "C:180=1555"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output)
+    res = data["servos"]["C"]["residuals_us"]
+    assert len(res) == 3 and max(abs(r) for r in res) > 0.1
+    assert data["servos"]["C"]["pulse_min_us"] == 1432.0  # --keep-window
+    assert src.read_text() == builtin_text("rig.toml")  # --out leaves the source alone
+    assert load_rig(out).servo("C").us_per_deg == pytest.approx(115 / 180, abs=1e-6)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--point", "A:0=1420"], "2 or more different angles"),
+    (["--point", "A0=1420"], "expected SERVO:ANGLE_DEG=PULSE_US"),
+    (["--point", "A:0=1420", "--point", "A:90=1478", "--channels", "A,B"], "no --point"),
+    (["--point", "A:0=1420", "--reference", "sim"], "not both"),
+    (["--reference", "bench"], "expected 'sim'"),
+    (["--out", str(Path(cal_mod.__file__).parents[1] / "data" / "rig.toml"),
+      "--point", "A:0=1", "--point", "A:9=2"], "built-in rig"),
+    (["--port", "sim"], "needs a terminal"),
+])
+def test_bad_input_exit_2_and_no_file(args, needle):
+    result = runner.invoke(app, ["calibrate", *args])
+    assert result.exit_code == 2, result.output
+    assert needle in result.output
+    assert not Path("configs/rig.toml").exists()
+
+
+def test_interactive_over_pty_end_to_end(monkeypatch):
+    emu = MaestroEmulator(RealClock())
+    monkeypatch.setattr(cal_mod, "KEY_READER", keys(
+        "right", "right", "enter",          # A at 0 deg: 1442.5 -> 1443.0 us
+        "up", "left", "x", "enter",         # A at 90 deg: 1500 -> 1505 -> 1504.75 us
+    ))
+    with PtyBridge(emu) as bridge:
+        result = runner.invoke(app, ["calibrate", "--port", bridge.port, "--channels", "A"])
+        assert result.exit_code == 0, result.output
+        assert emu.target_us(0) == 1504.75  # the jog really went out on the wire
+    assert "servo A: 0 deg at 1443.00 us" in result.output
+    rig = load_rig("configs/rig.toml")
+    assert rig.servo("A").pulse_at_0deg_us == pytest.approx(1443.0)
+    assert rig.servo("A").us_per_deg == pytest.approx(61.75 / 90, abs=1e-6)
+
+
+def test_interactive_jog_stops_at_window_edge(monkeypatch):
+    monkeypatch.setattr(cal_mod, "KEY_READER", keys(*(["down"] * 5), "enter",
+                                                    *(["up"] * 20), "enter"))
+    result = runner.invoke(app, ["calibrate", "--port", "sim", "--channels", "B", "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output[result.output.index("{"):])
+    # B turns the other way: its 0 deg start is 1557.5 us; 5 coarse steps down = 1532.5.
+    assert data["servos"]["B"]["pulse_us"] == [1532.5, 1568.0]
+
+
+def test_interactive_quit_and_ctrl_c_write_nothing(monkeypatch):
+    monkeypatch.setattr(cal_mod, "KEY_READER", keys("right", "q"))
+    result = runner.invoke(app, ["calibrate", "--port", "sim"])
+    assert result.exit_code == 1 and "aborted" in result.output
+    monkeypatch.setattr(cal_mod, "KEY_READER", keys("right", KeyboardInterrupt()))
+    result = runner.invoke(app, ["calibrate", "--port", "sim"])
+    assert result.exit_code != 0
+    assert not Path("configs/rig.toml").exists()
+
+
+def test_reference_points_recover_true_calibration():
+    """A fake reference (a servo whose true line differs from the rig's) is all it takes."""
+    rig = load_rig(None)
+    clock = FastClock()
+    servos = open_servos("sim", rig, clock)
+    emu = servos.emulator
+    true_p0 = {0: 1446.0, 1: 1553.0}
+    true_slope = {0: 0.66, 1: -0.62}
+
+    def reference(channel):
+        return (emu.position_us(channel) - true_p0[channel]) / true_slope[channel]
+
+    pts = cal_mod.reference_points(servos, rig, ("A", "B"), [0, 90, 150], reference, clock,
+                                   settle_s=0.1)
+    fits, _ = cal_mod.fits_and_calibrations(pts, ("A", "B"), rig, 5.0, False)
+    for name, ch in (("A", 0), ("B", 1)):
+        assert fits[name].pulse_at_0deg_us == pytest.approx(true_p0[ch], abs=1e-6)
+        assert fits[name].us_per_deg == pytest.approx(true_slope[ch], abs=1e-6)
+        angles = [p.theta_deg for p in pts if p.name == name]
+        assert np.allclose(angles, [0, 90, 150], atol=0.125 / abs(true_slope[ch]) + 1e-9)
+
+
+def test_reference_sim_not_built_says_so(monkeypatch):
+    real_import = builtins.__import__
+
+    def no_backends(name, *args, **kwargs):
+        if name in ("hsa_cli.backends", "hsa_cli.sim.rig"):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_backends)
+    result = runner.invoke(app, ["calibrate", "--reference", "sim"])
+    assert result.exit_code == 3
+    assert "--reference sim needs the simulated rig" in result.output
+
+
+def test_reference_sim_refuses_hardware_port():
+    result = runner.invoke(app, ["calibrate", "--reference", "sim", "--port", "/dev/ttyACM0"])
+    assert result.exit_code == 2 and "--port must be 'sim'" in result.output
+
+
+def test_reference_sim_end_to_end_when_sim_rig_exists():
+    pytest.importorskip("hsa_cli.sim.rig")
+    pytest.importorskip("hsa_cli.backends")
+    result = runner.invoke(app, ["calibrate", "--reference", "sim", "--channels", "A,C",
+                                 "--json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.output)
+    for name in ("A", "C"):
+        assert 0.4 < abs(data["servos"][name]["us_per_deg"]) < 0.9
+    assert load_rig("configs/rig.toml").servo("A").us_per_deg == pytest.approx(
+        data["servos"]["A"]["us_per_deg"])
+
+
+def test_read_key_tty_decodes_arrows_and_enter():
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        os.write(master, b"\x1b[A")
+        assert cal_mod.read_key_tty(slave) == "up"
+        os.write(master, b"\r")
+        assert cal_mod.read_key_tty(slave) == "enter"
+        os.write(master, b"a")
+        assert cal_mod.read_key_tty(slave) == "a"
+        os.write(master, b"\x03")
+        with pytest.raises(KeyboardInterrupt):
+            cal_mod.read_key_tty(slave)
+    finally:
+        os.close(master)
+        os.close(slave)
