@@ -125,6 +125,7 @@ class NatNetServer:
         self.frames_sent = 0
         self.frames_dropped = 0
         self.exhausted = False  # a scripted source ran out
+        self.error: str | None = None  # set if frame_source raised; streaming then stops
         self.command_port = 0
         self.data_port = 0
 
@@ -334,7 +335,11 @@ class NatNetServer:
         period_s = 1.0 / self.rate_hz
         next_s = time.monotonic()
         while not self._stop.is_set():
-            self._tick()
+            try:
+                self._tick()
+            except Exception as exc:  # noqa: BLE001 - a broken source stops the stream, visibly
+                self.error = f"frame_source failed: {type(exc).__name__}: {exc}"
+                return
             next_s += period_s
             delay_s = next_s - time.monotonic()
             if delay_s < -0.25:  # fell far behind (loaded machine): do not burst to catch up

@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -315,6 +316,43 @@ def _fake_server(reply):
         sock.close()
 
     return sock.getsockname()[1], close
+
+
+CAPTURES = Path(__file__).resolve().parents[2] / ".." / "shared" / "natnet-captures"
+
+
+@pytest.mark.skipif(not CAPTURES.is_dir(), reason="../shared/natnet-captures absent")
+def test_real_motive_2_1_packets_through_the_client():
+    """A server that answers with the bytes Motive 2.1 really sent (NatNet 3.0)."""
+    cap = {n: (CAPTURES / f"{n}_packet_v3.bin").read_bytes() for n in ("serverinfo", "modeldef")}
+    frame = (CAPTURES / "mocapframe_packet_v3.bin").read_bytes()
+    replies = {
+        P.NAT_CONNECT: cap["serverinfo"],
+        P.NAT_REQUEST_MODELDEF: cap["modeldef"],
+        P.NAT_KEEPALIVE: frame,  # push the captured frame each time the client keeps alive
+    }
+    port, close = _fake_server(replies.get)
+    url = f"natnet://127.0.0.1?mode=unicast&command_port={port}"
+    try:
+        with NatNetClient.from_url(url, timeout_s=2.0, keepalive_interval_s=0.02) as client:
+            assert client.server_info.app_name == "Motive"
+            assert client.server_info.app_version == (2, 1, 0, 0)
+            assert client.server_info.clock_freq_hz == 3312787
+            assert client.natnet_version == (3, 0)
+            client.require_bodies(["RaceQuad"])
+            frames = collect(client, 1)
+            stats = client.stats
+    finally:
+        close()
+    assert frames, "no frame decoded"
+    f = frames[0]
+    assert f.frame_number == 162734
+    assert f.motive_time_s == pytest.approx(1356.12, abs=0.005)
+    body = f.bodies["RaceQuad"]
+    assert body.body_id == 2 and body.tracking_valid
+    assert body.position_m == pytest.approx((0.1744, 1.4471, -0.7343), abs=1e-4)
+    assert body.quat_xyzw == pytest.approx((-0.0546, 0.5099, 0.0437, -0.8574), abs=1e-4)
+    assert stats.malformed_packets == 0 and stats.foreign_packets == 0
 
 
 def test_unsupported_server_version_is_refused():

@@ -186,3 +186,22 @@ def test_bad_settings_are_refused():
         NatNetServer(lambda: [BASE], natnet_version=(2, 9))
     with pytest.raises(ValueError, match="rate_hz"):
         NatNetServer(lambda: [BASE], rate_hz=0)
+
+
+def test_a_failing_frame_source_stops_streaming_visibly(raw):
+    calls = []
+
+    def source():
+        calls.append(1)
+        if len(calls) > 3:
+            raise RuntimeError("twin diverged")
+        return [BASE]
+
+    with NatNetServer(source, rate_hz=200.0, bodies=[(1, "base")]) as server:
+        deadline = time.monotonic() + 3
+        while server.error is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert server.error == "frame_source failed: RuntimeError: twin diverged"
+        c = raw(server)
+        c.send(P.build_connect())  # the command channel still answers
+        c.wait_for(P.NAT_SERVERINFO)
