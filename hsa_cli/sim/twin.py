@@ -383,6 +383,8 @@ class Twin:
         th0 = min(max(cfg.servo_initial_theta_deg, self._theta_lo), self._theta_hi)
         self.theta_deg = [th0] * 4
         self.moving = [False] * 4
+        self._quiet = False
+        self._quiet_pulses: list[float] = []
         self.time_s = 0.0
         x = self._free_target(self.theta_deg)
         self.play_mm = list(x)
@@ -423,6 +425,11 @@ class Twin:
     # -- dynamics ---------------------------------------------------------------------
     def step(self, dt_s: float, pulse_us) -> None:
         """Advance by ``dt_s`` with the 4 pulses (us, HSA order; 0 = no pulse) as inputs."""
+        if self._quiet and pulse_us == self._quiet_pulses:
+            # Nothing moves, creep has converged and the inputs are the same: the step
+            # would change nothing (exactly), so skip it. Most of a sweep's ticks are here.
+            self.time_s += dt_s
+            return
         th = self.theta_deg
         mv = self.moving
         max_step = self._rate_deg_s * dt_s
@@ -462,6 +469,12 @@ class Twin:
             y[j] = yj
             F[j] += (yj - F[j]) * c
         self.time_s += dt_s
+        if not (mv[0] or mv[1] or mv[2] or mv[3]) and (
+                abs(y[0] - F[0]) < 1e-7 and abs(y[1] - F[1]) < 1e-7
+                and abs(y[2] - F[2]) < 1e-7 and abs(y[3] - F[3]) < 1e-7):
+            F[:] = y  # creep done (to 0.1 nm): snap, far below the re-solve tolerance
+            self._quiet = True
+            self._quiet_pulses = list(pulse_us)
         Fs = self._F_solved
         ts = self._th_solved
         tol = self._tol
@@ -474,6 +487,7 @@ class Twin:
     def settle_to_pulses(self, pulse_us) -> None:
         """Jump to the fully settled state for these pulses (no creep left, play centred on
         the approach from the current side). For tests and quick ground truth."""
+        self._quiet = False
         for j in range(4):
             if pulse_us[j] > 0:
                 t = self.true_theta_from_pulse(j, pulse_us[j])
