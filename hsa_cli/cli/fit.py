@@ -326,6 +326,8 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
         inputs.append({"path": str(path), "abs_path": str(path.resolve()),
                        "sha256": sha256_file(path),
                        "sweep_states": len(states)})
+        if getattr(rec, "recovered", None) is not None:  # a crashed sweep: say so
+            inputs[-1]["recovered"] = rec.recovered.describe()
         recs.append(rec)
         for st in states:
             counts.records += 1
@@ -345,6 +347,9 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
             merged[idx] = (st, fi)
     _check_same_rig(rigs)
     rig = rigs[0][1]
+    origin = origins[0]
+    if config is not None and origin.endswith("(attached rig.toml)"):
+        origin += "; --config not used: the recording carries its own rig"
     counts.unique = len(merged)
 
     keep_idx, keep_theta, poses = [], [], []
@@ -395,7 +400,7 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
     obs = kinematics.observed_from_poses(bp, bq, pp, pq, rig.d_mm, rig.base_offset,
                                          rig.platform_offset)
     return SweepData(np.array(keep_idx), np.array(keep_theta), np.asarray(obs.lengths_mm),
-                     np.asarray(obs.position_mm), counts, rig, origins[0], inputs)
+                     np.asarray(obs.position_mm), counts, rig, origin, inputs)
 
 
 # ---------------------------------------------------------------------------------------
@@ -482,6 +487,9 @@ def render_report(data: SweepData, chosen: fitting.FitResult,
                   f"file kept); used {c.used}, left out {c.not_settled} not settled and "
                   f"{c.low_tracking} with lost tracking")
     console.print(f"rig: {data.rig_origin}")
+    for inp in data.inputs:
+        if "recovered" in inp:
+            console.print(f"[yellow]{inp['path']}: {inp['recovered']}[/yellow]")
     console.print(_matrix_table("beta0,regression (mm/deg) and beta1,regression (full "
                                 "least squares)", chosen.beta0_regression,
                                 chosen.beta1_regression))

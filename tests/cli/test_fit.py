@@ -145,7 +145,7 @@ def _body(name, i, pos, q, valid=True):
 
 def write_sweep(path: Path, *, theta=GRID, beta0=None, beta1=BETA1, rig: Rig | None = None,
                 attach_rig=True, status=None, valid_fraction=None, index_offset=0,
-                samples=4, summary_shift_m=0.0, metadata=None) -> Path:
+                samples=4, summary_shift_m=0.0, metadata=None, chunk_bytes=1 << 20) -> Path:
     """A sweep recording: per state `samples` mocap frames in its settled window plus the
     hsa.SweepState summary. status / valid_fraction: {state number: value} overrides.
     summary_shift_m moves the summary's platform position (not the raw samples) so that a
@@ -159,7 +159,7 @@ def write_sweep(path: Path, *, theta=GRID, beta0=None, beta1=BETA1, rig: Rig | N
     frame = 0
     with RecordingWriter(path, rig=rig if attach_rig else None, command="test sweep",
                          metadata=metadata or {}, simulated=True, seed=1,
-                         background_flush=False) as w:
+                         background_flush=False, chunk_bytes=chunk_bytes) as w:
         for i, th in enumerate(theta):
             ts = t0 + 2.0 * i
             t_set, t_end = ts + 0.5, ts + 0.5 + 0.1 * (samples - 1)
@@ -430,3 +430,26 @@ def test_fit_a_recording_made_by_import_csv(tmp_path):
         obj = json.loads(r.stdout)
         assert obj["n_states"] == 81
         np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
+
+
+def test_attached_rig_wins_over_config_and_says_so(tmp_path, default_sweep):
+    text = load_rig().text.replace("hsa_spacing_mm = 43.68", "hsa_spacing_mm = 46.0")
+    rig_path = tmp_path / "rig46.toml"
+    rig_path.write_text(text)
+    obj = json.loads(run("fit", default_sweep, "--config", rig_path, "--structure", "full",
+                         "--json").stdout)
+    np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
+    assert "attached rig.toml" in obj["rig"] and "--config not used" in obj["rig"]
+
+
+def test_truncated_recording_fits_the_states_it_kept(tmp_path):
+    rec = write_sweep(tmp_path / "s.mcap", chunk_bytes=4096)
+    data = rec.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    r = run("fit", cut, "--structure", "full", "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    assert 20 < obj["n_states"] < 81
+    assert "recovered" in obj["inputs"][0]
+    np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
