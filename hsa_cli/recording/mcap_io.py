@@ -22,6 +22,7 @@ import struct
 import sys
 import threading
 import time
+import warnings
 import zlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -591,12 +592,50 @@ def _num_or_nan(v: Any) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
+def _numbers(text: bytes, pieces: list[tuple[bytes, bytes]], n: int, k: int
+             ) -> np.ndarray | None:
+    """(n, k) numbers of ``text`` once every key/punctuation piece of the fixed layout is
+    replaced (each replace is one C pass), or None when anything else is left in it."""
+    for old, new in pieces:
+        text = text.replace(old, new)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy warns where parsing stops early
+        try:
+            vals = np.fromstring(text, dtype=np.float64, sep=" ")
+        except ValueError:
+            return None
+    return vals.reshape(n, k) if vals.size == n * k else None
+
+
+def _pose_pieces(frame_id: str) -> list[tuple[bytes, bytes]]:
+    fid = json.dumps(frame_id).encode()
+    return [(b'{"timestamp":{"sec":', b" "), (b',"nsec":', b" "),
+            (b'},"frame_id":' + fid + b',"pose":{"position":{"x":', b" "),
+            (b'},"orientation":{"x":', b" "), (b',"y":', b" "), (b',"z":', b" "),
+            (b',"w":', b" "), (b"}}}", b" ")]
+
+
+def _tracking_pieces(body: str) -> list[tuple[bytes, bytes]]:
+    name = json.dumps(body).encode()
+    return [(b'{"timestamp":{"sec":', b" "), (b',"nsec":', b" "),
+            (b'},"body":' + name + b',"body_id":', b" "),
+            (b',"valid":true,"mean_error_m":', b" 1 "),
+            (b',"valid":false,"mean_error_m":', b" 0 "),
+            (b',"frame_number":', b" "), (b',"motive_time_s":', b" "), (b"}", b" ")]
+
+
 def _decode_poses(ch: _Channel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position (N,3), quaternion (N,4), ok (N,) bool from PoseInFrame bodies."""
     n = ch.count
     if n == 0:
         return np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool)
-    caps = _POSE_RE.findall(ch.joined())
+    joined = ch.joined()
+    # 1) this writer's exact layout: strip the keys, parse all numbers in one call
+    arr = _numbers(joined, _pose_pieces(WORLD_FRAME), n, 9)
+    if arr is not None:
+        return arr[:, 2:5], arr[:, 5:9], np.all(np.isfinite(arr), axis=1)
+    # 2) same key order, other frame ids / spacing-free JSON: one regex pass
+    caps = _POSE_RE.findall(joined)
     if len(caps) == n:  # one match per body: the fixed layout this writer uses
         arr = _parse_floats(caps, 7)
         if arr is not None:
@@ -618,7 +657,13 @@ def _decode_poses(ch: _Channel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _decode_tracking(ch: _Channel) -> tuple[np.ndarray, ...]:
     """valid (N,) bool, mean_error_m (N,), frame_number (N,) int64, motive_time_s (N,)."""
     n = ch.count
-    caps = _TRACK_RE.findall(ch.joined()) if n else []
+    joined = ch.joined() if n else b""
+    body = ch.topic[len("/mocap/"):-len("/tracking")] if ch.topic.startswith("/mocap/") \
+        else ""
+    arr = _numbers(joined, _tracking_pieces(body), n, 7) if n else None
+    if arr is not None:
+        return arr[:, 3] == 1, arr[:, 4], arr[:, 5].astype(np.int64), arr[:, 6]
+    caps = _TRACK_RE.findall(joined) if n else []
     if len(caps) == n and n:
         valid = np.array([c[0] == b"true" for c in caps])
         arr = _parse_floats([c[1:] for c in caps], 3)
@@ -819,7 +864,7 @@ _MSG = struct.Struct("<HIQQ")
 _CHUNK = struct.Struct("<QQQI")
 
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
-OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 9, 12, 15
+OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 7, 9, 12, 15
 
 
 class _Bad(Exception):
@@ -910,7 +955,55 @@ class _State:
             return
         o = np.array(offs, np.int64)
         arr = np.frombuffer(buf, np.uint8)
-        length = _gather(arr, o + 1, "<u8").astype(np.int64)
+        self._add_messages(buf, arr, o, _gather(arr, o + 1, "<u8").astype(np.int64))
+
+
+    def chunk(self, raw: bytes, index: list[tuple[int, np.ndarray]]) -> None:
+        """Records of one decompressed chunk. With its message indexes (``(channel_id,
+        (k, 2) [log_time, offset])`` from the MessageIndex records after it) the message
+        boundaries come from the index, vectorised, and only the few non-message records
+        between messages are walked; without them, or if they do not account for every
+        message, the plain record walk is used."""
+        if not index or not self._chunk_indexed(raw, index):
+            self.records(raw, 0, len(raw))
+
+    def _chunk_indexed(self, raw: bytes, index: list[tuple[int, np.ndarray]]) -> bool:
+        size = len(raw)
+        offs = np.concatenate([a[:, 1] for _c, a in index]).astype(np.int64)
+        if offs.size == 0:
+            return False
+        offs.sort()
+        arr = np.frombuffer(raw, np.uint8)
+        if offs[0] < 0 or offs[-1] + 31 > size or np.any(arr[offs] != OP_MESSAGE):
+            return False
+        length = _gather(arr, offs + 1, "<u8").astype(np.int64)
+        ends = offs + 9 + length
+        if np.any(length < 22) or np.any(ends > size):
+            return False
+        prev_end = np.concatenate([[0], ends])
+        next_start = np.concatenate([offs, [size]])
+        if np.any(prev_end > next_start):
+            return False
+        for g in np.flatnonzero(prev_end != next_start).tolist():
+            a, b = int(prev_end[g]), int(next_start[g])
+            hdr = _HDR.unpack_from
+            while a < b:  # schema/channel records; an unindexed message means: walk it all
+                if a + 9 > b:
+                    return False
+                op, ln = hdr(raw, a)
+                nxt = a + 9 + ln
+                if nxt > b or op == OP_MESSAGE:
+                    return False
+                if op == OP_SCHEMA:
+                    self.schema(raw, a + 9, nxt)
+                elif op == OP_CHANNEL:
+                    self.channel(raw, a + 9, nxt)
+                a = nxt
+        self._add_messages(raw, arr, offs, length)
+        return True
+
+    def _add_messages(self, buf: bytes, arr: np.ndarray, o: np.ndarray, length: np.ndarray
+                      ) -> None:
         cid = _gather(arr, o + 9, "<u2")
         log_ns = _gather(arr, o + 15, "<u8").astype(np.int64)
         body_start = o + 31
@@ -922,11 +1015,10 @@ class _State:
                 raise _Bad(f"message on unknown channel {c}")
             sel = cid == c
             adds.append((ch, body_start[sel], body_end[sel], log_ns[sel]))
-        for ch, s, e, t in adds:
-            ch.add(buf, s, e, t)
-        self.messages += len(offs)
+        for ch, st, en, t in adds:
+            ch.add(buf, st, en, t)
+        self.messages += int(o.shape[0])
         self.last_ns = max(self.last_ns, int(log_ns.max()))
-
 
 def _decompress_chunk(buf: bytes, off: int, end: int) -> bytes:
     _start, _end, usize, crc = _CHUNK.unpack_from(buf, off)
@@ -973,6 +1065,15 @@ def read_recording(path: str | Path) -> Recording:
                              "written by hsa log, sweep or play)")
     st = _State()
     library = ""
+    pending: tuple[bytes, list[tuple[int, np.ndarray]]] | None = None
+
+    def finish(chunk: tuple[bytes, list[tuple[int, np.ndarray]]]) -> None:
+        try:
+            st.chunk(*chunk)
+        except _Bad:
+            st.chunks_skipped += 1
+        else:
+            st.chunks += 1
     off = 8
     size = len(buf)
     finished = False
@@ -990,15 +1091,23 @@ def read_recording(path: str | Path) -> Recording:
         if end > size:
             reason = f"last record (opcode 0x{op:02x}) is cut off"
             break
+        if op == OP_MESSAGE_INDEX:
+            if pending is not None and length >= 6:
+                cid, nbytes = struct.unpack_from("<HI", buf, body)
+                if 6 + nbytes <= length and nbytes % 16 == 0:
+                    pairs = np.frombuffer(buf, "<u8", nbytes // 8, body + 6).reshape(-1, 2)
+                    pending[1].append((cid, pairs))
+            off = end
+            continue
+        if pending is not None:
+            finish(pending)
+            pending = None
         try:
             if op == OP_CHUNK:
                 try:
-                    raw = _decompress_chunk(buf, body, end)
-                    st.records(raw, 0, len(raw))
+                    pending = (_decompress_chunk(buf, body, end), [])
                 except _Bad:  # corrupt chunk: skip it, the records after it may be fine
                     st.chunks_skipped += 1
-                else:
-                    st.chunks += 1
             elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):  # unchunked file
                 st.records(buf[off:end], 0, end - off)
             elif op == OP_METADATA:
@@ -1026,6 +1135,8 @@ def read_recording(path: str | Path) -> Recording:
             reason = f"corrupt record (opcode 0x{op:02x}) at byte {off}: {exc}"
             break
         off = end
+    if pending is not None:
+        finish(pending)
     if off <= 8 and not finished:
         raise RecordingError(f"{p}: MCAP magic but no readable records ({reason})")
     recovered = None

@@ -291,3 +291,30 @@ def test_corrupt_chunk_skipped_and_rewrite(rec_path, tmp_path):
 def test_read_recordings(rec_path):
     a, b = read_recordings([rec_path, rec_path])
     assert len(a.pose("base")) == len(b.pose("base")) == 300
+
+
+def test_chunks_without_message_index_read_the_same(rec_path, tmp_path):
+    """The reader takes message boundaries from MessageIndex records when present and
+    walks the chunk otherwise: both give the same arrays."""
+    from mcap.writer import IndexType, Writer
+
+    rec = read_recording(rec_path)
+    p = tmp_path / "noindex.mcap"
+    with open(p, "wb") as fh:
+        w = Writer(fh, chunk_size=4096, index_types=IndexType.NONE)
+        w.start()
+        ids = {}
+        for ti in rec.topics():
+            sid = w.register_schema(ti.schema_name, "jsonschema", b"{}")
+            ids[ti.topic] = w.register_channel(ti.topic, "json", sid)
+        for ti in rec.topics():
+            t, datas = rec.raw_messages(ti.topic)
+            for tt, d in zip(t.tolist(), datas, strict=True):
+                w.add_message(ids[ti.topic], tt, d, tt)
+        w.finish()
+    other = read_recording(p)
+    for body in rec.bodies():
+        a, b = rec.pose(body), other.pose(body)
+        np.testing.assert_array_equal(a.position_m, b.position_m)
+        np.testing.assert_array_equal(a.frame_number, b.frame_number)
+        np.testing.assert_array_equal(a.tracking_valid, b.tracking_valid)
