@@ -45,6 +45,7 @@ DEFAULT_COMMAND_PORT = 1510
 DEFAULT_DATA_PORT = 1511
 _URL_KEYS = ("local", "mode", "group", "command_port", "data_port")
 _RESEND_S = 0.25  # CONNECT / REQUEST_MODELDEF are UDP: resend until answered
+_EARLY_FRAMES = 2000  # frames kept while the handshake completes
 _MODELDEF_RETRY_S = 0.5  # after "tracked models changed", at most two requests per second
 
 
@@ -154,6 +155,7 @@ class NatNetClient:
         self._version: tuple[int, int] | None = None
         self._names_by_id: dict[int, str] = {}
         self._queue: deque[MocapFrame] = deque()
+        self._early: deque[tuple[bytes, float]] = deque(maxlen=_EARLY_FRAMES)
         self._max_queue = max_queue
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -385,8 +387,13 @@ class NatNetClient:
         if msg_id is None or msg_id not in P.MESSAGE_NAMES:
             self.stats.foreign_packets += 1
             return
-        if msg_id in (P.NAT_FRAMEOFDATA, P.NAT_MODELDEF) and self._version is None:
-            return  # before SERVERINFO the layout is unknown; Motive resends both anyway
+        if msg_id == P.NAT_FRAMEOFDATA and not self._got_model.is_set():
+            # Layout (SERVERINFO) or names (MODELDEF) not known yet: keep the datagram and
+            # replay it once they are, so the first frames of a stream are not lost.
+            self._early.append((data, host_time_s))
+            return
+        if msg_id == P.NAT_MODELDEF and self._version is None:
+            return  # not asked for yet; we request MODELDEF after SERVERINFO
         try:
             msg = P.parse_message(data, self._version or (4, 1))
         except P.NatNetParseError as exc:
@@ -400,7 +407,12 @@ class NatNetClient:
             self.model_def = model
             self._names_by_id = model.body_names_by_id()
             self._modeldef_wanted = False
-            self._got_model.set()
+            if not self._got_model.is_set():
+                self._got_model.set()
+                early = list(self._early)
+                self._early.clear()
+                for raw, t in early:
+                    self._handle(raw, t)
         elif msg.message_id == P.NAT_SERVERINFO:
             self._on_serverinfo(msg.body)  # type: ignore[arg-type]
 
@@ -441,8 +453,6 @@ class NatNetClient:
             self._cond.notify_all()
 
     def _on_frame(self, f: P.FrameOfData, host_time_s: float) -> None:
-        if not self._got_model.is_set():
-            return  # names not known yet: frames before MODELDEF are not handed out
         last = self._last_frame_number
         if last is not None:
             if f.frame_number == last:

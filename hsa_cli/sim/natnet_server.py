@@ -12,6 +12,9 @@ KEEPALIVEs, and streams FRAMEOFDATA at ``rate_hz`` from ``frame_source``:
 Unicast (default): frames go to every client that sent CONNECT, from the command socket, as
 Motive does. Multicast: frames go to ``group:data_port`` on the ``host`` interface.
 
+A scripted source waits for the first CONNECT before it starts (``hold_until_client``), so
+a short script is not played to nobody.
+
 Fault options for tests: ``drop_every`` (skip every Nth frame but advance the frame number,
 as a lost datagram looks), ``truncate_every`` (send every Nth frame cut in half),
 ``garbage_every`` / ``foreign_every`` (after every Nth frame also send random bytes / a
@@ -75,6 +78,7 @@ class NatNetServer:
         client_timeout_s: float | None = None,
         start_frame: int = 1,
         seed: int = 0,
+        hold_until_client: bool | None = None,
     ) -> None:
         v = P.version_tuple(natnet_version)
         if v not in P.SUPPORTED_VERSIONS:
@@ -99,6 +103,12 @@ class NatNetServer:
         self._requested_data_port = data_port
         self._rng = random.Random(seed)
 
+        # A script is streamed once, so by default it waits for the first CONNECT rather than
+        # playing to nobody; a live source (callable) streams from the start, as Motive does.
+        self.hold_until_client = (
+            (not callable(frame_source)) if hold_until_client is None else hold_until_client
+        )
+        self._had_client = False
         if callable(frame_source):
             self._next_item: Callable[[], FrameItem] = frame_source
         else:
@@ -285,6 +295,7 @@ class NatNetServer:
             req = msg.body
             with self._lock:
                 self._clients[addr] = _Client(addr, now, req.natnet_version)  # type: ignore[attr-defined]
+                self._had_client = True
             self._send(sock, P.build_serverinfo(self.server_info()), addr)
         elif msg.message_id == P.NAT_REQUEST_MODELDEF:
             with self._lock:
@@ -348,6 +359,8 @@ class NatNetServer:
             self._stop.wait(max(delay_s, 0.0))
 
     def _tick(self) -> None:
+        if self.hold_until_client and not self._had_client:
+            return
         item = self._take_item()
         if item is None:
             return

@@ -120,16 +120,16 @@ def test_keepalive_reaches_the_server_in_unicast():
 
 def test_keepalive_keeps_the_subscription_that_silence_loses():
     # Why KEEPALIVE matters: this server, like Motive, forgets unicast clients that fall silent.
-    with NatNetServer(poses, rate_hz=100.0, client_timeout_s=0.3) as server:
+    with NatNetServer(poses, rate_hz=100.0, client_timeout_s=1.0) as server:
         with NatNetClient.from_url(server.url, keepalive_interval_s=0.05) as client:
-            time.sleep(0.6)
+            time.sleep(1.5)  # longer than the server's timeout
             client.poll()
-            assert len(collect(client, 3, timeout_s=2.0)) >= 3
+            assert len(collect(client, 3, timeout_s=3.0)) >= 3
             assert server.clients
         assert wait_until(lambda: server.clients == [])
         with NatNetClient.from_url(server.url, keepalive_interval_s=3600.0) as silent:
-            assert wait_until(lambda: server.clients == [], timeout_s=3.0)
-            silent.poll()
+            assert wait_until(lambda: server.clients == [], timeout_s=5.0)
+            silent.poll(timeout_s=0.1)
             assert silent.poll(timeout_s=0.3) == []
 
 
@@ -142,10 +142,9 @@ def test_scripted_frames_arrive_in_order_with_their_numbers():
         NatNetServer(script, rate_hz=200.0, natnet_version=(4, 2)) as server,
         NatNetClient.from_url(server.url) as client,
     ):
-        frames = collect(client, 15)
+        frames = collect(client, 20)
     numbers = [f.frame_number for f in frames]
-    assert numbers and numbers == sorted(numbers)
-    assert set(numbers) <= set(range(100, 120))
+    assert numbers == list(range(100, 120))  # the script waited for us, none lost
     assert frames[0].motive_time_s == pytest.approx(10.0 + (numbers[0] - 100) / 100)
 
 

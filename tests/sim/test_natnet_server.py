@@ -117,13 +117,18 @@ def test_bodies_are_learned_from_the_first_frame_and_scripts_run_out(raw):
     script = [MocapFrame(7 + i, i * 0.01, 0.0, {"base": BASE}) for i in range(5)]
     with NatNetServer(script, rate_hz=500.0, natnet_version=(3, 0)) as server:
         assert server.bodies == [(1, "base")]
+        time.sleep(0.1)
+        assert server.frames_sent == 0  # a script waits for its first client
+        c = raw(server)
+        c.send(P.build_connect())
+        assert c.wait_for(P.NAT_SERVERINFO).body.natnet_version[:2] == (3, 0)
         deadline = time.monotonic() + 3
         while not server.exhausted and time.monotonic() < deadline:
             time.sleep(0.01)
         assert server.exhausted  # nothing more to stream, but still answering
-        c = raw(server)
-        c.send(P.build_connect())
-        assert c.wait_for(P.NAT_SERVERINFO).body.natnet_version[:2] == (3, 0)
+        got = [P.parse_message(d, (3, 0)).body for d in c.datagrams(0.2)]
+        assert [f.frame_number for f in got] == [7, 8, 9, 10, 11]
+        assert [f.timestamp_s for f in got] == [i * 0.01 for i in range(5)]
         c.send(P.build_request_frame())
         assert c.wait_for(P.NAT_FRAMEOFDATA).body.frame_number == 11  # the last scripted one
 
@@ -156,9 +161,11 @@ def test_client_timeout_forgets_silent_clients(raw):
         c.send(P.build_connect())
         c.wait_for(P.NAT_SERVERINFO)
         assert server.clients
-        time.sleep(0.5)
-        c.datagrams(0.05)
+        deadline = time.monotonic() + 5
+        while server.clients and time.monotonic() < deadline:
+            c.datagrams(0.05)
         assert server.clients == []
+        c.datagrams(0.1)  # what was already in flight
         assert c.datagrams(0.2) == []  # no more frames for a client that went silent
 
 
