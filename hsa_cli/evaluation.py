@@ -440,16 +440,19 @@ class Evaluation:
     def as_dict(self, by_speed: bool = False) -> dict:
         """The ``--json`` object: {"models": {NAME: M}, "by_speed": {SPEED: {"speed_rpm",
         "n_samples", "models": {NAME: M}}}}; by_speed is {} unless requested."""
+        overall = {k: r.as_dict() for k, r in self.reports().items()}
         groups: dict[str, dict] = {}
         if by_speed:
+            n = len(self.samples)
             for label, idx in speed_groups(self.samples.speed_rpm).items():
                 groups[label] = {
                     "speed_rpm": None if label == UNKNOWN_SPEED else float(label),
                     "n_samples": int(idx.size),
-                    "models": {k: r.as_dict() for k, r in self.reports(idx).items()},
+                    # One speed only (the usual single run): the same numbers, computed once.
+                    "models": overall if idx.size == n else
+                    {k: r.as_dict() for k, r in self.reports(idx).items()},
                 }
-        return {"models": {k: r.as_dict() for k, r in self.reports().items()},
-                "by_speed": groups}
+        return {"models": overall, "by_speed": groups}
 
 
 def evaluate(samples: Samples, models: Mapping[str, Model], d_mm: float,

@@ -23,7 +23,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, err_console, print_json
-from hsa_cli.errors import HardwareError, InputError
+from hsa_cli.errors import HardwareError, InputError, MocapError
 from hsa_cli.evaluation import speed_label
 from hsa_cli.model import Rig, load_rig
 from hsa_cli.trajectory import DEG_PER_S_PER_RPM, Trajectory, load_trajectory
@@ -262,6 +262,12 @@ def play_command(
                             "not built yet") from None
     runs = []
     with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed) as handle:
+        names = list(handle.mocap.body_names() or [])
+        missing = [b for b in (rig.base_body, rig.platform_body) if names and b not in names]
+        if missing:
+            raise MocapError(f"motion capture has no rigid body {', '.join(map(repr, missing))}"
+                             f" (it streams: {', '.join(names)}); expected the bodies named "
+                             f"in the rig's [mocap] ({rig.source})")
         progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                             MofNCompleteColumn(), TimeElapsedColumn(),
                             TextColumn("{task.fields[label]}"), console=err_console,
