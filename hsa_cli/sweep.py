@@ -141,7 +141,7 @@ def check_grid_safe(grid: Grid, rig: Any) -> None:
     for j, servo in enumerate(rig.servos):
         v = grid.values_deg[j]
         if v[0] < rig.theta_min_deg - 1e-9 or v[-1] > rig.theta_max_deg + 1e-9:
-            raise SafetyError(f"servo {servo.name}: grid {v[0]:g}..{v[-1]:g} deg leaves "
+            raise SafetyError(f"servo {servo.name}: grid {v[0]:g}..{v[-1]:g} deg is outside "
                               f"servos.theta_min_deg..theta_max_deg = {rig.theta_min_deg:g}.."
                               f"{rig.theta_max_deg:g} deg ({rig.source}); nothing was sent")
         pulses = np.round(servo.pulse_from_theta(v) * 4.0) / 4.0

@@ -265,6 +265,9 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
     from hsa_cli.recording.mcap_io import RecordingWriter
 
     servos, mocap, clock = handle.servos, handle.mocap, handle.clock
+    if servos is None or mocap is None:
+        raise InputError("hsa sweep needs both servos and motion capture: expected --rig sim "
+                         "or --port PORT --mocap URL")
     metadata = {"sweep_grid": plan.grid.describe(), "sweep_order": plan.order,
                 "sweep_settle": dataclasses.asdict(settle),
                 "sweep_retries": settings.retries,
@@ -279,7 +282,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
 
     try:
         with RecordingWriter(out, rig=rig, metadata=metadata,
-                             simulated=getattr(handle, "sim", None) is not None, seed=seed,
+                             simulated=bool(getattr(handle, "simulated", False)), seed=seed,
                              speed_rpm=settings.speed_rpm, clock=clock) as writer, \
                 RichProgress(plan, show_progress) as progress, _sigterm_as_interrupt():
             runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
@@ -288,11 +291,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
                                  pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
             return runner.run()
     finally:
-        for closeable in (servos, mocap, getattr(handle, "sim", None)):
-            close = getattr(closeable, "close", None)
-            if close is not None:
-                with contextlib.suppress(Exception):
-                    close()
+        handle.close()
 
 
 def register(app: typer.Typer) -> None:
@@ -363,6 +362,9 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Seed of the simulated rig (noise, per-unit variation).",
             show_default=False)] = None,
+        sim_config: Annotated[Path | None, typer.Option(
+            "--sim-config", help="Simulated rig's physics TOML (default: ./configs/sim.toml "
+            "or the built-in twin).", show_default=False)] = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Sweep the servo-angle grid: hold each state until the platform settles, record
@@ -400,21 +402,13 @@ def register(app: typer.Typer) -> None:
                              "overwrite)")
         if out.exists() and out.is_dir():
             raise InputError(f"--out {out}: is a directory, expected an .mcap file path")
-        if rig_flag is not None:
-            if rig_flag != "sim":
-                raise InputError(f"--rig {rig_flag!r}: expected 'sim' (or --port and --mocap)")
-            if port is not None or mocap is not None:
-                raise InputError("--rig sim: drives both servos and motion capture; expected "
-                                 "no --port/--mocap with it")
-        elif port is None or mocap is None:
-            raise InputError("expected --rig sim, or both --port PORT and --mocap URL "
-                             f"(got --port {port!r}, --mocap {mocap!r})")
         if plan.n_states == 0:
             err_console.print("nothing to do: every state of the grid is already completed "
                               "in the --resume recording(s)")
             return
 
-        handle = _open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed)
+        handle = _open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
+                           sim_config=sim_config)
         result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
                            show_progress=not json_out)
         report = result_report(result, plan, out)

@@ -1,0 +1,249 @@
+"""``hsa sweep``: dry run, bad input, the full 2401-state sweep on the simulated rig,
+kill -9 and resume, Ctrl-C/SIGTERM."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from hsa_cli.cli.app import app
+from hsa_cli.model import builtin_text
+from hsa_cli.recording.mcap_io import read_recording
+from hsa_cli.sweep import grid_from_range, plan_sweep
+
+runner = CliRunner()
+
+# A quick twin: same physics code, shorter creep, 30 Hz mocap with less noise, so the
+# settle criterion below can be short (the default criterion is for the lab's 120 Hz).
+# 20 Hz frames: a 0.25 s window still holds 5 samples, enough for a drift slope.
+FAST_SETTLE = ["--settle-window", "0.25", "--record-window", "0.15", "--settle-position-rate",
+               "1", "--settle-rotation-rate", "0.5", "--max-dwell", "3"]
+
+
+@pytest.fixture
+def fast_sim(tmp_path) -> Path:
+    text = builtin_text("sim.toml")
+    for a, b in (("rate_hz = 120.0", "rate_hz = 20.0"), ("tick_hz = 120.0", "tick_hz = 40.0"),
+                 ("creep_time_constant_s = 0.3", "creep_time_constant_s = 0.05"),
+                 ("position_noise_mm = 0.15", "position_noise_mm = 0.02"),
+                 ("rotation_noise_deg = 0.05", "rotation_noise_deg = 0.01")):
+        assert a in text
+        text = text.replace(a, b)
+    path = tmp_path / "fast_sim.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture
+def fast_schema_check(monkeypatch):
+    """jsonschema.validate re-checks the schema on every call (~10 ms per sweep state);
+    a cached validator gives the same verdicts, so the 2401-state run stays quick."""
+    import jsonschema
+
+    @functools.cache
+    def validator(schema_json: str):
+        return jsonschema.Draft7Validator(json.loads(schema_json))
+
+    def validate(instance, schema, *a, **k):
+        for err in validator(json.dumps(schema, sort_keys=True)).iter_errors(instance):
+            raise err
+
+    monkeypatch.setattr(jsonschema, "validate", validate)
+
+
+# ---------------------------------------------------------------------------------------
+# Dry run
+
+
+def test_dry_run_prints_plan_travel_and_duration_and_moves_nothing(tmp_path):
+    r = runner.invoke(app, ["sweep", "--dry-run", "--out", str(tmp_path / "x.mcap")])
+    assert r.exit_code == 0, r.output
+    assert "2401" in r.output and "72,000" in r.output and "143,280" in r.output
+    assert "expected duration" in r.output
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_dry_run_json_numbers():
+    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--speed-rpm", "10",
+                            "--dwell", "2:20"])
+    assert r.exit_code == 0, r.output
+    plan = json.loads(r.output)["plan"]
+    assert plan["states"] == 2401 and plan["order"] == "gray"
+    assert plan["travel_total_deg"] == 72000 and plan["travel_total_deg_lex_full_grid"] == 143280
+    # 2400 moves of 30 deg at 60 deg/s + 2 s minimum dwell per state
+    assert plan["expected_duration_s"]["min"] == pytest.approx(2400 * 0.5 + 2401 * 2.0)
+    assert plan["expected_duration_s"]["max"] == pytest.approx(2400 * 0.5 + 2401 * 21.0)
+    assert plan["settle"]["window_s"] == 1.0 and plan["settle"]["max_dwell_s"] == 20.0
+
+
+def test_dry_run_lex_small_grid():
+    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--order", "lex", "--step", "90"])
+    plan = json.loads(r.output)["plan"]
+    assert plan["states"] == 81 and plan["first_states"][1]["theta_deg"] == [0, 0, 0, 90]
+    assert plan["travel_total_deg"] > plan["travel_total_deg_gray_full_grid"] == 80 * 90
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--step", "0"], "--step"),
+    (["--max", "210"], "outside"),  # past the rig's 0..180 deg range
+    (["--min", "-30"], "outside"),
+    (["--order", "random"], "gray, lex"),
+    (["--dwell", "5"], "--dwell"),
+    (["--dwell", "3:1"], "--dwell"),
+    (["--settle-window", "-1"], "window_s"),
+    (["--max-dwell", "0.5"], "max dwell"),
+    (["--retries", "-1"], "--retries"),
+    (["--speed-rpm", "0"], "--speed-rpm"),
+])
+def test_bad_options_are_one_line_errors(args, needle):
+    r = runner.invoke(app, ["sweep", "--dry-run", *args])
+    assert r.exit_code == 2, r.output
+    assert needle in r.output and "Traceback" not in r.output
+
+
+def test_run_needs_out_and_a_rig(tmp_path):
+    r = runner.invoke(app, ["sweep", "--rig", "sim"])
+    assert r.exit_code == 2 and "--out" in r.output
+    r = runner.invoke(app, ["sweep", "--out", str(tmp_path / "a.mcap")])
+    assert r.exit_code == 2 and "--port" in r.output
+    r = runner.invoke(app, ["sweep", "--rig", "lab", "--out", str(tmp_path / "a.mcap")])
+    assert r.exit_code == 2 and "'sim'" in r.output
+    assert not (tmp_path / "a.mcap").exists()
+
+
+def test_existing_out_is_not_overwritten(tmp_path):
+    out = tmp_path / "a.mcap"
+    out.write_bytes(b"precious")
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--out", str(out), "--step", "180"])
+    assert r.exit_code == 2 and "--force" in r.output
+    assert out.read_bytes() == b"precious"
+
+
+def test_resume_errors(tmp_path):
+    r = runner.invoke(app, ["sweep", "--dry-run", "--resume", str(tmp_path / "none.mcap")])
+    assert r.exit_code == 2 and "no such file" in r.output
+    junk = tmp_path / "junk.mcap"
+    junk.write_text("not mcap")
+    r = runner.invoke(app, ["sweep", "--dry-run", "--resume", str(junk)])
+    assert r.exit_code == 2 and "not an MCAP" in r.output
+
+
+# ---------------------------------------------------------------------------------------
+# On the simulated rig
+
+
+def _states(path):
+    return read_recording(path).sweep_states
+
+
+@pytest.mark.slow
+def test_full_2401_state_sweep_on_the_sim_rig(tmp_path, fast_sim, fast_schema_check):
+    out = tmp_path / "full.mcap"
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim),
+                            "--out", str(out), "--json", *FAST_SETTLE])
+    assert r.exit_code == 0, r.output
+    result = json.loads(r.output)["result"]
+    assert result["complete"] and result["done"] == 2401
+    rec = read_recording(out)
+    states = rec.sweep_states
+    idx = [s["index"] for s in states]
+    assert idx == plan_sweep(grid_from_range(0, 180, 30), "gray").indices.tolist()
+    assert len(set(idx)) == 2401
+    theta = np.array([s["theta_deg"] for s in states])
+    step = np.abs(np.diff(theta, axis=0))
+    assert np.all((step > 0).sum(axis=1) == 1) and np.allclose(step.sum(axis=1), 30)
+    assert result["settled"] == sum(s["status"] == "settled" for s in states)
+    assert result["settled"] >= 2390  # the quick twin settles; a rare noisy one may retry
+    assert json.loads(rec.metadata["sweep_grid"]) == grid_from_range().describe()
+    assert rec.metadata["simulated"] == "true"
+
+
+def test_sim_sweep_table_and_resume_nothing_left(tmp_path, fast_sim):
+    out = tmp_path / "a.mcap"
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
+            *FAST_SETTLE]
+    r = runner.invoke(app, [*args, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "settled" in r.output and "81" in r.output
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "b.mcap"), "--resume", str(out)])
+    assert r.exit_code == 0 and "nothing to do" in r.output
+    assert not (tmp_path / "b.mcap").exists()
+    # a different grid cannot resume this one
+    r = runner.invoke(app, [*args[:-len(FAST_SETTLE) - 2], "--step", "60", "--out",
+                            str(tmp_path / "c.mcap"), "--resume", str(out)])
+    assert r.exit_code == 2 and "different grid" in r.output
+    # dry-run of a resume says what is left
+    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume",
+                            str(out)])
+    assert json.loads(r.output)["plan"]["states"] == 0
+
+
+def _spawn(args, cwd):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "100"}
+    return subprocess.Popen([sys.executable, "-m", "hsa_cli", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_for_states(proc, path, at_least, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        if path.exists():
+            try:
+                if len(_states(path)) >= at_least:
+                    return
+            except Exception:  # noqa: BLE001 - header not written yet
+                pass
+    raise AssertionError(f"sweep did not reach {at_least} states (rc {proc.poll()})")
+
+
+def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fast_sim):
+    grid = grid_from_range(0, 180, 60)  # 256 states
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "60",
+            *FAST_SETTLE]
+    # 1. SIGTERM: stops like Ctrl-C (servos held, file finished), says how to resume
+    proc = _spawn([*args, "--out", str(a)], tmp_path)
+    try:
+        _wait_for_states(proc, a, 3)
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err.decode()
+    assert b"--resume" in err and read_recording(a).recovered is None
+    first = _states(a)
+    assert 3 <= len(first) < 256
+    # 2. resume, then kill -9 part-way: the file is cut off, completed states survive
+    proc = _spawn([*args, "--out", str(b), "--resume", str(a)], tmp_path)
+    try:
+        _wait_for_states(proc, b, 3)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    second = _states(b)
+    assert len(second) >= 3 and len(first) + len(second) < 256
+    # 3. resume from both and finish
+    r = runner.invoke(app, [*args, "--out", str(c), "--resume", str(a), "--resume", str(b)])
+    assert r.exit_code == 0, r.output
+    third = _states(c)
+    idx = [s["index"] for s in first + second + third]
+    assert sorted(idx) == list(range(256))  # none repeated, none lost
+    assert idx == plan_sweep(grid, "gray").indices.tolist()  # and still in Gray order
+    meta = read_recording(c).metadata
+    assert json.loads(meta["resumed_from"]) == [str(a), str(b)]
+    assert int(meta["sweep_states_skipped"]) == len(first) + len(second)
