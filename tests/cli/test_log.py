@@ -1,0 +1,153 @@
+"""`hsa log`: the logging loop with injected fakes, Ctrl-C, the CLI on the simulated rig."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from hsa_cli.cli.app import app
+from hsa_cli.cli.log import run_log
+from hsa_cli.mocap import BodyPose, MocapFrame, MocapStats
+from hsa_cli.model import load_rig
+from hsa_cli.recording import read_recording
+from hsa_cli.sim.clock import FastClock
+
+runner = CliRunner()
+
+
+class FakeMocap:
+    """A MocapSource at ``rate_hz`` on a FastClock; skips frame numbers in ``lost``;
+    raises KeyboardInterrupt once ``interrupt_after`` frames were handed out."""
+
+    def __init__(self, clock, rate_hz=240.0, lost=(), interrupt_after=None):
+        self.clock = clock
+        self.dt = 1.0 / rate_hz
+        self.t_next = clock.now() + self.dt
+        self.n = 0
+        self.lost = set(lost)
+        self.interrupt_after = interrupt_after
+        self.stats = MocapStats()
+        self.given = 0
+
+    def body_names(self):
+        return ["base", "platform", "wand"]
+
+    def poll(self, timeout_s=0.0):
+        if self.interrupt_after is not None and self.given >= self.interrupt_after:
+            raise KeyboardInterrupt
+        if self.clock.now() < self.t_next:
+            self.clock.advance_to(min(self.t_next, self.clock.now() + timeout_s))
+        out = []
+        while self.t_next <= self.clock.now():
+            self.n += 1
+            if self.n not in self.lost:
+                out.append(MocapFrame(self.n, self.n * self.dt, self.t_next, {
+                    name: BodyPose(name, i, (0.001 * self.n, 0.0, 0.1 * i),
+                                   (0.0, 0.0, 0.0, 1.0), not (name == "wand" and self.n % 2),
+                                   1e-4 * i)
+                    for i, name in enumerate(self.body_names(), start=1)}))
+            else:
+                self.stats.dropped_frames += 1
+            self.t_next += self.dt
+        self.stats.frames += len(out)
+        self.given += len(out)
+        return out
+
+    def close(self):
+        pass
+
+
+class FakeServos:
+    def __init__(self, clock):
+        self.clock = clock
+        self.reads = 0
+
+    def pulses_us(self):
+        self.reads += 1
+        return np.array([1500.0, 1510.0, 1520.0, 1530.0])
+
+    def positions_deg(self):
+        return np.array([10.0, 20.0, 30.0, self.clock.now() % 100])
+
+    def is_moving(self):
+        return False
+
+
+def test_log_every_body_and_servos(tmp_path):
+    clock = FastClock()
+    src = FakeMocap(clock, lost={100, 101, 102})
+    servos = FakeServos(clock)
+    out = tmp_path / "log.mcap"
+    res = run_log(out, src, clock, load_rig(), servos=servos, duration_s=2.0,
+                  servo_rate_hz=60.0, live=False, source="fake")
+    assert res["stopped_by"] == "duration"
+    rec = read_recording(out)
+    assert rec.recovered is None
+    assert rec.bodies() == ["base", "platform", "wand"]
+    n = len(rec.pose("platform"))
+    assert n == res["frames"]
+    assert abs(n - (480 - 3)) <= 1  # 2 s at 240 Hz, 3 lost
+    assert res["frame_gaps"] == 3 and res["source"]["dropped_frames"] == 3
+    fn = rec.pose("base").frame_number
+    assert 100 not in fn and 99 in fn and 103 in fn
+    assert rec.pose("wand").tracking_valid.mean() < 0.6
+    s = rec.servo_state
+    assert abs(len(s) - 120) <= 1  # 60 Hz for 2 s
+    np.testing.assert_allclose(np.diff(s.time_s), 1 / 60, atol=1e-6)
+    np.testing.assert_allclose(s.pulse_us[0], [1500, 1510, 1520, 1530])
+    assert rec.metadata["source"] == "fake"
+    assert rec.metadata_records["hsa.log"]["frame_gaps"] == "3"
+    assert res["bodies"]["wand"]["tracked_fraction"] < 0.6
+
+
+def test_ctrl_c_finishes_the_file(tmp_path):
+    clock = FastClock()
+    src = FakeMocap(clock, interrupt_after=50)
+    out = tmp_path / "int.mcap"
+    res = run_log(out, src, clock, load_rig(), live=False)
+    assert res["stopped_by"] == "interrupt"
+    rec = read_recording(out)
+    assert rec.recovered is None and len(rec.pose("base")) == 50
+    assert rec.metadata_records["hsa.log"]["stopped_by"] == "interrupt"
+
+
+def test_live_view_renders(tmp_path):
+    clock = FastClock()
+    res = run_log(tmp_path / "v.mcap", FakeMocap(clock), clock, load_rig(),
+                  servos=FakeServos(clock), duration_s=0.5, live=True)
+    assert res["frames"] >= 119
+
+
+def test_cli_log_sim(tmp_path):
+    out = tmp_path / "sim.mcap"
+    res = runner.invoke(app, ["log", "--mocap", "sim", "--port", "sim", "--fast",
+                              "--duration", "1", "-o", str(out), "--json", "--seed", "3"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    assert r["frames"] > 50 and r["servo_samples"] >= 50
+    rec = read_recording(out)
+    assert rec.metadata["simulated"] == "true" and rec.metadata["seed"] == "3"
+    assert {"base", "platform"} <= set(rec.bodies())
+    assert rec.rig_toml
+
+
+def test_cli_log_bad_input(tmp_path):
+    cases = [
+        (["--mocap", "sim", "--fast", "-o", str(tmp_path / "a.mcap")], "--fast needs"),
+        (["--mocap", "sim", "--duration", "-1", "-o", str(tmp_path / "a.mcap")],
+         "--duration -1"),
+        (["--mocap", "vicon://x", "--duration", "1", "-o", str(tmp_path / "a.mcap")],
+         "--mocap 'vicon://x'"),
+        (["--mocap", "sim", "--servo-rate", "10", "-o", str(tmp_path / "a.mcap")],
+         "--servo-rate 10"),
+    ]
+    for args, match in cases:
+        res = runner.invoke(app, ["log", *args])
+        assert res.exit_code == 2, (args, res.output)
+        assert match in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    (tmp_path / "f").write_text("a file")
+    res = runner.invoke(app, ["log", "--mocap", "sim", "--fast", "--duration", "1", "-o",
+                              str(tmp_path / "f" / "x.mcap")])
+    assert res.exit_code == 2 and "cannot write" in res.stderr
