@@ -167,9 +167,10 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
                 if progress is not None:
                     progress.update(task, label=traj.labels[k])
                 t0 = clock.now()
-                start = servos.positions_deg()
-                travel = float(np.nanmax(np.abs(theta - start))) if np.any(
-                    np.isfinite(start)) else 180.0
+                # A channel still off (no position yet) jumps to its first target on the
+                # Maestro: only known positions make an expected ramp time.
+                delta = np.abs(theta - servos.positions_deg())
+                travel = float(np.max(delta[np.isfinite(delta)], initial=0.0))
                 pulses = servos.pulses_for(theta)
                 writer.write_servo_targets(t0, theta, pulses, speed_rpm)
                 servos.move(theta, speed_rpm=speed_rpm, wait=False)  # host stepping blocks

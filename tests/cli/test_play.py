@@ -123,3 +123,25 @@ def test_bad_inputs_one_line_and_no_file(tmp_path, short):
     out.write_bytes(b"keep me")
     r = _play(short, "--rig", "sim", "--out", out)
     assert r.exit_code == 2 and "exists" in r.stderr and out.read_bytes() == b"keep me"
+
+
+@pytest.mark.parametrize(("speed", "mode"), [(2 * 25 / (6 * 0.64), "maestro"), (3.0, "host")])
+def test_both_speed_modes_keep_logging_during_moves(tmp_path, speed, mode):
+    """Maestro speed limit (a whole number of units) or host stepping (a blocking move):
+    either way the servo log keeps its rate while the servos move."""
+    traj = tmp_path / "one.toml"
+    traj.write_text('[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.1\n'
+                    '[[keyframe]]\ntheta_deg = [20, 0, 0, 0]\nduration_s = 0.1\n')
+    out = tmp_path / "one.mcap"
+    r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", speed, "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["runs"][0]["speed_mode"] == mode
+    servo = read_recording(out).servo_state
+    a = servo.theta_deg[:, 0]
+    i1 = int(np.argmax(a >= 19.5))  # first sample at the target
+    i0 = int(np.flatnonzero(a[:i1] <= 0.5)[-1])  # last sample before the move
+    # 0.5 -> 19.5 deg at speed * 6 deg/s, to within two log intervals.
+    span = servo.time_s[i1] - servo.time_s[i0]
+    assert span == pytest.approx(19 / (speed * 6), abs=0.04)
+    # Logged at >= 50 Hz throughout the move (a gap at most while the move is commanded).
+    assert (i1 - i0) / span >= 50 and np.max(np.diff(servo.time_s[i0:i1 + 1])) <= 0.04
