@@ -268,7 +268,7 @@ def evaluate_command(
         show_default=False)] = None,
     plot_dir: Annotated[Path | None, typer.Option(
         "--plot", help="Write PNG figures like the paper's into this folder (needs "
-        "matplotlib: pip install 'hsa[plot]').", show_default=False)] = None,
+        "matplotlib, the optional 'plot' extra).", show_default=False)] = None,
     config: ConfigOpt = None,
     phi_min_alpha: Annotated[float, typer.Option(
         "--phi-min-alpha", help="Use only samples whose observed bending angle alpha "
