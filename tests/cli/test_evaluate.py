@@ -246,3 +246,17 @@ def test_folder_without_recordings(tmp_path):
     (tmp_path / "empty").mkdir()
     r = _run(tmp_path / "empty")
     assert r.exit_code == 2 and "no .mcap" in r.stderr
+
+
+def test_phi_threshold_option_and_option_errors(tmp_path, truth_model):
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=1.0)
+    lo = json.loads(_run(rec, "--json").stdout)["models"]["model"]
+    hi = json.loads(_run(rec, "--json", "--phi-min-alpha", "90").stdout)["models"]["model"]
+    assert lo["n_phi_excluded"] == 0 and hi["n_phi_excluded"] == 100
+    assert hi["phi_error_deg"]["mean"] is None and lo["phi_error_deg"]["mean"] is not None
+    for args, match in ((["--by", "colour"], "expected 'speed'"),
+                        (["--csv", tmp_path / "nowhere" / "e.csv"], "does not exist"),
+                        (["--phi-min-alpha", "-1"], "expected >= 0")):
+        r = _run(rec, *args)
+        assert r.exit_code == 2 and match in r.stderr, (args, r.output)
