@@ -127,8 +127,8 @@ class EquilibriumError(InputError):
 def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
                       start: tuple[float, float, float] | None = None,
                       com_mm: tuple[float, float, float] | None = None,
-                      tol: float = 1e-10, max_iter: int = 30, accept: float = 0.0
-                      ) -> tuple[float, float, float]:
+                      tol: float = 1e-10, max_iter: int = 30, accept: float = 0.0,
+                      hessian_out: list | None = None) -> tuple[float, float, float]:
     """Configuration (a, b, sigma) = (s kappa_x, s kappa_y, s) minimising the energy.
 
     free_mm, stiffness_n_per_mm: 4 floats (A, B, C, D). Newton with the analytic Hessian,
@@ -138,7 +138,10 @@ def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
     Stops when a step is below ``tol`` (sigma: 100 tol), or, with ``accept`` > 0, after any
     step smaller than ``accept`` mm in sigma and ``accept``/100 in a, b: the energy is
     quadratic up to the small weight terms, so the error left after such a Newton step is
-    many orders below it (the hot path uses accept = 0.1 and one iteration).
+    tiny (the hot path uses accept = 0.1: one iteration per tick, leaving ~1e-5 mm, four
+    orders below the mocap noise; settled states are polished to full precision).
+    ``hessian_out``: a list that receives the last iteration's inverse Hessian as
+    (adjugate entries c00, c01, c02, c11, c12, c22, determinant), for :func:`chord_step`.
     """
     F0, F1, F2, F3 = free_mm
     k0, k1, k2, k3 = stiffness_n_per_mm
@@ -199,11 +202,50 @@ def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
         a -= da
         b -= db
         s -= ds
-        if abs(da) < tol and abs(db) < tol and abs(ds) < tol * 100:
-            return a, b, s
-        if abs(ds) < accept and abs(da) < accept * 0.01 and abs(db) < accept * 0.01:
+        if (abs(da) < tol and abs(db) < tol and abs(ds) < tol * 100) or (
+                abs(ds) < accept and abs(da) < accept * 0.01 and abs(db) < accept * 0.01):
+            if hessian_out is not None:
+                hessian_out[:] = (c00, c01, c02, c11, c12, c22, det)
             return a, b, s
     raise EquilibriumError("simulated platform equilibrium did not converge")
+
+
+def chord_step(free_mm, stiffness_n_per_mm, geo: Geometry, q: tuple[float, float, float],
+               com_mm: tuple[float, float, float], hessian: list
+               ) -> tuple[float, float, float, float]:
+    """One chord-Newton step: the exact gradient at ``q`` with a Hessian kept from an earlier
+    :func:`solve_equilibrium` (``hessian_out``). Used while only creep moves the free lengths
+    (stiffnesses fixed): the Hessian then barely changes, so the step converges like Newton's
+    at about half the cost. Returns (a, b, sigma, largest |step| scaled like ``accept``)."""
+    F0, F1, F2, F3 = free_mm
+    k0, k1, k2, k3 = stiffness_n_per_mm
+    bx0, bx1, bx2, bx3 = geo.bx_mm
+    by0, by1, by2, by3 = geo.by_mm
+    W = geo.weight_n
+    cx, cy, h = com_mm
+    Kb = geo.bending_n_mm2
+    a, b, s = q
+    r0 = s - a * bx0 - b * by0 - F0
+    r1 = s - a * bx1 - b * by1 - F1
+    r2 = s - a * bx2 - b * by2 - F2
+    r3 = s - a * bx3 - b * by3 - F3
+    kr0, kr1, kr2, kr3 = k0 * r0, k1 * r1, k2 * r2, k3 * r3
+    kr = kr0 + kr1 + kr2 + kr3
+    krx = kr0 * bx0 + kr1 * bx1 + kr2 * bx2 + kr3 * bx3
+    kry = kr0 * by0 + kr1 * by1 + kr2 * by2 + kr3 * by3
+    w = a * a + b * b
+    f, f1, _ = _f012(w)
+    g1, _ = _g12(w)
+    p1 = (s - cx * a - cy * b) * f1 + h * g1
+    inv_s = 1.0 / s
+    ga = -krx + W * (-cx * f + 2 * a * p1) + Kb * a * inv_s
+    gb = -kry + W * (-cy * f + 2 * b * p1) + Kb * b * inv_s
+    gs = kr + W * f - 0.5 * Kb * w * inv_s * inv_s
+    c00, c01, c02, c11, c12, c22, det = hessian
+    da = (c00 * ga + c01 * gb + c02 * gs) / det
+    db = (c01 * ga + c11 * gb + c12 * gs) / det
+    ds = (c02 * ga + c12 * gb + c22 * gs) / det
+    return a - da, b - db, s - ds, max(abs(ds), 100.0 * abs(da), 100.0 * abs(db))
 
 
 def energy_reference(q, free_mm, stiffness_n_per_mm, geo: Geometry) -> float:
@@ -385,6 +427,8 @@ class Twin:
         self.moving = [False] * 4
         self._quiet = False
         self._quiet_pulses: list[float] = []
+        self._servos_idle = False
+        self._idle_pulses: list[float] = []
         self.time_s = 0.0
         x = self._free_target(self.theta_deg)
         self.play_mm = list(x)
@@ -392,6 +436,8 @@ class Twin:
         self._free_ref = [r + o for r, o in zip(self.rest_mm, self.offset_mm, strict=True)]
         self.solves = 0
         self._q: tuple[float, float, float] | None = None
+        self._hessian: list = []
+        self._th_solved: tuple = ()
         self._resolve()
 
     # -- parameters -------------------------------------------------------------------
@@ -432,26 +478,9 @@ class Twin:
             return
         th = self.theta_deg
         mv = self.moving
-        max_step = self._rate_deg_s * dt_s
-        hdb = self._half_db_us
-        lo, hi = self._theta_lo, self._theta_hi
-        p0 = self.servo_pulse_at_0deg_us
-        upd = self.servo_us_per_deg
-        for j in range(4):
-            p = pulse_us[j]
-            if p <= 0:  # no pulse: the servo is limp and stays where it is
-                mv[j] = False
-                continue
-            tgt = (p - p0[j]) / upd[j]
-            tgt = lo if tgt < lo else (hi if tgt > hi else tgt)
-            err = tgt - th[j]
-            if mv[j] or abs(err * upd[j]) > hdb:
-                if abs(err) <= max_step:
-                    th[j] = tgt
-                    mv[j] = False
-                else:
-                    th[j] += max_step if err > 0 else -max_step
-                    mv[j] = True
+        if not self._servos_idle or pulse_us != self._idle_pulses:
+            # (a servo at rest with unchanged inputs stays at rest: skipping is exact)
+            self._step_servos(dt_s, pulse_us)
         if dt_s != self._lag_dt:
             self._lag_dt = dt_s
             self._lag_c = 1.0 - math.exp(-dt_s / self._tau) if self._tau > 0 else 1.0
@@ -475,6 +504,8 @@ class Twin:
             F[:] = y  # creep done (to 0.1 nm): snap, far below the re-solve tolerance
             self._quiet = True
             self._quiet_pulses = list(pulse_us)
+            self._polish()
+            return
         Fs = self._F_solved
         ts = self._th_solved
         tol = self._tol
@@ -484,10 +515,48 @@ class Twin:
                 or th[2] != ts[2] or th[3] != ts[3]):
             self._resolve()
 
+    def _step_servos(self, dt_s: float, pulse_us) -> None:
+        """Slew each shaft toward its true target angle; deadband; limp without pulse."""
+        th = self.theta_deg
+        mv = self.moving
+        max_step = self._rate_deg_s * dt_s
+        hdb = self._half_db_us
+        lo, hi = self._theta_lo, self._theta_hi
+        p0 = self.servo_pulse_at_0deg_us
+        upd = self.servo_us_per_deg
+        for j in range(4):
+            p = pulse_us[j]
+            if p <= 0:  # no pulse: the servo is limp and stays where it is
+                mv[j] = False
+                continue
+            tgt = (p - p0[j]) / upd[j]
+            tgt = lo if tgt < lo else (hi if tgt > hi else tgt)
+            err = tgt - th[j]
+            if mv[j] or abs(err * upd[j]) > hdb:
+                if abs(err) <= max_step:
+                    th[j] = tgt
+                    mv[j] = False
+                else:
+                    th[j] += max_step if err > 0 else -max_step
+                    mv[j] = True
+        self._servos_idle = not (mv[0] or mv[1] or mv[2] or mv[3])
+        self._idle_pulses = list(pulse_us)
+
+    def _polish(self) -> None:
+        """Full-precision Newton on the settled state (the hot path stops at ~1e-6)."""
+        self._hessian.clear()
+        acc = self._accept
+        self._accept = 0.0
+        try:
+            self._resolve()
+        finally:
+            self._accept = acc
+
     def settle_to_pulses(self, pulse_us) -> None:
         """Jump to the fully settled state for these pulses (no creep left, play centred on
         the approach from the current side). For tests and quick ground truth."""
         self._quiet = False
+        self._servos_idle = False
         for j in range(4):
             if pulse_us[j] > 0:
                 t = self.true_theta_from_pulse(j, pulse_us[j])
@@ -497,7 +566,7 @@ class Twin:
         for j, x in enumerate(self._free_target(self.theta_deg)):
             self.play_mm[j] = min(max(self.play_mm[j], x - r), x + r)
             self.free_mm[j] = self.play_mm[j]
-        self._resolve()
+        self._polish()
 
     def _resolve(self) -> None:
         F = tuple(self.free_mm)
@@ -514,7 +583,17 @@ class Twin:
         cx, cy, h = self._com_p
         com = (cz * cx - sz * cy, sz * cx + cz * cy, h)
         self._com = com
-        self._q = solve_equilibrium(F, k, self.geometry, self._q, com, accept=self._accept)
+        if th == self._th_solved and self._hessian and self._q is not None:
+            # only creep moved the free lengths: stiffness unchanged, reuse the Hessian
+            a, b, sg, step = chord_step(F, k, self.geometry, self._q, com, self._hessian)
+            if step < self._accept:
+                self._q = (a, b, sg)
+            else:
+                self._q = solve_equilibrium(F, k, self.geometry, self._q, com,
+                                            accept=self._accept, hessian_out=self._hessian)
+        else:
+            self._q = solve_equilibrium(F, k, self.geometry, self._q, com, accept=self._accept,
+                                        hessian_out=self._hessian)
         self._psi = psi
         self._F_solved = F
         self._th_solved = th
@@ -586,17 +665,19 @@ class Twin:
         if theta.shape[-1] != 4:
             raise InputError(f"theta_deg must have 4 columns (A, B, C, D), got {theta.shape}")
         saved = (list(self.theta_deg), list(self.play_mm), list(self.free_mm), self._q,
-                 self._psi, self._F_solved, self._th_solved, self._pose, self.solves)
+                 self._psi, self._F_solved, self._th_solved, self._pose, self.solves,
+                 list(self._hessian), self._com)
         out = np.empty_like(theta)
         try:
             for i, row in enumerate(theta.tolist()):
                 self.theta_deg[:] = row
                 self.free_mm[:] = self._free_target(row)
-                self._resolve()
+                self._polish()
                 out[i] = self.true_lengths_mm()
         finally:
             (self.theta_deg[:], self.play_mm[:], self.free_mm[:], self._q, self._psi,
-             self._F_solved, self._th_solved, self._pose, self.solves) = saved
+             self._F_solved, self._th_solved, self._pose, self.solves, self._hessian[:],
+             self._com) = saved
             self.pose_version = self.solves
         return out
 

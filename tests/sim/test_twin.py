@@ -84,10 +84,29 @@ def test_hot_path_stays_on_the_equilibrium(cfg):
     pulses = [twin.true_pulse_from_theta(j, th) for j, th in enumerate((150, 20, 80, 0))]
     for _ in range(90):  # mid-transient: servos slewing, creep running
         twin.step(1 / 120, pulses)
+    # The pose is the equilibrium of the free lengths last solved for, which trail the
+    # current ones by less than the re-solve tolerance.
+    tol = cfg.resolve_tolerance_mm
     a, b, s, _ = twin.configuration
+    ref = solve_equilibrium(twin._F_solved, twin.stiffness_n_per_mm().tolist(), twin.geometry,
+                            com_mm=twin.com_mm)
+    # hot path: one (chord-)Newton step per tick leaves ~1e-5 mm, far below mocap noise
+    np.testing.assert_allclose((a, b), ref[:2], atol=1e-5)
+    assert abs(s - ref[2]) < 1e-4
+    assert np.max(np.abs(np.subtract(twin.free_mm, twin._F_solved))) <= tol
+    for _ in range(36):  # shafts arrived, creep only: the chord steps
+        twin.step(1 / 120, pulses)
+    assert not any(twin.moving) and not twin._quiet
+    ref = solve_equilibrium(twin._F_solved, twin.stiffness_n_per_mm().tolist(), twin.geometry,
+                            com_mm=twin.com_mm)
+    np.testing.assert_allclose(twin.configuration[:2], ref[:2], atol=1e-5)
+    assert abs(twin.configuration[2] - ref[2]) < 1e-4
+    assert np.max(np.abs(np.subtract(twin.free_mm, twin._F_solved))) <= tol
+    while not twin._quiet:  # settled: polished to full precision
+        twin.step(1 / 120, pulses)
     ref = solve_equilibrium(twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry,
                             com_mm=twin.com_mm)
-    np.testing.assert_allclose((a, b, s), ref, atol=1e-6)
+    np.testing.assert_allclose(twin.configuration[:3], ref, atol=1e-10)
 
 
 # -- coupling emerges -------------------------------------------------------------------
