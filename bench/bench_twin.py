@@ -95,13 +95,14 @@ def main() -> None:
           f"({1e6 / sample_rate:6.1f} us/frame)")
 
     states = gray_states(args.states)
-    best_wall, frames, sim_s = float("inf"), 0, 0.0
+    best_wall, best_cpu, frames, sim_s = float("inf"), float("inf"), 0, 0.0
     for _ in range(args.repeat):
         with open_rig(rig_flag="sim", rig=rig) as h:
             clock = h.clock
             t_sim0 = clock.now()
             n = 0
             t = time.perf_counter()
+            c = time.process_time()
             for s in states:
                 h.servos.move(s)
                 h.servos.wait_until_still()
@@ -109,17 +110,21 @@ def main() -> None:
                 while clock.now() < end:
                     n += len(h.mocap.poll(0.05))
             wall = time.perf_counter() - t
+            best_cpu = min(best_cpu, time.process_time() - c)
             if wall < best_wall:
                 best_wall, frames, sim_s = wall, n, clock.now() - t_sim0
     per_state = best_wall / len(states)
     projected = per_state * GRID_STATES
+    projected_cpu = best_cpu / len(states) * GRID_STATES
     print(f"sweep-like loop ({len(states)} states, dwell {args.dwell} s, no recording): "
           f"{best_wall:.2f} s wall for {sim_s:.0f} s sim, {frames} frames "
           f"({1e6 * best_wall / max(frames, 1):.1f} us/frame, "
-          f"{sim_s / best_wall:,.0f}x real time)")
+          f"{sim_s / best_wall:,.0f}x real time); CPU {best_cpu:.2f} s "
+          f"({1e6 * best_cpu / max(frames, 1):.1f} us/frame)")
     print(f"projected 2401-state fast-clock sweep (sim only): {projected:.1f} s wall, "
           f"~{frames / len(states) * GRID_STATES:,.0f} frames; budget {BUDGET_S:.0f} s: "
-          f"ratio {projected / BUDGET_S:.2f}")
+          f"ratio {projected / BUDGET_S:.2f}; CPU-time projection {projected_cpu:.1f} s "
+          f"(the machine is shared: CPU time is the fairer figure)")
 
 
 if __name__ == "__main__":
