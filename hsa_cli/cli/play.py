@@ -154,6 +154,8 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
     if progress is not None:
         task = progress.add_task(f"{speed_label(speed_rpm)} rpm", total=len(traj), label="")
     completed = 0
+    stats = getattr(mocap, "stats", None)
+    dropped0 = getattr(stats, "dropped_frames", 0)
     t_start = clock.now()
     with RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated, seed=seed,
                          speed_rpm=speed_rpm, clock=clock) as writer:
@@ -199,6 +201,7 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
     return {"path": str(out), "speed_rpm": speed_rpm, "keyframes": completed,
             "duration_s": duration, "mocap_frames": log.frames, "servo_states": log.states,
             "servo_rate_hz": log.states / duration if duration > 0 else math.nan,
+            "dropped_frames": getattr(stats, "dropped_frames", 0) - dropped0,
             "speed_mode": servos.last_mode}
 
 
@@ -283,8 +286,8 @@ def play_command(
     for r in runs:
         console.print(f"{r['path']}: {r['speed_rpm']:g} rpm ({r['speed_mode']}), "
                       f"{r['keyframes']} keyframes, {r['duration_s']:.1f} s, "
-                      f"{r['mocap_frames']} mocap frames, {r['servo_states']} servo states "
-                      f"({r['servo_rate_hz']:.0f} Hz)")
+                      f"{r['mocap_frames']} mocap frames ({r['dropped_frames']} dropped), "
+                      f"{r['servo_states']} servo states ({r['servo_rate_hz']:.0f} Hz)")
 
 
 def register(app: typer.Typer) -> None:
