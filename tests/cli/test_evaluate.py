@@ -260,3 +260,18 @@ def test_phi_threshold_option_and_option_errors(tmp_path, truth_model):
                         (["--phi-min-alpha", "-1"], "expected >= 0")):
         r = _run(rec, *args)
         assert r.exit_code == 2 and match in r.stderr, (args, r.output)
+
+
+def test_real_sim_sweep_is_a_valid_input(tmp_path):
+    """A sweep made by `hsa sweep --rig sim`: one sample per settled state."""
+    from hsa_cli.recording import read_recording
+
+    rec = tmp_path / "sweep.mcap"
+    r = CliRunner().invoke(app, ["sweep", "--rig", "sim", "--out", str(rec), "--step", "180",
+                                 "--json"])
+    assert r.exit_code == 0, r.output
+    settled = sum(s["status"] == "settled" for s in read_recording(rec).sweep_states)
+    assert settled > 0
+    d = json.loads(_run(rec, "--json").stdout)
+    assert d["models"]["model"]["n_samples"] == settled
+    assert 0 < d["models"]["baseline"]["position_error_mm"]["mean"] < 30
