@@ -145,3 +145,27 @@ def test_both_speed_modes_keep_logging_during_moves(tmp_path, speed, mode):
     assert span == pytest.approx(19 / (speed * 6), abs=0.04)
     # Logged at >= 50 Hz throughout the move (a gap at most while the move is commanded).
     assert (i1 - i0) / span >= 50 and np.max(np.diff(servo.time_s[i0:i1 + 1])) <= 0.04
+
+
+def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short,
+                                                                monkeypatch):
+    from hsa_cli.cli import play as play_mod
+
+    real_wait = play_mod._wait
+    calls = []
+
+    def wait_then_interrupt(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:  # during the second keyframe
+            raise KeyboardInterrupt
+        return real_wait(*args, **kwargs)
+
+    monkeypatch.setattr(play_mod, "_wait", wait_then_interrupt)
+    out = tmp_path / "cut.mcap"
+    r = _play(short, "--rig", "sim", "--out", out, "--speed-rpm", 30)
+    assert r.exit_code != 0
+    rec = read_recording(out)
+    assert rec.recovered is None  # finished properly, not a crash remnant
+    info = rec.metadata_records["hsa.play"]
+    assert info["completed"] == "false" and info["keyframes_completed"] == "1"
+    assert len(rec.servo_state) > 0 and len(rec.pose("platform")) > 0
