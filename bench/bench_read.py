@@ -7,8 +7,10 @@ the real RecordingWriter. Then times:
 * baseline: the mcap library's ``make_reader(f).iter_messages(topics=<the two pose
   topics>)`` with ``json.loads`` per message, appending position and quaternion to lists,
   then ``np.array`` -- positions and quaternions only;
-* hsa: ``read_recording(path)`` and ``rec.pose(body)`` for both bodies -- positions,
-  quaternions, and tracking flags/errors/frame numbers/Motive times joined in.
+* hsa, same output: ``read_recording(path)`` and ``rec.positions(body)`` for both bodies --
+  positions and quaternions (the ratio is taken on this);
+* hsa, full: ``rec.pose(body)`` -- also the tracking flags, errors, frame numbers and Motive
+  times joined in from /mocap/<body>/tracking (twice the messages decoded).
 
 Prints both times, messages per second and the ratio (target >= 3x).
 Run: python bench/bench_read.py [--frames N] [--rewrite]
@@ -63,13 +65,17 @@ def baseline(path: Path) -> dict[str, np.ndarray]:
         t + "#q": np.array(v) for t, v in quat.items()}
 
 
-def ours(path: Path) -> dict[str, np.ndarray]:
+def ours(path: Path, full: bool = False) -> dict[str, np.ndarray]:
     rec = read_recording(path)
     out = {}
     for body in ("base", "platform"):
-        p = rec.pose(body)
-        out[f"/mocap/{body}/pose"] = p.position_m
-        out[f"/mocap/{body}/pose#q"] = p.quat_xyzw
+        if full:
+            p = rec.pose(body)
+            pos, quat = p.position_m, p.quat_xyzw
+        else:
+            _t, pos, quat = rec.positions(body)
+        out[f"/mocap/{body}/pose"] = pos
+        out[f"/mocap/{body}/pose#q"] = quat
     return out
 
 
@@ -90,14 +96,19 @@ def main() -> None:
     mine = ours(path)
     t_ours = time.perf_counter() - t
     t = time.perf_counter()
+    full = ours(path, full=True)
+    t_full = time.perf_counter() - t
+    t = time.perf_counter()
     base = baseline(path)
     t_base = time.perf_counter() - t
     for k in base:
-        assert np.allclose(base[k], mine[k]), k
+        assert np.allclose(base[k], mine[k]) and np.allclose(base[k], full[k]), k
     print(f"pose messages:        {n:,}")
     print(f"iter_messages + json: {t_base:8.2f} s  ({n / t_base:,.0f} msg/s)")
-    print(f"hsa read_recording:   {t_ours:8.2f} s  ({n / t_ours:,.0f} msg/s)")
-    print(f"ratio:                {t_base / t_ours:8.1f}x  (target >= 3x)")
+    print(f"hsa positions():      {t_ours:8.2f} s  ({n / t_ours:,.0f} msg/s)")
+    print(f"hsa pose() + tracking:{t_full:8.2f} s  ({n / t_full:,.0f} pose msg/s)")
+    print(f"ratio (same output):  {t_base / t_ours:8.1f}x  (target >= 3x)")
+    print(f"ratio (with tracking):{t_base / t_full:8.1f}x")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ import struct
 import sys
 import threading
 import time
-import warnings
 import zlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -592,49 +591,14 @@ def _num_or_nan(v: Any) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
-def _numbers(text: bytes, pieces: list[tuple[bytes, bytes]], n: int, k: int
-             ) -> np.ndarray | None:
-    """(n, k) numbers of ``text`` once every key/punctuation piece of the fixed layout is
-    replaced (each replace is one C pass), or None when anything else is left in it."""
-    for old, new in pieces:
-        text = text.replace(old, new)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # numpy warns where parsing stops early
-        try:
-            vals = np.fromstring(text, dtype=np.float64, sep=" ")
-        except ValueError:
-            return None
-    return vals.reshape(n, k) if vals.size == n * k else None
-
-
-def _pose_pieces(frame_id: str) -> list[tuple[bytes, bytes]]:
-    fid = json.dumps(frame_id).encode()
-    return [(b'{"timestamp":{"sec":', b" "), (b',"nsec":', b" "),
-            (b'},"frame_id":' + fid + b',"pose":{"position":{"x":', b" "),
-            (b'},"orientation":{"x":', b" "), (b',"y":', b" "), (b',"z":', b" "),
-            (b',"w":', b" "), (b"}}}", b" ")]
-
-
-def _tracking_pieces(body: str) -> list[tuple[bytes, bytes]]:
-    name = json.dumps(body).encode()
-    return [(b'{"timestamp":{"sec":', b" "), (b',"nsec":', b" "),
-            (b'},"body":' + name + b',"body_id":', b" "),
-            (b',"valid":true,"mean_error_m":', b" 1 "),
-            (b',"valid":false,"mean_error_m":', b" 0 "),
-            (b',"frame_number":', b" "), (b',"motive_time_s":', b" "), (b"}", b" ")]
-
-
 def _decode_poses(ch: _Channel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position (N,3), quaternion (N,4), ok (N,) bool from PoseInFrame bodies."""
     n = ch.count
     if n == 0:
         return np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool)
     joined = ch.joined()
-    # 1) this writer's exact layout: strip the keys, parse all numbers in one call
-    arr = _numbers(joined, _pose_pieces(WORLD_FRAME), n, 9)
-    if arr is not None:
-        return arr[:, 2:5], arr[:, 5:9], np.all(np.isfinite(arr), axis=1)
-    # 2) same key order, other frame ids / spacing-free JSON: one regex pass
+    # one regex pass over all bodies (fixed key order: this writer's, and Foxglove's own);
+    # numpy converts the captured digit strings in C
     caps = _POSE_RE.findall(joined)
     if len(caps) == n:  # one match per body: the fixed layout this writer uses
         arr = _parse_floats(caps, 7)
@@ -658,17 +622,15 @@ def _decode_tracking(ch: _Channel) -> tuple[np.ndarray, ...]:
     """valid (N,) bool, mean_error_m (N,), frame_number (N,) int64, motive_time_s (N,)."""
     n = ch.count
     joined = ch.joined() if n else b""
-    body = ch.topic[len("/mocap/"):-len("/tracking")] if ch.topic.startswith("/mocap/") \
-        else ""
-    arr = _numbers(joined, _tracking_pieces(body), n, 7) if n else None
-    if arr is not None:
-        return arr[:, 3] == 1, arr[:, 4], arr[:, 5].astype(np.int64), arr[:, 6]
     caps = _TRACK_RE.findall(joined) if n else []
     if len(caps) == n and n:
-        valid = np.array([c[0] == b"true" for c in caps])
-        arr = _parse_floats([c[1:] for c in caps], 3)
-        if arr is not None:
-            return valid, arr[:, 0], arr[:, 1].astype(np.int64), arr[:, 2]
+        cols = np.array(caps, dtype="S32")  # (n, 4) byte strings, converted in C below
+        try:
+            nums = cols[:, 1:].astype(np.float64)
+        except ValueError:  # e.g. motive_time_s null: take the general path
+            pass
+        else:
+            return cols[:, 0] == b"true", nums[:, 0], nums[:, 1].astype(np.int64), nums[:, 2]
     valid = np.zeros(n, bool)
     err = np.full(n, np.nan)
     fnum = np.full(n, -1, np.int64)
@@ -775,15 +737,29 @@ class Recording:
         return sorted(t[len("/mocap/"):-len("/pose")] for t in self._by_topic
                       if t.startswith("/mocap/") and t.endswith("/pose"))
 
-    def pose(self, name: str) -> PoseArrays:
-        """Samples of rigid body ``name``: pose joined with its tracking by log time."""
+    def positions(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Just the poses of body ``name``: time_s (N,), position_m (N, 3), quat_xyzw (N, 4)
+        (no tracking join; non-numeric entries NaN). ``pose(name)`` has everything."""
         if name in self._pose_cache:
-            return self._pose_cache[name]
+            p = self._pose_cache[name]
+            return p.time_s, p.position_m, p.quat_xyzw
+        ch = self._pose_channel(name)
+        pos, quat, _ok = _decode_poses(ch)
+        return ch.times_ns() * 1e-9, pos, quat
+
+    def _pose_channel(self, name: str) -> _Channel:
         ch = self._by_topic.get(pose_topic(name))
         if ch is None:
             raise RecordingError(
                 f"{self.path}: no rigid body '{name}' (expected one of: "
                 f"{', '.join(self.bodies()) or 'none, the file has no poses'})")
+        return ch
+
+    def pose(self, name: str) -> PoseArrays:
+        """Samples of rigid body ``name``: pose joined with its tracking by log time."""
+        if name in self._pose_cache:
+            return self._pose_cache[name]
+        ch = self._pose_channel(name)
         t_ns = ch.times_ns()
         pos, quat, ok = _decode_poses(ch)
         n = ch.count

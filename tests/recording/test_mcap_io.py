@@ -318,3 +318,14 @@ def test_chunks_without_message_index_read_the_same(rec_path, tmp_path):
         np.testing.assert_array_equal(a.position_m, b.position_m)
         np.testing.assert_array_equal(a.frame_number, b.frame_number)
         np.testing.assert_array_equal(a.tracking_valid, b.tracking_valid)
+
+
+def test_positions_match_pose(rec_path):
+    rec = read_recording(rec_path)
+    t, pos, quat = rec.positions("platform")
+    full = read_recording(rec_path).pose("platform")
+    np.testing.assert_array_equal(t, full.time_s)
+    np.testing.assert_array_equal(pos, full.position_m)
+    np.testing.assert_array_equal(quat, full.quat_xyzw)
+    with pytest.raises(RecordingError, match="no rigid body"):
+        rec.positions("nope")
