@@ -85,8 +85,20 @@ def main() -> None:
     t0 = time.perf_counter()
     rec = read_recording(path)
     t1 = time.perf_counter()
-    samples, counts, _kind = cli_eval.samples_from_recording(rec, rig, 0)
+    # The reader's share, topic by topic, then the evaluation's own pairing and alignment
+    # (what samples_from_recording does, on the decoded arrays).
+    b = rec.pose(rig.base_body)
+    p = rec.pose(rig.platform_body)
+    ta = time.perf_counter()
+    servo = rec.servo_state
+    n_servo = len(servo)
+    tb = time.perf_counter()
+    samples, counts = ev.samples_from_streams(
+        b.time_s, b.frame_number, b.position_m, b.quat_xyzw, b.tracking_valid,
+        p.frame_number, p.position_m, p.quat_xyzw, p.tracking_valid, servo.time_s,
+        servo.theta_deg, speed_rpm=15.0)
     t2 = time.perf_counter()
+    mine_align_s = t2 - tb
     models = {"model": rig.uncoupled_model(), "baseline": rig.uncoupled_model()}
     result = ev.evaluate(samples, models, rig.d_mm, rig.base_offset, rig.platform_offset)
     t3 = time.perf_counter()
@@ -98,15 +110,19 @@ def main() -> None:
     t6 = time.perf_counter()
 
     n_frames = len(rec.pose("base"))
-    print(f"recording: {n_frames} mocap frames x 2 bodies, {len(rec.servo_state)} servo "
+    print(f"recording: {n_frames} mocap frames x 2 bodies, {n_servo} servo "
           f"states, {args.seconds:g} s")
-    print(f"  read poses+servo (first access)  {t2 - t1 + t1 - t0:7.2f} s  "
-          f"(open {t1 - t0:.2f} s, decode+pair+align {t2 - t1:.2f} s)")
+    print(f"  reader: open                     {t1 - t0:7.2f} s")
+    print(f"  reader: decode two bodies' poses {ta - t1:7.2f} s")
+    print(f"  reader: decode servo states      {tb - ta:7.2f} s")
+    print(f"  pair, drop, align (evaluation)   {mine_align_s:7.2f} s")
     print(f"  observe + predict + errors (x2)  {t3 - t2:7.2f} s")
     print(f"  statistics (all + by speed)      {t4 - t3:7.2f} s")
     total = t4 - t0
     print(f"  total                            {total:7.2f} s   target < {TARGET_S:g} s  "
           f"ratio {total / TARGET_S:.2f}")
+    print(f"  of which evaluation (not reader) {mine_align_s + t4 - t2:7.2f} s   ratio "
+          f"{(mine_align_s + t4 - t2) / TARGET_S:.2f}")
     print(f"  end to end (run_evaluation)      {t6 - t5:7.2f} s   ratio "
           f"{(t6 - t5) / TARGET_S:.2f}")
     print(f"  samples evaluated {d['models']['model']['n_samples']} (dropped outside servo "
