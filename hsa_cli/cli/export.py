@@ -31,9 +31,7 @@ def export_csv(
     config: ConfigOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
-    """Write the samples table: one row per motion-capture sample, servo angles
-    interpolated to it; base/platform bodies from the rig (--config, else the rig attached
-    to the recording)."""
+    """Write the samples table: one row per mocap sample, servo angles interpolated to it."""
     from hsa_cli.recording import read_recording
     from hsa_cli.recording.csv_table import export_samples_csv, rig_for_recording
 

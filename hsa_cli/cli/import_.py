@@ -31,8 +31,7 @@ def import_csv(
     config: ConfigOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
-    """Convert a samples-table CSV into a recording (poses, servo states, and sweep states
-    from the `state` column)."""
+    """Convert a samples-table CSV into a recording (rows with a state -> sweep states)."""
     from hsa_cli.model import load_rig
     from hsa_cli.recording.csv_table import import_samples_csv
 

@@ -154,8 +154,7 @@ def register(app: typer.Typer) -> None:
             "its last flush.", show_default=False)],
         json_out: JsonOpt = False,
     ) -> None:
-        """Topics, message counts, rates, gaps and dropouts, metadata and sweep states of a
-        recording, and whether it was finished or recovered."""
+        """Topics, counts, rates, gaps, dropouts, metadata and sweep states of a recording."""
         from hsa_cli.recording import read_recording
 
         data = recording_info(read_recording(recording))

@@ -28,8 +28,7 @@ def register(app: typer.Typer) -> None:
             show_default=False)],
         json_out: JsonOpt = False,
     ) -> None:
-        """Rewrite a truncated recording whole: everything up to its last flush, with a
-        fresh summary and index."""
+        """Rewrite a crashed (truncated) recording as a finished file, up to its last flush."""
         from hsa_cli.recording import read_recording, rewrite_recording
 
         if out.resolve() == recording.resolve():

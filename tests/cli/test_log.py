@@ -151,3 +151,47 @@ def test_cli_log_bad_input(tmp_path):
     res = runner.invoke(app, ["log", "--mocap", "sim", "--fast", "--duration", "1", "-o",
                               str(tmp_path / "f" / "x.mcap")])
     assert res.exit_code == 2 and "cannot write" in res.stderr
+
+
+def test_cli_log_natnet_emulator(tmp_path):
+    """The real NatNet client against the loopback emulator, through the command."""
+    from hsa_cli.sim.natnet_server import NatNetServer
+
+    def poses():
+        return [BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+                BodyPose("platform", 2, (0.0, 0.0, 0.15), (0.0, 0.0, 0.0, 1.0), True, 2e-4),
+                BodyPose("wand", 7, (0.3, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), False)]
+
+    out = tmp_path / "nn.mcap"
+    with NatNetServer(poses, rate_hz=200.0,
+                      bodies=[(1, "base"), (2, "platform"), (7, "wand")]) as server:
+        res = runner.invoke(app, ["log", "--mocap", server.url, "--duration", "0.5",
+                                  "-o", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    assert r["frames"] > 20
+    rec = read_recording(out)
+    assert rec.bodies() == ["base", "platform", "wand"]
+    assert not rec.pose("wand").tracking_valid.any()
+    p = rec.pose("platform")
+    np.testing.assert_allclose(p.position_m[:, 2], 0.15, atol=1e-6)
+    assert np.all(np.diff(p.frame_number) >= 1) and np.isfinite(p.motive_time_s).all()
+    assert rec.metadata["simulated"] == "false" and server.url in rec.metadata["source"]
+
+
+def test_cli_log_no_server(tmp_path):
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]  # a port nobody answers on
+    try:
+        res = runner.invoke(app, ["log", "--mocap",
+                                  f"natnet://127.0.0.1?mode=unicast&command_port={port}"
+                                  "&local=127.0.0.1", "--duration", "1",
+                                  "-o", str(tmp_path / "x.mcap")])
+    finally:
+        s.close()
+    assert res.exit_code == 1 and "no NatNet server answered" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x.mcap").exists()
