@@ -262,7 +262,9 @@ class SettleSettings:
 
     window_s: float = 0.5
     position_rate_mm_s: float = 0.5
-    rotation_rate_deg_s: float = 0.25
+    # The platform tilts about 1 deg per mm of length difference (d ~ 31 mm), so this is
+    # the same strictness as the position threshold.
+    rotation_rate_deg_s: float = 0.5
     record_window_s: float = 1.0
     max_dwell_s: float = 10.0
     min_valid_fraction: float = 0.9

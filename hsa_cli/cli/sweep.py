@@ -343,7 +343,7 @@ def register(app: typer.Typer) -> None:
             "mm/s (default 0.5).", show_default=False)] = None,
         rotation_rate: Annotated[float | None, typer.Option(
             "--settle-rotation-rate", help="Settled: platform rotation drift below this, "
-            "deg/s (default 0.25).", show_default=False)] = None,
+            "deg/s (default 0.5).", show_default=False)] = None,
         retries: Annotated[int, typer.Option(
             "--retries", help="Extra attempts for a faulty state before it is marked bad.")
         ] = 2,
