@@ -14,6 +14,7 @@ Jogging is confined to each servo's configured pulse window, like every other mo
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import sys
@@ -63,31 +64,45 @@ _ESCAPES = {b"[A": "up", b"[B": "down", b"[C": "right", b"[D": "left",
             b"OA": "up", b"OB": "down", b"OC": "right", b"OD": "left"}
 
 
-def read_key_tty(fd: int | None = None) -> str:
-    """One key press from a terminal: a character, or "up"/"down"/"left"/"right"/"enter"/
-    "escape"/"backspace". Ctrl-C raises KeyboardInterrupt (the terminal is in raw mode)."""
-    import termios
-    import tty
+class TtyKeyReader:
+    """Single key presses from a terminal, as a context manager holding it in cbreak mode
+    (no line buffering, no echo; Ctrl-C still raises KeyboardInterrupt and output still
+    ends lines properly). Calling it returns one key: a character, or "up"/"down"/"left"/
+    "right"/"enter"/"escape"/"backspace"."""
 
-    fd = sys.stdin.fileno() if fd is None else fd
-    old = termios.tcgetattr(fd)
-    try:
-        tty.setraw(fd)
-        ch = os.read(fd, 1)
+    def __init__(self, fd: int | None = None) -> None:
+        self.fd = sys.stdin.fileno() if fd is None else fd
+        self._old: Any = None
+
+    def __enter__(self) -> TtyKeyReader:
+        import termios
+        import tty
+
+        self._old = termios.tcgetattr(self.fd)
+        tty.setcbreak(self.fd)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import termios
+
+        if self._old is not None:
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._old)
+            self._old = None
+
+    def __call__(self) -> str:
+        ch = os.read(self.fd, 1)
         if ch == b"\x1b":
             seq = b""
-            while len(seq) < 2 and select.select([fd], [], [], 0.05)[0]:
-                seq += os.read(fd, 1)
+            while len(seq) < 2 and select.select([self.fd], [], [], 0.05)[0]:
+                seq += os.read(self.fd, 1)
             return _ESCAPES.get(seq, "escape")
-    finally:
-        termios.tcsetattr(fd, termios.TCSADRAIN, old)
-    if ch in (b"\r", b"\n"):
-        return "enter"
-    if ch == b"\x03":
-        raise KeyboardInterrupt
-    if ch in (b"\x7f", b"\x08"):
-        return "backspace"
-    return ch.decode("utf-8", "replace")
+        if ch in (b"\r", b"\n"):
+            return "enter"
+        if ch == b"\x03":  # only seen if the terminal delivers it (ISIG off)
+            raise KeyboardInterrupt
+        if ch in (b"\x7f", b"\x08"):
+            return "backspace"
+        return ch.decode("utf-8", "replace")
 
 
 # ---------------------------------------------------------------------------------------
@@ -319,18 +334,17 @@ def calibrate(
                 points = reference_points(servos, rig, names, wanted, ref, clock)
                 servos.check_errors()
         else:
-            read_key = KEY_READER
-            if read_key is None:
-                if not sys.stdin.isatty():
-                    raise InputError("interactive calibration needs a terminal for the keys; "
-                                     "give the points with --point A:0=1442.4 ... instead")
-                read_key = read_key_tty
+            if KEY_READER is None and not sys.stdin.isatty():
+                raise InputError("interactive calibration needs a terminal for the keys; "
+                                 "give the points with --point A:0=1442.4 ... instead")
             if port is None:
                 raise InputError("interactive calibration jogs the servos: expected --port "
                                  "PORT (device path, pyserial URL or 'sim')")
             from hsa_cli.hardware.servos import open_servos
 
-            with open_servos(port, rig, RealClock()) as servos:
+            keys_cm: Any = contextlib.nullcontext(KEY_READER) if KEY_READER is not None \
+                else TtyKeyReader()
+            with open_servos(port, rig, RealClock()) as servos, keys_cm as read_key:
                 try:
                     points = interactive_points(servos, rig, names, wanted, read_key,
                                                 fine_us=fine_us, coarse_us=coarse_us)
@@ -367,5 +381,5 @@ def register(app: typer.Typer) -> None:
     app.command("calibrate")(calibrate)
 
 
-__all__ = ["CalibrationAborted", "interactive_points", "read_key_tty",
+__all__ = ["CalibrationAborted", "TtyKeyReader", "interactive_points",
            "reference_points", "register", "sim_reference"]

@@ -170,21 +170,21 @@ def test_reference_sim_end_to_end_when_sim_rig_exists():
         data["servos"]["A"]["us_per_deg"])
 
 
-def test_read_key_tty_decodes_arrows_and_enter():
+def test_tty_key_reader_decodes_keys_and_restores_mode():
     import os
     import pty
+    import termios
 
     master, slave = pty.openpty()
+    before = termios.tcgetattr(slave)
     try:
-        os.write(master, b"\x1b[A")
-        assert cal_mod.read_key_tty(slave) == "up"
-        os.write(master, b"\r")
-        assert cal_mod.read_key_tty(slave) == "enter"
-        os.write(master, b"a")
-        assert cal_mod.read_key_tty(slave) == "a"
-        os.write(master, b"\x03")
-        with pytest.raises(KeyboardInterrupt):
-            cal_mod.read_key_tty(slave)
+        with cal_mod.TtyKeyReader(slave) as read_key:
+            assert not termios.tcgetattr(slave)[3] & termios.ICANON  # keys, not lines
+            for raw, name in ((b"\x1b[A", "up"), (b"\x1b[D", "left"), (b"\r", "enter"),
+                              (b"a", "a"), (b"\x7f", "backspace")):
+                os.write(master, raw)
+                assert read_key() == name
+        assert termios.tcgetattr(slave) == before
     finally:
         os.close(master)
         os.close(slave)
