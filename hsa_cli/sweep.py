@@ -524,6 +524,10 @@ class SettleDetector:
                 return self._finish_record(t)
         else:
             self._settle_step(t, base is not None and plat is not None, plat)
+            if self.phase == "recording":
+                # The record window is [t_settled, t_settled + record_window], both ends in,
+                # as hsa export csv labels the samples of a state.
+                self._record = [frame]
         if self.phase == "settling" and t - self.t_still_s >= self.s.max_dwell_s:
             return self._outcome("timeout", f"not settled within the max dwell of "
                                  f"{self.s.max_dwell_s:g} s (last drift "
@@ -560,7 +564,6 @@ class SettleDetector:
         if self._calm(rates):
             self.phase = "recording"
             self.t_settled_s = t
-            self._record = []
 
     def _finish_record(self, t: float) -> SettleOutcome | None:
         frames = self._record

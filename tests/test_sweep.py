@@ -222,8 +222,8 @@ def test_still_stream_settles_after_one_window_and_records_one_window():
     assert out.t_settled_s == pytest.approx(t0 + 0.5, abs=0.011)
     assert out.t_end_s == pytest.approx(out.t_settled_s + 1.0, abs=0.011)
     times = np.array([f.host_time_s for f in out.frames])
-    assert np.all(times > out.t_settled_s) and np.all(times <= out.t_end_s)
-    assert len(out.frames) == pytest.approx(100, abs=1)
+    assert times[0] == out.t_settled_s and times[-1] == out.t_end_s  # both ends in
+    assert len(out.frames) == pytest.approx(101, abs=1)
 
 
 def test_decaying_motion_settles_only_once_slow():
@@ -493,7 +493,7 @@ def test_runner_visits_every_state_once_in_gray_order_and_records_everything():
         assert t_prev <= s["t_start_s"] <= s["t_still_s"] < s["t_settled_s"] < s["t_end_s"]
         t_prev = s["t_end_s"]
         assert s["t_end_s"] - s["t_settled_s"] == pytest.approx(0.2, abs=0.011)
-        assert s["n_samples"] == pytest.approx(20, abs=1)
+        assert s["n_samples"] == pytest.approx(21, abs=1)
         assert s["platform"]["valid_fraction"] == 1.0
         # the mean platform height is the settled one for this state's angles
         z = 0.12 + 1e-4 * np.mean(s["theta_deg"])

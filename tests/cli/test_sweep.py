@@ -175,6 +175,19 @@ def test_sim_sweep_table_and_resume_nothing_left(tmp_path, fast_sim):
     r = runner.invoke(app, [*args, "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "settled" in r.output and "81" in r.output
+    # hsa export csv labels each settled state's samples with its index: the same window
+    # the summary averaged (minus untracked samples, which export leaves out)
+    r = runner.invoke(app, ["export", "csv", str(out), "-o", str(tmp_path / "a.csv")])
+    assert r.exit_code == 0, r.output
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "a.csv").open()))
+    counts: dict[int, int] = {}
+    for row in rows:
+        if row["state"] not in ("", "-1"):
+            counts[int(row["state"])] = counts.get(int(row["state"]), 0) + 1
+    for s in _states(out):
+        assert s["n_samples"] - 2 <= counts[s["index"]] <= s["n_samples"]
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "b.mcap"), "--resume", str(out)])
     assert r.exit_code == 0 and "nothing to do" in r.output
     assert not (tmp_path / "b.mcap").exists()
