@@ -113,11 +113,14 @@ def _render(info: dict[str, Any]) -> None:
         console.print(f"start {start}, duration {info['duration_s']:.3f} s, "
                       f"{info['messages']:,} messages")
     t = Table(title="topics")
-    for c in ("topic", "schema", "messages", "rate Hz", "max dt s", "gaps", "gap s"):
-        t.add_column(c, justify="left" if c in ("topic", "schema") else "right")
+    t.add_column("topic", overflow="fold", ratio=3)
+    t.add_column("schema", overflow="fold", ratio=2)
+    for c in ("count", "Hz", "max dt s", "gaps"):
+        t.add_column(c, justify="right", no_wrap=True)
     for x in info["topics"]:
+        gaps = str(x["gaps"]) + (f" ({x['gap_s']:.2f} s)" if x["gaps"] else "")
         t.add_row(x["topic"], x["schema"], str(x["count"]), _f(x["rate_hz"], ".1f"),
-                  _f(x["max_dt_s"], ".4f"), str(x["gaps"]), _f(x["gap_s"], ".3f"))
+                  _f(x["max_dt_s"], ".4f"), gaps)
     console.print(t)
     if info["bodies"]:
         b = Table(title="rigid bodies")
