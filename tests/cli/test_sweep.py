@@ -257,6 +257,11 @@ def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fas
     idx = [s["index"] for s in first + second + third]
     assert sorted(idx) == list(range(256))  # none repeated, none lost
     assert idx == plan_sweep(grid, "gray").indices.tolist()  # and still in Gray order
+    # hsa fit takes the pieces together: every state once, none replaced
+    r = runner.invoke(app, ["fit", str(a), str(b), str(c), "--json"])
+    assert r.exit_code == 0, r.output
+    fit_states = json.loads(r.output)["states"]
+    assert fit_states["unique"] == 256 and fit_states["duplicates_replaced"] == 0
     meta = read_recording(c).metadata
     assert json.loads(meta["resumed_from"]) == [str(a), str(b)]
     assert int(meta["sweep_states_skipped"]) == len(first) + len(second)
