@@ -263,10 +263,14 @@ class Maestro:
         try:
             self._port = serial_factory(url, baudrate=baudrate, timeout=self.timeout_s,
                                         write_timeout=self.timeout_s)
+        except (*_PORT_ERRORS, ValueError) as exc:
+            raise HardwareError(f"cannot open Maestro port {url!r}: {exc}") from None
+        try:
             # Stale bytes (a reply to someone else's command) would desynchronise replies.
             self._port.reset_input_buffer()
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise HardwareError(f"cannot open Maestro port {url!r}: {exc}") from None
+        except _PORT_ERRORS as exc:
+            self.close()
+            raise HardwareError(f"cannot use Maestro port {url!r}: {exc}") from None
 
     # -- plumbing ------------------------------------------------------------------------
 
