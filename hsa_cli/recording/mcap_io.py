@@ -281,33 +281,50 @@ class RecordingWriter:
             stamp = _stamp(t_ns)
             motive = _num(frame.motive_time_s)
             fnum = int(frame.frame_number)
+            add = self._mcap.add_message
+            counts = self._counts
+            size = 0
             for name, body in frame.bodies.items():
                 enc = self._body_json.get(name)
-                if enc is None:
-                    enc = (json.dumps(name), json.dumps(WORLD_FRAME))
+                if enc is None:  # first sample of this body: its channels and JSON names
+                    enc = (json.dumps(name), json.dumps(WORLD_FRAME), pose_topic(name),
+                           tracking_topic(name),
+                           self._channel(pose_topic(name), "foxglove.PoseInFrame"),
+                           self._channel(TF_TOPIC, "foxglove.FrameTransform"),
+                           self._channel(tracking_topic(name), "hsa.Tracking"))
                     self._body_json[name] = enc
-                jname, jworld = enc
-                p = [float(v) for v in body.position_m]
-                q = [float(v) for v in body.quat_xyzw]
+                jname, jworld, ptopic, ttopic, pcid, tfcid, tcid = enc
+                px, py, pz = body.position_m
+                qx, qy, qz, qw = body.quat_xyzw
                 valid = bool(body.tracking_valid)
-                if not all(math.isfinite(v) for v in (*p, *q)):
-                    p, q, valid = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], False
-                px, py, pz = (_frepr(v) for v in p)
-                qx, qy, qz, qw = (_frepr(v) for v in q)
-                pos = f'{{"x":{px},"y":{py},"z":{pz}}}'
-                rot = f'{{"x":{qx},"y":{qy},"z":{qz},"w":{qw}}}'
-                self._add(pose_topic(name), "foxglove.PoseInFrame", t_ns,
-                          f'{{"timestamp":{stamp},"frame_id":{jworld},'
-                          f'"pose":{{"position":{pos},"orientation":{rot}}}}}')
-                self._add(TF_TOPIC, "foxglove.FrameTransform", t_ns,
-                          f'{{"timestamp":{stamp},"parent_frame_id":{jworld},'
-                          f'"child_frame_id":{jname},"translation":{pos},"rotation":{rot}}}')
+                try:
+                    pos = f'{{"x":{_frepr(float(px))},"y":{_frepr(float(py))},' \
+                          f'"z":{_frepr(float(pz))}}}'
+                    rot = f'{{"x":{_frepr(float(qx))},"y":{_frepr(float(qy))},' \
+                          f'"z":{_frepr(float(qz))},"w":{_frepr(float(qw))}}}'
+                    finite = "n" not in pos and "n" not in rot  # no nan/inf spelled out
+                except (TypeError, ValueError):
+                    finite = False
+                if not finite:
+                    pos, rot, valid = '{"x":0.0,"y":0.0,"z":0.0}', \
+                        '{"x":0.0,"y":0.0,"z":0.0,"w":1.0}', False
                 err = float(body.mean_error_m)
                 err_s = _frepr(err) if math.isfinite(err) and err >= 0 else "0.0"
-                self._add(tracking_topic(name), "hsa.Tracking", t_ns,
-                          f'{{"timestamp":{stamp},"body":{jname},"body_id":{int(body.body_id)},'
-                          f'"valid":{"true" if valid else "false"},"mean_error_m":{err_s},'
-                          f'"frame_number":{fnum},"motive_time_s":{motive}}}')
+                raw_p = (f'{{"timestamp":{stamp},"frame_id":{jworld},'
+                         f'"pose":{{"position":{pos},"orientation":{rot}}}}}').encode()
+                raw_tf = (f'{{"timestamp":{stamp},"parent_frame_id":{jworld},'
+                          f'"child_frame_id":{jname},"translation":{pos},'
+                          f'"rotation":{rot}}}').encode()
+                raw_t = (f'{{"timestamp":{stamp},"body":{jname},"body_id":{int(body.body_id)},'
+                         f'"valid":{"true" if valid else "false"},"mean_error_m":{err_s},'
+                         f'"frame_number":{fnum},"motive_time_s":{motive}}}').encode()
+                for topic, cid, raw in ((ptopic, pcid, raw_p), (TF_TOPIC, tfcid, raw_tf),
+                                        (ttopic, tcid, raw_t)):
+                    seq = counts[topic]
+                    counts[topic] = seq + 1
+                    add(cid, t_ns, raw, t_ns, seq & 0xFFFFFFFF)
+                    size += len(raw) + 31
+            self._pending_bytes += size
             self._after_group()
 
     def write_servo_state(self, time_s: float, theta_deg: Sequence[float],
