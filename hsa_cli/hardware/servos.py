@@ -243,11 +243,14 @@ class ServoArray:
         dt = 1.0 / self.step_hz
         n_steps = max(1, math.ceil(duration_s / dt - 1e-9))
         t0 = self.clock.now()
+        # A Maestro error sends the servos home; streaming on would undo that, so the
+        # register is read before every step (one 2-byte reply, ~1 ms on USB).
         for k in range(1, n_steps + 1):
             # Step k is the ramp's position at k * dt: sent at that time, not early.
             wait_s = t0 + k * dt - self.clock.now()
             if wait_s > 0:
                 self.clock.sleep(wait_s)
+            self.check_errors()
             if k == n_steps:
                 theta = theta_target
             else:

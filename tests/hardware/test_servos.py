@@ -211,6 +211,24 @@ def test_error_register_checked_after_motion(servos):
     servos.check_errors()  # the read cleared it
 
 
+def test_error_during_host_stepping_stops_the_stream(servos, clock):
+    servos.move([0, 0, 0, 0])
+    emu = servos.emulator
+    t_fault = clock.now() + 2.0
+
+    def fault(t_from, t_to):
+        if t_from < t_fault <= t_to:
+            emu.inject_errors(m.ERR_SERIAL_SIGNAL)  # the Maestro sends the servos home
+
+    clock.on_advance(fault)
+    t0 = clock.now()
+    with pytest.raises(MaestroError, match=r"serial signal error \(bit 0\)"):
+        servos.move([180, 180, 180, 180], speed_rpm=1.0)  # a 30 s ramp
+    assert clock.now() - t0 < 2.1  # stopped at the next step after the error, not at 30 s
+    assert np.allclose([emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4],
+                       atol=0.125)  # left at home: no target was streamed after the error
+
+
 def test_protocol_error_seen_as_maestro_error(servos):
     servos.move([0, 0, 0, 0])
     servos.emulator.garble_input(1, mask=0x80)  # first byte loses its command bit
