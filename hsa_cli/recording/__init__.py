@@ -17,6 +17,7 @@ from hsa_cli.recording.mcap_io import (
     rewrite_recording,
     tracking_topic,
 )
+from hsa_cli.recording.summary import sweep_state_arrays, sweep_state_summary
 
 __all__ = [
     "RECORDING_FORMAT",
@@ -29,5 +30,7 @@ __all__ = [
     "read_recording",
     "read_recordings",
     "rewrite_recording",
+    "sweep_state_arrays",
+    "sweep_state_summary",
     "tracking_topic",
 ]
