@@ -307,8 +307,7 @@ def calibrate(
 ) -> None:
     """Fit pulse <-> angle per servo (the paper's rod method) and write it to the rig file.
 
-    The file keeps its comments; only the keys pulse_at_0deg_us, us_per_deg, pulse_min_us
-    and pulse_max_us of each calibrated servos.X table change.
+    The file keeps its comments; only the four calibration keys of each servo change.
     """
     rig = load_rig(config)
     names = parse_channels(channels) if channels else None

@@ -38,9 +38,9 @@ def move(
 ) -> None:
     """Move servos A B C D to the given angles (deg); prints the pulses sent.
 
-    Every angle is checked against the rig's angle range and each servo's pulse window
-    before anything is sent; the Maestro's error register is read afterwards and any
-    error exits non-zero with the error bits named.
+    Angles and pulses are checked against the rig's limits before anything is sent.
+
+    Any bit in the Maestro's error register afterwards exits non-zero, naming the bits.
     """
     rig = load_rig(config)
     theta = [theta_a, theta_b, theta_c, theta_d]
