@@ -28,8 +28,9 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from hsa_cli.backends import open_rig
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, err_console, print_json
-from hsa_cli.errors import InputError, NotBuiltError
+from hsa_cli.errors import InputError
 from hsa_cli.model import load_rig
 from hsa_cli.sweep import (
     NOMINAL_FULL_SPEED_RPM,
@@ -247,17 +248,6 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, old)
 
 
-def _open_rig(**kwargs: Any) -> Any:
-    try:
-        from hsa_cli.backends import open_rig
-    except ModuleNotFoundError as exc:
-        if exc.name != "hsa_cli.backends":
-            raise
-        raise NotBuiltError("hsa sweep needs the rig back-ends (hsa_cli.backends), which are "
-                            "not built yet; --dry-run works without them") from None
-    return open_rig(**kwargs)
-
-
 def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
               settings: RunnerSettings, out: Path, resume: list[Path], seed: int | None,
               show_progress: bool = True) -> SweepResult:
@@ -351,8 +341,9 @@ def register(app: typer.Typer) -> None:
             "--dry-run", help="Print the plan, servo travel and expected duration; move "
             "nothing.")] = False,
         resume: Annotated[list[Path] | None, typer.Option(
-            "--resume", help="Earlier (possibly interrupted) recording(s) of this sweep: "
-            "their completed states are skipped; the rest go to --out, a new file. "
+            "--resume", metavar="REC.mcap", help="Earlier (possibly interrupted) "
+            "recording(s) of this sweep: their completed states are skipped; the rest go to "
+            "--out, a new file. "
             "Repeatable.", show_default=False)] = None,
         redo_bad: Annotated[bool, typer.Option(
             "--redo-bad", help="With --resume: run again the states that ended bad or "
@@ -407,8 +398,8 @@ def register(app: typer.Typer) -> None:
                               "in the --resume recording(s)")
             return
 
-        handle = _open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
-                           sim_config=sim_config)
+        handle = open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
+                          sim_config=sim_config)
         result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
                            show_progress=not json_out)
         report = result_report(result, plan, out)
