@@ -231,3 +231,34 @@ def test_split_packets_across_calls(clock):
     for b in h("AA 0C 04 00 70 2E"):
         emu.process(bytes((b,)))
     assert emu.target_us(0) == 1500.0 and errors(emu) == 0
+
+
+# -- properties ---------------------------------------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=150, deadline=None)
+@given(channel=st.integers(0, 11), pulse=st.floats(992, 2000),
+       protocol=st.sampled_from(["compact", "pololu"]), crc=st.booleans())
+def test_any_driver_frame_parses_to_its_target(channel, pulse, protocol, crc):
+    emu = MaestroEmulator(FastClock(), crc=crc)
+    emu.process(m.set_target_frame(channel, pulse, protocol=protocol, crc=crc))
+    assert emu.target_us(channel) == round(pulse * 4) / 4
+    r = emu.process(m.get_errors_frame(protocol=protocol, crc=crc))
+    assert r == b"\x00\x00"
+
+
+@settings(max_examples=150, deadline=None)
+@given(noise=st.binary(max_size=64), crc=st.booleans())
+def test_garbage_never_crashes_and_parser_resynchronises(noise, crc):
+    emu = MaestroEmulator(FastClock(), crc=crc)
+    emu.process(noise)
+    # A command byte always starts a fresh packet, so the next good frames work (limits
+    # off first: the noise may have set some, and then the output would ramp).
+    emu.process(m.set_speed_frame(5, 0, crc=crc) + m.set_acceleration_frame(5, 0, crc=crc))
+    emu.process(m.set_target_frame(5, 1234.5, crc=crc))
+    assert emu.target_us(5) == 1234.5
+    emu.process(m.get_errors_frame(crc=crc))  # clear whatever the noise caused
+    assert emu.process(m.get_position_frame(5, crc=crc)) == bytes((0x4A, 0x13))  # 4938 q-us
