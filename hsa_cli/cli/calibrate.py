@@ -165,6 +165,7 @@ def interactive_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequ
                                 refresh=True)
             points.append(CalPoint(name, float(angle), pulse))
             out.print(f"servo {name}: {angle:g} deg at {pulse:.2f} us")
+            servos.check_errors()  # a Maestro error would have moved the servo: stop now
     return points
 
 

@@ -51,6 +51,24 @@ def test_move_over_pty_with_wait_and_speed():
         assert not emu.moving
 
 
+def test_move_over_pty_pololu_protocol_with_crc(tmp_path):
+    from hsa_cli.model import builtin_text
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(builtin_text("rig.toml").replace('protocol = "compact"', 'protocol = "pololu"')
+                   .replace("crc = false", "crc = true").replace("device_number = 12",
+                                                                 "device_number = 7"))
+    emu = MaestroEmulator(RealClock(), device_number=7, crc=True)
+    with PtyBridge(emu) as bridge:
+        result = runner.invoke(app, ["move", "90", "90", "90", "90", "--port", bridge.port,
+                                     "--config", str(cfg)])
+        assert result.exit_code == 0, result.output
+        assert emu.target_us(0) == 1500.0
+    body = bytes.fromhex("AA 07 1F 04 00") + b"".join(
+        m.split_14bit(m.quarter_us_from_us(p)) for p in (1500.0, 1500.0, 1500.0, 1500.0))
+    assert body + bytes((m.crc7(body),)) in bytes(emu.rx_log)
+
+
 def test_move_refused_outside_range_sends_nothing():
     emu = MaestroEmulator(RealClock())
     with PtyBridge(emu) as bridge:
