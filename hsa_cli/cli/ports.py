@@ -4,7 +4,8 @@ A Maestro on USB shows up as two serial ports (USB Dual Port mode): the *Command
 (USB interface 0, the one the tool talks to) and the *TTL Port* (interface 2). The rule used
 to tell them apart, first match wins:
 
-1. the port's description names it ("... Command Port" / "... TTL Port", as on Windows);
+1. the port's description or USB interface string names it ("... Command Port" /
+   "... TTL Port", as on Windows);
 2. the USB interface number in the port's location (Linux: ``1-1.2:1.0`` -> interface 0):
    the lower-numbered interface of the two is the Command Port;
 3. otherwise, of the ports of one Maestro (same USB serial number), the lower-numbered
@@ -46,8 +47,9 @@ def _device_key(device: str) -> tuple[str, int]:
 
 
 def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
-    """One dict per port (device, description, vid, pid, serial_number, location,
-    interface, maestro, model, role) with role "command"/"ttl" for Maestro ports."""
+    """One dict per port (device, description, interface_name, vid, pid, serial_number,
+    location, interface (USB interface number), maestro, model, role) with role
+    "command"/"ttl" for Maestro ports."""
     rows = []
     for p in ports:
         vid = getattr(p, "vid", None)
@@ -56,6 +58,8 @@ def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
         rows.append({
             "device": p.device,
             "description": getattr(p, "description", "") or "",
+            # pyserial's USB interface string (Linux sysfs), when the descriptor has one.
+            "interface_name": getattr(p, "interface", None),
             "vid": vid, "pid": pid,
             "serial_number": getattr(p, "serial_number", None),
             "location": getattr(p, "location", None),
@@ -71,7 +75,7 @@ def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
     for group in groups.values():
         unresolved = []
         for row in group:
-            text = row["description"].lower()
+            text = f"{row['description']} {row['interface_name'] or ''}".lower()
             if "command port" in text:
                 row["role"] = "command"
             elif "ttl port" in text:

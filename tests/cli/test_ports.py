@@ -58,6 +58,16 @@ def test_description_and_device_number_fallbacks():
            port("/dev/cu.usbmodem00123451", 0x1FFB, 0x0089, None, "Micro", "5")]
     rows = {r["device"]: r["role"] for r in ports_mod.describe_ports(mac)}
     assert rows["/dev/cu.usbmodem00123451"] == "command"
+    linux_names = [
+        SimpleNamespace(device="/dev/ttyACM5", vid=0x1FFB, pid=0x008A, location=None,
+                        description="Pololu Mini Maestro 12", serial_number="7",
+                        interface="Pololu Mini Maestro 12-Channel TTL Port"),
+        SimpleNamespace(device="/dev/ttyACM6", vid=0x1FFB, pid=0x008A, location=None,
+                        description="Pololu Mini Maestro 12", serial_number="7",
+                        interface="Pololu Mini Maestro 12-Channel Command Port"),
+    ]
+    rows = {r["device"]: r["role"] for r in ports_mod.describe_ports(linux_names)}
+    assert rows == {"/dev/ttyACM5": "ttl", "/dev/ttyACM6": "command"}
     # Two Maestros: each gets its own Command Port.
     two = [port("/dev/ttyACM0", 0x1FFB, 0x008A, "1-1:1.0", serial_number="a"),
            port("/dev/ttyACM1", 0x1FFB, 0x008A, "1-1:1.2", serial_number="a"),
