@@ -742,6 +742,21 @@ class SweepRunner:
         self._last_servo_t = -math.inf
         self._last_frame_t = math.nan
         self.frames_written = 0
+        self.stop_requested = False
+        self._in_move = False
+
+    def request_stop(self) -> bool:
+        """Ask the run to stop at the next safe point (between frames, never inside a
+        recording write), like Ctrl-C. Returns True when the caller should interrupt at
+        once instead: a second request, or the runner is inside a blocking servo move
+        (which stops the servos itself on KeyboardInterrupt)."""
+        again = self.stop_requested
+        self.stop_requested = True
+        return again or self._in_move
+
+    def _check_stop(self) -> None:
+        if self.stop_requested:
+            raise KeyboardInterrupt
 
     # -- I/O helpers ---------------------------------------------------------------------
 
@@ -762,6 +777,7 @@ class SweepRunner:
     def _poll(self, timeout_s: float) -> list:
         """Frames since the last poll, all written to the recording; never spins: if the
         source returned nothing and the clock did not move, sleep the timeout."""
+        self._check_stop()
         t0 = self.clock.now()
         frames = self.mocap.poll(timeout_s)
         for f in frames:
@@ -785,10 +801,14 @@ class SweepRunner:
         st = self.settings
         t_cmd = self.clock.now()
         self._last_frame_t = t_cmd
+        self._check_stop()
+        self._in_move = True
         try:
             pulses = self.servos.move(theta, speed_rpm=st.speed_rpm, wait=False)
         except (MaestroError, SerialTimeoutError) as exc:
             raise _Fault(str(exc)) from None
+        finally:
+            self._in_move = False
         self.writer.write_servo_targets(t_cmd, theta, pulses, st.speed_rpm)
         # Wait for the Maestro to report no motion, recording as we go.
         deadline = self.clock.now() + expected_move_s * 1.5 + st.motion_timeout_s
@@ -882,7 +902,7 @@ class SweepRunner:
                         f"{consecutive_bad} states in a row were bad (last: "
                         f"{summary['reason']}); stopping the sweep: check the rig, then "
                         "--resume")
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # Ctrl-C, or request_stop() honoured at a safe point
             result.interrupted = True
             with contextlib.suppress(Exception):
                 self.servos.stop(self.on_interrupt)

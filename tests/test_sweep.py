@@ -771,3 +771,37 @@ def test_sim_interrupt_and_resume_from_the_file(tmp_path, seed):
     idx = [s["index"] for r in (rec_a, read_recording(tmp_path / "b.mcap"))
            for s in r.sweep_states]
     assert sorted(idx) == list(range(81)) and idx == plan_sweep(GRID90).indices.tolist()
+
+
+def test_request_stop_is_honoured_at_a_safe_point_and_a_second_one_interrupts_at_once():
+    clock, servos, mocap, writer = _rig()
+    plan = plan_sweep(SMALL, "gray")
+    runner = _runner(plan, clock, servos, mocap, writer)
+    answers = []
+
+    class StopAt5(SweepProgress):
+        def state_started(self, k, index, theta, attempt):
+            if k == 5:
+                answers.append(runner.request_stop())  # like the first Ctrl-C / SIGTERM
+                answers.append(runner.request_stop())  # a second one
+
+    runner.progress = StopAt5()
+    result = runner.run()
+    assert answers == [False, True]
+    assert result.interrupted and len(writer.states) == 5 and servos.stops == ["hold"]
+    assert len(servos.moves) == 5  # the state in flight was not even commanded
+
+
+def test_request_stop_during_a_blocking_move_asks_to_interrupt_now():
+    clock, servos, mocap, writer = _rig()
+    runner = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer)
+    seen = []
+    real_move = servos.move
+
+    def move(theta, speed_rpm=None, wait=False):
+        seen.append(runner.request_stop())
+        return real_move(theta, speed_rpm, wait)
+
+    servos.move = move
+    result = runner.run()
+    assert seen == [True] and result.interrupted and writer.states == []

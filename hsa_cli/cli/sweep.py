@@ -232,20 +232,24 @@ def _print_result(rep: dict[str, Any]) -> None:
 
 
 @contextlib.contextmanager
-def _sigterm_as_interrupt():
-    """SIGTERM (kill) stops like Ctrl-C: servos held, recording finished cleanly."""
+def _stop_on_signals(runner: SweepRunner):
+    """Ctrl-C and SIGTERM ask the runner to stop at its next safe point (so no recording
+    write is cut in half); a second one, or one during a blocking servo move, interrupts
+    at once. Either way the servos stop per rig.on_interrupt and the file is finished."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
+        if runner.request_stop():
+            raise KeyboardInterrupt
 
-    old = signal.signal(signal.SIGTERM, handler)
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
@@ -274,12 +278,13 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
         with RecordingWriter(out, rig=rig, metadata=metadata,
                              simulated=bool(getattr(handle, "simulated", False)), seed=seed,
                              speed_rpm=settings.speed_rpm, clock=clock) as writer, \
-                RichProgress(plan, show_progress) as progress, _sigterm_as_interrupt():
+                RichProgress(plan, show_progress) as progress:
             runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
                                  base_body=rig.base_body, platform_body=rig.platform_body,
                                  settle=settle, settings=settings, progress=progress,
                                  pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
-            return runner.run()
+            with _stop_on_signals(runner):
+                return runner.run()
     finally:
         handle.close()
 
