@@ -876,6 +876,29 @@ class SweepRunner:
 
     # -- the run -------------------------------------------------------------------------
 
+    def _preflight(self) -> None:
+        """Before anything moves: the stream must deliver frames with both rigid bodies
+        (the commonest set-up mistake is a body named differently in Motive)."""
+        wanted = {self.base_body, self.platform_body}
+        seen: set[str] = set()
+        n = 0
+        t_end = self.clock.now() + self.settings.mocap_timeout_s
+        while self.clock.now() < t_end:
+            frames = self._poll(0.1)
+            n += len(frames)
+            for f in frames:
+                seen.update(f.bodies)
+            if wanted <= seen:
+                return
+        if n == 0:
+            raise MocapError(f"no motion-capture frames in {self.settings.mocap_timeout_s:g} s"
+                             " (is Motive streaming to this host?); nothing was moved")
+        missing = ", ".join(sorted(wanted - seen))
+        raise MocapError(f"the motion capture streams bodies {sorted(seen)} but not {missing} "
+                         "(expected the rig's [mocap] base_body/platform_body, rig.toml); "
+                         "nothing was moved")
+
+
     def run(self) -> SweepResult:
         """Run the plan; returns what happened (never raises for a per-state fault)."""
         plan = self.plan
@@ -884,6 +907,7 @@ class SweepRunner:
             self.servos.set_speed_rpm(self.settings.speed_rpm)
         consecutive_bad = 0
         try:
+            self._preflight()
             start = np.asarray(self.servos.positions_deg(), dtype=float)
             start = np.where(np.isfinite(start), start, plan.theta_deg[0]) \
                 if plan.n_states else start

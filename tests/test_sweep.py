@@ -316,7 +316,13 @@ def test_grid_type_exposed():
 # ---------------------------------------------------------------------------------------
 # Runner with fakes on a FastClock
 
-from hsa_cli.errors import HardwareError, MaestroError, SafetyError, SerialTimeoutError  # noqa: E402
+from hsa_cli.errors import (  # noqa: E402
+    HardwareError,
+    MaestroError,
+    MocapError,
+    SafetyError,
+    SerialTimeoutError,
+)
 from hsa_cli.sim.clock import FastClock  # noqa: E402
 from hsa_cli.sweep import (  # noqa: E402
     RunnerSettings,
@@ -584,7 +590,25 @@ def test_never_settling_state_times_out_after_retries():
     assert [x["status"] for x in writer.states].count("settled") == 80
 
 
-def test_silent_mocap_stream_is_a_fault():
+def test_mocap_stream_that_goes_silent_is_a_fault():
+    clock, servos, mocap, writer = _rig()
+
+    class Silent(FakeMocap):
+        def poll(self, timeout_s=0.0):
+            if self.n < 300:
+                return super().poll(timeout_s)
+            self.clock.sleep(timeout_s)
+            return []
+
+    mocap = Silent(clock, servos)
+    r = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer,
+                retries=0, max_consecutive_bad=2).run()
+    bad = [s for s in writer.states if s["status"] == "bad"]
+    assert len(bad) == 2 and "no motion-capture frames" in bad[0]["reason"]
+    assert r.error is not None and len(writer.states) > 2
+
+
+def test_preflight_refuses_a_silent_stream_or_missing_body_before_moving():
     clock, servos, mocap, writer = _rig()
 
     class Silent(FakeMocap):
@@ -592,12 +616,14 @@ def test_silent_mocap_stream_is_a_fault():
             self.clock.sleep(timeout_s)
             return []
 
-    mocap = Silent(clock, servos)
-    r = _runner(plan_sweep(grid_from_range(0, 30, 30), "gray"), clock, servos, mocap, writer,
-                retries=0, max_consecutive_bad=2).run()
-    assert [s["status"] for s in writer.states] == ["bad", "bad"]
-    assert "no motion-capture frames" in writer.states[0]["reason"]
-    assert r.error is not None
+    r = _runner(plan_sweep(SMALL), clock, servos, Silent(clock, servos), writer).run()
+    assert isinstance(r.error, MocapError) and "no motion-capture frames" in str(r.error)
+    assert servos.moves == [] and writer.states == []
+    clock, servos, mocap, writer = _rig()
+    r = SweepRunner(plan_sweep(SMALL), servos=servos, mocap=mocap, writer=writer, clock=clock,
+                    base_body="base", platform_body="Platform1", settle=FAST_SETTLE).run()
+    assert isinstance(r.error, MocapError) and "Platform1" in str(r.error)
+    assert "'platform'" in str(r.error) and servos.moves == []
 
 
 def test_vanished_port_ends_run_without_summary_for_the_state_in_flight():
