@@ -284,9 +284,14 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
                                  settle=settle, settings=settings, progress=progress,
                                  pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
             with _stop_on_signals(runner):
-                return runner.run()
+                result = runner.run()
     finally:
         handle.close()
+    if not result.summaries and not result.complete:
+        # Stopped before any state was done (e.g. the preflight check): the file holds
+        # nothing worth keeping, and leaving it would block the same command next time.
+        out.unlink(missing_ok=True)
+    return result
 
 
 def register(app: typer.Typer) -> None:
