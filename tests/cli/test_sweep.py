@@ -265,3 +265,26 @@ def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fas
     meta = read_recording(c).metadata
     assert json.loads(meta["resumed_from"]) == [str(a), str(b)]
     assert int(meta["sweep_states_skipped"]) == len(first) + len(second)
+
+
+def test_run_stopped_before_the_first_state_leaves_no_file(tmp_path):
+    from hsa_cli.cli.sweep import run_sweep
+    from hsa_cli.model import load_rig
+    from hsa_cli.sim.clock import FastClock
+    from hsa_cli.sweep import RunnerSettings, SettleSettings
+    from tests.test_sweep import FakeMocap, FakeServos
+
+    class Silent(FakeMocap):
+        def poll(self, timeout_s=0.0):
+            self.clock.sleep(timeout_s)
+            return []
+
+    clock = FastClock()
+    servos = FakeServos(clock)
+    handle = type("H", (), {"servos": servos, "mocap": Silent(clock, servos), "clock": clock,
+                            "simulated": True, "close": lambda self: None})()
+    out = tmp_path / "a.mcap"
+    result = run_sweep(handle, plan_sweep(grid_from_range(0, 180, 90)), load_rig(),
+                       SettleSettings(), RunnerSettings(), out, [], None, show_progress=False)
+    assert result.error is not None and "no motion-capture frames" in str(result.error)
+    assert not out.exists() and servos.moves == []
