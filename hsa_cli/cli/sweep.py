@@ -398,11 +398,11 @@ def register(app: typer.Typer) -> None:
         if any(out.resolve() == p.resolve() for p in resume):
             raise InputError(f"--out {out}: is also a --resume recording; expected a new file "
                              "(fit reads the recordings together)")
+        if out.is_dir():
+            raise InputError(f"--out {out}: is a directory, expected an .mcap file path")
         if out.exists() and not force:
             raise InputError(f"--out {out}: exists; expected a new file (or --force to "
                              "overwrite)")
-        if out.exists() and out.is_dir():
-            raise InputError(f"--out {out}: is a directory, expected an .mcap file path")
         if plan.n_states == 0:
             err_console.print("nothing to do: every state of the grid is already completed "
                               "in the --resume recording(s)")
@@ -420,7 +420,11 @@ def register(app: typer.Typer) -> None:
         if result.error is not None:
             raise result.error
         if result.interrupted:
-            err_console.print(f"interrupted after {report['done']} of {report['planned']} "
-                              f"states; every completed state is in {out}. Continue with: "
-                              f"hsa sweep ... --resume {out} --out NEW.mcap")
+            if result.summaries:
+                err_console.print(f"interrupted after {report['done']} of {report['planned']} "
+                                  f"states; every completed state is in {out}. Continue with: "
+                                  f"hsa sweep ... --resume {out} --out NEW.mcap")
+            else:
+                err_console.print("interrupted before the first state was done; nothing was "
+                                  "recorded")
             raise typer.Exit(130)
