@@ -10,12 +10,29 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hsa_cli.errors import InputError, RecordingError
+from hsa_cli.errors import (
+    HardwareError,
+    InputError,
+    MaestroError,
+    MocapError,
+    RecordingError,
+    SafetyError,
+    SerialTimeoutError,
+)
+from hsa_cli.hardware.servos import open_servos
 from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.model import load_rig
+from hsa_cli.recording.mcap_io import RecordingWriter, read_recording
+from hsa_cli.sim.clock import FastClock
+from hsa_cli.sim.config import load_sim_config
+from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
-    Grid,
+    RunnerSettings,
     SettleDetector,
     SettleSettings,
+    SweepProgress,
+    SweepRunner,
+    completed_states,
     digits_from_index,
     drift_rates,
     dwell_settings,
@@ -309,27 +326,9 @@ def test_frames_before_still_are_ignored():
     assert out.status == "settled"
 
 
-def test_grid_type_exposed():
-    assert isinstance(grid_from_range(), Grid)
-
-
 # ---------------------------------------------------------------------------------------
 # Runner with fakes on a FastClock
 
-from hsa_cli.errors import (  # noqa: E402
-    HardwareError,
-    MaestroError,
-    MocapError,
-    SafetyError,
-    SerialTimeoutError,
-)
-from hsa_cli.sim.clock import FastClock  # noqa: E402
-from hsa_cli.sweep import (  # noqa: E402
-    RunnerSettings,
-    SweepProgress,
-    SweepRunner,
-    completed_states,
-)
 
 
 class FakeServos:
@@ -694,11 +693,6 @@ def test_completed_states_checks_grid_and_redo_bad():
 # emulator, the twin's mocap, a real MCAP file. A quick twin (short creep, 30 Hz mocap) so
 # these stay fast; the physics is the same code.
 
-from hsa_cli.hardware.servos import open_servos  # noqa: E402
-from hsa_cli.model import load_rig  # noqa: E402
-from hsa_cli.recording.mcap_io import RecordingWriter, read_recording  # noqa: E402
-from hsa_cli.sim.config import load_sim_config  # noqa: E402
-from hsa_cli.sim.rig import SimRig  # noqa: E402
 
 SIM_SETTLE = SettleSettings(window_s=0.3, record_window_s=0.2, position_rate_mm_s=1.0,
                             rotation_rate_deg_s=0.5, max_dwell_s=3.0)
