@@ -825,3 +825,37 @@ def test_request_stop_during_a_blocking_move_asks_to_interrupt_now():
     servos.move = move
     result = runner.run()
     assert seen == [True] and result.interrupted and writer.states == []
+
+
+def test_servos_that_never_report_still_are_a_fault_then_retried():
+    clock, servos, mocap, writer = _rig()
+    real_is_moving = servos.is_moving
+    stuck = {"move": 4}
+
+    def is_moving():
+        return True if len(servos.moves) == stuck["move"] else real_is_moving()
+
+    servos.is_moving = is_moving
+    _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer).run()
+    s = writer.states[3]
+    assert s["status"] == "settled" and s["attempts"] == 2
+    assert "still moving" in s["faults"][0]
+
+
+def test_sim_occlusions_are_retried_and_never_pass_as_settled(tmp_path):
+    rig, clock, sim, servos = _sim(seed=5)
+    # long occlusion episodes of either body (mean 1.5 s at 30 Hz), a quarter of the time
+    sim.mocap_model = type(sim.mocap_model)(
+        sim.config.replace(untracked_fraction=0.25, untracked_mean_frames=45.0), sim.twin,
+        rig.base_body, rig.platform_body)
+    result = _sim_run(tmp_path / "o.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim,
+                      servos, retries=1)
+    states = read_recording(tmp_path / "o.mcap").sweep_states
+    assert result.retried > 0
+    assert any("lost tracking" in f for s in states for f in s["faults"])
+    for s in states:
+        if s["status"] == "settled":
+            assert s["base"]["valid_fraction"] >= 0.9
+            assert s["platform"]["valid_fraction"] >= 0.9
+        else:
+            assert s["reason"]
