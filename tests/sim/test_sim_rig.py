@@ -160,3 +160,40 @@ def test_motive_frames_need_the_offsets(rig):
         off = sim.rigid_body_offsets()
         assert np.linalg.norm(off["base_offset"]["position_mm"]) > 1.0
         assert off["base_offset"]["quat_xyzw"] != [0.0, 0.0, 0.0, 1.0]
+
+
+def test_motive_frames_with_rig_offsets_observe_the_true_lengths(rig):
+    """Through rig.toml-style offsets and the kinematics module's observed quantities,
+    Motive-placed bodies give the twin's true lengths (DESIGN.md's definition)."""
+    import dataclasses
+
+    from hsa_cli.kinematics import observed_from_poses
+    from hsa_cli.model import Offset
+
+    with SimRig(rig, load_sim_config(), FastClock(), frames="motive") as sim:
+        off = sim.rigid_body_offsets()
+        rig_off = dataclasses.replace(
+            rig, **{k: Offset(np.array(v["position_mm"]), np.array(v["quat_xyzw"]))
+                    for k, v in off.items()})
+        servos = open_servos(sim.port_url, rig_off, sim.clock)
+        servos.move([150.0, 60.0, 0.0, 30.0])
+        servos.wait_until_still()
+        sim.clock.sleep(4.0)
+        frames = [f for f in sim.mocap.poll(0.2)[-100:]
+                  if all(b.tracking_valid for b in f.bodies.values())]
+        base = [f.bodies[rig.base_body] for f in frames]
+        plat = [f.bodies[rig.platform_body] for f in frames]
+        obs = observed_from_poses(np.array([b.position_m for b in base]) * 1000.0,
+                                  np.array([b.quat_xyzw for b in base]),
+                                  np.array([p.position_m for p in plat]) * 1000.0,
+                                  np.array([p.quat_xyzw for p in plat]),
+                                  rig.d_mm, rig_off.base_offset, rig_off.platform_offset)
+        truth = sim.ground_truth()["lengths_mm"]
+        np.testing.assert_allclose(obs.lengths_mm.mean(axis=0), truth, atol=0.1)
+        # without the offsets the same frames are far off
+        wrong = observed_from_poses(np.array([b.position_m for b in base]) * 1000.0,
+                                    np.array([b.quat_xyzw for b in base]),
+                                    np.array([p.position_m for p in plat]) * 1000.0,
+                                    np.array([p.quat_xyzw for p in plat]), rig.d_mm)
+        assert np.max(np.abs(wrong.lengths_mm.mean(axis=0) - truth)) > 2.0
+        servos.close()
