@@ -2,6 +2,8 @@
 
 Each command module exposes ``register(app)``. Domain errors (``HsaError``) raised anywhere
 below a command become one line on stderr and the error's exit code here, and only here.
+Nothing here imports ``click``: typer 0.26+ vendors its own copy, so only typer's names are
+used.
 """
 
 from __future__ import annotations
@@ -10,7 +12,6 @@ import importlib
 import sys
 from typing import Annotated
 
-import click
 import typer
 from typer.core import TyperGroup
 
@@ -42,14 +43,14 @@ COMMAND_MODULES = [
 class HsaGroup(TyperGroup):
     """Turns HsaError into a one-line message and exit code; keeps workflow order in help."""
 
-    def list_commands(self, ctx: click.Context) -> list[str]:
+    def list_commands(self, ctx: typer.Context) -> list[str]:
         return list(self.commands)
 
-    def invoke(self, ctx: click.Context):  # type: ignore[override]
+    def invoke(self, ctx: typer.Context):  # type: ignore[override]
         try:
             return super().invoke(ctx)
         except HsaError as exc:
-            click.echo(f"error: {exc}", err=True)
+            typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(exc.exit_code) from None
 
 

@@ -21,7 +21,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import numpy as np
 import typer
 from rich.table import Table
@@ -39,12 +38,12 @@ class FitGroup(TyperGroup):
     """Routes ``hsa fit ARGS`` to the ``recordings`` command unless ARGS starts with a
     sub-command name (``hsa-length``, ``recordings``) or asks for help."""
 
-    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+    def parse_args(self, ctx: typer.Context, args: list[str]) -> list[str]:
         if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
             args = [DEFAULT_COMMAND, *args]
         return super().parse_args(ctx, args)
 
-    def list_commands(self, ctx: click.Context) -> list[str]:
+    def list_commands(self, ctx: typer.Context) -> list[str]:
         return list(self.commands)
 
 
@@ -549,7 +548,7 @@ def fit_recordings(
     seed: Annotated[int, typer.Option(
         "--seed", help="Seed of the cross-validation fold assignment.")] = 0,
     raw: Annotated[bool, typer.Option(
-        "--raw", help="Recompute each state from the raw pose samples in its [t_settled_s, "
+        "--raw", help="Recompute each state from the raw pose samples in its \\[t_settled_s, "
         "t_end_s] window instead of the recorded per-state summary.")] = False,
     min_valid: Annotated[float, typer.Option(
         "--min-valid", metavar="FRACTION",
@@ -557,7 +556,7 @@ def fit_recordings(
         "this.")] = 0.9,
     out: Annotated[Path | None, typer.Option(
         "--out", "-o", metavar="MODEL.toml", show_default=False,
-        help="Write the fitted model (with [provenance] and [fit]) here, atomically.")] = None,
+        help="Write the fitted model (with \\[provenance] and \\[fit]) here, atomically.")] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Fit L = beta0 theta + beta1 to the settled states of sweep recordings."""

@@ -7,7 +7,6 @@ import math
 import subprocess
 import sys
 
-import click
 import numpy as np
 import pytest
 from typer.main import get_command
@@ -36,9 +35,9 @@ def test_python_m_entry_point():
     assert out.stdout.strip() == f"hsa {__version__}"
 
 
-def _all_commands(cmd: click.Command, path=()):
+def _all_commands(cmd, path=()):
     yield path, cmd
-    if isinstance(cmd, click.Group):
+    if hasattr(cmd, "commands"):  # a group (typer vendors click: no isinstance on click)
         for name, sub in cmd.commands.items():
             yield from _all_commands(sub, path + (name,))
 
@@ -46,15 +45,18 @@ def _all_commands(cmd: click.Command, path=()):
 def test_every_command_and_option_has_help():
     root = get_command(app)
     missing = []
+    n_commands = 0
     for path, cmd in _all_commands(root):
+        n_commands += 1
         if path and not (cmd.help or cmd.short_help):
             missing.append(" ".join(path))
         for p in cmd.params:
-            if isinstance(p, click.Option) and not p.help:
+            if p.param_type_name == "option" and not p.help:
                 missing.append(f"{' '.join(path)} {p.opts[0]}")
-            if isinstance(p, click.Argument) and not getattr(p, "help", None):
+            if p.param_type_name == "argument" and not getattr(p, "help", None):
                 missing.append(f"{' '.join(path)} argument {p.name}")
     assert not missing, f"no help text: {missing}"
+    assert n_commands >= 15, "expected every command of the workflow to be registered"
 
 
 def test_predict_json_is_exactly_one_object():

@@ -1,0 +1,118 @@
+"""`hsa demo`: the whole experiment on the simulated rig, start to finish.
+
+calibrate -> sweep -> fit -> play the composite trajectory at a few speeds -> evaluate, each
+step being the real command run in-process on ``--rig sim`` (printed as a command line the
+user can rerun by hand), leaving the rig, recordings and model in one folder. A step whose
+command is not built is skipped with a line saying so, never faked.
+"""
+
+from __future__ import annotations
+
+import shlex
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.rule import Rule
+
+from hsa_cli.cli.common import console
+from hsa_cli.errors import HsaError, InputError
+from hsa_cli.model import builtin_text, resolve_path
+
+
+def _run_step(root: Any, title: str, args: list[str]) -> tuple[bool, str]:
+    """Run one hsa command in-process; returns (ran, why-not)."""
+    name = args[0]
+    console.print(Rule(title))
+    if name not in root.commands:
+        return False, f"`hsa {name}` is not built in this version"
+    console.print(f"[dim]$ hsa {shlex.join(args)}[/dim]")
+    try:
+        code = root.main(args, prog_name="hsa", standalone_mode=False)
+    except typer.Exit as exc:
+        code = exc.exit_code
+    except Exception as exc:  # a usage error of the step (click's, vendored by typer)
+        if not hasattr(exc, "format_message"):
+            raise
+        raise InputError(f"demo step `hsa {name}` was refused: {exc.format_message()}") from None
+    if code not in (None, 0):
+        raise HsaError(f"demo step `hsa {name}` failed with exit code {code}; the files so far "
+                       "are kept for inspection")
+    return True, ""
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("demo")
+    def demo_cmd(
+        out: Annotated[
+            Path | None,
+            typer.Option("--out", "-o", help="Folder for the rig, recordings and model "
+                         "(default: a new temporary folder, named at the end).",
+                         show_default=False),
+        ] = None,
+        step_deg: Annotated[
+            float, typer.Option("--step", help="Sweep grid step, deg (30 is the paper's 7^4 = "
+                                "2401 states; 60 gives 256 states and a quicker demo).")
+        ] = 30.0,
+        speeds: Annotated[
+            str, typer.Option("--speeds", help="Servo speeds of the validation runs, "
+                              "comma-separated rpm.")
+        ] = "5,15,30",
+    ) -> None:
+        """Run the whole workflow on the simulated rig: calibrate, sweep, fit, play, evaluate."""
+        from typer.main import get_command
+
+        from hsa_cli.cli.app import app as root_app
+
+        root = get_command(root_app)
+        if out is None:
+            folder = Path(tempfile.mkdtemp(prefix="hsa-demo-"))
+        else:
+            folder = out
+            if folder.exists() and any(folder.iterdir()):
+                raise InputError(f"--out {folder}: folder is not empty (expected a new or empty "
+                                 "folder for the demo's files)")
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise InputError(f"--out {folder}: cannot create ({exc.strerror})") from None
+        # Start from the lab's rig (./configs/rig.toml when present, else the built-in) with
+        # its nominal calibration; the demo's calibration step rewrites this copy only.
+        rig_path = folder / "rig.toml"
+        local = resolve_path(None, "rig.toml")
+        rig_path.write_text(local.read_text() if local else builtin_text("rig.toml"))
+        sweep_path = folder / "sweep.mcap"
+        model_path = folder / "model.toml"
+        plays = folder / "plays"
+        t0 = time.perf_counter()
+        skipped: list[str] = []
+        steps = [
+            ("1/5 calibrate the servos against the twin's true shaft angles",
+             ["calibrate", "--port", "sim", "--reference", "sim", "--config", str(rig_path),
+              "--out", str(rig_path)]),
+            ("2/5 sweep the servo grid and log the poses",
+             ["sweep", "--rig", "sim", "--config", str(rig_path), "--step", f"{step_deg:g}",
+              "--out", str(sweep_path)]),
+            ("3/5 fit the coupling (paper structure, 5-fold cross-validation)",
+             ["fit", "recordings", str(sweep_path), "--config", str(rig_path), "--cv", "5",
+              "--out", str(model_path)]),
+            ("4/5 play the composite trajectory at each speed",
+             ["play", "composite", "--rig", "sim", "--config", str(rig_path), "--speeds",
+              speeds, "--out", str(plays)]),
+            ("5/5 evaluate: fitted model against the uncoupled baseline, by speed",
+             ["evaluate", str(plays), "--model", str(model_path), "--config", str(rig_path),
+              "--by", "speed"]),
+        ]
+        for title, args in steps:
+            if args[0] == "evaluate" and not model_path.exists():
+                args = [a for a in args if a not in ("--model", str(model_path))]
+            ran, why = _run_step(root, title, args)
+            if not ran:
+                console.print(f"[yellow]skipped:[/yellow] {why}")
+                skipped.append(args[0])
+        console.print(Rule("done"))
+        console.print(f"demo finished in {time.perf_counter() - t0:.1f} s; files in {folder}")
+        if skipped:
+            console.print(f"[yellow]steps skipped (not built): {', '.join(skipped)}[/yellow]")
