@@ -65,6 +65,18 @@ def schema(name: str) -> dict[str, Any]:
     return json.loads(schema_text(name))
 
 
+@cache
+def schema_validator(name: str) -> Any:
+    """A jsonschema validator for ``name``, built once: ``jsonschema.validate`` re-checks
+    the schema itself on every call (~10 ms), which dominated a sweep's state writes."""
+    import jsonschema
+
+    sch = schema(name)
+    cls = jsonschema.validators.validator_for(sch)
+    cls.check_schema(sch)
+    return cls(sch)
+
+
 def pose_topic(body: str) -> str:
     return f"/mocap/{body}/pose"
 
@@ -358,12 +370,12 @@ class RecordingWriter:
     def write_sweep_state(self, summary: dict[str, Any], time_s: float | None = None) -> None:
         """hsa.SweepState on /sweep/state (see ``summary.sweep_state_summary``), checked
         against the schema; log_time = ``time_s`` or the summary's t_end_s."""
-        import jsonschema
+        from jsonschema.exceptions import best_match
 
         msg = _clean(dict(summary))
-        try:
-            jsonschema.validate(msg, schema("hsa.SweepState"))
-        except jsonschema.ValidationError as exc:
+        # best_match picks the error jsonschema.validate would raise
+        exc = best_match(schema_validator("hsa.SweepState").iter_errors(msg))
+        if exc is not None:
             where = "/".join(str(p) for p in exc.absolute_path) or "(message)"
             raise RecordingError(f"sweep state {where}: {exc.message} "
                                  "(expected an hsa.SweepState)") from None
