@@ -172,30 +172,38 @@ class SimRig:
         with self._lock:
             if self._closed:
                 return
-            twin = self.twin
+            step = self.twin.step
+            read = self._read_pulses
+            expose = self._expose
             emu = self.emulator
             chans = self._channels
             t0, tdt, fdt = self.t0_s, self._tick_dt, self._frame_dt
-            view = self._view
+            view = self._view if self.fast else None
+            ticks, frames = self._ticks, self._frames
+            t_tick = t0 + (ticks + 1) * tdt
+            t_frame = t0 + frames * fdt
             try:
                 while True:
-                    t_tick = t0 + (self._ticks + 1) * tdt
-                    t_frame = t0 + self._frames * fdt
                     if t_tick <= t_frame:
                         if t_tick > t_to_s:
                             break
-                        if self.fast:
+                        if view is not None:
                             view.override = t_tick
-                        twin.step(tdt, self._read_pulses(emu, chans))
-                        self._ticks += 1
+                        step(tdt, read(emu, chans))
+                        ticks += 1
+                        self._ticks = ticks
+                        t_tick = t0 + (ticks + 1) * tdt
                     else:
                         if t_frame > t_to_s:
                             break
-                        self._expose(self._frames, t_frame)
-                        self._frames += 1
+                        expose(frames, t_frame)
+                        frames += 1
+                        self._frames = frames
+                        t_frame = t0 + frames * fdt
             finally:
-                view.override = None
-            if self._pending:
+                if view is not None:
+                    view.override = None
+            if self._pending and not self.fast:
                 self._cond.notify_all()
 
     def _read_pulses(self, emu: Any, chans: tuple[int, ...]) -> list[float]:
@@ -244,17 +252,20 @@ class SimRig:
         clock = self.clock
         deadline = clock.now() + timeout_s
         if self.fast:
+            pending = self._pending
+            advance_to = clock.advance_to  # type: ignore[attr-defined]
             while True:
-                with self._lock:
-                    now = clock.now()
-                    ready = self._ready(now)
-                    if ready or now >= deadline or self._closed:
-                        return ready
-                    if self._pending:
-                        nxt = self._pending[0].host_time_s
-                    else:
-                        nxt = self.t0_s + self._frames * self._frame_dt + self._latency
-                clock.advance_to(min(max(nxt, now), deadline))  # type: ignore[union-attr]
+                now = clock.now()
+                if pending and pending[0].host_time_s <= now:
+                    with self._lock:
+                        return self._ready(now)
+                if now >= deadline or self._closed:
+                    return []
+                if pending:
+                    nxt = pending[0].host_time_s
+                else:
+                    nxt = self.t0_s + self._frames * self._frame_dt + self._latency
+                advance_to(min(max(nxt, now), deadline))
         with self._cond:
             while True:
                 if self.error is not None:
