@@ -35,9 +35,10 @@ from hsa_cli.sim.clock import Clock, FastClock, RealClock
 from hsa_cli.sim.config import SimConfig, load_sim_config
 from hsa_cli.sim.twin import MocapModel, Twin
 
-# Frames kept for a consumer that does not poll (about two minutes at 120 Hz); older ones
-# are dropped and counted, like a socket buffer overflowing.
-MAX_QUEUED_FRAMES = 15_000
+# Frames kept for a consumer that does not poll (six minutes at 120 Hz, ~50 MB: enough for
+# a blocking host-stepped move at 0.15 RPM); older ones are dropped and counted, like a
+# socket buffer overflowing.
+MAX_QUEUED_FRAMES = 43_200
 # Re-read the emulator's outputs at least this often even when no byte arrived (ticks).
 REREAD_TICKS = 12
 
