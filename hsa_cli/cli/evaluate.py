@@ -212,6 +212,8 @@ def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str]) -> No
             fh.write(",".join(["recording", *names[1:]]) + "\n")
             src = np.asarray(sources, dtype=object)[result.samples.source]
             body = np.char.mod("%.9g", table[:, 1:])
+            # epoch seconds need microseconds, far beyond 9 significant digits
+            body[:, 0] = np.char.mod("%.6f", table[:, 1])
             body[np.isnan(table[:, 1:])] = ""
             rows = np.column_stack([src.astype(str), body])
             fh.writelines(",".join(r) + "\n" for r in rows.tolist())

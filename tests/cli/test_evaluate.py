@@ -172,6 +172,9 @@ def test_csv_per_sample_errors(tmp_path, truth_model):
         assert key in rows[0]
     assert abs(float(rows[50]["model_position_error_mm"])) < 0.05
     assert not list(tmp_path.glob(".errors.csv.*"))
+    # epoch times keep sub-millisecond resolution: every sample has its own time
+    times = [float(r["time_s"]) for r in rows]
+    assert len(set(times)) == len(times) and times == sorted(times)
 
 
 def test_plots_written(tmp_path, truth_model):
