@@ -348,7 +348,11 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
     rig = rigs[0][1]
     origin = origins[0]
     if config is not None and origin.endswith("(attached rig.toml)"):
-        origin += "; --config not used: the recording carries its own rig"
+        # An explicit --config wins (the lab may have corrected offsets since the sweep), as
+        # in `hsa evaluate` and `hsa export`; the attached rigs still had to agree above.
+        attached = origin
+        rig = load_rig(config)
+        origin = f"{rig.source} (--config, overriding {attached})"
     counts.unique = len(merged)
 
     keep_idx, keep_theta, poses = [], [], []

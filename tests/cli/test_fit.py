@@ -432,14 +432,18 @@ def test_fit_a_recording_made_by_import_csv(tmp_path):
         np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
 
 
-def test_attached_rig_wins_over_config_and_says_so(tmp_path, default_sweep):
+def test_config_overrides_attached_rig_and_says_so(tmp_path, default_sweep):
     text = load_rig().text.replace("hsa_spacing_mm = 43.68", "hsa_spacing_mm = 46.0")
     rig_path = tmp_path / "rig46.toml"
     rig_path.write_text(text)
+    attached = json.loads(run("fit", default_sweep, "--structure", "full", "--json").stdout)
+    np.testing.assert_allclose(attached["beta0"], true_beta0(), atol=1e-6)
+    assert "attached rig.toml" in attached["rig"]
     obj = json.loads(run("fit", default_sweep, "--config", rig_path, "--structure", "full",
                          "--json").stdout)
-    np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
-    assert "attached rig.toml" in obj["rig"] and "--config not used" in obj["rig"]
+    # the other spacing changes the observed lengths, so the fit moves
+    assert not np.allclose(obj["beta0"], true_beta0(), atol=1e-3)
+    assert "rig46.toml (--config, overriding" in obj["rig"]
 
 
 def test_truncated_recording_fits_the_states_it_kept(tmp_path):
