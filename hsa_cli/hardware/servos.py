@@ -21,12 +21,35 @@ or rounding it to whole units would be off by more than ``SPEED_TOLERANCE`` (5 %
 moves by *host-side stepping*: it streams linearly interpolated targets at ``step_hz``
 (default 50 Hz) on the injected clock, with the Maestro's own limit off. A host-stepped move
 always blocks until the motion is done (nothing else would stream the targets).
+
+Logging while a move blocks: the ``on_tick`` hook. ``move(..., on_tick=f, tick_s=T)`` and
+``wait_until_still(..., on_tick=f, tick_s=T)`` call ``f(t_s)`` (``t_s`` = ``clock.now()`` at
+the call) while they block, so the caller can poll its motion capture and log servo state:
+
+* host-stepped move: after every target step is sent (50 Hz) and, when ``T`` is shorter
+  than a step, also between steps, so two calls are at most ``T`` apart (default one step,
+  20 ms); the last call is after the final target is sent;
+* ``wait=True`` (Maestro speed limit or full speed): after every Get Moving State poll,
+  every ``T`` (default ``POLL_S`` = 20 ms), until the Maestro reports no motion;
+* a move that does not block (``wait=False`` and not host-stepped) never calls it.
+
+Inside ``f`` the array may be read (``pulses_us()``, ``positions_deg()``, ``is_moving()``,
+``target_deg``, ``last_mode``): the driver's lock is held per command, never across the
+call, and ``is_moving()`` is True while a host-stepped ramp streams. ``f`` must not command
+motion (``move``, ``stop``, ``jog_pulse``) and should return quickly: time spent in it
+delays the next step (steps are scheduled on the clock, so a late step catches up, it is
+not skipped). Exceptions from ``f``: KeyboardInterrupt stops per ``rig.on_interrupt`` and
+propagates (as Ctrl-C anywhere in a motion); any other exception holds the servos where
+they are (best effort) and propagates unchanged, with no error-register read. Errors of the
+array itself are unchanged: the register is read before each host step and after the
+motion, a MaestroError stops the stream (the Maestro has sent the servos home).
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -40,6 +63,9 @@ SPEED_TOLERANCE = 0.05
 DEFAULT_STEP_HZ = 50.0
 POLL_S = 0.02
 MAX_SPEED_UNITS = 3968  # beyond this the Maestro is effectively unlimited anyway
+
+OnTick = Callable[[float], None]
+"""``on_tick(t_s)``: called with ``clock.now()`` while a motion blocks (module doc)."""
 
 
 def speed_units_exact(speed_rpm: float, us_per_deg: np.ndarray) -> np.ndarray:
@@ -76,6 +102,15 @@ def plan_speed(speed_rpm: float | None, us_per_deg: np.ndarray,
     return "maestro", units
 
 
+def _check_tick_s(tick_s: float | None, default_s: float) -> float:
+    if tick_s is None:
+        return default_s
+    if isinstance(tick_s, bool) or not isinstance(tick_s, int | float) or \
+            not math.isfinite(tick_s) or tick_s <= 0:
+        raise InputError(f"tick interval {tick_s!r} s, expected a positive number of seconds")
+    return float(tick_s)
+
+
 def _check_rpm(speed_rpm: float | None) -> float | None:
     if speed_rpm is None:
         return None
@@ -87,7 +122,15 @@ def _check_rpm(speed_rpm: float | None) -> float | None:
 
 
 class ServoArray:
-    """Servos A, B, C, D of ``rig`` on ``maestro``; every wait goes through ``clock``."""
+    """Servos A, B, C, D of ``rig`` on ``maestro``; every wait goes through ``clock``.
+
+    Hook for logging during blocking motions: ``move(theta_deg, speed_rpm, wait,
+    on_tick=f, tick_s=T)`` and ``wait_until_still(timeout_s, on_tick=f, tick_s=T)`` call
+    ``f(clock.now())`` at least every ``T`` s (default 20 ms = every 50 Hz host step or
+    wait poll) while they block; ``f`` may read ``pulses_us()``/``positions_deg()``/
+    ``is_moving()`` (no lock is held across it) but must not command motion. See the module
+    doc for the full contract (exceptions, Ctrl-C, error-register reads).
+    """
 
     def __init__(self, maestro: Maestro, rig: Rig, clock: Clock, *,
                  step_hz: float = DEFAULT_STEP_HZ) -> None:
@@ -105,6 +148,7 @@ class ServoArray:
         self.emulator: Any = None  # set by open_servos("sim"): the in-process Maestro
         self.last_mode = "none"  # how the last move was made (for logs and tests)
         self.target_deg: np.ndarray | None = None  # last commanded angles (4,)
+        self._streaming = False  # a host-stepped ramp is being streamed (is_moving)
         self._sent_speed: list[int | None] = [None] * len(self.names)
         self._accel_cleared = False
         order = np.argsort(self.channels)
@@ -194,8 +238,13 @@ class ServoArray:
         self.speed_rpm = _check_rpm(speed_rpm)
 
     def move(self, theta_deg: Any, speed_rpm: float | None = None,
-             wait: bool = False) -> np.ndarray:
+             wait: bool = False, on_tick: OnTick | None = None,
+             tick_s: float | None = None) -> np.ndarray:
         """Move to angles (4,) deg (A..D) at ``speed_rpm`` (None: the default speed).
+
+        A host-stepped move always blocks until done; otherwise ``wait`` blocks until the
+        Maestro reports no motion. While blocking, ``on_tick(t_s)`` is called at least every
+        ``tick_s`` s (default 20 ms; the module doc has the contract).
 
         Returns the pulses (4,) in us that the final targets are. Raises SafetyError before
         any byte for a bad request, MaestroError if the error register shows anything after
@@ -204,23 +253,41 @@ class ServoArray:
         target_pulses = self.pulses_for(theta_deg)  # before anything is sent
         theta = np.asarray(theta_deg, dtype=float)
         rpm = _check_rpm(speed_rpm) if speed_rpm is not None else self.speed_rpm
+        tick = _check_tick_s(tick_s, POLL_S)
+        if on_tick is not None and not callable(on_tick):
+            raise InputError(f"on_tick {on_tick!r}: expected a callable taking the clock "
+                             "time in s")
         mode, units = plan_speed(rpm, self.us_per_deg)
         try:
             self._apply_speed_units(units)
             if mode == "host":
-                self._host_step(theta, float(rpm))  # type: ignore[arg-type]
+                self._host_step(theta, float(rpm), on_tick, tick)  # type: ignore[arg-type]
             else:
                 self._send_pulses(target_pulses)
                 if wait:
-                    self.wait_until_still(self._expected_duration_s(target_pulses, units)
-                                          * 1.5 + 2.0)
+                    self._wait_still(self._expected_duration_s(target_pulses, units)
+                                     * 1.5 + 2.0, on_tick, tick)
         except KeyboardInterrupt:
             self._interrupted()
             raise
+        finally:
+            self._streaming = False
         self.last_mode = mode
         self.target_deg = theta.copy()
         self.check_errors()
         return target_pulses
+
+    def _tick(self, on_tick: OnTick | None) -> None:
+        """Call the caller's hook; its exception (other than Ctrl-C) holds the servos."""
+        if on_tick is None:
+            return
+        try:
+            on_tick(self.clock.now())
+        except Exception:
+            self._streaming = False
+            with contextlib.suppress(HsaError, KeyboardInterrupt):
+                self.stop("hold")
+            raise
 
     def _expected_duration_s(self, target_pulses: np.ndarray, units: np.ndarray) -> float:
         if not np.any(units):
@@ -230,8 +297,10 @@ class ServoArray:
         rate = np.where(units > 0, units * US_PER_S_PER_SPEED_UNIT, np.inf)
         return float(np.max(dist / rate))
 
-    def _host_step(self, theta_target: np.ndarray, speed_rpm: float) -> None:
-        """Stream interpolated targets at step_hz until every servo reaches its target."""
+    def _host_step(self, theta_target: np.ndarray, speed_rpm: float,
+                   on_tick: OnTick | None = None, tick_s: float = POLL_S) -> None:
+        """Stream interpolated targets at step_hz until every servo reaches its target,
+        calling ``on_tick`` after each step and at least every ``tick_s`` between steps."""
         lo, hi = self.rig.theta_min_deg, self.rig.theta_max_deg
         start = self.positions_deg()
         # An off channel has no position; one parked outside the range starts from the
@@ -243,13 +312,18 @@ class ServoArray:
         dt = 1.0 / self.step_hz
         n_steps = max(1, math.ceil(duration_s / dt - 1e-9))
         t0 = self.clock.now()
+        self._streaming = True
         # A Maestro error sends the servos home; streaming on would undo that, so the
         # register is read before every step (one 2-byte reply, ~1 ms on USB).
         for k in range(1, n_steps + 1):
             # Step k is the ramp's position at k * dt: sent at that time, not early.
-            wait_s = t0 + k * dt - self.clock.now()
-            if wait_s > 0:
-                self.clock.sleep(wait_s)
+            t_step = t0 + k * dt
+            while (wait_s := t_step - self.clock.now()) > 0:
+                if wait_s <= tick_s + 1e-6:  # no extra tick for a clock-rounding sliver
+                    self.clock.sleep(wait_s)
+                    break
+                self.clock.sleep(tick_s)
+                self._tick(on_tick)
             self.check_errors()
             if k == n_steps:
                 theta = theta_target
@@ -259,19 +333,30 @@ class ServoArray:
             pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
             self._check_window(pulses, theta)
             self._send_pulses(pulses)
+            if k == n_steps:
+                self._streaming = False  # the hook's last look sees the ramp done
+            self._tick(on_tick)
 
-    def wait_until_still(self, timeout_s: float = 30.0) -> None:
-        """Poll Get Moving State on the clock until no servo ramps; HardwareError on timeout."""
-        deadline = self.clock.now() + float(timeout_s)
+    def wait_until_still(self, timeout_s: float = 30.0, on_tick: OnTick | None = None,
+                         tick_s: float | None = None) -> None:
+        """Poll Get Moving State on the clock every ``tick_s`` (default 20 ms) until no
+        servo ramps, calling ``on_tick(t_s)`` after each poll that found motion;
+        HardwareError on timeout. Ctrl-C stops per ``rig.on_interrupt`` and propagates."""
+        tick = _check_tick_s(tick_s, POLL_S)
         try:
-            while self.maestro.get_moving_state():
-                if self.clock.now() >= deadline:
-                    raise HardwareError(f"servos still moving after {timeout_s:g} s "
-                                        f"(Maestro on {self.maestro.url!r})")
-                self.clock.sleep(POLL_S)
+            self._wait_still(timeout_s, on_tick, tick)
         except KeyboardInterrupt:
             self._interrupted()
             raise
+
+    def _wait_still(self, timeout_s: float, on_tick: OnTick | None, tick_s: float) -> None:
+        deadline = self.clock.now() + float(timeout_s)
+        while self.maestro.get_moving_state():
+            if self.clock.now() >= deadline:
+                raise HardwareError(f"servos still moving after {timeout_s:g} s "
+                                    f"(Maestro on {self.maestro.url!r})")
+            self.clock.sleep(tick_s)
+            self._tick(on_tick)
 
     def _interrupted(self) -> None:
         """Ctrl-C during a motion: stop per rig.on_interrupt, best effort."""
@@ -304,7 +389,9 @@ class ServoArray:
         return np.where(p > 0, theta, np.nan)
 
     def is_moving(self) -> bool:
-        return self.maestro.get_moving_state()
+        """True while a host-stepped ramp streams (seen from ``on_tick``) or the Maestro
+        reports a ramp (Get Moving State)."""
+        return self._streaming or self.maestro.get_moving_state()
 
     def check_errors(self) -> MaestroErrors:
         """Read the error register; MaestroError naming the bits if any is set."""

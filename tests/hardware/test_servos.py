@@ -263,3 +263,166 @@ def test_open_servos_on_url_pololu_crc(rig, clock):
         assert emu.target_us(0) == pytest.approx(1442.4 + 0.64 * 45, abs=0.125)
         assert emu.rx_log[0] == 0xAA
     assert s.maestro.closed
+
+
+# -- the on_tick hook (logging while a motion blocks) ----------------------------------------
+
+
+class TickLog:
+    """An on_tick hook that reads the array from inside the call, as a logger does."""
+
+    def __init__(self, servos):
+        self.servos = servos
+        self.t: list[float] = []
+        self.theta: list[np.ndarray] = []
+        self.moving: list[bool] = []
+        self.lock_free: list[bool] = []
+
+    def __call__(self, t_s):
+        import threading
+
+        self.t.append(t_s)
+        assert t_s == self.servos.clock.now()
+        self.theta.append(self.servos.positions_deg())
+        assert np.all(self.servos.pulses_us() > 0)
+        self.moving.append(self.servos.is_moving())
+        # The driver's lock is not held across the hook: another thread can take it.
+        got: list[bool] = []
+        lock = self.servos.maestro._lock
+
+        def probe():
+            ok = lock.acquire(blocking=False)
+            got.append(ok)
+            if ok:
+                lock.release()
+
+        th = threading.Thread(target=probe)
+        th.start()
+        th.join()
+        self.lock_free.append(got[0])
+
+
+def test_on_tick_during_host_stepping_at_every_step(servos, clock):
+    servos.move([0, 0, 0, 0])
+    log = TickLog(servos)
+    t0 = clock.now()
+    servos.move([12, 6, 0, 12], speed_rpm=1.0, on_tick=log)  # 12 deg at 6 deg/s = 2 s
+    assert servos.last_mode == "host"
+    t = np.array(log.t)
+    assert len(t) == pytest.approx(2.0 * 50, abs=2)  # one call per 50 Hz step
+    assert t[0] - t0 <= 0.021 and np.max(np.diff(t)) <= 0.02 + 1e-6
+    assert t[-1] == pytest.approx(clock.now())
+    a = np.array(log.theta)[:, 0]
+    assert np.all(np.diff(a) >= 0) and a[len(a) // 2] == pytest.approx(6, abs=0.3)
+    assert np.allclose(log.theta[-1], [12, 6, 0, 12], atol=0.2)  # last call: at the target
+    assert all(log.moving[:-1]) and not log.moving[-1]  # ramp streaming, then done
+    assert not servos.is_moving()
+    assert all(log.lock_free)
+
+
+def test_on_tick_interval_shorter_than_a_step(servos, clock):
+    servos.move([0, 0, 0, 0])
+    n_before = servos.emulator.commands.count(m.CMD_SET_MULTIPLE_TARGETS)
+    log = TickLog(servos)
+    servos.move([6, 6, 6, 6], speed_rpm=1.0, on_tick=log, tick_s=0.005)  # 1 s
+    t = np.array(log.t)
+    assert np.max(np.diff(t)) <= 0.005 + 1e-6 and len(t) == pytest.approx(200, abs=4)
+    # The steps themselves still go at 50 Hz.
+    n_packets = servos.emulator.commands.count(m.CMD_SET_MULTIPLE_TARGETS) - n_before
+    assert n_packets == pytest.approx(50, abs=2)
+
+
+def test_on_tick_while_waiting_on_maestro_ramp(servos, clock):
+    servos.move([0, 0, 0, 0])
+    rpm = 2 * 25.0 / 0.64 / 6.0  # exactly 2 units: the Maestro's own limit
+    log = TickLog(servos)
+    servos.move([30, 30, 30, 30], speed_rpm=rpm, wait=False, on_tick=log)
+    assert log.t == []  # nothing blocks, nothing is called
+    clock.sleep(1.0)  # the Maestro ramps to 30 deg on its own
+    servos.move([0, 0, 0, 0], speed_rpm=rpm, wait=True, on_tick=log)
+    assert servos.last_mode == "maestro"
+    t = np.array(log.t)
+    duration = 30 / (rpm * 6)
+    assert len(t) == pytest.approx(duration / 0.02, abs=3)
+    assert np.max(np.diff(t)) <= 0.02 + 1e-6
+    a = np.array(log.theta)[:, 0]
+    assert np.all(np.diff(a) <= 0) and (a > 1).any() and (a < 29).any()
+    assert all(log.moving[:-1]) and all(log.lock_free)
+    # wait_until_still takes the same hook.
+    servos.maestro.set_target(0, servos.pulses_for([10, 0, 0, 0])[0])
+    log2 = TickLog(servos)
+    servos.wait_until_still(5.0, on_tick=log2, tick_s=0.01)
+    assert len(log2.t) > 10 and np.max(np.diff(log2.t)) <= 0.01 + 1e-6
+    assert servos.positions_deg()[0] == pytest.approx(10, abs=0.2)
+
+
+@pytest.mark.parametrize("mode", ["hold", "home"])
+def test_ctrl_c_from_on_tick_stops_per_on_interrupt(rig, clock, mode):
+    r = dataclasses.replace(rig, on_interrupt=mode)
+    s = open_servos("sim", r, clock)
+    s.move([0, 0, 0, 0])
+    calls = []
+
+    def hook(t_s):
+        calls.append(t_s)
+        if len(calls) == 30:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        s.move([180, 180, 180, 180], speed_rpm=1.0, on_tick=hook)
+    emu = s.emulator
+    n_sent = emu.commands.count(m.CMD_SET_MULTIPLE_TARGETS)
+    clock.sleep(1.0)
+    assert emu.commands.count(m.CMD_SET_MULTIPLE_TARGETS) == n_sent  # streaming stopped
+    if mode == "home":
+        assert emu.commands[-1] == m.CMD_GO_HOME
+    else:
+        theta = s.positions_deg()
+        assert np.all((theta > 1) & (theta < 30))
+        assert all(emu.target_us(ch) == emu.position_us(ch) for ch in range(4))
+    assert not s.is_moving()
+
+
+def test_exception_from_on_tick_holds_and_propagates(servos, clock):
+    servos.move([0, 0, 0, 0])
+    rpm = 25.0 / 0.64 / 6.0  # one unit: a Maestro ramp, stopped by the hold
+    calls = []
+
+    def hook(t_s):
+        calls.append(t_s)
+        if len(calls) == 5:
+            raise RuntimeError("mocap went away")
+
+    with pytest.raises(RuntimeError, match="mocap went away"):
+        servos.move([90, 90, 90, 90], speed_rpm=rpm, wait=True, on_tick=hook)
+    emu = servos.emulator
+    assert all(emu.target_us(ch) == emu.position_us(ch) for ch in range(4))
+    assert not emu.moving and len(calls) == 5
+    theta = servos.positions_deg()
+    assert np.all((theta > 0.5) & (theta < 10))
+
+
+@pytest.mark.parametrize("bad", [0, -0.01, float("nan"), "fast", True])
+def test_bad_tick_interval_refused_before_any_byte(servos, bad):
+    with pytest.raises(InputError, match="tick interval"):
+        servos.move([10, 10, 10, 10], speed_rpm=1.0, on_tick=print, tick_s=bad)
+    with pytest.raises(InputError, match="on_tick"):
+        servos.move([10, 10, 10, 10], speed_rpm=1.0, on_tick=3)
+    assert bytes(servos.emulator.rx_log) == b""
+
+
+def test_error_register_still_read_with_on_tick(servos, clock):
+    servos.move([0, 0, 0, 0])
+    emu = servos.emulator
+    calls = []
+
+    def hook(t_s):
+        calls.append(t_s)
+        if len(calls) == 10:
+            emu.inject_errors(m.ERR_SERIAL_SIGNAL)
+
+    with pytest.raises(MaestroError, match="serial signal error"):
+        servos.move([180, 180, 180, 180], speed_rpm=1.0, on_tick=hook)
+    assert len(calls) == 10  # stopped at the next step's register read
+    assert np.allclose([emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4],
+                       atol=0.125)
