@@ -31,6 +31,7 @@ from hsa_cli.trajectory import DEG_PER_S_PER_RPM, Trajectory, load_trajectory
 DEFAULT_SPEED_RPM = 15.0
 DEFAULT_SERVO_HZ = 60.0
 TICK_S = 0.005  # longest wait between two looks at the mocap stream and the servo log
+# (also during a move: the servo layer's on_tick hook, see hsa_cli.hardware.servos)
 
 
 def parse_speeds(speed_rpm: float | None, speeds: str | None) -> list[float]:
@@ -70,7 +71,11 @@ def output_paths(out: Path, speeds: list[float], trajectory: str, several: bool
 
 
 class _Logger:
-    """Writes every mocap frame and, on a fixed schedule, the servo state (same clock)."""
+    """Writes every mocap frame and, on a fixed schedule, the servo state (same clock).
+
+    ``on_tick`` is the servo layer's hook (ServoArray.move(..., on_tick=...)): a move that
+    blocks (host-side stepping, or waiting for the Maestro's ramp) calls it at least every
+    ``TICK_S``, so frames are drained and servo states logged throughout every move."""
 
     def __init__(self, writer: Any, servos: Any, mocap: Any, clock: Any, servo_hz: float
                  ) -> None:
@@ -84,7 +89,7 @@ class _Logger:
     def servo_state(self) -> None:
         now = self.clock.now()
         pulses = self.servos.pulses_us()
-        theta = self.servos.positions_deg()
+        theta = self.servos.degrees_from_pulses(pulses)  # one read: angles match pulses
         self.moving = bool(self.servos.is_moving())
         self.writer.write_servo_state(now, theta, pulses, self.moving)
         self.states += 1
@@ -99,25 +104,9 @@ class _Logger:
         if self.clock.now() >= self.next_s:
             self.servo_state()
 
-
-class _TickingClock:
-    """The servo layer's clock during a run: every sleep (host-side stepping) is cut into
-    short slices with a logger tick between, so logging goes on while a move blocks."""
-
-    def __init__(self, clock: Any, logger: _Logger) -> None:
-        self.base, self.logger = clock, logger
-
-    def now(self) -> float:
-        return self.base.now()
-
-    def sleep(self, dt_s: float) -> None:
-        end = self.base.now() + dt_s
-        while True:
-            self.logger.tick(0.0)
-            left = end - self.base.now()
-            if left <= 0:
-                return
-            self.base.sleep(min(left, TICK_S))
+    def on_tick(self, t_s: float) -> None:
+        """The servo layer's hook: the move sleeps, so this only looks (no waiting)."""
+        self.tick(0.0)
 
 
 def _wait(logger: _Logger, until_s: float, need_still: bool, give_up_s: float,
@@ -160,8 +149,6 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
     with RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated, seed=seed,
                          speed_rpm=speed_rpm, clock=clock) as writer:
         log = _Logger(writer, servos, mocap, clock, servo_hz)
-        saved_clock = servos.clock
-        servos.clock = _TickingClock(clock, log)
         try:
             servos.set_speed_rpm(speed_rpm)
             log.tick(0.0)  # a servo state before the first move and the first frames
@@ -175,7 +162,9 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
                 travel = float(np.max(delta[np.isfinite(delta)], initial=0.0))
                 pulses = servos.pulses_for(theta)
                 writer.write_servo_targets(t0, theta, pulses, speed_rpm)
-                servos.move(theta, speed_rpm=speed_rpm, wait=False)  # host stepping blocks
+                # Blocks until the servos are still (either speed mode), logging all along.
+                servos.move(theta, speed_rpm=speed_rpm, wait=True, on_tick=log.on_tick,
+                            tick_s=TICK_S)
                 log.servo_state()
                 expected = travel / rate
                 due = t0 + max(float(traj.segment_durations_s[k]), expected)
@@ -192,7 +181,6 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
                 servos.stop(rig.on_interrupt)
             raise
         finally:
-            servos.clock = saved_clock
             with contextlib.suppress(Exception):
                 writer.add_metadata("hsa.play", {"completed": completed == len(traj),
                                                  "keyframes_completed": completed,
@@ -237,6 +225,9 @@ def play_command(
     seed: Annotated[int | None, typer.Option(
         "--seed", help="Seed of the simulated rig (noise, per-unit variation).",
         show_default=False)] = None,
+    sim_config: Annotated[Path | None, typer.Option(
+        "--sim-config", help="Simulated rig's physics TOML (default: ./configs/sim.toml or "
+        "the built-in twin).", show_default=False)] = None,
     force: Annotated[bool, typer.Option(
         "--force", help="Overwrite recordings that exist.")] = False,
     json_out: JsonOpt = False,
@@ -265,7 +256,8 @@ def play_command(
         raise NotBuiltError("hsa play needs the rig back-ends (hsa_cli.backends), which are "
                             "not built yet") from None
     runs = []
-    with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed) as handle:
+    with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
+                  sim_config=sim_config) as handle:
         names = list(handle.mocap.body_names() or [])
         missing = [b for b in (rig.base_body, rig.platform_body) if names and b not in names]
         if missing:

@@ -34,7 +34,7 @@ the call) while they block, so the caller can poll its motion capture and log se
 * a move that does not block (``wait=False`` and not host-stepped) never calls it.
 
 Inside ``f`` the array may be read (``pulses_us()``, ``positions_deg()``, ``is_moving()``,
-``target_deg``, ``last_mode``): the driver's lock is held per command, never across the
+``degrees_from_pulses()``, ``target_deg``): the driver's lock is held per command, never across the
 call, and ``is_moving()`` is True while a host-stepped ramp streams. ``f`` must not command
 motion (``move``, ``stop``, ``jog_pulse``) and should return quickly: time spent in it
 delays the next step (steps are scheduled on the clock, so a late step catches up, it is
@@ -384,7 +384,12 @@ class ServoArray:
 
     def positions_deg(self) -> np.ndarray:
         """Current output angles (4,) in deg through the calibration (NaN when off)."""
-        p = self.pulses_us()
+        return self.degrees_from_pulses(self.pulses_us())
+
+    def degrees_from_pulses(self, pulses_us: Any) -> np.ndarray:
+        """Angles (4,) deg for output pulses (4,) us through the calibration (NaN where a
+        pulse is 0, i.e. the channel is off); no I/O, so a logger reads the pulses once."""
+        p = np.asarray(pulses_us, dtype=float)
         theta = (p - self.pulse_at_0deg_us) / self.us_per_deg
         return np.where(p > 0, theta, np.nan)
 

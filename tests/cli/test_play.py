@@ -169,3 +169,68 @@ def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short
     info = rec.metadata_records["hsa.play"]
     assert info["completed"] == "false" and info["keyframes_completed"] == "1"
     assert len(rec.servo_state) > 0 and len(rec.pose("platform")) > 0
+
+
+def test_slowest_speed_logs_servo_state_and_poses_throughout_the_move(tmp_path):
+    """0.15 rpm (host-side stepping, a move that blocks in the servo layer): the servo
+    layer's on_tick hook keeps the log at >= 50 Hz and the mocap frames flowing."""
+    traj = tmp_path / "slow.toml"
+    traj.write_text('[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.1\n'
+                    '[[keyframe]]\ntheta_deg = [2.7, 1.35, 0, 2.7]\nduration_s = 0.1\n')
+    out = tmp_path / "slow.mcap"
+    r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", 0.15, "--json")
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)["runs"][0]
+    assert summary["speed_mode"] == "host" and summary["keyframes"] == 2
+    rec = read_recording(out)
+    servo, targets = rec.servo_state, rec.servo_targets
+    # The move: from where A is (0 deg rounds to 0.16 deg in quarter-us) to 2.7 deg at
+    # 0.9 deg/s, about 3 s from the second command.
+    t_cmd = targets.time_s[1]
+    a = servo.theta_deg[:, 0]
+    a_start = a[np.searchsorted(servo.time_s, t_cmd) - 1]
+    assert abs(a_start) < 0.2
+    t_end = t_cmd + (2.7 - a_start) / 0.9
+    during = (servo.time_s >= t_cmd) & (servo.time_s <= t_end)
+    t = servo.time_s[during]
+    assert t[0] - t_cmd < 0.025 and t_end - t[-1] < 0.025
+    assert np.max(np.diff(t)) <= 1 / 50 + 1e-3  # never a gap longer than 50 Hz allows
+    assert len(t) / (t_end - t_cmd) >= 55  # --servo-hz 60 on average
+    # Logged as moving while the ramp streams (from the first step on).
+    assert servo.moving[during & (servo.time_s > t_cmd + 0.021)].all()
+    # A slow ramp, not a jump: one quarter-us (0.39 deg) at a time, halfway at 1.5 s.
+    ramp = a[during]
+    assert np.all(np.diff(ramp) >= 0) and np.max(np.diff(ramp)) < 0.4
+    t_half = t_cmd + (1.35 - a_start) / 0.9
+    assert t[int(np.argmax(ramp >= 1.35))] == pytest.approx(t_half, abs=0.25)
+    assert a[-1] == pytest.approx(2.7, abs=0.2) and servo.time_s[-1] - t_end < 0.1
+    # Poses keep arriving at the mocap rate (120 Hz) all through the move.
+    plat = rec.pose("platform").time_s
+    moving_poses = plat[(plat >= t_cmd) & (plat <= t_end)]
+    assert len(moving_poses) >= 0.95 * 120 * (t_end - t_cmd)
+    assert np.max(np.diff(moving_poses)) < 0.05  # a dropped frame or two, never a stall
+    assert servo.time_s[0] <= plat[0] and servo.time_s[-1] >= plat[-1]
+
+
+def test_sim_config_is_passed_to_the_simulated_rig(tmp_path):
+    traj = tmp_path / "one.toml"
+    traj.write_text('[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.5\n'
+                    '[[keyframe]]\ntheta_deg = [10, 0, 0, 0]\nduration_s = 0.5\n')
+    sim = tmp_path / "sim.toml"
+    text = (Path(__file__).parents[2] / "configs" / "sim.toml").read_text()
+    assert "rate_hz = 120.0" in text
+    sim.write_text(text.replace("rate_hz = 120.0", "rate_hz = 60.0"))
+    rates = []
+    for extra in ([], ["--sim-config", sim]):
+        out = tmp_path / f"r{len(rates)}.mcap"
+        r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", 30, *extra)
+        assert r.exit_code == 0, r.output
+        t = read_recording(out).pose("platform").time_s
+        rates.append((len(t) - 1) / (t[-1] - t[0]))
+    assert rates[0] == pytest.approx(120, rel=0.05) and rates[1] == pytest.approx(60, rel=0.05)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("rate_hz = 120.0", "rate_hz = 'fast'"))
+    out = tmp_path / "bad.mcap"
+    r = _play(traj, "--rig", "sim", "--out", out, "--sim-config", bad)
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1, r.output
+    assert "rate_hz" in r.stderr and not out.exists()
