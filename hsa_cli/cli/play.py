@@ -86,13 +86,17 @@ class _Logger:
         self.frames = 0
         self.states = 0
 
-    def servo_state(self) -> None:
+    def servo_state(self, extra: bool = False) -> None:
+        """Log the servo state now; ``extra``: an added sample (right after a move, at the
+        end) that leaves the schedule alone, so the next due sample is not pushed back."""
         now = self.clock.now()
         pulses = self.servos.pulses_us()
         theta = self.servos.degrees_from_pulses(pulses)  # one read: angles match pulses
         self.moving = bool(self.servos.is_moving())
         self.writer.write_servo_state(now, theta, pulses, self.moving)
         self.states += 1
+        if extra and self.next_s > now:
+            return
         # Keep to the schedule (no drift), but never try to catch up a long stall.
         self.next_s = max(self.next_s + self.period_s, now)
 
@@ -165,7 +169,7 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
                 # Blocks until the servos are still (either speed mode), logging all along.
                 servos.move(theta, speed_rpm=speed_rpm, wait=True, on_tick=log.on_tick,
                             tick_s=TICK_S)
-                log.servo_state()
+                log.servo_state(extra=True)
                 expected = travel / rate
                 due = t0 + max(float(traj.segment_durations_s[k]), expected)
                 _wait(log, due, True, due + expected + 5.0, f"keyframe {k + 1}")
@@ -175,7 +179,7 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
                 if progress is not None:
                     progress.update(task, advance=1)
             log.tick(log.period_s)
-            log.servo_state()  # the log ends after the last frame: every sample aligns
+            log.servo_state(extra=True)  # the log ends after the last frame: all align
         except KeyboardInterrupt:
             with contextlib.suppress(Exception):
                 servos.stop(rig.on_interrupt)

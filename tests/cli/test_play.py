@@ -210,6 +210,8 @@ def test_slowest_speed_logs_servo_state_and_poses_throughout_the_move(tmp_path):
     assert len(moving_poses) >= 0.95 * 120 * (t_end - t_cmd)
     assert np.max(np.diff(moving_poses)) < 0.05  # a dropped frame or two, never a stall
     assert servo.time_s[0] <= plat[0] and servo.time_s[-1] >= plat[-1]
+    # Continuous also around the moves (the sample added after a move keeps the schedule).
+    assert np.max(np.diff(servo.time_s)) <= 1 / 60 + 0.005 + 1e-3
 
 
 def test_sim_config_is_passed_to_the_simulated_rig(tmp_path):
