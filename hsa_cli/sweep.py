@@ -42,6 +42,7 @@ from hsa_cli.recording.mcap_io import PoseArrays
 from hsa_cli.recording.summary import sweep_state_summary
 
 ORDERS = ("gray", "lex")
+LOG_FRAMES = ("all", "window")
 
 # Speed assumed for planning when no --speed-rpm is given (the Maestro then does not limit
 # the pulse ramp and the servo moves at its own top speed). Hitec HS-785HB at 6 V:
@@ -436,7 +437,7 @@ def drift_rates(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarra
     if len(t) < 3 or np.ptp(t) <= 0:
         return math.nan, math.nan
     q = np.asarray(quat_xyzw, dtype=float)
-    rot = np.array([_rotvec_rel(tuple(q[0]), tuple(qi)) for qi in q])
+    rot = rotvec_rel_arrays(q[0], q)
     x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0, np.degrees(rot)])
     tc = t - t.mean()
     slope = (tc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / (tc * tc).sum()
@@ -456,8 +457,10 @@ class SettleOutcome:
     rotation_rate_deg_s: float = math.nan
 
 
-class SettleDetector:
-    """Feed it the mocap frames received after the Maestro reported no motion.
+class FrameSettleDetector:
+    """The per-frame reference of :class:`SettleDetector` (same decisions, one Python step
+    per frame; kept to check the batched one against). Feed it the mocap frames received
+    after the Maestro reported no motion.
 
     ``feed(frame)`` returns None while undecided and a ``SettleOutcome`` once the state has
     settled and its record window is complete, has timed out, or has lost tracking of a
@@ -591,6 +594,283 @@ class SettleDetector:
         return None
 
 
+def rotvec_rel_arrays(q_ref_xyzw: Sequence[float], quat_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) rad of quaternions (N, 4) xyzw relative to ``q_ref`` (4,),
+    i.e. log(q_ref^-1 q), shortest way: the vectorised :func:`_rotvec_rel`."""
+    x1, y1, z1, w1 = (float(v) for v in q_ref_xyzw)
+    x2, y2, z2, w2 = np.asarray(quat_xyzw, dtype=float).T
+    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
+    v = np.stack([w1 * x2 - x1 * w2 - y1 * z2 + z1 * y2,
+                  w1 * y2 + x1 * z2 - y1 * w2 - z1 * x2,
+                  w1 * z2 - x1 * y2 + y1 * x2 - z1 * w2], axis=1)
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    v *= sign[:, None]
+    s = np.sqrt((v * v).sum(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(s < 1e-12, 2.0, 2.0 * np.arctan2(s, w) / np.where(s < 1e-12, 1.0, s))
+    return v * k[:, None]
+
+
+class SettleDetector:
+    """Decides, from the mocap frames received after the Maestro reported no motion, when
+    the platform has settled and which frames are the state's record window.
+
+    ``feed_many(frames)`` takes a batch (oldest first) and returns None while undecided,
+    or a ``SettleOutcome`` once the state has settled and its record window is complete,
+    has timed out, or has lost tracking of a body (frames of the batch after the deciding
+    one are not used). ``feed(frame)`` is a batch of one. Times are the frames'
+    ``host_time_s``; ``t_still_s`` is when motion stopped.
+
+    Same decisions as :class:`FrameSettleDetector`, frame for frame, but the per-frame work
+    is one tuple gather: the least-squares drift over the sliding window is evaluated at
+    every frame of a batch at once from prefix sums (numpy), so the cost per frame does
+    not grow with the window. ``next_decision_s()`` is the earliest time a decision is
+    possible (the runner waits that long on a virtual clock, then takes one batch).
+    """
+
+    _NAN14 = (math.nan,) * 14
+
+    def __init__(self, settings: SettleSettings, base_body: str, platform_body: str,
+                 t_still_s: float) -> None:
+        self.s = settings
+        self.base = base_body
+        self.platform = platform_body
+        self.t_still_s = float(t_still_s)
+        self.phase = "settling"
+        self.t_settled_s: float | None = None
+        self.last_rates = (math.nan, math.nan)
+        # everything received since t_still (one attempt lasts at most max_dwell plus a
+        # record window: ~1e3 frames at 120 Hz)
+        self._frames: list = []
+        self._t = np.zeros(0)
+        self._bv = np.zeros(0, bool)  # base valid
+        self._pv = np.zeros(0, bool)  # platform valid
+        self._pose = np.zeros((0, 7))  # platform position (m) + quaternion, per frame
+        self._last_valid = [self.t_still_s, self.t_still_s]  # base, platform
+        self._seg0 = 0  # first frame index of the current settling segment
+        self._t_from = self.t_still_s  # its window origin
+        self._i_settled = -1  # frame index where the record window starts
+        self._ref: np.ndarray | None = None  # platform pose the drift is measured from
+        self._P = np.zeros((1, 16))  # prefix sums over the settling segment
+
+    # -- helpers ---------------------------------------------------------------------
+    def next_decision_s(self) -> float:
+        """Earliest host time at which a frame can decide anything (settle, end of record
+        window, time-out or lost tracking)."""
+        if self.phase == "recording":
+            t = self.t_settled_s + self.s.record_window_s  # type: ignore[operator]
+        else:
+            t = min(self._t_from + self.s.window_s - 1e-9, self.t_still_s + self.s.max_dwell_s)
+        return min(t, min(self._last_valid) + self.s.lost_tracking_s)
+
+    def _append(self, frames: Sequence[Any]) -> int:
+        """Gather the batch into the arrays; returns the index of its first frame."""
+        base, plat, nan = self.base, self.platform, self._NAN14
+        rows = []
+        flags = []
+        kept = []
+        t_still = self.t_still_s
+        for f in frames:
+            if f.host_time_s < t_still:
+                continue
+            bodies = f.bodies
+            b = bodies.get(base)
+            p = bodies.get(plat)
+            bv = b is not None and b.tracking_valid
+            pv = p is not None and p.tracking_valid
+            rows.append((b.position_m + b.quat_xyzw if bv else nan[:7])
+                        + (p.position_m + p.quat_xyzw if pv else nan[:7]))
+            flags.append((f.host_time_s, bv, pv))
+            kept.append(f)
+        i0 = len(self._frames)
+        if not kept:
+            return i0
+        self._frames.extend(kept)
+        a = np.array(rows, dtype=float).reshape(len(rows), 14)
+        fl = np.array(flags, dtype=float).reshape(len(flags), 3)
+        finite_b = np.isfinite(a[:, :7]).all(axis=1)
+        finite_p = np.isfinite(a[:, 7:]).all(axis=1)
+        self._t = np.concatenate([self._t, fl[:, 0]])
+        self._bv = np.concatenate([self._bv, (fl[:, 1] > 0) & finite_b])
+        self._pv = np.concatenate([self._pv, (fl[:, 2] > 0) & finite_p])
+        self._pose = np.concatenate([self._pose, a[:, 7:]])
+        return i0
+
+    def _first_lost(self, i0: int) -> tuple[int, str, float]:
+        """First frame index >= i0 at which a body has been untracked for lost_tracking_s
+        (len(frames) if none), the body, and how long."""
+        n = len(self._t)
+        best = (n, "", 0.0)
+        t = self._t[i0:]
+        for k, (name, valid) in enumerate(((self.base, self._bv), (self.platform, self._pv))):
+            v = valid[i0:]
+            lv = np.maximum.accumulate(np.where(v, t, -np.inf))
+            before = np.concatenate([[self._last_valid[k]], np.maximum(lv[:-1],
+                                                                        self._last_valid[k])])
+            lost = ~v & (t - before >= self.s.lost_tracking_s)
+            if lost.any():
+                j = int(np.argmax(lost))
+                if i0 + j < best[0]:  # same frame: base is reported first (k = 0)
+                    best = (i0 + j, name, float(t[j] - before[j]))
+        return best
+
+    def _update_last_valid(self, i0: int, i1: int) -> None:
+        for k, valid in enumerate((self._bv, self._pv)):
+            v = valid[i0:i1]
+            if v.any():
+                self._last_valid[k] = max(self._last_valid[k],
+                                          float(self._t[i0:i1][v][-1]))
+
+    def _window_frames(self, i: int) -> list:
+        """Frames of the last record window up to frame i (inclusive)."""
+        lo = int(np.searchsorted(self._t[:i + 1], self._t[i] - self.s.record_window_s, "left"))
+        return self._frames[lo:i + 1]
+
+    def _outcome(self, status: str, reason: str, i: int, frames: list) -> SettleOutcome:
+        rates = self.last_rates
+        return SettleOutcome(status, reason, self.t_settled_s, float(self._t[i]), frames,
+                             rates[0], rates[1])
+
+    def _calm(self, rates: tuple[float, float]) -> bool:
+        return (rates[0] < self.s.position_rate_mm_s and rates[1] < self.s.rotation_rate_deg_s)
+
+    def _extend_prefix(self, i1: int) -> None:
+        """Extend the settling segment's prefix sums to cover frames [seg0, i1): row k of
+        self._P holds, over the segment's first k frames, the sums of (valid, t, t^2, x,
+        t x, 1), x the six drift channels (position mm, rotation vector deg, relative to
+        the segment's first valid platform sample), t relative to the window origin."""
+        k0 = self._seg0 + len(self._P) - 1  # first frame not yet summed
+        if i1 <= k0:
+            return
+        seg = slice(k0, i1)
+        both = self._bv[seg] & self._pv[seg]
+        if self._ref is None and both.any():
+            self._ref = self._pose[seg][int(np.argmax(both))]
+        m = i1 - k0
+        cols = np.zeros((m, 16))
+        cols[:, 15] = 1.0
+        if self._ref is not None and both.any():
+            pose = self._pose[seg][both]
+            tr = self._t[seg][both] - self._t_from
+            x = np.empty((len(tr), 6))
+            x[:, :3] = (pose[:, :3] - self._ref[:3]) * 1000.0
+            x[:, 3:] = np.degrees(rotvec_rel_arrays(self._ref[3:], pose[:, 3:]))
+            c = cols[both]
+            c[:, 0] = 1.0
+            c[:, 1] = tr
+            c[:, 2] = tr * tr
+            c[:, 3:9] = x
+            c[:, 9:15] = tr[:, None] * x
+            cols[both] = c
+        cs = np.cumsum(cols, axis=0)
+        cs += self._P[-1]
+        self._P = np.concatenate([self._P, cs])
+
+    def _first_settled(self, i0: int, i1: int) -> int:
+        """First frame index in [i0, i1) of the settling segment at which the sliding
+        window passes the test (-1 if none); updates last_rates to the last evaluated."""
+        s = self.s
+        self._extend_prefix(i1)
+        t = self._t[self._seg0:i1]
+        j = np.arange(i0 - self._seg0, i1 - self._seg0)  # frames to evaluate
+        tj = t[j]
+        full = tj - self._t_from >= s.window_s - 1e-9
+        if not full.any():
+            return -1
+        lo = np.searchsorted(t, tj - s.window_s, "left")  # window [t - w, t], both ends in
+        P = self._P
+        S = P[j + 1] - P[lo]
+        n, st, stt = S[:, 0], S[:, 1], S[:, 2]
+        sx, stx, n_all = S[:, 3:9], S[:, 9:15], S[:, 15]
+        den = n * stt - st * st
+        enough = n >= s.min_valid_fraction * n_all
+        ok_slope = (n >= 3) & (den > 1e-12 * np.maximum(1.0, stt * n))
+        evaluated = full & enough & ok_slope
+        if not evaluated.any():
+            return -1
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sl = (n[:, None] * stx - st[:, None] * sx) / den[:, None]
+        pos_rate = np.sqrt((sl[:, :3] ** 2).sum(axis=1))
+        rot_rate = np.sqrt((sl[:, 3:] ** 2).sum(axis=1))
+        calm = evaluated & (pos_rate < s.position_rate_mm_s) & (rot_rate < s.rotation_rate_deg_s)
+        settled = bool(calm.any())
+        k = int(np.argmax(calm)) if settled else int(np.flatnonzero(evaluated)[-1])
+        self.last_rates = (float(pos_rate[k]), float(rot_rate[k]))
+        return i0 + k if settled else -1
+
+    # -- feeding ---------------------------------------------------------------------
+    def feed(self, frame) -> SettleOutcome | None:
+        return self.feed_many((frame,))
+
+    def feed_many(self, frames: Sequence[Any]) -> SettleOutcome | None:
+        i = i_batch = self._append(frames)
+        n = len(self._frames)
+        if i >= n:
+            return None
+        i_lost, lost_body, lost_s = self._first_lost(i)
+        end = min(i_lost, n)  # frames [i, end) are decided on normally
+        while i < end:
+            if self.phase == "recording":
+                t_stop = self.t_settled_s + self.s.record_window_s  # type: ignore[operator]
+                j = i + int(np.searchsorted(self._t[i:end], t_stop, "left"))
+                if j >= end:
+                    i = end
+                    break
+                out = self._finish_record(j)
+                if out is not None:
+                    return out
+                i = j + 1
+                continue
+            # settling: the first frame that settles or times out, whichever comes first
+            late = self._t[i:end] - self.t_still_s >= self.s.max_dwell_s
+            j_out = i + int(np.argmax(late)) if late.any() else end
+            j_set = self._first_settled(i, min(end, j_out + 1))
+            if j_set >= 0:
+                self.phase = "recording"
+                self.t_settled_s = float(self._t[j_set])
+                self._i_settled = j_set
+                i = j_set + 1
+                continue
+            if j_out < end:
+                self._update_last_valid(i, j_out + 1)
+                return self._outcome("timeout", f"not settled within the max dwell of "
+                                     f"{self.s.max_dwell_s:g} s (last drift "
+                                     f"{self.last_rates[0]:.3g} mm/s, "
+                                     f"{self.last_rates[1]:.3g} deg/s)", j_out,
+                                     self._window_frames(j_out))
+            i = end
+        self._update_last_valid(i_batch, n)
+        if i_lost < n:
+            return self._outcome("lost", f"lost tracking of body '{lost_body}' for "
+                                 f"{lost_s:.2f} s", i_lost, self._window_frames(i_lost))
+        return None
+
+    def _finish_record(self, j: int) -> SettleOutcome | None:
+        """The record window [i_settled, j] is complete: keep it if it held still."""
+        i0 = self._i_settled
+        frames = self._frames[i0:j + 1]
+        both = self._bv[i0:j + 1] & self._pv[i0:j + 1]
+        valid_fraction = int(both.sum()) / max(1, len(frames))
+        if both.any():
+            pose = self._pose[i0:j + 1][both]
+            rates = drift_rates(self._t[i0:j + 1][both], pose[:, :3], pose[:, 3:])
+        else:
+            rates = (math.nan, math.nan)
+        self.last_rates = rates
+        if valid_fraction >= self.s.min_valid_fraction and self._calm(rates):
+            return self._outcome("settled", "", j, frames)
+        # The record window did not hold still (or lost too many samples): settle again,
+        # with a fresh window starting at this frame.
+        self.phase = "settling"
+        self.t_settled_s = None
+        self._seg0 = j + 1
+        self._t_from = float(self._t[j])
+        self._ref = None
+        self._P = np.zeros((1, 16))
+        return None
+
+
 # ---------------------------------------------------------------------------------------
 # Per-state summary (hsa.SweepState)
 
@@ -636,6 +916,14 @@ class RunnerSettings:
       the expected move time before "still moving" is a fault. mocap_timeout_s: silence
       of the whole mocap stream that is a fault. max_consecutive_bad: that many bad states
       in a row end the run (the rig is broken, not the states).
+    log_frames: "all" writes every mocap frame received; "window" only each state's
+      recorded window (the frames its summary was computed from), plus servo state and
+      summaries: a full sweep's recording shrinks ~5x and hsa fit --raw reads the same.
+    batch_s: on a virtual clock (the simulated rig's FastClock, where waiting is free but
+      every poll call costs), once a decision may come at any frame, frames are taken in
+      batches of this length; a decision is then seen up to batch_s late on the rig clock
+      (never different: it is made on the frames' own times). On the wall clock, polls
+      return as frames arrive, as before.
     """
 
     speed_rpm: float | None = None
@@ -644,8 +932,15 @@ class RunnerSettings:
     motion_timeout_s: float = 5.0
     mocap_timeout_s: float = 2.0
     max_consecutive_bad: int = 5
+    log_frames: str = "all"
+    batch_s: float = 0.05
 
     def __post_init__(self) -> None:
+        if self.log_frames not in LOG_FRAMES:
+            raise InputError(f"--log-frames {self.log_frames!r}: expected one of "
+                             f"{', '.join(LOG_FRAMES)}")
+        if not (math.isfinite(self.batch_s) and 0 < self.batch_s <= 1.0):
+            raise InputError(f"batch_s = {self.batch_s!r}: expected 0 < batch_s <= 1 s")
         if self.retries < 0:
             raise InputError(f"--retries {self.retries}: expected 0 or more")
         if self.speed_rpm is not None and not (math.isfinite(self.speed_rpm)
@@ -744,6 +1039,10 @@ class SweepRunner:
         self.frames_written = 0
         self.stop_requested = False
         self._in_move = False
+        # A virtual clock (FastClock) moves only when slept on: wait there, then one poll.
+        self._virtual = callable(getattr(clock, "advance_to", None))
+        self._log_all = self.settings.log_frames == "all"
+        self._write_frames = getattr(writer, "write_mocap_frames", None)
 
     def request_stop(self) -> bool:
         """Ask the run to stop at the next safe point (between frames, never inside a
@@ -780,14 +1079,33 @@ class SweepRunner:
         self._check_stop()
         t0 = self.clock.now()
         frames = self.mocap.poll(timeout_s)
-        for f in frames:
-            self.writer.write_mocap_frame(f)
-        self.frames_written += len(frames)
+        if self._log_all and frames:
+            self._write(frames)
         if frames:
             self._last_frame_t = self.clock.now()
         elif self.clock.now() <= t0:
             self.clock.sleep(timeout_s)
         return frames
+
+    def _write(self, frames: Sequence[Any]) -> None:
+        if self._write_frames is not None:
+            self._write_frames(frames)
+        else:
+            write = self.writer.write_mocap_frame
+            for f in frames:
+                write(f)
+        self.frames_written += len(frames)
+
+    def _frames_until(self, t_s: float) -> list:
+        """The frames up to rig time ``t_s`` (at least 1 ms ahead). Virtual clock: sleep
+        there, then take them in one poll (each poll call costs more than waiting); wall
+        clock: poll with that timeout, which returns as soon as frames arrive."""
+        wait = max(t_s - self.clock.now(), 1e-3)
+        if self._virtual:
+            self._check_stop()
+            self.clock.sleep(wait)
+            return self._poll(0.0)
+        return self._poll(wait)
 
     def _check_stream(self, what: str) -> None:
         silent_s = self.clock.now() - self._last_frame_t
@@ -821,7 +1139,7 @@ class SweepRunner:
                                  "the command (expected "
                                  f"{expected_move_s:.1f} s)")
                 due = self._last_servo_t + dt
-                self._poll(max(1e-3, due - self.clock.now()))
+                self._frames_until(due)
                 self._check_stream("while moving")
                 if self.clock.now() >= due - 1e-6:
                     self._servo_sample(True)
@@ -830,14 +1148,18 @@ class SweepRunner:
             self.servos.check_errors()
             det = SettleDetector(self.settle, self.base_body, self.platform_body, t_still)
             self._last_frame_t = t_still
+            batch = st.batch_s
             while True:
-                for f in self._poll(0.05):
-                    out = det.feed(f)
-                    if out is not None:
-                        self._servo_sample()
-                        if out.status == "settled":
-                            self.servos.check_errors()  # bits raised while we dwelt
-                        return out, t_still
+                # Nothing can be decided before next_decision_s (e.g. the first settle
+                # window, the end of the record window): wait for it in one go.
+                now = self.clock.now()
+                t_next = min(max(det.next_decision_s(), now + batch), now + 0.5)
+                out = det.feed_many(self._frames_until(t_next))
+                if out is not None:
+                    self._servo_sample()
+                    if out.status == "settled":
+                        self.servos.check_errors()  # bits raised while we dwelt
+                    return out, t_still
                 self._check_stream("while settling")
         except (MaestroError, SerialTimeoutError, MocapError) as exc:
             raise _Fault(str(exc)) from None
@@ -863,6 +1185,8 @@ class SweepRunner:
                 t_settled, t_end = out.t_settled_s, out.t_end_s
                 rates = (out.position_rate_mm_s, out.rotation_rate_deg_s)
             if status == "settled" or attempt > self.settings.retries:
+                if not self._log_all and frames:
+                    self._write(frames)  # the window the summary is computed from
                 if status != "settled" and faults:
                     reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
                 return state_summary(

@@ -27,6 +27,7 @@ from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
+    FrameSettleDetector,
     RunnerSettings,
     SettleDetector,
     SettleSettings,
@@ -859,3 +860,46 @@ def test_sim_occlusions_are_retried_and_never_pass_as_settled(tmp_path):
             assert s["platform"]["valid_fraction"] >= 0.9
         else:
             assert s["reason"]
+
+
+# ---------------------------------------------------------------------------------------
+# The batched detector decides exactly like the per-frame reference
+
+
+def _outcome_key(out):
+    if out is None:
+        return None
+    return (out.status, out.t_settled_s, out.t_end_s,
+            [f.frame_number for f in out.frames] if out.status == "settled" else None)
+
+
+@pytest.mark.parametrize("case", ["still", "decay", "bump", "lost", "sparse", "creep"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_batched_detector_matches_the_per_frame_reference(case, seed):
+    def bump(t):
+        return (0.005 if t >= 1.0 else 0.0, 0.0, 0.12)
+
+    streams = {
+        "still": lambda: _stream(0.0, 5, lambda t: (0, 0, 0.12), noise_m=1e-4, seed=seed),
+        "decay": lambda: _stream(0.0, 8, _decay(0.8), noise_m=5e-5, seed=seed),
+        "bump": lambda: _stream(0.0, 6, bump, seed=seed),
+        "lost": lambda: _stream(0.0, 5, lambda t: (0, 0, 0.12), platform_valid=False),
+        "sparse": lambda: [f if i % 7 else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12),
+                                                  platform_valid=False)
+                           for i, f in enumerate(_stream(0.0, 4, lambda t: (0, 0, 0.12),
+                                                         noise_m=1e-4, seed=seed))],
+        "creep": lambda: _stream(0.0, 9, lambda t: (0.0, 0.0, 0.12 + 0.001 * t)),
+    }
+    ref = _run(FrameSettleDetector(SETTLE, "base", "platform", 0.0), streams[case]())
+    frames = list(streams[case]())
+    rng = np.random.default_rng(seed)
+    det = SettleDetector(SETTLE, "base", "platform", 0.0)
+    out, i = None, 0
+    while out is None and i < len(frames):
+        n = int(rng.integers(1, 80))
+        out = det.feed_many(frames[i:i + n])
+        i += n
+    assert _outcome_key(out) == _outcome_key(ref)
+    if ref is not None:
+        assert out.position_rate_mm_s == pytest.approx(ref.position_rate_mm_s, rel=1e-6,
+                                                       nan_ok=True)
