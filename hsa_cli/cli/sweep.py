@@ -33,6 +33,7 @@ from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, err_console, print_j
 from hsa_cli.errors import InputError
 from hsa_cli.model import load_rig
 from hsa_cli.sweep import (
+    LOG_FRAMES,
     NOMINAL_FULL_SPEED_RPM,
     ORDERS,
     RunnerSettings,
@@ -265,6 +266,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
     metadata = {"sweep_grid": plan.grid.describe(), "sweep_order": plan.order,
                 "sweep_settle": dataclasses.asdict(settle),
                 "sweep_retries": settings.retries,
+                "sweep_log_frames": settings.log_frames,
                 "sweep_states_planned": plan.n_states,
                 "sweep_states_skipped": plan.skipped,
                 "resumed_from": [str(p) for p in resume]}
@@ -333,7 +335,8 @@ def register(app: typer.Typer) -> None:
             "--settle-window", help="Window the platform must be still across, s "
             "(default 0.5).", show_default=False)] = None,
         record_window: Annotated[float | None, typer.Option(
-            "--record-window", help="Samples recorded per settled state, s (default 1).",
+            "--record-window", help="Samples recorded per settled state, s (default "
+            f"{SettleSettings().record_window_s:g}).",
             show_default=False)] = None,
         max_dwell: Annotated[float | None, typer.Option(
             "--max-dwell", help="Give up settling after this long, s (default 10).",
@@ -358,6 +361,11 @@ def register(app: typer.Typer) -> None:
         redo_bad: Annotated[bool, typer.Option(
             "--redo-bad", help="With --resume: run again the states that ended bad or "
             "timed out (default: only states with no summary are run).")] = False,
+        log_frames: Annotated[str, typer.Option(
+            "--log-frames", metavar="|".join(LOG_FRAMES),
+            help="Mocap frames written: 'all' (every frame received, moves and settling "
+            "included) or 'window' (only each state's record window, the samples its "
+            "summary and hsa fit --raw use: a full sweep stays a few MB).")] = "all",
         force: Annotated[bool, typer.Option(
             "--force", help="Overwrite --out if it exists.")] = False,
         seed: Annotated[int | None, typer.Option(
@@ -375,7 +383,8 @@ def register(app: typer.Typer) -> None:
         check_grid_safe(grid, rig)
         settle = settle_from_options(dwell, settle_window, record_window, max_dwell,
                                      position_rate, rotation_rate)
-        settings = RunnerSettings(speed_rpm=speed_rpm, retries=retries)
+        settings = RunnerSettings(speed_rpm=speed_rpm, retries=retries,
+                                  log_frames=log_frames)
         resume = list(resume or [])
         completed: dict[int, dict[str, Any]] = {}
         if resume:

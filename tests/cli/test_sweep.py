@@ -201,6 +201,44 @@ def test_sim_sweep_table_and_resume_nothing_left(tmp_path, fast_sim):
     assert json.loads(r.output)["plan"]["states"] == 0
 
 
+def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
+        tmp_path, fast_sim):
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
+            *FAST_SETTLE]
+    full, win = tmp_path / "all.mcap", tmp_path / "win.mcap"
+    for out, mode in ((full, "all"), (win, "window")):
+        r = runner.invoke(app, [*args, "--out", str(out), "--log-frames", mode])
+        assert r.exit_code == 0, r.output
+    rec_all, rec_win = read_recording(full), read_recording(win)
+    assert rec_win.metadata["sweep_log_frames"] == "window"
+    states = rec_win.sweep_states
+    assert len(states) == 81 and all(s["status"] == "settled" for s in states)
+    # same seed, same physics: the same states, summarised from the same samples
+    assert [s["platform"] for s in states] == [s["platform"] for s in rec_all.sweep_states]
+    t = rec_win.pose(rec_win.bodies()[0]).time_s
+    inside = np.zeros(len(t), bool)
+    for s in states:  # every kept frame is in its state's [t_settled_s, t_end_s]
+        sel = (t >= s["t_settled_s"] - 1e-6) & (t <= s["t_end_s"] + 1e-6)  # ns stamps
+        assert sel.sum() == s["n_samples"]
+        inside |= sel
+    assert inside.all()
+    assert len(t) < len(rec_all.pose(rec_all.bodies()[0]).time_s) / 2
+    assert len(rec_win.servo_state) == len(rec_all.servo_state)
+    fits = []
+    for path in (full, win):
+        r = runner.invoke(app, ["fit", str(path), "--raw", "--json", "-o",
+                                str(tmp_path / f"{path.stem}.toml")])
+        assert r.exit_code == 0, r.output
+        fits.append(json.loads(r.output))
+    assert np.allclose(fits[0]["beta0"], fits[1]["beta0"], rtol=1e-9)
+    r = runner.invoke(app, ["export", "csv", str(win), "-o", str(tmp_path / "w.csv")])
+    assert r.exit_code == 0, r.output
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "w.csv").open()))
+    assert rows and all(row["state"] not in ("", "-1") for row in rows)
+
+
 def _spawn(args, cwd):
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "100"}
     return subprocess.Popen([sys.executable, "-m", "hsa_cli", *args], cwd=cwd, env=env,
