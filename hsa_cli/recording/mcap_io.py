@@ -40,7 +40,7 @@ from hsa_cli.errors import RecordingError
 from hsa_cli.mocap import MocapFrame
 from hsa_cli.sim.clock import Clock, RealClock
 
-RECORDING_FORMAT = "1"
+RECORDING_FORMAT = "2"  # 2: /tf is one foxglove.FrameTransforms per frame
 WORLD_FRAME = "world"  # frame_id of every pose: Motive's world frame
 TF_TOPIC = "/tf"
 SERVO_STATE_TOPIC = "/servo/state"
@@ -49,8 +49,9 @@ SWEEP_STATE_TOPIC = "/sweep/state"
 META_NAME = "hsa"  # the metadata record that says what made the file
 MAGIC = b"\x89MCAP0\r\n"
 
-SCHEMA_NAMES = ("foxglove.PoseInFrame", "foxglove.FrameTransform", "hsa.Tracking",
-                "hsa.ServoState", "hsa.ServoTargets", "hsa.SweepState")
+SCHEMA_NAMES = ("foxglove.PoseInFrame", "foxglove.FrameTransforms", "hsa.Tracking",
+                "hsa.ServoState", "hsa.ServoTargets", "hsa.SweepState",
+                "foxglove.FrameTransform")  # the last: /tf of format-1 files
 
 
 @cache
@@ -131,6 +132,31 @@ def _four(values: Any, what: str) -> list[float]:
 # ---------------------------------------------------------------------------------------
 # Writer
 
+_MSG_HDR = struct.Struct("<BQHIQQ").pack  # opcode, length, channel, sequence, log, publish
+# Pose numbers: 10 significant digits round-trip Motive's float32 values exactly and keep
+# simulated doubles to 5e-11 relative; far cheaper than repr's shortest round-trip form.
+_G = "%.10g"
+_T_MAX = 2**63 / 1e9  # log times are u64 ns
+_POS = f'{{"x":{_G},"y":{_G},"z":{_G}}}'
+_ROT = f'{{"x":{_G},"y":{_G},"z":{_G},"w":{_G}}}'
+_POS0 = '{"x":0,"y":0,"z":0}'
+_ROT0 = '{"x":0,"y":0,"z":0,"w":1}'
+
+
+class _BlockIndex:
+    """A MessageIndex record for the mcap Writer's chunk builder, its (log_time, offset)
+    pairs already packed (the library's own writes them one struct call at a time)."""
+
+    __slots__ = ("channel_id", "data")
+
+    def __init__(self, channel_id: int, data: bytes) -> None:
+        self.channel_id = channel_id
+        self.data = data
+
+    def write(self, stream: Any) -> None:
+        stream.write(struct.pack("<BQHI", 7, 6 + len(self.data), self.channel_id,
+                                 len(self.data)) + self.data)
+
 
 class RecordingWriter:
     """Write one recording; a context manager (the file is finished on exit, even on error).
@@ -139,9 +165,11 @@ class RecordingWriter:
       up to the last flush). rig: a ``Rig`` whose TOML text is attached and whose source
       goes into the metadata. command: the command line (default: ``sys.argv``).
     metadata: extra key/values (stored in the ``hsa`` metadata record, values as strings;
-      dicts and lists JSON-encoded). clock: timestamps nothing itself, but decides when the
-      open chunk is closed (every ``flush_interval_s`` of clock time, and also of wall time
-      by a background thread while the writer is idle).
+      dicts and lists JSON-encoded). clock: timestamps nothing itself (it dates the rig
+      attachment and a sweep state without times). The open chunk is closed when it
+      reaches ``chunk_bytes`` or is ``flush_interval_s`` old by the wall clock (checked
+      after each write, and by a background thread while the writer is idle): a crash
+      loses wall time, so a simulated clock running far ahead does not make tiny chunks.
     """
 
     def __init__(
@@ -179,11 +207,17 @@ class RecordingWriter:
         self._mcap.start(profile="", library=f"hsa/{__version__}")
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
-        self._counts: dict[str, int] = {}
-        self._pending_bytes = 0
-        self._last_flush_clock_s = self._clock.now()
+        self._seq: dict[int, int] = {}  # channel id -> next sequence number
+        # pending message records (finished bytes), their (channel, log_time, offset)
+        # triples flattened, and their total size: see _dump
+        self._parts: list[bytes] = []
+        self._meta: list[int] = []
+        self._buf_len = 0
         self._last_flush_mono_s = time.monotonic()
-        self._body_json: dict[str, tuple[str, str]] = {}
+        self._bodies: dict[str, tuple[Any, ...]] = {}
+        self._tf_cid = -1
+        self._fast = (getattr(self._mcap, "_Writer__chunk_builder", None),
+                      getattr(self._mcap, "_Writer__statistics", None))
 
         meta: dict[str, str] = {
             "recording_format": RECORDING_FORMAT,
@@ -240,29 +274,79 @@ class RecordingWriter:
                 self._schema_ids[schema_name] = sid
             cid = self._mcap.register_channel(topic, "json", sid)
             self._channel_ids[topic] = cid
-            self._counts[topic] = 0
+            self._seq[cid] = 0
         return cid
 
     def _add(self, topic: str, schema_name: str, t_ns: int, data: str) -> None:
         raw = data.encode("utf-8")
         cid = self._channel(topic, schema_name)
-        seq = self._counts[topic]
-        self._counts[topic] = seq + 1
-        self._mcap.add_message(cid, t_ns, raw, t_ns, seq & 0xFFFFFFFF)
-        self._pending_bytes += len(raw) + 31  # record + message-index overhead
+        seq = self._seq[cid]
+        self._seq[cid] = seq + 1
+        rec = _MSG_HDR(OP_MESSAGE, 22 + len(raw), cid, seq & 0xFFFFFFFF, t_ns, t_ns) + raw
+        self._meta += (cid, t_ns, self._buf_len)
+        self._parts.append(rec)
+        self._buf_len += len(rec)
 
     def _after_group(self) -> None:
         """Close the chunk when it is big or old: only between message groups, so a frame's
         pose, tf and tracking messages always land in the same chunk."""
-        if self._pending_bytes >= self._chunk_bytes or (
-                self._clock.now() - self._last_flush_clock_s >= self._flush_interval_s):
+        if self._buf_len >= self._chunk_bytes or (
+                time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
             self._flush_locked()
 
+    def _dump(self) -> None:
+        """Hand the pending message records to the mcap Writer as one block.
+
+        Messages are built here as finished MCAP Message records (a per-message
+        ``Writer.add_message`` costs more than formatting them); the library's own chunk
+        builder receives the block and per-channel MessageIndex records, and its statistics
+        are updated to match, so the library still writes the chunk (compression, CRC,
+        chunk index) and the whole summary. Without those internals (another mcap version)
+        each message goes through ``add_message``.
+        """
+        if not self._parts:
+            return
+        blob = b"".join(self._parts)
+        meta = np.array(self._meta, np.int64).reshape(-1, 3)
+        self._parts = []
+        self._meta = []
+        self._buf_len = 0
+        cb, stats = self._fast
+        if cb is None or stats is None:
+            for cid, t, off in meta.tolist():
+                n = _U64.unpack_from(blob, off + 1)[0]
+                seq = _U32.unpack_from(blob, off + 11)[0]
+                self._mcap.add_message(cid, t, blob[off + 31:off + 9 + n], t, seq)
+            return
+        base = cb.count
+        cb.record_writer.write(blob)
+        t_lo, t_hi = int(meta[:, 1].min()), int(meta[:, 1].max())
+        if cb.num_messages == 0:
+            cb.message_start_time = t_lo
+        cb.message_start_time = min(cb.message_start_time, t_lo)
+        cb.message_end_time = max(cb.message_end_time, t_hi)
+        cb.num_messages += meta.shape[0]
+        if stats.message_count == 0:
+            stats.message_start_time = t_lo
+        stats.message_start_time = min(stats.message_start_time, t_lo)
+        stats.message_end_time = max(stats.message_end_time, t_hi)
+        stats.message_count += meta.shape[0]
+        order = np.argsort(meta[:, 0], kind="stable")
+        cids, starts, counts = np.unique(meta[order, 0], return_index=True,
+                                         return_counts=True)
+        pairs = np.empty((meta.shape[0], 2), "<u8")
+        pairs[:, 0] = meta[order, 1]
+        pairs[:, 1] = meta[order, 2] + base
+        for cid, a, k in zip(cids.tolist(), starts.tolist(), counts.tolist(), strict=True):
+            stats.channel_message_counts[cid] += k
+            prev = cb.message_indices.get(cid)
+            cb.message_indices[cid] = _BlockIndex(
+                cid, (prev.data if prev is not None else b"") + pairs[a:a + k].tobytes())
+
     def _flush_locked(self) -> None:
-        if self._pending_bytes:
+        if self._parts:
+            self._dump()
             self._mcap.flush()
-            self._pending_bytes = 0
-        self._last_flush_clock_s = self._clock.now()
         self._last_flush_mono_s = time.monotonic()
 
     def _flush_loop(self) -> None:
@@ -271,73 +355,110 @@ class RecordingWriter:
             with self._lock:
                 if self._closed:
                     return
-                if self._pending_bytes and (
-                        time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s
-                        or self._clock.now() - self._last_flush_clock_s
-                        >= self._flush_interval_s):
+                if self._parts and (
+                        time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
                     self._flush_locked()
 
     def _check_open(self) -> None:
         if self._closed:
             raise RecordingError(f"{self.path}: recording already closed")
 
+    def _body_enc(self, name: str) -> tuple[Any, ...]:
+        """First sample of body ``name``: its channels and %-templates of its messages, the
+        names already JSON-encoded (fixed key order: what the reader's bulk path expects).
+        """
+        jname = json.dumps(name).replace("%", "%%")
+        jworld = json.dumps(WORLD_FRAME)
+        enc = (
+            f'%s"frame_id":{jworld},"pose":{{"position":%s,"orientation":%s}}}}',
+            f'%s"parent_frame_id":{jworld},"child_frame_id":{jname},'
+            f'"translation":%s,"rotation":%s}}',
+            f'%s"body":{jname},"body_id":%d,"valid":%s,"mean_error_m":{_G},'
+            f'"frame_number":%d,"motive_time_s":%s}}',
+            self._channel(pose_topic(name), "foxglove.PoseInFrame"),
+            self._channel(tracking_topic(name), "hsa.Tracking"),
+        )
+        if self._tf_cid < 0:
+            self._tf_cid = self._channel(TF_TOPIC, "foxglove.FrameTransforms")
+        self._bodies[name] = enc
+        return enc
+
     # -- public writes -------------------------------------------------------------------
     def write_mocap_frame(self, frame: MocapFrame) -> None:
-        """Every body of ``frame``: foxglove.PoseInFrame on /mocap/<body>/pose,
-        foxglove.FrameTransform on /tf and hsa.Tracking on /mocap/<body>/tracking, all at
-        log_time = ``frame.host_time_s``. A non-finite pose is written as the origin with
-        identity rotation and tracking valid = false (JSON has no NaN)."""
+        """Every body of ``frame``: foxglove.PoseInFrame on /mocap/<body>/pose and
+        hsa.Tracking on /mocap/<body>/tracking, and one foxglove.FrameTransforms on /tf
+        holding every body's transform, all at log_time = ``frame.host_time_s``. Pose
+        numbers carry 10 significant digits (exact for Motive's float32 values). A
+        non-finite pose is written as the origin with identity rotation and tracking
+        valid = false (JSON has no NaN)."""
+        # The hot path of every recording (~120-1000 frames/s live, as fast as the CPU
+        # goes in a simulated sweep): finished MCAP message records are appended to
+        # self._parts, their (channel, log_time, offset) to self._meta; see _dump.
         with self._lock:
-            self._check_open()
-            t_ns = _time_ns(frame.host_time_s)
-            stamp = _stamp(t_ns)
-            motive = _num(frame.motive_time_s)
+            if self._closed:
+                self._check_open()
+            t = float(frame.host_time_s)
+            if not (t >= 0 and t < _T_MAX):
+                _time_ns(t)  # raises the one-line error
+            t_ns = round(t * 1e9)
+            sec, nsec = divmod(t_ns, 1_000_000_000)
+            ts = f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},'
+            motive = float(frame.motive_time_s)
+            motive = _frepr(motive) if math.isfinite(motive) else "null"
             fnum = int(frame.frame_number)
-            add = self._mcap.add_message
-            counts = self._counts
-            size = 0
+            bodies = self._bodies
+            seqs = self._seq
+            parts = self._parts
+            meta = self._meta
+            off = self._buf_len
+            hdr = _MSG_HDR
+            isfinite = math.isfinite
+            tfs = []
             for name, body in frame.bodies.items():
-                enc = self._body_json.get(name)
-                if enc is None:  # first sample of this body: its channels and JSON names
-                    enc = (json.dumps(name), json.dumps(WORLD_FRAME), pose_topic(name),
-                           tracking_topic(name),
-                           self._channel(pose_topic(name), "foxglove.PoseInFrame"),
-                           self._channel(TF_TOPIC, "foxglove.FrameTransform"),
-                           self._channel(tracking_topic(name), "hsa.Tracking"))
-                    self._body_json[name] = enc
-                jname, jworld, ptopic, ttopic, pcid, tfcid, tcid = enc
-                px, py, pz = body.position_m
-                qx, qy, qz, qw = body.quat_xyzw
+                ptpl, tftpl, ttpl, pcid, tcid = bodies.get(name) or self._body_enc(name)
                 valid = bool(body.tracking_valid)
                 try:
-                    pos = f'{{"x":{_frepr(float(px))},"y":{_frepr(float(py))},' \
-                          f'"z":{_frepr(float(pz))}}}'
-                    rot = f'{{"x":{_frepr(float(qx))},"y":{_frepr(float(qy))},' \
-                          f'"z":{_frepr(float(qz))},"w":{_frepr(float(qw))}}}'
-                    finite = "n" not in pos and "n" not in rot  # no nan/inf spelled out
+                    px, py, pz = body.position_m
+                    qx, qy, qz, qw = body.quat_xyzw
+                    # one sum: NaN and +-inf propagate (a sum overflowing from finite
+                    # values would mean a pose of ~1e308 m, garbage anyway)
+                    finite = isfinite(px + py + pz + qx + qy + qz + qw)
+                    if finite:
+                        pos = _POS % (px, py, pz)
+                        rot = _ROT % (qx, qy, qz, qw)
                 except (TypeError, ValueError):
                     finite = False
                 if not finite:
-                    pos, rot, valid = '{"x":0.0,"y":0.0,"z":0.0}', \
-                        '{"x":0.0,"y":0.0,"z":0.0,"w":1.0}', False
+                    pos, rot, valid = _POS0, _ROT0, False
                 err = float(body.mean_error_m)
-                err_s = _frepr(err) if math.isfinite(err) and err >= 0 else "0.0"
-                raw_p = (f'{{"timestamp":{stamp},"frame_id":{jworld},'
-                         f'"pose":{{"position":{pos},"orientation":{rot}}}}}').encode()
-                raw_tf = (f'{{"timestamp":{stamp},"parent_frame_id":{jworld},'
-                          f'"child_frame_id":{jname},"translation":{pos},'
-                          f'"rotation":{rot}}}').encode()
-                raw_t = (f'{{"timestamp":{stamp},"body":{jname},"body_id":{int(body.body_id)},'
-                         f'"valid":{"true" if valid else "false"},"mean_error_m":{err_s},'
-                         f'"frame_number":{fnum},"motive_time_s":{motive}}}').encode()
-                for topic, cid, raw in ((ptopic, pcid, raw_p), (TF_TOPIC, tfcid, raw_tf),
-                                        (ttopic, tcid, raw_t)):
-                    seq = counts[topic]
-                    counts[topic] = seq + 1
-                    add(cid, t_ns, raw, t_ns, seq & 0xFFFFFFFF)
-                    size += len(raw) + 31
-            self._pending_bytes += size
-            self._after_group()
+                if not (isfinite(err) and err >= 0):
+                    err = 0.0
+                raw_p = (ptpl % (ts, pos, rot)).encode()
+                raw_t = (ttpl % (ts, int(body.body_id), "true" if valid else "false", err,
+                                 fnum, motive)).encode()
+                tfs.append(tftpl % (ts, pos, rot))
+                sp, st = seqs[pcid], seqs[tcid]
+                seqs[pcid] = sp + 1
+                seqs[tcid] = st + 1
+                r1 = hdr(5, 22 + len(raw_p), pcid, sp & 0xFFFFFFFF, t_ns, t_ns) + raw_p
+                r2 = hdr(5, 22 + len(raw_t), tcid, st & 0xFFFFFFFF, t_ns, t_ns) + raw_t
+                o2 = off + len(r1)
+                meta += (pcid, t_ns, off, tcid, t_ns, o2)
+                parts += (r1, r2)
+                off = o2 + len(r2)
+            if tfs:
+                raw = ('{"transforms":[' + ",".join(tfs) + "]}").encode()
+                cid = self._tf_cid
+                seq = seqs[cid]
+                seqs[cid] = seq + 1
+                rec = hdr(5, 22 + len(raw), cid, seq & 0xFFFFFFFF, t_ns, t_ns) + raw
+                meta += (cid, t_ns, off)
+                parts.append(rec)
+                off += len(rec)
+            self._buf_len = off
+            if off >= self._chunk_bytes or (
+                    time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
+                self._flush_locked()
 
     def write_servo_state(self, time_s: float, theta_deg: Sequence[float],
                           pulse_us: Sequence[float], moving: bool) -> None:
@@ -408,7 +529,7 @@ class RecordingWriter:
 
     @property
     def message_counts(self) -> dict[str, int]:
-        return dict(self._counts)
+        return {t: self._seq[c] for t, c in self._channel_ids.items()}
 
     def flush(self) -> None:
         """Close the open chunk now and hand it to the OS (survives a kill -9)."""
@@ -425,6 +546,7 @@ class RecordingWriter:
             self._closed = True
             self._stop.set()
             try:
+                self._dump()
                 self._mcap.finish()
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -591,16 +713,29 @@ _TRACK_RE = re.compile(
     + rb',"motive_time_s":' + _V + rb"\}")
 
 
-def _parse_floats(caps: list[tuple[bytes, ...]], k: int) -> np.ndarray | None:
-    """Regex captures (n tuples of k byte strings) to an (n, k) float array (numpy parses
-    them in C), or None when one of them is not a number."""
-    if not caps:
+_VEC4 = rb"\[" + _V + b"," + _V + b"," + _V + b"," + _V + rb"\]"
+_SERVO_STATE_RE = re.compile(
+    rb'"theta_deg":' + _VEC4 + rb',"pulse_us":' + _VEC4 + rb',"moving":(true|false)\}')
+_SERVO_TARGETS_RE = re.compile(
+    rb'"theta_deg":' + _VEC4 + rb',"pulse_us":' + _VEC4 + rb',"speed_rpm":' + _V + rb"\}")
+
+
+def _parse_floats(caps: list[tuple[bytes, ...]] | np.ndarray, k: int) -> np.ndarray | None:
+    """Regex captures (n tuples of k byte strings, or an (n, k) bytes array) to an (n, k)
+    float array, JSON null as NaN (numpy parses them in C), or None when one of them is
+    not a number."""
+    if len(caps) == 0:
         return np.zeros((0, k))
+    cols = np.asarray(caps, dtype="S")  # sized to the longest: nothing is cut
+    if cols.shape != (len(caps), k):
+        return None
+    null = cols == b"null"
+    if null.any():
+        cols = np.where(null, b"nan", cols)
     try:
-        arr = np.array(caps, dtype=np.float64)
+        return cols.astype(np.float64)
     except (ValueError, TypeError):
         return None
-    return arr if arr.shape == (len(caps), k) else None
 
 
 def _bulk_json(datas: list[bytes]) -> list[Any]:
@@ -653,13 +788,12 @@ def _decode_tracking(ch: _Channel) -> tuple[np.ndarray, ...]:
     joined = ch.joined() if n else b""
     caps = _TRACK_RE.findall(joined) if n else []
     if len(caps) == n and n:
-        cols = np.array(caps, dtype="S32")  # (n, 4) byte strings, converted in C below
-        try:
-            nums = cols[:, 1:].astype(np.float64)
-        except ValueError:  # e.g. motive_time_s null: take the general path
-            pass
-        else:
-            return cols[:, 0] == b"true", nums[:, 0], nums[:, 1].astype(np.int64), nums[:, 2]
+        cols = np.array(caps, dtype="S")  # (n, 4) byte strings, converted in C below
+        nums = _parse_floats(cols[:, 1:], 3)
+        fnum = nums[:, 1] if nums is not None else None
+        if fnum is not None and np.all(np.isfinite(fnum)) and np.all(fnum == np.round(fnum)):
+            # null numbers are NaN here as in the general path; frame numbers must be ints
+            return cols[:, 0] == b"true", nums[:, 0], fnum.astype(np.int64), nums[:, 2]
     valid = np.zeros(n, bool)
     err = np.full(n, np.nan)
     fnum = np.full(n, -1, np.int64)
@@ -709,7 +843,11 @@ class Recording:
         self.attachments = attachments
         self.header_library = header_library
         self.recovered = recovered
+        # decoded topics, kept: each is decoded at most once per Recording
         self._pose_cache: dict[str, PoseArrays] = {}
+        self._posq_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._servo_cache: dict[str, ServoArrays] = {}
+        self._states_cache: list[dict[str, Any]] | None = None
 
     @staticmethod
     def _sorted_channel(ch: _Channel) -> _Channel:
@@ -773,8 +911,15 @@ class Recording:
             p = self._pose_cache[name]
             return p.time_s, p.position_m, p.quat_xyzw
         ch = self._pose_channel(name)
-        pos, quat, _ok = _decode_poses(ch)
+        pos, quat, _ok = self._decoded_poses(name, ch)
         return ch.times_ns() * 1e-9, pos, quat
+
+    def _decoded_poses(self, name: str, ch: _Channel
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = self._posq_cache.get(name)
+        if out is None:
+            out = self._posq_cache[name] = _decode_poses(ch)
+        return out
 
     def _pose_channel(self, name: str) -> _Channel:
         ch = self._by_topic.get(pose_topic(name))
@@ -790,7 +935,8 @@ class Recording:
             return self._pose_cache[name]
         ch = self._pose_channel(name)
         t_ns = ch.times_ns()
-        pos, quat, ok = _decode_poses(ch)
+        pos, quat, ok = self._decoded_poses(name, ch)
+        self._posq_cache.pop(name, None)  # from now on kept in the PoseArrays
         n = ch.count
         valid = ok.copy()
         err = np.full(n, np.nan)
@@ -815,10 +961,29 @@ class Recording:
         return out
 
     def _servo(self, topic: str, targets: bool) -> ServoArrays:
-        t_ns, datas = self.raw_messages(topic)
-        if not datas:
+        out = self._servo_cache.get(topic)
+        if out is None:
+            out = self._servo_cache[topic] = self._decode_servo(topic, targets)
+        return out
+
+    def _decode_servo(self, topic: str, targets: bool) -> ServoArrays:
+        ch = self._by_topic.get(topic)
+        if ch is None or not ch.count:
             return ServoArrays.empty()
-        msgs = _bulk_json(datas)
+        n = ch.count
+        t_s = ch.times_ns() * 1e-9
+        # one regex pass over all bodies for this writer's fixed key order
+        caps = (_SERVO_TARGETS_RE if targets else _SERVO_STATE_RE).findall(ch.joined())
+        if len(caps) == n:
+            cols = np.array(caps, dtype="S")
+            nums = _parse_floats(cols if targets else cols[:, :8], 9 if targets else 8)
+            if nums is not None:
+                if targets:
+                    return ServoArrays(t_s, nums[:, :4], nums[:, 4:8], np.zeros(n, bool),
+                                       nums[:, 8])
+                return ServoArrays(t_s, nums[:, :4], nums[:, 4:8], cols[:, 8] == b"true",
+                                   np.full(n, np.nan))
+        msgs = _bulk_json(ch.datas())
         theta = _vector_rows(msgs, "theta_deg", 4)
         pulse = _vector_rows(msgs, "pulse_us", 4)
         if targets:
@@ -829,19 +994,26 @@ class Recording:
             moving = np.array([bool(m.get("moving")) if isinstance(m, dict) else False
                                for m in msgs])
             speed = np.full(len(msgs), np.nan)
-        return ServoArrays(t_ns * 1e-9, theta, pulse, moving, speed)
+        return ServoArrays(t_s, theta, pulse, moving, speed)
 
     @property
     def servo_state(self) -> ServoArrays:
+        """/servo/state, decoded on first access and kept (do not modify the arrays)."""
         return self._servo(SERVO_STATE_TOPIC, targets=False)
 
     @property
     def servo_targets(self) -> ServoArrays:
+        """/servo/targets, decoded on first access and kept (do not modify the arrays)."""
         return self._servo(SERVO_TARGETS_TOPIC, targets=True)
 
     @property
     def sweep_states(self) -> list[dict[str, Any]]:
-        return [m for m in self.messages(SWEEP_STATE_TOPIC) if isinstance(m, dict)]
+        """/sweep/state messages, decoded on first access; a new list each time, the dicts
+        shared (do not modify them)."""
+        if self._states_cache is None:
+            self._states_cache = [m for m in self.messages(SWEEP_STATE_TOPIC)
+                                  if isinstance(m, dict)]
+        return list(self._states_cache)
 
     @property
     def message_count(self) -> int:

@@ -20,11 +20,11 @@ def test_info_json(tmp_path):
     res = runner.invoke(app, ["info", str(p), "--json"])
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
-    assert info["finished"] and info["recording_format"] == "1"
+    assert info["finished"] and info["recording_format"] == "2"
     topics = {t["topic"]: t for t in info["topics"]}
     assert topics["/mocap/platform/pose"]["count"] == 200
     assert abs(topics["/mocap/platform/pose"]["rate_hz"] - 100) < 0.1
-    assert topics["/tf"]["count"] == 400
+    assert topics["/tf"]["count"] == 200  # one FrameTransforms per frame
     assert topics["/servo/state"]["count"] == 50
     bodies = {b["body"]: b for b in info["bodies"]}
     assert bodies["platform"]["untracked"] == 3 and bodies["base"]["untracked"] == 0

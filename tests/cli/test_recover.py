@@ -28,7 +28,7 @@ def test_recover_truncated(tmp_path):
     after = read_recording(out)
     assert after.recovered is None
     assert len(after.pose("platform")) == len(before.pose("platform"))
-    assert after.metadata["recording_format"] == "1"
+    assert after.metadata["recording_format"] == "2"
     assert after.rig_toml == before.rig_toml
     assert after.metadata_records["hsa.recovered"]["from"] == str(cut)
     res = runner.invoke(app, ["recover", str(cut), "-o", str(tmp_path / "f2.mcap")])

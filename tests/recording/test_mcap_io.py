@@ -24,8 +24,8 @@ from hsa_cli.sim.clock import FastClock
 
 # ---------------------------------------------------------------------------------------
 # Foxglove's official JSON schemas (github.com/foxglove/schemas, schemas/jsonschema/
-# PoseInFrame.json at 1660613, FrameTransform.json at ad820c5), restated here field for
-# field (types, bounds, nesting) so the test needs no network.
+# PoseInFrame.json at 1660613, FrameTransform.json at ad820c5, FrameTransforms.json),
+# restated here field for field (types, bounds, nesting) so the test needs no network.
 
 
 def _time() -> dict:
@@ -38,15 +38,19 @@ def _obj(keys: str) -> dict:
     return {"type": "object", "properties": {k: {"type": "number"} for k in keys}}
 
 
+_FRAME_TRANSFORM = {"type": "object", "properties": {
+    "timestamp": _time(), "parent_frame_id": {"type": "string"},
+    "child_frame_id": {"type": "string"},
+    "translation": _obj("xyz"), "rotation": _obj("xyzw")}}
+
 OFFICIAL = {
     "foxglove.PoseInFrame": {"type": "object", "properties": {
         "timestamp": _time(), "frame_id": {"type": "string"},
         "pose": {"type": "object", "properties": {
             "position": _obj("xyz"), "orientation": _obj("xyzw")}}}},
-    "foxglove.FrameTransform": {"type": "object", "properties": {
-        "timestamp": _time(), "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"},
-        "translation": _obj("xyz"), "rotation": _obj("xyzw")}},
+    "foxglove.FrameTransform": _FRAME_TRANSFORM,
+    "foxglove.FrameTransforms": {"type": "object", "properties": {
+        "transforms": {"type": "array", "items": _FRAME_TRANSFORM}}},
 }
 
 
@@ -58,6 +62,8 @@ def _strict(s: dict) -> dict:
         s["properties"] = {k: _strict(v) for k, v in s["properties"].items()}
         s["required"] = list(s["properties"])
         s["additionalProperties"] = False
+    if "items" in s:
+        s["items"] = _strict(s["items"])
     return s
 
 
@@ -66,6 +72,8 @@ def _tree(s: dict) -> dict:
     out = {k: s[k] for k in ("type", "minimum", "maximum") if k in s}
     if "properties" in s:
         out["properties"] = {k: _tree(v) for k, v in s["properties"].items()}
+    if "items" in s:
+        out["items"] = _tree(s["items"])
     return out
 
 
@@ -88,7 +96,7 @@ def rec_path(tmp_path):
     p = tmp_path / "r.mcap"
     with RecordingWriter(p, rig=rig, command="hsa test", metadata={"note": "x", "d": {"a": 1}},
                          simulated=True, seed=7, speed_rpm=3.0, source="sim",
-                         clock=clock, flush_interval_s=0.05) as w:
+                         clock=clock, flush_interval_s=0.05, chunk_bytes=16384) as w:
         for i in range(300):
             clock.sleep(1 / 240)
             w.write_mocap_frame(_frame(i, clock.now(), valid=(i % 7 != 0)))
@@ -147,7 +155,7 @@ def test_round_trip_arrays(rec_path):
 def test_metadata_and_attachment(rec_path):
     rec = read_recording(rec_path)
     md = rec.metadata
-    assert md["recording_format"] == "1"
+    assert md["recording_format"] == "2"
     assert md["command"] == "hsa test"
     assert md["simulated"] == "true" and md["seed"] == "7" and md["speed_rpm"] == "3.0"
     assert md["source"] == "sim" and md["note"] == "x" and json.loads(md["d"]) == {"a": 1}
@@ -161,13 +169,49 @@ def test_library_reader_agrees(rec_path):
         reader = make_reader(fh)
         summary = reader.get_summary()
         assert summary.statistics.message_count == read_recording(rec_path).message_count
-        assert summary.statistics.chunk_count > 3  # flushed on the clock, not at the end
+        assert summary.statistics.chunk_count > 3  # closed by size, not only at the end
         for ch in summary.channels.values():
             assert ch.message_encoding == "json"
             assert summary.schemas[ch.schema_id].encoding == "jsonschema"
         zs = [json.loads(m.data)["pose"]["position"]["z"]
               for _s, _c, m in reader.iter_messages(topics=["/mocap/platform/pose"])]
     np.testing.assert_allclose(zs, read_recording(rec_path).pose("platform").position_m[:, 2])
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_block_writes_match_library_add_message(tmp_path, fast):
+    """Messages handed to the mcap Writer as blocks (its chunk builder fed directly) and
+    through its own add_message (the fallback for other mcap versions) give files the
+    library's indexed reader reads back identically, message for message."""
+    p = tmp_path / "b.mcap"
+    clock = FastClock()
+    with RecordingWriter(p, clock=clock, background_flush=False, chunk_bytes=4096) as w:
+        if not fast:
+            w._fast = (None, None)
+        for i in range(200):
+            clock.sleep(0.01)
+            w.write_mocap_frame(_frame(i, clock.now(), valid=i % 3 != 0))
+            if i % 4 == 0:
+                w.write_servo_state(clock.now(), [i, 2, 3, 4], [1500, 1501, 1502, 1503], True)
+    with open(p, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        got = [(c.topic, m.log_time, m.sequence, json.loads(m.data))
+               for _s, c, m in reader.iter_messages(log_time_order=False)]
+    assert summary.statistics.message_count == len(got) == 200 * 5 + 50
+    assert summary.statistics.chunk_count > 3
+    by_topic = {c.topic: summary.statistics.channel_message_counts[c.id]
+                for c in summary.channels.values()}
+    assert by_topic == {"/mocap/base/pose": 200, "/mocap/platform/pose": 200, "/tf": 200,
+                        "/mocap/base/tracking": 200, "/mocap/platform/tracking": 200,
+                        "/servo/state": 50}
+    pz = [m["pose"]["position"]["z"] for t, _l, _q, m in got if t == "/mocap/platform/pose"]
+    np.testing.assert_allclose(pz, 0.45 + 1e-7 * np.arange(200), rtol=1e-10)
+    seqs = [q for t, _l, q, _m in got if t == "/mocap/base/tracking"]
+    assert seqs == list(range(200))
+    rec = read_recording(p)
+    assert rec.recovered is None and rec.message_count == len(got)
+    np.testing.assert_array_equal(rec.pose("platform").tracking_valid, np.arange(200) % 3 != 0)
 
 
 def test_messages_validate_against_foxglove_and_own_schemas(rec_path):
@@ -181,10 +225,12 @@ def test_messages_validate_against_foxglove_and_own_schemas(rec_path):
             if official is not None:
                 jsonschema.validate(msg, _strict(official))
         checked.add(ti.schema_name)
-    assert checked == set(SCHEMA_NAMES)
+    assert checked == set(SCHEMA_NAMES) - {"foxglove.FrameTransform"}  # format 1's /tf
     tf = rec.messages("/tf")
-    assert {m["child_frame_id"] for m in tf} == {"base", "platform"}
-    assert all(m["parent_frame_id"] == "world" for m in tf)
+    assert len(tf) == 300  # one per frame, every body's transform in it
+    assert all([t["child_frame_id"] for t in m["transforms"]] == ["base", "platform"]
+               for m in tf)
+    assert all(t["parent_frame_id"] == "world" for m in tf for t in m["transforms"])
 
 
 @pytest.mark.parametrize("name", sorted(OFFICIAL))
