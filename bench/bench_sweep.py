@@ -15,8 +15,17 @@ the HSAs follow the servos during the move and settle almost at once; at full sp
 creep tail adds about a second per state, which no sweep can avoid (shown with --speed-rpm
 0 for full speed).
 
+3. The FAST-clock sweep (``hsa sweep --rig sim``: default twin, default settle criterion,
+   a real MCAP file), the figure of issues 5/6 ("a full 2401-state sweep in seconds"):
+   wall and CPU time, frames, and the per-frame CPU split between the simulated rig
+   (physics + mocap samples), the MCAP writer and the rest (runner, settle detector,
+   Maestro driver and emulator), for --log-frames all and window. ``--fast-step 30``
+   runs the full 2401-state grid; the default (60: 256 states) is projected to 2401
+   states by the state count.
+
 Run:  python bench/bench_sweep.py [--speed-rpm 2] [--max 30] [--step 30]
-      [--settle-window 1.0] [--record-window 0.5] [--also-lex]
+      [--settle-window 1.0] [--record-window 0.5] [--also-lex] [--fast-step 60]
+      [--no-real-time]
 (16 states at 2 rpm take about a minute of wall time per order.)
 """
 
@@ -43,6 +52,78 @@ from hsa_cli.sweep import (
 )
 
 TARGET_RATIO = 1.10
+FULL_GRID_STATES = 2401
+
+
+class _Timed:
+    """Wraps a callable and accumulates the CPU time spent inside it."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+        self.cpu_s = 0.0
+
+    def __call__(self, *a, **k):
+        t = time.process_time()
+        try:
+            return self.fn(*a, **k)
+        finally:
+            self.cpu_s += time.process_time() - t
+
+
+def fast_sweep(step_deg: float, log_frames: str, tmp: Path, seed: int) -> dict:
+    """One fast-clock sweep as `hsa sweep --rig sim` runs it, with the CPU split."""
+    rig = load_rig()
+    plan = plan_sweep(grid_from_range(0, 180, step_deg), "gray")
+    handle = open_rig(rig_flag="sim", rig=rig, seed=seed)
+    path = tmp / f"fast_{log_frames}.mcap"
+    try:
+        sim = handle.sim
+        sim._advance = adv = _Timed(sim._advance)  # the clock listener calls this attribute
+        clock = handle.clock
+        clock._listeners[:] = [lambda a, b: adv(b)]
+        with RecordingWriter(path, rig=rig, simulated=True, clock=clock) as w:
+            wr = [_Timed(getattr(w, n)) for n in (
+                "write_mocap_frame", "write_mocap_frames", "write_servo_state",
+                "write_servo_targets", "write_sweep_state", "flush") if hasattr(w, n)]
+            for t in wr:
+                setattr(w, t.fn.__name__, t)
+            runner = SweepRunner(plan, servos=handle.servos, mocap=handle.mocap, writer=w,
+                                 clock=clock, base_body=rig.base_body,
+                                 platform_body=rig.platform_body,
+                                 settings=RunnerSettings(log_frames=log_frames))
+            t0, c0, s0 = time.perf_counter(), time.process_time(), clock.now()
+            result = runner.run()
+            cpu, wall, sim_s = time.process_time() - c0, time.perf_counter() - t0, \
+                clock.now() - s0
+            frames = handle.mocap.stats.frames
+    finally:
+        handle.close()
+    write_s = sum(t.cpu_s for t in wr)
+    return {"states": plan.n_states, "settled": result.count("settled"), "wall_s": wall,
+            "cpu_s": cpu, "sim_time_s": sim_s, "frames": frames,
+            "frames_written": runner.frames_written, "sim_cpu_s": adv.cpu_s,
+            "write_cpu_s": write_s, "rest_cpu_s": cpu - adv.cpu_s - write_s,
+            "sim_per_state_s": sim_s / max(plan.n_states, 1),
+            "mb": path.stat().st_size / 1e6}
+
+
+def fast_report(args: argparse.Namespace, tmp: Path) -> None:
+    scale = FULL_GRID_STATES / grid_from_range(0, 180, args.fast_step).n_states
+    what = "full 2401-state grid" if scale == 1 else \
+        f"step {args.fast_step:g} grid, projected x{scale:.2f} to 2401 states"
+    print(f"fast-clock sweep on the simulated rig, default twin and settle criterion ({what}):")
+    for mode in ("all", "window"):
+        r = fast_sweep(args.fast_step, mode, tmp, args.seed)
+        f = max(r["frames"], 1)
+        print(f"  --log-frames {mode:6s}: {r['states']} states ({r['settled']} settled), "
+              f"{r['sim_time_s'] / r['states']:.2f} s sim/state, {r['frames']:,} frames "
+              f"({r['frames_written']:,} written, {r['mb']:.1f} MB); wall {r['wall_s']:.1f} s, "
+              f"CPU {r['cpu_s']:.1f} s -> 2401 states: wall {r['wall_s'] * scale:.1f} s, "
+              f"CPU {r['cpu_s'] * scale:.1f} s, {r['mb'] * scale:.0f} MB")
+        print(f"    CPU per frame received: {1e6 * r['cpu_s'] / f:.1f} us = sim "
+              f"{1e6 * r['sim_cpu_s'] / f:.1f} + recording writer (frames, servo state, "
+              f"summaries, flushes) {1e6 * r['write_cpu_s'] / f:.1f}"
+              f" + runner/settle detector/Maestro driver {1e6 * r['rest_cpu_s'] / f:.1f}")
 
 
 def travel_report(grid, label: str) -> None:
@@ -101,12 +182,19 @@ def main() -> None:
     ap.add_argument("--max-dwell", type=float, default=10.0, help="s")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--also-lex", action="store_true", help="time a lex-order run too")
+    ap.add_argument("--fast-step", type=float, default=60.0,
+                    help="grid step of the fast-clock sweep (30 = the full 2401 states)")
+    ap.add_argument("--no-real-time", action="store_true", help="skip the real-time sweep")
     args = ap.parse_args()
     import jsonschema  # noqa: F401 - the writer imports it on the first summary (~1 s); not sweep time
 
     travel_report(grid_from_range(0, 180, 30), "default grid 0..180 step 30")
     travel_report(grid_from_range(0, args.max, args.step),
                   f"bench grid 0..{args.max:g} step {args.step:g}")
+    with tempfile.TemporaryDirectory() as d:
+        fast_report(args, Path(d))
+    if args.no_real_time:
+        return
     speed = "full speed" if args.speed_rpm == 0 else f"{args.speed_rpm:g} rpm"
     print(f"real-time sweep on the simulated rig at {speed}, min dwell "
           f"{args.settle_window + args.record_window:g} s (settle window "

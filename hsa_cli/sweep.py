@@ -705,6 +705,8 @@ class SettleDetector:
         t = self._t[i0:]
         for k, (name, valid) in enumerate(((self.base, self._bv), (self.platform, self._pv))):
             v = valid[i0:]
+            if v.all():  # the common case: nothing untracked in the batch
+                continue
             lv = np.maximum.accumulate(np.where(v, t, -np.inf))
             before = np.concatenate([[self._last_valid[k]], np.maximum(lv[:-1],
                                                                         self._last_valid[k])])
@@ -718,7 +720,9 @@ class SettleDetector:
     def _update_last_valid(self, i0: int, i1: int) -> None:
         for k, valid in enumerate((self._bv, self._pv)):
             v = valid[i0:i1]
-            if v.any():
+            if i1 > i0 and v[-1]:
+                self._last_valid[k] = max(self._last_valid[k], float(self._t[i1 - 1]))
+            elif v.any():
                 self._last_valid[k] = max(self._last_valid[k],
                                           float(self._t[i0:i1][v][-1]))
 
