@@ -266,7 +266,9 @@ class SettleSettings:
     # The platform tilts about 1 deg per mm of length difference (d ~ 31 mm), so this is
     # the same strictness as the position threshold.
     rotation_rate_deg_s: float = 0.5
-    record_window_s: float = 1.0
+    # 60 samples at 120 Hz: the mean's noise is 0.15 mm / sqrt(60) = 0.02 mm, and a shorter
+    # window carries less of the creep left at the threshold (docs/sweep.md)
+    record_window_s: float = 0.5
     max_dwell_s: float = 10.0
     min_valid_fraction: float = 0.9
     lost_tracking_s: float = 1.0

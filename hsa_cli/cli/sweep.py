@@ -330,7 +330,9 @@ def register(app: typer.Typer) -> None:
         dwell: Annotated[str | None, typer.Option(
             "--dwell", metavar="MIN:MAX", help="Dwell per state after motion stops, s: MIN "
             "is split evenly into the settle window and the record window, MAX is the "
-            "max dwell (default 1.5:10).", show_default=False)] = None,
+            "max dwell (default "
+            f"{SettleSettings().min_dwell_s:g}:{SettleSettings().max_dwell_s:g}).",
+            show_default=False)] = None,
         settle_window: Annotated[float | None, typer.Option(
             "--settle-window", help="Window the platform must be still across, s "
             "(default 0.5).", show_default=False)] = None,
