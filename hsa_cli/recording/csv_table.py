@@ -298,7 +298,9 @@ def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
 
 def rig_for_recording(rec: Recording, config: str | Path | None) -> Any:
     """The rig to interpret ``rec`` with: ``config`` when given, else the rig.toml
-    attached to the recording, else the usual lookup (./configs/rig.toml, built-in)."""
+    attached to the recording, else the usual lookup (./configs/rig.toml, built-in). The
+    same order as ``hsa evaluate`` (an attached rig.toml that does not parse counts as
+    none); ``hsa fit`` differs only in refusing a bad attached rig."""
     import tomllib
 
     from hsa_cli.errors import ConfigError

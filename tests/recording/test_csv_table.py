@@ -156,3 +156,31 @@ def test_import_empty_pose_cells_are_untracked(tmp_path):
     assert rec.pose("platform").tracking_valid.all()
     assert rec.metadata["speed_rpm"] == "3.0"
     assert not math.isnan(rec.pose("platform").position_m[1, 2])
+
+
+def test_rig_choice_matches_evaluate(tmp_path):
+    """export picks the rig as evaluate does: --config if given, else the rig attached to
+    the recording, else the usual lookup."""
+    from hsa_cli.cli.evaluate import _rig_for
+    from hsa_cli.model import builtin_text
+    from hsa_cli.recording.csv_table import rig_for_recording
+
+    text = builtin_text("rig.toml").replace('platform_body = "platform"',
+                                            'platform_body = "top"')
+    cfg = tmp_path / "other.toml"
+    cfg.write_text(text)
+    p = tmp_path / "r.mcap"
+    with RecordingWriter(p, rig=load_rig(cfg), command="test", background_flush=False):
+        pass
+    rec = read_recording(p)
+    attached = rig_for_recording(rec, None)
+    assert attached.platform_body == "top" and "attached rig.toml" in attached.source
+    assert _rig_for(None, rec).platform_body == "top"
+    builtin = tmp_path / "builtin.toml"
+    builtin.write_text(builtin_text("rig.toml"))
+    assert rig_for_recording(rec, builtin).platform_body == "platform"
+    assert _rig_for(builtin, rec).platform_body == "platform"
+    bare = tmp_path / "bare.mcap"
+    with RecordingWriter(bare, command="test", background_flush=False):
+        pass
+    assert rig_for_recording(read_recording(bare), None).source == load_rig(None).source
