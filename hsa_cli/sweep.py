@@ -1113,6 +1113,15 @@ class SweepRunner:
             return self._poll(0.0)
         return self._poll(wait)
 
+    def _on_move_tick(self, t_s: float) -> None:
+        """Called by the servo layer while a host-stepped move blocks (every step, 50 Hz):
+        take the frames that arrived, log servo state when due, and notice a silent stream
+        (the fault propagates out of the move, which holds the servos)."""
+        self._poll(0.0)
+        if t_s >= self._last_servo_t + 1.0 / self.settings.servo_state_hz - 1e-6:
+            self._servo_sample(True)
+        self._check_stream("during a host-stepped move")
+
     def _check_stream(self, what: str) -> None:
         silent_s = self.clock.now() - self._last_frame_t
         if silent_s > self.settings.mocap_timeout_s:
@@ -1127,8 +1136,12 @@ class SweepRunner:
         self._last_frame_t = t_cmd
         self._check_stop()
         self._in_move = True
+        dt = 1.0 / st.servo_state_hz
         try:
-            pulses = self.servos.move(theta, speed_rpm=st.speed_rpm, wait=False)
+            # A move the servo layer must host-step blocks until done: its on_tick hook
+            # keeps the mocap polled (and written) and the servo state logged meanwhile.
+            pulses = self.servos.move(theta, speed_rpm=st.speed_rpm, wait=False,
+                                      on_tick=self._on_move_tick, tick_s=dt)
         except (MaestroError, SerialTimeoutError) as exc:
             raise _Fault(str(exc)) from None
         finally:
@@ -1136,7 +1149,6 @@ class SweepRunner:
         self.writer.write_servo_targets(t_cmd, theta, pulses, st.speed_rpm)
         # Wait for the Maestro to report no motion, recording as we go.
         deadline = self.clock.now() + expected_move_s * 1.5 + st.motion_timeout_s
-        dt = 1.0 / st.servo_state_hz
         try:
             self._servo_sample()
             while self.servos.is_moving():

@@ -362,7 +362,7 @@ class FakeServos:
     def set_speed_rpm(self, rpm):
         self.speed_rpm = rpm
 
-    def move(self, theta_deg, speed_rpm=None, wait=False):
+    def move(self, theta_deg, speed_rpm=None, wait=False, on_tick=None, tick_s=None):
         theta = np.asarray(theta_deg, dtype=float)
         if np.any(theta < 0) or np.any(theta > 180):
             raise SafetyError("out of range")
@@ -819,9 +819,9 @@ def test_request_stop_during_a_blocking_move_asks_to_interrupt_now():
     seen = []
     real_move = servos.move
 
-    def move(theta, speed_rpm=None, wait=False):
+    def move(theta, speed_rpm=None, wait=False, **kw):
         seen.append(runner.request_stop())
-        return real_move(theta, speed_rpm, wait)
+        return real_move(theta, speed_rpm, wait, **kw)
 
     servos.move = move
     result = runner.run()
@@ -903,3 +903,27 @@ def test_batched_detector_matches_the_per_frame_reference(case, seed):
     if ref is not None:
         assert out.position_rate_mm_s == pytest.approx(ref.position_rate_mm_s, rel=1e-6,
                                                        nan_ok=True)
+
+
+def test_sim_host_stepped_slow_moves_log_servo_state_at_50_hz_and_keep_mocap(tmp_path):
+    rig, clock, sim, servos = _sim()
+    plan = plan_sweep(grid_from_range(0, 30, 30), "gray")  # 16 states, 30 deg moves
+    path = tmp_path / "slow.mcap"
+    with RecordingWriter(path, rig=rig, simulated=True, clock=clock,
+                         metadata={"sweep_grid": plan.grid.describe()}) as w:
+        result = SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w, clock=clock,
+                             base_body=rig.base_body, platform_body=rig.platform_body,
+                             settle=SIM_SETTLE, settings=RunnerSettings(speed_rpm=3.0)).run()
+    assert servos.last_mode == "host"  # 3 rpm: the servo layer streams the ramp itself
+    assert result.complete and result.count("settled") == 16
+    rec = read_recording(path)
+    st, targets = rec.servo_state, rec.servo_targets
+    poses = rec.pose(rig.platform_body).time_s
+    for k, s in enumerate(rec.sweep_states[1:], start=1):
+        t0, t1 = targets.time_s[k], s["t_still_s"]
+        assert t1 - t0 > 1.6  # 30 deg at 18 deg/s
+        ts = st.time_s[(st.time_s >= t0) & (st.time_s <= t1)]
+        assert ts[0] - t0 < 0.021 and np.diff(ts).max() < 0.021  # >= 50 Hz through the move
+        during = poses[(poses > t0) & (poses < t1)]
+        assert len(during) >= 0.9 * 30 * (t1 - t0)  # 30 Hz mocap kept flowing
+    assert len(poses) == sim.mocap.stats.frames
