@@ -599,18 +599,19 @@ class FrameSettleDetector:
 def rotvec_rel_arrays(q_ref_xyzw: Sequence[float], quat_xyzw: np.ndarray) -> np.ndarray:
     """Rotation vectors (N, 3) rad of quaternions (N, 4) xyzw relative to ``q_ref`` (4,),
     i.e. log(q_ref^-1 q), shortest way: the vectorised :func:`_rotvec_rel`."""
-    x1, y1, z1, w1 = (float(v) for v in q_ref_xyzw)
-    x2, y2, z2, w2 = np.asarray(quat_xyzw, dtype=float).T
-    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
-    v = np.stack([w1 * x2 - x1 * w2 - y1 * z2 + z1 * y2,
-                  w1 * y2 + x1 * z2 - y1 * w2 - z1 * x2,
-                  w1 * z2 - x1 * y2 + y1 * x2 - z1 * w2], axis=1)
-    sign = np.where(w < 0, -1.0, 1.0)
-    w = w * sign
-    v *= sign[:, None]
+    x, y, z, w = (float(v) for v in q_ref_xyzw)
+    # conj(q_ref) * q as one matrix product: columns give (x, y, z, w) of the result
+    M = np.array([[w, -z, y, x],
+                  [z, w, -x, y],
+                  [-y, x, w, z],
+                  [-x, -y, -z, w]])
+    r = np.asarray(quat_xyzw, dtype=float) @ M
+    r *= np.where(r[:, 3:4] < 0, -1.0, 1.0)
+    v = r[:, :3]
     s = np.sqrt((v * v).sum(axis=1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(s < 1e-12, 2.0, 2.0 * np.arctan2(s, w) / np.where(s < 1e-12, 1.0, s))
+    small = s < 1e-12
+    k = 2.0 * np.arctan2(s, r[:, 3]) / np.where(small, 1.0, s)
+    k[small] = 2.0
     return v * k[:, None]
 
 
@@ -645,16 +646,20 @@ class SettleDetector:
         # everything received since t_still (one attempt lasts at most max_dwell plus a
         # record window: ~1e3 frames at 120 Hz)
         self._frames: list = []
-        self._t = np.zeros(0)
-        self._bv = np.zeros(0, bool)  # base valid
-        self._pv = np.zeros(0, bool)  # platform valid
-        self._pose = np.zeros((0, 7))  # platform position (m) + quaternion, per frame
+        # column buffers (grown by doubling) and views of their first len(frames) rows
+        self._buf = np.empty((1024, 10))  # t, base valid, platform valid, platform pose 7
+        self._t = self._buf[:0, 0]
+        self._bv = self._buf[:0, 1].astype(bool)  # base valid
+        self._pv = self._bv  # platform valid
+        self._pose = self._buf[:0, 3:]  # platform position (m) + quaternion, per frame
         self._last_valid = [self.t_still_s, self.t_still_s]  # base, platform
         self._seg0 = 0  # first frame index of the current settling segment
         self._t_from = self.t_still_s  # its window origin
         self._i_settled = -1  # frame index where the record window starts
         self._ref: np.ndarray | None = None  # platform pose the drift is measured from
-        self._P = np.zeros((1, 16))  # prefix sums over the settling segment
+        self._Pbuf = np.zeros((1024, 16))  # prefix sums over the settling segment
+        self._np = 1  # rows of it in use (row 0: zeros)
+        self._P = self._Pbuf[:1]
 
     # -- helpers ---------------------------------------------------------------------
     def next_decision_s(self) -> float:
@@ -683,20 +688,30 @@ class SettleDetector:
             pv = p is not None and p.tracking_valid
             rows.append((b.position_m + b.quat_xyzw if bv else nan[:7])
                         + (p.position_m + p.quat_xyzw if pv else nan[:7]))
-            flags.append((f.host_time_s, bv, pv))
+            flags.append(f.host_time_s)
             kept.append(f)
         i0 = len(self._frames)
         if not kept:
             return i0
         self._frames.extend(kept)
-        a = np.array(rows, dtype=float).reshape(len(rows), 14)
-        fl = np.array(flags, dtype=float).reshape(len(flags), 3)
-        finite_b = np.isfinite(a[:, :7]).all(axis=1)
-        finite_p = np.isfinite(a[:, 7:]).all(axis=1)
-        self._t = np.concatenate([self._t, fl[:, 0]])
-        self._bv = np.concatenate([self._bv, (fl[:, 1] > 0) & finite_b])
-        self._pv = np.concatenate([self._pv, (fl[:, 2] > 0) & finite_p])
-        self._pose = np.concatenate([self._pose, a[:, 7:]])
+        n = i0 + len(kept)
+        if n > len(self._buf):
+            grown = np.empty((2 * n, 10))
+            grown[:i0] = self._buf[:i0]
+            self._buf = grown
+        a = np.array(rows, dtype=float)
+        buf = self._buf
+        buf[i0:n, 0] = flags
+        # a body is valid only if tracked with a finite pose (NaN where not tracked)
+        fin = np.isfinite(a)
+        buf[i0:n, 1] = fin[:, :7].all(axis=1)
+        buf[i0:n, 2] = fin[:, 7:].all(axis=1)
+        buf[i0:n, 3:] = a[:, 7:]
+        self._t = buf[:n, 0]
+        valid = buf[:n, 1:3] > 0
+        self._bv = valid[:, 0]
+        self._pv = valid[:, 1]
+        self._pose = buf[:n, 3:]
         return i0
 
     def _first_lost(self, i0: int) -> tuple[int, str, float]:
@@ -746,32 +761,42 @@ class SettleDetector:
         self._P holds, over the segment's first k frames, the sums of (valid, t, t^2, x,
         t x, 1), x the six drift channels (position mm, rotation vector deg, relative to
         the segment's first valid platform sample), t relative to the window origin."""
-        k0 = self._seg0 + len(self._P) - 1  # first frame not yet summed
+        k0 = self._seg0 + self._np - 1  # first frame not yet summed
         if i1 <= k0:
             return
         seg = slice(k0, i1)
         both = self._bv[seg] & self._pv[seg]
-        if self._ref is None and both.any():
-            self._ref = self._pose[seg][int(np.argmax(both))]
         m = i1 - k0
         cols = np.zeros((m, 16))
         cols[:, 15] = 1.0
+        if self._ref is None and both.any():
+            self._ref = self._pose[seg][int(np.argmax(both))].copy()
         if self._ref is not None and both.any():
-            pose = self._pose[seg][both]
-            tr = self._t[seg][both] - self._t_from
-            x = np.empty((len(tr), 6))
-            x[:, :3] = (pose[:, :3] - self._ref[:3]) * 1000.0
-            x[:, 3:] = np.degrees(rotvec_rel_arrays(self._ref[3:], pose[:, 3:]))
-            c = cols[both]
+            all_valid = bool(both.all())
+            pose = self._pose[seg] if all_valid else self._pose[seg][both]
+            tr = self._t[seg] - self._t_from
+            if not all_valid:
+                tr = tr[both]
+            c = cols if all_valid else np.zeros((len(tr), 16))
             c[:, 0] = 1.0
             c[:, 1] = tr
             c[:, 2] = tr * tr
-            c[:, 3:9] = x
-            c[:, 9:15] = tr[:, None] * x
-            cols[both] = c
-        cs = np.cumsum(cols, axis=0)
-        cs += self._P[-1]
-        self._P = np.concatenate([self._P, cs])
+            c[:, 3:6] = (pose[:, :3] - self._ref[:3]) * 1000.0
+            c[:, 6:9] = rotvec_rel_arrays(self._ref[3:], pose[:, 3:]) * (180.0 / math.pi)
+            c[:, 9:15] = tr[:, None] * c[:, 3:9]
+            if not all_valid:
+                c[:, 15] = 1.0
+                cols[both] = c
+        need = self._np + m
+        if need > len(self._Pbuf):
+            grown = np.empty((2 * need, 16))
+            grown[:self._np] = self._Pbuf[:self._np]
+            self._Pbuf = grown
+        out = self._Pbuf[self._np:need]
+        np.cumsum(cols, axis=0, out=out)
+        out += self._Pbuf[self._np - 1]
+        self._np = need
+        self._P = self._Pbuf[:need]
 
     def _first_settled(self, i0: int, i1: int) -> int:
         """First frame index in [i0, i1) of the settling segment at which the sliding
@@ -873,7 +898,8 @@ class SettleDetector:
         self._seg0 = j + 1
         self._t_from = float(self._t[j])
         self._ref = None
-        self._P = np.zeros((1, 16))
+        self._np = 1
+        self._P = self._Pbuf[:1]
         return None
 
 
