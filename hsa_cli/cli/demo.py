@@ -94,7 +94,7 @@ def register(app: typer.Typer) -> None:
               "--out", str(rig_path)]),
             ("2/5 sweep the servo grid and log the poses",
              ["sweep", "--rig", "sim", "--config", str(rig_path), "--step", f"{step_deg:g}",
-              "--out", str(sweep_path)]),
+              "--log-frames", "window", "--out", str(sweep_path)]),
             ("3/5 fit the coupling (paper structure, 5-fold cross-validation)",
              ["fit", "recordings", str(sweep_path), "--config", str(rig_path), "--cv", "5",
               "--out", str(model_path)]),
@@ -105,14 +105,19 @@ def register(app: typer.Typer) -> None:
              ["evaluate", str(plays), "--model", str(model_path), "--config", str(rig_path),
               "--by", "speed"]),
         ]
+        timings: list[tuple[str, float]] = []
         for title, args in steps:
             if args[0] == "evaluate" and not model_path.exists():
                 args = [a for a in args if a not in ("--model", str(model_path))]
+            t_step = time.perf_counter()
             ran, why = _run_step(root, title, args)
             if not ran:
                 console.print(f"[yellow]skipped:[/yellow] {why}")
                 skipped.append(args[0])
+            else:
+                timings.append((args[0], time.perf_counter() - t_step))
         console.print(Rule("done"))
+        console.print("step times: " + ", ".join(f"{n} {dt:.1f} s" for n, dt in timings))
         console.print(f"demo finished in {time.perf_counter() - t0:.1f} s; files in {folder}")
         if skipped:
             console.print(f"[yellow]steps skipped (not built): {', '.join(skipped)}[/yellow]")

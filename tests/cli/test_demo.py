@@ -1,0 +1,57 @@
+"""`hsa demo`: the whole workflow on the simulated rig, on a coarse grid to stay quick."""
+
+from __future__ import annotations
+
+import numpy as np
+from typer.testing import CliRunner
+
+from hsa_cli.cli import demo
+from hsa_cli.cli.app import app
+from hsa_cli.model import load_model, load_rig
+from hsa_cli.recording import read_recording
+
+runner = CliRunner()
+
+
+def test_demo_runs_every_step_and_leaves_its_files(tmp_path):
+    out = tmp_path / "demo"
+    r = runner.invoke(app, ["demo", "--out", str(out), "--step", "90", "--speeds", "30"])
+    assert r.exit_code == 0, r.output
+    for step in ("calibrate", "sweep", "fit", "play", "evaluate"):
+        assert f"$ hsa {step}" in r.stdout
+    assert "skipped" not in r.stdout
+    # the calibration rewrote the demo's own rig copy, away from the nominal defaults
+    rig = load_rig(out / "rig.toml")
+    nominal = load_rig()
+    assert any(abs(a.pulse_at_0deg_us - b.pulse_at_0deg_us) > 0.05
+               for a, b in zip(rig.servos, nominal.servos, strict=True))
+    sweep = read_recording(out / "sweep.mcap")
+    assert len(sweep.sweep_states) == 3**4
+    assert sweep.metadata.get("simulated") in ("true", True)
+    model = load_model(out / "model.toml")
+    assert not np.allclose(model.beta0_mm_per_deg, np.diag(np.diag(model.beta0_mm_per_deg)))
+    assert (out / "plays" / "composite_30rpm.mcap").is_file()
+    assert "baseline" in r.stdout and "position" in r.stdout
+
+
+def test_demo_refuses_a_non_empty_folder(tmp_path):
+    (tmp_path / "x").write_text("keep me")
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "folder is not empty" in r.stderr
+    assert (tmp_path / "x").read_text() == "keep me"
+
+
+def test_a_step_that_is_not_built_is_skipped_and_said(tmp_path, monkeypatch):
+    calls = []
+
+    class Root:
+        commands = {"calibrate": object()}
+
+        def main(self, args, **kw):
+            calls.append(args[0])
+            return 0
+
+    ran, why = demo._run_step(Root(), "x", ["sweep", "--rig", "sim"])
+    assert not ran and "`hsa sweep` is not built" in why and calls == []
+    ran, _ = demo._run_step(Root(), "x", ["calibrate"])
+    assert ran and calls == ["calibrate"]
