@@ -133,14 +133,22 @@ def _four(values: Any, what: str) -> list[float]:
 # Writer
 
 _MSG_HDR = struct.Struct("<BQHIQQ").pack  # opcode, length, channel, sequence, log, publish
-# Pose numbers: 10 significant digits round-trip Motive's float32 values exactly and keep
-# simulated doubles to 5e-11 relative; far cheaper than repr's shortest round-trip form.
-_G = "%.10g"
+# Measured numbers (poses, marker errors, Motive time, servo angles and pulses): fixed
+# point with 9 decimals (1 nm, 1e-9 of a unit quaternion, 1 ns): far below Motive's own
+# resolution, cheaper to write than repr's shortest round-trip form, and parsed by the
+# reader in bulk without per-number work (_fixed_numbers).
+_G = "%.9f"
 _T_MAX = 2**63 / 1e9  # log times are u64 ns
 _POS = f'{{"x":{_G},"y":{_G},"z":{_G}}}'
 _ROT = f'{{"x":{_G},"y":{_G},"z":{_G},"w":{_G}}}'
-_POS0 = '{"x":0,"y":0,"z":0}'
-_ROT0 = '{"x":0,"y":0,"z":0,"w":1}'
+_POS0 = _POS % (0, 0, 0)
+_ROT0 = _ROT % (0, 0, 0, 1)
+
+
+def _fix(x: float) -> str:
+    """``x`` as fixed point (9 decimals), or null when not finite."""
+    x = float(x)
+    return _G % x if math.isfinite(x) else "null"
 
 
 class _BlockIndex:
@@ -387,10 +395,9 @@ class RecordingWriter:
     def write_mocap_frame(self, frame: MocapFrame) -> None:
         """Every body of ``frame``: foxglove.PoseInFrame on /mocap/<body>/pose and
         hsa.Tracking on /mocap/<body>/tracking, and one foxglove.FrameTransforms on /tf
-        holding every body's transform, all at log_time = ``frame.host_time_s``. Pose
-        numbers carry 10 significant digits (exact for Motive's float32 values). A
-        non-finite pose is written as the origin with identity rotation and tracking
-        valid = false (JSON has no NaN)."""
+        holding every body's transform, all at log_time = ``frame.host_time_s``. Numbers
+        are fixed point with 9 decimals (see _G). A non-finite pose is written as the
+        origin with identity rotation and tracking valid = false (JSON has no NaN)."""
         # The hot path of every recording (~120-1000 frames/s live, as fast as the CPU
         # goes in a simulated sweep): finished MCAP message records are appended to
         # self._parts, their (channel, log_time, offset) to self._meta; see _dump.
@@ -403,8 +410,7 @@ class RecordingWriter:
             t_ns = round(t * 1e9)
             sec, nsec = divmod(t_ns, 1_000_000_000)
             ts = f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},'
-            motive = float(frame.motive_time_s)
-            motive = _frepr(motive) if math.isfinite(motive) else "null"
+            motive = _fix(frame.motive_time_s)
             fnum = int(frame.frame_number)
             bodies = self._bodies
             seqs = self._seq
@@ -466,8 +472,8 @@ class RecordingWriter:
         with self._lock:
             self._check_open()
             t_ns = _time_ns(time_s)
-            th = ",".join(_num(v) for v in _four(theta_deg, "theta_deg"))
-            pu = ",".join(_num(v) for v in _four(pulse_us, "pulse_us"))
+            th = ",".join(_fix(v) for v in _four(theta_deg, "theta_deg"))
+            pu = ",".join(_fix(v) for v in _four(pulse_us, "pulse_us"))
             self._add(SERVO_STATE_TOPIC, "hsa.ServoState", t_ns,
                       f'{{"timestamp":{_stamp(t_ns)},"theta_deg":[{th}],"pulse_us":[{pu}],'
                       f'"moving":{"true" if moving else "false"}}}')
@@ -755,12 +761,212 @@ def _num_or_nan(v: Any) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
+# Format 2 writes measured numbers as fixed-point text with 9 decimals ("%.9f"). Such a
+# number is parsed here without per-number Python or strtod work: every '.' is located,
+# the 9 digits after it and the integer digits before it are gathered as arrays, and
+# value = (int * 10**9 + frac) / 10**9 -- one correctly rounded division, so exactly what
+# float() gives whenever the integer numerator is below 2**53 (|x| < 9e6), within 1 ulp
+# otherwise. Each number's key is checked in the bytes before it, so a file with another
+# layout (format 1's shortest-repr numbers, other tools, a null) fails the checks and
+# takes the regex path.
+
+_FIX_DIGITS = 9
+_INT_MAX = 12  # integer digits looked at before a '.'
+_P10 = 10 ** np.arange(19, dtype=np.int64)
+_DIGIT = np.zeros(256, bool)
+_DIGIT[48:58] = True
+
+
+def _nine_digits(a: np.ndarray, pos: np.ndarray) -> np.ndarray | None:
+    """The 9-digit decimal numbers at offsets ``pos`` of ``a`` (int64), or None if any of
+    those bytes is not a digit. Eight digits are read as one little-endian u64 and
+    combined in three multiply-shift steps (SWAR), in pieces to bound the temporaries."""
+    out = np.empty(pos.size, np.int64)
+    cols = np.arange(9)
+    step = 1 << 18
+    for i in range(0, pos.size, step):
+        p = pos[i:i + step]
+        block = a[p[:, None] + cols] - np.uint8(48)  # (m, 9); a non-digit wraps to >= 10
+        if np.any(block > 9):
+            return None
+        x = np.ascontiguousarray(block[:, :8]).view("<u8").ravel()
+        x = (x * np.uint64(10) + (x >> np.uint64(8))) & np.uint64(0x00FF00FF00FF00FF)
+        x = (x * np.uint64(100) + (x >> np.uint64(16))) & np.uint64(0x0000FFFF0000FFFF)
+        x = (x * np.uint64(10000) + (x >> np.uint64(32))) & np.uint64(0xFFFFFFFF)
+        out[i:i + step] = x.astype(np.int64) * 10 + block[:, 8]
+    return out
+
+
+def _fixed_numbers(a: np.ndarray, n: int, k: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The k fixed-point numbers of each of n newline-separated messages in ``a`` (uint8).
+
+    Returns (values (n, k), start (n, k) offset of each number's first byte, dot (n, k)
+    offset of its '.'), or None when the text does not have exactly k such numbers per
+    message. Works a byte column at a time (1-D gathers), never on (count, width) blocks.
+    """
+    dots = np.flatnonzero(a == 46)
+    if dots.size != n * k or n == 0:
+        return None
+    nl = np.flatnonzero(a == 10)
+    if nl.size != n or dots[0] < nl[0] or np.any(np.diff(np.searchsorted(dots, nl)) != k):
+        return None
+    if dots[0] < _INT_MAX + 1 or dots[-1] + _FIX_DIGITS + 1 >= a.size:
+        return None
+    frac = _nine_digits(a, dots + 1)
+    if frac is None:
+        return None
+    term = a[dots + _FIX_DIGITS + 1]
+    if not np.all((term == 44) | (term == 125) | (term == 93)):  # , } ]
+        return None
+    intpart = np.zeros(dots.size, np.int64)
+    width = np.zeros(dots.size, np.int64)
+    alive = np.ones(dots.size, bool)
+    for j in range(_INT_MAX + 1):
+        c = a[dots - 1 - j]
+        alive &= _DIGIT[c]
+        if not alive.any():
+            break
+        if j == _INT_MAX:
+            return None  # more integer digits than we look at
+        intpart += np.where(alive, (c.astype(np.int64) - 48) * _P10[j], 0)
+        width += alive
+    if np.any(width == 0):
+        return None
+    neg = a[dots - 1 - width] == 45  # '-'
+    start = dots - width - neg
+    val = (intpart * 10**_FIX_DIGITS + frac).astype(np.float64) / 1e9
+    val = np.where(neg, -val, val)
+    return val.reshape(n, k), start.reshape(n, k), dots.reshape(n, k)
+
+
+def _preceded_by(a: np.ndarray, pos: np.ndarray, key: bytes) -> bool:
+    """Whether every offset in ``pos`` is preceded by ``key`` in ``a``: its first two,
+    middle and last three bytes are compared (a key's quote, its distinguishing letters
+    and its ``":``/``[`` end), enough to tell this writer's layout from any other key
+    order while keeping the check to a few 1-D gathers."""
+    m = len(key)
+    if pos.size == 0:
+        return True
+    if int(pos.min()) < m:
+        return False
+    return all(np.all(a[pos - m + j] == key[j])
+               for j in sorted({0, 1, m // 2, m - 3, m - 2, m - 1} & set(range(m))))
+
+
+def _gaps_ok(a: np.ndarray, start: np.ndarray, dot: np.ndarray, gaps: Sequence[bytes]
+             ) -> bool:
+    """Whether the bytes from each number's terminator to the next number's start are
+    ``gaps[j]`` (j >= 1; ``gaps[0]``, the key before the first number, is checked by
+    ``_preceded_by``): the lengths exactly, and the terminator and the key's letter."""
+    for j in range(1, len(gaps)):
+        g = gaps[j]
+        end = dot[:, j - 1] + _FIX_DIGITS + 1  # the terminator: first byte of the gap
+        if not np.all(start[:, j] - end == len(g)) or not np.all(a[end] == g[0]):
+            return False
+        if len(g) >= 3 and not np.all(a[start[:, j] - 3] == g[-3]):
+            return False
+    return _preceded_by(a, start[:, 0], gaps[0])
+
+
+def _ints_between(a: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    """Decimal integers (optionally '-') spanning a[lo:hi] (each 1..18 bytes), or None."""
+    width = hi - lo
+    if width.size == 0:
+        return np.zeros(0, np.int64)
+    if np.any(width < 1) or np.any(width > 18):
+        return None
+    neg = a[lo] == 45
+    lo = lo + neg
+    width = hi - lo
+    if np.any(width < 1):
+        return None
+    w = int(width.max())
+    cols = np.arange(w)
+    idx = np.minimum(lo[:, None] + cols, a.size - 1)
+    c = a[idx]
+    inside = cols < width[:, None]
+    if not np.all(_DIGIT[c] | ~inside):
+        return None
+    place = np.where(inside, width[:, None] - 1 - cols, 0)
+    v = np.where(inside, (c.astype(np.int64) - 48) * _P10[place], 0).sum(axis=1)
+    return np.where(neg, -v, v)
+
+
+_POSE_GAPS = (b'"position":{"x":', b',"y":', b',"z":', b'},"orientation":{"x":', b',"y":',
+              b',"z":', b',"w":')
+
+
+def _fast_poses(joined: bytes, n: int) -> np.ndarray | None:
+    """(n, 7) position + quaternion from format-2 PoseInFrame bodies, or None."""
+    a = np.frombuffer(joined, np.uint8)
+    got = _fixed_numbers(a, n, 7)
+    if got is None:
+        return None
+    val, start, dot = got
+    if not _gaps_ok(a, start, dot, _POSE_GAPS) or not np.all(a[dot[:, 6] + 10] == 125):
+        return None
+    return val
+
+
+def _fast_tracking(joined: bytes, n: int) -> tuple[np.ndarray, ...] | None:
+    """valid, mean_error_m, frame_number, motive_time_s from format-2 hsa.Tracking."""
+    a = np.frombuffer(joined, np.uint8)
+    got = _fixed_numbers(a, n, 2)
+    if got is None:
+        return None
+    val, start, dot = got
+    e_key, f_key, m_key = b',"mean_error_m":', b',"frame_number":', b',"motive_time_s":'
+    if not (_preceded_by(a, start[:, 0], e_key) and _preceded_by(a, start[:, 1], m_key)):
+        return None
+    f_lo = dot[:, 0] + _FIX_DIGITS + 1 + len(f_key)
+    f_hi = start[:, 1] - len(m_key)
+    if not _preceded_by(a, f_lo, f_key):
+        return None
+    fnum = _ints_between(a, f_lo, f_hi)
+    if fnum is None:
+        return None
+    e0 = start[:, 0] - len(e_key)  # the ',' after "valid":true / "valid":false
+    is_true = a[e0 - 4] == ord("t")
+    if not (_preceded_by(a, e0[is_true], b'"valid":true')
+            and _preceded_by(a, e0[~is_true], b'"valid":false')):
+        return None
+    return is_true, val[:, 0], fnum, val[:, 1]
+
+
+_SERVO_GAPS = (b'"theta_deg":[', b",", b",", b",", b'],"pulse_us":[', b",", b",", b",")
+
+
+def _fast_servo_state(joined: bytes, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(n, 8) theta + pulse and moving (n,) from format-2 hsa.ServoState bodies."""
+    a = np.frombuffer(joined, np.uint8)
+    got = _fixed_numbers(a, n, 8)
+    if got is None:
+        return None
+    val, start, dot = got
+    if not _gaps_ok(a, start, dot, _SERVO_GAPS):
+        return None
+    after = dot[:, 7] + _FIX_DIGITS + 1  # ']' then ,"moving":
+    key = b'],"moving":'
+    if int(after.max()) + len(key) >= a.size:
+        return None
+    if not _preceded_by(a, after + len(key), key):
+        return None
+    flag = a[after + len(key)]
+    if not np.all((flag == ord("t")) | (flag == ord("f"))):
+        return None
+    return val, flag == ord("t")
+
+
 def _decode_poses(ch: _Channel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position (N,3), quaternion (N,4), ok (N,) bool from PoseInFrame bodies."""
     n = ch.count
     if n == 0:
         return np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool)
     joined = ch.joined()
+    arr = _fast_poses(joined, n)
+    if arr is not None:
+        return arr[:, :3], arr[:, 3:], np.ones(n, bool)  # fixed point: always finite
     # one regex pass over all bodies (fixed key order: this writer's, and Foxglove's own);
     # numpy converts the captured digit strings in C
     caps = _POSE_RE.findall(joined)
@@ -786,6 +992,9 @@ def _decode_tracking(ch: _Channel) -> tuple[np.ndarray, ...]:
     """valid (N,) bool, mean_error_m (N,), frame_number (N,) int64, motive_time_s (N,)."""
     n = ch.count
     joined = ch.joined() if n else b""
+    fast = _fast_tracking(joined, n) if n else None
+    if fast is not None:
+        return fast
     caps = _TRACK_RE.findall(joined) if n else []
     if len(caps) == n and n:
         cols = np.array(caps, dtype="S")  # (n, 4) byte strings, converted in C below
@@ -972,8 +1181,13 @@ class Recording:
             return ServoArrays.empty()
         n = ch.count
         t_s = ch.times_ns() * 1e-9
+        joined = ch.joined()
+        fast = None if targets else _fast_servo_state(joined, n)
+        if fast is not None:
+            return ServoArrays(t_s, fast[0][:, :4], fast[0][:, 4:], fast[1],
+                               np.full(n, np.nan))
         # one regex pass over all bodies for this writer's fixed key order
-        caps = (_SERVO_TARGETS_RE if targets else _SERVO_STATE_RE).findall(ch.joined())
+        caps = (_SERVO_TARGETS_RE if targets else _SERVO_STATE_RE).findall(joined)
         if len(caps) == n:
             cols = np.array(caps, dtype="S")
             nums = _parse_floats(cols if targets else cols[:, :8], 9 if targets else 8)

@@ -131,7 +131,8 @@ def test_round_trip_arrays(rec_path):
     np.testing.assert_array_equal(p.frame_number, 100 + i)
     np.testing.assert_allclose(p.position_m[:, 1], 0.001 * i)
     np.testing.assert_allclose(p.position_m[:, 2], 0.45 + 1e-7 * i)
-    np.testing.assert_allclose(p.quat_xyzw[:, 0], np.sin(1e-3 * i))
+    # numbers are stored as fixed point with 9 decimals
+    np.testing.assert_allclose(p.quat_xyzw[:, 0], np.sin(1e-3 * i), rtol=0, atol=5e-10)
     np.testing.assert_array_equal(p.tracking_valid, i % 7 != 0)
     np.testing.assert_allclose(p.mean_error_m, 2.5e-4)
     b = rec.pose("base")
@@ -375,3 +376,85 @@ def test_positions_match_pose(rec_path):
     np.testing.assert_array_equal(quat, full.quat_xyzw)
     with pytest.raises(RecordingError, match="no rigid body"):
         rec.positions("nope")
+
+
+def _pose_body(v: tuple[float, ...], fmt: str = ".9f") -> bytes:
+    x, y, z, qx, qy, qz, qw = (format(c, fmt) for c in v)
+    pos = f'{{"x":{x},"y":{y},"z":{z}}}'
+    rot = f'{{"x":{qx},"y":{qy},"z":{qz},"w":{qw}}}'
+    return (b'\n{"timestamp":{"sec":1,"nsec":2},"frame_id":"world","pose":{"position":'
+            + pos.encode() + b',"orientation":' + rot.encode() + b"}}")
+
+
+def test_fixed_point_bulk_parse_is_exact_and_refuses_other_layouts():
+    """The reader's fixed-point path gives exactly float() of each number, and returns
+    None (regex path instead) for anything but format 2's layout."""
+    from hsa_cli.recording.mcap_io import _fast_poses
+
+    rng = np.random.default_rng(3)
+    vals = np.concatenate([rng.normal(0, 0.3, (400, 7)), rng.normal(0, 3e3, (100, 7)),
+                           [[-0.0, 0.0, -1e-10, 4e-10, -5e-10, 8_999_999.5, -123.0]]])
+    joined = b"".join(_pose_body(tuple(r)) for r in vals)
+    got = _fast_poses(joined, len(vals))
+    text = [[float(f"{x:.9f}") for x in r] for r in vals]
+    assert got is not None
+    np.testing.assert_array_equal(got, np.array(text))
+    assert np.signbit(got[-1, 0]) == np.signbit(float(f"{-0.0:.9f}"))
+    assert _fast_poses(joined, len(vals) + 1) is None  # count must match
+    short = b"".join(_pose_body(tuple(r), "") for r in vals[:5])  # format 1 numbers
+    assert _fast_poses(short, 5) is None
+    swapped = joined.replace(b'"position":{"x":', b'"position":{"y":', 1)
+    assert _fast_poses(swapped, len(vals)) is None
+    nulled = _pose_body((0.1,) * 7).replace(b"0.100000000}", b"null}")
+    assert _fast_poses(nulled, 1) is None
+
+
+def test_format1_numbers_still_read(tmp_path):
+    """A file whose bodies use format 1's shortest-repr numbers reads via the regex path."""
+    from mcap.writer import Writer
+
+    p = tmp_path / "v1.mcap"
+    with open(p, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("foxglove.PoseInFrame", "jsonschema", b"{}")
+        cid = w.register_channel("/mocap/base/pose", "json", sid)
+        tid = w.register_channel("/mocap/base/tracking", "json", sid)
+        for i in range(10):
+            w.add_message(cid, i, _pose_body((0.1 * i, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0), "")
+                          [1:], i)
+            valid = "true" if i % 2 else "false"
+            w.add_message(tid, i, (
+                f'{{"timestamp":{{"sec":0,"nsec":{i}}},"body":"base","body_id":1,'
+                f'"valid":{valid},"mean_error_m":{1e-4 * i!r},"frame_number":{7 + i},'
+                f'"motive_time_s":{0.5 * i!r}}}').encode(), i)
+        w.finish()
+    pose = read_recording(p).pose("base")
+    np.testing.assert_array_equal(pose.position_m[:, 0], 0.1 * np.arange(10))
+    np.testing.assert_array_equal(pose.tracking_valid, np.arange(10) % 2 == 1)
+    np.testing.assert_array_equal(pose.frame_number, 7 + np.arange(10))
+    np.testing.assert_array_equal(pose.mean_error_m, 1e-4 * np.arange(10))
+
+
+def test_writer_output_takes_the_fixed_point_path(rec_path):
+    """Format 2 files decode through the bulk fixed-point path for every measured topic,
+    with the same values as json.loads of each message."""
+    from hsa_cli.recording.mcap_io import _fast_poses, _fast_servo_state, _fast_tracking
+
+    rec = read_recording(rec_path)
+    ch = rec._by_topic
+    pose = _fast_poses(ch["/mocap/platform/pose"].joined(), 300)
+    track = _fast_tracking(ch["/mocap/platform/tracking"].joined(), 300)
+    servo = _fast_servo_state(ch["/servo/state"].joined(), 60)
+    assert pose is not None and track is not None and servo is not None
+    msgs = rec.messages("/mocap/platform/tracking")
+    np.testing.assert_array_equal(track[0], [m["valid"] for m in msgs])
+    np.testing.assert_array_equal(track[1], [m["mean_error_m"] for m in msgs])
+    np.testing.assert_array_equal(track[2], [m["frame_number"] for m in msgs])
+    np.testing.assert_array_equal(track[3], [m["motive_time_s"] for m in msgs])
+    msgs = rec.messages("/servo/state")
+    np.testing.assert_array_equal(servo[0], [m["theta_deg"] + m["pulse_us"] for m in msgs])
+    np.testing.assert_array_equal(servo[1], [m["moving"] for m in msgs])
+    msgs = rec.messages("/mocap/platform/pose")
+    np.testing.assert_array_equal(pose, [[*m["pose"]["position"].values(),
+                                          *m["pose"]["orientation"].values()] for m in msgs])
