@@ -1,5 +1,8 @@
 """Forward kinematics theta -> position: vectorised samples/s against a per-sample loop.
 
+"vectorised" is the path `predict` uses (lengths -> position by the chord identity of
+kinematics.position_from_lengths); "via arc" goes through (kappa, phi, s) explicitly.
+
 Run: python bench/bench_kinematics.py [N]   (target: >= 5 million samples/s on one core)
 Pins BLAS to one thread so the figure is per core.
 """
@@ -17,7 +20,12 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from hsa_cli.kinematics import arc_from_lengths, lengths_from_angles, position_from_arc  # noqa: E402
+from hsa_cli.kinematics import (  # noqa: E402
+    arc_from_lengths,
+    lengths_from_angles,
+    position_from_arc,
+    position_from_lengths,
+)
 from hsa_cli.model import load_model  # noqa: E402
 
 
@@ -56,18 +64,26 @@ def main() -> None:
 
     def vectorised():
         L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
+        return position_from_lengths(L, model.d_mm)
+
+    def via_arc():  # the paper's chain step by step: lengths -> (kappa, phi, s) -> position
+        L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
         k, p, s = arc_from_lengths(L, model.d_mm)
         return position_from_arc(k, p, s)
 
     n_loop = min(n, 100_000)
     b0, b1 = model.beta0_mm_per_deg.tolist(), model.beta1_mm.tolist()
     t_vec = best_of(vectorised, 3)
+    t_arc = best_of(via_arc, 3)
     t_loop = best_of(lambda: per_sample(theta[:n_loop], b0, b1, model.d_mm), 1)
     ref = np.array(per_sample(theta[:1000], b0, b1, model.d_mm))
     assert np.allclose(vectorised()[:1000], ref, atol=1e-9), "vectorised and loop disagree"
+    assert np.allclose(via_arc()[:1000], ref, atol=1e-9), "arc path and loop disagree"
     vec_rate, loop_rate = n / t_vec, n_loop / t_loop
     print(f"forward kinematics theta -> position, {n:,} samples (loop: {n_loop:,})")
     print(f"  vectorised : {vec_rate / 1e6:8.2f} M samples/s  ({t_vec * 1e3:.0f} ms)")
+    print(f"  via arc    : {n / t_arc / 1e6:8.2f} M samples/s  ({t_arc * 1e3:.0f} ms)"
+          "  (lengths -> kappa, phi, s -> position)")
     print(f"  per-sample : {loop_rate / 1e6:8.2f} M samples/s  ({t_loop * 1e3:.0f} ms)")
     print(f"  ratio      : {vec_rate / loop_rate:8.1f} x")
     target = 5e6

@@ -117,6 +117,39 @@ def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float
     return kappa, phi, s
 
 
+def position_from_lengths(lengths_mm: np.ndarray, d_mm: float) -> np.ndarray:
+    """Platform centre in frame B, (N, 3) mm, straight from the four lengths.
+
+    The same point as ``position_from_arc(*arc_from_lengths(L, d))`` without any
+    trigonometry: the centre chord l_S leaves the origin at alpha/2 from z, and
+    sin(alpha/2) = kappa l_S / 2, cos(phi) = (a + b) / (sqrt(2) kappa d),
+    sin(phi) = (a - b) / (sqrt(2) kappa d), so
+    p = [l_S^2 (a + b), l_S^2 (a - b)] / (2 sqrt(2) d) and z = l_S sqrt(1 - (kappa l_S / 2)^2).
+    Exact at kappa = 0; the fast path for bulk forward kinematics.
+    """
+    L = _as_samples(lengths_mm, 4, "lengths_mm")
+    lA, lB, lC, lD = np.ascontiguousarray(L.T)
+    a = (lC - lA) / (lC + lA)
+    b = (lD - lB) / (lD + lB)
+    l_s = lA + lB
+    l_s += lC
+    l_s += lD
+    l_s *= 0.25
+    c = l_s * l_s
+    c *= 1.0 / (2.0 * np.sqrt(2.0) * d_mm)
+    out = np.empty((3, l_s.size))
+    np.multiply(c, a + b, out=out[0])
+    np.multiply(c, a - b, out=out[1])
+    u2 = a * a
+    u2 += b * b
+    u2 *= c * c * (2.0 / (l_s * l_s))  # (kappa l_S / 2)^2 = (a^2 + b^2) l_S^2 / (4 d^2)
+    np.subtract(1.0, u2, out=u2)
+    np.maximum(u2, 0.0, out=u2)  # chords no arc can span: the half circle, as elsewhere
+    np.sqrt(u2, out=u2)
+    np.multiply(l_s, u2, out=out[2])
+    return out.T
+
+
 def alpha_from_arc(kappa_per_mm: np.ndarray, s_mm: np.ndarray) -> np.ndarray:
     """Bending angle alpha = kappa * s, (N,) rad."""
     return np.asarray(kappa_per_mm, float) * np.asarray(s_mm, float)
@@ -215,7 +248,7 @@ def predict(theta_deg: np.ndarray, model: Model) -> Prediction:
     theta = _as_samples(theta_deg, 4, "theta_deg")
     lengths = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
     kappa, phi, s = arc_from_lengths(lengths, model.d_mm)
-    return Prediction(theta, lengths, kappa, phi, s, position_from_arc(kappa, phi, s),
+    return Prediction(theta, lengths, kappa, phi, s, position_from_lengths(lengths, model.d_mm),
                       alpha_from_arc(kappa, s))
 
 

@@ -265,3 +265,13 @@ def test_rotation_from_arc_is_rz_ry_rz():
         # the paper's T: third column is the platform normal (cos phi sin ks, ...)
         assert np.allclose(R[:, 2], [math.cos(phi) * math.sin(kap * s),
                                      math.sin(phi) * math.sin(kap * s), math.cos(kap * s)])
+
+
+def test_position_from_lengths_matches_the_arc_chain():
+    rng = np.random.default_rng(21)
+    L = rng.uniform(100, 160, (20_000, 4))
+    L[:10] = 123.0  # straight
+    via_arc = k.position_from_arc(*k.arc_from_lengths(L, D_MM))
+    direct = k.position_from_lengths(L, D_MM)
+    assert np.max(np.abs(direct - via_arc)) < 1e-9
+    assert np.array_equal(direct[0], [0.0, 0.0, 123.0])
