@@ -953,9 +953,9 @@ class RunnerSettings:
       summaries: a full sweep's recording shrinks ~5x and hsa fit --raw reads the same.
     batch_s: on a virtual clock (the simulated rig's FastClock, where waiting is free but
       every poll call costs), once a decision may come at any frame, frames are taken in
-      batches of this length; a decision is then seen up to batch_s late on the rig clock
-      (never different: it is made on the frames' own times). On the wall clock, polls
-      return as frames arrive, as before.
+      batches of this length (at most the record window: a settle decision inside a
+      batch then costs no rig time, see _batch_s). On the wall clock polls return as
+      frames arrive, as before.
     """
 
     speed_rpm: float | None = None
@@ -965,7 +965,7 @@ class RunnerSettings:
     mocap_timeout_s: float = 2.0
     max_consecutive_bad: int = 5
     log_frames: str = "all"
-    batch_s: float = 0.05
+    batch_s: float = 0.25
 
     def __post_init__(self) -> None:
         if self.log_frames not in LOG_FRAMES:
@@ -1139,6 +1139,14 @@ class SweepRunner:
             return self._poll(0.0)
         return self._poll(wait)
 
+    def _batch_s(self) -> float:
+        """How long to gather frames once any frame may decide. A settle decision inside
+        a batch costs nothing as long as the batch is no longer than the record window:
+        the record window's end (a known time, waited for exactly) is later than the
+        batch. Only a fault (lost tracking) may then be seen up to one batch late on the
+        rig clock; never a different decision (decisions use the frames' own times)."""
+        return min(self.settings.batch_s, self.settle.record_window_s)
+
     def _on_move_tick(self, t_s: float) -> None:
         """Called by the servo layer while a host-stepped move blocks (every step, 50 Hz):
         take the frames that arrived, log servo state when due, and notice a silent stream
@@ -1192,12 +1200,11 @@ class SweepRunner:
             self.servos.check_errors()
             det = SettleDetector(self.settle, self.base_body, self.platform_body, t_still)
             self._last_frame_t = t_still
-            batch = st.batch_s
             while True:
                 # Nothing can be decided before next_decision_s (e.g. the first settle
                 # window, the end of the record window): wait for it in one go.
                 now = self.clock.now()
-                t_next = min(max(det.next_decision_s(), now + batch), now + 0.5)
+                t_next = min(max(det.next_decision_s(), now + self._batch_s()), now + 0.5)
                 out = det.feed_many(self._frames_until(t_next))
                 if out is not None:
                     self._servo_sample()
