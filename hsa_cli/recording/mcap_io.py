@@ -24,6 +24,7 @@ import threading
 import time
 import zlib
 from collections.abc import Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import cache
@@ -706,6 +707,13 @@ class _Channel:
             parts.append(b"\n".join([buf[a:b] for a, b in spans]))
         return b"".join(parts)
 
+    def newlines(self) -> np.ndarray:
+        """Offsets (count,) of the b'\\n' before each body in ``joined()``."""
+        if not self.segs:
+            return np.zeros(0, np.int64)
+        size = np.concatenate([e - s for _b, s, e, _t in self.segs]).astype(np.int64) + 1
+        return np.cumsum(size) - size
+
 
 # ---------------------------------------------------------------------------------------
 # Bulk decoding
@@ -797,18 +805,22 @@ def _nine_digits(a: np.ndarray, pos: np.ndarray) -> np.ndarray | None:
     return out
 
 
-def _fixed_numbers(a: np.ndarray, n: int, k: int
+def _fixed_numbers(a: np.ndarray, n: int, k: int, nl: np.ndarray | None = None
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The k fixed-point numbers of each of n newline-separated messages in ``a`` (uint8).
 
     Returns (values (n, k), start (n, k) offset of each number's first byte, dot (n, k)
     offset of its '.'), or None when the text does not have exactly k such numbers per
-    message. Works a byte column at a time (1-D gathers), never on (count, width) blocks.
+    message. ``nl``: the messages' newline offsets when known (``_Channel.newlines``).
+    Works a byte column at a time (1-D gathers), never on (count, width) blocks.
     """
     dots = np.flatnonzero(a == 46)
     if dots.size != n * k or n == 0:
         return None
-    nl = np.flatnonzero(a == 10)
+    if nl is None:
+        nl = np.flatnonzero(a == 10)
+    elif nl.size != n or int(nl[-1]) >= a.size or not np.all(a[nl] == 10):
+        return None
     if nl.size != n or dots[0] < nl[0] or np.any(np.diff(np.searchsorted(dots, nl)) != k):
         return None
     if dots[0] < _INT_MAX + 1 or dots[-1] + _FIX_DIGITS + 1 >= a.size:
@@ -821,18 +833,19 @@ def _fixed_numbers(a: np.ndarray, n: int, k: int
         return None
     intpart = np.zeros(dots.size, np.int64)
     width = np.zeros(dots.size, np.int64)
-    alive = np.ones(dots.size, bool)
+    idx = np.arange(dots.size)  # numbers whose integer part may go on further left
     for j in range(_INT_MAX + 1):
-        c = a[dots - 1 - j]
-        alive &= _DIGIT[c]
-        if not alive.any():
+        c = a[dots[idx] - 1 - j]
+        more = _DIGIT[c]
+        if j == 0 and not more.all():
+            return None  # a '.' without a digit before it
+        idx, c = idx[more], c[more]
+        if idx.size == 0:
             break
         if j == _INT_MAX:
             return None  # more integer digits than we look at
-        intpart += np.where(alive, (c.astype(np.int64) - 48) * _P10[j], 0)
-        width += alive
-    if np.any(width == 0):
-        return None
+        intpart[idx] += (c.astype(np.int64) - 48) * _P10[j]
+        width[idx] += 1
     neg = a[dots - 1 - width] == 45  # '-'
     start = dots - width - neg
     val = (intpart * 10**_FIX_DIGITS + frac).astype(np.float64) / 1e9
@@ -897,10 +910,10 @@ _POSE_GAPS = (b'"position":{"x":', b',"y":', b',"z":', b'},"orientation":{"x":',
               b',"z":', b',"w":')
 
 
-def _fast_poses(joined: bytes, n: int) -> np.ndarray | None:
+def _fast_poses(joined: bytes, n: int, nl: np.ndarray | None = None) -> np.ndarray | None:
     """(n, 7) position + quaternion from format-2 PoseInFrame bodies, or None."""
     a = np.frombuffer(joined, np.uint8)
-    got = _fixed_numbers(a, n, 7)
+    got = _fixed_numbers(a, n, 7, nl)
     if got is None:
         return None
     val, start, dot = got
@@ -909,10 +922,11 @@ def _fast_poses(joined: bytes, n: int) -> np.ndarray | None:
     return val
 
 
-def _fast_tracking(joined: bytes, n: int) -> tuple[np.ndarray, ...] | None:
+def _fast_tracking(joined: bytes, n: int, nl: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, ...] | None:
     """valid, mean_error_m, frame_number, motive_time_s from format-2 hsa.Tracking."""
     a = np.frombuffer(joined, np.uint8)
-    got = _fixed_numbers(a, n, 2)
+    got = _fixed_numbers(a, n, 2, nl)
     if got is None:
         return None
     val, start, dot = got
@@ -937,10 +951,11 @@ def _fast_tracking(joined: bytes, n: int) -> tuple[np.ndarray, ...] | None:
 _SERVO_GAPS = (b'"theta_deg":[', b",", b",", b",", b'],"pulse_us":[', b",", b",", b",")
 
 
-def _fast_servo_state(joined: bytes, n: int) -> tuple[np.ndarray, np.ndarray] | None:
+def _fast_servo_state(joined: bytes, n: int, nl: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
     """(n, 8) theta + pulse and moving (n,) from format-2 hsa.ServoState bodies."""
     a = np.frombuffer(joined, np.uint8)
-    got = _fixed_numbers(a, n, 8)
+    got = _fixed_numbers(a, n, 8, nl)
     if got is None:
         return None
     val, start, dot = got
@@ -964,7 +979,7 @@ def _decode_poses(ch: _Channel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if n == 0:
         return np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool)
     joined = ch.joined()
-    arr = _fast_poses(joined, n)
+    arr = _fast_poses(joined, n, ch.newlines())
     if arr is not None:
         return arr[:, :3], arr[:, 3:], np.ones(n, bool)  # fixed point: always finite
     # one regex pass over all bodies (fixed key order: this writer's, and Foxglove's own);
@@ -992,7 +1007,7 @@ def _decode_tracking(ch: _Channel) -> tuple[np.ndarray, ...]:
     """valid (N,) bool, mean_error_m (N,), frame_number (N,) int64, motive_time_s (N,)."""
     n = ch.count
     joined = ch.joined() if n else b""
-    fast = _fast_tracking(joined, n) if n else None
+    fast = _fast_tracking(joined, n, ch.newlines()) if n else None
     if fast is not None:
         return fast
     caps = _TRACK_RE.findall(joined) if n else []
@@ -1144,17 +1159,24 @@ class Recording:
             return self._pose_cache[name]
         ch = self._pose_channel(name)
         t_ns = ch.times_ns()
-        pos, quat, ok = self._decoded_poses(name, ch)
+        tch = self._by_topic.get(tracking_topic(name))
+        tracking = None
+        if tch is not None and tch.count:
+            # the tracking decode on a second thread: numpy's loops release the GIL
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                tracking = pool.submit(_decode_tracking, tch)
+                pos, quat, ok = self._decoded_poses(name, ch)
+        else:
+            pos, quat, ok = self._decoded_poses(name, ch)
         self._posq_cache.pop(name, None)  # from now on kept in the PoseArrays
         n = ch.count
         valid = ok.copy()
         err = np.full(n, np.nan)
         fnum = np.full(n, -1, np.int64)
         motive = np.full(n, np.nan)
-        tch = self._by_topic.get(tracking_topic(name))
-        if tch is not None and tch.count:
+        if tch is not None and tracking is not None:
             tt_ns = tch.times_ns()
-            tv, terr, tf, tm = _decode_tracking(tch)
+            tv, terr, tf, tm = tracking.result()
             if tt_ns.shape == t_ns.shape and np.array_equal(tt_ns, t_ns):
                 idx = np.arange(n)
                 have = np.ones(n, bool)
@@ -1182,7 +1204,7 @@ class Recording:
         n = ch.count
         t_s = ch.times_ns() * 1e-9
         joined = ch.joined()
-        fast = None if targets else _fast_servo_state(joined, n)
+        fast = None if targets else _fast_servo_state(joined, n, ch.newlines())
         if fast is not None:
             return ServoArrays(t_s, fast[0][:, :4], fast[0][:, 4:], fast[1],
                                np.full(n, np.nan))
@@ -1456,15 +1478,23 @@ def read_recording(path: str | Path) -> Recording:
                              "written by hsa log, sweep or play)")
     st = _State()
     library = ""
-    pending: tuple[bytes, list[tuple[int, np.ndarray]]] | None = None
+    # Chunks are decompressed (and CRC-checked) on a small thread pool -- zstd and crc32
+    # release the GIL -- and their records taken in file order by drain(), before any
+    # top-level schema/channel/message record and at the end.
+    pool = ThreadPoolExecutor(max_workers=2)
+    queue: list[tuple[Future[bytes], list[tuple[int, np.ndarray]]]] = []
+    pending: list[tuple[int, np.ndarray]] | None = None  # the last chunk's indexes
 
-    def finish(chunk: tuple[bytes, list[tuple[int, np.ndarray]]]) -> None:
-        try:
-            st.chunk(*chunk)
-        except _Bad:
-            st.chunks_skipped += 1
-        else:
-            st.chunks += 1
+    def drain() -> None:
+        for fut, index in queue:
+            try:
+                raw = fut.result()
+                st.chunk(raw, index)
+            except (_Bad, struct.error, UnicodeDecodeError):
+                st.chunks_skipped += 1
+            else:
+                st.chunks += 1
+        queue.clear()
     off = 8
     size = len(buf)
     finished = False
@@ -1487,19 +1517,17 @@ def read_recording(path: str | Path) -> Recording:
                 cid, nbytes = struct.unpack_from("<HI", buf, body)
                 if 6 + nbytes <= length and nbytes % 16 == 0:
                     pairs = np.frombuffer(buf, "<u8", nbytes // 8, body + 6).reshape(-1, 2)
-                    pending[1].append((cid, pairs))
+                    pending.append((cid, pairs))
             off = end
             continue
-        if pending is not None:
-            finish(pending)
-            pending = None
+        pending = None
         try:
             if op == OP_CHUNK:
-                try:
-                    pending = (_decompress_chunk(buf, body, end), [])
-                except _Bad:  # corrupt chunk: skip it, the records after it may be fine
-                    st.chunks_skipped += 1
+                # a corrupt chunk is skipped in drain(); the records after it may be fine
+                pending = []
+                queue.append((pool.submit(_decompress_chunk, buf, body, end), pending))
             elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):  # unchunked file
+                drain()
                 st.records(buf[off:end], 0, end - off)
             elif op == OP_METADATA:
                 name, o = _str(buf, body, end)
@@ -1526,8 +1554,8 @@ def read_recording(path: str | Path) -> Recording:
             reason = f"corrupt record (opcode 0x{op:02x}) at byte {off}: {exc}"
             break
         off = end
-    if pending is not None:
-        finish(pending)
+    drain()
+    pool.shutdown()
     if off <= 8 and not finished:
         raise RecordingError(f"{p}: MCAP magic but no readable records ({reason})")
     recovered = None
