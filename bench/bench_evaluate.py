@@ -24,6 +24,7 @@ from hsa_cli.cli import evaluate as cli_eval
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import Model, load_rig
 from hsa_cli.recording import RecordingWriter, read_recording
+from hsa_cli.recording.mcap_io import RECORDING_FORMAT
 
 TARGET_S = 5.0
 MOCAP_HZ = 120.0
@@ -77,7 +78,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "hsa-bench")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
-    path = args.cache / f"evaluate_{int(args.seconds)}s_120hz.mcap"
+    # the format version in the name: a cached file from an older writer is not reused
+    path = args.cache / f"evaluate_{int(args.seconds)}s_120hz_v{RECORDING_FORMAT}.mcap"
     if args.rebuild or not path.exists():
         build(path, args.seconds)
 

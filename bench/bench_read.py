@@ -30,6 +30,7 @@ from mcap.reader import make_reader
 
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording import RecordingWriter, read_recording
+from hsa_cli.recording.mcap_io import RECORDING_FORMAT
 from hsa_cli.sim.clock import FastClock
 
 
@@ -85,7 +86,7 @@ def main() -> None:
     ap.add_argument("--rewrite", action="store_true", help="rewrite the cached file")
     ap.add_argument("--path", default=None, help="where to cache the recording")
     args = ap.parse_args()
-    path = Path(args.path or f"/tmp/hsa_bench_read_{args.frames}.mcap")
+    path = Path(args.path or f"/tmp/hsa_bench_read_{args.frames}_v{RECORDING_FORMAT}.mcap")
     if args.rewrite or not path.exists():
         t = time.perf_counter()
         write(path, args.frames)
