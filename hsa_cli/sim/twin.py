@@ -764,6 +764,8 @@ class MocapModel:
         self._err_m = cfg.mean_error_mm / 1000.0
         self._cache_version = -1
         self._plat_world = self.base_world
+        self._identity_p_body = (self.t_p_body_mm == (0.0, 0.0, 0.0)
+                                 and self.q_p_body == (0.0, 0.0, 0.0, 1.0))
 
     def _to_world(self, pos_mm, quat, t_body_mm, q_body):
         """World pose (m, quat) of a body whose frame is (t_body, q_body) in a model frame
@@ -791,7 +793,14 @@ class MocapModel:
         """Noise-free world poses (position m, quat xyzw) of the base and platform bodies."""
         if twin.pose_version != self._cache_version:
             pos, q = twin.pose_in_base()
-            self._plat_world = self._to_world(pos, q, self.t_p_body_mm, self.q_p_body)
+            if self._identity_p_body:
+                # the body is frame P itself: only B -> world (bitwise what _to_world gives)
+                pw = quat_rotate(self.q_wb, pos)
+                t = self.t_wb_mm
+                self._plat_world = (((t[0] + pw[0]) / 1000.0, (t[1] + pw[1]) / 1000.0,
+                                     (t[2] + pw[2]) / 1000.0), quat_mul(self.q_wb, q))
+            else:
+                self._plat_world = self._to_world(pos, q, self.t_p_body_mm, self.q_p_body)
             self._cache_version = twin.pose_version
         return self.base_world, self._plat_world
 
@@ -828,7 +837,8 @@ class MocapModel:
 
     def sample(self, frame_index: int, twin: Twin) -> tuple[BodyPose, BodyPose] | None:
         """The two body samples of frame ``frame_index`` (None when the frame is dropped)."""
-        row = self._row(frame_index)
+        i = frame_index - self._block_start
+        row = self._block[i] if 0 <= i < self._BLOCK else self._row(frame_index)
         # Occlusion episodes advance even on dropped frames (they are physical).
         unt = self._untracked
         for i in (0, 1):
