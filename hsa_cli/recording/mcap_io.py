@@ -105,8 +105,9 @@ def _stamp(t_ns: int) -> str:
 
 def _time_ns(time_s: float) -> int:
     t = float(time_s)
-    if not math.isfinite(t) or t < 0:
-        raise RecordingError(f"message time {time_s!r} s, expected a finite epoch time >= 0")
+    if not math.isfinite(t) or t < 0 or t >= _T_MAX:
+        raise RecordingError(f"message time {time_s!r} s, expected a finite epoch time >= 0 "
+                             "(and before the year 2262)")
     return round(t * 1e9)
 
 

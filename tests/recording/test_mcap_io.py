@@ -458,3 +458,14 @@ def test_writer_output_takes_the_fixed_point_path(rec_path):
     msgs = rec.messages("/mocap/platform/pose")
     np.testing.assert_array_equal(pose, [[*m["pose"]["position"].values(),
                                           *m["pose"]["orientation"].values()] for m in msgs])
+
+
+@pytest.mark.parametrize("t_s", [math.nan, -1.0, math.inf, 1e10])
+def test_bad_message_time_is_one_line_error(tmp_path, t_s):
+    with RecordingWriter(tmp_path / "t.mcap", background_flush=False) as w:
+        with pytest.raises(RecordingError, match="expected a finite epoch time"):
+            w.write_mocap_frame(_frame(0, t_s))
+        with pytest.raises(RecordingError, match="expected a finite epoch time"):
+            w.write_servo_state(t_s, [0, 0, 0, 0], [1500] * 4, False)
+        w.write_mocap_frame(_frame(1, 1.0))  # the writer is still usable
+    assert len(read_recording(tmp_path / "t.mcap").pose("base")) == 1
