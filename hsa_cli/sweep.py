@@ -667,6 +667,11 @@ class SettleDetector:
         window, time-out or lost tracking)."""
         if self.phase == "recording":
             t = self.t_settled_s + self.s.record_window_s  # type: ignore[operator]
+            n = len(self._t)
+            if n >= 2:
+                # the end is the first frame at or after t; when rounding put t just
+                # before that frame's stamp, it is the next frame (one spacing on)
+                t = max(t, float(self._t[-1] + (self._t[-1] - self._t[-2])))
         else:
             t = min(self._t_from + self.s.window_s - 1e-9, self.t_still_s + self.s.max_dwell_s)
         return min(t, min(self._last_valid) + self.s.lost_tracking_s)
@@ -1204,7 +1209,11 @@ class SweepRunner:
                 # Nothing can be decided before next_decision_s (e.g. the first settle
                 # window, the end of the record window): wait for it in one go.
                 now = self.clock.now()
-                t_next = min(max(det.next_decision_s(), now + self._batch_s()), now + 0.5)
+                if det.phase == "recording":  # its end is a known frame: wait exactly
+                    t_next = min(det.next_decision_s(), now + 0.5)
+                else:
+                    t_next = min(max(det.next_decision_s(), now + self._batch_s()),
+                                 now + 0.5)
                 out = det.feed_many(self._frames_until(t_next))
                 if out is not None:
                     self._servo_sample()

@@ -927,3 +927,23 @@ def test_sim_host_stepped_slow_moves_log_servo_state_at_50_hz_and_keep_mocap(tmp
         during = poses[(poses > t0) & (poses < t1)]
         assert len(during) >= 0.9 * 30 * (t1 - t0)  # 30 Hz mocap kept flowing
     assert len(poses) == sim.mocap.stats.frames
+
+
+def test_sim_batching_changes_no_decision_and_no_rig_time(tmp_path):
+    # Batches of up to the record window against 10 ms ones: the same states settle at
+    # the same frames, so the summaries (times included) are identical.
+    plan = plan_sweep(grid_from_range(0, 180, 180), "gray")  # 16 states, 180 deg moves
+    runs = []
+    for batch_s in (0.2, 0.01):
+        rig, clock, sim, servos = _sim(seed=4)
+        with RecordingWriter(tmp_path / f"b{batch_s}.mcap", rig=rig, simulated=True,
+                             clock=clock) as w:
+            runs.append(SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w,
+                                    clock=clock, base_body=rig.base_body,
+                                    platform_body=rig.platform_body, settle=SIM_SETTLE,
+                                    settings=RunnerSettings(batch_s=batch_s)).run())
+    a, b = (r.summaries for r in runs)
+    assert len(a) == 16 and all(s["status"] == "settled" for s in a)
+    assert [(s["t_settled_s"], s["t_end_s"], s["n_samples"]) for s in a] == \
+        [(s["t_settled_s"], s["t_end_s"], s["n_samples"]) for s in b]
+    assert runs[0].t_end_s == runs[1].t_end_s
