@@ -219,12 +219,14 @@ def test_messages_validate_against_foxglove_and_own_schemas(rec_path):
     rec = read_recording(rec_path)
     checked = set()
     for ti in rec.topics():
-        own = schema(ti.schema_name)
+        # validators built once per topic (jsonschema.validate re-checks the schema per call)
+        own = jsonschema.Draft7Validator(schema(ti.schema_name))
         official = OFFICIAL.get(ti.schema_name)
+        strict = jsonschema.Draft7Validator(_strict(official)) if official else None
         for msg in rec.messages(ti.topic):
-            jsonschema.validate(msg, own)
-            if official is not None:
-                jsonschema.validate(msg, _strict(official))
+            own.validate(msg)
+            if strict is not None:
+                strict.validate(msg)
         checked.add(ti.schema_name)
     assert checked == set(SCHEMA_NAMES) - {"foxglove.FrameTransform"}  # format 1's /tf
     tf = rec.messages("/tf")
