@@ -6,7 +6,8 @@
 * hsa: ``RecordingWriter.write_mocap_frame`` with a FastClock (so chunks close every 0.5 s
   of simulated time, as in a simulated sweep), plus a 50 Hz ``write_servo_state``.
 
-Both files are checked by reading them back with the mcap library's own reader.
+Both files are checked by reading them back with the mcap library's own reader. Also
+times ``write_sweep_state`` (schema validation included) against ``jsonschema.validate``.
 Prints us per frame, frames per second and the ratio (target: <= 12 us per frame).
 Run: python bench/bench_write.py [--frames N]
 """
@@ -96,6 +97,29 @@ def ours(path: Path, fr: list[MocapFrame]) -> float:
     return time.perf_counter() - t
 
 
+def sweep_states(d: Path) -> tuple[float, float]:
+    """ms per write_sweep_state (cached validator) and per jsonschema.validate (what the
+    writer did before: it re-checks the schema on every call)."""
+    import jsonschema
+
+    from hsa_cli.recording import PoseArrays, sweep_state_summary
+    from hsa_cli.recording.mcap_io import _clean, schema
+
+    n = 60
+    p = PoseArrays(T0 + np.arange(n) / 120, np.zeros(n), np.arange(n), np.full((n, 3), 0.1),
+                   np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.ones(n, bool), np.zeros(n))
+    st = sweep_state_summary(1, [90.0] * 4, p, p, t_start_s=T0, t_end_s=T0 + 1)
+    with RecordingWriter(d / "states.mcap", background_flush=False) as w:
+        t = time.perf_counter()
+        for _ in range(200):
+            w.write_sweep_state(st)
+        ours = (time.perf_counter() - t) / 200
+    t = time.perf_counter()
+    for _ in range(20):
+        jsonschema.validate(_clean(dict(st)), schema("hsa.SweepState"))
+    return ours * 1e3, (time.perf_counter() - t) / 20 * 1e3
+
+
 def count(path: Path) -> int:
     with open(path, "rb") as fh:
         return sum(1 for _ in make_reader(fh).iter_messages())
@@ -112,6 +136,7 @@ def main() -> None:
         t_ours = ours(po, fr)
         n_base, n_ours = count(pb), count(po)
         sb, so = pb.stat().st_size, po.stat().st_size
+        ms_state, ms_validate = sweep_states(Path(d))
     n = args.frames
     print(f"two-body mocap frames: {n:,}")
     print(f"mcap Writer + json.dumps: {t_base:7.2f} s  {t_base / n * 1e6:6.1f} us/frame  "
@@ -120,6 +145,8 @@ def main() -> None:
           f"({n_ours:,} messages incl. servo state, {so / 1e6:.1f} MB)")
     print(f"ratio: {t_base / t_ours:.1f}x faster; {t_ours / n * 1e6 / TARGET_US:.2f} of the "
           f"{TARGET_US:g} us/frame target")
+    print(f"write_sweep_state: {ms_state:.2f} ms per state (jsonschema.validate alone, as "
+          f"before: {ms_validate:.2f} ms)")
 
 
 if __name__ == "__main__":
