@@ -46,6 +46,12 @@ class RigHandle:
         self._closed = False
 
     @property
+    def seed(self) -> int | None:
+        """The simulated rig's effective seed (from --seed or its sim config), else None:
+        recordings carry it so a simulated run can be reproduced."""
+        return None if self.sim is None else int(self.sim.config.seed)
+
+    @property
     def simulated(self) -> bool:
         """True when any part of the rig is simulated (recordings say so)."""
         return self.sim is not None or self.emulator is not None

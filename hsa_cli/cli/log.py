@@ -130,7 +130,8 @@ def register(app: typer.Typer) -> None:
             source = f"mocap={mocap}" + (f" port={port}" if port else "")
             result = run_log(out, handle.mocap, handle.clock, rig, servos=handle.servos,
                              duration_s=duration, servo_rate_hz=servo_rate_hz,
-                             simulated=handle.simulated, seed=seed, source=source,
+                             simulated=handle.simulated,
+                             seed=seed if seed is not None else handle.seed, source=source,
                              live=not json_out)
         if json_out:
             print_json(result)

@@ -150,7 +150,8 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
     stats = getattr(mocap, "stats", None)
     dropped0 = getattr(stats, "dropped_frames", 0)
     t_start = clock.now()
-    with RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated, seed=seed,
+    with RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated,
+                         seed=seed if seed is not None else handle.seed,
                          speed_rpm=speed_rpm, clock=clock) as writer:
         log = _Logger(writer, servos, mocap, clock, servo_hz)
         try:

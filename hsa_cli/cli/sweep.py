@@ -278,7 +278,8 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
 
     try:
         with RecordingWriter(out, rig=rig, metadata=metadata,
-                             simulated=bool(getattr(handle, "simulated", False)), seed=seed,
+                             simulated=bool(getattr(handle, "simulated", False)),
+                             seed=seed if seed is not None else getattr(handle, "seed", None),
                              speed_rpm=settings.speed_rpm, clock=clock) as writer, \
                 RichProgress(plan, show_progress) as progress:
             runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
