@@ -20,6 +20,22 @@ ModelOpt = Annotated[
     typer.Option("--model", "-m", help="Model TOML (default: ./configs/model.toml if present, "
                  "else the built-in uncoupled model).", show_default=False),
 ]
+# The rig back-ends of the commands that drive the platform and watch it (sweep, play).
+RigFlagOpt = Annotated[
+    str | None,
+    typer.Option("--rig", help="'sim': the simulated rig (servos and motion capture of one "
+                 "twin, on a fast virtual clock).", show_default=False),
+]
+PortOpt = Annotated[
+    str | None,
+    typer.Option("--port", help="Maestro serial port: a device path, a pyserial URL, or 'sim'.",
+                 show_default=False),
+]
+MocapOpt = Annotated[
+    str | None,
+    typer.Option("--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.",
+                 show_default=False),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")
 ]

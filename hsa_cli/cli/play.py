@@ -22,7 +22,16 @@ import numpy as np
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, err_console, print_json
+from hsa_cli.cli.common import (
+    ConfigOpt,
+    JsonOpt,
+    MocapOpt,
+    PortOpt,
+    RigFlagOpt,
+    console,
+    err_console,
+    print_json,
+)
 from hsa_cli.errors import HardwareError, InputError, MocapError
 from hsa_cli.evaluation import speed_label
 from hsa_cli.model import Rig, load_rig
@@ -208,15 +217,9 @@ def play_command(
         "RUN_<speed>rpm.mcap per speed; a folder (a path without .mcap) gives "
         "FOLDER/<trajectory>_<speed>rpm.mcap.",
         show_default=False)],
-    rig_flag: Annotated[str | None, typer.Option(
-        "--rig", help="'sim': the simulated rig (servos and motion capture of one twin, on "
-        "a fast virtual clock).", show_default=False)] = None,
-    port: Annotated[str | None, typer.Option(
-        "--port", help="Maestro serial port: a device path, a pyserial URL, or 'sim'.",
-        show_default=False)] = None,
-    mocap: Annotated[str | None, typer.Option(
-        "--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.",
-        show_default=False)] = None,
+    rig_flag: RigFlagOpt = None,
+    port: PortOpt = None,
+    mocap: MocapOpt = None,
     speed_rpm: Annotated[float | None, typer.Option(
         "--speed-rpm", help=f"Servo speed limit, rpm of the shaft (default "
         f"{DEFAULT_SPEED_RPM:g}).", show_default=False)] = None,

@@ -29,7 +29,16 @@ from rich.progress import (
 from rich.table import Table
 
 from hsa_cli.backends import open_rig
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, err_console, print_json
+from hsa_cli.cli.common import (
+    ConfigOpt,
+    JsonOpt,
+    MocapOpt,
+    PortOpt,
+    RigFlagOpt,
+    console,
+    err_console,
+    print_json,
+)
 from hsa_cli.errors import InputError
 from hsa_cli.model import load_rig
 from hsa_cli.sweep import (
@@ -304,15 +313,9 @@ def register(app: typer.Typer) -> None:
             "--out", "-o", help="Output recording (.mcap). Written as the sweep runs, flushed "
             "after every state, so an interrupted sweep keeps every completed state.",
             show_default=False)] = None,
-        rig_flag: Annotated[str | None, typer.Option(
-            "--rig", help="'sim': the simulated rig (servos and motion capture of one twin, "
-            "on a fast virtual clock).", show_default=False)] = None,
-        port: Annotated[str | None, typer.Option(
-            "--port", help="Maestro serial port: a device path, a pyserial URL, or 'sim'.",
-            show_default=False)] = None,
-        mocap: Annotated[str | None, typer.Option(
-            "--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.",
-            show_default=False)] = None,
+        rig_flag: RigFlagOpt = None,
+        port: PortOpt = None,
+        mocap: MocapOpt = None,
         config: ConfigOpt = None,
         min_deg: Annotated[float, typer.Option(
             "--min", help="Lowest servo angle of the grid, deg (every servo).")] = 0.0,
