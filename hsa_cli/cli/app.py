@@ -44,7 +44,10 @@ class HsaGroup(TyperGroup):
     """Turns HsaError into a one-line message and exit code; keeps workflow order in help."""
 
     def list_commands(self, ctx: typer.Context) -> list[str]:
-        return list(self.commands)
+        # typer adds sub-apps (fit, sim, export, import) after plain commands: restore the
+        # workflow order of COMMAND_MODULES.
+        order = [m.rstrip("_") for m in COMMAND_MODULES]
+        return sorted(self.commands, key=lambda n: order.index(n) if n in order else len(order))
 
     def invoke(self, ctx: typer.Context):  # type: ignore[override]
         try:
