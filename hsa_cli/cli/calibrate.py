@@ -37,7 +37,7 @@ from hsa_cli.calibration import (
     write_rig_calibration,
 )
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
-from hsa_cli.errors import HsaError, InputError, NotBuiltError
+from hsa_cli.errors import HsaError, InputError
 from hsa_cli.model import HSA_NAMES, Rig, load_rig
 from hsa_cli.sim.clock import Clock, RealClock
 
@@ -208,13 +208,8 @@ def sim_reference(rig: Rig, port: str | None) -> tuple[Any, Reference, Any, Cloc
     if port not in (None, "sim"):
         raise InputError(f"--reference sim reads the simulated rig's true shaft angles, so "
                          f"--port must be 'sim' or left out, not {port!r}")
-    try:
-        from hsa_cli.backends import open_rig
-        from hsa_cli.sim.rig import SimRig  # noqa: F401  (the reference needs the twin)
-    except ImportError as exc:
-        raise NotBuiltError("--reference sim needs the simulated rig (hsa_cli/sim/rig.py and "
-                            f"hsa_cli/backends.py), which is not available ({exc}); use the "
-                            "keys or --point") from None
+    from hsa_cli.backends import open_rig
+
     handle = open_rig(port="sim", rig_flag="sim", rig=rig, need_mocap=False)
     sim = handle.sim
     return handle.servos, sim.true_shaft_angle_deg, handle, handle.clock

@@ -20,19 +20,13 @@ from rich.table import Table
 
 from hsa_cli import evaluation as ev
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, err_console, print_json
-from hsa_cli.errors import ConfigError, HsaError, InputError, NotBuiltError, RecordingError
+from hsa_cli.errors import ConfigError, HsaError, InputError, RecordingError
 from hsa_cli.model import HSA_NAMES, Model, Rig, load_model, load_rig
 
 
 def _read_recording(path: Path) -> Any:
-    try:
-        from hsa_cli.recording import read_recording
-    except ImportError:
-        try:
-            from hsa_cli.recording.mcap_io import read_recording
-        except ImportError:
-            raise NotBuiltError("reading recordings (hsa_cli.recording) is not built yet") \
-                from None
+    from hsa_cli.recording import read_recording
+
     return read_recording(path)
 
 

@@ -19,16 +19,12 @@ from rich.live import Live
 from rich.table import Table
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
-from hsa_cli.errors import InputError, NotBuiltError
+from hsa_cli.errors import InputError
 
 
 def _open(port: str | None, mocap: str, rig: Any, fast: bool, seed: int | None) -> Any:
-    try:
-        from hsa_cli.backends import open_rig
-    except ModuleNotFoundError as exc:
-        if exc.name != "hsa_cli.backends":
-            raise
-        raise NotBuiltError("opening the rig (hsa_cli.backends) is not built yet") from None
+    from hsa_cli.backends import open_rig
+
     return open_rig(port=port, mocap=mocap, rig=rig, real_time=not fast, seed=seed,
                     need_servos=False, need_mocap=True)
 

@@ -256,13 +256,8 @@ def play_command(
             raise InputError(f"{p}: is a directory, expected an .mcap file path")
     if out.suffix == ".mcap" and not out.parent.is_dir():
         raise InputError(f"--out {out}: folder {out.parent} does not exist")
-    try:
-        from hsa_cli.backends import open_rig
-    except ImportError:
-        from hsa_cli.errors import NotBuiltError
+    from hsa_cli.backends import open_rig
 
-        raise NotBuiltError("hsa play needs the rig back-ends (hsa_cli.backends), which are "
-                            "not built yet") from None
     runs = []
     with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
                   sim_config=sim_config) as handle:

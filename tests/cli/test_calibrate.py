@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import builtins
 import json
 from pathlib import Path
 
@@ -138,18 +137,6 @@ def test_reference_points_recover_true_calibration():
         assert np.allclose(angles, [0, 90, 150], atol=0.125 / abs(true_slope[ch]) + 1e-9)
 
 
-def test_reference_sim_not_built_says_so(monkeypatch):
-    real_import = builtins.__import__
-
-    def no_backends(name, *args, **kwargs):
-        if name in ("hsa_cli.backends", "hsa_cli.sim.rig"):
-            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_backends)
-    result = runner.invoke(app, ["calibrate", "--reference", "sim"])
-    assert result.exit_code == 3
-    assert "--reference sim needs the simulated rig" in result.output
 
 
 def test_reference_sim_refuses_hardware_port():
