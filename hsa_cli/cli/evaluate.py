@@ -8,8 +8,6 @@ and reports estimated - observed statistics side by side; see docs/evaluation.md
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -20,6 +18,7 @@ from rich.table import Table
 
 from hsa_cli import evaluation as ev
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, err_console, print_json
+from hsa_cli.cli.files import atomic_text_file
 from hsa_cli.errors import ConfigError, HsaError, InputError, RecordingError
 from hsa_cli.model import HSA_NAMES, Model, Rig, load_model, load_rig
 
@@ -197,27 +196,15 @@ def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str]) -> No
     """Per-sample errors (evaluation.error_columns) plus the recording's file name; written
     to a temp file and renamed. Empty cells where phi was not evaluated."""
     names, table = ev.error_columns(result)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise InputError(f"--csv {path}: directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(",".join(["recording", *names[1:]]) + "\n")
-            src = np.asarray(sources, dtype=object)[result.samples.source]
-            body = np.char.mod("%.9g", table[:, 1:])
-            # epoch seconds need microseconds, far beyond 9 significant digits
-            body[:, 0] = np.char.mod("%.6f", table[:, 1])
-            body[np.isnan(table[:, 1:])] = ""
-            rows = np.column_stack([src.astype(str), body])
-            fh.writelines(",".join(r) + "\n" for r in rows.tolist())
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise InputError(f"--csv {path}: cannot write ({exc.strerror or exc})") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_text_file(path, f"--csv {path}", newline="") as fh:
+        fh.write(",".join(["recording", *names[1:]]) + "\n")
+        src = np.asarray(sources, dtype=object)[result.samples.source]
+        body = np.char.mod("%.9g", table[:, 1:])
+        # epoch seconds need microseconds, far beyond 9 significant digits
+        body[:, 0] = np.char.mod("%.6f", table[:, 1])
+        body[np.isnan(table[:, 1:])] = ""
+        rows = np.column_stack([src.astype(str), body])
+        fh.writelines(",".join(r) + "\n" for r in rows.tolist())
 
 
 def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: str,

@@ -13,8 +13,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
-import os
-import tempfile
 import tomllib
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -28,6 +26,7 @@ from typer.core import TyperGroup
 
 from hsa_cli import __version__, fitting
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.cli.files import atomic_text_file
 from hsa_cli.errors import ConfigError, FitError, InputError, RecordingError
 from hsa_cli.model import HSA_NAMES, Model, Rig, load_rig
 
@@ -72,22 +71,8 @@ def _fmt(x: float, digits: int = 4) -> str:
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write through a temp file in the same directory and rename: never a half file."""
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise InputError(f"--out {path}: directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        Path(tmp).unlink(missing_ok=True)
-        raise InputError(f"--out {path}: cannot write ({exc.strerror or exc})") from None
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_text_file(path, f"--out {path}", fsync=True) as fh:
+        fh.write(text)
 
 
 def sha256_file(path: Path) -> str:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Annotated
 
@@ -14,6 +12,7 @@ import typer
 from rich.table import Table
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
+from hsa_cli.cli.files import atomic_text_file
 from hsa_cli.errors import InputError
 from hsa_cli.kinematics import Prediction, predict
 from hsa_cli.model import HSA_NAMES, load_model, load_rig
@@ -74,24 +73,11 @@ def prediction_rows(pr: Prediction) -> np.ndarray:
 
 def write_csv_atomic(path: Path, header: list[str], rows: np.ndarray) -> None:
     """Write a CSV through a temp file and rename, so a failure leaves no half file."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise InputError(f"{path}: directory {directory} does not exist")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=directory)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write ({exc.strerror})") from None
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh)
-            w.writerow(header)
-            for row in rows:
-                w.writerow([repr(float(x)) for x in row])
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_text_file(path, str(path), newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for row in rows:
+            w.writerow([repr(float(x)) for x in row])
 
 
 def prediction_json(pr: Prediction, i: int = 0) -> dict:
