@@ -36,6 +36,13 @@ MocapOpt = Annotated[
     typer.Option("--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.",
                  show_default=False),
 ]
+# The recording commands (log, sweep, play): /tf duplicates the pose topics for Foxglove.
+TfOpt = Annotated[
+    bool, typer.Option("--tf/--no-tf", help="Also write each frame's transforms on /tf "
+                       "(Foxglove's named frames). --no-tf keeps the pose topics, which "
+                       "Foxglove's 3D panel shows on their own, and makes the file about a "
+                       "third smaller.")
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")
 ]

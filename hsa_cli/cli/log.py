@@ -18,7 +18,7 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, TfOpt, console, print_json
 from hsa_cli.errors import InputError
 
 
@@ -54,14 +54,14 @@ def _status_table(st: Any, out: Path) -> Table:
 def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
             duration_s: float | None = None, servo_rate_hz: float = 50.0,
             simulated: bool = False, seed: int | None = None, source: str = "",
-            live: bool = True) -> dict[str, Any]:
+            live: bool = True, tf: bool = True) -> dict[str, Any]:
     """Open the writer, run the logging loop, finish the file; returns the summary."""
     from hsa_cli.recording import RecordingWriter
     from hsa_cli.recording.logger import log_session
 
     command = " ".join(["hsa", *(shlex.quote(a) for a in sys.argv[1:])])
     with RecordingWriter(out, rig=rig, command=command, simulated=simulated, seed=seed,
-                         source=source, clock=clock,
+                         source=source, clock=clock, tf=tf,
                          metadata={"servo_rate_hz": servo_rate_hz} if servos else None) as w:
         if live:
             with Live(console=console, refresh_per_second=4, transient=False) as view:
@@ -105,6 +105,7 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Seed of the simulated rig (with 'sim').", show_default=False)]
             = None,
+        tf: TfOpt = True,
         json_out: JsonOpt = False,
     ) -> None:
         """Log every rigid body (and the servos with --port) to MCAP with a live status."""
@@ -128,7 +129,7 @@ def register(app: typer.Typer) -> None:
                              duration_s=duration, servo_rate_hz=servo_rate_hz,
                              simulated=handle.simulated,
                              seed=seed if seed is not None else handle.seed, source=source,
-                             live=not json_out)
+                             live=not json_out, tf=tf)
         if json_out:
             print_json(result)
         else:

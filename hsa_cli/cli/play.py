@@ -28,6 +28,7 @@ from hsa_cli.cli.common import (
     MocapOpt,
     PortOpt,
     RigFlagOpt,
+    TfOpt,
     console,
     err_console,
     print_json,
@@ -136,8 +137,8 @@ def _wait(logger: _Logger, until_s: float, need_still: bool, give_up_s: float,
 
 
 def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Path,
-             servo_hz: float, seed: int | None, progress: Progress | None = None
-             ) -> dict[str, Any]:
+             servo_hz: float, seed: int | None, progress: Progress | None = None,
+             tf: bool = True) -> dict[str, Any]:
     """Play ``traj`` once at ``speed_rpm`` into ``out``; returns a summary of the run."""
     from hsa_cli.recording import RecordingWriter
 
@@ -161,7 +162,7 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
     t_start = clock.now()
     with RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated,
                          seed=seed if seed is not None else handle.seed,
-                         speed_rpm=speed_rpm, clock=clock) as writer:
+                         speed_rpm=speed_rpm, clock=clock, tf=tf) as writer:
         log = _Logger(writer, servos, mocap, clock, servo_hz)
         try:
             servos.set_speed_rpm(speed_rpm)
@@ -238,6 +239,7 @@ def play_command(
         "the built-in twin).", show_default=False)] = None,
     force: Annotated[bool, typer.Option(
         "--force", help="Overwrite recordings that exist.")] = False,
+    tf: TfOpt = True,
     json_out: JsonOpt = False,
 ) -> None:
     """Play a trajectory at one or more servo speeds, logging poses and servo positions."""
@@ -274,7 +276,7 @@ def play_command(
         with progress:
             for speed, path in zip(run_speeds, paths, strict=True):
                 runs.append(play_one(handle, rig, traj, speed, path, servo_hz, seed,
-                                     progress))
+                                     progress, tf=tf))
     if json_out:
         print_json({"trajectory": traj.name, "runs": runs})
         return

@@ -180,6 +180,9 @@ class RecordingWriter:
       reaches ``chunk_bytes`` or is ``flush_interval_s`` old by the wall clock (checked
       after each write, and by a background thread while the writer is idle): a crash
       loses wall time, so a simulated clock running far ahead does not make tiny chunks.
+    tf: also write every frame's transforms on /tf (Foxglove's named frames). False leaves
+      the pose topics alone (they show in Foxglove's 3D panel as they are) and makes the
+      file about a third smaller; the metadata says ``tf = false``.
     """
 
     def __init__(
@@ -197,6 +200,7 @@ class RecordingWriter:
         flush_interval_s: float = 0.5,
         chunk_bytes: int = 1 << 20,
         background_flush: bool = True,
+        tf: bool = True,
     ) -> None:
         self.path = Path(path)
         self._clock: Clock = clock or RealClock()
@@ -226,6 +230,7 @@ class RecordingWriter:
         self._last_flush_mono_s = time.monotonic()
         self._bodies: dict[str, tuple[Any, ...]] = {}
         self._tf_cid = -1
+        self._tf = bool(tf)
         self._fast = (getattr(self._mcap, "_Writer__chunk_builder", None),
                       getattr(self._mcap, "_Writer__statistics", None))
 
@@ -238,6 +243,7 @@ class RecordingWriter:
             "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
             "simulated": "true" if simulated else "false",
             "python": sys.version.split()[0],
+            "tf": "true" if tf else "false",
         }
         if seed is not None:
             meta["seed"] = str(seed)
@@ -388,7 +394,7 @@ class RecordingWriter:
             self._channel(pose_topic(name), "foxglove.PoseInFrame"),
             self._channel(tracking_topic(name), "hsa.Tracking"),
         )
-        if self._tf_cid < 0:
+        if self._tf_cid < 0 and self._tf:
             self._tf_cid = self._channel(TF_TOPIC, "foxglove.FrameTransforms")
         self._bodies[name] = enc
         return enc
@@ -396,10 +402,11 @@ class RecordingWriter:
     # -- public writes -------------------------------------------------------------------
     def write_mocap_frame(self, frame: MocapFrame) -> None:
         """Every body of ``frame``: foxglove.PoseInFrame on /mocap/<body>/pose and
-        hsa.Tracking on /mocap/<body>/tracking, and one foxglove.FrameTransforms on /tf
-        holding every body's transform, all at log_time = ``frame.host_time_s``. Numbers
-        are fixed point with 9 decimals (see _G). A non-finite pose is written as the
-        origin with identity rotation and tracking valid = false (JSON has no NaN)."""
+        hsa.Tracking on /mocap/<body>/tracking, and (unless made with ``tf=False``) one
+        foxglove.FrameTransforms on /tf holding every body's transform, all at log_time =
+        ``frame.host_time_s``. Numbers are fixed point with 9 decimals (see _G). A
+        non-finite pose is written as the origin with identity rotation and tracking
+        valid = false (JSON has no NaN)."""
         # The hot path of every recording (~120-1000 frames/s live, as fast as the CPU
         # goes in a simulated sweep): finished MCAP message records are appended to
         # self._parts, their (channel, log_time, offset) to self._meta; see _dump.
@@ -421,7 +428,7 @@ class RecordingWriter:
             off = self._buf_len
             hdr = _MSG_HDR
             isfinite = math.isfinite
-            tfs = []
+            tfs: list[str] | None = [] if self._tf else None
             for name, body in frame.bodies.items():
                 ptpl, tftpl, ttpl, pcid, tcid = bodies.get(name) or self._body_enc(name)
                 valid = bool(body.tracking_valid)
@@ -444,7 +451,8 @@ class RecordingWriter:
                 raw_p = (ptpl % (ts, pos, rot)).encode()
                 raw_t = (ttpl % (ts, int(body.body_id), "true" if valid else "false", err,
                                  fnum, motive)).encode()
-                tfs.append(tftpl % (ts, pos, rot))
+                if tfs is not None:
+                    tfs.append(tftpl % (ts, pos, rot))
                 sp, st = seqs[pcid], seqs[tcid]
                 seqs[pcid] = sp + 1
                 seqs[tcid] = st + 1
@@ -1149,9 +1157,15 @@ class Recording:
     def _pose_channel(self, name: str) -> _Channel:
         ch = self._by_topic.get(pose_topic(name))
         if ch is None:
+            if not self.bodies():
+                raise RecordingError(
+                    f"{self.path}: no pose samples at all (rigid body '{name}' wanted"
+                    + ("; a sweep made with --log-frames none keeps only its per-state "
+                       "summaries" if self.metadata.get("sweep_log_frames") == "none"
+                       else "") + ")")
             raise RecordingError(
                 f"{self.path}: no rigid body '{name}' (expected one of: "
-                f"{', '.join(self.bodies()) or 'none, the file has no poses'})")
+                f"{', '.join(self.bodies())})")
         return ch
 
     def pose(self, name: str) -> PoseArrays:

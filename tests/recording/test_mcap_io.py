@@ -215,6 +215,29 @@ def test_block_writes_match_library_add_message(tmp_path, fast):
     np.testing.assert_array_equal(rec.pose("platform").tracking_valid, np.arange(200) % 3 != 0)
 
 
+def test_without_tf_the_poses_are_the_same_and_the_file_smaller(tmp_path):
+    """tf=False drops only /tf: the pose and tracking topics read back identically, the
+    metadata says so, and the file is smaller."""
+    sizes, recs = {}, {}
+    for tf in (True, False):
+        p = tmp_path / f"tf_{tf}.mcap"
+        clock = FastClock()
+        with RecordingWriter(p, clock=clock, background_flush=False, tf=tf) as w:
+            for i in range(300):
+                clock.sleep(1 / 120)
+                w.write_mocap_frame(_frame(i, clock.now(), valid=i % 7 != 0))
+        sizes[tf], recs[tf] = p.stat().st_size, read_recording(p)
+    assert recs[True].has_topic("/tf") and not recs[False].has_topic("/tf")
+    assert recs[False].metadata["tf"] == "false" and recs[True].metadata["tf"] == "true"
+    assert recs[False].message_count == recs[True].message_count - 300
+    for body in ("base", "platform"):
+        a, b = recs[True].pose(body), recs[False].pose(body)
+        np.testing.assert_array_equal(a.position_m, b.position_m)
+        np.testing.assert_array_equal(a.quat_xyzw, b.quat_xyzw)
+        np.testing.assert_array_equal(a.tracking_valid, b.tracking_valid)
+    assert sizes[False] < 0.8 * sizes[True]
+
+
 def test_messages_validate_against_foxglove_and_own_schemas(rec_path):
     rec = read_recording(rec_path)
     checked = set()
