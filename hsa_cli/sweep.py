@@ -42,7 +42,7 @@ from hsa_cli.recording.mcap_io import PoseArrays
 from hsa_cli.recording.summary import sweep_state_summary
 
 ORDERS = ("gray", "lex")
-LOG_FRAMES = ("all", "window")
+LOG_FRAMES = ("all", "window", "none")
 
 # Speed assumed for planning when no --speed-rpm is given (the Maestro then does not limit
 # the pulse ramp and the servo moves at its own top speed). Hitec HS-785HB at 6 V:
@@ -955,12 +955,18 @@ class RunnerSettings:
       in a row end the run (the rig is broken, not the states).
     log_frames: "all" writes every mocap frame received; "window" only each state's
       recorded window (the frames its summary was computed from), plus servo state and
-      summaries: a full sweep's recording shrinks ~5x and hsa fit --raw reads the same.
+      summaries: ~4x fewer frames, and hsa fit --raw reads the same; "none" no frames at
+      all, only servo state and the summaries (what hsa fit reads by default): a full
+      sweep in about 1 MB.
     batch_s: on a virtual clock (the simulated rig's FastClock, where waiting is free but
       every poll call costs), once a decision may come at any frame, frames are taken in
       batches of this length (at most the record window: a settle decision inside a
       batch then costs no rig time, see _batch_s). On the wall clock polls return as
       frames arrive, as before.
+    flush_each_state: flush the recording after every state summary, so a kill loses no
+      completed state. None (default): on the wall clock yes; on a virtual clock no, the
+      writer's own wall-clock rule (every 0.5 s) applies instead: a simulated state takes
+      ~10 ms of CPU, and a chunk per state (2401 small chunks) made files ~15 % larger.
     """
 
     speed_rpm: float | None = None
@@ -971,6 +977,7 @@ class RunnerSettings:
     max_consecutive_bad: int = 5
     log_frames: str = "all"
     batch_s: float = 0.25
+    flush_each_state: bool | None = None
 
     def __post_init__(self) -> None:
         if self.log_frames not in LOG_FRAMES:
@@ -1078,7 +1085,10 @@ class SweepRunner:
         self._in_move = False
         # A virtual clock (FastClock) moves only when slept on: wait there, then one poll.
         self._virtual = callable(getattr(clock, "advance_to", None))
+        each = self.settings.flush_each_state
+        self._flush_each_state = (not self._virtual) if each is None else bool(each)
         self._log_all = self.settings.log_frames == "all"
+        self._log_window = self.settings.log_frames == "window"
         self._write_frames = getattr(writer, "write_mocap_frames", None)
 
     def request_stop(self) -> bool:
@@ -1245,7 +1255,7 @@ class SweepRunner:
                 t_settled, t_end = out.t_settled_s, out.t_end_s
                 rates = (out.position_rate_mm_s, out.rotation_rate_deg_s)
             if status == "settled" or attempt > self.settings.retries:
-                if not self._log_all and frames:
+                if self._log_window and frames:
                     self._write(frames)  # the window the summary is computed from
                 if status != "settled" and faults:
                     reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
@@ -1301,7 +1311,8 @@ class SweepRunner:
                 summary = self._run_state(k, int(plan.indices[k]), plan.theta_deg[k],
                                           float(moves[k]))
                 self.writer.write_sweep_state(summary)
-                self.writer.flush()  # a completed state survives even a kill -9
+                if self._flush_each_state:
+                    self.writer.flush()  # a completed state survives even a kill -9
                 result.summaries.append(summary)
                 self.progress.state_done(k, summary)
                 consecutive_bad = consecutive_bad + 1 if summary["status"] == "bad" else 0

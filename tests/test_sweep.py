@@ -491,7 +491,7 @@ def test_runner_visits_every_state_once_in_gray_order_and_records_everything():
     assert [s["index"] for s in writer.states] == plan.indices.tolist()
     assert [s["step"] for s in writer.states] == list(range(81))
     assert np.array_equal(np.array(servos.moves), plan.theta_deg)
-    assert writer.flushes >= 81  # flushed after every state
+    assert writer.flushes == 0  # virtual clock: the writer's wall-clock rule flushes
     assert len(writer.frames) == mocap.n  # every frame received is written
     t_prev = -math.inf
     for s in writer.states:
@@ -510,6 +510,27 @@ def test_runner_visits_every_state_once_in_gray_order_and_records_everything():
     moving_t = np.array([x[0] for x in writer.servo_state if x[3]])
     gaps = np.diff(moving_t)
     assert np.all(gaps[gaps < 0.1] <= 0.02 + 1e-9)
+
+
+@pytest.mark.parametrize(("each", "flushes"), [(True, 81), (False, 0), (None, 0)])
+def test_runner_flushes_after_each_state_when_asked(each, flushes):
+    """On the wall clock (flush_each_state None -> True) a completed state is flushed at
+    once; on the virtual clock the writer's own wall-clock rule is left to decide."""
+    clock, servos, mocap, writer = _rig()
+    plan = plan_sweep(SMALL, "gray")
+    result = _runner(plan, clock, servos, mocap, writer, flush_each_state=each).run()
+    assert result.count("settled") == 81
+    assert writer.flushes == flushes
+
+
+def test_runner_on_the_wall_clock_flushes_each_state_by_default():
+    from hsa_cli.sim.clock import RealClock
+
+    clock, servos, mocap, writer = _rig()
+    runner = SweepRunner(plan_sweep(SMALL, "gray"), servos=servos, mocap=mocap,
+                         writer=writer, clock=RealClock(), base_body="base",
+                         platform_body="platform", settle=FAST_SETTLE)
+    assert runner._flush_each_state is True
 
 
 def test_runner_progress_hooks_and_result_timing():

@@ -35,6 +35,7 @@ from hsa_cli.cli.common import (
     MocapOpt,
     PortOpt,
     RigFlagOpt,
+    TfOpt,
     console,
     err_console,
     print_json,
@@ -264,7 +265,7 @@ def _stop_on_signals(runner: SweepRunner):
 
 def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
               settings: RunnerSettings, out: Path, resume: list[Path], seed: int | None,
-              show_progress: bool = True) -> SweepResult:
+              show_progress: bool = True, tf: bool = True) -> SweepResult:
     """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``."""
     from hsa_cli.recording.mcap_io import RecordingWriter
 
@@ -289,7 +290,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
         with RecordingWriter(out, rig=rig, metadata=metadata,
                              simulated=bool(getattr(handle, "simulated", False)),
                              seed=seed if seed is not None else getattr(handle, "seed", None),
-                             speed_rpm=settings.speed_rpm, clock=clock) as writer, \
+                             speed_rpm=settings.speed_rpm, clock=clock, tf=tf) as writer, \
                 RichProgress(plan, show_progress) as progress:
             runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
                                  base_body=rig.base_body, platform_body=rig.platform_body,
@@ -311,7 +312,8 @@ def register(app: typer.Typer) -> None:
     def sweep_cmd(
         out: Annotated[Path | None, typer.Option(
             "--out", "-o", help="Output recording (.mcap). Written as the sweep runs, flushed "
-            "after every state, so an interrupted sweep keeps every completed state.",
+            "after every state (on the simulated fast clock: every 0.5 s), so an "
+            "interrupted sweep keeps its completed states.",
             show_default=False)] = None,
         rig_flag: RigFlagOpt = None,
         port: PortOpt = None,
@@ -370,8 +372,11 @@ def register(app: typer.Typer) -> None:
         log_frames: Annotated[str, typer.Option(
             "--log-frames", metavar="|".join(LOG_FRAMES),
             help="Mocap frames written: 'all' (every frame received, moves and settling "
-            "included) or 'window' (only each state's record window, the samples its "
-            "summary and hsa fit --raw use: a full sweep stays a few MB).")] = "all",
+            "included), 'window' (only each state's record window, the samples its "
+            "summary and hsa fit --raw use: about a quarter of the frames) or 'none' "
+            "(only the per-state summaries hsa fit uses, and servo state: about 1 MB for "
+            "2401 states).")] = "all",
+        tf: TfOpt = True,
         force: Annotated[bool, typer.Option(
             "--force", help="Overwrite --out if it exists.")] = False,
         seed: Annotated[int | None, typer.Option(
@@ -426,7 +431,7 @@ def register(app: typer.Typer) -> None:
         handle = open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
                           sim_config=sim_config)
         result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
-                           show_progress=not json_out)
+                           show_progress=not json_out, tf=tf)
         report = result_report(result, plan, out)
         if json_out:
             print_json({"plan": plan_report(plan, speed_rpm, settle), "result": report})

@@ -205,8 +205,8 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
         tmp_path, fast_sim):
     args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
             *FAST_SETTLE]
-    full, win = tmp_path / "all.mcap", tmp_path / "win.mcap"
-    for out, mode in ((full, "all"), (win, "window")):
+    full, win, none = tmp_path / "all.mcap", tmp_path / "win.mcap", tmp_path / "none.mcap"
+    for out, mode in ((full, "all"), (win, "window"), (none, "none")):
         r = runner.invoke(app, [*args, "--out", str(out), "--log-frames", mode])
         assert r.exit_code == 0, r.output
     rec_all, rec_win = read_recording(full), read_recording(win)
@@ -237,6 +237,21 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
 
     rows = list(csv.DictReader((tmp_path / "w.csv").open()))
     assert rows and all(row["state"] not in ("", "-1") for row in rows)
+    # 'none': the same summaries and servo log, no frames; hsa fit reads the summaries
+    rec_none = read_recording(none)
+    assert rec_none.metadata["sweep_log_frames"] == "none" and rec_none.bodies() == []
+    assert [s["platform"] for s in rec_none.sweep_states] == [s["platform"] for s in states]
+    assert len(rec_none.servo_state) == len(rec_all.servo_state)
+    assert none.stat().st_size < win.stat().st_size / 2
+    fit = []
+    for path in (full, none):
+        r = runner.invoke(app, ["fit", str(path), "--json", "-o",
+                                str(tmp_path / f"{path.stem}_s.toml")])
+        assert r.exit_code == 0, r.output
+        fit.append(json.loads(r.output)["beta0"])
+    assert np.allclose(fit[0], fit[1], rtol=1e-12)
+    r = runner.invoke(app, ["fit", str(none), "--raw", "-o", str(tmp_path / "n.toml")])
+    assert r.exit_code == 2 and "no pose samples" in r.output
 
 
 def _spawn(args, cwd):
