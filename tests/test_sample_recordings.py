@@ -30,6 +30,11 @@ def test_sweep_is_the_full_simulated_grid(sweep):
     assert sweep.rig_toml
 
 
+def test_the_folder_stays_a_few_mb():
+    total = sum(p.stat().st_size for p in SAMPLES.rglob("*") if p.is_file())
+    assert total < 4_000_000, f"recordings/ is {total / 1e6:.1f} MB"
+
+
 def test_readme_fit_and_evaluate_on_the_samples(tmp_path):
     model = tmp_path / "model.toml"
     r = runner.invoke(app, ["fit", str(SAMPLES / "sweep_sim.mcap"), "--out", str(model),
