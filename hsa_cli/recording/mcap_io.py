@@ -39,6 +39,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from hsa_cli import __version__
 from hsa_cli.errors import RecordingError
 from hsa_cli.mocap import MocapFrame
+from hsa_cli.recording.jsoncheck import compile_schema
 from hsa_cli.sim.clock import Clock, RealClock
 
 RECORDING_FORMAT = "2"  # 2: /tf is one foxglove.FrameTransforms per frame
@@ -68,15 +69,10 @@ def schema(name: str) -> dict[str, Any]:
 
 
 @cache
-def schema_validator(name: str) -> Any:
-    """A jsonschema validator for ``name``, built once: ``jsonschema.validate`` re-checks
-    the schema itself on every call (~10 ms), which dominated a sweep's state writes."""
-    import jsonschema
-
-    sch = schema(name)
-    cls = jsonschema.validators.validator_for(sch)
-    cls.check_schema(sch)
-    return cls(sch)
+def schema_check(name: str) -> Any:
+    """The checker of ``name``'s schema, compiled once (see jsoncheck: no jsonschema
+    dependency at run time)."""
+    return compile_schema(schema(name))
 
 
 def pose_topic(body: str) -> str:
@@ -507,15 +503,10 @@ class RecordingWriter:
     def write_sweep_state(self, summary: dict[str, Any], time_s: float | None = None) -> None:
         """hsa.SweepState on /sweep/state (see ``summary.sweep_state_summary``), checked
         against the schema; log_time = ``time_s`` or the summary's t_end_s."""
-        from jsonschema.exceptions import best_match
-
         msg = _clean(dict(summary))
-        # best_match picks the error jsonschema.validate would raise
-        exc = best_match(schema_validator("hsa.SweepState").iter_errors(msg))
-        if exc is not None:
-            where = "/".join(str(p) for p in exc.absolute_path) or "(message)"
-            raise RecordingError(f"sweep state {where}: {exc.message} "
-                                 "(expected an hsa.SweepState)") from None
+        err = schema_check("hsa.SweepState")(msg, "sweep state")
+        if err is not None:
+            raise RecordingError(f"{err} (expected an hsa.SweepState)")
         t = time_s if time_s is not None else msg.get("t_end_s")
         if t is None:
             t = self._clock.now()
