@@ -39,7 +39,7 @@ from hsa_cli.calibration import (
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.model import HSA_NAMES, Rig, load_rig
-from hsa_cli.sim.clock import Clock, RealClock
+from hsa_cli.sim.clock import Clock
 
 Reference = Callable[[int], float]  # Maestro channel -> true shaft angle in deg
 KeyReader = Callable[[], str]
@@ -50,6 +50,9 @@ KEY_READER: KeyReader | None = None
 FINE_KEYS = {"right": 1, "+": 1, "=": 1, "d": 1, "left": -1, "-": -1, "a": -1}
 COARSE_KEYS = {"up": 1, "w": 1, "]": 1, "down": -1, "s": -1, "[": -1}
 ABORT_KEYS = {"q", "escape"}
+# Rig time the simulated shaft gets after a jog before the rod is read: a 180 deg jump
+# slews in 0.69 s (1.38 s per turn).
+JOG_SETTLE_S = 1.0
 
 
 class CalibrationAborted(HsaError):
@@ -110,7 +113,7 @@ class TtyKeyReader:
 
 
 def _view(rig: Rig, name: str, angle: float, pulse: float, fine: float, coarse: float,
-          note: str) -> Any:
+          note: str, true_deg: float | None = None) -> Any:
     from rich.panel import Panel
     from rich.table import Table
 
@@ -122,6 +125,8 @@ def _view(rig: Rig, name: str, angle: float, pulse: float, fine: float, coarse: 
               f"{s.pulse_max_us:g})")
     t.add_row("estimated angle", f"{float(s.theta_from_pulse(pulse)):.2f} deg (current "
               "calibration)")
+    if true_deg is not None:  # the simulated rig's protractor
+        t.add_row("rod (simulated)", f"[bold green]{true_deg:.2f} deg[/]  true shaft angle")
     t.add_row("keys", f"left/right or a/d: -/+{fine:g} us   down/up or s/w: -/+{coarse:g} us"
               "   Enter: accept   q: quit")
     if note:
@@ -131,19 +136,33 @@ def _view(rig: Rig, name: str, angle: float, pulse: float, fine: float, coarse: 
 
 def interactive_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequence[float],
                        read_key: KeyReader, *, fine_us: float = 0.25,
-                       coarse_us: float = 5.0, out: Any = None) -> list[CalPoint]:
-    """Jog each servo to each angle with keys; returns the accepted points."""
+                       coarse_us: float = 5.0, out: Any = None,
+                       reference: Reference | None = None, clock: Clock | None = None
+                       ) -> list[CalPoint]:
+    """Jog each servo to each angle with keys; returns the accepted points.
+
+    ``reference`` (the simulated rig): shown as the rod's true angle, read after the shaft
+    has had ``JOG_SETTLE_S`` of ``clock`` to get there."""
     from rich.live import Live
 
     out = out or console
     points: list[CalPoint] = []
+
+    def rod(channel: int) -> float | None:
+        if reference is None:
+            return None
+        if clock is not None:
+            clock.sleep(JOG_SETTLE_S)
+        return float(reference(channel))
+
     for name in names:
         s = rig.servo(name)
         for angle in angles:
             pulse = float(np.clip(s.pulse_from_theta(angle), s.pulse_min_us, s.pulse_max_us))
             pulse = servos.jog_pulse(name, pulse)
             note = ""
-            with Live(_view(rig, name, angle, pulse, fine_us, coarse_us, note), console=out,
+            with Live(_view(rig, name, angle, pulse, fine_us, coarse_us, note,
+                            rod(s.channel)), console=out,
                       auto_refresh=False, transient=True) as live:
                 while True:
                     key = read_key()
@@ -161,8 +180,8 @@ def interactive_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequ
                         f"at the pulse window's edge ({clipped:g} us); widen "
                         f"servos.{name}.pulse_min_us/pulse_max_us in the rig file if needed")
                     pulse = servos.jog_pulse(name, clipped)
-                    live.update(_view(rig, name, angle, pulse, fine_us, coarse_us, note),
-                                refresh=True)
+                    live.update(_view(rig, name, angle, pulse, fine_us, coarse_us, note,
+                                      rod(s.channel)), refresh=True)
             points.append(CalPoint(name, float(angle), pulse))
             out.print(f"servo {name}: {angle:g} deg at {pulse:.2f} us")
             servos.check_errors()  # a Maestro error would have moved the servo: stop now
@@ -264,6 +283,12 @@ def calibrate(
         typer.Option("--port", "-p", help="Maestro Command Port (device path, pyserial URL, or "
                      "'sim'); needed for interactive jogging.", show_default=False),
     ] = None,
+    rig_flag: Annotated[
+        str | None,
+        typer.Option("--rig", help="'sim': jog the simulated rig's servos; the live view "
+                     "shows the rod's true angle, as a protractor would.",
+                     show_default=False),
+    ] = None,
     config: ConfigOpt = None,
     channels: Annotated[
         str | None,
@@ -312,6 +337,11 @@ def calibrate(
         raise InputError("give either --point or --reference, not both")
     if reference is not None and reference != "sim":
         raise InputError(f"--reference {reference!r}: expected 'sim'")
+    if rig_flag is not None and rig_flag != "sim":
+        raise InputError(f"--rig {rig_flag!r}: expected 'sim' (or give --port)")
+    if rig_flag == "sim" and port not in (None, "sim"):
+        raise InputError(f"--rig sim jogs the simulated rig's servos; expected no --port "
+                         f"{port} with it")
     out_path = _output_path(out, config)
 
     if points:
@@ -332,17 +362,24 @@ def calibrate(
             if KEY_READER is None and not sys.stdin.isatty():
                 raise InputError("interactive calibration needs a terminal for the keys; "
                                  "give the points with --point A:0=1442.4 ... instead")
-            if port is None:
+            if port is None and rig_flag is None:
                 raise InputError("interactive calibration jogs the servos: expected --port "
-                                 "PORT (device path, pyserial URL or 'sim')")
-            from hsa_cli.hardware.servos import open_servos
+                                 "PORT (device path, pyserial URL or 'sim') or --rig sim")
+            from hsa_cli.backends import open_rig
 
             keys_cm: Any = contextlib.nullcontext(KEY_READER) if KEY_READER is not None \
                 else TtyKeyReader()
-            with open_servos(port, rig, RealClock()) as servos, keys_cm as read_key:
+            # --rig sim: the twin on the fast clock (each jog then arrives at once)
+            with open_rig(port=port, rig_flag=rig_flag, rig=rig, need_mocap=False,
+                          real_time=rig_flag is None) as handle, keys_cm as read_key:
+                servos = handle.servos
+                sim = handle.sim if rig_flag == "sim" else None
                 try:
-                    points = interactive_points(servos, rig, names, wanted, read_key,
-                                                fine_us=fine_us, coarse_us=coarse_us)
+                    points = interactive_points(
+                        servos, rig, names, wanted, read_key, fine_us=fine_us,
+                        coarse_us=coarse_us,
+                        reference=sim.true_shaft_angle_deg if sim is not None else None,
+                        clock=handle.clock)
                 except KeyboardInterrupt:
                     servos.stop(rig.on_interrupt)
                     raise

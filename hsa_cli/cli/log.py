@@ -22,11 +22,12 @@ from hsa_cli.cli.common import ConfigOpt, JsonOpt, TfOpt, console, print_json
 from hsa_cli.errors import InputError
 
 
-def _open(port: str | None, mocap: str, rig: Any, fast: bool, seed: int | None) -> Any:
+def _open(port: str | None, mocap: str | None, rig: Any, fast: bool, seed: int | None,
+          rig_flag: str | None = None) -> Any:
     from hsa_cli.backends import open_rig
 
-    return open_rig(port=port, mocap=mocap, rig=rig, real_time=not fast, seed=seed,
-                    need_servos=False, need_mocap=True)
+    return open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, real_time=not fast,
+                    seed=seed, need_servos=False, need_mocap=True)
 
 
 def _status_table(st: Any, out: Path) -> Table:
@@ -83,12 +84,15 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
 def register(app: typer.Typer) -> None:
     @app.command("log")
     def log(
-        mocap: Annotated[str, typer.Option(
-            "--mocap", help="Motion capture: natnet://SERVER?local=IP&mode=unicast|multicast"
-            "&... or 'sim'.", show_default=False)],
         out: Annotated[Path, typer.Option(
             "--out", "-o", help="Recording (.mcap) to write; readable up to its last flush "
             "even after a crash.", show_default=False)],
+        mocap: Annotated[str | None, typer.Option(
+            "--mocap", help="Motion capture: natnet://SERVER?local=IP&mode=unicast|multicast"
+            "&... or 'sim'.", show_default=False)] = None,
+        rig_flag: Annotated[str | None, typer.Option(
+            "--rig", help="'sim': the simulated rig, its motion capture and its servos "
+            "(the same as --mocap sim --port sim).", show_default=False)] = None,
         port: Annotated[str | None, typer.Option(
             "--port", help="Maestro port (device path, pyserial URL or 'sim') whose servo "
             "positions are logged too.", show_default=False)] = None,
@@ -100,8 +104,8 @@ def register(app: typer.Typer) -> None:
             = 50.0,
         config: ConfigOpt = None,
         fast: Annotated[bool, typer.Option(
-            "--fast", help="With --mocap sim: run on the simulated fast clock instead of "
-            "real time.")] = False,
+            "--fast", help="With --mocap sim or --rig sim: run on the simulated fast clock "
+            "instead of real time.")] = False,
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Seed of the simulated rig (with 'sim').", show_default=False)]
             = None,
@@ -115,16 +119,22 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--duration {duration:g}: expected a positive number of seconds")
         if not (math.isfinite(servo_rate_hz) and 50.0 <= servo_rate_hz <= 500.0):
             raise InputError(f"--servo-rate {servo_rate_hz:g}: expected 50..500 Hz")
-        if fast and mocap != "sim":
-            raise InputError("--fast runs the simulated clock: expected --mocap sim")
+        if mocap is None and rig_flag is None:
+            raise InputError("--mocap: missing, expected natnet://SERVER?... or 'sim' (or "
+                             "--rig sim)")
+        simulated = rig_flag == "sim" or mocap == "sim"
+        if fast and not simulated:
+            raise InputError("--fast runs the simulated clock: expected --mocap sim or "
+                             "--rig sim")
         if fast and duration is None:
             raise InputError("--fast needs --duration (the fast clock cannot be stopped "
                              "by Ctrl-C in time)")
         if out.exists() and out.is_dir():
             raise InputError(f"--out {out}: is a directory (expected a .mcap file path)")
         rig = load_rig(config)
-        with _open(port, mocap, rig, fast, seed) as handle:
-            source = f"mocap={mocap}" + (f" port={port}" if port else "")
+        with _open(port, mocap, rig, fast, seed, rig_flag) as handle:
+            source = "rig=sim" if rig_flag == "sim" else (
+                f"mocap={mocap}" + (f" port={port}" if port else ""))
             result = run_log(out, handle.mocap, handle.clock, rig, servos=handle.servos,
                              duration_s=duration, servo_rate_hz=servo_rate_hz,
                              simulated=handle.simulated,

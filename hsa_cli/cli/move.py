@@ -7,15 +7,17 @@ from typing import Annotated
 import typer
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
-from hsa_cli.hardware.servos import open_servos
+from hsa_cli.errors import InputError
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import RealClock
 
 PortOpt = Annotated[
-    str,
+    str | None,
     typer.Option("--port", "-p", help="Maestro Command Port: a device path (/dev/ttyACM0), "
-                 "any pyserial URL, or 'sim' for an in-process simulated Maestro."),
+                 "any pyserial URL, or 'sim' for an in-process simulated Maestro.",
+                 show_default=False),
 ]
+# Rig time given to the simulated platform after the servos stop (creep: 0.3 s constant).
+SIM_SETTLE_S = 3.0
 
 
 def move(
@@ -23,7 +25,10 @@ def move(
     theta_b: Annotated[float, typer.Argument(help="Servo B angle in degrees.")],
     theta_c: Annotated[float, typer.Argument(help="Servo C angle in degrees.")],
     theta_d: Annotated[float, typer.Argument(help="Servo D angle in degrees.")],
-    port: PortOpt,
+    port: PortOpt = None,
+    rig_flag: Annotated[str | None, typer.Option(
+        "--rig", help="'sim': move the simulated rig's servos, wait for the platform to "
+        "settle, and print where it went (true pose of P in B).", show_default=False)] = None,
     config: ConfigOpt = None,
     speed_rpm: Annotated[
         float | None,
@@ -42,16 +47,36 @@ def move(
 
     Any bit in the Maestro's error register afterwards exits non-zero, naming the bits.
     """
+    from hsa_cli.backends import open_rig
+
     rig = load_rig(config)
     theta = [theta_a, theta_b, theta_c, theta_d]
-    with open_servos(port, rig, RealClock()) as servos:
-        pulses = servos.move(theta, speed_rpm=speed_rpm, wait=wait)
+    if port is None and rig_flag is None:
+        raise InputError("hsa move drives the servos: expected --port PORT (device path, "
+                         "pyserial URL or 'sim') or --rig sim")
+    truth = None
+    # --port sim and hardware on the wall clock, as before; --rig sim on the fast clock
+    with open_rig(port=port, rig_flag=rig_flag, rig=rig, need_mocap=False,
+                  real_time=rig_flag is None) as handle:
+        servos = handle.servos
+        sim_rig = rig_flag == "sim"
+        pulses = servos.move(theta, speed_rpm=speed_rpm, wait=wait or sim_rig)
         mode = servos.last_mode
-        reached = servos.positions_deg() if wait or mode == "host" else None
+        if sim_rig:
+            handle.clock.sleep(SIM_SETTLE_S)
+            truth = handle.sim.ground_truth()
+        reached = servos.positions_deg() if wait or sim_rig or mode == "host" else None
+    where = port if rig_flag is None else "the simulated rig"
     if json_out:
-        print_json({"port": port, "theta_deg": theta, "pulse_us": pulses,
-                    "channels": list(rig.channels), "speed_rpm": speed_rpm,
-                    "speed_mode": mode, "position_deg": reached})
+        out = {"port": port, "rig": rig_flag, "theta_deg": theta, "pulse_us": pulses,
+               "channels": list(rig.channels), "speed_rpm": speed_rpm,
+               "speed_mode": mode, "position_deg": reached}
+        if truth is not None:
+            out["sim_platform"] = {"position_mm": list(truth["position_mm"]),
+                                   "quat_xyzw": list(truth["quat_xyzw"]),
+                                   "lengths_mm": list(truth["lengths_mm"]),
+                                   "true_theta_deg": list(truth["theta_deg"])}
+        print_json(out)
         return
     from rich.table import Table
 
@@ -66,7 +91,12 @@ def move(
     how = {"unlimited": "full speed",
            "maestro": f"{speed_rpm} RPM (Maestro speed limit)",
            "host": f"{speed_rpm} RPM (host-side stepping at 50 Hz)"}.get(mode, mode)
-    console.print(f"moved on {port} at {how}; Maestro reports no errors")
+    console.print(f"moved on {where} at {how}; Maestro reports no errors")
+    if truth is not None:
+        p = truth["position_mm"]
+        lengths = ", ".join(f"{x:.2f}" for x in truth["lengths_mm"])
+        console.print(f"simulated platform after {SIM_SETTLE_S:g} s: P in B at "
+                      f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) mm; HSA lengths {lengths} mm")
 
 
 def register(app: typer.Typer) -> None:

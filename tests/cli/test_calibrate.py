@@ -95,6 +95,74 @@ def test_interactive_over_pty_end_to_end(monkeypatch):
     assert rig.servo("A").us_per_deg == pytest.approx(61.75 / 90, abs=1e-6)
 
 
+def test_interactive_on_the_simulated_rig_with_a_user_reading_the_rod(monkeypatch, tmp_path):
+    """--rig sim: jogs move the twin's servo and the view's rod angle is the twin's true
+    shaft angle. A user jogging until the rod reads each wanted angle gets there; with
+    the HS-785HB's 8 us deadband (a shaft at rest ignores smaller changes) that takes
+    steps above 4 us, so the points are good to about 3.5 deg, as on the bench."""
+    import hsa_cli.backends as backends
+
+    handles = []
+    real_open = backends.open_rig
+
+    def spy(**kw):
+        handles.append(real_open(**kw))
+        return handles[-1]
+
+    monkeypatch.setattr(backends, "open_rig", spy)
+    monkeypatch.setattr(cal_mod, "JOG_SETTLE_S", 1.0)
+    goals = [30.0, 150.0]
+    accepted, presses = [], [0]
+
+    def user():  # servo C (channel 2) turns with the pulse (us_per_deg > 0)
+        presses[0] += 1
+        assert presses[0] < 200, "the user never got there"
+        sim = handles[0].sim
+        true_deg = sim.true_shaft_angle_deg(2)
+        err = goals[len(accepted)] - true_deg
+        if abs(err) <= 3.5:
+            accepted.append((true_deg, sim.emulator.target_us(2)))
+            return "enter"
+        return "right" if err > 0 else "left"
+
+    monkeypatch.setattr(cal_mod, "KEY_READER", user)
+    # a rig file whose servo C is 20 us (~30 deg) off: the nominal pulses miss the marks
+    text = builtin_text("rig.toml")
+    head, tail = text.split("[servos.C]")
+    bad = tmp_path / "rig.toml"
+    bad.write_text(head + "[servos.C]" + tail.replace("pulse_at_0deg_us = 1442.4",
+                                                      "pulse_at_0deg_us = 1462.4", 1))
+    result = runner.invoke(app, ["calibrate", "--rig", "sim", "--config", str(bad),
+                                 "--channels", "C", "--angles", "30,150", "--fine-us", "4.5",
+                                 "--json"])
+    assert result.exit_code == 0, result.output
+    assert presses[0] > 6  # the user jogged to both marks
+    data = json.loads(result.output[result.output.index("{"):])
+    assert data["servos"]["C"]["pulse_us"] == pytest.approx([p for _t, p in accepted])
+    assert all(abs(t - g) <= 3.5 for (t, _p), g in zip(accepted, goals, strict=True))
+
+
+def test_the_view_shows_the_simulated_rod():
+    from rich.console import Console
+
+    con = Console(record=True, width=120)
+    con.print(cal_mod._view(load_rig(None), "A", 90.0, 1500.0, 0.25, 5.0, "", 88.5))
+    text = con.export_text()
+    assert "rod (simulated)" in text and "88.50 deg" in text
+    con = Console(record=True, width=120)
+    con.print(cal_mod._view(load_rig(None), "A", 90.0, 1500.0, 0.25, 5.0, ""))
+    assert "rod (simulated)" not in con.export_text()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--rig", "bench"], "expected 'sim'"),
+    (["--rig", "sim", "--port", "/dev/ttyACM0"], "no --port"),
+])
+def test_rig_flag_bad_input(args, needle):
+    result = runner.invoke(app, ["calibrate", *args])
+    assert result.exit_code == 2 and needle in result.output
+
+
 def test_interactive_jog_stops_at_window_edge(monkeypatch):
     monkeypatch.setattr(cal_mod, "KEY_READER", keys(*(["down"] * 5), "enter",
                                                     *(["up"] * 20), "enter"))

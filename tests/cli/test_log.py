@@ -133,8 +133,33 @@ def test_cli_log_sim(tmp_path):
     assert rec.rig_toml
 
 
+def test_cli_log_rig_sim_is_one_twin_behind_mocap_and_servos(tmp_path):
+    out = tmp_path / "rig.mcap"
+    res = runner.invoke(app, ["log", "--rig", "sim", "--fast", "--duration", "1", "-o",
+                              str(out), "--json", "--seed", "3", "--no-tf"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    assert r["frames"] > 50 and r["servo_samples"] >= 50
+    rec = read_recording(out)
+    assert rec.metadata["source"] == "rig=sim" and rec.metadata["seed"] == "3"
+    assert rec.metadata["tf"] == "false" and not rec.has_topic("/tf")
+    assert {"base", "platform"} <= set(rec.bodies()) and len(rec.servo_state) >= 50
+    # the same twin and seed as --mocap sim --port sim: the same poses
+    out2 = tmp_path / "both.mcap"
+    res = runner.invoke(app, ["log", "--mocap", "sim", "--port", "sim", "--fast",
+                              "--duration", "1", "-o", str(out2), "--seed", "3"])
+    assert res.exit_code == 0, res.output
+    a, b = rec.pose("platform"), read_recording(out2).pose("platform")
+    np.testing.assert_array_equal(a.position_m, b.position_m)
+
+
 def test_cli_log_bad_input(tmp_path):
     cases = [
+        (["-o", str(tmp_path / "a.mcap")], "--mocap: missing"),
+        (["--rig", "sim", "--mocap", "natnet://10.0.0.1", "-o", str(tmp_path / "a.mcap")],
+         "no --mocap"),
+        (["--port", "sim", "--fast", "--duration", "1", "--mocap", "natnet://10.0.0.1",
+          "-o", str(tmp_path / "a.mcap")], "--fast runs the simulated clock"),
         (["--mocap", "sim", "--fast", "-o", str(tmp_path / "a.mcap")], "--fast needs"),
         (["--mocap", "sim", "--duration", "-1", "-o", str(tmp_path / "a.mcap")],
          "--duration -1"),

@@ -23,6 +23,30 @@ def test_move_sim_prints_pulses():
     assert "no errors" in result.output
 
 
+def test_move_rig_sim_reports_where_the_twin_went():
+    result = runner.invoke(app, ["move", "30", "60", "0", "0", "--rig", "sim", "--json"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.output)
+    plat = out["sim_platform"]
+    # A and B (the +x side: azimuths 45 and -45 deg) extend: the platform tilts towards -x
+    assert plat["lengths_mm"][0] > plat["lengths_mm"][2]
+    assert plat["lengths_mm"][1] > plat["lengths_mm"][3]
+    assert plat["position_mm"][0] < -3
+    assert plat["true_theta_deg"] == pytest.approx([30, 60, 0, 0], abs=3)  # uncalibrated
+    result = runner.invoke(app, ["move", "30", "60", "0", "0", "--rig", "sim"])
+    assert result.exit_code == 0 and "simulated platform after" in result.output
+
+
+@pytest.mark.parametrize("args,needle", [
+    ([], "expected --port PORT"),
+    (["--rig", "sim", "--port", "/dev/ttyACM0"], "no --port"),
+    (["--rig", "bench"], "expected 'sim'"),
+])
+def test_move_needs_one_backend(args, needle):
+    result = runner.invoke(app, ["move", "1", "1", "1", "1", *args])
+    assert result.exit_code == 2 and needle in result.output
+
+
 def test_move_over_pty_sends_exact_frame():
     emu = MaestroEmulator(RealClock())
     with PtyBridge(emu) as bridge:
