@@ -446,6 +446,51 @@ def drift_rates(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarra
     return float(np.linalg.norm(slope[:3])), float(np.linalg.norm(slope[3:]))
 
 
+def drift_noise(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
+                ) -> tuple[float, float]:
+    """How large :func:`drift_rates` comes out on a still platform from the tracking noise
+    alone: (position mm/s, rotation deg/s), the RMS norm of the slopes' standard errors
+    (residual spread of the straight-line fits / sqrt(sum (t - mean t)^2)).
+
+    A drift threshold near or below this cannot be met reliably: a still platform then
+    reads as drifting. Same inputs as :func:`drift_rates`; NaN with fewer than 4 samples.
+    """
+    t = np.asarray(time_s, dtype=float)
+    if len(t) < 4 or np.ptp(t) <= 0:
+        return math.nan, math.nan
+    q = np.asarray(quat_xyzw, dtype=float)
+    x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0,
+                   np.degrees(rotvec_rel_arrays(q[0], q))])
+    tc = t - t.mean()
+    stt = (tc * tc).sum()
+    xc = x - x.mean(axis=0)
+    slope = (tc[:, None] * xc).sum(axis=0) / stt
+    resid = xc - tc[:, None] * slope
+    se2 = (resid * resid).sum(axis=0) / (len(t) - 2) / stt
+    return float(math.sqrt(se2[:3].sum())), float(math.sqrt(se2[3:].sum()))
+
+
+def noise_hint(frames: Sequence[Any], platform_body: str, settle: SettleSettings) -> str:
+    """A clause for a time-out's reason when the drift thresholds are within a factor of 2
+    of what the tracking noise alone gives over ``frames`` (the state's last window), else
+    "". The fix is then longer windows or looser thresholds, not a stiller platform."""
+    poses = [f.bodies.get(platform_body) for f in frames]
+    good = [(f.host_time_s, p) for f, p in zip(frames, poses, strict=True)
+            if p is not None and p.tracking_valid]
+    if len(good) < 4:
+        return ""
+    pos_se, rot_se = drift_noise(np.array([t for t, _ in good]),
+                                 np.array([p.position_m for _, p in good]),
+                                 np.array([p.quat_xyzw for _, p in good]))
+    if not (pos_se > 0.5 * settle.position_rate_mm_s
+            or rot_se > 0.5 * settle.rotation_rate_deg_s):
+        return ""
+    return (f"; the tracking noise alone reads as {pos_se:.2g} mm/s, {rot_se:.2g} deg/s of "
+            f"drift over {len(good)} samples, near the thresholds: use a longer "
+            "--settle-window/--record-window or higher --settle-position-rate/"
+            "--settle-rotation-rate")
+
+
 @dataclass
 class SettleOutcome:
     """What the detector concluded for one attempt at one state."""
@@ -1259,6 +1304,8 @@ class SweepRunner:
                     self._write(frames)  # the window the summary is computed from
                 if status != "settled" and faults:
                     reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
+                if status == "timeout":  # once, on the final word about the state
+                    reason += noise_hint(frames, self.platform_body, self.settle)
                 return state_summary(
                     index, theta, frames, base_body=self.base_body,
                     platform_body=self.platform_body, status=status, reason=reason,

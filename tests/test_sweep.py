@@ -35,6 +35,7 @@ from hsa_cli.sweep import (
     SweepRunner,
     completed_states,
     digits_from_index,
+    drift_noise,
     drift_rates,
     dwell_settings,
     gray_digits,
@@ -399,8 +400,9 @@ class FakeMocap:
     raises KeyboardInterrupt once that many frames were made (a kill at a random point).
     """
 
-    def __init__(self, clock, servos, tau_s=0.05, rate_hz=100.0, seed=0):
+    def __init__(self, clock, servos, tau_s=0.05, rate_hz=100.0, seed=0, noise_m=2e-5):
         self.clock, self.servos, self.tau_s, self.dt = clock, servos, tau_s, 1.0 / rate_hz
+        self.noise_m = noise_m
         self.t_last = clock.now()
         self.z_m = 0.12
         self.n = 0
@@ -416,7 +418,7 @@ class FakeMocap:
         z = self.z_m
         if self.creep_theta is not None and np.allclose(self.servos.target, self.creep_theta):
             z += 0.002 * (t - self.servos.t1)
-        x = 1e-5 * theta[0] + self.rng.normal(0, 2e-5)
+        x = 1e-5 * theta[0] + self.rng.normal(0, self.noise_m)
         self.n += 1
         bodies = {}
         for name, pos in (("base", (0.0, 0.0, 0.0)), ("platform", (x, 0.0, z))):
@@ -531,6 +533,44 @@ def test_runner_on_the_wall_clock_flushes_each_state_by_default():
                          writer=writer, clock=RealClock(), base_body="base",
                          platform_body="platform", settle=FAST_SETTLE)
     assert runner._flush_each_state is True
+
+
+def test_drift_noise_is_the_drift_a_still_platform_reads_as():
+    rng = np.random.default_rng(4)
+    t = np.arange(60) / 120.0  # 0.5 s at 120 Hz
+    sigma_mm = 0.15
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (60, 1))
+    expected = math.sqrt(3) * sigma_mm / math.sqrt(((t - t.mean()) ** 2).sum())
+    got, reads = [], []
+    for _ in range(200):
+        p = rng.normal(0, sigma_mm / 1000, (60, 3)) + [0.1, 0.8, -0.3]
+        got.append(drift_noise(t, p, q)[0])
+        reads.append(drift_rates(t, p, q)[0])
+    assert np.mean(got) == pytest.approx(expected, rel=0.05)
+    # ... and it is what drift_rates reads on a still platform (RMS)
+    assert math.sqrt(np.mean(np.square(reads))) == pytest.approx(expected, rel=0.15)
+    # a clean steady drift is not noise
+    p = np.column_stack([t * 1e-3, np.zeros(60), np.zeros(60)])
+    assert drift_noise(t, p, q)[0] < 1e-9 and drift_rates(t, p, q)[0] == pytest.approx(1.0)
+    assert math.isnan(drift_noise(t[:3], p[:3], q[:3])[0])
+
+
+@pytest.mark.parametrize(("noise_m", "hint"), [(1e-3, True), (2e-5, False)])
+def test_a_noise_limited_timeout_says_so(noise_m, hint):
+    clock = FastClock()
+    servos = FakeServos(clock)
+    mocap = FakeMocap(clock, servos, noise_m=noise_m)
+    writer = FakeWriter()
+    if not hint:
+        mocap.creep_theta = np.zeros(4)  # a real drift (2 mm/s) at the first state
+    plan = plan_sweep(grid_from_range(0, 30, 30), "gray")
+    result = _runner(plan, clock, servos, mocap, writer, retries=0).run()
+    first = writer.states[0]
+    assert first["status"] == "timeout", first
+    assert ("tracking noise alone" in first["reason"]) is hint, first["reason"]
+    if hint:
+        assert "--settle-window" in first["reason"]
+    assert result.planned == 16
 
 
 def test_runner_progress_hooks_and_result_timing():
