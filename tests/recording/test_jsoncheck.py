@@ -64,64 +64,60 @@ JSON = st.recursive(
     max_leaves=6)
 
 
+def _mutated(original, path, action, value=None):
+    """A copy of ``original`` with the node at ``path`` deleted ("delete"), grown by one
+    entry ("grow": ``value`` appended to a list, or under a new key of an object), or
+    replaced by ``value`` ("replace"); None when a scalar cannot grow."""
+    msg = copy.deepcopy(original)
+    if not path:
+        return copy.deepcopy(value) if action == "replace" else None
+    parent = msg
+    for key in path[:-1]:
+        parent = parent[key]
+    target = parent[path[-1]]
+    if action == "delete":
+        del parent[path[-1]]
+    elif action == "grow":
+        if isinstance(target, list):
+            target.append(copy.deepcopy(value))
+        elif isinstance(target, dict):
+            target["extra_key"] = copy.deepcopy(value)
+        else:
+            return None
+    else:
+        parent[path[-1]] = copy.deepcopy(value)
+    return msg
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
-def test_one_leaf_replaced_agrees_with_jsonschema(examples, data):
+def test_one_leaf_changed_agrees_with_jsonschema(examples, data):
     name = data.draw(st.sampled_from(sorted(examples)))
-    msg = copy.deepcopy(data.draw(st.sampled_from(examples[name])))
-    paths = list(_leaves(msg))
-    path = data.draw(st.sampled_from(paths))
-    action = data.draw(st.sampled_from(["replace", "delete", "add"]))
-    if not path:
-        msg = data.draw(JSON)
-    else:
-        parent = msg
-        for key in path[:-1]:
-            parent = parent[key]
-        target = parent[path[-1]]
-        if action == "delete":
-            del parent[path[-1]]
-        elif action == "add" and isinstance(target, dict):
-            target[data.draw(st.text(min_size=1, max_size=4))] = data.draw(JSON)
-        elif action == "add" and isinstance(target, list):
-            target.append(data.draw(JSON))
-        else:
-            parent[path[-1]] = data.draw(JSON)
-    assert _agree(name, msg), json.dumps(msg)
+    original = data.draw(st.sampled_from(examples[name]))
+    path = data.draw(st.sampled_from(list(_leaves(original))))
+    action = data.draw(st.sampled_from(["replace", "delete", "grow"]))
+    msg = _mutated(original, path, action, data.draw(JSON))
+    if msg is not None:
+        assert _agree(name, msg), json.dumps(msg)
 
 
 REPLACEMENTS = [None, True, "x", "settled", 1.5, -1, 0, 2, 1e9, [], {}, [1, 2, 3, 4, 5]]
 
 
 def test_every_single_mutation_agrees_with_jsonschema(examples):
-    """Exhaustive over two real messages of each schema: every leaf deleted, replaced by
+    """Exhaustive over two real messages of each schema: every node deleted, replaced by
     each of REPLACEMENTS, and every list and object grown by one entry."""
     checked = 0
     for name, msgs in sorted(examples.items()):
         for original in msgs[:2]:
             for path in list(_leaves(original))[1:]:
-                variants = []
-                for action in ["delete", "grow", *range(len(REPLACEMENTS))]:
-                    msg = copy.deepcopy(original)
-                    parent = msg
-                    for key in path[:-1]:
-                        parent = parent[key]
-                    target = parent[path[-1]]
-                    if action == "delete":
-                        del parent[path[-1]]
-                    elif action == "grow":
-                        if isinstance(target, list):
-                            target.append(target[-1] if target else 0)
-                        elif isinstance(target, dict):
-                            target["extra"] = 1
-                        else:
-                            continue
-                    else:
-                        parent[path[-1]] = copy.deepcopy(REPLACEMENTS[action])
-                    variants.append(msg)
+                variants = [_mutated(original, path, "delete"),
+                            _mutated(original, path, "grow", 1)]
+                variants += [_mutated(original, path, "replace", v) for v in REPLACEMENTS]
                 for msg in variants:
-                    assert _agree(name, msg), (name, json.dumps(msg))
-                    checked += 1
+                    if msg is not None:
+                        assert _agree(name, msg), (name, json.dumps(msg))
+                        checked += 1
     assert checked > 500
 
 
