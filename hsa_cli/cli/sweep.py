@@ -387,8 +387,11 @@ def register(app: typer.Typer) -> None:
             "or the built-in twin).", show_default=False)] = None,
         json_out: JsonOpt = False,
     ) -> None:
-        """Sweep the servo-angle grid: hold each state until the platform settles, record
-        the motion capture and a per-state summary (hsa.SweepState) to MCAP."""
+        """Sweep the servo-angle grid, recording motion capture and per-state summaries.
+
+        Each state is held until the platform settles; its record window's mean poses go
+        into an hsa.SweepState summary, and the frames into the MCAP file (--log-frames).
+        """
         rig = load_rig(config)
         grid = grid_from_range(min_deg, max_deg, step_deg)
         check_grid_safe(grid, rig)
