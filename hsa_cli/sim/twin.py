@@ -97,6 +97,46 @@ def _h(w: float) -> float:
 
 
 # ---------------------------------------------------------------------------------------
+# Coasting: the creep-only interval after the servos stopped, in closed form
+#
+# With the servos idle and the pulses unchanged, the play operator's output y is constant
+# and the lag gives F_n = y + (F_0 - y) lam^n exactly (lam = 1 - c, the per-tick factor).
+# The equilibrium along that line of free lengths is a smooth function of the scalar
+# t = lam^n in [0, 1]: it is interpolated by a polynomial of degree _COAST_DEG through exact
+# (full-precision) solves at Chebyshev-Lobatto nodes, and the interpolant is checked against
+# exact solves at _COAST_CHECKS; a segment whose check fails is stepped tick by tick.
+
+_COAST_DEG = 5
+_COAST_NODES = tuple(0.5 - 0.5 * math.cos(math.pi * i / _COAST_DEG)
+                     for i in range(_COAST_DEG + 1))  # 0 ... 1
+_COAST_CHECKS = (0.5 * _COAST_NODES[1], 0.5, 0.5 * (_COAST_NODES[-2] + 1.0))
+# monomial coefficients (low order first) = _COAST_VINV @ values at the nodes
+_COAST_VINV = np.linalg.inv(np.vander(np.array(_COAST_NODES), _COAST_DEG + 1, increasing=True))
+COAST_POSITION_TOL_MM = 1e-6  # largest interpolation error accepted (mm; rad x 1e-3 for q)
+COAST_QUAT_TOL = 1e-9
+
+
+def _poly_fit(values: list) -> list:
+    """Per component, the monomial coefficients (low order first) of the interpolant
+    through ``values`` (one row of components per node)."""
+    return (_COAST_VINV @ np.array(values, dtype=float)).T.tolist()
+
+
+def _poly_eval(coef, t: float) -> float:
+    v = 0.0
+    for c in reversed(coef):
+        v = v * t + c
+    return v
+
+
+class _Coast:
+    """One coasting segment of a :class:`Twin` (see above)."""
+
+    __slots__ = ("pulses", "dt", "y", "e", "lam", "emax", "n", "t", "coef", "poses",
+                 "check_poses", "ok", "synced", "q_end")
+
+
+# ---------------------------------------------------------------------------------------
 # Equilibrium
 
 
@@ -436,6 +476,9 @@ class Twin:
         self._free_ref = [r + o for r, o in zip(self.rest_mm, self.offset_mm, strict=True)]
         self._free_base_mm = tuple(self._free_ref)  # free length at theta = 0
         self.solves = 0
+        self.pose_version = 0  # changes whenever the pose may have changed
+        self.coast_segments = 0  # coasting segments started (see _Coast)
+        self._coast: _Coast | None = None
         self._q: tuple[float, float, float] | None = None
         self._hessian: list = []
         self._th_solved: tuple = ()
@@ -474,8 +517,36 @@ class Twin:
         """Advance by ``dt_s`` with the 4 pulses (us, HSA order; 0 = no pulse) as inputs."""
         if self._quiet and pulse_us == self._quiet_pulses:
             # Nothing moves, creep has converged and the inputs are the same: the step
-            # would change nothing (exactly), so skip it. Most of a sweep's ticks are here.
+            # would change nothing (exactly), so skip it.
             self.time_s += dt_s
+            return
+        co = self._coast
+        if co is not None:
+            if pulse_us == co.pulses and dt_s == co.dt:
+                if co.ok:
+                    # Coasting (most of a sweep's ticks): closed-form creep, the pose is
+                    # the segment's interpolant, evaluated only when someone looks.
+                    n = co.n + 1
+                    co.n = n
+                    t = co.t = co.lam ** n
+                    y = co.y
+                    e = co.e
+                    F = self.free_mm
+                    F[0] = y[0] + e[0] * t
+                    F[1] = y[1] + e[1] * t
+                    F[2] = y[2] + e[2] * t
+                    F[3] = y[3] + e[3] * t
+                    self.time_s += dt_s
+                    self.pose_version += 1
+                    if co.emax * t < 1e-7:
+                        self._finish_coast(co, pulse_us)
+                    return
+                # (a segment the interpolant was refused for: tick by tick below)
+            else:
+                self._end_coast()
+        elif (self._servos_idle and dt_s == self._lag_dt and pulse_us == self._idle_pulses
+              and self._start_coast(pulse_us, dt_s)):
+            self.step(dt_s, pulse_us)
             return
         th = self.theta_deg
         mv = self.moving
@@ -531,7 +602,7 @@ class Twin:
             self._quiet_pulses = list(pulse_us)
             self._polish()
             return
-        Fs = self._F_solved
+        Fs = self._Fs
         ts = self._th_solved
         tol = self._tol
         # a shaft move changes stiffness; a tol-sized angle change is far below anything seen
@@ -567,6 +638,116 @@ class Twin:
         self._servos_idle = not (mv[0] or mv[1] or mv[2] or mv[3])
         self._idle_pulses = list(pulse_us)
 
+    # -- coasting (see _Coast) -----------------------------------------------------------
+    def _start_coast(self, pulse_us, dt_s: float) -> bool:
+        """Begin a coasting segment from the current state: the servos are idle with these
+        inputs, so y is already what the play operator gives for them and only creep moves.
+        False when creep is about to converge anyway (the tick-by-tick path snaps)."""
+        y = tuple(self.play_mm)
+        F = self.free_mm
+        e = (F[0] - y[0], F[1] - y[1], F[2] - y[2], F[3] - y[3])
+        emax = max(abs(e[0]), abs(e[1]), abs(e[2]), abs(e[3]))
+        lam = 1.0 - self._lag_c
+        if emax * lam < 1e-7:
+            return False
+        co = _Coast()
+        co.pulses = list(pulse_us)
+        co.dt = dt_s
+        co.y, co.e, co.lam, co.emax = y, e, lam, emax
+        co.n, co.t, co.synced = 0, 1.0, -1
+        th = self.theta_deg
+        k = self._stiffness(th)
+        geo = self.geometry
+        q = self._q
+        hess: list = []
+
+        def exact(t):
+            nonlocal q
+            Ft = (y[0] + e[0] * t, y[1] + e[1] * t, y[2] + e[2] * t, y[3] + e[3] * t)
+            psi, com = self._twist(Ft)
+            q = solve_equilibrium(Ft, k, geo, q, com, hessian_out=hess)
+            pos, quat = pose_from_configuration(q[0], q[1], q[2], psi)
+            return (*q, *pos, *quat), (pos, quat)
+
+        rows, poses = [], []
+        for t in reversed(_COAST_NODES):  # from the current state (t = 1) down
+            row, pose = exact(t)
+            rows.append(row)
+            poses.append(pose)
+        rows.reverse()
+        poses.reverse()
+        co.q_end = tuple(rows[0][:3])  # the equilibrium at F = y (t = 0)
+        co.coef = _poly_fit(rows)
+        co.poses = poses
+        co.check_poses = []
+        ok = True
+        for t in _COAST_CHECKS:
+            row, pose = exact(t)
+            co.check_poses.append((t, pose))
+            fit = [_poly_eval(c, t) for c in co.coef]
+            s_mm = row[2]
+            if (abs(fit[0] - row[0]) * s_mm > COAST_POSITION_TOL_MM
+                    or abs(fit[1] - row[1]) * s_mm > COAST_POSITION_TOL_MM
+                    or max(abs(fit[i] - row[i]) for i in (2, 3, 4, 5)) > COAST_POSITION_TOL_MM
+                    or max(abs(fit[i] - row[i]) for i in (6, 7, 8, 9)) > COAST_QUAT_TOL):
+                ok = False
+        co.ok = ok
+        if ok:
+            self._hessian[:] = hess  # same stiffness: valid for chord steps after the coast
+        self._coast = co
+        self.coast_segments += 1
+        return ok
+
+    def _sync(self) -> None:
+        """While coasting: materialise the equilibrium of the current free lengths (the
+        configuration from the interpolant, the pose exactly from it) as a solve would."""
+        co = self._coast
+        if co is None or not co.ok or co.synced == co.n:
+            return
+        co.synced = co.n
+        t = co.t
+        c = co.coef
+        q = (_poly_eval(c[0], t), _poly_eval(c[1], t), _poly_eval(c[2], t))
+        F = tuple(self.free_mm)
+        psi, com = self._twist(F)
+        self._q = q
+        self._psi = psi
+        self._com = com
+        self._Fs = F
+        self._th_solved = tuple(self.theta_deg)
+        self._pose = pose_from_configuration(q[0], q[1], q[2], psi)
+
+    def _end_coast(self) -> None:
+        """Leave the coasting segment (inputs changed): its state becomes the solved one."""
+        self._sync()
+        if self._coast is not None and self._coast.ok:
+            self.pose_version += 1
+        self._coast = None
+
+    def _finish_coast(self, co: _Coast, pulse_us) -> None:
+        """Creep converged (to 0.1 nm) during a coast: snap and polish, as step() does."""
+        self._coast = None
+        self.free_mm[:] = co.y
+        self._quiet = True
+        self._quiet_pulses = list(pulse_us)
+        self._q = co.q_end  # the exact equilibrium at F = y: the polish is one iteration
+        self._polish()
+
+    def _twist(self, F) -> tuple[float, tuple[float, float, float]]:
+        """Twist psi (rad) for free lengths F and the centre of mass it rotates (in P)."""
+        r = self._free_ref
+        psi = self._twist_rad_per_mm * ((F[0] - r[0]) - (F[1] - r[1]) + (F[2] - r[2])
+                                        - (F[3] - r[3]))
+        cz, sz = math.cos(psi), math.sin(psi)
+        cx, cy, h = self._com_p
+        return psi, (cz * cx - sz * cy, sz * cx + cz * cy, h)
+
+    @property
+    def _F_solved(self) -> tuple:
+        """The free lengths the current pose is the equilibrium of."""
+        self._sync()
+        return self._Fs
+
     def _polish(self) -> None:
         """Full-precision Newton on the settled state (the hot path stops at ~1e-6)."""
         self._hessian.clear()
@@ -580,6 +761,7 @@ class Twin:
     def settle_to_pulses(self, pulse_us) -> None:
         """Jump to the fully settled state for these pulses (no creep left, play centred on
         the approach from the current side). For tests and quick ground truth."""
+        self._end_coast()
         self._quiet = False
         self._servos_idle = False
         for j in range(4):
@@ -600,13 +782,8 @@ class Twin:
         k0 = self.k0_n_per_mm
         k = (k0[0] * (1.0 + g * th[0]), k0[1] * (1.0 + g * th[1]),
              k0[2] * (1.0 + g * th[2]), k0[3] * (1.0 + g * th[3]))
-        r = self._free_ref
         # net free-length imbalance of the two handed pairs twists the platform
-        psi = self._twist_rad_per_mm * ((F[0] - r[0]) - (F[1] - r[1]) + (F[2] - r[2])
-                                        - (F[3] - r[3]))
-        cz, sz = math.cos(psi), math.sin(psi)
-        cx, cy, h = self._com_p
-        com = (cz * cx - sz * cy, sz * cx + cz * cy, h)
+        psi, com = self._twist(F)
         self._com = com
         if th == self._th_solved and self._hessian and self._q is not None:
             # only creep moved the free lengths: stiffness unchanged, reuse the Hessian
@@ -620,31 +797,34 @@ class Twin:
             self._q = solve_equilibrium(F, k, self.geometry, self._q, com, accept=self._accept,
                                         hessian_out=self._hessian)
         self._psi = psi
-        self._F_solved = F
+        self._Fs = F
         self._th_solved = th
         self.solves += 1
-        self.pose_version = self.solves
+        self.pose_version += 1
         self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi)
 
     # -- ground truth -----------------------------------------------------------------
     @property
     def com_mm(self) -> tuple[float, float, float]:
         """Centre of mass in P (mm) as the last solve used it (rotated by the twist)."""
+        self._sync()
         return self._com
 
     @property
     def configuration(self) -> tuple[float, float, float, float]:
         """(a, b, sigma_mm, psi_rad) of the current equilibrium."""
+        self._sync()
         a, b, s = self._q  # type: ignore[misc]
         return a, b, s, self._psi
 
     def pose_in_base(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """Platform frame P in base frame B: position (mm), quaternion (x, y, z, w)."""
+        self._sync()
         return self._pose
 
     def platform_transform(self) -> np.ndarray:
         """4x4 T_BP (mm)."""
-        pos, q = self._pose
+        pos, q = self.pose_in_base()
         T = np.eye(4)
         T[:3, :3] = matrix_from_quat(q)
         T[:3, 3] = pos
@@ -652,6 +832,7 @@ class Twin:
 
     def arc_parameters(self) -> tuple[float, float, float]:
         """(kappa 1/mm, phi rad, s mm) of the equilibrium (phi 0 when straight)."""
+        self._sync()
         a, b, s = self._q  # type: ignore[misc]
         alpha = math.hypot(a, b)
         return alpha / s, (math.atan2(b, a) if alpha > 0 else 0.0), s
@@ -664,6 +845,7 @@ class Twin:
 
     def arc_lengths_mm(self) -> np.ndarray:
         """Axial (fibre arc) length of each HSA (4,), what its spring feels."""
+        self._sync()
         a, b, s = self._q  # type: ignore[misc]
         return np.array([s - a * bx - b * by
                          for bx, by in zip(self.geometry.bx_mm, self.geometry.by_mm,
@@ -689,9 +871,10 @@ class Twin:
         theta = np.atleast_2d(np.asarray(theta_deg, dtype=float))
         if theta.shape[-1] != 4:
             raise InputError(f"theta_deg must have 4 columns (A, B, C, D), got {theta.shape}")
+        self._end_coast()  # (the next step starts a new segment from the same state)
         saved = (list(self.theta_deg), list(self.play_mm), list(self.free_mm), self._q,
-                 self._psi, self._F_solved, self._th_solved, self._pose, self.solves,
-                 list(self._hessian), self._com)
+                 self._psi, self._Fs, self._th_solved, self._pose, self.solves,
+                 list(self._hessian), self._com, self.pose_version)
         out = np.empty_like(theta)
         try:
             for i, row in enumerate(theta.tolist()):
@@ -701,9 +884,8 @@ class Twin:
                 out[i] = self.true_lengths_mm()
         finally:
             (self.theta_deg[:], self.play_mm[:], self.free_mm[:], self._q, self._psi,
-             self._F_solved, self._th_solved, self._pose, self.solves, self._hessian[:],
-             self._com) = saved
-            self.pose_version = self.solves
+             self._Fs, self._th_solved, self._pose, self.solves, self._hessian[:],
+             self._com, self.pose_version) = saved
         return out
 
 
@@ -766,6 +948,8 @@ class MocapModel:
         self._plat_world = self.base_world
         self._identity_p_body = (self.t_p_body_mm == (0.0, 0.0, 0.0)
                                  and self.q_p_body == (0.0, 0.0, 0.0, 1.0))
+        self._coast: _Coast | None = None  # the twin's segment the world fit is for
+        self._coast_world: tuple | None = None  # its 7 x (deg + 1) coefficients, flat
 
     def _to_world(self, pos_mm, quat, t_body_mm, q_body):
         """World pose (m, quat) of a body whose frame is (t_body, q_body) in a model frame
@@ -789,20 +973,39 @@ class MocapModel:
             out[key] = {"position_mm": [-ti[0], -ti[1], -ti[2]], "quat_xyzw": list(qi)}
         return out
 
+    def _platform_world(self, pos, q):
+        if self._identity_p_body:
+            # the body is frame P itself: only B -> world (bitwise what _to_world gives)
+            pw = quat_rotate(self.q_wb, pos)
+            t = self.t_wb_mm
+            return (((t[0] + pw[0]) / 1000.0, (t[1] + pw[1]) / 1000.0,
+                     (t[2] + pw[2]) / 1000.0), quat_mul(self.q_wb, q))
+        return self._to_world(pos, q, self.t_p_body_mm, self.q_p_body)
+
     def world_poses(self, twin: Twin):
         """Noise-free world poses (position m, quat xyzw) of the base and platform bodies."""
         if twin.pose_version != self._cache_version:
-            pos, q = twin.pose_in_base()
-            if self._identity_p_body:
-                # the body is frame P itself: only B -> world (bitwise what _to_world gives)
-                pw = quat_rotate(self.q_wb, pos)
-                t = self.t_wb_mm
-                self._plat_world = (((t[0] + pw[0]) / 1000.0, (t[1] + pw[1]) / 1000.0,
-                                     (t[2] + pw[2]) / 1000.0), quat_mul(self.q_wb, q))
-            else:
-                self._plat_world = self._to_world(pos, q, self.t_p_body_mm, self.q_p_body)
+            self._plat_world = self._platform_world(*twin.pose_in_base())
             self._cache_version = twin.pose_version
         return self.base_world, self._plat_world
+
+    def _fit_coast(self, co: _Coast) -> None:
+        """The platform body's world pose over a coasting segment of the twin, interpolated
+        like the twin's pose (same nodes), checked at the twin's check points."""
+        self._coast = co
+        rows = []
+        for pos, q in co.poses:
+            p, qw = self._platform_world(pos, q)
+            rows.append((*p, *qw))
+        coef = _poly_fit(rows)
+        for t, (pos, q) in co.check_poses:
+            p, qw = self._platform_world(pos, q)
+            fit = [_poly_eval(c, t) for c in coef]
+            if (max(abs(fit[i] - p[i]) for i in range(3)) > 1e-3 * COAST_POSITION_TOL_MM
+                    or max(abs(fit[3 + i] - qw[i]) for i in range(4)) > COAST_QUAT_TOL):
+                self._coast_world = None  # exact per frame instead (twin.pose_in_base)
+                return
+        self._coast_world = tuple(x for c in coef for x in c)
 
     def _row(self, frame_index: int) -> list:
         i = frame_index - self._block_start
@@ -831,50 +1034,78 @@ class MocapModel:
         base_pos = np.array([bx, by, bz]) + self._sig_p * n[:, 0:3]
         base_q = _quat_mul_arrays(np.array(bq), noise_quat(n[:, 3:6]))
         base_q *= np.where(base_q[:, 3:4] < 0, -1.0, 1.0)
-        rows = np.concatenate([base_pos, base_q, self._sig_p * n[:, 6:9],
-                               noise_quat(n[:, 9:12]), u], axis=1)
-        return rows.tolist()
+        # per frame: (drop, occlusion A, B uniforms, base position, base quaternion,
+        # platform position noise x, y, z, platform noise quaternion x, y, z, w)
+        c = np.concatenate([u, self._sig_p * n[:, 6:9], noise_quat(n[:, 9:12])],
+                           axis=1).T.tolist()
+        return list(zip(c[0], c[1], c[2], map(tuple, base_pos.tolist()),
+                        map(tuple, base_q.tolist()), *c[3:], strict=True))
 
     def sample(self, frame_index: int, twin: Twin) -> tuple[BodyPose, BodyPose] | None:
         """The two body samples of frame ``frame_index`` (None when the frame is dropped)."""
         i = frame_index - self._block_start
-        row = self._block[i] if 0 <= i < self._BLOCK else self._row(frame_index)
+        u_drop, u0, u1, bpos, bquat, nx, ny, nz, qx, qy, qz, qw = (
+            self._block[i] if 0 <= i < self._BLOCK else self._row(frame_index))
         # Occlusion episodes advance even on dropped frames (they are physical).
         unt = self._untracked
-        for i in (0, 1):
-            if unt[i]:
-                if row[15 + i] < self._p_end:
-                    unt[i] = False
-            elif row[15 + i] < self._p_start:
-                unt[i] = True
-        if row[14] < self._drop:
+        unt0, unt1 = unt
+        if unt0:
+            if u0 < self._p_end:
+                unt[0] = unt0 = False
+        elif u0 < self._p_start:
+            unt[0] = unt0 = True
+        if unt1:
+            if u1 < self._p_end:
+                unt[1] = unt1 = False
+        elif u1 < self._p_start:
+            unt[1] = unt1 = True
+        if u_drop < self._drop:
             return None
-        if unt[0] and self._last[0] is not None:
-            base = _body_pose(self.base_name, 1, self._last[0].position_m,
-                            self._last[0].quat_xyzw, False, 0.0)
+        last = self._last
+        if not unt0:
+            base = last[0] = _body_pose(self.base_name, 1, bpos, bquat, True, self._err_m)
+        elif last[0] is not None:
+            base = _body_pose(self.base_name, 1, last[0].position_m, last[0].quat_xyzw,
+                              False, 0.0)
         else:
-            base = _body_pose(self.base_name, 1, (row[0], row[1], row[2]),
-                            (row[3], row[4], row[5], row[6]), not unt[0], self._err_m)
-            if not unt[0]:
-                self._last[0] = base
-        if unt[1] and self._last[1] is not None:
-            plat = _body_pose(self.platform_name, 2, self._last[1].position_m,
-                            self._last[1].quat_xyzw, False, 0.0)
+            base = _body_pose(self.base_name, 1, bpos, bquat, False, self._err_m)
+        if unt1 and last[1] is not None:
+            return base, _body_pose(self.platform_name, 2, last[1].position_m,
+                                    last[1].quat_xyzw, False, 0.0)
+        co = twin._coast
+        if co is not None and co.ok:
+            if co is not self._coast:
+                self._fit_coast(co)
+            wc = self._coast_world
+        else:
+            wc = None
+        if wc is not None:
+            # coasting: the world pose's interpolant at the twin's t (degree 5, Horner)
+            t = co.t  # type: ignore[union-attr]
+            (a0, a1, a2, a3, a4, a5, b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4, c5,
+             d0, d1, d2, d3, d4, d5, e0, e1, e2, e3, e4, e5, f0, f1, f2, f3, f4, f5,
+             g0, g1, g2, g3, g4, g5) = wc
+            px = a0 + t * (a1 + t * (a2 + t * (a3 + t * (a4 + t * a5))))
+            py = b0 + t * (b1 + t * (b2 + t * (b3 + t * (b4 + t * b5))))
+            pz = c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
+            x = d0 + t * (d1 + t * (d2 + t * (d3 + t * (d4 + t * d5))))
+            y = e0 + t * (e1 + t * (e2 + t * (e3 + t * (e4 + t * e5))))
+            z = f0 + t * (f1 + t * (f2 + t * (f3 + t * (f4 + t * f5))))
+            w = g0 + t * (g1 + t * (g2 + t * (g3 + t * (g4 + t * g5))))
         else:
             if twin.pose_version != self._cache_version:
                 self.world_poses(twin)
             (px, py, pz), (x, y, z, w) = self._plat_world
-            qx, qy, qz, qw = row[10], row[11], row[12], row[13]
-            rx = w * qx + x * qw + y * qz - z * qy
-            ry = w * qy - x * qz + y * qw + z * qx
-            rz = w * qz + x * qy - y * qx + z * qw
-            rw = w * qw - x * qx - y * qy - z * qz
-            if rw < 0:
-                rx, ry, rz, rw = -rx, -ry, -rz, -rw
-            plat = _body_pose(self.platform_name, 2, (px + row[7], py + row[8], pz + row[9]),
-                            (rx, ry, rz, rw), not unt[1], self._err_m)
-            if not unt[1]:
-                self._last[1] = plat
+        rx = w * qx + x * qw + y * qz - z * qy
+        ry = w * qy - x * qz + y * qw + z * qx
+        rz = w * qz + x * qy - y * qx + z * qw
+        rw = w * qw - x * qx - y * qy - z * qz
+        if rw < 0:
+            rx, ry, rz, rw = -rx, -ry, -rz, -rw
+        plat = _body_pose(self.platform_name, 2, (px + nx, py + ny, pz + nz),
+                          (rx, ry, rz, rw), not unt1, self._err_m)
+        if not unt1:
+            last[1] = plat
         return base, plat
 
 
