@@ -173,12 +173,20 @@ class SimRig:
         with self._lock:
             if self._closed:
                 return
-            step = self.twin.step
+            twin = self.twin
+            step = twin.step
+            coast_tick = twin.coast_tick
             read = self._read_pulses
-            expose = self._expose
+            model = self.mocap_model
+            sample = model.sample
+            bname, pname = model.base_name, model.platform_name
             emu = self.emulator
+            rx_log = emu.rx_log
             chans = self._channels
-            t0, tdt, fdt = self.t0_s, self._tick_dt, self._frame_dt
+            pending = self._pending
+            append = pending.append
+            stats = self.mocap.stats
+            t0, tdt, fdt, lat = self.t0_s, self._tick_dt, self._frame_dt, self._latency
             view = self._view if self.fast else None
             ticks, frames = self._ticks, self._frames
             t_tick = t0 + (ticks + 1) * tdt
@@ -188,20 +196,46 @@ class SimRig:
                     if t_tick <= t_frame:
                         if t_tick > t_to_s:
                             break
-                        if view is not None:
-                            view.override = t_tick
-                        step(tdt, read(emu, chans))
+                        if (not self._ramping and ticks - self._read_tick < REREAD_TICKS
+                                and len(rx_log) == self._rx_seen):
+                            # nothing can have changed the outputs: _read_pulses would
+                            # return the last pulses, so the emulator's clock is not needed
+                            pulses = self._pulses
+                            co = twin._coast
+                            if (co is not None and co.ok and tdt == co.dt
+                                    and pulses == co.pulses):
+                                coast_tick()  # what step() would do, without its checks
+                            else:
+                                step(tdt, pulses)
+                        else:
+                            if view is not None:
+                                view.override = t_tick
+                            self._ticks = ticks
+                            step(tdt, read(emu, chans))
                         ticks += 1
-                        self._ticks = ticks
                         t_tick = t0 + (ticks + 1) * tdt
                     else:
                         if t_frame > t_to_s:
                             break
-                        expose(frames, t_frame)
+                        sample_ = sample(frames, twin)
+                        if sample_ is None:
+                            stats.dropped_frames += 1
+                        else:
+                            base, plat = sample_
+                            if not base.tracking_valid:
+                                stats.untracked_samples += 1
+                            if not plat.tracking_valid:
+                                stats.untracked_samples += 1
+                            append(MocapFrame(frames, frames * fdt, t_frame + lat,
+                                              {bname: base, pname: plat}))
+                            if len(pending) > MAX_QUEUED_FRAMES:
+                                pending.popleft()
+                                stats.dropped_frames += 1
                         frames += 1
-                        self._frames = frames
                         t_frame = t0 + frames * fdt
             finally:
+                self._ticks = ticks
+                self._frames = frames
                 if view is not None:
                     view.override = None
             if self._pending and not self.fast:
@@ -222,24 +256,6 @@ class SimRig:
         self._rx_seen = rx
         self._read_tick = self._ticks
         return pulses
-
-    def _expose(self, index: int, t_frame_s: float) -> None:
-        sample = self.mocap_model.sample(index, self.twin)
-        stats = self.mocap.stats
-        if sample is None:
-            stats.dropped_frames += 1
-            return
-        base, plat = sample
-        if not base.tracking_valid:
-            stats.untracked_samples += 1
-        if not plat.tracking_valid:
-            stats.untracked_samples += 1
-        self._pending.append(MocapFrame(index, index * self._frame_dt,
-                                        t_frame_s + self._latency,
-                                        {base.name: base, plat.name: plat}))
-        if len(self._pending) > MAX_QUEUED_FRAMES:
-            self._pending.popleft()
-            stats.dropped_frames += 1
 
     def _ready(self, now: float) -> list[MocapFrame]:
         out = []

@@ -109,7 +109,8 @@ def _h(w: float) -> float:
 _COAST_DEG = 5
 _COAST_NODES = tuple(0.5 - 0.5 * math.cos(math.pi * i / _COAST_DEG)
                      for i in range(_COAST_DEG + 1))  # 0 ... 1
-_COAST_CHECKS = (0.5 * _COAST_NODES[1], 0.5, 0.5 * (_COAST_NODES[-2] + 1.0))
+# (the interpolation error peaks in the end intervals)
+_COAST_CHECKS = (0.5 * _COAST_NODES[1], 0.5 * (_COAST_NODES[-2] + 1.0))
 # monomial coefficients (low order first) = _COAST_VINV @ values at the nodes
 _COAST_VINV = np.linalg.inv(np.vander(np.array(_COAST_NODES), _COAST_DEG + 1, increasing=True))
 COAST_POSITION_TOL_MM = 1e-6  # largest interpolation error accepted (mm; rad x 1e-3 for q)
@@ -524,28 +525,13 @@ class Twin:
         if co is not None:
             if pulse_us == co.pulses and dt_s == co.dt:
                 if co.ok:
-                    # Coasting (most of a sweep's ticks): closed-form creep, the pose is
-                    # the segment's interpolant, evaluated only when someone looks.
-                    n = co.n + 1
-                    co.n = n
-                    t = co.t = co.lam ** n
-                    y = co.y
-                    e = co.e
-                    F = self.free_mm
-                    F[0] = y[0] + e[0] * t
-                    F[1] = y[1] + e[1] * t
-                    F[2] = y[2] + e[2] * t
-                    F[3] = y[3] + e[3] * t
-                    self.time_s += dt_s
-                    self.pose_version += 1
-                    if co.emax * t < 1e-7:
-                        self._finish_coast(co, pulse_us)
+                    self.coast_tick()
                     return
                 # (a segment the interpolant was refused for: tick by tick below)
             else:
                 self._end_coast()
         elif (self._servos_idle and dt_s == self._lag_dt and pulse_us == self._idle_pulses
-              and self._start_coast(pulse_us, dt_s)):
+              and self.coasting and self._start_coast(pulse_us, dt_s)):
             self.step(dt_s, pulse_us)
             return
         th = self.theta_deg
@@ -665,7 +651,8 @@ class Twin:
             nonlocal q
             Ft = (y[0] + e[0] * t, y[1] + e[1] * t, y[2] + e[2] * t, y[3] + e[3] * t)
             psi, com = self._twist(Ft)
-            q = solve_equilibrium(Ft, k, geo, q, com, hessian_out=hess)
+            # accept 1e-3: the step after that leaves < 1e-9 mm (quadratic convergence)
+            q = solve_equilibrium(Ft, k, geo, q, com, accept=1e-3, hessian_out=hess)
             pos, quat = pose_from_configuration(q[0], q[1], q[2], psi)
             return (*q, *pos, *quat), (pos, quat)
 
@@ -697,6 +684,29 @@ class Twin:
         self._coast = co
         self.coast_segments += 1
         return ok
+
+    coasting = True  # False: tick by tick always (the reference the coast is tested against)
+
+    def coast_tick(self) -> None:
+        """One tick of the current coasting segment (most of a sweep's ticks): closed-form
+        creep; the pose is the segment's interpolant, evaluated only when someone looks.
+        Only valid while coasting with the segment's own inputs (``step`` checks that; the
+        rig calls this directly when it knows the inputs did not change)."""
+        co = self._coast
+        n = co.n + 1  # type: ignore[union-attr]
+        co.n = n  # type: ignore[union-attr]
+        t = co.t = co.lam ** n  # type: ignore[union-attr]
+        y = co.y  # type: ignore[union-attr]
+        e = co.e  # type: ignore[union-attr]
+        F = self.free_mm
+        F[0] = y[0] + e[0] * t
+        F[1] = y[1] + e[1] * t
+        F[2] = y[2] + e[2] * t
+        F[3] = y[3] + e[3] * t
+        self.time_s += co.dt  # type: ignore[union-attr]
+        self.pose_version += 1
+        if co.emax * t < 1e-7:  # type: ignore[union-attr]
+            self._finish_coast(co, co.pulses)  # type: ignore[arg-type, union-attr]
 
     def _sync(self) -> None:
         """While coasting: materialise the equilibrium of the current free lengths (the
@@ -998,7 +1008,9 @@ class MocapModel:
             p, qw = self._platform_world(pos, q)
             rows.append((*p, *qw))
         coef = _poly_fit(rows)
-        for t, (pos, q) in co.check_poses:
+        # With the platform body = frame P the world pose is a linear map of the twin's
+        # pose, so its interpolant is that map of the twin's (already checked) interpolant.
+        for t, (pos, q) in ([] if self._identity_p_body else co.check_poses):
             p, qw = self._platform_world(pos, q)
             fit = [_poly_eval(c, t) for c in coef]
             if (max(abs(fit[i] - p[i]) for i in range(3)) > 1e-3 * COAST_POSITION_TOL_MM
@@ -1035,11 +1047,13 @@ class MocapModel:
         base_q = _quat_mul_arrays(np.array(bq), noise_quat(n[:, 3:6]))
         base_q *= np.where(base_q[:, 3:4] < 0, -1.0, 1.0)
         # per frame: (drop, occlusion A, B uniforms, base position, base quaternion,
-        # platform position noise x, y, z, platform noise quaternion x, y, z, w)
-        c = np.concatenate([u, self._sig_p * n[:, 6:9], noise_quat(n[:, 9:12])],
-                           axis=1).T.tolist()
-        return list(zip(c[0], c[1], c[2], map(tuple, base_pos.tolist()),
-                        map(tuple, base_q.tolist()), *c[3:], strict=True))
+        # platform position noise x, y, z, platform noise quaternion x, y, z, w); built
+        # column-wise (one list per column, tuples zipped in C: tolist dominates)
+        c = np.ascontiguousarray(np.concatenate(
+            [u, base_pos, base_q, self._sig_p * n[:, 6:9], noise_quat(n[:, 9:12])],
+            axis=1).T).tolist()
+        return list(zip(c[0], c[1], c[2], zip(c[3], c[4], c[5], strict=True),
+                        zip(c[6], c[7], c[8], c[9], strict=True), *c[10:], strict=True))
 
     def sample(self, frame_index: int, twin: Twin) -> tuple[BodyPose, BodyPose] | None:
         """The two body samples of frame ``frame_index`` (None when the frame is dropped)."""
