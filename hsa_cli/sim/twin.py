@@ -67,6 +67,11 @@ def _make_body_pose_factory():
 
 
 _body_pose = _make_body_pose_factory()
+# the same slot setters, inlined in the per-frame hot path (MocapModel.sample)
+_new = object.__new__
+(_set_name, _set_id, _set_pos, _set_quat, _set_valid, _set_err) = (
+    getattr(BodyPose, n).__set__ for n in ("name", "body_id", "position_m", "quat_xyzw",
+                                            "tracking_valid", "mean_error_m"))
 
 # ---------------------------------------------------------------------------------------
 # Series of the functions of w = alpha^2 the pose needs; smooth at alpha = 0 (no NaN), and
@@ -959,7 +964,9 @@ class MocapModel:
         self._identity_p_body = (self.t_p_body_mm == (0.0, 0.0, 0.0)
                                  and self.q_p_body == (0.0, 0.0, 0.0, 1.0))
         self._coast: _Coast | None = None  # the twin's segment the world fit is for
-        self._coast_world: tuple | None = None  # its 7 x (deg + 1) coefficients, flat
+        self._coast_world: np.ndarray | None = None  # its (deg + 1, 7) coefficients
+        self._table: list = []  # world poses at the segment's ticks _table_start, ...
+        self._table_start = 0
 
     def _to_world(self, pos_mm, quat, t_body_mm, q_body):
         """World pose (m, quat) of a body whose frame is (t_body, q_body) in a model frame
@@ -1017,7 +1024,21 @@ class MocapModel:
                     or max(abs(fit[3 + i] - qw[i]) for i in range(4)) > COAST_QUAT_TOL):
                 self._coast_world = None  # exact per frame instead (twin.pose_in_base)
                 return
-        self._coast_world = tuple(x for c in coef for x in c)
+        self._coast_world = np.array(coef).T
+        self._table = []
+        self._table_start = 0
+
+    _TABLE_TICKS = 128
+
+    def _coast_table(self, co: _Coast) -> None:
+        """World poses (px, py, pz, qx, qy, qz, qw) of the platform body at the next
+        _TABLE_TICKS ticks of the coasting segment from its current tick, from the
+        interpolant in one vectorised evaluation (a Horner per frame costs more)."""
+        n = np.arange(co.n, co.n + self._TABLE_TICKS)
+        t = co.lam ** n.astype(float)
+        powers = t[:, None] ** np.arange(_COAST_DEG + 1)
+        self._table = list(map(tuple, (powers @ self._coast_world).tolist()))
+        self._table_start = co.n
 
     def _row(self, frame_index: int) -> list:
         i = frame_index - self._block_start
@@ -1048,12 +1069,13 @@ class MocapModel:
         base_q *= np.where(base_q[:, 3:4] < 0, -1.0, 1.0)
         # per frame: (drop, occlusion A, B uniforms, base position, base quaternion,
         # platform position noise x, y, z, platform noise quaternion x, y, z, w); built
-        # column-wise (one list per column, tuples zipped in C: tolist dominates)
+        # column-wise (one list per column, tuples zipped in C: tolist dominates; the
+        # columns have the same length by construction, and strict=True costs 0.2 us/frame)
         c = np.ascontiguousarray(np.concatenate(
             [u, base_pos, base_q, self._sig_p * n[:, 6:9], noise_quat(n[:, 9:12])],
             axis=1).T).tolist()
-        return list(zip(c[0], c[1], c[2], zip(c[3], c[4], c[5], strict=True),
-                        zip(c[6], c[7], c[8], c[9], strict=True), *c[10:], strict=True))
+        return list(zip(c[0], c[1], c[2], zip(c[3], c[4], c[5], strict=False),
+                        zip(c[6], c[7], c[8], c[9], strict=False), *c[10:], strict=False))
 
     def sample(self, frame_index: int, twin: Twin) -> tuple[BodyPose, BodyPose] | None:
         """The two body samples of frame ``frame_index`` (None when the frame is dropped)."""
@@ -1076,13 +1098,26 @@ class MocapModel:
         if u_drop < self._drop:
             return None
         last = self._last
+        o = _new(BodyPose)  # the base body (inline _body_pose: once per frame)
+        _set_name(o, self.base_name)
+        _set_id(o, 1)
         if not unt0:
-            base = last[0] = _body_pose(self.base_name, 1, bpos, bquat, True, self._err_m)
+            _set_pos(o, bpos)
+            _set_quat(o, bquat)
+            _set_valid(o, True)
+            _set_err(o, self._err_m)
+            last[0] = o
         elif last[0] is not None:
-            base = _body_pose(self.base_name, 1, last[0].position_m, last[0].quat_xyzw,
-                              False, 0.0)
+            _set_pos(o, last[0].position_m)
+            _set_quat(o, last[0].quat_xyzw)
+            _set_valid(o, False)
+            _set_err(o, 0.0)
         else:
-            base = _body_pose(self.base_name, 1, bpos, bquat, False, self._err_m)
+            _set_pos(o, bpos)
+            _set_quat(o, bquat)
+            _set_valid(o, False)
+            _set_err(o, self._err_m)
+        base = o
         if unt1 and last[1] is not None:
             return base, _body_pose(self.platform_name, 2, last[1].position_m,
                                     last[1].quat_xyzw, False, 0.0)
@@ -1090,22 +1125,15 @@ class MocapModel:
         if co is not None and co.ok:
             if co is not self._coast:
                 self._fit_coast(co)
-            wc = self._coast_world
-        else:
-            wc = None
-        if wc is not None:
-            # coasting: the world pose's interpolant at the twin's t (degree 5, Horner)
-            t = co.t  # type: ignore[union-attr]
-            (a0, a1, a2, a3, a4, a5, b0, b1, b2, b3, b4, b5, c0, c1, c2, c3, c4, c5,
-             d0, d1, d2, d3, d4, d5, e0, e1, e2, e3, e4, e5, f0, f1, f2, f3, f4, f5,
-             g0, g1, g2, g3, g4, g5) = wc
-            px = a0 + t * (a1 + t * (a2 + t * (a3 + t * (a4 + t * a5))))
-            py = b0 + t * (b1 + t * (b2 + t * (b3 + t * (b4 + t * b5))))
-            pz = c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
-            x = d0 + t * (d1 + t * (d2 + t * (d3 + t * (d4 + t * d5))))
-            y = e0 + t * (e1 + t * (e2 + t * (e3 + t * (e4 + t * e5))))
-            z = f0 + t * (f1 + t * (f2 + t * (f3 + t * (f4 + t * f5))))
-            w = g0 + t * (g1 + t * (g2 + t * (g3 + t * (g4 + t * g5))))
+            if self._coast_world is not None:
+                # coasting: the world pose at the twin's tick, from the segment's table
+                i = co.n - self._table_start
+                if not 0 <= i < len(self._table):
+                    self._coast_table(co)
+                    i = 0
+                px, py, pz, x, y, z, w = self._table[i]
+            else:
+                (px, py, pz), (x, y, z, w) = self.world_poses(twin)[1]
         else:
             if twin.pose_version != self._cache_version:
                 self.world_poses(twin)
@@ -1114,13 +1142,16 @@ class MocapModel:
         ry = w * qy - x * qz + y * qw + z * qx
         rz = w * qz + x * qy - y * qx + z * qw
         rw = w * qw - x * qx - y * qy - z * qz
-        if rw < 0:
-            rx, ry, rz, rw = -rx, -ry, -rz, -rw
-        plat = _body_pose(self.platform_name, 2, (px + nx, py + ny, pz + nz),
-                          (rx, ry, rz, rw), not unt1, self._err_m)
+        o = _new(BodyPose)
+        _set_name(o, self.platform_name)
+        _set_id(o, 2)
+        _set_pos(o, (px + nx, py + ny, pz + nz))
+        _set_quat(o, (rx, ry, rz, rw) if rw >= 0 else (-rx, -ry, -rz, -rw))
+        _set_valid(o, not unt1)
+        _set_err(o, self._err_m)
         if not unt1:
-            last[1] = plat
-        return base, plat
+            last[1] = o
+        return base, o
 
 
 def _quat_mul_arrays(p: np.ndarray, q: np.ndarray) -> np.ndarray:
