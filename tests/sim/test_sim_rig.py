@@ -197,3 +197,46 @@ def test_motive_frames_with_rig_offsets_observe_the_true_lengths(rig):
                                     np.array([p.quat_xyzw for p in plat]), rig.d_mm)
         assert np.max(np.abs(wrong.lengths_mm.mean(axis=0) - truth)) > 2.0
         servos.close()
+
+
+@pytest.mark.parametrize("frames", ["model", "motive"])
+def test_coasting_frames_match_the_tick_by_tick_path(rig, frames, monkeypatch):
+    """The rig's coasting fast path (closed-form creep, interpolated poses) against the
+    per-tick reference path (Twin.coasting False): the same frames, flags and noise, with
+    platform positions within the reference's re-solve lag (0.01 mm of free length)."""
+    from hsa_cli.sim.twin import Twin
+
+    def run(coasting):
+        monkeypatch.setattr(Twin, "coasting", coasting)
+        cfg = load_sim_config().replace(frame_drop_rate=0.02, untracked_fraction=0.02)
+        with SimRig(rig, cfg, FastClock(), frames=frames) as sim:
+            servos = open_servos(sim.port_url, rig, sim.clock)
+            out = []
+            for target in ([90.0, 0.0, 0.0, 0.0], [90.0, 30.0, 0.0, 0.0],
+                           [0.0, 180.0, 60.0, 30.0]):
+                servos.move(target)
+                servos.wait_until_still()
+                end = sim.clock.now() + 2.0
+                while sim.clock.now() < end:
+                    sim.clock.sleep(0.25)
+                    out += sim.mocap.poll(0.0)
+            servos.close()
+            return out, sim.twin.coast_segments, sim.ground_truth()
+
+    fast, n_fast, truth_fast = run(True)
+    ref, n_ref, truth_ref = run(False)
+    assert n_fast >= 3 and n_ref == 0
+    assert [f.frame_number for f in fast] == [f.frame_number for f in ref]
+    assert [f.host_time_s for f in fast] == [f.host_time_s for f in ref]
+    dp = 0.0
+    for a, b in zip(fast, ref, strict=True):
+        assert a.bodies["base"] == b.bodies["base"]  # base noise: the same random block
+        pa, pb = a.bodies["platform"], b.bodies["platform"]
+        assert pa.tracking_valid == pb.tracking_valid
+        dp = max(dp, float(np.max(np.abs(np.subtract(pa.position_m, pb.position_m)))))
+        np.testing.assert_allclose(pa.quat_xyzw, pb.quat_xyzw, atol=1e-4)
+    assert dp * 1000.0 < 0.03, dp
+    np.testing.assert_allclose(truth_fast["free_lengths_mm"], truth_ref["free_lengths_mm"],
+                               atol=1e-9)
+    np.testing.assert_allclose(truth_fast["position_mm"], truth_ref["position_mm"],
+                               atol=0.03)

@@ -312,3 +312,85 @@ def test_bad_sim_config_names_file_and_key(tmp_path):
         load_sim_config(bad)
     with pytest.raises(ConfigError, match="no such file"):
         load_sim_config(tmp_path / "missing.toml")
+
+
+# -- coasting (closed-form creep while the servos are idle) -----------------------------
+
+def _exact_pose_mm(twin):
+    """Position (mm) and quaternion of the exact equilibrium of the twin's current free
+    lengths (full-precision Newton, nothing reused)."""
+    F = list(twin.free_mm)
+    psi, com = twin._twist(F)
+    q = solve_equilibrium(F, twin.stiffness_n_per_mm().tolist(), twin.geometry, com_mm=com)
+    return pose_from_configuration(*q, psi)
+
+
+def test_coast_matches_tick_by_tick(cfg):
+    """The coasting fast path against the per-tick reference path (Twin.coasting False):
+    free lengths agree to 1e-9 mm, the coasting pose is the exact equilibrium of the
+    current free lengths to 1e-6 mm (the per-tick path's lags by up to the re-solve
+    tolerance), and both go quiet on the same tick."""
+    fast, ref = Twin(cfg), Twin(cfg)
+    ref.coasting = False
+    states = [(150, 20, 80, 0), (150, 50, 80, 0), (0, 180, 30, 120), (0, 180, 30, 120)]
+    quiet_at = {}
+    coasted = 0
+    for k, th in enumerate(states):
+        pulses = [fast.true_pulse_from_theta(j, a) for j, a in enumerate(th)]
+        for i in range(700 if k == len(states) - 1 else 150):
+            fast.step(1 / 120, pulses)
+            ref.step(1 / 120, pulses)
+            np.testing.assert_allclose(fast.free_mm, ref.free_mm, rtol=0, atol=1e-9)
+            assert fast.theta_deg == ref.theta_deg and fast.play_mm == ref.play_mm
+            for name, t in (("fast", fast), ("ref", ref)):
+                if t._quiet and name not in quiet_at:
+                    quiet_at[name] = (k, i)
+            pos, quat = fast.pose_in_base()
+            pos_x, quat_x = _exact_pose_mm(fast)
+            if fast._coast is not None and fast._coast.ok:
+                np.testing.assert_allclose(pos, pos_x, rtol=0, atol=1e-6)
+                np.testing.assert_allclose(quat, quat_x, rtol=0, atol=1e-9)
+                coasted += 1
+            else:  # slewing: the hot path (both twins alike), within its lag of the exact
+                np.testing.assert_allclose(pos, pos_x, rtol=0, atol=0.03)
+            # the reference lags by up to the re-solve tolerance (0.01 mm of free length)
+            np.testing.assert_allclose(pos, ref.pose_in_base()[0], rtol=0, atol=0.03)
+    assert fast.coast_segments >= 3 and ref.coast_segments == 0 and coasted > 700
+    assert quiet_at["fast"] == quiet_at["ref"] and quiet_at["fast"][0] == len(states) - 1
+    # settled: both polished to full precision, the same state
+    np.testing.assert_allclose(fast.configuration, ref.configuration, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(fast.true_lengths_mm(), ref.true_lengths_mm(), rtol=0,
+                               atol=1e-9)
+
+
+def test_coast_ground_truth_and_refused_fit(cfg, monkeypatch):
+    """While coasting, every ground-truth accessor sees the current equilibrium; a segment
+    whose interpolant fails its check is stepped tick by tick instead."""
+    twin = Twin(cfg)
+    pulses = [twin.true_pulse_from_theta(j, a) for j, a in enumerate((120, 0, 60, 30))]
+    for _ in range(80):
+        twin.step(1 / 120, pulses)
+    assert twin._coast is not None and twin._coast.ok
+    pos_x, _ = _exact_pose_mm(twin)
+    np.testing.assert_allclose(twin.platform_transform()[:3, 3], pos_x, atol=1e-6)
+    assert twin._F_solved == tuple(twin.free_mm)
+    a, b, s, psi = twin.configuration
+    arcs = twin.arc_lengths_mm()
+    np.testing.assert_allclose(arcs, [s - a * bx - b * by for bx, by in
+                                      zip(twin.geometry.bx_mm, twin.geometry.by_mm,
+                                          strict=True)])
+    before = twin.true_lengths_mm().copy()
+    twin.settled_lengths_mm(np.array([[0.0, 0.0, 0.0, 0.0]]))  # leaves the state as it was
+    np.testing.assert_allclose(twin.true_lengths_mm(), before, atol=1e-9)
+    # refused: the tick-by-tick path, which still ends quiet at the same free lengths
+    import hsa_cli.sim.twin as twin_module
+    monkeypatch.setattr(twin_module, "COAST_POSITION_TOL_MM", 0.0)
+    strict, ref = Twin(cfg), Twin(cfg)
+    ref.coasting = False
+    for _ in range(900):
+        strict.step(1 / 120, pulses)
+        ref.step(1 / 120, pulses)
+    assert strict.coast_segments == 1 and not strict._coast.ok
+    assert strict._quiet and ref._quiet
+    np.testing.assert_array_equal(strict.free_mm, ref.free_mm)
+    np.testing.assert_allclose(strict.configuration, ref.configuration, atol=1e-10)
