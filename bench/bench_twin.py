@@ -1,14 +1,17 @@
 """Benchmark: the simulated rig's hot path and the projected fast-clock 2401-state sweep.
 
 Prints (best of ``--repeat`` runs, since the build machine is shared):
-* physics ticks per second of ``Twin.step``: settling (servo slewing, creep running, the
-  equilibrium re-solved every tick) and at rest (the exact skip);
-* warm-started equilibrium solves per second, mocap samples per second;
-* a sweep-like consumer on ``--rig sim`` (move, wait until the Maestro is still, poll the
-  mocap through the dwell), WITHOUT recording, over ``--states`` states of the paper's grid
+* physics ticks per second of ``Twin.step``: settling (a new state every 0.5 s: servo
+  slewing, creep running), sweep-like states (a new state every 225 ticks: a short slew,
+  then coasting, the closed-form creep-only path) and at rest (the exact skip);
+* a coasting tick plus a mocap sample (what most of a sweep's frames cost in the twin);
+* warm-started equilibrium solves per second, mocap samples per second (at rest);
+* a sweep-like consumer on ``--rig sim`` (move, wait until the Maestro is still, then
+  through the dwell sleep ``--batch`` s on the clock and poll once, as ``hsa sweep``
+  does), WITHOUT recording, over ``--states`` states of the paper's grid
   in Gray order: wall time per state and per frame, and the projection to all 2401 states.
 
-Run:  python bench/bench_twin.py [--states 120] [--dwell 1.5] [--repeat 3]
+Run:  python bench/bench_twin.py [--states 120] [--dwell 1.5] [--batch 0.25] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -62,6 +65,9 @@ def main() -> None:
     ap.add_argument("--dwell", type=float, default=1.5,
                     help="sim seconds polled per state after motion stops (sweep default 1.5)")
     ap.add_argument("--repeat", type=int, default=3, help="repeats; the best is reported")
+    ap.add_argument("--batch", type=float, default=0.25,
+                    help="sim seconds slept between polls in the dwell, as hsa sweep's "
+                         "batch_s (0: poll(0.05) per frame, the pre-batching consumer)")
     args = ap.parse_args()
     cfg = load_sim_config()
     rig = load_rig()
@@ -73,6 +79,37 @@ def main() -> None:
     # settling: a new state every 0.5 s, so every tick has slewing or creep to solve
     settle_rate = best_rate(lambda i: twin.step(dt, targets[(i // 60) % 50]), 30000,
                             args.repeat)
+    # a sweep's states: a new one every 225 ticks (1.9 s, as hsa sweep's mean), i.e. a
+    # short slew, then the servos idle and creep running (the coasting segment)
+    sweep_rate = best_rate(lambda i: twin.step(dt, targets[(i // 225) % 50]), 225 * 50,
+                           args.repeat)
+    # tick + mocap sample while coasting only (segments started outside the timing)
+    coast_twin = Twin(cfg)
+    coast_mocap = MocapModel(cfg, coast_twin)
+    frame = itertools.count()
+
+    def coast_frame(i: int) -> None:
+        k = i % 200
+        if k == 0:  # next state: slew there and start coasting, untimed
+            global_t = time.perf_counter()
+            p = targets[(i // 200) % 50 + 1]
+            coast_twin.step(dt, p)  # (ends the previous state's segment)
+            coast_mocap.sample(next(frame), coast_twin)
+            while any(coast_twin.moving) or getattr(coast_twin, "_coast", 0) is None:
+                coast_twin.step(dt, p)
+                coast_mocap.sample(next(frame), coast_twin)
+            coast_frame.untimed += time.perf_counter() - global_t  # type: ignore[attr-defined]
+        coast_twin.step(dt, targets[(i // 200) % 50 + 1])
+        coast_mocap.sample(next(frame), coast_twin)
+
+    coast_rate = 0.0
+    for _ in range(args.repeat):
+        coast_frame.untimed = 0.0  # type: ignore[attr-defined]
+        t = time.perf_counter()
+        for i in range(200 * 40):
+            coast_frame(i)
+        el = time.perf_counter() - t - coast_frame.untimed  # type: ignore[attr-defined]
+        coast_rate = max(coast_rate, 200 * 40 / el)
     twin.settle_to_pulses(targets[0])
     for _ in range(2000):
         twin.step(dt, targets[0])
@@ -87,11 +124,15 @@ def main() -> None:
 
     print(f"Twin.step while settling : {settle_rate:12,.0f} ticks/s "
           f"({1e6 / settle_rate:6.1f} us/tick)")
+    print(f"Twin.step, sweep states  : {sweep_rate:12,.0f} ticks/s "
+          f"({1e6 / sweep_rate:6.1f} us/tick; 225-tick states: slew, then coast)")
+    print(f"coasting tick + sample   : {coast_rate:12,.0f} frames/s "
+          f"({1e6 / coast_rate:6.1f} us/frame)")
     print(f"Twin.step at rest        : {rest_rate:12,.0f} ticks/s "
           f"({1e6 / rest_rate:6.1f} us/tick)")
     print(f"equilibrium solve (warm) : {solve_rate:12,.0f} solves/s "
           f"({1e6 / solve_rate:6.1f} us/solve)")
-    print(f"mocap sample             : {sample_rate:12,.0f} frames/s "
+    print(f"mocap sample at rest     : {sample_rate:12,.0f} frames/s "
           f"({1e6 / sample_rate:6.1f} us/frame)")
 
     states = gray_states(args.states)
@@ -108,7 +149,11 @@ def main() -> None:
                 h.servos.wait_until_still()
                 end = clock.now() + args.dwell
                 while clock.now() < end:
-                    n += len(h.mocap.poll(0.05))
+                    if args.batch > 0:  # as hsa sweep does: sleep on the clock, poll once
+                        clock.sleep(min(args.batch, end - clock.now()))
+                        n += len(h.mocap.poll(0.0))
+                    else:  # one poll per frame
+                        n += len(h.mocap.poll(0.05))
             wall = time.perf_counter() - t
             best_cpu = min(best_cpu, time.process_time() - c)
             if wall < best_wall:
@@ -116,7 +161,8 @@ def main() -> None:
     per_state = best_wall / len(states)
     projected = per_state * GRID_STATES
     projected_cpu = best_cpu / len(states) * GRID_STATES
-    print(f"sweep-like loop ({len(states)} states, dwell {args.dwell} s, no recording): "
+    print(f"sweep-like loop ({len(states)} states, dwell {args.dwell} s, batch {args.batch} s, "
+          "no recording): "
           f"{best_wall:.2f} s wall for {sim_s:.0f} s sim, {frames} frames "
           f"({1e6 * best_wall / max(frames, 1):.1f} us/frame, "
           f"{sim_s / best_wall:,.0f}x real time); CPU {best_cpu:.2f} s "
