@@ -17,7 +17,10 @@ Timing: physics ticks at ``physics.tick_hz``; mocap frame ``n`` is exposed at
 ``t0 + n / rate_hz`` (``motive_time_s = n / rate_hz``) from the latest physics state, and
 becomes available to ``poll`` at ``host_time_s = exposure + latency_s``. On the fast clock
 the emulator's output pulse is read at each tick's own time (through a clock view), so
-Maestro speed/acceleration ramps reach the servos as they would in real time.
+Maestro speed/acceleration ramps reach the servos as they would in real time. Ticks at
+which nothing can have changed the outputs (no byte, no ramp, within REREAD_TICKS of the
+last read) skip the read, and while the twin coasts they go straight to
+:meth:`~hsa_cli.sim.twin.Twin.coast_tick` (what ``Twin.step`` would do).
 """
 
 from __future__ import annotations

@@ -22,6 +22,11 @@ docs/simulator.md for the derivation):
 
 The hot path (:meth:`Twin.step`, :func:`solve_equilibrium`) is plain Python floats: a
 warm-started Newton on the 3-DOF problem, skipped while the free lengths do not move.
+While the servos are idle with unchanged pulses (most of a sweep) the twin *coasts*: the
+creep has a closed form and the equilibrium along it is interpolated from a few exact
+solves (see ``_Coast``), so a tick costs a few multiply-adds and the mocap model reads the
+platform's world pose from a table. ``Twin.coasting = False`` keeps the tick-by-tick path,
+the reference the tests compare the coasting path with.
 :func:`solve_equilibrium_scipy` is the independent reference (scipy on an energy written
 from the pose geometry) that tests compare it with.
 """
