@@ -428,6 +428,20 @@ class _SlidingSlope:
         return [(self.n * self.stx[c] - self.st * self.sx[c]) / den for c in range(self.k)]
 
 
+def _drift_fit(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Straight-line fits of a pose stream, per component (position mm, rotation vector
+    relative to the first sample, deg): centred times (N,), centred values (N, 6) and the
+    slopes (6,)."""
+    t = np.asarray(time_s, dtype=float)
+    q = np.asarray(quat_xyzw, dtype=float)
+    x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0,
+                   np.degrees(rotvec_rel_arrays(q[0], q))])
+    tc = t - t.mean()
+    xc = x - x.mean(axis=0)
+    return tc, xc, (tc[:, None] * xc).sum(axis=0) / (tc * tc).sum()
+
+
 def drift_rates(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
                 ) -> tuple[float, float]:
     """Least-squares drift rates of a pose stream: (position mm/s, rotation deg/s).
@@ -435,14 +449,9 @@ def drift_rates(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarra
     time_s (N,), position_m (N, 3), quat_xyzw (N, 4) (valid samples only). NaN with fewer
     than 3 samples.
     """
-    t = np.asarray(time_s, dtype=float)
-    if len(t) < 3 or np.ptp(t) <= 0:
+    if len(time_s) < 3 or np.ptp(time_s) <= 0:
         return math.nan, math.nan
-    q = np.asarray(quat_xyzw, dtype=float)
-    rot = rotvec_rel_arrays(q[0], q)
-    x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0, np.degrees(rot)])
-    tc = t - t.mean()
-    slope = (tc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / (tc * tc).sum()
+    slope = _drift_fit(time_s, position_m, quat_xyzw)[2]
     return float(np.linalg.norm(slope[:3])), float(np.linalg.norm(slope[3:]))
 
 
@@ -455,18 +464,11 @@ def drift_noise(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarra
     A drift threshold near or below this cannot be met reliably: a still platform then
     reads as drifting. Same inputs as :func:`drift_rates`; NaN with fewer than 4 samples.
     """
-    t = np.asarray(time_s, dtype=float)
-    if len(t) < 4 or np.ptp(t) <= 0:
+    if len(time_s) < 4 or np.ptp(time_s) <= 0:
         return math.nan, math.nan
-    q = np.asarray(quat_xyzw, dtype=float)
-    x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0,
-                   np.degrees(rotvec_rel_arrays(q[0], q))])
-    tc = t - t.mean()
-    stt = (tc * tc).sum()
-    xc = x - x.mean(axis=0)
-    slope = (tc[:, None] * xc).sum(axis=0) / stt
+    tc, xc, slope = _drift_fit(time_s, position_m, quat_xyzw)
     resid = xc - tc[:, None] * slope
-    se2 = (resid * resid).sum(axis=0) / (len(t) - 2) / stt
+    se2 = (resid * resid).sum(axis=0) / (len(tc) - 2) / (tc * tc).sum()
     return float(math.sqrt(se2[:3].sum())), float(math.sqrt(se2[3:].sum()))
 
 
