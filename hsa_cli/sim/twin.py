@@ -556,39 +556,15 @@ class Twin:
         r = self._half_play
         y = self.play_mm
         F = self.free_mm
-        x0b, x1b, x2b, x3b = self._free_base_mm
-        m0, m1, m2, m3 = self.slope_mm_per_deg
-        # free-length target -> play operator (hysteresis) -> first-order lag (creep);
-        # unrolled over the four HSAs: this runs every tick
-        x = x0b + m0 * th[0]
-        y0 = y[0]
-        if y0 < x - r:
-            y0 = x - r
-        elif y0 > x + r:
-            y0 = x + r
-        x = x1b + m1 * th[1]
-        y1 = y[1]
-        if y1 < x - r:
-            y1 = x - r
-        elif y1 > x + r:
-            y1 = x + r
-        x = x2b + m2 * th[2]
-        y2 = y[2]
-        if y2 < x - r:
-            y2 = x - r
-        elif y2 > x + r:
-            y2 = x + r
-        x = x3b + m3 * th[3]
-        y3 = y[3]
-        if y3 < x - r:
-            y3 = x - r
-        elif y3 > x + r:
-            y3 = x + r
-        y[0], y[1], y[2], y[3] = y0, y1, y2, y3
-        F[0] += (y0 - F[0]) * c
-        F[1] += (y1 - F[1]) * c
-        F[2] += (y2 - F[2]) * c
-        F[3] += (y3 - F[3]) * c
+        xb = self._free_base_mm
+        m = self.slope_mm_per_deg
+        # free-length target -> play operator (hysteresis) -> first-order lag (creep); only
+        # while a servo moves or the inputs changed (coasting covers the creep-only ticks)
+        for j in range(4):
+            x = xb[j] + m[j] * th[j]
+            yj = min(max(y[j], x - r), x + r)
+            y[j] = yj
+            F[j] += (yj - F[j]) * c
         self.time_s += dt_s
         if not (mv[0] or mv[1] or mv[2] or mv[3]) and (
                 abs(y[0] - F[0]) < 1e-7 and abs(y[1] - F[1]) < 1e-7
