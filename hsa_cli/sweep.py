@@ -1023,7 +1023,7 @@ class RunnerSettings:
     mocap_timeout_s: float = 2.0
     max_consecutive_bad: int = 5
     log_frames: str = "all"
-    batch_s: float = 0.25
+    batch_s: float = 0.5
     flush_each_state: bool | None = None
 
     def __post_init__(self) -> None:
