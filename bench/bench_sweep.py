@@ -186,7 +186,6 @@ def main() -> None:
                     help="grid step of the fast-clock sweep (30 = the full 2401 states)")
     ap.add_argument("--no-real-time", action="store_true", help="skip the real-time sweep")
     args = ap.parse_args()
-    import jsonschema  # noqa: F401 - the writer imports it on the first summary (~1 s); not sweep time
 
     travel_report(grid_from_range(0, 180, 30), "default grid 0..180 step 30")
     travel_report(grid_from_range(0, args.max, args.step),

@@ -7,7 +7,7 @@
   of simulated time, as in a simulated sweep), plus a 50 Hz ``write_servo_state``.
 
 Both files are checked by reading them back with the mcap library's own reader. Also
-times ``write_sweep_state`` (schema validation included) against ``jsonschema.validate``.
+times ``write_sweep_state`` (schema check included) against ``jsonschema.validate``.
 Prints us per frame, frames per second and the ratio (target: <= 12 us per frame).
 Run: python bench/bench_write.py [--frames N]
 """
@@ -98,8 +98,8 @@ def ours(path: Path, fr: list[MocapFrame]) -> float:
 
 
 def sweep_states(d: Path) -> tuple[float, float]:
-    """ms per write_sweep_state (cached validator) and per jsonschema.validate (what the
-    writer did before: it re-checks the schema on every call)."""
+    """ms per write_sweep_state (its dependency-free schema check, recording/jsoncheck.py,
+    included) and per jsonschema.validate (what the writer once did)."""
     import jsonschema
 
     from hsa_cli.recording import PoseArrays, sweep_state_summary
