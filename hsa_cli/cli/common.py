@@ -41,7 +41,7 @@ TfOpt = Annotated[
     bool, typer.Option("--tf/--no-tf", help="Also write each frame's transforms on /tf "
                        "(Foxglove's named frames). --no-tf keeps the pose topics, which "
                        "Foxglove's 3D panel shows on their own, and makes the file about a "
-                       "third smaller.")
+                       "fifth smaller.")
 ]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")

@@ -178,7 +178,7 @@ class RecordingWriter:
       loses wall time, so a simulated clock running far ahead does not make tiny chunks.
     tf: also write every frame's transforms on /tf (Foxglove's named frames). False leaves
       the pose topics alone (they show in Foxglove's 3D panel as they are) and makes the
-      file about a third smaller; the metadata says ``tf = false``.
+      file about a fifth smaller; the metadata says ``tf = false``.
     """
 
     def __init__(
