@@ -102,8 +102,9 @@ def sweep_states(d: Path) -> tuple[float, float]:
     included) and per jsonschema.validate (what the writer once did)."""
     import jsonschema
 
+    from hsa_cli.jsonable import jsonable
     from hsa_cli.recording import PoseArrays, sweep_state_summary
-    from hsa_cli.recording.mcap_io import _clean, schema
+    from hsa_cli.recording.mcap_io import schema
 
     n = 60
     p = PoseArrays(T0 + np.arange(n) / 120, np.zeros(n), np.arange(n), np.full((n, 3), 0.1),
@@ -116,7 +117,7 @@ def sweep_states(d: Path) -> tuple[float, float]:
         ours = (time.perf_counter() - t) / 200
     t = time.perf_counter()
     for _ in range(20):
-        jsonschema.validate(_clean(dict(st)), schema("hsa.SweepState"))
+        jsonschema.validate(jsonable(dict(st)), schema("hsa.SweepState"))
     return ours * 1e3, (time.perf_counter() - t) / 20 * 1e3
 
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+
+from hsa_cli.jsonable import jsonable
 
 ConfigOpt = Annotated[
     Path | None,
@@ -51,19 +52,8 @@ console = Console()
 err_console = Console(stderr=True)
 
 
-def _clean(value: Any) -> Any:
-    """numpy scalars/arrays to plain JSON; non-finite floats to null."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def print_json(obj: Any) -> None:
     """Write one JSON object to stdout (nothing else may go to stdout with --json)."""
-    typer.echo(json.dumps(_clean(obj), indent=2))
+    typer.echo(json.dumps(jsonable(obj), indent=2))

@@ -38,6 +38,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from hsa_cli import __version__
 from hsa_cli.errors import RecordingError
+from hsa_cli.jsonable import jsonable
 from hsa_cli.mocap import MocapFrame
 from hsa_cli.recording.jsoncheck import compile_schema
 from hsa_cli.sim.clock import Clock, RealClock
@@ -107,17 +108,6 @@ def _time_ns(time_s: float) -> int:
     return round(t * 1e9)
 
 
-def _clean(value: Any) -> Any:
-    """numpy to plain Python; non-finite floats to None (JSON null)."""
-    if hasattr(value, "tolist"):
-        value = value.tolist()
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_clean(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _four(values: Any, what: str) -> list[float]:
@@ -252,7 +242,7 @@ class RecordingWriter:
             meta["base_body"] = str(getattr(rig, "base_body", ""))
             meta["platform_body"] = str(getattr(rig, "platform_body", ""))
         for key, value in (metadata or {}).items():
-            meta[str(key)] = value if isinstance(value, str) else json.dumps(_clean(value))
+            meta[str(key)] = value if isinstance(value, str) else json.dumps(jsonable(value))
         self.metadata = meta
         self._mcap.add_metadata(META_NAME, meta)
         rig_text = getattr(rig, "text", "") if rig is not None else ""
@@ -503,7 +493,7 @@ class RecordingWriter:
     def write_sweep_state(self, summary: dict[str, Any], time_s: float | None = None) -> None:
         """hsa.SweepState on /sweep/state (see ``summary.sweep_state_summary``), checked
         against the schema; log_time = ``time_s`` or the summary's t_end_s."""
-        msg = _clean(dict(summary))
+        msg = jsonable(dict(summary))
         err = schema_check("hsa.SweepState")(msg, "sweep state")
         if err is not None:
             raise RecordingError(f"{err} (expected an hsa.SweepState)")
@@ -524,7 +514,7 @@ class RecordingWriter:
         with self._lock:
             self._check_open()
             self._add(topic, schema_name, _time_ns(time_s),
-                      json.dumps(_clean(message), separators=(",", ":"), allow_nan=False))
+                      json.dumps(jsonable(message), separators=(",", ":"), allow_nan=False))
             self._after_group()
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
@@ -532,7 +522,7 @@ class RecordingWriter:
         with self._lock:
             self._check_open()
             self._mcap.add_metadata(name, {str(k): v if isinstance(v, str) else
-                                           json.dumps(_clean(v)) for k, v in data.items()})
+                                           json.dumps(jsonable(v)) for k, v in data.items()})
 
     @property
     def message_counts(self) -> dict[str, int]:

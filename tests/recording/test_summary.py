@@ -8,8 +8,9 @@ import jsonschema
 import numpy as np
 import pytest
 
+from hsa_cli.jsonable import jsonable
 from hsa_cli.recording import PoseArrays
-from hsa_cli.recording.mcap_io import _clean, schema
+from hsa_cli.recording.mcap_io import schema
 from hsa_cli.recording.summary import (
     mean_quaternion_xyzw,
     rotation_angles_rad,
@@ -68,7 +69,7 @@ def test_summary_values_and_schema():
     plat = _poses(pos, qs, valid)
     s = sweep_state_summary(7, [0, 30, 60, 90], base, plat, status="settled", attempts=2,
                             t_start_s=99.0, t_settled_s=99.5)
-    jsonschema.validate(_clean(s), schema("hsa.SweepState"))
+    jsonschema.validate(jsonable(s), schema("hsa.SweepState"))
     assert s["index"] == 7 and s["attempts"] == 2 and s["n_samples"] == n
     assert s["t_start_s"] == 99.0 and s["t_end_s"] == pytest.approx(100 + (n - 1) * 0.01)
     np.testing.assert_allclose(s["platform"]["position_m"], pos[5:].mean(axis=0))
@@ -85,7 +86,7 @@ def test_summary_with_no_valid_samples():
     s = sweep_state_summary(1, [0] * 4, bad, bad, status="bad", reason="lost tracking")
     assert s["platform"]["valid_fraction"] == 0.0
     assert all(math.isnan(v) for v in s["platform"]["position_m"])
-    jsonschema.validate(_clean(s), schema("hsa.SweepState"))
+    jsonschema.validate(jsonable(s), schema("hsa.SweepState"))
     with pytest.raises(ValueError, match="status"):
         sweep_state_summary(1, [0] * 4, bad, bad, status="ok")
 
@@ -93,7 +94,7 @@ def test_summary_with_no_valid_samples():
 def test_sweep_state_arrays():
     n = 4
     b = _poses(np.ones((n, 3)), np.tile([0, 0, 0, 1.0], (n, 1)))
-    states = [_clean(sweep_state_summary(i, [i, 0, 0, 0], b, b)) for i in range(3)]
+    states = [jsonable(sweep_state_summary(i, [i, 0, 0, 0], b, b)) for i in range(3)]
     a = sweep_state_arrays(states)
     assert a["theta_deg"].shape == (3, 4) and a["platform_position_m"].shape == (3, 3)
     np.testing.assert_array_equal(a["index"], [0, 1, 2])
