@@ -17,6 +17,7 @@ from typer.core import TyperGroup
 
 from hsa_cli import __version__
 from hsa_cli.errors import HsaError
+from hsa_cli.shutdown import Terminated, exit_code_for, stop_signals
 
 # Command modules in the order `hsa --help` lists them (the lab's workflow order).
 COMMAND_MODULES = [
@@ -50,11 +51,17 @@ class HsaGroup(TyperGroup):
         return sorted(self.commands, key=lambda n: order.index(n) if n in order else len(order))
 
     def invoke(self, ctx: typer.Context):  # type: ignore[override]
+        # SIGTERM/SIGHUP become KeyboardInterrupt (Terminated) for the whole command, so
+        # every motion path that stops the servos on Ctrl-C also stops them on kill.
         try:
-            return super().invoke(ctx)
+            with stop_signals():
+                return super().invoke(ctx)
         except HsaError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(exc.exit_code) from None
+        except Terminated as exc:
+            typer.echo(f"stopped by {exc}", err=True)
+            raise typer.Exit(exit_code_for(exc)) from None
 
 
 app = typer.Typer(
