@@ -29,7 +29,8 @@ RigFlagOpt = Annotated[
 ]
 PortOpt = Annotated[
     str | None,
-    typer.Option("--port", help="Maestro serial port: a device path, a pyserial URL, or 'sim'.",
+    typer.Option("--port", "-p", help="Maestro serial port: a device path, a pyserial URL, or "
+                 "'sim'.",
                  show_default=False),
 ]
 MocapOpt = Annotated[
@@ -48,10 +49,23 @@ JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")
 ]
 
+# One spelling per concept (issue "Trustworthy long runs"): every command that writes a file
+# refuses to replace it without --force; commands that print progress take -q/-v.
+ForceOpt = Annotated[
+    bool, typer.Option("--force", help="Replace output files that already exist (without it, "
+                       "an existing file is never touched).")
+]
+QuietOpt = Annotated[
+    bool, typer.Option("--quiet", "-q", help="Print only errors and the final summary "
+                       "(no progress).")
+]
+VerboseOpt = Annotated[
+    bool, typer.Option("--verbose", "-v", help="Also print details as the run goes (each "
+                       "state, retry or notice).")
+]
+
 console = Console()
 err_console = Console(stderr=True)
-
-
 
 
 def print_json(obj: Any) -> None:
