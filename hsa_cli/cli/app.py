@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 import sys
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from typer.core import TyperGroup
@@ -18,6 +18,11 @@ from typer.core import TyperGroup
 from hsa_cli import __version__
 from hsa_cli.errors import HsaError
 from hsa_cli.shutdown import Terminated, exit_code_for, stop_signals
+
+# The parser's exception base, found through a public name: typer 0.26+ vendors click, older
+# typer uses click itself, and both raise subclasses of a class named ClickException.
+_ClickException: type[Exception] = next(
+    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
 # Command modules in the order `hsa --help` lists them (the lab's workflow order).
 COMMAND_MODULES = [
@@ -41,6 +46,20 @@ COMMAND_MODULES = [
 ]
 
 
+def _drop_flag_metavars(command: Any) -> None:
+    """Flags take no value: show none in help (typer would print ``<bool>`` beside them)."""
+    ctx = typer.Context(command, help_option_names=["-h", "--help"])
+    params = list(getattr(command, "params", []))
+    help_option = command.get_help_option(ctx)
+    if help_option is not None:
+        params.append(help_option)
+    for param in params:
+        if getattr(param, "is_flag", False) and getattr(param, "metavar", "") is None:
+            param.metavar = ""
+    for sub in getattr(command, "commands", {}).values():
+        _drop_flag_metavars(sub)
+
+
 class HsaGroup(TyperGroup):
     """Turns HsaError into a one-line message and exit code; keeps workflow order in help."""
 
@@ -49,6 +68,27 @@ class HsaGroup(TyperGroup):
         # workflow order of COMMAND_MODULES.
         order = [m.rstrip("_") for m in COMMAND_MODULES]
         return sorted(self.commands, key=lambda n: order.index(n) if n in order else len(order))
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        """Parse errors in the same one-line ``error: …`` style as every other error."""
+        _drop_flag_metavars(self)
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except _ClickException as exc:
+            if type(exc).__name__ == "NoArgsIsHelpError":  # the help was printed already
+                sys.exit(exc.exit_code)  # type: ignore[attr-defined]
+            ctx = getattr(exc, "ctx", None)
+            where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            message = " ".join(exc.format_message().split())  # type: ignore[attr-defined]
+            print(f"error: {message}{where}", file=sys.stderr)
+            sys.exit(exc.exit_code)  # type: ignore[attr-defined]
+        except typer.Abort:
+            print("error: aborted", file=sys.stderr)
+            sys.exit(1)
+        # Non-standalone main returns a typer.Exit's code, or the command's return value.
+        sys.exit(rv if isinstance(rv, int) else 0)
 
     def invoke(self, ctx: typer.Context):  # type: ignore[override]
         # SIGTERM/SIGHUP become KeyboardInterrupt (Terminated) for the whole command, so
@@ -106,7 +146,7 @@ for _name in COMMAND_MODULES:
 def main() -> None:
     """Console-script entry point."""
     try:
-        app()
+        app(prog_name="hsa")
     except HsaError as exc:  # raised outside a command (e.g. while parsing)
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(exc.exit_code)
