@@ -21,13 +21,14 @@ from typing import Annotated, Any
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.table import Table
 from typer.core import TyperGroup
 
 from hsa_cli import __version__, fitting
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
-from hsa_cli.cli.files import atomic_text_file
+from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, err_console, print_json
 from hsa_cli.errors import ConfigError, FitError, InputError, RecordingError
+from hsa_cli.files import check_new_output, write_text
 from hsa_cli.model import HSA_NAMES, Model, Rig, load_rig
 
 DEFAULT_COMMAND = "recordings"
@@ -67,12 +68,6 @@ def register(app: typer.Typer) -> None:
 
 def _fmt(x: float, digits: int = 4) -> str:
     return "nan" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write through a temp file in the same directory and rename: never a half file."""
-    with atomic_text_file(path, f"--out {path}", fsync=True) as fh:
-        fh.write(text)
 
 
 def sha256_file(path: Path) -> str:
@@ -214,12 +209,21 @@ class StateCounts:
     low_tracking: int = 0  # valid_fraction below the threshold or no pose
     used: int = 0
     by_status: dict[str, int] = field(default_factory=dict)
+    # The sweep's grid size from the recordings' metadata (sweep_states_planned +
+    # sweep_states_skipped of each piece); None when no file says (hsa import csv, old files).
+    planned: int | None = None
+
+    @property
+    def missing(self) -> int | None:
+        """Planned states no given file recorded (an interrupted sweep not resumed)."""
+        return None if self.planned is None else max(self.planned - self.unique, 0)
 
     def as_dict(self) -> dict[str, Any]:
         return {"records": self.records, "duplicates_replaced": self.duplicates_replaced,
                 "unique": self.unique, "not_settled": self.not_settled,
                 "low_tracking": self.low_tracking, "used": self.used,
-                "by_status": dict(self.by_status)}
+                "by_status": dict(self.by_status), "planned": self.planned,
+                "missing": self.missing}
 
 
 @dataclass
@@ -281,6 +285,42 @@ def _summary_pose(state: dict[str, Any], body: str) -> tuple[np.ndarray, np.ndar
             float(vf) if isinstance(vf, int | float) else 0.0)
 
 
+def _meta_int(meta: dict[str, Any], key: str) -> int | None:
+    raw = meta.get(key)
+    try:
+        v = int(str(raw))
+    except (TypeError, ValueError):
+        return None
+    return v if v >= 0 else None
+
+
+def planned_states(meta: dict[str, Any]) -> int | None:
+    """The number of states of the whole sweep grid a recording belongs to, from its
+    metadata: ``sweep_states_planned`` (this piece's plan) + ``sweep_states_skipped`` (the
+    states a ``--resume`` skipped because earlier pieces had them); None if not a sweep's."""
+    planned = _meta_int(meta, "sweep_states_planned")
+    if planned is None:
+        return None
+    return planned + (_meta_int(meta, "sweep_states_skipped") or 0)
+
+
+def coverage_line(data: SweepData, paths: list[str]) -> str | None:
+    """One line on how much of the planned sweep the fit saw (None if no file says)."""
+    c = data.counts
+    if c.planned is None:
+        return None
+    files = " ".join(paths)
+    if c.missing:
+        return (f"incomplete sweep: recorded {c.unique} of {c.planned} states "
+                f"({c.missing} never recorded); if it was interrupted and resumed, give every "
+                f"piece: hsa fit {files} RESUMED.mcap ...; to record the rest: hsa sweep ... "
+                f"{' '.join(f'--resume {p}' for p in paths)} --out RESUMED.mcap")
+    if len(paths) > 1:
+        return (f"complete sweep: the {len(paths)} files together cover all {c.planned} "
+                "planned states")
+    return f"complete sweep: all {c.planned} planned states recorded"
+
+
 def gather_states(paths: list[Path], config: Path | None, raw: bool,
                   min_valid_fraction: float) -> SweepData:
     """Read every recording, merge a resumed sweep by state index (the later file wins; a
@@ -296,9 +336,15 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
     counts = StateCounts()
     recs = []
     for fi, path in enumerate(paths):
+        if path.is_dir():
+            raise InputError(f"{path}: is a folder (expected sweep recordings .mcap; give the "
+                             f"files, e.g. {path}/*.mcap)")
         if not path.is_file():
             raise InputError(f"{path}: no such file (expected a sweep recording .mcap)")
         rec = read_recording(path)
+        n_planned = planned_states(rec.metadata)
+        if n_planned is not None:
+            counts.planned = max(counts.planned or 0, n_planned)
         rig, origin = _rig_of(path, rec, config)
         rigs.append((path, rig))
         origins.append(origin)
@@ -309,7 +355,7 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
                                  "from a table with a state column)")
         inputs.append({"path": str(path), "abs_path": str(path.resolve()),
                        "sha256": sha256_file(path),
-                       "sweep_states": len(states)})
+                       "sweep_states": len(states), "sweep_states_planned": n_planned})
         if getattr(rec, "recovered", None) is not None:  # a crashed sweep: say so
             inputs[-1]["recovered"] = rec.recovered.describe()
         recs.append(rec)
@@ -466,15 +512,41 @@ def _matrix_table(title: str, b0: np.ndarray, b1: np.ndarray) -> Table:
     return t
 
 
+def outcome_line(structure: str, out: Path | None, cv: fitting.CrossValidation | None,
+                 recordings: list[str]) -> str:
+    """The report's last line: exactly which structure went to --out (or that nothing was
+    written), and, when the cross-validation recommends another one, that it was not the
+    one written and the command that writes it."""
+    if out is not None:
+        line = f"wrote the {structure} structure to {out}"
+    else:
+        line = "nothing written (no --out given)"
+    if cv is None:
+        return line
+    if cv.recommended == structure:
+        return line + f"; {structure} is the cross-validation's recommendation"
+    if out is not None:
+        return (line + f", NOT the cross-validation's recommendation {cv.recommended}: to "
+                f"write that one instead, hsa fit {' '.join(recordings)} --structure "
+                f"{cv.recommended} --out {out} --force")
+    return (line + f"; the {structure} fit above is NOT the cross-validation's recommendation "
+            f"{cv.recommended}: to write that one, hsa fit {' '.join(recordings)} --structure "
+            f"{cv.recommended} --out MODEL.toml")
+
+
 def render_report(data: SweepData, chosen: fitting.FitResult,
                   fits: dict[str, fitting.FitResult], cv: fitting.CrossValidation | None,
-                  out: Path | None) -> None:
+                  out: Path | None, recordings: list[str]) -> None:
     c = data.counts
     console.print(f"[bold]hsa fit[/bold]: {len(data.inputs)} file(s), {c.records} state "
                   f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded, later "
                   f"file kept); used {c.used}, left out {c.not_settled} not settled and "
                   f"{c.low_tracking} with lost tracking")
-    console.print(f"rig: {data.rig_origin}")
+    coverage = coverage_line(data, recordings)
+    if coverage is not None:
+        console.print(escape(coverage), style="yellow" if c.missing else None,
+                      soft_wrap=True)
+    console.print(f"rig: {escape(data.rig_origin)}")
     for inp in data.inputs:
         if "recovered" in inp:
             console.print(f"[yellow]{inp['path']}: {inp['recovered']}[/yellow]")
@@ -516,7 +588,8 @@ def render_report(data: SweepData, chosen: fitting.FitResult,
         console.print(t)
         console.print(f"recommended: [bold]{cv.recommended}[/bold] (lowest held-out position "
                       f"error: {cv.best}; rule: {cv.rule})")
-    console.print(f"wrote {out}" if out else "[dim]no --out given: nothing written[/dim]")
+    # Nothing may follow this line: it is what a reader of the last line relies on.
+    console.print(escape(outcome_line(chosen.structure, out, cv, recordings)), soft_wrap=True)
 
 
 @fit_app.command(DEFAULT_COMMAND)
@@ -545,7 +618,9 @@ def fit_recordings(
         "this.")] = 0.9,
     out: Annotated[Path | None, typer.Option(
         "--out", "-o", metavar="MODEL.toml", show_default=False,
-        help="Write the fitted model (with \\[provenance] and \\[fit]) here, atomically.")] = None,
+        help="Write the fitted model (with \\[provenance] and \\[fit]) here, whole or not "
+        "at all; an existing file is kept unless --force.")] = None,
+    force: ForceOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Fit L = beta0 theta + beta1 to the settled states of sweep recordings."""
@@ -556,9 +631,10 @@ def fit_recordings(
         raise InputError(f"--min-valid {min_valid:g}: expected a fraction between 0 and 1")
     if cv_folds is not None and cv_folds < 2:
         raise InputError(f"--cv {cv_folds}: expected at least 2 folds")
-    if out is not None and out.exists() and out.is_dir():
-        raise InputError(f"--out {out}: is a directory, expected a model TOML file path")
+    if out is not None:  # refuse before the work, not after it
+        check_new_output(out, force=force, label=f"--out {out}")
     data = gather_states(list(recordings), config, raw, min_valid)
+    names = [str(p) for p in recordings]
     chosen = fitting.fit_structure(data.theta_deg, data.lengths_mm, structure)
     fits: dict[str, fitting.FitResult] = {}
     for s in fitting.STRUCTURES:  # the comparison shows what can be fitted here
@@ -575,7 +651,8 @@ def fit_recordings(
         raise FitError(f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
                        "HSA rest lengths (check the mocap offsets and body names)")
     if out is not None:
-        write_text_atomic(out, model_text(data, chosen, fits, cv, raw, min_valid))
+        write_text(out, model_text(data, chosen, fits, cv, raw, min_valid), force=force,
+                   label=f"--out {out}")
     if json_out:
         obj: dict[str, Any] = {
             "structure": structure,
@@ -595,9 +672,14 @@ def fit_recordings(
             "rig": data.rig_origin,
             "raw": raw,
             "out": str(out) if out else None,
+            "out_structure": structure if out else None,
+            "coverage": coverage_line(data, names),
+            "outcome": outcome_line(structure, out, cv, names),
         }
         if cv is not None:
             obj["cv"] = cv.summary()
         print_json(obj)
+        if data.counts.missing:
+            err_console.print(escape(coverage_line(data, names) or ""), soft_wrap=True)
         return
-    render_report(data, chosen, fits, cv, out)
+    render_report(data, chosen, fits, cv, out, names)

@@ -457,3 +457,96 @@ def test_truncated_recording_fits_the_states_it_kept(tmp_path):
     assert 20 < obj["n_states"] < 81
     assert "recovered" in obj["inputs"][0]
     np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------
+# Trustworthy long runs: output policy, n of N states, the last line of --cv, folders
+
+
+def _last_line(text: str) -> str:
+    return [ln for ln in text.splitlines() if ln.strip()][-1]
+
+
+def test_out_exists_is_kept_without_force(tmp_path, default_sweep):
+    out = tmp_path / "model.toml"
+    out.write_text("keep me\n")
+    r = run("fit", default_sweep, "--out", out)
+    assert r.exit_code == 2 and "exists (use --force" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert out.read_text() == "keep me\n"
+    r = run("fit", default_sweep, "--out", out, "--force")
+    assert r.exit_code == 0, r.output
+    assert load_model(out).beta0_mm_per_deg.shape == (4, 4)
+
+
+def test_out_gets_umask_permissions(tmp_path, default_sweep):
+    import os
+
+    out = tmp_path / "model.toml"
+    old = os.umask(0o022)
+    try:
+        r = run("fit", default_sweep, "--out", out)
+    finally:
+        os.umask(old)
+    assert r.exit_code == 0, r.output
+    assert out.stat().st_mode & 0o777 == 0o644  # readable by colleagues, not 0600
+
+
+def test_a_folder_given_as_recording_is_named(tmp_path):
+    folder = tmp_path / "sweeps"
+    folder.mkdir()
+    r = run("fit", folder)
+    assert r.exit_code == 2
+    assert f"{folder}: is a folder (expected sweep recordings .mcap" in r.stderr
+
+
+def _planned(n_planned, skipped=0):
+    return {"sweep_states_planned": n_planned, "sweep_states_skipped": skipped}
+
+
+def test_sweep_missing_states_says_n_of_n_and_how_to_add_the_pieces(tmp_path):
+    # an interrupted sweep: 81 planned, the first 30 recorded
+    a = write_sweep(tmp_path / "a.mcap", theta=GRID[:30], metadata=_planned(81))
+    r = run("fit", a, "--structure", "full")
+    assert r.exit_code == 0, r.output
+    flat = " ".join(r.stdout.split())
+    assert "recorded 30 of 81 states (51 never recorded)" in flat
+    assert f"hsa fit {a} RESUMED.mcap" in flat and f"--resume {a}" in flat
+    obj = json.loads(run("fit", a, "--structure", "full", "--json").stdout)
+    assert obj["states"]["planned"] == 81 and obj["states"]["missing"] == 51
+    assert "30 of 81" in obj["coverage"]
+
+
+def test_resumed_pieces_that_cover_the_plan_say_so(tmp_path):
+    a = write_sweep(tmp_path / "a.mcap", theta=GRID[:30], metadata=_planned(81))
+    b = write_sweep(tmp_path / "b.mcap", theta=GRID[30:], index_offset=30,
+                    metadata=_planned(51, skipped=30))
+    r = run("fit", a, b, "--structure", "full")
+    assert r.exit_code == 0, r.output
+    flat = " ".join(r.stdout.split())
+    assert "the 2 files together cover all 81 planned states" in flat
+    assert "never recorded" not in flat
+    # the resumed piece alone lacks the first 30
+    r = run("fit", b, "--structure", "full")
+    assert "recorded 51 of 81 states (30 never recorded)" in " ".join(r.stdout.split())
+
+
+def test_cv_last_line_names_the_structure_written_and_the_recommendation(tmp_path,
+                                                                         default_sweep):
+    out = tmp_path / "model.toml"
+    # the truth is coupled and not circulant: the CV recommends full, --structure is paper
+    r = run("fit", default_sweep, "--cv", "3", "--out", out)
+    assert r.exit_code == 0, r.output
+    assert "recommended: full" in r.stdout
+    last = _last_line(r.stdout)
+    assert last.startswith(f"wrote the paper structure to {out}")
+    assert "NOT the cross-validation's recommendation full" in last
+    assert f"--structure full --out {out} --force" in last
+    assert tomllib.loads(out.read_text())["provenance"]["structure"] == "paper"
+    # writing the recommended one: the last line says it is the recommendation
+    r = run("fit", default_sweep, "--cv", "3", "--structure", "full", "--out", out, "--force")
+    last = _last_line(r.stdout)
+    assert last.startswith(f"wrote the full structure to {out}")
+    assert "full is the cross-validation's recommendation" in last
+    obj = json.loads(run("fit", default_sweep, "--cv", "3", "--json").stdout)
+    assert obj["out_structure"] is None and "NOT the cross-validation's" in obj["outcome"]
