@@ -43,10 +43,11 @@ class MocapStats:
     """Counters a source keeps so status views can show what was lost and why."""
 
     frames: int = 0
-    dropped_frames: int = 0  # gaps in frame numbers
+    dropped_frames: int = 0  # gaps in frame numbers (and frames nobody polled in time)
     malformed_packets: int = 0
-    foreign_packets: int = 0
+    foreign_packets: int = 0  # not NatNet, or not from the server the client talks to
     untracked_samples: int = 0  # body samples with tracking_valid False
+    kernel_drops: int = 0  # datagrams the OS dropped (full receive buffer), where it tells
 
 
 @runtime_checkable

@@ -5,7 +5,21 @@
         frames = mocap.poll(timeout_s=0.1)
 
 URL: ``natnet://SERVER?local=IP&mode=unicast|multicast&group=239.255.42.99&command_port=1510&data_port=1511``
-(defaults as shown, ``local`` defaults to any interface, multicast is Motive's default).
+(defaults as shown, multicast is Motive's default). ``local`` defaults to the address of the
+interface that routes to SERVER (what a UDP socket connected to the server would use);
+``local=0.0.0.0`` binds every interface.
+
+Source authentication: every datagram is checked against the server it talks to. Command
+replies (SERVERINFO, MODELDEF, RESPONSE, ...) must come from ``SERVER:command_port``; frames
+from SERVER's address (in unicast also from its command or data port). Anything else is
+counted in ``stats.foreign_packets`` (``last_foreign`` says from where) and dropped, so a
+datagram from another program cannot inject a pose, swap the bodies or stop the stream.
+
+Receive buffers: ``SO_RCVBUF`` is raised to ``rcvbuf_bytes`` (8 MiB) on every socket, so a
+receiver thread that is briefly not scheduled loses nothing; ``rcvbuf_granted`` says what the
+OS gave (a warning names the sysctl when it gave less). Drops are reported as frame-number
+gaps (``stats.dropped_frames``) and, where the kernel tells (Linux ``/proc/net/udp``), as
+datagrams the kernel dropped (``stats.kernel_drops``).
 
 Connection: CONNECT -> SERVERINFO (application, NatNet version, clock frequency; the parser
 follows the server's version), REQUEST_MODELDEF -> MODELDEF (rigid-body names <-> ids,
@@ -17,7 +31,9 @@ periodically from that socket; in multicast the data socket joins the group on t
 Frames come out of ``poll`` as ``MocapFrame`` with bodies keyed by name; ``host_time_s`` is the
 injected clock at receipt, ``motive_time_s`` the frame's own timestamp. ``stats`` counts
 frames, frames lost (gaps in frame numbers, queue overflow), malformed packets (a NatNet id
-whose body does not parse) and foreign packets (not NatNet at all). Socket deadlines use the
+whose body does not parse) and foreign packets (not NatNet, or not from the server).
+``close()`` stops and joins the receiver thread, then sends DISCONNECT, then closes: nothing
+is sent after DISCONNECT. Socket deadlines use the
 wall clock (``time.monotonic``) because the network runs in real time whatever clock is
 injected for timestamps.
 """
@@ -27,8 +43,10 @@ from __future__ import annotations
 import contextlib
 import errno
 import ipaddress
+import os
 import selectors
 import socket
+import sys
 import threading
 import time
 from collections import deque
@@ -47,11 +65,16 @@ _URL_KEYS = ("local", "mode", "group", "command_port", "data_port")
 _RESEND_S = 0.25  # CONNECT / REQUEST_MODELDEF are UDP: resend until answered
 _EARLY_FRAMES = 2000  # frames kept while the handshake completes
 _MODELDEF_RETRY_S = 0.5  # after "tracked models changed", at most two requests per second
+DEFAULT_RCVBUF_BYTES = 8 << 20  # ~8 s of 1000 frames/s with two bodies and markers
+ANY_INTERFACE = "0.0.0.0"
+_KERNEL_DROPS_EVERY_S = 1.0
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else 0)
 
 
 @dataclass(frozen=True, slots=True)
 class NatNetUrl:
-    """A parsed natnet:// URL (``local`` "" means any interface)."""
+    """A parsed natnet:// URL (``local`` "": the interface that routes to the server;
+    "0.0.0.0": every interface)."""
 
     server: str
     local: str = ""
@@ -137,6 +160,7 @@ class NatNetClient:
         timeout_s: float = 3.0,
         keepalive_interval_s: float = 1.0,
         max_queue: int = 100_000,
+        rcvbuf_bytes: int = DEFAULT_RCVBUF_BYTES,
     ) -> None:
         self.config = config
         self.clock: Clock = clock or RealClock()
@@ -150,6 +174,11 @@ class NatNetClient:
         self.keepalives_sent = 0
         self.modeldef_requests = 0
         self.overflowed_frames = 0
+        self.rcvbuf_bytes = int(rcvbuf_bytes)
+        self.rcvbuf_granted: dict[str, int] = {}  # socket ("command", "data") -> bytes
+        self.local_address = ""  # the interface address the sockets are bound to
+        self.last_foreign: str | None = None  # sender and reason of the latest foreign one
+        self.disconnect_sent = False
 
         self._server_addr: tuple[str, int] | None = None
         self._version: tuple[int, int] | None = None
@@ -172,6 +201,11 @@ class NatNetClient:
         self._fatal: str | None = None
         self._closed = False
         self._connected = False
+        self._server_ip = ""
+        self._frame_ports: frozenset[int] = frozenset()
+        self._send_lock = threading.Lock()
+        self._sending_done = False  # set with DISCONNECT: nothing is sent after it
+        self._next_kernel_drops_s = 0.0
 
     # ------------------------------------------------------------------ construction
 
@@ -195,6 +229,8 @@ class NatNetClient:
                 f"mocap URL: cannot resolve NatNet server {cfg.server!r} ({exc})"
             ) from exc
         self._server_addr = (server_ip, cfg.command_port)
+        self._server_ip = server_ip
+        self._frame_ports = frozenset((cfg.command_port, cfg.data_port))
         try:
             self._open_sockets()
             self._thread = threading.Thread(
@@ -210,33 +246,99 @@ class NatNetClient:
 
     def _open_sockets(self) -> None:
         cfg = self.config
+        local = cfg.local or _route_address(self._server_ip, cfg.command_port)
+        self.local_address = local
         cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._cmd_sock = cmd
+        self._grow_rcvbuf(cmd, "command")
         try:
-            cmd.bind((cfg.local, 0))
+            cmd.bind((local, 0))
         except OSError as exc:
-            raise _bind_error(exc, cfg.local, 0, "command") from exc
+            raise _bind_error(exc, local, 0, "command") from exc
         cmd.setblocking(False)
         if cfg.unicast:
             return
         data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._data_sock = data
+        self._grow_rcvbuf(data, "data")
         # Several NatNet clients on one host share the data port, as NatNetLib allows.
         data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # Bound to the group address, the socket only gets datagrams sent to the group (a
+        # unicast interface address would get none); where the OS refuses that (Windows),
+        # every interface, which the source check below makes safe.
+        where = cfg.group if local != ANY_INTERFACE else ""
         try:
-            data.bind(("", cfg.data_port))
+            data.bind((where, cfg.data_port))
         except OSError as exc:
-            raise _bind_error(exc, "", cfg.data_port, "data") from exc
-        mreq = socket.inet_aton(cfg.group) + socket.inet_aton(cfg.local or "0.0.0.0")
+            if not where or exc.errno == errno.EADDRINUSE:
+                raise _bind_error(exc, where, cfg.data_port, "data") from exc
+            try:
+                data.bind(("", cfg.data_port))
+            except OSError as exc2:
+                raise _bind_error(exc2, "", cfg.data_port, "data") from exc2
+        mreq = socket.inet_aton(cfg.group) + socket.inet_aton(local)
         try:
             data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
         except OSError as exc:
             raise MocapError(
-                f"cannot join multicast group {cfg.group} on interface {cfg.local or 'default'}: "
+                f"cannot join multicast group {cfg.group} on interface {local}: "
                 f"{exc.strerror or exc}; set local= to the interface facing Motive or use "
                 "mode=unicast"
             ) from exc
         data.setblocking(False)
+
+    def _grow_rcvbuf(self, sock: socket.socket, which: str) -> None:
+        """Ask for ``rcvbuf_bytes`` of kernel receive buffer (SO_RCVBUFFORCE where allowed,
+        else SO_RCVBUF, which the OS caps); note what was granted."""
+        want = self.rcvbuf_bytes
+        if want <= 0:
+            return
+        for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+            if not opt:
+                continue
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, opt, want)
+                break
+            except OSError:
+                continue
+        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if sys.platform.startswith("linux"):
+            got //= 2  # Linux reports twice the size asked for (its bookkeeping share)
+        self.rcvbuf_granted[which] = got
+        if got < want:
+            self.warnings.append(
+                f"the OS granted a {got / 2**20:.2f} MiB receive buffer for the NatNet {which} "
+                f"socket of the {want / 2**20:.2f} MiB asked for; frames may be dropped under "
+                f"load (raise it: sysctl -w net.core.rmem_max={want})"
+            )
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped on this client's sockets (full receive buffer), from
+        /proc/net/udp; None where the OS does not tell."""
+        inodes = set()
+        for s in (self._cmd_sock, self._data_sock):
+            if s is not None and s.fileno() >= 0:
+                with contextlib.suppress(OSError):
+                    inodes.add(str(os.fstat(s.fileno()).st_ino))
+        if not inodes:
+            return None
+        try:
+            with open("/proc/net/udp", encoding="ascii") as fh:
+                lines = fh.read().splitlines()[1:]
+        except OSError:
+            return None
+        total = 0
+        for line in lines:
+            cols = line.split()
+            if len(cols) >= 13 and cols[9] in inodes:
+                with contextlib.suppress(ValueError):
+                    total += int(cols[-1])
+        return total
+
+    def _refresh_kernel_drops(self) -> None:
+        n = self.kernel_drops()
+        if n is not None:
+            self.stats.kernel_drops = n
 
     def _handshake(self) -> None:
         cfg = self.config
@@ -245,10 +347,14 @@ class NatNetClient:
         while not self._got_info.is_set():
             self._check_fatal()
             if time.monotonic() >= deadline:
+                ignored = (
+                    f"; ignored {self.stats.foreign_packets} datagram(s) not from the server, "
+                    f"last {self.last_foreign}" if self.last_foreign else ""
+                )
                 raise MocapError(
                     f"no NatNet server answered at {cfg.server}:{cfg.command_port} within "
                     f"{self.timeout_s:g} s (is Motive streaming, in {cfg.mode} mode, and is "
-                    f"local={cfg.local or 'any'} the interface facing it?)"
+                    f"local={self.local_address or 'any'} the interface facing it?){ignored}"
                 )
             self._send(connect_pkt)
             self._got_info.wait(min(_RESEND_S, max(deadline - time.monotonic(), 0.0)))
@@ -301,16 +407,30 @@ class NatNetClient:
     def natnet_version(self) -> tuple[int, int] | None:
         return self._version
 
+    @property
+    def command_address(self) -> tuple[str, int] | None:
+        """(IP, port) the command socket is bound to (where unicast frames arrive)."""
+        if self._cmd_sock is None or self._cmd_sock.fileno() < 0:
+            return None
+        return self._cmd_sock.getsockname()
+
     def close(self) -> None:
-        """Stop the receiver, say DISCONNECT (unicast), close sockets. Idempotent."""
+        """Stop and join the receiver thread, then say DISCONNECT (when the server streams
+        to us by unicast), then close the sockets; nothing is sent after DISCONNECT.
+        Idempotent."""
         if self._closed:
             return
         self._closed = True
         self._stop.set()
-        if self._connected and self.config.unicast:
-            self._send(P.build_disconnect())
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
+        with contextlib.suppress(Exception):
+            self._refresh_kernel_drops()
+        with self._send_lock:
+            if self._got_info.is_set() and self._send_keepalives:
+                self._send_locked(P.build_disconnect())
+                self.disconnect_sent = True
+            self._sending_done = True
         for s in (self._cmd_sock, self._data_sock):
             if s is not None:
                 s.close()
@@ -330,6 +450,11 @@ class NatNetClient:
     # ------------------------------------------------------------------ receiver
 
     def _send(self, packet: bytes) -> None:
+        with self._send_lock:
+            if not self._sending_done:
+                self._send_locked(packet)
+
+    def _send_locked(self, packet: bytes) -> None:
         if self._cmd_sock is None or self._server_addr is None:
             return
         with contextlib.suppress(OSError):  # UDP: a failed send looks like a lost datagram
@@ -362,19 +487,46 @@ class NatNetClient:
             sel.close()
 
     def _drain(self, sock: socket.socket) -> None:
+        on_data_socket = sock is self._data_sock
+        peer = self._server_addr
+        now = self.clock.now
         for _ in range(1000):  # bounded, so housekeeping (KEEPALIVE) still runs under a flood
+            if self._stop.is_set():
+                return
             try:
-                data, _addr = sock.recvfrom(65535)
+                data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 if self._stop.is_set():
                     return
                 continue  # e.g. ICMP port unreachable reported on the socket: keep going
-            self._handle(data, self.clock.now())
+            if addr != peer and not self._frame_sender(data, addr, on_data_socket):
+                continue
+            self._handle(data, now())
+
+    def _frame_sender(self, data: bytes, addr: tuple[str, int], on_data_socket: bool) -> bool:
+        """A datagram not from SERVER:command_port: accepted only if it is a frame from the
+        server's address (multicast data socket: any port; unicast: its data port).
+        Otherwise counted as foreign and dropped."""
+        if addr[0] == self._server_ip and P.peek_message_id(data) == P.NAT_FRAMEOFDATA and (
+            on_data_socket or addr[1] in self._frame_ports
+        ):
+            return True
+        self.stats.foreign_packets += 1
+        self.last_foreign = (
+            f"from {addr[0]}:{addr[1]}, not the NatNet server "
+            f"{self._server_ip}:{self.config.command_port}"
+        )
+        return False
 
     def _housekeeping(self) -> None:
+        if self._stop.is_set():
+            return
         now = time.monotonic()
+        if now >= self._next_kernel_drops_s:
+            self._next_kernel_drops_s = now + _KERNEL_DROPS_EVERY_S
+            self._refresh_kernel_drops()
         if self._send_keepalives and self._got_info.is_set() and now >= self._next_keepalive_s:
             self._send(P.build_keepalive())
             self.keepalives_sent += 1
@@ -386,6 +538,7 @@ class NatNetClient:
         msg_id = P.peek_message_id(data)
         if msg_id is None or msg_id not in P.MESSAGE_NAMES:
             self.stats.foreign_packets += 1
+            self.last_foreign = "not a NatNet message"
             return
         if msg_id == P.NAT_FRAMEOFDATA and not self._got_model.is_set():
             # Layout (SERVERINFO) or names (MODELDEF) not known yet: keep the datagram and
@@ -426,6 +579,8 @@ class NatNetClient:
             )
         else:
             self._version = min(v, (4, 2)) if v[0] == 4 else v  # later 4.x: 4.2's layout
+        if info.data_port:
+            self._frame_ports = frozenset((self.config.command_port, info.data_port))
         # SERVERINFO says how Motive transmits; note disagreements with the URL (once).
         cfg = self.config
         if self.server_info is None:
@@ -485,8 +640,23 @@ class NatNetClient:
             self._cond.notify_all()
 
 
+def _route_address(server_ip: str, port: int) -> str:
+    """The local address the OS would send from to reach ``server_ip`` (no packet is sent:
+    connecting a UDP socket only picks the route)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect((server_ip, port))
+            return probe.getsockname()[0]
+        except OSError as exc:
+            raise MocapError(
+                f"no route from this machine to the NatNet server {server_ip} "
+                f"({exc.strerror or exc}); check the network, or set local= to the interface "
+                "facing Motive"
+            ) from exc
+
+
 def _bind_error(exc: OSError, host: str, port: int, which: str) -> HsaErrorType:
-    where = f"{host or 'any interface'}:{port}"
+    where = f"{host if host not in ('', ANY_INTERFACE) else 'any interface'}:{port}"
     if exc.errno == errno.EADDRINUSE:
         return MocapError(
             f"NatNet {which} port {port} on {where} is in use by another program (another "
