@@ -12,12 +12,16 @@ Figures written:
   estimated alpha and phi; the paper's Fig. "comparison";
 * ``position_error_by_speed.png`` — distribution of the position error per servo speed
   (box plot), the paper's Fig. "position_error".
+
+Two recordings with one file name (``a/run.mcap``, ``b/run.mcap``) get
+``comparison_run.png`` and ``comparison_run_2.png``. The files follow the output policy of
+:mod:`hsa_cli.files`: the folder is created (its parent must exist), every existing figure is
+refused without ``--force`` before the first one is written, and each PNG is written whole
+or not at all with the umask's permissions.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +29,7 @@ import numpy as np
 
 from hsa_cli import evaluation as ev
 from hsa_cli.errors import InputError
+from hsa_cli.files import atomic_write, check_new_output, check_output_folder, ensure_output_dir
 from hsa_cli.model import HSA_NAMES
 
 MAX_POINTS = 20_000  # per line: enough for a readable figure, fast for hour-long runs
@@ -44,15 +49,50 @@ def require_matplotlib() -> Any:
     return plt
 
 
-def _save(fig: Any, path: Path) -> None:
-    """Save through a temp file and rename: no half-written PNG on failure."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=120, format="png")
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+LENGTH_ERROR = "length_error.png"
+BY_SPEED = "position_error_by_speed.png"
+
+
+def comparison_names(sources: list[str]) -> list[str]:
+    """The comparison figure's file name per recording, unique within one run."""
+    names: list[str] = []
+    seen: dict[str, int] = {}
+    for src in sources:
+        stem = Path(src).stem
+        seen[stem] = seen.get(stem, 0) + 1
+        names.append(f"comparison_{stem}.png" if seen[stem] == 1
+                     else f"comparison_{stem}_{seen[stem]}.png")
+    return names
+
+
+def figure_names(sources: list[str]) -> list[str]:
+    """Every file :func:`write_figures` may write for these recordings."""
+    return [LENGTH_ERROR, *comparison_names(sources), BY_SPEED]
+
+
+def check_figure_folder(folder: Path) -> None:
+    """--plot DIR before the work: a folder, or a new one whose parent exists."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"--plot {folder}: exists and is not a folder (expected a folder "
+                         "for the figures)")
+    if not folder.exists():
+        check_output_folder(folder, f"--plot {folder}")
+
+
+def check_figures(folder: Path, sources: list[str], force: bool) -> None:
+    """Refuse (without ``force``) before anything is written if any figure exists."""
+    check_figure_folder(folder)
+    if Path(folder).is_dir():
+        for name in figure_names(sources):
+            check_new_output(Path(folder) / name, force=force, label=f"--plot {folder}")
+
+
+def _save(fig: Any, path: Path, force: bool = True) -> None:
+    """Write the PNG whole or not at all (hsa_cli.files.atomic_write)."""
+    with atomic_write(path, force=force, label=f"--plot {path}", binary=True,
+                      fsync=False) as fh:
+        fig.savefig(fh, dpi=120, format="png")
 
 
 def _every(n: int) -> slice:
@@ -138,32 +178,32 @@ def position_by_speed_figure(plt: Any, result: ev.Evaluation, model: str = "mode
     return fig
 
 
-def write_figures(folder: Path, result: ev.Evaluation, sources: list[str]) -> list[Path]:
-    """Write every figure into ``folder`` (created); returns the paths written."""
+def write_figures(folder: Path, result: ev.Evaluation, sources: list[str], *,
+                  force: bool = True, incomplete: dict[int, str] | None = None) -> list[Path]:
+    """Write every figure into ``folder`` (created; its parent must exist); returns the
+    paths written. Without ``force`` an existing figure is refused before any is written.
+    ``incomplete``: source index -> why that run is incomplete (said in its figure)."""
     plt = require_matplotlib()
     folder = Path(folder)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"--plot {folder}: cannot create the folder "
-                         f"({exc.strerror or exc})") from None
+    check_figures(folder, sources, force)
+    ensure_output_dir(folder, f"--plot {folder}")
+    incomplete = incomplete or {}
     written: list[Path] = []
 
     def emit(fig: Any, name: str) -> None:
         path = folder / name
         try:
-            _save(fig, path)
-        except OSError as exc:
-            raise InputError(f"--plot {path}: cannot write ({exc.strerror or exc})") from None
+            _save(fig, path, force)
         finally:
             plt.close(fig)
         written.append(path)
 
-    emit(length_error_figure(plt, result), "length_error.png")
-    for i, name in enumerate(sources):
+    emit(length_error_figure(plt, result), LENGTH_ERROR)
+    for i, (name, file_name) in enumerate(zip(sources, comparison_names(sources),
+                                              strict=True)):
         index = np.flatnonzero(result.samples.source == i)
         if index.size:
-            stem = Path(name).stem
-            emit(comparison_figure(plt, result, index, name), f"comparison_{stem}.png")
-    emit(position_by_speed_figure(plt, result), "position_error_by_speed.png")
+            title = name if i not in incomplete else f"{name} — INCOMPLETE: {incomplete[i]}"
+            emit(comparison_figure(plt, result, index, title), file_name)
+    emit(position_by_speed_figure(plt, result), BY_SPEED)
     return written

@@ -7,6 +7,7 @@ and reports estimated - observed statistics side by side; see docs/evaluation.md
 
 from __future__ import annotations
 
+import csv
 import math
 from pathlib import Path
 from typing import Annotated, Any
@@ -14,12 +15,21 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 from rich import box
+from rich.markup import escape
 from rich.table import Table
 
 from hsa_cli import evaluation as ev
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, err_console, print_json
-from hsa_cli.cli.files import atomic_text_file
+from hsa_cli.cli.common import (
+    ConfigOpt,
+    ForceOpt,
+    JsonOpt,
+    ModelOpt,
+    console,
+    err_console,
+    print_json,
+)
 from hsa_cli.errors import ConfigError, HsaError, InputError, RecordingError
+from hsa_cli.files import atomic_write, check_new_output
 from hsa_cli.model import HSA_NAMES, Model, Rig, load_model, load_rig
 
 
@@ -45,6 +55,33 @@ def recording_paths(inputs: list[Path]) -> tuple[list[Path], bool]:
         else:
             raise InputError(f"{p}: no such recording file or folder")
     return paths, folder
+
+
+_FALSE = ("false", "0", "no")
+
+
+def incomplete_reason(rec: Any) -> str | None:
+    """Why a recording is an incomplete run, or None when it is complete (or not a run).
+
+    ``hsa play`` ends every recording with an ``hsa.play`` metadata record whose
+    ``completed`` is false when the trajectory was interrupted (Ctrl-C, SIGTERM, a fault);
+    a play recording without that record that had to be recovered was cut short by a
+    crash. Sweeps and logs have no plan a sample could be missing from: never incomplete.
+    """
+    records = getattr(rec, "metadata_records", {}) or {}
+    play = records.get("hsa.play")
+    meta = getattr(rec, "metadata", {}) or {}
+    if play is not None:
+        if str(play.get("completed", "")).strip().lower() not in _FALSE:
+            return None
+        done = play.get("keyframes_completed")
+        total = meta.get("keyframes")
+        if done is not None and total is not None:
+            return f"interrupted hsa play: {done} of {total} keyframes"
+        return "interrupted hsa play (completed = false)"
+    if "trajectory" in meta and getattr(rec, "recovered", None) is not None:
+        return "hsa play cut short by a crash (recovered file, no completion record)"
+    return None
 
 
 def _speed_of(rec: Any) -> float:
@@ -192,28 +229,61 @@ def _speed_table(result: ev.Evaluation) -> Table:
     return t
 
 
-def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str]) -> None:
-    """Per-sample errors (evaluation.error_columns) plus the recording's file name; written
-    to a temp file and renamed. Empty cells where phi was not evaluated."""
+def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str],
+                    complete: list[bool] | None = None, force: bool = True) -> None:
+    """Per-sample errors (evaluation.error_columns) plus the recording's file name and
+    whether it is a complete run (1/0); written whole or not at all, by the csv module
+    (a file name with a comma or a quote is quoted). Empty cells where phi was not
+    evaluated."""
     names, table = ev.error_columns(result)
-    with atomic_text_file(path, f"--csv {path}", newline="") as fh:
-        fh.write(",".join(["recording", *names[1:]]) + "\n")
-        src = np.asarray(sources, dtype=object)[result.samples.source]
-        body = np.char.mod("%.9g", table[:, 1:])
-        # epoch seconds need microseconds, far beyond 9 significant digits
-        body[:, 0] = np.char.mod("%.6f", table[:, 1])
-        body[np.isnan(table[:, 1:])] = ""
-        rows = np.column_stack([src.astype(str), body])
-        fh.writelines(",".join(r) + "\n" for r in rows.tolist())
+    complete = [True] * len(sources) if complete is None else complete
+    src = np.asarray(sources, dtype=object)[result.samples.source]
+    done = np.asarray(["1" if c else "0" for c in complete], dtype=object)[
+        result.samples.source]
+    body = np.char.mod("%.9g", table[:, 1:])
+    # epoch seconds need microseconds, far beyond 9 significant digits
+    body[:, 0] = np.char.mod("%.6f", table[:, 1])
+    body[np.isnan(table[:, 1:])] = ""
+    with atomic_write(path, force=force, label=f"--csv {path}", newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["recording", "complete", *names[1:]])
+        w.writerows([s, c, *row] for s, c, row in zip(src.tolist(), done.tolist(),
+                                                      body.tolist(), strict=True))
 
 
 def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: str,
-                   config: Path | None, phi_min_alpha_deg: float, lag_s: float
+                   config: Path | None, phi_min_alpha_deg: float, lag_s: float,
+                   include_incomplete: bool = False
                    ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
-    """Read, align and evaluate; returns (result, folder given, source names, counts)."""
+    """Read, align and evaluate; returns (result, folder given, source names, counts).
+
+    Incomplete runs (:func:`incomplete_reason`) are left out unless ``include_incomplete``;
+    ``counts["recordings_info"]`` lists every recording given (name, path, kind, complete,
+    incomplete_reason, included) and ``counts["left_out"]`` the ones left out.
+    """
     paths, folder = recording_paths(recordings)
-    recs = [_read_recording(p) for p in paths]
-    rig = _rig_for(config, recs[0] if recs else None)
+    all_recs = [_read_recording(p) for p in paths]
+    infos: list[dict[str, Any]] = []
+    recs, kept_paths = [], []
+    for p, rec in zip(paths, all_recs, strict=True):
+        reason = incomplete_reason(rec)
+        included = reason is None or include_incomplete
+        infos.append({"name": p.name, "path": str(p),
+                      "kind": "sweep" if rec.sweep_states else "run",
+                      "complete": reason is None, "incomplete_reason": reason,
+                      "included": included})
+        if included:
+            recs.append(rec)
+            kept_paths.append(p)
+    left_out = [i for i in infos if not i["included"]]
+    if not recs:
+        raise RecordingError(
+            "every recording given is an incomplete run ("
+            + "; ".join(f"{i['name']}: {i['incomplete_reason']}" for i in left_out)
+            + "); expected a completed hsa play run, or --include-incomplete to evaluate "
+            "them anyway")
+    paths = kept_paths
+    rig = _rig_for(config, all_recs[0] if all_recs else None)
     model = load_model(model_path)
     base = _baseline(baseline, rig)
     ev.check_geometry(model, rig.hsa_spacing_mm)
@@ -231,6 +301,9 @@ def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: st
                          rig.base_offset, rig.platform_offset, phi_min_alpha_deg)
     result.counts.update(totals)
     totals["model_source"] = model.source  # type: ignore[assignment]
+    totals["recordings_info"] = infos  # type: ignore[assignment]
+    totals["left_out"] = left_out  # type: ignore[assignment]
+    totals["complete"] = [i["complete"] for i in infos if i["included"]]  # type: ignore
     return result, folder, [p.name for p in paths], totals
 
 
@@ -247,11 +320,17 @@ def evaluate_command(
         "when a folder is given.", show_default=False)] = None,
     json_out: JsonOpt = False,
     csv_path: Annotated[Path | None, typer.Option(
-        "--csv", help="Write per-sample errors (both models) to this CSV file.",
-        show_default=False)] = None,
+        "--csv", help="Write per-sample errors (both models) to this CSV file (kept if it "
+        "exists, unless --force).", show_default=False)] = None,
     plot_dir: Annotated[Path | None, typer.Option(
-        "--plot", help="Write PNG figures like the paper's into this folder (needs "
-        "matplotlib, the optional 'plot' extra).", show_default=False)] = None,
+        "--plot", help="Write PNG figures like the paper's into this folder, created if "
+        "needed (needs matplotlib, the optional 'plot' extra; existing figures are kept "
+        "unless --force).", show_default=False)] = None,
+    include_incomplete: Annotated[bool, typer.Option(
+        "--include-incomplete", help="Also evaluate interrupted runs (hsa play recordings "
+        "whose trajectory did not finish), marked as incomplete in every output; by "
+        "default they are left out with a notice.")] = False,
+    force: ForceOpt = False,
     config: ConfigOpt = None,
     phi_min_alpha: Annotated[float, typer.Option(
         "--phi-min-alpha", help="Use only samples whose observed bending angle alpha "
@@ -264,27 +343,50 @@ def evaluate_command(
     """Error statistics (estimated - observed) of a model and a baseline on recordings."""
     if by not in (None, "speed"):
         raise InputError(f"--by {by}: expected 'speed'")
+    # Outputs are checked before the work (refused without --force, folder rule).
+    if csv_path is not None:
+        check_new_output(csv_path, force=force, label=f"--csv {csv_path}")
     if plot_dir is not None:
         from hsa_cli import plots
 
         plots.require_matplotlib()  # fail before the work, with the install hint
+        plots.check_figure_folder(plot_dir)
     result, folder, sources, counts = run_evaluation(recordings, model, baseline, config,
-                                                     phi_min_alpha, lag_s)
+                                                     phi_min_alpha, lag_s, include_incomplete)
+    left_out = counts["left_out"]
+    if left_out:
+        n_out = len(left_out)
+        err_console.print(escape(
+            f"left out {n_out} incomplete recording{'s' if n_out > 1 else ''} "
+            "(--include-incomplete keeps them): "
+            + "; ".join(f"{i['name']} ({i['incomplete_reason']})" for i in left_out)),
+            soft_wrap=True, style="yellow")
+    incomplete = [i for i in counts["recordings_info"] if i["included"] and not i["complete"]]
     by_speed = by == "speed" or folder
+    if plot_dir is not None:  # every figure checked before the first file is written
+        plots.check_figures(plot_dir, sources, force)
     if csv_path is not None:
-        write_error_csv(csv_path, result, sources)
+        write_error_csv(csv_path, result, sources, counts["complete"], force=force)
     written: list[Path] = []
     if plot_dir is not None:
-        written = plots.write_figures(plot_dir, result, sources)
+        included = [i for i in counts["recordings_info"] if i["included"]]
+        marks = {k: i["incomplete_reason"] for k, i in enumerate(included)
+                 if not i["complete"]}
+        written = plots.write_figures(plot_dir, result, sources, force=force,
+                                      incomplete=marks)
     if json_out:
-        print_json(result.as_dict(by_speed=by_speed))
+        print_json({**result.as_dict(by_speed=by_speed),
+                    "recordings": counts["recordings_info"]})
         return
     n = len(result.samples)
     reports = result.reports()
     excluded = next(iter(reports.values())).n_phi_excluded
-    console.print(_model_table(
-        f"{n} samples from {counts['recordings']} recording(s)\nmodel = "
-        f"{counts['model_source']}\nbaseline = {baseline}", reports))
+    title = (f"{n} samples from {counts['recordings']} recording(s)\nmodel = "
+             f"{counts['model_source']}\nbaseline = {baseline}")
+    if incomplete:
+        title += "\nincomplete: " + ", ".join(
+            f"{i['name']} ({i['incomplete_reason']})" for i in incomplete)
+    console.print(_model_table(escape(title), reports))
     notes = [f"phi: {excluded} of {n} samples left out (observed alpha <= "
              f"{result.phi_min_alpha_deg:g} deg)"]
     if counts["outside_servo_range"]:

@@ -11,9 +11,9 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
-from hsa_cli.cli.files import atomic_text_file
+from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, ModelOpt, console, print_json
 from hsa_cli.errors import InputError
+from hsa_cli.files import atomic_write, check_new_output
 from hsa_cli.kinematics import Prediction, predict
 from hsa_cli.model import HSA_NAMES, load_model, load_rig
 
@@ -71,9 +71,11 @@ def prediction_rows(pr: Prediction) -> np.ndarray:
                             np.rad2deg(pr.alpha_rad)])
 
 
-def write_csv_atomic(path: Path, header: list[str], rows: np.ndarray) -> None:
-    """Write a CSV through a temp file and rename, so a failure leaves no half file."""
-    with atomic_text_file(path, str(path), newline="") as fh:
+def write_csv_atomic(path: Path, header: list[str], rows: np.ndarray,
+                     force: bool = True) -> None:
+    """Write a CSV whole or not at all (hsa_cli.files.atomic_write); an existing file is
+    refused unless ``force``."""
+    with atomic_write(path, force=force, label=f"--out {path}", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         for row in rows:
@@ -132,12 +134,16 @@ def register(app: typer.Typer) -> None:
         ] = None,
         output_csv: Annotated[
             Path | None,
-            typer.Option("--output", "-o", help="Write the predictions to this CSV.",
+            typer.Option("--out", "-o", help="Write the predictions to this CSV (whole or "
+                         "not at all; an existing file is kept unless --force).",
                          show_default=False),
         ] = None,
+        force: ForceOpt = False,
         as_json: JsonOpt = False,
     ) -> None:
         """Forward kinematics: HSA lengths, arc (kappa, phi, s), platform position and alpha."""
+        if output_csv is not None:  # refuse before the work
+            check_new_output(output_csv, force=force, label=f"--out {output_csv}")
         model = load_model(model_path)
         rig = load_rig(config)
         if input_csv is not None:
@@ -155,7 +161,7 @@ def register(app: typer.Typer) -> None:
             check_angles(angles, rig.theta_min_deg, rig.theta_max_deg, "argument")
         pr = predict(angles, model)
         if output_csv is not None:
-            write_csv_atomic(output_csv, OUTPUT_COLUMNS, prediction_rows(pr))
+            write_csv_atomic(output_csv, OUTPUT_COLUMNS, prediction_rows(pr), force=force)
         if as_json:
             if len(angles) == 1:
                 print_json(prediction_json(pr))

@@ -1,4 +1,9 @@
-"""`hsa solve`: inverse kinematics, the servo angles that point the platform at (alpha, phi)."""
+"""`hsa solve`: inverse kinematics, the servo angles that point the platform at (alpha, phi).
+
+Exit status: 0 when the target (pointing, and --height if given) is reachable; 1 when it is
+not: the closest reachable answer is still printed (and is the --json object), but a script
+must not mistake it for the target; 2 for bad input.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +18,9 @@ from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
 from hsa_cli.errors import InputError
 from hsa_cli.kinematics import angles_from_pointing
 from hsa_cli.model import HSA_NAMES, load_model, load_rig
+
+# The run could not do what was asked (the README's exit-code table: 1 = rig/run failure).
+UNREACHABLE_EXIT = 1
 
 
 def register(app: typer.Typer) -> None:
@@ -36,7 +44,11 @@ def register(app: typer.Typer) -> None:
         config: ConfigOpt = None,
         as_json: JsonOpt = False,
     ) -> None:
-        """Inverse kinematics: four servo angles in range that point the platform."""
+        """Inverse kinematics: four servo angles in range that point the platform.
+
+        Exits 1 when the target is not reachable, after printing the closest reachable
+        answer (also with --json).
+        """
         for name, v in (("--alpha", alpha_deg), ("--phi", phi_deg), ("--height", height_mm)):
             if v is not None and not math.isfinite(v):
                 raise InputError(f"{name} = {v}, expected a finite number")
@@ -64,6 +76,8 @@ def register(app: typer.Typer) -> None:
                 "height_range_mm": list(sol.height_range_mm) if sol.height_range_mm else None,
                 "margin_deg": sol.margin_deg,
             })
+            if not sol.reachable:
+                raise typer.Exit(UNREACHABLE_EXIT)
             return
         t = Table(title=f"Servo angles for alpha {alpha_deg:g} deg, phi {phi_deg:g} deg"
                   + (f", height {height_mm:g} mm" if height_mm is not None else ""))
@@ -85,4 +99,6 @@ def register(app: typer.Typer) -> None:
             console.print("[yellow]not reachable[/yellow]: closest reachable pointing is off by "
                           f"{residual['pointing_deg']:.3f} deg"
                           + (f", height by {residual['height_mm']:.2f} mm"
-                             if height_mm is not None else ""))
+                             if height_mm is not None else "")
+                          + f" (exit status {UNREACHABLE_EXIT})")
+            raise typer.Exit(UNREACHABLE_EXIT)

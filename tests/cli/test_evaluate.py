@@ -49,15 +49,22 @@ def _platform_world(theta):
 
 def write_run(path: Path, speed_rpm: float | None = 15.0, duration_s: float = 4.0,
               lag_s: float = 0.0, servo: bool = True, bodies=("base", "platform"),
-              servo_offset_s: float = 0.0):
+              servo_offset_s: float = 0.0, play_completed: bool | None = None):
     """A play-like recording: mocap at 100 Hz, servo states at 50 Hz. The platform shows
-    the truth model at theta(t - lag_s)."""
+    the truth model at theta(t - lag_s). play_completed: add the ``hsa.play`` record that
+    ``hsa play`` writes at the end (completed true/false), as an interrupted run has it."""
     t_m = T0 + np.arange(0.0, duration_s, 0.01)
     t_s = T0 + servo_offset_s + np.arange(-0.5, duration_s + 0.5, 0.02)
     pos, quat = _platform_world(_theta(t_m - T0 - lag_s))
     meta = {} if speed_rpm is None else {"speed_rpm": speed_rpm}
+    if play_completed is not None:
+        meta.update(trajectory="composite", keyframes=33)
     with RecordingWriter(path, rig=RIG, command="test", metadata=meta, simulated=True,
                          background_flush=False) as w:
+        if play_completed is not None:
+            w.add_metadata("hsa.play", {"completed": play_completed,
+                                        "keyframes_completed": 33 if play_completed else 12,
+                                        "speed_mode": "host"})
         if servo:
             for ts, th in zip(t_s, _theta(t_s - T0), strict=True):
                 w.write_servo_state(ts, th, RIG.servos[0].pulse_from_theta(th), True)
@@ -106,7 +113,10 @@ def test_json_truth_model_is_exact_and_baseline_is_not(tmp_path, truth_model):
     r = _run(rec, "--model", truth_model, "--json")
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert set(d) == {"models", "by_speed"} and d["by_speed"] == {}
+    assert set(d) == {"models", "by_speed", "recordings"} and d["by_speed"] == {}
+    assert d["recordings"] == [{"name": "run.mcap", "path": str(rec), "kind": "run",
+                                "complete": True, "incomplete_reason": None,
+                                "included": True}]
     m, b = d["models"]["model"], d["models"]["baseline"]
     assert m["n_samples"] == b["n_samples"] == 400
     for key in ("length_error_mm", "position_error_mm", "position_error_pct",
@@ -278,3 +288,129 @@ def test_real_sim_sweep_is_a_valid_input(tmp_path):
     d = json.loads(_run(rec, "--json").stdout)
     assert d["models"]["model"]["n_samples"] == settled
     assert 0 < d["models"]["baseline"]["position_error_mm"]["mean"] < 30
+
+
+# ---------------------------------------------------------------------------------------
+# Trustworthy long runs: incomplete runs, the CSV, the output policy
+
+
+def test_csv_is_quoted_when_a_recording_name_has_a_comma(tmp_path, truth_model):
+    rec = tmp_path / "run,5rpm.mcap"
+    write_run(rec, duration_s=0.5)
+    out = tmp_path / "errors.csv"
+    r = _run(rec, "--model", truth_model, "--csv", out)
+    assert r.exit_code == 0, r.output
+    rows = list(csv.reader(out.open(newline="")))
+    header, body = rows[0], rows[1:]
+    assert len(body) == 50
+    assert all(len(row) == len(header) for row in body)  # no field too many
+    assert {row[0] for row in body} == {"run,5rpm.mcap"}
+
+
+def test_interrupted_play_run_is_left_out_with_a_notice(tmp_path, truth_model):
+    folder = tmp_path / "plays"
+    folder.mkdir()
+    write_run(folder / "composite_5rpm.mcap", speed_rpm=5, duration_s=1.0, play_completed=True)
+    write_run(folder / "composite_30rpm.mcap", speed_rpm=30, duration_s=0.5,
+              play_completed=False)
+    r = _run(folder, "--model", truth_model, "--json")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["models"]["model"]["n_samples"] == 100  # only the complete run
+    assert list(d["by_speed"]) == ["5"]
+    notice = [ln for ln in r.stderr.splitlines() if "incomplete" in ln]
+    assert len(notice) == 1 and "composite_30rpm.mcap" in notice[0]
+    assert "12 of 33 keyframes" in notice[0] and "--include-incomplete" in notice[0]
+    by_name = {x["name"]: x for x in d["recordings"]}
+    assert by_name["composite_30rpm.mcap"]["complete"] is False
+    # figures and CSV leave it out too
+    figs, out = tmp_path / "figs", tmp_path / "e.csv"
+    r = _run(folder, "--model", truth_model, "--plot", figs, "--csv", out)
+    assert r.exit_code == 0, r.output
+    assert not (figs / "comparison_composite_30rpm.png").exists()
+    assert (figs / "comparison_composite_5rpm.png").exists()
+    assert {row["recording"] for row in csv.DictReader(out.open())} == {"composite_5rpm.mcap"}
+    assert "left out 1 incomplete recording" in " ".join(r.stderr.split())
+
+
+def test_include_incomplete_keeps_and_marks_them(tmp_path, truth_model):
+    folder = tmp_path / "plays"
+    folder.mkdir()
+    write_run(folder / "composite_5rpm.mcap", speed_rpm=5, duration_s=1.0, play_completed=True)
+    write_run(folder / "composite_30rpm.mcap", speed_rpm=30, duration_s=0.5,
+              play_completed=False)
+    d = json.loads(_run(folder, "--model", truth_model, "--json",
+                        "--include-incomplete").stdout)
+    assert d["models"]["model"]["n_samples"] == 150
+    inc = [x for x in d["recordings"] if not x["complete"]]
+    assert [x["name"] for x in inc] == ["composite_30rpm.mcap"]
+    assert "12 of 33 keyframes" in inc[0]["incomplete_reason"]
+    out = tmp_path / "e.csv"
+    r = _run(folder, "--model", truth_model, "--csv", out, "--include-incomplete")
+    assert r.exit_code == 0, r.output
+    assert "incomplete: composite_30rpm.mcap" in " ".join(r.stdout.split())
+    marks = {(row["recording"], row["complete"]) for row in csv.DictReader(out.open())}
+    assert marks == {("composite_5rpm.mcap", "1"), ("composite_30rpm.mcap", "0")}
+
+
+def test_only_incomplete_runs_is_a_one_line_error(tmp_path):
+    rec = tmp_path / "cut.mcap"
+    write_run(rec, duration_s=0.5, play_completed=False)
+    r = _run(rec)
+    assert r.exit_code == 2
+    assert "incomplete" in r.stderr and "--include-incomplete" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_csv_and_figures_are_kept_without_force(tmp_path, truth_model):
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=0.5)
+    out = tmp_path / "errors.csv"
+    out.write_text("keep me\n")
+    r = _run(rec, "--csv", out)
+    assert r.exit_code == 2 and "exists (use --force" in r.stderr
+    assert out.read_text() == "keep me\n"
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    (figs / "length_error.png").write_text("keep me\n")
+    r = _run(rec, "--plot", figs)
+    assert r.exit_code == 2 and "length_error.png exists (use --force" in r.stderr
+    assert (figs / "length_error.png").read_text() == "keep me\n"
+    assert sorted(p.name for p in figs.iterdir()) == ["length_error.png"]  # nothing else
+    r = _run(rec, "--plot", figs, "--csv", out, "--force")
+    assert r.exit_code == 0, r.output
+    assert (figs / "length_error.png").read_bytes()[:4] == b"\x89PNG"
+    assert out.read_text().startswith("recording,")
+
+
+def test_figures_get_umask_permissions_and_plot_parent_must_exist(tmp_path):
+    import os
+
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=0.5)
+    figs = tmp_path / "figs"
+    old = os.umask(0o022)
+    try:
+        r = _run(rec, "--plot", figs)
+    finally:
+        os.umask(old)
+    assert r.exit_code == 0, r.output
+    for p in figs.iterdir():
+        assert p.stat().st_mode & 0o777 == 0o644, p  # mkstemp alone leaves 0600
+    r = _run(rec, "--plot", tmp_path / "no" / "figs")
+    assert r.exit_code == 2 and "does not exist" in r.stderr
+    assert not (tmp_path / "no").exists()
+    (tmp_path / "afile").write_text("x")
+    r = _run(rec, "--plot", tmp_path / "afile")
+    assert r.exit_code == 2 and "not a folder" in r.stderr
+
+
+def test_two_recordings_with_one_name_get_two_figures(tmp_path):
+    for sub in ("a", "b"):
+        (tmp_path / sub).mkdir()
+        write_run(tmp_path / sub / "run.mcap", duration_s=0.5)
+    figs = tmp_path / "figs"
+    r = _run(tmp_path / "a" / "run.mcap", tmp_path / "b" / "run.mcap", "--plot", figs)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in figs.glob("comparison_*")) == ["comparison_run.png",
+                                                                "comparison_run_2.png"]

@@ -81,7 +81,7 @@ def test_predict_csv_in_and_out(tmp_path):
     src.write_text("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,note\n0,0,0,0,a\n"
                    "180,0,0,0,b\n")
     out = tmp_path / "out.csv"
-    r = run("predict", "--input", src, "--output", out)
+    r = run("predict", "--input", src, "--out", out)
     assert r.exit_code == 0, r.output
     lines = out.read_text().splitlines()
     assert lines[0].startswith("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,length_A_mm")
@@ -120,7 +120,7 @@ def test_predict_output_not_written_on_error(tmp_path):
     src = tmp_path / "in.csv"
     src.write_text("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg\n0,0,0,0\n0,0,0,500\n")
     out = tmp_path / "out.csv"
-    r = run("predict", "--input", src, "--output", out)
+    r = run("predict", "--input", src, "--out", out)
     assert r.exit_code == 2 and not out.exists()
     assert list(tmp_path.iterdir()) == [src]
 
@@ -150,10 +150,15 @@ def test_solve_height_and_unreachable():
     obj = json.loads(r.stdout)
     assert obj["reachable"] and obj["position_mm"][2] == pytest.approx(130, abs=1e-6)
     r = run("solve", "--alpha", 70, "--phi", 10, "--json")
-    obj = json.loads(r.stdout)
-    assert r.exit_code == 0 and obj["reachable"] is False and obj["residual"]["pointing_deg"] > 10
+    obj = json.loads(r.stdout)  # the closest reachable answer, still one JSON object
+    assert r.exit_code == 1 and obj["reachable"] is False and obj["residual"]["pointing_deg"] > 10
+    assert len(obj["theta_deg"]) == 4 and all(0 <= t <= 180 for t in obj["theta_deg"])
     r = run("solve", "--alpha", 70, "--phi", 10)
-    assert "not reachable" in r.stdout
+    assert r.exit_code == 1  # a script must not take the closest answer for the target
+    assert "not reachable" in r.stdout and "closest reachable" in r.stdout
+    assert "Traceback" not in r.output
+    r = run("solve", "--alpha", 5, "--phi", 10, "--height", 400)  # pointing ok, height not
+    assert r.exit_code == 1 and "not reachable" in r.stdout
 
 
 def test_workspace_json():
@@ -169,3 +174,34 @@ def test_workspace_json():
     assert ws["alpha_max_deg"] == pytest.approx(np.rad2deg(predict(grid, load_model())
                                                            .alpha_rad.max()))
     assert len(ws["by_phi"]) == 24
+
+
+def test_predict_out_is_the_spelling_and_output_is_gone(tmp_path):
+    out = tmp_path / "p.csv"
+    r = run("predict", 0, 0, 0, 0, "-o", out)
+    assert r.exit_code == 0, r.output and out.is_file()
+    r = run("predict", 0, 0, 0, 0, "--output", tmp_path / "q.csv")
+    assert r.exit_code == 2 and not (tmp_path / "q.csv").exists()
+
+
+def test_predict_out_is_kept_without_force(tmp_path):
+    import os
+
+    src = tmp_path / "in.csv"
+    src.write_text("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg\n0,0,0,0\n")
+    out = tmp_path / "out.csv"
+    out.write_text("keep me\n")
+    r = run("predict", "--input", src, "--out", out)
+    assert r.exit_code == 2 and "exists (use --force" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert out.read_text() == "keep me\n"
+    old = os.umask(0o022)
+    try:
+        r = run("predict", "--input", src, "--out", out, "--force")
+    finally:
+        os.umask(old)
+    assert r.exit_code == 0, r.output
+    assert out.read_text().startswith("theta_A_deg,")
+    assert out.stat().st_mode & 0o777 == 0o644
+    r = run("predict", "--input", src, "--out", tmp_path / "nodir" / "o.csv")
+    assert r.exit_code == 2 and "does not exist" in r.stderr
