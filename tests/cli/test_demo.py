@@ -55,3 +55,37 @@ def test_a_step_that_is_not_built_is_skipped_and_said(tmp_path, monkeypatch):
     assert not ran and "`hsa sweep` is not built" in why and calls == []
     ran, _ = demo._run_step(Root(), "x", ["calibrate"])
     assert ran and calls == ["calibrate"]
+
+
+def test_demo_out_a_file_is_one_line_not_a_traceback(tmp_path):
+    f = tmp_path / "notes.txt"
+    f.write_text("keep me")
+    r = runner.invoke(app, ["demo", "--out", str(f), "--step", "90", "--speeds", "30"])
+    assert r.exit_code == 2, r.output
+    assert "not a folder" in r.stderr and isinstance(r.exception, SystemExit)
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.output
+    assert f.read_text() == "keep me"
+
+
+def test_demo_out_parent_must_exist(tmp_path):
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path / "no" / "demo")])
+    assert r.exit_code == 2 and "does not exist" in r.stderr
+    assert not (tmp_path / "no").exists()
+
+
+def test_demo_quiet_prints_only_the_summary_and_force_redoes_a_folder(tmp_path):
+    out = tmp_path / "demo"
+    r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"])
+    assert r.exit_code == 0, r.output
+    assert "$ hsa" not in r.stdout and "baseline" not in r.stdout  # no step output
+    lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
+    assert len(lines) <= 3 and "demo finished" in r.stdout and str(out) in r.stdout
+    first = (out / "model.toml").read_text()
+    # again into the same folder: refused without --force, redone with it
+    r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"])
+    assert r.exit_code == 2 and "--force" in r.stderr
+    assert (out / "model.toml").read_text() == first
+    r = runner.invoke(app, ["demo", "-q", "--force", "--out", str(out), "--step", "90",
+                            "--speeds", "30"])
+    assert r.exit_code == 0, r.output
+    assert (out / "model.toml").is_file() and (out / "plays" / "composite_30rpm.mcap").is_file()
