@@ -17,6 +17,15 @@ Protocol facts (Pololu Maestro Servo Controller User's Guide, section 5):
 
 Frame builders are pure functions returning ``bytes`` (tests check them byte for byte);
 ``Maestro`` sends them through any pyserial URL or device path (``serial.serial_for_url``).
+
+Faults on the line (docs/maestro.md, "Faults on the line"): a reply that does not arrive in
+time or that the Maestro cannot have sent (a position beyond 14 bits, a moving state other
+than 0/1, error bits beyond bit 8) is *garbled*: the driver counts it, drops whatever is
+left in the input buffer, reads Get Errors (which clears the protocol/CRC error bit the bad
+byte may have latched; bits it finds are kept and reported by the next ``get_errors()``),
+and asks again, up to ``retries`` more times. Only then does it give up, with a
+``SerialTimeoutError`` that says how many exchanges had worked on this port until then.
+A garbled reply is never returned as servo state.
 """
 
 from __future__ import annotations
@@ -55,6 +64,8 @@ DEFAULT_DEVICE_NUMBER = 12
 
 CRC7_POLY = 0x91
 MAX_14BIT = 0x3FFF
+MAX_ERROR_BITS = 0x01FF  # bits 0..8 are defined; a reply with higher bits is garbled
+DEFAULT_RETRIES = 2  # a query is tried 1 + retries times before the driver gives up
 QUARTER_US_PER_US = 4
 
 # Speed: one unit is 0.25 us per 10 ms = 25 us/s.
@@ -212,12 +223,17 @@ def us_per_s_from_speed_units(units: float) -> float:
 
 @dataclass(frozen=True)
 class MaestroErrors:
-    """The decoded 16-bit error register."""
+    """The decoded 16-bit error register.
+
+    ``lost``: a reply to Get Errors was lost or garbled on the line before this read. The
+    Maestro clears the register when it answers, so what that reply held - and whether the
+    Maestro sent the servos home - is unknown; it counts as an error (``bool`` is True)."""
 
     bits: int
+    lost: bool = False
 
     def __bool__(self) -> bool:
-        return self.bits != 0
+        return self.bits != 0 or self.lost
 
     @property
     def names(self) -> list[str]:
@@ -225,11 +241,53 @@ class MaestroErrors:
         return [ERROR_BITS.get(i, f"bit {i}") for i in range(16) if self.bits >> i & 1]
 
     def describe(self) -> str:
+        lost = ("a lost reply to Get Errors (the bits it held, and whether the Maestro "
+                "sent the servos home, are unknown)")
         if not self.bits:
-            return "no errors"
-        return f"0x{self.bits:04X}: " + ", ".join(
+            return lost if self.lost else "no errors"
+        text = f"0x{self.bits:04X}: " + ", ".join(
             f"{name} (bit {i})" for i, name in ((i, ERROR_BITS.get(i, f"bit {i}"))
                                                 for i in range(16) if self.bits >> i & 1))
+        return f"{text}; and {lost}" if self.lost else text
+
+
+@dataclass
+class LinkStats:
+    """What happened on one Maestro connection (one ``Maestro`` object, i.e. one run).
+
+    exchanges_ok: commands sent (and, for queries, answered with a valid reply);
+    timeouts: short reads; garbled: replies the Maestro cannot have sent; retries: queries
+    asked again after one of those; resyncs: recoveries (input dropped, Get Errors read);
+    recovered_error_bits: error bits found by those recoveries (kept for get_errors)."""
+
+    exchanges_ok: int = 0
+    timeouts: int = 0
+    garbled: int = 0
+    retries: int = 0
+    resyncs: int = 0
+    recovered_error_bits: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+def _position_problem(reply: bytes) -> str | None:
+    q = reply[0] | reply[1] << 8
+    if q > MAX_14BIT:
+        return (f"position {q} quarter-us is beyond the Maestro's 0..4095.75 us "
+                f"(14 bits)")
+    return None
+
+
+def _moving_problem(reply: bytes) -> str | None:
+    return None if reply[0] in (0, 1) else f"moving state 0x{reply[0]:02X} is not 0 or 1"
+
+
+def _errors_problem(reply: bytes) -> str | None:
+    bits = reply[0] | reply[1] << 8
+    if bits > MAX_ERROR_BITS:
+        return f"error register 0x{bits:04X} has bits above bit 8 set"
+    return None
 
 
 # ---------------------------------------------------------------------------------------
@@ -245,7 +303,7 @@ class Maestro:
 
     def __init__(self, url: str, *, protocol: str = "compact",
                  device_number: int = DEFAULT_DEVICE_NUMBER, crc: bool = False,
-                 timeout_s: float = 0.5, baudrate: int = 9600,
+                 timeout_s: float = 0.5, baudrate: int = 9600, retries: int = DEFAULT_RETRIES,
                  serial_factory: Callable[..., Any] = serial.serial_for_url) -> None:
         if protocol not in ("compact", "pololu"):
             raise InputError(f"Maestro protocol {protocol!r}, expected 'compact' or 'pololu'")
@@ -253,6 +311,12 @@ class Maestro:
             raise InputError(f"Maestro device number {device_number}, expected 0..127")
         if not timeout_s > 0:
             raise InputError(f"Maestro timeout {timeout_s} s, expected a positive number")
+        if isinstance(retries, bool) or not isinstance(retries, int) or not 0 <= retries <= 10:
+            raise InputError(f"Maestro retries {retries!r}, expected an integer 0..10")
+        self.retries = retries
+        self.stats = LinkStats()
+        self._pending_errors = 0  # bits read (and so cleared) while recovering
+        self._errors_lost = False  # a Get Errors reply was lost: its bits are unknown
         self.url = url
         self.protocol = protocol
         self.device_number = device_number
@@ -278,32 +342,93 @@ class Maestro:
     def framing(self) -> dict[str, Any]:
         return {"protocol": self.protocol, "device_number": self.device_number, "crc": self.crc}
 
-    def _transact(self, name: str, packet: bytes, reply_len: int = 0) -> bytes:
+    def _io(self, name: str, packet: bytes, reply_len: int) -> bytes:
+        """One write and (for a query) one read; the reply may be short. Port failures and
+        write timeouts raise at once (a write is not repeated: the Maestro may have half of
+        it)."""
+        try:
+            written = self._port.write(packet)
+            if written is not None and written != len(packet):
+                raise SerialTimeoutError(
+                    f"Maestro {name}: wrote {written} of {len(packet)} bytes to "
+                    f"{self.url!r} within {self.timeout_s} s{self._so_far()}")
+            self._port.flush()
+            if not reply_len:
+                return b""
+            return bytes(self._port.read(reply_len))
+        except serial.SerialTimeoutException:
+            raise SerialTimeoutError(f"Maestro {name}: write to {self.url!r} timed out "
+                                     f"after {self.timeout_s} s{self._so_far()}") from None
+        except _PORT_ERRORS as exc:
+            raise HardwareError(f"Maestro {name}: port {self.url!r} failed ({exc})"
+                                f"{self._so_far()}") from None
+
+    def _so_far(self) -> str:
+        n = self.stats.exchanges_ok
+        if not n:
+            return ""
+        return f"; {n:,} exchanges had succeeded in this run".replace(",", " ")
+
+    def _transact(self, name: str, packet: bytes, reply_len: int = 0,
+                  problem: Callable[[bytes], str | None] | None = None) -> bytes:
         with self._lock:
             if self._closed:
                 raise HardwareError(f"Maestro on {self.url!r} is closed ({name})")
+            tries = 1 + self.retries if reply_len else 1
+            what = ""
+            for attempt in range(tries):
+                if attempt:
+                    self.stats.retries += 1
+                reply = self._io(name, packet, reply_len)
+                if len(reply) == reply_len:
+                    what = problem(reply) if problem is not None else None
+                    if what is None:
+                        self.stats.exchanges_ok += 1
+                        return reply
+                    self.stats.garbled += 1
+                    what = f"garbled reply {reply.hex(' ')}: {what}"
+                else:
+                    self.stats.timeouts += 1
+                    what = (f"got {len(reply)} of {reply_len} reply bytes within "
+                            f"{self.timeout_s} s")
+                if name == "Get Errors":
+                    # The Maestro clears the register as it answers: that answer is gone.
+                    self._errors_lost = True
+                self._resync()
+            raise SerialTimeoutError(self._gave_up(name, tries, what))
+
+    def _gave_up(self, name: str, tries: int, what: str) -> str:
+        head = (f"no valid reply from the Maestro on {self.url!r} to {name} after {tries} "
+                f"{'try' if tries == 1 else 'tries'} (last: {what})")
+        n = self.stats.exchanges_ok
+        if n:
+            return (f"{head}; {n:,} exchanges had succeeded in this run".replace(",", " ")
+                    + " - the settings are right, so look at the link: the USB cable or hub, "
+                    "the Maestro's power, another program on the port")
+        return (f"{head}; no exchange has succeeded on this port yet (wrong protocol, device "
+                "number or CRC setting, or not the Command Port?)")
+
+    def _resync(self) -> None:
+        """After a short or garbled reply: drop what is left in the input, then read Get
+        Errors, which clears a protocol/CRC error bit the bad byte may have latched (so the
+        retried command does not find it again). Bits found are kept for get_errors()."""
+        self.stats.resyncs += 1
+        packet = get_errors_frame(**self.framing)
+        for _ in range(2):
             try:
-                written = self._port.write(packet)
-                if written is not None and written != len(packet):
-                    raise SerialTimeoutError(
-                        f"Maestro {name}: wrote {written} of {len(packet)} bytes to "
-                        f"{self.url!r} within {self.timeout_s} s")
-                self._port.flush()
-                if not reply_len:
-                    return b""
-                reply = self._port.read(reply_len)
-            except serial.SerialTimeoutException:
-                raise SerialTimeoutError(f"Maestro {name}: write to {self.url!r} timed out "
-                                         f"after {self.timeout_s} s") from None
-            except _PORT_ERRORS as exc:
-                raise HardwareError(f"Maestro {name}: port {self.url!r} failed ({exc})"
-                                    ) from None
-            if len(reply) != reply_len:
-                raise SerialTimeoutError(
-                    f"Maestro {name}: got {len(reply)} of {reply_len} reply bytes from "
-                    f"{self.url!r} within {self.timeout_s} s (wrong protocol, device number "
-                    "or CRC setting, or not the Command Port?)")
-            return bytes(reply)
+                self._port.reset_input_buffer()
+                reply = self._io("Get Errors", packet, 2)
+                late = int(getattr(self._port, "in_waiting", 0) or 0)
+                if late:  # a late reply came in first: the answer is the last two bytes
+                    reply = (reply + bytes(self._port.read(late)))[-2:]
+            except (HardwareError, *_PORT_ERRORS):
+                return  # the retry will tell
+            if len(reply) == 2 and _errors_problem(reply) is None:
+                bits = reply[0] | reply[1] << 8
+                self._pending_errors |= bits
+                self.stats.recovered_error_bits |= bits
+                return
+            self._errors_lost = True  # that answer cleared the register: its bits are gone
 
     # -- commands ------------------------------------------------------------------------
 
@@ -324,20 +449,26 @@ class Maestro:
 
     def get_position(self, channel: int) -> float:
         """The channel's current output pulse in us (0 when the channel is off)."""
-        r = self._transact("Get Position", get_position_frame(channel, **self.framing), 2)
+        r = self._transact("Get Position", get_position_frame(channel, **self.framing), 2,
+                           _position_problem)
         return (r[0] | r[1] << 8) / QUARTER_US_PER_US
 
     def get_moving_state(self) -> bool:
-        r = self._transact("Get Moving State", get_moving_state_frame(**self.framing), 1)
-        if r[0] not in (0, 1):
-            raise HardwareError(f"Maestro Get Moving State: reply 0x{r[0]:02X} is not 0 or 1 "
-                                f"(garbled line on {self.url!r}?)")
+        r = self._transact("Get Moving State", get_moving_state_frame(**self.framing), 1,
+                           _moving_problem)
         return r[0] == 1
 
     def get_errors(self) -> MaestroErrors:
-        """Read (and thereby clear) the error register."""
-        r = self._transact("Get Errors", get_errors_frame(**self.framing), 2)
-        return MaestroErrors(r[0] | r[1] << 8)
+        """Read (and thereby clear) the error register, together with the bits that
+        recoveries from line faults read since the last call (and whether a Get Errors
+        reply was lost, ``lost``)."""
+        r = self._transact("Get Errors", get_errors_frame(**self.framing), 2, _errors_problem)
+        with self._lock:
+            bits = self._pending_errors | r[0] | r[1] << 8
+            lost = self._errors_lost
+            self._pending_errors = 0
+            self._errors_lost = False
+        return MaestroErrors(bits, lost=lost)
 
     def go_home(self) -> None:
         self._transact("Go Home", go_home_frame(**self.framing))

@@ -9,7 +9,15 @@ without stopping):
   nothing at all goes out;
 * Ctrl-C (KeyboardInterrupt) during a motion stops cleanly per ``rig.on_interrupt``
   ("hold": targets set to where the outputs are now; "home": Maestro Go Home), then the
-  interrupt is re-raised;
+  interrupt is re-raised; SIGTERM/SIGHUP arrive as KeyboardInterrupt too (the CLI's
+  hsa_cli.shutdown), and the stop itself is shielded: a second Ctrl-C, SIGTERM or SIGHUP
+  while it runs is held back until the stop has been sent (``stop_signals_deferred``);
+* a pulse derived from a device reply is checked like any other: ``stop("hold")`` reads
+  each output through ``pulses_us``' plausibility check and never sends a pulse outside the
+  servo's window (an output found outside it is held at the nearest window edge);
+* a position reply outside the servo's window is re-read; it is believed only when a second
+  read agrees (a garbled reply does not repeat) - otherwise it is a garbled reply, counted
+  in ``garbled_positions`` and never returned as servo state;
 * the Maestro's error register is read after every motion; any bit set stops the work with
   a MaestroError naming the bits.
 
@@ -49,13 +57,27 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 
-from hsa_cli.errors import HardwareError, HsaError, InputError, MaestroError, SafetyError
-from hsa_cli.hardware.maestro import US_PER_S_PER_SPEED_UNIT, Maestro, MaestroErrors
+from hsa_cli.errors import (
+    HardwareError,
+    HsaError,
+    InputError,
+    MaestroError,
+    SafetyError,
+    SerialTimeoutError,
+)
+from hsa_cli.hardware.maestro import (
+    ERR_SERIAL_PROTOCOL,
+    US_PER_S_PER_SPEED_UNIT,
+    Maestro,
+    MaestroErrors,
+)
 from hsa_cli.model import Rig
 from hsa_cli.sim.clock import Clock
 
@@ -64,8 +86,46 @@ DEFAULT_STEP_HZ = 50.0
 POLL_S = 0.02
 MAX_SPEED_UNITS = 3968  # beyond this the Maestro is effectively unlimited anyway
 
+# A position outside the window is believed when a re-read agrees within this (a ramp moves
+# a few us between two reads; a flipped bit of the 14-bit reply moves it by 32 us or more
+# once it is above bit 6, and the small ones cannot leave the window by much).
+AGREE_US = 25.0
+POSITION_READS = 3  # reads of one channel before an implausible position is an error
+SHIELDED_SIGNALS: tuple[signal.Signals, ...] = tuple(
+    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+
 OnTick = Callable[[float], None]
 """``on_tick(t_s)``: called with ``clock.now()`` while a motion blocks (module doc)."""
+
+
+@contextlib.contextmanager
+def stop_signals_deferred() -> Iterator[list[int]]:
+    """Hold back Ctrl-C, SIGTERM and SIGHUP for the duration of the block (a servo stop),
+    then hand each one that arrived to the handler that was in place - so a second signal
+    cannot cut the stop in half, and none is lost. Yields the list of deferred signal
+    numbers. A no-op outside the main thread (handlers can only be set there)."""
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+
+    def defer(signum: int, frame: Any) -> None:
+        got.append(signum)
+
+    old: dict[int, Any] = {}
+    try:
+        for sig in SHIELDED_SIGNALS:
+            old[sig] = signal.signal(sig, defer)
+        yield got
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        for signum in dict.fromkeys(got):
+            handler = old.get(signum)
+            if callable(handler):
+                handler(signum, None)  # Ctrl-C: KeyboardInterrupt; the CLI's: Terminated
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(signum)
 
 
 def speed_units_exact(speed_rpm: float, us_per_deg: np.ndarray) -> np.ndarray:
@@ -151,6 +211,9 @@ class ServoArray:
         self._streaming = False  # a host-stepped ramp is being streamed (is_moving)
         self._sent_speed: list[int | None] = [None] * len(self.names)
         self._accel_cleared = False
+        self.garbled_positions = 0  # implausible position replies seen and not believed
+        self.lost_error_replies = 0  # Get Errors replies lost on the line (check_errors)
+        self._sent_pulses: np.ndarray | None = None  # the targets last sent (4,) us
         order = np.argsort(self.channels)
         self._order = order
         ch = self.channels[order]
@@ -193,6 +256,7 @@ class ServoArray:
 
     def _send_pulses(self, pulses_us: np.ndarray) -> None:
         """Already-checked pulses (4,) in A..D order, in one packet when channels allow."""
+        self._sent_pulses = np.array(pulses_us, dtype=float)
         if self._contiguous:
             self.maestro.set_multiple_targets(int(self.channels[self._order[0]]),
                                               [float(pulses_us[i]) for i in self._order])
@@ -226,6 +290,8 @@ class ServoArray:
         try:
             self._apply_speed_units(np.zeros(len(self.names), dtype=int))
             self.maestro.set_target(int(self.channels[i]), p)
+            if self._sent_pulses is not None:
+                self._sent_pulses[i] = p
         except KeyboardInterrupt:
             self._interrupted()
             raise
@@ -359,28 +425,77 @@ class ServoArray:
             self._tick(on_tick)
 
     def _interrupted(self) -> None:
-        """Ctrl-C during a motion: stop per rig.on_interrupt, best effort."""
+        """Ctrl-C (or SIGTERM/SIGHUP) during a motion: stop per rig.on_interrupt, best
+        effort; signals arriving meanwhile do not cut the stop short (they are dropped:
+        the caller is re-raising the interrupt anyway)."""
         # The port may be the reason for the interrupt; the interrupt wins.
         with contextlib.suppress(HsaError, KeyboardInterrupt):
             self.stop(self.rig.on_interrupt)
 
+    def stop_on_interrupt(self) -> None:
+        """What a command calls when it catches KeyboardInterrupt (Ctrl-C, SIGTERM, SIGHUP)
+        outside the array's own motions: stop per ``rig.on_interrupt``, shielded from
+        further signals, best effort (a port error does not replace the interrupt)."""
+        self._interrupted()
+
     def stop(self, mode: str = "hold") -> None:
-        """"hold": targets := current outputs (stops any ramp); "home": Maestro Go Home."""
-        if mode == "home":
-            self.maestro.go_home()
-        elif mode == "hold":
-            for ch in self.channels:
-                p = self.maestro.get_position(int(ch))
-                if p > 0:  # an off channel stays off
-                    self.maestro.set_target(int(ch), p)
-        else:
+        """"hold": targets := current outputs (stops any ramp); "home": Maestro Go Home.
+
+        Shielded: Ctrl-C/SIGTERM/SIGHUP arriving meanwhile take effect after the stop has
+        been sent. "hold" reads every output through the plausibility check of
+        ``pulses_us`` and sends only pulses inside each servo's window: an output outside
+        it (parked there by another program) is held at the nearest window edge."""
+        if mode not in ("hold", "home"):
             raise InputError(f"stop mode {mode!r}, expected 'hold' or 'home'")
+        with stop_signals_deferred():
+            if mode == "home":
+                self._sent_pulses = None  # the Maestro's home settings: not known here
+                self.maestro.go_home()
+                return
+            for i, ch in enumerate(self.channels):
+                p = self._read_pulse(i)
+                if p > 0:  # an off channel stays off
+                    held = float(np.clip(p, self.pulse_min_us[i], self.pulse_max_us[i]))
+                    self._check_window_one(i, held)
+                    self.maestro.set_target(int(ch), held)
+                    if self._sent_pulses is not None:
+                        self._sent_pulses[i] = held
 
     # -- state ---------------------------------------------------------------------------
 
+    def _check_window_one(self, i: int, p: float) -> None:
+        if not self.pulse_min_us[i] <= p <= self.pulse_max_us[i]:  # pragma: no cover
+            raise SafetyError(f"servo {self.names[i]}: {p:g} us is outside its pulse window; "
+                              "nothing was sent")
+
+    def _read_pulse(self, i: int) -> float:
+        """Servo i's output in us (0 = off). A reading outside its window is re-read and
+        believed only when a second read agrees within ``AGREE_US`` (or a re-read is inside
+        the window); otherwise it is a garbled reply: counted, never returned."""
+        ch = int(self.channels[i])
+        lo, hi = self.pulse_min_us[i], self.pulse_max_us[i]
+        readings: list[float] = []
+        for _ in range(POSITION_READS):
+            p = self.maestro.get_position(ch)
+            if p == 0 or lo <= p <= hi:
+                if readings:
+                    self.garbled_positions += len(readings)
+                return p
+            if readings and abs(p - readings[-1]) <= AGREE_US:
+                self.garbled_positions += len(readings) - 1
+                return p  # really there (e.g. parked by another program)
+            readings.append(p)
+        self.garbled_positions += len(readings)
+        shown = ", ".join(f"{r:g}" for r in readings)
+        raise SerialTimeoutError(
+            f"servo {self.names[i]}: {len(readings)} position replies from the Maestro on "
+            f"{self.maestro.url!r} disagree and lie outside its pulse window {lo:g}..{hi:g} "
+            f"us ({shown} us): garbled line{self.maestro._so_far()}")
+
     def pulses_us(self) -> np.ndarray:
-        """Current output pulses (4,) in us (0 for a channel that is off)."""
-        return np.array([self.maestro.get_position(int(ch)) for ch in self.channels])
+        """Current output pulses (4,) in us (0 for a channel that is off); each checked for
+        plausibility (``_read_pulse``): a garbled reply is never returned."""
+        return np.array([self._read_pulse(i) for i in range(len(self.channels))])
 
     def positions_deg(self) -> np.ndarray:
         """Current output angles (4,) in deg through the calibration (NaN when off)."""
@@ -401,10 +516,43 @@ class ServoArray:
     def check_errors(self) -> MaestroErrors:
         """Read the error register; MaestroError naming the bits if any is set."""
         errors = self.maestro.get_errors()
-        if errors:
+        if errors.bits:
+            hint = ""
+            if errors.bits & ERR_SERIAL_PROTOCOL and self.maestro.crc:
+                hint = (" (a protocol error on every command means the Maestro's Enable CRC "
+                        "is off: set [maestro] crc = false, or enable it in the Maestro "
+                        "Control Center)")
             raise MaestroError(f"Maestro on {self.maestro.url!r} reported {errors.describe()}; "
-                               "it has sent the servos to their home settings")
+                               f"it has sent the servos to their home settings{hint}")
+        if errors.lost:
+            self._lost_errors_reply(errors)
         return errors
+
+    def _lost_errors_reply(self, errors: MaestroErrors) -> None:
+        """A Get Errors reply was lost, and with it the bits it held. An error would have
+        sent the servos home, so look: outputs where they were sent -> nothing happened
+        (or the home is "Ignore", as harmless); a ramp under way -> cannot tell, so the last
+        targets are sent again (undoing a go-home, harmless otherwise); outputs elsewhere and
+        still -> the Maestro did send them home: MaestroError."""
+        self.lost_error_replies += 1
+        sent = self._sent_pulses
+        if sent is None:
+            return
+        now = self.pulses_us()
+        if np.allclose(now, sent, atol=0.125):
+            return
+        if self.maestro.get_moving_state():
+            self._send_pulses(sent)
+            return
+        shown = ", ".join(f"{n} {p:g}" for n, p in zip(self.names, now, strict=True))
+        raise MaestroError(f"Maestro on {self.maestro.url!r}: {errors.describe()}, and the "
+                           f"outputs are not where they were sent ({shown} us): it has sent "
+                           "the servos to their home settings")
+
+    def link_stats(self) -> dict[str, int]:
+        """The connection's counters (``Maestro.stats``) plus ``garbled_positions``."""
+        return {**self.maestro.stats.as_dict(), "garbled_positions": self.garbled_positions,
+                "lost_error_replies": self.lost_error_replies}
 
     # -- lifetime ------------------------------------------------------------------------
 

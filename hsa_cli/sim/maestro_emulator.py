@@ -14,16 +14,24 @@ to ``clock.now()`` whenever anyone looks, so a virtual ``FastClock`` costs nothi
 servos are still. A channel that is off (target 0) jumps straight to its first new target,
 as the real Maestro does (it cannot know where the servo is).
 
-Fault injection for tests: ``drop_replies``, ``garble_replies``, ``garble_input``,
-``inject_errors`` and ``vanish`` (the next I/O raises ``serial.SerialException``, like an
-unplugged USB cable).
+Fault injection for tests (docs/maestro.md, "Fault injection"): the fault classes of
+``FAULT_KINDS`` - a garbled received byte, one flipped bit in a reply, a dropped reply, a
+reply cut short (the host's read times out), a late reply, and the device vanishing - are
+queued one by one with ``inject(kind, n)`` or drawn at seeded random rates with
+``set_fault_rates({kind: p}, seed=S)``; every fault that happened is in ``fault_log``.
+Every pulse target the firmware accepted is in ``pulse_log`` (so a test can assert that no
+pulse outside a window ever reached the Maestro). The older helpers ``drop_replies``,
+``garble_replies``, ``garble_input``, ``inject_errors`` and ``vanish`` stay.
 """
 
 from __future__ import annotations
 
 import math
+import random
 import threading
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import serial
 
@@ -70,6 +78,27 @@ _DATA_LEN = {
 }
 
 TICK_S = 0.010
+
+# The fault classes of inject() / set_fault_rates() (docs/maestro.md, "Fault injection").
+# "garbled_byte" is drawn per byte received, every other kind per reply sent.
+FAULT_KINDS = ("garbled_byte", "bit_flip", "drop_reply", "timeout", "delay_reply", "vanish")
+
+
+class PulseTarget(NamedTuple):
+    """One target the firmware accepted: rig time, channel, the pulse requested in us
+    (before the channel-range clamp; 0 = pulses off)."""
+
+    time_s: float
+    channel: int
+    pulse_us: float
+
+
+class Fault(NamedTuple):
+    """One injected fault that took effect: rig time, kind (``FAULT_KINDS``), what it did."""
+
+    time_s: float
+    kind: str
+    detail: str
 
 
 class MaestroEmulator:
@@ -128,6 +157,12 @@ class MaestroEmulator:
         self._garble_input = 0
         self._garble_mask = 0x01
         self.vanished = False
+        self.pulse_log: list[PulseTarget] = []  # every target accepted (Set [Multiple] Target)
+        self.fault_log: list[Fault] = []  # every fault of FAULT_KINDS that took effect
+        self._queued: dict[str, list[dict]] = {k: [] for k in FAULT_KINDS}
+        self._rates: dict[str, float] = {}
+        self._rng = random.Random(0)
+        self._late = b""  # a delayed reply, sent in front of the next output
 
     # -- fault injection -----------------------------------------------------------------
 
@@ -153,6 +188,93 @@ class MaestroEmulator:
     def vanish(self) -> None:
         """The port disappears: every later I/O raises serial.SerialException."""
         self.vanished = True
+
+    def inject(self, kind: str, n: int = 1, *, mask: int | None = None,
+               bit: int | None = None) -> None:
+        """Queue ``n`` faults of ``kind`` (one of ``FAULT_KINDS``) for the next chances:
+
+        * ``garbled_byte``: the next received byte is XORed with ``mask`` (default: a
+          random nonzero byte) before the parser sees it (protocol or CRC error, or - with
+          CRC off - possibly a wrong but valid command);
+        * ``bit_flip``: one bit of the next reply is flipped (``bit`` = index from the
+          first byte's LSB, default random);
+        * ``drop_reply``: the next reply is lost on the wire;
+        * ``timeout``: the next reply stops short (its last byte is lost), so the host's
+          read times out with part of it;
+        * ``delay_reply``: the next reply arrives late, in front of the output of the
+          host's next write (after the host has given up on it);
+        * ``vanish``: at the next reply the device disappears (as ``vanish()``).
+        """
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"fault kind {kind!r}, expected one of {', '.join(FAULT_KINDS)}")
+        if n < 0:
+            raise ValueError(f"fault count {n}, expected 0 or more")
+        with self._lock:
+            self._queued[kind].extend({"mask": mask, "bit": bit} for _ in range(n))
+
+    def set_fault_rates(self, rates: Mapping[str, float], seed: int = 0) -> None:
+        """Random faults: each kind happens with probability ``rates[kind]`` per chance
+        (per received byte for ``garbled_byte``, per reply otherwise), drawn from
+        ``random.Random(seed)`` so a run repeats exactly. An empty mapping stops them."""
+        for kind, p in rates.items():
+            if kind not in FAULT_KINDS:
+                raise ValueError(f"fault kind {kind!r}, expected one of "
+                                 f"{', '.join(FAULT_KINDS)}")
+            if not 0.0 <= float(p) <= 1.0:
+                raise ValueError(f"fault rate {kind}={p}, expected a probability 0..1")
+        with self._lock:
+            self._rates = {k: float(p) for k, p in rates.items() if p}
+            self._rng = random.Random(seed)
+
+    def clear_faults(self) -> None:
+        """Forget queued faults and rates (the log stays; a vanished device stays gone)."""
+        with self._lock:
+            self._queued = {k: [] for k in FAULT_KINDS}
+            self._rates = {}
+            self._late = b""
+
+    @property
+    def fault_counts(self) -> Counter:
+        """How many faults of each kind took effect so far."""
+        return Counter(f.kind for f in self.fault_log)
+
+    def _take_fault(self, kind: str) -> dict | None:
+        queued = self._queued[kind]
+        if queued:
+            return queued.pop(0)
+        p = self._rates.get(kind)
+        if p and self._rng.random() < p:
+            return {"mask": None, "bit": None}
+        return None
+
+    def _log_fault(self, kind: str, detail: str) -> None:
+        self.fault_log.append(Fault(self.clock.now(), kind, detail))
+
+    def _fault_reply(self, reply: bytes) -> bytes:
+        """The reply as it reaches the host after the faults of this chance."""
+        if self._take_fault("vanish") is not None:
+            self._log_fault("vanish", "device disconnected")
+            self.vanished = True
+            return b""
+        if self._take_fault("drop_reply") is not None:
+            self._log_fault("drop_reply", f"lost reply {reply.hex(' ')}")
+            return b""
+        if (f := self._take_fault("bit_flip")) is not None:
+            bit = f["bit"] if f["bit"] is not None else self._rng.randrange(8 * len(reply))
+            bit %= 8 * len(reply)
+            flipped = bytearray(reply)
+            flipped[bit // 8] ^= 1 << (bit % 8)
+            self._log_fault("bit_flip", f"reply {reply.hex(' ')} -> {flipped.hex(' ')}")
+            reply = bytes(flipped)
+        if self._take_fault("timeout") is not None:
+            self._log_fault("timeout", f"reply {reply.hex(' ')} cut to "
+                            f"{reply[:-1].hex(' ') or 'nothing'}")
+            reply = reply[:-1]
+        if self._take_fault("delay_reply") is not None:
+            self._log_fault("delay_reply", f"reply {reply.hex(' ')} held back")
+            self._late += reply
+            return b""
+        return reply
 
     # -- outputs the simulated twin reads ------------------------------------------------
 
@@ -186,12 +308,17 @@ class MaestroEmulator:
             if self.vanished:
                 raise serial.SerialException("Maestro emulator: device disconnected")
             self._advance()
-            out = bytearray()
+            out = bytearray(self._late)  # a late reply comes out first
+            self._late = b""
             for b in bytes(data):
                 self.rx_log.append(b)
                 if self._garble_input:
                     self._garble_input -= 1
                     b ^= self._garble_mask
+                if (f := self._take_fault("garbled_byte")) is not None:
+                    mask = f["mask"] if f["mask"] else self._rng.randrange(1, 256)
+                    self._log_fault("garbled_byte", f"received 0x{b:02X} as 0x{b ^ mask:02X}")
+                    b ^= mask
                 reply = self._feed(b)
                 if reply:
                     if self._drop_replies:
@@ -200,7 +327,10 @@ class MaestroEmulator:
                     if self._garble_replies:
                         self._garble_replies -= 1
                         reply = bytes(x ^ 0x55 for x in reply)
+                    reply = self._fault_reply(reply)
                     out += reply
+                    if self.vanished:
+                        break
             return bytes(out)
 
     def _feed(self, b: int) -> bytes:
@@ -322,7 +452,9 @@ class MaestroEmulator:
         # Set PWM and the script commands are accepted and have no servo effect here.
         return b""
 
-    def _set_target(self, ch: int, q: int) -> None:
+    def _set_target(self, ch: int, q: int, *, log: bool = True) -> None:
+        if log:
+            self.pulse_log.append(PulseTarget(self.clock.now(), ch, q / 4.0))
         if q == 0:
             self._target_q[ch] = self._pos_q[ch] = self._vel_q[ch] = 0.0
             return
@@ -337,7 +469,7 @@ class MaestroEmulator:
     def _go_home(self) -> None:
         for ch, home in enumerate(self.home_q):
             if home is not None:
-                self._set_target(ch, int(home))
+                self._set_target(ch, int(home), log=False)
 
     def _raise_error(self, bits: int) -> None:
         self.errors |= bits

@@ -104,7 +104,7 @@ def test_move_refused_outside_range_sends_nothing():
 
 @pytest.mark.parametrize("fault,needle,code", [
     ("errors", "serial protocol error (bit 4)", 1),
-    ("drop", "Get Errors: got 0 of 2", 1),
+    ("drop", "Maestro reports no errors", 0),  # one lost reply: retried, outputs in place
 ])
 def test_move_maestro_faults_exit_nonzero(fault, needle, code):
     emu = MaestroEmulator(RealClock())

@@ -189,11 +189,12 @@ def test_replies_decoded():
 
 
 def test_short_read_is_timeout_naming_command():
-    mae = make(ScriptedPort([h("70")]))
-    with pytest.raises(SerialTimeoutError, match="Get Position: got 1 of 2"):
+    mae = make(ScriptedPort([h("70")]), retries=0)
+    with pytest.raises(SerialTimeoutError, match="Get Position after 1 try .*got 1 of 2"):
         mae.get_position(0)
     mae = make(ScriptedPort())
-    with pytest.raises(SerialTimeoutError, match="Get Errors"):
+    with pytest.raises(SerialTimeoutError, match="to Get Errors after 3 tries.*no exchange has "
+                       "succeeded on this port yet .*CRC setting"):
         mae.get_errors()
 
 
@@ -215,9 +216,15 @@ def test_port_failures_are_hardware_errors():
 
 
 def test_garbled_moving_state_detected():
-    mae = make(ScriptedPort([h("55")]))
-    with pytest.raises(HardwareError, match="not 0 or 1"):
+    mae = make(ScriptedPort([h("55")]), retries=0)
+    with pytest.raises(SerialTimeoutError, match="garbled reply 55: moving state 0x55 is not 0"):
         mae.get_moving_state()
+    # With retries (the default) the garbled reply is asked again after a Get Errors.
+    port = ScriptedPort([h("55"), h("00 00"), h("01")])
+    mae = make(port)
+    assert mae.get_moving_state() is True
+    assert mae.stats.garbled == 1 and mae.stats.retries == 1
+    assert bytes(port.written) == h("93 A1 93")
 
 
 def test_close_idempotent_and_context_manager():

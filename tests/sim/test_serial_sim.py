@@ -39,8 +39,12 @@ def test_dropped_reply_is_timeout_through_url():
     emu = MaestroEmulator(FastClock())
     mae = Maestro(register_emulator(emu))
     emu.drop_replies(1)
-    with pytest.raises(SerialTimeoutError, match="Get Moving State: got 0 of 1"):
+    assert mae.get_moving_state() is False  # one lost reply costs one retry
+    assert mae.stats.timeouts == 1 and mae.stats.retries == 1
+    emu.inject("drop_reply", 100)  # a line that stays dead: bounded tries, then an error
+    with pytest.raises(SerialTimeoutError, match="Get Moving State after 3 tries .*got 0 of 1"):
         mae.get_moving_state()
+    emu.clear_faults()
     assert mae.get_moving_state() is False  # the link recovers
 
 
@@ -90,7 +94,11 @@ def test_pty_bridge_dropped_reply_times_out():
     emu = MaestroEmulator(FastClock())
     with PtyBridge(emu) as bridge, Maestro(bridge.port, timeout_s=0.05) as mae:
         emu.drop_replies(1)
-        with pytest.raises(SerialTimeoutError, match="Get Errors"):
+        errs = mae.get_errors()  # retried; but the lost answer had cleared the register
+        assert errs.lost and errs.bits == 0 and bool(errs)
+        assert "lost reply to Get Errors" in errs.describe()
+        emu.inject("drop_reply", 100)
+        with pytest.raises(SerialTimeoutError, match="Get Errors after 3 tries"):
             mae.get_errors()
 
 
