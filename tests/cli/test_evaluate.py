@@ -414,3 +414,30 @@ def test_two_recordings_with_one_name_get_two_figures(tmp_path):
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in figs.glob("comparison_*")) == ["comparison_run.png",
                                                                 "comparison_run_2.png"]
+
+
+def test_a_real_interrupted_hsa_play_recording(tmp_path, monkeypatch):
+    """hsa play on the simulated rig, interrupted (Ctrl-C) at the 4th keyframe: the file it
+    leaves says completed = false, and evaluate leaves it out unless told otherwise."""
+    from hsa_cli.hardware import servos as sv
+
+    real, calls = sv.ServoArray.move, []
+
+    def move(self, *a, **kw):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(sv.ServoArray, "move", move)
+    rec = tmp_path / "cut.mcap"
+    r = CliRunner().invoke(app, ["play", "composite", "--rig", "sim", "--speed-rpm", "30",
+                                 "--out", str(rec)])
+    assert r.exit_code == 130, r.output
+    monkeypatch.setattr(sv.ServoArray, "move", real)
+    r = _run(rec, "--json")
+    assert r.exit_code == 2 and "cut.mcap: interrupted hsa play: 3 of 33 keyframes" in r.stderr
+    r = _run(rec, "--json", "--include-incomplete")
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["recordings"][0]["complete"] is False and d["models"]["model"]["n_samples"] > 0
