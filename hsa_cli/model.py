@@ -14,6 +14,9 @@ when it exists; else the built-in default.
 from __future__ import annotations
 
 import math
+import os
+import re
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -27,7 +30,27 @@ from hsa_cli.errors import ConfigError
 HSA_NAMES = ("A", "B", "C", "D")
 
 # ---------------------------------------------------------------------------------------
-# File location
+# File location and bounded reading: every config file (rig, model, sim, trajectory) goes
+# through read_config_text() and parse_toml(), so a folder, a FIFO, a device, a huge file or
+# a pathologically nested one is a one-line ConfigError, quickly and in bounded memory.
+
+MAX_CONFIG_BYTES = 1 << 20  # 1 MiB: a rig.toml is ~3 kB, a fitted model ~10 kB
+MAX_TOML_DEPTH = 32  # nesting of arrays/inline tables, and parts of one dotted key
+MAESTRO_PULSE_MAX_US = 4095.75  # the Maestro's 14-bit target in quarter-us: 16383 / 4
+MAX_SEGMENT_S = 86400.0  # 24 h: longer keyframe durations/holds are typos, not plans
+
+# Physical ranges of the rig and model keys (documented in the comments of configs/*.toml,
+# and in docs/reliability.md). A value outside is a typo or a unit mix-up, never a rig.
+SPACING_MM = (1.0, 1000.0)  # centre-to-centre HSA spacing
+LENGTH_MM = (1.0, 1000.0)  # an HSA body length (rest length, beta1)
+ALPHA0_MAX_MM_PER_DEG = 10.0  # |single-HSA extension per degree|
+ALPHA1_MAX_MM = 1000.0  # |single-HSA length offset|
+BETA0_MAX_MM_PER_DEG = 10.0  # |each coupling coefficient|
+THETA_RANGE_DEG = (0.0, 360.0)  # servo angle range (0 = retracted, one turn at most)
+US_PER_DEG_RANGE = (0.001, 100.0)  # |calibration slope| (HS-785HB: about 0.64)
+MAESTRO_CHANNELS = (0, 23)  # Mini Maestro 24 has the most channels
+MAESTRO_TIMEOUT_S = 60.0  # longest sensible serial timeout for one command
+OFFSET_MAX_MM = 10000.0  # |mocap frame offset| per axis (10 m)
 
 
 def builtin_text(name: str) -> str:
@@ -35,107 +58,330 @@ def builtin_text(name: str) -> str:
     return resources.files("hsa_cli").joinpath("data", name).read_text(encoding="utf-8")
 
 
+def check_config_file(path: str | Path, what: str) -> Path:
+    """``path`` as a Path if it is an existing regular file (a symlink to one is fine);
+    else a one-line ConfigError: missing, a folder, or a FIFO/device/socket (which would
+    block or never end if read). ``what`` names the expected kind, e.g. "rig.toml-style"."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file (expected a {what} TOML file)") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc})"
+                          f" (expected a {what} TOML file)") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ConfigError(f"{p} is a folder (expected a TOML file: a {what} file)")
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"{p}: not a regular file (a FIFO, device or socket; expected a "
+                          f"{what} TOML file)")
+    if st.st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: {st.st_size} bytes, expected a config file of at most "
+                          f"{MAX_CONFIG_BYTES} bytes ({what} TOML)")
+    return p
+
+
+def read_config_text(path: str | Path, what: str) -> str:
+    """The UTF-8 text of a config file, checked by :func:`check_config_file`, opened without
+    blocking (a FIFO swapped in after the check is refused too) and read with a bound."""
+    p = check_config_file(path, what)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{p}: not a regular file (expected a {what} TOML file)")
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    finally:
+        os.close(fd)
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: more than {MAX_CONFIG_BYTES} bytes, expected a config file "
+                          f"of at most {MAX_CONFIG_BYTES} bytes ({what} TOML)")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}; expected a {what} TOML "
+                          "file)") from None
+
+
+# Strings and comments (skipped), and the characters that open, close or separate TOML
+# structure. Dots outside strings between two separators are the parts of one dotted key
+# (a float or a date has one).
+_TOML_TOKENS = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"'
+                          r"|'[^'\n]*'|#[^\n]*|[\[\]{}.=,\n]", re.DOTALL)
+
+
+def _check_nesting(text: str, label: str) -> None:
+    """Refuse nesting deeper than MAX_TOML_DEPTH before tomllib sees it: tomllib recurses
+    per nested array/inline table, and its memory grows with the square of a dotted key's
+    length (100 000 parts in a 200 kB file exhaust the machine)."""
+    depth = dots = 0
+    for m in _TOML_TOKENS.finditer(text):
+        c = m.group()
+        if c in "[{":
+            depth += 1
+            dots = 0
+            if depth > MAX_TOML_DEPTH:
+                raise ConfigError(f"{label}: arrays/tables nested deeper than "
+                                  f"{MAX_TOML_DEPTH} levels (expected a flat config file)")
+        elif c in "]}":
+            depth = max(depth - 1, 0)
+            dots = 0
+        elif c == ".":
+            dots += 1
+            if dots > MAX_TOML_DEPTH:
+                raise ConfigError(f"{label}: a dotted key with more than {MAX_TOML_DEPTH} "
+                                  "parts (expected a flat config file)")
+        elif c in "=,\n":
+            dots = 0
+
+
+def _depth(value: Any) -> int:
+    """Nesting depth of parsed TOML data, without recursion."""
+    best, stack = 0, [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        best = max(best, d)
+        if isinstance(v, dict):
+            stack.extend((x, d + 1) for x in v.values())
+        elif isinstance(v, list):
+            stack.extend((x, d + 1) for x in v)
+    return best
+
+
+def parse_toml(text: str, label: str) -> dict[str, Any]:
+    """``tomllib.loads`` for config text from anywhere (a file, a recording's attachment):
+    bounded in size and nesting; every failure is a one-line ConfigError naming ``label``."""
+    if len(text) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{label}: {len(text)} characters, expected a config of at most "
+                          f"{MAX_CONFIG_BYTES}")
+    _check_nesting(text, label)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{label}: not valid TOML ({_one_line(exc)})") from None
+    except RecursionError:
+        raise ConfigError(f"{label}: nested too deeply (expected a flat config file)") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits
+        raise ConfigError(f"{label}: not valid TOML ({_one_line(exc)})") from None
+    if _depth(data) > MAX_TOML_DEPTH:
+        raise ConfigError(f"{label}: nested deeper than {MAX_TOML_DEPTH} levels (expected a "
+                          "flat config file)")
+    return data
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
+
+
 def resolve_path(explicit: str | Path | None, name: str) -> Path | None:
     """Where to read config ``name`` from: the explicit path, ``./configs/name``, or None
-    (meaning the built-in default). An explicit path that does not exist is an error."""
+    (meaning the built-in default). An explicit path must be a regular file (not missing,
+    not a folder, not a FIFO or device), else a ConfigError."""
     if explicit is not None:
-        p = Path(explicit)
-        if not p.is_file():
-            raise ConfigError(f"{p}: no such file (expected a {name}-style TOML file)")
-        return p
+        return check_config_file(explicit, f"{name}-style")
     local = Path("configs") / name
     return local if local.is_file() else None
 
 
 def read_toml(explicit: str | Path | None, name: str) -> tuple[dict[str, Any], str, str]:
-    """Parse config ``name`` by the lookup order; returns (data, text, label for messages)."""
+    """Parse config ``name`` by the lookup order; returns (data, text, label for messages).
+    Size, file kind and nesting are bounded (:func:`read_config_text`, :func:`parse_toml`)."""
     path = resolve_path(explicit, name)
     if path is None:
         text, label = builtin_text(name), f"<built-in {name}>"
     else:
         label = str(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{label}: cannot read ({exc})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{label}: not valid TOML ({exc})") from None
-    return data, text, label
+        text = read_config_text(path, f"{name}-style")
+    return parse_toml(text, label), text, label
 
 
 # ---------------------------------------------------------------------------------------
-# Validation helpers: every failure names the file, the key and what was expected.
+# Validation helpers: every failure names the file, the key, the value and what was expected.
+
+
+def _fmt(x: float) -> str:
+    return f"{x:g}"
+
+
+def range_text(lo: float | None, hi: float | None, unit: str = "", *, lo_open: bool = False,
+               hi_open: bool = False) -> str:
+    """The expected range in words, e.g. ``"1..1000 mm"``, ``"> 0 s"``, ``"<= 86400 s"``."""
+    u = f" {unit}" if unit else ""
+    if lo is not None and hi is not None:
+        if not (lo_open or hi_open):
+            return f"{_fmt(lo)}..{_fmt(hi)}{u}"
+        return (f"{'>' if lo_open else '>='} {_fmt(lo)} and {'<' if hi_open else '<='} "
+                f"{_fmt(hi)}{u}")
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {_fmt(lo)}{u}"
+    if hi is not None:
+        return f"{'<' if hi_open else '<='} {_fmt(hi)}{u}"
+    return f"a finite number{u}"
+
+
+def check_number(v: Any, where: str, key: str, *, lo: float | None = None,
+                 hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
+                 unit: str = "", nonzero: bool = False) -> float:
+    """``v`` as a float if it is a finite TOML number (int or float, not a bool) within the
+    range; else a one-line ConfigError ``where: key 'key' = v, expected RANGE``."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ConfigError(f"{where}: key '{key}' = {_short(v)}, expected a number"
+                          + (f" ({range_text(lo, hi, unit, lo_open=lo_open, hi_open=hi_open)})"
+                             if lo is not None or hi is not None else ""))
+    try:
+        f = float(v)
+    except OverflowError:  # a TOML integer beyond float range
+        f = math.inf if v > 0 else -math.inf
+    expected = range_text(lo, hi, unit, lo_open=lo_open, hi_open=hi_open)
+    shown = str(f) if math.isfinite(f) or isinstance(v, float) else _short(v)
+    if not math.isfinite(f):
+        raise ConfigError(f"{where}: key '{key}' = {shown}, expected a finite number"
+                          + (f" ({expected})" if lo is not None or hi is not None else ""))
+    if ((lo is not None and (f < lo or (lo_open and f == lo)))
+            or (hi is not None and (f > hi or (hi_open and f == hi)))):
+        raise ConfigError(f"{where}: key '{key}' = {shown}, expected {expected}")
+    if nonzero and f == 0:
+        raise ConfigError(f"{where}: key '{key}' = 0, expected a non-zero number ({expected})")
+    return f
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 class _Reader:
+    """Typed access to parsed TOML by dotted key; every failure is a one-line ConfigError
+    naming the file (``label``), the key, the value and the expected type or range."""
+
     def __init__(self, data: dict[str, Any], label: str) -> None:
         self.data = data
         self.label = label
 
     def _get(self, key: str, default: Any = ...) -> Any:
         node: Any = self.data
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
+        parts = key.split(".")
+        for i, part in enumerate(parts):
+            if not isinstance(node, dict):
+                where = ".".join(parts[:i])
+                raise ConfigError(f"{self.label}: key '{where}' = {_short(node)}, expected a "
+                                  f"table (with key '{key}')")
+            if part not in node:
                 if default is not ...:
                     return default
                 raise ConfigError(f"{self.label}: missing key '{key}'")
             node = node[part]
         return node
 
-    def number(self, key: str, default: Any = ..., *, positive: bool = False) -> float:
+    def number(self, key: str, default: Any = ..., *, positive: bool = False,
+               lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+               hi_open: bool = False, unit: str = "", nonzero: bool = False) -> float:
+        """A finite number (not a bool, not a string); ``positive`` means > 0; ``lo``/``hi``
+        bound it (inclusive unless ``lo_open``/``hi_open``); ``unit`` goes in messages."""
         v = self._get(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ConfigError(f"{self.label}: key '{key}' = {v!r}, expected a number")
-        v = float(v)
-        if not math.isfinite(v):
-            raise ConfigError(f"{self.label}: key '{key}' = {v}, expected a finite number")
-        if positive and v <= 0:
-            raise ConfigError(f"{self.label}: key '{key}' = {v}, expected a positive number")
-        return v
+        if positive and lo is None and hi is None:
+            v = check_number(v, self.label, key, unit=unit)
+            if v <= 0:
+                raise ConfigError(f"{self.label}: key '{key}' = {v}, expected a positive "
+                                  "number")
+            return v
+        if positive and lo is None:
+            lo, lo_open = 0.0, True
+        return check_number(v, self.label, key, lo=lo, hi=hi, lo_open=lo_open,
+                            hi_open=hi_open, unit=unit, nonzero=nonzero)
 
     def integer(self, key: str, default: Any = ..., *, lo: int | None = None,
                 hi: int | None = None) -> int:
         v = self._get(key, default)
         if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"{self.label}: key '{key}' = {v!r}, expected an integer")
+            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected an integer"
+                              + (f" ({lo}..{hi})" if lo is not None and hi is not None else ""))
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise ConfigError(f"{self.label}: key '{key}' = {v}, expected {lo}..{hi}")
+            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected {lo}..{hi}")
         return v
 
-    def string(self, key: str, default: Any = ..., *, choices: tuple[str, ...] | None = None
-               ) -> str:
+    def string(self, key: str, default: Any = ..., *, choices: tuple[str, ...] | None = None,
+               max_len: int = 200) -> str:
         v = self._get(key, default)
         if not isinstance(v, str):
-            raise ConfigError(f"{self.label}: key '{key}' = {v!r}, expected a string")
+            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected a string")
         if choices is not None and v not in choices:
             raise ConfigError(
-                f"{self.label}: key '{key}' = {v!r}, expected one of {', '.join(choices)}")
+                f"{self.label}: key '{key}' = {_short(v)}, expected one of {', '.join(choices)}")
+        if len(v) > max_len or "\n" in v:
+            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected one line of "
+                              f"at most {max_len} characters")
         return v
 
     def boolean(self, key: str, default: Any = ...) -> bool:
         v = self._get(key, default)
         if not isinstance(v, bool):
-            raise ConfigError(f"{self.label}: key '{key}' = {v!r}, expected true or false")
+            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected true or false")
         return v
 
-    def array(self, key: str, shape: tuple[int, ...], default: Any = ...) -> np.ndarray:
+    def array(self, key: str, shape: tuple[int, ...], default: Any = ..., *,
+              lo: float | None = None, hi: float | None = None, unit: str = "") -> np.ndarray:
+        """A numeric array of exactly ``shape`` (nested lists of TOML numbers; no strings,
+        no bools), every element finite and within ``lo``..``hi`` when given."""
         v = self._get(key, default)
-        what = " x ".join(str(n) for n in shape)
+        what = " x ".join(str(n) for n in shape) + " numbers" + (
+            " (4 lists of 4)" if shape == (4, 4) else "")
+        if not _has_shape(v, shape):
+            got = _shape_of(v)
+            raise ConfigError(f"{self.label}: key '{key}' "
+                              + (f"has shape {got}" if got is not None else f"= {_short(v)}")
+                              + f", expected {what}")
+        flat = list(_flatten(v))
+        for x in flat:
+            if isinstance(x, bool) or not isinstance(x, int | float):
+                raise ConfigError(f"{self.label}: key '{key}' contains {_short(x)}, expected "
+                                  f"{what}")
         try:
-            arr = np.array(v, dtype=float)
-        except (TypeError, ValueError):
-            raise ConfigError(
-                f"{self.label}: key '{key}' = {v!r}, expected {what} numbers") from None
-        if arr.shape != shape or any(isinstance(x, bool) for x in np.ravel(np.array(v, object))):
-            raise ConfigError(
-                f"{self.label}: key '{key}' has shape {arr.shape}, expected {what} numbers"
-                + (" (4 lists of 4)" if shape == (4, 4) else ""))
+            arr = np.array(flat, dtype=float).reshape(shape)
+        except OverflowError:
+            arr = np.full(shape, np.inf)
         if not np.all(np.isfinite(arr)):
             raise ConfigError(f"{self.label}: key '{key}' contains NaN or inf, expected finite "
-                              "numbers")
+                              f"numbers" + (f" ({range_text(lo, hi, unit)})"
+                                            if lo is not None or hi is not None else ""))
+        if (lo is not None and np.any(arr < lo)) or (hi is not None and np.any(arr > hi)):
+            bad = arr[(arr < (lo if lo is not None else -np.inf))
+                      | (arr > (hi if hi is not None else np.inf))]
+            raise ConfigError(f"{self.label}: key '{key}' contains {_fmt(float(bad[0]))}, "
+                              f"expected every element {range_text(lo, hi, unit)}")
         return arr
+
+
+def _has_shape(v: Any, shape: tuple[int, ...]) -> bool:
+    if not shape:
+        return not isinstance(v, list | dict)
+    return isinstance(v, list) and len(v) == shape[0] and all(_has_shape(x, shape[1:])
+                                                              for x in v)
+
+
+def _shape_of(v: Any) -> tuple[int, ...] | None:
+    """The shape of a regular nested list (``(3,)``, ``(3, 4)``), or None for a non-list."""
+    if not isinstance(v, list):
+        return None
+    shape = [len(v)]
+    node = v
+    while node and isinstance(node[0], list) and len(shape) < 4:
+        shape.append(len(node[0]))
+        node = node[0]
+    return tuple(shape)
+
+
+def _flatten(v: Any) -> Any:
+    if isinstance(v, list):
+        for x in v:
+            yield from _flatten(x)
+    else:
+        yield v
 
 
 # ---------------------------------------------------------------------------------------
@@ -176,12 +422,11 @@ class Model:
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> Model:
         r = _Reader(data, label)
-        spacing = r.number("geometry.hsa_spacing_mm", positive=True)
-        beta0 = r.array("coupling.beta0_mm_per_deg", (4, 4))
-        beta1 = r.array("coupling.beta1_mm", (4,))
-        if np.any(beta1 <= 0):
-            raise ConfigError(f"{label}: key 'coupling.beta1_mm' = {beta1.tolist()}, expected "
-                              "positive lengths in mm")
+        spacing = r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0], hi=SPACING_MM[1],
+                           unit="mm")
+        beta0 = r.array("coupling.beta0_mm_per_deg", (4, 4), lo=-BETA0_MAX_MM_PER_DEG,
+                        hi=BETA0_MAX_MM_PER_DEG, unit="mm/deg")
+        beta1 = r.array("coupling.beta1_mm", (4,), lo=LENGTH_MM[0], hi=LENGTH_MM[1], unit="mm")
         extra = {k: v for k, v in data.items() if k not in ("geometry", "coupling")}
         return cls(spacing, beta0, beta1, extra, label)
 
@@ -293,34 +538,43 @@ class Rig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str, text: str = "") -> Rig:
         r = _Reader(data, label)
-        tmin = r.number("servos.theta_min_deg")
-        tmax = r.number("servos.theta_max_deg")
+        r.integer("schema_version", 1, lo=1, hi=1)
+        tlo, thi = THETA_RANGE_DEG
+        tmin = r.number("servos.theta_min_deg", lo=tlo, hi=thi, unit="deg")
+        tmax = r.number("servos.theta_max_deg", lo=tlo, hi=thi, unit="deg")
         if tmax <= tmin:
-            raise ConfigError(f"{label}: servos.theta_max_deg ({tmax}) must exceed "
-                              f"servos.theta_min_deg ({tmin})")
+            raise ConfigError(f"{label}: servos.theta_max_deg ({tmax:g}) must exceed "
+                              f"servos.theta_min_deg ({tmin:g})")
         servos = []
         for name in HSA_NAMES:
             k = f"servos.{name}"
+            pulse = {"lo": 0.0, "lo_open": True, "hi": MAESTRO_PULSE_MAX_US, "unit": "us"}
             s = ServoConfig(
                 name=name,
-                channel=r.integer(f"{k}.channel", lo=0, hi=23),
-                pulse_at_0deg_us=r.number(f"{k}.pulse_at_0deg_us", positive=True),
-                us_per_deg=r.number(f"{k}.us_per_deg"),
-                pulse_min_us=r.number(f"{k}.pulse_min_us", positive=True),
-                pulse_max_us=r.number(f"{k}.pulse_max_us", positive=True),
+                channel=r.integer(f"{k}.channel", lo=MAESTRO_CHANNELS[0],
+                                  hi=MAESTRO_CHANNELS[1]),
+                pulse_at_0deg_us=r.number(f"{k}.pulse_at_0deg_us", **pulse),
+                us_per_deg=r.number(f"{k}.us_per_deg", lo=-US_PER_DEG_RANGE[1],
+                                    hi=US_PER_DEG_RANGE[1], unit="us/deg"),
+                pulse_min_us=r.number(f"{k}.pulse_min_us", **pulse),
+                pulse_max_us=r.number(f"{k}.pulse_max_us", **pulse),
             )
-            if s.us_per_deg == 0:
-                raise ConfigError(f"{label}: key '{k}.us_per_deg' = 0, expected a non-zero "
-                                  "slope in us per degree")
+            if abs(s.us_per_deg) < US_PER_DEG_RANGE[0]:
+                raise ConfigError(
+                    f"{label}: key '{k}.us_per_deg' = {s.us_per_deg:g}, expected a non-zero "
+                    f"slope in us per degree ({US_PER_DEG_RANGE[0]:g}..{US_PER_DEG_RANGE[1]:g} "
+                    "in size, negative for servos turning the other way)")
             if s.pulse_max_us <= s.pulse_min_us:
-                raise ConfigError(f"{label}: {k}.pulse_max_us must exceed {k}.pulse_min_us")
+                raise ConfigError(f"{label}: {k}.pulse_max_us must exceed {k}.pulse_min_us "
+                                  f"(got {s.pulse_min_us:g}..{s.pulse_max_us:g} us)")
             servos.append(s)
         chans = [s.channel for s in servos]
         if len(set(chans)) != 4:
             raise ConfigError(f"{label}: servo channels {chans} must be four different channels")
 
         def offset(key: str) -> Offset:
-            pos = r.array(f"{key}.position_mm", (3,), default=[0.0, 0.0, 0.0])
+            pos = r.array(f"{key}.position_mm", (3,), default=[0.0, 0.0, 0.0],
+                          lo=-OFFSET_MAX_MM, hi=OFFSET_MAX_MM, unit="mm")
             q = r.array(f"{key}.quat_xyzw", (4,), default=[0.0, 0.0, 0.0, 1.0])
             n = float(np.linalg.norm(q))
             if abs(n - 1.0) > 1e-3:
@@ -328,11 +582,19 @@ class Rig:
                                   "a unit quaternion (x, y, z, w)")
             return Offset(pos, q / n)
 
+        rest = r.number("geometry.rest_length_mm", lo=LENGTH_MM[0], hi=LENGTH_MM[1], unit="mm")
+        alpha1 = r.number("hsa.alpha1_mm", lo=-ALPHA1_MAX_MM, hi=ALPHA1_MAX_MM, unit="mm")
+        if not LENGTH_MM[0] <= rest + alpha1 <= LENGTH_MM[1]:
+            raise ConfigError(f"{label}: geometry.rest_length_mm + hsa.alpha1_mm = "
+                              f"{rest + alpha1:g}, expected an HSA length of "
+                              f"{LENGTH_MM[0]:g}..{LENGTH_MM[1]:g} mm at theta = 0")
         return cls(
-            hsa_spacing_mm=r.number("geometry.hsa_spacing_mm", positive=True),
-            rest_length_mm=r.number("geometry.rest_length_mm", positive=True),
-            alpha0_mm_per_deg=r.number("hsa.alpha0_mm_per_deg"),
-            alpha1_mm=r.number("hsa.alpha1_mm"),
+            hsa_spacing_mm=r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0],
+                                    hi=SPACING_MM[1], unit="mm"),
+            rest_length_mm=rest,
+            alpha0_mm_per_deg=r.number("hsa.alpha0_mm_per_deg", lo=-ALPHA0_MAX_MM_PER_DEG,
+                                       hi=ALPHA0_MAX_MM_PER_DEG, unit="mm/deg"),
+            alpha1_mm=alpha1,
             theta_min_deg=tmin,
             theta_max_deg=tmax,
             servos=tuple(servos),
@@ -341,7 +603,8 @@ class Rig:
                                       choices=("compact", "pololu")),
             maestro_device_number=r.integer("maestro.device_number", 12, lo=0, hi=127),
             maestro_crc=r.boolean("maestro.crc", False),
-            maestro_timeout_s=r.number("maestro.timeout_s", 0.5, positive=True),
+            maestro_timeout_s=r.number("maestro.timeout_s", 0.5, lo=0.0, lo_open=True,
+                                       hi=MAESTRO_TIMEOUT_S, unit="s"),
             base_body=r.string("mocap.base_body", "base"),
             platform_body=r.string("mocap.platform_body", "platform"),
             base_offset=offset("mocap.base_offset"),

@@ -27,8 +27,6 @@ slow ones (the paper ran the same composite movement from 0.15 to 30 RPM).
 
 from __future__ import annotations
 
-import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -37,6 +35,13 @@ from typing import Any
 import numpy as np
 
 from hsa_cli.errors import ConfigError, SafetyError
+from hsa_cli.model import (
+    MAX_SEGMENT_S,
+    THETA_RANGE_DEG,
+    check_number,
+    parse_toml,
+    read_config_text,
+)
 
 BUILTIN_DIR = ("data", "trajectories")
 DEG_PER_S_PER_RPM = 6.0  # 1 RPM = 360 deg / 60 s
@@ -93,17 +98,16 @@ class Trajectory:
                 "(the rig's servos.theta_min_deg..theta_max_deg)")
 
 
-def _number(v: Any, where: str, key: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ConfigError(f"{where}: key '{key}' = {v!r}, expected a finite number")
-    return float(v)
+def _number(v: Any, where: str, key: str, **limits: Any) -> float:
+    """A finite TOML number (not a bool or string) within ``limits`` (see check_number)."""
+    return check_number(v, where, key, **limits)
 
 
 def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "trajectory"
                          ) -> Trajectory:
     """Validate a parsed trajectory TOML; every error names the file, keyframe and key."""
     version = data.get("schema_version", 1)
-    if version != 1:
+    if isinstance(version, bool) or not isinstance(version, int) or version != 1:
         raise ConfigError(f"{label}: key 'schema_version' = {version!r}, expected 1")
     known = {"schema_version", "name", "description", "keyframe"}
     for key in data:
@@ -137,7 +141,8 @@ def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "
         if (not isinstance(th, list) or len(th) != 4):
             raise ConfigError(f"{where}: key 'theta_deg' = {th!r}, expected 4 angles in deg "
                               "(A, B, C, D)")
-        thetas.append([_number(v, where, "theta_deg") for v in th])
+        thetas.append([_number(v, where, "theta_deg", lo=THETA_RANGE_DEG[0],
+                               hi=THETA_RANGE_DEG[1], unit="deg") for v in th])
         has_t, has_d = "time_s" in kf, "duration_s" in kf
         if has_t == has_d:
             raise ConfigError(f"{where}: give exactly one of 'time_s' or 'duration_s'")
@@ -147,7 +152,14 @@ def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "
         elif mode != this:
             raise ConfigError(f"{where}: key '{this}' but earlier keyframes use '{mode}'; "
                               "expected one of the two throughout the file")
-        v = _number(kf[this], where, this)
+        if this == "time_s":
+            v = _number(kf[this], where, this, lo=0.0, unit="s")
+            if k > 0 and v - t_prev > MAX_SEGMENT_S:
+                raise ConfigError(f"{where}: key 'time_s' = {v:g}, expected at most "
+                                  f"{MAX_SEGMENT_S:g} s (24 h) after the previous keyframe's "
+                                  f"{t_prev:g} s")
+        else:
+            v = _number(kf[this], where, this, lo=0.0, hi=MAX_SEGMENT_S, unit="s")
         if this == "time_s":
             if k == 0 and v != 0.0:
                 raise ConfigError(f"{where}: key 'time_s' = {v:g}, expected 0 for the first "
@@ -161,9 +173,8 @@ def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "
                 raise ConfigError(f"{where}: key 'duration_s' = {v:g}, expected a positive "
                                   "duration in s")
             t = t_prev + v
-        hold = _number(kf.get("hold_s", 0.0), where, "hold_s")
-        if hold < 0:
-            raise ConfigError(f"{where}: key 'hold_s' = {hold:g}, expected >= 0 s")
+        hold = _number(kf.get("hold_s", 0.0), where, "hold_s", lo=0.0, hi=MAX_SEGMENT_S,
+                       unit="s")
         times.append(t)
         holds.append(hold)
         labels.append(kl)
@@ -180,17 +191,19 @@ def builtin_trajectory_names() -> list[str]:
 
 def load_trajectory(spec: str | Path) -> Trajectory:
     """A trajectory by path, or by name: ``./configs/trajectories/NAME.toml`` if present,
-    else the built-in copy (``composite``)."""
+    else the built-in copy (``composite``). Files are read like every config file: a folder,
+    a FIFO or device, or more than 1 MiB is a one-line ConfigError (model.read_config_text)."""
     p = Path(spec)
-    if p.is_file():
-        label, text = str(p), _read(p)
+    what = "keyframe trajectory"
+    if p.exists() or p.is_symlink():
+        label, text = str(p), read_config_text(p, what)
     elif p.suffix == ".toml" or len(p.parts) > 1:
         raise ConfigError(f"{p}: no such trajectory file (expected a TOML keyframe file or "
                           f"one of: {', '.join(builtin_trajectory_names())})")
     else:
         local = Path("configs") / "trajectories" / f"{spec}.toml"
-        if local.is_file():
-            label, text = str(local), _read(local)
+        if local.exists() or local.is_symlink():
+            label, text = str(local), read_config_text(local, what)
         elif str(spec) in builtin_trajectory_names():
             label = f"<built-in trajectory {spec}>"
             text = resources.files("hsa_cli").joinpath(*BUILTIN_DIR, f"{spec}.toml").read_text(
@@ -198,15 +211,5 @@ def load_trajectory(spec: str | Path) -> Trajectory:
         else:
             raise ConfigError(f"trajectory '{spec}': no such file or built-in name (expected a "
                               f"path or one of: {', '.join(builtin_trajectory_names())})")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{label}: not valid TOML ({exc})") from None
+    data = parse_toml(text, label)
     return trajectory_from_dict(data, label, default_name=p.stem)
-
-
-def _read(path: Path) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read ({exc})") from None

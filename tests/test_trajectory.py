@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tomllib
 from pathlib import Path
 
@@ -132,3 +133,72 @@ def test_local_configs_take_precedence(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     t = load_trajectory("composite")
     assert t.name == "mine" and t.theta_deg.tolist() == [[1, 2, 3, 4]]
+
+
+# ---------------------------------------------------------------------------------------
+# Physical ranges and bounded files (issue "Safe under faults")
+
+@pytest.mark.parametrize(("literal", "match"), [
+    ("duration_s = nan", "keyframe 2 .*'duration_s' = nan, expected a finite number"),
+    ("duration_s = inf", "'duration_s' = inf, expected a finite number"),
+    ("duration_s = -1", "'duration_s' = -1.0, expected 0..86400 s"),
+    ("duration_s = 1e9", "'duration_s' = 1000000000.0, expected 0..86400 s"),
+    ("duration_s = 1" + "0" * 400, "'duration_s' = 1000.*, expected a finite number"),
+    ("duration_s = \"3\"", "'duration_s' = '3', expected a number"),
+    ("duration_s = true", "'duration_s' = True, expected a number"),
+    ("duration_s = 0", "'duration_s' = 0, expected a positive duration"),
+    ("duration_s = 2\nhold_s = nan", "'hold_s' = nan, expected a finite number"),
+    ("duration_s = 2\nhold_s = 1e6", "'hold_s' = 1000000.0, expected 0..86400 s"),
+    ("duration_s = 2\nhold_s = false", "'hold_s' = False, expected a number"),
+])
+def test_durations_are_finite_and_not_absurd(tmp_path, literal, match):
+    p = tmp_path / "t.toml"
+    p.write_text("[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 1\n"
+                 f"[[keyframe]]\ntheta_deg = [10, 0, 0, 0]\n{literal}\n")
+    with pytest.raises(ConfigError, match=match) as exc:
+        load_trajectory(p)
+    assert str(exc.value).startswith(f"{p}: keyframe 2") and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize(("frames", "match"), [
+    ([_kf([0, 0, 0, -1], time_s=0)], "'theta_deg' = -1.0, expected 0..360 deg"),
+    ([_kf([0, 0, 361, 0], time_s=0)], "'theta_deg' = 361.0, expected 0..360 deg"),
+    ([_kf([0, float("nan"), 0, 0], time_s=0)], "'theta_deg' = nan, expected a finite"),
+    ([_kf([0, 0, 0, True], time_s=0)], "'theta_deg' = True, expected a number"),
+    ([_kf([0, 0, 0, 0], time_s=float("inf"))], "'time_s' = inf, expected a finite"),
+    ([_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 0, 0], time_s=1e6)],
+     "'time_s' = 1e\\+06, expected at most 86400 s"),
+    ([_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 0, 0], time_s=-3)], "'time_s' = -3.0"),
+])
+def test_angles_and_times_have_ranges(frames, match):
+    with pytest.raises(ConfigError, match=match):
+        trajectory_from_dict({"keyframe": frames}, "bad.toml")
+
+
+def test_schema_version_true_is_not_1():
+    with pytest.raises(ConfigError, match="'schema_version' = True, expected 1"):
+        trajectory_from_dict({"schema_version": True, "keyframe": [
+            _kf([0, 0, 0, 0], time_s=0)]}, "x.toml")
+
+
+def test_trajectory_files_are_read_like_every_config(tmp_path):
+    with pytest.raises(ConfigError, match="is a folder \\(expected a TOML file"):
+        load_trajectory(tmp_path)
+    fifo = tmp_path / "t.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(ConfigError, match="t.toml: not a regular file"):
+        load_trajectory(fifo)
+    folder = tmp_path / "configs" / "trajectories" / "mine.toml"
+    folder.mkdir(parents=True)
+    os.chdir(tmp_path)
+    with pytest.raises(ConfigError, match="mine.toml is a folder"):
+        load_trajectory("mine")
+    deep = tmp_path / "deep.toml"
+    deep.write_text("x = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(ConfigError, match="deep.toml: arrays/tables nested deeper than 32"):
+        load_trajectory(deep)
+    huge = tmp_path / "huge.toml"
+    with open(huge, "wb") as fh:
+        fh.truncate(1 << 30)
+    with pytest.raises(ConfigError, match="huge.toml: 1073741824 bytes"):
+        load_trajectory(huge)
