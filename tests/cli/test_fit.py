@@ -550,3 +550,26 @@ def test_cv_last_line_names_the_structure_written_and_the_recommendation(tmp_pat
     assert "full is the cross-validation's recommendation" in last
     obj = json.loads(run("fit", default_sweep, "--cv", "3", "--json").stdout)
     assert obj["out_structure"] is None and "NOT the cross-validation's" in obj["outcome"]
+
+
+def test_real_sweep_cut_short_and_resumed(tmp_path):
+    """hsa sweep on the simulated rig, its file cut in half (a crash), resumed into a
+    second file: the cut file alone is n of 81, the two together cover the plan."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--out", a, "--json")
+    assert r.exit_code == 0, r.output
+    cut = tmp_path / "cut.mcap"
+    data = a.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    r = run("fit", cut, "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    n = obj["states"]["unique"]
+    assert 0 < n < 81 and obj["states"]["planned"] == 81
+    assert f"recorded {n} of 81 states" in " ".join(r.stderr.split())
+    r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--resume", cut,
+            "--out", b, "--json")
+    assert r.exit_code == 0, r.output
+    r = run("fit", cut, b)
+    assert r.exit_code == 0, r.output
+    assert "the 2 files together cover all 81 planned states" in " ".join(r.stdout.split())
