@@ -2,9 +2,14 @@
 
 "vectorised" is the path `predict` uses (lengths -> position by the chord identity of
 kinematics.position_from_lengths); "via arc" goes through (kappa, phi, s) explicitly.
+"yaw-aware" is kinematics.pose_from_lengths_yaw (lengths + yaw -> arc, position and, with
+rotation, R_arc Rz(psi)): Newton steps from the paper's closed form, in blocks of 16 k
+samples, on the lengths of the same angles with a yaw of 0.14 deg per deg of tau (up to
++-50 deg, the real platform's range).
 
-Run: python bench/bench_kinematics.py [N]   (target: >= 5 million samples/s on one core)
-Pins BLAS to one thread so the figure is per core.
+Run: python bench/bench_kinematics.py [N]
+Targets: paper FK >= 5 million samples/s, yaw-aware FK >= 1 million samples/s, on one core.
+Pins BLAS to one thread and times CPU seconds, so the figures are per core.
 """
 
 from __future__ import annotations
@@ -23,8 +28,11 @@ import numpy as np  # noqa: E402
 from hsa_cli.kinematics import (  # noqa: E402
     arc_from_lengths,
     lengths_from_angles,
+    lengths_from_arc_yaw,
+    pose_from_lengths_yaw,
     position_from_arc,
     position_from_lengths,
+    twist_sum_deg,
 )
 from hsa_cli.model import load_model  # noqa: E402
 
@@ -48,11 +56,14 @@ def per_sample(theta_deg: np.ndarray, beta0: np.ndarray, beta1: np.ndarray, d: f
 
 
 def best_of(fn, repeats: int) -> float:
+    """Best CPU time (s) of this process over ``repeats`` runs: on the shared build machine
+    the wall clock mostly measures the other jobs; BLAS is pinned to one thread, so CPU time
+    is one core's time."""
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return min(times)
 
 
@@ -89,6 +100,31 @@ def main() -> None:
     target = 5e6
     print(f"  target     : >= {target / 1e6:.0f} M samples/s -> "
           f"{'MET' if vec_rate >= target else 'NOT MET'}")
+
+    # yaw-aware forward kinematics: lengths + yaw -> arc, position (and rotation)
+    L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
+    yaw = np.deg2rad(0.14 * twist_sum_deg(theta))
+    # check: the exact yawed chords of the answer's arcs give those arcs back
+    pe = pose_from_lengths_yaw(L[:1000], yaw[:1000], model.d_mm)
+    exact = lengths_from_arc_yaw(pe.kappa_per_mm, pe.phi_rad, pe.s_mm, yaw[:1000], model.d_mm)
+    back = pose_from_lengths_yaw(exact, yaw[:1000], model.d_mm)
+    assert np.allclose(back.s_mm, pe.s_mm, atol=1e-9), "yaw-aware FK does not invert chords"
+    t_pos = best_of(lambda: pose_from_lengths_yaw(L, yaw, model.d_mm, rotation=False), 3)
+    t_rot = best_of(lambda: pose_from_lengths_yaw(L, yaw, model.d_mm), 3)
+    t_lsq = best_of(lambda: pose_from_lengths_yaw(L, yaw, model.d_mm, rotation=False,
+                                                  estimator="least_squares"), 3)
+    pos_rate = n / t_pos
+    print(f"yaw-aware forward kinematics lengths + yaw -> arc, pose, {n:,} samples")
+    print(f"  position   : {pos_rate / 1e6:8.2f} M samples/s  ({t_pos * 1e3:.0f} ms)"
+          "  (estimator 'paper', the default)")
+    print(f"  + rotation : {n / t_rot / 1e6:8.2f} M samples/s  ({t_rot * 1e3:.0f} ms)"
+          "  (R_arc Rz(psi) as (N, 3, 3))")
+    print(f"  lsq        : {n / t_lsq / 1e6:8.2f} M samples/s  ({t_lsq * 1e3:.0f} ms)"
+          "  (estimator 'least_squares', position)")
+    print(f"  paper FK   : {vec_rate / 1e6:8.2f} M samples/s  (above, for comparison)")
+    target = 1e6
+    print(f"  target     : >= {target / 1e6:.0f} M samples/s -> "
+          f"{'MET' if pos_rate >= target else 'NOT MET'}")
 
 
 if __name__ == "__main__":

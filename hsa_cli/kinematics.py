@@ -349,33 +349,479 @@ class Observed:
     position_mm: np.ndarray  # (N, 3)
     alpha_rad: np.ndarray  # (N,) angle between the platform's z and the base's z
     phi_rad: np.ndarray  # (N,) atan2(y, x) of the position
-    lengths_mm: np.ndarray  # (N, 4) bottom-corner to top-corner distances
+    lengths_mm: np.ndarray  # (N, 4) bottom-corner to top-corner distances (see rigid ends)
+    yaw_rad: np.ndarray | None = None  # (N,) swing-twist yaw about B's z (yaw_from_rotation)
 
 
-def observed_from_relative(R: np.ndarray, t_mm: np.ndarray, d_mm: float) -> Observed:
-    """Observed quantities from the pose of P in B (R (N, 3, 3), t_mm (N, 3))."""
+def observed_from_relative(R: np.ndarray, t_mm: np.ndarray, d_mm: float,
+                           rigid_end_mm: float = 0.0) -> Observed:
+    """Observed quantities from the pose of P in B (R (N, 3, 3), t_mm (N, 3)).
+
+    With ``rigid_end_mm`` = a > 0 the lengths are the chords of the bending middle of each
+    HSA: from its bottom corner raised by a along B's z to its top corner lowered by a along
+    P's z (see ``arc_position_from_pose``); a = 0 gives the corner-to-corner distances.
+    """
     R = np.asarray(R, float).reshape(-1, 3, 3)
     t = _as_samples(t_mm, 3, "t_mm")
     alpha = np.arctan2(np.hypot(R[:, 0, 2], R[:, 1, 2]), R[:, 2, 2])
     phi = np.arctan2(t[:, 1], t[:, 0])
     corners = corner_points_mm(d_mm)  # (4, 3)
     tops = t[:, None, :] + np.einsum("nij,kj->nki", R, corners)
+    a = _rigid_end(rigid_end_mm)
+    if a:
+        tops -= a * R[:, None, :, 2]  # top corners lowered along the platform normal
+        tops[:, :, 2] -= a  # == bottoms raised along B's z
     lengths = np.linalg.norm(tops - corners[None, :, :], axis=2)
-    return Observed(t, alpha, phi, lengths)
+    return Observed(t, alpha, phi, lengths, yaw_from_rotation(R))
 
 
 def observed_from_poses(base_position_mm: np.ndarray, base_quat_xyzw: np.ndarray,
                         platform_position_mm: np.ndarray, platform_quat_xyzw: np.ndarray,
                         d_mm: float, base_offset: Offset | None = None,
-                        platform_offset: Offset | None = None) -> Observed:
-    """Observed position, alpha, phi and the four lengths from base/platform world poses.
+                        platform_offset: Offset | None = None,
+                        rigid_end_mm: float = 0.0) -> Observed:
+    """Observed position, alpha, phi, yaw and the four lengths from base/platform world poses.
 
     Positions (N, 3) in mm (recordings store metres: multiply by 1000 first), quaternions
-    (N, 4) xyzw. See ``relative_pose`` for the offsets.
+    (N, 4) xyzw. See ``relative_pose`` for the offsets, ``observed_from_relative`` for
+    ``rigid_end_mm``.
     """
     R, t = relative_pose(base_position_mm, base_quat_xyzw, platform_position_mm,
                          platform_quat_xyzw, base_offset, platform_offset)
-    return observed_from_relative(R, t, d_mm)
+    return observed_from_relative(R, t, d_mm, rigid_end_mm)
+
+
+# ---------------------------------------------------------------------------------------
+# beyond the paper: handedness, platform yaw, rigid ends (docs/kinematics.md, "Twist")
+#
+# The HSAs alternate in handedness (A/C one hand, B/D the other). The platform yaws about
+# its own normal by psi, roughly in proportion to the handedness-signed angle sum
+# tau = sum_i h_i theta_i; the HSA lengths are then the chords from the base corners to the
+# YAWED platform corners, and the platform's rotation is R_arc Rz(psi). Each HSA may have
+# straight rigid ends of length a at both ends: the arc covers the middle only, from the
+# base corner raised by a along B's z to the platform corner lowered by a along P's z, and
+# the platform centre is a e_z + p_arc + a n (n = the platform normal).
+#
+# Internally the arc is written as (m, w): m the centre chord (= l_S of the paper), w the
+# horizontal vector sin(alpha/2) (cos phi, sin phi). Then p_arc = (m w, m sqrt(1 - |w|^2)),
+# the rotation R_arc has quaternion (-w_y, w_x, 0, sqrt(1 - |w|^2)), and with
+# u_i = w . c_i (c_i the unit corner direction), e_i = w . (Rz(psi) c_i - c_i) and
+# c0_i = m - 2 d u_i (the untwisted chord, exactly lengths_from_arc) every yawed chord is
+#   chord_i^2 = c0_i^2 - 2 d e_i c0_i + 2 d^2 (1 - cos psi),
+# a polynomial in (m, w): cheap values and an analytic Jacobian.
+
+HANDEDNESS_SIGNS = _SIGN_DIAGONAL.copy()  # the paper's arrangement: A, C right; B, D left
+HAND_SIGN = {"right": 1.0, "left": -1.0}
+_CX = np.cos(HSA_AZIMUTH_RAD)[:, None]  # (4, 1) unit corner directions (for (4, n) blocks)
+_CY = np.sin(HSA_AZIMUTH_RAD)[:, None]
+YAW_BLOCK = 16_384  # samples per block of the yaw-aware forward kinematics (stays in cache)
+
+
+def handedness_signs(hands) -> np.ndarray:
+    """(4,) signs h of HSAs A..D from four names "right" (+1) / "left" (-1) or four +-1.
+
+    Raises ValueError naming the bad entry.
+    """
+    vals = list(hands) if not isinstance(hands, str) else [hands]
+    if len(vals) != 4:
+        raise ValueError(f"handedness must name 4 HSAs (A, B, C, D), got {len(vals)}")
+    out = np.empty(4)
+    for i, v in enumerate(vals):
+        if isinstance(v, str) and v in HAND_SIGN:
+            out[i] = HAND_SIGN[v]
+        elif not isinstance(v, str | bool) and v in (1, -1):
+            out[i] = float(v)
+        else:
+            raise ValueError(f"handedness of HSA {'ABCD'[i]} = {v!r}, expected 'left' or "
+                             "'right'")
+    return out
+
+
+def twist_sum_deg(theta_deg: np.ndarray, handedness: np.ndarray | None = None) -> np.ndarray:
+    """Handedness-signed angle sum tau = sum_i h_i theta_i, (N,) deg.
+
+    theta_deg: (N, 4) servo angles A..D, deg; handedness: (4,) signs +-1 (default the
+    paper's alternating arrangement ``HANDEDNESS_SIGNS``: A, C +1; B, D -1). |tau| is
+    largest when the diagonal pairs are driven in opposite senses.
+    """
+    theta = _as_samples(theta_deg, 4, "theta_deg")
+    h = HANDEDNESS_SIGNS if handedness is None else np.asarray(handedness, float)
+    if h.shape != (4,):
+        raise ValueError(f"handedness must have shape (4,), got {h.shape}")
+    return theta @ h
+
+
+def rotation_about_z(yaw_rad: np.ndarray) -> np.ndarray:
+    """Rz(psi), (N, 3, 3), for yaw angles psi (N,) rad."""
+    psi = np.atleast_1d(np.asarray(yaw_rad, float))
+    c, s = np.cos(psi), np.sin(psi)
+    R = np.zeros(psi.shape + (3, 3))
+    R[:, 0, 0] = c
+    R[:, 0, 1] = -s
+    R[:, 1, 0] = s
+    R[:, 1, 1] = c
+    R[:, 2, 2] = 1.0
+    return R
+
+
+def yaw_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Yaw psi (N,) rad in (-pi, pi] of rotations R (N, 3, 3) about the base normal z.
+
+    Swing-twist decomposition R = R_swing Rz(psi), R_swing a rotation about a horizontal
+    axis: with R's quaternion (x, y, z, w), psi = 2 atan2(z, w). Written on the matrix as
+    atan2(R10 - R01, R00 + R11) (= atan2(4 w z, 2 (w^2 - z^2)), the same angle), which is
+    well conditioned for every yaw; undefined only for a swing of 180 deg. For the arc's
+    R_arc Rz(psi) it returns psi exactly (R_arc has no twist).
+    """
+    R = np.asarray(R, float).reshape(-1, 3, 3)
+    return np.arctan2(R[:, 1, 0] - R[:, 0, 1], R[:, 0, 0] + R[:, 1, 1])
+
+
+def _rigid_end(rigid_end_mm: float) -> float:
+    a = float(rigid_end_mm)
+    if not (np.isfinite(a) and a >= 0.0):
+        raise ValueError(f"rigid_end_mm = {rigid_end_mm!r}, expected a length >= 0 in mm")
+    return a
+
+
+def arc_position_from_pose(R: np.ndarray, t_mm: np.ndarray, rigid_end_mm: float
+                           ) -> np.ndarray:
+    """End of the bending middle, p_arc = t - a e_z - a n, (N, 3) mm, from the pose of P in
+    B (R (N, 3, 3), t (N, 3) mm) with rigid ends a mm (n = R's third column)."""
+    R = np.asarray(R, float).reshape(-1, 3, 3)
+    t = _as_samples(t_mm, 3, "t_mm")
+    a = _rigid_end(rigid_end_mm)
+    p = t - a * R[:, :, 2]
+    p[:, 2] -= a
+    return p
+
+
+def position_with_rigid_ends(arc_position_mm: np.ndarray, R: np.ndarray, rigid_end_mm: float
+                             ) -> np.ndarray:
+    """Platform centre a e_z + p_arc + a n, (N, 3) mm: the inverse of
+    ``arc_position_from_pose``. a = 0 returns ``arc_position_mm`` unchanged."""
+    p = _as_samples(arc_position_mm, 3, "arc_position_mm")
+    a = _rigid_end(rigid_end_mm)
+    if not a:
+        return p
+    R = np.asarray(R, float).reshape(-1, 3, 3)
+    out = p + a * R[:, :, 2]
+    out[:, 2] += a
+    return out
+
+
+def rotation_from_arc_yaw(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
+                          yaw_rad: np.ndarray) -> np.ndarray:
+    """Platform rotation R_arc Rz(psi), (N, 3, 3). psi = 0 gives ``rotation_from_arc``
+    bit for bit."""
+    R = rotation_from_arc(kappa_per_mm, phi_rad, s_mm)
+    return _apply_yaw(R, np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)),
+                                         R.shape[:1]))
+
+
+def _apply_yaw(R: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """R Rz(psi) in place on R's first two columns (exact for psi = 0)."""
+    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+    x, y = R[:, :, 0].copy(), R[:, :, 1]
+    R[:, :, 0] = x * c + y * s
+    R[:, :, 1] = y * c - x * s
+    return R
+
+
+def _yaw_terms(psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(1 - cos psi, sin psi) without cancellation: 1 - cos psi = 2 sin^2(psi/2)."""
+    h = np.sin(0.5 * psi)
+    return 2.0 * h * h, np.sin(psi)
+
+
+def _mw_from_arc(kappa, phi, s):
+    kappa = np.atleast_1d(np.asarray(kappa, float))
+    phi = np.atleast_1d(np.asarray(phi, float))
+    s = np.atleast_1d(np.asarray(s, float))
+    half = 0.5 * kappa * s
+    sig = np.sin(half)
+    return s * _sinc(half), sig * np.cos(phi), sig * np.sin(phi)
+
+
+def lengths_from_arc_yaw(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
+                         yaw_rad: np.ndarray, d_mm: float) -> np.ndarray:
+    """Chords (N, 4) mm from the base corners to the platform corners of the arc
+    (kappa, phi, s) followed by a yaw psi about P's z: |p_arc + R_arc Rz(psi) c_i - c_i|.
+
+    With rigid ends these are the chords of the bending middles (the corners raised and
+    lowered by a; a does not enter). psi = 0 gives ``lengths_from_arc`` (to rounding).
+    """
+    m, wx, wy = _mw_from_arc(kappa_per_mm, phi_rad, s_mm)
+    psi = np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)), m.shape)
+    ch, sp = _yaw_terms(psi)
+    u = _CX * wx + _CY * wy
+    e = -ch * u + sp * (_CX * wy - _CY * wx)
+    c0 = m - 2.0 * d_mm * u
+    return np.sqrt(c0 * c0 - 2.0 * d_mm * e * c0 + 2.0 * d_mm * d_mm * ch).T
+
+
+def _closed_form_mw(lA, lB, lC, lD, d_mm):
+    """The paper's closed form in (m, w) coordinates, with the pieces its Jacobian needs."""
+    sac, sbd = lA + lC, lB + lD
+    a = (lC - lA) / sac
+    b = (lD - lB) / sbd
+    m = 0.25 * (sac + sbd)
+    k = m * (1.0 / (2.0 * np.sqrt(2.0) * d_mm))
+    return m, k * (a + b), k * (a - b), a, b, sac, sbd
+
+
+def _solve3(M, r):
+    """Solve the (3, 3, n) systems M x = r (r (3, n)) by Cramer's rule, vectorised."""
+    (a, b, c), (d, e, f), (g, h, i) = M
+    A = e * i - f * h
+    B = f * g - d * i
+    C = d * h - e * g
+    det = a * A + b * B + c * C
+    r0, r1, r2 = r
+    x0 = (A * r0 + (c * h - b * i) * r1 + (b * f - c * e) * r2) / det
+    x1 = (B * r0 + (a * i - c * g) * r1 + (c * d - a * f) * r2) / det
+    x2 = (C * r0 + (b * g - a * h) * r1 + (a * e - b * d) * r2) / det
+    return x0, x1, x2
+
+
+def _yaw_gradients(ch, sp):
+    """d e_i / d w_x and d e_i / d w_y, (4, n): they depend on the yaw only."""
+    return -ch * _CX - sp * _CY, -ch * _CY + sp * _CX
+
+
+def _yaw_chord_parts(m, wx, wy, ch, gx, gy, d):
+    """e, c0, chord^2 - c0^2 and the yawed chords c, all (4, n)."""
+    e = gx * wx
+    e += gy * wy
+    c0 = _CX * wx
+    c0 += _CY * wy
+    c0 *= -2.0 * d
+    c0 += m
+    D = e * c0
+    D -= d * ch
+    D *= -2.0 * d  # chord^2 - c0^2 = 2 d (d (1 - cos psi) - e c0)
+    c = c0 * c0
+    c += D
+    np.sqrt(c, out=c)
+    return e, c0, D, c
+
+
+def _arc_mw_yaw_paper(L, psi, d, tol_mm, max_iter):
+    """(m, wx, wy) and the twist-corrected lengths L' (4, n) of the 'paper' estimator."""
+    lA, lB, lC, lD = L
+    m, wx, wy = _closed_form_mw(lA, lB, lC, lD, d)[:3]
+    ch, sp = _yaw_terms(psi)
+    if not np.any(psi):
+        return m, wx, wy, L
+    K = 1.0 / (2.0 * np.sqrt(2.0) * d)
+    gx, gy = _yaw_gradients(ch, sp)
+    for _ in range(max_iter):
+        e, c0, D, c = _yaw_chord_parts(m, wx, wy, ch, gx, gy, d)
+        delta = D / (c + c0)  # yawed minus untwisted chord, without cancellation
+        Lp = L - delta
+        pA, pB, pC, pD = Lp
+        m1, wx1, wy1, a, b, sac, sbd = _closed_form_mw(pA, pB, pC, pD, d)
+        r = (m - m1, wx - wx1, wy - wy1)  # G(x) = x - P(L - delta(x))
+        # Jacobian G' = I + P'(L') delta'(x): delta' analytic (4 x 3), P' of the closed form
+        q = (c0 - d * e) / c - 1.0  # d delta / d m
+        t = d * c0 / c
+        dDx = -2.0 * d * q * _CX - t * gx  # d delta / d wx
+        dDy = -2.0 * d * q * _CY - t * gy
+        # P': dm/dL_i = 1/4; dw/dL_i = K [(a +- b)/4 + m (da_i +- db_i)]
+        ia, ib = 2.0 / (sac * sac), 2.0 / (sbd * sbd)
+        da = (-ia * pC, 0.0, ia * pA, 0.0)
+        db = (0.0, -ib * pD, 0.0, ib * pB)
+        apb, amb = 0.25 * (a + b), 0.25 * (a - b)
+        M = [[1.0 + 0.25 * q.sum(axis=0), 0.25 * dDx.sum(axis=0), 0.25 * dDy.sum(axis=0)],
+             [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        for j in range(4):
+            px = K * (apb + m1 * (da[j] + db[j]))
+            py = K * (amb + m1 * (da[j] - db[j]))
+            M[1][0] = M[1][0] + px * q[j]
+            M[1][1] = M[1][1] + px * dDx[j]
+            M[1][2] = M[1][2] + px * dDy[j]
+            M[2][0] = M[2][0] + py * q[j]
+            M[2][1] = M[2][1] + py * dDx[j]
+            M[2][2] = M[2][2] + py * dDy[j]
+        sm, sx, sy = _solve3(M, r)
+        m = m - sm
+        wx = wx - sx
+        wy = wy - sy
+        if np.max(np.abs(sm)) < tol_mm and np.max(np.abs(sx) + np.abs(sy)) * d < tol_mm:
+            break
+    e, c0, D, c = _yaw_chord_parts(m, wx, wy, ch, gx, gy, d)
+    return m, wx, wy, L - D / (c + c0)
+
+
+def _arc_mw_yaw_lsq(L, psi, d, tol_mm, max_iter):
+    """(m, wx, wy) minimising sum_i (yawed chord_i - L_i)^2 by Gauss-Newton."""
+    lA, lB, lC, lD = L
+    m, wx, wy = _closed_form_mw(lA, lB, lC, lD, d)[:3]
+    ch, sp = _yaw_terms(psi)
+    gx, gy = _yaw_gradients(ch, sp)
+    for _ in range(max_iter):
+        e, c0, D, c = _yaw_chord_parts(m, wx, wy, ch, gx, gy, d)
+        res = c - L
+        q = (c0 - d * e) / c
+        t = d * c0 / c
+        jm = q
+        jx = -2.0 * d * q * _CX - t * gx
+        jy = -2.0 * d * q * _CY - t * gy
+        mm, mx, my = (jm * jm).sum(0), (jm * jx).sum(0), (jm * jy).sum(0)
+        xx, xy, yy = (jx * jx).sum(0), (jx * jy).sum(0), (jy * jy).sum(0)
+        M = [[mm, mx, my], [mx, xx, xy], [my, xy, yy]]
+        sm, sx, sy = _solve3(M, ((jm * res).sum(0), (jx * res).sum(0), (jy * res).sum(0)))
+        m = m - sm
+        wx = wx - sx
+        wy = wy - sy
+        if np.max(np.abs(sm)) < tol_mm and np.max(np.abs(sx) + np.abs(sy)) * d < tol_mm:
+            break
+    return m, wx, wy
+
+
+ESTIMATORS = ("paper", "least_squares")
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """Arc and platform pose for N samples (mm, rad): the yaw-aware forward kinematics."""
+
+    lengths_mm: np.ndarray  # (N, 4) the lengths it was given
+    yaw_rad: np.ndarray  # (N,) psi, about P's z after the bend
+    kappa_per_mm: np.ndarray  # (N,)
+    phi_rad: np.ndarray  # (N,)
+    s_mm: np.ndarray  # (N,) centre arc length of the bending middle
+    alpha_rad: np.ndarray  # (N,) bending angle kappa s
+    position_mm: np.ndarray  # (N, 3) platform centre (with the rigid ends)
+    rotation: np.ndarray | None  # (N, 3, 3) R_arc Rz(psi), or None when not asked for
+
+
+def pose_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d_mm: float,
+                          rigid_end_mm: float = 0.0, *, estimator: str = "paper",
+                          rotation: bool = True, tol_mm: float = 1e-7,
+                          max_iter: int = 12) -> PoseEstimate:
+    """Yaw-aware forward kinematics: the arc, position and rotation for HSA lengths L
+    (N, 4) mm (chords of the bending middles) and platform yaw psi (N,) rad (or a scalar).
+
+    ``estimator``:
+
+    * ``"paper"`` (default): the paper's closed form applied to the lengths with the yaw's
+      effect removed, i.e. the arc x with x = P(L - (chord_psi(x) - chord_0(x))), P the
+      closed form (``arc_from_lengths``), solved by Newton steps from x = P(L) with the
+      analytic Jacobian. Lengths that are the exact yawed chords of an arc give that arc
+      (the least-squares minimiser, at zero residual); with psi = 0 (and a = 0) everything
+      is the paper's model bit for bit (``arc_from_lengths``, ``position_from_lengths``,
+      ``rotation_from_arc``).
+    * ``"least_squares"``: the arc minimising sum_i (|p + R_arc Rz(psi) c_i - c_i| - L_i)^2
+      by Gauss-Newton from the same start. Equal to "paper" for consistent lengths; for
+      lengths no arc fits exactly (any L from a linear model, whose l_A + l_C != l_B + l_D)
+      it differs from the paper's closed form even at psi = 0 (by about the relative pair
+      imbalance, ~1 % of w), so it does NOT reduce to the paper's model.
+
+    Position = a e_z + p_arc + a n with rigid ends a = ``rigid_end_mm``; rotation
+    R_arc Rz(psi) (skipped with ``rotation=False``, the bulk path). Processed in blocks of
+    ``YAW_BLOCK`` samples so the Newton iterations stay in cache; iterations stop after the
+    step in which the largest change of a block was below ``tol_mm`` (mm of length; Newton
+    converges quadratically, so what is left is ~1e-13 mm) or after ``max_iter``.
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator = {estimator!r}, expected one of {', '.join(ESTIMATORS)}")
+    L = _as_samples(lengths_mm, 4, "lengths_mm")
+    n = L.shape[0]
+    psi = np.ascontiguousarray(np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)),
+                                               (n,)), dtype=float)
+    a = _rigid_end(rigid_end_mm)
+    kappa, phi, s = np.empty(n), np.empty(n), np.empty(n)
+    pos = np.empty((n, 3))
+    Rout = np.empty((n, 3, 3)) if rotation else None
+    Lt = L.T
+    for i0 in range(0, n, YAW_BLOCK):
+        sl = slice(i0, min(n, i0 + YAW_BLOCK))
+        Lb = np.ascontiguousarray(Lt[:, sl])
+        pb = psi[sl]
+        if estimator == "paper":
+            _, _, _, Lp = _arc_mw_yaw_paper(Lb, pb, d_mm, tol_mm, max_iter)
+            Lp_rows = Lp.T
+            kappa[sl], phi[sl], s[sl] = arc_from_lengths(Lp_rows, d_mm)
+            p_arc = position_from_lengths(Lp_rows, d_mm)
+        else:
+            m, wx, wy = _arc_mw_yaw_lsq(Lb, pb, d_mm, tol_mm, max_iter)
+            sig = np.minimum(np.hypot(wx, wy), 1.0)
+            s[sl] = m * _asin_over_x(sig)
+            kappa[sl] = 2.0 * sig / m
+            phi[sl] = np.arctan2(wy, wx)
+            p_arc = np.stack([m * wx, m * wy, m * np.sqrt(1.0 - sig * sig)], axis=1)
+        if rotation or a:
+            Rb = rotation_from_arc(kappa[sl], phi[sl], s[sl])
+            if a:
+                p_arc = position_with_rigid_ends(p_arc, Rb, a)
+            if rotation:
+                Rout[sl] = _apply_yaw(Rb, pb)
+        pos[sl] = p_arc
+    return PoseEstimate(L, psi, kappa, phi, s, kappa * s, pos, Rout)
+
+
+def arc_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d_mm: float,
+                         *, estimator: str = "paper"
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Arc (kappa (N,) 1/mm, phi (N,) rad, s (N,) mm) for lengths (N, 4) mm and yaw psi (N,)
+    rad: ``pose_from_lengths_yaw`` without the pose. psi = 0 gives ``arc_from_lengths``."""
+    pe = pose_from_lengths_yaw(lengths_mm, yaw_rad, d_mm, estimator=estimator, rotation=False)
+    return pe.kappa_per_mm, pe.phi_rad, pe.s_mm
+
+
+# ---------------------------------------------------------------------------------------
+# the twist law: theta -> (lengths, yaw) with per-HSA twist terms
+
+
+@dataclass(frozen=True)
+class TwistLaw:
+    """Twist terms of a model beyond the paper (phase 2 stores them in the model file).
+
+    With t = tau / tau_scale_deg (tau = ``twist_sum_deg``, so t is O(1)):
+    lengths L = beta0 theta + beta1 + e_mm t + c_mm t^2 (mm), yaw psi = yaw_deg_per_deg tau
+    + yaw0_deg (deg), and rigid ends rigid_end_mm at both ends of every HSA.
+    ``TwistLaw()`` (all zero) is the paper's model exactly.
+    """
+
+    yaw_deg_per_deg: float = 0.0
+    yaw0_deg: float = 0.0
+    e_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    c_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    tau_scale_deg: float = 360.0
+    rigid_end_mm: float = 0.0
+    handedness: tuple[float, float, float, float] = (1.0, -1.0, 1.0, -1.0)
+
+
+def yaw_from_angles(theta_deg: np.ndarray, law: TwistLaw) -> np.ndarray:
+    """Platform yaw psi = g tau + psi0, (N,) rad, for servo angles (N, 4) deg."""
+    tau = twist_sum_deg(theta_deg, np.asarray(law.handedness, float))
+    return np.deg2rad(law.yaw_deg_per_deg * tau + law.yaw0_deg)
+
+
+def lengths_from_angles_twist(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
+                              beta1_mm: np.ndarray, law: TwistLaw) -> np.ndarray:
+    """HSA lengths (N, 4) mm: beta0 theta + beta1 + e t + c t^2 with t = tau / tau_scale."""
+    theta = _as_samples(theta_deg, 4, "theta_deg")
+    L = lengths_from_angles(theta, beta0_mm_per_deg, beta1_mm)
+    if any(law.e_mm) or any(law.c_mm):
+        t = twist_sum_deg(theta, np.asarray(law.handedness, float)) / law.tau_scale_deg
+        L = L + t[:, None] * np.asarray(law.e_mm, float) + (t * t)[:, None] * np.asarray(
+            law.c_mm, float)
+    return L
+
+
+def predict_twist(theta_deg: np.ndarray, model: Model, law: TwistLaw, *,
+                  estimator: str = "paper") -> PoseEstimate:
+    """Forward kinematics with twist and rigid ends for servo angles (N, 4) deg.
+
+    ``TwistLaw()`` reproduces ``predict`` bit for bit (lengths, kappa, phi, s, position,
+    alpha) and gives R = ``rotation_from_arc``.
+    """
+    theta = _as_samples(theta_deg, 4, "theta_deg")
+    L = lengths_from_angles_twist(theta, model.beta0_mm_per_deg, model.beta1_mm, law)
+    return pose_from_lengths_yaw(L, yaw_from_angles(theta, law), model.d_mm, law.rigid_end_mm,
+                                 estimator=estimator)
 
 
 # ---------------------------------------------------------------------------------------
@@ -530,3 +976,97 @@ def angles_from_pointing(alpha_rad: float, phi_rad: float, model: Model,
     sol = least_squares(residual, start, bounds=(np.full(4, lo), np.full(4, hi)),
                         xtol=1e-12, ftol=1e-12)
     return finish(np.clip(sol.x, lo, hi), None)
+
+
+# ---------------------------------------------------------------------------------------
+# inverse kinematics with twist: angles for a wanted platform position and yaw
+
+
+@dataclass(frozen=True)
+class PoseSolution:
+    """Result of ``angles_from_pose_twist``. Achieved values come from ``predict_twist``."""
+
+    theta_deg: np.ndarray  # (4,)
+    reachable: bool  # the pose is met (position within 1e-6 mm, yaw within 1e-8 rad)
+    position_mm: np.ndarray  # (3,) achieved
+    yaw_rad: float  # achieved
+    alpha_rad: float  # achieved
+    phi_rad: float  # achieved
+    position_error_mm: float  # |achieved - wanted|
+    yaw_error_rad: float  # achieved - wanted, wrapped
+    margin_deg: float  # smallest distance of any servo from its range limits
+
+
+def position_from_pointing(alpha_rad: float, phi_rad: float, height_mm: float,
+                           rigid_end_mm: float = 0.0) -> np.ndarray:
+    """(3,) platform centre in B, mm, of the arc pointing at (alpha, phi) whose centre is at
+    height ``height_mm`` (z, with the rigid ends a): chord m = (z - a - a cos alpha) /
+    cos(alpha/2), p = a e_z + m (sin(alpha/2) cos phi, sin(alpha/2) sin phi, cos(alpha/2))
+    + a n."""
+    a = _rigid_end(rigid_end_mm)
+    n = _normal(np.float64(alpha_rad), np.float64(phi_rad))
+    m = (float(height_mm) - a - a * n[2]) / np.cos(alpha_rad / 2.0)
+    sh = np.sin(alpha_rad / 2.0)
+    p = np.array([m * sh * np.cos(phi_rad), m * sh * np.sin(phi_rad),
+                  m * np.cos(alpha_rad / 2.0)])
+    return p + a * n + np.array([0.0, 0.0, a])
+
+
+def angles_from_pose_twist(position_mm, yaw_rad: float, model: Model, law: TwistLaw,
+                           theta_min_deg: float, theta_max_deg: float,
+                           theta_start_deg=None) -> PoseSolution:
+    """Servo angles inside [theta_min, theta_max] whose predicted pose (``predict_twist``)
+    has its centre at ``position_mm`` (3,) and yaw ``yaw_rad``.
+
+    Four servos, four degrees of freedom (an arc's end point fixes its pointing; the yaw
+    fixes what the paper's IK leaves free, the length moved between the diagonal pairs,
+    which is exactly the twist direction of tau). Bounded least squares on position (mm)
+    and yaw (rad x 100 mm), started from ``theta_start_deg`` or from the paper's inverse of
+    the untwisted chords. ``reachable`` is False when the servo box does not reach the pose;
+    the answer is then the closest pose it reaches.
+    """
+    from scipy.optimize import least_squares
+
+    want_p = np.asarray(position_mm, float).reshape(3)
+    want_psi = float(yaw_rad)
+    lo, hi = float(theta_min_deg), float(theta_max_deg)
+    yaw_scale_mm = 100.0
+
+    def residual(theta: np.ndarray) -> np.ndarray:
+        pe = predict_twist(theta, model, law, estimator="paper")
+        r = pe.position_mm[0] - want_p
+        dpsi = float(wrap_angle_rad(pe.yaw_rad[0] - want_psi))
+        return np.append(r, dpsi * yaw_scale_mm)
+
+    if theta_start_deg is None:
+        # the paper's IK on the untwisted chords of the arc through the target, then servo
+        # space through beta0 (clipped): close enough for the least squares to converge
+        start = _twist_start(want_p, want_psi, model, law, lo, hi)
+    else:
+        start = np.clip(np.asarray(theta_start_deg, float).reshape(4), lo, hi)
+    sol = least_squares(residual, start, bounds=(np.full(4, lo), np.full(4, hi)),
+                        xtol=1e-14, ftol=1e-14, gtol=1e-14, x_scale=10.0)
+    theta = np.clip(sol.x, lo, hi)
+    pe = predict_twist(theta, model, law)
+    err_p = float(np.linalg.norm(pe.position_mm[0] - want_p))
+    err_psi = float(wrap_angle_rad(pe.yaw_rad[0] - want_psi))
+    margin = float(min(np.min(theta - lo), np.min(hi - theta)))
+    return PoseSolution(theta, err_p < 1e-6 and abs(err_psi) < 1e-8, pe.position_mm[0],
+                        float(pe.yaw_rad[0]), float(pe.alpha_rad[0]), float(pe.phi_rad[0]),
+                        err_p, err_psi, margin)
+
+
+def _twist_start(want_p, want_psi, model: Model, law: TwistLaw, lo, hi) -> np.ndarray:
+    a = law.rigid_end_mm
+    # the arc end: p - a e_z - a n, n from the arc through p (two fixed-point passes)
+    p_arc = want_p - np.array([0.0, 0.0, a])
+    for _ in range(3):
+        kap, phi, s = arc_from_position(p_arc)
+        n = rotation_from_arc(kap, phi, s)[0, :, 2]
+        p_arc = want_p - a * n - np.array([0.0, 0.0, a])
+    L = lengths_from_arc_yaw(kap, phi, s, np.array([want_psi]), model.d_mm)[0]
+    try:
+        theta = np.linalg.solve(model.beta0_mm_per_deg, L - model.beta1_mm)
+    except np.linalg.LinAlgError:
+        theta = np.full(4, 0.5 * (lo + hi))
+    return np.clip(theta, lo, hi)
