@@ -7,15 +7,13 @@ two points the residuals (measured - fitted, us) show how straight the servo rea
 
 The fitting and parsing functions are pure. ``write_rig_calibration`` rewrites only the
 ``[servos.X]`` calibration keys of a rig file with tomlkit, so its comments and layout stay,
-and writes atomically (temp file in the same folder, then rename).
+and writes it by the tool's output policy (``hsa_cli.files``: an existing file only with
+``force``, whole or not at all, the umask's permissions).
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
 import re
-import tempfile
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -23,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hsa_cli import files
 from hsa_cli.errors import ConfigError, FitError, InputError
 from hsa_cli.model import HSA_NAMES, Rig
 
@@ -193,33 +192,14 @@ def updated_rig_toml(text: str, calibrations: Mapping[str, ServoCalibration],
     return new_text
 
 
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if path.exists():
-            with contextlib.suppress(OSError):
-                os.chmod(tmp, path.stat().st_mode & 0o777)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
 def write_rig_calibration(source_text: str, out_path: str | Path,
                           calibrations: Mapping[str, ServoCalibration],
-                          label: str = "<rig>") -> str:
-    """Write ``source_text`` with new calibrations to ``out_path`` atomically; return it."""
+                          label: str = "<rig>", *, force: bool = False) -> str:
+    """Write ``source_text`` with new calibrations to ``out_path``; return the new text.
+
+    ``hsa_cli.files.write_text``: an existing ``out_path`` is replaced only with ``force``
+    (InputError otherwise), the folder must exist, the file is written whole or not at all
+    and gets the umask's permissions. Nothing is written if the result is not a valid rig."""
     new_text = updated_rig_toml(source_text, calibrations, label)
-    try:
-        write_text_atomic(out_path, new_text)
-    except OSError as exc:
-        raise ConfigError(f"{out_path}: cannot write the calibrated rig ({exc})") from None
+    files.write_text(out_path, new_text, force=force, label=f"calibrated rig {out_path}")
     return new_text

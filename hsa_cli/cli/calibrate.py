@@ -36,7 +36,7 @@ from hsa_cli.calibration import (
     parse_point,
     write_rig_calibration,
 )
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.model import HSA_NAMES, Rig, load_rig
 from hsa_cli.sim.clock import Clock
@@ -249,14 +249,31 @@ def _parse_angles(text: str) -> list[float]:
     return angles
 
 
-def _output_path(out: Path | None, config: Path | None) -> Path:
+DEFAULT_OUT = Path("configs") / "rig.toml"
+
+
+def _output_path(out: Path | None, config: Path | None, force: bool) -> Path:
+    """Where the calibrated rig goes, checked before anything moves: ``--out``, else the
+    ``--config`` file, else ./configs/rig.toml (./configs is created for it). An existing
+    file is replaced only with ``--force``; never the built-in rig."""
     from importlib import resources
 
-    path = out or config or Path("configs") / "rig.toml"
+    from hsa_cli import files
+
+    path = out or config or DEFAULT_OUT
     builtin = Path(str(resources.files("hsa_cli").joinpath("data", "rig.toml")))
     if path.resolve() == builtin.resolve():
         raise InputError(f"--out {path}: that is the built-in rig; write to your own file, "
                          "e.g. ./configs/rig.toml")
+    if path.exists() and not force and not path.is_dir():
+        how = "--out" if out is not None else ("--config" if config is not None else
+                                                "the default output")
+        raise InputError(f"{how} {path} exists: hsa calibrate rewrites its calibration keys "
+                         "(comments and other keys stay) only with --force; or give --out "
+                         "NEW.toml for a new file")
+    if out is None and config is None:
+        files.ensure_output_dir(DEFAULT_OUT.parent, label="calibrated rig")
+    files.check_new_output(path, force=force, label="calibrated rig")
     return path
 
 
@@ -313,8 +330,10 @@ def calibrate(
     out: Annotated[
         Path | None,
         typer.Option("--out", "-o", help="Rig file to write (default: the --config file, else "
-                     "./configs/rig.toml; never the built-in).", show_default=False),
+                     "./configs/rig.toml; never the built-in). An existing file is updated "
+                     "only with --force.", show_default=False),
     ] = None,
+    force: ForceOpt = False,
     fine_us: Annotated[float, typer.Option("--fine-us", help="Fine jog step in us.")] = 0.25,
     coarse_us: Annotated[float, typer.Option("--coarse-us", help="Coarse jog step in us.")
                          ] = 5.0,
@@ -328,7 +347,8 @@ def calibrate(
 ) -> None:
     """Fit pulse <-> angle per servo (the paper's rod method) and write it to the rig file.
 
-    The file keeps its comments; only the four calibration keys of each servo change.
+    The file keeps its comments; only the four calibration keys of each servo change. An
+    existing output file (also the --config file itself) is replaced only with --force.
     """
     rig = load_rig(config)
     names = parse_channels(channels) if channels else None
@@ -342,7 +362,7 @@ def calibrate(
     if rig_flag == "sim" and port not in (None, "sim"):
         raise InputError(f"--rig sim jogs the simulated rig's servos; expected no --port "
                          f"{port} with it")
-    out_path = _output_path(out, config)
+    out_path = _output_path(out, config, force)  # before anything moves
 
     if points:
         names = names or tuple(group_points(points))
@@ -380,13 +400,13 @@ def calibrate(
                         coarse_us=coarse_us,
                         reference=sim.true_shaft_angle_deg if sim is not None else None,
                         clock=handle.clock)
-                except KeyboardInterrupt:
-                    servos.stop(rig.on_interrupt)
+                except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP (hsa_cli.shutdown)
+                    servos.stop_on_interrupt()  # shielded from a second signal
                     raise
                 servos.check_errors()
 
     fits, cals = fits_and_calibrations(points, names, rig, margin_deg, keep_window)
-    write_rig_calibration(rig.text, out_path, cals, rig.source)
+    write_rig_calibration(rig.text, out_path, cals, rig.source, force=force)
 
     if json_out:
         print_json({"out": str(out_path), "servos": {

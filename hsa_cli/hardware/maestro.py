@@ -66,6 +66,9 @@ CRC7_POLY = 0x91
 MAX_14BIT = 0x3FFF
 MAX_ERROR_BITS = 0x01FF  # bits 0..8 are defined; a reply with higher bits is garbled
 DEFAULT_RETRIES = 2  # a query is tried 1 + retries times before the driver gives up
+# After an exchange cut short by Ctrl-C/SIGTERM its reply may still be on the way: the next
+# exchange first swallows input until the line has been quiet this long.
+DRAIN_QUIET_S = 0.02
 QUARTER_US_PER_US = 4
 
 # Speed: one unit is 0.25 us per 10 ms = 25 us/s.
@@ -317,6 +320,7 @@ class Maestro:
         self.stats = LinkStats()
         self._pending_errors = 0  # bits read (and so cleared) while recovering
         self._errors_lost = False  # a Get Errors reply was lost: its bits are unknown
+        self._cut_short = False  # an exchange was interrupted: its reply may come late
         self.url = url
         self.protocol = protocol
         self.device_number = device_number
@@ -374,12 +378,20 @@ class Maestro:
         with self._lock:
             if self._closed:
                 raise HardwareError(f"Maestro on {self.url!r} is closed ({name})")
+            if self._cut_short:
+                self._drain()
             tries = 1 + self.retries if reply_len else 1
             what = ""
             for attempt in range(tries):
                 if attempt:
                     self.stats.retries += 1
-                reply = self._io(name, packet, reply_len)
+                try:
+                    reply = self._io(name, packet, reply_len)
+                except HardwareError:
+                    raise
+                except BaseException:  # Ctrl-C, SIGTERM: the reply may still come
+                    self._cut_short = True
+                    raise
                 if len(reply) == reply_len:
                     what = problem(reply) if problem is not None else None
                     if what is None:
@@ -407,6 +419,26 @@ class Maestro:
                     "the Maestro's power, another program on the port")
         return (f"{head}; no exchange has succeeded on this port yet (wrong protocol, device "
                 "number or CRC setting, or not the Command Port?)")
+
+    def _drain(self) -> None:
+        """Swallow the late reply of an interrupted exchange (it would be taken for the
+        next command's reply and shift every reply after it)."""
+        self._cut_short = False
+        port = self._port
+        try:
+            old = getattr(port, "timeout", None)
+            if old is not None:
+                port.timeout = DRAIN_QUIET_S
+            try:
+                port.reset_input_buffer()
+                for _ in range(64):  # a Maestro sends nothing unasked: this ends at once
+                    if not port.read(64):
+                        break
+            finally:
+                if old is not None:
+                    port.timeout = old
+        except _PORT_ERRORS:
+            pass  # the next exchange will report the port
 
     def _resync(self) -> None:
         """After a short or garbled reply: drop what is left in the input, then read Get

@@ -134,7 +134,7 @@ def test_interactive_on_the_simulated_rig_with_a_user_reading_the_rod(monkeypatc
                                                       "pulse_at_0deg_us = 1462.4", 1))
     result = runner.invoke(app, ["calibrate", "--rig", "sim", "--config", str(bad),
                                  "--channels", "C", "--angles", "30,150", "--fine-us", "4.5",
-                                 "--json"])
+                                 "--json", "--force"])
     assert result.exit_code == 0, result.output
     assert presses[0] > 6  # the user jogged to both marks
     data = json.loads(result.output[result.output.index("{"):])
@@ -240,6 +240,111 @@ def test_tty_key_reader_decodes_keys_and_restores_mode():
                 os.write(master, raw)
                 assert read_key() == name
         assert termios.tcgetattr(slave) == before
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+# -- the output policy (hsa_cli.files) -----------------------------------------------------
+
+POINTS = ["--point", "A:0=1420.5", "--point", "A:90=1478.0"]
+
+
+def test_existing_out_is_refused_without_force_before_anything_moves(monkeypatch, tmp_path):
+    """Before: an existing --out (or the --config file, or ./configs/rig.toml) was replaced
+    without asking."""
+    out = tmp_path / "mine.toml"
+    out.write_text(builtin_text("rig.toml"))
+    for args in (["--out", str(out)], ["--config", str(out)]):
+        result = runner.invoke(app, ["calibrate", *args, *POINTS])
+        assert result.exit_code == 2, result.output
+        assert "exists" in result.output and "--force" in result.output
+        assert out.read_text() == builtin_text("rig.toml")
+    # Interactive: refused before the first jog (the keys are never read).
+    monkeypatch.setattr(cal_mod, "KEY_READER", keys(AssertionError("a key was read")))
+    result = runner.invoke(app, ["calibrate", "--port", "sim", "--out", str(out)])
+    assert result.exit_code == 2 and "--force" in result.output
+    # The default ./configs/rig.toml too.
+    assert runner.invoke(app, ["calibrate", *POINTS]).exit_code == 0
+    first = Path("configs/rig.toml").read_text()
+    result = runner.invoke(app, ["calibrate", "--point", "A:0=1400", "--point", "A:90=1460"])
+    assert result.exit_code == 2 and "the default output configs/rig.toml exists" in \
+        result.output.replace("\n", " ")
+    assert Path("configs/rig.toml").read_text() == first
+
+
+def test_force_replaces_whole_with_umask_permissions(tmp_path):
+    import os
+
+    out = tmp_path / "mine.toml"
+    out.write_text("old")
+    out.chmod(0o600)
+    old_mask = os.umask(0o022)
+    try:
+        result = runner.invoke(app, ["calibrate", "--out", str(out), "--force", *POINTS])
+    finally:
+        os.umask(old_mask)
+    assert result.exit_code == 0, result.output
+    assert load_rig(out).servo("A").pulse_at_0deg_us == pytest.approx(1420.5)
+    assert out.stat().st_mode & 0o777 == 0o644
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.toml"]  # no temp file left
+
+
+def test_out_in_a_missing_folder_is_one_line_naming_it(tmp_path):
+    result = runner.invoke(app, ["calibrate", "--out", str(tmp_path / "nope" / "rig.toml"),
+                                 *POINTS])
+    assert result.exit_code == 2
+    assert "folder" in result.output and "nope" in result.output
+    assert "Traceback" not in result.output
+
+
+# -- every exit stops motion: SIGTERM/SIGHUP to a real `hsa calibrate` process ----------------
+
+
+@pytest.mark.parametrize("sig,on_interrupt", [("SIGTERM", "hold"), ("SIGHUP", "hold"),
+                                              ("SIGTERM", "home")])
+def test_signal_during_interactive_calibration_stops_the_servos(tmp_path, sig, on_interrupt):
+    """A real `hsa calibrate --port <pty>` with a terminal for its keys, killed while the
+    user jogs: the emulator sees the stop (hold: targets := outputs; home: Go Home, pulses
+    off) before the process ends, the exit is 128 + signal and no rig file is written."""
+    import os
+    import pty
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hsa_cli.hardware import maestro as m
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(builtin_text("rig.toml").replace('on_interrupt = "hold"',
+                                                    f'on_interrupt = "{on_interrupt}"'))
+    out = tmp_path / "calibrated.toml"
+    emu = MaestroEmulator(RealClock())
+    master, slave = pty.openpty()
+    try:
+        with PtyBridge(emu) as bridge:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "hsa_cli", "calibrate", "--port", bridge.port,
+                 "--channels", "A", "--config", str(cfg), "--out", str(out)],
+                stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            deadline = time.monotonic() + 60
+            while not any(t.channel == 0 for t in emu.pulse_log):  # the first jog
+                assert proc.poll() is None, proc.communicate()
+                assert time.monotonic() < deadline, "no jog within 60 s"
+                time.sleep(0.01)
+            n_cmds = len(emu.commands)
+            jog = emu.target_us(0)
+            proc.send_signal(getattr(signal, sig))
+            stdout, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + getattr(signal, sig), (stdout, err)
+        after = emu.commands[n_cmds:]
+        if on_interrupt == "hold":
+            assert m.CMD_GET_POSITION in after and m.CMD_SET_TARGET in after
+            assert emu.target_us(0) == emu.position_us(0) == jog
+        else:
+            assert m.CMD_GO_HOME in after and emu.target_us(0) == 0.0
+        assert not out.exists()
     finally:
         os.close(master)
         os.close(slave)

@@ -122,3 +122,83 @@ def test_move_bad_port():
     result = runner.invoke(app, ["move", "1", "1", "1", "1", "--port", "/dev/no-such-tty"])
     assert result.exit_code == 1
     assert "cannot open Maestro port" in result.output
+
+
+# -- every exit stops motion: a real signal to a real `hsa move` process ---------------------
+
+
+def _hsa(*args, **kw):
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "hsa_cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _wait_for(cond, what, proc, limit_s=60.0):
+    """Poll ``cond`` (a real process runs on the wall clock); fail naming ``what``."""
+    import time
+
+    deadline = time.monotonic() + limit_s
+    while not cond():
+        if proc.poll() is not None:
+            raise AssertionError(f"hsa ended before {what}: {proc.communicate()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"no {what} within {limit_s} s: {proc.communicate()}")
+        time.sleep(0.01)
+
+
+def _start_at_zero(emu):
+    from hsa_cli.model import load_rig
+
+    rig = load_rig(None)
+    zero = [s.pulse_from_theta(0.0) for s in rig.servos]
+    emu.process(m.set_multiple_targets_frame(0, [round(float(p) * 4) / 4 for p in zero]))
+    return rig
+
+
+@pytest.mark.parametrize("sig,how,on_interrupt", [
+    ("SIGTERM", "maestro", "hold"),
+    ("SIGHUP", "maestro", "hold"),
+    ("SIGTERM", "host", "hold"),
+    ("SIGTERM", "maestro", "home"),
+])
+def test_signal_mid_move_stops_the_servos_before_the_process_ends(tmp_path, sig, how,
+                                                                  on_interrupt):
+    """`hsa move ... --wait` killed with SIGTERM/SIGHUP mid-move: the emulator behind the
+    pseudo-terminal sees the stop (targets := outputs, or Go Home) before the process ends,
+    and the servos stop short of the target instead of driving on to it."""
+    import signal
+
+    from hsa_cli.model import builtin_text
+
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(builtin_text("rig.toml").replace('on_interrupt = "hold"',
+                                                    f'on_interrupt = "{on_interrupt}"'))
+    emu = MaestroEmulator(RealClock())
+    rig = _start_at_zero(emu)
+    final = [round(float(s.pulse_from_theta(180.0)) * 4) / 4 for s in rig.servos]
+    # 1 Maestro speed unit (6.5 RPM: 180 deg in 4.6 s), or 3 RPM host-stepped (10 s).
+    rpm = 25.0 / 0.64 / 6.0 if how == "maestro" else 3.0
+    with PtyBridge(emu) as bridge:
+        proc = _hsa("move", "180", "180", "180", "180", "--port", bridge.port, "--config",
+                    str(cfg), "--speed-rpm", str(rpm), "--wait")
+        n0 = len(emu.pulse_log)
+        _wait_for(lambda: len(emu.pulse_log) > n0 + (0 if how == "maestro" else 10)
+                  and emu.moving if how == "maestro" else len(emu.pulse_log) > n0 + 40,
+                  "motion", proc)
+        n_cmds = len(emu.commands)
+        proc.send_signal(getattr(signal, sig))
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 128 + getattr(signal, sig), (out, err)
+        assert f"stopped by {sig}" in err
+        after = emu.commands[n_cmds:]
+        if on_interrupt == "hold":
+            assert m.CMD_GET_POSITION in after and m.CMD_SET_TARGET in after
+            for ch in range(4):
+                assert emu.target_us(ch) == emu.position_us(ch) != final[ch]
+        else:
+            assert m.CMD_GO_HOME in after
+            assert [emu.target_us(ch) for ch in range(4)] == [0.0] * 4  # home: pulses off
+        assert not emu.moving

@@ -227,6 +227,58 @@ def test_garbled_moving_state_detected():
     assert bytes(port.written) == h("93 A1 93")
 
 
+class DevicePort:
+    """A port that answers Get Position like a device: the reply is queued when the command
+    is written, so a read cut short by a signal leaves it on the line."""
+
+    def __init__(self, positions_q):
+        self.positions_q = positions_q
+        self.rx = bytearray()
+        self.interrupt_next_read = False
+        self.timeout = 0.5
+
+    def write(self, data):
+        if data[0] == m.CMD_GET_POSITION:
+            q = self.positions_q[data[1]]
+            self.rx += bytes((q & 0xFF, q >> 8))
+        elif data[0] == m.CMD_GET_ERRORS:
+            self.rx += b"\x00\x00"
+        return len(data)
+
+    def flush(self):
+        pass
+
+    def read(self, n):
+        if self.interrupt_next_read:
+            self.interrupt_next_read = False
+            raise KeyboardInterrupt  # SIGTERM -> Terminated in the middle of the read
+        out = bytes(self.rx[:n])
+        del self.rx[:n]
+        return out
+
+    def reset_input_buffer(self):
+        pass  # the late reply has not arrived yet when this runs
+
+    def close(self):
+        pass
+
+
+def test_reply_of_an_interrupted_exchange_does_not_shift_the_next_replies():
+    """Before: SIGTERM during a Get Position left its reply on the line, so the stop's
+    reads took channel 0's reply for channel 1's (and held servo B at servo A's pulse)."""
+    port = DevicePort({0: 5771, 1: 6218})
+    mae = make_port(port)
+    port.interrupt_next_read = True
+    with pytest.raises(KeyboardInterrupt):
+        mae.get_position(0)
+    assert mae.get_position(1) == 6218 / 4
+    assert mae.get_position(0) == 5771 / 4
+
+
+def make_port(port, **kw):
+    return Maestro("fake://", serial_factory=lambda url, **kwargs: port, **kw)
+
+
 def test_close_idempotent_and_context_manager():
     port = ScriptedPort()
     with make(port) as mae:
