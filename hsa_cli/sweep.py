@@ -39,7 +39,7 @@ from hsa_cli.errors import (
 )
 from hsa_cli.mocap import MocapFrame
 from hsa_cli.recording.mcap_io import PoseArrays
-from hsa_cli.recording.summary import sweep_state_summary
+from hsa_cli.recording.summary import STATUSES, sweep_state_summary
 
 ORDERS = ("gray", "lex")
 LOG_FRAMES = ("all", "window", "none")
@@ -1053,8 +1053,11 @@ class SweepResult:
     planned: int = 0
     t_start_s: float = math.nan
     t_end_s: float = math.nan
-    interrupted: bool = False  # Ctrl-C
+    interrupted: bool = False  # Ctrl-C, SIGTERM, SIGHUP
     error: Exception | None = None  # a fatal error that ended the run
+    # the state in flight when the run stopped early (no summary: --resume does it again):
+    # {"step": k (0-based position in the plan), "index": grid index, "theta_deg": [4]}
+    stopped_at: dict[str, Any] | None = None
 
     def count(self, status: str) -> int:
         return sum(1 for s in self.summaries if s["status"] == status)
@@ -1129,6 +1132,7 @@ class SweepRunner:
         self._last_frame_t = math.nan
         self.frames_written = 0
         self.stop_requested = False
+        self._stopping = False  # the stop has been raised: the run is winding down
         self._in_move = False
         # A virtual clock (FastClock) moves only when slept on: wait there, then one poll.
         self._virtual = callable(getattr(clock, "advance_to", None))
@@ -1142,13 +1146,17 @@ class SweepRunner:
         """Ask the run to stop at the next safe point (between frames, never inside a
         recording write), like Ctrl-C. Returns True when the caller should interrupt at
         once instead: a second request, or the runner is inside a blocking servo move
-        (which stops the servos itself on KeyboardInterrupt)."""
+        (which stops the servos itself on KeyboardInterrupt). False, too, once the stop
+        is under way (servos stopping, file finishing): that must not be cut short."""
+        if self._stopping:
+            return False
         again = self.stop_requested
         self.stop_requested = True
         return again or self._in_move
 
     def _check_stop(self) -> None:
         if self.stop_requested:
+            self._stopping = True
             raise KeyboardInterrupt
 
     # -- I/O helpers ---------------------------------------------------------------------
@@ -1349,6 +1357,7 @@ class SweepRunner:
         if self.settings.speed_rpm is not None:
             self.servos.set_speed_rpm(self.settings.speed_rpm)
         consecutive_bad = 0
+        k = -1
         try:
             self._preflight()
             start = np.asarray(self.servos.positions_deg(), dtype=float)
@@ -1366,18 +1375,26 @@ class SweepRunner:
                 self.progress.state_done(k, summary)
                 consecutive_bad = consecutive_bad + 1 if summary["status"] == "bad" else 0
                 if consecutive_bad >= self.settings.max_consecutive_bad:
+                    k = -1  # this state has its summary: none is in flight
                     raise HardwareError(
                         f"{consecutive_bad} states in a row were bad (last: "
                         f"{summary['reason']}); stopping the sweep: check the rig, then "
                         "--resume")
         except KeyboardInterrupt:  # Ctrl-C, or request_stop() honoured at a safe point
+            self._stopping = True
             result.interrupted = True
             with contextlib.suppress(Exception):
                 self.servos.stop(self.on_interrupt)
-        except HsaError as exc:  # the port vanished, a safety refusal...: stop here
+        except (HsaError, OSError) as exc:
+            # the port vanished, a safety refusal, the disk is full...: stop here. OSError:
+            # a writer that does not turn its own write failures into HsaErrors.
+            self._stopping = True
             result.error = exc
             with contextlib.suppress(Exception):
                 self.servos.stop(self.on_interrupt)
+        if 0 <= k < plan.n_states and len(result.summaries) == k:
+            result.stopped_at = {"step": k, "index": int(plan.indices[k]),
+                                 "theta_deg": plan.theta_deg[k].tolist()}
         result.t_end_s = self.clock.now()
         return result
 
@@ -1386,16 +1403,68 @@ class SweepRunner:
 # Resume
 
 
-def completed_states(recordings: Sequence[Any], grid: Grid, *,
-                     redo_bad: bool = False, labels: Sequence[str] | None = None
-                     ) -> dict[int, dict[str, Any]]:
-    """Grid index -> summary of every state done in earlier recordings (``read_recording``
-    results), checked against ``grid``: a summary whose angles are not that grid state's
-    is a RecordingError. With ``redo_bad`` only settled states count as done."""
-    done: dict[int, dict[str, Any]] = {}
+@dataclass
+class ResumeSet:
+    """What earlier recordings of a sweep hold: ``done`` (grid index -> summary of every
+    completed state), ``used`` (labels of the recordings that hold at least one state) and
+    ``empty`` (labels of sweep recordings with no state at all: a sweep stopped or killed
+    before its first state was written; there is nothing to resume from them)."""
+
+    done: dict[int, dict[str, Any]] = field(default_factory=dict)
+    used: list[str] = field(default_factory=list)
+    empty: list[str] = field(default_factory=list)
+
+
+MAX_SHOWN_CHARS = 40  # longest value quoted in an error message (files may hold anything)
+
+
+def shown(value: Any) -> str:
+    """``repr(value)``, cut to MAX_SHOWN_CHARS, for one-line errors about file contents."""
+    text = repr(value)
+    return text if len(text) <= MAX_SHOWN_CHARS else text[:MAX_SHOWN_CHARS - 3] + "..."
+
+
+def _checked_state(s: Any, n: int, label: str, grid: Grid) -> tuple[int, np.ndarray, str]:
+    """(index, theta_deg, status) of the ``n``-th (1-based) /sweep/state message, or a
+    one-line RecordingError naming the file, the message and the field."""
+    where = f"{label}: /sweep/state message {n}"
+    if not isinstance(s, dict):
+        raise RecordingError(f"{where}: {shown(s)} is not an object (expected an "
+                             "hsa.SweepState)")
+    idx = s.get("index")
+    if isinstance(idx, bool) or not isinstance(idx, int):
+        raise RecordingError(f"{where}: field 'index' = {shown(idx)}, expected an integer "
+                             f"state index 0..{grid.n_states - 1}")
+    if not 0 <= idx < grid.n_states:
+        raise RecordingError(f"{where}: field 'index' = {idx} is not on this sweep's grid "
+                             f"(expected 0..{grid.n_states - 1}: the same --min/--max/--step)")
+    theta = s.get("theta_deg")
+    ok = isinstance(theta, list) and len(theta) == 4 and all(
+        isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+        for x in theta)
+    if not ok:
+        raise RecordingError(f"{where}: field 'theta_deg' = {shown(theta)}, expected 4 "
+                             "finite angles in deg")
+    status = s.get("status")
+    if status not in STATUSES:
+        raise RecordingError(f"{where}: field 'status' = {shown(status)}, expected one of "
+                             f"{', '.join(STATUSES)}")
+    return idx, np.asarray(theta, dtype=float), status
+
+
+def resume_set(recordings: Sequence[Any], grid: Grid, *, redo_bad: bool = False,
+               labels: Sequence[str] | None = None) -> ResumeSet:
+    """The completed states of earlier recordings (``read_recording`` results), checked
+    against ``grid``: a recording of another grid is an InputError; a summary whose angles
+    are not that grid state's, or a malformed summary, a RecordingError naming the file,
+    the message and the field. With ``redo_bad`` only settled states count as done. A
+    sweep recording without any summary is listed in ``empty`` (the caller says so), not
+    refused: it is what a sweep killed before its first state leaves."""
+    out = ResumeSet()
     labels = labels or [str(getattr(r, "path", f"recording {i}"))
                         for i, r in enumerate(recordings)]
     want = grid.describe()["values_deg"]
+    done = out.done
     for rec, label in zip(recordings, labels, strict=True):
         meta = getattr(rec, "metadata", {}) or {}
         if "sweep_grid" in meta:
@@ -1411,19 +1480,27 @@ def completed_states(recordings: Sequence[Any], grid: Grid, *,
         if not states and "sweep_grid" not in meta:
             raise RecordingError(f"{label}: not a sweep recording (no /sweep/state messages "
                                  "and no sweep metadata)")
-        for s in states:
-            idx = int(s["index"])
-            if not 0 <= idx < grid.n_states or not np.allclose(
-                    grid.theta_from_index(idx)[0], np.asarray(s["theta_deg"], dtype=float)):
-                raise RecordingError(f"{label}: state {idx} at {s['theta_deg']} deg is not "
+        (out.used if states else out.empty).append(label)
+        for n, s in enumerate(states, start=1):
+            idx, theta, status = _checked_state(s, n, label, grid)
+            if not np.allclose(grid.theta_from_index(idx)[0], theta):
+                raise RecordingError(f"{label}: state {idx} at {theta.tolist()} deg is not "
                                      "on this sweep's grid (expected the same --min/--max/"
                                      "--step)")
-            if redo_bad and s["status"] != "settled":
+            if redo_bad and status != "settled":
                 continue
             if idx in done and done[idx]["status"] == "settled":
                 continue
             done[idx] = s
-    return done
+    return out
+
+
+def completed_states(recordings: Sequence[Any], grid: Grid, *,
+                     redo_bad: bool = False, labels: Sequence[str] | None = None
+                     ) -> dict[int, dict[str, Any]]:
+    """Grid index -> summary of every state done in earlier recordings (:func:`resume_set`
+    without the lists of files)."""
+    return resume_set(recordings, grid, redo_bad=redo_bad, labels=labels).done
 
 
 def _same_grid(a: Any, b: Sequence[Sequence[float]]) -> bool:

@@ -19,6 +19,7 @@ from hsa_cli.errors import (
     SafetyError,
     SerialTimeoutError,
 )
+from hsa_cli.hardware.maestro import DEFAULT_RETRIES
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
@@ -814,7 +815,10 @@ def test_sim_faults_injected_through_the_emulator(tmp_path):
             if attempt == 1 and k == 3:
                 emu.inject_errors(0x0001)  # serial signal error bit
             if attempt == 1 and k == 6:
-                emu.drop_replies(1)  # a reply lost on the wire -> serial timeout
+                # replies lost on the wire: the driver retries a query (1 + DEFAULT_RETRIES
+                # tries, each failure followed by a Get Errors resync that may be lost too)
+                # before a serial timeout reaches the runner, which retries the state
+                emu.drop_replies(3 * (1 + DEFAULT_RETRIES))
             if k == 9:
                 emu.vanish()  # the USB cable is pulled
 

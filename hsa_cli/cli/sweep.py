@@ -10,37 +10,34 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import inspect
 import math
-import signal
-import threading
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
 from hsa_cli.backends import open_rig
 from hsa_cli.cli.common import (
     ConfigOpt,
+    ForceOpt,
     JsonOpt,
     MocapOpt,
     PortOpt,
+    QuietOpt,
     RigFlagOpt,
     TfOpt,
+    VerboseOpt,
     console,
     err_console,
     print_json,
 )
-from hsa_cli.errors import InputError
+from hsa_cli.cli.progress import RunProgress, check_quiet_verbose, hms, progress_for
+from hsa_cli.cli.stopping import StopRequests, exit_for, signal_name
+from hsa_cli.errors import HsaError, InputError
+from hsa_cli.files import check_new_output
 from hsa_cli.model import load_rig
 from hsa_cli.sweep import (
     LOG_FRAMES,
@@ -53,22 +50,23 @@ from hsa_cli.sweep import (
     SweepResult,
     SweepRunner,
     check_grid_safe,
-    completed_states,
     dwell_settings,
     grid_from_range,
     order_indices,
     plan_sweep,
+    resume_set,
     travel_deg,
 )
+
+try:  # the recording layer's own error for a failed write (disk full), where it has one
+    from hsa_cli.recording.errors import RecordingWriteError
+except ImportError:  # pragma: no cover - older recording layer
+    RecordingWriteError = None  # type: ignore[assignment,misc]
 
 MAX_BAD_ROWS = 20
 
 
-def _hms(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "-"
-    s = int(round(seconds))
-    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"
+_hms = hms
 
 
 def _theta_text(theta: Any) -> str:
@@ -154,24 +152,16 @@ def _print_plan(rep: dict[str, Any]) -> None:
     console.print(t)
 
 
-class RichProgress(SweepProgress):
-    """A rich progress bar on stderr: states done, elapsed, ETA, the current state."""
+class SweepBar(SweepProgress):
+    """The runner's hooks drawn as a RunProgress (hsa_cli.cli.progress): states done,
+    elapsed, ETA and the counts; with -v one line per state and per retry. Remembers the
+    state in flight for the messages after the run."""
 
-    def __init__(self, plan: SweepPlan, enabled: bool) -> None:
+    def __init__(self, plan: SweepPlan, progress: RunProgress) -> None:
         self.plan = plan
+        self.progress = progress
         self.counts = {"settled": 0, "timeout": 0, "bad": 0, "retried": 0}
-        self.progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-            TextColumn("{task.fields[status]}"), console=err_console, disable=not enabled)
-        self.task = self.progress.add_task("sweep", total=plan.n_states, status="")
-
-    def __enter__(self) -> RichProgress:
-        self.progress.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.progress.stop()
+        self.current: tuple[int, int, np.ndarray, int] | None = None
 
     def _status(self) -> str:
         c = self.counts
@@ -179,14 +169,24 @@ class RichProgress(SweepProgress):
                 f"bad {c['bad']}")
 
     def state_started(self, k: int, index: int, theta_deg: np.ndarray, attempt: int) -> None:
-        again = f" try {attempt}" if attempt > 1 else ""
-        self.progress.update(self.task, description=f"#{index} {_theta_text(theta_deg)}{again}",
-                             status=self._status())
+        self.current = (k, index, theta_deg, attempt)
+        if attempt > 1:
+            self.progress.detail(f"state {k + 1}/{self.plan.n_states} #{index} "
+                                 f"{_theta_text(theta_deg)} deg: attempt {attempt}")
+        self.progress.update(status=self._status())
 
     def state_done(self, k: int, summary: dict[str, Any]) -> None:
         self.counts[summary["status"]] += 1
         self.counts["retried"] += summary["attempts"] > 1
-        self.progress.update(self.task, advance=1, status=self._status())
+        if self.progress.verbose:
+            tries = f", {summary['attempts']} attempts" if summary["attempts"] > 1 else ""
+            why = f": {summary['reason']}" if summary["status"] != "settled" else ""
+            t0, t1 = summary.get("t_start_s"), summary.get("t_end_s")
+            took = f" in {t1 - t0:.1f} s" if t0 is not None and t1 is not None else ""
+            self.progress.detail(f"state {k + 1}/{self.plan.n_states} #{summary['index']} "
+                                 f"{_theta_text(summary['theta_deg'])} deg: "
+                                 f"{summary['status']}{took}{tries}{why}")
+        self.progress.update(done=k + 1, status=self._status())
 
 
 def result_report(result: SweepResult, plan: SweepPlan, out: Path) -> dict[str, Any]:
@@ -242,31 +242,61 @@ def _print_result(rep: dict[str, Any]) -> None:
         console.print(b)
 
 
-@contextlib.contextmanager
-def _stop_on_signals(runner: SweepRunner):
-    """Ctrl-C and SIGTERM ask the runner to stop at its next safe point (so no recording
-    write is cut in half); a second one, or one during a blocking servo move, interrupts
-    at once. Either way the servos stop per rig.on_interrupt and the file is finished."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+def writer_options(force: bool) -> dict[str, Any]:
+    """``force=`` for RecordingWriter where it takes one (it then refuses an existing file
+    itself, atomically); the command checks with hsa_cli.files.check_new_output first in
+    any case, so the messages are the same either way."""
+    from hsa_cli.recording.mcap_io import RecordingWriter
 
-    def handler(signum: int, frame: Any) -> None:
-        if runner.request_stop():
-            raise KeyboardInterrupt
+    return {"force": force} if "force" in inspect.signature(RecordingWriter).parameters else {}
 
-    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+def is_write_error(exc: BaseException) -> bool:
+    """A failed write of the recording (disk full, I/O error), not a rig fault."""
+    return isinstance(exc, OSError) or (RecordingWriteError is not None
+                                        and isinstance(exc, RecordingWriteError))
+
+
+def with_context(exc: BaseException, context: str) -> HsaError:
+    """``exc`` as a one-line HsaError with the run's ``context`` after its own message
+    (which is kept as it is); the exit code is the original's (an OSError: 1)."""
+    if isinstance(exc, OSError):
+        text = f"cannot write the recording ({exc.strerror or exc})"
+        if exc.filename:
+            text = f"{exc.filename}: {text}"
+        new: HsaError = HsaError(f"{text}; {context}")
+        return new
+    msg = f"{exc}; {context}"
     try:
-        yield
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
+        new = type(exc)(msg)
+    except Exception:  # noqa: BLE001 - a class with another constructor: keep the code
+        new = HsaError(msg)
+        new.exit_code = getattr(exc, "exit_code", 1)  # type: ignore[misc]
+    return new
+
+
+def readable_states(path: Path) -> int | None:
+    """How many sweep states a (possibly cut-off) recording gives back; None if unreadable."""
+    from hsa_cli.recording.mcap_io import read_recording
+
+    try:
+        return len(read_recording(path).sweep_states)
+    except (HsaError, OSError):
+        return None
 
 
 def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
               settings: RunnerSettings, out: Path, resume: list[Path], seed: int | None,
-              show_progress: bool = True, tf: bool = True) -> SweepResult:
-    """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``."""
+              show_progress: bool = True, tf: bool = True, *, verbose: bool = False,
+              force: bool = False, stop: StopRequests | None = None,
+              bar: SweepBar | None = None) -> SweepResult:
+    """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``.
+
+    ``stop``: the command's signal handlers; the first Ctrl-C/SIGTERM/SIGHUP then stops
+    the runner at its next safe point (a second, or one during a blocking move, at once);
+    signals while the file is being finished wait for it. Always: the servos are stopped
+    (rig.on_interrupt) and the file finished before this returns; a failed write or
+    finish is ``result.error``. A run that recorded no state leaves no file."""
     from hsa_cli.recording.mcap_io import RecordingWriter
 
     servos, mocap, clock = handle.servos, handle.mocap, handle.clock
@@ -286,24 +316,48 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
     def pulse_to_theta(pulses_us: np.ndarray) -> np.ndarray:
         return np.where(pulses_us > 0, (pulses_us - zeros) / slopes, np.nan)
 
+    if bar is None:
+        bar = SweepBar(plan, progress_for("sweep", plan.n_states, unit="states",
+                                          quiet=not show_progress, verbose=verbose))
+    writer = None
+    result: SweepResult | None = None
     try:
-        with RecordingWriter(out, rig=rig, metadata=metadata,
-                             simulated=bool(getattr(handle, "simulated", False)),
-                             seed=seed if seed is not None else getattr(handle, "seed", None),
-                             speed_rpm=settings.speed_rpm, clock=clock, tf=tf) as writer, \
-                RichProgress(plan, show_progress) as progress:
+        writer = RecordingWriter(out, rig=rig, metadata=metadata,
+                                 simulated=bool(getattr(handle, "simulated", False)),
+                                 seed=seed if seed is not None else getattr(handle, "seed",
+                                                                            None),
+                                 speed_rpm=settings.speed_rpm, clock=clock, tf=tf,
+                                 **writer_options(force))
+        with bar.progress:
             runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
                                  base_body=rig.base_body, platform_body=rig.platform_body,
-                                 settle=settle, settings=settings, progress=progress,
+                                 settle=settle, settings=settings, progress=bar,
                                  pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
-            with _stop_on_signals(runner):
+            if stop is not None:
+                stop.defer_to(lambda first: not runner.request_stop())
+            try:
                 result = runner.run()
+            finally:
+                if stop is not None:  # finishing the file: a signal now waits for it
+                    stop.defer_to(lambda first: True)
+        try:
+            writer.close()
+        except (HsaError, OSError) as exc:
+            if result.error is None:
+                result.error = exc
     finally:
+        if writer is not None and result is None:  # interrupted at once: still finish it
+            with contextlib.suppress(HsaError, OSError):
+                writer.close()
+        if stop is not None:
+            stop.defer_to(None)
         handle.close()
-    if not result.summaries and not result.complete:
-        # Stopped before any state was done (e.g. the preflight check): the file holds
-        # nothing worth keeping, and leaving it would block the same command next time.
-        out.unlink(missing_ok=True)
+        if writer is not None and (result is None or (not result.summaries
+                                                      and not result.complete)):
+            # Stopped before any state was done (e.g. the preflight check): the file holds
+            # nothing worth keeping, and leaving it would block the same command next time
+            # (and give --resume an empty piece).
+            out.unlink(missing_ok=True)
     return result
 
 
@@ -377,8 +431,9 @@ def register(app: typer.Typer) -> None:
             "(only the per-state summaries hsa fit uses, and servo state: about 1 MB for "
             "2401 states).")] = "all",
         tf: TfOpt = True,
-        force: Annotated[bool, typer.Option(
-            "--force", help="Overwrite --out if it exists.")] = False,
+        force: ForceOpt = False,
+        quiet: QuietOpt = False,
+        verbose: VerboseOpt = False,
         seed: Annotated[int | None, typer.Option(
             "--seed", help="Seed of the simulated rig (noise, per-unit variation).",
             show_default=False)] = None,
@@ -392,6 +447,7 @@ def register(app: typer.Typer) -> None:
         Each state is held until the platform settles; its record window's mean poses go
         into an hsa.SweepState summary, and the frames into the MCAP file (--log-frames).
         """
+        check_quiet_verbose(quiet, verbose)
         rig = load_rig(config)
         grid = grid_from_range(min_deg, max_deg, step_deg)
         check_grid_safe(grid, rig)
@@ -404,8 +460,17 @@ def register(app: typer.Typer) -> None:
         if resume:
             from hsa_cli.recording.mcap_io import read_recording
 
-            completed = completed_states([read_recording(p) for p in resume], grid,
-                                         redo_bad=redo_bad, labels=[str(p) for p in resume])
+            labels = [str(p) for p in resume]
+            pieces = resume_set([read_recording(p) for p in resume], grid,
+                                redo_bad=redo_bad, labels=labels)
+            for label in pieces.empty:
+                err_console.print(f"notice: --resume {label}: no completed state in it (the "
+                                  "sweep stopped before its first state); nothing to resume "
+                                  "from it, ignored: leave it out of hsa fit",
+                                  soft_wrap=True, highlight=False)
+            resume = [p for p, label in zip(resume, labels, strict=True)
+                      if label in pieces.used]
+            completed = pieces.done
         plan = plan_sweep(grid, order, completed)
 
         if dry_run:
@@ -421,33 +486,69 @@ def register(app: typer.Typer) -> None:
         if any(out.resolve() == p.resolve() for p in resume):
             raise InputError(f"--out {out}: is also a --resume recording; expected a new file "
                              "(fit reads the recordings together)")
-        if out.is_dir():
-            raise InputError(f"--out {out}: is a directory, expected an .mcap file path")
-        if out.exists() and not force:
-            raise InputError(f"--out {out}: exists; expected a new file (or --force to "
-                             "overwrite)")
+        check_new_output(out, force=force, label="--out")
         if plan.n_states == 0:
             err_console.print("nothing to do: every state of the grid is already completed "
                               "in the --resume recording(s)")
             return
 
-        handle = open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
-                          sim_config=sim_config)
-        result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
-                           show_progress=not json_out, tf=tf)
+        bar = SweepBar(plan, progress_for("sweep", plan.n_states, unit="states",
+                                          quiet=quiet, verbose=verbose, json_out=json_out))
+        with StopRequests() as stop:
+            try:
+                # a signal while the rig opens raises at once: nothing is recorded yet
+                handle = open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig,
+                                  seed=seed, sim_config=sim_config)
+                result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
+                                   tf=tf, force=force, stop=stop, bar=bar)
+            except KeyboardInterrupt as exc:
+                err_console.print(f"interrupted ({signal_name(stop.signum)}) before the first "
+                                  "state was done; nothing was recorded", soft_wrap=True)
+                exit_for(exc)
         report = result_report(result, plan, out)
         if json_out:
             print_json({"plan": plan_report(plan, speed_rpm, settle), "result": report})
         else:
             _print_result(report)
         if result.error is not None:
-            raise result.error
+            raise with_context(result.error, _stop_context(result, plan, out, bar))
         if result.interrupted:
+            how = signal_name(stop.signum)
             if result.summaries:
-                err_console.print(f"interrupted after {report['done']} of {report['planned']} "
-                                  f"states; every completed state is in {out}. Continue with: "
-                                  f"hsa sweep ... --resume {out} --out NEW.mcap")
+                flight = ""
+                if result.stopped_at is not None:
+                    st = result.stopped_at
+                    flight = (f" (state {st['step'] + 1}, #{st['index']} at "
+                              f"{_theta_text(st['theta_deg'])} deg, was in flight: it runs "
+                              "again on resume)")
+                err_console.print(f"interrupted ({how}) after {report['done']} of "
+                                  f"{report['planned']} states{flight}; every completed state "
+                                  f"is in {out}. Continue with: hsa sweep ... --resume {out} "
+                                  "--out NEW.mcap", soft_wrap=True, highlight=False)
             else:
-                err_console.print("interrupted before the first state was done; nothing was "
-                                  "recorded")
-            raise typer.Exit(130)
+                err_console.print(f"interrupted ({how}) before the first state was done; "
+                                  "nothing was recorded", soft_wrap=True)
+            exit_for(stop.exception())
+        if stop.requested:  # a signal while the finished run's file was being closed
+            exit_for(stop.exception())
+
+
+def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, bar: SweepBar) -> str:
+    """Where a sweep that ended on an error stopped, and what its file keeps (one line)."""
+    done = len(result.summaries)
+    if result.stopped_at is not None:
+        st = result.stopped_at
+        where = (f"sweep stopped at state {st['step'] + 1} of {plan.n_states} (#{st['index']} "
+                 f"at {_theta_text(st['theta_deg'])} deg)")
+    else:
+        where = f"sweep stopped after state {done} of {plan.n_states}"
+    if not out.exists():
+        return f"{where}; the servos were stopped; nothing was recorded"
+    kept = done
+    if is_write_error(result.error):
+        got = readable_states(out)
+        kept_text = (f"{got} of the {done} completed states are readable in {out}"
+                     if got is not None else f"{out} could not be read back")
+    else:
+        kept_text = f"the {kept} completed states are in {out}"
+    return f"{where}; the servos were stopped; {kept_text}; resume with --resume {out}"

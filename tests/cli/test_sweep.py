@@ -287,8 +287,11 @@ def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fas
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, err.decode()
+    # the shell convention for a stop by SIGTERM (128 + 15), as every command exits
+    assert proc.returncode == 128 + signal.SIGTERM, err.decode()
     assert b"--resume" in err and read_recording(a).recovered is None
+    assert b"interrupted (SIGTERM) after" in err and b"stopped by SIGTERM" in err
+    assert b"Traceback" not in err
     first = _states(a)
     assert 3 <= len(first) < 256
     # 2. resume, then kill -9 part-way: the file is cut off, completed states survive
