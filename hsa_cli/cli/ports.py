@@ -10,6 +10,10 @@ to tell them apart, first match wins:
    the lower-numbered interface of the two is the Command Port;
 3. otherwise, of the ports of one Maestro (same USB serial number), the lower-numbered
    device (``/dev/ttyACM0`` before ``/dev/ttyACM1``) is the Command Port.
+
+It also says whether the rig file sends the Maestro's serial CRC and what that means (the
+decision is in docs/maestro.md, "Serial CRC": off by default, as the Maestro ships and as
+USB itself checks every packet; on for a TTL serial link).
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from typing import Any
 import typer
 from serial.tools import list_ports as _list_ports
 
-from hsa_cli.cli.common import JsonOpt, console, print_json
+from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
 
 POLOLU_VID = 0x1FFB
 MAESTRO_MODELS = {
@@ -96,16 +100,40 @@ def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
     return sorted(rows, key=lambda r: _device_key(r["device"]))
 
 
-def ports(json_out: JsonOpt = False) -> None:
-    """List serial ports; mark Pololu Maestros (USB vendor 0x1FFB) and their Command Port."""
+CRC_ON_NOTE = ("each command carries a CRC-7 byte; a corrupted command is dropped and "
+               "flagged (serial CRC error) instead of obeyed. The Maestro's Enable CRC "
+               "(Maestro Control Center, Serial Settings) must be on too")
+CRC_OFF_NOTE = ("fine on the USB Command Port (USB checks and resends every packet). On a TTL "
+                "serial link one wrong bit can change a command's target or channel "
+                "unnoticed: enable CRC there (Maestro Control Center: Enable CRC, and "
+                "[maestro] crc = true); see docs/maestro.md")
+
+
+def crc_advice(crc: bool) -> str:
+    """One line on the rig's serial CRC setting and what it means."""
+    return CRC_ON_NOTE if crc else CRC_OFF_NOTE
+
+
+def ports(config: ConfigOpt = None, json_out: JsonOpt = False) -> None:
+    """List serial ports; mark Pololu Maestros (USB vendor 0x1FFB) and their Command Port.
+
+    Also says whether the rig file sends the Maestro's serial CRC ([maestro] crc)."""
+    from hsa_cli.model import load_rig
+
+    rig = load_rig(config)
     rows = describe_ports(list_ports())
     if json_out:
         print_json({"ports": rows,
-                    "command_ports": [r["device"] for r in rows if r["role"] == "command"]})
+                    "command_ports": [r["device"] for r in rows if r["role"] == "command"],
+                    "maestro_crc": rig.maestro_crc, "rig": rig.source,
+                    "crc_note": crc_advice(rig.maestro_crc)})
         return
+    crc_line = (f"Serial CRC: {'on' if rig.maestro_crc else 'off'} ([maestro] crc in "
+                f"{rig.source}): {crc_advice(rig.maestro_crc)}")
     if not rows:
         console.print("No serial ports found. Is the Maestro plugged in (USB) and powered? "
                       "Use --port sim for the simulated rig.")
+        console.print(crc_line, highlight=False, markup=False)
         return
     from rich.table import Table
 
@@ -126,6 +154,7 @@ def ports(json_out: JsonOpt = False) -> None:
     else:
         console.print("No Pololu Maestro found (USB vendor 0x1FFB). Check the cable, or "
                       "use --port sim for the simulated rig.")
+    console.print(crc_line, highlight=False, markup=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -100,3 +100,18 @@ def test_cli_no_ports_and_no_maestro(monkeypatch):
     monkeypatch.setattr(ports_mod, "list_ports", lambda: [LINUX_MAESTRO[2]])
     result = runner.invoke(app, ["ports"])
     assert result.exit_code == 0 and "No Pololu Maestro found" in result.output
+
+
+def test_cli_says_the_crc_setting_and_what_it_means(monkeypatch, tmp_path):
+    from hsa_cli.model import builtin_text
+
+    monkeypatch.setattr(ports_mod, "list_ports", lambda: LINUX_MAESTRO)
+    result = runner.invoke(app, ["ports"])
+    text = " ".join(result.output.split())
+    assert "Serial CRC: off" in text and "one wrong bit" in text and "crc = true" in text
+    data = json.loads(runner.invoke(app, ["ports", "--json"]).output)
+    assert data["maestro_crc"] is False and "USB" in data["crc_note"]
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text(builtin_text("rig.toml").replace("crc = false", "crc = true"))
+    result = runner.invoke(app, ["ports", "--config", str(cfg)])
+    assert "Serial CRC: on" in " ".join(result.output.split())

@@ -262,3 +262,67 @@ def test_garbage_never_crashes_and_parser_resynchronises(noise, crc):
     assert emu.target_us(5) == 1234.5
     emu.process(m.get_errors_frame(crc=crc))  # clear whatever the noise caused
     assert emu.process(m.get_position_frame(5, crc=crc)) == bytes((0x4A, 0x13))  # 4938 q-us
+
+
+# -- the fault classes (docs/maestro.md, "Fault injection") ---------------------------------
+
+
+def test_pulse_log_records_every_target_received(clock):
+    emu = MaestroEmulator(clock, home_us=1500.0)
+    emu.process(m.set_target_frame(1, 2500.0))  # logged as asked (the output is clamped)
+    emu.process(m.set_multiple_targets_frame(2, [1400.0, 0.0]))
+    emu.process(m.go_home_frame())  # home is not a target from the host: not logged
+    assert [(t.channel, t.pulse_us) for t in emu.pulse_log] == [(1, 2500.0), (2, 1400.0),
+                                                                (3, 0.0)]
+    assert emu.target_us(1) == 1500.0  # (gone home)
+
+
+def test_each_fault_kind_once(clock):
+    emu = MaestroEmulator(clock)
+    emu.process(m.set_target_frame(0, 1500))
+    get = m.get_position_frame(0)
+    emu.inject("bit_flip", bit=9)
+    assert emu.process(get) == h("70 15")
+    emu.inject("drop_reply")
+    assert emu.process(get) == b""
+    emu.inject("timeout")
+    assert emu.process(get) == h("70")
+    emu.inject("delay_reply")
+    assert emu.process(get) == b""
+    assert emu.process(get) == h("70 17 70 17")  # the late one first
+    emu.inject("garbled_byte", mask=0x01)
+    assert emu.process(get) == b""  # 0x91: unknown command, then a stray data byte
+    assert errors(emu) == m.ERR_SERIAL_PROTOCOL
+    emu.inject("vanish")
+    assert emu.process(get) == b""
+    with pytest.raises(serial.SerialException):
+        emu.process(get)
+    assert [f.kind for f in emu.fault_log] == ["bit_flip", "drop_reply", "timeout",
+                                               "delay_reply", "garbled_byte", "vanish"]
+    assert "70 17 -> 70 15" in emu.fault_log[0].detail
+
+
+def test_seeded_fault_rates_repeat_exactly():
+    def run(seed):
+        emu = MaestroEmulator(FastClock())
+        emu.process(m.set_target_frame(0, 1500))
+        emu.set_fault_rates({"bit_flip": 0.1, "drop_reply": 0.1, "garbled_byte": 0.01},
+                            seed=seed)
+        replies = [emu.process(m.get_position_frame(0)) for _ in range(300)]
+        return replies, [(f.kind, f.detail) for f in emu.fault_log]
+
+    a, b, c = run(7), run(7), run(8)
+    assert a == b and a != c
+    counts = {k: sum(1 for kind, _ in a[1] if kind == k) for k in ("bit_flip", "drop_reply")}
+    assert 10 < counts["bit_flip"] < 60 and 10 < counts["drop_reply"] < 60
+
+
+def test_fault_api_refuses_unknown_kinds_and_rates(clock):
+    emu = MaestroEmulator(clock)
+    with pytest.raises(ValueError, match="expected one of garbled_byte"):
+        emu.inject("cosmic_ray")
+    with pytest.raises(ValueError, match="probability"):
+        emu.set_fault_rates({"bit_flip": 2.0})
+    emu.set_fault_rates({"drop_reply": 1.0})
+    emu.clear_faults()
+    assert emu.process(m.get_errors_frame()) == h("00 00")
