@@ -553,14 +553,22 @@ def test_cv_last_line_names_the_structure_written_and_the_recommendation(tmp_pat
 
 
 def test_real_sweep_cut_short_and_resumed(tmp_path):
-    """hsa sweep on the simulated rig, its file cut in half (a crash), resumed into a
-    second file: the cut file alone is n of 81, the two together cover the plan."""
+    """hsa sweep on the simulated rig, then a copy of its file that keeps only the first 30
+    states and the sweep's own metadata (an interrupted sweep), resumed into a second file:
+    the cut file alone is n of 81, the two together cover the plan."""
+    from hsa_cli.recording import read_recording
+
     a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--out", a, "--json")
     assert r.exit_code == 0, r.output
+    full = read_recording(a)
+    assert full.metadata["sweep_states_planned"] == "81"
     cut = tmp_path / "cut.mcap"
-    data = a.read_bytes()
-    cut.write_bytes(data[: len(data) // 2])
+    with RecordingWriter(cut, rig=load_rig(), command="cut", simulated=True,
+                         metadata={k: v for k, v in full.metadata.items()
+                                   if k.startswith("sweep_")}) as w:
+        for st in full.sweep_states[:30]:
+            w.write_sweep_state(st)
     r = run("fit", cut, "--json")
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
