@@ -3,7 +3,9 @@
 Topics with message counts and rates, duration, gaps (an interval over 3x the topic's
 median interval) and mocap dropouts (missing Motive frame numbers, untracked samples),
 the metadata records and attachments, sweep states (settled / retried / bad / timeout),
-and whether the file was finished or recovered from a crash.
+whether the file was finished or recovered from a crash, and its data-section CRC.
+Topics whose messages are not JSON (protobuf, ROS 2 CDR, ...) are listed as foreign and
+not decoded: no body or sweep figures are made up from them.
 """
 
 from __future__ import annotations
@@ -41,12 +43,19 @@ def topic_stats(time_s: np.ndarray) -> dict[str, Any]:
 
 def recording_info(rec: Any) -> dict[str, Any]:
     """Everything ``hsa info`` shows, as one JSON-ready dict."""
+    from hsa_cli.recording.mcap_io import SWEEP_STATE_TOPIC, pose_topic, tracking_topic
+
     t0, t1 = rec.time_range_s
     topics = []
     for ti in rec.topics():
-        topics.append({"topic": ti.topic, "schema": ti.schema_name, **topic_stats(ti.time_s)})
+        topics.append({"topic": ti.topic, "schema": ti.schema_name,
+                       "encoding": ti.message_encoding, "foreign": ti.foreign,
+                       **topic_stats(ti.time_s)})
+    foreign = rec.foreign_topics()
     bodies = []
     for name in rec.bodies():
+        if pose_topic(name) in foreign or tracking_topic(name) in foreign:
+            continue  # listed with the topics; its samples are not hsa's to count
         p = rec.pose(name)
         fn = p.frame_number[p.frame_number >= 0]
         d = np.diff(fn) if fn.size > 1 else np.zeros(0, np.int64)
@@ -59,7 +68,7 @@ def recording_info(rec: Any) -> dict[str, Any]:
             "mean_error_mm": float(np.nanmean(p.mean_error_m) * 1000)
             if len(p) and np.any(np.isfinite(p.mean_error_m)) else math.nan,
         })
-    states = rec.sweep_states
+    states = rec.sweep_states if SWEEP_STATE_TOPIC not in foreign else []
     sweep = None
     if states:
         status = [s.get("status") for s in states]
@@ -73,6 +82,7 @@ def recording_info(rec: Any) -> dict[str, Any]:
         "size_bytes": Path(rec.path).stat().st_size,
         "recording_format": rec.metadata.get("recording_format"),
         "finished": r is None,
+        "data_crc": getattr(rec, "data_crc", "absent"),
         "recovered": None if r is None else {
             "bytes_total": r.bytes_total, "bytes_used": r.bytes_used, "chunks": r.chunks,
             "chunks_skipped": r.chunks_skipped, "messages": r.messages,
@@ -99,7 +109,9 @@ def _render(info: dict[str, Any]) -> None:
            f"{info['recording_format'] or 'not hsa'})"
     console.print(head)
     if info["finished"]:
-        console.print("finished file (footer present)")
+        crc = {"ok": "data-section CRC ok", "absent": "no data-section CRC"}.get(
+            info["data_crc"], "")
+        console.print(f"finished file (footer present; {crc})")
     else:
         r = info["recovered"]
         console.print(f"[yellow]not finished[/]: {r['reason']}; recovered {r['messages']} "
@@ -119,9 +131,14 @@ def _render(info: dict[str, Any]) -> None:
         t.add_column(c, justify="right", no_wrap=True)
     for x in info["topics"]:
         gaps = str(x["gaps"]) + (f" ({x['gap_s']:.2f} s)" if x["gaps"] else "")
-        t.add_row(x["topic"], x["schema"], str(x["count"]), _f(x["rate_hz"], ".1f"),
+        schema = x["schema"] + (f" [{x['encoding'] or 'no encoding'}]" if x["foreign"] else "")
+        t.add_row(x["topic"], schema, str(x["count"]), _f(x["rate_hz"], ".1f"),
                   _f(x["max_dt_s"], ".4f"), gaps)
     console.print(t)
+    foreign = [x for x in info["topics"] if x["foreign"]]
+    if foreign:
+        console.print("foreign topics (not JSON; listed, not decoded): " + ", ".join(
+            f"{x['topic']} ({x['encoding'] or 'no encoding'})" for x in foreign))
     if info["bodies"]:
         b = Table(title="rigid bodies")
         for c in ("body", "samples", "frames missing", "dropouts", "untracked", "tracked %",

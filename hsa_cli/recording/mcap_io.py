@@ -14,6 +14,8 @@ itself, decompresses each chunk once, and decodes every topic's message bodies i
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import math
 import os
@@ -30,7 +32,7 @@ from datetime import UTC, datetime
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import zstandard
@@ -38,8 +40,11 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from hsa_cli import __version__
 from hsa_cli.errors import RecordingError
+from hsa_cli.files import atomic_write, discard_stream, open_new_stream
 from hsa_cli.jsonable import jsonable
 from hsa_cli.mocap import MocapFrame
+from hsa_cli.recording.errors import RecordingWriteError
+from hsa_cli.recording.inputs import open_input
 from hsa_cli.recording.jsoncheck import compile_schema
 from hsa_cli.sim.clock import Clock, RealClock
 
@@ -50,6 +55,7 @@ SERVO_STATE_TOPIC = "/servo/state"
 SERVO_TARGETS_TOPIC = "/servo/targets"
 SWEEP_STATE_TOPIC = "/sweep/state"
 META_NAME = "hsa"  # the metadata record that says what made the file
+JSON_ENCODING = "json"  # the only message encoding hsa decodes
 MAGIC = b"\x89MCAP0\r\n"
 
 SCHEMA_NAMES = ("foxglove.PoseInFrame", "foxglove.FrameTransforms", "hsa.Tracking",
@@ -154,11 +160,88 @@ class _BlockIndex:
                                  len(self.data)) + self.data)
 
 
+_os_write = os.write
+
+
+class _Sink:
+    """The file the mcap Writer writes into. Every write goes straight to the OS
+    (``os.write``, no Python-side buffer; the mcap Writer already hands over whole records,
+    a chunk at a time), so the bytes on disk are always an exact prefix of whole writes.
+
+    A write that fails (disk full, I/O error, file size limit) is undone with ftruncate,
+    leaving the file ending at the last complete record, and turns into a one-line
+    ``RecordingWriteError`` (exit 1). The sink then refuses every further write: the mcap
+    Writer's own state no longer matches the file, so the file is left as a truncated
+    recording, which the reader and ``hsa recover`` read up to that point.
+    """
+
+    def __init__(self, fh: IO[bytes], path: Path, keeps_prefix: bool = True) -> None:
+        fh.flush()
+        self._keeps_prefix = keeps_prefix  # False: the caller removes the file on failure
+        self._fd = fh.fileno()
+        self._pos = fh.tell()
+        self._path = path
+        self.failed: str | None = None  # the error message once a write has failed
+        self.reason = ""  # the OS's words for it
+        self.raised = False  # whether a caller has been told (the flush thread does not count)
+        self.write_fn = _os_write  # tests replace it to simulate a full disk
+
+    def error(self) -> RecordingWriteError:
+        self.raised = True
+        return RecordingWriteError(self.failed or f"{self._path}: cannot write the recording")
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        if self.failed is not None:
+            raise self.error()
+        view = memoryview(data).cast("B")
+        start, done, size = self._pos, 0, len(view)
+        try:
+            while done < size:
+                done += self.write_fn(self._fd, view[done:])
+        except OSError as exc:
+            self._fail(start, exc)
+            raise self.error() from None
+        self._pos = start + size
+        return size
+
+    def _fail(self, good: int, exc: OSError) -> None:
+        with contextlib.suppress(OSError):
+            os.ftruncate(self._fd, good)
+        self._pos = good
+        self.reason = exc.strerror or str(exc)
+        self.failed = f"{self._path}: cannot write the recording ({self.reason})"
+        if self._keeps_prefix:
+            self.failed += (f"; the file keeps its first {good} bytes (every chunk written "
+                            "before: it reads as it is, `hsa recover` finishes it)")
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        """Nothing to do: every write already went to the OS."""
+
+    def fsync(self) -> None:
+        try:
+            os.fsync(self._fd)
+        except OSError as exc:
+            if exc.errno == errno.EINVAL:  # not a file that can be synced (a pipe, a tty)
+                return
+            if self.failed is None:
+                self._fail(self._pos, exc)
+            raise self.error() from None
+
+
 class RecordingWriter:
     """Write one recording; a context manager (the file is finished on exit, even on error).
 
     path: output .mcap, written in place so a crash leaves a readable prefix (every chunk
-      up to the last flush). rig: a ``Rig`` whose TOML text is attached and whose source
+      up to the last flush). An existing file is refused unless ``force``; the folder must
+      exist (the rules of ``hsa_cli.files``: one-line InputErrors naming ``label``, default
+      ``recording``); a writer that cannot start leaves no file behind.
+      stream: write into this open binary file instead (the caller created it and removes
+      it on failure, e.g. ``hsa_cli.files.atomic_write``'s temp file; ``path`` then only
+      names it in messages).
+    rig: a ``Rig`` whose TOML text is attached and whose source
       goes into the metadata. command: the command line (default: ``sys.argv``).
     metadata: extra key/values (stored in the ``hsa`` metadata record, values as strings;
       dicts and lists JSON-encoded). clock: timestamps nothing itself (it dates the rig
@@ -169,6 +252,12 @@ class RecordingWriter:
     tf: also write every frame's transforms on /tf (Foxglove's named frames). False leaves
       the pose topics alone (they show in Foxglove's 3D panel as they are) and makes the
       file about a fifth smaller; the metadata says ``tf = false``.
+
+    A write the OS refuses (disk full, I/O error) raises ``RecordingWriteError`` (exit 1)
+    from the call that wrote, or from the next call when the background flush hit it; the
+    file then ends at its last complete record, every later write raises the same error,
+    and ``close()`` (the ``with`` exit) just closes the file: it reads as a recording cut
+    off there (``hsa recover`` finishes it).
     """
 
     def __init__(
@@ -187,6 +276,9 @@ class RecordingWriter:
         chunk_bytes: int = 1 << 20,
         background_flush: bool = True,
         tf: bool = True,
+        force: bool = False,
+        stream: IO[bytes] | None = None,
+        label: str | None = None,
     ) -> None:
         self.path = Path(path)
         self._clock: Clock = clock or RealClock()
@@ -194,16 +286,44 @@ class RecordingWriter:
         self._chunk_bytes = int(chunk_bytes)
         self._lock = threading.RLock()
         self._closed = False
+        self._thread: threading.Thread | None = None
+        self._own = stream is None
+        # refuses an existing file without force, a missing folder, a non-regular file
+        self._file = stream if stream is not None else open_new_stream(
+            self.path, force=force, label=label or "recording")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot write the recording "
-                                 f"({exc.strerror or exc})") from None
+            self._sink = _Sink(self._file, self.path, keeps_prefix=self._own)
+            self._start(rig, command, metadata, simulated, seed, speed_rpm, source, tf)
+        except RecordingWriteError:
+            if self._own:
+                discard_stream(self._file, self.path)
+            raise RecordingWriteError(f"{self.path}: cannot start the recording "
+                                      f"({self._sink.reason})") from None
+        except OSError as exc:  # e.g. fileno()/tell() of an odd stream
+            if self._own:
+                discard_stream(self._file, self.path)
+            raise RecordingWriteError(f"{self.path}: cannot start the recording "
+                                      f"({exc.strerror or exc})") from None
+        except BaseException:
+            if self._own:
+                discard_stream(self._file, self.path)
+            raise
+        self._stop = threading.Event()
+        if background_flush:
+            self._thread = threading.Thread(target=self._flush_loop, name="mcap-flush",
+                                            daemon=True)
+            self._thread.start()
+
+    def _start(self, rig: Any, command: str | None, metadata: dict[str, Any] | None,
+               simulated: bool, seed: int | None, speed_rpm: float | None,
+               source: str | None, tf: bool) -> None:
+        """The mcap Writer on the sink, header, metadata and rig attachment, on disk."""
         # Chunks are closed only by this class (size or time, always between message
-        # groups), so the library's own size trigger is disabled.
-        self._mcap = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD,
-                            index_types=IndexType.ALL)
+        # groups), so the library's own size trigger is disabled. The data-section CRC
+        # (DataEnd record) covers every byte before the summary; chunk CRCs their content.
+        self._mcap = Writer(self._sink, chunk_size=1 << 62, compression=CompressionType.ZSTD,
+                            index_types=IndexType.ALL, enable_crcs=True,
+                            enable_data_crcs=True)
         self._mcap.start(profile="", library=f"hsa/{__version__}")
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
@@ -250,20 +370,19 @@ class RecordingWriter:
             now_ns = _time_ns(self._clock.now())
             self._mcap.add_attachment(now_ns, now_ns, "rig.toml", "application/toml",
                                       rig_text.encode("utf-8"))
-        self._file.flush()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        if background_flush:
-            self._thread = threading.Thread(target=self._flush_loop, name="mcap-flush",
-                                            daemon=True)
-            self._thread.start()
 
     # -- context manager -----------------------------------------------------------------
     def __enter__(self) -> RecordingWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc_type is None:
+            self.close()
+            return
+        # an error is on its way out already: a failure to finish must not replace it (the
+        # file then reads as cut off at its last complete record)
+        with contextlib.suppress(RecordingWriteError):
+            self.close()
 
     # -- channels ------------------------------------------------------------------------
     def _channel(self, topic: str, schema_name: str) -> int:
@@ -274,7 +393,7 @@ class RecordingWriter:
                 sid = self._mcap.register_schema(schema_name, "jsonschema",
                                                  schema_text(schema_name).encode("utf-8"))
                 self._schema_ids[schema_name] = sid
-            cid = self._mcap.register_channel(topic, "json", sid)
+            cid = self._mcap.register_channel(topic, JSON_ENCODING, sid)
             self._channel_ids[topic] = cid
             self._seq[cid] = 0
         return cid
@@ -355,15 +474,26 @@ class RecordingWriter:
         period = max(0.02, self._flush_interval_s / 4)
         while not self._stop.wait(period):
             with self._lock:
-                if self._closed:
+                if self._closed or self._sink.failed is not None:
                     return
                 if self._parts and (
                         time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
-                    self._flush_locked()
+                    try:
+                        self._flush_locked()
+                    except RecordingWriteError:
+                        self._sink.raised = False  # nobody heard it: the next call raises it
+                        return
 
     def _check_open(self) -> None:
+        if self._sink.failed is not None:
+            raise self._sink.error()
         if self._closed:
             raise RecordingError(f"{self.path}: recording already closed")
+
+    @property
+    def failed(self) -> bool:
+        """Whether a write failed (the file ends at the last complete record)."""
+        return self._sink.failed is not None
 
     def _body_enc(self, name: str) -> tuple[Any, ...]:
         """First sample of body ``name``: its channels and %-templates of its messages, the
@@ -397,7 +527,7 @@ class RecordingWriter:
         # goes in a simulated sweep): finished MCAP message records are appended to
         # self._parts, their (channel, log_time, offset) to self._meta; see _dump.
         with self._lock:
-            if self._closed:
+            if self._closed or self._sink.failed is not None:
                 self._check_open()
             t = float(frame.host_time_s)
             if not (t >= 0 and t < _T_MAX):
@@ -532,23 +662,33 @@ class RecordingWriter:
         """Close the open chunk now and hand it to the OS (survives a kill -9)."""
         with self._lock:
             if not self._closed:
+                self._check_open()
                 self._flush_locked()
-                self._file.flush()
 
     def close(self) -> None:
-        """Finish the file (summary, indexes, footer). Idempotent."""
+        """Finish the file (summary, indexes, footer) and fsync it. Idempotent.
+
+        After a failed write nothing more is written: the file is closed as it is (ending
+        at its last complete record), and the error is raised here only if no earlier call
+        raised it (the background flush hit it). A failure while finishing raises
+        ``RecordingWriteError``, leaving the file cut at its last complete record.
+        """
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             self._stop.set()
             try:
-                self._dump()
-                self._mcap.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
+                if self._sink.failed is None:
+                    self._dump()
+                    self._mcap.finish()
+                    self._sink.fsync()
+                elif not self._sink.raised:
+                    raise self._sink.error()
             finally:
-                self._file.close()
+                if self._own:
+                    with contextlib.suppress(OSError):
+                        self._file.close()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
 
@@ -651,6 +791,11 @@ class TopicInfo:
     count: int
     time_s: np.ndarray  # (count,) log times, epoch s, sorted
 
+    @property
+    def foreign(self) -> bool:
+        """Messages not in JSON (protobuf, ROS 2 CDR, ...): listed, never decoded."""
+        return self.message_encoding != JSON_ENCODING
+
 
 class _Channel:
     """Messages of one channel, kept as spans of the decompressed chunks they live in.
@@ -660,10 +805,13 @@ class _Channel:
     lets ``joined`` build a newline-separated copy of all bodies without a Python loop.
     """
 
-    def __init__(self, topic: str, schema_name: str, encoding: str) -> None:
+    def __init__(self, topic: str, schema_name: str, encoding: str, schema_encoding: str = "",
+                 schema_data: bytes = b"") -> None:
         self.topic = topic
         self.schema_name = schema_name
-        self.encoding = encoding
+        self.encoding = encoding  # the message encoding; hsa decodes only "json"
+        self.schema_encoding = schema_encoding
+        self.schema_data = schema_data  # the schema text embedded in the file
         self.segs: list[tuple[bytes, np.ndarray, np.ndarray, np.ndarray]] = []
         self.count = 0
 
@@ -1057,6 +1205,9 @@ class Recording:
         self.attachments = attachments
         self.header_library = header_library
         self.recovered = recovered
+        # the DataEnd record's CRC of the data section: "ok", "mismatch" (then also in
+        # ``recovered``) or "absent" (not written, or the file was cut before it)
+        self.data_crc = "absent"
         # decoded topics, kept: each is decoded at most once per Recording
         self._pose_cache: dict[str, PoseArrays] = {}
         self._posq_cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -1075,7 +1226,8 @@ class Recording:
         buf = b"".join(b"\n" + datas[i] for i in order)
         lens = np.array([len(datas[i]) + 1 for i in order], np.int64)
         end = np.cumsum(lens)
-        out = _Channel(ch.topic, ch.schema_name, ch.encoding)
+        out = _Channel(ch.topic, ch.schema_name, ch.encoding, ch.schema_encoding,
+                       ch.schema_data)
         out.add(buf, end - lens + 1, end, t[order])
         return out
 
@@ -1096,6 +1248,27 @@ class Recording:
     def has_topic(self, topic: str) -> bool:
         return topic in self._by_topic
 
+    def schema_of(self, topic: str) -> tuple[str, str, bytes]:
+        """(name, encoding, text) of the schema the file itself embeds for ``topic``."""
+        ch = self._by_topic[topic]
+        return ch.schema_name, ch.schema_encoding, ch.schema_data
+
+    def foreign_topics(self) -> dict[str, str]:
+        """Topics whose messages are not JSON (topic -> message encoding): hsa lists them
+        but decodes none (asking for one is a RecordingError)."""
+        return {t: ch.encoding for t, ch in sorted(self._by_topic.items())
+                if ch.encoding != JSON_ENCODING}
+
+    def _json_channel(self, topic: str) -> _Channel | None:
+        """The channel of ``topic`` (None if absent); a one-line RecordingError when its
+        messages are not JSON."""
+        ch = self._by_topic.get(topic)
+        if ch is not None and ch.encoding != JSON_ENCODING:
+            enc = f"{ch.encoding}-encoded" if ch.encoding else "of no declared encoding"
+            raise RecordingError(f"{self.path}: topic {topic} is {enc}; hsa reads JSON "
+                                 "channels")
+        return ch
+
     def raw_messages(self, topic: str) -> tuple[np.ndarray, list[bytes]]:
         """(log_time_ns (n,) int64, message bodies) of a topic, oldest first."""
         ch = self._by_topic.get(topic)
@@ -1104,7 +1277,9 @@ class Recording:
         return ch.times_ns(), ch.datas()
 
     def messages(self, topic: str) -> list[Any]:
-        """Every message of ``topic`` as decoded JSON, oldest first."""
+        """Every message of ``topic`` as decoded JSON, oldest first (RecordingError for a
+        topic that is not JSON-encoded)."""
+        self._json_channel(topic)
         return _bulk_json(self.raw_messages(topic)[1])
 
     def times_s(self, topic: str) -> np.ndarray:
@@ -1136,7 +1311,7 @@ class Recording:
         return out
 
     def _pose_channel(self, name: str) -> _Channel:
-        ch = self._by_topic.get(pose_topic(name))
+        ch = self._json_channel(pose_topic(name))
         if ch is None:
             if not self.bodies():
                 raise RecordingError(
@@ -1155,7 +1330,7 @@ class Recording:
             return self._pose_cache[name]
         ch = self._pose_channel(name)
         t_ns = ch.times_ns()
-        tch = self._by_topic.get(tracking_topic(name))
+        tch = self._json_channel(tracking_topic(name))
         tracking = None
         if tch is not None and tch.count:
             # the tracking decode on a second thread: numpy's loops release the GIL
@@ -1194,7 +1369,7 @@ class Recording:
         return out
 
     def _decode_servo(self, topic: str, targets: bool) -> ServoArrays:
-        ch = self._by_topic.get(topic)
+        ch = self._json_channel(topic)
         if ch is None or not ch.count:
             return ServoArrays.empty()
         n = ch.count
@@ -1314,7 +1489,7 @@ def _gather(arr: np.ndarray, offs: np.ndarray, dtype: str) -> np.ndarray:
 
 class _State:
     def __init__(self) -> None:
-        self.schemas: dict[int, str] = {}
+        self.schemas: dict[int, tuple[str, str, bytes]] = {}  # id -> name, encoding, text
         self.channels: dict[int, _Channel] = {}
         self.metadata: dict[str, dict[str, str]] = {}
         self.attachments: dict[str, bytes] = {}
@@ -1325,15 +1500,22 @@ class _State:
 
     def schema(self, buf: bytes, off: int, end: int) -> None:
         (sid,) = _U16.unpack_from(buf, off)
-        name, _ = _str(buf, off + 2, end)
-        self.schemas[sid] = name
+        name, o = _str(buf, off + 2, end)
+        enc, o = _str(buf, o, end)
+        if o + 4 > end:
+            raise _Bad("schema data length past record end")
+        (n,) = _U32.unpack_from(buf, o)
+        if o + 4 + n > end:
+            raise _Bad("schema data past record end")
+        self.schemas[sid] = (name, enc, bytes(buf[o + 4:o + 4 + n]))
 
     def channel(self, buf: bytes, off: int, end: int) -> None:
         cid, sid = struct.unpack_from("<HH", buf, off)
         topic, o = _str(buf, off + 4, end)
         enc, o = _str(buf, o, end)
         if cid not in self.channels:
-            self.channels[cid] = _Channel(topic, self.schemas.get(sid, ""), enc)
+            name, schema_enc, text = self.schemas.get(sid, ("", "", b""))
+            self.channels[cid] = _Channel(topic, name, enc, schema_enc, text)
 
     def records(self, buf: bytes, start: int, stop: int) -> None:
         """Schema/channel/message records of ``buf[start:stop]`` (a decompressed chunk, or
@@ -1429,6 +1611,30 @@ class _State:
         self.messages += int(o.shape[0])
         self.last_ns = max(self.last_ns, int(log_ns.max()))
 
+# Bounds on what a chunk may claim. A zstd chunk of this writer inflates ~12x; a chunk
+# claiming more than _MAX_RATIO times its compressed size (plus a little, for tiny chunks),
+# or chunks claiming in total more than _MAX_RATIO times the file, are refused before
+# anything is allocated: a 33 KB file can otherwise declare (and zstd deliver) 1 GiB.
+_MAX_RATIO = 1000
+_RATIO_SLACK = 1 << 16
+_TOTAL_SLACK = 64 << 20
+# A record cut off by the end of the file is a crash (the last chunk being written) as long
+# as the part missing is no more than this, or the file's own size: beyond, it is corrupt.
+_MAX_CUT_BYTES = 64 << 20
+
+
+def _chunk_sizes(buf: bytes, off: int, end: int) -> tuple[int, int]:
+    """(uncompressed size it claims, compressed bytes it holds) of the chunk record whose
+    body spans buf[off:end]."""
+    if off + 28 > end:
+        raise _Bad("chunk header past record end")
+    usize = _U64.unpack_from(buf, off + 16)[0]
+    _comp, o = _str(buf, off + 28, end)
+    if o + 8 > end:
+        raise _Bad("chunk records length past record end")
+    return usize, min(_U64.unpack_from(buf, o)[0], end - o - 8)
+
+
 def _decompress_chunk(buf: bytes, off: int, end: int) -> bytes:
     _start, _end, usize, crc = _CHUNK.unpack_from(buf, off)
     comp, o = _str(buf, off + 28, end)
@@ -1461,14 +1667,11 @@ def read_recording(path: str | Path) -> Recording:
     chunks that were skipped).
     """
     p = Path(path)
-    if p.is_dir():
-        raise RecordingError(f"{p}: is a directory (expected an .mcap recording)")
-    try:
-        buf = p.read_bytes()
-    except FileNotFoundError:
-        raise RecordingError(f"{p}: no such file (expected an .mcap recording)") from None
-    except OSError as exc:
-        raise RecordingError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    with open_input(p, "an .mcap recording") as fh:  # a FIFO or device fails here, at once
+        try:
+            buf = fh.read()
+        except OSError as exc:
+            raise RecordingError(f"{p}: cannot read ({exc.strerror or exc})") from None
     if len(buf) < 8 or buf[:8] != MAGIC:
         raise RecordingError(f"{p}: not an MCAP file (bad magic; expected an .mcap recording "
                              "written by hsa log, sweep or play)")
@@ -1480,6 +1683,8 @@ def read_recording(path: str | Path) -> Recording:
     pool = ThreadPoolExecutor(max_workers=2)
     queue: list[tuple[Future[bytes], list[tuple[int, np.ndarray]]]] = []
     pending: list[tuple[int, np.ndarray]] | None = None  # the last chunk's indexes
+    crc_job: tuple[Future[int], int] | None = None  # data-section CRC: computed, expected
+    inflated = 0  # uncompressed bytes the chunks claim so far
 
     def drain() -> None:
         for fut, index in queue:
@@ -1491,77 +1696,111 @@ def read_recording(path: str | Path) -> Recording:
             else:
                 st.chunks += 1
         queue.clear()
-    off = 8
-    size = len(buf)
-    finished = False
-    reason = ""
-    while True:
-        if off == size:
-            reason = "file ends without a footer (the writer did not finish: crash or kill)"
-            break
-        if off + 9 > size:
-            reason = "file ends inside a record header"
-            break
-        op, length = _HDR.unpack_from(buf, off)
-        body = off + 9
-        end = body + length
-        if end > size:
-            reason = f"last record (opcode 0x{op:02x}) is cut off"
-            break
-        if op == OP_MESSAGE_INDEX:
-            if pending is not None and length >= 6:
-                cid, nbytes = struct.unpack_from("<HI", buf, body)
-                if 6 + nbytes <= length and nbytes % 16 == 0:
-                    pairs = np.frombuffer(buf, "<u8", nbytes // 8, body + 6).reshape(-1, 2)
-                    pending.append((cid, pairs))
+    try:
+        off = 8
+        size = len(buf)
+        finished = False
+        reason = ""
+        while True:
+            if off == size:
+                reason = ("file ends without a footer (the writer did not finish: crash or "
+                          "kill)")
+                break
+            if off + 9 > size:
+                reason = "file ends inside a record header"
+                break
+            op, length = _HDR.unpack_from(buf, off)
+            body = off + 9
+            end = body + length
+            if end > size:
+                if end - size > max(size, _MAX_CUT_BYTES):  # no writer got that far
+                    raise RecordingError(
+                        f"{p}: record (opcode 0x{op:02x}) at byte {off} claims {length:,} "
+                        f"bytes but the file holds only {size - body:,} after it (corrupt; "
+                        "expected an .mcap recording)")
+                reason = f"last record (opcode 0x{op:02x}) is cut off"
+                break
+            if op == OP_MESSAGE_INDEX:
+                if pending is not None and length >= 6:
+                    cid, nbytes = struct.unpack_from("<HI", buf, body)
+                    if 6 + nbytes <= length and nbytes % 16 == 0:
+                        pairs = np.frombuffer(buf, "<u8", nbytes // 8, body + 6
+                                              ).reshape(-1, 2)
+                        pending.append((cid, pairs))
+                off = end
+                continue
+            pending = None
+            try:
+                if op == OP_CHUNK:
+                    usize, clen = _chunk_sizes(buf, body, end)
+                    inflated += usize
+                    if usize > _MAX_RATIO * clen + _RATIO_SLACK or \
+                            inflated > _MAX_RATIO * size + _TOTAL_SLACK:
+                        raise RecordingError(
+                            f"{p}: chunk at byte {off} claims {usize:,} bytes uncompressed "
+                            f"from {clen:,} compressed (over {_MAX_RATIO}x: corrupt or a "
+                            "decompression bomb; expected an .mcap recording)")
+                    # a corrupt chunk is skipped in drain(); the records after it may be fine
+                    pending = []
+                    queue.append((pool.submit(_decompress_chunk, buf, body, end), pending))
+                elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):  # unchunked file
+                    drain()
+                    st.records(buf[off:end], 0, end - off)
+                elif op == OP_METADATA:
+                    name, o = _str(buf, body, end)
+                    data, _ = _strmap(buf, o, end)
+                    st.metadata.setdefault(name, {}).update(data)
+                elif op == OP_ATTACHMENT:
+                    o = body + 16
+                    name, o = _str(buf, o, end)
+                    _media, o = _str(buf, o, end)
+                    (dlen,) = _U64.unpack_from(buf, o)
+                    if o + 8 + dlen > end:
+                        raise _Bad("attachment data past record end")
+                    st.attachments[name] = buf[o + 8:o + 8 + dlen]
+                elif op == OP_HEADER:
+                    _profile, o = _str(buf, body, end)
+                    library, _ = _str(buf, o, end)
+                elif op == OP_DATA_END:
+                    (crc,) = _U32.unpack_from(buf, body) if length >= 4 else (0,)
+                    if crc:  # 0: the writer did not compute it
+                        crc_job = (pool.submit(zlib.crc32, memoryview(buf)[:off]), crc)
+                elif op == OP_FOOTER:
+                    finished = end + 8 <= size and buf[end:end + 8] == MAGIC
+                    if not finished:
+                        reason = "footer not followed by the closing magic"
+                    break
+                elif op == 0 or 0x0F < op < 0x80:
+                    reason = (f"unknown record opcode 0x{op:02x} at byte {off} "
+                              "(corrupt data)")
+                    break
+            except (_Bad, struct.error, UnicodeDecodeError) as exc:
+                reason = f"corrupt record (opcode 0x{op:02x}) at byte {off}: {exc}"
+                break
             off = end
-            continue
-        pending = None
-        try:
-            if op == OP_CHUNK:
-                # a corrupt chunk is skipped in drain(); the records after it may be fine
-                pending = []
-                queue.append((pool.submit(_decompress_chunk, buf, body, end), pending))
-            elif op in (OP_MESSAGE, OP_SCHEMA, OP_CHANNEL):  # unchunked file
-                drain()
-                st.records(buf[off:end], 0, end - off)
-            elif op == OP_METADATA:
-                name, o = _str(buf, body, end)
-                data, _ = _strmap(buf, o, end)
-                st.metadata.setdefault(name, {}).update(data)
-            elif op == OP_ATTACHMENT:
-                o = body + 16
-                name, o = _str(buf, o, end)
-                _media, o = _str(buf, o, end)
-                (dlen,) = _U64.unpack_from(buf, o)
-                st.attachments[name] = buf[o + 8:o + 8 + dlen]
-            elif op == OP_HEADER:
-                _profile, o = _str(buf, body, end)
-                library, _ = _str(buf, o, end)
-            elif op == OP_FOOTER:
-                finished = end + 8 <= size and buf[end:end + 8] == MAGIC
-                if not finished:
-                    reason = "footer not followed by the closing magic"
-                break
-            elif op == 0 or 0x0F < op < 0x80:
-                reason = f"unknown record opcode 0x{op:02x} at byte {off} (corrupt data)"
-                break
-        except (_Bad, struct.error, UnicodeDecodeError) as exc:
-            reason = f"corrupt record (opcode 0x{op:02x}) at byte {off}: {exc}"
-            break
-        off = end
-    drain()
-    pool.shutdown()
+        drain()
+        data_crc = "absent"
+        if crc_job is not None:
+            data_crc = "ok" if crc_job[0].result() == crc_job[1] else "mismatch"
+    finally:  # also when a bound below raises: no chunk left decompressing
+        pool.shutdown(cancel_futures=True)
     if off <= 8 and not finished:
         raise RecordingError(f"{p}: MCAP magic but no readable records ({reason})")
     recovered = None
-    if not finished or st.chunks_skipped:
+    if not finished or st.chunks_skipped or data_crc == "mismatch":
+        if not reason and st.chunks_skipped:
+            reason = "corrupt chunks skipped"
+        if data_crc == "mismatch":
+            reason = (reason + "; " if reason else "") + (
+                "data-section CRC mismatch (bytes outside the chunks are damaged)")
         recovered = RecoveryInfo(
             bytes_total=size, bytes_used=size if finished else off, chunks=st.chunks,
             chunks_skipped=st.chunks_skipped, messages=st.messages,
             last_time_s=st.last_ns * 1e-9 if st.last_ns >= 0 else math.nan,
-            reason=reason or "corrupt chunks skipped")
-    return Recording(p, st.channels, st.metadata, st.attachments, library, recovered)
+            reason=reason)
+    rec = Recording(p, st.channels, st.metadata, st.attachments, library, recovered)
+    rec.data_crc = data_crc
+    return rec
 
 
 def read_recordings(paths: Iterable[str | Path]) -> list[Recording]:
@@ -1569,47 +1808,51 @@ def read_recordings(paths: Iterable[str | Path]) -> list[Recording]:
     return [read_recording(p) for p in paths]
 
 
-def rewrite_recording(rec: Recording, out: str | Path) -> int:
+def rewrite_recording(rec: Recording, out: str | Path, *, force: bool = False,
+                      label: str | None = None) -> int:
     """Write every message, metadata record and attachment of ``rec`` into a finished file
-    at ``out`` (temp file + rename). Returns the number of messages written."""
+    at ``out``, whole or not at all (``hsa_cli.files.atomic_write``: a temp file in the
+    target folder, renamed over ``out``). An existing ``out`` is refused unless ``force``.
+    Returns the number of messages written.
+
+    hsa's own JSON schemas are written as shipped now (they may allow more than the copy
+    in an older file: ``null`` where a value can be missing); any other schema (a foreign
+    JSON schema, protobuf, ROS 2 message definitions) is copied from the file as it is.
+    """
     out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
     n = 0
-    try:
-        with open(tmp, "wb") as fh:
-            w = Writer(fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
-            w.start(profile="", library=rec.header_library or f"hsa/{__version__}")
-            for name, data in rec.metadata_records.items():
-                w.add_metadata(name, data)
-            if rec.recovered is not None:
-                w.add_metadata("hsa.recovered", {
-                    "from": str(rec.path), "bytes_total": str(rec.recovered.bytes_total),
-                    "bytes_used": str(rec.recovered.bytes_used),
-                    "messages": str(rec.recovered.messages),
-                    "chunks_skipped": str(rec.recovered.chunks_skipped),
-                    "reason": rec.recovered.reason})
-            for name, data in rec.attachments.items():
-                w.add_attachment(0, 0, name, "application/toml" if name.endswith(".toml")
-                                 else "application/octet-stream", bytes(data))
-            schema_ids: dict[str, int] = {}
-            merged: list[tuple[int, int, bytes]] = []
-            for topic, ch in sorted(rec._by_topic.items()):
-                if ch.schema_name not in schema_ids:
-                    if ch.schema_name in SCHEMA_NAMES:
-                        schema_ids[ch.schema_name] = w.register_schema(
-                            ch.schema_name, "jsonschema", schema_text(ch.schema_name).encode())
-                    else:  # a foreign schema whose text we did not keep
-                        schema_ids[ch.schema_name] = 0
-                cid = w.register_channel(topic, ch.encoding, schema_ids[ch.schema_name])
-                t_ns, datas = rec.raw_messages(topic)
-                merged.extend(zip(t_ns.tolist(), [cid] * len(datas), datas, strict=True))
-            merged.sort(key=lambda m: m[0])
-            for t, cid, data in merged:
-                w.add_message(cid, t, data, t)
-                n += 1
-            w.finish()
-        os.replace(tmp, out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise RecordingError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    with atomic_write(out, force=force, label=label or str(out), binary=True) as fh:
+        sink = _Sink(fh, out, keeps_prefix=False)  # disk full: RecordingWriteError
+        w = Writer(sink, chunk_size=1 << 20, compression=CompressionType.ZSTD,
+                   enable_crcs=True, enable_data_crcs=True)
+        w.start(profile="", library=rec.header_library or f"hsa/{__version__}")
+        for name, data in rec.metadata_records.items():
+            w.add_metadata(name, data)
+        if rec.recovered is not None:
+            w.add_metadata("hsa.recovered", {
+                "from": str(rec.path), "bytes_total": str(rec.recovered.bytes_total),
+                "bytes_used": str(rec.recovered.bytes_used),
+                "messages": str(rec.recovered.messages),
+                "chunks_skipped": str(rec.recovered.chunks_skipped),
+                "reason": rec.recovered.reason})
+        for name, data in rec.attachments.items():
+            w.add_attachment(0, 0, name, "application/toml" if name.endswith(".toml")
+                             else "application/octet-stream", bytes(data))
+        schema_ids: dict[tuple[str, str, bytes], int] = {}
+        merged: list[tuple[int, int, bytes]] = []
+        for topic, ch in sorted(rec._by_topic.items()):
+            key = (ch.schema_name, ch.schema_encoding, ch.schema_data)
+            if ch.schema_name in SCHEMA_NAMES and ch.schema_encoding == "jsonschema":
+                key = (ch.schema_name, "jsonschema", schema_text(ch.schema_name).encode())
+            if key not in schema_ids:
+                # no schema at all (id 0 in the input) stays none
+                schema_ids[key] = w.register_schema(*key) if any(key) else 0
+            cid = w.register_channel(topic, ch.encoding, schema_ids[key])
+            t_ns, datas = rec.raw_messages(topic)
+            merged.extend(zip(t_ns.tolist(), [cid] * len(datas), datas, strict=True))
+        merged.sort(key=lambda m: m[0])
+        for t, cid, data in merged:
+            w.add_message(cid, t, data, t)
+            n += 1
+        w.finish()
     return n

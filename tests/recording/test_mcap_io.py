@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from hsa_cli.errors import RecordingError
+from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
 from hsa_cli.recording import (
@@ -329,9 +329,14 @@ def test_bad_files(tmp_path, content, match):
 
 
 def test_unwritable_output(tmp_path):
+    """The output rules of hsa_cli.files: the folder must exist (it is not created), and
+    nothing is left behind."""
     (tmp_path / "ro").write_text("a file, not a directory")
-    with pytest.raises(RecordingError, match="cannot write"):
+    with pytest.raises(InputError, match=r"folder .*ro is not a folder"):
         RecordingWriter(tmp_path / "ro" / "x.mcap")
+    with pytest.raises(InputError, match=r"folder .*nodir does not exist"):
+        RecordingWriter(tmp_path / "nodir" / "x.mcap")
+    assert not (tmp_path / "nodir").exists()
 
 
 def test_corrupt_chunk_skipped_and_rewrite(rec_path, tmp_path):
