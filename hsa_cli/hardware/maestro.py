@@ -258,12 +258,14 @@ class MaestroErrors:
 class LinkStats:
     """What happened on one Maestro connection (one ``Maestro`` object, i.e. one run).
 
-    exchanges_ok: commands sent (and, for queries, answered with a valid reply);
-    timeouts: short reads; garbled: replies the Maestro cannot have sent; retries: queries
-    asked again after one of those; resyncs: recoveries (input dropped, Get Errors read);
+    exchanges_ok: queries answered with a valid reply (the evidence that the settings and
+    the link work); commands_sent: commands without a reply written; timeouts: short
+    reads; garbled: replies the Maestro cannot have sent; retries: queries asked again
+    after one of those; resyncs: recoveries (input dropped, Get Errors read);
     recovered_error_bits: error bits found by those recoveries (kept for get_errors)."""
 
     exchanges_ok: int = 0
+    commands_sent: int = 0
     timeouts: int = 0
     garbled: int = 0
     retries: int = 0
@@ -392,6 +394,9 @@ class Maestro:
                 except BaseException:  # Ctrl-C, SIGTERM: the reply may still come
                     self._cut_short = True
                     raise
+                if not reply_len:
+                    self.stats.commands_sent += 1
+                    return reply
                 if len(reply) == reply_len:
                     what = problem(reply) if problem is not None else None
                     if what is None:

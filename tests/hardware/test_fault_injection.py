@@ -181,6 +181,24 @@ def test_a_lost_errors_reply_that_hid_a_go_home_is_still_an_error(servos):
     assert not servos.check_errors().bits and servos.lost_error_replies == 2
 
 
+@pytest.mark.parametrize("host_crc,maestro_crc,needle", [
+    (True, False, "serial protocol error .*Enable CRC is off"),
+    (False, True, "no exchange has succeeded on this port yet .*CRC setting"),
+])
+def test_a_crc_mismatch_is_named(rig, host_crc, maestro_crc, needle):
+    """docs/maestro.md: a rig file and a Maestro that disagree on CRC fail every command,
+    and the error says which setting to look at."""
+    from hsa_cli.hardware.maestro import Maestro
+    from hsa_cli.hardware.servos import ServoArray
+    from hsa_cli.sim.serial_sim import register_emulator
+
+    clock = FastClock()
+    emu = MaestroEmulator(clock, crc=maestro_crc)
+    s = ServoArray(Maestro(register_emulator(emu), crc=host_crc), rig, clock)
+    with pytest.raises((MaestroError, SerialTimeoutError), match=needle):
+        s.move([10, 10, 10, 10])
+
+
 # -- 4. a single timeout in a long run is retried; the final error says what had worked ------
 
 
