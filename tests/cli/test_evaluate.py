@@ -294,8 +294,9 @@ def test_real_sim_sweep_is_a_valid_input(tmp_path):
 # Trustworthy long runs: incomplete runs, the CSV, the output policy
 
 
-def test_csv_is_quoted_when_a_recording_name_has_a_comma(tmp_path, truth_model):
-    rec = tmp_path / "run,5rpm.mcap"
+@pytest.mark.parametrize("name", ["run,5rpm.mcap", 'run "5" rpm.mcap', "run\nx.mcap"])
+def test_csv_is_quoted_when_a_recording_name_has_a_comma(tmp_path, truth_model, name):
+    rec = tmp_path / name
     write_run(rec, duration_s=0.5)
     out = tmp_path / "errors.csv"
     r = _run(rec, "--model", truth_model, "--csv", out)
@@ -304,7 +305,7 @@ def test_csv_is_quoted_when_a_recording_name_has_a_comma(tmp_path, truth_model):
     header, body = rows[0], rows[1:]
     assert len(body) == 50
     assert all(len(row) == len(header) for row in body)  # no field too many
-    assert {row[0] for row in body} == {"run,5rpm.mcap"}
+    assert {row[0] for row in body} == {name}
 
 
 def test_interrupted_play_run_is_left_out_with_a_notice(tmp_path, truth_model):
