@@ -18,6 +18,10 @@ from hsa_cli.model import _Reader, read_toml
 FRAME_PLACEMENTS = ("model", "motive")
 
 
+HANDS = {"right": 1.0, "left": -1.0}
+DEFAULT_HANDEDNESS = ("right", "left", "right", "left")  # the paper's: A/C one hand, B/D other
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Every parameter of the twin (units in the names). Arrays are per HSA A, B, C, D."""
@@ -69,6 +73,10 @@ class SimConfig:
     # physics
     tick_hz: float
     resolve_tolerance_mm: float
+    # beyond the paper (issue 12): optional keys, defaults keep the older twin
+    handedness: tuple[float, float, float, float] = (1.0, -1.0, 1.0, -1.0)  # +1 right
+    rigid_end_mm: float = 0.0  # straight end segment at each end of every HSA
+    length_bow_mm: float = 0.0  # free length above the straight line at theta = 90 deg
     source: str = "<memory>"
 
     @property
@@ -83,85 +91,115 @@ class SimConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> SimConfig:
+        """Every number is checked against a physical range (NaN, inf and wrong types are
+        refused too): a bad value is one ConfigError naming the file, key, value, range."""
         r = _Reader(data, label)
 
-        def nonneg(key: str) -> float:
-            v = r.number(key)
-            if v < 0:
-                raise ConfigError(f"{label}: key '{key}' = {v}, expected a number >= 0")
+        def num(key: str, lo: float, hi: float, unit: str, *, lo_open: bool = False,
+                hi_open: bool = False, default: Any = ...) -> float:
+            v = r.number(key, default)
+            if (v < lo or (lo_open and v == lo)) or (v > hi or (hi_open and v == hi)):
+                raise ConfigError(f"{label}: key '{key}' = {v}, expected "
+                                  f"{_interval(lo, hi, lo_open, hi_open)}{unit}")
             return v
 
-        def fraction(key: str) -> float:
-            v = r.number(key)
-            if not 0.0 <= v < 1.0:
-                raise ConfigError(f"{label}: key '{key}' = {v}, expected a fraction in [0, 1)")
-            return v
+        def arr(key: str, shape: tuple[int, ...], lo: float, hi: float, unit: str
+                ) -> np.ndarray:
+            a = r.array(key, shape)
+            if np.any(a < lo) or np.any(a > hi):
+                raise ConfigError(f"{label}: key '{key}' = {a.tolist()}, expected every "
+                                  f"value in {_interval(lo, hi, False, False)}{unit}")
+            return a
 
-        us_per_deg = r.array("servo.us_per_deg", (4,))
-        if np.any(us_per_deg == 0):
+        us_per_deg = arr("servo.us_per_deg", (4,), -50.0, 50.0, " us/deg")
+        if np.any(np.abs(us_per_deg) < 0.05):
             raise ConfigError(f"{label}: key 'servo.us_per_deg' = {us_per_deg.tolist()}, "
-                              "expected non-zero slopes in us per degree")
-        limits = r.array("servo.theta_limits_deg", (2,))
+                              "expected non-zero slopes, 0.05 <= |slope| <= 50 us per degree")
+        limits = arr("servo.theta_limits_deg", (2,), -1800.0, 1800.0, " deg")
         if limits[1] <= limits[0]:
             raise ConfigError(f"{label}: key 'servo.theta_limits_deg' = {limits.tolist()}, "
                               "expected [low, high] with high > low")
-        pulses = r.array("servo.pulse_at_0deg_us", (4,))
+        pulses = arr("servo.pulse_at_0deg_us", (4,), 0.0, 4000.0, " us")
         if np.any(pulses <= 0):
             raise ConfigError(f"{label}: key 'servo.pulse_at_0deg_us' = {pulses.tolist()}, "
                               "expected positive pulse widths in us")
+        r.integer("schema_version", 1, lo=1, hi=1)
         seed = r.integer("seed", lo=0, hi=2**63 - 1)
+        rest = num("hsa.rest_length_mm", 20.0, 1000.0, " mm")
+        rigid = num("hsa.rigid_end_mm", 0.0, 30.0, " mm", default=0.0)
+        if 4.0 * rigid >= rest:
+            raise ConfigError(f"{label}: key 'hsa.rigid_end_mm' = {rigid}, expected less than "
+                              f"a quarter of hsa.rest_length_mm ({rest} mm): the bending middle "
+                              "must be at least half of each HSA")
         return cls(
             seed=seed,
-            hsa_spacing_mm=r.number("geometry.hsa_spacing_mm", positive=True),
-            rest_length_mm=r.number("hsa.rest_length_mm", positive=True),
-            rest_length_sd_mm=nonneg("hsa.rest_length_sd_mm"),
-            slope_mm_per_deg=r.number("hsa.slope_mm_per_deg", positive=True),
-            slope_rel_sd=nonneg("hsa.slope_rel_sd"),
-            offset_mm=r.number("hsa.offset_mm"),
-            offset_sd_mm=nonneg("hsa.offset_sd_mm"),
-            stiffness_n_per_mm=r.number("hsa.stiffness_n_per_mm", positive=True),
-            stiffness_rel_sd=fraction("hsa.stiffness_rel_sd"),
-            stiffness_gain=nonneg("hsa.stiffness_gain"),
-            bending_stiffness_n_mm2=nonneg("hsa.bending_stiffness_n_mm2"),
-            twist_deg_per_mm=r.number("hsa.twist_deg_per_mm"),
-            creep_time_constant_s=nonneg("hsa.creep_time_constant_s"),
-            hysteresis_mm=nonneg("hsa.hysteresis_mm"),
-            mass_kg=nonneg("platform.mass_kg"),
-            com_offset_mm=r.array("platform.com_offset_mm", (3,)),
-            gravity_m_s2=nonneg("platform.gravity_m_s2"),
+            hsa_spacing_mm=num("geometry.hsa_spacing_mm", 10.0, 300.0, " mm"),
+            rest_length_mm=rest,
+            rest_length_sd_mm=num("hsa.rest_length_sd_mm", 0.0, 10.0, " mm"),
+            slope_mm_per_deg=num("hsa.slope_mm_per_deg", 0.0, 1.0, " mm/deg", lo_open=True),
+            slope_rel_sd=num("hsa.slope_rel_sd", 0.0, 0.2, " (relative)"),
+            offset_mm=num("hsa.offset_mm", -20.0, 20.0, " mm"),
+            offset_sd_mm=num("hsa.offset_sd_mm", 0.0, 5.0, " mm"),
+            stiffness_n_per_mm=num("hsa.stiffness_n_per_mm", 0.0, 100.0, " N/mm",
+                                   lo_open=True),
+            stiffness_rel_sd=num("hsa.stiffness_rel_sd", 0.0, 0.5, " (relative)"),
+            stiffness_gain=num("hsa.stiffness_gain", 0.0, 20.0, ""),
+            bending_stiffness_n_mm2=num("hsa.bending_stiffness_n_mm2", 0.0, 1e7, " N mm^2"),
+            twist_deg_per_mm=num("hsa.twist_deg_per_mm", -5.0, 5.0, " deg/mm"),
+            creep_time_constant_s=num("hsa.creep_time_constant_s", 0.0, 60.0, " s"),
+            hysteresis_mm=num("hsa.hysteresis_mm", 0.0, 5.0, " mm"),
+            mass_kg=num("platform.mass_kg", 0.0, 5.0, " kg"),
+            com_offset_mm=arr("platform.com_offset_mm", (3,), -100.0, 100.0, " mm"),
+            gravity_m_s2=num("platform.gravity_m_s2", 0.0, 30.0, " m/s^2"),
             servo_pulse_at_0deg_us=pulses,
             servo_us_per_deg=us_per_deg,
-            servo_pulse_offset_sd_us=nonneg("servo.pulse_offset_sd_us"),
-            servo_slope_rel_sd=fraction("servo.slope_rel_sd"),
-            servo_seconds_per_turn=r.number("servo.seconds_per_turn", positive=True),
-            servo_deadband_us=nonneg("servo.deadband_us"),
+            servo_pulse_offset_sd_us=num("servo.pulse_offset_sd_us", 0.0, 50.0, " us"),
+            servo_slope_rel_sd=num("servo.slope_rel_sd", 0.0, 0.5, " (relative)"),
+            servo_seconds_per_turn=num("servo.seconds_per_turn", 0.0, 3600.0, " s",
+                                       lo_open=True),
+            servo_deadband_us=num("servo.deadband_us", 0.0, 100.0, " us"),
             servo_theta_limits_deg=limits,
-            servo_initial_theta_deg=r.number("servo.initial_theta_deg"),
-            mocap_rate_hz=r.number("mocap.rate_hz", positive=True),
-            mocap_latency_s=nonneg("mocap.latency_s"),
-            position_noise_mm=nonneg("mocap.position_noise_mm"),
-            rotation_noise_deg=nonneg("mocap.rotation_noise_deg"),
-            mean_error_mm=nonneg("mocap.mean_error_mm"),
-            frame_drop_rate=fraction("mocap.frame_drop_rate"),
-            untracked_fraction=fraction("mocap.untracked_fraction"),
-            untracked_mean_frames=_at_least_one(r, "mocap.untracked_mean_frames", label),
+            servo_initial_theta_deg=num("servo.initial_theta_deg", -1800.0, 1800.0, " deg"),
+            mocap_rate_hz=num("mocap.rate_hz", 0.0, 10_000.0, " Hz", lo_open=True),
+            mocap_latency_s=num("mocap.latency_s", 0.0, 1.0, " s"),
+            position_noise_mm=num("mocap.position_noise_mm", 0.0, 50.0, " mm"),
+            rotation_noise_deg=num("mocap.rotation_noise_deg", 0.0, 10.0, " deg"),
+            mean_error_mm=num("mocap.mean_error_mm", 0.0, 50.0, " mm"),
+            frame_drop_rate=num("mocap.frame_drop_rate", 0.0, 1.0, " (a fraction)",
+                                hi_open=True),
+            untracked_fraction=num("mocap.untracked_fraction", 0.0, 1.0, " (a fraction)",
+                                   hi_open=True),
+            untracked_mean_frames=num("mocap.untracked_mean_frames", 1.0, 1e6, " frames"),
             frames=r.string("mocap.frames", "model", choices=FRAME_PLACEMENTS),
-            base_position_m=r.array("mocap.base_position_m", (3,)),
-            base_yaw_deg=r.number("mocap.base_yaw_deg"),
-            base_tilt_deg=r.array("mocap.base_tilt_deg", (2,)),
-            base_markers_centroid_mm=r.array("mocap.base_markers_centroid_mm", (3,)),
-            platform_markers_centroid_mm=r.array("mocap.platform_markers_centroid_mm", (3,)),
-            tick_hz=r.number("physics.tick_hz", positive=True),
-            resolve_tolerance_mm=nonneg("physics.resolve_tolerance_mm"),
+            base_position_m=arr("mocap.base_position_m", (3,), -100.0, 100.0, " m"),
+            base_yaw_deg=num("mocap.base_yaw_deg", -360.0, 360.0, " deg"),
+            base_tilt_deg=arr("mocap.base_tilt_deg", (2,), -45.0, 45.0, " deg"),
+            base_markers_centroid_mm=arr("mocap.base_markers_centroid_mm", (3,), -1000.0,
+                                         1000.0, " mm"),
+            platform_markers_centroid_mm=arr("mocap.platform_markers_centroid_mm", (3,),
+                                             -1000.0, 1000.0, " mm"),
+            tick_hz=num("physics.tick_hz", 0.0, 100_000.0, " Hz", lo_open=True),
+            resolve_tolerance_mm=num("physics.resolve_tolerance_mm", 0.0, 10.0, " mm"),
+            handedness=_handedness(r, label),
+            rigid_end_mm=rigid,
+            length_bow_mm=num("hsa.length_bow_mm", -5.0, 5.0, " mm", default=0.0),
             source=label,
         )
 
 
-def _at_least_one(r: _Reader, key: str, label: str) -> float:
-    v = r.number(key)
-    if v < 1.0:
-        raise ConfigError(f"{label}: key '{key}' = {v}, expected a number of frames >= 1")
-    return v
+def _interval(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
+    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+def _handedness(r: _Reader, label: str) -> tuple[float, float, float, float]:
+    """``[geometry] handedness``: four of "left"/"right" (A, B, C, D) -> signs +-1."""
+    v = r._get("geometry.handedness", list(DEFAULT_HANDEDNESS))
+    if (not isinstance(v, list) or len(v) != 4
+            or not all(isinstance(x, str) and x in HANDS for x in v)):
+        raise ConfigError(f"{label}: key 'geometry.handedness' = {v!r}, expected 4 of "
+                          "\"left\"/\"right\" (HSAs A, B, C, D)")
+    signs = tuple(HANDS[x] for x in v)
+    return signs  # type: ignore[return-value]
 
 
 def load_sim_config(path: str | Path | None = None) -> SimConfig:

@@ -151,7 +151,8 @@ class SimRig:
 
     def ground_truth(self) -> dict[str, Any]:
         """Current true state: shaft angles, free/arc/observed lengths (mm), pose of P in B
-        (mm, quaternion xyzw), arc parameters and the sim time (s since start)."""
+        (mm, quaternion xyzw), arc parameters, the platform's yaw (rad) and the
+        handedness-signed angle sum tau (deg), and the sim time (s since start)."""
         with self._lock:
             t = self.twin
             pos, q = t.pose_in_base()
@@ -160,7 +161,10 @@ class SimRig:
                     "free_lengths_mm": t.free_lengths_mm(), "arc_lengths_mm":
                     t.arc_lengths_mm(), "lengths_mm": t.true_lengths_mm(),
                     "position_mm": pos, "quat_xyzw": q, "kappa_per_mm": kappa,
-                    "phi_rad": phi, "s_mm": s, "moving": any(t.moving)}
+                    "phi_rad": phi, "s_mm": s, "yaw_rad": t.configuration[3],
+                    "tau_deg": sum(h * th for h, th in zip(t.handedness, t.theta_deg,
+                                                           strict=True)),
+                    "moving": any(t.moving)}
 
     def rigid_body_offsets(self) -> dict[str, dict[str, list[float]]]:
         """The [mocap.base_offset]/[mocap.platform_offset] values rig.toml needs for the

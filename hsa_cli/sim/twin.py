@@ -363,17 +363,25 @@ def _rx(t: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def pose_from_configuration(a: float, b: float, s: float, psi: float
+def pose_from_configuration(a: float, b: float, s: float, psi: float,
+                            rigid_end_mm: float = 0.0
                             ) -> tuple[tuple[float, float, float],
                                        tuple[float, float, float, float]]:
     """Platform pose in B: position (mm) and quaternion (x, y, z, w) from (a, b, sigma, psi).
 
     Bending is a rotation by alpha = |(a, b)| about (-sin phi, cos phi, 0), then psi about z.
+    With rigid ends r the arc (of the bending middle) starts at r e_z and the platform
+    centre is r further along the platform normal n: position r e_z + p_arc + r n.
     """
     w = a * a + b * b
     hw = _h(w)
     f, _, _ = _f012(w)
-    pos = (a * s * hw, b * s * hw, s * f)
+    if rigid_end_mm:
+        r = rigid_end_mm
+        # n = (a sin(alpha)/alpha, b sin(alpha)/alpha, cos alpha), cos alpha = 1 - w h(w)
+        pos = (a * (s * hw + r * f), b * (s * hw + r * f), s * f + r * (2.0 - w * hw))
+    else:
+        pos = (a * s * hw, b * s * hw, s * f)
     alpha = math.sqrt(w)
     if alpha > 1e-12:
         k = math.sin(0.5 * alpha) / alpha
@@ -461,7 +469,9 @@ class Twin:
         self.servo_us_per_deg = (cfg.servo_us_per_deg
                                  * np.clip(1 + cfg.servo_slope_rel_sd * n[5], 0.5, 1.5)).tolist()
         self.geometry = geometry_from_config(cfg)
-        self._com_p = tuple(float(x) for x in cfg.com_offset_mm)
+        cx, cy, cz = (float(x) for x in cfg.com_offset_mm)
+        # the arc ends r below P: the weight's lever from the arc's end is r longer
+        self._com_p = (cx, cy, cz + float(cfg.rigid_end_mm))
         self._rate_deg_s = 360.0 / cfg.servo_seconds_per_turn
         self._half_db_us = 0.5 * cfg.servo_deadband_us
         self._theta_lo, self._theta_hi = (float(x) for x in cfg.servo_theta_limits_deg)
@@ -469,6 +479,9 @@ class Twin:
         self._tau = cfg.creep_time_constant_s
         self._gain = cfg.stiffness_gain / 180.0
         self._twist_rad_per_mm = math.radians(cfg.twist_deg_per_mm)
+        self.handedness = tuple(float(h) for h in cfg.handedness)  # +1 right, -1 left
+        self._rigid = float(cfg.rigid_end_mm)  # straight end segments (mm each)
+        self._bow = float(cfg.length_bow_mm) / 8100.0  # x += bow theta (180 - theta)
         self._tol = cfg.resolve_tolerance_mm
         self._accept = 0.1
         self._lag_dt = -1.0
@@ -497,9 +510,21 @@ class Twin:
 
     # -- parameters -------------------------------------------------------------------
     def _free_target(self, theta_deg) -> list[float]:
-        return [r + o + m * t for r, o, m, t in zip(self.rest_mm, self.offset_mm,
-                                                    self.slope_mm_per_deg, theta_deg,
-                                                    strict=True)]
+        """Free-length targets x_J = rest + offset + slope theta (+ the bow), mm."""
+        x = [r + o + m * t for r, o, m, t in zip(self.rest_mm, self.offset_mm,
+                                                 self.slope_mm_per_deg, theta_deg,
+                                                 strict=True)]
+        bow = self._bow
+        if bow:
+            x = [xj + bow * t * (180.0 - t) for xj, t in zip(x, theta_deg, strict=True)]
+        return x
+
+    def _middle(self, F) -> tuple:
+        """Free lengths of the bending middles (what the springs of the arc see): F - 2 r."""
+        r2 = 2.0 * self._rigid
+        if not r2:
+            return F if isinstance(F, tuple) else tuple(F)
+        return (F[0] - r2, F[1] - r2, F[2] - r2, F[3] - r2)
 
     def _stiffness(self, theta_deg) -> list[float]:
         g = self._gain
@@ -560,8 +585,11 @@ class Twin:
         m = self.slope_mm_per_deg
         # free-length target -> play operator (hysteresis) -> first-order lag (creep); only
         # while a servo moves or the inputs changed (coasting covers the creep-only ticks)
+        bow = self._bow
         for j in range(4):
             x = xb[j] + m[j] * th[j]
+            if bow:
+                x += bow * th[j] * (180.0 - th[j])
             yj = min(max(y[j], x - r), x + r)
             y[j] = yj
             F[j] += (yj - F[j]) * c
@@ -638,8 +666,9 @@ class Twin:
             Ft = (y[0] + e[0] * t, y[1] + e[1] * t, y[2] + e[2] * t, y[3] + e[3] * t)
             psi, com = self._twist(Ft)
             # accept 1e-3: the step after that leaves < 1e-9 mm (quadratic convergence)
-            q = solve_equilibrium(Ft, k, geo, q, com, accept=1e-3, hessian_out=hess)
-            pos, quat = pose_from_configuration(q[0], q[1], q[2], psi)
+            q = solve_equilibrium(self._middle(Ft), k, geo, q, com, accept=1e-3,
+                                  hessian_out=hess)
+            pos, quat = pose_from_configuration(q[0], q[1], q[2], psi, self._rigid)
             return (*q, *pos, *quat), (pos, quat)
 
         rows, poses = [], []
@@ -711,7 +740,7 @@ class Twin:
         self._com = com
         self._Fs = F
         self._th_solved = tuple(self.theta_deg)
-        self._pose = pose_from_configuration(q[0], q[1], q[2], psi)
+        self._pose = pose_from_configuration(q[0], q[1], q[2], psi, self._rigid)
 
     def _end_coast(self) -> None:
         """Leave the coasting segment (inputs changed): its state becomes the solved one."""
@@ -730,10 +759,13 @@ class Twin:
         self._polish()
 
     def _twist(self, F) -> tuple[float, tuple[float, float, float]]:
-        """Twist psi (rad) for free lengths F and the centre of mass it rotates (in P)."""
+        """Twist psi (rad) for free lengths F, and the centre of mass it rotates (in P; with
+        rigid ends r its height is counted from the arc's end, r below P)."""
         r = self._free_ref
-        psi = self._twist_rad_per_mm * ((F[0] - r[0]) - (F[1] - r[1]) + (F[2] - r[2])
-                                        - (F[3] - r[3]))
+        h0, h1, h2, h3 = self.handedness
+        # the handedness-signed free-length change: ~ slope * tau (tau = sum h_J theta_J)
+        psi = self._twist_rad_per_mm * (h0 * (F[0] - r[0]) + h1 * (F[1] - r[1])
+                                        + h2 * (F[2] - r[2]) + h3 * (F[3] - r[3]))
         cz, sz = math.cos(psi), math.sin(psi)
         cx, cy, h = self._com_p
         return psi, (cz * cx - sz * cy, sz * cx + cz * cy, h)
@@ -781,30 +813,33 @@ class Twin:
         # net free-length imbalance of the two handed pairs twists the platform
         psi, com = self._twist(F)
         self._com = com
+        Fm = self._middle(F) if self._rigid else F
         if th == self._th_solved and self._hessian and self._q is not None:
             # only creep moved the free lengths: stiffness unchanged, reuse the Hessian
-            a, b, sg, step = chord_step(F, k, self.geometry, self._q, com, self._hessian)
+            a, b, sg, step = chord_step(Fm, k, self.geometry, self._q, com, self._hessian)
             if step < self._accept:
                 self._q = (a, b, sg)
             else:
-                self._q = solve_equilibrium(F, k, self.geometry, self._q, com,
+                self._q = solve_equilibrium(Fm, k, self.geometry, self._q, com,
                                             accept=self._accept, hessian_out=self._hessian)
         else:
-            self._q = solve_equilibrium(F, k, self.geometry, self._q, com, accept=self._accept,
-                                        hessian_out=self._hessian)
+            self._q = solve_equilibrium(Fm, k, self.geometry, self._q, com,
+                                        accept=self._accept, hessian_out=self._hessian)
         self._psi = psi
         self._Fs = F
         self._th_solved = th
         self.solves += 1
         self.pose_version += 1
-        self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi)
+        self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi,
+                                             self._rigid)
 
     # -- ground truth -----------------------------------------------------------------
     @property
     def com_mm(self) -> tuple[float, float, float]:
         """Centre of mass in P (mm) as the last solve used it (rotated by the twist)."""
         self._sync()
-        return self._com
+        cx, cy, cz = self._com
+        return (cx, cy, cz - self._rigid) if self._rigid else self._com
 
     @property
     def configuration(self) -> tuple[float, float, float, float]:
