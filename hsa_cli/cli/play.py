@@ -7,34 +7,58 @@ limit, or host-side stepping below about 6 RPM; both in hsa_cli.hardware.servos)
 
 ``--speeds 0.15,1,5,15,30`` makes one recording per speed: with ``--out RUN.mcap`` they are
 ``RUN_0.15rpm.mcap``, ``RUN_1rpm.mcap``, ... beside it; with ``--out FOLDER`` (any path not
-ending in ``.mcap``; created when missing) they are ``FOLDER/<trajectory>_<speed>rpm.mcap``,
-ready for ``hsa evaluate FOLDER``.
+ending in ``.mcap``; created when missing, its parent must exist) they are
+``FOLDER/<trajectory>_<speed>rpm.mcap``, ready for ``hsa evaluate FOLDER``. Existing
+recordings are refused without ``--force`` (hsa_cli.files).
+
+Before anything moves the expected duration per speed and in all is printed, runs longer
+than ``LONG_RUN_S`` flagged (``0.15 rpm: 24 min 37 s (long)``); ``--dry-run`` prints only
+that and touches neither the rig nor any file. While it runs: progress with an ETA
+(hsa_cli.cli.progress). Ctrl-C, SIGTERM or SIGHUP stop it at the next look at the stream
+(never inside a recording write): the servos stop per ``rig.on_interrupt``, the file being
+written is finished with ``hsa.play`` ``completed = false``, and a summary says which
+speeds were done, which one is partial (keyframe, trajectory time) and which never started;
+exit 130 (Ctrl-C) or 128 + signal. A rig fault or a failed write (disk full) ends it the
+same way with the error's own message and that context on one line, exit 1.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from hsa_cli.cli.common import (
     ConfigOpt,
+    ForceOpt,
     JsonOpt,
     MocapOpt,
     PortOpt,
+    QuietOpt,
     RigFlagOpt,
     TfOpt,
+    VerboseOpt,
     console,
-    err_console,
     print_json,
 )
-from hsa_cli.errors import HardwareError, InputError, MocapError
+from hsa_cli.cli.progress import RunProgress, check_quiet_verbose, human_duration, progress_for
+from hsa_cli.cli.stopping import (
+    FIRST_ONLY,
+    StopRequests,
+    exit_for,
+    signal_name,
+    signum_of,
+    with_context,
+    writer_options,
+)
+from hsa_cli.errors import HardwareError, HsaError, InputError, MocapError
 from hsa_cli.evaluation import speed_label
+from hsa_cli.files import check_new_output, check_output_folder, ensure_output_dir
 from hsa_cli.model import Rig, load_rig
 from hsa_cli.trajectory import DEG_PER_S_PER_RPM, Trajectory, load_trajectory
 
@@ -42,6 +66,8 @@ DEFAULT_SPEED_RPM = 15.0
 DEFAULT_SERVO_HZ = 60.0
 TICK_S = 0.005  # longest wait between two looks at the mocap stream and the servo log
 # (also during a move: the servo layer's on_tick hook, see hsa_cli.hardware.servos)
+LONG_RUN_S = 600.0  # a speed whose run is expected to take longer is flagged up front
+PROGRESS_STEP_S = 0.05  # rig time between two progress updates
 
 
 def parse_speeds(speed_rpm: float | None, speeds: str | None) -> list[float]:
@@ -68,10 +94,15 @@ def parse_speeds(speed_rpm: float | None, speeds: str | None) -> list[float]:
     return out
 
 
+def is_folder_output(out: Path) -> bool:
+    """``--out`` names a folder to fill (anything not ending in .mcap, or a folder)."""
+    return out.is_dir() or out.suffix != ".mcap"
+
+
 def output_paths(out: Path, speeds: list[float], trajectory: str, several: bool
                  ) -> list[Path]:
     """Recording path per speed (see the module doc for the naming)."""
-    if out.is_dir() or out.suffix != ".mcap":  # a folder (created when missing)
+    if is_folder_output(out):
         if out.exists() and not out.is_dir():
             raise InputError(f"--out {out}: expected a .mcap file or a folder")
         return [out / f"{trajectory}_{speed_label(s)}rpm.mcap" for s in speeds]
@@ -80,21 +111,171 @@ def output_paths(out: Path, speeds: list[float], trajectory: str, several: bool
     return [out.with_name(f"{out.stem}_{speed_label(s)}rpm.mcap") for s in speeds]
 
 
+# ---------------------------------------------------------------------------------------
+# Plan: expected durations
+
+
+def keyframe_durations_s(traj: Trajectory, speed_rpm: float,
+                         start_theta_deg: np.ndarray | None = None) -> np.ndarray:
+    """(K,) expected duration of each keyframe at ``speed_rpm``: the longer of its nominal
+    segment time and its largest servo travel at that speed, plus its hold (the terms of
+    ``Trajectory.expected_duration_s``, which is their sum). Start: the first keyframe, or
+    ``start_theta_deg`` (where the servos are; unknown channels count as no travel)."""
+    first = traj.theta_deg[0]
+    if start_theta_deg is not None:
+        start = np.asarray(start_theta_deg, dtype=float)
+        first = np.where(np.isfinite(start), start, first)
+    prev = np.vstack([first[None, :], traj.theta_deg[:-1]])
+    travel_deg = np.max(np.abs(traj.theta_deg - prev), axis=1)
+    move_s = travel_deg / (float(speed_rpm) * DEG_PER_S_PER_RPM)
+    return np.maximum(traj.segment_durations_s, move_s) + traj.hold_s
+
+
+def play_plan(traj: Trajectory, speeds: list[float], paths: list[Path] | None
+              ) -> dict[str, Any]:
+    """What a run will take, per speed and in all (``--dry-run`` prints it, a real run
+    prints its first line). Durations from the first keyframe (the move to it from where
+    the servos happen to be is not known before the rig is open)."""
+    runs = []
+    for i, speed in enumerate(speeds):
+        d = float(keyframe_durations_s(traj, speed).sum())
+        run: dict[str, Any] = {"speed_rpm": speed, "expected_duration_s": d,
+                               "long": d >= LONG_RUN_S}
+        if paths is not None:
+            run |= {"path": str(paths[i]), "exists": paths[i].exists()}
+        runs.append(run)
+    return {"trajectory": traj.name, "source": traj.source, "keyframes": len(traj),
+            "nominal_duration_s": traj.nominal_duration_s, "runs": runs,
+            "total_s": float(sum(r["expected_duration_s"] for r in runs)),
+            "long_run_s": LONG_RUN_S}
+
+
+def _run_text(r: dict[str, Any]) -> str:
+    return (f"{r['speed_rpm']:g} rpm: {human_duration(r['expected_duration_s'])}"
+            + (" (long)" if r["long"] else ""))
+
+
+def plan_line(plan: dict[str, Any]) -> str:
+    """One line: every speed's expected duration (long ones flagged) and the total."""
+    runs = plan["runs"]
+    text = f"play {plan['trajectory']} ({plan['keyframes']} keyframes): " + ", ".join(
+        _run_text(r) for r in runs)
+    if len(runs) > 1:
+        text += f"; {human_duration(plan['total_s'])} in all"
+    return text
+
+
+def _print_dry_run(plan: dict[str, Any]) -> None:
+    out = [f"hsa play {plan['trajectory']} (dry run: nothing moves, no file is written)",
+           f"  {plan['keyframes']} keyframes from {plan['source']}; nominal "
+           f"{human_duration(plan['nominal_duration_s'])} when the servos are never the limit"]
+    width = max(len(f"{r['speed_rpm']:g}") for r in plan["runs"])
+    for r in plan["runs"]:
+        where = ""
+        if "path" in r:
+            where = f"  -> {r['path']}" + ("  (exists: needs --force)" if r["exists"] else "")
+        flag = f"  long: over {human_duration(LONG_RUN_S)}" if r["long"] else ""
+        out.append(f"  {r['speed_rpm']:>{width}g} rpm  "
+                   f"{human_duration(r['expected_duration_s']):>14}{flag}{where}")
+    out.append(f"  in all: {human_duration(plan['total_s'])} (from the first keyframe; the "
+               "move to it from where the servos are comes on top)")
+    for line in out:
+        console.print(line, soft_wrap=True, highlight=False, markup=False)
+
+
+# ---------------------------------------------------------------------------------------
+# One speed
+
+
+@dataclass
+class PlayRun:
+    """One speed's run as it goes (what the summary after a stop is made of)."""
+
+    speed_rpm: float
+    path: Path
+    keyframes_total: int
+    started: bool = False  # its recording was created
+    finished: bool = False  # the file was closed (completed or not)
+    complete: bool = False  # every keyframe done
+    keyframes_done: int = 0
+    keyframe: int = -1  # the keyframe under way (0-based), -1 before the first
+    label: str = ""
+    t_s: float = 0.0  # trajectory time reached (rig clock, from the run's start)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        out = {"path": str(self.path), "speed_rpm": self.speed_rpm,
+               "completed": self.complete, "keyframes": self.keyframes_done,
+               "keyframes_total": self.keyframes_total, **self.stats}
+        if self.started and not self.complete:
+            out["stopped_at"] = {"keyframe": self.keyframe + 1, "label": self.label,
+                                 "t_s": self.t_s}
+        return out
+
+    def where(self) -> str:
+        """``keyframe 12/33 ('bend C') at t = 34.2 s`` (the point the run had reached)."""
+        if self.keyframe < 0:
+            return "before the first keyframe"
+        return (f"keyframe {self.keyframe + 1}/{self.keyframes_total} ({self.label!r}) at "
+                f"t = {self.t_s:.1f} s")
+
+
+class _Progress:
+    """hsa play's view of a RunProgress: done = expected seconds of trajectory covered
+    (keyframes done at their expected duration, the one under way up to its own)."""
+
+    def __init__(self, progress: RunProgress | None) -> None:
+        self.progress = progress
+        self.base_s = 0.0  # expected seconds of the runs before this one
+        self.cum_s = np.zeros(1)  # the run's cumulative expected seconds per keyframe
+        self.k = 0
+        self.t_kf = 0.0
+        self.status = ""
+        self.last_t = -math.inf
+
+    def begin_run(self, durations_s: np.ndarray) -> None:
+        self.cum_s = np.concatenate([[0.0], np.cumsum(durations_s)])
+        self.k = 0
+
+    def keyframe(self, k: int, t0: float, status: str) -> None:
+        self.k, self.t_kf, self.status = k, t0, status
+        self.tick(t0, force=True)
+
+    def tick(self, now: float, force: bool = False) -> None:
+        if self.progress is None or (not force and now - self.last_t < PROGRESS_STEP_S):
+            return
+        self.last_t = now
+        e_k = self.cum_s[self.k + 1] - self.cum_s[self.k]
+        done = self.base_s + self.cum_s[self.k] + min(max(now - self.t_kf, 0.0), e_k)
+        self.progress.update(done=done, status=self.status)
+
+    def end_run(self, expected_s: float) -> None:
+        self.base_s += expected_s
+        if self.progress is not None:
+            self.progress.update(done=self.base_s)
+
+
 class _Logger:
     """Writes every mocap frame and, on a fixed schedule, the servo state (same clock).
 
     ``on_tick`` is the servo layer's hook (ServoArray.move(..., on_tick=...)): a move that
     blocks (host-side stepping, or waiting for the Maestro's ramp) calls it at least every
-    ``TICK_S``, so frames are drained and servo states logged throughout every move."""
+    ``TICK_S``, so frames are drained and servo states logged throughout every move. Each
+    look is also the run's safe point for a stop (``stop.check()``: never inside a write)."""
 
-    def __init__(self, writer: Any, servos: Any, mocap: Any, clock: Any, servo_hz: float
-                 ) -> None:
+    def __init__(self, writer: Any, servos: Any, mocap: Any, clock: Any, servo_hz: float,
+                 stop: StopRequests | None = None, progress: _Progress | None = None,
+                 run: PlayRun | None = None, t_start_s: float = 0.0) -> None:
         self.writer, self.servos, self.mocap, self.clock = writer, servos, mocap, clock
         self.period_s = 1.0 / servo_hz
         self.next_s = -math.inf
         self.moving = True
         self.frames = 0
         self.states = 0
+        self.stop = stop
+        self.progress = progress
+        self.run = run
+        self.t_start_s = t_start_s
 
     def servo_state(self, extra: bool = False) -> None:
         """Log the servo state now; ``extra``: an added sample (right after a move, at the
@@ -112,11 +293,18 @@ class _Logger:
 
     def tick(self, timeout_s: float = 0.0) -> None:
         """One look: frames received so far (waiting up to timeout_s), servo state if due."""
+        if self.stop is not None:
+            self.stop.check()
         for frame in self.mocap.poll(timeout_s):
             self.writer.write_mocap_frame(frame)
             self.frames += 1
-        if self.clock.now() >= self.next_s:
+        now = self.clock.now()
+        if now >= self.next_s:
             self.servo_state()
+        if self.run is not None:
+            self.run.t_s = now - self.t_start_s
+        if self.progress is not None:
+            self.progress.tick(now)
 
     def on_tick(self, t_s: float) -> None:
         """The servo layer's hook: the move sleeps, so this only looks (no waiting)."""
@@ -136,76 +324,157 @@ def _wait(logger: _Logger, until_s: float, need_still: bool, give_up_s: float,
         logger.tick(min(TICK_S, max(until_s - now, 0.0)) if now < until_s else TICK_S)
 
 
-def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Path,
-             servo_hz: float, seed: int | None, progress: Progress | None = None,
-             tf: bool = True) -> dict[str, Any]:
-    """Play ``traj`` once at ``speed_rpm`` into ``out``; returns a summary of the run."""
-    from hsa_cli.recording import RecordingWriter
-
-    servos, mocap, clock = handle.servos, handle.mocap, handle.clock
+def _check_keyframes(servos: Any, traj: Trajectory) -> None:
     for k, theta in enumerate(traj.theta_deg):  # pulse windows, before any byte or file
         try:
             servos.pulses_for(theta)
         except InputError as exc:
             raise type(exc)(f"{traj.source}: keyframe {k + 1} ({traj.labels[k]}): {exc}") \
                 from None
+
+
+def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Path,
+             servo_hz: float, seed: int | None, progress: RunProgress | None = None,
+             tf: bool = True, *, run: PlayRun | None = None,
+             stop: StopRequests | None = None, force: bool = False,
+             tracker: _Progress | None = None) -> dict[str, Any]:
+    """Play ``traj`` once at ``speed_rpm`` into ``out``; returns a summary of the run.
+
+    ``run`` (made here when not given) records how far it got, for the caller's summary
+    when this raises. Whatever ends the run early (KeyboardInterrupt from ``stop`` at a safe
+    point, a rig fault, a failed write), the servos are stopped per ``rig.on_interrupt``
+    and the file is finished with ``hsa.play`` ``completed = false`` before it propagates.
+    """
+    from hsa_cli.recording import RecordingWriter
+
+    servos, mocap, clock = handle.servos, handle.mocap, handle.clock
+    _check_keyframes(servos, traj)
+    run = run if run is not None else PlayRun(speed_rpm, out, len(traj))
+    tracker = tracker if tracker is not None else _Progress(progress)
     rate = speed_rpm * DEG_PER_S_PER_RPM
     meta = {"trajectory": traj.name, "trajectory_source": traj.source,
             "keyframes": len(traj), "servo_log_hz": servo_hz,
             "nominal_duration_s": traj.nominal_duration_s}
-    task = None
-    if progress is not None:
-        task = progress.add_task(f"{speed_label(speed_rpm)} rpm", total=len(traj), label="")
-    completed = 0
     stats = getattr(mocap, "stats", None)
     dropped0 = getattr(stats, "dropped_frames", 0)
+    durations = keyframe_durations_s(traj, speed_rpm, servos.positions_deg())
+    writer = RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated,
+                             seed=seed if seed is not None else handle.seed,
+                             speed_rpm=speed_rpm, clock=clock, tf=tf,
+                             **writer_options(force))
+    run.started = True
     t_start = clock.now()
-    with RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated,
-                         seed=seed if seed is not None else handle.seed,
-                         speed_rpm=speed_rpm, clock=clock, tf=tf) as writer:
-        log = _Logger(writer, servos, mocap, clock, servo_hz)
+    tracker.begin_run(durations)
+    log = _Logger(writer, servos, mocap, clock, servo_hz, stop, tracker, run, t_start)
+    completed = 0
+    pending: BaseException | None = None
+    try:
+        if stop is not None:
+            stop.defer_to(FIRST_ONLY)  # a stop waits for the next look (log.tick)
+        servos.set_speed_rpm(speed_rpm)
+        log.tick(0.0)  # a servo state before the first move and the first frames
+        for k, theta in enumerate(traj.theta_deg):
+            t0 = clock.now()
+            run.keyframe, run.label = k, traj.labels[k]
+            tracker.keyframe(k, t0, f"{speed_label(speed_rpm)} rpm  keyframe {k + 1}/"
+                             f"{len(traj)} {traj.labels[k]}")
+            # A channel still off (no position yet) jumps to its first target on the
+            # Maestro: only known positions make an expected ramp time.
+            delta = np.abs(theta - servos.positions_deg())
+            travel = float(np.max(delta[np.isfinite(delta)], initial=0.0))
+            pulses = servos.pulses_for(theta)
+            writer.write_servo_targets(t0, theta, pulses, speed_rpm)
+            # Blocks until the servos are still (either speed mode), logging all along.
+            servos.move(theta, speed_rpm=speed_rpm, wait=True, on_tick=log.on_tick,
+                        tick_s=TICK_S)
+            log.servo_state(extra=True)
+            expected = travel / rate
+            due = t0 + max(float(traj.segment_durations_s[k]), expected)
+            _wait(log, due, True, due + expected + 5.0, f"keyframe {k + 1}")
+            if traj.hold_s[k] > 0:
+                _wait(log, clock.now() + float(traj.hold_s[k]), False, math.inf, "")
+            completed += 1
+            run.keyframes_done = completed
+            if progress is not None and progress.verbose:
+                progress.detail(f"{speed_label(speed_rpm)} rpm: keyframe {k + 1}/{len(traj)} "
+                                f"{traj.labels[k]!r} done at t = {clock.now() - t_start:.1f} s "
+                                f"(expected {float(np.sum(durations[:k + 1])):.1f} s)")
+        log.tick(log.period_s)
+        log.servo_state(extra=True)  # the log ends after the last frame: all align
+        run.complete = True
+    except BaseException as exc:  # Ctrl-C/SIGTERM at a safe point, a rig fault, disk full
+        pending = exc
+        with contextlib.suppress(Exception, KeyboardInterrupt):
+            servos.stop(rig.on_interrupt)
+        raise
+    finally:
+        if stop is not None:  # finishing the file: a signal now waits for it
+            stop.defer_to(lambda first: True)
+        run.t_s = clock.now() - t_start
+        end: dict[str, Any] = {"completed": completed == len(traj),
+                               "keyframes_completed": completed,
+                               "speed_mode": servos.last_mode}
+        if pending is not None:
+            end["stopped_by"] = (signal_name(signum_of(pending))
+                                 if isinstance(pending, KeyboardInterrupt)
+                                 else str(pending)[:200])
+            end["stopped_at_s"] = round(run.t_s, 3)
+        with contextlib.suppress(Exception):
+            writer.add_metadata("hsa.play", end)
         try:
-            servos.set_speed_rpm(speed_rpm)
-            log.tick(0.0)  # a servo state before the first move and the first frames
-            for k, theta in enumerate(traj.theta_deg):
-                if progress is not None:
-                    progress.update(task, label=traj.labels[k])
-                t0 = clock.now()
-                # A channel still off (no position yet) jumps to its first target on the
-                # Maestro: only known positions make an expected ramp time.
-                delta = np.abs(theta - servos.positions_deg())
-                travel = float(np.max(delta[np.isfinite(delta)], initial=0.0))
-                pulses = servos.pulses_for(theta)
-                writer.write_servo_targets(t0, theta, pulses, speed_rpm)
-                # Blocks until the servos are still (either speed mode), logging all along.
-                servos.move(theta, speed_rpm=speed_rpm, wait=True, on_tick=log.on_tick,
-                            tick_s=TICK_S)
-                log.servo_state(extra=True)
-                expected = travel / rate
-                due = t0 + max(float(traj.segment_durations_s[k]), expected)
-                _wait(log, due, True, due + expected + 5.0, f"keyframe {k + 1}")
-                if traj.hold_s[k] > 0:
-                    _wait(log, clock.now() + float(traj.hold_s[k]), False, math.inf, "")
-                completed += 1
-                if progress is not None:
-                    progress.update(task, advance=1)
-            log.tick(log.period_s)
-            log.servo_state(extra=True)  # the log ends after the last frame: all align
-        except KeyboardInterrupt:
-            with contextlib.suppress(Exception):
-                servos.stop(rig.on_interrupt)
-            raise
+            writer.close()
+        except (HsaError, OSError):
+            if pending is None:  # the finish itself failed: that is the error
+                raise
         finally:
-            with contextlib.suppress(Exception):
-                writer.add_metadata("hsa.play", {"completed": completed == len(traj),
-                                                 "keyframes_completed": completed,
-                                                 "speed_mode": servos.last_mode})
-    duration = clock.now() - t_start
-    return {"path": str(out), "speed_rpm": speed_rpm, "keyframes": completed,
-            "duration_s": duration, "mocap_frames": log.frames, "servo_states": log.states,
-            "servo_rate_hz": log.states / duration if duration > 0 else math.nan,
-            "dropped_frames": getattr(stats, "dropped_frames", 0) - dropped0,
-            "speed_mode": servos.last_mode}
+            run.finished = True
+            if stop is not None:
+                stop.defer_to(None)
+            duration = clock.now() - t_start
+            run.stats = {"duration_s": duration, "mocap_frames": log.frames,
+                         "servo_states": log.states,
+                         "servo_rate_hz": log.states / duration if duration > 0 else math.nan,
+                         "dropped_frames": getattr(stats, "dropped_frames", 0) - dropped0,
+                         "speed_mode": servos.last_mode}
+    tracker.end_run(float(durations.sum()))
+    return run.summary()
+
+
+# ---------------------------------------------------------------------------------------
+# The command
+
+
+def _runs_lines(runs: list[PlayRun]) -> None:
+    for r in runs:
+        if not r.started:
+            continue
+        s = r.stats
+        line = (f"{r.path}: {r.speed_rpm:g} rpm ({s.get('speed_mode')}), "
+                f"{r.keyframes_done} keyframes, {s.get('duration_s', math.nan):.1f} s, "
+                f"{s.get('mocap_frames', 0)} mocap frames ({s.get('dropped_frames', 0)} "
+                f"dropped), {s.get('servo_states', 0)} servo states "
+                f"({s.get('servo_rate_hz', math.nan):.0f} Hz)")
+        if not r.complete:
+            line += (f" - partial (completed=false): stopped in {r.where()}, "
+                     f"{r.keyframes_done} of {r.keyframes_total} keyframes done")
+        console.print(line, soft_wrap=True, highlight=False, markup=False)
+
+
+def stop_summary(runs: list[PlayRun]) -> str:
+    """What a stopped play kept: the speeds done, the partial one, those not started."""
+    done = [r for r in runs if r.started and r.complete]
+    partial = [r for r in runs if r.started and not r.complete]
+    never = [r for r in runs if not r.started]
+    parts = []
+    if done:
+        parts.append("done: " + ", ".join(f"{r.speed_rpm:g} rpm ({r.path})" for r in done))
+    for r in partial:
+        parts.append(f"partial: {r.speed_rpm:g} rpm ({r.path}, completed=false, "
+                     f"{r.keyframes_done} of {r.keyframes_total} keyframes, stopped in "
+                     f"{r.where()})")
+    if never:
+        parts.append("not started: " + ", ".join(f"{r.speed_rpm:g}" for r in never) + " rpm")
+    return "; ".join(parts) if parts else "nothing was recorded"
 
 
 def play_command(
@@ -213,11 +482,11 @@ def play_command(
         help="Trajectory TOML file, or the name of a shipped one ('composite': the paper's "
         "extension, compression, bending towards each HSA, full rotation).",
         show_default=False)],
-    out: Annotated[Path, typer.Option(
+    out: Annotated[Path | None, typer.Option(
         "--out", "-o", help="Output recording (.mcap). With --speeds: RUN.mcap gives "
-        "RUN_<speed>rpm.mcap per speed; a folder (a path without .mcap) gives "
-        "FOLDER/<trajectory>_<speed>rpm.mcap.",
-        show_default=False)],
+        "RUN_<speed>rpm.mcap per speed; a folder (a path without .mcap; created if "
+        "missing, its parent must exist) gives FOLDER/<trajectory>_<speed>rpm.mcap. "
+        "Required unless --dry-run.", show_default=False)] = None,
     rig_flag: RigFlagOpt = None,
     port: PortOpt = None,
     mocap: MocapOpt = None,
@@ -237,54 +506,102 @@ def play_command(
     sim_config: Annotated[Path | None, typer.Option(
         "--sim-config", help="Simulated rig's physics TOML (default: ./configs/sim.toml or "
         "the built-in twin).", show_default=False)] = None,
-    force: Annotated[bool, typer.Option(
-        "--force", help="Overwrite recordings that exist.")] = False,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="Print the expected duration per speed and in all (runs over "
+        f"{LONG_RUN_S / 60:g} min flagged) and the files it would write; open no rig, "
+        "write no file.")] = False,
+    force: ForceOpt = False,
     tf: TfOpt = True,
+    quiet: QuietOpt = False,
+    verbose: VerboseOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Play a trajectory at one or more servo speeds, logging poses and servo positions."""
+    check_quiet_verbose(quiet, verbose)
     rig = load_rig(config)
     traj = load_trajectory(trajectory)
     traj.check_range(rig.theta_min_deg, rig.theta_max_deg)
     run_speeds = parse_speeds(speed_rpm, speeds)
     if not math.isfinite(servo_hz) or servo_hz < 50 or servo_hz > 1000:
         raise InputError(f"--servo-hz {servo_hz:g}: expected 50..1000 Hz")
-    paths = output_paths(out, run_speeds, traj.name, speeds is not None)
+    if out is None and not dry_run:
+        raise InputError("--out: missing, expected the output recording (.mcap) or folder")
+    paths = output_paths(out, run_speeds, traj.name, speeds is not None) \
+        if out is not None else None
+    plan = play_plan(traj, run_speeds, paths)
+    if dry_run:
+        if json_out:
+            print_json({"dry_run": True, "plan": plan})
+        else:
+            _print_dry_run(plan)
+        return
+    assert out is not None and paths is not None
+    folder = is_folder_output(out)
+    if folder:
+        check_output_folder(out, label="--out")  # the folder's parent: before the rig
     for p in paths:
-        if p.exists() and not force:
-            raise InputError(f"{p}: exists; expected a new recording (or --force to "
-                             "overwrite)")
-        if p.is_dir():
-            raise InputError(f"{p}: is a directory, expected an .mcap file path")
-    if out.suffix == ".mcap" and not out.parent.is_dir():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+        if not folder or out.is_dir():  # (a folder still to be made holds no file yet)
+            check_new_output(p, force=force, label="--out")
     from hsa_cli.backends import open_rig
 
-    runs = []
-    with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
-                  sim_config=sim_config) as handle:
-        names = list(handle.mocap.body_names() or [])
-        missing = [b for b in (rig.base_body, rig.platform_body) if names and b not in names]
-        if missing:
-            raise MocapError(f"motion capture has no rigid body {', '.join(map(repr, missing))}"
-                             f" (it streams: {', '.join(names)}); expected the bodies named "
-                             f"in the rig's [mocap] ({rig.source})")
-        progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                            MofNCompleteColumn(), TimeElapsedColumn(),
-                            TextColumn("{task.fields[label]}"), console=err_console,
-                            disable=json_out)
-        with progress:
-            for speed, path in zip(run_speeds, paths, strict=True):
-                runs.append(play_one(handle, rig, traj, speed, path, servo_hz, seed,
-                                     progress, tf=tf))
+    runs = [PlayRun(s, p, len(traj)) for s, p in zip(run_speeds, paths, strict=True)]
+    progress = progress_for(f"play {traj.name}", plan["total_s"], unit="s", quiet=quiet,
+                            verbose=verbose, json_out=json_out)
+    tracker = _Progress(progress)
+    stopped: BaseException | None = None
+    with StopRequests() as stop:
+        try:
+            with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
+                          sim_config=sim_config) as handle:
+                names = list(handle.mocap.body_names() or [])
+                missing = [b for b in (rig.base_body, rig.platform_body)
+                           if names and b not in names]
+                if missing:
+                    raise MocapError(f"motion capture has no rigid body "
+                                     f"{', '.join(map(repr, missing))} (it streams: "
+                                     f"{', '.join(names)}); expected the bodies named in the "
+                                     f"rig's [mocap] ({rig.source})")
+                _check_keyframes(handle.servos, traj)
+                if folder:
+                    ensure_output_dir(out, label="--out")
+                if not quiet:  # up front, before anything moves (once the rig is there)
+                    typer.echo(plan_line(plan), err=True)
+                with progress:
+                    for r in runs:
+                        stop.check()  # a signal while the last file was being finished
+                        play_one(handle, rig, traj, r.speed_rpm, r.path, servo_hz, seed,
+                                 progress, tf, run=r, stop=stop, force=force,
+                                 tracker=tracker)
+        except KeyboardInterrupt as exc:
+            stopped = exc
+        except (HsaError, OSError) as exc:
+            if not any(r.started for r in runs):
+                raise  # nothing ran (a set-up fault): the error as it is
+            stopped = exc
     if json_out:
-        print_json({"trajectory": traj.name, "runs": runs})
+        doc: dict[str, Any] = {"trajectory": traj.name,
+                               "runs": [r.summary() for r in runs if r.started]}
+        if stopped is not None:
+            doc["not_started"] = [r.speed_rpm for r in runs if not r.started]
+            doc["stopped_by"] = (signal_name(signum_of(stopped))
+                                 if isinstance(stopped, KeyboardInterrupt) else str(stopped))
+        print_json(doc)
+    else:
+        _runs_lines(runs)
+    if stopped is None:
+        if stop.requested:  # a signal while the last file was being finished
+            exit_for(stop.exception())
         return
-    for r in runs:
-        console.print(f"{r['path']}: {r['speed_rpm']:g} rpm ({r['speed_mode']}), "
-                      f"{r['keyframes']} keyframes, {r['duration_s']:.1f} s, "
-                      f"{r['mocap_frames']} mocap frames ({r['dropped_frames']} dropped), "
-                      f"{r['servo_states']} servo states ({r['servo_rate_hz']:.0f} Hz)")
+    summary = stop_summary(runs)
+    if isinstance(stopped, KeyboardInterrupt):
+        typer.echo(f"interrupted ({signal_name(signum_of(stopped))}): the servos were "
+                   f"stopped; {summary}", err=True)
+        exit_for(stopped)
+    partial = [r for r in runs if r.started and not r.complete]
+    where = (f"during {partial[0].speed_rpm:g} rpm at {partial[0].where()}"
+             if partial else "between two speeds")
+    raise with_context(stopped, f"hsa play stopped {where}; the servos were stopped; "
+                       f"{summary}")
 
 
 def register(app: typer.Typer) -> None:

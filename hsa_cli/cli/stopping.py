@@ -1,4 +1,6 @@
-"""Stop a recording run at a safe point on Ctrl-C, SIGTERM or SIGHUP (sweep, play).
+"""How a long recording run ends early (sweep, play): signals, and errors with context.
+
+Signals. Stop a recording run at a safe point on Ctrl-C, SIGTERM or SIGHUP.
 
 ``hsa_cli.shutdown.stop_signals`` (installed for every command) turns SIGTERM/SIGHUP into
 ``KeyboardInterrupt`` at once, wherever the main thread is. A run that records wants a bit
@@ -17,16 +19,28 @@ of one), after which the servos stop per ``rig.on_interrupt`` and the file is fi
 What is raised is ``KeyboardInterrupt`` for Ctrl-C and ``hsa_cli.shutdown.Terminated`` for
 SIGTERM/SIGHUP; :func:`exit_for` turns the stop into the command's exit: 130 for Ctrl-C,
 ``Terminated`` again for the others (the CLI prints "stopped by SIGTERM", exit 128+signum).
+
+Errors. :func:`with_context` keeps an error's own message (a driver's "what had worked until
+then", the recording layer's "the file keeps the first N bytes") and adds where the run
+stopped and what it kept, on the same line; an OSError becomes an HsaError (exit 1).
+:func:`writer_options` passes ``force`` to a RecordingWriter that takes it.
 """
 
 from __future__ import annotations
 
+import inspect
 import signal
 import threading
 from collections.abc import Callable
 from typing import Any, NoReturn
 
+from hsa_cli.errors import HsaError
 from hsa_cli.shutdown import STOP_SIGNALS, Terminated
+
+try:  # the recording layer's own error for a failed write (disk full), where it has one
+    from hsa_cli.recording.errors import RecordingWriteError
+except ImportError:  # pragma: no cover - older recording layer
+    RecordingWriteError = None  # type: ignore[assignment,misc]
 
 SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, *STOP_SIGNALS)
 
@@ -116,3 +130,41 @@ class StopRequests:
         for sig, handler in self._old.items():
             signal.signal(sig, handler)
         self._old.clear()
+
+
+# ---------------------------------------------------------------------------------------
+# Errors
+
+
+def writer_options(force: bool) -> dict[str, Any]:
+    """``force=`` for RecordingWriter where it takes one (it then refuses an existing file
+    itself, atomically); the commands check with hsa_cli.files.check_new_output first in
+    any case, so the messages are the same either way."""
+    from hsa_cli.recording.mcap_io import RecordingWriter
+
+    return {"force": force} if "force" in inspect.signature(RecordingWriter).parameters else {}
+
+
+def is_write_error(exc: BaseException | None) -> bool:
+    """A failed write of the recording (disk full, I/O error), not a rig fault."""
+    return isinstance(exc, OSError) or (RecordingWriteError is not None
+                                        and isinstance(exc, RecordingWriteError))
+
+
+def with_context(exc: BaseException, context: str) -> HsaError:
+    """``exc`` as a one-line HsaError with the run's ``context`` after its own message
+    (kept as it is); the exit code is the original's (an OSError: 1)."""
+    if isinstance(exc, OSError):
+        text = f"cannot write the recording ({exc.strerror or exc})"
+        if exc.filename:
+            text = f"{exc.filename}: {text}"
+        return HsaError(f"{text}; {context}")
+    msg = f"{exc}; {context}"
+    try:
+        new = type(exc)(msg)
+    except Exception:  # noqa: BLE001 - a class with another constructor: keep the code
+        new = HsaError(msg)
+        new.exit_code = getattr(exc, "exit_code", 1)  # type: ignore[misc]
+    if not isinstance(new, HsaError):
+        new = HsaError(msg)
+    return new

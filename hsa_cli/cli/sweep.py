@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import inspect
 import math
 from pathlib import Path
 from typing import Annotated, Any
@@ -35,7 +34,14 @@ from hsa_cli.cli.common import (
     print_json,
 )
 from hsa_cli.cli.progress import RunProgress, check_quiet_verbose, hms, progress_for
-from hsa_cli.cli.stopping import StopRequests, exit_for, signal_name
+from hsa_cli.cli.stopping import (
+    StopRequests,
+    exit_for,
+    is_write_error,
+    signal_name,
+    with_context,
+    writer_options,
+)
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.files import check_new_output
 from hsa_cli.model import load_rig
@@ -57,11 +63,6 @@ from hsa_cli.sweep import (
     resume_set,
     travel_deg,
 )
-
-try:  # the recording layer's own error for a failed write (disk full), where it has one
-    from hsa_cli.recording.errors import RecordingWriteError
-except ImportError:  # pragma: no cover - older recording layer
-    RecordingWriteError = None  # type: ignore[assignment,misc]
 
 MAX_BAD_ROWS = 20
 
@@ -240,39 +241,6 @@ def _print_result(rep: dict[str, Any]) -> None:
             b.add_row("...", "", "", "", f"{len(rep['not_settled']) - MAX_BAD_ROWS} more "
                       "(hsa info shows all)")
         console.print(b)
-
-
-def writer_options(force: bool) -> dict[str, Any]:
-    """``force=`` for RecordingWriter where it takes one (it then refuses an existing file
-    itself, atomically); the command checks with hsa_cli.files.check_new_output first in
-    any case, so the messages are the same either way."""
-    from hsa_cli.recording.mcap_io import RecordingWriter
-
-    return {"force": force} if "force" in inspect.signature(RecordingWriter).parameters else {}
-
-
-def is_write_error(exc: BaseException) -> bool:
-    """A failed write of the recording (disk full, I/O error), not a rig fault."""
-    return isinstance(exc, OSError) or (RecordingWriteError is not None
-                                        and isinstance(exc, RecordingWriteError))
-
-
-def with_context(exc: BaseException, context: str) -> HsaError:
-    """``exc`` as a one-line HsaError with the run's ``context`` after its own message
-    (which is kept as it is); the exit code is the original's (an OSError: 1)."""
-    if isinstance(exc, OSError):
-        text = f"cannot write the recording ({exc.strerror or exc})"
-        if exc.filename:
-            text = f"{exc.filename}: {text}"
-        new: HsaError = HsaError(f"{text}; {context}")
-        return new
-    msg = f"{exc}; {context}"
-    try:
-        new = type(exc)(msg)
-    except Exception:  # noqa: BLE001 - a class with another constructor: keep the code
-        new = HsaError(msg)
-        new.exit_code = getattr(exc, "exit_code", 1)  # type: ignore[misc]
-    return new
 
 
 def readable_states(path: Path) -> int | None:
