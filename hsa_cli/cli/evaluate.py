@@ -358,6 +358,9 @@ def evaluate_command(
         raise InputError(f"--by {by}: expected 'speed'")
     # Outputs are checked before the work (refused without --force, folder rule).
     if csv_path is not None:
+        if any(csv_path.resolve() == p.resolve() for p in recording_paths(recordings)[0]):
+            raise InputError(f"--csv {csv_path}: is also one of the recordings (expected a "
+                             "new CSV file, not a recording to replace)")
         check_new_output(csv_path, force=force, label=f"--csv {csv_path}")
     if plot_dir is not None:
         from hsa_cli import plots

@@ -632,6 +632,9 @@ def fit_recordings(
     if cv_folds is not None and cv_folds < 2:
         raise InputError(f"--cv {cv_folds}: expected at least 2 folds")
     if out is not None:  # refuse before the work, not after it
+        if any(out.resolve() == Path(p).resolve() for p in recordings):
+            raise InputError(f"--out {out}: is also one of the recordings (expected a new "
+                             "model file, not a sweep recording to replace)")
         check_new_output(out, force=force, label=f"--out {out}")
     data = gather_states(list(recordings), config, raw, min_valid)
     names = [str(p) for p in recordings]

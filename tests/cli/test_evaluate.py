@@ -442,3 +442,13 @@ def test_a_real_interrupted_hsa_play_recording(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["recordings"][0]["complete"] is False and d["models"]["model"]["n_samples"] > 0
+
+
+def test_csv_that_is_an_input_recording_is_refused_even_with_force(tmp_path):
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=0.5)
+    before = rec.read_bytes()
+    for arg in (rec, tmp_path):  # the file itself, or a folder holding it
+        r = _run(arg, "--csv", rec, "--force")
+        assert r.exit_code == 2 and "is also one of the recordings" in r.stderr
+    assert rec.read_bytes() == before

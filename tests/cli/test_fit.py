@@ -581,3 +581,11 @@ def test_real_sweep_cut_short_and_resumed(tmp_path):
     r = run("fit", cut, b)
     assert r.exit_code == 0, r.output
     assert "the 2 files together cover all 81 planned states" in " ".join(r.stdout.split())
+
+
+def test_out_that_is_an_input_recording_is_refused_even_with_force(tmp_path):
+    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[::5])
+    before = rec.read_bytes()
+    r = run("fit", rec, "--out", rec, "--force")
+    assert r.exit_code == 2 and "is also one of the recordings" in r.stderr
+    assert rec.read_bytes() == before
