@@ -466,6 +466,8 @@ class Maestro:
                 self.stats.recovered_error_bits |= bits
                 return
             self._errors_lost = True  # that answer cleared the register: its bits are gone
+            if len(reply) < 2:
+                return  # a silent line: asking again here only doubles the wait
 
     # -- commands ------------------------------------------------------------------------
 

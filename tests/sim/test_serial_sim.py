@@ -109,3 +109,18 @@ def test_pty_bridge_vanish_closes_line():
         with pytest.raises(HardwareError):  # a short read or an I/O error
             mae.get_errors()
         assert isinstance(bridge.error, serial.SerialException)
+
+
+def test_pty_bridge_late_reply_does_not_shift_later_replies():
+    """A reply that comes after the driver gave up on it (a real device path, real reads)
+    arrives in front of the resync's Get Errors answer; every later reply is still right."""
+    emu = MaestroEmulator(FastClock())
+    with PtyBridge(emu) as bridge, Maestro(bridge.port, timeout_s=0.05) as mae:
+        mae.set_target(0, 1500)
+        mae.set_target(1, 1600)
+        emu.inject("delay_reply")
+        assert mae.get_position(0) == 1500.0
+        assert mae.stats.timeouts == 1 and mae.stats.retries == 1
+        for _ in range(3):
+            assert (mae.get_position(0), mae.get_position(1)) == (1500.0, 1600.0)
+        assert not mae.get_errors()
