@@ -66,15 +66,26 @@ def _run_step(root: Any, title: str, args: list[str], quiet: bool = False
     except HsaError:
         _show_held(held, args)
         raise
+    except typer.Abort:  # Ctrl-C inside the step that the step did not handle itself
+        code = STOPPED_BY_CTRL_C
     except Exception as exc:  # a usage error of the step (click's, vendored by typer)
         if not hasattr(exc, "format_message"):
             raise
         raise InputError(f"demo step `hsa {name}` was refused: {exc.format_message()}") from None
+    if isinstance(code, int) and code >= 128:
+        # Stopped by a signal (the step said so, "stopped by SIGTERM"): the demo stops too,
+        # with the same shell status, instead of reporting a failure of its own.
+        err_console.print(f"demo stopped during `hsa {name}`; the files so far are kept for "
+                          "inspection", soft_wrap=True)
+        raise typer.Exit(code)
     if code not in (None, 0):
         _show_held(held, args)
         raise HsaError(f"demo step `hsa {name}` failed with exit code {code}; the files so far "
                        "are kept for inspection")
     return True, ""
+
+
+STOPPED_BY_CTRL_C = 130  # 128 + SIGINT, as every command exits on Ctrl-C
 
 
 def _show_held(held: io.StringIO, args: list[str]) -> None:

@@ -89,3 +89,30 @@ def test_demo_quiet_prints_only_the_summary_and_force_redoes_a_folder(tmp_path):
                             "--speeds", "30"])
     assert r.exit_code == 0, r.output
     assert (out / "model.toml").is_file() and (out / "plays" / "composite_30rpm.mcap").is_file()
+
+
+def test_sigterm_stops_the_demo_with_the_signal_status(tmp_path):
+    """A real SIGTERM to `hsa demo` in a subprocess: the running step stops, the demo exits
+    143 (128 + SIGTERM) with one "stopped by SIGTERM" line, no traceback and no second
+    error of its own; the files so far stay."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "demo"
+    proc = subprocess.Popen([sys.executable, "-m", "hsa_cli", "demo", "-q", "--out", str(out),
+                             "--step", "60", "--speeds", "30"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    sweep = out / "sweep.mcap"
+    for _ in range(1200):  # poll until the sweep has started writing (at most a minute)
+        if proc.poll() is not None or (sweep.exists() and sweep.stat().st_size > 0):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, (stdout, stderr)
+    assert stderr.count("stopped by SIGTERM") == 1 and "Traceback" not in stderr
+    assert "failed with exit code" not in stderr and "demo stopped during" in stderr
+    assert (out / "rig.toml").is_file() and sweep.is_file()
