@@ -110,13 +110,15 @@ class MaestroEmulator:
     serial_timeout_s: the Maestro's optional serial timeout (error bit 5 when no valid
     command arrived for that long); None = disabled, as shipped.
     multiple_targets: False emulates a Micro Maestro (no Set Multiple Targets).
+    pulse_log_max: ``pulse_log`` keeps the most recent this many targets (a long simulated
+    sweep sends millions); ``pulse_range_us`` covers every target ever received.
     """
 
     def __init__(self, clock: Clock, n_channels: int = 12, device_number: int = 12,
                  crc: bool = False, *, home_us: float | Sequence[float | None] | None = 0.0,
                  range_us: tuple[float, float] = (992.0, 2000.0),
                  serial_timeout_s: float | None = None,
-                 multiple_targets: bool = True) -> None:
+                 multiple_targets: bool = True, pulse_log_max: int = 200_000) -> None:
         self.clock = clock
         self.n_channels = int(n_channels)
         self.device_number = int(device_number)
@@ -157,7 +159,11 @@ class MaestroEmulator:
         self._garble_input = 0
         self._garble_mask = 0x01
         self.vanished = False
-        self.pulse_log: list[PulseTarget] = []  # every target accepted (Set [Multiple] Target)
+        self.pulse_log: list[PulseTarget] = []  # targets accepted (Set [Multiple] Target)
+        self.pulse_log_max = int(pulse_log_max)
+        self.pulses_received = 0  # every target ever accepted, also those no longer logged
+        # channel -> (lowest, highest) nonzero pulse ever requested, in us
+        self.pulse_range_us: dict[int, tuple[float, float]] = {}
         self.fault_log: list[Fault] = []  # every fault of FAULT_KINDS that took effect
         self._queued: dict[str, list[dict]] = {k: [] for k in FAULT_KINDS}
         self._rates: dict[str, float] = {}
@@ -454,7 +460,17 @@ class MaestroEmulator:
 
     def _set_target(self, ch: int, q: int, *, log: bool = True) -> None:
         if log:
-            self.pulse_log.append(PulseTarget(self.clock.now(), ch, q / 4.0))
+            p_us = q / 4.0
+            self.pulse_log.append(PulseTarget(self.clock.now(), ch, p_us))
+            self.pulses_received += 1
+            if len(self.pulse_log) > self.pulse_log_max:
+                del self.pulse_log[:len(self.pulse_log) - self.pulse_log_max // 2]
+            if q:
+                lo_hi = self.pulse_range_us.get(ch)
+                if lo_hi is None:
+                    self.pulse_range_us[ch] = (p_us, p_us)
+                elif not lo_hi[0] <= p_us <= lo_hi[1]:
+                    self.pulse_range_us[ch] = (min(lo_hi[0], p_us), max(lo_hi[1], p_us))
         if q == 0:
             self._target_q[ch] = self._pos_q[ch] = self._vel_q[ch] = 0.0
             return

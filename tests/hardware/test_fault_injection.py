@@ -346,4 +346,7 @@ def test_seeded_fault_campaign_keeps_every_pulse_in_the_window(rig, seed):
         assert np.all((state >= -16.3) & (state <= 195.7))  # the window, never garbage
     assert sum(emu.fault_counts.values()) > 0 and done > 20
     assert outside_window(r, emu) == []
+    for srv in r.servos:  # every target ever received, not only those still in the log
+        lo, hi = emu.pulse_range_us[srv.channel]
+        assert srv.pulse_min_us <= lo <= hi <= srv.pulse_max_us
     assert s.maestro.stats.exchanges_ok > 1000

@@ -275,6 +275,15 @@ def test_pulse_log_records_every_target_received(clock):
     assert [(t.channel, t.pulse_us) for t in emu.pulse_log] == [(1, 2500.0), (2, 1400.0),
                                                                 (3, 0.0)]
     assert emu.target_us(1) == 1500.0  # (gone home)
+    assert emu.pulse_range_us == {1: (2500.0, 2500.0), 2: (1400.0, 1400.0)}  # 0 = off
+
+
+def test_pulse_log_is_bounded_but_the_range_covers_every_target(clock):
+    emu = MaestroEmulator(clock, pulse_log_max=100)
+    for k in range(1000):
+        emu.process(m.set_target_frame(0, 1000.0 + k))
+    assert len(emu.pulse_log) <= 100 and emu.pulse_log[-1].pulse_us == 1999.0
+    assert emu.pulses_received == 1000 and emu.pulse_range_us[0] == (1000.0, 1999.0)
 
 
 def test_each_fault_kind_once(clock):
