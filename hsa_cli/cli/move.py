@@ -66,11 +66,12 @@ def move(
             handle.clock.sleep(SIM_SETTLE_S)
             truth = handle.sim.ground_truth()
         reached = servos.positions_deg() if wait or sim_rig or mode == "host" else None
+        link = servos.link_stats()
     where = port if rig_flag is None else "the simulated rig"
     if json_out:
         out = {"port": port, "rig": rig_flag, "theta_deg": theta, "pulse_us": pulses,
                "channels": list(rig.channels), "speed_rpm": speed_rpm,
-               "speed_mode": mode, "position_deg": reached}
+               "speed_mode": mode, "position_deg": reached, "link": link}
         if truth is not None:
             out["sim_platform"] = {"position_mm": list(truth["position_mm"]),
                                    "quat_xyzw": list(truth["quat_xyzw"]),
@@ -92,6 +93,10 @@ def move(
            "maestro": f"{speed_rpm} RPM (Maestro speed limit)",
            "host": f"{speed_rpm} RPM (host-side stepping at 50 Hz)"}.get(mode, mode)
     console.print(f"moved on {where} at {how}; Maestro reports no errors")
+    if link["retries"] or link["garbled_positions"]:
+        console.print(f"the serial line needed {link['retries']} retries ({link['timeouts']} "
+                      f"timeouts, {link['garbled']} garbled replies, "
+                      f"{link['garbled_positions']} implausible positions re-read)")
     if truth is not None:
         p = truth["position_mm"]
         lengths = ", ".join(f"{x:.2f}" for x in truth["lengths_mm"])

@@ -55,6 +55,7 @@ def test_move_over_pty_sends_exact_frame():
         assert result.exit_code == 0, result.output
         data = json.loads(result.output)
         assert data["pulse_us"] == [1442.5, 1500.0, 1471.25, 1442.5]
+        assert data["link"]["retries"] == 0 and data["link"]["exchanges_ok"] >= 1
         assert [emu.target_us(c) for c in range(4)] == data["pulse_us"]
     # The motion went out as one Set Multiple Targets packet, byte for byte.
     expect = m.set_multiple_targets_frame(0, data["pulse_us"])
@@ -116,6 +117,8 @@ def test_move_maestro_faults_exit_nonzero(fault, needle, code):
         result = runner.invoke(app, ["move", "10", "10", "10", "10", "--port", bridge.port])
     assert result.exit_code == code
     assert needle in result.output
+    if fault == "drop":
+        assert "the serial line needed 1 retries (1 timeouts" in result.output
 
 
 def test_move_bad_port():
