@@ -110,6 +110,12 @@ def main() -> None:
     t5 = time.perf_counter()
     cli_eval.run_evaluation([path], None, "uncoupled", None, 2.0, 0.0)[0].as_dict(True)
     t6 = time.perf_counter()
+    # --csv: one row per sample (csv module for the header and names, numbers joined).
+    with tempfile.TemporaryDirectory() as tmp_dir:
+        csv_path = Path(tmp_dir) / "errors.csv"
+        cli_eval.write_error_csv(csv_path, result, [path.name])
+        t7 = time.perf_counter()
+        csv_mb = csv_path.stat().st_size / 1e6
 
     n_frames = len(rec.pose("base"))
     print(f"recording: {n_frames} mocap frames x 2 bodies, {n_servo} servo "
@@ -131,6 +137,8 @@ def main() -> None:
           f"range {counts.outside_servo_range}, untracked {counts.untracked}); "
           f"position error mean {d['models']['model']['position_error_mm']['mean']:.2f} mm")
     print(f"  throughput {n_frames / (t6 - t5):,.0f} frames/s")
+    print(f"  --csv (write_error_csv)          {t7 - t6:7.2f} s   {len(result.samples)} rows, "
+          f"{csv_mb:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -49,13 +49,14 @@ def _platform_world(theta):
 
 def write_run(path: Path, speed_rpm: float | None = 15.0, duration_s: float = 4.0,
               lag_s: float = 0.0, servo: bool = True, bodies=("base", "platform"),
-              servo_offset_s: float = 0.0, play_completed: bool | None = None):
+              servo_offset_s: float = 0.0, play_completed: bool | None = None,
+              start_s: float = 0.0):
     """A play-like recording: mocap at 100 Hz, servo states at 50 Hz. The platform shows
     the truth model at theta(t - lag_s). play_completed: add the ``hsa.play`` record that
     ``hsa play`` writes at the end (completed true/false), as an interrupted run has it."""
-    t_m = T0 + np.arange(0.0, duration_s, 0.01)
-    t_s = T0 + servo_offset_s + np.arange(-0.5, duration_s + 0.5, 0.02)
-    pos, quat = _platform_world(_theta(t_m - T0 - lag_s))
+    t_m = T0 + start_s + np.arange(0.0, duration_s, 0.01)
+    t_s = T0 + start_s + servo_offset_s + np.arange(-0.5, duration_s + 0.5, 0.02)
+    pos, quat = _platform_world(_theta(t_m - T0 - start_s - lag_s))
     meta = {} if speed_rpm is None else {"speed_rpm": speed_rpm}
     if play_completed is not None:
         meta.update(trajectory="composite", keyframes=33)
@@ -66,7 +67,7 @@ def write_run(path: Path, speed_rpm: float | None = 15.0, duration_s: float = 4.
                                         "keyframes_completed": 33 if play_completed else 12,
                                         "speed_mode": "host"})
         if servo:
-            for ts, th in zip(t_s, _theta(t_s - T0), strict=True):
+            for ts, th in zip(t_s, _theta(t_s - T0 - start_s), strict=True):
                 w.write_servo_state(ts, th, RIG.servos[0].pulse_from_theta(th), True)
         for i, tm in enumerate(t_m):
             poses = {"base": BodyPose("base", 1, tuple(BASE_P_M), tuple(BASE_Q)),
@@ -452,3 +453,16 @@ def test_csv_that_is_an_input_recording_is_refused_even_with_force(tmp_path):
         r = _run(arg, "--csv", rec, "--force")
         assert r.exit_code == 2 and "is also one of the recordings" in r.stderr
     assert rec.read_bytes() == before
+
+
+def test_csv_time_keeps_microseconds(tmp_path, truth_model):
+    """The time column was formatted into the width of the widest %.9g cell (a fixed-width
+    numpy string array), so epoch times lost their digits after the 2nd decimal."""
+    rec = tmp_path / "run.mcap"
+    write_run(rec, duration_s=0.2, start_s=0.000123)
+    out = tmp_path / "errors.csv"
+    r = _run(rec, "--model", truth_model, "--csv", out)
+    assert r.exit_code == 0, r.output
+    times = [float(row["time_s"]) for row in csv.DictReader(out.open())]
+    want = T0 + 0.000123 + 0.01 * np.arange(len(times))
+    np.testing.assert_allclose(times, want, rtol=0, atol=2e-6)
