@@ -17,7 +17,6 @@ and lex order (or resumed in pieces) name the same state by the same number.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 from collections import deque
@@ -1058,6 +1057,9 @@ class SweepResult:
     # the state in flight when the run stopped early (no summary: --resume does it again):
     # {"step": k (0-based position in the plan), "index": grid index, "theta_deg": [4]}
     stopped_at: dict[str, Any] | None = None
+    # after an early end: whether the servo stop went out (it fails when the link is gone)
+    servos_stopped: bool | None = None
+    stop_failure: str = ""
 
     def count(self, status: str) -> int:
         return sum(1 for s in self.summaries if s["status"] == status)
@@ -1350,6 +1352,22 @@ class SweepRunner:
                          "nothing was moved")
 
 
+    def _stop_servos(self, result: SweepResult) -> None:
+        """Stop per on_interrupt after an early end; never raises (the link may be gone).
+        ``result.stop_failure`` says why it failed, short ("the same fault" when it is the
+        error that ended the run again)."""
+        try:
+            self.servos.stop(self.on_interrupt)
+            result.servos_stopped = True
+        except (Exception, KeyboardInterrupt) as exc:
+            result.servos_stopped = False
+            cause = result.error
+            if cause is not None and type(exc) is type(cause):
+                result.stop_failure = "the same fault"
+            else:
+                text = str(exc).split(";")[0].strip() or type(exc).__name__
+                result.stop_failure = text if len(text) <= 100 else text[:97] + "..."
+
     def run(self) -> SweepResult:
         """Run the plan; returns what happened (never raises for a per-state fault)."""
         plan = self.plan
@@ -1383,15 +1401,13 @@ class SweepRunner:
         except KeyboardInterrupt:  # Ctrl-C, or request_stop() honoured at a safe point
             self._stopping = True
             result.interrupted = True
-            with contextlib.suppress(Exception):
-                self.servos.stop(self.on_interrupt)
+            self._stop_servos(result)
         except (HsaError, OSError) as exc:
             # the port vanished, a safety refusal, the disk is full...: stop here. OSError:
             # a writer that does not turn its own write failures into HsaErrors.
             self._stopping = True
             result.error = exc
-            with contextlib.suppress(Exception):
-                self.servos.stop(self.on_interrupt)
+            self._stop_servos(result)
         if 0 <= k < plan.n_states and len(result.summaries) == k:
             result.stopped_at = {"step": k, "index": int(plan.indices[k]),
                                  "theta_deg": plan.theta_deg[k].tolist()}

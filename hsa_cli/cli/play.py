@@ -202,6 +202,8 @@ class PlayRun:
     label: str = ""
     t_s: float = 0.0  # trajectory time reached (rig clock, from the run's start)
     stats: dict[str, Any] = field(default_factory=dict)
+    servos_stopped: bool | None = None  # after an early end: did the stop command go out
+    stop_failure: str = ""
 
     def summary(self) -> dict[str, Any]:
         out = {"path": str(self.path), "speed_rpm": self.speed_rpm,
@@ -218,6 +220,16 @@ class PlayRun:
             return "before the first keyframe"
         return (f"keyframe {self.keyframe + 1}/{self.keyframes_total} ({self.label!r}) at "
                 f"t = {self.t_s:.1f} s")
+
+
+def stop_failure_text(stop_exc: BaseException, cause: BaseException | None) -> str:
+    """Why the servo stop after an early end failed, short: "the same fault" when it is
+    the error that ended the run again (a link that no longer answers)."""
+    if cause is not None and type(stop_exc) is type(cause) and not isinstance(
+            cause, KeyboardInterrupt):
+        return "the same fault"
+    text = str(stop_exc).split(";")[0].strip() or type(stop_exc).__name__
+    return text if len(text) <= 100 else text[:97] + "..."
 
 
 class _Progress:
@@ -404,8 +416,12 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
         run.complete = True
     except BaseException as exc:  # Ctrl-C/SIGTERM at a safe point, a rig fault, disk full
         pending = exc
-        with contextlib.suppress(Exception, KeyboardInterrupt):
+        try:
             servos.stop(rig.on_interrupt)
+            run.servos_stopped = True
+        except (Exception, KeyboardInterrupt) as stop_exc:  # e.g. the link itself is gone
+            run.servos_stopped = False
+            run.stop_failure = stop_failure_text(stop_exc, exc)
         raise
     finally:
         if stop is not None:  # finishing the file: a signal now waits for it
@@ -593,15 +609,22 @@ def play_command(
             exit_for(stop.exception())
         return
     summary = stop_summary(runs)
+    servos = servo_stop_text([r for r in runs if r.servos_stopped is not None], rig)
     if isinstance(stopped, KeyboardInterrupt):
-        typer.echo(f"interrupted ({signal_name(signum_of(stopped))}): the servos were "
-                   f"stopped; {summary}", err=True)
+        typer.echo(f"interrupted ({signal_name(signum_of(stopped))}): {servos}; {summary}",
+                   err=True)
         exit_for(stopped)
-    partial = [r for r in runs if r.started and not r.complete]
-    where = (f"during {partial[0].speed_rpm:g} rpm at {partial[0].where()}"
-             if partial else "between two speeds")
-    raise with_context(stopped, f"hsa play stopped {where}; the servos were stopped; "
-                       f"{summary}")
+    raise with_context(stopped, f"hsa play stopped; {servos}; {summary}")
+
+
+def servo_stop_text(ended: list[PlayRun], rig: Rig) -> str:
+    """Whether the servos were stopped after the run ended early (the stop can fail when
+    the link itself is what failed)."""
+    mode = f"servos.on_interrupt = {rig.on_interrupt}"
+    if not ended or ended[-1].servos_stopped:
+        return f"the servos were stopped ({mode})"
+    return (f"stopping the servos failed too ({ended[-1].stop_failure}): check them "
+            f"({mode})")
 
 
 def register(app: typer.Typer) -> None:

@@ -479,7 +479,7 @@ def register(app: typer.Typer) -> None:
         else:
             _print_result(report)
         if result.error is not None:
-            raise with_context(result.error, _stop_context(result, plan, out, bar))
+            raise with_context(result.error, _stop_context(result, plan, out, rig))
         if result.interrupted:
             how = signal_name(stop.signum)
             if result.summaries:
@@ -501,7 +501,7 @@ def register(app: typer.Typer) -> None:
             exit_for(stop.exception())
 
 
-def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, bar: SweepBar) -> str:
+def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, rig: Any) -> str:
     """Where a sweep that ended on an error stopped, and what its file keeps (one line)."""
     done = len(result.summaries)
     if result.stopped_at is not None:
@@ -510,8 +510,13 @@ def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, bar: SweepBar
                  f"at {_theta_text(st['theta_deg'])} deg)")
     else:
         where = f"sweep stopped after state {done} of {plan.n_states}"
+    if result.servos_stopped is False:
+        where += (f"; stopping the servos failed too ({result.stop_failure}): check them "
+                  f"(servos.on_interrupt = {rig.on_interrupt})")
+    else:
+        where += f"; the servos were stopped (servos.on_interrupt = {rig.on_interrupt})"
     if not out.exists():
-        return f"{where}; the servos were stopped; nothing was recorded"
+        return f"{where}; nothing was recorded"
     kept = done
     if is_write_error(result.error):
         got = readable_states(out)
@@ -519,4 +524,4 @@ def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, bar: SweepBar
                      if got is not None else f"{out} could not be read back")
     else:
         kept_text = f"the {kept} completed states are in {out}"
-    return f"{where}; the servos were stopped; {kept_text}; resume with --resume {out}"
+    return f"{where}; {kept_text}; resume with --resume {out}"

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +20,7 @@ from hsa_cli.cli.app import app
 from hsa_cli.cli.play import output_paths, parse_speeds
 from hsa_cli.errors import InputError
 from hsa_cli.recording import read_recording
+from tests.cli.fault_helpers import FullDisk, StopLog
 
 SHORT = """name = "short"
 [[keyframe]]
@@ -151,6 +159,7 @@ def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short
                                                                 monkeypatch):
     from hsa_cli.cli import play as play_mod
 
+    stops = StopLog(monkeypatch)
     real_wait = play_mod._wait
     calls = []
 
@@ -161,14 +170,235 @@ def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short
         return real_wait(*args, **kwargs)
 
     monkeypatch.setattr(play_mod, "_wait", wait_then_interrupt)
-    out = tmp_path / "cut.mcap"
-    r = _play(short, "--rig", "sim", "--out", out, "--speed-rpm", 30)
-    assert r.exit_code != 0
-    rec = read_recording(out)
+    out = tmp_path / "cut"
+    r = _play(short, "--rig", "sim", "--out", out, "--speeds", "30,20")
+    assert r.exit_code == 130, r.output
+    assert stops.modes and stops.modes[0] == "hold"  # the rig's on_interrupt
+    path = out / "short_30rpm.mcap"
+    rec = read_recording(path)
     assert rec.recovered is None  # finished properly, not a crash remnant
     info = rec.metadata_records["hsa.play"]
     assert info["completed"] == "false" and info["keyframes_completed"] == "1"
+    assert info["stopped_by"] == "Ctrl-C"
     assert len(rec.servo_state) > 0 and len(rec.pose("platform")) > 0
+    # what was kept and what not, in one line; the partial run is named on stdout too
+    err = [line for line in r.stderr.splitlines() if line.startswith("interrupted")]
+    assert len(err) == 1 and err[0].startswith("interrupted (Ctrl-C): the servos were stopped")
+    assert f"partial: 30 rpm ({path}, completed=false, 1 of 3 keyframes, stopped in " \
+        "keyframe 2/3 ('bend A') at t = " in err[0]
+    assert err[0].endswith("not started: 20 rpm") and not (out / "short_20rpm.mcap").exists()
+    assert "partial (completed=false)" in r.stdout
+
+
+# A trajectory of about 24 s of rig time at 30 rpm: a few MCAP chunks (closed at 1 MB).
+LONG = """name = "long"
+[[keyframe]]
+theta_deg = [90, 90, 90, 90]
+duration_s = 2.0
+[[keyframe]]
+theta_deg = [30, 90, 150, 90]
+duration_s = 4.0
+hold_s = 6.0
+[[keyframe]]
+theta_deg = [150, 150, 150, 150]
+duration_s = 4.0
+hold_s = 8.0
+"""
+
+
+def test_disk_full_stops_the_servos_finishes_and_is_one_line_exit_1(tmp_path, monkeypatch):
+    traj = tmp_path / "long.toml"
+    traj.write_text(LONG)
+    out = tmp_path / "full.mcap"
+    disk = FullDisk(monkeypatch, out, 20_000)
+    stops = StopLog(monkeypatch)
+    r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", 30, "-q")
+    assert disk.refused >= 1  # the disk did fill up part way through the run
+    assert r.exit_code == 1, r.output
+    assert stops.modes == ["hold"]
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "Traceback" not in r.output
+    assert os.strerror(errno.ENOSPC) in err[0]
+    assert "hsa play stopped; the servos were stopped (servos.on_interrupt = hold)" in err[0]
+    assert f"partial: 30 rpm ({out}, completed=false" in err[0]
+    # the file ends at its last complete write: it reads as a cut-off recording
+    rec = read_recording(out)
+    assert rec.recovered is not None and out.stat().st_size <= 20_000
+
+
+def test_serial_timeout_mid_run_is_the_drivers_message_with_the_run_context(
+        tmp_path, monkeypatch):
+    """The link stops answering part way: the driver's own message (its retries, what had
+    worked until then) comes out as it is, with where the run was, exit 1, file finished."""
+    from hsa_cli.cli import play as play_mod
+
+    traj = tmp_path / "long.toml"
+    traj.write_text(LONG)
+    seen: dict = {"ticks": 0}
+    real_one, real_tick = play_mod.play_one, play_mod._Logger.on_tick
+
+    def play_one(handle, *args, **kwargs):
+        seen["emulator"] = handle.emulator
+        return real_one(handle, *args, **kwargs)
+
+    def on_tick(self, t_s):
+        seen["ticks"] += 1
+        if seen["ticks"] == 200:  # during the second keyframe's move
+            seen["emulator"].drop_replies(10**6)  # the cable is loose for good
+        return real_tick(self, t_s)
+
+    monkeypatch.setattr(play_mod, "play_one", play_one)
+    monkeypatch.setattr(play_mod._Logger, "on_tick", on_tick)
+    out = tmp_path / "cut.mcap"
+    r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", 30, "-q")
+    assert r.exit_code == 1, r.output
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in r.output
+    assert err[0].startswith("error: no valid reply from the Maestro") and \
+        "exchanges had succeeded in this run" in err[0]
+    assert "; hsa play stopped; stopping the servos failed too (the same fault)" in err[0]
+    assert f"partial: 30 rpm ({out}, completed=false, " in err[0]
+    assert " keyframes, stopped in keyframe " in err[0]
+    rec = read_recording(out)
+    assert rec.recovered is None
+    assert rec.metadata_records["hsa.play"]["completed"] == "false"
+    assert "no valid reply" in rec.metadata_records["hsa.play"]["stopped_by"]
+
+
+def _read_lines(stream, lines):
+    for raw in iter(stream.readline, b""):
+        lines.append(raw.decode())
+
+
+def test_sigterm_mid_play_keeps_done_finishes_partial_names_not_started(tmp_path, short):
+    """A real SIGTERM to `hsa play` in a subprocess, during its second (slow) speed."""
+    folder = tmp_path / "runs"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "100"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hsa_cli", "play", str(short), "--rig", "sim", "--out",
+         str(folder), "--speeds", "30,0.15,20"], cwd=tmp_path, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    err_lines: list[str] = []
+    reader = threading.Thread(target=_read_lines, args=(proc.stderr, err_lines), daemon=True)
+    reader.start()
+    slow = folder / "short_0.15rpm.mcap"
+    try:
+        deadline = time.monotonic() + 60
+        size0 = None
+        while time.monotonic() < deadline and proc.poll() is None:
+            if slow.exists():  # the slow run has begun; wait for its first chunk on disk
+                size = slow.stat().st_size
+                size0 = size if size0 is None else size0
+                if size > size0:
+                    break
+            time.sleep(0.02)
+        assert proc.poll() is None, "".join(err_lines)
+        proc.send_signal(signal.SIGTERM)
+        stdout = proc.stdout.read()  # (stderr belongs to the reader thread)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(timeout=10)
+    err = "".join(err_lines)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err
+    assert err.splitlines()[0].startswith("play short (3 keyframes): 30 rpm: ")
+    assert "0.15 rpm: " in err.splitlines()[0]
+    summary = [line for line in err.splitlines() if line.startswith("interrupted")]
+    assert len(summary) == 1, err
+    line = summary[0]
+    assert line.startswith("interrupted (SIGTERM): the servos were stopped")
+    assert f"done: 30 rpm ({folder / 'short_30rpm.mcap'})" in line
+    assert f"partial: 0.15 rpm ({slow}, completed=false, " in line
+    assert line.endswith("not started: 20 rpm")
+    assert err.rstrip().endswith("stopped by SIGTERM")
+    done = read_recording(folder / "short_30rpm.mcap")
+    assert done.metadata_records["hsa.play"]["completed"] == "true"
+    cut = read_recording(slow)
+    assert cut.recovered is None  # finished, not a crash remnant
+    info = cut.metadata_records["hsa.play"]
+    assert info["completed"] == "false" and info["stopped_by"] == "SIGTERM"
+    assert len(cut.servo_state) > 0
+    assert not (folder / "short_20rpm.mcap").exists()
+    assert b"short_30rpm.mcap: 30 rpm" in stdout and b"partial (completed=false)" in stdout
+
+
+def test_dry_run_durations_per_speed_and_in_all_touch_nothing(tmp_path, short):
+    folder = tmp_path / "runs"
+    # no --rig or --port: nothing is opened; no file or folder appears
+    r = _play("composite", "--dry-run", "--out", folder, "--speeds", "0.15,5,30")
+    assert r.exit_code == 0, r.output
+    assert not folder.exists()
+    assert "dry run: nothing moves, no file is written" in r.stdout
+    lines = r.stdout.splitlines()
+    slow = [line for line in lines if line.strip().startswith("0.15 rpm")]
+    assert len(slow) == 1 and "24 min 37 s" in slow[0] and "long: over 10 min" in slow[0]
+    fast = [line for line in lines if line.strip().startswith("30 rpm")]
+    assert "1 min 9 s" in fast[0] and "long" not in fast[0]
+    assert any(line.strip().startswith("in all: 26 min 55 s") for line in lines)
+    assert str(folder / "composite_0.15rpm.mcap") in r.stdout
+    r = _play("composite", "--dry-run", "--json", "--speeds", "0.15,30")
+    assert r.exit_code == 0, r.output
+    plan = json.loads(r.stdout)["plan"]
+    from hsa_cli.trajectory import load_trajectory
+
+    traj = load_trajectory("composite")
+    for run in plan["runs"]:
+        assert run["expected_duration_s"] == pytest.approx(
+            traj.expected_duration_s(run["speed_rpm"]))
+    assert [run["long"] for run in plan["runs"]] == [True, False]
+    assert plan["total_s"] == pytest.approx(sum(r["expected_duration_s"]
+                                                for r in plan["runs"]))
+    # an existing output is shown, not refused (nothing is written in a dry run)
+    out = tmp_path / "x.mcap"
+    out.write_bytes(b"keep")
+    r = _play(short, "--dry-run", "--out", out)
+    assert r.exit_code == 0 and "exists: needs --force" in r.stdout
+    assert out.read_bytes() == b"keep"
+
+
+def test_start_line_flags_long_speeds_then_progress_lines(tmp_path, short, monkeypatch):
+    from hsa_cli.cli import play as play_mod
+
+    monkeypatch.setattr(play_mod, "LONG_RUN_S", 2.2)  # the short trajectory at 20 rpm: 2.3 s
+    out = tmp_path / "runs"
+    r = _play(short, "--rig", "sim", "--out", out, "--speeds", "30,20")
+    assert r.exit_code == 0, r.output
+    err = r.stderr.splitlines()
+    assert err[0] == "play short (3 keyframes): 30 rpm: 2.0 s, 20 rpm: 2.3 s (long); " \
+        "4.3 s in all"
+    progress = err[1:]
+    assert progress and all(line.startswith("play short: ") and " elapsed " in line
+                            and " ETA " in line for line in progress)
+    assert progress[-1].startswith("play short: 0:00:04/0:00:04 (100%)")
+    # -q: neither; -v: one line per keyframe as well
+    r = _play(short, "--rig", "sim", "--out", tmp_path / "q", "--speeds", "30,20", "-q")
+    assert r.exit_code == 0 and r.stderr == ""
+    r = _play(short, "--rig", "sim", "--out", tmp_path / "v", "--speeds", "30", "-v")
+    assert r.exit_code == 0
+    assert "30 rpm: keyframe 2/3 'bend A' done at t = " in r.stderr
+    r = _play(short, "--rig", "sim", "--out", tmp_path / "qv", "-q", "-v")
+    assert r.exit_code == 2 and "-q/--quiet and -v/--verbose" in r.stderr
+
+
+def test_output_folder_rule_and_existing_files(tmp_path, short):
+    # a folder to fill is made, but its parent must exist (the rule of hsa_cli.files)
+    r = _play(short, "--rig", "sim", "--out", tmp_path / "no" / "runs", "--speeds", "30")
+    assert r.exit_code == 2 and "folder" in r.stderr and "does not exist" in r.stderr
+    assert not (tmp_path / "no").exists()
+    folder = tmp_path / "runs"
+    r = _play(short, "--rig", "sim", "-o", folder, "--speeds", "30,20", "-q")
+    assert r.exit_code == 0, r.output
+    before = (folder / "short_20rpm.mcap").read_bytes()
+    r = _play(short, "--rig", "sim", "-o", folder, "--speeds", "20", "-q")
+    assert r.exit_code == 2 and "short_20rpm.mcap exists (use --force to replace it)" in \
+        r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (folder / "short_20rpm.mcap").read_bytes() == before
+    r = _play(short, "--rig", "sim", "-o", folder, "--speeds", "20", "-q", "--force", "-p",
+              "sim", "--mocap", "sim")
+    assert r.exit_code == 0, r.output
+    assert (folder / "short_20rpm.mcap").read_bytes() != before
 
 
 def test_slowest_speed_logs_servo_state_and_poses_throughout_the_move(tmp_path):
