@@ -4,7 +4,10 @@ One row per platform sample that has a base sample at the same time, both tracke
 lies inside the servo time range; servo angles linearly interpolated to the sample time.
 mm and quaternions x y z w; ``time_s`` in epoch seconds. ``state`` is added for sweep
 recordings (rows inside a settled state's window), ``speed_rpm`` when servo targets carry
-a speed. See docs/recording-format.md.
+a speed. Theta cells are empty where there is no servo angle (servo off, or a recording
+without servos). An existing output is refused without ``--force``; the CSV is written to
+a temp file in the target folder and renamed into place (whole or nothing). See
+docs/recording-format.md.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from typing import Annotated
 
 import typer
 
-from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
 
 export_app = typer.Typer(name="export", help="Export a recording to another format "
                          "(`hsa export csv REC.mcap -o FILE.csv`).", no_args_is_help=True,
@@ -29,15 +32,20 @@ def export_csv(
                                       "table: mm, quaternions, epoch seconds).",
                                       show_default=False)],
     config: ConfigOpt = None,
+    force: ForceOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Write the samples table: one row per mocap sample, servo angles interpolated to it."""
+    from hsa_cli.files import check_new_output
     from hsa_cli.recording import read_recording
     from hsa_cli.recording.csv_table import export_samples_csv, rig_for_recording
 
+    label = f"--out {out}"
+    check_new_output(out, force=force, label=label)  # before the (long) read
     rec = read_recording(recording)
     rig = rig_for_recording(rec, config)
-    rep = export_samples_csv(rec, out, rig.base_body, rig.platform_body)
+    rep = export_samples_csv(rec, out, rig.base_body, rig.platform_body, force=force,
+                             label=label)
     result = {"input": str(recording), "output": str(out), "rows": rep.rows,
               "columns": list(rep.columns), "left_out": {
                   "outside_servo_range": rep.outside_servo_range,

@@ -3,24 +3,31 @@
 One row per motion-capture sample; millimetres and quaternions x y z w in the mocap world
 frame; ``time_s`` is the host receive time in seconds since the Unix epoch (the MCAP
 log_time, to the microsecond). Optional columns: ``state`` (sweep-state index) and
-``speed_rpm``.
+``speed_rpm``. An empty theta cell means no servo angle for that sample (servo off, or a
+recording without servos); empty pose cells mean that body was not tracked.
 
 Export: the base/platform bodies named by the rig; servo angles linearly interpolated from
-/servo/state to each mocap sample time. Samples outside the servo time range (no
-extrapolation), samples whose base or platform is not tracking-valid, and platform samples
-with no base sample at the same time are left out and counted.
+/servo/state to each mocap sample time (empty next to a servo-off sample). Samples outside
+the servo time range (no extrapolation), samples whose base or platform is not
+tracking-valid, and platform samples with no base sample at the same time are left out and
+counted. A recording without /servo/state exports with empty theta cells.
 
 Import: every row becomes one mocap frame (both bodies), one hsa.ServoState (pulses from
-the rig's calibration; ``moving`` = angles differ from the previous row) and, per ``state``
-index, one hsa.SweepState summarising its rows.
+the rig's calibration; ``moving`` = angles differ from the previous row; none at all when
+every theta cell is empty) and, per ``state`` index, one hsa.SweepState summarising its
+rows. Cells are checked in bulk and bounded (see the constants below); every error is one
+line naming the file, the line and the column. The file is streamed with a line-length
+guard, so a huge cell or a file without newlines fails fast with bounded memory.
+Both directions write whole or not at all (``hsa_cli.files.atomic_write``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
-import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,7 +35,9 @@ from typing import Any
 import numpy as np
 
 from hsa_cli.errors import RecordingError
+from hsa_cli.files import atomic_write
 from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.recording.inputs import open_input
 from hsa_cli.recording.mcap_io import PoseArrays, Recording, RecordingWriter
 from hsa_cli.recording.summary import sweep_state_summary
 
@@ -37,6 +46,17 @@ BODY_COLS = ["x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw"]
 HEADER = ["time_s", *THETA_COLS, *(f"base_{c}" for c in BODY_COLS),
           *(f"platform_{c}" for c in BODY_COLS)]
 OPTIONAL = ["state", "speed_rpm"]
+
+# Bounds of an imported table (docs/recording-format.md, "CSV samples table").
+MAX_POSITION_MM = 100_000.0  # |x|, |y|, |z| <= 100 m: no motion-capture volume is larger
+MAX_THETA_DEG = 3600.0  # |theta| <= ten turns (the HS-785HB winch servo makes 3.5)
+MAX_SPEED_RPM = 1000.0  # 0 <= speed_rpm; servos make tens of RPM
+MAX_STATE = 10**9  # state: an integer 0..1e9 (the full grid has 2401)
+MAX_TIME_S = 9.2e9  # time_s < 9.2e9 s: MCAP log times are u64 ns (year 2262)
+QUAT_NORM_TOL = 1e-3  # |norm - 1| <= 1e-3: normalised (when off by > 1e-6); beyond: refused
+QUAT_KEEP_TOL = 1e-6
+MAX_LINE_BYTES = 1 << 16  # a row of 21 numbers needs < 1 KiB
+_BLOCK_ROWS = 8192  # rows converted to floats at a time (bounds the text held at once)
 
 
 @dataclass(frozen=True)
@@ -62,7 +82,8 @@ class ImportReport:
 def samples_table(rec: Recording, base_body: str, platform_body: str
                   ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """The samples table of ``rec`` as columns (name -> (R,) array, mm) plus the counts of
-    left-out samples ({"outside_servo_range", "not_tracked", "unpaired"})."""
+    left-out samples ({"outside_servo_range", "not_tracked", "unpaired"}). Theta columns
+    are NaN where there is no angle (servo off; no /servo/state at all)."""
     plat = rec.pose(platform_body)
     base = rec.pose(base_body)
     # pair base to platform by log time (both come from one mocap frame)
@@ -72,11 +93,11 @@ def samples_table(rec: Recording, base_body: str, platform_body: str
     tracked = paired & plat.tracking_valid & np.where(paired, base.tracking_valid[j], False) \
         if len(base) else paired
     servo = rec.servo_state
-    if len(servo) == 0:
-        raise RecordingError(f"{rec.path}: no /servo/state messages, so there are no servo "
-                             "angles to put in the table (record with --port)")
     t = plat.time_s
-    inside = (t >= servo.time_s[0]) & (t <= servo.time_s[-1])
+    if len(servo):
+        inside = (t >= servo.time_s[0]) & (t <= servo.time_s[-1])
+    else:  # a log without servos: every sample, no angles
+        inside = np.ones(t.shape, bool)
     keep = tracked & inside
     counts = {"unpaired": int((~paired).sum()),
               "not_tracked": int((paired & ~tracked).sum()),
@@ -84,7 +105,9 @@ def samples_table(rec: Recording, base_body: str, platform_body: str
     t = t[keep]
     cols: dict[str, np.ndarray] = {"time_s": t}
     for k, name in enumerate(THETA_COLS):
-        cols[name] = np.interp(t, servo.time_s, servo.theta_deg[:, k])
+        # NaN (servo off) spreads to the samples next to it: no angle is made up there
+        cols[name] = np.interp(t, servo.time_s, servo.theta_deg[:, k]) if len(servo) else \
+            np.full(t.shape, np.nan)
     for prefix, pose, idx in (("base", base, j[keep]), ("platform", plat, np.flatnonzero(keep))):
         pos_mm = pose.position_m[idx] * 1000.0
         for k, c in enumerate(("x_mm", "y_mm", "z_mm")):
@@ -109,42 +132,35 @@ def samples_table(rec: Recording, base_body: str, platform_body: str
     return cols, counts
 
 
-def _fmt(name: str) -> str:
-    if name == "time_s":
-        return "{:.6f}"
-    if name.endswith("_mm") or name.endswith("_deg") or name == "speed_rpm":
-        return "{:.6f}"
-    return "{:.9f}"
+def _cells(name: str, col: np.ndarray) -> list[str]:
+    """The text of one column: fixed decimals (6 for s, mm, deg and RPM: 1 us, 1 nm, 1e-6
+    deg; 9 for quaternion components), empty for NaN and for state -1."""
+    if name == "state":
+        return ["" if v < 0 else str(v) for v in col.tolist()]
+    fmt = "%.9f" if name[-2:] in ("qx", "qy", "qz", "qw") else "%.6f"
+    out = [fmt % v for v in col.tolist()]
+    bad = np.flatnonzero(~np.isfinite(col))
+    for i in bad.tolist():
+        out[i] = ""
+    return out
 
 
 def export_samples_csv(rec: Recording, out: str | Path, base_body: str,
-                       platform_body: str) -> ExportReport:
-    """Write the samples table of ``rec`` to ``out`` (temp file + rename)."""
+                       platform_body: str, *, force: bool = False,
+                       label: str | None = None) -> ExportReport:
+    """Write the samples table of ``rec`` to ``out`` with the ``csv`` module, whole or not
+    at all (a temp file in the target folder, renamed over ``out``). An existing ``out``
+    is refused unless ``force``; ``label`` names it in errors (default: the path)."""
+    out = Path(out)
     cols, counts = samples_table(rec, base_body, platform_body)
     names = [*HEADER, *(c for c in OPTIONAL if c in cols)]
-    out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
     n = len(cols["time_s"])
-    fmts = [_fmt(c) for c in names]
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="") as fh:
-            fh.write(",".join(names) + "\n")
-            data = [cols[c].tolist() for c in names]
-            for i in range(n):
-                cells = []
-                for c, f, col in zip(names, fmts, data, strict=True):
-                    v = col[i]
-                    if c == "state":
-                        cells.append("" if v < 0 else str(v))
-                    elif isinstance(v, float) and not math.isfinite(v):
-                        cells.append("")
-                    else:
-                        cells.append(f.format(v))
-                fh.write(",".join(cells) + "\n")
-        os.replace(tmp, out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise RecordingError(f"{out}: cannot write ({exc.strerror or exc})") from None
+    with atomic_write(out, force=force, label=label or str(out), newline="") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(names)
+        for i in range(0, n, _BLOCK_ROWS):
+            text = [_cells(c, cols[c][i:i + _BLOCK_ROWS]) for c in names]
+            w.writerows(zip(*text, strict=True))
     return ExportReport(n, counts["outside_servo_range"], counts["not_tracked"],
                         counts["unpaired"], tuple(names))
 
@@ -152,27 +168,169 @@ def export_samples_csv(rec: Recording, out: str | Path, base_body: str,
 # ---------------------------------------------------------------------------------------
 # Import
 
-_NUMBER = re.compile(r"^\s*[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?\s*$")
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+_NUMBER_LINES = re.compile(r"(?:[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?\n)*")
+_EMPTY_OK = {*THETA_COLS, *(c for c in HEADER if c.startswith(("base_", "platform_"))),
+             *OPTIONAL}
+
+
+def _show(cell: str) -> str:
+    return repr(cell if len(cell) <= 40 else cell[:40] + "...")
+
+
+@contextlib.contextmanager
+def _field_limit(limit: int) -> Iterator[None]:
+    old = csv.field_size_limit(limit)
+    try:
+        yield
+    finally:
+        csv.field_size_limit(old)
+
+
+class _Lines:
+    """Physical lines of a UTF-8 file (a BOM is skipped), each at most MAX_LINE_BYTES:
+    a longer one is a one-line error after reading at most that much of it, as is a line
+    that is not UTF-8 (named by its number)."""
+
+    def __init__(self, raw: Any, path: Path) -> None:
+        self.raw, self.path, self.n = raw, path, 0
+
+    def __iter__(self) -> Iterator[str]:
+        while True:
+            line = self.raw.readline(MAX_LINE_BYTES + 1)
+            if not line:
+                return
+            self.n += 1
+            if len(line) > MAX_LINE_BYTES:
+                raise RecordingError(
+                    f"{self.path}: line {self.n} is longer than {MAX_LINE_BYTES:,} bytes "
+                    "(expected a samples-table row of numbers)")
+            try:
+                yield line.decode("utf-8-sig" if self.n == 1 else "utf-8")
+            except UnicodeDecodeError as exc:
+                raise RecordingError(f"{self.path}: line {self.n} is not UTF-8 text "
+                                     f"({exc.reason}; expected a samples-table CSV)") from None
+
+
+def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
+    """One column of one block of rows -> float64 (NaN for an empty cell where allowed).
+    Checked in bulk: one regex over the column's joined cells, numpy's C conversion; only
+    a bad block is walked cell by cell, to name the first bad cell."""
+    stripped = [c.strip() for c in cells]
+    empty = np.fromiter((c == "" for c in stripped), bool, len(stripped))
+    full = [c for c in stripped if c]
+    vals = np.full(len(cells), np.nan)
+    if not _NUMBER_LINES.fullmatch("\n".join(full) + "\n" if full else ""):
+        for k, c in enumerate(stripped):
+            if (c or col not in _EMPTY_OK) and not _NUMBER.fullmatch(c):
+                raise RecordingError(f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
+                                     "is not a number (expected a finite decimal number"
+                                     + (", or an empty cell" if col in _EMPTY_OK else "") + ")")
+    if empty.any() and col not in _EMPTY_OK:
+        k = int(np.flatnonzero(empty)[0])
+        raise RecordingError(f"{p}: line {lines[k]}, column {col}: the cell is empty "
+                             "(expected a finite decimal number)")
+    if full:
+        try:
+            vals[~empty] = np.array(full, dtype=np.float64)
+        except ValueError:  # e.g. a quoted cell holding a newline between two numbers
+            k = next(k for k, c in enumerate(stripped) if c and not _NUMBER.fullmatch(c))
+            raise RecordingError(f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
+                                 "is not a number (expected a finite decimal number)") from None
+        inf = np.flatnonzero(~empty & ~np.isfinite(vals))
+        if inf.size:
+            k = int(inf[0])
+            raise RecordingError(f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} is "
+                                 "not a finite number (expected a finite decimal number)")
+    return vals
+
+
+def _bound(p: Path, col: str, vals: np.ndarray, lines: np.ndarray, bad: np.ndarray,
+           expected: str) -> None:
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise RecordingError(f"{p}: line {lines[k]}, column {col}: {vals[k]:.12g} is out of "
+                             f"range (expected {expected})")
+
+
+def _check_bounds(p: Path, out: dict[str, np.ndarray], lines: np.ndarray) -> None:
+    t = out["time_s"]
+    _bound(p, "time_s", t, lines, (t < 0) | (t >= MAX_TIME_S),
+           f"seconds >= 0 since the Unix epoch, or since the start, below {MAX_TIME_S:g}")
+    for c in THETA_COLS:
+        v = out[c]
+        _bound(p, c, v, lines, np.abs(v) > MAX_THETA_DEG,
+               f"a servo angle within +-{MAX_THETA_DEG:g} deg, or an empty cell")
+    for prefix in ("base", "platform"):
+        for c in ("x_mm", "y_mm", "z_mm"):
+            v = out[f"{prefix}_{c}"]
+            _bound(p, f"{prefix}_{c}", v, lines, np.abs(v) > MAX_POSITION_MM,
+                   f"a position within +-{MAX_POSITION_MM:g} mm (100 m), or an empty cell")
+        block = np.stack([out[f"{prefix}_{c}"] for c in BODY_COLS], 1)
+        nan = np.isnan(block)
+        part = nan.any(1) & ~nan.all(1)
+        if part.any():
+            k = int(np.flatnonzero(part)[0])
+            missing = [f"{prefix}_{c}" for c, m in zip(BODY_COLS, nan[k], strict=True) if m]
+            raise RecordingError(
+                f"{p}: line {lines[k]}: {prefix} pose has empty cell(s) {', '.join(missing)} "
+                "but not all seven (expected seven numbers, or all seven empty for an "
+                "untracked sample)")
+        q = block[:, 3:]
+        norm = np.sqrt(np.sum(q * q, axis=1))
+        off = ~nan.all(1) & ~(np.abs(norm - 1.0) <= QUAT_NORM_TOL)
+        if off.any():
+            k = int(np.flatnonzero(off)[0])
+            raise RecordingError(
+                f"{p}: line {lines[k]}, columns {prefix}_qx..{prefix}_qw: the quaternion's "
+                f"norm is {norm[k]:.6g} (expected a unit quaternion x y z w, norm within "
+                f"1 +- {QUAT_NORM_TOL:g})")
+        # normalised within the tolerance; a quaternion written with 9 decimals (norm off
+        # by ~1e-9) keeps its digits, so export -> import -> export gives the same text
+        fix = ~nan.all(1) & (np.abs(norm - 1.0) > QUAT_KEEP_TOL)
+        if fix.any():
+            for i, c in enumerate(("qx", "qy", "qz", "qw")):
+                out[f"{prefix}_{c}"] = np.where(fix, q[:, i] / np.where(fix, norm, 1.0),
+                                                q[:, i])
+    if "state" in out:
+        st = out["state"]
+        bad = np.isfinite(st) & ((st != np.round(st)) | (st < 0) | (st > MAX_STATE))
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise RecordingError(f"{p}: line {lines[k]}, column state: {st[k]:.12g} is not a "
+                                 f"sweep-state index (expected an integer 0..{MAX_STATE:g}, "
+                                 "or empty)")
+    if "speed_rpm" in out:
+        v = out["speed_rpm"]
+        _bound(p, "speed_rpm", v, lines, (v < 0) | (v > MAX_SPEED_RPM),
+               f"a servo speed 0..{MAX_SPEED_RPM:g} RPM, or an empty cell")
 
 
 def read_samples_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Parse a samples-table CSV into columns: time_s (R,), theta_*_deg, base_*/platform_*
-    (mm, quaternion; NaN where a pose cell is empty or nan: that body is untracked in that
-    row), state (R,) int64 (-1 = none) and speed_rpm (R,) when present.
+    """Parse a samples-table CSV into columns: time_s (R,), theta_*_deg (NaN where empty:
+    no servo angle), base_*/platform_* (mm, unit quaternion; NaN where the body's seven
+    cells are empty: untracked in that row), state (R,) int64 (-1 = none) and speed_rpm
+    (R,) when present. Quaternions within QUAT_NORM_TOL of unit norm are normalised.
 
-    Errors name the file, the line and the column.
+    Errors are one line naming the file, the line and the column: non-numbers (``nan``,
+    ``inf`` included), values out of bounds, ragged rows, decreasing times, huge cells.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise RecordingError(f"{p}: no such file (expected a samples-table CSV)") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RecordingError(f"{p}: cannot read as UTF-8 text ({exc})") from None
-    rows = list(csv.reader(text.splitlines()))
-    if not rows or not any(cell.strip() for cell in rows[0]):
+    with open_input(p, "a samples-table CSV") as raw, _field_limit(MAX_LINE_BYTES):
+        lines_in = _Lines(raw, p)
+        reader = csv.reader(lines_in)
+        try:
+            return _parse(p, reader)
+        except csv.Error as exc:
+            raise RecordingError(f"{p}: line {lines_in.n}: {exc} (expected a samples-table "
+                                 "CSV)") from None
+
+
+def _parse(p: Path, reader: Any) -> dict[str, np.ndarray]:
+    first = next(reader, None)
+    if first is None or not any(cell.strip() for cell in first):
         raise RecordingError(f"{p}: empty file (expected the header {','.join(HEADER)})")
-    header = [h.strip() for h in rows[0]]
+    header = [h.strip() for h in first]
     missing = [c for c in HEADER if c not in header]
     if missing:
         raise RecordingError(f"{p}: missing column(s) {', '.join(missing)} (expected the "
@@ -181,45 +339,50 @@ def read_samples_csv(path: str | Path) -> dict[str, np.ndarray]:
     if dup:
         raise RecordingError(f"{p}: column(s) {', '.join(dup)} appear more than once")
     where = {h: i for i, h in enumerate(header)}
-    body = [(ln, r) for ln, r in enumerate(rows[1:], start=2) if any(c.strip() for c in r)]
-    if not body:
-        raise RecordingError(f"{p}: no data rows after the header")
-    pose_cols = {c for c in HEADER if c.startswith(("base_", "platform_"))}
     wanted = [*HEADER, *(c for c in OPTIONAL if c in where)]
-    out = {c: np.empty(len(body)) for c in wanted}
-    for k, (ln, r) in enumerate(body):
-        if len(r) != len(header):
-            raise RecordingError(f"{p}: line {ln} has {len(r)} cells, expected {len(header)} "
-                                 "(one per header column)")
+    ncols = len(header)
+    parts: dict[str, list[np.ndarray]] = {c: [] for c in wanted}
+    line_parts: list[np.ndarray] = []
+    rows: list[list[str]] = []
+    lines: list[int] = []
+
+    def convert() -> None:
+        ln = np.array(lines, np.int64)
         for c in wanted:
-            cell = r[where[c]].strip()
-            if c in pose_cols and cell.lower() in ("", "nan"):
-                out[c][k] = math.nan
-                continue
-            if c in OPTIONAL and cell == "":
-                out[c][k] = math.nan
-                continue
-            if not _NUMBER.match(cell):
-                raise RecordingError(f"{p}: line {ln}, column {c}: {cell!r} is not a number "
-                                     "(expected a finite decimal number)")
-            out[c][k] = float(cell)
+            i = where[c]
+            parts[c].append(_convert(p, c, [r[i] for r in rows], ln))
+        line_parts.append(ln)
+        rows.clear()
+        lines.clear()
+
+    for r in reader:
+        if len(r) != ncols:
+            if not "".join(r).strip():
+                continue  # a blank line
+            raise RecordingError(f"{p}: line {reader.line_num} has {len(r)} cells, expected "
+                                 f"{ncols} (one per header column)")
+        if not "".join(r).strip():
+            continue  # a row of empty cells (spreadsheets add them)
+        rows.append(r)
+        lines.append(reader.line_num)
+        if len(rows) >= _BLOCK_ROWS:
+            convert()
+    if rows:
+        convert()
+    if not line_parts:
+        raise RecordingError(f"{p}: no data rows after the header")
+    out = {c: np.concatenate(v) for c, v in parts.items()}
+    ln = np.concatenate(line_parts)
+    _check_bounds(p, out, ln)
     if "state" in out:
         st = out["state"]
-        bad = np.isfinite(st) & ((st != np.round(st)) | (st < 0))
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise RecordingError(f"{p}: line {body[k][0]}, column state: {st[k]:g} is not a "
-                                 "sweep-state index (expected an integer >= 0, or empty)")
         out["state"] = np.where(np.isfinite(st), st, -1).astype(np.int64)
     t = out["time_s"]
     back = np.flatnonzero(np.diff(t) < 0)
     if back.size:
         k = int(back[0]) + 1
-        raise RecordingError(f"{p}: line {body[k][0]}, column time_s: {t[k]:g} is earlier than "
+        raise RecordingError(f"{p}: line {ln[k]}, column time_s: {t[k]:g} is earlier than "
                              f"the row before ({t[k - 1]:g}); expected non-decreasing times")
-    if t[0] < 0:
-        raise RecordingError(f"{p}: line {body[0][0]}, column time_s: {t[0]:g} is negative "
-                             "(expected seconds since the Unix epoch, or since the start)")
     return out
 
 
@@ -233,17 +396,22 @@ def _poses(cols: dict[str, np.ndarray], prefix: str, rows: np.ndarray) -> PoseAr
 
 
 def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
-                       command: str | None = None) -> ImportReport:
-    """Convert a samples-table CSV into a recording at ``out`` (temp file + rename).
+                       command: str | None = None, *, force: bool = False,
+                       label: str | None = None) -> ImportReport:
+    """Convert a samples-table CSV into a recording at ``out``, whole or not at all (a temp
+    file in the target folder, renamed over ``out``; an existing ``out`` is refused unless
+    ``force``). A full disk raises RecordingWriteError (exit 1) and leaves nothing.
 
     Motive's clock is unknown for foreign data: motive_time_s = time since the first row;
-    frame_number = row index (0-based).
+    frame_number = row index (0-based). Servo states only when some theta cell is filled;
+    /servo/targets at every change of ``speed_rpm`` (and metadata ``speed_rpm`` when it is
+    one constant).
     """
     cols = read_samples_csv(csv_path)
     out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
     n = len(cols["time_s"])
     theta = np.stack([cols[c] for c in THETA_COLS], 1)
+    have_servos = bool(np.isfinite(theta).any())
     pulses = np.stack([s.pulse_from_theta(theta[:, k]) for k, s in enumerate(rig.servos)], 1)
     base_name, plat_name = rig.base_body, rig.platform_body
     meta: dict[str, Any] = {"imported_from": str(csv_path), "source": "csv import"}
@@ -254,44 +422,41 @@ def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
             meta["speed_rpm"] = repr(float(fin[0]))
     t0 = float(cols["time_s"][0])
     states = 0
-    try:
-        with RecordingWriter(tmp, rig=rig, command=command, metadata=meta,
-                             background_flush=False) as w:
-            bp = {name: np.stack([cols[f"{pre}_{c}"] for c in BODY_COLS], 1)
-                  for pre, name in (("base", base_name), ("platform", plat_name))}
-            prev_theta = None
-            prev_speed = math.nan
-            for i in range(n):
-                t = float(cols["time_s"][i])
-                bodies = {}
-                for bid, name in enumerate((base_name, plat_name), start=1):
-                    v = bp[name][i]
-                    ok = bool(np.all(np.isfinite(v)))
-                    bodies[name] = BodyPose(name, bid, tuple(v[:3] / 1000.0), tuple(v[3:]), ok)
-                w.write_mocap_frame(MocapFrame(i, t - t0, t, bodies))
-                moving = prev_theta is not None and bool(np.any(theta[i] != prev_theta))
+    with atomic_write(out, force=force, label=label or str(out), binary=True) as fh, \
+            RecordingWriter(out, stream=fh, rig=rig, command=command, metadata=meta,
+                            background_flush=False) as w:
+        bp = {name: np.stack([cols[f"{pre}_{c}"] for c in BODY_COLS], 1)
+              for pre, name in (("base", base_name), ("platform", plat_name))}
+        prev_theta = None
+        prev_speed = math.nan
+        for i in range(n):
+            t = float(cols["time_s"][i])
+            bodies = {}
+            for bid, name in enumerate((base_name, plat_name), start=1):
+                v = bp[name][i]
+                ok = bool(np.all(np.isfinite(v)))
+                bodies[name] = BodyPose(name, bid, tuple(v[:3] / 1000.0), tuple(v[3:]), ok)
+            w.write_mocap_frame(MocapFrame(i, t - t0, t, bodies))
+            if have_servos:
+                moving = prev_theta is not None and not np.array_equal(
+                    theta[i], prev_theta, equal_nan=True)
                 w.write_servo_state(t, theta[i], pulses[i], moving)
                 prev_theta = theta[i]
-                if speed is not None and np.isfinite(speed[i]) and speed[i] != prev_speed \
-                        and "speed_rpm" not in meta:
-                    w.write_servo_targets(t, theta[i], pulses[i], float(speed[i]))
-                    prev_speed = speed[i]
-            if "state" in cols:
-                st = cols["state"]
-                summaries = []
-                for idx in np.unique(st[st >= 0]).tolist():
-                    rows = np.flatnonzero(st == idx)
-                    summaries.append(sweep_state_summary(
-                        idx, theta[rows].mean(axis=0), _poses(cols, "base", rows),
-                        _poses(cols, "platform", rows), status="settled",
-                        t_settled_s=float(cols["time_s"][rows[0]])))
-                for s in sorted(summaries, key=lambda s: (s["t_end_s"], s["index"])):
-                    w.write_sweep_state(s)
-                states = len(summaries)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+            if speed is not None and np.isfinite(speed[i]) and speed[i] != prev_speed:
+                w.write_servo_targets(t, theta[i], pulses[i], float(speed[i]))
+                prev_speed = speed[i]
+        if "state" in cols:
+            st = cols["state"]
+            summaries = []
+            for idx in np.unique(st[st >= 0]).tolist():
+                rows = np.flatnonzero(st == idx)
+                summaries.append(sweep_state_summary(
+                    idx, theta[rows].mean(axis=0), _poses(cols, "base", rows),
+                    _poses(cols, "platform", rows), status="settled",
+                    t_settled_s=float(cols["time_s"][rows[0]])))
+            for s in sorted(summaries, key=lambda s: (s["t_end_s"], s["index"])):
+                w.write_sweep_state(s)
+            states = len(summaries)
     names = [*HEADER, *(c for c in OPTIONAL if c in cols)]
     return ImportReport(n, states, tuple(names))
 

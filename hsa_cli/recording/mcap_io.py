@@ -1616,8 +1616,8 @@ class _State:
 # or chunks claiming in total more than _MAX_RATIO times the file, are refused before
 # anything is allocated: a 33 KB file can otherwise declare (and zstd deliver) 1 GiB.
 _MAX_RATIO = 1000
-_RATIO_SLACK = 1 << 16
-_TOTAL_SLACK = 64 << 20
+_RATIO_SLACK = 1 << 14
+_TOTAL_SLACK = 16 << 20
 # A record cut off by the end of the file is a crash (the last chunk being written) as long
 # as the part missing is no more than this, or the file's own size: beyond, it is corrupt.
 _MAX_CUT_BYTES = 64 << 20

@@ -78,15 +78,17 @@ def test_export_interpolates_and_leaves_out(tmp_path):
     assert set(st[(frames > 40) & (frames < 100)]) == {-1}
 
 
-def test_export_needs_servo_data(tmp_path):
+def test_export_without_servo_data_has_empty_theta(tmp_path):
+    """A log without servos exports (empty theta cells: no angle), instead of refusing."""
     p = tmp_path / "n.mcap"
     with RecordingWriter(p, clock=FastClock()) as w:
         w.write_mocap_frame(MocapFrame(0, 0, T0, {
             "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
-            "platform": BodyPose("platform", 2, (0, 0, 0), (0, 0, 0, 1))}))
-    with pytest.raises(RecordingError, match="no /servo/state"):
-        export_samples_csv(read_recording(p), tmp_path / "x.csv", "base", "platform")
-    assert not (tmp_path / "x.csv").exists()
+            "platform": BodyPose("platform", 2, (0, 0, 0.1), (0, 0, 0, 1))}))
+    rep = export_samples_csv(read_recording(p), tmp_path / "x.csv", "base", "platform")
+    assert rep.rows == 1 and rep.outside_servo_range == 0
+    row = (tmp_path / "x.csv").read_text().splitlines()[1].split(",")
+    assert row[1:5] == ["", "", "", ""] and row[5:8] == ["0.000000"] * 3
 
 
 def test_round_trip_import(tmp_path):
@@ -136,13 +138,149 @@ GOOD_ROW = "1.0,0,0,0,0,0,0,0,0,0,0,1,0,0,120,0,0,0,1"
      "line 3, column time_s.*earlier"),
     (",".join([*HEADER, "state"]) + "\n" + GOOD_ROW + ",1.5\n", "line 2, column state"),
     (",".join(HEADER) + "\n" + "nan" + GOOD_ROW[3:] + "\n", "line 2, column time_s: 'nan'"),
+    (",".join(HEADER) + "\n" + GOOD_ROW[3:] + "\n", "line 2, column time_s: the cell is empty"),
 ])
 def test_import_errors(tmp_path, text, match):
     p = _write_csv(tmp_path, text)
     out = tmp_path / "o.mcap"
     with pytest.raises(RecordingError, match=match):
         import_samples_csv(p, out, load_rig())
-    assert not out.exists() and not (tmp_path / "o.mcap.tmp").exists()
+    assert list(tmp_path.iterdir()) == [p]  # no output, no temp file
+
+
+def _row(**cells: str) -> str:
+    """GOOD_ROW with some cells replaced, by column name (state/speed_rpm appended)."""
+    names = [*HEADER, "state", "speed_rpm"]
+    vals = dict(zip(names, [*GOOD_ROW.split(","), "", ""], strict=True))
+    vals.update(cells)
+    return ",".join(vals[c] for c in names)
+
+
+HEAD = ",".join([*HEADER, "state", "speed_rpm"])
+
+
+@pytest.mark.parametrize("column", ["time_s", "theta_B_deg", "base_y_mm", "platform_qz",
+                                    "state", "speed_rpm"])
+@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-inf", "Infinity", "1e999", "0x10",
+                                   "1_000", "--1"])
+def test_nan_and_inf_are_not_numbers(tmp_path, column, value):
+    """nan/inf are refused like any other non-number, in every column (pose cells used to
+    take 'nan' as untracked, and 1e999 parsed as inf)."""
+    p = _write_csv(tmp_path, HEAD + "\n" + _row() + "\n" + _row(**{column: value}) + "\n")
+    with pytest.raises(RecordingError) as info:
+        read_samples_csv(p)
+    msg = str(info.value)
+    assert msg.startswith(f"{p}: line 3, column {column}: ") and "\n" not in msg
+    assert "not a number" in msg or "not a finite number" in msg
+
+
+@pytest.mark.parametrize("cells,match", [
+    ({"base_x_mm": "100000.5"}, r"line 3, column base_x_mm: 100000.5 is out of range "
+                                r"\(expected a position within \+-100000 mm"),
+    ({"platform_z_mm": "-1e6"}, "line 3, column platform_z_mm: -1000000 is out of range"),
+    ({"theta_C_deg": "4000"}, "line 3, column theta_C_deg: 4000 is out of range"),
+    ({"state": "-1"}, "line 3, column state: -1 is not a sweep-state index"),
+    ({"state": "2.5"}, "line 3, column state: 2.5 is not a sweep-state index"),
+    ({"state": "1e12"}, "line 3, column state: 1e\\+12 is not a sweep-state index"),
+    ({"speed_rpm": "-3"}, "line 3, column speed_rpm: -3 is out of range"),
+    ({"speed_rpm": "5000"}, "line 3, column speed_rpm: 5000 is out of range"),
+    ({"time_s": "1e11"}, "line 3, column time_s: 100000000000 is out of range"),
+    ({"platform_qw": "0.5"}, r"line 3, columns platform_qx..platform_qw: the quaternion's "
+                             r"norm is 0.5 \(expected a unit quaternion"),
+    ({"base_qx": "1", "base_qw": "1"}, "line 3, columns base_qx..base_qw: .* norm is 1.41421"),
+    ({"platform_qw": "0"}, "norm is 0 "),
+    ({"base_x_mm": "", "base_qw": ""}, "line 3: base pose has empty cell.s. base_x_mm, "
+                                       "base_qw but not all seven"),
+])
+def test_bounds(tmp_path, cells, match):
+    p = _write_csv(tmp_path, HEAD + "\n" + _row(time_s="0.5") + "\n" + _row(**cells) + "\n")
+    with pytest.raises(RecordingError, match=match):
+        read_samples_csv(p)
+
+
+def test_near_unit_quaternions_are_normalised(tmp_path):
+    p = _write_csv(tmp_path, HEAD + "\n" + _row(platform_qw="1.0009") + "\n"
+                   + _row(platform_qx="0.6", platform_qy="0.8", platform_qw="0.0000001",
+                          time_s="2") + "\n")
+    cols = read_samples_csv(p)
+    assert cols["platform_qw"][0] == 1.0
+    assert cols["platform_qx"][1] == 0.6 and cols["platform_qy"][1] == 0.8  # kept as written
+    ok = _row(state="7", speed_rpm="0", theta_A_deg="-3600", base_x_mm="-100000")
+    cols = read_samples_csv(_write_csv(tmp_path, HEAD + "\n" + ok + "\n"))
+    assert cols["state"][0] == 7 and cols["speed_rpm"][0] == 0
+
+
+def test_empty_theta_cells_are_no_angle(tmp_path):
+    rows = [_row(theta_A_deg="", theta_B_deg="", theta_C_deg="", theta_D_deg=""),
+            _row(time_s="1.5", theta_C_deg=""), _row(time_s="2")]
+    p = _write_csv(tmp_path, HEAD + "\n" + "\n".join(rows) + "\n")
+    out = tmp_path / "o.mcap"
+    import_samples_csv(p, out, load_rig())
+    s = read_recording(out).servo_state
+    assert np.isnan(s.theta_deg[0]).all() and np.isnan(s.theta_deg[1, 2])
+    assert np.isfinite(s.theta_deg[2]).all() and list(s.moving) == [False, True, True]
+
+
+@pytest.mark.parametrize("shape", ["cell", "line", "quoted"])
+def test_huge_cells_fail_fast_with_bounded_memory(tmp_path, shape):
+    """A 10 MB cell (or a 10 MB line without a newline, or a quoted cell spanning many
+    lines) is one line of error after reading at most ~64 KiB of it."""
+    import tracemalloc
+
+    p = tmp_path / "big.csv"
+    with open(p, "w") as fh:
+        fh.write(HEAD + "\n" + _row() + "\n")
+        if shape == "cell":
+            fh.write("1" * 10_000_000 + "," + _row()[4:] + "\n")
+        elif shape == "line":
+            fh.write("1," * 5_000_000)
+        else:
+            fh.write('"' + "1\n" * 5_000_000 + '",' + _row()[4:] + "\n")
+    tracemalloc.start()
+    try:
+        with pytest.raises(RecordingError) as info:
+            read_samples_csv(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith(f"{p}: line ")
+    assert "longer than 65,536 bytes" in msg or "field larger than field limit" in msg
+    assert peak < 2_000_000, peak
+
+
+def test_fifo_and_devices_are_refused_at_once(tmp_path):
+    import os
+
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    with pytest.raises(RecordingError, match=r"pipe.csv: is a named pipe \(FIFO\), not a "
+                       r"regular file \(expected a samples-table CSV\)"):
+        read_samples_csv(fifo)
+    with pytest.raises(RecordingError, match="is a character device"):
+        read_samples_csv("/dev/zero")
+    with pytest.raises(RecordingError, match="is a directory"):
+        read_samples_csv(tmp_path)
+
+
+def test_not_utf8(tmp_path):
+    p = tmp_path / "x.csv"
+    p.write_bytes(HEAD.encode() + b"\n" + _row().encode() + b"\n\xff\xfe,1\n")
+    with pytest.raises(RecordingError, match="line 3 is not UTF-8 text"):
+        read_samples_csv(p)
+
+
+def test_many_rows_convert_in_blocks(tmp_path):
+    """More rows than one conversion block, with an error far down named by its line."""
+    from hsa_cli.recording import csv_table
+
+    n = csv_table._BLOCK_ROWS * 2 + 10
+    rows = [_row(time_s=f"{i * 0.01:.2f}", theta_A_deg=f"{i % 90}") for i in range(n)]
+    cols = read_samples_csv(_write_csv(tmp_path, HEAD + "\n" + "\n".join(rows) + "\n"))
+    assert len(cols["time_s"]) == n and cols["theta_A_deg"][-1] == (n - 1) % 90
+    rows[n - 3] = _row(time_s=f"{(n - 3) * 0.01:.2f}", base_qy="nan")
+    with pytest.raises(RecordingError, match=f"line {n - 1}, column base_qy: 'nan'"):
+        read_samples_csv(_write_csv(tmp_path, HEAD + "\n" + "\n".join(rows) + "\n"))
 
 
 def test_import_empty_pose_cells_are_untracked(tmp_path):
