@@ -11,7 +11,12 @@ Prints (best of ``--repeat`` runs, since the build machine is shared):
   does), WITHOUT recording, over ``--states`` states of the paper's grid
   in Gray order: wall time per state and per frame, and the projection to all 2401 states.
 
+``--realistic`` switches on the effects beyond the paper at their realistic values
+(``REALISTIC``: large yaw, yaw stretching the HSAs, rigid ends, a bowed length law; see
+docs/simulator.md) to show what they cost.
+
 Run:  python bench/bench_twin.py [--states 120] [--dwell 1.5] [--batch 0.25] [--repeat 3]
+                                 [--realistic]
 """
 
 from __future__ import annotations
@@ -26,6 +31,9 @@ from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.twin import MocapModel, Twin, solve_equilibrium
 
 GRID_STATES = 2401
+# the effects of issue 12 at the values that make the twin behave like a real platform
+REALISTIC = {"twist_deg_per_mm": 1.1, "yaw_stretches_hsas": True, "rigid_end_mm": 8.0,
+             "length_bow_mm": 1.0}
 BUDGET_S = 10.0  # "a full 2401-state sweep on the fast clock takes seconds"
 
 
@@ -68,8 +76,13 @@ def main() -> None:
     ap.add_argument("--batch", type=float, default=0.25,
                     help="sim seconds slept between polls in the dwell, as hsa sweep's "
                          "batch_s (0: poll(0.05) per frame, the pre-batching consumer)")
+    ap.add_argument("--realistic", action="store_true",
+                    help="twin with the effects beyond the paper at realistic values")
     args = ap.parse_args()
     cfg = load_sim_config()
+    if args.realistic:
+        cfg = cfg.replace(**REALISTIC)
+        print("twin with", ", ".join(f"{k} = {v}" for k, v in REALISTIC.items()))
     rig = load_rig()
     dt = 1.0 / cfg.tick_hz
 
@@ -116,7 +129,7 @@ def main() -> None:
     rest_rate = best_rate(lambda i: twin.step(dt, targets[0]), 50000, args.repeat)
     F, k, geo = twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry
     q = twin.configuration[:3]
-    solve_rate = best_rate(lambda i: solve_equilibrium(
+    solve_rate = best_rate(lambda i: solve_equilibrium(  # (the plain solver either way)
         [f + 1e-3 * (i % 7) for f in F], k, geo, q, accept=0.1), 30000, args.repeat)
     mocap = MocapModel(cfg, twin)
     counter = itertools.count()
@@ -138,7 +151,7 @@ def main() -> None:
     states = gray_states(args.states)
     best_wall, best_cpu, frames, sim_s = float("inf"), float("inf"), 0, 0.0
     for _ in range(args.repeat):
-        with open_rig(rig_flag="sim", rig=rig) as h:
+        with open_rig(rig_flag="sim", rig=rig, sim_config=cfg) as h:
             clock = h.clock
             t_sim0 = clock.now()
             n = 0

@@ -77,6 +77,7 @@ class SimConfig:
     handedness: tuple[float, float, float, float] = (1.0, -1.0, 1.0, -1.0)  # +1 right
     rigid_end_mm: float = 0.0  # straight end segment at each end of every HSA
     length_bow_mm: float = 0.0  # free length above the straight line at theta = 90 deg
+    yaw_stretches_hsas: bool = False  # springs span base corner -> YAWED top corner
     source: str = "<memory>"
 
     @property
@@ -183,6 +184,7 @@ class SimConfig:
             handedness=_handedness(r, label),
             rigid_end_mm=rigid,
             length_bow_mm=num("hsa.length_bow_mm", -5.0, 5.0, " mm", default=0.0),
+            yaw_stretches_hsas=r.boolean("hsa.yaw_stretches_hsas", False),
             source=label,
         )
 

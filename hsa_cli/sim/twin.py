@@ -469,6 +469,7 @@ class Twin:
         self.servo_us_per_deg = (cfg.servo_us_per_deg
                                  * np.clip(1 + cfg.servo_slope_rel_sd * n[5], 0.5, 1.5)).tolist()
         self.geometry = geometry_from_config(cfg)
+        self.geometry_d_mm = cfg.d_mm
         cx, cy, cz = (float(x) for x in cfg.com_offset_mm)
         # the arc ends r below P: the weight's lever from the arc's end is r longer
         self._com_p = (cx, cy, cz + float(cfg.rigid_end_mm))
@@ -482,6 +483,8 @@ class Twin:
         self.handedness = tuple(float(h) for h in cfg.handedness)  # +1 right, -1 left
         self._rigid = float(cfg.rigid_end_mm)  # straight end segments (mm each)
         self._bow = float(cfg.length_bow_mm) / 8100.0  # x += bow theta (180 - theta)
+        self._yaw_loads = bool(cfg.yaw_stretches_hsas)  # springs span to the yawed corners
+        self._yaw_geo: tuple = (None, None)  # (psi, Geometry of the fibre midpoints)
         self._tol = cfg.resolve_tolerance_mm
         self._accept = 0.1
         self._lag_dt = -1.0
@@ -518,6 +521,35 @@ class Twin:
         if bow:
             x = [xj + bow * t * (180.0 - t) for xj, t in zip(x, theta_deg, strict=True)]
         return x
+
+    def _spring_inputs(self, F, psi: float) -> tuple[tuple, Geometry]:
+        """Free lengths and fibre geometry the equilibrium solver works with.
+
+        Rigid ends: the springs are the bending middles, free length F - 2 r. With
+        ``yaw_stretches_hsas`` each HSA spans from its base corner to its YAWED top corner:
+        to first order in the bend its length is sigma - (a, b) . m_J + delta, m_J the
+        midpoint of the two corners' offsets and delta = sqrt(s0^2 + c^2) - s0 the
+        lengthening of a straight chord by the corners' separation c = 2 d sin(psi/2)
+        (s0 the mean free length): still linear in (a, b, sigma), so the solver is the
+        same with the midpoints for the corners and F - delta for F.
+        """
+        Fm = self._middle(F) if self._rigid else F
+        if not self._yaw_loads or psi == 0.0:
+            return Fm, self.geometry
+        cached_psi, geo = self._yaw_geo
+        if cached_psi != psi:
+            c, s_ = math.cos(psi), math.sin(psi)
+            g0 = self.geometry
+            mx = tuple(0.5 * ((1.0 + c) * x - s_ * y) for x, y in zip(g0.bx_mm, g0.by_mm,
+                                                                     strict=True))
+            my = tuple(0.5 * ((1.0 + c) * y + s_ * x) for x, y in zip(g0.bx_mm, g0.by_mm,
+                                                                     strict=True))
+            geo = Geometry(mx, my, g0.weight_n, g0.com_mm, g0.bending_n_mm2)
+            self._yaw_geo = (psi, geo)
+        h = 2.0 * self.geometry_d_mm * math.sin(0.5 * psi)
+        s0 = 0.25 * (Fm[0] + Fm[1] + Fm[2] + Fm[3])
+        dl = h * h / (math.sqrt(s0 * s0 + h * h) + s0)
+        return (Fm[0] - dl, Fm[1] - dl, Fm[2] - dl, Fm[3] - dl), geo
 
     def _middle(self, F) -> tuple:
         """Free lengths of the bending middles (what the springs of the arc see): F - 2 r."""
@@ -658,6 +690,7 @@ class Twin:
         th = self.theta_deg
         k = self._stiffness(th)
         geo = self.geometry
+        spring_inputs = self._rigid or self._yaw_loads
         q = self._q
         hess: list = []
 
@@ -665,9 +698,9 @@ class Twin:
             nonlocal q
             Ft = (y[0] + e[0] * t, y[1] + e[1] * t, y[2] + e[2] * t, y[3] + e[3] * t)
             psi, com = self._twist(Ft)
+            Fs, geo_t = self._spring_inputs(Ft, psi) if spring_inputs else (Ft, geo)
             # accept 1e-3: the step after that leaves < 1e-9 mm (quadratic convergence)
-            q = solve_equilibrium(self._middle(Ft), k, geo, q, com, accept=1e-3,
-                                  hessian_out=hess)
+            q = solve_equilibrium(Fs, k, geo_t, q, com, accept=1e-3, hessian_out=hess)
             pos, quat = pose_from_configuration(q[0], q[1], q[2], psi, self._rigid)
             return (*q, *pos, *quat), (pos, quat)
 
@@ -766,6 +799,10 @@ class Twin:
         # the handedness-signed free-length change: ~ slope * tau (tau = sum h_J theta_J)
         psi = self._twist_rad_per_mm * (h0 * (F[0] - r[0]) + h1 * (F[1] - r[1])
                                         + h2 * (F[2] - r[2]) + h3 * (F[3] - r[3]))
+        if self._bow:  # the bow lengthens the HSAs, it does not twist them
+            th = self.theta_deg
+            psi -= self._twist_rad_per_mm * self._bow * sum(
+                h * t * (180.0 - t) for h, t in zip(self.handedness, th, strict=True))
         cz, sz = math.cos(psi), math.sin(psi)
         cx, cy, h = self._com_p
         return psi, (cz * cx - sz * cy, sz * cx + cz * cy, h)
@@ -813,17 +850,20 @@ class Twin:
         # net free-length imbalance of the two handed pairs twists the platform
         psi, com = self._twist(F)
         self._com = com
-        Fm = self._middle(F) if self._rigid else F
+        if self._rigid or self._yaw_loads:
+            Fm, geo = self._spring_inputs(F, psi)
+        else:
+            Fm, geo = F, self.geometry
         if th == self._th_solved and self._hessian and self._q is not None:
             # only creep moved the free lengths: stiffness unchanged, reuse the Hessian
-            a, b, sg, step = chord_step(Fm, k, self.geometry, self._q, com, self._hessian)
+            a, b, sg, step = chord_step(Fm, k, geo, self._q, com, self._hessian)
             if step < self._accept:
                 self._q = (a, b, sg)
             else:
-                self._q = solve_equilibrium(Fm, k, self.geometry, self._q, com,
+                self._q = solve_equilibrium(Fm, k, geo, self._q, com,
                                             accept=self._accept, hessian_out=self._hessian)
         else:
-            self._q = solve_equilibrium(Fm, k, self.geometry, self._q, com,
+            self._q = solve_equilibrium(Fm, k, geo, self._q, com,
                                         accept=self._accept, hessian_out=self._hessian)
         self._psi = psi
         self._Fs = F
@@ -875,12 +915,16 @@ class Twin:
         return np.array(self._stiffness(self.theta_deg))
 
     def arc_lengths_mm(self) -> np.ndarray:
-        """Axial (fibre arc) length of each HSA (4,), what its spring feels."""
+        """Axial length of each HSA's spring (4,): its fibre arc (of the bending middle with
+        rigid ends; to the yawed corner with ``yaw_stretches_hsas``), what the spring feels."""
         self._sync()
         a, b, s = self._q  # type: ignore[misc]
-        return np.array([s - a * bx - b * by
-                         for bx, by in zip(self.geometry.bx_mm, self.geometry.by_mm,
-                                           strict=True)])
+        F = self._Fs
+        Fs, geo = self._spring_inputs(F, self._psi)
+        mid = self._middle(F)
+        return np.array([s - a * bx - b * by + (mj - fj)
+                         for bx, by, mj, fj in zip(geo.bx_mm, geo.by_mm, mid, Fs,
+                                                   strict=True)])
 
     def bottom_corners_mm(self) -> np.ndarray:
         """(4, 3) HSA bottoms in B (radius d at the azimuths)."""

@@ -301,3 +301,19 @@ def test_shipped_and_builtin_sim_configs_are_identical():
 
     assert (REPO / "configs" / "sim.toml").read_text() == (
         REPO / "hsa_cli" / "data" / "sim.toml").read_text()
+
+
+def test_sim_rig_ground_truth_reports_yaw_and_tau(cfg):
+    from hsa_cli.model import load_rig
+    from hsa_cli.sim.clock import FastClock
+    from hsa_cli.sim.rig import SimRig
+
+    with SimRig(load_rig(), cfg.replace(twist_deg_per_mm=1.1), FastClock()) as sim:
+        sim.twin.settle_to_pulses([sim.twin.true_pulse_from_theta(j, t)
+                                   for j, t in enumerate((170, 10, 160, 20))])
+        gt = sim.ground_truth()
+    th = gt["theta_deg"]
+    assert gt["tau_deg"] == pytest.approx(th[0] - th[1] + th[2] - th[3])
+    R = k.matrix_from_quat(np.array(gt["quat_xyzw"]))
+    assert gt["yaw_rad"] == pytest.approx(k.yaw_from_rotation(R)[0], abs=1e-12)
+    assert math.degrees(gt["yaw_rad"]) > 30
