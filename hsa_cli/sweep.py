@@ -1135,6 +1135,7 @@ class SweepRunner:
         self.frames_written = 0
         self.stop_requested = False
         self._stopping = False  # the stop has been raised: the run is winding down
+        self.last_reason = ""  # why the last state's final attempt failed, if it did
         self._in_move = False
         # A virtual clock (FastClock) moves only when slept on: wait there, then one poll.
         self._virtual = callable(getattr(clock, "advance_to", None))
@@ -1314,6 +1315,7 @@ class SweepRunner:
             if status == "settled" or attempt > self.settings.retries:
                 if self._log_window and frames:
                     self._write(frames)  # the window the summary is computed from
+                self.last_reason = reason  # the final attempt's own words
                 if status != "settled" and faults:
                     reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
                 if status == "timeout":  # once, on the final word about the state
@@ -1396,8 +1398,8 @@ class SweepRunner:
                     k = -1  # this state has its summary: none is in flight
                     raise HardwareError(
                         f"{consecutive_bad} states in a row were bad (last: "
-                        f"{summary['reason']}); stopping the sweep: check the rig, then "
-                        "--resume")
+                        f"{self.last_reason}, after {summary['attempts']} attempts); "
+                        "stopping the sweep: check the rig, then --resume")
         except KeyboardInterrupt:  # Ctrl-C, or request_stop() honoured at a safe point
             self._stopping = True
             result.interrupted = True

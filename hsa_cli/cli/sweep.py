@@ -524,4 +524,7 @@ def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, rig: Any) -> 
                      if got is not None else f"{out} could not be read back")
     else:
         kept_text = f"the {kept} completed states are in {out}"
-    return f"{where}; {kept_text}; resume with --resume {out}"
+    redo = result.count("bad") + result.count("timeout")
+    hint = f"resume with --resume {out}" + (f" --redo-bad (runs the {redo} bad or timed-out "
+                                             "states again)" if redo else "")
+    return f"{where}; {kept_text}; {hint}"

@@ -344,3 +344,168 @@ def test_run_stopped_before_the_first_state_leaves_no_file(tmp_path):
                        SettleSettings(), RunnerSettings(), out, [], None, show_progress=False)
     assert result.error is not None and "no motion-capture frames" in str(result.error)
     assert not out.exists() and servos.moves == []
+
+
+# ---------------------------------------------------------------------------------------
+# Trustworthy long runs: empty pieces, malformed pieces, progress, faults
+
+
+def _killed_before_first_state(tmp_path, grid):
+    """The file a sweep killed (-9) before its first state leaves: header, the sweep
+    metadata, a few servo samples, no /sweep/state message, no footer."""
+    import shutil
+
+    from hsa_cli.model import load_rig
+    from hsa_cli.recording.mcap_io import RecordingWriter
+
+    work, piece = tmp_path / "work.mcap", tmp_path / "killed.mcap"
+    with RecordingWriter(work, rig=load_rig(), metadata={
+            "sweep_grid": grid.describe(), "sweep_order": "gray",
+            "resumed_from": []}, simulated=True) as w:
+        for i in range(5):
+            w.write_servo_state(1.0 + i / 50, [90] * 4, [1500] * 4, False)
+        w.flush()
+        shutil.copy(work, piece)  # what is on disk at the kill
+    assert read_recording(piece).recovered is not None and not _states(piece)
+    return piece
+
+
+def test_resume_of_a_piece_with_no_state_is_nothing_to_resume(tmp_path, fast_sim):
+    killed = _killed_before_first_state(tmp_path, grid_from_range(0, 180, 90))
+    # such a piece would break the chain: hsa fit refuses a file without sweep states
+    r = runner.invoke(app, ["fit", str(killed), "-o", str(tmp_path / "m.toml")])
+    assert r.exit_code == 2 and "no sweep-state messages" in r.output
+    notice = (f"notice: --resume {killed}: no completed state in it (the sweep stopped before "
+              "its first state); nothing to resume from it, ignored: leave it out of hsa fit")
+    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume",
+                            str(killed)])
+    assert r.exit_code == 0 and json.loads(r.stdout)["plan"]["states"] == 81
+    assert notice in r.stderr
+    b = tmp_path / "b.mcap"
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step",
+                            "90", *FAST_SETTLE, "-q", "--resume", str(killed), "--out",
+                            str(b)])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.strip() == notice
+    meta = read_recording(b).metadata
+    assert json.loads(meta["resumed_from"]) == [] and meta["sweep_states_skipped"] == "0"
+    assert len(_states(b)) == 81
+    r = runner.invoke(app, ["fit", str(b), "--json", "-o", str(tmp_path / "m.toml")])
+    assert r.exit_code == 0, r.output
+
+
+def test_resume_of_malformed_sweep_states_is_one_bounded_line(tmp_path):
+    from hsa_cli.model import load_rig
+    from hsa_cli.recording.mcap_io import SWEEP_STATE_TOPIC, RecordingWriter
+
+    grid = grid_from_range(0, 180, 90)
+    bad = tmp_path / "bad.mcap"
+    with RecordingWriter(bad, rig=load_rig(), metadata={"sweep_grid": grid.describe()}) as w:
+        w.write_json(SWEEP_STATE_TOPIC, "hsa.SweepState", 1.0,
+                     {"index": 0, "theta_deg": [0, 0, 0, 0], "status": "settled"})
+        w.write_json(SWEEP_STATE_TOPIC, "hsa.SweepState", 2.0,
+                     {"index": "7" * 5000, "theta_deg": [0, 0, 0, 90], "status": "settled"})
+    r = runner.invoke(app, ["sweep", "--dry-run", "--step", "90", "--resume", str(bad)])
+    assert r.exit_code == 2, r.output
+    line = r.stderr.strip()
+    assert len(line.splitlines()) == 1 and "Traceback" not in r.output
+    assert line.startswith(f"error: {bad}: /sweep/state message 2: field 'index' = '777")
+    assert "expected an integer state index 0..80" in line and len(line) < 300
+
+
+def test_progress_lines_quiet_and_verbose(tmp_path, fast_sim):
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
+            *FAST_SETTLE]
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "a.mcap")])
+    assert r.exit_code == 0, r.output
+    lines = r.stderr.splitlines()  # not a terminal: whole plain lines, every 10 %
+    assert 10 <= len(lines) <= 12
+    assert all(line.startswith("sweep: ") and "/81 states (" in line and " elapsed " in line
+               and " ETA " in line for line in lines)
+    assert lines[-1].startswith("sweep: 81/81 states (100%)")
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "b.mcap"), "-q"])
+    assert r.exit_code == 0 and r.stderr == ""
+    assert "settled" in r.stdout  # the final table still comes
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "c.mcap"), "-v"])
+    assert r.exit_code == 0
+    per_state = [line for line in r.stderr.splitlines() if line.startswith("state ")]
+    assert len(per_state) >= 81 and per_state[0].startswith("state 1/81 #0 (0, 0, 0, 0) deg: ")
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "d.mcap"), "-q", "-v"])
+    assert r.exit_code == 2 and not (tmp_path / "d.mcap").exists()
+
+
+def test_disk_full_stops_the_servos_and_is_one_line_exit_1(tmp_path, fast_sim, monkeypatch):
+    from tests.cli.fault_helpers import FullDisk, StopLog
+
+    out = tmp_path / "full.mcap"
+    disk = FullDisk(monkeypatch, out, 20_000)
+    stops = StopLog(monkeypatch)
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step",
+                            "90", *FAST_SETTLE, "-q", "--out", str(out)])
+    assert disk.refused >= 1
+    assert r.exit_code == 1, r.output
+    assert stops.modes == ["hold"]
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in r.output
+    assert err[0].startswith(f"error: {out}: cannot write the recording ("
+                             f"{os.strerror(28)})")
+    assert "; sweep stopped at state " in err[0] and " of 81 (#" in err[0]
+    assert "the servos were stopped (servos.on_interrupt = hold)" in err[0]
+    assert " completed states are readable in " in err[0]
+    assert err[0].endswith(f"resume with --resume {out}")
+    rec = read_recording(out)  # cut at its last complete write, readable
+    assert rec.recovered is not None
+
+
+def test_file_size_limit_in_a_real_process_is_one_line_exit_1(tmp_path, fast_sim):
+    """A real OSError from the OS (RLIMIT_FSIZE: EFBIG), no monkeypatching."""
+    import resource
+
+    out = tmp_path / "big.mcap"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "hsa_cli", "sweep", "--rig", "sim", "--sim-config",
+         str(fast_sim), "--step", "60", *FAST_SETTLE, "-q", "--out", str(out)],
+        cwd=tmp_path, env=env, capture_output=True, timeout=120, preexec_fn=limit)
+    err = proc.stderr.decode().strip().splitlines()
+    assert proc.returncode == 1, proc.stderr.decode()
+    assert len(err) == 1 and err[0].startswith(f"error: {out}: cannot write the recording")
+    assert "sweep stopped at state" in err[0] and out.stat().st_size <= 100_000
+
+
+def test_dead_serial_link_mid_sweep_gives_the_drivers_words_and_where(tmp_path, fast_sim,
+                                                                     monkeypatch):
+    from hsa_cli.cli import sweep as sweep_cli
+
+    seen = {}
+    real_run, real_started = sweep_cli.run_sweep, sweep_cli.SweepBar.state_started
+
+    def run_sweep(handle, *args, **kwargs):
+        seen["emulator"] = handle.emulator
+        return real_run(handle, *args, **kwargs)
+
+    def state_started(self, k, index, theta, attempt):
+        if k == 3 and attempt == 1:
+            seen["emulator"].drop_replies(10**6)  # the cable is loose for good
+        return real_started(self, k, index, theta, attempt)
+
+    monkeypatch.setattr(sweep_cli, "run_sweep", run_sweep)
+    monkeypatch.setattr(sweep_cli.SweepBar, "state_started", state_started)
+    out = tmp_path / "cut.mcap"
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step",
+                            "90", *FAST_SETTLE, "-q", "--out", str(out)])
+    assert r.exit_code == 1, r.output
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in r.output
+    assert err[0].startswith("error: 5 states in a row were bad (last: no valid reply from "
+                             "the Maestro")
+    assert "exchanges had succeeded in this run" in err[0]
+    assert "; sweep stopped after state 8 of 81; stopping the servos failed too" in err[0]
+    assert err[0].endswith(f"resume with --resume {out} --redo-bad (runs the 5 bad or "
+                           "timed-out states again)")
+    states = _states(out)
+    assert [s["status"] for s in states] == ["settled"] * 3 + ["bad"] * 5
