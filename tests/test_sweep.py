@@ -46,6 +46,7 @@ from hsa_cli.sweep import (
     move_times_s,
     order_indices,
     plan_sweep,
+    resume_set,
     travel_deg,
 )
 
@@ -749,6 +750,37 @@ def test_completed_states_checks_grid_and_redo_bad():
         completed_states([wrong], grid)
     with pytest.raises(RecordingError, match="not a sweep recording"):
         completed_states([type("R", (), {"sweep_states": [], "metadata": {}})()], grid)
+
+
+def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
+    grid = SMALL
+    meta = {"sweep_grid": json.dumps(grid.describe())}
+    good = {"index": 5, "theta_deg": grid.theta_from_index(5)[0].tolist(), "status": "settled"}
+
+    def rec(*states):
+        return type("R", (), {"sweep_states": list(states), "metadata": meta})()
+
+    got = resume_set([rec(good), rec()], grid, labels=["a.mcap", "empty.mcap"])
+    assert set(got.done) == {5} and got.used == ["a.mcap"] and got.empty == ["empty.mcap"]
+    n = grid.n_states
+    for state, needle in (
+            ({**good, "index": "5"}, "field 'index' = '5', expected an integer state index"),
+            ({**good, "index": True}, "field 'index' = True"),
+            ({**good, "index": 5.0}, "field 'index' = 5.0"),
+            ({**good, "index": 10**40}, f"is not on this sweep's grid (expected 0..{n - 1}"),
+            ({**good, "index": -1}, "field 'index' = -1 is not on this sweep's grid"),
+            ({**good, "theta_deg": [0, 0]}, "field 'theta_deg' = [0, 0], expected 4 finite"),
+            ({**good, "theta_deg": [0, 0, 0, None]}, "field 'theta_deg' = [0, 0, 0, None]"),
+            ({**good, "theta_deg": "x" * 10_000}, "field 'theta_deg' = 'xxxxx"),
+            ({**good, "status": "fine"}, "field 'status' = 'fine', expected one of settled"),
+            ({k: v for k, v in good.items() if k != "status"}, "field 'status' = None"),
+            ([1, 2], "/sweep/state message 2: [1, 2] is not an object"),
+    ):
+        with pytest.raises(RecordingError) as info:
+            resume_set([rec(good, state)], grid, labels=["p.mcap"])
+        text = str(info.value)
+        assert text.startswith("p.mcap: /sweep/state message 2: ") and needle in text, text
+        assert len(text) < 200 and "\n" not in text  # bounded, one line
 
 
 # ---------------------------------------------------------------------------------------
