@@ -4,20 +4,43 @@ fixed rate, into a ``RecordingWriter``.
 The source, servos, writer and clock are all injected (tests use fakes); the loop never
 sleeps on its own: it waits inside ``mocap.poll(timeout)`` until the next servo poll or
 status update is due, so frames are written as they arrive.
+
+How a run ends (``LogStatus.stopped_by``; ``LogStatus.error`` holds the fault, if any, for
+the caller to raise once the file is finished):
+
+* ``duration`` / ``stop``: the duration passed or ``should_stop()`` said so;
+* ``interrupt``, ``SIGTERM``, ``SIGHUP``: Ctrl-C or a stop signal. Inside
+  :class:`StopRequests` a signal only sets a flag and the loop ends at its next step, so no
+  frame is half written and no serial transaction is cut; a ``KeyboardInterrupt`` raised
+  anywhere in the loop (outside it, or a second Ctrl-C) ends it the same way;
+* ``mocap lost``: frames had been flowing and none came for ``stream_timeout_s`` of clock
+  time, or the source failed (``MocapError``);
+* ``servos lost``: ``servo_retries`` servo reads in a row failed (port gone, timeouts);
+* ``write error``: the recording could not be written (``OSError``: disk full, ...).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from hsa_cli.errors import HardwareError, HsaError, MocapError
 from hsa_cli.mocap import MocapSource
+from hsa_cli.shutdown import STOP_SIGNALS, Terminated
 from hsa_cli.sim.clock import Clock
+
+DEFAULT_STREAM_TIMEOUT_S = 3.0  # Motive streams at 100-360 Hz: 3 s of silence is not a hiccup
+DEFAULT_SERVO_RETRIES = 3  # consecutive failed servo polls (each waited the Maestro's timeout)
+SOURCE_COUNTERS = ("frames", "dropped_frames", "malformed_packets", "foreign_packets",
+                   "untracked_samples", "kernel_drops")
 
 
 @dataclass
@@ -44,16 +67,27 @@ class LogStatus:
     bodies: dict[str, BodyCounts] = field(default_factory=dict)
     source: dict[str, int] = field(default_factory=dict)  # the source's MocapStats
     stopped_by: str = ""
+    error: HsaError | None = None  # the fault that ended the run (raise it after finishing)
+    servos_stopped: str = ""  # how the servos were stopped at the end ("hold", "home"), if
     _recent: deque = field(default_factory=lambda: deque(maxlen=4096))
     _servo_recent: deque = field(default_factory=lambda: deque(maxlen=512))
     _last_frame: int | None = None
 
+    @property
+    def dropped_frames(self) -> int:
+        """Frames lost by any count: the logger's own gaps or the source's counter."""
+        return max(self.frame_gaps, int(self.source.get("dropped_frames", 0)))
+
     def as_dict(self) -> dict[str, Any]:
         return {
             "elapsed_s": self.elapsed_s, "frames": self.frames,
-            "frame_gaps": self.frame_gaps, "frame_rate_hz": self.frame_rate_hz,
+            "frame_gaps": self.frame_gaps, "dropped_frames": self.dropped_frames,
+            "kernel_drops": int(self.source.get("kernel_drops", 0)),
+            "frame_rate_hz": self.frame_rate_hz,
             "servo_samples": self.servo_samples, "servo_rate_hz": self.servo_rate_hz,
             "servo_errors": self.servo_errors, "stopped_by": self.stopped_by,
+            "error": str(self.error) if self.error is not None else None,
+            "servos_stopped": self.servos_stopped or None,
             "source": dict(self.source),
             "bodies": {k: {"samples": b.samples, "tracked": b.tracked,
                            "tracked_fraction": b.tracked / b.samples if b.samples else None,
@@ -62,10 +96,64 @@ class LogStatus:
         }
 
 
+class StopRequests:
+    """Within the block (main thread only), SIGINT, SIGTERM and SIGHUP only note the request
+    (``signum``); the logging loop polls :meth:`requested` and ends at its next step, so a
+    stop never cuts a frame write or a serial transaction in half.
+
+    A second Ctrl-C raises KeyboardInterrupt at once (for a run stuck in I/O); further
+    SIGTERM/SIGHUP are ignored, as ``hsa_cli.shutdown`` does. On leaving, the previous
+    handlers come back; ``stopped_by`` names the request ("interrupt", "SIGTERM", "SIGHUP"),
+    and the caller decides the exit (``hsa log`` exits 128+signum for SIGTERM/SIGHUP).
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def _note(self, signum: int, frame: Any) -> None:
+        if self.signum is None:
+            self.signum = signum
+        elif signum == signal.SIGINT:
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> StopRequests:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, *STOP_SIGNALS):
+                self._old[sig] = signal.signal(sig, self._note)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old = {}
+
+    @property
+    def stopped_by(self) -> str:
+        if self.signum is None:
+            return ""
+        return "interrupt" if self.signum == signal.SIGINT else signal.Signals(self.signum).name
+
+@contextlib.contextmanager
+def stop_requests() -> Iterator[StopRequests]:
+    with StopRequests() as stops:
+        yield stops
+
+
 def _rate(times: deque, now: float, window_s: float = 1.0) -> float:
     while times and times[0] < now - window_s:
         times.popleft()
     return len(times) / window_s
+
+
+def _write_error(writer: Any, exc: OSError, st: LogStatus) -> HsaError:
+    path = getattr(writer, "path", "the recording")
+    return HsaError(f"{path}: cannot write the recording ({exc.strerror or exc}); stopped "
+                    f"after {st.frames} frames and {st.servo_samples} servo samples, the "
+                    "file is finished up to there")
 
 
 def log_session(
@@ -75,23 +163,33 @@ def log_session(
     *,
     servos: Any = None,
     duration_s: float | None = None,
-    servo_rate_hz: float = 50.0,
+    servo_hz: float = 50.0,
     status_interval_s: float = 0.25,
     on_status: Callable[[LogStatus], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    stream_timeout_s: float | None = DEFAULT_STREAM_TIMEOUT_S,
+    servo_retries: int = DEFAULT_SERVO_RETRIES,
+    on_notice: Callable[[str], None] | None = None,
 ) -> LogStatus:
-    """Log until ``duration_s`` of clock time has passed, ``should_stop()`` is true, or
-    Ctrl-C (KeyboardInterrupt is caught: the caller still finishes the file).
+    """Log until ``duration_s`` of clock time has passed, ``should_stop()`` is true, Ctrl-C,
+    or a fault (see the module doc); never raises for those: the caller finishes the file,
+    then raises ``status.error`` if set.
 
-    servos: anything with ``pulses_us()`` (4,), ``positions_deg()`` (4,) and
-    ``is_moving()``; read every 1/servo_rate_hz s of clock time.
+    servos: anything with ``pulses_us()`` (4,), ``positions_deg()`` (4,) (or
+    ``degrees_from_pulses(pulses)``, which saves a read) and ``is_moving()``; read every
+    1/servo_hz s of clock time. ``stream_timeout_s`` None or 0: never give up on the stream.
+    ``on_notice(text)``: each servo read error as it happens.
     """
     t0 = clock.now()
     st = LogStatus(t_start_s=t0)
-    servo_dt = 1.0 / servo_rate_hz
+    servo_dt = 1.0 / servo_hz
     next_servo = t0
     next_status = t0
     end = t0 + duration_s if duration_s is not None else math.inf
+    timeout = float(stream_timeout_s) if stream_timeout_s else math.inf
+    last_frame_s = t0
+    failed_reads = 0
+    to_deg = getattr(servos, "degrees_from_pulses", None)
     try:
         while True:
             now = clock.now()
@@ -101,15 +199,33 @@ def log_session(
             if should_stop is not None and should_stop():
                 st.stopped_by = "stop"
                 break
+            if st.frames and now - last_frame_s >= timeout:
+                st.stopped_by = "mocap lost"
+                st.error = MocapError(
+                    f"motion capture stream lost: no frame for {now - last_frame_s:.1f} s "
+                    f"(--stream-timeout {timeout:g}) after {st.frames} frames, the last "
+                    f"numbered {st._last_frame}")
+                break
             if servos is not None and now >= next_servo:
                 try:
                     pulses = np.asarray(servos.pulses_us(), float)
-                    theta = np.asarray(servos.positions_deg(), float)
+                    theta = np.asarray(to_deg(pulses) if to_deg is not None
+                                       else servos.positions_deg(), float)
                     moving = bool(servos.is_moving())
-                except Exception as exc:  # noqa: BLE001 - shown, counted, logging goes on
+                except Exception as exc:  # noqa: BLE001 - shown, counted, retried
                     st.servo_errors += 1
                     st.last_servo_error = str(exc)
+                    failed_reads += 1
+                    if on_notice is not None:
+                        on_notice(f"servo read failed ({failed_reads} in a row): {exc}")
+                    if failed_reads >= servo_retries:
+                        st.stopped_by = "servos lost"
+                        st.error = HardwareError(
+                            f"Maestro lost: {failed_reads} servo reads in a row failed, the "
+                            f"last: {exc}")
+                        break
                 else:
+                    failed_reads = 0
                     t = clock.now()
                     writer.write_servo_state(t, theta, pulses, moving)
                     st.servo_samples += 1
@@ -120,7 +236,17 @@ def log_session(
             wait = min(end, next_status) - now
             if servos is not None:
                 wait = min(wait, next_servo - now)
-            for f in mocap.poll(timeout_s=max(wait, 0.0)):
+            if st.frames:
+                wait = min(wait, last_frame_s + timeout - now)
+            try:
+                frames = mocap.poll(timeout_s=max(wait, 0.0))
+            except MocapError as exc:
+                st.stopped_by = "mocap lost"
+                st.error = exc
+                break
+            if frames:
+                last_frame_s = clock.now()
+            for f in frames:
                 writer.write_mocap_frame(f)
                 st.frames += 1
                 st._recent.append(f.host_time_s)
@@ -141,8 +267,11 @@ def log_session(
                 if on_status is not None:
                     on_status(st)
                 next_status = now + status_interval_s
-    except KeyboardInterrupt:
-        st.stopped_by = "interrupt"
+    except KeyboardInterrupt as exc:
+        st.stopped_by = str(exc) if isinstance(exc, Terminated) else "interrupt"
+    except OSError as exc:
+        st.stopped_by = "write error"
+        st.error = _write_error(writer, exc, st)
     _update(st, mocap, clock.now())
     return st
 
@@ -153,6 +282,4 @@ def _update(st: LogStatus, mocap: Any, now: float) -> None:
     st.servo_rate_hz = _rate(st._servo_recent, now)
     stats = getattr(mocap, "stats", None)
     if stats is not None:
-        st.source = {k: int(getattr(stats, k)) for k in (
-            "frames", "dropped_frames", "malformed_packets", "foreign_packets",
-            "untracked_samples") if hasattr(stats, k)}
+        st.source = {k: int(getattr(stats, k)) for k in SOURCE_COUNTERS if hasattr(stats, k)}

@@ -81,7 +81,7 @@ def test_log_every_body_and_servos(tmp_path):
     servos = FakeServos(clock)
     out = tmp_path / "log.mcap"
     res = run_log(out, src, clock, load_rig(), servos=servos, duration_s=2.0,
-                  servo_rate_hz=60.0, live=False, source="fake")
+                  servo_hz=60.0, live=False, source="fake")
     assert res["stopped_by"] == "duration"
     rec = read_recording(out)
     assert rec.recovered is None
@@ -165,8 +165,8 @@ def test_cli_log_bad_input(tmp_path):
          "--duration -1"),
         (["--mocap", "vicon://x", "--duration", "1", "-o", str(tmp_path / "a.mcap")],
          "--mocap 'vicon://x'"),
-        (["--mocap", "sim", "--servo-rate", "10", "-o", str(tmp_path / "a.mcap")],
-         "--servo-rate 10"),
+        (["--mocap", "sim", "--servo-hz", "10", "-o", str(tmp_path / "a.mcap")],
+         "--servo-hz 10"),
     ]
     for args, match in cases:
         res = runner.invoke(app, ["log", *args])
@@ -175,7 +175,7 @@ def test_cli_log_bad_input(tmp_path):
     (tmp_path / "f").write_text("a file")
     res = runner.invoke(app, ["log", "--mocap", "sim", "--fast", "--duration", "1", "-o",
                               str(tmp_path / "f" / "x.mcap")])
-    assert res.exit_code == 2 and "cannot write" in res.stderr
+    assert res.exit_code == 2 and "is not a folder" in res.stderr
 
 
 def test_cli_log_natnet_emulator(tmp_path):
