@@ -1036,6 +1036,9 @@ class RunnerSettings:
         if self.speed_rpm is not None and not (math.isfinite(self.speed_rpm)
                                                and self.speed_rpm > 0):
             raise InputError(f"--speed-rpm {self.speed_rpm}: expected a positive number")
+        if not (math.isfinite(self.servo_state_hz) and 1.0 <= self.servo_state_hz <= 1000.0):
+            raise InputError(f"--servo-hz {self.servo_state_hz:g}: expected 1..1000 Hz (servo "
+                             "state samples per second while the servos move)")
         if self.max_consecutive_bad < 1:
             raise InputError("max_consecutive_bad: expected 1 or more")
 

@@ -275,6 +275,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
                 "sweep_settle": dataclasses.asdict(settle),
                 "sweep_retries": settings.retries,
                 "sweep_log_frames": settings.log_frames,
+                "sweep_servo_hz": settings.servo_state_hz,
                 "sweep_states_planned": plan.n_states,
                 "sweep_states_skipped": plan.skipped,
                 "resumed_from": [str(p) for p in resume]}
@@ -398,6 +399,10 @@ def register(app: typer.Typer) -> None:
             "summary and hsa fit --raw use: about a quarter of the frames) or 'none' "
             "(only the per-state summaries hsa fit uses, and servo state: about 1 MB for "
             "2401 states).")] = "all",
+        servo_hz: Annotated[float, typer.Option(
+            "--servo-hz", help="How often the servo positions are polled and logged while "
+            "the servos move, Hz (each state's start and end are logged as well).")
+        ] = RunnerSettings().servo_state_hz,
         tf: TfOpt = True,
         force: ForceOpt = False,
         quiet: QuietOpt = False,
@@ -422,7 +427,7 @@ def register(app: typer.Typer) -> None:
         settle = settle_from_options(dwell, settle_window, record_window, max_dwell,
                                      position_rate, rotation_rate)
         settings = RunnerSettings(speed_rpm=speed_rpm, retries=retries,
-                                  log_frames=log_frames)
+                                  log_frames=log_frames, servo_state_hz=servo_hz)
         resume = list(resume or [])
         completed: dict[int, dict[str, Any]] = {}
         if resume:

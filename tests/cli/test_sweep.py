@@ -104,6 +104,8 @@ def test_dry_run_lex_small_grid():
     (["--max-dwell", "0.5"], "max dwell"),
     (["--retries", "-1"], "--retries"),
     (["--speed-rpm", "0"], "--speed-rpm"),
+    (["--servo-hz", "0"], "--servo-hz 0: expected 1..1000 Hz"),
+    (["-q", "-v"], "-q/--quiet and -v/--verbose"),
 ])
 def test_bad_options_are_one_line_errors(args, needle):
     r = runner.invoke(app, ["sweep", "--dry-run", *args])
@@ -432,6 +434,19 @@ def test_progress_lines_quiet_and_verbose(tmp_path, fast_sim):
     assert len(per_state) >= 81 and per_state[0].startswith("state 1/81 #0 (0, 0, 0, 0) deg: ")
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "d.mcap"), "-q", "-v"])
     assert r.exit_code == 2 and not (tmp_path / "d.mcap").exists()
+    # --servo-hz: the servo log while moving (recorded in the metadata)
+    counts = []
+    for hz in ("25", "100"):
+        path = tmp_path / f"hz{hz}.mcap"
+        r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim),
+                                "--step", "180", "--speed-rpm", "10", *FAST_SETTLE, "-q",
+                                "--servo-hz", hz, "--out", str(path)])
+        assert r.exit_code == 0, r.output
+        rec = read_recording(path)
+        assert rec.metadata["sweep_servo_hz"] == f"{float(hz)}"
+        moving = rec.servo_state.moving
+        counts.append(int(moving.sum()))
+    assert counts[1] > 3 * counts[0] > 0
 
 
 def test_disk_full_stops_the_servos_and_is_one_line_exit_1(tmp_path, fast_sim, monkeypatch):
