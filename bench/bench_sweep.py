@@ -23,6 +23,10 @@ creep tail adds about a second per state, which no sweep can avoid (shown with -
    runs the full 2401-state grid; the default (60: 256 states) is projected to 2401
    states by the state count.
 
+4. The progress display (hsa_cli.cli.progress, what `hsa sweep`/`hsa play` draw on stderr):
+   CPU per update call in plain-line and bar mode, and what the runner's two updates per
+   state cost a full 2401-state sweep.
+
 Run:  python bench/bench_sweep.py [--speed-rpm 2] [--max 30] [--step 30]
       [--settle-window 1.0] [--record-window 0.5] [--also-lex] [--fast-step 60]
       [--no-real-time]
@@ -126,6 +130,38 @@ def fast_report(args: argparse.Namespace, tmp: Path) -> None:
               f" + runner/settle detector/Maestro driver {1e6 * r['rest_cpu_s'] / f:.1f}")
 
 
+def progress_report(n_calls: int = 200_000) -> None:
+    """CPU per RunProgress.update (lines written to a null stream; the bar to a terminal-
+    like null stream, redrawn by rich's own thread at most 10 times a second)."""
+    import io
+
+    from hsa_cli.cli.progress import RunProgress
+
+    class Null(io.StringIO):
+        def __init__(self, tty: bool) -> None:
+            super().__init__()
+            self.tty = tty
+
+        def isatty(self) -> bool:
+            return self.tty
+
+        def write(self, s: str) -> int:
+            return len(s)
+
+    print("progress display (hsa_cli.cli.progress):")
+    for mode, tty in (("lines", False), ("bar", True)):
+        with RunProgress("sweep", n_calls, unit="states", stream=Null(tty)) as p:
+            t = time.process_time()
+            for k in range(n_calls):
+                p.update(done=k + 1, status="settled 1  retried 0  timeout 0  bad 0")
+            cpu = time.process_time() - t
+        per = cpu / n_calls
+        print(f"  {mode:5s}: {per * 1e6:.2f} us CPU per update; a 2401-state sweep (2 "
+              f"updates per state): {2 * FULL_GRID_STATES * per * 1e3:.1f} ms"
+              + (f"; {p.lines_written} lines for {n_calls:,} updates" if mode == "lines"
+                 else ""))
+
+
 def travel_report(grid, label: str) -> None:
     gray = travel_deg(grid.theta_from_index(order_indices(grid, "gray"))).sum()
     lex = travel_deg(grid.theta_from_index(order_indices(grid, "lex"))).sum()
@@ -190,6 +226,7 @@ def main() -> None:
     travel_report(grid_from_range(0, 180, 30), "default grid 0..180 step 30")
     travel_report(grid_from_range(0, args.max, args.step),
                   f"bench grid 0..{args.max:g} step {args.step:g}")
+    progress_report()
     with tempfile.TemporaryDirectory() as d:
         fast_report(args, Path(d))
     if args.no_real_time:
