@@ -317,3 +317,21 @@ def test_sim_rig_ground_truth_reports_yaw_and_tau(cfg):
     R = k.matrix_from_quat(np.array(gt["quat_xyzw"]))
     assert gt["yaw_rad"] == pytest.approx(k.yaw_from_rotation(R)[0], abs=1e-12)
     assert math.degrees(gt["yaw_rad"]) > 30
+
+
+def test_yaw_stretches_hsas_makes_the_springs_span_the_yawed_chords(cfg):
+    """On: an HSA's spring length is (to first order) its chord to the yawed corner, so the
+    observed chords are what the springs feel and a yaw pulls the platform down. Off (the
+    older twin): the chords are longer than the springs by the yaw's lengthening."""
+    on = Twin(cfg.replace(twist_deg_per_mm=1.1, yaw_stretches_hsas=True))
+    off = Twin(cfg.replace(twist_deg_per_mm=1.1))
+    for t in (on, off):
+        settle(t, [180, 0, 180, 0])
+        assert math.degrees(abs(t.configuration[3])) > 40
+    assert np.max(np.abs(on.true_lengths_mm() - on.arc_lengths_mm())) < 0.1
+    assert np.min(off.true_lengths_mm() - off.arc_lengths_mm()) > 2.0
+    assert off.platform_transform()[2, 3] - on.platform_transform()[2, 3] > 2.0
+    # no yaw, no difference
+    for t in (on, off):
+        settle(t, [90, 90, 90, 90])
+    assert abs(on.platform_transform()[2, 3] - off.platform_transform()[2, 3]) < 0.5
