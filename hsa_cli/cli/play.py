@@ -609,7 +609,7 @@ def play_command(
             exit_for(stop.exception())
         return
     summary = stop_summary(runs)
-    servos = servo_stop_text([r for r in runs if r.servos_stopped is not None], rig)
+    servos = servo_stop_text(runs, rig)
     if isinstance(stopped, KeyboardInterrupt):
         typer.echo(f"interrupted ({signal_name(signum_of(stopped))}): {servos}; {summary}",
                    err=True)
@@ -617,11 +617,16 @@ def play_command(
     raise with_context(stopped, f"hsa play stopped; {servos}; {summary}")
 
 
-def servo_stop_text(ended: list[PlayRun], rig: Rig) -> str:
-    """Whether the servos were stopped after the run ended early (the stop can fail when
-    the link itself is what failed)."""
+def servo_stop_text(runs: list[PlayRun], rig: Rig) -> str:
+    """Whether the servos were stopped after a run ended early (the stop can fail when
+    the link itself is what failed), or were still (between two speeds, before any)."""
     mode = f"servos.on_interrupt = {rig.on_interrupt}"
-    if not ended or ended[-1].servos_stopped:
+    ended = [r for r in runs if r.servos_stopped is not None]
+    if not ended:
+        if any(r.started for r in runs):
+            return "the servos were still (between two speeds)"
+        return "nothing had moved yet"
+    if ended[-1].servos_stopped:
         return f"the servos were stopped ({mode})"
     return (f"stopping the servos failed too ({ended[-1].stop_failure}): check them "
             f"({mode})")

@@ -466,3 +466,26 @@ def test_sim_config_is_passed_to_the_simulated_rig(tmp_path):
     r = _play(traj, "--rig", "sim", "--out", out, "--sim-config", bad)
     assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1, r.output
     assert "rate_hz" in r.stderr and not out.exists()
+
+
+def test_stop_summary_names_done_partial_and_not_started():
+    from hsa_cli.cli.play import PlayRun, servo_stop_text, stop_summary
+    from hsa_cli.model import load_rig
+
+    rig = load_rig()
+    runs = [PlayRun(1.0, Path("r_1rpm.mcap"), 33), PlayRun(5.0, Path("r_5rpm.mcap"), 33),
+            PlayRun(15.0, Path("r_15rpm.mcap"), 33)]
+    assert stop_summary(runs) == "not started: 1, 5, 15 rpm"
+    assert servo_stop_text(runs, rig) == "nothing had moved yet"
+    runs[0].started = runs[0].complete = True
+    assert servo_stop_text(runs, rig) == "the servos were still (between two speeds)"
+    runs[1].started, runs[1].keyframes_done, runs[1].keyframe = True, 11, 11
+    runs[1].label, runs[1].t_s, runs[1].servos_stopped = "bend C", 34.25, True
+    assert stop_summary(runs) == (
+        "done: 1 rpm (r_1rpm.mcap); partial: 5 rpm (r_5rpm.mcap, completed=false, 11 of 33 "
+        "keyframes, stopped in keyframe 12/33 ('bend C') at t = 34.2 s); not started: 15 rpm")
+    assert servo_stop_text(runs, rig) == "the servos were stopped (servos.on_interrupt = " \
+        f"{rig.on_interrupt})"
+    runs[1].servos_stopped, runs[1].stop_failure = False, "the same fault"
+    assert servo_stop_text(runs, rig).startswith("stopping the servos failed too (the same "
+                                                 "fault): check them")
