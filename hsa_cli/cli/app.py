@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import importlib
 import sys
+from collections.abc import Iterator, MutableMapping
 from typing import Annotated, Any
 
 import typer
+import typer.core
+import typer.main
 from typer.core import TyperGroup
 
 from hsa_cli import __version__
@@ -24,26 +27,47 @@ from hsa_cli.shutdown import Terminated, exit_code_for, stop_signals
 _ClickException: type[Exception] = next(
     c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 
-# Command modules in the order `hsa --help` lists them (the lab's workflow order).
-COMMAND_MODULES = [
-    "demo",
-    "calibrate",
-    "sweep",
-    "fit",
-    "play",
-    "evaluate",
-    "log",
-    "predict",
-    "solve",
-    "workspace",
-    "ports",
-    "move",
-    "sim",
-    "info",
-    "recover",
-    "export",
-    "import_",
-]
+# The commands in the order `hsa --help` lists them (the lab's workflow order): name ->
+# (module in hsa_cli.cli, the first paragraph of its help as the listing shows it). Modules
+# are imported only when their command runs or its help is asked for, so `hsa --help` and a
+# quick `hsa predict` do not pay for numpy, scipy, mcap and the simulator of every other
+# command. tests/cli/test_cli_style.py keeps the listing equal to the commands' own help.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("demo", "Run the whole workflow on the simulated rig: calibrate, sweep, fit, "
+             "play, evaluate."),
+    "calibrate": ("calibrate", "Fit pulse <-> angle per servo (the paper's rod method) and "
+                  "write it to the rig file."),
+    "sweep": ("sweep", "Sweep the servo-angle grid, recording motion capture and per-state "
+              "summaries."),
+    "fit": ("fit", "Fit the coupling L = beta0 theta + beta1 from sweep recordings (`hsa fit "
+            "REC.mcap... \\[OPTIONS]`, the same as `hsa fit recordings ...`), or the "
+            "single-HSA alpha0/alpha1 from an Instron CSV (`hsa fit hsa-length CSV`)."),
+    "play": ("play", "Play a trajectory at one or more servo speeds, logging poses and servo "
+             "positions."),
+    "evaluate": ("evaluate", "Error statistics (estimated - observed) of a model and a "
+                 "baseline on recordings."),
+    "log": ("log", "Log every rigid body (and the servo positions with --port) to MCAP, "
+            "with\nprogress on stderr."),
+    "predict": ("predict", "Forward kinematics: HSA lengths, arc (kappa, phi, s), platform "
+                "position and alpha."),
+    "solve": ("solve", "Inverse kinematics: four servo angles in range that point the "
+              "platform."),
+    "workspace": ("workspace", "Reachable bending angle per direction and height range, from "
+                  "the servo grid."),
+    "ports": ("ports", "List serial ports; mark Pololu Maestros (USB vendor 0x1FFB) and their "
+              "Command Port."),
+    "move": ("move", "Move servos A B C D to the given angles (deg); prints the pulses sent."),
+    "sim": ("sim", "The simulated rig (physical twin) as a service: hsa sim serve."),
+    "info": ("info", "Topics, counts, rates, gaps, dropouts, metadata and sweep states of a "
+             "recording."),
+    "recover": ("recover", "Rewrite a crashed (truncated) recording as a finished file, up to "
+                "its last flush."),
+    "export": ("export", "Export a recording to another format (`hsa export csv REC.mcap -o "
+               "FILE.csv`)."),
+    "import": ("import_", "Import data from another format (`hsa import csv FILE.csv -o "
+               "REC.mcap`)."),
+}
+COMMAND_MODULES = [module for module, _ in COMMANDS.values()]
 
 
 def _drop_flag_metavars(command: Any) -> None:
@@ -60,8 +84,76 @@ def _drop_flag_metavars(command: Any) -> None:
         _drop_flag_metavars(sub)
 
 
+def _drop_flag_metavars_root(group: Any) -> None:
+    """The root's own flags (--version, --help); its commands get theirs when loaded."""
+    ctx = typer.Context(group, help_option_names=["-h", "--help"])
+    for param in [*group.params, group.get_help_option(ctx)]:
+        if param is not None and getattr(param, "is_flag", False) and param.metavar is None:
+            param.metavar = ""
+
+
+def load_command(name: str) -> Any:
+    """Import command ``name``'s module and build its click command (a group for sub-apps)."""
+    module = importlib.import_module(f"hsa_cli.cli.{COMMANDS[name][0]}")
+    holder = typer.Typer()
+    module.register(holder)
+    command = typer.main.get_group(holder).commands[name]
+    _drop_flag_metavars(command)
+    return command
+
+
+class _LazyCommands(MutableMapping[str, Any]):
+    """The root group's command table: loads a command's module on first access.
+
+    While the root help is being formatted it hands out light stand-ins carrying only the
+    listing's text, so `hsa --help` imports no command module.
+    """
+
+    def __init__(self, extra: dict[str, Any]) -> None:
+        self.loaded: dict[str, Any] = dict(extra)  # commands added directly (tests, plugins)
+        self.listing = False
+
+    def __getitem__(self, name: str) -> Any:
+        if name in self.loaded:
+            return self.loaded[name]
+        if name not in COMMANDS:
+            raise KeyError(name)
+        if self.listing:
+            return typer.core.TyperCommand(name, help=COMMANDS[name][1])
+        self.loaded[name] = command = load_command(name)
+        return command
+
+    def __iter__(self) -> Iterator[str]:
+        yield from COMMANDS
+        yield from (n for n in self.loaded if n not in COMMANDS)
+
+    def __len__(self) -> int:
+        return len(set(COMMANDS) | set(self.loaded))
+
+    def __setitem__(self, name: str, command: Any) -> None:
+        self.loaded[name] = command
+
+    def __delitem__(self, name: str) -> None:
+        del self.loaded[name]
+
+
 class HsaGroup(TyperGroup):
-    """Turns HsaError into a one-line message and exit code; keeps workflow order in help."""
+    """Turns HsaError into a one-line message and exit code; keeps workflow order in help;
+    loads command modules lazily (:class:`_LazyCommands`)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.commands = _LazyCommands(self.commands)  # type: ignore[assignment]
+
+    def format_help(self, ctx: typer.Context, formatter: Any) -> None:
+        commands = self.commands
+        if isinstance(commands, _LazyCommands):
+            commands.listing = True
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            if isinstance(commands, _LazyCommands):
+                commands.listing = False
 
     def list_commands(self, ctx: typer.Context) -> list[str]:
         # typer adds sub-apps (fit, sim, export, import) after plain commands: restore the
@@ -71,9 +163,9 @@ class HsaGroup(TyperGroup):
 
     def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
         """Parse errors in the same one-line ``error: …`` style as every other error."""
-        _drop_flag_metavars(self)
         if not standalone_mode:
             return super().main(*args, standalone_mode=False, **kwargs)
+        _drop_flag_metavars_root(self)
         try:
             rv = super().main(*args, standalone_mode=False, **kwargs)
         except _ClickException as exc:
@@ -131,16 +223,6 @@ def _root(
     ] = False,
 ) -> None:
     """Calibrate, sweep, fit and evaluate a 2x2 HSA platform, on hardware or the sim."""
-
-
-for _name in COMMAND_MODULES:
-    try:
-        _mod = importlib.import_module(f"hsa_cli.cli.{_name}")
-    except ModuleNotFoundError as _exc:  # a command whose module is not written yet
-        if _exc.name != f"hsa_cli.cli.{_name}":
-            raise
-        continue
-    _mod.register(app)
 
 
 def main() -> None:

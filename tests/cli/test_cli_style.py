@@ -60,3 +60,25 @@ def test_every_option_has_help_and_flags_no_bool_placeholder() -> None:
         for param in cmd.params:
             if param.param_type_name == "option":
                 assert (param.help or "").strip(), (path, param.name)
+
+
+def test_root_listing_matches_each_commands_own_help() -> None:
+    """`hsa --help` lists commands from a table (modules load lazily): keep it true."""
+    import inspect
+
+    from hsa_cli.cli.app import COMMANDS, load_command
+
+    for name, (_, listed) in COMMANDS.items():
+        cmd = load_command(name)
+        own = inspect.cleandoc(cmd.short_help or cmd.help or "").split("\n\n")[0]
+        assert listed == own, f"COMMANDS[{name!r}] should read {own!r}"
+
+
+def test_root_help_imports_no_command_module() -> None:
+    code = ("import sys; from hsa_cli.cli.app import main; sys.argv = ['hsa', '--help']\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n"
+            "heavy = sorted(m for m in sys.modules if m.startswith(('hsa_cli.cli.', 'numpy', "
+            "'scipy', 'mcap')) and m not in ('hsa_cli.cli.app',))\n"
+            "print('HEAVY', heavy)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert "HEAVY []" in p.stdout, p.stdout[-500:] + p.stderr[-2000:]
