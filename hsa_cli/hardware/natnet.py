@@ -291,9 +291,7 @@ class NatNetClient:
         """Ask for ``rcvbuf_bytes`` of kernel receive buffer (SO_RCVBUFFORCE where allowed,
         else SO_RCVBUF, which the OS caps); note what was granted."""
         want = self.rcvbuf_bytes
-        if want <= 0:
-            return
-        for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        for opt in (_SO_RCVBUFFORCE, socket.SO_RCVBUF) if want > 0 else ():
             if not opt:
                 continue
             try:
@@ -305,7 +303,7 @@ class NatNetClient:
         if sys.platform.startswith("linux"):
             got //= 2  # Linux reports twice the size asked for (its bookkeeping share)
         self.rcvbuf_granted[which] = got
-        if got < want:
+        if 0 < got < want:
             self.warnings.append(
                 f"the OS granted a {got / 2**20:.2f} MiB receive buffer for the NatNet {which} "
                 f"socket of the {want / 2**20:.2f} MiB asked for; frames may be dropped under "
