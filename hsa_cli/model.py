@@ -51,6 +51,14 @@ US_PER_DEG_RANGE = (0.001, 100.0)  # |calibration slope| (HS-785HB: about 0.64)
 MAESTRO_CHANNELS = (0, 23)  # Mini Maestro 24 has the most channels
 MAESTRO_TIMEOUT_S = 60.0  # longest sensible serial timeout for one command
 OFFSET_MAX_MM = 10000.0  # |mocap frame offset| per axis (10 m)
+RIGID_END_MM = (0.0, 50.0)  # straight rigid end at each end of an HSA (caps, bushings)
+YAW_GAIN_MAX_DEG_PER_DEG = 10.0  # |platform yaw per degree of tau|
+YAW0_MAX_DEG = 180.0  # |platform yaw at tau = 0|
+TAU_SCALE_DEG = (1.0, 1440.0)  # the scale t = tau / tau_scale of the twist length terms
+TWIST_LENGTH_MAX_MM = 100.0  # |per-HSA twist length term e_i or c_i|
+TAU_RANGE_DEG = (-1440.0, 1440.0)  # tau = sum_i h_i theta_i: four turns at most
+HAND_NAMES = ("right", "left")  # "right" = +1 in kinematics.twist_sum_deg
+DEFAULT_HANDEDNESS = (1.0, -1.0, 1.0, -1.0)  # the paper's alternating arrangement: A, C right
 
 
 def builtin_text(name: str) -> str:
@@ -388,11 +396,53 @@ def _flatten(v: Any) -> Any:
 # Model
 
 
+def _hand_names(signs: tuple[float, ...]) -> list[str]:
+    return ["right" if h > 0 else "left" for h in signs]
+
+
+def read_handedness(r: _Reader, key: str) -> tuple[float, float, float, float]:
+    """``key``: four of "right"/"left" for HSAs A..D (default the paper's alternating
+    arrangement) as signs +1/-1; anything else is a one-line ConfigError."""
+    v = r._get(key, None)
+    if v is None:
+        return DEFAULT_HANDEDNESS
+    expected = ('4 strings "right" or "left" for HSAs A, B, C, D (e.g. ["right", "left", '
+                '"right", "left"])')
+    if not isinstance(v, list) or len(v) != 4:
+        raise ConfigError(f"{r.label}: key '{key}' = {_short(v)}, expected {expected}")
+    for name, h in zip(HSA_NAMES, v, strict=True):
+        if h not in HAND_NAMES or not isinstance(h, str):
+            raise ConfigError(f"{r.label}: key '{key}' has {_short(h)} for HSA {name}, "
+                              f"expected {expected}")
+    return tuple(1.0 if h == "right" else -1.0 for h in v)  # type: ignore[return-value]
+
+
+def read_rigid_end(r: _Reader, key: str) -> float:
+    return r.number(key, 0.0, lo=RIGID_END_MM[0], hi=RIGID_END_MM[1], unit="mm")
+
+
+@dataclass(frozen=True)
+class Twist:
+    """The model file's ``[twist]`` section: yaw law psi = yaw_deg_per_deg * tau + yaw0_deg
+    and per-HSA length terms length_e_mm * t + length_c_mm * t^2 with t = tau / tau_scale_deg
+    (tau = the handedness-signed angle sum, ``kinematics.twist_sum_deg``)."""
+
+    yaw_deg_per_deg: float = 0.0
+    yaw0_deg: float = 0.0
+    tau_scale_deg: float = 360.0
+    length_e_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    length_c_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
 @dataclass(frozen=True)
 class Model:
     """The coupling model ``L = beta0 @ theta + beta1`` plus the geometry it was made for.
 
-    beta0_mm_per_deg: (4, 4), beta1_mm: (4,), order A, B, C, D.
+    beta0_mm_per_deg: (4, 4), beta1_mm: (4,), order A, B, C, D. Beyond the paper (all
+    optional, the defaults give the paper's model exactly): rigid ends ``rigid_end_mm`` at
+    both ends of every HSA, the HSAs' ``handedness`` (+1 right, -1 left), the ``twist``
+    law (None: no yaw, no twist terms) and the range it was fitted on (``theta_min_deg`` /
+    ``theta_max_deg`` (4,) and ``tau_min_deg`` / ``tau_max_deg``; None when unknown).
     """
 
     hsa_spacing_mm: float
@@ -400,6 +450,14 @@ class Model:
     beta1_mm: np.ndarray
     extra: dict[str, Any] = field(default_factory=dict)  # provenance, fit report...
     source: str = "<memory>"
+    rigid_end_mm: float = 0.0
+    handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS
+    structure: str | None = None  # informational: symmetric, paper, uncoupled, full...
+    twist: Twist | None = None
+    theta_min_deg: np.ndarray | None = None
+    theta_max_deg: np.ndarray | None = None
+    tau_min_deg: float | None = None
+    tau_max_deg: float | None = None
 
     @property
     def d_mm(self) -> float:
@@ -411,27 +469,112 @@ class Model:
         """Body length at all angles zero: the mean of beta1 (used for % errors)."""
         return float(np.mean(self.beta1_mm))
 
+    @property
+    def has_twist(self) -> bool:
+        """True when the model file has a [twist] section (prediction is twist-aware)."""
+        return self.twist is not None
+
+    @property
+    def has_range(self) -> bool:
+        """True when the model knows the servo range it was fitted on ([range])."""
+        return self.theta_min_deg is not None and self.theta_max_deg is not None
+
+    def law(self):
+        """Everything beyond the paper as a ``kinematics.TwistLaw`` (twist terms, rigid
+        ends, handedness); all zeros without [twist] and rigid ends: the paper's model."""
+        from hsa_cli.kinematics import TwistLaw
+
+        tw = self.twist or Twist()
+        return TwistLaw(yaw_deg_per_deg=float(tw.yaw_deg_per_deg), yaw0_deg=float(tw.yaw0_deg),
+                        e_mm=tuple(float(x) for x in tw.length_e_mm),
+                        c_mm=tuple(float(x) for x in tw.length_c_mm),
+                        tau_scale_deg=float(tw.tau_scale_deg),
+                        rigid_end_mm=float(self.rigid_end_mm),
+                        handedness=tuple(float(h) for h in self.handedness))
+
+    def replace(self, **changes: Any) -> Model:
+        """A copy with some fields changed (``dataclasses.replace``)."""
+        import dataclasses
+
+        return dataclasses.replace(self, **changes)
+
     @classmethod
     def uncoupled(cls, hsa_spacing_mm: float, alpha0_mm_per_deg: float, alpha1_mm: float,
-                  rest_length_mm: float) -> Model:
+                  rest_length_mm: float,
+                  handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS) -> Model:
         """The paper's baseline: beta0 = alpha0 I, beta1 = rest length + alpha1."""
         return cls(hsa_spacing_mm, alpha0_mm_per_deg * np.eye(4),
                    np.full(4, rest_length_mm + alpha1_mm),
-                   {"provenance": {"structure": "uncoupled"}}, "<uncoupled>")
+                   {"provenance": {"structure": "uncoupled"}}, "<uncoupled>",
+                   handedness=tuple(handedness), structure="uncoupled")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> Model:
         r = _Reader(data, label)
         spacing = r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0], hi=SPACING_MM[1],
                            unit="mm")
+        rigid_end = read_rigid_end(r, "geometry.rigid_end_mm")
+        hands = read_handedness(r, "geometry.handedness")
         beta0 = r.array("coupling.beta0_mm_per_deg", (4, 4), lo=-BETA0_MAX_MM_PER_DEG,
                         hi=BETA0_MAX_MM_PER_DEG, unit="mm/deg")
         beta1 = r.array("coupling.beta1_mm", (4,), lo=LENGTH_MM[0], hi=LENGTH_MM[1], unit="mm")
-        extra = {k: v for k, v in data.items() if k not in ("geometry", "coupling")}
-        return cls(spacing, beta0, beta1, extra, label)
+        structure = (r.string("coupling.structure", max_len=40)
+                     if "structure" in data["coupling"] else None)
+        twist = None
+        if "twist" in data:
+            if not isinstance(data["twist"], dict):
+                raise ConfigError(f"{label}: key 'twist' = {_short(data['twist'])}, expected "
+                                  "a table")
+            g = YAW_GAIN_MAX_DEG_PER_DEG
+            twist = Twist(
+                yaw_deg_per_deg=r.number("twist.yaw_deg_per_deg", 0.0, lo=-g, hi=g,
+                                         unit="deg/deg"),
+                yaw0_deg=r.number("twist.yaw0_deg", 0.0, lo=-YAW0_MAX_DEG, hi=YAW0_MAX_DEG,
+                                  unit="deg"),
+                tau_scale_deg=r.number("twist.tau_scale_deg", 360.0, lo=TAU_SCALE_DEG[0],
+                                       hi=TAU_SCALE_DEG[1], unit="deg"),
+                length_e_mm=tuple(r.array("twist.length_e_mm", (4,), [0.0] * 4,
+                                          lo=-TWIST_LENGTH_MAX_MM, hi=TWIST_LENGTH_MAX_MM,
+                                          unit="mm").tolist()),
+                length_c_mm=tuple(r.array("twist.length_c_mm", (4,), [0.0] * 4,
+                                          lo=-TWIST_LENGTH_MAX_MM, hi=TWIST_LENGTH_MAX_MM,
+                                          unit="mm").tolist()),
+            )
+        tmin = tmax = None
+        tau_lo = tau_hi = None
+        if "range" in data:
+            if not isinstance(data["range"], dict):
+                raise ConfigError(f"{label}: key 'range' = {_short(data['range'])}, expected "
+                                  "a table")
+            lo, hi = THETA_RANGE_DEG
+            tmin = r.array("range.theta_min_deg", (4,), lo=lo, hi=hi, unit="deg")
+            tmax = r.array("range.theta_max_deg", (4,), lo=lo, hi=hi, unit="deg")
+            bad = np.flatnonzero(tmax < tmin)
+            if bad.size:
+                i = int(bad[0])
+                raise ConfigError(f"{label}: range.theta_max_deg[{i}] ({tmax[i]:g}) is below "
+                                  f"range.theta_min_deg[{i}] ({tmin[i]:g}) for HSA "
+                                  f"{HSA_NAMES[i]}, expected max >= min")
+            tlo, thi = TAU_RANGE_DEG
+            box_lo, box_hi = _tau_bound(tmin, tmax, hands)
+            tau_lo = r.number("range.tau_min_deg", box_lo, lo=tlo, hi=thi, unit="deg")
+            tau_hi = r.number("range.tau_max_deg", box_hi, lo=tlo, hi=thi, unit="deg")
+            if tau_hi < tau_lo:
+                raise ConfigError(f"{label}: range.tau_max_deg ({tau_hi:g}) is below "
+                                  f"range.tau_min_deg ({tau_lo:g}), expected max >= min")
+        if structure is None:
+            prov = data.get("provenance")
+            if isinstance(prov, dict) and isinstance(prov.get("structure"), str):
+                structure = prov["structure"][:40]
+        extra = {k: v for k, v in data.items()
+                 if k not in ("geometry", "coupling", "twist", "range")}
+        return cls(spacing, beta0, beta1, extra, label, rigid_end_mm=rigid_end,
+                   handedness=hands, structure=structure, twist=twist, theta_min_deg=tmin,
+                   theta_max_deg=tmax, tau_min_deg=tau_lo, tau_max_deg=tau_hi)
 
     def to_toml(self, header: str = "") -> str:
-        """TOML text in the model file format (extra sections appended after coupling)."""
+        """TOML text in the model file format: [geometry], [coupling], then [twist] and
+        [range] when the model has them, then the extra (report) sections."""
         import tomlkit
 
         doc = tomlkit.document()
@@ -440,8 +583,12 @@ class Model:
                 doc.add(tomlkit.comment(line))
         geo = tomlkit.table()
         geo.add("hsa_spacing_mm", float(self.hsa_spacing_mm))
+        geo.add("rigid_end_mm", float(self.rigid_end_mm))
+        geo.add("handedness", _hand_names(self.handedness))
         doc.add("geometry", geo)
         cpl = tomlkit.table()
+        if self.structure:
+            cpl.add("structure", str(self.structure))
         rows = tomlkit.array()
         rows.multiline(True)
         for row in self.beta0_mm_per_deg:
@@ -449,9 +596,34 @@ class Model:
         cpl.add("beta0_mm_per_deg", rows)
         cpl.add("beta1_mm", [float(x) for x in self.beta1_mm])
         doc.add("coupling", cpl)
+        if self.twist is not None:
+            tw = tomlkit.table()
+            tw.add("yaw_deg_per_deg", float(self.twist.yaw_deg_per_deg))
+            tw.add("yaw0_deg", float(self.twist.yaw0_deg))
+            tw.add("tau_scale_deg", float(self.twist.tau_scale_deg))
+            tw.add("length_e_mm", [float(x) for x in self.twist.length_e_mm])
+            tw.add("length_c_mm", [float(x) for x in self.twist.length_c_mm])
+            doc.add("twist", tw)
+        if self.has_range:
+            rg = tomlkit.table()
+            rg.add("theta_min_deg", [float(x) for x in self.theta_min_deg])
+            rg.add("theta_max_deg", [float(x) for x in self.theta_max_deg])
+            lo, hi = _tau_bound(self.theta_min_deg, self.theta_max_deg, self.handedness)
+            rg.add("tau_min_deg", float(lo if self.tau_min_deg is None else self.tau_min_deg))
+            rg.add("tau_max_deg", float(hi if self.tau_max_deg is None else self.tau_max_deg))
+            doc.add("range", rg)
         for key, value in self.extra.items():
-            doc.add(key, value)
+            if key not in ("twist", "range"):
+                doc.add(key, value)
         return tomlkit.dumps(doc)
+
+
+def _tau_bound(theta_min_deg, theta_max_deg, handedness) -> tuple[float, float]:
+    """The extreme tau = sum_i h_i theta_i over the box theta_min..theta_max."""
+    h = np.asarray(handedness, float)
+    lo_t, hi_t = np.asarray(theta_min_deg, float), np.asarray(theta_max_deg, float)
+    a, b = h * lo_t, h * hi_t
+    return float(np.sum(np.minimum(a, b))), float(np.sum(np.maximum(a, b)))
 
 
 def load_model(path: str | Path | None = None) -> Model:
@@ -516,6 +688,8 @@ class Rig:
     platform_offset: Offset
     source: str = "<memory>"
     text: str = ""
+    handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS  # +1 right, -1 left
+    rigid_end_mm: float = 0.0  # straight rigid end at both ends of every HSA
 
     @property
     def d_mm(self) -> float:
@@ -533,7 +707,7 @@ class Rig:
 
     def uncoupled_model(self) -> Model:
         return Model.uncoupled(self.hsa_spacing_mm, self.alpha0_mm_per_deg, self.alpha1_mm,
-                               self.rest_length_mm)
+                               self.rest_length_mm, self.handedness)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str, text: str = "") -> Rig:
@@ -611,6 +785,8 @@ class Rig:
             platform_offset=offset("mocap.platform_offset"),
             source=label,
             text=text,
+            handedness=read_handedness(r, "geometry.handedness"),
+            rigid_end_mm=read_rigid_end(r, "geometry.rigid_end_mm"),
         )
 
 
