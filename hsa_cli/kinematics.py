@@ -14,6 +14,15 @@ The paper's formulas are used in forms that are exact at kappa = 0 and stable ne
 (2/kappa) asin(kappa l_S / 2) is written l_S asin(u)/u, both exact limits at 0. With
 this geometry the arc formulas invert the corner-to-corner chords of a constant-curvature
 deformation exactly (``lengths_from_arc``), which the tests check to 1e-9.
+
+Beyond the paper (issue 12; docs/kinematics.md, "Beyond the paper"): handedness and the
+signed angle sum tau (``twist_sum_deg``), the platform's yaw by swing-twist decomposition
+(``yaw_from_rotation``), chords to the yawed platform corners (``lengths_from_arc_yaw``),
+the yaw-aware forward kinematics (``pose_from_lengths_yaw``), rigid ends
+(``position_with_rigid_ends``, ``arc_position_from_pose``, ``rigid_end_mm`` of the
+observed lengths), the twist law (``TwistLaw``, ``predict_twist``) and its inverse
+(``angles_from_pose_twist``). With no yaw and no rigid ends all of it is the paper's model
+bit for bit.
 """
 
 from __future__ import annotations
