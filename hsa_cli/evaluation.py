@@ -12,7 +12,18 @@ Conventions (DESIGN.md "Geometry" and "The model"):
 * alpha (bending angle) error in degrees;
 * phi (bending direction) error in degrees wrapped to (-180, 180], computed only where the
   *observed* alpha exceeds ``phi_min_alpha_deg`` (phi is undefined for a straight
-  platform); the number of samples left out is reported.
+  platform); the number of samples left out is reported;
+* yaw (twist of the platform about its normal) error in degrees wrapped to (-180, 180]:
+  observed yaw by swing-twist decomposition of the platform-in-base rotation about the
+  base normal (``kinematics.yaw_from_rotation``), predicted yaw from the model's twist law
+  (zero for a model without a ``[twist]`` section);
+* the fitted range: a model file with a ``[range]`` section says which samples lie outside
+  the angles it was fitted on (``prediction.extrapolating``); the statistics are reported
+  for the samples within and outside it.
+
+Predictions come from ``prediction.model_pose`` (twist-aware when the model has ``[twist]``
+or rigid ends, the paper's kinematics otherwise). Each model is evaluated under a role
+(``model``, ``baseline``, ``compare_1``, ...) and carries its file name (``model_name``).
 
 Statistics (:class:`Stats`): mean, sample standard deviation (ddof=1; NaN for fewer than
 two samples), min, max, root mean square, and p95 = the 95th percentile of the *absolute*
@@ -24,6 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import PurePath
 
 import numpy as np
 
@@ -273,34 +285,63 @@ def samples_from_states(time_s: np.ndarray, theta_deg: np.ndarray,
 
 @dataclass(frozen=True)
 class Quantities:
-    """Lengths (N, 4) mm, platform position (N, 3) mm in frame B, alpha and phi (N,) deg."""
+    """Lengths (N, 4) mm, platform position (N, 3) mm in frame B, alpha, phi and yaw (N,)
+    deg (yaw: about the normal; zeros for a prediction without a twist law)."""
 
     lengths_mm: np.ndarray
     position_mm: np.ndarray
     alpha_deg: np.ndarray
     phi_deg: np.ndarray
+    yaw_deg: np.ndarray
 
 
 def observed_quantities(samples: Samples, d_mm: float, base_offset: Offset | None = None,
-                        platform_offset: Offset | None = None) -> Quantities:
-    """What the motion capture says: T = T_base^-1 T_platform, per DESIGN.md."""
+                        platform_offset: Offset | None = None,
+                        rigid_end_mm: float = 0.0) -> Quantities:
+    """What the motion capture says: T = T_base^-1 T_platform, per DESIGN.md; the yaw by
+    swing-twist decomposition about the base normal. With ``rigid_end_mm`` the lengths are
+    the chords of the bending middles (``kinematics.observed_from_relative``)."""
     from hsa_cli import kinematics
 
     obs = kinematics.observed_from_poses(
         samples.base_position_mm, samples.base_quat_xyzw, samples.platform_position_mm,
         samples.platform_quat_xyzw, d_mm, base_offset=base_offset,
-        platform_offset=platform_offset)
+        platform_offset=platform_offset, rigid_end_mm=rigid_end_mm)
     return Quantities(np.asarray(obs.lengths_mm), np.asarray(obs.position_mm),
-                      np.degrees(obs.alpha_rad), np.degrees(obs.phi_rad))
+                      np.degrees(obs.alpha_rad), np.degrees(obs.phi_rad),
+                      np.degrees(obs.yaw_rad))
 
 
 def predicted_quantities(theta_deg: np.ndarray, model: Model) -> Quantities:
-    """What the model predicts from the servo angles theta_deg (N, 4)."""
-    from hsa_cli import kinematics
+    """What the model predicts from the servo angles theta_deg (N, 4):
+    ``prediction.model_pose`` (twist-aware when the model has a twist law or rigid ends)."""
+    from hsa_cli import prediction
 
-    pred = kinematics.predict(theta_deg, model)
-    return Quantities(np.asarray(pred.lengths_mm), np.asarray(pred.position_mm),
-                      np.degrees(pred.alpha_rad), np.degrees(pred.phi_rad))
+    pe = prediction.model_pose(theta_deg, model, rotation=False)
+    return Quantities(np.asarray(pe.lengths_mm), np.asarray(pe.position_mm),
+                      np.degrees(pe.alpha_rad), np.degrees(pe.phi_rad),
+                      np.degrees(np.broadcast_to(pe.yaw_rad, pe.alpha_rad.shape)))
+
+
+def extrapolating(theta_deg: np.ndarray, model: Model) -> np.ndarray | None:
+    """(N,) bool: samples outside the model's fitted range; None when it has no range."""
+    if not model.has_range:
+        return None
+    from hsa_cli import prediction
+
+    return np.asarray(prediction.extrapolating(theta_deg, model), dtype=bool).reshape(-1)
+
+
+def model_name(model: Model) -> str:
+    """The name shown for a model in tables, JSON and figures: its file's name
+    (``model.toml``), ``uncoupled`` for the rig's baseline, or its label when it has no
+    file (``<built-in model.toml>``)."""
+    src = str(model.source)
+    if src == "<uncoupled>":
+        return "uncoupled"
+    if src.startswith("<"):
+        return src
+    return PurePath(src).name
 
 
 def wrapped_deg(x_deg: np.ndarray) -> np.ndarray:
@@ -315,7 +356,7 @@ class Errors:
 
     length_mm (N, 4); position_mm (N,) distance; position_pct (N,) distance in % of the
     model's rest length; alpha_deg (N,); phi_deg (N,) wrapped, NaN where not evaluated;
-    phi_valid (N,) bool (observed alpha > threshold).
+    phi_valid (N,) bool (observed alpha > threshold); yaw_deg (N,) wrapped.
     """
 
     length_mm: np.ndarray
@@ -324,11 +365,12 @@ class Errors:
     alpha_deg: np.ndarray
     phi_deg: np.ndarray
     phi_valid: np.ndarray
+    yaw_deg: np.ndarray
 
     def take(self, index: np.ndarray) -> Errors:
         return Errors(self.length_mm[index], self.position_mm[index],
                       self.position_pct[index], self.alpha_deg[index], self.phi_deg[index],
-                      self.phi_valid[index])
+                      self.phi_valid[index], self.yaw_deg[index])
 
 
 def errors_of(predicted: Quantities, observed: Quantities, rest_length_mm: float,
@@ -341,7 +383,7 @@ def errors_of(predicted: Quantities, observed: Quantities, rest_length_mm: float
     phi = np.where(valid, wrapped_deg(predicted.phi_deg - observed.phi_deg), np.nan)
     return Errors(predicted.lengths_mm - observed.lengths_mm, dist,
                   dist * (100.0 / rest_length_mm), predicted.alpha_deg - observed.alpha_deg,
-                  phi, valid)
+                  phi, valid, wrapped_deg(predicted.yaw_deg - observed.yaw_deg))
 
 
 @dataclass(frozen=True)
@@ -356,16 +398,18 @@ class ModelReport:
     phi_error_deg: Stats
     n_samples: int
     n_phi_excluded: int  # samples with observed alpha <= threshold
+    yaw_error_deg: Stats
 
     def as_dict(self) -> dict:
-        """The JSON model object of ``hsa evaluate --json`` (issue 8), plus two additions:
-        per-HSA length statistics and the number of samples left out of phi."""
+        """The JSON model object of ``hsa evaluate --json`` (issue 8), plus additions:
+        per-HSA length statistics, the number of samples left out of phi, yaw statistics."""
         return {
             "length_error_mm": self.length_error_mm.as_dict(),
             "position_error_mm": self.position_error_mm.as_dict(),
             "position_error_pct": self.position_error_pct.as_dict(),
             "alpha_error_deg": self.alpha_error_deg.as_dict(),
             "phi_error_deg": self.phi_error_deg.as_dict(),
+            "yaw_error_deg": self.yaw_error_deg.as_dict(),
             "n_samples": self.n_samples,
             "length_error_by_hsa_mm": {k: v.as_dict()
                                        for k, v in self.length_error_by_hsa_mm.items()},
@@ -387,7 +431,48 @@ def report_of(errors: Errors) -> ModelReport:
         phi_error_deg=stats_of(errors.phi_deg[errors.phi_valid]),
         n_samples=n,
         n_phi_excluded=n - n_phi,
+        yaw_error_deg=stats_of(errors.yaw_deg),
     )
+
+
+@dataclass(frozen=True)
+class RangeReport:
+    """A model's statistics split by its fitted range: ``within`` and ``outside`` are None
+    (and the counts 0) when the model file has no ``[range]``."""
+
+    known: bool
+    n_within: int
+    n_outside: int
+    within: ModelReport | None
+    outside: ModelReport | None
+
+    def as_dict(self) -> dict:
+        """``{"known", "n_within", "n_outside", "within": R, "outside": R}``; R has the
+        statistics of ``ModelReport.as_dict`` without the per-HSA ones (null when the range
+        is unknown or no sample falls on that side)."""
+
+        def part(r: ModelReport | None, n: int) -> dict | None:
+            if r is None or n == 0:
+                return None
+            d = r.as_dict()
+            d.pop("length_error_by_hsa_mm")
+            return d
+
+        return {"known": self.known,
+                "n_within": self.n_within if self.known else None,
+                "n_outside": self.n_outside if self.known else None,
+                "within": part(self.within, self.n_within),
+                "outside": part(self.outside, self.n_outside)}
+
+
+def range_report_of(errors: Errors, outside: np.ndarray | None) -> RangeReport:
+    """Split ``errors`` by the (N,) bool mask of samples outside the fitted range."""
+    if outside is None:
+        return RangeReport(False, 0, 0, None, None)
+    out = np.asarray(outside, dtype=bool)
+    n_out = int(np.count_nonzero(out))
+    return RangeReport(True, int(out.size - n_out), n_out, report_of(errors.take(~out)),
+                       report_of(errors.take(out)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -422,7 +507,9 @@ def check_geometry(model: Model, rig_spacing_mm: float, tol_mm: float = 1e-6) ->
 @dataclass
 class Evaluation:
     """Everything ``hsa evaluate`` reports: the samples, what was observed, and per model
-    (``model``, ``baseline``, ...) its prediction and per-sample errors."""
+    role (``model``, ``baseline``, ``compare_1``, ...) its prediction, per-sample errors,
+    name (file name), the samples outside its fitted range (None: no range known) and,
+    for a model with rigid ends, the observed lengths of its bending middles."""
 
     samples: Samples
     observed: Quantities
@@ -431,16 +518,47 @@ class Evaluation:
     rest_length_mm: dict[str, float]
     phi_min_alpha_deg: float
     counts: dict[str, int] = field(default_factory=dict)
+    names: dict[str, str] = field(default_factory=dict)
+    outside_range: dict[str, np.ndarray | None] = field(default_factory=dict)
+    info: dict[str, dict] = field(default_factory=dict)
+    observed_by_model: dict[str, Quantities] = field(default_factory=dict)
+
+    def name_of(self, role: str) -> str:
+        """The model's file name for a role (the role itself when unknown)."""
+        return self.names.get(role, role)
+
+    def observed_for(self, role: str) -> Quantities:
+        """What was observed, with the lengths as that model defines them (rigid ends)."""
+        return self.observed_by_model.get(role, self.observed)
 
     def reports(self, index: np.ndarray | None = None) -> dict[str, ModelReport]:
         """Statistics per model over all samples, or over the selected ones."""
         return {name: report_of(e if index is None else e.take(index))
                 for name, e in self.errors.items()}
 
+    def range_reports(self, index: np.ndarray | None = None) -> dict[str, RangeReport]:
+        """Per model, the statistics within and outside its fitted range."""
+        out: dict[str, RangeReport] = {}
+        for role, e in self.errors.items():
+            mask = self.outside_range.get(role)
+            if index is not None:
+                e = e.take(index)
+                mask = None if mask is None else mask[index]
+            out[role] = range_report_of(e, mask)
+        return out
+
+    def _models_dict(self, index: np.ndarray | None = None) -> dict[str, dict]:
+        ranges = self.range_reports(index)
+        return {role: {"name": self.name_of(role), **self.info.get(role, {}),
+                       **r.as_dict(), "fitted_range": ranges[role].as_dict()}
+                for role, r in self.reports(index).items()}
+
     def as_dict(self, by_speed: bool = False) -> dict:
-        """The ``--json`` object: {"models": {NAME: M}, "by_speed": {SPEED: {"speed_rpm",
-        "n_samples", "models": {NAME: M}}}}; by_speed is {} unless requested."""
-        overall = {k: r.as_dict() for k, r in self.reports().items()}
+        """The ``--json`` object: {"models": {ROLE: M}, "by_speed": {SPEED: {"speed_rpm",
+        "n_samples", "models": {ROLE: M}}}}; by_speed is {} unless requested. Each M has
+        the model's "name", "source", "structure", "twist", the statistics of
+        ``ModelReport.as_dict`` and "fitted_range" (``RangeReport.as_dict``)."""
+        overall = self._models_dict()
         groups: dict[str, dict] = {}
         if by_speed:
             n = len(self.samples)
@@ -449,44 +567,73 @@ class Evaluation:
                     "speed_rpm": None if label == UNKNOWN_SPEED else float(label),
                     "n_samples": int(idx.size),
                     # One speed only (the usual single run): the same numbers, computed once.
-                    "models": overall if idx.size == n else
-                    {k: r.as_dict() for k, r in self.reports(idx).items()},
+                    "models": overall if idx.size == n else self._models_dict(idx),
                 }
         return {"models": overall, "by_speed": groups}
 
 
 def evaluate(samples: Samples, models: Mapping[str, Model], d_mm: float,
              base_offset: Offset | None = None, platform_offset: Offset | None = None,
-             phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG) -> Evaluation:
-    """Observe the samples once, predict with every model, and compute their errors."""
+             phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG,
+             names: Mapping[str, str] | None = None) -> Evaluation:
+    """Observe the samples once, predict with every model, and compute their errors.
+
+    ``models``: role -> model; ``names``: role -> the name shown (default ``model_name``).
+    A model with rigid ends is compared with the observed chords of the bending middles
+    (the lengths it predicts); position, alpha, phi and yaw are observed once for all.
+    """
     if len(samples) == 0:
         raise InputError("no samples to evaluate")
     if not math.isfinite(phi_min_alpha_deg) or phi_min_alpha_deg < 0:
         raise InputError(f"phi threshold {phi_min_alpha_deg} deg, expected >= 0 degrees")
     observed = observed_quantities(samples, d_mm, base_offset, platform_offset)
+    by_end: dict[float, Quantities] = {0.0: observed}
+    observed_by_model: dict[str, Quantities] = {}
+    for role, m in models.items():
+        a = float(m.rigid_end_mm)
+        if a:
+            if a not in by_end:
+                by_end[a] = observed_quantities(samples, d_mm, base_offset, platform_offset,
+                                                rigid_end_mm=a)
+            observed_by_model[role] = by_end[a]
     predicted = {name: predicted_quantities(samples.theta_deg, m) for name, m in models.items()}
-    errors = {name: errors_of(predicted[name], observed, m.rest_length_mm, phi_min_alpha_deg)
+    errors = {name: errors_of(predicted[name], observed_by_model.get(name, observed),
+                              m.rest_length_mm, phi_min_alpha_deg)
               for name, m in models.items()}
+    shown = {role: (names or {}).get(role) or model_name(m) for role, m in models.items()}
+    info = {role: {"source": str(m.source), "structure": m.structure, "twist": m.has_twist,
+                   "rigid_end_mm": float(m.rigid_end_mm)}
+            for role, m in models.items()}
     return Evaluation(samples, observed, predicted, errors,
                       {name: m.rest_length_mm for name, m in models.items()},
-                      float(phi_min_alpha_deg))
+                      float(phi_min_alpha_deg), names=shown,
+                      outside_range={role: extrapolating(samples.theta_deg, m)
+                                     for role, m in models.items()},
+                      info=info, observed_by_model=observed_by_model)
 
 
 def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
     """Per-sample table for ``--csv``: header names and an (N, C) float array.
 
-    Columns: source, time_s, speed_rpm, theta_A..D_deg, then per model NAME:
+    Columns: source, time_s, speed_rpm, theta_A..D_deg, then per model role NAME:
     NAME_length_A..D_error_mm, NAME_position_error_mm, NAME_position_error_pct,
-    NAME_alpha_error_deg, NAME_phi_error_deg (NaN where phi was not evaluated).
+    NAME_alpha_error_deg, NAME_phi_error_deg (NaN where phi was not evaluated),
+    NAME_yaw_error_deg, NAME_extrapolating (1 outside the model's fitted range, 0 within,
+    NaN when the model has no range).
     """
     s = evaluation.samples
     names = ["source", "time_s", "speed_rpm"] + [f"theta_{h}_deg" for h in HSA_NAMES]
     cols = [s.source.astype(float)[:, None], s.time_s[:, None], s.speed_rpm[:, None],
             s.theta_deg]
+    n = len(s)
     for name, e in evaluation.errors.items():
         names += [f"{name}_length_{h}_error_mm" for h in HSA_NAMES]
         names += [f"{name}_position_error_mm", f"{name}_position_error_pct",
-                  f"{name}_alpha_error_deg", f"{name}_phi_error_deg"]
+                  f"{name}_alpha_error_deg", f"{name}_phi_error_deg", f"{name}_yaw_error_deg",
+                  f"{name}_extrapolating"]
+        mask = evaluation.outside_range.get(name)
+        extra = np.full(n, np.nan) if mask is None else mask.astype(float)
         cols += [e.length_mm, e.position_mm[:, None], e.position_pct[:, None],
-                 e.alpha_deg[:, None], e.phi_deg[:, None]]
+                 e.alpha_deg[:, None], e.phi_deg[:, None], e.yaw_deg[:, None],
+                 extra[:, None]]
     return names, np.hstack(cols)

@@ -6,12 +6,15 @@ only when figures are asked for, so the rest of the tool works without it.
 Figures written:
 
 * ``length_error.png`` — histograms of the per-HSA length error (estimated - observed) of
-  the baseline (uncoupled) and the model (coupled), the paper's Fig. "coupled_errorl";
+  the baseline (uncoupled), the model (coupled) and every ``--compare`` model, the paper's
+  Fig. "coupled_errorl";
 * ``comparison_<recording>.png`` — per recording, over time: (a) servo angles, (b) observed
   vs estimated platform position, (c) observed vs estimated HSA lengths, (d) observed vs
-  estimated alpha and phi; the paper's Fig. "comparison";
+  estimated alpha and phi, (e) observed vs estimated yaw; the paper's Fig. "comparison";
 * ``position_error_by_speed.png`` — distribution of the position error per servo speed
   (box plot), the paper's Fig. "position_error".
+
+Every figure names the model file(s) it shows (``Evaluation.name_of``).
 
 Two recordings with one file name (``a/run.mcap``, ``b/run.mcap``) get
 ``comparison_run.png`` and ``comparison_run_2.png``. The files follow the output policy of
@@ -111,7 +114,8 @@ def length_error_figure(plt: Any, result: ev.Evaluation) -> Any:
         for j, h in enumerate(HSA_NAMES):
             ax.hist(e[:, j], bins=bins, histtype="step", color=COLOURS[j], label=f"L{h}")
         s = ev.stats_of(e)
-        ax.set_title(f"{name}: mean {s.mean:.2f} mm, sd {s.sd:.2f} mm")
+        ax.set_title(f"{name} ({result.name_of(name)}): mean {s.mean:.2f} mm, "
+                     f"sd {s.sd:.2f} mm", fontsize=9)
         ax.set_xlabel("length error, estimated - observed (mm)")
         ax.axvline(0.0, color="k", lw=0.8)
         ax.legend(fontsize=8)
@@ -126,8 +130,9 @@ def comparison_figure(plt: Any, result: ev.Evaluation, index: np.ndarray, title:
     sl = _every(index.size)
     idx = index[sl]
     t = s.time_s[idx] - s.time_s[index[0]]
-    obs, pred = result.observed, result.predicted[model]
-    fig, ax = plt.subplots(4, 1, figsize=(10, 11), sharex=True)
+    obs, pred = result.observed_for(model), result.predicted[model]
+    fig, ax = plt.subplots(5, 1, figsize=(10, 13), sharex=True)
+    fig.suptitle(f"{model}: {result.name_of(model)}", fontsize=10)
     for j, h in enumerate(HSA_NAMES):
         ax[0].plot(t, s.theta_deg[idx, j], color=COLOURS[j], label=f"theta {h}")
     ax[0].set_ylabel("servo angle (deg)")
@@ -154,7 +159,11 @@ def comparison_figure(plt: Any, result: ev.Evaluation, index: np.ndarray, title:
     ax[3].set_ylabel("angle (deg)")
     ax[3].set_title(f"(d) orientation (phi where observed alpha > "
                     f"{result.phi_min_alpha_deg:g} deg)")
-    ax[3].set_xlabel("time (s)")
+    ax[4].plot(t, obs.yaw_deg[idx], color=COLOURS[2], label="yaw observed")
+    ax[4].plot(t, pred.yaw_deg[idx], color=COLOURS[2], ls="--", label="yaw estimated")
+    ax[4].set_ylabel("yaw (deg)")
+    ax[4].set_title("(e) twist about the platform normal (swing-twist yaw)")
+    ax[4].set_xlabel("time (s)")
     for a in ax:
         a.legend(fontsize=7, ncol=4, loc="upper right")
     fig.tight_layout()
@@ -172,7 +181,7 @@ def position_by_speed_figure(plt: Any, result: ev.Evaluation, model: str = "mode
             label="mean")
     ax.set_xlabel("servo speed (rpm)")
     ax.set_ylabel("position error (mm)")
-    ax.set_title(f"Position error by speed ({model})")
+    ax.set_title(f"Position error by speed ({model}: {result.name_of(model)})")
     ax.legend()
     fig.tight_layout()
     return fig

@@ -1,8 +1,10 @@
 """`hsa evaluate`: the paper's error statistics for a model (and a baseline) on recordings.
 
 Reads play/log recordings (servo angles aligned to every motion-capture sample) and sweep
-recordings (one sample per settled state), predicts with ``--model`` and ``--baseline``,
-and reports estimated - observed statistics side by side; see docs/evaluation.md.
+recordings (one sample per settled state), predicts with ``--model``, ``--baseline`` and
+every ``--compare`` model, and reports estimated - observed statistics side by side (yaw
+included, and within / outside each model's fitted range), each model named by its file;
+see docs/evaluation.md.
 """
 
 from __future__ import annotations
@@ -173,6 +175,18 @@ def _baseline(spec: str, rig: Rig) -> Model:
     return load_model(p)
 
 
+def describe_model(result: ev.Evaluation, role: str) -> str:
+    """The model's file name with its source, structure and twist, for the table title."""
+    info = result.info.get(role, {})
+    name = result.name_of(role)
+    bits = [b for b in (info.get("structure"), "twist" if info.get("twist") else None,
+                        f"rigid ends {info['rigid_end_mm']:g} mm"
+                        if info.get("rigid_end_mm") else None) if b]
+    src = info.get("source", "")
+    where = f" [{src}]" if src and src != name and not src.startswith("<") else ""
+    return name + (f" ({', '.join(bits)})" if bits else "") + where
+
+
 def _fmt(x: float, digits: int = 2) -> str:
     return "-" if not math.isfinite(x) else f"{x:.{digits}f}"
 
@@ -182,7 +196,8 @@ QUANTITIES = [("length_error_mm", "length mm")] + [
     ("position_error_mm", "position mm"),
     ("position_error_pct", "position %"),
     ("alpha_error_deg", "alpha deg"),
-    ("phi_error_deg", "phi deg")]
+    ("phi_error_deg", "phi deg"),
+    ("yaw_error_deg", "yaw deg")]
 
 
 def _stats_for(report: ev.ModelReport, key: str) -> ev.Stats:
@@ -191,7 +206,13 @@ def _stats_for(report: ev.ModelReport, key: str) -> ev.Stats:
     return getattr(report, key)
 
 
-def _model_table(title: str, reports: dict[str, ev.ModelReport]) -> Table:
+def model_label(result: ev.Evaluation, role: str) -> str:
+    """How a model is named in the tables: its role and its file's name."""
+    return f"{role}: {result.name_of(role)}"
+
+
+def _model_table(title: str, reports: dict[str, ev.ModelReport],
+                 labels: dict[str, str] | None = None) -> Table:
     """One row per quantity and model, the models of a quantity next to each other."""
     t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     t.add_column("estimated - observed")
@@ -202,7 +223,8 @@ def _model_table(title: str, reports: dict[str, ev.ModelReport]) -> Table:
     for key, label in QUANTITIES:
         for i, name in enumerate(names):
             s = _stats_for(reports[name], key)
-            t.add_row(label if i == 0 else "", name, _fmt(s.mean), _fmt(s.sd), _fmt(s.min),
+            t.add_row(label if i == 0 else "", escape((labels or {}).get(name, name)),
+                      _fmt(s.mean), _fmt(s.sd), _fmt(s.min),
                       _fmt(s.max), _fmt(s.rmse), _fmt(s.p95),
                       end_section=i == len(names) - 1)
     return t
@@ -219,14 +241,48 @@ def _speed_table(result: ev.Evaluation) -> Table:
     t.add_column("length mm\nrmse", justify="right")
     t.add_column("alpha deg\nmean", justify="right")
     t.add_column("phi deg\nmean", justify="right")
+    t.add_column("yaw deg\nmean", justify="right")
     for label, idx in ev.speed_groups(result.samples.speed_rpm).items():
         reps = result.reports(idx)
         for i, (name, r) in enumerate(reps.items()):
-            t.add_row(label if i == 0 else "", str(idx.size) if i == 0 else "", name,
+            t.add_row(label if i == 0 else "", str(idx.size) if i == 0 else "",
+                      escape(model_label(result, name)),
                       f"{_fmt(r.position_error_mm.mean)} ± {_fmt(r.position_error_mm.sd)}",
                       _fmt(r.position_error_mm.p95), _fmt(r.length_error_mm.rmse),
                       _fmt(r.alpha_error_deg.mean), _fmt(r.phi_error_deg.mean),
-                      end_section=i == len(reps) - 1)
+                      _fmt(r.yaw_error_deg.mean), end_section=i == len(reps) - 1)
+    return t
+
+
+def range_table(result: ev.Evaluation) -> Table | None:
+    """Per model with a fitted range: samples within and outside it, and mean errors on
+    each side; None when no model says what range it was fitted on."""
+    ranges = result.range_reports()
+    if not any(r.known for r in ranges.values()):
+        return None
+    t = Table(title="Within / outside each model's fitted range", title_justify="left",
+              box=box.SIMPLE_HEAD, pad_edge=False)
+    t.add_column("model")
+    t.add_column("samples")
+    t.add_column("n", justify="right")
+    t.add_column("position mm\nmean", justify="right")
+    t.add_column("length mm\nrmse", justify="right")
+    t.add_column("alpha deg\nmean", justify="right")
+    t.add_column("phi deg\nmean", justify="right")
+    t.add_column("yaw deg\nmean", justify="right")
+    for role, rr in ranges.items():
+        if not rr.known:
+            t.add_row(escape(model_label(result, role)), "no fitted range", "-", "-", "-",
+                      "-", "-", "-", end_section=True)
+            continue
+        for i, (side, n, rep) in enumerate((("within", rr.n_within, rr.within),
+                                            ("outside", rr.n_outside, rr.outside))):
+            cells = ["-"] * 5 if rep is None or n == 0 else [
+                _fmt(rep.position_error_mm.mean), _fmt(rep.length_error_mm.rmse),
+                _fmt(rep.alpha_error_deg.mean), _fmt(rep.phi_error_deg.mean),
+                _fmt(rep.yaw_error_deg.mean)]
+            t.add_row(escape(model_label(result, role)) if i == 0 else "", side, str(n),
+                      *cells, end_section=i == 1)
     return t
 
 
@@ -264,11 +320,29 @@ def csv_field(text: str) -> str:
     return buf.getvalue().removesuffix("\r\n")
 
 
+def compare_roles(n: int) -> list[str]:
+    """The roles of ``--compare`` models, in the order given."""
+    return [f"compare_{i + 1}" for i in range(n)]
+
+
+def _compare_models(paths: list[Path] | None) -> list[Model]:
+    out = []
+    for p in paths or []:
+        if not Path(p).is_file():
+            raise InputError(f"--compare {p}: no such model file (expected a model TOML "
+                             "file, e.g. one written by hsa fit --structure paper)")
+        out.append(load_model(p))
+    return out
+
+
 def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: str,
                    config: Path | None, phi_min_alpha_deg: float, lag_s: float,
-                   include_incomplete: bool = False
+                   include_incomplete: bool = False, compare: list[Path] | None = None
                    ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
     """Read, align and evaluate; returns (result, folder given, source names, counts).
+
+    The models are evaluated under the roles ``model``, ``baseline`` and ``compare_1``,
+    ``compare_2``, ... (``compare``: further model files, in order).
 
     Incomplete runs (:func:`incomplete_reason`) are left out unless ``include_incomplete``;
     ``counts["recordings_info"]`` lists every recording given (name, path, kind, complete,
@@ -299,8 +373,11 @@ def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: st
     rig = _rig_for(config, all_recs[0] if all_recs else None)
     model = load_model(model_path)
     base = _baseline(baseline, rig)
-    ev.check_geometry(model, rig.hsa_spacing_mm)
-    ev.check_geometry(base, rig.hsa_spacing_mm)
+    models = {"model": model, "baseline": base,
+              **dict(zip(compare_roles(len(compare or [])), _compare_models(compare),
+                         strict=True))}
+    for m in models.values():
+        ev.check_geometry(m, rig.hsa_spacing_mm)
     parts, totals = [], {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0,
                          "outside_servo_range": 0}
     for i, rec in enumerate(recs):
@@ -310,8 +387,8 @@ def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: st
         totals["untracked"] += c.untracked
         totals["outside_servo_range"] += c.outside_servo_range
     samples = ev.Samples.concat(parts)
-    result = ev.evaluate(samples, {"model": model, "baseline": base}, rig.d_mm,
-                         rig.base_offset, rig.platform_offset, phi_min_alpha_deg)
+    result = ev.evaluate(samples, models, rig.d_mm, rig.base_offset, rig.platform_offset,
+                         phi_min_alpha_deg)
     result.counts.update(totals)
     totals["model_source"] = model.source  # type: ignore[assignment]
     totals["recordings_info"] = infos  # type: ignore[assignment]
@@ -328,12 +405,16 @@ def evaluate_command(
     baseline: Annotated[str, typer.Option(
         "--baseline", help="Model to compare with: 'uncoupled' (the rig's paper baseline) "
         "or a model TOML file.")] = "uncoupled",
+    compare: Annotated[list[Path] | None, typer.Option(
+        "--compare", metavar="MODEL.toml", help="A further model file to report beside the "
+        "model and the baseline (repeatable), e.g. the paper structure from hsa fit "
+        "--structure paper; shown as compare_1, compare_2, ...", show_default=False)] = None,
     by: Annotated[str | None, typer.Option(
         "--by", help="Also report per group: 'speed' (the run's servo speed, rpm). Implied "
         "when a folder is given.", show_default=False)] = None,
     json_out: JsonOpt = False,
     csv_path: Annotated[Path | None, typer.Option(
-        "--csv", help="Write per-sample errors (both models) to this CSV file (kept if it "
+        "--csv", help="Write per-sample errors (every model) to this CSV file (kept if it "
         "exists, unless --force).", show_default=False)] = None,
     plot_dir: Annotated[Path | None, typer.Option(
         "--plot", help="Write PNG figures like the paper's into this folder, created if "
@@ -368,7 +449,8 @@ def evaluate_command(
         plots.require_matplotlib()  # fail before the work, with the install hint
         plots.check_figure_folder(plot_dir)
     result, folder, sources, counts = run_evaluation(recordings, model, baseline, config,
-                                                     phi_min_alpha, lag_s, include_incomplete)
+                                                     phi_min_alpha, lag_s, include_incomplete,
+                                                     compare)
     left_out = counts["left_out"]
     if left_out:
         n_out = len(left_out)
@@ -397,12 +479,14 @@ def evaluate_command(
     n = len(result.samples)
     reports = result.reports()
     excluded = next(iter(reports.values())).n_phi_excluded
-    title = (f"{n} samples from {counts['recordings']} recording(s)\nmodel = "
-             f"{counts['model_source']}\nbaseline = {baseline}")
+    title = f"{n} samples from {counts['recordings']} recording(s)"
+    for role in result.errors:
+        title += f"\n{role} = {describe_model(result, role)}"
     if incomplete:
         title += "\nincomplete: " + ", ".join(
             f"{i['name']} ({i['incomplete_reason']})" for i in incomplete)
-    console.print(_model_table(escape(title), reports))
+    labels = {role: model_label(result, role) for role in result.errors}
+    console.print(_model_table(escape(title), reports, labels))
     notes = [f"phi: {excluded} of {n} samples left out (observed alpha <= "
              f"{result.phi_min_alpha_deg:g} deg)"]
     if counts["outside_servo_range"]:
@@ -413,8 +497,15 @@ def evaluate_command(
     if counts["sweep_recordings"]:
         notes.append(f"{counts['sweep_recordings']} sweep recording(s): one sample per "
                      "settled state")
+    for role, rr in result.range_reports().items():
+        if rr.known and rr.n_outside:
+            notes.append(f"{model_label(result, role)}: {rr.n_outside} of {n} samples outside "
+                         "its fitted range (extrapolating)")
     for line in notes:
-        console.print(f"[dim]{line}[/dim]")
+        console.print(f"[dim]{escape(line)}[/dim]")
+    rt = range_table(result)
+    if rt is not None:
+        console.print(rt)
     if by_speed:
         console.print(_speed_table(result))
     if csv_path is not None:

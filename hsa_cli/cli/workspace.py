@@ -1,4 +1,9 @@
-"""`hsa workspace`: the reachable alpha per bending direction and the height range."""
+"""`hsa workspace`: the reachable alpha per bending direction and the height range.
+
+The servo grid goes through the model file's own kinematics (``prediction.model_pose``:
+twist-aware when the file has a ``[twist]`` section or rigid ends), so the yaw range is
+reported too, and how many grid states lie outside the range the model was fitted on.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +11,25 @@ from typing import Annotated
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
 from hsa_cli.errors import InputError
-from hsa_cli.kinematics import predict
+from hsa_cli.evaluation import model_name
 from hsa_cli.model import load_model, load_rig
 
 
 def workspace_table(model, theta_min_deg: float, theta_max_deg: float, step_deg: float,
                     phi_bin_deg: float) -> dict:
-    """Sweep the servo grid through the model; summarise alpha per phi bin and heights."""
+    """Sweep the servo grid through the model; summarise alpha per phi bin, heights, yaw."""
+    from hsa_cli.prediction import extrapolating, model_pose
+
     axis = np.arange(theta_min_deg, theta_max_deg + 1e-9, step_deg)
     if axis[-1] < theta_max_deg - 1e-9:
         axis = np.append(axis, theta_max_deg)
     grid = np.stack(np.meshgrid(axis, axis, axis, axis, indexing="ij"), -1).reshape(-1, 4)
-    pr = predict(grid, model)
+    pr = model_pose(grid, model, rotation=False)
     alpha = np.rad2deg(pr.alpha_rad)
     phi = np.rad2deg(pr.phi_rad)
     z = pr.position_mm[:, 2]
@@ -43,6 +51,11 @@ def workspace_table(model, theta_min_deg: float, theta_max_deg: float, step_deg:
         "alpha_max_deg": float(alpha.max()),
         "height_mm": {"min": float(z.min()), "max": float(z.max())},
         "radial_mm_max": float(np.hypot(pr.position_mm[:, 0], pr.position_mm[:, 1]).max()),
+        "yaw_deg": {"min": float(np.rad2deg(pr.yaw_rad.min())),
+                    "max": float(np.rad2deg(pr.yaw_rad.max()))},
+        "kinematics": "twist" if model.has_twist or model.rigid_end_mm else "paper",
+        "n_outside_fitted_range": (int(np.count_nonzero(extrapolating(grid, model)))
+                                   if model.has_range else None),
         "by_phi": bins,
     }
 
@@ -91,3 +104,11 @@ def register(app: typer.Typer) -> None:
         console.print(f"height z: {h['min']:.2f} .. {h['max']:.2f} mm; largest alpha "
                       f"{ws['alpha_max_deg']:.2f} deg; largest sideways offset "
                       f"{ws['radial_mm_max']:.2f} mm")
+        y = ws["yaw_deg"]
+        console.print(f"yaw about the normal: {y['min']:.2f} .. {y['max']:.2f} deg ("
+                      + ("twist-aware model" if ws["kinematics"] == "twist"
+                         else "paper kinematics: no yaw") + ")")
+        if ws["n_outside_fitted_range"]:
+            console.print(f"[yellow]{ws['n_outside_fitted_range']} of {ws['n_states']} states "
+                          f"lie outside the range {escape(model_name(model))} was fitted on "
+                          "(extrapolating)[/yellow]")

@@ -64,7 +64,7 @@ def test_predict_json_is_exactly_one_object():
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
     assert set(obj) == {"theta_deg", "lengths_mm", "kappa_per_mm", "phi_deg", "arc_length_mm",
-                        "position_mm", "alpha_deg"}
+                        "position_mm", "alpha_deg", "yaw_deg", "extrapolating"}
     pr = predict([0, 90, 180, 45], load_model())
     assert obj["lengths_mm"] == pytest.approx(pr.lengths_mm[0].tolist())
     assert obj["position_mm"] == pytest.approx(pr.position_mm[0].tolist())
