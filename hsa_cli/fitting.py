@@ -6,6 +6,9 @@ angles in degrees, HSA order A, B, C, D everywhere.
 
 Structures (see docs/fitting.md):
 
+* ``symmetric`` (default) — beta0 = g_s I + g_a Adj + g_d Diag (self, edge neighbour,
+  diagonal partner: the only coupling the platform's symmetries allow) and one rest length
+  per HSA, by ordinary least squares on the stacked 4N length equations: 3 + 4 numbers.
 * ``full``      — per-HSA least squares with intercept: 16 + 4 coefficients. This is the
   paper's beta0,regression and beta1,regression.
 * ``paper``     — the paper's symmetrisation of ``full``: beta0 made circulant by the mean of
@@ -27,10 +30,14 @@ import numpy as np
 from hsa_cli.errors import FitError
 from hsa_cli.model import HSA_NAMES, Model
 
-STRUCTURES = ("paper", "full", "circulant", "uncoupled")
+STRUCTURES = ("symmetric", "paper", "full", "circulant", "uncoupled")
+DEFAULT_STRUCTURE = "symmetric"
 
 # Free numbers in the final model of each structure (what the recommendation rule counts).
-N_PARAMS = {"full": 20, "paper": 5, "circulant": 5, "uncoupled": 2}
+N_PARAMS = {"symmetric": 7, "full": 20, "paper": 5, "circulant": 5, "uncoupled": 2}
+
+# The platform's handedness pattern (A, C one hand; B, D the other) as +-1.
+_H = np.array([1.0, -1.0, 1.0, -1.0])
 
 # Fewest states accepted: the full regression has 5 coefficients per HSA, plus one so that
 # residuals (and R^2) carry information.
@@ -86,7 +93,7 @@ def _check_identifiable(theta: np.ndarray, structure: str) -> None:
                 "beta0 cannot be identified, expected a grid that moves the servos "
                 "independently")
     else:
-        x = circulant_design(theta) if structure == "circulant" else uncoupled_design(theta)
+        x = stacked_design(theta, structure)
         rank = int(np.linalg.matrix_rank(x))
         if rank < x.shape[1]:
             raise FitError(
@@ -149,6 +156,40 @@ def circulant_design(theta_deg: np.ndarray) -> np.ndarray:
     n = theta.shape[0]
     rows = theta[:, _wrapped_index()]  # (N, 4 HSAs, 4 diagonals)
     return np.concatenate([rows.reshape(4 * n, 4), np.ones((4 * n, 1))], axis=1)
+
+
+def symmetric_from_coefficients(g_s: float, g_a: float, g_d: float) -> np.ndarray:
+    """beta0 = g_s I + g_a Adj + g_d Diag: (4, 4). Adj joins edge neighbours (A-B, B-C,
+    C-D, D-A), Diag the diagonal partners (A-C, B-D)."""
+    return circulant_from_coefficients(np.array([g_s, g_a, g_d, g_a], dtype=float))
+
+
+def symmetric_design(theta_deg: np.ndarray) -> np.ndarray:
+    """Stacked design of the symmetric structure: row (n, i) is ``[theta_i, theta_(i+1) +
+    theta_(i+3), theta_(i+2), e_i]`` (indices mod 4, e_i the indicator of HSA i: one rest
+    length per HSA), so ``L[n, i] = g_s theta_i + g_a (edge neighbours) + g_d (diagonal) +
+    b_i``. (N, 4) -> (4N, 7), state-major."""
+    theta = np.asarray(theta_deg, dtype=float)
+    n = theta.shape[0]
+    rows = theta[:, _wrapped_index()]  # (N, 4 HSAs, 4 wrapped diagonals)
+    x = np.empty((n, 4, 7))
+    x[:, :, 0] = rows[:, :, 0]
+    x[:, :, 1] = rows[:, :, 1] + rows[:, :, 3]
+    x[:, :, 2] = rows[:, :, 2]
+    x[:, :, 3:] = np.eye(4)[None, :, :]
+    return x.reshape(4 * n, 7)
+
+
+def stacked_design(theta_deg: np.ndarray, structure: str) -> np.ndarray:
+    """The stacked (4N, p) design of ``symmetric``, ``circulant`` or ``uncoupled``."""
+    if structure == "symmetric":
+        return symmetric_design(theta_deg)
+    if structure == "circulant":
+        return circulant_design(theta_deg)
+    if structure == "uncoupled":
+        return uncoupled_design(theta_deg)
+    raise FitError(f"{structure!r} has no stacked design (expected symmetric, circulant or "
+                   "uncoupled)")
 
 
 def uncoupled_design(theta_deg: np.ndarray) -> np.ndarray:
@@ -219,6 +260,19 @@ def r_squared(observed: np.ndarray, estimated: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class TwistTerms:
+    """Per-HSA twist terms in the lengths: e_i t + c_i t^2 with t = tau / tau_scale_deg and
+    tau = sum_i h_i theta_i (``kinematics.twist_sum_deg``)."""
+
+    tau_scale_deg: float = 360.0
+    handedness: tuple[float, float, float, float] = (1.0, -1.0, 1.0, -1.0)
+
+    def t(self, theta_deg: np.ndarray) -> np.ndarray:
+        return np.asarray(theta_deg, float) @ np.asarray(self.handedness, float) / float(
+            self.tau_scale_deg)
+
+
+@dataclass(frozen=True)
 class FitResult:
     """One structure fitted to N states.
 
@@ -227,6 +281,11 @@ class FitResult:
     kept with every structure because the paper reports it alongside.
     r2 (4,) per HSA; residuals: estimated - observed; condition_number: 2-norm condition
     number of this structure's design (raw degrees and a column of ones).
+    coefficients: name -> (value, standard error) of every free number (OLS standard
+    errors sigma^2 (X^T X)^-1 with sigma^2 = RSS / (rows - params); for ``paper`` those of
+    the means of the regression's coefficients, treating the HSAs' residuals as
+    independent). twist_e_mm / twist_c_mm (4,): the per-HSA twist length terms when the fit
+    had them (``twist``), else None.
     """
 
     structure: str
@@ -240,9 +299,22 @@ class FitResult:
     residuals: ResidualStats
     condition_number: float
     extra: dict[str, float] = field(default_factory=dict)  # e.g. alpha0 for uncoupled
+    coefficients: dict[str, tuple[float, float]] = field(default_factory=dict)
+    twist: TwistTerms | None = None
+    twist_e_mm: np.ndarray | None = None
+    twist_c_mm: np.ndarray | None = None
 
     def model(self, hsa_spacing_mm: float) -> Model:
-        return Model(hsa_spacing_mm, self.beta0_mm_per_deg.copy(), self.beta1_mm.copy())
+        return Model(hsa_spacing_mm, self.beta0_mm_per_deg.copy(), self.beta1_mm.copy(),
+                     structure=self.structure)
+
+    def lengths(self, theta_deg: np.ndarray) -> np.ndarray:
+        """This fit's lengths for servo angles (N, 4) deg, twist terms included."""
+        L = lengths_from_coupling(theta_deg, self.beta0_mm_per_deg, self.beta1_mm)
+        if self.twist is not None:
+            t = self.twist.t(theta_deg)[:, None]
+            L = L + t * self.twist_e_mm + t * t * self.twist_c_mm
+        return L
 
 
 def lengths_from_coupling(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
@@ -251,46 +323,146 @@ def lengths_from_coupling(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
     return np.asarray(theta_deg, float) @ np.asarray(beta0_mm_per_deg, float).T + beta1_mm
 
 
-def _regression(theta: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    coef, *_ = np.linalg.lstsq(design_matrix(theta), lengths, rcond=None)  # (5, 4)
-    return coef[:4].T.copy(), coef[4].copy()
+def _ols(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares coefficients (p,) or (p, m) and their standard errors (same shape)."""
+    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    dof = x.shape[0] - x.shape[1]
+    rss = np.sum((x @ coef - y) ** 2, axis=0)
+    sigma2 = rss / dof if dof > 0 else np.full_like(rss, np.nan)
+    diag = np.diag(np.linalg.pinv(x.T @ x))
+    se = np.sqrt(np.outer(diag, sigma2)) if coef.ndim == 2 else np.sqrt(diag * sigma2)
+    return coef, se
 
 
-def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str
-                  ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """(beta0, beta1, extra) of ``structure`` (inputs already checked)."""
-    if structure == "full":
-        b0, b1 = _regression(theta, lengths)
-        return b0, b1, {}
-    if structure == "paper":
-        b0, b1 = symmetrise(*_regression(theta, lengths))
-        return b0, b1, {}
-    y = lengths.reshape(-1)  # state-major, matching the stacked designs
-    if structure == "circulant":
-        coef, *_ = np.linalg.lstsq(circulant_design(theta), y, rcond=None)
-        return circulant_from_coefficients(coef[:4]), np.full(4, coef[4]), {}
+def _twist_basis(structure: str, handedness: np.ndarray) -> np.ndarray:
+    """(4, k) basis of the linear twist terms e a structure can identify: e t with e = h
+    is g (I - Adj + Diag) theta, already a symmetric/circulant beta0, so those structures
+    get e orthogonal to h (k = 3); uncoupled all four; full/paper none (e h^T is any
+    rank-one beta0 term, absorbed by the regression)."""
+    if structure in ("full", "paper"):
+        return np.zeros((4, 0))
     if structure == "uncoupled":
-        coef, *_ = np.linalg.lstsq(uncoupled_design(theta), y, rcond=None)
-        return (coef[0] * np.eye(4), np.full(4, coef[1]),
-                {"alpha0_mm_per_deg": float(coef[0]), "rest_length_mm": float(coef[1])})
-    raise FitError(f"unknown structure {structure!r}, expected one of {', '.join(STRUCTURES)}")
+        return np.eye(4)
+    h = np.asarray(handedness, float) / 2.0
+    q, _ = np.linalg.qr(np.column_stack([h, np.eye(4)]))
+    return q[:, 1:4]
+
+
+def _regression(theta: np.ndarray, lengths: np.ndarray, extra_cols: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-HSA regression on [theta, 1, extra...]: (beta0 (4,4), beta1 (4,), extra coef
+    (k, 4), standard errors (5 + k, 4))."""
+    x = design_matrix(theta)
+    if extra_cols is not None:
+        x = np.column_stack([x, extra_cols])
+    coef, se = _ols(x, lengths)  # (5 + k, 4)
+    return coef[:4].T.copy(), coef[4].copy(), coef[5:].copy(), se
+
+
+@dataclass(frozen=True)
+class _Coef:
+    beta0: np.ndarray
+    beta1: np.ndarray
+    extra: dict[str, float]
+    coefficients: dict[str, tuple[float, float]]
+    e_mm: np.ndarray | None
+    c_mm: np.ndarray | None
+
+
+def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
+                  twist: TwistTerms | None = None) -> _Coef:
+    """Coefficients of ``structure`` (inputs already checked), with per-HSA twist terms
+    e_i t + c_i t^2 when ``twist`` is given."""
+    t = twist.t(theta) if twist is not None else None
+    names = HSA_NAMES
+    if structure in ("full", "paper"):
+        b0, b1, ex, se = _regression(theta, lengths, None if t is None else (t * t)[:, None])
+        c_mm = ex[0].copy() if t is not None else None
+        e_mm = np.zeros(4) if t is not None else None
+        coefs: dict[str, tuple[float, float]] = {}
+        if structure == "full":
+            for i, ni in enumerate(names):
+                for j, nj in enumerate(names):
+                    coefs[f"beta0_{ni}{nj}"] = (float(b0[i, j]), float(se[j, i]))
+                coefs[f"beta1_{ni}"] = (float(b1[i]), float(se[4, i]))
+        else:
+            idx = _wrapped_index()
+            c = b0[np.arange(4)[:, None], idx].mean(axis=0)
+            se_c = np.sqrt(np.sum(se[:4][idx.T, np.arange(4)[None, :]] ** 2, axis=1)) / 4.0
+            for k in range(4):
+                coefs[f"c{k}"] = (float(c[k]), float(se_c[k]))
+            coefs["beta1"] = (float(b1.mean()), float(np.sqrt(np.sum(se[4] ** 2)) / 4.0))
+            b0, b1 = circulant_from_coefficients(c), np.full(4, float(b1.mean()))
+        if t is not None:
+            for i, ni in enumerate(names):
+                coefs[f"c_{ni}"] = (float(c_mm[i]), float(se[5, i]))
+        return _Coef(b0, b1, {}, coefs, e_mm, c_mm)
+    x = stacked_design(theta, structure)
+    n_base = x.shape[1]
+    basis = None
+    if t is not None:
+        basis = _twist_basis(structure, np.asarray(twist.handedness, float))
+        onehot = np.tile(np.eye(4), (theta.shape[0], 1))  # (4N, 4) state-major
+        tt = np.repeat(t, 4)[:, None]
+        x = np.column_stack([x, (tt * onehot) @ basis, tt * tt * onehot])
+    y = lengths.reshape(-1)  # state-major, matching the stacked designs
+    coef, se = _ols(x, y)
+    e_mm = c_mm = None
+    coefs = {}
+    if t is not None:
+        k = basis.shape[1]
+        z = coef[n_base:n_base + k]
+        e_mm = basis @ z
+        cov = np.linalg.pinv(x.T @ x)[n_base:n_base + k, n_base:n_base + k]
+        dof = x.shape[0] - x.shape[1]
+        sigma2 = float(np.sum((x @ coef - y) ** 2) / dof) if dof > 0 else np.nan
+        se_e = np.sqrt(np.maximum(np.diag(basis @ cov @ basis.T), 0.0) * sigma2)
+        c_mm = coef[n_base + k:n_base + k + 4].copy()
+        se_c = se[n_base + k:n_base + k + 4]
+    if structure == "symmetric":
+        g = coef[:3]
+        b0, b1 = symmetric_from_coefficients(*g), coef[3:7].copy()
+        for i, name in enumerate(("g_s", "g_a", "g_d")):
+            coefs[name] = (float(g[i]), float(se[i]))
+        for i, ni in enumerate(names):
+            coefs[f"beta1_{ni}"] = (float(b1[i]), float(se[3 + i]))
+        extra = {"g_s_mm_per_deg": float(g[0]), "g_a_mm_per_deg": float(g[1]),
+                 "g_d_mm_per_deg": float(g[2])}
+    elif structure == "circulant":
+        b0, b1 = circulant_from_coefficients(coef[:4]), np.full(4, coef[4])
+        for k_ in range(4):
+            coefs[f"c{k_}"] = (float(coef[k_]), float(se[k_]))
+        coefs["beta1"] = (float(coef[4]), float(se[4]))
+        extra = {}
+    elif structure == "uncoupled":
+        b0, b1 = coef[0] * np.eye(4), np.full(4, coef[1])
+        coefs["alpha0"] = (float(coef[0]), float(se[0]))
+        coefs["rest_length"] = (float(coef[1]), float(se[1]))
+        extra = {"alpha0_mm_per_deg": float(coef[0]), "rest_length_mm": float(coef[1])}
+    else:
+        raise FitError(f"unknown structure {structure!r}, expected one of "
+                       f"{', '.join(STRUCTURES)}")
+    if t is not None:
+        for i, ni in enumerate(names):
+            coefs[f"e_{ni}"] = (float(e_mm[i]), float(se_e[i]))
+        for i, ni in enumerate(names):
+            coefs[f"c_{ni}"] = (float(c_mm[i]), float(se_c[i]))
+    return _Coef(b0, b1, extra, coefs, e_mm, c_mm)
 
 
 def _condition_number(theta: np.ndarray, structure: str) -> float:
-    if structure in ("full", "paper"):
-        x = design_matrix(theta)
-    elif structure == "circulant":
-        x = circulant_design(theta)
-    else:
-        x = uncoupled_design(theta)
-    return float(np.linalg.cond(x))
+    full = structure in ("full", "paper")
+    return float(np.linalg.cond(design_matrix(theta) if full else stacked_design(theta,
+                                                                               structure)))
 
 
-def fit_structure(theta_deg: np.ndarray, lengths_mm: np.ndarray, structure: str = "paper"
+def fit_structure(theta_deg: np.ndarray, lengths_mm: np.ndarray,
+                  structure: str = DEFAULT_STRUCTURE, *, twist: TwistTerms | None = None
                   ) -> FitResult:
     """Fit one structure to N states.
 
     theta_deg: (N, 4) servo angles, deg; lengths_mm: (N, 4) observed HSA lengths, mm.
+    ``twist``: also fit per-HSA twist terms e_i t + c_i t^2 (t = tau / tau_scale).
     Raises FitError for too few states, non-finite data, an unknown structure, or angles that
     cannot identify the structure (e.g. a servo that never moves, for ``full``/``paper``).
     """
@@ -299,28 +471,111 @@ def fit_structure(theta_deg: np.ndarray, lengths_mm: np.ndarray, structure: str 
                        f"{', '.join(STRUCTURES)}")
     theta, lengths = _check_inputs(theta_deg, lengths_mm)
     _check_identifiable(theta, structure)
+    if twist is not None:
+        t = twist.t(theta)
+        if np.ptp(t) * float(twist.tau_scale_deg) < _MIN_SPAN_DEG:
+            raise FitError("the twist sum tau never varies in these states: the twist terms "
+                           "cannot be identified (use --twist off)")
     if structure in ("full", "paper"):
-        b0r, b1r = _regression(theta, lengths)
+        b0r, b1r = _regression(theta, lengths)[:2]
     else:
         # The regression is reported with every structure when it is identifiable.
         try:
             _check_identifiable(theta, "full")
-            b0r, b1r = _regression(theta, lengths)
+            b0r, b1r = _regression(theta, lengths)[:2]
         except FitError:
             b0r, b1r = np.full((4, 4), np.nan), np.full(4, np.nan)
-    b0, b1, extra = _coefficients(theta, lengths, structure)
-    est = lengths_from_coupling(theta, b0, b1)
-    return FitResult(
-        structure=structure, beta0_mm_per_deg=b0, beta1_mm=b1, beta0_regression=b0r,
-        beta1_regression=b1r, n_params=N_PARAMS[structure], n_states=theta.shape[0],
-        r2=r_squared(lengths, est), residuals=residual_stats(est - lengths),
-        condition_number=_condition_number(theta, structure), extra=extra)
+    co = _coefficients(theta, lengths, structure, twist)
+    n_twist = 0
+    if twist is not None:
+        n_twist = 4 + _twist_basis(structure, np.asarray(twist.handedness)).shape[1]
+    res = FitResult(
+        structure=structure, beta0_mm_per_deg=co.beta0, beta1_mm=co.beta1,
+        beta0_regression=b0r, beta1_regression=b1r,
+        n_params=N_PARAMS[structure] + n_twist, n_states=theta.shape[0],
+        r2=np.zeros(4), residuals=residual_stats(np.zeros((1, 4))),
+        condition_number=_condition_number(theta, structure), extra=co.extra,
+        coefficients=co.coefficients, twist=twist, twist_e_mm=co.e_mm, twist_c_mm=co.c_mm)
+    est = res.lengths(theta)
+    import dataclasses
+
+    return dataclasses.replace(res, r2=r_squared(lengths, est),
+                               residuals=residual_stats(est - lengths))
 
 
 def fit_all(theta_deg: np.ndarray, lengths_mm: np.ndarray,
             structures: tuple[str, ...] = STRUCTURES) -> dict[str, FitResult]:
     """``fit_structure`` for each structure; raises FitError if any cannot be fitted."""
     return {s: fit_structure(theta_deg, lengths_mm, s) for s in structures}
+
+
+# ---------------------------------------------------------------------------------------
+# The yaw law psi = g tau + psi0 (observed yaw by swing-twist, kinematics.yaw_from_rotation)
+
+# Twist is identifiable (``--twist auto`` turns it on) when tau spans at least this much
+# and the observed yaw at least YAW_MIN_SPAN_DEG, with a slope g of at least
+# YAW_MIN_T_STAT standard errors.
+TAU_MIN_SPAN_DEG = 30.0
+YAW_MIN_SPAN_DEG = 0.5
+YAW_MIN_T_STAT = 5.0
+
+
+@dataclass(frozen=True)
+class YawFit:
+    """psi = yaw_deg_per_deg * tau + yaw0_deg fitted by least squares on N states."""
+
+    yaw_deg_per_deg: float
+    yaw0_deg: float
+    se_yaw_deg_per_deg: float
+    se_yaw0_deg: float
+    r2: float
+    rms_deg: float
+    n_states: int
+    tau_span_deg: float
+    yaw_span_deg: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"yaw_deg_per_deg": self.yaw_deg_per_deg, "yaw0_deg": self.yaw0_deg,
+                "se_yaw_deg_per_deg": self.se_yaw_deg_per_deg, "se_yaw0_deg": self.se_yaw0_deg,
+                "r2": self.r2, "rms_deg": self.rms_deg, "n_states": self.n_states,
+                "tau_span_deg": self.tau_span_deg, "yaw_span_deg": self.yaw_span_deg}
+
+
+def fit_yaw_law(tau_deg: np.ndarray, yaw_deg: np.ndarray) -> YawFit:
+    """Least squares of the observed yaw (N,) deg on the twist sum tau (N,) deg.
+
+    The yaw is unwrapped about its median first (yaw beyond +-180 deg is not a platform)."""
+    tau = np.asarray(tau_deg, float).reshape(-1)
+    yaw = np.asarray(yaw_deg, float).reshape(-1)
+    if tau.shape != yaw.shape or tau.size < 3:
+        raise FitError(f"yaw law: {tau.size} tau and {yaw.size} yaw values, expected the same "
+                       "number, at least 3")
+    med = float(np.median(yaw))
+    yaw = med + (yaw - med + 180.0) % 360.0 - 180.0
+    x = np.column_stack([tau, np.ones_like(tau)])
+    coef, se = _ols(x, yaw)
+    est = x @ coef
+    r2 = float(r_squared(yaw[:, None], est[:, None])[0])
+    return YawFit(float(coef[0]), float(coef[1]), float(se[0]), float(se[1]), r2,
+                  float(np.sqrt(np.mean((est - yaw) ** 2))), int(tau.size),
+                  float(np.ptp(tau)), float(np.ptp(yaw)))
+
+
+def twist_identifiable(law: YawFit) -> tuple[bool, str]:
+    """(identifiable, why): tau spans a useful range and the observed yaw follows it."""
+    if law.tau_span_deg < TAU_MIN_SPAN_DEG:
+        return False, (f"tau spans only {law.tau_span_deg:.3g} deg (< {TAU_MIN_SPAN_DEG:g}): "
+                       "the sweep never twists the platform")
+    if law.yaw_span_deg < YAW_MIN_SPAN_DEG:
+        return False, (f"the observed yaw spans only {law.yaw_span_deg:.3g} deg "
+                       f"(< {YAW_MIN_SPAN_DEG:g})")
+    tstat = abs(law.yaw_deg_per_deg) / law.se_yaw_deg_per_deg if law.se_yaw_deg_per_deg > 0 \
+        else math.inf
+    if tstat < YAW_MIN_T_STAT:
+        return False, (f"the yaw does not follow tau (slope {law.yaw_deg_per_deg:.3g} deg/deg "
+                       f"is {tstat:.2g} standard errors, < {YAW_MIN_T_STAT:g})")
+    return True, (f"tau spans {law.tau_span_deg:.0f} deg and the yaw {law.yaw_span_deg:.2f} "
+                  f"deg (slope {tstat:.0f} standard errors)")
 
 
 # ---------------------------------------------------------------------------------------
@@ -463,7 +718,8 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
                 _check_identifiable(theta[train], s)
             except FitError as exc:
                 raise FitError(f"cross-validation fold {f + 1} of {k}: {exc}") from None
-            b0, b1, _ = _coefficients(theta[train], lengths[train], s)
+            co = _coefficients(theta[train], lengths[train], s)
+            b0, b1 = co.beta0, co.beta1
             len_err[test] = lengths_from_coupling(theta[test], b0, b1) - lengths[test]
             pred = kinematics.predict(theta[test], Model(hsa_spacing_mm, b0, b1))
             pos_err[test] = np.linalg.norm(np.asarray(pred.position_mm) - position[test],
@@ -473,6 +729,125 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
                                  float(np.std(fold_means, ddof=1) / math.sqrt(k)))
     recommended, best = recommend(results)
     return CrossValidation(k, seed, folds, results, recommended, best)
+
+
+# ---------------------------------------------------------------------------------------
+# Candidate models: a structure, with or without the twist model, with rigid ends a
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One model choice ``hsa fit`` can write: structure, twist model on/off, rigid end."""
+
+    structure: str
+    twist: bool = False
+    rigid_end_mm: float = 0.0
+
+    @property
+    def label(self) -> str:
+        return (self.structure + ("+twist" if self.twist else "")
+                + f" a={self.rigid_end_mm:g}")
+
+
+@dataclass
+class SweepObservations:
+    """What the fit needs of N sweep states: commanded angles theta_deg (N, 4), the pose of
+    P in B (rotation (N, 3, 3), position_mm (N, 3)), the HSA radius d_mm and the rig's
+    handedness. Observed lengths depend on the rigid end a (``lengths``, cached)."""
+
+    theta_deg: np.ndarray
+    rotation: np.ndarray
+    position_mm: np.ndarray
+    d_mm: float
+    handedness: tuple[float, float, float, float] = (1.0, -1.0, 1.0, -1.0)
+    _cache: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def lengths(self, rigid_end_mm: float = 0.0) -> np.ndarray:
+        """(N, 4) chords of the bending middles with rigid ends a (0: corner to corner)."""
+        from hsa_cli import kinematics
+
+        a = float(rigid_end_mm)
+        if a not in self._cache:
+            self._cache[a] = np.asarray(kinematics.observed_from_relative(
+                self.rotation, self.position_mm, self.d_mm, a).lengths_mm)
+        return self._cache[a]
+
+    @property
+    def yaw_deg(self) -> np.ndarray:
+        from hsa_cli import kinematics
+
+        return np.degrees(kinematics.yaw_from_rotation(self.rotation))
+
+    @property
+    def tau_deg(self) -> np.ndarray:
+        return np.asarray(self.theta_deg, float) @ np.asarray(self.handedness, float)
+
+
+@dataclass(frozen=True)
+class FittedCandidate:
+    candidate: Candidate
+    fit: FitResult
+    yaw: YawFit | None
+    model: Model
+
+
+def fit_candidate(obs: SweepObservations, cand: Candidate, hsa_spacing_mm: float,
+                  tau_scale_deg: float = 360.0, index: np.ndarray | None = None
+                  ) -> FittedCandidate:
+    """Fit ``cand`` to the states ``index`` (all when None) and build its model: the
+    coupling, rigid ends, handedness, [twist] (yaw law and length terms) when
+    ``cand.twist``, and the fitted range (min/max of each servo angle and of tau)."""
+    from hsa_cli.model import Twist
+
+    sel = slice(None) if index is None else index
+    theta = np.asarray(obs.theta_deg, float)[sel]
+    lengths = obs.lengths(cand.rigid_end_mm)[sel]
+    terms = TwistTerms(tau_scale_deg, tuple(obs.handedness)) if cand.twist else None
+    fit = fit_structure(theta, lengths, cand.structure, twist=terms)
+    tau = theta @ np.asarray(obs.handedness, float)
+    yaw = fit_yaw_law(tau, obs.yaw_deg[sel]) if cand.twist else None
+    twist = None
+    if cand.twist:
+        twist = Twist(yaw.yaw_deg_per_deg, yaw.yaw0_deg, float(tau_scale_deg),
+                      tuple(float(x) for x in fit.twist_e_mm),
+                      tuple(float(x) for x in fit.twist_c_mm))
+    model = Model(hsa_spacing_mm, fit.beta0_mm_per_deg.copy(), fit.beta1_mm.copy(),
+                  rigid_end_mm=float(cand.rigid_end_mm), handedness=tuple(obs.handedness),
+                  structure=cand.structure, twist=twist, theta_min_deg=theta.min(axis=0),
+                  theta_max_deg=theta.max(axis=0), tau_min_deg=float(tau.min()),
+                  tau_max_deg=float(tau.max()))
+    return FittedCandidate(cand, fit, yaw, model)
+
+
+def pose_errors(model: Model, theta_deg: np.ndarray, position_mm: np.ndarray,
+                yaw_deg: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """(position error (N,) mm, yaw error (N,) deg wrapped to +-180 or None) of ``model``'s
+    prediction (``prediction.model_pose``) against observed positions and yaw."""
+    from hsa_cli import prediction
+
+    pe = prediction.model_pose(theta_deg, model, rotation=False)
+    pos = np.linalg.norm(pe.position_mm - np.asarray(position_mm, float), axis=1)
+    if yaw_deg is None:
+        return pos, None
+    d = np.degrees(pe.yaw_rad) - np.asarray(yaw_deg, float)
+    return pos, (d + 180.0) % 360.0 - 180.0
+
+
+def holdout_errors(obs: SweepObservations, cand: Candidate, hsa_spacing_mm: float,
+                   k: int = 5, seed: int = 0, tau_scale_deg: float = 360.0) -> np.ndarray:
+    """(N,) position error of every state predicted by ``cand`` fitted on the other folds
+    (seeded K-fold, the folds of ``cross_validate``)."""
+    n = obs.theta_deg.shape[0]
+    folds = fold_assignment(n, k, seed)
+    err = np.empty(n)
+    for f in range(k):
+        test = folds == f
+        fc = fit_candidate(obs, cand, hsa_spacing_mm, tau_scale_deg, np.flatnonzero(~test))
+        err[test] = pose_errors(fc.model, obs.theta_deg[test], obs.position_mm[test])[0]
+    return err
+
+
+RIGID_END_GRID_MM = tuple(float(a) for a in range(0, 31, 2))  # --rigid-end auto: 0..30 mm
 
 
 # ---------------------------------------------------------------------------------------

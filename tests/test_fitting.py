@@ -304,8 +304,8 @@ def test_malformed_arrays(theta, lengths, match):
 
 
 def test_unknown_structure():
-    with pytest.raises(FitError, match="expected one of paper, full"):
-        fitting.fit_structure(grid_deg(), np.ones((256, 4)), "symmetric")
+    with pytest.raises(FitError, match="expected one of symmetric, paper, full"):
+        fitting.fit_structure(grid_deg(), np.ones((256, 4)), "chiral")
 
 
 def test_bad_fold_counts():

@@ -239,6 +239,14 @@ class SweepData:
     rig: Rig
     rig_origin: str
     inputs: list[dict[str, Any]]
+    rotation: np.ndarray | None = None  # (N, 3, 3) rotation of P in B
+
+    def observations(self) -> fitting.SweepObservations:
+        """The states as the fit's candidates need them (lengths for any rigid end)."""
+        rot = self.rotation if self.rotation is not None else np.tile(np.eye(3),
+                                                                      (len(self.index), 1, 1))
+        return fitting.SweepObservations(self.theta_deg, rot, self.position_mm, self.rig.d_mm,
+                                         tuple(self.rig.handedness))
 
 
 def _rig_of(path: Path, rec: Any, config: Path | None) -> tuple[Rig, str]:
@@ -431,10 +439,10 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
     bq = np.array([g[0][1] for g in poses])
     pp = np.array([g[1][0] for g in poses]) * 1000.0
     pq = np.array([g[1][1] for g in poses])
-    obs = kinematics.observed_from_poses(bp, bq, pp, pq, rig.d_mm, rig.base_offset,
-                                         rig.platform_offset)
+    rot, pos = kinematics.relative_pose(bp, bq, pp, pq, rig.base_offset, rig.platform_offset)
+    obs = kinematics.observed_from_relative(rot, pos, rig.d_mm)
     return SweepData(np.array(keep_idx), np.array(keep_theta), np.asarray(obs.lengths_mm),
-                     np.asarray(obs.position_mm), counts, rig, origin, inputs)
+                     np.asarray(obs.position_mm), counts, rig, origin, inputs, rot)
 
 
 # ---------------------------------------------------------------------------------------
@@ -461,10 +469,221 @@ def _toml_safe(value: Any) -> Any:
     return value
 
 
-def model_text(data: SweepData, chosen: fitting.FitResult, fits: dict[str, fitting.FitResult],
-               cv: fitting.CrossValidation | None, raw: bool, min_valid: float) -> str:
+# ---------------------------------------------------------------------------------------
+# hsa fit REC.mcap... : twist, rigid ends and validation on other recordings
+
+TWIST_MODES = ("auto", "on", "off")
+
+
+@dataclass
+class Validation:
+    """Play (or other) recordings to judge candidates on: per-sample servo angles and the
+    observed platform position (N, 3) mm and yaw (N,) deg in frame B, read by the same
+    recording -> samples path as `hsa evaluate`."""
+
+    names: list[str]
+    theta_deg: np.ndarray
+    position_mm: np.ndarray
+    yaw_deg: np.ndarray
+    source: np.ndarray  # (N,) index into names
+
+
+def read_validation(paths: list[Path], rig: Rig) -> Validation:
+    from hsa_cli import evaluation as ev
+    from hsa_cli.cli import evaluate as ev_cli
+    from hsa_cli.recording import read_recording
+
+    files, _ = ev_cli.recording_paths(paths)
+    parts = []
+    for i, p in enumerate(files):
+        rec = read_recording(p)
+        reason = ev_cli.incomplete_reason(rec)
+        if reason is not None:
+            raise RecordingError(f"--validate {p}: {reason} (expected a completed recording "
+                                 "to judge the models on)")
+        parts.append(ev_cli.samples_from_recording(rec, rig, i)[0])
+    samples = ev.Samples.concat(parts)
+    q = ev.observed_quantities(samples, rig.d_mm, rig.base_offset, rig.platform_offset)
+    return Validation([str(p) for p in files], np.asarray(samples.theta_deg),
+                      np.asarray(q.position_mm), np.asarray(q.yaw_deg),
+                      np.asarray(samples.source))
+
+
+@dataclass
+class Scored:
+    """One candidate judged: mean position error (mm), mean |yaw error| (deg, None when
+    judged on held-out sweep states, whose yaw is not predicted without twist)."""
+
+    candidate: fitting.Candidate
+    n_params: int
+    position_mean_mm: float
+    yaw_mean_deg: float | None
+    per_recording_mm: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"structure": self.candidate.structure, "twist": self.candidate.twist,
+                "rigid_end_mm": self.candidate.rigid_end_mm, "n_params": self.n_params,
+                "position_mean_mm": self.position_mean_mm, "yaw_mean_deg": self.yaw_mean_deg,
+                "position_mean_per_recording_mm": self.per_recording_mm}
+
+
+@dataclass
+class Selection:
+    """How the written model was chosen: twist decision, rigid-end mode and curve, and the
+    validation ranking (when --validate was given)."""
+
+    twist_mode: str
+    twist_on: bool
+    twist_reason: str
+    yaw_law: fitting.YawFit | None
+    rigid_end_mode: str  # "fixed" or "auto"
+    judged_on: str  # what the rigid-end curve / ranking was judged on
+    curve: list[tuple[float, float]]  # (a mm, mean position error mm)
+    ranking: list[Scored]
+    chosen: fitting.Candidate
+    why: str  # one line: why this candidate
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "twist": {"mode": self.twist_mode, "on": self.twist_on, "reason": self.twist_reason},
+            "rigid_end": {"mode": self.rigid_end_mode, "mm": self.chosen.rigid_end_mm,
+                          "judged_on": self.judged_on,
+                          "curve_mm": [[a, e] for a, e in self.curve]},
+            "selection": self.why,
+        }
+        if self.yaw_law is not None:
+            out["twist"]["observed_yaw_law"] = self.yaw_law.as_dict()
+        if self.ranking:
+            out["validation"] = {"judged_on": self.judged_on,
+                                 "ranking": [r.as_dict() for r in self.ranking]}
+        return out
+
+
+def _score_on_validation(fc: fitting.FittedCandidate, val: Validation) -> Scored:
+    pos, yaw = fitting.pose_errors(fc.model, val.theta_deg, val.position_mm, val.yaw_deg)
+    per = [float(pos[val.source == i].mean()) for i in range(len(val.names))
+           if np.any(val.source == i)]
+    return Scored(fc.candidate, fc.fit.n_params, float(pos.mean()),
+                  float(np.mean(np.abs(yaw))), per)
+
+
+def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str | None,
+                 twist_mode: str, rigid_end: str | None, val: Validation | None,
+                 holdout_k: int, seed: int) -> Selection:
+    """Choose structure, twist and rigid end (docs/fitting.md, "Choosing the model")."""
+    spacing = data.rig.hsa_spacing_mm
+    law = None
+    try:
+        law = fitting.fit_yaw_law(obs.tau_deg, obs.yaw_deg)
+        identifiable, reason = fitting.twist_identifiable(law)
+    except FitError as exc:
+        identifiable, reason = False, str(exc)
+    if twist_mode == "on":
+        twist_opts = [True]
+        reason = "--twist on" + ("" if identifiable else f" (although {reason})")
+    elif twist_mode == "off":
+        twist_opts = [False]
+        reason = "--twist off"
+    else:
+        twist_opts = [False, True] if (identifiable and val is not None) else [identifiable]
+        reason = ("auto: " + reason + ("" if identifiable else ": twist model off"))
+    if rigid_end is None:
+        grid, mode = [float(data.rig.rigid_end_mm)], "fixed"
+    elif rigid_end == "auto":
+        grid, mode = list(fitting.RIGID_END_GRID_MM), "auto"
+    else:
+        grid, mode = [float(rigid_end)], "fixed"
+    structures = [structure] if structure else list(fitting.STRUCTURES)
+    if val is not None:
+        judged = (f"validation on {len(val.names)} recording(s) ({len(val.theta_deg)} samples): "
+                  + ", ".join(Path(n).name for n in val.names))
+        ranking: list[Scored] = []
+        for s in structures:
+            for tw in twist_opts:
+                for a in grid:
+                    cand = fitting.Candidate(s, tw, a)
+                    try:
+                        fc = fitting.fit_candidate(obs, cand, spacing)
+                    except FitError:
+                        continue
+                    ranking.append(_score_on_validation(fc, val))
+        if not ranking:
+            raise FitError("no structure can be fitted to these states (see --structure)")
+        ranking.sort(key=lambda r: (r.position_mean_mm, r.n_params))
+        best = ranking[0].candidate
+        curve = [(r.candidate.rigid_end_mm, r.position_mean_mm) for r in ranking
+                 if (r.candidate.structure, r.candidate.twist) == (best.structure, best.twist)]
+        curve.sort()
+        why = (f"lowest mean position error on the --validate recordings of "
+               f"{len(ranking)} candidates" + (f" (structure {structure})" if structure else ""))
+        return Selection(twist_mode, best.twist, reason, law, mode, judged, curve, ranking,
+                         best, why)
+    s = structure or fitting.DEFAULT_STRUCTURE
+    tw = twist_opts[0]
+    curve = []
+    if len(grid) > 1:
+        judged = (f"held-out states of the sweep ({holdout_k}-fold, seed {seed}; no --validate "
+                  "recordings given)")
+        for a in grid:
+            err = fitting.holdout_errors(obs, fitting.Candidate(s, tw, a), spacing, holdout_k,
+                                         seed)
+            curve.append((a, float(err.mean())))
+        a_best = min(curve, key=lambda c: c[1])[0]
+        why = f"rigid end {a_best:g} mm: lowest held-out position error over 0..30 mm"
+    else:
+        judged = "not judged (fixed rigid end)"
+        a_best = grid[0]
+        why = (f"--structure {s}" if structure else f"the default structure {s}") + (
+            f", rigid end {a_best:g} mm " + ("(--rigid-end)" if rigid_end is not None else
+                                             "(rig.toml [geometry] rigid_end_mm)"))
+    return Selection(twist_mode, tw, reason, law, mode, judged, curve, [],
+                     fitting.Candidate(s, tw, a_best), why)
+
+
+def _ranking_table(sel: Selection) -> Table:
+    """The best rigid end of every (structure, twist) pair, ranked; paper always shown."""
+    best: dict[tuple[str, bool], Scored] = {}
+    for r in sel.ranking:
+        key = (r.candidate.structure, r.candidate.twist)
+        if key not in best:  # the ranking is sorted: the first is that pair's best
+            best[key] = r
+    # "x paper": against the paper's own model (paper structure, no twist, no rigid ends)
+    # when it was a candidate, else the best paper candidate without twist
+    papers = [r for r in sel.ranking if r.candidate.structure == "paper"
+              and not r.candidate.twist]
+    exact = [r for r in papers if r.candidate.rigid_end_mm == 0.0]
+    paper = (exact or papers)[0].position_mean_mm if papers else None
+    t = Table(title=f"models ranked by position error ({sel.judged_on})")
+    for col in ("rank", "structure", "twist", "rigid end mm", "params", "position mean mm",
+                "yaw mean |err| deg", "x paper"):
+        t.add_column(col, justify="right")
+    for i, (key, r) in enumerate(best.items(), start=1):
+        mark = " *" if r.candidate == sel.chosen else ""
+        ratio = _fmt(r.position_mean_mm / paper, 3) if paper else "-"
+        t.add_row(str(i), key[0] + mark, "on" if key[1] else "off",
+                  f"{r.candidate.rigid_end_mm:g}", str(r.n_params), _fmt(r.position_mean_mm),
+                  "-" if r.yaw_mean_deg is None else _fmt(r.yaw_mean_deg, 3), ratio)
+    return t
+
+
+def _curve_table(sel: Selection) -> Table:
+    t = Table(title=f"rigid end a vs mean position error ({sel.judged_on})")
+    t.add_column("a mm", justify="right")
+    t.add_column("position mean mm", justify="right")
+    for a, e in sel.curve:
+        t.add_row(f"{a:g}" + (" *" if a == sel.chosen.rigid_end_mm else ""), _fmt(e))
+    return t
+
+
+def model_text(data: SweepData, chosen: fitting.FittedCandidate,
+               fits: dict[str, fitting.FitResult], cv: fitting.CrossValidation | None,
+               raw: bool, min_valid: float, selection: Selection) -> str:
+    res = chosen.fit
+    cand = chosen.candidate
     provenance = {
-        "structure": chosen.structure,
+        "structure": res.structure,
+        "twist": cand.twist,
+        "rigid_end_mm": cand.rigid_end_mm,
         "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
         "tool": f"hsa {__version__}",
         "rig": data.rig_origin,
@@ -474,26 +693,31 @@ def model_text(data: SweepData, chosen: fitting.FitResult, fits: dict[str, fitti
         "states": data.counts.as_dict(),
     }
     fit_section: dict[str, Any] = {
-        "structure": chosen.structure,
-        "n_states": chosen.n_states,
-        "n_params": chosen.n_params,
-        "r2": chosen.r2.tolist(),
-        "residual_mm": chosen.residuals.pooled(),
-        "residual_per_hsa_mm": chosen.residuals.per_hsa(),
-        "condition_number": chosen.condition_number,
-        "beta0_regression_mm_per_deg": chosen.beta0_regression.tolist(),
-        "beta1_regression_mm": chosen.beta1_regression.tolist(),
+        "structure": res.structure,
+        "n_states": res.n_states,
+        "n_params": res.n_params,
+        "r2": res.r2.tolist(),
+        "residual_mm": res.residuals.pooled(),
+        "residual_per_hsa_mm": res.residuals.per_hsa(),
+        "condition_number": res.condition_number,
+        "coefficients": {k: list(v) for k, v in res.coefficients.items()},
+        "beta0_regression_mm_per_deg": res.beta0_regression.tolist(),
+        "beta1_regression_mm": res.beta1_regression.tolist(),
         "structures": {s: {"r2": f.r2.tolist(), "residual_rms_mm": f.residuals.pooled_rms_mm,
                            "condition_number": f.condition_number, "n_params": f.n_params}
                        for s, f in fits.items()},
+        **selection.as_dict(),
     }
+    if chosen.yaw is not None:
+        fit_section["yaw_law"] = chosen.yaw.as_dict()
     if cv is not None:
         fit_section["cv"] = cv.summary()
-    model = Model(data.rig.hsa_spacing_mm, chosen.beta0_mm_per_deg, chosen.beta1_mm,
-                  {"provenance": _toml_safe(provenance), "fit": _toml_safe(fit_section)})
+    model = chosen.model.replace(
+        extra={"provenance": _toml_safe(provenance), "fit": _toml_safe(fit_section)})
     text = model.to_toml(header=(
         "hsa model fitted by `hsa fit` (L = beta0 @ theta + beta1, theta deg, L mm, order A-D).\n"
-        f"Structure: {chosen.structure}. [provenance] says from what; [fit] how well."))
+        f"Structure: {res.structure}; twist model {'on' if cand.twist else 'off'}; rigid ends "
+        f"{cand.rigid_end_mm:g} mm. [provenance] says from what; [fit] how well."))
     try:  # the file must load back as a model before it replaces anything
         Model.from_dict(tomllib.loads(text), "<fitted model>")
     except (ConfigError, tomllib.TOMLDecodeError) as exc:
@@ -513,14 +737,16 @@ def _matrix_table(title: str, b0: np.ndarray, b1: np.ndarray) -> Table:
 
 
 def outcome_line(structure: str, out: Path | None, cv: fitting.CrossValidation | None,
-                 recordings: list[str]) -> str:
+                 recordings: list[str], detail: str = "") -> str:
     """The report's last line: exactly which structure went to --out (or that nothing was
     written), and, when the cross-validation recommends another one, that it was not the
-    one written and the command that writes it."""
+    one written and the command that writes it. ``detail`` (twist, rigid end, why) follows
+    the structure in brackets."""
+    more = f" ({detail})" if detail else ""
     if out is not None:
-        line = f"wrote the {structure} structure to {out}"
+        line = f"wrote the {structure} structure to {out}{more}"
     else:
-        line = "nothing written (no --out given)"
+        line = f"nothing written (no --out given; the fit above: {structure}{more})"
     if cv is None:
         return line
     if cv.recommended == structure:
@@ -534,9 +760,16 @@ def outcome_line(structure: str, out: Path | None, cv: fitting.CrossValidation |
             f"{cv.recommended} --out MODEL.toml")
 
 
-def render_report(data: SweepData, chosen: fitting.FitResult,
+def _detail(sel: Selection) -> str:
+    c = sel.chosen
+    return (f"twist model {'on' if c.twist else 'off'}, rigid end {c.rigid_end_mm:g} mm; "
+            f"{sel.why}")
+
+
+def render_report(data: SweepData, chosen_fc: fitting.FittedCandidate,
                   fits: dict[str, fitting.FitResult], cv: fitting.CrossValidation | None,
-                  out: Path | None, recordings: list[str]) -> None:
+                  out: Path | None, recordings: list[str], sel: Selection) -> None:
+    chosen = chosen_fc.fit
     c = data.counts
     console.print(f"[bold]hsa fit[/bold]: {len(data.inputs)} file(s), {c.records} state "
                   f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded, later "
@@ -566,17 +799,38 @@ def render_report(data: SweepData, chosen: fitting.FitResult,
     t.add_row("all", "", _fmt(r.pooled_mean_mm), _fmt(r.pooled_sd_mm), _fmt(r.pooled_min_mm),
               _fmt(r.pooled_max_mm), _fmt(r.pooled_rms_mm))
     console.print(t)
+    if chosen.coefficients and len(chosen.coefficients) <= 40:
+        t = Table(title=f"{chosen.structure}: coefficients and standard errors (mm, deg)")
+        for col in ("coefficient", "value", "standard error"):
+            t.add_column(col, justify="right")
+        for k, (v, se) in chosen.coefficients.items():
+            t.add_row(k, _fmt(v, 6), _fmt(se, 6))
+        console.print(t)
     console.print(f"condition number of the {chosen.structure} design: "
                   f"{chosen.condition_number:.4g} (angles in deg and a column of ones)")
-    t = Table(title="structures on all states (in-sample)")
+    law = sel.yaw_law
+    if law is not None:
+        console.print(f"observed yaw: psi = {law.yaw_deg_per_deg:.5f} (+- "
+                      f"{law.se_yaw_deg_per_deg:.1g}) deg/deg * tau + {law.yaw0_deg:.3f} (+- "
+                      f"{law.se_yaw0_deg:.1g}) deg, R^2 {_fmt(law.r2, 4)}, rms "
+                      f"{_fmt(law.rms_deg, 3)} deg; tau spans {law.tau_span_deg:.0f} deg")
+    console.print(f"twist model: {'on' if sel.twist_on else 'off'} ({escape(sel.twist_reason)})",
+                  soft_wrap=True)
+    t = Table(title=f"structures on all states (in-sample, rigid end "
+                    f"{sel.chosen.rigid_end_mm:g} mm, no twist terms)")
     for col in ("structure", "params", "R^2 A", "R^2 B", "R^2 C", "R^2 D", "rms mm", "cond"):
         t.add_column(col, justify="right")
     for s, f in fits.items():
         t.add_row(s, str(f.n_params), *(_fmt(v, 4) for v in f.r2),
                   _fmt(f.residuals.pooled_rms_mm), f"{f.condition_number:.3g}")
     console.print(t)
+    if sel.curve:
+        console.print(_curve_table(sel))
+    if sel.ranking:
+        console.print(_ranking_table(sel))
     if cv is not None:
-        t = Table(title=f"{cv.k}-fold cross-validation (seed {cv.seed}): held-out errors")
+        t = Table(title=f"{cv.k}-fold cross-validation (seed {cv.seed}): held-out errors "
+                        "(in-sweep: a report, not what users can trust)")
         for col in ("structure", "params", "length rms mm", "position mean mm",
                     "position sd mm", "position max mm", "SE mm"):
             t.add_column(col, justify="right")
@@ -589,7 +843,20 @@ def render_report(data: SweepData, chosen: fitting.FitResult,
         console.print(f"recommended: [bold]{cv.recommended}[/bold] (lowest held-out position "
                       f"error: {cv.best}; rule: {cv.rule})")
     # Nothing may follow this line: it is what a reader of the last line relies on.
-    console.print(escape(outcome_line(chosen.structure, out, cv, recordings)), soft_wrap=True)
+    console.print(escape(outcome_line(chosen.structure, out, cv, recordings, _detail(sel))),
+                  soft_wrap=True)
+
+
+def _rigid_end_option(value: str | None) -> str | None:
+    if value is None or value == "auto":
+        return value
+    try:
+        a = float(value)
+    except ValueError:
+        a = math.nan
+    if not (math.isfinite(a) and 0.0 <= a <= 50.0):
+        raise InputError(f"--rigid-end {value!r}: expected a length in mm (0..50) or 'auto'")
+    return f"{a:g}"
 
 
 @fit_app.command(DEFAULT_COMMAND)
@@ -599,16 +866,31 @@ def fit_recordings(
         help="Sweep recordings (hsa sweep, or hsa import csv with a state column); several "
         "files of one resumed sweep are merged by state index, the later file winning.")],
     config: ConfigOpt = None,
-    structure: Annotated[str, typer.Option(
-        "--structure", "-s", help="Model structure to write: paper (regression made "
-        "circulant, beta1 averaged), full (per-HSA regression), circulant (5 parameters "
-        "fitted directly), uncoupled (alpha0*I and one rest length).")] = "paper",
+    structure: Annotated[str | None, typer.Option(
+        "--structure", "-s", show_default=False, help="Model structure to write: symmetric "
+        "(the default: g_s I + g_a Adj + g_d Diag and a rest length per HSA, least "
+        "squares), paper (regression made circulant, beta1 averaged), full (per-HSA "
+        "regression), circulant (5 parameters fitted directly), uncoupled (alpha0*I and one "
+        "rest length). With --validate and no --structure: the best on validation.")] = None,
+    twist: Annotated[str, typer.Option(
+        "--twist", help="Twist model (yaw law psi = g tau + psi0 and per-HSA twist terms in "
+        "the lengths): auto (on when tau spans a useful range and the observed yaw follows "
+        "it; with --validate both are ranked), on, off.")] = "auto",
+    rigid_end: Annotated[str | None, typer.Option(
+        "--rigid-end", metavar="MM|auto", show_default=False, help="Rigid end a (mm, "
+        "0..50) at both ends of every HSA, or 'auto': choose a over 0..30 mm by position "
+        "error on the --validate recordings (else on held-out sweep states) and print the "
+        "curve. Default: the rig's [geometry] rigid_end_mm.")] = None,
+    validate: Annotated[list[Path] | None, typer.Option(
+        "--validate", metavar="REC.mcap", show_default=False, help="Recordings (hsa play "
+        "runs, or folders of them) to judge every candidate on: ranks structures, twist and "
+        "rigid-end options by mean position error and writes the best (repeatable).")] = None,
     cv_folds: Annotated[int | None, typer.Option(
         "--cv", metavar="K", show_default=False,
-        help="K-fold cross-validation of every structure (held-out length and position "
-        "errors) and a recommended structure.")] = None,
+        help="K-fold cross-validation of every structure inside the sweep (held-out length "
+        "and position errors) and its recommendation: a report only.")] = None,
     seed: Annotated[int, typer.Option(
-        "--seed", help="Seed of the cross-validation fold assignment.")] = 0,
+        "--seed", help="Seed of the cross-validation (and held-out rigid-end) folds.")] = 0,
     raw: Annotated[bool, typer.Option(
         "--raw", help="Recompute each state from the raw pose samples in its \\[t_settled_s, "
         "t_end_s] window instead of the recorded per-state summary.")] = False,
@@ -618,47 +900,60 @@ def fit_recordings(
         "this.")] = 0.9,
     out: Annotated[Path | None, typer.Option(
         "--out", "-o", metavar="MODEL.toml", show_default=False,
-        help="Write the fitted model (with \\[provenance] and \\[fit]) here, whole or not "
-        "at all; an existing file is kept unless --force.")] = None,
+        help="Write the fitted model (with \\[twist], \\[range], \\[provenance] and "
+        "\\[fit]) here, whole or not at all; an existing file is kept unless --force.")] = None,
     force: ForceOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
-    """Fit L = beta0 theta + beta1 to the settled states of sweep recordings."""
-    if structure not in fitting.STRUCTURES:
+    """Fit L = beta0 theta + beta1 (and the twist model, rigid ends) to the settled states
+    of sweep recordings."""
+    if structure is not None and structure not in fitting.STRUCTURES:
         raise InputError(f"--structure {structure!r}: expected one of "
                          f"{', '.join(fitting.STRUCTURES)}")
+    if twist not in TWIST_MODES:
+        raise InputError(f"--twist {twist!r}: expected one of {', '.join(TWIST_MODES)}")
+    rigid_end = _rigid_end_option(rigid_end)
     if not 0.0 <= min_valid <= 1.0:
         raise InputError(f"--min-valid {min_valid:g}: expected a fraction between 0 and 1")
     if cv_folds is not None and cv_folds < 2:
         raise InputError(f"--cv {cv_folds}: expected at least 2 folds")
     if out is not None:  # refuse before the work, not after it
-        if any(out.resolve() == Path(p).resolve() for p in recordings):
+        inputs = list(recordings) + list(validate or [])
+        if any(out.resolve() == Path(p).resolve() for p in inputs):
             raise InputError(f"--out {out}: is also one of the recordings (expected a new "
-                             "model file, not a sweep recording to replace)")
+                             "model file, not a recording to replace)")
         check_new_output(out, force=force, label=f"--out {out}")
     data = gather_states(list(recordings), config, raw, min_valid)
     names = [str(p) for p in recordings]
-    chosen = fitting.fit_structure(data.theta_deg, data.lengths_mm, structure)
+    obs = data.observations()
+    val = read_validation(list(validate), data.rig) if validate else None
+    holdout_k = min(cv_folds or 5, len(data.index))
+    sel = select_model(data, obs, structure, twist, rigid_end, val, holdout_k, seed)
+    chosen_fc = fitting.fit_candidate(obs, sel.chosen, data.rig.hsa_spacing_mm)
+    chosen = chosen_fc.fit
+    a = sel.chosen.rigid_end_mm
+    lengths = obs.lengths(a)
     fits: dict[str, fitting.FitResult] = {}
     for s in fitting.STRUCTURES:  # the comparison shows what can be fitted here
         try:
-            fits[s] = chosen if s == structure else fitting.fit_structure(
-                data.theta_deg, data.lengths_mm, s)
+            fits[s] = (chosen if s == chosen.structure and chosen.twist is None
+                       else fitting.fit_structure(data.theta_deg, lengths, s))
         except FitError:
             continue
     cv = None
     if cv_folds is not None:
-        cv = fitting.cross_validate(data.theta_deg, data.lengths_mm, data.position_mm,
+        cv = fitting.cross_validate(data.theta_deg, lengths, data.position_mm,
                                     data.rig.hsa_spacing_mm, cv_folds, seed, tuple(fits))
     if np.any(chosen.beta1_mm <= 0):
         raise FitError(f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
                        "HSA rest lengths (check the mocap offsets and body names)")
     if out is not None:
-        write_text(out, model_text(data, chosen, fits, cv, raw, min_valid), force=force,
-                   label=f"--out {out}")
+        write_text(out, model_text(data, chosen_fc, fits, cv, raw, min_valid, sel),
+                   force=force, label=f"--out {out}")
     if json_out:
+        m = chosen_fc.model
         obj: dict[str, Any] = {
-            "structure": structure,
+            "structure": chosen.structure,
             "beta0": chosen.beta0_mm_per_deg.tolist(),
             "beta1": chosen.beta1_mm.tolist(),
             "beta0_regression": chosen.beta0_regression.tolist(),
@@ -667,17 +962,30 @@ def fit_recordings(
             "residual_mm": chosen.residuals.pooled(),
             "residual_per_hsa_mm": chosen.residuals.per_hsa(),
             "condition_number": chosen.condition_number,
+            "coefficients": {k: {"value": v, "se": se}
+                             for k, (v, se) in chosen.coefficients.items()},
             "n_params": chosen.n_params,
             "n_states": chosen.n_states,
+            "rigid_end_mm": a,
+            "handedness": list(m.handedness),
+            "twist_terms": None if m.twist is None else {
+                "yaw_deg_per_deg": m.twist.yaw_deg_per_deg, "yaw0_deg": m.twist.yaw0_deg,
+                "tau_scale_deg": m.twist.tau_scale_deg,
+                "length_e_mm": list(m.twist.length_e_mm),
+                "length_c_mm": list(m.twist.length_c_mm)},
+            "range": {"theta_min_deg": m.theta_min_deg.tolist(),
+                      "theta_max_deg": m.theta_max_deg.tolist(),
+                      "tau_min_deg": m.tau_min_deg, "tau_max_deg": m.tau_max_deg},
+            **sel.as_dict(),
             "states": data.counts.as_dict(),
             "structures": {s: _fit_dict(f) for s, f in fits.items()},
             "inputs": data.inputs,
             "rig": data.rig_origin,
             "raw": raw,
             "out": str(out) if out else None,
-            "out_structure": structure if out else None,
+            "out_structure": chosen.structure if out else None,
             "coverage": coverage_line(data, names),
-            "outcome": outcome_line(structure, out, cv, names),
+            "outcome": outcome_line(chosen.structure, out, cv, names, _detail(sel)),
         }
         if cv is not None:
             obj["cv"] = cv.summary()
@@ -685,4 +993,4 @@ def fit_recordings(
         if data.counts.missing:
             err_console.print(escape(coverage_line(data, names) or ""), soft_wrap=True)
         return
-    render_report(data, chosen, fits, cv, out, names)
+    render_report(data, chosen_fc, fits, cv, out, names, sel)

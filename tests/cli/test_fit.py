@@ -221,7 +221,7 @@ def test_fit_paper_with_cv_writes_model_with_provenance(tmp_path, default_sweep)
 
     rec = default_sweep
     out = tmp_path / "model.toml"
-    r = run("fit", rec, "--cv", "4", "--out", out, "--json")
+    r = run("fit", rec, "--cv", "4", "--structure", "paper", "--out", out, "--json")
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
     want0, want1 = fitting.symmetrise(true_beta0(), BETA1)
@@ -230,7 +230,7 @@ def test_fit_paper_with_cv_writes_model_with_provenance(tmp_path, default_sweep)
     np.testing.assert_allclose(obj["beta1"], want1, atol=1e-4)
     cv = obj["cv"]
     assert cv["k"] == 4 and sum(cv["fold_sizes"]) == 81
-    assert set(cv["structures"]) == {"paper", "full", "circulant", "uncoupled"}
+    assert set(cv["structures"]) == {"symmetric", "paper", "full", "circulant", "uncoupled"}
     assert cv["structures"]["full"]["position_mean_mm"] < 1e-4
     assert cv["recommended"] == "full"  # the truth is coupled and not circulant
 
@@ -327,7 +327,7 @@ def test_recording_named_like_the_subcommand(tmp_path, monkeypatch, default_swee
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["n_states"] == 81
     r = run("fit", "recordings", "hsa-length", "--json")
-    assert r.exit_code == 0 and json.loads(r.stdout)["structure"] == "paper"
+    assert r.exit_code == 0 and json.loads(r.stdout)["structure"] == "symmetric"
     r = run("fit", "--json", str(tmp_path / "hsa-length"))  # options first, absolute path
     assert r.exit_code == 0 and json.loads(r.stdout)["n_states"] == 81
 
@@ -370,7 +370,7 @@ def test_too_few_states_refused(tmp_path):
 
 def test_servo_that_never_moves_refused(tmp_path):
     rec = write_sweep(tmp_path / "s.mcap", theta=GRID[GRID[:, 2] == 90.0])
-    _refused(tmp_path, rec, match="servo C never moves")
+    _refused(tmp_path, rec, "--structure", "full", match="servo C never moves")
 
 
 def test_all_states_lost_refused(tmp_path):
@@ -391,7 +391,10 @@ def test_not_a_sweep_recording_refused(tmp_path):
 
 
 @pytest.mark.parametrize(("args", "match"), [
-    (("--structure", "symmetric"), "--structure 'symmetric'"),
+    (("--structure", "chiral"), "--structure 'chiral'"),
+    (("--twist", "maybe"), "--twist 'maybe': expected one of auto, on, off"),
+    (("--rigid-end", "-3"), "--rigid-end '-3': expected a length in mm (0..50) or 'auto'"),
+    (("--rigid-end", "x"), "--rigid-end 'x'"),
     (("--cv", "1"), "--cv 1"),
     (("--cv", "300"), "more folds than"),
     (("--min-valid", "1.5"), "--min-valid 1.5"),
@@ -535,7 +538,7 @@ def test_cv_last_line_names_the_structure_written_and_the_recommendation(tmp_pat
                                                                          default_sweep):
     out = tmp_path / "model.toml"
     # the truth is coupled and not circulant: the CV recommends full, --structure is paper
-    r = run("fit", default_sweep, "--cv", "3", "--out", out)
+    r = run("fit", default_sweep, "--cv", "3", "--structure", "paper", "--out", out)
     assert r.exit_code == 0, r.output
     assert "recommended: full" in r.stdout
     last = _last_line(r.stdout)
