@@ -1,13 +1,18 @@
 """`hsa demo`: the whole experiment on the simulated rig, start to finish.
 
-calibrate -> sweep -> fit -> play the composite trajectory at a few speeds -> evaluate, each
-step being the real command run in-process on ``--rig sim`` (printed as a command line the
-user can rerun by hand), leaving the rig, recordings and model in one folder. A step whose
-command is not built is skipped with a line saying so, never faked.
+calibrate -> sweep -> fit the default model (symmetric structure, twist when the sweep
+shows it) and the paper's structure -> play the composite trajectory at a few speeds, and
+the twisting one (``twist``, when it exists) -> evaluate both fitted models on those
+held-out plays, each step being the real command run in-process on ``--rig sim`` (printed
+as a command line the user can rerun by hand), leaving the rig, recordings and models in
+one folder. It ends with one table comparing the default with the paper structure (and the
+uncoupled baseline) on each set of plays. A step whose command is not built is skipped with
+a line saying so, never faked.
 
 Output policy (hsa_cli/files.py): ``--out DIR`` is created if needed (its parent must
 exist); a folder that already holds files is refused unless ``--force``, which lets every
-step replace the demo's own files there (rig.toml, sweep.mcap, model.toml, plays/).
+step replace the demo's own files there (rig.toml, sweep.mcap, model.toml,
+model_paper.toml, plays/, twist/).
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from rich import box
 from rich.rule import Rule
+from rich.table import Table
 
 from hsa_cli.cli.common import ForceOpt, QuietOpt, console, err_console
 from hsa_cli.errors import HsaError, InputError
@@ -87,6 +94,69 @@ def _run_step(root: Any, title: str, args: list[str], quiet: bool = False
 
 STOPPED_BY_CTRL_C = 130  # 128 + SIGINT, as every command exits on Ctrl-C
 
+TWIST_TRAJECTORY = "twist"  # configs/trajectories/twist.toml: the diagonal pairs opposed
+# The roles of the final comparison: evaluate's role -> what the demo calls it.
+COMPARED = (("model", "default"), ("compare_1", "paper"), ("baseline", "uncoupled"))
+
+
+def trajectory_available(name: str) -> bool:
+    """Whether ``hsa play NAME`` finds the trajectory (./configs/trajectories or built in)."""
+    from hsa_cli.errors import ConfigError
+    from hsa_cli.trajectory import load_trajectory
+
+    try:
+        load_trajectory(name)
+    except ConfigError:
+        return False
+    return True
+
+
+def comparison_rows(sets: list[tuple[str, Any]]) -> list[dict[str, Any]]:
+    """One row per set of held-out plays (label, evaluate's Evaluation): samples and, per
+    compared model, its name, mean position error (mm) and yaw error rmse (deg)."""
+    rows = []
+    for label, result in sets:
+        reports = result.reports()
+        row: dict[str, Any] = {"plays": label, "n_samples": len(result.samples)}
+        for role, short in COMPARED:
+            if role in reports:
+                row[short] = {"name": result.name_of(role),
+                              "position_error_mm": reports[role].position_error_mm.mean,
+                              "yaw_error_rmse_deg": reports[role].yaw_error_deg.rmse}
+        if "default" in row and "paper" in row and row["paper"]["position_error_mm"] > 0:
+            row["default_over_paper"] = (row["default"]["position_error_mm"]
+                                         / row["paper"]["position_error_mm"])
+        rows.append(row)
+    return rows
+
+
+def comparison_table(rows: list[dict[str, Any]]) -> Table:
+    """The demo's last word: default vs paper structure (vs uncoupled) per set of plays."""
+    first = rows[0]
+    names = ", ".join(f"{short} = {first[short]['name']}" for _, short in COMPARED
+                      if short in first)
+    t = Table(title=f"Held-out plays: default vs paper structure ({names})",
+              title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    t.add_column("plays")
+    t.add_column("samples", justify="right")
+    for _, short in COMPARED:
+        t.add_column(f"{short}\nposition mm", justify="right")
+    t.add_column("default /\npaper", justify="right")
+    for _, short in COMPARED[:2]:
+        t.add_column(f"{short}\nyaw rmse deg", justify="right")
+
+    def cell(row: dict[str, Any], short: str, key: str) -> str:
+        v = row.get(short, {}).get(key)
+        return "-" if v is None or v != v else f"{v:.2f}"
+
+    for row in rows:
+        ratio = row.get("default_over_paper")
+        t.add_row(row["plays"], str(row["n_samples"]),
+                  *[cell(row, short, "position_error_mm") for _, short in COMPARED],
+                  "-" if ratio is None else f"{ratio:.2f}",
+                  *[cell(row, short, "yaw_error_rmse_deg") for _, short in COMPARED[:2]])
+    return t
+
 
 def _show_held(held: io.StringIO, args: list[str]) -> None:
     """A failed quiet step: what it printed goes to stderr, so nothing is lost."""
@@ -137,30 +207,54 @@ def register(app: typer.Typer) -> None:
                    force=force, label=f"--out {folder}")
         sweep_path = folder / "sweep.mcap"
         model_path = folder / "model.toml"
+        paper_path = folder / "model_paper.toml"
         plays = folder / "plays"
+        twists = folder / "twist"
+        twist = trajectory_available(TWIST_TRAJECTORY)
+        try:  # the twisting play runs once, at the fastest speed (play checks the list)
+            twist_speed = f"{max(float(x) for x in speeds.split(',') if x.strip()):g}"
+        except ValueError:
+            twist_speed = speeds
         t0 = time.perf_counter()
         skipped: list[str] = []
+        cfg = ["--config", str(rig_path)]
         steps = [
-            ("1/5 calibrate the servos against the twin's true shaft angles",
-             ["calibrate", "--port", "sim", "--reference", "sim", "--config", str(rig_path),
-              "--out", str(rig_path)]),
-            ("2/5 sweep the servo grid and log the poses",
-             ["sweep", "--rig", "sim", "--config", str(rig_path), "--step", f"{step_deg:g}",
-              "--log-frames", "window", "--out", str(sweep_path)]),
-            ("3/5 fit the coupling (paper structure, 5-fold cross-validation)",
-             ["fit", "recordings", str(sweep_path), "--config", str(rig_path), "--cv", "5",
-              "--out", str(model_path)]),
-            ("4/5 play the composite trajectory at each speed",
-             ["play", "composite", "--rig", "sim", "--config", str(rig_path), "--speeds",
-              speeds, "--out", str(plays)]),
-            ("5/5 evaluate: fitted model against the uncoupled baseline, by speed",
-             ["evaluate", str(plays), "--model", str(model_path), "--config", str(rig_path),
-              "--by", "speed"]),
+            ("calibrate the servos against the twin's true shaft angles",
+             ["calibrate", "--port", "sim", "--reference", "sim", *cfg, "--out", str(rig_path)]),
+            ("sweep the servo grid and log the poses",
+             ["sweep", "--rig", "sim", *cfg, "--step", f"{step_deg:g}", "--log-frames",
+              "window", "--out", str(sweep_path)]),
+            ("fit the default model (symmetric structure, twist when the sweep shows it; "
+             "5-fold cross-validation as a report)",
+             ["fit", "recordings", str(sweep_path), *cfg, "--cv", "5", "--out",
+              str(model_path)]),
+            ("fit the paper's model for comparison (paper structure, no twist, no rigid ends)",
+             ["fit", "recordings", str(sweep_path), *cfg, "--structure", "paper", "--twist",
+              "off", "--rigid-end", "0", "--out", str(paper_path)]),
+            ("play the composite trajectory at each speed (held out: not used by the fits)",
+             ["play", "composite", "--rig", "sim", *cfg, "--speeds", speeds, "--out",
+              str(plays)]),
         ]
+        if twist:
+            steps.append((f"play the twisting trajectory at {twist_speed} rpm (the diagonal "
+                          "pairs in opposite senses)",
+                          ["play", TWIST_TRAJECTORY, "--rig", "sim", *cfg, "--speeds",
+                           twist_speed, "--out", str(twists)]))
+        evaluations = [("composite", plays)] + ([("twist", twists)] if twist else [])
+        for label, where in evaluations:
+            steps.append((f"evaluate on the {label} plays: default and paper models against "
+                          "the uncoupled baseline, by speed",
+                          ["evaluate", str(where), "--model", str(model_path), "--compare",
+                           str(paper_path), *cfg, "--by", "speed"]))
+        steps = [(f"{i + 1}/{len(steps)} {title}", args) for i, (title, args) in
+                 enumerate(steps)]
         timings: list[tuple[str, float]] = []
         for title, args in steps:
-            if args[0] == "evaluate" and not model_path.exists():
-                args = [a for a in args if a not in ("--model", str(model_path))]
+            if args[0] == "evaluate":
+                if not model_path.exists():
+                    args = [a for a in args if a not in ("--model", str(model_path))]
+                if not paper_path.exists():
+                    args = [a for a in args if a not in ("--compare", str(paper_path))]
             if args[0] in root.commands:
                 # calibrate rewrites the copy the demo has just written; the other steps
                 # replace files only when the demo was told to (--force).
@@ -175,8 +269,22 @@ def register(app: typer.Typer) -> None:
                 skipped.append(args[0])
             else:
                 timings.append((args[0], time.perf_counter() - t_step))
+        if not twist:
+            (err_console if quiet else console).print(
+                f"[yellow]no '{TWIST_TRAJECTORY}' trajectory (configs/trajectories/"
+                f"{TWIST_TRAJECTORY}.toml): compared on the composite plays only[/yellow]")
+        rows = []
+        if model_path.exists() and paper_path.exists() and "evaluate" in root.commands:
+            from hsa_cli.cli.evaluate import run_evaluation
+
+            sets = [(label, run_evaluation([where], model_path, "uncoupled", rig_path,
+                                           2.0, 0.0, compare=[paper_path])[0])
+                    for label, where in evaluations if where.is_dir()]
+            rows = comparison_rows(sets) if sets else []
         if not quiet:
             console.print(Rule("done"))
+        if rows:
+            console.print(comparison_table(rows))
         console.print("step times: " + ", ".join(f"{n} {dt:.1f} s" for n, dt in timings))
         console.print(f"demo finished in {time.perf_counter() - t0:.1f} s; files in {folder}")
         if skipped:

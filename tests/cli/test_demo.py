@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from hsa_cli.cli import demo
 from hsa_cli.cli.app import app
+from hsa_cli.cli.evaluate import run_evaluation
 from hsa_cli.model import load_model, load_rig
 from hsa_cli.recording import read_recording
 
@@ -15,11 +17,34 @@ runner = CliRunner()
 
 def test_demo_runs_every_step_and_leaves_its_files(tmp_path):
     out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "--out", str(out), "--step", "90", "--speeds", "30"])
+    r = runner.invoke(app, ["demo", "--out", str(out), "--step", "90", "--speeds", "30"],
+                      env={"COLUMNS": "200"})
     assert r.exit_code == 0, r.output
     for step in ("calibrate", "sweep", "fit", "play", "evaluate"):
         assert f"$ hsa {step}" in r.stdout
     assert "skipped" not in r.stdout
+    # the default and the paper structure, each fitted into its own file
+    assert "--structure paper" in r.stdout and "$ hsa play twist" in r.stdout
+    paper = load_model(out / "model_paper.toml")
+    default = load_model(out / "model.toml")
+    assert paper.structure == "paper" and not paper.has_twist
+    assert default.structure == "symmetric"
+    assert (out / "twist" / "twist_30rpm.mcap").is_file()
+    # both evaluated on the held-out plays, the files named in the tables
+    assert r.stdout.count("--compare") == 2 and "compare_1: model_paper.toml" in r.stdout
+    # ... ending with one comparison table whose numbers are evaluate's
+    tail = r.stdout[r.stdout.index("Held-out plays: default vs paper structure"):]
+    rows = demo.comparison_rows([
+        (label, run_evaluation([out / folder], out / "model.toml", "uncoupled",
+                               out / "rig.toml", 2.0, 0.0, compare=[out / "model_paper.toml"])[0])
+        for label, folder in (("composite", "plays"), ("twist", "twist"))])
+    for row in rows:
+        line = next(ln for ln in tail.splitlines() if ln.strip().startswith(row["plays"]))
+        assert f"{row['default']['position_error_mm']:.2f}" in line
+        assert f"{row['paper']['position_error_mm']:.2f}" in line
+        assert f"{row['default_over_paper']:.2f}" in line
+        assert row["default_over_paper"] == pytest.approx(
+            row["default"]["position_error_mm"] / row["paper"]["position_error_mm"])
     # the calibration rewrote the demo's own rig copy, away from the nominal defaults
     rig = load_rig(out / "rig.toml")
     nominal = load_rig()
@@ -73,13 +98,20 @@ def test_demo_out_parent_must_exist(tmp_path):
     assert not (tmp_path / "no").exists()
 
 
-def test_demo_quiet_prints_only_the_summary_and_force_redoes_a_folder(tmp_path):
+def test_demo_quiet_prints_only_the_summary_and_force_redoes_a_folder(tmp_path, monkeypatch):
+    # without the twisting trajectory the demo compares on the composite plays only
+    monkeypatch.setattr(demo, "trajectory_available", lambda name: False)
     out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"])
+    r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"],
+                      env={"COLUMNS": "200"})
     assert r.exit_code == 0, r.output
-    assert "$ hsa" not in r.stdout and "baseline" not in r.stdout  # no step output
+    assert "$ hsa" not in r.stdout and "estimated - observed" not in r.stdout  # no step output
+    assert "no 'twist' trajectory" in r.stderr and not (out / "twist").exists()
+    summary = r.stdout[r.stdout.index("Held-out plays"):].splitlines()
+    rows = [ln.split()[0] for ln in summary if ln.split()[:1] in (["composite"], ["twist"])]
+    assert rows == ["composite"]
     lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
-    assert len(lines) <= 3 and "demo finished" in r.stdout and str(out) in r.stdout
+    assert len(lines) <= 10 and "demo finished" in r.stdout and str(out) in r.stdout
     first = (out / "model.toml").read_text()
     # again into the same folder: refused without --force, redone with it
     r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"])
