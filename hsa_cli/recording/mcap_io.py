@@ -639,12 +639,15 @@ class RecordingWriter:
 
     def write_json(self, topic: str, schema_name: str, time_s: float, message: dict[str, Any]
                    ) -> None:
-        """Any other JSON message (schema ``schema_name`` must be one shipped in schemas/)."""
+        """Any other JSON message (schema ``schema_name`` must be one shipped in schemas/).
+        Not checked against the schema: tests use it to write malformed files on purpose;
+        everything hsa itself writes goes through the typed writes above."""
         schema_text(schema_name)  # fails loudly for an unknown schema
+        message = jsonable(message)
         with self._lock:
             self._check_open()
             self._add(topic, schema_name, _time_ns(time_s),
-                      json.dumps(jsonable(message), separators=(",", ":"), allow_nan=False))
+                      json.dumps(message, separators=(",", ":"), allow_nan=False))
             self._after_group()
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:

@@ -168,13 +168,20 @@ def _nullable_examples(name: str) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------
-# The committed samples (recordings/). They were written before the schema fix: a sample
-# made by the old writer fails here until the lead regenerates recordings/ with
-# `bash recordings/make_samples.sh` (composite_5rpm.mcap has two servo-off messages).
+# The committed samples (recordings/). COMMITTED-SAMPLE CHECKS: samples made by the writer
+# before the schema fix and the data-section CRC fail these until recordings/ is
+# regenerated with `bash recordings/make_samples.sh` (composite_5rpm.mcap has two servo-off
+# messages; no sample has a data-section CRC). Freshly written recordings are checked by
+# the tests above, so the writer itself is covered either way.
 
 @pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
 def test_committed_sample_validates_against_its_embedded_schemas(path):
     assert invalid_messages(path) == {}
+
+
+@pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
+def test_committed_sample_has_a_data_section_crc(path):
+    assert read_recording(path).data_crc == "ok"
 
 
 def test_there_are_committed_samples():
