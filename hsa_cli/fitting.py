@@ -544,14 +544,17 @@ class YawFit:
 def fit_yaw_law(tau_deg: np.ndarray, yaw_deg: np.ndarray) -> YawFit:
     """Least squares of the observed yaw (N,) deg on the twist sum tau (N,) deg.
 
-    The yaw is unwrapped about its median first (yaw beyond +-180 deg is not a platform)."""
+    The yaw is unwrapped first along increasing tau (a yaw law through +-180 deg stays one
+    line), then shifted by whole turns so that its mean lies in (-180, 180]."""
     tau = np.asarray(tau_deg, float).reshape(-1)
     yaw = np.asarray(yaw_deg, float).reshape(-1)
     if tau.shape != yaw.shape or tau.size < 3:
         raise FitError(f"yaw law: {tau.size} tau and {yaw.size} yaw values, expected the same "
                        "number, at least 3")
-    med = float(np.median(yaw))
-    yaw = med + (yaw - med + 180.0) % 360.0 - 180.0
+    order = np.argsort(tau, kind="stable")
+    unwrapped = np.empty_like(yaw)
+    unwrapped[order] = np.degrees(np.unwrap(np.radians(yaw[order])))
+    yaw = unwrapped - 360.0 * np.round(np.mean(unwrapped) / 360.0)
     x = np.column_stack([tau, np.ones_like(tau)])
     coef, se = _ols(x, yaw)
     est = x @ coef
