@@ -102,6 +102,20 @@ def test_import_refuses_an_existing_file_without_force(tmp_path):
     assert len(read_recording(out).pose("platform")) == 197
 
 
+def test_recover_refuses_an_existing_file_without_force(tmp_path):
+    p = make_recording(tmp_path / "r.mcap")
+    out = tmp_path / "o.mcap"
+    out.write_bytes(b"keep me")
+    res = runner.invoke(app, ["recover", str(p), "-o", str(out)])
+    assert res.exit_code == 2 and "o.mcap exists (use --force to replace it)" in res.stderr
+    assert out.read_bytes() == b"keep me" and len(res.stderr.strip().splitlines()) == 1
+    res = runner.invoke(app, ["recover", str(p), "-o", str(out), "--force"])
+    assert res.exit_code == 0, res.output
+    assert read_recording(out).recovered is None
+    res = runner.invoke(app, ["recover", str(p), "-o", str(p), "--force"])
+    assert res.exit_code == 2 and "same file as the input" in res.stderr
+
+
 def test_missing_output_folder(tmp_path):
     p, csv_path = _csv_of(tmp_path)
     for args in (["export", "csv", str(p)], ["import", "csv", str(csv_path)]):
@@ -117,7 +131,8 @@ def test_planted_temp_symlink_is_not_followed(tmp_path):
     p, csv_path = _csv_of(tmp_path)
     victim = tmp_path / "victim.txt"
     for args, out in ((["export", "csv", str(p)], tmp_path / "new.csv"),
-                      (["import", "csv", str(csv_path)], tmp_path / "new.mcap")):
+                      (["import", "csv", str(csv_path)], tmp_path / "new.mcap"),
+                      (["recover", str(p)], tmp_path / "fixed.mcap")):
         victim.write_text("do not touch")
         planted = out.with_name(out.name + ".tmp")
         planted.symlink_to(victim)
@@ -172,3 +187,44 @@ def test_import_disk_full_is_exit_1_and_leaves_nothing(tmp_path, monkeypatch):
     assert "cannot start the recording (No space left on device)" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
     assert sorted(q.name for q in tmp_path.iterdir()) == ["r.csv", "r.mcap"]
+
+
+def test_sigterm_during_import_leaves_nothing(tmp_path):
+    """A real SIGTERM while `hsa import csv` writes: exit 128+15 with one line, and neither
+    the output nor a temp file is left (the import is whole or nothing)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.conftest import REPO
+
+    n = 20_000
+    row = ",0,0,0,0,0,0,0,0,0,0,1,0,0,120,0,0,0,1\n"
+    csv_path = tmp_path / "big.csv"
+    csv_path.write_text(",".join(HEADER) + "\n"
+                        + "".join(f"{1e9 + i * 0.01:.2f}" + row for i in range(n)))
+    out = tmp_path / "o.mcap"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
+    code = "import sys; from hsa_cli.cli.app import main; sys.argv = ['hsa', *sys.argv[1:]]; main()"
+    child = subprocess.Popen([sys.executable, "-c", code, "import", "csv", str(csv_path), "-o",
+                              str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and child.poll() is None:
+            if any(q.name.startswith(".o.mcap.") for q in tmp_path.iterdir()):
+                break  # writing has begun
+            time.sleep(0.005)
+        assert child.poll() is None, "the import ended before it could be stopped"
+        time.sleep(0.05)
+        child.send_signal(signal.SIGTERM)
+        _stdout, stderr = child.communicate(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 128 + signal.SIGTERM, stderr
+    assert "SIGTERM" in stderr and "Traceback" not in stderr
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["big.csv"]
