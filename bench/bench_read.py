@@ -40,7 +40,7 @@ def write(path: Path, frames: int) -> None:
     noise = rng.normal(0, 1e-4, (frames, 2, 3))
     tmp = path.with_name(path.name + ".tmp")
     with RecordingWriter(tmp, clock=clock, command="bench_read", metadata={
-            "bench_frames": str(frames)}, background_flush=False) as w:
+            "bench_frames": str(frames)}, background_flush=False, force=True) as w:
         for i in range(frames):
             clock.sleep(0.001)
             a = 1e-4 * i
@@ -96,6 +96,7 @@ def main() -> None:
     t = time.perf_counter()
     mine = ours(path)
     t_ours = time.perf_counter() - t
+    crc = read_recording(path).data_crc  # checked while reading; "absent" in older files
     t = time.perf_counter()
     full = ours(path, full=True)
     t_full = time.perf_counter() - t
@@ -104,7 +105,7 @@ def main() -> None:
     t_base = time.perf_counter() - t
     for k in base:
         assert np.allclose(base[k], mine[k]) and np.allclose(base[k], full[k]), k
-    print(f"pose messages:        {n:,}")
+    print(f"pose messages:        {n:,}  (data-section CRC: {crc})")
     print(f"iter_messages + json: {t_base:8.2f} s  ({n / t_base:,.0f} msg/s)")
     print(f"hsa positions():      {t_ours:8.2f} s  ({n / t_ours:,.0f} msg/s)")
     print(f"hsa pose() + tracking:{t_full:8.2f} s  ({n / t_full:,.0f} pose msg/s)")
