@@ -15,7 +15,7 @@ servos are still. A channel that is off (target 0) jumps straight to its first n
 as the real Maestro does (it cannot know where the servo is).
 
 Fault injection for tests (docs/maestro.md, "Fault injection"): the fault classes of
-``FAULT_KINDS`` - a garbled received byte, one flipped bit in a reply, a dropped reply, a
+``FAULT_KINDS`` - a garbled or a lost received byte, one flipped bit in a reply, a dropped reply, a
 reply cut short (the host's read times out), a late reply, and the device vanishing - are
 queued one by one with ``inject(kind, n)`` or drawn at seeded random rates with
 ``set_fault_rates({kind: p}, seed=S)``; every fault that happened is in ``fault_log``.
@@ -80,8 +80,9 @@ _DATA_LEN = {
 TICK_S = 0.010
 
 # The fault classes of inject() / set_fault_rates() (docs/maestro.md, "Fault injection").
-# "garbled_byte" is drawn per byte received, every other kind per reply sent.
-FAULT_KINDS = ("garbled_byte", "bit_flip", "drop_reply", "timeout", "delay_reply", "vanish")
+# "garbled_byte" and "drop_byte" are drawn per byte received, every other kind per reply.
+FAULT_KINDS = ("garbled_byte", "drop_byte", "bit_flip", "drop_reply", "timeout",
+               "delay_reply", "vanish")
 
 
 class PulseTarget(NamedTuple):
@@ -202,6 +203,8 @@ class MaestroEmulator:
         * ``garbled_byte``: the next received byte is XORed with ``mask`` (default: a
           random nonzero byte) before the parser sees it (protocol or CRC error, or - with
           CRC off - possibly a wrong but valid command);
+        * ``drop_byte``: the next received byte is lost before the parser (the packet it
+          belonged to is cut short: a protocol error when the next command byte comes);
         * ``bit_flip``: one bit of the next reply is flipped (``bit`` = index from the
           first byte's LSB, default random);
         * ``drop_reply``: the next reply is lost on the wire;
@@ -220,7 +223,7 @@ class MaestroEmulator:
 
     def set_fault_rates(self, rates: Mapping[str, float], seed: int = 0) -> None:
         """Random faults: each kind happens with probability ``rates[kind]`` per chance
-        (per received byte for ``garbled_byte``, per reply otherwise), drawn from
+        (per received byte for ``garbled_byte`` and ``drop_byte``, per reply otherwise), drawn from
         ``random.Random(seed)`` so a run repeats exactly. An empty mapping stops them."""
         for kind, p in rates.items():
             if kind not in FAULT_KINDS:
@@ -321,6 +324,9 @@ class MaestroEmulator:
                 if self._garble_input:
                     self._garble_input -= 1
                     b ^= self._garble_mask
+                if self._take_fault("drop_byte") is not None:
+                    self._log_fault("drop_byte", f"lost received byte 0x{b:02X}")
+                    continue
                 if (f := self._take_fault("garbled_byte")) is not None:
                     mask = f["mask"] if f["mask"] else self._rng.randrange(1, 256)
                     self._log_fault("garbled_byte", f"received 0x{b:02X} as 0x{b ^ mask:02X}")

@@ -134,16 +134,17 @@ def attempts_until_done(servos, theta, fault=None, max_attempts=5):
     raise AssertionError("never done")
 
 
-def test_one_bad_byte_costs_one_retry_not_two(servos):
+@pytest.mark.parametrize("kind", ["garbled_byte", "drop_byte"])
+def test_one_bad_byte_costs_one_retry_not_two(servos, kind):
     """Before: the garbled Get Position timed out (attempt 1), and the protocol-error bit
     it had latched failed attempt 2 as well. Now the recovery reads (and so clears) the bit
     and reports it once: the servos did go home, so the state is redone once."""
     servos.move([0, 0, 0, 0])
     attempts, state = attempts_until_done(
-        servos, [90, 90, 90, 90], lambda emu: emu.inject("garbled_byte", mask=0x01))
+        servos, [90, 90, 90, 90], lambda emu: emu.inject(kind, mask=0x01))
     assert attempts == 2
     assert state == pytest.approx([90] * 4, abs=1e-6)
-    assert servos.emulator.fault_counts["garbled_byte"] == 1
+    assert servos.emulator.fault_counts[kind] == 1
     assert servos.maestro.stats.recovered_error_bits & m.ERR_SERIAL_PROTOCOL
 
 
@@ -328,7 +329,8 @@ def test_seeded_fault_campaign_keeps_every_pulse_in_the_window(rig, seed):
     r = dataclasses.replace(rig, maestro_crc=True)  # garbled bytes to the Maestro: CRC
     s = open_servos("sim", r, FastClock())
     emu = s.emulator
-    emu.set_fault_rates({"garbled_byte": 0.0002, "bit_flip": 0.002, "drop_reply": 0.002,
+    emu.set_fault_rates({"garbled_byte": 0.0002, "drop_byte": 0.0001, "bit_flip": 0.002,
+                         "drop_reply": 0.002,
                          "timeout": 0.001, "delay_reply": 0.001}, seed=seed)
     rng = np.random.default_rng(seed)
     done = faults = 0

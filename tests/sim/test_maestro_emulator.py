@@ -302,12 +302,16 @@ def test_each_fault_kind_once(clock):
     emu.inject("garbled_byte", mask=0x01)
     assert emu.process(get) == b""  # 0x91: unknown command, then a stray data byte
     assert errors(emu) == m.ERR_SERIAL_PROTOCOL
+    emu.inject("drop_byte")
+    assert emu.process(get) == b""  # 0x90 lost: the channel byte is a stray data byte
+    assert errors(emu) == m.ERR_SERIAL_PROTOCOL
     emu.inject("vanish")
     assert emu.process(get) == b""
     with pytest.raises(serial.SerialException):
         emu.process(get)
     assert [f.kind for f in emu.fault_log] == ["bit_flip", "drop_reply", "timeout",
-                                               "delay_reply", "garbled_byte", "vanish"]
+                                               "delay_reply", "garbled_byte", "drop_byte",
+                                               "vanish"]
     assert "70 17 -> 70 15" in emu.fault_log[0].detail
 
 
