@@ -179,7 +179,9 @@ def describe_model(result: ev.Evaluation, role: str) -> str:
     """The model's file name with its source, structure and twist, for the table title."""
     info = result.info.get(role, {})
     name = result.name_of(role)
-    bits = [b for b in (info.get("structure"), "twist" if info.get("twist") else None,
+    structure = info.get("structure")
+    bits = [b for b in (structure if structure != name else None,
+                        "twist" if info.get("twist") else None,
                         f"rigid ends {info['rigid_end_mm']:g} mm"
                         if info.get("rigid_end_mm") else None) if b]
     src = info.get("source", "")
