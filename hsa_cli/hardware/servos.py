@@ -419,6 +419,9 @@ class ServoArray:
         deadline = self.clock.now() + float(timeout_s)
         while self.maestro.get_moving_state():
             if self.clock.now() >= deadline:
+                # A command lost to an error (a garbled Set Speed, say) is the likelier
+                # cause: name the error bits first.
+                self.check_errors()
                 raise HardwareError(f"servos still moving after {timeout_s:g} s "
                                     f"(Maestro on {self.maestro.url!r})")
             self.clock.sleep(tick_s)
@@ -517,6 +520,10 @@ class ServoArray:
         """Read the error register; MaestroError naming the bits if any is set."""
         errors = self.maestro.get_errors()
         if errors.bits:
+            # A command the Maestro dropped (bad byte, bad CRC) may have been a Set Speed or
+            # Set Acceleration: send them again with the next move.
+            self._sent_speed = [None] * len(self.names)
+            self._accel_cleared = False
             hint = ""
             if errors.bits & ERR_SERIAL_PROTOCOL and self.maestro.crc:
                 hint = (" (a protocol error on every command means the Maestro's Enable CRC "

@@ -200,6 +200,20 @@ def test_a_crc_mismatch_is_named(rig, host_crc, maestro_crc, needle):
         s.move([10, 10, 10, 10])
 
 
+def test_a_lost_set_speed_is_sent_again_after_the_error(servos):
+    """A Set Speed packet lost to a bad byte: the error is named (not "still moving"), and
+    the next move sends the speed again instead of trusting the array's cache."""
+    emu = servos.emulator
+    servos.move([0, 0, 0, 0])
+    rpm = 25.0 / 0.64 / 6.0 * 4  # 4 speed units
+    emu.inject("drop_byte")  # the first byte of the first Set Speed never arrives
+    with pytest.raises(MaestroError, match="serial protocol error"):
+        servos.move([90, 90, 90, 90], speed_rpm=rpm, wait=True)
+    servos.move([90, 90, 90, 90], speed_rpm=rpm, wait=True)
+    assert [emu.speed_units(ch) for ch in range(4)] == [4, 4, 4, 4]
+    assert servos.pulses_us() == pytest.approx(servos.pulses_for([90] * 4))
+
+
 # -- 4. a single timeout in a long run is retried; the final error says what had worked ------
 
 
