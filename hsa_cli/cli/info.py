@@ -16,6 +16,7 @@ from typing import Annotated, Any
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from hsa_cli.cli.common import JsonOpt, console, print_json
@@ -105,7 +106,7 @@ def _f(v: float, fmt: str) -> str:
 def _render(info: dict[str, Any]) -> None:
     from datetime import UTC, datetime
 
-    head = f"[bold]{info['file']}[/] ({info['size_bytes']:,} bytes, format " \
+    head = f"[bold]{escape(info['file'])}[/] ({info['size_bytes']:,} bytes, format " \
            f"{info['recording_format'] or 'not hsa'})"
     console.print(head)
     if info["finished"]:
@@ -131,21 +132,22 @@ def _render(info: dict[str, Any]) -> None:
         t.add_column(c, justify="right", no_wrap=True)
     for x in info["topics"]:
         gaps = str(x["gaps"]) + (f" ({x['gap_s']:.2f} s)" if x["gaps"] else "")
-        schema = x["schema"] + (f" [{x['encoding'] or 'no encoding'}]" if x["foreign"] else "")
-        t.add_row(x["topic"], schema, str(x["count"]), _f(x["rate_hz"], ".1f"),
+        schema = x["schema"] + (f" ({x['encoding'] or 'no encoding'}: foreign)"
+                                if x["foreign"] else "")
+        t.add_row(escape(x["topic"]), escape(schema), str(x["count"]), _f(x["rate_hz"], ".1f"),
                   _f(x["max_dt_s"], ".4f"), gaps)
     console.print(t)
     foreign = [x for x in info["topics"] if x["foreign"]]
     if foreign:
         console.print("foreign topics (not JSON; listed, not decoded): " + ", ".join(
-            f"{x['topic']} ({x['encoding'] or 'no encoding'})" for x in foreign))
+            escape(f"{x['topic']} ({x['encoding'] or 'no encoding'})") for x in foreign))
     if info["bodies"]:
         b = Table(title="rigid bodies")
         for c in ("body", "samples", "frames missing", "dropouts", "untracked", "tracked %",
                   "mean err mm"):
             b.add_column(c, justify="left" if c == "body" else "right")
         for x in info["bodies"]:
-            b.add_row(x["body"], str(x["samples"]), str(x["frames_missing"]),
+            b.add_row(escape(x["body"]), str(x["samples"]), str(x["frames_missing"]),
                       str(x["dropouts"]), str(x["untracked"]),
                       _f(100 * x["tracked_fraction"], ".1f"), _f(x["mean_error_mm"], ".3f"))
         console.print(b)
@@ -155,11 +157,11 @@ def _render(info: dict[str, Any]) -> None:
                       f"{s['settled']} settled, {s['retried']} retried, {s['bad']} bad, "
                       f"{s['timeout']} timeout")
     for name, data in info["metadata"].items():
-        m = Table(title=f"metadata '{name}'", show_header=False)
+        m = Table(title=escape(f"metadata '{name}'"), show_header=False)
         m.add_column("key")
         m.add_column("value", overflow="fold")
         for k, v in data.items():
-            m.add_row(k, v)
+            m.add_row(escape(k), escape(v))
         console.print(m)
     if info["attachments"]:
         console.print("attachments: " + ", ".join(f"{k} ({v} bytes)"

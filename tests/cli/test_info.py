@@ -85,3 +85,16 @@ def test_info_bad_files(tmp_path):
         assert res.exit_code == 2
         assert match in res.stderr and "Traceback" not in res.output
         assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_info_shows_names_with_brackets_literally(tmp_path):
+    """Topic, body and metadata text is shown as it is: rich markup in it ('[/]' in a
+    command line, a body named '[red]x') used to be interpreted (or crash the render)."""
+    p = tmp_path / "m.mcap"
+    with RecordingWriter(p, clock=FastClock(), command="hsa log --note '[/] [bold]x'",
+                         background_flush=False) as w:
+        w.write_mocap_frame(MocapFrame(1, 0.0, 1e9, {
+            "[red]tool": BodyPose("[red]tool", 3, (0, 0, 0), (0, 0, 0, 1))}))
+    res = runner.invoke(app, ["info", str(p)], env={"COLUMNS": "200"})
+    assert res.exit_code == 0, res.output
+    assert "[red]tool" in res.stdout and "'[/] [bold]x'" in res.stdout
