@@ -4,6 +4,7 @@ The public API is the contract in docs/architecture.md ("Recording API"); the fi
 is docs/recording-format.md.
 """
 
+from hsa_cli.recording.errors import RecordingWriteError
 from hsa_cli.recording.mcap_io import (
     RECORDING_FORMAT,
     PoseArrays,
@@ -23,6 +24,7 @@ __all__ = [
     "RECORDING_FORMAT",
     "PoseArrays",
     "Recording",
+    "RecordingWriteError",
     "RecordingWriter",
     "RecoveryInfo",
     "ServoArrays",
