@@ -376,7 +376,11 @@ def calibrate(
         if reference == "sim":
             servos, ref, handle, clock = sim_reference(rig, port)
             with handle:
-                points = reference_points(servos, rig, names, wanted, ref, clock)
+                try:
+                    points = reference_points(servos, rig, names, wanted, ref, clock)
+                except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP between two jogs too
+                    servos.stop_on_interrupt()
+                    raise
                 servos.check_errors()
         else:
             if KEY_READER is None and not sys.stdin.isatty():
