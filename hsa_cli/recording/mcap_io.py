@@ -197,7 +197,10 @@ class _Sink:
         start, done, size = self._pos, 0, len(view)
         try:
             while done < size:
-                done += self.write_fn(self._fd, view[done:])
+                n = self.write_fn(self._fd, view[done:])
+                if n <= 0:  # a file system that takes nothing and says no error
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                done += n
         except OSError as exc:
             self._fail(start, exc)
             raise self.error() from None

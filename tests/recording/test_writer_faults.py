@@ -235,3 +235,14 @@ def test_file_size_limit_at_start_leaves_no_file(tmp_path, repo_cwd):
     r = _child(str(p), "40")
     assert "RecordingWriteError 1" in r.stdout and "cannot start the recording" in r.stdout
     assert not p.exists()
+
+
+def test_a_write_that_takes_nothing_is_a_full_disk(tmp_path):
+    p = tmp_path / "r.mcap"
+    w = RecordingWriter(p, background_flush=False)
+    w.write_mocap_frame(_frame(0, T0))
+    w._sink.write_fn = lambda fd, data: 0
+    with pytest.raises(RecordingWriteError, match="No space left on device"):
+        w.flush()
+    w.close()
+    assert read_recording(p).recovered is not None
