@@ -357,19 +357,20 @@ class Maestro:
             if written is not None and written != len(packet):
                 raise SerialTimeoutError(
                     f"Maestro {name}: wrote {written} of {len(packet)} bytes to "
-                    f"{self.url!r} within {self.timeout_s} s{self._so_far()}")
+                    f"{self.url!r} within {self.timeout_s} s{self.progress_note()}")
             self._port.flush()
             if not reply_len:
                 return b""
             return bytes(self._port.read(reply_len))
         except serial.SerialTimeoutException:
             raise SerialTimeoutError(f"Maestro {name}: write to {self.url!r} timed out "
-                                     f"after {self.timeout_s} s{self._so_far()}") from None
+                                     f"after {self.timeout_s} s{self.progress_note()}") from None
         except _PORT_ERRORS as exc:
             raise HardwareError(f"Maestro {name}: port {self.url!r} failed ({exc})"
-                                f"{self._so_far()}") from None
+                                f"{self.progress_note()}") from None
 
-    def _so_far(self) -> str:
+    def progress_note(self) -> str:
+        """"; N exchanges had succeeded in this run" (empty before the first) for errors."""
         n = self.stats.exchanges_ok
         if not n:
             return ""

@@ -493,7 +493,7 @@ class ServoArray:
         raise SerialTimeoutError(
             f"servo {self.names[i]}: {len(readings)} position replies from the Maestro on "
             f"{self.maestro.url!r} disagree and lie outside its pulse window {lo:g}..{hi:g} "
-            f"us ({shown} us): garbled line{self.maestro._so_far()}")
+            f"us ({shown} us): garbled line{self.maestro.progress_note()}")
 
     def pulses_us(self) -> np.ndarray:
         """Current output pulses (4,) in us (0 for a channel that is off); each checked for
