@@ -633,9 +633,9 @@ def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str
     else:
         judged = "not judged (fixed rigid end)"
         a_best = grid[0]
-        why = (f"--structure {s}" if structure else f"the default structure {s}") + (
-            f", rigid end {a_best:g} mm " + ("(--rigid-end)" if rigid_end is not None else
-                                             "(rig.toml [geometry] rigid_end_mm)"))
+        why = (f"--structure {s}" if structure else "the default structure") + (
+            "; rigid end from --rigid-end" if rigid_end is not None else
+            "; rigid end from the rig's [geometry] rigid_end_mm")
     return Selection(twist_mode, tw, reason, law, mode, judged, curve, [],
                      fitting.Candidate(s, tw, a_best), why)
 

@@ -24,7 +24,8 @@ def twin(tmp_path_factory):
     r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--out", sweep,
             "-q")
     assert r.exit_code == 0, r.output
-    r = run("play", "twist", "--rig", "sim", "--seed", 3, "--out", play, "-q")
+    # the same twin as the sweep (its seed draws the units: another seed, another platform)
+    r = run("play", "twist", "--rig", "sim", "--out", play, "-q")
     assert r.exit_code == 0, r.output
     return sweep, play
 
