@@ -688,15 +688,17 @@ def recommend(results: dict[str, StructureCV]) -> tuple[str, str]:
 
 def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: np.ndarray,
                    hsa_spacing_mm: float, k: int = 5, seed: int = 0,
-                   structures: tuple[str, ...] = STRUCTURES) -> CrossValidation:
+                   structures: tuple[str, ...] = STRUCTURES,
+                   rigid_end_mm: float = 0.0) -> CrossValidation:
     """K-fold cross-validation of every structure on the same seeded folds.
 
     theta_deg, lengths_mm: (N, 4); position_mm: (N, 3) observed platform positions in frame
-    B, mm. Each fold's states are predicted (lengths, and position through the kinematics)
-    by models fitted on the other folds. Raises FitError when a training set cannot
+    B, mm. Each fold's states are predicted (lengths, and position through the kinematics,
+    with rigid ends ``rigid_end_mm`` when the lengths are those of the bending middles) by
+    models fitted on the other folds. Raises FitError when a training set cannot
     identify a structure.
     """
-    from hsa_cli import kinematics  # the kinematics module depends on nothing here
+    from hsa_cli import prediction  # the kinematics module depends on nothing here
 
     theta, lengths = _check_inputs(theta_deg, lengths_mm)
     position = np.asarray(position_mm, dtype=float)
@@ -724,7 +726,8 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
             co = _coefficients(theta[train], lengths[train], s)
             b0, b1 = co.beta0, co.beta1
             len_err[test] = lengths_from_coupling(theta[test], b0, b1) - lengths[test]
-            pred = kinematics.predict(theta[test], Model(hsa_spacing_mm, b0, b1))
+            pred = prediction.model_pose(theta[test], Model(
+                hsa_spacing_mm, b0, b1, rigid_end_mm=float(rigid_end_mm)), rotation=False)
             pos_err[test] = np.linalg.norm(np.asarray(pred.position_mm) - position[test],
                                            axis=1)
         fold_means = np.array([pos_err[folds == f].mean() for f in range(k)])

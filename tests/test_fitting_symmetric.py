@@ -209,3 +209,19 @@ def test_candidate_models_round_trip_through_the_file(tmp_path):
     a = kinematics.predict_twist(theta, m, m.law()).position_mm
     b = model_pose(theta, back).position_mm
     np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_cross_validation_predicts_with_the_rigid_ends_of_its_lengths():
+    # lengths of the bending middles (a = 8) must be predicted with the rigid ends: without
+    # them every held-out position is off by about 2a along z
+    theta = grid(45.0)
+    truth = Model(SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE,
+                  rigid_end_mm=8.0)
+    obs, pe = _observations(truth, theta)
+    lengths = obs.lengths(8.0)
+    cv = fitting.cross_validate(theta, lengths, pe.position_mm, SPACING_MM, k=3,
+                                structures=("full", "symmetric"), rigid_end_mm=8.0)
+    assert cv.results["full"].position_mean_mm < 0.5
+    wrong = fitting.cross_validate(theta, lengths, pe.position_mm, SPACING_MM, k=3,
+                                   structures=("full",))
+    assert wrong.results["full"].position_mean_mm > 10.0

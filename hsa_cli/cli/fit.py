@@ -648,7 +648,7 @@ def _ranking_table(sel: Selection) -> Table:
         if key not in best:  # the ranking is sorted: the first is that pair's best
             best[key] = r
     # "x paper": against the paper's own model (paper structure, no twist, no rigid ends)
-    # when it was a candidate, else the best paper candidate without twist
+    # when it was a candidate, else the best paper candidate without twist (docs)
     papers = [r for r in sel.ranking if r.candidate.structure == "paper"
               and not r.candidate.twist]
     exact = [r for r in papers if r.candidate.rigid_end_mm == 0.0]
@@ -943,7 +943,8 @@ def fit_recordings(
     cv = None
     if cv_folds is not None:
         cv = fitting.cross_validate(data.theta_deg, lengths, data.position_mm,
-                                    data.rig.hsa_spacing_mm, cv_folds, seed, tuple(fits))
+                                    data.rig.hsa_spacing_mm, cv_folds, seed, tuple(fits),
+                                    rigid_end_mm=a)
     if np.any(chosen.beta1_mm <= 0):
         raise FitError(f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
                        "HSA rest lengths (check the mocap offsets and body names)")
