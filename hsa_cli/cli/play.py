@@ -588,6 +588,8 @@ def play_command(
                         play_one(handle, rig, traj, r.speed_rpm, r.path, servo_hz, seed,
                                  progress, tf, run=r, stop=stop, force=force,
                                  tracker=tracker)
+                    # every run is done: a signal now waits for the rig to close
+                    stop.defer_to(lambda first: True)
         except KeyboardInterrupt as exc:
             stopped = exc
         except (HsaError, OSError) as exc:

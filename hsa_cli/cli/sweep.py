@@ -318,8 +318,8 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
         if writer is not None and result is None:  # interrupted at once: still finish it
             with contextlib.suppress(HsaError, OSError):
                 writer.close()
-        if stop is not None:
-            stop.defer_to(None)
+        # (a stop signal from here on waits too: the rig is closed, the command reports
+        # and then exits with the signal's code)
         handle.close()
         if writer is not None and (result is None or (not result.summaries
                                                       and not result.complete)):
