@@ -204,6 +204,7 @@ def result_report(result: SweepResult, plan: SweepPlan, out: Path) -> dict[str, 
         "bad": result.count("bad"), "complete": result.complete,
         "interrupted": result.interrupted,
         "error": str(result.error) if result.error is not None else None,
+        "stopped_at": result.stopped_at, "servos_stopped": result.servos_stopped,
         "timing_s": result.timing(), "travel_total_deg": float(travel.sum()),
         "not_settled": not_good,
     }
@@ -467,6 +468,13 @@ def register(app: typer.Typer) -> None:
 
         bar = SweepBar(plan, progress_for("sweep", plan.n_states, unit="states",
                                           quiet=quiet, verbose=verbose, json_out=json_out))
+        if not quiet:  # up front: what the run will take (the dry run's figures)
+            lo, hi = plan.duration_bounds_s(speed_rpm, settle)
+            err_console.print(f"sweep plan: {plan.n_states} states ({plan.order} order"
+                              + (f", {plan.skipped} done before" if plan.skipped else "")
+                              + f"), expected {_hms(lo)} .. {_hms(hi)} of rig time (every "
+                              "state settling at once .. every state timing out)",
+                              soft_wrap=True, highlight=False, markup=False)
         with StopRequests() as stop:
             try:
                 # a signal while the rig opens raises at once: nothing is recorded yet

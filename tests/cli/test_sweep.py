@@ -421,6 +421,9 @@ def test_progress_lines_quiet_and_verbose(tmp_path, fast_sim):
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "a.mcap")])
     assert r.exit_code == 0, r.output
     lines = r.stderr.splitlines()  # not a terminal: whole plain lines, every 10 %
+    plan_line = lines.pop(0)  # first what the run will take
+    assert plan_line.startswith("sweep plan: 81 states (gray order), expected 0:")
+    assert "of rig time" in plan_line
     assert 10 <= len(lines) <= 12
     assert all(line.startswith("sweep: ") and "/81 states (" in line and " elapsed " in line
                and " ETA " in line for line in lines)
