@@ -427,7 +427,7 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
         if stop is not None:  # finishing the file: a signal now waits for it
             stop.defer_to(lambda first: True)
         run.t_s = clock.now() - t_start
-        end: dict[str, Any] = {"completed": completed == len(traj),
+        end: dict[str, Any] = {"completed": completed == len(traj) and pending is None,
                                "keyframes_completed": completed,
                                "speed_mode": servos.last_mode}
         if pending is not None:
@@ -440,7 +440,8 @@ def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Pat
         try:
             writer.close()
         except (HsaError, OSError):
-            if pending is None:  # the finish itself failed: that is the error
+            if pending is None:  # the finish itself failed: that is the error, and the
+                run.complete = False  # file is cut off at its last complete write
                 raise
         finally:
             run.finished = True
