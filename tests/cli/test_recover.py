@@ -48,4 +48,4 @@ def test_recover_finished_and_errors(tmp_path):
     assert res.exit_code == 2 and "not an MCAP file" in res.stderr
     assert not (tmp_path / "o2.mcap").exists()
     res = runner.invoke(app, ["recover", str(p), "-o", str(tmp_path / "nodir" / "x" / "o.mcap")])
-    assert res.exit_code == 2 and "cannot write" in res.stderr
+    assert res.exit_code == 2 and "folder" in res.stderr and "does not exist" in res.stderr
