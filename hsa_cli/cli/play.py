@@ -581,7 +581,8 @@ def play_command(
                 _check_keyframes(handle.servos, traj)
                 if folder:
                     ensure_output_dir(out, label="--out")
-                if not quiet:  # up front, before anything moves (once the rig is there)
+                if not quiet and not json_out:  # up front, before anything moves (once
+                    # the rig is there); --json has it as "plan"
                     typer.echo(plan_line(plan), err=True)
                 with progress:
                     for r in runs:
@@ -598,7 +599,7 @@ def play_command(
                 raise  # nothing ran (a set-up fault): the error as it is
             stopped = exc
     if json_out:
-        doc: dict[str, Any] = {"trajectory": traj.name,
+        doc: dict[str, Any] = {"trajectory": traj.name, "plan": plan,
                                "runs": [r.summary() for r in runs if r.started]}
         if stopped is not None:
             doc["not_started"] = [r.speed_rpm for r in runs if not r.started]

@@ -468,7 +468,7 @@ def register(app: typer.Typer) -> None:
 
         bar = SweepBar(plan, progress_for("sweep", plan.n_states, unit="states",
                                           quiet=quiet, verbose=verbose, json_out=json_out))
-        if not quiet:  # up front: what the run will take (the dry run's figures)
+        if not quiet and not json_out:  # up front: what the run will take (--json: in it)
             lo, hi = plan.duration_bounds_s(speed_rpm, settle)
             err_console.print(f"sweep plan: {plan.n_states} states ({plan.order} order"
                               + (f", {plan.skipped} done before" if plan.skipped else "")
