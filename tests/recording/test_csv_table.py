@@ -322,3 +322,25 @@ def test_rig_choice_matches_evaluate(tmp_path):
     with RecordingWriter(bare, command="test", background_flush=False):
         pass
     assert rig_for_recording(read_recording(bare), None).source == load_rig(None).source
+
+
+@pytest.mark.parametrize("hostile", ["a = " + "[" * 50_000 + "]" * 50_000 + "\n",
+                                     "x" + ".x" * 200_000 + " = 1\n", "not toml ["])
+def test_a_hostile_attached_rig_counts_as_none(tmp_path, hostile):
+    """export reads the recording's own rig.toml through hsa_cli.model.parse_toml: one
+    nested 50 000 deep (tomllib: RecursionError) or with a 400 kB dotted key (quadratic
+    memory) falls back to the usual lookup, like one that does not parse."""
+    from types import SimpleNamespace
+
+    from hsa_cli.recording.csv_table import rig_for_recording
+
+    rig = SimpleNamespace(text=hostile, source="hostile", base_body="base",
+                          platform_body="platform")
+    p = tmp_path / "h.mcap"
+    with RecordingWriter(p, rig=rig, clock=FastClock(T0), background_flush=False) as w:
+        w.write_mocap_frame(MocapFrame(0, 0, T0, {
+            "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
+            "platform": BodyPose("platform", 2, (0, 0, 0.1), (0, 0, 0, 1))}))
+    rec = read_recording(p)
+    assert rec.rig_toml == hostile
+    assert rig_for_recording(rec, None).source == load_rig(None).source
