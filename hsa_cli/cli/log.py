@@ -172,6 +172,7 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
     command = " ".join(["hsa", *(shlex.quote(a) for a in sys.argv[1:])])
     st = None
     close_error: HsaError | None = None
+    rcvbuf = dict(getattr(mocap, "rcvbuf_granted", None) or {})
     with stop_requests() as stops:
         meta = {"servo_hz": servo_hz} if servos is not None else None
         w = _writer(out, force, rig=rig, command=command, simulated=simulated, seed=seed,
@@ -182,6 +183,9 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
                 for text in getattr(mocap, "warnings", None) or []:
                     if live:
                         _line(f"warning: {text}")
+                for which, size in rcvbuf.items():
+                    progress.notice(f"NatNet {which} socket receive buffer: "
+                                    f"{size / 2**20:.2f} MiB granted by the OS")
 
                 def stop() -> bool:
                     return stops.requested() or (should_stop is not None and should_stop())
@@ -210,6 +214,7 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
                         "dropped_frames": st.dropped_frames,
                         "servo_samples": st.servo_samples, "stopped_by": st.stopped_by,
                         "error": str(st.error or ""), "servos_stopped": st.servos_stopped,
+                        **{f"receive_buffer_{k}_bytes": v for k, v in rcvbuf.items()},
                         **{f"source_{k}": v for k, v in st.source.items()}})
             counts = dict(getattr(w, "message_counts", {}))
             try:
@@ -223,7 +228,8 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
         raise st.error
     if close_error is not None:
         raise close_error
-    return {"output": str(out), "messages": sum(counts.values()), **st.as_dict()}
+    return {"output": str(out), "messages": sum(counts.values()), **st.as_dict(),
+            "receive_buffer_bytes": rcvbuf}
 
 
 def _summary(result: dict[str, Any], out: Path) -> str:
@@ -257,7 +263,7 @@ def register(app: typer.Typer) -> None:
         stream_timeout: Annotated[float | None, typer.Option(
             "--stream-timeout", help="Give up (exit 1, file finished) when no motion-capture "
             "frame came for this many seconds after frames had been flowing; 0 never gives "
-            "up. [default: 3]", show_default=False)] = None,
+            "up (default: 3 s).", show_default=False)] = None,
         config: ConfigOpt = None,
         fast: Annotated[bool, typer.Option(
             "--fast", help="With --mocap sim or --rig sim: run on the simulated fast clock "

@@ -195,8 +195,10 @@ def test_cli_log_natnet_emulator(tmp_path):
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
     assert r["frames"] > 20
+    assert r["receive_buffer_bytes"]["command"] > 0  # what the OS granted is reported
     rec = read_recording(out)
     assert rec.bodies() == ["base", "platform", "wand"]
+    assert int(rec.metadata_records["hsa.log"]["receive_buffer_command_bytes"]) > 0
     assert not rec.pose("wand").tracking_valid.any()
     p = rec.pose("platform")
     np.testing.assert_allclose(p.position_m[:, 2], 0.15, atol=1e-6)
