@@ -168,3 +168,19 @@ def test_figures_name_the_model_files_and_show_yaw(files, tmp_path):
     r = _run(rec, "--model", model, "--compare", paper, "--plot", tmp_path / "figs")
     assert r.exit_code == 0, r.output
     assert (tmp_path / "figs" / "comparison_twist_15rpm.png").is_file()
+
+
+def test_compare_is_repeatable_in_order_and_no_range_means_no_range_table(files, tmp_path):
+    rec, model, paper = files
+    other = tmp_path / "other.toml"
+    other.write_text(PAPER.replace(beta1_mm=PAPER.beta1_mm + 1.0).to_toml())
+    d = json.loads(_run(rec, "--model", paper, "--compare", other, "--compare", model,
+                        "--json").stdout)["models"]
+    assert [(k, v["name"]) for k, v in d.items()] == [
+        ("model", "fitted_paper.toml"), ("baseline", "uncoupled"),
+        ("compare_1", "other.toml"), ("compare_2", "fitted_twist.toml")]
+    assert d["compare_1"]["position_error_mm"]["mean"] > d["model"]["position_error_mm"]["mean"]
+    r = CliRunner().invoke(app, ["evaluate", str(rec), "--model", str(paper)],
+                           env={"COLUMNS": "200"})
+    assert r.exit_code == 0, r.output
+    assert "fitted range" not in r.stdout and "compare_1" not in r.stdout
