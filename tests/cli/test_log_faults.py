@@ -153,7 +153,7 @@ def test_cli_natnet_server_stopped_mid_run_exits_1_with_the_file_finished(tmp_pa
     stopper = threading.Thread(target=stop_when_streaming, daemon=True)
     stopper.start()
     try:
-        res = runner.invoke(app, ["log", "--mocap", server.url, "--stream-timeout", "0.3",
+        res = runner.invoke(app, ["log", "--mocap", server.url, "--stream-timeout", "0.5",
                                   "--duration", "30", "-o", str(out), "-q"])
     finally:
         stopper.join()
