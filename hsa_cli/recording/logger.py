@@ -16,7 +16,8 @@ the caller to raise once the file is finished):
 * ``mocap lost``: frames had been flowing and none came for ``stream_timeout_s`` of clock
   time, or the source failed (``MocapError``);
 * ``servos lost``: ``servo_retries`` servo reads in a row failed (port gone, timeouts);
-* ``write error``: the recording could not be written (``OSError``: disk full, ...).
+* ``write error``: the recording could not be written (``OSError``, or the writer's own
+  error such as ``RecordingWriteError``: disk full, ...).
 """
 
 from __future__ import annotations
@@ -272,6 +273,9 @@ def log_session(
     except OSError as exc:
         st.stopped_by = "write error"
         st.error = _write_error(writer, exc, st)
+    except HsaError as exc:  # the writer's own (RecordingWriteError: disk full, exit 1)
+        st.stopped_by = "write error"
+        st.error = exc
     _update(st, mocap, clock.now())
     return st
 

@@ -358,3 +358,17 @@ def test_progress_is_whole_lines_when_stderr_is_not_a_terminal(tmp_path):
     assert re.search(r"dropped \d+ frames \(kernel \d+\)", res.stdout)  # and the summary
     quiet = runner.invoke(app, _sim_args(tmp_path / "q.mcap", "-q"))
     assert quiet.exit_code == 0 and quiet.stderr == ""
+
+
+def test_the_writers_own_write_error_ends_the_run_with_the_status_kept():
+    class WriteFailed(HsaError):  # as RecordingWriteError: a failure of the run, exit 1
+        pass
+
+    class Full(_NullWriter):
+        def write_mocap_frame(self, f):
+            raise WriteFailed("x.mcap: cannot write the recording (File too large)")
+
+    clock = FastClock()
+    st = log_session(Full(), FakeMocap(clock), clock, duration_s=1.0)
+    assert st.stopped_by == "write error" and isinstance(st.error, WriteFailed)
+    assert "File too large" in str(st.error)
