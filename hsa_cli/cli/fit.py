@@ -880,7 +880,7 @@ def fit_recordings(
         "--rigid-end", metavar="MM|auto", show_default=False, help="Rigid end a (mm, "
         "0..50) at both ends of every HSA, or 'auto': choose a over 0..30 mm by position "
         "error on the --validate recordings (else on held-out sweep states) and print the "
-        "curve. Default: the rig's [geometry] rigid_end_mm.")] = None,
+        "curve. Default: the rig's \\[geometry] rigid_end_mm.")] = None,
     validate: Annotated[list[Path] | None, typer.Option(
         "--validate", metavar="REC.mcap", show_default=False, help="Recordings (hsa play "
         "runs, or folders of them) to judge every candidate on: ranks structures, twist and "
