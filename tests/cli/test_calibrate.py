@@ -54,7 +54,7 @@ def test_points_json_residuals_and_out(tmp_path):
                                  "--json", "--keep-window", "--point", "C:0=1440",
                                  "--point", "C:90=1498", "--point", "C:180=1555"])
     assert result.exit_code == 0, result.output
-    data = json.loads(result.output)
+    data = json.loads(result.stdout)
     res = data["servos"]["C"]["residuals_us"]
     assert len(res) == 3 and max(abs(r) for r in res) > 0.1
     assert data["servos"]["C"]["pulse_min_us"] == 1432.0  # --keep-window
@@ -218,7 +218,7 @@ def test_reference_sim_end_to_end_when_sim_rig_exists():
     result = runner.invoke(app, ["calibrate", "--reference", "sim", "--channels", "A,C",
                                  "--json"])
     assert result.exit_code == 0, result.output
-    data = json.loads(result.output)
+    data = json.loads(result.stdout)
     for name in ("A", "C"):
         assert 0.4 < abs(data["servos"][name]["us_per_deg"]) < 0.9
     assert load_rig("configs/rig.toml").servo("A").us_per_deg == pytest.approx(

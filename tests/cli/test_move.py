@@ -26,7 +26,7 @@ def test_move_sim_prints_pulses():
 def test_move_rig_sim_reports_where_the_twin_went():
     result = runner.invoke(app, ["move", "30", "60", "0", "0", "--rig", "sim", "--json"])
     assert result.exit_code == 0, result.output
-    out = json.loads(result.output)
+    out = json.loads(result.stdout)
     plat = out["sim_platform"]
     # A and B (the +x side: azimuths 45 and -45 deg) extend: the platform tilts towards -x
     assert plat["lengths_mm"][0] > plat["lengths_mm"][2]
@@ -53,7 +53,7 @@ def test_move_over_pty_sends_exact_frame():
         result = runner.invoke(app, ["move", "0", "90", "45", "180", "--port", bridge.port,
                                      "--json"])
         assert result.exit_code == 0, result.output
-        data = json.loads(result.output)
+        data = json.loads(result.stdout)
         assert data["pulse_us"] == [1442.5, 1500.0, 1471.25, 1442.5]
         assert data["link"]["retries"] == 0 and data["link"]["exchanges_ok"] >= 1
         assert [emu.target_us(c) for c in range(4)] == data["pulse_us"]

@@ -54,7 +54,7 @@ def test_play_sim_records_poses_servo_log_and_speed(tmp_path, short):
     out = tmp_path / "run.mcap"
     r = _play(short, "--rig", "sim", "--out", out, "--speed-rpm", 30, "--json")
     assert r.exit_code == 0, r.output
-    doc = json.loads(r.output)  # stdout and stderr: --json prints nothing else
+    doc = json.loads(r.stdout)  # stdout and stderr: --json prints nothing else
     summary = doc["runs"][0]
     assert summary["keyframes"] == 3 and summary["servo_rate_hz"] >= 50
     assert doc["plan"]["runs"][0]["speed_rpm"] == 30

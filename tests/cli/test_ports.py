@@ -88,7 +88,7 @@ def test_cli_table_marks_command_port(monkeypatch):
 def test_cli_json(monkeypatch):
     monkeypatch.setattr(ports_mod, "list_ports", lambda: LINUX_MAESTRO)
     result = runner.invoke(app, ["ports", "--json"])
-    data = json.loads(result.output)
+    data = json.loads(result.stdout)
     assert data["command_ports"] == ["/dev/ttyACM0"]
     assert len(data["ports"]) == 3
 

@@ -77,7 +77,7 @@ def test_dry_run_json_numbers():
     r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--speed-rpm", "10",
                             "--dwell", "2:20"])
     assert r.exit_code == 0, r.output
-    plan = json.loads(r.output)["plan"]
+    plan = json.loads(r.stdout)["plan"]
     assert plan["states"] == 2401 and plan["order"] == "gray"
     assert plan["travel_total_deg"] == 72000 and plan["travel_total_deg_lex_full_grid"] == 143280
     # 2400 moves of 30 deg at 60 deg/s + 2 s minimum dwell per state
@@ -88,7 +88,7 @@ def test_dry_run_json_numbers():
 
 def test_dry_run_lex_small_grid():
     r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--order", "lex", "--step", "90"])
-    plan = json.loads(r.output)["plan"]
+    plan = json.loads(r.stdout)["plan"]
     assert plan["states"] == 81 and plan["first_states"][1]["theta_deg"] == [0, 0, 0, 90]
     assert plan["travel_total_deg"] > plan["travel_total_deg_gray_full_grid"] == 80 * 90
 
@@ -154,7 +154,7 @@ def test_full_2401_state_sweep_on_the_sim_rig(tmp_path, fast_sim, fast_schema_ch
     r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim),
                             "--out", str(out), "--json", *FAST_SETTLE])
     assert r.exit_code == 0, r.output
-    result = json.loads(r.output)["result"]
+    result = json.loads(r.stdout)["result"]
     assert result["complete"] and result["done"] == 2401
     rec = read_recording(out)
     states = rec.sweep_states
@@ -200,7 +200,7 @@ def test_sim_sweep_table_and_resume_nothing_left(tmp_path, fast_sim):
     # dry-run of a resume says what is left
     r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume",
                             str(out)])
-    assert json.loads(r.output)["plan"]["states"] == 0
+    assert json.loads(r.stdout)["plan"]["states"] == 0
 
 
 def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
@@ -231,7 +231,7 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
         r = runner.invoke(app, ["fit", str(path), "--raw", "--json", "-o",
                                 str(tmp_path / f"{path.stem}.toml")])
         assert r.exit_code == 0, r.output
-        fits.append(json.loads(r.output))
+        fits.append(json.loads(r.stdout))
     assert np.allclose(fits[0]["beta0"], fits[1]["beta0"], rtol=1e-9)
     r = runner.invoke(app, ["export", "csv", str(win), "-o", str(tmp_path / "w.csv")])
     assert r.exit_code == 0, r.output
@@ -250,7 +250,7 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
         r = runner.invoke(app, ["fit", str(path), "--json", "-o",
                                 str(tmp_path / f"{path.stem}_s.toml")])
         assert r.exit_code == 0, r.output
-        fit.append(json.loads(r.output)["beta0"])
+        fit.append(json.loads(r.stdout)["beta0"])
     assert np.allclose(fit[0], fit[1], rtol=1e-12)
     r = runner.invoke(app, ["fit", str(none), "--raw", "-o", str(tmp_path / "n.toml")])
     assert r.exit_code == 2 and "no pose samples" in r.output
@@ -318,7 +318,7 @@ def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fas
     # hsa fit takes the pieces together: every state once, none replaced
     r = runner.invoke(app, ["fit", str(a), str(b), str(c), "--json"])
     assert r.exit_code == 0, r.output
-    fit_states = json.loads(r.output)["states"]
+    fit_states = json.loads(r.stdout)["states"]
     assert fit_states["unique"] == 256 and fit_states["duplicates_replaced"] == 0
     meta = read_recording(c).metadata
     assert json.loads(meta["resumed_from"]) == [str(a), str(b)]
