@@ -343,6 +343,7 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
     merged: dict[int, tuple[dict[str, Any], int]] = {}  # index -> (state, file number)
     counts = StateCounts()
     recs = []
+    empty: list[Path] = []
     for fi, path in enumerate(paths):
         if path.is_dir():
             raise InputError(f"{path}: is a folder (expected sweep recordings .mcap; give the "
@@ -357,6 +358,11 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
         rigs.append((path, rig))
         origins.append(origin)
         states = rec.sweep_states
+        if not states and "sweep_grid" in rec.metadata and len(paths) > 1:
+            # A sweep piece stopped before its first state (hsa sweep --resume ignores such
+            # pieces too): nothing to merge, so leave it out and say so.
+            empty.append(path)
+            continue
         if not states:
             raise RecordingError(f"{path}: no sweep-state messages on /sweep/state (expected "
                                  "a recording made by `hsa sweep`, or by `hsa import csv` "
@@ -372,7 +378,8 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
             idx = st.get("index")
             theta = _vec(st, "theta_deg", 4)
             if not isinstance(idx, int) or not np.all(np.isfinite(theta)):
-                raise RecordingError(f"{path}: sweep state {idx!r} has no index or no finite "
+                raise RecordingError(f"{path}: sweep state {repr(idx)[:40]} has no index or no "
+                                     "finite "
                                      "theta_deg (expected an hsa.SweepState)")
             if idx in merged:
                 old, old_fi = merged[idx]
@@ -383,6 +390,12 @@ def gather_states(paths: list[Path], config: Path | None, raw: bool,
                         "the files of one (resumed) sweep over the same grid")
                 counts.duplicates_replaced += 1
             merged[idx] = (st, fi)
+    if empty and not recs:
+        raise RecordingError(f"{', '.join(map(str, empty))}: no completed sweep state in any "
+                             "of these sweep files (expected at least one piece with states)")
+    for path in empty:
+        err_console.print(escape(f"note: {path}: a sweep piece with no completed state (it "
+                                 "stopped before its first one): left out"), soft_wrap=True)
     _check_same_rig(rigs)
     rig = rigs[0][1]
     origin = origins[0]

@@ -592,3 +592,20 @@ def test_out_that_is_an_input_recording_is_refused_even_with_force(tmp_path):
     r = run("fit", rec, "--out", rec, "--force")
     assert r.exit_code == 2 and "is also one of the recordings" in r.stderr
     assert rec.read_bytes() == before
+
+
+def test_empty_sweep_piece_is_left_out_with_a_notice(tmp_path, default_sweep):
+    """A sweep killed before its first state, then resumed: `hsa fit a.mcap b.mcap` fits the
+    piece with states and names the empty one (it used to refuse the whole chain)."""
+    empty = tmp_path / "a.mcap"
+    with RecordingWriter(empty, rig=load_rig(), command="hsa sweep", background_flush=False,
+                         metadata={"sweep_grid": '{"lo": 0}', "sweep_states_planned": 81}) as w:
+        w.write_servo_state(1.0, [0.0] * 4, [1500.0] * 4, False)
+    r = run("fit", empty, default_sweep, "--json")
+    assert r.exit_code == 0, r.output
+    assert "a.mcap: a sweep piece with no completed state" in r.stderr
+    assert json.loads(r.stdout)["states"]["used"] == 81
+    r = run("fit", empty, empty)
+    assert r.exit_code == 2 and "no completed sweep state in any" in r.stderr
+    r = run("fit", empty)  # alone: the plain "not a sweep with states" refusal
+    assert r.exit_code == 2 and "no sweep-state messages" in r.stderr
