@@ -15,9 +15,12 @@ import numpy as np
 from hsa_cli import kinematics
 from hsa_cli.model import Model
 
-# Servo angles within this much of the fitted range's edge still count as inside it: the
-# range is the min/max of the very angles the fit saw, re-read from a file as decimals.
-RANGE_TOLERANCE_DEG = 1e-6
+# Servo angles within this much of the fitted range's edge still count as inside it. The
+# range is the min/max of the settled sweep states' angles, but a play reads its angles back
+# from the Maestro, a quarter-microsecond pulse and a calibration away (180.12 deg at a 180
+# deg edge is the same servo position): 1e-6 flagged ~12 % of a twisting play that never
+# leaves the grid. Half a degree is well below the 30 deg grid step.
+RANGE_TOLERANCE_DEG = 0.5
 
 
 def model_pose(theta_deg: np.ndarray, model: Model, *, rotation: bool = True

@@ -59,6 +59,7 @@ def test_extrapolating():
                       [9.0, 10.0, 10.0, 10.0],      # A below
                       [10.0, 10.0, 10.0, 171.0],    # D above
                       [150.0, 10.0, 60.0, 10.0],    # tau = 190 > 100
-                      [170.0 + 1e-9, 60.0, 10.0 - 1e-9, 60.0]])  # rounding at the edge: inside
-    assert extrapolating(theta, m).tolist() == [False, True, True, True, False]
+                      [170.0 + 1e-9, 60.0, 10.0 - 1e-9, 60.0],  # rounding at the edge: inside
+                      [170.12, 60.0, 9.8, 60.0]])   # servo read-back at the edge: inside
+    assert extrapolating(theta, m).tolist() == [False, True, True, True, False, False]
     assert extrapolating(theta[0], m).tolist() == [False]
