@@ -44,6 +44,13 @@ class SerialTimeoutError(HardwareError):
     """A serial read or write did not complete in time."""
 
 
+class SerialLinkError(SerialTimeoutError):
+    """The serial line answered, but with garbled replies only (retries did not help).
+
+    A SerialTimeoutError subclass so that whatever retries a timed-out exchange (the sweep's
+    state retry) retries this too; its own name so that it is not called a timeout."""
+
+
 class MaestroError(HardwareError):
     """The Maestro's error register reported one or more error bits."""
 

@@ -38,7 +38,7 @@ from typing import Any
 
 import serial
 
-from hsa_cli.errors import HardwareError, InputError, SerialTimeoutError
+from hsa_cli.errors import HardwareError, InputError, SerialLinkError, SerialTimeoutError
 
 try:  # pyserial's POSIX back-end lets termios.error (not an OSError) escape from flush()
     import termios
@@ -413,7 +413,8 @@ class Maestro:
                     # The Maestro clears the register as it answers: that answer is gone.
                     self._errors_lost = True
                 self._resync()
-            raise SerialTimeoutError(self._gave_up(name, tries, what))
+            error = SerialLinkError if what.startswith("garbled") else SerialTimeoutError
+            raise error(self._gave_up(name, tries, what))
 
     def _gave_up(self, name: str, tries: int, what: str) -> str:
         head = (f"no valid reply from the Maestro on {self.url!r} to {name} after {tries} "

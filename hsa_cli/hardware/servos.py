@@ -70,7 +70,7 @@ from hsa_cli.errors import (
     InputError,
     MaestroError,
     SafetyError,
-    SerialTimeoutError,
+    SerialLinkError,
 )
 from hsa_cli.hardware.maestro import (
     ERR_SERIAL_PROTOCOL,
@@ -490,7 +490,7 @@ class ServoArray:
             readings.append(p)
         self.garbled_positions += len(readings)
         shown = ", ".join(f"{r:g}" for r in readings)
-        raise SerialTimeoutError(
+        raise SerialLinkError(
             f"servo {self.names[i]}: {len(readings)} position replies from the Maestro on "
             f"{self.maestro.url!r} disagree and lie outside its pulse window {lo:g}..{hi:g} "
             f"us ({shown} us): garbled line{self.maestro.progress_note()}")

@@ -14,7 +14,7 @@ import signal
 import numpy as np
 import pytest
 
-from hsa_cli.errors import MaestroError, SerialTimeoutError
+from hsa_cli.errors import MaestroError, SerialLinkError, SerialTimeoutError
 from hsa_cli.hardware import maestro as m
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.model import load_rig
@@ -87,8 +87,17 @@ def test_garbled_positions_that_never_agree_are_an_error_not_state(servos):
     servos.move([90, 90, 90, 90])
     for bit in (BIT_9, 11, 12):  # three different wrong readings, all outside the window
         emu.inject("bit_flip", bit=bit)
-    with pytest.raises(SerialTimeoutError, match="servo A: 3 position replies .* disagree"):
+    with pytest.raises(SerialLinkError, match="servo A: 3 position replies .* disagree"):
         servos.pulses_us()
+
+
+def test_a_line_of_garbled_replies_is_a_link_error_not_a_timeout(servos):
+    """Every try answered, but garbled: SerialLinkError (still a SerialTimeoutError, so the
+    sweep's state retry applies), not 'timed out'."""
+    emu = servos.emulator
+    emu.inject("bit_flip", n=12, bit=15)  # replies beyond 14 bits: garbled on every try
+    with pytest.raises(SerialLinkError, match="garbled"):
+        servos.maestro.get_position(0)
 
 
 def test_without_crc_one_wrong_bit_in_a_command_reaches_the_servo(rig):
