@@ -27,9 +27,9 @@ import contextlib
 from pathlib import Path
 from typing import Any
 
+from hsa_cli.clock import Clock, FastClock, RealClock
 from hsa_cli.errors import InputError
 from hsa_cli.model import Rig
-from hsa_cli.sim.clock import Clock, FastClock, RealClock
 
 
 class RigHandle:

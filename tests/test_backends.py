@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 
 from hsa_cli.backends import open_rig
+from hsa_cli.clock import FastClock, RealClock
 from hsa_cli.errors import InputError
 from hsa_cli.hardware.servos import ServoArray
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import FastClock, RealClock
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 

@@ -53,10 +53,10 @@ from collections import deque
 from dataclasses import dataclass
 from urllib.parse import parse_qsl, urlsplit
 
+from hsa_cli.clock import Clock, RealClock
 from hsa_cli.errors import InputError, MocapError
 from hsa_cli.hardware import natnet_packets as P
 from hsa_cli.mocap import BodyPose, MocapFrame, MocapStats
-from hsa_cli.sim.clock import Clock, RealClock
 
 DEFAULT_GROUP = "239.255.42.99"
 DEFAULT_COMMAND_PORT = 1510

@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from hsa_cli.clock import Clock
 from hsa_cli.errors import (
     HardwareError,
     HsaError,
@@ -79,7 +80,6 @@ from hsa_cli.hardware.maestro import (
     MaestroErrors,
 )
 from hsa_cli.model import Rig
-from hsa_cli.sim.clock import Clock
 
 SPEED_TOLERANCE = 0.05
 DEFAULT_STEP_HZ = 50.0

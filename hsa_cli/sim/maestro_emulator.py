@@ -35,6 +35,7 @@ from typing import NamedTuple
 
 import serial
 
+from hsa_cli.clock import Clock
 from hsa_cli.hardware.maestro import (
     CMD_GET_ERRORS,
     CMD_GET_MOVING_STATE,
@@ -52,7 +53,6 @@ from hsa_cli.hardware.maestro import (
     crc7,
     join_14bit,
 )
-from hsa_cli.sim.clock import Clock
 
 CMD_SET_PWM = 0x8A
 CMD_STOP_SCRIPT = 0xA4

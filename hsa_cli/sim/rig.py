@@ -7,7 +7,7 @@
 * ``sim_rig.mocap`` is a :class:`~hsa_cli.mocap.MocapSource` of the twin's base and platform
   rigid bodies (frames named ``rig.base_body`` / ``rig.platform_body``).
 
-On a :class:`~hsa_cli.sim.clock.FastClock` the physics is stepped by a clock listener, at a
+On a :class:`~hsa_cli.clock.FastClock` the physics is stepped by a clock listener, at a
 fixed tick, whenever anyone sleeps; ``mocap.poll(timeout_s)`` itself advances the clock until
 a frame has arrived (or the timeout passed), so consumer loops are the same for sim and
 hardware. On any other clock (the wall clock) a background thread steps the physics in real
@@ -31,10 +31,10 @@ import math
 import threading
 from typing import Any
 
+from hsa_cli.clock import Clock, FastClock, RealClock
 from hsa_cli.errors import InputError
 from hsa_cli.mocap import MocapFrame, MocapStats
 from hsa_cli.model import Rig
-from hsa_cli.sim.clock import Clock, FastClock, RealClock
 from hsa_cli.sim.config import SimConfig, load_sim_config
 from hsa_cli.sim.twin import MocapModel, Twin
 

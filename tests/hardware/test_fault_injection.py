@@ -14,11 +14,11 @@ import signal
 import numpy as np
 import pytest
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import MaestroError, SerialLinkError, SerialTimeoutError
 from hsa_cli.hardware import maestro as m
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 
 # Servo A at 90 deg: 1442.4 + 0.64 * 90 = 1500 us = 6000 quarter-us = reply 70 17.

@@ -7,10 +7,10 @@ import threading
 import pytest
 import serial
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import HardwareError, InputError, SerialTimeoutError
 from hsa_cli.hardware import maestro as m
 from hsa_cli.hardware.maestro import Maestro, MaestroErrors
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 from hsa_cli.sim.serial_sim import register_emulator
 

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import InputError, MocapError
 from hsa_cli.hardware import natnet_packets as P
 from hsa_cli.hardware.natnet import NatNetClient, NatNetUrl, parse_natnet_url
 from hsa_cli.mocap import BodyPose, MocapFrame, MocapSource
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.natnet_server import NatNetServer
 
 BASE = BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True, 0.0001)

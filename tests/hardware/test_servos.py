@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import HardwareError, InputError, MaestroError, SafetyError
 from hsa_cli.hardware import maestro as m
 from hsa_cli.hardware.servos import (
@@ -18,7 +19,6 @@ from hsa_cli.hardware.servos import (
     speed_units_exact,
 )
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 from hsa_cli.sim.serial_sim import register_emulator
 

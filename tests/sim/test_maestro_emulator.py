@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import serial
 
+from hsa_cli.clock import FastClock
 from hsa_cli.hardware import maestro as m
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import serial
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import HardwareError, SerialTimeoutError
 from hsa_cli.hardware.maestro import Maestro
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 from hsa_cli.sim.serial_sim import PtyBridge, register_emulator, unregister_emulator
 

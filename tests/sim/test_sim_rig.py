@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 
+from hsa_cli.clock import FastClock, RealClock
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.mocap import MocapSource
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import FastClock, RealClock
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sim.twin import matrix_from_quat

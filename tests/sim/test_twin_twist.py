@@ -304,8 +304,8 @@ def test_shipped_and_builtin_sim_configs_are_identical():
 
 
 def test_sim_rig_ground_truth_reports_yaw_and_tau(cfg):
+    from hsa_cli.clock import FastClock
     from hsa_cli.model import load_rig
-    from hsa_cli.sim.clock import FastClock
     from hsa_cli.sim.rig import SimRig
 
     with SimRig(load_rig(), cfg.replace(twist_deg_per_mm=1.1), FastClock()) as sim:
