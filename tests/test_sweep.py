@@ -28,7 +28,6 @@ from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
-    FrameSettleDetector,
     RunnerSettings,
     SettleDetector,
     SettleSettings,
@@ -49,6 +48,7 @@ from hsa_cli.sweep import (
     resume_set,
     travel_deg,
 )
+from tests.sweep_reference import FrameSettleDetector
 
 # ---------------------------------------------------------------------------------------
 # Grid
