@@ -9,7 +9,6 @@ streams them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,17 +49,8 @@ class MocapStats:
     kernel_drops: int = 0  # datagrams the OS dropped (full receive buffer), where it tells
 
 
-@runtime_checkable
-class MocapSource(Protocol):
-    """A stream of ``MocapFrame``; close it when done (also a context manager)."""
+# The MocapSource protocol lives with the run loop's other interfaces (hsa_cli.protocols);
+# re-exported here, where sources and consumers have always found it.
+from hsa_cli.protocols import MocapSource  # noqa: E402
 
-    stats: MocapStats
-
-    def poll(self, timeout_s: float = 0.0) -> list[MocapFrame]:
-        """Frames received since the last call, oldest first; waits up to ``timeout_s``
-        for at least one."""
-        ...
-
-    def body_names(self) -> list[str]: ...
-
-    def close(self) -> None: ...
+__all__ = ["BodyPose", "MocapFrame", "MocapSource", "MocapStats"]

@@ -60,6 +60,8 @@ from hsa_cli.errors import HardwareError, HsaError, InputError, MocapError
 from hsa_cli.evaluation import speed_label
 from hsa_cli.files import check_new_output, check_output_folder, ensure_output_dir
 from hsa_cli.model import Rig, load_rig
+from hsa_cli.protocols import Clock, MocapSource, RecordingSink, ServoPort
+from hsa_cli.recorder import Recorder
 from hsa_cli.trajectory import DEG_PER_S_PER_RPM, Trajectory, load_trajectory
 
 DEFAULT_SPEED_RPM = 15.0
@@ -268,51 +270,48 @@ class _Progress:
 
 
 class _Logger:
-    """Writes every mocap frame and, on a fixed schedule, the servo state (same clock).
+    """hsa play's recorder (hsa_cli.recorder.Recorder): every mocap frame and, on a fixed
+    schedule, the servo state (same clock), plus the run's position and progress.
 
     ``on_tick`` is the servo layer's hook (ServoArray.move(..., on_tick=...)): a move that
     blocks (host-side stepping, or waiting for the Maestro's ramp) calls it at least every
     ``TICK_S``, so frames are drained and servo states logged throughout every move. Each
     look is also the run's safe point for a stop (``stop.check()``: never inside a write)."""
 
-    def __init__(self, writer: Any, servos: Any, mocap: Any, clock: Any, servo_hz: float,
-                 stop: StopRequests | None = None, progress: _Progress | None = None,
-                 run: PlayRun | None = None, t_start_s: float = 0.0) -> None:
-        self.writer, self.servos, self.mocap, self.clock = writer, servos, mocap, clock
-        self.period_s = 1.0 / servo_hz
-        self.next_s = -math.inf
-        self.moving = True
-        self.frames = 0
-        self.states = 0
-        self.stop = stop
+    def __init__(self, writer: RecordingSink, servos: ServoPort, mocap: MocapSource,
+                 clock: Clock, servo_hz: float, stop: StopRequests | None = None,
+                 progress: _Progress | None = None, run: PlayRun | None = None,
+                 t_start_s: float = 0.0) -> None:
+        self.rec = Recorder(writer, mocap, clock, servos=servos, servo_hz=servo_hz,
+                            pulse_to_theta=servos.degrees_from_pulses,
+                            before_look=stop.check if stop is not None else None)
+        self.clock = clock
+        self.period_s = self.rec.period_s
         self.progress = progress
         self.run = run
         self.t_start_s = t_start_s
 
+    @property
+    def moving(self) -> bool:
+        return self.rec.moving
+
+    @property
+    def frames(self) -> int:
+        return self.rec.frames_written
+
+    @property
+    def states(self) -> int:
+        return self.rec.servo_samples
+
     def servo_state(self, extra: bool = False) -> None:
         """Log the servo state now; ``extra``: an added sample (right after a move, at the
         end) that leaves the schedule alone, so the next due sample is not pushed back."""
-        now = self.clock.now()
-        pulses = self.servos.pulses_us()
-        theta = self.servos.degrees_from_pulses(pulses)  # one read: angles match pulses
-        self.moving = bool(self.servos.is_moving())
-        self.writer.write_servo_state(now, theta, pulses, self.moving)
-        self.states += 1
-        if extra and self.next_s > now:
-            return
-        # Keep to the schedule (no drift), but never try to catch up a long stall.
-        self.next_s = max(self.next_s + self.period_s, now)
+        self.rec.sample_servos(extra=extra)
 
     def tick(self, timeout_s: float = 0.0) -> None:
         """One look: frames received so far (waiting up to timeout_s), servo state if due."""
-        if self.stop is not None:
-            self.stop.check()
-        for frame in self.mocap.poll(timeout_s):
-            self.writer.write_mocap_frame(frame)
-            self.frames += 1
+        self.rec.look(timeout_s)
         now = self.clock.now()
-        if now >= self.next_s:
-            self.servo_state()
         if self.run is not None:
             self.run.t_s = now - self.t_start_s
         if self.progress is not None:
