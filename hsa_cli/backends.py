@@ -19,17 +19,79 @@ Back-ends by value:
 * ``--mocap natnet://...``: :class:`hsa_cli.hardware.natnet.NatNetClient`;
 * any other ``--port`` (device path, pyserial URL): :func:`hsa_cli.hardware.servos.open_servos`.
 Real hardware always runs on the wall clock.
+
+Back-ends come from one table per kind, the way python-can's interface registry works: a
+name or URL scheme maps to a ``"module:attribute"`` opener imported only when used, so
+``hsa_cli.hardware`` imports no simulator and a plug-in back-end is one
+:func:`register_backend` call. ``SERVO_PORTS`` openers take ``(port, rig, clock)`` and
+return ``(pyserial URL, emulator or None)`` for the real driver; ``MOCAP_SOURCES`` openers
+take ``(url, clock=clock)`` and return a connected ``MocapSource``. ``--mocap sim`` is not a
+table entry: it is the :class:`~hsa_cli.sim.rig.SimRig` (one twin shared with ``--port
+sim`` under ``--rig sim``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from hsa_cli.clock import Clock, FastClock, RealClock
 from hsa_cli.errors import InputError
 from hsa_cli.model import Rig
+
+# a name ("sim") or a URL scheme ("natnet://") -> "module:attribute" or a callable
+# (python-can's BACKENDS table)
+SERVO_PORTS: dict[str, str | Callable[..., Any]] = {
+    "sim": "hsa_cli.sim.serial_sim:open_emulated_port",
+}
+MOCAP_SOURCES: dict[str, str | Callable[..., Any]] = {
+    "natnet://": "hsa_cli.hardware.natnet:NatNetClient.from_url",
+}
+_TABLES = {"servo": SERVO_PORTS, "mocap": MOCAP_SOURCES}
+
+
+def register_backend(kind: str, name: str, opener: str | Callable[..., Any]) -> None:
+    """Add a back-end: ``kind`` "servo" or "mocap"; ``name`` a whole --port/--mocap value
+    ("sim") or a URL scheme ending in "://" ("natnet://"); ``opener`` a callable or a
+    lazily imported "module:attr"."""
+    if kind not in _TABLES:
+        raise ValueError(f"back-end kind {kind!r}, expected one of {', '.join(_TABLES)}")
+    _TABLES[kind][name] = opener
+
+
+def _lookup(table: dict[str, Any], value: str) -> Any:
+    """The entry for a --port/--mocap value: the value itself (a name like "sim"), else its
+    URL scheme with "://" (a key like "natnet://"); None if neither is registered."""
+    if value in table:
+        return table[value]
+    head, sep, _ = value.partition("://")
+    return table.get(head + sep) if sep else None
+
+
+def _resolve(entry: str | Callable[..., Any]) -> Callable[..., Any]:
+    if callable(entry):
+        return entry
+    module, _, attr = entry.partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def servo_port_opener(port: str) -> Callable[..., tuple[str, Any]] | None:
+    """The registered opener for ``port`` (by name, e.g. "sim", or URL scheme), or None
+    for a device path or pyserial URL the Maestro driver opens itself."""
+    entry = _lookup(SERVO_PORTS, port)
+    return None if entry is None else _resolve(entry)
+
+
+def mocap_source_opener(url: str) -> Callable[..., Any] | None:
+    """The registered opener for a --mocap URL's scheme (``natnet``), or None."""
+    entry = _lookup(MOCAP_SOURCES, url)
+    return None if entry is None else _resolve(entry)
 
 
 class RigHandle:
@@ -116,7 +178,7 @@ def open_rig(*, port: str | None = None, mocap: str | None = None,
         if need_mocap and mocap is None:
             raise InputError("this command needs motion capture: expected --mocap "
                              "natnet://SERVER?... or 'sim', or --rig sim")
-        if mocap is not None and mocap != "sim" and not mocap.startswith("natnet://"):
+        if mocap is not None and mocap != "sim" and mocap_source_opener(mocap) is None:
             raise InputError(f"--mocap {mocap!r}: expected natnet://SERVER?local=IP&... or "
                              "'sim'")
     hardware = (port is not None and port != "sim") or (
@@ -148,9 +210,9 @@ def open_rig(*, port: str | None = None, mocap: str | None = None,
             sim = SimRig(rig, _sim_config(sim_config, seed), clock, frames=frames)
             mocap_source = sim.mocap
         elif mocap is not None:
-            from hsa_cli.hardware.natnet import NatNetClient
-
-            mocap_source = NatNetClient.from_url(mocap, clock=clock)
+            open_mocap = mocap_source_opener(mocap)
+            assert open_mocap is not None  # checked above
+            mocap_source = open_mocap(mocap, clock=clock)
         return RigHandle(servos, mocap_source, sim, clock, emulator)
     except BaseException:
         for part in (servos, mocap_source, sim):

@@ -82,3 +82,39 @@ def test_bad_combinations_are_input_errors(rig, kwargs, match):
 def test_hardware_refuses_the_fast_clock(rig):
     with pytest.raises(InputError, match="fast clock"):
         open_rig(port="/dev/ttyACM9", rig=rig, need_mocap=False, clock=FastClock())
+
+
+def test_hardware_imports_no_simulator():
+    """Layers: hardware/ names no hsa_cli.sim module, not even lazily inside a function (the
+    `sim` servo back-end comes from backends.SERVO_PORTS)."""
+    import ast
+    from pathlib import Path
+
+    import hsa_cli.hardware
+
+    offenders = []
+    for path in Path(hsa_cli.hardware.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            offenders += [f"{path.name}: {n}" for n in names if n.startswith("hsa_cli.sim")]
+    assert offenders == []
+
+
+def test_backend_table_by_name_and_scheme(monkeypatch):
+    from hsa_cli import backends
+
+    monkeypatch.setitem(backends.SERVO_PORTS, "fake", "hsa_cli.sim.serial_sim:open_emulated_port")
+    monkeypatch.setitem(backends.MOCAP_SOURCES, "fakemocap://", lambda url, clock: ("src", url))
+    rig = load_rig()
+    with open_rig(port="fake", rig=rig, need_mocap=False) as h:
+        assert h.emulator is not None and h.servos.emulator is h.emulator
+    with open_rig(mocap="fakemocap://x", rig=rig, need_servos=False) as h:
+        pass
+    assert backends.servo_port_opener("/dev/ttyACM0") is None
+    assert backends.servo_port_opener("sim://x") is None  # "sim" is a name, not a scheme
+    assert backends.mocap_source_opener("natnet") is None  # a scheme needs its "://"
+    with pytest.raises(ValueError, match="kind"):
+        backends.register_backend("lidar", "x", "m:f")
+    with pytest.raises(InputError, match="natnet://"):
+        open_rig(mocap="fakemocap:/x", rig=rig, need_servos=False)

@@ -582,18 +582,17 @@ def sim_home_us(rig: Rig, n_channels: int = 12) -> list[float | None]:
 
 
 def open_servos(port: str, rig: Rig, clock: Clock) -> ServoArray:
-    """Open the servo array on ``port``: a device path, any pyserial URL, or ``"sim"`` (a
-    fresh in-process Maestro emulator on ``clock``, reachable as ``hsasim://...``)."""
+    """Open the servo array on ``port``: a device path, any pyserial URL, or a back-end
+    named in ``hsa_cli.backends.SERVO_PORTS`` (``"sim"``: a fresh in-process Maestro
+    emulator on ``clock``, reachable as ``hsasim://...``). This module imports no
+    simulator: the back-end table does, lazily."""
+    from hsa_cli import backends
+
     emulator = None
     url = port
-    if port == "sim":
-        from hsa_cli.sim.maestro_emulator import MaestroEmulator
-        from hsa_cli.sim.serial_sim import register_emulator
-
-        n = max(12, max(rig.channels) + 1)
-        emulator = MaestroEmulator(clock, n_channels=n, device_number=rig.maestro_device_number,
-                                   crc=rig.maestro_crc, home_us=sim_home_us(rig, n))
-        url = register_emulator(emulator)
+    opener = backends.servo_port_opener(port)
+    if opener is not None:
+        url, emulator = opener(port, rig, clock)
     maestro = Maestro(url, protocol=rig.maestro_protocol,
                       device_number=rig.maestro_device_number, crc=rig.maestro_crc,
                       timeout_s=rig.maestro_timeout_s)

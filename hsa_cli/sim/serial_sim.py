@@ -125,3 +125,19 @@ class PtyBridge:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def open_emulated_port(port: str, rig: Any, clock: Any) -> tuple[str, Any]:
+    """The ``sim`` servo back-end (registered in ``hsa_cli.backends.SERVO_PORTS``): a fresh
+    in-process Maestro emulator for ``rig`` on ``clock``, with the rig's servos at home.
+
+    Returns the ``hsasim://`` URL the real driver opens and the emulator (kept on the
+    ServoArray as ``.emulator`` for fault injection and tests).
+    """
+    from hsa_cli.hardware.servos import sim_home_us
+    from hsa_cli.sim.maestro_emulator import MaestroEmulator
+
+    n = max(12, max(rig.channels) + 1)
+    emulator = MaestroEmulator(clock, n_channels=n, device_number=rig.maestro_device_number,
+                               crc=rig.maestro_crc, home_us=sim_home_us(rig, n))
+    return register_emulator(emulator), emulator
