@@ -632,12 +632,10 @@ _UNBOUNDED_RIG = ("{} parses the recording's attached rig.toml with tomllib.load
                   "recurses without bound (RecursionError) and needs memory quadratic in a "
                   "dotted key's length (MemoryError): parse it with "
                   "hsa_cli.model.parse_toml instead")
-_READERS = (("fit", "cli/fit.py _rig_of"), ("evaluate", "cli/evaluate.py (rig of the "
-             "recording)"), ("export", "recording/csv_table.py (rig of the recording)"))
+# (`hsa export csv` and `hsa evaluate` parse it with parse_toml now: their cases pass.)
 MCAP_XFAIL: dict[str, str] = {
-    **{f"foreign_rig_toml_deep-{cmd}-{i}": _UNBOUNDED_RIG.format(where)
-       for i, (cmd, where) in enumerate(_READERS, 45)},
-    "foreign_rig_toml_dotted-fit-48": _UNBOUNDED_RIG.format(_READERS[0][1]),
+    "foreign_rig_toml_deep-fit-45": _UNBOUNDED_RIG.format("cli/fit.py _rig_of"),
+    "foreign_rig_toml_dotted-fit-48": _UNBOUNDED_RIG.format("cli/fit.py _rig_of"),
 }
 
 
