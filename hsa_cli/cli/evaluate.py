@@ -31,9 +31,11 @@ from hsa_cli.cli.common import (
     err_console,
     print_json,
 )
-from hsa_cli.errors import ConfigError, HsaError, InputError, RecordingError
+from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.files import atomic_write, check_new_output
-from hsa_cli.model import HSA_NAMES, Model, Rig, load_model, load_rig
+from hsa_cli.model import HSA_NAMES, Model, Rig, load_model
+from hsa_cli.rig_choice import rig_for_recording
+from hsa_cli.samples import incomplete_reason, recording_paths, samples_from_recording
 
 
 def _read_recording(path: Path) -> Any:
@@ -42,128 +44,10 @@ def _read_recording(path: Path) -> Any:
     return read_recording(path)
 
 
-def recording_paths(inputs: list[Path]) -> tuple[list[Path], bool]:
-    """Expand folders to their *.mcap files (sorted); returns (paths, any folder given)."""
-    paths: list[Path] = []
-    folder = False
-    for p in inputs:
-        if p.is_dir():
-            folder = True
-            found = sorted(q for q in p.iterdir() if q.suffix == ".mcap" and q.is_file())
-            if not found:
-                raise InputError(f"{p}: folder holds no .mcap recordings")
-            paths += found
-        elif p.is_file():
-            paths.append(p)
-        else:
-            raise InputError(f"{p}: no such recording file or folder")
-    return paths, folder
-
-
-_FALSE = ("false", "0", "no")
-
-
-def incomplete_reason(rec: Any) -> str | None:
-    """Why a recording is an incomplete run, or None when it is complete (or not a run).
-
-    ``hsa play`` ends every recording with an ``hsa.play`` metadata record whose
-    ``completed`` is false when the trajectory was interrupted (Ctrl-C, SIGTERM, a fault);
-    a play recording without that record that had to be recovered was cut short by a
-    crash. Sweeps and logs have no plan a sample could be missing from: never incomplete.
-    """
-    records = getattr(rec, "metadata_records", {}) or {}
-    play = records.get("hsa.play")
-    meta = getattr(rec, "metadata", {}) or {}
-    if play is not None:
-        if str(play.get("completed", "")).strip().lower() not in _FALSE:
-            return None
-        done = play.get("keyframes_completed")
-        total = meta.get("keyframes")
-        if done is not None and total is not None:
-            return f"interrupted hsa play: {done} of {total} keyframes"
-        return "interrupted hsa play (completed = false)"
-    if "trajectory" in meta and getattr(rec, "recovered", None) is not None:
-        return "hsa play cut short by a crash (recovered file, no completion record)"
-    return None
-
-
-def _speed_of(rec: Any) -> float:
-    raw = rec.metadata.get("speed_rpm")
-    if raw in (None, "", "null", "none"):
-        return math.nan
-    try:
-        v = float(raw)
-    except ValueError:
-        return math.nan
-    return v if v > 0 else math.nan
-
-
-def _state_samples(rec: Any, speed: float, source: int) -> ev.Samples:
-    """A sweep recording: every settled state with complete mean poses is one sample."""
-    rows = []
-    for st in rec.sweep_states:
-        if st.get("status") != "settled":
-            continue
-        try:
-            vals = (st["theta_deg"], st["base"]["position_m"], st["base"]["quat_xyzw"],
-                    st["platform"]["position_m"], st["platform"]["quat_xyzw"])
-            arr = [np.array(v, dtype=float) for v in vals]
-        except (KeyError, TypeError, ValueError):
-            continue
-        if all(np.all(np.isfinite(a)) for a in arr):
-            t = st.get("t_settled_s") or st.get("t_start_s") or float(st.get("index", 0))
-            rows.append((float(t), *arr))
-    if not rows:
-        raise RecordingError(f"{rec.path}: sweep recording without a settled state with "
-                             "both bodies' mean poses")
-    cols = list(zip(*rows, strict=True))
-    return ev.samples_from_states(np.array(cols[0]), np.stack(cols[1]), np.stack(cols[2]),
-                                  np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]),
-                                  speed_rpm=speed, source=source)
-
-
-def samples_from_recording(rec: Any, rig: Rig, source: int, lag_s: float = 0.0
-                           ) -> tuple[ev.Samples, ev.SampleCounts, str]:
-    """Samples of one recording and how many were left out; kind is 'sweep' or 'run'."""
-    speed = _speed_of(rec)
-    if rec.sweep_states:
-        s = _state_samples(rec, speed, source)
-        return s, ev.SampleCounts(paired=len(s)), "sweep"
-    for body in (rig.base_body, rig.platform_body):
-        if body not in rec.bodies():
-            raise RecordingError(
-                f"{rec.path}: no poses of rigid body '{body}' (has: "
-                f"{', '.join(rec.bodies()) or 'none'}); expected both the base and the "
-                "platform bodies named in the rig's [mocap]")
-    servo = rec.servo_state
-    if len(servo) == 0:
-        raise RecordingError(f"{rec.path}: no servo angles (hsa.ServoState on /servo/state); "
-                             "expected a recording made by hsa play, or hsa log with --port")
-    b, p = rec.pose(rig.base_body), rec.pose(rig.platform_body)
-    bkey, pkey = b.frame_number, p.frame_number
-    if np.any(bkey < 0) or np.any(pkey < 0):  # no frame numbers: pair by receive time
-        bkey, pkey = np.round(b.time_s * 1e6), np.round(p.time_s * 1e6)
-    try:
-        s, counts = ev.samples_from_streams(
-            b.time_s, bkey, b.position_m, b.quat_xyzw, b.tracking_valid, pkey,
-            p.position_m, p.quat_xyzw, p.tracking_valid, servo.time_s, servo.theta_deg,
-            speed_rpm=speed, source=source, lag_s=lag_s)
-    except HsaError as exc:
-        raise type(exc)(f"{rec.path}: {exc}") from None
-    return s, counts, "run"
-
-
 def _rig_for(config: Path | None, first: Any) -> Rig:
-    """--config, else the rig attached to the first recording, else the lookup order."""
-    if config is not None or first is None or not first.rig_toml:
-        return load_rig(config)
-    import tomllib
-
-    label = f"{first.path} (attached rig.toml)"
-    try:
-        return Rig.from_dict(tomllib.loads(first.rig_toml), label, first.rig_toml)
-    except (tomllib.TOMLDecodeError, ConfigError):
-        return load_rig(None)
+    """--config, else the rig attached to the first recording, else the lookup order
+    (:func:`hsa_cli.rig_choice.rig_for_recording`, shared with fit and export)."""
+    return rig_for_recording(first, config)
 
 
 def _baseline(spec: str, rig: Rig) -> Model:

@@ -1,0 +1,62 @@
+"""The Instron force-displacement CSV of the single-HSA characterisation (`hsa fit
+hsa-length`): read and checked here, fitted by :func:`hsa_cli.fitting.fit_hsa_length`."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from hsa_cli.errors import InputError
+
+X_COLUMNS = ("displacement_mm", "length_mm")
+
+
+def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """(angle_deg, x_mm, force_N, x column name) from an Instron CSV.
+
+    Columns: ``angle_deg``, ``force_N`` and exactly one of ``displacement_mm`` /
+    ``length_mm``; other columns are ignored; rows of one angle in test order.
+    """
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            reader = csv.DictReader(fh)
+            header = [h.strip() for h in (reader.fieldnames or [])]
+            reader.fieldnames = header
+            xs = [c for c in X_COLUMNS if c in header]
+            missing = [c for c in ("angle_deg", "force_N") if c not in header]
+            if missing or len(xs) != 1:
+                what = (f"missing column(s) {', '.join(missing)}" if missing else
+                        "both displacement_mm and length_mm" if xs else
+                        "no displacement_mm or length_mm column")
+                raise InputError(f"{path}: {what} (expected columns angle_deg, "
+                                 "displacement_mm or length_mm, force_N)")
+            cols = ("angle_deg", xs[0], "force_N")
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                vals = []
+                for c in cols:
+                    cell = (row.get(c) or "").strip()
+                    try:
+                        v = float(cell)
+                    except ValueError:
+                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r} is not "
+                                         "a number") from None
+                    if not math.isfinite(v):
+                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r}, "
+                                         "expected a finite number")
+                    vals.append(v)
+                rows.append(vals)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text CSV file (expected UTF-8 text)") from None
+    except csv.Error as exc:
+        raise InputError(f"{path}: malformed CSV ({exc})") from None
+    if not rows:
+        raise InputError(f"{path}: no data rows (expected force-displacement samples)")
+    arr = np.array(rows)
+    return arr[:, 0], arr[:, 1], arr[:, 2], xs[0]
+
