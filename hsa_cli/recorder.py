@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,6 +25,15 @@ from hsa_cli.mocap import MocapFrame
 from hsa_cli.protocols import Clock, MocapSource, RecordingSink, ServoReader
 
 PulseToTheta = Callable[[np.ndarray], np.ndarray]
+
+
+class ServoSample(NamedTuple):
+    """One servo-state sample: clock time (s), angles (4,) deg, pulses (4,) us, moving."""
+
+    time_s: float
+    theta_deg: np.ndarray
+    pulse_us: np.ndarray
+    moving: bool
 
 
 class Recorder:
@@ -61,11 +71,8 @@ class Recorder:
         now = self.clock.now() if now_s is None else now_s
         return self.servos is not None and now >= self.next_servo_s - 1e-9
 
-    def sample_servos(self, moving: bool | None = None, *, extra: bool = False) -> bool:
-        """Read and write one servo-state sample now; returns its moving flag (``moving``
-        given: the caller knows it, no ``is_moving`` read). Errors of the port propagate
-        (the caller counts, retries or turns them into a fault) and leave the schedule
-        alone."""
+    def read_servos(self, moving: bool | None = None) -> ServoSample:
+        """Read one servo sample now, without writing it (errors of the port propagate)."""
         assert self.servos is not None, "Recorder without servos"
         t = self.clock.now()
         pulses = np.asarray(self.servos.pulses_us(), dtype=float)
@@ -75,13 +82,27 @@ class Recorder:
             theta = np.asarray(self.servos.positions_deg(), dtype=float)
         if moving is None:
             moving = bool(self.servos.is_moving())
-        self.sink.write_servo_state(t, theta, pulses, moving)
-        self.moving = moving
+        return ServoSample(t, theta, pulses, moving)
+
+    def write_servo_sample(self, sample: ServoSample, *, extra: bool = False) -> None:
+        """Write a sample read by :meth:`read_servos` and move the schedule on (not for an
+        ``extra`` one while the next due sample is still ahead)."""
+        self.sink.write_servo_state(sample.time_s, sample.theta_deg, sample.pulse_us,
+                                    sample.moving)
+        self.moving = sample.moving
         self.servo_samples += 1
-        self.last_servo_s = t
-        if not (extra and self.next_servo_s > t):
-            self.advance_schedule(t)
-        return moving
+        self.last_servo_s = sample.time_s
+        if not (extra and self.next_servo_s > sample.time_s):
+            self.advance_schedule(sample.time_s)
+
+    def sample_servos(self, moving: bool | None = None, *, extra: bool = False) -> bool:
+        """Read and write one servo-state sample now; returns its moving flag (``moving``
+        given: the caller knows it, no ``is_moving`` read). Errors of the port propagate
+        (the caller counts, retries or turns them into a fault) and leave the schedule
+        alone."""
+        sample = self.read_servos(moving)
+        self.write_servo_sample(sample, extra=extra)
+        return sample.moving
 
     def advance_schedule(self, now_s: float) -> None:
         """Move the next due sample one period on (also after a failed read)."""

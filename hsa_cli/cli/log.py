@@ -156,14 +156,15 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
             simulated: bool = False, seed: int | None = None, source: str = "",
             live: bool = True, tf: bool = True, force: bool = False,
             stream_timeout_s: float | None = None, verbose: bool = False,
-            should_stop: Any = None) -> dict[str, Any]:
+            should_stop: Any = None, pulse_to_theta: Any = None) -> dict[str, Any]:
     """Open the writer, run the logging loop, finish the file; returns the summary.
 
     On a fault (stream lost, Maestro lost, write error) the servos are stopped per
     ``rig.on_interrupt``, the file is finished, then the fault is raised (exit 1). A
     SIGTERM/SIGHUP that arrived (the main thread) is re-raised after the same steps.
     ``live``: progress on stderr (see the module doc); ``stream_timeout_s`` None: the
-    default, 0: never give up on the stream.
+    default, 0: never give up on the stream. ``pulse_to_theta``: the servo port's
+    ``degrees_from_pulses`` (one read per sample; None: ``servos.positions_deg()``).
     """
     from hsa_cli.recording.logger import DEFAULT_STREAM_TIMEOUT_S, log_session, stop_requests
 
@@ -190,7 +191,8 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
                 def stop() -> bool:
                     return stops.requested() or (should_stop is not None and should_stop())
 
-                st = log_session(w, mocap, clock, servos=servos, duration_s=duration_s,
+                st = log_session(w, mocap, clock, servos=servos,
+                                 pulse_to_theta=pulse_to_theta, duration_s=duration_s,
                                  servo_hz=servo_hz, status_interval_s=progress.interval_s,
                                  on_status=progress.status, should_stop=stop,
                                  stream_timeout_s=stream_timeout_s,
@@ -307,7 +309,10 @@ def register(app: typer.Typer) -> None:
         with _open(port, mocap, rig, fast, seed, rig_flag) as handle:
             source = "rig=sim" if rig_flag == "sim" else (
                 f"mocap={mocap}" + (f" port={port}" if port else ""))
-            result = run_log(out, handle.mocap, handle.clock, rig, servos=handle.servos,
+            servos = handle.servos
+            result = run_log(out, handle.mocap, handle.clock, rig, servos=servos,
+                             pulse_to_theta=servos.degrees_from_pulses
+                             if servos is not None else None,
                              duration_s=duration, servo_hz=servo_hz,
                              simulated=handle.simulated,
                              seed=seed if seed is not None else handle.seed,

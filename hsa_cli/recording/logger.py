@@ -31,12 +31,10 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from hsa_cli.errors import HardwareError, HsaError, MocapError
-from hsa_cli.mocap import MocapSource
+from hsa_cli.protocols import Clock, MocapSource, ServoReader
+from hsa_cli.recorder import PulseToTheta, Recorder
 from hsa_cli.shutdown import STOP_SIGNALS, Terminated
-from hsa_cli.sim.clock import Clock
 
 DEFAULT_STREAM_TIMEOUT_S = 3.0  # Motive streams at 100-360 Hz: 3 s of silence is not a hiccup
 DEFAULT_SERVO_RETRIES = 3  # consecutive failed servo polls (each waited the Maestro's timeout)
@@ -162,7 +160,8 @@ def log_session(
     mocap: MocapSource,
     clock: Clock,
     *,
-    servos: Any = None,
+    servos: ServoReader | None = None,
+    pulse_to_theta: PulseToTheta | None = None,
     duration_s: float | None = None,
     servo_hz: float = 50.0,
     status_interval_s: float = 0.25,
@@ -176,24 +175,24 @@ def log_session(
     or a fault (see the module doc); never raises for those: the caller finishes the file,
     then raises ``status.error`` if set.
 
-    servos: anything with ``pulses_us()`` (4,), ``positions_deg()`` (4,) (or
-    ``degrees_from_pulses(pulses)``, which saves a read) and ``is_moving()``; read every
-    1/servo_hz s of clock time. ``stream_timeout_s`` None or 0: never give up on the stream.
+    servos: a ServoReader (``pulses_us()``, ``positions_deg()``, ``is_moving()``), sampled
+    every 1/servo_hz s of clock time by a :class:`hsa_cli.recorder.Recorder`;
+    ``pulse_to_theta(pulses)`` (the servo port's ``degrees_from_pulses``) saves the second
+    read of ``positions_deg()``. ``stream_timeout_s`` None or 0: never give up on the stream.
     ``on_notice(text)``: each servo read error as it happens.
     """
     t0 = clock.now()
     st = LogStatus(t_start_s=t0)
-    servo_dt = 1.0 / servo_hz
-    next_servo = t0
+    rec = Recorder(writer, mocap, clock, servos=servos, servo_hz=servo_hz,
+                   pulse_to_theta=pulse_to_theta)
     next_status = t0
     end = t0 + duration_s if duration_s is not None else math.inf
     timeout = float(stream_timeout_s) if stream_timeout_s else math.inf
-    last_frame_s = t0
     failed_reads = 0
-    to_deg = getattr(servos, "degrees_from_pulses", None)
     try:
         while True:
             now = clock.now()
+            last_frame_s = rec.last_frame_s if rec.frames else t0
             if now >= end:
                 st.stopped_by = "duration"
                 break
@@ -207,13 +206,11 @@ def log_session(
                     f"(--stream-timeout {timeout:g}) after {st.frames} frames, the last "
                     f"numbered {st._last_frame}")
                 break
-            if servos is not None and now >= next_servo:
+            if rec.servo_due(now):
                 try:
-                    pulses = np.asarray(servos.pulses_us(), float)
-                    theta = np.asarray(to_deg(pulses) if to_deg is not None
-                                       else servos.positions_deg(), float)
-                    moving = bool(servos.is_moving())
+                    sample = rec.read_servos()
                 except Exception as exc:  # noqa: BLE001 - shown, counted, retried
+                    rec.advance_schedule(now)
                     st.servo_errors += 1
                     st.last_servo_error = str(exc)
                     failed_reads += 1
@@ -227,28 +224,21 @@ def log_session(
                         break
                 else:
                     failed_reads = 0
-                    t = clock.now()
-                    writer.write_servo_state(t, theta, pulses, moving)
+                    rec.write_servo_sample(sample)
                     st.servo_samples += 1
-                    st._servo_recent.append(t)
-                next_servo += servo_dt
-                if next_servo <= now:  # fell behind: resume the grid, do not burst
-                    next_servo = now + servo_dt
+                    st._servo_recent.append(sample.time_s)
             wait = min(end, next_status) - now
             if servos is not None:
-                wait = min(wait, next_servo - now)
+                wait = min(wait, rec.next_servo_s - now)
             if st.frames:
                 wait = min(wait, last_frame_s + timeout - now)
             try:
-                frames = mocap.poll(timeout_s=max(wait, 0.0))
+                frames = rec.drain(max(wait, 0.0))
             except MocapError as exc:
                 st.stopped_by = "mocap lost"
                 st.error = exc
                 break
-            if frames:
-                last_frame_s = clock.now()
             for f in frames:
-                writer.write_mocap_frame(f)
                 st.frames += 1
                 st._recent.append(f.host_time_s)
                 if st._last_frame is not None and f.frame_number > st._last_frame + 1:
@@ -280,10 +270,9 @@ def log_session(
     return st
 
 
-def _update(st: LogStatus, mocap: Any, now: float) -> None:
+def _update(st: LogStatus, mocap: MocapSource, now: float) -> None:
     st.elapsed_s = now - st.t_start_s
     st.frame_rate_hz = _rate(st._recent, now)
     st.servo_rate_hz = _rate(st._servo_recent, now)
-    stats = getattr(mocap, "stats", None)
-    if stats is not None:
-        st.source = {k: int(getattr(stats, k)) for k in SOURCE_COUNTERS if hasattr(stats, k)}
+    stats = mocap.stats
+    st.source = {k: int(getattr(stats, k)) for k in SOURCE_COUNTERS}
