@@ -17,7 +17,7 @@ from typing import Annotated, Any
 import typer
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
-from hsa_cli.errors import InputError
+from hsa_cli.errors import HardwareError, HsaError, InputError
 from hsa_cli.model import Rig, load_rig
 from hsa_cli.sim.clock import RealClock
 from hsa_cli.sim.config import load_sim_config
@@ -179,15 +179,25 @@ def serve(
         _serve_until(session, duration_s)
 
 
+def _as_hsa_error(what: str, exc: BaseException) -> BaseException:
+    """A failure of a serving thread as the one-line error the CLI prints (HsaErrors and
+    interrupts pass through unchanged)."""
+    if isinstance(exc, HsaError | KeyboardInterrupt):
+        return exc
+    return HardwareError(f"hsa sim serve: the {what} stopped ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:200]})")
+
+
 def _serve_until(session: ServeSession, duration_s: float | None) -> None:
     stop = threading.Event()
     end = None if duration_s is None else time.monotonic() + duration_s
     try:
         while not stop.is_set():
             if session.sim.error is not None:
-                raise session.sim.error
+                raise _as_hsa_error("simulated rig", session.sim.error)
             if session.bridge is not None and session.bridge.error is not None:
-                raise session.bridge.error
+                # e.g. the emulated Maestro vanished (a fault injected on purpose): one line
+                raise _as_hsa_error("pseudo-terminal Maestro", session.bridge.error)
             if end is not None and time.monotonic() >= end:
                 break
             stop.wait(0.2 if end is None else min(0.2, max(end - time.monotonic(), 0.0)))

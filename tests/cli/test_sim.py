@@ -74,3 +74,17 @@ def test_serve_bad_input_exits_2(args, match):
     assert result.exit_code == 2
     assert match in result.output
     assert "Traceback" not in result.output
+
+
+def test_a_failed_serving_thread_is_one_line_not_a_traceback():
+    from types import SimpleNamespace
+
+    import serial
+
+    from hsa_cli.cli.sim import _serve_until
+    from hsa_cli.errors import HardwareError
+
+    session = SimpleNamespace(sim=SimpleNamespace(error=None),
+                              bridge=SimpleNamespace(error=serial.SerialException("device gone")))
+    with pytest.raises(HardwareError, match="pseudo-terminal Maestro stopped .*device gone"):
+        _serve_until(session, 1.0)
