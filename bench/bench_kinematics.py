@@ -2,6 +2,9 @@
 
 "vectorised" is the path `predict` uses (lengths -> position by the chord identity of
 kinematics.position_from_lengths); "via arc" goes through (kappa, phi, s) explicitly.
+"in blocks" shows each paper FK function before/after side by side: one pass over the whole
+array (block > N, the old code path) against blocks of kinematics.FK_BLOCK (16 k) samples
+whose temporaries stay in cache; the bench asserts both give the same bits.
 "yaw-aware" is kinematics.pose_from_lengths_yaw (lengths + yaw -> arc, position and, with
 rotation, R_arc Rz(psi)): Newton steps from the paper's closed form, in blocks of 16 k
 samples, on the lengths of the same angles with a yaw of 0.14 deg per deg of tau (up to
@@ -26,12 +29,15 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hsa_cli.kinematics import (  # noqa: E402
+    FK_BLOCK,
     arc_from_lengths,
     lengths_from_angles,
     lengths_from_arc_yaw,
     pose_from_lengths_yaw,
     position_from_arc,
     position_from_lengths,
+    predict,
+    rotation_from_arc,
     twist_sum_deg,
 )
 from hsa_cli.model import load_model  # noqa: E402
@@ -53,6 +59,13 @@ def per_sample(theta_deg: np.ndarray, beta0: np.ndarray, beta1: np.ndarray, d: f
         r = (1 - math.cos(kappa * s)) / kappa
         out.append((r * math.cos(phi), r * math.sin(phi), math.sin(kappa * s) / kappa))
     return out
+
+
+def _arrays(result) -> list:
+    """The arrays of a result: a dataclass's fields, a tuple's items or the array itself."""
+    if hasattr(result, "__dict__"):
+        return list(result.__dict__.values())
+    return list(result) if isinstance(result, tuple) else [result]
 
 
 def best_of(fn, repeats: int) -> float:
@@ -100,6 +113,29 @@ def main() -> None:
     target = 5e6
     print(f"  target     : >= {target / 1e6:.0f} M samples/s -> "
           f"{'MET' if vec_rate >= target else 'NOT MET'}")
+
+    # the paper FK in blocks: before (one whole-array pass) / after (FK_BLOCK samples)
+    whole = n + 1
+    L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
+    k_, p_, s_ = arc_from_lengths(L, model.d_mm)
+    cases = [
+        ("predict", lambda b: predict(theta, model, block=b)),
+        ("position_from_lengths", lambda b: position_from_lengths(L, model.d_mm, block=b)),
+        ("arc_from_lengths", lambda b: arc_from_lengths(L, model.d_mm, block=b)),
+        ("position_from_arc", lambda b: position_from_arc(k_, p_, s_, block=b)),
+        ("rotation_from_arc", lambda b: rotation_from_arc(k_, p_, s_, block=b)),
+    ]
+    print(f"paper FK in blocks of {FK_BLOCK:,} samples, {n:,} samples "
+          "(before: one whole-array pass)")
+    print(f"  {'function':22s} {'before':>10s} {'after':>10s} {'speed-up':>9s}  same bits")
+    for name, fn in cases:
+        a, b = fn(whole), fn(FK_BLOCK)
+        same = all(np.array_equal(x, y) for x, y in zip(_arrays(a), _arrays(b), strict=True))
+        assert same, f"{name}: blocked and whole-array results differ"
+        t_before = best_of(lambda fn=fn: fn(whole), 3)
+        t_after = best_of(lambda fn=fn: fn(FK_BLOCK), 3)
+        print(f"  {name:22s} {t_before * 1e3:8.0f} ms {t_after * 1e3:8.0f} ms "
+              f"{t_before / t_after:8.2f}x  {'yes' if same else 'NO'}")
 
     # yaw-aware forward kinematics: lengths + yaw -> arc, position (and rotation)
     L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)

@@ -35,6 +35,10 @@ from hsa_cli.model import Model, Offset
 
 HSA_AZIMUTH_RAD = np.deg2rad(np.array([45.0, -45.0, -135.0, 135.0]))
 _SIGN_DIAGONAL = np.array([1.0, -1.0, 1.0, -1.0])  # A, C vs B, D (the two diagonal pairs)
+# Samples per block of the paper's forward kinematics: the temporaries of one block (a few
+# (16 k,) float arrays) stay in the CPU cache, 3.6-4.2x faster than whole-array passes on
+# millions of samples (bench/bench_kinematics.py); results are the same bits.
+FK_BLOCK = 16_384
 
 
 # ---------------------------------------------------------------------------------------
@@ -94,7 +98,32 @@ def lengths_from_angles(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
     return lengths_t.T
 
 
-def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float
+def _arc_block(lt: np.ndarray, d_mm: float, kappa: np.ndarray, phi: np.ndarray,
+               s: np.ndarray) -> None:
+    """The kernel of :func:`arc_from_lengths` on a block: lengths (4, b) rows A..D, results
+    written into ``kappa``, ``phi``, ``s`` (b,)."""
+    lA, lB, lC, lD = lt
+    a = (lC - lA) / (lC + lA)
+    b = (lD - lB) / (lD + lB)
+    np.hypot(a, b, out=kappa)
+    kappa /= d_mm
+    np.arctan2(a - b, a + b, out=phi)
+    l_s = lA + lB
+    l_s += lC
+    l_s += lD
+    l_s *= 0.25  # == (lA + lC)/2 == (lB + lD)/2 for consistent chords
+    u = kappa * l_s
+    u *= 0.5
+    np.clip(u, 0.0, 1.0, out=u)
+    np.multiply(_asin_over_x(u), l_s, out=s)
+
+
+def _blocks(n: int, block: int = FK_BLOCK):
+    """Slices of ``block`` samples covering 0..n (one slice for n <= block)."""
+    return (slice(i, min(n, i + block)) for i in range(0, max(n, 1), block))
+
+
+def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLOCK
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Arc parameters (kappa, phi, s) from the four HSA lengths (the paper's section IV-C).
 
@@ -105,39 +134,22 @@ def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float
     the paper's atan2(lB lC - lA lD, lC lD - lA lB) (both are those times 2(lA+lC)(lB+lD)/4)
     but free of the cancellation between products of nearly equal lengths. Chords longer
     than any arc of that curvature can span (kappa l_S / 2 > 1, outside any real workspace)
-    are clipped to the half circle.
+    are clipped to the half circle. Computed in blocks of ``block`` samples (``FK_BLOCK``,
+    so the temporaries stay in cache); every block size gives the same bits.
     """
     L = _as_samples(lengths_mm, 4, "lengths_mm")
-    lA, lB, lC, lD = np.ascontiguousarray(L.T)  # contiguous rows: no strided arithmetic
-    a = (lC - lA) / (lC + lA)
-    b = (lD - lB) / (lD + lB)
-    kappa = np.hypot(a, b)
-    kappa /= d_mm
-    phi = np.arctan2(a - b, a + b)
-    l_s = lA + lB
-    l_s += lC
-    l_s += lD
-    l_s *= 0.25  # == (lA + lC)/2 == (lB + lD)/2 for consistent chords
-    u = kappa * l_s
-    u *= 0.5
-    np.clip(u, 0.0, 1.0, out=u)
-    s = _asin_over_x(u)
-    s *= l_s
+    n = L.shape[0]
+    kappa, phi, s = np.empty(n), np.empty(n), np.empty(n)
+    Lt = L.T
+    for sl in _blocks(n, block):
+        _arc_block(np.ascontiguousarray(Lt[:, sl]), d_mm, kappa[sl], phi[sl], s[sl])
     return kappa, phi, s
 
 
-def position_from_lengths(lengths_mm: np.ndarray, d_mm: float) -> np.ndarray:
-    """Platform centre in frame B, (N, 3) mm, straight from the four lengths.
-
-    The same point as ``position_from_arc(*arc_from_lengths(L, d))`` without any
-    trigonometry: the centre chord l_S leaves the origin at alpha/2 from z, and
-    sin(alpha/2) = kappa l_S / 2, cos(phi) = (a + b) / (sqrt(2) kappa d),
-    sin(phi) = (a - b) / (sqrt(2) kappa d), so
-    p = [l_S^2 (a + b), l_S^2 (a - b)] / (2 sqrt(2) d) and z = l_S sqrt(1 - (kappa l_S / 2)^2).
-    Exact at kappa = 0; the fast path for bulk forward kinematics.
-    """
-    L = _as_samples(lengths_mm, 4, "lengths_mm")
-    lA, lB, lC, lD = np.ascontiguousarray(L.T)
+def _position_block(lt: np.ndarray, d_mm: float, out: np.ndarray) -> None:
+    """The kernel of :func:`position_from_lengths`: lengths (4, b) rows A..D -> ``out``
+    (3, b) rows x, y, z."""
+    lA, lB, lC, lD = lt
     a = (lC - lA) / (lC + lA)
     b = (lD - lB) / (lD + lB)
     l_s = lA + lB
@@ -146,7 +158,6 @@ def position_from_lengths(lengths_mm: np.ndarray, d_mm: float) -> np.ndarray:
     l_s *= 0.25
     c = l_s * l_s
     c *= 1.0 / (2.0 * np.sqrt(2.0) * d_mm)
-    out = np.empty((3, l_s.size))
     np.multiply(c, a + b, out=out[0])
     np.multiply(c, a - b, out=out[1])
     u2 = a * a
@@ -156,6 +167,26 @@ def position_from_lengths(lengths_mm: np.ndarray, d_mm: float) -> np.ndarray:
     np.maximum(u2, 0.0, out=u2)  # chords no arc can span: the half circle, as elsewhere
     np.sqrt(u2, out=u2)
     np.multiply(l_s, u2, out=out[2])
+
+
+def position_from_lengths(lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLOCK
+                          ) -> np.ndarray:
+    """Platform centre in frame B, (N, 3) mm, straight from the four lengths.
+
+    The same point as ``position_from_arc(*arc_from_lengths(L, d))`` without any
+    trigonometry: the centre chord l_S leaves the origin at alpha/2 from z, and
+    sin(alpha/2) = kappa l_S / 2, cos(phi) = (a + b) / (sqrt(2) kappa d),
+    sin(phi) = (a - b) / (sqrt(2) kappa d), so
+    p = [l_S^2 (a + b), l_S^2 (a - b)] / (2 sqrt(2) d) and z = l_S sqrt(1 - (kappa l_S / 2)^2).
+    Exact at kappa = 0; the fast path for bulk forward kinematics. In blocks of ``block``
+    samples (same bits for every block size).
+    """
+    L = _as_samples(lengths_mm, 4, "lengths_mm")
+    n = L.shape[0]
+    out = np.empty((3, n))
+    Lt = L.T
+    for sl in _blocks(n, block):
+        _position_block(np.ascontiguousarray(Lt[:, sl]), d_mm, out[:, sl])
     return out.T
 
 
@@ -164,15 +195,8 @@ def alpha_from_arc(kappa_per_mm: np.ndarray, s_mm: np.ndarray) -> np.ndarray:
     return np.asarray(kappa_per_mm, float) * np.asarray(s_mm, float)
 
 
-def position_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray
-                      ) -> np.ndarray:
-    """Platform centre in frame B, (N, 3) mm: the translation of the paper's eq. (T).
-
-    [cos(phi)(1 - cos(ks))/k, sin(phi)(1 - cos(ks))/k, sin(ks)/k], exact at k = 0.
-    """
-    kappa = np.atleast_1d(np.asarray(kappa_per_mm, float))
-    phi = np.atleast_1d(np.asarray(phi_rad, float))
-    s = np.atleast_1d(np.asarray(s_mm, float))
+def _position_arc_block(kappa: np.ndarray, phi: np.ndarray, s: np.ndarray,
+                        out: np.ndarray) -> None:
     half = kappa * s
     half *= 0.5
     sin_h, cos_h = np.sin(half), np.cos(half)
@@ -180,22 +204,33 @@ def position_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.nd
     s_sinc *= s
     # (1 - cos a)/k = s sin(a/2) sinc(a/2) and sin(a)/k = s sinc(a/2) cos(a/2): no 1 - cos
     radial = s_sinc * sin_h
-    out = np.empty((3,) + half.shape)
     np.multiply(radial, np.cos(phi), out=out[0])
     np.multiply(radial, np.sin(phi), out=out[1])
     np.multiply(s_sinc, cos_h, out=out[2])
+
+
+def position_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
+                      *, block: int = FK_BLOCK) -> np.ndarray:
+    """Platform centre in frame B, (N, 3) mm: the translation of the paper's eq. (T).
+
+    [cos(phi)(1 - cos(ks))/k, sin(phi)(1 - cos(ks))/k, sin(ks)/k], exact at k = 0. In
+    blocks of ``block`` samples.
+    """
+    kappa, phi, s = np.broadcast_arrays(np.atleast_1d(np.asarray(kappa_per_mm, float)),
+                                        np.atleast_1d(np.asarray(phi_rad, float)),
+                                        np.atleast_1d(np.asarray(s_mm, float)))
+    out = np.empty((3,) + kappa.shape)
+    if kappa.ndim != 1:
+        _position_arc_block(kappa, phi, s, out)
+        return out.T
+    for sl in _blocks(kappa.shape[0], block):
+        _position_arc_block(kappa[sl], phi[sl], s[sl], out[:, sl])
     return out.T
 
 
-def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray
-                      ) -> np.ndarray:
-    """Platform rotation Rz(phi) Ry(alpha) Rz(-phi), (N, 3, 3): a rotation by alpha about
-    the horizontal axis (-sin phi, cos phi, 0)."""
-    alpha = np.atleast_1d(alpha_from_arc(kappa_per_mm, s_mm))
-    phi = np.broadcast_to(np.atleast_1d(np.asarray(phi_rad, float)), alpha.shape)
+def _rotation_arc_block(alpha: np.ndarray, phi: np.ndarray, R: np.ndarray) -> None:
     c, s_, cp, sp = np.cos(alpha), np.sin(alpha), np.cos(phi), np.sin(phi)
     v = 1.0 - c
-    R = np.empty(alpha.shape + (3, 3))
     R[:, 0, 0] = c + v * sp * sp
     R[:, 0, 1] = -v * cp * sp
     R[:, 0, 2] = s_ * cp
@@ -205,6 +240,20 @@ def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.nd
     R[:, 2, 0] = -s_ * cp
     R[:, 2, 1] = -s_ * sp
     R[:, 2, 2] = c
+
+
+def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
+                      *, block: int = FK_BLOCK) -> np.ndarray:
+    """Platform rotation Rz(phi) Ry(alpha) Rz(-phi), (N, 3, 3): a rotation by alpha about
+    the horizontal axis (-sin phi, cos phi, 0). In blocks of ``block`` samples."""
+    alpha = np.atleast_1d(alpha_from_arc(kappa_per_mm, s_mm))
+    phi = np.broadcast_to(np.atleast_1d(np.asarray(phi_rad, float)), alpha.shape)
+    R = np.empty(alpha.shape + (3, 3))
+    if alpha.ndim != 1:
+        _rotation_arc_block(alpha, phi, R)
+        return R
+    for sl in _blocks(alpha.shape[0], block):
+        _rotation_arc_block(alpha[sl], phi[sl], R[sl])
     return R
 
 
@@ -252,13 +301,28 @@ class Prediction:
     alpha_rad: np.ndarray  # (N,)
 
 
-def predict(theta_deg: np.ndarray, model: Model) -> Prediction:
-    """Forward kinematics of ``model`` for servo angles (N, 4) deg."""
+def predict(theta_deg: np.ndarray, model: Model, *, block: int = FK_BLOCK) -> Prediction:
+    """Forward kinematics of ``model`` for servo angles (N, 4) deg.
+
+    One pass per block of ``block`` samples (lengths, arc and position of a block while it
+    is in cache); the same bits as the unblocked chain ``lengths_from_angles`` ->
+    ``arc_from_lengths``, ``position_from_lengths``, ``alpha_from_arc``.
+    """
     theta = _as_samples(theta_deg, 4, "theta_deg")
-    lengths = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
-    kappa, phi, s = arc_from_lengths(lengths, model.d_mm)
-    return Prediction(theta, lengths, kappa, phi, s, position_from_lengths(lengths, model.d_mm),
-                      alpha_from_arc(kappa, s))
+    n = theta.shape[0]
+    beta0 = np.asarray(model.beta0_mm_per_deg, float)
+    beta1 = np.asarray(model.beta1_mm, float)[:, None]
+    d = model.d_mm
+    lengths_t = np.empty((4, n))
+    kappa, phi, s = np.empty(n), np.empty(n), np.empty(n)
+    pos_t = np.empty((3, n))
+    for sl in _blocks(n, block):
+        lt = beta0 @ theta[sl].T  # (4, b), as lengths_from_angles
+        lt += beta1
+        lengths_t[:, sl] = lt
+        _arc_block(lt, d, kappa[sl], phi[sl], s[sl])
+        _position_block(lt, d, pos_t[:, sl])
+    return Prediction(theta, lengths_t.T, kappa, phi, s, pos_t.T, alpha_from_arc(kappa, s))
 
 
 # ---------------------------------------------------------------------------------------
@@ -821,16 +885,17 @@ def lengths_from_angles_twist(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarra
 
 
 def predict_twist(theta_deg: np.ndarray, model: Model, law: TwistLaw, *,
-                  estimator: str = "paper") -> PoseEstimate:
+                  estimator: str = "paper", rotation: bool = True) -> PoseEstimate:
     """Forward kinematics with twist and rigid ends for servo angles (N, 4) deg.
 
     ``TwistLaw()`` reproduces ``predict`` bit for bit (lengths, kappa, phi, s, position,
-    alpha) and gives R = ``rotation_from_arc``.
+    alpha) and gives R = ``rotation_from_arc``. ``rotation=False`` computes no (N, 3, 3)
+    rotations (``PoseEstimate.rotation`` is None; everything else the same bits).
     """
     theta = _as_samples(theta_deg, 4, "theta_deg")
     L = lengths_from_angles_twist(theta, model.beta0_mm_per_deg, model.beta1_mm, law)
     return pose_from_lengths_yaw(L, yaw_from_angles(theta, law), model.d_mm, law.rigid_end_mm,
-                                 estimator=estimator)
+                                 estimator=estimator, rotation=rotation)
 
 
 # ---------------------------------------------------------------------------------------

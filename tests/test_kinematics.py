@@ -275,3 +275,36 @@ def test_position_from_lengths_matches_the_arc_chain():
     direct = k.position_from_lengths(L, D_MM)
     assert np.max(np.abs(direct - via_arc)) < 1e-9
     assert np.array_equal(direct[0], [0.0, 0.0, 123.0])
+
+
+@pytest.mark.parametrize("block", [1, 7, 4096, k.FK_BLOCK])
+def test_forward_kinematics_in_blocks_is_bit_identical(model, block):
+    """The blocked paper FK gives the same bits as one whole-array pass (block > N), for
+    block sizes that split N unevenly, on angles that include the straight platform."""
+    rng = np.random.default_rng(3)
+    theta = rng.uniform(0, 180, (2 * 4096 + 13, 4))
+    theta[:2] = [[90, 90, 90, 90], [0, 0, 0, 0]]
+    whole = 10**9
+    a, b = k.predict(theta, model, block=whole), k.predict(theta, model, block=block)
+    for name in a.__dataclass_fields__:
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    L, d = a.lengths_mm, model.d_mm
+    assert np.array_equal(L, k.lengths_from_angles(theta, model.beta0_mm_per_deg,
+                                                   model.beta1_mm))
+    for x, y in zip(k.arc_from_lengths(L, d, block=whole), k.arc_from_lengths(L, d, block=block),
+                    strict=True):
+        assert np.array_equal(x, y)
+    assert np.array_equal(k.position_from_lengths(L, d, block=block), a.position_mm)
+    arc = (a.kappa_per_mm, a.phi_rad, a.s_mm)
+    assert np.array_equal(k.position_from_arc(*arc, block=block),
+                          k.position_from_arc(*arc, block=whole))
+    assert np.array_equal(k.rotation_from_arc(*arc, block=block),
+                          k.rotation_from_arc(*arc, block=whole))
+    # and the blocked path is still the paper's chain
+    np.testing.assert_allclose(k.position_from_arc(*arc), a.position_mm, atol=1e-9)
+
+
+def test_empty_input_gives_empty_outputs(model):
+    p = k.predict(np.zeros((0, 4)), model)
+    assert p.position_mm.shape == (0, 3) and p.kappa_per_mm.shape == (0,)
+    assert k.rotation_from_arc(np.zeros(0), np.zeros(0), np.zeros(0)).shape == (0, 3, 3)

@@ -285,3 +285,14 @@ def test_unreachable_pose_gives_the_closest(model):
     assert not sol.reachable
     assert np.all((sol.theta_deg >= 0) & (sol.theta_deg <= 180))
     assert abs(sol.yaw_error_rad) > math.radians(40)  # |psi| <= 36 deg in the servo box
+
+
+def test_predict_twist_without_rotation(model):
+    """rotation=False: no (N, 3, 3) rotations, every other array the same bits."""
+    theta = np.random.default_rng(5).uniform(0, 180, (300, 4))
+    full = k.predict_twist(theta, model, LAW)
+    lean = k.predict_twist(theta, model, LAW, rotation=False)
+    assert lean.rotation is None and full.rotation is not None
+    for name in ("lengths_mm", "yaw_rad", "kappa_per_mm", "phi_rad", "s_mm", "alpha_rad",
+                 "position_mm"):
+        assert np.array_equal(getattr(lean, name), getattr(full, name)), name
