@@ -70,8 +70,8 @@ def sim_config(kind: str, folder: Path) -> Path:
 def judge(model_path: Path, recording: Path, rig) -> tuple[float, float, int]:
     """(mean position error mm, mean |yaw error| deg, samples) of a model on a recording."""
     from hsa_cli import fitting
-    from hsa_cli.cli.fit import read_validation
     from hsa_cli.model import load_model
+    from hsa_cli.model_selection import read_validation
 
     val = read_validation([recording], rig)
     pos, yaw = fitting.pose_errors(load_model(model_path), val.theta_deg, val.position_mm,

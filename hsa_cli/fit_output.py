@@ -1,0 +1,134 @@
+"""One serialisation of a coupling fit: :func:`fit_result_dict` for a
+:class:`hsa_cli.fitting.FitResult` and :meth:`FitOutcome.as_dict` for everything `hsa fit`
+decided; the model file's ``[provenance]`` and ``[fit]`` tables (:func:`model_text`) and the
+``--json`` object are both cut from that one dict, so the two cannot disagree."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from hsa_cli import __version__, fitting
+from hsa_cli.errors import ConfigError, FitError
+from hsa_cli.model import Model
+from hsa_cli.model_selection import Selection
+from hsa_cli.sweep_data import SweepData
+
+
+def fit_result_dict(res: fitting.FitResult) -> dict[str, Any]:
+    """Plain data of one fitted structure (units in the key names; coefficients as
+    {name: {value, se}})."""
+    return {"structure": res.structure, "n_states": res.n_states, "n_params": res.n_params,
+            "r2": res.r2.tolist(), "residual_mm": res.residuals.pooled(),
+            "residual_per_hsa_mm": res.residuals.per_hsa(),
+            "condition_number": res.condition_number,
+            "coefficients": {k: {"value": v, "se": se}
+                             for k, (v, se) in res.coefficients.items()},
+            "beta0_mm_per_deg": res.beta0_mm_per_deg.tolist(),
+            "beta1_mm": res.beta1_mm.tolist(),
+            "beta0_regression_mm_per_deg": res.beta0_regression.tolist(),
+            "beta1_regression_mm": res.beta1_regression.tolist(), **res.extra}
+
+
+def toml_safe(value: Any) -> Any:
+    """TOML has no null: drop None entries (NaN stays, TOML spells it nan)."""
+    if isinstance(value, dict):
+        return {k: toml_safe(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [toml_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+# The keys of FitOutcome.as_dict() that go into the model file's tables.
+PROVENANCE_KEYS = ("structure", "twist", "rigid_end_mm", "date_utc", "tool", "rig",
+                   "from_raw_samples", "min_valid_fraction", "inputs", "states")
+FIT_KEYS = ("structure", "n_states", "n_params", "r2", "residual_mm", "residual_per_hsa_mm",
+            "condition_number", "coefficients", "beta0_regression_mm_per_deg",
+            "beta1_regression_mm", "structures", "twist", "rigid_end", "selection",
+            "validation", "yaw_law", "cv")
+
+
+@dataclass
+class FitOutcome:
+    """What `hsa fit` found: the data, the chosen candidate's fit, every structure fitted
+    for comparison, the cross-validation (or None) and how the model was chosen."""
+
+    data: SweepData
+    chosen: fitting.FittedCandidate
+    fits: dict[str, fitting.FitResult]
+    cv: fitting.CrossValidation | None
+    selection: Selection
+    raw: bool
+    min_valid_fraction: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """Everything, as plain data: the chosen fit (:func:`fit_result_dict`), the model
+        (twist terms, range, rigid end, handedness), the selection, the comparison
+        (``structures``), the cross-validation, the states and inputs, the rig."""
+        res, cand, m = self.chosen.fit, self.chosen.candidate, self.chosen.model
+        sel = self.selection.as_dict()
+        out: dict[str, Any] = {
+            **fit_result_dict(res),
+            "rigid_end_mm": cand.rigid_end_mm,
+            "handedness": list(m.handedness),
+            "twist_terms": None if m.twist is None else {
+                "yaw_deg_per_deg": m.twist.yaw_deg_per_deg, "yaw0_deg": m.twist.yaw0_deg,
+                "tau_scale_deg": m.twist.tau_scale_deg,
+                "length_e_mm": list(m.twist.length_e_mm),
+                "length_c_mm": list(m.twist.length_c_mm)},
+            "range": {"theta_min_deg": m.theta_min_deg.tolist(),
+                      "theta_max_deg": m.theta_max_deg.tolist(),
+                      "tau_min_deg": m.tau_min_deg, "tau_max_deg": m.tau_max_deg},
+            **sel,
+            "yaw_law": None if self.chosen.yaw is None else self.chosen.yaw.as_dict(),
+            "structures": {s: fit_result_dict(f) for s, f in self.fits.items()},
+            "states": self.data.counts.as_dict(),
+            "inputs": self.data.inputs,
+            "rig": self.data.rig_origin,
+            "raw": self.raw,
+            "from_raw_samples": self.raw,
+            "min_valid_fraction": self.min_valid_fraction,
+            "cv": None if self.cv is None else self.cv.summary(),
+        }
+        return out
+
+    def json_dict(self) -> dict[str, Any]:
+        """The ``--json`` object's fit part: :meth:`as_dict` plus the short names
+        ``beta0``/``beta1``/``beta0_regression``/``beta1_regression`` (docs/fitting.md)."""
+        d = self.as_dict()
+        short = {"beta0": d["beta0_mm_per_deg"], "beta1": d["beta1_mm"],
+                 "beta0_regression": d["beta0_regression_mm_per_deg"],
+                 "beta1_regression": d["beta1_regression_mm"]}
+        if d["cv"] is None:
+            del d["cv"]
+        return {**short, **d}
+
+    def model_text(self) -> str:
+        """The model file: the chosen model with ``[provenance]`` and ``[fit]`` cut from
+        :meth:`as_dict`; checked to load back as a model (else a FitError)."""
+        d = self.as_dict()
+        cand = self.chosen.candidate
+        d_prov = {**d, "twist": cand.twist,
+                  "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+                  "tool": f"hsa {__version__}"}
+        provenance = {k: d_prov[k] for k in PROVENANCE_KEYS}
+        fit_section = {k: d[k] for k in FIT_KEYS if k in d}
+        res = self.chosen.fit
+        model = self.chosen.model.replace(
+            extra={"provenance": toml_safe(provenance), "fit": toml_safe(fit_section)})
+        text = model.to_toml(header=(
+            "hsa model fitted by `hsa fit` (L = beta0 @ theta + beta1, theta deg, L mm, order "
+            f"A-D).\nStructure: {res.structure}; twist model {'on' if cand.twist else 'off'}; "
+            f"rigid ends {cand.rigid_end_mm:g} mm. [provenance] says from what; [fit] how "
+            "well."))
+        try:  # the file must load back as a model before it replaces anything
+            Model.from_dict(tomllib.loads(text), "<fitted model>")
+        except (ConfigError, tomllib.TOMLDecodeError) as exc:
+            raise FitError(f"the fitted model is not a valid model file ({exc})") from None
+        return text
