@@ -69,7 +69,7 @@ class Recorder:
 
     def servo_due(self, now_s: float | None = None) -> bool:
         now = self.clock.now() if now_s is None else now_s
-        return self.servos is not None and now >= self.next_servo_s - 1e-9
+        return self.servos is not None and now >= self.next_servo_s - 1e-6
 
     def read_servos(self, moving: bool | None = None) -> ServoSample:
         """Read one servo sample now, without writing it (errors of the port propagate)."""

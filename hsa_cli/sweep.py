@@ -36,6 +36,8 @@ from hsa_cli.errors import (
     SerialTimeoutError,
 )
 from hsa_cli.mocap import MocapFrame
+from hsa_cli.protocols import VirtualClock
+from hsa_cli.recorder import Recorder
 from hsa_cli.recording.mcap_io import PoseArrays
 from hsa_cli.recording.summary import STATUSES, sweep_state_summary
 
@@ -932,20 +934,27 @@ class SweepRunner:
         self.progress = progress or SweepProgress()
         self.pulse_to_theta = pulse_to_theta
         self.on_interrupt = on_interrupt
-        self._last_servo_t = -math.inf
-        self._last_frame_t = math.nan
-        self.frames_written = 0
+        self._last_frame_t = math.nan  # silence of the stream is measured from here
         self.stop_requested = False
         self._stopping = False  # the stop has been raised: the run is winding down
         self.last_reason = ""  # why the last state's final attempt failed, if it did
         self._in_move = False
         # A virtual clock (FastClock) moves only when slept on: wait there, then one poll.
-        self._virtual = callable(getattr(clock, "advance_to", None))
+        self._virtual = isinstance(clock, VirtualClock)
         each = self.settings.flush_each_state
         self._flush_each_state = (not self._virtual) if each is None else bool(each)
-        self._log_all = self.settings.log_frames == "all"
         self._log_window = self.settings.log_frames == "window"
-        self._write_frames = getattr(writer, "write_mocap_frames", None)
+        # the one recorder (hsa_cli.recorder): servo samples on the servo_state_hz grid,
+        # frames drained (and written with log_frames "all"); a look is the stop point
+        self.rec = Recorder(writer, mocap, clock, servos=servos,
+                            servo_hz=self.settings.servo_state_hz,
+                            pulse_to_theta=pulse_to_theta,
+                            write_frames=self.settings.log_frames == "all",
+                            before_look=self._check_stop)
+
+    @property
+    def frames_written(self) -> int:
+        return self.rec.frames_written
 
     def request_stop(self) -> bool:
         """Ask the run to stop at the next safe point (between frames, never inside a
@@ -966,42 +975,22 @@ class SweepRunner:
 
     # -- I/O helpers ---------------------------------------------------------------------
 
-    def _servo_sample(self, moving: bool | None = None) -> bool:
-        """Write one servo-state sample; returns the moving flag."""
-        t = self.clock.now()
-        pulses = np.asarray(self.servos.pulses_us(), dtype=float)
-        if self.pulse_to_theta is not None:
-            theta = self.pulse_to_theta(pulses)
-        else:
-            theta = np.asarray(self.servos.positions_deg(), dtype=float)
-        if moving is None:
-            moving = bool(self.servos.is_moving())
-        self.writer.write_servo_state(t, theta, pulses, moving)
-        self._last_servo_t = t
-        return moving
+    def _servo_sample(self, moving: bool | None = None, *, extra: bool = True) -> bool:
+        """Write one servo-state sample; returns the moving flag. ``extra`` (the default):
+        at a state change (command sent, motion stopped, decided), off the sampling grid;
+        ``extra=False``: the sample due on the grid while the servos move."""
+        return self.rec.sample_servos(moving, extra=extra)
 
     def _poll(self, timeout_s: float) -> list:
-        """Frames since the last poll, all written to the recording; never spins: if the
+        """Frames since the last poll (written with log_frames "all"); never spins: if the
         source returned nothing and the clock did not move, sleep the timeout."""
-        self._check_stop()
         t0 = self.clock.now()
-        frames = self.mocap.poll(timeout_s)
-        if self._log_all and frames:
-            self._write(frames)
+        frames = self.rec.drain(timeout_s)  # checks for a stop request first
         if frames:
-            self._last_frame_t = self.clock.now()
+            self._last_frame_t = self.rec.last_frame_s
         elif self.clock.now() <= t0:
             self.clock.sleep(timeout_s)
         return frames
-
-    def _write(self, frames: Sequence[Any]) -> None:
-        if self._write_frames is not None:
-            self._write_frames(frames)
-        else:
-            write = self.writer.write_mocap_frame
-            for f in frames:
-                write(f)
-        self.frames_written += len(frames)
 
     def _frames_until(self, t_s: float) -> list:
         """The frames up to rig time ``t_s`` (at least 1 ms ahead). Virtual clock: sleep
@@ -1027,8 +1016,8 @@ class SweepRunner:
         take the frames that arrived, log servo state when due, and notice a silent stream
         (the fault propagates out of the move, which holds the servos)."""
         self._poll(0.0)
-        if t_s >= self._last_servo_t + 1.0 / self.settings.servo_state_hz - 1e-6:
-            self._servo_sample(True)
+        if self.rec.servo_due(t_s):
+            self._servo_sample(True, extra=False)
         self._check_stream("during a host-stepped move")
 
     def _check_stream(self, what: str) -> None:
@@ -1065,11 +1054,11 @@ class SweepRunner:
                     raise _Fault(f"servos still moving {self.clock.now() - t_cmd:.1f} s after "
                                  "the command (expected "
                                  f"{expected_move_s:.1f} s)")
-                due = self._last_servo_t + dt
+                due = self.rec.next_servo_s
                 self._frames_until(due)
                 self._check_stream("while moving")
                 if self.clock.now() >= due - 1e-6:
-                    self._servo_sample(True)
+                    self._servo_sample(True, extra=False)
             t_still = self.clock.now()
             self._servo_sample(False)
             self.servos.check_errors()
@@ -1116,7 +1105,7 @@ class SweepRunner:
                 rates = (out.position_rate_mm_s, out.rotation_rate_deg_s)
             if status == "settled" or attempt > self.settings.retries:
                 if self._log_window and frames:
-                    self._write(frames)  # the window the summary is computed from
+                    self.rec.write_frames(frames)  # the window the summary is made from
                 self.last_reason = reason  # the final attempt's own words
                 if status != "settled" and faults:
                     reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
