@@ -102,16 +102,27 @@ def _arc_block(lt: np.ndarray, d_mm: float, kappa: np.ndarray, phi: np.ndarray,
                s: np.ndarray) -> None:
     """The kernel of :func:`arc_from_lengths` on a block: lengths (4, b) rows A..D, results
     written into ``kappa``, ``phi``, ``s`` (b,)."""
+    a, b, l_s = _pair_terms(lt)
+    _arc_from_terms(a, b, l_s, d_mm, kappa, phi, s)
+
+
+def _pair_terms(lt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """a = (lC-lA)/(lC+lA), b = (lD-lB)/(lD+lB) and l_S of lengths (4, b) rows A..D."""
     lA, lB, lC, lD = lt
     a = (lC - lA) / (lC + lA)
     b = (lD - lB) / (lD + lB)
-    np.hypot(a, b, out=kappa)
-    kappa /= d_mm
-    np.arctan2(a - b, a + b, out=phi)
     l_s = lA + lB
     l_s += lC
     l_s += lD
     l_s *= 0.25  # == (lA + lC)/2 == (lB + lD)/2 for consistent chords
+    return a, b, l_s
+
+
+def _arc_from_terms(a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: float,
+                    kappa: np.ndarray, phi: np.ndarray, s: np.ndarray) -> None:
+    np.hypot(a, b, out=kappa)
+    kappa /= d_mm
+    np.arctan2(a - b, a + b, out=phi)
     u = kappa * l_s
     u *= 0.5
     np.clip(u, 0.0, 1.0, out=u)
@@ -149,13 +160,11 @@ def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLO
 def _position_block(lt: np.ndarray, d_mm: float, out: np.ndarray) -> None:
     """The kernel of :func:`position_from_lengths`: lengths (4, b) rows A..D -> ``out``
     (3, b) rows x, y, z."""
-    lA, lB, lC, lD = lt
-    a = (lC - lA) / (lC + lA)
-    b = (lD - lB) / (lD + lB)
-    l_s = lA + lB
-    l_s += lC
-    l_s += lD
-    l_s *= 0.25
+    _position_from_terms(*_pair_terms(lt), d_mm, out)
+
+
+def _position_from_terms(a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: float,
+                         out: np.ndarray) -> None:
     c = l_s * l_s
     c *= 1.0 / (2.0 * np.sqrt(2.0) * d_mm)
     np.multiply(c, a + b, out=out[0])
@@ -320,8 +329,9 @@ def predict(theta_deg: np.ndarray, model: Model, *, block: int = FK_BLOCK) -> Pr
         lt = beta0 @ theta[sl].T  # (4, b), as lengths_from_angles
         lt += beta1
         lengths_t[:, sl] = lt
-        _arc_block(lt, d, kappa[sl], phi[sl], s[sl])
-        _position_block(lt, d, pos_t[:, sl])
+        terms = _pair_terms(lt)  # shared by the arc and the position
+        _arc_from_terms(*terms, d, kappa[sl], phi[sl], s[sl])
+        _position_from_terms(*terms, d, pos_t[:, sl])
     return Prediction(theta, lengths_t.T, kappa, phi, s, pos_t.T, alpha_from_arc(kappa, s))
 
 
