@@ -6,7 +6,8 @@ mm and quaternions x y z w; ``time_s`` in epoch seconds. ``state`` is added for 
 recordings (rows inside a settled state's window), ``speed_rpm`` when servo targets carry
 a speed. Theta cells are empty where there is no servo angle (servo off, or a recording
 without servos). An existing output is refused without ``--force``; the CSV is written to
-a temp file in the target folder and renamed into place (whole or nothing). See
+a temp file in the target folder and renamed into place (whole or nothing). The rig (its body
+names) is chosen as in ``hsa evaluate`` (:func:`hsa_cli.rig_choice.rig_for_recording`). See
 docs/recording-format.md.
 """
 
@@ -38,7 +39,8 @@ def export_csv(
     """Write the samples table: one row per mocap sample, servo angles interpolated to it."""
     from hsa_cli.files import check_new_output
     from hsa_cli.recording import read_recording
-    from hsa_cli.recording.csv_table import export_samples_csv, rig_for_recording
+    from hsa_cli.recording.csv_table import export_samples_csv
+    from hsa_cli.rig_choice import rig_for_recording
 
     label = f"--out {out}"
     check_new_output(out, force=force, label=label)  # before the (long) read
