@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from hsa_cli import evaluation as ev
+from hsa_cli import evaluation_run as cli_eval
 from hsa_cli import kinematics
-from hsa_cli.cli import evaluate as cli_eval
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import Model, load_rig
 from hsa_cli.recording import RecordingWriter, read_recording

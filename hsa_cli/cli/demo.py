@@ -275,7 +275,7 @@ def register(app: typer.Typer) -> None:
                 f"{TWIST_TRAJECTORY}.toml): compared on the composite plays only[/yellow]")
         rows = []
         if model_path.exists() and paper_path.exists() and "evaluate" in root.commands:
-            from hsa_cli.cli.evaluate import run_evaluation
+            from hsa_cli.evaluation_run import run_evaluation
 
             sets = [(label, run_evaluation([where], model_path, "uncoupled", rig_path,
                                            2.0, 0.0, compare=[paper_path])[0])

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from hsa_cli.cli import demo
 from hsa_cli.cli.app import app
-from hsa_cli.cli.evaluate import run_evaluation
+from hsa_cli.evaluation_run import run_evaluation
 from hsa_cli.model import load_model, load_rig
 from hsa_cli.recording import read_recording
 

@@ -147,7 +147,7 @@ def test_compare_errors_are_one_line(files, tmp_path):
 def test_figures_name_the_model_files_and_show_yaw(files, tmp_path):
     pytest.importorskip("matplotlib")
     from hsa_cli import plots
-    from hsa_cli.cli.evaluate import run_evaluation
+    from hsa_cli.evaluation_run import run_evaluation
 
     rec, model, paper = files
     result = run_evaluation([rec], model, "uncoupled", None, 2.0, 0.0, compare=[paper])[0]

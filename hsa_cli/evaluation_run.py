@@ -1,0 +1,147 @@
+"""`hsa evaluate`'s work without the printing: read the recordings (folders expanded,
+incomplete runs left out unless asked), choose the rig (:mod:`hsa_cli.rig_choice`), turn
+each recording into samples (:mod:`hsa_cli.samples`), evaluate the model, the baseline and
+every ``--compare`` model (:func:`hsa_cli.evaluation.evaluate`), and write the per-sample
+error CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hsa_cli import evaluation as ev
+from hsa_cli.errors import InputError, RecordingError
+from hsa_cli.files import atomic_write
+from hsa_cli.model import Model, Rig, load_model
+from hsa_cli.rig_choice import rig_for_recording
+from hsa_cli.samples import incomplete_reason, recording_paths, samples_from_recording
+
+
+def _read_recording(path: Path) -> Any:
+    from hsa_cli.recording import read_recording
+
+    return read_recording(path)
+
+
+def baseline_model(spec: str, rig: Rig) -> Model:
+    if spec == "uncoupled":
+        return rig.uncoupled_model()
+    p = Path(spec)
+    if not p.is_file():
+        raise InputError(f"--baseline {spec}: expected 'uncoupled' or a model TOML file")
+    return load_model(p)
+
+
+def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str],
+                    complete: list[bool] | None = None, force: bool = True) -> None:
+    """Per-sample errors (evaluation.error_columns) plus the recording's file name and
+    whether it is a complete run (1/0); written whole or not at all. Empty cells where phi
+    was not evaluated.
+
+    The csv module writes the header and quotes each recording name (a comma, a quote or a
+    line break in a file name is quoted, RFC 4180); the numeric cells (``%.6f`` for the
+    epoch time, ``%.9g`` for the rest, empty for NaN) never need quoting and are formatted
+    one row at a time with one format string: csv.writer on every cell was 7 times slower
+    (3.4 s against 0.5 s to write 432 000 rows), numpy's per-cell char.mod 3 times.
+    """
+    names, table = ev.error_columns(result)
+    complete = [True] * len(sources) if complete is None else complete
+    prefix = np.asarray([f"{csv_field(name)},{'1' if ok else '0'},"
+                         for name, ok in zip(sources, complete, strict=True)],
+                        dtype=object)[result.samples.source]
+    # epoch seconds need microseconds, far beyond 9 significant digits
+    row_fmt = ",".join(["%.6f"] + ["%.9g"] * (table.shape[1] - 2))
+    with atomic_write(path, force=force, label=f"--csv {path}", newline="") as fh:
+        csv.writer(fh, lineterminator="\n").writerow(["recording", "complete", *names[1:]])
+        # %g writes NaN as "nan" (no other cell has those letters): an empty cell
+        fh.writelines(p + (row_fmt % tuple(row)).replace("nan", "") + "\n"
+                      for p, row in zip(prefix.tolist(), table[:, 1:].tolist(), strict=True))
+
+
+def csv_field(text: str) -> str:
+    """One CSV cell as the csv module writes it (quoted when it must be, line breaks
+    included: the writer quotes the characters of its line terminator)."""
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\r\n").writerow([text])
+    return buf.getvalue().removesuffix("\r\n")
+
+
+def compare_roles(n: int) -> list[str]:
+    """The roles of ``--compare`` models, in the order given."""
+    return [f"compare_{i + 1}" for i in range(n)]
+
+
+def _compare_models(paths: list[Path] | None) -> list[Model]:
+    out = []
+    for p in paths or []:
+        if not Path(p).is_file():
+            raise InputError(f"--compare {p}: no such model file (expected a model TOML "
+                             "file, e.g. one written by hsa fit --structure paper)")
+        out.append(load_model(p))
+    return out
+
+
+def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: str,
+                   config: Path | None, phi_min_alpha_deg: float, lag_s: float,
+                   include_incomplete: bool = False, compare: list[Path] | None = None
+                   ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
+    """Read, align and evaluate; returns (result, folder given, source names, counts).
+
+    The models are evaluated under the roles ``model``, ``baseline`` and ``compare_1``,
+    ``compare_2``, ... (``compare``: further model files, in order).
+
+    Incomplete runs (:func:`incomplete_reason`) are left out unless ``include_incomplete``;
+    ``counts["recordings_info"]`` lists every recording given (name, path, kind, complete,
+    incomplete_reason, included) and ``counts["left_out"]`` the ones left out.
+    """
+    paths, folder = recording_paths(recordings)
+    all_recs = [_read_recording(p) for p in paths]
+    infos: list[dict[str, Any]] = []
+    recs, kept_paths = [], []
+    for p, rec in zip(paths, all_recs, strict=True):
+        reason = incomplete_reason(rec)
+        included = reason is None or include_incomplete
+        infos.append({"name": p.name, "path": str(p),
+                      "kind": "sweep" if rec.sweep_states else "run",
+                      "complete": reason is None, "incomplete_reason": reason,
+                      "included": included})
+        if included:
+            recs.append(rec)
+            kept_paths.append(p)
+    left_out = [i for i in infos if not i["included"]]
+    if not recs:
+        raise RecordingError(
+            "every recording given is an incomplete run ("
+            + "; ".join(f"{i['name']}: {i['incomplete_reason']}" for i in left_out)
+            + "); expected a completed hsa play run, or --include-incomplete to evaluate "
+            "them anyway")
+    paths = kept_paths
+    rig = rig_for_recording(all_recs[0] if all_recs else None, config)
+    model = load_model(model_path)
+    base = baseline_model(baseline, rig)
+    models = {"model": model, "baseline": base,
+              **dict(zip(compare_roles(len(compare or [])), _compare_models(compare),
+                         strict=True))}
+    for m in models.values():
+        ev.check_geometry(m, rig.hsa_spacing_mm)
+    parts, totals = [], {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0,
+                         "outside_servo_range": 0}
+    for i, rec in enumerate(recs):
+        s, c, kind = samples_from_recording(rec, rig, i, lag_s)
+        parts.append(s)
+        totals["sweep_recordings"] += kind == "sweep"
+        totals["untracked"] += c.untracked
+        totals["outside_servo_range"] += c.outside_servo_range
+    samples = ev.Samples.concat(parts)
+    result = ev.evaluate(samples, models, rig.d_mm, rig.base_offset, rig.platform_offset,
+                         phi_min_alpha_deg)
+    result.counts.update(totals)
+    totals["model_source"] = model.source  # type: ignore[assignment]
+    totals["recordings_info"] = infos  # type: ignore[assignment]
+    totals["left_out"] = left_out  # type: ignore[assignment]
+    totals["complete"] = [i["complete"] for i in infos if i["included"]]  # type: ignore
+    return result, folder, [p.name for p in paths], totals
