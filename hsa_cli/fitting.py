@@ -29,6 +29,7 @@ import numpy as np
 
 from hsa_cli.errors import FitError
 from hsa_cli.model import HSA_NAMES, Model
+from hsa_cli.rotations import mean_quat_xyzw  # noqa: F401  (fitting.mean_quat_xyzw)
 
 STRUCTURES = ("symmetric", "paper", "full", "circulant", "uncoupled")
 DEFAULT_STRUCTURE = "symmetric"
@@ -858,17 +859,6 @@ RIGID_END_GRID_MM = tuple(float(a) for a in range(0, 31, 2))  # --rigid-end auto
 
 # ---------------------------------------------------------------------------------------
 # Recomputing a state from raw samples (``hsa fit --raw``)
-
-
-def mean_quat_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Mean orientation of (N, 4) unit quaternions x, y, z, w: the principal eigenvector of
-    sum q q^T (Markley's mean; immune to the q / -q ambiguity), sign-aligned to w >= 0.
-    -> (4,)."""
-    q = np.asarray(quat_xyzw, dtype=float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    _, vecs = np.linalg.eigh(q.T @ q)
-    m = vecs[:, -1]
-    return m if m[3] >= 0 else -m
 
 
 @dataclass(frozen=True)

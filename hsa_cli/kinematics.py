@@ -32,6 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from hsa_cli.model import Model, Offset
+from hsa_cli.rotations import (  # noqa: F401  (re-exported: kinematics.matrix_from_quat ...)
+    matrix_from_quat,
+    quat_from_matrix,
+    rotation_about_z,
+)
 
 HSA_AZIMUTH_RAD = np.deg2rad(np.array([45.0, -45.0, -135.0, 135.0]))
 _SIGN_DIAGONAL = np.array([1.0, -1.0, 1.0, -1.0])  # A, C vs B, D (the two diagonal pairs)
@@ -339,60 +344,6 @@ def predict(theta_deg: np.ndarray, model: Model, *, block: int = FK_BLOCK) -> Pr
 # observed: rigid-body poses -> position, alpha, phi, lengths
 
 
-def matrix_from_quat(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) from quaternions (N, 4) x, y, z, w (normalised here)."""
-    q = _as_samples(quat_xyzw, 4, "quat_xyzw")
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((q.shape[0], 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - z * w)
-    R[:, 0, 2] = 2 * (x * z + y * w)
-    R[:, 1, 0] = 2 * (x * y + z * w)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - x * w)
-    R[:, 2, 0] = 2 * (x * z - y * w)
-    R[:, 2, 1] = 2 * (y * z + x * w)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
-def quat_from_matrix(R: np.ndarray) -> np.ndarray:
-    """Quaternions (N, 4) x, y, z, w with w >= 0 from rotation matrices (N, 3, 3).
-
-    Shepperd's method: pick the largest of w, x, y, z to divide by, so it is stable for
-    every rotation.
-    """
-    R = np.asarray(R, dtype=float).reshape(-1, 3, 3)
-    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
-    cand = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=1)
-    k = np.argmax(cand, axis=1)
-    q = np.empty((R.shape[0], 4))
-    for case in range(4):
-        m = k == case
-        if not np.any(m):
-            continue
-        r = R[m]
-        if case == 0:
-            t = np.sqrt(1.0 + tr[m]) * 2
-            q[m] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / t, (r[:, 0, 2] - r[:, 2, 0]) / t,
-                             (r[:, 1, 0] - r[:, 0, 1]) / t, 0.25 * t], axis=1)
-        elif case == 1:
-            t = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
-            q[m] = np.stack([0.25 * t, (r[:, 0, 1] + r[:, 1, 0]) / t,
-                             (r[:, 0, 2] + r[:, 2, 0]) / t, (r[:, 2, 1] - r[:, 1, 2]) / t], axis=1)
-        elif case == 2:
-            t = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
-            q[m] = np.stack([(r[:, 0, 1] + r[:, 1, 0]) / t, 0.25 * t,
-                             (r[:, 1, 2] + r[:, 2, 1]) / t, (r[:, 0, 2] - r[:, 2, 0]) / t], axis=1)
-        else:
-            t = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
-            q[m] = np.stack([(r[:, 0, 2] + r[:, 2, 0]) / t, (r[:, 1, 2] + r[:, 2, 1]) / t,
-                             0.25 * t, (r[:, 1, 0] - r[:, 0, 1]) / t], axis=1)
-    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
 def _apply_offset(R_world_body: np.ndarray, t_world_body_mm: np.ndarray,
                   offset: Offset | None) -> tuple[np.ndarray, np.ndarray]:
     """World pose of a model frame given its rigid body's pose and the frame's offset
@@ -532,19 +483,6 @@ def twist_sum_deg(theta_deg: np.ndarray, handedness: np.ndarray | None = None) -
     if h.shape != (4,):
         raise ValueError(f"handedness must have shape (4,), got {h.shape}")
     return theta @ h
-
-
-def rotation_about_z(yaw_rad: np.ndarray) -> np.ndarray:
-    """Rz(psi), (N, 3, 3), for yaw angles psi (N,) rad."""
-    psi = np.atleast_1d(np.asarray(yaw_rad, float))
-    c, s = np.cos(psi), np.sin(psi)
-    R = np.zeros(psi.shape + (3, 3))
-    R[:, 0, 0] = c
-    R[:, 0, 1] = -s
-    R[:, 1, 0] = s
-    R[:, 1, 1] = c
-    R[:, 2, 2] = 1.0
-    return R
 
 
 def yaw_from_rotation(R: np.ndarray) -> np.ndarray:

@@ -40,6 +40,9 @@ import numpy as np
 
 from hsa_cli.errors import InputError
 from hsa_cli.mocap import BodyPose
+from hsa_cli.rotations import matrix_from_quat_tuple as matrix_from_quat
+from hsa_cli.rotations import quat_conj, quat_mul, quat_multiply, quat_rotate
+from hsa_cli.rotations import quat_tuple_from_matrix as quat_from_matrix
 from hsa_cli.sim.config import SimConfig
 
 HSA_AZIMUTH_DEG = (45.0, -45.0, -135.0, 135.0)  # A, B, C, D about z of B
@@ -393,52 +396,6 @@ def pose_from_configuration(a: float, b: float, s: float, psi: float,
     # q_bend * q_twist
     quat = (bx_ * tw + by_ * tz, by_ * tw - bx_ * tz, bw * tz, bw * tw)
     return pos, quat
-
-
-# ---------------------------------------------------------------------------------------
-# Small quaternion helpers on plain tuples (x, y, z, w)
-
-
-def quat_mul(p, q):
-    px, py, pz, pw = p
-    qx, qy, qz, qw = q
-    return (pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-            pw * qw - px * qx - py * qy - pz * qz)
-
-
-def quat_rotate(q, v):
-    x, y, z, w = q
-    vx, vy, vz = v
-    # v + 2 w (q x v) + 2 q x (q x v)
-    tx = 2 * (y * vz - z * vy)
-    ty = 2 * (z * vx - x * vz)
-    tz = 2 * (x * vy - y * vx)
-    return (vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
-            vz + w * tz + x * ty - y * tx)
-
-
-def quat_conj(q):
-    return (-q[0], -q[1], -q[2], q[3])
-
-
-def quat_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    if w < 0:
-        x, y, z, w = -x, -y, -z, -w
-    return float(x), float(y), float(z), float(w)
-
-
-def matrix_from_quat(q) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 # ---------------------------------------------------------------------------------------
@@ -1125,7 +1082,7 @@ class MocapModel:
 
         (bx, by, bz), bq = self.base_world
         base_pos = np.array([bx, by, bz]) + self._sig_p * n[:, 0:3]
-        base_q = _quat_mul_arrays(np.array(bq), noise_quat(n[:, 3:6]))
+        base_q = quat_multiply(np.array(bq), noise_quat(n[:, 3:6]))
         base_q *= np.where(base_q[:, 3:4] < 0, -1.0, 1.0)
         # per frame: (drop, occlusion A, B uniforms, base position, base quaternion,
         # platform position noise x, y, z, platform noise quaternion x, y, z, w); built
@@ -1212,14 +1169,3 @@ class MocapModel:
         if not unt1:
             last[1] = o
         return base, o
-
-
-def _quat_mul_arrays(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product of quaternions (..., 4) xyzw, broadcast."""
-    px, py, pz, pw = np.moveaxis(np.broadcast_to(p, np.broadcast_shapes(p.shape, q.shape)),
-                                 -1, 0)
-    qx, qy, qz, qw = np.moveaxis(q, -1, 0)
-    return np.stack([pw * qx + px * qw + py * qz - pz * qy,
-                     pw * qy - px * qz + py * qw + pz * qx,
-                     pw * qz + px * qy - py * qx + pz * qw,
-                     pw * qw - px * qx - py * qy - pz * qz], axis=-1)

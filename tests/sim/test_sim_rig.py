@@ -11,9 +11,9 @@ from hsa_cli.clock import FastClock, RealClock
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.mocap import MocapSource
 from hsa_cli.model import load_rig
+from hsa_cli.rotations import matrix_from_quat_tuple as matrix_from_quat
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
-from hsa_cli.sim.twin import matrix_from_quat
 
 
 @pytest.fixture()
