@@ -54,6 +54,7 @@ from hsa_cli.sweep import (
     plan_sweep,
     travel_deg,
 )
+from hsa_cli.sweep_recording import state_summary
 
 TARGET_RATIO = 1.10
 FULL_GRID_STATES = 2401
@@ -92,6 +93,7 @@ def fast_sweep(step_deg: float, log_frames: str, tmp: Path, seed: int) -> dict:
             for t in wr:
                 setattr(w, t.fn.__name__, t)
             runner = SweepRunner(plan, servos=handle.servos, mocap=handle.mocap, writer=w,
+                                 summarize=state_summary,
                                  clock=clock, base_body=rig.base_body,
                                  platform_body=rig.platform_body,
                                  settings=RunnerSettings(log_frames=log_frames))
@@ -187,6 +189,7 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
         path = tmp / f"bench_{order}.mcap"
         with RecordingWriter(path, rig=rig, simulated=True, clock=clock) as w:
             runner = SweepRunner(plan, servos=handle.servos, mocap=handle.mocap, writer=w,
+                                 summarize=state_summary,
                                  clock=clock, base_body=rig.base_body,
                                  platform_body=rig.platform_body, settle=settle,
                                  settings=RunnerSettings(speed_rpm=speed))

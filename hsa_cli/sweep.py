@@ -21,7 +21,7 @@ import json
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -36,10 +36,12 @@ from hsa_cli.errors import (
     SerialTimeoutError,
 )
 from hsa_cli.mocap import MocapFrame
-from hsa_cli.protocols import VirtualClock
+from hsa_cli.protocols import Clock, MocapSource, ServoPort, SweepSink, VirtualClock
 from hsa_cli.recorder import Recorder
-from hsa_cli.recording.mcap_io import PoseArrays
-from hsa_cli.recording.summary import STATUSES, sweep_state_summary
+
+# The outcome of a state in its hsa.SweepState summary (the recording layer's
+# hsa_cli.recording.summary.STATUSES is the same tuple; tests/test_sweep_layers.py checks).
+STATUSES = ("settled", "timeout", "bad")
 
 ORDERS = ("gray", "lex")
 LOG_FRAMES = ("all", "window", "none")
@@ -759,31 +761,14 @@ class SettleDetector:
 # Per-state summary (hsa.SweepState)
 
 
-def pose_arrays(frames: Sequence[MocapFrame], body: str) -> PoseArrays:
-    """One body's samples in ``frames`` as PoseArrays (a frame without the body is an
-    untracked NaN sample, so it counts against the valid fraction)."""
-    n = len(frames)
-    pos = np.full((n, 3), np.nan)
-    quat = np.full((n, 4), np.nan)
-    valid = np.zeros(n, bool)
-    err = np.full(n, np.nan)
-    for i, f in enumerate(frames):
-        p = f.bodies.get(body)
-        if p is not None:
-            pos[i], quat[i], valid[i], err[i] = (p.position_m, p.quat_xyzw, p.tracking_valid,
-                                                 p.mean_error_m)
-    return PoseArrays(np.array([f.host_time_s for f in frames], float),
-                      np.array([f.motive_time_s for f in frames], float),
-                      np.array([f.frame_number for f in frames], np.int64), pos, quat, valid,
-                      err)
+class StateSummarizer(Protocol):
+    """Makes the hsa.SweepState message of one state from its recorded window ``frames``
+    (``fields``: status, reason, attempts, t_start_s, t_settled_s, t_end_s and extras).
+    Injected into the runner (the recording layer's mean poses:
+    ``hsa_cli.sweep_recording.state_summary``), so the sweep core imports no recording."""
 
-
-def state_summary(index: int, theta_deg: np.ndarray, frames: Sequence[MocapFrame], *,
-                  base_body: str, platform_body: str, **fields: Any) -> dict[str, Any]:
-    """The hsa.SweepState message for one state from its recorded window ``frames``
-    (``fields``: status, reason, attempts, t_start_s, t_settled_s, t_end_s and extras)."""
-    return sweep_state_summary(index, theta_deg, pose_arrays(frames, base_body),
-                               pose_arrays(frames, platform_body), **fields)
+    def __call__(self, index: int, theta_deg: np.ndarray, frames: Sequence[MocapFrame], *,
+                 base_body: str, platform_body: str, **fields: Any) -> dict[str, Any]: ...
 
 
 # ---------------------------------------------------------------------------------------
@@ -904,8 +889,10 @@ class SweepProgress:
 
 
 class SweepRunner:
-    """Drive ``plan`` on injected ``servos`` (a ServoArray or anything with its methods),
-    ``mocap`` (a MocapSource), ``writer`` (a RecordingWriter) and ``clock``.
+    """Drive ``plan`` on injected ``servos`` (a ServoPort: a ServoArray or a fake),
+    ``mocap`` (a MocapSource), ``writer`` (a SweepSink: a RecordingWriter) and ``clock``
+    (hsa_cli.protocols); ``summarize`` makes each state's hsa.SweepState message (a
+    StateSummarizer: ``hsa_cli.sweep_recording.state_summary``).
 
     For each state: command the targets, sample servo state until the Maestro reports no
     motion, feed the live mocap frames to a SettleDetector, write the hsa.SweepState
@@ -917,7 +904,8 @@ class SweepRunner:
     does it again; every completed state is already on disk.
     """
 
-    def __init__(self, plan: SweepPlan, *, servos: Any, mocap: Any, writer: Any, clock: Any,
+    def __init__(self, plan: SweepPlan, *, servos: ServoPort, mocap: MocapSource,
+                 writer: SweepSink, clock: Clock, summarize: StateSummarizer,
                  base_body: str, platform_body: str, settle: SettleSettings | None = None,
                  settings: RunnerSettings | None = None, progress: SweepProgress | None = None,
                  pulse_to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
@@ -927,6 +915,7 @@ class SweepRunner:
         self.mocap = mocap
         self.writer = writer
         self.clock = clock
+        self.summarize = summarize
         self.base_body = base_body
         self.platform_body = platform_body
         self.settle = settle or SettleSettings()
@@ -1111,7 +1100,7 @@ class SweepRunner:
                     reason = f"{reason} (attempt {attempt}; earlier: {'; '.join(faults)})"
                 if status == "timeout":  # once, on the final word about the state
                     reason += noise_hint(frames, self.platform_body, self.settle)
-                return state_summary(
+                return self.summarize(
                     index, theta, frames, base_body=self.base_body,
                     platform_body=self.platform_body, status=status, reason=reason,
                     attempts=attempt, t_start_s=t_start, t_settled_s=t_settled,
@@ -1261,21 +1250,31 @@ def _checked_state(s: Any, n: int, label: str, grid: Grid) -> tuple[int, np.ndar
     return idx, np.asarray(theta, dtype=float), status
 
 
-def resume_set(recordings: Sequence[Any], grid: Grid, *, redo_bad: bool = False,
-               labels: Sequence[str] | None = None) -> ResumeSet:
-    """The completed states of earlier recordings (``read_recording`` results), checked
-    against ``grid``: a recording of another grid is an InputError; a summary whose angles
-    are not that grid state's, or a malformed summary, a RecordingError naming the file,
-    the message and the field. With ``redo_bad`` only settled states count as done. A
-    sweep recording without any summary is listed in ``empty`` (the caller says so), not
-    refused: it is what a sweep killed before its first state leaves."""
+@dataclass(frozen=True)
+class ResumePiece:
+    """What one earlier recording of a sweep says, as plain data (the CLI layer reads the
+    files: ``hsa_cli.sweep_recording.resume_piece``): its ``label`` (the path, for
+    messages), its ``metadata`` (name -> text; ``sweep_grid`` is the grid's JSON) and its
+    hsa.SweepState messages in order."""
+
+    label: str
+    metadata: dict[str, Any]
+    states: list[Any]
+
+
+def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *,
+               redo_bad: bool = False) -> ResumeSet:
+    """The completed states of earlier recordings, checked against ``grid``: a recording of
+    another grid is an InputError; a summary whose angles are not that grid state's, or a
+    malformed summary, a RecordingError naming the file, the message and the field. With
+    ``redo_bad`` only settled states count as done. A sweep recording without any summary
+    is listed in ``empty`` (the caller says so), not refused: it is what a sweep killed
+    before its first state leaves."""
     out = ResumeSet()
-    labels = labels or [str(getattr(r, "path", f"recording {i}"))
-                        for i, r in enumerate(recordings)]
     want = grid.describe()["values_deg"]
     done = out.done
-    for rec, label in zip(recordings, labels, strict=True):
-        meta = getattr(rec, "metadata", {}) or {}
+    for piece in pieces:
+        label, meta, states = piece.label, piece.metadata or {}, list(piece.states)
         if "sweep_grid" in meta:
             try:
                 theirs = json.loads(meta["sweep_grid"])["values_deg"]
@@ -1285,7 +1284,6 @@ def resume_set(recordings: Sequence[Any], grid: Grid, *, redo_bad: bool = False,
                 raise InputError(f"{label}: recorded with a different grid "
                                  f"({_grid_text(theirs)}); expected {_grid_text(want)}: "
                                  "give the same --min/--max/--step to resume")
-        states = list(getattr(rec, "sweep_states", []))
         if not states and "sweep_grid" not in meta:
             raise RecordingError(f"{label}: not a sweep recording (no /sweep/state messages "
                                  "and no sweep metadata)")
@@ -1304,12 +1302,11 @@ def resume_set(recordings: Sequence[Any], grid: Grid, *, redo_bad: bool = False,
     return out
 
 
-def completed_states(recordings: Sequence[Any], grid: Grid, *,
-                     redo_bad: bool = False, labels: Sequence[str] | None = None
-                     ) -> dict[int, dict[str, Any]]:
+def completed_states(pieces: Sequence[ResumePiece], grid: Grid, *,
+                     redo_bad: bool = False) -> dict[int, dict[str, Any]]:
     """Grid index -> summary of every state done in earlier recordings (:func:`resume_set`
     without the lists of files)."""
-    return resume_set(recordings, grid, redo_bad=redo_bad, labels=labels).done
+    return resume_set(pieces, grid, redo_bad=redo_bad).done
 
 
 def _same_grid(a: Any, b: Sequence[Sequence[float]]) -> bool:

@@ -28,6 +28,7 @@ from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
+    ResumePiece,
     RunnerSettings,
     SettleDetector,
     SettleSettings,
@@ -48,6 +49,7 @@ from hsa_cli.sweep import (
     resume_set,
     travel_deg,
 )
+from hsa_cli.sweep_recording import resume_piece, state_summary
 from tests.sweep_reference import FrameSettleDetector
 
 # ---------------------------------------------------------------------------------------
@@ -480,6 +482,7 @@ def _rig(seed=0):
 def _runner(plan, clock, servos, mocap, writer, **kw):
     settings = RunnerSettings(**{"retries": 2, **kw})
     return SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
+                       summarize=state_summary,
                        base_body="base", platform_body="platform", settle=FAST_SETTLE,
                        settings=settings)
 
@@ -532,6 +535,7 @@ def test_runner_on_the_wall_clock_flushes_each_state_by_default():
 
     clock, servos, mocap, writer = _rig()
     runner = SweepRunner(plan_sweep(SMALL, "gray"), servos=servos, mocap=mocap,
+                         summarize=state_summary,
                          writer=writer, clock=RealClock(), base_body="base",
                          platform_body="platform", settle=FAST_SETTLE)
     assert runner._flush_each_state is True
@@ -588,6 +592,7 @@ def test_runner_progress_hooks_and_result_timing():
 
     plan = plan_sweep(grid_from_range(0, 30, 30), "lex")
     r = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
+                    summarize=state_summary,
                     base_body="base", platform_body="platform", settle=FAST_SETTLE,
                     progress=P()).run()
     assert seen[:2] == [("start", 0, 1), ("done", 0, "settled")] and len(seen) == 32
@@ -684,6 +689,7 @@ def test_preflight_refuses_a_silent_stream_or_missing_body_before_moving():
     assert servos.moves == [] and writer.states == []
     clock, servos, mocap, writer = _rig()
     r = SweepRunner(plan_sweep(SMALL), servos=servos, mocap=mocap, writer=writer, clock=clock,
+                    summarize=state_summary,
                     base_body="base", platform_body="Platform1", settle=FAST_SETTLE).run()
     assert isinstance(r.error, MocapError) and "Platform1" in str(r.error)
     assert "'platform'" in str(r.error) and servos.moves == []
@@ -721,8 +727,7 @@ def test_kill_and_resume_at_random_points_never_repeats_or_loses_a_state(seed):
     clock, servos, mocap, writer = _rig(seed)
     for _piece in range(3):  # up to two interruptions, then run to the end
         completed = completed_states(
-            [type("R", (), {"sweep_states": w.states, "metadata": {}})() for w in done_recs],
-            SMALL)
+            [ResumePiece(f"piece {i}", {}, w.states) for i, w in enumerate(done_recs)], SMALL)
         piece_plan = plan_sweep(SMALL, "gray", completed)
         writer = FakeWriter()
         mocap.interrupt_after = mocap.n + int(rng.integers(50, 3000)) if _piece < 2 else None
@@ -738,18 +743,16 @@ def test_completed_states_checks_grid_and_redo_bad():
     grid = SMALL
     good = {"index": 5, "theta_deg": grid.theta_from_index(5)[0].tolist(), "status": "settled"}
     bad = {"index": 6, "theta_deg": grid.theta_from_index(6)[0].tolist(), "status": "bad"}
-    rec = type("R", (), {"sweep_states": [good, bad], "metadata": {
-        "sweep_grid": json.dumps(grid.describe())}})()
+    rec = ResumePiece("r.mcap", {"sweep_grid": json.dumps(grid.describe())}, [good, bad])
     assert set(completed_states([rec], grid)) == {5, 6}
     assert set(completed_states([rec], grid, redo_bad=True)) == {5}
     with pytest.raises(InputError, match="different grid"):
         completed_states([rec], grid_from_range(0, 90, 30))
-    wrong = type("R", (), {"sweep_states": [{**good, "theta_deg": [1, 2, 3, 4]}],
-                           "metadata": {}})()
+    wrong = ResumePiece("w.mcap", {}, [{**good, "theta_deg": [1, 2, 3, 4]}])
     with pytest.raises(RecordingError, match="not on this sweep's grid"):
         completed_states([wrong], grid)
     with pytest.raises(RecordingError, match="not a sweep recording"):
-        completed_states([type("R", (), {"sweep_states": [], "metadata": {}})()], grid)
+        completed_states([ResumePiece("x.mcap", {}, [])], grid)
 
 
 def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
@@ -757,10 +760,10 @@ def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
     meta = {"sweep_grid": json.dumps(grid.describe())}
     good = {"index": 5, "theta_deg": grid.theta_from_index(5)[0].tolist(), "status": "settled"}
 
-    def rec(*states):
-        return type("R", (), {"sweep_states": list(states), "metadata": meta})()
+    def rec(label, *states):
+        return ResumePiece(label, meta, list(states))
 
-    got = resume_set([rec(good), rec()], grid, labels=["a.mcap", "empty.mcap"])
+    got = resume_set([rec("a.mcap", good), rec("empty.mcap")], grid)
     assert set(got.done) == {5} and got.used == ["a.mcap"] and got.empty == ["empty.mcap"]
     n = grid.n_states
     for state, needle in (
@@ -777,7 +780,7 @@ def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
             ([1, 2], "/sweep/state message 2: [1, 2] is not an object"),
     ):
         with pytest.raises(RecordingError) as info:
-            resume_set([rec(good, state)], grid, labels=["p.mcap"])
+            resume_set([rec("p.mcap", good, state)], grid)
         text = str(info.value)
         assert text.startswith("p.mcap: /sweep/state message 2: ") and needle in text, text
         assert len(text) < 200 and "\n" not in text  # bounded, one line
@@ -807,6 +810,7 @@ def _sim_run(path, plan, rig, clock, sim, servos, progress=None, retries=2):
     with RecordingWriter(path, rig=rig, simulated=True, clock=clock,
                          metadata={"sweep_grid": plan.grid.describe()}) as w:
         return SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w, clock=clock,
+                           summarize=state_summary,
                            base_body=rig.base_body, platform_body=rig.platform_body,
                            settle=SIM_SETTLE, settings=RunnerSettings(retries=retries),
                            progress=progress).run()
@@ -881,7 +885,7 @@ def test_sim_interrupt_and_resume_from_the_file(tmp_path, seed):
                      progress=CtrlC())
     assert first.interrupted and len(first.summaries) == stop_at
     rec_a = read_recording(tmp_path / "a.mcap")
-    done = completed_states([rec_a], GRID90)
+    done = completed_states([resume_piece(rec_a)], GRID90)
     rest = plan_sweep(GRID90, "gray", done)
     assert rest.skipped == stop_at
     second = _sim_run(tmp_path / "b.mcap", rest, rig, clock, sim, servos)
@@ -1009,6 +1013,7 @@ def test_sim_host_stepped_slow_moves_log_servo_state_at_50_hz_and_keep_mocap(tmp
     with RecordingWriter(path, rig=rig, simulated=True, clock=clock,
                          metadata={"sweep_grid": plan.grid.describe()}) as w:
         result = SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w, clock=clock,
+                             summarize=state_summary,
                              base_body=rig.base_body, platform_body=rig.platform_body,
                              settle=SIM_SETTLE, settings=RunnerSettings(speed_rpm=3.0)).run()
     assert servos.last_mode == "host"  # 3 rpm: the servo layer streams the ramp itself
@@ -1036,6 +1041,7 @@ def test_sim_batching_changes_no_decision_and_no_rig_time(tmp_path):
         with RecordingWriter(tmp_path / f"b{batch_s}.mcap", rig=rig, simulated=True,
                              clock=clock) as w:
             runs.append(SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w,
+                                    summarize=state_summary,
                                     clock=clock, base_body=rig.base_body,
                                     platform_body=rig.platform_body, settle=SIM_SETTLE,
                                     settings=RunnerSettings(batch_s=batch_s)).run())

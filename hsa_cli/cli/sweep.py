@@ -267,6 +267,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
     (rig.on_interrupt) and the file finished before this returns; a failed write or
     finish is ``result.error``. A run that recorded no state leaves no file."""
     from hsa_cli.recording.mcap_io import RecordingWriter
+    from hsa_cli.sweep_recording import state_summary
 
     servos, mocap, clock = handle.servos, handle.mocap, handle.clock
     if servos is None or mocap is None:
@@ -300,6 +301,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
                                  **writer_options(force))
         with bar.progress:
             runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
+                                 summarize=state_summary,
                                  base_body=rig.base_body, platform_body=rig.platform_body,
                                  settle=settle, settings=settings, progress=bar,
                                  pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
@@ -432,11 +434,10 @@ def register(app: typer.Typer) -> None:
         resume = list(resume or [])
         completed: dict[int, dict[str, Any]] = {}
         if resume:
-            from hsa_cli.recording.mcap_io import read_recording
+            from hsa_cli.sweep_recording import read_resume_pieces
 
             labels = [str(p) for p in resume]
-            pieces = resume_set([read_recording(p) for p in resume], grid,
-                                redo_bad=redo_bad, labels=labels)
+            pieces = resume_set(read_resume_pieces(resume), grid, redo_bad=redo_bad)
             for label in pieces.empty:
                 err_console.print(f"notice: --resume {label}: no completed state in it (the "
                                   "sweep stopped before its first state); nothing to resume "

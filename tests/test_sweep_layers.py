@@ -1,0 +1,30 @@
+"""The sweep core's layering (issue 16): hsa_cli.sweep and the run loop it is built on
+(hsa_cli.recorder, hsa_cli.protocols) import no recording layer and no mcap; the writer is
+an injected sink, summaries an injected StateSummarizer, resume data plain ResumePieces."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from hsa_cli.recording.summary import STATUSES as RECORDING_STATUSES
+from hsa_cli.sweep import STATUSES
+
+
+def _modules_after_import(module: str) -> list[str]:
+    code = (f"import sys, json, {module}; "
+            "print(json.dumps(sorted(m for m in sys.modules if m == 'mcap' or "
+            "m.startswith(('mcap.', 'hsa_cli.recording', 'hsa_cli.sim', 'hsa_cli.cli')))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout)
+
+
+def test_sweep_core_and_recorder_import_no_recording_layer_and_no_mcap():
+    for module in ("hsa_cli.sweep", "hsa_cli.recorder", "hsa_cli.protocols"):
+        assert _modules_after_import(module) == [], module
+
+
+def test_sweep_statuses_are_the_recording_layers():
+    assert STATUSES == RECORDING_STATUSES
