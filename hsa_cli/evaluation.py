@@ -307,9 +307,10 @@ def observed_quantities(samples: Samples, d_mm: float, base_offset: Offset | Non
         samples.base_position_mm, samples.base_quat_xyzw, samples.platform_position_mm,
         samples.platform_quat_xyzw, d_mm, base_offset=base_offset,
         platform_offset=platform_offset, rigid_end_mm=rigid_end_mm)
+    yaw_deg = (np.full(len(obs.alpha_rad), np.nan) if obs.yaw_rad is None
+               else np.degrees(obs.yaw_rad))  # observed_from_poses always has the yaw
     return Quantities(np.asarray(obs.lengths_mm), np.asarray(obs.position_mm),
-                      np.degrees(obs.alpha_rad), np.degrees(obs.phi_rad),
-                      np.degrees(obs.yaw_rad))
+                      np.degrees(obs.alpha_rad), np.degrees(obs.phi_rad), yaw_deg)
 
 
 def predicted_quantities(theta_deg: np.ndarray, model: Model) -> Quantities:

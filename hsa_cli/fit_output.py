@@ -34,6 +34,10 @@ def fit_result_dict(res: fitting.FitResult) -> dict[str, Any]:
             "beta1_regression_mm": res.beta1_regression.tolist(), **res.extra}
 
 
+def _list(a: np.ndarray | None) -> list[float] | None:
+    return None if a is None else a.tolist()
+
+
 def toml_safe(value: Any) -> Any:
     """TOML has no null: drop None entries (NaN stays, TOML spells it nan)."""
     if isinstance(value, dict):
@@ -82,8 +86,8 @@ class FitOutcome:
                 "tau_scale_deg": m.twist.tau_scale_deg,
                 "length_e_mm": list(m.twist.length_e_mm),
                 "length_c_mm": list(m.twist.length_c_mm)},
-            "range": {"theta_min_deg": m.theta_min_deg.tolist(),
-                      "theta_max_deg": m.theta_max_deg.tolist(),
+            "range": {"theta_min_deg": _list(m.theta_min_deg),
+                      "theta_max_deg": _list(m.theta_max_deg),
                       "tau_min_deg": m.tau_min_deg, "tau_max_deg": m.tau_max_deg},
             **sel,
             "yaw_law": None if self.chosen.yaw is None else self.chosen.yaw.as_dict(),

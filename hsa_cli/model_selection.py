@@ -108,7 +108,7 @@ def _score_on_validation(fc: fitting.FittedCandidate, val: Validation) -> Scored
     per = [float(pos[val.source == i].mean()) for i in range(len(val.names))
            if np.any(val.source == i)]
     return Scored(fc.candidate, fc.fit.n_params, float(pos.mean()),
-                  float(np.mean(np.abs(yaw))), per)
+                  None if yaw is None else float(np.mean(np.abs(yaw))), per)
 
 
 def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str | None,

@@ -72,8 +72,9 @@ class SweepData:
         """The states as the fit's candidates need them (lengths for any rigid end)."""
         rot = self.rotation if self.rotation is not None else np.tile(np.eye(3),
                                                                       (len(self.index), 1, 1))
+        h = self.rig.handedness
         return fitting.SweepObservations(self.theta_deg, rot, self.position_mm, self.rig.d_mm,
-                                         tuple(self.rig.handedness))
+                                         (h[0], h[1], h[2], h[3]))
 
 
 def _vec(d: Any, key: str, n: int) -> np.ndarray:

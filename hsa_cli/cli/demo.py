@@ -186,11 +186,14 @@ def register(app: typer.Typer) -> None:
         quiet: QuietOpt = False,
     ) -> None:
         """Run the whole workflow on the simulated rig: calibrate, sweep, fit, play, evaluate."""
+        from typer.core import TyperGroup
         from typer.main import get_command
 
         from hsa_cli.cli.app import app as root_app
 
         root = get_command(root_app)
+        if not isinstance(root, TyperGroup):  # hsa has sub-commands: always a group
+            raise TypeError("hsa's root command is not a group")
         if out is None:
             folder = Path(tempfile.mkdtemp(prefix="hsa-demo-"))
         else:

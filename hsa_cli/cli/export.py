@@ -48,10 +48,10 @@ def export_csv(
     rig = rig_for_recording(rec, config)
     rep = export_samples_csv(rec, out, rig.base_body, rig.platform_body, force=force,
                              label=label)
+    left = {"outside_servo_range": rep.outside_servo_range, "not_tracked": rep.not_tracked,
+            "unpaired": rep.unpaired}
     result = {"input": str(recording), "output": str(out), "rows": rep.rows,
-              "columns": list(rep.columns), "left_out": {
-                  "outside_servo_range": rep.outside_servo_range,
-                  "not_tracked": rep.not_tracked, "unpaired": rep.unpaired},
+              "columns": list(rep.columns), "left_out": left,
               "base_body": rig.base_body, "platform_body": rig.platform_body,
               "recovered": rec.recovered is not None}
     if json_out:
@@ -59,7 +59,6 @@ def export_csv(
         return
     console.print(f"wrote {rep.rows} rows to {out} (bodies {rig.base_body}/"
                   f"{rig.platform_body})")
-    left = result["left_out"]
     if any(left.values()):
         console.print(f"left out: {left['outside_servo_range']} outside the servo time range, "
                       f"{left['not_tracked']} not tracked, {left['unpaired']} without a "

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -39,7 +40,8 @@ OUTPUT_COLUMNS = THETA_COLUMNS + [f"length_{n}_mm" for n in HSA_NAMES] + [
     "yaw_deg", "extrapolating"]
 
 
-def check_angles(theta_deg: np.ndarray, lo: float, hi: float, where: str) -> None:
+def check_angles(theta_deg: np.ndarray, lo: float, hi: float,
+                 where: str | Callable[[int], str]) -> None:
     """Refuse NaN/inf and angles outside the rig's servo range, naming the culprit."""
     theta = np.atleast_2d(theta_deg)
     for row_i, row in enumerate(theta):
