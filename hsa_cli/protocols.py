@@ -16,7 +16,8 @@ is a parameter (``Recorder(pulse_to_theta=...)``) or a protocol here
 * :class:`MocapSource`  - ``poll(timeout_s) -> list[MocapFrame]``, ``body_names()``,
   ``stats`` (a ``MocapStats``), ``close()``. The one definition (hsa_cli.mocap re-exports
   it).
-* :class:`RecordingSink` - where frames and servo samples go: ``write_mocap_frame``,
+* :class:`RecordingSink` - where frames and servo samples go (angles and pulses as
+  (4,) arrays or sequences): ``write_mocap_frame``,
   ``write_servo_state``, ``write_servo_targets``, ``flush`` (a ``RecordingWriter``; tests
   use lists). :class:`SweepSink` adds ``write_sweep_state``; :class:`FinishingSink` adds
   ``add_metadata`` and ``close`` (what a run that finishes its own file needs).
@@ -26,7 +27,7 @@ is a parameter (``Recorder(pulse_to_theta=...)``) or a protocol here
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -102,16 +103,16 @@ class RecordingSink(Protocol):
 
     def write_mocap_frame(self, frame: MocapFrame) -> None: ...
 
-    def write_servo_state(self, time_s: float, theta_deg: Sequence[float],
-                          pulse_us: Sequence[float], moving: bool) -> None: ...
+    def write_servo_state(self, time_s: float, theta_deg: Any,
+                          pulse_us: Any, moving: bool) -> None: ...
 
 
 @runtime_checkable
 class SweepSink(RecordingSink, Protocol):
     """A sink for the sweep: commanded targets, per-state summaries, flushes."""
 
-    def write_servo_targets(self, time_s: float, theta_deg: Sequence[float],
-                            pulse_us: Sequence[float], speed_rpm: float | None) -> None: ...
+    def write_servo_targets(self, time_s: float, theta_deg: Any,
+                            pulse_us: Any, speed_rpm: float | None) -> None: ...
 
     def write_sweep_state(self, summary: dict[str, Any]) -> None: ...
 
@@ -122,8 +123,8 @@ class SweepSink(RecordingSink, Protocol):
 class FinishingSink(RecordingSink, Protocol):
     """A sink the run finishes itself (``hsa play``): targets, metadata, close."""
 
-    def write_servo_targets(self, time_s: float, theta_deg: Sequence[float],
-                            pulse_us: Sequence[float], speed_rpm: float | None) -> None: ...
+    def write_servo_targets(self, time_s: float, theta_deg: Any,
+                            pulse_us: Any, speed_rpm: float | None) -> None: ...
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None: ...
 

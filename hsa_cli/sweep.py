@@ -444,7 +444,8 @@ class SettleOutcome:
     rotation_rate_deg_s: float = math.nan
 
 
-def rotvec_rel_arrays(q_ref_xyzw: Sequence[float], quat_xyzw: np.ndarray) -> np.ndarray:
+def rotvec_rel_arrays(q_ref_xyzw: Sequence[float] | np.ndarray, quat_xyzw: np.ndarray
+                      ) -> np.ndarray:
     """Rotation vectors (N, 3) rad of quaternions (N, 4) xyzw relative to ``q_ref`` (4,),
     i.e. log(q_ref^-1 q), shortest way (its scalar reference is in tests/sweep_reference.py)."""
     x, y, z, w = (float(v) for v in q_ref_xyzw)
@@ -1080,10 +1081,13 @@ class SweepRunner:
             attempt += 1
             self.progress.state_started(k, index, theta, attempt)
             t_start = self.clock.now()
+            t_still: float | None
+            frames: list[MocapFrame]
+            t_settled: float | None
             try:
                 out, t_still = self._attempt(theta, expected_move_s)
             except _Fault as exc:
-                out, t_still = None, None
+                t_still = None
                 status, reason, frames = "bad", str(exc), []
                 t_settled, t_end = None, self.clock.now()
                 rates = (math.nan, math.nan)

@@ -251,7 +251,7 @@ def log_session(
                     c.samples += 1
                     c.tracked += bool(b.tracking_valid)
                     c.mean_error_m = float(b.mean_error_m)
-                    c.position_m = tuple(b.position_m)
+                    c.position_m = b.position_m
             now = clock.now()
             if now >= next_status:
                 _update(st, mocap, now)
