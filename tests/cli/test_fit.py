@@ -609,3 +609,29 @@ def test_empty_sweep_piece_is_left_out_with_a_notice(tmp_path, default_sweep):
     assert r.exit_code == 2 and "no completed sweep state in any" in r.stderr
     r = run("fit", empty)  # alone: the plain "not a sweep with states" refusal
     assert r.exit_code == 2 and "no sweep-state messages" in r.stderr
+
+
+def test_model_file_and_json_are_cut_from_one_dict(tmp_path, default_sweep):
+    """[fit] and [provenance] in the model file hold the --json object's values: one
+    as_dict (hsa_cli.fit_output.FitOutcome) serves both."""
+    from hsa_cli.fit_output import FIT_KEYS, PROVENANCE_KEYS, toml_safe
+
+    out = tmp_path / "model.toml"
+    r = run("fit", default_sweep, "--cv", "3", "--out", out, "--json")
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    data = tomllib.loads(out.read_text())
+    assert set(data["fit"]) == {k for k in FIT_KEYS if obj.get(k) is not None}
+    for k in data["fit"]:
+        assert data["fit"][k] == pytest.approx(toml_safe(obj[k]), nan_ok=True) \
+            if isinstance(obj[k], float) else data["fit"][k] == toml_safe(obj[k]), k
+    prov = data["provenance"]
+    assert set(prov) == set(PROVENANCE_KEYS)
+    for k in ("structure", "rigid_end_mm", "rig", "min_valid_fraction", "inputs", "states"):
+        assert prov[k] == toml_safe(obj[k]), k
+    assert prov["from_raw_samples"] is obj["raw"] is False
+    assert prov["twist"] is obj["twist"]["on"]
+    # the coefficients: {name: {value, se}} in both
+    assert data["fit"]["coefficients"] == obj["coefficients"]
+    assert set(obj["structures"]["symmetric"]) >= {"r2", "residual_mm", "condition_number",
+                                                    "n_params", "coefficients"}
