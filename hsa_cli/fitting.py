@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hsa_cli.errors import FitError
-from hsa_cli.model import HSA_NAMES, Model
+from hsa_cli.model import HSA_NAMES, Model, as_four
 from hsa_cli.rotations import mean_quat_xyzw  # noqa: F401  (fitting.mean_quat_xyzw)
 
 STRUCTURES = ("symmetric", "paper", "full", "circulant", "uncoupled")
@@ -394,14 +394,14 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
                 coefs[f"c{k}"] = (float(c[k]), float(se_c[k]))
             coefs["beta1"] = (float(b1.mean()), float(np.sqrt(np.sum(se[4] ** 2)) / 4.0))
             b0, b1 = circulant_from_coefficients(c), np.full(4, float(b1.mean()))
-        if t is not None:
+        if c_mm is not None:  # == t is not None
             for i, ni in enumerate(names):
                 coefs[f"c_{ni}"] = (float(c_mm[i]), float(se[5, i]))
         return _Coef(b0, b1, {}, coefs, e_mm, c_mm)
     x = stacked_design(theta, structure)
     n_base = x.shape[1]
     basis = None
-    if t is not None:
+    if twist is not None and t is not None:  # t is None exactly when twist is
         basis = _twist_basis(structure, np.asarray(twist.handedness, float))
         onehot = np.tile(np.eye(4), (theta.shape[0], 1))  # (4N, 4) state-major
         tt = np.repeat(t, 4)[:, None]
@@ -410,7 +410,7 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
     coef, se = _ols(x, y)
     e_mm = c_mm = None
     coefs = {}
-    if t is not None:
+    if basis is not None:  # == t is not None
         k = basis.shape[1]
         z = coef[n_base:n_base + k]
         e_mm = basis @ z
@@ -443,7 +443,7 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
     else:
         raise FitError(f"unknown structure {structure!r}, expected one of "
                        f"{', '.join(STRUCTURES)}")
-    if t is not None:
+    if e_mm is not None and c_mm is not None:  # == t is not None
         for i, ni in enumerate(names):
             coefs[f"e_{ni}"] = (float(e_mm[i]), float(se_e[i]))
         for i, ni in enumerate(names):
@@ -809,17 +809,17 @@ def fit_candidate(obs: SweepObservations, cand: Candidate, hsa_spacing_mm: float
     sel = slice(None) if index is None else index
     theta = np.asarray(obs.theta_deg, float)[sel]
     lengths = obs.lengths(cand.rigid_end_mm)[sel]
-    terms = TwistTerms(tau_scale_deg, tuple(obs.handedness)) if cand.twist else None
+    terms = TwistTerms(tau_scale_deg, as_four(obs.handedness)) if cand.twist else None
     fit = fit_structure(theta, lengths, cand.structure, twist=terms)
     tau = theta @ np.asarray(obs.handedness, float)
     yaw = fit_yaw_law(tau, obs.yaw_deg[sel]) if cand.twist else None
     twist = None
-    if cand.twist:
+    if yaw is not None:  # == cand.twist
+        assert fit.twist_e_mm is not None and fit.twist_c_mm is not None  # fitted with terms
         twist = Twist(yaw.yaw_deg_per_deg, yaw.yaw0_deg, float(tau_scale_deg),
-                      tuple(float(x) for x in fit.twist_e_mm),
-                      tuple(float(x) for x in fit.twist_c_mm))
+                      as_four(fit.twist_e_mm), as_four(fit.twist_c_mm))
     model = Model(hsa_spacing_mm, fit.beta0_mm_per_deg.copy(), fit.beta1_mm.copy(),
-                  rigid_end_mm=float(cand.rigid_end_mm), handedness=tuple(obs.handedness),
+                  rigid_end_mm=float(cand.rigid_end_mm), handedness=as_four(obs.handedness),
                   structure=cand.structure, twist=twist, theta_min_deg=theta.min(axis=0),
                   theta_max_deg=theta.max(axis=0), tau_min_deg=float(tau.min()),
                   tau_max_deg=float(tau.max()))

@@ -776,7 +776,7 @@ def pose_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d
             Rb = rotation_from_arc(kappa[sl], phi[sl], s[sl])
             if a:
                 p_arc = position_with_rigid_ends(p_arc, Rb, a)
-            if rotation:
+            if Rout is not None:
                 Rout[sl] = _apply_yaw(Rb, pb)
         pos[sl] = p_arc
     return PoseEstimate(L, psi, kappa, phi, s, kappa * s, pos, Rout)
@@ -865,7 +865,7 @@ class Solution:
     margin_deg: float  # smallest distance of any servo from its range limits
 
 
-def _normal(alpha: np.ndarray, phi: np.ndarray) -> np.ndarray:
+def _normal(alpha: np.ndarray | float, phi: np.ndarray | float) -> np.ndarray:
     return np.stack([np.cos(phi) * np.sin(alpha), np.sin(phi) * np.sin(alpha), np.cos(alpha)],
                     axis=-1)
 

@@ -212,6 +212,12 @@ def read_toml(explicit: str | Path | None, name: str) -> tuple[dict[str, Any], s
 # Validation helpers: every failure names the file, the key, the value and what was expected.
 
 
+def as_four(v: Any) -> tuple[float, float, float, float]:
+    """Four floats (a length-4 sequence) as a typed 4-tuple."""
+    a, b, c, d = (float(x) for x in v)
+    return (a, b, c, d)
+
+
 def _fmt(x: float) -> str:
     return f"{x:g}"
 
@@ -506,7 +512,7 @@ class Model:
         return cls(hsa_spacing_mm, alpha0_mm_per_deg * np.eye(4),
                    np.full(4, rest_length_mm + alpha1_mm),
                    {"provenance": {"structure": "uncoupled"}}, "<uncoupled>",
-                   handedness=tuple(handedness), structure="uncoupled")
+                   handedness=as_four(handedness), structure="uncoupled")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> Model:
@@ -604,7 +610,7 @@ class Model:
             tw.add("length_e_mm", [float(x) for x in self.twist.length_e_mm])
             tw.add("length_c_mm", [float(x) for x in self.twist.length_c_mm])
             doc.add("twist", tw)
-        if self.has_range:
+        if self.theta_min_deg is not None and self.theta_max_deg is not None:  # has_range
             rg = tomlkit.table()
             rg.add("theta_min_deg", [float(x) for x in self.theta_min_deg])
             rg.add("theta_max_deg", [float(x) for x in self.theta_max_deg])
@@ -722,7 +728,8 @@ class Rig:
         servos = []
         for name in HSA_NAMES:
             k = f"servos.{name}"
-            pulse = {"lo": 0.0, "lo_open": True, "hi": MAESTRO_PULSE_MAX_US, "unit": "us"}
+            pulse: dict[str, Any] = {"lo": 0.0, "lo_open": True, "hi": MAESTRO_PULSE_MAX_US,
+                                     "unit": "us"}
             s = ServoConfig(
                 name=name,
                 channel=r.integer(f"{k}.channel", lo=MAESTRO_CHANNELS[0],

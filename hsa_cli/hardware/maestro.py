@@ -47,6 +47,8 @@ try:  # pyserial's POSIX back-end lets termios.error (not an OSError) escape fro
                                                      termios.error)
 except ImportError:  # pragma: no cover - Windows
     _PORT_ERRORS = (serial.SerialException, OSError)
+_OPEN_ERRORS: tuple[type[BaseException], ...] = (*_PORT_ERRORS, ValueError)
+_LINK_ERRORS: tuple[type[BaseException], ...] = (HardwareError, *_PORT_ERRORS)
 
 # ---------------------------------------------------------------------------------------
 # Command bytes (compact protocol; the Pololu protocol sends them with the MSB cleared)
@@ -333,7 +335,7 @@ class Maestro:
         try:
             self._port = serial_factory(url, baudrate=baudrate, timeout=self.timeout_s,
                                         write_timeout=self.timeout_s)
-        except (*_PORT_ERRORS, ValueError) as exc:
+        except _OPEN_ERRORS as exc:
             raise HardwareError(f"cannot open Maestro port {url!r}: {exc}") from None
         try:
             # Stale bytes (a reply to someone else's command) would desynchronise replies.
@@ -399,12 +401,12 @@ class Maestro:
                     self.stats.commands_sent += 1
                     return reply
                 if len(reply) == reply_len:
-                    what = problem(reply) if problem is not None else None
-                    if what is None:
+                    bad = problem(reply) if problem is not None else None
+                    if bad is None:
                         self.stats.exchanges_ok += 1
                         return reply
                     self.stats.garbled += 1
-                    what = f"garbled reply {reply.hex(' ')}: {what}"
+                    what = f"garbled reply {reply.hex(' ')}: {bad}"
                 else:
                     self.stats.timeouts += 1
                     what = (f"got {len(reply)} of {reply_len} reply bytes within "
@@ -460,7 +462,7 @@ class Maestro:
                 late = int(getattr(self._port, "in_waiting", 0) or 0)
                 if late:  # a late reply came in first: the answer is the last two bytes
                     reply = (reply + bytes(self._port.read(late)))[-2:]
-            except (HardwareError, *_PORT_ERRORS):
+            except _LINK_ERRORS:
                 return  # the retry will tell
             if len(reply) == 2 and _errors_problem(reply) is None:
                 bits = reply[0] | reply[1] << 8

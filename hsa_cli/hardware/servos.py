@@ -118,8 +118,8 @@ def stop_signals_deferred() -> Iterator[list[int]]:
             old[sig] = signal.signal(sig, defer)
         yield got
     finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+        for signum_old, handler in old.items():
+            signal.signal(signum_old, handler)
         for signum in dict.fromkeys(got):
             handler = old.get(signum)
             if callable(handler):

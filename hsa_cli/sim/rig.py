@@ -133,8 +133,8 @@ class SimRig:
         self._closed = False
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
-        if self.fast:
-            self.clock.on_advance(self._on_advance)  # type: ignore[union-attr]
+        if isinstance(self.clock, FastClock):  # == self.fast
+            self.clock.on_advance(self._on_advance)
             self._advance(self.t0_s)  # frame 0 exists at the start
         else:
             self._stop = threading.Event()

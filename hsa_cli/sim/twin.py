@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -148,6 +149,20 @@ class _Coast:
 
     __slots__ = ("pulses", "dt", "y", "e", "lam", "emax", "n", "t", "coef", "poses",
                  "check_poses", "ok", "synced", "q_end")
+    pulses: list[float]  # the Maestro outputs the segment was made for, us
+    dt: float  # tick, s
+    y: tuple[float, ...]  # lagged free lengths at the start, mm
+    e: tuple[float, ...]  # their distance to the free lengths, mm
+    lam: float  # lag factor per tick
+    emax: float
+    n: int  # ticks coasted so far
+    t: float  # lam ** n
+    coef: list[Any]  # polynomial in t per state component
+    poses: list[Any]  # exact poses at the nodes
+    check_poses: list[tuple[float, Any]]
+    ok: bool
+    synced: int
+    q_end: tuple[float, float, float]  # the equilibrium at t = 0
 
 
 # ---------------------------------------------------------------------------------------
@@ -158,10 +173,10 @@ class _Coast:
 class Geometry:
     """What the energy needs besides free lengths and stiffnesses (mm, N)."""
 
-    bx_mm: tuple[float, float, float, float]  # HSA axis positions in B (radius d)
-    by_mm: tuple[float, float, float, float]
+    bx_mm: tuple[float, ...]  # (4,) HSA axis positions in B (radius d)
+    by_mm: tuple[float, ...]  # (4,)
     weight_n: float
-    com_mm: tuple[float, float, float]  # centre of mass in P (after the twist)
+    com_mm: tuple[float, ...]  # (3,) centre of mass in P (after the twist)
     bending_n_mm2: float
 
 
@@ -668,7 +683,7 @@ class Twin:
             poses.append(pose)
         rows.reverse()
         poses.reverse()
-        co.q_end = tuple(rows[0][:3])  # the equilibrium at F = y (t = 0)
+        co.q_end = (rows[0][0], rows[0][1], rows[0][2])  # the equilibrium at F = y (t = 0)
         co.coef = _poly_fit(rows)
         co.poses = poses
         co.check_poses = []
@@ -956,11 +971,13 @@ class MocapModel:
         else:
             # Body axes = world axes at creation, pivot at the marker centroid.
             self.q_b_body = quat_conj(self.q_wb)  # R_B_body = R_WB^T
-            self.t_b_body_mm = tuple(float(x) for x in cfg.base_markers_centroid_mm)
+            cb = cfg.base_markers_centroid_mm
+            self.t_b_body_mm = (float(cb[0]), float(cb[1]), float(cb[2]))
             pos_p, q_p = twin.pose_in_base()
             q_wp0 = quat_mul(self.q_wb, q_p)
             self.q_p_body = quat_conj(q_wp0)
-            self.t_p_body_mm = tuple(float(x) for x in cfg.platform_markers_centroid_mm)
+            cp = cfg.platform_markers_centroid_mm
+            self.t_p_body_mm = (float(cp[0]), float(cp[1]), float(cp[2]))
         self.base_world = self._to_world((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0),
                                          self.t_b_body_mm, self.q_b_body)
         self._rng = np.random.default_rng([cfg.seed, 1])
@@ -974,7 +991,7 @@ class MocapModel:
         self._p_end = p_end
         self._p_start = f * p_end / (1.0 - f) if f > 0 else 0.0
         self._untracked = [False, False]
-        self._last = [None, None]
+        self._last: list[BodyPose | None] = [None, None]
         self._err_m = cfg.mean_error_mm / 1000.0
         self._cache_version = -1
         self._plat_world = self.base_world
@@ -1054,7 +1071,9 @@ class MocapModel:
         n = np.arange(co.n, co.n + self._TABLE_TICKS)
         t = co.lam ** n.astype(float)
         powers = t[:, None] ** np.arange(_COAST_DEG + 1)
-        self._table = list(map(tuple, (powers @ self._coast_world).tolist()))
+        coef = self._coast_world
+        assert coef is not None  # only called while a coasting segment's table is set
+        self._table = list(map(tuple, (powers @ coef).tolist()))
         self._table_start = co.n
 
     def _row(self, frame_index: int) -> list:

@@ -17,6 +17,8 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 class Serial(SerialBase):
     """A pyserial port whose far end is a ``MaestroEmulator`` (or anything with process())."""
 
+    is_open: bool  # set by SerialBase.__init__ (pyserial has no type stubs)
+
     def open(self) -> None:
         if self._port is None:
             raise SerialException("Port must be configured before it can be used.")
