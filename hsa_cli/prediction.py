@@ -10,10 +10,18 @@ the twist-aware ``kinematics.predict_twist`` with the model's ``TwistLaw``
 
 from __future__ import annotations
 
+import csv
+import math
+from collections.abc import Callable
+from pathlib import Path
+
 import numpy as np
 
 from hsa_cli import kinematics
-from hsa_cli.model import Model
+from hsa_cli.errors import InputError
+from hsa_cli.files import atomic_write
+from hsa_cli.kinematics import PoseEstimate
+from hsa_cli.model import HSA_NAMES, Model
 
 # Servo angles within this much of the fitted range's edge still count as inside it. The
 # range is the min/max of the settled sweep states' angles, but a play reads its angles back
@@ -72,3 +80,125 @@ def extrapolating(theta_deg: np.ndarray, model: Model) -> np.ndarray:
         if model.tau_max_deg is not None:
             out |= tau > model.tau_max_deg + tol
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# `hsa predict`'s input and output tables (and the extrapolation notice of predict/solve)
+
+THETA_COLUMNS = [f"theta_{n}_deg" for n in HSA_NAMES]
+OUTPUT_COLUMNS = THETA_COLUMNS + [f"length_{n}_mm" for n in HSA_NAMES] + [
+    "kappa_per_mm", "phi_deg", "arc_length_mm", "x_mm", "y_mm", "z_mm", "alpha_deg",
+    "yaw_deg", "extrapolating"]
+
+
+def check_angles(theta_deg: np.ndarray, lo: float, hi: float,
+                 where: str | Callable[[int], str]) -> None:
+    """Refuse NaN/inf and angles outside the rig's servo range, naming the culprit."""
+    theta = np.atleast_2d(theta_deg)
+    for row_i, row in enumerate(theta):
+        for name, value in zip(HSA_NAMES, row, strict=True):
+            if not math.isfinite(value):
+                raise InputError(f"{where(row_i) if callable(where) else where}: theta_{name} "
+                                 f"= {value}, expected a finite angle in degrees")
+            if not lo <= value <= hi:
+                raise InputError(f"{where(row_i) if callable(where) else where}: theta_{name} "
+                                 f"= {value:g} deg is outside the servo range {lo:g}..{hi:g} deg")
+
+
+def read_theta_csv(path: Path) -> np.ndarray:
+    """(N, 4) angles from a CSV with columns theta_A_deg..theta_D_deg (others ignored)."""
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            header = reader.fieldnames or []
+            missing = [c for c in THETA_COLUMNS if c not in header]
+            if missing:
+                raise InputError(f"{path}: missing column(s) {', '.join(missing)} (expected "
+                                 f"{','.join(THETA_COLUMNS)})")
+            rows = []
+            for line_no, row in enumerate(reader, start=2):
+                vals = []
+                for c in THETA_COLUMNS:
+                    cell = (row.get(c) or "").strip()
+                    try:
+                        v = float(cell)
+                    except ValueError:
+                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r} is not a "
+                                         "number") from None
+                    vals.append(v)
+                rows.append(vals)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    if not rows:
+        raise InputError(f"{path}: no data rows (expected one row of angles per sample)")
+    return np.array(rows)
+
+
+def prediction_rows(theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray
+                    ) -> np.ndarray:
+    """(N, 20) table in OUTPUT_COLUMNS order (extrapolating as 1/0)."""
+    return np.column_stack([theta_deg, pr.lengths_mm, pr.kappa_per_mm,
+                            np.rad2deg(pr.phi_rad), pr.s_mm, pr.position_mm,
+                            np.rad2deg(pr.alpha_rad), np.rad2deg(pr.yaw_rad),
+                            np.asarray(extrap, dtype=float)])
+
+
+def range_text(model: Model) -> str:
+    """The model's fitted range in words (for the extrapolation notice)."""
+    if not model.has_range:
+        return "no fitted range"
+    lo, hi = np.asarray(model.theta_min_deg), np.asarray(model.theta_max_deg)
+    if np.all(lo == lo[0]) and np.all(hi == hi[0]):
+        text = f"theta {lo[0]:g}..{hi[0]:g} deg"
+    else:
+        text = "theta " + ", ".join(f"{n} {a:g}..{b:g}" for n, a, b in
+                                    zip(HSA_NAMES, lo, hi, strict=True)) + " deg"
+    if model.tau_min_deg is not None and model.tau_max_deg is not None:
+        text += f", tau {model.tau_min_deg:g}..{model.tau_max_deg:g} deg"
+    return text
+
+
+def extrapolation_notice(model: Model, extrap: np.ndarray) -> str | None:
+    """One line saying how many samples lie outside the model's fitted range, or None."""
+    k, n = int(np.count_nonzero(extrap)), int(np.size(extrap))
+    if not k:
+        return None
+    what = "these angles are" if n == 1 else f"{k} of {n} samples are"
+    return (f"extrapolating: {what} outside the range {model_label(model)} was fitted on "
+            f"({range_text(model)}); expect larger errors there")
+
+
+def model_label(model: Model) -> str:
+    """The model's file name (its label when it has no file)."""
+    from hsa_cli.evaluation import model_name
+
+    return model_name(model)
+
+
+def write_prediction_csv(path: Path, header: list[str], rows: np.ndarray,
+                     force: bool = True) -> None:
+    """Write a CSV whole or not at all (hsa_cli.files.atomic_write); an existing file is
+    refused unless ``force``. Numbers as repr (round trip exact); the flag column
+    ``extrapolating`` as 1/0."""
+    flag = [name == "extrapolating" for name in header]
+    with atomic_write(path, force=force, label=f"--out {path}", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for row in rows:
+            w.writerow([str(int(x)) if f else repr(float(x))
+                        for x, f in zip(row, flag, strict=True)])
+
+
+def prediction_json(theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray,
+                    i: int = 0) -> dict:
+    return {
+        "theta_deg": np.asarray(theta_deg)[i].tolist(),
+        "lengths_mm": pr.lengths_mm[i].tolist(),
+        "kappa_per_mm": float(pr.kappa_per_mm[i]),
+        "phi_deg": float(np.rad2deg(pr.phi_rad[i])),
+        "arc_length_mm": float(pr.s_mm[i]),
+        "position_mm": pr.position_mm[i].tolist(),
+        "alpha_deg": float(np.rad2deg(pr.alpha_rad[i])),
+        "yaw_deg": float(np.rad2deg(pr.yaw_rad[i])),
+        "extrapolating": bool(extrap[i]),
+    }
