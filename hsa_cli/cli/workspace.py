@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import numpy as np
 import typer
 from rich.markup import escape
 from rich.table import Table
@@ -18,46 +17,7 @@ from hsa_cli.cli.common import ConfigOpt, JsonOpt, ModelOpt, console, print_json
 from hsa_cli.errors import InputError
 from hsa_cli.evaluation import model_name
 from hsa_cli.model import load_model, load_rig
-
-
-def workspace_table(model, theta_min_deg: float, theta_max_deg: float, step_deg: float,
-                    phi_bin_deg: float) -> dict:
-    """Sweep the servo grid through the model; summarise alpha per phi bin, heights, yaw."""
-    from hsa_cli.prediction import extrapolating, model_pose
-
-    axis = np.arange(theta_min_deg, theta_max_deg + 1e-9, step_deg)
-    if axis[-1] < theta_max_deg - 1e-9:
-        axis = np.append(axis, theta_max_deg)
-    grid = np.stack(np.meshgrid(axis, axis, axis, axis, indexing="ij"), -1).reshape(-1, 4)
-    pr = model_pose(grid, model, rotation=False)
-    alpha = np.rad2deg(pr.alpha_rad)
-    phi = np.rad2deg(pr.phi_rad)
-    z = pr.position_mm[:, 2]
-    edges = np.arange(-180.0, 180.0 + 1e-9, phi_bin_deg)
-    bins = []
-    bent = alpha > 1e-9  # phi is meaningless for a straight platform
-    which = np.clip(np.digitize(phi, edges) - 1, 0, len(edges) - 2)
-    for i in range(len(edges) - 1):
-        m = bent & (which == i)
-        bins.append({
-            "phi_from_deg": float(edges[i]), "phi_to_deg": float(edges[i + 1]),
-            "n_states": int(m.sum()),
-            "alpha_max_deg": float(alpha[m].max()) if m.any() else None,
-            "alpha_min_deg": float(alpha[m].min()) if m.any() else None,
-        })
-    return {
-        "n_states": int(len(grid)),
-        "step_deg": float(step_deg),
-        "alpha_max_deg": float(alpha.max()),
-        "height_mm": {"min": float(z.min()), "max": float(z.max())},
-        "radial_mm_max": float(np.hypot(pr.position_mm[:, 0], pr.position_mm[:, 1]).max()),
-        "yaw_deg": {"min": float(np.rad2deg(pr.yaw_rad.min())),
-                    "max": float(np.rad2deg(pr.yaw_rad.max()))},
-        "kinematics": "twist" if model.has_twist or model.rigid_end_mm else "paper",
-        "n_outside_fitted_range": (int(np.count_nonzero(extrapolating(grid, model)))
-                                   if model.has_range else None),
-        "by_phi": bins,
-    }
+from hsa_cli.prediction import workspace_table
 
 
 def register(app: typer.Typer) -> None:
