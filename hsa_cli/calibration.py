@@ -14,7 +14,6 @@ and writes it by the tool's output policy (``hsa_cli.files``: an existing file o
 from __future__ import annotations
 
 import re
-import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ import numpy as np
 
 from hsa_cli import files
 from hsa_cli.errors import ConfigError, FitError, InputError
-from hsa_cli.model import HSA_NAMES, Rig
+from hsa_cli.model import HSA_NAMES, Rig, parse_toml
 
 DEFAULT_MARGIN_DEG = 5.0
 CAL_KEYS = ("pulse_at_0deg_us", "us_per_deg", "pulse_min_us", "pulse_max_us")
@@ -188,7 +187,8 @@ def updated_rig_toml(text: str, calibrations: Mapping[str, ServoCalibration],
         for key in CAL_KEYS:
             table[key] = float(getattr(cal, key))
     new_text = tomlkit.dumps(doc)
-    Rig.from_dict(tomllib.loads(new_text), f"{label} (after calibration)", new_text)
+    checked = f"{label} (after calibration)"
+    Rig.from_dict(parse_toml(new_text, checked), checked, new_text)  # bounded, like every config
     return new_text
 
 

@@ -34,11 +34,11 @@ from typing import Any
 
 import numpy as np
 
+from hsa_cli.config_check import check_number
 from hsa_cli.errors import ConfigError, SafetyError
 from hsa_cli.model import (
     MAX_SEGMENT_S,
     THETA_RANGE_DEG,
-    check_number,
     parse_toml,
     read_config_text,
 )
