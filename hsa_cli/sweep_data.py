@@ -158,7 +158,7 @@ class MergedSweep:
     notices: list[str] = field(default_factory=list)
 
 
-def merge_sweep_pieces(pieces: Sequence[SweepPiece]) -> MergedSweep:
+def merge_sweep_pieces(pieces: Sequence[SweepPiece], *, empty_ok: bool = False) -> MergedSweep:
     """Merge the pieces of one (resumed) sweep by state index.
 
     - the later piece wins for an index recorded twice (counted in ``duplicates_replaced``);
@@ -168,11 +168,15 @@ def merge_sweep_pieces(pieces: Sequence[SweepPiece]) -> MergedSweep:
     - a state without an integer index or four finite angles is a RecordingError naming
       the piece;
     - the same index at other angles in two pieces is a FitError (not one sweep's grid).
+
+    ``empty_ok`` (`hsa sweep --resume`, which may resume from a lone piece that stopped
+    before its first state): every sweep piece without a state is left out with a notice,
+    even when it is the only one.
     """
     out = MergedSweep()
     merged = out.states
     for pi, piece in enumerate(pieces):
-        if not piece.states and piece.is_sweep and len(pieces) > 1:
+        if not piece.states and piece.is_sweep and (len(pieces) > 1 or empty_ok):
             out.empty.append(pi)
             out.notices.append(f"note: {piece.label}: a sweep piece with no completed state "
                                "(it stopped before its first one): left out")
@@ -200,7 +204,7 @@ def merge_sweep_pieces(pieces: Sequence[SweepPiece]) -> MergedSweep:
                         "same grid")
                 out.duplicates_replaced += 1
             merged[idx] = (st, pi)
-    if out.empty and not out.used:
+    if out.empty and not out.used and not empty_ok:
         raise RecordingError(f"{', '.join(pieces[i].label for i in out.empty)}: no completed "
                              "sweep state in any of these sweep files (expected at least one "
                              "piece with states)")

@@ -41,3 +41,13 @@ def test_refusals():
         merge_sweep_pieces([SweepPiece("a", ["x"])])
     with pytest.raises(FitError, match="state 3 is at .* deg in a but at .* deg in b"):
         merge_sweep_pieces([SweepPiece("a", [st(3)]), SweepPiece("b", [st(3, (1, 0, 0, 0))])])
+
+
+def test_empty_ok_for_resume():
+    """hsa sweep --resume may start from pieces that all stopped before their first state."""
+    m = merge_sweep_pieces([SweepPiece("killed", [])], empty_ok=True)
+    assert m.states == {} and m.empty == [0] and len(m.notices) == 1
+    m = merge_sweep_pieces([SweepPiece("a", []), SweepPiece("b", [])], empty_ok=True)
+    assert m.empty == [0, 1] and m.used == []
+    with pytest.raises(RecordingError, match="x: no sweep-state messages"):
+        merge_sweep_pieces([SweepPiece("x", [], is_sweep=False)], empty_ok=True)
