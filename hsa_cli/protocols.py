@@ -21,6 +21,7 @@ is a parameter (``Recorder(pulse_to_theta=...)``) or a protocol here
   ``write_servo_state``, ``write_servo_targets``, ``flush`` (a ``RecordingWriter``; tests
   use lists). :class:`SweepSink` adds ``write_sweep_state``; :class:`FinishingSink` adds
   ``add_metadata`` and ``close`` (what a run that finishes its own file needs).
+* :class:`StopControl`  - a run's stop requests: ``check()`` at safe points, ``defer_to``.
 * :class:`Clock` (from hsa_cli.clock) and :class:`VirtualClock` (``advance_to``: time
   that moves only when slept on, where waiting is free and each poll call costs).
 """
@@ -38,7 +39,7 @@ if TYPE_CHECKING:
     from hsa_cli.mocap import MocapFrame, MocapStats
 
 __all__ = ["Clock", "FinishingSink", "MocapSource", "OnTick", "RecordingSink", "ServoPort",
-           "ServoReader", "SweepSink", "VirtualClock"]
+           "ServoReader", "StopControl", "SweepSink", "VirtualClock"]
 
 OnTick = Callable[[float], None]  # the servo layer's hook while a move blocks (rig time s)
 
@@ -129,3 +130,15 @@ class FinishingSink(RecordingSink, Protocol):
     def add_metadata(self, name: str, data: dict[str, Any]) -> None: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class StopControl(Protocol):
+    """A run's stop requests (``hsa_cli.run_stop.StopRequests``): ``check()`` at each safe
+    point raises the stop asked for (KeyboardInterrupt or Terminated); ``defer_to(policy)``
+    says whether a signal waits for that point (``policy(first) -> True``) or raises at
+    once (None: always at once)."""
+
+    def check(self) -> None: ...
+
+    def defer_to(self, defer: Callable[[bool], bool] | None) -> None: ...

@@ -159,10 +159,10 @@ def test_both_speed_modes_keep_logging_during_moves(tmp_path, speed, mode):
 
 def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short,
                                                                 monkeypatch):
-    from hsa_cli.cli import play as play_mod
+    from hsa_cli import play as core
 
     stops = StopLog(monkeypatch)
-    real_wait = play_mod._wait
+    real_wait = core._wait
     calls = []
 
     def wait_then_interrupt(*args, **kwargs):
@@ -171,7 +171,7 @@ def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short
             raise KeyboardInterrupt
         return real_wait(*args, **kwargs)
 
-    monkeypatch.setattr(play_mod, "_wait", wait_then_interrupt)
+    monkeypatch.setattr(core, "_wait", wait_then_interrupt)
     out = tmp_path / "cut"
     r = _play(short, "--rig", "sim", "--out", out, "--speeds", "30,20")
     assert r.exit_code == 130, r.output
@@ -232,12 +232,13 @@ def test_serial_timeout_mid_run_is_the_drivers_message_with_the_run_context(
         tmp_path, monkeypatch):
     """The link stops answering part way: the driver's own message (its retries, what had
     worked until then) comes out as it is, with where the run was, exit 1, file finished."""
+    from hsa_cli import play as core
     from hsa_cli.cli import play as play_mod
 
     traj = tmp_path / "long.toml"
     traj.write_text(LONG)
     seen: dict = {"ticks": 0}
-    real_one, real_tick = play_mod.play_one, play_mod._Logger.on_tick
+    real_one, real_tick = play_mod.play_one, core.PlayRecorder.on_tick
 
     def play_one(handle, *args, **kwargs):
         seen["emulator"] = handle.emulator
@@ -250,7 +251,7 @@ def test_serial_timeout_mid_run_is_the_drivers_message_with_the_run_context(
         return real_tick(self, t_s)
 
     monkeypatch.setattr(play_mod, "play_one", play_one)
-    monkeypatch.setattr(play_mod._Logger, "on_tick", on_tick)
+    monkeypatch.setattr(core.PlayRecorder, "on_tick", on_tick)
     out = tmp_path / "cut.mcap"
     r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", 30, "-q")
     assert r.exit_code == 1, r.output
