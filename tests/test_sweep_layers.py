@@ -21,8 +21,9 @@ def _modules_after_import(module: str) -> list[str]:
     return json.loads(out.stdout)
 
 
-def test_sweep_core_and_recorder_import_no_recording_layer_and_no_mcap():
-    for module in ("hsa_cli.sweep", "hsa_cli.recorder", "hsa_cli.protocols"):
+def test_run_loop_cores_import_no_recording_layer_no_mcap_no_cli_no_simulator():
+    for module in ("hsa_cli.sweep", "hsa_cli.recorder", "hsa_cli.protocols", "hsa_cli.play",
+                   "hsa_cli.run_stop"):
         assert _modules_after_import(module) == [], module
 
 
