@@ -294,9 +294,8 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
     result: SweepResult | None = None
     try:
         writer = RecordingWriter(out, rig=rig, metadata=metadata,
-                                 simulated=bool(getattr(handle, "simulated", False)),
-                                 seed=seed if seed is not None else getattr(handle, "seed",
-                                                                            None),
+                                 simulated=bool(handle.simulated),
+                                 seed=seed if seed is not None else handle.seed,
                                  speed_rpm=settings.speed_rpm, clock=clock, tf=tf,
                                  **writer_options(force))
         with bar.progress:

@@ -340,7 +340,7 @@ def test_run_stopped_before_the_first_state_leaves_no_file(tmp_path):
     clock = FastClock()
     servos = FakeServos(clock)
     handle = type("H", (), {"servos": servos, "mocap": Silent(clock, servos), "clock": clock,
-                            "simulated": True, "close": lambda self: None})()
+                            "simulated": True, "seed": None, "close": lambda self: None})()
     out = tmp_path / "a.mcap"
     result = run_sweep(handle, plan_sweep(grid_from_range(0, 180, 90)), load_rig(),
                        SettleSettings(), RunnerSettings(), out, [], None, show_progress=False)
