@@ -8,6 +8,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,7 +16,7 @@ import numpy as np
 from hsa_cli import __version__, fitting
 from hsa_cli.errors import ConfigError, FitError
 from hsa_cli.model import Model
-from hsa_cli.model_selection import Selection
+from hsa_cli.model_selection import Selection, read_validation, select_model
 from hsa_cli.sweep_data import SweepData
 
 
@@ -136,3 +137,36 @@ class FitOutcome:
         except (ConfigError, tomllib.TOMLDecodeError) as exc:
             raise FitError(f"the fitted model is not a valid model file ({exc})") from None
         return text
+
+
+def fit_sweep(data: SweepData, *, structure: str | None, twist_mode: str,
+              rigid_end: str | None, validate: list[Path] | None, cv_folds: int | None,
+              seed: int, raw: bool, min_valid_fraction: float) -> FitOutcome:
+    """`hsa fit`'s work on gathered sweep data: choose the candidate
+    (:func:`hsa_cli.model_selection.select_model`, judged on the ``validate`` recordings
+    when given), fit it, fit every structure for the comparison, cross-validate when
+    ``cv_folds`` is given; a FitError when the chosen rest lengths are not positive."""
+    obs = data.observations()
+    val = read_validation(validate, data.rig) if validate else None
+    holdout_k = min(cv_folds or 5, len(data.index))
+    sel = select_model(data, obs, structure, twist_mode, rigid_end, val, holdout_k, seed)
+    chosen_fc = fitting.fit_candidate(obs, sel.chosen, data.rig.hsa_spacing_mm)
+    chosen = chosen_fc.fit
+    a = sel.chosen.rigid_end_mm
+    lengths = obs.lengths(a)
+    fits: dict[str, fitting.FitResult] = {}
+    for s in fitting.STRUCTURES:  # the comparison shows what can be fitted here
+        try:
+            fits[s] = (chosen if s == chosen.structure and chosen.twist is None
+                       else fitting.fit_structure(data.theta_deg, lengths, s))
+        except FitError:
+            continue
+    cv = None
+    if cv_folds is not None:
+        cv = fitting.cross_validate(data.theta_deg, lengths, data.position_mm,
+                                    data.rig.hsa_spacing_mm, cv_folds, seed, tuple(fits),
+                                    rigid_end_mm=a)
+    if np.any(chosen.beta1_mm <= 0):
+        raise FitError(f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
+                       "HSA rest lengths (check the mocap offsets and body names)")
+    return FitOutcome(data, chosen_fc, fits, cv, sel, raw, min_valid_fraction)

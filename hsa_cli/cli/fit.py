@@ -24,10 +24,10 @@ from hsa_cli import fitting
 from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, err_console, print_json
 from hsa_cli.errors import FitError, InputError
 from hsa_cli.files import check_new_output, write_text
-from hsa_cli.fit_output import FitOutcome
+from hsa_cli.fit_output import fit_sweep
 from hsa_cli.instron import read_instron_csv
 from hsa_cli.model import HSA_NAMES
-from hsa_cli.model_selection import TWIST_MODES, Scored, Selection, read_validation, select_model
+from hsa_cli.model_selection import TWIST_MODES, Scored, Selection
 from hsa_cli.sweep_data import SweepData, coverage_line, gather_states
 
 DEFAULT_COMMAND = "recordings"
@@ -360,30 +360,10 @@ def fit_recordings(
     for note in data.notices:
         err_console.print(escape(note), soft_wrap=True)
     names = [str(p) for p in recordings]
-    obs = data.observations()
-    val = read_validation(list(validate), data.rig) if validate else None
-    holdout_k = min(cv_folds or 5, len(data.index))
-    sel = select_model(data, obs, structure, twist, rigid_end, val, holdout_k, seed)
-    chosen_fc = fitting.fit_candidate(obs, sel.chosen, data.rig.hsa_spacing_mm)
-    chosen = chosen_fc.fit
-    a = sel.chosen.rigid_end_mm
-    lengths = obs.lengths(a)
-    fits: dict[str, fitting.FitResult] = {}
-    for s in fitting.STRUCTURES:  # the comparison shows what can be fitted here
-        try:
-            fits[s] = (chosen if s == chosen.structure and chosen.twist is None
-                       else fitting.fit_structure(data.theta_deg, lengths, s))
-        except FitError:
-            continue
-    cv = None
-    if cv_folds is not None:
-        cv = fitting.cross_validate(data.theta_deg, lengths, data.position_mm,
-                                    data.rig.hsa_spacing_mm, cv_folds, seed, tuple(fits),
-                                    rigid_end_mm=a)
-    if np.any(chosen.beta1_mm <= 0):
-        raise FitError(f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
-                       "HSA rest lengths (check the mocap offsets and body names)")
-    outcome = FitOutcome(data, chosen_fc, fits, cv, sel, raw, min_valid)
+    outcome = fit_sweep(data, structure=structure, twist_mode=twist, rigid_end=rigid_end,
+                        validate=list(validate) if validate else None, cv_folds=cv_folds,
+                        seed=seed, raw=raw, min_valid_fraction=min_valid)
+    chosen, cv, sel = outcome.chosen.fit, outcome.cv, outcome.selection
     if out is not None:
         write_text(out, outcome.model_text(), force=force, label=f"--out {out}")
     if json_out:
@@ -397,4 +377,4 @@ def fit_recordings(
         if data.counts.missing:
             err_console.print(escape(coverage_line(data, names) or ""), soft_wrap=True)
         return
-    render_report(data, chosen_fc, fits, cv, out, names, sel)
+    render_report(data, outcome.chosen, outcome.fits, cv, out, names, sel)
