@@ -37,9 +37,11 @@ import numpy as np
 from hsa_cli.errors import RecordingError
 from hsa_cli.files import atomic_write
 from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.recording.arrays import PoseArrays
 from hsa_cli.recording.inputs import open_input
-from hsa_cli.recording.mcap_io import PoseArrays, Recording, RecordingWriter
+from hsa_cli.recording.reader import Recording
 from hsa_cli.recording.summary import sweep_state_summary
+from hsa_cli.recording.writer import RecordingWriter
 
 THETA_COLS = ["theta_A_deg", "theta_B_deg", "theta_C_deg", "theta_D_deg"]
 BODY_COLS = ["x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw"]

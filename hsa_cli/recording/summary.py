@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from hsa_cli.recording.mcap_io import PoseArrays
+from hsa_cli.recording.arrays import PoseArrays
 
 STATUSES = ("settled", "timeout", "bad")
 

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 from hsa_cli.cli.app import app
 from hsa_cli.errors import RecordingError
 from hsa_cli.recording import read_recording
-from hsa_cli.recording.mcap_io import MAGIC
+from hsa_cli.recording.mcap_file import MAGIC
 
 from ..conftest import REPO
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from hsa_cli.errors import RecordingError
 from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.recording.jsoncheck import compile_schema
-from hsa_cli.recording.mcap_io import SCHEMA_NAMES, schema
+from hsa_cli.recording.layouts import SCHEMA_NAMES, schema
 
 from ..conftest import REPO
 

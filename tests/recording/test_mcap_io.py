@@ -19,7 +19,7 @@ from hsa_cli.recording import (
     read_recordings,
     rewrite_recording,
 )
-from hsa_cli.recording.mcap_io import SCHEMA_NAMES, schema
+from hsa_cli.recording.layouts import SCHEMA_NAMES, schema
 from hsa_cli.sim.clock import FastClock
 
 # ---------------------------------------------------------------------------------------
@@ -179,16 +179,13 @@ def test_library_reader_agrees(rec_path):
     np.testing.assert_allclose(zs, read_recording(rec_path).pose("platform").position_m[:, 2])
 
 
-@pytest.mark.parametrize("fast", [True, False])
-def test_block_writes_match_library_add_message(tmp_path, fast):
-    """Messages handed to the mcap Writer as blocks (its chunk builder fed directly) and
-    through its own add_message (the fallback for other mcap versions) give files the
-    library's indexed reader reads back identically, message for message."""
+def test_block_writes_read_by_the_mcap_library(tmp_path):
+    """Messages written as blocks of finished records into hsa's own chunks (mcap_file)
+    give files the mcap library's indexed reader reads back message for message, with
+    statistics that agree."""
     p = tmp_path / "b.mcap"
     clock = FastClock()
     with RecordingWriter(p, clock=clock, background_flush=False, chunk_bytes=4096) as w:
-        if not fast:
-            w._fast = (None, None)
         for i in range(200):
             clock.sleep(0.01)
             w.write_mocap_frame(_frame(i, clock.now(), valid=i % 3 != 0))
@@ -342,7 +339,7 @@ def test_unwritable_output(tmp_path):
 def test_corrupt_chunk_skipped_and_rewrite(rec_path, tmp_path):
     data = bytearray(rec_path.read_bytes())
     # flip bytes inside the third chunk's compressed payload
-    from hsa_cli.recording.mcap_io import _HDR, OP_CHUNK
+    from hsa_cli.recording.reader import _HDR, OP_CHUNK
     off, seen = 8, 0
     while True:
         op, length = _HDR.unpack_from(data, off)
@@ -419,7 +416,7 @@ def _pose_body(v: tuple[float, ...], fmt: str = ".9f") -> bytes:
 def test_fixed_point_bulk_parse_is_exact_and_refuses_other_layouts():
     """The reader's fixed-point path gives exactly float() of each number, and returns
     None (regex path instead) for anything but format 2's layout."""
-    from hsa_cli.recording.mcap_io import _fast_poses
+    from hsa_cli.recording.decode import _fast_poses
 
     rng = np.random.default_rng(3)
     vals = np.concatenate([rng.normal(0, 0.3, (400, 7)), rng.normal(0, 3e3, (100, 7)),
@@ -469,13 +466,15 @@ def test_format1_numbers_still_read(tmp_path):
 def test_writer_output_takes_the_fixed_point_path(rec_path):
     """Format 2 files decode through the bulk fixed-point path for every measured topic,
     with the same values as json.loads of each message."""
-    from hsa_cli.recording.mcap_io import _fast_poses, _fast_servo_state, _fast_tracking
+    from hsa_cli.recording.decode import _fast_poses, _fast_servo_state, _fast_tracking
 
     rec = read_recording(rec_path)
-    ch = rec._by_topic
-    pose = _fast_poses(ch["/mocap/platform/pose"].joined(), 300)
-    track = _fast_tracking(ch["/mocap/platform/tracking"].joined(), 300)
-    servo = _fast_servo_state(ch["/servo/state"].joined(), 60)
+    def joined(topic):
+        return b"".join(b"\n" + d for d in rec.raw_messages(topic)[1])
+
+    pose = _fast_poses(joined("/mocap/platform/pose"), 300)
+    track = _fast_tracking(joined("/mocap/platform/tracking"), 300)
+    servo = _fast_servo_state(joined("/servo/state"), 60)
     assert pose is not None and track is not None and servo is not None
     msgs = rec.messages("/mocap/platform/tracking")
     np.testing.assert_array_equal(track[0], [m["valid"] for m in msgs])

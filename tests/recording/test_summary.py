@@ -10,7 +10,7 @@ import pytest
 
 from hsa_cli.jsonable import jsonable
 from hsa_cli.recording import PoseArrays
-from hsa_cli.recording.mcap_io import schema
+from hsa_cli.recording.layouts import schema
 from hsa_cli.recording.summary import (
     mean_quaternion_xyzw,
     rotation_angles_rad,

@@ -23,7 +23,7 @@ from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
 from hsa_cli.recording import RecordingWriter, read_recording, rewrite_recording
 from hsa_cli.recording.jsoncheck import compile_schema
-from hsa_cli.recording.mcap_io import SCHEMA_NAMES, schema
+from hsa_cli.recording.layouts import SCHEMA_NAMES, schema
 from hsa_cli.sim.clock import FastClock
 
 from ..conftest import REPO

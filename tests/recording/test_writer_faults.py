@@ -19,7 +19,7 @@ from hsa_cli.cli.app import app
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording import RecordingWriter, read_recording
-from hsa_cli.recording import mcap_io as mio
+from hsa_cli.recording import mcap_file as mio
 from hsa_cli.recording.errors import RecordingWriteError
 from hsa_cli.sim.clock import FastClock
 
