@@ -113,8 +113,9 @@ def test_reader_memory_is_the_arrays_not_the_file(tmp_path):
                 w.write_servo_state(fr.host_time_s, [1, 2, 3, 4], [1500] * 4, False)
             w.write_mocap_frame(fr)
     size = p.stat().st_size
-    decompressed = sum(ci.uncompressed_size for ci in make_reader(
-        open(p, "rb")).get_summary().chunk_indexes)
+    with open(p, "rb") as fh:
+        decompressed = sum(ci.uncompressed_size
+                           for ci in make_reader(fh).get_summary().chunk_indexes)
     peak, arrays = _peak_bytes_reading(p)
     assert decompressed > 8 * size  # what the old reader held, beside the file itself
     # beyond the arrays: a few chunks in flight and one decode batch (8 MiB of bodies and
