@@ -64,6 +64,7 @@ def child(impl: str, path: str, old_file: str) -> None:
         spec = importlib.util.spec_from_file_location("old_mcap_io", old_file)
         assert spec is not None and spec.loader is not None
         mod = importlib.util.module_from_spec(spec)
+        sys.modules["old_mcap_io"] = mod  # dataclasses look their module up
         spec.loader.exec_module(mod)
         read = mod.read_recording
     else:

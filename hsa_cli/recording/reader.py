@@ -135,6 +135,7 @@ class _Piece:
     chunk: bool
     index: list[tuple[int, np.ndarray]] = field(default_factory=list)
     channels: frozenset[int] = frozenset()
+    indexed: bool = False  # the index accounted for every message (first pass)
 
 
 # spans of one decompressed piece: channel id -> (start (k,), end (k,), log_ns (k,))
@@ -147,6 +148,7 @@ class _Walker:
     def __init__(self) -> None:
         self.schemas: dict[int, tuple[str, str, bytes]] = {}  # id -> name, encoding, text
         self.channels: dict[int, _ChannelInfo] = {}
+        self.last_indexed = False  # whether spans() took the message indexes
 
     def schema(self, buf: bytes, off: int, end: int) -> None:
         (sid,) = _U16.unpack_from(buf, off)
@@ -174,7 +176,30 @@ class _Walker:
         them, or if they do not account for every message, the plain record walk. All or
         nothing: a bad record raises before any message is returned."""
         got = self._indexed(raw, index) if index else None
+        self.last_indexed = got is not None
         return got if got is not None else self._walk(raw)
+
+    def spans_of(self, raw: bytes, piece: _Piece, cids: set[int]) -> _Spans:
+        """The messages of channels ``cids`` only. For a piece whose message indexes the
+        first pass found complete (and the whole chunk well-formed), straight from those
+        indexes; otherwise the full walk."""
+        if not piece.indexed:
+            return {c: v for c, v in self.spans(raw, piece.index).items() if c in cids}
+        arr = np.frombuffer(raw, np.uint8)
+        out: _Spans = {}
+        for c, pairs in piece.index:
+            if c not in cids or pairs.shape[0] == 0:
+                continue
+            o = pairs[:, 1].astype(np.int64)
+            if int(o.min()) < 0 or int(o.max()) + 31 > len(raw) or np.any(arr[o] != OP_MESSAGE):
+                raise _Bad("message index does not match the chunk")
+            length = _gather(arr, o + 1, "<u8").astype(np.int64)
+            log_ns = _gather(arr, o + 15, "<u8").astype(np.int64)
+            prev = out.get(c)
+            got = (o + 31, o + 9 + length, log_ns)
+            out[c] = got if prev is None else tuple(  # type: ignore[assignment]
+                np.concatenate(pair) for pair in zip(prev, got, strict=True))
+        return out
 
     def _walk(self, buf: bytes) -> _Spans:
         off, stop = 0, len(buf)
@@ -380,13 +405,32 @@ class _Batch:
         return out
 
 
-def _concat(parts: list[tuple[np.ndarray, ...]], empty: tuple[np.ndarray, ...]
-            ) -> tuple[np.ndarray, ...]:
-    if not parts:
-        return empty
-    if len(parts) == 1:
-        return parts[0]
-    return tuple(np.concatenate(cols) for cols in zip(*parts, strict=True))
+class _Filler:
+    """Decoded columns of one topic written batch by batch into arrays of its full length
+    (known from the first pass)."""
+
+    def __init__(self, count: int, empty: tuple[np.ndarray, ...]) -> None:
+        self.count = count
+        self.empty = empty
+        self.t = np.zeros(count, np.int64)
+        self.cols: list[np.ndarray] | None = None
+        self.n = 0
+
+    def put(self, t: np.ndarray, cols: tuple[np.ndarray, ...]) -> None:
+        k = t.shape[0]
+        if self.n + k > self.count:  # cannot happen for a file that did not change
+            raise RecordingError("the file changed while being read")
+        if self.cols is None:
+            self.cols = [np.empty((self.count, *c.shape[1:]), c.dtype) for c in cols]
+        self.t[self.n:self.n + k] = t
+        for dst, c in zip(self.cols, cols, strict=True):
+            dst[self.n:self.n + k] = c
+        self.n += k
+
+    def result(self) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        if self.cols is None:
+            return self.t[:0], self.empty
+        return self.t[:self.n], tuple(c[:self.n] for c in self.cols)
 
 
 class Recording:
@@ -443,28 +487,29 @@ class Recording:
         walker.schemas, walker.channels = self._walker.schemas, self._walker.channels
         for piece, raw in reading.pieces(wanted):
             try:
-                spans = walker.spans(raw, piece.index)
+                spans = walker.spans_of(raw, piece, cids)
             except (_Bad, struct.error, UnicodeDecodeError):
                 raise RecordingError(
                     f"{self.path}: the file changed while being read") from None
             yield raw, spans, cids
 
-    def _stream(self, topic_groups: dict[str, list[str]], decode: dict[str, Any]
-                ) -> dict[str, tuple[list[tuple[np.ndarray, ...]], list[np.ndarray]]]:
+    def _stream(self, topic_groups: dict[str, list[str]], decode: dict[str, Any],
+                empty: dict[str, tuple[np.ndarray, ...]]
+                ) -> dict[str, tuple[np.ndarray, tuple[np.ndarray, ...]]]:
         """One pass over the pieces holding any of ``topic_groups``' topics: per key, the
-        bodies of its topics batched and passed to ``decode[key]``; returns per key the
-        decoded parts and their log times (file order)."""
+        bodies of its topics batched and passed to ``decode[key]``, the results written
+        into arrays sized from the first pass's counts (no concatenation at the end);
+        returns per key (log times, decoded columns) in log-time order."""
         cid_key = {c: k for k, ts in topic_groups.items() for t in ts
                    for c in self._topic_cids.get(t, [])}
         batches = {k: _Batch() for k in topic_groups}
-        out: dict[str, tuple[list[tuple[np.ndarray, ...]], list[np.ndarray]]] = {
-            k: ([], []) for k in topic_groups}
+        fill = {k: _Filler(sum(self._count(t) for t in ts), empty[k])
+                for k, ts in topic_groups.items()}
 
         def run(k: str) -> None:
             bodies, t = batches[k].take()
             if bodies.n:
-                out[k][0].append(decode[k](bodies))
-                out[k][1].append(t)
+                fill[k].put(t, decode[k](bodies))
 
         topics = [t for ts in topic_groups.values() for t in ts]
         for raw, spans, _cids in self._passes(topics):
@@ -476,7 +521,7 @@ class Recording:
                         run(k)
         for k in topic_groups:
             run(k)
-        return out
+        return {k: self._sorted(*f.result()) for k, f in fill.items()}
 
     # -- raw access ------------------------------------------------------------------------
     @property
@@ -618,15 +663,12 @@ class Recording:
         if tracking and self._json_topic(ttopic) and self._count(ttopic):
             groups["tracking"] = [ttopic]
             decode["tracking"] = decode_tracking
-        got = self._stream(groups, decode)
-        parts, times = got["pose"]
-        t = np.concatenate(times) if times else np.zeros(0, np.int64)
-        t, posq = self._sorted(t, _concat(parts, self._POSQ_EMPTY))
+        got = self._stream(groups, decode, {"pose": self._POSQ_EMPTY,
+                                            "tracking": self._TRACK_EMPTY})
+        t, posq = got["pose"]
         if "tracking" not in got:
             return t, posq, np.zeros(0, np.int64), None
-        tparts, ttimes = got["tracking"]
-        tt = np.concatenate(ttimes) if ttimes else np.zeros(0, np.int64)
-        tt, tcols = self._sorted(tt, _concat(tparts, self._TRACK_EMPTY))
+        tt, tcols = got["tracking"]
         return t, posq, tt, tcols
 
     def positions(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -677,12 +719,10 @@ class Recording:
     def _decode_servo(self, topic: str, targets: bool) -> ServoArrays:
         if not self._json_topic(topic) or not self._count(topic):
             return ServoArrays.empty()
-        got = self._stream({"servo": [topic]},
-                           {"servo": lambda b: decode_servo(b, targets)})
-        parts, times = got["servo"]
-        t = np.concatenate(times) if times else np.zeros(0, np.int64)
         empty = (np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0))
-        t, (theta, pulse, moving, speed) = self._sorted(t, _concat(parts, empty))
+        got = self._stream({"servo": [topic]},
+                           {"servo": lambda b: decode_servo(b, targets)}, {"servo": empty})
+        t, (theta, pulse, moving, speed) = got["servo"]
         return ServoArrays(t * 1e-9, theta, pulse, moving, speed)
 
     @property
@@ -759,6 +799,7 @@ class _Scan:
             return
         if piece.chunk:
             self.chunks += 1
+        piece.indexed = self.walker.last_indexed
         if not spans:
             return
         piece.channels = frozenset(spans)
