@@ -626,24 +626,8 @@ def mcap_cases() -> list[Any]:
     return [pytest.param(k, c, s, id=f"{k}-{c}-{i}") for i, (k, c, s) in enumerate(cases)]
 
 
-# Cases that still fail because MCAP input handling is being fixed by colleagues right now
-# (issue 14): strict, so each turns into a pass-requirement when the fix lands.
-_UNBOUNDED_RIG = ("{} parses the recording's attached rig.toml with tomllib.loads, which "
-                  "recurses without bound (RecursionError) and needs memory quadratic in a "
-                  "dotted key's length (MemoryError): parse it with "
-                  "hsa_cli.model.parse_toml instead")
-# (`hsa export csv` and `hsa evaluate` parse it with parse_toml now: their cases pass.)
-MCAP_XFAIL: dict[str, str] = {
-    "foreign_rig_toml_deep-fit-45": _UNBOUNDED_RIG.format("cli/fit.py _rig_of"),
-    "foreign_rig_toml_dotted-fit-48": _UNBOUNDED_RIG.format("cli/fit.py _rig_of"),
-}
-
-
 @pytest.mark.parametrize("kind,cmd,seed", mcap_cases())
 def test_mcap_mutations(tmp_path, base, request, kind, cmd, seed):
-    reason = MCAP_XFAIL.get(request.node.callspec.id)
-    if reason:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
     folder = fresh(tmp_path, base)
     src = base[SOURCE[cmd]]
     data = src.read_bytes()
@@ -796,7 +780,8 @@ needs_hooks = pytest.mark.xfail(
     reason="MaestroEmulator.set_fault_rates/inject/pulse_log (fault-injection hooks) not "
            "landed yet")
 
-FAULT_KINDS = ("garbled_byte", "bit_flip", "drop_reply", "timeout", "delay_reply", "vanish")
+FAULT_KINDS = ("garbled_byte", "drop_byte", "bit_flip", "drop_reply", "timeout", "delay_reply",
+               "vanish")
 
 
 def rig_with(tmp: Path, crc: bool) -> str:
