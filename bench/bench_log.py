@@ -29,11 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from hsa_cli.cli.log import run_log
+from hsa_cli.clock import RealClock
 from hsa_cli.hardware.natnet import DEFAULT_RCVBUF_BYTES, NatNetClient
 from hsa_cli.mocap import BodyPose
 from hsa_cli.model import load_rig
 from hsa_cli.recording import read_recording
-from hsa_cli.sim.clock import RealClock
 from hsa_cli.sim.natnet_server import NatNetServer
 
 CONFIGS = {"before": 0, "after": DEFAULT_RCVBUF_BYTES}  # rcvbuf_bytes (0: OS default)

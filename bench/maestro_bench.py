@@ -12,11 +12,11 @@ from __future__ import annotations
 import argparse
 import time
 
+from hsa_cli.clock import FastClock, RealClock
 from hsa_cli.errors import MaestroError, SerialTimeoutError
 from hsa_cli.hardware.maestro import Maestro
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import FastClock, RealClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 from hsa_cli.sim.serial_sim import PtyBridge, register_emulator
 

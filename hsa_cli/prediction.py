@@ -52,11 +52,7 @@ def model_pose(theta_deg: np.ndarray, model: Model, *, rotation: bool = True
              if rotation else None)
         return kinematics.PoseEstimate(p.lengths_mm, np.zeros(theta.shape[0]), p.kappa_per_mm,
                                        p.phi_rad, p.s_mm, p.alpha_rad, p.position_mm, R)
-    pe = kinematics.predict_twist(theta, model, model.law())
-    if not rotation:
-        return kinematics.PoseEstimate(pe.lengths_mm, pe.yaw_rad, pe.kappa_per_mm, pe.phi_rad,
-                                       pe.s_mm, pe.alpha_rad, pe.position_mm, None)
-    return pe
+    return kinematics.predict_twist(theta, model, model.law(), rotation=rotation)
 
 
 def extrapolating(theta_deg: np.ndarray, model: Model) -> np.ndarray:

@@ -38,6 +38,7 @@ from hsa_cli.errors import (
 from hsa_cli.mocap import MocapFrame
 from hsa_cli.protocols import Clock, MocapSource, ServoPort, SweepSink, VirtualClock
 from hsa_cli.recorder import Recorder
+from hsa_cli.rotations import rotvec_relative
 
 # The outcome of a state in its hsa.SweepState summary (the recording layer's
 # hsa_cli.recording.summary.STATUSES is the same tuple; tests/test_sweep_layers.py checks).
@@ -374,7 +375,7 @@ def _drift_fit(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
     t = np.asarray(time_s, dtype=float)
     q = np.asarray(quat_xyzw, dtype=float)
     x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0,
-                   np.degrees(rotvec_rel_arrays(q[0], q))])
+                   np.degrees(rotvec_relative(q[0], q))])
     tc = t - t.mean()
     xc = x - x.mean(axis=0)
     return tc, xc, (tc[:, None] * xc).sum(axis=0) / (tc * tc).sum()
@@ -442,26 +443,6 @@ class SettleOutcome:
     frames: list  # the recorded window's frames (MocapFrame), oldest first
     position_rate_mm_s: float = math.nan
     rotation_rate_deg_s: float = math.nan
-
-
-def rotvec_rel_arrays(q_ref_xyzw: Sequence[float] | np.ndarray, quat_xyzw: np.ndarray
-                      ) -> np.ndarray:
-    """Rotation vectors (N, 3) rad of quaternions (N, 4) xyzw relative to ``q_ref`` (4,),
-    i.e. log(q_ref^-1 q), shortest way (its scalar reference is in tests/sweep_reference.py)."""
-    x, y, z, w = (float(v) for v in q_ref_xyzw)
-    # conj(q_ref) * q as one matrix product: columns give (x, y, z, w) of the result
-    M = np.array([[w, -z, y, x],
-                  [z, w, -x, y],
-                  [-y, x, w, z],
-                  [-x, -y, -z, w]])
-    r = np.asarray(quat_xyzw, dtype=float) @ M
-    r *= np.where(r[:, 3:4] < 0, -1.0, 1.0)
-    v = r[:, :3]
-    s = np.sqrt((v * v).sum(axis=1))
-    small = s < 1e-12
-    k = 2.0 * np.arctan2(s, r[:, 3]) / np.where(small, 1.0, s)
-    k[small] = 2.0
-    return v * k[:, None]
 
 
 class SettleDetector:
@@ -637,7 +618,7 @@ class SettleDetector:
             c[:, 1] = tr
             c[:, 2] = tr * tr
             c[:, 3:6] = (pose[:, :3] - self._ref[:3]) * 1000.0
-            c[:, 6:9] = rotvec_rel_arrays(self._ref[3:], pose[:, 3:]) * (180.0 / math.pi)
+            c[:, 6:9] = rotvec_relative(self._ref[3:], pose[:, 3:]) * (180.0 / math.pi)
             c[:, 9:15] = tr[:, None] * c[:, 3:9]
             if not all_valid:
                 c[:, 15] = 1.0

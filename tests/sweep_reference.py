@@ -3,7 +3,7 @@
 ``FrameSettleDetector`` is the per-frame reference of :class:`hsa_cli.sweep.SettleDetector`
 (same decisions, one Python step per frame); tests/test_sweep.py checks the batched
 detector against it, frame for frame. ``_rotvec_rel`` is the scalar form of
-:func:`hsa_cli.sweep.rotvec_rel_arrays`.
+:func:`hsa_cli.rotations.rotvec_relative`.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import (
     HardwareError,
     InputError,
@@ -24,7 +25,6 @@ from hsa_cli.hardware.servos import open_servos
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
 from hsa_cli.recording.mcap_io import RecordingWriter, read_recording
-from hsa_cli.sim.clock import FastClock
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
@@ -531,7 +531,7 @@ def test_runner_flushes_after_each_state_when_asked(each, flushes):
 
 
 def test_runner_on_the_wall_clock_flushes_each_state_by_default():
-    from hsa_cli.sim.clock import RealClock
+    from hsa_cli.clock import RealClock
 
     clock, servos, mocap, writer = _rig()
     runner = SweepRunner(plan_sweep(SMALL, "gray"), servos=servos, mocap=mocap,

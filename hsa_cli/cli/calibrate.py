@@ -37,9 +37,9 @@ from hsa_cli.calibration import (
     write_rig_calibration,
 )
 from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
+from hsa_cli.clock import Clock
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.model import HSA_NAMES, Rig, load_rig
-from hsa_cli.sim.clock import Clock
 
 Reference = Callable[[int], float]  # Maestro channel -> true shaft angle in deg
 KeyReader = Callable[[], str]

@@ -17,9 +17,9 @@ from typing import Annotated, Any
 import typer
 
 from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
+from hsa_cli.clock import RealClock
 from hsa_cli.errors import HardwareError, HsaError, InputError
 from hsa_cli.model import Rig, load_rig
-from hsa_cli.sim.clock import RealClock
 from hsa_cli.sim.config import load_sim_config
 
 sim_app = typer.Typer(help="The simulated rig (physical twin) as a service.",

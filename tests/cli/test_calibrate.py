@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 
 from hsa_cli.cli import calibrate as cal_mod
 from hsa_cli.cli.app import app
+from hsa_cli.clock import FastClock, RealClock
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.model import builtin_text, load_rig
-from hsa_cli.sim.clock import FastClock, RealClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 from hsa_cli.sim.serial_sim import PtyBridge
 

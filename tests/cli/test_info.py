@@ -7,9 +7,9 @@ import json
 from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
+from hsa_cli.clock import FastClock
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording import RecordingWriter
-from hsa_cli.sim.clock import FastClock
 from tests.recording.test_csv_table import make_recording
 
 runner = CliRunner()

@@ -9,10 +9,10 @@ from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
 from hsa_cli.cli.log import run_log
+from hsa_cli.clock import FastClock
 from hsa_cli.mocap import BodyPose, MocapFrame, MocapStats
 from hsa_cli.model import load_rig
 from hsa_cli.recording import read_recording
-from hsa_cli.sim.clock import FastClock
 
 runner = CliRunner()
 

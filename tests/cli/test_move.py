@@ -8,8 +8,8 @@ import pytest
 from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
+from hsa_cli.clock import RealClock
 from hsa_cli.hardware import maestro as m
-from hsa_cli.sim.clock import RealClock
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
 from hsa_cli.sim.serial_sim import PtyBridge
 

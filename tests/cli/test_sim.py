@@ -10,10 +10,10 @@ from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
 from hsa_cli.cli.sim import ServeSession
+from hsa_cli.clock import RealClock
 from hsa_cli.hardware.natnet import NatNetClient
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.model import load_rig
-from hsa_cli.sim.clock import RealClock
 from hsa_cli.sim.config import load_sim_config
 
 runner = CliRunner()

@@ -327,8 +327,8 @@ def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fas
 
 def test_run_stopped_before_the_first_state_leaves_no_file(tmp_path):
     from hsa_cli.cli.sweep import run_sweep
+    from hsa_cli.clock import FastClock
     from hsa_cli.model import load_rig
-    from hsa_cli.sim.clock import FastClock
     from hsa_cli.sweep import RunnerSettings, SettleSettings
     from tests.test_sweep import FakeMocap, FakeServos
 
