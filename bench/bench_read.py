@@ -28,10 +28,9 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
+from hsa_cli.clock import FastClock
 from hsa_cli.mocap import BodyPose, MocapFrame
-from hsa_cli.recording import RecordingWriter, read_recording
-from hsa_cli.recording.mcap_io import RECORDING_FORMAT
-from hsa_cli.sim.clock import FastClock
+from hsa_cli.recording import RECORDING_FORMAT, RecordingWriter, read_recording
 
 
 def write(path: Path, frames: int) -> None:

@@ -35,9 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def write(path: Path, frames: int) -> None:
+    from hsa_cli.clock import FastClock
     from hsa_cli.mocap import BodyPose, MocapFrame
     from hsa_cli.recording import RecordingWriter
-    from hsa_cli.sim.clock import FastClock
 
     clock = FastClock()
     rng = np.random.default_rng(0)

@@ -25,10 +25,10 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from hsa_cli.clock import FastClock
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording import RecordingWriter
-from hsa_cli.recording.mcap_io import schema_text
-from hsa_cli.sim.clock import FastClock
+from hsa_cli.recording.layouts import schema_text
 
 TARGET_US = 12.0
 T0 = 1_767_225_600.0
@@ -104,7 +104,7 @@ def sweep_states(d: Path) -> tuple[float, float]:
 
     from hsa_cli.jsonable import jsonable
     from hsa_cli.recording import PoseArrays, sweep_state_summary
-    from hsa_cli.recording.mcap_io import schema
+    from hsa_cli.recording.layouts import schema
 
     n = 60
     p = PoseArrays(T0 + np.arange(n) / 120, np.zeros(n), np.arange(n), np.full((n, 3), 0.1),

@@ -21,6 +21,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 
 from hsa_cli import __version__
+from hsa_cli.clock import Clock, RealClock
 from hsa_cli.errors import RecordingError
 from hsa_cli.files import atomic_write, discard_stream, open_new_stream
 from hsa_cli.jsonable import jsonable
@@ -44,7 +45,6 @@ from hsa_cli.recording.layouts import (
     tracking_topic,
 )
 from hsa_cli.recording.mcap_file import MSG_HDR, OP_MESSAGE, McapFile, Sink
-from hsa_cli.sim.clock import Clock, RealClock
 
 if TYPE_CHECKING:
     from hsa_cli.recording.reader import Recording

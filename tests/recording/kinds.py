@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hsa_cli.clock import FastClock
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
 from hsa_cli.recording import PoseArrays, RecordingWriter
 from hsa_cli.recording.summary import sweep_state_summary
-from hsa_cli.sim.clock import FastClock
 
 T0 = 1_767_225_600.0
 KINDS = ("log_servos", "log_no_servos", "sweep", "play")

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
@@ -18,7 +19,6 @@ from hsa_cli.recording.csv_table import (
     read_samples_csv,
 )
 from hsa_cli.recording.summary import sweep_state_summary
-from hsa_cli.sim.clock import FastClock
 
 T0 = 1_767_225_600.0
 

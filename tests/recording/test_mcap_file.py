@@ -10,10 +10,10 @@ import zlib
 import numpy as np
 from mcap.reader import make_reader
 
+from hsa_cli.clock import FastClock
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.recording.mcap_file import MSG_HDR, OP_MESSAGE, McapFile, Sink
-from hsa_cli.sim.clock import FastClock
 
 
 def test_mcap_file_reads_back_with_the_mcap_library(tmp_path):

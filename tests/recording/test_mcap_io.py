@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
@@ -20,7 +21,6 @@ from hsa_cli.recording import (
     rewrite_recording,
 )
 from hsa_cli.recording.layouts import SCHEMA_NAMES, schema
-from hsa_cli.sim.clock import FastClock
 
 # ---------------------------------------------------------------------------------------
 # Foxglove's official JSON schemas (github.com/foxglove/schemas, schemas/jsonschema/

@@ -18,13 +18,13 @@ from mcap.writer import Writer
 from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
 from hsa_cli.recording import RecordingWriter, read_recording, rewrite_recording
 from hsa_cli.recording.jsoncheck import compile_schema
 from hsa_cli.recording.layouts import SCHEMA_NAMES, schema
-from hsa_cli.sim.clock import FastClock
 
 from ..conftest import REPO
 

@@ -16,12 +16,12 @@ import pytest
 from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
+from hsa_cli.clock import FastClock
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.recording import mcap_file as mio
 from hsa_cli.recording.errors import RecordingWriteError
-from hsa_cli.sim.clock import FastClock
 
 T0 = 1_767_225_600.0
 runner = CliRunner()
@@ -190,7 +190,7 @@ CHILD = textwrap.dedent("""
     resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
     from hsa_cli.mocap import BodyPose, MocapFrame
     from hsa_cli.recording import RecordingWriter
-    from hsa_cli.sim.clock import FastClock
+    from hsa_cli.clock import FastClock
     clock = FastClock(1_767_225_600.0)
     try:
         with RecordingWriter(sys.argv[1], clock=clock, background_flush=False,
