@@ -23,8 +23,7 @@ from hsa_cli import evaluation_run as cli_eval
 from hsa_cli import kinematics
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import Model, load_rig
-from hsa_cli.recording import RecordingWriter, read_recording
-from hsa_cli.recording.mcap_io import RECORDING_FORMAT
+from hsa_cli.recording import RECORDING_FORMAT, RecordingWriter, read_recording
 
 TARGET_S = 5.0
 MOCAP_HZ = 120.0

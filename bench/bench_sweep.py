@@ -44,7 +44,7 @@ import numpy as np
 
 from hsa_cli.backends import open_rig
 from hsa_cli.model import load_rig
-from hsa_cli.recording.mcap_io import RecordingWriter, read_recording
+from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.sweep import (
     RunnerSettings,
     SettleSettings,

@@ -1,4 +1,4 @@
-"""Values as plain JSON: one conversion for recordings (mcap_io) and ``--json`` output.
+"""Values as plain JSON: one conversion for recordings (the recording writer) and ``--json`` output.
 
 Kept free of numpy, typer and the recording stack, so importing it costs nothing at start-up.
 """

@@ -35,7 +35,7 @@ def topic_stats(time_s: np.ndarray) -> dict[str, Any]:
 
 def recording_info(rec: Any) -> dict[str, Any]:
     """Everything ``hsa info`` shows, as one JSON-ready dict."""
-    from hsa_cli.recording.mcap_io import SWEEP_STATE_TOPIC, pose_topic, tracking_topic
+    from hsa_cli.recording.layouts import SWEEP_STATE_TOPIC, pose_topic, tracking_topic
 
     t0, t1 = rec.time_range_s
     topics = []

@@ -24,7 +24,7 @@ from hsa_cli.hardware.maestro import DEFAULT_RETRIES
 from hsa_cli.hardware.servos import open_servos
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
-from hsa_cli.recording.mcap_io import RecordingWriter, read_recording
+from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (

@@ -53,7 +53,7 @@ def writer_options(force: bool) -> dict[str, Any]:
     """``force=`` for RecordingWriter where it takes one (it then refuses an existing file
     itself, atomically); the commands check with hsa_cli.files.check_new_output first in
     any case, so the messages are the same either way."""
-    from hsa_cli.recording.mcap_io import RecordingWriter
+    from hsa_cli.recording import RecordingWriter
 
     return {"force": force} if "force" in inspect.signature(RecordingWriter).parameters else {}
 

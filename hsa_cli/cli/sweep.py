@@ -246,7 +246,7 @@ def _print_result(rep: dict[str, Any]) -> None:
 
 def readable_states(path: Path) -> int | None:
     """How many sweep states a (possibly cut-off) recording gives back; None if unreadable."""
-    from hsa_cli.recording.mcap_io import read_recording
+    from hsa_cli.recording import read_recording
 
     try:
         return len(read_recording(path).sweep_states)
@@ -266,7 +266,7 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
     signals while the file is being finished wait for it. Always: the servos are stopped
     (rig.on_interrupt) and the file finished before this returns; a failed write or
     finish is ``result.error``. A run that recorded no state leaves no file."""
-    from hsa_cli.recording.mcap_io import RecordingWriter
+    from hsa_cli.recording import RecordingWriter
     from hsa_cli.sweep_recording import state_summary
 
     servos, mocap, clock = handle.servos, handle.mocap, handle.clock

@@ -1,8 +1,7 @@
 """Recordings: MCAP writer/reader (numpy arrays out), sweep-state summaries, CSV table.
 
 Modules: ``layouts`` (the table of message layouts), ``writer`` + ``mcap_file`` (writing),
-``reader`` + ``decode`` (streaming reader, bulk decoding), ``arrays`` (the array types);
-``mcap_io`` re-exports them as they were importable before the split.
+``reader`` + ``decode`` (streaming reader, bulk decoding), ``arrays`` (the array types).
 
 The public API is the contract in docs/architecture.md ("Recording API"); the file layout
 is docs/recording-format.md.

@@ -21,10 +21,10 @@ class FullDisk:
         self.refused = 0
         self._real = os.write
         monkeypatch.setattr(os, "write", self._write)
-        from hsa_cli.recording import mcap_io
+        from hsa_cli.recording import mcap_file
 
-        if hasattr(mcap_io, "_os_write"):  # the writer's sink binds os.write at import
-            monkeypatch.setattr(mcap_io, "_os_write", self._write)
+        if hasattr(mcap_file, "_os_write"):  # the writer's sink binds os.write at import
+            monkeypatch.setattr(mcap_file, "_os_write", self._write)
 
     def _ours(self, fd: int) -> bool:
         try:

@@ -19,7 +19,7 @@ from hsa_cli.model import Model, load_rig
 try:
     from hsa_cli.recording import RecordingWriter
 except ImportError:  # the package __init__ re-exports it once the recording issue lands
-    from hsa_cli.recording.mcap_io import RecordingWriter
+    from hsa_cli.recording import RecordingWriter
 
 RIG = load_rig(None)
 T0 = 1_767_225_600.0

@@ -173,14 +173,14 @@ def test_import_nan_is_a_one_line_error(tmp_path):
 
 
 def test_import_disk_full_is_exit_1_and_leaves_nothing(tmp_path, monkeypatch):
-    from hsa_cli.recording import mcap_io
+    from hsa_cli.recording import mcap_file
 
     _p, csv_path = _csv_of(tmp_path)
 
     def full(fd, data):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(mcap_io, "_os_write", full)
+    monkeypatch.setattr(mcap_file, "_os_write", full)
     out = tmp_path / "o.mcap"
     res = runner.invoke(app, ["import", "csv", str(csv_path), "-o", str(out)])
     assert res.exit_code == 1, res.output

@@ -274,7 +274,7 @@ def test_sigterm_to_hsa_log_port_stops_servos_and_finishes_the_file(tmp_path):
 
 
 def test_disk_full_stops_servos_finishes_file_exits_1(tmp_path, monkeypatch):
-    from hsa_cli.recording.mcap_io import RecordingWriter
+    from hsa_cli.recording import RecordingWriter
 
     real = RecordingWriter.write_mocap_frame
     written = {"n": 0}

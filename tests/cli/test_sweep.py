@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
 from hsa_cli.model import builtin_text
-from hsa_cli.recording.mcap_io import read_recording
+from hsa_cli.recording import read_recording
 from hsa_cli.sweep import grid_from_range, plan_sweep
 
 runner = CliRunner()
@@ -358,7 +358,7 @@ def _killed_before_first_state(tmp_path, grid):
     import shutil
 
     from hsa_cli.model import load_rig
-    from hsa_cli.recording.mcap_io import RecordingWriter
+    from hsa_cli.recording import RecordingWriter
 
     work, piece = tmp_path / "work.mcap", tmp_path / "killed.mcap"
     with RecordingWriter(work, rig=load_rig(), metadata={
@@ -398,7 +398,8 @@ def test_resume_of_a_piece_with_no_state_is_nothing_to_resume(tmp_path, fast_sim
 
 def test_resume_of_malformed_sweep_states_is_one_bounded_line(tmp_path):
     from hsa_cli.model import load_rig
-    from hsa_cli.recording.mcap_io import SWEEP_STATE_TOPIC, RecordingWriter
+    from hsa_cli.recording import RecordingWriter
+    from hsa_cli.recording.layouts import SWEEP_STATE_TOPIC
 
     grid = grid_from_range(0, 180, 90)
     bad = tmp_path / "bad.mcap"

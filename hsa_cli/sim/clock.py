@@ -1,1 +1,0 @@
-from hsa_cli.clock import Clock, FastClock, RealClock  # noqa: F401  (moved; re-export shim)
