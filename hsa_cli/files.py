@@ -113,8 +113,9 @@ def atomic_write(path: str | Path, *, force: bool = True, label: str | None = No
     except OSError as exc:
         raise error(_oserror(name, exc).args[0]) from None
     try:
-        with os.fdopen(fd, "wb" if binary else "w",
-                       **({} if binary else {"encoding": "utf-8", "newline": newline})) as fh:
+        fh: IO[Any] = (os.fdopen(fd, "wb") if binary
+                       else os.fdopen(fd, "w", encoding="utf-8", newline=newline))
+        with fh:
             yield fh
             fh.flush()
             if fsync:

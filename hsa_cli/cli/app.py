@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 import sys
-from collections.abc import Iterator, MutableMapping
+from collections.abc import Iterator, Mapping, MutableMapping, Sequence
 from typing import Annotated, Any
 
 import typer
@@ -109,7 +109,7 @@ class _LazyCommands(MutableMapping[str, Any]):
     listing's text, so `hsa --help` imports no command module.
     """
 
-    def __init__(self, extra: dict[str, Any]) -> None:
+    def __init__(self, extra: Mapping[str, Any]) -> None:
         self.loaded: dict[str, Any] = dict(extra)  # commands added directly (tests, plugins)
         self.listing = False
 
@@ -145,7 +145,7 @@ class HsaGroup(TyperGroup):
         super().__init__(*args, **kwargs)
         self.commands = _LazyCommands(self.commands)  # type: ignore[assignment]
 
-    def format_help(self, ctx: typer.Context, formatter: Any) -> None:
+    def format_help(self, ctx: Any, formatter: Any) -> None:
         commands = self.commands
         if isinstance(commands, _LazyCommands):
             commands.listing = True
@@ -155,19 +155,25 @@ class HsaGroup(TyperGroup):
             if isinstance(commands, _LazyCommands):
                 commands.listing = False
 
-    def list_commands(self, ctx: typer.Context) -> list[str]:
+    def list_commands(self, ctx: Any) -> list[str]:
         # typer adds sub-apps (fit, sim, export, import) after plain commands: restore the
         # workflow order of COMMAND_MODULES.
         order = [m.rstrip("_") for m in COMMAND_MODULES]
         return sorted(self.commands, key=lambda n: order.index(n) if n in order else len(order))
 
-    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True,
+             windows_expand_args: bool = True, **kwargs: Any) -> Any:
         """Parse errors in the same one-line ``error: …`` style as every other error."""
         if not standalone_mode:
-            return super().main(*args, standalone_mode=False, **kwargs)
+            return super().main(args=args, prog_name=prog_name, complete_var=complete_var,
+                                standalone_mode=False,
+                                windows_expand_args=windows_expand_args, **kwargs)
         _drop_flag_metavars_root(self)
         try:
-            rv = super().main(*args, standalone_mode=False, **kwargs)
+            rv = super().main(args=args, prog_name=prog_name, complete_var=complete_var,
+                              standalone_mode=False,
+                              windows_expand_args=windows_expand_args, **kwargs)
         except _ClickException as exc:
             if type(exc).__name__ == "NoArgsIsHelpError":  # the help was printed already
                 sys.exit(exc.exit_code)  # type: ignore[attr-defined]

@@ -69,7 +69,7 @@ def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
             "location": getattr(p, "location", None),
             "interface": _interface_number(p),
             "maestro": is_maestro,
-            "model": MAESTRO_MODELS.get(pid) if is_maestro else None,
+            "model": MAESTRO_MODELS.get(pid) if is_maestro and pid is not None else None,
             "role": None,
         })
     groups: dict[Any, list[dict[str, Any]]] = {}

@@ -151,7 +151,7 @@ def serve(
     cfg = load_sim_config(sim_config)
     with ServeSession(rig, cfg, natnet_version=version, host=host, command_port=command_port,
                       seed=seed, frames=frames) as session:
-        info = {"port": session.port, "mocap": session.mocap_url,
+        info: dict[str, Any] = {"port": session.port, "mocap": session.mocap_url,
                 "natnet_version": f"{version[0]}.{version[1]}",
                 "seed": session.sim.config.seed, "sim_config": cfg.source,
                 "frames": session.sim.config.frames,
