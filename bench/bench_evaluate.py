@@ -33,8 +33,7 @@ T0 = 1_767_225_600.0
 
 def build(path: Path, seconds: float) -> None:
     rig = load_rig(None)
-    truth = Model(rig.hsa_spacing_mm, 0.11 * np.eye(4) + 0.004 * (1 - np.eye(4)),
-                  np.full(4, 121.0))
+    truth = Model(rig.hsa_spacing_mm, 0.11 * np.eye(4) + 0.004 * (1 - np.eye(4)), np.full(4, 121.0))
     az = np.radians([45, -45, -135, 135])
 
     def theta(t):
@@ -52,22 +51,37 @@ def build(path: Path, seconds: float) -> None:
     base = BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
     tmp = path.with_suffix(".partial")
     t_build = time.perf_counter()
-    with RecordingWriter(tmp, rig=rig, command="bench_evaluate", simulated=True,
-                         metadata={"speed_rpm": 15, "note": "synthetic benchmark"},
-                         background_flush=False) as w:
+    with RecordingWriter(
+        tmp,
+        rig=rig,
+        command="bench_evaluate",
+        simulated=True,
+        metadata={"speed_rpm": 15, "note": "synthetic benchmark"},
+        background_flush=False,
+    ) as w:
         j = 0
         for i in range(t_m.size):
             while j < t_s.size and t_s[j] <= t_m[i]:
                 w.write_servo_state(T0 + t_s[j], th_s[j], pulse[j], True)
                 j += 1
-            w.write_mocap_frame(MocapFrame(i, t_m[i], T0 + t_m[i], {
-                "base": base,
-                "platform": BodyPose("platform", 2, tuple(pos_m[i]), tuple(quat[i]))}))
+            w.write_mocap_frame(
+                MocapFrame(
+                    i,
+                    t_m[i],
+                    T0 + t_m[i],
+                    {
+                        "base": base,
+                        "platform": BodyPose("platform", 2, tuple(pos_m[i]), tuple(quat[i])),
+                    },
+                )
+            )
         for k in range(j, t_s.size):
             w.write_servo_state(T0 + t_s[k], th_s[k], pulse[k], True)
     tmp.replace(path)
-    print(f"built {path} ({path.stat().st_size / 1e6:.1f} MB) in "
-          f"{time.perf_counter() - t_build:.1f} s")
+    print(
+        f"built {path} ({path.stat().st_size / 1e6:.1f} MB) in "
+        f"{time.perf_counter() - t_build:.1f} s"
+    )
 
 
 def main() -> None:
@@ -95,9 +109,19 @@ def main() -> None:
     n_servo = len(servo)
     tb = time.perf_counter()
     samples, counts = ev.samples_from_streams(
-        b.time_s, b.frame_number, b.position_m, b.quat_xyzw, b.tracking_valid,
-        p.frame_number, p.position_m, p.quat_xyzw, p.tracking_valid, servo.time_s,
-        servo.theta_deg, speed_rpm=15.0)
+        b.time_s,
+        b.frame_number,
+        b.position_m,
+        b.quat_xyzw,
+        b.tracking_valid,
+        p.frame_number,
+        p.position_m,
+        p.quat_xyzw,
+        p.tracking_valid,
+        servo.time_s,
+        servo.theta_deg,
+        speed_rpm=15.0,
+    )
     t2 = time.perf_counter()
     mine_align_s = t2 - tb
     models = {"model": rig.uncoupled_model(), "baseline": rig.uncoupled_model()}
@@ -117,8 +141,9 @@ def main() -> None:
         csv_mb = csv_path.stat().st_size / 1e6
 
     n_frames = len(rec.pose("base"))
-    print(f"recording: {n_frames} mocap frames x 2 bodies, {n_servo} servo "
-          f"states, {args.seconds:g} s")
+    print(
+        f"recording: {n_frames} mocap frames x 2 bodies, {n_servo} servo states, {args.seconds:g} s"
+    )
     print(f"  reader: open                     {t1 - t0:7.2f} s")
     print(f"  reader: decode two bodies' poses {ta - t1:7.2f} s")
     print(f"  reader: decode servo states      {tb - ta:7.2f} s")
@@ -126,18 +151,25 @@ def main() -> None:
     print(f"  observe + predict + errors (x2)  {t3 - t2:7.2f} s")
     print(f"  statistics (all + by speed)      {t4 - t3:7.2f} s")
     total = t4 - t0
-    print(f"  total                            {total:7.2f} s   target < {TARGET_S:g} s  "
-          f"ratio {total / TARGET_S:.2f}")
-    print(f"  of which evaluation (not reader) {mine_align_s + t4 - t2:7.2f} s   ratio "
-          f"{(mine_align_s + t4 - t2) / TARGET_S:.2f}")
-    print(f"  end to end (run_evaluation)      {t6 - t5:7.2f} s   ratio "
-          f"{(t6 - t5) / TARGET_S:.2f}")
-    print(f"  samples evaluated {d['models']['model']['n_samples']} (dropped outside servo "
-          f"range {counts.outside_servo_range}, untracked {counts.untracked}); "
-          f"position error mean {d['models']['model']['position_error_mm']['mean']:.2f} mm")
+    print(
+        f"  total                            {total:7.2f} s   target < {TARGET_S:g} s  "
+        f"ratio {total / TARGET_S:.2f}"
+    )
+    print(
+        f"  of which evaluation (not reader) {mine_align_s + t4 - t2:7.2f} s   ratio "
+        f"{(mine_align_s + t4 - t2) / TARGET_S:.2f}"
+    )
+    print(f"  end to end (run_evaluation)      {t6 - t5:7.2f} s   ratio {(t6 - t5) / TARGET_S:.2f}")
+    print(
+        f"  samples evaluated {d['models']['model']['n_samples']} (dropped outside servo "
+        f"range {counts.outside_servo_range}, untracked {counts.untracked}); "
+        f"position error mean {d['models']['model']['position_error_mm']['mean']:.2f} mm"
+    )
     print(f"  throughput {n_frames / (t6 - t5):,.0f} frames/s")
-    print(f"  --csv (write_error_csv)          {t7 - t6:7.2f} s   {len(result.samples)} rows, "
-          f"{csv_mb:.0f} MB")
+    print(
+        f"  --csv (write_error_csv)          {t7 - t6:7.2f} s   {len(result.samples)} rows, "
+        f"{csv_mb:.0f} MB"
+    )
 
 
 if __name__ == "__main__":

@@ -106,13 +106,17 @@ def main() -> None:
     vec_rate, loop_rate = n / t_vec, n_loop / t_loop
     print(f"forward kinematics theta -> position, {n:,} samples (loop: {n_loop:,})")
     print(f"  vectorised : {vec_rate / 1e6:8.2f} M samples/s  ({t_vec * 1e3:.0f} ms)")
-    print(f"  via arc    : {n / t_arc / 1e6:8.2f} M samples/s  ({t_arc * 1e3:.0f} ms)"
-          "  (lengths -> kappa, phi, s -> position)")
+    print(
+        f"  via arc    : {n / t_arc / 1e6:8.2f} M samples/s  ({t_arc * 1e3:.0f} ms)"
+        "  (lengths -> kappa, phi, s -> position)"
+    )
     print(f"  per-sample : {loop_rate / 1e6:8.2f} M samples/s  ({t_loop * 1e3:.0f} ms)")
     print(f"  ratio      : {vec_rate / loop_rate:8.1f} x")
     target = 5e6
-    print(f"  target     : >= {target / 1e6:.0f} M samples/s -> "
-          f"{'MET' if vec_rate >= target else 'NOT MET'}")
+    print(
+        f"  target     : >= {target / 1e6:.0f} M samples/s -> "
+        f"{'MET' if vec_rate >= target else 'NOT MET'}"
+    )
 
     # the paper FK in blocks: before (one whole-array pass) / after (FK_BLOCK samples)
     whole = n + 1
@@ -125,8 +129,9 @@ def main() -> None:
         ("position_from_arc", lambda b: position_from_arc(k_, p_, s_, block=b)),
         ("rotation_from_arc", lambda b: rotation_from_arc(k_, p_, s_, block=b)),
     ]
-    print(f"paper FK in blocks of {FK_BLOCK:,} samples, {n:,} samples "
-          "(before: one whole-array pass)")
+    print(
+        f"paper FK in blocks of {FK_BLOCK:,} samples, {n:,} samples (before: one whole-array pass)"
+    )
     print(f"  {'function':22s} {'before':>10s} {'after':>10s} {'speed-up':>9s}  same bits")
     for name, fn in cases:
         a, b = fn(whole), fn(FK_BLOCK)
@@ -134,8 +139,10 @@ def main() -> None:
         assert same, f"{name}: blocked and whole-array results differ"
         t_before = best_of(lambda fn=fn: fn(whole), 3)
         t_after = best_of(lambda fn=fn: fn(FK_BLOCK), 3)
-        print(f"  {name:22s} {t_before * 1e3:8.0f} ms {t_after * 1e3:8.0f} ms "
-              f"{t_before / t_after:8.2f}x  {'yes' if same else 'NO'}")
+        print(
+            f"  {name:22s} {t_before * 1e3:8.0f} ms {t_after * 1e3:8.0f} ms "
+            f"{t_before / t_after:8.2f}x  {'yes' if same else 'NO'}"
+        )
 
     # yaw-aware forward kinematics: lengths + yaw -> arc, position (and rotation)
     L = lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
@@ -147,20 +154,32 @@ def main() -> None:
     assert np.allclose(back.s_mm, pe.s_mm, atol=1e-9), "yaw-aware FK does not invert chords"
     t_pos = best_of(lambda: pose_from_lengths_yaw(L, yaw, model.d_mm, rotation=False), 3)
     t_rot = best_of(lambda: pose_from_lengths_yaw(L, yaw, model.d_mm), 3)
-    t_lsq = best_of(lambda: pose_from_lengths_yaw(L, yaw, model.d_mm, rotation=False,
-                                                  estimator="least_squares"), 3)
+    t_lsq = best_of(
+        lambda: pose_from_lengths_yaw(
+            L, yaw, model.d_mm, rotation=False, estimator="least_squares"
+        ),
+        3,
+    )
     pos_rate = n / t_pos
     print(f"yaw-aware forward kinematics lengths + yaw -> arc, pose, {n:,} samples")
-    print(f"  position   : {pos_rate / 1e6:8.2f} M samples/s  ({t_pos * 1e3:.0f} ms)"
-          "  (estimator 'paper', the default)")
-    print(f"  + rotation : {n / t_rot / 1e6:8.2f} M samples/s  ({t_rot * 1e3:.0f} ms)"
-          "  (R_arc Rz(psi) as (N, 3, 3))")
-    print(f"  lsq        : {n / t_lsq / 1e6:8.2f} M samples/s  ({t_lsq * 1e3:.0f} ms)"
-          "  (estimator 'least_squares', position)")
+    print(
+        f"  position   : {pos_rate / 1e6:8.2f} M samples/s  ({t_pos * 1e3:.0f} ms)"
+        "  (estimator 'paper', the default)"
+    )
+    print(
+        f"  + rotation : {n / t_rot / 1e6:8.2f} M samples/s  ({t_rot * 1e3:.0f} ms)"
+        "  (R_arc Rz(psi) as (N, 3, 3))"
+    )
+    print(
+        f"  lsq        : {n / t_lsq / 1e6:8.2f} M samples/s  ({t_lsq * 1e3:.0f} ms)"
+        "  (estimator 'least_squares', position)"
+    )
     print(f"  paper FK   : {vec_rate / 1e6:8.2f} M samples/s  (above, for comparison)")
     target = 1e6
-    print(f"  target     : >= {target / 1e6:.0f} M samples/s -> "
-          f"{'MET' if pos_rate >= target else 'NOT MET'}")
+    print(
+        f"  target     : >= {target / 1e6:.0f} M samples/s -> "
+        f"{'MET' if pos_rate >= target else 'NOT MET'}"
+    )
 
 
 if __name__ == "__main__":

@@ -41,28 +41,37 @@ CONFIGS = {"before": 0, "after": DEFAULT_RCVBUF_BYTES}  # rcvbuf_bytes (0: OS de
 
 def _poses() -> list[BodyPose]:
     a = time.monotonic()
-    return [BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True, 1e-4),
-            BodyPose("platform", 2, (0.01 * math.sin(a), 0.0, 0.15),
-                     (0.0, 0.0, math.sin(a / 2), math.cos(a / 2)), True, 2e-4)]
+    return [
+        BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True, 1e-4),
+        BodyPose(
+            "platform",
+            2,
+            (0.01 * math.sin(a), 0.0, 0.15),
+            (0.0, 0.0, math.sin(a / 2), math.cos(a / 2)),
+            True,
+            2e-4,
+        ),
+    ]
 
 
 def _serve(conn, rate_hz: float, multicast: bool) -> None:
     """The server process: send the URL, stream until told to stop, send frames_sent."""
-    with NatNetServer(_poses, rate_hz=rate_hz, multicast=multicast,
-                      bodies=[(1, "base"), (2, "platform")]) as server:
+    with NatNetServer(
+        _poses, rate_hz=rate_hz, multicast=multicast, bodies=[(1, "base"), (2, "platform")]
+    ) as server:
         conn.send(server.url)
         conn.recv()  # stop
         conn.send(server.frames_sent)
 
 
-def run_one(rcvbuf_bytes: int, seconds: float, rate_hz: float, multicast: bool,
-            burners: int) -> dict:
+def run_one(
+    rcvbuf_bytes: int, seconds: float, rate_hz: float, multicast: bool, burners: int
+) -> dict:
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
     proc = ctx.Process(target=_serve, args=(child, rate_hz, multicast), daemon=True)
     proc.start()
-    burn = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-            for _ in range(burners)]
+    burn = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(burners)]
     out = Path(tempfile.gettempdir()) / f"hsa_bench_log_{rcvbuf_bytes}.mcap"
     try:
         url = parent.recv()
@@ -71,8 +80,17 @@ def run_one(rcvbuf_bytes: int, seconds: float, rate_hz: float, multicast: bool,
         try:
             cpu0 = time.process_time()
             wall0 = time.perf_counter()
-            res = run_log(out, client, clock, load_rig(), duration_s=seconds, live=False,
-                          source=url, force=True, stream_timeout_s=0)
+            res = run_log(
+                out,
+                client,
+                clock,
+                load_rig(),
+                duration_s=seconds,
+                live=False,
+                source=url,
+                force=True,
+                stream_timeout_s=0,
+            )
             wall = time.perf_counter() - wall0
             cpu = time.process_time() - cpu0
             granted = dict(client.rcvbuf_granted)
@@ -91,14 +109,18 @@ def run_one(rcvbuf_bytes: int, seconds: float, rate_hz: float, multicast: bool,
     fn = rec.pose("platform").frame_number
     gaps = np.diff(fn)
     return {
-        "wall_s": wall, "sent": sent, "in_file": len(fn),
-        "missing": int(np.sum(gaps[gaps > 1] - 1)), "gaps": int(np.sum(gaps > 1)),
+        "wall_s": wall,
+        "sent": sent,
+        "in_file": len(fn),
+        "missing": int(np.sum(gaps[gaps > 1] - 1)),
+        "gaps": int(np.sum(gaps > 1)),
         "client_dropped": res["source"].get("dropped_frames", 0),
         "kernel_drops": res["source"].get("kernel_drops", 0),
         "foreign": res["source"].get("foreign_packets", 0),
         "malformed": res["source"].get("malformed_packets", 0),
         "rcvbuf_mib": max(granted.values(), default=0) / 2**20,
-        "cpu_pct": 100 * cpu / wall, "finished": rec.recovered is None,
+        "cpu_pct": 100 * cpu / wall,
+        "finished": rec.recovered is None,
         "size_mb": out.stat().st_size / 1e6,
     }
 
@@ -121,11 +143,14 @@ def main() -> None:
     args = ap.parse_args()
 
     names = [args.only] if args.only else list(CONFIGS)
-    results = {n: run_one(CONFIGS[n], args.seconds, args.rate, args.multicast, args.burners)
-               for n in names}
-    print(f"hsa log bench: {args.seconds:g} s at {args.rate:g} frames/s, 2 bodies, "
-          f"{'multicast' if args.multicast else 'unicast'}, {args.burners} competing "
-          "CPU-bound process(es)")
+    results = {
+        n: run_one(CONFIGS[n], args.seconds, args.rate, args.multicast, args.burners) for n in names
+    }
+    print(
+        f"hsa log bench: {args.seconds:g} s at {args.rate:g} frames/s, 2 bodies, "
+        f"{'multicast' if args.multicast else 'unicast'}, {args.burners} competing "
+        "CPU-bound process(es)"
+    )
     rows = [
         ("receive buffer (granted)", lambda r: f"{r['rcvbuf_mib']:.2f} MiB"),
         ("server sent", lambda r: f"{r['sent']} ({r['sent'] / r['wall_s']:.0f}/s)"),
@@ -137,8 +162,9 @@ def main() -> None:
         ("process CPU", lambda r: f"{r['cpu_pct']:.0f}% of one core"),
         ("result", lambda r: _verdict(r, args.rate)),
     ]
-    head = "".join(f"{n + (' (OS default buffer)' if n == 'before' else ' (8 MiB)'):>28}"
-                   for n in names)
+    head = "".join(
+        f"{n + (' (OS default buffer)' if n == 'before' else ' (8 MiB)'):>28}" for n in names
+    )
     print(f"{'':26}{head}")
     for label, fmt in rows:
         print(f"{label:26}" + "".join(f"{fmt(results[n]):>28}" for n in names))

@@ -37,8 +37,12 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-REAL_TWIN = {"yaw_stretches_hsas": "true", "twist_deg_per_mm": "1.1", "rigid_end_mm": "8.0",
-             "length_bow_mm": "1.0"}
+REAL_TWIN = {
+    "yaw_stretches_hsas": "true",
+    "twist_deg_per_mm": "1.1",
+    "rigid_end_mm": "8.0",
+    "length_bow_mm": "1.0",
+}
 
 
 def hsa(*args: object) -> None:
@@ -60,8 +64,10 @@ def sim_config(kind: str, folder: Path) -> Path:
         text = "\n".join(lines) + "\n"
         missing = [k for k in REAL_TWIN if f"{k} = {REAL_TWIN[k]}" not in text]
         if missing:
-            raise SystemExit(f"configs/sim.toml has no key(s) {', '.join(missing)}: this twin "
-                             "cannot be set up like a real platform")
+            raise SystemExit(
+                f"configs/sim.toml has no key(s) {', '.join(missing)}: this twin "
+                "cannot be set up like a real platform"
+            )
     p = folder / f"sim_{kind}.toml"
     p.write_text(text)
     return p
@@ -74,8 +80,9 @@ def judge(model_path: Path, recording: Path, rig) -> tuple[float, float, int]:
     from hsa_cli.model_selection import read_validation
 
     val = read_validation([recording], rig)
-    pos, yaw = fitting.pose_errors(load_model(model_path), val.theta_deg, val.position_mm,
-                                   val.yaw_deg)
+    pos, yaw = fitting.pose_errors(
+        load_model(model_path), val.theta_deg, val.position_mm, val.yaw_deg
+    )
     return float(pos.mean()), float(np.mean(np.abs(yaw))), int(pos.size)
 
 
@@ -85,8 +92,20 @@ def run_twin(kind: str, step: float, validate: bool, folder: Path) -> dict[str, 
     cfg = sim_config(kind, folder)
     sweep = folder / f"{kind}_sweep.mcap"
     t0 = time.perf_counter()
-    hsa("sweep", "--rig", "sim", "--sim-config", cfg, "--step", step, "--log-frames", "none",
-        "--out", sweep, "-q")
+    hsa(
+        "sweep",
+        "--rig",
+        "sim",
+        "--sim-config",
+        cfg,
+        "--step",
+        step,
+        "--log-frames",
+        "none",
+        "--out",
+        sweep,
+        "-q",
+    )
     t_sweep = time.perf_counter() - t0
     plays: dict[tuple[str, int], Path] = {}
     trajectories = ["composite"]
@@ -101,8 +120,19 @@ def run_twin(kind: str, step: float, validate: bool, folder: Path) -> dict[str, 
     for traj in trajectories:
         for k, rpm in enumerate(speeds):
             p = folder / f"{kind}_{traj}_{rpm:g}rpm.mcap"
-            hsa("play", traj, "--rig", "sim", "--sim-config", cfg, "--speed-rpm", rpm,
-                "--out", p, "-q")
+            hsa(
+                "play",
+                traj,
+                "--rig",
+                "sim",
+                "--sim-config",
+                cfg,
+                "--speed-rpm",
+                rpm,
+                "--out",
+                p,
+                "-q",
+            )
             plays[traj, k] = p
     default, paper = folder / f"{kind}_default.toml", folder / f"{kind}_paper.toml"
     t0 = time.perf_counter()
@@ -118,41 +148,59 @@ def run_twin(kind: str, step: float, validate: bool, folder: Path) -> dict[str, 
     rig = load_rig(REPO / "configs" / "rig.toml")
     from hsa_cli.model import load_model
 
-    print(f"\ntwin '{kind}' ({cfg.name}), sweep --step {step:g}: {t_sweep:.1f} s, "
-          f"fit {t_fit:.1f} s")
+    print(
+        f"\ntwin '{kind}' ({cfg.name}), sweep --step {step:g}: {t_sweep:.1f} s, fit {t_fit:.1f} s"
+    )
     for name, p in models.items():
         m = load_model(p)
-        print(f"  {name:9s} model: {m.structure}, twist "
-              f"{'on' if m.has_twist else 'off'}, rigid end {m.rigid_end_mm:g} mm")
+        print(
+            f"  {name:9s} model: {m.structure}, twist "
+            f"{'on' if m.has_twist else 'off'}, rigid end {m.rigid_end_mm:g} mm"
+        )
     results: dict[str, object] = {}
-    print(f"  {'held-out play':14s} {'samples':>8s} " + " ".join(
-        f"{n + ' mm':>13s}" for n in models) + f" {'default/paper':>14s} {'target':>7s} "
-        f"{'yaw deg (default, paper)':>26s}")
+    print(
+        f"  {'held-out play':14s} {'samples':>8s} "
+        + " ".join(f"{n + ' mm':>13s}" for n in models)
+        + f" {'default/paper':>14s} {'target':>7s} "
+        f"{'yaw deg (default, paper)':>26s}"
+    )
     for traj in trajectories:
         rec = plays[traj, 0]
         row = {n: judge(p, rec, rig) for n, p in models.items()}
         ratio = row["default"][0] / row["paper"][0]
         target = 0.8 if traj == "composite" else 0.5
         results[traj] = {"errors": row, "ratio": ratio, "target": target}
-        print(f"  {traj:14s} {row['default'][2]:8d} " + " ".join(
-            f"{row[n][0]:13.3f}" for n in models) + f" {ratio:14.3f} {target:7.1f} "
-            f"{row['default'][1]:13.2f} {row['paper'][1]:12.2f}")
+        print(
+            f"  {traj:14s} {row['default'][2]:8d} "
+            + " ".join(f"{row[n][0]:13.3f}" for n in models)
+            + f" {ratio:14.3f} {target:7.1f} "
+            f"{row['default'][1]:13.2f} {row['paper'][1]:12.2f}"
+        )
         if "validated" in row:
             results[traj]["validated_ratio"] = row["validated"][0] / row["paper"][0]
     ok = all(r["ratio"] <= r["target"] for r in results.values())  # type: ignore[index]
     yaw_ok = all(r["errors"]["default"][1] <= 2.0 for r in results.values())  # type: ignore
-    print(f"  targets: position ratios {'met' if ok else 'NOT met'}; yaw error <= 2 deg "
-          f"{'met' if yaw_ok else 'NOT met'}")
+    print(
+        f"  targets: position ratios {'met' if ok else 'NOT met'}; yaw error <= 2 deg "
+        f"{'met' if yaw_ok else 'NOT met'}"
+    )
     return results
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--step", type=float, default=60.0, help="sweep grid step, deg")
-    ap.add_argument("--twin", choices=("default", "real", "both"), default="default",
-                    help="configs/sim.toml as it is, or set up like a real platform")
-    ap.add_argument("--validate", action="store_true",
-                    help="also hsa fit --validate on one pair of plays, judged on another")
+    ap.add_argument(
+        "--twin",
+        choices=("default", "real", "both"),
+        default="default",
+        help="configs/sim.toml as it is, or set up like a real platform",
+    )
+    ap.add_argument(
+        "--validate",
+        action="store_true",
+        help="also hsa fit --validate on one pair of plays, judged on another",
+    )
     args = ap.parse_args()
     kinds = ("default", "real") if args.twin == "both" else (args.twin,)
     with tempfile.TemporaryDirectory() as tmp:

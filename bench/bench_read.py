@@ -38,17 +38,33 @@ def write(path: Path, frames: int) -> None:
     rng = np.random.default_rng(0)
     noise = rng.normal(0, 1e-4, (frames, 2, 3))
     tmp = path.with_name(path.name + ".tmp")
-    with RecordingWriter(tmp, clock=clock, command="bench_read", metadata={
-            "bench_frames": str(frames)}, background_flush=False, force=True) as w:
+    with RecordingWriter(
+        tmp,
+        clock=clock,
+        command="bench_read",
+        metadata={"bench_frames": str(frames)},
+        background_flush=False,
+        force=True,
+    ) as w:
         for i in range(frames):
             clock.sleep(0.001)
             a = 1e-4 * i
             q = (math.sin(a), 0.0, 0.0, math.cos(a))
-            w.write_mocap_frame(MocapFrame(i, i / 1000, clock.now(), {
-                "base": BodyPose("base", 1, tuple(noise[i, 0]), (0.0, 0.0, 0.0, 1.0), True,
-                                 1e-4),
-                "platform": BodyPose("platform", 2, tuple(noise[i, 1] + (0, 0, 0.15)), q,
-                                     i % 97 != 0, 2e-4)}))
+            w.write_mocap_frame(
+                MocapFrame(
+                    i,
+                    i / 1000,
+                    clock.now(),
+                    {
+                        "base": BodyPose(
+                            "base", 1, tuple(noise[i, 0]), (0.0, 0.0, 0.0, 1.0), True, 1e-4
+                        ),
+                        "platform": BodyPose(
+                            "platform", 2, tuple(noise[i, 1] + (0, 0, 0.15)), q, i % 97 != 0, 2e-4
+                        ),
+                    },
+                )
+            )
     os.replace(tmp, path)
 
 
@@ -62,7 +78,8 @@ def baseline(path: Path) -> dict[str, np.ndarray]:
             pos[channel.topic].append((p["x"], p["y"], p["z"]))
             quat[channel.topic].append((o["x"], o["y"], o["z"], o["w"]))
     return {t: np.array(v) for t, v in pos.items()} | {
-        t + "#q": np.array(v) for t, v in quat.items()}
+        t + "#q": np.array(v) for t, v in quat.items()
+    }
 
 
 def ours(path: Path, full: bool = False) -> dict[str, np.ndarray]:
@@ -89,8 +106,9 @@ def main() -> None:
     if args.rewrite or not path.exists():
         t = time.perf_counter()
         write(path, args.frames)
-        print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in "
-              f"{time.perf_counter() - t:.1f} s")
+        print(
+            f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) in {time.perf_counter() - t:.1f} s"
+        )
     n = 2 * args.frames
     t = time.perf_counter()
     mine = ours(path)

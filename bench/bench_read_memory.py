@@ -43,19 +43,35 @@ def write(path: Path, frames: int) -> None:
     rng = np.random.default_rng(0)
     noise = rng.normal(0, 1e-4, (frames, 2, 3)).tolist()
     tmp = path.with_name(path.name + ".tmp")
-    with RecordingWriter(tmp, clock=clock, command="bench_read_memory",
-                         background_flush=False, force=True) as w:
+    with RecordingWriter(
+        tmp, clock=clock, command="bench_read_memory", background_flush=False, force=True
+    ) as w:
         for i in range(frames):
             clock.sleep(1 / 120)
             t = clock.now()
             a = 1e-4 * i
             if i % 12 == 0:
                 w.write_servo_state(t, [90.0, 91.0, 92.0, 93.0], [1500.0] * 4, False)
-            w.write_mocap_frame(MocapFrame(i, i / 120, t, {
-                "base": BodyPose("base", 1, tuple(noise[i][0]), (0.0, 0.0, 0.0, 1.0), True,
-                                 1e-4),
-                "platform": BodyPose("platform", 2, (noise[i][1][0], noise[i][1][1], 0.15),
-                                     (math.sin(a), 0.0, 0.0, math.cos(a)), True, 2e-4)}))
+            w.write_mocap_frame(
+                MocapFrame(
+                    i,
+                    i / 120,
+                    t,
+                    {
+                        "base": BodyPose(
+                            "base", 1, tuple(noise[i][0]), (0.0, 0.0, 0.0, 1.0), True, 1e-4
+                        ),
+                        "platform": BodyPose(
+                            "platform",
+                            2,
+                            (noise[i][1][0], noise[i][1][1], 0.15),
+                            (math.sin(a), 0.0, 0.0, math.cos(a)),
+                            True,
+                            2e-4,
+                        ),
+                    },
+                )
+            )
     os.replace(tmp, path)
 
 
@@ -83,8 +99,13 @@ def child(impl: str, path: str, old_file: str) -> None:
 
 
 def measure(impl: str, path: Path, old_file: Path) -> dict[str, float]:
-    out = subprocess.run([sys.executable, __file__, "--child", impl, str(path), str(old_file)],
-                         capture_output=True, text=True, check=True, cwd=ROOT)
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", impl, str(path), str(old_file)],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -105,17 +126,27 @@ def main() -> None:
         paths.append((n, p))
     with tempfile.TemporaryDirectory() as d:
         old_file = Path(d) / "old_mcap_io.py"
-        old_file.write_text(subprocess.run(
-            ["git", "show", f"{args.old}:hsa_cli/recording/mcap_io.py"], cwd=ROOT,
-            capture_output=True, text=True, check=True).stdout)
-        print(f"{'frames':>9} {'file MB':>8} | {'old peak MB':>11} {'new peak MB':>11} | "
-              f"{'arrays MB':>9} | {'old s':>6} {'new s':>6}")
+        old_file.write_text(
+            subprocess.run(
+                ["git", "show", f"{args.old}:hsa_cli/recording/mcap_io.py"],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout
+        )
+        print(
+            f"{'frames':>9} {'file MB':>8} | {'old peak MB':>11} {'new peak MB':>11} | "
+            f"{'arrays MB':>9} | {'old s':>6} {'new s':>6}"
+        )
         for n, p in paths:
             old = measure("old", p, old_file)
             new = measure("new", p, old_file)
-            print(f"{n:>9,} {p.stat().st_size / 1e6:>8.1f} | {old['peak_mb']:>11.0f} "
-                  f"{new['peak_mb']:>11.0f} | {new['arrays_mb']:>9.0f} | {old['s']:>6.2f} "
-                  f"{new['s']:>6.2f}")
+            print(
+                f"{n:>9,} {p.stat().st_size / 1e6:>8.1f} | {old['peak_mb']:>11.0f} "
+                f"{new['peak_mb']:>11.0f} | {new['arrays_mb']:>9.0f} | {old['s']:>6.2f} "
+                f"{new['s']:>6.2f}"
+            )
 
 
 if __name__ == "__main__":

@@ -16,10 +16,18 @@ import time
 CASES = {
     "python -c 'import numpy' (baseline)": [sys.executable, "-c", "import numpy"],
     "hsa --help": [sys.executable, "-m", "hsa_cli", "--help"],
-    "hsa predict 0 90 180 45": [sys.executable, "-m", "hsa_cli", "predict", "0", "90", "180",
-                                "45"],
-    "hsa predict ... --json": [sys.executable, "-m", "hsa_cli", "predict", "0", "90", "180",
-                               "45", "--json"],
+    "hsa predict 0 90 180 45": [sys.executable, "-m", "hsa_cli", "predict", "0", "90", "180", "45"],
+    "hsa predict ... --json": [
+        sys.executable,
+        "-m",
+        "hsa_cli",
+        "predict",
+        "0",
+        "90",
+        "180",
+        "45",
+        "--json",
+    ],
 }
 
 

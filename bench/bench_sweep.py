@@ -87,49 +87,78 @@ def fast_sweep(step_deg: float, log_frames: str, tmp: Path, seed: int) -> dict:
         clock = handle.clock
         clock._listeners[:] = [lambda a, b: adv(b)]
         with RecordingWriter(path, rig=rig, simulated=True, clock=clock) as w:
-            wr = [_Timed(getattr(w, n)) for n in (
-                "write_mocap_frame", "write_mocap_frames", "write_servo_state",
-                "write_servo_targets", "write_sweep_state", "flush") if hasattr(w, n)]
+            wr = [
+                _Timed(getattr(w, n))
+                for n in (
+                    "write_mocap_frame",
+                    "write_mocap_frames",
+                    "write_servo_state",
+                    "write_servo_targets",
+                    "write_sweep_state",
+                    "flush",
+                )
+                if hasattr(w, n)
+            ]
             for t in wr:
                 setattr(w, t.fn.__name__, t)
-            runner = SweepRunner(plan, servos=handle.servos, mocap=handle.mocap, writer=w,
-                                 summarize=state_summary,
-                                 clock=clock, base_body=rig.base_body,
-                                 platform_body=rig.platform_body,
-                                 settings=RunnerSettings(log_frames=log_frames))
+            runner = SweepRunner(
+                plan,
+                servos=handle.servos,
+                mocap=handle.mocap,
+                writer=w,
+                summarize=state_summary,
+                clock=clock,
+                base_body=rig.base_body,
+                platform_body=rig.platform_body,
+                settings=RunnerSettings(log_frames=log_frames),
+            )
             t0, c0, s0 = time.perf_counter(), time.process_time(), clock.now()
             result = runner.run()
-            cpu, wall, sim_s = time.process_time() - c0, time.perf_counter() - t0, \
-                clock.now() - s0
+            cpu, wall, sim_s = time.process_time() - c0, time.perf_counter() - t0, clock.now() - s0
             frames = handle.mocap.stats.frames
     finally:
         handle.close()
     write_s = sum(t.cpu_s for t in wr)
-    return {"states": plan.n_states, "settled": result.count("settled"), "wall_s": wall,
-            "cpu_s": cpu, "sim_time_s": sim_s, "frames": frames,
-            "frames_written": runner.frames_written, "sim_cpu_s": adv.cpu_s,
-            "write_cpu_s": write_s, "rest_cpu_s": cpu - adv.cpu_s - write_s,
-            "sim_per_state_s": sim_s / max(plan.n_states, 1),
-            "mb": path.stat().st_size / 1e6}
+    return {
+        "states": plan.n_states,
+        "settled": result.count("settled"),
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "sim_time_s": sim_s,
+        "frames": frames,
+        "frames_written": runner.frames_written,
+        "sim_cpu_s": adv.cpu_s,
+        "write_cpu_s": write_s,
+        "rest_cpu_s": cpu - adv.cpu_s - write_s,
+        "sim_per_state_s": sim_s / max(plan.n_states, 1),
+        "mb": path.stat().st_size / 1e6,
+    }
 
 
 def fast_report(args: argparse.Namespace, tmp: Path) -> None:
     scale = FULL_GRID_STATES / grid_from_range(0, 180, args.fast_step).n_states
-    what = "full 2401-state grid" if scale == 1 else \
-        f"step {args.fast_step:g} grid, projected x{scale:.2f} to 2401 states"
+    what = (
+        "full 2401-state grid"
+        if scale == 1
+        else f"step {args.fast_step:g} grid, projected x{scale:.2f} to 2401 states"
+    )
     print(f"fast-clock sweep on the simulated rig, default twin and settle criterion ({what}):")
     for mode in ("all", "window"):
         r = fast_sweep(args.fast_step, mode, tmp, args.seed)
         f = max(r["frames"], 1)
-        print(f"  --log-frames {mode:6s}: {r['states']} states ({r['settled']} settled), "
-              f"{r['sim_time_s'] / r['states']:.2f} s sim/state, {r['frames']:,} frames "
-              f"({r['frames_written']:,} written, {r['mb']:.1f} MB); wall {r['wall_s']:.1f} s, "
-              f"CPU {r['cpu_s']:.1f} s -> 2401 states: wall {r['wall_s'] * scale:.1f} s, "
-              f"CPU {r['cpu_s'] * scale:.1f} s, {r['mb'] * scale:.0f} MB")
-        print(f"    CPU per frame received: {1e6 * r['cpu_s'] / f:.1f} us = sim "
-              f"{1e6 * r['sim_cpu_s'] / f:.1f} + recording writer (frames, servo state, "
-              f"summaries, flushes) {1e6 * r['write_cpu_s'] / f:.1f}"
-              f" + runner/settle detector/Maestro driver {1e6 * r['rest_cpu_s'] / f:.1f}")
+        print(
+            f"  --log-frames {mode:6s}: {r['states']} states ({r['settled']} settled), "
+            f"{r['sim_time_s'] / r['states']:.2f} s sim/state, {r['frames']:,} frames "
+            f"({r['frames_written']:,} written, {r['mb']:.1f} MB); wall {r['wall_s']:.1f} s, "
+            f"CPU {r['cpu_s']:.1f} s -> 2401 states: wall {r['wall_s'] * scale:.1f} s, "
+            f"CPU {r['cpu_s'] * scale:.1f} s, {r['mb'] * scale:.0f} MB"
+        )
+        print(
+            f"    CPU per frame received: {1e6 * r['cpu_s'] / f:.1f} us = sim "
+            f"{1e6 * r['sim_cpu_s'] / f:.1f} + recording writer (frames, servo state, "
+            f"summaries, flushes) {1e6 * r['write_cpu_s'] / f:.1f}"
+            f" + runner/settle detector/Maestro driver {1e6 * r['rest_cpu_s'] / f:.1f}"
+        )
 
 
 def progress_report(n_calls: int = 200_000) -> None:
@@ -158,17 +187,20 @@ def progress_report(n_calls: int = 200_000) -> None:
                 p.update(done=k + 1, status="settled 1  retried 0  timeout 0  bad 0")
             cpu = time.process_time() - t
         per = cpu / n_calls
-        print(f"  {mode:5s}: {per * 1e6:.2f} us CPU per update; a 2401-state sweep (2 "
-              f"updates per state): {2 * FULL_GRID_STATES * per * 1e3:.1f} ms"
-              + (f"; {p.lines_written} lines for {n_calls:,} updates" if mode == "lines"
-                 else ""))
+        print(
+            f"  {mode:5s}: {per * 1e6:.2f} us CPU per update; a 2401-state sweep (2 "
+            f"updates per state): {2 * FULL_GRID_STATES * per * 1e3:.1f} ms"
+            + (f"; {p.lines_written} lines for {n_calls:,} updates" if mode == "lines" else "")
+        )
 
 
 def travel_report(grid, label: str) -> None:
     gray = travel_deg(grid.theta_from_index(order_indices(grid, "gray"))).sum()
     lex = travel_deg(grid.theta_from_index(order_indices(grid, "lex"))).sum()
-    print(f"servo travel, {label} ({grid.n_states} states): gray {gray:,.0f} deg, lex "
-          f"{lex:,.0f} deg, lex/gray = {lex / gray:.2f}")
+    print(
+        f"servo travel, {label} ({grid.n_states} states): gray {gray:,.0f} deg, lex "
+        f"{lex:,.0f} deg, lex/gray = {lex / gray:.2f}"
+    )
 
 
 def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
@@ -176,8 +208,9 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
     grid = grid_from_range(0, args.max, args.step)
     plan = plan_sweep(grid, order)
     speed = None if args.speed_rpm == 0 else args.speed_rpm
-    settle = SettleSettings(window_s=args.settle_window, record_window_s=args.record_window,
-                            max_dwell_s=args.max_dwell)
+    settle = SettleSettings(
+        window_s=args.settle_window, record_window_s=args.record_window, max_dwell_s=args.max_dwell
+    )
     handle = open_rig(rig_flag="sim", rig=rig, real_time=True, seed=args.seed)
     try:
         clock = handle.clock
@@ -188,11 +221,18 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
         lo, _hi = plan.duration_bounds_s(speed, settle, start)
         path = tmp / f"bench_{order}.mcap"
         with RecordingWriter(path, rig=rig, simulated=True, clock=clock) as w:
-            runner = SweepRunner(plan, servos=handle.servos, mocap=handle.mocap, writer=w,
-                                 summarize=state_summary,
-                                 clock=clock, base_body=rig.base_body,
-                                 platform_body=rig.platform_body, settle=settle,
-                                 settings=RunnerSettings(speed_rpm=speed))
+            runner = SweepRunner(
+                plan,
+                servos=handle.servos,
+                mocap=handle.mocap,
+                writer=w,
+                summarize=state_summary,
+                clock=clock,
+                base_body=rig.base_body,
+                platform_body=rig.platform_body,
+                settle=settle,
+                settings=RunnerSettings(speed_rpm=speed),
+            )
             t0 = time.perf_counter()
             result = runner.run()
             wall = time.perf_counter() - t0
@@ -201,14 +241,23 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
     rec = read_recording(path)
     st = rec.servo_state
     measured_travel = float(np.nansum(np.abs(np.diff(st.theta_deg, axis=0)))) if len(st) else 0
-    settle_s = [s["t_settled_s"] - s["t_still_s"] for s in result.summaries
-                if s["status"] == "settled"]
-    return {"order": order, "states": plan.n_states, "settled": result.count("settled"),
-            "retried": result.retried, "wall_s": wall, "bound_s": lo, "ratio": wall / lo,
-            "overhead_per_state_s": (wall - lo) / plan.n_states,
-            "settle_after_stop_mean_s": float(np.mean(settle_s)) if settle_s else float("nan"),
-            "plan_travel_deg": float(plan.travel_deg(start).sum()),
-            "recorded_travel_deg": measured_travel, "frames": len(rec.pose(rig.platform_body))}
+    settle_s = [
+        s["t_settled_s"] - s["t_still_s"] for s in result.summaries if s["status"] == "settled"
+    ]
+    return {
+        "order": order,
+        "states": plan.n_states,
+        "settled": result.count("settled"),
+        "retried": result.retried,
+        "wall_s": wall,
+        "bound_s": lo,
+        "ratio": wall / lo,
+        "overhead_per_state_s": (wall - lo) / plan.n_states,
+        "settle_after_stop_mean_s": float(np.mean(settle_s)) if settle_s else float("nan"),
+        "plan_travel_deg": float(plan.travel_deg(start).sum()),
+        "recorded_travel_deg": measured_travel,
+        "frames": len(rec.pose(rig.platform_body)),
+    }
 
 
 def main() -> None:
@@ -221,35 +270,46 @@ def main() -> None:
     ap.add_argument("--max-dwell", type=float, default=10.0, help="s")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--also-lex", action="store_true", help="time a lex-order run too")
-    ap.add_argument("--fast-step", type=float, default=60.0,
-                    help="grid step of the fast-clock sweep (30 = the full 2401 states)")
+    ap.add_argument(
+        "--fast-step",
+        type=float,
+        default=60.0,
+        help="grid step of the fast-clock sweep (30 = the full 2401 states)",
+    )
     ap.add_argument("--no-real-time", action="store_true", help="skip the real-time sweep")
     args = ap.parse_args()
 
     travel_report(grid_from_range(0, 180, 30), "default grid 0..180 step 30")
-    travel_report(grid_from_range(0, args.max, args.step),
-                  f"bench grid 0..{args.max:g} step {args.step:g}")
+    travel_report(
+        grid_from_range(0, args.max, args.step), f"bench grid 0..{args.max:g} step {args.step:g}"
+    )
     progress_report()
     with tempfile.TemporaryDirectory() as d:
         fast_report(args, Path(d))
     if args.no_real_time:
         return
     speed = "full speed" if args.speed_rpm == 0 else f"{args.speed_rpm:g} rpm"
-    print(f"real-time sweep on the simulated rig at {speed}, min dwell "
-          f"{args.settle_window + args.record_window:g} s (settle window "
-          f"{args.settle_window:g} + record {args.record_window:g}):")
+    print(
+        f"real-time sweep on the simulated rig at {speed}, min dwell "
+        f"{args.settle_window + args.record_window:g} s (settle window "
+        f"{args.settle_window:g} + record {args.record_window:g}):"
+    )
     with tempfile.TemporaryDirectory() as d:
         for order in ("gray", "lex") if args.also_lex else ("gray",):
             r = timed_sweep(order, args, Path(d))
             verdict = "OK" if r["ratio"] <= TARGET_RATIO else "ABOVE TARGET"
-            print(f"  {order}: {r['states']} states ({r['settled']} settled, {r['retried']} "
-                  f"retried) in {r['wall_s']:.1f} s; lower bound {r['bound_s']:.1f} s; "
-                  f"ratio {r['ratio']:.3f} (target <= {TARGET_RATIO:.2f}: {verdict})")
-            print(f"    overhead {r['overhead_per_state_s'] * 1000:.0f} ms/state; platform "
-                  f"settled {r['settle_after_stop_mean_s']:.2f} s after the servos stopped "
-                  f"(window {args.settle_window:g} s); travel planned "
-                  f"{r['plan_travel_deg']:.0f} deg, recorded {r['recorded_travel_deg']:.0f} deg;"
-                  f" {r['frames']} frames")
+            print(
+                f"  {order}: {r['states']} states ({r['settled']} settled, {r['retried']} "
+                f"retried) in {r['wall_s']:.1f} s; lower bound {r['bound_s']:.1f} s; "
+                f"ratio {r['ratio']:.3f} (target <= {TARGET_RATIO:.2f}: {verdict})"
+            )
+            print(
+                f"    overhead {r['overhead_per_state_s'] * 1000:.0f} ms/state; platform "
+                f"settled {r['settle_after_stop_mean_s']:.2f} s after the servos stopped "
+                f"(window {args.settle_window:g} s); travel planned "
+                f"{r['plan_travel_deg']:.0f} deg, recorded {r['recorded_travel_deg']:.0f} deg;"
+                f" {r['frames']} frames"
+            )
 
 
 if __name__ == "__main__":

@@ -32,8 +32,12 @@ from hsa_cli.sim.twin import MocapModel, Twin, solve_equilibrium
 
 GRID_STATES = 2401
 # the effects of issue 12 at the values that make the twin behave like a real platform
-REALISTIC = {"twist_deg_per_mm": 1.1, "yaw_stretches_hsas": True, "rigid_end_mm": 8.0,
-             "length_bow_mm": 1.0}
+REALISTIC = {
+    "twist_deg_per_mm": 1.1,
+    "yaw_stretches_hsas": True,
+    "rigid_end_mm": 8.0,
+    "length_bow_mm": 1.0,
+}
 BUDGET_S = 10.0  # "a full 2401-state sweep on the fast clock takes seconds"
 
 
@@ -70,14 +74,25 @@ def gray_states(n: int) -> list[list[float]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=120, help="states of the grid to run")
-    ap.add_argument("--dwell", type=float, default=1.5,
-                    help="sim seconds polled per state after motion stops (sweep default 1.5)")
+    ap.add_argument(
+        "--dwell",
+        type=float,
+        default=1.5,
+        help="sim seconds polled per state after motion stops (sweep default 1.5)",
+    )
     ap.add_argument("--repeat", type=int, default=3, help="repeats; the best is reported")
-    ap.add_argument("--batch", type=float, default=0.25,
-                    help="sim seconds slept between polls in the dwell, as hsa sweep's "
-                         "batch_s (0: poll(0.05) per frame, the pre-batching consumer)")
-    ap.add_argument("--realistic", action="store_true",
-                    help="twin with the effects beyond the paper at realistic values")
+    ap.add_argument(
+        "--batch",
+        type=float,
+        default=0.25,
+        help="sim seconds slept between polls in the dwell, as hsa sweep's "
+        "batch_s (0: poll(0.05) per frame, the pre-batching consumer)",
+    )
+    ap.add_argument(
+        "--realistic",
+        action="store_true",
+        help="twin with the effects beyond the paper at realistic values",
+    )
     args = ap.parse_args()
     cfg = load_sim_config()
     if args.realistic:
@@ -87,15 +102,12 @@ def main() -> None:
     dt = 1.0 / cfg.tick_hz
 
     twin = Twin(cfg)
-    targets = [[twin.true_pulse_from_theta(j, a) for j, a in enumerate(s)]
-               for s in gray_states(50)]
+    targets = [[twin.true_pulse_from_theta(j, a) for j, a in enumerate(s)] for s in gray_states(50)]
     # settling: a new state every 0.5 s, so every tick has slewing or creep to solve
-    settle_rate = best_rate(lambda i: twin.step(dt, targets[(i // 60) % 50]), 30000,
-                            args.repeat)
+    settle_rate = best_rate(lambda i: twin.step(dt, targets[(i // 60) % 50]), 30000, args.repeat)
     # a sweep's states: a new one every 225 ticks (1.9 s, as hsa sweep's mean), i.e. a
     # short slew, then the servos idle and creep running (the coasting segment)
-    sweep_rate = best_rate(lambda i: twin.step(dt, targets[(i // 225) % 50]), 225 * 50,
-                           args.repeat)
+    sweep_rate = best_rate(lambda i: twin.step(dt, targets[(i // 225) % 50]), 225 * 50, args.repeat)
     # tick + mocap sample while coasting only (segments started outside the timing)
     coast_twin = Twin(cfg)
     coast_mocap = MocapModel(cfg, coast_twin)
@@ -129,24 +141,38 @@ def main() -> None:
     rest_rate = best_rate(lambda i: twin.step(dt, targets[0]), 50000, args.repeat)
     F, k, geo = twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry
     q = twin.configuration[:3]
-    solve_rate = best_rate(lambda i: solve_equilibrium(  # (the plain solver either way)
-        [f + 1e-3 * (i % 7) for f in F], k, geo, q, accept=0.1), 30000, args.repeat)
+    solve_rate = best_rate(
+        lambda i: solve_equilibrium(  # (the plain solver either way)
+            [f + 1e-3 * (i % 7) for f in F], k, geo, q, accept=0.1
+        ),
+        30000,
+        args.repeat,
+    )
     mocap = MocapModel(cfg, twin)
     counter = itertools.count()
     sample_rate = best_rate(lambda i: mocap.sample(next(counter), twin), 30000, args.repeat)
 
-    print(f"Twin.step while settling : {settle_rate:12,.0f} ticks/s "
-          f"({1e6 / settle_rate:6.1f} us/tick)")
-    print(f"Twin.step, sweep states  : {sweep_rate:12,.0f} ticks/s "
-          f"({1e6 / sweep_rate:6.1f} us/tick; 225-tick states: slew, then coast)")
-    print(f"coasting tick + sample   : {coast_rate:12,.0f} frames/s "
-          f"({1e6 / coast_rate:6.1f} us/frame)")
-    print(f"Twin.step at rest        : {rest_rate:12,.0f} ticks/s "
-          f"({1e6 / rest_rate:6.1f} us/tick)")
-    print(f"equilibrium solve (warm) : {solve_rate:12,.0f} solves/s "
-          f"({1e6 / solve_rate:6.1f} us/solve)")
-    print(f"mocap sample at rest     : {sample_rate:12,.0f} frames/s "
-          f"({1e6 / sample_rate:6.1f} us/frame)")
+    print(
+        f"Twin.step while settling : {settle_rate:12,.0f} ticks/s "
+        f"({1e6 / settle_rate:6.1f} us/tick)"
+    )
+    print(
+        f"Twin.step, sweep states  : {sweep_rate:12,.0f} ticks/s "
+        f"({1e6 / sweep_rate:6.1f} us/tick; 225-tick states: slew, then coast)"
+    )
+    print(
+        f"coasting tick + sample   : {coast_rate:12,.0f} frames/s "
+        f"({1e6 / coast_rate:6.1f} us/frame)"
+    )
+    print(f"Twin.step at rest        : {rest_rate:12,.0f} ticks/s ({1e6 / rest_rate:6.1f} us/tick)")
+    print(
+        f"equilibrium solve (warm) : {solve_rate:12,.0f} solves/s "
+        f"({1e6 / solve_rate:6.1f} us/solve)"
+    )
+    print(
+        f"mocap sample at rest     : {sample_rate:12,.0f} frames/s "
+        f"({1e6 / sample_rate:6.1f} us/frame)"
+    )
 
     states = gray_states(args.states)
     best_wall, best_cpu, frames, sim_s = float("inf"), float("inf"), 0, 0.0
@@ -174,16 +200,20 @@ def main() -> None:
     per_state = best_wall / len(states)
     projected = per_state * GRID_STATES
     projected_cpu = best_cpu / len(states) * GRID_STATES
-    print(f"sweep-like loop ({len(states)} states, dwell {args.dwell} s, batch {args.batch} s, "
-          "no recording): "
-          f"{best_wall:.2f} s wall for {sim_s:.0f} s sim, {frames} frames "
-          f"({1e6 * best_wall / max(frames, 1):.1f} us/frame, "
-          f"{sim_s / best_wall:,.0f}x real time); CPU {best_cpu:.2f} s "
-          f"({1e6 * best_cpu / max(frames, 1):.1f} us/frame)")
-    print(f"projected 2401-state fast-clock sweep (sim only): {projected:.1f} s wall, "
-          f"~{frames / len(states) * GRID_STATES:,.0f} frames; budget {BUDGET_S:.0f} s: "
-          f"ratio {projected / BUDGET_S:.2f}; CPU-time projection {projected_cpu:.1f} s "
-          f"(the machine is shared: CPU time is the fairer figure)")
+    print(
+        f"sweep-like loop ({len(states)} states, dwell {args.dwell} s, batch {args.batch} s, "
+        "no recording): "
+        f"{best_wall:.2f} s wall for {sim_s:.0f} s sim, {frames} frames "
+        f"({1e6 * best_wall / max(frames, 1):.1f} us/frame, "
+        f"{sim_s / best_wall:,.0f}x real time); CPU {best_cpu:.2f} s "
+        f"({1e6 * best_cpu / max(frames, 1):.1f} us/frame)"
+    )
+    print(
+        f"projected 2401-state fast-clock sweep (sim only): {projected:.1f} s wall, "
+        f"~{frames / len(states) * GRID_STATES:,.0f} frames; budget {BUDGET_S:.0f} s: "
+        f"ratio {projected / BUDGET_S:.2f}; CPU-time projection {projected_cpu:.1f} s "
+        f"(the machine is shared: CPU time is the fairer figure)"
+    )
 
 
 if __name__ == "__main__":

@@ -97,8 +97,9 @@ def mocap_source_opener(url: str) -> Callable[..., Any] | None:
 class RigHandle:
     """The opened back-ends of one command; closes all of them (also as a context manager)."""
 
-    def __init__(self, servos: Any, mocap: Any, sim: Any, clock: Clock,
-                 emulator: Any = None) -> None:
+    def __init__(
+        self, servos: Any, mocap: Any, sim: Any, clock: Clock, emulator: Any = None
+    ) -> None:
         self.servos = servos
         self.mocap = mocap
         self.sim = sim
@@ -137,8 +138,11 @@ class RigHandle:
 def _sim_config(sim_config: Any, seed: int | None):
     from hsa_cli.sim.config import SimConfig, load_sim_config
 
-    cfg = sim_config if isinstance(sim_config, SimConfig) else load_sim_config(
-        sim_config if isinstance(sim_config, str | Path) else None)
+    cfg = (
+        sim_config
+        if isinstance(sim_config, SimConfig)
+        else load_sim_config(sim_config if isinstance(sim_config, str | Path) else None)
+    )
     if seed is not None:
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise InputError(f"--seed {seed!r}: expected a non-negative integer")
@@ -146,11 +150,20 @@ def _sim_config(sim_config: Any, seed: int | None):
     return cfg
 
 
-def open_rig(*, port: str | None = None, mocap: str | None = None,
-             rig_flag: str | None = None, rig: Rig, clock: Clock | None = None,
-             sim_config: Any = None, seed: int | None = None, real_time: bool = False,
-             frames: str | None = None, need_servos: bool = True,
-             need_mocap: bool = True) -> RigHandle:
+def open_rig(
+    *,
+    port: str | None = None,
+    mocap: str | None = None,
+    rig_flag: str | None = None,
+    rig: Rig,
+    clock: Clock | None = None,
+    sim_config: Any = None,
+    seed: int | None = None,
+    real_time: bool = False,
+    frames: str | None = None,
+    need_servos: bool = True,
+    need_mocap: bool = True,
+) -> RigHandle:
     """Open servos and/or motion capture for a command (see the module doc for the values).
 
     ``sim_config``: a SimConfig, a path to a sim TOML, or None (./configs/sim.toml or the
@@ -168,26 +181,32 @@ def open_rig(*, port: str | None = None, mocap: str | None = None,
         if mocap not in (None, "sim"):
             bad.append(f"--mocap {mocap}")
         if bad:
-            raise InputError(f"--rig sim drives both the servos and the motion capture of one "
-                             f"simulated rig; expected no {' or '.join(bad)} with it")
+            raise InputError(
+                f"--rig sim drives both the servos and the motion capture of one "
+                f"simulated rig; expected no {' or '.join(bad)} with it"
+            )
     both_sim = rig_flag == "sim" or (port == "sim" and mocap == "sim")
     if not both_sim:
         if need_servos and port is None:
-            raise InputError("this command drives the servos: expected --port PORT (device "
-                             "path, pyserial URL or 'sim') or --rig sim")
+            raise InputError(
+                "this command drives the servos: expected --port PORT (device "
+                "path, pyserial URL or 'sim') or --rig sim"
+            )
         if need_mocap and mocap is None:
-            raise InputError("this command needs motion capture: expected --mocap "
-                             "natnet://SERVER?... or 'sim', or --rig sim")
+            raise InputError(
+                "this command needs motion capture: expected --mocap "
+                "natnet://SERVER?... or 'sim', or --rig sim"
+            )
         if mocap is not None and mocap != "sim" and mocap_source_opener(mocap) is None:
-            raise InputError(f"--mocap {mocap!r}: expected natnet://SERVER?local=IP&... or "
-                             "'sim'")
-    hardware = (port is not None and port != "sim") or (
-        mocap is not None and mocap != "sim")
+            raise InputError(f"--mocap {mocap!r}: expected natnet://SERVER?local=IP&... or 'sim'")
+    hardware = (port is not None and port != "sim") or (mocap is not None and mocap != "sim")
     if clock is None:
         clock = RealClock() if hardware or real_time else FastClock()
     elif hardware and isinstance(clock, FastClock):
-        raise InputError("real hardware cannot run on the simulated fast clock; drop the fast "
-                         "clock or use --rig sim")
+        raise InputError(
+            "real hardware cannot run on the simulated fast clock; drop the fast "
+            "clock or use --rig sim"
+        )
 
     servos = mocap_source = sim = emulator = None
     try:

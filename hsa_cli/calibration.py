@@ -57,7 +57,7 @@ class CalibrationFit:
 
     @property
     def rms_residual_us(self) -> float:
-        return float(np.sqrt(np.mean(self.residuals_us ** 2)))
+        return float(np.sqrt(np.mean(self.residuals_us**2)))
 
     @property
     def max_abs_residual_us(self) -> float:
@@ -85,21 +85,20 @@ def parse_point(text: str) -> CalPoint:
     """``"A:0=1420.5"`` -> CalPoint("A", 0.0, 1420.5); InputError naming what is wrong."""
     match = _POINT.match(text)
     if not match:
-        raise InputError(f"--point {text!r}: expected SERVO:ANGLE_DEG=PULSE_US, e.g. "
-                         "A:0=1420.5")
+        raise InputError(f"--point {text!r}: expected SERVO:ANGLE_DEG=PULSE_US, e.g. A:0=1420.5")
     name = match.group(1).upper()
     if name not in HSA_NAMES:
         raise InputError(f"--point {text!r}: servo {name!r} is not one of A, B, C, D")
     try:
         theta, pulse = float(match.group(2)), float(match.group(3))
     except ValueError:
-        raise InputError(f"--point {text!r}: angle and pulse must be numbers, e.g. "
-                         "A:90=1478.0") from None
+        raise InputError(
+            f"--point {text!r}: angle and pulse must be numbers, e.g. A:90=1478.0"
+        ) from None
     if not np.isfinite(theta) or not np.isfinite(pulse):
         raise InputError(f"--point {text!r}: angle and pulse must be finite")
     if not 0 < pulse < 4096:
-        raise InputError(f"--point {text!r}: pulse {pulse} us is outside the Maestro's "
-                         "0..4096 us")
+        raise InputError(f"--point {text!r}: pulse {pulse} us is outside the Maestro's 0..4096 us")
     return CalPoint(name, theta, pulse)
 
 
@@ -108,29 +107,36 @@ def parse_channels(text: str) -> tuple[str, ...]:
     names = tuple(part.strip().upper() for part in text.split(",") if part.strip())
     bad = [n for n in names if n not in HSA_NAMES]
     if not names or bad:
-        raise InputError(f"--channels {text!r}: expected servo names from A, B, C, D separated "
-                         "by commas, e.g. A,B,C,D")
+        raise InputError(
+            f"--channels {text!r}: expected servo names from A, B, C, D separated "
+            "by commas, e.g. A,B,C,D"
+        )
     if len(set(names)) != len(names):
         raise InputError(f"--channels {text!r}: a servo is named twice")
     return names
 
 
-def fit_pulse_vs_angle(theta_deg: Iterable[float], pulse_us: Iterable[float],
-                       name: str = "?") -> CalibrationFit:
+def fit_pulse_vs_angle(
+    theta_deg: Iterable[float], pulse_us: Iterable[float], name: str = "?"
+) -> CalibrationFit:
     """Fit ``pulse = p0 + slope * theta`` through (N,) points; FitError if unidentifiable."""
     theta = np.asarray(list(theta_deg), dtype=float)
     pulse = np.asarray(list(pulse_us), dtype=float)
     if theta.shape != pulse.shape or theta.ndim != 1:
         raise FitError(f"servo {name}: {theta.size} angles but {pulse.size} pulses")
     if np.unique(theta).size < 2:
-        raise FitError(f"servo {name}: needs points at 2 or more different angles to fit "
-                       f"pulse vs angle, got {theta.size} point(s) at "
-                       f"{sorted(set(theta.tolist()))} deg (e.g. 0 and 90)")
+        raise FitError(
+            f"servo {name}: needs points at 2 or more different angles to fit "
+            f"pulse vs angle, got {theta.size} point(s) at "
+            f"{sorted(set(theta.tolist()))} deg (e.g. 0 and 90)"
+        )
     design = np.column_stack([theta, np.ones_like(theta)])
     (slope, p0), *_ = np.linalg.lstsq(design, pulse, rcond=None)
     if abs(slope) < 1e-6:
-        raise FitError(f"servo {name}: the pulse does not change with the angle "
-                       f"({pulse.tolist()} us); check the points")
+        raise FitError(
+            f"servo {name}: the pulse does not change with the angle "
+            f"({pulse.tolist()} us); check the points"
+        )
     residuals = pulse - (p0 + slope * theta)
     return CalibrationFit(name, float(p0), float(slope), theta, pulse, residuals)
 
@@ -146,28 +152,40 @@ def group_points(points: Iterable[CalPoint]) -> dict[str, list[CalPoint]]:
     return out
 
 
-def window_from_fit(fit: CalibrationFit, theta_min_deg: float, theta_max_deg: float,
-                    margin_deg: float = DEFAULT_MARGIN_DEG) -> tuple[float, float]:
+def window_from_fit(
+    fit: CalibrationFit,
+    theta_min_deg: float,
+    theta_max_deg: float,
+    margin_deg: float = DEFAULT_MARGIN_DEG,
+) -> tuple[float, float]:
     """Default safe pulse window (min_us, max_us): the fitted pulses of the allowed angle
     range widened by ``margin_deg`` on each side, rounded outwards to quarter-us."""
-    ends = fit.pulse_from_theta(np.array([theta_min_deg - margin_deg,
-                                          theta_max_deg + margin_deg]))
+    ends = fit.pulse_from_theta(np.array([theta_min_deg - margin_deg, theta_max_deg + margin_deg]))
     lo, hi = float(np.min(ends)), float(np.max(ends))
     return float(np.floor(lo * 4) / 4), float(np.ceil(hi * 4) / 4)
 
 
-def calibration_from_fit(fit: CalibrationFit, theta_min_deg: float, theta_max_deg: float,
-                         margin_deg: float = DEFAULT_MARGIN_DEG,
-                         window_us: tuple[float, float] | None = None) -> ServoCalibration:
+def calibration_from_fit(
+    fit: CalibrationFit,
+    theta_min_deg: float,
+    theta_max_deg: float,
+    margin_deg: float = DEFAULT_MARGIN_DEG,
+    window_us: tuple[float, float] | None = None,
+) -> ServoCalibration:
     """The keys to write for a fit; ``window_us`` keeps a given window instead."""
-    lo, hi = window_us if window_us is not None else window_from_fit(
-        fit, theta_min_deg, theta_max_deg, margin_deg)
-    return ServoCalibration(fit.name, round(fit.pulse_at_0deg_us, 3), round(fit.us_per_deg, 6),
-                            lo, hi)
+    lo, hi = (
+        window_us
+        if window_us is not None
+        else window_from_fit(fit, theta_min_deg, theta_max_deg, margin_deg)
+    )
+    return ServoCalibration(
+        fit.name, round(fit.pulse_at_0deg_us, 3), round(fit.us_per_deg, 6), lo, hi
+    )
 
 
-def updated_rig_toml(text: str, calibrations: Mapping[str, ServoCalibration],
-                     label: str = "<rig>") -> str:
+def updated_rig_toml(
+    text: str, calibrations: Mapping[str, ServoCalibration], label: str = "<rig>"
+) -> str:
     """Rig TOML ``text`` with the [servos.X] calibration keys replaced; all else kept.
 
     The result is checked to load as a valid rig (ConfigError otherwise)."""
@@ -192,9 +210,14 @@ def updated_rig_toml(text: str, calibrations: Mapping[str, ServoCalibration],
     return new_text
 
 
-def write_rig_calibration(source_text: str, out_path: str | Path,
-                          calibrations: Mapping[str, ServoCalibration],
-                          label: str = "<rig>", *, force: bool = False) -> str:
+def write_rig_calibration(
+    source_text: str,
+    out_path: str | Path,
+    calibrations: Mapping[str, ServoCalibration],
+    label: str = "<rig>",
+    *,
+    force: bool = False,
+) -> str:
     """Write ``source_text`` with new calibrations to ``out_path``; return the new text.
 
     ``hsa_cli.files.write_text``: an existing ``out_path`` is replaced only with ``force``

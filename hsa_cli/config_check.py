@@ -30,21 +30,26 @@ def _fmt(x: float) -> str:
 NOTATIONS = ("words", "interval")
 
 
-def range_text(lo: float | None, hi: float | None, unit: str = "", *, lo_open: bool = False,
-               hi_open: bool = False, notation: str = "words") -> str:
+def range_text(
+    lo: float | None,
+    hi: float | None,
+    unit: str = "",
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    notation: str = "words",
+) -> str:
     """The expected range in words, e.g. ``"1..1000 mm"``, ``"> 0 s"``, ``"<= 86400 s"``;
     with ``notation="interval"`` and both bounds ``"[0, 50] mm"``, ``"(0, 10000] Hz"``."""
     u = f" {unit}" if unit else ""
     if notation not in NOTATIONS:
         raise ValueError(f"notation {notation!r}, expected one of {', '.join(NOTATIONS)}")
     if notation == "interval" and lo is not None and hi is not None:
-        return (f"{'(' if lo_open else '['}{_fmt(lo)}, {_fmt(hi)}{')' if hi_open else ']'}"
-                f"{u}")
+        return f"{'(' if lo_open else '['}{_fmt(lo)}, {_fmt(hi)}{')' if hi_open else ']'}{u}"
     if lo is not None and hi is not None:
         if not (lo_open or hi_open):
             return f"{_fmt(lo)}..{_fmt(hi)}{u}"
-        return (f"{'>' if lo_open else '>='} {_fmt(lo)} and {'<' if hi_open else '<='} "
-                f"{_fmt(hi)}{u}")
+        return f"{'>' if lo_open else '>='} {_fmt(lo)} and {'<' if hi_open else '<='} {_fmt(hi)}{u}"
     if lo is not None:
         return f"{'>' if lo_open else '>='} {_fmt(lo)}{u}"
     if hi is not None:
@@ -52,25 +57,40 @@ def range_text(lo: float | None, hi: float | None, unit: str = "", *, lo_open: b
     return f"a finite number{u}"
 
 
-def check_number(v: Any, where: str, key: str, *, lo: float | None = None,
-                 hi: float | None = None, lo_open: bool = False, hi_open: bool = False,
-                 unit: str = "", nonzero: bool = False, notation: str = "words") -> float:
+def check_number(
+    v: Any,
+    where: str,
+    key: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    unit: str = "",
+    nonzero: bool = False,
+    notation: str = "words",
+) -> float:
     """``v`` as a float if it is a finite TOML number (int or float, not a bool) within the
     range; else a one-line ConfigError ``where: key 'key' = v, expected RANGE``."""
     expected = range_text(lo, hi, unit, lo_open=lo_open, hi_open=hi_open, notation=notation)
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ConfigError(f"{where}: key '{key}' = {_short(v)}, expected a number"
-                          + (f" ({expected})" if lo is not None or hi is not None else ""))
+        raise ConfigError(
+            f"{where}: key '{key}' = {_short(v)}, expected a number"
+            + (f" ({expected})" if lo is not None or hi is not None else "")
+        )
     try:
         f = float(v)
     except OverflowError:  # a TOML integer beyond float range
         f = math.inf if v > 0 else -math.inf
     shown = str(f) if math.isfinite(f) or isinstance(v, float) else _short(v)
     if not math.isfinite(f):
-        raise ConfigError(f"{where}: key '{key}' = {shown}, expected a finite number"
-                          + (f" ({expected})" if lo is not None or hi is not None else ""))
-    if ((lo is not None and (f < lo or (lo_open and f == lo)))
-            or (hi is not None and (f > hi or (hi_open and f == hi)))):
+        raise ConfigError(
+            f"{where}: key '{key}' = {shown}, expected a finite number"
+            + (f" ({expected})" if lo is not None or hi is not None else "")
+        )
+    if (lo is not None and (f < lo or (lo_open and f == lo))) or (
+        hi is not None and (f > hi or (hi_open and f == hi))
+    ):
         raise ConfigError(f"{where}: key '{key}' = {shown}, expected {expected}")
     if nonzero and f == 0:
         raise ConfigError(f"{where}: key '{key}' = 0, expected a non-zero number ({expected})")
@@ -96,8 +116,10 @@ class ConfigReader:
         for i, part in enumerate(parts):
             if not isinstance(node, dict):
                 where = ".".join(parts[:i])
-                raise ConfigError(f"{self.label}: key '{where}' = {_short(node)}, expected a "
-                                  f"table (with key '{key}')")
+                raise ConfigError(
+                    f"{self.label}: key '{where}' = {_short(node)}, expected a "
+                    f"table (with key '{key}')"
+                )
             if part not in node:
                 if default is not ...:
                     return default
@@ -105,10 +127,20 @@ class ConfigReader:
             node = node[part]
         return node
 
-    def number(self, key: str, default: Any = ..., *, positive: bool = False,
-               lo: float | None = None, hi: float | None = None, lo_open: bool = False,
-               hi_open: bool = False, unit: str = "", nonzero: bool = False,
-               notation: str = "words") -> float:
+    def number(
+        self,
+        key: str,
+        default: Any = ...,
+        *,
+        positive: bool = False,
+        lo: float | None = None,
+        hi: float | None = None,
+        lo_open: bool = False,
+        hi_open: bool = False,
+        unit: str = "",
+        nonzero: bool = False,
+        notation: str = "words",
+    ) -> float:
         """A finite number (not a bool, not a string); ``positive`` means > 0; ``lo``/``hi``
         bound it (inclusive unless ``lo_open``/``hi_open``); ``unit`` and ``notation`` (see
         :func:`range_text`) shape the message."""
@@ -116,35 +148,56 @@ class ConfigReader:
         if positive and lo is None and hi is None:
             v = check_number(v, self.label, key, unit=unit)
             if v <= 0:
-                raise ConfigError(f"{self.label}: key '{key}' = {v}, expected a positive "
-                                  "number")
+                raise ConfigError(f"{self.label}: key '{key}' = {v}, expected a positive number")
             return v
         if positive and lo is None:
             lo, lo_open = 0.0, True
-        return check_number(v, self.label, key, lo=lo, hi=hi, lo_open=lo_open,
-                            hi_open=hi_open, unit=unit, nonzero=nonzero, notation=notation)
+        return check_number(
+            v,
+            self.label,
+            key,
+            lo=lo,
+            hi=hi,
+            lo_open=lo_open,
+            hi_open=hi_open,
+            unit=unit,
+            nonzero=nonzero,
+            notation=notation,
+        )
 
-    def integer(self, key: str, default: Any = ..., *, lo: int | None = None,
-                hi: int | None = None) -> int:
+    def integer(
+        self, key: str, default: Any = ..., *, lo: int | None = None, hi: int | None = None
+    ) -> int:
         v = self._get(key, default)
         if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected an integer"
-                              + (f" ({lo}..{hi})" if lo is not None and hi is not None else ""))
+            raise ConfigError(
+                f"{self.label}: key '{key}' = {_short(v)}, expected an integer"
+                + (f" ({lo}..{hi})" if lo is not None and hi is not None else "")
+            )
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected {lo}..{hi}")
         return v
 
-    def string(self, key: str, default: Any = ..., *, choices: tuple[str, ...] | None = None,
-               max_len: int = 200) -> str:
+    def string(
+        self,
+        key: str,
+        default: Any = ...,
+        *,
+        choices: tuple[str, ...] | None = None,
+        max_len: int = 200,
+    ) -> str:
         v = self._get(key, default)
         if not isinstance(v, str):
             raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected a string")
         if choices is not None and v not in choices:
             raise ConfigError(
-                f"{self.label}: key '{key}' = {_short(v)}, expected one of {', '.join(choices)}")
+                f"{self.label}: key '{key}' = {_short(v)}, expected one of {', '.join(choices)}"
+            )
         if len(v) > max_len or "\n" in v:
-            raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected one line of "
-                              f"at most {max_len} characters")
+            raise ConfigError(
+                f"{self.label}: key '{key}' = {_short(v)}, expected one line of "
+                f"at most {max_len} characters"
+            )
         return v
 
     def boolean(self, key: str, default: Any = ...) -> bool:
@@ -153,46 +206,69 @@ class ConfigReader:
             raise ConfigError(f"{self.label}: key '{key}' = {_short(v)}, expected true or false")
         return v
 
-    def array(self, key: str, shape: tuple[int, ...], default: Any = ..., *,
-              lo: float | None = None, hi: float | None = None, unit: str = "",
-              notation: str = "words") -> np.ndarray:
+    def array(
+        self,
+        key: str,
+        shape: tuple[int, ...],
+        default: Any = ...,
+        *,
+        lo: float | None = None,
+        hi: float | None = None,
+        unit: str = "",
+        notation: str = "words",
+    ) -> np.ndarray:
         """A numeric array of exactly ``shape`` (nested lists of TOML numbers; no strings,
         no bools), every element finite and within ``lo``..``hi`` when given."""
         v = self._get(key, default)
-        what = " x ".join(str(n) for n in shape) + " numbers" + (
-            " (4 lists of 4)" if shape == (4, 4) else "")
+        what = (
+            " x ".join(str(n) for n in shape)
+            + " numbers"
+            + (" (4 lists of 4)" if shape == (4, 4) else "")
+        )
         if not _has_shape(v, shape):
             got = _shape_of(v)
-            raise ConfigError(f"{self.label}: key '{key}' "
-                              + (f"has shape {got}" if got is not None else f"= {_short(v)}")
-                              + f", expected {what}")
+            raise ConfigError(
+                f"{self.label}: key '{key}' "
+                + (f"has shape {got}" if got is not None else f"= {_short(v)}")
+                + f", expected {what}"
+            )
         flat = list(_flatten(v))
         for x in flat:
             if isinstance(x, bool) or not isinstance(x, int | float):
-                raise ConfigError(f"{self.label}: key '{key}' contains {_short(x)}, expected "
-                                  f"{what}")
+                raise ConfigError(
+                    f"{self.label}: key '{key}' contains {_short(x)}, expected {what}"
+                )
         try:
             arr = np.array(flat, dtype=float).reshape(shape)
         except OverflowError:
             arr = np.full(shape, np.inf)
         if not np.all(np.isfinite(arr)):
-            raise ConfigError(f"{self.label}: key '{key}' contains NaN or inf, expected finite "
-                              f"numbers" + (f" ({range_text(lo, hi, unit, notation=notation)})"
-                                            if lo is not None or hi is not None else ""))
+            raise ConfigError(
+                f"{self.label}: key '{key}' contains NaN or inf, expected finite "
+                f"numbers"
+                + (
+                    f" ({range_text(lo, hi, unit, notation=notation)})"
+                    if lo is not None or hi is not None
+                    else ""
+                )
+            )
         if (lo is not None and np.any(arr < lo)) or (hi is not None and np.any(arr > hi)):
-            bad = arr[(arr < (lo if lo is not None else -np.inf))
-                      | (arr > (hi if hi is not None else np.inf))]
-            raise ConfigError(f"{self.label}: key '{key}' contains {_fmt(float(bad[0]))}, "
-                              f"expected every element "
-                              f"{range_text(lo, hi, unit, notation=notation)}")
+            bad = arr[
+                (arr < (lo if lo is not None else -np.inf))
+                | (arr > (hi if hi is not None else np.inf))
+            ]
+            raise ConfigError(
+                f"{self.label}: key '{key}' contains {_fmt(float(bad[0]))}, "
+                f"expected every element "
+                f"{range_text(lo, hi, unit, notation=notation)}"
+            )
         return arr
 
 
 def _has_shape(v: Any, shape: tuple[int, ...]) -> bool:
     if not shape:
         return not isinstance(v, list | dict)
-    return isinstance(v, list) and len(v) == shape[0] and all(_has_shape(x, shape[1:])
-                                                              for x in v)
+    return isinstance(v, list) and len(v) == shape[0] and all(_has_shape(x, shape[1:]) for x in v)
 
 
 def _shape_of(v: Any) -> tuple[int, ...] | None:

@@ -63,8 +63,14 @@ class Stats:
 
     def as_dict(self) -> dict[str, float]:
         """The JSON ``S`` object: mean, sd, min, max, rmse, p95 (NaN stays NaN -> null)."""
-        return {"mean": self.mean, "sd": self.sd, "min": self.min, "max": self.max,
-                "rmse": self.rmse, "p95": self.p95}
+        return {
+            "mean": self.mean,
+            "sd": self.sd,
+            "min": self.min,
+            "max": self.max,
+            "rmse": self.rmse,
+            "p95": self.p95,
+        }
 
 
 def stats_of(values: np.ndarray) -> Stats:
@@ -105,8 +111,12 @@ class Alignment:
     n_dropped: int
 
 
-def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
-                   servo_theta_deg: np.ndarray, lag_s: float = 0.0) -> Alignment:
+def aligned_angles(
+    sample_time_s: np.ndarray,
+    servo_time_s: np.ndarray,
+    servo_theta_deg: np.ndarray,
+    lag_s: float = 0.0,
+) -> Alignment:
     """Servo angles linearly interpolated to each motion-capture sample time.
 
     sample_time_s: (N,) mocap sample times (s, the recorder's clock); servo_time_s: (M,)
@@ -121,16 +131,20 @@ def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
     ts = np.asarray(servo_time_s, dtype=float).ravel()
     th = np.asarray(servo_theta_deg, dtype=float).reshape(-1, 4)
     if ts.size == 0:
-        raise RecordingError("no servo angles (hsa.ServoState) to align the poses with; "
-                             "expected a recording made with the servos logged")
+        raise RecordingError(
+            "no servo angles (hsa.ServoState) to align the poses with; "
+            "expected a recording made with the servos logged"
+        )
     if th.shape[0] != ts.size:
         raise InputError(f"servo times ({ts.size}) and angles ({th.shape[0]}) differ in length")
     finite = np.isfinite(ts) & np.isfinite(th).all(axis=1)
     if not finite.all():  # e.g. a channel still off (0 us) before the first target
         ts, th = ts[finite], th[finite]
         if ts.size == 0:
-            raise RecordingError("no servo state with all four angles known (every "
-                                 "hsa.ServoState has a channel off or a NaN angle)")
+            raise RecordingError(
+                "no servo state with all four angles known (every "
+                "hsa.ServoState has a channel off or a NaN angle)"
+            )
     order = np.argsort(ts, kind="stable")
     if np.any(order[1:] < order[:-1]):  # out-of-order log: interp needs increasing times
         ts, th = ts[order], th[order]
@@ -141,7 +155,8 @@ def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
         raise RecordingError(
             f"time ranges do not overlap: poses span {t.min():.3f}..{t.max():.3f} s, servo "
             f"angles {ts[0]:.3f}..{ts[-1]:.3f} s (lag {lag_s:g} s); expected poses logged "
-            "while the servos were")
+            "while the servos were"
+        )
     tk = tq[kept]
     if ts.size == 1:
         out = np.repeat(th, tk.size, axis=0)
@@ -154,8 +169,7 @@ def aligned_angles(sample_time_s: np.ndarray, servo_time_s: np.ndarray,
     return Alignment(out, kept, int(t.size - n_kept))
 
 
-def paired_indices(base_key: np.ndarray, platform_key: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def paired_indices(base_key: np.ndarray, platform_key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices (ib, ip) of the samples both bodies have (same frame number), in order.
 
     base_key: (Nb,), platform_key: (Np,) integer frame numbers (or exact times).
@@ -206,8 +220,16 @@ class Samples:
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _SAMPLE_FIELDS))
 
 
-_SAMPLE_FIELDS = ("time_s", "theta_deg", "base_position_mm", "base_quat_xyzw",
-                  "platform_position_mm", "platform_quat_xyzw", "speed_rpm", "source")
+_SAMPLE_FIELDS = (
+    "time_s",
+    "theta_deg",
+    "base_position_mm",
+    "base_quat_xyzw",
+    "platform_position_mm",
+    "platform_quat_xyzw",
+    "speed_rpm",
+    "source",
+)
 
 
 @dataclass(frozen=True)
@@ -220,12 +242,21 @@ class SampleCounts:
 
 
 def samples_from_streams(
-    base_time_s: np.ndarray, base_frame: np.ndarray, base_position_m: np.ndarray,
-    base_quat_xyzw: np.ndarray, base_valid: np.ndarray,
-    platform_frame: np.ndarray, platform_position_m: np.ndarray,
-    platform_quat_xyzw: np.ndarray, platform_valid: np.ndarray,
-    servo_time_s: np.ndarray, servo_theta_deg: np.ndarray,
-    *, speed_rpm: float = math.nan, source: int = 0, lag_s: float = 0.0,
+    base_time_s: np.ndarray,
+    base_frame: np.ndarray,
+    base_position_m: np.ndarray,
+    base_quat_xyzw: np.ndarray,
+    base_valid: np.ndarray,
+    platform_frame: np.ndarray,
+    platform_position_m: np.ndarray,
+    platform_quat_xyzw: np.ndarray,
+    platform_valid: np.ndarray,
+    servo_time_s: np.ndarray,
+    servo_theta_deg: np.ndarray,
+    *,
+    speed_rpm: float = math.nan,
+    source: int = 0,
+    lag_s: float = 0.0,
 ) -> tuple[Samples, SampleCounts]:
     """Samples of one continuous recording (a play or log run).
 
@@ -240,29 +271,52 @@ def samples_from_streams(
     bq = np.asarray(base_quat_xyzw, dtype=float)[ib]
     pp = np.asarray(platform_position_m, dtype=float)[ip]
     pq = np.asarray(platform_quat_xyzw, dtype=float)[ip]
-    good = (np.asarray(base_valid, dtype=bool)[ib] & np.asarray(platform_valid, dtype=bool)[ip]
-            & np.isfinite(bp).all(1) & np.isfinite(bq).all(1) & np.isfinite(pp).all(1)
-            & np.isfinite(pq).all(1) & np.isfinite(t))
+    good = (
+        np.asarray(base_valid, dtype=bool)[ib]
+        & np.asarray(platform_valid, dtype=bool)[ip]
+        & np.isfinite(bp).all(1)
+        & np.isfinite(bq).all(1)
+        & np.isfinite(pp).all(1)
+        & np.isfinite(pq).all(1)
+        & np.isfinite(t)
+    )
     n_untracked = int(good.size - np.count_nonzero(good))
     if not good.all():
         t, bp, bq, pp, pq = t[good], bp[good], bq[good], pp[good], pq[good]
     if t.size == 0:
-        raise RecordingError("no sample with both bodies tracked; expected the base and "
-                             "platform rigid bodies in the same frames")
+        raise RecordingError(
+            "no sample with both bodies tracked; expected the base and "
+            "platform rigid bodies in the same frames"
+        )
     al = aligned_angles(t, servo_time_s, servo_theta_deg, lag_s)
     k = al.kept
     if al.n_dropped:
         t, bp, bq, pp, pq = t[k], bp[k], bq[k], pp[k], pq[k]
     n = t.size
-    samples = Samples(t, al.theta_deg, bp * 1000.0, bq, pp * 1000.0, pq,
-                      np.full(n, float(speed_rpm)), np.full(n, int(source), dtype=np.int64))
+    samples = Samples(
+        t,
+        al.theta_deg,
+        bp * 1000.0,
+        bq,
+        pp * 1000.0,
+        pq,
+        np.full(n, float(speed_rpm)),
+        np.full(n, int(source), dtype=np.int64),
+    )
     return samples, SampleCounts(int(ib.size), n_untracked, al.n_dropped)
 
 
-def samples_from_states(time_s: np.ndarray, theta_deg: np.ndarray,
-                        base_position_m: np.ndarray, base_quat_xyzw: np.ndarray,
-                        platform_position_m: np.ndarray, platform_quat_xyzw: np.ndarray,
-                        *, speed_rpm: float = math.nan, source: int = 0) -> Samples:
+def samples_from_states(
+    time_s: np.ndarray,
+    theta_deg: np.ndarray,
+    base_position_m: np.ndarray,
+    base_quat_xyzw: np.ndarray,
+    platform_position_m: np.ndarray,
+    platform_quat_xyzw: np.ndarray,
+    *,
+    speed_rpm: float = math.nan,
+    source: int = 0,
+) -> Samples:
     """Samples of a sweep: one per settled state, its commanded angles and mean poses.
 
     Shapes (S,), (S, 4), (S, 3), (S, 4), (S, 3), (S, 4); positions in metres.
@@ -270,13 +324,16 @@ def samples_from_states(time_s: np.ndarray, theta_deg: np.ndarray,
     n = int(np.asarray(time_s).size)
     if n == 0:
         raise RecordingError("no settled sweep state to evaluate")
-    return Samples(np.asarray(time_s, dtype=float),
-                   np.asarray(theta_deg, dtype=float).reshape(n, 4),
-                   np.asarray(base_position_m, dtype=float).reshape(n, 3) * 1000.0,
-                   np.asarray(base_quat_xyzw, dtype=float).reshape(n, 4),
-                   np.asarray(platform_position_m, dtype=float).reshape(n, 3) * 1000.0,
-                   np.asarray(platform_quat_xyzw, dtype=float).reshape(n, 4),
-                   np.full(n, float(speed_rpm)), np.full(n, int(source), dtype=np.int64))
+    return Samples(
+        np.asarray(time_s, dtype=float),
+        np.asarray(theta_deg, dtype=float).reshape(n, 4),
+        np.asarray(base_position_m, dtype=float).reshape(n, 3) * 1000.0,
+        np.asarray(base_quat_xyzw, dtype=float).reshape(n, 4),
+        np.asarray(platform_position_m, dtype=float).reshape(n, 3) * 1000.0,
+        np.asarray(platform_quat_xyzw, dtype=float).reshape(n, 4),
+        np.full(n, float(speed_rpm)),
+        np.full(n, int(source), dtype=np.int64),
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -295,22 +352,38 @@ class Quantities:
     yaw_deg: np.ndarray
 
 
-def observed_quantities(samples: Samples, d_mm: float, base_offset: Offset | None = None,
-                        platform_offset: Offset | None = None,
-                        rigid_end_mm: float = 0.0) -> Quantities:
+def observed_quantities(
+    samples: Samples,
+    d_mm: float,
+    base_offset: Offset | None = None,
+    platform_offset: Offset | None = None,
+    rigid_end_mm: float = 0.0,
+) -> Quantities:
     """What the motion capture says: T = T_base^-1 T_platform, per DESIGN.md; the yaw by
     swing-twist decomposition about the base normal. With ``rigid_end_mm`` the lengths are
     the chords of the bending middles (``kinematics.observed_from_relative``)."""
     from hsa_cli import kinematics
 
     obs = kinematics.observed_from_poses(
-        samples.base_position_mm, samples.base_quat_xyzw, samples.platform_position_mm,
-        samples.platform_quat_xyzw, d_mm, base_offset=base_offset,
-        platform_offset=platform_offset, rigid_end_mm=rigid_end_mm)
-    yaw_deg = (np.full(len(obs.alpha_rad), np.nan) if obs.yaw_rad is None
-               else np.degrees(obs.yaw_rad))  # observed_from_poses always has the yaw
-    return Quantities(np.asarray(obs.lengths_mm), np.asarray(obs.position_mm),
-                      np.degrees(obs.alpha_rad), np.degrees(obs.phi_rad), yaw_deg)
+        samples.base_position_mm,
+        samples.base_quat_xyzw,
+        samples.platform_position_mm,
+        samples.platform_quat_xyzw,
+        d_mm,
+        base_offset=base_offset,
+        platform_offset=platform_offset,
+        rigid_end_mm=rigid_end_mm,
+    )
+    yaw_deg = (
+        np.full(len(obs.alpha_rad), np.nan) if obs.yaw_rad is None else np.degrees(obs.yaw_rad)
+    )  # observed_from_poses always has the yaw
+    return Quantities(
+        np.asarray(obs.lengths_mm),
+        np.asarray(obs.position_mm),
+        np.degrees(obs.alpha_rad),
+        np.degrees(obs.phi_rad),
+        yaw_deg,
+    )
 
 
 def predicted_quantities(theta_deg: np.ndarray, model: Model) -> Quantities:
@@ -319,9 +392,13 @@ def predicted_quantities(theta_deg: np.ndarray, model: Model) -> Quantities:
     from hsa_cli import prediction
 
     pe = prediction.model_pose(theta_deg, model, rotation=False)
-    return Quantities(np.asarray(pe.lengths_mm), np.asarray(pe.position_mm),
-                      np.degrees(pe.alpha_rad), np.degrees(pe.phi_rad),
-                      np.degrees(np.broadcast_to(pe.yaw_rad, pe.alpha_rad.shape)))
+    return Quantities(
+        np.asarray(pe.lengths_mm),
+        np.asarray(pe.position_mm),
+        np.degrees(pe.alpha_rad),
+        np.degrees(pe.phi_rad),
+        np.degrees(np.broadcast_to(pe.yaw_rad, pe.alpha_rad.shape)),
+    )
 
 
 def extrapolating(theta_deg: np.ndarray, model: Model) -> np.ndarray | None:
@@ -369,22 +446,38 @@ class Errors:
     yaw_deg: np.ndarray
 
     def take(self, index: np.ndarray) -> Errors:
-        return Errors(self.length_mm[index], self.position_mm[index],
-                      self.position_pct[index], self.alpha_deg[index], self.phi_deg[index],
-                      self.phi_valid[index], self.yaw_deg[index])
+        return Errors(
+            self.length_mm[index],
+            self.position_mm[index],
+            self.position_pct[index],
+            self.alpha_deg[index],
+            self.phi_deg[index],
+            self.phi_valid[index],
+            self.yaw_deg[index],
+        )
 
 
-def errors_of(predicted: Quantities, observed: Quantities, rest_length_mm: float,
-              phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG) -> Errors:
+def errors_of(
+    predicted: Quantities,
+    observed: Quantities,
+    rest_length_mm: float,
+    phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG,
+) -> Errors:
     """Per-sample errors of one model's prediction against the observation."""
     if not rest_length_mm > 0:
         raise InputError(f"rest length {rest_length_mm} mm, expected a positive length")
     dist = np.linalg.norm(predicted.position_mm - observed.position_mm, axis=1)
     valid = observed.alpha_deg > float(phi_min_alpha_deg)
     phi = np.where(valid, wrapped_deg(predicted.phi_deg - observed.phi_deg), np.nan)
-    return Errors(predicted.lengths_mm - observed.lengths_mm, dist,
-                  dist * (100.0 / rest_length_mm), predicted.alpha_deg - observed.alpha_deg,
-                  phi, valid, wrapped_deg(predicted.yaw_deg - observed.yaw_deg))
+    return Errors(
+        predicted.lengths_mm - observed.lengths_mm,
+        dist,
+        dist * (100.0 / rest_length_mm),
+        predicted.alpha_deg - observed.alpha_deg,
+        phi,
+        valid,
+        wrapped_deg(predicted.yaw_deg - observed.yaw_deg),
+    )
 
 
 @dataclass(frozen=True)
@@ -412,8 +505,9 @@ class ModelReport:
             "phi_error_deg": self.phi_error_deg.as_dict(),
             "yaw_error_deg": self.yaw_error_deg.as_dict(),
             "n_samples": self.n_samples,
-            "length_error_by_hsa_mm": {k: v.as_dict()
-                                       for k, v in self.length_error_by_hsa_mm.items()},
+            "length_error_by_hsa_mm": {
+                k: v.as_dict() for k, v in self.length_error_by_hsa_mm.items()
+            },
             "n_phi_excluded": self.n_phi_excluded,
         }
 
@@ -424,8 +518,9 @@ def report_of(errors: Errors) -> ModelReport:
     n_phi = int(np.count_nonzero(errors.phi_valid))
     return ModelReport(
         length_error_mm=stats_of(errors.length_mm),
-        length_error_by_hsa_mm={name: stats_of(errors.length_mm[:, j])
-                                for j, name in enumerate(HSA_NAMES)},
+        length_error_by_hsa_mm={
+            name: stats_of(errors.length_mm[:, j]) for j, name in enumerate(HSA_NAMES)
+        },
         position_error_mm=stats_of(errors.position_mm),
         position_error_pct=stats_of(errors.position_pct),
         alpha_error_deg=stats_of(errors.alpha_deg),
@@ -459,11 +554,13 @@ class RangeReport:
             d.pop("length_error_by_hsa_mm")
             return d
 
-        return {"known": self.known,
-                "n_within": self.n_within if self.known else None,
-                "n_outside": self.n_outside if self.known else None,
-                "within": part(self.within, self.n_within),
-                "outside": part(self.outside, self.n_outside)}
+        return {
+            "known": self.known,
+            "n_within": self.n_within if self.known else None,
+            "n_outside": self.n_outside if self.known else None,
+            "within": part(self.within, self.n_within),
+            "outside": part(self.outside, self.n_outside),
+        }
 
 
 def range_report_of(errors: Errors, outside: np.ndarray | None) -> RangeReport:
@@ -472,8 +569,13 @@ def range_report_of(errors: Errors, outside: np.ndarray | None) -> RangeReport:
         return RangeReport(False, 0, 0, None, None)
     out = np.asarray(outside, dtype=bool)
     n_out = int(np.count_nonzero(out))
-    return RangeReport(True, int(out.size - n_out), n_out, report_of(errors.take(~out)),
-                       report_of(errors.take(out)))
+    return RangeReport(
+        True,
+        int(out.size - n_out),
+        n_out,
+        report_of(errors.take(~out)),
+        report_of(errors.take(out)),
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -502,7 +604,8 @@ def check_geometry(model: Model, rig_spacing_mm: float, tol_mm: float = 1e-6) ->
     if abs(model.hsa_spacing_mm - rig_spacing_mm) > tol_mm:
         raise InputError(
             f"{model.source}: model is for hsa_spacing_mm = {model.hsa_spacing_mm:g}, the rig "
-            f"has {rig_spacing_mm:g}; expected a model fitted on this rig's geometry")
+            f"has {rig_spacing_mm:g}; expected a model fitted on this rig's geometry"
+        )
 
 
 @dataclass
@@ -534,8 +637,10 @@ class Evaluation:
 
     def reports(self, index: np.ndarray | None = None) -> dict[str, ModelReport]:
         """Statistics per model over all samples, or over the selected ones."""
-        return {name: report_of(e if index is None else e.take(index))
-                for name, e in self.errors.items()}
+        return {
+            name: report_of(e if index is None else e.take(index))
+            for name, e in self.errors.items()
+        }
 
     def range_reports(self, index: np.ndarray | None = None) -> dict[str, RangeReport]:
         """Per model, the statistics within and outside its fitted range."""
@@ -550,9 +655,15 @@ class Evaluation:
 
     def _models_dict(self, index: np.ndarray | None = None) -> dict[str, dict]:
         ranges = self.range_reports(index)
-        return {role: {"name": self.name_of(role), **self.info.get(role, {}),
-                       **r.as_dict(), "fitted_range": ranges[role].as_dict()}
-                for role, r in self.reports(index).items()}
+        return {
+            role: {
+                "name": self.name_of(role),
+                **self.info.get(role, {}),
+                **r.as_dict(),
+                "fitted_range": ranges[role].as_dict(),
+            }
+            for role, r in self.reports(index).items()
+        }
 
     def as_dict(self, by_speed: bool = False) -> dict:
         """The ``--json`` object: {"models": {ROLE: M}, "by_speed": {SPEED: {"speed_rpm",
@@ -573,10 +684,15 @@ class Evaluation:
         return {"models": overall, "by_speed": groups}
 
 
-def evaluate(samples: Samples, models: Mapping[str, Model], d_mm: float,
-             base_offset: Offset | None = None, platform_offset: Offset | None = None,
-             phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG,
-             names: Mapping[str, str] | None = None) -> Evaluation:
+def evaluate(
+    samples: Samples,
+    models: Mapping[str, Model],
+    d_mm: float,
+    base_offset: Offset | None = None,
+    platform_offset: Offset | None = None,
+    phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG,
+    names: Mapping[str, str] | None = None,
+) -> Evaluation:
     """Observe the samples once, predict with every model, and compute their errors.
 
     ``models``: role -> model; ``names``: role -> the name shown (default ``model_name``).
@@ -594,23 +710,42 @@ def evaluate(samples: Samples, models: Mapping[str, Model], d_mm: float,
         a = float(m.rigid_end_mm)
         if a:
             if a not in by_end:
-                by_end[a] = observed_quantities(samples, d_mm, base_offset, platform_offset,
-                                                rigid_end_mm=a)
+                by_end[a] = observed_quantities(
+                    samples, d_mm, base_offset, platform_offset, rigid_end_mm=a
+                )
             observed_by_model[role] = by_end[a]
     predicted = {name: predicted_quantities(samples.theta_deg, m) for name, m in models.items()}
-    errors = {name: errors_of(predicted[name], observed_by_model.get(name, observed),
-                              m.rest_length_mm, phi_min_alpha_deg)
-              for name, m in models.items()}
+    errors = {
+        name: errors_of(
+            predicted[name],
+            observed_by_model.get(name, observed),
+            m.rest_length_mm,
+            phi_min_alpha_deg,
+        )
+        for name, m in models.items()
+    }
     shown = {role: (names or {}).get(role) or model_name(m) for role, m in models.items()}
-    info = {role: {"source": str(m.source), "structure": m.structure, "twist": m.has_twist,
-                   "rigid_end_mm": float(m.rigid_end_mm)}
-            for role, m in models.items()}
-    return Evaluation(samples, observed, predicted, errors,
-                      {name: m.rest_length_mm for name, m in models.items()},
-                      float(phi_min_alpha_deg), names=shown,
-                      outside_range={role: extrapolating(samples.theta_deg, m)
-                                     for role, m in models.items()},
-                      info=info, observed_by_model=observed_by_model)
+    info = {
+        role: {
+            "source": str(m.source),
+            "structure": m.structure,
+            "twist": m.has_twist,
+            "rigid_end_mm": float(m.rigid_end_mm),
+        }
+        for role, m in models.items()
+    }
+    return Evaluation(
+        samples,
+        observed,
+        predicted,
+        errors,
+        {name: m.rest_length_mm for name, m in models.items()},
+        float(phi_min_alpha_deg),
+        names=shown,
+        outside_range={role: extrapolating(samples.theta_deg, m) for role, m in models.items()},
+        info=info,
+        observed_by_model=observed_by_model,
+    )
 
 
 def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
@@ -624,17 +759,27 @@ def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
     """
     s = evaluation.samples
     names = ["source", "time_s", "speed_rpm"] + [f"theta_{h}_deg" for h in HSA_NAMES]
-    cols = [s.source.astype(float)[:, None], s.time_s[:, None], s.speed_rpm[:, None],
-            s.theta_deg]
+    cols = [s.source.astype(float)[:, None], s.time_s[:, None], s.speed_rpm[:, None], s.theta_deg]
     n = len(s)
     for name, e in evaluation.errors.items():
         names += [f"{name}_length_{h}_error_mm" for h in HSA_NAMES]
-        names += [f"{name}_position_error_mm", f"{name}_position_error_pct",
-                  f"{name}_alpha_error_deg", f"{name}_phi_error_deg", f"{name}_yaw_error_deg",
-                  f"{name}_extrapolating"]
+        names += [
+            f"{name}_position_error_mm",
+            f"{name}_position_error_pct",
+            f"{name}_alpha_error_deg",
+            f"{name}_phi_error_deg",
+            f"{name}_yaw_error_deg",
+            f"{name}_extrapolating",
+        ]
         mask = evaluation.outside_range.get(name)
         extra = np.full(n, np.nan) if mask is None else mask.astype(float)
-        cols += [e.length_mm, e.position_mm[:, None], e.position_pct[:, None],
-                 e.alpha_deg[:, None], e.phi_deg[:, None], e.yaw_deg[:, None],
-                 extra[:, None]]
+        cols += [
+            e.length_mm,
+            e.position_mm[:, None],
+            e.position_pct[:, None],
+            e.alpha_deg[:, None],
+            e.phi_deg[:, None],
+            e.yaw_deg[:, None],
+            extra[:, None],
+        ]
     return names, np.hstack(cols)

@@ -36,8 +36,13 @@ def baseline_model(spec: str, rig: Rig) -> Model:
     return load_model(p)
 
 
-def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str],
-                    complete: list[bool] | None = None, force: bool = True) -> None:
+def write_error_csv(
+    path: Path,
+    result: ev.Evaluation,
+    sources: list[str],
+    complete: list[bool] | None = None,
+    force: bool = True,
+) -> None:
     """Per-sample errors (evaluation.error_columns) plus the recording's file name and
     whether it is a complete run (1/0); written whole or not at all. Empty cells where phi
     was not evaluated.
@@ -50,16 +55,22 @@ def write_error_csv(path: Path, result: ev.Evaluation, sources: list[str],
     """
     names, table = ev.error_columns(result)
     complete = [True] * len(sources) if complete is None else complete
-    prefix = np.asarray([f"{csv_field(name)},{'1' if ok else '0'},"
-                         for name, ok in zip(sources, complete, strict=True)],
-                        dtype=object)[result.samples.source]
+    prefix = np.asarray(
+        [
+            f"{csv_field(name)},{'1' if ok else '0'},"
+            for name, ok in zip(sources, complete, strict=True)
+        ],
+        dtype=object,
+    )[result.samples.source]
     # epoch seconds need microseconds, far beyond 9 significant digits
     row_fmt = ",".join(["%.6f"] + ["%.9g"] * (table.shape[1] - 2))
     with atomic_write(path, force=force, label=f"--csv {path}", newline="") as fh:
         csv.writer(fh, lineterminator="\n").writerow(["recording", "complete", *names[1:]])
         # %g writes NaN as "nan" (no other cell has those letters): an empty cell
-        fh.writelines(p + (row_fmt % tuple(row)).replace("nan", "") + "\n"
-                      for p, row in zip(prefix.tolist(), table[:, 1:].tolist(), strict=True))
+        fh.writelines(
+            p + (row_fmt % tuple(row)).replace("nan", "") + "\n"
+            for p, row in zip(prefix.tolist(), table[:, 1:].tolist(), strict=True)
+        )
 
 
 def csv_field(text: str) -> str:
@@ -79,16 +90,24 @@ def _compare_models(paths: list[Path] | None) -> list[Model]:
     out = []
     for p in paths or []:
         if not Path(p).is_file():
-            raise InputError(f"--compare {p}: no such model file (expected a model TOML "
-                             "file, e.g. one written by hsa fit --structure paper)")
+            raise InputError(
+                f"--compare {p}: no such model file (expected a model TOML "
+                "file, e.g. one written by hsa fit --structure paper)"
+            )
         out.append(load_model(p))
     return out
 
 
-def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: str,
-                   config: Path | None, phi_min_alpha_deg: float, lag_s: float,
-                   include_incomplete: bool = False, compare: list[Path] | None = None
-                   ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
+def run_evaluation(
+    recordings: list[Path],
+    model_path: Path | None,
+    baseline: str,
+    config: Path | None,
+    phi_min_alpha_deg: float,
+    lag_s: float,
+    include_incomplete: bool = False,
+    compare: list[Path] | None = None,
+) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
     """Read, align and evaluate; returns (result, folder given, source names, counts).
 
     The models are evaluated under the roles ``model``, ``baseline`` and ``compare_1``,
@@ -105,10 +124,16 @@ def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: st
     for p, rec in zip(paths, all_recs, strict=True):
         reason = incomplete_reason(rec)
         included = reason is None or include_incomplete
-        infos.append({"name": p.name, "path": str(p),
-                      "kind": "sweep" if rec.sweep_states else "run",
-                      "complete": reason is None, "incomplete_reason": reason,
-                      "included": included})
+        infos.append(
+            {
+                "name": p.name,
+                "path": str(p),
+                "kind": "sweep" if rec.sweep_states else "run",
+                "complete": reason is None,
+                "incomplete_reason": reason,
+                "included": included,
+            }
+        )
         if included:
             recs.append(rec)
             kept_paths.append(p)
@@ -118,18 +143,23 @@ def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: st
             "every recording given is an incomplete run ("
             + "; ".join(f"{i['name']}: {i['incomplete_reason']}" for i in left_out)
             + "); expected a completed hsa play run, or --include-incomplete to evaluate "
-            "them anyway")
+            "them anyway"
+        )
     paths = kept_paths
     rig = rig_for_recording(all_recs[0] if all_recs else None, config)
     model = load_model(model_path)
     base = baseline_model(baseline, rig)
-    models = {"model": model, "baseline": base,
-              **dict(zip(compare_roles(len(compare or [])), _compare_models(compare),
-                         strict=True))}
+    models = {
+        "model": model,
+        "baseline": base,
+        **dict(zip(compare_roles(len(compare or [])), _compare_models(compare), strict=True)),
+    }
     for m in models.values():
         ev.check_geometry(m, rig.hsa_spacing_mm)
-    parts, totals = [], {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0,
-                         "outside_servo_range": 0}
+    parts, totals = (
+        [],
+        {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0, "outside_servo_range": 0},
+    )
     for i, rec in enumerate(recs):
         s, c, kind = samples_from_recording(rec, rig, i, lag_s)
         parts.append(s)
@@ -137,8 +167,9 @@ def run_evaluation(recordings: list[Path], model_path: Path | None, baseline: st
         totals["untracked"] += c.untracked
         totals["outside_servo_range"] += c.outside_servo_range
     samples = ev.Samples.concat(parts)
-    result = ev.evaluate(samples, models, rig.d_mm, rig.base_offset, rig.platform_offset,
-                         phi_min_alpha_deg)
+    result = ev.evaluate(
+        samples, models, rig.d_mm, rig.base_offset, rig.platform_offset, phi_min_alpha_deg
+    )
     result.counts.update(totals)
     totals["model_source"] = model.source  # type: ignore[assignment]
     totals["recordings_info"] = infos  # type: ignore[assignment]

@@ -48,8 +48,10 @@ def check_output_folder(path: str | Path, label: str | None = None) -> Path:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         what = "is not a folder" if folder.exists() else "does not exist"
-        raise InputError(f"{_label(path, label)}: folder {folder} {what} "
-                         "(expected an existing folder to write into; create it first)")
+        raise InputError(
+            f"{_label(path, label)}: folder {folder} {what} "
+            "(expected an existing folder to write into; create it first)"
+        )
     return folder
 
 
@@ -61,13 +63,16 @@ def check_new_output(path: str | Path, *, force: bool, label: str | None = None)
     if path.is_dir():
         raise InputError(f"{_label(path, label)}: {path} is a folder (expected a file name)")
     if path.is_symlink() and not path.exists():
-        raise InputError(f"{_label(path, label)}: {path} is a dangling symbolic link "
-                         "(expected a plain file name)")
+        raise InputError(
+            f"{_label(path, label)}: {path} is a dangling symbolic link "
+            "(expected a plain file name)"
+        )
     if path.exists() and not force:
         raise InputError(f"{_label(path, label)}: {path} exists (use --force to replace it)")
     if path.exists() and not path.is_file():
-        raise InputError(f"{_label(path, label)}: {path} is not a regular file "
-                         "(expected a file name)")
+        raise InputError(
+            f"{_label(path, label)}: {path} is not a regular file (expected a file name)"
+        )
     return path
 
 
@@ -75,8 +80,10 @@ def ensure_output_dir(path: str | Path, label: str | None = None) -> Path:
     """Create the output folder ``path`` if needed (its parent must exist)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise InputError(f"{_label(path, label)}: {path} exists and is not a folder "
-                         "(expected a folder for the output files)")
+        raise InputError(
+            f"{_label(path, label)}: {path} exists and is not a folder "
+            "(expected a folder for the output files)"
+        )
     if not path.exists():
         check_output_folder(path, label)
         try:
@@ -84,8 +91,9 @@ def ensure_output_dir(path: str | Path, label: str | None = None) -> Path:
         except FileExistsError:
             pass
         except OSError as exc:
-            raise InputError(f"{_label(path, label)}: cannot create folder "
-                             f"({exc.strerror or exc})") from None
+            raise InputError(
+                f"{_label(path, label)}: cannot create folder ({exc.strerror or exc})"
+            ) from None
     return path
 
 
@@ -94,9 +102,16 @@ def _oserror(label: str, exc: OSError) -> InputError:
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | Path, *, force: bool = True, label: str | None = None,
-                 binary: bool = False, newline: str | None = None, fsync: bool = True,
-                 error: type[InputError] = InputError) -> Iterator[IO[Any]]:
+def atomic_write(
+    path: str | Path,
+    *,
+    force: bool = True,
+    label: str | None = None,
+    binary: bool = False,
+    newline: str | None = None,
+    fsync: bool = True,
+    error: type[InputError] = InputError,
+) -> Iterator[IO[Any]]:
     """Open a temp file beside ``path``; on success give it the umask's permissions and
     rename it over ``path``. Any failure removes the temp file and leaves ``path`` as it was.
 
@@ -113,8 +128,9 @@ def atomic_write(path: str | Path, *, force: bool = True, label: str | None = No
     except OSError as exc:
         raise error(_oserror(name, exc).args[0]) from None
     try:
-        fh: IO[Any] = (os.fdopen(fd, "wb") if binary
-                       else os.fdopen(fd, "w", encoding="utf-8", newline=newline))
+        fh: IO[Any] = (
+            os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", encoding="utf-8", newline=newline)
+        )
         with fh:
             yield fh
             fh.flush()
@@ -131,8 +147,7 @@ def atomic_write(path: str | Path, *, force: bool = True, label: str | None = No
                 raise InputError(f"{name}: {path} exists (use --force to replace it)") from None
             except OSError:  # file systems without hard links: best effort
                 if path.exists():
-                    raise InputError(
-                        f"{name}: {path} exists (use --force to replace it)") from None
+                    raise InputError(f"{name}: {path} exists (use --force to replace it)") from None
                 os.replace(tmp, path)
             else:
                 os.unlink(tmp)
@@ -146,8 +161,14 @@ def atomic_write(path: str | Path, *, force: bool = True, label: str | None = No
         raise
 
 
-def write_text(path: str | Path, text: str, *, force: bool = True, label: str | None = None,
-               newline: str | None = None) -> None:
+def write_text(
+    path: str | Path,
+    text: str,
+    *,
+    force: bool = True,
+    label: str | None = None,
+    newline: str | None = None,
+) -> None:
     """Write ``text`` to ``path`` whole or not at all (:func:`atomic_write`)."""
     with atomic_write(path, force=force, label=label, newline=newline) as fh:
         fh.write(text)

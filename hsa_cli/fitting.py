@@ -58,17 +58,24 @@ def _check_inputs(theta_deg: np.ndarray, lengths_mm: np.ndarray) -> tuple[np.nda
     if theta.ndim != 2 or theta.shape[1] != 4:
         raise FitError(f"servo angles have shape {theta.shape}, expected (N, 4) in degrees")
     if lengths.shape != theta.shape:
-        raise FitError(f"observed lengths have shape {lengths.shape}, expected {theta.shape} "
-                       "(one length per HSA per state)")
+        raise FitError(
+            f"observed lengths have shape {lengths.shape}, expected {theta.shape} "
+            "(one length per HSA per state)"
+        )
     if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(lengths))):
-        bad = int(np.sum(~np.all(np.isfinite(theta), axis=1) | ~np.all(np.isfinite(lengths),
-                                                                      axis=1)))
-        raise FitError(f"{bad} state(s) have NaN or inf angles or lengths, expected finite "
-                       "numbers (drop them before fitting)")
+        bad = int(
+            np.sum(~np.all(np.isfinite(theta), axis=1) | ~np.all(np.isfinite(lengths), axis=1))
+        )
+        raise FitError(
+            f"{bad} state(s) have NaN or inf angles or lengths, expected finite "
+            "numbers (drop them before fitting)"
+        )
     n = theta.shape[0]
     if n < MIN_STATES:
-        raise FitError(f"only {n} usable state(s), expected at least {MIN_STATES} (5 "
-                       "coefficients per HSA plus one)")
+        raise FitError(
+            f"only {n} usable state(s), expected at least {MIN_STATES} (5 "
+            "coefficients per HSA plus one)"
+        )
     return theta, lengths
 
 
@@ -78,13 +85,17 @@ def _check_identifiable(theta: np.ndarray, structure: str) -> None:
     if structure in ("full", "paper"):
         still = [HSA_NAMES[j] for j in range(4) if span[j] < _MIN_SPAN_DEG]
         if still:
-            which = ", ".join(f"{HSA_NAMES[j]} at {theta[0, j]:g} deg" for j in range(4)
-                              if span[j] < _MIN_SPAN_DEG)
+            which = ", ".join(
+                f"{HSA_NAMES[j]} at {theta[0, j]:g} deg"
+                for j in range(4)
+                if span[j] < _MIN_SPAN_DEG
+            )
             raise FitError(
                 f"servo {'/'.join(still)} never moves in the {theta.shape[0]} states ({which}): "
                 f"the column of beta0 for {'/'.join(still)} cannot be identified (rank "
                 "deficient); sweep every servo over at least two angles or use "
-                "--structure circulant")
+                "--structure circulant"
+            )
         x = design_matrix(theta)
         rank = int(np.linalg.matrix_rank(x))
         if rank < x.shape[1]:
@@ -92,14 +103,16 @@ def _check_identifiable(theta: np.ndarray, structure: str) -> None:
                 f"the servo angles of the {theta.shape[0]} states are linearly dependent (design "
                 f"rank {rank} of {x.shape[1]}): e.g. two servos always commanded together; "
                 "beta0 cannot be identified, expected a grid that moves the servos "
-                "independently")
+                "independently"
+            )
     else:
         x = stacked_design(theta, structure)
         rank = int(np.linalg.matrix_rank(x))
         if rank < x.shape[1]:
             raise FitError(
                 f"the {structure} structure cannot be identified from these {theta.shape[0]} "
-                f"states (design rank {rank} of {x.shape[1]}): expected servo angles that vary")
+                f"states (design rank {rank} of {x.shape[1]}): expected servo angles that vary"
+            )
 
 
 # ---------------------------------------------------------------------------------------
@@ -140,13 +153,14 @@ def wrapped_diagonal_means(beta0_mm_per_deg: np.ndarray) -> np.ndarray:
     return b[np.arange(4)[:, None], _wrapped_index()].mean(axis=0)
 
 
-def symmetrise(beta0_mm_per_deg: np.ndarray, beta1_mm: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
+def symmetrise(beta0_mm_per_deg: np.ndarray, beta1_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The paper's symmetrisation: (circulant of the wrapped-diagonal means (4, 4),
     beta1 replaced by its mean (4,))."""
     b1 = np.asarray(beta1_mm, dtype=float)
-    return (circulant_from_coefficients(wrapped_diagonal_means(beta0_mm_per_deg)),
-            np.full(4, float(np.mean(b1))))
+    return (
+        circulant_from_coefficients(wrapped_diagonal_means(beta0_mm_per_deg)),
+        np.full(4, float(np.mean(b1))),
+    )
 
 
 def circulant_design(theta_deg: np.ndarray) -> np.ndarray:
@@ -189,8 +203,9 @@ def stacked_design(theta_deg: np.ndarray, structure: str) -> np.ndarray:
         return circulant_design(theta_deg)
     if structure == "uncoupled":
         return uncoupled_design(theta_deg)
-    raise FitError(f"{structure!r} has no stacked design (expected symmetric, circulant or "
-                   "uncoupled)")
+    raise FitError(
+        f"{structure!r} has no stacked design (expected symmetric, circulant or uncoupled)"
+    )
 
 
 def uncoupled_design(theta_deg: np.ndarray) -> np.ndarray:
@@ -221,14 +236,22 @@ class ResidualStats:
     pooled_rms_mm: float
 
     def pooled(self) -> dict[str, float]:
-        return {"mean": self.pooled_mean_mm, "sd": self.pooled_sd_mm,
-                "min": self.pooled_min_mm, "max": self.pooled_max_mm,
-                "rms": self.pooled_rms_mm}
+        return {
+            "mean": self.pooled_mean_mm,
+            "sd": self.pooled_sd_mm,
+            "min": self.pooled_min_mm,
+            "max": self.pooled_max_mm,
+            "rms": self.pooled_rms_mm,
+        }
 
     def per_hsa(self) -> dict[str, list[float]]:
-        return {"mean": self.mean_mm.tolist(), "sd": self.sd_mm.tolist(),
-                "min": self.min_mm.tolist(), "max": self.max_mm.tolist(),
-                "rms": self.rms_mm.tolist()}
+        return {
+            "mean": self.mean_mm.tolist(),
+            "sd": self.sd_mm.tolist(),
+            "min": self.min_mm.tolist(),
+            "max": self.max_mm.tolist(),
+            "rms": self.rms_mm.tolist(),
+        }
 
 
 def residual_stats(residual_mm: np.ndarray) -> ResidualStats:
@@ -237,12 +260,17 @@ def residual_stats(residual_mm: np.ndarray) -> ResidualStats:
     ddof = 1 if r.shape[0] > 1 else 0
     flat = r.reshape(-1)
     return ResidualStats(
-        mean_mm=r.mean(axis=0), sd_mm=r.std(axis=0, ddof=ddof), min_mm=r.min(axis=0),
-        max_mm=r.max(axis=0), rms_mm=np.sqrt(np.mean(r**2, axis=0)),
+        mean_mm=r.mean(axis=0),
+        sd_mm=r.std(axis=0, ddof=ddof),
+        min_mm=r.min(axis=0),
+        max_mm=r.max(axis=0),
+        rms_mm=np.sqrt(np.mean(r**2, axis=0)),
         pooled_mean_mm=float(flat.mean()),
         pooled_sd_mm=float(flat.std(ddof=1 if flat.size > 1 else 0)),
-        pooled_min_mm=float(flat.min()), pooled_max_mm=float(flat.max()),
-        pooled_rms_mm=float(np.sqrt(np.mean(flat**2))))
+        pooled_min_mm=float(flat.min()),
+        pooled_max_mm=float(flat.max()),
+        pooled_rms_mm=float(np.sqrt(np.mean(flat**2))),
+    )
 
 
 def r_squared(observed: np.ndarray, estimated: np.ndarray) -> np.ndarray:
@@ -269,8 +297,11 @@ class TwistTerms:
     handedness: tuple[float, float, float, float] = (1.0, -1.0, 1.0, -1.0)
 
     def t(self, theta_deg: np.ndarray) -> np.ndarray:
-        return np.asarray(theta_deg, float) @ np.asarray(self.handedness, float) / float(
-            self.tau_scale_deg)
+        return (
+            np.asarray(theta_deg, float)
+            @ np.asarray(self.handedness, float)
+            / float(self.tau_scale_deg)
+        )
 
 
 @dataclass(frozen=True)
@@ -306,8 +337,12 @@ class FitResult:
     twist_c_mm: np.ndarray | None = None
 
     def model(self, hsa_spacing_mm: float) -> Model:
-        return Model(hsa_spacing_mm, self.beta0_mm_per_deg.copy(), self.beta1_mm.copy(),
-                     structure=self.structure)
+        return Model(
+            hsa_spacing_mm,
+            self.beta0_mm_per_deg.copy(),
+            self.beta1_mm.copy(),
+            structure=self.structure,
+        )
 
     def lengths(self, theta_deg: np.ndarray) -> np.ndarray:
         """This fit's lengths for servo angles (N, 4) deg, twist terms included."""
@@ -318,8 +353,9 @@ class FitResult:
         return L
 
 
-def lengths_from_coupling(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
-                          beta1_mm: np.ndarray) -> np.ndarray:
+def lengths_from_coupling(
+    theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray, beta1_mm: np.ndarray
+) -> np.ndarray:
     """``L = beta0 @ theta + beta1`` for every state: (N, 4) deg -> (N, 4) mm."""
     return np.asarray(theta_deg, float) @ np.asarray(beta0_mm_per_deg, float).T + beta1_mm
 
@@ -349,8 +385,9 @@ def _twist_basis(structure: str, handedness: np.ndarray) -> np.ndarray:
     return q[:, 1:4]
 
 
-def _regression(theta: np.ndarray, lengths: np.ndarray, extra_cols: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _regression(
+    theta: np.ndarray, lengths: np.ndarray, extra_cols: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-HSA regression on [theta, 1, extra...]: (beta0 (4,4), beta1 (4,), extra coef
     (k, 4), standard errors (5 + k, 4))."""
     x = design_matrix(theta)
@@ -370,8 +407,9 @@ class _Coef:
     c_mm: np.ndarray | None
 
 
-def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
-                  twist: TwistTerms | None = None) -> _Coef:
+def _coefficients(
+    theta: np.ndarray, lengths: np.ndarray, structure: str, twist: TwistTerms | None = None
+) -> _Coef:
     """Coefficients of ``structure`` (inputs already checked), with per-HSA twist terms
     e_i t + c_i t^2 when ``twist`` is given."""
     t = twist.t(theta) if twist is not None else None
@@ -412,14 +450,14 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
     coefs = {}
     if basis is not None:  # == t is not None
         k = basis.shape[1]
-        z = coef[n_base:n_base + k]
+        z = coef[n_base : n_base + k]
         e_mm = basis @ z
-        cov = np.linalg.pinv(x.T @ x)[n_base:n_base + k, n_base:n_base + k]
+        cov = np.linalg.pinv(x.T @ x)[n_base : n_base + k, n_base : n_base + k]
         dof = x.shape[0] - x.shape[1]
         sigma2 = float(np.sum((x @ coef - y) ** 2) / dof) if dof > 0 else np.nan
         se_e = np.sqrt(np.maximum(np.diag(basis @ cov @ basis.T), 0.0) * sigma2)
-        c_mm = coef[n_base + k:n_base + k + 4].copy()
-        se_c = se[n_base + k:n_base + k + 4]
+        c_mm = coef[n_base + k : n_base + k + 4].copy()
+        se_c = se[n_base + k : n_base + k + 4]
     if structure == "symmetric":
         g = coef[:3]
         b0, b1 = symmetric_from_coefficients(*g), coef[3:7].copy()
@@ -427,8 +465,11 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
             coefs[name] = (float(g[i]), float(se[i]))
         for i, ni in enumerate(names):
             coefs[f"beta1_{ni}"] = (float(b1[i]), float(se[3 + i]))
-        extra = {"g_s_mm_per_deg": float(g[0]), "g_a_mm_per_deg": float(g[1]),
-                 "g_d_mm_per_deg": float(g[2])}
+        extra = {
+            "g_s_mm_per_deg": float(g[0]),
+            "g_a_mm_per_deg": float(g[1]),
+            "g_d_mm_per_deg": float(g[2]),
+        }
     elif structure == "circulant":
         b0, b1 = circulant_from_coefficients(coef[:4]), np.full(4, coef[4])
         for k_ in range(4):
@@ -441,8 +482,7 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
         coefs["rest_length"] = (float(coef[1]), float(se[1]))
         extra = {"alpha0_mm_per_deg": float(coef[0]), "rest_length_mm": float(coef[1])}
     else:
-        raise FitError(f"unknown structure {structure!r}, expected one of "
-                       f"{', '.join(STRUCTURES)}")
+        raise FitError(f"unknown structure {structure!r}, expected one of {', '.join(STRUCTURES)}")
     if e_mm is not None and c_mm is not None:  # == t is not None
         for i, ni in enumerate(names):
             coefs[f"e_{ni}"] = (float(e_mm[i]), float(se_e[i]))
@@ -453,13 +493,16 @@ def _coefficients(theta: np.ndarray, lengths: np.ndarray, structure: str,
 
 def _condition_number(theta: np.ndarray, structure: str) -> float:
     full = structure in ("full", "paper")
-    return float(np.linalg.cond(design_matrix(theta) if full else stacked_design(theta,
-                                                                               structure)))
+    return float(np.linalg.cond(design_matrix(theta) if full else stacked_design(theta, structure)))
 
 
-def fit_structure(theta_deg: np.ndarray, lengths_mm: np.ndarray,
-                  structure: str = DEFAULT_STRUCTURE, *, twist: TwistTerms | None = None
-                  ) -> FitResult:
+def fit_structure(
+    theta_deg: np.ndarray,
+    lengths_mm: np.ndarray,
+    structure: str = DEFAULT_STRUCTURE,
+    *,
+    twist: TwistTerms | None = None,
+) -> FitResult:
     """Fit one structure to N states.
 
     theta_deg: (N, 4) servo angles, deg; lengths_mm: (N, 4) observed HSA lengths, mm.
@@ -468,15 +511,16 @@ def fit_structure(theta_deg: np.ndarray, lengths_mm: np.ndarray,
     cannot identify the structure (e.g. a servo that never moves, for ``full``/``paper``).
     """
     if structure not in STRUCTURES:
-        raise FitError(f"unknown structure {structure!r}, expected one of "
-                       f"{', '.join(STRUCTURES)}")
+        raise FitError(f"unknown structure {structure!r}, expected one of {', '.join(STRUCTURES)}")
     theta, lengths = _check_inputs(theta_deg, lengths_mm)
     _check_identifiable(theta, structure)
     if twist is not None:
         t = twist.t(theta)
         if np.ptp(t) * float(twist.tau_scale_deg) < _MIN_SPAN_DEG:
-            raise FitError("the twist sum tau never varies in these states: the twist terms "
-                           "cannot be identified (use --twist off)")
+            raise FitError(
+                "the twist sum tau never varies in these states: the twist terms "
+                "cannot be identified (use --twist off)"
+            )
     if structure in ("full", "paper"):
         b0r, b1r = _regression(theta, lengths)[:2]
     else:
@@ -491,21 +535,33 @@ def fit_structure(theta_deg: np.ndarray, lengths_mm: np.ndarray,
     if twist is not None:
         n_twist = 4 + _twist_basis(structure, np.asarray(twist.handedness)).shape[1]
     res = FitResult(
-        structure=structure, beta0_mm_per_deg=co.beta0, beta1_mm=co.beta1,
-        beta0_regression=b0r, beta1_regression=b1r,
-        n_params=N_PARAMS[structure] + n_twist, n_states=theta.shape[0],
-        r2=np.zeros(4), residuals=residual_stats(np.zeros((1, 4))),
-        condition_number=_condition_number(theta, structure), extra=co.extra,
-        coefficients=co.coefficients, twist=twist, twist_e_mm=co.e_mm, twist_c_mm=co.c_mm)
+        structure=structure,
+        beta0_mm_per_deg=co.beta0,
+        beta1_mm=co.beta1,
+        beta0_regression=b0r,
+        beta1_regression=b1r,
+        n_params=N_PARAMS[structure] + n_twist,
+        n_states=theta.shape[0],
+        r2=np.zeros(4),
+        residuals=residual_stats(np.zeros((1, 4))),
+        condition_number=_condition_number(theta, structure),
+        extra=co.extra,
+        coefficients=co.coefficients,
+        twist=twist,
+        twist_e_mm=co.e_mm,
+        twist_c_mm=co.c_mm,
+    )
     est = res.lengths(theta)
     import dataclasses
 
-    return dataclasses.replace(res, r2=r_squared(lengths, est),
-                               residuals=residual_stats(est - lengths))
+    return dataclasses.replace(
+        res, r2=r_squared(lengths, est), residuals=residual_stats(est - lengths)
+    )
 
 
-def fit_all(theta_deg: np.ndarray, lengths_mm: np.ndarray,
-            structures: tuple[str, ...] = STRUCTURES) -> dict[str, FitResult]:
+def fit_all(
+    theta_deg: np.ndarray, lengths_mm: np.ndarray, structures: tuple[str, ...] = STRUCTURES
+) -> dict[str, FitResult]:
     """``fit_structure`` for each structure; raises FitError if any cannot be fitted."""
     return {s: fit_structure(theta_deg, lengths_mm, s) for s in structures}
 
@@ -536,10 +592,17 @@ class YawFit:
     yaw_span_deg: float
 
     def as_dict(self) -> dict[str, float]:
-        return {"yaw_deg_per_deg": self.yaw_deg_per_deg, "yaw0_deg": self.yaw0_deg,
-                "se_yaw_deg_per_deg": self.se_yaw_deg_per_deg, "se_yaw0_deg": self.se_yaw0_deg,
-                "r2": self.r2, "rms_deg": self.rms_deg, "n_states": self.n_states,
-                "tau_span_deg": self.tau_span_deg, "yaw_span_deg": self.yaw_span_deg}
+        return {
+            "yaw_deg_per_deg": self.yaw_deg_per_deg,
+            "yaw0_deg": self.yaw0_deg,
+            "se_yaw_deg_per_deg": self.se_yaw_deg_per_deg,
+            "se_yaw0_deg": self.se_yaw0_deg,
+            "r2": self.r2,
+            "rms_deg": self.rms_deg,
+            "n_states": self.n_states,
+            "tau_span_deg": self.tau_span_deg,
+            "yaw_span_deg": self.yaw_span_deg,
+        }
 
 
 def fit_yaw_law(tau_deg: np.ndarray, yaw_deg: np.ndarray) -> YawFit:
@@ -550,8 +613,10 @@ def fit_yaw_law(tau_deg: np.ndarray, yaw_deg: np.ndarray) -> YawFit:
     tau = np.asarray(tau_deg, float).reshape(-1)
     yaw = np.asarray(yaw_deg, float).reshape(-1)
     if tau.shape != yaw.shape or tau.size < 3:
-        raise FitError(f"yaw law: {tau.size} tau and {yaw.size} yaw values, expected the same "
-                       "number, at least 3")
+        raise FitError(
+            f"yaw law: {tau.size} tau and {yaw.size} yaw values, expected the same "
+            "number, at least 3"
+        )
     order = np.argsort(tau, kind="stable")
     unwrapped = np.empty_like(yaw)
     unwrapped[order] = np.degrees(np.unwrap(np.radians(yaw[order])))
@@ -560,26 +625,44 @@ def fit_yaw_law(tau_deg: np.ndarray, yaw_deg: np.ndarray) -> YawFit:
     coef, se = _ols(x, yaw)
     est = x @ coef
     r2 = float(r_squared(yaw[:, None], est[:, None])[0])
-    return YawFit(float(coef[0]), float(coef[1]), float(se[0]), float(se[1]), r2,
-                  float(np.sqrt(np.mean((est - yaw) ** 2))), int(tau.size),
-                  float(np.ptp(tau)), float(np.ptp(yaw)))
+    return YawFit(
+        float(coef[0]),
+        float(coef[1]),
+        float(se[0]),
+        float(se[1]),
+        r2,
+        float(np.sqrt(np.mean((est - yaw) ** 2))),
+        int(tau.size),
+        float(np.ptp(tau)),
+        float(np.ptp(yaw)),
+    )
 
 
 def twist_identifiable(law: YawFit) -> tuple[bool, str]:
     """(identifiable, why): tau spans a useful range and the observed yaw follows it."""
     if law.tau_span_deg < TAU_MIN_SPAN_DEG:
-        return False, (f"tau spans only {law.tau_span_deg:.3g} deg (< {TAU_MIN_SPAN_DEG:g}): "
-                       "the sweep never twists the platform")
+        return False, (
+            f"tau spans only {law.tau_span_deg:.3g} deg (< {TAU_MIN_SPAN_DEG:g}): "
+            "the sweep never twists the platform"
+        )
     if law.yaw_span_deg < YAW_MIN_SPAN_DEG:
-        return False, (f"the observed yaw spans only {law.yaw_span_deg:.3g} deg "
-                       f"(< {YAW_MIN_SPAN_DEG:g})")
-    tstat = abs(law.yaw_deg_per_deg) / law.se_yaw_deg_per_deg if law.se_yaw_deg_per_deg > 0 \
+        return False, (
+            f"the observed yaw spans only {law.yaw_span_deg:.3g} deg (< {YAW_MIN_SPAN_DEG:g})"
+        )
+    tstat = (
+        abs(law.yaw_deg_per_deg) / law.se_yaw_deg_per_deg
+        if law.se_yaw_deg_per_deg > 0
         else math.inf
+    )
     if tstat < YAW_MIN_T_STAT:
-        return False, (f"the yaw does not follow tau (slope {law.yaw_deg_per_deg:.3g} deg/deg "
-                       f"is {tstat:.2g} standard errors, < {YAW_MIN_T_STAT:g})")
-    return True, (f"tau spans {law.tau_span_deg:.0f} deg and the yaw {law.yaw_span_deg:.2f} "
-                  f"deg (slope {tstat:.0f} standard errors)")
+        return False, (
+            f"the yaw does not follow tau (slope {law.yaw_deg_per_deg:.3g} deg/deg "
+            f"is {tstat:.2g} standard errors, < {YAW_MIN_T_STAT:g})"
+        )
+    return True, (
+        f"tau spans {law.tau_span_deg:.0f} deg and the yaw {law.yaw_span_deg:.2f} "
+        f"deg (slope {tstat:.0f} standard errors)"
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -641,20 +724,24 @@ class StructureCV:
         return float(np.max(self.position_error_mm))
 
     def summary(self) -> dict[str, object]:
-        return {"n_params": self.n_params, "length_rmse_mm": self.length_rmse_mm,
-                "length_mae_mm": self.length_mae_mm,
-                "length_rmse_per_hsa_mm": self.length_rmse_per_hsa_mm.tolist(),
-                "position_mean_mm": self.position_mean_mm,
-                "position_sd_mm": self.position_sd_mm,
-                "position_max_mm": self.position_max_mm,
-                "position_se_mm": self.position_se_mm,
-                "fold_position_mean_mm": self.fold_position_mean_mm.tolist()}
+        return {
+            "n_params": self.n_params,
+            "length_rmse_mm": self.length_rmse_mm,
+            "length_mae_mm": self.length_mae_mm,
+            "length_rmse_per_hsa_mm": self.length_rmse_per_hsa_mm.tolist(),
+            "position_mean_mm": self.position_mean_mm,
+            "position_sd_mm": self.position_sd_mm,
+            "position_max_mm": self.position_max_mm,
+            "position_se_mm": self.position_se_mm,
+            "fold_position_mean_mm": self.fold_position_mean_mm.tolist(),
+        }
 
 
 RECOMMENDATION_RULE = (
     "one-standard-error rule: among the structures whose mean held-out position error is "
     "within one standard error (over folds) of the lowest, take the one with the fewest "
-    "parameters; ties go to the lower error")
+    "parameters; ties go to the lower error"
+)
 
 
 @dataclass(frozen=True)
@@ -670,10 +757,15 @@ class CrossValidation:
     rule: str = RECOMMENDATION_RULE
 
     def summary(self) -> dict[str, object]:
-        return {"k": self.k, "seed": self.seed, "rule": self.rule,
-                "recommended": self.recommended, "best": self.best,
-                "fold_sizes": np.bincount(self.folds, minlength=self.k).tolist(),
-                "structures": {s: r.summary() for s, r in self.results.items()}}
+        return {
+            "k": self.k,
+            "seed": self.seed,
+            "rule": self.rule,
+            "recommended": self.recommended,
+            "best": self.best,
+            "fold_sizes": np.bincount(self.folds, minlength=self.k).tolist(),
+            "structures": {s: r.summary() for s, r in self.results.items()},
+        }
 
 
 def recommend(results: dict[str, StructureCV]) -> tuple[str, str]:
@@ -681,16 +773,21 @@ def recommend(results: dict[str, StructureCV]) -> tuple[str, str]:
     best = min(results, key=lambda s: results[s].position_mean_mm)
     limit = results[best].position_mean_mm + results[best].position_se_mm
     # Small tolerance so that an equal error (e.g. noise-free data) counts as within.
-    within = [s for s in results
-              if results[s].position_mean_mm <= limit + 1e-9 * max(1.0, limit)]
+    within = [s for s in results if results[s].position_mean_mm <= limit + 1e-9 * max(1.0, limit)]
     chosen = min(within, key=lambda s: (results[s].n_params, results[s].position_mean_mm))
     return chosen, best
 
 
-def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: np.ndarray,
-                   hsa_spacing_mm: float, k: int = 5, seed: int = 0,
-                   structures: tuple[str, ...] = STRUCTURES,
-                   rigid_end_mm: float = 0.0) -> CrossValidation:
+def cross_validate(
+    theta_deg: np.ndarray,
+    lengths_mm: np.ndarray,
+    position_mm: np.ndarray,
+    hsa_spacing_mm: float,
+    k: int = 5,
+    seed: int = 0,
+    structures: tuple[str, ...] = STRUCTURES,
+    rigid_end_mm: float = 0.0,
+) -> CrossValidation:
     """K-fold cross-validation of every structure on the same seeded folds.
 
     theta_deg, lengths_mm: (N, 4); position_mm: (N, 3) observed platform positions in frame
@@ -704,8 +801,9 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
     theta, lengths = _check_inputs(theta_deg, lengths_mm)
     position = np.asarray(position_mm, dtype=float)
     if position.shape != (theta.shape[0], 3):
-        raise FitError(f"observed positions have shape {position.shape}, expected "
-                       f"({theta.shape[0]}, 3) mm")
+        raise FitError(
+            f"observed positions have shape {position.shape}, expected ({theta.shape[0]}, 3) mm"
+        )
     folds = fold_assignment(theta.shape[0], k, seed)
     results: dict[str, StructureCV] = {}
     for s in structures:
@@ -717,9 +815,11 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
             test = folds == f
             train = ~test
             if int(train.sum()) < MIN_STATES:
-                raise FitError(f"cross-validation fold {f + 1} of {k} leaves only "
-                               f"{int(train.sum())} training states, expected at least "
-                               f"{MIN_STATES}; use fewer folds")
+                raise FitError(
+                    f"cross-validation fold {f + 1} of {k} leaves only "
+                    f"{int(train.sum())} training states, expected at least "
+                    f"{MIN_STATES}; use fewer folds"
+                )
             try:
                 _check_identifiable(theta[train], s)
             except FitError as exc:
@@ -727,13 +827,21 @@ def cross_validate(theta_deg: np.ndarray, lengths_mm: np.ndarray, position_mm: n
             co = _coefficients(theta[train], lengths[train], s)
             b0, b1 = co.beta0, co.beta1
             len_err[test] = lengths_from_coupling(theta[test], b0, b1) - lengths[test]
-            pred = prediction.model_pose(theta[test], Model(
-                hsa_spacing_mm, b0, b1, rigid_end_mm=float(rigid_end_mm)), rotation=False)
-            pos_err[test] = np.linalg.norm(np.asarray(pred.position_mm) - position[test],
-                                           axis=1)
+            pred = prediction.model_pose(
+                theta[test],
+                Model(hsa_spacing_mm, b0, b1, rigid_end_mm=float(rigid_end_mm)),
+                rotation=False,
+            )
+            pos_err[test] = np.linalg.norm(np.asarray(pred.position_mm) - position[test], axis=1)
         fold_means = np.array([pos_err[folds == f].mean() for f in range(k)])
-        results[s] = StructureCV(s, N_PARAMS[s], len_err, pos_err, fold_means,
-                                 float(np.std(fold_means, ddof=1) / math.sqrt(k)))
+        results[s] = StructureCV(
+            s,
+            N_PARAMS[s],
+            len_err,
+            pos_err,
+            fold_means,
+            float(np.std(fold_means, ddof=1) / math.sqrt(k)),
+        )
     recommended, best = recommend(results)
     return CrossValidation(k, seed, folds, results, recommended, best)
 
@@ -752,8 +860,7 @@ class Candidate:
 
     @property
     def label(self) -> str:
-        return (self.structure + ("+twist" if self.twist else "")
-                + f" a={self.rigid_end_mm:g}")
+        return self.structure + ("+twist" if self.twist else "") + f" a={self.rigid_end_mm:g}"
 
 
 @dataclass
@@ -775,8 +882,11 @@ class SweepObservations:
 
         a = float(rigid_end_mm)
         if a not in self._cache:
-            self._cache[a] = np.asarray(kinematics.observed_from_relative(
-                self.rotation, self.position_mm, self.d_mm, a).lengths_mm)
+            self._cache[a] = np.asarray(
+                kinematics.observed_from_relative(
+                    self.rotation, self.position_mm, self.d_mm, a
+                ).lengths_mm
+            )
         return self._cache[a]
 
     @property
@@ -798,9 +908,13 @@ class FittedCandidate:
     model: Model
 
 
-def fit_candidate(obs: SweepObservations, cand: Candidate, hsa_spacing_mm: float,
-                  tau_scale_deg: float = 360.0, index: np.ndarray | None = None
-                  ) -> FittedCandidate:
+def fit_candidate(
+    obs: SweepObservations,
+    cand: Candidate,
+    hsa_spacing_mm: float,
+    tau_scale_deg: float = 360.0,
+    index: np.ndarray | None = None,
+) -> FittedCandidate:
     """Fit ``cand`` to the states ``index`` (all when None) and build its model: the
     coupling, rigid ends, handedness, [twist] (yaw law and length terms) when
     ``cand.twist``, and the fitted range (min/max of each servo angle and of tau)."""
@@ -816,18 +930,32 @@ def fit_candidate(obs: SweepObservations, cand: Candidate, hsa_spacing_mm: float
     twist = None
     if yaw is not None:  # == cand.twist
         assert fit.twist_e_mm is not None and fit.twist_c_mm is not None  # fitted with terms
-        twist = Twist(yaw.yaw_deg_per_deg, yaw.yaw0_deg, float(tau_scale_deg),
-                      as_four(fit.twist_e_mm), as_four(fit.twist_c_mm))
-    model = Model(hsa_spacing_mm, fit.beta0_mm_per_deg.copy(), fit.beta1_mm.copy(),
-                  rigid_end_mm=float(cand.rigid_end_mm), handedness=as_four(obs.handedness),
-                  structure=cand.structure, twist=twist, theta_min_deg=theta.min(axis=0),
-                  theta_max_deg=theta.max(axis=0), tau_min_deg=float(tau.min()),
-                  tau_max_deg=float(tau.max()))
+        twist = Twist(
+            yaw.yaw_deg_per_deg,
+            yaw.yaw0_deg,
+            float(tau_scale_deg),
+            as_four(fit.twist_e_mm),
+            as_four(fit.twist_c_mm),
+        )
+    model = Model(
+        hsa_spacing_mm,
+        fit.beta0_mm_per_deg.copy(),
+        fit.beta1_mm.copy(),
+        rigid_end_mm=float(cand.rigid_end_mm),
+        handedness=as_four(obs.handedness),
+        structure=cand.structure,
+        twist=twist,
+        theta_min_deg=theta.min(axis=0),
+        theta_max_deg=theta.max(axis=0),
+        tau_min_deg=float(tau.min()),
+        tau_max_deg=float(tau.max()),
+    )
     return FittedCandidate(cand, fit, yaw, model)
 
 
-def pose_errors(model: Model, theta_deg: np.ndarray, position_mm: np.ndarray,
-                yaw_deg: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+def pose_errors(
+    model: Model, theta_deg: np.ndarray, position_mm: np.ndarray, yaw_deg: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
     """(position error (N,) mm, yaw error (N,) deg wrapped to +-180 or None) of ``model``'s
     prediction (``prediction.model_pose``) against observed positions and yaw."""
     from hsa_cli import prediction
@@ -840,8 +968,14 @@ def pose_errors(model: Model, theta_deg: np.ndarray, position_mm: np.ndarray,
     return pos, (d + 180.0) % 360.0 - 180.0
 
 
-def holdout_errors(obs: SweepObservations, cand: Candidate, hsa_spacing_mm: float,
-                   k: int = 5, seed: int = 0, tau_scale_deg: float = 360.0) -> np.ndarray:
+def holdout_errors(
+    obs: SweepObservations,
+    cand: Candidate,
+    hsa_spacing_mm: float,
+    k: int = 5,
+    seed: int = 0,
+    tau_scale_deg: float = 360.0,
+) -> np.ndarray:
     """(N,) position error of every state predicted by ``cand`` fitted on the other folds
     (seeded K-fold, the folds of ``cross_validate``)."""
     n = obs.theta_deg.shape[0]
@@ -872,8 +1006,14 @@ class WindowPose:
     valid_fraction: float
 
 
-def window_pose(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray,
-                tracking_valid: np.ndarray, t_from_s: float, t_to_s: float) -> WindowPose:
+def window_pose(
+    time_s: np.ndarray,
+    position_m: np.ndarray,
+    quat_xyzw: np.ndarray,
+    tracking_valid: np.ndarray,
+    t_from_s: float,
+    t_to_s: float,
+) -> WindowPose:
     """Mean pose of the samples with ``t_from_s <= time_s <= t_to_s`` that are tracked.
 
     time_s (N,), position_m (N, 3), quat_xyzw (N, 4), tracking_valid (N,) bool. With no valid
@@ -883,8 +1023,11 @@ def window_pose(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarra
     inside = (t >= t_from_s) & (t <= t_to_s)
     pos = np.asarray(position_m, dtype=float)[inside]
     quat = np.asarray(quat_xyzw, dtype=float)[inside]
-    ok = (np.asarray(tracking_valid, dtype=bool)[inside] & np.all(np.isfinite(pos), axis=1)
-          & np.all(np.isfinite(quat), axis=1))
+    ok = (
+        np.asarray(tracking_valid, dtype=bool)[inside]
+        & np.all(np.isfinite(pos), axis=1)
+        & np.all(np.isfinite(quat), axis=1)
+    )
     n_in = int(inside.sum())
     n_ok = int(ok.sum())
     frac = n_ok / n_in if n_in else 0.0
@@ -927,8 +1070,7 @@ def zero_force_crossings(x_mm: np.ndarray, force_n: np.ndarray) -> np.ndarray:
     return np.concatenate([exact, interp])
 
 
-def fit_hsa_length(angle_deg: np.ndarray, x_mm: np.ndarray, force_n: np.ndarray
-                   ) -> HsaLengthFit:
+def fit_hsa_length(angle_deg: np.ndarray, x_mm: np.ndarray, force_n: np.ndarray) -> HsaLengthFit:
     """The paper's single-HSA characterisation.
 
     angle_deg, x_mm, force_n: (S,) samples (servo angle held during the test, deg; Instron
@@ -940,14 +1082,18 @@ def fit_hsa_length(angle_deg: np.ndarray, x_mm: np.ndarray, force_n: np.ndarray
     x = np.asarray(x_mm, dtype=float)
     f = np.asarray(force_n, dtype=float)
     if not (a.ndim == 1 and a.shape == x.shape == f.shape):
-        raise FitError(f"force-displacement columns have shapes {a.shape}, {x.shape}, "
-                       f"{f.shape}, expected three equal-length columns")
+        raise FitError(
+            f"force-displacement columns have shapes {a.shape}, {x.shape}, "
+            f"{f.shape}, expected three equal-length columns"
+        )
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(x)) and np.all(np.isfinite(f))):
         raise FitError("force-displacement data contain NaN or inf, expected finite numbers")
     angles = np.unique(a)
     if angles.size < 3:
-        raise FitError(f"force-displacement data at {angles.size} servo angle(s), expected at "
-                       "least 3 (a line and its R^2)")
+        raise FitError(
+            f"force-displacement data at {angles.size} servo angle(s), expected at "
+            "least 3 (a line and its R^2)"
+        )
     zero = np.empty(angles.size)
     count = np.empty(angles.size, dtype=int)
     for m, ang in enumerate(angles):
@@ -957,7 +1103,8 @@ def fit_hsa_length(angle_deg: np.ndarray, x_mm: np.ndarray, force_n: np.ndarray
             raise FitError(
                 f"at {ang:g} deg the force never changes sign ({f[sel].min():.3g} to "
                 f"{f[sel].max():.3g} N over {int(sel.sum())} samples): expected a test that "
-                "spans the zero-force length")
+                "spans the zero-force length"
+            )
         zero[m] = cross.mean()
         count[m] = cross.size
     x_design = np.column_stack([angles, np.ones(angles.size)])

@@ -28,11 +28,17 @@ def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, st
             xs = [c for c in X_COLUMNS if c in header]
             missing = [c for c in ("angle_deg", "force_N") if c not in header]
             if missing or len(xs) != 1:
-                what = (f"missing column(s) {', '.join(missing)}" if missing else
-                        "both displacement_mm and length_mm" if xs else
-                        "no displacement_mm or length_mm column")
-                raise InputError(f"{path}: {what} (expected columns angle_deg, "
-                                 "displacement_mm or length_mm, force_N)")
+                what = (
+                    f"missing column(s) {', '.join(missing)}"
+                    if missing
+                    else "both displacement_mm and length_mm"
+                    if xs
+                    else "no displacement_mm or length_mm column"
+                )
+                raise InputError(
+                    f"{path}: {what} (expected columns angle_deg, "
+                    "displacement_mm or length_mm, force_N)"
+                )
             cols = ("angle_deg", xs[0], "force_N")
             rows = []
             for line_no, row in enumerate(reader, start=2):
@@ -42,11 +48,13 @@ def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, st
                     try:
                         v = float(cell)
                     except ValueError:
-                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r} is not "
-                                         "a number") from None
+                        raise InputError(
+                            f"{path}: row {line_no}, column {c}: {cell!r} is not a number"
+                        ) from None
                     if not math.isfinite(v):
-                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r}, "
-                                         "expected a finite number")
+                        raise InputError(
+                            f"{path}: row {line_no}, column {c}: {cell!r}, expected a finite number"
+                        )
                     vals.append(v)
                 rows.append(vals)
     except OSError as exc:
@@ -59,4 +67,3 @@ def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, st
         raise InputError(f"{path}: no data rows (expected force-displacement samples)")
     arr = np.array(rows)
     return arr[:, 0], arr[:, 1], arr[:, 2], xs[0]
-

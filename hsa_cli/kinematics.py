@@ -80,16 +80,18 @@ def _as_samples(x: np.ndarray | list | tuple, width: int, what: str) -> np.ndarr
 
 def corner_points_mm(d_mm: float) -> np.ndarray:
     """(4, 3) positions of the HSA axes A, B, C, D at radius d in their frame (z = 0)."""
-    return np.stack([d_mm * np.cos(HSA_AZIMUTH_RAD), d_mm * np.sin(HSA_AZIMUTH_RAD),
-                     np.zeros(4)], axis=1)
+    return np.stack(
+        [d_mm * np.cos(HSA_AZIMUTH_RAD), d_mm * np.sin(HSA_AZIMUTH_RAD), np.zeros(4)], axis=1
+    )
 
 
 # ---------------------------------------------------------------------------------------
 # forward: theta -> lengths -> arc -> pose
 
 
-def lengths_from_angles(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
-                        beta1_mm: np.ndarray) -> np.ndarray:
+def lengths_from_angles(
+    theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray, beta1_mm: np.ndarray
+) -> np.ndarray:
     """HSA lengths L = beta0 @ theta + beta1.
 
     theta_deg: (N, 4) servo angles, deg; beta0_mm_per_deg: (4, 4); beta1_mm: (4,).
@@ -103,8 +105,9 @@ def lengths_from_angles(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
     return lengths_t.T
 
 
-def _arc_block(lt: np.ndarray, d_mm: float, kappa: np.ndarray, phi: np.ndarray,
-               s: np.ndarray) -> None:
+def _arc_block(
+    lt: np.ndarray, d_mm: float, kappa: np.ndarray, phi: np.ndarray, s: np.ndarray
+) -> None:
     """The kernel of :func:`arc_from_lengths` on a block: lengths (4, b) rows A..D, results
     written into ``kappa``, ``phi``, ``s`` (b,)."""
     a, b, l_s = _pair_terms(lt)
@@ -123,8 +126,15 @@ def _pair_terms(lt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return a, b, l_s
 
 
-def _arc_from_terms(a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: float,
-                    kappa: np.ndarray, phi: np.ndarray, s: np.ndarray) -> None:
+def _arc_from_terms(
+    a: np.ndarray,
+    b: np.ndarray,
+    l_s: np.ndarray,
+    d_mm: float,
+    kappa: np.ndarray,
+    phi: np.ndarray,
+    s: np.ndarray,
+) -> None:
     np.hypot(a, b, out=kappa)
     kappa /= d_mm
     np.arctan2(a - b, a + b, out=phi)
@@ -139,8 +149,9 @@ def _blocks(n: int, block: int = FK_BLOCK):
     return (slice(i, min(n, i + block)) for i in range(0, max(n, 1), block))
 
 
-def arc_from_lengths(lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLOCK
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def arc_from_lengths(
+    lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLOCK
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Arc parameters (kappa, phi, s) from the four HSA lengths (the paper's section IV-C).
 
     lengths_mm: (N, 4), all positive. Returns kappa_per_mm (N,) >= 0, phi_rad (N,) in
@@ -168,8 +179,9 @@ def _position_block(lt: np.ndarray, d_mm: float, out: np.ndarray) -> None:
     _position_from_terms(*_pair_terms(lt), d_mm, out)
 
 
-def _position_from_terms(a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: float,
-                         out: np.ndarray) -> None:
+def _position_from_terms(
+    a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: float, out: np.ndarray
+) -> None:
     c = l_s * l_s
     c *= 1.0 / (2.0 * np.sqrt(2.0) * d_mm)
     np.multiply(c, a + b, out=out[0])
@@ -183,8 +195,9 @@ def _position_from_terms(a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: fl
     np.multiply(l_s, u2, out=out[2])
 
 
-def position_from_lengths(lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLOCK
-                          ) -> np.ndarray:
+def position_from_lengths(
+    lengths_mm: np.ndarray, d_mm: float, *, block: int = FK_BLOCK
+) -> np.ndarray:
     """Platform centre in frame B, (N, 3) mm, straight from the four lengths.
 
     The same point as ``position_from_arc(*arc_from_lengths(L, d))`` without any
@@ -209,8 +222,7 @@ def alpha_from_arc(kappa_per_mm: np.ndarray, s_mm: np.ndarray) -> np.ndarray:
     return np.asarray(kappa_per_mm, float) * np.asarray(s_mm, float)
 
 
-def _position_arc_block(kappa: np.ndarray, phi: np.ndarray, s: np.ndarray,
-                        out: np.ndarray) -> None:
+def _position_arc_block(kappa: np.ndarray, phi: np.ndarray, s: np.ndarray, out: np.ndarray) -> None:
     half = kappa * s
     half *= 0.5
     sin_h, cos_h = np.sin(half), np.cos(half)
@@ -223,16 +235,19 @@ def _position_arc_block(kappa: np.ndarray, phi: np.ndarray, s: np.ndarray,
     np.multiply(s_sinc, cos_h, out=out[2])
 
 
-def position_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
-                      *, block: int = FK_BLOCK) -> np.ndarray:
+def position_from_arc(
+    kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray, *, block: int = FK_BLOCK
+) -> np.ndarray:
     """Platform centre in frame B, (N, 3) mm: the translation of the paper's eq. (T).
 
     [cos(phi)(1 - cos(ks))/k, sin(phi)(1 - cos(ks))/k, sin(ks)/k], exact at k = 0. In
     blocks of ``block`` samples.
     """
-    kappa, phi, s = np.broadcast_arrays(np.atleast_1d(np.asarray(kappa_per_mm, float)),
-                                        np.atleast_1d(np.asarray(phi_rad, float)),
-                                        np.atleast_1d(np.asarray(s_mm, float)))
+    kappa, phi, s = np.broadcast_arrays(
+        np.atleast_1d(np.asarray(kappa_per_mm, float)),
+        np.atleast_1d(np.asarray(phi_rad, float)),
+        np.atleast_1d(np.asarray(s_mm, float)),
+    )
     out = np.empty((3,) + kappa.shape)
     if kappa.ndim != 1:
         _position_arc_block(kappa, phi, s, out)
@@ -256,8 +271,9 @@ def _rotation_arc_block(alpha: np.ndarray, phi: np.ndarray, R: np.ndarray) -> No
     R[:, 2, 2] = c
 
 
-def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
-                      *, block: int = FK_BLOCK) -> np.ndarray:
+def rotation_from_arc(
+    kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray, *, block: int = FK_BLOCK
+) -> np.ndarray:
     """Platform rotation Rz(phi) Ry(alpha) Rz(-phi), (N, 3, 3): a rotation by alpha about
     the horizontal axis (-sin phi, cos phi, 0). In blocks of ``block`` samples."""
     alpha = np.atleast_1d(alpha_from_arc(kappa_per_mm, s_mm))
@@ -271,8 +287,9 @@ def rotation_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.nd
     return R
 
 
-def lengths_from_arc(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
-                     d_mm: float) -> np.ndarray:
+def lengths_from_arc(
+    kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray, d_mm: float
+) -> np.ndarray:
     """Exact corner-to-corner chord lengths of a constant-curvature deformation, (N, 4) mm.
 
     HSA J sits at bending-direction offset delta_J = d cos(psi_J - phi); its chord is
@@ -344,8 +361,9 @@ def predict(theta_deg: np.ndarray, model: Model, *, block: int = FK_BLOCK) -> Pr
 # observed: rigid-body poses -> position, alpha, phi, lengths
 
 
-def _apply_offset(R_world_body: np.ndarray, t_world_body_mm: np.ndarray,
-                  offset: Offset | None) -> tuple[np.ndarray, np.ndarray]:
+def _apply_offset(
+    R_world_body: np.ndarray, t_world_body_mm: np.ndarray, offset: Offset | None
+) -> tuple[np.ndarray, np.ndarray]:
     """World pose of a model frame given its rigid body's pose and the frame's offset
     (its pose in the body's frame)."""
     if offset is None:
@@ -355,21 +373,30 @@ def _apply_offset(R_world_body: np.ndarray, t_world_body_mm: np.ndarray,
     return R_world_body @ R_off, t
 
 
-def relative_pose(base_position_mm: np.ndarray, base_quat_xyzw: np.ndarray,
-                  platform_position_mm: np.ndarray, platform_quat_xyzw: np.ndarray,
-                  base_offset: Offset | None = None, platform_offset: Offset | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def relative_pose(
+    base_position_mm: np.ndarray,
+    base_quat_xyzw: np.ndarray,
+    platform_position_mm: np.ndarray,
+    platform_quat_xyzw: np.ndarray,
+    base_offset: Offset | None = None,
+    platform_offset: Offset | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Pose of frame P in frame B, T = T_B^-1 T_P, from world poses of the two bodies.
 
     Positions (N, 3) mm and quaternions (N, 4) xyzw in the mocap world frame; offsets are
     the rig's (pose of B in the base body's frame, of P in the platform body's frame).
     Returns R (N, 3, 3) and t_mm (N, 3).
     """
-    Rb, tb = _apply_offset(matrix_from_quat(base_quat_xyzw),
-                           _as_samples(base_position_mm, 3, "base_position_mm"), base_offset)
-    Rp, tp = _apply_offset(matrix_from_quat(platform_quat_xyzw),
-                           _as_samples(platform_position_mm, 3, "platform_position_mm"),
-                           platform_offset)
+    Rb, tb = _apply_offset(
+        matrix_from_quat(base_quat_xyzw),
+        _as_samples(base_position_mm, 3, "base_position_mm"),
+        base_offset,
+    )
+    Rp, tp = _apply_offset(
+        matrix_from_quat(platform_quat_xyzw),
+        _as_samples(platform_position_mm, 3, "platform_position_mm"),
+        platform_offset,
+    )
     RbT = np.swapaxes(Rb, 1, 2)
     R = RbT @ Rp
     t = np.einsum("nij,nj->ni", RbT, tp - tb)
@@ -387,8 +414,9 @@ class Observed:
     yaw_rad: np.ndarray | None = None  # (N,) swing-twist yaw about B's z (yaw_from_rotation)
 
 
-def observed_from_relative(R: np.ndarray, t_mm: np.ndarray, d_mm: float,
-                           rigid_end_mm: float = 0.0) -> Observed:
+def observed_from_relative(
+    R: np.ndarray, t_mm: np.ndarray, d_mm: float, rigid_end_mm: float = 0.0
+) -> Observed:
     """Observed quantities from the pose of P in B (R (N, 3, 3), t_mm (N, 3)).
 
     With ``rigid_end_mm`` = a > 0 the lengths are the chords of the bending middle of each
@@ -409,19 +437,30 @@ def observed_from_relative(R: np.ndarray, t_mm: np.ndarray, d_mm: float,
     return Observed(t, alpha, phi, lengths, yaw_from_rotation(R))
 
 
-def observed_from_poses(base_position_mm: np.ndarray, base_quat_xyzw: np.ndarray,
-                        platform_position_mm: np.ndarray, platform_quat_xyzw: np.ndarray,
-                        d_mm: float, base_offset: Offset | None = None,
-                        platform_offset: Offset | None = None,
-                        rigid_end_mm: float = 0.0) -> Observed:
+def observed_from_poses(
+    base_position_mm: np.ndarray,
+    base_quat_xyzw: np.ndarray,
+    platform_position_mm: np.ndarray,
+    platform_quat_xyzw: np.ndarray,
+    d_mm: float,
+    base_offset: Offset | None = None,
+    platform_offset: Offset | None = None,
+    rigid_end_mm: float = 0.0,
+) -> Observed:
     """Observed position, alpha, phi, yaw and the four lengths from base/platform world poses.
 
     Positions (N, 3) in mm (recordings store metres: multiply by 1000 first), quaternions
     (N, 4) xyzw. See ``relative_pose`` for the offsets, ``observed_from_relative`` for
     ``rigid_end_mm``.
     """
-    R, t = relative_pose(base_position_mm, base_quat_xyzw, platform_position_mm,
-                         platform_quat_xyzw, base_offset, platform_offset)
+    R, t = relative_pose(
+        base_position_mm,
+        base_quat_xyzw,
+        platform_position_mm,
+        platform_quat_xyzw,
+        base_offset,
+        platform_offset,
+    )
     return observed_from_relative(R, t, d_mm, rigid_end_mm)
 
 
@@ -466,8 +505,7 @@ def handedness_signs(hands) -> np.ndarray:
         elif not isinstance(v, str | bool) and v in (1, -1):
             out[i] = float(v)
         else:
-            raise ValueError(f"handedness of HSA {'ABCD'[i]} = {v!r}, expected 'left' or "
-                             "'right'")
+            raise ValueError(f"handedness of HSA {'ABCD'[i]} = {v!r}, expected 'left' or 'right'")
     return out
 
 
@@ -505,8 +543,7 @@ def _rigid_end(rigid_end_mm: float) -> float:
     return a
 
 
-def arc_position_from_pose(R: np.ndarray, t_mm: np.ndarray, rigid_end_mm: float
-                           ) -> np.ndarray:
+def arc_position_from_pose(R: np.ndarray, t_mm: np.ndarray, rigid_end_mm: float) -> np.ndarray:
     """End of the bending middle, p_arc = t - a e_z - a n, (N, 3) mm, from the pose of P in
     B (R (N, 3, 3), t (N, 3) mm) with rigid ends a mm (n = R's third column)."""
     R = np.asarray(R, float).reshape(-1, 3, 3)
@@ -517,8 +554,9 @@ def arc_position_from_pose(R: np.ndarray, t_mm: np.ndarray, rigid_end_mm: float
     return p
 
 
-def position_with_rigid_ends(arc_position_mm: np.ndarray, R: np.ndarray, rigid_end_mm: float
-                             ) -> np.ndarray:
+def position_with_rigid_ends(
+    arc_position_mm: np.ndarray, R: np.ndarray, rigid_end_mm: float
+) -> np.ndarray:
     """Platform centre a e_z + p_arc + a n, (N, 3) mm: the inverse of
     ``arc_position_from_pose``. a = 0 returns ``arc_position_mm`` unchanged."""
     p = _as_samples(arc_position_mm, 3, "arc_position_mm")
@@ -531,13 +569,13 @@ def position_with_rigid_ends(arc_position_mm: np.ndarray, R: np.ndarray, rigid_e
     return out
 
 
-def rotation_from_arc_yaw(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
-                          yaw_rad: np.ndarray) -> np.ndarray:
+def rotation_from_arc_yaw(
+    kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray, yaw_rad: np.ndarray
+) -> np.ndarray:
     """Platform rotation R_arc Rz(psi), (N, 3, 3). psi = 0 gives ``rotation_from_arc``
     bit for bit."""
     R = rotation_from_arc(kappa_per_mm, phi_rad, s_mm)
-    return _apply_yaw(R, np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)),
-                                         R.shape[:1]))
+    return _apply_yaw(R, np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)), R.shape[:1]))
 
 
 def _apply_yaw(R: np.ndarray, psi: np.ndarray) -> np.ndarray:
@@ -564,8 +602,13 @@ def _mw_from_arc(kappa, phi, s):
     return s * _sinc(half), sig * np.cos(phi), sig * np.sin(phi)
 
 
-def lengths_from_arc_yaw(kappa_per_mm: np.ndarray, phi_rad: np.ndarray, s_mm: np.ndarray,
-                         yaw_rad: np.ndarray, d_mm: float) -> np.ndarray:
+def lengths_from_arc_yaw(
+    kappa_per_mm: np.ndarray,
+    phi_rad: np.ndarray,
+    s_mm: np.ndarray,
+    yaw_rad: np.ndarray,
+    d_mm: float,
+) -> np.ndarray:
     """Chords (N, 4) mm from the base corners to the platform corners of the arc
     (kappa, phi, s) followed by a yaw psi about P's z: |p_arc + R_arc Rz(psi) c_i - c_i|.
 
@@ -653,8 +696,11 @@ def _arc_mw_yaw_paper(L, psi, d, tol_mm, max_iter):
         da = (-ia * pC, 0.0, ia * pA, 0.0)
         db = (0.0, -ib * pD, 0.0, ib * pB)
         apb, amb = 0.25 * (a + b), 0.25 * (a - b)
-        M = [[1.0 + 0.25 * q.sum(axis=0), 0.25 * dDx.sum(axis=0), 0.25 * dDy.sum(axis=0)],
-             [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+        M = [
+            [1.0 + 0.25 * q.sum(axis=0), 0.25 * dDx.sum(axis=0), 0.25 * dDy.sum(axis=0)],
+            [0.0, 1.0, 0.0],
+            [0.0, 0.0, 1.0],
+        ]
         for j in range(4):
             px = K * (apb + m1 * (da[j] + db[j]))
             py = K * (amb + m1 * (da[j] - db[j]))
@@ -717,10 +763,17 @@ class PoseEstimate:
     rotation: np.ndarray | None  # (N, 3, 3) R_arc Rz(psi), or None when not asked for
 
 
-def pose_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d_mm: float,
-                          rigid_end_mm: float = 0.0, *, estimator: str = "paper",
-                          rotation: bool = True, tol_mm: float = 1e-7,
-                          max_iter: int = 12) -> PoseEstimate:
+def pose_from_lengths_yaw(
+    lengths_mm: np.ndarray,
+    yaw_rad: np.ndarray | float,
+    d_mm: float,
+    rigid_end_mm: float = 0.0,
+    *,
+    estimator: str = "paper",
+    rotation: bool = True,
+    tol_mm: float = 1e-7,
+    max_iter: int = 12,
+) -> PoseEstimate:
     """Yaw-aware forward kinematics: the arc, position and rotation for HSA lengths L
     (N, 4) mm (chords of the bending middles) and platform yaw psi (N,) rad (or a scalar).
 
@@ -749,8 +802,9 @@ def pose_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d
         raise ValueError(f"estimator = {estimator!r}, expected one of {', '.join(ESTIMATORS)}")
     L = _as_samples(lengths_mm, 4, "lengths_mm")
     n = L.shape[0]
-    psi = np.ascontiguousarray(np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)),
-                                               (n,)), dtype=float)
+    psi = np.ascontiguousarray(
+        np.broadcast_to(np.atleast_1d(np.asarray(yaw_rad, float)), (n,)), dtype=float
+    )
     a = _rigid_end(rigid_end_mm)
     kappa, phi, s = np.empty(n), np.empty(n), np.empty(n)
     pos = np.empty((n, 3))
@@ -782,9 +836,9 @@ def pose_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d
     return PoseEstimate(L, psi, kappa, phi, s, kappa * s, pos, Rout)
 
 
-def arc_from_lengths_yaw(lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d_mm: float,
-                         *, estimator: str = "paper"
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def arc_from_lengths_yaw(
+    lengths_mm: np.ndarray, yaw_rad: np.ndarray | float, d_mm: float, *, estimator: str = "paper"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Arc (kappa (N,) 1/mm, phi (N,) rad, s (N,) mm) for lengths (N, 4) mm and yaw psi (N,)
     rad: ``pose_from_lengths_yaw`` without the pose. psi = 0 gives ``arc_from_lengths``."""
     pe = pose_from_lengths_yaw(lengths_mm, yaw_rad, d_mm, estimator=estimator, rotation=False)
@@ -820,20 +874,30 @@ def yaw_from_angles(theta_deg: np.ndarray, law: TwistLaw) -> np.ndarray:
     return np.deg2rad(law.yaw_deg_per_deg * tau + law.yaw0_deg)
 
 
-def lengths_from_angles_twist(theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray,
-                              beta1_mm: np.ndarray, law: TwistLaw) -> np.ndarray:
+def lengths_from_angles_twist(
+    theta_deg: np.ndarray, beta0_mm_per_deg: np.ndarray, beta1_mm: np.ndarray, law: TwistLaw
+) -> np.ndarray:
     """HSA lengths (N, 4) mm: beta0 theta + beta1 + e t + c t^2 with t = tau / tau_scale."""
     theta = _as_samples(theta_deg, 4, "theta_deg")
     L = lengths_from_angles(theta, beta0_mm_per_deg, beta1_mm)
     if any(law.e_mm) or any(law.c_mm):
         t = twist_sum_deg(theta, np.asarray(law.handedness, float)) / law.tau_scale_deg
-        L = L + t[:, None] * np.asarray(law.e_mm, float) + (t * t)[:, None] * np.asarray(
-            law.c_mm, float)
+        L = (
+            L
+            + t[:, None] * np.asarray(law.e_mm, float)
+            + (t * t)[:, None] * np.asarray(law.c_mm, float)
+        )
     return L
 
 
-def predict_twist(theta_deg: np.ndarray, model: Model, law: TwistLaw, *,
-                  estimator: str = "paper", rotation: bool = True) -> PoseEstimate:
+def predict_twist(
+    theta_deg: np.ndarray,
+    model: Model,
+    law: TwistLaw,
+    *,
+    estimator: str = "paper",
+    rotation: bool = True,
+) -> PoseEstimate:
     """Forward kinematics with twist and rigid ends for servo angles (N, 4) deg.
 
     ``TwistLaw()`` reproduces ``predict`` bit for bit (lengths, kappa, phi, s, position,
@@ -842,8 +906,14 @@ def predict_twist(theta_deg: np.ndarray, model: Model, law: TwistLaw, *,
     """
     theta = _as_samples(theta_deg, 4, "theta_deg")
     L = lengths_from_angles_twist(theta, model.beta0_mm_per_deg, model.beta1_mm, law)
-    return pose_from_lengths_yaw(L, yaw_from_angles(theta, law), model.d_mm, law.rigid_end_mm,
-                                 estimator=estimator, rotation=rotation)
+    return pose_from_lengths_yaw(
+        L,
+        yaw_from_angles(theta, law),
+        model.d_mm,
+        law.rigid_end_mm,
+        estimator=estimator,
+        rotation=rotation,
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -866,8 +936,9 @@ class Solution:
 
 
 def _normal(alpha: np.ndarray | float, phi: np.ndarray | float) -> np.ndarray:
-    return np.stack([np.cos(phi) * np.sin(alpha), np.sin(phi) * np.sin(alpha), np.cos(alpha)],
-                    axis=-1)
+    return np.stack(
+        [np.cos(phi) * np.sin(alpha), np.sin(phi) * np.sin(alpha), np.cos(alpha)], axis=-1
+    )
 
 
 class _Fibre:
@@ -912,9 +983,14 @@ class _Fibre:
         return p + q * t
 
 
-def angles_from_pointing(alpha_rad: float, phi_rad: float, model: Model,
-                         theta_min_deg: float, theta_max_deg: float,
-                         height_mm: float | None = None) -> Solution:
+def angles_from_pointing(
+    alpha_rad: float,
+    phi_rad: float,
+    model: Model,
+    theta_min_deg: float,
+    theta_max_deg: float,
+    height_mm: float | None = None,
+) -> Solution:
     """Servo angles inside [theta_min, theta_max] that point the platform at (alpha, phi).
 
     With ``height_mm`` the platform centre's z is held there if reachable, else the closest
@@ -950,8 +1026,17 @@ def angles_from_pointing(alpha_rad: float, phi_rad: float, model: Model,
         dz = 0.0 if height_mm is None else float(pr.position_mm[0, 2] - height_mm)
         ok = err < 1e-6 and abs(dz) < 1e-6
         margin = float(min(np.min(theta - lo), np.min(hi - theta)))
-        return Solution(theta, ok, float(pr.alpha_rad[0]), float(pr.phi_rad[0]),
-                        pr.position_mm[0], err, dz, height_range, margin)
+        return Solution(
+            theta,
+            ok,
+            float(pr.alpha_rad[0]),
+            float(pr.phi_rad[0]),
+            pr.position_mm[0],
+            err,
+            dz,
+            height_range,
+            margin,
+        )
 
     feasible = g >= 0
     if np.any(feasible):
@@ -960,14 +1045,14 @@ def angles_from_pointing(alpha_rad: float, phi_rad: float, model: Model,
         i0, i1 = idx[0], idx[-1]
         f = lambda m: fib.best_t(m)[0]  # noqa: E731
         m_lo = grid[i0] if i0 == 0 else brentq(f, grid[i0 - 1], grid[i0], xtol=1e-10)
-        m_hi = grid[i1] if i1 == len(grid) - 1 else brentq(f, grid[i1], grid[i1 + 1],
-                                                           xtol=1e-10)
+        m_hi = grid[i1] if i1 == len(grid) - 1 else brentq(f, grid[i1], grid[i1 + 1], xtol=1e-10)
         height_range = (float(m_lo * cos_half), float(m_hi * cos_half))
         if height_mm is None:
             k = int(np.argmax(g))
             a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
-            res = minimize_scalar(lambda m: -f(m), bounds=(a, b), method="bounded",
-                                  options={"xatol": 1e-9})
+            res = minimize_scalar(
+                lambda m: -f(m), bounds=(a, b), method="bounded", options={"xatol": 1e-9}
+            )
             m = float(res.x) if -res.fun >= g[k] else float(grid[k])
         else:
             m_want = height_mm / cos_half
@@ -993,10 +1078,12 @@ def angles_from_pointing(alpha_rad: float, phi_rad: float, model: Model,
 
     coarse = np.array(np.meshgrid(*[np.linspace(lo, hi, 7)] * 4, indexing="ij")).reshape(4, -1).T
     pr = predict(coarse, model)
-    start = coarse[int(np.argmin(np.linalg.norm(_normal(pr.alpha_rad, pr.phi_rad) - want_n,
-                                                axis=1)))]
-    sol = least_squares(residual, start, bounds=(np.full(4, lo), np.full(4, hi)),
-                        xtol=1e-12, ftol=1e-12)
+    start = coarse[
+        int(np.argmin(np.linalg.norm(_normal(pr.alpha_rad, pr.phi_rad) - want_n, axis=1)))
+    ]
+    sol = least_squares(
+        residual, start, bounds=(np.full(4, lo), np.full(4, hi)), xtol=1e-12, ftol=1e-12
+    )
     return finish(np.clip(sol.x, lo, hi), None)
 
 
@@ -1019,8 +1106,9 @@ class PoseSolution:
     margin_deg: float  # smallest distance of any servo from its range limits
 
 
-def position_from_pointing(alpha_rad: float, phi_rad: float, height_mm: float,
-                           rigid_end_mm: float = 0.0) -> np.ndarray:
+def position_from_pointing(
+    alpha_rad: float, phi_rad: float, height_mm: float, rigid_end_mm: float = 0.0
+) -> np.ndarray:
     """(3,) platform centre in B, mm, of the arc pointing at (alpha, phi) whose centre is at
     height ``height_mm`` (z, with the rigid ends a): chord m = (z - a - a cos alpha) /
     cos(alpha/2), p = a e_z + m (sin(alpha/2) cos phi, sin(alpha/2) sin phi, cos(alpha/2))
@@ -1029,14 +1117,19 @@ def position_from_pointing(alpha_rad: float, phi_rad: float, height_mm: float,
     n = _normal(np.float64(alpha_rad), np.float64(phi_rad))
     m = (float(height_mm) - a - a * n[2]) / np.cos(alpha_rad / 2.0)
     sh = np.sin(alpha_rad / 2.0)
-    p = np.array([m * sh * np.cos(phi_rad), m * sh * np.sin(phi_rad),
-                  m * np.cos(alpha_rad / 2.0)])
+    p = np.array([m * sh * np.cos(phi_rad), m * sh * np.sin(phi_rad), m * np.cos(alpha_rad / 2.0)])
     return p + a * n + np.array([0.0, 0.0, a])
 
 
-def angles_from_pose_twist(position_mm, yaw_rad: float, model: Model, law: TwistLaw,
-                           theta_min_deg: float, theta_max_deg: float,
-                           theta_start_deg=None) -> PoseSolution:
+def angles_from_pose_twist(
+    position_mm,
+    yaw_rad: float,
+    model: Model,
+    law: TwistLaw,
+    theta_min_deg: float,
+    theta_max_deg: float,
+    theta_start_deg=None,
+) -> PoseSolution:
     """Servo angles inside [theta_min, theta_max] whose predicted pose (``predict_twist``)
     has its centre at ``position_mm`` (3,) and yaw ``yaw_rad``.
 
@@ -1066,16 +1159,31 @@ def angles_from_pose_twist(position_mm, yaw_rad: float, model: Model, law: Twist
         start = _twist_start(want_p, want_psi, model, law, lo, hi)
     else:
         start = np.clip(np.asarray(theta_start_deg, float).reshape(4), lo, hi)
-    sol = least_squares(residual, start, bounds=(np.full(4, lo), np.full(4, hi)),
-                        xtol=1e-14, ftol=1e-14, gtol=1e-14, x_scale=10.0)
+    sol = least_squares(
+        residual,
+        start,
+        bounds=(np.full(4, lo), np.full(4, hi)),
+        xtol=1e-14,
+        ftol=1e-14,
+        gtol=1e-14,
+        x_scale=10.0,
+    )
     theta = np.clip(sol.x, lo, hi)
     pe = predict_twist(theta, model, law)
     err_p = float(np.linalg.norm(pe.position_mm[0] - want_p))
     err_psi = float(wrap_angle_rad(pe.yaw_rad[0] - want_psi))
     margin = float(min(np.min(theta - lo), np.min(hi - theta)))
-    return PoseSolution(theta, err_p < 1e-6 and abs(err_psi) < 1e-8, pe.position_mm[0],
-                        float(pe.yaw_rad[0]), float(pe.alpha_rad[0]), float(pe.phi_rad[0]),
-                        err_p, err_psi, margin)
+    return PoseSolution(
+        theta,
+        err_p < 1e-6 and abs(err_psi) < 1e-8,
+        pe.position_mm[0],
+        float(pe.yaw_rad[0]),
+        float(pe.alpha_rad[0]),
+        float(pe.phi_rad[0]),
+        err_p,
+        err_psi,
+        margin,
+    )
 
 
 def _twist_start(want_p, want_psi, model: Model, law: TwistLaw, lo, hi) -> np.ndarray:

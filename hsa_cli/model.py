@@ -78,16 +78,21 @@ def check_config_file(path: str | Path, what: str) -> Path:
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file (expected a {what} TOML file)") from None
     except (OSError, ValueError) as exc:
-        raise ConfigError(f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc})"
-                          f" (expected a {what} TOML file)") from None
+        raise ConfigError(
+            f"{p}: cannot read ({getattr(exc, 'strerror', None) or exc})"
+            f" (expected a {what} TOML file)"
+        ) from None
     if stat.S_ISDIR(st.st_mode):
         raise ConfigError(f"{p} is a folder (expected a TOML file: a {what} file)")
     if not stat.S_ISREG(st.st_mode):
-        raise ConfigError(f"{p}: not a regular file (a FIFO, device or socket; expected a "
-                          f"{what} TOML file)")
+        raise ConfigError(
+            f"{p}: not a regular file (a FIFO, device or socket; expected a {what} TOML file)"
+        )
     if st.st_size > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{p}: {st.st_size} bytes, expected a config file of at most "
-                          f"{MAX_CONFIG_BYTES} bytes ({what} TOML)")
+        raise ConfigError(
+            f"{p}: {st.st_size} bytes, expected a config file of at most "
+            f"{MAX_CONFIG_BYTES} bytes ({what} TOML)"
+        )
     return p
 
 
@@ -109,20 +114,26 @@ def read_config_text(path: str | Path, what: str) -> str:
     finally:
         os.close(fd)
     if len(raw) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{p}: more than {MAX_CONFIG_BYTES} bytes, expected a config file "
-                          f"of at most {MAX_CONFIG_BYTES} bytes ({what} TOML)")
+        raise ConfigError(
+            f"{p}: more than {MAX_CONFIG_BYTES} bytes, expected a config file "
+            f"of at most {MAX_CONFIG_BYTES} bytes ({what} TOML)"
+        )
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}; expected a {what} TOML "
-                          "file)") from None
+        raise ConfigError(
+            f"{p}: not UTF-8 text (byte {exc.start}; expected a {what} TOML file)"
+        ) from None
 
 
 # Strings and comments (skipped), and the characters that open, close or separate TOML
 # structure. Dots outside strings between two separators are the parts of one dotted key
 # (a float or a date has one).
-_TOML_TOKENS = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"'
-                          r"|'[^'\n]*'|#[^\n]*|[\[\]{}.=,\n]", re.DOTALL)
+_TOML_TOKENS = re.compile(
+    r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"'
+    r"|'[^'\n]*'|#[^\n]*|[\[\]{}.=,\n]",
+    re.DOTALL,
+)
 
 
 def _check_nesting(text: str, label: str) -> None:
@@ -136,16 +147,20 @@ def _check_nesting(text: str, label: str) -> None:
             depth += 1
             dots = 0
             if depth > MAX_TOML_DEPTH:
-                raise ConfigError(f"{label}: arrays/tables nested deeper than "
-                                  f"{MAX_TOML_DEPTH} levels (expected a flat config file)")
+                raise ConfigError(
+                    f"{label}: arrays/tables nested deeper than "
+                    f"{MAX_TOML_DEPTH} levels (expected a flat config file)"
+                )
         elif c in "]}":
             depth = max(depth - 1, 0)
             dots = 0
         elif c == ".":
             dots += 1
             if dots > MAX_TOML_DEPTH:
-                raise ConfigError(f"{label}: a dotted key with more than {MAX_TOML_DEPTH} "
-                                  "parts (expected a flat config file)")
+                raise ConfigError(
+                    f"{label}: a dotted key with more than {MAX_TOML_DEPTH} "
+                    "parts (expected a flat config file)"
+                )
         elif c in "=,\n":
             dots = 0
 
@@ -167,8 +182,9 @@ def parse_toml(text: str, label: str) -> dict[str, Any]:
     """``tomllib.loads`` for config text from anywhere (a file, a recording's attachment):
     bounded in size and nesting; every failure is a one-line ConfigError naming ``label``."""
     if len(text) > MAX_CONFIG_BYTES:
-        raise ConfigError(f"{label}: {len(text)} characters, expected a config of at most "
-                          f"{MAX_CONFIG_BYTES}")
+        raise ConfigError(
+            f"{label}: {len(text)} characters, expected a config of at most {MAX_CONFIG_BYTES}"
+        )
     _check_nesting(text, label)
     try:
         data = tomllib.loads(text)
@@ -179,8 +195,9 @@ def parse_toml(text: str, label: str) -> dict[str, Any]:
     except ValueError as exc:  # e.g. an integer of more than 4300 digits
         raise ConfigError(f"{label}: not valid TOML ({_one_line(exc)})") from None
     if _depth(data) > MAX_TOML_DEPTH:
-        raise ConfigError(f"{label}: nested deeper than {MAX_TOML_DEPTH} levels (expected a "
-                          "flat config file)")
+        raise ConfigError(
+            f"{label}: nested deeper than {MAX_TOML_DEPTH} levels (expected a flat config file)"
+        )
     return data
 
 
@@ -234,14 +251,16 @@ def read_handedness(r: _Reader, key: str) -> tuple[float, float, float, float]:
     v = r._get(key, None)
     if v is None:
         return DEFAULT_HANDEDNESS
-    expected = ('4 strings "right" or "left" for HSAs A, B, C, D (e.g. ["right", "left", '
-                '"right", "left"])')
+    expected = (
+        '4 strings "right" or "left" for HSAs A, B, C, D (e.g. ["right", "left", "right", "left"])'
+    )
     if not isinstance(v, list) or len(v) != 4:
         raise ConfigError(f"{r.label}: key '{key}' = {_short(v)}, expected {expected}")
     for name, h in zip(HSA_NAMES, v, strict=True):
         if h not in HAND_NAMES or not isinstance(h, str):
-            raise ConfigError(f"{r.label}: key '{key}' has {_short(h)} for HSA {name}, "
-                              f"expected {expected}")
+            raise ConfigError(
+                f"{r.label}: key '{key}' has {_short(h)} for HSA {name}, expected {expected}"
+            )
     return tuple(1.0 if h == "right" else -1.0 for h in v)  # type: ignore[return-value]
 
 
@@ -313,12 +332,15 @@ class Model:
         from hsa_cli.kinematics import TwistLaw
 
         tw = self.twist or Twist()
-        return TwistLaw(yaw_deg_per_deg=float(tw.yaw_deg_per_deg), yaw0_deg=float(tw.yaw0_deg),
-                        e_mm=tuple(float(x) for x in tw.length_e_mm),
-                        c_mm=tuple(float(x) for x in tw.length_c_mm),
-                        tau_scale_deg=float(tw.tau_scale_deg),
-                        rigid_end_mm=float(self.rigid_end_mm),
-                        handedness=tuple(float(h) for h in self.handedness))
+        return TwistLaw(
+            yaw_deg_per_deg=float(tw.yaw_deg_per_deg),
+            yaw0_deg=float(tw.yaw0_deg),
+            e_mm=tuple(float(x) for x in tw.length_e_mm),
+            c_mm=tuple(float(x) for x in tw.length_c_mm),
+            tau_scale_deg=float(tw.tau_scale_deg),
+            rigid_end_mm=float(self.rigid_end_mm),
+            handedness=tuple(float(h) for h in self.handedness),
+        )
 
     def replace(self, **changes: Any) -> Model:
         """A copy with some fields changed (``dataclasses.replace``)."""
@@ -327,78 +349,131 @@ class Model:
         return dataclasses.replace(self, **changes)
 
     @classmethod
-    def uncoupled(cls, hsa_spacing_mm: float, alpha0_mm_per_deg: float, alpha1_mm: float,
-                  rest_length_mm: float,
-                  handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS) -> Model:
+    def uncoupled(
+        cls,
+        hsa_spacing_mm: float,
+        alpha0_mm_per_deg: float,
+        alpha1_mm: float,
+        rest_length_mm: float,
+        handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS,
+    ) -> Model:
         """The paper's baseline: beta0 = alpha0 I, beta1 = rest length + alpha1."""
-        return cls(hsa_spacing_mm, alpha0_mm_per_deg * np.eye(4),
-                   np.full(4, rest_length_mm + alpha1_mm),
-                   {"provenance": {"structure": "uncoupled"}}, "<uncoupled>",
-                   handedness=as_four(handedness), structure="uncoupled")
+        return cls(
+            hsa_spacing_mm,
+            alpha0_mm_per_deg * np.eye(4),
+            np.full(4, rest_length_mm + alpha1_mm),
+            {"provenance": {"structure": "uncoupled"}},
+            "<uncoupled>",
+            handedness=as_four(handedness),
+            structure="uncoupled",
+        )
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> Model:
         r = _Reader(data, label)
-        spacing = r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0], hi=SPACING_MM[1],
-                           unit="mm")
+        spacing = r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0], hi=SPACING_MM[1], unit="mm")
         rigid_end = read_rigid_end(r, "geometry.rigid_end_mm")
         hands = read_handedness(r, "geometry.handedness")
-        beta0 = r.array("coupling.beta0_mm_per_deg", (4, 4), lo=-BETA0_MAX_MM_PER_DEG,
-                        hi=BETA0_MAX_MM_PER_DEG, unit="mm/deg")
+        beta0 = r.array(
+            "coupling.beta0_mm_per_deg",
+            (4, 4),
+            lo=-BETA0_MAX_MM_PER_DEG,
+            hi=BETA0_MAX_MM_PER_DEG,
+            unit="mm/deg",
+        )
         beta1 = r.array("coupling.beta1_mm", (4,), lo=LENGTH_MM[0], hi=LENGTH_MM[1], unit="mm")
-        structure = (r.string("coupling.structure", max_len=40)
-                     if "structure" in data["coupling"] else None)
+        structure = (
+            r.string("coupling.structure", max_len=40) if "structure" in data["coupling"] else None
+        )
         twist = None
         if "twist" in data:
             if not isinstance(data["twist"], dict):
-                raise ConfigError(f"{label}: key 'twist' = {_short(data['twist'])}, expected "
-                                  "a table")
+                raise ConfigError(
+                    f"{label}: key 'twist' = {_short(data['twist'])}, expected a table"
+                )
             g = YAW_GAIN_MAX_DEG_PER_DEG
             twist = Twist(
-                yaw_deg_per_deg=r.number("twist.yaw_deg_per_deg", 0.0, lo=-g, hi=g,
-                                         unit="deg/deg"),
-                yaw0_deg=r.number("twist.yaw0_deg", 0.0, lo=-YAW0_MAX_DEG, hi=YAW0_MAX_DEG,
-                                  unit="deg"),
-                tau_scale_deg=r.number("twist.tau_scale_deg", 360.0, lo=TAU_SCALE_DEG[0],
-                                       hi=TAU_SCALE_DEG[1], unit="deg"),
-                length_e_mm=tuple(r.array("twist.length_e_mm", (4,), [0.0] * 4,
-                                          lo=-TWIST_LENGTH_MAX_MM, hi=TWIST_LENGTH_MAX_MM,
-                                          unit="mm").tolist()),
-                length_c_mm=tuple(r.array("twist.length_c_mm", (4,), [0.0] * 4,
-                                          lo=-TWIST_LENGTH_MAX_MM, hi=TWIST_LENGTH_MAX_MM,
-                                          unit="mm").tolist()),
+                yaw_deg_per_deg=r.number("twist.yaw_deg_per_deg", 0.0, lo=-g, hi=g, unit="deg/deg"),
+                yaw0_deg=r.number(
+                    "twist.yaw0_deg", 0.0, lo=-YAW0_MAX_DEG, hi=YAW0_MAX_DEG, unit="deg"
+                ),
+                tau_scale_deg=r.number(
+                    "twist.tau_scale_deg",
+                    360.0,
+                    lo=TAU_SCALE_DEG[0],
+                    hi=TAU_SCALE_DEG[1],
+                    unit="deg",
+                ),
+                length_e_mm=tuple(
+                    r.array(
+                        "twist.length_e_mm",
+                        (4,),
+                        [0.0] * 4,
+                        lo=-TWIST_LENGTH_MAX_MM,
+                        hi=TWIST_LENGTH_MAX_MM,
+                        unit="mm",
+                    ).tolist()
+                ),
+                length_c_mm=tuple(
+                    r.array(
+                        "twist.length_c_mm",
+                        (4,),
+                        [0.0] * 4,
+                        lo=-TWIST_LENGTH_MAX_MM,
+                        hi=TWIST_LENGTH_MAX_MM,
+                        unit="mm",
+                    ).tolist()
+                ),
             )
         tmin = tmax = None
         tau_lo = tau_hi = None
         if "range" in data:
             if not isinstance(data["range"], dict):
-                raise ConfigError(f"{label}: key 'range' = {_short(data['range'])}, expected "
-                                  "a table")
+                raise ConfigError(
+                    f"{label}: key 'range' = {_short(data['range'])}, expected a table"
+                )
             lo, hi = THETA_RANGE_DEG
             tmin = r.array("range.theta_min_deg", (4,), lo=lo, hi=hi, unit="deg")
             tmax = r.array("range.theta_max_deg", (4,), lo=lo, hi=hi, unit="deg")
             bad = np.flatnonzero(tmax < tmin)
             if bad.size:
                 i = int(bad[0])
-                raise ConfigError(f"{label}: range.theta_max_deg[{i}] ({tmax[i]:g}) is below "
-                                  f"range.theta_min_deg[{i}] ({tmin[i]:g}) for HSA "
-                                  f"{HSA_NAMES[i]}, expected max >= min")
+                raise ConfigError(
+                    f"{label}: range.theta_max_deg[{i}] ({tmax[i]:g}) is below "
+                    f"range.theta_min_deg[{i}] ({tmin[i]:g}) for HSA "
+                    f"{HSA_NAMES[i]}, expected max >= min"
+                )
             tlo, thi = TAU_RANGE_DEG
             box_lo, box_hi = _tau_bound(tmin, tmax, hands)
             tau_lo = r.number("range.tau_min_deg", box_lo, lo=tlo, hi=thi, unit="deg")
             tau_hi = r.number("range.tau_max_deg", box_hi, lo=tlo, hi=thi, unit="deg")
             if tau_hi < tau_lo:
-                raise ConfigError(f"{label}: range.tau_max_deg ({tau_hi:g}) is below "
-                                  f"range.tau_min_deg ({tau_lo:g}), expected max >= min")
+                raise ConfigError(
+                    f"{label}: range.tau_max_deg ({tau_hi:g}) is below "
+                    f"range.tau_min_deg ({tau_lo:g}), expected max >= min"
+                )
         if structure is None:
             prov = data.get("provenance")
             if isinstance(prov, dict) and isinstance(prov.get("structure"), str):
                 structure = prov["structure"][:40]
-        extra = {k: v for k, v in data.items()
-                 if k not in ("geometry", "coupling", "twist", "range")}
-        return cls(spacing, beta0, beta1, extra, label, rigid_end_mm=rigid_end,
-                   handedness=hands, structure=structure, twist=twist, theta_min_deg=tmin,
-                   theta_max_deg=tmax, tau_min_deg=tau_lo, tau_max_deg=tau_hi)
+        extra = {
+            k: v for k, v in data.items() if k not in ("geometry", "coupling", "twist", "range")
+        }
+        return cls(
+            spacing,
+            beta0,
+            beta1,
+            extra,
+            label,
+            rigid_end_mm=rigid_end,
+            handedness=hands,
+            structure=structure,
+            twist=twist,
+            theta_min_deg=tmin,
+            theta_max_deg=tmax,
+            tau_min_deg=tau_lo,
+            tau_max_deg=tau_hi,
+        )
 
     def to_toml(self, header: str = "") -> str:
         """TOML text in the model file format: [geometry], [coupling], then [twist] and
@@ -534,8 +609,13 @@ class Rig:
         raise ConfigError(f"{self.source}: no servo '{name}' (expected one of A, B, C, D)")
 
     def uncoupled_model(self) -> Model:
-        return Model.uncoupled(self.hsa_spacing_mm, self.alpha0_mm_per_deg, self.alpha1_mm,
-                               self.rest_length_mm, self.handedness)
+        return Model.uncoupled(
+            self.hsa_spacing_mm,
+            self.alpha0_mm_per_deg,
+            self.alpha1_mm,
+            self.rest_length_mm,
+            self.handedness,
+        )
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str, text: str = "") -> Rig:
@@ -545,20 +625,29 @@ class Rig:
         tmin = r.number("servos.theta_min_deg", lo=tlo, hi=thi, unit="deg")
         tmax = r.number("servos.theta_max_deg", lo=tlo, hi=thi, unit="deg")
         if tmax <= tmin:
-            raise ConfigError(f"{label}: servos.theta_max_deg ({tmax:g}) must exceed "
-                              f"servos.theta_min_deg ({tmin:g})")
+            raise ConfigError(
+                f"{label}: servos.theta_max_deg ({tmax:g}) must exceed "
+                f"servos.theta_min_deg ({tmin:g})"
+            )
         servos = []
         for name in HSA_NAMES:
             k = f"servos.{name}"
-            pulse: dict[str, Any] = {"lo": 0.0, "lo_open": True, "hi": MAESTRO_PULSE_MAX_US,
-                                     "unit": "us"}
+            pulse: dict[str, Any] = {
+                "lo": 0.0,
+                "lo_open": True,
+                "hi": MAESTRO_PULSE_MAX_US,
+                "unit": "us",
+            }
             s = ServoConfig(
                 name=name,
-                channel=r.integer(f"{k}.channel", lo=MAESTRO_CHANNELS[0],
-                                  hi=MAESTRO_CHANNELS[1]),
+                channel=r.integer(f"{k}.channel", lo=MAESTRO_CHANNELS[0], hi=MAESTRO_CHANNELS[1]),
                 pulse_at_0deg_us=r.number(f"{k}.pulse_at_0deg_us", **pulse),
-                us_per_deg=r.number(f"{k}.us_per_deg", lo=-US_PER_DEG_RANGE[1],
-                                    hi=US_PER_DEG_RANGE[1], unit="us/deg"),
+                us_per_deg=r.number(
+                    f"{k}.us_per_deg",
+                    lo=-US_PER_DEG_RANGE[1],
+                    hi=US_PER_DEG_RANGE[1],
+                    unit="us/deg",
+                ),
                 pulse_min_us=r.number(f"{k}.pulse_min_us", **pulse),
                 pulse_max_us=r.number(f"{k}.pulse_max_us", **pulse),
             )
@@ -566,48 +655,66 @@ class Rig:
                 raise ConfigError(
                     f"{label}: key '{k}.us_per_deg' = {s.us_per_deg:g}, expected a non-zero "
                     f"slope in us per degree ({US_PER_DEG_RANGE[0]:g}..{US_PER_DEG_RANGE[1]:g} "
-                    "in size, negative for servos turning the other way)")
+                    "in size, negative for servos turning the other way)"
+                )
             if s.pulse_max_us <= s.pulse_min_us:
-                raise ConfigError(f"{label}: {k}.pulse_max_us must exceed {k}.pulse_min_us "
-                                  f"(got {s.pulse_min_us:g}..{s.pulse_max_us:g} us)")
+                raise ConfigError(
+                    f"{label}: {k}.pulse_max_us must exceed {k}.pulse_min_us "
+                    f"(got {s.pulse_min_us:g}..{s.pulse_max_us:g} us)"
+                )
             servos.append(s)
         chans = [s.channel for s in servos]
         if len(set(chans)) != 4:
             raise ConfigError(f"{label}: servo channels {chans} must be four different channels")
 
         def offset(key: str) -> Offset:
-            pos = r.array(f"{key}.position_mm", (3,), default=[0.0, 0.0, 0.0],
-                          lo=-OFFSET_MAX_MM, hi=OFFSET_MAX_MM, unit="mm")
+            pos = r.array(
+                f"{key}.position_mm",
+                (3,),
+                default=[0.0, 0.0, 0.0],
+                lo=-OFFSET_MAX_MM,
+                hi=OFFSET_MAX_MM,
+                unit="mm",
+            )
             q = r.array(f"{key}.quat_xyzw", (4,), default=[0.0, 0.0, 0.0, 1.0])
             n = float(np.linalg.norm(q))
             if abs(n - 1.0) > 1e-3:
-                raise ConfigError(f"{label}: key '{key}.quat_xyzw' has norm {n:.4f}, expected "
-                                  "a unit quaternion (x, y, z, w)")
+                raise ConfigError(
+                    f"{label}: key '{key}.quat_xyzw' has norm {n:.4f}, expected "
+                    "a unit quaternion (x, y, z, w)"
+                )
             return Offset(pos, q / n)
 
         rest = r.number("geometry.rest_length_mm", lo=LENGTH_MM[0], hi=LENGTH_MM[1], unit="mm")
         alpha1 = r.number("hsa.alpha1_mm", lo=-ALPHA1_MAX_MM, hi=ALPHA1_MAX_MM, unit="mm")
         if not LENGTH_MM[0] <= rest + alpha1 <= LENGTH_MM[1]:
-            raise ConfigError(f"{label}: geometry.rest_length_mm + hsa.alpha1_mm = "
-                              f"{rest + alpha1:g}, expected an HSA length of "
-                              f"{LENGTH_MM[0]:g}..{LENGTH_MM[1]:g} mm at theta = 0")
+            raise ConfigError(
+                f"{label}: geometry.rest_length_mm + hsa.alpha1_mm = "
+                f"{rest + alpha1:g}, expected an HSA length of "
+                f"{LENGTH_MM[0]:g}..{LENGTH_MM[1]:g} mm at theta = 0"
+            )
         return cls(
-            hsa_spacing_mm=r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0],
-                                    hi=SPACING_MM[1], unit="mm"),
+            hsa_spacing_mm=r.number(
+                "geometry.hsa_spacing_mm", lo=SPACING_MM[0], hi=SPACING_MM[1], unit="mm"
+            ),
             rest_length_mm=rest,
-            alpha0_mm_per_deg=r.number("hsa.alpha0_mm_per_deg", lo=-ALPHA0_MAX_MM_PER_DEG,
-                                       hi=ALPHA0_MAX_MM_PER_DEG, unit="mm/deg"),
+            alpha0_mm_per_deg=r.number(
+                "hsa.alpha0_mm_per_deg",
+                lo=-ALPHA0_MAX_MM_PER_DEG,
+                hi=ALPHA0_MAX_MM_PER_DEG,
+                unit="mm/deg",
+            ),
             alpha1_mm=alpha1,
             theta_min_deg=tmin,
             theta_max_deg=tmax,
             servos=tuple(servos),
             on_interrupt=r.string("servos.on_interrupt", "hold", choices=("hold", "home")),
-            maestro_protocol=r.string("maestro.protocol", "compact",
-                                      choices=("compact", "pololu")),
+            maestro_protocol=r.string("maestro.protocol", "compact", choices=("compact", "pololu")),
             maestro_device_number=r.integer("maestro.device_number", 12, lo=0, hi=127),
             maestro_crc=r.boolean("maestro.crc", False),
-            maestro_timeout_s=r.number("maestro.timeout_s", 0.5, lo=0.0, lo_open=True,
-                                       hi=MAESTRO_TIMEOUT_S, unit="s"),
+            maestro_timeout_s=r.number(
+                "maestro.timeout_s", 0.5, lo=0.0, lo_open=True, hi=MAESTRO_TIMEOUT_S, unit="s"
+            ),
             base_body=r.string("mocap.base_body", "base"),
             platform_body=r.string("mocap.platform_body", "platform"),
             base_offset=offset("mocap.base_offset"),

@@ -43,14 +43,19 @@ def read_validation(paths: list[Path], rig: Rig) -> Validation:
         rec = read_recording(p)
         reason = incomplete_reason(rec)
         if reason is not None:
-            raise RecordingError(f"--validate {p}: {reason} (expected a completed recording "
-                                 "to judge the models on)")
+            raise RecordingError(
+                f"--validate {p}: {reason} (expected a completed recording to judge the models on)"
+            )
         parts.append(samples_from_recording(rec, rig, i)[0])
     samples = ev.Samples.concat(parts)
     q = ev.observed_quantities(samples, rig.d_mm, rig.base_offset, rig.platform_offset)
-    return Validation([str(p) for p in files], np.asarray(samples.theta_deg),
-                      np.asarray(q.position_mm), np.asarray(q.yaw_deg),
-                      np.asarray(samples.source))
+    return Validation(
+        [str(p) for p in files],
+        np.asarray(samples.theta_deg),
+        np.asarray(q.position_mm),
+        np.asarray(q.yaw_deg),
+        np.asarray(samples.source),
+    )
 
 
 @dataclass
@@ -65,10 +70,15 @@ class Scored:
     per_recording_mm: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"structure": self.candidate.structure, "twist": self.candidate.twist,
-                "rigid_end_mm": self.candidate.rigid_end_mm, "n_params": self.n_params,
-                "position_mean_mm": self.position_mean_mm, "yaw_mean_deg": self.yaw_mean_deg,
-                "position_mean_per_recording_mm": self.per_recording_mm}
+        return {
+            "structure": self.candidate.structure,
+            "twist": self.candidate.twist,
+            "rigid_end_mm": self.candidate.rigid_end_mm,
+            "n_params": self.n_params,
+            "position_mean_mm": self.position_mean_mm,
+            "yaw_mean_deg": self.yaw_mean_deg,
+            "position_mean_per_recording_mm": self.per_recording_mm,
+        }
 
 
 @dataclass
@@ -90,30 +100,48 @@ class Selection:
     def as_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {
             "twist": {"mode": self.twist_mode, "on": self.twist_on, "reason": self.twist_reason},
-            "rigid_end": {"mode": self.rigid_end_mode, "mm": self.chosen.rigid_end_mm,
-                          "judged_on": self.judged_on,
-                          "curve_mm": [[a, e] for a, e in self.curve]},
+            "rigid_end": {
+                "mode": self.rigid_end_mode,
+                "mm": self.chosen.rigid_end_mm,
+                "judged_on": self.judged_on,
+                "curve_mm": [[a, e] for a, e in self.curve],
+            },
             "selection": self.why,
         }
         if self.yaw_law is not None:
             out["twist"]["observed_yaw_law"] = self.yaw_law.as_dict()
         if self.ranking:
-            out["validation"] = {"judged_on": self.judged_on,
-                                 "ranking": [r.as_dict() for r in self.ranking]}
+            out["validation"] = {
+                "judged_on": self.judged_on,
+                "ranking": [r.as_dict() for r in self.ranking],
+            }
         return out
 
 
 def _score_on_validation(fc: fitting.FittedCandidate, val: Validation) -> Scored:
     pos, yaw = fitting.pose_errors(fc.model, val.theta_deg, val.position_mm, val.yaw_deg)
-    per = [float(pos[val.source == i].mean()) for i in range(len(val.names))
-           if np.any(val.source == i)]
-    return Scored(fc.candidate, fc.fit.n_params, float(pos.mean()),
-                  None if yaw is None else float(np.mean(np.abs(yaw))), per)
+    per = [
+        float(pos[val.source == i].mean()) for i in range(len(val.names)) if np.any(val.source == i)
+    ]
+    return Scored(
+        fc.candidate,
+        fc.fit.n_params,
+        float(pos.mean()),
+        None if yaw is None else float(np.mean(np.abs(yaw))),
+        per,
+    )
 
 
-def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str | None,
-                 twist_mode: str, rigid_end: str | None, val: Validation | None,
-                 holdout_k: int, seed: int) -> Selection:
+def select_model(
+    data: SweepData,
+    obs: fitting.SweepObservations,
+    structure: str | None,
+    twist_mode: str,
+    rigid_end: str | None,
+    val: Validation | None,
+    holdout_k: int,
+    seed: int,
+) -> Selection:
     """Choose structure, twist and rigid end (docs/fitting.md, "Choosing the model")."""
     spacing = data.rig.hsa_spacing_mm
     law = None
@@ -130,7 +158,7 @@ def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str
         reason = "--twist off"
     else:
         twist_opts = [False, True] if (identifiable and val is not None) else [identifiable]
-        reason = ("auto: " + reason + ("" if identifiable else ": twist model off"))
+        reason = "auto: " + reason + ("" if identifiable else ": twist model off")
     if rigid_end is None:
         grid, mode = [float(data.rig.rigid_end_mm)], "fixed"
     elif rigid_end == "auto":
@@ -139,8 +167,10 @@ def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str
         grid, mode = [float(rigid_end)], "fixed"
     structures = [structure] if structure else list(fitting.STRUCTURES)
     if val is not None:
-        judged = (f"validation on {len(val.names)} recording(s) ({len(val.theta_deg)} samples): "
-                  + ", ".join(Path(n).name for n in val.names))
+        judged = (
+            f"validation on {len(val.names)} recording(s) ({len(val.theta_deg)} samples): "
+            + ", ".join(Path(n).name for n in val.names)
+        )
         ranking: list[Scored] = []
         for s in structures:
             for tw in twist_opts:
@@ -155,22 +185,29 @@ def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str
             raise FitError("no structure can be fitted to these states (see --structure)")
         ranking.sort(key=lambda r: (r.position_mean_mm, r.n_params))
         best = ranking[0].candidate
-        curve = [(r.candidate.rigid_end_mm, r.position_mean_mm) for r in ranking
-                 if (r.candidate.structure, r.candidate.twist) == (best.structure, best.twist)]
+        curve = [
+            (r.candidate.rigid_end_mm, r.position_mean_mm)
+            for r in ranking
+            if (r.candidate.structure, r.candidate.twist) == (best.structure, best.twist)
+        ]
         curve.sort()
-        why = (f"lowest mean position error on the --validate recordings of "
-               f"{len(ranking)} candidates" + (f" (structure {structure})" if structure else ""))
-        return Selection(twist_mode, best.twist, reason, law, mode, judged, curve, ranking,
-                         best, why)
+        why = (
+            f"lowest mean position error on the --validate recordings of "
+            f"{len(ranking)} candidates" + (f" (structure {structure})" if structure else "")
+        )
+        return Selection(
+            twist_mode, best.twist, reason, law, mode, judged, curve, ranking, best, why
+        )
     s = structure or fitting.DEFAULT_STRUCTURE
     tw = twist_opts[0]
     curve = []
     if len(grid) > 1:
-        judged = (f"held-out states of the sweep ({holdout_k}-fold, seed {seed}; no --validate "
-                  "recordings given)")
+        judged = (
+            f"held-out states of the sweep ({holdout_k}-fold, seed {seed}; no --validate "
+            "recordings given)"
+        )
         for a in grid:
-            err = fitting.holdout_errors(obs, fitting.Candidate(s, tw, a), spacing, holdout_k,
-                                         seed)
+            err = fitting.holdout_errors(obs, fitting.Candidate(s, tw, a), spacing, holdout_k, seed)
             curve.append((a, float(err.mean())))
         a_best = min(curve, key=lambda c: c[1])[0]
         why = f"rigid end {a_best:g} mm: lowest held-out position error over 0..30 mm"
@@ -178,7 +215,10 @@ def select_model(data: SweepData, obs: fitting.SweepObservations, structure: str
         judged = "not judged (fixed rigid end)"
         a_best = grid[0]
         why = (f"--structure {s}" if structure else "the default structure") + (
-            "; rigid end from --rigid-end" if rigid_end is not None else
-            "; rigid end from the rig's [geometry] rigid_end_mm")
-    return Selection(twist_mode, tw, reason, law, mode, judged, curve, [],
-                     fitting.Candidate(s, tw, a_best), why)
+            "; rigid end from --rigid-end"
+            if rigid_end is not None
+            else "; rigid end from the rig's [geometry] rigid_end_mm"
+        )
+    return Selection(
+        twist_mode, tw, reason, law, mode, judged, curve, [], fitting.Candidate(s, tw, a_best), why
+    )

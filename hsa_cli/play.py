@@ -41,8 +41,9 @@ TICK_S = 0.005  # longest wait between two looks at the mocap stream and the ser
 # (also during a move: the servo layer's on_tick hook, see hsa_cli.hardware.servos)
 
 
-def keyframe_durations_s(traj: Trajectory, speed_rpm: float,
-                         start_theta_deg: np.ndarray | None = None) -> np.ndarray:
+def keyframe_durations_s(
+    traj: Trajectory, speed_rpm: float, start_theta_deg: np.ndarray | None = None
+) -> np.ndarray:
     """(K,) expected duration of each keyframe at ``speed_rpm``: the longer of its nominal
     segment time and its largest servo travel at that speed, plus its hold (the terms of
     ``Trajectory.expected_duration_s``, which is their sum). Start: the first keyframe, or
@@ -76,27 +77,40 @@ class PlayRun:
     stop_failure: str = ""
 
     def summary(self) -> dict[str, Any]:
-        out = {"path": str(self.path), "speed_rpm": self.speed_rpm,
-               "completed": self.complete, "keyframes": self.keyframes_done,
-               "keyframes_total": self.keyframes_total, **self.stats}
+        out = {
+            "path": str(self.path),
+            "speed_rpm": self.speed_rpm,
+            "completed": self.complete,
+            "keyframes": self.keyframes_done,
+            "keyframes_total": self.keyframes_total,
+            **self.stats,
+        }
         if self.started and not self.complete:
-            out["stopped_at"] = {"keyframe": self.keyframe + 1, "label": self.label,
-                                 "t_s": self.t_s}
+            out["stopped_at"] = {
+                "keyframe": self.keyframe + 1,
+                "label": self.label,
+                "t_s": self.t_s,
+            }
         return out
 
     def where(self) -> str:
         """``keyframe 12/33 ('bend C') at t = 34.2 s`` (the point the run had reached)."""
         if self.keyframe < 0:
             return "before the first keyframe"
-        return (f"keyframe {self.keyframe + 1}/{self.keyframes_total} ({self.label!r}) at "
-                f"t = {self.t_s:.1f} s")
+        return (
+            f"keyframe {self.keyframe + 1}/{self.keyframes_total} ({self.label!r}) at "
+            f"t = {self.t_s:.1f} s"
+        )
 
 
 def stop_failure_text(stop_exc: BaseException, cause: BaseException | None) -> str:
     """Why the servo stop after an early end failed, short: "the same fault" when it is
     the error that ended the run again (a link that no longer answers)."""
-    if cause is not None and type(stop_exc) is type(cause) and not isinstance(
-            cause, KeyboardInterrupt):
+    if (
+        cause is not None
+        and type(stop_exc) is type(cause)
+        and not isinstance(cause, KeyboardInterrupt)
+    ):
         return "the same fault"
     text = str(stop_exc).split(";")[0].strip() or type(stop_exc).__name__
     return text if len(text) <= 100 else text[:97] + "..."
@@ -135,13 +149,27 @@ class PlayRecorder:
     ``TICK_S``, so frames are drained and servo states logged throughout every move. Each
     look is also the run's safe point for a stop (``stop.check()``: never inside a write)."""
 
-    def __init__(self, writer: RecordingSink, servos: ServoPort, mocap: MocapSource,
-                 clock: Clock, servo_hz: float, stop: StopControl | None = None,
-                 progress: PlayHooks | None = None, run: PlayRun | None = None,
-                 t_start_s: float = 0.0) -> None:
-        self.rec = Recorder(writer, mocap, clock, servos=servos, servo_hz=servo_hz,
-                            pulse_to_theta=servos.degrees_from_pulses,
-                            before_look=stop.check if stop is not None else None)
+    def __init__(
+        self,
+        writer: RecordingSink,
+        servos: ServoPort,
+        mocap: MocapSource,
+        clock: Clock,
+        servo_hz: float,
+        stop: StopControl | None = None,
+        progress: PlayHooks | None = None,
+        run: PlayRun | None = None,
+        t_start_s: float = 0.0,
+    ) -> None:
+        self.rec = Recorder(
+            writer,
+            mocap,
+            clock,
+            servos=servos,
+            servo_hz=servo_hz,
+            pulse_to_theta=servos.degrees_from_pulses,
+            before_look=stop.check if stop is not None else None,
+        )
         self.clock = clock
         self.period_s = self.rec.period_s
         self.progress = progress
@@ -179,16 +207,19 @@ class PlayRecorder:
         self.tick(0.0)
 
 
-def _wait(logger: PlayRecorder, until_s: float, need_still: bool, give_up_s: float,
-          what: str) -> None:
+def _wait(
+    logger: PlayRecorder, until_s: float, need_still: bool, give_up_s: float, what: str
+) -> None:
     clock = logger.clock
     while True:
         now = clock.now()
         if now >= until_s and not (need_still and logger.moving):
             return
         if now >= give_up_s:
-            raise HardwareError(f"servos still moving at {what} after "
-                                f"{give_up_s - until_s:.1f} s beyond the expected time")
+            raise HardwareError(
+                f"servos still moving at {what} after "
+                f"{give_up_s - until_s:.1f} s beyond the expected time"
+            )
         logger.tick(min(TICK_S, max(until_s - now, 0.0)) if now < until_s else TICK_S)
 
 
@@ -199,16 +230,24 @@ def check_keyframes(servos: ServoPort, traj: Trajectory) -> None:
         try:
             servos.pulses_for(theta)
         except InputError as exc:
-            raise type(exc)(f"{traj.source}: keyframe {k + 1} ({traj.labels[k]}): {exc}") \
-                from None
+            raise type(exc)(f"{traj.source}: keyframe {k + 1} ({traj.labels[k]}): {exc}") from None
 
 
-def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: Trajectory,
-                    speed_rpm: float, *, path: Path, open_sink: Callable[[dict[str, Any]],
-                                                                       FinishingSink],
-                    servo_hz: float, on_interrupt: str = "hold", run: PlayRun | None = None,
-                    stop: StopControl | None = None,
-                    hooks: PlayHooks | None = None) -> dict[str, Any]:
+def play_trajectory(
+    servos: ServoPort,
+    mocap: MocapSource,
+    clock: Clock,
+    traj: Trajectory,
+    speed_rpm: float,
+    *,
+    path: Path,
+    open_sink: Callable[[dict[str, Any]], FinishingSink],
+    servo_hz: float,
+    on_interrupt: str = "hold",
+    run: PlayRun | None = None,
+    stop: StopControl | None = None,
+    hooks: PlayHooks | None = None,
+) -> dict[str, Any]:
     """Play ``traj`` once at ``speed_rpm``, recording into ``open_sink(metadata)`` (the
     caller's writer for ``path``, given the play's metadata); returns a summary of the run.
 
@@ -221,9 +260,13 @@ def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: T
     run = run if run is not None else PlayRun(speed_rpm, path, len(traj))
     tracker = hooks if hooks is not None else PlayHooks()
     rate = speed_rpm * DEG_PER_S_PER_RPM
-    meta = {"trajectory": traj.name, "trajectory_source": traj.source,
-            "keyframes": len(traj), "servo_log_hz": servo_hz,
-            "nominal_duration_s": traj.nominal_duration_s}
+    meta = {
+        "trajectory": traj.name,
+        "trajectory_source": traj.source,
+        "keyframes": len(traj),
+        "servo_log_hz": servo_hz,
+        "nominal_duration_s": traj.nominal_duration_s,
+    }
     stats = mocap.stats
     dropped0 = stats.dropped_frames
     durations = keyframe_durations_s(traj, speed_rpm, servos.positions_deg())
@@ -242,8 +285,11 @@ def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: T
         for k, theta in enumerate(traj.theta_deg):
             t0 = clock.now()
             run.keyframe, run.label = k, traj.labels[k]
-            tracker.keyframe(k, t0, f"{speed_label(speed_rpm)} rpm  keyframe {k + 1}/"
-                             f"{len(traj)} {traj.labels[k]}")
+            tracker.keyframe(
+                k,
+                t0,
+                f"{speed_label(speed_rpm)} rpm  keyframe {k + 1}/{len(traj)} {traj.labels[k]}",
+            )
             # A channel still off (no position yet) jumps to its first target on the
             # Maestro: only known positions make an expected ramp time.
             delta = np.abs(theta - servos.positions_deg())
@@ -251,8 +297,7 @@ def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: T
             pulses = servos.pulses_for(theta)
             writer.write_servo_targets(t0, theta, pulses, speed_rpm)
             # Blocks until the servos are still (either speed mode), logging all along.
-            servos.move(theta, speed_rpm=speed_rpm, wait=True, on_tick=log.on_tick,
-                        tick_s=TICK_S)
+            servos.move(theta, speed_rpm=speed_rpm, wait=True, on_tick=log.on_tick, tick_s=TICK_S)
             log.servo_state(extra=True)
             expected = travel / rate
             due = t0 + max(float(traj.segment_durations_s[k]), expected)
@@ -261,9 +306,11 @@ def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: T
                 _wait(log, clock.now() + float(traj.hold_s[k]), False, math.inf, "")
             completed += 1
             run.keyframes_done = completed
-            tracker.detail(f"{speed_label(speed_rpm)} rpm: keyframe {k + 1}/{len(traj)} "
-                           f"{traj.labels[k]!r} done at t = {clock.now() - t_start:.1f} s "
-                           f"(expected {float(np.sum(durations[:k + 1])):.1f} s)")
+            tracker.detail(
+                f"{speed_label(speed_rpm)} rpm: keyframe {k + 1}/{len(traj)} "
+                f"{traj.labels[k]!r} done at t = {clock.now() - t_start:.1f} s "
+                f"(expected {float(np.sum(durations[: k + 1])):.1f} s)"
+            )
         log.tick(log.period_s)
         log.servo_state(extra=True)  # the log ends after the last frame: all align
         run.complete = True
@@ -280,13 +327,17 @@ def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: T
         if stop is not None:  # finishing the file: a signal now waits for it
             stop.defer_to(lambda first: True)
         run.t_s = clock.now() - t_start
-        end: dict[str, Any] = {"completed": completed == len(traj) and pending is None,
-                               "keyframes_completed": completed,
-                               "speed_mode": servos.last_mode}
+        end: dict[str, Any] = {
+            "completed": completed == len(traj) and pending is None,
+            "keyframes_completed": completed,
+            "speed_mode": servos.last_mode,
+        }
         if pending is not None:
-            end["stopped_by"] = (signal_name(signum_of(pending))
-                                 if isinstance(pending, KeyboardInterrupt)
-                                 else str(pending)[:200])
+            end["stopped_by"] = (
+                signal_name(signum_of(pending))
+                if isinstance(pending, KeyboardInterrupt)
+                else str(pending)[:200]
+            )
             end["stopped_at_s"] = round(run.t_s, 3)
         with contextlib.suppress(Exception):
             writer.add_metadata("hsa.play", end)
@@ -301,12 +352,13 @@ def play_trajectory(servos: ServoPort, mocap: MocapSource, clock: Clock, traj: T
             if stop is not None:
                 stop.defer_to(None)
             duration = clock.now() - t_start
-            run.stats = {"duration_s": duration, "mocap_frames": log.frames,
-                         "servo_states": log.states,
-                         "servo_rate_hz": log.states / duration if duration > 0 else math.nan,
-                         "dropped_frames": stats.dropped_frames - dropped0,
-                         "speed_mode": servos.last_mode}
+            run.stats = {
+                "duration_s": duration,
+                "mocap_frames": log.frames,
+                "servo_states": log.states,
+                "servo_rate_hz": log.states / duration if duration > 0 else math.nan,
+                "dropped_frames": stats.dropped_frames - dropped0,
+                "speed_mode": servos.last_mode,
+            }
     tracker.end_run(float(durations.sum()))
     return run.summary()
-
-

@@ -44,8 +44,10 @@ def require_matplotlib() -> Any:
     try:
         import matplotlib
     except ImportError:
-        raise InputError("--plot needs matplotlib, which is not installed (install the "
-                         "optional extra: pip install 'hsa[plot]')") from None
+        raise InputError(
+            "--plot needs matplotlib, which is not installed (install the "
+            "optional extra: pip install 'hsa[plot]')"
+        ) from None
     matplotlib.use("Agg", force=True)  # files only: never needs a display
     import matplotlib.pyplot as plt
 
@@ -63,8 +65,9 @@ def comparison_names(sources: list[str]) -> list[str]:
     for src in sources:
         stem = Path(src).stem
         seen[stem] = seen.get(stem, 0) + 1
-        names.append(f"comparison_{stem}.png" if seen[stem] == 1
-                     else f"comparison_{stem}_{seen[stem]}.png")
+        names.append(
+            f"comparison_{stem}.png" if seen[stem] == 1 else f"comparison_{stem}_{seen[stem]}.png"
+        )
     return names
 
 
@@ -77,8 +80,9 @@ def check_figure_folder(folder: Path) -> None:
     """--plot DIR before the work: a folder, or a new one whose parent exists."""
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
-        raise InputError(f"--plot {folder}: exists and is not a folder (expected a folder "
-                         "for the figures)")
+        raise InputError(
+            f"--plot {folder}: exists and is not a folder (expected a folder for the figures)"
+        )
     if not folder.exists():
         check_output_folder(folder, f"--plot {folder}")
 
@@ -93,8 +97,7 @@ def check_figures(folder: Path, sources: list[str], force: bool) -> None:
 
 def _save(fig: Any, path: Path, force: bool = True) -> None:
     """Write the PNG whole or not at all (hsa_cli.files.atomic_write)."""
-    with atomic_write(path, force=force, label=f"--plot {path}", binary=True,
-                      fsync=False) as fh:
+    with atomic_write(path, force=force, label=f"--plot {path}", binary=True, fsync=False) as fh:
         fig.savefig(fh, dpi=120, format="png")
 
 
@@ -104,8 +107,9 @@ def _every(n: int) -> slice:
 
 def length_error_figure(plt: Any, result: ev.Evaluation) -> Any:
     names = list(result.errors)
-    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.8), sharey=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(5 * len(names), 3.8), sharey=True, squeeze=False
+    )
     all_err = np.concatenate([result.errors[n].length_mm.ravel() for n in names])
     lo, hi = np.percentile(all_err, [0.5, 99.5]) if all_err.size else (-1.0, 1.0)
     bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 41)
@@ -114,8 +118,9 @@ def length_error_figure(plt: Any, result: ev.Evaluation) -> Any:
         for j, h in enumerate(HSA_NAMES):
             ax.hist(e[:, j], bins=bins, histtype="step", color=COLOURS[j], label=f"L{h}")
         s = ev.stats_of(e)
-        ax.set_title(f"{name} ({result.name_of(name)}): mean {s.mean:.2f} mm, "
-                     f"sd {s.sd:.2f} mm", fontsize=9)
+        ax.set_title(
+            f"{name} ({result.name_of(name)}): mean {s.mean:.2f} mm, sd {s.sd:.2f} mm", fontsize=9
+        )
         ax.set_xlabel("length error, estimated - observed (mm)")
         ax.axvline(0.0, color="k", lw=0.8)
         ax.legend(fontsize=8)
@@ -124,8 +129,9 @@ def length_error_figure(plt: Any, result: ev.Evaluation) -> Any:
     return fig
 
 
-def comparison_figure(plt: Any, result: ev.Evaluation, index: np.ndarray, title: str,
-                      model: str = "model") -> Any:
+def comparison_figure(
+    plt: Any, result: ev.Evaluation, index: np.ndarray, title: str, model: str = "model"
+) -> Any:
     s = result.samples
     sl = _every(index.size)
     idx = index[sl]
@@ -139,26 +145,27 @@ def comparison_figure(plt: Any, result: ev.Evaluation, index: np.ndarray, title:
     ax[0].set_title(f"(a) inputs — {title}")
     for j, axis in enumerate("xyz"):
         ax[1].plot(t, obs.position_mm[idx, j], color=COLOURS[j], label=f"{axis} observed")
-        ax[1].plot(t, pred.position_mm[idx, j], color=COLOURS[j], ls="--",
-                   label=f"{axis} estimated")
+        ax[1].plot(
+            t, pred.position_mm[idx, j], color=COLOURS[j], ls="--", label=f"{axis} estimated"
+        )
     ax[1].set_ylabel("position (mm)")
     ax[1].set_title("(b) platform centre in frame B")
     for j, h in enumerate(HSA_NAMES):
         ax[2].plot(t, obs.lengths_mm[idx, j], color=COLOURS[j], label=f"L{h} observed")
-        ax[2].plot(t, pred.lengths_mm[idx, j], color=COLOURS[j], ls="--",
-                   label=f"L{h} estimated")
+        ax[2].plot(t, pred.lengths_mm[idx, j], color=COLOURS[j], ls="--", label=f"L{h} estimated")
     ax[2].set_ylabel("length (mm)")
     ax[2].set_title("(c) HSA lengths")
     ax[3].plot(t, obs.alpha_deg[idx], color=COLOURS[0], label="alpha observed")
     ax[3].plot(t, pred.alpha_deg[idx], color=COLOURS[0], ls="--", label="alpha estimated")
     valid = result.errors[model].phi_valid[idx]
-    ax[3].plot(t[valid], obs.phi_deg[idx][valid], ".", ms=2, color=COLOURS[1],
-               label="phi observed")
-    ax[3].plot(t[valid], pred.phi_deg[idx][valid], ".", ms=2, color=COLOURS[3],
-               label="phi estimated")
+    ax[3].plot(t[valid], obs.phi_deg[idx][valid], ".", ms=2, color=COLOURS[1], label="phi observed")
+    ax[3].plot(
+        t[valid], pred.phi_deg[idx][valid], ".", ms=2, color=COLOURS[3], label="phi estimated"
+    )
     ax[3].set_ylabel("angle (deg)")
-    ax[3].set_title(f"(d) orientation (phi where observed alpha > "
-                    f"{result.phi_min_alpha_deg:g} deg)")
+    ax[3].set_title(
+        f"(d) orientation (phi where observed alpha > {result.phi_min_alpha_deg:g} deg)"
+    )
     ax[4].plot(t, obs.yaw_deg[idx], color=COLOURS[2], label="yaw observed")
     ax[4].plot(t, pred.yaw_deg[idx], color=COLOURS[2], ls="--", label="yaw estimated")
     ax[4].set_ylabel("yaw (deg)")
@@ -177,8 +184,7 @@ def position_by_speed_figure(plt: Any, result: ev.Evaluation, model: str = "mode
     data = [err[idx] for idx in groups.values()]
     ax.boxplot(data, showfliers=False)
     ax.set_xticks(range(1, len(groups) + 1), list(groups))
-    ax.plot(range(1, len(groups) + 1), [d.mean() for d in data], "o", color="tab:red",
-            label="mean")
+    ax.plot(range(1, len(groups) + 1), [d.mean() for d in data], "o", color="tab:red", label="mean")
     ax.set_xlabel("servo speed (rpm)")
     ax.set_ylabel("position error (mm)")
     ax.set_title(f"Position error by speed ({model}: {result.name_of(model)})")
@@ -187,8 +193,14 @@ def position_by_speed_figure(plt: Any, result: ev.Evaluation, model: str = "mode
     return fig
 
 
-def write_figures(folder: Path, result: ev.Evaluation, sources: list[str], *,
-                  force: bool = True, incomplete: dict[int, str] | None = None) -> list[Path]:
+def write_figures(
+    folder: Path,
+    result: ev.Evaluation,
+    sources: list[str],
+    *,
+    force: bool = True,
+    incomplete: dict[int, str] | None = None,
+) -> list[Path]:
     """Write every figure into ``folder`` (created; its parent must exist); returns the
     paths written. Without ``force`` an existing figure is refused before any is written.
     ``incomplete``: source index -> why that run is incomplete (said in its figure)."""
@@ -208,8 +220,7 @@ def write_figures(folder: Path, result: ev.Evaluation, sources: list[str], *,
         written.append(path)
 
     emit(length_error_figure(plt, result), LENGTH_ERROR)
-    for i, (name, file_name) in enumerate(zip(sources, comparison_names(sources),
-                                              strict=True)):
+    for i, (name, file_name) in enumerate(zip(sources, comparison_names(sources), strict=True)):
         index = np.flatnonzero(result.samples.source == i)
         if index.size:
             title = name if i not in incomplete else f"{name} — INCOMPLETE: {incomplete[i]}"

@@ -32,8 +32,9 @@ from hsa_cli.model import HSA_NAMES, Model
 RANGE_TOLERANCE_DEG = 0.5
 
 
-def model_pose(theta_deg: np.ndarray, model: Model, *, rotation: bool = True
-               ) -> kinematics.PoseEstimate:
+def model_pose(
+    theta_deg: np.ndarray, model: Model, *, rotation: bool = True
+) -> kinematics.PoseEstimate:
     """Predicted arc and platform pose for servo angles ``theta_deg`` (N, 4) deg.
 
     Without [twist] and without rigid ends this is ``kinematics.predict`` exactly (same
@@ -48,10 +49,17 @@ def model_pose(theta_deg: np.ndarray, model: Model, *, rotation: bool = True
         raise ValueError(f"theta_deg must have shape (N, 4), got {theta.shape}")
     if not model.has_twist and not model.rigid_end_mm:
         p = kinematics.predict(theta, model)
-        R = (kinematics.rotation_from_arc(p.kappa_per_mm, p.phi_rad, p.s_mm)
-             if rotation else None)
-        return kinematics.PoseEstimate(p.lengths_mm, np.zeros(theta.shape[0]), p.kappa_per_mm,
-                                       p.phi_rad, p.s_mm, p.alpha_rad, p.position_mm, R)
+        R = kinematics.rotation_from_arc(p.kappa_per_mm, p.phi_rad, p.s_mm) if rotation else None
+        return kinematics.PoseEstimate(
+            p.lengths_mm,
+            np.zeros(theta.shape[0]),
+            p.kappa_per_mm,
+            p.phi_rad,
+            p.s_mm,
+            p.alpha_rad,
+            p.position_mm,
+            R,
+        )
     return kinematics.predict_twist(theta, model, model.law(), rotation=rotation)
 
 
@@ -83,23 +91,40 @@ def extrapolating(theta_deg: np.ndarray, model: Model) -> np.ndarray:
 # `hsa predict`'s input and output tables (and the extrapolation notice of predict/solve)
 
 THETA_COLUMNS = [f"theta_{n}_deg" for n in HSA_NAMES]
-OUTPUT_COLUMNS = THETA_COLUMNS + [f"length_{n}_mm" for n in HSA_NAMES] + [
-    "kappa_per_mm", "phi_deg", "arc_length_mm", "x_mm", "y_mm", "z_mm", "alpha_deg",
-    "yaw_deg", "extrapolating"]
+OUTPUT_COLUMNS = (
+    THETA_COLUMNS
+    + [f"length_{n}_mm" for n in HSA_NAMES]
+    + [
+        "kappa_per_mm",
+        "phi_deg",
+        "arc_length_mm",
+        "x_mm",
+        "y_mm",
+        "z_mm",
+        "alpha_deg",
+        "yaw_deg",
+        "extrapolating",
+    ]
+)
 
 
-def check_angles(theta_deg: np.ndarray, lo: float, hi: float,
-                 where: str | Callable[[int], str]) -> None:
+def check_angles(
+    theta_deg: np.ndarray, lo: float, hi: float, where: str | Callable[[int], str]
+) -> None:
     """Refuse NaN/inf and angles outside the rig's servo range, naming the culprit."""
     theta = np.atleast_2d(theta_deg)
     for row_i, row in enumerate(theta):
         for name, value in zip(HSA_NAMES, row, strict=True):
             if not math.isfinite(value):
-                raise InputError(f"{where(row_i) if callable(where) else where}: theta_{name} "
-                                 f"= {value}, expected a finite angle in degrees")
+                raise InputError(
+                    f"{where(row_i) if callable(where) else where}: theta_{name} "
+                    f"= {value}, expected a finite angle in degrees"
+                )
             if not lo <= value <= hi:
-                raise InputError(f"{where(row_i) if callable(where) else where}: theta_{name} "
-                                 f"= {value:g} deg is outside the servo range {lo:g}..{hi:g} deg")
+                raise InputError(
+                    f"{where(row_i) if callable(where) else where}: theta_{name} "
+                    f"= {value:g} deg is outside the servo range {lo:g}..{hi:g} deg"
+                )
 
 
 def read_theta_csv(path: Path) -> np.ndarray:
@@ -110,8 +135,10 @@ def read_theta_csv(path: Path) -> np.ndarray:
             header = reader.fieldnames or []
             missing = [c for c in THETA_COLUMNS if c not in header]
             if missing:
-                raise InputError(f"{path}: missing column(s) {', '.join(missing)} (expected "
-                                 f"{','.join(THETA_COLUMNS)})")
+                raise InputError(
+                    f"{path}: missing column(s) {', '.join(missing)} (expected "
+                    f"{','.join(THETA_COLUMNS)})"
+                )
             rows = []
             for line_no, row in enumerate(reader, start=2):
                 vals = []
@@ -120,8 +147,9 @@ def read_theta_csv(path: Path) -> np.ndarray:
                     try:
                         v = float(cell)
                     except ValueError:
-                        raise InputError(f"{path}: row {line_no}, column {c}: {cell!r} is not a "
-                                         "number") from None
+                        raise InputError(
+                            f"{path}: row {line_no}, column {c}: {cell!r} is not a number"
+                        ) from None
                     vals.append(v)
                 rows.append(vals)
     except OSError as exc:
@@ -131,13 +159,21 @@ def read_theta_csv(path: Path) -> np.ndarray:
     return np.array(rows)
 
 
-def prediction_rows(theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray
-                    ) -> np.ndarray:
+def prediction_rows(theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray) -> np.ndarray:
     """(N, 20) table in OUTPUT_COLUMNS order (extrapolating as 1/0)."""
-    return np.column_stack([theta_deg, pr.lengths_mm, pr.kappa_per_mm,
-                            np.rad2deg(pr.phi_rad), pr.s_mm, pr.position_mm,
-                            np.rad2deg(pr.alpha_rad), np.rad2deg(pr.yaw_rad),
-                            np.asarray(extrap, dtype=float)])
+    return np.column_stack(
+        [
+            theta_deg,
+            pr.lengths_mm,
+            pr.kappa_per_mm,
+            np.rad2deg(pr.phi_rad),
+            pr.s_mm,
+            pr.position_mm,
+            np.rad2deg(pr.alpha_rad),
+            np.rad2deg(pr.yaw_rad),
+            np.asarray(extrap, dtype=float),
+        ]
+    )
 
 
 def range_text(model: Model) -> str:
@@ -148,8 +184,11 @@ def range_text(model: Model) -> str:
     if np.all(lo == lo[0]) and np.all(hi == hi[0]):
         text = f"theta {lo[0]:g}..{hi[0]:g} deg"
     else:
-        text = "theta " + ", ".join(f"{n} {a:g}..{b:g}" for n, a, b in
-                                    zip(HSA_NAMES, lo, hi, strict=True)) + " deg"
+        text = (
+            "theta "
+            + ", ".join(f"{n} {a:g}..{b:g}" for n, a, b in zip(HSA_NAMES, lo, hi, strict=True))
+            + " deg"
+        )
     if model.tau_min_deg is not None and model.tau_max_deg is not None:
         text += f", tau {model.tau_min_deg:g}..{model.tau_max_deg:g} deg"
     return text
@@ -161,8 +200,10 @@ def extrapolation_notice(model: Model, extrap: np.ndarray) -> str | None:
     if not k:
         return None
     what = "these angles are" if n == 1 else f"{k} of {n} samples are"
-    return (f"extrapolating: {what} outside the range {model_label(model)} was fitted on "
-            f"({range_text(model)}); expect larger errors there")
+    return (
+        f"extrapolating: {what} outside the range {model_label(model)} was fitted on "
+        f"({range_text(model)}); expect larger errors there"
+    )
 
 
 def model_label(model: Model) -> str:
@@ -172,8 +213,9 @@ def model_label(model: Model) -> str:
     return model_name(model)
 
 
-def write_prediction_csv(path: Path, header: list[str], rows: np.ndarray,
-                     force: bool = True) -> None:
+def write_prediction_csv(
+    path: Path, header: list[str], rows: np.ndarray, force: bool = True
+) -> None:
     """Write a CSV whole or not at all (hsa_cli.files.atomic_write); an existing file is
     refused unless ``force``. Numbers as repr (round trip exact); the flag column
     ``extrapolating`` as 1/0."""
@@ -182,12 +224,14 @@ def write_prediction_csv(path: Path, header: list[str], rows: np.ndarray,
         w = csv.writer(fh)
         w.writerow(header)
         for row in rows:
-            w.writerow([str(int(x)) if f else repr(float(x))
-                        for x, f in zip(row, flag, strict=True)])
+            w.writerow(
+                [str(int(x)) if f else repr(float(x)) for x, f in zip(row, flag, strict=True)]
+            )
 
 
-def prediction_json(theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray,
-                    i: int = 0) -> dict:
+def prediction_json(
+    theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray, i: int = 0
+) -> dict:
     return {
         "theta_deg": np.asarray(theta_deg)[i].tolist(),
         "lengths_mm": pr.lengths_mm[i].tolist(),
@@ -204,8 +248,10 @@ def prediction_json(theta_deg: np.ndarray, pr: PoseEstimate, extrap: np.ndarray,
 # ---------------------------------------------------------------------------------------
 # `hsa workspace`: the servo grid through the model
 
-def workspace_table(model: Model, theta_min_deg: float, theta_max_deg: float, step_deg: float,
-                    phi_bin_deg: float) -> dict[str, Any]:
+
+def workspace_table(
+    model: Model, theta_min_deg: float, theta_max_deg: float, step_deg: float, phi_bin_deg: float
+) -> dict[str, Any]:
     """Sweep the servo grid through the model; summarise alpha per phi bin, heights, yaw."""
     axis = np.arange(theta_min_deg, theta_max_deg + 1e-9, step_deg)
     if axis[-1] < theta_max_deg - 1e-9:
@@ -221,22 +267,28 @@ def workspace_table(model: Model, theta_min_deg: float, theta_max_deg: float, st
     which = np.clip(np.digitize(phi, edges) - 1, 0, len(edges) - 2)
     for i in range(len(edges) - 1):
         m = bent & (which == i)
-        bins.append({
-            "phi_from_deg": float(edges[i]), "phi_to_deg": float(edges[i + 1]),
-            "n_states": int(m.sum()),
-            "alpha_max_deg": float(alpha[m].max()) if m.any() else None,
-            "alpha_min_deg": float(alpha[m].min()) if m.any() else None,
-        })
+        bins.append(
+            {
+                "phi_from_deg": float(edges[i]),
+                "phi_to_deg": float(edges[i + 1]),
+                "n_states": int(m.sum()),
+                "alpha_max_deg": float(alpha[m].max()) if m.any() else None,
+                "alpha_min_deg": float(alpha[m].min()) if m.any() else None,
+            }
+        )
     return {
         "n_states": int(len(grid)),
         "step_deg": float(step_deg),
         "alpha_max_deg": float(alpha.max()),
         "height_mm": {"min": float(z.min()), "max": float(z.max())},
         "radial_mm_max": float(np.hypot(pr.position_mm[:, 0], pr.position_mm[:, 1]).max()),
-        "yaw_deg": {"min": float(np.rad2deg(pr.yaw_rad.min())),
-                    "max": float(np.rad2deg(pr.yaw_rad.max()))},
+        "yaw_deg": {
+            "min": float(np.rad2deg(pr.yaw_rad.min())),
+            "max": float(np.rad2deg(pr.yaw_rad.max())),
+        },
         "kinematics": "twist" if model.has_twist or model.rigid_end_mm else "paper",
-        "n_outside_fitted_range": (int(np.count_nonzero(extrapolating(grid, model)))
-                                   if model.has_range else None),
+        "n_outside_fitted_range": (
+            int(np.count_nonzero(extrapolating(grid, model))) if model.has_range else None
+        ),
         "by_phi": bins,
     }

@@ -38,8 +38,18 @@ from hsa_cli.clock import Clock
 if TYPE_CHECKING:
     from hsa_cli.mocap import MocapFrame, MocapStats
 
-__all__ = ["Clock", "FinishingSink", "MocapSource", "OnTick", "RecordingSink", "ServoPort",
-           "ServoReader", "StopControl", "SweepSink", "VirtualClock"]
+__all__ = [
+    "Clock",
+    "FinishingSink",
+    "MocapSource",
+    "OnTick",
+    "RecordingSink",
+    "ServoPort",
+    "ServoReader",
+    "StopControl",
+    "SweepSink",
+    "VirtualClock",
+]
 
 OnTick = Callable[[float], None]  # the servo layer's hook while a move blocks (rig time s)
 
@@ -84,8 +94,14 @@ class ServoPort(ServoReader, Protocol):
 
     last_mode: str
 
-    def move(self, theta_deg: Any, speed_rpm: float | None = None, wait: bool = False,
-             on_tick: OnTick | None = None, tick_s: float = 0.02) -> np.ndarray: ...
+    def move(
+        self,
+        theta_deg: Any,
+        speed_rpm: float | None = None,
+        wait: bool = False,
+        on_tick: OnTick | None = None,
+        tick_s: float = 0.02,
+    ) -> np.ndarray: ...
 
     def set_speed_rpm(self, speed_rpm: float | None) -> None: ...
 
@@ -104,16 +120,18 @@ class RecordingSink(Protocol):
 
     def write_mocap_frame(self, frame: MocapFrame) -> None: ...
 
-    def write_servo_state(self, time_s: float, theta_deg: Any,
-                          pulse_us: Any, moving: bool) -> None: ...
+    def write_servo_state(
+        self, time_s: float, theta_deg: Any, pulse_us: Any, moving: bool
+    ) -> None: ...
 
 
 @runtime_checkable
 class SweepSink(RecordingSink, Protocol):
     """A sink for the sweep: commanded targets, per-state summaries, flushes."""
 
-    def write_servo_targets(self, time_s: float, theta_deg: Any,
-                            pulse_us: Any, speed_rpm: float | None) -> None: ...
+    def write_servo_targets(
+        self, time_s: float, theta_deg: Any, pulse_us: Any, speed_rpm: float | None
+    ) -> None: ...
 
     def write_sweep_state(self, summary: dict[str, Any]) -> None: ...
 
@@ -124,8 +142,9 @@ class SweepSink(RecordingSink, Protocol):
 class FinishingSink(RecordingSink, Protocol):
     """A sink the run finishes itself (``hsa play``): targets, metadata, close."""
 
-    def write_servo_targets(self, time_s: float, theta_deg: Any,
-                            pulse_us: Any, speed_rpm: float | None) -> None: ...
+    def write_servo_targets(
+        self, time_s: float, theta_deg: Any, pulse_us: Any, speed_rpm: float | None
+    ) -> None: ...
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None: ...
 

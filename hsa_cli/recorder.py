@@ -48,10 +48,18 @@ class Recorder:
     raises KeyboardInterrupt there, never inside a write).
     """
 
-    def __init__(self, sink: RecordingSink, mocap: MocapSource, clock: Clock, *,
-                 servos: ServoReader | None = None, servo_hz: float = 50.0,
-                 pulse_to_theta: PulseToTheta | None = None, write_frames: bool = True,
-                 before_look: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self,
+        sink: RecordingSink,
+        mocap: MocapSource,
+        clock: Clock,
+        *,
+        servos: ServoReader | None = None,
+        servo_hz: float = 50.0,
+        pulse_to_theta: PulseToTheta | None = None,
+        write_frames: bool = True,
+        before_look: Callable[[], None] | None = None,
+    ) -> None:
         self.sink, self.mocap, self.clock, self.servos = sink, mocap, clock, servos
         self.period_s = 1.0 / servo_hz
         self.pulse_to_theta = pulse_to_theta
@@ -87,8 +95,7 @@ class Recorder:
     def write_servo_sample(self, sample: ServoSample, *, extra: bool = False) -> None:
         """Write a sample read by :meth:`read_servos` and move the schedule on (not for an
         ``extra`` one while the next due sample is still ahead)."""
-        self.sink.write_servo_state(sample.time_s, sample.theta_deg, sample.pulse_us,
-                                    sample.moving)
+        self.sink.write_servo_state(sample.time_s, sample.theta_deg, sample.pulse_us, sample.moving)
         self.moving = sample.moving
         self.servo_samples += 1
         self.last_servo_s = sample.time_s

@@ -48,7 +48,8 @@ def rig_fingerprint(rig: Rig) -> dict[str, Any]:
         "mocap.base_offset.quat_xyzw": tuple(np.round(rig.base_offset.quat_xyzw, 9).tolist()),
         "mocap.platform_offset.position_mm": tuple(rig.platform_offset.position_mm.tolist()),
         "mocap.platform_offset.quat_xyzw": tuple(
-            np.round(rig.platform_offset.quat_xyzw, 9).tolist()),
+            np.round(rig.platform_offset.quat_xyzw, 9).tolist()
+        ),
     }
 
 
@@ -95,10 +96,12 @@ def check_same_rig(rigs: list[tuple[Path, Rig]]) -> None:
         diff = [k for k in want if want[k] != got[k]]
         if diff:
             k = diff[0]
-            raise FitError(f"mixed rigs: {first_path} and {path} were made with different rig "
-                           f"configurations ({k} = {want[k]} vs {got[k]}"
-                           f"{f', and {len(diff) - 1} more key(s)' if len(diff) > 1 else ''});"
-                           " expected recordings of one rig, fit them separately")
+            raise FitError(
+                f"mixed rigs: {first_path} and {path} were made with different rig "
+                f"configurations ({k} = {want[k]} vs {got[k]}"
+                f"{f', and {len(diff) - 1} more key(s)' if len(diff) > 1 else ''});"
+                " expected recordings of one rig, fit them separately"
+            )
 
 
 def rig_for_sweep(recordings: list[tuple[Path, Any]], config: Path | None) -> RigChoice:

@@ -30,8 +30,7 @@ import numpy as np
 Quat = tuple[float, float, float, float]
 
 
-def _as_quats(quat_xyzw: np.ndarray | Sequence[float] | Sequence[Sequence[float]]
-              ) -> np.ndarray:
+def _as_quats(quat_xyzw: np.ndarray | Sequence[float] | Sequence[Sequence[float]]) -> np.ndarray:
     q = np.asarray(quat_xyzw, dtype=float)
     if q.ndim == 1:
         q = q[None, :]
@@ -93,20 +92,48 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
         r = R[m]
         if case == 0:
             t = np.sqrt(1.0 + tr[m]) * 2
-            q[m] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / t, (r[:, 0, 2] - r[:, 2, 0]) / t,
-                             (r[:, 1, 0] - r[:, 0, 1]) / t, 0.25 * t], axis=1)
+            q[m] = np.stack(
+                [
+                    (r[:, 2, 1] - r[:, 1, 2]) / t,
+                    (r[:, 0, 2] - r[:, 2, 0]) / t,
+                    (r[:, 1, 0] - r[:, 0, 1]) / t,
+                    0.25 * t,
+                ],
+                axis=1,
+            )
         elif case == 1:
             t = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
-            q[m] = np.stack([0.25 * t, (r[:, 0, 1] + r[:, 1, 0]) / t,
-                             (r[:, 0, 2] + r[:, 2, 0]) / t, (r[:, 2, 1] - r[:, 1, 2]) / t], axis=1)
+            q[m] = np.stack(
+                [
+                    0.25 * t,
+                    (r[:, 0, 1] + r[:, 1, 0]) / t,
+                    (r[:, 0, 2] + r[:, 2, 0]) / t,
+                    (r[:, 2, 1] - r[:, 1, 2]) / t,
+                ],
+                axis=1,
+            )
         elif case == 2:
             t = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
-            q[m] = np.stack([(r[:, 0, 1] + r[:, 1, 0]) / t, 0.25 * t,
-                             (r[:, 1, 2] + r[:, 2, 1]) / t, (r[:, 0, 2] - r[:, 2, 0]) / t], axis=1)
+            q[m] = np.stack(
+                [
+                    (r[:, 0, 1] + r[:, 1, 0]) / t,
+                    0.25 * t,
+                    (r[:, 1, 2] + r[:, 2, 1]) / t,
+                    (r[:, 0, 2] - r[:, 2, 0]) / t,
+                ],
+                axis=1,
+            )
         else:
             t = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
-            q[m] = np.stack([(r[:, 0, 2] + r[:, 2, 0]) / t, (r[:, 1, 2] + r[:, 2, 1]) / t,
-                             0.25 * t, (r[:, 1, 0] - r[:, 0, 1]) / t], axis=1)
+            q[m] = np.stack(
+                [
+                    (r[:, 0, 2] + r[:, 2, 0]) / t,
+                    (r[:, 1, 2] + r[:, 2, 1]) / t,
+                    0.25 * t,
+                    (r[:, 1, 0] - r[:, 0, 1]) / t,
+                ],
+                axis=1,
+            )
     q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
@@ -119,10 +146,15 @@ def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     shape = np.broadcast_shapes(p.shape, q.shape)
     px, py, pz, pw = np.moveaxis(np.broadcast_to(p, shape), -1, 0)
     qx, qy, qz, qw = np.moveaxis(np.broadcast_to(q, shape), -1, 0)
-    return np.stack([pw * qx + px * qw + py * qz - pz * qy,
-                     pw * qy - px * qz + py * qw + pz * qx,
-                     pw * qz + px * qy - py * qx + pz * qw,
-                     pw * qw - px * qx - py * qy - pz * qz], axis=-1)
+    return np.stack(
+        [
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+            pw * qw - px * qx - py * qy - pz * qz,
+        ],
+        axis=-1,
+    )
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
@@ -151,8 +183,7 @@ def mean_quat_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
     return mean / np.linalg.norm(mean)
 
 
-def rotation_angle_rad(quat_xyzw: np.ndarray, ref_xyzw: np.ndarray | Sequence[float]
-                       ) -> np.ndarray:
+def rotation_angle_rad(quat_xyzw: np.ndarray, ref_xyzw: np.ndarray | Sequence[float]) -> np.ndarray:
     """Angle (N,) rad in [0, pi] of the rotation from ``ref_xyzw`` (4,) to each of
     ``quat_xyzw`` (N, 4) (normalised here; the reference must be a unit quaternion)."""
     q = np.asarray(quat_xyzw, dtype=float).reshape(-1, 4)
@@ -161,16 +192,12 @@ def rotation_angle_rad(quat_xyzw: np.ndarray, ref_xyzw: np.ndarray | Sequence[fl
     return 2.0 * np.arccos(d)
 
 
-def rotvec_relative(q_ref_xyzw: Sequence[float] | np.ndarray, quat_xyzw: np.ndarray
-                    ) -> np.ndarray:
+def rotvec_relative(q_ref_xyzw: Sequence[float] | np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     """Rotation vectors (N, 3) rad of quaternions (N, 4) xyzw relative to ``q_ref`` (4,),
     i.e. log(q_ref^-1 q), the shortest way (numpy; one matrix product)."""
     x, y, z, w = (float(v) for v in q_ref_xyzw)
     # conj(q_ref) * q as one matrix product: columns give (x, y, z, w) of the result
-    M = np.array([[w, -z, y, x],
-                  [z, w, -x, y],
-                  [-y, x, w, z],
-                  [-x, -y, -z, w]])
+    M = np.array([[w, -z, y, x], [z, w, -x, y], [-y, x, w, z], [-x, -y, -z, w]])
     r = np.asarray(quat_xyzw, dtype=float).reshape(-1, 4) @ M
     r *= np.where(r[:, 3:4] < 0, -1.0, 1.0)
     v = r[:, :3]
@@ -202,10 +229,12 @@ def quat_mul(p: Sequence[float], q: Sequence[float]) -> Quat:
     """Hamilton product p q of two quaternions (x, y, z, w)."""
     px, py, pz, pw = p
     qx, qy, qz, qw = q
-    return (pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-            pw * qw - px * qx - py * qy - pz * qz)
+    return (
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+        pw * qw - px * qx - py * qy - pz * qz,
+    )
 
 
 def quat_rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
@@ -216,8 +245,11 @@ def quat_rotate(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, f
     tx = 2 * (y * vz - z * vy)
     ty = 2 * (z * vx - x * vz)
     tz = 2 * (x * vy - y * vx)
-    return (vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz,
-            vz + w * tz + x * ty - y * tx)
+    return (
+        vx + w * tx + y * tz - z * ty,
+        vy + w * ty + z * tx - x * tz,
+        vz + w * tz + x * ty - y * tx,
+    )
 
 
 def quat_conj(q: Sequence[float]) -> Quat:
@@ -225,8 +257,9 @@ def quat_conj(q: Sequence[float]) -> Quat:
     return (-q[0], -q[1], -q[2], q[3])
 
 
-def rotvec_relative_one(q_ref_xyzw: Sequence[float], q_xyzw: Sequence[float]
-                        ) -> tuple[float, float, float]:
+def rotvec_relative_one(
+    q_ref_xyzw: Sequence[float], q_xyzw: Sequence[float]
+) -> tuple[float, float, float]:
     """``rotvec_relative`` for one quaternion, on plain floats."""
     x1, y1, z1, w1 = q_ref_xyzw
     x2, y2, z2, w2 = q_xyzw
@@ -271,12 +304,19 @@ def _bench(n: int = 200_000) -> None:  # python -m hsa_cli.rotations
             out.append(time.process_time() - t0)
         return min(out) * 1e3
 
-    rows = [("quat -> matrix", lambda: _matrix_from_quat_numpy(q),
-             lambda: Rotation.from_quat(q).as_matrix()),
-            ("matrix -> quat", lambda: quat_from_matrix(R),
-             lambda: Rotation.from_matrix(R).as_quat()),
-            ("product", lambda: quat_multiply(q, q[::-1]),
-             lambda: (Rotation.from_quat(q) * Rotation.from_quat(q[::-1])).as_quat())]
+    rows = [
+        (
+            "quat -> matrix",
+            lambda: _matrix_from_quat_numpy(q),
+            lambda: Rotation.from_quat(q).as_matrix(),
+        ),
+        ("matrix -> quat", lambda: quat_from_matrix(R), lambda: Rotation.from_matrix(R).as_quat()),
+        (
+            "product",
+            lambda: quat_multiply(q, q[::-1]),
+            lambda: (Rotation.from_quat(q) * Rotation.from_quat(q[::-1])).as_quat(),
+        ),
+    ]
     print(f"{n:,} quaternions, CPU ms (best of 3)")
     for name, f_np, f_sp in rows:
         print(f"  {name:15s} numpy {best(f_np):8.1f}   scipy {best(f_sp):8.1f}")

@@ -79,8 +79,13 @@ def state_samples(rec: Any, speed: float, source: int) -> ev.Samples:
         if st.get("status") != "settled":
             continue
         try:
-            vals = (st["theta_deg"], st["base"]["position_m"], st["base"]["quat_xyzw"],
-                    st["platform"]["position_m"], st["platform"]["quat_xyzw"])
+            vals = (
+                st["theta_deg"],
+                st["base"]["position_m"],
+                st["base"]["quat_xyzw"],
+                st["platform"]["position_m"],
+                st["platform"]["quat_xyzw"],
+            )
             arr = [np.array(v, dtype=float) for v in vals]
         except (KeyError, TypeError, ValueError):
             continue
@@ -88,16 +93,25 @@ def state_samples(rec: Any, speed: float, source: int) -> ev.Samples:
             t = st.get("t_settled_s") or st.get("t_start_s") or float(st.get("index", 0))
             rows.append((float(t), *arr))
     if not rows:
-        raise RecordingError(f"{rec.path}: sweep recording without a settled state with "
-                             "both bodies' mean poses")
+        raise RecordingError(
+            f"{rec.path}: sweep recording without a settled state with both bodies' mean poses"
+        )
     cols = list(zip(*rows, strict=True))
-    return ev.samples_from_states(np.array(cols[0]), np.stack(cols[1]), np.stack(cols[2]),
-                                  np.stack(cols[3]), np.stack(cols[4]), np.stack(cols[5]),
-                                  speed_rpm=speed, source=source)
+    return ev.samples_from_states(
+        np.array(cols[0]),
+        np.stack(cols[1]),
+        np.stack(cols[2]),
+        np.stack(cols[3]),
+        np.stack(cols[4]),
+        np.stack(cols[5]),
+        speed_rpm=speed,
+        source=source,
+    )
 
 
-def samples_from_recording(rec: Any, rig: Rig, source: int, lag_s: float = 0.0
-                           ) -> tuple[ev.Samples, ev.SampleCounts, str]:
+def samples_from_recording(
+    rec: Any, rig: Rig, source: int, lag_s: float = 0.0
+) -> tuple[ev.Samples, ev.SampleCounts, str]:
     """Samples of one recording and how many were left out; kind is 'sweep' or 'run'."""
     speed = speed_of(rec)
     if rec.sweep_states:
@@ -108,21 +122,35 @@ def samples_from_recording(rec: Any, rig: Rig, source: int, lag_s: float = 0.0
             raise RecordingError(
                 f"{rec.path}: no poses of rigid body '{body}' (has: "
                 f"{', '.join(rec.bodies()) or 'none'}); expected both the base and the "
-                "platform bodies named in the rig's [mocap]")
+                "platform bodies named in the rig's [mocap]"
+            )
     servo = rec.servo_state
     if len(servo) == 0:
-        raise RecordingError(f"{rec.path}: no servo angles (hsa.ServoState on /servo/state); "
-                             "expected a recording made by hsa play, or hsa log with --port")
+        raise RecordingError(
+            f"{rec.path}: no servo angles (hsa.ServoState on /servo/state); "
+            "expected a recording made by hsa play, or hsa log with --port"
+        )
     b, p = rec.pose(rig.base_body), rec.pose(rig.platform_body)
     bkey, pkey = b.frame_number, p.frame_number
     if np.any(bkey < 0) or np.any(pkey < 0):  # no frame numbers: pair by receive time
         bkey, pkey = np.round(b.time_s * 1e6), np.round(p.time_s * 1e6)
     try:
         s, counts = ev.samples_from_streams(
-            b.time_s, bkey, b.position_m, b.quat_xyzw, b.tracking_valid, pkey,
-            p.position_m, p.quat_xyzw, p.tracking_valid, servo.time_s, servo.theta_deg,
-            speed_rpm=speed, source=source, lag_s=lag_s)
+            b.time_s,
+            bkey,
+            b.position_m,
+            b.quat_xyzw,
+            b.tracking_valid,
+            pkey,
+            p.position_m,
+            p.quat_xyzw,
+            p.tracking_valid,
+            servo.time_s,
+            servo.theta_deg,
+            speed_rpm=speed,
+            source=source,
+            lag_s=lag_s,
+        )
     except HsaError as exc:
         raise type(exc)(f"{rec.path}: {exc}") from None
     return s, counts, "run"
-

@@ -79,8 +79,7 @@ class Grid:
 
     def theta_from_index(self, index: np.ndarray | Sequence[int] | int) -> np.ndarray:
         """Grid indices (N,) -> servo angles (N, 4) deg."""
-        digits = digits_from_index(np.atleast_1d(np.asarray(index, dtype=np.int64)),
-                                   self.radices)
+        digits = digits_from_index(np.atleast_1d(np.asarray(index, dtype=np.int64)), self.radices)
         return np.stack([self.values_deg[j][digits[:, j]] for j in range(4)], axis=1)
 
     def index_from_theta(self, theta_deg: np.ndarray, tol_deg: float = 1e-6) -> np.ndarray:
@@ -101,8 +100,11 @@ class Grid:
 
 
 def _per_servo(value: float | Sequence[float], name: str) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (4,)) if np.ndim(value) == 0 \
+    arr = (
+        np.broadcast_to(np.asarray(value, dtype=float), (4,))
+        if np.ndim(value) == 0
         else np.asarray(value, dtype=float)
+    )
     if arr.shape != (4,):
         raise InputError(f"{name} = {value!r}: expected one number or four (A, B, C, D)")
     if not np.all(np.isfinite(arr)):
@@ -110,28 +112,37 @@ def _per_servo(value: float | Sequence[float], name: str) -> np.ndarray:
     return arr
 
 
-def grid_from_range(min_deg: float | Sequence[float] = 0.0,
-                    max_deg: float | Sequence[float] = 180.0,
-                    step_deg: float | Sequence[float] = 30.0) -> Grid:
+def grid_from_range(
+    min_deg: float | Sequence[float] = 0.0,
+    max_deg: float | Sequence[float] = 180.0,
+    step_deg: float | Sequence[float] = 30.0,
+) -> Grid:
     """The grid ``min, min+step, ... <= max`` per servo (each argument scalar or (4,) deg).
 
     The last value is ``max`` itself when the step divides the range; otherwise the grid
     stops at the last step below ``max`` (never beyond it: max is a safety limit).
     """
-    lo, hi, step = (_per_servo(min_deg, "--min"), _per_servo(max_deg, "--max"),
-                    _per_servo(step_deg, "--step"))
+    lo, hi, step = (
+        _per_servo(min_deg, "--min"),
+        _per_servo(max_deg, "--max"),
+        _per_servo(step_deg, "--step"),
+    )
     values = []
     for j, name in enumerate("ABCD"):
         if step[j] <= 0:
-            raise InputError(f"--step = {step[j]:g} for servo {name}: expected a positive step "
-                             "in degrees")
+            raise InputError(
+                f"--step = {step[j]:g} for servo {name}: expected a positive step in degrees"
+            )
         if hi[j] < lo[j]:
-            raise InputError(f"--max = {hi[j]:g} is below --min = {lo[j]:g} for servo {name}: "
-                             "expected min <= max")
+            raise InputError(
+                f"--max = {hi[j]:g} is below --min = {lo[j]:g} for servo {name}: "
+                "expected min <= max"
+            )
         n = int(math.floor((hi[j] - lo[j]) / step[j] + 1e-9)) + 1
         if n > 1000:
-            raise InputError(f"--step = {step[j]:g} gives {n} angles for servo {name}: expected "
-                             "at most 1000")
+            raise InputError(
+                f"--step = {step[j]:g} gives {n} angles for servo {name}: expected at most 1000"
+            )
         v = lo[j] + step[j] * np.arange(n)
         v[-1] = min(v[-1], hi[j])  # no rounding creep past the limit
         values.append(v)
@@ -145,17 +156,21 @@ def check_grid_safe(grid: Grid, rig: Any) -> None:
     for j, servo in enumerate(rig.servos):
         v = grid.values_deg[j]
         if v[0] < rig.theta_min_deg - 1e-9 or v[-1] > rig.theta_max_deg + 1e-9:
-            raise SafetyError(f"servo {servo.name}: grid {v[0]:g}..{v[-1]:g} deg is outside "
-                              f"servos.theta_min_deg..theta_max_deg = {rig.theta_min_deg:g}.."
-                              f"{rig.theta_max_deg:g} deg ({rig.source}); nothing was sent")
+            raise SafetyError(
+                f"servo {servo.name}: grid {v[0]:g}..{v[-1]:g} deg is outside "
+                f"servos.theta_min_deg..theta_max_deg = {rig.theta_min_deg:g}.."
+                f"{rig.theta_max_deg:g} deg ({rig.source}); nothing was sent"
+            )
         pulses = np.round(servo.pulse_from_theta(v) * 4.0) / 4.0
         bad = (pulses < servo.pulse_min_us) | (pulses > servo.pulse_max_us)
         if np.any(bad):
             k = int(np.argmax(bad))
-            raise SafetyError(f"servo {servo.name}: grid angle {v[k]:g} deg -> {pulses[k]:g} us "
-                              f"is outside servos.{servo.name}.pulse_min_us..pulse_max_us = "
-                              f"{servo.pulse_min_us:g}..{servo.pulse_max_us:g} us "
-                              f"({rig.source}); nothing was sent")
+            raise SafetyError(
+                f"servo {servo.name}: grid angle {v[k]:g} deg -> {pulses[k]:g} us "
+                f"is outside servos.{servo.name}.pulse_min_us..pulse_max_us = "
+                f"{servo.pulse_min_us:g}..{servo.pulse_max_us:g} us "
+                f"({rig.source}); nothing was sent"
+            )
 
 
 # ---------------------------------------------------------------------------------------
@@ -236,8 +251,9 @@ def speed_deg_per_s(speed_rpm: float | None) -> float:
     return rpm * DEG_PER_S_PER_RPM
 
 
-def move_times_s(theta_deg: np.ndarray, speed_rpm: float | None,
-                 start_theta_deg: np.ndarray | None = None) -> np.ndarray:
+def move_times_s(
+    theta_deg: np.ndarray, speed_rpm: float | None, start_theta_deg: np.ndarray | None = None
+) -> np.ndarray:
     """Duration of each move (N,) s at ``speed_rpm``: the servos move together, so a move
     takes as long as its largest single-servo step. The first move is from
     ``start_theta_deg`` (zero if None)."""
@@ -277,17 +293,27 @@ class SettleSettings:
     lost_tracking_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "position_rate_mm_s", "rotation_rate_deg_s",
-                     "record_window_s", "max_dwell_s", "lost_tracking_s"):
+        for name in (
+            "window_s",
+            "position_rate_mm_s",
+            "rotation_rate_deg_s",
+            "record_window_s",
+            "max_dwell_s",
+            "lost_tracking_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"settle setting {name} = {v!r}: expected a positive number")
         if not 0.0 < self.min_valid_fraction <= 1.0:
-            raise InputError(f"settle setting min_valid_fraction = {self.min_valid_fraction!r}: "
-                             "expected a fraction in (0, 1]")
+            raise InputError(
+                f"settle setting min_valid_fraction = {self.min_valid_fraction!r}: "
+                "expected a fraction in (0, 1]"
+            )
         if self.max_dwell_s < self.min_dwell_s:
-            raise InputError(f"max dwell {self.max_dwell_s:g} s is shorter than the minimum "
-                             f"dwell {self.min_dwell_s:g} s (settle window + record window)")
+            raise InputError(
+                f"max dwell {self.max_dwell_s:g} s is shorter than the minimum "
+                f"dwell {self.min_dwell_s:g} s (settle window + record window)"
+            )
 
     @property
     def min_dwell_s(self) -> float:
@@ -306,11 +332,15 @@ def dwell_settings(dwell: str, base: SettleSettings | None = None) -> SettleSett
         raise InputError(f"--dwell {dwell!r}: expected MIN:MAX in seconds, e.g. 1:10") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
         raise InputError(f"--dwell {dwell!r}: expected 0 < MIN <= MAX seconds")
-    return SettleSettings(window_s=lo / 2, position_rate_mm_s=base.position_rate_mm_s,
-                          rotation_rate_deg_s=base.rotation_rate_deg_s,
-                          record_window_s=lo / 2, max_dwell_s=hi,
-                          min_valid_fraction=base.min_valid_fraction,
-                          lost_tracking_s=base.lost_tracking_s)
+    return SettleSettings(
+        window_s=lo / 2,
+        position_rate_mm_s=base.position_rate_mm_s,
+        rotation_rate_deg_s=base.rotation_rate_deg_s,
+        record_window_s=lo / 2,
+        max_dwell_s=hi,
+        min_valid_fraction=base.min_valid_fraction,
+        lost_tracking_s=base.lost_tracking_s,
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -337,20 +367,25 @@ class SweepPlan:
             return np.zeros(4)
         return travel_deg(self.theta_deg, start_theta_deg)
 
-    def duration_bounds_s(self, speed_rpm: float | None, settle: SettleSettings,
-                          start_theta_deg: np.ndarray | None = None) -> tuple[float, float]:
+    def duration_bounds_s(
+        self,
+        speed_rpm: float | None,
+        settle: SettleSettings,
+        start_theta_deg: np.ndarray | None = None,
+    ) -> tuple[float, float]:
         """(lower, upper) bound of the run's duration, s: every move at ``speed_rpm`` plus
         the minimum dwell per state (lower), or the maximum dwell plus the record window
         per state (upper: every state times out once). Retries are not included."""
         if self.n_states == 0:
             return 0.0, 0.0
         moves = float(move_times_s(self.theta_deg, speed_rpm, start_theta_deg).sum())
-        return (moves + self.n_states * settle.min_dwell_s,
-                moves + self.n_states * (settle.max_dwell_s + settle.record_window_s))
+        return (
+            moves + self.n_states * settle.min_dwell_s,
+            moves + self.n_states * (settle.max_dwell_s + settle.record_window_s),
+        )
 
     def describe(self) -> dict[str, Any]:
-        return {"order": self.order, "n_grid_states": self.grid.n_states,
-                **self.grid.describe()}
+        return {"order": self.order, "n_grid_states": self.grid.n_states, **self.grid.describe()}
 
 
 def plan_sweep(grid: Grid, order: str = "gray", completed: Iterable[int] = ()) -> SweepPlan:
@@ -359,30 +394,38 @@ def plan_sweep(grid: Grid, order: str = "gray", completed: Iterable[int] = ()) -
     done = np.fromiter((int(i) for i in completed), dtype=np.int64)
     keep = ~np.isin(indices, done)
     indices = indices[keep]
-    return SweepPlan(grid, order, indices, grid.theta_from_index(indices)
-                     if len(indices) else np.zeros((0, 4)), int((~keep).sum()))
+    return SweepPlan(
+        grid,
+        order,
+        indices,
+        grid.theta_from_index(indices) if len(indices) else np.zeros((0, 4)),
+        int((~keep).sum()),
+    )
 
 
 # ---------------------------------------------------------------------------------------
 # Settle detection on a live pose stream
 
 
-def _drift_fit(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _drift_fit(
+    time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Straight-line fits of a pose stream, per component (position mm, rotation vector
     relative to the first sample, deg): centred times (N,), centred values (N, 6) and the
     slopes (6,)."""
     t = np.asarray(time_s, dtype=float)
     q = np.asarray(quat_xyzw, dtype=float)
-    x = np.hstack([np.asarray(position_m, dtype=float) * 1000.0,
-                   np.degrees(rotvec_relative(q[0], q))])
+    x = np.hstack(
+        [np.asarray(position_m, dtype=float) * 1000.0, np.degrees(rotvec_relative(q[0], q))]
+    )
     tc = t - t.mean()
     xc = x - x.mean(axis=0)
     return tc, xc, (tc[:, None] * xc).sum(axis=0) / (tc * tc).sum()
 
 
-def drift_rates(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
-                ) -> tuple[float, float]:
+def drift_rates(
+    time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
+) -> tuple[float, float]:
     """Least-squares drift rates of a pose stream: (position mm/s, rotation deg/s).
 
     time_s (N,), position_m (N, 3), quat_xyzw (N, 4) (valid samples only). NaN with fewer
@@ -394,8 +437,9 @@ def drift_rates(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarra
     return float(np.linalg.norm(slope[:3])), float(np.linalg.norm(slope[3:]))
 
 
-def drift_noise(time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
-                ) -> tuple[float, float]:
+def drift_noise(
+    time_s: np.ndarray, position_m: np.ndarray, quat_xyzw: np.ndarray
+) -> tuple[float, float]:
     """How large :func:`drift_rates` comes out on a still platform from the tracking noise
     alone: (position mm/s, rotation deg/s), the RMS norm of the slopes' standard errors
     (residual spread of the straight-line fits / sqrt(sum (t - mean t)^2)).
@@ -416,20 +460,26 @@ def noise_hint(frames: Sequence[Any], platform_body: str, settle: SettleSettings
     of what the tracking noise alone gives over ``frames`` (the state's last window), else
     "". The fix is then longer windows or looser thresholds, not a stiller platform."""
     poses = [f.bodies.get(platform_body) for f in frames]
-    good = [(f.host_time_s, p) for f, p in zip(frames, poses, strict=True)
-            if p is not None and p.tracking_valid]
+    good = [
+        (f.host_time_s, p)
+        for f, p in zip(frames, poses, strict=True)
+        if p is not None and p.tracking_valid
+    ]
     if len(good) < 4:
         return ""
-    pos_se, rot_se = drift_noise(np.array([t for t, _ in good]),
-                                 np.array([p.position_m for _, p in good]),
-                                 np.array([p.quat_xyzw for _, p in good]))
-    if not (pos_se > 0.5 * settle.position_rate_mm_s
-            or rot_se > 0.5 * settle.rotation_rate_deg_s):
+    pos_se, rot_se = drift_noise(
+        np.array([t for t, _ in good]),
+        np.array([p.position_m for _, p in good]),
+        np.array([p.quat_xyzw for _, p in good]),
+    )
+    if not (pos_se > 0.5 * settle.position_rate_mm_s or rot_se > 0.5 * settle.rotation_rate_deg_s):
         return ""
-    return (f"; the tracking noise alone reads as {pos_se:.2g} mm/s, {rot_se:.2g} deg/s of "
-            f"drift over {len(good)} samples, near the thresholds: use a longer "
-            "--settle-window/--record-window or higher --settle-position-rate/"
-            "--settle-rotation-rate")
+    return (
+        f"; the tracking noise alone reads as {pos_se:.2g} mm/s, {rot_se:.2g} deg/s of "
+        f"drift over {len(good)} samples, near the thresholds: use a longer "
+        "--settle-window/--record-window or higher --settle-position-rate/"
+        "--settle-rotation-rate"
+    )
 
 
 @dataclass
@@ -465,8 +515,9 @@ class SettleDetector:
 
     _NAN14 = (math.nan,) * 14
 
-    def __init__(self, settings: SettleSettings, base_body: str, platform_body: str,
-                 t_still_s: float) -> None:
+    def __init__(
+        self, settings: SettleSettings, base_body: str, platform_body: str, t_still_s: float
+    ) -> None:
         self.s = settings
         self.base = base_body
         self.platform = platform_body
@@ -522,8 +573,10 @@ class SettleDetector:
             p = bodies.get(plat)
             bv = b is not None and b.tracking_valid
             pv = p is not None and p.tracking_valid
-            rows.append((b.position_m + b.quat_xyzw if bv else nan[:7])
-                        + (p.position_m + p.quat_xyzw if pv else nan[:7]))
+            rows.append(
+                (b.position_m + b.quat_xyzw if bv else nan[:7])
+                + (p.position_m + p.quat_xyzw if pv else nan[:7])
+            )
             flags.append(f.host_time_s)
             kept.append(f)
         i0 = len(self._frames)
@@ -561,8 +614,9 @@ class SettleDetector:
             if v.all():  # the common case: nothing untracked in the batch
                 continue
             lv = np.maximum.accumulate(np.where(v, t, -np.inf))
-            before = np.concatenate([[self._last_valid[k]], np.maximum(lv[:-1],
-                                                                        self._last_valid[k])])
+            before = np.concatenate(
+                [[self._last_valid[k]], np.maximum(lv[:-1], self._last_valid[k])]
+            )
             lost = ~v & (t - before >= self.s.lost_tracking_s)
             if lost.any():
                 j = int(np.argmax(lost))
@@ -576,21 +630,21 @@ class SettleDetector:
             if i1 > i0 and v[-1]:
                 self._last_valid[k] = max(self._last_valid[k], float(self._t[i1 - 1]))
             elif v.any():
-                self._last_valid[k] = max(self._last_valid[k],
-                                          float(self._t[i0:i1][v][-1]))
+                self._last_valid[k] = max(self._last_valid[k], float(self._t[i0:i1][v][-1]))
 
     def _window_frames(self, i: int) -> list:
         """Frames of the last record window up to frame i (inclusive)."""
-        lo = int(np.searchsorted(self._t[:i + 1], self._t[i] - self.s.record_window_s, "left"))
-        return self._frames[lo:i + 1]
+        lo = int(np.searchsorted(self._t[: i + 1], self._t[i] - self.s.record_window_s, "left"))
+        return self._frames[lo : i + 1]
 
     def _outcome(self, status: str, reason: str, i: int, frames: list) -> SettleOutcome:
         rates = self.last_rates
-        return SettleOutcome(status, reason, self.t_settled_s, float(self._t[i]), frames,
-                             rates[0], rates[1])
+        return SettleOutcome(
+            status, reason, self.t_settled_s, float(self._t[i]), frames, rates[0], rates[1]
+        )
 
     def _calm(self, rates: tuple[float, float]) -> bool:
-        return (rates[0] < self.s.position_rate_mm_s and rates[1] < self.s.rotation_rate_deg_s)
+        return rates[0] < self.s.position_rate_mm_s and rates[1] < self.s.rotation_rate_deg_s
 
     def _extend_prefix(self, i1: int) -> None:
         """Extend the settling segment's prefix sums to cover frames [seg0, i1): row k of
@@ -626,9 +680,9 @@ class SettleDetector:
         need = self._np + m
         if need > len(self._Pbuf):
             grown = np.empty((2 * need, 16))
-            grown[:self._np] = self._Pbuf[:self._np]
+            grown[: self._np] = self._Pbuf[: self._np]
             self._Pbuf = grown
-        out = self._Pbuf[self._np:need]
+        out = self._Pbuf[self._np : need]
         np.cumsum(cols, axis=0, out=out)
         out += self._Pbuf[self._np - 1]
         self._np = need
@@ -639,7 +693,7 @@ class SettleDetector:
         window passes the test (-1 if none); updates last_rates to the last evaluated."""
         s = self.s
         self._extend_prefix(i1)
-        t = self._t[self._seg0:i1]
+        t = self._t[self._seg0 : i1]
         j = np.arange(i0 - self._seg0, i1 - self._seg0)  # frames to evaluate
         tj = t[j]
         full = tj - self._t_from >= s.window_s - 1e-9
@@ -701,27 +755,35 @@ class SettleDetector:
                 continue
             if j_out < end:
                 self._update_last_valid(i, j_out + 1)
-                return self._outcome("timeout", f"not settled within the max dwell of "
-                                     f"{self.s.max_dwell_s:g} s (last drift "
-                                     f"{self.last_rates[0]:.3g} mm/s, "
-                                     f"{self.last_rates[1]:.3g} deg/s)", j_out,
-                                     self._window_frames(j_out))
+                return self._outcome(
+                    "timeout",
+                    f"not settled within the max dwell of "
+                    f"{self.s.max_dwell_s:g} s (last drift "
+                    f"{self.last_rates[0]:.3g} mm/s, "
+                    f"{self.last_rates[1]:.3g} deg/s)",
+                    j_out,
+                    self._window_frames(j_out),
+                )
             i = end
         self._update_last_valid(i_batch, n)
         if i_lost < n:
-            return self._outcome("lost", f"lost tracking of body '{lost_body}' for "
-                                 f"{lost_s:.2f} s", i_lost, self._window_frames(i_lost))
+            return self._outcome(
+                "lost",
+                f"lost tracking of body '{lost_body}' for {lost_s:.2f} s",
+                i_lost,
+                self._window_frames(i_lost),
+            )
         return None
 
     def _finish_record(self, j: int) -> SettleOutcome | None:
         """The record window [i_settled, j] is complete: keep it if it held still."""
         i0 = self._i_settled
-        frames = self._frames[i0:j + 1]
-        both = self._bv[i0:j + 1] & self._pv[i0:j + 1]
+        frames = self._frames[i0 : j + 1]
+        both = self._bv[i0 : j + 1] & self._pv[i0 : j + 1]
         valid_fraction = int(both.sum()) / max(1, len(frames))
         if both.any():
-            pose = self._pose[i0:j + 1][both]
-            rates = drift_rates(self._t[i0:j + 1][both], pose[:, :3], pose[:, 3:])
+            pose = self._pose[i0 : j + 1][both]
+            rates = drift_rates(self._t[i0 : j + 1][both], pose[:, :3], pose[:, 3:])
         else:
             rates = (math.nan, math.nan)
         self.last_rates = rates
@@ -749,8 +811,16 @@ class StateSummarizer(Protocol):
     Injected into the runner (the recording layer's mean poses:
     ``hsa_cli.sweep_recording.state_summary``), so the sweep core imports no recording."""
 
-    def __call__(self, index: int, theta_deg: np.ndarray, frames: Sequence[MocapFrame], *,
-                 base_body: str, platform_body: str, **fields: Any) -> dict[str, Any]: ...
+    def __call__(
+        self,
+        index: int,
+        theta_deg: np.ndarray,
+        frames: Sequence[MocapFrame],
+        *,
+        base_body: str,
+        platform_body: str,
+        **fields: Any,
+    ) -> dict[str, Any]: ...
 
 
 # ---------------------------------------------------------------------------------------
@@ -795,18 +865,22 @@ class RunnerSettings:
 
     def __post_init__(self) -> None:
         if self.log_frames not in LOG_FRAMES:
-            raise InputError(f"--log-frames {self.log_frames!r}: expected one of "
-                             f"{', '.join(LOG_FRAMES)}")
+            raise InputError(
+                f"--log-frames {self.log_frames!r}: expected one of {', '.join(LOG_FRAMES)}"
+            )
         if not (math.isfinite(self.batch_s) and 0 < self.batch_s <= 1.0):
             raise InputError(f"batch_s = {self.batch_s!r}: expected 0 < batch_s <= 1 s")
         if self.retries < 0:
             raise InputError(f"--retries {self.retries}: expected 0 or more")
-        if self.speed_rpm is not None and not (math.isfinite(self.speed_rpm)
-                                               and self.speed_rpm > 0):
+        if self.speed_rpm is not None and not (
+            math.isfinite(self.speed_rpm) and self.speed_rpm > 0
+        ):
             raise InputError(f"--speed-rpm {self.speed_rpm}: expected a positive number")
         if not (math.isfinite(self.servo_state_hz) and 1.0 <= self.servo_state_hz <= 1000.0):
-            raise InputError(f"--servo-hz {self.servo_state_hz:g}: expected 1..1000 Hz (servo "
-                             "state samples per second while the servos move)")
+            raise InputError(
+                f"--servo-hz {self.servo_state_hz:g}: expected 1..1000 Hz (servo "
+                "state samples per second while the servos move)"
+            )
         if self.max_consecutive_bad < 1:
             raise InputError("max_consecutive_bad: expected 1 or more")
 
@@ -841,17 +915,26 @@ class SweepResult:
 
     @property
     def complete(self) -> bool:
-        return len(self.summaries) == self.planned and self.error is None \
-            and not self.interrupted
+        return len(self.summaries) == self.planned and self.error is None and not self.interrupted
 
     def timing(self) -> dict[str, float]:
         """Per-state dwell statistics (s) over settled states: motion-stop to settled and
         whole state time."""
         st = [s for s in self.summaries if s["status"] == "settled"]
-        settle = np.array([s["t_settled_s"] - s["t_still_s"] for s in st
-                           if s.get("t_still_s") is not None]) if st else np.zeros(0)
-        total = np.array([s["t_end_s"] - s["t_start_s"] for s in self.summaries
-                          if s["t_end_s"] is not None and s["t_start_s"] is not None])
+        settle = (
+            np.array(
+                [s["t_settled_s"] - s["t_still_s"] for s in st if s.get("t_still_s") is not None]
+            )
+            if st
+            else np.zeros(0)
+        )
+        total = np.array(
+            [
+                s["t_end_s"] - s["t_start_s"]
+                for s in self.summaries
+                if s["t_end_s"] is not None and s["t_start_s"] is not None
+            ]
+        )
         out = {"elapsed_s": self.t_end_s - self.t_start_s}
         if len(settle):
             out |= {"settle_mean_s": float(settle.mean()), "settle_max_s": float(settle.max())}
@@ -886,12 +969,23 @@ class SweepRunner:
     does it again; every completed state is already on disk.
     """
 
-    def __init__(self, plan: SweepPlan, *, servos: ServoPort, mocap: MocapSource,
-                 writer: SweepSink, clock: Clock, summarize: StateSummarizer,
-                 base_body: str, platform_body: str, settle: SettleSettings | None = None,
-                 settings: RunnerSettings | None = None, progress: SweepProgress | None = None,
-                 pulse_to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
-                 on_interrupt: str = "hold") -> None:
+    def __init__(
+        self,
+        plan: SweepPlan,
+        *,
+        servos: ServoPort,
+        mocap: MocapSource,
+        writer: SweepSink,
+        clock: Clock,
+        summarize: StateSummarizer,
+        base_body: str,
+        platform_body: str,
+        settle: SettleSettings | None = None,
+        settings: RunnerSettings | None = None,
+        progress: SweepProgress | None = None,
+        pulse_to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
+        on_interrupt: str = "hold",
+    ) -> None:
         self.plan = plan
         self.servos = servos
         self.mocap = mocap
@@ -917,11 +1011,16 @@ class SweepRunner:
         self._log_window = self.settings.log_frames == "window"
         # the one recorder (hsa_cli.recorder): servo samples on the servo_state_hz grid,
         # frames drained (and written with log_frames "all"); a look is the stop point
-        self.rec = Recorder(writer, mocap, clock, servos=servos,
-                            servo_hz=self.settings.servo_state_hz,
-                            pulse_to_theta=pulse_to_theta,
-                            write_frames=self.settings.log_frames == "all",
-                            before_look=self._check_stop)
+        self.rec = Recorder(
+            writer,
+            mocap,
+            clock,
+            servos=servos,
+            servo_hz=self.settings.servo_state_hz,
+            pulse_to_theta=pulse_to_theta,
+            write_frames=self.settings.log_frames == "all",
+            before_look=self._check_stop,
+        )
 
     @property
     def frames_written(self) -> int:
@@ -998,8 +1097,7 @@ class SweepRunner:
 
     # -- one attempt ---------------------------------------------------------------------
 
-    def _attempt(self, theta: np.ndarray, expected_move_s: float
-                 ) -> tuple[SettleOutcome, float]:
+    def _attempt(self, theta: np.ndarray, expected_move_s: float) -> tuple[SettleOutcome, float]:
         st = self.settings
         t_cmd = self.clock.now()
         self._last_frame_t = t_cmd
@@ -1009,8 +1107,9 @@ class SweepRunner:
         try:
             # A move the servo layer must host-step blocks until done: its on_tick hook
             # keeps the mocap polled (and written) and the servo state logged meanwhile.
-            pulses = self.servos.move(theta, speed_rpm=st.speed_rpm, wait=False,
-                                      on_tick=self._on_move_tick, tick_s=dt)
+            pulses = self.servos.move(
+                theta, speed_rpm=st.speed_rpm, wait=False, on_tick=self._on_move_tick, tick_s=dt
+            )
         except (MaestroError, SerialTimeoutError) as exc:
             raise _Fault(str(exc)) from None
         finally:
@@ -1022,9 +1121,11 @@ class SweepRunner:
             self._servo_sample()
             while self.servos.is_moving():
                 if self.clock.now() >= deadline:
-                    raise _Fault(f"servos still moving {self.clock.now() - t_cmd:.1f} s after "
-                                 "the command (expected "
-                                 f"{expected_move_s:.1f} s)")
+                    raise _Fault(
+                        f"servos still moving {self.clock.now() - t_cmd:.1f} s after "
+                        "the command (expected "
+                        f"{expected_move_s:.1f} s)"
+                    )
                 due = self.rec.next_servo_s
                 self._frames_until(due)
                 self._check_stream("while moving")
@@ -1042,8 +1143,7 @@ class SweepRunner:
                 if det.phase == "recording":  # its end is a known frame: wait exactly
                     t_next = min(det.next_decision_s(), now + 0.5)
                 else:
-                    t_next = min(max(det.next_decision_s(), now + self._batch_s()),
-                                 now + 0.5)
+                    t_next = min(max(det.next_decision_s(), now + self._batch_s()), now + 0.5)
                 out = det.feed_many(self._frames_until(t_next))
                 if out is not None:
                     self._servo_sample()
@@ -1054,8 +1154,9 @@ class SweepRunner:
         except (MaestroError, SerialTimeoutError, MocapError) as exc:
             raise _Fault(str(exc)) from None
 
-    def _run_state(self, k: int, index: int, theta: np.ndarray, expected_move_s: float
-                   ) -> dict[str, Any]:
+    def _run_state(
+        self, k: int, index: int, theta: np.ndarray, expected_move_s: float
+    ) -> dict[str, Any]:
         faults: list[str] = []
         attempt = 0
         while True:
@@ -1086,12 +1187,23 @@ class SweepRunner:
                 if status == "timeout":  # once, on the final word about the state
                     reason += noise_hint(frames, self.platform_body, self.settle)
                 return self.summarize(
-                    index, theta, frames, base_body=self.base_body,
-                    platform_body=self.platform_body, status=status, reason=reason,
-                    attempts=attempt, t_start_s=t_start, t_settled_s=t_settled,
-                    t_end_s=t_end, step=k, t_still_s=t_still, faults=faults,
+                    index,
+                    theta,
+                    frames,
+                    base_body=self.base_body,
+                    platform_body=self.platform_body,
+                    status=status,
+                    reason=reason,
+                    attempts=attempt,
+                    t_start_s=t_start,
+                    t_settled_s=t_settled,
+                    t_end_s=t_end,
+                    step=k,
+                    t_still_s=t_still,
+                    faults=faults,
                     position_rate_mm_s=None if math.isnan(rates[0]) else rates[0],
-                    rotation_rate_deg_s=None if math.isnan(rates[1]) else rates[1])
+                    rotation_rate_deg_s=None if math.isnan(rates[1]) else rates[1],
+                )
             faults.append(f"attempt {attempt}: {reason}")
 
     # -- the run -------------------------------------------------------------------------
@@ -1111,13 +1223,16 @@ class SweepRunner:
             if wanted <= seen:
                 return
         if n == 0:
-            raise MocapError(f"no motion-capture frames in {self.settings.mocap_timeout_s:g} s"
-                             " (is Motive streaming to this host?); nothing was moved")
+            raise MocapError(
+                f"no motion-capture frames in {self.settings.mocap_timeout_s:g} s"
+                " (is Motive streaming to this host?); nothing was moved"
+            )
         missing = ", ".join(sorted(wanted - seen))
-        raise MocapError(f"the motion capture streams bodies {sorted(seen)} but not {missing} "
-                         "(expected the rig's [mocap] base_body/platform_body, rig.toml); "
-                         "nothing was moved")
-
+        raise MocapError(
+            f"the motion capture streams bodies {sorted(seen)} but not {missing} "
+            "(expected the rig's [mocap] base_body/platform_body, rig.toml); "
+            "nothing was moved"
+        )
 
     def _stop_servos(self, result: SweepResult) -> None:
         """Stop per on_interrupt after an early end; never raises (the link may be gone).
@@ -1146,13 +1261,18 @@ class SweepRunner:
         try:
             self._preflight()
             start = np.asarray(self.servos.positions_deg(), dtype=float)
-            start = np.where(np.isfinite(start), start, plan.theta_deg[0]) \
-                if plan.n_states else start
-            moves = move_times_s(plan.theta_deg, self.settings.speed_rpm, start) \
-                if plan.n_states else np.zeros(0)
+            start = (
+                np.where(np.isfinite(start), start, plan.theta_deg[0]) if plan.n_states else start
+            )
+            moves = (
+                move_times_s(plan.theta_deg, self.settings.speed_rpm, start)
+                if plan.n_states
+                else np.zeros(0)
+            )
             for k in range(plan.n_states):
-                summary = self._run_state(k, int(plan.indices[k]), plan.theta_deg[k],
-                                          float(moves[k]))
+                summary = self._run_state(
+                    k, int(plan.indices[k]), plan.theta_deg[k], float(moves[k])
+                )
                 self.writer.write_sweep_state(summary)
                 if self._flush_each_state:
                     self.writer.flush()  # a completed state survives even a kill -9
@@ -1164,7 +1284,8 @@ class SweepRunner:
                     raise HardwareError(
                         f"{consecutive_bad} states in a row were bad (last: "
                         f"{self.last_reason}, after {summary['attempts']} attempts); "
-                        "stopping the sweep: check the rig, then --resume")
+                        "stopping the sweep: check the rig, then --resume"
+                    )
         except KeyboardInterrupt:  # Ctrl-C, or request_stop() honoured at a safe point
             self._stopping = True
             result.interrupted = True
@@ -1176,8 +1297,11 @@ class SweepRunner:
             result.error = exc
             self._stop_servos(result)
         if 0 <= k < plan.n_states and len(result.summaries) == k:
-            result.stopped_at = {"step": k, "index": int(plan.indices[k]),
-                                 "theta_deg": plan.theta_deg[k].tolist()}
+            result.stopped_at = {
+                "step": k,
+                "index": int(plan.indices[k]),
+                "theta_deg": plan.theta_deg[k].tolist(),
+            }
         result.t_end_s = self.clock.now()
         return result
 
@@ -1204,7 +1328,7 @@ MAX_SHOWN_CHARS = 40  # longest value quoted in an error message (files may hold
 def shown(value: Any) -> str:
     """``repr(value)``, cut to MAX_SHOWN_CHARS, for one-line errors about file contents."""
     text = repr(value)
-    return text if len(text) <= MAX_SHOWN_CHARS else text[:MAX_SHOWN_CHARS - 3] + "..."
+    return text if len(text) <= MAX_SHOWN_CHARS else text[: MAX_SHOWN_CHARS - 3] + "..."
 
 
 def _checked_state(s: Any, n: int, label: str, grid: Grid) -> tuple[int, np.ndarray, str]:
@@ -1212,26 +1336,36 @@ def _checked_state(s: Any, n: int, label: str, grid: Grid) -> tuple[int, np.ndar
     one-line RecordingError naming the file, the message and the field."""
     where = f"{label}: /sweep/state message {n}"
     if not isinstance(s, dict):
-        raise RecordingError(f"{where}: {shown(s)} is not an object (expected an "
-                             "hsa.SweepState)")
+        raise RecordingError(f"{where}: {shown(s)} is not an object (expected an hsa.SweepState)")
     idx = s.get("index")
     if isinstance(idx, bool) or not isinstance(idx, int):
-        raise RecordingError(f"{where}: field 'index' = {shown(idx)}, expected an integer "
-                             f"state index 0..{grid.n_states - 1}")
+        raise RecordingError(
+            f"{where}: field 'index' = {shown(idx)}, expected an integer "
+            f"state index 0..{grid.n_states - 1}"
+        )
     if not 0 <= idx < grid.n_states:
-        raise RecordingError(f"{where}: field 'index' = {idx} is not on this sweep's grid "
-                             f"(expected 0..{grid.n_states - 1}: the same --min/--max/--step)")
+        raise RecordingError(
+            f"{where}: field 'index' = {idx} is not on this sweep's grid "
+            f"(expected 0..{grid.n_states - 1}: the same --min/--max/--step)"
+        )
     theta = s.get("theta_deg")
-    ok = isinstance(theta, list) and len(theta) == 4 and all(
-        isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-        for x in theta)
+    ok = (
+        isinstance(theta, list)
+        and len(theta) == 4
+        and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+            for x in theta
+        )
+    )
     if not ok:
-        raise RecordingError(f"{where}: field 'theta_deg' = {shown(theta)}, expected 4 "
-                             "finite angles in deg")
+        raise RecordingError(
+            f"{where}: field 'theta_deg' = {shown(theta)}, expected 4 finite angles in deg"
+        )
     status = s.get("status")
     if status not in STATUSES:
-        raise RecordingError(f"{where}: field 'status' = {shown(status)}, expected one of "
-                             f"{', '.join(STATUSES)}")
+        raise RecordingError(
+            f"{where}: field 'status' = {shown(status)}, expected one of {', '.join(STATUSES)}"
+        )
     return idx, np.asarray(theta, dtype=float), status
 
 
@@ -1247,8 +1381,7 @@ class ResumePiece:
     states: list[Any]
 
 
-def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *,
-               redo_bad: bool = False) -> ResumeSet:
+def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *, redo_bad: bool = False) -> ResumeSet:
     """The completed states of earlier recordings, checked against ``grid``: a recording of
     another grid is an InputError; a summary whose angles are not that grid state's, or a
     malformed summary, a RecordingError naming the file, the message and the field. With
@@ -1266,19 +1399,24 @@ def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *,
             except (ValueError, KeyError, TypeError):
                 raise RecordingError(f"{label}: metadata sweep_grid is not valid JSON") from None
             if not _same_grid(theirs, want):
-                raise InputError(f"{label}: recorded with a different grid "
-                                 f"({_grid_text(theirs)}); expected {_grid_text(want)}: "
-                                 "give the same --min/--max/--step to resume")
+                raise InputError(
+                    f"{label}: recorded with a different grid "
+                    f"({_grid_text(theirs)}); expected {_grid_text(want)}: "
+                    "give the same --min/--max/--step to resume"
+                )
         if not states and "sweep_grid" not in meta:
-            raise RecordingError(f"{label}: not a sweep recording (no /sweep/state messages "
-                                 "and no sweep metadata)")
+            raise RecordingError(
+                f"{label}: not a sweep recording (no /sweep/state messages and no sweep metadata)"
+            )
         (out.used if states else out.empty).append(label)
         for n, s in enumerate(states, start=1):
             idx, theta, status = _checked_state(s, n, label, grid)
             if not np.allclose(grid.theta_from_index(idx)[0], theta):
-                raise RecordingError(f"{label}: state {idx} at {theta.tolist()} deg is not "
-                                     "on this sweep's grid (expected the same --min/--max/"
-                                     "--step)")
+                raise RecordingError(
+                    f"{label}: state {idx} at {theta.tolist()} deg is not "
+                    "on this sweep's grid (expected the same --min/--max/"
+                    "--step)"
+                )
             if redo_bad and status != "settled":
                 continue
             if idx in done and done[idx]["status"] == "settled":
@@ -1287,8 +1425,9 @@ def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *,
     return out
 
 
-def completed_states(pieces: Sequence[ResumePiece], grid: Grid, *,
-                     redo_bad: bool = False) -> dict[int, dict[str, Any]]:
+def completed_states(
+    pieces: Sequence[ResumePiece], grid: Grid, *, redo_bad: bool = False
+) -> dict[int, dict[str, Any]]:
     """Grid index -> summary of every state done in earlier recordings (:func:`resume_set`
     without the lists of files)."""
     return resume_set(pieces, grid, redo_bad=redo_bad).done
@@ -1298,7 +1437,8 @@ def _same_grid(a: Any, b: Sequence[Sequence[float]]) -> bool:
     try:
         return len(a) == len(b) and all(
             len(x) == len(y) and np.allclose(np.asarray(x, float), y)
-            for x, y in zip(a, b, strict=True))
+            for x, y in zip(a, b, strict=True)
+        )
     except (TypeError, ValueError):
         return False
 

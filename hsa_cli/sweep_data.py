@@ -45,11 +45,17 @@ class StateCounts:
         return None if self.planned is None else max(self.planned - self.unique, 0)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"records": self.records, "duplicates_replaced": self.duplicates_replaced,
-                "unique": self.unique, "not_settled": self.not_settled,
-                "low_tracking": self.low_tracking, "used": self.used,
-                "by_status": dict(self.by_status), "planned": self.planned,
-                "missing": self.missing}
+        return {
+            "records": self.records,
+            "duplicates_replaced": self.duplicates_replaced,
+            "unique": self.unique,
+            "not_settled": self.not_settled,
+            "low_tracking": self.low_tracking,
+            "used": self.used,
+            "by_status": dict(self.by_status),
+            "planned": self.planned,
+            "missing": self.missing,
+        }
 
 
 @dataclass
@@ -70,11 +76,15 @@ class SweepData:
 
     def observations(self) -> fitting.SweepObservations:
         """The states as the fit's candidates need them (lengths for any rigid end)."""
-        rot = self.rotation if self.rotation is not None else np.tile(np.eye(3),
-                                                                      (len(self.index), 1, 1))
+        rot = (
+            self.rotation
+            if self.rotation is not None
+            else np.tile(np.eye(3), (len(self.index), 1, 1))
+        )
         h = self.rig.handedness
-        return fitting.SweepObservations(self.theta_deg, rot, self.position_mm, self.rig.d_mm,
-                                         (h[0], h[1], h[2], h[3]))
+        return fitting.SweepObservations(
+            self.theta_deg, rot, self.position_mm, self.rig.d_mm, (h[0], h[1], h[2], h[3])
+        )
 
 
 def _vec(d: Any, key: str, n: int) -> np.ndarray:
@@ -87,8 +97,11 @@ def _vec(d: Any, key: str, n: int) -> np.ndarray:
 def _summary_pose(state: dict[str, Any], body: str) -> tuple[np.ndarray, np.ndarray, float]:
     d = state.get(body) or {}
     vf = d.get("valid_fraction") if isinstance(d, dict) else None
-    return (_vec(d, "position_m", 3), _vec(d, "quat_xyzw", 4),
-            float(vf) if isinstance(vf, int | float) else 0.0)
+    return (
+        _vec(d, "position_m", 3),
+        _vec(d, "quat_xyzw", 4),
+        float(vf) if isinstance(vf, int | float) else 0.0,
+    )
 
 
 def _meta_int(meta: dict[str, Any], key: str) -> int | None:
@@ -117,15 +130,17 @@ def coverage_line(data: SweepData, paths: list[str]) -> str | None:
         return None
     files = " ".join(paths)
     if c.missing:
-        return (f"incomplete sweep: recorded {c.unique} of {c.planned} states "
-                f"({c.missing} never recorded); if it was interrupted and resumed, give every "
-                f"piece: hsa fit {files} RESUMED.mcap ...; to record the rest: hsa sweep ... "
-                f"{' '.join(f'--resume {p}' for p in paths)} --out RESUMED.mcap")
+        return (
+            f"incomplete sweep: recorded {c.unique} of {c.planned} states "
+            f"({c.missing} never recorded); if it was interrupted and resumed, give every "
+            f"piece: hsa fit {files} RESUMED.mcap ...; to record the rest: hsa sweep ... "
+            f"{' '.join(f'--resume {p}' for p in paths)} --out RESUMED.mcap"
+        )
     if len(paths) > 1:
-        return (f"complete sweep: the {len(paths)} files together cover all {c.planned} "
-                "planned states")
+        return (
+            f"complete sweep: the {len(paths)} files together cover all {c.planned} planned states"
+        )
     return f"complete sweep: all {c.planned} planned states recorded"
-
 
 
 # ---------------------------------------------------------------------------------------
@@ -178,22 +193,28 @@ def merge_sweep_pieces(pieces: Sequence[SweepPiece], *, empty_ok: bool = False) 
     for pi, piece in enumerate(pieces):
         if not piece.states and piece.is_sweep and (len(pieces) > 1 or empty_ok):
             out.empty.append(pi)
-            out.notices.append(f"note: {piece.label}: a sweep piece with no completed state "
-                               "(it stopped before its first one): left out")
+            out.notices.append(
+                f"note: {piece.label}: a sweep piece with no completed state "
+                "(it stopped before its first one): left out"
+            )
             continue
         if not piece.states:
-            raise RecordingError(f"{piece.label}: no sweep-state messages on /sweep/state "
-                                 "(expected a recording made by `hsa sweep`, or by `hsa "
-                                 "import csv` from a table with a state column)")
+            raise RecordingError(
+                f"{piece.label}: no sweep-state messages on /sweep/state "
+                "(expected a recording made by `hsa sweep`, or by `hsa "
+                "import csv` from a table with a state column)"
+            )
         out.used.append(pi)
         for st in piece.states:
             out.records += 1
             idx = st.get("index") if isinstance(st, dict) else None
             theta = _vec(st, "theta_deg", 4)
             if not isinstance(idx, int) or not np.all(np.isfinite(theta)):
-                raise RecordingError(f"{piece.label}: sweep state {repr(idx)[:40]} has no "
-                                     "index or no finite theta_deg (expected an "
-                                     "hsa.SweepState)")
+                raise RecordingError(
+                    f"{piece.label}: sweep state {repr(idx)[:40]} has no "
+                    "index or no finite theta_deg (expected an "
+                    "hsa.SweepState)"
+                )
             if idx in merged:
                 old, old_pi = merged[idx]
                 if not np.allclose(_vec(old, "theta_deg", 4), theta, atol=1e-6):
@@ -201,13 +222,16 @@ def merge_sweep_pieces(pieces: Sequence[SweepPiece], *, empty_ok: bool = False) 
                         f"state {idx} is at {_vec(old, 'theta_deg', 4).tolist()} deg in "
                         f"{pieces[old_pi].label} but at {theta.tolist()} deg in "
                         f"{piece.label}: expected the files of one (resumed) sweep over the "
-                        "same grid")
+                        "same grid"
+                    )
                 out.duplicates_replaced += 1
             merged[idx] = (st, pi)
     if out.empty and not out.used and not empty_ok:
-        raise RecordingError(f"{', '.join(pieces[i].label for i in out.empty)}: no completed "
-                             "sweep state in any of these sweep files (expected at least one "
-                             "piece with states)")
+        raise RecordingError(
+            f"{', '.join(pieces[i].label for i in out.empty)}: no completed "
+            "sweep state in any of these sweep files (expected at least one "
+            "piece with states)"
+        )
     return out
 
 
@@ -222,16 +246,19 @@ def read_sweep_recordings(paths: Sequence[Path]) -> list[Any]:
     recs = []
     for path in paths:
         if path.is_dir():
-            raise InputError(f"{path}: is a folder (expected sweep recordings .mcap; give the "
-                             f"files, e.g. {path}/*.mcap)")
+            raise InputError(
+                f"{path}: is a folder (expected sweep recordings .mcap; give the "
+                f"files, e.g. {path}/*.mcap)"
+            )
         if not path.is_file():
             raise InputError(f"{path}: no such file (expected a sweep recording .mcap)")
         recs.append(read_recording(path))
     return recs
 
 
-def gather_states(paths: Sequence[Path], config: Path | None, raw: bool,
-                  min_valid_fraction: float) -> SweepData:
+def gather_states(
+    paths: Sequence[Path], config: Path | None, raw: bool, min_valid_fraction: float
+) -> SweepData:
     """Read every recording, merge a resumed sweep by state index
     (:func:`merge_sweep_pieces`), choose the rig (:func:`hsa_cli.rig_choice.rig_for_sweep`),
     leave out and count states that are not settled or poorly tracked, and compute observed
@@ -243,17 +270,26 @@ def gather_states(paths: Sequence[Path], config: Path | None, raw: bool,
         n_planned = planned_states(rec.metadata)
         if n_planned is not None:
             counts.planned = max(counts.planned or 0, n_planned)
-    merged = merge_sweep_pieces([SweepPiece(str(p), rec.sweep_states,
-                                            "sweep_grid" in rec.metadata)
-                                 for p, rec in zip(paths, recs, strict=True)])
+    merged = merge_sweep_pieces(
+        [
+            SweepPiece(str(p), rec.sweep_states, "sweep_grid" in rec.metadata)
+            for p, rec in zip(paths, recs, strict=True)
+        ]
+    )
     choice = rig_for_sweep(list(zip(paths, recs, strict=True)), config)
     rig = choice.rig
     inputs: list[dict[str, Any]] = []
     for fi in merged.used:
         path, rec = paths[fi], recs[fi]
-        inputs.append({"path": str(path), "abs_path": str(path.resolve()),
-                       "sha256": sha256_file(path), "sweep_states": len(rec.sweep_states),
-                       "sweep_states_planned": planned_states(rec.metadata)})
+        inputs.append(
+            {
+                "path": str(path),
+                "abs_path": str(path.resolve()),
+                "sha256": sha256_file(path),
+                "sweep_states": len(rec.sweep_states),
+                "sweep_states_planned": planned_states(rec.metadata),
+            }
+        )
         if getattr(rec, "recovered", None) is not None:  # a crashed sweep: say so
             inputs[-1]["recovered"] = rec.recovered.describe()
     counts.records = merged.records
@@ -281,11 +317,13 @@ def gather_states(paths: Sequence[Path], config: Path | None, raw: bool,
                     if body not in recs[fi].bodies():
                         raise RecordingError(
                             f"{paths[fi]}: no pose samples of rigid body '{body}' for --raw "
-                            f"(found {', '.join(recs[fi].bodies()) or 'none'})")
+                            f"(found {', '.join(recs[fi].bodies()) or 'none'})"
+                        )
                     pose_cache[key] = recs[fi].pose(body)
                 pa = pose_cache[key]
-                w = fitting.window_pose(pa.time_s, pa.position_m, pa.quat_xyzw,
-                                        pa.tracking_valid, float(t0), float(t1))
+                w = fitting.window_pose(
+                    pa.time_s, pa.position_m, pa.quat_xyzw, pa.tracking_valid, float(t0), float(t1)
+                )
                 got.append((w.position_m, w.quat_xyzw, w.valid_fraction))
         else:
             got = [_summary_pose(st, "base"), _summary_pose(st, "platform")]
@@ -298,9 +336,11 @@ def gather_states(paths: Sequence[Path], config: Path | None, raw: bool,
         poses.append(got)
     counts.used = len(keep_idx)
     if not keep_idx:
-        raise FitError(f"no usable states in {len(paths)} file(s): {counts.unique} state(s), "
-                       f"{counts.not_settled} not settled, {counts.low_tracking} with tracking "
-                       f"valid below {min_valid_fraction:g}; expected settled, tracked states")
+        raise FitError(
+            f"no usable states in {len(paths)} file(s): {counts.unique} state(s), "
+            f"{counts.not_settled} not settled, {counts.low_tracking} with tracking "
+            f"valid below {min_valid_fraction:g}; expected settled, tracked states"
+        )
     from hsa_cli import kinematics
 
     bp = np.array([g[0][0] for g in poses]) * 1000.0
@@ -309,6 +349,15 @@ def gather_states(paths: Sequence[Path], config: Path | None, raw: bool,
     pq = np.array([g[1][1] for g in poses])
     rot, pos = kinematics.relative_pose(bp, bq, pp, pq, rig.base_offset, rig.platform_offset)
     obs = kinematics.observed_from_relative(rot, pos, rig.d_mm)
-    return SweepData(np.array(keep_idx), np.array(keep_theta), np.asarray(obs.lengths_mm),
-                     np.asarray(obs.position_mm), counts, rig, choice.origin, inputs, rot,
-                     notices=merged.notices)
+    return SweepData(
+        np.array(keep_idx),
+        np.array(keep_theta),
+        np.asarray(obs.lengths_mm),
+        np.asarray(obs.position_mm),
+        counts,
+        rig,
+        choice.origin,
+        inputs,
+        rot,
+        notices=merged.notices,
+    )

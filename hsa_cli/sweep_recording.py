@@ -32,26 +32,48 @@ def pose_arrays(frames: Sequence[MocapFrame], body: str) -> PoseArrays:
     for i, f in enumerate(frames):
         p = f.bodies.get(body)
         if p is not None:
-            pos[i], quat[i], valid[i], err[i] = (p.position_m, p.quat_xyzw, p.tracking_valid,
-                                                 p.mean_error_m)
-    return PoseArrays(np.array([f.host_time_s for f in frames], float),
-                      np.array([f.motive_time_s for f in frames], float),
-                      np.array([f.frame_number for f in frames], np.int64), pos, quat, valid,
-                      err)
+            pos[i], quat[i], valid[i], err[i] = (
+                p.position_m,
+                p.quat_xyzw,
+                p.tracking_valid,
+                p.mean_error_m,
+            )
+    return PoseArrays(
+        np.array([f.host_time_s for f in frames], float),
+        np.array([f.motive_time_s for f in frames], float),
+        np.array([f.frame_number for f in frames], np.int64),
+        pos,
+        quat,
+        valid,
+        err,
+    )
 
 
-def state_summary(index: int, theta_deg: np.ndarray, frames: Sequence[MocapFrame], *,
-                  base_body: str, platform_body: str, **fields: Any) -> dict[str, Any]:
+def state_summary(
+    index: int,
+    theta_deg: np.ndarray,
+    frames: Sequence[MocapFrame],
+    *,
+    base_body: str,
+    platform_body: str,
+    **fields: Any,
+) -> dict[str, Any]:
     """The hsa.SweepState message for one state from its recorded window ``frames``
     (``fields``: status, reason, attempts, t_start_s, t_settled_s, t_end_s and extras)."""
-    return sweep_state_summary(index, theta_deg, pose_arrays(frames, base_body),
-                               pose_arrays(frames, platform_body), **fields)
+    return sweep_state_summary(
+        index,
+        theta_deg,
+        pose_arrays(frames, base_body),
+        pose_arrays(frames, platform_body),
+        **fields,
+    )
 
 
 def resume_piece(rec: Recording, label: str | None = None) -> ResumePiece:
     """A read recording as a ResumePiece (``label`` defaults to its path)."""
-    return ResumePiece(label if label is not None else str(rec.path), dict(rec.metadata),
-                       list(rec.sweep_states))
+    return ResumePiece(
+        label if label is not None else str(rec.path), dict(rec.metadata), list(rec.sweep_states)
+    )
 
 
 def read_resume_pieces(paths: Sequence[Path]) -> list[ResumePiece]:

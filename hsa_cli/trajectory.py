@@ -77,8 +77,9 @@ class Trajectory:
         """Duration when the servos are never the limit: last time plus all holds."""
         return float(self.times_s[-1] + self.hold_s.sum()) if len(self) else 0.0
 
-    def expected_duration_s(self, speed_rpm: float, start_theta_deg: np.ndarray | None = None
-                            ) -> float:
+    def expected_duration_s(
+        self, speed_rpm: float, start_theta_deg: np.ndarray | None = None
+    ) -> float:
         """Duration at a servo speed limit: each segment lasts the longer of its nominal
         time and the largest servo travel divided by the speed (plus its hold)."""
         start = self.theta_deg[0] if start_theta_deg is None else np.asarray(start_theta_deg)
@@ -95,7 +96,8 @@ class Trajectory:
             raise SafetyError(
                 f"{self.source}: keyframe {k + 1} ({self.labels[k]}) theta_deg[{j}] = "
                 f"{self.theta_deg[k, j]:g}, expected {theta_min_deg:g}..{theta_max_deg:g} deg "
-                "(the rig's servos.theta_min_deg..theta_max_deg)")
+                "(the rig's servos.theta_min_deg..theta_max_deg)"
+            )
 
 
 def _number(v: Any, where: str, key: str, **limits: Any) -> float:
@@ -103,8 +105,9 @@ def _number(v: Any, where: str, key: str, **limits: Any) -> float:
     return check_number(v, where, key, **limits)
 
 
-def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "trajectory"
-                         ) -> Trajectory:
+def trajectory_from_dict(
+    data: dict[str, Any], label: str, default_name: str = "trajectory"
+) -> Trajectory:
     """Validate a parsed trajectory TOML; every error names the file, keyframe and key."""
     version = data.get("schema_version", 1)
     if isinstance(version, bool) or not isinstance(version, int) or version != 1:
@@ -112,16 +115,19 @@ def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "
     known = {"schema_version", "name", "description", "keyframe"}
     for key in data:
         if key not in known:
-            raise ConfigError(f"{label}: unknown key '{key}' (expected one of "
-                              f"{', '.join(sorted(known))})")
+            raise ConfigError(
+                f"{label}: unknown key '{key}' (expected one of {', '.join(sorted(known))})"
+            )
     name = data.get("name", default_name)
     desc = data.get("description", "")
     if not isinstance(name, str) or not isinstance(desc, str):
         raise ConfigError(f"{label}: keys 'name' and 'description' must be strings")
     frames = data.get("keyframe")
     if not isinstance(frames, list) or not frames:
-        raise ConfigError(f"{label}: missing [[keyframe]] tables (expected at least one "
-                          "keyframe with theta_deg and time_s or duration_s)")
+        raise ConfigError(
+            f"{label}: missing [[keyframe]] tables (expected at least one "
+            "keyframe with theta_deg and time_s or duration_s)"
+        )
     mode: str | None = None
     times, thetas, holds, labels = [], [], [], []
     t_prev = 0.0
@@ -131,18 +137,27 @@ def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "
             raise ConfigError(f"{where}: expected a [[keyframe]] table")
         for key in kf:
             if key not in ("label", "theta_deg", "time_s", "duration_s", "hold_s"):
-                raise ConfigError(f"{where}: unknown key '{key}' (expected label, theta_deg, "
-                                  "time_s or duration_s, hold_s)")
+                raise ConfigError(
+                    f"{where}: unknown key '{key}' (expected label, theta_deg, "
+                    "time_s or duration_s, hold_s)"
+                )
         kl = kf.get("label", f"keyframe {k + 1}")
         if not isinstance(kl, str):
             raise ConfigError(f"{where}: key 'label' = {kl!r}, expected a string")
         where = f"{label}: keyframe {k + 1} ({kl})"
         th = kf.get("theta_deg")
-        if (not isinstance(th, list) or len(th) != 4):
-            raise ConfigError(f"{where}: key 'theta_deg' = {th!r}, expected 4 angles in deg "
-                              "(A, B, C, D)")
-        thetas.append([_number(v, where, "theta_deg", lo=THETA_RANGE_DEG[0],
-                               hi=THETA_RANGE_DEG[1], unit="deg") for v in th])
+        if not isinstance(th, list) or len(th) != 4:
+            raise ConfigError(
+                f"{where}: key 'theta_deg' = {th!r}, expected 4 angles in deg (A, B, C, D)"
+            )
+        thetas.append(
+            [
+                _number(
+                    v, where, "theta_deg", lo=THETA_RANGE_DEG[0], hi=THETA_RANGE_DEG[1], unit="deg"
+                )
+                for v in th
+            ]
+        )
         has_t, has_d = "time_s" in kf, "duration_s" in kf
         if has_t == has_d:
             raise ConfigError(f"{where}: give exactly one of 'time_s' or 'duration_s'")
@@ -150,37 +165,45 @@ def trajectory_from_dict(data: dict[str, Any], label: str, default_name: str = "
         if mode is None:
             mode = this
         elif mode != this:
-            raise ConfigError(f"{where}: key '{this}' but earlier keyframes use '{mode}'; "
-                              "expected one of the two throughout the file")
+            raise ConfigError(
+                f"{where}: key '{this}' but earlier keyframes use '{mode}'; "
+                "expected one of the two throughout the file"
+            )
         if this == "time_s":
             v = _number(kf[this], where, this, lo=0.0, unit="s")
             if k > 0 and v - t_prev > MAX_SEGMENT_S:
-                raise ConfigError(f"{where}: key 'time_s' = {v:g}, expected at most "
-                                  f"{MAX_SEGMENT_S:g} s (24 h) after the previous keyframe's "
-                                  f"{t_prev:g} s")
+                raise ConfigError(
+                    f"{where}: key 'time_s' = {v:g}, expected at most "
+                    f"{MAX_SEGMENT_S:g} s (24 h) after the previous keyframe's "
+                    f"{t_prev:g} s"
+                )
         else:
             v = _number(kf[this], where, this, lo=0.0, hi=MAX_SEGMENT_S, unit="s")
         if this == "time_s":
             if k == 0 and v != 0.0:
-                raise ConfigError(f"{where}: key 'time_s' = {v:g}, expected 0 for the first "
-                                  "keyframe")
+                raise ConfigError(
+                    f"{where}: key 'time_s' = {v:g}, expected 0 for the first keyframe"
+                )
             if k > 0 and v <= t_prev:
-                raise ConfigError(f"{where}: key 'time_s' = {v:g}, expected more than the "
-                                  f"previous keyframe's {t_prev:g} s")
+                raise ConfigError(
+                    f"{where}: key 'time_s' = {v:g}, expected more than the "
+                    f"previous keyframe's {t_prev:g} s"
+                )
             t = v
         else:
             if v < 0 or (k > 0 and v == 0):
-                raise ConfigError(f"{where}: key 'duration_s' = {v:g}, expected a positive "
-                                  "duration in s")
+                raise ConfigError(
+                    f"{where}: key 'duration_s' = {v:g}, expected a positive duration in s"
+                )
             t = t_prev + v
-        hold = _number(kf.get("hold_s", 0.0), where, "hold_s", lo=0.0, hi=MAX_SEGMENT_S,
-                       unit="s")
+        hold = _number(kf.get("hold_s", 0.0), where, "hold_s", lo=0.0, hi=MAX_SEGMENT_S, unit="s")
         times.append(t)
         holds.append(hold)
         labels.append(kl)
         t_prev = t
-    return Trajectory(name, desc, np.array(times), np.array(thetas), np.array(holds),
-                      tuple(labels), label)
+    return Trajectory(
+        name, desc, np.array(times), np.array(thetas), np.array(holds), tuple(labels), label
+    )
 
 
 def builtin_trajectory_names() -> list[str]:
@@ -198,18 +221,25 @@ def load_trajectory(spec: str | Path) -> Trajectory:
     if p.exists() or p.is_symlink():
         label, text = str(p), read_config_text(p, what)
     elif p.suffix == ".toml" or len(p.parts) > 1:
-        raise ConfigError(f"{p}: no such trajectory file (expected a TOML keyframe file or "
-                          f"one of: {', '.join(builtin_trajectory_names())})")
+        raise ConfigError(
+            f"{p}: no such trajectory file (expected a TOML keyframe file or "
+            f"one of: {', '.join(builtin_trajectory_names())})"
+        )
     else:
         local = Path("configs") / "trajectories" / f"{spec}.toml"
         if local.exists() or local.is_symlink():
             label, text = str(local), read_config_text(local, what)
         elif str(spec) in builtin_trajectory_names():
             label = f"<built-in trajectory {spec}>"
-            text = resources.files("hsa_cli").joinpath(*BUILTIN_DIR, f"{spec}.toml").read_text(
-                encoding="utf-8")
+            text = (
+                resources.files("hsa_cli")
+                .joinpath(*BUILTIN_DIR, f"{spec}.toml")
+                .read_text(encoding="utf-8")
+            )
         else:
-            raise ConfigError(f"trajectory '{spec}': no such file or built-in name (expected a "
-                              f"path or one of: {', '.join(builtin_trajectory_names())})")
+            raise ConfigError(
+                f"trajectory '{spec}': no such file or built-in name (expected a "
+                f"path or one of: {', '.join(builtin_trajectory_names())})"
+            )
     data = parse_toml(text, label)
     return trajectory_from_dict(data, label, default_name=p.stem)

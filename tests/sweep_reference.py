@@ -79,6 +79,7 @@ class _SlidingSlope:
             return None
         return [(self.n * self.stx[c] - self.st * self.sx[c]) / den for c in range(self.k)]
 
+
 class FrameSettleDetector:
     """The per-frame reference of :class:`SettleDetector` (same decisions, one Python step
     per frame; kept to check the batched one against). Feed it the mocap frames received
@@ -89,8 +90,9 @@ class FrameSettleDetector:
     body. Times are the frames' ``host_time_s``; ``t_still_s`` is when motion stopped.
     """
 
-    def __init__(self, settings: SettleSettings, base_body: str, platform_body: str,
-                 t_still_s: float) -> None:
+    def __init__(
+        self, settings: SettleSettings, base_body: str, platform_body: str, t_still_s: float
+    ) -> None:
         self.s = settings
         self.base = base_body
         self.platform = platform_body
@@ -118,7 +120,7 @@ class FrameSettleDetector:
         return pose
 
     def _calm(self, rates: tuple[float, float]) -> bool:
-        return (rates[0] < self.s.position_rate_mm_s and rates[1] < self.s.rotation_rate_deg_s)
+        return rates[0] < self.s.position_rate_mm_s and rates[1] < self.s.rotation_rate_deg_s
 
     def _outcome(self, status: str, reason: str, t: float, frames: list) -> SettleOutcome:
         rates = self.last_rates
@@ -136,11 +138,13 @@ class FrameSettleDetector:
             elif t - self._last_valid[name] >= self.s.lost_tracking_s:
                 self._last_frames.append(frame)
                 return self._outcome(
-                    "lost", f"lost tracking of body '{name}' for "
-                    f"{t - self._last_valid[name]:.2f} s", t, list(self._last_frames))
+                    "lost",
+                    f"lost tracking of body '{name}' for {t - self._last_valid[name]:.2f} s",
+                    t,
+                    list(self._last_frames),
+                )
         self._last_frames.append(frame)
-        while self._last_frames and \
-                self._last_frames[0].host_time_s < t - self.s.record_window_s:
+        while self._last_frames and self._last_frames[0].host_time_s < t - self.s.record_window_s:
             self._last_frames.popleft()
 
         if self.phase == "recording":
@@ -154,10 +158,15 @@ class FrameSettleDetector:
                 # as hsa export csv labels the samples of a state.
                 self._record = [frame]
         if self.phase == "settling" and t - self.t_still_s >= self.s.max_dwell_s:
-            return self._outcome("timeout", f"not settled within the max dwell of "
-                                 f"{self.s.max_dwell_s:g} s (last drift "
-                                 f"{self.last_rates[0]:.3g} mm/s, {self.last_rates[1]:.3g} "
-                                 "deg/s)", t, list(self._last_frames))
+            return self._outcome(
+                "timeout",
+                f"not settled within the max dwell of "
+                f"{self.s.max_dwell_s:g} s (last drift "
+                f"{self.last_rates[0]:.3g} mm/s, {self.last_rates[1]:.3g} "
+                "deg/s)",
+                t,
+                list(self._last_frames),
+            )
         return None
 
     def _settle_step(self, t: float, both_valid: bool, plat) -> None:
@@ -171,10 +180,17 @@ class FrameSettleDetector:
                 self._p_ref, self._q_ref = plat.position_m, plat.quat_xyzw
             p = plat.position_m
             rv = _rotvec_rel(self._q_ref, plat.quat_xyzw)  # type: ignore[arg-type]
-            self._slope.push(t - self._t_window_from_s, (
-                (p[0] - self._p_ref[0]) * 1000.0, (p[1] - self._p_ref[1]) * 1000.0,
-                (p[2] - self._p_ref[2]) * 1000.0,
-                math.degrees(rv[0]), math.degrees(rv[1]), math.degrees(rv[2])))
+            self._slope.push(
+                t - self._t_window_from_s,
+                (
+                    (p[0] - self._p_ref[0]) * 1000.0,
+                    (p[1] - self._p_ref[1]) * 1000.0,
+                    (p[2] - self._p_ref[2]) * 1000.0,
+                    math.degrees(rv[0]),
+                    math.degrees(rv[1]),
+                    math.degrees(rv[2]),
+                ),
+            )
         self._slope.drop_before(t_min - self._t_window_from_s)
         if t - self._t_window_from_s < self.s.window_s - 1e-9:
             return  # a full window has not yet passed since motion stopped
@@ -183,8 +199,10 @@ class FrameSettleDetector:
         sl = self._slope.slopes()
         if sl is None:
             return
-        rates = (math.sqrt(sl[0] ** 2 + sl[1] ** 2 + sl[2] ** 2),
-                 math.sqrt(sl[3] ** 2 + sl[4] ** 2 + sl[5] ** 2))
+        rates = (
+            math.sqrt(sl[0] ** 2 + sl[1] ** 2 + sl[2] ** 2),
+            math.sqrt(sl[3] ** 2 + sl[4] ** 2 + sl[5] ** 2),
+        )
         self.last_rates = rates
         if self._calm(rates):
             self.phase = "recording"
@@ -196,9 +214,11 @@ class FrameSettleDetector:
         both = [(f, p) for f, b, p in ok if b is not None and p is not None]
         valid_fraction = len(both) / max(1, len(frames))
         if both:
-            rates = drift_rates(np.array([f.host_time_s for f, _ in both]),
-                                np.array([p.position_m for _, p in both]),
-                                np.array([p.quat_xyzw for _, p in both]))
+            rates = drift_rates(
+                np.array([f.host_time_s for f, _ in both]),
+                np.array([p.position_m for _, p in both]),
+                np.array([p.quat_xyzw for _, p in both]),
+            )
         else:
             rates = (math.nan, math.nan)
         self.last_rates = rates

@@ -65,15 +65,18 @@ def test_real_time_option(rig):
         assert isinstance(h.clock, RealClock)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(rig_flag="sim", port="/dev/ttyACM0"), r"--rig sim .* no --port /dev/ttyACM0"),
-    (dict(rig_flag="sim", mocap="natnet://10.0.0.2"), r"no --mocap natnet://10.0.0.2"),
-    (dict(rig_flag="hardware"), r"--rig 'hardware': expected 'sim'"),
-    (dict(mocap="sim"), r"drives the servos: expected --port"),
-    (dict(port="sim"), r"needs motion capture: expected --mocap"),
-    (dict(port="sim", mocap="udp://x"), r"--mocap 'udp://x': expected natnet://"),
-    (dict(port="sim", mocap="sim", seed=-1), r"--seed -1"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(rig_flag="sim", port="/dev/ttyACM0"), r"--rig sim .* no --port /dev/ttyACM0"),
+        (dict(rig_flag="sim", mocap="natnet://10.0.0.2"), r"no --mocap natnet://10.0.0.2"),
+        (dict(rig_flag="hardware"), r"--rig 'hardware': expected 'sim'"),
+        (dict(mocap="sim"), r"drives the servos: expected --port"),
+        (dict(port="sim"), r"needs motion capture: expected --mocap"),
+        (dict(port="sim", mocap="udp://x"), r"--mocap 'udp://x': expected natnet://"),
+        (dict(port="sim", mocap="sim", seed=-1), r"--seed -1"),
+    ],
+)
 def test_bad_combinations_are_input_errors(rig, kwargs, match):
     with pytest.raises(InputError, match=match):
         open_rig(rig=rig, **kwargs)
@@ -95,8 +98,13 @@ def test_hardware_imports_no_simulator():
     offenders = []
     for path in Path(hsa_cli.hardware.__file__).parent.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
-                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             offenders += [f"{path.name}: {n}" for n in names if n.startswith("hsa_cli.sim")]
     assert offenders == []
 

@@ -92,7 +92,8 @@ def test_rig_toml_rewrite_keeps_comments_and_other_keys(tmp_path):
     assert len(old_lines) == len(new_lines)
     changed = [(a, b) for a, b in zip(old_lines, new_lines, strict=True) if a != b]
     assert {b.split("=")[0].strip() for _, b in changed} <= set(
-        ["pulse_at_0deg_us", "us_per_deg", "pulse_min_us", "pulse_max_us"])
+        ["pulse_at_0deg_us", "us_per_deg", "pulse_min_us", "pulse_max_us"]
+    )
     rig = load_rig(out)
     assert rig.servo("A").pulse_at_0deg_us == pytest.approx(1420.5)
     assert rig.servo("A").us_per_deg == pytest.approx(57.5 / 90, abs=1e-6)

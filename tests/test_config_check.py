@@ -10,20 +10,32 @@ from hsa_cli import config_check as cc
 from hsa_cli.errors import ConfigError
 
 
-@pytest.mark.parametrize(("v", "limits", "message"), [
-    (True, {"lo": 0.0}, "f.toml: key 'a.b' = True, expected a number (>= 0)"),
-    ("1", {}, "f.toml: key 'a.b' = '1', expected a number"),
-    (math.nan, {"lo": 0.0, "hi": 5.0, "unit": "mm"},
-     "f.toml: key 'a.b' = nan, expected a finite number (0..5 mm)"),
-    (math.inf, {}, "f.toml: key 'a.b' = inf, expected a finite number"),
-    (10**400, {"hi": 1.0}, "f.toml: key 'a.b' = " + repr(10**400)[:57] + "..., expected a "
-     "finite number (<= 1)"),
-    (6, {"lo": 0.0, "hi": 5.0, "unit": "mm"}, "f.toml: key 'a.b' = 6.0, expected 0..5 mm"),
-    (0.0, {"lo": 0.0, "lo_open": True, "unit": "s"}, "f.toml: key 'a.b' = 0.0, expected > 0 s"),
-    (0, {"lo": -1.0, "hi": 1.0, "nonzero": True}, "f.toml: key 'a.b' = 0, expected a non-zero"),
-    (-5, {"lo": 0.0, "hi": 1e4, "lo_open": True, "unit": "Hz", "notation": "interval"},
-     "f.toml: key 'a.b' = -5.0, expected (0, 10000] Hz"),
-])
+@pytest.mark.parametrize(
+    ("v", "limits", "message"),
+    [
+        (True, {"lo": 0.0}, "f.toml: key 'a.b' = True, expected a number (>= 0)"),
+        ("1", {}, "f.toml: key 'a.b' = '1', expected a number"),
+        (
+            math.nan,
+            {"lo": 0.0, "hi": 5.0, "unit": "mm"},
+            "f.toml: key 'a.b' = nan, expected a finite number (0..5 mm)",
+        ),
+        (math.inf, {}, "f.toml: key 'a.b' = inf, expected a finite number"),
+        (
+            10**400,
+            {"hi": 1.0},
+            "f.toml: key 'a.b' = " + repr(10**400)[:57] + "..., expected a finite number (<= 1)",
+        ),
+        (6, {"lo": 0.0, "hi": 5.0, "unit": "mm"}, "f.toml: key 'a.b' = 6.0, expected 0..5 mm"),
+        (0.0, {"lo": 0.0, "lo_open": True, "unit": "s"}, "f.toml: key 'a.b' = 0.0, expected > 0 s"),
+        (0, {"lo": -1.0, "hi": 1.0, "nonzero": True}, "f.toml: key 'a.b' = 0, expected a non-zero"),
+        (
+            -5,
+            {"lo": 0.0, "hi": 1e4, "lo_open": True, "unit": "Hz", "notation": "interval"},
+            "f.toml: key 'a.b' = -5.0, expected (0, 10000] Hz",
+        ),
+    ],
+)
 def test_check_number_one_line_names_file_key_value_expected(v, limits, message):
     with pytest.raises(ConfigError) as e:
         cc.check_number(v, "f.toml", "a.b", **limits)
@@ -40,8 +52,11 @@ def test_check_number_accepts_and_returns_float():
 def test_reader_arrays_and_nested_keys():
     r = cc.ConfigReader({"t": {"v": [1, 2, 3], "bad": [1, "x", 3], "x": 1}}, "f.toml")
     assert r.array("t.v", (3,), lo=0, hi=3).tolist() == [1.0, 2.0, 3.0]
-    with pytest.raises(ConfigError, match=r"^f.toml: key 't.v' contains 3, expected every "
-                                          r"element \[0, 2\] mm$"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^f.toml: key 't.v' contains 3, expected every "
+        r"element \[0, 2\] mm$",
+    ):
         r.array("t.v", (3,), lo=0, hi=2, unit="mm", notation="interval")
     with pytest.raises(ConfigError, match=r"key 't.v' has shape \(3,\), expected 2 numbers"):
         r.array("t.v", (2,))

@@ -30,8 +30,14 @@ def _ry(a):
 def _quat(R):
     """xyzw of a rotation matrix (trace branch; fine for the small rotations used here)."""
     w = math.sqrt(1.0 + R[0, 0] + R[1, 1] + R[2, 2]) / 2.0
-    return np.array([(R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-                     (R[1, 0] - R[0, 1]) / (4 * w), w])
+    return np.array(
+        [
+            (R[2, 1] - R[1, 2]) / (4 * w),
+            (R[0, 2] - R[2, 0]) / (4 * w),
+            (R[1, 0] - R[0, 1]) / (4 * w),
+            w,
+        ]
+    )
 
 
 def _arc_pose(kappa, phi, s):
@@ -39,8 +45,13 @@ def _arc_pose(kappa, phi, s):
     if kappa == 0:
         return np.eye(3), np.array([0.0, 0.0, s])
     a = kappa * s
-    p = np.array([math.cos(phi) * (1 - math.cos(a)) / kappa,
-                  math.sin(phi) * (1 - math.cos(a)) / kappa, math.sin(a) / kappa])
+    p = np.array(
+        [
+            math.cos(phi) * (1 - math.cos(a)) / kappa,
+            math.sin(phi) * (1 - math.cos(a)) / kappa,
+            math.sin(a) / kappa,
+        ]
+    )
     return _rz(phi) @ _ry(a) @ _rz(-phi), p
 
 
@@ -90,8 +101,9 @@ def test_wrapped_deg():
 
 def test_alignment_with_known_lag():
     servo_t = np.arange(0.0, 10.0 + 1e-9, 0.02)  # 50 Hz
-    servo_theta = np.stack([10 * servo_t, 20 * servo_t, 180 - 10 * servo_t,
-                            np.full_like(servo_t, 45.0)], axis=1)
+    servo_theta = np.stack(
+        [10 * servo_t, 20 * servo_t, 180 - 10 * servo_t, np.full_like(servo_t, 45.0)], axis=1
+    )
     mocap_t = np.arange(0.0, 10.0, 1 / 120) + 0.003  # 120 Hz, offset from the servo ticks
     lag = 0.25
     al = ev.aligned_angles(mocap_t, servo_t, servo_theta, lag_s=lag)
@@ -154,8 +166,13 @@ def _synthetic(model):
     """
     Rb = _rz(math.pi / 2)
     tb = np.array([100.0, 200.0, 50.0])  # mm
-    truth = [(0.0, 0.0, 120.0), (0.0, 0.0, 123.0), (1 / 300.0, 0.0, 121.0),
-             (1 / 400.0, 1.0, 121.0), (0.01 / 121.0, -2.0, 121.0)]  # (kappa, phi, s)
+    truth = [
+        (0.0, 0.0, 120.0),
+        (0.0, 0.0, 123.0),
+        (1 / 300.0, 0.0, 121.0),
+        (1 / 400.0, 1.0, 121.0),
+        (0.01 / 121.0, -2.0, 121.0),
+    ]  # (kappa, phi, s)
     base_p, base_q, plat_p, plat_q, obs = [], [], [], [], []
     for k, phi, s in truth:
         R, p = _arc_pose(k, phi, s)
@@ -169,8 +186,9 @@ def _synthetic(model):
 
 def test_synthetic_recording_statistics_by_hand():
     model = RIG.uncoupled_model()
-    coupled = Model(model.hsa_spacing_mm, model.beta0_mm_per_deg + 0.01,
-                    model.beta1_mm - 2.0, source="<test>")
+    coupled = Model(
+        model.hsa_spacing_mm, model.beta0_mm_per_deg + 0.01, model.beta1_mm - 2.0, source="<test>"
+    )
     bp, bq, pp, pq, obs = _synthetic(model)
     t = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
     frames = np.arange(5)
@@ -179,8 +197,19 @@ def test_synthetic_recording_statistics_by_hand():
     servo_theta = np.array([[0.0, 5.0, 10.0, 0.0], [100.0, 55.0, 10.0, 50.0]])
     theta_at = servo_theta[0] + (t[:, None] - 0.5) / 5.0 * (servo_theta[1] - servo_theta[0])
     samples, counts = ev.samples_from_streams(
-        t, frames, bp, bq, np.ones(5, bool), frames, pp, pq, np.ones(5, bool),
-        servo_t, servo_theta, speed_rpm=15.0)
+        t,
+        frames,
+        bp,
+        bq,
+        np.ones(5, bool),
+        frames,
+        pp,
+        pq,
+        np.ones(5, bool),
+        servo_t,
+        servo_theta,
+        speed_rpm=15.0,
+    )
     assert counts == ev.SampleCounts(paired=5, untracked=0, outside_servo_range=0)
     np.testing.assert_allclose(samples.theta_deg, theta_at)
     result = ev.evaluate(samples, {"model": coupled, "baseline": model}, D_MM)
@@ -196,24 +225,31 @@ def test_synthetic_recording_statistics_by_hand():
                 fe.append((f_pred - f_obs + 180.0) % 360.0 - 180.0)
         le, pe, ae = np.array(le), np.array(pe), np.array(ae)
         got = result.as_dict()["models"][name]
-        for key, vals in (("length_error_mm", le.ravel()), ("position_error_mm", pe),
-                          ("position_error_pct", pe * 100 / m.rest_length_mm),
-                          ("alpha_error_deg", ae), ("phi_error_deg", np.array(fe))):
+        for key, vals in (
+            ("length_error_mm", le.ravel()),
+            ("position_error_mm", pe),
+            ("position_error_pct", pe * 100 / m.rest_length_mm),
+            ("alpha_error_deg", ae),
+            ("phi_error_deg", np.array(fe)),
+        ):
             want = ev.stats_of(vals).as_dict()
             for stat, v in want.items():
                 assert got[key][stat] == pytest.approx(v, abs=1e-6), (name, key, stat)
                 assert math.isfinite(v)
         assert got["n_samples"] == 5
         assert got["n_phi_excluded"] == 3  # only the 23 and 17 deg bends count for phi
-        np.testing.assert_allclose(got["length_error_by_hsa_mm"]["C"]["mean"],
-                                   le[:, 2].mean(), atol=1e-6)
+        np.testing.assert_allclose(
+            got["length_error_by_hsa_mm"]["C"]["mean"], le[:, 2].mean(), atol=1e-6
+        )
     # A few statistics checked against plain numbers, not only against stats_of:
     base = result.as_dict()["models"]["baseline"]
     # Sample 0: angles (10, 10, 10, 5) deg -> 122.119 + 0.124 * theta mm, observed 120 mm.
-    np.testing.assert_allclose(result.errors["baseline"].length_mm[0],
-                               [3.359, 3.359, 3.359, 2.739], atol=1e-9)
+    np.testing.assert_allclose(
+        result.errors["baseline"].length_mm[0], [3.359, 3.359, 3.359, 2.739], atol=1e-9
+    )
     assert result.errors["baseline"].position_mm[0] == pytest.approx(
-        np.linalg.norm(_predict_by_hand(theta_at[0], model)[1] - [0, 0, 120.0]))
+        np.linalg.norm(_predict_by_hand(theta_at[0], model)[1] - [0, 0, 120.0])
+    )
     assert base["phi_error_deg"]["min"] < base["phi_error_deg"]["max"]
 
 
@@ -223,8 +259,18 @@ def test_untracked_samples_are_dropped_and_counted():
     frames = np.arange(5)
     valid = np.array([True, False, True, True, True])
     samples, counts = ev.samples_from_streams(
-        np.arange(5.0), frames, bp, bq, valid, frames, pp, pq, np.ones(5, bool),
-        np.array([0.0, 2.5]), np.zeros((2, 4)))
+        np.arange(5.0),
+        frames,
+        bp,
+        bq,
+        valid,
+        frames,
+        pp,
+        pq,
+        np.ones(5, bool),
+        np.array([0.0, 2.5]),
+        np.zeros((2, 4)),
+    )
     assert counts.untracked == 1 and counts.outside_servo_range == 2
     np.testing.assert_allclose(samples.time_s, [0.0, 2.0])
     np.testing.assert_allclose(samples.base_position_mm[0], [100.0, 200.0, 50.0])
@@ -249,9 +295,20 @@ def _two_speed_evaluation():
     for src, (speed, theta) in enumerate(((30.0, 0.0), (0.15, 20.0), (math.nan, 5.0))):
         frames = np.arange(5)
         s, _ = ev.samples_from_streams(
-            np.arange(5.0), frames, bp, bq, np.ones(5, bool), frames, pp, pq,
-            np.ones(5, bool), np.array([0.0, 4.0]), np.full((2, 4), theta),
-            speed_rpm=speed, source=src)
+            np.arange(5.0),
+            frames,
+            bp,
+            bq,
+            np.ones(5, bool),
+            frames,
+            pp,
+            pq,
+            np.ones(5, bool),
+            np.array([0.0, 4.0]),
+            np.full((2, 4), theta),
+            speed_rpm=speed,
+            source=src,
+        )
         parts.append(s)
     samples = ev.Samples.concat(parts)
     return ev.evaluate(samples, {"model": model, "baseline": model}, D_MM), parts
@@ -272,7 +329,8 @@ def test_by_speed_statistics_match_each_group_alone():
     assert slow["speed_rpm"] == 0.15 and slow["n_samples"] == 5
     alone = ev.evaluate(parts[1], {"model": RIG.uncoupled_model()}, D_MM).as_dict()
     assert slow["models"]["model"]["position_error_mm"] == pytest.approx(
-        alone["models"]["model"]["position_error_mm"])
+        alone["models"]["model"]["position_error_mm"]
+    )
     assert d["by_speed"]["unknown"]["speed_rpm"] is None
     # Different angles per speed give different errors: the groups really are separate.
     fast = d["by_speed"]["30"]["models"]["model"]["position_error_mm"]["mean"]
@@ -287,8 +345,13 @@ def test_json_shape():
     assert set(d["models"]) == {"model", "baseline"}
     stat_keys = {"mean", "sd", "min", "max", "rmse", "p95"}
     for m in [d["models"]["model"], *(g["models"]["baseline"] for g in d["by_speed"].values())]:
-        for key in ("length_error_mm", "position_error_mm", "position_error_pct",
-                    "alpha_error_deg", "phi_error_deg"):
+        for key in (
+            "length_error_mm",
+            "position_error_mm",
+            "position_error_pct",
+            "alpha_error_deg",
+            "phi_error_deg",
+        ):
             assert set(m[key]) == stat_keys
             assert all(isinstance(v, float) for v in m[key].values())
         assert isinstance(m["n_samples"], int)
@@ -299,7 +362,14 @@ def test_error_columns():
     result, _ = _two_speed_evaluation()
     names, table = ev.error_columns(result)
     assert table.shape == (15, len(names))
-    assert names[:7] == ["source", "time_s", "speed_rpm", "theta_A_deg", "theta_B_deg",
-                         "theta_C_deg", "theta_D_deg"]
+    assert names[:7] == [
+        "source",
+        "time_s",
+        "speed_rpm",
+        "theta_A_deg",
+        "theta_B_deg",
+        "theta_C_deg",
+        "theta_D_deg",
+    ]
     col = names.index("baseline_position_error_mm")
     np.testing.assert_allclose(table[:, col], result.errors["baseline"].position_mm)

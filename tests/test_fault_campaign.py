@@ -78,8 +78,14 @@ def digest(folder: Path) -> dict[str, str]:
     return out
 
 
-def check_files(before: dict[str, str], after: dict[str, str], output: str | None,
-                force: bool, code: int, stream: bool) -> None:
+def check_files(
+    before: dict[str, str],
+    after: dict[str, str],
+    output: str | None,
+    force: bool,
+    code: int,
+    stream: bool,
+) -> None:
     for name, h in before.items():
         if name == output and force:
             continue
@@ -93,8 +99,15 @@ def check_files(before: dict[str, str], after: dict[str, str], output: str | Non
         assert output not in after, f"a failed one-shot write left {output}"
 
 
-def run_cli(args: list[str], folder: Path, *, allowed: set[int], output: str | None = None,
-            force: bool = False, stream: bool = False) -> Any:
+def run_cli(
+    args: list[str],
+    folder: Path,
+    *,
+    allowed: set[int],
+    output: str | None = None,
+    force: bool = False,
+    stream: bool = False,
+) -> Any:
     """Run ``hsa ARGS`` in ``folder`` and check the invariants; returns the result."""
     before = digest(folder)
     old = os.getcwd()
@@ -110,8 +123,10 @@ def run_cli(args: list[str], folder: Path, *, allowed: set[int], output: str | N
 
         frames = traceback.extract_tb(res.exception.__traceback__)[-3:]
         where = "; ".join(f"{Path(f.filename).name}:{f.lineno} {f.name}" for f in frames)
-        raise AssertionError(f"exception escaped the CLI: {type(res.exception).__name__}: "
-                             f"{str(res.exception)[:300]} (at {where})")
+        raise AssertionError(
+            f"exception escaped the CLI: {type(res.exception).__name__}: "
+            f"{str(res.exception)[:300]} (at {where})"
+        )
     assert res.exit_code in allowed, f"exit {res.exit_code}, expected {allowed}: {text[-800:]}"
     if res.exit_code == 2:
         errors = [line for line in text.splitlines() if line.startswith("error: ")]
@@ -134,12 +149,27 @@ def base(tmp_path_factory) -> dict[str, Path]:
         assert res.exit_code == 0, res.output
 
     with contextlib.chdir(folder):
-        make(["sweep", "--rig", "sim", "--min", "60", "--max", "120", "--step", "60",
-              "--log-frames", "none", "-q", "-o", "sweep.mcap"])
+        make(
+            [
+                "sweep",
+                "--rig",
+                "sim",
+                "--min",
+                "60",
+                "--max",
+                "120",
+                "--step",
+                "60",
+                "--log-frames",
+                "none",
+                "-q",
+                "-o",
+                "sweep.mcap",
+            ]
+        )
         make(["play", "tiny.toml", "--rig", "sim", "--speed-rpm", "30", "-o", "play.mcap"])
         make(["export", "csv", "play.mcap", "-o", "samples.csv"])
-    return {name: folder / name for name in
-            ("tiny.toml", "sweep.mcap", "play.mcap", "samples.csv")}
+    return {name: folder / name for name in ("tiny.toml", "sweep.mcap", "play.mcap", "samples.csv")}
 
 
 def fresh(tmp_path: Path, base: dict[str, Path], *names: str) -> Path:
@@ -159,15 +189,15 @@ def toml_literal(v: Any) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) \
-            else repr(v)
+        return (
+            "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+        )
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list):
         return "[" + ", ".join(toml_literal(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(k)} = {toml_literal(x)}" for k, x in v.items()) \
-            + "}"
+        return "{" + ", ".join(f"{json.dumps(k)} = {toml_literal(x)}" for k, x in v.items()) + "}"
     raise TypeError(v)
 
 
@@ -185,7 +215,7 @@ def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
     out = "\n".join(lines) + "\n"
     for k, v, many in tables:
         name = f"{prefix}{json.dumps(k)}"
-        for item in (v if many else [v]):
+        for item in v if many else [v]:
             out += f"\n{'[[' if many else '['}{name}{']]' if many else ']'}\n"
             out += dump_toml(item, f"{name}.")
     return out
@@ -230,12 +260,25 @@ def out_of_range(v: Any) -> Any:
 
 
 VALUE_MUTATIONS = {
-    "delete": None, "wrong_type": wrong_type, "bool": lambda v: True,
-    "table": lambda v: {"x": 1}, "nan": lambda v: math.nan, "inf": lambda v: math.inf,
-    "-inf": lambda v: -math.inf, "out_of_range": out_of_range,
+    "delete": None,
+    "wrong_type": wrong_type,
+    "bool": lambda v: True,
+    "table": lambda v: {"x": 1},
+    "nan": lambda v: math.nan,
+    "inf": lambda v: math.inf,
+    "-inf": lambda v: -math.inf,
+    "out_of_range": out_of_range,
 }
-TEXT_MUTATIONS = ("deep_arrays", "deep_tables", "dotted_key", "huge", "garbage", "truncate",
-                  "empty", "nul")
+TEXT_MUTATIONS = (
+    "deep_arrays",
+    "deep_tables",
+    "dotted_key",
+    "huge",
+    "garbage",
+    "truncate",
+    "empty",
+    "nul",
+)
 
 
 def mutate_value(text: str, path: tuple, kind: str) -> str:
@@ -290,16 +333,41 @@ def _sim_text() -> str:
 
 CONFIGS = {
     # what: (base text, file name, command template, declared output)
-    "rig": (lambda: builtin_text("rig.toml"), "rig.toml",
-            ["predict", "90", "100", "110", "120", "--config", "rig.toml"], None),
-    "model": (lambda: builtin_text("model.toml"), "model.toml",
-              ["predict", "90", "100", "110", "120", "--model", "model.toml"], None),
-    "trajectory": (lambda: TINY_TRAJECTORY, "traj.toml",
-                   ["play", "traj.toml", "--rig", "sim", "--speed-rpm", "30", "-o",
-                    "out.mcap"], "out.mcap"),
-    "sim": (_sim_text, "sim.toml",
-            ["play", "tiny.toml", "--rig", "sim", "--speed-rpm", "30", "--sim-config",
-             "sim.toml", "-o", "out.mcap"], "out.mcap"),
+    "rig": (
+        lambda: builtin_text("rig.toml"),
+        "rig.toml",
+        ["predict", "90", "100", "110", "120", "--config", "rig.toml"],
+        None,
+    ),
+    "model": (
+        lambda: builtin_text("model.toml"),
+        "model.toml",
+        ["predict", "90", "100", "110", "120", "--model", "model.toml"],
+        None,
+    ),
+    "trajectory": (
+        lambda: TINY_TRAJECTORY,
+        "traj.toml",
+        ["play", "traj.toml", "--rig", "sim", "--speed-rpm", "30", "-o", "out.mcap"],
+        "out.mcap",
+    ),
+    "sim": (
+        _sim_text,
+        "sim.toml",
+        [
+            "play",
+            "tiny.toml",
+            "--rig",
+            "sim",
+            "--speed-rpm",
+            "30",
+            "--sim-config",
+            "sim.toml",
+            "-o",
+            "out.mcap",
+        ],
+        "out.mcap",
+    ),
 }
 COUNTS = {"rig": 22, "model": 14, "trajectory": 16, "sim": 14}
 
@@ -310,8 +378,7 @@ def config_cases() -> list[Any]:
     for what, n in COUNTS.items():
         text = CONFIGS[what][0]()
         data = tomllib.loads(text)
-        paths = [p for p in leaves(data)
-                 if what != "model" or p[0] in ("geometry", "coupling")]
+        paths = [p for p in leaves(data) if what != "model" or p[0] in ("geometry", "coupling")]
         paths = [p for p in paths if p != ("schema_version",)] or paths
         kinds = list(VALUE_MUTATIONS) + list(TEXT_MUTATIONS)
         for i in range(n):
@@ -367,11 +434,33 @@ def test_config_given_as_folder_or_fifo(tmp_path, base, opt):
 
 
 def csv_cases() -> list[Any]:
-    kinds = ["garbage_cell", "nan_cell", "inf_cell", "huge_cell", "long_line",
-             "renamed_header", "missing_column", "duplicate_column", "no_header",
-             "truncated_row", "extra_cell", "cut_mid_row", "binary", "empty", "header_only",
-             "crlf", "bom", "quoted_newline", "nul_byte", "negative_time",
-             "garbage_cell", "nan_cell", "truncated_row", "huge_number", "unicode_digits"]
+    kinds = [
+        "garbage_cell",
+        "nan_cell",
+        "inf_cell",
+        "huge_cell",
+        "long_line",
+        "renamed_header",
+        "missing_column",
+        "duplicate_column",
+        "no_header",
+        "truncated_row",
+        "extra_cell",
+        "cut_mid_row",
+        "binary",
+        "empty",
+        "header_only",
+        "crlf",
+        "bom",
+        "quoted_newline",
+        "nul_byte",
+        "negative_time",
+        "garbage_cell",
+        "nan_cell",
+        "truncated_row",
+        "huge_number",
+        "unicode_digits",
+    ]
     rng = random.Random(SEED + 1)
     return [pytest.param(k, rng.randrange(2**32), id=f"{k}-{i}") for i, k in enumerate(kinds)]
 
@@ -406,8 +495,8 @@ def mutate_csv(text: str, kind: str, rng: random.Random) -> bytes:
         header = ",".join(cols)
     elif kind == "missing_column":
         cols = header.split(",")
-        header = ",".join(cols[:c] + cols[c + 1:])
-        rows = [",".join(x.split(",")[:c] + x.split(",")[c + 1:]) for x in rows]
+        header = ",".join(cols[:c] + cols[c + 1 :])
+        rows = [",".join(x.split(",")[:c] + x.split(",")[c + 1 :]) for x in rows]
     elif kind == "duplicate_column":
         header = header + "," + header.split(",")[c]
         rows = [x + "," + x.split(",")[c] for x in rows]
@@ -454,8 +543,9 @@ def test_csv_mutations(tmp_path, base, kind, seed):
     text = base["samples.csv"].read_text()
     (folder / "in.csv").write_bytes(mutate_csv(text, kind, random.Random(seed)))
     allowed = {0} if kind in CSV_BENIGN else {0, 2} if kind in CSV_MAYBE else {2}
-    res = run_cli(["import", "csv", "in.csv", "-o", "out.mcap"], folder, allowed=allowed,
-                  output="out.mcap")
+    res = run_cli(
+        ["import", "csv", "in.csv", "-o", "out.mcap"], folder, allowed=allowed, output="out.mcap"
+    )
     if res.exit_code == 2:
         assert "in.csv" in res.output
     else:
@@ -465,10 +555,16 @@ def test_csv_mutations(tmp_path, base, kind, seed):
 def test_csv_import_refuses_to_replace_without_force(tmp_path, base):
     folder = fresh(tmp_path, base, "samples.csv")
     (folder / "out.mcap").write_bytes(b"precious")
-    run_cli(["import", "csv", "samples.csv", "-o", "out.mcap"], folder, allowed={2},
-            output="out.mcap")
-    run_cli(["import", "csv", "samples.csv", "-o", "out.mcap", "--force"], folder,
-            allowed={0}, output="out.mcap", force=True)
+    run_cli(
+        ["import", "csv", "samples.csv", "-o", "out.mcap"], folder, allowed={2}, output="out.mcap"
+    )
+    run_cli(
+        ["import", "csv", "samples.csv", "-o", "out.mcap", "--force"],
+        folder,
+        allowed={0},
+        output="out.mcap",
+        force=True,
+    )
     assert (folder / "out.mcap").read_bytes().startswith(MCAP_MAGIC)
 
 
@@ -497,11 +593,11 @@ def first(data: bytes, opcode: int) -> tuple[int, int]:
 
 
 def put_u64(data: bytes, at: int, value: int) -> bytes:
-    return data[:at] + struct.pack("<Q", value) + data[at + 8:]
+    return data[:at] + struct.pack("<Q", value) + data[at + 8 :]
 
 
 def put_u32(data: bytes, at: int, value: int) -> bytes:
-    return data[:at] + struct.pack("<I", value) + data[at + 4:]
+    return data[:at] + struct.pack("<I", value) + data[at + 4 :]
 
 
 def crafted(data: bytes, kind: str) -> bytes:
@@ -541,8 +637,14 @@ def crafted(data: bytes, kind: str) -> bytes:
     raise AssertionError(kind)
 
 
-def rewrite(src: Path, dst: Path, *, encoding: str | None = None, payload: Any = None,
-            rig_toml: str | None = None) -> None:
+def rewrite(
+    src: Path,
+    dst: Path,
+    *,
+    encoding: str | None = None,
+    payload: Any = None,
+    rig_toml: str | None = None,
+) -> None:
     """Copy a recording through the mcap library, changing message encodings, payloads or
     the attached rig.toml (a foreign or hostile file that is still valid MCAP)."""
     from mcap.reader import make_reader
@@ -561,12 +663,18 @@ def rewrite(src: Path, dst: Path, *, encoding: str | None = None, payload: Any =
         for sid, s in summary.schemas.items():
             schema_ids[sid] = w.register_schema(s.name, encoding or s.encoding, s.data)
         for cid, c in summary.channels.items():
-            channel_ids[cid] = w.register_channel(c.topic, encoding or c.message_encoding,
-                                                  schema_ids.get(c.schema_id, 0), c.metadata)
+            channel_ids[cid] = w.register_channel(
+                c.topic, encoding or c.message_encoding, schema_ids.get(c.schema_id, 0), c.metadata
+            )
         for _schema, channel, message in msgs:
             data = message.data if payload is None else payload(message.data)
-            w.add_message(channel_ids[channel.id], message.log_time, data,
-                          message.publish_time, message.sequence)
+            w.add_message(
+                channel_ids[channel.id],
+                message.log_time,
+                data,
+                message.publish_time,
+                message.sequence,
+            )
         for a in attachments:
             data = a.data if rig_toml is None or a.name != "rig.toml" else rig_toml.encode()
             w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, data)
@@ -585,9 +693,16 @@ FOREIGN = {
     "rig_toml_dotted": {"rig_toml": "x" + ".y" * 100_000 + " = 1"},
     "rig_toml_nan": {"rig_toml": builtin_text("rig.toml").replace("43.68", "nan")},
 }
-CRAFTED = ("record_length", "chunk_length", "chunk_uncompressed_size", "chunk_records_length",
-           "schema_data_length", "attachment_data_length", "footer_summary_start",
-           "string_length")
+CRAFTED = (
+    "record_length",
+    "chunk_length",
+    "chunk_uncompressed_size",
+    "chunk_records_length",
+    "schema_data_length",
+    "attachment_data_length",
+    "footer_summary_start",
+    "string_length",
+)
 COMMANDS = {
     "info": lambda f: (["info", f], None),
     "recover": lambda f: (["recover", f, "-o", "rec.mcap"], "rec.mcap"),
@@ -595,8 +710,13 @@ COMMANDS = {
     "evaluate": lambda f: (["evaluate", f], None),
     "export": lambda f: (["export", "csv", f, "-o", "out.csv"], "out.csv"),
 }
-SOURCE = {"fit": "sweep.mcap", "evaluate": "play.mcap", "info": "play.mcap",
-          "recover": "sweep.mcap", "export": "play.mcap"}
+SOURCE = {
+    "fit": "sweep.mcap",
+    "evaluate": "play.mcap",
+    "info": "play.mcap",
+    "recover": "sweep.mcap",
+    "export": "play.mcap",
+}
 
 
 # tomllib's memory grows with the square of a dotted key's length: a reader that parses an
@@ -619,7 +739,7 @@ def mcap_cases() -> list[Any]:
         cases.append((f"crafted_{kind}", cmds[i % 4], 0))
     for i, kind in enumerate(FOREIGN):
         rig_cmds = ("fit",) if kind in HOSTILE_RIG else ("fit", "evaluate", "export")
-        for cmd in (rig_cmds if kind.startswith("rig_toml") else (cmds[i % 4],)):
+        for cmd in rig_cmds if kind.startswith("rig_toml") else (cmds[i % 4],):
             cases.append((f"foreign_{kind}", cmd, 0))
     for i in range(4):
         cases.append(("garbage", cmds[i], rng.randrange(2**32)))
@@ -657,11 +777,9 @@ def test_mcap_mutations(tmp_path, base, request, kind, cmd, seed):
     assert time.process_time() - t0 < 20, "a corrupt file must fail fast, not churn"
 
 
-
-
-def run_limited(args: list[str], folder: Path, *, allowed: set[int], output: str | None
-                ) -> None:
+def run_limited(args: list[str], folder: Path, *, allowed: set[int], output: str | None) -> None:
     """``hsa ARGS`` in a child process limited to MEMORY_LIMIT_BYTES of address space."""
+
     def limit() -> None:
         import resource
 
@@ -670,9 +788,15 @@ def run_limited(args: list[str], folder: Path, *, allowed: set[int], output: str
 
     before = digest(folder)
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", COLUMNS="100")
-    p = subprocess.run([sys.executable, "-c", "from hsa_cli.cli.app import main; main()",
-                        *args], cwd=folder, env=env, capture_output=True, text=True,
-                       timeout=120, preexec_fn=limit)
+    p = subprocess.run(
+        [sys.executable, "-c", "from hsa_cli.cli.app import main; main()", *args],
+        cwd=folder,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=limit,
+    )
     text = p.stdout + p.stderr
     assert p.returncode != -signal.SIGXCPU, f"still churning after {CPU_LIMIT_S} s of CPU"
     assert "Traceback" not in text and "MemoryError" not in text, text[-600:]
@@ -684,14 +808,16 @@ def test_outputs_are_never_replaced_without_force(tmp_path, base):
     folder = fresh(tmp_path, base, "sweep.mcap", "play.mcap")
     for name in ("model.toml", "rec.mcap", "out.csv"):
         (folder / name).write_text("precious\n")
-    run_cli(["fit", "sweep.mcap", "-o", "model.toml"], folder, allowed={2},
-            output="model.toml")
-    run_cli(["recover", "sweep.mcap", "-o", "rec.mcap"], folder, allowed={2},
-            output="rec.mcap")
-    run_cli(["export", "csv", "play.mcap", "-o", "out.csv"], folder, allowed={2},
-            output="out.csv")
-    run_cli(["fit", "sweep.mcap", "-o", "model.toml", "--force"], folder, allowed={0},
-            output="model.toml", force=True)
+    run_cli(["fit", "sweep.mcap", "-o", "model.toml"], folder, allowed={2}, output="model.toml")
+    run_cli(["recover", "sweep.mcap", "-o", "rec.mcap"], folder, allowed={2}, output="rec.mcap")
+    run_cli(["export", "csv", "play.mcap", "-o", "out.csv"], folder, allowed={2}, output="out.csv")
+    run_cli(
+        ["fit", "sweep.mcap", "-o", "model.toml", "--force"],
+        folder,
+        allowed={0},
+        output="model.toml",
+        force=True,
+    )
     run_cli(["predict", "90", "90", "90", "90", "--model", "model.toml"], folder, allowed={0})
     # the folder rule: a missing parent folder is named, nothing is created
     r = run_cli(["fit", "sweep.mcap", "-o", "nope/model.toml"], folder, allowed={2})
@@ -746,7 +872,8 @@ def assert_pulses_in_window(made: list[Any], rig_text: str) -> int:
             lo, hi = windows[p.channel]
             assert lo <= p.pulse_us <= hi, (
                 f"pulse {p.pulse_us} us on channel {p.channel} outside {lo}..{hi} us "
-                f"(faults: {emu.fault_log[-5:]})")
+                f"(faults: {emu.fault_log[-5:]})"
+            )
     return n
 
 
@@ -755,8 +882,7 @@ def test_the_campaign_checks_can_fail(tmp_path):
     file that is not the output, and a half-written output are all caught."""
     from types import SimpleNamespace
 
-    bad = SimpleNamespace(pulse_log=[SimpleNamespace(channel=0, pulse_us=1600.0)],
-                          fault_log=[])
+    bad = SimpleNamespace(pulse_log=[SimpleNamespace(channel=0, pulse_us=1600.0)], fault_log=[])
     with pytest.raises(AssertionError, match="outside 1432.0..1568.0"):
         assert_pulses_in_window([bad], builtin_text("rig.toml"))
     off = SimpleNamespace(pulse_log=[SimpleNamespace(channel=5, pulse_us=0.0)], fault_log=[])
@@ -772,16 +898,26 @@ def test_the_campaign_checks_can_fail(tmp_path):
     check_files({"out": "1"}, {"out": "2"}, "out", True, 0, False)  # --force may replace
 
 
-HAS_FAULT_HOOKS = hasattr(__import__("hsa_cli.sim.maestro_emulator",
-                                     fromlist=["MaestroEmulator"]).MaestroEmulator,
-                          "set_fault_rates")
+HAS_FAULT_HOOKS = hasattr(
+    __import__("hsa_cli.sim.maestro_emulator", fromlist=["MaestroEmulator"]).MaestroEmulator,
+    "set_fault_rates",
+)
 needs_hooks = pytest.mark.xfail(
-    not HAS_FAULT_HOOKS, strict=True,
+    not HAS_FAULT_HOOKS,
+    strict=True,
     reason="MaestroEmulator.set_fault_rates/inject/pulse_log (fault-injection hooks) not "
-           "landed yet")
+    "landed yet",
+)
 
-FAULT_KINDS = ("garbled_byte", "drop_byte", "bit_flip", "drop_reply", "timeout", "delay_reply",
-               "vanish")
+FAULT_KINDS = (
+    "garbled_byte",
+    "drop_byte",
+    "bit_flip",
+    "drop_reply",
+    "timeout",
+    "delay_reply",
+    "vanish",
+)
 
 
 def rig_with(tmp: Path, crc: bool) -> str:
@@ -799,8 +935,11 @@ def maestro_cases() -> list[Any]:
         for cmd in ("move", "play"):
             cases.append(pytest.param(kind, cmd, rng.randrange(2**32), id=f"{kind}-{cmd}"))
     for i in range(3):
-        cases.append(pytest.param("mixed", ("play", "move", "play")[i], rng.randrange(2**32),
-                                  id=f"mixed-{i}"))
+        cases.append(
+            pytest.param(
+                "mixed", ("play", "move", "play")[i], rng.randrange(2**32), id=f"mixed-{i}"
+            )
+        )
     return cases
 
 
@@ -818,8 +957,11 @@ def test_maestro_faults_keep_pulses_in_window(tmp_path, base, emulators, kind, c
         plan["rates"]["garbled_byte"] = 0.002
         plan["seed"] = seed
         first = rng.choice([k for k in FAULT_KINDS if k != "vanish"])
-        plan["queue"] = [(first, 1, {"mask": 1 << rng.randrange(7)}
-                          if first == "garbled_byte" else {})] if cmd == "move" else []
+        plan["queue"] = (
+            [(first, 1, {"mask": 1 << rng.randrange(7)} if first == "garbled_byte" else {})]
+            if cmd == "move"
+            else []
+        )
     else:
         kw = {"mask": 1 << rng.randrange(7)} if kind == "garbled_byte" else {}
         # a move makes a handful of exchanges: its fault comes at the first chance; a play
@@ -828,12 +970,21 @@ def test_maestro_faults_keep_pulses_in_window(tmp_path, base, emulators, kind, c
         plan["rates"] = {} if plan["queue"] else {kind: 0.02 if kind == "vanish" else 0.05}
         plan["seed"] = seed
     if cmd == "move":
-        args = ["move", "100", "80", "120", "60", "--port", "sim", "--config", "rig.toml",
-                "--wait"]
+        args = ["move", "100", "80", "120", "60", "--port", "sim", "--config", "rig.toml", "--wait"]
         output = None
     else:
-        args = ["play", "tiny.toml", "--rig", "sim", "--speed-rpm", "30", "--config",
-                "rig.toml", "-o", "out.mcap"]
+        args = [
+            "play",
+            "tiny.toml",
+            "--rig",
+            "sim",
+            "--speed-rpm",
+            "30",
+            "--config",
+            "rig.toml",
+            "-o",
+            "out.mcap",
+        ]
         output = "out.mcap"
     res = run_cli(args, folder, allowed={0, 1}, output=output, stream=True)
     assert made, "no Maestro emulator was made"
@@ -851,21 +1002,31 @@ def test_requests_outside_the_window_send_nothing(tmp_path, base, emulators):
     made, _plan = emulators
     folder = fresh(tmp_path, base)
     rig_with(folder, crc=False)
-    for angles in (["200", "90", "90", "90"], ["90", "-5", "90", "90"],
-                   ["nan", "90", "90", "90"], ["90", "90", "inf", "90"]):
+    for angles in (
+        ["200", "90", "90", "90"],
+        ["90", "-5", "90", "90"],
+        ["nan", "90", "90", "90"],
+        ["90", "90", "inf", "90"],
+    ):
         made.clear()
-        run_cli(["move", *angles, "--port", "sim", "--config", "rig.toml"], folder,
-                allowed={2})
+        run_cli(["move", *angles, "--port", "sim", "--config", "rig.toml"], folder, allowed={2})
         assert all(not e.rx_log for e in made), "bytes were sent for a refused move"
 
 
 def test_speed_options_refuse_nan_and_negative(tmp_path, base):
     folder = fresh(tmp_path, base, "tiny.toml")
     for speed in ("nan", "-1", "inf"):
-        run_cli(["play", "tiny.toml", "--rig", "sim", "--speed-rpm", speed, "-o", "o.mcap"],
-                folder, allowed={2}, output="o.mcap")
-        run_cli(["move", "90", "90", "90", "90", "--port", "sim", "--speed-rpm", speed],
-                folder, allowed={2})
+        run_cli(
+            ["play", "tiny.toml", "--rig", "sim", "--speed-rpm", speed, "-o", "o.mcap"],
+            folder,
+            allowed={2},
+            output="o.mcap",
+        )
+        run_cli(
+            ["move", "90", "90", "90", "90", "--port", "sim", "--speed-rpm", speed],
+            folder,
+            allowed={2},
+        )
 
 
 # ---------------------------------------------------------------------------------------
@@ -899,16 +1060,28 @@ class Child:
     """A child ``hsa`` process whose output a thread collects (so waiting for a line never
     blocks on a pipe buffer)."""
 
-    def __init__(self, folder: Path, args: list[str], *, rates: dict | None = None,
-                 preexec: Any = None) -> None:
+    def __init__(
+        self, folder: Path, args: list[str], *, rates: dict | None = None, preexec: Any = None
+    ) -> None:
         (folder / "bootstrap.py").write_text(BOOTSTRAP)
-        env = dict(os.environ, HSA_CAMPAIGN_RATES=json.dumps(rates or {}),
-                   HSA_CAMPAIGN_SEED=str(SEED),
-                   HSA_CAMPAIGN_PULSES=str(folder / "pulses.json"), PYTHONUNBUFFERED="1",
-                   COLUMNS="100", OPENBLAS_NUM_THREADS="1")
-        self.p = subprocess.Popen([sys.executable, str(folder / "bootstrap.py"), *args],
-                                  cwd=folder, env=env, stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True, preexec_fn=preexec)
+        env = dict(
+            os.environ,
+            HSA_CAMPAIGN_RATES=json.dumps(rates or {}),
+            HSA_CAMPAIGN_SEED=str(SEED),
+            HSA_CAMPAIGN_PULSES=str(folder / "pulses.json"),
+            PYTHONUNBUFFERED="1",
+            COLUMNS="100",
+            OPENBLAS_NUM_THREADS="1",
+        )
+        self.p = subprocess.Popen(
+            [sys.executable, str(folder / "bootstrap.py"), *args],
+            cwd=folder,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            preexec_fn=preexec,
+        )
         self.lines: list[str] = []
         self._thread = threading.Thread(target=self._collect, daemon=True)
         self._thread.start()
@@ -951,8 +1124,14 @@ def test_signals_stop_a_sweep_cleanly(tmp_path):
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGKILL):
         folder = tmp_path / sig.name
         folder.mkdir()
-        runs[sig] = (folder, Child(folder, ["sweep", "--rig", "sim", "-v", "--retries", "3",
-                                            "-o", "sweep.mcap"], rates=rates))
+        runs[sig] = (
+            folder,
+            Child(
+                folder,
+                ["sweep", "--rig", "sim", "-v", "--retries", "3", "-o", "sweep.mcap"],
+                rates=rates,
+            ),
+        )
     waiting = dict(runs)
     deadline = time.monotonic() + 120
     while waiting and time.monotonic() < deadline:  # each gets its signal once it sweeps
@@ -970,8 +1149,9 @@ def test_signals_stop_a_sweep_cleanly(tmp_path):
         assert "Traceback" not in out, out
         assert code == (128 + sig if sig != signal.SIGKILL else -signal.SIGKILL), (code, out)
         if sig == signal.SIGKILL:
-            res = run_cli(["recover", "sweep.mcap", "-o", "rec.mcap"], folder, allowed={0},
-                          output="rec.mcap")
+            res = run_cli(
+                ["recover", "sweep.mcap", "-o", "rec.mcap"], folder, allowed={0}, output="rec.mcap"
+            )
             assert "rec.mcap" in res.output
             run_cli(["info", "rec.mcap"], folder, allowed={0})
             continue
@@ -987,6 +1167,7 @@ def _limit_file_size(limit: int) -> Any:
         import resource
 
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
     return apply
 
 
@@ -1000,10 +1181,12 @@ def test_a_full_disk_is_one_line_and_leaves_no_half_file(tmp_path, base):
     fresh(fit_dir, base, "sweep.mcap")
     log_dir = tmp_path / "log"
     log_dir.mkdir()
-    fit = Child(fit_dir, ["fit", "sweep.mcap", "-o", "model.toml"],
-                preexec=_limit_file_size(1000))
-    log = Child(log_dir, ["log", "--rig", "sim", "--fast", "--duration", "30", "-o",
-                          "log.mcap"], preexec=_limit_file_size(40_000))
+    fit = Child(fit_dir, ["fit", "sweep.mcap", "-o", "model.toml"], preexec=_limit_file_size(1000))
+    log = Child(
+        log_dir,
+        ["log", "--rig", "sim", "--fast", "--duration", "30", "-o", "log.mcap"],
+        preexec=_limit_file_size(40_000),
+    )
     (code_fit, out_fit), (code_log, out_log) = fit.finish(120), log.finish(120)
     assert "Traceback" not in out_fit and "Traceback" not in out_log, out_fit + out_log
     assert code_fit == 2, out_fit
@@ -1014,8 +1197,9 @@ def test_a_full_disk_is_one_line_and_leaves_no_half_file(tmp_path, base):
     assert "error: log.mcap: cannot write" in out_log, out_log
     assert (log_dir / "log.mcap").stat().st_size <= 40_000
     if (log_dir / "log.mcap").exists():
-        run_cli(["recover", "log.mcap", "-o", "rec.mcap"], log_dir, allowed={0, 2},
-                output="rec.mcap")
+        run_cli(
+            ["recover", "log.mcap", "-o", "rec.mcap"], log_dir, allowed={0, 2}, output="rec.mcap"
+        )
 
 
 @needs_hooks
@@ -1024,16 +1208,21 @@ def test_pty_maestro_of_sim_serve_under_faults(tmp_path):
     the pty either succeeds or fails with exit 1, and every pulse that reached the served
     emulator is in the window."""
     folder = tmp_path
-    serve = Child(folder, ["sim", "serve", "--duration", "60"],
-                  rates={"bit_flip": 0.15, "drop_reply": 0.15, "timeout": 0.15})
+    serve = Child(
+        folder,
+        ["sim", "serve", "--duration", "60"],
+        rates={"bit_flip": 0.15, "drop_reply": 0.15, "timeout": 0.15},
+    )
     try:
         seen = serve.wait_for("serving", timeout_s=60)
-        port = next(line.split()[1] for line in seen.splitlines()
-                    if line.strip().startswith("--port "))
+        port = next(
+            line.split()[1] for line in seen.splitlines() if line.strip().startswith("--port ")
+        )
         rig_text = rig_with(folder, crc=False)
         for angles in (["100", "80", "100", "80"], ["60", "120", "120", "60"]):
-            run_cli(["move", *angles, "--port", port, "--config", "rig.toml"], folder,
-                    allowed={0, 1})
+            run_cli(
+                ["move", *angles, "--port", port, "--config", "rig.toml"], folder, allowed={0, 1}
+            )
     finally:
         serve.p.send_signal(signal.SIGINT)
         code, out = serve.finish(30)

@@ -25,10 +25,14 @@ def consistent_beta0() -> np.ndarray:
 
     Constant-curvature chords satisfy lA + lC = lB + lD, so row D = row A + row C - row B.
     """
-    b = np.array([[0.124, 0.020, -0.010, 0.015],
-                  [0.030, 0.118, 0.025, -0.005],
-                  [-0.012, 0.018, 0.130, 0.022],
-                  [0.0, 0.0, 0.0, 0.0]])
+    b = np.array(
+        [
+            [0.124, 0.020, -0.010, 0.015],
+            [0.030, 0.118, 0.025, -0.005],
+            [-0.012, 0.018, 0.130, 0.022],
+            [0.0, 0.0, 0.0, 0.0],
+        ]
+    )
     b[3] = b[0] + b[2] - b[1]
     return b
 
@@ -44,8 +48,9 @@ def synthetic_poses(theta_deg, beta0, beta1):
     p_b = kinematics.position_from_arc(kappa, phi, s)
     r_b = kinematics.rotation_from_arc(kappa, phi, s)
     ang = 0.7
-    r_w = np.array([[np.cos(ang), 0.0, np.sin(ang)], [0.0, 1.0, 0.0],
-                    [-np.sin(ang), 0.0, np.cos(ang)]])
+    r_w = np.array(
+        [[np.cos(ang), 0.0, np.sin(ang)], [0.0, 1.0, 0.0], [-np.sin(ang), 0.0, np.cos(ang)]]
+    )
     t_w = np.array([250.0, -40.0, 900.0])
     n = len(theta_deg)
     base_pos = np.tile(t_w, (n, 1))
@@ -137,29 +142,37 @@ def test_noisy_fit_statistics_are_consistent():
     np.testing.assert_allclose(res.beta0_mm_per_deg, b0, atol=0.01)
     assert res.condition_number == pytest.approx(np.linalg.cond(fitting.design_matrix(theta)))
     circ = fitting.fit_structure(theta, obs, "circulant")
-    assert circ.condition_number == pytest.approx(
-        np.linalg.cond(fitting.circulant_design(theta)))
+    assert circ.condition_number == pytest.approx(np.linalg.cond(fitting.circulant_design(theta)))
 
 
 # ---------------------------------------------------------------------------------------
 # The symmetrisation, by hand
 
 
-B_HAND = np.array([[0.12, 0.02, -0.01, 0.03],
-                   [0.04, 0.10, 0.05, 0.00],
-                   [0.00, 0.02, 0.14, 0.06],
-                   [0.01, -0.02, 0.03, 0.08]])
+B_HAND = np.array(
+    [
+        [0.12, 0.02, -0.01, 0.03],
+        [0.04, 0.10, 0.05, 0.00],
+        [0.00, 0.02, 0.14, 0.06],
+        [0.01, -0.02, 0.03, 0.08],
+    ]
+)
 # c0 = (.12+.10+.14+.08)/4; c1 = (B01+B12+B23+B30)/4 = (.02+.05+.06+.01)/4;
 # c2 = (B02+B13+B20+B31)/4 = (-.01+0+0-.02)/4; c3 = (B03+B10+B21+B32)/4 = (.03+.04+.02+.03)/4
-C_HAND = np.array([[0.11, 0.035, -0.0075, 0.03],
-                   [0.03, 0.11, 0.035, -0.0075],
-                   [-0.0075, 0.03, 0.11, 0.035],
-                   [0.035, -0.0075, 0.03, 0.11]])
+C_HAND = np.array(
+    [
+        [0.11, 0.035, -0.0075, 0.03],
+        [0.03, 0.11, 0.035, -0.0075],
+        [-0.0075, 0.03, 0.11, 0.035],
+        [0.035, -0.0075, 0.03, 0.11],
+    ]
+)
 
 
 def test_symmetrisation_matches_hand_computed_matrix():
-    np.testing.assert_allclose(fitting.wrapped_diagonal_means(B_HAND),
-                               [0.11, 0.035, -0.0075, 0.03], atol=1e-15)
+    np.testing.assert_allclose(
+        fitting.wrapped_diagonal_means(B_HAND), [0.11, 0.035, -0.0075, 0.03], atol=1e-15
+    )
     b0, b1 = fitting.symmetrise(B_HAND, np.array([120.0, 121.0, 122.0, 125.0]))
     np.testing.assert_allclose(b0, C_HAND, atol=1e-15)
     np.testing.assert_allclose(b1, [122.0] * 4)
@@ -167,8 +180,7 @@ def test_symmetrisation_matches_hand_computed_matrix():
 
 def test_symmetrisation_of_a_circulant_is_itself_and_of_identity_is_identity():
     np.testing.assert_allclose(fitting.symmetrise(C_HAND, np.ones(4))[0], C_HAND, atol=1e-15)
-    np.testing.assert_allclose(fitting.symmetrise(0.3 * np.eye(4), np.ones(4))[0],
-                               0.3 * np.eye(4))
+    np.testing.assert_allclose(fitting.symmetrise(0.3 * np.eye(4), np.ones(4))[0], 0.3 * np.eye(4))
     # An anti-diagonal-ish matrix: the wrapped diagonal k=2 holds (0,2),(1,3),(2,0),(3,1).
     b = np.zeros((4, 4))
     b[0, 2] = b[1, 3] = 4.0
@@ -246,8 +258,12 @@ def test_recommend_rule_on_hand_made_results():
         err = np.full(4, mean)
         return fitting.StructureCV(name, n_params, np.zeros((4, 4)), err, np.full(2, mean), se)
 
-    res = {"full": r("full", 20, 1.00, 0.10), "paper": r("paper", 5, 1.05, 0.1),
-           "circulant": r("circulant", 5, 1.08, 0.1), "uncoupled": r("uncoupled", 2, 1.5, 0.1)}
+    res = {
+        "full": r("full", 20, 1.00, 0.10),
+        "paper": r("paper", 5, 1.05, 0.1),
+        "circulant": r("circulant", 5, 1.08, 0.1),
+        "uncoupled": r("uncoupled", 2, 1.5, 0.1),
+    }
     assert fitting.recommend(res) == ("paper", "full")
     res["paper"] = r("paper", 5, 1.2, 0.1)
     res["circulant"] = r("circulant", 5, 1.11, 0.1)
@@ -293,11 +309,14 @@ def test_no_servo_moves_at_all():
         fitting.fit_structure(theta, np.full((10, 4), 120.0), "uncoupled")
 
 
-@pytest.mark.parametrize(("theta", "lengths", "match"), [
-    (np.zeros((10, 3)), np.zeros((10, 3)), r"expected \(N, 4\)"),
-    (np.zeros((10, 4)), np.zeros((9, 4)), "one length per HSA"),
-    (np.full((10, 4), np.nan), np.zeros((10, 4)), "NaN or inf"),
-])
+@pytest.mark.parametrize(
+    ("theta", "lengths", "match"),
+    [
+        (np.zeros((10, 3)), np.zeros((10, 3)), r"expected \(N, 4\)"),
+        (np.zeros((10, 4)), np.zeros((9, 4)), "one length per HSA"),
+        (np.full((10, 4), np.nan), np.zeros((10, 4)), "NaN or inf"),
+    ],
+)
 def test_malformed_arrays(theta, lengths, match):
     with pytest.raises(FitError, match=match):
         fitting.fit_structure(theta, lengths, "full")
@@ -334,8 +353,9 @@ def test_cv_fold_that_loses_identifiability_is_named():
 # Single-HSA characterisation
 
 
-def instron_samples(alpha0=0.124, alpha1=0.119, angles=range(0, 181, 30), unload=False,
-                    stiffness=0.8):
+def instron_samples(
+    alpha0=0.124, alpha1=0.119, angles=range(0, 181, 30), unload=False, stiffness=0.8
+):
     """Displacement sweeps through the zero-force point at each angle, linear force."""
     a, x, f = [], [], []
     for ang in angles:
@@ -378,8 +398,9 @@ def test_hsa_length_noisy_r2_below_one():
 
 
 def test_zero_force_crossing_exact_zero_sample():
-    np.testing.assert_allclose(fitting.zero_force_crossings([1.0, 2.0, 3.0], [-1.0, 0.0, 1.0]),
-                               [2.0])
+    np.testing.assert_allclose(
+        fitting.zero_force_crossings([1.0, 2.0, 3.0], [-1.0, 0.0, 1.0]), [2.0]
+    )
     np.testing.assert_allclose(fitting.zero_force_crossings([1.0, 2.0], [-1.0, 3.0]), [1.25])
 
 
@@ -429,8 +450,7 @@ def test_paper_equals_direct_circulant_on_a_full_factorial_grid_only():
     # mean of each wrapped diagonal of the regression IS the least-squares circulant.
     rng = np.random.default_rng(7)
     theta = grid_deg()
-    obs = fitting.lengths_from_coupling(theta, B_HAND, BETA1_MM) + rng.normal(0, 0.3,
-                                                                              theta.shape)
+    obs = fitting.lengths_from_coupling(theta, B_HAND, BETA1_MM) + rng.normal(0, 0.3, theta.shape)
     paper = fitting.fit_structure(theta, obs, "paper")
     circ = fitting.fit_structure(theta, obs, "circulant")
     np.testing.assert_allclose(paper.beta0_mm_per_deg, circ.beta0_mm_per_deg, atol=1e-12)

@@ -47,8 +47,9 @@ def test_symmetric_recovers_known_coefficients_within_their_standard_errors():
     for i, n in enumerate("ABCD"):
         value, se = co[f"beta1_{n}"]
         assert abs(value - B1_TRUE[i]) < 4 * se, (n, value, se)
-    np.testing.assert_allclose(res.beta0_mm_per_deg,
-                               fitting.symmetric_from_coefficients(*G_TRUE), atol=1e-3)
+    np.testing.assert_allclose(
+        res.beta0_mm_per_deg, fitting.symmetric_from_coefficients(*G_TRUE), atol=1e-3
+    )
     assert res.residuals.pooled_sd_mm == pytest.approx(noise, rel=0.05)
     assert np.all(res.r2 > 0.999) and res.condition_number > 1
 
@@ -60,8 +61,14 @@ def test_symmetric_is_the_least_squares_answer_of_its_structure():
 
     rng = np.random.default_rng(5)
     theta = grid(30.0)[rng.random(2401) < 0.2]
-    b0 = np.array([[0.12, 0.02, -0.01, 0.03], [0.04, 0.10, 0.05, 0.0],
-                   [0.0, 0.02, 0.14, 0.06], [0.01, -0.02, 0.03, 0.08]])
+    b0 = np.array(
+        [
+            [0.12, 0.02, -0.01, 0.03],
+            [0.04, 0.10, 0.05, 0.0],
+            [0.0, 0.02, 0.14, 0.06],
+            [0.01, -0.02, 0.03, 0.08],
+        ]
+    )
     lengths = theta @ b0.T + 121.0 + rng.normal(0, 0.1, (len(theta), 4))
     res = fitting.fit_structure(theta, lengths, "symmetric")
 
@@ -85,7 +92,12 @@ def test_every_stacked_structure_reports_standard_errors():
         assert res.coefficients, s
         assert all(np.isfinite(se) and se > 0 for _, se in res.coefficients.values()), s
     assert set(fitting.fit_structure(theta, lengths, "paper").coefficients) == {
-        "c0", "c1", "c2", "c3", "beta1"}
+        "c0",
+        "c1",
+        "c2",
+        "c3",
+        "beta1",
+    }
     assert len(fitting.fit_structure(theta, lengths, "full").coefficients) == 20
 
 
@@ -100,8 +112,13 @@ def test_twist_length_terms_are_recovered():
     t = terms.t(theta)[:, None]
     e = np.array([0.4, 0.4, -0.4, -0.4])  # orthogonal to h: what the structure can see
     c = np.array([1.5, -0.5, 0.8, 0.2])
-    lengths = (theta @ fitting.symmetric_from_coefficients(*G_TRUE).T + B1_TRUE + t * e
-               + t * t * c + rng.normal(0, 0.02, (len(theta), 4)))
+    lengths = (
+        theta @ fitting.symmetric_from_coefficients(*G_TRUE).T
+        + B1_TRUE
+        + t * e
+        + t * t * c
+        + rng.normal(0, 0.02, (len(theta), 4))
+    )
     res = fitting.fit_structure(theta, lengths, "symmetric", twist=terms)
     np.testing.assert_allclose(res.twist_e_mm, e, atol=0.01)
     np.testing.assert_allclose(res.twist_c_mm, c, atol=0.01)
@@ -116,8 +133,7 @@ def test_twist_length_terms_are_recovered():
     # a sweep without any twist cannot identify the terms
     flat = theta[np.abs(theta @ H) < 1e-9]
     with pytest.raises(FitError, match="tau never varies"):
-        fitting.fit_structure(flat, flat @ (0.12 * np.eye(4)).T + 120, "uncoupled",
-                              twist=terms)
+        fitting.fit_structure(flat, flat @ (0.12 * np.eye(4)).T + 120, "uncoupled", twist=terms)
     # (nor the symmetric structure itself: with tau = 0, g (I - Adj + Diag) theta = 0)
     with pytest.raises(FitError, match="design rank 6 of 7"):
         fitting.fit_structure(flat, flat @ (0.12 * np.eye(4)).T + 120, "symmetric")
@@ -151,8 +167,12 @@ def _observations(model: Model, theta: np.ndarray, noise_mm: float = 0.0, seed: 
 
 def test_twist_model_is_recovered_through_the_kinematics():
     theta = grid(30.0)
-    truth = Model(SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE,
-                  twist=Twist(0.09, 1.5, 360.0, (0.4, 0.4, -0.4, -0.4), (0.0,) * 4))
+    truth = Model(
+        SPACING_MM,
+        fitting.symmetric_from_coefficients(*G_TRUE),
+        B1_TRUE,
+        twist=Twist(0.09, 1.5, 360.0, (0.4, 0.4, -0.4, -0.4), (0.0,) * 4),
+    )
     obs, pe = _observations(truth, theta)
     np.testing.assert_allclose(obs.yaw_deg, 0.09 * (theta @ H) + 1.5, atol=1e-9)
     fc = fitting.fit_candidate(obs, fitting.Candidate("symmetric", True, 0.0), SPACING_MM)
@@ -171,12 +191,16 @@ def test_twist_model_is_recovered_through_the_kinematics():
 
 def test_rigid_end_is_recovered_by_held_out_error():
     theta = grid(30.0)
-    truth = Model(SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE,
-                  rigid_end_mm=8.0)
+    truth = Model(
+        SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE, rigid_end_mm=8.0
+    )
     obs, _ = _observations(truth, theta, noise_mm=0.02, seed=4)
-    curve = {a: fitting.holdout_errors(obs, fitting.Candidate("symmetric", False, a),
-                                       SPACING_MM, k=5, seed=0).mean()
-             for a in (0.0, 4.0, 8.0, 12.0, 16.0)}
+    curve = {
+        a: fitting.holdout_errors(
+            obs, fitting.Candidate("symmetric", False, a), SPACING_MM, k=5, seed=0
+        ).mean()
+        for a in (0.0, 4.0, 8.0, 12.0, 16.0)
+    }
     assert min(curve, key=curve.get) == 8.0, curve
     assert curve[0.0] > curve[8.0] and curve[16.0] > curve[8.0]
     fc = fitting.fit_candidate(obs, fitting.Candidate("symmetric", False, 8.0), SPACING_MM)
@@ -197,8 +221,13 @@ def test_the_fitted_range_is_the_sweeps():
 
 def test_candidate_models_round_trip_through_the_file(tmp_path):
     theta = grid(45.0)
-    truth = Model(SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE,
-                  rigid_end_mm=5.0, twist=Twist(0.05, 0.0, 360.0, (0.0,) * 4, (0.0,) * 4))
+    truth = Model(
+        SPACING_MM,
+        fitting.symmetric_from_coefficients(*G_TRUE),
+        B1_TRUE,
+        rigid_end_mm=5.0,
+        twist=Twist(0.05, 0.0, 360.0, (0.0,) * 4, (0.0,) * 4),
+    )
     obs, _ = _observations(truth, theta)
     m = fitting.fit_candidate(obs, fitting.Candidate("symmetric", True, 5.0), SPACING_MM).model
     from hsa_cli.model import load_model
@@ -215,13 +244,22 @@ def test_cross_validation_predicts_with_the_rigid_ends_of_its_lengths():
     # lengths of the bending middles (a = 8) must be predicted with the rigid ends: without
     # them every held-out position is off by about 2a along z
     theta = grid(45.0)
-    truth = Model(SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE,
-                  rigid_end_mm=8.0)
+    truth = Model(
+        SPACING_MM, fitting.symmetric_from_coefficients(*G_TRUE), B1_TRUE, rigid_end_mm=8.0
+    )
     obs, pe = _observations(truth, theta)
     lengths = obs.lengths(8.0)
-    cv = fitting.cross_validate(theta, lengths, pe.position_mm, SPACING_MM, k=3,
-                                structures=("full", "symmetric"), rigid_end_mm=8.0)
+    cv = fitting.cross_validate(
+        theta,
+        lengths,
+        pe.position_mm,
+        SPACING_MM,
+        k=3,
+        structures=("full", "symmetric"),
+        rigid_end_mm=8.0,
+    )
     assert cv.results["full"].position_mean_mm < 0.5
-    wrong = fitting.cross_validate(theta, lengths, pe.position_mm, SPACING_MM, k=3,
-                                   structures=("full",))
+    wrong = fitting.cross_validate(
+        theta, lengths, pe.position_mm, SPACING_MM, k=3, structures=("full",)
+    )
     assert wrong.results["full"].position_mean_mm > 10.0

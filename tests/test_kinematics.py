@@ -22,8 +22,7 @@ def model() -> Model:
 
 def random_arcs(n: int, seed: int, kappa_max: float = 0.006):
     rng = np.random.default_rng(seed)
-    return (rng.uniform(0, kappa_max, n), rng.uniform(-np.pi, np.pi, n),
-            rng.uniform(100, 160, n))
+    return (rng.uniform(0, kappa_max, n), rng.uniform(-np.pi, np.pi, n), rng.uniform(100, 160, n))
 
 
 def test_round_trip_arc_chords_arc_seeded():
@@ -77,8 +76,9 @@ def test_offsets_are_applied():
     base_body_q = k.quat_from_matrix(Rz90[None])
     plat_body_pos = (p + R @ np.array([0, 0, 10.0]))[None]
     plat_body_q = k.quat_from_matrix(R[None])
-    obs = k.observed_from_poses(np.zeros((1, 3)), base_body_q, plat_body_pos, plat_body_q, D_MM,
-                                base_off, plat_off)
+    obs = k.observed_from_poses(
+        np.zeros((1, 3)), base_body_q, plat_body_pos, plat_body_q, D_MM, base_off, plat_off
+    )
     # base body rotated means world==B is body*offset: world pose of B = Rz90 * Rz-90 = I
     assert np.allclose(obs.position_mm[0], p, atol=1e-9)
     assert np.allclose(obs.alpha_rad[0], 0.26, atol=1e-9)
@@ -121,8 +121,9 @@ def test_hand_computed_values():
     pos = k.position_from_arc(kappa, phi, s)[0]
     a = kap * s_hand
     r = (1 - math.cos(a)) / kap
-    assert pos == pytest.approx([r * math.cos(math.pi / 4), r * math.sin(math.pi / 4),
-                                 math.sin(a) / kap], rel=1e-10)
+    assert pos == pytest.approx(
+        [r * math.cos(math.pi / 4), r * math.sin(math.pi / 4), math.sin(a) / kap], rel=1e-10
+    )
 
 
 def test_phi_all_quadrants_and_matches_paper_formula():
@@ -199,8 +200,9 @@ def test_property_chords_invert(kappa, phi, s):
 # inverse kinematics
 
 
-@pytest.mark.parametrize("alpha_deg,phi_deg", [(0, 0), (5, 30), (10, 45), (12, -100),
-                                               (8, 170), (15, -45)])
+@pytest.mark.parametrize(
+    "alpha_deg,phi_deg", [(0, 0), (5, 30), (10, 45), (12, -100), (8, 170), (15, -45)]
+)
 def test_ik_reachable_targets_are_exact(model, alpha_deg, phi_deg):
     sol = k.angles_from_pointing(math.radians(alpha_deg), math.radians(phi_deg), model, 0, 180)
     assert sol.reachable
@@ -208,8 +210,9 @@ def test_ik_reachable_targets_are_exact(model, alpha_deg, phi_deg):
     pr = k.predict(sol.theta_deg, model)
     assert math.degrees(pr.alpha_rad[0]) == pytest.approx(alpha_deg, abs=1e-6)
     if alpha_deg:
-        assert math.degrees(k.wrap_angle_rad(pr.phi_rad[0] - math.radians(phi_deg))) == \
-            pytest.approx(0, abs=1e-6)
+        assert math.degrees(
+            k.wrap_angle_rad(pr.phi_rad[0] - math.radians(phi_deg))
+        ) == pytest.approx(0, abs=1e-6)
     lo, hi = sol.height_range_mm
     assert lo < pr.position_mm[0, 2] < hi
 
@@ -246,8 +249,9 @@ def test_ik_coupled_model_round_trip():
     m = Model(43.68, beta0, np.full(4, 122.0))
     theta = rng.uniform(20, 160, 4)
     pr = k.predict(theta, m)
-    sol = k.angles_from_pointing(pr.alpha_rad[0], pr.phi_rad[0], m, 0, 180,
-                                 float(pr.position_mm[0, 2]))
+    sol = k.angles_from_pointing(
+        pr.alpha_rad[0], pr.phi_rad[0], m, 0, 180, float(pr.position_mm[0, 2])
+    )
     assert sol.reachable
     assert np.allclose(k.predict(sol.theta_deg, m).position_mm, pr.position_mm, atol=1e-6)
 
@@ -263,8 +267,14 @@ def test_rotation_from_arc_is_rz_ry_rz():
         R = k.rotation_from_arc(np.array([kap]), np.array([phi]), np.array([s]))[0]
         assert np.allclose(R, rz(phi) @ ry(kap * s) @ rz(-phi), atol=1e-14)
         # the paper's T: third column is the platform normal (cos phi sin ks, ...)
-        assert np.allclose(R[:, 2], [math.cos(phi) * math.sin(kap * s),
-                                     math.sin(phi) * math.sin(kap * s), math.cos(kap * s)])
+        assert np.allclose(
+            R[:, 2],
+            [
+                math.cos(phi) * math.sin(kap * s),
+                math.sin(phi) * math.sin(kap * s),
+                math.cos(kap * s),
+            ],
+        )
 
 
 def test_position_from_lengths_matches_the_arc_chain():
@@ -289,17 +299,19 @@ def test_forward_kinematics_in_blocks_is_bit_identical(model, block):
     for name in a.__dataclass_fields__:
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     L, d = a.lengths_mm, model.d_mm
-    assert np.array_equal(L, k.lengths_from_angles(theta, model.beta0_mm_per_deg,
-                                                   model.beta1_mm))
-    for x, y in zip(k.arc_from_lengths(L, d, block=whole), k.arc_from_lengths(L, d, block=block),
-                    strict=True):
+    assert np.array_equal(L, k.lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm))
+    for x, y in zip(
+        k.arc_from_lengths(L, d, block=whole), k.arc_from_lengths(L, d, block=block), strict=True
+    ):
         assert np.array_equal(x, y)
     assert np.array_equal(k.position_from_lengths(L, d, block=block), a.position_mm)
     arc = (a.kappa_per_mm, a.phi_rad, a.s_mm)
-    assert np.array_equal(k.position_from_arc(*arc, block=block),
-                          k.position_from_arc(*arc, block=whole))
-    assert np.array_equal(k.rotation_from_arc(*arc, block=block),
-                          k.rotation_from_arc(*arc, block=whole))
+    assert np.array_equal(
+        k.position_from_arc(*arc, block=block), k.position_from_arc(*arc, block=whole)
+    )
+    assert np.array_equal(
+        k.rotation_from_arc(*arc, block=block), k.rotation_from_arc(*arc, block=whole)
+    )
     # and the blocked path is still the paper's chain
     np.testing.assert_allclose(k.position_from_arc(*arc), a.position_mm, atol=1e-9)
 

@@ -39,6 +39,7 @@ def explicit_chords(kappa, phi, s, yaw, d_mm, rigid_end_mm=0.0):
 
 # -- the exact reduction to the paper's model --------------------------------------------
 
+
 def test_zero_twist_law_is_the_paper_model_bit_for_bit(model):
     """psi = 0 and a = 0: predict_twist gives predict's arrays BITWISE (np.array_equal),
     and its rotation is rotation_from_arc bitwise."""
@@ -49,8 +50,7 @@ def test_zero_twist_law_is_the_paper_model_bit_for_bit(model):
     pe = k.predict_twist(theta, model, k.TwistLaw())
     for name in ("lengths_mm", "kappa_per_mm", "phi_rad", "s_mm", "position_mm", "alpha_rad"):
         assert np.array_equal(getattr(pe, name), getattr(pr, name)), name
-    assert np.array_equal(pe.rotation, k.rotation_from_arc(pr.kappa_per_mm, pr.phi_rad,
-                                                           pr.s_mm))
+    assert np.array_equal(pe.rotation, k.rotation_from_arc(pr.kappa_per_mm, pr.phi_rad, pr.s_mm))
     assert np.array_equal(pe.yaw_rad, np.zeros(len(theta)))
     # the same through pose_from_lengths_yaw directly, with a mixed block (some psi = 0)
     psi = np.where(np.arange(len(theta)) % 2 == 0, 0.0, 0.3)
@@ -62,8 +62,7 @@ def test_zero_twist_law_is_the_paper_model_bit_for_bit(model):
 
 def test_yaw_continuous_at_zero(model):
     rng = np.random.default_rng(2)
-    L = k.lengths_from_angles(rng.uniform(0, 180, (500, 4)), model.beta0_mm_per_deg,
-                              model.beta1_mm)
+    L = k.lengths_from_angles(rng.uniform(0, 180, (500, 4)), model.beta0_mm_per_deg, model.beta1_mm)
     at0 = k.pose_from_lengths_yaw(L, 0.0, model.d_mm)
     near = k.pose_from_lengths_yaw(L, 1e-9, model.d_mm)
     assert np.max(np.abs(near.position_mm - at0.position_mm)) < 1e-7
@@ -77,14 +76,17 @@ def test_least_squares_estimator_differs_from_the_paper_on_inconsistent_lengths(
     lsq = k.pose_from_lengths_yaw(L, 0.0, D_MM, estimator="least_squares")
     assert np.array_equal(paper.position_mm, k.position_from_lengths(L, D_MM))
     assert np.linalg.norm(lsq.position_mm - paper.position_mm) > 0.05
+
     # ... and it really is the least-squares minimiser: its chords fit L better
     def sse(pe):
         ch = k.lengths_from_arc_yaw(pe.kappa_per_mm, pe.phi_rad, pe.s_mm, 0.0, D_MM)
         return float(np.sum((ch - L) ** 2))
+
     assert sse(lsq) < sse(paper)
 
 
 # -- swing-twist yaw ----------------------------------------------------------------------
+
 
 def test_yaw_recovered_by_swing_twist():
     rng = np.random.default_rng(3)
@@ -94,8 +96,10 @@ def test_yaw_recovered_by_swing_twist():
     # swing: any rotation about a horizontal axis, up to 100 deg
     ax = rng.uniform(-np.pi, np.pi, n)
     ang = rng.uniform(0, math.radians(100), n)
-    q = np.stack([np.cos(ax) * np.sin(ang / 2), np.sin(ax) * np.sin(ang / 2), np.zeros(n),
-                  np.cos(ang / 2)], axis=1)
+    q = np.stack(
+        [np.cos(ax) * np.sin(ang / 2), np.sin(ax) * np.sin(ang / 2), np.zeros(n), np.cos(ang / 2)],
+        axis=1,
+    )
     R = k.matrix_from_quat(q) @ k.rotation_about_z(yaw)
     got = k.yaw_from_rotation(R)
     assert np.max(np.abs(k.wrap_angle_rad(got - yaw))) < 1e-12
@@ -113,22 +117,30 @@ def test_observed_yaw_from_poses():
     kappa, phi, s, yaw = random_arcs_yaw(500, 5)
     p = k.position_from_arc(kappa, phi, s)
     R = k.rotation_from_arc_yaw(kappa, phi, s, yaw)
-    obs = k.observed_from_poses(np.zeros((500, 3)), np.tile([0, 0, 0, 1.0], (500, 1)), p,
-                                k.quat_from_matrix(R), D_MM)
+    obs = k.observed_from_poses(
+        np.zeros((500, 3)), np.tile([0, 0, 0, 1.0], (500, 1)), p, k.quat_from_matrix(R), D_MM
+    )
     assert np.max(np.abs(obs.yaw_rad - yaw)) < 1e-12
-    assert np.max(np.abs(obs.lengths_mm - k.lengths_from_arc_yaw(kappa, phi, s, yaw, D_MM))
-                  ) < 1e-9
+    assert np.max(np.abs(obs.lengths_mm - k.lengths_from_arc_yaw(kappa, phi, s, yaw, D_MM))) < 1e-9
 
 
 # -- yawed chords and the yaw-aware forward kinematics ------------------------------------
+
 
 def test_yawed_chord_formula_matches_the_vectors():
     kappa, phi, s, yaw = random_arcs_yaw(5000, 6)
     explicit, _, _ = explicit_chords(kappa, phi, s, yaw, D_MM)
     assert np.max(np.abs(k.lengths_from_arc_yaw(kappa, phi, s, yaw, D_MM) - explicit)) < 1e-10
     # psi = 0 is the paper's exact chords
-    assert np.max(np.abs(k.lengths_from_arc_yaw(kappa, phi, s, 0.0, D_MM)
-                         - k.lengths_from_arc(kappa, phi, s, D_MM))) < 1e-12
+    assert (
+        np.max(
+            np.abs(
+                k.lengths_from_arc_yaw(kappa, phi, s, 0.0, D_MM)
+                - k.lengths_from_arc(kappa, phi, s, D_MM)
+            )
+        )
+        < 1e-12
+    )
     # yaw lengthens every chord of a straight platform by the same amount
     L = k.lengths_from_arc_yaw([0.0], [0.0], [122.0], [0.5], D_MM)[0]
     assert np.allclose(L, math.hypot(122.0, 2 * D_MM * math.sin(0.25)), atol=1e-12)
@@ -158,8 +170,9 @@ def test_paper_estimator_is_the_twist_corrected_closed_form(model):
     L = k.lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm)
     yaw = np.deg2rad(0.14 * k.twist_sum_deg(theta))
     pe = k.pose_from_lengths_yaw(L, yaw, model.d_mm, rotation=False)
-    delta = (k.lengths_from_arc_yaw(pe.kappa_per_mm, pe.phi_rad, pe.s_mm, yaw, model.d_mm)
-             - k.lengths_from_arc(pe.kappa_per_mm, pe.phi_rad, pe.s_mm, model.d_mm))
+    delta = k.lengths_from_arc_yaw(
+        pe.kappa_per_mm, pe.phi_rad, pe.s_mm, yaw, model.d_mm
+    ) - k.lengths_from_arc(pe.kappa_per_mm, pe.phi_rad, pe.s_mm, model.d_mm)
     kap, phi, s = k.arc_from_lengths(L - delta, model.d_mm)
     assert np.max(np.abs(s - pe.s_mm)) < 1e-9 and np.max(np.abs(kap - pe.kappa_per_mm)) < 1e-12
     assert np.max(np.abs(delta)) > 1.0  # the twist mattered
@@ -194,15 +207,18 @@ def test_shapes_and_refusals():
 
 # -- handedness and tau -------------------------------------------------------------------
 
+
 def test_handedness_and_twist_sum():
-    assert np.array_equal(k.handedness_signs(["right", "left", "right", "left"]),
-                          k.HANDEDNESS_SIGNS)
+    assert np.array_equal(
+        k.handedness_signs(["right", "left", "right", "left"]), k.HANDEDNESS_SIGNS
+    )
     assert np.array_equal(k.handedness_signs([-1, 1, -1, 1]), -k.HANDEDNESS_SIGNS)
     for bad in (["right", "left", "up", "left"], ["right"] * 3, "right", [True] * 4):
         with pytest.raises(ValueError, match="handedness"):
             k.handedness_signs(bad)
-    theta = np.array([[180, 0, 180, 0], [0, 180, 0, 180], [90, 90, 90, 90],
-                      [0, 90, 180, 90]], float)
+    theta = np.array(
+        [[180, 0, 180, 0], [0, 180, 0, 180], [90, 90, 90, 90], [0, 90, 180, 90]], float
+    )
     assert np.array_equal(k.twist_sum_deg(theta), [360.0, -360.0, 0.0, 0.0])
     # over the servo box the diagonal pairs in opposite senses are the extremes of |tau|
     axis = np.linspace(0, 180, 7)
@@ -213,6 +229,7 @@ def test_handedness_and_twist_sum():
 
 
 # -- rigid ends ---------------------------------------------------------------------------
+
 
 def test_rigid_end_chord_identity():
     """The chord between the base corner raised by a and the platform corner lowered by a
@@ -240,14 +257,18 @@ def test_rigid_end_chord_identity():
     # and a = 0 is the old observation bit for bit
     R0 = k.rotation_from_arc(kappa, phi, s)
     old = k.observed_from_relative(R0, p_arc, D_MM)
-    assert np.array_equal(old.lengths_mm, k.observed_from_relative(R0, p_arc, D_MM, 0.0)
-                          .lengths_mm)
+    assert np.array_equal(old.lengths_mm, k.observed_from_relative(R0, p_arc, D_MM, 0.0).lengths_mm)
 
 
 # -- the twist law and the inverse ------------------------------------------------------
 
-LAW = k.TwistLaw(yaw_deg_per_deg=0.13, yaw0_deg=0.8, e_mm=(0.3, -0.2, 0.25, -0.1),
-                 c_mm=(1.2, 1.0, 1.1, 0.9), rigid_end_mm=6.0)
+LAW = k.TwistLaw(
+    yaw_deg_per_deg=0.13,
+    yaw0_deg=0.8,
+    e_mm=(0.3, -0.2, 0.25, -0.1),
+    c_mm=(1.2, 1.0, 1.1, 0.9),
+    rigid_end_mm=6.0,
+)
 
 
 def test_twist_law_forward(model):
@@ -274,8 +295,9 @@ def test_solve_predict_round_trip_with_twist(seed):
     assert np.allclose(again.position_mm, pe.position_mm, atol=1e-6)
     assert abs(again.yaw_rad[0] - pe.yaw_rad[0]) < 1e-8
     # the same target given as a pointing, a height and a yaw
-    p = k.position_from_pointing(pe.alpha_rad[0], pe.phi_rad[0], pe.position_mm[0, 2],
-                                 LAW.rigid_end_mm)
+    p = k.position_from_pointing(
+        pe.alpha_rad[0], pe.phi_rad[0], pe.position_mm[0, 2], LAW.rigid_end_mm
+    )
     assert np.allclose(p, pe.position_mm[0], atol=1e-9)
 
 
@@ -293,6 +315,13 @@ def test_predict_twist_without_rotation(model):
     full = k.predict_twist(theta, model, LAW)
     lean = k.predict_twist(theta, model, LAW, rotation=False)
     assert lean.rotation is None and full.rotation is not None
-    for name in ("lengths_mm", "yaw_rad", "kappa_per_mm", "phi_rad", "s_mm", "alpha_rad",
-                 "position_mm"):
+    for name in (
+        "lengths_mm",
+        "yaw_rad",
+        "kappa_per_mm",
+        "phi_rad",
+        "s_mm",
+        "alpha_rad",
+        "position_mm",
+    ):
         assert np.array_equal(getattr(lean, name), getattr(full, name)), name

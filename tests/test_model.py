@@ -43,8 +43,9 @@ def test_repo_configs_match_builtin_copies(name):
 
 def test_lookup_prefers_local_configs(tmp_path):
     (tmp_path / "configs").mkdir()
-    text = builtin_text("model.toml").replace("122.119, 122.119, 122.119, 122.119",
-                                              "130.0, 130.0, 130.0, 130.0")
+    text = builtin_text("model.toml").replace(
+        "122.119, 122.119, 122.119, 122.119", "130.0, 130.0, 130.0, 130.0"
+    )
     (tmp_path / "configs" / "model.toml").write_text(text)
     m = load_model()
     assert m.source == str(Path("configs") / "model.toml") and np.allclose(m.beta1_mm, 130)
@@ -70,8 +71,11 @@ BAD_MODELS = [
 
 @pytest.mark.parametrize("coupling,message", BAD_MODELS)
 def test_bad_model_files_are_named(tmp_path, coupling, message):
-    text = "[geometry]\nhsa_spacing_mm = 43.68\n[coupling]\n" + coupling + \
-        "\nbeta1_mm = [122.0, 122.0, 122.0, 122.0]\n"
+    text = (
+        "[geometry]\nhsa_spacing_mm = 43.68\n[coupling]\n"
+        + coupling
+        + "\nbeta1_mm = [122.0, 122.0, 122.0, 122.0]\n"
+    )
     p = write(tmp_path, text)
     with pytest.raises(ConfigError) as exc:
         load_model(p)
@@ -83,11 +87,17 @@ def test_bad_model_values(tmp_path):
     good = builtin_text("model.toml")
     for old, new, message in [
         ("hsa_spacing_mm = 43.68", "hsa_spacing_mm = -1", "expected 1..1000 mm"),
-        ("hsa_spacing_mm = 43.68", "hsa_spacing_mm = \"wide\"", "expected a number"),
-        ("beta1_mm = [122.119, 122.119, 122.119, 122.119]", "beta1_mm = [1, 2, 3]",
-         "expected 4 numbers"),
-        ("beta1_mm = [122.119, 122.119, 122.119, 122.119]", "beta1_mm = [1, 2, 3, -4]",
-         "contains -4.*expected every element 1..1000 mm"),
+        ("hsa_spacing_mm = 43.68", 'hsa_spacing_mm = "wide"', "expected a number"),
+        (
+            "beta1_mm = [122.119, 122.119, 122.119, 122.119]",
+            "beta1_mm = [1, 2, 3]",
+            "expected 4 numbers",
+        ),
+        (
+            "beta1_mm = [122.119, 122.119, 122.119, 122.119]",
+            "beta1_mm = [1, 2, 3, -4]",
+            "contains -4.*expected every element 1..1000 mm",
+        ),
     ]:
         p = write(tmp_path, good.replace(old, new))
         with pytest.raises(ConfigError, match=message):
@@ -106,9 +116,8 @@ def test_bad_rig_values(tmp_path):
         ("us_per_deg = 0.64\n", "us_per_deg = 0\n", "non-zero slope"),
         ("theta_max_deg = 180.0", "theta_max_deg = -5.0", "expected 0..360 deg"),
         ("theta_max_deg = 180.0", "theta_max_deg = 0.0", "must exceed"),
-        ("on_interrupt = \"hold\"", "on_interrupt = \"panic\"", "expected one of hold, home"),
-        ("quat_xyzw = [0.0, 0.0, 0.0, 1.0]", "quat_xyzw = [0.0, 0.0, 0.0, 2.0]",
-         "unit quaternion"),
+        ('on_interrupt = "hold"', 'on_interrupt = "panic"', "expected one of hold, home"),
+        ("quat_xyzw = [0.0, 0.0, 0.0, 1.0]", "quat_xyzw = [0.0, 0.0, 0.0, 2.0]", "unit quaternion"),
         ("crc = false", "crc = 1", "expected true or false"),
     ]
     for old, new, message in cases:
@@ -119,8 +128,12 @@ def test_bad_rig_values(tmp_path):
 
 
 def test_model_toml_round_trip(tmp_path):
-    m = Model(43.68, np.arange(16.0).reshape(4, 4) / 100, np.array([120.0, 121, 122, 123]),
-              {"provenance": {"structure": "full", "n_states": 2401}})
+    m = Model(
+        43.68,
+        np.arange(16.0).reshape(4, 4) / 100,
+        np.array([120.0, 121, 122, 123]),
+        {"provenance": {"structure": "full", "n_states": 2401}},
+    )
     p = write(tmp_path, m.to_toml("a fitted model"))
     back = load_model(p)
     assert np.array_equal(back.beta0_mm_per_deg, m.beta0_mm_per_deg)
@@ -209,14 +222,30 @@ def test_every_rig_number_has_a_physical_range(tmp_path, section, key, literal, 
 MODEL_RANGES = [
     ("geometry", "hsa_spacing_mm", "0", "expected 1..1000 mm"),
     ("geometry", "hsa_spacing_mm", "nan", "expected a finite number"),
-    ("coupling", "beta0_mm_per_deg", "[[11,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
-     "contains 11, expected every element -10..10 mm/deg"),
-    ("coupling", "beta0_mm_per_deg", "[[0.1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,'0.1']]",
-     "contains '0.1', expected 4 x 4 numbers"),
-    ("coupling", "beta0_mm_per_deg", "[[0.1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,false]]",
-     "contains False"),
-    ("coupling", "beta0_mm_per_deg", "[[0.1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,-inf]]",
-     "contains NaN or inf"),
+    (
+        "coupling",
+        "beta0_mm_per_deg",
+        "[[11,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+        "contains 11, expected every element -10..10 mm/deg",
+    ),
+    (
+        "coupling",
+        "beta0_mm_per_deg",
+        "[[0.1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,'0.1']]",
+        "contains '0.1', expected 4 x 4 numbers",
+    ),
+    (
+        "coupling",
+        "beta0_mm_per_deg",
+        "[[0.1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,false]]",
+        "contains False",
+    ),
+    (
+        "coupling",
+        "beta0_mm_per_deg",
+        "[[0.1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,-inf]]",
+        "contains NaN or inf",
+    ),
     ("coupling", "beta1_mm", "[0, 122, 122, 122]", "expected every element 1..1000 mm"),
     ("coupling", "beta1_mm", "[1001, 122, 122, 122]", "expected every element 1..1000 mm"),
     ("coupling", "beta1_mm", '"122"', "expected 4 numbers"),
@@ -229,8 +258,11 @@ def test_every_model_number_has_a_physical_range(tmp_path, section, key, literal
     lines = builtin_text("model.toml").splitlines(keepends=True)
     # beta0 spans several lines: put it on one before setting it
     start = next(i for i, line in enumerate(lines) if line.startswith("beta0_mm_per_deg"))
-    text = "".join(lines[:start] + ["beta0_mm_per_deg = [[0.124,0,0,0],[0,0.124,0,0],"
-                                    "[0,0,0.124,0],[0,0,0,0.124]]\n"] + lines[start + 6:])
+    text = "".join(
+        lines[:start]
+        + ["beta0_mm_per_deg = [[0.124,0,0,0],[0,0.124,0,0],[0,0,0.124,0],[0,0,0,0.124]]\n"]
+        + lines[start + 6 :]
+    )
     assert load_model(write(tmp_path, text, "ok.toml")).beta0_mm_per_deg[0, 0] == 0.124
     p = write(tmp_path, set_key(text, section, key, literal), "model.toml")
     with pytest.raises(ConfigError) as exc:
@@ -241,8 +273,11 @@ def test_every_model_number_has_a_physical_range(tmp_path, section, key, literal
 
 
 def test_a_section_that_is_not_a_table_is_named(tmp_path):
-    text = builtin_text("rig.toml").replace("[maestro]\n", "[maestro_x]\n").replace(
-        "schema_version = 1\n", "schema_version = 1\nmaestro = 3\n")
+    text = (
+        builtin_text("rig.toml")
+        .replace("[maestro]\n", "[maestro_x]\n")
+        .replace("schema_version = 1\n", "schema_version = 1\nmaestro = 3\n")
+    )
     with pytest.raises(ConfigError, match="key 'maestro' = 3, expected a table"):
         load_rig(write(tmp_path, text, "rig.toml"))
 
@@ -262,8 +297,9 @@ def test_a_folder_is_named_as_a_folder(tmp_path):
     for loader, name in ((load_rig, "rig"), (load_model, "model")):
         with pytest.raises(ConfigError) as exc:
             loader(tmp_path)
-        assert str(exc.value) == (f"{tmp_path} is a folder (expected a TOML file: a "
-                                  f"{name}.toml-style file)")
+        assert str(exc.value) == (
+            f"{tmp_path} is a folder (expected a TOML file: a {name}.toml-style file)"
+        )
 
 
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
@@ -285,8 +321,11 @@ def test_a_huge_file_is_refused_before_parsing(tmp_path):
     p = tmp_path / "rig.toml"
     with open(p, "wb") as fh:  # sparse: 1 GiB on paper, nothing on disk
         fh.truncate(1 << 30)
-    with pytest.raises(ConfigError, match=r"1073741824 bytes, expected a config file of at "
-                       r"most 1048576 bytes"):
+    with pytest.raises(
+        ConfigError,
+        match=r"1073741824 bytes, expected a config file of at "
+        r"most 1048576 bytes",
+    ):
         load_rig(p)
     big = write(tmp_path, builtin_text("rig.toml") + "#" * MAX_CONFIG_BYTES)
     with pytest.raises(ConfigError, match="at most 1048576 bytes"):
@@ -316,19 +355,24 @@ def test_deep_nesting_is_one_line_quickly(tmp_path, extra, message):
 def test_nesting_check_ignores_dots_and_brackets_in_strings_and_comments(tmp_path):
     noise = ' "a.b.c" and [[{{' * 30
     q3, l3 = '"' * 3, "'" * 3
-    text = (builtin_text("rig.toml").replace('base_body = "base"', f"base_body = 'b{'.' * 50}'")
-            + f"# {'.' * 100} {'[' * 100}\n[notes]\ntext = {q3}{noise}\n{'.' * 80}{q3}\n"
-            + f"lit = {l3}{'{' * 60}{l3}\nvalues = [1.5, 2.5, 1979-05-27T07:32:00.999]\n")
+    text = (
+        builtin_text("rig.toml").replace('base_body = "base"', f"base_body = 'b{'.' * 50}'")
+        + f"# {'.' * 100} {'[' * 100}\n[notes]\ntext = {q3}{noise}\n{'.' * 80}{q3}\n"
+        + f"lit = {l3}{'{' * 60}{l3}\nvalues = [1.5, 2.5, 1979-05-27T07:32:00.999]\n"
+    )
     rig = load_rig(write(tmp_path, text))
     assert rig.base_body == "b" + "." * 50
 
 
-@pytest.mark.parametrize("body,message", [
-    (b"\xff\xfe\x00garbage\x80", "not UTF-8 text"),
-    (b"\x00\x01\x02\x03", "not valid TOML"),
-    (b"x = 1" + b"0" * 5000 + b"\n", "not valid TOML"),  # int beyond Python's digit limit
-    (b"[geometry\n", "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "body,message",
+    [
+        (b"\xff\xfe\x00garbage\x80", "not UTF-8 text"),
+        (b"\x00\x01\x02\x03", "not valid TOML"),
+        (b"x = 1" + b"0" * 5000 + b"\n", "not valid TOML"),  # int beyond Python's digit limit
+        (b"[geometry\n", "not valid TOML"),
+    ],
+)
 def test_binary_garbage_is_one_line(tmp_path, body, message):
     p = tmp_path / "model.toml"
     p.write_bytes(body)

@@ -26,13 +26,20 @@ structure = "full"
 
 
 def full_model() -> Model:
-    return Model(43.68, np.arange(16.0).reshape(4, 4) / 100, np.array([120.0, 121, 122, 123]),
-                 {"provenance": {"n_states": 7}}, rigid_end_mm=6.5,
-                 handedness=(-1.0, 1.0, -1.0, 1.0), structure="symmetric",
-                 twist=Twist(0.05, -1.5, 360.0, (0.1, -0.2, 0.3, -0.4), (1.0, 2.0, 3.0, 4.0)),
-                 theta_min_deg=np.array([0.0, 1.0, 2.0, 3.0]),
-                 theta_max_deg=np.array([170.0, 175.0, 180.0, 180.0]),
-                 tau_min_deg=-300.0, tau_max_deg=310.0)
+    return Model(
+        43.68,
+        np.arange(16.0).reshape(4, 4) / 100,
+        np.array([120.0, 121, 122, 123]),
+        {"provenance": {"n_states": 7}},
+        rigid_end_mm=6.5,
+        handedness=(-1.0, 1.0, -1.0, 1.0),
+        structure="symmetric",
+        twist=Twist(0.05, -1.5, 360.0, (0.1, -0.2, 0.3, -0.4), (1.0, 2.0, 3.0, 4.0)),
+        theta_min_deg=np.array([0.0, 1.0, 2.0, 3.0]),
+        theta_max_deg=np.array([170.0, 175.0, 180.0, 180.0]),
+        tau_min_deg=-300.0,
+        tau_max_deg=310.0,
+    )
 
 
 def test_an_old_model_file_loads_unchanged(tmp_path):
@@ -52,26 +59,36 @@ def test_round_trip_of_every_section(tmp_path):
     m = full_model()
     p = write(tmp_path, m.to_toml("fitted"))
     back = load_model(p)
-    for name in ("hsa_spacing_mm", "rigid_end_mm", "handedness", "structure", "twist",
-                 "tau_min_deg", "tau_max_deg"):
+    for name in (
+        "hsa_spacing_mm",
+        "rigid_end_mm",
+        "handedness",
+        "structure",
+        "twist",
+        "tau_min_deg",
+        "tau_max_deg",
+    ):
         assert getattr(back, name) == getattr(m, name), name
     for name in ("beta0_mm_per_deg", "beta1_mm", "theta_min_deg", "theta_max_deg"):
         assert np.array_equal(getattr(back, name), getattr(m, name)), name
     assert back.extra == {"provenance": {"n_states": 7}}
     law = back.law()
-    assert law == TwistLaw(0.05, -1.5, (0.1, -0.2, 0.3, -0.4), (1.0, 2.0, 3.0, 4.0), 360.0,
-                           6.5, (-1.0, 1.0, -1.0, 1.0))
+    assert law == TwistLaw(
+        0.05, -1.5, (0.1, -0.2, 0.3, -0.4), (1.0, 2.0, 3.0, 4.0), 360.0, 6.5, (-1.0, 1.0, -1.0, 1.0)
+    )
     text = p.read_text()
     assert 'handedness = ["left", "right", "left", "right"]' in text
     assert "[twist]" in text and "[range]" in text and 'structure = "symmetric"' in text
     # and a second trip is the same text
-    assert load_model(write(tmp_path, back.to_toml("fitted"), "again.toml")).to_toml(
-        "fitted") == text
+    assert (
+        load_model(write(tmp_path, back.to_toml("fitted"), "again.toml")).to_toml("fitted") == text
+    )
 
 
 def test_range_without_tau_defaults_to_the_box():
-    text = OLD_MODEL + "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 90, " \
-        "180, 90]\n"
+    text = (
+        OLD_MODEL + "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 90, 180, 90]\n"
+    )
     m = Model.from_dict(__import__("tomllib").loads(text), "m.toml")
     # tau = A - B + C - D: from -(90 + 90) to 180 + 180
     assert (m.tau_min_deg, m.tau_max_deg) == (-180.0, 360.0)
@@ -84,8 +101,12 @@ def test_a_twist_section_with_defaults():
 
 BAD_MODEL = [
     ("geometry", "handedness", '["right", "left", "right"]', "expected 4 strings"),
-    ("geometry", "handedness", '["right", "left", "up", "left"]',
-     "has 'up' for HSA C, expected 4 strings \"right\" or \"left\""),
+    (
+        "geometry",
+        "handedness",
+        '["right", "left", "up", "left"]',
+        'has \'up\' for HSA C, expected 4 strings "right" or "left"',
+    ),
     ("geometry", "handedness", '"right"', "expected 4 strings"),
     ("geometry", "handedness", "[1, -1, 1, -1]", "has 1 for HSA A"),
     ("geometry", "rigid_end_mm", "-1", "expected 0..50 mm"),
@@ -107,9 +128,15 @@ BAD_MODEL = [
 
 @pytest.mark.parametrize("section,key,literal,message", BAD_MODEL)
 def test_bad_new_model_values_are_one_line(tmp_path, section, key, literal, message):
-    text = OLD_MODEL + ("\n[twist]\n" if section == "twist" else "") + (
-        "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 180, 180, 180]\n"
-        if section == "range" else "")
+    text = (
+        OLD_MODEL
+        + ("\n[twist]\n" if section == "twist" else "")
+        + (
+            "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 180, 180, 180]\n"
+            if section == "range"
+            else ""
+        )
+    )
     p = write(tmp_path, set_key(text, section, key, literal), "model.toml")
     with pytest.raises(ConfigError) as exc:
         load_model(p)
@@ -119,12 +146,16 @@ def test_bad_new_model_values_are_one_line(tmp_path, section, key, literal, mess
 
 
 def test_range_max_below_min_and_sections_that_are_not_tables(tmp_path):
-    text = OLD_MODEL + "\n[range]\ntheta_min_deg = [0, 50, 0, 0]\ntheta_max_deg = [180, 40, " \
+    text = (
+        OLD_MODEL + "\n[range]\ntheta_min_deg = [0, 50, 0, 0]\ntheta_max_deg = [180, 40, "
         "180, 180]\n"
+    )
     with pytest.raises(ConfigError, match=r"theta_max_deg\[1\] \(40\) is below .* HSA B"):
         load_model(write(tmp_path, text))
-    text = OLD_MODEL + "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 180, " \
+    text = (
+        OLD_MODEL + "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 180, "
         "180, 180]\ntau_min_deg = 10\ntau_max_deg = 5\n"
+    )
     with pytest.raises(ConfigError, match="tau_max_deg .5. is below"):
         load_model(write(tmp_path, text))
     with pytest.raises(ConfigError, match="key 'twist' = 3, expected a table"):
@@ -138,17 +169,22 @@ def test_rig_geometry_handedness_and_rigid_end(tmp_path):
     assert rig.handedness == DEFAULT_HANDEDNESS and rig.rigid_end_mm == 0.0
     assert rig.uncoupled_model().handedness == DEFAULT_HANDEDNESS
     good = builtin_text("rig.toml")
-    text = set_key(set_key(good, "geometry", "handedness", '["left", "right", "left", "right"]'),
-                   "geometry", "rigid_end_mm", "7.5")
+    text = set_key(
+        set_key(good, "geometry", "handedness", '["left", "right", "left", "right"]'),
+        "geometry",
+        "rigid_end_mm",
+        "7.5",
+    )
     rig = load_rig(write(tmp_path, text, "rig.toml"))
     assert rig.handedness == (-1.0, 1.0, -1.0, 1.0) and rig.rigid_end_mm == 7.5
     assert rig.uncoupled_model().handedness == (-1.0, 1.0, -1.0, 1.0)
     for key, literal, message in [
-            ("handedness", '["right", "left", "right", "sideways"]', "for HSA D"),
-            ("handedness", '["right", "left"]', "expected 4 strings"),
-            ("rigid_end_mm", "60", "expected 0..50 mm"),
-            ("rigid_end_mm", "-0.5", "expected 0..50 mm"),
-            ("rigid_end_mm", "true", "expected a number")]:
+        ("handedness", '["right", "left", "right", "sideways"]', "for HSA D"),
+        ("handedness", '["right", "left"]', "expected 4 strings"),
+        ("rigid_end_mm", "60", "expected 0..50 mm"),
+        ("rigid_end_mm", "-0.5", "expected 0..50 mm"),
+        ("rigid_end_mm", "true", "expected a number"),
+    ]:
         p = write(tmp_path, set_key(good, "geometry", key, literal), "rig.toml")
         with pytest.raises(ConfigError) as exc:
             load_rig(p)

@@ -24,8 +24,9 @@ def test_without_twist_it_is_the_papers_predict_exactly():
     for name in ("lengths_mm", "kappa_per_mm", "phi_rad", "s_mm", "alpha_rad", "position_mm"):
         assert np.array_equal(getattr(pe, name), getattr(p, name)), name
     assert np.array_equal(pe.yaw_rad, np.zeros(len(THETA)))
-    assert np.array_equal(pe.rotation, kinematics.rotation_from_arc(p.kappa_per_mm, p.phi_rad,
-                                                                    p.s_mm))
+    assert np.array_equal(
+        pe.rotation, kinematics.rotation_from_arc(p.kappa_per_mm, p.phi_rad, p.s_mm)
+    )
     assert model_pose(THETA, m, rotation=False).rotation is None
     # a [twist] of zeros is twist-aware in form and the same model in substance
     z = model_pose(THETA, m.replace(twist=Twist()))
@@ -34,8 +35,9 @@ def test_without_twist_it_is_the_papers_predict_exactly():
 
 
 def test_with_twist_and_rigid_ends_it_is_predict_twist_with_the_models_law():
-    m = coupled().replace(rigid_end_mm=5.0, twist=Twist(0.06, 2.0, 360.0, (1, -1, 1, -1),
-                                                        (0.5, 0.5, -0.5, -0.5)))
+    m = coupled().replace(
+        rigid_end_mm=5.0, twist=Twist(0.06, 2.0, 360.0, (1, -1, 1, -1), (0.5, 0.5, -0.5, -0.5))
+    )
     pe = model_pose(THETA, m)
     ref = kinematics.predict_twist(THETA, m, m.law())
     assert np.array_equal(pe.position_mm, ref.position_mm)
@@ -53,13 +55,21 @@ def test_with_twist_and_rigid_ends_it_is_predict_twist_with_the_models_law():
 def test_extrapolating():
     m = coupled()
     assert not extrapolating(THETA, m).any()  # no [range]: never
-    m = m.replace(theta_min_deg=np.full(4, 10.0), theta_max_deg=np.full(4, 170.0),
-                  tau_min_deg=-100.0, tau_max_deg=100.0)
-    theta = np.array([[10.0, 10.0, 10.0, 10.0],     # on the edge: inside
-                      [9.0, 10.0, 10.0, 10.0],      # A below
-                      [10.0, 10.0, 10.0, 171.0],    # D above
-                      [150.0, 10.0, 60.0, 10.0],    # tau = 190 > 100
-                      [170.0 + 1e-9, 60.0, 10.0 - 1e-9, 60.0],  # rounding at the edge: inside
-                      [170.12, 60.0, 9.8, 60.0]])   # servo read-back at the edge: inside
+    m = m.replace(
+        theta_min_deg=np.full(4, 10.0),
+        theta_max_deg=np.full(4, 170.0),
+        tau_min_deg=-100.0,
+        tau_max_deg=100.0,
+    )
+    theta = np.array(
+        [
+            [10.0, 10.0, 10.0, 10.0],  # on the edge: inside
+            [9.0, 10.0, 10.0, 10.0],  # A below
+            [10.0, 10.0, 10.0, 171.0],  # D above
+            [150.0, 10.0, 60.0, 10.0],  # tau = 190 > 100
+            [170.0 + 1e-9, 60.0, 10.0 - 1e-9, 60.0],  # rounding at the edge: inside
+            [170.12, 60.0, 9.8, 60.0],
+        ]
+    )  # servo read-back at the edge: inside
     assert extrapolating(theta, m).tolist() == [False, True, True, True, False, False]
     assert extrapolating(theta[0], m).tolist() == [False]

@@ -140,11 +140,13 @@ def test_the_real_classes_satisfy_the_protocols():
 
     assert isinstance(FastClock(), VirtualClock) and not isinstance(RealClock(), VirtualClock)
     assert {"now", "sleep", "advance_to"} <= _members(VirtualClock)
-    for cls, proto, attrs in ((ServoArray, ServoPort, {"last_mode"}),
-                              (ServoArray, ServoReader, set()),
-                              (RecordingWriter, SweepSink, set()),
-                              (RecordingWriter, RecordingSink, set()),
-                              (SimMocapSource, MocapSource, {"stats"})):
+    for cls, proto, attrs in (
+        (ServoArray, ServoPort, {"last_mode"}),
+        (ServoArray, ServoReader, set()),
+        (RecordingWriter, SweepSink, set()),
+        (RecordingWriter, RecordingSink, set()),
+        (SimMocapSource, MocapSource, {"stats"}),
+    ):
         members = _members(proto)
         assert members and attrs <= members
         missing = sorted(n for n in members - attrs if not callable(getattr(cls, n, None)))

@@ -50,5 +50,4 @@ def test_sweep_rig_is_strict_and_must_agree(tmp_path):
 def test_sha256_file(tmp_path):
     p = tmp_path / "x"
     p.write_bytes(b"abc")
-    assert sha256_file(p) == ("ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f2"
-                              "0015ad")
+    assert sha256_file(p) == ("ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad")

@@ -20,8 +20,9 @@ def test_matrix_quat_round_trip_and_both_matrix_paths_agree():
     q = unit_quats(500, 1)
     R = r.matrix_from_quat(q)  # scipy path
     np.testing.assert_allclose(R, r._matrix_from_quat_numpy(q), atol=1e-15)
-    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape),
-                               atol=1e-14)
+    np.testing.assert_allclose(
+        R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-14
+    )
     back = r.quat_from_matrix(R)
     assert np.all(back[:, 3] >= 0)
     np.testing.assert_allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-12)
@@ -56,20 +57,22 @@ def test_mean_sign_rule_is_the_majority_everywhere():
 def test_products_rotations_and_relative_rotvecs():
     p, q = unit_quats(50, 2), unit_quats(50, 3)
     pq = r.quat_multiply(p, q)
-    np.testing.assert_allclose(r.matrix_from_quat(pq),
-                               r.matrix_from_quat(p) @ r.matrix_from_quat(q), atol=1e-14)
+    np.testing.assert_allclose(
+        r.matrix_from_quat(pq), r.matrix_from_quat(p) @ r.matrix_from_quat(q), atol=1e-14
+    )
     np.testing.assert_allclose(pq[7], r.quat_mul(p[7], q[7]), atol=1e-15)
     v = (0.3, -1.0, 2.0)
-    np.testing.assert_allclose(r.quat_rotate(p[0], v), r.matrix_from_quat(p[0])[0] @ v,
-                               atol=1e-14)
+    np.testing.assert_allclose(r.quat_rotate(p[0], v), r.matrix_from_quat(p[0])[0] @ v, atol=1e-14)
     np.testing.assert_allclose(r.quat_multiply(p, r.quat_conjugate(p))[:, 3], 1.0)
     assert r.quat_conj(tuple(p[0])) == pytest.approx(r.quat_conjugate(p[0]))
     rv = r.rotvec_relative(p[0], q)
     np.testing.assert_allclose(rv[4], r.rotvec_relative_one(p[0], q[4]), atol=1e-14)
-    np.testing.assert_allclose(np.linalg.norm(rv, axis=1), r.rotation_angle_rad(q, p[0]),
-                               atol=1e-12)
-    np.testing.assert_allclose(r.rotation_about_z([math.pi / 2])[0] @ [1, 0, 0], [0, 1, 0],
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        np.linalg.norm(rv, axis=1), r.rotation_angle_rad(q, p[0]), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        r.rotation_about_z([math.pi / 2])[0] @ [1, 0, 0], [0, 1, 0], atol=1e-15
+    )
 
 
 def test_kinematics_and_twin_use_the_one_module():

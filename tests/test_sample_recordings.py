@@ -37,12 +37,12 @@ def test_the_folder_stays_a_few_mb():
 
 def test_readme_fit_and_evaluate_on_the_samples(tmp_path):
     model = tmp_path / "model.toml"
-    r = runner.invoke(app, ["fit", str(SAMPLES / "sweep_sim.mcap"), "--out", str(model),
-                            "--json"])
+    r = runner.invoke(app, ["fit", str(SAMPLES / "sweep_sim.mcap"), "--out", str(model), "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["n_states"] == 2401
-    r = runner.invoke(app, ["evaluate", str(SAMPLES / "plays"), "--model", str(model),
-                            "--by", "speed", "--json"])
+    r = runner.invoke(
+        app, ["evaluate", str(SAMPLES / "plays"), "--model", str(model), "--by", "speed", "--json"]
+    )
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     fitted = out["models"]["model"]["position_error_mm"]["mean"]

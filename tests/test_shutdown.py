@@ -46,8 +46,9 @@ def test_cli_exit_code_on_sigterm() -> None:
             time.sleep(30)
         app(["zz-wait"])
     """)
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     assert p.stdout.readline().strip() == "ready"
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=20)

@@ -71,14 +71,17 @@ def test_grid_per_servo_and_non_dividing_step_stays_below_max():
     assert grid.n_states == 7 * 3 * 2 * 3
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"step_deg": 0}, "--step"),
-    ({"step_deg": -5}, "--step"),
-    ({"min_deg": 90, "max_deg": 10}, "--max"),
-    ({"min_deg": [0, 0, 0]}, "four"),
-    ({"max_deg": math.nan}, "finite"),
-    ({"step_deg": 0.01}, "at most 1000"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"step_deg": 0}, "--step"),
+        ({"step_deg": -5}, "--step"),
+        ({"min_deg": 90, "max_deg": 10}, "--max"),
+        ({"min_deg": [0, 0, 0]}, "four"),
+        ({"max_deg": math.nan}, "finite"),
+        ({"step_deg": 0.01}, "at most 1000"),
+    ],
+)
 def test_grid_rejects_bad_input(kwargs, match):
     with pytest.raises(InputError, match=match):
         grid_from_range(**kwargs)
@@ -203,8 +206,15 @@ def test_settle_settings_validation_and_dwell():
 RATE_HZ = 100.0
 
 
-def _frame(i: int, t: float, pos_m, quat=(0.0, 0.0, 0.0, 1.0), platform_valid=True,
-           base_valid=True, drop_platform=False) -> MocapFrame:
+def _frame(
+    i: int,
+    t: float,
+    pos_m,
+    quat=(0.0, 0.0, 0.0, 1.0),
+    platform_valid=True,
+    base_valid=True,
+    drop_platform=False,
+) -> MocapFrame:
     bodies = {"base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), base_valid)}
     if not drop_platform:
         bodies["platform"] = BodyPose("platform", 2, tuple(pos_m), tuple(quat), platform_valid)
@@ -233,14 +243,21 @@ def _decay(tau_s, amp_m=0.01):
     return lambda t: (amp_m * math.exp(-t / tau_s), 0.0, 0.12)
 
 
-SETTLE = SettleSettings(window_s=0.5, position_rate_mm_s=0.5, rotation_rate_deg_s=0.25,
-                        record_window_s=1.0, max_dwell_s=8.0)
+SETTLE = SettleSettings(
+    window_s=0.5,
+    position_rate_mm_s=0.5,
+    rotation_rate_deg_s=0.25,
+    record_window_s=1.0,
+    max_dwell_s=8.0,
+)
 
 
 def test_still_stream_settles_after_one_window_and_records_one_window():
     t0 = 1000.0
-    out = _run(SettleDetector(SETTLE, "base", "platform", t0),
-               _stream(t0, 5, lambda t: (0, 0, 0.12), noise_m=1e-4))
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", t0),
+        _stream(t0, 5, lambda t: (0, 0, 0.12), noise_m=1e-4),
+    )
     assert out.status == "settled" and out.reason == ""
     assert out.t_settled_s == pytest.approx(t0 + 0.5, abs=0.011)
     assert out.t_end_s == pytest.approx(out.t_settled_s + 1.0, abs=0.011)
@@ -252,15 +269,18 @@ def test_still_stream_settles_after_one_window_and_records_one_window():
 def test_decaying_motion_settles_only_once_slow():
     t0 = 0.0
     tau = 0.8  # rate = 10 mm/tau*exp(-t/tau): below 0.5 mm/s after t ~ 2.4 s
-    out = _run(SettleDetector(SETTLE, "base", "platform", t0),
-               _stream(t0, 8, _decay(tau), noise_m=5e-5))
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", t0), _stream(t0, 8, _decay(tau), noise_m=5e-5)
+    )
     assert out.status == "settled"
     t_calm = tau * math.log(10.0 / tau / 0.5)
     # The window-averaged rate trails the instantaneous one: settled near, not before, calm.
     assert t_calm - 0.3 < out.t_settled_s < t_calm + 0.6
-    rates = drift_rates(np.array([f.host_time_s for f in out.frames]),
-                        np.array([f.bodies["platform"].position_m for f in out.frames]),
-                        np.array([f.bodies["platform"].quat_xyzw for f in out.frames]))
+    rates = drift_rates(
+        np.array([f.host_time_s for f in out.frames]),
+        np.array([f.bodies["platform"].position_m for f in out.frames]),
+        np.array([f.bodies["platform"].quat_xyzw for f in out.frames]),
+    )
     assert rates[0] < 0.5
 
 
@@ -268,8 +288,11 @@ def test_rotation_drift_blocks_settling():
     def quat(t):  # steady 1 deg/s about x
         a = math.radians(1.0 * t) / 2
         return (math.sin(a), 0.0, 0.0, math.cos(a))
-    out = _run(SettleDetector(SETTLE, "base", "platform", 0.0),
-               _stream(0.0, 9, lambda t: (0, 0, 0.12), quat))
+
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", 0.0),
+        _stream(0.0, 9, lambda t: (0, 0, 0.12), quat),
+    )
     assert out.status == "timeout"
     assert "max dwell" in out.reason and out.t_settled_s is None
     assert out.t_end_s == pytest.approx(8.0, abs=0.011)
@@ -277,21 +300,26 @@ def test_rotation_drift_blocks_settling():
 
 
 def test_creep_above_threshold_times_out():
-    out = _run(SettleDetector(SETTLE, "base", "platform", 0.0),
-               _stream(0.0, 9, lambda t: (0.0, 0.0, 0.12 + 0.001 * t)))  # 1 mm/s
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", 0.0),
+        _stream(0.0, 9, lambda t: (0.0, 0.0, 0.12 + 0.001 * t)),
+    )  # 1 mm/s
     assert out.status == "timeout"
     assert out.position_rate_mm_s == pytest.approx(1.0, rel=0.02)
 
 
 def test_creep_below_threshold_settles():
-    out = _run(SettleDetector(SETTLE, "base", "platform", 0.0),
-               _stream(0.0, 9, lambda t: (0.0, 0.0, 0.12 + 0.0002 * t)))  # 0.2 mm/s
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", 0.0),
+        _stream(0.0, 9, lambda t: (0.0, 0.0, 0.12 + 0.0002 * t)),
+    )  # 0.2 mm/s
     assert out.status == "settled"
 
 
 def test_bump_during_record_window_restarts_settling():
     def pos(t):  # still, then a 5 mm step at 1.0 s (inside the first record window)
         return (0.005 if t >= 1.0 else 0.0, 0.0, 0.12)
+
     out = _run(SettleDetector(SETTLE, "base", "platform", 0.0), _stream(0.0, 6, pos))
     assert out.status == "settled"
     assert out.t_settled_s > 1.5  # the first record window (0.5..1.5) was thrown away
@@ -301,27 +329,35 @@ def test_bump_during_record_window_restarts_settling():
 @pytest.mark.parametrize("body", ["platform", "base"])
 def test_lost_tracking_of_either_body(body):
     kw = {"platform_valid": False} if body == "platform" else {"base_valid": False}
-    out = _run(SettleDetector(SETTLE, "base", "platform", 0.0),
-               _stream(0.0, 5, lambda t: (0, 0, 0.12), **kw))
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", 0.0),
+        _stream(0.0, 5, lambda t: (0, 0, 0.12), **kw),
+    )
     assert out.status == "lost" and f"'{body}'" in out.reason
     assert out.t_end_s == pytest.approx(1.0, abs=0.011)
 
 
 def test_missing_body_counts_as_lost():
-    out = _run(SettleDetector(SETTLE, "base", "platform", 0.0),
-               _stream(0.0, 5, lambda t: (0, 0, 0.12), drop_platform=True))
+    out = _run(
+        SettleDetector(SETTLE, "base", "platform", 0.0),
+        _stream(0.0, 5, lambda t: (0, 0, 0.12), drop_platform=True),
+    )
     assert out.status == "lost" and "'platform'" in out.reason
 
 
 def test_sparse_dropouts_still_settle_but_too_many_do_not():
     frames = list(_stream(0.0, 4, lambda t: (0, 0, 0.12)))
-    few = [f if i % 20 else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12),
-                                   platform_valid=False) for i, f in enumerate(frames)]
+    few = [
+        f if i % 20 else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12), platform_valid=False)
+        for i, f in enumerate(frames)
+    ]
     out = _run(SettleDetector(SETTLE, "base", "platform", 0.0), few)
     assert out.status == "settled"
     # every other frame invalid: never enough valid samples, but never lost for 1 s either
-    many = [f if i % 2 else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12),
-                                   platform_valid=False) for i, f in enumerate(frames)]
+    many = [
+        f if i % 2 else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12), platform_valid=False)
+        for i, f in enumerate(frames)
+    ]
     assert _run(SettleDetector(SETTLE, "base", "platform", 0.0), many) is None
 
 
@@ -334,7 +370,6 @@ def test_frames_before_still_are_ignored():
 
 # ---------------------------------------------------------------------------------------
 # Runner with fakes on a FastClock
-
 
 
 class FakeServos:
@@ -469,8 +504,14 @@ class FakeWriter:
         self.flushes += 1
 
 
-FAST_SETTLE = SettleSettings(window_s=0.2, position_rate_mm_s=0.5, rotation_rate_deg_s=0.5,
-                             record_window_s=0.2, max_dwell_s=2.0, lost_tracking_s=0.3)
+FAST_SETTLE = SettleSettings(
+    window_s=0.2,
+    position_rate_mm_s=0.5,
+    rotation_rate_deg_s=0.5,
+    record_window_s=0.2,
+    max_dwell_s=2.0,
+    lost_tracking_s=0.3,
+)
 
 
 def _rig(seed=0):
@@ -481,10 +522,18 @@ def _rig(seed=0):
 
 def _runner(plan, clock, servos, mocap, writer, **kw):
     settings = RunnerSettings(**{"retries": 2, **kw})
-    return SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
-                       summarize=state_summary,
-                       base_body="base", platform_body="platform", settle=FAST_SETTLE,
-                       settings=settings)
+    return SweepRunner(
+        plan,
+        servos=servos,
+        mocap=mocap,
+        writer=writer,
+        clock=clock,
+        summarize=state_summary,
+        base_body="base",
+        platform_body="platform",
+        settle=FAST_SETTLE,
+        settings=settings,
+    )
 
 
 SMALL = grid_from_range(0, 60, 30)  # 81 states
@@ -534,10 +583,17 @@ def test_runner_on_the_wall_clock_flushes_each_state_by_default():
     from hsa_cli.clock import RealClock
 
     clock, servos, mocap, writer = _rig()
-    runner = SweepRunner(plan_sweep(SMALL, "gray"), servos=servos, mocap=mocap,
-                         summarize=state_summary,
-                         writer=writer, clock=RealClock(), base_body="base",
-                         platform_body="platform", settle=FAST_SETTLE)
+    runner = SweepRunner(
+        plan_sweep(SMALL, "gray"),
+        servos=servos,
+        mocap=mocap,
+        summarize=state_summary,
+        writer=writer,
+        clock=RealClock(),
+        base_body="base",
+        platform_body="platform",
+        settle=FAST_SETTLE,
+    )
     assert runner._flush_each_state is True
 
 
@@ -591,10 +647,18 @@ def test_runner_progress_hooks_and_result_timing():
             seen.append(("done", k, summary["status"]))
 
     plan = plan_sweep(grid_from_range(0, 30, 30), "lex")
-    r = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
-                    summarize=state_summary,
-                    base_body="base", platform_body="platform", settle=FAST_SETTLE,
-                    progress=P()).run()
+    r = SweepRunner(
+        plan,
+        servos=servos,
+        mocap=mocap,
+        writer=writer,
+        clock=clock,
+        summarize=state_summary,
+        base_body="base",
+        platform_body="platform",
+        settle=FAST_SETTLE,
+        progress=P(),
+    ).run()
     assert seen[:2] == [("start", 0, 1), ("done", 0, "settled")] and len(seen) == 32
     timing = r.timing()
     assert 0.2 <= timing["settle_mean_s"] < 0.5 and timing["elapsed_s"] > 16 * 0.4
@@ -612,8 +676,9 @@ def test_maestro_error_bits_are_retried_and_the_state_still_settles():
 
 def test_serial_timeouts_exhaust_retries_and_mark_bad_never_good():
     clock, servos, mocap, writer = _rig()
-    servos.move_faults = {n: SerialTimeoutError("Maestro Get Position: timed out")
-                          for n in (5, 6, 7)}
+    servos.move_faults = {
+        n: SerialTimeoutError("Maestro Get Position: timed out") for n in (5, 6, 7)
+    }
     result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer).run()
     s = writer.states[4]
     assert s["status"] == "bad" and s["attempts"] == 3 and "timed out" in s["reason"]
@@ -636,8 +701,9 @@ def test_lost_tracking_of_platform_is_retried():
 def test_lost_tracking_of_base_for_good_marks_bad_and_run_stops_after_many():
     clock, servos, mocap, writer = _rig()
     mocap.lost = [(clock.now() + 10.0, math.inf, "base")]
-    result = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer, retries=1,
-                     max_consecutive_bad=3).run()
+    result = _runner(
+        plan_sweep(SMALL, "gray"), clock, servos, mocap, writer, retries=1, max_consecutive_bad=3
+    ).run()
     bad = [s for s in writer.states if s["status"] == "bad"]
     assert len(bad) == 3 and all("'base'" in s["reason"] for s in bad)
     assert isinstance(result.error, HardwareError) and "3 states in a row" in str(result.error)
@@ -669,8 +735,9 @@ def test_mocap_stream_that_goes_silent_is_a_fault():
             return []
 
     mocap = Silent(clock, servos)
-    r = _runner(plan_sweep(SMALL, "gray"), clock, servos, mocap, writer,
-                retries=0, max_consecutive_bad=2).run()
+    r = _runner(
+        plan_sweep(SMALL, "gray"), clock, servos, mocap, writer, retries=0, max_consecutive_bad=2
+    ).run()
     bad = [s for s in writer.states if s["status"] == "bad"]
     assert len(bad) == 2 and "no motion-capture frames" in bad[0]["reason"]
     assert r.error is not None and len(writer.states) > 2
@@ -688,9 +755,17 @@ def test_preflight_refuses_a_silent_stream_or_missing_body_before_moving():
     assert isinstance(r.error, MocapError) and "no motion-capture frames" in str(r.error)
     assert servos.moves == [] and writer.states == []
     clock, servos, mocap, writer = _rig()
-    r = SweepRunner(plan_sweep(SMALL), servos=servos, mocap=mocap, writer=writer, clock=clock,
-                    summarize=state_summary,
-                    base_body="base", platform_body="Platform1", settle=FAST_SETTLE).run()
+    r = SweepRunner(
+        plan_sweep(SMALL),
+        servos=servos,
+        mocap=mocap,
+        writer=writer,
+        clock=clock,
+        summarize=state_summary,
+        base_body="base",
+        platform_body="Platform1",
+        settle=FAST_SETTLE,
+    ).run()
     assert isinstance(r.error, MocapError) and "Platform1" in str(r.error)
     assert "'platform'" in str(r.error) and servos.moves == []
 
@@ -727,7 +802,8 @@ def test_kill_and_resume_at_random_points_never_repeats_or_loses_a_state(seed):
     clock, servos, mocap, writer = _rig(seed)
     for _piece in range(3):  # up to two interruptions, then run to the end
         completed = completed_states(
-            [ResumePiece(f"piece {i}", {}, w.states) for i, w in enumerate(done_recs)], SMALL)
+            [ResumePiece(f"piece {i}", {}, w.states) for i, w in enumerate(done_recs)], SMALL
+        )
         piece_plan = plan_sweep(SMALL, "gray", completed)
         writer = FakeWriter()
         mocap.interrupt_after = mocap.n + int(rng.integers(50, 3000)) if _piece < 2 else None
@@ -767,17 +843,17 @@ def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
     assert set(got.done) == {5} and got.used == ["a.mcap"] and got.empty == ["empty.mcap"]
     n = grid.n_states
     for state, needle in (
-            ({**good, "index": "5"}, "field 'index' = '5', expected an integer state index"),
-            ({**good, "index": True}, "field 'index' = True"),
-            ({**good, "index": 5.0}, "field 'index' = 5.0"),
-            ({**good, "index": 10**40}, f"is not on this sweep's grid (expected 0..{n - 1}"),
-            ({**good, "index": -1}, "field 'index' = -1 is not on this sweep's grid"),
-            ({**good, "theta_deg": [0, 0]}, "field 'theta_deg' = [0, 0], expected 4 finite"),
-            ({**good, "theta_deg": [0, 0, 0, None]}, "field 'theta_deg' = [0, 0, 0, None]"),
-            ({**good, "theta_deg": "x" * 10_000}, "field 'theta_deg' = 'xxxxx"),
-            ({**good, "status": "fine"}, "field 'status' = 'fine', expected one of settled"),
-            ({k: v for k, v in good.items() if k != "status"}, "field 'status' = None"),
-            ([1, 2], "/sweep/state message 2: [1, 2] is not an object"),
+        ({**good, "index": "5"}, "field 'index' = '5', expected an integer state index"),
+        ({**good, "index": True}, "field 'index' = True"),
+        ({**good, "index": 5.0}, "field 'index' = 5.0"),
+        ({**good, "index": 10**40}, f"is not on this sweep's grid (expected 0..{n - 1}"),
+        ({**good, "index": -1}, "field 'index' = -1 is not on this sweep's grid"),
+        ({**good, "theta_deg": [0, 0]}, "field 'theta_deg' = [0, 0], expected 4 finite"),
+        ({**good, "theta_deg": [0, 0, 0, None]}, "field 'theta_deg' = [0, 0, 0, None]"),
+        ({**good, "theta_deg": "x" * 10_000}, "field 'theta_deg' = 'xxxxx"),
+        ({**good, "status": "fine"}, "field 'status' = 'fine', expected one of settled"),
+        ({k: v for k, v in good.items() if k != "status"}, "field 'status' = None"),
+        ([1, 2], "/sweep/state message 2: [1, 2] is not an object"),
     ):
         with pytest.raises(RecordingError) as info:
             resume_set([rec("p.mcap", good, state)], grid)
@@ -792,28 +868,47 @@ def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
 # these stay fast; the physics is the same code.
 
 
-SIM_SETTLE = SettleSettings(window_s=0.3, record_window_s=0.2, position_rate_mm_s=1.0,
-                            rotation_rate_deg_s=0.5, max_dwell_s=3.0)
+SIM_SETTLE = SettleSettings(
+    window_s=0.3,
+    record_window_s=0.2,
+    position_rate_mm_s=1.0,
+    rotation_rate_deg_s=0.5,
+    max_dwell_s=3.0,
+)
 
 
 def _sim(seed=1):
     rig = load_rig()
     clock = FastClock()
-    cfg = load_sim_config().replace(seed=seed, mocap_rate_hz=30.0, tick_hz=60.0,
-                                    creep_time_constant_s=0.05, position_noise_mm=0.02,
-                                    rotation_noise_deg=0.01)
+    cfg = load_sim_config().replace(
+        seed=seed,
+        mocap_rate_hz=30.0,
+        tick_hz=60.0,
+        creep_time_constant_s=0.05,
+        position_noise_mm=0.02,
+        rotation_noise_deg=0.01,
+    )
     sim = SimRig(rig, cfg, clock=clock)
     return rig, clock, sim, open_servos(sim.port_url, rig, clock)
 
 
 def _sim_run(path, plan, rig, clock, sim, servos, progress=None, retries=2):
-    with RecordingWriter(path, rig=rig, simulated=True, clock=clock,
-                         metadata={"sweep_grid": plan.grid.describe()}) as w:
-        return SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w, clock=clock,
-                           summarize=state_summary,
-                           base_body=rig.base_body, platform_body=rig.platform_body,
-                           settle=SIM_SETTLE, settings=RunnerSettings(retries=retries),
-                           progress=progress).run()
+    with RecordingWriter(
+        path, rig=rig, simulated=True, clock=clock, metadata={"sweep_grid": plan.grid.describe()}
+    ) as w:
+        return SweepRunner(
+            plan,
+            servos=servos,
+            mocap=sim.mocap,
+            writer=w,
+            clock=clock,
+            summarize=state_summary,
+            base_body=rig.base_body,
+            platform_body=rig.platform_body,
+            settle=SIM_SETTLE,
+            settings=RunnerSettings(retries=retries),
+            progress=progress,
+        ).run()
 
 
 GRID90 = grid_from_range(0, 180, 90)  # 81 states
@@ -858,8 +953,9 @@ def test_sim_faults_injected_through_the_emulator(tmp_path):
             if k == 9:
                 emu.vanish()  # the USB cable is pulled
 
-    result = _sim_run(tmp_path / "f.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim,
-                      servos, progress=Inject())
+    result = _sim_run(
+        tmp_path / "f.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim, servos, progress=Inject()
+    )
     rec = read_recording(tmp_path / "f.mcap")
     states = rec.sweep_states
     assert len(states) == 9  # state 9 in flight when the port vanished: no summary
@@ -881,8 +977,9 @@ def test_sim_interrupt_and_resume_from_the_file(tmp_path, seed):
             if k == stop_at:
                 raise KeyboardInterrupt
 
-    first = _sim_run(tmp_path / "a.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim, servos,
-                     progress=CtrlC())
+    first = _sim_run(
+        tmp_path / "a.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim, servos, progress=CtrlC()
+    )
     assert first.interrupted and len(first.summaries) == stop_at
     rec_a = read_recording(tmp_path / "a.mcap")
     done = completed_states([resume_piece(rec_a)], GRID90)
@@ -890,8 +987,7 @@ def test_sim_interrupt_and_resume_from_the_file(tmp_path, seed):
     assert rest.skipped == stop_at
     second = _sim_run(tmp_path / "b.mcap", rest, rig, clock, sim, servos)
     assert second.complete
-    idx = [s["index"] for r in (rec_a, read_recording(tmp_path / "b.mcap"))
-           for s in r.sweep_states]
+    idx = [s["index"] for r in (rec_a, read_recording(tmp_path / "b.mcap")) for s in r.sweep_states]
     assert sorted(idx) == list(range(81)) and idx == plan_sweep(GRID90).indices.tolist()
 
 
@@ -948,10 +1044,14 @@ def test_sim_occlusions_are_retried_and_never_pass_as_settled(tmp_path):
     rig, clock, sim, servos = _sim(seed=5)
     # long occlusion episodes of either body (mean 1.5 s at 30 Hz), a quarter of the time
     sim.mocap_model = type(sim.mocap_model)(
-        sim.config.replace(untracked_fraction=0.25, untracked_mean_frames=45.0), sim.twin,
-        rig.base_body, rig.platform_body)
-    result = _sim_run(tmp_path / "o.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim,
-                      servos, retries=1)
+        sim.config.replace(untracked_fraction=0.25, untracked_mean_frames=45.0),
+        sim.twin,
+        rig.base_body,
+        rig.platform_body,
+    )
+    result = _sim_run(
+        tmp_path / "o.mcap", plan_sweep(GRID90, "gray"), rig, clock, sim, servos, retries=1
+    )
     states = read_recording(tmp_path / "o.mcap").sweep_states
     assert result.retried > 0
     assert any("lost tracking" in f for s in states for f in s["faults"])
@@ -970,8 +1070,12 @@ def test_sim_occlusions_are_retried_and_never_pass_as_settled(tmp_path):
 def _outcome_key(out):
     if out is None:
         return None
-    return (out.status, out.t_settled_s, out.t_end_s,
-            [f.frame_number for f in out.frames] if out.status == "settled" else None)
+    return (
+        out.status,
+        out.t_settled_s,
+        out.t_end_s,
+        [f.frame_number for f in out.frames] if out.status == "settled" else None,
+    )
 
 
 @pytest.mark.parametrize("case", ["still", "decay", "bump", "lost", "sparse", "creep"])
@@ -985,10 +1089,12 @@ def test_batched_detector_matches_the_per_frame_reference(case, seed):
         "decay": lambda: _stream(0.0, 8, _decay(0.8), noise_m=5e-5, seed=seed),
         "bump": lambda: _stream(0.0, 6, bump, seed=seed),
         "lost": lambda: _stream(0.0, 5, lambda t: (0, 0, 0.12), platform_valid=False),
-        "sparse": lambda: [f if i % 7 else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12),
-                                                  platform_valid=False)
-                           for i, f in enumerate(_stream(0.0, 4, lambda t: (0, 0, 0.12),
-                                                         noise_m=1e-4, seed=seed))],
+        "sparse": lambda: [
+            f
+            if i % 7
+            else _frame(f.frame_number, f.host_time_s, (0, 0, 0.12), platform_valid=False)
+            for i, f in enumerate(_stream(0.0, 4, lambda t: (0, 0, 0.12), noise_m=1e-4, seed=seed))
+        ],
         "creep": lambda: _stream(0.0, 9, lambda t: (0.0, 0.0, 0.12 + 0.001 * t)),
     }
     ref = _run(FrameSettleDetector(SETTLE, "base", "platform", 0.0), streams[case]())
@@ -998,24 +1104,34 @@ def test_batched_detector_matches_the_per_frame_reference(case, seed):
     out, i = None, 0
     while out is None and i < len(frames):
         n = int(rng.integers(1, 80))
-        out = det.feed_many(frames[i:i + n])
+        out = det.feed_many(frames[i : i + n])
         i += n
     assert _outcome_key(out) == _outcome_key(ref)
     if ref is not None:
-        assert out.position_rate_mm_s == pytest.approx(ref.position_rate_mm_s, rel=1e-6,
-                                                       nan_ok=True)
+        assert out.position_rate_mm_s == pytest.approx(
+            ref.position_rate_mm_s, rel=1e-6, nan_ok=True
+        )
 
 
 def test_sim_host_stepped_slow_moves_log_servo_state_at_50_hz_and_keep_mocap(tmp_path):
     rig, clock, sim, servos = _sim()
     plan = plan_sweep(grid_from_range(0, 30, 30), "gray")  # 16 states, 30 deg moves
     path = tmp_path / "slow.mcap"
-    with RecordingWriter(path, rig=rig, simulated=True, clock=clock,
-                         metadata={"sweep_grid": plan.grid.describe()}) as w:
-        result = SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w, clock=clock,
-                             summarize=state_summary,
-                             base_body=rig.base_body, platform_body=rig.platform_body,
-                             settle=SIM_SETTLE, settings=RunnerSettings(speed_rpm=3.0)).run()
+    with RecordingWriter(
+        path, rig=rig, simulated=True, clock=clock, metadata={"sweep_grid": plan.grid.describe()}
+    ) as w:
+        result = SweepRunner(
+            plan,
+            servos=servos,
+            mocap=sim.mocap,
+            writer=w,
+            clock=clock,
+            summarize=state_summary,
+            base_body=rig.base_body,
+            platform_body=rig.platform_body,
+            settle=SIM_SETTLE,
+            settings=RunnerSettings(speed_rpm=3.0),
+        ).run()
     assert servos.last_mode == "host"  # 3 rpm: the servo layer streams the ramp itself
     assert result.complete and result.count("settled") == 16
     rec = read_recording(path)
@@ -1038,15 +1154,26 @@ def test_sim_batching_changes_no_decision_and_no_rig_time(tmp_path):
     runs = []
     for batch_s in (0.2, 0.01):
         rig, clock, sim, servos = _sim(seed=4)
-        with RecordingWriter(tmp_path / f"b{batch_s}.mcap", rig=rig, simulated=True,
-                             clock=clock) as w:
-            runs.append(SweepRunner(plan, servos=servos, mocap=sim.mocap, writer=w,
-                                    summarize=state_summary,
-                                    clock=clock, base_body=rig.base_body,
-                                    platform_body=rig.platform_body, settle=SIM_SETTLE,
-                                    settings=RunnerSettings(batch_s=batch_s)).run())
+        with RecordingWriter(
+            tmp_path / f"b{batch_s}.mcap", rig=rig, simulated=True, clock=clock
+        ) as w:
+            runs.append(
+                SweepRunner(
+                    plan,
+                    servos=servos,
+                    mocap=sim.mocap,
+                    writer=w,
+                    summarize=state_summary,
+                    clock=clock,
+                    base_body=rig.base_body,
+                    platform_body=rig.platform_body,
+                    settle=SIM_SETTLE,
+                    settings=RunnerSettings(batch_s=batch_s),
+                ).run()
+            )
     a, b = (r.summaries for r in runs)
     assert len(a) == 16 and all(s["status"] == "settled" for s in a)
-    assert [(s["t_settled_s"], s["t_end_s"], s["n_samples"]) for s in a] == \
-        [(s["t_settled_s"], s["t_end_s"], s["n_samples"]) for s in b]
+    assert [(s["t_settled_s"], s["t_end_s"], s["n_samples"]) for s in a] == [
+        (s["t_settled_s"], s["t_end_s"], s["n_samples"]) for s in b
+    ]
     assert runs[0].t_end_s == runs[1].t_end_s

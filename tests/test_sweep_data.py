@@ -13,8 +13,9 @@ def st(index: int, theta=(0.0, 0.0, 0.0, 0.0), status: str = "settled") -> dict:
 
 
 def test_later_piece_wins():
-    m = merge_sweep_pieces([SweepPiece("a", [st(0), st(1, status="timeout")]),
-                            SweepPiece("b", [st(1), st(2)])])
+    m = merge_sweep_pieces(
+        [SweepPiece("a", [st(0), st(1, status="timeout")]), SweepPiece("b", [st(1), st(2)])]
+    )
     assert sorted(m.states) == [0, 1, 2]
     assert m.states[1] == (st(1), 1)
     assert (m.records, m.duplicates_replaced, m.used, m.empty) == (4, 1, [0, 1], [])
@@ -24,8 +25,10 @@ def test_later_piece_wins():
 def test_empty_piece_left_out_with_a_notice():
     m = merge_sweep_pieces([SweepPiece("a", [st(0)]), SweepPiece("killed", [])])
     assert m.used == [0] and m.empty == [1]
-    assert m.notices == ["note: killed: a sweep piece with no completed state (it stopped "
-                         "before its first one): left out"]
+    assert m.notices == [
+        "note: killed: a sweep piece with no completed state (it stopped "
+        "before its first one): left out"
+    ]
 
 
 def test_refusals():

@@ -13,17 +13,23 @@ from hsa_cli.sweep import STATUSES
 
 
 def _modules_after_import(module: str) -> list[str]:
-    code = (f"import sys, json, {module}; "
-            "print(json.dumps(sorted(m for m in sys.modules if m == 'mcap' or "
-            "m.startswith(('mcap.', 'hsa_cli.recording', 'hsa_cli.sim', 'hsa_cli.cli')))))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True)
+    code = (
+        f"import sys, json, {module}; "
+        "print(json.dumps(sorted(m for m in sys.modules if m == 'mcap' or "
+        "m.startswith(('mcap.', 'hsa_cli.recording', 'hsa_cli.sim', 'hsa_cli.cli')))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return json.loads(out.stdout)
 
 
 def test_run_loop_cores_import_no_recording_layer_no_mcap_no_cli_no_simulator():
-    for module in ("hsa_cli.sweep", "hsa_cli.recorder", "hsa_cli.protocols", "hsa_cli.play",
-                   "hsa_cli.run_stop"):
+    for module in (
+        "hsa_cli.sweep",
+        "hsa_cli.recorder",
+        "hsa_cli.protocols",
+        "hsa_cli.play",
+        "hsa_cli.run_stop",
+    ):
         assert _modules_after_import(module) == [], module
 
 

@@ -26,12 +26,26 @@ def _kf(theta, **kw):
 
 
 def test_times_and_durations_give_the_same_schedule():
-    by_time = trajectory_from_dict({"keyframe": [
-        _kf([0, 0, 0, 0], time_s=0), _kf([10, 0, 0, 0], time_s=2.5, hold_s=1),
-        _kf([10, 20, 0, 0], time_s=4)]}, "t.toml")
-    by_dur = trajectory_from_dict({"keyframe": [
-        _kf([0, 0, 0, 0], duration_s=0), _kf([10, 0, 0, 0], duration_s=2.5, hold_s=1),
-        _kf([10, 20, 0, 0], duration_s=1.5)]}, "d.toml")
+    by_time = trajectory_from_dict(
+        {
+            "keyframe": [
+                _kf([0, 0, 0, 0], time_s=0),
+                _kf([10, 0, 0, 0], time_s=2.5, hold_s=1),
+                _kf([10, 20, 0, 0], time_s=4),
+            ]
+        },
+        "t.toml",
+    )
+    by_dur = trajectory_from_dict(
+        {
+            "keyframe": [
+                _kf([0, 0, 0, 0], duration_s=0),
+                _kf([10, 0, 0, 0], duration_s=2.5, hold_s=1),
+                _kf([10, 20, 0, 0], duration_s=1.5),
+            ]
+        },
+        "d.toml",
+    )
     for t in (by_time, by_dur):
         np.testing.assert_allclose(t.times_s, [0, 2.5, 4])
         np.testing.assert_allclose(t.segment_durations_s, [0, 2.5, 1.5])
@@ -42,22 +56,31 @@ def test_times_and_durations_give_the_same_schedule():
     assert by_time.expected_duration_s(1.0) == pytest.approx(2.5 + 20 / 6 + 1)
 
 
-@pytest.mark.parametrize(("frames", "match"), [
-    ([], "missing \\[\\[keyframe\\]\\]"),
-    ([_kf([0, 0, 0], time_s=0)], "keyframe 1.*theta_deg.*expected 4 angles"),
-    ([_kf([0, 0, 0, "x"], time_s=0)], "keyframe 1.*'theta_deg' = 'x'"),
-    ([_kf([0, 0, 0, 0])], "keyframe 1.*exactly one of 'time_s' or 'duration_s'"),
-    ([_kf([0, 0, 0, 0], time_s=0, duration_s=1)], "exactly one"),
-    ([_kf([0, 0, 0, 0], time_s=1)], "keyframe 1.*expected 0 for the first"),
-    ([_kf([0, 0, 0, 0], time_s=0), _kf([1, 0, 0, 0], time_s=0, label="up")],
-     "keyframe 2 \\(up\\).*expected more than"),
-    ([_kf([0, 0, 0, 0], time_s=0), _kf([1, 0, 0, 0], duration_s=1)],
-     "keyframe 2.*earlier keyframes use 'time_s'"),
-    ([_kf([0, 0, 0, 0], duration_s=1), _kf([1, 0, 0, 0], duration_s=0)],
-     "keyframe 2.*'duration_s' = 0, expected a positive"),
-    ([_kf([0, 0, 0, 0], duration_s=1, hold_s=-1)], "'hold_s' = -1"),
-    ([_kf([0, 0, 0, 0], duration_s=1, speed=3)], "keyframe 1.*unknown key 'speed'"),
-])
+@pytest.mark.parametrize(
+    ("frames", "match"),
+    [
+        ([], "missing \\[\\[keyframe\\]\\]"),
+        ([_kf([0, 0, 0], time_s=0)], "keyframe 1.*theta_deg.*expected 4 angles"),
+        ([_kf([0, 0, 0, "x"], time_s=0)], "keyframe 1.*'theta_deg' = 'x'"),
+        ([_kf([0, 0, 0, 0])], "keyframe 1.*exactly one of 'time_s' or 'duration_s'"),
+        ([_kf([0, 0, 0, 0], time_s=0, duration_s=1)], "exactly one"),
+        ([_kf([0, 0, 0, 0], time_s=1)], "keyframe 1.*expected 0 for the first"),
+        (
+            [_kf([0, 0, 0, 0], time_s=0), _kf([1, 0, 0, 0], time_s=0, label="up")],
+            "keyframe 2 \\(up\\).*expected more than",
+        ),
+        (
+            [_kf([0, 0, 0, 0], time_s=0), _kf([1, 0, 0, 0], duration_s=1)],
+            "keyframe 2.*earlier keyframes use 'time_s'",
+        ),
+        (
+            [_kf([0, 0, 0, 0], duration_s=1), _kf([1, 0, 0, 0], duration_s=0)],
+            "keyframe 2.*'duration_s' = 0, expected a positive",
+        ),
+        ([_kf([0, 0, 0, 0], duration_s=1, hold_s=-1)], "'hold_s' = -1"),
+        ([_kf([0, 0, 0, 0], duration_s=1, speed=3)], "keyframe 1.*unknown key 'speed'"),
+    ],
+)
 def test_validation_names_keyframe_and_key(frames, match):
     with pytest.raises(ConfigError, match=match):
         trajectory_from_dict({"keyframe": frames}, "bad.toml")
@@ -65,8 +88,9 @@ def test_validation_names_keyframe_and_key(frames, match):
 
 def test_file_level_errors(tmp_path):
     with pytest.raises(ConfigError, match="schema_version"):
-        trajectory_from_dict({"schema_version": 2, "keyframe": [
-            _kf([0, 0, 0, 0], time_s=0)]}, "x.toml")
+        trajectory_from_dict(
+            {"schema_version": 2, "keyframe": [_kf([0, 0, 0, 0], time_s=0)]}, "x.toml"
+        )
     with pytest.raises(ConfigError, match="unknown key 'keyframes'"):
         trajectory_from_dict({"keyframes": []}, "x.toml")
     bad = tmp_path / "broken.toml"
@@ -80,9 +104,10 @@ def test_file_level_errors(tmp_path):
 
 
 def test_range_check_names_keyframe():
-    t = trajectory_from_dict({"keyframe": [_kf([0, 0, 0, 0], time_s=0),
-                                           _kf([0, 0, 200, 0], time_s=1, label="too far")]},
-                             "r.toml")
+    t = trajectory_from_dict(
+        {"keyframe": [_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 200, 0], time_s=1, label="too far")]},
+        "r.toml",
+    )
     with pytest.raises(SafetyError, match="keyframe 2 \\(too far\\) theta_deg\\[2\\] = 200"):
         t.check_range(0, 180)
 
@@ -129,7 +154,8 @@ def test_local_configs_take_precedence(tmp_path, monkeypatch):
     folder = tmp_path / "configs" / "trajectories"
     folder.mkdir(parents=True)
     (folder / "composite.toml").write_text(
-        'name = "mine"\n[[keyframe]]\ntheta_deg = [1, 2, 3, 4]\ntime_s = 0\n')
+        'name = "mine"\n[[keyframe]]\ntheta_deg = [1, 2, 3, 4]\ntime_s = 0\n'
+    )
     monkeypatch.chdir(tmp_path)
     t = load_trajectory("composite")
     assert t.name == "mine" and t.theta_deg.tolist() == [[1, 2, 3, 4]]
@@ -138,38 +164,49 @@ def test_local_configs_take_precedence(tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------------------
 # Physical ranges and bounded files (issue "Safe under faults")
 
-@pytest.mark.parametrize(("literal", "match"), [
-    ("duration_s = nan", "keyframe 2 .*'duration_s' = nan, expected a finite number"),
-    ("duration_s = inf", "'duration_s' = inf, expected a finite number"),
-    ("duration_s = -1", "'duration_s' = -1.0, expected 0..86400 s"),
-    ("duration_s = 1e9", "'duration_s' = 1000000000.0, expected 0..86400 s"),
-    ("duration_s = 1" + "0" * 400, "'duration_s' = 1000.*, expected a finite number"),
-    ("duration_s = \"3\"", "'duration_s' = '3', expected a number"),
-    ("duration_s = true", "'duration_s' = True, expected a number"),
-    ("duration_s = 0", "'duration_s' = 0, expected a positive duration"),
-    ("duration_s = 2\nhold_s = nan", "'hold_s' = nan, expected a finite number"),
-    ("duration_s = 2\nhold_s = 1e6", "'hold_s' = 1000000.0, expected 0..86400 s"),
-    ("duration_s = 2\nhold_s = false", "'hold_s' = False, expected a number"),
-])
+
+@pytest.mark.parametrize(
+    ("literal", "match"),
+    [
+        ("duration_s = nan", "keyframe 2 .*'duration_s' = nan, expected a finite number"),
+        ("duration_s = inf", "'duration_s' = inf, expected a finite number"),
+        ("duration_s = -1", "'duration_s' = -1.0, expected 0..86400 s"),
+        ("duration_s = 1e9", "'duration_s' = 1000000000.0, expected 0..86400 s"),
+        ("duration_s = 1" + "0" * 400, "'duration_s' = 1000.*, expected a finite number"),
+        ('duration_s = "3"', "'duration_s' = '3', expected a number"),
+        ("duration_s = true", "'duration_s' = True, expected a number"),
+        ("duration_s = 0", "'duration_s' = 0, expected a positive duration"),
+        ("duration_s = 2\nhold_s = nan", "'hold_s' = nan, expected a finite number"),
+        ("duration_s = 2\nhold_s = 1e6", "'hold_s' = 1000000.0, expected 0..86400 s"),
+        ("duration_s = 2\nhold_s = false", "'hold_s' = False, expected a number"),
+    ],
+)
 def test_durations_are_finite_and_not_absurd(tmp_path, literal, match):
     p = tmp_path / "t.toml"
-    p.write_text("[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 1\n"
-                 f"[[keyframe]]\ntheta_deg = [10, 0, 0, 0]\n{literal}\n")
+    p.write_text(
+        "[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 1\n"
+        f"[[keyframe]]\ntheta_deg = [10, 0, 0, 0]\n{literal}\n"
+    )
     with pytest.raises(ConfigError, match=match) as exc:
         load_trajectory(p)
     assert str(exc.value).startswith(f"{p}: keyframe 2") and "\n" not in str(exc.value)
 
 
-@pytest.mark.parametrize(("frames", "match"), [
-    ([_kf([0, 0, 0, -1], time_s=0)], "'theta_deg' = -1.0, expected 0..360 deg"),
-    ([_kf([0, 0, 361, 0], time_s=0)], "'theta_deg' = 361.0, expected 0..360 deg"),
-    ([_kf([0, float("nan"), 0, 0], time_s=0)], "'theta_deg' = nan, expected a finite"),
-    ([_kf([0, 0, 0, True], time_s=0)], "'theta_deg' = True, expected a number"),
-    ([_kf([0, 0, 0, 0], time_s=float("inf"))], "'time_s' = inf, expected a finite"),
-    ([_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 0, 0], time_s=1e6)],
-     "'time_s' = 1e\\+06, expected at most 86400 s"),
-    ([_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 0, 0], time_s=-3)], "'time_s' = -3.0"),
-])
+@pytest.mark.parametrize(
+    ("frames", "match"),
+    [
+        ([_kf([0, 0, 0, -1], time_s=0)], "'theta_deg' = -1.0, expected 0..360 deg"),
+        ([_kf([0, 0, 361, 0], time_s=0)], "'theta_deg' = 361.0, expected 0..360 deg"),
+        ([_kf([0, float("nan"), 0, 0], time_s=0)], "'theta_deg' = nan, expected a finite"),
+        ([_kf([0, 0, 0, True], time_s=0)], "'theta_deg' = True, expected a number"),
+        ([_kf([0, 0, 0, 0], time_s=float("inf"))], "'time_s' = inf, expected a finite"),
+        (
+            [_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 0, 0], time_s=1e6)],
+            "'time_s' = 1e\\+06, expected at most 86400 s",
+        ),
+        ([_kf([0, 0, 0, 0], time_s=0), _kf([0, 0, 0, 0], time_s=-3)], "'time_s' = -3.0"),
+    ],
+)
 def test_angles_and_times_have_ranges(frames, match):
     with pytest.raises(ConfigError, match=match):
         trajectory_from_dict({"keyframe": frames}, "bad.toml")
@@ -177,8 +214,9 @@ def test_angles_and_times_have_ranges(frames, match):
 
 def test_schema_version_true_is_not_1():
     with pytest.raises(ConfigError, match="'schema_version' = True, expected 1"):
-        trajectory_from_dict({"schema_version": True, "keyframe": [
-            _kf([0, 0, 0, 0], time_s=0)]}, "x.toml")
+        trajectory_from_dict(
+            {"schema_version": True, "keyframe": [_kf([0, 0, 0, 0], time_s=0)]}, "x.toml"
+        )
 
 
 def test_trajectory_files_are_read_like_every_config(tmp_path):

@@ -25,7 +25,8 @@ from hsa_cli.shutdown import Terminated, exit_code_for, stop_signals
 # The parser's exception base, found through a public name: typer 0.26+ vendors click, older
 # typer uses click itself, and both raise subclasses of a class named ClickException.
 _ClickException: type[Exception] = next(
-    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"
+)
 
 # The commands in the order `hsa --help` lists them (the lab's workflow order): name ->
 # (module in hsa_cli.cli, the first paragraph of its help as the listing shows it). Modules
@@ -33,39 +34,68 @@ _ClickException: type[Exception] = next(
 # quick `hsa predict` do not pay for numpy, scipy, mcap and the simulator of every other
 # command. tests/cli/test_cli_style.py keeps the listing equal to the commands' own help.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("demo", "Run the whole workflow on the simulated rig: calibrate, sweep, fit, "
-             "play, evaluate."),
-    "calibrate": ("calibrate", "Fit pulse <-> angle per servo (the paper's rod method) and "
-                  "write it to the rig file."),
-    "sweep": ("sweep", "Sweep the servo-angle grid, recording motion capture and per-state "
-              "summaries."),
-    "fit": ("fit", "Fit the coupling L = beta0 theta + beta1 from sweep recordings (`hsa fit "
-            "REC.mcap... \\[OPTIONS]`, the same as `hsa fit recordings ...`), or the "
-            "single-HSA alpha0/alpha1 from an Instron CSV (`hsa fit hsa-length CSV`)."),
-    "play": ("play", "Play a trajectory at one or more servo speeds, logging poses and servo "
-             "positions."),
-    "evaluate": ("evaluate", "Error statistics (estimated - observed) of a model and a "
-                 "baseline on recordings."),
-    "log": ("log", "Log every rigid body (and the servo positions with --port) to MCAP, "
-            "with\nprogress on stderr."),
-    "predict": ("predict", "Forward kinematics: HSA lengths, arc (kappa, phi, s), platform "
-                "position and alpha."),
-    "solve": ("solve", "Inverse kinematics: four servo angles in range that point the "
-              "platform."),
-    "workspace": ("workspace", "Reachable bending angle per direction and height range, from "
-                  "the servo grid."),
-    "ports": ("ports", "List serial ports; mark Pololu Maestros (USB vendor 0x1FFB) and their "
-              "Command Port."),
+    "demo": (
+        "demo",
+        "Run the whole workflow on the simulated rig: calibrate, sweep, fit, play, evaluate.",
+    ),
+    "calibrate": (
+        "calibrate",
+        "Fit pulse <-> angle per servo (the paper's rod method) and write it to the rig file.",
+    ),
+    "sweep": (
+        "sweep",
+        "Sweep the servo-angle grid, recording motion capture and per-state summaries.",
+    ),
+    "fit": (
+        "fit",
+        "Fit the coupling L = beta0 theta + beta1 from sweep recordings (`hsa fit "
+        "REC.mcap... \\[OPTIONS]`, the same as `hsa fit recordings ...`), or the "
+        "single-HSA alpha0/alpha1 from an Instron CSV (`hsa fit hsa-length CSV`).",
+    ),
+    "play": (
+        "play",
+        "Play a trajectory at one or more servo speeds, logging poses and servo positions.",
+    ),
+    "evaluate": (
+        "evaluate",
+        "Error statistics (estimated - observed) of a model and a baseline on recordings.",
+    ),
+    "log": (
+        "log",
+        "Log every rigid body (and the servo positions with --port) to MCAP, "
+        "with\nprogress on stderr.",
+    ),
+    "predict": (
+        "predict",
+        "Forward kinematics: HSA lengths, arc (kappa, phi, s), platform position and alpha.",
+    ),
+    "solve": ("solve", "Inverse kinematics: four servo angles in range that point the platform."),
+    "workspace": (
+        "workspace",
+        "Reachable bending angle per direction and height range, from the servo grid.",
+    ),
+    "ports": (
+        "ports",
+        "List serial ports; mark Pololu Maestros (USB vendor 0x1FFB) and their Command Port.",
+    ),
     "move": ("move", "Move servos A B C D to the given angles (deg); prints the pulses sent."),
     "sim": ("sim", "The simulated rig (physical twin) as a service: hsa sim serve."),
-    "info": ("info", "Topics, counts, rates, gaps, dropouts, metadata and sweep states of a "
-             "recording."),
-    "recover": ("recover", "Rewrite a crashed (truncated) recording as a finished file, up to "
-                "its last flush."),
-    "export": ("export", "Export a recording to another format (`hsa export csv REC.mcap -o "
-               "FILE.csv`)."),
-    "import": ("import_", "Import data from another format (`hsa import csv FILE.csv -o "
-               "REC.mcap`)."),
+    "info": (
+        "info",
+        "Topics, counts, rates, gaps, dropouts, metadata and sweep states of a recording.",
+    ),
+    "recover": (
+        "recover",
+        "Rewrite a crashed (truncated) recording as a finished file, up to its last flush.",
+    ),
+    "export": (
+        "export",
+        "Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`).",
+    ),
+    "import": (
+        "import_",
+        "Import data from another format (`hsa import csv FILE.csv -o REC.mcap`).",
+    ),
 }
 COMMAND_MODULES = [module for module, _ in COMMANDS.values()]
 
@@ -161,19 +191,35 @@ class HsaGroup(TyperGroup):
         order = [m.rstrip("_") for m in COMMAND_MODULES]
         return sorted(self.commands, key=lambda n: order.index(n) if n in order else len(order))
 
-    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
-             complete_var: str | None = None, standalone_mode: bool = True,
-             windows_expand_args: bool = True, **kwargs: Any) -> Any:
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **kwargs: Any,
+    ) -> Any:
         """Parse errors in the same one-line ``error: …`` style as every other error."""
         if not standalone_mode:
-            return super().main(args=args, prog_name=prog_name, complete_var=complete_var,
-                                standalone_mode=False,
-                                windows_expand_args=windows_expand_args, **kwargs)
+            return super().main(
+                args=args,
+                prog_name=prog_name,
+                complete_var=complete_var,
+                standalone_mode=False,
+                windows_expand_args=windows_expand_args,
+                **kwargs,
+            )
         _drop_flag_metavars_root(self)
         try:
-            rv = super().main(args=args, prog_name=prog_name, complete_var=complete_var,
-                              standalone_mode=False,
-                              windows_expand_args=windows_expand_args, **kwargs)
+            rv = super().main(
+                args=args,
+                prog_name=prog_name,
+                complete_var=complete_var,
+                standalone_mode=False,
+                windows_expand_args=windows_expand_args,
+                **kwargs,
+            )
         except _ClickException as exc:
             if type(exc).__name__ == "NoArgsIsHelpError":  # the help was printed already
                 sys.exit(exc.exit_code)  # type: ignore[attr-defined]
@@ -224,8 +270,9 @@ def _version(value: bool) -> None:
 def _root(
     version: Annotated[
         bool,
-        typer.Option("--version", callback=_version, is_eager=True,
-                     help="Print the version and exit."),
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
     ] = False,
 ) -> None:
     """Calibrate, sweep, fit and evaluate a 2x2 HSA platform, on hardware or the sim."""

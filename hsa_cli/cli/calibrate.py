@@ -63,8 +63,16 @@ class CalibrationAborted(HsaError):
 # Keys
 
 
-_ESCAPES = {b"[A": "up", b"[B": "down", b"[C": "right", b"[D": "left",
-            b"OA": "up", b"OB": "down", b"OC": "right", b"OD": "left"}
+_ESCAPES = {
+    b"[A": "up",
+    b"[B": "down",
+    b"[C": "right",
+    b"[D": "left",
+    b"OA": "up",
+    b"OB": "down",
+    b"OC": "right",
+    b"OD": "left",
+}
 
 
 class TtyKeyReader:
@@ -112,8 +120,16 @@ class TtyKeyReader:
 # Point acquisition
 
 
-def _view(rig: Rig, name: str, angle: float, pulse: float, fine: float, coarse: float,
-          note: str, true_deg: float | None = None) -> Any:
+def _view(
+    rig: Rig,
+    name: str,
+    angle: float,
+    pulse: float,
+    fine: float,
+    coarse: float,
+    note: str,
+    true_deg: float | None = None,
+) -> Any:
     from rich.panel import Panel
     from rich.table import Table
 
@@ -121,24 +137,37 @@ def _view(rig: Rig, name: str, angle: float, pulse: float, fine: float, coarse: 
     t = Table.grid(padding=(0, 2))
     t.add_row("servo", f"[bold]{name}[/] (channel {s.channel})")
     t.add_row("wanted angle", f"[bold]{angle:g} deg[/]  - point the rod at this mark")
-    t.add_row("pulse", f"[bold cyan]{pulse:.2f} us[/]  (window {s.pulse_min_us:g}.."
-              f"{s.pulse_max_us:g})")
-    t.add_row("estimated angle", f"{float(s.theta_from_pulse(pulse)):.2f} deg (current "
-              "calibration)")
+    t.add_row(
+        "pulse", f"[bold cyan]{pulse:.2f} us[/]  (window {s.pulse_min_us:g}..{s.pulse_max_us:g})"
+    )
+    t.add_row(
+        "estimated angle", f"{float(s.theta_from_pulse(pulse)):.2f} deg (current calibration)"
+    )
     if true_deg is not None:  # the simulated rig's protractor
         t.add_row("rod (simulated)", f"[bold green]{true_deg:.2f} deg[/]  true shaft angle")
-    t.add_row("keys", f"left/right or a/d: -/+{fine:g} us   down/up or s/w: -/+{coarse:g} us"
-              "   Enter: accept   q: quit")
+    t.add_row(
+        "keys",
+        f"left/right or a/d: -/+{fine:g} us   down/up or s/w: -/+{coarse:g} us"
+        "   Enter: accept   q: quit",
+    )
     if note:
         t.add_row("", f"[yellow]{note}[/]")
     return Panel(t, title="hsa calibrate", expand=False)
 
 
-def interactive_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequence[float],
-                       read_key: KeyReader, *, fine_us: float = 0.25,
-                       coarse_us: float = 5.0, out: Any = None,
-                       reference: Reference | None = None, clock: Clock | None = None
-                       ) -> list[CalPoint]:
+def interactive_points(
+    servos: Any,
+    rig: Rig,
+    names: Sequence[str],
+    angles: Sequence[float],
+    read_key: KeyReader,
+    *,
+    fine_us: float = 0.25,
+    coarse_us: float = 5.0,
+    out: Any = None,
+    reference: Reference | None = None,
+    clock: Clock | None = None,
+) -> list[CalPoint]:
     """Jog each servo to each angle with keys; returns the accepted points.
 
     ``reference`` (the simulated rig): shown as the rod's true angle, read after the shaft
@@ -161,36 +190,55 @@ def interactive_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequ
             pulse = float(np.clip(s.pulse_from_theta(angle), s.pulse_min_us, s.pulse_max_us))
             pulse = servos.jog_pulse(name, pulse)
             note = ""
-            with Live(_view(rig, name, angle, pulse, fine_us, coarse_us, note,
-                            rod(s.channel)), console=out,
-                      auto_refresh=False, transient=True) as live:
+            with Live(
+                _view(rig, name, angle, pulse, fine_us, coarse_us, note, rod(s.channel)),
+                console=out,
+                auto_refresh=False,
+                transient=True,
+            ) as live:
                 while True:
                     key = read_key()
                     if key == "enter":
                         break
                     if key in ABORT_KEYS:
-                        raise CalibrationAborted("calibration aborted by the user; nothing "
-                                                 "was written")
+                        raise CalibrationAborted(
+                            "calibration aborted by the user; nothing was written"
+                        )
                     step = FINE_KEYS.get(key, 0) * fine_us + COARSE_KEYS.get(key, 0) * coarse_us
                     if not step:
                         continue
                     wanted = pulse + step
                     clipped = float(np.clip(wanted, s.pulse_min_us, s.pulse_max_us))
-                    note = "" if clipped == wanted else (
-                        f"at the pulse window's edge ({clipped:g} us); widen "
-                        f"servos.{name}.pulse_min_us/pulse_max_us in the rig file if needed")
+                    note = (
+                        ""
+                        if clipped == wanted
+                        else (
+                            f"at the pulse window's edge ({clipped:g} us); widen "
+                            f"servos.{name}.pulse_min_us/pulse_max_us in the rig file if needed"
+                        )
+                    )
                     pulse = servos.jog_pulse(name, clipped)
-                    live.update(_view(rig, name, angle, pulse, fine_us, coarse_us, note,
-                                      rod(s.channel)), refresh=True)
+                    live.update(
+                        _view(rig, name, angle, pulse, fine_us, coarse_us, note, rod(s.channel)),
+                        refresh=True,
+                    )
             points.append(CalPoint(name, float(angle), pulse))
             out.print(f"servo {name}: {angle:g} deg at {pulse:.2f} us")
             servos.check_errors()  # a Maestro error would have moved the servo: stop now
     return points
 
 
-def reference_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequence[float],
-                     reference: Reference, clock: Clock, *, settle_s: float = 1.0,
-                     max_iterations: int = 12) -> list[CalPoint]:
+def reference_points(
+    servos: Any,
+    rig: Rig,
+    names: Sequence[str],
+    angles: Sequence[float],
+    reference: Reference,
+    clock: Clock,
+    *,
+    settle_s: float = 1.0,
+    max_iterations: int = 12,
+) -> list[CalPoint]:
     """Find, by secant iteration on the pulse, where each servo's true angle (from
     ``reference``) meets each wanted angle; record (true angle, pulse) points."""
     points: list[CalPoint] = []
@@ -213,8 +261,9 @@ def reference_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequen
                     if np.sign(secant) == np.sign(s.us_per_deg):
                         slope = secant
                 prev = (sent, true_deg)
-                pulse = float(np.clip(sent + (angle - true_deg) * slope, s.pulse_min_us,
-                                      s.pulse_max_us))
+                pulse = float(
+                    np.clip(sent + (angle - true_deg) * slope, s.pulse_min_us, s.pulse_max_us)
+                )
                 if round(pulse * 4) == round(sent * 4):
                     break  # a quarter-us is the Maestro's resolution
             # The point is what was measured at the pulse last sent, wherever it landed.
@@ -225,8 +274,10 @@ def reference_points(servos: Any, rig: Rig, names: Sequence[str], angles: Sequen
 def sim_reference(rig: Rig, port: str | None) -> tuple[Any, Reference, Any, Clock]:
     """Open the simulated rig: (servos, reference, handle to close, clock)."""
     if port not in (None, "sim"):
-        raise InputError(f"--reference sim reads the simulated rig's true shaft angles, so "
-                         f"--port must be 'sim' or left out, not {port!r}")
+        raise InputError(
+            f"--reference sim reads the simulated rig's true shaft angles, so "
+            f"--port must be 'sim' or left out, not {port!r}"
+        )
     from hsa_cli.backends import open_rig
 
     handle = open_rig(port="sim", rig_flag="sim", rig=rig, need_mocap=False)
@@ -242,8 +293,9 @@ def _parse_angles(text: str) -> list[float]:
     try:
         angles = [float(a) for a in text.split(",") if a.strip()]
     except ValueError:
-        raise InputError(f"--angles {text!r}: expected angles in degrees separated by commas, "
-                         "e.g. 0,90") from None
+        raise InputError(
+            f"--angles {text!r}: expected angles in degrees separated by commas, e.g. 0,90"
+        ) from None
     if len(set(angles)) < 2:
         raise InputError(f"--angles {text!r}: expected at least 2 different angles (e.g. 0,90)")
     return angles
@@ -263,23 +315,30 @@ def _output_path(out: Path | None, config: Path | None, force: bool) -> Path:
     path = out or config or DEFAULT_OUT
     builtin = Path(str(resources.files("hsa_cli").joinpath("data", "rig.toml")))
     if path.resolve() == builtin.resolve():
-        raise InputError(f"--out {path}: that is the built-in rig; write to your own file, "
-                         "e.g. ./configs/rig.toml")
+        raise InputError(
+            f"--out {path}: that is the built-in rig; write to your own file, "
+            "e.g. ./configs/rig.toml"
+        )
     if path.exists() and not force and not path.is_dir():
-        how = "--out" if out is not None else ("--config" if config is not None else
-                                                "the default output")
-        raise InputError(f"{how} {path} exists: hsa calibrate rewrites its calibration keys "
-                         "(comments and other keys stay) only with --force; or give --out "
-                         "NEW.toml for a new file")
+        how = (
+            "--out"
+            if out is not None
+            else ("--config" if config is not None else "the default output")
+        )
+        raise InputError(
+            f"{how} {path} exists: hsa calibrate rewrites its calibration keys "
+            "(comments and other keys stay) only with --force; or give --out "
+            "NEW.toml for a new file"
+        )
     if out is None and config is None:
         files.ensure_output_dir(DEFAULT_OUT.parent, label="calibrated rig")
     files.check_new_output(path, force=force, label="calibrated rig")
     return path
 
 
-def fits_and_calibrations(points: Sequence[CalPoint], names: Sequence[str], rig: Rig,
-                          margin_deg: float, keep_window: bool
-                          ) -> tuple[dict[str, CalibrationFit], dict[str, ServoCalibration]]:
+def fits_and_calibrations(
+    points: Sequence[CalPoint], names: Sequence[str], rig: Rig, margin_deg: float, keep_window: bool
+) -> tuple[dict[str, CalibrationFit], dict[str, ServoCalibration]]:
     grouped = group_points(points)
     fits: dict[str, CalibrationFit] = {}
     cals: dict[str, ServoCalibration] = {}
@@ -289,60 +348,92 @@ def fits_and_calibrations(points: Sequence[CalPoint], names: Sequence[str], rig:
         s = rig.servo(name)
         window = (s.pulse_min_us, s.pulse_max_us) if keep_window else None
         fits[name] = fit
-        cals[name] = calibration_from_fit(fit, rig.theta_min_deg, rig.theta_max_deg,
-                                          margin_deg, window)
+        cals[name] = calibration_from_fit(
+            fit, rig.theta_min_deg, rig.theta_max_deg, margin_deg, window
+        )
     return fits, cals
 
 
 def calibrate(
     port: Annotated[
         str | None,
-        typer.Option("--port", "-p", help="Maestro Command Port (device path, pyserial URL, or "
-                     "'sim'); needed for interactive jogging.", show_default=False),
+        typer.Option(
+            "--port",
+            "-p",
+            help="Maestro Command Port (device path, pyserial URL, or "
+            "'sim'); needed for interactive jogging.",
+            show_default=False,
+        ),
     ] = None,
     rig_flag: Annotated[
         str | None,
-        typer.Option("--rig", help="'sim': jog the simulated rig's servos; the live view "
-                     "shows the rod's true angle, as a protractor would.",
-                     show_default=False),
+        typer.Option(
+            "--rig",
+            help="'sim': jog the simulated rig's servos; the live view "
+            "shows the rod's true angle, as a protractor would.",
+            show_default=False,
+        ),
     ] = None,
     config: ConfigOpt = None,
     channels: Annotated[
         str | None,
-        typer.Option("--channels", help="Servos to calibrate, e.g. A,B,C,D (default: all, or "
-                     "those named in --point).", show_default=False),
+        typer.Option(
+            "--channels",
+            help="Servos to calibrate, e.g. A,B,C,D (default: all, or those named in --point).",
+            show_default=False,
+        ),
     ] = None,
     point: Annotated[
         list[str] | None,
-        typer.Option("--point", help="A measured point SERVO:ANGLE_DEG=PULSE_US, e.g. "
-                     "A:0=1420.5; repeat it (2+ angles per servo). No port is used.",
-                     show_default=False),
+        typer.Option(
+            "--point",
+            help="A measured point SERVO:ANGLE_DEG=PULSE_US, e.g. "
+            "A:0=1420.5; repeat it (2+ angles per servo). No port is used.",
+            show_default=False,
+        ),
     ] = None,
     angles: Annotated[
-        str, typer.Option("--angles", help="Angles (deg) to visit per servo when jogging or "
-                          "with --reference, comma-separated (more than two shows residuals).")
+        str,
+        typer.Option(
+            "--angles",
+            help="Angles (deg) to visit per servo when jogging or "
+            "with --reference, comma-separated (more than two shows residuals).",
+        ),
     ] = "0,90",
     reference: Annotated[
         str | None,
-        typer.Option("--reference", help="'sim': the simulated rig reports the true shaft "
-                     "angle and the pulses are found automatically.", show_default=False),
+        typer.Option(
+            "--reference",
+            help="'sim': the simulated rig reports the true shaft "
+            "angle and the pulses are found automatically.",
+            show_default=False,
+        ),
     ] = None,
     out: Annotated[
         Path | None,
-        typer.Option("--out", "-o", help="Rig file to write (default: the --config file, else "
-                     "./configs/rig.toml; never the built-in). An existing file is updated "
-                     "only with --force.", show_default=False),
+        typer.Option(
+            "--out",
+            "-o",
+            help="Rig file to write (default: the --config file, else "
+            "./configs/rig.toml; never the built-in). An existing file is updated "
+            "only with --force.",
+            show_default=False,
+        ),
     ] = None,
     force: ForceOpt = False,
     fine_us: Annotated[float, typer.Option("--fine-us", help="Fine jog step in us.")] = 0.25,
-    coarse_us: Annotated[float, typer.Option("--coarse-us", help="Coarse jog step in us.")
-                         ] = 5.0,
+    coarse_us: Annotated[float, typer.Option("--coarse-us", help="Coarse jog step in us.")] = 5.0,
     margin_deg: Annotated[
-        float, typer.Option("--margin-deg", help="New pulse window: the fitted pulses of the "
-                            "rig's angle range widened by this many degrees each side.")
+        float,
+        typer.Option(
+            "--margin-deg",
+            help="New pulse window: the fitted pulses of the "
+            "rig's angle range widened by this many degrees each side.",
+        ),
     ] = 5.0,
-    keep_window: Annotated[bool, typer.Option("--keep-window", help="Keep each servo's "
-                                              "existing pulse window.")] = False,
+    keep_window: Annotated[
+        bool, typer.Option("--keep-window", help="Keep each servo's existing pulse window.")
+    ] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Fit pulse <-> angle per servo (the paper's rod method) and write it to the rig file.
@@ -360,16 +451,19 @@ def calibrate(
     if rig_flag is not None and rig_flag != "sim":
         raise InputError(f"--rig {rig_flag!r}: expected 'sim' (or give --port)")
     if rig_flag == "sim" and port not in (None, "sim"):
-        raise InputError(f"--rig sim jogs the simulated rig's servos; expected no --port "
-                         f"{port} with it")
+        raise InputError(
+            f"--rig sim jogs the simulated rig's servos; expected no --port {port} with it"
+        )
     out_path = _output_path(out, config, force)  # before anything moves
 
     if points:
         names = names or tuple(group_points(points))
         missing = [n for n in names if n not in group_points(points)]
         if missing:
-            raise InputError(f"--channels names {', '.join(missing)} but no --point is given "
-                             "for it (expected e.g. --point " + missing[0] + ":0=1442.4)")
+            raise InputError(
+                f"--channels names {', '.join(missing)} but no --point is given "
+                "for it (expected e.g. --point " + missing[0] + ":0=1442.4)"
+            )
     else:
         names = names or HSA_NAMES
         wanted = _parse_angles(angles)
@@ -384,26 +478,45 @@ def calibrate(
                 servos.check_errors()
         else:
             if KEY_READER is None and not sys.stdin.isatty():
-                raise InputError("interactive calibration needs a terminal for the keys; "
-                                 "give the points with --point A:0=1442.4 ... instead")
+                raise InputError(
+                    "interactive calibration needs a terminal for the keys; "
+                    "give the points with --point A:0=1442.4 ... instead"
+                )
             if port is None and rig_flag is None:
-                raise InputError("interactive calibration jogs the servos: expected --port "
-                                 "PORT (device path, pyserial URL or 'sim') or --rig sim")
+                raise InputError(
+                    "interactive calibration jogs the servos: expected --port "
+                    "PORT (device path, pyserial URL or 'sim') or --rig sim"
+                )
             from hsa_cli.backends import open_rig
 
-            keys_cm: Any = contextlib.nullcontext(KEY_READER) if KEY_READER is not None \
-                else TtyKeyReader()
+            keys_cm: Any = (
+                contextlib.nullcontext(KEY_READER) if KEY_READER is not None else TtyKeyReader()
+            )
             # --rig sim: the twin on the fast clock (each jog then arrives at once)
-            with open_rig(port=port, rig_flag=rig_flag, rig=rig, need_mocap=False,
-                          real_time=rig_flag is None) as handle, keys_cm as read_key:
+            with (
+                open_rig(
+                    port=port,
+                    rig_flag=rig_flag,
+                    rig=rig,
+                    need_mocap=False,
+                    real_time=rig_flag is None,
+                ) as handle,
+                keys_cm as read_key,
+            ):
                 servos = handle.servos
                 sim = handle.sim if rig_flag == "sim" else None
                 try:
                     points = interactive_points(
-                        servos, rig, names, wanted, read_key, fine_us=fine_us,
+                        servos,
+                        rig,
+                        names,
+                        wanted,
+                        read_key,
+                        fine_us=fine_us,
                         coarse_us=coarse_us,
                         reference=sim.true_shaft_angle_deg if sim is not None else None,
-                        clock=handle.clock)
+                        clock=handle.clock,
+                    )
                 except KeyboardInterrupt:  # Ctrl-C, SIGTERM, SIGHUP (hsa_cli.shutdown)
                     servos.stop_on_interrupt()  # shielded from a second signal
                     raise
@@ -413,22 +526,49 @@ def calibrate(
     write_rig_calibration(rig.text, out_path, cals, rig.source, force=force)
 
     if json_out:
-        print_json({"out": str(out_path), "servos": {
-            n: {"pulse_at_0deg_us": cals[n].pulse_at_0deg_us, "us_per_deg": cals[n].us_per_deg,
-                "pulse_min_us": cals[n].pulse_min_us, "pulse_max_us": cals[n].pulse_max_us,
-                "theta_deg": fits[n].theta_deg, "pulse_us": fits[n].pulse_us,
-                "residuals_us": fits[n].residuals_us} for n in names}})
+        print_json(
+            {
+                "out": str(out_path),
+                "servos": {
+                    n: {
+                        "pulse_at_0deg_us": cals[n].pulse_at_0deg_us,
+                        "us_per_deg": cals[n].us_per_deg,
+                        "pulse_min_us": cals[n].pulse_min_us,
+                        "pulse_max_us": cals[n].pulse_max_us,
+                        "theta_deg": fits[n].theta_deg,
+                        "pulse_us": fits[n].pulse_us,
+                        "residuals_us": fits[n].residuals_us,
+                    }
+                    for n in names
+                },
+            }
+        )
         return
     from rich.table import Table
 
-    table = Table("servo", "points", "pulse at 0 deg (us)", "us per deg", "window (us)",
-                  "residual rms / max (us)")
+    table = Table(
+        "servo",
+        "points",
+        "pulse at 0 deg (us)",
+        "us per deg",
+        "window (us)",
+        "residual rms / max (us)",
+    )
     for n in names:
         f, c = fits[n], cals[n]
-        res = (f"{f.rms_residual_us:.3f} / {f.max_abs_residual_us:.3f}" if f.n_points > 2
-               else "- (2 points: exact)")
-        table.add_row(n, str(f.n_points), f"{c.pulse_at_0deg_us:.3f}", f"{c.us_per_deg:.5f}",
-                      f"{c.pulse_min_us:g}..{c.pulse_max_us:g}", res)
+        res = (
+            f"{f.rms_residual_us:.3f} / {f.max_abs_residual_us:.3f}"
+            if f.n_points > 2
+            else "- (2 points: exact)"
+        )
+        table.add_row(
+            n,
+            str(f.n_points),
+            f"{c.pulse_at_0deg_us:.3f}",
+            f"{c.us_per_deg:.5f}",
+            f"{c.pulse_min_us:g}..{c.pulse_max_us:g}",
+            res,
+        )
     console.print(table)
     console.print(f"wrote the calibration of {', '.join(names)} to {out_path}")
 
@@ -437,5 +577,11 @@ def register(app: typer.Typer) -> None:
     app.command("calibrate")(calibrate)
 
 
-__all__ = ["CalibrationAborted", "TtyKeyReader", "interactive_points",
-           "reference_points", "register", "sim_reference"]
+__all__ = [
+    "CalibrationAborted",
+    "TtyKeyReader",
+    "interactive_points",
+    "reference_points",
+    "register",
+    "sim_reference",
+]

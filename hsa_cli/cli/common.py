@@ -13,37 +13,58 @@ from hsa_cli.jsonable import jsonable
 
 ConfigOpt = Annotated[
     Path | None,
-    typer.Option("--config", "-c", help="Rig config TOML (default: ./configs/rig.toml if "
-                 "present, else the built-in rig).", show_default=False),
+    typer.Option(
+        "--config",
+        "-c",
+        help="Rig config TOML (default: ./configs/rig.toml if present, else the built-in rig).",
+        show_default=False,
+    ),
 ]
 ModelOpt = Annotated[
     Path | None,
-    typer.Option("--model", "-m", help="Model TOML (default: ./configs/model.toml if present, "
-                 "else the built-in uncoupled model).", show_default=False),
+    typer.Option(
+        "--model",
+        "-m",
+        help="Model TOML (default: ./configs/model.toml if present, "
+        "else the built-in uncoupled model).",
+        show_default=False,
+    ),
 ]
 # The rig back-ends of the commands that drive the platform and watch it (sweep, play).
 RigFlagOpt = Annotated[
     str | None,
-    typer.Option("--rig", help="'sim': the simulated rig (servos and motion capture of one "
-                 "twin, on a fast virtual clock).", show_default=False),
+    typer.Option(
+        "--rig",
+        help="'sim': the simulated rig (servos and motion capture of one "
+        "twin, on a fast virtual clock).",
+        show_default=False,
+    ),
 ]
 PortOpt = Annotated[
     str | None,
-    typer.Option("--port", "-p", help="Maestro serial port: a device path, a pyserial URL, or "
-                 "'sim'.",
-                 show_default=False),
+    typer.Option(
+        "--port",
+        "-p",
+        help="Maestro serial port: a device path, a pyserial URL, or 'sim'.",
+        show_default=False,
+    ),
 ]
 MocapOpt = Annotated[
     str | None,
-    typer.Option("--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.",
-                 show_default=False),
+    typer.Option(
+        "--mocap", help="Motion capture: natnet://SERVER?... or 'sim'.", show_default=False
+    ),
 ]
 # The recording commands (log, sweep, play): /tf duplicates the pose topics for Foxglove.
 TfOpt = Annotated[
-    bool, typer.Option("--tf/--no-tf", help="Also write each frame's transforms on /tf "
-                       "(Foxglove's named frames). --no-tf keeps the pose topics, which "
-                       "Foxglove's 3D panel shows on their own, and makes the file about a "
-                       "fifth smaller.")
+    bool,
+    typer.Option(
+        "--tf/--no-tf",
+        help="Also write each frame's transforms on /tf "
+        "(Foxglove's named frames). --no-tf keeps the pose topics, which "
+        "Foxglove's 3D panel shows on their own, and makes the file about a "
+        "fifth smaller.",
+    ),
 ]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")
@@ -52,16 +73,22 @@ JsonOpt = Annotated[
 # One spelling per concept (issue "Trustworthy long runs"): every command that writes a file
 # refuses to replace it without --force; commands that print progress take -q/-v.
 ForceOpt = Annotated[
-    bool, typer.Option("--force", help="Replace output files that already exist (without it, "
-                       "an existing file is never touched).")
+    bool,
+    typer.Option(
+        "--force",
+        help="Replace output files that already exist (without it, "
+        "an existing file is never touched).",
+    ),
 ]
 QuietOpt = Annotated[
-    bool, typer.Option("--quiet", "-q", help="Print only errors and the final summary "
-                       "(no progress).")
+    bool,
+    typer.Option("--quiet", "-q", help="Print only errors and the final summary (no progress)."),
 ]
 VerboseOpt = Annotated[
-    bool, typer.Option("--verbose", "-v", help="Also print details as the run goes (each "
-                       "state, retry or notice).")
+    bool,
+    typer.Option(
+        "--verbose", "-v", help="Also print details as the run goes (each state, retry or notice)."
+    ),
 ]
 
 console = Console()

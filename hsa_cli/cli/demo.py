@@ -52,8 +52,7 @@ def accepts(root: Any, args: list[str], option: str) -> bool:
     return any(option in getattr(p, "opts", ()) for p in getattr(cmd, "params", ()))
 
 
-def _run_step(root: Any, title: str, args: list[str], quiet: bool = False
-              ) -> tuple[bool, str]:
+def _run_step(root: Any, title: str, args: list[str], quiet: bool = False) -> tuple[bool, str]:
     """Run one hsa command in-process; returns (ran, why-not). ``quiet``: the step's
     stdout is held back (and shown on stderr only if the step fails)."""
     name = args[0]
@@ -82,13 +81,17 @@ def _run_step(root: Any, title: str, args: list[str], quiet: bool = False
     if isinstance(code, int) and code >= 128:
         # Stopped by a signal (the step said so, "stopped by SIGTERM"): the demo stops too,
         # with the same shell status, instead of reporting a failure of its own.
-        err_console.print(f"demo stopped during `hsa {name}`; the files so far are kept for "
-                          "inspection", soft_wrap=True)
+        err_console.print(
+            f"demo stopped during `hsa {name}`; the files so far are kept for inspection",
+            soft_wrap=True,
+        )
         raise typer.Exit(code)
     if code not in (None, 0):
         _show_held(held, args)
-        raise HsaError(f"demo step `hsa {name}` failed with exit code {code}; the files so far "
-                       "are kept for inspection")
+        raise HsaError(
+            f"demo step `hsa {name}` failed with exit code {code}; the files so far "
+            "are kept for inspection"
+        )
     return True, ""
 
 
@@ -120,12 +123,15 @@ def comparison_rows(sets: list[tuple[str, Any]]) -> list[dict[str, Any]]:
         row: dict[str, Any] = {"plays": label, "n_samples": len(result.samples)}
         for role, short in COMPARED:
             if role in reports:
-                row[short] = {"name": result.name_of(role),
-                              "position_error_mm": reports[role].position_error_mm.mean,
-                              "yaw_error_rmse_deg": reports[role].yaw_error_deg.rmse}
+                row[short] = {
+                    "name": result.name_of(role),
+                    "position_error_mm": reports[role].position_error_mm.mean,
+                    "yaw_error_rmse_deg": reports[role].yaw_error_deg.rmse,
+                }
         if "default" in row and "paper" in row and row["paper"]["position_error_mm"] > 0:
-            row["default_over_paper"] = (row["default"]["position_error_mm"]
-                                         / row["paper"]["position_error_mm"])
+            row["default_over_paper"] = (
+                row["default"]["position_error_mm"] / row["paper"]["position_error_mm"]
+            )
         rows.append(row)
     return rows
 
@@ -133,10 +139,15 @@ def comparison_rows(sets: list[tuple[str, Any]]) -> list[dict[str, Any]]:
 def comparison_table(rows: list[dict[str, Any]]) -> Table:
     """The demo's last word: default vs paper structure (vs uncoupled) per set of plays."""
     first = rows[0]
-    names = ", ".join(f"{short} = {first[short]['name']}" for _, short in COMPARED
-                      if short in first)
-    t = Table(title=f"Held-out plays: default vs paper structure ({names})",
-              title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    names = ", ".join(
+        f"{short} = {first[short]['name']}" for _, short in COMPARED if short in first
+    )
+    t = Table(
+        title=f"Held-out plays: default vs paper structure ({names})",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+    )
     t.add_column("plays")
     t.add_column("samples", justify="right")
     for _, short in COMPARED:
@@ -151,10 +162,13 @@ def comparison_table(rows: list[dict[str, Any]]) -> Table:
 
     for row in rows:
         ratio = row.get("default_over_paper")
-        t.add_row(row["plays"], str(row["n_samples"]),
-                  *[cell(row, short, "position_error_mm") for _, short in COMPARED],
-                  "-" if ratio is None else f"{ratio:.2f}",
-                  *[cell(row, short, "yaw_error_rmse_deg") for _, short in COMPARED[:2]])
+        t.add_row(
+            row["plays"],
+            str(row["n_samples"]),
+            *[cell(row, short, "position_error_mm") for _, short in COMPARED],
+            "-" if ratio is None else f"{ratio:.2f}",
+            *[cell(row, short, "yaw_error_rmse_deg") for _, short in COMPARED[:2]],
+        )
     return t
 
 
@@ -170,17 +184,27 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         out: Annotated[
             Path | None,
-            typer.Option("--out", "-o", help="Folder for the rig, recordings and model "
-                         "(default: a new temporary folder, named at the end).",
-                         show_default=False),
+            typer.Option(
+                "--out",
+                "-o",
+                help="Folder for the rig, recordings and model "
+                "(default: a new temporary folder, named at the end).",
+                show_default=False,
+            ),
         ] = None,
         step_deg: Annotated[
-            float, typer.Option("--step", help="Sweep grid step, deg (30 is the paper's 7^4 = "
-                                "2401 states; 60 gives 256 states and a quicker demo).")
+            float,
+            typer.Option(
+                "--step",
+                help="Sweep grid step, deg (30 is the paper's 7^4 = "
+                "2401 states; 60 gives 256 states and a quicker demo).",
+            ),
         ] = 30.0,
         speeds: Annotated[
-            str, typer.Option("--speeds", help="Servo speeds of the validation runs, "
-                              "comma-separated rpm.")
+            str,
+            typer.Option(
+                "--speeds", help="Servo speeds of the validation runs, comma-separated rpm."
+            ),
         ] = "5,15,30",
         force: ForceOpt = False,
         quiet: QuietOpt = False,
@@ -199,15 +223,21 @@ def register(app: typer.Typer) -> None:
         else:
             folder = out
             if folder.is_dir() and any(folder.iterdir()) and not force:
-                raise InputError(f"--out {folder}: folder is not empty (expected a new or empty "
-                                 "folder for the demo's files, or --force to replace them)")
+                raise InputError(
+                    f"--out {folder}: folder is not empty (expected a new or empty "
+                    "folder for the demo's files, or --force to replace them)"
+                )
             ensure_output_dir(folder, f"--out {folder}")  # a file, or no parent: one line
         # Start from the lab's rig (./configs/rig.toml when present, else the built-in) with
         # its nominal calibration; the demo's calibration step rewrites this copy only.
         rig_path = folder / "rig.toml"
         local = resolve_path(None, "rig.toml")
-        write_text(rig_path, local.read_text() if local else builtin_text("rig.toml"),
-                   force=force, label=f"--out {folder}")
+        write_text(
+            rig_path,
+            local.read_text() if local else builtin_text("rig.toml"),
+            force=force,
+            label=f"--out {folder}",
+        )
         sweep_path = folder / "sweep.mcap"
         model_path = folder / "model.toml"
         paper_path = folder / "model_paper.toml"
@@ -222,35 +252,100 @@ def register(app: typer.Typer) -> None:
         skipped: list[str] = []
         cfg = ["--config", str(rig_path)]
         steps = [
-            ("calibrate the servos against the twin's true shaft angles",
-             ["calibrate", "--port", "sim", "--reference", "sim", *cfg, "--out", str(rig_path)]),
-            ("sweep the servo grid and log the poses",
-             ["sweep", "--rig", "sim", *cfg, "--step", f"{step_deg:g}", "--log-frames",
-              "window", "--out", str(sweep_path)]),
-            ("fit the default model (symmetric structure, twist when the sweep shows it; "
-             "5-fold cross-validation as a report)",
-             ["fit", "recordings", str(sweep_path), *cfg, "--cv", "5", "--out",
-              str(model_path)]),
-            ("fit the paper's model for comparison (paper structure, no twist, no rigid ends)",
-             ["fit", "recordings", str(sweep_path), *cfg, "--structure", "paper", "--twist",
-              "off", "--rigid-end", "0", "--out", str(paper_path)]),
-            ("play the composite trajectory at each speed (held out: not used by the fits)",
-             ["play", "composite", "--rig", "sim", *cfg, "--speeds", speeds, "--out",
-              str(plays)]),
+            (
+                "calibrate the servos against the twin's true shaft angles",
+                ["calibrate", "--port", "sim", "--reference", "sim", *cfg, "--out", str(rig_path)],
+            ),
+            (
+                "sweep the servo grid and log the poses",
+                [
+                    "sweep",
+                    "--rig",
+                    "sim",
+                    *cfg,
+                    "--step",
+                    f"{step_deg:g}",
+                    "--log-frames",
+                    "window",
+                    "--out",
+                    str(sweep_path),
+                ],
+            ),
+            (
+                "fit the default model (symmetric structure, twist when the sweep shows it; "
+                "5-fold cross-validation as a report)",
+                ["fit", "recordings", str(sweep_path), *cfg, "--cv", "5", "--out", str(model_path)],
+            ),
+            (
+                "fit the paper's model for comparison (paper structure, no twist, no rigid ends)",
+                [
+                    "fit",
+                    "recordings",
+                    str(sweep_path),
+                    *cfg,
+                    "--structure",
+                    "paper",
+                    "--twist",
+                    "off",
+                    "--rigid-end",
+                    "0",
+                    "--out",
+                    str(paper_path),
+                ],
+            ),
+            (
+                "play the composite trajectory at each speed (held out: not used by the fits)",
+                [
+                    "play",
+                    "composite",
+                    "--rig",
+                    "sim",
+                    *cfg,
+                    "--speeds",
+                    speeds,
+                    "--out",
+                    str(plays),
+                ],
+            ),
         ]
         if twist:
-            steps.append((f"play the twisting trajectory at {twist_speed} rpm (the diagonal "
-                          "pairs in opposite senses)",
-                          ["play", TWIST_TRAJECTORY, "--rig", "sim", *cfg, "--speeds",
-                           twist_speed, "--out", str(twists)]))
+            steps.append(
+                (
+                    f"play the twisting trajectory at {twist_speed} rpm (the diagonal "
+                    "pairs in opposite senses)",
+                    [
+                        "play",
+                        TWIST_TRAJECTORY,
+                        "--rig",
+                        "sim",
+                        *cfg,
+                        "--speeds",
+                        twist_speed,
+                        "--out",
+                        str(twists),
+                    ],
+                )
+            )
         evaluations = [("composite", plays)] + ([("twist", twists)] if twist else [])
         for label, where in evaluations:
-            steps.append((f"evaluate on the {label} plays: default and paper models against "
-                          "the uncoupled baseline, by speed",
-                          ["evaluate", str(where), "--model", str(model_path), "--compare",
-                           str(paper_path), *cfg, "--by", "speed"]))
-        steps = [(f"{i + 1}/{len(steps)} {title}", args) for i, (title, args) in
-                 enumerate(steps)]
+            steps.append(
+                (
+                    f"evaluate on the {label} plays: default and paper models against "
+                    "the uncoupled baseline, by speed",
+                    [
+                        "evaluate",
+                        str(where),
+                        "--model",
+                        str(model_path),
+                        "--compare",
+                        str(paper_path),
+                        *cfg,
+                        "--by",
+                        "speed",
+                    ],
+                )
+            )
+        steps = [(f"{i + 1}/{len(steps)} {title}", args) for i, (title, args) in enumerate(steps)]
         timings: list[tuple[str, float]] = []
         for title, args in steps:
             if args[0] == "evaluate":
@@ -275,14 +370,22 @@ def register(app: typer.Typer) -> None:
         if not twist:
             (err_console if quiet else console).print(
                 f"[yellow]no '{TWIST_TRAJECTORY}' trajectory (configs/trajectories/"
-                f"{TWIST_TRAJECTORY}.toml): compared on the composite plays only[/yellow]")
+                f"{TWIST_TRAJECTORY}.toml): compared on the composite plays only[/yellow]"
+            )
         rows = []
         if model_path.exists() and paper_path.exists() and "evaluate" in root.commands:
             from hsa_cli.evaluation_run import run_evaluation
 
-            sets = [(label, run_evaluation([where], model_path, "uncoupled", rig_path,
-                                           2.0, 0.0, compare=[paper_path])[0])
-                    for label, where in evaluations if where.is_dir()]
+            sets = [
+                (
+                    label,
+                    run_evaluation(
+                        [where], model_path, "uncoupled", rig_path, 2.0, 0.0, compare=[paper_path]
+                    )[0],
+                )
+                for label, where in evaluations
+                if where.is_dir()
+            ]
             rows = comparison_rows(sets) if sets else []
         if not quiet:
             console.print(Rule("done"))

@@ -20,18 +20,28 @@ import typer
 
 from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
 
-export_app = typer.Typer(name="export", help="Export a recording to another format "
-                         "(`hsa export csv REC.mcap -o FILE.csv`).", no_args_is_help=True,
-                         add_completion=False)
+export_app = typer.Typer(
+    name="export",
+    help="Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`).",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 
 @export_app.command("csv")
 def export_csv(
-    recording: Annotated[Path, typer.Argument(help="Recording (.mcap) to export.",
-                                              show_default=False)],
-    out: Annotated[Path, typer.Option("--out", "-o", help="CSV file to write (samples "
-                                      "table: mm, quaternions, epoch seconds).",
-                                      show_default=False)],
+    recording: Annotated[
+        Path, typer.Argument(help="Recording (.mcap) to export.", show_default=False)
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="CSV file to write (samples table: mm, quaternions, epoch seconds).",
+            show_default=False,
+        ),
+    ],
     config: ConfigOpt = None,
     force: ForceOpt = False,
     json_out: JsonOpt = False,
@@ -46,23 +56,32 @@ def export_csv(
     check_new_output(out, force=force, label=label)  # before the (long) read
     rec = read_recording(recording)
     rig = rig_for_recording(rec, config)
-    rep = export_samples_csv(rec, out, rig.base_body, rig.platform_body, force=force,
-                             label=label)
-    left = {"outside_servo_range": rep.outside_servo_range, "not_tracked": rep.not_tracked,
-            "unpaired": rep.unpaired}
-    result = {"input": str(recording), "output": str(out), "rows": rep.rows,
-              "columns": list(rep.columns), "left_out": left,
-              "base_body": rig.base_body, "platform_body": rig.platform_body,
-              "recovered": rec.recovered is not None}
+    rep = export_samples_csv(rec, out, rig.base_body, rig.platform_body, force=force, label=label)
+    left = {
+        "outside_servo_range": rep.outside_servo_range,
+        "not_tracked": rep.not_tracked,
+        "unpaired": rep.unpaired,
+    }
+    result = {
+        "input": str(recording),
+        "output": str(out),
+        "rows": rep.rows,
+        "columns": list(rep.columns),
+        "left_out": left,
+        "base_body": rig.base_body,
+        "platform_body": rig.platform_body,
+        "recovered": rec.recovered is not None,
+    }
     if json_out:
         print_json(result)
         return
-    console.print(f"wrote {rep.rows} rows to {out} (bodies {rig.base_body}/"
-                  f"{rig.platform_body})")
+    console.print(f"wrote {rep.rows} rows to {out} (bodies {rig.base_body}/{rig.platform_body})")
     if any(left.values()):
-        console.print(f"left out: {left['outside_servo_range']} outside the servo time range, "
-                      f"{left['not_tracked']} not tracked, {left['unpaired']} without a "
-                      "base sample")
+        console.print(
+            f"left out: {left['outside_servo_range']} outside the servo time range, "
+            f"{left['not_tracked']} not tracked, {left['unpaired']} without a "
+            "base sample"
+        )
     if rec.recovered is not None:
         console.print(f"note: input was not finished ({rec.recovered.describe()})")
 

@@ -73,12 +73,18 @@ def _fmt(x: float, digits: int = 4) -> str:
 # ---------------------------------------------------------------------------------------
 # hsa fit hsa-length
 
+
 @fit_app.command("hsa-length")
 def hsa_length(
-    csv_path: Annotated[Path, typer.Argument(
-        metavar="INSTRON.csv", show_default=False,
-        help="Force-displacement CSV: columns angle_deg, displacement_mm (or length_mm), "
-        "force_N; one block of rows per servo angle, in test order.")],
+    csv_path: Annotated[
+        Path,
+        typer.Argument(
+            metavar="INSTRON.csv",
+            show_default=False,
+            help="Force-displacement CSV: columns angle_deg, displacement_mm (or length_mm), "
+            "force_N; one block of rows per servo angle, in test order.",
+        ),
+    ],
     json_out: JsonOpt = False,
 ) -> None:
     """Single-HSA characterisation: zero-force length per servo angle, then alpha0, alpha1, R^2.
@@ -88,34 +94,57 @@ def hsa_length(
     The paper found alpha0 = 0.124 mm/deg, alpha1 = 0.119 mm, R^2 = 0.99.
     """
     if not csv_path.is_file():
-        raise InputError(f"{csv_path}: no such file (expected an Instron force-displacement "
-                         "CSV)")
+        raise InputError(f"{csv_path}: no such file (expected an Instron force-displacement CSV)")
     angle, x, force, xcol = read_instron_csv(csv_path)
     try:
         res = fitting.fit_hsa_length(angle, x, force)
     except FitError as exc:
         raise FitError(f"{csv_path}: {exc}") from None
-    points = [{"angle_deg": float(a), "zero_force_mm": float(z), "n_crossings": int(n),
-               "fitted_mm": float(z + r), "residual_mm": float(r)}
-              for a, z, n, r in zip(res.angle_deg, res.zero_force_mm, res.n_crossings,
-                                    res.residual_mm, strict=True)]
+    points = [
+        {
+            "angle_deg": float(a),
+            "zero_force_mm": float(z),
+            "n_crossings": int(n),
+            "fitted_mm": float(z + r),
+            "residual_mm": float(r),
+        }
+        for a, z, n, r in zip(
+            res.angle_deg, res.zero_force_mm, res.n_crossings, res.residual_mm, strict=True
+        )
+    ]
     if json_out:
-        print_json({"input": str(csv_path), "x_column": xcol, "n_samples": int(angle.size),
-                    "alpha0_mm_per_deg": res.alpha0_mm_per_deg, "alpha1_mm": res.alpha1_mm,
-                    "r2": res.r2, "points": points})
+        print_json(
+            {
+                "input": str(csv_path),
+                "x_column": xcol,
+                "n_samples": int(angle.size),
+                "alpha0_mm_per_deg": res.alpha0_mm_per_deg,
+                "alpha1_mm": res.alpha1_mm,
+                "r2": res.r2,
+                "points": points,
+            }
+        )
         return
     t = Table(title=f"zero-force {xcol.removesuffix('_mm')} per servo angle ({csv_path.name})")
     for col in ("angle deg", "zero-force mm", "crossings", "fitted mm", "residual mm"):
         t.add_column(col, justify="right")
     for p in points:
-        t.add_row(f"{p['angle_deg']:g}", _fmt(p["zero_force_mm"]), str(p["n_crossings"]),
-                  _fmt(p["fitted_mm"]), _fmt(p["residual_mm"]))
+        t.add_row(
+            f"{p['angle_deg']:g}",
+            _fmt(p["zero_force_mm"]),
+            str(p["n_crossings"]),
+            _fmt(p["fitted_mm"]),
+            _fmt(p["residual_mm"]),
+        )
     console.print(t)
-    console.print(f"alpha0 = {res.alpha0_mm_per_deg:.5f} mm/deg   alpha1 = {res.alpha1_mm:.4f} "
-                  f"mm   R^2 = {_fmt(res.r2, 5)}   ({angle.size} samples, "
-                  f"{res.angle_deg.size} angles)")
-    console.print("[dim]Put alpha0/alpha1 in rig.toml \\[hsa] to use them as the uncoupled "
-                  "baseline.[/dim]")
+    console.print(
+        f"alpha0 = {res.alpha0_mm_per_deg:.5f} mm/deg   alpha1 = {res.alpha1_mm:.4f} "
+        f"mm   R^2 = {_fmt(res.r2, 5)}   ({angle.size} samples, "
+        f"{res.angle_deg.size} angles)"
+    )
+    console.print(
+        "[dim]Put alpha0/alpha1 in rig.toml \\[hsa] to use them as the uncoupled baseline.[/dim]"
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -132,20 +161,34 @@ def _ranking_table(sel: Selection) -> Table:
             best[key] = r
     # "x paper": against the paper's own model (paper structure, no twist, no rigid ends)
     # when it was a candidate, else the best paper candidate without twist (docs)
-    papers = [r for r in sel.ranking if r.candidate.structure == "paper"
-              and not r.candidate.twist]
+    papers = [r for r in sel.ranking if r.candidate.structure == "paper" and not r.candidate.twist]
     exact = [r for r in papers if r.candidate.rigid_end_mm == 0.0]
     paper = (exact or papers)[0].position_mean_mm if papers else None
     t = Table(title=f"models ranked by position error ({sel.judged_on})")
-    for col in ("rank", "structure", "twist", "rigid end mm", "params", "position mean mm",
-                "yaw mean |err| deg", "x paper"):
+    for col in (
+        "rank",
+        "structure",
+        "twist",
+        "rigid end mm",
+        "params",
+        "position mean mm",
+        "yaw mean |err| deg",
+        "x paper",
+    ):
         t.add_column(col, justify="right")
     for i, (key, r) in enumerate(best.items(), start=1):
         mark = " *" if r.candidate == sel.chosen else ""
         ratio = _fmt(r.position_mean_mm / paper, 3) if paper else "-"
-        t.add_row(str(i), key[0] + mark, "on" if key[1] else "off",
-                  f"{r.candidate.rigid_end_mm:g}", str(r.n_params), _fmt(r.position_mean_mm),
-                  "-" if r.yaw_mean_deg is None else _fmt(r.yaw_mean_deg, 3), ratio)
+        t.add_row(
+            str(i),
+            key[0] + mark,
+            "on" if key[1] else "off",
+            f"{r.candidate.rigid_end_mm:g}",
+            str(r.n_params),
+            _fmt(r.position_mean_mm),
+            "-" if r.yaw_mean_deg is None else _fmt(r.yaw_mean_deg, 3),
+            ratio,
+        )
     return t
 
 
@@ -169,8 +212,13 @@ def _matrix_table(title: str, b0: np.ndarray, b1: np.ndarray) -> Table:
     return t
 
 
-def outcome_line(structure: str, out: Path | None, cv: fitting.CrossValidation | None,
-                 recordings: list[str], detail: str = "") -> str:
+def outcome_line(
+    structure: str,
+    out: Path | None,
+    cv: fitting.CrossValidation | None,
+    recordings: list[str],
+    detail: str = "",
+) -> str:
     """The report's last line: exactly which structure went to --out (or that nothing was
     written), and, when the cross-validation recommends another one, that it was not the
     one written and the command that writes it. ``detail`` (twist, rigid end, why) follows
@@ -185,52 +233,81 @@ def outcome_line(structure: str, out: Path | None, cv: fitting.CrossValidation |
     if cv.recommended == structure:
         return line + f"; {structure} is the cross-validation's recommendation"
     if out is not None:
-        return (line + f", NOT the cross-validation's recommendation {cv.recommended}: to "
-                f"write that one instead, hsa fit {' '.join(recordings)} --structure "
-                f"{cv.recommended} --out {out} --force")
-    return (line + f"; the {structure} fit above is NOT the cross-validation's recommendation "
-            f"{cv.recommended}: to write that one, hsa fit {' '.join(recordings)} --structure "
-            f"{cv.recommended} --out MODEL.toml")
+        return (
+            line + f", NOT the cross-validation's recommendation {cv.recommended}: to "
+            f"write that one instead, hsa fit {' '.join(recordings)} --structure "
+            f"{cv.recommended} --out {out} --force"
+        )
+    return (
+        line + f"; the {structure} fit above is NOT the cross-validation's recommendation "
+        f"{cv.recommended}: to write that one, hsa fit {' '.join(recordings)} --structure "
+        f"{cv.recommended} --out MODEL.toml"
+    )
 
 
 def _detail(sel: Selection) -> str:
     c = sel.chosen
-    return (f"twist model {'on' if c.twist else 'off'}, rigid end {c.rigid_end_mm:g} mm; "
-            f"{sel.why}")
+    return f"twist model {'on' if c.twist else 'off'}, rigid end {c.rigid_end_mm:g} mm; {sel.why}"
 
 
-def render_report(data: SweepData, chosen_fc: fitting.FittedCandidate,
-                  fits: dict[str, fitting.FitResult], cv: fitting.CrossValidation | None,
-                  out: Path | None, recordings: list[str], sel: Selection) -> None:
+def render_report(
+    data: SweepData,
+    chosen_fc: fitting.FittedCandidate,
+    fits: dict[str, fitting.FitResult],
+    cv: fitting.CrossValidation | None,
+    out: Path | None,
+    recordings: list[str],
+    sel: Selection,
+) -> None:
     chosen = chosen_fc.fit
     c = data.counts
-    console.print(f"[bold]hsa fit[/bold]: {len(data.inputs)} file(s), {c.records} state "
-                  f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded, later "
-                  f"file kept); used {c.used}, left out {c.not_settled} not settled and "
-                  f"{c.low_tracking} with lost tracking")
+    console.print(
+        f"[bold]hsa fit[/bold]: {len(data.inputs)} file(s), {c.records} state "
+        f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded, later "
+        f"file kept); used {c.used}, left out {c.not_settled} not settled and "
+        f"{c.low_tracking} with lost tracking"
+    )
     coverage = coverage_line(data, recordings)
     if coverage is not None:
-        console.print(escape(coverage), style="yellow" if c.missing else None,
-                      soft_wrap=True)
+        console.print(escape(coverage), style="yellow" if c.missing else None, soft_wrap=True)
     console.print(f"rig: {escape(data.rig_origin)}")
     for inp in data.inputs:
         if "recovered" in inp:
             console.print(f"[yellow]{inp['path']}: {inp['recovered']}[/yellow]")
-    console.print(_matrix_table("beta0,regression (mm/deg) and beta1,regression (full "
-                                "least squares)", chosen.beta0_regression,
-                                chosen.beta1_regression))
+    console.print(
+        _matrix_table(
+            "beta0,regression (mm/deg) and beta1,regression (full least squares)",
+            chosen.beta0_regression,
+            chosen.beta1_regression,
+        )
+    )
     if chosen.structure != "full":
-        console.print(_matrix_table(f"chosen: {chosen.structure}", chosen.beta0_mm_per_deg,
-                                    chosen.beta1_mm))
+        console.print(
+            _matrix_table(f"chosen: {chosen.structure}", chosen.beta0_mm_per_deg, chosen.beta1_mm)
+        )
     r = chosen.residuals
     t = Table(title=f"{chosen.structure}: fit per HSA (residual = estimated - observed, mm)")
     for col in ("HSA", "R^2", "mean", "sd", "min", "max", "rms"):
         t.add_column(col, justify="right")
     for i, n in enumerate(HSA_NAMES):
-        t.add_row(n, _fmt(chosen.r2[i], 5), _fmt(r.mean_mm[i]), _fmt(r.sd_mm[i]),
-                  _fmt(r.min_mm[i]), _fmt(r.max_mm[i]), _fmt(r.rms_mm[i]))
-    t.add_row("all", "", _fmt(r.pooled_mean_mm), _fmt(r.pooled_sd_mm), _fmt(r.pooled_min_mm),
-              _fmt(r.pooled_max_mm), _fmt(r.pooled_rms_mm))
+        t.add_row(
+            n,
+            _fmt(chosen.r2[i], 5),
+            _fmt(r.mean_mm[i]),
+            _fmt(r.sd_mm[i]),
+            _fmt(r.min_mm[i]),
+            _fmt(r.max_mm[i]),
+            _fmt(r.rms_mm[i]),
+        )
+    t.add_row(
+        "all",
+        "",
+        _fmt(r.pooled_mean_mm),
+        _fmt(r.pooled_sd_mm),
+        _fmt(r.pooled_min_mm),
+        _fmt(r.pooled_max_mm),
+        _fmt(r.pooled_rms_mm),
+    )
     console.print(t)
     if chosen.coefficients and len(chosen.coefficients) <= 40:
         t = Table(title=f"{chosen.structure}: coefficients and standard errors (mm, deg)")
@@ -239,45 +316,76 @@ def render_report(data: SweepData, chosen_fc: fitting.FittedCandidate,
         for k, (v, se) in chosen.coefficients.items():
             t.add_row(k, _fmt(v, 6), _fmt(se, 6))
         console.print(t)
-    console.print(f"condition number of the {chosen.structure} design: "
-                  f"{chosen.condition_number:.4g} (angles in deg and a column of ones)")
+    console.print(
+        f"condition number of the {chosen.structure} design: "
+        f"{chosen.condition_number:.4g} (angles in deg and a column of ones)"
+    )
     law = sel.yaw_law
     if law is not None:
-        console.print(f"observed yaw: psi = {law.yaw_deg_per_deg:.5f} (+- "
-                      f"{law.se_yaw_deg_per_deg:.1g}) deg/deg * tau + {law.yaw0_deg:.3f} (+- "
-                      f"{law.se_yaw0_deg:.1g}) deg, R^2 {_fmt(law.r2, 4)}, rms "
-                      f"{_fmt(law.rms_deg, 3)} deg; tau spans {law.tau_span_deg:.0f} deg")
-    console.print(f"twist model: {'on' if sel.twist_on else 'off'} ({escape(sel.twist_reason)})",
-                  soft_wrap=True)
-    t = Table(title=f"structures on all states (in-sample, rigid end "
-                    f"{sel.chosen.rigid_end_mm:g} mm, no twist terms)")
+        console.print(
+            f"observed yaw: psi = {law.yaw_deg_per_deg:.5f} (+- "
+            f"{law.se_yaw_deg_per_deg:.1g}) deg/deg * tau + {law.yaw0_deg:.3f} (+- "
+            f"{law.se_yaw0_deg:.1g}) deg, R^2 {_fmt(law.r2, 4)}, rms "
+            f"{_fmt(law.rms_deg, 3)} deg; tau spans {law.tau_span_deg:.0f} deg"
+        )
+    console.print(
+        f"twist model: {'on' if sel.twist_on else 'off'} ({escape(sel.twist_reason)})",
+        soft_wrap=True,
+    )
+    t = Table(
+        title=f"structures on all states (in-sample, rigid end "
+        f"{sel.chosen.rigid_end_mm:g} mm, no twist terms)"
+    )
     for col in ("structure", "params", "R^2 A", "R^2 B", "R^2 C", "R^2 D", "rms mm", "cond"):
         t.add_column(col, justify="right")
     for s, f in fits.items():
-        t.add_row(s, str(f.n_params), *(_fmt(v, 4) for v in f.r2),
-                  _fmt(f.residuals.pooled_rms_mm), f"{f.condition_number:.3g}")
+        t.add_row(
+            s,
+            str(f.n_params),
+            *(_fmt(v, 4) for v in f.r2),
+            _fmt(f.residuals.pooled_rms_mm),
+            f"{f.condition_number:.3g}",
+        )
     console.print(t)
     if sel.curve:
         console.print(_curve_table(sel))
     if sel.ranking:
         console.print(_ranking_table(sel))
     if cv is not None:
-        t = Table(title=f"{cv.k}-fold cross-validation (seed {cv.seed}): held-out errors "
-                        "(in-sweep: a report, not what users can trust)")
-        for col in ("structure", "params", "length rms mm", "position mean mm",
-                    "position sd mm", "position max mm", "SE mm"):
+        t = Table(
+            title=f"{cv.k}-fold cross-validation (seed {cv.seed}): held-out errors "
+            "(in-sweep: a report, not what users can trust)"
+        )
+        for col in (
+            "structure",
+            "params",
+            "length rms mm",
+            "position mean mm",
+            "position sd mm",
+            "position max mm",
+            "SE mm",
+        ):
             t.add_column(col, justify="right")
         for s, res in cv.results.items():
             mark = " *" if s == cv.recommended else ""
-            t.add_row(s + mark, str(res.n_params), _fmt(res.length_rmse_mm),
-                      _fmt(res.position_mean_mm), _fmt(res.position_sd_mm),
-                      _fmt(res.position_max_mm), _fmt(res.position_se_mm))
+            t.add_row(
+                s + mark,
+                str(res.n_params),
+                _fmt(res.length_rmse_mm),
+                _fmt(res.position_mean_mm),
+                _fmt(res.position_sd_mm),
+                _fmt(res.position_max_mm),
+                _fmt(res.position_se_mm),
+            )
         console.print(t)
-        console.print(f"recommended: [bold]{cv.recommended}[/bold] (lowest held-out position "
-                      f"error: {cv.best}; rule: {cv.rule})")
+        console.print(
+            f"recommended: [bold]{cv.recommended}[/bold] (lowest held-out position "
+            f"error: {cv.best}; rule: {cv.rule})"
+        )
     # Nothing may follow this line: it is what a reader of the last line relies on.
-    console.print(escape(outcome_line(chosen.structure, out, cv, recordings, _detail(sel))),
-                  soft_wrap=True)
+    console.print(
+        escape(outcome_line(chosen.structure, out, cv, recordings, _detail(sel))), soft_wrap=True
+    )
 
 
 def _rigid_end_option(value: str | None) -> str | None:
@@ -294,55 +402,111 @@ def _rigid_end_option(value: str | None) -> str | None:
 
 @fit_app.command(DEFAULT_COMMAND)
 def fit_recordings(
-    recordings: Annotated[list[Path], typer.Argument(
-        metavar="REC.mcap...", show_default=False,
-        help="Sweep recordings (hsa sweep, or hsa import csv with a state column); several "
-        "files of one resumed sweep are merged by state index, the later file winning.")],
+    recordings: Annotated[
+        list[Path],
+        typer.Argument(
+            metavar="REC.mcap...",
+            show_default=False,
+            help="Sweep recordings (hsa sweep, or hsa import csv with a state column); several "
+            "files of one resumed sweep are merged by state index, the later file winning.",
+        ),
+    ],
     config: ConfigOpt = None,
-    structure: Annotated[str | None, typer.Option(
-        "--structure", "-s", show_default=False, help="Model structure to write: symmetric "
-        "(the default: g_s I + g_a Adj + g_d Diag and a rest length per HSA, least "
-        "squares), paper (regression made circulant, beta1 averaged), full (per-HSA "
-        "regression), circulant (5 parameters fitted directly), uncoupled (alpha0*I and one "
-        "rest length). With --validate and no --structure: the best on validation.")] = None,
-    twist: Annotated[str, typer.Option(
-        "--twist", help="Twist model (yaw law psi = g tau + psi0 and per-HSA twist terms in "
-        "the lengths): auto (on when tau spans a useful range and the observed yaw follows "
-        "it; with --validate both are ranked), on, off.")] = "auto",
-    rigid_end: Annotated[str | None, typer.Option(
-        "--rigid-end", metavar="MM|auto", show_default=False, help="Rigid end a (mm, "
-        "0..50) at both ends of every HSA, or 'auto': choose a over 0..30 mm by position "
-        "error on the --validate recordings (else on held-out sweep states) and print the "
-        "curve. Default: the rig's \\[geometry] rigid_end_mm.")] = None,
-    validate: Annotated[list[Path] | None, typer.Option(
-        "--validate", metavar="REC.mcap", show_default=False, help="Recordings (hsa play "
-        "runs, or folders of them) to judge every candidate on: ranks structures, twist and "
-        "rigid-end options by mean position error and writes the best (repeatable).")] = None,
-    cv_folds: Annotated[int | None, typer.Option(
-        "--cv", metavar="K", show_default=False,
-        help="K-fold cross-validation of every structure inside the sweep (held-out length "
-        "and position errors) and its recommendation: a report only.")] = None,
-    seed: Annotated[int, typer.Option(
-        "--seed", help="Seed of the cross-validation (and held-out rigid-end) folds.")] = 0,
-    raw: Annotated[bool, typer.Option(
-        "--raw", help="Recompute each state from the raw pose samples in its \\[t_settled_s, "
-        "t_end_s] window instead of the recorded per-state summary.")] = False,
-    min_valid: Annotated[float, typer.Option(
-        "--min-valid", metavar="FRACTION",
-        help="Leave out states whose base or platform tracking-valid fraction is below "
-        "this.")] = 0.9,
-    out: Annotated[Path | None, typer.Option(
-        "--out", "-o", metavar="MODEL.toml", show_default=False,
-        help="Write the fitted model (with \\[twist], \\[range], \\[provenance] and "
-        "\\[fit]) here, whole or not at all; an existing file is kept unless --force.")] = None,
+    structure: Annotated[
+        str | None,
+        typer.Option(
+            "--structure",
+            "-s",
+            show_default=False,
+            help="Model structure to write: symmetric "
+            "(the default: g_s I + g_a Adj + g_d Diag and a rest length per HSA, least "
+            "squares), paper (regression made circulant, beta1 averaged), full (per-HSA "
+            "regression), circulant (5 parameters fitted directly), uncoupled (alpha0*I and one "
+            "rest length). With --validate and no --structure: the best on validation.",
+        ),
+    ] = None,
+    twist: Annotated[
+        str,
+        typer.Option(
+            "--twist",
+            help="Twist model (yaw law psi = g tau + psi0 and per-HSA twist terms in "
+            "the lengths): auto (on when tau spans a useful range and the observed yaw follows "
+            "it; with --validate both are ranked), on, off.",
+        ),
+    ] = "auto",
+    rigid_end: Annotated[
+        str | None,
+        typer.Option(
+            "--rigid-end",
+            metavar="MM|auto",
+            show_default=False,
+            help="Rigid end a (mm, "
+            "0..50) at both ends of every HSA, or 'auto': choose a over 0..30 mm by position "
+            "error on the --validate recordings (else on held-out sweep states) and print the "
+            "curve. Default: the rig's \\[geometry] rigid_end_mm.",
+        ),
+    ] = None,
+    validate: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--validate",
+            metavar="REC.mcap",
+            show_default=False,
+            help="Recordings (hsa play "
+            "runs, or folders of them) to judge every candidate on: ranks structures, twist and "
+            "rigid-end options by mean position error and writes the best (repeatable).",
+        ),
+    ] = None,
+    cv_folds: Annotated[
+        int | None,
+        typer.Option(
+            "--cv",
+            metavar="K",
+            show_default=False,
+            help="K-fold cross-validation of every structure inside the sweep (held-out length "
+            "and position errors) and its recommendation: a report only.",
+        ),
+    ] = None,
+    seed: Annotated[
+        int,
+        typer.Option("--seed", help="Seed of the cross-validation (and held-out rigid-end) folds."),
+    ] = 0,
+    raw: Annotated[
+        bool,
+        typer.Option(
+            "--raw",
+            help="Recompute each state from the raw pose samples in its \\[t_settled_s, "
+            "t_end_s] window instead of the recorded per-state summary.",
+        ),
+    ] = False,
+    min_valid: Annotated[
+        float,
+        typer.Option(
+            "--min-valid",
+            metavar="FRACTION",
+            help="Leave out states whose base or platform tracking-valid fraction is below this.",
+        ),
+    ] = 0.9,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            metavar="MODEL.toml",
+            show_default=False,
+            help="Write the fitted model (with \\[twist], \\[range], \\[provenance] and "
+            "\\[fit]) here, whole or not at all; an existing file is kept unless --force.",
+        ),
+    ] = None,
     force: ForceOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Fit L = beta0 theta + beta1 (and the twist model, rigid ends) to the settled states
     of sweep recordings."""
     if structure is not None and structure not in fitting.STRUCTURES:
-        raise InputError(f"--structure {structure!r}: expected one of "
-                         f"{', '.join(fitting.STRUCTURES)}")
+        raise InputError(
+            f"--structure {structure!r}: expected one of {', '.join(fitting.STRUCTURES)}"
+        )
     if twist not in TWIST_MODES:
         raise InputError(f"--twist {twist!r}: expected one of {', '.join(TWIST_MODES)}")
     rigid_end = _rigid_end_option(rigid_end)
@@ -353,27 +517,39 @@ def fit_recordings(
     if out is not None:  # refuse before the work, not after it
         inputs = list(recordings) + list(validate or [])
         if any(out.resolve() == Path(p).resolve() for p in inputs):
-            raise InputError(f"--out {out}: is also one of the recordings (expected a new "
-                             "model file, not a recording to replace)")
+            raise InputError(
+                f"--out {out}: is also one of the recordings (expected a new "
+                "model file, not a recording to replace)"
+            )
         check_new_output(out, force=force, label=f"--out {out}")
     data = gather_states(list(recordings), config, raw, min_valid)
     for note in data.notices:
         err_console.print(escape(note), soft_wrap=True)
     names = [str(p) for p in recordings]
-    outcome = fit_sweep(data, structure=structure, twist_mode=twist, rigid_end=rigid_end,
-                        validate=list(validate) if validate else None, cv_folds=cv_folds,
-                        seed=seed, raw=raw, min_valid_fraction=min_valid)
+    outcome = fit_sweep(
+        data,
+        structure=structure,
+        twist_mode=twist,
+        rigid_end=rigid_end,
+        validate=list(validate) if validate else None,
+        cv_folds=cv_folds,
+        seed=seed,
+        raw=raw,
+        min_valid_fraction=min_valid,
+    )
     chosen, cv, sel = outcome.chosen.fit, outcome.cv, outcome.selection
     if out is not None:
         write_text(out, outcome.model_text(), force=force, label=f"--out {out}")
     if json_out:
-        print_json({
-            **outcome.json_dict(),
-            "out": str(out) if out else None,
-            "out_structure": chosen.structure if out else None,
-            "coverage": coverage_line(data, names),
-            "outcome": outcome_line(chosen.structure, out, cv, names, _detail(sel)),
-        })
+        print_json(
+            {
+                **outcome.json_dict(),
+                "out": str(out) if out else None,
+                "out_structure": chosen.structure if out else None,
+                "coverage": coverage_line(data, names),
+                "outcome": outcome_line(chosen.structure, out, cv, names, _detail(sel)),
+            }
+        )
         if data.counts.missing:
             err_console.print(escape(coverage_line(data, names) or ""), soft_wrap=True)
         return

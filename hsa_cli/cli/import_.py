@@ -18,19 +18,28 @@ import typer
 
 from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
 
-import_app = typer.Typer(name="import", help="Import data from another format "
-                         "(`hsa import csv FILE.csv -o REC.mcap`).", no_args_is_help=True,
-                         add_completion=False)
+import_app = typer.Typer(
+    name="import",
+    help="Import data from another format (`hsa import csv FILE.csv -o REC.mcap`).",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 
 @import_app.command("csv")
 def import_csv(
-    csv_file: Annotated[Path, typer.Argument(help="Samples-table CSV (header: time_s, "
-                                             "theta_A_deg..theta_D_deg, base_x_mm.."
-                                             "platform_qw [,state][,speed_rpm]).",
-                                             show_default=False)],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Recording (.mcap) to write.",
-                                      show_default=False)],
+    csv_file: Annotated[
+        Path,
+        typer.Argument(
+            help="Samples-table CSV (header: time_s, "
+            "theta_A_deg..theta_D_deg, base_x_mm.."
+            "platform_qw [,state][,speed_rpm]).",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Recording (.mcap) to write.", show_default=False)
+    ],
     config: ConfigOpt = None,
     force: ForceOpt = False,
     json_out: JsonOpt = False,
@@ -43,17 +52,26 @@ def import_csv(
     label = f"--out {out}"
     check_new_output(out, force=force, label=label)  # before reading the CSV
     rig = load_rig(config)
-    rep = import_samples_csv(csv_file, out, rig, command=f"hsa import csv {csv_file} -o {out}",
-                             force=force, label=label)
-    result = {"input": str(csv_file), "output": str(out), "rows": rep.rows,
-              "sweep_states": rep.states, "columns": list(rep.columns),
-              "base_body": rig.base_body, "platform_body": rig.platform_body}
+    rep = import_samples_csv(
+        csv_file, out, rig, command=f"hsa import csv {csv_file} -o {out}", force=force, label=label
+    )
+    result = {
+        "input": str(csv_file),
+        "output": str(out),
+        "rows": rep.rows,
+        "sweep_states": rep.states,
+        "columns": list(rep.columns),
+        "base_body": rig.base_body,
+        "platform_body": rig.platform_body,
+    }
     if json_out:
         print_json(result)
     else:
-        console.print(f"wrote {out}: {rep.rows} samples"
-                      + (f", {rep.states} sweep states" if rep.states else "")
-                      + f" (bodies {rig.base_body}/{rig.platform_body})")
+        console.print(
+            f"wrote {out}: {rep.rows} samples"
+            + (f", {rep.states} sweep states" if rep.states else "")
+            + f" (bodies {rig.base_body}/{rig.platform_body})"
+        )
 
 
 def register(app: typer.Typer) -> None:

@@ -43,19 +43,35 @@ PLAIN_PROGRESS_S = 5.0  # one progress line this often when stderr is not a term
 LIVE_PROGRESS_S = 0.25
 
 
-def _open(port: str | None, mocap: str | None, rig: Any, fast: bool, seed: int | None,
-          rig_flag: str | None = None) -> Any:
+def _open(
+    port: str | None,
+    mocap: str | None,
+    rig: Any,
+    fast: bool,
+    seed: int | None,
+    rig_flag: str | None = None,
+) -> Any:
     from hsa_cli.backends import open_rig
 
-    return open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, real_time=not fast,
-                    seed=seed, need_servos=False, need_mocap=True)
+    return open_rig(
+        port=port,
+        mocap=mocap,
+        rig_flag=rig_flag,
+        rig=rig,
+        real_time=not fast,
+        seed=seed,
+        need_servos=False,
+        need_mocap=True,
+    )
 
 
 def _drops(st: Any) -> str:
     src = st.source
-    text = (f"dropped {st.dropped_frames}, kernel drops {src.get('kernel_drops', 0)}, "
-            f"malformed {src.get('malformed_packets', 0)}, "
-            f"foreign {src.get('foreign_packets', 0)}")
+    text = (
+        f"dropped {st.dropped_frames}, kernel drops {src.get('kernel_drops', 0)}, "
+        f"malformed {src.get('malformed_packets', 0)}, "
+        f"foreign {src.get('foreign_packets', 0)}"
+    )
     return text
 
 
@@ -70,8 +86,7 @@ def _status_table(st: Any, out: Path) -> Table:
         pct = 100.0 * b.tracked / b.samples if b.samples else math.nan
         pos = " ".join(f"{v:+.4f}" for v in b.position_m)
         t.add_row(name, str(b.samples), f"{pct:.1f}", f"{b.mean_error_m * 1000:.3f}", pos)
-    t.caption = (f"{st.frames} frames, {st.frame_rate_hz:.0f} fps, {_drops(st)}"
-                 + _servo_text(st))
+    t.caption = f"{st.frames} frames, {st.frame_rate_hz:.0f} fps, {_drops(st)}" + _servo_text(st)
     t.caption_justify = "left"
     return t
 
@@ -86,10 +101,14 @@ def _servo_text(st: Any) -> str:
 def progress_line(st: Any) -> str:
     """One line of progress for a log file or a pipe (no terminal control, no wrapping)."""
     tracked = " ".join(
-        f"{name} {100.0 * b.tracked / b.samples:.0f}%" for name, b in sorted(st.bodies.items())
-        if b.samples)
-    return (f"hsa log: {st.elapsed_s:.0f} s, {st.frames} frames ({st.frame_rate_hz:.0f} fps), "
-            f"{_drops(st)}" + _servo_text(st) + (f", tracked {tracked}" if tracked else ""))
+        f"{name} {100.0 * b.tracked / b.samples:.0f}%"
+        for name, b in sorted(st.bodies.items())
+        if b.samples
+    )
+    return (
+        f"hsa log: {st.elapsed_s:.0f} s, {st.frames} frames ({st.frame_rate_hz:.0f} fps), "
+        f"{_drops(st)}" + _servo_text(st) + (f", tracked {tracked}" if tracked else "")
+    )
 
 
 class _Progress:
@@ -151,12 +170,26 @@ def _writer(out: Path, force: bool, **kwargs: Any) -> Any:
     return RecordingWriter(out, **kwargs)
 
 
-def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
-            duration_s: float | None = None, servo_hz: float = 50.0,
-            simulated: bool = False, seed: int | None = None, source: str = "",
-            live: bool = True, tf: bool = True, force: bool = False,
-            stream_timeout_s: float | None = None, verbose: bool = False,
-            should_stop: Any = None, pulse_to_theta: Any = None) -> dict[str, Any]:
+def run_log(
+    out: Path,
+    mocap: Any,
+    clock: Any,
+    rig: Any,
+    *,
+    servos: Any = None,
+    duration_s: float | None = None,
+    servo_hz: float = 50.0,
+    simulated: bool = False,
+    seed: int | None = None,
+    source: str = "",
+    live: bool = True,
+    tf: bool = True,
+    force: bool = False,
+    stream_timeout_s: float | None = None,
+    verbose: bool = False,
+    should_stop: Any = None,
+    pulse_to_theta: Any = None,
+) -> dict[str, Any]:
     """Open the writer, run the logging loop, finish the file; returns the summary.
 
     On a fault (stream lost, Maestro lost, write error) the servos are stopped per
@@ -176,8 +209,18 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
     rcvbuf = dict(getattr(mocap, "rcvbuf_granted", None) or {})
     with stop_requests() as stops:
         meta = {"servo_hz": servo_hz} if servos is not None else None
-        w = _writer(out, force, rig=rig, command=command, simulated=simulated, seed=seed,
-                    source=source, clock=clock, tf=tf, metadata=meta)
+        w = _writer(
+            out,
+            force,
+            rig=rig,
+            command=command,
+            simulated=simulated,
+            seed=seed,
+            source=source,
+            clock=clock,
+            tf=tf,
+            metadata=meta,
+        )
         try:
             progress = _Progress(out, live, verbose)
             with progress:
@@ -185,18 +228,28 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
                     if live:
                         _line(f"warning: {text}")
                 for which, size in rcvbuf.items():
-                    progress.notice(f"NatNet {which} socket receive buffer: "
-                                    f"{size / 2**20:.2f} MiB granted by the OS")
+                    progress.notice(
+                        f"NatNet {which} socket receive buffer: "
+                        f"{size / 2**20:.2f} MiB granted by the OS"
+                    )
 
                 def stop() -> bool:
                     return stops.requested() or (should_stop is not None and should_stop())
 
-                st = log_session(w, mocap, clock, servos=servos,
-                                 pulse_to_theta=pulse_to_theta, duration_s=duration_s,
-                                 servo_hz=servo_hz, status_interval_s=progress.interval_s,
-                                 on_status=progress.status, should_stop=stop,
-                                 stream_timeout_s=stream_timeout_s,
-                                 on_notice=progress.notice)
+                st = log_session(
+                    w,
+                    mocap,
+                    clock,
+                    servos=servos,
+                    pulse_to_theta=pulse_to_theta,
+                    duration_s=duration_s,
+                    servo_hz=servo_hz,
+                    status_interval_s=progress.interval_s,
+                    on_status=progress.status,
+                    should_stop=stop,
+                    stream_timeout_s=stream_timeout_s,
+                    on_notice=progress.notice,
+                )
                 if stops.requested():
                     st.stopped_by = stops.stopped_by
                 progress.status(st, final=True)
@@ -211,68 +264,124 @@ def run_log(out: Path, mocap: Any, clock: Any, rig: Any, *, servos: Any = None,
                         st.servos_stopped = rig.on_interrupt
             if st is not None:
                 with contextlib.suppress(Exception):
-                    w.add_metadata("hsa.log", {
-                        "frames": st.frames, "frame_gaps": st.frame_gaps,
-                        "dropped_frames": st.dropped_frames,
-                        "servo_samples": st.servo_samples, "stopped_by": st.stopped_by,
-                        "error": str(st.error or ""), "servos_stopped": st.servos_stopped,
-                        **{f"receive_buffer_{k}_bytes": v for k, v in rcvbuf.items()},
-                        **{f"source_{k}": v for k, v in st.source.items()}})
+                    w.add_metadata(
+                        "hsa.log",
+                        {
+                            "frames": st.frames,
+                            "frame_gaps": st.frame_gaps,
+                            "dropped_frames": st.dropped_frames,
+                            "servo_samples": st.servo_samples,
+                            "stopped_by": st.stopped_by,
+                            "error": str(st.error or ""),
+                            "servos_stopped": st.servos_stopped,
+                            **{f"receive_buffer_{k}_bytes": v for k, v in rcvbuf.items()},
+                            **{f"source_{k}": v for k, v in st.source.items()},
+                        },
+                    )
             counts = dict(getattr(w, "message_counts", {}))
             try:
                 w.close()
             except OSError as exc:
-                close_error = HsaError(f"{out}: cannot finish the recording "
-                                       f"({exc.strerror or exc}); `hsa recover` reads what "
-                                       "was flushed")
+                close_error = HsaError(
+                    f"{out}: cannot finish the recording "
+                    f"({exc.strerror or exc}); `hsa recover` reads what "
+                    "was flushed"
+                )
     assert st is not None
     if st.error is not None:
         raise st.error
     if close_error is not None:
         raise close_error
-    return {"output": str(out), "messages": sum(counts.values()), **st.as_dict(),
-            "receive_buffer_bytes": rcvbuf}
+    return {
+        "output": str(out),
+        "messages": sum(counts.values()),
+        **st.as_dict(),
+        "receive_buffer_bytes": rcvbuf,
+    }
 
 
 def _summary(result: dict[str, Any], out: Path) -> str:
     src = result["source"]
-    return (f"wrote {out}: {result['frames']} frames, {result['servo_samples']} servo "
-            f"samples, {result['messages']} messages ({result['stopped_by']}); dropped "
-            f"{result['dropped_frames']} frames (kernel {src.get('kernel_drops', 0)}), "
-            f"foreign {src.get('foreign_packets', 0)}, malformed "
-            f"{src.get('malformed_packets', 0)}")
+    return (
+        f"wrote {out}: {result['frames']} frames, {result['servo_samples']} servo "
+        f"samples, {result['messages']} messages ({result['stopped_by']}); dropped "
+        f"{result['dropped_frames']} frames (kernel {src.get('kernel_drops', 0)}), "
+        f"foreign {src.get('foreign_packets', 0)}, malformed "
+        f"{src.get('malformed_packets', 0)}"
+    )
 
 
 def register(app: typer.Typer) -> None:
     @app.command("log")
     def log(
-        out: Annotated[Path, typer.Option(
-            "--out", "-o", help="Recording (.mcap) to write; readable up to its last flush "
-            "even after a crash. Its folder must exist.", show_default=False)],
-        mocap: Annotated[str | None, typer.Option(
-            "--mocap", help="Motion capture: natnet://SERVER?local=IP&mode=unicast|multicast"
-            "&... or 'sim'.", show_default=False)] = None,
-        rig_flag: Annotated[str | None, typer.Option(
-            "--rig", help="'sim': the simulated rig, its motion capture and its servos "
-            "(the same as --mocap sim --port sim).", show_default=False)] = None,
+        out: Annotated[
+            Path,
+            typer.Option(
+                "--out",
+                "-o",
+                help="Recording (.mcap) to write; readable up to its last flush "
+                "even after a crash. Its folder must exist.",
+                show_default=False,
+            ),
+        ],
+        mocap: Annotated[
+            str | None,
+            typer.Option(
+                "--mocap",
+                help="Motion capture: natnet://SERVER?local=IP&mode=unicast|multicast"
+                "&... or 'sim'.",
+                show_default=False,
+            ),
+        ] = None,
+        rig_flag: Annotated[
+            str | None,
+            typer.Option(
+                "--rig",
+                help="'sim': the simulated rig, its motion capture and its servos "
+                "(the same as --mocap sim --port sim).",
+                show_default=False,
+            ),
+        ] = None,
         port: PortOpt = None,
-        duration: Annotated[float | None, typer.Option(
-            "--duration", help="Stop after this many seconds (default: until Ctrl-C).",
-            show_default=False)] = None,
-        servo_hz: Annotated[float, typer.Option(
-            "--servo-hz", help="Servo position polling rate with --port, Hz (50..500).")]
-            = 50.0,
-        stream_timeout: Annotated[float | None, typer.Option(
-            "--stream-timeout", help="Give up (exit 1, file finished) when no motion-capture "
-            "frame came for this many seconds after frames had been flowing; 0 never gives "
-            "up (default: 3 s).", show_default=False)] = None,
+        duration: Annotated[
+            float | None,
+            typer.Option(
+                "--duration",
+                help="Stop after this many seconds (default: until Ctrl-C).",
+                show_default=False,
+            ),
+        ] = None,
+        servo_hz: Annotated[
+            float,
+            typer.Option(
+                "--servo-hz", help="Servo position polling rate with --port, Hz (50..500)."
+            ),
+        ] = 50.0,
+        stream_timeout: Annotated[
+            float | None,
+            typer.Option(
+                "--stream-timeout",
+                help="Give up (exit 1, file finished) when no motion-capture "
+                "frame came for this many seconds after frames had been flowing; 0 never gives "
+                "up (default: 3 s).",
+                show_default=False,
+            ),
+        ] = None,
         config: ConfigOpt = None,
-        fast: Annotated[bool, typer.Option(
-            "--fast", help="With --mocap sim or --rig sim: run on the simulated fast clock "
-            "instead of real time.")] = False,
-        seed: Annotated[int | None, typer.Option(
-            "--seed", help="Seed of the simulated rig (with 'sim').", show_default=False)]
-            = None,
+        fast: Annotated[
+            bool,
+            typer.Option(
+                "--fast",
+                help="With --mocap sim or --rig sim: run on the simulated fast clock "
+                "instead of real time.",
+            ),
+        ] = False,
+        seed: Annotated[
+            int | None,
+            typer.Option(
+                "--seed", help="Seed of the simulated rig (with 'sim').", show_default=False
+            ),
+        ] = None,
         tf: TfOpt = True,
         force: ForceOpt = False,
         quiet: QuietOpt = False,
@@ -288,36 +397,53 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--duration {duration:g}: expected a positive number of seconds")
         if not (math.isfinite(servo_hz) and 50.0 <= servo_hz <= 500.0):
             raise InputError(f"--servo-hz {servo_hz:g}: expected 50..500 Hz")
-        if stream_timeout is not None and not (math.isfinite(stream_timeout)
-                                               and stream_timeout >= 0):
-            raise InputError(f"--stream-timeout {stream_timeout:g}: expected a number of "
-                             "seconds >= 0 (0: never give up)")
+        if stream_timeout is not None and not (
+            math.isfinite(stream_timeout) and stream_timeout >= 0
+        ):
+            raise InputError(
+                f"--stream-timeout {stream_timeout:g}: expected a number of "
+                "seconds >= 0 (0: never give up)"
+            )
         if quiet and verbose:
             raise InputError("-q/--quiet and -v/--verbose: expected at most one of them")
         if mocap is None and rig_flag is None:
-            raise InputError("--mocap: missing, expected natnet://SERVER?... or 'sim' (or "
-                             "--rig sim)")
+            raise InputError(
+                "--mocap: missing, expected natnet://SERVER?... or 'sim' (or --rig sim)"
+            )
         simulated = rig_flag == "sim" or mocap == "sim"
         if fast and not simulated:
-            raise InputError("--fast runs the simulated clock: expected --mocap sim or "
-                             "--rig sim")
+            raise InputError("--fast runs the simulated clock: expected --mocap sim or --rig sim")
         if fast and duration is None:
-            raise InputError("--fast needs --duration (the fast clock cannot be stopped "
-                             "by Ctrl-C in time)")
+            raise InputError(
+                "--fast needs --duration (the fast clock cannot be stopped by Ctrl-C in time)"
+            )
         check_new_output(out, force=force, label="--out")
         rig = load_rig(config)
         with _open(port, mocap, rig, fast, seed, rig_flag) as handle:
-            source = "rig=sim" if rig_flag == "sim" else (
-                f"mocap={mocap}" + (f" port={port}" if port else ""))
+            source = (
+                "rig=sim"
+                if rig_flag == "sim"
+                else (f"mocap={mocap}" + (f" port={port}" if port else ""))
+            )
             servos = handle.servos
-            result = run_log(out, handle.mocap, handle.clock, rig, servos=servos,
-                             pulse_to_theta=servos.degrees_from_pulses
-                             if servos is not None else None,
-                             duration_s=duration, servo_hz=servo_hz,
-                             simulated=handle.simulated,
-                             seed=seed if seed is not None else handle.seed,
-                             source=source, live=not quiet, tf=tf, force=force,
-                             stream_timeout_s=stream_timeout, verbose=verbose)
+            result = run_log(
+                out,
+                handle.mocap,
+                handle.clock,
+                rig,
+                servos=servos,
+                pulse_to_theta=servos.degrees_from_pulses if servos is not None else None,
+                duration_s=duration,
+                servo_hz=servo_hz,
+                simulated=handle.simulated,
+                seed=seed if seed is not None else handle.seed,
+                source=source,
+                live=not quiet,
+                tf=tf,
+                force=force,
+                stream_timeout_s=stream_timeout,
+                verbose=verbose,
+            )
         if json_out:
             print_json(result)
         else:

@@ -12,9 +12,13 @@ from hsa_cli.model import load_rig
 
 PortOpt = Annotated[
     str | None,
-    typer.Option("--port", "-p", help="Maestro Command Port: a device path (/dev/ttyACM0), "
-                 "any pyserial URL, or 'sim' for an in-process simulated Maestro.",
-                 show_default=False),
+    typer.Option(
+        "--port",
+        "-p",
+        help="Maestro Command Port: a device path (/dev/ttyACM0), "
+        "any pyserial URL, or 'sim' for an in-process simulated Maestro.",
+        show_default=False,
+    ),
 ]
 # Rig time given to the simulated platform after the servos stop (creep: 0.3 s constant).
 SIM_SETTLE_S = 3.0
@@ -26,19 +30,29 @@ def move(
     theta_c: Annotated[float, typer.Argument(help="Servo C angle in degrees.")],
     theta_d: Annotated[float, typer.Argument(help="Servo D angle in degrees.")],
     port: PortOpt = None,
-    rig_flag: Annotated[str | None, typer.Option(
-        "--rig", help="'sim': move the simulated rig's servos, wait for the platform to "
-        "settle, and print where it went (true pose of P in B).", show_default=False)] = None,
+    rig_flag: Annotated[
+        str | None,
+        typer.Option(
+            "--rig",
+            help="'sim': move the simulated rig's servos, wait for the platform to "
+            "settle, and print where it went (true pose of P in B).",
+            show_default=False,
+        ),
+    ] = None,
     config: ConfigOpt = None,
     speed_rpm: Annotated[
         float | None,
-        typer.Option("--speed-rpm", help="Shaft speed in RPM (default: the Maestro's full "
-                     "speed). Speeds the Maestro's speed units cannot make within 5 % are "
-                     "made by streaming targets at 50 Hz, which always waits.",
-                     show_default=False),
+        typer.Option(
+            "--speed-rpm",
+            help="Shaft speed in RPM (default: the Maestro's full "
+            "speed). Speeds the Maestro's speed units cannot make within 5 % are "
+            "made by streaming targets at 50 Hz, which always waits.",
+            show_default=False,
+        ),
     ] = None,
-    wait: Annotated[bool, typer.Option("--wait", help="Wait until the Maestro reports that "
-                                       "no servo is moving.")] = False,
+    wait: Annotated[
+        bool, typer.Option("--wait", help="Wait until the Maestro reports that no servo is moving.")
+    ] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Move servos A B C D to the given angles (deg); prints the pulses sent.
@@ -52,12 +66,15 @@ def move(
     rig = load_rig(config)
     theta = [theta_a, theta_b, theta_c, theta_d]
     if port is None and rig_flag is None:
-        raise InputError("hsa move drives the servos: expected --port PORT (device path, "
-                         "pyserial URL or 'sim') or --rig sim")
+        raise InputError(
+            "hsa move drives the servos: expected --port PORT (device path, "
+            "pyserial URL or 'sim') or --rig sim"
+        )
     truth = None
     # --port sim and hardware on the wall clock, as before; --rig sim on the fast clock
-    with open_rig(port=port, rig_flag=rig_flag, rig=rig, need_mocap=False,
-                  real_time=rig_flag is None) as handle:
+    with open_rig(
+        port=port, rig_flag=rig_flag, rig=rig, need_mocap=False, real_time=rig_flag is None
+    ) as handle:
         servos = handle.servos
         sim_rig = rig_flag == "sim"
         pulses = servos.move(theta, speed_rpm=speed_rpm, wait=wait or sim_rig)
@@ -69,39 +86,60 @@ def move(
         link = servos.link_stats()
     where = port if rig_flag is None else "the simulated rig"
     if json_out:
-        out = {"port": port, "rig": rig_flag, "theta_deg": theta, "pulse_us": pulses,
-               "channels": list(rig.channels), "speed_rpm": speed_rpm,
-               "speed_mode": mode, "position_deg": reached, "link": link}
+        out = {
+            "port": port,
+            "rig": rig_flag,
+            "theta_deg": theta,
+            "pulse_us": pulses,
+            "channels": list(rig.channels),
+            "speed_rpm": speed_rpm,
+            "speed_mode": mode,
+            "position_deg": reached,
+            "link": link,
+        }
         if truth is not None:
-            out["sim_platform"] = {"position_mm": list(truth["position_mm"]),
-                                   "quat_xyzw": list(truth["quat_xyzw"]),
-                                   "lengths_mm": list(truth["lengths_mm"]),
-                                   "true_theta_deg": list(truth["theta_deg"])}
+            out["sim_platform"] = {
+                "position_mm": list(truth["position_mm"]),
+                "quat_xyzw": list(truth["quat_xyzw"]),
+                "lengths_mm": list(truth["lengths_mm"]),
+                "true_theta_deg": list(truth["theta_deg"]),
+            }
         print_json(out)
         return
     from rich.table import Table
 
-    table = Table("servo", "channel", "theta (deg)", "pulse sent (us)",
-                  *(["now (deg)"] if reached is not None else []))
+    table = Table(
+        "servo",
+        "channel",
+        "theta (deg)",
+        "pulse sent (us)",
+        *(["now (deg)"] if reached is not None else []),
+    )
     for i, s in enumerate(rig.servos):
         cells = [s.name, str(s.channel), f"{theta[i]:.2f}", f"{pulses[i]:.2f}"]
         if reached is not None:
             cells.append(f"{reached[i]:.2f}")
         table.add_row(*cells)
     console.print(table)
-    how = {"unlimited": "full speed",
-           "maestro": f"{speed_rpm} RPM (Maestro speed limit)",
-           "host": f"{speed_rpm} RPM (host-side stepping at 50 Hz)"}.get(mode, mode)
+    how = {
+        "unlimited": "full speed",
+        "maestro": f"{speed_rpm} RPM (Maestro speed limit)",
+        "host": f"{speed_rpm} RPM (host-side stepping at 50 Hz)",
+    }.get(mode, mode)
     console.print(f"moved on {where} at {how}; Maestro reports no errors")
     if link["retries"] or link["garbled_positions"]:
-        console.print(f"the serial line needed {link['retries']} retries ({link['timeouts']} "
-                      f"timeouts, {link['garbled']} garbled replies, "
-                      f"{link['garbled_positions']} implausible positions re-read)")
+        console.print(
+            f"the serial line needed {link['retries']} retries ({link['timeouts']} "
+            f"timeouts, {link['garbled']} garbled replies, "
+            f"{link['garbled_positions']} implausible positions re-read)"
+        )
     if truth is not None:
         p = truth["position_mm"]
         lengths = ", ".join(f"{x:.2f}" for x in truth["lengths_mm"])
-        console.print(f"simulated platform after {SIM_SETTLE_S:g} s: P in B at "
-                      f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) mm; HSA lengths {lengths} mm")
+        console.print(
+            f"simulated platform after {SIM_SETTLE_S:g} s: P in B at "
+            f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) mm; HSA lengths {lengths} mm"
+        )
 
 
 def register(app: typer.Typer) -> None:

@@ -82,9 +82,10 @@ def parse_speeds(speed_rpm: float | None, speeds: str | None) -> list[float]:
             try:
                 v = float(part)
             except ValueError:
-                raise InputError(f"--speeds {speeds}: {part.strip()!r} is not a number; "
-                                 "expected comma-separated rpm values like 0.15,1,5,15,30") \
-                    from None
+                raise InputError(
+                    f"--speeds {speeds}: {part.strip()!r} is not a number; "
+                    "expected comma-separated rpm values like 0.15,1,5,15,30"
+                ) from None
             out.append(v)
     else:
         out = [DEFAULT_SPEED_RPM if speed_rpm is None else float(speed_rpm)]
@@ -101,8 +102,7 @@ def is_folder_output(out: Path) -> bool:
     return out.is_dir() or out.suffix != ".mcap"
 
 
-def output_paths(out: Path, speeds: list[float], trajectory: str, several: bool
-                 ) -> list[Path]:
+def output_paths(out: Path, speeds: list[float], trajectory: str, several: bool) -> list[Path]:
     """Recording path per speed (see the module doc for the naming)."""
     if is_folder_output(out):
         if out.exists() and not out.is_dir():
@@ -117,54 +117,69 @@ def output_paths(out: Path, speeds: list[float], trajectory: str, several: bool
 # Plan: expected durations
 
 
-def play_plan(traj: Trajectory, speeds: list[float], paths: list[Path] | None
-              ) -> dict[str, Any]:
+def play_plan(traj: Trajectory, speeds: list[float], paths: list[Path] | None) -> dict[str, Any]:
     """What a run will take, per speed and in all (``--dry-run`` prints it, a real run
     prints its first line). Durations from the first keyframe (the move to it from where
     the servos happen to be is not known before the rig is open)."""
     runs = []
     for i, speed in enumerate(speeds):
         d = float(keyframe_durations_s(traj, speed).sum())
-        run: dict[str, Any] = {"speed_rpm": speed, "expected_duration_s": d,
-                               "long": d >= LONG_RUN_S}
+        run: dict[str, Any] = {
+            "speed_rpm": speed,
+            "expected_duration_s": d,
+            "long": d >= LONG_RUN_S,
+        }
         if paths is not None:
             run |= {"path": str(paths[i]), "exists": paths[i].exists()}
         runs.append(run)
-    return {"trajectory": traj.name, "source": traj.source, "keyframes": len(traj),
-            "nominal_duration_s": traj.nominal_duration_s, "runs": runs,
-            "total_s": float(sum(r["expected_duration_s"] for r in runs)),
-            "long_run_s": LONG_RUN_S}
+    return {
+        "trajectory": traj.name,
+        "source": traj.source,
+        "keyframes": len(traj),
+        "nominal_duration_s": traj.nominal_duration_s,
+        "runs": runs,
+        "total_s": float(sum(r["expected_duration_s"] for r in runs)),
+        "long_run_s": LONG_RUN_S,
+    }
 
 
 def _run_text(r: dict[str, Any]) -> str:
-    return (f"{r['speed_rpm']:g} rpm: {human_duration(r['expected_duration_s'])}"
-            + (" (long)" if r["long"] else ""))
+    return f"{r['speed_rpm']:g} rpm: {human_duration(r['expected_duration_s'])}" + (
+        " (long)" if r["long"] else ""
+    )
 
 
 def plan_line(plan: dict[str, Any]) -> str:
     """One line: every speed's expected duration (long ones flagged) and the total."""
     runs = plan["runs"]
     text = f"play {plan['trajectory']} ({plan['keyframes']} keyframes): " + ", ".join(
-        _run_text(r) for r in runs)
+        _run_text(r) for r in runs
+    )
     if len(runs) > 1:
         text += f"; {human_duration(plan['total_s'])} in all"
     return text
 
 
 def _print_dry_run(plan: dict[str, Any]) -> None:
-    out = [f"hsa play {plan['trajectory']} (dry run: nothing moves, no file is written)",
-           f"  {plan['keyframes']} keyframes from {plan['source']}; nominal "
-           f"{human_duration(plan['nominal_duration_s'])} when the servos are never the limit"]
+    out = [
+        f"hsa play {plan['trajectory']} (dry run: nothing moves, no file is written)",
+        f"  {plan['keyframes']} keyframes from {plan['source']}; nominal "
+        f"{human_duration(plan['nominal_duration_s'])} when the servos are never the limit",
+    ]
     width = max(len(f"{r['speed_rpm']:g}") for r in plan["runs"])
     for r in plan["runs"]:
         where = ""
         if "path" in r:
             where = f"  -> {r['path']}" + ("  (exists: needs --force)" if r["exists"] else "")
         flag = f"  long: over {human_duration(LONG_RUN_S)}" if r["long"] else ""
-        out.append(f"  {r['speed_rpm']:>{width}g} rpm  "
-                   f"{human_duration(r['expected_duration_s']):>14}{flag}{where}")
-    out.append(f"  in all: {human_duration(plan['total_s'])} (from the first keyframe; the "
-               "move to it from where the servos are comes on top)")
+        out.append(
+            f"  {r['speed_rpm']:>{width}g} rpm  "
+            f"{human_duration(r['expected_duration_s']):>14}{flag}{where}"
+        )
+    out.append(
+        f"  in all: {human_duration(plan['total_s'])} (from the first keyframe; the "
+        "move to it from where the servos are comes on top)"
+    )
     for line in out:
         console.print(line, soft_wrap=True, highlight=False, markup=False)
 
@@ -212,25 +227,53 @@ class _Progress(PlayHooks):
             self.progress.update(done=self.base_s)
 
 
-def play_one(handle: Any, rig: Rig, traj: Trajectory, speed_rpm: float, out: Path,
-             servo_hz: float, seed: int | None, progress: RunProgress | None = None,
-             tf: bool = True, *, run: PlayRun | None = None,
-             stop: StopRequests | None = None, force: bool = False,
-             tracker: _Progress | None = None) -> dict[str, Any]:
+def play_one(
+    handle: Any,
+    rig: Rig,
+    traj: Trajectory,
+    speed_rpm: float,
+    out: Path,
+    servo_hz: float,
+    seed: int | None,
+    progress: RunProgress | None = None,
+    tf: bool = True,
+    *,
+    run: PlayRun | None = None,
+    stop: StopRequests | None = None,
+    force: bool = False,
+    tracker: _Progress | None = None,
+) -> dict[str, Any]:
     """Play ``traj`` once at ``speed_rpm`` into the recording ``out`` (the run itself is
     hsa_cli.play.play_trajectory; this opens its RecordingWriter)."""
     from hsa_cli.recording import RecordingWriter
 
     def open_sink(meta: dict[str, Any]) -> RecordingWriter:
-        return RecordingWriter(out, rig=rig, metadata=meta, simulated=handle.simulated,
-                               seed=seed if seed is not None else handle.seed,
-                               speed_rpm=speed_rpm, clock=handle.clock, tf=tf,
-                               **writer_options(force))
+        return RecordingWriter(
+            out,
+            rig=rig,
+            metadata=meta,
+            simulated=handle.simulated,
+            seed=seed if seed is not None else handle.seed,
+            speed_rpm=speed_rpm,
+            clock=handle.clock,
+            tf=tf,
+            **writer_options(force),
+        )
 
-    return play_trajectory(handle.servos, handle.mocap, handle.clock, traj, speed_rpm,
-                           path=out, open_sink=open_sink, servo_hz=servo_hz,
-                           on_interrupt=rig.on_interrupt, run=run, stop=stop,
-                           hooks=tracker if tracker is not None else _Progress(progress))
+    return play_trajectory(
+        handle.servos,
+        handle.mocap,
+        handle.clock,
+        traj,
+        speed_rpm,
+        path=out,
+        open_sink=open_sink,
+        servo_hz=servo_hz,
+        on_interrupt=rig.on_interrupt,
+        run=run,
+        stop=stop,
+        hooks=tracker if tracker is not None else _Progress(progress),
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -242,14 +285,18 @@ def _runs_lines(runs: list[PlayRun]) -> None:
         if not r.started:
             continue
         s = r.stats
-        line = (f"{r.path}: {r.speed_rpm:g} rpm ({s.get('speed_mode')}), "
-                f"{r.keyframes_done} keyframes, {s.get('duration_s', math.nan):.1f} s, "
-                f"{s.get('mocap_frames', 0)} mocap frames ({s.get('dropped_frames', 0)} "
-                f"dropped), {s.get('servo_states', 0)} servo states "
-                f"({s.get('servo_rate_hz', math.nan):.0f} Hz)")
+        line = (
+            f"{r.path}: {r.speed_rpm:g} rpm ({s.get('speed_mode')}), "
+            f"{r.keyframes_done} keyframes, {s.get('duration_s', math.nan):.1f} s, "
+            f"{s.get('mocap_frames', 0)} mocap frames ({s.get('dropped_frames', 0)} "
+            f"dropped), {s.get('servo_states', 0)} servo states "
+            f"({s.get('servo_rate_hz', math.nan):.0f} Hz)"
+        )
         if not r.complete:
-            line += (f" - partial (completed=false): stopped in {r.where()}, "
-                     f"{r.keyframes_done} of {r.keyframes_total} keyframes done")
+            line += (
+                f" - partial (completed=false): stopped in {r.where()}, "
+                f"{r.keyframes_done} of {r.keyframes_total} keyframes done"
+            )
         console.print(line, soft_wrap=True, highlight=False, markup=False)
 
 
@@ -262,47 +309,90 @@ def stop_summary(runs: list[PlayRun]) -> str:
     if done:
         parts.append("done: " + ", ".join(f"{r.speed_rpm:g} rpm ({r.path})" for r in done))
     for r in partial:
-        parts.append(f"partial: {r.speed_rpm:g} rpm ({r.path}, completed=false, "
-                     f"{r.keyframes_done} of {r.keyframes_total} keyframes, stopped in "
-                     f"{r.where()})")
+        parts.append(
+            f"partial: {r.speed_rpm:g} rpm ({r.path}, completed=false, "
+            f"{r.keyframes_done} of {r.keyframes_total} keyframes, stopped in "
+            f"{r.where()})"
+        )
     if never:
         parts.append("not started: " + ", ".join(f"{r.speed_rpm:g}" for r in never) + " rpm")
     return "; ".join(parts) if parts else "nothing was recorded"
 
 
 def play_command(
-    trajectory: Annotated[str, typer.Argument(
-        help="Trajectory TOML file, or the name of a shipped one ('composite': the paper's "
-        "extension, compression, bending towards each HSA, full rotation).",
-        show_default=False)],
-    out: Annotated[Path | None, typer.Option(
-        "--out", "-o", help="Output recording (.mcap). With --speeds: RUN.mcap gives "
-        "RUN_<speed>rpm.mcap per speed; a folder (a path without .mcap; created if "
-        "missing, its parent must exist) gives FOLDER/<trajectory>_<speed>rpm.mcap. "
-        "Required unless --dry-run.", show_default=False)] = None,
+    trajectory: Annotated[
+        str,
+        typer.Argument(
+            help="Trajectory TOML file, or the name of a shipped one ('composite': the paper's "
+            "extension, compression, bending towards each HSA, full rotation).",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Output recording (.mcap). With --speeds: RUN.mcap gives "
+            "RUN_<speed>rpm.mcap per speed; a folder (a path without .mcap; created if "
+            "missing, its parent must exist) gives FOLDER/<trajectory>_<speed>rpm.mcap. "
+            "Required unless --dry-run.",
+            show_default=False,
+        ),
+    ] = None,
     rig_flag: RigFlagOpt = None,
     port: PortOpt = None,
     mocap: MocapOpt = None,
-    speed_rpm: Annotated[float | None, typer.Option(
-        "--speed-rpm", help=f"Servo speed limit, rpm of the shaft (default "
-        f"{DEFAULT_SPEED_RPM:g}).", show_default=False)] = None,
-    speeds: Annotated[str | None, typer.Option(
-        "--speeds", help="Several speeds, comma-separated rpm (e.g. 0.15,1,5,15,30): one "
-        "recording per speed.", show_default=False)] = None,
+    speed_rpm: Annotated[
+        float | None,
+        typer.Option(
+            "--speed-rpm",
+            help=f"Servo speed limit, rpm of the shaft (default {DEFAULT_SPEED_RPM:g}).",
+            show_default=False,
+        ),
+    ] = None,
+    speeds: Annotated[
+        str | None,
+        typer.Option(
+            "--speeds",
+            help="Several speeds, comma-separated rpm (e.g. 0.15,1,5,15,30): one "
+            "recording per speed.",
+            show_default=False,
+        ),
+    ] = None,
     config: ConfigOpt = None,
-    servo_hz: Annotated[float, typer.Option(
-        "--servo-hz", help="How often the servo positions are polled and logged, Hz "
-        "(at least 50).")] = DEFAULT_SERVO_HZ,
-    seed: Annotated[int | None, typer.Option(
-        "--seed", help="Seed of the simulated rig (noise, per-unit variation).",
-        show_default=False)] = None,
-    sim_config: Annotated[Path | None, typer.Option(
-        "--sim-config", help="Simulated rig's physics TOML (default: ./configs/sim.toml or "
-        "the built-in twin).", show_default=False)] = None,
-    dry_run: Annotated[bool, typer.Option(
-        "--dry-run", help="Print the expected duration per speed and in all (runs over "
-        f"{LONG_RUN_S / 60:g} min flagged) and the files it would write; open no rig, "
-        "write no file.")] = False,
+    servo_hz: Annotated[
+        float,
+        typer.Option(
+            "--servo-hz",
+            help="How often the servo positions are polled and logged, Hz (at least 50).",
+        ),
+    ] = DEFAULT_SERVO_HZ,
+    seed: Annotated[
+        int | None,
+        typer.Option(
+            "--seed",
+            help="Seed of the simulated rig (noise, per-unit variation).",
+            show_default=False,
+        ),
+    ] = None,
+    sim_config: Annotated[
+        Path | None,
+        typer.Option(
+            "--sim-config",
+            help="Simulated rig's physics TOML (default: ./configs/sim.toml or the built-in twin).",
+            show_default=False,
+        ),
+    ] = None,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            "--dry-run",
+            help="Print the expected duration per speed and in all (runs over "
+            f"{LONG_RUN_S / 60:g} min flagged) and the files it would write; open no rig, "
+            "write no file.",
+        ),
+    ] = False,
     force: ForceOpt = False,
     tf: TfOpt = True,
     quiet: QuietOpt = False,
@@ -319,8 +409,9 @@ def play_command(
         raise InputError(f"--servo-hz {servo_hz:g}: expected 50..1000 Hz")
     if out is None and not dry_run:
         raise InputError("--out: missing, expected the output recording (.mcap) or folder")
-    paths = output_paths(out, run_speeds, traj.name, speeds is not None) \
-        if out is not None else None
+    paths = (
+        output_paths(out, run_speeds, traj.name, speeds is not None) if out is not None else None
+    )
     plan = play_plan(traj, run_speeds, paths)
     if dry_run:
         if json_out:
@@ -338,22 +429,32 @@ def play_command(
     from hsa_cli.backends import open_rig
 
     runs = [PlayRun(s, p, len(traj)) for s, p in zip(run_speeds, paths, strict=True)]
-    progress = progress_for(f"play {traj.name}", plan["total_s"], unit="s", quiet=quiet,
-                            verbose=verbose, json_out=json_out)
+    progress = progress_for(
+        f"play {traj.name}",
+        plan["total_s"],
+        unit="s",
+        quiet=quiet,
+        verbose=verbose,
+        json_out=json_out,
+    )
     tracker = _Progress(progress)
     stopped: BaseException | None = None
     with StopRequests() as stop:
         try:
-            with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed,
-                          sim_config=sim_config) as handle:
+            with open_rig(
+                port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed, sim_config=sim_config
+            ) as handle:
                 names = list(handle.mocap.body_names() or [])
-                missing = [b for b in (rig.base_body, rig.platform_body)
-                           if names and b not in names]
+                missing = [
+                    b for b in (rig.base_body, rig.platform_body) if names and b not in names
+                ]
                 if missing:
-                    raise MocapError(f"motion capture has no rigid body "
-                                     f"{', '.join(map(repr, missing))} (it streams: "
-                                     f"{', '.join(names)}); expected the bodies named in the "
-                                     f"rig's [mocap] ({rig.source})")
+                    raise MocapError(
+                        f"motion capture has no rigid body "
+                        f"{', '.join(map(repr, missing))} (it streams: "
+                        f"{', '.join(names)}); expected the bodies named in the "
+                        f"rig's [mocap] ({rig.source})"
+                    )
                 check_keyframes(handle.servos, traj)
                 if folder:
                     ensure_output_dir(out, label="--out")
@@ -363,9 +464,21 @@ def play_command(
                 with progress:
                     for r in runs:
                         stop.check()  # a signal while the last file was being finished
-                        play_one(handle, rig, traj, r.speed_rpm, r.path, servo_hz, seed,
-                                 progress, tf, run=r, stop=stop, force=force,
-                                 tracker=tracker)
+                        play_one(
+                            handle,
+                            rig,
+                            traj,
+                            r.speed_rpm,
+                            r.path,
+                            servo_hz,
+                            seed,
+                            progress,
+                            tf,
+                            run=r,
+                            stop=stop,
+                            force=force,
+                            tracker=tracker,
+                        )
                     # every run is done: a signal now waits for the rig to close
                     stop.defer_to(lambda first: True)
         except KeyboardInterrupt as exc:
@@ -375,12 +488,18 @@ def play_command(
                 raise  # nothing ran (a set-up fault): the error as it is
             stopped = exc
     if json_out:
-        doc: dict[str, Any] = {"trajectory": traj.name, "plan": plan,
-                               "runs": [r.summary() for r in runs if r.started]}
+        doc: dict[str, Any] = {
+            "trajectory": traj.name,
+            "plan": plan,
+            "runs": [r.summary() for r in runs if r.started],
+        }
         if stopped is not None:
             doc["not_started"] = [r.speed_rpm for r in runs if not r.started]
-            doc["stopped_by"] = (signal_name(signum_of(stopped))
-                                 if isinstance(stopped, KeyboardInterrupt) else str(stopped))
+            doc["stopped_by"] = (
+                signal_name(signum_of(stopped))
+                if isinstance(stopped, KeyboardInterrupt)
+                else str(stopped)
+            )
         print_json(doc)
     else:
         _runs_lines(runs)
@@ -391,8 +510,9 @@ def play_command(
     summary = stop_summary(runs)
     servos = servo_stop_text(runs, rig)
     if isinstance(stopped, KeyboardInterrupt):
-        typer.echo(f"interrupted ({signal_name(signum_of(stopped))}): {servos}; {summary}",
-                   err=True)
+        typer.echo(
+            f"interrupted ({signal_name(signum_of(stopped))}): {servos}; {summary}", err=True
+        )
         exit_for(stopped)
     raise with_context(stopped, f"hsa play stopped; {servos}; {summary}")
 
@@ -408,8 +528,7 @@ def servo_stop_text(runs: list[PlayRun], rig: Rig) -> str:
         return "nothing had moved yet"
     if ended[-1].servos_stopped:
         return f"the servos were stopped ({mode})"
-    return (f"stopping the servos failed too ({ended[-1].stop_failure}): check them "
-            f"({mode})")
+    return f"stopping the servos failed too ({ended[-1].stop_failure}): check them ({mode})"
 
 
 def register(app: typer.Typer) -> None:

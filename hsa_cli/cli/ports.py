@@ -59,19 +59,22 @@ def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
         vid = getattr(p, "vid", None)
         pid = getattr(p, "pid", None)
         is_maestro = vid == POLOLU_VID and (pid in MAESTRO_MODELS or pid is None)
-        rows.append({
-            "device": p.device,
-            "description": getattr(p, "description", "") or "",
-            # pyserial's USB interface string (Linux sysfs), when the descriptor has one.
-            "interface_name": getattr(p, "interface", None),
-            "vid": vid, "pid": pid,
-            "serial_number": getattr(p, "serial_number", None),
-            "location": getattr(p, "location", None),
-            "interface": _interface_number(p),
-            "maestro": is_maestro,
-            "model": MAESTRO_MODELS.get(pid) if is_maestro and pid is not None else None,
-            "role": None,
-        })
+        rows.append(
+            {
+                "device": p.device,
+                "description": getattr(p, "description", "") or "",
+                # pyserial's USB interface string (Linux sysfs), when the descriptor has one.
+                "interface_name": getattr(p, "interface", None),
+                "vid": vid,
+                "pid": pid,
+                "serial_number": getattr(p, "serial_number", None),
+                "location": getattr(p, "location", None),
+                "interface": _interface_number(p),
+                "maestro": is_maestro,
+                "model": MAESTRO_MODELS.get(pid) if is_maestro and pid is not None else None,
+                "role": None,
+            }
+        )
     groups: dict[Any, list[dict[str, Any]]] = {}
     for row in rows:
         if row["maestro"]:
@@ -100,13 +103,17 @@ def describe_ports(ports: Iterable[Any]) -> list[dict[str, Any]]:
     return sorted(rows, key=lambda r: _device_key(r["device"]))
 
 
-CRC_ON_NOTE = ("each command carries a CRC-7 byte; a corrupted command is dropped and "
-               "flagged (serial CRC error) instead of obeyed. The Maestro's Enable CRC "
-               "(Maestro Control Center, Serial Settings) must be on too")
-CRC_OFF_NOTE = ("fine on the USB Command Port (USB checks and resends every packet). On a TTL "
-                "serial link one wrong bit can change a command's target or channel "
-                "unnoticed: enable CRC there (Maestro Control Center: Enable CRC, and "
-                "[maestro] crc = true); see docs/maestro.md")
+CRC_ON_NOTE = (
+    "each command carries a CRC-7 byte; a corrupted command is dropped and "
+    "flagged (serial CRC error) instead of obeyed. The Maestro's Enable CRC "
+    "(Maestro Control Center, Serial Settings) must be on too"
+)
+CRC_OFF_NOTE = (
+    "fine on the USB Command Port (USB checks and resends every packet). On a TTL "
+    "serial link one wrong bit can change a command's target or channel "
+    "unnoticed: enable CRC there (Maestro Control Center: Enable CRC, and "
+    "[maestro] crc = true); see docs/maestro.md"
+)
 
 
 def crc_advice(crc: bool) -> str:
@@ -123,37 +130,51 @@ def ports(config: ConfigOpt = None, json_out: JsonOpt = False) -> None:
     rig = load_rig(config)
     rows = describe_ports(list_ports())
     if json_out:
-        print_json({"ports": rows,
-                    "command_ports": [r["device"] for r in rows if r["role"] == "command"],
-                    "maestro_crc": rig.maestro_crc, "rig": rig.source,
-                    "crc_note": crc_advice(rig.maestro_crc)})
+        print_json(
+            {
+                "ports": rows,
+                "command_ports": [r["device"] for r in rows if r["role"] == "command"],
+                "maestro_crc": rig.maestro_crc,
+                "rig": rig.source,
+                "crc_note": crc_advice(rig.maestro_crc),
+            }
+        )
         return
-    crc_line = (f"Serial CRC: {'on' if rig.maestro_crc else 'off'} ([maestro] crc in "
-                f"{rig.source}): {crc_advice(rig.maestro_crc)}")
+    crc_line = (
+        f"Serial CRC: {'on' if rig.maestro_crc else 'off'} ([maestro] crc in "
+        f"{rig.source}): {crc_advice(rig.maestro_crc)}"
+    )
     if not rows:
-        console.print("No serial ports found. Is the Maestro plugged in (USB) and powered? "
-                      "Use --port sim for the simulated rig.")
+        console.print(
+            "No serial ports found. Is the Maestro plugged in (USB) and powered? "
+            "Use --port sim for the simulated rig."
+        )
         console.print(crc_line, highlight=False, markup=False)
         return
     from rich.table import Table
 
     table = Table("device", "description", "USB id", "Maestro")
     for r in rows:
-        usb = f"{r['vid']:04x}:{r['pid']:04x}" if r["vid"] is not None and r["pid"] \
-            is not None else "-"
+        usb = (
+            f"{r['vid']:04x}:{r['pid']:04x}"
+            if r["vid"] is not None and r["pid"] is not None
+            else "-"
+        )
         mark = ""
         if r["maestro"]:
             mark = f"{r['model'] or 'Maestro'}: " + (
-                "[bold green]Command Port (use this)[/]" if r["role"] == "command"
-                else "TTL Port")
+                "[bold green]Command Port (use this)[/]" if r["role"] == "command" else "TTL Port"
+            )
         table.add_row(r["device"], r["description"], usb, mark)
     console.print(table)
     commands = [r["device"] for r in rows if r["role"] == "command"]
     if commands:
         console.print(f"Maestro Command Port: {', '.join(commands)} (pass it as --port)")
     else:
-        console.print("No Pololu Maestro found (USB vendor 0x1FFB). Check the cable, or "
-                      "use --port sim for the simulated rig.")
+        console.print(
+            "No Pololu Maestro found (USB vendor 0x1FFB). Check the cable, or "
+            "use --port sim for the simulated rig."
+        )
     console.print(crc_line, highlight=False, markup=False)
 
 

@@ -62,8 +62,12 @@ def render(theta_deg: np.ndarray, pr: PoseEstimate, model: Model, extrap: np.nda
     a.add_row("position x, y, z (mm)", f"{x:.3f}, {y:.3f}, {z:.3f}")
     a.add_row("bending angle alpha (deg)", f"{np.rad2deg(pr.alpha_rad[0]):.3f}")
     a.add_row("yaw about the normal (deg)", f"{np.rad2deg(pr.yaw_rad[0]):.3f}")
-    a.add_row("within the fitted range", "unknown (no \\[range])" if not model.has_range
-              else ("no: extrapolating" if extrap[0] else "yes"))
+    a.add_row(
+        "within the fitted range",
+        "unknown (no \\[range])"
+        if not model.has_range
+        else ("no: extrapolating" if extrap[0] else "yes"),
+    )
     console.print(a)
 
 
@@ -72,22 +76,32 @@ def register(app: typer.Typer) -> None:
     def predict_cmd(
         theta: Annotated[
             list[float] | None,
-            typer.Argument(metavar="THETA_A THETA_B THETA_C THETA_D",
-                           help="Servo angles of HSAs A, B, C, D in degrees.",
-                           show_default=False),
+            typer.Argument(
+                metavar="THETA_A THETA_B THETA_C THETA_D",
+                help="Servo angles of HSAs A, B, C, D in degrees.",
+                show_default=False,
+            ),
         ] = None,
         model_path: ModelOpt = None,
         config: ConfigOpt = None,
         input_csv: Annotated[
             Path | None,
-            typer.Option("--input", "-i", help="CSV with columns theta_A_deg..theta_D_deg: "
-                         "predict every row.", show_default=False),
+            typer.Option(
+                "--input",
+                "-i",
+                help="CSV with columns theta_A_deg..theta_D_deg: predict every row.",
+                show_default=False,
+            ),
         ] = None,
         output_csv: Annotated[
             Path | None,
-            typer.Option("--out", "-o", help="Write the predictions to this CSV (whole or "
-                         "not at all; an existing file is kept unless --force).",
-                         show_default=False),
+            typer.Option(
+                "--out",
+                "-o",
+                help="Write the predictions to this CSV (whole or "
+                "not at all; an existing file is kept unless --force).",
+                show_default=False,
+            ),
         ] = None,
         force: ForceOpt = False,
         as_json: JsonOpt = False,
@@ -101,13 +115,15 @@ def register(app: typer.Typer) -> None:
             if theta:
                 raise InputError("give either four angles or --input FILE.csv, not both")
             angles = read_theta_csv(input_csv)
-            check_angles(angles, rig.theta_min_deg, rig.theta_max_deg,
-                         lambda i: f"{input_csv}: row {i + 2}")
+            check_angles(
+                angles, rig.theta_min_deg, rig.theta_max_deg, lambda i: f"{input_csv}: row {i + 2}"
+            )
         else:
             if not theta or len(theta) != 4:
                 n = len(theta or [])
-                raise InputError(f"expected 4 servo angles THETA_A THETA_B THETA_C THETA_D in "
-                                 f"degrees, got {n}")
+                raise InputError(
+                    f"expected 4 servo angles THETA_A THETA_B THETA_C THETA_D in degrees, got {n}"
+                )
             angles = np.array([theta])
             check_angles(angles, rig.theta_min_deg, rig.theta_max_deg, "argument")
         from hsa_cli.prediction import extrapolating, model_pose
@@ -115,8 +131,9 @@ def register(app: typer.Typer) -> None:
         pr = model_pose(angles, model, rotation=False)
         extrap = extrapolating(angles, model)
         if output_csv is not None:
-            write_prediction_csv(output_csv, OUTPUT_COLUMNS, prediction_rows(angles, pr, extrap),
-                             force=force)
+            write_prediction_csv(
+                output_csv, OUTPUT_COLUMNS, prediction_rows(angles, pr, extrap), force=force
+            )
         notice = extrapolation_notice(model, extrap)
         if notice:
             err_console.print(f"[yellow]{escape(notice)}[/yellow]", soft_wrap=True)
@@ -124,10 +141,17 @@ def register(app: typer.Typer) -> None:
             if len(angles) == 1:
                 print_json(prediction_json(angles, pr, extrap))
             else:
-                print_json({"predictions": [prediction_json(angles, pr, extrap, i)
-                                            for i in range(len(angles))]})
+                print_json(
+                    {
+                        "predictions": [
+                            prediction_json(angles, pr, extrap, i) for i in range(len(angles))
+                        ]
+                    }
+                )
         elif len(angles) == 1:
             render(angles, pr, model, extrap)
         else:
-            console.print(f"predicted {len(angles)} samples with {model.source}"
-                          + (f" -> {output_csv}" if output_csv else ""))
+            console.print(
+                f"predicted {len(angles)} samples with {model.source}"
+                + (f" -> {output_csv}" if output_csv else "")
+            )

@@ -81,12 +81,19 @@ class RunProgress:
     (injectable for tests).
     """
 
-    def __init__(self, label: str, total: float | None = None, *, unit: str = "",
-                 mode: str = "auto", verbose: bool = False,
-                 interval_s: float = LINE_INTERVAL_S,
-                 percent_step: float = LINE_PERCENT_STEP,
-                 stream: IO[str] | None = None,
-                 wall: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        label: str,
+        total: float | None = None,
+        *,
+        unit: str = "",
+        mode: str = "auto",
+        verbose: bool = False,
+        interval_s: float = LINE_INTERVAL_S,
+        percent_step: float = LINE_PERCENT_STEP,
+        stream: IO[str] | None = None,
+        wall: Callable[[], float] = time.monotonic,
+    ) -> None:
         if mode not in MODES:
             raise InputError(f"progress mode {mode!r}: expected one of {', '.join(MODES)}")
         self.label = label
@@ -158,12 +165,18 @@ class RunProgress:
 
                 console = Console(file=self._stream, force_terminal=True)
             self._bar = Progress(
-                TextColumn("[bold]{task.description}"), BarColumn(),
-                TextColumn("{task.fields[count]}"), TimeElapsedColumn(),
-                TextColumn("ETA {task.fields[eta]}"), TextColumn("{task.fields[status]}"),
-                console=console, transient=False)
-            self._task = self._bar.add_task(self.label, total=self.total, count=self._count(),
-                                            eta="-", status="")
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.fields[count]}"),
+                TimeElapsedColumn(),
+                TextColumn("ETA {task.fields[eta]}"),
+                TextColumn("{task.fields[status]}"),
+                console=console,
+                transient=False,
+            )
+            self._task = self._bar.add_task(
+                self.label, total=self.total, count=self._count(), eta="-", status=""
+            )
             self._bar.start()
 
     def close(self) -> None:
@@ -175,8 +188,11 @@ class RunProgress:
             self._refresh_bar(force=True)
             self._bar.stop()
             self._bar = None
-        elif self.mode == "lines" and math.isfinite(self._t0) and (
-                self._last_line_done != self.done or self.lines_written == 0):
+        elif (
+            self.mode == "lines"
+            and math.isfinite(self._t0)
+            and (self._last_line_done != self.done or self.lines_written == 0)
+        ):
             self._emit()
 
     # -- numbers -------------------------------------------------------------------------
@@ -209,9 +225,10 @@ class RunProgress:
     def line(self) -> str:
         """The plain progress line as it would be written now."""
         pct = self.percent()
-        parts = [f"{self.label}: {self._count()}" + (f" ({pct:.0f}%)" if pct is not None
-                                                       else ""),
-                 f"elapsed {hms(self.elapsed_s())}"]
+        parts = [
+            f"{self.label}: {self._count()}" + (f" ({pct:.0f}%)" if pct is not None else ""),
+            f"elapsed {hms(self.elapsed_s())}",
+        ]
         if self.total is not None:
             parts.append(f"ETA {hms(self.eta_s())}")
         if self.status:
@@ -219,8 +236,14 @@ class RunProgress:
         return "  ".join(parts)
 
     # -- updates -------------------------------------------------------------------------
-    def update(self, done: float | None = None, *, advance: float = 0.0,
-               status: str | None = None, total: float | None = None) -> None:
+    def update(
+        self,
+        done: float | None = None,
+        *,
+        advance: float = 0.0,
+        status: str | None = None,
+        total: float | None = None,
+    ) -> None:
         """Set ``done`` (or add ``advance``), the status text, a new total. Cheap: callers
         may call it on every step; a line is written only when one is due."""
         if done is not None:
@@ -234,7 +257,8 @@ class RunProgress:
             now = self._wall()
             pct = self.percent()
             if now - self._last_line_t >= self.interval_s or (
-                    pct is not None and pct >= self._next_pct):
+                pct is not None and pct >= self._next_pct
+            ):
                 self._emit()
         elif self._bar is not None:
             self._refresh_bar()
@@ -253,8 +277,14 @@ class RunProgress:
         if not force and now - self._last_bar_t < BAR_REFRESH_S:
             return
         self._last_bar_t = now
-        self._bar.update(self._task, completed=self.done, total=self.total,
-                         count=self._count(), eta=hms(self.eta_s()), status=self.status)
+        self._bar.update(
+            self._task,
+            completed=self.done,
+            total=self.total,
+            count=self._count(),
+            eta=hms(self.eta_s()),
+            status=self.status,
+        )
 
     def info(self, text: str) -> None:
         """A line for the user (a notice), unless the progress is off (quiet)."""
@@ -267,9 +297,16 @@ class RunProgress:
             self._write_line(text)
 
 
-def progress_for(label: str, total: float | None = None, *, unit: str = "",
-                 quiet: bool = False, verbose: bool = False, json_out: bool = False,
-                 **kwargs: Any) -> RunProgress:
+def progress_for(
+    label: str,
+    total: float | None = None,
+    *,
+    unit: str = "",
+    quiet: bool = False,
+    verbose: bool = False,
+    json_out: bool = False,
+    **kwargs: Any,
+) -> RunProgress:
     """The progress of a command's run from its -q/-v/--json options (quiet or --json: off;
     -q with -v: an InputError). Other keyword arguments go to :class:`RunProgress`."""
     check_quiet_verbose(quiet, verbose)

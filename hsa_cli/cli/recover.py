@@ -23,12 +23,21 @@ from hsa_cli.errors import InputError
 def register(app: typer.Typer) -> None:
     @app.command("recover")
     def recover(
-        recording: Annotated[Path, typer.Argument(
-            help="Recording (.mcap) left unfinished by a crash or kill -9.",
-            show_default=False)],
-        out: Annotated[Path, typer.Option(
-            "--out", "-o", help="Finished recording to write (must differ from the input).",
-            show_default=False)],
+        recording: Annotated[
+            Path,
+            typer.Argument(
+                help="Recording (.mcap) left unfinished by a crash or kill -9.", show_default=False
+            ),
+        ],
+        out: Annotated[
+            Path,
+            typer.Option(
+                "--out",
+                "-o",
+                help="Finished recording to write (must differ from the input).",
+                show_default=False,
+            ),
+        ],
         force: ForceOpt = False,
         json_out: JsonOpt = False,
     ) -> None:
@@ -43,13 +52,23 @@ def register(app: typer.Typer) -> None:
         rec = read_recording(recording)
         n = rewrite_recording(rec, out, force=force, label=label)
         r = rec.recovered
-        result = {"input": str(recording), "output": str(out), "messages": n,
-                  "was_finished": r is None,
-                  "recovered": None if r is None else {
-                      "bytes_total": r.bytes_total, "bytes_used": r.bytes_used,
-                      "bytes_lost": r.bytes_lost, "chunks": r.chunks,
-                      "chunks_skipped": r.chunks_skipped, "last_time_s": r.last_time_s,
-                      "reason": r.reason}}
+        result = {
+            "input": str(recording),
+            "output": str(out),
+            "messages": n,
+            "was_finished": r is None,
+            "recovered": None
+            if r is None
+            else {
+                "bytes_total": r.bytes_total,
+                "bytes_used": r.bytes_used,
+                "bytes_lost": r.bytes_lost,
+                "chunks": r.chunks,
+                "chunks_skipped": r.chunks_skipped,
+                "last_time_s": r.last_time_s,
+                "reason": r.reason,
+            },
+        }
         if json_out:
             print_json(result)
         elif r is None:

@@ -22,13 +22,15 @@ from hsa_cli.errors import HardwareError, HsaError, InputError
 from hsa_cli.model import Rig, load_rig
 from hsa_cli.sim.config import load_sim_config
 
-sim_app = typer.Typer(help="The simulated rig (physical twin) as a service.",
-                      no_args_is_help=True)
+sim_app = typer.Typer(help="The simulated rig (physical twin) as a service.", no_args_is_help=True)
 
 SimConfigOpt = Annotated[
     Path | None,
-    typer.Option("--sim-config", help="Simulated rig TOML (default: ./configs/sim.toml if "
-                 "present, else the built-in twin).", show_default=False),
+    typer.Option(
+        "--sim-config",
+        help="Simulated rig TOML (default: ./configs/sim.toml if present, else the built-in twin).",
+        show_default=False,
+    ),
 ]
 
 
@@ -39,12 +41,13 @@ def parse_natnet_version(text: str) -> tuple[int, int]:
     try:
         major, minor = (int(p) for p in text.strip().split("."))
     except ValueError:
-        raise InputError(f"--natnet-version {text!r}: expected MAJOR.MINOR such as 4.1"
-                         ) from None
+        raise InputError(f"--natnet-version {text!r}: expected MAJOR.MINOR such as 4.1") from None
     supported = sorted({tuple(v[:2]) for v in P.SUPPORTED_VERSIONS})
     if (major, minor) not in supported:
-        raise InputError(f"--natnet-version {text}: expected one of "
-                         f"{', '.join(f'{a}.{b}' for a, b in supported)}")
+        raise InputError(
+            f"--natnet-version {text}: expected one of "
+            f"{', '.join(f'{a}.{b}' for a, b in supported)}"
+        )
     return major, minor
 
 
@@ -72,9 +75,17 @@ class ServeSession:
     ``--mocap``. ``close()`` stops everything.
     """
 
-    def __init__(self, rig: Rig, sim_config: Any = None, *, natnet_version=(4, 1),
-                 host: str = "127.0.0.1", command_port: int = 0, seed: int | None = None,
-                 frames: str | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        sim_config: Any = None,
+        *,
+        natnet_version=(4, 1),
+        host: str = "127.0.0.1",
+        command_port: int = 0,
+        seed: int | None = None,
+        frames: str | None = None,
+    ) -> None:
         from hsa_cli.sim.natnet_server import NatNetServer
         from hsa_cli.sim.rig import SimRig
         from hsa_cli.sim.serial_sim import PtyBridge
@@ -88,9 +99,14 @@ class ServeSession:
         try:
             self.bridge = PtyBridge(self.sim.emulator)
             self.server = NatNetServer(
-                _FrameFeed(self.sim.mocap), natnet_version=tuple(natnet_version),
-                rate_hz=cfg.mocap_rate_hz, host=host, command_port=command_port,
-                bodies=[(1, rig.base_body), (2, rig.platform_body)], seed=cfg.seed)
+                _FrameFeed(self.sim.mocap),
+                natnet_version=tuple(natnet_version),
+                rate_hz=cfg.mocap_rate_hz,
+                host=host,
+                command_port=command_port,
+                bodies=[(1, rig.base_body), (2, rig.platform_body)],
+                seed=cfg.seed,
+            )
             self.server.start()
         except BaseException:
             self.close()
@@ -116,24 +132,47 @@ class ServeSession:
 def serve(
     sim_config: SimConfigOpt = None,
     config: ConfigOpt = None,
-    natnet_version: Annotated[str, typer.Option(
-        "--natnet-version", help="NatNet protocol version the server speaks (3.0, 3.1, 4.0, "
-        "4.1 or 4.2).")] = "4.1",
-    host: Annotated[str, typer.Option(
-        "--host", help="Loopback address the NatNet server binds (127.0.0.0/8).")
+    natnet_version: Annotated[
+        str,
+        typer.Option(
+            "--natnet-version",
+            help="NatNet protocol version the server speaks (3.0, 3.1, 4.0, 4.1 or 4.2).",
+        ),
+    ] = "4.1",
+    host: Annotated[
+        str, typer.Option("--host", help="Loopback address the NatNet server binds (127.0.0.0/8).")
     ] = "127.0.0.1",
-    command_port: Annotated[int, typer.Option(
-        "--command-port", help="NatNet command port (0 = any free port; Motive uses 1510).",
-        min=0, max=65535)] = 0,
-    seed: Annotated[int | None, typer.Option(
-        "--seed", help="Override the sim config's seed.", min=0, show_default=False)] = None,
-    frames: Annotated[str | None, typer.Option(
-        "--frames", help="Rigid-body placement: 'model' (bodies are frames B and P) or "
-        "'motive' (as Motive creates them; prints the rig.toml offsets to use).",
-        show_default=False)] = None,
-    duration_s: Annotated[float | None, typer.Option(
-        "--duration", help="Stop after this many seconds instead of waiting for Ctrl-C.",
-        min=0.0, show_default=False)] = None,
+    command_port: Annotated[
+        int,
+        typer.Option(
+            "--command-port",
+            help="NatNet command port (0 = any free port; Motive uses 1510).",
+            min=0,
+            max=65535,
+        ),
+    ] = 0,
+    seed: Annotated[
+        int | None,
+        typer.Option("--seed", help="Override the sim config's seed.", min=0, show_default=False),
+    ] = None,
+    frames: Annotated[
+        str | None,
+        typer.Option(
+            "--frames",
+            help="Rigid-body placement: 'model' (bodies are frames B and P) or "
+            "'motive' (as Motive creates them; prints the rig.toml offsets to use).",
+            show_default=False,
+        ),
+    ] = None,
+    duration_s: Annotated[
+        float | None,
+        typer.Option(
+            "--duration",
+            help="Stop after this many seconds instead of waiting for Ctrl-C.",
+            min=0.0,
+            show_default=False,
+        ),
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Run the twin in real time behind a pty Maestro and a loopback NatNet server.
@@ -142,39 +181,60 @@ def serve(
     Ctrl-C (or --duration).
     """
     if not host.startswith("127."):
-        raise InputError(f"--host {host}: expected a loopback address (127.x.x.x); the "
-                         "simulated rig serves this machine only")
+        raise InputError(
+            f"--host {host}: expected a loopback address (127.x.x.x); the "
+            "simulated rig serves this machine only"
+        )
     if frames is not None and frames not in ("model", "motive"):
         raise InputError(f"--frames {frames!r}: expected 'model' or 'motive'")
     version = parse_natnet_version(natnet_version)
     rig = load_rig(config)
     cfg = load_sim_config(sim_config)
-    with ServeSession(rig, cfg, natnet_version=version, host=host, command_port=command_port,
-                      seed=seed, frames=frames) as session:
-        info: dict[str, Any] = {"port": session.port, "mocap": session.mocap_url,
-                "natnet_version": f"{version[0]}.{version[1]}",
-                "seed": session.sim.config.seed, "sim_config": cfg.source,
-                "frames": session.sim.config.frames,
-                "rig_offsets": session.sim.rigid_body_offsets()}
+    with ServeSession(
+        rig,
+        cfg,
+        natnet_version=version,
+        host=host,
+        command_port=command_port,
+        seed=seed,
+        frames=frames,
+    ) as session:
+        info: dict[str, Any] = {
+            "port": session.port,
+            "mocap": session.mocap_url,
+            "natnet_version": f"{version[0]}.{version[1]}",
+            "seed": session.sim.config.seed,
+            "sim_config": cfg.source,
+            "frames": session.sim.config.frames,
+            "rig_offsets": session.sim.rigid_body_offsets(),
+        }
         if json_out:
             print_json(info)
         else:
-            console.print(f"simulated HSA rig running in real time (seed {info['seed']}, "
-                          f"{cfg.source}, NatNet {info['natnet_version']})")
+            console.print(
+                f"simulated HSA rig running in real time (seed {info['seed']}, "
+                f"{cfg.source}, NatNet {info['natnet_version']})"
+            )
             console.print(f"  --port {session.port}", highlight=False, soft_wrap=True)
             console.print(f"  --mocap '{session.mocap_url}'", highlight=False, soft_wrap=True)
-            console.print("e.g.: hsa sweep --port " f"{session.port} --mocap "
-                          f"'{session.mocap_url}' --out sweep.mcap", highlight=False,
-                          soft_wrap=True)
+            console.print(
+                "e.g.: hsa sweep --port "
+                f"{session.port} --mocap "
+                f"'{session.mocap_url}' --out sweep.mcap",
+                highlight=False,
+                soft_wrap=True,
+            )
             if session.sim.config.frames == "motive":
-                console.print("rigid bodies placed as Motive creates them; put these in "
-                              "rig.toml:")
+                console.print("rigid bodies placed as Motive creates them; put these in rig.toml:")
                 for key, off in info["rig_offsets"].items():
                     pos = ", ".join(f"{x:.4f}" for x in off["position_mm"])
                     quat = ", ".join(f"{x:.6f}" for x in off["quat_xyzw"])
-                    console.print(f"[mocap.{key}]\nposition_mm = [{pos}]\n"
-                                  f"quat_xyzw = [{quat}]", markup=False, highlight=False,
-                                  soft_wrap=True)
+                    console.print(
+                        f"[mocap.{key}]\nposition_mm = [{pos}]\nquat_xyzw = [{quat}]",
+                        markup=False,
+                        highlight=False,
+                        soft_wrap=True,
+                    )
             console.print("serving; Ctrl-C to stop", highlight=False)
         _serve_until(session, duration_s)
 
@@ -184,8 +244,10 @@ def _as_hsa_error(what: str, exc: BaseException) -> BaseException:
     interrupts pass through unchanged)."""
     if isinstance(exc, HsaError | KeyboardInterrupt):
         return exc
-    return HardwareError(f"hsa sim serve: the {what} stopped ({type(exc).__name__}: "
-                         f"{' '.join(str(exc).split())[:200]})")
+    return HardwareError(
+        f"hsa sim serve: the {what} stopped ({type(exc).__name__}: "
+        f"{' '.join(str(exc).split())[:200]})"
+    )
 
 
 def _serve_until(session: ServeSession, duration_s: float | None) -> None:
@@ -206,5 +268,6 @@ def _serve_until(session: ServeSession, duration_s: float | None) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    app.add_typer(sim_app, name="sim", help="The simulated rig (physical twin) as a service: "
-                  "hsa sim serve.")
+    app.add_typer(
+        sim_app, name="sim", help="The simulated rig (physical twin) as a service: hsa sim serve."
+    )

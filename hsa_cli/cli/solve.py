@@ -34,25 +34,39 @@ def register(app: typer.Typer) -> None:
     @app.command("solve")
     def solve_cmd(
         alpha_deg: Annotated[
-            float, typer.Option("--alpha", help="Wanted bending angle alpha: tilt of the "
-                                "platform normal from the base's z, degrees (0 <= alpha < 180).")
+            float,
+            typer.Option(
+                "--alpha",
+                help="Wanted bending angle alpha: tilt of the "
+                "platform normal from the base's z, degrees (0 <= alpha < 180).",
+            ),
         ],
         phi_deg: Annotated[
-            float, typer.Option("--phi", help="Wanted bending direction phi about z, degrees "
-                                "(0 = towards the A-B midpoint, +45 = towards A).")
+            float,
+            typer.Option(
+                "--phi",
+                help="Wanted bending direction phi about z, degrees "
+                "(0 = towards the A-B midpoint, +45 = towards A).",
+            ),
         ] = 0.0,
         height_mm: Annotated[
             float | None,
-            typer.Option("--height", help="Wanted height z of the platform centre, mm "
-                         "(default: the height with the most servo margin).",
-                         show_default=False),
+            typer.Option(
+                "--height",
+                help="Wanted height z of the platform centre, mm "
+                "(default: the height with the most servo margin).",
+                show_default=False,
+            ),
         ] = None,
         yaw_deg: Annotated[
             float | None,
-            typer.Option("--yaw", help="Wanted yaw of the platform about its normal, degrees "
-                         "(only for a model with a [twist] section; default: the yaw its "
-                         "twist law gives at the angles with the most servo margin).",
-                         show_default=False),
+            typer.Option(
+                "--yaw",
+                help="Wanted yaw of the platform about its normal, degrees "
+                "(only for a model with a [twist] section; default: the yaw its "
+                "twist law gives at the angles with the most servo margin).",
+                show_default=False,
+            ),
         ] = None,
         model_path: ModelOpt = None,
         config: ConfigOpt = None,
@@ -63,8 +77,12 @@ def register(app: typer.Typer) -> None:
         Exits 1 when the target is not reachable, after printing the closest reachable
         answer (also with --json).
         """
-        for name, v in (("--alpha", alpha_deg), ("--phi", phi_deg), ("--height", height_mm),
-                        ("--yaw", yaw_deg)):
+        for name, v in (
+            ("--alpha", alpha_deg),
+            ("--phi", phi_deg),
+            ("--height", height_mm),
+            ("--yaw", yaw_deg),
+        ):
             if v is not None and not math.isfinite(v):
                 raise InputError(f"{name} = {v}, expected a finite number")
         if not 0.0 <= alpha_deg < 180.0:
@@ -74,14 +92,19 @@ def register(app: typer.Typer) -> None:
         model = load_model(model_path)
         rig = load_rig(config)
         if abs(np.linalg.det(model.beta0_mm_per_deg)) < 1e-12:
-            raise InputError(f"{model.source}: coupling.beta0_mm_per_deg is singular, expected "
-                             "an invertible 4x4 matrix")
+            raise InputError(
+                f"{model.source}: coupling.beta0_mm_per_deg is singular, expected "
+                "an invertible 4x4 matrix"
+            )
         if yaw_deg is not None and not model.has_twist:
-            raise InputError(f"--yaw {yaw_deg:g}: {model.source} has no [twist] section, so "
-                             "its platform yaw is always 0; expected a model fitted with the "
-                             "twist law (hsa fit), or no --yaw")
-        sol = solve_pointing(alpha_deg, phi_deg, height_mm, model, rig.theta_min_deg,
-                             rig.theta_max_deg, yaw_deg)
+            raise InputError(
+                f"--yaw {yaw_deg:g}: {model.source} has no [twist] section, so "
+                "its platform yaw is always 0; expected a model fitted with the "
+                "twist law (hsa fit), or no --yaw"
+            )
+        sol = solve_pointing(
+            alpha_deg, phi_deg, height_mm, model, rig.theta_min_deg, rig.theta_max_deg, yaw_deg
+        )
         from hsa_cli.prediction import extrapolating, extrapolation_notice
 
         extrap = extrapolating(sol.theta_deg[None, :], model)
@@ -92,51 +115,61 @@ def register(app: typer.Typer) -> None:
         if sol.yaw_error_deg is not None:
             residual["yaw_deg"] = sol.yaw_error_deg
         if as_json:
-            print_json({
-                "theta_deg": sol.theta_deg.tolist(),
-                "alpha_deg": sol.alpha_deg,
-                "phi_deg": sol.phi_deg,
-                "yaw_deg": sol.yaw_deg,
-                "position_mm": sol.position_mm.tolist(),
-                "reachable": bool(sol.reachable),
-                "residual": residual,
-                "height_range_mm": list(sol.height_range_mm) if sol.height_range_mm else None,
-                "margin_deg": sol.margin_deg,
-                "kinematics": sol.kinematics,
-                "extrapolating": bool(extrap[0]),
-            })
+            print_json(
+                {
+                    "theta_deg": sol.theta_deg.tolist(),
+                    "alpha_deg": sol.alpha_deg,
+                    "phi_deg": sol.phi_deg,
+                    "yaw_deg": sol.yaw_deg,
+                    "position_mm": sol.position_mm.tolist(),
+                    "reachable": bool(sol.reachable),
+                    "residual": residual,
+                    "height_range_mm": list(sol.height_range_mm) if sol.height_range_mm else None,
+                    "margin_deg": sol.margin_deg,
+                    "kinematics": sol.kinematics,
+                    "extrapolating": bool(extrap[0]),
+                }
+            )
             if not sol.reachable:
                 raise typer.Exit(UNREACHABLE_EXIT)
             return
-        t = Table(title=f"Servo angles for alpha {alpha_deg:g} deg, phi {phi_deg:g} deg"
-                  + (f", height {height_mm:g} mm" if height_mm is not None else "")
-                  + (f", yaw {yaw_deg:g} deg" if yaw_deg is not None else "")
-                  + f" ({escape(str(model.source))}; "
-                  + ("twist-aware" if sol.kinematics == "twist" else "paper kinematics") + ")")
+        t = Table(
+            title=f"Servo angles for alpha {alpha_deg:g} deg, phi {phi_deg:g} deg"
+            + (f", height {height_mm:g} mm" if height_mm is not None else "")
+            + (f", yaw {yaw_deg:g} deg" if yaw_deg is not None else "")
+            + f" ({escape(str(model.source))}; "
+            + ("twist-aware" if sol.kinematics == "twist" else "paper kinematics")
+            + ")"
+        )
         for n in HSA_NAMES:
             t.add_column(f"theta_{n} (deg)", justify="right")
         t.add_row(*[f"{v:.2f}" for v in sol.theta_deg])
         console.print(t)
         x, y, z = sol.position_mm
-        console.print(f"achieved: alpha {sol.alpha_deg:.3f} deg, phi {sol.phi_deg:.3f} deg, "
-                      f"yaw {sol.yaw_deg:.3f} deg, position ({x:.2f}, {y:.2f}, {z:.2f}) mm")
+        console.print(
+            f"achieved: alpha {sol.alpha_deg:.3f} deg, phi {sol.phi_deg:.3f} deg, "
+            f"yaw {sol.yaw_deg:.3f} deg, position ({x:.2f}, {y:.2f}, {z:.2f}) mm"
+        )
         if sol.height_range_mm:
             lo, hi = sol.height_range_mm
-            console.print(f"reachable heights for this pointing: {lo:.2f} .. {hi:.2f} mm; "
-                          f"smallest servo margin {sol.margin_deg:.1f} deg")
+            console.print(
+                f"reachable heights for this pointing: {lo:.2f} .. {hi:.2f} mm; "
+                f"smallest servo margin {sol.margin_deg:.1f} deg"
+            )
         if sol.kinematics == "twist":
             console.print(f"smallest servo margin {sol.margin_deg:.1f} deg")
         if sol.reachable:
-            console.print("[green]reachable[/green]: residual "
-                          f"{residual['pointing_deg']:.2e} deg, {residual['height_mm']:.2e} mm"
-                          + (f", yaw {residual['yaw_deg']:.2e} deg" if "yaw_deg" in residual
-                             else ""))
+            console.print(
+                "[green]reachable[/green]: residual "
+                f"{residual['pointing_deg']:.2e} deg, {residual['height_mm']:.2e} mm"
+                + (f", yaw {residual['yaw_deg']:.2e} deg" if "yaw_deg" in residual else "")
+            )
         else:
-            console.print("[yellow]not reachable[/yellow]: closest reachable pointing is off by "
-                          f"{residual['pointing_deg']:.3f} deg"
-                          + (f", height by {residual['height_mm']:.2f} mm"
-                             if height_mm is not None else "")
-                          + (f", yaw by {residual['yaw_deg']:.3f} deg"
-                             if "yaw_deg" in residual else "")
-                          + f" (exit status {UNREACHABLE_EXIT})")
+            console.print(
+                "[yellow]not reachable[/yellow]: closest reachable pointing is off by "
+                f"{residual['pointing_deg']:.3f} deg"
+                + (f", height by {residual['height_mm']:.2f} mm" if height_mm is not None else "")
+                + (f", yaw by {residual['yaw_deg']:.3f} deg" if "yaw_deg" in residual else "")
+                + f" (exit status {UNREACHABLE_EXIT})"
+            )
             raise typer.Exit(UNREACHABLE_EXIT)

@@ -60,8 +60,9 @@ def writer_options(force: bool) -> dict[str, Any]:
 
 def is_write_error(exc: BaseException | None) -> bool:
     """A failed write of the recording (disk full, I/O error), not a rig fault."""
-    return isinstance(exc, OSError) or (RecordingWriteError is not None
-                                        and isinstance(exc, RecordingWriteError))
+    return isinstance(exc, OSError) or (
+        RecordingWriteError is not None and isinstance(exc, RecordingWriteError)
+    )
 
 
 def with_context(exc: BaseException, context: str) -> HsaError:

@@ -74,29 +74,42 @@ def _theta_text(theta: Any) -> str:
     return "(" + ", ".join(f"{x:g}" for x in theta) + ")"
 
 
-def settle_from_options(dwell: str | None, settle_window: float | None,
-                        record_window: float | None, max_dwell: float | None,
-                        position_rate: float | None, rotation_rate: float | None
-                        ) -> SettleSettings:
+def settle_from_options(
+    dwell: str | None,
+    settle_window: float | None,
+    record_window: float | None,
+    max_dwell: float | None,
+    position_rate: float | None,
+    rotation_rate: float | None,
+) -> SettleSettings:
     """Defaults, then ``--dwell MIN:MAX``, then the individual options (which win)."""
     settle = SettleSettings()
     if dwell is not None:
         settle = dwell_settings(dwell, settle)
-    changes = {k: v for k, v in (("window_s", settle_window), ("record_window_s", record_window),
-                                 ("max_dwell_s", max_dwell),
-                                 ("position_rate_mm_s", position_rate),
-                                 ("rotation_rate_deg_s", rotation_rate)) if v is not None}
+    changes = {
+        k: v
+        for k, v in (
+            ("window_s", settle_window),
+            ("record_window_s", record_window),
+            ("max_dwell_s", max_dwell),
+            ("position_rate_mm_s", position_rate),
+            ("rotation_rate_deg_s", rotation_rate),
+        )
+        if v is not None
+    }
     return dataclasses.replace(settle, **changes) if changes else settle
 
 
-def plan_report(plan: SweepPlan, speed_rpm: float | None, settle: SettleSettings
-                ) -> dict[str, Any]:
+def plan_report(plan: SweepPlan, speed_rpm: float | None, settle: SettleSettings) -> dict[str, Any]:
     """What --dry-run prints (and --json returns): the plan, travel, expected duration."""
     grid = plan.grid
     lo, hi = plan.duration_bounds_s(speed_rpm, settle)
     other = "lex" if plan.order == "gray" else "gray"
-    other_travel = travel_deg(grid.theta_from_index(order_indices(grid, other))) \
-        if grid.n_states > 1 else np.zeros(4)
+    other_travel = (
+        travel_deg(grid.theta_from_index(order_indices(grid, other)))
+        if grid.n_states > 1
+        else np.zeros(4)
+    )
     travel = plan.travel_deg()
     return {
         "grid_values_deg": {n: v.tolist() for n, v in zip("ABCD", grid.values_deg, strict=True)},
@@ -111,8 +124,10 @@ def plan_report(plan: SweepPlan, speed_rpm: float | None, settle: SettleSettings
         "planning_speed_rpm": NOMINAL_FULL_SPEED_RPM if speed_rpm is None else speed_rpm,
         "expected_duration_s": {"min": lo, "max": hi},
         "settle": dataclasses.asdict(settle),
-        "first_states": [{"index": int(i), "theta_deg": t.tolist()}
-                         for i, t in zip(plan.indices[:5], plan.theta_deg[:5], strict=True)],
+        "first_states": [
+            {"index": int(i), "theta_deg": t.tolist()}
+            for i, t in zip(plan.indices[:5], plan.theta_deg[:5], strict=True)
+        ],
     }
 
 
@@ -124,30 +139,52 @@ def _print_plan(rep: dict[str, Any]) -> None:
     if all(v == vals["A"] for v in vals.values()):
         a = vals["A"]
         step = f" step {a[1] - a[0]:g}" if len(a) > 1 else ""
-        t.add_row("grid", f"{a[0]:g}..{a[-1]:g} deg{step} on each servo ({len(a)}^4 = "
-                  f"{rep['grid_states']} states)")
+        t.add_row(
+            "grid",
+            f"{a[0]:g}..{a[-1]:g} deg{step} on each servo ({len(a)}^4 = "
+            f"{rep['grid_states']} states)",
+        )
     else:
         for n, v in vals.items():
             t.add_row(f"grid {n}", ", ".join(f"{x:g}" for x in v) + " deg")
     t.add_row("order", rep["order"])
-    t.add_row("states to run", f"{rep['states']}" + (
-        f" ({rep['skipped_completed']} already completed, skipped)"
-        if rep["skipped_completed"] else ""))
+    t.add_row(
+        "states to run",
+        f"{rep['states']}"
+        + (
+            f" ({rep['skipped_completed']} already completed, skipped)"
+            if rep["skipped_completed"]
+            else ""
+        ),
+    )
     tr = rep["travel_deg"]
-    t.add_row("servo travel", f"{rep['travel_total_deg']:,.0f} deg  (A {tr['A']:,.0f}, B "
-              f"{tr['B']:,.0f}, C {tr['C']:,.0f}, D {tr['D']:,.0f})")
+    t.add_row(
+        "servo travel",
+        f"{rep['travel_total_deg']:,.0f} deg  (A {tr['A']:,.0f}, B "
+        f"{tr['B']:,.0f}, C {tr['C']:,.0f}, D {tr['D']:,.0f})",
+    )
     other = [k for k in rep if k.startswith("travel_total_deg_")][0]
     t.add_row(f"travel in {other.split('_')[3]} order", f"{rep[other]:,.0f} deg (full grid)")
     sp = rep["speed_rpm"]
-    t.add_row("speed", f"{sp:g} rpm" if sp is not None else
-              f"full speed (planned at {rep['planning_speed_rpm']:g} rpm, HS-785HB nominal)")
+    t.add_row(
+        "speed",
+        f"{sp:g} rpm"
+        if sp is not None
+        else f"full speed (planned at {rep['planning_speed_rpm']:g} rpm, HS-785HB nominal)",
+    )
     s = rep["settle"]
-    t.add_row("settle", f"drift < {s['position_rate_mm_s']:g} mm/s and "
-              f"{s['rotation_rate_deg_s']:g} deg/s over {s['window_s']:g} s; record "
-              f"{s['record_window_s']:g} s; max dwell {s['max_dwell_s']:g} s")
+    t.add_row(
+        "settle",
+        f"drift < {s['position_rate_mm_s']:g} mm/s and "
+        f"{s['rotation_rate_deg_s']:g} deg/s over {s['window_s']:g} s; record "
+        f"{s['record_window_s']:g} s; max dwell {s['max_dwell_s']:g} s",
+    )
     d = rep["expected_duration_s"]
-    t.add_row("expected duration", f"{_hms(d['min'])} (every state settles at once) .. "
-              f"{_hms(d['max'])} (every state times out); retries not included")
+    t.add_row(
+        "expected duration",
+        f"{_hms(d['min'])} (every state settles at once) .. "
+        f"{_hms(d['max'])} (every state times out); retries not included",
+    )
     for st in rep["first_states"][:3]:
         t.add_row(f"state #{st['index']}", _theta_text(st["theta_deg"]) + " deg")
     console.print(t)
@@ -166,14 +203,18 @@ class SweepBar(SweepProgress):
 
     def _status(self) -> str:
         c = self.counts
-        return (f"settled {c['settled']}  retried {c['retried']}  timeout {c['timeout']}  "
-                f"bad {c['bad']}")
+        return (
+            f"settled {c['settled']}  retried {c['retried']}  timeout {c['timeout']}  "
+            f"bad {c['bad']}"
+        )
 
     def state_started(self, k: int, index: int, theta_deg: np.ndarray, attempt: int) -> None:
         self.current = (k, index, theta_deg, attempt)
         if attempt > 1:
-            self.progress.detail(f"state {k + 1}/{self.plan.n_states} #{index} "
-                                 f"{_theta_text(theta_deg)} deg: attempt {attempt}")
+            self.progress.detail(
+                f"state {k + 1}/{self.plan.n_states} #{index} "
+                f"{_theta_text(theta_deg)} deg: attempt {attempt}"
+            )
         self.progress.update(status=self._status())
 
     def state_done(self, k: int, summary: dict[str, Any]) -> None:
@@ -184,28 +225,48 @@ class SweepBar(SweepProgress):
             why = f": {summary['reason']}" if summary["status"] != "settled" else ""
             t0, t1 = summary.get("t_start_s"), summary.get("t_end_s")
             took = f" in {t1 - t0:.1f} s" if t0 is not None and t1 is not None else ""
-            self.progress.detail(f"state {k + 1}/{self.plan.n_states} #{summary['index']} "
-                                 f"{_theta_text(summary['theta_deg'])} deg: "
-                                 f"{summary['status']}{took}{tries}{why}")
+            self.progress.detail(
+                f"state {k + 1}/{self.plan.n_states} #{summary['index']} "
+                f"{_theta_text(summary['theta_deg'])} deg: "
+                f"{summary['status']}{took}{tries}{why}"
+            )
         self.progress.update(done=k + 1, status=self._status())
 
 
 def result_report(result: SweepResult, plan: SweepPlan, out: Path) -> dict[str, Any]:
     """What happened, as plain data (the final table, or --json)."""
-    travel = travel_deg(np.array([s["theta_deg"] for s in result.summaries])) \
-        if len(result.summaries) > 1 else np.zeros(4)
-    not_good = [{"index": s["index"], "theta_deg": s["theta_deg"], "status": s["status"],
-                 "attempts": s["attempts"], "reason": s["reason"]}
-                for s in result.summaries if s["status"] != "settled"]
+    travel = (
+        travel_deg(np.array([s["theta_deg"] for s in result.summaries]))
+        if len(result.summaries) > 1
+        else np.zeros(4)
+    )
+    not_good = [
+        {
+            "index": s["index"],
+            "theta_deg": s["theta_deg"],
+            "status": s["status"],
+            "attempts": s["attempts"],
+            "reason": s["reason"],
+        }
+        for s in result.summaries
+        if s["status"] != "settled"
+    ]
     return {
-        "out": str(out), "planned": plan.n_states, "skipped_completed": plan.skipped,
-        "done": len(result.summaries), "settled": result.count("settled"),
-        "retried": result.retried, "timeout": result.count("timeout"),
-        "bad": result.count("bad"), "complete": result.complete,
+        "out": str(out),
+        "planned": plan.n_states,
+        "skipped_completed": plan.skipped,
+        "done": len(result.summaries),
+        "settled": result.count("settled"),
+        "retried": result.retried,
+        "timeout": result.count("timeout"),
+        "bad": result.count("bad"),
+        "complete": result.complete,
         "interrupted": result.interrupted,
         "error": str(result.error) if result.error is not None else None,
-        "stopped_at": result.stopped_at, "servos_stopped": result.servos_stopped,
-        "timing_s": result.timing(), "travel_total_deg": float(travel.sum()),
+        "stopped_at": result.stopped_at,
+        "servos_stopped": result.servos_stopped,
+        "timing_s": result.timing(),
+        "travel_total_deg": float(travel.sum()),
         "not_settled": not_good,
     }
 
@@ -214,8 +275,11 @@ def _print_result(rep: dict[str, Any]) -> None:
     t = Table(title=f"hsa sweep: {rep['out']}", show_header=False)
     t.add_column("what", style="bold")
     t.add_column("value", justify="right")
-    t.add_row("states planned", str(rep["planned"]) + (
-        f" (+{rep['skipped_completed']} done before)" if rep["skipped_completed"] else ""))
+    t.add_row(
+        "states planned",
+        str(rep["planned"])
+        + (f" (+{rep['skipped_completed']} done before)" if rep["skipped_completed"] else ""),
+    )
     t.add_row("states done", str(rep["done"]))
     t.add_row("settled", f"[green]{rep['settled']}[/]")
     t.add_row("retried (any outcome)", str(rep["retried"]))
@@ -224,11 +288,14 @@ def _print_result(rep: dict[str, Any]) -> None:
     tm = rep["timing_s"]
     t.add_row("elapsed (rig clock)", _hms(tm.get("elapsed_s", math.nan)))
     if "settle_mean_s" in tm:
-        t.add_row("settle time after motion, mean / max",
-                  f"{tm['settle_mean_s']:.2f} / {tm['settle_max_s']:.2f} s")
+        t.add_row(
+            "settle time after motion, mean / max",
+            f"{tm['settle_mean_s']:.2f} / {tm['settle_max_s']:.2f} s",
+        )
     if "state_mean_s" in tm:
-        t.add_row("time per state, mean / max",
-                  f"{tm['state_mean_s']:.2f} / {tm['state_max_s']:.2f} s")
+        t.add_row(
+            "time per state, mean / max", f"{tm['state_mean_s']:.2f} / {tm['state_max_s']:.2f} s"
+        )
     t.add_row("servo travel", f"{rep['travel_total_deg']:,.0f} deg")
     console.print(t)
     if rep["not_settled"]:
@@ -236,11 +303,21 @@ def _print_result(rep: dict[str, Any]) -> None:
         for col in ("index", "theta deg", "status", "tries", "reason"):
             b.add_column(col)
         for s in rep["not_settled"][:MAX_BAD_ROWS]:
-            b.add_row(str(s["index"]), _theta_text(s["theta_deg"]), s["status"],
-                      str(s["attempts"]), s["reason"])
+            b.add_row(
+                str(s["index"]),
+                _theta_text(s["theta_deg"]),
+                s["status"],
+                str(s["attempts"]),
+                s["reason"],
+            )
         if len(rep["not_settled"]) > MAX_BAD_ROWS:
-            b.add_row("...", "", "", "", f"{len(rep['not_settled']) - MAX_BAD_ROWS} more "
-                      "(hsa info shows all)")
+            b.add_row(
+                "...",
+                "",
+                "",
+                "",
+                f"{len(rep['not_settled']) - MAX_BAD_ROWS} more (hsa info shows all)",
+            )
         console.print(b)
 
 
@@ -254,11 +331,23 @@ def readable_states(path: Path) -> int | None:
         return None
 
 
-def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
-              settings: RunnerSettings, out: Path, resume: list[Path], seed: int | None,
-              show_progress: bool = True, tf: bool = True, *, verbose: bool = False,
-              force: bool = False, stop: StopRequests | None = None,
-              bar: SweepBar | None = None) -> SweepResult:
+def run_sweep(
+    handle: Any,
+    plan: SweepPlan,
+    rig: Any,
+    settle: SettleSettings,
+    settings: RunnerSettings,
+    out: Path,
+    resume: list[Path],
+    seed: int | None,
+    show_progress: bool = True,
+    tf: bool = True,
+    *,
+    verbose: bool = False,
+    force: bool = False,
+    stop: StopRequests | None = None,
+    bar: SweepBar | None = None,
+) -> SweepResult:
     """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``.
 
     ``stop``: the command's signal handlers; the first Ctrl-C/SIGTERM/SIGHUP then stops
@@ -271,16 +360,21 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
 
     servos, mocap, clock = handle.servos, handle.mocap, handle.clock
     if servos is None or mocap is None:
-        raise InputError("hsa sweep needs both servos and motion capture: expected --rig sim "
-                         "or --port PORT --mocap URL")
-    metadata = {"sweep_grid": plan.grid.describe(), "sweep_order": plan.order,
-                "sweep_settle": dataclasses.asdict(settle),
-                "sweep_retries": settings.retries,
-                "sweep_log_frames": settings.log_frames,
-                "sweep_servo_hz": settings.servo_state_hz,
-                "sweep_states_planned": plan.n_states,
-                "sweep_states_skipped": plan.skipped,
-                "resumed_from": [str(p) for p in resume]}
+        raise InputError(
+            "hsa sweep needs both servos and motion capture: expected --rig sim "
+            "or --port PORT --mocap URL"
+        )
+    metadata = {
+        "sweep_grid": plan.grid.describe(),
+        "sweep_order": plan.order,
+        "sweep_settle": dataclasses.asdict(settle),
+        "sweep_retries": settings.retries,
+        "sweep_log_frames": settings.log_frames,
+        "sweep_servo_hz": settings.servo_state_hz,
+        "sweep_states_planned": plan.n_states,
+        "sweep_states_skipped": plan.skipped,
+        "resumed_from": [str(p) for p in resume],
+    }
     slopes = np.array([s.us_per_deg for s in rig.servos])
     zeros = np.array([s.pulse_at_0deg_us for s in rig.servos])
 
@@ -288,22 +382,42 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
         return np.where(pulses_us > 0, (pulses_us - zeros) / slopes, np.nan)
 
     if bar is None:
-        bar = SweepBar(plan, progress_for("sweep", plan.n_states, unit="states",
-                                          quiet=not show_progress, verbose=verbose))
+        bar = SweepBar(
+            plan,
+            progress_for(
+                "sweep", plan.n_states, unit="states", quiet=not show_progress, verbose=verbose
+            ),
+        )
     writer = None
     result: SweepResult | None = None
     try:
-        writer = RecordingWriter(out, rig=rig, metadata=metadata,
-                                 simulated=bool(handle.simulated),
-                                 seed=seed if seed is not None else handle.seed,
-                                 speed_rpm=settings.speed_rpm, clock=clock, tf=tf,
-                                 **writer_options(force))
+        writer = RecordingWriter(
+            out,
+            rig=rig,
+            metadata=metadata,
+            simulated=bool(handle.simulated),
+            seed=seed if seed is not None else handle.seed,
+            speed_rpm=settings.speed_rpm,
+            clock=clock,
+            tf=tf,
+            **writer_options(force),
+        )
         with bar.progress:
-            runner = SweepRunner(plan, servos=servos, mocap=mocap, writer=writer, clock=clock,
-                                 summarize=state_summary,
-                                 base_body=rig.base_body, platform_body=rig.platform_body,
-                                 settle=settle, settings=settings, progress=bar,
-                                 pulse_to_theta=pulse_to_theta, on_interrupt=rig.on_interrupt)
+            runner = SweepRunner(
+                plan,
+                servos=servos,
+                mocap=mocap,
+                writer=writer,
+                clock=clock,
+                summarize=state_summary,
+                base_body=rig.base_body,
+                platform_body=rig.platform_body,
+                settle=settle,
+                settings=settings,
+                progress=bar,
+                pulse_to_theta=pulse_to_theta,
+                on_interrupt=rig.on_interrupt,
+            )
             if stop is not None:
                 stop.defer_to(lambda first: not runner.request_stop())
             try:
@@ -323,8 +437,9 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
         # (a stop signal from here on waits too: the rig is closed, the command reports
         # and then exits with the signal's code)
         handle.close()
-        if writer is not None and (result is None or (not result.summaries
-                                                      and not result.complete)):
+        if writer is not None and (
+            result is None or (not result.summaries and not result.complete)
+        ):
             # Stopped before any state was done (e.g. the preflight check): the file holds
             # nothing worth keeping, and leaving it would block the same command next time
             # (and give --resume an empty piece).
@@ -335,86 +450,178 @@ def run_sweep(handle: Any, plan: SweepPlan, rig: Any, settle: SettleSettings,
 def register(app: typer.Typer) -> None:
     @app.command("sweep")
     def sweep_cmd(
-        out: Annotated[Path | None, typer.Option(
-            "--out", "-o", help="Output recording (.mcap). Written as the sweep runs, flushed "
-            "after every state (on the simulated fast clock: every 0.5 s), so an "
-            "interrupted sweep keeps its completed states.",
-            show_default=False)] = None,
+        out: Annotated[
+            Path | None,
+            typer.Option(
+                "--out",
+                "-o",
+                help="Output recording (.mcap). Written as the sweep runs, flushed "
+                "after every state (on the simulated fast clock: every 0.5 s), so an "
+                "interrupted sweep keeps its completed states.",
+                show_default=False,
+            ),
+        ] = None,
         rig_flag: RigFlagOpt = None,
         port: PortOpt = None,
         mocap: MocapOpt = None,
         config: ConfigOpt = None,
-        min_deg: Annotated[float, typer.Option(
-            "--min", help="Lowest servo angle of the grid, deg (every servo).")] = 0.0,
-        max_deg: Annotated[float, typer.Option(
-            "--max", help="Highest servo angle of the grid, deg (never exceeded).")] = 180.0,
-        step_deg: Annotated[float, typer.Option(
-            "--step", help="Grid step, deg (0..180 in 30 = 7 angles: 7^4 = 2401 states).")
+        min_deg: Annotated[
+            float, typer.Option("--min", help="Lowest servo angle of the grid, deg (every servo).")
+        ] = 0.0,
+        max_deg: Annotated[
+            float,
+            typer.Option("--max", help="Highest servo angle of the grid, deg (never exceeded)."),
+        ] = 180.0,
+        step_deg: Annotated[
+            float,
+            typer.Option(
+                "--step", help="Grid step, deg (0..180 in 30 = 7 angles: 7^4 = 2401 states)."
+            ),
         ] = 30.0,
-        order: Annotated[str, typer.Option(
-            "--order", metavar="|".join(ORDERS),
-            help="Visiting order: 'gray' (each move turns one servo one step: least "
-            "travel) or 'lex'.")] = "gray",
-        speed_rpm: Annotated[float | None, typer.Option(
-            "--speed-rpm", help="Servo speed, rpm of the shaft (default: full speed).",
-            show_default=False)] = None,
-        dwell: Annotated[str | None, typer.Option(
-            "--dwell", metavar="MIN:MAX", help="Dwell per state after motion stops, s: MIN "
-            "is split evenly into the settle window and the record window, MAX is the "
-            "max dwell (default "
-            f"{SettleSettings().min_dwell_s:g}:{SettleSettings().max_dwell_s:g}).",
-            show_default=False)] = None,
-        settle_window: Annotated[float | None, typer.Option(
-            "--settle-window", help="Window the platform must be still across, s "
-            "(default 0.5).", show_default=False)] = None,
-        record_window: Annotated[float | None, typer.Option(
-            "--record-window", help="Samples recorded per settled state, s (default "
-            f"{SettleSettings().record_window_s:g}).",
-            show_default=False)] = None,
-        max_dwell: Annotated[float | None, typer.Option(
-            "--max-dwell", help="Give up settling after this long, s (default 10).",
-            show_default=False)] = None,
-        position_rate: Annotated[float | None, typer.Option(
-            "--settle-position-rate", help="Settled: platform position drift below this, "
-            "mm/s (default 0.5).", show_default=False)] = None,
-        rotation_rate: Annotated[float | None, typer.Option(
-            "--settle-rotation-rate", help="Settled: platform rotation drift below this, "
-            "deg/s (default 0.5).", show_default=False)] = None,
-        retries: Annotated[int, typer.Option(
-            "--retries", help="Extra attempts for a faulty state before it is marked bad.")
+        order: Annotated[
+            str,
+            typer.Option(
+                "--order",
+                metavar="|".join(ORDERS),
+                help="Visiting order: 'gray' (each move turns one servo one step: least "
+                "travel) or 'lex'.",
+            ),
+        ] = "gray",
+        speed_rpm: Annotated[
+            float | None,
+            typer.Option(
+                "--speed-rpm",
+                help="Servo speed, rpm of the shaft (default: full speed).",
+                show_default=False,
+            ),
+        ] = None,
+        dwell: Annotated[
+            str | None,
+            typer.Option(
+                "--dwell",
+                metavar="MIN:MAX",
+                help="Dwell per state after motion stops, s: MIN "
+                "is split evenly into the settle window and the record window, MAX is the "
+                "max dwell (default "
+                f"{SettleSettings().min_dwell_s:g}:{SettleSettings().max_dwell_s:g}).",
+                show_default=False,
+            ),
+        ] = None,
+        settle_window: Annotated[
+            float | None,
+            typer.Option(
+                "--settle-window",
+                help="Window the platform must be still across, s (default 0.5).",
+                show_default=False,
+            ),
+        ] = None,
+        record_window: Annotated[
+            float | None,
+            typer.Option(
+                "--record-window",
+                help="Samples recorded per settled state, s (default "
+                f"{SettleSettings().record_window_s:g}).",
+                show_default=False,
+            ),
+        ] = None,
+        max_dwell: Annotated[
+            float | None,
+            typer.Option(
+                "--max-dwell",
+                help="Give up settling after this long, s (default 10).",
+                show_default=False,
+            ),
+        ] = None,
+        position_rate: Annotated[
+            float | None,
+            typer.Option(
+                "--settle-position-rate",
+                help="Settled: platform position drift below this, mm/s (default 0.5).",
+                show_default=False,
+            ),
+        ] = None,
+        rotation_rate: Annotated[
+            float | None,
+            typer.Option(
+                "--settle-rotation-rate",
+                help="Settled: platform rotation drift below this, deg/s (default 0.5).",
+                show_default=False,
+            ),
+        ] = None,
+        retries: Annotated[
+            int,
+            typer.Option(
+                "--retries", help="Extra attempts for a faulty state before it is marked bad."
+            ),
         ] = 2,
-        dry_run: Annotated[bool, typer.Option(
-            "--dry-run", help="Print the plan, servo travel and expected duration; move "
-            "nothing.")] = False,
-        resume: Annotated[list[Path] | None, typer.Option(
-            "--resume", metavar="REC.mcap", help="Earlier (possibly interrupted) "
-            "recording(s) of this sweep: their completed states are skipped; the rest go to "
-            "--out, a new file. "
-            "Repeatable.", show_default=False)] = None,
-        redo_bad: Annotated[bool, typer.Option(
-            "--redo-bad", help="With --resume: run again the states that ended bad or "
-            "timed out (default: only states with no summary are run).")] = False,
-        log_frames: Annotated[str, typer.Option(
-            "--log-frames", metavar="|".join(LOG_FRAMES),
-            help="Mocap frames written: 'all' (every frame received, moves and settling "
-            "included), 'window' (only each state's record window, the samples its "
-            "summary and hsa fit --raw use: about a quarter of the frames) or 'none' "
-            "(only the per-state summaries hsa fit uses, and servo state: about 1 MB for "
-            "2401 states).")] = "all",
-        servo_hz: Annotated[float, typer.Option(
-            "--servo-hz", help="How often the servo positions are polled and logged while "
-            "the servos move, Hz (each state's start and end are logged as well).")
+        dry_run: Annotated[
+            bool,
+            typer.Option(
+                "--dry-run",
+                help="Print the plan, servo travel and expected duration; move nothing.",
+            ),
+        ] = False,
+        resume: Annotated[
+            list[Path] | None,
+            typer.Option(
+                "--resume",
+                metavar="REC.mcap",
+                help="Earlier (possibly interrupted) "
+                "recording(s) of this sweep: their completed states are skipped; the rest go to "
+                "--out, a new file. "
+                "Repeatable.",
+                show_default=False,
+            ),
+        ] = None,
+        redo_bad: Annotated[
+            bool,
+            typer.Option(
+                "--redo-bad",
+                help="With --resume: run again the states that ended bad or "
+                "timed out (default: only states with no summary are run).",
+            ),
+        ] = False,
+        log_frames: Annotated[
+            str,
+            typer.Option(
+                "--log-frames",
+                metavar="|".join(LOG_FRAMES),
+                help="Mocap frames written: 'all' (every frame received, moves and settling "
+                "included), 'window' (only each state's record window, the samples its "
+                "summary and hsa fit --raw use: about a quarter of the frames) or 'none' "
+                "(only the per-state summaries hsa fit uses, and servo state: about 1 MB for "
+                "2401 states).",
+            ),
+        ] = "all",
+        servo_hz: Annotated[
+            float,
+            typer.Option(
+                "--servo-hz",
+                help="How often the servo positions are polled and logged while "
+                "the servos move, Hz (each state's start and end are logged as well).",
+            ),
         ] = RunnerSettings().servo_state_hz,
         tf: TfOpt = True,
         force: ForceOpt = False,
         quiet: QuietOpt = False,
         verbose: VerboseOpt = False,
-        seed: Annotated[int | None, typer.Option(
-            "--seed", help="Seed of the simulated rig (noise, per-unit variation).",
-            show_default=False)] = None,
-        sim_config: Annotated[Path | None, typer.Option(
-            "--sim-config", help="Simulated rig's physics TOML (default: ./configs/sim.toml "
-            "or the built-in twin).", show_default=False)] = None,
+        seed: Annotated[
+            int | None,
+            typer.Option(
+                "--seed",
+                help="Seed of the simulated rig (noise, per-unit variation).",
+                show_default=False,
+            ),
+        ] = None,
+        sim_config: Annotated[
+            Path | None,
+            typer.Option(
+                "--sim-config",
+                help="Simulated rig's physics TOML (default: ./configs/sim.toml "
+                "or the built-in twin).",
+                show_default=False,
+            ),
+        ] = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Sweep the servo-angle grid, recording motion capture and per-state summaries.
@@ -426,10 +633,12 @@ def register(app: typer.Typer) -> None:
         rig = load_rig(config)
         grid = grid_from_range(min_deg, max_deg, step_deg)
         check_grid_safe(grid, rig)
-        settle = settle_from_options(dwell, settle_window, record_window, max_dwell,
-                                     position_rate, rotation_rate)
-        settings = RunnerSettings(speed_rpm=speed_rpm, retries=retries,
-                                  log_frames=log_frames, servo_state_hz=servo_hz)
+        settle = settle_from_options(
+            dwell, settle_window, record_window, max_dwell, position_rate, rotation_rate
+        )
+        settings = RunnerSettings(
+            speed_rpm=speed_rpm, retries=retries, log_frames=log_frames, servo_state_hz=servo_hz
+        )
         resume = list(resume or [])
         completed: dict[int, dict[str, Any]] = {}
         if resume:
@@ -438,12 +647,14 @@ def register(app: typer.Typer) -> None:
             labels = [str(p) for p in resume]
             pieces = resume_set(read_resume_pieces(resume), grid, redo_bad=redo_bad)
             for label in pieces.empty:
-                err_console.print(f"notice: --resume {label}: no completed state in it (the "
-                                  "sweep stopped before its first state); nothing to resume "
-                                  "from it, ignored: leave it out of hsa fit",
-                                  soft_wrap=True, highlight=False)
-            resume = [p for p, label in zip(resume, labels, strict=True)
-                      if label in pieces.used]
+                err_console.print(
+                    f"notice: --resume {label}: no completed state in it (the "
+                    "sweep stopped before its first state); nothing to resume "
+                    "from it, ignored: leave it out of hsa fit",
+                    soft_wrap=True,
+                    highlight=False,
+                )
+            resume = [p for p, label in zip(resume, labels, strict=True) if label in pieces.used]
             completed = pieces.done
         plan = plan_sweep(grid, order, completed)
 
@@ -458,33 +669,71 @@ def register(app: typer.Typer) -> None:
         if out is None:
             raise InputError("--out: missing, expected the output recording path (.mcap)")
         if any(out.resolve() == p.resolve() for p in resume):
-            raise InputError(f"--out {out}: is also a --resume recording; expected a new file "
-                             "(fit reads the recordings together)")
+            raise InputError(
+                f"--out {out}: is also a --resume recording; expected a new file "
+                "(fit reads the recordings together)"
+            )
         check_new_output(out, force=force, label="--out")
         if plan.n_states == 0:
-            err_console.print("nothing to do: every state of the grid is already completed "
-                              "in the --resume recording(s)")
+            err_console.print(
+                "nothing to do: every state of the grid is already completed "
+                "in the --resume recording(s)"
+            )
             return
 
-        bar = SweepBar(plan, progress_for("sweep", plan.n_states, unit="states",
-                                          quiet=quiet, verbose=verbose, json_out=json_out))
+        bar = SweepBar(
+            plan,
+            progress_for(
+                "sweep",
+                plan.n_states,
+                unit="states",
+                quiet=quiet,
+                verbose=verbose,
+                json_out=json_out,
+            ),
+        )
         if not quiet and not json_out:  # up front: what the run will take (--json: in it)
             lo, hi = plan.duration_bounds_s(speed_rpm, settle)
-            err_console.print(f"sweep plan: {plan.n_states} states ({plan.order} order"
-                              + (f", {plan.skipped} done before" if plan.skipped else "")
-                              + f"), expected {_hms(lo)} .. {_hms(hi)} of rig time (every "
-                              "state settling at once .. every state timing out)",
-                              soft_wrap=True, highlight=False, markup=False)
+            err_console.print(
+                f"sweep plan: {plan.n_states} states ({plan.order} order"
+                + (f", {plan.skipped} done before" if plan.skipped else "")
+                + f"), expected {_hms(lo)} .. {_hms(hi)} of rig time (every "
+                "state settling at once .. every state timing out)",
+                soft_wrap=True,
+                highlight=False,
+                markup=False,
+            )
         with StopRequests() as stop:
             try:
                 # a signal while the rig opens raises at once: nothing is recorded yet
-                handle = open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig,
-                                  seed=seed, sim_config=sim_config)
-                result = run_sweep(handle, plan, rig, settle, settings, out, resume, seed,
-                                   tf=tf, force=force, stop=stop, bar=bar)
+                handle = open_rig(
+                    port=port,
+                    mocap=mocap,
+                    rig_flag=rig_flag,
+                    rig=rig,
+                    seed=seed,
+                    sim_config=sim_config,
+                )
+                result = run_sweep(
+                    handle,
+                    plan,
+                    rig,
+                    settle,
+                    settings,
+                    out,
+                    resume,
+                    seed,
+                    tf=tf,
+                    force=force,
+                    stop=stop,
+                    bar=bar,
+                )
             except KeyboardInterrupt as exc:
-                err_console.print(f"interrupted ({signal_name(stop.signum)}) before the first "
-                                  "state was done; nothing was recorded", soft_wrap=True)
+                err_console.print(
+                    f"interrupted ({signal_name(stop.signum)}) before the first "
+                    "state was done; nothing was recorded",
+                    soft_wrap=True,
+                )
                 exit_for(exc)
         report = result_report(result, plan, out)
         if json_out:
@@ -499,16 +748,24 @@ def register(app: typer.Typer) -> None:
                 flight = ""
                 if result.stopped_at is not None:
                     st = result.stopped_at
-                    flight = (f" (state {st['step'] + 1}, #{st['index']} at "
-                              f"{_theta_text(st['theta_deg'])} deg, was in flight: it runs "
-                              "again on resume)")
-                err_console.print(f"interrupted ({how}) after {report['done']} of "
-                                  f"{report['planned']} states{flight}; every completed state "
-                                  f"is in {out}. Continue with: hsa sweep ... --resume {out} "
-                                  "--out NEW.mcap", soft_wrap=True, highlight=False)
+                    flight = (
+                        f" (state {st['step'] + 1}, #{st['index']} at "
+                        f"{_theta_text(st['theta_deg'])} deg, was in flight: it runs "
+                        "again on resume)"
+                    )
+                err_console.print(
+                    f"interrupted ({how}) after {report['done']} of "
+                    f"{report['planned']} states{flight}; every completed state "
+                    f"is in {out}. Continue with: hsa sweep ... --resume {out} "
+                    "--out NEW.mcap",
+                    soft_wrap=True,
+                    highlight=False,
+                )
             else:
-                err_console.print(f"interrupted ({how}) before the first state was done; "
-                                  "nothing was recorded", soft_wrap=True)
+                err_console.print(
+                    f"interrupted ({how}) before the first state was done; nothing was recorded",
+                    soft_wrap=True,
+                )
             exit_for(stop.exception())
         if stop.requested:  # a signal while the finished run's file was being closed
             exit_for(stop.exception())
@@ -519,13 +776,17 @@ def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, rig: Any) -> 
     done = len(result.summaries)
     if result.stopped_at is not None:
         st = result.stopped_at
-        where = (f"sweep stopped at state {st['step'] + 1} of {plan.n_states} (#{st['index']} "
-                 f"at {_theta_text(st['theta_deg'])} deg)")
+        where = (
+            f"sweep stopped at state {st['step'] + 1} of {plan.n_states} (#{st['index']} "
+            f"at {_theta_text(st['theta_deg'])} deg)"
+        )
     else:
         where = f"sweep stopped after state {done} of {plan.n_states}"
     if result.servos_stopped is False:
-        where += (f"; stopping the servos failed too ({result.stop_failure}): check them "
-                  f"(servos.on_interrupt = {rig.on_interrupt})")
+        where += (
+            f"; stopping the servos failed too ({result.stop_failure}): check them "
+            f"(servos.on_interrupt = {rig.on_interrupt})"
+        )
     else:
         where += f"; the servos were stopped (servos.on_interrupt = {rig.on_interrupt})"
     if not out.exists():
@@ -533,11 +794,15 @@ def _stop_context(result: SweepResult, plan: SweepPlan, out: Path, rig: Any) -> 
     kept = done
     if is_write_error(result.error):
         got = readable_states(out)
-        kept_text = (f"{got} of the {done} completed states are readable in {out}"
-                     if got is not None else f"{out} could not be read back")
+        kept_text = (
+            f"{got} of the {done} completed states are readable in {out}"
+            if got is not None
+            else f"{out} could not be read back"
+        )
     else:
         kept_text = f"the {kept} completed states are in {out}"
     redo = result.count("bad") + result.count("timeout")
-    hint = f"resume with --resume {out}" + (f" --redo-bad (runs the {redo} bad or timed-out "
-                                             "states again)" if redo else "")
+    hint = f"resume with --resume {out}" + (
+        f" --redo-bad (runs the {redo} bad or timed-out states again)" if redo else ""
+    )
     return f"{where}; {kept_text}; {hint}"

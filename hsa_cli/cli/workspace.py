@@ -26,8 +26,10 @@ def register(app: typer.Typer) -> None:
         model_path: ModelOpt = None,
         config: ConfigOpt = None,
         step_deg: Annotated[
-            float, typer.Option("--step", help="Servo grid step in degrees (each servo swept "
-                                "over the rig's range).")
+            float,
+            typer.Option(
+                "--step", help="Servo grid step in degrees (each servo swept over the rig's range)."
+            ),
         ] = 10.0,
         phi_bin_deg: Annotated[
             float, typer.Option("--phi-bin", help="Width of the bending-direction bins, deg.")
@@ -40,8 +42,10 @@ def register(app: typer.Typer) -> None:
         if not 0 < step_deg <= span:
             raise InputError(f"--step = {step_deg:g}, expected 0 < step <= {span:g} degrees")
         if (span / step_deg + 1) ** 4 > 5e6:
-            raise InputError(f"--step = {step_deg:g} makes more than 5 million states; expected "
-                             f"a step of at least {span / (5e6 ** 0.25 - 1):.1f} degrees")
+            raise InputError(
+                f"--step = {step_deg:g} makes more than 5 million states; expected "
+                f"a step of at least {span / (5e6**0.25 - 1):.1f} degrees"
+            )
         if not 0 < phi_bin_deg <= 360:
             raise InputError(f"--phi-bin = {phi_bin_deg:g}, expected 0 < width <= 360 degrees")
         model = load_model(model_path)
@@ -49,26 +53,38 @@ def register(app: typer.Typer) -> None:
         if as_json:
             print_json(ws)
             return
-        t = Table(title=f"Workspace of {model.source} ({ws['n_states']} servo states, "
-                  f"{step_deg:g} deg grid)")
+        t = Table(
+            title=f"Workspace of {model.source} ({ws['n_states']} servo states, "
+            f"{step_deg:g} deg grid)"
+        )
         t.add_column("phi (deg)")
         t.add_column("alpha min (deg)", justify="right")
         t.add_column("alpha max (deg)", justify="right")
         t.add_column("states", justify="right")
         for b in ws["by_phi"]:
-            fmt = (lambda v: "-" if v is None else f"{v:.2f}")  # noqa: E731
-            t.add_row(f"{b['phi_from_deg']:.0f} .. {b['phi_to_deg']:.0f}",
-                      fmt(b["alpha_min_deg"]), fmt(b["alpha_max_deg"]), str(b["n_states"]))
+            fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+            t.add_row(
+                f"{b['phi_from_deg']:.0f} .. {b['phi_to_deg']:.0f}",
+                fmt(b["alpha_min_deg"]),
+                fmt(b["alpha_max_deg"]),
+                str(b["n_states"]),
+            )
         console.print(t)
         h = ws["height_mm"]
-        console.print(f"height z: {h['min']:.2f} .. {h['max']:.2f} mm; largest alpha "
-                      f"{ws['alpha_max_deg']:.2f} deg; largest sideways offset "
-                      f"{ws['radial_mm_max']:.2f} mm")
+        console.print(
+            f"height z: {h['min']:.2f} .. {h['max']:.2f} mm; largest alpha "
+            f"{ws['alpha_max_deg']:.2f} deg; largest sideways offset "
+            f"{ws['radial_mm_max']:.2f} mm"
+        )
         y = ws["yaw_deg"]
-        console.print(f"yaw about the normal: {y['min']:.2f} .. {y['max']:.2f} deg ("
-                      + ("twist-aware model" if ws["kinematics"] == "twist"
-                         else "paper kinematics: no yaw") + ")")
+        console.print(
+            f"yaw about the normal: {y['min']:.2f} .. {y['max']:.2f} deg ("
+            + ("twist-aware model" if ws["kinematics"] == "twist" else "paper kinematics: no yaw")
+            + ")"
+        )
         if ws["n_outside_fitted_range"]:
-            console.print(f"[yellow]{ws['n_outside_fitted_range']} of {ws['n_states']} states "
-                          f"lie outside the range {escape(model_name(model))} was fitted on "
-                          "(extrapolating)[/yellow]")
+            console.print(
+                f"[yellow]{ws['n_outside_fitted_range']} of {ws['n_states']} states "
+                f"lie outside the range {escape(model_name(model))} was fitted on "
+                "(extrapolating)[/yellow]"
+            )

@@ -43,8 +43,7 @@ from hsa_cli.errors import HardwareError, InputError, SerialLinkError, SerialTim
 try:  # pyserial's POSIX back-end lets termios.error (not an OSError) escape from flush()
     import termios
 
-    _PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError,
-                                                     termios.error)
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
 except ImportError:  # pragma: no cover - Windows
     _PORT_ERRORS = (serial.SerialException, OSError)
 _OPEN_ERRORS: tuple[type[BaseException], ...] = (*_PORT_ERRORS, ValueError)
@@ -143,8 +142,14 @@ def _check_channel(channel: int) -> int:
     return channel
 
 
-def frame(command: int, data: bytes = b"", *, protocol: str = "compact",
-          device_number: int = DEFAULT_DEVICE_NUMBER, crc: bool = False) -> bytes:
+def frame(
+    command: int,
+    data: bytes = b"",
+    *,
+    protocol: str = "compact",
+    device_number: int = DEFAULT_DEVICE_NUMBER,
+    crc: bool = False,
+) -> bytes:
     """One complete command packet: compact or Pololu framing, optional CRC-7 byte."""
     if protocol == "compact":
         packet = bytes((command,)) + data
@@ -165,8 +170,9 @@ def set_target_frame(channel: int, pulse_us: float, **framing: Any) -> bytes:
     return frame(CMD_SET_TARGET, data, **framing)
 
 
-def set_multiple_targets_frame(first_channel: int, pulses_us: Sequence[float],
-                               **framing: Any) -> bytes:
+def set_multiple_targets_frame(
+    first_channel: int, pulses_us: Sequence[float], **framing: Any
+) -> bytes:
     """Set Multiple Targets (0x9F): contiguous channels from ``first_channel``."""
     n = len(pulses_us)
     if not 1 <= n <= 24:
@@ -180,16 +186,18 @@ def set_multiple_targets_frame(first_channel: int, pulses_us: Sequence[float],
 
 def set_speed_frame(channel: int, units: int, **framing: Any) -> bytes:
     """Set Speed (0x87) in (0.25 us)/(10 ms); 0 = unlimited."""
-    return frame(CMD_SET_SPEED, bytes((_check_channel(channel),)) + split_14bit(int(units)),
-                 **framing)
+    return frame(
+        CMD_SET_SPEED, bytes((_check_channel(channel),)) + split_14bit(int(units)), **framing
+    )
 
 
 def set_acceleration_frame(channel: int, units: int, **framing: Any) -> bytes:
     """Set Acceleration (0x89) in (0.25 us)/(10 ms)/(80 ms), 0..255; 0 = unlimited."""
     if not 0 <= int(units) <= MAX_ACCELERATION:
         raise InputError(f"acceleration {units} is not 0..255 Maestro units")
-    return frame(CMD_SET_ACCELERATION,
-                 bytes((_check_channel(channel),)) + split_14bit(int(units)), **framing)
+    return frame(
+        CMD_SET_ACCELERATION, bytes((_check_channel(channel),)) + split_14bit(int(units)), **framing
+    )
 
 
 def get_position_frame(channel: int, **framing: Any) -> bytes:
@@ -246,13 +254,18 @@ class MaestroErrors:
         return [ERROR_BITS.get(i, f"bit {i}") for i in range(16) if self.bits >> i & 1]
 
     def describe(self) -> str:
-        lost = ("a lost reply to Get Errors (the bits it held, and whether the Maestro "
-                "sent the servos home, are unknown)")
+        lost = (
+            "a lost reply to Get Errors (the bits it held, and whether the Maestro "
+            "sent the servos home, are unknown)"
+        )
         if not self.bits:
             return lost if self.lost else "no errors"
         text = f"0x{self.bits:04X}: " + ", ".join(
-            f"{name} (bit {i})" for i, name in ((i, ERROR_BITS.get(i, f"bit {i}"))
-                                                for i in range(16) if self.bits >> i & 1))
+            f"{name} (bit {i})"
+            for i, name in (
+                (i, ERROR_BITS.get(i, f"bit {i}")) for i in range(16) if self.bits >> i & 1
+            )
+        )
         return f"{text}; and {lost}" if self.lost else text
 
 
@@ -281,8 +294,7 @@ class LinkStats:
 def _position_problem(reply: bytes) -> str | None:
     q = reply[0] | reply[1] << 8
     if q > MAX_14BIT:
-        return (f"position {q} quarter-us is beyond the Maestro's 0..4095.75 us "
-                f"(14 bits)")
+        return f"position {q} quarter-us is beyond the Maestro's 0..4095.75 us (14 bits)"
     return None
 
 
@@ -308,10 +320,18 @@ class Maestro:
     ignores the baud rate; a TTL link must match the Maestro's configured rate (``baudrate``).
     """
 
-    def __init__(self, url: str, *, protocol: str = "compact",
-                 device_number: int = DEFAULT_DEVICE_NUMBER, crc: bool = False,
-                 timeout_s: float = 0.5, baudrate: int = 9600, retries: int = DEFAULT_RETRIES,
-                 serial_factory: Callable[..., Any] = serial.serial_for_url) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        protocol: str = "compact",
+        device_number: int = DEFAULT_DEVICE_NUMBER,
+        crc: bool = False,
+        timeout_s: float = 0.5,
+        baudrate: int = 9600,
+        retries: int = DEFAULT_RETRIES,
+        serial_factory: Callable[..., Any] = serial.serial_for_url,
+    ) -> None:
         if protocol not in ("compact", "pololu"):
             raise InputError(f"Maestro protocol {protocol!r}, expected 'compact' or 'pololu'")
         if not 0 <= device_number <= 127:
@@ -333,8 +353,9 @@ class Maestro:
         self._lock = threading.RLock()
         self._closed = False
         try:
-            self._port = serial_factory(url, baudrate=baudrate, timeout=self.timeout_s,
-                                        write_timeout=self.timeout_s)
+            self._port = serial_factory(
+                url, baudrate=baudrate, timeout=self.timeout_s, write_timeout=self.timeout_s
+            )
         except _OPEN_ERRORS as exc:
             raise HardwareError(f"cannot open Maestro port {url!r}: {exc}") from None
         try:
@@ -359,27 +380,36 @@ class Maestro:
             if written is not None and written != len(packet):
                 raise SerialTimeoutError(
                     f"Maestro {name}: wrote {written} of {len(packet)} bytes to "
-                    f"{self.url!r} within {self.timeout_s} s{self.progress_note()}")
+                    f"{self.url!r} within {self.timeout_s} s{self.progress_note()}"
+                )
             self._port.flush()
             if not reply_len:
                 return b""
             return bytes(self._port.read(reply_len))
         except serial.SerialTimeoutException:
-            raise SerialTimeoutError(f"Maestro {name}: write to {self.url!r} timed out "
-                                     f"after {self.timeout_s} s{self.progress_note()}") from None
+            raise SerialTimeoutError(
+                f"Maestro {name}: write to {self.url!r} timed out "
+                f"after {self.timeout_s} s{self.progress_note()}"
+            ) from None
         except _PORT_ERRORS as exc:
-            raise HardwareError(f"Maestro {name}: port {self.url!r} failed ({exc})"
-                                f"{self.progress_note()}") from None
+            raise HardwareError(
+                f"Maestro {name}: port {self.url!r} failed ({exc}){self.progress_note()}"
+            ) from None
 
     def progress_note(self) -> str:
-        """"; N exchanges had succeeded in this run" (empty before the first) for errors."""
+        """ "; N exchanges had succeeded in this run" (empty before the first) for errors."""
         n = self.stats.exchanges_ok
         if not n:
             return ""
         return f"; {n:,} exchanges had succeeded in this run".replace(",", " ")
 
-    def _transact(self, name: str, packet: bytes, reply_len: int = 0,
-                  problem: Callable[[bytes], str | None] | None = None) -> bytes:
+    def _transact(
+        self,
+        name: str,
+        packet: bytes,
+        reply_len: int = 0,
+        problem: Callable[[bytes], str | None] | None = None,
+    ) -> bytes:
         with self._lock:
             if self._closed:
                 raise HardwareError(f"Maestro on {self.url!r} is closed ({name})")
@@ -409,8 +439,7 @@ class Maestro:
                     what = f"garbled reply {reply.hex(' ')}: {bad}"
                 else:
                     self.stats.timeouts += 1
-                    what = (f"got {len(reply)} of {reply_len} reply bytes within "
-                            f"{self.timeout_s} s")
+                    what = f"got {len(reply)} of {reply_len} reply bytes within {self.timeout_s} s"
                 if name == "Get Errors":
                     # The Maestro clears the register as it answers: that answer is gone.
                     self._errors_lost = True
@@ -419,15 +448,21 @@ class Maestro:
             raise error(self._gave_up(name, tries, what))
 
     def _gave_up(self, name: str, tries: int, what: str) -> str:
-        head = (f"no valid reply from the Maestro on {self.url!r} to {name} after {tries} "
-                f"{'try' if tries == 1 else 'tries'} (last: {what})")
+        head = (
+            f"no valid reply from the Maestro on {self.url!r} to {name} after {tries} "
+            f"{'try' if tries == 1 else 'tries'} (last: {what})"
+        )
         n = self.stats.exchanges_ok
         if n:
-            return (f"{head}; {n:,} exchanges had succeeded in this run".replace(",", " ")
-                    + " - the settings are right, so look at the link: the USB cable or hub, "
-                    "the Maestro's power, another program on the port")
-        return (f"{head}; no exchange has succeeded on this port yet (wrong protocol, device "
-                "number or CRC setting, or not the Command Port?)")
+            return (
+                f"{head}; {n:,} exchanges had succeeded in this run".replace(",", " ")
+                + " - the settings are right, so look at the link: the USB cable or hub, "
+                "the Maestro's power, another program on the port"
+            )
+        return (
+            f"{head}; no exchange has succeeded on this port yet (wrong protocol, device "
+            "number or CRC setting, or not the Command Port?)"
+        )
 
     def _drain(self) -> None:
         """Swallow the late reply of an interrupted exchange (it would be taken for the
@@ -479,26 +514,28 @@ class Maestro:
         self._transact("Set Target", set_target_frame(channel, pulse_us, **self.framing))
 
     def set_multiple_targets(self, first_channel: int, pulses_us: Sequence[float]) -> None:
-        self._transact("Set Multiple Targets",
-                       set_multiple_targets_frame(first_channel, list(pulses_us),
-                                                  **self.framing))
+        self._transact(
+            "Set Multiple Targets",
+            set_multiple_targets_frame(first_channel, list(pulses_us), **self.framing),
+        )
 
     def set_speed(self, channel: int, units: int) -> None:
         self._transact("Set Speed", set_speed_frame(channel, units, **self.framing))
 
     def set_acceleration(self, channel: int, units: int) -> None:
-        self._transact("Set Acceleration",
-                       set_acceleration_frame(channel, units, **self.framing))
+        self._transact("Set Acceleration", set_acceleration_frame(channel, units, **self.framing))
 
     def get_position(self, channel: int) -> float:
         """The channel's current output pulse in us (0 when the channel is off)."""
-        r = self._transact("Get Position", get_position_frame(channel, **self.framing), 2,
-                           _position_problem)
+        r = self._transact(
+            "Get Position", get_position_frame(channel, **self.framing), 2, _position_problem
+        )
         return (r[0] | r[1] << 8) / QUARTER_US_PER_US
 
     def get_moving_state(self) -> bool:
-        r = self._transact("Get Moving State", get_moving_state_frame(**self.framing), 1,
-                           _moving_problem)
+        r = self._transact(
+            "Get Moving State", get_moving_state_frame(**self.framing), 1, _moving_problem
+        )
         return r[0] == 1
 
     def get_errors(self) -> MaestroErrors:

@@ -347,7 +347,9 @@ class NatNetClient:
             if time.monotonic() >= deadline:
                 ignored = (
                     f"; ignored {self.stats.foreign_packets} datagram(s) not from the server, "
-                    f"last {self.last_foreign}" if self.last_foreign else ""
+                    f"last {self.last_foreign}"
+                    if self.last_foreign
+                    else ""
                 )
                 raise MocapError(
                     f"no NatNet server answered at {cfg.server}:{cfg.command_port} within "
@@ -507,8 +509,10 @@ class NatNetClient:
         """A datagram not from SERVER:command_port: accepted only if it is a frame from the
         server's address (multicast data socket: any port; unicast: its data port).
         Otherwise counted as foreign and dropped."""
-        if addr[0] == self._server_ip and P.peek_message_id(data) == P.NAT_FRAMEOFDATA and (
-            on_data_socket or addr[1] in self._frame_ports
+        if (
+            addr[0] == self._server_ip
+            and P.peek_message_id(data) == P.NAT_FRAMEOFDATA
+            and (on_data_socket or addr[1] in self._frame_ports)
         ):
             return True
         self.stats.foreign_packets += 1

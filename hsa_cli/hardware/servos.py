@@ -92,7 +92,8 @@ MAX_SPEED_UNITS = 3968  # beyond this the Maestro is effectively unlimited anywa
 AGREE_US = 25.0
 POSITION_READS = 3  # reads of one channel before an implausible position is an error
 SHIELDED_SIGNALS: tuple[signal.Signals, ...] = tuple(
-    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name))
+    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
+)
 
 OnTick = Callable[[float], None]
 """``on_tick(t_s)``: called with ``clock.now()`` while a motion blocks (module doc)."""
@@ -143,8 +144,9 @@ def rpm_from_speed_units(units: np.ndarray, us_per_deg: np.ndarray) -> np.ndarra
     return us_per_s / np.abs(np.asarray(us_per_deg, dtype=float)) / 6.0
 
 
-def plan_speed(speed_rpm: float | None, us_per_deg: np.ndarray,
-               tolerance: float = SPEED_TOLERANCE) -> tuple[str, np.ndarray]:
+def plan_speed(
+    speed_rpm: float | None, us_per_deg: np.ndarray, tolerance: float = SPEED_TOLERANCE
+) -> tuple[str, np.ndarray]:
     """How to make ``speed_rpm``: ("unlimited"|"maestro"|"host", speed units (4,) int).
 
     "maestro": whole units within ``tolerance`` of the wanted speed on every servo;
@@ -165,8 +167,12 @@ def plan_speed(speed_rpm: float | None, us_per_deg: np.ndarray,
 def _check_tick_s(tick_s: float | None, default_s: float) -> float:
     if tick_s is None:
         return default_s
-    if isinstance(tick_s, bool) or not isinstance(tick_s, int | float) or \
-            not math.isfinite(tick_s) or tick_s <= 0:
+    if (
+        isinstance(tick_s, bool)
+        or not isinstance(tick_s, int | float)
+        or not math.isfinite(tick_s)
+        or tick_s <= 0
+    ):
         raise InputError(f"tick interval {tick_s!r} s, expected a positive number of seconds")
     return float(tick_s)
 
@@ -174,10 +180,16 @@ def _check_tick_s(tick_s: float | None, default_s: float) -> float:
 def _check_rpm(speed_rpm: float | None) -> float | None:
     if speed_rpm is None:
         return None
-    if isinstance(speed_rpm, bool) or not isinstance(speed_rpm, int | float) or \
-            not math.isfinite(speed_rpm) or speed_rpm <= 0:
-        raise InputError(f"servo speed {speed_rpm!r} RPM, expected a positive number "
-                         "(or none for the Maestro's full speed)")
+    if (
+        isinstance(speed_rpm, bool)
+        or not isinstance(speed_rpm, int | float)
+        or not math.isfinite(speed_rpm)
+        or speed_rpm <= 0
+    ):
+        raise InputError(
+            f"servo speed {speed_rpm!r} RPM, expected a positive number "
+            "(or none for the Maestro's full speed)"
+        )
     return float(speed_rpm)
 
 
@@ -192,8 +204,9 @@ class ServoArray:
     doc for the full contract (exceptions, Ctrl-C, error-register reads).
     """
 
-    def __init__(self, maestro: Maestro, rig: Rig, clock: Clock, *,
-                 step_hz: float = DEFAULT_STEP_HZ) -> None:
+    def __init__(
+        self, maestro: Maestro, rig: Rig, clock: Clock, *, step_hz: float = DEFAULT_STEP_HZ
+    ) -> None:
         self.maestro = maestro
         self.rig = rig
         self.clock = clock
@@ -227,17 +240,22 @@ class ServoArray:
         try:
             theta = np.asarray(theta_deg, dtype=float)
         except (TypeError, ValueError):
-            raise SafetyError(f"servo angles {theta_deg!r} are not 4 numbers (A, B, C, D "
-                              "in degrees); nothing was sent") from None
+            raise SafetyError(
+                f"servo angles {theta_deg!r} are not 4 numbers (A, B, C, D "
+                "in degrees); nothing was sent"
+            ) from None
         if theta.shape != (len(self.names),):
-            raise SafetyError(f"servo angles have shape {theta.shape}, expected "
-                              f"({len(self.names)},) for A, B, C, D; nothing was sent")
+            raise SafetyError(
+                f"servo angles have shape {theta.shape}, expected "
+                f"({len(self.names)},) for A, B, C, D; nothing was sent"
+            )
         lo, hi = self.rig.theta_min_deg, self.rig.theta_max_deg
         for name, t in zip(self.names, theta, strict=True):
             if not math.isfinite(t) or not lo - 1e-9 <= t <= hi + 1e-9:
                 raise SafetyError(
                     f"servo {name}: {t} deg is outside servos.theta_min_deg..theta_max_deg "
-                    f"= {lo:g}..{hi:g} deg ({self.rig.source}); nothing was sent")
+                    f"= {lo:g}..{hi:g} deg ({self.rig.source}); nothing was sent"
+                )
         pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
         self._check_window(pulses, theta)
         return pulses
@@ -250,7 +268,8 @@ class ServoArray:
                 raise SafetyError(
                     f"servo {name}: {what}{p:g} us is outside its pulse window "
                     f"servos.{name}.pulse_min_us..pulse_max_us = {self.pulse_min_us[i]:g}.."
-                    f"{self.pulse_max_us[i]:g} us ({self.rig.source}); nothing was sent")
+                    f"{self.pulse_max_us[i]:g} us ({self.rig.source}); nothing was sent"
+                )
 
     # -- low-level sends -----------------------------------------------------------------
 
@@ -258,8 +277,9 @@ class ServoArray:
         """Already-checked pulses (4,) in A..D order, in one packet when channels allow."""
         self._sent_pulses = np.array(pulses_us, dtype=float)
         if self._contiguous:
-            self.maestro.set_multiple_targets(int(self.channels[self._order[0]]),
-                                              [float(pulses_us[i]) for i in self._order])
+            self.maestro.set_multiple_targets(
+                int(self.channels[self._order[0]]), [float(pulses_us[i]) for i in self._order]
+            )
         else:
             for ch, p in zip(self.channels, pulses_us, strict=True):
                 self.maestro.set_target(int(ch), float(p))
@@ -286,7 +306,8 @@ class ServoArray:
             raise SafetyError(
                 f"servo {name}: {p:g} us is outside its pulse window servos.{name}.pulse_min_us"
                 f"..pulse_max_us = {self.pulse_min_us[i]:g}..{self.pulse_max_us[i]:g} us "
-                f"({self.rig.source}); nothing was sent")
+                f"({self.rig.source}); nothing was sent"
+            )
         try:
             self._apply_speed_units(np.zeros(len(self.names), dtype=int))
             self.maestro.set_target(int(self.channels[i]), p)
@@ -303,9 +324,14 @@ class ServoArray:
         """Default speed for later moves (None: the Maestro's full speed)."""
         self.speed_rpm = _check_rpm(speed_rpm)
 
-    def move(self, theta_deg: Any, speed_rpm: float | None = None,
-             wait: bool = False, on_tick: OnTick | None = None,
-             tick_s: float | None = None) -> np.ndarray:
+    def move(
+        self,
+        theta_deg: Any,
+        speed_rpm: float | None = None,
+        wait: bool = False,
+        on_tick: OnTick | None = None,
+        tick_s: float | None = None,
+    ) -> np.ndarray:
         """Move to angles (4,) deg (A..D) at ``speed_rpm`` (None: the default speed).
 
         A host-stepped move always blocks until done; otherwise ``wait`` blocks until the
@@ -321,8 +347,7 @@ class ServoArray:
         rpm = _check_rpm(speed_rpm) if speed_rpm is not None else self.speed_rpm
         tick = _check_tick_s(tick_s, POLL_S)
         if on_tick is not None and not callable(on_tick):
-            raise InputError(f"on_tick {on_tick!r}: expected a callable taking the clock "
-                             "time in s")
+            raise InputError(f"on_tick {on_tick!r}: expected a callable taking the clock time in s")
         mode, units = plan_speed(rpm, self.us_per_deg)
         try:
             self._apply_speed_units(units)
@@ -331,8 +356,9 @@ class ServoArray:
             else:
                 self._send_pulses(target_pulses)
                 if wait:
-                    self._wait_still(self._expected_duration_s(target_pulses, units)
-                                     * 1.5 + 2.0, on_tick, tick)
+                    self._wait_still(
+                        self._expected_duration_s(target_pulses, units) * 1.5 + 2.0, on_tick, tick
+                    )
         except KeyboardInterrupt:
             self._interrupted()
             raise
@@ -363,8 +389,13 @@ class ServoArray:
         rate = np.where(units > 0, units * US_PER_S_PER_SPEED_UNIT, np.inf)
         return float(np.max(dist / rate))
 
-    def _host_step(self, theta_target: np.ndarray, speed_rpm: float,
-                   on_tick: OnTick | None = None, tick_s: float = POLL_S) -> None:
+    def _host_step(
+        self,
+        theta_target: np.ndarray,
+        speed_rpm: float,
+        on_tick: OnTick | None = None,
+        tick_s: float = POLL_S,
+    ) -> None:
         """Stream interpolated targets at step_hz until every servo reaches its target,
         calling ``on_tick`` after each step and at least every ``tick_s`` between steps."""
         lo, hi = self.rig.theta_min_deg, self.rig.theta_max_deg
@@ -403,8 +434,9 @@ class ServoArray:
                 self._streaming = False  # the hook's last look sees the ramp done
             self._tick(on_tick)
 
-    def wait_until_still(self, timeout_s: float = 30.0, on_tick: OnTick | None = None,
-                         tick_s: float | None = None) -> None:
+    def wait_until_still(
+        self, timeout_s: float = 30.0, on_tick: OnTick | None = None, tick_s: float | None = None
+    ) -> None:
         """Poll Get Moving State on the clock every ``tick_s`` (default 20 ms) until no
         servo ramps, calling ``on_tick(t_s)`` after each poll that found motion;
         HardwareError on timeout. Ctrl-C stops per ``rig.on_interrupt`` and propagates."""
@@ -422,8 +454,9 @@ class ServoArray:
                 # A command lost to an error (a garbled Set Speed, say) is the likelier
                 # cause: name the error bits first.
                 self.check_errors()
-                raise HardwareError(f"servos still moving after {timeout_s:g} s "
-                                    f"(Maestro on {self.maestro.url!r})")
+                raise HardwareError(
+                    f"servos still moving after {timeout_s:g} s (Maestro on {self.maestro.url!r})"
+                )
             self.clock.sleep(tick_s)
             self._tick(on_tick)
 
@@ -442,7 +475,7 @@ class ServoArray:
         self._interrupted()
 
     def stop(self, mode: str = "hold") -> None:
-        """"hold": targets := current outputs (stops any ramp); "home": Maestro Go Home.
+        """ "hold": targets := current outputs (stops any ramp); "home": Maestro Go Home.
 
         Shielded: Ctrl-C/SIGTERM/SIGHUP arriving meanwhile take effect after the stop has
         been sent. "hold" reads every output through the plausibility check of
@@ -468,8 +501,9 @@ class ServoArray:
 
     def _check_window_one(self, i: int, p: float) -> None:
         if not self.pulse_min_us[i] <= p <= self.pulse_max_us[i]:  # pragma: no cover
-            raise SafetyError(f"servo {self.names[i]}: {p:g} us is outside its pulse window; "
-                              "nothing was sent")
+            raise SafetyError(
+                f"servo {self.names[i]}: {p:g} us is outside its pulse window; nothing was sent"
+            )
 
     def _read_pulse(self, i: int) -> float:
         """Servo i's output in us (0 = off). A reading outside its window is re-read and
@@ -493,7 +527,8 @@ class ServoArray:
         raise SerialLinkError(
             f"servo {self.names[i]}: {len(readings)} position replies from the Maestro on "
             f"{self.maestro.url!r} disagree and lie outside its pulse window {lo:g}..{hi:g} "
-            f"us ({shown} us): garbled line{self.maestro.progress_note()}")
+            f"us ({shown} us): garbled line{self.maestro.progress_note()}"
+        )
 
     def pulses_us(self) -> np.ndarray:
         """Current output pulses (4,) in us (0 for a channel that is off); each checked for
@@ -526,11 +561,15 @@ class ServoArray:
             self._accel_cleared = False
             hint = ""
             if errors.bits & ERR_SERIAL_PROTOCOL and self.maestro.crc:
-                hint = (" (a protocol error on every command means the Maestro's Enable CRC "
-                        "is off: set [maestro] crc = false, or enable it in the Maestro "
-                        "Control Center)")
-            raise MaestroError(f"Maestro on {self.maestro.url!r} reported {errors.describe()}; "
-                               f"it has sent the servos to their home settings{hint}")
+                hint = (
+                    " (a protocol error on every command means the Maestro's Enable CRC "
+                    "is off: set [maestro] crc = false, or enable it in the Maestro "
+                    "Control Center)"
+                )
+            raise MaestroError(
+                f"Maestro on {self.maestro.url!r} reported {errors.describe()}; "
+                f"it has sent the servos to their home settings{hint}"
+            )
         if errors.lost:
             self._lost_errors_reply(errors)
         return errors
@@ -552,14 +591,19 @@ class ServoArray:
             self._send_pulses(sent)
             return
         shown = ", ".join(f"{n} {p:g}" for n, p in zip(self.names, now, strict=True))
-        raise MaestroError(f"Maestro on {self.maestro.url!r}: {errors.describe()}, and the "
-                           f"outputs are not where they were sent ({shown} us): it has sent "
-                           "the servos to their home settings")
+        raise MaestroError(
+            f"Maestro on {self.maestro.url!r}: {errors.describe()}, and the "
+            f"outputs are not where they were sent ({shown} us): it has sent "
+            "the servos to their home settings"
+        )
 
     def link_stats(self) -> dict[str, int]:
         """The connection's counters (``Maestro.stats``) plus ``garbled_positions``."""
-        return {**self.maestro.stats.as_dict(), "garbled_positions": self.garbled_positions,
-                "lost_error_replies": self.lost_error_replies}
+        return {
+            **self.maestro.stats.as_dict(),
+            "garbled_positions": self.garbled_positions,
+            "lost_error_replies": self.lost_error_replies,
+        }
 
     # -- lifetime ------------------------------------------------------------------------
 
@@ -593,9 +637,13 @@ def open_servos(port: str, rig: Rig, clock: Clock) -> ServoArray:
     opener = backends.servo_port_opener(port)
     if opener is not None:
         url, emulator = opener(port, rig, clock)
-    maestro = Maestro(url, protocol=rig.maestro_protocol,
-                      device_number=rig.maestro_device_number, crc=rig.maestro_crc,
-                      timeout_s=rig.maestro_timeout_s)
+    maestro = Maestro(
+        url,
+        protocol=rig.maestro_protocol,
+        device_number=rig.maestro_device_number,
+        crc=rig.maestro_crc,
+        timeout_s=rig.maestro_timeout_s,
+    )
     servos = ServoArray(maestro, rig, clock)
     servos.emulator = emulator
     return servos

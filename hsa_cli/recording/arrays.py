@@ -34,12 +34,26 @@ class PoseArrays:
 
     @classmethod
     def empty(cls) -> PoseArrays:
-        return cls(np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)),
-                   np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0))
+        return cls(
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0, np.int64),
+            np.zeros((0, 3)),
+            np.zeros((0, 4)),
+            np.zeros(0, bool),
+            np.zeros(0),
+        )
 
 
-_POSE_FIELDS = ("time_s", "motive_time_s", "frame_number", "position_m", "quat_xyzw",
-                "tracking_valid", "mean_error_m")
+_POSE_FIELDS = (
+    "time_s",
+    "motive_time_s",
+    "frame_number",
+    "position_m",
+    "quat_xyzw",
+    "tracking_valid",
+    "mean_error_m",
+)
 
 
 @dataclass(frozen=True)
@@ -61,8 +75,7 @@ class ServoArrays:
 
     @classmethod
     def empty(cls) -> ServoArrays:
-        return cls(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0, bool),
-                   np.zeros(0))
+        return cls(np.zeros(0), np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0))
 
 
 @dataclass(frozen=True)
@@ -88,10 +101,12 @@ class RecoveryInfo:
         return self.bytes_total - self.bytes_used
 
     def describe(self) -> str:
-        return (f"recovered {self.messages} messages in {self.chunks} chunks "
-                f"({self.bytes_used} of {self.bytes_total} bytes; {self.bytes_lost} lost"
-                + (f", {self.chunks_skipped} corrupt chunks skipped" if self.chunks_skipped
-                   else "") + f"): {self.reason}")
+        return (
+            f"recovered {self.messages} messages in {self.chunks} chunks "
+            f"({self.bytes_used} of {self.bytes_total} bytes; {self.bytes_lost} lost"
+            + (f", {self.chunks_skipped} corrupt chunks skipped" if self.chunks_skipped else "")
+            + f"): {self.reason}"
+        )
 
 
 @dataclass

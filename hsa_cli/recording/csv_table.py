@@ -45,8 +45,12 @@ from hsa_cli.recording.writer import RecordingWriter
 
 THETA_COLS = ["theta_A_deg", "theta_B_deg", "theta_C_deg", "theta_D_deg"]
 BODY_COLS = ["x_mm", "y_mm", "z_mm", "qx", "qy", "qz", "qw"]
-HEADER = ["time_s", *THETA_COLS, *(f"base_{c}" for c in BODY_COLS),
-          *(f"platform_{c}" for c in BODY_COLS)]
+HEADER = [
+    "time_s",
+    *THETA_COLS,
+    *(f"base_{c}" for c in BODY_COLS),
+    *(f"platform_{c}" for c in BODY_COLS),
+]
 OPTIONAL = ["state", "speed_rpm"]
 
 # Bounds of an imported table (docs/recording-format.md, "CSV samples table").
@@ -81,8 +85,9 @@ class ImportReport:
 # Export
 
 
-def samples_table(rec: Recording, base_body: str, platform_body: str
-                  ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+def samples_table(
+    rec: Recording, base_body: str, platform_body: str
+) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """The samples table of ``rec`` as columns (name -> (R,) array, mm) plus the counts of
     left-out samples ({"outside_servo_range", "not_tracked", "unpaired"}). Theta columns
     are NaN where there is no angle (servo off; no /servo/state at all)."""
@@ -90,10 +95,14 @@ def samples_table(rec: Recording, base_body: str, platform_body: str
     base = rec.pose(base_body)
     # pair base to platform by log time (both come from one mocap frame)
     j = np.clip(np.searchsorted(base.time_s, plat.time_s), 0, max(len(base) - 1, 0))
-    paired = (np.abs(base.time_s[j] - plat.time_s) < 5e-7) if len(base) else \
-        np.zeros(len(plat), bool)
-    tracked = paired & plat.tracking_valid & np.where(paired, base.tracking_valid[j], False) \
-        if len(base) else paired
+    paired = (
+        (np.abs(base.time_s[j] - plat.time_s) < 5e-7) if len(base) else np.zeros(len(plat), bool)
+    )
+    tracked = (
+        paired & plat.tracking_valid & np.where(paired, base.tracking_valid[j], False)
+        if len(base)
+        else paired
+    )
     servo = rec.servo_state
     t = plat.time_s
     if len(servo):
@@ -101,15 +110,20 @@ def samples_table(rec: Recording, base_body: str, platform_body: str
     else:  # a log without servos: every sample, no angles
         inside = np.ones(t.shape, bool)
     keep = tracked & inside
-    counts = {"unpaired": int((~paired).sum()),
-              "not_tracked": int((paired & ~tracked).sum()),
-              "outside_servo_range": int((tracked & ~inside).sum())}
+    counts = {
+        "unpaired": int((~paired).sum()),
+        "not_tracked": int((paired & ~tracked).sum()),
+        "outside_servo_range": int((tracked & ~inside).sum()),
+    }
     t = t[keep]
     cols: dict[str, np.ndarray] = {"time_s": t}
     for k, name in enumerate(THETA_COLS):
         # NaN (servo off) spreads to the samples next to it: no angle is made up there
-        cols[name] = np.interp(t, servo.time_s, servo.theta_deg[:, k]) if len(servo) else \
-            np.full(t.shape, np.nan)
+        cols[name] = (
+            np.interp(t, servo.time_s, servo.theta_deg[:, k])
+            if len(servo)
+            else np.full(t.shape, np.nan)
+        )
     for prefix, pose, idx in (("base", base, j[keep]), ("platform", plat, np.flatnonzero(keep))):
         pos_mm = pose.position_m[idx] * 1000.0
         for k, c in enumerate(("x_mm", "y_mm", "z_mm")):
@@ -147,9 +161,15 @@ def _cells(name: str, col: np.ndarray) -> list[str]:
     return out
 
 
-def export_samples_csv(rec: Recording, out: str | Path, base_body: str,
-                       platform_body: str, *, force: bool = False,
-                       label: str | None = None) -> ExportReport:
+def export_samples_csv(
+    rec: Recording,
+    out: str | Path,
+    base_body: str,
+    platform_body: str,
+    *,
+    force: bool = False,
+    label: str | None = None,
+) -> ExportReport:
     """Write the samples table of ``rec`` to ``out`` with the ``csv`` module, whole or not
     at all (a temp file in the target folder, renamed over ``out``). An existing ``out``
     is refused unless ``force``; ``label`` names it in errors (default: the path)."""
@@ -161,10 +181,11 @@ def export_samples_csv(rec: Recording, out: str | Path, base_body: str,
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(names)
         for i in range(0, n, _BLOCK_ROWS):
-            text = [_cells(c, cols[c][i:i + _BLOCK_ROWS]) for c in names]
+            text = [_cells(c, cols[c][i : i + _BLOCK_ROWS]) for c in names]
             w.writerows(zip(*text, strict=True))
-    return ExportReport(n, counts["outside_servo_range"], counts["not_tracked"],
-                        counts["unpaired"], tuple(names))
+    return ExportReport(
+        n, counts["outside_servo_range"], counts["not_tracked"], counts["unpaired"], tuple(names)
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -172,8 +193,7 @@ def export_samples_csv(rec: Recording, out: str | Path, base_body: str,
 
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 _NUMBER_LINES = re.compile(r"(?:[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?\n)*")
-_EMPTY_OK = {*THETA_COLS, *(c for c in HEADER if c.startswith(("base_", "platform_"))),
-             *OPTIONAL}
+_EMPTY_OK = {*THETA_COLS, *(c for c in HEADER if c.startswith(("base_", "platform_"))), *OPTIONAL}
 
 
 def _show(cell: str) -> str:
@@ -206,12 +226,15 @@ class _Lines:
             if len(line) > MAX_LINE_BYTES:
                 raise RecordingError(
                     f"{self.path}: line {self.n} is longer than {MAX_LINE_BYTES:,} bytes "
-                    "(expected a samples-table row of numbers)")
+                    "(expected a samples-table row of numbers)"
+                )
             try:
                 yield line.decode("utf-8-sig" if self.n == 1 else "utf-8")
             except UnicodeDecodeError as exc:
-                raise RecordingError(f"{self.path}: line {self.n} is not UTF-8 text "
-                                     f"({exc.reason}; expected a samples-table CSV)") from None
+                raise RecordingError(
+                    f"{self.path}: line {self.n} is not UTF-8 text "
+                    f"({exc.reason}; expected a samples-table CSV)"
+                ) from None
 
 
 def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
@@ -225,49 +248,79 @@ def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarr
     if not _NUMBER_LINES.fullmatch("\n".join(full) + "\n" if full else ""):
         for k, c in enumerate(stripped):
             if (c or col not in _EMPTY_OK) and not _NUMBER.fullmatch(c):
-                raise RecordingError(f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
-                                     "is not a number (expected a finite decimal number"
-                                     + (", or an empty cell" if col in _EMPTY_OK else "") + ")")
+                raise RecordingError(
+                    f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
+                    "is not a number (expected a finite decimal number"
+                    + (", or an empty cell" if col in _EMPTY_OK else "")
+                    + ")"
+                )
     if empty.any() and col not in _EMPTY_OK:
         k = int(np.flatnonzero(empty)[0])
-        raise RecordingError(f"{p}: line {lines[k]}, column {col}: the cell is empty "
-                             "(expected a finite decimal number)")
+        raise RecordingError(
+            f"{p}: line {lines[k]}, column {col}: the cell is empty "
+            "(expected a finite decimal number)"
+        )
     if full:
         try:
             vals[~empty] = np.array(full, dtype=np.float64)
         except ValueError:  # e.g. a quoted cell holding a newline between two numbers
             k = next(k for k, c in enumerate(stripped) if c and not _NUMBER.fullmatch(c))
-            raise RecordingError(f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
-                                 "is not a number (expected a finite decimal number)") from None
+            raise RecordingError(
+                f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
+                "is not a number (expected a finite decimal number)"
+            ) from None
         inf = np.flatnonzero(~empty & ~np.isfinite(vals))
         if inf.size:
             k = int(inf[0])
-            raise RecordingError(f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} is "
-                                 "not a finite number (expected a finite decimal number)")
+            raise RecordingError(
+                f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} is "
+                "not a finite number (expected a finite decimal number)"
+            )
     return vals
 
 
-def _bound(p: Path, col: str, vals: np.ndarray, lines: np.ndarray, bad: np.ndarray,
-           expected: str) -> None:
+def _bound(
+    p: Path, col: str, vals: np.ndarray, lines: np.ndarray, bad: np.ndarray, expected: str
+) -> None:
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
-        raise RecordingError(f"{p}: line {lines[k]}, column {col}: {vals[k]:.12g} is out of "
-                             f"range (expected {expected})")
+        raise RecordingError(
+            f"{p}: line {lines[k]}, column {col}: {vals[k]:.12g} is out of "
+            f"range (expected {expected})"
+        )
 
 
 def _check_bounds(p: Path, out: dict[str, np.ndarray], lines: np.ndarray) -> None:
     t = out["time_s"]
-    _bound(p, "time_s", t, lines, (t < 0) | (t >= MAX_TIME_S),
-           f"seconds >= 0 since the Unix epoch, or since the start, below {MAX_TIME_S:g}")
+    _bound(
+        p,
+        "time_s",
+        t,
+        lines,
+        (t < 0) | (t >= MAX_TIME_S),
+        f"seconds >= 0 since the Unix epoch, or since the start, below {MAX_TIME_S:g}",
+    )
     for c in THETA_COLS:
         v = out[c]
-        _bound(p, c, v, lines, np.abs(v) > MAX_THETA_DEG,
-               f"a servo angle within +-{MAX_THETA_DEG:g} deg, or an empty cell")
+        _bound(
+            p,
+            c,
+            v,
+            lines,
+            np.abs(v) > MAX_THETA_DEG,
+            f"a servo angle within +-{MAX_THETA_DEG:g} deg, or an empty cell",
+        )
     for prefix in ("base", "platform"):
         for c in ("x_mm", "y_mm", "z_mm"):
             v = out[f"{prefix}_{c}"]
-            _bound(p, f"{prefix}_{c}", v, lines, np.abs(v) > MAX_POSITION_MM,
-                   f"a position within +-{MAX_POSITION_MM:g} mm (100 m), or an empty cell")
+            _bound(
+                p,
+                f"{prefix}_{c}",
+                v,
+                lines,
+                np.abs(v) > MAX_POSITION_MM,
+                f"a position within +-{MAX_POSITION_MM:g} mm (100 m), or an empty cell",
+            )
         block = np.stack([out[f"{prefix}_{c}"] for c in BODY_COLS], 1)
         nan = np.isnan(block)
         part = nan.any(1) & ~nan.all(1)
@@ -277,7 +330,8 @@ def _check_bounds(p: Path, out: dict[str, np.ndarray], lines: np.ndarray) -> Non
             raise RecordingError(
                 f"{p}: line {lines[k]}: {prefix} pose has empty cell(s) {', '.join(missing)} "
                 "but not all seven (expected seven numbers, or all seven empty for an "
-                "untracked sample)")
+                "untracked sample)"
+            )
         q = block[:, 3:]
         norm = np.sqrt(np.sum(q * q, axis=1))
         off = ~nan.all(1) & ~(np.abs(norm - 1.0) <= QUAT_NORM_TOL)
@@ -286,26 +340,34 @@ def _check_bounds(p: Path, out: dict[str, np.ndarray], lines: np.ndarray) -> Non
             raise RecordingError(
                 f"{p}: line {lines[k]}, columns {prefix}_qx..{prefix}_qw: the quaternion's "
                 f"norm is {norm[k]:.6g} (expected a unit quaternion x y z w, norm within "
-                f"1 +- {QUAT_NORM_TOL:g})")
+                f"1 +- {QUAT_NORM_TOL:g})"
+            )
         # normalised within the tolerance; a quaternion written with 9 decimals (norm off
         # by ~1e-9) keeps its digits, so export -> import -> export gives the same text
         fix = ~nan.all(1) & (np.abs(norm - 1.0) > QUAT_KEEP_TOL)
         if fix.any():
             for i, c in enumerate(("qx", "qy", "qz", "qw")):
-                out[f"{prefix}_{c}"] = np.where(fix, q[:, i] / np.where(fix, norm, 1.0),
-                                                q[:, i])
+                out[f"{prefix}_{c}"] = np.where(fix, q[:, i] / np.where(fix, norm, 1.0), q[:, i])
     if "state" in out:
         st = out["state"]
         bad = np.isfinite(st) & ((st != np.round(st)) | (st < 0) | (st > MAX_STATE))
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
-            raise RecordingError(f"{p}: line {lines[k]}, column state: {st[k]:.12g} is not a "
-                                 f"sweep-state index (expected an integer 0..{MAX_STATE:g}, "
-                                 "or empty)")
+            raise RecordingError(
+                f"{p}: line {lines[k]}, column state: {st[k]:.12g} is not a "
+                f"sweep-state index (expected an integer 0..{MAX_STATE:g}, "
+                "or empty)"
+            )
     if "speed_rpm" in out:
         v = out["speed_rpm"]
-        _bound(p, "speed_rpm", v, lines, (v < 0) | (v > MAX_SPEED_RPM),
-               f"a servo speed 0..{MAX_SPEED_RPM:g} RPM, or an empty cell")
+        _bound(
+            p,
+            "speed_rpm",
+            v,
+            lines,
+            (v < 0) | (v > MAX_SPEED_RPM),
+            f"a servo speed 0..{MAX_SPEED_RPM:g} RPM, or an empty cell",
+        )
 
 
 def read_samples_csv(path: str | Path) -> dict[str, np.ndarray]:
@@ -324,8 +386,9 @@ def read_samples_csv(path: str | Path) -> dict[str, np.ndarray]:
         try:
             return _parse(p, reader)
         except csv.Error as exc:
-            raise RecordingError(f"{p}: line {lines_in.n}: {exc} (expected a samples-table "
-                                 "CSV)") from None
+            raise RecordingError(
+                f"{p}: line {lines_in.n}: {exc} (expected a samples-table CSV)"
+            ) from None
 
 
 def _parse(p: Path, reader: Any) -> dict[str, np.ndarray]:
@@ -335,8 +398,10 @@ def _parse(p: Path, reader: Any) -> dict[str, np.ndarray]:
     header = [h.strip() for h in first]
     missing = [c for c in HEADER if c not in header]
     if missing:
-        raise RecordingError(f"{p}: missing column(s) {', '.join(missing)} (expected the "
-                             f"header {','.join(HEADER)} [,state][,speed_rpm])")
+        raise RecordingError(
+            f"{p}: missing column(s) {', '.join(missing)} (expected the "
+            f"header {','.join(HEADER)} [,state][,speed_rpm])"
+        )
     dup = sorted({h for h in header if header.count(h) > 1 and h})
     if dup:
         raise RecordingError(f"{p}: column(s) {', '.join(dup)} appear more than once")
@@ -361,8 +426,10 @@ def _parse(p: Path, reader: Any) -> dict[str, np.ndarray]:
         if len(r) != ncols:
             if not "".join(r).strip():
                 continue  # a blank line
-            raise RecordingError(f"{p}: line {reader.line_num} has {len(r)} cells, expected "
-                                 f"{ncols} (one per header column)")
+            raise RecordingError(
+                f"{p}: line {reader.line_num} has {len(r)} cells, expected "
+                f"{ncols} (one per header column)"
+            )
         if not "".join(r).strip():
             continue  # a row of empty cells (spreadsheets add them)
         rows.append(r)
@@ -383,8 +450,10 @@ def _parse(p: Path, reader: Any) -> dict[str, np.ndarray]:
     back = np.flatnonzero(np.diff(t) < 0)
     if back.size:
         k = int(back[0]) + 1
-        raise RecordingError(f"{p}: line {ln[k]}, column time_s: {t[k]:g} is earlier than "
-                             f"the row before ({t[k - 1]:g}); expected non-decreasing times")
+        raise RecordingError(
+            f"{p}: line {ln[k]}, column time_s: {t[k]:g} is earlier than "
+            f"the row before ({t[k - 1]:g}); expected non-decreasing times"
+        )
     return out
 
 
@@ -393,13 +462,20 @@ def _poses(cols: dict[str, np.ndarray], prefix: str, rows: np.ndarray) -> PoseAr
     quat = np.stack([cols[f"{prefix}_{c}"][rows] for c in ("qx", "qy", "qz", "qw")], 1)
     ok = np.all(np.isfinite(pos), 1) & np.all(np.isfinite(quat), 1)
     t = cols["time_s"][rows]
-    return PoseArrays(t, t - cols["time_s"][0], rows.astype(np.int64), pos, quat, ok,
-                      np.zeros(len(rows)))
+    return PoseArrays(
+        t, t - cols["time_s"][0], rows.astype(np.int64), pos, quat, ok, np.zeros(len(rows))
+    )
 
 
-def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
-                       command: str | None = None, *, force: bool = False,
-                       label: str | None = None) -> ImportReport:
+def import_samples_csv(
+    csv_path: str | Path,
+    out: str | Path,
+    rig: Any,
+    command: str | None = None,
+    *,
+    force: bool = False,
+    label: str | None = None,
+) -> ImportReport:
     """Convert a samples-table CSV into a recording at ``out``, whole or not at all (a temp
     file in the target folder, renamed over ``out``; an existing ``out`` is refused unless
     ``force``). A full disk raises RecordingWriteError (exit 1) and leaves nothing.
@@ -424,11 +500,16 @@ def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
             meta["speed_rpm"] = repr(float(fin[0]))
     t0 = float(cols["time_s"][0])
     states = 0
-    with atomic_write(out, force=force, label=label or str(out), binary=True) as fh, \
-            RecordingWriter(out, stream=fh, rig=rig, command=command, metadata=meta,
-                            background_flush=False) as w:
-        bp = {name: np.stack([cols[f"{pre}_{c}"] for c in BODY_COLS], 1)
-              for pre, name in (("base", base_name), ("platform", plat_name))}
+    with (
+        atomic_write(out, force=force, label=label or str(out), binary=True) as fh,
+        RecordingWriter(
+            out, stream=fh, rig=rig, command=command, metadata=meta, background_flush=False
+        ) as w,
+    ):
+        bp = {
+            name: np.stack([cols[f"{pre}_{c}"] for c in BODY_COLS], 1)
+            for pre, name in (("base", base_name), ("platform", plat_name))
+        }
         prev_theta = None
         prev_speed = math.nan
         for i in range(n):
@@ -441,7 +522,8 @@ def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
             w.write_mocap_frame(MocapFrame(i, t - t0, t, bodies))
             if have_servos:
                 moving = prev_theta is not None and not np.array_equal(
-                    theta[i], prev_theta, equal_nan=True)
+                    theta[i], prev_theta, equal_nan=True
+                )
                 w.write_servo_state(t, theta[i], pulses[i], moving)
                 prev_theta = theta[i]
             if speed is not None and np.isfinite(speed[i]) and speed[i] != prev_speed:
@@ -452,10 +534,16 @@ def import_samples_csv(csv_path: str | Path, out: str | Path, rig: Any,
             summaries = []
             for idx in np.unique(st[st >= 0]).tolist():
                 rows = np.flatnonzero(st == idx)
-                summaries.append(sweep_state_summary(
-                    idx, theta[rows].mean(axis=0), _poses(cols, "base", rows),
-                    _poses(cols, "platform", rows), status="settled",
-                    t_settled_s=float(cols["time_s"][rows[0]])))
+                summaries.append(
+                    sweep_state_summary(
+                        idx,
+                        theta[rows].mean(axis=0),
+                        _poses(cols, "base", rows),
+                        _poses(cols, "platform", rows),
+                        status="settled",
+                        t_settled_s=float(cols["time_s"][rows[0]]),
+                    )
+                )
             for s in sorted(summaries, key=lambda s: (s["t_end_s"], s["index"])):
                 w.write_sweep_state(s)
             states = len(summaries)

@@ -32,7 +32,7 @@ class Bodies(NamedTuple):
         """The bodies one by one (for the slow path)."""
         ends = np.append(self.nl[1:], len(self.joined)).tolist()
         j = self.joined
-        return [j[a + 1:b] for a, b in zip(self.nl.tolist(), ends, strict=True)]
+        return [j[a + 1 : b] for a, b in zip(self.nl.tolist(), ends, strict=True)]
 
 
 ## Bulk decoding
@@ -103,7 +103,7 @@ def _nine_digits(a: np.ndarray, pos: np.ndarray) -> np.ndarray | None:
     cols = np.arange(9)
     step = 1 << 16
     for i in range(0, pos.size, step):
-        p = pos[i:i + step]
+        p = pos[i : i + step]
         block = a[p[:, None] + cols] - np.uint8(48)  # (m, 9); a non-digit wraps to >= 10
         if np.any(block > 9):
             return None
@@ -111,12 +111,13 @@ def _nine_digits(a: np.ndarray, pos: np.ndarray) -> np.ndarray | None:
         x = (x * np.uint64(10) + (x >> np.uint64(8))) & np.uint64(0x00FF00FF00FF00FF)
         x = (x * np.uint64(100) + (x >> np.uint64(16))) & np.uint64(0x0000FFFF0000FFFF)
         x = (x * np.uint64(10000) + (x >> np.uint64(32))) & np.uint64(0xFFFFFFFF)
-        out[i:i + step] = x.astype(np.int64) * 10 + block[:, 8]
+        out[i : i + step] = x.astype(np.int64) * 10 + block[:, 8]
     return out
 
 
-def _fixed_numbers(a: np.ndarray, n: int, k: int, nl: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def _fixed_numbers(
+    a: np.ndarray, n: int, k: int, nl: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The k fixed-point numbers of each of n newline-separated messages in ``a`` (uint8).
 
     Returns (values (n, k), start (n, k) offset of each number's first byte, dot (n, k)
@@ -173,12 +174,13 @@ def _preceded_by(a: np.ndarray, pos: np.ndarray, key: bytes) -> bool:
         return True
     if int(pos.min()) < m:
         return False
-    return all(np.all(a[pos - m + j] == key[j])
-               for j in sorted({0, 1, m // 2, m - 3, m - 2, m - 1} & set(range(m))))
+    return all(
+        np.all(a[pos - m + j] == key[j])
+        for j in sorted({0, 1, m // 2, m - 3, m - 2, m - 1} & set(range(m)))
+    )
 
 
-def _gaps_ok(a: np.ndarray, start: np.ndarray, dot: np.ndarray, gaps: Sequence[bytes]
-             ) -> bool:
+def _gaps_ok(a: np.ndarray, start: np.ndarray, dot: np.ndarray, gaps: Sequence[bytes]) -> bool:
     """Whether the bytes from each number's terminator to the next number's start are
     ``gaps[j]`` (j >= 1; ``gaps[0]``, the key before the first number, is checked by
     ``_preceded_by``): the lengths exactly, and the terminator and the key's letter."""
@@ -216,8 +218,15 @@ def _ints_between(a: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray |
     return np.where(neg, -v, v)
 
 
-_POSE_SLOTS = ("position.x", "position.y", "position.z", "orientation.x", "orientation.y",
-               "orientation.z", "orientation.w")
+_POSE_SLOTS = (
+    "position.x",
+    "position.y",
+    "position.z",
+    "orientation.x",
+    "orientation.y",
+    "orientation.z",
+    "orientation.w",
+)
 _POSE_GAPS = L.keys("foxglove.PoseInFrame", _POSE_SLOTS)
 _POSE_END = L.after("foxglove.PoseInFrame", "orientation.w")[0]
 
@@ -235,14 +244,13 @@ def _fast_poses(joined: bytes, n: int, nl: np.ndarray | None = None) -> np.ndarr
     return val
 
 
-_TRACK_KEYS = L.keys("hsa.Tracking", ("valid", "mean_error_m", "frame_number",
-                                      "motive_time_s"))
-assert [k for _n, k, _z in L.flat("hsa.Tracking")[1][-4:]] == ["bool", "fixed", "int",
-                                                               "fixed"]
+_TRACK_KEYS = L.keys("hsa.Tracking", ("valid", "mean_error_m", "frame_number", "motive_time_s"))
+assert [k for _n, k, _z in L.flat("hsa.Tracking")[1][-4:]] == ["bool", "fixed", "int", "fixed"]
 
 
-def _fast_tracking(joined: bytes, n: int, nl: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, ...] | None:
+def _fast_tracking(
+    joined: bytes, n: int, nl: np.ndarray | None = None
+) -> tuple[np.ndarray, ...] | None:
     """valid, mean_error_m, frame_number, motive_time_s from format-2 hsa.Tracking."""
     a = np.frombuffer(joined, np.uint8)
     got = _fixed_numbers(a, n, 2, nl)
@@ -261,19 +269,23 @@ def _fast_tracking(joined: bytes, n: int, nl: np.ndarray | None = None
         return None
     e0 = start[:, 0] - len(e_key)  # the ',' after "valid":true / "valid":false
     is_true = a[e0 - 4] == ord("t")
-    if not (_preceded_by(a, e0[is_true], v_key + b"true")
-            and _preceded_by(a, e0[~is_true], v_key + b"false")):
+    if not (
+        _preceded_by(a, e0[is_true], v_key + b"true")
+        and _preceded_by(a, e0[~is_true], v_key + b"false")
+    ):
         return None
     return is_true, val[:, 0], fnum, val[:, 1]
 
 
-_SERVO_GAPS = L.keys("hsa.ServoState", tuple(f"{f}.{i}" for f in ("theta_deg", "pulse_us")
-                                               for i in range(4)))
+_SERVO_GAPS = L.keys(
+    "hsa.ServoState", tuple(f"{f}.{i}" for f in ("theta_deg", "pulse_us") for i in range(4))
+)
 _MOVING_KEY = L.keys("hsa.ServoState", ("theta_deg.0", "moving"))[1]
 
 
-def _fast_servo_state(joined: bytes, n: int, nl: np.ndarray | None = None
-                      ) -> tuple[np.ndarray, np.ndarray] | None:
+def _fast_servo_state(
+    joined: bytes, n: int, nl: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray] | None:
     """(n, 8) theta + pulse and moving (n,) from format-2 hsa.ServoState bodies."""
     a = np.frombuffer(joined, np.uint8)
     got = _fixed_numbers(a, n, 8, nl)
@@ -336,8 +348,12 @@ def decode_tracking(b: Bodies) -> tuple[np.ndarray, ...]:
         cols = np.array(caps, dtype="S")  # (n, 4) byte strings, converted in C below
         nums = _parse_floats(cols[:, 1:], 3)
         fnum = nums[:, 1] if nums is not None else None
-        if nums is not None and fnum is not None and np.all(np.isfinite(fnum)) and np.all(
-                fnum == np.round(fnum)):
+        if (
+            nums is not None
+            and fnum is not None
+            and np.all(np.isfinite(fnum))
+            and np.all(fnum == np.round(fnum))
+        ):
             # null numbers are NaN here as in the general path; frame numbers must be ints
             return cols[:, 0] == b"true", nums[:, 0], fnum.astype(np.int64), nums[:, 2]
     valid = np.zeros(n, bool)
@@ -364,8 +380,6 @@ def _vector_rows(msgs: list[Any], key: str, n: int) -> np.ndarray:
     return out
 
 
-
-
 def decode_servo(b: Bodies, targets: bool) -> tuple[np.ndarray, ...]:
     """theta_deg (n, 4), pulse_us (n, 4), moving (n,) bool, speed_rpm (n,) from
     hsa.ServoState bodies (``targets`` False; speed NaN) or hsa.ServoTargets (moving
@@ -388,11 +402,14 @@ def decode_servo(b: Bodies, targets: bool) -> tuple[np.ndarray, ...]:
     pulse = _vector_rows(msgs, "pulse_us", 4)
     if targets:
         moving = np.zeros(len(msgs), bool)
-        speed = np.array([_num_or_nan(m.get("speed_rpm")) if isinstance(m, dict)
-                          else math.nan for m in msgs], float)
+        speed = np.array(
+            [_num_or_nan(m.get("speed_rpm")) if isinstance(m, dict) else math.nan for m in msgs],
+            float,
+        )
     else:
-        moving = np.array([bool(m.get("moving")) if isinstance(m, dict) else False
-                           for m in msgs], bool)
+        moving = np.array(
+            [bool(m.get("moving")) if isinstance(m, dict) else False for m in msgs], bool
+        )
         speed = np.full(len(msgs), np.nan)
     return theta, pulse, moving, speed
 

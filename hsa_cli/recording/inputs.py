@@ -16,9 +16,13 @@ from typing import BinaryIO
 
 from hsa_cli.errors import RecordingError
 
-_KINDS = ((stat.S_ISDIR, "is a directory"), (stat.S_ISFIFO, "is a named pipe (FIFO)"),
-          (stat.S_ISCHR, "is a character device"), (stat.S_ISBLK, "is a block device"),
-          (stat.S_ISSOCK, "is a socket"))
+_KINDS = (
+    (stat.S_ISDIR, "is a directory"),
+    (stat.S_ISFIFO, "is a named pipe (FIFO)"),
+    (stat.S_ISCHR, "is a character device"),
+    (stat.S_ISBLK, "is a block device"),
+    (stat.S_ISSOCK, "is a socket"),
+)
 
 
 def open_input(path: str | Path, expected: str) -> BinaryIO:
@@ -34,8 +38,9 @@ def open_input(path: str | Path, expected: str) -> BinaryIO:
     except IsADirectoryError:
         raise RecordingError(f"{p}: is a directory (expected {expected})") from None
     except OSError as exc:
-        raise RecordingError(f"{p}: cannot read ({exc.strerror or exc}; expected "
-                             f"{expected})") from None
+        raise RecordingError(
+            f"{p}: cannot read ({exc.strerror or exc}; expected {expected})"
+        ) from None
     try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):

@@ -17,8 +17,18 @@ from typing import Any
 
 # Keywords that only describe (they constrain nothing).
 _ANNOTATIONS = {"$schema", "$comment", "title", "description"}
-_KNOWN = _ANNOTATIONS | {"type", "properties", "required", "additionalProperties", "items",
-                         "minItems", "maxItems", "enum", "minimum", "maximum"}
+_KNOWN = _ANNOTATIONS | {
+    "type",
+    "properties",
+    "required",
+    "additionalProperties",
+    "items",
+    "minItems",
+    "maxItems",
+    "enum",
+    "minimum",
+    "maximum",
+}
 
 
 def _is_type(value: Any, name: str) -> bool:

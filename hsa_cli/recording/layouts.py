@@ -76,59 +76,107 @@ class Layout:
 _STAMP = Field("timestamp", "stamp", "s", about="host receive time = log_time")
 
 POSE = Layout(
-    "foxglove.PoseInFrame", "/mocap/<body>/pose",
+    "foxglove.PoseInFrame",
+    "/mocap/<body>/pose",
     '{"timestamp":$timestamp,"frame_id":$frame_id,'
     '"pose":{"position":$position,"orientation":$orientation}}',
-    (_STAMP, Field("frame_id", "str", about="world"),
-     Field("position", "xyz", "m"), Field("orientation", "xyzw", "quaternion")),
-    per="body per mocap frame")
+    (
+        _STAMP,
+        Field("frame_id", "str", about="world"),
+        Field("position", "xyz", "m"),
+        Field("orientation", "xyzw", "quaternion"),
+    ),
+    per="body per mocap frame",
+)
 FRAME_TRANSFORM = Layout(
-    "foxglove.FrameTransform", "/tf (format 1; items of FrameTransforms)",
+    "foxglove.FrameTransform",
+    "/tf (format 1; items of FrameTransforms)",
     '{"timestamp":$timestamp,"parent_frame_id":$parent_frame_id,'
     '"child_frame_id":$child_frame_id,"translation":$translation,"rotation":$rotation}',
-    (_STAMP, Field("parent_frame_id", "str", about="world"),
-     Field("child_frame_id", "str", about="the body's name"),
-     Field("translation", "xyz", "m"), Field("rotation", "xyzw", "quaternion")),
-    per="body per mocap frame")
+    (
+        _STAMP,
+        Field("parent_frame_id", "str", about="world"),
+        Field("child_frame_id", "str", about="the body's name"),
+        Field("translation", "xyz", "m"),
+        Field("rotation", "xyzw", "quaternion"),
+    ),
+    per="body per mocap frame",
+)
 FRAME_TRANSFORMS = Layout(
-    "foxglove.FrameTransforms", TF_TOPIC, '{"transforms":[$transforms]}',
-    (Field("transforms", "list", item="foxglove.FrameTransform",
-           about="one per body"),),
-    per="mocap frame")
+    "foxglove.FrameTransforms",
+    TF_TOPIC,
+    '{"transforms":[$transforms]}',
+    (Field("transforms", "list", item="foxglove.FrameTransform", about="one per body"),),
+    per="mocap frame",
+)
 TRACKING = Layout(
-    "hsa.Tracking", "/mocap/<body>/tracking",
+    "hsa.Tracking",
+    "/mocap/<body>/tracking",
     '{"timestamp":$timestamp,"body":$body,"body_id":$body_id,"valid":$valid,'
     '"mean_error_m":$mean_error_m,"frame_number":$frame_number,'
     '"motive_time_s":$motive_time_s}',
-    (_STAMP, Field("body", "str"), Field("body_id", "int", about="Motive's id"),
-     Field("valid", "bool", about="Motive's tracking-valid flag"),
-     Field("mean_error_m", "fixed", "m"), Field("frame_number", "int"),
-     Field("motive_time_s", "fixed", "s", nullable=True, about="Motive's clock")),
-    per="body per mocap frame")
+    (
+        _STAMP,
+        Field("body", "str"),
+        Field("body_id", "int", about="Motive's id"),
+        Field("valid", "bool", about="Motive's tracking-valid flag"),
+        Field("mean_error_m", "fixed", "m"),
+        Field("frame_number", "int"),
+        Field("motive_time_s", "fixed", "s", nullable=True, about="Motive's clock"),
+    ),
+    per="body per mocap frame",
+)
 SERVO_STATE = Layout(
-    "hsa.ServoState", SERVO_STATE_TOPIC,
+    "hsa.ServoState",
+    SERVO_STATE_TOPIC,
     '{"timestamp":$timestamp,"theta_deg":$theta_deg,"pulse_us":$pulse_us,"moving":$moving}',
-    (_STAMP, Field("theta_deg", "vec4", "deg", nullable=True, item="fixed",
-                   about="null: servo off or not finite"),
-     Field("pulse_us", "vec4", "us", nullable=True, item="fixed"),
-     Field("moving", "bool")),
-    per="servo poll")
+    (
+        _STAMP,
+        Field(
+            "theta_deg",
+            "vec4",
+            "deg",
+            nullable=True,
+            item="fixed",
+            about="null: servo off or not finite",
+        ),
+        Field("pulse_us", "vec4", "us", nullable=True, item="fixed"),
+        Field("moving", "bool"),
+    ),
+    per="servo poll",
+)
 SERVO_TARGETS = Layout(
-    "hsa.ServoTargets", SERVO_TARGETS_TOPIC,
-    '{"timestamp":$timestamp,"theta_deg":$theta_deg,"pulse_us":$pulse_us,'
-    '"speed_rpm":$speed_rpm}',
-    (_STAMP, Field("theta_deg", "vec4", "deg", nullable=True, item="num"),
-     Field("pulse_us", "vec4", "us", nullable=True, item="num"),
-     Field("speed_rpm", "num", "rpm", nullable=True, about="null = unlimited")),
-    per="command sent")
+    "hsa.ServoTargets",
+    SERVO_TARGETS_TOPIC,
+    '{"timestamp":$timestamp,"theta_deg":$theta_deg,"pulse_us":$pulse_us,"speed_rpm":$speed_rpm}',
+    (
+        _STAMP,
+        Field("theta_deg", "vec4", "deg", nullable=True, item="num"),
+        Field("pulse_us", "vec4", "us", nullable=True, item="num"),
+        Field("speed_rpm", "num", "rpm", nullable=True, about="null = unlimited"),
+    ),
+    per="command sent",
+)
 SWEEP_STATE = Layout(
-    "hsa.SweepState", SWEEP_STATE_TOPIC, "$state",
+    "hsa.SweepState",
+    SWEEP_STATE_TOPIC,
+    "$state",
     (Field("state", "json", nullable=True, about="see sweep_state_summary"),),
-    per="finished sweep state")
+    per="finished sweep state",
+)
 
-LAYOUTS: dict[str, Layout] = {lay.schema: lay for lay in (
-    POSE, FRAME_TRANSFORMS, TRACKING, SERVO_STATE, SERVO_TARGETS, SWEEP_STATE,
-    FRAME_TRANSFORM)}
+LAYOUTS: dict[str, Layout] = {
+    lay.schema: lay
+    for lay in (
+        POSE,
+        FRAME_TRANSFORMS,
+        TRACKING,
+        SERVO_STATE,
+        SERVO_TARGETS,
+        SWEEP_STATE,
+        FRAME_TRANSFORM,
+    )
+}
 SCHEMA_NAMES = tuple(LAYOUTS)  # the last: /tf of format-1 files
 
 # -- the schema texts shipped beside this module -----------------------------------------
@@ -137,8 +185,11 @@ SCHEMA_NAMES = tuple(LAYOUTS)  # the last: /tf of format-1 files
 @cache
 def schema_text(name: str) -> str:
     """The JSON schema text shipped for ``name`` (e.g. ``"hsa.SweepState"``)."""
-    return resources.files("hsa_cli.recording").joinpath("schemas", f"{name}.json").read_text(
-        encoding="utf-8")
+    return (
+        resources.files("hsa_cli.recording")
+        .joinpath("schemas", f"{name}.json")
+        .read_text(encoding="utf-8")
+    )
 
 
 @cache
@@ -244,8 +295,9 @@ def regex(schema_name: str, first: str) -> tuple[re.Pattern[bytes], tuple[str, .
     return re.compile(pat), tuple(names)
 
 
-def percent_template(schema_name: str, consts: dict[str, str] | None = None,
-                     whole: tuple[str, ...] = ()) -> str:
+def percent_template(
+    schema_name: str, consts: dict[str, str] | None = None, whole: tuple[str, ...] = ()
+) -> str:
     """A %-format template of the message: constant fields (``consts``, JSON-encoded here)
     filled in, fields named in ``whole`` (compound or nullable) taken as one ``%s`` the
     caller formats (``compound_template``), a timestamp as ``%s``, fixed numbers ``%.9f``,
@@ -260,8 +312,12 @@ def percent_template(schema_name: str, consts: dict[str, str] | None = None,
         f = lay.field(part)
         if part in consts:
             out.append(json.dumps(consts[part]).replace("%", "%%"))
-        elif part in whole or f.kind in ("stamp", "str", "bool", "json", "list", "num") or (
-                f.kind in _COMPOUND) or f.nullable:
+        elif (
+            part in whole
+            or f.kind in ("stamp", "str", "bool", "json", "list", "num")
+            or (f.kind in _COMPOUND)
+            or f.nullable
+        ):
             out.append("%s")
         elif f.kind == "fixed":
             out.append(FIXED)
@@ -274,8 +330,10 @@ def percent_template(schema_name: str, consts: dict[str, str] | None = None,
 
 def compound_template(kind: str) -> str:
     """The %-template of a compound field of fixed numbers (``xyz``, ``xyzw``, ``vec4``)."""
-    return "".join(p if i % 2 == 0 else FIXED
-                   for i, p in enumerate(_pieces(_COMPOUND[kind].replace("$.", "$v"))))
+    return "".join(
+        p if i % 2 == 0 else FIXED
+        for i, p in enumerate(_pieces(_COMPOUND[kind].replace("$.", "$v")))
+    )
 
 
 def stamp(t_ns: int) -> str:
@@ -285,19 +343,46 @@ def stamp(t_ns: int) -> str:
 
 def table_markdown() -> str:
     """The layout table as Markdown (docs/recording-format.md prints it)."""
-    rows = ["| schema | topic | one message per | field | kind | unit | nullable |",
-            "|---|---|---|---|---|---|---|"]
+    rows = [
+        "| schema | topic | one message per | field | kind | unit | nullable |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for lay in LAYOUTS.values():
         for j, f in enumerate(lay.fields):
             kind = f.kind + (f" of {f.item}" if f.item else "")
-            rows.append(f"| {lay.schema if j == 0 else ''} | {lay.topic if j == 0 else ''} "
-                        f"| {lay.per if j == 0 else ''} | `{f.name}` | {kind} | "
-                        f"{f.unit} | {'yes' if f.nullable else ''} |")
+            rows.append(
+                f"| {lay.schema if j == 0 else ''} | {lay.topic if j == 0 else ''} "
+                f"| {lay.per if j == 0 else ''} | `{f.name}` | {kind} | "
+                f"{f.unit} | {'yes' if f.nullable else ''} |"
+            )
     return "\n".join(rows)
 
 
-__all__ = ["FIXED", "JSON_ENCODING", "LAYOUTS", "META_NAME", "RECORDING_FORMAT",
-           "SCHEMA_NAMES", "SERVO_STATE_TOPIC", "SERVO_TARGETS_TOPIC", "SWEEP_STATE_TOPIC",
-           "TF_TOPIC", "WORLD_FRAME", "Field", "Layout", "after", "compound_template", "flat",
-           "keys", "percent_template", "pose_topic", "regex", "schema", "schema_check",
-           "schema_text", "stamp", "table_markdown", "tracking_topic"]
+__all__ = [
+    "FIXED",
+    "JSON_ENCODING",
+    "LAYOUTS",
+    "META_NAME",
+    "RECORDING_FORMAT",
+    "SCHEMA_NAMES",
+    "SERVO_STATE_TOPIC",
+    "SERVO_TARGETS_TOPIC",
+    "SWEEP_STATE_TOPIC",
+    "TF_TOPIC",
+    "WORLD_FRAME",
+    "Field",
+    "Layout",
+    "after",
+    "compound_template",
+    "flat",
+    "keys",
+    "percent_template",
+    "pose_topic",
+    "regex",
+    "schema",
+    "schema_check",
+    "schema_text",
+    "stamp",
+    "table_markdown",
+    "tracking_topic",
+]

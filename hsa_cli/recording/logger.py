@@ -38,8 +38,14 @@ from hsa_cli.shutdown import STOP_SIGNALS, Terminated
 
 DEFAULT_STREAM_TIMEOUT_S = 3.0  # Motive streams at 100-360 Hz: 3 s of silence is not a hiccup
 DEFAULT_SERVO_RETRIES = 3  # consecutive failed servo polls (each waited the Maestro's timeout)
-SOURCE_COUNTERS = ("frames", "dropped_frames", "malformed_packets", "foreign_packets",
-                   "untracked_samples", "kernel_drops")
+SOURCE_COUNTERS = (
+    "frames",
+    "dropped_frames",
+    "malformed_packets",
+    "foreign_packets",
+    "untracked_samples",
+    "kernel_drops",
+)
 
 
 @dataclass
@@ -79,19 +85,28 @@ class LogStatus:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "elapsed_s": self.elapsed_s, "frames": self.frames,
-            "frame_gaps": self.frame_gaps, "dropped_frames": self.dropped_frames,
+            "elapsed_s": self.elapsed_s,
+            "frames": self.frames,
+            "frame_gaps": self.frame_gaps,
+            "dropped_frames": self.dropped_frames,
             "kernel_drops": int(self.source.get("kernel_drops", 0)),
             "frame_rate_hz": self.frame_rate_hz,
-            "servo_samples": self.servo_samples, "servo_rate_hz": self.servo_rate_hz,
-            "servo_errors": self.servo_errors, "stopped_by": self.stopped_by,
+            "servo_samples": self.servo_samples,
+            "servo_rate_hz": self.servo_rate_hz,
+            "servo_errors": self.servo_errors,
+            "stopped_by": self.stopped_by,
             "error": str(self.error) if self.error is not None else None,
             "servos_stopped": self.servos_stopped or None,
             "source": dict(self.source),
-            "bodies": {k: {"samples": b.samples, "tracked": b.tracked,
-                           "tracked_fraction": b.tracked / b.samples if b.samples else None,
-                           "mean_error_mm": b.mean_error_m * 1000}
-                       for k, b in self.bodies.items()},
+            "bodies": {
+                k: {
+                    "samples": b.samples,
+                    "tracked": b.tracked,
+                    "tracked_fraction": b.tracked / b.samples if b.samples else None,
+                    "mean_error_mm": b.mean_error_m * 1000,
+                }
+                for k, b in self.bodies.items()
+            },
         }
 
 
@@ -136,6 +151,7 @@ class StopRequests:
             return ""
         return "interrupt" if self.signum == signal.SIGINT else signal.Signals(self.signum).name
 
+
 @contextlib.contextmanager
 def stop_requests() -> Iterator[StopRequests]:
     with StopRequests() as stops:
@@ -150,9 +166,11 @@ def _rate(times: deque, now: float, window_s: float = 1.0) -> float:
 
 def _write_error(writer: Any, exc: OSError, st: LogStatus) -> HsaError:
     path = getattr(writer, "path", "the recording")
-    return HsaError(f"{path}: cannot write the recording ({exc.strerror or exc}); stopped "
-                    f"after {st.frames} frames and {st.servo_samples} servo samples, the "
-                    "file is finished up to there")
+    return HsaError(
+        f"{path}: cannot write the recording ({exc.strerror or exc}); stopped "
+        f"after {st.frames} frames and {st.servo_samples} servo samples, the "
+        "file is finished up to there"
+    )
 
 
 def log_session(
@@ -183,8 +201,9 @@ def log_session(
     """
     t0 = clock.now()
     st = LogStatus(t_start_s=t0)
-    rec = Recorder(writer, mocap, clock, servos=servos, servo_hz=servo_hz,
-                   pulse_to_theta=pulse_to_theta)
+    rec = Recorder(
+        writer, mocap, clock, servos=servos, servo_hz=servo_hz, pulse_to_theta=pulse_to_theta
+    )
     next_status = t0
     end = t0 + duration_s if duration_s is not None else math.inf
     timeout = float(stream_timeout_s) if stream_timeout_s else math.inf
@@ -204,7 +223,8 @@ def log_session(
                 st.error = MocapError(
                     f"motion capture stream lost: no frame for {now - last_frame_s:.1f} s "
                     f"(--stream-timeout {timeout:g}) after {st.frames} frames, the last "
-                    f"numbered {st._last_frame}")
+                    f"numbered {st._last_frame}"
+                )
                 break
             if rec.servo_due(now):
                 try:
@@ -220,7 +240,8 @@ def log_session(
                         st.stopped_by = "servos lost"
                         st.error = HardwareError(
                             f"Maestro lost: {failed_reads} servo reads in a row failed, the "
-                            f"last: {exc}")
+                            f"last: {exc}"
+                        )
                         break
                 else:
                     failed_reads = 0

@@ -103,8 +103,10 @@ class Sink:
         self.reason = exc.strerror or str(exc)
         self.failed = f"{self._path}: cannot write the recording ({self.reason})"
         if self._keeps_prefix:
-            self.failed += (f"; the file keeps its first {good} bytes (every chunk written "
-                            "before: it reads as it is, `hsa recover` finishes it)")
+            self.failed += (
+                f"; the file keeps its first {good} bytes (every chunk written "
+                "before: it reads as it is, `hsa recover` finishes it)"
+            )
 
     def tell(self) -> int:
         return self._pos
@@ -130,8 +132,9 @@ class McapFile:
     else does, so the caller decides where chunks end (between message groups).
     """
 
-    def __init__(self, sink: Sink, *, profile: str = "", library: str = "",
-                 data_crc: bool = True) -> None:
+    def __init__(
+        self, sink: Sink, *, profile: str = "", library: str = "", data_crc: bool = True
+    ) -> None:
         self._sink = sink
         self._data_crc = data_crc
         self._crc = 0
@@ -140,10 +143,17 @@ class McapFile:
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._stats = Statistics(message_count=0, schema_count=0, channel_count=0,
-                                 attachment_count=0, metadata_count=0, chunk_count=0,
-                                 message_start_time=0, message_end_time=0,
-                                 channel_message_counts=defaultdict(int))
+        self._stats = Statistics(
+            message_count=0,
+            schema_count=0,
+            channel_count=0,
+            attachment_count=0,
+            metadata_count=0,
+            chunk_count=0,
+            message_start_time=0,
+            message_end_time=0,
+            channel_message_counts=defaultdict(int),
+        )
         # the open chunk: its records (bytes), their size, and per message (channel,
         # log_time, offset in the chunk) flattened
         self._parts: list[bytes] = []
@@ -181,14 +191,30 @@ class McapFile:
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
         self._stats.metadata_count += 1
 
-    def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str,
-                       data: bytes) -> None:
+    def add_attachment(
+        self, create_time: int, log_time: int, name: str, media_type: str, data: bytes
+    ) -> None:
         offset = self._sink.tell()
-        length = self._emit_record(Attachment(create_time=create_time, log_time=log_time,
-                                              name=name, media_type=media_type, data=data))
-        self._attachment_indexes.append(AttachmentIndex(
-            offset=offset, length=length, create_time=create_time, log_time=log_time,
-            data_size=len(data), name=name, media_type=media_type))
+        length = self._emit_record(
+            Attachment(
+                create_time=create_time,
+                log_time=log_time,
+                name=name,
+                media_type=media_type,
+                data=data,
+            )
+        )
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                create_time=create_time,
+                log_time=log_time,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
         self._stats.attachment_count += 1
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
@@ -199,11 +225,21 @@ class McapFile:
         self._chunk_record(s)
         return sid
 
-    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
-                         metadata: dict[str, str] | None = None) -> int:
+    def register_channel(
+        self,
+        topic: str,
+        message_encoding: str,
+        schema_id: int,
+        metadata: dict[str, str] | None = None,
+    ) -> int:
         cid = len(self._channels) + 1
-        c = Channel(id=cid, topic=topic, message_encoding=message_encoding,
-                    schema_id=schema_id, metadata=dict(metadata or {}))
+        c = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=message_encoding,
+            schema_id=schema_id,
+            metadata=dict(metadata or {}),
+        )
         self._channels.append(c)
         self._stats.channel_count += 1
         self._chunk_record(c)
@@ -221,10 +257,20 @@ class McapFile:
         self._meta.append(meta)
         self._n += meta.shape[0]
 
-    def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
-                    sequence: int = 0) -> None:
-        rec = MSG_HDR.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence & 0xFFFFFFFF,
-                           log_time, publish_time) + data
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0
+    ) -> None:
+        rec = (
+            MSG_HDR.pack(
+                OP_MESSAGE,
+                22 + len(data),
+                channel_id,
+                sequence & 0xFFFFFFFF,
+                log_time,
+                publish_time,
+            )
+            + data
+        )
         self.add_block(rec, np.array([[channel_id, log_time, 0]], np.int64))
 
     @property
@@ -242,13 +288,19 @@ class McapFile:
         t_lo, t_hi = int(meta[:, 1].min()), int(meta[:, 1].max())
         comp = zstandard.compress(raw)
         offset = self._sink.tell()
-        length = self._emit_record(Chunk(
-            message_start_time=t_lo, message_end_time=t_hi, uncompressed_size=len(raw),
-            uncompressed_crc=zlib.crc32(raw), compression="zstd", data=comp))
+        length = self._emit_record(
+            Chunk(
+                message_start_time=t_lo,
+                message_end_time=t_hi,
+                uncompressed_size=len(raw),
+                uncompressed_crc=zlib.crc32(raw),
+                compression="zstd",
+                data=comp,
+            )
+        )
         # message indexes: per channel, (log_time, offset) pairs packed in one go
         order = np.argsort(meta[:, 0], kind="stable")
-        cids, starts, counts = np.unique(meta[order, 0], return_index=True,
-                                         return_counts=True)
+        cids, starts, counts = np.unique(meta[order, 0], return_index=True, return_counts=True)
         pairs = np.empty((meta.shape[0], 2), "<u8")
         pairs[:, 0] = meta[order, 1]
         pairs[:, 1] = meta[order, 2]
@@ -257,20 +309,27 @@ class McapFile:
         out: list[bytes] = []
         pos = index_start
         for cid, a, k in zip(cids.tolist(), starts.tolist(), counts.tolist(), strict=True):
-            body = pairs[a:a + k].tobytes()
-            rec = _MSG_INDEX_HDR.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body)) \
-                + body
+            body = pairs[a : a + k].tobytes()
+            rec = _MSG_INDEX_HDR.pack(Opcode.MESSAGE_INDEX, 6 + len(body), cid, len(body)) + body
             index_offsets[cid] = pos
             pos += len(rec)
             out.append(rec)
             self._stats.channel_message_counts[cid] += k
         index_blob = b"".join(out)
         self._emit(index_blob)
-        self._chunk_indexes.append(ChunkIndex(
-            message_start_time=t_lo, message_end_time=t_hi, chunk_start_offset=offset,
-            chunk_length=length, message_index_offsets=index_offsets,
-            message_index_length=len(index_blob), compression="zstd",
-            compressed_size=len(comp), uncompressed_size=len(raw)))
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=t_lo,
+                message_end_time=t_hi,
+                chunk_start_offset=offset,
+                chunk_length=length,
+                message_index_offsets=index_offsets,
+                message_index_length=len(index_blob),
+                compression="zstd",
+                compressed_size=len(comp),
+                uncompressed_size=len(raw),
+            )
+        )
         st = self._stats
         if st.message_count == 0:
             st.message_start_time = t_lo
@@ -289,27 +348,35 @@ class McapFile:
         rb = RecordBuilder()
         offsets: list[SummaryOffset] = []
         groups: list[tuple[Opcode, list]] = [
-            (Opcode.SCHEMA, list(self._schemas)), (Opcode.CHANNEL, list(self._channels)),
-            (Opcode.STATISTICS, [self._stats]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.SCHEMA, list(self._schemas)),
+            (Opcode.CHANNEL, list(self._channels)),
+            (Opcode.STATISTICS, [self._stats]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes),
             (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
-            (Opcode.METADATA_INDEX, self._metadata_indexes)]
+            (Opcode.METADATA_INDEX, self._metadata_indexes),
+        ]
         for opcode, recs in groups:
             start = rb.count
             for r in recs:
                 r.write(rb)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
-                                         group_length=rb.count - start))
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=opcode,
+                    group_start=summary_start + start,
+                    group_length=rb.count - start,
+                )
+            )
         offset_start = summary_start + rb.count
         for so in offsets:
             so.write(rb)
         summary = rb.end()
         crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start),
-                         crc)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc)
         self._sink.write(summary)
         fb = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=offset_start,
-               summary_crc=crc).write(fb)
+        Footer(
+            summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc
+        ).write(fb)
         self._sink.write(fb.end() + MAGIC)
 
 

@@ -88,7 +88,7 @@ def _str(buf: bytes | memoryview, off: int, end: int) -> tuple[str, int]:
     off += 4
     if off + n > end:
         raise _Bad("string past record end")
-    return bytes(buf[off:off + n]).decode("utf-8"), off + n
+    return bytes(buf[off : off + n]).decode("utf-8"), off + n
 
 
 def _strmap(buf: bytes | memoryview, off: int, end: int) -> tuple[dict[str, str], int]:
@@ -159,7 +159,7 @@ class _Walker:
         (n,) = _U32.unpack_from(buf, o)
         if o + 4 + n > end:
             raise _Bad("schema data past record end")
-        self.schemas[sid] = (name, enc, bytes(buf[o + 4:o + 4 + n]))
+        self.schemas[sid] = (name, enc, bytes(buf[o + 4 : o + 4 + n]))
 
     def channel(self, buf: bytes, off: int, end: int) -> None:
         cid, sid = struct.unpack_from("<HH", buf, off)
@@ -197,8 +197,13 @@ class _Walker:
             log_ns = _gather(arr, o + 15, "<u8").astype(np.int64)
             prev = out.get(c)
             got = (o + 31, o + 9 + length, log_ns)
-            out[c] = got if prev is None else tuple(  # type: ignore[assignment]
-                np.concatenate(pair) for pair in zip(prev, got, strict=True))
+            out[c] = (
+                got
+                if prev is None
+                else tuple(  # type: ignore[assignment]
+                    np.concatenate(pair) for pair in zip(prev, got, strict=True)
+                )
+            )
         return out
 
     def _walk(self, buf: bytes) -> _Spans:
@@ -295,7 +300,7 @@ def _decompress_chunk(buf: bytes, off: int, end: int) -> bytes:
     o += 8
     if o + rlen > end:
         raise _Bad("chunk records past record end")
-    data = memoryview(buf)[o:o + rlen]
+    data = memoryview(buf)[o : o + rlen]
     if comp == "zstd":
         try:
             raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
@@ -365,7 +370,8 @@ class _Reading:
                         raw = fut.result()
                     except (_Bad, struct.error):
                         raise RecordingError(
-                            f"{self.path}: the file changed while being read") from None
+                            f"{self.path}: the file changed while being read"
+                        ) from None
                     yield p, raw
             finally:
                 for _p, f in ahead:
@@ -398,8 +404,10 @@ class _Batch:
         else:
             size = np.concatenate(self.sizes).astype(np.int64)
             nl = np.cumsum(size) - size
-            out = (Bodies(self.n, b"".join(self.parts), nl),
-                   np.concatenate(self.times).astype(np.int64))
+            out = (
+                Bodies(self.n, b"".join(self.parts), nl),
+                np.concatenate(self.times).astype(np.int64),
+            )
         self.parts, self.sizes, self.times = [], [], []
         self.n = self.nbytes = 0
         return out
@@ -422,24 +430,32 @@ class _Filler:
             raise RecordingError("the file changed while being read")
         if self.cols is None:
             self.cols = [np.empty((self.count, *c.shape[1:]), c.dtype) for c in cols]
-        self.t[self.n:self.n + k] = t
+        self.t[self.n : self.n + k] = t
         for dst, c in zip(self.cols, cols, strict=True):
-            dst[self.n:self.n + k] = c
+            dst[self.n : self.n + k] = c
         self.n += k
 
     def result(self) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         if self.cols is None:
             return self.t[:0], self.empty
-        return self.t[:self.n], tuple(c[:self.n] for c in self.cols)
+        return self.t[: self.n], tuple(c[: self.n] for c in self.cols)
 
 
 class Recording:
     """One recording, read lazily: each topic is decoded into numpy arrays on first access
     (a pass over the chunks holding it) and kept."""
 
-    def __init__(self, path: Path, fh: Any, walker: _Walker, pieces: list[_Piece],
-                 metadata_records: dict[str, dict[str, str]], attachments: dict[str, bytes],
-                 header_library: str, recovered: RecoveryInfo | None) -> None:
+    def __init__(
+        self,
+        path: Path,
+        fh: Any,
+        walker: _Walker,
+        pieces: list[_Piece],
+        metadata_records: dict[str, dict[str, str]],
+        attachments: dict[str, bytes],
+        header_library: str,
+        recovered: RecoveryInfo | None,
+    ) -> None:
         self.path = path
         self._fh = fh
         self._finalizer = weakref.finalize(self, fh.close)
@@ -489,22 +505,26 @@ class Recording:
             try:
                 spans = walker.spans_of(raw, piece, cids)
             except (_Bad, struct.error, UnicodeDecodeError):
-                raise RecordingError(
-                    f"{self.path}: the file changed while being read") from None
+                raise RecordingError(f"{self.path}: the file changed while being read") from None
             yield raw, spans, cids
 
-    def _stream(self, topic_groups: dict[str, list[str]], decode: dict[str, Any],
-                empty: dict[str, tuple[np.ndarray, ...]]
-                ) -> dict[str, tuple[np.ndarray, tuple[np.ndarray, ...]]]:
+    def _stream(
+        self,
+        topic_groups: dict[str, list[str]],
+        decode: dict[str, Any],
+        empty: dict[str, tuple[np.ndarray, ...]],
+    ) -> dict[str, tuple[np.ndarray, tuple[np.ndarray, ...]]]:
         """One pass over the pieces holding any of ``topic_groups``' topics: per key, the
         bodies of its topics batched and passed to ``decode[key]``, the results written
         into arrays sized from the first pass's counts (no concatenation at the end);
         returns per key (log times, decoded columns) in log-time order."""
-        cid_key = {c: k for k, ts in topic_groups.items() for t in ts
-                   for c in self._topic_cids.get(t, [])}
+        cid_key = {
+            c: k for k, ts in topic_groups.items() for t in ts for c in self._topic_cids.get(t, [])
+        }
         batches = {k: _Batch() for k in topic_groups}
-        fill = {k: _Filler(sum(self._count(t) for t in ts), empty[k])
-                for k, ts in topic_groups.items()}
+        fill = {
+            k: _Filler(sum(self._count(t) for t in ts), empty[k]) for k, ts in topic_groups.items()
+        }
 
         def run(k: str) -> None:
             bodies, t = batches[k].take()
@@ -543,9 +563,16 @@ class Recording:
         missing = [t for t in self._topic_cids if t not in self._times_cache]
         if missing:
             self._times_of(missing)
-        return [TopicInfo(t, self._info(t).schema_name, self._info(t).encoding,
-                          self._count(t), self._times_cache[t] * 1e-9)
-                for t in sorted(self._topic_cids)]
+        return [
+            TopicInfo(
+                t,
+                self._info(t).schema_name,
+                self._info(t).encoding,
+                self._count(t),
+                self._times_cache[t] * 1e-9,
+            )
+            for t in sorted(self._topic_cids)
+        ]
 
     def _times_of(self, topics: list[str]) -> None:
         """Log times of ``topics`` (one pass over their pieces, nothing decoded)."""
@@ -570,8 +597,11 @@ class Recording:
     def foreign_topics(self) -> dict[str, str]:
         """Topics whose messages are not JSON (topic -> message encoding): hsa lists them
         but decodes none (asking for one is a RecordingError)."""
-        return {t: self._info(t).encoding for t in sorted(self._topic_cids)
-                if self._info(t).encoding != JSON_ENCODING}
+        return {
+            t: self._info(t).encoding
+            for t in sorted(self._topic_cids)
+            if self._info(t).encoding != JSON_ENCODING
+        }
 
     def _json_topic(self, topic: str) -> bool:
         """Whether ``topic`` is in the file; a one-line RecordingError when its messages
@@ -581,8 +611,7 @@ class Recording:
         enc = self._info(topic).encoding
         if enc != JSON_ENCODING:
             what = f"{enc}-encoded" if enc else "of no declared encoding"
-            raise RecordingError(f"{self.path}: topic {topic} is {what}; hsa reads JSON "
-                                 "channels")
+            raise RecordingError(f"{self.path}: topic {topic} is {what}; hsa reads JSON channels")
         return True
 
     def raw_messages(self, topic: str) -> tuple[np.ndarray, list[bytes]]:
@@ -595,8 +624,7 @@ class Recording:
         for raw, spans, _c in self._passes([topic]):
             for c, (s, e, t) in spans.items():
                 if c in cids:
-                    datas.extend(raw[a:b] for a, b in zip(s.tolist(), e.tolist(),
-                                                          strict=True))
+                    datas.extend(raw[a:b] for a, b in zip(s.tolist(), e.tolist(), strict=True))
                     times.append(t)
         t_ns = np.concatenate(times).astype(np.int64) if times else np.zeros(0, np.int64)
         if t_ns.size > 1 and np.any(np.diff(t_ns) < 0):
@@ -622,8 +650,11 @@ class Recording:
     # -- typed views -------------------------------------------------------------------------
     def bodies(self) -> list[str]:
         """Rigid bodies with a pose topic (/mocap/<body>/pose), sorted."""
-        return sorted(t[len("/mocap/"):-len("/pose")] for t in self._topic_cids
-                      if t.startswith("/mocap/") and t.endswith("/pose"))
+        return sorted(
+            t[len("/mocap/") : -len("/pose")]
+            for t in self._topic_cids
+            if t.startswith("/mocap/") and t.endswith("/pose")
+        )
 
     def _pose_topic(self, name: str) -> str:
         topic = pose_topic(name)
@@ -631,29 +662,34 @@ class Recording:
             if not self.bodies():
                 raise RecordingError(
                     f"{self.path}: no pose samples at all (rigid body '{name}' wanted"
-                    + ("; a sweep made with --log-frames none keeps only its per-state "
-                       "summaries" if self.metadata.get("sweep_log_frames") == "none"
-                       else "") + ")")
+                    + (
+                        "; a sweep made with --log-frames none keeps only its per-state summaries"
+                        if self.metadata.get("sweep_log_frames") == "none"
+                        else ""
+                    )
+                    + ")"
+                )
             raise RecordingError(
-                f"{self.path}: no rigid body '{name}' (expected one of: "
-                f"{', '.join(self.bodies())})")
+                f"{self.path}: no rigid body '{name}' (expected one of: {', '.join(self.bodies())})"
+            )
         return topic
 
     _POSQ_EMPTY = (np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, bool))
     _TRACK_EMPTY = (np.zeros(0, bool), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
 
     @staticmethod
-    def _sorted(t: np.ndarray, cols: tuple[np.ndarray, ...]
-                ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    def _sorted(
+        t: np.ndarray, cols: tuple[np.ndarray, ...]
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Log-time order (stable): file order for every file hsa writes."""
         if t.size < 2 or not np.any(np.diff(t) < 0):
             return t, cols
         order = np.argsort(t, kind="stable")
         return t[order], tuple(c[order] for c in cols)
 
-    def _decode(self, name: str, tracking: bool
-                ) -> tuple[np.ndarray, tuple[np.ndarray, ...], np.ndarray,
-                           tuple[np.ndarray, ...] | None]:
+    def _decode(
+        self, name: str, tracking: bool
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...], np.ndarray, tuple[np.ndarray, ...] | None]:
         """Pose (and, if asked, tracking) of body ``name`` in one pass: (pose times,
         (pos, quat, ok), tracking times, tracking columns or None)."""
         ptopic = self._pose_topic(name)
@@ -663,8 +699,9 @@ class Recording:
         if tracking and self._json_topic(ttopic) and self._count(ttopic):
             groups["tracking"] = [ttopic]
             decode["tracking"] = decode_tracking
-        got = self._stream(groups, decode, {"pose": self._POSQ_EMPTY,
-                                            "tracking": self._TRACK_EMPTY})
+        got = self._stream(
+            groups, decode, {"pose": self._POSQ_EMPTY, "tracking": self._TRACK_EMPTY}
+        )
         t, posq = got["pose"]
         if "tracking" not in got:
             return t, posq, np.zeros(0, np.int64), None
@@ -720,8 +757,9 @@ class Recording:
         if not self._json_topic(topic) or not self._count(topic):
             return ServoArrays.empty()
         empty = (np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0, bool), np.zeros(0))
-        got = self._stream({"servo": [topic]},
-                           {"servo": lambda b: decode_servo(b, targets)}, {"servo": empty})
+        got = self._stream(
+            {"servo": [topic]}, {"servo": lambda b: decode_servo(b, targets)}, {"servo": empty}
+        )
         t, (theta, pulse, moving, speed) = got["servo"]
         return ServoArrays(t * 1e-9, theta, pulse, moving, speed)
 
@@ -740,8 +778,9 @@ class Recording:
         """/sweep/state messages, decoded on first access; a new list each time, the dicts
         shared (do not modify them)."""
         if self._states_cache is None:
-            self._states_cache = [m for m in self.messages(SWEEP_STATE_TOPIC)
-                                  if isinstance(m, dict)]
+            self._states_cache = [
+                m for m in self.messages(SWEEP_STATE_TOPIC) if isinstance(m, dict)
+            ]
         return list(self._states_cache)
 
     @property
@@ -783,8 +822,7 @@ class _Scan:
         try:
             return _pread(self.fd, n, off)
         except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot read ({exc.strerror or exc})"
-                                 ) from None
+            raise RecordingError(f"{self.path}: cannot read ({exc.strerror or exc})") from None
 
     def take(self, piece: _Piece, raw: bytes | None) -> None:
         """A piece's records (None: its chunk did not decompress or failed its CRC)."""
@@ -843,8 +881,10 @@ def _read(p: Path, fh: Any) -> Recording:
     size = sc.size
     head = sc.read(8, 0)
     if len(head) < 8 or head != MAGIC:
-        raise RecordingError(f"{p}: not an MCAP file (bad magic; expected an .mcap recording "
-                             "written by hsa log, sweep or play)")
+        raise RecordingError(
+            f"{p}: not an MCAP file (bad magic; expected an .mcap recording "
+            "written by hsa log, sweep or play)"
+        )
     sc.crc = zlib.crc32(head)
     library = ""
     data_crc = "absent"
@@ -857,14 +897,14 @@ def _read(p: Path, fh: Any) -> Recording:
         while len(ahead) > limit:
             piece, fut = ahead.popleft()
             sc.take(piece, fut.result())
+
     off = 8
     finished = False
     reason = ""
     try:
         while True:
             if off == size:
-                reason = ("file ends without a footer (the writer did not finish: crash or "
-                          "kill)")
+                reason = "file ends without a footer (the writer did not finish: crash or kill)"
                 break
             if off + 9 > size:
                 reason = "file ends inside a record header"
@@ -878,7 +918,8 @@ def _read(p: Path, fh: Any) -> Recording:
                     raise RecordingError(
                         f"{p}: record (opcode 0x{op:02x}) at byte {off} claims {length:,} "
                         f"bytes but the file holds only {size - body_off:,} after it "
-                        "(corrupt; expected an .mcap recording)")
+                        "(corrupt; expected an .mcap recording)"
+                    )
                 reason = f"last record (opcode 0x{op:02x}) is cut off"
                 break
             body = sc.read(length, body_off)
@@ -898,12 +939,15 @@ def _read(p: Path, fh: Any) -> Recording:
                 if op == OP_CHUNK:
                     usize, clen = _chunk_sizes(body, 0, length)
                     inflated += usize
-                    if usize > _MAX_RATIO * clen + _RATIO_SLACK or \
-                            inflated > _MAX_RATIO * size + _TOTAL_SLACK:
+                    if (
+                        usize > _MAX_RATIO * clen + _RATIO_SLACK
+                        or inflated > _MAX_RATIO * size + _TOTAL_SLACK
+                    ):
                         raise RecordingError(
                             f"{p}: chunk at byte {off} claims {usize:,} bytes uncompressed "
                             f"from {clen:,} compressed (over {_MAX_RATIO}x: corrupt or a "
-                            "decompression bomb; expected an .mcap recording)")
+                            "decompression bomb; expected an .mcap recording)"
+                        )
                     # a corrupt chunk is skipped in take(); the records after it may be fine
                     settle(_AHEAD)
                     pending = _Piece(body_off, end, chunk=True)
@@ -922,7 +966,7 @@ def _read(p: Path, fh: Any) -> Recording:
                     (dlen,) = _U64.unpack_from(body, o)
                     if o + 8 + dlen > length:
                         raise _Bad("attachment data past record end")
-                    sc.attachments[name] = body[o + 8:o + 8 + dlen]
+                    sc.attachments[name] = body[o + 8 : o + 8 + dlen]
                 elif op == OP_HEADER:
                     _profile, o = _str(body, 0, length)
                     library, _ = _str(body, o, length)
@@ -936,8 +980,7 @@ def _read(p: Path, fh: Any) -> Recording:
                         reason = "footer not followed by the closing magic"
                     break
                 elif op == 0 or 0x0F < op < 0x80:
-                    reason = (f"unknown record opcode 0x{op:02x} at byte {off} "
-                              "(corrupt data)")
+                    reason = f"unknown record opcode 0x{op:02x} at byte {off} (corrupt data)"
                     break
             except (_Bad, struct.error, UnicodeDecodeError) as exc:
                 reason = f"corrupt record (opcode 0x{op:02x}) at byte {off}: {exc}"
@@ -954,14 +997,18 @@ def _read(p: Path, fh: Any) -> Recording:
             reason = "corrupt chunks skipped"
         if data_crc == "mismatch":
             reason = (reason + "; " if reason else "") + (
-                "data-section CRC mismatch (bytes outside the chunks are damaged)")
+                "data-section CRC mismatch (bytes outside the chunks are damaged)"
+            )
         recovered = RecoveryInfo(
-            bytes_total=size, bytes_used=size if finished else off, chunks=sc.chunks,
-            chunks_skipped=sc.chunks_skipped, messages=sc.messages,
+            bytes_total=size,
+            bytes_used=size if finished else off,
+            chunks=sc.chunks,
+            chunks_skipped=sc.chunks_skipped,
+            messages=sc.messages,
             last_time_s=sc.last_ns * 1e-9 if sc.last_ns >= 0 else math.nan,
-            reason=reason)
-    rec = Recording(p, fh, sc.walker, sc.pieces, sc.metadata, sc.attachments, library,
-                    recovered)
+            reason=reason,
+        )
+    rec = Recording(p, fh, sc.walker, sc.pieces, sc.metadata, sc.attachments, library, recovered)
     rec.data_crc = data_crc
     return rec
 

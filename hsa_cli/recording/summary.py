@@ -52,14 +52,23 @@ def body_summary(pose: PoseArrays) -> dict[str, Any]:
     mean; valid_fraction of all given samples. NaN where there is nothing to average.
     """
     n = len(pose)
-    ok = np.asarray(pose.tracking_valid, bool) & np.all(np.isfinite(pose.position_m), axis=1) \
-        & np.all(np.isfinite(pose.quat_xyzw), axis=1) \
-        & (np.linalg.norm(pose.quat_xyzw, axis=1) > 0.5) if n else np.zeros(0, bool)
+    ok = (
+        np.asarray(pose.tracking_valid, bool)
+        & np.all(np.isfinite(pose.position_m), axis=1)
+        & np.all(np.isfinite(pose.quat_xyzw), axis=1)
+        & (np.linalg.norm(pose.quat_xyzw, axis=1) > 0.5)
+        if n
+        else np.zeros(0, bool)
+    )
     k = int(ok.sum())
     if k == 0:
-        return {"position_m": [math.nan] * 3, "quat_xyzw": [math.nan] * 4,
-                "position_sd_m": [math.nan] * 3, "rotation_sd_rad": math.nan,
-                "valid_fraction": 0.0 if n else math.nan}
+        return {
+            "position_m": [math.nan] * 3,
+            "quat_xyzw": [math.nan] * 4,
+            "position_sd_m": [math.nan] * 3,
+            "rotation_sd_rad": math.nan,
+            "valid_fraction": 0.0 if n else math.nan,
+        }
     p = pose.position_m[ok]
     q = pose.quat_xyzw[ok]
     mean_q = mean_quaternion_xyzw(q)
@@ -68,7 +77,7 @@ def body_summary(pose: PoseArrays) -> dict[str, Any]:
         "position_m": p.mean(axis=0).tolist(),
         "quat_xyzw": mean_q.tolist(),
         "position_sd_m": (p.std(axis=0, ddof=1) if k > 1 else np.zeros(3)).tolist(),
-        "rotation_sd_rad": float(np.sqrt(np.mean(ang ** 2))),
+        "rotation_sd_rad": float(np.sqrt(np.mean(ang**2))),
         "valid_fraction": k / n,
     }
 
@@ -129,6 +138,7 @@ def sweep_state_arrays(states: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     {base,platform}_position_m (S, 3); _quat_xyzw (S, 4); _position_sd_m (S, 3);
     _rotation_sd_rad (S,); _valid_fraction (S,).
     """
+
     def num(v: Any) -> float:
         return math.nan if v is None else float(v)
 
@@ -144,12 +154,13 @@ def sweep_state_arrays(states: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     }
     for body in ("base", "platform"):
         b = [s.get(body) or {} for s in states]
-        out[f"{body}_position_m"] = np.array([vec(x.get("position_m"), 3) for x in b]
-                                             ).reshape(-1, 3)
-        out[f"{body}_quat_xyzw"] = np.array([vec(x.get("quat_xyzw"), 4) for x in b]
-                                            ).reshape(-1, 4)
-        out[f"{body}_position_sd_m"] = np.array([vec(x.get("position_sd_m"), 3) for x in b]
-                                                ).reshape(-1, 3)
+        out[f"{body}_position_m"] = np.array([vec(x.get("position_m"), 3) for x in b]).reshape(
+            -1, 3
+        )
+        out[f"{body}_quat_xyzw"] = np.array([vec(x.get("quat_xyzw"), 4) for x in b]).reshape(-1, 4)
+        out[f"{body}_position_sd_m"] = np.array(
+            [vec(x.get("position_sd_m"), 3) for x in b]
+        ).reshape(-1, 3)
         out[f"{body}_rotation_sd_rad"] = np.array([num(x.get("rotation_sd_rad")) for x in b])
         out[f"{body}_valid_fraction"] = np.array([num(x.get("valid_fraction")) for x in b])
     return out

@@ -77,8 +77,10 @@ def _fix(x: float) -> str:
 def _time_ns(time_s: float) -> int:
     t = float(time_s)
     if not math.isfinite(t) or t < 0 or t >= _T_MAX:
-        raise RecordingError(f"message time {time_s!r} s, expected a finite epoch time >= 0 "
-                             "(and before the year 2262)")
+        raise RecordingError(
+            f"message time {time_s!r} s, expected a finite epoch time >= 0 "
+            "(and before the year 2262)"
+        )
     return round(t * 1e9)
 
 
@@ -147,34 +149,46 @@ class RecordingWriter:
         self._thread: threading.Thread | None = None
         self._own = stream is None
         # refuses an existing file without force, a missing folder, a non-regular file
-        self._file = stream if stream is not None else open_new_stream(
-            self.path, force=force, label=label or "recording")
+        self._file = (
+            stream
+            if stream is not None
+            else open_new_stream(self.path, force=force, label=label or "recording")
+        )
         try:
             self._sink = Sink(self._file, self.path, keeps_prefix=self._own)
             self._start(rig, command, metadata, simulated, seed, speed_rpm, source, tf)
         except RecordingWriteError:
             if self._own:
                 discard_stream(self._file, self.path)
-            raise RecordingWriteError(f"{self.path}: cannot start the recording "
-                                      f"({self._sink.reason})") from None
+            raise RecordingWriteError(
+                f"{self.path}: cannot start the recording ({self._sink.reason})"
+            ) from None
         except OSError as exc:  # e.g. fileno()/tell() of an odd stream
             if self._own:
                 discard_stream(self._file, self.path)
-            raise RecordingWriteError(f"{self.path}: cannot start the recording "
-                                      f"({exc.strerror or exc})") from None
+            raise RecordingWriteError(
+                f"{self.path}: cannot start the recording ({exc.strerror or exc})"
+            ) from None
         except BaseException:
             if self._own:
                 discard_stream(self._file, self.path)
             raise
         self._stop = threading.Event()
         if background_flush:
-            self._thread = threading.Thread(target=self._flush_loop, name="mcap-flush",
-                                            daemon=True)
+            self._thread = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
             self._thread.start()
 
-    def _start(self, rig: Any, command: str | None, metadata: dict[str, Any] | None,
-               simulated: bool, seed: int | None, speed_rpm: float | None,
-               source: str | None, tf: bool) -> None:
+    def _start(
+        self,
+        rig: Any,
+        command: str | None,
+        metadata: dict[str, Any] | None,
+        simulated: bool,
+        seed: int | None,
+        speed_rpm: float | None,
+        source: str | None,
+        tf: bool,
+    ) -> None:
         """The MCAP file on the sink, header, metadata and rig attachment, on disk."""
         # Chunks are closed only by this class (size or time, always between message
         # groups). The data-section CRC (DataEnd record) covers every byte before the
@@ -197,8 +211,9 @@ class RecordingWriter:
             "recording_format": RECORDING_FORMAT,
             "tool": "hsa",
             "tool_version": __version__,
-            "command": command if command is not None else " ".join(
-                [Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "command": command
+            if command is not None
+            else " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
             "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
             "simulated": "true" if simulated else "false",
             "python": sys.version.split()[0],
@@ -221,8 +236,9 @@ class RecordingWriter:
         rig_text = getattr(rig, "text", "") if rig is not None else ""
         if rig_text:
             now_ns = _time_ns(self._clock.now())
-            self._mcap.add_attachment(now_ns, now_ns, "rig.toml", "application/toml",
-                                      rig_text.encode("utf-8"))
+            self._mcap.add_attachment(
+                now_ns, now_ns, "rig.toml", "application/toml", rig_text.encode("utf-8")
+            )
 
     # -- context manager -----------------------------------------------------------------
     def __enter__(self) -> RecordingWriter:
@@ -243,8 +259,9 @@ class RecordingWriter:
         if cid is None:
             sid = self._schema_ids.get(schema_name)
             if sid is None:
-                sid = self._mcap.register_schema(schema_name, "jsonschema",
-                                                 schema_text(schema_name).encode("utf-8"))
+                sid = self._mcap.register_schema(
+                    schema_name, "jsonschema", schema_text(schema_name).encode("utf-8")
+                )
                 self._schema_ids[schema_name] = sid
             cid = self._mcap.register_channel(topic, JSON_ENCODING, sid)
             self._channel_ids[topic] = cid
@@ -265,7 +282,8 @@ class RecordingWriter:
         """Close the chunk when it is big or old: only between message groups, so a frame's
         pose, tf and tracking messages always land in the same chunk."""
         if self._buf_len >= self._chunk_bytes or (
-                time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
+            time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s
+        ):
             self._flush_locked()
 
     def _dump(self) -> None:
@@ -293,7 +311,8 @@ class RecordingWriter:
                 if self._closed or self._sink.failed is not None:
                     return
                 if self._parts and (
-                        time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
+                    time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s
+                ):
                     try:
                         self._flush_locked()
                     except RecordingWriteError:
@@ -317,8 +336,9 @@ class RecordingWriter:
         """
         enc = (
             L.percent_template("foxglove.PoseInFrame", {"frame_id": WORLD_FRAME}),
-            L.percent_template("foxglove.FrameTransform", {
-                "parent_frame_id": WORLD_FRAME, "child_frame_id": name}),
+            L.percent_template(
+                "foxglove.FrameTransform", {"parent_frame_id": WORLD_FRAME, "child_frame_id": name}
+            ),
             L.percent_template("hsa.Tracking", {"body": name}),
             self._channel(pose_topic(name), "foxglove.PoseInFrame"),
             self._channel(tracking_topic(name), "hsa.Tracking"),
@@ -378,8 +398,9 @@ class RecordingWriter:
                 if not (isfinite(err) and err >= 0):
                     err = 0.0
                 raw_p = (ptpl % (ts, pos, rot)).encode()
-                raw_t = (ttpl % (ts, int(body.body_id), "true" if valid else "false", err,
-                                 fnum, motive)).encode()
+                raw_t = (
+                    ttpl % (ts, int(body.body_id), "true" if valid else "false", err, fnum, motive)
+                ).encode()
                 if tfs is not None:
                     tfs.append(tftpl % (ts, pos, rot))
                 sp, st = seqs[pcid], seqs[tcid]
@@ -402,23 +423,35 @@ class RecordingWriter:
                 off += len(rec)
             self._buf_len = off
             if off >= self._chunk_bytes or (
-                    time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s):
+                time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s
+            ):
                 self._flush_locked()
 
-    def write_servo_state(self, time_s: float, theta_deg: Sequence[float],
-                          pulse_us: Sequence[float], moving: bool) -> None:
+    def write_servo_state(
+        self, time_s: float, theta_deg: Sequence[float], pulse_us: Sequence[float], moving: bool
+    ) -> None:
         """hsa.ServoState on /servo/state: measured angles (4,) deg, pulses (4,) us."""
         with self._lock:
             self._check_open()
             t_ns = _time_ns(time_s)
             th = ",".join(_fix(v) for v in _four(theta_deg, "theta_deg"))
             pu = ",".join(_fix(v) for v in _four(pulse_us, "pulse_us"))
-            self._add(SERVO_STATE_TOPIC, "hsa.ServoState", t_ns, _SERVO_STATE_TPL % (
-                L.stamp(t_ns), f"[{th}]", f"[{pu}]", "true" if moving else "false"))
+            self._add(
+                SERVO_STATE_TOPIC,
+                "hsa.ServoState",
+                t_ns,
+                _SERVO_STATE_TPL
+                % (L.stamp(t_ns), f"[{th}]", f"[{pu}]", "true" if moving else "false"),
+            )
             self._after_group()
 
-    def write_servo_targets(self, time_s: float, theta_deg: Sequence[float],
-                            pulse_us: Sequence[float], speed_rpm: float | None = None) -> None:
+    def write_servo_targets(
+        self,
+        time_s: float,
+        theta_deg: Sequence[float],
+        pulse_us: Sequence[float],
+        speed_rpm: float | None = None,
+    ) -> None:
         """hsa.ServoTargets on /servo/targets: commanded angles/pulses (4,), speed (RPM or
         None for unlimited)."""
         with self._lock:
@@ -427,8 +460,12 @@ class RecordingWriter:
             th = ",".join(_num(v) for v in _four(theta_deg, "theta_deg"))
             pu = ",".join(_num(v) for v in _four(pulse_us, "pulse_us"))
             sp = "null" if speed_rpm is None else _num(speed_rpm)
-            self._add(SERVO_TARGETS_TOPIC, "hsa.ServoTargets", t_ns,
-                      _SERVO_TARGETS_TPL % (L.stamp(t_ns), f"[{th}]", f"[{pu}]", sp))
+            self._add(
+                SERVO_TARGETS_TOPIC,
+                "hsa.ServoTargets",
+                t_ns,
+                _SERVO_TARGETS_TPL % (L.stamp(t_ns), f"[{th}]", f"[{pu}]", sp),
+            )
             self._after_group()
 
     def write_sweep_state(self, summary: dict[str, Any], time_s: float | None = None) -> None:
@@ -444,12 +481,17 @@ class RecordingWriter:
         with self._lock:
             self._check_open()
             t_ns = _time_ns(t)
-            self._add(SWEEP_STATE_TOPIC, "hsa.SweepState", t_ns,
-                      json.dumps(msg, separators=(",", ":"), allow_nan=False))
+            self._add(
+                SWEEP_STATE_TOPIC,
+                "hsa.SweepState",
+                t_ns,
+                json.dumps(msg, separators=(",", ":"), allow_nan=False),
+            )
             self._after_group()
 
-    def write_json(self, topic: str, schema_name: str, time_s: float, message: dict[str, Any]
-                   ) -> None:
+    def write_json(
+        self, topic: str, schema_name: str, time_s: float, message: dict[str, Any]
+    ) -> None:
         """Any other JSON message (schema ``schema_name`` must be one shipped in schemas/).
         Not checked against the schema: tests use it to write malformed files on purpose;
         everything hsa itself writes goes through the typed writes above."""
@@ -457,16 +499,25 @@ class RecordingWriter:
         message = jsonable(message)
         with self._lock:
             self._check_open()
-            self._add(topic, schema_name, _time_ns(time_s),
-                      json.dumps(message, separators=(",", ":"), allow_nan=False))
+            self._add(
+                topic,
+                schema_name,
+                _time_ns(time_s),
+                json.dumps(message, separators=(",", ":"), allow_nan=False),
+            )
             self._after_group()
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """An extra metadata record (values stored as strings)."""
         with self._lock:
             self._check_open()
-            self._mcap.add_metadata(name, {str(k): v if isinstance(v, str) else
-                                           json.dumps(jsonable(v)) for k, v in data.items()})
+            self._mcap.add_metadata(
+                name,
+                {
+                    str(k): v if isinstance(v, str) else json.dumps(jsonable(v))
+                    for k, v in data.items()
+                },
+            )
 
     @property
     def message_counts(self) -> dict[str, int]:
@@ -507,9 +558,9 @@ class RecordingWriter:
             self._thread.join(timeout=1.0)
 
 
-
-def rewrite_recording(rec: Recording, out: str | Path, *, force: bool = False,
-                      label: str | None = None) -> int:
+def rewrite_recording(
+    rec: Recording, out: str | Path, *, force: bool = False, label: str | None = None
+) -> int:
     """Write every message, metadata record and attachment of ``rec`` into a finished file
     at ``out``, whole or not at all (``hsa_cli.files.atomic_write``: a temp file in the
     target folder, renamed over ``out``). An existing ``out`` is refused unless ``force``.
@@ -527,15 +578,25 @@ def rewrite_recording(rec: Recording, out: str | Path, *, force: bool = False,
         for name, data in rec.metadata_records.items():
             w.add_metadata(name, data)
         if rec.recovered is not None:
-            w.add_metadata("hsa.recovered", {
-                "from": str(rec.path), "bytes_total": str(rec.recovered.bytes_total),
-                "bytes_used": str(rec.recovered.bytes_used),
-                "messages": str(rec.recovered.messages),
-                "chunks_skipped": str(rec.recovered.chunks_skipped),
-                "reason": rec.recovered.reason})
+            w.add_metadata(
+                "hsa.recovered",
+                {
+                    "from": str(rec.path),
+                    "bytes_total": str(rec.recovered.bytes_total),
+                    "bytes_used": str(rec.recovered.bytes_used),
+                    "messages": str(rec.recovered.messages),
+                    "chunks_skipped": str(rec.recovered.chunks_skipped),
+                    "reason": rec.recovered.reason,
+                },
+            )
         for name, blob in rec.attachments.items():
-            w.add_attachment(0, 0, name, "application/toml" if name.endswith(".toml")
-                             else "application/octet-stream", bytes(blob))
+            w.add_attachment(
+                0,
+                0,
+                name,
+                "application/toml" if name.endswith(".toml") else "application/octet-stream",
+                bytes(blob),
+            )
         schema_ids: dict[tuple[str, str, bytes], int] = {}
         merged: list[tuple[int, int, bytes]] = []
         for info in rec.topics():

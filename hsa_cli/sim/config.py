@@ -97,35 +97,58 @@ class SimConfig:
         refused too): a bad value is one ConfigError naming the file, key, value, range."""
         r = ConfigReader(data, label)
 
-        def num(key: str, lo: float, hi: float, unit: str, *, lo_open: bool = False,
-                hi_open: bool = False, default: Any = ...) -> float:
-            return r.number(key, default, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open,
-                            unit=unit.strip(), notation="interval")
+        def num(
+            key: str,
+            lo: float,
+            hi: float,
+            unit: str,
+            *,
+            lo_open: bool = False,
+            hi_open: bool = False,
+            default: Any = ...,
+        ) -> float:
+            return r.number(
+                key,
+                default,
+                lo=lo,
+                hi=hi,
+                lo_open=lo_open,
+                hi_open=hi_open,
+                unit=unit.strip(),
+                notation="interval",
+            )
 
-        def arr(key: str, shape: tuple[int, ...], lo: float, hi: float, unit: str
-                ) -> np.ndarray:
+        def arr(key: str, shape: tuple[int, ...], lo: float, hi: float, unit: str) -> np.ndarray:
             return r.array(key, shape, lo=lo, hi=hi, unit=unit.strip(), notation="interval")
 
         us_per_deg = arr("servo.us_per_deg", (4,), -50.0, 50.0, "us/deg")
         if np.any(np.abs(us_per_deg) < 0.05):
-            raise ConfigError(f"{label}: key 'servo.us_per_deg' = {us_per_deg.tolist()}, "
-                              "expected non-zero slopes, 0.05 <= |slope| <= 50 us per degree")
+            raise ConfigError(
+                f"{label}: key 'servo.us_per_deg' = {us_per_deg.tolist()}, "
+                "expected non-zero slopes, 0.05 <= |slope| <= 50 us per degree"
+            )
         limits = arr("servo.theta_limits_deg", (2,), -1800.0, 1800.0, "deg")
         if limits[1] <= limits[0]:
-            raise ConfigError(f"{label}: key 'servo.theta_limits_deg' = {limits.tolist()}, "
-                              "expected [low, high] with high > low")
+            raise ConfigError(
+                f"{label}: key 'servo.theta_limits_deg' = {limits.tolist()}, "
+                "expected [low, high] with high > low"
+            )
         pulses = arr("servo.pulse_at_0deg_us", (4,), 0.0, 4000.0, "us")
         if np.any(pulses <= 0):
-            raise ConfigError(f"{label}: key 'servo.pulse_at_0deg_us' = {pulses.tolist()}, "
-                              "expected positive pulse widths in us")
+            raise ConfigError(
+                f"{label}: key 'servo.pulse_at_0deg_us' = {pulses.tolist()}, "
+                "expected positive pulse widths in us"
+            )
         r.integer("schema_version", 1, lo=1, hi=1)
         seed = r.integer("seed", lo=0, hi=2**63 - 1)
         rest = num("hsa.rest_length_mm", 20.0, 1000.0, "mm")
         rigid = num("hsa.rigid_end_mm", 0.0, 30.0, "mm", default=0.0)
         if 4.0 * rigid >= rest:
-            raise ConfigError(f"{label}: key 'hsa.rigid_end_mm' = {rigid}, expected less than "
-                              f"a quarter of hsa.rest_length_mm ({rest} mm): the bending middle "
-                              "must be at least half of each HSA")
+            raise ConfigError(
+                f"{label}: key 'hsa.rigid_end_mm' = {rigid}, expected less than "
+                f"a quarter of hsa.rest_length_mm ({rest} mm): the bending middle "
+                "must be at least half of each HSA"
+            )
         return cls(
             seed=seed,
             hsa_spacing_mm=num("geometry.hsa_spacing_mm", 10.0, 300.0, "mm"),
@@ -135,8 +158,7 @@ class SimConfig:
             slope_rel_sd=num("hsa.slope_rel_sd", 0.0, 0.2, "(relative)"),
             offset_mm=num("hsa.offset_mm", -20.0, 20.0, "mm"),
             offset_sd_mm=num("hsa.offset_sd_mm", 0.0, 5.0, "mm"),
-            stiffness_n_per_mm=num("hsa.stiffness_n_per_mm", 0.0, 100.0, "N/mm",
-                                   lo_open=True),
+            stiffness_n_per_mm=num("hsa.stiffness_n_per_mm", 0.0, 100.0, "N/mm", lo_open=True),
             stiffness_rel_sd=num("hsa.stiffness_rel_sd", 0.0, 0.5, "(relative)"),
             stiffness_gain=num("hsa.stiffness_gain", 0.0, 20.0, ""),
             bending_stiffness_n_mm2=num("hsa.bending_stiffness_n_mm2", 0.0, 1e7, "N mm^2"),
@@ -150,8 +172,7 @@ class SimConfig:
             servo_us_per_deg=us_per_deg,
             servo_pulse_offset_sd_us=num("servo.pulse_offset_sd_us", 0.0, 50.0, "us"),
             servo_slope_rel_sd=num("servo.slope_rel_sd", 0.0, 0.5, "(relative)"),
-            servo_seconds_per_turn=num("servo.seconds_per_turn", 0.0, 3600.0, "s",
-                                       lo_open=True),
+            servo_seconds_per_turn=num("servo.seconds_per_turn", 0.0, 3600.0, "s", lo_open=True),
             servo_deadband_us=num("servo.deadband_us", 0.0, 100.0, "us"),
             servo_theta_limits_deg=limits,
             servo_initial_theta_deg=num("servo.initial_theta_deg", -1800.0, 1800.0, "deg"),
@@ -160,19 +181,21 @@ class SimConfig:
             position_noise_mm=num("mocap.position_noise_mm", 0.0, 50.0, "mm"),
             rotation_noise_deg=num("mocap.rotation_noise_deg", 0.0, 10.0, "deg"),
             mean_error_mm=num("mocap.mean_error_mm", 0.0, 50.0, "mm"),
-            frame_drop_rate=num("mocap.frame_drop_rate", 0.0, 1.0, "(a fraction)",
-                                hi_open=True),
-            untracked_fraction=num("mocap.untracked_fraction", 0.0, 1.0, "(a fraction)",
-                                   hi_open=True),
+            frame_drop_rate=num("mocap.frame_drop_rate", 0.0, 1.0, "(a fraction)", hi_open=True),
+            untracked_fraction=num(
+                "mocap.untracked_fraction", 0.0, 1.0, "(a fraction)", hi_open=True
+            ),
             untracked_mean_frames=num("mocap.untracked_mean_frames", 1.0, 1e6, "frames"),
             frames=r.string("mocap.frames", "model", choices=FRAME_PLACEMENTS),
             base_position_m=arr("mocap.base_position_m", (3,), -100.0, 100.0, "m"),
             base_yaw_deg=num("mocap.base_yaw_deg", -360.0, 360.0, "deg"),
             base_tilt_deg=arr("mocap.base_tilt_deg", (2,), -45.0, 45.0, "deg"),
-            base_markers_centroid_mm=arr("mocap.base_markers_centroid_mm", (3,), -1000.0,
-                                         1000.0, "mm"),
-            platform_markers_centroid_mm=arr("mocap.platform_markers_centroid_mm", (3,),
-                                             -1000.0, 1000.0, "mm"),
+            base_markers_centroid_mm=arr(
+                "mocap.base_markers_centroid_mm", (3,), -1000.0, 1000.0, "mm"
+            ),
+            platform_markers_centroid_mm=arr(
+                "mocap.platform_markers_centroid_mm", (3,), -1000.0, 1000.0, "mm"
+            ),
             tick_hz=num("physics.tick_hz", 0.0, 100_000.0, "Hz", lo_open=True),
             resolve_tolerance_mm=num("physics.resolve_tolerance_mm", 0.0, 10.0, "mm"),
             handedness=_handedness(r, label),
@@ -186,10 +209,15 @@ class SimConfig:
 def _handedness(r: ConfigReader, label: str) -> tuple[float, float, float, float]:
     """``[geometry] handedness``: four of "left"/"right" (A, B, C, D) -> signs +-1."""
     v = r._get("geometry.handedness", list(DEFAULT_HANDEDNESS))
-    if (not isinstance(v, list) or len(v) != 4
-            or not all(isinstance(x, str) and x in HANDS for x in v)):
-        raise ConfigError(f"{label}: key 'geometry.handedness' = {v!r}, expected 4 of "
-                          "\"left\"/\"right\" (HSAs A, B, C, D)")
+    if (
+        not isinstance(v, list)
+        or len(v) != 4
+        or not all(isinstance(x, str) and x in HANDS for x in v)
+    ):
+        raise ConfigError(
+            f"{label}: key 'geometry.handedness' = {v!r}, expected 4 of "
+            '"left"/"right" (HSAs A, B, C, D)'
+        )
     signs = tuple(HANDS[x] for x in v)
     return signs  # type: ignore[return-value]
 

@@ -81,8 +81,15 @@ TICK_S = 0.010
 
 # The fault classes of inject() / set_fault_rates() (docs/maestro.md, "Fault injection").
 # "garbled_byte" and "drop_byte" are drawn per byte received, every other kind per reply.
-FAULT_KINDS = ("garbled_byte", "drop_byte", "bit_flip", "drop_reply", "timeout",
-               "delay_reply", "vanish")
+FAULT_KINDS = (
+    "garbled_byte",
+    "drop_byte",
+    "bit_flip",
+    "drop_reply",
+    "timeout",
+    "delay_reply",
+    "vanish",
+)
 
 
 class PulseTarget(NamedTuple):
@@ -115,11 +122,19 @@ class MaestroEmulator:
     sweep sends millions); ``pulse_range_us`` covers every target ever received.
     """
 
-    def __init__(self, clock: Clock, n_channels: int = 12, device_number: int = 12,
-                 crc: bool = False, *, home_us: float | Sequence[float | None] | None = 0.0,
-                 range_us: tuple[float, float] = (992.0, 2000.0),
-                 serial_timeout_s: float | None = None,
-                 multiple_targets: bool = True, pulse_log_max: int = 200_000) -> None:
+    def __init__(
+        self,
+        clock: Clock,
+        n_channels: int = 12,
+        device_number: int = 12,
+        crc: bool = False,
+        *,
+        home_us: float | Sequence[float | None] | None = 0.0,
+        range_us: tuple[float, float] = (992.0, 2000.0),
+        serial_timeout_s: float | None = None,
+        multiple_targets: bool = True,
+        pulse_log_max: int = 200_000,
+    ) -> None:
         self.clock = clock
         self.n_channels = int(n_channels)
         self.device_number = int(device_number)
@@ -196,8 +211,9 @@ class MaestroEmulator:
         """The port disappears: every later I/O raises serial.SerialException."""
         self.vanished = True
 
-    def inject(self, kind: str, n: int = 1, *, mask: int | None = None,
-               bit: int | None = None) -> None:
+    def inject(
+        self, kind: str, n: int = 1, *, mask: int | None = None, bit: int | None = None
+    ) -> None:
         """Queue ``n`` faults of ``kind`` (one of ``FAULT_KINDS``) for the next chances:
 
         * ``garbled_byte``: the next received byte is XORed with ``mask`` (default: a
@@ -227,8 +243,7 @@ class MaestroEmulator:
         ``random.Random(seed)`` so a run repeats exactly. An empty mapping stops them."""
         for kind, p in rates.items():
             if kind not in FAULT_KINDS:
-                raise ValueError(f"fault kind {kind!r}, expected one of "
-                                 f"{', '.join(FAULT_KINDS)}")
+                raise ValueError(f"fault kind {kind!r}, expected one of {', '.join(FAULT_KINDS)}")
             if not 0.0 <= float(p) <= 1.0:
                 raise ValueError(f"fault rate {kind}={p}, expected a probability 0..1")
         with self._lock:
@@ -276,8 +291,9 @@ class MaestroEmulator:
             self._log_fault("bit_flip", f"reply {reply.hex(' ')} -> {flipped.hex(' ')}")
             reply = bytes(flipped)
         if self._take_fault("timeout") is not None:
-            self._log_fault("timeout", f"reply {reply.hex(' ')} cut to "
-                            f"{reply[:-1].hex(' ') or 'nothing'}")
+            self._log_fault(
+                "timeout", f"reply {reply.hex(' ')} cut to {reply[:-1].hex(' ') or 'nothing'}"
+            )
             reply = reply[:-1]
         if self._take_fault("delay_reply") is not None:
             self._log_fault("delay_reply", f"reply {reply.hex(' ')} held back")
@@ -404,7 +420,7 @@ class MaestroEmulator:
         return self._packet[self._cmd_index] | 0x80
 
     def _data(self) -> list[int]:
-        return self._packet[self._cmd_index + 1:]
+        return self._packet[self._cmd_index + 1 :]
 
     def _reset_parser(self) -> None:
         self._packet = []
@@ -420,7 +436,7 @@ class MaestroEmulator:
                 return b""
             packet = packet[:-1]
         cmd = packet[self._cmd_index] | 0x80
-        data = packet[self._cmd_index + 1:]
+        data = packet[self._cmd_index + 1 :]
         return self._execute(cmd, data)
 
     # -- command semantics ---------------------------------------------------------------
@@ -470,7 +486,7 @@ class MaestroEmulator:
             self.pulse_log.append(PulseTarget(self.clock.now(), ch, p_us))
             self.pulses_received += 1
             if len(self.pulse_log) > self.pulse_log_max:
-                del self.pulse_log[:len(self.pulse_log) - self.pulse_log_max // 2]
+                del self.pulse_log[: len(self.pulse_log) - self.pulse_log_max // 2]
             if q:
                 lo_hi = self.pulse_range_us.get(ch)
                 if lo_hi is None:
@@ -498,17 +514,21 @@ class MaestroEmulator:
         self._go_home()
 
     def _any_moving(self) -> bool:
-        return any(p != t or v != 0.0 for p, t, v in
-                   zip(self._pos_q, self._target_q, self._vel_q, strict=True))
+        return any(
+            p != t or v != 0.0
+            for p, t, v in zip(self._pos_q, self._target_q, self._vel_q, strict=True)
+        )
 
     # -- ramps ---------------------------------------------------------------------------
 
     def _advance(self) -> None:
         """Bring every channel's output up to clock.now() in 10 ms ticks."""
         now = self.clock.now()
-        if self.serial_timeout_s is not None and \
-                now - self._last_valid_s > self.serial_timeout_s and \
-                not self.errors & ERR_SERIAL_TIMEOUT:
+        if (
+            self.serial_timeout_s is not None
+            and now - self._last_valid_s > self.serial_timeout_s
+            and not self.errors & ERR_SERIAL_TIMEOUT
+        ):
             self._raise_error(ERR_SERIAL_TIMEOUT)
             self._last_valid_s = now
         # A little slack: epoch-scale float times carry ~1e-7 s of rounding.

@@ -91,8 +91,14 @@ class SimMocapSource:
 class SimRig:
     """One simulated rig (twin + Maestro emulator + mocap source) on one clock."""
 
-    def __init__(self, rig: Rig, sim_config: SimConfig | None = None,
-                 clock: Clock | None = None, *, frames: str | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        sim_config: SimConfig | None = None,
+        clock: Clock | None = None,
+        *,
+        frames: str | None = None,
+    ) -> None:
         from hsa_cli.hardware.servos import sim_home_us
         from hsa_cli.sim.maestro_emulator import MaestroEmulator
         from hsa_cli.sim.serial_sim import register_emulator
@@ -100,8 +106,7 @@ class SimRig:
         cfg = sim_config if sim_config is not None else load_sim_config()
         if frames is not None:
             if frames not in ("model", "motive"):
-                raise InputError(f"sim rigid-body frames {frames!r}, expected 'model' or "
-                                 "'motive'")
+                raise InputError(f"sim rigid-body frames {frames!r}, expected 'model' or 'motive'")
             cfg = cfg.replace(frames=frames)
         self.rig = rig
         self.config = cfg
@@ -111,9 +116,13 @@ class SimRig:
         self.mocap_model = MocapModel(cfg, self.twin, rig.base_body, rig.platform_body)
         self._view = _TickClock(self.clock)
         n = max(12, max(rig.channels) + 1)
-        self.emulator = MaestroEmulator(self._view, n_channels=n,
-                                        device_number=rig.maestro_device_number,
-                                        crc=rig.maestro_crc, home_us=sim_home_us(rig, n))
+        self.emulator = MaestroEmulator(
+            self._view,
+            n_channels=n,
+            device_number=rig.maestro_device_number,
+            crc=rig.maestro_crc,
+            home_us=sim_home_us(rig, n),
+        )
         self.port_url = register_emulator(self.emulator)
         self.mocap = SimMocapSource(self)
         self._channels = rig.channels
@@ -139,8 +148,9 @@ class SimRig:
         else:
             self._stop = threading.Event()
             self._advance(self.t0_s)
-            self._thread = threading.Thread(target=self._run_real_time, name="hsa-sim-rig",
-                                            daemon=True)
+            self._thread = threading.Thread(
+                target=self._run_real_time, name="hsa-sim-rig", daemon=True
+            )
             self._thread.start()
 
     # -- ground truth -----------------------------------------------------------------
@@ -157,14 +167,21 @@ class SimRig:
             t = self.twin
             pos, q = t.pose_in_base()
             kappa, phi, s = t.arc_parameters()
-            return {"time_s": t.time_s, "theta_deg": list(t.theta_deg),
-                    "free_lengths_mm": t.free_lengths_mm(), "arc_lengths_mm":
-                    t.arc_lengths_mm(), "lengths_mm": t.true_lengths_mm(),
-                    "position_mm": pos, "quat_xyzw": q, "kappa_per_mm": kappa,
-                    "phi_rad": phi, "s_mm": s, "yaw_rad": t.configuration[3],
-                    "tau_deg": sum(h * th for h, th in zip(t.handedness, t.theta_deg,
-                                                           strict=True)),
-                    "moving": any(t.moving)}
+            return {
+                "time_s": t.time_s,
+                "theta_deg": list(t.theta_deg),
+                "free_lengths_mm": t.free_lengths_mm(),
+                "arc_lengths_mm": t.arc_lengths_mm(),
+                "lengths_mm": t.true_lengths_mm(),
+                "position_mm": pos,
+                "quat_xyzw": q,
+                "kappa_per_mm": kappa,
+                "phi_rad": phi,
+                "s_mm": s,
+                "yaw_rad": t.configuration[3],
+                "tau_deg": sum(h * th for h, th in zip(t.handedness, t.theta_deg, strict=True)),
+                "moving": any(t.moving),
+            }
 
     def rigid_body_offsets(self) -> dict[str, dict[str, list[float]]]:
         """The [mocap.base_offset]/[mocap.platform_offset] values rig.toml needs for the
@@ -203,14 +220,16 @@ class SimRig:
                     if t_tick <= t_frame:
                         if t_tick > t_to_s:
                             break
-                        if (not self._ramping and ticks - self._read_tick < REREAD_TICKS
-                                and len(rx_log) == self._rx_seen):
+                        if (
+                            not self._ramping
+                            and ticks - self._read_tick < REREAD_TICKS
+                            and len(rx_log) == self._rx_seen
+                        ):
                             # nothing can have changed the outputs: _read_pulses would
                             # return the last pulses, so the emulator's clock is not needed
                             pulses = self._pulses
                             co = twin._coast
-                            if (co is not None and co.ok and tdt == co.dt
-                                    and pulses == co.pulses):
+                            if co is not None and co.ok and tdt == co.dt and pulses == co.pulses:
                                 coast_tick()  # what step() would do, without its checks
                             else:
                                 step(tdt, pulses)
@@ -233,8 +252,11 @@ class SimRig:
                                 stats.untracked_samples += 1
                             if not plat.tracking_valid:
                                 stats.untracked_samples += 1
-                            append(MocapFrame(frames, frames * fdt, t_frame + lat,
-                                              {bname: base, pname: plat}))
+                            append(
+                                MocapFrame(
+                                    frames, frames * fdt, t_frame + lat, {bname: base, pname: plat}
+                                )
+                            )
                             if len(pending) > MAX_QUEUED_FRAMES:
                                 pending.popleft()
                                 stats.dropped_frames += 1
@@ -254,8 +276,11 @@ class SimRig:
         no ramp is running, and less than REREAD_TICKS since the last read (a bound for
         changes without bytes, e.g. injected errors sending channels home)."""
         rx = len(emu.rx_log)
-        if (rx == self._rx_seen and not self._ramping
-                and self._ticks - self._read_tick < REREAD_TICKS):
+        if (
+            rx == self._rx_seen
+            and not self._ramping
+            and self._ticks - self._read_tick < REREAD_TICKS
+        ):
             return self._pulses
         pulses = [emu.position_us(c) for c in chans]
         self._ramping = pulses != self._pulses or emu.moving
@@ -309,8 +334,10 @@ class SimRig:
             while not self._stop.is_set():
                 self._advance(clock.now())
                 with self._lock:
-                    t_next = min(self.t0_s + (self._ticks + 1) * self._tick_dt,
-                                 self.t0_s + self._frames * self._frame_dt)
+                    t_next = min(
+                        self.t0_s + (self._ticks + 1) * self._tick_dt,
+                        self.t0_s + self._frames * self._frame_dt,
+                    )
                     if self._pending:
                         t_next = min(t_next, self._pending[0].host_time_s)
                     self._cond.notify_all()

@@ -55,7 +55,8 @@ def lookup_emulator(name: str) -> Any:
         emulator = _registry.get(name)
     if emulator is None:
         raise serial.SerialException(
-            f"no simulated Maestro registered as hsasim://{name} (register_emulator first)")
+            f"no simulated Maestro registered as hsasim://{name} (register_emulator first)"
+        )
     return emulator
 
 
@@ -74,8 +75,9 @@ class PtyBridge:
         self._wake_r, self._wake_w = os.pipe()
         self._stop = threading.Event()
         self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._pump, name=f"pty-bridge {self.port}",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self._pump, name=f"pty-bridge {self.port}", daemon=True
+        )
         self._thread.start()
 
     def _pump(self) -> None:
@@ -138,6 +140,11 @@ def open_emulated_port(port: str, rig: Any, clock: Any) -> tuple[str, Any]:
     from hsa_cli.sim.maestro_emulator import MaestroEmulator
 
     n = max(12, max(rig.channels) + 1)
-    emulator = MaestroEmulator(clock, n_channels=n, device_number=rig.maestro_device_number,
-                               crc=rig.maestro_crc, home_us=sim_home_us(rig, n))
+    emulator = MaestroEmulator(
+        clock,
+        n_channels=n,
+        device_number=rig.maestro_device_number,
+        crc=rig.maestro_crc,
+        home_us=sim_home_us(rig, n),
+    )
     return register_emulator(emulator), emulator

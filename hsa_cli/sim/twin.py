@@ -79,8 +79,9 @@ _body_pose = _make_body_pose_factory()
 # the same slot setters, inlined in the per-frame hot path (MocapModel.sample)
 _new = object.__new__
 (_set_name, _set_id, _set_pos, _set_quat, _set_valid, _set_err) = (
-    getattr(BodyPose, n).__set__ for n in ("name", "body_id", "position_m", "quat_xyzw",
-                                            "tracking_valid", "mean_error_m"))
+    getattr(BodyPose, n).__set__
+    for n in ("name", "body_id", "position_m", "quat_xyzw", "tracking_valid", "mean_error_m")
+)
 
 # ---------------------------------------------------------------------------------------
 # Series of the functions of w = alpha^2 the pose needs; smooth at alpha = 0 (no NaN), and
@@ -89,25 +90,29 @@ _new = object.__new__
 
 
 def _f012(w: float) -> tuple[float, float, float]:
-    f = 1 + w * (-1 / 6 + w * (1 / 120 + w * (-1 / 5040 + w * (1 / 362880 + w * (
-        -1 / 39916800 + w / 6227020800)))))
-    f1 = -1 / 6 + w * (2 / 120 + w * (-3 / 5040 + w * (4 / 362880 + w * (
-        -5 / 39916800 + w * 6 / 6227020800))))
-    f2 = 2 / 120 + w * (-6 / 5040 + w * (12 / 362880 + w * (-20 / 39916800
-                                                             + w * 30 / 6227020800)))
+    f = 1 + w * (
+        -1 / 6
+        + w * (1 / 120 + w * (-1 / 5040 + w * (1 / 362880 + w * (-1 / 39916800 + w / 6227020800))))
+    )
+    f1 = -1 / 6 + w * (
+        2 / 120 + w * (-3 / 5040 + w * (4 / 362880 + w * (-5 / 39916800 + w * 6 / 6227020800)))
+    )
+    f2 = 2 / 120 + w * (-6 / 5040 + w * (12 / 362880 + w * (-20 / 39916800 + w * 30 / 6227020800)))
     return f, f1, f2
 
 
 def _g12(w: float) -> tuple[float, float]:
-    g1 = -1 / 2 + w * (2 / 24 + w * (-3 / 720 + w * (4 / 40320 + w * (
-        -5 / 3628800 + w * 6 / 479001600))))
+    g1 = -1 / 2 + w * (
+        2 / 24 + w * (-3 / 720 + w * (4 / 40320 + w * (-5 / 3628800 + w * 6 / 479001600)))
+    )
     g2 = 2 / 24 + w * (-6 / 720 + w * (12 / 40320 + w * (-20 / 3628800 + w * 30 / 479001600)))
     return g1, g2
 
 
 def _h(w: float) -> float:
-    return 1 / 2 + w * (-1 / 24 + w * (1 / 720 + w * (-1 / 40320 + w * (
-        1 / 3628800 + w * (-1 / 479001600)))))
+    return 1 / 2 + w * (
+        -1 / 24 + w * (1 / 720 + w * (-1 / 40320 + w * (1 / 3628800 + w * (-1 / 479001600))))
+    )
 
 
 # ---------------------------------------------------------------------------------------
@@ -121,8 +126,9 @@ def _h(w: float) -> float:
 # exact solves at _COAST_CHECKS; a segment whose check fails is stepped tick by tick.
 
 _COAST_DEG = 5
-_COAST_NODES = tuple(0.5 - 0.5 * math.cos(math.pi * i / _COAST_DEG)
-                     for i in range(_COAST_DEG + 1))  # 0 ... 1
+_COAST_NODES = tuple(
+    0.5 - 0.5 * math.cos(math.pi * i / _COAST_DEG) for i in range(_COAST_DEG + 1)
+)  # 0 ... 1
 # (the interpolation error peaks in the end intervals)
 _COAST_CHECKS = (0.5 * _COAST_NODES[1], 0.5 * (_COAST_NODES[-2] + 1.0))
 # monomial coefficients (low order first) = _COAST_VINV @ values at the nodes
@@ -147,8 +153,22 @@ def _poly_eval(coef, t: float) -> float:
 class _Coast:
     """One coasting segment of a :class:`Twin` (see above)."""
 
-    __slots__ = ("pulses", "dt", "y", "e", "lam", "emax", "n", "t", "coef", "poses",
-                 "check_poses", "ok", "synced", "q_end")
+    __slots__ = (
+        "pulses",
+        "dt",
+        "y",
+        "e",
+        "lam",
+        "emax",
+        "n",
+        "t",
+        "coef",
+        "poses",
+        "check_poses",
+        "ok",
+        "synced",
+        "q_end",
+    )
     pulses: list[float]  # the Maestro outputs the segment was made for, us
     dt: float  # tick, s
     y: tuple[float, ...]  # lagged free lengths at the start, mm
@@ -180,24 +200,36 @@ class Geometry:
     bending_n_mm2: float
 
 
-def geometry_from_config(cfg: SimConfig, com_mm: tuple[float, float, float] | None = None
-                         ) -> Geometry:
+def geometry_from_config(
+    cfg: SimConfig, com_mm: tuple[float, float, float] | None = None
+) -> Geometry:
     d = cfg.d_mm
     az = [math.radians(a) for a in HSA_AZIMUTH_DEG]
     com = com_mm if com_mm is not None else tuple(float(x) for x in cfg.com_offset_mm)
-    return Geometry(tuple(d * math.cos(a) for a in az), tuple(d * math.sin(a) for a in az),
-                    cfg.mass_kg * cfg.gravity_m_s2, com, cfg.bending_stiffness_n_mm2)
+    return Geometry(
+        tuple(d * math.cos(a) for a in az),
+        tuple(d * math.sin(a) for a in az),
+        cfg.mass_kg * cfg.gravity_m_s2,
+        com,
+        cfg.bending_stiffness_n_mm2,
+    )
 
 
 class EquilibriumError(InputError):
     """The energy has no stable minimum near the start (parameters make the platform buckle)."""
 
 
-def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
-                      start: tuple[float, float, float] | None = None,
-                      com_mm: tuple[float, float, float] | None = None,
-                      tol: float = 1e-10, max_iter: int = 30, accept: float = 0.0,
-                      hessian_out: list | None = None) -> tuple[float, float, float]:
+def solve_equilibrium(
+    free_mm,
+    stiffness_n_per_mm,
+    geo: Geometry,
+    start: tuple[float, float, float] | None = None,
+    com_mm: tuple[float, float, float] | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 30,
+    accept: float = 0.0,
+    hessian_out: list | None = None,
+) -> tuple[float, float, float]:
     """Configuration (a, b, sigma) = (s kappa_x, s kappa_y, s) minimising the energy.
 
     free_mm, stiffness_n_per_mm: 4 floats (A, B, C, D). Newton with the analytic Hessian,
@@ -264,7 +296,8 @@ def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
             raise EquilibriumError(
                 "simulated platform has no stable equilibrium (Hessian not positive definite); "
                 "check sim.toml platform.mass_kg, hsa.stiffness_n_per_mm, "
-                "hsa.bending_stiffness_n_mm2")
+                "hsa.bending_stiffness_n_mm2"
+            )
         da = (c00 * ga + c01 * gb + c02 * gs) / det
         db = (c01 * ga + c11 * gb + c12 * gs) / det
         ds = (c02 * ga + c12 * gb + c22 * gs) / det
@@ -272,16 +305,22 @@ def solve_equilibrium(free_mm, stiffness_n_per_mm, geo: Geometry,
         b -= db
         s -= ds
         if (abs(da) < tol and abs(db) < tol and abs(ds) < tol * 100) or (
-                abs(ds) < accept and abs(da) < accept * 0.01 and abs(db) < accept * 0.01):
+            abs(ds) < accept and abs(da) < accept * 0.01 and abs(db) < accept * 0.01
+        ):
             if hessian_out is not None:
                 hessian_out[:] = (c00, c01, c02, c11, c12, c22, det)
             return a, b, s
     raise EquilibriumError("simulated platform equilibrium did not converge")
 
 
-def chord_step(free_mm, stiffness_n_per_mm, geo: Geometry, q: tuple[float, float, float],
-               com_mm: tuple[float, float, float], hessian: list
-               ) -> tuple[float, float, float, float]:
+def chord_step(
+    free_mm,
+    stiffness_n_per_mm,
+    geo: Geometry,
+    q: tuple[float, float, float],
+    com_mm: tuple[float, float, float],
+    hessian: list,
+) -> tuple[float, float, float, float]:
     """One chord-Newton step: the exact gradient at ``q`` with a Hessian kept from an earlier
     :func:`solve_equilibrium` (``hessian_out``). Used while only creep moves the free lengths
     (stiffnesses fixed): the Hessian then barely changes, so the step converges like Newton's
@@ -331,11 +370,12 @@ def energy_reference(q, free_mm, stiffness_n_per_mm, geo: Geometry) -> float:
     T = transform_from_arc(kappa, phi, s)
     com = T[:3, :3] @ np.array(geo.com_mm) + T[:3, 3]
     elastic = 0.5 * float(np.sum(np.asarray(stiffness_n_per_mm) * (arcs - free_mm) ** 2))
-    return elastic + geo.weight_n * float(com[2]) + 0.5 * geo.bending_n_mm2 * kappa ** 2 * s
+    return elastic + geo.weight_n * float(com[2]) + 0.5 * geo.bending_n_mm2 * kappa**2 * s
 
 
-def solve_equilibrium_scipy(free_mm, stiffness_n_per_mm, geo: Geometry
-                            ) -> tuple[float, float, float]:
+def solve_equilibrium_scipy(
+    free_mm, stiffness_n_per_mm, geo: Geometry
+) -> tuple[float, float, float]:
     """Reference solution: scipy.optimize.minimize on :func:`energy_reference`."""
     from scipy.optimize import minimize
 
@@ -343,11 +383,18 @@ def solve_equilibrium_scipy(free_mm, stiffness_n_per_mm, geo: Geometry
     k = np.asarray(stiffness_n_per_mm, dtype=float)
     x0 = np.array([1e-3, 1e-3, float(np.mean(free))])
     scale = np.array([1e-2, 1e-2, 1.0])  # a, b ~ 0.1 rad; sigma ~ 100 mm
-    res = minimize(lambda z: energy_reference(z * scale, free, k, geo), x0 / scale,
-                   method="Nelder-Mead",
-                   options={"xatol": 1e-9, "fatol": 1e-13, "maxiter": 20000, "maxfev": 40000})
-    res = minimize(lambda z: energy_reference(z * scale, free, k, geo), res.x, method="BFGS",
-                   options={"gtol": 1e-10})
+    res = minimize(
+        lambda z: energy_reference(z * scale, free, k, geo),
+        x0 / scale,
+        method="Nelder-Mead",
+        options={"xatol": 1e-9, "fatol": 1e-13, "maxiter": 20000, "maxfev": 40000},
+    )
+    res = minimize(
+        lambda z: energy_reference(z * scale, free, k, geo),
+        res.x,
+        method="BFGS",
+        options={"gtol": 1e-10},
+    )
     a, b, s = res.x * scale
     return float(a), float(b), float(s)
 
@@ -358,8 +405,13 @@ def transform_from_arc(kappa: float, phi: float, s_mm: float, psi: float = 0.0) 
     if kappa * s_mm < 1e-9:
         p = np.array([0.0, 0.0, s_mm])
     else:
-        p = np.array([math.cos(phi) * (1 - math.cos(ks)) / kappa,
-                      math.sin(phi) * (1 - math.cos(ks)) / kappa, math.sin(ks) / kappa])
+        p = np.array(
+            [
+                math.cos(phi) * (1 - math.cos(ks)) / kappa,
+                math.sin(phi) * (1 - math.cos(ks)) / kappa,
+                math.sin(ks) / kappa,
+            ]
+        )
     T = np.eye(4)
     T[:3, :3] = _rz(phi) @ _ry(ks) @ _rz(-phi) @ _rz(psi)
     T[:3, 3] = p
@@ -381,10 +433,9 @@ def _rx(t: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def pose_from_configuration(a: float, b: float, s: float, psi: float,
-                            rigid_end_mm: float = 0.0
-                            ) -> tuple[tuple[float, float, float],
-                                       tuple[float, float, float, float]]:
+def pose_from_configuration(
+    a: float, b: float, s: float, psi: float, rigid_end_mm: float = 0.0
+) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
     """Platform pose in B: position (mm) and quaternion (x, y, z, w) from (a, b, sigma, psi).
 
     Bending is a rotation by alpha = |(a, b)| about (-sin phi, cos phi, 0), then psi about z.
@@ -434,12 +485,15 @@ class Twin:
         self.rest_mm = (cfg.rest_length_mm + cfg.rest_length_sd_mm * n[0]).tolist()
         self.slope_mm_per_deg = (cfg.slope_mm_per_deg * (1 + cfg.slope_rel_sd * n[1])).tolist()
         self.offset_mm = (cfg.offset_mm + cfg.offset_sd_mm * n[2]).tolist()
-        self.k0_n_per_mm = (cfg.stiffness_n_per_mm
-                            * np.clip(1 + cfg.stiffness_rel_sd * n[3], 0.5, 1.5)).tolist()
-        self.servo_pulse_at_0deg_us = (cfg.servo_pulse_at_0deg_us
-                                       + cfg.servo_pulse_offset_sd_us * n[4]).tolist()
-        self.servo_us_per_deg = (cfg.servo_us_per_deg
-                                 * np.clip(1 + cfg.servo_slope_rel_sd * n[5], 0.5, 1.5)).tolist()
+        self.k0_n_per_mm = (
+            cfg.stiffness_n_per_mm * np.clip(1 + cfg.stiffness_rel_sd * n[3], 0.5, 1.5)
+        ).tolist()
+        self.servo_pulse_at_0deg_us = (
+            cfg.servo_pulse_at_0deg_us + cfg.servo_pulse_offset_sd_us * n[4]
+        ).tolist()
+        self.servo_us_per_deg = (
+            cfg.servo_us_per_deg * np.clip(1 + cfg.servo_slope_rel_sd * n[5], 0.5, 1.5)
+        ).tolist()
         self.geometry = geometry_from_config(cfg)
         self.geometry_d_mm = cfg.d_mm
         cx, cy, cz = (float(x) for x in cfg.com_offset_mm)
@@ -486,9 +540,12 @@ class Twin:
     # -- parameters -------------------------------------------------------------------
     def _free_target(self, theta_deg) -> list[float]:
         """Free-length targets x_J = rest + offset + slope theta (+ the bow), mm."""
-        x = [r + o + m * t for r, o, m, t in zip(self.rest_mm, self.offset_mm,
-                                                 self.slope_mm_per_deg, theta_deg,
-                                                 strict=True)]
+        x = [
+            r + o + m * t
+            for r, o, m, t in zip(
+                self.rest_mm, self.offset_mm, self.slope_mm_per_deg, theta_deg, strict=True
+            )
+        ]
         bow = self._bow
         if bow:
             x = [xj + bow * t * (180.0 - t) for xj, t in zip(x, theta_deg, strict=True)]
@@ -512,10 +569,12 @@ class Twin:
         if cached_psi != psi:
             c, s_ = math.cos(psi), math.sin(psi)
             g0 = self.geometry
-            mx = tuple(0.5 * ((1.0 + c) * x - s_ * y) for x, y in zip(g0.bx_mm, g0.by_mm,
-                                                                     strict=True))
-            my = tuple(0.5 * ((1.0 + c) * y + s_ * x) for x, y in zip(g0.bx_mm, g0.by_mm,
-                                                                     strict=True))
+            mx = tuple(
+                0.5 * ((1.0 + c) * x - s_ * y) for x, y in zip(g0.bx_mm, g0.by_mm, strict=True)
+            )
+            my = tuple(
+                0.5 * ((1.0 + c) * y + s_ * x) for x, y in zip(g0.bx_mm, g0.by_mm, strict=True)
+            )
             geo = Geometry(mx, my, g0.weight_n, g0.com_mm, g0.bending_n_mm2)
             self._yaw_geo = (psi, geo)
         h = 2.0 * self.geometry_d_mm * math.sin(0.5 * psi)
@@ -545,8 +604,10 @@ class Twin:
         try:
             return self.channels.index(int(channel))
         except ValueError:
-            raise InputError(f"channel {channel} drives no HSA of the simulated rig "
-                             f"(channels {list(self.channels)})") from None
+            raise InputError(
+                f"channel {channel} drives no HSA of the simulated rig "
+                f"(channels {list(self.channels)})"
+            ) from None
 
     def true_shaft_angle_deg(self, channel: int) -> float:
         """Ground truth: the shaft angle (deg, the rig's theta convention) of a channel."""
@@ -569,8 +630,13 @@ class Twin:
                 # (a segment the interpolant was refused for: tick by tick below)
             else:
                 self._end_coast()
-        elif (self._servos_idle and dt_s == self._lag_dt and pulse_us == self._idle_pulses
-              and self.coasting and self._start_coast(pulse_us, dt_s)):
+        elif (
+            self._servos_idle
+            and dt_s == self._lag_dt
+            and pulse_us == self._idle_pulses
+            and self.coasting
+            and self._start_coast(pulse_us, dt_s)
+        ):
             self.step(dt_s, pulse_us)
             return
         th = self.theta_deg
@@ -599,8 +665,11 @@ class Twin:
             F[j] += (yj - F[j]) * c
         self.time_s += dt_s
         if not (mv[0] or mv[1] or mv[2] or mv[3]) and (
-                abs(y[0] - F[0]) < 1e-7 and abs(y[1] - F[1]) < 1e-7
-                and abs(y[2] - F[2]) < 1e-7 and abs(y[3] - F[3]) < 1e-7):
+            abs(y[0] - F[0]) < 1e-7
+            and abs(y[1] - F[1]) < 1e-7
+            and abs(y[2] - F[2]) < 1e-7
+            and abs(y[3] - F[3]) < 1e-7
+        ):
             F[:] = y  # creep done (to 0.1 nm): snap, far below the re-solve tolerance
             self._quiet = True
             self._quiet_pulses = list(pulse_us)
@@ -610,9 +679,16 @@ class Twin:
         ts = self._th_solved
         tol = self._tol
         # a shaft move changes stiffness; a tol-sized angle change is far below anything seen
-        if (abs(F[0] - Fs[0]) > tol or abs(F[1] - Fs[1]) > tol or abs(F[2] - Fs[2]) > tol
-                or abs(F[3] - Fs[3]) > tol or th[0] != ts[0] or th[1] != ts[1]
-                or th[2] != ts[2] or th[3] != ts[3]):
+        if (
+            abs(F[0] - Fs[0]) > tol
+            or abs(F[1] - Fs[1]) > tol
+            or abs(F[2] - Fs[2]) > tol
+            or abs(F[3] - Fs[3]) > tol
+            or th[0] != ts[0]
+            or th[1] != ts[1]
+            or th[2] != ts[2]
+            or th[3] != ts[3]
+        ):
             self._resolve()
 
     def _step_servos(self, dt_s: float, pulse_us) -> None:
@@ -693,10 +769,12 @@ class Twin:
             co.check_poses.append((t, pose))
             fit = [_poly_eval(c, t) for c in co.coef]
             s_mm = row[2]
-            if (abs(fit[0] - row[0]) * s_mm > COAST_POSITION_TOL_MM
-                    or abs(fit[1] - row[1]) * s_mm > COAST_POSITION_TOL_MM
-                    or max(abs(fit[i] - row[i]) for i in (2, 3, 4, 5)) > COAST_POSITION_TOL_MM
-                    or max(abs(fit[i] - row[i]) for i in (6, 7, 8, 9)) > COAST_QUAT_TOL):
+            if (
+                abs(fit[0] - row[0]) * s_mm > COAST_POSITION_TOL_MM
+                or abs(fit[1] - row[1]) * s_mm > COAST_POSITION_TOL_MM
+                or max(abs(fit[i] - row[i]) for i in (2, 3, 4, 5)) > COAST_POSITION_TOL_MM
+                or max(abs(fit[i] - row[i]) for i in (6, 7, 8, 9)) > COAST_QUAT_TOL
+            ):
                 ok = False
         co.ok = ok
         if ok:
@@ -715,7 +793,7 @@ class Twin:
         co = self._coast
         n = co.n + 1  # type: ignore[union-attr]
         co.n = n  # type: ignore[union-attr]
-        t = co.t = co.lam ** n  # type: ignore[union-attr]
+        t = co.t = co.lam**n  # type: ignore[union-attr]
         y = co.y  # type: ignore[union-attr]
         e = co.e  # type: ignore[union-attr]
         F = self.free_mm
@@ -769,12 +847,16 @@ class Twin:
         r = self._free_ref
         h0, h1, h2, h3 = self.handedness
         # the handedness-signed free-length change: ~ slope * tau (tau = sum h_J theta_J)
-        psi = self._twist_rad_per_mm * (h0 * (F[0] - r[0]) + h1 * (F[1] - r[1])
-                                        + h2 * (F[2] - r[2]) + h3 * (F[3] - r[3]))
+        psi = self._twist_rad_per_mm * (
+            h0 * (F[0] - r[0]) + h1 * (F[1] - r[1]) + h2 * (F[2] - r[2]) + h3 * (F[3] - r[3])
+        )
         if self._bow:  # the bow lengthens the HSAs, it does not twist them
             th = self.theta_deg
-            psi -= self._twist_rad_per_mm * self._bow * sum(
-                h * t * (180.0 - t) for h, t in zip(self.handedness, th, strict=True))
+            psi -= (
+                self._twist_rad_per_mm
+                * self._bow
+                * sum(h * t * (180.0 - t) for h, t in zip(self.handedness, th, strict=True))
+            )
         cz, sz = math.cos(psi), math.sin(psi)
         cx, cy, h = self._com_p
         return psi, (cz * cx - sz * cy, sz * cx + cz * cy, h)
@@ -817,8 +899,12 @@ class Twin:
         th = tuple(self.theta_deg)
         g = self._gain
         k0 = self.k0_n_per_mm
-        k = (k0[0] * (1.0 + g * th[0]), k0[1] * (1.0 + g * th[1]),
-             k0[2] * (1.0 + g * th[2]), k0[3] * (1.0 + g * th[3]))
+        k = (
+            k0[0] * (1.0 + g * th[0]),
+            k0[1] * (1.0 + g * th[1]),
+            k0[2] * (1.0 + g * th[2]),
+            k0[3] * (1.0 + g * th[3]),
+        )
         # net free-length imbalance of the two handed pairs twists the platform
         psi, com = self._twist(F)
         self._com = com
@@ -832,18 +918,19 @@ class Twin:
             if step < self._accept:
                 self._q = (a, b, sg)
             else:
-                self._q = solve_equilibrium(Fm, k, geo, self._q, com,
-                                            accept=self._accept, hessian_out=self._hessian)
+                self._q = solve_equilibrium(
+                    Fm, k, geo, self._q, com, accept=self._accept, hessian_out=self._hessian
+                )
         else:
-            self._q = solve_equilibrium(Fm, k, geo, self._q, com,
-                                        accept=self._accept, hessian_out=self._hessian)
+            self._q = solve_equilibrium(
+                Fm, k, geo, self._q, com, accept=self._accept, hessian_out=self._hessian
+            )
         self._psi = psi
         self._Fs = F
         self._th_solved = th
         self.solves += 1
         self.pose_version += 1
-        self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi,
-                                             self._rigid)
+        self._pose = pose_from_configuration(self._q[0], self._q[1], self._q[2], psi, self._rigid)
 
     # -- ground truth -----------------------------------------------------------------
     @property
@@ -894,9 +981,12 @@ class Twin:
         F = self._Fs
         Fs, geo = self._spring_inputs(F, self._psi)
         mid = self._middle(F)
-        return np.array([s - a * bx - b * by + (mj - fj)
-                         for bx, by, mj, fj in zip(geo.bx_mm, geo.by_mm, mid, Fs,
-                                                   strict=True)])
+        return np.array(
+            [
+                s - a * bx - b * by + (mj - fj)
+                for bx, by, mj, fj in zip(geo.bx_mm, geo.by_mm, mid, Fs, strict=True)
+            ]
+        )
 
     def bottom_corners_mm(self) -> np.ndarray:
         """(4, 3) HSA bottoms in B (radius d at the azimuths)."""
@@ -919,9 +1009,20 @@ class Twin:
         if theta.shape[-1] != 4:
             raise InputError(f"theta_deg must have 4 columns (A, B, C, D), got {theta.shape}")
         self._end_coast()  # (the next step starts a new segment from the same state)
-        saved = (list(self.theta_deg), list(self.play_mm), list(self.free_mm), self._q,
-                 self._psi, self._Fs, self._th_solved, self._pose, self.solves,
-                 list(self._hessian), self._com, self.pose_version)
+        saved = (
+            list(self.theta_deg),
+            list(self.play_mm),
+            list(self.free_mm),
+            self._q,
+            self._psi,
+            self._Fs,
+            self._th_solved,
+            self._pose,
+            self.solves,
+            list(self._hessian),
+            self._com,
+            self.pose_version,
+        )
         out = np.empty_like(theta)
         try:
             for i, row in enumerate(theta.tolist()):
@@ -930,9 +1031,20 @@ class Twin:
                 self._polish()
                 out[i] = self.true_lengths_mm()
         finally:
-            (self.theta_deg[:], self.play_mm[:], self.free_mm[:], self._q, self._psi,
-             self._Fs, self._th_solved, self._pose, self.solves, self._hessian[:],
-             self._com, self.pose_version) = saved
+            (
+                self.theta_deg[:],
+                self.play_mm[:],
+                self.free_mm[:],
+                self._q,
+                self._psi,
+                self._Fs,
+                self._th_solved,
+                self._pose,
+                self.solves,
+                self._hessian[:],
+                self._com,
+                self.pose_version,
+            ) = saved
         return out
 
 
@@ -953,8 +1065,9 @@ class MocapModel:
 
     _BLOCK = 2048
 
-    def __init__(self, cfg: SimConfig, twin: Twin, base_name: str = "base",
-                 platform_name: str = "platform") -> None:
+    def __init__(
+        self, cfg: SimConfig, twin: Twin, base_name: str = "base", platform_name: str = "platform"
+    ) -> None:
         self.cfg = cfg
         self.base_name = base_name
         self.platform_name = platform_name
@@ -978,8 +1091,9 @@ class MocapModel:
             self.q_p_body = quat_conj(q_wp0)
             cp = cfg.platform_markers_centroid_mm
             self.t_p_body_mm = (float(cp[0]), float(cp[1]), float(cp[2]))
-        self.base_world = self._to_world((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0),
-                                         self.t_b_body_mm, self.q_b_body)
+        self.base_world = self._to_world(
+            (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), self.t_b_body_mm, self.q_b_body
+        )
         self._rng = np.random.default_rng([cfg.seed, 1])
         self._block_start = -self._BLOCK
         self._block: list[list[float]] = []
@@ -995,8 +1109,12 @@ class MocapModel:
         self._err_m = cfg.mean_error_mm / 1000.0
         self._cache_version = -1
         self._plat_world = self.base_world
-        self._identity_p_body = (self.t_p_body_mm == (0.0, 0.0, 0.0)
-                                 and self.q_p_body == (0.0, 0.0, 0.0, 1.0))
+        self._identity_p_body = self.t_p_body_mm == (0.0, 0.0, 0.0) and self.q_p_body == (
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        )
         self._coast: _Coast | None = None  # the twin's segment the world fit is for
         self._coast_world: np.ndarray | None = None  # its (deg + 1, 7) coefficients
         self._table: list = []  # world poses at the segment's ticks _table_start, ...
@@ -1017,8 +1135,10 @@ class MocapModel:
         in the base body, of P in the platform body: mm, quaternion xyzw) for this
         placement."""
         out = {}
-        for key, t, q in (("base_offset", self.t_b_body_mm, self.q_b_body),
-                          ("platform_offset", self.t_p_body_mm, self.q_p_body)):
+        for key, t, q in (
+            ("base_offset", self.t_b_body_mm, self.q_b_body),
+            ("platform_offset", self.t_p_body_mm, self.q_p_body),
+        ):
             qi = quat_conj(q)
             ti = quat_rotate(qi, t)
             out[key] = {"position_mm": [-ti[0], -ti[1], -ti[2]], "quat_xyzw": list(qi)}
@@ -1029,8 +1149,10 @@ class MocapModel:
             # the body is frame P itself: only B -> world (bitwise what _to_world gives)
             pw = quat_rotate(self.q_wb, pos)
             t = self.t_wb_mm
-            return (((t[0] + pw[0]) / 1000.0, (t[1] + pw[1]) / 1000.0,
-                     (t[2] + pw[2]) / 1000.0), quat_mul(self.q_wb, q))
+            return (
+                ((t[0] + pw[0]) / 1000.0, (t[1] + pw[1]) / 1000.0, (t[2] + pw[2]) / 1000.0),
+                quat_mul(self.q_wb, q),
+            )
         return self._to_world(pos, q, self.t_p_body_mm, self.q_p_body)
 
     def world_poses(self, twin: Twin):
@@ -1051,11 +1173,13 @@ class MocapModel:
         coef = _poly_fit(rows)
         # With the platform body = frame P the world pose is a linear map of the twin's
         # pose, so its interpolant is that map of the twin's (already checked) interpolant.
-        for t, (pos, q) in ([] if self._identity_p_body else co.check_poses):
+        for t, (pos, q) in [] if self._identity_p_body else co.check_poses:
             p, qw = self._platform_world(pos, q)
             fit = [_poly_eval(c, t) for c in coef]
-            if (max(abs(fit[i] - p[i]) for i in range(3)) > 1e-3 * COAST_POSITION_TOL_MM
-                    or max(abs(fit[3 + i] - qw[i]) for i in range(4)) > COAST_QUAT_TOL):
+            if (
+                max(abs(fit[i] - p[i]) for i in range(3)) > 1e-3 * COAST_POSITION_TOL_MM
+                or max(abs(fit[3 + i] - qw[i]) for i in range(4)) > COAST_QUAT_TOL
+            ):
                 self._coast_world = None  # exact per frame instead (twin.pose_in_base)
                 return
         self._coast_world = np.array(coef).T
@@ -1081,8 +1205,7 @@ class MocapModel:
         if i < 0 or i >= self._BLOCK:
             if frame_index < self._block_start:
                 raise InputError("mocap frames must be sampled in increasing order")
-            self._block_start += self._BLOCK * ((frame_index - self._block_start)
-                                                // self._BLOCK)
+            self._block_start += self._BLOCK * ((frame_index - self._block_start) // self._BLOCK)
             self._block = self._make_block()
             i = frame_index - self._block_start
         return self._block[i]
@@ -1107,17 +1230,29 @@ class MocapModel:
         # platform position noise x, y, z, platform noise quaternion x, y, z, w); built
         # column-wise (one list per column, tuples zipped in C: tolist dominates; the
         # columns have the same length by construction, and strict=True costs 0.2 us/frame)
-        c = np.ascontiguousarray(np.concatenate(
-            [u, base_pos, base_q, self._sig_p * n[:, 6:9], noise_quat(n[:, 9:12])],
-            axis=1).T).tolist()
-        return list(zip(c[0], c[1], c[2], zip(c[3], c[4], c[5], strict=False),
-                        zip(c[6], c[7], c[8], c[9], strict=False), *c[10:], strict=False))
+        c = np.ascontiguousarray(
+            np.concatenate(
+                [u, base_pos, base_q, self._sig_p * n[:, 6:9], noise_quat(n[:, 9:12])], axis=1
+            ).T
+        ).tolist()
+        return list(
+            zip(
+                c[0],
+                c[1],
+                c[2],
+                zip(c[3], c[4], c[5], strict=False),
+                zip(c[6], c[7], c[8], c[9], strict=False),
+                *c[10:],
+                strict=False,
+            )
+        )
 
     def sample(self, frame_index: int, twin: Twin) -> tuple[BodyPose, BodyPose] | None:
         """The two body samples of frame ``frame_index`` (None when the frame is dropped)."""
         i = frame_index - self._block_start
         u_drop, u0, u1, bpos, bquat, nx, ny, nz, qx, qy, qz, qw = (
-            self._block[i] if 0 <= i < self._BLOCK else self._row(frame_index))
+            self._block[i] if 0 <= i < self._BLOCK else self._row(frame_index)
+        )
         # Occlusion episodes advance even on dropped frames (they are physical).
         unt = self._untracked
         unt0, unt1 = unt
@@ -1155,8 +1290,9 @@ class MocapModel:
             _set_err(o, self._err_m)
         base = o
         if unt1 and last[1] is not None:
-            return base, _body_pose(self.platform_name, 2, last[1].position_m,
-                                    last[1].quat_xyzw, False, 0.0)
+            return base, _body_pose(
+                self.platform_name, 2, last[1].position_m, last[1].quat_xyzw, False, 0.0
+            )
         co = twin._coast
         if co is not None and co.ok:
             if co is not self._coast:

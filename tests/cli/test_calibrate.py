@@ -28,12 +28,25 @@ def keys(*seq):
         if isinstance(k, BaseException):
             raise k
         return k
+
     return read_key
 
 
 def test_points_write_default_configs_rig_keeping_comments():
-    result = runner.invoke(app, ["calibrate", "--point", "A:0=1420.5", "--point",
-                                 "A:90=1478.0", "--point", "B:0=1560", "--point", "B:90=1502"])
+    result = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "--point",
+            "A:0=1420.5",
+            "--point",
+            "A:90=1478.0",
+            "--point",
+            "B:0=1560",
+            "--point",
+            "B:90=1502",
+        ],
+    )
     assert result.exit_code == 0, result.output
     out = Path("configs/rig.toml")
     text = out.read_text()
@@ -50,9 +63,24 @@ def test_points_json_residuals_and_out(tmp_path):
     src = tmp_path / "mine.toml"
     src.write_text(builtin_text("rig.toml"))
     out = tmp_path / "calibrated.toml"
-    result = runner.invoke(app, ["calibrate", "--config", str(src), "--out", str(out),
-                                 "--json", "--keep-window", "--point", "C:0=1440",
-                                 "--point", "C:90=1498", "--point", "C:180=1555"])
+    result = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "--config",
+            str(src),
+            "--out",
+            str(out),
+            "--json",
+            "--keep-window",
+            "--point",
+            "C:0=1440",
+            "--point",
+            "C:90=1498",
+            "--point",
+            "C:180=1555",
+        ],
+    )
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     res = data["servos"]["C"]["residuals_us"]
@@ -62,16 +90,28 @@ def test_points_json_residuals_and_out(tmp_path):
     assert load_rig(out).servo("C").us_per_deg == pytest.approx(115 / 180, abs=1e-6)
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--point", "A:0=1420"], "2 or more different angles"),
-    (["--point", "A0=1420"], "expected SERVO:ANGLE_DEG=PULSE_US"),
-    (["--point", "A:0=1420", "--point", "A:90=1478", "--channels", "A,B"], "no --point"),
-    (["--point", "A:0=1420", "--reference", "sim"], "not both"),
-    (["--reference", "bench"], "expected 'sim'"),
-    (["--out", str(Path(cal_mod.__file__).parents[1] / "data" / "rig.toml"),
-      "--point", "A:0=1", "--point", "A:9=2"], "built-in rig"),
-    (["--port", "sim"], "needs a terminal"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--point", "A:0=1420"], "2 or more different angles"),
+        (["--point", "A0=1420"], "expected SERVO:ANGLE_DEG=PULSE_US"),
+        (["--point", "A:0=1420", "--point", "A:90=1478", "--channels", "A,B"], "no --point"),
+        (["--point", "A:0=1420", "--reference", "sim"], "not both"),
+        (["--reference", "bench"], "expected 'sim'"),
+        (
+            [
+                "--out",
+                str(Path(cal_mod.__file__).parents[1] / "data" / "rig.toml"),
+                "--point",
+                "A:0=1",
+                "--point",
+                "A:9=2",
+            ],
+            "built-in rig",
+        ),
+        (["--port", "sim"], "needs a terminal"),
+    ],
+)
 def test_bad_input_exit_2_and_no_file(args, needle):
     result = runner.invoke(app, ["calibrate", *args])
     assert result.exit_code == 2, result.output
@@ -81,10 +121,19 @@ def test_bad_input_exit_2_and_no_file(args, needle):
 
 def test_interactive_over_pty_end_to_end(monkeypatch):
     emu = MaestroEmulator(RealClock())
-    monkeypatch.setattr(cal_mod, "KEY_READER", keys(
-        "right", "right", "enter",          # A at 0 deg: 1442.5 -> 1443.0 us
-        "up", "left", "x", "enter",         # A at 90 deg: 1500 -> 1505 -> 1504.75 us
-    ))
+    monkeypatch.setattr(
+        cal_mod,
+        "KEY_READER",
+        keys(
+            "right",
+            "right",
+            "enter",  # A at 0 deg: 1442.5 -> 1443.0 us
+            "up",
+            "left",
+            "x",
+            "enter",  # A at 90 deg: 1500 -> 1505 -> 1504.75 us
+        ),
+    )
     with PtyBridge(emu) as bridge:
         result = runner.invoke(app, ["calibrate", "--port", bridge.port, "--channels", "A"])
         assert result.exit_code == 0, result.output
@@ -130,14 +179,32 @@ def test_interactive_on_the_simulated_rig_with_a_user_reading_the_rod(monkeypatc
     text = builtin_text("rig.toml")
     head, tail = text.split("[servos.C]")
     bad = tmp_path / "rig.toml"
-    bad.write_text(head + "[servos.C]" + tail.replace("pulse_at_0deg_us = 1442.4",
-                                                      "pulse_at_0deg_us = 1462.4", 1))
-    result = runner.invoke(app, ["calibrate", "--rig", "sim", "--config", str(bad),
-                                 "--channels", "C", "--angles", "30,150", "--fine-us", "4.5",
-                                 "--json", "--force"])
+    bad.write_text(
+        head
+        + "[servos.C]"
+        + tail.replace("pulse_at_0deg_us = 1442.4", "pulse_at_0deg_us = 1462.4", 1)
+    )
+    result = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "--rig",
+            "sim",
+            "--config",
+            str(bad),
+            "--channels",
+            "C",
+            "--angles",
+            "30,150",
+            "--fine-us",
+            "4.5",
+            "--json",
+            "--force",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert presses[0] > 6  # the user jogged to both marks
-    data = json.loads(result.output[result.output.index("{"):])
+    data = json.loads(result.output[result.output.index("{") :])
     assert data["servos"]["C"]["pulse_us"] == pytest.approx([p for _t, p in accepted])
     assert all(abs(t - g) <= 3.5 for (t, _p), g in zip(accepted, goals, strict=True))
 
@@ -154,21 +221,25 @@ def test_the_view_shows_the_simulated_rod():
     assert "rod (simulated)" not in con.export_text()
 
 
-@pytest.mark.parametrize("args,needle", [
-    (["--rig", "bench"], "expected 'sim'"),
-    (["--rig", "sim", "--port", "/dev/ttyACM0"], "no --port"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--rig", "bench"], "expected 'sim'"),
+        (["--rig", "sim", "--port", "/dev/ttyACM0"], "no --port"),
+    ],
+)
 def test_rig_flag_bad_input(args, needle):
     result = runner.invoke(app, ["calibrate", *args])
     assert result.exit_code == 2 and needle in result.output
 
 
 def test_interactive_jog_stops_at_window_edge(monkeypatch):
-    monkeypatch.setattr(cal_mod, "KEY_READER", keys(*(["down"] * 5), "enter",
-                                                    *(["up"] * 20), "enter"))
+    monkeypatch.setattr(
+        cal_mod, "KEY_READER", keys(*(["down"] * 5), "enter", *(["up"] * 20), "enter")
+    )
     result = runner.invoke(app, ["calibrate", "--port", "sim", "--channels", "B", "--json"])
     assert result.exit_code == 0, result.output
-    data = json.loads(result.output[result.output.index("{"):])
+    data = json.loads(result.output[result.output.index("{") :])
     # B turns the other way: its 0 deg start is 1557.5 us; 5 coarse steps down = 1532.5.
     assert data["servos"]["B"]["pulse_us"] == [1532.5, 1568.0]
 
@@ -195,16 +266,15 @@ def test_reference_points_recover_true_calibration():
     def reference(channel):
         return (emu.position_us(channel) - true_p0[channel]) / true_slope[channel]
 
-    pts = cal_mod.reference_points(servos, rig, ("A", "B"), [0, 90, 150], reference, clock,
-                                   settle_s=0.1)
+    pts = cal_mod.reference_points(
+        servos, rig, ("A", "B"), [0, 90, 150], reference, clock, settle_s=0.1
+    )
     fits, _ = cal_mod.fits_and_calibrations(pts, ("A", "B"), rig, 5.0, False)
     for name, ch in (("A", 0), ("B", 1)):
         assert fits[name].pulse_at_0deg_us == pytest.approx(true_p0[ch], abs=1e-6)
         assert fits[name].us_per_deg == pytest.approx(true_slope[ch], abs=1e-6)
         angles = [p.theta_deg for p in pts if p.name == name]
         assert np.allclose(angles, [0, 90, 150], atol=0.125 / abs(true_slope[ch]) + 1e-9)
-
-
 
 
 def test_reference_sim_refuses_hardware_port():
@@ -215,14 +285,14 @@ def test_reference_sim_refuses_hardware_port():
 def test_reference_sim_end_to_end_when_sim_rig_exists():
     pytest.importorskip("hsa_cli.sim.rig")
     pytest.importorskip("hsa_cli.backends")
-    result = runner.invoke(app, ["calibrate", "--reference", "sim", "--channels", "A,C",
-                                 "--json"])
+    result = runner.invoke(app, ["calibrate", "--reference", "sim", "--channels", "A,C", "--json"])
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     for name in ("A", "C"):
         assert 0.4 < abs(data["servos"][name]["us_per_deg"]) < 0.9
     assert load_rig("configs/rig.toml").servo("A").us_per_deg == pytest.approx(
-        data["servos"]["A"]["us_per_deg"])
+        data["servos"]["A"]["us_per_deg"]
+    )
 
 
 def test_tty_key_reader_decodes_keys_and_restores_mode():
@@ -235,8 +305,13 @@ def test_tty_key_reader_decodes_keys_and_restores_mode():
     try:
         with cal_mod.TtyKeyReader(slave) as read_key:
             assert not termios.tcgetattr(slave)[3] & termios.ICANON  # keys, not lines
-            for raw, name in ((b"\x1b[A", "up"), (b"\x1b[D", "left"), (b"\r", "enter"),
-                              (b"a", "a"), (b"\x7f", "backspace")):
+            for raw, name in (
+                (b"\x1b[A", "up"),
+                (b"\x1b[D", "left"),
+                (b"\r", "enter"),
+                (b"a", "a"),
+                (b"\x7f", "backspace"),
+            ):
                 os.write(master, raw)
                 assert read_key() == name
         assert termios.tcgetattr(slave) == before
@@ -268,8 +343,10 @@ def test_existing_out_is_refused_without_force_before_anything_moves(monkeypatch
     assert runner.invoke(app, ["calibrate", *POINTS]).exit_code == 0
     first = Path("configs/rig.toml").read_text()
     result = runner.invoke(app, ["calibrate", "--point", "A:0=1400", "--point", "A:90=1460"])
-    assert result.exit_code == 2 and "the default output configs/rig.toml exists" in \
-        result.output.replace("\n", " ")
+    assert (
+        result.exit_code == 2
+        and "the default output configs/rig.toml exists" in result.output.replace("\n", " ")
+    )
     assert Path("configs/rig.toml").read_text() == first
 
 
@@ -291,8 +368,9 @@ def test_force_replaces_whole_with_umask_permissions(tmp_path):
 
 
 def test_out_in_a_missing_folder_is_one_line_naming_it(tmp_path):
-    result = runner.invoke(app, ["calibrate", "--out", str(tmp_path / "nope" / "rig.toml"),
-                                 *POINTS])
+    result = runner.invoke(
+        app, ["calibrate", "--out", str(tmp_path / "nope" / "rig.toml"), *POINTS]
+    )
     assert result.exit_code == 2
     assert "folder" in result.output and "nope" in result.output
     assert "Traceback" not in result.output
@@ -301,8 +379,9 @@ def test_out_in_a_missing_folder_is_one_line_naming_it(tmp_path):
 # -- every exit stops motion: SIGTERM/SIGHUP to a real `hsa calibrate` process ----------------
 
 
-@pytest.mark.parametrize("sig,on_interrupt", [("SIGTERM", "hold"), ("SIGHUP", "hold"),
-                                              ("SIGTERM", "home")])
+@pytest.mark.parametrize(
+    "sig,on_interrupt", [("SIGTERM", "hold"), ("SIGHUP", "hold"), ("SIGTERM", "home")]
+)
 def test_signal_during_interactive_calibration_stops_the_servos(tmp_path, sig, on_interrupt):
     """A real `hsa calibrate --port <pty>` with a terminal for its keys, killed while the
     user jogs: the emulator sees the stop (hold: targets := outputs; home: Go Home, pulses
@@ -317,17 +396,36 @@ def test_signal_during_interactive_calibration_stops_the_servos(tmp_path, sig, o
     from hsa_cli.hardware import maestro as m
 
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(builtin_text("rig.toml").replace('on_interrupt = "hold"',
-                                                    f'on_interrupt = "{on_interrupt}"'))
+    cfg.write_text(
+        builtin_text("rig.toml").replace(
+            'on_interrupt = "hold"', f'on_interrupt = "{on_interrupt}"'
+        )
+    )
     out = tmp_path / "calibrated.toml"
     emu = MaestroEmulator(RealClock())
     master, slave = pty.openpty()
     try:
         with PtyBridge(emu) as bridge:
             proc = subprocess.Popen(
-                [sys.executable, "-m", "hsa_cli", "calibrate", "--port", bridge.port,
-                 "--channels", "A", "--config", str(cfg), "--out", str(out)],
-                stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                [
+                    sys.executable,
+                    "-m",
+                    "hsa_cli",
+                    "calibrate",
+                    "--port",
+                    bridge.port,
+                    "--channels",
+                    "A",
+                    "--config",
+                    str(cfg),
+                    "--out",
+                    str(out),
+                ],
+                stdin=slave,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
             deadline = time.monotonic() + 60
             while not any(t.channel == 0 for t in emu.pulse_log):  # the first jog
                 assert proc.poll() is None, proc.communicate()

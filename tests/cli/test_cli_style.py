@@ -29,8 +29,10 @@ def _all_commands() -> list[list[str]]:
     return out
 
 
-@pytest.mark.parametrize("argv", [["move", "--bogus"], ["move", "1", "2"],
-                                  ["predict", "x", "0", "0", "0"], ["nosuchcommand"]])
+@pytest.mark.parametrize(
+    "argv",
+    [["move", "--bogus"], ["move", "1", "2"], ["predict", "x", "0", "0", "0"], ["nosuchcommand"]],
+)
 def test_parse_errors_are_one_line(argv: list[str]) -> None:
     res = runner.invoke(app, argv)
     assert res.exit_code == 2
@@ -41,8 +43,12 @@ def test_parse_errors_are_one_line(argv: list[str]) -> None:
 
 
 def test_parse_error_from_console_script() -> None:
-    p = subprocess.run([sys.executable, "-m", "hsa_cli", "move", "--bogus"],
-                       capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "hsa_cli", "move", "--bogus"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 2
     assert p.stderr.strip() == "error: No such option: --bogus (see 'hsa move --help')"
 
@@ -75,10 +81,12 @@ def test_root_listing_matches_each_commands_own_help() -> None:
 
 
 def test_root_help_imports_no_command_module() -> None:
-    code = ("import sys; from hsa_cli.cli.app import main; sys.argv = ['hsa', '--help']\n"
-            "try:\n    main()\nexcept SystemExit:\n    pass\n"
-            "heavy = sorted(m for m in sys.modules if m.startswith(('hsa_cli.cli.', 'numpy', "
-            "'scipy', 'mcap')) and m not in ('hsa_cli.cli.app',))\n"
-            "print('HEAVY', heavy)")
+    code = (
+        "import sys; from hsa_cli.cli.app import main; sys.argv = ['hsa', '--help']\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        "heavy = sorted(m for m in sys.modules if m.startswith(('hsa_cli.cli.', 'numpy', "
+        "'scipy', 'mcap')) and m not in ('hsa_cli.cli.app',))\n"
+        "print('HEAVY', heavy)"
+    )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert "HEAVY []" in p.stdout, p.stdout[-500:] + p.stderr[-2000:]

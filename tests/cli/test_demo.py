@@ -17,8 +17,9 @@ runner = CliRunner()
 
 def test_demo_runs_every_step_and_leaves_its_files(tmp_path):
     out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "--out", str(out), "--step", "90", "--speeds", "30"],
-                      env={"COLUMNS": "200"})
+    r = runner.invoke(
+        app, ["demo", "--out", str(out), "--step", "90", "--speeds", "30"], env={"COLUMNS": "200"}
+    )
     assert r.exit_code == 0, r.output
     for step in ("calibrate", "sweep", "fit", "play", "evaluate"):
         assert f"$ hsa {step}" in r.stdout
@@ -33,23 +34,39 @@ def test_demo_runs_every_step_and_leaves_its_files(tmp_path):
     # both evaluated on the held-out plays, the files named in the tables
     assert r.stdout.count("--compare") == 2 and "compare_1: model_paper.toml" in r.stdout
     # ... ending with one comparison table whose numbers are evaluate's
-    tail = r.stdout[r.stdout.index("Held-out plays: default vs paper structure"):]
-    rows = demo.comparison_rows([
-        (label, run_evaluation([out / folder], out / "model.toml", "uncoupled",
-                               out / "rig.toml", 2.0, 0.0, compare=[out / "model_paper.toml"])[0])
-        for label, folder in (("composite", "plays"), ("twist", "twist"))])
+    tail = r.stdout[r.stdout.index("Held-out plays: default vs paper structure") :]
+    rows = demo.comparison_rows(
+        [
+            (
+                label,
+                run_evaluation(
+                    [out / folder],
+                    out / "model.toml",
+                    "uncoupled",
+                    out / "rig.toml",
+                    2.0,
+                    0.0,
+                    compare=[out / "model_paper.toml"],
+                )[0],
+            )
+            for label, folder in (("composite", "plays"), ("twist", "twist"))
+        ]
+    )
     for row in rows:
         line = next(ln for ln in tail.splitlines() if ln.strip().startswith(row["plays"]))
         assert f"{row['default']['position_error_mm']:.2f}" in line
         assert f"{row['paper']['position_error_mm']:.2f}" in line
         assert f"{row['default_over_paper']:.2f}" in line
         assert row["default_over_paper"] == pytest.approx(
-            row["default"]["position_error_mm"] / row["paper"]["position_error_mm"])
+            row["default"]["position_error_mm"] / row["paper"]["position_error_mm"]
+        )
     # the calibration rewrote the demo's own rig copy, away from the nominal defaults
     rig = load_rig(out / "rig.toml")
     nominal = load_rig()
-    assert any(abs(a.pulse_at_0deg_us - b.pulse_at_0deg_us) > 0.05
-               for a, b in zip(rig.servos, nominal.servos, strict=True))
+    assert any(
+        abs(a.pulse_at_0deg_us - b.pulse_at_0deg_us) > 0.05
+        for a, b in zip(rig.servos, nominal.servos, strict=True)
+    )
     sweep = read_recording(out / "sweep.mcap")
     assert len(sweep.sweep_states) == 3**4
     assert sweep.metadata.get("simulated") in ("true", True)
@@ -102,12 +119,15 @@ def test_demo_quiet_prints_only_the_summary_and_force_redoes_a_folder(tmp_path, 
     # without the twisting trajectory the demo compares on the composite plays only
     monkeypatch.setattr(demo, "trajectory_available", lambda name: False)
     out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"],
-                      env={"COLUMNS": "200"})
+    r = runner.invoke(
+        app,
+        ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"],
+        env={"COLUMNS": "200"},
+    )
     assert r.exit_code == 0, r.output
     assert "$ hsa" not in r.stdout and "estimated - observed" not in r.stdout  # no step output
     assert "no 'twist' trajectory" in r.stderr and not (out / "twist").exists()
-    summary = r.stdout[r.stdout.index("Held-out plays"):].splitlines()
+    summary = r.stdout[r.stdout.index("Held-out plays") :].splitlines()
     rows = [ln.split()[0] for ln in summary if ln.split()[:1] in (["composite"], ["twist"])]
     assert rows == ["composite"]
     lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
@@ -117,8 +137,9 @@ def test_demo_quiet_prints_only_the_summary_and_force_redoes_a_folder(tmp_path, 
     r = runner.invoke(app, ["demo", "-q", "--out", str(out), "--step", "90", "--speeds", "30"])
     assert r.exit_code == 2 and "--force" in r.stderr
     assert (out / "model.toml").read_text() == first
-    r = runner.invoke(app, ["demo", "-q", "--force", "--out", str(out), "--step", "90",
-                            "--speeds", "30"])
+    r = runner.invoke(
+        app, ["demo", "-q", "--force", "--out", str(out), "--step", "90", "--speeds", "30"]
+    )
     assert r.exit_code == 0, r.output
     assert (out / "model.toml").is_file() and (out / "plays" / "composite_30rpm.mcap").is_file()
 
@@ -133,9 +154,25 @@ def test_sigterm_stops_the_demo_with_the_signal_status(tmp_path):
     import time
 
     out = tmp_path / "demo"
-    proc = subprocess.Popen([sys.executable, "-m", "hsa_cli", "demo", "-q", "--out", str(out),
-                             "--step", "60", "--speeds", "30"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hsa_cli",
+            "demo",
+            "-q",
+            "--out",
+            str(out),
+            "--step",
+            "60",
+            "--speeds",
+            "30",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     sweep = out / "sweep.mcap"
     for _ in range(1200):  # poll until the sweep has started writing (at most a minute)
         if proc.poll() is not None or (sweep.exists() and sweep.stat().st_size > 0):

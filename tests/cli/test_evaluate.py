@@ -24,9 +24,12 @@ except ImportError:  # the package __init__ re-exports it once the recording iss
 RIG = load_rig(None)
 T0 = 1_767_225_600.0
 # The "true" platform: a coupled model the synthetic poses are made from.
-TRUTH = Model(RIG.hsa_spacing_mm,
-              0.11 * np.eye(4) + 0.004 * (np.ones((4, 4)) - np.eye(4)),
-              np.array([121.0, 121.5, 121.2, 120.8]), source="<truth>")
+TRUTH = Model(
+    RIG.hsa_spacing_mm,
+    0.11 * np.eye(4) + 0.004 * (np.ones((4, 4)) - np.eye(4)),
+    np.array([121.0, 121.5, 121.2, 120.8]),
+    source="<truth>",
+)
 BASE_Q = np.array([0.0, 0.0, math.sin(math.pi / 8), math.cos(math.pi / 8)])  # 45 deg about z
 BASE_P_M = np.array([0.2, -0.1, 0.8])
 
@@ -47,10 +50,17 @@ def _platform_world(theta):
     return pos_m, quat
 
 
-def write_run(path: Path, speed_rpm: float | None = 15.0, duration_s: float = 4.0,
-              lag_s: float = 0.0, servo: bool = True, bodies=("base", "platform"),
-              servo_offset_s: float = 0.0, play_completed: bool | None = None,
-              start_s: float = 0.0):
+def write_run(
+    path: Path,
+    speed_rpm: float | None = 15.0,
+    duration_s: float = 4.0,
+    lag_s: float = 0.0,
+    servo: bool = True,
+    bodies=("base", "platform"),
+    servo_offset_s: float = 0.0,
+    play_completed: bool | None = None,
+    start_s: float = 0.0,
+):
     """A play-like recording: mocap at 100 Hz, servo states at 50 Hz. The platform shows
     the truth model at theta(t - lag_s). play_completed: add the ``hsa.play`` record that
     ``hsa play`` writes at the end (completed true/false), as an interrupted run has it."""
@@ -60,40 +70,60 @@ def write_run(path: Path, speed_rpm: float | None = 15.0, duration_s: float = 4.
     meta = {} if speed_rpm is None else {"speed_rpm": speed_rpm}
     if play_completed is not None:
         meta.update(trajectory="composite", keyframes=33)
-    with RecordingWriter(path, rig=RIG, command="test", metadata=meta, simulated=True,
-                         background_flush=False) as w:
+    with RecordingWriter(
+        path, rig=RIG, command="test", metadata=meta, simulated=True, background_flush=False
+    ) as w:
         if play_completed is not None:
-            w.add_metadata("hsa.play", {"completed": play_completed,
-                                        "keyframes_completed": 33 if play_completed else 12,
-                                        "speed_mode": "host"})
+            w.add_metadata(
+                "hsa.play",
+                {
+                    "completed": play_completed,
+                    "keyframes_completed": 33 if play_completed else 12,
+                    "speed_mode": "host",
+                },
+            )
         if servo:
             for ts, th in zip(t_s, _theta(t_s - T0 - start_s), strict=True):
                 w.write_servo_state(ts, th, RIG.servos[0].pulse_from_theta(th), True)
         for i, tm in enumerate(t_m):
-            poses = {"base": BodyPose("base", 1, tuple(BASE_P_M), tuple(BASE_Q)),
-                     "platform": BodyPose("platform", 2, tuple(pos[i]), tuple(quat[i]))}
-            w.write_mocap_frame(MocapFrame(i, tm - T0, tm,
-                                           {k: v for k, v in poses.items() if k in bodies}))
+            poses = {
+                "base": BodyPose("base", 1, tuple(BASE_P_M), tuple(BASE_Q)),
+                "platform": BodyPose("platform", 2, tuple(pos[i]), tuple(quat[i])),
+            }
+            w.write_mocap_frame(
+                MocapFrame(i, tm - T0, tm, {k: v for k, v in poses.items() if k in bodies})
+            )
 
 
 def write_sweep(path: Path):
     """A sweep-like recording: 9 settled states (+1 timed out) with mean poses."""
-    thetas = np.array([[a, b, 180 - a, 180 - b] for a in (0, 90, 180) for b in (0, 90, 180)],
-                      float)
+    thetas = np.array([[a, b, 180 - a, 180 - b] for a in (0, 90, 180) for b in (0, 90, 180)], float)
     pos, quat = _platform_world(thetas)
-    with RecordingWriter(path, rig=RIG, command="test sweep", simulated=True,
-                         background_flush=False) as w:
+    with RecordingWriter(
+        path, rig=RIG, command="test sweep", simulated=True, background_flush=False
+    ) as w:
         for i, th in enumerate([*thetas, thetas[0]]):
             k = min(i, len(thetas) - 1)
             pose = {"position_sd_m": [0.0] * 3, "rotation_sd_rad": 0.0, "valid_fraction": 1.0}
-            w.write_sweep_state({
-                "index": i, "theta_deg": th.tolist(),
-                "status": "settled" if i < len(thetas) else "timeout", "reason": "",
-                "attempts": 1, "t_start_s": T0 + i, "t_settled_s": T0 + i + 0.5,
-                "t_end_s": T0 + i + 0.9, "n_samples": 30,
-                "base": {**pose, "position_m": BASE_P_M.tolist(), "quat_xyzw": BASE_Q.tolist()},
-                "platform": {**pose, "position_m": pos[k].tolist(),
-                             "quat_xyzw": quat[k].tolist()}})
+            w.write_sweep_state(
+                {
+                    "index": i,
+                    "theta_deg": th.tolist(),
+                    "status": "settled" if i < len(thetas) else "timeout",
+                    "reason": "",
+                    "attempts": 1,
+                    "t_start_s": T0 + i,
+                    "t_settled_s": T0 + i + 0.5,
+                    "t_end_s": T0 + i + 0.9,
+                    "n_samples": 30,
+                    "base": {**pose, "position_m": BASE_P_M.tolist(), "quat_xyzw": BASE_Q.tolist()},
+                    "platform": {
+                        **pose,
+                        "position_m": pos[k].tolist(),
+                        "quat_xyzw": quat[k].tolist(),
+                    },
+                }
+            )
 
 
 @pytest.fixture()
@@ -115,19 +145,32 @@ def test_json_truth_model_is_exact_and_baseline_is_not(tmp_path, truth_model):
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert set(d) == {"models", "by_speed", "recordings"} and d["by_speed"] == {}
-    assert d["recordings"] == [{"name": "run.mcap", "path": str(rec), "kind": "run",
-                                "complete": True, "incomplete_reason": None,
-                                "included": True}]
+    assert d["recordings"] == [
+        {
+            "name": "run.mcap",
+            "path": str(rec),
+            "kind": "run",
+            "complete": True,
+            "incomplete_reason": None,
+            "included": True,
+        }
+    ]
     m, b = d["models"]["model"], d["models"]["baseline"]
     assert m["n_samples"] == b["n_samples"] == 400
-    for key in ("length_error_mm", "position_error_mm", "position_error_pct",
-                "alpha_error_deg", "phi_error_deg"):
+    for key in (
+        "length_error_mm",
+        "position_error_mm",
+        "position_error_pct",
+        "alpha_error_deg",
+        "phi_error_deg",
+    ):
         assert set(m[key]) == {"mean", "sd", "min", "max", "rmse", "p95"}
         # Servo log at 50 Hz, linear interpolation of a smooth input: tiny errors only.
         assert m[key]["rmse"] < 0.05, key
     assert b["length_error_mm"]["rmse"] > 1.0  # the uncoupled 122 mm baseline is off
     assert b["position_error_pct"]["mean"] == pytest.approx(
-        b["position_error_mm"]["mean"] * 100 / RIG.uncoupled_model().rest_length_mm)
+        b["position_error_mm"]["mean"] * 100 / RIG.uncoupled_model().rest_length_mm
+    )
 
 
 def test_known_lag_is_recovered_with_lag_option(tmp_path, truth_model):
@@ -151,8 +194,14 @@ def test_folder_groups_by_speed_and_tables(tmp_path, truth_model):
     assert d["models"]["model"]["n_samples"] == 300
     r = _run(folder, "--model", truth_model)
     assert r.exit_code == 0, r.output
-    for text in ("position mm", "HSA A mm", "phi deg", "By servo speed", "0.15",
-                 "samples left out"):
+    for text in (
+        "position mm",
+        "HSA A mm",
+        "phi deg",
+        "By servo speed",
+        "0.15",
+        "samples left out",
+    ):
         assert text in r.stdout
 
 
@@ -178,8 +227,12 @@ def test_csv_per_sample_errors(tmp_path, truth_model):
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 100
     assert rows[0]["recording"] == "run.mcap" and float(rows[0]["speed_rpm"]) == 15
-    for key in ("model_length_A_error_mm", "baseline_position_error_pct",
-                "model_phi_error_deg", "theta_D_deg"):
+    for key in (
+        "model_length_A_error_mm",
+        "baseline_position_error_pct",
+        "model_phi_error_deg",
+        "theta_D_deg",
+    ):
         assert key in rows[0]
     assert abs(float(rows[50]["model_position_error_mm"])) < 0.05
     assert not list(tmp_path.glob(".errors.csv.*"))
@@ -197,8 +250,12 @@ def test_plots_written(tmp_path, truth_model):
     r = _run(folder, "--model", truth_model, "--plot", out)
     assert r.exit_code == 0, r.output
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["comparison_r1.png", "comparison_r30.png", "length_error.png",
-                     "position_error_by_speed.png"]
+    assert names == [
+        "comparison_r1.png",
+        "comparison_r30.png",
+        "length_error.png",
+        "position_error_by_speed.png",
+    ]
     for p in out.iterdir():
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -223,12 +280,15 @@ def test_plot_without_matplotlib_is_one_line(tmp_path, monkeypatch):
     assert not (tmp_path / "figs").exists()
 
 
-@pytest.mark.parametrize(("kind", "match"), [
-    ("no_servo", "no servo angles"),
-    ("no_platform", "no poses of rigid body 'platform'"),
-    ("no_overlap", "time ranges do not overlap"),
-    ("missing", "no such recording"),
-])
+@pytest.mark.parametrize(
+    ("kind", "match"),
+    [
+        ("no_servo", "no servo angles"),
+        ("no_platform", "no poses of rigid body 'platform'"),
+        ("no_overlap", "time ranges do not overlap"),
+        ("missing", "no such recording"),
+    ],
+)
 def test_bad_recordings_one_line(tmp_path, kind, match):
     rec = tmp_path / "bad.mcap"
     if kind == "no_servo":
@@ -269,9 +329,11 @@ def test_phi_threshold_option_and_option_errors(tmp_path, truth_model):
     hi = json.loads(_run(rec, "--json", "--phi-min-alpha", "90").stdout)["models"]["model"]
     assert lo["n_phi_excluded"] == 0 and hi["n_phi_excluded"] == 100
     assert hi["phi_error_deg"]["mean"] is None and lo["phi_error_deg"]["mean"] is not None
-    for args, match in ((["--by", "colour"], "expected 'speed'"),
-                        (["--csv", tmp_path / "nowhere" / "e.csv"], "does not exist"),
-                        (["--phi-min-alpha", "-1"], "expected >= 0")):
+    for args, match in (
+        (["--by", "colour"], "expected 'speed'"),
+        (["--csv", tmp_path / "nowhere" / "e.csv"], "does not exist"),
+        (["--phi-min-alpha", "-1"], "expected >= 0"),
+    ):
         r = _run(rec, *args)
         assert r.exit_code == 2 and match in r.stderr, (args, r.output)
 
@@ -281,8 +343,9 @@ def test_real_sim_sweep_is_a_valid_input(tmp_path):
     from hsa_cli.recording import read_recording
 
     rec = tmp_path / "sweep.mcap"
-    r = CliRunner().invoke(app, ["sweep", "--rig", "sim", "--out", str(rec), "--step", "180",
-                                 "--json"])
+    r = CliRunner().invoke(
+        app, ["sweep", "--rig", "sim", "--out", str(rec), "--step", "180", "--json"]
+    )
     assert r.exit_code == 0, r.output
     settled = sum(s["status"] == "settled" for s in read_recording(rec).sweep_states)
     assert settled > 0
@@ -313,8 +376,7 @@ def test_interrupted_play_run_is_left_out_with_a_notice(tmp_path, truth_model):
     folder = tmp_path / "plays"
     folder.mkdir()
     write_run(folder / "composite_5rpm.mcap", speed_rpm=5, duration_s=1.0, play_completed=True)
-    write_run(folder / "composite_30rpm.mcap", speed_rpm=30, duration_s=0.5,
-              play_completed=False)
+    write_run(folder / "composite_30rpm.mcap", speed_rpm=30, duration_s=0.5, play_completed=False)
     r = _run(folder, "--model", truth_model, "--json")
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
@@ -339,10 +401,8 @@ def test_include_incomplete_keeps_and_marks_them(tmp_path, truth_model):
     folder = tmp_path / "plays"
     folder.mkdir()
     write_run(folder / "composite_5rpm.mcap", speed_rpm=5, duration_s=1.0, play_completed=True)
-    write_run(folder / "composite_30rpm.mcap", speed_rpm=30, duration_s=0.5,
-              play_completed=False)
-    d = json.loads(_run(folder, "--model", truth_model, "--json",
-                        "--include-incomplete").stdout)
+    write_run(folder / "composite_30rpm.mcap", speed_rpm=30, duration_s=0.5, play_completed=False)
+    d = json.loads(_run(folder, "--model", truth_model, "--json", "--include-incomplete").stdout)
     assert d["models"]["model"]["n_samples"] == 150
     inc = [x for x in d["recordings"] if not x["complete"]]
     assert [x["name"] for x in inc] == ["composite_30rpm.mcap"]
@@ -414,8 +474,10 @@ def test_two_recordings_with_one_name_get_two_figures(tmp_path):
     figs = tmp_path / "figs"
     r = _run(tmp_path / "a" / "run.mcap", tmp_path / "b" / "run.mcap", "--plot", figs)
     assert r.exit_code == 0, r.output
-    assert sorted(p.name for p in figs.glob("comparison_*")) == ["comparison_run.png",
-                                                                "comparison_run_2.png"]
+    assert sorted(p.name for p in figs.glob("comparison_*")) == [
+        "comparison_run.png",
+        "comparison_run_2.png",
+    ]
 
 
 def test_a_real_interrupted_hsa_play_recording(tmp_path, monkeypatch):
@@ -433,8 +495,9 @@ def test_a_real_interrupted_hsa_play_recording(tmp_path, monkeypatch):
 
     monkeypatch.setattr(sv.ServoArray, "move", move)
     rec = tmp_path / "cut.mcap"
-    r = CliRunner().invoke(app, ["play", "composite", "--rig", "sim", "--speed-rpm", "30",
-                                 "--out", str(rec)])
+    r = CliRunner().invoke(
+        app, ["play", "composite", "--rig", "sim", "--speed-rpm", "30", "--out", str(rec)]
+    )
     assert r.exit_code == 130, r.output
     monkeypatch.setattr(sv.ServoArray, "move", real)
     r = _run(rec, "--json")

@@ -21,11 +21,17 @@ from hsa_cli.recording import RecordingWriter
 
 RIG = load_rig(None)
 T0 = 1_767_225_600.0
-PAPER = Model(RIG.hsa_spacing_mm, 0.11 * np.eye(4) + 0.004 * (np.ones((4, 4)) - np.eye(4)),
-              np.array([121.0, 121.5, 121.2, 120.8]), source="<paper>", structure="paper")
-TRUTH = PAPER.replace(structure="symmetric",
-                      twist=Twist(yaw_deg_per_deg=0.1, yaw0_deg=0.0,
-                                  length_e_mm=(0.5, -0.5, 0.5, -0.5)))
+PAPER = Model(
+    RIG.hsa_spacing_mm,
+    0.11 * np.eye(4) + 0.004 * (np.ones((4, 4)) - np.eye(4)),
+    np.array([121.0, 121.5, 121.2, 120.8]),
+    source="<paper>",
+    structure="paper",
+)
+TRUTH = PAPER.replace(
+    structure="symmetric",
+    twist=Twist(yaw_deg_per_deg=0.1, yaw0_deg=0.0, length_e_mm=(0.5, -0.5, 0.5, -0.5)),
+)
 BASE_Q = np.array([0.0, 0.0, math.sin(math.pi / 8), math.cos(math.pi / 8)])
 BASE_P_M = np.array([0.2, -0.1, 0.8])
 
@@ -46,13 +52,21 @@ def write_twist_run(path: Path, duration_s: float = 4.0, speed_rpm: float = 15.0
     Rb = kinematics.matrix_from_quat(BASE_Q[None, :])[0]
     pos = BASE_P_M + (pe.position_mm @ Rb.T) / 1000.0
     quat = kinematics.quat_from_matrix(Rb[None] @ pe.rotation)
-    with RecordingWriter(path, rig=RIG, command="test", metadata={"speed_rpm": speed_rpm},
-                         simulated=True, background_flush=False) as w:
+    with RecordingWriter(
+        path,
+        rig=RIG,
+        command="test",
+        metadata={"speed_rpm": speed_rpm},
+        simulated=True,
+        background_flush=False,
+    ) as w:
         for ts, th in zip(t_s, _theta(t_s - T0), strict=True):
             w.write_servo_state(ts, th, RIG.servos[0].pulse_from_theta(th), True)
         for i, tm in enumerate(t_m):
-            poses = {"base": BodyPose("base", 1, tuple(BASE_P_M), tuple(BASE_Q)),
-                     "platform": BodyPose("platform", 2, tuple(pos[i]), tuple(quat[i]))}
+            poses = {
+                "base": BodyPose("base", 1, tuple(BASE_P_M), tuple(BASE_Q)),
+                "platform": BodyPose("platform", 2, tuple(pos[i]), tuple(quat[i])),
+            }
             w.write_mocap_frame(MocapFrame(i, tm - T0, tm, poses))
 
 
@@ -61,8 +75,11 @@ def files(tmp_path):
     rec = tmp_path / "twist_15rpm.mcap"
     write_twist_run(rec)
     model = tmp_path / "fitted_twist.toml"
-    model.write_text(TRUTH.replace(theta_min_deg=np.full(4, 20.0),
-                                   theta_max_deg=np.full(4, 160.0)).to_toml("truth"))
+    model.write_text(
+        TRUTH.replace(theta_min_deg=np.full(4, 20.0), theta_max_deg=np.full(4, 160.0)).to_toml(
+            "truth"
+        )
+    )
     paper = tmp_path / "fitted_paper.toml"
     paper.write_text(PAPER.to_toml("paper structure"))
     return rec, model, paper
@@ -86,14 +103,18 @@ def test_json_yaw_twist_model_exact_paper_model_sees_the_twist(files):
     # the paper structure predicts no yaw: its yaw error is minus the platform's twist
     tau = kinematics.twist_sum_deg(_theta(np.arange(0.0, 4.0, 0.02)))
     assert d["compare_1"]["yaw_error_deg"]["rmse"] == pytest.approx(
-        np.sqrt(np.mean((0.1 * tau) ** 2)), rel=1e-6)
+        np.sqrt(np.mean((0.1 * tau) ** 2)), rel=1e-6
+    )
     assert d["compare_1"]["position_error_mm"]["mean"] > 0.5
 
 
 def test_table_names_every_model_file_and_splits_by_the_fitted_range(files):
     rec, model, paper = files
-    r = CliRunner().invoke(app, ["evaluate", str(rec), "--model", str(model), "--compare",
-                                 str(paper)], env={"COLUMNS": "200"})
+    r = CliRunner().invoke(
+        app,
+        ["evaluate", str(rec), "--model", str(model), "--compare", str(paper)],
+        env={"COLUMNS": "200"},
+    )
     assert r.exit_code == 0, r.output
     out = r.stdout
     assert "model: fitted_twist.toml" in out and "compare_1: fitted_paper.toml" in out
@@ -174,13 +195,18 @@ def test_compare_is_repeatable_in_order_and_no_range_means_no_range_table(files,
     rec, model, paper = files
     other = tmp_path / "other.toml"
     other.write_text(PAPER.replace(beta1_mm=PAPER.beta1_mm + 1.0).to_toml())
-    d = json.loads(_run(rec, "--model", paper, "--compare", other, "--compare", model,
-                        "--json").stdout)["models"]
+    d = json.loads(
+        _run(rec, "--model", paper, "--compare", other, "--compare", model, "--json").stdout
+    )["models"]
     assert [(k, v["name"]) for k, v in d.items()] == [
-        ("model", "fitted_paper.toml"), ("baseline", "uncoupled"),
-        ("compare_1", "other.toml"), ("compare_2", "fitted_twist.toml")]
+        ("model", "fitted_paper.toml"),
+        ("baseline", "uncoupled"),
+        ("compare_1", "other.toml"),
+        ("compare_2", "fitted_twist.toml"),
+    ]
     assert d["compare_1"]["position_error_mm"]["mean"] > d["model"]["position_error_mm"]["mean"]
-    r = CliRunner().invoke(app, ["evaluate", str(rec), "--model", str(paper)],
-                           env={"COLUMNS": "200"})
+    r = CliRunner().invoke(
+        app, ["evaluate", str(rec), "--model", str(paper)], env={"COLUMNS": "200"}
+    )
     assert r.exit_code == 0, r.output
     assert "fitted range" not in r.stdout and "compare_1" not in r.stdout

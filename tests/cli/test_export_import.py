@@ -38,10 +38,13 @@ def test_export_uses_config_bodies(tmp_path):
     p = make_recording(tmp_path / "r.mcap")
     cfg = tmp_path / "rig.toml"
     from hsa_cli.model import builtin_text
-    cfg.write_text(builtin_text("rig.toml").replace('platform_body = "platform"',
-                                                    'platform_body = "top"'))
-    res = runner.invoke(app, ["export", "csv", str(p), "-o", str(tmp_path / "x.csv"),
-                              "--config", str(cfg)])
+
+    cfg.write_text(
+        builtin_text("rig.toml").replace('platform_body = "platform"', 'platform_body = "top"')
+    )
+    res = runner.invoke(
+        app, ["export", "csv", str(p), "-o", str(tmp_path / "x.csv"), "--config", str(cfg)]
+    )
     assert res.exit_code == 2 and "no rigid body 'top'" in res.stderr
     assert not (tmp_path / "x.csv").exists()
 
@@ -62,8 +65,9 @@ def test_export_import_errors(tmp_path):
     assert res.exit_code == 2
     assert "line 2, column platform_qw: 'x1' is not a number" in res.stderr
     assert not (tmp_path / "o.mcap").exists()
-    res = runner.invoke(app, ["import", "csv", str(tmp_path / "none.csv"), "-o",
-                              str(tmp_path / "o.mcap")])
+    res = runner.invoke(
+        app, ["import", "csv", str(tmp_path / "none.csv"), "-o", str(tmp_path / "o.mcap")]
+    )
     assert res.exit_code == 2 and "no such file" in res.stderr
 
 
@@ -130,9 +134,11 @@ def test_planted_temp_symlink_is_not_followed(tmp_path):
     with O_EXCL, so the planted link and its target stay as they were."""
     p, csv_path = _csv_of(tmp_path)
     victim = tmp_path / "victim.txt"
-    for args, out in ((["export", "csv", str(p)], tmp_path / "new.csv"),
-                      (["import", "csv", str(csv_path)], tmp_path / "new.mcap"),
-                      (["recover", str(p)], tmp_path / "fixed.mcap")):
+    for args, out in (
+        (["export", "csv", str(p)], tmp_path / "new.csv"),
+        (["import", "csv", str(csv_path)], tmp_path / "new.mcap"),
+        (["recover", str(p)], tmp_path / "fixed.mcap"),
+    ):
         victim.write_text("do not touch")
         planted = out.with_name(out.name + ".tmp")
         planted.symlink_to(victim)
@@ -203,15 +209,20 @@ def test_sigterm_during_import_leaves_nothing(tmp_path):
     n = 20_000
     row = ",0,0,0,0,0,0,0,0,0,0,1,0,0,120,0,0,0,1\n"
     csv_path = tmp_path / "big.csv"
-    csv_path.write_text(",".join(HEADER) + "\n"
-                        + "".join(f"{1e9 + i * 0.01:.2f}" + row for i in range(n)))
+    csv_path.write_text(
+        ",".join(HEADER) + "\n" + "".join(f"{1e9 + i * 0.01:.2f}" + row for i in range(n))
+    )
     out = tmp_path / "o.mcap"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     code = "import sys; from hsa_cli.cli.app import main; sys.argv = ['hsa', *sys.argv[1:]]; main()"
-    child = subprocess.Popen([sys.executable, "-c", code, "import", "csv", str(csv_path), "-o",
-                              str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, env=env)
+    child = subprocess.Popen(
+        [sys.executable, "-c", code, "import", "csv", str(csv_path), "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and child.poll() is None:

@@ -22,8 +22,15 @@ def run(*args):
 # hsa fit hsa-length
 
 
-def write_instron(path: Path, alpha0=0.124, alpha1=0.119, angles=range(0, 181, 30),
-                  x_column="displacement_mm", noise_mm=0.0, seed=0) -> Path:
+def write_instron(
+    path: Path,
+    alpha0=0.124,
+    alpha1=0.119,
+    angles=range(0, 181, 30),
+    x_column="displacement_mm",
+    noise_mm=0.0,
+    seed=0,
+) -> Path:
     """A synthetic Instron export: at each servo angle a displacement ramp through the
     zero-force point x0 = alpha0 * angle + alpha1 with a linear spring force."""
     rng = np.random.default_rng(seed)
@@ -62,17 +69,21 @@ def test_hsa_length_with_length_column_and_report(tmp_path):
     assert 0.99 < obj["r2"] < 1.0
 
 
-@pytest.mark.parametrize(("content", "match"), [
-    ("angle_deg,force_N\n0,1\n", "no displacement_mm or length_mm column"),
-    ("angle_deg,length_mm,displacement_mm,force_N\n0,1,1,1\n", "both displacement_mm"),
-    ("angle_deg,length_mm\n0,1\n", "missing column(s) force_N"),
-    ("angle_deg,length_mm,force_N\n0,abc,1\n", "row 2, column length_mm: 'abc'"),
-    ("angle_deg,length_mm,force_N\n", "no data rows"),
-    ("angle_deg,length_mm,force_N\n0,1,1\n0,2,2\n90,1,-1\n90,2,1\n180,1,-1\n180,2,1\n",
-     "at 0 deg the force never changes sign"),
-    ("angle_deg,length_mm,force_N\n0,1,-1\n0,2,1\n90,1,-1\n90,2,1\n",
-     "at 2 servo angle"),
-])
+@pytest.mark.parametrize(
+    ("content", "match"),
+    [
+        ("angle_deg,force_N\n0,1\n", "no displacement_mm or length_mm column"),
+        ("angle_deg,length_mm,displacement_mm,force_N\n0,1,1,1\n", "both displacement_mm"),
+        ("angle_deg,length_mm\n0,1\n", "missing column(s) force_N"),
+        ("angle_deg,length_mm,force_N\n0,abc,1\n", "row 2, column length_mm: 'abc'"),
+        ("angle_deg,length_mm,force_N\n", "no data rows"),
+        (
+            "angle_deg,length_mm,force_N\n0,1,1\n0,2,2\n90,1,-1\n90,2,1\n180,1,-1\n180,2,1\n",
+            "at 0 deg the force never changes sign",
+        ),
+        ("angle_deg,length_mm,force_N\n0,1,-1\n0,2,1\n90,1,-1\n90,2,1\n", "at 2 servo angle"),
+    ],
+)
 def test_hsa_length_bad_csv_exit_2(tmp_path, content, match):
     p = tmp_path / "bad.csv"
     p.write_text(content, encoding="utf-8")
@@ -108,10 +119,14 @@ from hsa_cli.recording import RecordingWriter  # noqa: E402
 
 def true_beta0() -> np.ndarray:
     """Coupled, non-circulant and arc-consistent (lA + lC == lB + lD for every theta)."""
-    b = np.array([[0.124, 0.020, -0.010, 0.015],
-                  [0.030, 0.118, 0.025, -0.005],
-                  [-0.012, 0.018, 0.130, 0.022],
-                  [0.0, 0.0, 0.0, 0.0]])
+    b = np.array(
+        [
+            [0.124, 0.020, -0.010, 0.015],
+            [0.030, 0.118, 0.025, -0.005],
+            [-0.012, 0.018, 0.130, 0.022],
+            [0.0, 0.0, 0.0, 0.0],
+        ]
+    )
     b[3] = b[0] + b[2] - b[1]
     return b
 
@@ -143,9 +158,22 @@ def _body(name, i, pos, q, valid=True):
     return BodyPose(name, i, tuple(float(v) for v in pos), tuple(float(v) for v in q), valid)
 
 
-def write_sweep(path: Path, *, theta=GRID, beta0=None, beta1=BETA1, rig: Rig | None = None,
-                attach_rig=True, status=None, valid_fraction=None, index_offset=0,
-                samples=4, summary_shift_m=0.0, metadata=None, chunk_bytes=1 << 20) -> Path:
+def write_sweep(
+    path: Path,
+    *,
+    theta=GRID,
+    beta0=None,
+    beta1=BETA1,
+    rig: Rig | None = None,
+    attach_rig=True,
+    status=None,
+    valid_fraction=None,
+    index_offset=0,
+    samples=4,
+    summary_shift_m=0.0,
+    metadata=None,
+    chunk_bytes=1 << 20,
+) -> Path:
     """A sweep recording: per state `samples` mocap frames in its settled window plus the
     hsa.SweepState summary. status / valid_fraction: {state number: value} overrides.
     summary_shift_m moves the summary's platform position (not the raw samples) so that a
@@ -157,33 +185,61 @@ def write_sweep(path: Path, *, theta=GRID, beta0=None, beta1=BETA1, rig: Rig | N
     bp, bq, pp, pq = world_poses(theta, beta0, beta1, rig.d_mm)
     t0 = 1_700_000_000.0
     frame = 0
-    with RecordingWriter(path, rig=rig if attach_rig else None, command="test sweep",
-                         metadata=metadata or {}, simulated=True, seed=1,
-                         background_flush=False, chunk_bytes=chunk_bytes) as w:
+    with RecordingWriter(
+        path,
+        rig=rig if attach_rig else None,
+        command="test sweep",
+        metadata=metadata or {},
+        simulated=True,
+        seed=1,
+        background_flush=False,
+        chunk_bytes=chunk_bytes,
+    ) as w:
         for i, th in enumerate(theta):
             ts = t0 + 2.0 * i
             t_set, t_end = ts + 0.5, ts + 0.5 + 0.1 * (samples - 1)
             for k in range(samples):
                 frame += 1
                 tk = t_set + 0.1 * k
-                w.write_mocap_frame(MocapFrame(frame, tk - t0, tk, {
-                    rig.base_body: _body(rig.base_body, 1, bp, bq),
-                    rig.platform_body: _body(rig.platform_body, 2, pp[i], pq[i])}))
+                w.write_mocap_frame(
+                    MocapFrame(
+                        frame,
+                        tk - t0,
+                        tk,
+                        {
+                            rig.base_body: _body(rig.base_body, 1, bp, bq),
+                            rig.platform_body: _body(rig.platform_body, 2, pp[i], pq[i]),
+                        },
+                    )
+                )
             w.write_servo_state(t_end, th, [1500.0] * 4, False)
             vf = valid_fraction.get(i, 1.0)
 
             def summ(pos, q, vf=vf):
-                return {"position_m": list(pos), "quat_xyzw": list(q),
-                        "position_sd_m": [0.0, 0.0, 0.0], "rotation_sd_rad": 0.0,
-                        "valid_fraction": vf}
+                return {
+                    "position_m": list(pos),
+                    "quat_xyzw": list(q),
+                    "position_sd_m": [0.0, 0.0, 0.0],
+                    "rotation_sd_rad": 0.0,
+                    "valid_fraction": vf,
+                }
 
             st = status.get(i, "settled")
-            w.write_sweep_state({
-                "index": index_offset + i, "theta_deg": list(th), "status": st,
-                "reason": "" if st == "settled" else "did not settle", "attempts": 1,
-                "t_start_s": ts, "t_settled_s": t_set if st == "settled" else None,
-                "t_end_s": t_end, "n_samples": samples,
-                "base": summ(bp, bq), "platform": summ(pp[i] + summary_shift_m, pq[i])})
+            w.write_sweep_state(
+                {
+                    "index": index_offset + i,
+                    "theta_deg": list(th),
+                    "status": st,
+                    "reason": "" if st == "settled" else "did not settle",
+                    "attempts": 1,
+                    "t_start_s": ts,
+                    "t_settled_s": t_set if st == "settled" else None,
+                    "t_end_s": t_end,
+                    "n_samples": samples,
+                    "base": summ(bp, bq),
+                    "platform": summ(pp[i] + summary_shift_m, pq[i]),
+                }
+            )
     return path
 
 
@@ -198,8 +254,16 @@ def test_fit_recovers_known_beta0_from_recording_json(default_sweep):
     r = run("fit", rec, "--structure", "full", "--json")
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
-    for key in ("beta0_regression", "beta1_regression", "beta0", "beta1", "structure", "r2",
-                "residual_mm", "n_states"):
+    for key in (
+        "beta0_regression",
+        "beta1_regression",
+        "beta0",
+        "beta1",
+        "structure",
+        "r2",
+        "residual_mm",
+        "n_states",
+    ):
         assert key in obj
     assert "cv" not in obj
     assert obj["structure"] == "full" and obj["n_states"] == 81
@@ -253,14 +317,25 @@ def test_fit_report_tables(default_sweep):
     rec = default_sweep
     r = run("fit", rec, "--cv", "3", "--structure", "circulant")
     assert r.exit_code == 0, r.output
-    for text in ("beta0,regression", "chosen: circulant", "R^2", "condition", "cond",
-                 "cross-validation", "recommended:", "nothing written"):
+    for text in (
+        "beta0,regression",
+        "chosen: circulant",
+        "R^2",
+        "condition",
+        "cond",
+        "cross-validation",
+        "recommended:",
+        "nothing written",
+    ):
         assert text in r.stdout, text
 
 
 def test_bad_and_untracked_states_are_left_out_and_counted(tmp_path):
-    rec = write_sweep(tmp_path / "sweep.mcap", status={3: "timeout", 7: "bad", 9: "timeout"},
-                      valid_fraction={10: 0.5, 11: 0.89, 12: 0.95})
+    rec = write_sweep(
+        tmp_path / "sweep.mcap",
+        status={3: "timeout", 7: "bad", 9: "timeout"},
+        valid_fraction={10: 0.5, 11: 0.89, 12: 0.95},
+    )
     r = run("fit", rec, "--structure", "full", "--json")
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
@@ -275,8 +350,9 @@ def test_bad_and_untracked_states_are_left_out_and_counted(tmp_path):
 
 def test_resumed_sweep_later_file_wins(tmp_path):
     # first file: states 0..49, the last ten timed out (the sweep was interrupted)
-    a = write_sweep(tmp_path / "a.mcap", theta=GRID[:50],
-                    status={i: "timeout" for i in range(40, 50)})
+    a = write_sweep(
+        tmp_path / "a.mcap", theta=GRID[:50], status={i: "timeout" for i in range(40, 50)}
+    )
     # resumed: re-records 40..80
     b = write_sweep(tmp_path / "b.mcap", theta=GRID[40:], index_offset=40)
     r = run("fit", a, b, "--structure", "full", "--json")
@@ -310,8 +386,7 @@ def test_recording_without_rig_uses_config(tmp_path):
     rig_path.write_text(text)
     rig46 = Rig.from_dict(tomllib.loads(text), str(rig_path), text)
     rec = write_sweep(tmp_path / "sweep.mcap", rig=rig46, attach_rig=False)
-    good = json.loads(run("fit", rec, "--config", rig_path, "--structure", "full",
-                          "--json").stdout)
+    good = json.loads(run("fit", rec, "--config", rig_path, "--structure", "full", "--json").stdout)
     np.testing.assert_allclose(good["beta0"], true_beta0(), atol=1e-6)
     assert "rig46.toml" in good["rig"]
     wrong = json.loads(run("fit", rec, "--structure", "full", "--json").stdout)
@@ -363,8 +438,9 @@ def test_same_index_other_angles_refused(tmp_path):
 
 
 def test_too_few_states_refused(tmp_path):
-    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[:8], status={0: "bad", 1: "bad",
-                                                                    2: "timeout"})
+    rec = write_sweep(
+        tmp_path / "s.mcap", theta=GRID[:8], status={0: "bad", 1: "bad", 2: "timeout"}
+    )
     _refused(tmp_path, rec, match="only 5 usable state")
 
 
@@ -374,8 +450,9 @@ def test_servo_that_never_moves_refused(tmp_path):
 
 
 def test_all_states_lost_refused(tmp_path):
-    rec = write_sweep(tmp_path / "s.mcap", theta=GRID[:10],
-                      valid_fraction={i: 0.1 for i in range(10)})
+    rec = write_sweep(
+        tmp_path / "s.mcap", theta=GRID[:10], valid_fraction={i: 0.1 for i in range(10)}
+    )
     _refused(tmp_path, rec, match="no usable states")
 
 
@@ -390,15 +467,18 @@ def test_not_a_sweep_recording_refused(tmp_path):
     _refused(tmp_path, tmp_path / "missing.mcap", match="no such file")
 
 
-@pytest.mark.parametrize(("args", "match"), [
-    (("--structure", "chiral"), "--structure 'chiral'"),
-    (("--twist", "maybe"), "--twist 'maybe': expected one of auto, on, off"),
-    (("--rigid-end", "-3"), "--rigid-end '-3': expected a length in mm (0..50) or 'auto'"),
-    (("--rigid-end", "x"), "--rigid-end 'x'"),
-    (("--cv", "1"), "--cv 1"),
-    (("--cv", "300"), "more folds than"),
-    (("--min-valid", "1.5"), "--min-valid 1.5"),
-])
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (("--structure", "chiral"), "--structure 'chiral'"),
+        (("--twist", "maybe"), "--twist 'maybe': expected one of auto, on, off"),
+        (("--rigid-end", "-3"), "--rigid-end '-3': expected a length in mm (0..50) or 'auto'"),
+        (("--rigid-end", "x"), "--rigid-end 'x'"),
+        (("--cv", "1"), "--cv 1"),
+        (("--cv", "300"), "more folds than"),
+        (("--min-valid", "1.5"), "--min-valid 1.5"),
+    ],
+)
 def test_bad_options_refused(tmp_path, args, match):
     rec = write_sweep(tmp_path / "s.mcap", theta=GRID[::5])
     _refused(tmp_path, rec, *args, match=match)
@@ -414,9 +494,11 @@ def test_out_in_missing_directory_refused(tmp_path):
 def test_fit_a_recording_made_by_import_csv(tmp_path):
     rig = load_rig()
     bp, bq, pp, pq = world_poses(GRID, true_beta0(), BETA1, rig.d_mm)
-    head = ("time_s,theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,base_x_mm,base_y_mm,"
-            "base_z_mm,base_qx,base_qy,base_qz,base_qw,platform_x_mm,platform_y_mm,"
-            "platform_z_mm,platform_qx,platform_qy,platform_qz,platform_qw,state")
+    head = (
+        "time_s,theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,base_x_mm,base_y_mm,"
+        "base_z_mm,base_qx,base_qy,base_qz,base_qw,platform_x_mm,platform_y_mm,"
+        "platform_z_mm,platform_qx,platform_qy,platform_qz,platform_qw,state"
+    )
     lines = [head]
     for i, th in enumerate(GRID):
         for k in range(2):
@@ -442,8 +524,9 @@ def test_config_overrides_attached_rig_and_says_so(tmp_path, default_sweep):
     attached = json.loads(run("fit", default_sweep, "--structure", "full", "--json").stdout)
     np.testing.assert_allclose(attached["beta0"], true_beta0(), atol=1e-6)
     assert "attached rig.toml" in attached["rig"]
-    obj = json.loads(run("fit", default_sweep, "--config", rig_path, "--structure", "full",
-                         "--json").stdout)
+    obj = json.loads(
+        run("fit", default_sweep, "--config", rig_path, "--structure", "full", "--json").stdout
+    )
     # the other spacing changes the observed lengths, so the fit moves
     assert not np.allclose(obj["beta0"], true_beta0(), atol=1e-3)
     assert "rig46.toml (--config, overriding" in obj["rig"]
@@ -522,8 +605,9 @@ def test_sweep_missing_states_says_n_of_n_and_how_to_add_the_pieces(tmp_path):
 
 def test_resumed_pieces_that_cover_the_plan_say_so(tmp_path):
     a = write_sweep(tmp_path / "a.mcap", theta=GRID[:30], metadata=_planned(81))
-    b = write_sweep(tmp_path / "b.mcap", theta=GRID[30:], index_offset=30,
-                    metadata=_planned(51, skipped=30))
+    b = write_sweep(
+        tmp_path / "b.mcap", theta=GRID[30:], index_offset=30, metadata=_planned(51, skipped=30)
+    )
     r = run("fit", a, b, "--structure", "full")
     assert r.exit_code == 0, r.output
     flat = " ".join(r.stdout.split())
@@ -534,8 +618,7 @@ def test_resumed_pieces_that_cover_the_plan_say_so(tmp_path):
     assert "recorded 51 of 81 states (30 never recorded)" in " ".join(r.stdout.split())
 
 
-def test_cv_last_line_names_the_structure_written_and_the_recommendation(tmp_path,
-                                                                         default_sweep):
+def test_cv_last_line_names_the_structure_written_and_the_recommendation(tmp_path, default_sweep):
     out = tmp_path / "model.toml"
     # the truth is coupled and not circulant: the CV recommends full, --structure is paper
     r = run("fit", default_sweep, "--cv", "3", "--structure", "paper", "--out", out)
@@ -567,9 +650,13 @@ def test_real_sweep_cut_short_and_resumed(tmp_path):
     full = read_recording(a)
     assert full.metadata["sweep_states_planned"] == "81"
     cut = tmp_path / "cut.mcap"
-    with RecordingWriter(cut, rig=load_rig(), command="cut", simulated=True,
-                         metadata={k: v for k, v in full.metadata.items()
-                                   if k.startswith("sweep_")}) as w:
+    with RecordingWriter(
+        cut,
+        rig=load_rig(),
+        command="cut",
+        simulated=True,
+        metadata={k: v for k, v in full.metadata.items() if k.startswith("sweep_")},
+    ) as w:
         for st in full.sweep_states[:30]:
             w.write_sweep_state(st)
     r = run("fit", cut, "--json")
@@ -578,8 +665,20 @@ def test_real_sweep_cut_short_and_resumed(tmp_path):
     n = obj["states"]["unique"]
     assert 0 < n < 81 and obj["states"]["planned"] == 81
     assert f"recorded {n} of 81 states" in " ".join(r.stderr.split())
-    r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--resume", cut,
-            "--out", b, "--json")
+    r = run(
+        "sweep",
+        "--rig",
+        "sim",
+        "--step",
+        90,
+        "--log-frames",
+        "none",
+        "--resume",
+        cut,
+        "--out",
+        b,
+        "--json",
+    )
     assert r.exit_code == 0, r.output
     r = run("fit", cut, b)
     assert r.exit_code == 0, r.output
@@ -598,8 +697,13 @@ def test_empty_sweep_piece_is_left_out_with_a_notice(tmp_path, default_sweep):
     """A sweep killed before its first state, then resumed: `hsa fit a.mcap b.mcap` fits the
     piece with states and names the empty one (it used to refuse the whole chain)."""
     empty = tmp_path / "a.mcap"
-    with RecordingWriter(empty, rig=load_rig(), command="hsa sweep", background_flush=False,
-                         metadata={"sweep_grid": '{"lo": 0}', "sweep_states_planned": 81}) as w:
+    with RecordingWriter(
+        empty,
+        rig=load_rig(),
+        command="hsa sweep",
+        background_flush=False,
+        metadata={"sweep_grid": '{"lo": 0}', "sweep_states_planned": 81},
+    ) as w:
         w.write_servo_state(1.0, [0.0] * 4, [1500.0] * 4, False)
     r = run("fit", empty, default_sweep, "--json")
     assert r.exit_code == 0, r.output
@@ -623,8 +727,11 @@ def test_model_file_and_json_are_cut_from_one_dict(tmp_path, default_sweep):
     data = tomllib.loads(out.read_text())
     assert set(data["fit"]) == {k for k in FIT_KEYS if obj.get(k) is not None}
     for k in data["fit"]:
-        assert data["fit"][k] == pytest.approx(toml_safe(obj[k]), nan_ok=True) \
-            if isinstance(obj[k], float) else data["fit"][k] == toml_safe(obj[k]), k
+        assert (
+            data["fit"][k] == pytest.approx(toml_safe(obj[k]), nan_ok=True)
+            if isinstance(obj[k], float)
+            else data["fit"][k] == toml_safe(obj[k])
+        ), k
     prov = data["provenance"]
     assert set(prov) == set(PROVENANCE_KEYS)
     for k in ("structure", "rigid_end_mm", "rig", "min_valid_fraction", "inputs", "states"):
@@ -633,5 +740,10 @@ def test_model_file_and_json_are_cut_from_one_dict(tmp_path, default_sweep):
     assert prov["twist"] is obj["twist"]["on"]
     # the coefficients: {name: {value, se}} in both
     assert data["fit"]["coefficients"] == obj["coefficients"]
-    assert set(obj["structures"]["symmetric"]) >= {"r2", "residual_mm", "condition_number",
-                                                    "n_params", "coefficients"}
+    assert set(obj["structures"]["symmetric"]) >= {
+        "r2",
+        "residual_mm",
+        "condition_number",
+        "n_params",
+        "coefficients",
+    }

@@ -21,8 +21,7 @@ def twin(tmp_path_factory):
     """A coarse twin sweep (3^4 states) and a held-out play of the twisting trajectory."""
     d = tmp_path_factory.mktemp("twin")
     sweep, play = d / "sweep.mcap", d / "twist.mcap"
-    r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--out", sweep,
-            "-q")
+    r = run("sweep", "--rig", "sim", "--step", 90, "--log-frames", "none", "--out", sweep, "-q")
     assert r.exit_code == 0, r.output
     # the same twin as the sweep (its seed draws the units: another seed, another platform)
     r = run("play", "twist", "--rig", "sim", "--out", play, "-q")
@@ -67,8 +66,9 @@ def test_twin_sweep_default_is_symmetric_with_twist(twin, tmp_path):
 def test_validate_ranks_candidates_and_writes_the_best(twin, tmp_path):
     sweep, play = twin
     out = tmp_path / "m.toml"
-    r = run("fit", sweep, "--validate", play, "--rigid-end", "auto", "--cv", 3, "--out", out,
-            "--json")
+    r = run(
+        "fit", sweep, "--validate", play, "--rigid-end", "auto", "--cv", 3, "--out", out, "--json"
+    )
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
     ranking = obj["validation"]["ranking"]
@@ -78,8 +78,11 @@ def test_validate_ranks_candidates_and_writes_the_best(twin, tmp_path):
     assert len(ranking) == 5 * 2 * 16
     best = ranking[0]
     m = load_model(out)
-    assert (m.structure, m.has_twist, m.rigid_end_mm) == (best["structure"], best["twist"],
-                                                          best["rigid_end_mm"])
+    assert (m.structure, m.has_twist, m.rigid_end_mm) == (
+        best["structure"],
+        best["twist"],
+        best["rigid_end_mm"],
+    )
     assert obj["rigid_end"]["mode"] == "auto" and len(obj["rigid_end"]["curve_mm"]) == 16
     assert obj["rigid_end"]["judged_on"].startswith("validation on 1 recording(s)")
     # the twisting play: the twist model wins over the same structure without it
@@ -94,8 +97,7 @@ def test_validate_ranks_candidates_and_writes_the_best(twin, tmp_path):
     r = run("fit", sweep, "--validate", play, "--structure", "paper")
     assert r.exit_code == 0, r.output
     assert "models ranked by position error" in r.stdout
-    assert _last_line(r.stdout).startswith("nothing written (no --out given; the fit above: "
-                                           "paper")
+    assert _last_line(r.stdout).startswith("nothing written (no --out given; the fit above: paper")
 
 
 def test_rigid_end_options(tmp_path):

@@ -30,8 +30,9 @@ def test_version():
 
 
 def test_python_m_entry_point():
-    out = subprocess.run([sys.executable, "-m", "hsa_cli", "--version"], capture_output=True,
-                         text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "hsa_cli", "--version"], capture_output=True, text=True, check=True
+    )
     assert out.stdout.strip() == f"hsa {__version__}"
 
 
@@ -63,8 +64,17 @@ def test_predict_json_is_exactly_one_object():
     r = run("predict", 0, 90, 180, 45, "--json")
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
-    assert set(obj) == {"theta_deg", "lengths_mm", "kappa_per_mm", "phi_deg", "arc_length_mm",
-                        "position_mm", "alpha_deg", "yaw_deg", "extrapolating"}
+    assert set(obj) == {
+        "theta_deg",
+        "lengths_mm",
+        "kappa_per_mm",
+        "phi_deg",
+        "arc_length_mm",
+        "position_mm",
+        "alpha_deg",
+        "yaw_deg",
+        "extrapolating",
+    }
     pr = predict([0, 90, 180, 45], load_model())
     assert obj["lengths_mm"] == pytest.approx(pr.lengths_mm[0].tolist())
     assert obj["position_mm"] == pytest.approx(pr.position_mm[0].tolist())
@@ -78,8 +88,7 @@ def test_predict_table():
 
 def test_predict_csv_in_and_out(tmp_path):
     src = tmp_path / "in.csv"
-    src.write_text("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,note\n0,0,0,0,a\n"
-                   "180,0,0,0,b\n")
+    src.write_text("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg,note\n0,0,0,0,a\n180,0,0,0,b\n")
     out = tmp_path / "out.csv"
     r = run("predict", "--input", src, "--out", out)
     assert r.exit_code == 0, r.output
@@ -90,15 +99,18 @@ def test_predict_csv_in_and_out(tmp_path):
     assert row[4] == pytest.approx(122.119 + 0.124 * 180)
 
 
-@pytest.mark.parametrize("args,fragment", [
-    (("predict", 0, 0, 0), "expected 4 servo angles"),
-    (("predict", 0, 0, 0, 190), "theta_D = 190 deg is outside the servo range 0..180"),
-    (("predict", 0, 0, "nan", 0), "theta_C = nan, expected a finite angle"),
-    (("predict", 0, 0, 0, 0, "--model", "missing.toml"), "missing.toml: no such file"),
-    (("solve", "--alpha", 200), "expected 0 <= alpha < 180"),
-    (("solve", "--alpha", 5, "--height", -3), "expected a positive height"),
-    (("workspace", "--step", 0), "expected 0 < step"),
-])
+@pytest.mark.parametrize(
+    "args,fragment",
+    [
+        (("predict", 0, 0, 0), "expected 4 servo angles"),
+        (("predict", 0, 0, 0, 190), "theta_D = 190 deg is outside the servo range 0..180"),
+        (("predict", 0, 0, "nan", 0), "theta_C = nan, expected a finite angle"),
+        (("predict", 0, 0, 0, 0, "--model", "missing.toml"), "missing.toml: no such file"),
+        (("solve", "--alpha", 200), "expected 0 <= alpha < 180"),
+        (("solve", "--alpha", 5, "--height", -3), "expected a positive height"),
+        (("workspace", "--step", 0), "expected 0 < step"),
+    ],
+)
 def test_bad_input_is_one_line_exit_2(args, fragment):
     r = run(*args)
     assert r.exit_code == 2, r.output
@@ -136,8 +148,7 @@ def test_solve_json_round_trips_through_predict():
     r = run("solve", "--alpha", 8, "--phi", -60, "--json")
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
-    assert {"theta_deg", "alpha_deg", "phi_deg", "position_mm", "reachable",
-            "residual"} <= set(obj)
+    assert {"theta_deg", "alpha_deg", "phi_deg", "position_mm", "reachable", "residual"} <= set(obj)
     assert obj["reachable"] is True
     pr = predict(obj["theta_deg"], load_model())
     assert math.degrees(pr.alpha_rad[0]) == pytest.approx(8, abs=1e-6)
@@ -171,8 +182,9 @@ def test_workspace_json():
     # the grid's largest alpha: one HSA at 180, the opposite at 0 -> check against predict
     axis = np.arange(0, 181, 30.0)
     grid = np.stack(np.meshgrid(axis, axis, axis, axis, indexing="ij"), -1).reshape(-1, 4)
-    assert ws["alpha_max_deg"] == pytest.approx(np.rad2deg(predict(grid, load_model())
-                                                           .alpha_rad.max()))
+    assert ws["alpha_max_deg"] == pytest.approx(
+        np.rad2deg(predict(grid, load_model()).alpha_rad.max())
+    )
     assert len(ws["by_phi"]) == 24
 
 

@@ -28,8 +28,14 @@ def test_info_json(tmp_path):
     assert topics["/servo/state"]["count"] == 50
     bodies = {b["body"]: b for b in info["bodies"]}
     assert bodies["platform"]["untracked"] == 3 and bodies["base"]["untracked"] == 0
-    assert info["sweep"] == {"states": 2, "distinct": 2, "settled": 2, "timeout": 0,
-                             "bad": 0, "retried": 0}
+    assert info["sweep"] == {
+        "states": 2,
+        "distinct": 2,
+        "settled": 2,
+        "timeout": 0,
+        "bad": 0,
+        "retried": 0,
+    }
     assert info["metadata"]["hsa"]["simulated"] == "true"
     assert info["attachments"]["rig.toml"] > 0
     assert abs(info["duration_s"] - 1.99) < 1e-3
@@ -43,8 +49,11 @@ def test_info_gaps_and_dropouts(tmp_path):
         for i in range(100):
             frame += 3 if i == 50 else 1  # two frames lost at i == 50
             t = 1e9 + i * 0.01 + (0.5 if i >= 70 else 0.0)  # a 0.5 s hole at i == 70
-            w.write_mocap_frame(MocapFrame(frame, frame / 100, t, {
-                "tool": BodyPose("tool", 3, (0, 0, 0), (0, 0, 0, 1))}))
+            w.write_mocap_frame(
+                MocapFrame(
+                    frame, frame / 100, t, {"tool": BodyPose("tool", 3, (0, 0, 0), (0, 0, 0, 1))}
+                )
+            )
     res = runner.invoke(app, ["info", str(p), "--json"])
     info = json.loads(res.stdout)
     (body,) = info["bodies"]
@@ -91,10 +100,14 @@ def test_info_shows_names_with_brackets_literally(tmp_path):
     """Topic, body and metadata text is shown as it is: rich markup in it ('[/]' in a
     command line, a body named '[red]x') used to be interpreted (or crash the render)."""
     p = tmp_path / "m.mcap"
-    with RecordingWriter(p, clock=FastClock(), command="hsa log --note '[/] [bold]x'",
-                         background_flush=False) as w:
-        w.write_mocap_frame(MocapFrame(1, 0.0, 1e9, {
-            "[red]tool": BodyPose("[red]tool", 3, (0, 0, 0), (0, 0, 0, 1))}))
+    with RecordingWriter(
+        p, clock=FastClock(), command="hsa log --note '[/] [bold]x'", background_flush=False
+    ) as w:
+        w.write_mocap_frame(
+            MocapFrame(
+                1, 0.0, 1e9, {"[red]tool": BodyPose("[red]tool", 3, (0, 0, 0), (0, 0, 0, 1))}
+            )
+        )
     res = runner.invoke(app, ["info", str(p)], env={"COLUMNS": "200"})
     assert res.exit_code == 0, res.output
     assert "[red]tool" in res.stdout and "'[/] [bold]x'" in res.stdout

@@ -43,11 +43,24 @@ class FakeMocap:
         while self.t_next <= self.clock.now():
             self.n += 1
             if self.n not in self.lost:
-                out.append(MocapFrame(self.n, self.n * self.dt, self.t_next, {
-                    name: BodyPose(name, i, (0.001 * self.n, 0.0, 0.1 * i),
-                                   (0.0, 0.0, 0.0, 1.0), not (name == "wand" and self.n % 2),
-                                   1e-4 * i)
-                    for i, name in enumerate(self.body_names(), start=1)}))
+                out.append(
+                    MocapFrame(
+                        self.n,
+                        self.n * self.dt,
+                        self.t_next,
+                        {
+                            name: BodyPose(
+                                name,
+                                i,
+                                (0.001 * self.n, 0.0, 0.1 * i),
+                                (0.0, 0.0, 0.0, 1.0),
+                                not (name == "wand" and self.n % 2),
+                                1e-4 * i,
+                            )
+                            for i, name in enumerate(self.body_names(), start=1)
+                        },
+                    )
+                )
             else:
                 self.stats.dropped_frames += 1
             self.t_next += self.dt
@@ -80,8 +93,17 @@ def test_log_every_body_and_servos(tmp_path):
     src = FakeMocap(clock, lost={100, 101, 102})
     servos = FakeServos(clock)
     out = tmp_path / "log.mcap"
-    res = run_log(out, src, clock, load_rig(), servos=servos, duration_s=2.0,
-                  servo_hz=60.0, live=False, source="fake")
+    res = run_log(
+        out,
+        src,
+        clock,
+        load_rig(),
+        servos=servos,
+        duration_s=2.0,
+        servo_hz=60.0,
+        live=False,
+        source="fake",
+    )
     assert res["stopped_by"] == "duration"
     rec = read_recording(out)
     assert rec.recovered is None
@@ -115,15 +137,38 @@ def test_ctrl_c_finishes_the_file(tmp_path):
 
 def test_live_view_renders(tmp_path):
     clock = FastClock()
-    res = run_log(tmp_path / "v.mcap", FakeMocap(clock), clock, load_rig(),
-                  servos=FakeServos(clock), duration_s=0.5, live=True)
+    res = run_log(
+        tmp_path / "v.mcap",
+        FakeMocap(clock),
+        clock,
+        load_rig(),
+        servos=FakeServos(clock),
+        duration_s=0.5,
+        live=True,
+    )
     assert res["frames"] >= 119
 
 
 def test_cli_log_sim(tmp_path):
     out = tmp_path / "sim.mcap"
-    res = runner.invoke(app, ["log", "--mocap", "sim", "--port", "sim", "--fast",
-                              "--duration", "1", "-o", str(out), "--json", "--seed", "3"])
+    res = runner.invoke(
+        app,
+        [
+            "log",
+            "--mocap",
+            "sim",
+            "--port",
+            "sim",
+            "--fast",
+            "--duration",
+            "1",
+            "-o",
+            str(out),
+            "--json",
+            "--seed",
+            "3",
+        ],
+    )
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
     assert r["frames"] > 50 and r["servo_samples"] >= 50
@@ -135,8 +180,23 @@ def test_cli_log_sim(tmp_path):
 
 def test_cli_log_rig_sim_is_one_twin_behind_mocap_and_servos(tmp_path):
     out = tmp_path / "rig.mcap"
-    res = runner.invoke(app, ["log", "--rig", "sim", "--fast", "--duration", "1", "-o",
-                              str(out), "--json", "--seed", "3", "--no-tf"])
+    res = runner.invoke(
+        app,
+        [
+            "log",
+            "--rig",
+            "sim",
+            "--fast",
+            "--duration",
+            "1",
+            "-o",
+            str(out),
+            "--json",
+            "--seed",
+            "3",
+            "--no-tf",
+        ],
+    )
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
     assert r["frames"] > 50 and r["servo_samples"] >= 50
@@ -146,8 +206,23 @@ def test_cli_log_rig_sim_is_one_twin_behind_mocap_and_servos(tmp_path):
     assert {"base", "platform"} <= set(rec.bodies()) and len(rec.servo_state) >= 50
     # the same twin and seed as --mocap sim --port sim: the same poses
     out2 = tmp_path / "both.mcap"
-    res = runner.invoke(app, ["log", "--mocap", "sim", "--port", "sim", "--fast",
-                              "--duration", "1", "-o", str(out2), "--seed", "3"])
+    res = runner.invoke(
+        app,
+        [
+            "log",
+            "--mocap",
+            "sim",
+            "--port",
+            "sim",
+            "--fast",
+            "--duration",
+            "1",
+            "-o",
+            str(out2),
+            "--seed",
+            "3",
+        ],
+    )
     assert res.exit_code == 0, res.output
     a, b = rec.pose("platform"), read_recording(out2).pose("platform")
     np.testing.assert_array_equal(a.position_m, b.position_m)
@@ -156,25 +231,50 @@ def test_cli_log_rig_sim_is_one_twin_behind_mocap_and_servos(tmp_path):
 def test_cli_log_bad_input(tmp_path):
     cases = [
         (["-o", str(tmp_path / "a.mcap")], "--mocap: missing"),
-        (["--rig", "sim", "--mocap", "natnet://10.0.0.1", "-o", str(tmp_path / "a.mcap")],
-         "no --mocap"),
-        (["--port", "sim", "--fast", "--duration", "1", "--mocap", "natnet://10.0.0.1",
-          "-o", str(tmp_path / "a.mcap")], "--fast runs the simulated clock"),
+        (
+            ["--rig", "sim", "--mocap", "natnet://10.0.0.1", "-o", str(tmp_path / "a.mcap")],
+            "no --mocap",
+        ),
+        (
+            [
+                "--port",
+                "sim",
+                "--fast",
+                "--duration",
+                "1",
+                "--mocap",
+                "natnet://10.0.0.1",
+                "-o",
+                str(tmp_path / "a.mcap"),
+            ],
+            "--fast runs the simulated clock",
+        ),
         (["--mocap", "sim", "--fast", "-o", str(tmp_path / "a.mcap")], "--fast needs"),
-        (["--mocap", "sim", "--duration", "-1", "-o", str(tmp_path / "a.mcap")],
-         "--duration -1"),
-        (["--mocap", "vicon://x", "--duration", "1", "-o", str(tmp_path / "a.mcap")],
-         "--mocap 'vicon://x'"),
-        (["--mocap", "sim", "--servo-hz", "10", "-o", str(tmp_path / "a.mcap")],
-         "--servo-hz 10"),
+        (["--mocap", "sim", "--duration", "-1", "-o", str(tmp_path / "a.mcap")], "--duration -1"),
+        (
+            ["--mocap", "vicon://x", "--duration", "1", "-o", str(tmp_path / "a.mcap")],
+            "--mocap 'vicon://x'",
+        ),
+        (["--mocap", "sim", "--servo-hz", "10", "-o", str(tmp_path / "a.mcap")], "--servo-hz 10"),
     ]
     for args, match in cases:
         res = runner.invoke(app, ["log", *args])
         assert res.exit_code == 2, (args, res.output)
         assert match in res.stderr and len(res.stderr.strip().splitlines()) == 1
     (tmp_path / "f").write_text("a file")
-    res = runner.invoke(app, ["log", "--mocap", "sim", "--fast", "--duration", "1", "-o",
-                              str(tmp_path / "f" / "x.mcap")])
+    res = runner.invoke(
+        app,
+        [
+            "log",
+            "--mocap",
+            "sim",
+            "--fast",
+            "--duration",
+            "1",
+            "-o",
+            str(tmp_path / "f" / "x.mcap"),
+        ],
+    )
     assert res.exit_code == 2 and "is not a folder" in res.stderr
 
 
@@ -183,15 +283,19 @@ def test_cli_log_natnet_emulator(tmp_path):
     from hsa_cli.sim.natnet_server import NatNetServer
 
     def poses():
-        return [BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
-                BodyPose("platform", 2, (0.0, 0.0, 0.15), (0.0, 0.0, 0.0, 1.0), True, 2e-4),
-                BodyPose("wand", 7, (0.3, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), False)]
+        return [
+            BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+            BodyPose("platform", 2, (0.0, 0.0, 0.15), (0.0, 0.0, 0.0, 1.0), True, 2e-4),
+            BodyPose("wand", 7, (0.3, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), False),
+        ]
 
     out = tmp_path / "nn.mcap"
-    with NatNetServer(poses, rate_hz=200.0,
-                      bodies=[(1, "base"), (2, "platform"), (7, "wand")]) as server:
-        res = runner.invoke(app, ["log", "--mocap", server.url, "--duration", "0.5",
-                                  "-o", str(out), "--json"])
+    with NatNetServer(
+        poses, rate_hz=200.0, bodies=[(1, "base"), (2, "platform"), (7, "wand")]
+    ) as server:
+        res = runner.invoke(
+            app, ["log", "--mocap", server.url, "--duration", "0.5", "-o", str(out), "--json"]
+        )
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
     assert r["frames"] > 20
@@ -213,10 +317,18 @@ def test_cli_log_no_server(tmp_path):
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]  # a port nobody answers on
     try:
-        res = runner.invoke(app, ["log", "--mocap",
-                                  f"natnet://127.0.0.1?mode=unicast&command_port={port}"
-                                  "&local=127.0.0.1", "--duration", "1",
-                                  "-o", str(tmp_path / "x.mcap")])
+        res = runner.invoke(
+            app,
+            [
+                "log",
+                "--mocap",
+                f"natnet://127.0.0.1?mode=unicast&command_port={port}&local=127.0.0.1",
+                "--duration",
+                "1",
+                "-o",
+                str(tmp_path / "x.mcap"),
+            ],
+        )
     finally:
         s.close()
     assert res.exit_code == 1 and "no NatNet server answered" in res.stderr

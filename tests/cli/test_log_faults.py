@@ -56,9 +56,17 @@ class FakeMocap:
         out = []
         while self.t_next <= self.clock.now():
             self.n += 1
-            out.append(MocapFrame(self.n, self.n * self.dt, self.t_next, {
-                name: BodyPose(name, i, (0.0, 0.0, 0.1 * i), (0.0, 0.0, 0.0, 1.0))
-                for i, name in enumerate(self.body_names(), start=1)}))
+            out.append(
+                MocapFrame(
+                    self.n,
+                    self.n * self.dt,
+                    self.t_next,
+                    {
+                        name: BodyPose(name, i, (0.0, 0.0, 0.1 * i), (0.0, 0.0, 0.0, 1.0))
+                        for i, name in enumerate(self.body_names(), start=1)
+                    },
+                )
+            )
             self.t_next += self.dt
             if self.on_frame is not None:
                 self.on_frame(self.n)
@@ -101,8 +109,15 @@ def test_stream_lost_ends_the_run_with_a_finished_file(tmp_path):
     out = tmp_path / "lost.mcap"
     servos = FakeServos()
     with pytest.raises(MocapError) as info:
-        run_log(out, FakeMocap(clock, stop_after=150), clock, load_rig(), servos=servos,
-                live=False, stream_timeout_s=2.0)
+        run_log(
+            out,
+            FakeMocap(clock, stop_after=150),
+            clock,
+            load_rig(),
+            servos=servos,
+            live=False,
+            stream_timeout_s=2.0,
+        )
     msg = str(info.value)
     assert "stream lost: no frame for 2.0 s" in msg and "after 150 frames" in msg
     assert "\n" not in msg
@@ -115,12 +130,14 @@ def test_stream_lost_ends_the_run_with_a_finished_file(tmp_path):
 
 def test_no_stream_timeout_before_frames_flow_and_when_disabled():
     clock = FastClock()
-    st = log_session(_NullWriter(), FakeMocap(clock, stop_after=0), clock, duration_s=10.0,
-                     stream_timeout_s=1.0)
+    st = log_session(
+        _NullWriter(), FakeMocap(clock, stop_after=0), clock, duration_s=10.0, stream_timeout_s=1.0
+    )
     assert st.stopped_by == "duration" and st.error is None  # never flowed: not "lost"
     clock = FastClock()
-    st = log_session(_NullWriter(), FakeMocap(clock, stop_after=10), clock, duration_s=10.0,
-                     stream_timeout_s=0)
+    st = log_session(
+        _NullWriter(), FakeMocap(clock, stop_after=10), clock, duration_s=10.0, stream_timeout_s=0
+    )
     assert st.stopped_by == "duration" and st.frames == 10
 
 
@@ -138,8 +155,10 @@ def test_cli_natnet_server_stopped_mid_run_exits_1_with_the_file_finished(tmp_pa
     from hsa_cli.sim.natnet_server import NatNetServer
 
     def poses():
-        return [BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
-                BodyPose("platform", 2, (0.0, 0.0, 0.15), (0.0, 0.0, 0.0, 1.0))]
+        return [
+            BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+            BodyPose("platform", 2, (0.0, 0.0, 0.15), (0.0, 0.0, 0.0, 1.0)),
+        ]
 
     out = tmp_path / "gone.mcap"
     server = NatNetServer(poses, rate_hz=200.0, bodies=[(1, "base"), (2, "platform")]).start()
@@ -153,8 +172,21 @@ def test_cli_natnet_server_stopped_mid_run_exits_1_with_the_file_finished(tmp_pa
     stopper = threading.Thread(target=stop_when_streaming, daemon=True)
     stopper.start()
     try:
-        res = runner.invoke(app, ["log", "--mocap", server.url, "--stream-timeout", "0.5",
-                                  "--duration", "30", "-o", str(out), "-q"])
+        res = runner.invoke(
+            app,
+            [
+                "log",
+                "--mocap",
+                server.url,
+                "--stream-timeout",
+                "0.5",
+                "--duration",
+                "30",
+                "-o",
+                str(out),
+                "-q",
+            ],
+        )
     finally:
         stopper.join()
         server.stop()
@@ -178,12 +210,19 @@ def _wait_for(pred, timeout_s=10.0):
 def test_a_failed_servo_read_is_retried_three_in_a_row_end_the_run(tmp_path):
     clock = FastClock()
     notices: list[str] = []
-    st = log_session(_NullWriter(), FakeMocap(clock), clock, servos=FakeServos(fail={5}),
-                     duration_s=1.0, on_notice=notices.append)
+    st = log_session(
+        _NullWriter(),
+        FakeMocap(clock),
+        clock,
+        servos=FakeServos(fail={5}),
+        duration_s=1.0,
+        on_notice=notices.append,
+    )
     assert st.stopped_by == "duration" and st.servo_errors == 1 and len(notices) == 1
     clock = FastClock()
-    st = log_session(_NullWriter(), FakeMocap(clock), clock,
-                     servos=FakeServos(fail={5, 6, 7}), duration_s=1.0)
+    st = log_session(
+        _NullWriter(), FakeMocap(clock), clock, servos=FakeServos(fail={5, 6, 7}), duration_s=1.0
+    )
     assert st.stopped_by == "servos lost" and isinstance(st.error, HardwareError)
     assert "3 servo reads in a row failed" in str(st.error)
 
@@ -207,8 +246,9 @@ def test_cli_maestro_port_fails_mid_run_exits_1_with_the_file_finished(tmp_path,
 
     monkeypatch.setattr(log_cli, "_open", open_then_fail_later)
     out = tmp_path / "maestro.mcap"
-    res = runner.invoke(app, ["log", "--rig", "sim", "--fast", "--duration", "5", "-o",
-                              str(out), "-q"])
+    res = runner.invoke(
+        app, ["log", "--rig", "sim", "--fast", "--duration", "5", "-o", str(out), "-q"]
+    )
     assert res.exit_code == 1, res.output
     err = res.stderr.strip().splitlines()
     assert len(err) == 1 and "Maestro lost" in err[0], err
@@ -221,8 +261,7 @@ def test_cli_maestro_port_fails_mid_run_exits_1_with_the_file_finished(tmp_path,
 # --------------------------------------------------------------------------- signals
 
 
-@pytest.mark.parametrize(("sig", "name"), [(signal.SIGHUP, "SIGHUP"),
-                                           (signal.SIGINT, "interrupt")])
+@pytest.mark.parametrize(("sig", "name"), [(signal.SIGHUP, "SIGHUP"), (signal.SIGINT, "interrupt")])
 def test_a_signal_mid_write_stops_the_servos_and_finishes_the_file(tmp_path, sig, name):
     from hsa_cli.shutdown import stop_signals
 
@@ -231,8 +270,7 @@ def test_a_signal_mid_write_stops_the_servos_and_finishes_the_file(tmp_path, sig
     src = FakeMocap(clock, on_frame=lambda n: n == 40 and os.kill(os.getpid(), sig))
     out = tmp_path / "sig.mcap"
     with stop_signals():  # as the CLI runs every command
-        res = run_log(out, src, clock, load_rig(), servos=servos, duration_s=10.0,
-                      live=False)
+        res = run_log(out, src, clock, load_rig(), servos=servos, duration_s=10.0, live=False)
     assert res["stopped_by"] == name
     assert servos.stops == ["hold"] and res["servos_stopped"] == "hold"
     rec = read_recording(out)
@@ -244,7 +282,10 @@ def test_sigterm_to_hsa_log_port_stops_servos_and_finishes_the_file(tmp_path):
     out = tmp_path / "term.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-m", "hsa_cli", "log", "--rig", "sim", "-o", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
     reader.start()
@@ -287,8 +328,9 @@ def test_disk_full_stops_servos_finishes_file_exits_1(tmp_path, monkeypatch):
 
     monkeypatch.setattr(RecordingWriter, "write_mocap_frame", write_until_full)
     out = tmp_path / "full.mcap"
-    res = runner.invoke(app, ["log", "--rig", "sim", "--fast", "--duration", "5", "-o",
-                              str(out), "--json"])
+    res = runner.invoke(
+        app, ["log", "--rig", "sim", "--fast", "--duration", "5", "-o", str(out), "--json"]
+    )
     assert res.exit_code == 1, res.output
     err = res.stderr.strip().splitlines()[-1]
     assert err.startswith("error: ") and "No space left on device" in err
@@ -338,12 +380,41 @@ def test_missing_output_folder_is_named(tmp_path):
 
 def test_servo_hz_and_short_port_option(tmp_path):
     out = tmp_path / "hz.mcap"
-    res = runner.invoke(app, ["log", "--mocap", "sim", "-p", "sim", "--fast", "--duration",
-                              "1", "--servo-hz", "100", "-o", str(out), "--json"])
+    res = runner.invoke(
+        app,
+        [
+            "log",
+            "--mocap",
+            "sim",
+            "-p",
+            "sim",
+            "--fast",
+            "--duration",
+            "1",
+            "--servo-hz",
+            "100",
+            "-o",
+            str(out),
+            "--json",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["servo_samples"] >= 99
-    res = runner.invoke(app, ["log", "--rig", "sim", "--fast", "--duration", "1",
-                              "--servo-rate", "100", "-o", str(tmp_path / "old.mcap")])
+    res = runner.invoke(
+        app,
+        [
+            "log",
+            "--rig",
+            "sim",
+            "--fast",
+            "--duration",
+            "1",
+            "--servo-rate",
+            "100",
+            "-o",
+            str(tmp_path / "old.mcap"),
+        ],
+    )
     assert res.exit_code == 2 and "--servo-rate" in res.stderr  # no alias kept
 
 

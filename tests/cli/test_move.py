@@ -37,11 +37,14 @@ def test_move_rig_sim_reports_where_the_twin_went():
     assert result.exit_code == 0 and "simulated platform after" in result.output
 
 
-@pytest.mark.parametrize("args,needle", [
-    ([], "expected --port PORT"),
-    (["--rig", "sim", "--port", "/dev/ttyACM0"], "no --port"),
-    (["--rig", "bench"], "expected 'sim'"),
-])
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        ([], "expected --port PORT"),
+        (["--rig", "sim", "--port", "/dev/ttyACM0"], "no --port"),
+        (["--rig", "bench"], "expected 'sim'"),
+    ],
+)
 def test_move_needs_one_backend(args, needle):
     result = runner.invoke(app, ["move", "1", "1", "1", "1", *args])
     assert result.exit_code == 2 and needle in result.output
@@ -50,8 +53,9 @@ def test_move_needs_one_backend(args, needle):
 def test_move_over_pty_sends_exact_frame():
     emu = MaestroEmulator(RealClock())
     with PtyBridge(emu) as bridge:
-        result = runner.invoke(app, ["move", "0", "90", "45", "180", "--port", bridge.port,
-                                     "--json"])
+        result = runner.invoke(
+            app, ["move", "0", "90", "45", "180", "--port", bridge.port, "--json"]
+        )
         assert result.exit_code == 0, result.output
         data = json.loads(result.stdout)
         assert data["pulse_us"] == [1442.5, 1500.0, 1471.25, 1442.5]
@@ -68,8 +72,21 @@ def test_move_over_pty_with_wait_and_speed():
         rpm = 200 * 25.0 / 0.64 / 6.0  # exactly 200 Maestro units: a fast, real-time move
         result = runner.invoke(app, ["move", "0", "0", "0", "0", "--port", bridge.port])
         assert result.exit_code == 0, result.output
-        result = runner.invoke(app, ["move", "30", "30", "30", "30", "--port", bridge.port,
-                                     "--speed-rpm", str(rpm), "--wait"])
+        result = runner.invoke(
+            app,
+            [
+                "move",
+                "30",
+                "30",
+                "30",
+                "30",
+                "--port",
+                bridge.port,
+                "--speed-rpm",
+                str(rpm),
+                "--wait",
+            ],
+        )
         assert result.exit_code == 0, result.output
         assert "Maestro speed limit" in result.output
         assert emu.speed_units(0) == 200
@@ -80,17 +97,22 @@ def test_move_over_pty_pololu_protocol_with_crc(tmp_path):
     from hsa_cli.model import builtin_text
 
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(builtin_text("rig.toml").replace('protocol = "compact"', 'protocol = "pololu"')
-                   .replace("crc = false", "crc = true").replace("device_number = 12",
-                                                                 "device_number = 7"))
+    cfg.write_text(
+        builtin_text("rig.toml")
+        .replace('protocol = "compact"', 'protocol = "pololu"')
+        .replace("crc = false", "crc = true")
+        .replace("device_number = 12", "device_number = 7")
+    )
     emu = MaestroEmulator(RealClock(), device_number=7, crc=True)
     with PtyBridge(emu) as bridge:
-        result = runner.invoke(app, ["move", "90", "90", "90", "90", "--port", bridge.port,
-                                     "--config", str(cfg)])
+        result = runner.invoke(
+            app, ["move", "90", "90", "90", "90", "--port", bridge.port, "--config", str(cfg)]
+        )
         assert result.exit_code == 0, result.output
         assert emu.target_us(0) == 1500.0
     body = bytes.fromhex("AA 07 1F 04 00") + b"".join(
-        m.split_14bit(m.quarter_us_from_us(p)) for p in (1500.0, 1500.0, 1500.0, 1500.0))
+        m.split_14bit(m.quarter_us_from_us(p)) for p in (1500.0, 1500.0, 1500.0, 1500.0)
+    )
     assert body + bytes((m.crc7(body),)) in bytes(emu.rx_log)
 
 
@@ -103,10 +125,13 @@ def test_move_refused_outside_range_sends_nothing():
         assert bytes(emu.rx_log) == b""
 
 
-@pytest.mark.parametrize("fault,needle,code", [
-    ("errors", "serial protocol error (bit 4)", 1),
-    ("drop", "Maestro reports no errors", 0),  # one lost reply: retried, outputs in place
-])
+@pytest.mark.parametrize(
+    "fault,needle,code",
+    [
+        ("errors", "serial protocol error (bit 4)", 1),
+        ("drop", "Maestro reports no errors", 0),  # one lost reply: retried, outputs in place
+    ],
+)
 def test_move_maestro_faults_exit_nonzero(fault, needle, code):
     emu = MaestroEmulator(RealClock())
     if fault == "errors":
@@ -134,8 +159,13 @@ def _hsa(*args, **kw):
     import subprocess
     import sys
 
-    return subprocess.Popen([sys.executable, "-m", "hsa_cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "hsa_cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def _wait_for(cond, what, proc, limit_s=60.0):
@@ -161,14 +191,16 @@ def _start_at_zero(emu):
     return rig
 
 
-@pytest.mark.parametrize("sig,how,on_interrupt", [
-    ("SIGTERM", "maestro", "hold"),
-    ("SIGHUP", "maestro", "hold"),
-    ("SIGTERM", "host", "hold"),
-    ("SIGTERM", "maestro", "home"),
-])
-def test_signal_mid_move_stops_the_servos_before_the_process_ends(tmp_path, sig, how,
-                                                                  on_interrupt):
+@pytest.mark.parametrize(
+    "sig,how,on_interrupt",
+    [
+        ("SIGTERM", "maestro", "hold"),
+        ("SIGHUP", "maestro", "hold"),
+        ("SIGTERM", "host", "hold"),
+        ("SIGTERM", "maestro", "home"),
+    ],
+)
+def test_signal_mid_move_stops_the_servos_before_the_process_ends(tmp_path, sig, how, on_interrupt):
     """`hsa move ... --wait` killed with SIGTERM/SIGHUP mid-move: the emulator behind the
     pseudo-terminal sees the stop (targets := outputs, or Go Home) before the process ends,
     and the servos stop short of the target instead of driving on to it."""
@@ -177,20 +209,41 @@ def test_signal_mid_move_stops_the_servos_before_the_process_ends(tmp_path, sig,
     from hsa_cli.model import builtin_text
 
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(builtin_text("rig.toml").replace('on_interrupt = "hold"',
-                                                    f'on_interrupt = "{on_interrupt}"'))
+    cfg.write_text(
+        builtin_text("rig.toml").replace(
+            'on_interrupt = "hold"', f'on_interrupt = "{on_interrupt}"'
+        )
+    )
     emu = MaestroEmulator(RealClock())
     rig = _start_at_zero(emu)
     final = [round(float(s.pulse_from_theta(180.0)) * 4) / 4 for s in rig.servos]
     # 1 Maestro speed unit (6.5 RPM: 180 deg in 4.6 s), or 3 RPM host-stepped (10 s).
     rpm = 25.0 / 0.64 / 6.0 if how == "maestro" else 3.0
     with PtyBridge(emu) as bridge:
-        proc = _hsa("move", "180", "180", "180", "180", "--port", bridge.port, "--config",
-                    str(cfg), "--speed-rpm", str(rpm), "--wait")
+        proc = _hsa(
+            "move",
+            "180",
+            "180",
+            "180",
+            "180",
+            "--port",
+            bridge.port,
+            "--config",
+            str(cfg),
+            "--speed-rpm",
+            str(rpm),
+            "--wait",
+        )
         n0 = len(emu.pulse_log)
-        _wait_for(lambda: len(emu.pulse_log) > n0 + (0 if how == "maestro" else 10)
-                  and emu.moving if how == "maestro" else len(emu.pulse_log) > n0 + 40,
-                  "motion", proc)
+        _wait_for(
+            lambda: (
+                len(emu.pulse_log) > n0 + (0 if how == "maestro" else 10) and emu.moving
+                if how == "maestro"
+                else len(emu.pulse_log) > n0 + 40
+            ),
+            "motion",
+            proc,
+        )
         n_cmds = len(emu.commands)
         proc.send_signal(getattr(signal, sig))
         out, err = proc.communicate(timeout=60)

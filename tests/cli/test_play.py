@@ -76,7 +76,7 @@ def test_play_sim_records_poses_servo_log_and_speed(tmp_path, short):
     assert len(targets) == 3 and np.all(targets.speed_rpm == 30)
     # At 30 rpm (180 deg/s) the 60 deg bend takes about 1/3 s: speed-limited, not a jump.
     i0 = np.searchsorted(servo.time_s, targets.time_s[1])
-    moving = servo.theta_deg[i0:i0 + 40, 0]
+    moving = servo.theta_deg[i0 : i0 + 40, 0]
     steps = np.abs(np.diff(moving))
     assert steps.max() < 180 * 0.05 and (moving < 89).any() and (moving > 31).any()
 
@@ -97,18 +97,23 @@ def test_speeds_make_one_recording_each_and_evaluate_groups_them(tmp_path, short
 
 def test_output_naming():
     assert output_paths(Path("a/run.mcap"), [0.15, 30], "composite", True) == [
-        Path("a/run_0.15rpm.mcap"), Path("a/run_30rpm.mcap")]
+        Path("a/run_0.15rpm.mcap"),
+        Path("a/run_30rpm.mcap"),
+    ]
     assert output_paths(Path("a/run.mcap"), [5], "composite", False) == [Path("a/run.mcap")]
-    assert output_paths(Path("recs"), [1], "composite", True) == [
-        Path("recs/composite_1rpm.mcap")]
+    assert output_paths(Path("recs"), [1], "composite", True) == [Path("recs/composite_1rpm.mcap")]
 
 
 def test_parse_speeds():
     assert parse_speeds(None, None) == [15.0]
     assert parse_speeds(2.5, None) == [2.5]
     assert parse_speeds(None, "0.15, 1,5,15,30") == [0.15, 1, 5, 15, 30]
-    for args, match in (((1.0, "1,2"), "one of the two"), ((None, "1,x"), "'x' is not"),
-                        ((None, "1,-2"), "positive"), ((None, "5,5"), "repeated")):
+    for args, match in (
+        ((1.0, "1,2"), "one of the two"),
+        ((None, "1,x"), "'x' is not"),
+        ((None, "1,-2"), "positive"),
+        ((None, "5,5"), "repeated"),
+    ):
         with pytest.raises(InputError, match=match):
             parse_speeds(*args)
 
@@ -116,7 +121,7 @@ def test_parse_speeds():
 def test_bad_inputs_one_line_and_no_file(tmp_path, short):
     out = tmp_path / "run.mcap"
     far = tmp_path / "far.toml"
-    far.write_text('[[keyframe]]\ntheta_deg = [0, 0, 200, 0]\ntime_s = 0\n')
+    far.write_text("[[keyframe]]\ntheta_deg = [0, 0, 200, 0]\ntime_s = 0\n")
     cases = [
         ([far, "--rig", "sim", "--out", out], "theta_deg[2] = 200"),
         (["nonesuch", "--rig", "sim", "--out", out], "no such file or built-in"),
@@ -140,8 +145,10 @@ def test_both_speed_modes_keep_logging_during_moves(tmp_path, speed, mode):
     """Maestro speed limit (a whole number of units) or host stepping (a blocking move):
     either way the servo log keeps its rate while the servos move."""
     traj = tmp_path / "one.toml"
-    traj.write_text('[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.1\n'
-                    '[[keyframe]]\ntheta_deg = [20, 0, 0, 0]\nduration_s = 0.1\n')
+    traj.write_text(
+        "[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.1\n"
+        "[[keyframe]]\ntheta_deg = [20, 0, 0, 0]\nduration_s = 0.1\n"
+    )
     out = tmp_path / "one.mcap"
     r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", speed, "--json")
     assert r.exit_code == 0, r.output
@@ -154,11 +161,10 @@ def test_both_speed_modes_keep_logging_during_moves(tmp_path, speed, mode):
     span = servo.time_s[i1] - servo.time_s[i0]
     assert span == pytest.approx(19 / (speed * 6), abs=0.04)
     # Logged at >= 50 Hz throughout the move (a gap at most while the move is commanded).
-    assert (i1 - i0) / span >= 50 and np.max(np.diff(servo.time_s[i0:i1 + 1])) <= 0.04
+    assert (i1 - i0) / span >= 50 and np.max(np.diff(servo.time_s[i0 : i1 + 1])) <= 0.04
 
 
-def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short,
-                                                                monkeypatch):
+def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short, monkeypatch):
     from hsa_cli import play as core
 
     stops = StopLog(monkeypatch)
@@ -186,8 +192,10 @@ def test_interrupt_leaves_a_readable_recording_marked_incomplete(tmp_path, short
     # what was kept and what not, in one line; the partial run is named on stdout too
     err = [line for line in r.stderr.splitlines() if line.startswith("interrupted")]
     assert len(err) == 1 and err[0].startswith("interrupted (Ctrl-C): the servos were stopped")
-    assert f"partial: 30 rpm ({path}, completed=false, 1 of 3 keyframes, stopped in " \
+    assert (
+        f"partial: 30 rpm ({path}, completed=false, 1 of 3 keyframes, stopped in "
         "keyframe 2/3 ('bend A') at t = " in err[0]
+    )
     assert err[0].endswith("not started: 20 rpm") and not (out / "short_20rpm.mcap").exists()
     assert "partial (completed=false)" in r.stdout
 
@@ -228,8 +236,7 @@ def test_disk_full_stops_the_servos_finishes_and_is_one_line_exit_1(tmp_path, mo
     assert rec.recovered is not None and out.stat().st_size <= 20_000
 
 
-def test_serial_timeout_mid_run_is_the_drivers_message_with_the_run_context(
-        tmp_path, monkeypatch):
+def test_serial_timeout_mid_run_is_the_drivers_message_with_the_run_context(tmp_path, monkeypatch):
     """The link stops answering part way: the driver's own message (its retries, what had
     worked until then) comes out as it is, with where the run was, exit 1, file finished."""
     from hsa_cli import play as core
@@ -257,8 +264,10 @@ def test_serial_timeout_mid_run_is_the_drivers_message_with_the_run_context(
     assert r.exit_code == 1, r.output
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and "Traceback" not in r.output
-    assert err[0].startswith("error: no valid reply from the Maestro") and \
-        "exchanges had succeeded in this run" in err[0]
+    assert (
+        err[0].startswith("error: no valid reply from the Maestro")
+        and "exchanges had succeeded in this run" in err[0]
+    )
     assert "; hsa play stopped; stopping the servos failed too (the same fault)" in err[0]
     assert f"partial: 30 rpm ({out}, completed=false, " in err[0]
     assert " keyframes, stopped in keyframe " in err[0]
@@ -278,9 +287,24 @@ def test_sigterm_mid_play_keeps_done_finishes_partial_names_not_started(tmp_path
     folder = tmp_path / "runs"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "100"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hsa_cli", "play", str(short), "--rig", "sim", "--out",
-         str(folder), "--speeds", "30,0.15,20"], cwd=tmp_path, env=env,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        [
+            sys.executable,
+            "-m",
+            "hsa_cli",
+            "play",
+            str(short),
+            "--rig",
+            "sim",
+            "--out",
+            str(folder),
+            "--speeds",
+            "30,0.15,20",
+        ],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     err_lines: list[str] = []
     reader = threading.Thread(target=_read_lines, args=(proc.stderr, err_lines), daemon=True)
     reader.start()
@@ -349,10 +373,10 @@ def test_dry_run_durations_per_speed_and_in_all_touch_nothing(tmp_path, short):
     traj = load_trajectory("composite")
     for run in plan["runs"]:
         assert run["expected_duration_s"] == pytest.approx(
-            traj.expected_duration_s(run["speed_rpm"]))
+            traj.expected_duration_s(run["speed_rpm"])
+        )
     assert [run["long"] for run in plan["runs"]] == [True, False]
-    assert plan["total_s"] == pytest.approx(sum(r["expected_duration_s"]
-                                                for r in plan["runs"]))
+    assert plan["total_s"] == pytest.approx(sum(r["expected_duration_s"] for r in plan["runs"]))
     # an existing output is shown, not refused (nothing is written in a dry run)
     out = tmp_path / "x.mcap"
     out.write_bytes(b"keep")
@@ -369,11 +393,12 @@ def test_start_line_flags_long_speeds_then_progress_lines(tmp_path, short, monke
     r = _play(short, "--rig", "sim", "--out", out, "--speeds", "30,20")
     assert r.exit_code == 0, r.output
     err = r.stderr.splitlines()
-    assert err[0] == "play short (3 keyframes): 30 rpm: 2.0 s, 20 rpm: 2.3 s (long); " \
-        "4.3 s in all"
+    assert err[0] == "play short (3 keyframes): 30 rpm: 2.0 s, 20 rpm: 2.3 s (long); 4.3 s in all"
     progress = err[1:]
-    assert progress and all(line.startswith("play short: ") and " elapsed " in line
-                            and " ETA " in line for line in progress)
+    assert progress and all(
+        line.startswith("play short: ") and " elapsed " in line and " ETA " in line
+        for line in progress
+    )
     assert progress[-1].startswith("play short: 0:00:04/0:00:04 (100%)")
     # -q: neither; -v: one line per keyframe as well
     r = _play(short, "--rig", "sim", "--out", tmp_path / "q", "--speeds", "30,20", "-q")
@@ -395,11 +420,27 @@ def test_output_folder_rule_and_existing_files(tmp_path, short):
     assert r.exit_code == 0, r.output
     before = (folder / "short_20rpm.mcap").read_bytes()
     r = _play(short, "--rig", "sim", "-o", folder, "--speeds", "20", "-q")
-    assert r.exit_code == 2 and "short_20rpm.mcap exists (use --force to replace it)" in \
-        r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (
+        r.exit_code == 2
+        and "short_20rpm.mcap exists (use --force to replace it)" in r.stderr
+        and len(r.stderr.strip().splitlines()) == 1
+    )
     assert (folder / "short_20rpm.mcap").read_bytes() == before
-    r = _play(short, "--rig", "sim", "-o", folder, "--speeds", "20", "-q", "--force", "-p",
-              "sim", "--mocap", "sim")
+    r = _play(
+        short,
+        "--rig",
+        "sim",
+        "-o",
+        folder,
+        "--speeds",
+        "20",
+        "-q",
+        "--force",
+        "-p",
+        "sim",
+        "--mocap",
+        "sim",
+    )
     assert r.exit_code == 0, r.output
     assert (folder / "short_20rpm.mcap").read_bytes() != before
 
@@ -408,8 +449,10 @@ def test_slowest_speed_logs_servo_state_and_poses_throughout_the_move(tmp_path):
     """0.15 rpm (host-side stepping, a move that blocks in the servo layer): the servo
     layer's on_tick hook keeps the log at >= 50 Hz and the mocap frames flowing."""
     traj = tmp_path / "slow.toml"
-    traj.write_text('[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.1\n'
-                    '[[keyframe]]\ntheta_deg = [2.7, 1.35, 0, 2.7]\nduration_s = 0.1\n')
+    traj.write_text(
+        "[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.1\n"
+        "[[keyframe]]\ntheta_deg = [2.7, 1.35, 0, 2.7]\nduration_s = 0.1\n"
+    )
     out = tmp_path / "slow.mcap"
     r = _play(traj, "--rig", "sim", "--out", out, "--speed-rpm", 0.15, "--json")
     assert r.exit_code == 0, r.output
@@ -449,8 +492,10 @@ def test_slowest_speed_logs_servo_state_and_poses_throughout_the_move(tmp_path):
 
 def test_sim_config_is_passed_to_the_simulated_rig(tmp_path):
     traj = tmp_path / "one.toml"
-    traj.write_text('[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.5\n'
-                    '[[keyframe]]\ntheta_deg = [10, 0, 0, 0]\nduration_s = 0.5\n')
+    traj.write_text(
+        "[[keyframe]]\ntheta_deg = [0, 0, 0, 0]\nduration_s = 0.5\n"
+        "[[keyframe]]\ntheta_deg = [10, 0, 0, 0]\nduration_s = 0.5\n"
+    )
     sim = tmp_path / "sim.toml"
     text = (Path(__file__).parents[2] / "configs" / "sim.toml").read_text()
     assert "rate_hz = 120.0" in text
@@ -476,8 +521,11 @@ def test_stop_summary_names_done_partial_and_not_started():
     from hsa_cli.model import load_rig
 
     rig = load_rig()
-    runs = [PlayRun(1.0, Path("r_1rpm.mcap"), 33), PlayRun(5.0, Path("r_5rpm.mcap"), 33),
-            PlayRun(15.0, Path("r_15rpm.mcap"), 33)]
+    runs = [
+        PlayRun(1.0, Path("r_1rpm.mcap"), 33),
+        PlayRun(5.0, Path("r_5rpm.mcap"), 33),
+        PlayRun(15.0, Path("r_15rpm.mcap"), 33),
+    ]
     assert stop_summary(runs) == "not started: 1, 5, 15 rpm"
     assert servo_stop_text(runs, rig) == "nothing had moved yet"
     runs[0].started = runs[0].complete = True
@@ -486,9 +534,13 @@ def test_stop_summary_names_done_partial_and_not_started():
     runs[1].label, runs[1].t_s, runs[1].servos_stopped = "bend C", 34.25, True
     assert stop_summary(runs) == (
         "done: 1 rpm (r_1rpm.mcap); partial: 5 rpm (r_5rpm.mcap, completed=false, 11 of 33 "
-        "keyframes, stopped in keyframe 12/33 ('bend C') at t = 34.2 s); not started: 15 rpm")
-    assert servo_stop_text(runs, rig) == "the servos were stopped (servos.on_interrupt = " \
+        "keyframes, stopped in keyframe 12/33 ('bend C') at t = 34.2 s); not started: 15 rpm"
+    )
+    assert (
+        servo_stop_text(runs, rig) == "the servos were stopped (servos.on_interrupt = "
         f"{rig.on_interrupt})"
+    )
     runs[1].servos_stopped, runs[1].stop_failure = False, "the same fault"
-    assert servo_stop_text(runs, rig).startswith("stopping the servos failed too (the same "
-                                                 "fault): check them")
+    assert servo_stop_text(runs, rig).startswith(
+        "stopping the servos failed too (the same fault): check them"
+    )

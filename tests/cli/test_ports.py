@@ -14,8 +14,14 @@ runner = CliRunner()
 
 
 def port(device, vid=None, pid=None, location=None, description="n/a", serial_number=None):
-    return SimpleNamespace(device=device, vid=vid, pid=pid, location=location,
-                           description=description, serial_number=serial_number)
+    return SimpleNamespace(
+        device=device,
+        vid=vid,
+        pid=pid,
+        location=location,
+        description=description,
+        serial_number=serial_number,
+    )
 
 
 LINUX_MAESTRO = [
@@ -47,32 +53,60 @@ def test_interface_beats_device_number():
 
 def test_description_and_device_number_fallbacks():
     windows = [
-        port("COM4", 0x1FFB, 0x008B, None, "Pololu Mini Maestro 18-Channel USB Servo "
-             "Controller TTL Port (COM4)", "9"),
-        port("COM3", 0x1FFB, 0x008B, None, "Pololu Mini Maestro 18-Channel USB Servo "
-             "Controller Command Port (COM3)", "9"),
+        port(
+            "COM4",
+            0x1FFB,
+            0x008B,
+            None,
+            "Pololu Mini Maestro 18-Channel USB Servo Controller TTL Port (COM4)",
+            "9",
+        ),
+        port(
+            "COM3",
+            0x1FFB,
+            0x008B,
+            None,
+            "Pololu Mini Maestro 18-Channel USB Servo Controller Command Port (COM3)",
+            "9",
+        ),
     ]
     rows = {r["device"]: r["role"] for r in ports_mod.describe_ports(windows)}
     assert rows == {"COM3": "command", "COM4": "ttl"}
-    mac = [port("/dev/cu.usbmodem00123453", 0x1FFB, 0x0089, None, "Micro", "5"),
-           port("/dev/cu.usbmodem00123451", 0x1FFB, 0x0089, None, "Micro", "5")]
+    mac = [
+        port("/dev/cu.usbmodem00123453", 0x1FFB, 0x0089, None, "Micro", "5"),
+        port("/dev/cu.usbmodem00123451", 0x1FFB, 0x0089, None, "Micro", "5"),
+    ]
     rows = {r["device"]: r["role"] for r in ports_mod.describe_ports(mac)}
     assert rows["/dev/cu.usbmodem00123451"] == "command"
     linux_names = [
-        SimpleNamespace(device="/dev/ttyACM5", vid=0x1FFB, pid=0x008A, location=None,
-                        description="Pololu Mini Maestro 12", serial_number="7",
-                        interface="Pololu Mini Maestro 12-Channel TTL Port"),
-        SimpleNamespace(device="/dev/ttyACM6", vid=0x1FFB, pid=0x008A, location=None,
-                        description="Pololu Mini Maestro 12", serial_number="7",
-                        interface="Pololu Mini Maestro 12-Channel Command Port"),
+        SimpleNamespace(
+            device="/dev/ttyACM5",
+            vid=0x1FFB,
+            pid=0x008A,
+            location=None,
+            description="Pololu Mini Maestro 12",
+            serial_number="7",
+            interface="Pololu Mini Maestro 12-Channel TTL Port",
+        ),
+        SimpleNamespace(
+            device="/dev/ttyACM6",
+            vid=0x1FFB,
+            pid=0x008A,
+            location=None,
+            description="Pololu Mini Maestro 12",
+            serial_number="7",
+            interface="Pololu Mini Maestro 12-Channel Command Port",
+        ),
     ]
     rows = {r["device"]: r["role"] for r in ports_mod.describe_ports(linux_names)}
     assert rows == {"/dev/ttyACM5": "ttl", "/dev/ttyACM6": "command"}
     # Two Maestros: each gets its own Command Port.
-    two = [port("/dev/ttyACM0", 0x1FFB, 0x008A, "1-1:1.0", serial_number="a"),
-           port("/dev/ttyACM1", 0x1FFB, 0x008A, "1-1:1.2", serial_number="a"),
-           port("/dev/ttyACM2", 0x1FFB, 0x008C, "1-2:1.0", serial_number="b"),
-           port("/dev/ttyACM3", 0x1FFB, 0x008C, "1-2:1.2", serial_number="b")]
+    two = [
+        port("/dev/ttyACM0", 0x1FFB, 0x008A, "1-1:1.0", serial_number="a"),
+        port("/dev/ttyACM1", 0x1FFB, 0x008A, "1-1:1.2", serial_number="a"),
+        port("/dev/ttyACM2", 0x1FFB, 0x008C, "1-2:1.0", serial_number="b"),
+        port("/dev/ttyACM3", 0x1FFB, 0x008C, "1-2:1.2", serial_number="b"),
+    ]
     roles = [r["role"] for r in ports_mod.describe_ports(two)]
     assert roles == ["command", "ttl", "command", "ttl"]
 

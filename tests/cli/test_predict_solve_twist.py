@@ -19,11 +19,19 @@ runner = CliRunner()
 BASE = load_model(None)
 TWIST = BASE.replace(
     beta0_mm_per_deg=0.12 * np.eye(4) + 0.004 * (np.ones((4, 4)) - np.eye(4)),
-    structure="symmetric", rigid_end_mm=6.0,
-    twist=Twist(yaw_deg_per_deg=0.12, yaw0_deg=0.5, length_e_mm=(0.3, -0.2, 0.3, -0.2),
-                length_c_mm=(0.5, 0.5, 0.5, 0.5)),
-    theta_min_deg=np.zeros(4), theta_max_deg=np.full(4, 150.0), tau_min_deg=-300.0,
-    tau_max_deg=300.0)
+    structure="symmetric",
+    rigid_end_mm=6.0,
+    twist=Twist(
+        yaw_deg_per_deg=0.12,
+        yaw0_deg=0.5,
+        length_e_mm=(0.3, -0.2, 0.3, -0.2),
+        length_c_mm=(0.5, 0.5, 0.5, 0.5),
+    ),
+    theta_min_deg=np.zeros(4),
+    theta_max_deg=np.full(4, 150.0),
+    tau_min_deg=-300.0,
+    tau_max_deg=300.0,
+)
 
 
 def run(*args):
@@ -49,8 +57,10 @@ def test_predict_uses_the_twist_law_and_prints_yaw(twist_model):
     assert d["lengths_mm"] == pytest.approx(pe.lengths_mm[0].tolist(), abs=1e-9)
     assert d["extrapolating"] is False and "extrapolating" not in r.stderr
     # the paper's kinematics would put the platform elsewhere (rigid ends, twist)
-    assert abs(d["position_mm"][2] - kinematics.predict(np.array([theta]), TWIST)
-               .position_mm[0, 2]) > 5.0
+    assert (
+        abs(d["position_mm"][2] - kinematics.predict(np.array([theta]), TWIST).position_mm[0, 2])
+        > 5.0
+    )
     r = run("predict", *theta, "--model", twist_model)
     assert r.exit_code == 0 and "yaw about the normal" in r.stdout and "twist-aware" in r.stdout
 
@@ -63,8 +73,9 @@ def test_predict_flags_extrapolation_in_json_table_and_csv(twist_model, tmp_path
     assert len(notice) == 1 and "extrapolating" in notice[0]
     assert "twist_model.toml" in notice[0] and "theta 0..150 deg" in notice[0]
     src = tmp_path / "in.csv"
-    src.write_text("theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg\n90,90,90,90\n"
-                   "170,40,100,60\n180,0,180,0\n")
+    src.write_text(
+        "theta_A_deg,theta_B_deg,theta_C_deg,theta_D_deg\n90,90,90,90\n170,40,100,60\n180,0,180,0\n"
+    )
     out = tmp_path / "out.csv"
     r = run("predict", "--input", src, "--out", out, "--model", twist_model)
     assert r.exit_code == 0, r.output
@@ -82,13 +93,25 @@ def test_predict_without_twist_is_the_paper_model_with_zero_yaw():
     assert d["position_mm"] == pr.position_mm[0].tolist()  # bit for bit
 
 
-@pytest.mark.parametrize("theta", [[120.0, 40.0, 100.0, 60.0], [30.0, 140.0, 60.0, 100.0],
-                                   [90.0, 90.0, 90.0, 90.0]])
+@pytest.mark.parametrize(
+    "theta", [[120.0, 40.0, 100.0, 60.0], [30.0, 140.0, 60.0, 100.0], [90.0, 90.0, 90.0, 90.0]]
+)
 def test_solve_inverts_predict_with_a_twist_model(twist_model, theta):
     p = json.loads(run("predict", *theta, "--model", twist_model, "--json").stdout)
-    r = run("solve", "--alpha", repr(p["alpha_deg"]), "--phi", repr(p["phi_deg"]),
-            "--height", repr(p["position_mm"][2]), "--yaw", repr(p["yaw_deg"]),
-            "--model", twist_model, "--json")
+    r = run(
+        "solve",
+        "--alpha",
+        repr(p["alpha_deg"]),
+        "--phi",
+        repr(p["phi_deg"]),
+        "--height",
+        repr(p["position_mm"][2]),
+        "--yaw",
+        repr(p["yaw_deg"]),
+        "--model",
+        twist_model,
+        "--json",
+    )
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     assert s["reachable"] is True and s["kinematics"] == "twist"

@@ -63,8 +63,7 @@ def test_lines_every_ten_percent_whole_lines_with_done_elapsed_and_eta():
 
 def test_lines_every_interval_when_the_percent_moves_slowly():
     wall, out = Wall(), Pipe()
-    p = RunProgress("play composite", 1000.0, unit="s", stream=out, wall=wall,
-                    interval_s=10.0)
+    p = RunProgress("play composite", 1000.0, unit="s", stream=out, wall=wall, interval_s=10.0)
     p.start()
     for i in range(1, 31):  # 30 s of wall time, 1 % per 3 s
         wall.t += 1.0

@@ -47,8 +47,10 @@ def test_real_drivers_against_a_serve_session():
 
 
 def test_serve_prints_port_and_mocap_json():
-    result = runner.invoke(app, ["sim", "serve", "--duration", "0.2", "--json",
-                                 "--natnet-version", "3.1", "--seed", "5"])
+    result = runner.invoke(
+        app,
+        ["sim", "serve", "--duration", "0.2", "--json", "--natnet-version", "3.1", "--seed", "5"],
+    )
     assert result.exit_code == 0, result.output
     info = json.loads(result.stdout)
     assert info["port"].startswith("/dev/") and info["mocap"].startswith("natnet://127.0.0.1")
@@ -62,13 +64,16 @@ def test_serve_motive_frames_print_offsets():
     assert "[mocap.platform_offset]\nposition_mm = [" in result.stdout
 
 
-@pytest.mark.parametrize("args, match", [
-    (["--natnet-version", "2.9"], "--natnet-version 2.9: expected one of"),
-    (["--natnet-version", "four"], "expected MAJOR.MINOR"),
-    (["--host", "10.1.2.3"], "expected a loopback address"),
-    (["--frames", "sideways"], "--frames 'sideways'"),
-    (["--sim-config", "/nonexistent/sim.toml"], "no such file"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--natnet-version", "2.9"], "--natnet-version 2.9: expected one of"),
+        (["--natnet-version", "four"], "expected MAJOR.MINOR"),
+        (["--host", "10.1.2.3"], "expected a loopback address"),
+        (["--frames", "sideways"], "--frames 'sideways'"),
+        (["--sim-config", "/nonexistent/sim.toml"], "no such file"),
+    ],
+)
 def test_serve_bad_input_exits_2(args, match):
     result = runner.invoke(app, ["sim", "serve", "--duration", "0", *args])
     assert result.exit_code == 2
@@ -84,7 +89,9 @@ def test_a_failed_serving_thread_is_one_line_not_a_traceback():
     from hsa_cli.cli.sim import _serve_until
     from hsa_cli.errors import HardwareError
 
-    session = SimpleNamespace(sim=SimpleNamespace(error=None),
-                              bridge=SimpleNamespace(error=serial.SerialException("device gone")))
+    session = SimpleNamespace(
+        sim=SimpleNamespace(error=None),
+        bridge=SimpleNamespace(error=serial.SerialException("device gone")),
+    )
     with pytest.raises(HardwareError, match="pseudo-terminal Maestro stopped .*device gone"):
         _serve_until(session, 1.0)

@@ -26,17 +26,30 @@ runner = CliRunner()
 # A quick twin: same physics code, shorter creep, 30 Hz mocap with less noise, so the
 # settle criterion below can be short (the default criterion is for the lab's 120 Hz).
 # 20 Hz frames: a 0.25 s window still holds 5 samples, enough for a drift slope.
-FAST_SETTLE = ["--settle-window", "0.25", "--record-window", "0.15", "--settle-position-rate",
-               "1", "--settle-rotation-rate", "0.5", "--max-dwell", "3"]
+FAST_SETTLE = [
+    "--settle-window",
+    "0.25",
+    "--record-window",
+    "0.15",
+    "--settle-position-rate",
+    "1",
+    "--settle-rotation-rate",
+    "0.5",
+    "--max-dwell",
+    "3",
+]
 
 
 @pytest.fixture
 def fast_sim(tmp_path) -> Path:
     text = builtin_text("sim.toml")
-    for a, b in (("rate_hz = 120.0", "rate_hz = 20.0"), ("tick_hz = 120.0", "tick_hz = 40.0"),
-                 ("creep_time_constant_s = 0.3", "creep_time_constant_s = 0.05"),
-                 ("position_noise_mm = 0.15", "position_noise_mm = 0.02"),
-                 ("rotation_noise_deg = 0.05", "rotation_noise_deg = 0.01")):
+    for a, b in (
+        ("rate_hz = 120.0", "rate_hz = 20.0"),
+        ("tick_hz = 120.0", "tick_hz = 40.0"),
+        ("creep_time_constant_s = 0.3", "creep_time_constant_s = 0.05"),
+        ("position_noise_mm = 0.15", "position_noise_mm = 0.02"),
+        ("rotation_noise_deg = 0.05", "rotation_noise_deg = 0.01"),
+    ):
         assert a in text
         text = text.replace(a, b)
     path = tmp_path / "fast_sim.toml"
@@ -74,8 +87,7 @@ def test_dry_run_prints_plan_travel_and_duration_and_moves_nothing(tmp_path):
 
 
 def test_dry_run_json_numbers():
-    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--speed-rpm", "10",
-                            "--dwell", "2:20"])
+    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--speed-rpm", "10", "--dwell", "2:20"])
     assert r.exit_code == 0, r.output
     plan = json.loads(r.stdout)["plan"]
     assert plan["states"] == 2401 and plan["order"] == "gray"
@@ -93,20 +105,23 @@ def test_dry_run_lex_small_grid():
     assert plan["travel_total_deg"] > plan["travel_total_deg_gray_full_grid"] == 80 * 90
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--step", "0"], "--step"),
-    (["--max", "210"], "outside"),  # past the rig's 0..180 deg range
-    (["--min", "-30"], "outside"),
-    (["--order", "random"], "gray, lex"),
-    (["--dwell", "5"], "--dwell"),
-    (["--dwell", "3:1"], "--dwell"),
-    (["--settle-window", "-1"], "window_s"),
-    (["--max-dwell", "0.5"], "max dwell"),
-    (["--retries", "-1"], "--retries"),
-    (["--speed-rpm", "0"], "--speed-rpm"),
-    (["--servo-hz", "0"], "--servo-hz 0: expected 1..1000 Hz"),
-    (["-q", "-v"], "-q/--quiet and -v/--verbose"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--step", "0"], "--step"),
+        (["--max", "210"], "outside"),  # past the rig's 0..180 deg range
+        (["--min", "-30"], "outside"),
+        (["--order", "random"], "gray, lex"),
+        (["--dwell", "5"], "--dwell"),
+        (["--dwell", "3:1"], "--dwell"),
+        (["--settle-window", "-1"], "window_s"),
+        (["--max-dwell", "0.5"], "max dwell"),
+        (["--retries", "-1"], "--retries"),
+        (["--speed-rpm", "0"], "--speed-rpm"),
+        (["--servo-hz", "0"], "--servo-hz 0: expected 1..1000 Hz"),
+        (["-q", "-v"], "-q/--quiet and -v/--verbose"),
+    ],
+)
 def test_bad_options_are_one_line_errors(args, needle):
     r = runner.invoke(app, ["sweep", "--dry-run", *args])
     assert r.exit_code == 2, r.output
@@ -151,8 +166,20 @@ def _states(path):
 @pytest.mark.slow
 def test_full_2401_state_sweep_on_the_sim_rig(tmp_path, fast_sim, fast_schema_check):
     out = tmp_path / "full.mcap"
-    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim),
-                            "--out", str(out), "--json", *FAST_SETTLE])
+    r = runner.invoke(
+        app,
+        [
+            "sweep",
+            "--rig",
+            "sim",
+            "--sim-config",
+            str(fast_sim),
+            "--out",
+            str(out),
+            "--json",
+            *FAST_SETTLE,
+        ],
+    )
     assert r.exit_code == 0, r.output
     result = json.loads(r.stdout)["result"]
     assert result["complete"] and result["done"] == 2401
@@ -172,8 +199,7 @@ def test_full_2401_state_sweep_on_the_sim_rig(tmp_path, fast_sim, fast_schema_ch
 
 def test_sim_sweep_table_and_resume_nothing_left(tmp_path, fast_sim):
     out = tmp_path / "a.mcap"
-    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
-            *FAST_SETTLE]
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90", *FAST_SETTLE]
     r = runner.invoke(app, [*args, "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "settled" in r.output and "81" in r.output
@@ -194,19 +220,26 @@ def test_sim_sweep_table_and_resume_nothing_left(tmp_path, fast_sim):
     assert r.exit_code == 0 and "nothing to do" in r.output
     assert not (tmp_path / "b.mcap").exists()
     # a different grid cannot resume this one
-    r = runner.invoke(app, [*args[:-len(FAST_SETTLE) - 2], "--step", "60", "--out",
-                            str(tmp_path / "c.mcap"), "--resume", str(out)])
+    r = runner.invoke(
+        app,
+        [
+            *args[: -len(FAST_SETTLE) - 2],
+            "--step",
+            "60",
+            "--out",
+            str(tmp_path / "c.mcap"),
+            "--resume",
+            str(out),
+        ],
+    )
     assert r.exit_code == 2 and "different grid" in r.output
     # dry-run of a resume says what is left
-    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume",
-                            str(out)])
+    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume", str(out)])
     assert json.loads(r.stdout)["plan"]["states"] == 0
 
 
-def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
-        tmp_path, fast_sim):
-    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
-            *FAST_SETTLE]
+def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(tmp_path, fast_sim):
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90", *FAST_SETTLE]
     full, win, none = tmp_path / "all.mcap", tmp_path / "win.mcap", tmp_path / "none.mcap"
     for out, mode in ((full, "all"), (win, "window"), (none, "none")):
         r = runner.invoke(app, [*args, "--out", str(out), "--log-frames", mode])
@@ -228,8 +261,9 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
     assert len(rec_win.servo_state) == len(rec_all.servo_state)
     fits = []
     for path in (full, win):
-        r = runner.invoke(app, ["fit", str(path), "--raw", "--json", "-o",
-                                str(tmp_path / f"{path.stem}.toml")])
+        r = runner.invoke(
+            app, ["fit", str(path), "--raw", "--json", "-o", str(tmp_path / f"{path.stem}.toml")]
+        )
         assert r.exit_code == 0, r.output
         fits.append(json.loads(r.stdout))
     assert np.allclose(fits[0]["beta0"], fits[1]["beta0"], rtol=1e-9)
@@ -247,8 +281,9 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
     assert none.stat().st_size < win.stat().st_size / 2
     fit = []
     for path in (full, none):
-        r = runner.invoke(app, ["fit", str(path), "--json", "-o",
-                                str(tmp_path / f"{path.stem}_s.toml")])
+        r = runner.invoke(
+            app, ["fit", str(path), "--json", "-o", str(tmp_path / f"{path.stem}_s.toml")]
+        )
         assert r.exit_code == 0, r.output
         fit.append(json.loads(r.stdout)["beta0"])
     assert np.allclose(fit[0], fit[1], rtol=1e-12)
@@ -258,8 +293,13 @@ def test_log_frames_window_keeps_only_the_record_windows_and_fit_raw_reads_them(
 
 def _spawn(args, cwd):
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "100"}
-    return subprocess.Popen([sys.executable, "-m", "hsa_cli", *args], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return subprocess.Popen(
+        [sys.executable, "-m", "hsa_cli", *args],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
 
 
 def _wait_for_states(proc, path, at_least, timeout_s=60.0):
@@ -278,8 +318,7 @@ def _wait_for_states(proc, path, at_least, timeout_s=60.0):
 def test_sigterm_then_kill_9_then_resume_loses_and_repeats_nothing(tmp_path, fast_sim):
     grid = grid_from_range(0, 180, 60)  # 256 states
     a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
-    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "60",
-            *FAST_SETTLE]
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "60", *FAST_SETTLE]
     # 1. SIGTERM: stops like Ctrl-C (servos held, file finished), says how to resume
     proc = _spawn([*args, "--out", str(a)], tmp_path)
     try:
@@ -339,11 +378,30 @@ def test_run_stopped_before_the_first_state_leaves_no_file(tmp_path):
 
     clock = FastClock()
     servos = FakeServos(clock)
-    handle = type("H", (), {"servos": servos, "mocap": Silent(clock, servos), "clock": clock,
-                            "simulated": True, "seed": None, "close": lambda self: None})()
+    handle = type(
+        "H",
+        (),
+        {
+            "servos": servos,
+            "mocap": Silent(clock, servos),
+            "clock": clock,
+            "simulated": True,
+            "seed": None,
+            "close": lambda self: None,
+        },
+    )()
     out = tmp_path / "a.mcap"
-    result = run_sweep(handle, plan_sweep(grid_from_range(0, 180, 90)), load_rig(),
-                       SettleSettings(), RunnerSettings(), out, [], None, show_progress=False)
+    result = run_sweep(
+        handle,
+        plan_sweep(grid_from_range(0, 180, 90)),
+        load_rig(),
+        SettleSettings(),
+        RunnerSettings(),
+        out,
+        [],
+        None,
+        show_progress=False,
+    )
     assert result.error is not None and "no motion-capture frames" in str(result.error)
     assert not out.exists() and servos.moves == []
 
@@ -361,9 +419,12 @@ def _killed_before_first_state(tmp_path, grid):
     from hsa_cli.recording import RecordingWriter
 
     work, piece = tmp_path / "work.mcap", tmp_path / "killed.mcap"
-    with RecordingWriter(work, rig=load_rig(), metadata={
-            "sweep_grid": grid.describe(), "sweep_order": "gray",
-            "resumed_from": []}, simulated=True) as w:
+    with RecordingWriter(
+        work,
+        rig=load_rig(),
+        metadata={"sweep_grid": grid.describe(), "sweep_order": "gray", "resumed_from": []},
+        simulated=True,
+    ) as w:
         for i in range(5):
             w.write_servo_state(1.0 + i / 50, [90] * 4, [1500] * 4, False)
         w.flush()
@@ -377,16 +438,34 @@ def test_resume_of_a_piece_with_no_state_is_nothing_to_resume(tmp_path, fast_sim
     # such a piece would break the chain: hsa fit refuses a file without sweep states
     r = runner.invoke(app, ["fit", str(killed), "-o", str(tmp_path / "m.toml")])
     assert r.exit_code == 2 and "no sweep-state messages" in r.output
-    notice = (f"notice: --resume {killed}: no completed state in it (the sweep stopped before "
-              "its first state); nothing to resume from it, ignored: leave it out of hsa fit")
-    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume",
-                            str(killed)])
+    notice = (
+        f"notice: --resume {killed}: no completed state in it (the sweep stopped before "
+        "its first state); nothing to resume from it, ignored: leave it out of hsa fit"
+    )
+    r = runner.invoke(
+        app, ["sweep", "--dry-run", "--json", "--step", "90", "--resume", str(killed)]
+    )
     assert r.exit_code == 0 and json.loads(r.stdout)["plan"]["states"] == 81
     assert notice in r.stderr
     b = tmp_path / "b.mcap"
-    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step",
-                            "90", *FAST_SETTLE, "-q", "--resume", str(killed), "--out",
-                            str(b)])
+    r = runner.invoke(
+        app,
+        [
+            "sweep",
+            "--rig",
+            "sim",
+            "--sim-config",
+            str(fast_sim),
+            "--step",
+            "90",
+            *FAST_SETTLE,
+            "-q",
+            "--resume",
+            str(killed),
+            "--out",
+            str(b),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert r.stderr.strip() == notice
     meta = read_recording(b).metadata
@@ -404,10 +483,18 @@ def test_resume_of_malformed_sweep_states_is_one_bounded_line(tmp_path):
     grid = grid_from_range(0, 180, 90)
     bad = tmp_path / "bad.mcap"
     with RecordingWriter(bad, rig=load_rig(), metadata={"sweep_grid": grid.describe()}) as w:
-        w.write_json(SWEEP_STATE_TOPIC, "hsa.SweepState", 1.0,
-                     {"index": 0, "theta_deg": [0, 0, 0, 0], "status": "settled"})
-        w.write_json(SWEEP_STATE_TOPIC, "hsa.SweepState", 2.0,
-                     {"index": "7" * 5000, "theta_deg": [0, 0, 0, 90], "status": "settled"})
+        w.write_json(
+            SWEEP_STATE_TOPIC,
+            "hsa.SweepState",
+            1.0,
+            {"index": 0, "theta_deg": [0, 0, 0, 0], "status": "settled"},
+        )
+        w.write_json(
+            SWEEP_STATE_TOPIC,
+            "hsa.SweepState",
+            2.0,
+            {"index": "7" * 5000, "theta_deg": [0, 0, 0, 90], "status": "settled"},
+        )
     r = runner.invoke(app, ["sweep", "--dry-run", "--step", "90", "--resume", str(bad)])
     assert r.exit_code == 2, r.output
     line = r.stderr.strip()
@@ -417,8 +504,7 @@ def test_resume_of_malformed_sweep_states_is_one_bounded_line(tmp_path):
 
 
 def test_progress_lines_quiet_and_verbose(tmp_path, fast_sim):
-    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90",
-            *FAST_SETTLE]
+    args = ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step", "90", *FAST_SETTLE]
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "a.mcap")])
     assert r.exit_code == 0, r.output
     lines = r.stderr.splitlines()  # not a terminal: whole plain lines, every 10 %
@@ -426,8 +512,13 @@ def test_progress_lines_quiet_and_verbose(tmp_path, fast_sim):
     assert plan_line.startswith("sweep plan: 81 states (gray order), expected 0:")
     assert "of rig time" in plan_line
     assert 10 <= len(lines) <= 12
-    assert all(line.startswith("sweep: ") and "/81 states (" in line and " elapsed " in line
-               and " ETA " in line for line in lines)
+    assert all(
+        line.startswith("sweep: ")
+        and "/81 states (" in line
+        and " elapsed " in line
+        and " ETA " in line
+        for line in lines
+    )
     assert lines[-1].startswith("sweep: 81/81 states (100%)")
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "b.mcap"), "-q"])
     assert r.exit_code == 0 and r.stderr == ""
@@ -442,9 +533,26 @@ def test_progress_lines_quiet_and_verbose(tmp_path, fast_sim):
     counts = []
     for hz in ("25", "100"):
         path = tmp_path / f"hz{hz}.mcap"
-        r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim),
-                                "--step", "180", "--speed-rpm", "10", *FAST_SETTLE, "-q",
-                                "--servo-hz", hz, "--out", str(path)])
+        r = runner.invoke(
+            app,
+            [
+                "sweep",
+                "--rig",
+                "sim",
+                "--sim-config",
+                str(fast_sim),
+                "--step",
+                "180",
+                "--speed-rpm",
+                "10",
+                *FAST_SETTLE,
+                "-q",
+                "--servo-hz",
+                hz,
+                "--out",
+                str(path),
+            ],
+        )
         assert r.exit_code == 0, r.output
         rec = read_recording(path)
         assert rec.metadata["sweep_servo_hz"] == f"{float(hz)}"
@@ -459,15 +567,28 @@ def test_disk_full_stops_the_servos_and_is_one_line_exit_1(tmp_path, fast_sim, m
     out = tmp_path / "full.mcap"
     disk = FullDisk(monkeypatch, out, 20_000)
     stops = StopLog(monkeypatch)
-    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step",
-                            "90", *FAST_SETTLE, "-q", "--out", str(out)])
+    r = runner.invoke(
+        app,
+        [
+            "sweep",
+            "--rig",
+            "sim",
+            "--sim-config",
+            str(fast_sim),
+            "--step",
+            "90",
+            *FAST_SETTLE,
+            "-q",
+            "--out",
+            str(out),
+        ],
+    )
     assert disk.refused >= 1
     assert r.exit_code == 1, r.output
     assert stops.modes == ["hold"]
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and "Traceback" not in r.output
-    assert err[0].startswith(f"error: {out}: cannot write the recording ("
-                             f"{os.strerror(28)})")
+    assert err[0].startswith(f"error: {out}: cannot write the recording ({os.strerror(28)})")
     assert "; sweep stopped at state " in err[0] and " of 81 (#" in err[0]
     assert "the servos were stopped (servos.on_interrupt = hold)" in err[0]
     assert " completed states are readable in " in err[0]
@@ -487,17 +608,37 @@ def test_file_size_limit_in_a_real_process_is_one_line_exit_1(tmp_path, fast_sim
 
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.run(
-        [sys.executable, "-m", "hsa_cli", "sweep", "--rig", "sim", "--sim-config",
-         str(fast_sim), "--step", "60", *FAST_SETTLE, "-q", "--out", str(out)],
-        cwd=tmp_path, env=env, capture_output=True, timeout=120, preexec_fn=limit)
+        [
+            sys.executable,
+            "-m",
+            "hsa_cli",
+            "sweep",
+            "--rig",
+            "sim",
+            "--sim-config",
+            str(fast_sim),
+            "--step",
+            "60",
+            *FAST_SETTLE,
+            "-q",
+            "--out",
+            str(out),
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        timeout=120,
+        preexec_fn=limit,
+    )
     err = proc.stderr.decode().strip().splitlines()
     assert proc.returncode == 1, proc.stderr.decode()
     assert len(err) == 1 and err[0].startswith(f"error: {out}: cannot write the recording")
     assert "sweep stopped at state" in err[0] and out.stat().st_size <= 100_000
 
 
-def test_dead_serial_link_mid_sweep_gives_the_drivers_words_and_where(tmp_path, fast_sim,
-                                                                     monkeypatch):
+def test_dead_serial_link_mid_sweep_gives_the_drivers_words_and_where(
+    tmp_path, fast_sim, monkeypatch
+):
     from hsa_cli.cli import sweep as sweep_cli
 
     seen = {}
@@ -515,16 +656,32 @@ def test_dead_serial_link_mid_sweep_gives_the_drivers_words_and_where(tmp_path, 
     monkeypatch.setattr(sweep_cli, "run_sweep", run_sweep)
     monkeypatch.setattr(sweep_cli.SweepBar, "state_started", state_started)
     out = tmp_path / "cut.mcap"
-    r = runner.invoke(app, ["sweep", "--rig", "sim", "--sim-config", str(fast_sim), "--step",
-                            "90", *FAST_SETTLE, "-q", "--out", str(out)])
+    r = runner.invoke(
+        app,
+        [
+            "sweep",
+            "--rig",
+            "sim",
+            "--sim-config",
+            str(fast_sim),
+            "--step",
+            "90",
+            *FAST_SETTLE,
+            "-q",
+            "--out",
+            str(out),
+        ],
+    )
     assert r.exit_code == 1, r.output
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and "Traceback" not in r.output
-    assert err[0].startswith("error: 5 states in a row were bad (last: no valid reply from "
-                             "the Maestro")
+    assert err[0].startswith(
+        "error: 5 states in a row were bad (last: no valid reply from the Maestro"
+    )
     assert "exchanges had succeeded in this run" in err[0]
     assert "; sweep stopped after state 8 of 81; stopping the servos failed too" in err[0]
-    assert err[0].endswith(f"resume with --resume {out} --redo-bad (runs the 5 bad or "
-                           "timed-out states again)")
+    assert err[0].endswith(
+        f"resume with --resume {out} --redo-bad (runs the 5 bad or timed-out states again)"
+    )
     states = _states(out)
     assert [s["status"] for s in states] == ["settled"] * 3 + ["bad"] * 5

@@ -39,8 +39,13 @@ def servos(rig):
 def outside_window(rig, emu, since=0):
     """Targets the emulator received for the rig's channels outside their servo's window."""
     windows = {s.channel: (s.pulse_min_us, s.pulse_max_us) for s in rig.servos}
-    return [t for t in emu.pulse_log[since:] if t.channel in windows and t.pulse_us != 0
-            and not windows[t.channel][0] <= t.pulse_us <= windows[t.channel][1]]
+    return [
+        t
+        for t in emu.pulse_log[since:]
+        if t.channel in windows
+        and t.pulse_us != 0
+        and not windows[t.channel][0] <= t.pulse_us <= windows[t.channel][1]
+    ]
 
 
 # -- 2. the pulse window holds on every path -----------------------------------------------
@@ -150,7 +155,8 @@ def test_one_bad_byte_costs_one_retry_not_two(servos, kind):
     and reports it once: the servos did go home, so the state is redone once."""
     servos.move([0, 0, 0, 0])
     attempts, state = attempts_until_done(
-        servos, [90, 90, 90, 90], lambda emu: emu.inject(kind, mask=0x01))
+        servos, [90, 90, 90, 90], lambda emu: emu.inject(kind, mask=0x01)
+    )
     assert attempts == 2
     assert state == pytest.approx([90] * 4, abs=1e-6)
     assert servos.emulator.fault_counts[kind] == 1
@@ -161,7 +167,8 @@ def test_one_bad_byte_costs_one_retry_not_two(servos, kind):
 def test_a_reply_fault_costs_no_attempt_at_all(servos, kind):
     """Faults on the way back (no error bit in the Maestro) are absorbed by the retry."""
     attempts, state = attempts_until_done(
-        servos, [90, 90, 90, 90], lambda emu: emu.inject(kind, bit=BIT_14))
+        servos, [90, 90, 90, 90], lambda emu: emu.inject(kind, bit=BIT_14)
+    )
     assert attempts == 1 and state == pytest.approx([90] * 4, abs=1e-6)
     assert servos.maestro.stats.retries == 1
     assert servos.emulator.fault_counts[kind] == 1
@@ -191,10 +198,13 @@ def test_a_lost_errors_reply_that_hid_a_go_home_is_still_an_error(servos):
     assert not servos.check_errors().bits and servos.lost_error_replies == 2
 
 
-@pytest.mark.parametrize("host_crc,maestro_crc,needle", [
-    (True, False, "serial protocol error .*Enable CRC is off"),
-    (False, True, "no exchange has succeeded on this port yet .*CRC setting"),
-])
+@pytest.mark.parametrize(
+    "host_crc,maestro_crc,needle",
+    [
+        (True, False, "serial protocol error .*Enable CRC is off"),
+        (False, True, "no exchange has succeeded on this port yet .*CRC setting"),
+    ],
+)
 def test_a_crc_mismatch_is_named(rig, host_crc, maestro_crc, needle):
     """docs/maestro.md: a rig file and a Maestro that disagree on CRC fail every command,
     and the error says which setting to look at."""
@@ -352,9 +362,17 @@ def test_seeded_fault_campaign_keeps_every_pulse_in_the_window(rig, seed):
     r = dataclasses.replace(rig, maestro_crc=True)  # garbled bytes to the Maestro: CRC
     s = open_servos("sim", r, FastClock())
     emu = s.emulator
-    emu.set_fault_rates({"garbled_byte": 0.0002, "drop_byte": 0.0001, "bit_flip": 0.002,
-                         "drop_reply": 0.002,
-                         "timeout": 0.001, "delay_reply": 0.001}, seed=seed)
+    emu.set_fault_rates(
+        {
+            "garbled_byte": 0.0002,
+            "drop_byte": 0.0001,
+            "bit_flip": 0.002,
+            "drop_reply": 0.002,
+            "timeout": 0.001,
+            "delay_reply": 0.001,
+        },
+        seed=seed,
+    )
     rng = np.random.default_rng(seed)
     done = faults = 0
     speeds = [None, 6.5, 20.0, 3.0]  # full, Maestro limit (1 and 3 units), host-stepped

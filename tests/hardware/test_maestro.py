@@ -43,8 +43,9 @@ def test_crc_covers_whole_pololu_packet():
 
 
 def test_other_device_number():
-    assert m.set_target_frame(1, 1000, protocol="pololu", device_number=5) == \
-        h("AA 05 04 01 20 1F")  # 4000 quarter-us = 0x0FA0 -> 0x20, 0x1F
+    assert m.set_target_frame(1, 1000, protocol="pololu", device_number=5) == h(
+        "AA 05 04 01 20 1F"
+    )  # 4000 quarter-us = 0x0FA0 -> 0x20, 0x1F
 
 
 def test_set_speed_and_acceleration_frames():
@@ -90,12 +91,20 @@ def test_speed_unit_conversions():
     assert m.us_per_s_from_speed_units(4) == pytest.approx(100.0)
 
 
-@pytest.mark.parametrize("bit,name", [
-    (0, "serial signal error"), (1, "serial overrun error"), (2, "serial buffer full"),
-    (3, "serial CRC error"), (4, "serial protocol error"), (5, "serial timeout"),
-    (6, "script stack error"), (7, "script call stack error"),
-    (8, "script program counter error"),
-])
+@pytest.mark.parametrize(
+    "bit,name",
+    [
+        (0, "serial signal error"),
+        (1, "serial overrun error"),
+        (2, "serial buffer full"),
+        (3, "serial CRC error"),
+        (4, "serial protocol error"),
+        (5, "serial timeout"),
+        (6, "script stack error"),
+        (7, "script call stack error"),
+        (8, "script program counter error"),
+    ],
+)
 def test_every_error_bit_decoded(bit, name):
     e = MaestroErrors(1 << bit)
     assert e and e.names == [name]
@@ -151,6 +160,7 @@ def make(port, **kw):
     def factory(url, **kwargs):
         port.kwargs = kwargs
         return port
+
     return Maestro("fake://", serial_factory=factory, **kw)
 
 
@@ -193,8 +203,11 @@ def test_short_read_is_timeout_naming_command():
     with pytest.raises(SerialTimeoutError, match="Get Position after 1 try .*got 1 of 2"):
         mae.get_position(0)
     mae = make(ScriptedPort())
-    with pytest.raises(SerialTimeoutError, match="to Get Errors after 3 tries.*no exchange has "
-                       "succeeded on this port yet .*CRC setting"):
+    with pytest.raises(
+        SerialTimeoutError,
+        match="to Get Errors after 3 tries.*no exchange has "
+        "succeeded on this port yet .*CRC setting",
+    ):
         mae.get_errors()
 
 
@@ -302,8 +315,9 @@ def test_bad_settings_refused():
 # -- driver against the emulator ----------------------------------------------------------
 
 
-@pytest.mark.parametrize("protocol,crc", [("compact", False), ("compact", True),
-                                          ("pololu", False), ("pololu", True)])
+@pytest.mark.parametrize(
+    "protocol,crc", [("compact", False), ("compact", True), ("pololu", False), ("pololu", True)]
+)
 def test_driver_round_trip_with_emulator(protocol, crc):
     clock = FastClock()
     emu = MaestroEmulator(clock, crc=crc)

@@ -48,8 +48,7 @@ def attacker() -> socket.socket:
 
 
 def fake_frame(number: int, version=(4, 1)) -> bytes:
-    rb = P.RigidBodyData(2, INJECTED_POS, (0.0, 0.0, 0.0, 1.0), 0.0,
-                         P.RIGID_BODY_TRACKING_VALID)
+    rb = P.RigidBodyData(2, INJECTED_POS, (0.0, 0.0, 0.0, 1.0), 0.0, P.RIGID_BODY_TRACKING_VALID)
     return P.build_frame(P.FrameOfData(frame_number=number, rigid_bodies=[rb]), version)
 
 
@@ -77,10 +76,12 @@ def test_frame_from_another_local_port_cannot_inject_a_pose():
 
 
 def test_modeldef_from_another_local_port_cannot_swap_the_bodies():
-    swapped = P.ModelDef(rigid_bodies=[
-        P.RigidBodyDescription("platform", 1, -1, (0.0, 0.0, 0.0)),
-        P.RigidBodyDescription("base", 2, -1, (0.0, 0.0, 0.0)),
-    ])
+    swapped = P.ModelDef(
+        rigid_bodies=[
+            P.RigidBodyDescription("platform", 1, -1, (0.0, 0.0, 0.0)),
+            P.RigidBodyDescription("base", 2, -1, (0.0, 0.0, 0.0)),
+        ]
+    )
     with (
         NatNetServer(poses, rate_hz=200.0) as server,
         NatNetClient.from_url(server.url) as client,
@@ -216,8 +217,10 @@ class RecordingServer:
         self.client = None
         self.flood = threading.Event()
         self.stop = threading.Event()
-        self.threads = [threading.Thread(target=self._serve, daemon=True),
-                        threading.Thread(target=self._stream, daemon=True)]
+        self.threads = [
+            threading.Thread(target=self._serve, daemon=True),
+            threading.Thread(target=self._stream, daemon=True),
+        ]
         for t in self.threads:
             t.start()
 
@@ -232,8 +235,9 @@ class RecordingServer:
             self.received.append(mid)
             if mid == P.NAT_CONNECT:
                 self.client = addr
-                self.sock.sendto(P.build_serverinfo(P.ServerInfo(natnet_version=(4, 1, 0, 0))),
-                                 addr)
+                self.sock.sendto(
+                    P.build_serverinfo(P.ServerInfo(natnet_version=(4, 1, 0, 0))), addr
+                )
             elif mid == P.NAT_REQUEST_MODELDEF:
                 self.sock.sendto(P.build_modeldef(model, (4, 1)), addr)
 
@@ -268,7 +272,7 @@ def test_nothing_is_sent_after_disconnect():
             time.sleep(0.2)  # anything sent after DISCONNECT has arrived by now
             after = server.received[start:]
             assert P.NAT_DISCONNECT in after, after
-            tail = after[after.index(P.NAT_DISCONNECT) + 1:]
+            tail = after[after.index(P.NAT_DISCONNECT) + 1 :]
             assert tail == [], [P.MESSAGE_NAMES.get(m, m) for m in tail]
             assert client.disconnect_sent
     finally:

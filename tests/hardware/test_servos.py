@@ -41,18 +41,24 @@ def servos(rig, clock):
 
 
 def with_servo(rig, name, **changes):
-    servos = tuple(dataclasses.replace(s, **changes) if s.name == name else s
-                   for s in rig.servos)
+    servos = tuple(dataclasses.replace(s, **changes) if s.name == name else s for s in rig.servos)
     return dataclasses.replace(rig, servos=servos)
 
 
 # -- safety -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("theta", [
-    [0, 0, 0, 181], [-0.5, 0, 0, 0], [0, float("nan"), 0, 0], [0, 0, 0], "abc",
-    [[0, 0], [0, 0]],
-])
+@pytest.mark.parametrize(
+    "theta",
+    [
+        [0, 0, 0, 181],
+        [-0.5, 0, 0, 0],
+        [0, float("nan"), 0, 0],
+        [0, 0, 0],
+        "abc",
+        [[0, 0], [0, 0]],
+    ],
+)
 def test_bad_angles_refused_before_any_byte(servos, theta):
     with pytest.raises(SafetyError, match="nothing was sent"):
         servos.move(theta)
@@ -205,8 +211,11 @@ def test_ctrl_c_while_waiting_on_maestro_ramp(rig):
 def test_error_register_checked_after_motion(servos):
     servos.move([0, 0, 0, 0])
     servos.emulator.inject_errors(m.ERR_SERIAL_OVERRUN | m.ERR_SCRIPT_STACK)
-    with pytest.raises(MaestroError, match=r"serial overrun error \(bit 1\).*script stack "
-                       r"error \(bit 6\)"):
+    with pytest.raises(
+        MaestroError,
+        match=r"serial overrun error \(bit 1\).*script stack "
+        r"error \(bit 6\)",
+    ):
         servos.move([10, 10, 10, 10])
     servos.check_errors()  # the read cleared it
 
@@ -225,8 +234,9 @@ def test_error_during_host_stepping_stops_the_stream(servos, clock):
     with pytest.raises(MaestroError, match=r"serial signal error \(bit 0\)"):
         servos.move([180, 180, 180, 180], speed_rpm=1.0)  # a 30 s ramp
     assert clock.now() - t0 < 2.1  # stopped at the next step after the error, not at 30 s
-    assert np.allclose([emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4],
-                       atol=0.125)  # left at home: no target was streamed after the error
+    assert np.allclose(
+        [emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4], atol=0.125
+    )  # left at home: no target was streamed after the error
 
 
 def test_protocol_error_seen_as_maestro_error(servos):
@@ -245,8 +255,9 @@ def test_stop_modes(servos):
 
 
 def test_non_contiguous_channels_use_set_target(rig, clock):
-    servos = tuple(dataclasses.replace(s, channel=c) for s, c in zip(rig.servos, (0, 2, 5, 7),
-                                                                      strict=True))
+    servos = tuple(
+        dataclasses.replace(s, channel=c) for s, c in zip(rig.servos, (0, 2, 5, 7), strict=True)
+    )
     r = dataclasses.replace(rig, servos=servos)
     s = open_servos("sim", r, clock)
     s.move([0, 0, 0, 0])
@@ -424,5 +435,6 @@ def test_error_register_still_read_with_on_tick(servos, clock):
     with pytest.raises(MaestroError, match="serial signal error"):
         servos.move([180, 180, 180, 180], speed_rpm=1.0, on_tick=hook)
     assert len(calls) == 10  # stopped at the next step's register read
-    assert np.allclose([emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4],
-                       atol=0.125)
+    assert np.allclose(
+        [emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4], atol=0.125
+    )

@@ -44,19 +44,20 @@ def _zero_bomb(size: int) -> bytes:
     block = 1 << 17
     n = size // block
     head = struct.pack("<I", 0xFD2FB528) + bytes([0xE0]) + struct.pack("<Q", size)
-    return head + b"".join(struct.pack("<I", (i == n - 1) | (1 << 1) | (block << 3))[:3]
-                           + b"\x00" for i in range(n))
+    return head + b"".join(
+        struct.pack("<I", (i == n - 1) | (1 << 1) | (block << 3))[:3] + b"\x00" for i in range(n)
+    )
 
 
 def _finish(data: bytes) -> bytes:
-    return data + _record(15, struct.pack("<I", 0)) + _record(2, struct.pack("<QQI", 0, 0, 0)) \
-        + MAGIC
+    return (
+        data + _record(15, struct.pack("<I", 0)) + _record(2, struct.pack("<QQI", 0, 0, 0)) + MAGIC
+    )
 
 
 def bomb_file(path: Path) -> Path:
     frame = _zero_bomb(GIB)
-    chunk = struct.pack("<QQQI", 0, 0, GIB, 0) + _s("zstd") + struct.pack("<Q", len(frame)) \
-        + frame
+    chunk = struct.pack("<QQQI", 0, 0, GIB, 0) + _s("zstd") + struct.pack("<Q", len(frame)) + frame
     path.write_bytes(_finish(_header() + _record(6, chunk)))
     return path
 
@@ -75,12 +76,21 @@ def test_bomb_is_real():
     assert zstandard.ZstdDecompressor().decompress(frame) == bytes(1 << 24)
 
 
-@pytest.mark.parametrize("make,match", [
-    (bomb_file, r"chunk at byte \d+ claims 1,073,741,824 bytes uncompressed from 32,7\d\d "
-                r"compressed \(over 1000x: corrupt or a decompression bomb"),
-    (big_claim_file, r"record \(opcode 0x06\) at byte \d+ claims 1,073,741,824 bytes but the "
-                     r"file holds only 33,000 after it"),
-])
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (
+            bomb_file,
+            r"chunk at byte \d+ claims 1,073,741,824 bytes uncompressed from 32,7\d\d "
+            r"compressed \(over 1000x: corrupt or a decompression bomb",
+        ),
+        (
+            big_claim_file,
+            r"record \(opcode 0x06\) at byte \d+ claims 1,073,741,824 bytes but the "
+            r"file holds only 33,000 after it",
+        ),
+    ],
+)
 def test_claims_beyond_the_file_are_refused(tmp_path, make, match):
     p = make(tmp_path / "x.mcap")
     assert p.stat().st_size < 40_000
@@ -109,7 +119,7 @@ def test_a_crash_cut_chunk_is_still_a_truncated_file(tmp_path):
     p = make_recording(tmp_path / "r.mcap", n=2000)
     data = p.read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[:len(data) // 2])
+    cut.write_bytes(data[: len(data) // 2])
     rec = read_recording(cut)
     assert rec.recovered is not None and rec.message_count > 0
 
@@ -117,19 +127,30 @@ def test_a_crash_cut_chunk_is_still_a_truncated_file(tmp_path):
 def _hsa(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     """`hsa ARGS` in a child with 2 GiB of address space at most (a reader that swallowed
     /dev/zero would fail there, not take the machine's memory)."""
-    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30));"
-            "from hsa_cli.cli.app import main; sys.argv = ['hsa', *sys.argv[1:]]; main()")
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30));"
+        "from hsa_cli.cli.app import main; sys.argv = ['hsa', *sys.argv[1:]]; main()"
+    )
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
-                          text=True, timeout=timeout, env=env, stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        [sys.executable, "-c", code, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        stdin=subprocess.DEVNULL,
+    )
 
 
 def test_fifo_and_device_are_refused_at_once(tmp_path):
     fifo = tmp_path / "pipe.mcap"
     os.mkfifo(fifo)
-    with pytest.raises(RecordingError, match=r"pipe.mcap: is a named pipe \(FIFO\), not a "
-                       r"regular file \(expected an .mcap recording\)"):
+    with pytest.raises(
+        RecordingError,
+        match=r"pipe.mcap: is a named pipe \(FIFO\), not a "
+        r"regular file \(expected an .mcap recording\)",
+    ):
         read_recording(fifo)
     with pytest.raises(RecordingError, match="/dev/zero: is a character device"):
         read_recording("/dev/zero")

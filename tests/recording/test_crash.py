@@ -37,8 +37,9 @@ CHILD = textwrap.dedent("""
 def _spawn(path, mode):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), env.get("PYTHONPATH", "")])
-    return subprocess.Popen([sys.executable, "-c", CHILD, str(path), mode],
-                            stdout=subprocess.PIPE, text=True, env=env)
+    return subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(path), mode], stdout=subprocess.PIPE, text=True, env=env
+    )
 
 
 def _frames(rec):

@@ -29,15 +29,28 @@ def make_recording(path, n=200, rate_hz=100.0, servo_every=4, states=True, untra
     servo angle A ramping 0.5 deg per frame, and two settled sweep states."""
     clock = FastClock(T0)
     rig = load_rig()
-    with RecordingWriter(path, rig=rig, clock=clock, simulated=True, seed=1,
-                         command="test") as w:
+    with RecordingWriter(path, rig=rig, clock=clock, simulated=True, seed=1, command="test") as w:
         for i in range(n):
             t = T0 + i / rate_hz
             clock.advance_to(t)
-            w.write_mocap_frame(MocapFrame(i, i / rate_hz, t, {
-                "base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
-                "platform": BodyPose("platform", 2, (0.001 * i, 0.0, 0.12),
-                                     (0.0, 0.0, 0.0, 1.0), i not in untracked, 1e-4)}))
+            w.write_mocap_frame(
+                MocapFrame(
+                    i,
+                    i / rate_hz,
+                    t,
+                    {
+                        "base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+                        "platform": BodyPose(
+                            "platform",
+                            2,
+                            (0.001 * i, 0.0, 0.12),
+                            (0.0, 0.0, 0.0, 1.0),
+                            i not in untracked,
+                            1e-4,
+                        ),
+                    },
+                )
+            )
             if i >= 2 and (i - 2) % servo_every == 0:
                 th = [0.5 * i, 10.0, 20.0, 30.0]
                 w.write_servo_state(t, th, [1500 + x for x in th], False)
@@ -45,13 +58,28 @@ def make_recording(path, n=200, rate_hz=100.0, servo_every=4, states=True, untra
             rec_clock_end = T0 + (n - 1) / rate_hz
             for idx, (a, b) in enumerate([(10, 40), (100, 150)]):
                 from hsa_cli.recording import PoseArrays
+
                 k = np.arange(a, b)
-                pa = PoseArrays(T0 + k / rate_hz, k / rate_hz, k, np.zeros((len(k), 3)),
-                                np.tile([0, 0, 0, 1.0], (len(k), 1)), np.ones(len(k), bool),
-                                np.zeros(len(k)))
-                w.write_sweep_state(sweep_state_summary(
-                    idx, [0, 0, 0, 0], pa, pa, t_settled_s=T0 + a / rate_hz,
-                    t_end_s=T0 + (b - 1) / rate_hz), time_s=rec_clock_end)
+                pa = PoseArrays(
+                    T0 + k / rate_hz,
+                    k / rate_hz,
+                    k,
+                    np.zeros((len(k), 3)),
+                    np.tile([0, 0, 0, 1.0], (len(k), 1)),
+                    np.ones(len(k), bool),
+                    np.zeros(len(k)),
+                )
+                w.write_sweep_state(
+                    sweep_state_summary(
+                        idx,
+                        [0, 0, 0, 0],
+                        pa,
+                        pa,
+                        t_settled_s=T0 + a / rate_hz,
+                        t_end_s=T0 + (b - 1) / rate_hz,
+                    ),
+                    time_s=rec_clock_end,
+                )
     return path
 
 
@@ -82,9 +110,17 @@ def test_export_without_servo_data_has_empty_theta(tmp_path):
     """A log without servos exports (empty theta cells: no angle), instead of refusing."""
     p = tmp_path / "n.mcap"
     with RecordingWriter(p, clock=FastClock()) as w:
-        w.write_mocap_frame(MocapFrame(0, 0, T0, {
-            "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
-            "platform": BodyPose("platform", 2, (0, 0, 0.1), (0, 0, 0, 1))}))
+        w.write_mocap_frame(
+            MocapFrame(
+                0,
+                0,
+                T0,
+                {
+                    "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
+                    "platform": BodyPose("platform", 2, (0, 0, 0.1), (0, 0, 0, 1)),
+                },
+            )
+        )
     rep = export_samples_csv(read_recording(p), tmp_path / "x.csv", "base", "platform")
     assert rep.rows == 1 and rep.outside_servo_range == 0
     row = (tmp_path / "x.csv").read_text().splitlines()[1].split(",")
@@ -103,19 +139,22 @@ def test_round_trip_import(tmp_path):
     assert back.recovered is None and back.metadata["source"] == "csv import"
     p = back.pose("platform")
     assert len(p) == rep.rows == 197
-    np.testing.assert_allclose(p.position_m[:, 0], rec.pose("platform").position_m[2:199, 0],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        p.position_m[:, 0], rec.pose("platform").position_m[2:199, 0], atol=1e-9
+    )
     np.testing.assert_allclose(p.time_s, rec.pose("platform").time_s[2:199], atol=1e-6)
     s = back.servo_state
     np.testing.assert_allclose(s.theta_deg[:, 0], 0.5 * np.arange(2, 199), atol=1e-4)
-    np.testing.assert_allclose(s.pulse_us[:, 0], rig.servos[0].pulse_from_theta(
-        s.theta_deg[:, 0]))
+    np.testing.assert_allclose(s.pulse_us[:, 0], rig.servos[0].pulse_from_theta(s.theta_deg[:, 0]))
     states = back.sweep_states
     assert [x["index"] for x in states] == [0, 1]
     assert states[0]["n_samples"] == 30 and states[1]["n_samples"] == 50
     assert states[0]["status"] == "settled"
-    np.testing.assert_allclose(states[1]["platform"]["position_m"],
-                               [np.mean(np.arange(100, 150)) * 1e-3, 0, 0.12], atol=1e-9)
+    np.testing.assert_allclose(
+        states[1]["platform"]["position_m"],
+        [np.mean(np.arange(100, 150)) * 1e-3, 0, 0.12],
+        atol=1e-9,
+    )
 
 
 def _write_csv(tmp_path, text):
@@ -127,19 +166,34 @@ def _write_csv(tmp_path, text):
 GOOD_ROW = "1.0,0,0,0,0,0,0,0,0,0,0,1,0,0,120,0,0,0,1"
 
 
-@pytest.mark.parametrize("text,match", [
-    ("", "empty file"),
-    (",".join(HEADER[:-2]) + "\n" + GOOD_ROW + "\n", "missing column.*platform_qz, platform_qw"),
-    (",".join(HEADER) + "\n", "no data rows"),
-    (",".join(HEADER) + "\n" + GOOD_ROW + "\n" + GOOD_ROW.replace("0,0,0,0,0,0", "0,abc,0,0,0,0", 1)
-     + "\n", r"line 3, column theta_A_deg: 'abc' is not a number"),
-    (",".join(HEADER) + "\n" + GOOD_ROW + ",7\n", "line 2 has 20 cells, expected 19"),
-    (",".join(HEADER) + "\n2.0" + GOOD_ROW[3:] + "\n" + GOOD_ROW + "\n",
-     "line 3, column time_s.*earlier"),
-    (",".join([*HEADER, "state"]) + "\n" + GOOD_ROW + ",1.5\n", "line 2, column state"),
-    (",".join(HEADER) + "\n" + "nan" + GOOD_ROW[3:] + "\n", "line 2, column time_s: 'nan'"),
-    (",".join(HEADER) + "\n" + GOOD_ROW[3:] + "\n", "line 2, column time_s: the cell is empty"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("", "empty file"),
+        (
+            ",".join(HEADER[:-2]) + "\n" + GOOD_ROW + "\n",
+            "missing column.*platform_qz, platform_qw",
+        ),
+        (",".join(HEADER) + "\n", "no data rows"),
+        (
+            ",".join(HEADER)
+            + "\n"
+            + GOOD_ROW
+            + "\n"
+            + GOOD_ROW.replace("0,0,0,0,0,0", "0,abc,0,0,0,0", 1)
+            + "\n",
+            r"line 3, column theta_A_deg: 'abc' is not a number",
+        ),
+        (",".join(HEADER) + "\n" + GOOD_ROW + ",7\n", "line 2 has 20 cells, expected 19"),
+        (
+            ",".join(HEADER) + "\n2.0" + GOOD_ROW[3:] + "\n" + GOOD_ROW + "\n",
+            "line 3, column time_s.*earlier",
+        ),
+        (",".join([*HEADER, "state"]) + "\n" + GOOD_ROW + ",1.5\n", "line 2, column state"),
+        (",".join(HEADER) + "\n" + "nan" + GOOD_ROW[3:] + "\n", "line 2, column time_s: 'nan'"),
+        (",".join(HEADER) + "\n" + GOOD_ROW[3:] + "\n", "line 2, column time_s: the cell is empty"),
+    ],
+)
 def test_import_errors(tmp_path, text, match):
     p = _write_csv(tmp_path, text)
     out = tmp_path / "o.mcap"
@@ -159,10 +213,12 @@ def _row(**cells: str) -> str:
 HEAD = ",".join([*HEADER, "state", "speed_rpm"])
 
 
-@pytest.mark.parametrize("column", ["time_s", "theta_B_deg", "base_y_mm", "platform_qz",
-                                    "state", "speed_rpm"])
-@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-inf", "Infinity", "1e999", "0x10",
-                                   "1_000", "--1"])
+@pytest.mark.parametrize(
+    "column", ["time_s", "theta_B_deg", "base_y_mm", "platform_qz", "state", "speed_rpm"]
+)
+@pytest.mark.parametrize(
+    "value", ["nan", "NaN", "inf", "-inf", "Infinity", "1e999", "0x10", "1_000", "--1"]
+)
 def test_nan_and_inf_are_not_numbers(tmp_path, column, value):
     """nan/inf are refused like any other non-number, in every column (pose cells used to
     take 'nan' as untracked, and 1e999 parsed as inf)."""
@@ -174,24 +230,35 @@ def test_nan_and_inf_are_not_numbers(tmp_path, column, value):
     assert "not a number" in msg or "not a finite number" in msg
 
 
-@pytest.mark.parametrize("cells,match", [
-    ({"base_x_mm": "100000.5"}, r"line 3, column base_x_mm: 100000.5 is out of range "
-                                r"\(expected a position within \+-100000 mm"),
-    ({"platform_z_mm": "-1e6"}, "line 3, column platform_z_mm: -1000000 is out of range"),
-    ({"theta_C_deg": "4000"}, "line 3, column theta_C_deg: 4000 is out of range"),
-    ({"state": "-1"}, "line 3, column state: -1 is not a sweep-state index"),
-    ({"state": "2.5"}, "line 3, column state: 2.5 is not a sweep-state index"),
-    ({"state": "1e12"}, "line 3, column state: 1e\\+12 is not a sweep-state index"),
-    ({"speed_rpm": "-3"}, "line 3, column speed_rpm: -3 is out of range"),
-    ({"speed_rpm": "5000"}, "line 3, column speed_rpm: 5000 is out of range"),
-    ({"time_s": "1e11"}, "line 3, column time_s: 100000000000 is out of range"),
-    ({"platform_qw": "0.5"}, r"line 3, columns platform_qx..platform_qw: the quaternion's "
-                             r"norm is 0.5 \(expected a unit quaternion"),
-    ({"base_qx": "1", "base_qw": "1"}, "line 3, columns base_qx..base_qw: .* norm is 1.41421"),
-    ({"platform_qw": "0"}, "norm is 0 "),
-    ({"base_x_mm": "", "base_qw": ""}, "line 3: base pose has empty cell.s. base_x_mm, "
-                                       "base_qw but not all seven"),
-])
+@pytest.mark.parametrize(
+    "cells,match",
+    [
+        (
+            {"base_x_mm": "100000.5"},
+            r"line 3, column base_x_mm: 100000.5 is out of range "
+            r"\(expected a position within \+-100000 mm",
+        ),
+        ({"platform_z_mm": "-1e6"}, "line 3, column platform_z_mm: -1000000 is out of range"),
+        ({"theta_C_deg": "4000"}, "line 3, column theta_C_deg: 4000 is out of range"),
+        ({"state": "-1"}, "line 3, column state: -1 is not a sweep-state index"),
+        ({"state": "2.5"}, "line 3, column state: 2.5 is not a sweep-state index"),
+        ({"state": "1e12"}, "line 3, column state: 1e\\+12 is not a sweep-state index"),
+        ({"speed_rpm": "-3"}, "line 3, column speed_rpm: -3 is out of range"),
+        ({"speed_rpm": "5000"}, "line 3, column speed_rpm: 5000 is out of range"),
+        ({"time_s": "1e11"}, "line 3, column time_s: 100000000000 is out of range"),
+        (
+            {"platform_qw": "0.5"},
+            r"line 3, columns platform_qx..platform_qw: the quaternion's "
+            r"norm is 0.5 \(expected a unit quaternion",
+        ),
+        ({"base_qx": "1", "base_qw": "1"}, "line 3, columns base_qx..base_qw: .* norm is 1.41421"),
+        ({"platform_qw": "0"}, "norm is 0 "),
+        (
+            {"base_x_mm": "", "base_qw": ""},
+            "line 3: base pose has empty cell.s. base_x_mm, base_qw but not all seven",
+        ),
+    ],
+)
 def test_bounds(tmp_path, cells, match):
     p = _write_csv(tmp_path, HEAD + "\n" + _row(time_s="0.5") + "\n" + _row(**cells) + "\n")
     with pytest.raises(RecordingError, match=match):
@@ -199,9 +266,15 @@ def test_bounds(tmp_path, cells, match):
 
 
 def test_near_unit_quaternions_are_normalised(tmp_path):
-    p = _write_csv(tmp_path, HEAD + "\n" + _row(platform_qw="1.0009") + "\n"
-                   + _row(platform_qx="0.6", platform_qy="0.8", platform_qw="0.0000001",
-                          time_s="2") + "\n")
+    p = _write_csv(
+        tmp_path,
+        HEAD
+        + "\n"
+        + _row(platform_qw="1.0009")
+        + "\n"
+        + _row(platform_qx="0.6", platform_qy="0.8", platform_qw="0.0000001", time_s="2")
+        + "\n",
+    )
     cols = read_samples_csv(p)
     assert cols["platform_qw"][0] == 1.0
     assert cols["platform_qx"][1] == 0.6 and cols["platform_qy"][1] == 0.8  # kept as written
@@ -211,8 +284,11 @@ def test_near_unit_quaternions_are_normalised(tmp_path):
 
 
 def test_empty_theta_cells_are_no_angle(tmp_path):
-    rows = [_row(theta_A_deg="", theta_B_deg="", theta_C_deg="", theta_D_deg=""),
-            _row(time_s="1.5", theta_C_deg=""), _row(time_s="2")]
+    rows = [
+        _row(theta_A_deg="", theta_B_deg="", theta_C_deg="", theta_D_deg=""),
+        _row(time_s="1.5", theta_C_deg=""),
+        _row(time_s="2"),
+    ]
     p = _write_csv(tmp_path, HEAD + "\n" + "\n".join(rows) + "\n")
     out = tmp_path / "o.mcap"
     import_samples_csv(p, out, load_rig())
@@ -254,8 +330,11 @@ def test_fifo_and_devices_are_refused_at_once(tmp_path):
 
     fifo = tmp_path / "pipe.csv"
     os.mkfifo(fifo)
-    with pytest.raises(RecordingError, match=r"pipe.csv: is a named pipe \(FIFO\), not a "
-                       r"regular file \(expected a samples-table CSV\)"):
+    with pytest.raises(
+        RecordingError,
+        match=r"pipe.csv: is a named pipe \(FIFO\), not a "
+        r"regular file \(expected a samples-table CSV\)",
+    ):
         read_samples_csv(fifo)
     with pytest.raises(RecordingError, match="is a character device"):
         read_samples_csv("/dev/zero")
@@ -285,8 +364,9 @@ def test_many_rows_convert_in_blocks(tmp_path):
 
 def test_import_empty_pose_cells_are_untracked(tmp_path):
     row2 = "2.0,0,0,0,0,,,,,,,,0,0,120,0,0,0,1"
-    p = _write_csv(tmp_path, ",".join([*HEADER, "speed_rpm"]) + "\n" + GOOD_ROW + ",3\n"
-                   + row2 + ",3\n")
+    p = _write_csv(
+        tmp_path, ",".join([*HEADER, "speed_rpm"]) + "\n" + GOOD_ROW + ",3\n" + row2 + ",3\n"
+    )
     out = tmp_path / "o.mcap"
     import_samples_csv(p, out, load_rig())
     rec = read_recording(out)
@@ -303,8 +383,7 @@ def test_rig_choice_matches_evaluate(tmp_path):
     from hsa_cli.model import builtin_text
     from hsa_cli.recording.csv_table import rig_for_recording
 
-    text = builtin_text("rig.toml").replace('platform_body = "platform"',
-                                            'platform_body = "top"')
+    text = builtin_text("rig.toml").replace('platform_body = "platform"', 'platform_body = "top"')
     cfg = tmp_path / "other.toml"
     cfg.write_text(text)
     p = tmp_path / "r.mcap"
@@ -324,8 +403,10 @@ def test_rig_choice_matches_evaluate(tmp_path):
     assert rig_for_recording(read_recording(bare), None).source == load_rig(None).source
 
 
-@pytest.mark.parametrize("hostile", ["a = " + "[" * 50_000 + "]" * 50_000 + "\n",
-                                     "x" + ".x" * 200_000 + " = 1\n", "not toml ["])
+@pytest.mark.parametrize(
+    "hostile",
+    ["a = " + "[" * 50_000 + "]" * 50_000 + "\n", "x" + ".x" * 200_000 + " = 1\n", "not toml ["],
+)
 def test_a_hostile_attached_rig_counts_as_none(tmp_path, hostile):
     """export reads the recording's own rig.toml through hsa_cli.model.parse_toml: one
     nested 50 000 deep (tomllib: RecursionError) or with a 400 kB dotted key (quadratic
@@ -334,13 +415,22 @@ def test_a_hostile_attached_rig_counts_as_none(tmp_path, hostile):
 
     from hsa_cli.recording.csv_table import rig_for_recording
 
-    rig = SimpleNamespace(text=hostile, source="hostile", base_body="base",
-                          platform_body="platform")
+    rig = SimpleNamespace(
+        text=hostile, source="hostile", base_body="base", platform_body="platform"
+    )
     p = tmp_path / "h.mcap"
     with RecordingWriter(p, rig=rig, clock=FastClock(T0), background_flush=False) as w:
-        w.write_mocap_frame(MocapFrame(0, 0, T0, {
-            "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
-            "platform": BodyPose("platform", 2, (0, 0, 0.1), (0, 0, 0, 1))}))
+        w.write_mocap_frame(
+            MocapFrame(
+                0,
+                0,
+                T0,
+                {
+                    "base": BodyPose("base", 1, (0, 0, 0), (0, 0, 0, 1)),
+                    "platform": BodyPose("platform", 2, (0, 0, 0.1), (0, 0, 0, 1)),
+                },
+            )
+        )
     rec = read_recording(p)
     assert rec.rig_toml == hostile
     assert rig_for_recording(rec, None).source == load_rig(None).source

@@ -57,11 +57,18 @@ def _leaves(value, path=()):
 
 
 JSON = st.recursive(
-    st.none() | st.booleans() | st.integers(-3, 3) | st.floats(-2, 2) | st.text(max_size=3)
+    st.none()
+    | st.booleans()
+    | st.integers(-3, 3)
+    | st.floats(-2, 2)
+    | st.text(max_size=3)
     | st.sampled_from(["settled", "bad", "timeout", 1.0, 0.5, -1, 1e9]),
-    lambda inner: st.lists(inner, max_size=5)
-    | st.dictionaries(st.sampled_from(["x", "index", "position_m", "w"]), inner, max_size=3),
-    max_leaves=6)
+    lambda inner: (
+        st.lists(inner, max_size=5)
+        | st.dictionaries(st.sampled_from(["x", "index", "position_m", "w"]), inner, max_size=3)
+    ),
+    max_leaves=6,
+)
 
 
 def _mutated(original, path, action, value=None):
@@ -111,8 +118,7 @@ def test_every_single_mutation_agrees_with_jsonschema(examples):
     for name, msgs in sorted(examples.items()):
         for original in msgs[:2]:
             for path in list(_leaves(original))[1:]:
-                variants = [_mutated(original, path, "delete"),
-                            _mutated(original, path, "grow", 1)]
+                variants = [_mutated(original, path, "delete"), _mutated(original, path, "grow", 1)]
                 variants += [_mutated(original, path, "replace", v) for v in REPLACEMENTS]
                 for msg in variants:
                     if msg is not None:

@@ -36,8 +36,7 @@ def test_mcap_file_reads_back_with_the_mcap_library(tmp_path):
                 recs, meta, off = [], [], 0
                 for j in range(2):
                     body = json.dumps({"j": i + j}).encode()
-                    r = MSG_HDR.pack(OP_MESSAGE, 22 + len(body), c2, j, 1000 + i,
-                                     1000 + i) + body
+                    r = MSG_HDR.pack(OP_MESSAGE, 22 + len(body), c2, j, 1000 + i, 1000 + i) + body
                     meta.append((c2, 1000 + i, off))
                     off += len(r)
                     recs.append(r)
@@ -49,8 +48,10 @@ def test_mcap_file_reads_back_with_the_mcap_library(tmp_path):
     with open(p, "rb") as fh:
         reader = make_reader(fh, validate_crcs=True)
         summary = reader.get_summary()
-        got = [(c.topic, m.log_time, json.loads(m.data))
-               for _s, c, m in reader.iter_messages(log_time_order=False)]
+        got = [
+            (c.topic, m.log_time, json.loads(m.data))
+            for _s, c, m in reader.iter_messages(log_time_order=False)
+        ]
         assert reader.get_header().library == "test"
         meta = list(reader.iter_metadata())
         att = list(reader.iter_attachments())
@@ -58,7 +59,8 @@ def test_mcap_file_reads_back_with_the_mcap_library(tmp_path):
     assert summary.statistics.message_count == len(sent) and summary.statistics.chunk_count == 3
     assert summary.statistics.channel_message_counts == {1: 30, 2: 20}
     assert len(summary.chunk_indexes) == 3 and all(
-        set(ci.message_index_offsets) == {1, 2} for ci in summary.chunk_indexes)
+        set(ci.message_index_offsets) == {1, 2} for ci in summary.chunk_indexes
+    )
     assert summary.channels[2].metadata == {"k": "v"} and summary.channels[2].schema_id == 0
     assert [(m.name, m.metadata) for m in meta] == [("m", {"a": "1"})]
     assert [(a.name, a.data, a.create_time) for a in att] == [("rig.toml", b"x = 1\n", 5)]
@@ -66,8 +68,9 @@ def test_mcap_file_reads_back_with_the_mcap_library(tmp_path):
     rec = read_recording(p)
     assert rec.data_crc == "ok" and rec.recovered is None and rec.message_count == len(sent)
     data = p.read_bytes()
-    assert zlib.crc32(data[:summary_data_end(data)]) == int.from_bytes(
-        data[summary_data_end(data) + 9:summary_data_end(data) + 13], "little")
+    assert zlib.crc32(data[: summary_data_end(data)]) == int.from_bytes(
+        data[summary_data_end(data) + 9 : summary_data_end(data) + 13], "little"
+    )
 
 
 def summary_data_end(data: bytes) -> int:
@@ -79,11 +82,17 @@ def summary_data_end(data: bytes) -> int:
 def _frames(n: int, clock: FastClock):
     for i in range(n):
         clock.sleep(1 / 120)
-        yield MocapFrame(i, i / 120, clock.now(), {
-            "base": BodyPose("base", 1, (1e-3 * i, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True,
-                             1e-4),
-            "platform": BodyPose("platform", 2, (0.0, 1e-3 * i, 0.15), (0.0, 0.0, 0.0, 1.0),
-                                 True, 2e-4)})
+        yield MocapFrame(
+            i,
+            i / 120,
+            clock.now(),
+            {
+                "base": BodyPose("base", 1, (1e-3 * i, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True, 1e-4),
+                "platform": BodyPose(
+                    "platform", 2, (0.0, 1e-3 * i, 0.15), (0.0, 0.0, 0.0, 1.0), True, 2e-4
+                ),
+            },
+        )
 
 
 def _peak_bytes_reading(path) -> tuple[int, int]:
@@ -114,8 +123,9 @@ def test_reader_memory_is_the_arrays_not_the_file(tmp_path):
             w.write_mocap_frame(fr)
     size = p.stat().st_size
     with open(p, "rb") as fh:
-        decompressed = sum(ci.uncompressed_size
-                           for ci in make_reader(fh).get_summary().chunk_indexes)
+        decompressed = sum(
+            ci.uncompressed_size for ci in make_reader(fh).get_summary().chunk_indexes
+        )
     peak, arrays = _peak_bytes_reading(p)
     assert decompressed > 8 * size  # what the old reader held, beside the file itself
     # beyond the arrays: a few chunks in flight and one decode batch (8 MiB of bodies and

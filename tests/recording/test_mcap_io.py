@@ -29,28 +29,47 @@ from hsa_cli.recording.layouts import SCHEMA_NAMES, schema
 
 
 def _time() -> dict:
-    return {"type": "object", "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+    return {
+        "type": "object",
+        "properties": {
+            "sec": {"type": "integer", "minimum": 0},
+            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+        },
+    }
 
 
 def _obj(keys: str) -> dict:
     return {"type": "object", "properties": {k: {"type": "number"} for k in keys}}
 
 
-_FRAME_TRANSFORM = {"type": "object", "properties": {
-    "timestamp": _time(), "parent_frame_id": {"type": "string"},
-    "child_frame_id": {"type": "string"},
-    "translation": _obj("xyz"), "rotation": _obj("xyzw")}}
+_FRAME_TRANSFORM = {
+    "type": "object",
+    "properties": {
+        "timestamp": _time(),
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _obj("xyz"),
+        "rotation": _obj("xyzw"),
+    },
+}
 
 OFFICIAL = {
-    "foxglove.PoseInFrame": {"type": "object", "properties": {
-        "timestamp": _time(), "frame_id": {"type": "string"},
-        "pose": {"type": "object", "properties": {
-            "position": _obj("xyz"), "orientation": _obj("xyzw")}}}},
+    "foxglove.PoseInFrame": {
+        "type": "object",
+        "properties": {
+            "timestamp": _time(),
+            "frame_id": {"type": "string"},
+            "pose": {
+                "type": "object",
+                "properties": {"position": _obj("xyz"), "orientation": _obj("xyzw")},
+            },
+        },
+    },
     "foxglove.FrameTransform": _FRAME_TRANSFORM,
-    "foxglove.FrameTransforms": {"type": "object", "properties": {
-        "transforms": {"type": "array", "items": _FRAME_TRANSFORM}}},
+    "foxglove.FrameTransforms": {
+        "type": "object",
+        "properties": {"transforms": {"type": "array", "items": _FRAME_TRANSFORM}},
+    },
 }
 
 
@@ -80,13 +99,21 @@ def _tree(s: dict) -> dict:
 def _frame(i: int, t_s: float, valid: bool = True) -> MocapFrame:
     a = 1e-3 * i
     return MocapFrame(
-        frame_number=100 + i, motive_time_s=5.0 + i / 240, host_time_s=t_s,
+        frame_number=100 + i,
+        motive_time_s=5.0 + i / 240,
+        host_time_s=t_s,
         bodies={
-            "base": BodyPose("base", 1, (0.01 * i, -0.02, 0.3), (0.0, 0.0, 0.0, 1.0), True,
-                             1.5e-4),
-            "platform": BodyPose("platform", 2, (0.0, 0.001 * i, 0.45 + 1e-7 * i),
-                                 (math.sin(a), 0.0, 0.0, math.cos(a)), valid, 2.5e-4),
-        })
+            "base": BodyPose("base", 1, (0.01 * i, -0.02, 0.3), (0.0, 0.0, 0.0, 1.0), True, 1.5e-4),
+            "platform": BodyPose(
+                "platform",
+                2,
+                (0.0, 0.001 * i, 0.45 + 1e-7 * i),
+                (math.sin(a), 0.0, 0.0, math.cos(a)),
+                valid,
+                2.5e-4,
+            ),
+        },
+    )
 
 
 @pytest.fixture()
@@ -94,27 +121,57 @@ def rec_path(tmp_path):
     clock = FastClock()
     rig = load_rig()
     p = tmp_path / "r.mcap"
-    with RecordingWriter(p, rig=rig, command="hsa test", metadata={"note": "x", "d": {"a": 1}},
-                         simulated=True, seed=7, speed_rpm=3.0, source="sim",
-                         clock=clock, flush_interval_s=0.05, chunk_bytes=16384) as w:
+    with RecordingWriter(
+        p,
+        rig=rig,
+        command="hsa test",
+        metadata={"note": "x", "d": {"a": 1}},
+        simulated=True,
+        seed=7,
+        speed_rpm=3.0,
+        source="sim",
+        clock=clock,
+        flush_interval_s=0.05,
+        chunk_bytes=16384,
+    ) as w:
         for i in range(300):
             clock.sleep(1 / 240)
             w.write_mocap_frame(_frame(i, clock.now(), valid=(i % 7 != 0)))
             if i % 5 == 0:
-                w.write_servo_state(clock.now(), [i, 2, 3, 4], [1500 + i, 1501, 1502, 1503],
-                                    moving=i % 2 == 0)
+                w.write_servo_state(
+                    clock.now(), [i, 2, 3, 4], [1500 + i, 1501, 1502, 1503], moving=i % 2 == 0
+                )
             if i % 50 == 0:
-                w.write_servo_targets(clock.now(), [10, 20, 30, 40], [1, 2, 3, 4],
-                                      None if i == 0 else 2.5)
-        w.write_sweep_state({
-            "index": 3, "theta_deg": [0, 30, 60, 90], "status": "settled", "reason": "",
-            "attempts": 1, "t_start_s": 1.0, "t_settled_s": 2.0, "t_end_s": clock.now(),
-            "n_samples": 10,
-            "base": {"position_m": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1],
-                     "position_sd_m": [0, 0, 0], "rotation_sd_rad": 0.0, "valid_fraction": 1},
-            "platform": {"position_m": [0, 0, 0.1], "quat_xyzw": [0, 0, 0, 1],
-                         "position_sd_m": [float("nan")] * 3, "rotation_sd_rad": 0.0,
-                         "valid_fraction": 0.5}})
+                w.write_servo_targets(
+                    clock.now(), [10, 20, 30, 40], [1, 2, 3, 4], None if i == 0 else 2.5
+                )
+        w.write_sweep_state(
+            {
+                "index": 3,
+                "theta_deg": [0, 30, 60, 90],
+                "status": "settled",
+                "reason": "",
+                "attempts": 1,
+                "t_start_s": 1.0,
+                "t_settled_s": 2.0,
+                "t_end_s": clock.now(),
+                "n_samples": 10,
+                "base": {
+                    "position_m": [0, 0, 0],
+                    "quat_xyzw": [0, 0, 0, 1],
+                    "position_sd_m": [0, 0, 0],
+                    "rotation_sd_rad": 0.0,
+                    "valid_fraction": 1,
+                },
+                "platform": {
+                    "position_m": [0, 0, 0.1],
+                    "quat_xyzw": [0, 0, 0, 1],
+                    "position_sd_m": [float("nan")] * 3,
+                    "rotation_sd_rad": 0.0,
+                    "valid_fraction": 0.5,
+                },
+            }
+        )
     return p
 
 
@@ -174,8 +231,10 @@ def test_library_reader_agrees(rec_path):
         for ch in summary.channels.values():
             assert ch.message_encoding == "json"
             assert summary.schemas[ch.schema_id].encoding == "jsonschema"
-        zs = [json.loads(m.data)["pose"]["position"]["z"]
-              for _s, _c, m in reader.iter_messages(topics=["/mocap/platform/pose"])]
+        zs = [
+            json.loads(m.data)["pose"]["position"]["z"]
+            for _s, _c, m in reader.iter_messages(topics=["/mocap/platform/pose"])
+        ]
     np.testing.assert_allclose(zs, read_recording(rec_path).pose("platform").position_m[:, 2])
 
 
@@ -194,15 +253,23 @@ def test_block_writes_read_by_the_mcap_library(tmp_path):
     with open(p, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
-        got = [(c.topic, m.log_time, m.sequence, json.loads(m.data))
-               for _s, c, m in reader.iter_messages(log_time_order=False)]
+        got = [
+            (c.topic, m.log_time, m.sequence, json.loads(m.data))
+            for _s, c, m in reader.iter_messages(log_time_order=False)
+        ]
     assert summary.statistics.message_count == len(got) == 200 * 5 + 50
     assert summary.statistics.chunk_count > 3
-    by_topic = {c.topic: summary.statistics.channel_message_counts[c.id]
-                for c in summary.channels.values()}
-    assert by_topic == {"/mocap/base/pose": 200, "/mocap/platform/pose": 200, "/tf": 200,
-                        "/mocap/base/tracking": 200, "/mocap/platform/tracking": 200,
-                        "/servo/state": 50}
+    by_topic = {
+        c.topic: summary.statistics.channel_message_counts[c.id] for c in summary.channels.values()
+    }
+    assert by_topic == {
+        "/mocap/base/pose": 200,
+        "/mocap/platform/pose": 200,
+        "/tf": 200,
+        "/mocap/base/tracking": 200,
+        "/mocap/platform/tracking": 200,
+        "/servo/state": 50,
+    }
     pz = [m["pose"]["position"]["z"] for t, _l, _q, m in got if t == "/mocap/platform/pose"]
     np.testing.assert_allclose(pz, 0.45 + 1e-7 * np.arange(200), rtol=1e-10)
     seqs = [q for t, _l, q, _m in got if t == "/mocap/base/tracking"]
@@ -251,8 +318,7 @@ def test_messages_validate_against_foxglove_and_own_schemas(rec_path):
     assert checked == set(SCHEMA_NAMES) - {"foxglove.FrameTransform"}  # format 1's /tf
     tf = rec.messages("/tf")
     assert len(tf) == 300  # one per frame, every body's transform in it
-    assert all([t["child_frame_id"] for t in m["transforms"]] == ["base", "platform"]
-               for m in tf)
+    assert all([t["child_frame_id"] for t in m["transforms"]] == ["base", "platform"] for m in tf)
     assert all(t["parent_frame_id"] == "world" for m in tf for t in m["transforms"])
 
 
@@ -263,9 +329,11 @@ def test_shipped_foxglove_schema_matches_official(name):
 
 
 def test_strict_check_can_fail():
-    bad = {"timestamp": {"sec": 1, "nsec": 2}, "frame_id": "world",
-           "pose": {"position": {"x": 0, "y": 0}, "orientation": {"x": 0, "y": 0, "z": 0,
-                                                                   "w": 1}}}
+    bad = {
+        "timestamp": {"sec": 1, "nsec": 2},
+        "frame_id": "world",
+        "pose": {"position": {"x": 0, "y": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+    }
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, _strict(OFFICIAL["foxglove.PoseInFrame"]))
 
@@ -273,24 +341,40 @@ def test_strict_check_can_fail():
 def test_nonfinite_pose_is_invalid_not_nan_json(tmp_path):
     p = tmp_path / "n.mcap"
     with RecordingWriter(p, clock=FastClock()) as w:
-        w.write_mocap_frame(MocapFrame(1, 0.5, 1e9, {"b": BodyPose(
-            "b", 1, (float("nan"), 0, 0), (0, 0, 0, 1))}))
+        w.write_mocap_frame(
+            MocapFrame(1, 0.5, 1e9, {"b": BodyPose("b", 1, (float("nan"), 0, 0), (0, 0, 0, 1))})
+        )
     pose = read_recording(p).pose("b")
     assert not pose.tracking_valid[0]
     np.testing.assert_array_equal(pose.quat_xyzw[0], [0, 0, 0, 1])
 
 
 def test_bad_sweep_state_is_refused(tmp_path):
-    with RecordingWriter(tmp_path / "s.mcap", clock=FastClock()) as w, \
-            pytest.raises(RecordingError, match="status"):
-        w.write_sweep_state({"index": 1, "theta_deg": [0, 0, 0, 0], "status": "great",
-                             "reason": "", "attempts": 1, "t_start_s": 0, "t_settled_s": None,
-                             "t_end_s": 1, "n_samples": 0, "base": {}, "platform": {}})
+    with (
+        RecordingWriter(tmp_path / "s.mcap", clock=FastClock()) as w,
+        pytest.raises(RecordingError, match="status"),
+    ):
+        w.write_sweep_state(
+            {
+                "index": 1,
+                "theta_deg": [0, 0, 0, 0],
+                "status": "great",
+                "reason": "",
+                "attempts": 1,
+                "t_start_s": 0,
+                "t_settled_s": None,
+                "t_end_s": 1,
+                "n_samples": 0,
+                "base": {},
+                "platform": {},
+            }
+        )
 
 
 def test_foreign_json_layout_uses_fallback(tmp_path):
     """A file from another tool (different key order, pretty JSON) reads the same."""
     from mcap.writer import Writer
+
     p = tmp_path / "f.mcap"
     with open(p, "wb") as fh:
         w = Writer(fh)
@@ -298,9 +382,14 @@ def test_foreign_json_layout_uses_fallback(tmp_path):
         sid = w.register_schema("foxglove.PoseInFrame", "jsonschema", b"{}")
         cid = w.register_channel("/mocap/tool/pose", "json", sid)
         for i in range(3):
-            msg = {"pose": {"orientation": {"w": 1.0, "x": 0, "y": 0, "z": 0},
-                            "position": {"z": i * 0.5, "y": 0, "x": 1}},
-                   "frame_id": "w", "timestamp": {"sec": i, "nsec": 0}}
+            msg = {
+                "pose": {
+                    "orientation": {"w": 1.0, "x": 0, "y": 0, "z": 0},
+                    "position": {"z": i * 0.5, "y": 0, "x": 1},
+                },
+                "frame_id": "w",
+                "timestamp": {"sec": i, "nsec": 0},
+            }
             w.add_message(cid, (3 - i) * 10**9, json.dumps(msg, indent=1).encode(), 0)
         w.finish()
     rec = read_recording(p)
@@ -311,12 +400,15 @@ def test_foreign_json_layout_uses_fallback(tmp_path):
     assert not rec.is_hsa and rec.recovered is None
 
 
-@pytest.mark.parametrize("content,match", [
-    (None, "no such file"),
-    (b"", "not an MCAP file"),
-    (b"time_s,theta_A_deg\n1,2\n", "not an MCAP file"),
-    (b"\x89MCAP0\r\n\xff\xff", "no readable records"),
-])
+@pytest.mark.parametrize(
+    "content,match",
+    [
+        (None, "no such file"),
+        (b"", "not an MCAP file"),
+        (b"time_s,theta_A_deg\n1,2\n", "not an MCAP file"),
+        (b"\x89MCAP0\r\n\xff\xff", "no readable records"),
+    ],
+)
 def test_bad_files(tmp_path, content, match):
     p = tmp_path / "x.mcap"
     if content is not None:
@@ -340,13 +432,14 @@ def test_corrupt_chunk_skipped_and_rewrite(rec_path, tmp_path):
     data = bytearray(rec_path.read_bytes())
     # flip bytes inside the third chunk's compressed payload
     from hsa_cli.recording.reader import _HDR, OP_CHUNK
+
     off, seen = 8, 0
     while True:
         op, length = _HDR.unpack_from(data, off)
         if op == OP_CHUNK:
             seen += 1
             if seen == 3:
-                data[off + 9 + length - 20: off + 9 + length - 10] = b"\x00" * 10
+                data[off + 9 + length - 20 : off + 9 + length - 10] = b"\x00" * 10
                 break
         off += 9 + length
     bad = tmp_path / "bad.mcap"
@@ -409,8 +502,13 @@ def _pose_body(v: tuple[float, ...], fmt: str = ".9f") -> bytes:
     x, y, z, qx, qy, qz, qw = (format(c, fmt) for c in v)
     pos = f'{{"x":{x},"y":{y},"z":{z}}}'
     rot = f'{{"x":{qx},"y":{qy},"z":{qz},"w":{qw}}}'
-    return (b'\n{"timestamp":{"sec":1,"nsec":2},"frame_id":"world","pose":{"position":'
-            + pos.encode() + b',"orientation":' + rot.encode() + b"}}")
+    return (
+        b'\n{"timestamp":{"sec":1,"nsec":2},"frame_id":"world","pose":{"position":'
+        + pos.encode()
+        + b',"orientation":'
+        + rot.encode()
+        + b"}}"
+    )
 
 
 def test_fixed_point_bulk_parse_is_exact_and_refuses_other_layouts():
@@ -419,8 +517,13 @@ def test_fixed_point_bulk_parse_is_exact_and_refuses_other_layouts():
     from hsa_cli.recording.decode import _fast_poses
 
     rng = np.random.default_rng(3)
-    vals = np.concatenate([rng.normal(0, 0.3, (400, 7)), rng.normal(0, 3e3, (100, 7)),
-                           [[-0.0, 0.0, -1e-10, 4e-10, -5e-10, 8_999_999.5, -123.0]]])
+    vals = np.concatenate(
+        [
+            rng.normal(0, 0.3, (400, 7)),
+            rng.normal(0, 3e3, (100, 7)),
+            [[-0.0, 0.0, -1e-10, 4e-10, -5e-10, 8_999_999.5, -123.0]],
+        ]
+    )
     joined = b"".join(_pose_body(tuple(r)) for r in vals)
     got = _fast_poses(joined, len(vals))
     text = [[float(f"{x:.9f}") for x in r] for r in vals]
@@ -448,13 +551,18 @@ def test_format1_numbers_still_read(tmp_path):
         cid = w.register_channel("/mocap/base/pose", "json", sid)
         tid = w.register_channel("/mocap/base/tracking", "json", sid)
         for i in range(10):
-            w.add_message(cid, i, _pose_body((0.1 * i, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0), "")
-                          [1:], i)
+            w.add_message(cid, i, _pose_body((0.1 * i, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0), "")[1:], i)
             valid = "true" if i % 2 else "false"
-            w.add_message(tid, i, (
-                f'{{"timestamp":{{"sec":0,"nsec":{i}}},"body":"base","body_id":1,'
-                f'"valid":{valid},"mean_error_m":{1e-4 * i!r},"frame_number":{7 + i},'
-                f'"motive_time_s":{0.5 * i!r}}}').encode(), i)
+            w.add_message(
+                tid,
+                i,
+                (
+                    f'{{"timestamp":{{"sec":0,"nsec":{i}}},"body":"base","body_id":1,'
+                    f'"valid":{valid},"mean_error_m":{1e-4 * i!r},"frame_number":{7 + i},'
+                    f'"motive_time_s":{0.5 * i!r}}}'
+                ).encode(),
+                i,
+            )
         w.finish()
     pose = read_recording(p).pose("base")
     np.testing.assert_array_equal(pose.position_m[:, 0], 0.1 * np.arange(10))
@@ -469,6 +577,7 @@ def test_writer_output_takes_the_fixed_point_path(rec_path):
     from hsa_cli.recording.decode import _fast_poses, _fast_servo_state, _fast_tracking
 
     rec = read_recording(rec_path)
+
     def joined(topic):
         return b"".join(b"\n" + d for d in rec.raw_messages(topic)[1])
 
@@ -485,8 +594,9 @@ def test_writer_output_takes_the_fixed_point_path(rec_path):
     np.testing.assert_array_equal(servo[0], [m["theta_deg"] + m["pulse_us"] for m in msgs])
     np.testing.assert_array_equal(servo[1], [m["moving"] for m in msgs])
     msgs = rec.messages("/mocap/platform/pose")
-    np.testing.assert_array_equal(pose, [[*m["pose"]["position"].values(),
-                                          *m["pose"]["orientation"].values()] for m in msgs])
+    np.testing.assert_array_equal(
+        pose, [[*m["pose"]["position"].values(), *m["pose"]["orientation"].values()] for m in msgs]
+    )
 
 
 @pytest.mark.parametrize("t_s", [math.nan, -1.0, math.inf, 1e10])

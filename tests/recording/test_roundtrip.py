@@ -45,7 +45,7 @@ def test_round_trip_every_kind(kind, tmp_path):
     src = make_kind(kind, tmp_path / f"{kind}.mcap")
     rec, cols, back, first = _round_trip(src, tmp_path)
     header = first.read_text().splitlines()[0].split(",")
-    assert header[:len(HEADER)] == HEADER
+    assert header[: len(HEADER)] == HEADER
     assert invalid_messages(back.path) == {}
     theta = np.stack([cols[c] for c in THETA_COLS], 1)
     if kind == "log_no_servos":
@@ -62,8 +62,11 @@ def test_round_trip_every_kind(kind, tmp_path):
     # what export left out (untracked, no pose) is not in the table: every row tracked
     p = back.pose("platform")
     assert p.tracking_valid.all() and len(p) == len(cols["time_s"])
-    np.testing.assert_allclose(p.position_m * 1000, np.stack(
-        [cols[f"platform_{c}"] for c in ("x_mm", "y_mm", "z_mm")], 1), atol=1e-6)
+    np.testing.assert_allclose(
+        p.position_m * 1000,
+        np.stack([cols[f"platform_{c}"] for c in ("x_mm", "y_mm", "z_mm")], 1),
+        atol=1e-6,
+    )
     np.testing.assert_allclose(p.time_s, cols["time_s"], atol=1e-6)
     if kind == "sweep":
         assert header[-1] == "state"

@@ -26,10 +26,15 @@ def _quat_about(axis, angle_rad):
 
 def _poses(pos, quat, valid=None, t0=100.0):
     n = len(pos)
-    return PoseArrays(t0 + np.arange(n) * 0.01, np.arange(n) * 0.01, np.arange(n),
-                      np.asarray(pos, float), np.asarray(quat, float),
-                      np.ones(n, bool) if valid is None else np.asarray(valid, bool),
-                      np.zeros(n))
+    return PoseArrays(
+        t0 + np.arange(n) * 0.01,
+        np.arange(n) * 0.01,
+        np.arange(n),
+        np.asarray(pos, float),
+        np.asarray(quat, float),
+        np.ones(n, bool) if valid is None else np.asarray(valid, bool),
+        np.zeros(n),
+    )
 
 
 def test_mean_quaternion_is_sign_blind():
@@ -67,8 +72,16 @@ def test_summary_values_and_schema():
     pos[:5] = 99.0  # invalid samples must not enter the mean
     base = _poses(np.zeros((n, 3)), np.tile([0, 0, 0, 1.0], (n, 1)))
     plat = _poses(pos, qs, valid)
-    s = sweep_state_summary(7, [0, 30, 60, 90], base, plat, status="settled", attempts=2,
-                            t_start_s=99.0, t_settled_s=99.5)
+    s = sweep_state_summary(
+        7,
+        [0, 30, 60, 90],
+        base,
+        plat,
+        status="settled",
+        attempts=2,
+        t_start_s=99.0,
+        t_settled_s=99.5,
+    )
     jsonschema.validate(jsonable(s), schema("hsa.SweepState"))
     assert s["index"] == 7 and s["attempts"] == 2 and s["n_samples"] == n
     assert s["t_start_s"] == 99.0 and s["t_end_s"] == pytest.approx(100 + (n - 1) * 0.01)

@@ -47,7 +47,8 @@ def invalid_messages(path: Path) -> dict[str, list[str]]:
             err = next(iter(v.iter_errors(json.loads(msg.data))), None)
             if err is not None:
                 bad.setdefault(ch.topic, []).append(
-                    f"{'/'.join(map(str, err.absolute_path))}: {err.message}")
+                    f"{'/'.join(map(str, err.absolute_path))}: {err.message}"
+                )
     return bad
 
 
@@ -58,36 +59,76 @@ def write_faulty_rig_recording(path: Path) -> Path:
     averaged nothing."""
     clock = FastClock(T0)
     nan = math.nan
-    with RecordingWriter(path, rig=load_rig(), clock=clock, simulated=True, seed=1,
-                         background_flush=False, chunk_bytes=4096) as w:
+    with RecordingWriter(
+        path,
+        rig=load_rig(),
+        clock=clock,
+        simulated=True,
+        seed=1,
+        background_flush=False,
+        chunk_bytes=4096,
+    ) as w:
         for i in range(120):
             clock.sleep(0.01)
             t = clock.now()
             motive = nan if i % 10 == 3 else i / 100
             plat = (nan, 0.0, 0.1) if i % 17 == 5 else (0.0, 0.001 * i, 0.12)
-            w.write_mocap_frame(MocapFrame(i, motive, t, {
-                "base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0),
-                                 i % 11 != 4, nan if i % 13 == 0 else 1e-4),
-                "platform": BodyPose("platform", 2, plat, (0.0, 0.0, 0.0, 1.0),
-                                     i % 7 != 0, 2e-4)}))
+            w.write_mocap_frame(
+                MocapFrame(
+                    i,
+                    motive,
+                    t,
+                    {
+                        "base": BodyPose(
+                            "base",
+                            1,
+                            (0.0, 0.0, 0.0),
+                            (0.0, 0.0, 0.0, 1.0),
+                            i % 11 != 4,
+                            nan if i % 13 == 0 else 1e-4,
+                        ),
+                        "platform": BodyPose(
+                            "platform", 2, plat, (0.0, 0.0, 0.0, 1.0), i % 7 != 0, 2e-4
+                        ),
+                    },
+                )
+            )
             if i % 4 == 0:
                 off = i < 40  # every channel off at first, then one unknown
                 theta = [nan] * 4 if off else [10.0, nan, 30.0, 40.0]
                 pulse = [0.0] * 4 if off else [1600.0, math.inf, 1700.0, 1750.0]
                 w.write_servo_state(t, theta, pulse, moving=not off)
             if i % 30 == 0:
-                w.write_servo_targets(t, [0, 30, nan, 90], [1500, 1600, nan, 1800],
-                                      None if i == 0 else 5.0)
-        w.write_sweep_state({
-            "index": 0, "theta_deg": [0, 0, 0, 0], "status": "bad", "reason": "no samples",
-            "attempts": 2, "t_start_s": T0, "t_settled_s": None, "t_end_s": clock.now(),
-            "n_samples": 0,
-            "base": {"position_m": [nan] * 3, "quat_xyzw": [nan] * 4,
-                     "position_sd_m": [nan] * 3, "rotation_sd_rad": nan,
-                     "valid_fraction": nan},
-            "platform": {"position_m": [nan] * 3, "quat_xyzw": [nan] * 4,
-                         "position_sd_m": [nan] * 3, "rotation_sd_rad": nan,
-                         "valid_fraction": 0.0}})
+                w.write_servo_targets(
+                    t, [0, 30, nan, 90], [1500, 1600, nan, 1800], None if i == 0 else 5.0
+                )
+        w.write_sweep_state(
+            {
+                "index": 0,
+                "theta_deg": [0, 0, 0, 0],
+                "status": "bad",
+                "reason": "no samples",
+                "attempts": 2,
+                "t_start_s": T0,
+                "t_settled_s": None,
+                "t_end_s": clock.now(),
+                "n_samples": 0,
+                "base": {
+                    "position_m": [nan] * 3,
+                    "quat_xyzw": [nan] * 4,
+                    "position_sd_m": [nan] * 3,
+                    "rotation_sd_rad": nan,
+                    "valid_fraction": nan,
+                },
+                "platform": {
+                    "position_m": [nan] * 3,
+                    "quat_xyzw": [nan] * 4,
+                    "position_sd_m": [nan] * 3,
+                    "rotation_sd_rad": nan,
+                    "valid_fraction": 0.0,
+                },
+            }
+        )
     return path
 
 
@@ -121,8 +162,7 @@ def test_the_check_can_fail(tmp_path):
     """The validator really reads the embedded schema: a file whose embedded hsa.ServoState
     schema says number (as before the fix) fails on a servo-off message."""
     old = schema("hsa.ServoState")
-    old = json.loads(json.dumps(old).replace('{"type": ["number", "null"]}',
-                                             '{"type": "number"}'))
+    old = json.loads(json.dumps(old).replace('{"type": ["number", "null"]}', '{"type": "number"}'))
     assert old != schema("hsa.ServoState")
     p = tmp_path / "old.mcap"
     with open(p, "wb") as fh:
@@ -130,8 +170,13 @@ def test_the_check_can_fail(tmp_path):
         w.start()
         sid = w.register_schema("hsa.ServoState", "jsonschema", json.dumps(old).encode())
         cid = w.register_channel("/servo/state", "json", sid)
-        w.add_message(cid, 1, b'{"timestamp":{"sec":0,"nsec":1},"theta_deg":[null,1,2,3],'
-                      b'"pulse_us":[0,1,2,3],"moving":false}', 1)
+        w.add_message(
+            cid,
+            1,
+            b'{"timestamp":{"sec":0,"nsec":1},"theta_deg":[null,1,2,3],'
+            b'"pulse_us":[0,1,2,3],"moving":false}',
+            1,
+        )
         w.finish()
     assert list(invalid_messages(p)) == ["/servo/state"]
 
@@ -149,21 +194,41 @@ def test_shipped_schemas_and_jsoncheck_agree_on_nulls(name):
 def _nullable_examples(name: str) -> list[dict]:
     ts = {"sec": 1, "nsec": 2}
     if name == "hsa.ServoState":
-        good = {"timestamp": ts, "theta_deg": [None, 1, 2, 3], "pulse_us": [0, None, 2, 3],
-                "moving": False}
+        good = {
+            "timestamp": ts,
+            "theta_deg": [None, 1, 2, 3],
+            "pulse_us": [0, None, 2, 3],
+            "moving": False,
+        }
         return [good, {**good, "moving": None}, {**good, "theta_deg": [None] * 3}]
     if name == "hsa.ServoTargets":
-        good = {"timestamp": ts, "theta_deg": [None, 1, 2, 3], "pulse_us": [1, 2, 3, None],
-                "speed_rpm": None}
+        good = {
+            "timestamp": ts,
+            "theta_deg": [None, 1, 2, 3],
+            "pulse_us": [1, 2, 3, None],
+            "speed_rpm": None,
+        }
         return [good, {**good, "timestamp": None}]
     if name == "hsa.Tracking":
-        good = {"timestamp": ts, "body": "b", "body_id": 1, "valid": False,
-                "mean_error_m": 0.0, "frame_number": 3, "motive_time_s": None}
+        good = {
+            "timestamp": ts,
+            "body": "b",
+            "body_id": 1,
+            "valid": False,
+            "mean_error_m": 0.0,
+            "frame_number": 3,
+            "motive_time_s": None,
+        }
         return [good, {**good, "frame_number": None}, {**good, "mean_error_m": None}]
     pos = {"x": None, "y": 0, "z": 0}
     if name == "foxglove.PoseInFrame":
-        return [{"timestamp": ts, "frame_id": "w", "pose": {
-            "position": pos, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}]
+        return [
+            {
+                "timestamp": ts,
+                "frame_id": "w",
+                "pose": {"position": pos, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+            }
+        ]
     return [{"timestamp": ts}]
 
 
@@ -173,6 +238,7 @@ def _nullable_examples(name: str) -> list[dict]:
 # regenerated with `bash recordings/make_samples.sh` (composite_5rpm.mcap has two servo-off
 # messages; no sample has a data-section CRC). Freshly written recordings are checked by
 # the tests above, so the writer itself is covered either way.
+
 
 @pytest.mark.parametrize("path", SAMPLES, ids=[p.name for p in SAMPLES])
 def test_committed_sample_validates_against_its_embedded_schemas(path):
@@ -202,8 +268,9 @@ def test_data_section_crc_is_written_and_checked(tmp_path):
     assert rec.data_crc == "ok" and rec.recovered is None
     # the CRC covers every byte before the DataEnd record
     buf = p.read_bytes()
-    at = buf.rindex(b"\x0f" + (4).to_bytes(8, "little") + data_end.data_section_crc.to_bytes(
-        4, "little"))
+    at = buf.rindex(
+        b"\x0f" + (4).to_bytes(8, "little") + data_end.data_section_crc.to_bytes(4, "little")
+    )
     assert zlib.crc32(buf[:at]) == data_end.data_section_crc
     # damage a byte of the metadata record (outside any chunk): the chunk CRCs cannot see
     # it, the data-section CRC does
@@ -253,20 +320,37 @@ def write_foreign(path: Path) -> Path:
             w.add_message(c_proto, t, b"\x0a\x03\x08\x01\x10" + bytes([i]), t)
             w.add_message(c_ros, t, b"\x00\x01\x00\x00" + bytes(12), t)
             w.add_message(c_raw, t, b"\xff\xfe", t)
-            w.add_message(c_json, t, json.dumps({
-                "timestamp": {"sec": 1, "nsec": i}, "frame_id": "world", "pose": {
-                    "position": {"x": 0.0, "y": 0.0, "z": 0.1 * i},
-                    "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}).encode(), t)
+            w.add_message(
+                c_json,
+                t,
+                json.dumps(
+                    {
+                        "timestamp": {"sec": 1, "nsec": i},
+                        "frame_id": "world",
+                        "pose": {
+                            "position": {"x": 0.0, "y": 0.0, "z": 0.1 * i},
+                            "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                        },
+                    }
+                ).encode(),
+                t,
+            )
         w.finish()
     return path
 
 
 def test_foreign_channels_are_refused_by_name(tmp_path):
     rec = read_recording(write_foreign(tmp_path / "f.mcap"))
-    assert rec.foreign_topics() == {"/mocap/platform/pose": "protobuf", "/servo/state": "cdr",
-                                    "/sweep/state": ""}
-    with pytest.raises(RecordingError, match=r"topic /mocap/platform/pose is protobuf-"
-                       r"encoded; hsa reads JSON channels"):
+    assert rec.foreign_topics() == {
+        "/mocap/platform/pose": "protobuf",
+        "/servo/state": "cdr",
+        "/sweep/state": "",
+    }
+    with pytest.raises(
+        RecordingError,
+        match=r"topic /mocap/platform/pose is protobuf-"
+        r"encoded; hsa reads JSON channels",
+    ):
         rec.pose("platform")
     with pytest.raises(RecordingError, match="protobuf-encoded"):
         rec.positions("platform")
@@ -290,8 +374,11 @@ def test_foreign_topics_in_export_and_info(tmp_path):
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     foreign = {t["topic"]: t["encoding"] for t in info["topics"] if t["foreign"]}
-    assert foreign == {"/mocap/platform/pose": "protobuf", "/servo/state": "cdr",
-                       "/sweep/state": ""}
+    assert foreign == {
+        "/mocap/platform/pose": "protobuf",
+        "/servo/state": "cdr",
+        "/sweep/state": "",
+    }
     assert [b["body"] for b in info["bodies"]] == ["base"]  # not "0 % tracked" for platform
     assert info["sweep"] is None
     res = runner.invoke(app, ["info", str(p)])
@@ -304,13 +391,15 @@ def test_recover_keeps_foreign_schemas(tmp_path):
     p = write_foreign(tmp_path / "f.mcap")
     data = p.read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[:len(data) - 200])  # lose the footer and summary
+    cut.write_bytes(data[: len(data) - 200])  # lose the footer and summary
     out = tmp_path / "fixed.mcap"
     rewrite_recording(read_recording(cut), out)
     with open(out, "rb") as fh:
         summary = make_reader(fh).get_summary()
-    by_topic = {c.topic: (c.message_encoding, summary.schemas.get(c.schema_id))
-                for c in summary.channels.values()}
+    by_topic = {
+        c.topic: (c.message_encoding, summary.schemas.get(c.schema_id))
+        for c in summary.channels.values()
+    }
     enc, sch = by_topic["/mocap/platform/pose"]
     assert enc == "protobuf" and sch.encoding == "protobuf" and sch.data == b"\x0a\x05proto"
     enc, sch = by_topic["/servo/state"]

@@ -28,9 +28,15 @@ runner = CliRunner()
 
 
 def _frame(i: int, t: float) -> MocapFrame:
-    return MocapFrame(i, i / 100, t, {
-        "base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
-        "platform": BodyPose("platform", 2, (1e-4 * i, 0.0, 0.12), (0.0, 0.0, 0.0, 1.0))})
+    return MocapFrame(
+        i,
+        i / 100,
+        t,
+        {
+            "base": BodyPose("base", 1, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+            "platform": BodyPose("platform", 2, (1e-4 * i, 0.0, 0.12), (0.0, 0.0, 0.0, 1.0)),
+        },
+    )
 
 
 def test_existing_file_is_refused_without_force(tmp_path):
@@ -52,8 +58,11 @@ def test_label_names_the_option(tmp_path):
 
 
 def test_missing_folder_is_the_files_error_and_creates_nothing(tmp_path):
-    with pytest.raises(InputError, match=r"folder .*nodir does not exist \(expected an "
-                       r"existing folder"):
+    with pytest.raises(
+        InputError,
+        match=r"folder .*nodir does not exist \(expected an "
+        r"existing folder",
+    ):
         RecordingWriter(tmp_path / "nodir" / "r.mcap")
     assert list(tmp_path.iterdir()) == []
 
@@ -76,8 +85,11 @@ def _failing_write(after_bytes: int, err: int = errno.ENOSPC):
 def test_start_that_fails_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.setattr(mio, "_os_write", _failing_write(20))
     p = tmp_path / "r.mcap"
-    with pytest.raises(RecordingWriteError, match=r"r\.mcap: cannot start the recording "
-                       r"\(No space left on device\)"):
+    with pytest.raises(
+        RecordingWriteError,
+        match=r"r\.mcap: cannot start the recording "
+        r"\(No space left on device\)",
+    ):
         RecordingWriter(p, command="test")
     assert not p.exists() and list(tmp_path.iterdir()) == []
 
@@ -207,13 +219,15 @@ CHILD = textwrap.dedent("""
 def _child(*args: str, code: str = CHILD) -> subprocess.CompletedProcess:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([os.getcwd(), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
-                          text=True, env=env, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, timeout=120
+    )
 
 
 @pytest.fixture()
 def repo_cwd(monkeypatch):
     from ..conftest import REPO
+
     monkeypatch.chdir(REPO)
 
 

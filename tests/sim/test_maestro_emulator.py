@@ -49,8 +49,11 @@ def test_pololu_protocol_and_device_number(clock):
 
 def test_both_protocols_mixed_in_one_stream(clock):
     emu = MaestroEmulator(clock)
-    out = emu.process(m.set_target_frame(0, 1200) + m.get_position_frame(0, protocol="pololu")
-                      + m.get_moving_state_frame())
+    out = emu.process(
+        m.set_target_frame(0, 1200)
+        + m.get_position_frame(0, protocol="pololu")
+        + m.get_moving_state_frame()
+    )
     assert out == bytes((0xC0, 0x12, 0x00))
 
 
@@ -82,14 +85,17 @@ def test_reading_errors_clears_register(clock):
     assert errors(emu) == 0
 
 
-@pytest.mark.parametrize("data", [
-    h("05"),  # data byte with no command
-    h("80"),  # unknown command byte
-    h("84 00 90 00"),  # Set Target interrupted by Get Position
-    h("AA 84 00 70 2E"),  # Pololu packet interrupted before its device number
-    h("84 20 70 2E"),  # channel 32 does not exist on a Mini Maestro 12
-    h("9F 00 00"),  # Set Multiple Targets with a count of zero
-])
+@pytest.mark.parametrize(
+    "data",
+    [
+        h("05"),  # data byte with no command
+        h("80"),  # unknown command byte
+        h("84 00 90 00"),  # Set Target interrupted by Get Position
+        h("AA 84 00 70 2E"),  # Pololu packet interrupted before its device number
+        h("84 20 70 2E"),  # channel 32 does not exist on a Mini Maestro 12
+        h("9F 00 00"),  # Set Multiple Targets with a count of zero
+    ],
+)
 def test_protocol_errors(clock, data):
     emu = MaestroEmulator(clock)
     emu.process(data)
@@ -240,8 +246,12 @@ from hypothesis import strategies as st  # noqa: E402
 
 
 @settings(max_examples=150, deadline=None)
-@given(channel=st.integers(0, 11), pulse=st.floats(992, 2000),
-       protocol=st.sampled_from(["compact", "pololu"]), crc=st.booleans())
+@given(
+    channel=st.integers(0, 11),
+    pulse=st.floats(992, 2000),
+    protocol=st.sampled_from(["compact", "pololu"]),
+    crc=st.booleans(),
+)
 def test_any_driver_frame_parses_to_its_target(channel, pulse, protocol, crc):
     emu = MaestroEmulator(FastClock(), crc=crc)
     emu.process(m.set_target_frame(channel, pulse, protocol=protocol, crc=crc))
@@ -272,8 +282,7 @@ def test_pulse_log_records_every_target_received(clock):
     emu.process(m.set_target_frame(1, 2500.0))  # logged as asked (the output is clamped)
     emu.process(m.set_multiple_targets_frame(2, [1400.0, 0.0]))
     emu.process(m.go_home_frame())  # home is not a target from the host: not logged
-    assert [(t.channel, t.pulse_us) for t in emu.pulse_log] == [(1, 2500.0), (2, 1400.0),
-                                                                (3, 0.0)]
+    assert [(t.channel, t.pulse_us) for t in emu.pulse_log] == [(1, 2500.0), (2, 1400.0), (3, 0.0)]
     assert emu.target_us(1) == 1500.0  # (gone home)
     assert emu.pulse_range_us == {1: (2500.0, 2500.0), 2: (1400.0, 1400.0)}  # 0 = off
 
@@ -309,9 +318,15 @@ def test_each_fault_kind_once(clock):
     assert emu.process(get) == b""
     with pytest.raises(serial.SerialException):
         emu.process(get)
-    assert [f.kind for f in emu.fault_log] == ["bit_flip", "drop_reply", "timeout",
-                                               "delay_reply", "garbled_byte", "drop_byte",
-                                               "vanish"]
+    assert [f.kind for f in emu.fault_log] == [
+        "bit_flip",
+        "drop_reply",
+        "timeout",
+        "delay_reply",
+        "garbled_byte",
+        "drop_byte",
+        "vanish",
+    ]
     assert "70 17 -> 70 15" in emu.fault_log[0].detail
 
 
@@ -319,8 +334,7 @@ def test_seeded_fault_rates_repeat_exactly():
     def run(seed):
         emu = MaestroEmulator(FastClock())
         emu.process(m.set_target_frame(0, 1500))
-        emu.set_fault_rates({"bit_flip": 0.1, "drop_reply": 0.1, "garbled_byte": 0.01},
-                            seed=seed)
+        emu.set_fault_rates({"bit_flip": 0.1, "drop_reply": 0.1, "garbled_byte": 0.01}, seed=seed)
         replies = [emu.process(m.get_position_frame(0)) for _ in range(300)]
         return replies, [(f.kind, f.detail) for f in emu.fault_log]
 

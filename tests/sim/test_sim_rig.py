@@ -57,8 +57,7 @@ def test_mocap_source_protocol_and_timing(rig, sim):
     assert frames and sim.clock.now() - t_start < 0.02
     f = frames[0]
     assert set(f.bodies) == {rig.base_body, rig.platform_body}
-    assert f.host_time_s == pytest.approx(sim.t0_s + f.motive_time_s
-                                          + sim.config.mocap_latency_s)
+    assert f.host_time_s == pytest.approx(sim.t0_s + f.motive_time_s + sim.config.mocap_latency_s)
     # polling for a second of sim time yields ~120 frames with increasing numbers
     got = []
     end = sim.clock.now() + 1.0
@@ -75,8 +74,11 @@ def test_observed_pose_follows_the_twin(rig, sim):
     servos.move([180.0, 30.0, 0.0, 90.0])
     servos.wait_until_still()
     sim.clock.sleep(3.0)
-    frames = [f for f in sim.mocap.poll(0.5)[-60:]  # the settled end of the queue
-              if all(b.tracking_valid for b in f.bodies.values())]
+    frames = [
+        f
+        for f in sim.mocap.poll(0.5)[-60:]  # the settled end of the queue
+        if all(b.tracking_valid for b in f.bodies.values())
+    ]
     T = [np.linalg.inv(_T(f.bodies["base"])) @ _T(f.bodies["platform"]) for f in frames]
     pos = np.mean([t[:3, 3] for t in T], axis=0)
     truth = sim.ground_truth()
@@ -122,8 +124,9 @@ def test_stats_count_drops_and_occlusions(rig):
         numbers = [f.frame_number for f in frames]
         gaps = sum(b - a - 1 for a, b in zip(numbers, numbers[1:], strict=False))
         assert st.dropped_frames >= gaps > 0
-        assert (st.dropped_frames / (st.dropped_frames + len(frames))
-                == pytest.approx(0.05, abs=0.015))
+        assert st.dropped_frames / (st.dropped_frames + len(frames)) == pytest.approx(
+            0.05, abs=0.015
+        )
         untracked = sum(not b.tracking_valid for f in frames for b in f.bodies.values())
         assert st.untracked_samples == untracked
 
@@ -173,28 +176,42 @@ def test_motive_frames_with_rig_offsets_observe_the_true_lengths(rig):
     with SimRig(rig, load_sim_config(), FastClock(), frames="motive") as sim:
         off = sim.rigid_body_offsets()
         rig_off = dataclasses.replace(
-            rig, **{k: Offset(np.array(v["position_mm"]), np.array(v["quat_xyzw"]))
-                    for k, v in off.items()})
+            rig,
+            **{
+                k: Offset(np.array(v["position_mm"]), np.array(v["quat_xyzw"]))
+                for k, v in off.items()
+            },
+        )
         servos = open_servos(sim.port_url, rig_off, sim.clock)
         servos.move([150.0, 60.0, 0.0, 30.0])
         servos.wait_until_still()
         sim.clock.sleep(4.0)
-        frames = [f for f in sim.mocap.poll(0.2)[-100:]
-                  if all(b.tracking_valid for b in f.bodies.values())]
+        frames = [
+            f
+            for f in sim.mocap.poll(0.2)[-100:]
+            if all(b.tracking_valid for b in f.bodies.values())
+        ]
         base = [f.bodies[rig.base_body] for f in frames]
         plat = [f.bodies[rig.platform_body] for f in frames]
-        obs = observed_from_poses(np.array([b.position_m for b in base]) * 1000.0,
-                                  np.array([b.quat_xyzw for b in base]),
-                                  np.array([p.position_m for p in plat]) * 1000.0,
-                                  np.array([p.quat_xyzw for p in plat]),
-                                  rig.d_mm, rig_off.base_offset, rig_off.platform_offset)
+        obs = observed_from_poses(
+            np.array([b.position_m for b in base]) * 1000.0,
+            np.array([b.quat_xyzw for b in base]),
+            np.array([p.position_m for p in plat]) * 1000.0,
+            np.array([p.quat_xyzw for p in plat]),
+            rig.d_mm,
+            rig_off.base_offset,
+            rig_off.platform_offset,
+        )
         truth = sim.ground_truth()["lengths_mm"]
         np.testing.assert_allclose(obs.lengths_mm.mean(axis=0), truth, atol=0.1)
         # without the offsets the same frames are far off
-        wrong = observed_from_poses(np.array([b.position_m for b in base]) * 1000.0,
-                                    np.array([b.quat_xyzw for b in base]),
-                                    np.array([p.position_m for p in plat]) * 1000.0,
-                                    np.array([p.quat_xyzw for p in plat]), rig.d_mm)
+        wrong = observed_from_poses(
+            np.array([b.position_m for b in base]) * 1000.0,
+            np.array([b.quat_xyzw for b in base]),
+            np.array([p.position_m for p in plat]) * 1000.0,
+            np.array([p.quat_xyzw for p in plat]),
+            rig.d_mm,
+        )
         assert np.max(np.abs(wrong.lengths_mm.mean(axis=0) - truth)) > 2.0
         servos.close()
 
@@ -212,8 +229,7 @@ def test_coasting_frames_match_the_tick_by_tick_path(rig, frames, monkeypatch):
         with SimRig(rig, cfg, FastClock(), frames=frames) as sim:
             servos = open_servos(sim.port_url, rig, sim.clock)
             out = []
-            for target in ([90.0, 0.0, 0.0, 0.0], [90.0, 30.0, 0.0, 0.0],
-                           [0.0, 180.0, 60.0, 30.0]):
+            for target in ([90.0, 0.0, 0.0, 0.0], [90.0, 30.0, 0.0, 0.0], [0.0, 180.0, 60.0, 30.0]):
                 servos.move(target)
                 servos.wait_until_still()
                 end = sim.clock.now() + 2.0
@@ -236,7 +252,7 @@ def test_coasting_frames_match_the_tick_by_tick_path(rig, frames, monkeypatch):
         dp = max(dp, float(np.max(np.abs(np.subtract(pa.position_m, pb.position_m)))))
         np.testing.assert_allclose(pa.quat_xyzw, pb.quat_xyzw, atol=1e-4)
     assert dp * 1000.0 < 0.03, dp
-    np.testing.assert_allclose(truth_fast["free_lengths_mm"], truth_ref["free_lengths_mm"],
-                               atol=1e-9)
-    np.testing.assert_allclose(truth_fast["position_mm"], truth_ref["position_mm"],
-                               atol=0.03)
+    np.testing.assert_allclose(
+        truth_fast["free_lengths_mm"], truth_ref["free_lengths_mm"], atol=1e-9
+    )
+    np.testing.assert_allclose(truth_fast["position_mm"], truth_ref["position_mm"], atol=0.03)

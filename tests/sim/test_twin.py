@@ -35,11 +35,15 @@ def grid_deg():
 
 # -- equilibrium ------------------------------------------------------------------------
 
-@pytest.mark.parametrize("free, k", [
-    ([130.0, 125.0, 122.0, 127.0], [0.10, 0.12, 0.11, 0.13]),
-    ([144.0, 122.0, 122.0, 122.0], [0.25, 0.10, 0.10, 0.10]),
-    ([121.0, 121.3, 120.8, 121.1], [0.10, 0.10, 0.10, 0.10]),
-])
+
+@pytest.mark.parametrize(
+    "free, k",
+    [
+        ([130.0, 125.0, 122.0, 127.0], [0.10, 0.12, 0.11, 0.13]),
+        ([144.0, 122.0, 122.0, 122.0], [0.25, 0.10, 0.10, 0.10]),
+        ([121.0, 121.3, 120.8, 121.1], [0.10, 0.10, 0.10, 0.10]),
+    ],
+)
 def test_fast_solver_matches_scipy(cfg, free, k):
     twin = Twin(cfg)
     geo = twin.geometry
@@ -88,8 +92,9 @@ def test_hot_path_stays_on_the_equilibrium(cfg):
     # current ones by less than the re-solve tolerance.
     tol = cfg.resolve_tolerance_mm
     a, b, s, _ = twin.configuration
-    ref = solve_equilibrium(twin._F_solved, twin.stiffness_n_per_mm().tolist(), twin.geometry,
-                            com_mm=twin.com_mm)
+    ref = solve_equilibrium(
+        twin._F_solved, twin.stiffness_n_per_mm().tolist(), twin.geometry, com_mm=twin.com_mm
+    )
     # hot path: one (chord-)Newton step per tick leaves ~1e-5 mm, far below mocap noise
     np.testing.assert_allclose((a, b), ref[:2], atol=1e-5)
     assert abs(s - ref[2]) < 1e-4
@@ -97,19 +102,22 @@ def test_hot_path_stays_on_the_equilibrium(cfg):
     for _ in range(36):  # shafts arrived, creep only: the chord steps
         twin.step(1 / 120, pulses)
     assert not any(twin.moving) and not twin._quiet
-    ref = solve_equilibrium(twin._F_solved, twin.stiffness_n_per_mm().tolist(), twin.geometry,
-                            com_mm=twin.com_mm)
+    ref = solve_equilibrium(
+        twin._F_solved, twin.stiffness_n_per_mm().tolist(), twin.geometry, com_mm=twin.com_mm
+    )
     np.testing.assert_allclose(twin.configuration[:2], ref[:2], atol=1e-5)
     assert abs(twin.configuration[2] - ref[2]) < 1e-4
     assert np.max(np.abs(np.subtract(twin.free_mm, twin._F_solved))) <= tol
     while not twin._quiet:  # settled: polished to full precision
         twin.step(1 / 120, pulses)
-    ref = solve_equilibrium(twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry,
-                            com_mm=twin.com_mm)
+    ref = solve_equilibrium(
+        twin.free_mm, twin.stiffness_n_per_mm().tolist(), twin.geometry, com_mm=twin.com_mm
+    )
     np.testing.assert_allclose(twin.configuration[:3], ref, atol=1e-10)
 
 
 # -- coupling emerges -------------------------------------------------------------------
+
 
 def test_coupling_emerges_and_matches_linearisation(cfg, grid_deg):
     twin = Twin(cfg)
@@ -146,6 +154,7 @@ def test_settled_lengths_leave_state_untouched(cfg):
 
 # -- per-unit variation, determinism ----------------------------------------------------
 
+
 def test_determinism_under_seed(cfg):
     a, b = Twin(cfg), Twin(cfg)
     c = Twin(cfg.replace(seed=cfg.seed + 1))
@@ -170,6 +179,7 @@ def test_true_servo_map_differs_from_nominal(cfg):
 
 
 # -- servo dynamics, creep, hysteresis --------------------------------------------------
+
 
 def test_slew_rate_limits_a_big_move(cfg):
     twin = Twin(cfg)
@@ -233,6 +243,7 @@ def test_no_pulse_means_limp(cfg):
 
 # -- motion capture ---------------------------------------------------------------------
 
+
 def _se3(pos, quat):
     T = np.eye(4)
     T[:3, :3] = matrix_from_quat(quat)
@@ -246,13 +257,19 @@ def _offset_T(off):
 
 @pytest.mark.parametrize("frames", ["model", "motive"])
 def test_observed_pose_is_the_twins(cfg, frames):
-    c = cfg.replace(position_noise_mm=0.0, rotation_noise_deg=0.0, frame_drop_rate=0.0,
-                    untracked_fraction=0.0, frames=frames)
+    c = cfg.replace(
+        position_noise_mm=0.0,
+        rotation_noise_deg=0.0,
+        frame_drop_rate=0.0,
+        untracked_fraction=0.0,
+        frames=frames,
+    )
     twin = Twin(c)
     mocap = MocapModel(c, twin)
     offsets = mocap.rigid_body_offsets()
-    twin.settle_to_pulses([twin.true_pulse_from_theta(j, t) for j, t in
-                           enumerate((170.0, 40.0, 10.0, 100.0))])
+    twin.settle_to_pulses(
+        [twin.true_pulse_from_theta(j, t) for j, t in enumerate((170.0, 40.0, 10.0, 100.0))]
+    )
     base, plat = mocap.sample(0, twin)
     Tb = _se3(base.position_m, base.quat_xyzw) @ _offset_T(offsets["base_offset"])
     Tp = _se3(plat.position_m, plat.quat_xyzw) @ _offset_T(offsets["platform_offset"])
@@ -286,8 +303,7 @@ def test_noise_and_dropouts_at_configured_rates(cfg):
     q0 = np.array(mocap.base_world[1])
     ang = 2 * np.degrees(np.arccos(np.clip(np.abs(q @ q0), 0, 1)))
     # angle of a 3-D isotropic normal rotation vector: rms = sqrt(3) sigma
-    assert np.sqrt(np.mean(ang ** 2)) == pytest.approx(math.sqrt(3) * c.rotation_noise_deg,
-                                                       rel=0.05)
+    assert np.sqrt(np.mean(ang**2)) == pytest.approx(math.sqrt(3) * c.rotation_noise_deg, rel=0.05)
     # untracked samples repeat the last tracked pose, flagged
     bad = [f[1] for f in kept if not f[1].tracking_valid]
     assert bad and all(b.mean_error_m == 0.0 for b in bad)
@@ -315,6 +331,7 @@ def test_bad_sim_config_names_file_and_key(tmp_path):
 
 
 # -- coasting (closed-form creep while the servos are idle) -----------------------------
+
 
 def _exact_pose_mm(twin):
     """Position (mm) and quaternion of the exact equilibrium of the twin's current free
@@ -359,8 +376,7 @@ def test_coast_matches_tick_by_tick(cfg):
     assert quiet_at["fast"] == quiet_at["ref"] and quiet_at["fast"][0] == len(states) - 1
     # settled: both polished to full precision, the same state
     np.testing.assert_allclose(fast.configuration, ref.configuration, rtol=0, atol=1e-10)
-    np.testing.assert_allclose(fast.true_lengths_mm(), ref.true_lengths_mm(), rtol=0,
-                               atol=1e-9)
+    np.testing.assert_allclose(fast.true_lengths_mm(), ref.true_lengths_mm(), rtol=0, atol=1e-9)
 
 
 def test_coast_ground_truth_and_refused_fit(cfg, monkeypatch):
@@ -376,14 +392,19 @@ def test_coast_ground_truth_and_refused_fit(cfg, monkeypatch):
     assert twin._F_solved == tuple(twin.free_mm)
     a, b, s, psi = twin.configuration
     arcs = twin.arc_lengths_mm()
-    np.testing.assert_allclose(arcs, [s - a * bx - b * by for bx, by in
-                                      zip(twin.geometry.bx_mm, twin.geometry.by_mm,
-                                          strict=True)])
+    np.testing.assert_allclose(
+        arcs,
+        [
+            s - a * bx - b * by
+            for bx, by in zip(twin.geometry.bx_mm, twin.geometry.by_mm, strict=True)
+        ],
+    )
     before = twin.true_lengths_mm().copy()
     twin.settled_lengths_mm(np.array([[0.0, 0.0, 0.0, 0.0]]))  # leaves the state as it was
     np.testing.assert_allclose(twin.true_lengths_mm(), before, atol=1e-9)
     # refused: the tick-by-tick path, which still ends quiet at the same free lengths
     import hsa_cli.sim.twin as twin_module
+
     monkeypatch.setattr(twin_module, "COAST_POSITION_TOL_MM", 0.0)
     strict, ref = Twin(cfg), Twin(cfg)
     ref.coasting = False

@@ -21,9 +21,11 @@ def _exact_pose_mm(twin: Twin):
     (full-precision Newton, nothing reused)."""
     F = tuple(twin.free_mm)
     psi, com = twin._twist(F)
-    q = solve_equilibrium(twin._middle(F), twin.stiffness_n_per_mm().tolist(), twin.geometry,
-                          com_mm=com)
+    q = solve_equilibrium(
+        twin._middle(F), twin.stiffness_n_per_mm().tolist(), twin.geometry, com_mm=com
+    )
     return pose_from_configuration(*q, psi, twin.cfg.rigid_end_mm)
+
 
 REALISTIC = dict(twist_deg_per_mm=1.1, rigid_end_mm=8.0, length_bow_mm=1.0)
 
@@ -42,6 +44,7 @@ def yaw_of(twin: Twin) -> float:
 
 
 # -- yaw from tau ---------------------------------------------------------------------------
+
 
 def test_yaw_is_proportional_to_tau(cfg):
     twin = Twin(cfg.replace(twist_deg_per_mm=1.1))
@@ -97,6 +100,7 @@ def test_yawed_chords_are_the_observed_lengths(cfg):
 
 # -- rigid ends ------------------------------------------------------------------------------
 
+
 def test_rigid_ends_pose_and_chords(cfg):
     a = 8.0
     twin = Twin(cfg.replace(rigid_end_mm=a, twist_deg_per_mm=0.8))
@@ -127,19 +131,26 @@ def test_rigid_ends_pose_and_chords(cfg):
 
 
 def test_rigid_ends_leave_a_straight_weightless_platform_where_it_was(cfg):
-    base = cfg.replace(mass_kg=0.0, rest_length_sd_mm=0.0, slope_rel_sd=0.0, offset_sd_mm=0.0,
-                       com_offset_mm=np.zeros(3))
+    base = cfg.replace(
+        mass_kg=0.0,
+        rest_length_sd_mm=0.0,
+        slope_rel_sd=0.0,
+        offset_sd_mm=0.0,
+        com_offset_mm=np.zeros(3),
+    )
     plain, ends = Twin(base), Twin(base.replace(rigid_end_mm=10.0))
     for t in (plain, ends):
         settle(t, [90, 90, 90, 90])
-    assert ends.platform_transform()[2, 3] == pytest.approx(plain.platform_transform()[2, 3],
-                                                            abs=1e-9)
+    assert ends.platform_transform()[2, 3] == pytest.approx(
+        plain.platform_transform()[2, 3], abs=1e-9
+    )
     assert ends.arc_parameters()[2] == pytest.approx(plain.arc_parameters()[2] - 20.0, abs=1e-9)
     # bent, the rigid ends change where the platform goes (they do not bend)
     for t in (plain, ends):
         settle(t, [0, 90, 180, 90])
-    assert np.linalg.norm(ends.platform_transform()[:3, 3]
-                          - plain.platform_transform()[:3, 3]) > 0.2
+    assert (
+        np.linalg.norm(ends.platform_transform()[:3, 3] - plain.platform_transform()[:3, 3]) > 0.2
+    )
 
 
 def test_pose_from_configuration_with_rigid_ends_is_the_formula():
@@ -153,6 +164,7 @@ def test_pose_from_configuration_with_rigid_ends_is_the_formula():
 
 
 # -- the bowed length law -----------------------------------------------------------------
+
 
 def test_length_bow_is_a_mild_nonlinearity(cfg):
     lin, bow = Twin(cfg), Twin(cfg.replace(length_bow_mm=1.0))
@@ -182,11 +194,13 @@ def test_coasting_with_the_new_effects_matches_tick_by_tick(cfg):
             fast.step(1 / 120, pulses)
             ref.step(1 / 120, pulses)
             np.testing.assert_allclose(fast.free_mm, ref.free_mm, rtol=0, atol=1e-9)
-            np.testing.assert_allclose(fast.pose_in_base()[0], ref.pose_in_base()[0], rtol=0,
-                                       atol=0.03)
+            np.testing.assert_allclose(
+                fast.pose_in_base()[0], ref.pose_in_base()[0], rtol=0, atol=0.03
+            )
             if fast._coast is not None and fast._coast.ok:
-                np.testing.assert_allclose(fast.pose_in_base()[0], _exact_pose_mm(fast)[0],
-                                           rtol=0, atol=1e-6)
+                np.testing.assert_allclose(
+                    fast.pose_in_base()[0], _exact_pose_mm(fast)[0], rtol=0, atol=1e-6
+                )
     assert fast.coast_segments >= 2
     for _ in range(3000):  # until both have settled: polished, the same state
         fast.step(1 / 120, pulses)
@@ -206,11 +220,13 @@ def test_defaults_are_the_old_twin(cfg):
     F = tuple(twin.free_mm)
     psi, com = twin._twist(F)
     r = twin._free_ref
-    assert psi == math.radians(cfg.twist_deg_per_mm) * ((F[0] - r[0]) - (F[1] - r[1])
-                                                         + (F[2] - r[2]) - (F[3] - r[3]))
+    assert psi == math.radians(cfg.twist_deg_per_mm) * (
+        (F[0] - r[0]) - (F[1] - r[1]) + (F[2] - r[2]) - (F[3] - r[3])
+    )
 
 
 # -- config: new keys and a physical range for every number ---------------------------------
+
 
 def _text() -> str:
     return read_toml(None, "sim.toml")[1]
@@ -222,8 +238,11 @@ def _numeric_keys(data: dict, prefix: str = "") -> list[tuple[str, object]]:
         name = f"{prefix}{key}"
         if isinstance(v, dict):
             out += _numeric_keys(v, name + ".")
-        elif isinstance(v, int | float) and not isinstance(v, bool) or (
-                isinstance(v, list) and v and all(isinstance(x, int | float) for x in v)):
+        elif (
+            isinstance(v, int | float)
+            and not isinstance(v, bool)
+            or (isinstance(v, list) and v and all(isinstance(x, int | float) for x in v))
+        ):
             out.append((name, v))
     return out
 
@@ -258,37 +277,64 @@ def test_every_number_has_a_physical_range():
 
 def test_range_messages_name_file_key_value_range(tmp_path):
     bad = tmp_path / "sim.toml"
-    cases = [("rate_hz = 120.0", "rate_hz = 20000.0",
-              "key 'mocap.rate_hz' = 20000.0, expected (0, 10000] Hz"),
-             ("tick_hz = 120.0", "tick_hz = 0.0", "key 'physics.tick_hz' = 0.0, expected (0, "),
-             ("position_noise_mm = 0.15", "position_noise_mm = -0.1",
-              "key 'mocap.position_noise_mm' = -0.1, expected [0, 50] mm"),
-             ("rigid_end_mm = 0.0", "rigid_end_mm = 31.0",
-              "key 'hsa.rigid_end_mm' = 31.0, expected [0, 30] mm"),
-             ("rigid_end_mm = 0.0", "rigid_end_mm = nan", "key 'hsa.rigid_end_mm' = nan"),
-             ("length_bow_mm = 0.0", "length_bow_mm = '1'", "key 'hsa.length_bow_mm' = '1'"),
-             ('handedness = ["right", "left", "right", "left"]',
-              'handedness = ["right", "left", "up", "left"]', "key 'geometry.handedness'"),
-             ('handedness = ["right", "left", "right", "left"]', 'handedness = ["right"]',
-              "key 'geometry.handedness'")]
+    cases = [
+        (
+            "rate_hz = 120.0",
+            "rate_hz = 20000.0",
+            "key 'mocap.rate_hz' = 20000.0, expected (0, 10000] Hz",
+        ),
+        ("tick_hz = 120.0", "tick_hz = 0.0", "key 'physics.tick_hz' = 0.0, expected (0, "),
+        (
+            "position_noise_mm = 0.15",
+            "position_noise_mm = -0.1",
+            "key 'mocap.position_noise_mm' = -0.1, expected [0, 50] mm",
+        ),
+        (
+            "rigid_end_mm = 0.0",
+            "rigid_end_mm = 31.0",
+            "key 'hsa.rigid_end_mm' = 31.0, expected [0, 30] mm",
+        ),
+        ("rigid_end_mm = 0.0", "rigid_end_mm = nan", "key 'hsa.rigid_end_mm' = nan"),
+        ("length_bow_mm = 0.0", "length_bow_mm = '1'", "key 'hsa.length_bow_mm' = '1'"),
+        (
+            'handedness = ["right", "left", "right", "left"]',
+            'handedness = ["right", "left", "up", "left"]',
+            "key 'geometry.handedness'",
+        ),
+        (
+            'handedness = ["right", "left", "right", "left"]',
+            'handedness = ["right"]',
+            "key 'geometry.handedness'",
+        ),
+    ]
     for old, new, want in cases:
         text = _text()
         assert old in text, old
         bad.write_text(text.replace(old, new))
-        with pytest.raises(ConfigError, match="^" + str(bad).replace("\\", "\\\\") + ": "
-                           + want.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")
-                           .replace("]", r"\]")):
+        with pytest.raises(
+            ConfigError,
+            match="^"
+            + str(bad).replace("\\", "\\\\")
+            + ": "
+            + want.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[").replace("]", r"\]"),
+        ):
             load_sim_config(bad)
     # rigid ends may not eat the HSA
-    bad.write_text(_text().replace("rigid_end_mm = 0.0", "rigid_end_mm = 30.0")
-                   .replace("rest_length_mm = 122.0", "rest_length_mm = 100.0"))
+    bad.write_text(
+        _text()
+        .replace("rigid_end_mm = 0.0", "rigid_end_mm = 30.0")
+        .replace("rest_length_mm = 122.0", "rest_length_mm = 100.0")
+    )
     with pytest.raises(ConfigError, match="a quarter of hsa.rest_length_mm"):
         load_sim_config(bad)
 
 
 def test_new_keys_are_optional_for_older_files(tmp_path):
-    text = "\n".join(line for line in _text().splitlines()
-                     if not line.startswith(("handedness", "rigid_end_mm", "length_bow_mm")))
+    text = "\n".join(
+        line
+        for line in _text().splitlines()
+        if not line.startswith(("handedness", "rigid_end_mm", "length_bow_mm"))
+    )
     old = tmp_path / "sim.toml"
     old.write_text(text)
     c = load_sim_config(old)
@@ -300,7 +346,8 @@ def test_shipped_and_builtin_sim_configs_are_identical():
     from ..conftest import REPO
 
     assert (REPO / "configs" / "sim.toml").read_text() == (
-        REPO / "hsa_cli" / "data" / "sim.toml").read_text()
+        REPO / "hsa_cli" / "data" / "sim.toml"
+    ).read_text()
 
 
 def test_sim_rig_ground_truth_reports_yaw_and_tau(cfg):
@@ -309,8 +356,9 @@ def test_sim_rig_ground_truth_reports_yaw_and_tau(cfg):
     from hsa_cli.sim.rig import SimRig
 
     with SimRig(load_rig(), cfg.replace(twist_deg_per_mm=1.1), FastClock()) as sim:
-        sim.twin.settle_to_pulses([sim.twin.true_pulse_from_theta(j, t)
-                                   for j, t in enumerate((170, 10, 160, 20))])
+        sim.twin.settle_to_pulses(
+            [sim.twin.true_pulse_from_theta(j, t) for j, t in enumerate((170, 10, 160, 20))]
+        )
         gt = sim.ground_truth()
     th = gt["theta_deg"]
     assert gt["tau_deg"] == pytest.approx(th[0] - th[1] + th[2] - th[3])

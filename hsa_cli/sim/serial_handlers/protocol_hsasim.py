@@ -53,8 +53,10 @@ class Serial(SerialBase):
         if not self.is_open:
             raise PortNotOpenError()
         if getattr(self._emulator, "vanished", False) and not self._rx:
-            raise SerialException("device reports readiness to read but returned no data "
-                                  "(device disconnected or multiple access on port?)")
+            raise SerialException(
+                "device reports readiness to read but returned no data "
+                "(device disconnected or multiple access on port?)"
+            )
         with self._rx_lock:
             out = bytes(self._rx[:size])
             del self._rx[:size]
