@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 from rich import box
@@ -31,15 +31,8 @@ from hsa_cli.cli.common import (
 from hsa_cli.errors import InputError
 from hsa_cli.evaluation_run import run_evaluation, write_error_csv
 from hsa_cli.files import check_new_output
-from hsa_cli.model import HSA_NAMES, Rig
-from hsa_cli.rig_choice import rig_for_recording
+from hsa_cli.model import HSA_NAMES
 from hsa_cli.samples import recording_paths
-
-
-def _rig_for(config: Path | None, first: Any) -> Rig:
-    """--config, else the rig attached to the first recording, else the lookup order
-    (:func:`hsa_cli.rig_choice.rig_for_recording`, shared with fit and export)."""
-    return rig_for_recording(first, config)
 
 
 def describe_model(result: ev.Evaluation, role: str) -> str:

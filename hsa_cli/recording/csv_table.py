@@ -549,23 +549,3 @@ def import_samples_csv(
             states = len(summaries)
     names = [*HEADER, *(c for c in OPTIONAL if c in cols)]
     return ImportReport(n, states, tuple(names))
-
-
-def rig_for_recording(rec: Recording, config: str | Path | None) -> Any:
-    """The rig to interpret ``rec`` with: ``config`` when given, else the rig.toml
-    attached to the recording, else the usual lookup (./configs/rig.toml, built-in). The
-    same order as ``hsa evaluate`` (an attached rig.toml that does not parse counts as
-    none); ``hsa fit`` differs only in refusing a bad attached rig. The attachment is
-    parsed with ``hsa_cli.model.parse_toml`` (bounded size and nesting): a hostile one
-    (nested ten thousand deep, a megabyte-long dotted key) counts as none too, instead of a
-    RecursionError or quadratic memory in ``tomllib``."""
-    from hsa_cli.errors import ConfigError
-    from hsa_cli.model import Rig, load_rig, parse_toml
-
-    if config is not None or not rec.rig_toml:
-        return load_rig(config)
-    label = f"{rec.path} (attached rig.toml)"
-    try:
-        return Rig.from_dict(parse_toml(rec.rig_toml, label), label, rec.rig_toml)
-    except ConfigError:
-        return load_rig(None)

@@ -12,36 +12,19 @@ from typing import Any
 import numpy as np
 
 from hsa_cli.recording.arrays import PoseArrays
+from hsa_cli.rotations import mean_quat_xyzw as mean_quaternion_xyzw
+from hsa_cli.rotations import rotation_angle_rad as rotation_angles_rad
+
+__all__ = [
+    "STATUSES",
+    "body_summary",
+    "mean_quaternion_xyzw",
+    "rotation_angles_rad",
+    "sweep_state_arrays",
+    "sweep_state_summary",
+]
 
 STATUSES = ("settled", "timeout", "bad")
-
-
-def mean_quaternion_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Average orientation of unit quaternions (N, 4) x y z w -> (4,).
-
-    The eigenvector of sum(q q^T) with the largest eigenvalue (Markley et al. 2007): blind
-    to each sample's sign (q and -q are one rotation). The result's sign is chosen to agree
-    with the majority of the samples (positive summed dot product; w >= 0 on a tie).
-    NaN (4,) for no samples.
-    """
-    q = np.asarray(quat_xyzw, dtype=float).reshape(-1, 4)
-    if q.shape[0] == 0:
-        return np.full(4, np.nan)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    _w, v = np.linalg.eigh(q.T @ q)
-    mean = v[:, -1]
-    s = float(np.sum(q @ mean))
-    if s < 0 or (s == 0 and mean[3] < 0):
-        mean = -mean
-    return mean / np.linalg.norm(mean)
-
-
-def rotation_angles_rad(quat_xyzw: np.ndarray, ref_xyzw: np.ndarray) -> np.ndarray:
-    """Angle (N,) rad of the rotation from ``ref_xyzw`` (4,) to each of ``quat_xyzw`` (N, 4)."""
-    q = np.asarray(quat_xyzw, dtype=float).reshape(-1, 4)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    d = np.clip(np.abs(q @ np.asarray(ref_xyzw, dtype=float)), 0.0, 1.0)
-    return 2.0 * np.arccos(d)
 
 
 def body_summary(pose: PoseArrays) -> dict[str, Any]:

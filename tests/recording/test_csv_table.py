@@ -377,11 +377,10 @@ def test_import_empty_pose_cells_are_untracked(tmp_path):
 
 
 def test_rig_choice_matches_evaluate(tmp_path):
-    """export picks the rig as evaluate does: --config if given, else the rig attached to
-    the recording, else the usual lookup."""
-    from hsa_cli.cli.evaluate import _rig_for
+    """export picks the rig as evaluate does (one rule, hsa_cli.rig_choice): --config if
+    given, else the rig attached to the recording, else the usual lookup."""
     from hsa_cli.model import builtin_text
-    from hsa_cli.recording.csv_table import rig_for_recording
+    from hsa_cli.rig_choice import rig_for_recording
 
     text = builtin_text("rig.toml").replace('platform_body = "platform"', 'platform_body = "top"')
     cfg = tmp_path / "other.toml"
@@ -392,11 +391,9 @@ def test_rig_choice_matches_evaluate(tmp_path):
     rec = read_recording(p)
     attached = rig_for_recording(rec, None)
     assert attached.platform_body == "top" and "attached rig.toml" in attached.source
-    assert _rig_for(None, rec).platform_body == "top"
     builtin = tmp_path / "builtin.toml"
     builtin.write_text(builtin_text("rig.toml"))
     assert rig_for_recording(rec, builtin).platform_body == "platform"
-    assert _rig_for(builtin, rec).platform_body == "platform"
     bare = tmp_path / "bare.mcap"
     with RecordingWriter(bare, command="test", background_flush=False):
         pass
@@ -413,7 +410,7 @@ def test_a_hostile_attached_rig_counts_as_none(tmp_path, hostile):
     memory) falls back to the usual lookup, like one that does not parse."""
     from types import SimpleNamespace
 
-    from hsa_cli.recording.csv_table import rig_for_recording
+    from hsa_cli.rig_choice import rig_for_recording
 
     rig = SimpleNamespace(
         text=hostile, source="hostile", base_body="base", platform_body="platform"
