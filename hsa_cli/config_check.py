@@ -23,6 +23,20 @@ import numpy as np
 from hsa_cli.errors import ConfigError
 
 
+def number_cell(where: str, cell: str, *, finite: bool = False) -> float:
+    """A CSV cell as a float; ``where`` names it ("FILE: row 3, column x"). A cell that is
+    not a number (or, with ``finite``, is nan/inf) is a one-line InputError."""
+    from hsa_cli.errors import InputError
+
+    try:
+        v = float(cell)
+    except ValueError:
+        raise InputError(f"{where}: {cell!r} is not a number") from None
+    if finite and not math.isfinite(v):
+        raise InputError(f"{where}: {cell!r}, expected a finite number")
+    return v
+
+
 def _fmt(x: float) -> str:
     return f"{x:g}"
 

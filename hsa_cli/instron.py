@@ -4,11 +4,11 @@ hsa-length`): read and checked here, fitted by :func:`hsa_cli.fitting.fit_hsa_le
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import numpy as np
 
+from hsa_cli.config_check import number_cell
 from hsa_cli.errors import InputError
 
 X_COLUMNS = ("displacement_mm", "length_mm")
@@ -45,16 +45,7 @@ def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, st
                 vals = []
                 for c in cols:
                     cell = (row.get(c) or "").strip()
-                    try:
-                        v = float(cell)
-                    except ValueError:
-                        raise InputError(
-                            f"{path}: row {line_no}, column {c}: {cell!r} is not a number"
-                        ) from None
-                    if not math.isfinite(v):
-                        raise InputError(
-                            f"{path}: row {line_no}, column {c}: {cell!r}, expected a finite number"
-                        )
+                    v = number_cell(f"{path}: row {line_no}, column {c}", cell, finite=True)
                     vals.append(v)
                 rows.append(vals)
     except OSError as exc:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from hsa_cli import kinematics
+from hsa_cli.config_check import number_cell
 from hsa_cli.errors import InputError
 from hsa_cli.files import atomic_write
 from hsa_cli.kinematics import PoseEstimate
@@ -144,12 +145,7 @@ def read_theta_csv(path: Path) -> np.ndarray:
                 vals = []
                 for c in THETA_COLUMNS:
                     cell = (row.get(c) or "").strip()
-                    try:
-                        v = float(cell)
-                    except ValueError:
-                        raise InputError(
-                            f"{path}: row {line_no}, column {c}: {cell!r} is not a number"
-                        ) from None
+                    v = number_cell(f"{path}: row {line_no}, column {c}", cell)
                     vals.append(v)
                 rows.append(vals)
     except OSError as exc:

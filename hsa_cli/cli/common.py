@@ -91,6 +91,24 @@ VerboseOpt = Annotated[
     ),
 ]
 
+# The simulated rig's options of the commands that drive it (sweep, play).
+SimSeedOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--seed",
+        help="Seed of the simulated rig (noise, per-unit variation).",
+        show_default=False,
+    ),
+]
+SimConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--sim-config",
+        help="Simulated rig's physics TOML (default: ./configs/sim.toml or the built-in twin).",
+        show_default=False,
+    ),
+]
+
 console = Console()
 err_console = Console(stderr=True)
 

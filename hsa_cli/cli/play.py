@@ -39,6 +39,8 @@ from hsa_cli.cli.common import (
     PortOpt,
     QuietOpt,
     RigFlagOpt,
+    SimConfigOpt,
+    SimSeedOpt,
     TfOpt,
     VerboseOpt,
     console,
@@ -368,22 +370,8 @@ def play_command(
             help="How often the servo positions are polled and logged, Hz (at least 50).",
         ),
     ] = DEFAULT_SERVO_HZ,
-    seed: Annotated[
-        int | None,
-        typer.Option(
-            "--seed",
-            help="Seed of the simulated rig (noise, per-unit variation).",
-            show_default=False,
-        ),
-    ] = None,
-    sim_config: Annotated[
-        Path | None,
-        typer.Option(
-            "--sim-config",
-            help="Simulated rig's physics TOML (default: ./configs/sim.toml or the built-in twin).",
-            show_default=False,
-        ),
-    ] = None,
+    seed: SimSeedOpt = None,
+    sim_config: SimConfigOpt = None,
     dry_run: Annotated[
         bool,
         typer.Option(

@@ -27,6 +27,8 @@ from hsa_cli.cli.common import (
     PortOpt,
     QuietOpt,
     RigFlagOpt,
+    SimConfigOpt,
+    SimSeedOpt,
     TfOpt,
     VerboseOpt,
     console,
@@ -605,23 +607,8 @@ def register(app: typer.Typer) -> None:
         force: ForceOpt = False,
         quiet: QuietOpt = False,
         verbose: VerboseOpt = False,
-        seed: Annotated[
-            int | None,
-            typer.Option(
-                "--seed",
-                help="Seed of the simulated rig (noise, per-unit variation).",
-                show_default=False,
-            ),
-        ] = None,
-        sim_config: Annotated[
-            Path | None,
-            typer.Option(
-                "--sim-config",
-                help="Simulated rig's physics TOML (default: ./configs/sim.toml "
-                "or the built-in twin).",
-                show_default=False,
-            ),
-        ] = None,
+        seed: SimSeedOpt = None,
+        sim_config: SimConfigOpt = None,
         json_out: JsonOpt = False,
     ) -> None:
         """Sweep the servo-angle grid, recording motion capture and per-state summaries.
