@@ -174,8 +174,17 @@ def test_sigterm_stops_the_demo_with_the_signal_status(tmp_path):
         cwd=tmp_path,
     )
     sweep = out / "sweep.mcap"
-    for _ in range(1200):  # poll until the sweep has started writing (at most a minute)
-        if proc.poll() is not None or (sweep.exists() and sweep.stat().st_size > 0):
+    # Poll until the sweep has flushed its first chunk of states (at most two minutes): a
+    # sweep stopped before its first state leaves no file at all (by design), so a signal
+    # right after the header (written at once) would make this test racy on a slow machine.
+    start_size = None
+    for _ in range(2400):
+        if proc.poll() is not None:
+            break
+        size = sweep.stat().st_size if sweep.exists() else 0
+        if size and start_size is None:
+            start_size = size
+        if start_size is not None and size > start_size:
             break
         time.sleep(0.05)
     assert proc.poll() is None, proc.communicate()
