@@ -14,7 +14,6 @@ most one second lost; ``hsa recover`` rewrites it).
 from __future__ import annotations
 
 import contextlib
-import inspect
 import math
 import shlex
 import signal
@@ -162,12 +161,7 @@ def _line(text: str) -> None:
 def _writer(out: Path, force: bool, **kwargs: Any) -> Any:
     from hsa_cli.recording import RecordingWriter
 
-    params = inspect.signature(RecordingWriter).parameters
-    if "force" in params:
-        kwargs["force"] = force
-    if "label" in params:
-        kwargs["label"] = "--out"
-    return RecordingWriter(out, **kwargs)
+    return RecordingWriter(out, force=force, label="--out", **kwargs)
 
 
 def run_log(

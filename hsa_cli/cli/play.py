@@ -53,7 +53,6 @@ from hsa_cli.cli.stopping import (
     signal_name,
     signum_of,
     with_context,
-    writer_options,
 )
 from hsa_cli.errors import HsaError, InputError, MocapError
 from hsa_cli.evaluation import speed_label
@@ -259,7 +258,7 @@ def play_one(
             speed_rpm=speed_rpm,
             clock=handle.clock,
             tf=tf,
-            **writer_options(force),
+            force=force,
         )
 
     return play_trajectory(

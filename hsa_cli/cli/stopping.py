@@ -9,14 +9,12 @@ again for the others (the CLI prints "stopped by SIGTERM", exit 128+signum).
 Errors. :func:`with_context` keeps an error's own message (a driver's "what had worked until
 then", the recording layer's "the file keeps the first N bytes") and adds where the run
 stopped and what it kept, on the same line; an OSError becomes an HsaError (exit 1).
-:func:`writer_options` passes ``force`` to a RecordingWriter that takes it.
 """
 
 from __future__ import annotations
 
-import inspect
 import signal
-from typing import Any, NoReturn
+from typing import NoReturn
 
 from hsa_cli.errors import HsaError
 from hsa_cli.run_stop import (  # noqa: F401 - re-exported: the commands import them here
@@ -47,15 +45,6 @@ except ImportError:  # pragma: no cover - older recording layer
 
 # ---------------------------------------------------------------------------------------
 # Errors
-
-
-def writer_options(force: bool) -> dict[str, Any]:
-    """``force=`` for RecordingWriter where it takes one (it then refuses an existing file
-    itself, atomically); the commands check with hsa_cli.files.check_new_output first in
-    any case, so the messages are the same either way."""
-    from hsa_cli.recording import RecordingWriter
-
-    return {"force": force} if "force" in inspect.signature(RecordingWriter).parameters else {}
 
 
 def is_write_error(exc: BaseException | None) -> bool:

@@ -42,7 +42,6 @@ from hsa_cli.cli.stopping import (
     is_write_error,
     signal_name,
     with_context,
-    writer_options,
 )
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.files import check_new_output
@@ -402,7 +401,7 @@ def run_sweep(
             speed_rpm=settings.speed_rpm,
             clock=clock,
             tf=tf,
-            **writer_options(force),
+            force=force,
         )
         with bar.progress:
             runner = SweepRunner(
