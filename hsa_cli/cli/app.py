@@ -79,10 +79,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "List serial ports; mark Pololu Maestros (USB vendor 0x1FFB) and their Command Port.",
     ),
     "move": ("move", "Move servos A B C D to the given angles (deg); prints the pulses sent."),
+    "mocap": (
+        "mocap",
+        "The motion-capture stream: hsa mocap bodies lists its rigid bodies and tracking.",
+    ),
     "sim": ("sim", "The simulated rig (physical twin) as a service: hsa sim serve."),
     "info": (
         "info",
         "Topics, counts, rates, gaps, dropouts, metadata and sweep states of a recording.",
+    ),
+    "merge": (
+        "merge",
+        "Merge a resumed sweep's pieces (or other recordings) into one recording file.",
     ),
     "recover": (
         "recover",
@@ -90,11 +98,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "export": (
         "export",
-        "Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`).",
+        "Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`, "
+        "`hsa export ros2 REC.mcap -o OUT.mcap`).",
     ),
     "import": (
         "import_",
-        "Import data from another format (`hsa import csv FILE.csv -o REC.mcap`).",
+        "Import data from another format (`hsa import csv FILE.csv -o REC.mcap`, "
+        "`hsa import motive TAKE.csv -o REC.mcap`).",
     ),
 }
 COMMAND_MODULES = [module for module, _ in COMMANDS.values()]
