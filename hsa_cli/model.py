@@ -593,6 +593,8 @@ class Rig:
     text: str = ""
     handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS  # +1 right, -1 left
     rigid_end_mm: float = 0.0  # straight rigid end at both ends of every HSA
+    # the motion capture's up axis: Motive streams Y-up unless set to Z-up (viewers want Z)
+    up_axis: str = "y"
 
     @property
     def d_mm(self) -> float:
@@ -717,6 +719,7 @@ class Rig:
             ),
             base_body=r.string("mocap.base_body", "base"),
             platform_body=r.string("mocap.platform_body", "platform"),
+            up_axis=r.string("mocap.up_axis", "y", choices=("y", "z")),
             base_offset=offset("mocap.base_offset"),
             platform_offset=offset("mocap.platform_offset"),
             source=label,
