@@ -17,6 +17,7 @@ and lex order (or resumed in pieces) name the same state by the same number.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -25,6 +26,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from hsa_cli import settle_model as sm
 from hsa_cli.errors import (
     HardwareError,
     HsaError,
@@ -45,6 +47,10 @@ from hsa_cli.rotations import rotvec_relative
 STATUSES = ("settled", "timeout", "bad")
 
 ORDERS = ("gray", "lex")
+# How a state's settled pose is found (SettleSettings.method): "model" predicts it from
+# the early creep decay (hsa_cli.settle_model), falling back to "wait" (the drift
+# criterion, SettleDetector) when the decay does not fit.
+SETTLE_METHODS = ("model", "wait")
 LOG_FRAMES = ("all", "window", "none")
 
 # Speed assumed for planning when no --speed-rpm is given (the Maestro then does not limit
@@ -291,6 +297,21 @@ class SettleSettings:
     max_dwell_s: float = 10.0
     min_valid_fraction: float = 0.9
     lost_tracking_s: float = 1.0
+    # Predictive settle (docs/sweep.md): "model" estimates the settled pose from the early
+    # creep decay and falls back to waiting when the decay does not fit; "wait" is the
+    # drift criterion above alone.
+    method: str = "model"
+    # The decay is fitted from this long after the servos stopped (and at least 30 ms
+    # after the move's expected end: at full speed the Maestro reports "still" at once
+    # while the shaft still slews) ...
+    model_start_s: float = 0.15
+    # ... over at least this window, lengthened in model_step_s steps until the estimate
+    # is certain enough, at most model_max_window_s (then the state waits).
+    model_min_window_s: float = 0.3
+    model_step_s: float = 0.05
+    model_max_window_s: float = 1.0
+    # States waited for (and fitted with tau free) before the rig's time constant is known.
+    model_learn_states: int = 3
 
     def __post_init__(self) -> None:
         for name in (
@@ -300,10 +321,33 @@ class SettleSettings:
             "record_window_s",
             "max_dwell_s",
             "lost_tracking_s",
+            "model_min_window_s",
+            "model_step_s",
+            "model_max_window_s",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"settle setting {name} = {v!r}: expected a positive number")
+        if self.method not in SETTLE_METHODS:
+            raise InputError(
+                f"--settle {self.method!r}: expected one of {', '.join(SETTLE_METHODS)}"
+            )
+        if not (math.isfinite(self.model_start_s) and self.model_start_s >= 0):
+            raise InputError(
+                f"settle setting model_start_s = {self.model_start_s!r}: expected 0 or more s"
+            )
+        if self.model_max_window_s < self.model_min_window_s:
+            raise InputError(
+                f"settle setting model_max_window_s = {self.model_max_window_s:g} is below "
+                f"model_min_window_s = {self.model_min_window_s:g}: expected min <= max"
+            )
+        if isinstance(self.model_learn_states, bool) or not (
+            isinstance(self.model_learn_states, int) and self.model_learn_states >= 1
+        ):
+            raise InputError(
+                f"settle setting model_learn_states = {self.model_learn_states!r}: "
+                "expected an integer, 1 or more"
+            )
         if not 0.0 < self.min_valid_fraction <= 1.0:
             raise InputError(
                 f"settle setting min_valid_fraction = {self.min_valid_fraction!r}: "
@@ -317,8 +361,27 @@ class SettleSettings:
 
     @property
     def min_dwell_s(self) -> float:
-        """Shortest possible hold of one state after motion stops: settle + record window."""
+        """Shortest possible hold of one state after motion stops when waiting: settle +
+        record window."""
         return self.window_s + self.record_window_s
+
+    @property
+    def least_dwell_s(self) -> float:
+        """Shortest possible hold of one state after motion stops with this method: the
+        waiting minimum, or (model) the fit's start plus its shortest window."""
+        if self.method == "model":
+            return min(self.min_dwell_s, self.model_start_s + self.model_min_window_s)
+        return self.min_dwell_s
+
+    def model_tolerance(self, tau_s: float) -> tuple[float, float]:
+        """The largest uncertainty (position mm, rotation deg; 1 sd, norm over the three
+        axes) at which the model's estimate is accepted, for a rig time constant
+        ``tau_s``: the creep a first-order decay still has to go when its drift rate
+        meets the wait criterion (rate threshold x tau), so the estimate is as close to
+        the settled pose as waiting would get; tau floored at 0.2 s (below that the
+        wait's own noise-limited mean sets the scale)."""
+        tau = max(float(tau_s), 0.2) if math.isfinite(tau_s) else 0.2
+        return self.position_rate_mm_s * tau, self.rotation_rate_deg_s * tau
 
 
 def dwell_settings(dwell: str, base: SettleSettings | None = None) -> SettleSettings:
@@ -332,15 +395,7 @@ def dwell_settings(dwell: str, base: SettleSettings | None = None) -> SettleSett
         raise InputError(f"--dwell {dwell!r}: expected MIN:MAX in seconds, e.g. 1:10") from None
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
         raise InputError(f"--dwell {dwell!r}: expected 0 < MIN <= MAX seconds")
-    return SettleSettings(
-        window_s=lo / 2,
-        position_rate_mm_s=base.position_rate_mm_s,
-        rotation_rate_deg_s=base.rotation_rate_deg_s,
-        record_window_s=lo / 2,
-        max_dwell_s=hi,
-        min_valid_fraction=base.min_valid_fraction,
-        lost_tracking_s=base.lost_tracking_s,
-    )
+    return dataclasses.replace(base, window_s=lo / 2, record_window_s=lo / 2, max_dwell_s=hi)
 
 
 # ---------------------------------------------------------------------------------------
@@ -374,13 +429,14 @@ class SweepPlan:
         start_theta_deg: np.ndarray | None = None,
     ) -> tuple[float, float]:
         """(lower, upper) bound of the run's duration, s: every move at ``speed_rpm`` plus
-        the minimum dwell per state (lower), or the maximum dwell plus the record window
-        per state (upper: every state times out once). Retries are not included."""
+        the least dwell per state (lower; SettleSettings.least_dwell_s), or the maximum
+        dwell plus the record window per state (upper: every state times out once).
+        Retries are not included."""
         if self.n_states == 0:
             return 0.0, 0.0
         moves = float(move_times_s(self.theta_deg, speed_rpm, start_theta_deg).sum())
         return (
-            moves + self.n_states * settle.min_dwell_s,
+            moves + self.n_states * settle.least_dwell_s,
             moves + self.n_states * (settle.max_dwell_s + settle.record_window_s),
         )
 
@@ -493,6 +549,12 @@ class SettleOutcome:
     frames: list  # the recorded window's frames (MocapFrame), oldest first
     position_rate_mm_s: float = math.nan
     rotation_rate_deg_s: float = math.nan
+    # predictive settle (method "model"): how the pose was obtained ("model", "wait",
+    # "fallback"), the hsa.SweepState settle_model record, and the estimated settled
+    # platform pose {"position_m": [3], "quat_xyzw": [4]} (None unless "model")
+    settle_method: str = "wait"
+    settle_model: dict[str, Any] | None = None
+    estimate: dict[str, Any] | None = None
 
 
 class SettleDetector:
@@ -544,6 +606,21 @@ class SettleDetector:
         self._P = self._Pbuf[:1]
 
     # -- helpers ---------------------------------------------------------------------
+    def platform_samples(
+        self, t_from_s: float, t_to_s: float
+    ) -> tuple[int, int, np.ndarray, np.ndarray]:
+        """The frames received with ``t_from_s <= host time <= t_to_s``: their index range
+        [i0, i1) and, of those tracking both bodies, the times (M,) s and platform poses
+        (M, 7) (position m, quaternion xyzw)."""
+        t = self._t
+        i0 = int(np.searchsorted(t, t_from_s - 1e-9, "left"))
+        i1 = int(np.searchsorted(t, t_to_s + 1e-9, "right"))
+        both = self._bv[i0:i1] & self._pv[i0:i1]
+        return i0, i1, t[i0:i1][both], self._pose[i0:i1][both]
+
+    def frames_between(self, i0: int, i1: int) -> list:
+        return self._frames[i0:i1]
+
     def next_decision_s(self) -> float:
         """Earliest host time at which a frame can decide anything (settle, end of record
         window, time-out or lost tracking)."""
@@ -802,6 +879,118 @@ class SettleDetector:
 
 
 # ---------------------------------------------------------------------------------------
+# Predictive settle on a live pose stream (method "model")
+
+
+def _num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+class ModelSettle:
+    """The predictive settle of one attempt: fits the creep decay of the platform samples
+    a SettleDetector has gathered (hsa_cli.settle_model), at known decision times.
+
+    ``t0_s`` is where the fit window starts (after the shaft arrived); decisions at
+    t0 + model_min_window_s, then every model_step_s up to t0 + model_max_window_s.
+    ``decide(det)`` at a decision time returns a "settled" SettleOutcome when the estimate's
+    uncertainty is within SettleSettings.model_tolerance, else None: it either keeps going
+    (``active``) or has given up (the decay does not fit, or the window reached its
+    longest): then the attempt waits (SettleDetector) and ``record`` says why."""
+
+    def __init__(self, settings: SettleSettings, creep: Any, t0_s: float) -> None:
+        self.s = settings
+        self.creep = creep
+        self.t0_s = float(t0_s)
+        self.next_s = self.t0_s + settings.model_min_window_s
+        self.active = bool(creep.known)
+        self.record: dict[str, Any] = {}
+        self.prediction: Any = None
+        if not self.active:
+            self.record = {
+                "reason": (
+                    "learning the rig's creep time constant "
+                    f"({len(creep.taus) + 1} of {creep.min_states} states)"
+                )
+            }
+
+    def _give_up(self, reason: str) -> None:
+        self.active = False
+        self.record["reason"] = reason
+
+    def decide(self, det: SettleDetector) -> SettleOutcome | None:
+        s = self.s
+        t_dec = self.next_s
+        self.next_s = t_dec + s.model_step_s
+        last = self.next_s > self.t0_s + s.model_max_window_s + 1e-9
+        i0, i1, t, pose = det.platform_samples(self.t0_s, t_dec)
+        tol_mm, tol_deg = s.model_tolerance(self.creep.tau_s)
+        if len(t) < 8 or len(t) < s.min_valid_fraction * (i1 - i0):
+            if last:
+                self._give_up(f"{len(t)} of {i1 - i0} samples tracked in the fit window")
+            return None
+        x = sm.pose_channels(pose[:, :3], pose[:, 3:], pose[0, :3], pose[0, 3:])
+        p = sm.predict_settled(t, x, self.creep)
+        self.prediction = p
+        self.record = {
+            "tau_s": _num(p.tau_s),
+            "tau_sd_s": _num(p.tau_sd_s),
+            "tau_free_s": _num(p.tau_free.tau_s) if p.tau_free else None,
+            "tau_free_sd_s": _num(p.tau_free.tau_sd_s) if p.tau_free else None,
+            "position_sd_mm": _num(p.position_sd_mm),
+            "rotation_sd_deg": _num(p.rotation_sd_deg),
+            "tolerance_mm": tol_mm,
+            "tolerance_deg": tol_deg,
+            "fit_start_s": float(t[0] - det.t_still_s),
+            "fit_window_s": float(t[-1] - t[0]),
+            "n_samples": int(len(t)),
+            "residual_sd": [_num(v) for v in p.resid_sd],
+            "reason": "",
+        }
+        self.creep.add_noise(sm.difference_noise(x))
+        if not p.fits:
+            self._give_up(p.reason)
+            return None
+        if p.position_sd_mm <= tol_mm and p.rotation_sd_deg <= tol_deg:
+            self.active = False
+            if p.tau_free is not None:
+                self.creep.add_tau(p.tau_free)
+            pos, q = sm.pose_from_channels(p.c, pose[0, :3], pose[0, 3:])
+            return SettleOutcome(
+                "settled",
+                "",
+                float(t[0]),
+                float(t[-1]),
+                det.frames_between(i0, i1),
+                p.position_rate_mm_s,
+                p.rotation_rate_deg_s,
+                settle_method="model",
+                settle_model=self.record,
+                estimate={"position_m": pos.tolist(), "quat_xyzw": q.tolist()},
+            )
+        if last:
+            self._give_up(
+                f"uncertainty {p.position_sd_mm:.3g} mm, {p.rotation_sd_deg:.3g} deg after "
+                f"{t[-1] - t[0]:.2f} s, above the tolerance {tol_mm:.3g} mm, {tol_deg:.3g} deg"
+            )
+        return None
+
+    def learn_from(self, det: SettleDetector, t_end_s: float) -> None:
+        """After waiting: fit tau free on everything from t0 to ``t_end_s`` (a long decay)
+        and feed the rig's estimate (only well-determined values count)."""
+        _i0, _i1, t, pose = det.platform_samples(self.t0_s, t_end_s)
+        if len(t) < 20:
+            return
+        x = sm.pose_channels(pose[:, :3], pose[:, 3:], pose[0, :3], pose[0, 3:])
+        noise = sm.difference_noise(x)
+        self.creep.add_noise(noise)
+        rig_noise = self.creep.noise()
+        fit = sm.fit_free_tau(t, x, rig_noise if rig_noise is not None else noise)
+        self.creep.add_tau(fit)
+        self.record["tau_free_s"] = _num(fit.tau_s)
+        self.record["tau_free_sd_s"] = _num(fit.tau_sd_s)
+
+
+# ---------------------------------------------------------------------------------------
 # Per-state summary (hsa.SweepState)
 
 
@@ -900,7 +1089,8 @@ class SweepResult:
     interrupted: bool = False  # Ctrl-C, SIGTERM, SIGHUP
     error: Exception | None = None  # a fatal error that ended the run
     # the state in flight when the run stopped early (no summary: --resume does it again):
-    # {"step": k (0-based position in the plan), "index": grid index, "theta_deg": [4]}
+    # {"step": step_offset + k (k: 0-based position in the plan), "index": grid index,
+    # "theta_deg": [4]}
     stopped_at: dict[str, Any] | None = None
     # after an early end: whether the servo stop went out (it fails when the link is gone)
     servos_stopped: bool | None = None
@@ -985,8 +1175,11 @@ class SweepRunner:
         progress: SweepProgress | None = None,
         pulse_to_theta: Callable[[np.ndarray], np.ndarray] | None = None,
         on_interrupt: str = "hold",
+        step_offset: int = 0,
+        creep: sm.CreepEstimator | None = None,
     ) -> None:
         self.plan = plan
+        self.step_offset = int(step_offset)
         self.servos = servos
         self.mocap = mocap
         self.writer = writer
@@ -999,6 +1192,13 @@ class SweepRunner:
         self.progress = progress or SweepProgress()
         self.pulse_to_theta = pulse_to_theta
         self.on_interrupt = on_interrupt
+        # the rig's creep time constant and noise (method "model"), learnt as the run goes;
+        # pass one run's ``creep`` to the next run on the same rig to keep what it learnt
+        self.creep = (
+            creep
+            if creep is not None
+            else sm.CreepEstimator(min_states=self.settle.model_learn_states)
+        )
         self._last_frame_t = math.nan  # silence of the stream is measured from here
         self.stop_requested = False
         self._stopping = False  # the stop has been raised: the run is winding down
@@ -1136,6 +1336,14 @@ class SweepRunner:
             self.servos.check_errors()
             det = SettleDetector(self.settle, self.base_body, self.platform_body, t_still)
             self._last_frame_t = t_still
+            model = None
+            if self.settle.method == "model":
+                # the fit starts once the shaft has arrived: at full speed the Maestro
+                # reports "still" when the pulse is set, the shaft takes the move's time
+                t0 = t_still + max(
+                    self.settle.model_start_s, t_cmd + expected_move_s + 0.03 - t_still
+                )
+                model = ModelSettle(self.settle, self.creep, t0)
             while True:
                 # Nothing can be decided before next_decision_s (e.g. the first settle
                 # window, the end of the record window): wait for it in one go.
@@ -1144,8 +1352,22 @@ class SweepRunner:
                     t_next = min(det.next_decision_s(), now + 0.5)
                 else:
                     t_next = min(max(det.next_decision_s(), now + self._batch_s()), now + 0.5)
+                if model is not None and model.active:  # the model's decisions: exactly
+                    t_next = min(t_next, max(model.next_s, now + 1e-3))
                 out = det.feed_many(self._frames_until(t_next))
+                if (
+                    out is None
+                    and model is not None
+                    and model.active
+                    and self.clock.now() >= model.next_s - 1e-9
+                ):
+                    out = model.decide(det)
                 if out is not None:
+                    if model is not None and out.settle_method != "model":
+                        out.settle_method = "fallback"
+                        if out.status == "settled":
+                            model.learn_from(det, out.t_end_s)
+                        out.settle_model = model.record
                     self._servo_sample()
                     if out.status == "settled":
                         self.servos.check_errors()  # bits raised while we dwelt
@@ -1166,6 +1388,9 @@ class SweepRunner:
             t_still: float | None
             frames: list[MocapFrame]
             t_settled: float | None
+            method = self.settle.method if self.settle.method == "wait" else "fallback"
+            model_record: dict[str, Any] | None = None
+            estimate: dict[str, Any] | None = None
             try:
                 out, t_still = self._attempt(theta, expected_move_s)
             except _Fault as exc:
@@ -1174,6 +1399,11 @@ class SweepRunner:
                 t_settled, t_end = None, self.clock.now()
                 rates = (math.nan, math.nan)
             else:
+                method, model_record, estimate = (
+                    out.settle_method,
+                    out.settle_model,
+                    out.estimate,
+                )
                 status = {"settled": "settled", "timeout": "timeout"}.get(out.status, "bad")
                 reason, frames = out.reason, out.frames
                 t_settled, t_end = out.t_settled_s, out.t_end_s
@@ -1198,11 +1428,14 @@ class SweepRunner:
                     t_start_s=t_start,
                     t_settled_s=t_settled,
                     t_end_s=t_end,
-                    step=k,
+                    step=self.step_offset + k,
                     t_still_s=t_still,
                     faults=faults,
                     position_rate_mm_s=None if math.isnan(rates[0]) else rates[0],
                     rotation_rate_deg_s=None if math.isnan(rates[1]) else rates[1],
+                    settle_method=method,
+                    settle_model=model_record,
+                    platform_estimate=estimate,
                 )
             faults.append(f"attempt {attempt}: {reason}")
 
@@ -1298,7 +1531,7 @@ class SweepRunner:
             self._stop_servos(result)
         if 0 <= k < plan.n_states and len(result.summaries) == k:
             result.stopped_at = {
-                "step": k,
+                "step": self.step_offset + k,
                 "index": int(plan.indices[k]),
                 "theta_deg": plan.theta_deg[k].tolist(),
             }

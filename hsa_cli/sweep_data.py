@@ -94,8 +94,21 @@ def _vec(d: Any, key: str, n: int) -> np.ndarray:
     return np.array([np.nan if x is None else float(x) for x in v])
 
 
-def _summary_pose(state: dict[str, Any], body: str) -> tuple[np.ndarray, np.ndarray, float]:
+# What a fit reads from a summary (gather_states' pose_source): "estimate" the body pose
+# fields (the predictive settle's estimate of the settled pose, or the window mean when the
+# state was waited for), "mean" the plain window mean (window_mean; the body fields of
+# summaries older than issue 15, which are that mean).
+POSE_SOURCES = ("estimate", "mean")
+
+
+def _summary_pose(
+    state: dict[str, Any], body: str, pose_source: str = "estimate"
+) -> tuple[np.ndarray, np.ndarray, float]:
     d = state.get(body) or {}
+    if pose_source == "mean":
+        wm = state.get("window_mean")
+        if isinstance(wm, dict) and isinstance(wm.get(body), dict):
+            d = wm[body]
     vf = d.get("valid_fraction") if isinstance(d, dict) else None
     return (
         _vec(d, "position_m", 3),
@@ -257,12 +270,22 @@ def read_sweep_recordings(paths: Sequence[Path]) -> list[Any]:
 
 
 def gather_states(
-    paths: Sequence[Path], config: Path | None, raw: bool, min_valid_fraction: float
+    paths: Sequence[Path],
+    config: Path | None,
+    raw: bool,
+    min_valid_fraction: float,
+    pose_source: str = "estimate",
 ) -> SweepData:
     """Read every recording, merge a resumed sweep by state index
     (:func:`merge_sweep_pieces`), choose the rig (:func:`hsa_cli.rig_choice.rig_for_sweep`),
     leave out and count states that are not settled or poorly tracked, and compute observed
-    lengths/positions in frame B. Pieces left out come back in ``notices``."""
+    lengths/positions in frame B. Pieces left out come back in ``notices``.
+
+    ``pose_source`` (POSE_SOURCES): "estimate" fits on each summary's body poses (the
+    predictive settle's estimate where the sweep made one), "mean" on the plain window
+    means. ``raw`` re-averages the raw samples of each state's window: a plain mean."""
+    if pose_source not in POSE_SOURCES:
+        raise InputError(f"--state-pose {pose_source!r}: expected one of {', '.join(POSE_SOURCES)}")
     paths = list(paths)
     recs = read_sweep_recordings(paths)
     counts = StateCounts()
@@ -326,7 +349,10 @@ def gather_states(
                 )
                 got.append((w.position_m, w.quat_xyzw, w.valid_fraction))
         else:
-            got = [_summary_pose(st, "base"), _summary_pose(st, "platform")]
+            got = [
+                _summary_pose(st, "base", pose_source),
+                _summary_pose(st, "platform", pose_source),
+            ]
         finite = all(np.all(np.isfinite(p)) and np.all(np.isfinite(q)) for p, q, _ in got)
         if not finite or min(vf for _, _, vf in got) < min_valid_fraction:
             counts.low_tracking += 1

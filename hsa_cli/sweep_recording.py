@@ -59,14 +59,33 @@ def state_summary(
     **fields: Any,
 ) -> dict[str, Any]:
     """The hsa.SweepState message for one state from its recorded window ``frames``
-    (``fields``: status, reason, attempts, t_start_s, t_settled_s, t_end_s and extras)."""
-    return sweep_state_summary(
+    (``fields``: status, reason, attempts, t_start_s, t_settled_s, t_end_s and extras).
+
+    Both poses are kept: ``window_mean`` holds the plain means of the window's samples
+    (base and platform); ``base``/``platform`` hold what the fit uses by default, the
+    same means, except the platform's position and orientation are the predictive
+    settle's estimate when ``platform_estimate`` ({"position_m": [3], "quat_xyzw": [4]},
+    SettleOutcome.estimate) is given (its spreads and valid fraction stay the window's).
+    """
+    estimate = fields.pop("platform_estimate", None)
+    summary = sweep_state_summary(
         index,
         theta_deg,
         pose_arrays(frames, base_body),
         pose_arrays(frames, platform_body),
         **fields,
     )
+    summary["window_mean"] = {
+        "base": dict(summary["base"]),
+        "platform": dict(summary["platform"]),
+    }
+    if estimate is not None:
+        summary["platform"] = {
+            **summary["platform"],
+            "position_m": [float(v) for v in estimate["position_m"]],
+            "quat_xyzw": [float(v) for v in estimate["quat_xyzw"]],
+        }
+    return summary
 
 
 def resume_piece(rec: Recording, label: str | None = None) -> ResumePiece:

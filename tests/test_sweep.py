@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -28,6 +29,7 @@ from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
+    SETTLE_METHODS,
     ResumePiece,
     RunnerSettings,
     SettleDetector,
@@ -178,11 +180,19 @@ def test_move_times_use_largest_step_and_speed():
 
 def test_plan_duration_bounds_and_skip():
     grid = grid_from_range(0, 60, 30)  # 81 states
-    settle = SettleSettings(window_s=0.2, record_window_s=0.3, max_dwell_s=2.0)
+    settle = SettleSettings(window_s=0.2, record_window_s=0.3, max_dwell_s=2.0, method="wait")
     plan = plan_sweep(grid, "gray")
     lo, hi = plan.duration_bounds_s(speed_rpm=5.0, settle=settle)  # 30 deg/s -> 1 s/step
     assert lo == pytest.approx(80 * 1.0 + 81 * 0.5)
     assert hi == pytest.approx(80 * 1.0 + 81 * 2.3)
+    # the model's least dwell: the fit's start plus its shortest window (0.15 + 0.3 s),
+    # never above waiting's minimum
+    model = dataclasses.replace(settle, method="model")
+    assert model.least_dwell_s == pytest.approx(0.45)
+    lo_m, hi_m = plan.duration_bounds_s(speed_rpm=5.0, settle=model)
+    assert lo_m == pytest.approx(80 * 1.0 + 81 * 0.45) and hi_m == pytest.approx(hi)
+    short = dataclasses.replace(model, window_s=0.1, record_window_s=0.1)
+    assert short.least_dwell_s == pytest.approx(0.2)
     skipped = plan_sweep(grid, "gray", completed=plan.indices[:10].tolist())
     assert skipped.n_states == 71 and skipped.skipped == 10
     assert np.array_equal(skipped.indices, plan.indices[10:])
@@ -195,6 +205,20 @@ def test_settle_settings_validation_and_dwell():
         SettleSettings(window_s=1, record_window_s=1, max_dwell_s=1.5)
     s = dwell_settings("1:8")
     assert (s.window_s, s.record_window_s, s.max_dwell_s) == (0.5, 0.5, 8.0)
+    assert s.method == "model" and SETTLE_METHODS == ("model", "wait")
+    # --dwell keeps everything else of the base settings, the method too
+    w = dwell_settings("2:9", dataclasses.replace(SettleSettings(), method="wait"))
+    assert (w.method, w.window_s, w.max_dwell_s) == ("wait", 1.0, 9.0)
+    with pytest.raises(InputError, match=r"--settle 'guess': expected one of model, wait"):
+        SettleSettings(method="guess")
+    for bad, what in (
+        ({"model_min_window_s": 0}, "model_min_window_s"),
+        ({"model_start_s": -1}, "model_start_s"),
+        ({"model_min_window_s": 0.5, "model_max_window_s": 0.4}, "model_max_window_s"),
+        ({"model_learn_states": 0}, "model_learn_states"),
+    ):
+        with pytest.raises(InputError, match=what):
+            SettleSettings(**bad)
     for bad in ("1", "a:b", "3:1", "0:2", "1:2:3"):
         with pytest.raises(InputError, match="--dwell"):
             dwell_settings(bad)
@@ -244,6 +268,7 @@ def _decay(tau_s, amp_m=0.01):
 
 
 SETTLE = SettleSettings(
+    method="wait",
     window_s=0.5,
     position_rate_mm_s=0.5,
     rotation_rate_deg_s=0.25,
@@ -505,6 +530,7 @@ class FakeWriter:
 
 
 FAST_SETTLE = SettleSettings(
+    method="wait",  # the drift criterion (the model: tests/test_sweep_settle.py)
     window_s=0.2,
     position_rate_mm_s=0.5,
     rotation_rate_deg_s=0.5,
@@ -869,6 +895,7 @@ def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
 
 
 SIM_SETTLE = SettleSettings(
+    method="wait",  # the drift criterion (the model: tests/test_sweep_settle.py)
     window_s=0.3,
     record_window_s=0.2,
     position_rate_mm_s=1.0,
