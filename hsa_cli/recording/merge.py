@@ -1,0 +1,571 @@
+"""Merge recordings into one file (``hsa merge``): the pieces of a resumed sweep, or
+recordings of one run made by different tools (a mocap-only take and a servo log).
+
+- Sweep pieces (a ``sweep_grid`` in the metadata, or /sweep/state messages) are merged with
+  the rule ``hsa fit`` uses (:func:`hsa_cli.sweep_data.merge_sweep_pieces`): pieces in the
+  order given, the later piece wins for a state recorded twice. The winning summaries go
+  to /sweep/state, the replaced ones to /sweep/state_replaced (same schema; nothing is
+  lost, and no reader takes them for states), so ``hsa fit ALL.mcap`` fits exactly what
+  ``hsa fit A.mcap B.mcap`` fits.
+- Every other message (frames, tracking, /tf, servo state and targets, foreign channels)
+  is copied as it is, all files interleaved by log time.
+- The same topic in two files over overlapping times is refused (one line), unless both
+  files are pieces of one sweep: two sources of one topic at once is not one recording.
+  /tf_static (the static Z-up transform every file starts with) is exempt, and a message
+  identical to one already written is kept once.
+- Metadata: the ``hsa`` record says ``merged = true`` and lists the inputs in
+  ``merged_from`` (name, size, SHA-256, the DataEnd CRC and whether it checked, messages,
+  whether the file was cut off by a crash); each input's own ``hsa`` record is kept as
+  ``hsa.piece.N``, its other records under their names. The rig.toml is attached once (the
+  rigs of all inputs that carry one must agree, as for ``hsa fit``).
+
+Streaming: chunks are loaded in order of their first log time across all inputs and their
+messages emitted in one time-ordered stream (a heap of chunk cursors), so memory is the
+chunks whose time spans overlap plus the sweep-state summaries, not the recordings. The
+output is written whole or not at all (``hsa_cli.files.atomic_write``) by the project's own
+MCAP writer (``mcap_file.McapFile``).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+import os
+import struct
+import sys
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hsa_cli import __version__
+from hsa_cli.errors import InputError, RecordingError
+from hsa_cli.files import atomic_write, check_new_output
+from hsa_cli.recording import reader as R
+from hsa_cli.recording.layouts import (
+    META_NAME,
+    RECORDING_FORMAT,
+    SCHEMA_NAMES,
+    SWEEP_STATE_TOPIC,
+    schema_text,
+)
+from hsa_cli.recording.mcap_file import MSG_HDR, OP_MESSAGE, McapFile, Sink
+
+REPLACED_TOPIC = "/sweep/state_replaced"  # sweep states a later piece re-recorded
+# Static transforms (the Z-up frame for viewers): every file has the same one at its start;
+# not two sources of one signal, so never an overlap, and an identical copy is kept once.
+TF_STATIC = "/tf_static"
+_CHUNK_BYTES = 1 << 20
+_U64 = struct.Struct("<Q")
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary_start, summary_offset_start, crc
+
+
+@dataclass
+class MergeResult:
+    """What ``merge_recordings`` wrote: message count, per-input descriptions (as in the
+    metadata), whether the inputs were sweep pieces and the merged sweep's counts, and the
+    notices to show the user (pieces left out of the sweep, crashed pieces)."""
+
+    output: str
+    messages: int
+    inputs: list[dict[str, Any]]
+    sweep: dict[str, Any] | None
+    topics: dict[str, int] = field(default_factory=dict)
+    notices: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "output": self.output,
+            "messages": self.messages,
+            "topics": dict(self.topics),
+            "inputs": self.inputs,
+            "sweep": self.sweep,
+            "notices": list(self.notices),
+        }
+
+
+def data_crc_value(path: Path) -> int | None:
+    """The CRC the file's DataEnd record holds (of every byte before it), read from the
+    footer's summary offset; None when the file has no footer or no DataEnd there."""
+    try:
+        with path.open("rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if size < 8 + 13 + 29 + 8:
+                return None
+            fh.seek(size - 37)
+            foot = fh.read(29)
+            op, length, summary_start, _off, _crc = _FOOTER.unpack(foot)
+            if op != R.OP_FOOTER or length != 20:
+                return None
+            end = summary_start if summary_start else size - 37
+            if end < 8 + 13:
+                return None
+            fh.seek(end - 13)
+            rec = fh.read(13)
+    except (OSError, struct.error):
+        return None
+    if rec[0] != R.OP_DATA_END or _U64.unpack_from(rec, 1)[0] != 4:
+        return None
+    return int.from_bytes(rec[9:13], "little")
+
+
+def _is_sweep(rec: R.Recording) -> bool:
+    return "sweep_grid" in rec.metadata or rec.has_topic(SWEEP_STATE_TOPIC)
+
+
+def _topic_spans(rec: R.Recording) -> dict[str, tuple[int, int, int]]:
+    """topic -> (messages, first log ns, last log ns), from the first pass (no decoding)."""
+    out: dict[str, tuple[int, int, int]] = {}
+    for ch in rec._walker.channels.values():
+        if not ch.count:
+            continue
+        n, lo, hi = out.get(ch.topic, (0, ch.first_ns, ch.last_ns))
+        out[ch.topic] = (n + ch.count, min(lo, ch.first_ns), max(hi, ch.last_ns))
+    return out
+
+
+def _check_overlaps(labels: list[str], recs: list[R.Recording], sweep: list[bool]) -> None:
+    """InputError for a topic two files hold over overlapping times (sweep pieces among
+    themselves excepted)."""
+    spans = [_topic_spans(r) for r in recs]
+    for i in range(len(recs)):
+        for j in range(i + 1, len(recs)):
+            if sweep[i] and sweep[j]:
+                continue
+            for topic in sorted((set(spans[i]) & set(spans[j])) - {TF_STATIC}):
+                _n, a0, a1 = spans[i][topic]
+                _m, b0, b1 = spans[j][topic]
+                if a0 <= b1 and b0 <= a1:
+                    lo, hi = max(a0, b0) * 1e-9, min(a1, b1) * 1e-9
+                    raise InputError(
+                        f"{labels[i]} and {labels[j]} both hold {topic} over overlapping "
+                        f"times ({lo:.3f} to {hi:.3f} s epoch); expected recordings of "
+                        "different topics, or at different times, or the pieces of one "
+                        "resumed sweep"
+                    )
+
+
+def _rig_text(labels: list[str], recs: list[R.Recording]) -> tuple[str | None, str | None]:
+    """The rig.toml to attach (the first input's that has one) and whose it is; the rigs of
+    all inputs that carry one must agree (``hsa fit``'s rule)."""
+    from hsa_cli.errors import ConfigError
+    from hsa_cli.rig_choice import attached_rig, check_same_rig
+
+    rigs = []
+    first: tuple[str, str] | None = None
+    for label, rec in zip(labels, recs, strict=True):
+        try:
+            rig = attached_rig(rec, label)
+        except ConfigError as exc:
+            raise RecordingError(str(exc)) from None
+        if rig is not None:
+            rigs.append((Path(label), rig))
+            if first is None:
+                first = (rec.rig_toml or "", label)
+    if len(rigs) > 1:
+        check_same_rig(rigs)
+    return (first[0], first[1]) if first is not None else (None, None)
+
+
+def _schema_key(rec: R.Recording, topic: str) -> tuple[str, str, bytes]:
+    key = rec.schema_of(topic)
+    if key[0] in SCHEMA_NAMES and key[1] == "jsonschema":  # hsa's own: as shipped now
+        key = (key[0], "jsonschema", schema_text(key[0]).encode())
+    return key
+
+
+class _Cursor:
+    """The messages of one loaded chunk of input ``fi``, sorted by log time."""
+
+    __slots__ = ("fi", "raw", "t", "cid", "start", "end", "pos")
+
+    def __init__(
+        self, fi: int, raw: bytes, spans: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    ) -> None:
+        self.fi = fi
+        self.raw = raw
+        cids = [np.full(s.shape[0], c, np.int64) for c, (s, _e, _t) in spans.items()]
+        start = np.concatenate([s for s, _e, _t in spans.values()]).astype(np.int64)
+        end = np.concatenate([e for _s, e, _t in spans.values()]).astype(np.int64)
+        t = np.concatenate([t for _s, _e, t in spans.values()]).astype(np.int64)
+        order = np.lexsort((start, t))  # by time, then by place in the chunk
+        self.t = t[order]
+        self.cid = np.concatenate(cids)[order]
+        self.start = start[order]
+        self.end = end[order]
+        self.pos = 0
+
+
+def _piece_start_ns(piece: Any, prev: int) -> int:
+    """A chunk's first log time from its message indexes (the first pass kept them); a
+    chunk without a usable index is taken to start where the one before it started."""
+    times = [int(a[:, 0].min()) for _c, a in piece.index if a.shape[0]]
+    return min(times) if piece.indexed and times else prev
+
+
+def merge_recordings(
+    paths: Sequence[Path],
+    out: Path,
+    *,
+    force: bool = False,
+    command: str | None = None,
+    label: str | None = None,
+    chunk_bytes: int = _CHUNK_BYTES,
+) -> MergeResult:
+    """Merge ``paths`` (two or more recordings) into ``out`` (see the module doc); output
+    chunks close at ``chunk_bytes`` (uncompressed).
+
+    InputError/RecordingError/FitError (exit 2) for: fewer than two inputs, an input that is
+    also the output, an input given twice, a missing file or one that is not MCAP, a topic
+    in two files over overlapping times (not sweep pieces), rigs that disagree, sweep
+    pieces that are not of one grid. ``out`` exists: refused unless ``force``."""
+    paths = [Path(p) for p in paths]
+    out = Path(out)
+    label = label or f"--out {out}"
+    if len(paths) < 2:
+        raise InputError(
+            f"{len(paths)} recording given; expected two or more to merge "
+            "(hsa merge A.mcap B.mcap ... -o ALL.mcap)"
+        )
+    seen: dict[Path, str] = {}
+    for p in paths:
+        if p.is_dir():
+            raise InputError(f"{p}: is a folder (expected recordings .mcap to merge)")
+        if not p.is_file():
+            raise InputError(f"{p}: no such file (expected a recording .mcap to merge)")
+        rp = p.resolve()
+        if rp in seen:
+            raise InputError(f"{p}: given twice (also as {seen[rp]}); expected each piece once")
+        seen[rp] = str(p)
+        if out.exists() and rp == out.resolve():
+            raise InputError(
+                f"{label}: is also one of the recordings to merge (expected a new path)"
+            )
+    check_new_output(out, force=force, label=label)  # before the reading
+    labels = [str(p) for p in paths]
+    recs = [R.read_recording(p) for p in paths]
+    try:
+        return _merge(paths, labels, recs, out, force, command, label, chunk_bytes)
+    finally:
+        for rec in recs:
+            rec.close()
+
+
+def _merge(
+    paths: list[Path],
+    labels: list[str],
+    recs: list[R.Recording],
+    out: Path,
+    force: bool,
+    command: str | None,
+    label: str,
+    chunk_bytes: int,
+) -> MergeResult:
+    from hsa_cli.rig_choice import sha256_file
+    from hsa_cli.sweep_data import SweepPiece, merge_sweep_pieces, planned_states
+
+    for lab, rec in zip(labels, recs, strict=True):
+        foreign_sweep = rec.foreign_topics().get(SWEEP_STATE_TOPIC)
+        if foreign_sweep is not None:
+            raise RecordingError(f"{lab}: {SWEEP_STATE_TOPIC} is {foreign_sweep}, expected JSON")
+    sweep = [_is_sweep(r) for r in recs]
+    _check_overlaps(labels, recs, sweep)
+    rig_text, rig_from = _rig_text(labels, recs)
+    notices: list[str] = []
+
+    # -- the sweep: fit's merge rule, and which summaries win ------------------------------
+    sweep_info: dict[str, Any] | None = None
+    winners: dict[int, Counter[bytes]] = {}
+    sweep_idx = [i for i, s in enumerate(sweep) if s]
+    left_out: set[int] = set()
+    if sweep_idx:
+        raws = {i: recs[i].raw_messages(SWEEP_STATE_TOPIC)[1] for i in sweep_idx}
+        states = {i: recs[i].sweep_states for i in sweep_idx}
+        merged = merge_sweep_pieces(
+            [SweepPiece(labels[i], states[i], "sweep_grid" in recs[i].metadata) for i in sweep_idx]
+        )
+        notices.extend(merged.notices)
+        left_out = {sweep_idx[k] for k in merged.empty}
+        won = {id(st) for st, _k in merged.states.values()}
+        for i in sweep_idx:
+            # the decoded list and the raw bodies are the same messages in the same order
+            # (sweep_states drops non-object messages: match them up by decoding again)
+            raw_dicts = [(b, json.loads(b)) for b in raws[i]]
+            objs = iter(states[i])
+            c: Counter[bytes] = Counter()
+            cur = next(objs, None)
+            for b, d in raw_dicts:
+                if cur is not None and isinstance(d, dict) and d == cur:
+                    if id(cur) in won:
+                        c[b] += 1
+                    cur = next(objs, None)
+            winners[i] = c
+        planned = [planned_states(recs[i].metadata) for i in range(len(recs))]
+        known = [p for p in planned if p is not None]
+        sweep_info = {
+            "pieces": [labels[i] for i in sweep_idx],
+            "left_out": [labels[i] for i in sorted(left_out)],
+            "records": merged.records,
+            "duplicates_replaced": merged.duplicates_replaced,
+            "unique": len(merged.states),
+            "planned": max(known) if known else None,
+        }
+        if sweep_info["planned"] is not None:
+            sweep_info["missing"] = max(sweep_info["planned"] - sweep_info["unique"], 0)
+
+    # -- the inputs, as the metadata describes them ---------------------------------------
+    inputs: list[dict[str, Any]] = []
+    for i, (p, rec) in enumerate(zip(paths, recs, strict=True)):
+        crc = data_crc_value(p)
+        lo, hi = rec.time_range_s
+        entry: dict[str, Any] = {
+            "name": p.name,
+            "path": str(p),
+            "bytes": p.stat().st_size,
+            "sha256": sha256_file(p),
+            "data_crc": None if crc is None else f"{crc:08x}",
+            "data_crc_check": rec.data_crc,
+            "messages": rec.message_count,
+            "first_time_s": None if math.isnan(lo) else lo,
+            "last_time_s": None if math.isnan(hi) else hi,
+            "sweep_piece": sweep[i],
+        }
+        if sweep[i]:
+            entry["sweep_states"] = len(recs[i].sweep_states)
+            entry["sweep_states_planned"] = planned_states(rec.metadata)
+            if i in left_out:
+                entry["left_out_of_sweep"] = True
+        if rec.recovered is not None:
+            entry["recovered"] = rec.recovered.describe()
+            notices.append(
+                f"note: {labels[i]}: {rec.recovered.describe()}; merged the messages it kept"
+            )
+        inputs.append(entry)
+
+    meta = _merged_metadata(recs, inputs, sweep_info, command, rig_from)
+    n, topics = _write(out, force, label, recs, meta, rig_text, winners, chunk_bytes)
+    return MergeResult(str(out), n, inputs, sweep_info, topics, notices)
+
+
+def _merged_metadata(
+    recs: list[R.Recording],
+    inputs: list[dict[str, Any]],
+    sweep_info: dict[str, Any] | None,
+    command: str | None,
+    rig_from: str | None,
+) -> dict[str, dict[str, str]]:
+    """The output's metadata records: ``hsa`` (the first hsa input's, updated), each
+    input's ``hsa`` as ``hsa.piece.N``, the inputs' other records (``name.N`` when two
+    inputs have one of that name)."""
+    base: dict[str, str] = {}
+    for rec in recs:
+        if rec.is_hsa:
+            base = dict(rec.metadata)
+            break
+    sims = {rec.metadata.get("simulated") for rec in recs if rec.is_hsa}
+    seeds = {rec.metadata.get("seed") for rec in recs if rec.is_hsa}
+    base.update(
+        {
+            "recording_format": RECORDING_FORMAT,
+            "tool": "hsa",
+            "tool_version": __version__,
+            "command": command
+            if command is not None
+            else " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "python": sys.version.split()[0],
+            "simulated": "true" if "true" in sims else "false",
+            "merged": "true",
+            "merged_from": json.dumps(inputs, separators=(",", ":")),
+        }
+    )
+    if len(seeds) != 1 or None in seeds:
+        base.pop("seed", None)
+    if rig_from is not None:
+        base["rig_attached_from"] = rig_from
+    for key in ("sweep_states_planned", "sweep_states_skipped", "sweep_grid"):
+        base.pop(key, None)
+    if sweep_info is not None:
+        grids = [rec.metadata["sweep_grid"] for rec in recs if "sweep_grid" in rec.metadata]
+        if grids:
+            base["sweep_grid"] = grids[0]
+        if sweep_info["planned"] is not None:
+            base["sweep_states_planned"] = str(sweep_info["planned"])
+        base["sweep_states_replaced"] = str(sweep_info["duplicates_replaced"])
+    records: dict[str, dict[str, str]] = {META_NAME: base}
+    names = Counter(n for rec in recs for n in rec.metadata_records if n != META_NAME)
+    for i, rec in enumerate(recs):
+        for name, data in rec.metadata_records.items():
+            if name == META_NAME:
+                records[f"hsa.piece.{i + 1}"] = dict(data)
+            else:
+                records[name if names[name] == 1 else f"{name}.{i + 1}"] = dict(data)
+    return records
+
+
+def _write(
+    out: Path,
+    force: bool,
+    label: str,
+    recs: list[R.Recording],
+    meta: dict[str, dict[str, str]],
+    rig_text: str | None,
+    winners: dict[int, Counter[bytes]],
+    chunk_bytes: int,
+) -> tuple[int, dict[str, int]]:
+    """Stream every message of ``recs`` into ``out`` in log-time order."""
+    n = 0
+    counts: Counter[str] = Counter()
+    with atomic_write(out, force=force, label=label, binary=True) as fh:
+        sink = Sink(fh, out, keeps_prefix=False)
+        w = McapFile(sink, profile="", library=f"hsa/{__version__}")
+        for name, data in meta.items():
+            w.add_metadata(name, data)
+        if rig_text:
+            w.add_attachment(0, 0, "rig.toml", "application/toml", rig_text.encode("utf-8"))
+        attached = {"rig.toml"}
+        for rec in recs:
+            for name, blob in rec.attachments.items():
+                if name in attached:
+                    continue
+                attached.add(name)
+                w.add_attachment(0, 0, name, "application/octet-stream", bytes(blob))
+
+        # output channels: (topic, encoding, schema) -> id; input (file, cid) -> id
+        schema_ids: dict[tuple[str, str, bytes], int] = {}
+        chan_ids: dict[tuple[str, str, tuple[str, str, bytes]], int] = {}
+        topic_of: dict[int, str] = {}
+        in_map: list[dict[int, int]] = []
+        replaced_of: dict[int, int] = {}  # output /sweep/state id -> /sweep/state_replaced id
+
+        def channel(topic: str, enc: str, key: tuple[str, str, bytes]) -> int:
+            ck = (topic, enc, key)
+            if ck not in chan_ids:
+                if key not in schema_ids:
+                    schema_ids[key] = w.register_schema(*key) if any(key) else 0
+                chan_ids[ck] = w.register_channel(topic, enc, schema_ids[key])
+                topic_of[chan_ids[ck]] = topic
+            return chan_ids[ck]
+
+        for fi, rec in enumerate(recs):
+            m: dict[int, int] = {}
+            for cid, ch in rec._walker.channels.items():
+                if not ch.count:
+                    continue
+                key = _schema_key(rec, ch.topic)
+                m[cid] = channel(ch.topic, ch.encoding, key)
+                if ch.topic == SWEEP_STATE_TOPIC and fi in winners:
+                    replaced_of.setdefault(m[cid], -1)
+            in_map.append(m)
+
+        def replaced_channel(ocid: int) -> int:
+            if replaced_of.get(ocid, -1) < 0:
+                rec_key = next(k for k, v in chan_ids.items() if v == ocid)
+                replaced_of[ocid] = channel(REPLACED_TOPIC, rec_key[1], rec_key[2])
+            return replaced_of[ocid]
+
+        # chunks in order of their first log time, over all inputs
+        queue: list[tuple[int, int, int, Any]] = []
+        for fi, rec in enumerate(recs):
+            prev = 0
+            for k, piece in enumerate(rec._pieces):
+                prev = _piece_start_ns(piece, prev)
+                queue.append((prev, fi, k, piece))
+        queue.sort(key=lambda q: (q[0], q[1], q[2]))
+        walkers = []
+        readers = []
+        for rec in recs:
+            wk = R._Walker()
+            wk.schemas, wk.channels = rec._walker.schemas, rec._walker.channels
+            walkers.append(wk)
+            readers.append(R._Reading(rec.path, rec._fh.fileno()))
+
+        def load(fi: int, piece: Any) -> _Cursor | None:
+            try:
+                raw = readers[fi].load(piece)
+                spans = walkers[fi].spans_of(raw, piece, set(in_map[fi]))
+            except (R._Bad, struct.error, UnicodeDecodeError):
+                raise RecordingError(
+                    f"{recs[fi].path}: the file changed while being read"
+                ) from None
+            spans = {c: v for c, v in spans.items() if c in in_map[fi] and v[0].shape[0]}
+            return _Cursor(fi, raw, spans) if spans else None
+
+        seqs: dict[int, int] = {}
+        static_ids = {v for k, v in chan_ids.items() if k[0] == TF_STATIC}
+        static_seen: set[tuple[int, bytes]] = set()
+        parts: list[bytes] = []
+        metas: list[tuple[int, int, int]] = []
+        size = 0
+        pack = MSG_HDR.pack
+        heap: list[tuple[int, int, int, _Cursor]] = []
+        order = 0
+        qi = 0
+        while True:
+            while qi < len(queue) and (not heap or queue[qi][0] <= heap[0][0]):
+                _t0, fi, _k, piece = queue[qi]
+                qi += 1
+                cur = load(fi, piece)
+                if cur is not None:
+                    order += 1
+                    heapq.heappush(heap, (int(cur.t[0]), fi, order, cur))
+            if not heap:
+                break
+            _h, fi, _o, cur = heapq.heappop(heap)
+            limit = min(
+                heap[0][0] if heap else math.inf, queue[qi][0] if qi < len(queue) else math.inf
+            )
+            stop = (
+                cur.t.shape[0]
+                if limit == math.inf
+                else max(int(np.searchsorted(cur.t, limit, side="right")), cur.pos + 1)
+            )
+            raw = cur.raw
+            cmap = in_map[fi]
+            win = winners.get(fi)
+            for t, c, a, b in zip(
+                cur.t[cur.pos : stop].tolist(),
+                cur.cid[cur.pos : stop].tolist(),
+                cur.start[cur.pos : stop].tolist(),
+                cur.end[cur.pos : stop].tolist(),
+                strict=True,
+            ):
+                body = raw[a:b]
+                ocid = cmap[c]
+                if win is not None and ocid in replaced_of:
+                    if win[body] > 0:
+                        win[body] -= 1
+                    else:
+                        ocid = replaced_channel(ocid)
+                elif ocid in static_ids:
+                    if (ocid, body) in static_seen:
+                        continue  # the same static transform from another file
+                    static_seen.add((ocid, body))
+                publish = _U64.unpack_from(raw, a - 8)[0]
+                seq = seqs.get(ocid, 0)
+                seqs[ocid] = seq + 1
+                rec_bytes = pack(OP_MESSAGE, 22 + len(body), ocid, seq & 0xFFFFFFFF, t, publish)
+                parts.append(rec_bytes + body)
+                metas.append((ocid, t, size))
+                size += 31 + len(body)
+                counts[topic_of[ocid]] += 1
+                n += 1
+            cur.pos = stop
+            if cur.pos < cur.t.shape[0]:
+                heapq.heappush(heap, (int(cur.t[cur.pos]), fi, _o, cur))
+            if size >= chunk_bytes:
+                w.add_block(b"".join(parts), np.array(metas, np.int64).reshape(-1, 3))
+                w.flush_chunk()
+                parts, metas, size = [], [], 0
+        if parts:
+            w.add_block(b"".join(parts), np.array(metas, np.int64).reshape(-1, 3))
+        w.finish()
+    return n, dict(sorted(counts.items()))
+
+
+__all__ = ["REPLACED_TOPIC", "MergeResult", "data_crc_value", "merge_recordings"]
