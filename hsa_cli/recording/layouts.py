@@ -18,6 +18,7 @@ JSON: a message checked against its schema instead, hsa.SweepState).
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from functools import cache
@@ -29,12 +30,29 @@ from hsa_cli.recording.jsoncheck import compile_schema
 RECORDING_FORMAT = "2"  # 2: /tf is one foxglove.FrameTransforms per frame
 WORLD_FRAME = "world"  # frame_id of every pose: Motive's world frame
 TF_TOPIC = "/tf"
+# The viewers' Z-up frame (issue 17): one foxglove.FrameTransforms on TF_STATIC_TOPIC at the
+# start of every recording, parent ZUP_FRAME, child WORLD_FRAME (see zup_rotation_xyzw)
+TF_STATIC_TOPIC = "/tf_static"
+ZUP_FRAME = "world_zup"
+UP_AXES = ("y", "z")  # the motion capture's up axis (rig.toml [mocap] up_axis)
 SERVO_STATE_TOPIC = "/servo/state"
 SERVO_TARGETS_TOPIC = "/servo/targets"
 SWEEP_STATE_TOPIC = "/sweep/state"
 META_NAME = "hsa"  # the metadata record that says what made the file
 JSON_ENCODING = "json"  # the only message encoding hsa decodes
 FIXED = "%.9f"  # measured numbers: 1 nm, 1e-9 of a unit quaternion, 1 ns
+
+
+def zup_rotation_xyzw(up_axis: str) -> tuple[float, float, float, float]:
+    """Rotation (x, y, z, w) of the ``world`` frame in ``world_zup``: +90 deg about x for a
+    Y-up world (the world's +y, Motive's default up, becomes ``world_zup``'s +z; its +z
+    becomes -y), identity for a Z-up one. ``up_axis``: "y" or "z"."""
+    if up_axis == "y":
+        h = math.sqrt(0.5)
+        return (h, 0.0, 0.0, h)
+    if up_axis == "z":
+        return (0.0, 0.0, 0.0, 1.0)
+    raise ValueError(f"up_axis {up_axis!r}: expected one of {', '.join(UP_AXES)}")
 
 
 def pose_topic(body: str) -> str:
@@ -104,10 +122,10 @@ FRAME_TRANSFORM = Layout(
 )
 FRAME_TRANSFORMS = Layout(
     "foxglove.FrameTransforms",
-    TF_TOPIC,
+    f"{TF_TOPIC}; {TF_STATIC_TOPIC}",
     '{"transforms":[$transforms]}',
     (Field("transforms", "list", item="foxglove.FrameTransform", about="one per body"),),
-    per="mocap frame",
+    per=f"mocap frame; once ({ZUP_FRAME} -> {WORLD_FRAME})",
 )
 TRACKING = Layout(
     "hsa.Tracking",
@@ -368,8 +386,11 @@ __all__ = [
     "SERVO_STATE_TOPIC",
     "SERVO_TARGETS_TOPIC",
     "SWEEP_STATE_TOPIC",
+    "TF_STATIC_TOPIC",
     "TF_TOPIC",
+    "UP_AXES",
     "WORLD_FRAME",
+    "ZUP_FRAME",
     "Field",
     "Layout",
     "after",
@@ -385,4 +406,5 @@ __all__ = [
     "stamp",
     "table_markdown",
     "tracking_topic",
+    "zup_rotation_xyzw",
 ]

@@ -16,7 +16,7 @@ import time
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -37,12 +37,16 @@ from hsa_cli.recording.layouts import (
     SERVO_STATE_TOPIC,
     SERVO_TARGETS_TOPIC,
     SWEEP_STATE_TOPIC,
+    TF_STATIC_TOPIC,
     TF_TOPIC,
+    UP_AXES,
     WORLD_FRAME,
+    ZUP_FRAME,
     pose_topic,
     schema_check,
     schema_text,
     tracking_topic,
+    zup_rotation_xyzw,
 )
 from hsa_cli.recording.mcap_file import MSG_HDR, OP_MESSAGE, McapFile, Sink
 
@@ -61,6 +65,27 @@ _ROT0 = _ROT % (0, 0, 0, 1)
 _SERVO_STATE_TPL = L.percent_template("hsa.ServoState")
 _SERVO_TARGETS_TPL = L.percent_template("hsa.ServoTargets")
 _TF_TPL = L.percent_template("foxglove.FrameTransforms")
+_ZUP_TPL = _TF_TPL % L.percent_template(
+    "foxglove.FrameTransform", {"parent_frame_id": ZUP_FRAME, "child_frame_id": WORLD_FRAME}
+)
+
+
+class LiveSink(Protocol):
+    """Where a writer tees every message it writes (``hsa_cli.live.LiveServer``): topic,
+    schema name, log time (ns since the epoch) and the message's JSON bytes, exactly as
+    they go into the file. It must not raise and must not block (the recording comes
+    first)."""
+
+    def message(self, topic: str, schema_name: str, log_time_ns: int, data: bytes) -> None: ...
+
+
+def zup_message(t_ns: int, up_axis: str) -> bytes:
+    """The one foxglove.FrameTransforms of /tf_static: ``world`` in ``world_zup`` (no
+    translation; the rotation of ``layouts.zup_rotation_xyzw``, exact), stamped ``t_ns``."""
+    q = ",".join(
+        f'"{k}":{_frepr(v)}' for k, v in zip("xyzw", zup_rotation_xyzw(up_axis), strict=True)
+    )
+    return (_ZUP_TPL % (L.stamp(t_ns), _POS % (0, 0, 0), "{" + q + "}")).encode()
 
 
 def _num(x: float) -> str:
@@ -112,6 +137,13 @@ class RecordingWriter:
     tf: also write every frame's transforms on /tf (Foxglove's named frames). False leaves
       the pose topics alone (they show in Foxglove's 3D panel as they are) and makes the
       file about a fifth smaller; the metadata says ``tf = false``.
+    up_axis: the motion capture's up axis, "y" (Motive's default) or "z"; None: the rig's
+      ``up_axis`` (no rig: "y"). Recorded in the metadata (``up_axis``); the first message
+      of the file is preceded by one foxglove.FrameTransforms on /tf_static at the same log
+      time: parent ``world_zup``, child ``world`` (``zup_message``), so a viewer whose
+      display frame is ``world_zup`` shows the platform upright (``--no-tf`` keeps it).
+    live: a ``LiveSink`` that gets every message written, the same bytes, as it is written
+      (``hsa --live``: hsa_cli.live.LiveServer); None: the file only.
 
     A write the OS refuses (disk full, I/O error) raises ``RecordingWriteError`` (exit 1)
     from the call that wrote, or from the next call when the background flush hit it; the
@@ -139,8 +171,17 @@ class RecordingWriter:
         force: bool = False,
         stream: IO[bytes] | None = None,
         label: str | None = None,
+        up_axis: str | None = None,
+        live: LiveSink | None = None,
     ) -> None:
         self.path = Path(path)
+        if up_axis is None:
+            up_axis = str(getattr(rig, "up_axis", "y")) if rig is not None else "y"
+        if up_axis not in UP_AXES:
+            raise RecordingError(f"up_axis {up_axis!r}: expected one of {', '.join(UP_AXES)}")
+        self.up_axis = up_axis
+        self._zup_pending = True  # /tf_static goes in just before the first message
+        self._tap = live.message if live is not None else None
         self._clock: Clock = clock or RealClock()
         self._flush_interval_s = float(flush_interval_s)
         self._chunk_bytes = int(chunk_bytes)
@@ -218,6 +259,7 @@ class RecordingWriter:
             "simulated": "true" if simulated else "false",
             "python": sys.version.split()[0],
             "tf": "true" if tf else "false",
+            "up_axis": self.up_axis,
         }
         if seed is not None:
             meta["seed"] = str(seed)
@@ -269,7 +311,17 @@ class RecordingWriter:
         return cid
 
     def _add(self, topic: str, schema_name: str, t_ns: int, data: str) -> None:
-        raw = data.encode("utf-8")
+        if self._zup_pending:
+            self._put_zup(t_ns)
+        self._put(topic, schema_name, t_ns, data.encode("utf-8"))
+
+    def _put_zup(self, t_ns: int) -> None:
+        """The /tf_static message, at the recording's first log time (once)."""
+        self._zup_pending = False
+        raw = zup_message(t_ns, self.up_axis)
+        self._put(TF_STATIC_TOPIC, "foxglove.FrameTransforms", t_ns, raw)
+
+    def _put(self, topic: str, schema_name: str, t_ns: int, raw: bytes) -> None:
         cid = self._channel(topic, schema_name)
         seq = self._seq[cid]
         self._seq[cid] = seq + 1
@@ -277,6 +329,8 @@ class RecordingWriter:
         self._meta += (cid, t_ns, self._buf_len)
         self._parts.append(rec)
         self._buf_len += len(rec)
+        if self._tap is not None:
+            self._tap(topic, schema_name, t_ns, raw)
 
     def _after_group(self) -> None:
         """Close the chunk when it is big or old: only between message groups, so a frame's
@@ -342,6 +396,8 @@ class RecordingWriter:
             L.percent_template("hsa.Tracking", {"body": name}),
             self._channel(pose_topic(name), "foxglove.PoseInFrame"),
             self._channel(tracking_topic(name), "hsa.Tracking"),
+            pose_topic(name),
+            tracking_topic(name),
         )
         if self._tf_cid < 0 and self._tf:
             self._tf_cid = self._channel(TF_TOPIC, "foxglove.FrameTransforms")
@@ -366,6 +422,9 @@ class RecordingWriter:
             if not (t >= 0 and t < _T_MAX):
                 _time_ns(t)  # raises the one-line error
             t_ns = round(t * 1e9)
+            if self._zup_pending:
+                self._put_zup(t_ns)
+            tap = self._tap
             sec, nsec = divmod(t_ns, 1_000_000_000)
             ts = f'{{"sec":{sec},"nsec":{nsec}}}'
             motive = _fix(frame.motive_time_s)
@@ -379,7 +438,9 @@ class RecordingWriter:
             isfinite = math.isfinite
             tfs: list[str] | None = [] if self._tf else None
             for name, body in frame.bodies.items():
-                ptpl, tftpl, ttpl, pcid, tcid = bodies.get(name) or self._body_enc(name)
+                ptpl, tftpl, ttpl, pcid, tcid, ptopic, ttopic = bodies.get(name) or self._body_enc(
+                    name
+                )
                 valid = bool(body.tracking_valid)
                 try:
                     px, py, pz = body.position_m
@@ -412,6 +473,9 @@ class RecordingWriter:
                 meta += (pcid, t_ns, off, tcid, t_ns, o2)
                 parts += (r1, r2)
                 off = o2 + len(r2)
+                if tap is not None:
+                    tap(ptopic, "foxglove.PoseInFrame", t_ns, raw_p)
+                    tap(ttopic, "hsa.Tracking", t_ns, raw_t)
             if tfs:
                 raw = (_TF_TPL % ",".join(tfs)).encode()
                 cid = self._tf_cid
@@ -421,6 +485,8 @@ class RecordingWriter:
                 meta += (cid, t_ns, off)
                 parts.append(rec)
                 off += len(rec)
+                if tap is not None:
+                    tap(TF_TOPIC, "foxglove.FrameTransforms", t_ns, raw)
             self._buf_len = off
             if off >= self._chunk_bytes or (
                 time.monotonic() - self._last_flush_mono_s >= self._flush_interval_s
@@ -620,4 +686,4 @@ def rewrite_recording(
     return n
 
 
-__all__ = ["RecordingWriter", "rewrite_recording"]
+__all__ = ["LiveSink", "RecordingWriter", "rewrite_recording", "zup_message"]
