@@ -52,6 +52,7 @@ import numpy as np
 from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.files import atomic_write
 from hsa_cli.mocap import BodyPose, MocapFrame
+from hsa_cli.recording.arrays import ServoArrays
 from hsa_cli.recording.inputs import open_input
 from hsa_cli.recording.writer import RecordingWriter
 
@@ -759,6 +760,45 @@ def _epoch(when: datetime, tz: tzinfo | None) -> float:
 # Writing
 
 
+def servo_overlap(take_t0_s: float, take_t1_s: float, servo_t_s: np.ndarray) -> float:
+    """Seconds of the servo log's time span (``servo_t_s``, (M,) epoch s) inside the take's
+    [t0, t1] (epoch s); 0 when they do not overlap (a wrong --utc-offset, or the wrong log)."""
+    if len(servo_t_s) == 0:
+        return 0.0
+    lo = max(take_t0_s, float(servo_t_s[0]))
+    hi = min(take_t1_s, float(servo_t_s[-1]))
+    return max(0.0, hi - lo)
+
+
+class _ServoFeed:
+    """Servo states and targets written in time order between the mocap frames."""
+
+    def __init__(self, w: RecordingWriter, state: Any, targets: Any) -> None:
+        self.w = w
+        self.state: ServoArrays = state if state is not None else ServoArrays.empty()
+        self.targets: ServoArrays = targets if targets is not None else ServoArrays.empty()
+        self.i = self.j = 0
+
+    def until(self, t_s: float) -> None:
+        st, tg, w = self.state, self.targets, self.w
+        while True:
+            ts = float(st.time_s[self.i]) if self.i < len(st) else math.inf
+            tt = float(tg.time_s[self.j]) if self.j < len(tg) else math.inf
+            if min(ts, tt) > t_s or min(ts, tt) == math.inf:
+                return
+            if tt <= ts:
+                k = self.j
+                sp = float(tg.speed_rpm[k])
+                w.write_servo_targets(
+                    tt, tg.theta_deg[k], tg.pulse_us[k], sp if math.isfinite(sp) else None
+                )
+                self.j += 1
+            else:
+                k = self.i
+                w.write_servo_state(ts, st.theta_deg[k], st.pulse_us[k], bool(st.moving[k]))
+                self.i += 1
+
+
 @dataclass(frozen=True)
 class MotiveImport:
     frames: int
@@ -778,6 +818,10 @@ def write_motive_recording(
     rig: Any = None,
     command: str | None = None,
     utc_offset: str | None = None,
+    servo: Any = None,
+    servo_targets: Any = None,
+    servo_source: str | None = None,
+    extra_metadata: dict[str, Any] | None = None,
     force: bool = False,
     label: str | None = None,
 ) -> MotiveImport:
@@ -785,7 +829,11 @@ def write_motive_recording(
     target's folder, renamed; an existing file is refused unless ``force``): one mocap
     frame per row with every body of ``bodies`` (recording name -> body), log time =
     ``start_s`` + Time (Seconds), motive_time_s = Time (Seconds), frame number = Motive's
-    Frame. Metadata say where it came from (the take and its export settings)."""
+    Frame. Metadata say where it came from (the take and its export settings).
+
+    ``servo`` / ``servo_targets`` (``ServoArrays`` from an hsa recording, epoch times):
+    written as /servo/state and /servo/targets in time order with the frames, so the result
+    is a run ``hsa evaluate`` takes; ``servo_source`` names their file in the metadata."""
     out = Path(out)
     h = take.header
     meta: dict[str, Any] = {
@@ -805,6 +853,9 @@ def write_motive_recording(
         "bodies": {new: b.name for new, b in bodies.items()},
         "ignored_columns": take.ignored,
     }
+    if servo_source is not None:
+        meta["servo_from"] = servo_source
+    meta.update(extra_metadata or {})
     t = start_s + take.time_s
     items = list(bodies.items())
     with (
@@ -819,7 +870,9 @@ def write_motive_recording(
         ok = [b.tracked.tolist() for _, b in items]
         frames = take.frame.tolist()
         mt = take.time_s.tolist()
+        sv = _ServoFeed(w, servo, servo_targets)
         for i, ti in enumerate(t.tolist()):
+            sv.until(ti)
             w.write_mocap_frame(
                 MocapFrame(
                     frames[i],
@@ -838,6 +891,7 @@ def write_motive_recording(
                     },
                 )
             )
+        sv.until(math.inf)
     return MotiveImport(
         frames=len(t),
         bodies={new: b.name for new, b in items},
@@ -859,6 +913,7 @@ __all__ = [
     "parse_utc_offset",
     "read_motive_csv",
     "rename_bodies",
+    "servo_overlap",
     "start_epoch_s",
     "write_motive_recording",
 ]
