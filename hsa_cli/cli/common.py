@@ -66,6 +66,27 @@ TfOpt = Annotated[
         "fifth smaller.",
     ),
 ]
+# The live view of the recording commands (log, sweep, play): hsa_cli.live, docs/live.md.
+LiveOpt = Annotated[
+    bool,
+    typer.Option(
+        "--live",
+        help="Also serve every message as it is recorded over the Foxglove WebSocket "
+        "protocol on 127.0.0.1:8765 (open it in Foxglove: Open connection > Foxglove "
+        "WebSocket); needs pip install 'hsa[live]'.",
+    ),
+]
+LiveAtOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--live-at",
+        metavar="[HOST:]PORT",
+        help="Serve the live view here instead (implies --live): e.g. 9000, "
+        "0.0.0.0:8765 (every network: anyone who can reach the machine can watch), "
+        "127.0.0.1:0 (any free port, printed).",
+        show_default=False,
+    ),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="Print exactly one JSON object on stdout instead of tables.")
 ]
@@ -116,3 +137,12 @@ err_console = Console(stderr=True)
 def print_json(obj: Any) -> None:
     """Write one JSON object to stdout (nothing else may go to stdout with --json)."""
     typer.echo(json.dumps(jsonable(obj), indent=2))
+
+
+def live_address(live: bool, live_at: str | None) -> Any:
+    """The live view's LiveAddress from --live / --live-at (None: no live view)."""
+    from hsa_cli.live import LiveAddress, parse_live_address
+
+    if live_at is not None:
+        return parse_live_address(live_at, "--live-at")
+    return LiveAddress() if live else None

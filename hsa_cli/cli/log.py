@@ -28,11 +28,14 @@ from hsa_cli.cli.common import (
     ConfigOpt,
     ForceOpt,
     JsonOpt,
+    LiveAtOpt,
+    LiveOpt,
     PortOpt,
     QuietOpt,
     TfOpt,
     VerboseOpt,
     err_console,
+    live_address,
     print_json,
 )
 from hsa_cli.errors import HsaError, InputError
@@ -183,6 +186,7 @@ def run_log(
     verbose: bool = False,
     should_stop: Any = None,
     pulse_to_theta: Any = None,
+    live_server: Any = None,
 ) -> dict[str, Any]:
     """Open the writer, run the logging loop, finish the file; returns the summary.
 
@@ -192,8 +196,15 @@ def run_log(
     ``live``: progress on stderr (see the module doc); ``stream_timeout_s`` None: the
     default, 0: never give up on the stream. ``pulse_to_theta``: the servo port's
     ``degrees_from_pulses`` (one read per sample; None: ``servos.positions_deg()``).
+    ``live_server``: a ``hsa_cli.live.LiveServer`` the writer tees every message to (the
+    live view, ``--live``); None: the file only.
     """
-    from hsa_cli.recording.logger import DEFAULT_STREAM_TIMEOUT_S, log_session, stop_requests
+    from hsa_cli.recording.logger import (
+        DEFAULT_STREAM_TIMEOUT_S,
+        log_session,
+        stop_requests,
+        stopped_by,
+    )
 
     if stream_timeout_s is None:
         stream_timeout_s = DEFAULT_STREAM_TIMEOUT_S
@@ -214,6 +225,7 @@ def run_log(
             clock=clock,
             tf=tf,
             metadata=meta,
+            live=live_server,
         )
         try:
             progress = _Progress(out, live, verbose)
@@ -228,7 +240,7 @@ def run_log(
                     )
 
                 def stop() -> bool:
-                    return stops.requested() or (should_stop is not None and should_stop())
+                    return stops.requested or (should_stop is not None and should_stop())
 
                 st = log_session(
                     w,
@@ -244,10 +256,11 @@ def run_log(
                     stream_timeout_s=stream_timeout_s,
                     on_notice=progress.notice,
                 )
-                if stops.requested():
-                    st.stopped_by = stops.stopped_by
+                if stops.requested:
+                    st.stopped_by = stopped_by(stops)
                 progress.status(st, final=True)
         finally:
+            stops.defer_to(lambda first: True)  # finishing the file: a signal waits for it
             ended = st.stopped_by if st is not None else "failure"
             if servos is not None and ended not in ("duration", "stop", "servos lost"):
                 # Ctrl-C, a signal or a fault: the servos stop as they do on Ctrl-C elsewhere
@@ -286,12 +299,15 @@ def run_log(
         raise st.error
     if close_error is not None:
         raise close_error
-    return {
+    result = {
         "output": str(out),
         "messages": sum(counts.values()),
         **st.as_dict(),
         "receive_buffer_bytes": rcvbuf,
     }
+    if live_server is not None:
+        result["live"] = live_server.summary()
+    return result
 
 
 def _summary(result: dict[str, Any], out: Path) -> str:
@@ -377,6 +393,8 @@ def register(app: typer.Typer) -> None:
             ),
         ] = None,
         tf: TfOpt = True,
+        live_flag: LiveOpt = False,
+        live_at: LiveAtOpt = None,
         force: ForceOpt = False,
         quiet: QuietOpt = False,
         verbose: VerboseOpt = False,
@@ -385,6 +403,7 @@ def register(app: typer.Typer) -> None:
         """Log every rigid body (and the servo positions with --port) to MCAP, with
         progress on stderr."""
         from hsa_cli.files import check_new_output
+        from hsa_cli.live import live_view
         from hsa_cli.model import load_rig
 
         if duration is not None and not (math.isfinite(duration) and duration > 0):
@@ -412,8 +431,13 @@ def register(app: typer.Typer) -> None:
                 "--fast needs --duration (the fast clock cannot be stopped by Ctrl-C in time)"
             )
         check_new_output(out, force=force, label="--out")
+        address = live_address(live_flag, live_at)
         rig = load_rig(config)
-        with _open(port, mocap, rig, fast, seed, rig_flag) as handle:
+        # the live view first: a port that is taken is an error before anything opens
+        with (
+            live_view(address, up_axis=rig.up_axis, quiet=quiet) as server,
+            _open(port, mocap, rig, fast, seed, rig_flag) as handle,
+        ):
             source = (
                 "rig=sim"
                 if rig_flag == "sim"
@@ -437,6 +461,7 @@ def register(app: typer.Typer) -> None:
                 force=force,
                 stream_timeout_s=stream_timeout,
                 verbose=verbose,
+                live_server=server,
             )
         if json_out:
             print_json(result)

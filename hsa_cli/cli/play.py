@@ -35,6 +35,8 @@ from hsa_cli.cli.common import (
     ConfigOpt,
     ForceOpt,
     JsonOpt,
+    LiveAtOpt,
+    LiveOpt,
     MocapOpt,
     PortOpt,
     QuietOpt,
@@ -44,6 +46,7 @@ from hsa_cli.cli.common import (
     TfOpt,
     VerboseOpt,
     console,
+    live_address,
     print_json,
 )
 from hsa_cli.cli.progress import RunProgress, check_quiet_verbose, human_duration, progress_for
@@ -243,9 +246,11 @@ def play_one(
     stop: StopRequests | None = None,
     force: bool = False,
     tracker: _Progress | None = None,
+    live: Any = None,
 ) -> dict[str, Any]:
     """Play ``traj`` once at ``speed_rpm`` into the recording ``out`` (the run itself is
-    hsa_cli.play.play_trajectory; this opens its RecordingWriter)."""
+    hsa_cli.play.play_trajectory; this opens its RecordingWriter). ``live``: the live
+    view's ``hsa_cli.live.LiveServer`` (every message teed to it), or None."""
     from hsa_cli.recording import RecordingWriter
 
     def open_sink(meta: dict[str, Any]) -> RecordingWriter:
@@ -259,6 +264,7 @@ def play_one(
             clock=handle.clock,
             tf=tf,
             force=force,
+            live=live,
         )
 
     return play_trajectory(
@@ -382,6 +388,8 @@ def play_command(
     ] = False,
     force: ForceOpt = False,
     tf: TfOpt = True,
+    live_flag: LiveOpt = False,
+    live_at: LiveAtOpt = None,
     quiet: QuietOpt = False,
     verbose: VerboseOpt = False,
     json_out: JsonOpt = False,
@@ -414,6 +422,9 @@ def play_command(
         if not folder or out.is_dir():  # (a folder still to be made holds no file yet)
             check_new_output(p, force=force, label="--out")
     from hsa_cli.backends import open_rig
+    from hsa_cli.live import live_view
+
+    address = live_address(live_flag, live_at)
 
     runs = [PlayRun(s, p, len(traj)) for s, p in zip(run_speeds, paths, strict=True)]
     progress = progress_for(
@@ -426,11 +437,21 @@ def play_command(
     )
     tracker = _Progress(progress)
     stopped: BaseException | None = None
+    server: Any = None
     with StopRequests() as stop:
         try:
-            with open_rig(
-                port=port, mocap=mocap, rig_flag=rig_flag, rig=rig, seed=seed, sim_config=sim_config
-            ) as handle:
+            # the live view first: a port that is taken is an error before anything moves
+            with (
+                live_view(address, up_axis=rig.up_axis, quiet=quiet or json_out) as server,
+                open_rig(
+                    port=port,
+                    mocap=mocap,
+                    rig_flag=rig_flag,
+                    rig=rig,
+                    seed=seed,
+                    sim_config=sim_config,
+                ) as handle,
+            ):
                 names = list(handle.mocap.body_names() or [])
                 missing = [
                     b for b in (rig.base_body, rig.platform_body) if names and b not in names
@@ -465,6 +486,7 @@ def play_command(
                             stop=stop,
                             force=force,
                             tracker=tracker,
+                            live=server,
                         )
                     # every run is done: a signal now waits for the rig to close
                     stop.defer_to(lambda first: True)
@@ -480,6 +502,8 @@ def play_command(
             "plan": plan,
             "runs": [r.summary() for r in runs if r.started],
         }
+        if server is not None:
+            doc["live"] = server.summary()
         if stopped is not None:
             doc["not_started"] = [r.speed_rpm for r in runs if not r.started]
             doc["stopped_by"] = (

@@ -10,9 +10,10 @@ the caller to raise once the file is finished):
 
 * ``duration`` / ``stop``: the duration passed or ``should_stop()`` said so;
 * ``interrupt``, ``SIGTERM``, ``SIGHUP``: Ctrl-C or a stop signal. Inside
-  :class:`StopRequests` a signal only sets a flag and the loop ends at its next step, so no
-  frame is half written and no serial transaction is cut; a ``KeyboardInterrupt`` raised
-  anywhere in the loop (outside it, or a second Ctrl-C) ends it the same way;
+  :func:`stop_requests` (the shared hsa_cli.run_stop.StopRequests) a signal only sets a
+  flag and the loop ends at its next step, so no frame is half written and no serial
+  transaction is cut; a ``KeyboardInterrupt`` raised anywhere in the loop (outside it, or
+  a second signal) ends it the same way;
 * ``mocap lost``: frames had been flowing and none came for ``stream_timeout_s`` of clock
   time, or the source failed (``MocapError``);
 * ``servos lost``: ``servo_retries`` servo reads in a row failed (port gone, timeouts);
@@ -25,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import math
 import signal
-import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -34,7 +34,8 @@ from typing import Any
 from hsa_cli.errors import HardwareError, HsaError, MocapError
 from hsa_cli.protocols import Clock, MocapSource, ServoReader
 from hsa_cli.recorder import PulseToTheta, Recorder
-from hsa_cli.shutdown import STOP_SIGNALS, Terminated
+from hsa_cli.run_stop import FIRST_ONLY, StopRequests
+from hsa_cli.shutdown import Terminated
 
 DEFAULT_STREAM_TIMEOUT_S = 3.0  # Motive streams at 100-360 Hz: 3 s of silence is not a hiccup
 DEFAULT_SERVO_RETRIES = 3  # consecutive failed servo polls (each waited the Maestro's timeout)
@@ -110,51 +111,24 @@ class LogStatus:
         }
 
 
-class StopRequests:
-    """Within the block (main thread only), SIGINT, SIGTERM and SIGHUP only note the request
-    (``signum``); the logging loop polls :meth:`requested` and ends at its next step, so a
-    stop never cuts a frame write or a serial transaction in half.
-
-    A second Ctrl-C raises KeyboardInterrupt at once (for a run stuck in I/O); further
-    SIGTERM/SIGHUP are ignored, as ``hsa_cli.shutdown`` does. On leaving, the previous
-    handlers come back; ``stopped_by`` names the request ("interrupt", "SIGTERM", "SIGHUP"),
-    and the caller decides the exit (``hsa log`` exits 128+signum for SIGTERM/SIGHUP).
-    """
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._old: dict[int, Any] = {}
-
-    def requested(self) -> bool:
-        return self.signum is not None
-
-    def _note(self, signum: int, frame: Any) -> None:
-        if self.signum is None:
-            self.signum = signum
-        elif signum == signal.SIGINT:
-            raise KeyboardInterrupt
-
-    def __enter__(self) -> StopRequests:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, *STOP_SIGNALS):
-                self._old[sig] = signal.signal(sig, self._note)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, handler in self._old.items():
-            signal.signal(sig, handler)
-        self._old = {}
-
-    @property
-    def stopped_by(self) -> str:
-        if self.signum is None:
-            return ""
-        return "interrupt" if self.signum == signal.SIGINT else signal.Signals(self.signum).name
+def stopped_by(stops: StopRequests) -> str:
+    """How ``hsa log`` names the stop request of ``stops``: "interrupt" (Ctrl-C), "SIGTERM",
+    "SIGHUP"; "" when none came."""
+    if stops.signum is None:
+        return ""
+    return "interrupt" if stops.signum == signal.SIGINT else signal.Signals(stops.signum).name
 
 
 @contextlib.contextmanager
 def stop_requests() -> Iterator[StopRequests]:
+    """The run's shared stop handlers (hsa_cli.run_stop, main thread only): the first
+    SIGINT/SIGTERM/SIGHUP is only noted (``stops.requested``) and the logging loop ends at
+    its next step, so a stop never cuts a frame write or a serial transaction in half; a
+    second one raises at once (a run stuck in I/O). The caller calls
+    ``stops.defer_to(lambda first: True)`` while it finishes the file, so no signal cuts
+    that short either; :func:`stopped_by` names the request."""
     with StopRequests() as stops:
+        stops.defer_to(FIRST_ONLY)
         yield stops
 
 
