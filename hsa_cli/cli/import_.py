@@ -55,7 +55,7 @@ def import_csv(
 
     label = f"--out {out}"
     check_new_output(out, force=force, label=label)  # before reading the CSV
-    if is_motive_csv(csv_file):
+    if is_motive_csv(csv_file, "a samples-table CSV"):
         raise RecordingError(
             f"{csv_file}: a Motive CSV export, not a samples table "
             f"(use `hsa import motive {csv_file} -o {out}`)"

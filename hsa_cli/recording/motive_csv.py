@@ -187,10 +187,11 @@ class _Lines:
                     ) from None
 
 
-def is_motive_csv(path: str | Path) -> bool:
+def is_motive_csv(path: str | Path, expected: str = "a CSV file") -> bool:
     """Whether the file's first line is a Motive CSV header (starts with Format Version).
-    Reads at most one bounded line; a missing or unreadable file raises RecordingError."""
-    with open_input(path, "a CSV file") as raw:
+    Reads at most one bounded line; a missing or unreadable file raises RecordingError
+    (naming what was ``expected``)."""
+    with open_input(path, expected) as raw:
         first = raw.readline(4096)
     text = first.decode("utf-8-sig", errors="replace").lstrip().lstrip('"')
     return text.startswith(FIRST_KEY + ",") or text.startswith(FIRST_KEY + '",')
