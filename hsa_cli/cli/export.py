@@ -1,4 +1,6 @@
-"""``hsa export csv REC.mcap -o FILE.csv``: a recording as the samples table (DESIGN.md).
+"""``hsa export csv`` (the samples table) and ``hsa export ros2`` (a rosbag2-profile MCAP).
+
+``hsa export csv REC.mcap -o FILE.csv``: a recording as the samples table (DESIGN.md).
 
 One row per platform sample that has a base sample at the same time, both tracked, and
 lies inside the servo time range; servo angles linearly interpolated to the sample time.
@@ -9,6 +11,10 @@ without servos). An existing output is refused without ``--force``; the CSV is w
 a temp file in the target folder and renamed into place (whole or nothing). The rig (its body
 names) is chosen as in ``hsa evaluate`` (:func:`hsa_cli.rig_choice.rig_for_recording`). See
 docs/recording-format.md.
+
+``hsa export ros2 REC.mcap -o OUT.mcap``: the poses as geometry_msgs/msg/PoseStamped per
+body, /tf, a Z-up /tf_static and the servo angles as sensor_msgs/msg/JointState, in CDR
+(:mod:`hsa_cli.recording.ros2`, the optional extra ``hsa[ros2]``). See docs/ros2.md.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
 
 export_app = typer.Typer(
     name="export",
-    help="Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`).",
+    help="Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`, "
+    "`hsa export ros2 REC.mcap -o OUT.mcap`).",
     no_args_is_help=True,
     add_completion=False,
 )
@@ -82,6 +89,96 @@ def export_csv(
             f"{left['not_tracked']} not tracked, {left['unpaired']} without a "
             "base sample"
         )
+    if rec.recovered is not None:
+        console.print(f"note: input was not finished ({rec.recovered.describe()})")
+
+
+@export_app.command("ros2")
+def export_ros2(
+    recording: Annotated[
+        Path, typer.Argument(help="Recording (.mcap) to export.", show_default=False)
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="MCAP file to write (rosbag2 profile: ROS 2 message types, CDR).",
+            show_default=False,
+        ),
+    ],
+    up_axis: Annotated[
+        str | None,
+        typer.Option(
+            "--up-axis",
+            metavar="y|z",
+            help="The recording's up axis, for the Z-up /tf_static transform world_zup -> "
+            "world (default: the recording's metadata up_axis, else 'y', Motive's default).",
+            show_default=False,
+        ),
+    ] = None,
+    force: ForceOpt = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Write a rosbag2 MCAP: PoseStamped per body, /tf, /tf_static (Z-up), JointState.
+
+    Poses on /mocap/<body>/pose (frame world), every tracked body per frame on /tf.
+
+    /tf_static: world_zup -> world, so Z-up viewers show the platform upright.
+
+    Servo angles on /servo/joint_states (A B C D, rad). Untracked samples are left out.
+
+    Needs the optional extra: pip install 'hsa\\[ros2]' (docs/ros2.md).
+    """
+    from hsa_cli.files import check_new_output
+    from hsa_cli.recording import read_recording
+    from hsa_cli.recording.ros2 import export_ros2 as write_ros2
+    from hsa_cli.recording.ros2 import require_ros2_writer, up_axis_for
+
+    label = f"--out {out}"
+    require_ros2_writer()  # the extra, the output, then the (long) read
+    check_new_output(out, force=force, label=label)
+    rec = read_recording(recording)
+    up_axis_for(rec, up_axis)  # a bad --up-axis or metadata value before any work
+    rep = write_ros2(rec, out, up_axis=up_axis, force=force, label=label)
+    result = {
+        "input": str(recording),
+        "output": str(out),
+        "messages": rep.messages,
+        "topics": rep.topics,
+        "poses": rep.poses,
+        "left_out": {
+            "untracked": rep.untracked,
+            "servo_without_angle": rep.servo_left_out,
+            "joints_without_angle": rep.servo_off_joints,
+        },
+        "tf": rep.tf,
+        "joint_states": rep.joint_states,
+        "up_axis": rep.up_axis,
+        "up_axis_from": rep.up_axis_source,
+        "recovered": rec.recovered is not None,
+    }
+    if json_out:
+        print_json(result)
+        return
+    console.print(f"wrote {rep.messages} messages to {out} (rosbag2 MCAP, CDR)")
+    for body, n in rep.poses.items():
+        console.print(f"  /mocap/{body}/pose: {n} poses ({rep.untracked[body]} untracked left out)")
+    console.print(f"  /tf: {rep.tf} frames; /servo/joint_states: {rep.joint_states}")
+    console.print(
+        f"  /tf_static: world_zup -> world, {rep.rotation_text}; up axis {rep.up_axis} "
+        f"from {rep.up_axis_source}"
+    )
+    servo = [
+        f"{n} {what}"
+        for n, what in (
+            (rep.servo_left_out, "servo samples without any angle"),
+            (rep.servo_off_joints, "angles of servos that were off"),
+        )
+        if n
+    ]
+    if servo:
+        console.print("left out: " + ", ".join(servo))
     if rec.recovered is not None:
         console.print(f"note: input was not finished ({rec.recovered.describe()})")
 

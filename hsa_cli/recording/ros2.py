@@ -102,7 +102,7 @@ class Ros2ExtraMissing(HsaError):
     """``hsa export ros2`` without mcap-ros2-support installed (exit 1)."""
 
 
-def _require_writer() -> Any:
+def require_ros2_writer() -> Any:
     """mcap-ros2-support's Writer class, or a one-line error saying which extra to install."""
     try:
         from mcap_ros2.writer import Writer
@@ -354,7 +354,7 @@ def export_ros2(
     """
     from hsa_cli.files import atomic_write
 
-    writer_cls = _require_writer()
+    writer_cls = require_ros2_writer()
     axis, axis_from = up_axis_for(rec, up_axis)
     out = Path(out)
     rep = Ros2Report(out, axis, axis_from)
@@ -449,6 +449,7 @@ __all__ = [
     "Ros2ExtraMissing",
     "Ros2Report",
     "export_ros2",
+    "require_ros2_writer",
     "up_axis_for",
     "zup_rotation_xyzw",
 ]

@@ -1,0 +1,128 @@
+"""`hsa export ros2 REC.mcap -o OUT.mcap`: the command, its output policy and its errors."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import sys
+
+from rosbags.highlevel import AnyReader
+from typer.testing import CliRunner
+
+from hsa_cli.cli.app import COMMANDS, app, load_command
+from tests.conftest import REPO
+from tests.recording.kinds import make_kind
+from tests.recording.test_ros2 import check_against_source
+
+runner = CliRunner()
+
+
+def test_export_ros2_json_summary_and_file(tmp_path):
+    src = make_kind("log_servos", tmp_path / "r.mcap", n=120)
+    out = tmp_path / "out.mcap"
+    res = runner.invoke(app, ["export", "ros2", str(src), "-o", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    counts = check_against_source(src, out)
+    assert r["messages"] == sum(counts.values())
+    assert r["topics"] == {
+        "/tf_static": "tf2_msgs/msg/TFMessage",
+        "/mocap/base/pose": "geometry_msgs/msg/PoseStamped",
+        "/mocap/platform/pose": "geometry_msgs/msg/PoseStamped",
+        "/mocap/tool/pose": "geometry_msgs/msg/PoseStamped",
+        "/tf": "tf2_msgs/msg/TFMessage",
+        "/servo/joint_states": "sensor_msgs/msg/JointState",
+    }
+    assert r["poses"]["platform"] == counts["/mocap/platform/pose"]
+    assert r["poses"]["platform"] + r["left_out"]["untracked"]["platform"] == 120
+    assert r["joint_states"] == counts["/servo/joint_states"] and r["tf"] == counts["/tf"]
+    assert r["up_axis"] == "y" and not r["recovered"]
+
+
+def test_export_ros2_text_summary(tmp_path):
+    src = REPO / "recordings" / "plays" / "composite_15rpm.mcap"
+    out = tmp_path / "c.mcap"
+    res = runner.invoke(app, ["export", "ros2", str(src), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    text = " ".join(res.stdout.split())  # rich wraps long lines
+    assert f"to {out} (rosbag2 MCAP, CDR)" in text
+    assert "/mocap/base/pose: 2050 poses (16 untracked left out)" in text
+    assert "/mocap/platform/pose: 2066 poses (0 untracked left out)" in text
+    assert "/tf: 2066 frames; /servo/joint_states: 4175" in text
+    assert "world_zup -> world, +90 deg about x (Y-up world)" in text
+    with AnyReader([out]) as reader:
+        assert {c.topic: c.msgcount for c in reader.connections}["/mocap/base/pose"] == 2050
+
+
+def test_up_axis_option(tmp_path):
+    src = make_kind("play", tmp_path / "r.mcap", n=20)
+    out = tmp_path / "z.mcap"
+    res = runner.invoke(
+        app, ["export", "ros2", str(src), "-o", str(out), "--up-axis", "z", "--json"]
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["up_axis_from"] == "--up-axis"
+    check_against_source(src, out, up_axis="z")
+    res = runner.invoke(
+        app, ["export", "ros2", str(src), "-o", str(tmp_path / "x.mcap"), "--up-axis", "x"]
+    )
+    assert res.exit_code == 2
+    assert res.stderr.strip() == "error: --up-axis 'x': expected one of y, z"
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_existing_output_needs_force(tmp_path):
+    src = make_kind("log_no_servos", tmp_path / "r.mcap", n=20)
+    out = tmp_path / "o.mcap"
+    out.write_bytes(b"keep me")
+    res = runner.invoke(app, ["export", "ros2", str(src), "-o", str(out)])
+    assert res.exit_code == 2
+    assert res.stderr.strip() == f"error: --out {out}: {out} exists (use --force to replace it)"
+    assert out.read_bytes() == b"keep me"
+    res = runner.invoke(app, ["export", "ros2", str(src), "-o", str(out), "--force"])
+    assert res.exit_code == 0, res.output
+    check_against_source(src, out)
+
+
+def test_bad_input_is_one_line(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"PK\x03\x04 a zip file")
+    for argv in (
+        ["export", "ros2", str(bad), "-o", str(tmp_path / "o.mcap")],
+        ["export", "ros2", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "o.mcap")],
+        ["export", "ros2", str(bad), "-o", str(tmp_path / "no" / "dir" / "o.mcap")],
+    ):
+        res = runner.invoke(app, argv)
+        assert res.exit_code == 2, res.output
+        assert len(res.stderr.strip().splitlines()) == 1 and res.stderr.startswith("error: ")
+        assert "Traceback" not in res.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.mcap"]
+
+
+def test_without_the_extra_says_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "mcap_ros2", None)
+    monkeypatch.setitem(sys.modules, "mcap_ros2.writer", None)
+    src = make_kind("log_servos", tmp_path / "r.mcap", n=10)
+    res = runner.invoke(app, ["export", "ros2", str(src), "-o", str(tmp_path / "o.mcap")])
+    assert res.exit_code == 1
+    assert res.stderr.strip() == (
+        "error: export ros2 needs mcap-ros2-support, which is not installed (install the "
+        "optional extra: pip install 'hsa[ros2]')"
+    )
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_group_help_matches_the_listing():
+    cmd = load_command("export")
+    own = inspect.cleandoc(cmd.help or "").split("\n\n")[0]
+    assert (
+        own
+        == COMMANDS["export"][1]
+        == (
+            "Export a recording to another format (`hsa export csv REC.mcap -o FILE.csv`, "
+            "`hsa export ros2 REC.mcap -o OUT.mcap`)."
+        )
+    )
+    res = runner.invoke(app, ["export", "ros2", "--help"], terminal_width=200)
+    assert res.exit_code == 0
+    assert "pip install 'hsa[ros2]'" in res.stdout and "--up-axis" in res.stdout
