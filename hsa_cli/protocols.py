@@ -15,7 +15,8 @@ is a parameter (``Recorder(pulse_to_theta=...)``) or a protocol here
   ``last_mode``.
 * :class:`MocapSource`  - ``poll(timeout_s) -> list[MocapFrame]``, ``body_names()``,
   ``stats`` (a ``MocapStats``), ``close()``. The one definition (hsa_cli.mocap re-exports
-  it).
+  it). :class:`DescribedMocapSource` adds ``body_descriptions()`` (the model list, NatNet's
+  MODELDEF: ids, markers; ``hsa mocap bodies``).
 * :class:`RecordingSink` - where frames and servo samples go (angles and pulses as
   (4,) arrays or sequences): ``write_mocap_frame``,
   ``write_servo_state``, ``write_servo_targets``, ``flush`` (a ``RecordingWriter``; tests
@@ -36,10 +37,11 @@ import numpy as np
 from hsa_cli.clock import Clock
 
 if TYPE_CHECKING:
-    from hsa_cli.mocap import MocapFrame, MocapStats
+    from hsa_cli.mocap import BodyDescription, MocapFrame, MocapStats
 
 __all__ = [
     "Clock",
+    "DescribedMocapSource",
     "FinishingSink",
     "MocapSource",
     "OnTick",
@@ -75,6 +77,14 @@ class MocapSource(Protocol):
     def body_names(self) -> list[str]: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class DescribedMocapSource(MocapSource, Protocol):
+    """A source that describes its rigid bodies before any frame: NatNet's MODELDEF (name,
+    Motive id, parent, markers), the simulated rig's own two bodies."""
+
+    def body_descriptions(self) -> list[BodyDescription]: ...
 
 
 @runtime_checkable

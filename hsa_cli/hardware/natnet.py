@@ -56,7 +56,7 @@ from urllib.parse import parse_qsl, urlsplit
 from hsa_cli.clock import Clock, RealClock
 from hsa_cli.errors import InputError, MocapError
 from hsa_cli.hardware import natnet_packets as P
-from hsa_cli.mocap import BodyPose, MocapFrame, MocapStats
+from hsa_cli.mocap import BodyDescription, BodyPose, MocapFrame, MocapStats
 
 DEFAULT_GROUP = "239.255.42.99"
 DEFAULT_COMMAND_PORT = 1510
@@ -390,6 +390,17 @@ class NatNetClient:
     def body_names(self) -> list[str]:
         """Rigid-body names in the server's MODELDEF, by id."""
         return [self._names_by_id[i] for i in sorted(self._names_by_id)]
+
+    def body_descriptions(self) -> list[BodyDescription]:
+        """The rigid bodies of the server's latest MODELDEF, in its order: name, Motive id,
+        parent id and marker count (``hsa mocap bodies``)."""
+        model = self.model_def
+        if model is None:
+            return []
+        return [
+            BodyDescription(rb.name, rb.body_id, rb.parent_id, len(rb.marker_offsets_m))
+            for rb in model.rigid_bodies
+        ]
 
     def require_bodies(self, names: list[str] | tuple[str, ...]) -> None:
         """MocapError naming any of ``names`` absent from MODELDEF, listing those present."""

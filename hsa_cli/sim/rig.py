@@ -33,7 +33,7 @@ from typing import Any
 
 from hsa_cli.clock import Clock, FastClock, RealClock
 from hsa_cli.errors import InputError
-from hsa_cli.mocap import MocapFrame, MocapStats
+from hsa_cli.mocap import BodyDescription, MocapFrame, MocapStats
 from hsa_cli.model import Rig
 from hsa_cli.sim.config import SimConfig, load_sim_config
 from hsa_cli.sim.twin import MocapModel, Twin
@@ -42,6 +42,9 @@ from hsa_cli.sim.twin import MocapModel, Twin
 # a blocking host-stepped move at 0.15 RPM); older ones are dropped and counted, like a
 # socket buffer overflowing.
 MAX_QUEUED_FRAMES = 43_200
+# The Motive ids of the twin's rigid bodies (sim.twin.MocapModel numbers them so).
+BASE_BODY_ID = 1
+PLATFORM_BODY_ID = 2
 # Re-read the emulator's outputs at least this often even when no byte arrived (ticks).
 REREAD_TICKS = 12
 
@@ -72,6 +75,14 @@ class SimMocapSource:
 
     def body_names(self) -> list[str]:
         return [self._sim.rig.base_body, self._sim.rig.platform_body]
+
+    def body_descriptions(self) -> list[BodyDescription]:
+        """The twin's two rigid bodies (the base and the platform, ids as its frames carry
+        them); the simulator describes no markers."""
+        return [
+            BodyDescription(self._sim.rig.base_body, BASE_BODY_ID),
+            BodyDescription(self._sim.rig.platform_body, PLATFORM_BODY_ID),
+        ]
 
     def poll(self, timeout_s: float = 0.0) -> list[MocapFrame]:
         """Frames that arrived since the last call, oldest first; waits (on the rig's clock)
