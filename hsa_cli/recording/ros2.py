@@ -158,20 +158,20 @@ def _log_ns(rec: Recording, topic: str, time_s: np.ndarray) -> np.ndarray:
     return np.round(time_s * 1e9).astype(np.int64)  # not met by any file the reader reads
 
 
-def _stamps(t_ns: np.ndarray) -> tuple[list[int], list[int]]:
-    """(sec, nanosec) lists of builtin_interfaces/Time for log times ``t_ns`` (N,) ns."""
+def _stamps(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sec (N,), nanosec (N,)) int64 of builtin_interfaces/Time for log times ``t_ns`` ns."""
     sec, nsec = np.divmod(t_ns.astype(np.int64), 1_000_000_000)
-    return sec.tolist(), nsec.tolist()
+    return sec, nsec
 
 
 @dataclass
 class _BodySamples:
-    """The tracked samples of one body: t_ns (K,) int64, position_m (K, 3), quat (K, 4)."""
+    """The tracked samples of one body: t_ns (K,) int64 log times; pose7 (K, 7) float64
+    [x, y, z (m), qx, qy, qz, qw] as recorded."""
 
     name: str
     t_ns: np.ndarray
-    position_m: np.ndarray
-    quat_xyzw: np.ndarray
+    pose7: np.ndarray
     left_out: int  # untracked samples (or without a finite pose)
 
 
@@ -206,19 +206,14 @@ def _body_samples(rec: Recording, body: str) -> _BodySamples:
         & np.isfinite(p.position_m).all(axis=1)
         & np.isfinite(p.quat_xyzw).all(axis=1)
     )
-    return _BodySamples(
-        body,
-        t_ns[keep],
-        p.position_m[keep],
-        p.quat_xyzw[keep],
-        int(keep.size - np.count_nonzero(keep)),
-    )
+    pose7 = np.concatenate([p.position_m[keep], p.quat_xyzw[keep]], axis=1)
+    return _BodySamples(body, t_ns[keep], pose7, int(keep.size - np.count_nonzero(keep)))
 
 
 class _Stream(ABC):
     """One topic's messages in the making: log times ``t_ns`` (K,) int64 and ``message(i)``
-    building the i-th message's dict only when it is written (an hour of mocap as dicts
-    would take gigabytes)."""
+    building the i-th message's dict from numpy arrays only when it is written (an hour of
+    mocap as dicts, or even as Python lists of floats, would take gigabytes)."""
 
     topic: str
     ros_type: str
@@ -233,15 +228,14 @@ def _stamp(sec: int, nsec: int, frame_id: str) -> dict[str, Any]:
     return {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame_id}
 
 
-def _transform(
-    sec: int, nsec: int, parent: str, child: str, xyz: list[float], q: list[float]
-) -> dict[str, Any]:
+def _transform(sec: int, nsec: int, parent: str, child: str, v: list[float]) -> dict[str, Any]:
+    """geometry_msgs/TransformStamped; ``v`` = [x, y, z (m), qx, qy, qz, qw]."""
     return {
         "header": _stamp(sec, nsec, parent),
         "child_frame_id": child,
         "transform": {
-            "translation": {"x": xyz[0], "y": xyz[1], "z": xyz[2]},
-            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
+            "translation": {"x": v[0], "y": v[1], "z": v[2]},
+            "rotation": {"x": v[3], "y": v[4], "z": v[5], "w": v[6]},
         },
     }
 
@@ -255,13 +249,12 @@ class _PoseStream(_Stream):
         self.topic = pose_topic(b.name)
         self.t_ns = b.t_ns
         self._sec, self._nsec = _stamps(b.t_ns)
-        self._pos = b.position_m.tolist()
-        self._quat = b.quat_xyzw.tolist()
+        self._pose = b.pose7
 
     def message(self, i: int) -> dict[str, Any]:
-        (x, y, z), (qx, qy, qz, qw) = self._pos[i], self._quat[i]
+        x, y, z, qx, qy, qz, qw = self._pose[i].tolist()
         return {
-            "header": _stamp(self._sec[i], self._nsec[i], WORLD_FRAME),
+            "header": _stamp(int(self._sec[i]), int(self._nsec[i]), WORLD_FRAME),
             "pose": {
                 "position": {"x": x, "y": y, "z": z},
                 "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
@@ -283,26 +276,23 @@ class _TfStream(_Stream):
         row = np.concatenate([np.arange(b.t_ns.size) for b in bodies] or none)
         order = np.lexsort((which, t_all))  # by time, then body
         t_all = t_all[order].astype(np.int64)
-        self._which = which[order].astype(np.int64).tolist()
-        self._row = row[order].astype(np.int64).tolist()
+        self._which = which[order].astype(np.int64)  # (T,) body of each transform
+        self._row = row[order].astype(np.int64)  # (T,) its sample within the body
         self.t_ns, start = np.unique(t_all, return_index=True)
-        self._bounds = [*start.tolist(), int(t_all.size)]
+        self._bounds = np.append(start, t_all.size)  # frame i: transforms bounds[i:i+2]
         self._sec, self._nsec = _stamps(self.t_ns)
         self._names = [b.name for b in bodies]
-        self._pos = [b.position_m.tolist() for b in bodies]
-        self._quat = [b.quat_xyzw.tolist() for b in bodies]
+        self._pose = [b.pose7 for b in bodies]
 
     def message(self, i: int) -> dict[str, Any]:
-        sec, nsec = self._sec[i], self._nsec[i]
-        out = []
-        for j in range(self._bounds[i], self._bounds[i + 1]):
-            w, r = self._which[j], self._row[j]
-            out.append(
-                _transform(
-                    sec, nsec, WORLD_FRAME, self._names[w], self._pos[w][r], self._quat[w][r]
-                )
-            )
-        return {"transforms": out}
+        sec, nsec = int(self._sec[i]), int(self._nsec[i])
+        a, b = int(self._bounds[i]), int(self._bounds[i + 1])
+        return {
+            "transforms": [
+                _transform(sec, nsec, WORLD_FRAME, self._names[w], self._pose[w][r].tolist())
+                for w, r in zip(self._which[a:b].tolist(), self._row[a:b].tolist(), strict=True)
+            ]
+        }
 
 
 class _JointStream(_Stream):
@@ -322,15 +312,15 @@ class _JointStream(_Stream):
         self.left_out = int(keep.size - np.count_nonzero(keep))  # samples without any angle
         self.joints_off = int(np.count_nonzero(~have[keep]))  # joints left out of messages
         self._sec, self._nsec = _stamps(self.t_ns)
-        self._rad = theta_rad[keep].tolist()
-        self._have = have[keep].tolist()
+        self._rad = theta_rad[keep]  # (M', 4) rad
+        self._have = have[keep]  # (M', 4) bool
 
     def message(self, i: int) -> dict[str, Any]:
-        ok = self._have[i]
+        ok = self._have[i].tolist()
         return {
-            "header": _stamp(self._sec[i], self._nsec[i], ""),
+            "header": _stamp(int(self._sec[i]), int(self._nsec[i]), ""),
             "name": [n for n, o in zip(JOINT_NAMES, ok, strict=True) if o],
-            "position": [v for v, o in zip(self._rad[i], ok, strict=True) if o],
+            "position": [v for v, o in zip(self._rad[i].tolist(), ok, strict=True) if o],
             "velocity": [],
             "effort": [],
         }
@@ -379,7 +369,7 @@ def export_ros2(
 
     sec, nsec = divmod(first_ns, 1_000_000_000)
     rotation = list(zup_rotation_xyzw(axis))
-    static = {"transforms": [_transform(sec, nsec, ZUP_FRAME, WORLD_FRAME, [0.0] * 3, rotation)]}
+    static = {"transforms": [_transform(sec, nsec, ZUP_FRAME, WORLD_FRAME, [0.0] * 3 + rotation)]}
     with atomic_write(out, force=force, label=label, binary=True) as fh:
         writer = writer_cls(fh)
         schemas = {name: writer.register_msgdef(name, text) for name, text in MSGDEFS.items()}
