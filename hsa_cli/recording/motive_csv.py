@@ -39,9 +39,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import operator
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, timezone, tzinfo
 from pathlib import Path
@@ -96,7 +97,7 @@ _COMPONENT_NAMES = [
     "Mean Marker Error",
 ]
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-_NUMBER_LINES = re.compile(r"(?:[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?\n)*")
+_NUMBER_CHARS = re.compile(r"[0-9.eE+\-]*")  # what a column of decimal numbers is made of
 _BAD_NAME = re.compile(r"[/\x00-\x1f\x7f]")
 # Capture Start Time: "2026-12-17 02.41.07.512 PM" (Motive 2.x/3.x); also "P.M.", ":"
 # separators, no milliseconds, or a 24-hour clock without AM/PM
@@ -384,39 +385,53 @@ def _headings(p: Path, reader: Any) -> tuple[_Columns, int]:
     return cols, ncols
 
 
-def _convert(
-    p: Path, what: str, col: int, cells: list[str], lines: np.ndarray, empty_ok: bool
+def _walk(
+    p: Path, what: str, col: int, cells: Sequence[str], lines: np.ndarray, empty_ok: bool
 ) -> np.ndarray:
-    """One column of one block -> float64 (NaN where empty and ``empty_ok``); checked in
-    bulk (one regex over the joined cells, numpy's conversion), walked only when bad."""
-    stripped = [c.strip() for c in cells]
-    empty = np.fromiter((not c for c in stripped), bool, len(stripped))
-    full = [c for c in stripped if c]
+    """The slow path of ``_convert``: cell by cell, naming the first bad one."""
     vals = np.full(len(cells), np.nan)
-    if not _NUMBER_LINES.fullmatch("\n".join(full) + "\n" if full else ""):
-        for k, c in enumerate(stripped):
-            if c and not _NUMBER.fullmatch(c):
-                raise RecordingError(
-                    f"{p}: line {lines[k]}, column {col + 1} ({what}): {_show(cells[k])} "
-                    "is not a number (expected a finite decimal number"
-                    + (", or an empty cell" if empty_ok else "")
-                    + ")"
-                )
-    if empty.any() and not empty_ok:
+    for k, c in enumerate(cells):
+        c = c.strip()
+        if not c:
+            continue
+        if not _NUMBER.fullmatch(c):
+            raise RecordingError(
+                f"{p}: line {lines[k]}, column {col + 1} ({what}): {_show(cells[k])} "
+                "is not a number (expected a finite decimal number"
+                + (", or an empty cell" if empty_ok else "")
+                + ")"
+            )
+        vals[k] = float(c)
+    return vals
+
+
+def _convert(
+    p: Path, what: str, col: int, cells: Sequence[str], lines: np.ndarray, empty_ok: bool
+) -> np.ndarray:
+    """One column of one block -> float64 (NaN where empty and ``empty_ok``). The fast
+    path: every cell made of digits, sign, point and exponent only (one regex over the
+    joined cells) and accepted by ``float``, so a NaN can only come from an empty cell and
+    an infinity only from an overflow; otherwise ``_walk`` names the first bad cell."""
+    try:
+        if not _NUMBER_CHARS.fullmatch("".join(cells)):
+            raise ValueError
+        vals = np.fromiter(map(float, [c or "nan" for c in cells]), np.float64, len(cells))
+    except ValueError:
+        vals = _walk(p, what, col, cells, lines, empty_ok)
+    empty = np.isnan(vals)
+    if not empty_ok and empty.any():
         k = int(np.flatnonzero(empty)[0])
         raise RecordingError(
             f"{p}: line {lines[k]}, column {col + 1} ({what}): the cell is empty "
             "(expected a finite decimal number)"
         )
-    if full:
-        vals[~empty] = np.array(full, dtype=np.float64)
-        inf = np.flatnonzero(~empty & ~np.isfinite(vals))
-        if inf.size:
-            k = int(inf[0])
-            raise RecordingError(
-                f"{p}: line {lines[k]}, column {col + 1} ({what}): {_show(cells[k])} is not "
-                "a finite number (expected a finite decimal number)"
-            )
+    inf = np.flatnonzero(np.isinf(vals))
+    if inf.size:
+        k = int(inf[0])
+        raise RecordingError(
+            f"{p}: line {lines[k]}, column {col + 1} ({what}): {_show(cells[k])} is not "
+            "a finite number (expected a finite decimal number)"
+        )
     return vals
 
 
@@ -475,10 +490,12 @@ def _parse(p: Path, reader: Any) -> MotiveTake:
         f"{k[0]} {_COMPONENT_NAMES[s]}" for k in keys for s in range(8) if cols.where[k][s] >= 0
     ]
 
+    pick = operator.itemgetter(*wanted)
+
     def convert() -> None:
         ln = np.array(lines, np.int64)
-        for j, i in enumerate(wanted):
-            parts[j].append(_convert(p, names[j], i, [r[i] for r in rows], ln, j >= 2))
+        for j, cells in enumerate(zip(*map(pick, rows), strict=True)):
+            parts[j].append(_convert(p, names[j], wanted[j], cells, ln, j >= 2))
         line_parts.append(ln)
         rows.clear()
         lines.clear()
@@ -778,14 +795,20 @@ class _ServoFeed:
         self.w = w
         self.state: ServoArrays = state if state is not None else ServoArrays.empty()
         self.targets: ServoArrays = targets if targets is not None else ServoArrays.empty()
+        self.ts = self.state.time_s.tolist() + [math.inf]
+        self.tt = self.targets.time_s.tolist() + [math.inf]
         self.i = self.j = 0
+        self.next_s = min(self.ts[0], self.tt[0])  # the next servo message's time
 
     def until(self, t_s: float) -> None:
+        """Write every servo message stamped at or before ``t_s``."""
+        if self.next_s > t_s or self.next_s == math.inf:
+            return
         st, tg, w = self.state, self.targets, self.w
         while True:
-            ts = float(st.time_s[self.i]) if self.i < len(st) else math.inf
-            tt = float(tg.time_s[self.j]) if self.j < len(tg) else math.inf
-            if min(ts, tt) > t_s or min(ts, tt) == math.inf:
+            ts, tt = self.ts[self.i], self.tt[self.j]
+            self.next_s = min(ts, tt)
+            if self.next_s > t_s or self.next_s == math.inf:
                 return
             if tt <= ts:
                 k = self.j
@@ -865,34 +888,36 @@ def write_motive_recording(
             out, stream=fh, rig=rig, command=command, metadata=meta, background_flush=False
         ) as w,
     ):
-        pos = [b.position_m.tolist() for _, b in items]
-        quat = [b.quat_xyzw.tolist() for _, b in items]
-        err = [np.nan_to_num(b.mean_error_m, nan=0.0).tolist() for _, b in items]
-        ok = [b.tracked.tolist() for _, b in items]
-        frames = take.frame.tolist()
-        mt = take.time_s.tolist()
         sv = _ServoFeed(w, servo, servo_targets)
-        for i, ti in enumerate(t.tolist()):
-            sv.until(ti)
-            w.write_mocap_frame(
-                MocapFrame(
-                    frames[i],
-                    mt[i],
-                    ti,
-                    {
-                        new: BodyPose(
-                            new,
-                            b.body_id,
-                            tuple(pos[k][i]),
-                            tuple(quat[k][i]),
-                            ok[k][i],
-                            err[k][i],
-                        )
-                        for k, (new, b) in enumerate(items)
-                    },
+        for lo in range(0, len(t), _BLOCK_ROWS):  # Python floats for one block at a time
+            hi = min(lo + _BLOCK_ROWS, len(t))
+            pos = [b.position_m[lo:hi].tolist() for _, b in items]
+            quat = [b.quat_xyzw[lo:hi].tolist() for _, b in items]
+            err = [np.nan_to_num(b.mean_error_m[lo:hi], nan=0.0).tolist() for _, b in items]
+            ok = [b.tracked[lo:hi].tolist() for _, b in items]
+            frames = take.frame[lo:hi].tolist()
+            mt = take.time_s[lo:hi].tolist()
+            for i, ti in enumerate(t[lo:hi].tolist()):
+                sv.until(ti)
+                w.write_mocap_frame(
+                    MocapFrame(
+                        frames[i],
+                        mt[i],
+                        ti,
+                        {
+                            new: BodyPose(
+                                new,
+                                b.body_id,
+                                tuple(pos[k][i]),
+                                tuple(quat[k][i]),
+                                ok[k][i],
+                                err[k][i],
+                            )
+                            for k, (new, b) in enumerate(items)
+                        },
+                    )
                 )
-            )
-        sv.until(math.inf)
+        sv.until(math.inf)  # a log running past the take's last frame
     return MotiveImport(
         frames=len(t),
         bodies={new: b.name for new, b in items},

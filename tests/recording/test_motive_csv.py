@@ -385,3 +385,40 @@ def test_rename_errors() -> None:
         M.rename_bodies(take, {"HSA_Base": "HSA_Top"})
     with pytest.raises(InputError, match="cannot name a body"):
         M.rename_bodies(take, {"HSA_Base": "a/b"})
+
+
+# --- blocks ----------------------------------------------------------------------------
+
+
+def test_small_blocks_give_the_same_take_and_recording(tmp_path, monkeypatch) -> None:
+    """Rows are converted and written in blocks: block edges change nothing."""
+    from hsa_cli.recording import read_recording
+
+    ref = M.read_motive_csv(V123)
+    M.write_motive_recording(
+        ref, tmp_path / "a.mcap", bodies=ref.bodies, start_s=1.8e9, start_utc="-"
+    )
+    monkeypatch.setattr(M, "_BLOCK_ROWS", 3)
+    take = M.read_motive_csv(V123)
+    np.testing.assert_array_equal(take.frame, ref.frame)
+    for name, body in ref.bodies.items():
+        got = take.bodies[name]
+        np.testing.assert_array_equal(got.tracked, body.tracked)
+        np.testing.assert_array_equal(got.position_m, body.position_m)
+        np.testing.assert_array_equal(got.mean_error_m, body.mean_error_m)
+    M.write_motive_recording(
+        take, tmp_path / "b.mcap", bodies=take.bodies, start_s=1.8e9, start_utc="-"
+    )
+    with read_recording(tmp_path / "a.mcap") as a, read_recording(tmp_path / "b.mcap") as b:
+        for name in ("HSA_Base", "HSA_Top"):
+            pa, pb = a.pose(name), b.pose(name)
+            assert len(pa) == len(pb) == 10
+            np.testing.assert_array_equal(pa.time_s, pb.time_s)
+            np.testing.assert_array_equal(pa.position_m, pb.position_m)
+            np.testing.assert_array_equal(pa.tracking_valid, pb.tracking_valid)
+    # a bad cell in a later block is still named by its own line
+    ls = lines(V121)
+    cells = ls[12].split(",")
+    cells[9] = "x"
+    ls[12] = ",".join(cells)
+    assert "line 13, column 10 (platform Rotation X): 'x'" in _err(tmp_path, "\r\n".join(ls))
