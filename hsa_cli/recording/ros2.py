@@ -376,6 +376,9 @@ def export_ros2(
         writer.add_metadata("hsa_export", _export_metadata(rec, axis, axis_from))
         if rec.metadata:
             writer.add_metadata("hsa_source", dict(rec.metadata))
+        rig = rec.attachments.get("rig.toml")
+        if rig is not None:  # the rig the recording was made with, as it carries it
+            writer.add_attachment(0, first_ns, "rig.toml", "application/toml", rig)
         writer.write_message(
             TF_STATIC_TOPIC, schemas[TF_MESSAGE], static, log_time=first_ns, publish_time=first_ns
         )

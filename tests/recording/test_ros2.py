@@ -186,12 +186,14 @@ def test_file_is_a_rosbag2_profile_mcap(tmp_path):
         header = reader.get_header()
         summary = reader.get_summary()
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attached = {a.name: a.data for a in reader.iter_attachments()}
     assert header.profile == "ros2" and "mcap-ros2-support" in header.library
     assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
     assert {s.name: s.data.decode() for s in summary.schemas.values()} == MSGDEFS
     assert meta["hsa_export"]["source"] == "p.mcap" and meta["hsa_export"]["up_axis"] == "y"
     assert meta["hsa_source"]["command"] == "test play"
+    assert attached == {"rig.toml": read_recording(src).attachments["rig.toml"]}
 
 
 def test_definitions_are_the_ros2_types():
