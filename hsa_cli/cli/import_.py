@@ -174,6 +174,15 @@ def import_motive(
             markup=False,
             soft_wrap=True,
         )
+    claimed = take.exported_frames
+    if claimed is not None and claimed != len(take):
+        err_console.print(
+            f"note: {take_csv} has {len(take)} frame rows but its header says Total Exported "
+            f"Frames {claimed} (a file cut short?)",
+            highlight=False,
+            markup=False,
+            soft_wrap=True,
+        )
     command = f"hsa import motive {take_csv} -o {out}" + (f" --bodies {bodies}" if bodies else "")
     rep = write_motive_recording(
         take,

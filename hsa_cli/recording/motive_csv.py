@@ -136,6 +136,13 @@ class MotiveTake:
     bodies: dict[str, MotiveBody]  # in file order
     ignored: dict[str, int] = field(default_factory=dict)  # column Type -> columns left out
 
+    @property
+    def exported_frames(self) -> int | None:
+        """The header's Total Exported Frames (None when absent or not an integer): fewer
+        rows than that means a file cut short (a copy that did not finish)."""
+        raw = self.header.get("Total Exported Frames", "").strip()
+        return int(raw) if re.fullmatch(r"\d{1,15}", raw) else None
+
     def __len__(self) -> int:
         return len(self.time_s)
 

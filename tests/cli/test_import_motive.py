@@ -160,6 +160,18 @@ def test_with_servo_log_evaluate_reads_it(tmp_path) -> None:
     one_line_error(res, "no servo angles")
 
 
+def test_a_take_cut_short_is_imported_with_a_note(tmp_path) -> None:
+    cut = tmp_path / "cut.csv"
+    cut.write_bytes(b"\r\n".join(V121.read_bytes().split(b"\r\n")[:11]) + b"\r\n")
+    res = run("import", "motive", cut, "-o", tmp_path / "cut.mcap", "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["frames"] == 4
+    assert res.stderr.strip() == (
+        f"note: {cut} has 4 frame rows but its header says Total Exported Frames 6 "
+        "(a file cut short?)"
+    )
+
+
 def test_existing_output_needs_force(tmp_path) -> None:
     out = tmp_path / "take.mcap"
     out.write_bytes(b"keep me")
