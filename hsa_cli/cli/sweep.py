@@ -1,9 +1,10 @@
 """`hsa sweep`: drive every state of the servo-angle grid, wait for each to settle, record.
 
-Thin: parse the options, build the plan and the settle criterion (hsa_cli.sweep), open the
-rig back-ends (hsa_cli.backends), run ``SweepRunner`` with a progress bar, print what
-happened. ``--dry-run`` prints the plan, its servo travel and expected duration, and opens
-nothing.
+Thin: parse the options, build the plan (hsa_cli.sweep_plans: full, quick, adaptive) and
+the settle criterion (hsa_cli.sweep), open the rig back-ends (hsa_cli.backends), run
+``SweepRunner`` once per stage of the plan on one writer with a progress bar, print what
+happened. ``--dry-run`` prints the plan, its servo travel and expected duration, and every
+plan's rig time and predicted fit uncertainty side by side; it opens nothing.
 """
 
 from __future__ import annotations
@@ -11,11 +12,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import typer
+from rich import box
 from rich.table import Table
 
 from hsa_cli.backends import open_rig
@@ -50,6 +53,7 @@ from hsa_cli.sweep import (
     LOG_FRAMES,
     NOMINAL_FULL_SPEED_RPM,
     ORDERS,
+    SETTLE_METHODS,
     RunnerSettings,
     SettleSettings,
     SweepPlan,
@@ -60,9 +64,18 @@ from hsa_cli.sweep import (
     dwell_settings,
     grid_from_range,
     order_indices,
-    plan_sweep,
     resume_set,
     travel_deg,
+)
+from hsa_cli.sweep_plans import (
+    COEFFICIENTS,
+    DEFAULT_PLAN,
+    PLANS,
+    PlanRun,
+    check_plan,
+    observe_with_rig,
+    plan_prediction,
+    sweep_plan_of,
 )
 
 MAX_BAD_ROWS = 20
@@ -87,7 +100,7 @@ def settle_from_options(
     settle = SettleSettings()
     if dwell is not None:
         settle = dwell_settings(dwell, settle)
-    changes = {
+    changes: dict[str, Any] = {
         k: v
         for k, v in (
             ("window_s", settle_window),
@@ -132,6 +145,74 @@ def plan_report(plan: SweepPlan, speed_rpm: float | None, settle: SettleSettings
     }
 
 
+def plans_report(
+    grid: Any,
+    order: str,
+    completed: dict[int, Any],
+    speed_rpm: float | None,
+    settle: SettleSettings,
+) -> dict[str, Any]:
+    """Every plan side by side (--dry-run): states, rig time, travel and the predicted
+    standard error of each coefficient of the default length model (sweep_plans)."""
+    return {
+        name: plan_prediction(
+            grid, name, order, lambda p: p.duration_bounds_s(speed_rpm, settle), completed
+        )
+        for name in PLANS
+    }
+
+
+def _print_plans(plans: dict[str, Any], chosen: str) -> None:
+    sd = next(iter(plans.values()))["length_sd_mm"]
+    rows = [
+        (name, key, rep[key])
+        for name, rep in plans.items()
+        for key in ("states", "max")
+        if key in rep
+    ]
+    resumed = any(v["to_run"] != v["states"] for _, _, v in rows)
+    t = Table(
+        title="plans side by side (predicted standard errors of the fitted coefficients "
+        f"for {sd:g} mm of per-state length scatter: they scale with it)",
+        title_justify="left",
+        box=box.SIMPLE_HEAD,
+        pad_edge=False,
+    )
+    t.add_column("plan", no_wrap=True)
+    t.add_column("states", justify="right")
+    if resumed:
+        t.add_column("to run", justify="right")
+    t.add_column("rig minutes", justify="right")
+    t.add_column("travel deg", justify="right")
+    t.add_column("se g_s, g_a, g_d\num/deg", justify="right", no_wrap=True)
+    t.add_column("se b_i\num", justify="right", no_wrap=True)
+    for name, key, v in rows:
+        label = {"states": name, "max": f"{name} max"}[key]
+        se = v["coefficient_se"]
+
+        def um(c: str, se: dict[str, Any] = se) -> str:
+            return "-" if se[c] is None else f"{1000 * se[c]:.3f}"
+
+        t.add_row(
+            label + (" *" if name == chosen and key == "states" else ""),
+            str(v["states"]),
+            *([str(v["to_run"])] if resumed else []),
+            f"{v['rig_time_s']['min'] / 60:.1f}..{v['rig_time_s']['max'] / 60:.0f}",
+            f"{v['travel_total_deg']:,.0f}",
+            " ".join(um(c) for c in COEFFICIENTS[:3]),
+            f"{1000 * se['b_A']:.1f}" if se["b_A"] is not None else "-",
+        )
+    console.print(t)
+    console.print(
+        "* = --plan. adaptive: its first, coarse stage; then D-optimal batches while the "
+        "predicted held-out length error improves, up to adaptive max (docs/sweep-plans.md). "
+        "Rig minutes: every state settling at once .. timing out. b_i: each HSA's rest "
+        "length (all four alike).",
+        soft_wrap=True,
+        highlight=False,
+    )
+
+
 def _print_plan(rep: dict[str, Any]) -> None:
     t = Table(title="hsa sweep plan (dry run: nothing moves)", show_header=False)
     t.add_column("what", style="bold")
@@ -148,6 +229,8 @@ def _print_plan(rep: dict[str, Any]) -> None:
     else:
         for n, v in vals.items():
             t.add_row(f"grid {n}", ", ".join(f"{x:g}" for x in v) + " deg")
+    if "plan" in rep:
+        t.add_row("plan", rep["plan"])
     t.add_row("order", rep["order"])
     t.add_row(
         "states to run",
@@ -194,13 +277,22 @@ def _print_plan(rep: dict[str, Any]) -> None:
 class SweepBar(SweepProgress):
     """The runner's hooks drawn as a RunProgress (hsa_cli.cli.progress): states done,
     elapsed, ETA and the counts; with -v one line per state and per retry. Remembers the
-    state in flight for the messages after the run."""
+    state in flight for the messages after the run. A plan of several stages (adaptive)
+    runs one runner per stage: the bar counts the states itself and ``add_stage`` grows
+    its total."""
 
     def __init__(self, plan: SweepPlan, progress: RunProgress) -> None:
         self.plan = plan
         self.progress = progress
+        self.total = plan.n_states
+        self.n_done = 0
         self.counts = {"settled": 0, "timeout": 0, "bad": 0, "retried": 0}
         self.current: tuple[int, int, np.ndarray, int] | None = None
+
+    def add_stage(self, stage: SweepPlan) -> None:
+        """A further stage's states join the run (the first stage is the bar's plan)."""
+        self.total += stage.n_states
+        self.progress.update(total=self.total)
 
     def _status(self) -> str:
         c = self.counts
@@ -213,12 +305,13 @@ class SweepBar(SweepProgress):
         self.current = (k, index, theta_deg, attempt)
         if attempt > 1:
             self.progress.detail(
-                f"state {k + 1}/{self.plan.n_states} #{index} "
+                f"state {self.n_done + 1}/{self.total} #{index} "
                 f"{_theta_text(theta_deg)} deg: attempt {attempt}"
             )
         self.progress.update(status=self._status())
 
     def state_done(self, k: int, summary: dict[str, Any]) -> None:
+        self.n_done += 1
         self.counts[summary["status"]] += 1
         self.counts["retried"] += summary["attempts"] > 1
         if self.progress.verbose:
@@ -227,11 +320,11 @@ class SweepBar(SweepProgress):
             t0, t1 = summary.get("t_start_s"), summary.get("t_end_s")
             took = f" in {t1 - t0:.1f} s" if t0 is not None and t1 is not None else ""
             self.progress.detail(
-                f"state {k + 1}/{self.plan.n_states} #{summary['index']} "
+                f"state {self.n_done}/{self.total} #{summary['index']} "
                 f"{_theta_text(summary['theta_deg'])} deg: "
                 f"{summary['status']}{took}{tries}{why}"
             )
-        self.progress.update(done=k + 1, status=self._status())
+        self.progress.update(done=self.n_done, status=self._status())
 
 
 def result_report(result: SweepResult, plan: SweepPlan, out: Path) -> dict[str, Any]:
@@ -272,6 +365,21 @@ def result_report(result: SweepResult, plan: SweepPlan, out: Path) -> dict[str, 
     }
 
 
+def plan_text(plan: dict[str, Any]) -> str:
+    """One line on the plan that ran (sweep_plans.PlanRun.describe())."""
+    text = f"{plan['name']}, {plan['states']} states"
+    ad = plan.get("adaptive")
+    if ad:
+        stages = ad["stages"]
+        text += f" (coarse {stages[0]['states']}" if stages else " ("
+        if len(stages) > 1:
+            text += f" + {len(stages) - 1} batch{'es' if len(stages) > 2 else ''}"
+        text += ")"
+        if ad.get("stopped_because"):
+            text += f"; stopped: {ad['stopped_because']}"
+    return text
+
+
 def _print_result(rep: dict[str, Any]) -> None:
     t = Table(title=f"hsa sweep: {rep['out']}", show_header=False)
     t.add_column("what", style="bold")
@@ -281,6 +389,8 @@ def _print_result(rep: dict[str, Any]) -> None:
         str(rep["planned"])
         + (f" (+{rep['skipped_completed']} done before)" if rep["skipped_completed"] else ""),
     )
+    if "plan" in rep:
+        t.add_row("plan", plan_text(rep["plan"]))
     t.add_row("states done", str(rep["done"]))
     t.add_row("settled", f"[green]{rep['settled']}[/]")
     t.add_row("retried (any outcome)", str(rep["retried"]))
@@ -348,15 +458,22 @@ def run_sweep(
     force: bool = False,
     stop: StopRequests | None = None,
     bar: SweepBar | None = None,
+    plan_run: PlanRun | None = None,
+    done: dict[int, dict[str, Any]] | None = None,
 ) -> SweepResult:
     """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``.
 
+    ``plan_run``: the plan's stages (hsa_cli.sweep_plans), ``plan`` being its first; each
+    further stage (adaptive) is asked for with every state completed so far (``done``:
+    the --resume pieces', then this run's) and run by a new SweepRunner on the same writer,
+    its steps numbered on (``step_offset``). The result holds every stage's summaries.
     ``stop``: the command's signal handlers; the first Ctrl-C/SIGTERM/SIGHUP then stops
     the runner at its next safe point (a second, or one during a blocking move, at once);
     signals while the file is being finished wait for it. Always: the servos are stopped
     (rig.on_interrupt) and the file finished before this returns; a failed write or
     finish is ``result.error``. A run that recorded no state leaves no file."""
     from hsa_cli.recording import RecordingWriter
+    from hsa_cli.recording.layouts import META_NAME
     from hsa_cli.sweep_recording import state_summary
 
     servos, mocap, clock = handle.servos, handle.mocap, handle.clock
@@ -376,6 +493,8 @@ def run_sweep(
         "sweep_states_skipped": plan.skipped,
         "resumed_from": [str(p) for p in resume],
     }
+    if plan_run is not None:
+        metadata["sweep_plan"] = plan_run.describe()
     slopes = np.array([s.us_per_deg for s in rig.servos])
     zeros = np.array([s.pulse_at_0deg_us for s in rig.servos])
 
@@ -390,7 +509,9 @@ def run_sweep(
             ),
         )
     writer = None
+    closed = False
     result: SweepResult | None = None
+    done = dict(done or {})
     try:
         writer = RecordingWriter(
             out,
@@ -404,35 +525,72 @@ def run_sweep(
             force=force,
         )
         with bar.progress:
-            runner = SweepRunner(
-                plan,
-                servos=servos,
-                mocap=mocap,
-                writer=writer,
-                clock=clock,
-                summarize=state_summary,
-                base_body=rig.base_body,
-                platform_body=rig.platform_body,
-                settle=settle,
-                settings=settings,
-                progress=bar,
-                pulse_to_theta=pulse_to_theta,
-                on_interrupt=rig.on_interrupt,
+            stage: SweepPlan | None = plan
+            creep = None
+            while stage is not None:
+                runner = SweepRunner(
+                    stage,
+                    servos=servos,
+                    mocap=mocap,
+                    writer=writer,
+                    clock=clock,
+                    summarize=state_summary,
+                    base_body=rig.base_body,
+                    platform_body=rig.platform_body,
+                    settle=settle,
+                    settings=settings,
+                    progress=bar,
+                    pulse_to_theta=pulse_to_theta,
+                    on_interrupt=rig.on_interrupt,
+                    step_offset=0 if result is None else len(result.summaries),
+                    creep=creep,  # what earlier stages learnt of the rig's creep
+                )
+                creep = runner.creep
+                if stop is not None:
+                    if stop.requested:  # a signal between two stages: stop at once
+                        runner.request_stop()
+                    stop.defer_to(_deferral(runner))
+                try:
+                    part = runner.run()
+                finally:
+                    if stop is not None:  # between stages / finishing: a signal waits
+                        stop.defer_to(lambda first: True)
+                result = part if result is None else _joined(result, part)
+                if not part.complete or plan_run is None:
+                    break
+                done.update({int(s["index"]): s for s in part.summaries})
+                try:
+                    stage = plan_run.next_stage(done)
+                except (KeyboardInterrupt, HsaError, OSError) as exc:
+                    # choosing the next stage failed or was stopped: end like a stop
+                    if isinstance(exc, KeyboardInterrupt):
+                        result.interrupted = True
+                    else:
+                        result.error = exc
+                    _stop_servos(servos, rig, result)
+                    break
+                if stage is not None:
+                    bar.add_stage(stage)
+        if plan_run is not None and plan_run.name == "adaptive":
+            # the adaptive plan's states are known only now: a later record of the same
+            # name updates the keys (the reader merges records of one name in order)
+            whole = plan_run.as_plan()
+            writer.add_metadata(
+                META_NAME,
+                {
+                    "sweep_plan": plan_run.describe(),
+                    "sweep_states_planned": whole.n_states,
+                    "sweep_states_skipped": whole.skipped,
+                },
             )
-            if stop is not None:
-                stop.defer_to(lambda first: not runner.request_stop())
-            try:
-                result = runner.run()
-            finally:
-                if stop is not None:  # finishing the file: a signal now waits for it
-                    stop.defer_to(lambda first: True)
+        closed = True
         try:
             writer.close()
         except (HsaError, OSError) as exc:
-            if result.error is None:
+            if result is not None and result.error is None:
                 result.error = exc
     finally:
-        if writer is not None and result is None:  # interrupted at once: still finish it
+        if writer is not None and not closed:  # interrupted at once: still finish it
             with contextlib.suppress(HsaError, OSError):
                 writer.close()
         # (a stop signal from here on waits too: the rig is closed, the command reports
@@ -445,7 +603,36 @@ def run_sweep(
             # nothing worth keeping, and leaving it would block the same command next time
             # (and give --resume an empty piece).
             out.unlink(missing_ok=True)
+    assert result is not None
     return result
+
+
+def _stop_servos(servos: Any, rig: Any, result: SweepResult) -> None:
+    """Stop the servos (rig.on_interrupt) after a run ended between two stages; never
+    raises (the link may be gone): ``result`` says whether it went out."""
+    try:
+        servos.stop(rig.on_interrupt)
+        result.servos_stopped = True
+    except (Exception, KeyboardInterrupt) as exc:
+        result.servos_stopped = False
+        text = str(exc).split(";")[0].strip() or type(exc).__name__
+        result.stop_failure = text if len(text) <= 100 else text[:97] + "..."
+
+
+def _deferral(runner: SweepRunner) -> Callable[[bool], bool]:
+    """A signal during ``runner``'s run stops it at its next safe point (False: at once)."""
+    return lambda first: not runner.request_stop()
+
+
+def _joined(first: SweepResult, then: SweepResult) -> SweepResult:
+    """Two stages' results as one run's: the summaries in order, the later stage's end
+    (its stop or error, and where: its steps are numbered on, ``step_offset``)."""
+    return dataclasses.replace(
+        then,
+        summaries=first.summaries + then.summaries,
+        planned=first.planned + then.planned,
+        t_start_s=first.t_start_s,
+    )
 
 
 def register(app: typer.Typer) -> None:
@@ -479,6 +666,18 @@ def register(app: typer.Typer) -> None:
                 "--step", help="Grid step, deg (0..180 in 30 = 7 angles: 7^4 = 2401 states)."
             ),
         ] = 30.0,
+        plan_name: Annotated[
+            str,
+            typer.Option(
+                "--plan",
+                metavar="|".join(PLANS),
+                help="Which grid states: 'full' (every one: 7^4 = 2401 by default), "
+                "'quick' (4 angles per servo, 0/60/120/180 by default: 256 states, Gray "
+                "order) or 'adaptive' (0/90/180 first, then D-optimal batches for the "
+                "length fit while its predicted held-out error improves). --dry-run "
+                "compares them.",
+            ),
+        ] = DEFAULT_PLAN,
         order: Annotated[
             str,
             typer.Option(
@@ -508,6 +707,16 @@ def register(app: typer.Typer) -> None:
                 show_default=False,
             ),
         ] = None,
+        settle_method: Annotated[
+            str,
+            typer.Option(
+                "--settle",
+                metavar="|".join(SETTLE_METHODS),
+                help="How a state is settled: 'model' (estimate the settled pose from "
+                "the early creep decay, falling back to waiting when it does not fit) or "
+                "'wait' (wait until the drift is below the thresholds).",
+            ),
+        ] = SettleSettings().method,
         settle_window: Annotated[
             float | None,
             typer.Option(
@@ -616,12 +825,14 @@ def register(app: typer.Typer) -> None:
         into an hsa.SweepState summary, and the frames into the MCAP file (--log-frames).
         """
         check_quiet_verbose(quiet, verbose)
+        check_plan(plan_name)
         rig = load_rig(config)
         grid = grid_from_range(min_deg, max_deg, step_deg)
         check_grid_safe(grid, rig)
         settle = settle_from_options(
             dwell, settle_window, record_window, max_dwell, position_rate, rotation_rate
         )
+        settle = dataclasses.replace(settle, method=settle_method)
         settings = RunnerSettings(
             speed_rpm=speed_rpm, retries=retries, log_frames=log_frames, servo_state_hz=servo_hz
         )
@@ -642,14 +853,22 @@ def register(app: typer.Typer) -> None:
                 )
             resume = [p for p, label in zip(resume, labels, strict=True) if label in pieces.used]
             completed = pieces.done
-        plan = plan_sweep(grid, order, completed)
+        plan_run = PlanRun(
+            grid,
+            plan_name,
+            order,
+            observe=observe_with_rig(rig) if plan_name == "adaptive" else None,
+        )
 
         if dry_run:
-            rep = plan_report(plan, speed_rpm, settle)
+            first = sweep_plan_of(grid, plan_run.order, plan_run.first_indices(), completed)
+            rep = {"plan": plan_name} | plan_report(first, speed_rpm, settle)
+            plans = plans_report(grid, plan_run.order, completed, speed_rpm, settle)
             if json_out:
-                print_json({"dry_run": True, "plan": rep})
+                print_json({"dry_run": True, "plan": rep, "plans": plans})
             else:
                 _print_plan(rep)
+                _print_plans(plans, plan_name)
             return
 
         if out is None:
@@ -660,10 +879,14 @@ def register(app: typer.Typer) -> None:
                 "(fit reads the recordings together)"
             )
         check_new_output(out, force=force, label="--out")
-        if plan.n_states == 0:
+        plan = plan_run.next_stage(completed)
+        if plan is None:
             err_console.print(
-                "nothing to do: every state of the grid is already completed "
-                "in the --resume recording(s)"
+                f"nothing to do: every state of the {plan_name} plan is already "
+                "completed in the --resume recording(s)"
+                + (f" ({plan_run.stopped_because})" if plan_run.stopped_because else ""),
+                soft_wrap=True,
+                highlight=False,
             )
             return
 
@@ -680,8 +903,15 @@ def register(app: typer.Typer) -> None:
         )
         if not quiet and not json_out:  # up front: what the run will take (--json: in it)
             lo, hi = plan.duration_bounds_s(speed_rpm, settle)
+            first_what = (
+                "the coarse stage: more follow while the fit improves, "
+                if plan_name == "adaptive"
+                else ""
+            )
             err_console.print(
-                f"sweep plan: {plan.n_states} states ({plan.order} order"
+                ("sweep plan" if plan_name == "full" else f"sweep plan {plan_name}")
+                + f": {plan.n_states} states ({first_what}"
+                f"{plan.order} order"
                 + (f", {plan.skipped} done before" if plan.skipped else "")
                 + f"), expected {_hms(lo)} .. {_hms(hi)} of rig time (every "
                 "state settling at once .. every state timing out)",
@@ -713,6 +943,8 @@ def register(app: typer.Typer) -> None:
                     force=force,
                     stop=stop,
                     bar=bar,
+                    plan_run=plan_run,
+                    done=completed,
                 )
             except KeyboardInterrupt as exc:
                 err_console.print(
@@ -721,9 +953,15 @@ def register(app: typer.Typer) -> None:
                     soft_wrap=True,
                 )
                 exit_for(exc)
-        report = result_report(result, plan, out)
+        plan = plan_run.as_plan()  # every stage that was issued
+        report = result_report(result, plan, out) | {"plan": plan_run.describe()}
         if json_out:
-            print_json({"plan": plan_report(plan, speed_rpm, settle), "result": report})
+            print_json(
+                {
+                    "plan": {"plan": plan_name} | plan_report(plan, speed_rpm, settle),
+                    "result": report,
+                }
+            )
         else:
             _print_result(report)
         if result.error is not None:

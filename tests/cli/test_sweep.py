@@ -87,7 +87,8 @@ def test_dry_run_prints_plan_travel_and_duration_and_moves_nothing(tmp_path):
 
 
 def test_dry_run_json_numbers():
-    r = runner.invoke(app, ["sweep", "--dry-run", "--json", "--speed-rpm", "10", "--dwell", "2:20"])
+    args = ["sweep", "--dry-run", "--json", "--speed-rpm", "10", "--dwell", "2:20"]
+    r = runner.invoke(app, [*args, "--settle", "wait"])
     assert r.exit_code == 0, r.output
     plan = json.loads(r.stdout)["plan"]
     assert plan["states"] == 2401 and plan["order"] == "gray"
@@ -96,6 +97,13 @@ def test_dry_run_json_numbers():
     assert plan["expected_duration_s"]["min"] == pytest.approx(2400 * 0.5 + 2401 * 2.0)
     assert plan["expected_duration_s"]["max"] == pytest.approx(2400 * 0.5 + 2401 * 21.0)
     assert plan["settle"]["window_s"] == 1.0 and plan["settle"]["max_dwell_s"] == 20.0
+    assert plan["settle"]["method"] == "wait"
+    # --settle model (the default) may accept a state from the early decay: a lower bound
+    # of the fit's start plus its shortest window per state
+    r = runner.invoke(app, args)
+    plan = json.loads(r.stdout)["plan"]
+    assert plan["settle"]["method"] == "model"
+    assert plan["expected_duration_s"]["min"] < 2400 * 0.5 + 2401 * 2.0
 
 
 def test_dry_run_lex_small_grid():
