@@ -1,0 +1,369 @@
+"""Creep: the HSAs' viscoelastic lag, as a first-order lag on the model's predictions.
+
+A real HSA creeps: after a servo move its length keeps approaching the new static length
+for a while (the simulated twin has the same physics: a first-order lag, time constant tau,
+on each HSA's free length). The model's ``[creep] tau_s`` says how: the effective lengths
+(and yaw) follow the static prediction through a first-order lag in time,
+
+    tau dL_eff/dt = L_static(theta(t)) - L_eff(t),
+
+applied wherever predictions are made on a time series with known sample times (`hsa
+evaluate` on a play; `hsa fit --validate` scoring). A single state (`hsa predict`) has no
+history: it is taken as settled (L_eff = L_static).
+
+Two parts, pure numpy:
+
+* :func:`lag_filter`: the exact discretisation of that lag for uneven sample spacing, with
+  the input linear between samples (first-order hold; the servo angles of a run are
+  interpolated linearly between servo states too). With a = exp(-dt/tau), x = dt/tau:
+
+      y_k = a y_{k-1} + (1 - a) u_{k-1} + (1 - (1 - a)/x) (u_k - u_{k-1}),
+
+  exact for piecewise-linear u (a ramp u = r t is followed at r (t - tau), exactly).
+  Vectorised: within a block of samples spanning at most ``_BLOCK_DECAY`` time constants
+  the recurrence is the closed form y_k = e^-(T_k - T_s) (y_s + sum_j e^(T_j - T_s) b_j)
+  (T = t / tau, one cumulative sum); blocks carry the exact end value to the next.
+  Each segment (a recording) starts settled, y_0 = u_0.
+* :func:`fit_decay` and :func:`combine_taus`: tau from sweep states. After a move has
+  ended only creep moves the platform, so each coordinate of its position decays as
+  c_k + A_k exp(-(t - t0) / tau) with one tau; fitted per state by variable projection
+  (a grid of tau, closed-form least squares of (c_k, A_k), a parabola through the best
+  three grid points in log tau), its standard error from the Gauss-Newton curvature;
+  the states' estimates are combined by their median, with a robust standard error
+  (1.2533 * 1.4826 MAD / sqrt(n)).
+
+:func:`decay_windows` cuts the decay windows out of a sweep recording (a duck-typed
+:class:`hsa_cli.recording.Recording`, its frames and ``hsa.SweepState`` summaries).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+# A block of the vectorised filter spans at most this many time constants: e^500 ~ 1e217,
+# so e^(T_j - T_s) b_j stays far from overflow for any length in mm.
+_BLOCK_DECAY = 500.0
+
+# tau's search grid for a state's decay (s): 10 ms .. 20 s, 1.5 % apart
+TAU_GRID_S = np.geomspace(0.01, 20.0, 512)
+# A state's decay is used when its amplitude is at least this many noise SDs, tau lies
+# strictly inside the grid and its relative standard error is below MAX_REL_SE.
+MIN_AMPLITUDE_SNR = 8.0
+MAX_REL_SE = 0.5
+MIN_WINDOW_SAMPLES = 12
+# The fit starts this long after the move has ended (mocap latency, servo deceleration).
+MOVE_MARGIN_S = 0.05
+
+
+# ---------------------------------------------------------------------------------------
+# The lag
+
+
+def _lag_one(t: np.ndarray, u: np.ndarray, tau_s: float) -> np.ndarray:
+    """The lag on one segment: t (n,) increasing s, u (n, K); starts settled."""
+    n = t.shape[0]
+    y = np.empty_like(u)
+    y[0] = u[0]
+    if n == 1:
+        return y
+    T = (t - t[0]) / tau_s
+    x = np.diff(T)  # (n-1,) dt / tau >= 0
+    one_minus_a = -np.expm1(-x)  # 1 - a, exact for small x
+    # w = 1 - (1 - a)/x: x/2 - x^2/6 + x^3/24 for small x (the quotient cancels there)
+    small = x < 1e-4
+    xs = np.where(small, 1.0, x)
+    w = np.where(small, x / 2.0 - x * x / 6.0 + x**3 / 24.0, 1.0 - one_minus_a / xs)
+    du = np.diff(u, axis=0)
+    b = one_minus_a[:, None] * u[:-1] + w[:, None] * du  # (n-1, K): y_k = a y_{k-1} + b_k
+    s = 0
+    while s < n - 1:
+        # the block: samples s+1 .. e with T_e - T_s <= _BLOCK_DECAY (at least one sample)
+        e = int(np.searchsorted(T, T[s] + _BLOCK_DECAY, side="right")) - 1
+        e = min(max(e, s + 1), n - 1)
+        rel = T[s + 1 : e + 1] - T[s]  # (m,)
+        if rel[-1] > _BLOCK_DECAY:  # one step longer than the block: settled there
+            y[e] = (1.0 - one_minus_a[e - 1]) * y[s] + b[e - 1]
+        else:
+            acc = np.cumsum(np.exp(rel)[:, None] * b[s:e], axis=0)
+            y[s + 1 : e + 1] = np.exp(-rel)[:, None] * (y[s] + acc)
+        s = e
+    return y
+
+
+def lag_filter(
+    t_s: np.ndarray,
+    u: np.ndarray,
+    tau_s: float,
+    segment: np.ndarray | None = None,
+) -> np.ndarray:
+    """First-order lag of ``u`` in time: tau dy/dt = u - y, exactly discretised.
+
+    t_s: (N,) sample times, s (any order within a segment; equal times are fine);
+    u: (N,) or (N, K) the static input at those times (e.g. lengths mm, yaw rad);
+    tau_s: time constant, s (0: no lag, y = u); segment: (N,) labels of independent series
+    (e.g. the recording index); each starts settled at its first sample (y = u there).
+    Returns y with u's shape. The input is taken linear between samples (first-order hold).
+    """
+    u_arr = np.asarray(u, dtype=float)
+    t = np.asarray(t_s, dtype=float).ravel()
+    flat = u_arr.ndim == 1
+    u2 = u_arr[:, None] if flat else u_arr.reshape(u_arr.shape[0], -1)
+    if u2.shape[0] != t.size:
+        raise ValueError(f"t_s has {t.size} samples, u has {u2.shape[0]}")
+    if not (math.isfinite(tau_s) and tau_s >= 0):
+        raise ValueError(f"tau_s = {tau_s}, expected a time constant >= 0 s")
+    if tau_s == 0 or t.size == 0:
+        return u_arr.copy()
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t_s has non-finite sample times")
+    out = np.empty_like(u2)
+    if segment is None:
+        groups = [np.arange(t.size)]
+    else:
+        seg = np.asarray(segment).ravel()
+        if seg.size != t.size:
+            raise ValueError(f"segment has {seg.size} labels, expected {t.size}")
+        groups = [np.flatnonzero(seg == g) for g in np.unique(seg)]
+    for idx in groups:
+        ti = t[idx]
+        order = np.argsort(ti, kind="stable")
+        sorted_idx = idx[order]
+        out[sorted_idx] = _lag_one(ti[order], u2[sorted_idx], float(tau_s))
+    return out[:, 0] if flat else out.reshape(u_arr.shape)
+
+
+# ---------------------------------------------------------------------------------------
+# tau from decays
+
+
+@dataclass(frozen=True)
+class DecayFit:
+    """One state's decay c + A exp(-(t - t0)/tau) fitted to its positions (n, K).
+
+    tau_s and se_s (s); amplitude_mm = |A| at t0 (the window's first sample); noise_mm =
+    the residual SD per coordinate; ok and why not (reason, "" when ok)."""
+
+    tau_s: float
+    se_s: float
+    amplitude_mm: float
+    noise_mm: float
+    n: int
+    ok: bool
+    reason: str = ""
+
+
+def _ls_rss(z: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each basis row z (G, n) the least squares of x (n, K) on [1, z]: RSS (G,),
+    intercepts c (G, K), amplitudes A (G, K)."""
+    n = x.shape[0]
+    sz, szz = z.sum(axis=1), np.einsum("gn,gn->g", z, z)
+    sx, sxx = x.sum(axis=0), float(np.sum(x * x))
+    szx = z @ x  # (G, K)
+    det = n * szz - sz * sz
+    det = np.where(np.abs(det) > 1e-300, det, np.nan)
+    A = (n * szx - sz[:, None] * sx[None, :]) / det[:, None]
+    c = (sx[None, :] - A * sz[:, None]) / n
+    # RSS = sum x^2 - (c sx + A szx) for the least-squares (c, A)
+    rss = sxx - np.sum(c * sx[None, :] + A * szx, axis=1)
+    return rss, c, A
+
+
+def fit_decay(t_s: np.ndarray, x: np.ndarray, tau_grid_s: np.ndarray = TAU_GRID_S) -> DecayFit:
+    """Fit c_k + A_k exp(-(t - t0)/tau) (one tau, per coordinate c_k and A_k) to positions
+    x (n, K) mm at times t_s (n,) s, t0 = t_s[0]. See the module docstring."""
+    t = np.asarray(t_s, dtype=float).ravel()
+    x2 = np.asarray(x, dtype=float).reshape(t.size, -1)
+    n, k = x2.shape
+    nan = math.nan
+    if n < MIN_WINDOW_SAMPLES:
+        return DecayFit(nan, nan, nan, nan, n, False, f"only {n} samples after the move")
+    dt = t - t[0]
+    grid = np.asarray(tau_grid_s, dtype=float)
+    z = np.exp(-dt[None, :] / grid[:, None])  # (G, n)
+    rss, c, A = _ls_rss(z, x2)
+    if not np.any(np.isfinite(rss)):
+        return DecayFit(nan, nan, nan, nan, n, False, "the samples span no time")
+    g = int(np.nanargmin(rss))
+    dof = n * k - (2 * k + 1)
+    sigma = math.sqrt(max(float(rss[g]), 0.0) / dof) if dof > 0 else nan
+    amp = float(np.linalg.norm(A[g]))
+    if g == 0 or g == grid.size - 1:
+        return DecayFit(
+            float(grid[g]), nan, amp, sigma, n, False, "tau at the edge of the search grid"
+        )
+    # parabola through the three best grid points in log tau
+    lg = np.log(grid[g - 1 : g + 2])
+    r = rss[g - 1 : g + 2]
+    den = r[0] - 2.0 * r[1] + r[2]
+    step = lg[1] - lg[0]
+    off = 0.5 * (r[0] - r[2]) / den * step if den > 0 else 0.0
+    tau = float(np.exp(lg[1] + np.clip(off, -step, step)))
+    # refit (c, A) at tau; Gauss-Newton covariance of (c_k, A_k, tau)
+    zt = np.exp(-dt / tau)
+    rss1, c1, A1 = _ls_rss(zt[None, :], x2)
+    a_vec = A1[0]
+    sigma = math.sqrt(max(float(rss1[0]), 0.0) / dof) if dof > 0 else nan
+    amp = float(np.linalg.norm(a_vec))
+    # Jacobian per coordinate block: d/dc = 1, d/dA = z, d/dtau = A (t - t0)/tau^2 z
+    dz = dt / (tau * tau) * zt  # (n,)
+    J = np.zeros((n * k, 2 * k + 1))
+    for j in range(k):
+        rows = slice(j * n, (j + 1) * n)
+        J[rows, 2 * j] = 1.0
+        J[rows, 2 * j + 1] = zt
+        J[rows, 2 * k] = a_vec[j] * dz
+    try:
+        cov = np.linalg.inv(J.T @ J)
+        se = float(math.sqrt(max(cov[-1, -1], 0.0)) * sigma)
+    except np.linalg.LinAlgError:
+        se = nan
+    if not (math.isfinite(sigma) and amp >= MIN_AMPLITUDE_SNR * sigma):
+        return DecayFit(tau, se, amp, sigma, n, False, "decay amplitude within the noise")
+    if not (math.isfinite(se) and se <= MAX_REL_SE * tau):
+        return DecayFit(tau, se, amp, sigma, n, False, "tau poorly determined")
+    return DecayFit(tau, se, amp, sigma, n, True)
+
+
+@dataclass(frozen=True)
+class CreepEstimate:
+    """tau from a sweep: the median of the states' decay fits and its robust standard
+    error; n_states windows tried, n_used fitted well; spread_s = 1.4826 MAD (the
+    states' scatter); left_out counts the reasons of the others."""
+
+    tau_s: float
+    se_s: float
+    spread_s: float
+    n_states: int
+    n_used: int
+    left_out: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data; an unknown number (NaN) is None."""
+
+        def num(x: float) -> float | None:
+            return float(x) if math.isfinite(x) else None
+
+        return {
+            "tau_s": num(self.tau_s),
+            "se_s": num(self.se_s),
+            "spread_s": num(self.spread_s),
+            "n_states": self.n_states,
+            "n_used": self.n_used,
+            "left_out": dict(self.left_out),
+        }
+
+
+def combine_taus(fits: list[DecayFit]) -> CreepEstimate:
+    """The median tau of the fits that are ok, with its robust standard error
+    1.2533 * 1.4826 MAD / sqrt(n) (NaN with fewer than 3 usable states)."""
+    left: dict[str, int] = {}
+    for f in fits:
+        if not f.ok:
+            left[f.reason] = left.get(f.reason, 0) + 1
+    taus = np.array([f.tau_s for f in fits if f.ok], dtype=float)
+    n = int(taus.size)
+    if n == 0:
+        return CreepEstimate(math.nan, math.nan, math.nan, len(fits), 0, left)
+    med = float(np.median(taus))
+    spread = float(1.4826 * np.median(np.abs(taus - med))) if n > 1 else math.nan
+    se = 1.2533 * spread / math.sqrt(n) if n >= 3 else math.nan
+    return CreepEstimate(med, se, spread, len(fits), n, left)
+
+
+# ---------------------------------------------------------------------------------------
+# Decay windows of a sweep recording
+
+
+@dataclass(frozen=True)
+class DecayWindow:
+    """The frames of one settled state after its move ended: times (n,) s and platform
+    positions in frame B (n, 3) mm."""
+
+    index: int
+    time_s: np.ndarray
+    position_mm: np.ndarray
+
+
+def move_end_s(state: dict[str, Any], previous_theta_deg: np.ndarray, speed_rpm: float) -> float:
+    """When the state's move ended: the Maestro's "still" (``t_still_s``), or, when the
+    Maestro did not limit the speed (it reports "still" at once then), the command time
+    plus the largest angle step at ``speed_rpm`` (the servo's own top speed)."""
+    theta = np.asarray(state["theta_deg"], dtype=float)
+    step = float(np.max(np.abs(theta - previous_theta_deg)))
+    t_start = float(state["t_start_s"])
+    t_still = float(state.get("t_still_s") or t_start)
+    return max(t_still, t_start + step / (speed_rpm * 6.0))
+
+
+def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[DecayWindow]:
+    """Every settled state of a sweep recording with frames after its move: the platform
+    position in B from the move's end (+ MOVE_MARGIN_S) to the state's ``t_end_s``.
+
+    States are taken in the order they were run (``t_start_s``); the first has no known
+    previous position and is skipped. ``speed_rpm``: the servos' speed during the sweep's
+    moves (None: the sweep's ``/servo/targets`` speed, else the HS-785HB's top speed).
+    Empty when the recording has no frames of both bodies (``--log-frames none``).
+    """
+    from hsa_cli import kinematics
+    from hsa_cli.evaluation import paired_indices
+    from hsa_cli.sweep import NOMINAL_FULL_SPEED_RPM
+
+    bodies = rec.bodies()
+    if rig.base_body not in bodies or rig.platform_body not in bodies:
+        return []
+    b, p = rec.pose(rig.base_body), rec.pose(rig.platform_body)
+    if len(b.time_s) == 0 or len(p.time_s) == 0:
+        return []
+    ib, ip = paired_indices(b.frame_number, p.frame_number)
+    if np.any(b.frame_number < 0) or np.any(p.frame_number < 0):
+        ib, ip = paired_indices(np.round(b.time_s * 1e6), np.round(p.time_s * 1e6))
+    t = np.asarray(b.time_s, float)[ib]
+    good = np.asarray(b.tracking_valid, bool)[ib] & np.asarray(p.tracking_valid, bool)[ip]
+    bp, bq = np.asarray(b.position_m, float)[ib] * 1000.0, np.asarray(b.quat_xyzw, float)[ib]
+    pp, pq = np.asarray(p.position_m, float)[ip] * 1000.0, np.asarray(p.quat_xyzw, float)[ip]
+    good &= np.isfinite(bp).all(1) & np.isfinite(pp).all(1) & np.isfinite(bq).all(1)
+    good &= np.isfinite(pq).all(1) & np.isfinite(t)
+    t, bp, bq, pp, pq = t[good], bp[good], bq[good], pp[good], pq[good]
+    if t.size == 0:
+        return []
+    order = np.argsort(t, kind="stable")
+    t, bp, bq, pp, pq = t[order], bp[order], bq[order], pp[order], pq[order]
+    _rot, pos = kinematics.relative_pose(bp, bq, pp, pq, rig.base_offset, rig.platform_offset)
+    if speed_rpm is None:
+        sp = rec.servo_targets.speed_rpm if len(rec.servo_targets) else np.array([])
+        sp = sp[np.isfinite(sp) & (sp > 0)]
+        speed_rpm = float(np.max(sp)) if sp.size else NOMINAL_FULL_SPEED_RPM
+    states = [
+        s
+        for s in rec.sweep_states
+        if isinstance(s.get("t_start_s"), int | float) and isinstance(s.get("theta_deg"), list)
+    ]
+    states.sort(key=lambda s: float(s["t_start_s"]))
+    out: list[DecayWindow] = []
+    prev: np.ndarray | None = None
+    for st in states:
+        theta = np.asarray(st["theta_deg"], dtype=float)
+        if (
+            prev is not None
+            and st.get("status") == "settled"
+            and isinstance(st.get("t_end_s"), int | float)
+            and theta.shape == (4,)
+        ):
+            t0 = move_end_s(st, prev, float(speed_rpm)) + MOVE_MARGIN_S
+            t1 = float(st["t_end_s"])
+            i0, i1 = np.searchsorted(t, [t0, t1], side="left")
+            i1 = int(np.searchsorted(t, t1, side="right"))
+            if i1 > i0:
+                out.append(DecayWindow(int(st.get("index", -1)), t[i0:i1], pos[i0:i1]))
+        if theta.shape == (4,):
+            prev = theta
+    return out
+
+
+def estimate_creep(windows: list[DecayWindow]) -> CreepEstimate:
+    """tau from decay windows: :func:`fit_decay` on each, :func:`combine_taus` over all."""
+    return combine_taus([fit_decay(w.time_s, w.position_mm) for w in windows])
