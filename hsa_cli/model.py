@@ -59,6 +59,7 @@ YAW0_MAX_DEG = 180.0  # |platform yaw at tau = 0|
 TAU_SCALE_DEG = (1.0, 1440.0)  # the scale t = tau / tau_scale of the twist length terms
 TWIST_LENGTH_MAX_MM = 100.0  # |per-HSA twist length term e_i or c_i|
 TAU_RANGE_DEG = (-1440.0, 1440.0)  # tau = sum_i h_i theta_i: four turns at most
+CREEP_TAU_S = (0.0, 60.0)  # [creep] tau_s: the HSAs' first-order lag (0 = none)
 HAND_NAMES = ("right", "left")  # "right" = +1 in kinematics.twist_sum_deg
 DEFAULT_HANDEDNESS = (1.0, -1.0, 1.0, -1.0)  # the paper's alternating arrangement: A, C right
 
@@ -288,8 +289,10 @@ class Model:
     beta0_mm_per_deg: (4, 4), beta1_mm: (4,), order A, B, C, D. Beyond the paper (all
     optional, the defaults give the paper's model exactly): rigid ends ``rigid_end_mm`` at
     both ends of every HSA, the HSAs' ``handedness`` (+1 right, -1 left), the ``twist``
-    law (None: no yaw, no twist terms) and the range it was fitted on (``theta_min_deg`` /
-    ``theta_max_deg`` (4,) and ``tau_min_deg`` / ``tau_max_deg``; None when unknown).
+    law (None: no yaw, no twist terms), the range it was fitted on (``theta_min_deg`` /
+    ``theta_max_deg`` (4,) and ``tau_min_deg`` / ``tau_max_deg``; None when unknown) and
+    the HSAs' creep ``creep_tau_s`` (``[creep] tau_s``: predictions on a time series follow
+    the static ones through a first-order lag, :mod:`hsa_cli.creep`; None: no creep).
     """
 
     hsa_spacing_mm: float
@@ -305,6 +308,12 @@ class Model:
     theta_max_deg: np.ndarray | None = None
     tau_min_deg: float | None = None
     tau_max_deg: float | None = None
+    creep_tau_s: float | None = None
+
+    @property
+    def has_creep(self) -> bool:
+        """True when the model file has a [creep] section with a time constant above 0."""
+        return self.creep_tau_s is not None and self.creep_tau_s > 0
 
     @property
     def d_mm(self) -> float:
@@ -452,12 +461,21 @@ class Model:
                     f"{label}: range.tau_max_deg ({tau_hi:g}) is below "
                     f"range.tau_min_deg ({tau_lo:g}), expected max >= min"
                 )
+        creep_tau = None
+        if "creep" in data:
+            if not isinstance(data["creep"], dict):
+                raise ConfigError(
+                    f"{label}: key 'creep' = {_short(data['creep'])}, expected a table"
+                )
+            creep_tau = r.number("creep.tau_s", lo=CREEP_TAU_S[0], hi=CREEP_TAU_S[1], unit="s")
         if structure is None:
             prov = data.get("provenance")
             if isinstance(prov, dict) and isinstance(prov.get("structure"), str):
                 structure = prov["structure"][:40]
         extra = {
-            k: v for k, v in data.items() if k not in ("geometry", "coupling", "twist", "range")
+            k: v
+            for k, v in data.items()
+            if k not in ("geometry", "coupling", "twist", "range", "creep")
         }
         return cls(
             spacing,
@@ -473,11 +491,12 @@ class Model:
             theta_max_deg=tmax,
             tau_min_deg=tau_lo,
             tau_max_deg=tau_hi,
+            creep_tau_s=creep_tau,
         )
 
     def to_toml(self, header: str = "") -> str:
-        """TOML text in the model file format: [geometry], [coupling], then [twist] and
-        [range] when the model has them, then the extra (report) sections."""
+        """TOML text in the model file format: [geometry], [coupling], then [twist],
+        [range] and [creep] when the model has them, then the extra (report) sections."""
         import tomlkit
 
         doc = tomlkit.document()
@@ -515,8 +534,12 @@ class Model:
             rg.add("tau_min_deg", float(lo if self.tau_min_deg is None else self.tau_min_deg))
             rg.add("tau_max_deg", float(hi if self.tau_max_deg is None else self.tau_max_deg))
             doc.add("range", rg)
+        if self.creep_tau_s is not None:
+            cr = tomlkit.table()
+            cr.add("tau_s", float(self.creep_tau_s))
+            doc.add("creep", cr)
         for key, value in self.extra.items():
-            if key not in ("twist", "range"):
+            if key not in ("twist", "range", "creep"):
                 doc.add(key, value)
         return tomlkit.dumps(doc)
 

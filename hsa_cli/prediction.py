@@ -5,7 +5,9 @@ Pure numpy. ``model_pose`` is the forward kinematics a model file asks for: the 
 the twist-aware ``kinematics.predict_twist`` with the model's ``TwistLaw``
 (``Model.law()``: yaw law, per-HSA twist terms, rigid ends, handedness).
 ``extrapolating`` says which samples lie outside the range the model was fitted on
-(its ``[range]`` section).
+(its ``[range]`` section). ``model_pose_series`` predicts a time series with the model's
+creep (``[creep] tau_s``, :mod:`hsa_cli.creep`): the static lengths and yaw through a
+first-order lag, then the same forward kinematics.
 """
 
 from __future__ import annotations
@@ -62,6 +64,53 @@ def model_pose(
             R,
         )
     return kinematics.predict_twist(theta, model, model.law(), rotation=rotation)
+
+
+def static_lengths_yaw(theta_deg: np.ndarray, model: Model) -> tuple[np.ndarray, np.ndarray]:
+    """The settled HSA lengths (N, 4) mm and platform yaw (N,) rad the model gives for
+    servo angles (N, 4) deg (the inputs of the forward kinematics; yaw 0 without [twist])."""
+    theta = np.atleast_2d(np.asarray(theta_deg, dtype=float))
+    if not model.has_twist:
+        return (
+            kinematics.lengths_from_angles(theta, model.beta0_mm_per_deg, model.beta1_mm),
+            np.zeros(theta.shape[0]),
+        )
+    law = model.law()
+    return (
+        kinematics.lengths_from_angles_twist(theta, model.beta0_mm_per_deg, model.beta1_mm, law),
+        kinematics.yaw_from_angles(theta, law),
+    )
+
+
+def model_pose_series(
+    t_s: np.ndarray,
+    theta_deg: np.ndarray,
+    model: Model,
+    *,
+    segment: np.ndarray | None = None,
+    tau_s: float | None = None,
+    rotation: bool = False,
+) -> kinematics.PoseEstimate:
+    """Predicted pose of a time series: samples at times ``t_s`` (N,) s with servo angles
+    ``theta_deg`` (N, 4) deg, ``segment`` (N,) labelling independent series (recordings).
+
+    The static lengths and yaw (:func:`static_lengths_yaw`) pass through the first-order
+    lag ``creep.lag_filter`` with time constant ``tau_s`` (default: the model's
+    ``creep_tau_s``); each segment starts settled. Then the twist-aware forward
+    kinematics (``kinematics.pose_from_lengths_yaw``, rigid ends included). Without creep
+    (tau None or 0) this is :func:`model_pose` exactly.
+    """
+    tau = model.creep_tau_s if tau_s is None else tau_s
+    if tau is None or tau <= 0:
+        return model_pose(theta_deg, model, rotation=rotation)
+    from hsa_cli import creep
+
+    theta = np.atleast_2d(np.asarray(theta_deg, dtype=float))
+    L, psi = static_lengths_yaw(theta, model)
+    u = creep.lag_filter(t_s, np.column_stack([L, psi]), float(tau), segment)
+    return kinematics.pose_from_lengths_yaw(
+        u[:, :4], u[:, 4], model.d_mm, model.rigid_end_mm, rotation=rotation
+    )
 
 
 def extrapolating(theta_deg: np.ndarray, model: Model) -> np.ndarray:

@@ -123,6 +123,10 @@ BAD_MODEL = [
     ("range", "theta_max_deg", "[180, 180, 180, true]", "contains True"),
     ("range", "tau_min_deg", "-2000", "expected -1440..1440 deg"),
     ("coupling", "structure", "3", "expected a string"),
+    ("creep", "tau_s", "-0.1", "expected 0..60 s"),
+    ("creep", "tau_s", "61", "expected 0..60 s"),
+    ("creep", "tau_s", "nan", "expected a finite number"),
+    ("creep", "tau_s", '"0.3"', "expected a number"),
 ]
 
 
@@ -131,6 +135,7 @@ def test_bad_new_model_values_are_one_line(tmp_path, section, key, literal, mess
     text = (
         OLD_MODEL
         + ("\n[twist]\n" if section == "twist" else "")
+        + ("\n[creep]\ntau_s = 0.3\n" if section == "creep" else "")
         + (
             "\n[range]\ntheta_min_deg = [0, 0, 0, 0]\ntheta_max_deg = [180, 180, 180, 180]\n"
             if section == "range"
@@ -162,6 +167,24 @@ def test_range_max_below_min_and_sections_that_are_not_tables(tmp_path):
         load_model(write(tmp_path, "twist = 3\n" + OLD_MODEL))
     with pytest.raises(ConfigError, match="key 'range' = 'x', expected a table"):
         load_model(write(tmp_path, 'range = "x"\n' + OLD_MODEL))
+    with pytest.raises(ConfigError, match="key 'creep' = 0.3, expected a table"):
+        load_model(write(tmp_path, "creep = 0.3\n" + OLD_MODEL))
+    with pytest.raises(ConfigError, match="missing key 'creep.tau_s'"):
+        load_model(write(tmp_path, OLD_MODEL + "\n[creep]\n"))
+
+
+def test_creep_section_round_trip_and_absent_means_none(tmp_path):
+    """[creep] tau_s: absent = no creep (today's behaviour); 0 = a file that says none;
+    a time constant round-trips exactly and is not kept among the report sections."""
+    m = load_model(write(tmp_path, OLD_MODEL))
+    assert m.creep_tau_s is None and not m.has_creep and "[creep]" not in m.to_toml()
+    m = load_model(write(tmp_path, OLD_MODEL + "\n[creep]\ntau_s = 0\n", "zero.toml"))
+    assert m.creep_tau_s == 0.0 and not m.has_creep
+    assert "[creep]\ntau_s = 0.0" in m.to_toml()
+    m = full_model().replace(creep_tau_s=0.2999)
+    back = load_model(write(tmp_path, m.to_toml("fitted"), "creep.toml"))
+    assert back.creep_tau_s == 0.2999 and back.has_creep
+    assert "creep" not in back.extra and back.extra == {"provenance": {"n_states": 7}}
 
 
 def test_rig_geometry_handedness_and_rigid_end(tmp_path):

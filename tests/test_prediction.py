@@ -73,3 +73,59 @@ def test_extrapolating():
     )  # servo read-back at the edge: inside
     assert extrapolating(theta, m).tolist() == [False, True, True, True, False, False]
     assert extrapolating(theta[0], m).tolist() == [False]
+
+
+# ---------------------------------------------------------------------------------------
+# time series with the model's creep
+
+
+def twisting() -> Model:
+    m = coupled()
+    return m.replace(
+        twist=Twist(0.06, 0.5, 360.0, (0.1, -0.2, 0.3, -0.4), (1.0, 2.0, 3.0, 4.0)),
+        rigid_end_mm=5.0,
+    )
+
+
+def test_series_without_creep_is_model_pose_exactly():
+    from hsa_cli.prediction import model_pose_series
+
+    t = np.arange(len(THETA)) * 0.01
+    for m in (coupled(), twisting()):
+        a = model_pose(THETA, m, rotation=False)
+        for b in (
+            model_pose_series(t, THETA, m),  # no [creep]
+            model_pose_series(t, THETA, m.replace(creep_tau_s=0.0)),
+            model_pose_series(t, THETA, m.replace(creep_tau_s=0.3), tau_s=0.0),
+        ):
+            for name in ("lengths_mm", "yaw_rad", "alpha_rad", "phi_rad", "position_mm"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_series_with_creep_lags_the_static_lengths_and_yaw():
+    """The lengths and yaw the forward kinematics gets are the static ones through the lag;
+    the pose is the same kinematics of those (so a settled input gives the static pose)."""
+    from hsa_cli import creep
+    from hsa_cli.prediction import model_pose_series, static_lengths_yaw
+
+    t = np.cumsum(RNG.uniform(0.005, 0.02, len(THETA)))
+    seg = np.repeat([0, 1], len(THETA) // 2)
+    for m in (coupled(), twisting()):
+        m = m.replace(creep_tau_s=0.25)
+        pe = model_pose_series(t, THETA, m, segment=seg)
+        L, psi = static_lengths_yaw(THETA, m)
+        assert np.allclose(pe.lengths_mm, creep.lag_filter(t, L, 0.25, seg), atol=1e-12)
+        assert np.allclose(pe.yaw_rad, creep.lag_filter(t, psi, 0.25, seg), atol=1e-12)
+        ref = kinematics.pose_from_lengths_yaw(
+            pe.lengths_mm, pe.yaw_rad, m.d_mm, m.rigid_end_mm, rotation=False
+        )
+        assert np.array_equal(ref.position_mm, pe.position_mm)
+        # the first sample of each segment is settled: the static pose there
+        st = model_pose(THETA[[0, len(THETA) // 2]], m, rotation=False)
+        assert np.allclose(pe.position_mm[[0, len(THETA) // 2]], st.position_mm, atol=1e-9)
+        # a held state converges to the static pose
+        hold = np.repeat(THETA[:2], 200, axis=0)
+        th = np.arange(400) * 0.02
+        ph = model_pose_series(th, hold, m)
+        assert np.allclose(ph.position_mm[-1], model_pose(THETA[1:2], m).position_mm[0])
+        assert not np.allclose(ph.position_mm[201], model_pose(THETA[1:2], m).position_mm[0])
