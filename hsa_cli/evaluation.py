@@ -386,11 +386,51 @@ def observed_quantities(
     )
 
 
-def predicted_quantities(theta_deg: np.ndarray, model: Model) -> Quantities:
+def predicted_quantities(
+    theta_deg: np.ndarray,
+    model: Model,
+    *,
+    tau_s: float | None = None,
+    time_s: np.ndarray | None = None,
+    segment: np.ndarray | None = None,
+    series: np.ndarray | None = None,
+) -> Quantities:
     """What the model predicts from the servo angles theta_deg (N, 4):
-    ``prediction.model_pose`` (twist-aware when the model has a twist law or rigid ends)."""
+    ``prediction.model_pose`` (twist-aware when the model has a twist law or rigid ends).
+
+    With creep (``tau_s`` > 0 s, and the samples' ``time_s`` (N,) s and ``segment`` (N,)
+    recording index) the samples of time series (``series`` (N,) bool, default all) are
+    predicted through the first-order lag (``prediction.model_pose_series``, per segment);
+    the others (settled sweep states) statically."""
     from hsa_cli import prediction
 
+    if tau_s is not None and tau_s > 0 and time_s is not None:
+        th = np.atleast_2d(np.asarray(theta_deg, dtype=float))
+        n = th.shape[0]
+        sel = np.ones(n, bool) if series is None else np.asarray(series, bool)
+        seg = np.zeros(n, np.int64) if segment is None else np.asarray(segment)
+        L, pos = np.empty((n, 4)), np.empty((n, 3))
+        alpha, phi, yaw = np.empty(n), np.empty(n), np.empty(n)
+        for mask, pe in (
+            (
+                sel,
+                prediction.model_pose_series(
+                    np.asarray(time_s)[sel], th[sel], model, segment=seg[sel], tau_s=tau_s
+                )
+                if sel.any()
+                else None,
+            ),
+            (
+                ~sel,
+                prediction.model_pose(th[~sel], model, rotation=False) if (~sel).any() else None,
+            ),
+        ):
+            if pe is None:
+                continue
+            L[mask], pos[mask] = pe.lengths_mm, pe.position_mm
+            alpha[mask], phi[mask] = np.degrees(pe.alpha_rad), np.degrees(pe.phi_rad)
+            yaw[mask] = np.degrees(np.broadcast_to(pe.yaw_rad, pe.alpha_rad.shape))
+        return Quantities(L, pos, alpha, phi, yaw)
     pe = prediction.model_pose(theta_deg, model, rotation=False)
     return Quantities(
         np.asarray(pe.lengths_mm),
@@ -692,12 +732,17 @@ def evaluate(
     platform_offset: Offset | None = None,
     phi_min_alpha_deg: float = DEFAULT_PHI_MIN_ALPHA_DEG,
     names: Mapping[str, str] | None = None,
+    creep_tau_s: Mapping[str, float | None] | None = None,
+    series: np.ndarray | None = None,
 ) -> Evaluation:
     """Observe the samples once, predict with every model, and compute their errors.
 
     ``models``: role -> model; ``names``: role -> the name shown (default ``model_name``).
     A model with rigid ends is compared with the observed chords of the bending middles
     (the lengths it predicts); position, alpha, phi and yaw are observed once for all.
+    ``creep_tau_s``: role -> the creep time constant applied to that model's predictions
+    (s; None or absent: none) on the samples that are time series (``series`` (N,) bool,
+    default all), each recording (``samples.source``) starting settled.
     """
     if len(samples) == 0:
         raise InputError("no samples to evaluate")
@@ -714,7 +759,18 @@ def evaluate(
                     samples, d_mm, base_offset, platform_offset, rigid_end_mm=a
                 )
             observed_by_model[role] = by_end[a]
-    predicted = {name: predicted_quantities(samples.theta_deg, m) for name, m in models.items()}
+    taus = dict(creep_tau_s or {})
+    predicted = {
+        name: predicted_quantities(
+            samples.theta_deg,
+            m,
+            tau_s=taus.get(name),
+            time_s=samples.time_s,
+            segment=samples.source,
+            series=series,
+        )
+        for name, m in models.items()
+    }
     errors = {
         name: errors_of(
             predicted[name],
@@ -731,6 +787,7 @@ def evaluate(
             "structure": m.structure,
             "twist": m.has_twist,
             "rigid_end_mm": float(m.rigid_end_mm),
+            "creep_tau_s": taus.get(role) if (taus.get(role) or 0) > 0 else None,
         }
         for role, m in models.items()
     }

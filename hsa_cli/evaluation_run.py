@@ -1,8 +1,8 @@
 """`hsa evaluate`'s work without the printing: read the recordings (folders expanded,
 incomplete runs left out unless asked), choose the rig (:mod:`hsa_cli.rig_choice`), turn
 each recording into samples (:mod:`hsa_cli.samples`), evaluate the model, the baseline and
-every ``--compare`` model (:func:`hsa_cli.evaluation.evaluate`), and write the per-sample
-error CSV."""
+every ``--compare`` model (:func:`hsa_cli.evaluation.evaluate`) with the model's creep
+(:func:`creep_plan`), and write the per-sample error CSV."""
 
 from __future__ import annotations
 
@@ -98,6 +98,46 @@ def _compare_models(paths: list[Path] | None) -> list[Model]:
     return out
 
 
+def creep_plan(models: dict[str, Model], enabled: bool = True) -> dict[str, Any]:
+    """Which creep time constant each role's predictions get on time series.
+
+    The model (role ``model``) uses its own ``[creep] tau_s``. Creep is the HSAs', not the
+    coupling's, so the baseline and ``--compare`` models use their own ``[creep]`` when their
+    file has one (``tau_s = 0``: none) and otherwise the model's. ``enabled=False``
+    (``--no-creep``): none for any. Returns {"applied": bool, "reason": str, "roles":
+    {role: {"tau_s": float | None, "from": "own" | "model" | None}}}.
+    """
+    main = models.get("model")
+    main_tau = main.creep_tau_s if main is not None and main.has_creep else None
+    roles: dict[str, dict[str, Any]] = {}
+    for role, m in models.items():
+        if not enabled:
+            roles[role] = {"tau_s": None, "from": None}
+        elif m.creep_tau_s is not None:
+            roles[role] = {"tau_s": m.creep_tau_s if m.has_creep else None, "from": "own"}
+        elif main_tau is not None:
+            roles[role] = {"tau_s": main_tau, "from": "model"}
+        else:
+            roles[role] = {"tau_s": None, "from": None}
+    applied = any(r["tau_s"] for r in roles.values())
+    if not enabled:
+        reason = "not applied (--no-creep)"
+    elif main_tau is not None:
+        reason = (
+            f"applied: tau {main_tau:.4g} s from {model_name_of(main)} [creep] on time series "
+            "(the baseline and --compare models use their own [creep] when they have one)"
+        )
+    elif applied:
+        reason = "applied only to models whose own file has [creep] (the model has none)"
+    else:
+        reason = "not applied (the model file has no [creep] section)"
+    return {"applied": applied, "reason": reason, "roles": roles}
+
+
+def model_name_of(model: Model | None) -> str:
+    return "-" if model is None else ev.model_name(model)
+
+
 def run_evaluation(
     recordings: list[Path],
     model_path: Path | None,
@@ -107,6 +147,7 @@ def run_evaluation(
     lag_s: float,
     include_incomplete: bool = False,
     compare: list[Path] | None = None,
+    creep: bool = True,
 ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
     """Read, align and evaluate; returns (result, folder given, source names, counts).
 
@@ -116,6 +157,8 @@ def run_evaluation(
     Incomplete runs (:func:`incomplete_reason`) are left out unless ``include_incomplete``;
     ``counts["recordings_info"]`` lists every recording given (name, path, kind, complete,
     incomplete_reason, included) and ``counts["left_out"]`` the ones left out.
+    ``creep``: apply the models' creep (:func:`creep_plan`) to the samples of runs (not to
+    sweep states, which are settled); ``counts["creep"]`` says what was applied.
     """
     paths, folder = recording_paths(recordings)
     all_recs = [_read_recording(p) for p in paths]
@@ -156,23 +199,36 @@ def run_evaluation(
     }
     for m in models.values():
         ev.check_geometry(m, rig.hsa_spacing_mm)
+    plan = creep_plan(models, creep)
     parts, totals = (
         [],
         {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0, "outside_servo_range": 0},
     )
+    kinds: list[str] = []
     for i, rec in enumerate(recs):
         s, c, kind = samples_from_recording(rec, rig, i, lag_s)
         parts.append(s)
+        kinds.append(kind)
         totals["sweep_recordings"] += kind == "sweep"
         totals["untracked"] += c.untracked
         totals["outside_servo_range"] += c.outside_servo_range
     samples = ev.Samples.concat(parts)
+    series = np.asarray([k == "run" for k in kinds], dtype=bool)[samples.source]
     result = ev.evaluate(
-        samples, models, rig.d_mm, rig.base_offset, rig.platform_offset, phi_min_alpha_deg
+        samples,
+        models,
+        rig.d_mm,
+        rig.base_offset,
+        rig.platform_offset,
+        phi_min_alpha_deg,
+        creep_tau_s={role: r["tau_s"] for role, r in plan["roles"].items()},
+        series=series,
     )
+    plan["series_samples"] = int(np.count_nonzero(series))
     result.counts.update(totals)
     totals["model_source"] = model.source  # type: ignore[assignment]
     totals["recordings_info"] = infos  # type: ignore[assignment]
     totals["left_out"] = left_out  # type: ignore[assignment]
     totals["complete"] = [i["complete"] for i in infos if i["included"]]  # type: ignore
+    totals["creep"] = plan  # type: ignore[assignment]
     return result, folder, [p.name for p in paths], totals

@@ -46,6 +46,7 @@ def describe_model(result: ev.Evaluation, role: str) -> str:
             structure if structure != name else None,
             "twist" if info.get("twist") else None,
             f"rigid ends {info['rigid_end_mm']:g} mm" if info.get("rigid_end_mm") else None,
+            f"creep tau {info['creep_tau_s']:.4g} s" if info.get("creep_tau_s") else None,
         )
         if b
     ]
@@ -281,6 +282,15 @@ def evaluate_command(
             "sample stamped t is paired with the servo angles at t - lag.",
         ),
     ] = 0.0,
+    no_creep: Annotated[
+        bool,
+        typer.Option(
+            "--no-creep",
+            help="Predict every sample statically, without the model's \\[creep] lag "
+            "(by default runs are predicted through it: the model's tau for the model, and "
+            "for the baseline and --compare models unless their file has its own \\[creep]).",
+        ),
+    ] = False,
 ) -> None:
     """Error statistics (estimated - observed) of a model and a baseline on recordings."""
     if by not in (None, "speed"):
@@ -299,7 +309,15 @@ def evaluate_command(
         plots.require_matplotlib()  # fail before the work, with the install hint
         plots.check_figure_folder(plot_dir)
     result, folder, sources, counts = run_evaluation(
-        recordings, model, baseline, config, phi_min_alpha, lag_s, include_incomplete, compare
+        recordings,
+        model,
+        baseline,
+        config,
+        phi_min_alpha,
+        lag_s,
+        include_incomplete,
+        compare,
+        creep=not no_creep,
     )
     left_out = counts["left_out"]
     if left_out:
@@ -325,7 +343,13 @@ def evaluate_command(
         marks = {k: i["incomplete_reason"] for k, i in enumerate(included) if not i["complete"]}
         written = plots.write_figures(plot_dir, result, sources, force=force, incomplete=marks)
     if json_out:
-        print_json({**result.as_dict(by_speed=by_speed), "recordings": counts["recordings_info"]})
+        print_json(
+            {
+                **result.as_dict(by_speed=by_speed),
+                "recordings": counts["recordings_info"],
+                "creep": counts["creep"],
+            }
+        )
         return
     n = len(result.samples)
     reports = result.reports()
@@ -341,7 +365,8 @@ def evaluate_command(
     console.print(_model_table(escape(title), reports, labels))
     notes = [
         f"phi: {excluded} of {n} samples left out (observed alpha <= "
-        f"{result.phi_min_alpha_deg:g} deg)"
+        f"{result.phi_min_alpha_deg:g} deg)",
+        f"creep: {counts['creep']['reason']}",
     ]
     if counts["outside_servo_range"]:
         notes.append(

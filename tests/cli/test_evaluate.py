@@ -144,7 +144,8 @@ def test_json_truth_model_is_exact_and_baseline_is_not(tmp_path, truth_model):
     r = _run(rec, "--model", truth_model, "--json")
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert set(d) == {"models", "by_speed", "recordings"} and d["by_speed"] == {}
+    assert set(d) == {"models", "by_speed", "recordings", "creep"} and d["by_speed"] == {}
+    assert d["creep"]["applied"] is False  # the truth model has no [creep]
     assert d["recordings"] == [
         {
             "name": "run.mcap",
