@@ -5,6 +5,7 @@ decided; the model file's ``[provenance]`` and ``[fit]`` tables (:func:`model_te
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -14,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from hsa_cli import __version__, fitting
-from hsa_cli.errors import ConfigError, FitError
+from hsa_cli.creep import CreepEstimate
+from hsa_cli.errors import ConfigError, FitError, InputError
 from hsa_cli.model import Model
 from hsa_cli.model_selection import Selection, read_validation, select_model
 from hsa_cli.sweep_data import SweepData
@@ -85,8 +87,106 @@ FIT_KEYS = (
     "selection",
     "validation",
     "yaw_law",
+    "creep",
     "cv",
 )
+
+CREEP_MODES = ("auto", "off")
+
+
+def creep_option(value: str) -> str:
+    """``--creep auto|off|SECONDS`` checked: the mode, or the seconds as text (0..60)."""
+    from hsa_cli.model import CREEP_TAU_S
+
+    v = str(value).strip().lower()
+    if v in CREEP_MODES:
+        return v
+    try:
+        tau = float(v)
+    except ValueError:
+        tau = float("nan")
+    lo, hi = CREEP_TAU_S
+    if not (np.isfinite(tau) and lo <= tau <= hi):
+        raise InputError(
+            f"--creep {value!r}: expected auto, off or a time constant in seconds ({lo:g}..{hi:g})"
+        )
+    return f"{tau:g}"
+
+
+@dataclass
+class CreepDecision:
+    """What `hsa fit` decided about creep: the mode (auto, off, set), the time constant
+    written to the model's [creep] (None: no [creep] section), why, and the estimate from
+    the sweep's decays (auto) with its uncertainty and how many states it stands on."""
+
+    mode: str
+    tau_s: float | None
+    reason: str
+    estimate: CreepEstimate | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "mode": self.mode,
+            "tau_s": self.tau_s,
+            "applied": self.tau_s is not None and self.tau_s > 0,
+            "reason": self.reason,
+            "estimate": None if self.estimate is None else self.estimate.as_dict(),
+        }
+
+
+def decide_creep(data: SweepData, creep: str) -> CreepDecision:
+    """``--creep``: off (no [creep]); SECONDS (that tau); auto: estimate tau from the
+    frames after each move of the sweep recordings (:mod:`hsa_cli.creep`), left off with
+    the reason when the recordings have no such frames or no state's decay fits."""
+    from hsa_cli import creep as creep_mod
+    from hsa_cli.recording import read_recording
+
+    if creep == "off":
+        return CreepDecision("off", None, "--creep off")
+    if creep != "auto":
+        return CreepDecision("set", float(creep), f"--creep {creep} (set, not estimated)")
+    windows: list[creep_mod.DecayWindow] = []
+    modes = set()
+    for inp in data.inputs:
+        rec = read_recording(Path(inp["path"]))
+        mode = str(rec.metadata.get("sweep_log_frames", "") or "")
+        modes.add(mode)
+        if mode in ("none", "window"):
+            continue  # no frames after the moves (window: only the record windows)
+        windows += creep_mod.decay_windows(rec, data.rig)
+    if not windows:
+        if modes <= {"none"}:
+            why = "the sweep recordings have no mocap frames (--log-frames none)"
+        elif modes <= {"none", "window"}:
+            why = (
+                "the sweep recordings hold only each state's record window "
+                "(--log-frames window), not the decay after each move"
+            )
+        else:
+            why = "the sweep recordings have no frames of both bodies after the moves"
+        return CreepDecision(
+            "auto",
+            None,
+            f"not estimated: {why}; creep left off (record the sweep with --log-frames all, "
+            "or set it with --creep SECONDS)",
+        )
+    est = creep_mod.estimate_creep(windows)
+    if est.n_used == 0:
+        reasons = ", ".join(f"{k}: {v}" for k, v in est.left_out.items())
+        return CreepDecision(
+            "auto",
+            None,
+            f"not estimated: no state's decay after its move fitted ({reasons}); creep left off",
+            est,
+        )
+    se = "n/a" if not np.isfinite(est.se_s) else f"{est.se_s:.2g} s"
+    return CreepDecision(
+        "auto",
+        float(est.tau_s),
+        f"estimated: median of {est.n_used} of {est.n_states} states' decays after their "
+        f"moves (SE {se}, spread {est.spread_s:.2g} s)",
+        est,
+    )
 
 
 @dataclass
@@ -101,6 +201,7 @@ class FitOutcome:
     selection: Selection
     raw: bool
     min_valid_fraction: float
+    creep: CreepDecision | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """Everything, as plain data: the chosen fit (:func:`fit_result_dict`), the model
@@ -137,6 +238,7 @@ class FitOutcome:
             "from_raw_samples": self.raw,
             "min_valid_fraction": self.min_valid_fraction,
             "cv": None if self.cv is None else self.cv.summary(),
+            "creep": None if self.creep is None else self.creep.as_dict(),
         }
         return out
 
@@ -175,8 +277,13 @@ class FitOutcome:
             header=(
                 "hsa model fitted by `hsa fit` (L = beta0 @ theta + beta1, theta deg, L mm, order "
                 f"A-D).\nStructure: {res.structure}; twist model {'on' if cand.twist else 'off'}; "
-                f"rigid ends {cand.rigid_end_mm:g} mm. [provenance] says from what; [fit] how "
-                "well."
+                f"rigid ends {cand.rigid_end_mm:g} mm; creep "
+                + (
+                    f"tau {self.chosen.model.creep_tau_s:.4g} s"
+                    if self.chosen.model.has_creep
+                    else "off"
+                )
+                + ". [provenance] says from what; [fit] how well."
             )
         )
         try:  # the file must load back as a model before it replaces anything
@@ -197,16 +304,26 @@ def fit_sweep(
     seed: int,
     raw: bool,
     min_valid_fraction: float,
+    creep: str = "off",
 ) -> FitOutcome:
     """`hsa fit`'s work on gathered sweep data: choose the candidate
     (:func:`hsa_cli.model_selection.select_model`, judged on the ``validate`` recordings
     when given), fit it, fit every structure for the comparison, cross-validate when
-    ``cv_folds`` is given; a FitError when the chosen rest lengths are not positive."""
+    ``cv_folds`` is given; a FitError when the chosen rest lengths are not positive.
+    ``creep`` (``creep_option``: auto, off or seconds): :func:`decide_creep`; the time
+    constant goes to the model's [creep] and the --validate candidates are judged with it."""
     obs = data.observations()
+    decision = decide_creep(data, creep)
     val = read_validation(validate, data.rig) if validate else None
     holdout_k = min(cv_folds or 5, len(data.index))
-    sel = select_model(data, obs, structure, twist_mode, rigid_end, val, holdout_k, seed)
+    sel = select_model(
+        data, obs, structure, twist_mode, rigid_end, val, holdout_k, seed, decision.tau_s
+    )
     chosen_fc = fitting.fit_candidate(obs, sel.chosen, data.rig.hsa_spacing_mm)
+    if decision.tau_s is not None:
+        chosen_fc = dataclasses.replace(
+            chosen_fc, model=chosen_fc.model.replace(creep_tau_s=float(decision.tau_s))
+        )
     chosen = chosen_fc.fit
     a = sel.chosen.rigid_end_mm
     lengths = obs.lengths(a)
@@ -237,4 +354,4 @@ def fit_sweep(
             f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
             "HSA rest lengths (check the mocap offsets and body names)"
         )
-    return FitOutcome(data, chosen_fc, fits, cv, sel, raw, min_valid_fraction)
+    return FitOutcome(data, chosen_fc, fits, cv, sel, raw, min_valid_fraction, decision)

@@ -14,7 +14,7 @@ import numpy as np
 from hsa_cli import evaluation as ev
 from hsa_cli import fitting
 from hsa_cli.errors import FitError, RecordingError
-from hsa_cli.model import Rig
+from hsa_cli.model import Model, Rig
 from hsa_cli.samples import incomplete_reason, recording_paths, samples_from_recording
 from hsa_cli.sweep_data import SweepData
 
@@ -25,20 +25,23 @@ TWIST_MODES = ("auto", "on", "off")
 class Validation:
     """Play (or other) recordings to judge candidates on: per-sample servo angles and the
     observed platform position (N, 3) mm and yaw (N,) deg in frame B, read by the same
-    recording -> samples path as `hsa evaluate`."""
+    recording -> samples path as `hsa evaluate`; sample times (N,) s and which samples
+    are of time series (runs, predicted through creep) rather than settled sweep states."""
 
     names: list[str]
     theta_deg: np.ndarray
     position_mm: np.ndarray
     yaw_deg: np.ndarray
     source: np.ndarray  # (N,) index into names
+    time_s: np.ndarray | None = None
+    series: np.ndarray | None = None  # (N,) bool
 
 
 def read_validation(paths: list[Path], rig: Rig) -> Validation:
     from hsa_cli.recording import read_recording
 
     files, _ = recording_paths(paths)
-    parts = []
+    parts, kinds = [], []
     for i, p in enumerate(files):
         rec = read_recording(p)
         reason = incomplete_reason(rec)
@@ -46,7 +49,9 @@ def read_validation(paths: list[Path], rig: Rig) -> Validation:
             raise RecordingError(
                 f"--validate {p}: {reason} (expected a completed recording to judge the models on)"
             )
-        parts.append(samples_from_recording(rec, rig, i)[0])
+        s, _counts, kind = samples_from_recording(rec, rig, i)
+        parts.append(s)
+        kinds.append(kind)
     samples = ev.Samples.concat(parts)
     q = ev.observed_quantities(samples, rig.d_mm, rig.base_offset, rig.platform_offset)
     return Validation(
@@ -55,7 +60,27 @@ def read_validation(paths: list[Path], rig: Rig) -> Validation:
         np.asarray(q.position_mm),
         np.asarray(q.yaw_deg),
         np.asarray(samples.source),
+        np.asarray(samples.time_s),
+        np.asarray([k == "run" for k in kinds], dtype=bool)[samples.source],
     )
+
+
+def validation_errors(
+    model: Model, val: Validation, creep_tau_s: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(position error (N,) mm, yaw error (N,) deg) of ``model`` on ``val``: the runs'
+    samples through the creep lag with ``creep_tau_s`` (None or 0: static), the sweep
+    states' statically (``evaluation.predicted_quantities``)."""
+    pq = ev.predicted_quantities(
+        val.theta_deg,
+        model,
+        tau_s=creep_tau_s,
+        time_s=val.time_s,
+        segment=val.source,
+        series=val.series,
+    )
+    pos = np.linalg.norm(pq.position_mm - val.position_mm, axis=1)
+    return pos, np.asarray(ev.wrapped_deg(pq.yaw_deg - val.yaw_deg))
 
 
 @dataclass
@@ -118,8 +143,10 @@ class Selection:
         return out
 
 
-def _score_on_validation(fc: fitting.FittedCandidate, val: Validation) -> Scored:
-    pos, yaw = fitting.pose_errors(fc.model, val.theta_deg, val.position_mm, val.yaw_deg)
+def _score_on_validation(
+    fc: fitting.FittedCandidate, val: Validation, creep_tau_s: float | None = None
+) -> Scored:
+    pos, yaw = validation_errors(fc.model, val, creep_tau_s)
     per = [
         float(pos[val.source == i].mean()) for i in range(len(val.names)) if np.any(val.source == i)
     ]
@@ -141,8 +168,10 @@ def select_model(
     val: Validation | None,
     holdout_k: int,
     seed: int,
+    creep_tau_s: float | None = None,
 ) -> Selection:
-    """Choose structure, twist and rigid end (docs/fitting.md, "Choosing the model")."""
+    """Choose structure, twist and rigid end (docs/fitting.md, "Choosing the model");
+    candidates are judged on ``val``'s runs through the creep lag ``creep_tau_s``."""
     spacing = data.rig.hsa_spacing_mm
     law = None
     try:
@@ -180,7 +209,7 @@ def select_model(
                         fc = fitting.fit_candidate(obs, cand, spacing)
                     except FitError:
                         continue
-                    ranking.append(_score_on_validation(fc, val))
+                    ranking.append(_score_on_validation(fc, val, creep_tau_s))
         if not ranking:
             raise FitError("no structure can be fitted to these states (see --structure)")
         ranking.sort(key=lambda r: (r.position_mean_mm, r.n_params))

@@ -24,7 +24,7 @@ from hsa_cli import fitting
 from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, err_console, print_json
 from hsa_cli.errors import FitError, InputError
 from hsa_cli.files import check_new_output, write_text
-from hsa_cli.fit_output import fit_sweep
+from hsa_cli.fit_output import CreepDecision, creep_option, fit_sweep
 from hsa_cli.instron import read_instron_csv
 from hsa_cli.model import HSA_NAMES
 from hsa_cli.model_selection import TWIST_MODES, Scored, Selection
@@ -258,6 +258,7 @@ def render_report(
     out: Path | None,
     recordings: list[str],
     sel: Selection,
+    creep: CreepDecision | None = None,
 ) -> None:
     chosen = chosen_fc.fit
     c = data.counts
@@ -286,7 +287,10 @@ def render_report(
             _matrix_table(f"chosen: {chosen.structure}", chosen.beta0_mm_per_deg, chosen.beta1_mm)
         )
     r = chosen.residuals
-    t = Table(title=f"{chosen.structure}: fit per HSA (residual = estimated - observed, mm)")
+    t = Table(
+        title=f"{chosen.structure}: fit per HSA on {chosen.n_states} states "
+        "(residual = estimated - observed, mm)"
+    )
     for col in ("HSA", "R^2", "mean", "sd", "min", "max", "rms"):
         t.add_column(col, justify="right")
     for i, n in enumerate(HSA_NAMES):
@@ -310,7 +314,10 @@ def render_report(
     )
     console.print(t)
     if chosen.coefficients and len(chosen.coefficients) <= 40:
-        t = Table(title=f"{chosen.structure}: coefficients and standard errors (mm, deg)")
+        t = Table(
+            title=f"{chosen.structure}: coefficients and standard errors (mm, deg; "
+            f"{chosen.n_states} states, {chosen.n_params} parameters)"
+        )
         for col in ("coefficient", "value", "standard error"):
             t.add_column(col, justify="right")
         for k, (v, se) in chosen.coefficients.items():
@@ -332,6 +339,8 @@ def render_report(
         f"twist model: {'on' if sel.twist_on else 'off'} ({escape(sel.twist_reason)})",
         soft_wrap=True,
     )
+    if creep is not None:
+        console.print(escape(creep_line(creep)), soft_wrap=True)
     t = Table(
         title=f"structures on all states (in-sample, rigid end "
         f"{sel.chosen.rigid_end_mm:g} mm, no twist terms)"
@@ -386,6 +395,22 @@ def render_report(
     console.print(
         escape(outcome_line(chosen.structure, out, cv, recordings, _detail(sel))), soft_wrap=True
     )
+
+
+def creep_line(creep: CreepDecision) -> str:
+    """One line: the creep time constant written (and its uncertainty, from how many
+    states), or why there is none."""
+    est = creep.estimate
+    if creep.tau_s is not None and est is not None and creep.mode == "auto":
+        se = f" +- {est.se_s:.2g}" if math.isfinite(est.se_s) else " (SE n/a: < 3 states)"
+        return (
+            f"creep: tau = {creep.tau_s:.4g}{se} s, median of {est.n_used} of "
+            f"{est.n_states} states' decays after their moves (spread {est.spread_s:.2g} s)"
+            " -> [creep] tau_s"
+        )
+    if creep.tau_s is not None:
+        return f"creep: tau = {creep.tau_s:g} s ({creep.reason}) -> [creep] tau_s"
+    return f"creep: off ({creep.reason})"
 
 
 def _rigid_end_option(value: str | None) -> str | None:
@@ -498,11 +523,22 @@ def fit_recordings(
             "\\[fit]) here, whole or not at all; an existing file is kept unless --force.",
         ),
     ] = None,
+    creep: Annotated[
+        str,
+        typer.Option(
+            "--creep",
+            metavar="auto|off|SECONDS",
+            help="The HSAs' creep, a first-order lag written to the model's \\[creep] tau_s "
+            "(hsa evaluate applies it on runs): auto estimates tau from each state's decay "
+            "after its move (needs a sweep recorded with --log-frames all; without frames "
+            "it is left off, with a notice); off: none; SECONDS: that time constant.",
+        ),
+    ] = "auto",
     force: ForceOpt = False,
     json_out: JsonOpt = False,
 ) -> None:
-    """Fit L = beta0 theta + beta1 (and the twist model, rigid ends) to the settled states
-    of sweep recordings."""
+    """Fit L = beta0 theta + beta1 (and the twist model, rigid ends, creep) to the settled
+    states of sweep recordings."""
     if structure is not None and structure not in fitting.STRUCTURES:
         raise InputError(
             f"--structure {structure!r}: expected one of {', '.join(fitting.STRUCTURES)}"
@@ -510,6 +546,7 @@ def fit_recordings(
     if twist not in TWIST_MODES:
         raise InputError(f"--twist {twist!r}: expected one of {', '.join(TWIST_MODES)}")
     rigid_end = _rigid_end_option(rigid_end)
+    creep = creep_option(creep)
     if not 0.0 <= min_valid <= 1.0:
         raise InputError(f"--min-valid {min_valid:g}: expected a fraction between 0 and 1")
     if cv_folds is not None and cv_folds < 2:
@@ -536,11 +573,15 @@ def fit_recordings(
         seed=seed,
         raw=raw,
         min_valid_fraction=min_valid,
+        creep=creep,
     )
     chosen, cv, sel = outcome.chosen.fit, outcome.cv, outcome.selection
     if out is not None:
         write_text(out, outcome.model_text(), force=force, label=f"--out {out}")
     if json_out:
+        if outcome.creep is not None and outcome.creep.tau_s is None and creep == "auto":
+            # the report says it; with --json, stderr does
+            err_console.print(escape(creep_line(outcome.creep)), soft_wrap=True)
         print_json(
             {
                 **outcome.json_dict(),
@@ -553,4 +594,4 @@ def fit_recordings(
         if data.counts.missing:
             err_console.print(escape(coverage_line(data, names) or ""), soft_wrap=True)
         return
-    render_report(data, outcome.chosen, outcome.fits, cv, out, names, sel)
+    render_report(data, outcome.chosen, outcome.fits, cv, out, names, sel, outcome.creep)

@@ -747,3 +747,95 @@ def test_model_file_and_json_are_cut_from_one_dict(tmp_path, default_sweep):
         "n_params",
         "coefficients",
     }
+
+
+# ---------------------------------------------------------------------------------------
+# creep (--creep auto|off|SECONDS) and what the report stands on (issue 15)
+
+
+@pytest.fixture(scope="module")
+def twin_sweeps(tmp_path_factory):
+    """The simulated rig's 16-state sweep, with every frame and with none."""
+    folder = tmp_path_factory.mktemp("twin")
+    paths = {}
+    for frames in ("all", "none"):
+        p = folder / f"sweep_{frames}.mcap"
+        r = run("sweep", "--rig", "sim", "--step", "180", "--log-frames", frames, "-o", p, "-q")
+        assert r.exit_code == 0, r.output
+        paths[frames] = p
+    return paths
+
+
+def test_creep_auto_estimates_the_twins_tau_and_writes_it(tmp_path, twin_sweeps):
+    import tomllib
+
+    out = tmp_path / "m.toml"
+    r = run("fit", twin_sweeps["all"], "--structure", "uncoupled", "-o", out, "--json")
+    assert r.exit_code == 0, r.output
+    c = json.loads(r.stdout)["creep"]
+    assert c["mode"] == "auto" and c["applied"] is True
+    est = c["estimate"]
+    assert est["n_states"] == 15 and est["n_used"] >= 12  # what the estimate stands on
+    assert est["se_s"] > 0 and c["tau_s"] == est["tau_s"]
+    assert abs(c["tau_s"] - 0.3) < max(4 * est["se_s"], 0.01)  # the twin's tau
+    data = tomllib.loads(out.read_text())
+    assert data["creep"] == {"tau_s": c["tau_s"]}
+    assert data["fit"]["creep"]["estimate"]["n_used"] == est["n_used"]
+    r = run("fit", twin_sweeps["all"], "--structure", "uncoupled")
+    line = next(x for x in r.stdout.splitlines() if x.startswith("creep:"))
+    assert f"median of {est['n_used']} of 15 states" in line and "+-" in line
+
+
+def test_creep_without_frames_is_left_off_and_said(tmp_path, twin_sweeps):
+    out = tmp_path / "m.toml"
+    r = run("fit", twin_sweeps["none"], "--structure", "uncoupled", "-o", out, "--json")
+    assert r.exit_code == 0, r.output
+    c = json.loads(r.stdout)["creep"]
+    assert c["tau_s"] is None and c["applied"] is False
+    assert "no mocap frames (--log-frames none)" in c["reason"]
+    assert "no mocap frames" in r.stderr  # said on stderr with --json
+    assert "[creep]" not in out.read_text().split("[provenance]")[0]
+    r = run("fit", twin_sweeps["none"], "--structure", "uncoupled")
+    assert "creep: off (not estimated: the sweep recordings have no mocap frames" in r.stdout
+
+
+def test_creep_off_and_set(tmp_path, twin_sweeps):
+    from hsa_cli.model import load_model
+
+    r = run("fit", twin_sweeps["all"], "-s", "uncoupled", "--creep", "off", "-o", tmp_path / "a")
+    assert r.exit_code == 0, r.output
+    assert load_model(tmp_path / "a").creep_tau_s is None
+    assert "creep: off (--creep off)" in r.stdout
+    r = run("fit", twin_sweeps["none"], "-s", "uncoupled", "--creep", "0.5", "-o", tmp_path / "b")
+    assert r.exit_code == 0, r.output
+    assert load_model(tmp_path / "b").creep_tau_s == 0.5
+    assert "creep: tau = 0.5 s (--creep 0.5 (set, not estimated))" in r.stdout
+
+
+@pytest.mark.parametrize("value", ["x", "-1", "61", "nan", "inf"])
+def test_bad_creep_option_is_one_line(tmp_path, value):
+    r = run("fit", tmp_path / "none.mcap", "--creep", value)
+    assert r.exit_code == 2
+    assert f"--creep {value!r}: expected auto, off or a time constant in seconds" in r.stderr
+    assert "Traceback" not in r.output
+
+
+def test_report_says_how_many_states_and_the_standard_errors(default_sweep):
+    """Issue 15: the fit report says how many states it stands on and the uncertainty (SE)
+    of every coefficient, in the human report and in --json."""
+    r = run("fit", default_sweep, "--structure", "symmetric", "--twist", "off")
+    assert r.exit_code == 0, r.output
+    text = " ".join(r.stdout.split())  # table titles wrap at the terminal's width
+    assert "fit per HSA on 81 states" in text
+    assert "coefficients and standard errors (mm, deg; 81 states, 7 parameters)" in text
+    r = run("fit", default_sweep, "--structure", "symmetric", "--twist", "off", "--json")
+    obj = json.loads(r.stdout)
+    assert obj["n_states"] == 81 and obj["states"]["used"] == 81
+    assert set(obj["coefficients"]) == {
+        "g_s",
+        "g_a",
+        "g_d",
+        *(f"beta1_{n}" for n in "ABCD"),
+    }
+    for v in obj["coefficients"].values():
+        assert set(v) == {"value", "se"} and v["se"] is not None and v["se"] >= 0
