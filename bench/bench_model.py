@@ -10,7 +10,12 @@ On the twin (``hsa sweep --rig sim``, fast virtual clock, a coarse grid):
    recording -> samples path as ``hsa evaluate`` and each model's mean position error
    (mm) and mean |yaw error| (deg) is printed, with the ratios
    default / paper. Targets: <= 0.8 on composite, <= 0.5 on twist, yaw error <= 2 deg;
-3. optionally (``--validate``) ``hsa fit --validate`` on a FIRST pair of plays chooses
+3. with and without creep: ``hsa fit`` estimates the HSAs' creep (``[creep] tau_s``) from
+   the decay after each move (the sweep is recorded with ``--log-frames all`` for that), and
+   every figure is printed twice, predicted through the creep lag ("creep") and statically
+   ("static", ``hsa evaluate --no-creep``), plus the default with creep against the paper's
+   model as published (static): what part creep plays is the difference;
+4. optionally (``--validate``) ``hsa fit --validate`` on a FIRST pair of plays chooses
    among every structure / twist / rigid end (``--rigid-end auto``) on a pair of plays at
    10 rpm, and the chosen model is judged on the 15 rpm pair (so that its figure is not the
    one it was chosen on).
@@ -23,6 +28,7 @@ figures are what the fits give.
 
 Run:  python bench/bench_model.py [--step 60] [--twin default|real|both] [--validate]
 (--step 60: 256 states, about a minute per twin on one core; --step 30: 2401 states.)
+``--log-frames none`` records the sweep without frames as before (creep then stays off).
 """
 
 from __future__ import annotations
@@ -73,20 +79,21 @@ def sim_config(kind: str, folder: Path) -> Path:
     return p
 
 
-def judge(model_path: Path, recording: Path, rig) -> tuple[float, float, int]:
-    """(mean position error mm, mean |yaw error| deg, samples) of a model on a recording."""
-    from hsa_cli import fitting
+def judge(model_path: Path, recording: Path, rig, creep: bool) -> tuple[float, float, int]:
+    """(mean position error mm, mean |yaw error| deg, samples) of a model on a recording,
+    through the model's creep lag (``creep``) or statically, as ``hsa evaluate`` does."""
     from hsa_cli.model import load_model
-    from hsa_cli.model_selection import read_validation
+    from hsa_cli.model_selection import read_validation, validation_errors
 
+    model = load_model(model_path)
     val = read_validation([recording], rig)
-    pos, yaw = fitting.pose_errors(
-        load_model(model_path), val.theta_deg, val.position_mm, val.yaw_deg
-    )
+    pos, yaw = validation_errors(model, val, model.creep_tau_s if creep else None)
     return float(pos.mean()), float(np.mean(np.abs(yaw))), int(pos.size)
 
 
-def run_twin(kind: str, step: float, validate: bool, folder: Path) -> dict[str, object]:
+def run_twin(
+    kind: str, step: float, validate: bool, folder: Path, log_frames: str = "all"
+) -> dict[str, object]:
     from hsa_cli.model import load_rig
 
     cfg = sim_config(kind, folder)
@@ -101,7 +108,7 @@ def run_twin(kind: str, step: float, validate: bool, folder: Path) -> dict[str, 
         "--step",
         step,
         "--log-frames",
-        "none",
+        log_frames,
         "--out",
         sweep,
         "-q",
@@ -149,41 +156,62 @@ def run_twin(kind: str, step: float, validate: bool, folder: Path) -> dict[str, 
     from hsa_cli.model import load_model
 
     print(
-        f"\ntwin '{kind}' ({cfg.name}), sweep --step {step:g}: {t_sweep:.1f} s, fit {t_fit:.1f} s"
+        f"\ntwin '{kind}' ({cfg.name}), sweep --step {step:g} --log-frames {log_frames}: "
+        f"{t_sweep:.1f} s, fit {t_fit:.1f} s"
     )
     for name, p in models.items():
         m = load_model(p)
+        creep = f"creep tau {m.creep_tau_s:.4g} s" if m.has_creep else "no creep"
         print(
             f"  {name:9s} model: {m.structure}, twist "
-            f"{'on' if m.has_twist else 'off'}, rigid end {m.rigid_end_mm:g} mm"
+            f"{'on' if m.has_twist else 'off'}, rigid end {m.rigid_end_mm:g} mm, {creep}"
         )
     results: dict[str, object] = {}
+    cols = [f"{n} {how}" for how in ("creep", "static") for n in models]
     print(
-        f"  {'held-out play':14s} {'samples':>8s} "
-        + " ".join(f"{n + ' mm':>13s}" for n in models)
-        + f" {'default/paper':>14s} {'target':>7s} "
-        f"{'yaw deg (default, paper)':>26s}"
+        f"  {'held-out play':14s} {'samples':>7s} "
+        + " ".join(f"{c + ' mm':>17s}" for c in cols)
+        + f" {'ratio creep':>11s} {'ratio static':>12s} {'def+creep/paper':>15s} {'target':>6s}"
+        f" {'yaw deg (default, paper; creep)':>32s}"
     )
     for traj in trajectories:
         rec = plays[traj, 0]
-        row = {n: judge(p, rec, rig) for n, p in models.items()}
-        ratio = row["default"][0] / row["paper"][0]
+        row = {
+            (n, how): judge(p, rec, rig, how == "creep")
+            for how in ("creep", "static")
+            for n, p in models.items()
+        }
+        ratio_c = row["default", "creep"][0] / row["paper", "creep"][0]
+        ratio_s = row["default", "static"][0] / row["paper", "static"][0]
+        ratio_x = row["default", "creep"][0] / row["paper", "static"][0]
         target = 0.8 if traj == "composite" else 0.5
-        results[traj] = {"errors": row, "ratio": ratio, "target": target}
+        results[traj] = {
+            "errors": {f"{n} {how}": v for (n, how), v in row.items()},
+            "ratio_creep": ratio_c,
+            "ratio_static": ratio_s,
+            "ratio_default_creep_vs_paper_static": ratio_x,
+            "target": target,
+            "yaw_default_deg": row["default", "creep"][1],
+        }
         print(
-            f"  {traj:14s} {row['default'][2]:8d} "
-            + " ".join(f"{row[n][0]:13.3f}" for n in models)
-            + f" {ratio:14.3f} {target:7.1f} "
-            f"{row['default'][1]:13.2f} {row['paper'][1]:12.2f}"
+            f"  {traj:14s} {row['default', 'creep'][2]:7d} "
+            + " ".join(f"{row[n, how][0]:17.3f}" for how in ("creep", "static") for n in models)
+            + f" {ratio_c:11.3f} {ratio_s:12.3f} {ratio_x:15.3f} {target:6.1f}"
+            f" {row['default', 'creep'][1]:16.2f} {row['paper', 'creep'][1]:15.2f}"
         )
-        if "validated" in row:
-            results[traj]["validated_ratio"] = row["validated"][0] / row["paper"][0]
-    ok = all(r["ratio"] <= r["target"] for r in results.values())  # type: ignore[index]
-    yaw_ok = all(r["errors"]["default"][1] <= 2.0 for r in results.values())  # type: ignore
-    print(
-        f"  targets: position ratios {'met' if ok else 'NOT met'}; yaw error <= 2 deg "
-        f"{'met' if yaw_ok else 'NOT met'}"
-    )
+        if "validated" in models:
+            results[traj]["validated_ratio_creep"] = (
+                row["validated", "creep"][0] / row["paper", "creep"][0]
+            )
+    for key, what in (
+        ("ratio_creep", "both with creep"),
+        ("ratio_static", "both static"),
+        ("ratio_default_creep_vs_paper_static", "default with creep vs paper static"),
+    ):
+        ok = all(r[key] <= r["target"] for r in results.values())  # type: ignore[index]
+        print(f"  targets, position ratio ({what}): {'met' if ok else 'NOT met'}")
+    yaw_ok = all(r["yaw_default_deg"] <= 2.0 for r in results.values())  # type: ignore
+    print(f"  target, default yaw error <= 2 deg (creep): {'met' if yaw_ok else 'NOT met'}")
     return results
 
 
@@ -201,11 +229,17 @@ def main() -> None:
         action="store_true",
         help="also hsa fit --validate on one pair of plays, judged on another",
     )
+    ap.add_argument(
+        "--log-frames",
+        choices=("all", "none"),
+        default="all",
+        help="the sweep's frames: all (creep is estimated from them) or none (creep off)",
+    )
     args = ap.parse_args()
     kinds = ("default", "real") if args.twin == "both" else (args.twin,)
     with tempfile.TemporaryDirectory() as tmp:
         for kind in kinds:
-            run_twin(kind, args.step, args.validate, Path(tmp))
+            run_twin(kind, args.step, args.validate, Path(tmp), args.log_frames)
 
 
 if __name__ == "__main__":
