@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.recording import motive_csv as M
@@ -422,3 +424,40 @@ def test_small_blocks_give_the_same_take_and_recording(tmp_path, monkeypatch) ->
     cells[9] = "x"
     ls[12] = ",".join(cells)
     assert "line 13, column 10 (platform Rotation X): 'x'" in _err(tmp_path, "\r\n".join(ls))
+
+
+# --- hostile bytes ---------------------------------------------------------------------
+
+_FIXTURE_BYTES = {p.name: p.read_bytes() for p in (V121, V123, V124)}
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    name=st.sampled_from(sorted(_FIXTURE_BYTES)),
+    edits=st.lists(
+        st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 8), st.binary(max_size=6)),
+        min_size=1,
+        max_size=4,
+    ),
+)
+def test_mutated_files_parse_or_fail_with_one_line(tmp_path_factory, name, edits) -> None:
+    """Cut, dropped and inserted bytes anywhere: either a take or one RecordingError line,
+    never another exception; what parses keeps its promises (finite, unit quaternions)."""
+    data = bytearray(_FIXTURE_BYTES[name])
+    for where, drop, insert in edits:
+        i = int(where * len(data))
+        data[i : i + drop] = insert
+    p = tmp_path_factory.mktemp("fuzz") / "t.csv"
+    p.write_bytes(bytes(data))
+    try:
+        take = M.read_motive_csv(p)
+    except RecordingError as exc:
+        assert "\n" not in str(exc) and str(exc).startswith(str(p))
+        return
+    assert take.bodies and len(take) > 0
+    assert np.all(np.isfinite(take.time_s)) and np.all(np.diff(take.time_s) >= 0)
+    for body in take.bodies.values():
+        q = body.quat_xyzw[body.tracked]
+        np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+        assert np.all(np.abs(body.position_m[body.tracked]) <= M.MAX_POSITION_M)
+        assert np.isnan(body.position_m[~body.tracked]).all()
