@@ -245,3 +245,14 @@ def test_group_help_lists_both_imports() -> None:
     res = runner.invoke(app, ["import", "motive", "--help"], terminal_width=200)
     for opt in ("--out", "--bodies", "--utc-offset", "--start", "--servo", "--force"):
         assert opt in res.stdout
+
+
+def test_a_fifo_is_refused_without_blocking(tmp_path) -> None:
+    import os
+
+    fifo = tmp_path / "take.csv"
+    os.mkfifo(fifo)
+    for sub in ("motive", "csv"):
+        res = run("import", sub, fifo, "-o", tmp_path / "o.mcap")
+        one_line_error(res, "is a named pipe (FIFO)")
+    assert not (tmp_path / "o.mcap").exists()
