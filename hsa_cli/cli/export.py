@@ -147,6 +147,7 @@ def export_ros2(
         "messages": rep.messages,
         "topics": rep.topics,
         "poses": rep.poses,
+        "pose_topics": rep.pose_topics,
         "left_out": {
             "untracked": rep.untracked,
             "servo_without_angle": rep.servo_left_out,
@@ -163,7 +164,8 @@ def export_ros2(
         return
     console.print(f"wrote {rep.messages} messages to {out} (rosbag2 MCAP, CDR)")
     for body, n in rep.poses.items():
-        console.print(f"  /mocap/{body}/pose: {n} poses ({rep.untracked[body]} untracked left out)")
+        topic = rep.pose_topics[body]
+        console.print(f"  {topic}: {n} poses ({rep.untracked[body]} untracked left out)")
     console.print(f"  /tf: {rep.tf} frames; /servo/joint_states: {rep.joint_states}")
     console.print(
         f"  /tf_static: world_zup -> world, {rep.rotation_text}; up axis {rep.up_axis} "

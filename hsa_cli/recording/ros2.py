@@ -24,6 +24,7 @@ is written whole or not at all (:func:`hsa_cli.files.atomic_write`). docs/ros2.m
 from __future__ import annotations
 
 import math
+import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,6 +147,30 @@ def up_axis_for(rec: Recording, override: str | None) -> tuple[str, str]:
     return axis, "recording metadata"
 
 
+_NOT_NAME = re.compile(r"[^A-Za-z0-9_]+")
+
+
+def ros_topic_names(bodies: list[str]) -> dict[str, str]:
+    """The pose topic of each body: ``/mocap/<body>/pose`` with ``<body>`` made a valid ROS
+    2 name token (Motive allows names such as "Rigid Body 1"; ROS 2 topic tokens hold only
+    letters, digits and single underscores and do not start with a digit): other
+    characters become "_", repeats collapse, a leading digit gets "body_" before it; two
+    bodies that would share a token get "_2", "_3"... in name order. Frame ids in /tf keep
+    the body's own name (as the recording's own /tf has it)."""
+    out: dict[str, str] = {}
+    taken: set[str] = set()
+    for body in sorted(bodies):
+        token = re.sub(r"_+", "_", _NOT_NAME.sub("_", body)).strip("_") or "body"
+        if token[0].isdigit():
+            token = f"body_{token}"
+        base, k = token, 2
+        while token in taken:
+            token, k = f"{base}_{k}", k + 1
+        taken.add(token)
+        out[body] = f"/mocap/{token}/pose"
+    return out
+
+
 def _log_ns(rec: Recording, topic: str, time_s: np.ndarray) -> np.ndarray:
     """Exact log times (N,) int64 ns of ``topic``'s messages, in the order of the reader's
     arrays for it (``time_s`` (N,) epoch s): the float seconds lose up to ~0.2 us."""
@@ -170,6 +195,7 @@ class _BodySamples:
     [x, y, z (m), qx, qy, qz, qw] as recorded."""
 
     name: str
+    topic: str  # its ROS 2 pose topic (ros_topic_names)
     t_ns: np.ndarray
     pose7: np.ndarray
     left_out: int  # untracked samples (or without a finite pose)
@@ -183,6 +209,7 @@ class Ros2Report:
     up_axis: str
     up_axis_source: str
     poses: dict[str, int] = field(default_factory=dict)  # body -> PoseStamped written
+    pose_topics: dict[str, str] = field(default_factory=dict)  # body -> its ROS 2 topic
     untracked: dict[str, int] = field(default_factory=dict)  # body -> samples left out
     tf: int = 0  # TFMessages on /tf
     joint_states: int = 0
@@ -198,7 +225,7 @@ class Ros2Report:
         return "+90 deg about x (Y-up world)" if self.up_axis == "y" else "identity (Z-up world)"
 
 
-def _body_samples(rec: Recording, body: str) -> _BodySamples:
+def _body_samples(rec: Recording, body: str, topic: str) -> _BodySamples:
     p = rec.pose(body)
     t_ns = _log_ns(rec, pose_topic(body), p.time_s)
     keep = (
@@ -207,7 +234,7 @@ def _body_samples(rec: Recording, body: str) -> _BodySamples:
         & np.isfinite(p.quat_xyzw).all(axis=1)
     )
     pose7 = np.concatenate([p.position_m[keep], p.quat_xyzw[keep]], axis=1)
-    return _BodySamples(body, t_ns[keep], pose7, int(keep.size - np.count_nonzero(keep)))
+    return _BodySamples(body, topic, t_ns[keep], pose7, int(keep.size - np.count_nonzero(keep)))
 
 
 class _Stream(ABC):
@@ -246,7 +273,7 @@ class _PoseStream(_Stream):
     ros_type = POSE_STAMPED
 
     def __init__(self, b: _BodySamples) -> None:
-        self.topic = pose_topic(b.name)
+        self.topic = b.topic
         self.t_ns = b.t_ns
         self._sec, self._nsec = _stamps(b.t_ns)
         self._pose = b.pose7
@@ -349,7 +376,8 @@ def export_ros2(
     out = Path(out)
     rep = Ros2Report(out, axis, axis_from)
 
-    bodies = [_body_samples(rec, name) for name in rec.bodies()]
+    names = ros_topic_names(rec.bodies())
+    bodies = [_body_samples(rec, name, names[name]) for name in rec.bodies()]
     joints = _JointStream(rec)
     streams: list[_Stream] = [*(_PoseStream(b) for b in bodies), _TfStream(bodies), joints]
     t_all = np.concatenate([st.t_ns for st in streams]).astype(np.int64)
@@ -404,6 +432,7 @@ def export_ros2(
             rep.topics[st.topic] = st.ros_type
     for b in bodies:
         rep.poses[b.name] = int(b.t_ns.size)
+        rep.pose_topics[b.name] = b.topic
         rep.untracked[b.name] = b.left_out
     rep.tf = int(streams[-2].t_ns.size)
     rep.joint_states = int(joints.t_ns.size)
@@ -443,6 +472,7 @@ __all__ = [
     "Ros2Report",
     "export_ros2",
     "require_ros2_writer",
+    "ros_topic_names",
     "up_axis_for",
     "zup_rotation_xyzw",
 ]

@@ -30,6 +30,7 @@ from hsa_cli.recording.ros2 import (
     TF_MESSAGE,
     Ros2ExtraMissing,
     export_ros2,
+    ros_topic_names,
     up_axis_for,
     zup_rotation_xyzw,
 )
@@ -78,9 +79,10 @@ def check_against_source(src: Path, out: Path, up_axis: str = "y") -> dict[str, 
     types, msgs = read_bag(out)
     rec = read_recording(src)
     bodies = rec.bodies()
+    topic = ros_topic_names(bodies)
     want_types = {"/tf_static": TF_MESSAGE}
     for b in bodies:
-        want_types[f"/mocap/{b}/pose"] = POSE_STAMPED
+        want_types[topic[b]] = POSE_STAMPED
     # poses: every tracked sample with a finite pose, nothing else, values exact
     frames: dict[int, list[tuple[str, list[float], list[float]]]] = {}
     for b in bodies:
@@ -96,7 +98,7 @@ def check_against_source(src: Path, out: Path, up_axis: str = "y") -> dict[str, 
                 continue
             want.append((t, xyz, quat))
             frames.setdefault(t, []).append((b, xyz, quat))
-        got = msgs.get(f"/mocap/{b}/pose", [])
+        got = msgs.get(topic[b], [])
         assert len(got) == len(want), b
         for (t, xyz, quat), (gt, m) in zip(want, got, strict=True):
             assert gt == t and stamp_ns(m.header) == t
@@ -105,7 +107,7 @@ def check_against_source(src: Path, out: Path, up_axis: str = "y") -> dict[str, 
             assert [pos.x, pos.y, pos.z] == xyz
             assert [ori.x, ori.y, ori.z, ori.w] == quat
         if not want:
-            del want_types[f"/mocap/{b}/pose"]
+            del want_types[topic[b]]
     # /tf: one message per frame with a tracked body, every tracked body in it
     if frames:
         want_types["/tf"] = TF_MESSAGE
@@ -356,3 +358,30 @@ def test_times_past_int32_seconds_are_refused(tmp_path):
     with pytest.raises(RecordingError, match="int32 seconds"):
         export_ros2(read_recording(src), tmp_path / "o.mcap")
     assert not (tmp_path / "o.mcap").exists()
+
+
+def test_body_names_become_valid_ros2_topics(tmp_path):
+    assert ros_topic_names(["platform", "base"]) == {
+        "base": "/mocap/base/pose",
+        "platform": "/mocap/platform/pose",
+    }
+    assert ros_topic_names(["Rigid Body 1", "1st", "a b", "a_b", "x__y-", "--"]) == {
+        "--": "/mocap/body/pose",
+        "1st": "/mocap/body_1st/pose",
+        "Rigid Body 1": "/mocap/Rigid_Body_1/pose",
+        "a b": "/mocap/a_b/pose",
+        "a_b": "/mocap/a_b_2/pose",
+        "x__y-": "/mocap/x_y/pose",
+    }
+    src = tmp_path / "motive.mcap"
+    clock = FastClock(1_767_225_600.0)
+    with RecordingWriter(src, clock=clock, background_flush=False) as w:
+        for i in range(4):
+            t = 1_767_225_600.0 + i / 100
+            clock.advance_to(t)
+            pose = BodyPose("Rigid Body 1", 1, (0.0, 0.01 * i, 0.0), (0.0, 0.0, 0.0, 1.0))
+            w.write_mocap_frame(MocapFrame(i, i / 100, t, {"Rigid Body 1": pose}))
+    rep = export_ros2(read_recording(src), tmp_path / "o.mcap")
+    assert rep.pose_topics == {"Rigid Body 1": "/mocap/Rigid_Body_1/pose"}
+    counts = check_against_source(src, tmp_path / "o.mcap")  # /tf child: "Rigid Body 1"
+    assert counts["/mocap/Rigid_Body_1/pose"] == 4 and counts["/tf"] == 4
