@@ -378,6 +378,11 @@ def _headings(p: Path, reader: Any) -> tuple[_Columns, int]:
             )
     for key in cols.order:
         missing = [_COMPONENT_NAMES[k] for k in range(7) if cols.where[key][k] < 0]
+        if missing == ["Rotation W"]:  # three rotation columns: Euler angles
+            raise RecordingError(
+                f"{p}: rigid body {key[0]!r} has Rotation X Y Z but no W (Euler angles; "
+                "expected a quaternion: export again with Rotation Type = Quaternion)"
+            )
         if missing:
             raise RecordingError(
                 f"{p}: rigid body {key[0]!r} has no {', '.join(missing)} column(s) "

@@ -165,6 +165,18 @@ def test_euler_rotation_is_refused(tmp_path) -> None:
     ls[6] = ls[6].replace("X,Y,Z,W,X,Y,Z,X,Y,Z,W", "X,Y,Z,Q,X,Y,Z,X,Y,Z,W")
     msg = _err(tmp_path, "\r\n".join(ls))
     assert "column 6" in msg and "'Rotation Q'" in msg and "Quaternion" in msg
+    # Euler columns (Rotation X Y Z, no W) under a header that claims Quaternion
+    ls = lines(V121)
+    for i in (2, 3, 4, 5, 6):
+        cells = ls[i].split(",")
+        del cells[5]  # base Rotation W
+        ls[i] = ",".join(cells)
+    for i in range(7, 13):
+        cells = ls[i].split(",")
+        del cells[5]
+        ls[i] = ",".join(cells)
+    msg = _err(tmp_path, "\r\n".join(ls))
+    assert "rigid body 'base' has Rotation X Y Z but no W (Euler angles" in msg
 
 
 @pytest.mark.parametrize(
