@@ -126,3 +126,22 @@ def test_group_help_matches_the_listing():
     res = runner.invoke(app, ["export", "ros2", "--help"], terminal_width=200)
     assert res.exit_code == 0
     assert "pip install 'hsa[ros2]'" in res.stdout and "--up-axis" in res.stdout
+
+
+def test_crashed_recording_exports_what_it_holds(tmp_path):
+    from hsa_cli.recording import read_recording
+    from tests.recording.test_csv_table import make_recording
+
+    data = make_recording(tmp_path / "r.mcap", n=2000).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    before = read_recording(cut)
+    assert before.recovered is not None
+    out = tmp_path / "o.mcap"
+    res = runner.invoke(app, ["export", "ros2", str(cut), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "note: input was not finished" in " ".join(res.stdout.split())
+    with AnyReader([out]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    tracked = int(before.pose("platform").tracking_valid.sum())
+    assert counts["/mocap/platform/pose"] == tracked > 0
