@@ -68,7 +68,8 @@ MAX_POSITION_M = 100.0  # |x|, |y|, |z| <= 100 m: no capture volume is larger
 MAX_TIME_S = 1e7  # Time (Seconds) < 1e7 s (115 days)
 MAX_FRAME = 2**53
 QUAT_NORM_TOL = 1e-3  # |norm - 1| <= 1e-3 is normalised; beyond it is refused
-_BLOCK_ROWS = 8192
+_BLOCK_ROWS = 8192  # rows converted at a time ...
+_BLOCK_CHARS = 8 << 20  # ... or fewer, when their kept cells hold this much text
 
 # Length Units as Motive names them (its export dialog offers these three) -> metres.
 LENGTH_UNITS_M = {"meters": 1.0, "centimeters": 0.01, "millimeters": 0.001}
@@ -496,8 +497,9 @@ def _parse(p: Path, reader: Any) -> MotiveTake:
     wanted = [0, 1] + [i for k in keys for i in cols.where[k] if i >= 0]
     parts: list[list[np.ndarray]] = [[] for _ in wanted]
     line_parts: list[np.ndarray] = []
-    rows: list[list[str]] = []
+    rows: list[tuple[str, ...]] = []  # only the wanted cells of a row are kept
     lines: list[int] = []
+    kept = 0  # characters held in ``rows``
     names = ["Frame", "Time (Seconds)"] + [
         f"{k[0]} {_COMPONENT_NAMES[s]}" for k in keys for s in range(8) if cols.where[k][s] >= 0
     ]
@@ -506,7 +508,7 @@ def _parse(p: Path, reader: Any) -> MotiveTake:
 
     def convert() -> None:
         ln = np.array(lines, np.int64)
-        for j, cells in enumerate(zip(*map(pick, rows), strict=True)):
+        for j, cells in enumerate(zip(*rows, strict=True)):
             parts[j].append(_convert(p, names[j], wanted[j], cells, ln, j >= 2))
         line_parts.append(ln)
         rows.clear()
@@ -522,10 +524,13 @@ def _parse(p: Path, reader: Any) -> MotiveTake:
                     f"{p}: line {reader.line_num} has {n} cells, expected {ncols} "
                     "(one per heading column)"
                 )
-        rows.append(r)
+        kept_row = pick(r)
+        rows.append(kept_row)
         lines.append(reader.line_num)
-        if len(rows) >= _BLOCK_ROWS:
+        kept += sum(map(len, kept_row))
+        if len(rows) >= _BLOCK_ROWS or kept >= _BLOCK_CHARS:
             convert()
+            kept = 0
     if rows:
         convert()
     if not line_parts:

@@ -438,6 +438,20 @@ def test_small_blocks_give_the_same_take_and_recording(tmp_path, monkeypatch) ->
     assert "line 13, column 10 (platform Rotation X): 'x'" in _err(tmp_path, "\r\n".join(ls))
 
 
+def test_blocks_are_bounded_by_text_too(monkeypatch) -> None:
+    """A block ends when its kept cells hold _BLOCK_CHARS characters (long cells cannot
+    pile up 8192 rows' worth); the result is the same."""
+    ref = M.read_motive_csv(V123)
+    monkeypatch.setattr(M, "_BLOCK_CHARS", 40)
+    calls = []
+    real = M._convert
+    monkeypatch.setattr(M, "_convert", lambda *a: calls.append(a[2]) or real(*a))
+    take = M.read_motive_csv(V123)
+    assert calls.count(0) == 10  # one block per row: each row keeps > 40 characters
+    for name, body in ref.bodies.items():
+        np.testing.assert_array_equal(take.bodies[name].position_m, body.position_m)
+
+
 # --- hostile bytes ---------------------------------------------------------------------
 
 _FIXTURE_BYTES = {p.name: p.read_bytes() for p in (V121, V123, V124)}
