@@ -23,7 +23,6 @@ is written whole or not at all (:func:`hsa_cli.files.atomic_write`). docs/ros2.m
 
 from __future__ import annotations
 
-import math
 import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -34,19 +33,24 @@ import numpy as np
 
 from hsa_cli import __version__
 from hsa_cli.errors import HsaError, InputError, RecordingError
-from hsa_cli.recording.layouts import SERVO_STATE_TOPIC, WORLD_FRAME, pose_topic
+from hsa_cli.recording.layouts import (
+    SERVO_STATE_TOPIC,
+    TF_STATIC_TOPIC,
+    TF_TOPIC,
+    UP_AXES,
+    WORLD_FRAME,
+    ZUP_FRAME,
+    pose_topic,
+    zup_rotation_xyzw,
+)
 from hsa_cli.recording.reader import Recording
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 
-TF_TOPIC = "/tf"
-TF_STATIC_TOPIC = "/tf_static"
 JOINT_STATES_TOPIC = "/servo/joint_states"
-ZUP_FRAME = "world_zup"  # the parent of the static transform: z up for viewers
 JOINT_NAMES = ("A", "B", "C", "D")
-UP_AXES = ("y", "z")
 EXTRA_HINT = "pip install 'hsa[ros2]'"
 
 _SEP = "=" * 80
@@ -113,18 +117,6 @@ def require_ros2_writer() -> Any:
             f"optional extra: {EXTRA_HINT})"
         ) from None
     return Writer
-
-
-def zup_rotation_xyzw(up_axis: str) -> tuple[float, float, float, float]:
-    """Rotation (quaternion x y z w) of the static transform ``world_zup`` -> ``world``:
-    the recording's world expressed in a Z-up frame. Y-up: +90 deg about x (maps the
-    world's y to z); Z-up: identity."""
-    if up_axis == "y":
-        h = math.sqrt(0.5)
-        return (h, 0.0, 0.0, h)
-    if up_axis == "z":
-        return (0.0, 0.0, 0.0, 1.0)
-    raise InputError(f"up axis {up_axis!r}: expected one of {', '.join(UP_AXES)}")
 
 
 def up_axis_for(rec: Recording, override: str | None) -> tuple[str, str]:
