@@ -28,7 +28,6 @@ MCAP writer (``mcap_file.McapFile``).
 
 from __future__ import annotations
 
-import heapq
 import json
 import math
 import os
@@ -54,7 +53,7 @@ from hsa_cli.recording.layouts import (
     SWEEP_STATE_TOPIC,
     schema_text,
 )
-from hsa_cli.recording.mcap_file import MSG_HDR, OP_MESSAGE, McapFile, Sink
+from hsa_cli.recording.mcap_file import McapFile, Sink
 
 REPLACED_TOPIC = "/sweep/state_replaced"  # sweep states a later piece re-recorded
 # Static transforms (the Z-up frame for viewers): every file has the same one at its start;
@@ -129,6 +128,24 @@ def _topic_spans(rec: R.Recording) -> dict[str, tuple[int, int, int]]:
     return out
 
 
+def _check_schemas(labels: list[str], recs: list[R.Recording]) -> None:
+    """RecordingError for a topic whose messages are of another encoding or schema in
+    another file (the merged topic would not decode as one)."""
+    first: dict[str, tuple[str, str, str]] = {}
+    for label, rec in zip(labels, recs, strict=True):
+        for ch in rec._walker.channels.values():
+            if not ch.count:
+                continue
+            kind = (ch.encoding, ch.schema_name)
+            seen = first.setdefault(ch.topic, (*kind, label))
+            if seen[:2] != kind:
+                raise RecordingError(
+                    f"{label} has {ch.topic} as {kind[1] or 'no schema'} ({kind[0] or 'no '}"
+                    f"encoding), {seen[2]} as {seen[1] or 'no schema'} ({seen[0]}); expected "
+                    "one schema per topic"
+                )
+
+
 def _check_overlaps(labels: list[str], recs: list[R.Recording], sweep: list[bool]) -> None:
     """InputError for a topic two files hold over overlapping times (sweep pieces among
     themselves excepted)."""
@@ -179,26 +196,30 @@ def _schema_key(rec: R.Recording, topic: str) -> tuple[str, str, bytes]:
     return key
 
 
-class _Cursor:
-    """The messages of one loaded chunk of input ``fi``, sorted by log time."""
+class _Chunk:
+    """One loaded chunk of input ``fi``: its records (``raw``) and its messages sorted by
+    log time (then by place in the chunk): log time, output channel, body start and end."""
 
-    __slots__ = ("fi", "raw", "t", "cid", "start", "end", "pos")
+    __slots__ = ("fi", "raw", "t", "cid", "start", "end")
 
     def __init__(
-        self, fi: int, raw: bytes, spans: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
+        self,
+        fi: int,
+        raw: bytes,
+        spans: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+        out_cid: dict[int, int],
     ) -> None:
         self.fi = fi
         self.raw = raw
-        cids = [np.full(s.shape[0], c, np.int64) for c, (s, _e, _t) in spans.items()]
+        cids = [np.full(s.shape[0], out_cid[c], np.int64) for c, (s, _e, _t) in spans.items()]
         start = np.concatenate([s for s, _e, _t in spans.values()]).astype(np.int64)
         end = np.concatenate([e for _s, e, _t in spans.values()]).astype(np.int64)
         t = np.concatenate([t for _s, _e, t in spans.values()]).astype(np.int64)
-        order = np.lexsort((start, t))  # by time, then by place in the chunk
+        order = np.lexsort((start, t))
         self.t = t[order]
         self.cid = np.concatenate(cids)[order]
         self.start = start[order]
         self.end = end[order]
-        self.pos = 0
 
 
 def _piece_start_ns(piece: Any, prev: int) -> int:
@@ -274,6 +295,7 @@ def _merge(
         if foreign_sweep is not None:
             raise RecordingError(f"{lab}: {SWEEP_STATE_TOPIC} is {foreign_sweep}, expected JSON")
     sweep = [_is_sweep(r) for r in recs]
+    _check_schemas(labels, recs)
     _check_overlaps(labels, recs, sweep)
     rig_text, rig_from = _rig_text(labels, recs)
     notices: list[str] = []
@@ -485,7 +507,7 @@ def _write(
             walkers.append(wk)
             readers.append(R._Reading(rec.path, rec._fh.fileno()))
 
-        def load(fi: int, piece: Any) -> _Cursor | None:
+        def load(fi: int, piece: Any) -> _Chunk | None:
             try:
                 raw = readers[fi].load(piece)
                 spans = walkers[fi].spans_of(raw, piece, set(in_map[fi]))
@@ -494,76 +516,110 @@ def _write(
                     f"{recs[fi].path}: the file changed while being read"
                 ) from None
             spans = {c: v for c, v in spans.items() if c in in_map[fi] and v[0].shape[0]}
-            return _Cursor(fi, raw, spans) if spans else None
+            return _Chunk(fi, raw, spans, in_map[fi]) if spans else None
 
-        seqs: dict[int, int] = {}
         static_ids = {v for k, v in chan_ids.items() if k[0] == TF_STATIC}
         static_seen: set[tuple[int, bytes]] = set()
-        parts: list[bytes] = []
-        metas: list[tuple[int, int, int]] = []
-        size = 0
-        pack = MSG_HDR.pack
-        heap: list[tuple[int, int, int, _Cursor]] = []
-        order = 0
+        sweep_ids = set(replaced_of)
+        special = np.array(sorted(sweep_ids | static_ids), np.int64)
+        seq_next: Counter[int] = Counter()
+
+        # The messages of the loaded chunks not yet written, in log-time order: time,
+        # output channel, chunk number, body start and end in that chunk's records.
+        live: dict[int, _Chunk] = {}
+        pt = pc = pk = pa = pb = np.zeros(0, np.int64)
+        out_bytes = 0
         qi = 0
         while True:
-            while qi < len(queue) and (not heap or queue[qi][0] <= heap[0][0]):
+            mark = queue[qi][0] if qi < len(queue) else None
+            if mark is not None and (pt.size == 0 or pt[0] >= mark):
+                # the next chunk may hold messages as old as the oldest pending: load it
                 _t0, fi, _k, piece = queue[qi]
+                loaded = load(fi, piece)
+                if loaded is not None:
+                    live[qi] = loaded
+                    t_all = np.concatenate([pt, loaded.t])
+                    order = np.argsort(t_all, kind="stable")  # pending first on a tie
+                    pt = t_all[order]
+                    pc = np.concatenate([pc, loaded.cid])[order]
+                    pk = np.concatenate([pk, np.full(loaded.t.shape[0], qi, np.int64)])[order]
+                    pa = np.concatenate([pa, loaded.start])[order]
+                    pb = np.concatenate([pb, loaded.end])[order]
                 qi += 1
-                cur = load(fi, piece)
-                if cur is not None:
-                    order += 1
-                    heapq.heappush(heap, (int(cur.t[0]), fi, order, cur))
-            if not heap:
+                continue
+            if pt.size == 0:
                 break
-            _h, fi, _o, cur = heapq.heappop(heap)
-            limit = min(
-                heap[0][0] if heap else math.inf, queue[qi][0] if qi < len(queue) else math.inf
-            )
-            stop = (
-                cur.t.shape[0]
-                if limit == math.inf
-                else max(int(np.searchsorted(cur.t, limit, side="right")), cur.pos + 1)
-            )
-            raw = cur.raw
-            cmap = in_map[fi]
-            win = winners.get(fi)
-            for t, c, a, b in zip(
-                cur.t[cur.pos : stop].tolist(),
-                cur.cid[cur.pos : stop].tolist(),
-                cur.start[cur.pos : stop].tolist(),
-                cur.end[cur.pos : stop].tolist(),
-                strict=True,
-            ):
-                body = raw[a:b]
-                ocid = cmap[c]
-                if win is not None and ocid in replaced_of:
-                    if win[body] > 0:
-                        win[body] -= 1
+            # everything older than the next chunk's first message goes out now
+            stop = pt.size if mark is None else int(np.searchsorted(pt, mark, side="left"))
+            bt, bc, bk, ba, bb = pt[:stop], pc[:stop].copy(), pk[:stop], pa[:stop], pb[:stop]
+            pt, pc, pk, pa, pb = pt[stop:], pc[stop:], pk[stop:], pa[stop:], pb[stop:]
+            keep = np.ones(stop, bool)
+            if special.size:
+                for i in np.flatnonzero(np.isin(bc, special)).tolist():
+                    chunk = live[int(bk[i])]
+                    body = chunk.raw[int(ba[i]) : int(bb[i])]
+                    c = int(bc[i])
+                    if c in sweep_ids:  # the winners stay, the replaced go apart
+                        win = winners.get(chunk.fi)
+                        if win is not None and win[body] > 0:
+                            win[body] -= 1
+                        else:
+                            bc[i] = replaced_channel(c)
+                    elif (c, body) in static_seen:
+                        keep[i] = False  # the same static transform from another file
                     else:
-                        ocid = replaced_channel(ocid)
-                elif ocid in static_ids:
-                    if (ocid, body) in static_seen:
-                        continue  # the same static transform from another file
-                    static_seen.add((ocid, body))
-                publish = _U64.unpack_from(raw, a - 8)[0]
-                seq = seqs.get(ocid, 0)
-                seqs[ocid] = seq + 1
-                rec_bytes = pack(OP_MESSAGE, 22 + len(body), ocid, seq & 0xFFFFFFFF, t, publish)
-                parts.append(rec_bytes + body)
-                metas.append((ocid, t, size))
-                size += 31 + len(body)
-                counts[topic_of[ocid]] += 1
-                n += 1
-            cur.pos = stop
-            if cur.pos < cur.t.shape[0]:
-                heapq.heappush(heap, (int(cur.t[cur.pos]), fi, _o, cur))
-            if size >= chunk_bytes:
-                w.add_block(b"".join(parts), np.array(metas, np.int64).reshape(-1, 3))
+                        static_seen.add((c, body))
+                if not keep.all():
+                    bt, bc, bk, ba, bb = bt[keep], bc[keep], bk[keep], ba[keep], bb[keep]
+            k = bt.shape[0]
+            if k:
+                # whole input records (header + body), header fields patched below; runs
+                # of records that lie back to back in one chunk are copied as one slice
+                raws = {q: live[q].raw for q in np.unique(bk).tolist()}
+                rec_start = ba - 31
+                brk = np.ones(k, bool)
+                brk[1:] = (bk[1:] != bk[:-1]) | (rec_start[1:] != bb[:-1])
+                run0 = np.flatnonzero(brk)
+                run1 = np.append(run0[1:], k) - 1
+                block = bytearray(
+                    b"".join(
+                        [
+                            raws[q][a:e]
+                            for q, a, e in zip(
+                                bk[run0].tolist(),
+                                rec_start[run0].tolist(),
+                                bb[run1].tolist(),
+                                strict=True,
+                            )
+                        ]
+                    )
+                )
+                rec_len = bb - ba + 31
+                off = np.cumsum(rec_len) - rec_len
+                # sequence numbers per output channel, in time order
+                order = np.argsort(bc, kind="stable")
+                uniq, first, cnt = np.unique(bc[order], return_index=True, return_counts=True)
+                rank = np.empty(k, np.int64)
+                base = np.array([seq_next[c] for c in uniq.tolist()], np.int64)
+                rank[order] = np.arange(k) - np.repeat(first, cnt) + np.repeat(base, cnt)
+                for c, n_c in zip(uniq.tolist(), cnt.tolist(), strict=True):
+                    seq_next[c] += n_c
+                    counts[topic_of[c]] += n_c
+                v = np.frombuffer(block, np.uint8)
+                v[off + 9] = bc & 0xFF  # channel id, u16 little-endian
+                v[off + 10] = (bc >> 8) & 0xFF
+                seq = rank & 0xFFFFFFFF
+                for j in range(4):  # sequence, u32 little-endian
+                    v[off + 11 + j] = (seq >> (8 * j)) & 0xFF
+                w.add_block(bytes(block), np.column_stack([bc, bt, off]).astype(np.int64))
+                n += k
+                out_bytes += len(block)
+            still = set(np.unique(pk).tolist())
+            for q in [q for q in live if q not in still]:
+                del live[q]  # spent: its records go
+            if out_bytes >= chunk_bytes:
                 w.flush_chunk()
-                parts, metas, size = [], [], 0
-        if parts:
-            w.add_block(b"".join(parts), np.array(metas, np.int64).reshape(-1, 3))
+                out_bytes = 0
         w.finish()
     return n, dict(sorted(counts.items()))
 

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 from mcap.records import DataEnd
 from mcap.stream_reader import StreamReader
 
-from hsa_cli.errors import FitError, InputError
+from hsa_cli.errors import FitError, InputError, RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
 from hsa_cli.recording import RecordingWriter, read_recording
@@ -189,7 +189,7 @@ def test_memory_is_the_overlapping_chunks_not_the_file(tmp_path, monkeypatch):
     b = _servo_only(tmp_path / "b.mcap", start_s=100.0, n=3000, chunk_bytes=2048)
     live = {"now": 0, "max": 0, "made": 0}
 
-    class Counted(M._Cursor):
+    class Counted(M._Chunk):
         def __init__(self, *args):
             super().__init__(*args)
             live["now"] += 1
@@ -199,7 +199,7 @@ def test_memory_is_the_overlapping_chunks_not_the_file(tmp_path, monkeypatch):
         def __del__(self):
             live["now"] -= 1
 
-    monkeypatch.setattr(M, "_Cursor", Counted)
+    monkeypatch.setattr(M, "_Chunk", Counted)
     M.merge_recordings([a, b], tmp_path / "all.mcap")
     assert live["made"] > 40
     assert live["max"] <= 3
@@ -255,3 +255,12 @@ def test_bad_inputs(tmp_path):
     with pytest.raises(InputError, match="is also one of the recordings"):
         M.merge_recordings([a, b], a, force=True)
     assert a.read_bytes() == before
+
+
+def test_a_topic_of_another_schema_in_another_file_is_refused(tmp_path):
+    a = _servo_only(tmp_path / "a.mcap", n=5)
+    b = tmp_path / "b.mcap"
+    with RecordingWriter(b, rig=RIG, command="x", background_flush=False) as w:
+        w.write_json("/servo/state", "hsa.Tracking", T0 + 100.0, {"body": "x"})
+    with pytest.raises(RecordingError, match="expected one schema per topic"):
+        M.merge_recordings([a, b], tmp_path / "all.mcap")
