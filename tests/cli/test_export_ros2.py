@@ -145,3 +145,15 @@ def test_crashed_recording_exports_what_it_holds(tmp_path):
         counts = {c.topic: c.msgcount for c in reader.connections}
     tracked = int(before.pose("platform").tracking_valid.sum())
     assert counts["/mocap/platform/pose"] == tracked > 0
+
+
+def test_exporting_a_ros2_bag_again_is_one_line(tmp_path):
+    src = make_kind("log_servos", tmp_path / "r.mcap", n=10)
+    bag = tmp_path / "bag.mcap"
+    assert runner.invoke(app, ["export", "ros2", str(src), "-o", str(bag)]).exit_code == 0
+    res = runner.invoke(app, ["export", "ros2", str(bag), "-o", str(tmp_path / "again.mcap")])
+    assert res.exit_code == 2
+    assert res.stderr.strip() == (
+        f"error: {bag}: topic /mocap/base/pose is cdr-encoded; hsa reads JSON channels"
+    )
+    assert not (tmp_path / "again.mcap").exists()
