@@ -22,6 +22,7 @@ Coefficient order of the symmetric structure: g_s, g_a, g_d (mm/deg), b_A..b_D (
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -327,6 +328,14 @@ class PlanRun:
         check_order(self.order)
         if self.name == "adaptive" and self.observe is None:
             raise InputError("adaptive plan: needs an observe function (summaries -> lengths)")
+        if self.name == "adaptive":
+            m = information_matrix(self.grid.theta_from_index(self.first_indices()))
+            if np.linalg.matrix_rank(m) < m.shape[0]:
+                raise InputError(
+                    "--plan adaptive: this grid's coarse states cannot identify the length "
+                    f"model (radices {'x'.join(map(str, self.grid.radices))}); expected at "
+                    "least 2 angles per servo"
+                )
 
     # -- what is planned so far ------------------------------------------------------
     @property
@@ -428,8 +437,10 @@ class PlanRun:
                     f"states improved by less than {a.min_gain:.0%} on {prev:.3f} mm"
                 )
                 return None, ""
-        room = a.max_states - len(planned)
-        if room <= 0 or len(planned) >= self.grid.n_states:
+        if len(planned) >= self.grid.n_states:
+            self.stopped_because = f"every state of the grid is planned ({len(planned)})"
+            return None, ""
+        if len(planned) >= a.max_states:
             self.stopped_because = f"reached the plan's maximum of {len(planned)} states"
             return None, ""
         if self._sequence is None:
@@ -454,6 +465,17 @@ class PlanRun:
         theta, lengths = self.observe(got)
         every = self.grid.theta_from_index(np.arange(self.grid.n_states))
         return predicted_holdout_rmse_mm(theta, lengths, every)
+
+
+def recorded_plan(metadata: Mapping[str, Any]) -> str:
+    """The plan a sweep recording was made with, from its metadata (``sweep_plan``);
+    "full" for recordings made before plans existed (or with unreadable plan data)."""
+    raw = metadata.get("sweep_plan")
+    try:
+        name = json.loads(raw)["name"] if isinstance(raw, str) else None
+    except (ValueError, KeyError, TypeError):
+        name = None
+    return name if name in PLANS else "full"
 
 
 def observe_with_rig(rig: Any) -> Observe:

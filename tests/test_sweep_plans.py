@@ -23,6 +23,7 @@ from hsa_cli.sweep_plans import (
     plan_indices,
     plan_prediction,
     predicted_holdout_rmse_mm,
+    recorded_plan,
     sweep_plan_of,
     travel_order,
 )
@@ -306,3 +307,18 @@ def test_plan_prediction_has_both_ends_for_adaptive():
     assert rep["max"]["coefficient_se"]["g_s"] < rep["states"]["coefficient_se"]["g_s"]
     q = plan_prediction(GRID, "quick", "gray", durations, completed=range(2401))
     assert q["states"]["states"] == 256 and q["states"]["to_run"] == 0 and "max" not in q
+
+
+def test_recorded_plan_reads_the_metadata_and_defaults_to_full():
+    assert recorded_plan({"sweep_plan": '{"name": "quick", "states": 256}'}) == "quick"
+    assert recorded_plan({}) == "full"  # made before plans existed
+    assert recorded_plan({"sweep_plan": "not json"}) == "full"
+    assert recorded_plan({"sweep_plan": '{"name": "other"}'}) == "full"
+
+
+def test_adaptive_on_a_grid_too_small_to_identify_the_model_is_refused_up_front():
+    with pytest.raises(InputError, match="expected at least 2 angles per servo"):
+        PlanRun(grid_from_range(90, 90, 30), "adaptive", observe=_linear_observe(0.1))
+    run = PlanRun(grid_from_range(0, 180, 90), "adaptive", observe=_linear_observe(0.1))
+    ran, _ = _run(run)  # 3 angles: the coarse stage is the whole grid
+    assert len(ran) == 81 and "every state of the grid is planned" in run.stopped_because

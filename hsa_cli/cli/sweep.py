@@ -75,6 +75,7 @@ from hsa_cli.sweep_plans import (
     check_plan,
     observe_with_rig,
     plan_prediction,
+    recorded_plan,
     sweep_plan_of,
 )
 
@@ -842,7 +843,17 @@ def register(app: typer.Typer) -> None:
             from hsa_cli.sweep_recording import read_resume_pieces
 
             labels = [str(p) for p in resume]
-            pieces = resume_set(read_resume_pieces(resume), grid, redo_bad=redo_bad)
+            read = read_resume_pieces(resume)
+            pieces = resume_set(read, grid, redo_bad=redo_bad)
+            for piece in read:
+                theirs = recorded_plan(piece.metadata)
+                if theirs != plan_name and piece.label in pieces.used:
+                    err_console.print(
+                        f"notice: --resume {piece.label} was recorded with --plan {theirs}; "
+                        f"this run does the {plan_name} plan's states not done yet",
+                        soft_wrap=True,
+                        highlight=False,
+                    )
             for label in pieces.empty:
                 err_console.print(
                     f"notice: --resume {label}: no completed state in it (the "

@@ -104,6 +104,10 @@ def test_dry_run_of_a_resume_counts_what_is_left_per_plan(tmp_path, fast_sim):
         (["--plan", "fast"], "--plan 'fast': expected one of full, quick, adaptive"),
         (["--settle", "maybe"], "--settle 'maybe': expected one of model, wait"),
         (["--plan", "quick", "--order", "random"], "--order 'random': expected one of gray, lex"),
+        (
+            ["--plan", "adaptive", "--min", "90", "--max", "90"],
+            "--plan adaptive: this grid's coarse states cannot identify the length model",
+        ),
     ],
 )
 def test_bad_plan_options_are_one_line_errors(args, needle):
@@ -150,6 +154,14 @@ def test_quick_run_records_its_plan_and_resumes_its_own_states_only(tmp_path, fa
     assert r.exit_code == 0, r.output
     st = json.loads(r.stdout)["states"]
     assert st["unique"] == 256 and st["duplicates_replaced"] == 0 and st["missing"] == 0
+    # a piece of another plan: said so, and this plan's states not done yet are run
+    r = runner.invoke(
+        app,
+        ["sweep", "--dry-run", "--json", "--step", "45", "--plan", "full", "--resume", str(piece)],
+    )
+    assert r.exit_code == 0, r.output
+    assert f"notice: --resume {piece} was recorded with --plan quick" in r.stderr
+    assert json.loads(r.stdout)["plan"]["states"] == 625 - 100
     # and a resume of the whole quick plan has nothing left to do
     r = _sweep(
         fast_sim, "--step", "45", "--plan", "quick", "--resume", str(a), "-o", str(tmp_path / "c")
@@ -220,3 +232,41 @@ def test_stop_between_adaptive_stages_ends_the_run(tmp_path, fast_sim, monkeypat
     r = _sweep(fast_sim, "--plan", "adaptive", "-o", str(a))
     assert r.exit_code != 0
     assert len(_states(a)) == 81 and sweep_cli is not None
+
+
+def test_sigterm_inside_an_adaptive_batch_stops_there_and_resume_goes_on(
+    tmp_path, fast_sim, monkeypatch
+):
+    """SIGTERM in the first batch: the run stops at the next safe point like any sweep
+    (exit 143, the file finished, the plan so far in its metadata); --resume runs the
+    rest of that batch first."""
+    import os
+    import signal
+
+    from hsa_cli.cli import sweep as sweep_cli
+
+    real_done = sweep_cli.SweepBar.state_done
+
+    def state_done(self, k, summary):
+        real_done(self, k, summary)
+        if self.n_done == 100:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(sweep_cli.SweepBar, "state_done", state_done)
+    a = tmp_path / "a.mcap"
+    r = _sweep(fast_sim, "--plan", "adaptive", "-o", str(a))
+    assert r.exit_code == 128 + signal.SIGTERM, r.output
+    assert "interrupted (SIGTERM) after 100 of 129 states" in r.stderr
+    assert "Traceback" not in r.output
+    rec = read_recording(a)
+    assert rec.recovered is None and len(rec.sweep_states) == 100
+    plan = json.loads(rec.metadata["sweep_plan"])
+    assert plan["name"] == "adaptive" and not plan["finished"] and plan["states"] == 129
+    assert rec.metadata["sweep_states_planned"] == "129"
+    monkeypatch.setattr(sweep_cli.SweepBar, "state_done", real_done)
+    b = tmp_path / "b.mcap"
+    r = _sweep(fast_sim, "--plan", "adaptive", "--resume", str(a), "-o", str(b))
+    assert r.exit_code == 0, r.output
+    rest = [s["index"] for s in _states(b)]
+    assert rest[:29] == plan["indices"][100:129]
+    assert not set(rest) & {s["index"] for s in rec.sweep_states}
