@@ -178,7 +178,8 @@ def import_motive(
     if claimed is not None and claimed != len(take):
         err_console.print(
             f"note: {take_csv} has {len(take)} frame rows but its header says Total Exported "
-            f"Frames {claimed} (a file cut short?)",
+            f"Frames {claimed} "
+            + ("(a file cut short?)" if len(take) < claimed else "(rows added after the export?)"),
             highlight=False,
             markup=False,
             soft_wrap=True,
