@@ -301,7 +301,8 @@ def move_end_s(state: dict[str, Any], previous_theta_deg: np.ndarray, speed_rpm:
 
 def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[DecayWindow]:
     """Every settled state of a sweep recording with frames after its move: the platform
-    position in B from the move's end (+ MOVE_MARGIN_S) to the state's ``t_end_s``.
+    position in B from the move's end (+ MOVE_MARGIN_S) to the next state's command (or
+    the state's ``t_end_s``, whichever is later).
 
     States are taken in the order they were run (``t_start_s``); the first has no known
     previous position and is skipped. ``speed_rpm``: the servos' speed during the sweep's
@@ -345,7 +346,7 @@ def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[De
     states.sort(key=lambda s: float(s["t_start_s"]))
     out: list[DecayWindow] = []
     prev: np.ndarray | None = None
-    for st in states:
+    for k, st in enumerate(states):
         theta = np.asarray(st["theta_deg"], dtype=float)
         if (
             prev is not None
@@ -354,9 +355,12 @@ def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[De
             and theta.shape == (4,)
         ):
             t0 = move_end_s(st, prev, float(speed_rpm)) + MOVE_MARGIN_S
+            # the platform rests until the next move is commanded (frames of "all")
             t1 = float(st["t_end_s"])
-            i0, i1 = np.searchsorted(t, [t0, t1], side="left")
-            i1 = int(np.searchsorted(t, t1, side="right"))
+            if k + 1 < len(states):
+                t1 = max(t1, float(states[k + 1]["t_start_s"]))
+            i0 = int(np.searchsorted(t, t0, side="left"))
+            i1 = int(np.searchsorted(t, t1, side="left"))
             if i1 > i0:
                 out.append(DecayWindow(int(st.get("index", -1)), t[i0:i1], pos[i0:i1]))
         if theta.shape == (4,):
