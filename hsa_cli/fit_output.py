@@ -66,6 +66,7 @@ PROVENANCE_KEYS = (
     "tool",
     "rig",
     "from_raw_samples",
+    "state_pose",
     "min_valid_fraction",
     "inputs",
     "states",
@@ -202,6 +203,7 @@ class FitOutcome:
     raw: bool
     min_valid_fraction: float
     creep: CreepDecision | None = None
+    state_pose: str = "estimate"
 
     def as_dict(self) -> dict[str, Any]:
         """Everything, as plain data: the chosen fit (:func:`fit_result_dict`), the model
@@ -236,6 +238,7 @@ class FitOutcome:
             "rig": self.data.rig_origin,
             "raw": self.raw,
             "from_raw_samples": self.raw,
+            "state_pose": "mean (raw samples)" if self.raw else self.state_pose,
             "min_valid_fraction": self.min_valid_fraction,
             "cv": None if self.cv is None else self.cv.summary(),
             "creep": None if self.creep is None else self.creep.as_dict(),
@@ -305,6 +308,7 @@ def fit_sweep(
     raw: bool,
     min_valid_fraction: float,
     creep: str = "off",
+    state_pose: str = "estimate",
 ) -> FitOutcome:
     """`hsa fit`'s work on gathered sweep data: choose the candidate
     (:func:`hsa_cli.model_selection.select_model`, judged on the ``validate`` recordings
@@ -354,4 +358,4 @@ def fit_sweep(
             f"fitted beta1 {chosen.beta1_mm.tolist()} mm is not positive: expected "
             "HSA rest lengths (check the mocap offsets and body names)"
         )
-    return FitOutcome(data, chosen_fc, fits, cv, sel, raw, min_valid_fraction, decision)
+    return FitOutcome(data, chosen_fc, fits, cv, sel, raw, min_valid_fraction, decision, state_pose)

@@ -28,7 +28,7 @@ from hsa_cli.fit_output import CreepDecision, creep_option, fit_sweep
 from hsa_cli.instron import read_instron_csv
 from hsa_cli.model import HSA_NAMES
 from hsa_cli.model_selection import TWIST_MODES, Scored, Selection
-from hsa_cli.sweep_data import SweepData, coverage_line, gather_states
+from hsa_cli.sweep_data import POSE_SOURCES, SweepData, coverage_line, gather_states
 
 DEFAULT_COMMAND = "recordings"
 
@@ -259,6 +259,7 @@ def render_report(
     recordings: list[str],
     sel: Selection,
     creep: CreepDecision | None = None,
+    state_pose: str = "estimate",
 ) -> None:
     chosen = chosen_fc.fit
     c = data.counts
@@ -272,6 +273,15 @@ def render_report(
     if coverage is not None:
         console.print(escape(coverage), style="yellow" if c.missing else None, soft_wrap=True)
     console.print(f"rig: {escape(data.rig_origin)}")
+    console.print(
+        "state poses: "
+        + (
+            "the plain mean over each record window (--state-pose mean)"
+            if state_pose == "mean"
+            else "the sweep's predictive-settle estimate where it made one, else the "
+            "record window's mean (--state-pose estimate)"
+        )
+    )
     for inp in data.inputs:
         if "recovered" in inp:
             console.print(f"[yellow]{inp['path']}: {inp['recovered']}[/yellow]")
@@ -523,6 +533,16 @@ def fit_recordings(
             "\\[fit]) here, whole or not at all; an existing file is kept unless --force.",
         ),
     ] = None,
+    state_pose: Annotated[
+        str,
+        typer.Option(
+            "--state-pose",
+            metavar="estimate|mean",
+            help="Which pose of each state to fit on: estimate (the sweep's predictive-settle "
+            "estimate of the settled pose where it made one, else the window mean) or mean "
+            "(the plain mean over the record window).",
+        ),
+    ] = "estimate",
     creep: Annotated[
         str,
         typer.Option(
@@ -547,6 +567,8 @@ def fit_recordings(
         raise InputError(f"--twist {twist!r}: expected one of {', '.join(TWIST_MODES)}")
     rigid_end = _rigid_end_option(rigid_end)
     creep = creep_option(creep)
+    if state_pose not in POSE_SOURCES:
+        raise InputError(f"--state-pose {state_pose!r}: expected one of {', '.join(POSE_SOURCES)}")
     if not 0.0 <= min_valid <= 1.0:
         raise InputError(f"--min-valid {min_valid:g}: expected a fraction between 0 and 1")
     if cv_folds is not None and cv_folds < 2:
@@ -559,7 +581,7 @@ def fit_recordings(
                 "model file, not a recording to replace)"
             )
         check_new_output(out, force=force, label=f"--out {out}")
-    data = gather_states(list(recordings), config, raw, min_valid)
+    data = gather_states(list(recordings), config, raw, min_valid, pose_source=state_pose)
     for note in data.notices:
         err_console.print(escape(note), soft_wrap=True)
     names = [str(p) for p in recordings]
@@ -574,6 +596,7 @@ def fit_recordings(
         raw=raw,
         min_valid_fraction=min_valid,
         creep=creep,
+        state_pose=state_pose,
     )
     chosen, cv, sel = outcome.chosen.fit, outcome.cv, outcome.selection
     if out is not None:
@@ -594,4 +617,6 @@ def fit_recordings(
         if data.counts.missing:
             err_console.print(escape(coverage_line(data, names) or ""), soft_wrap=True)
         return
-    render_report(data, outcome.chosen, outcome.fits, cv, out, names, sel, outcome.creep)
+    render_report(
+        data, outcome.chosen, outcome.fits, cv, out, names, sel, outcome.creep, state_pose
+    )

@@ -839,3 +839,29 @@ def test_report_says_how_many_states_and_the_standard_errors(default_sweep):
     }
     for v in obj["coefficients"].values():
         assert set(v) == {"value", "se"} and v["se"] is not None and v["se"] >= 0
+
+
+def test_state_pose_estimate_or_mean(tmp_path, twin_sweeps):
+    """--state-pose passes through to gather_states: the sweep's predictive-settle estimate
+    (the default) or the plain window mean; the choice is in --json and [provenance]."""
+    import tomllib
+
+    sweep = twin_sweeps["none"]
+    got = {}
+    for args in ([], ["--state-pose", "estimate"], ["--state-pose", "mean"]):
+        out = tmp_path / f"m{len(got)}.toml"
+        r = run("fit", sweep, "-s", "uncoupled", *args, "-o", out, "--json")
+        assert r.exit_code == 0, r.output
+        obj = json.loads(r.stdout)
+        got[tuple(args)] = obj
+        assert tomllib.loads(out.read_text())["provenance"]["state_pose"] == obj["state_pose"]
+    default, est, mean = got.values()
+    assert default["state_pose"] == est["state_pose"] == "estimate"
+    assert mean["state_pose"] == "mean"
+    assert default["coefficients"] == est["coefficients"]
+    # the summaries' estimate and window mean differ (the sweep settled by the model)
+    assert mean["coefficients"]["alpha0"] != est["coefficients"]["alpha0"]
+    r = run("fit", sweep, "--state-pose", "median")
+    assert r.exit_code == 2 and "--state-pose 'median': expected one of estimate, mean" in r.stderr
+    r = run("fit", sweep, "-s", "uncoupled", "--state-pose", "mean")
+    assert "state poses: the plain mean over each record window" in " ".join(r.stdout.split())
