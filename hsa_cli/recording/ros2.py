@@ -1,17 +1,19 @@
 """A recording as a rosbag2-profile MCAP (``hsa export ros2``): ROS 2 message types, CDR.
 
-Written with mcap-ros2-support (the optional extra ``hsa[ros2]``, imported only in
-:func:`export_ros2`): profile ``ros2``, schemas in ``ros2msg`` encoding (each with the full
-text of its dependencies, as rosbag2 writes them), messages in ``cdr``. Topics:
+Written with mcap-ros2-support (the optional extra ``hsa[ros2]``, imported only when an
+export runs: :func:`require_ros2_writer`): profile ``ros2``, schemas in ``ros2msg``
+encoding (each with the full text of its dependencies, as rosbag2 writes them), messages
+in ``cdr``. Topics:
 
 * ``/mocap/<body>/pose`` — ``geometry_msgs/msg/PoseStamped`` per tracked sample of each
-  rigid body; header stamp = the sample time, ``frame_id`` ``world`` (Motive's world).
+  rigid body (``<body>`` made a valid ROS 2 name: :func:`ros_topic_names`); header stamp =
+  the sample time, ``frame_id`` ``world`` (Motive's world).
 * ``/tf`` — ``tf2_msgs/msg/TFMessage`` per mocap frame: every body tracked in that frame,
   parent ``world``, child the body name.
 * ``/tf_static`` — one ``TFMessage`` at the first exported time: parent ``world_zup``,
   child ``world``; a +90 deg rotation about x when the recording's world is Y-up (Motive's
-  default), identity when it is Z-up. So a Z-up viewer (RViz, Foxglove) shows the
-  platform upright in ``world_zup``.
+  default), identity when it is Z-up (:func:`up_axis_for`). So a Z-up viewer (RViz,
+  Foxglove) shows the platform upright in ``world_zup``.
 * ``/servo/joint_states`` — ``sensor_msgs/msg/JointState`` per ``/servo/state`` sample:
   joints ``A B C D`` with the angle in radians; a servo without an angle (off) is left out
   of that message, a sample with none at all is left out.
@@ -172,7 +174,8 @@ def _log_ns(rec: Recording, topic: str, time_s: np.ndarray) -> np.ndarray:
         t_ns.size == 0 or float(np.max(np.abs(t_ns * 1e-9 - time_s))) < 1e-6
     ):
         return t_ns.astype(np.int64)
-    return np.round(time_s * 1e9).astype(np.int64)  # not met by any file the reader reads
+    # a safeguard only: the reader gives a topic's raw messages and its arrays in one order
+    return np.round(time_s * 1e9).astype(np.int64)
 
 
 def _stamps(t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
