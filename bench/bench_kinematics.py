@@ -3,14 +3,19 @@
 "vectorised" is the path `predict` uses (lengths -> position by the chord identity of
 kinematics.position_from_lengths); "via arc" goes through (kappa, phi, s) explicitly.
 "in blocks" shows each paper FK function before/after side by side: one pass over the whole
-array (block > N, the old code path) against blocks of kinematics.FK_BLOCK (16 k) samples
-whose temporaries stay in cache; the bench asserts both give the same bits.
+array (block > N) against blocks of kinematics.FK_BLOCK (16 k) samples whose temporaries stay
+in cache; the bench asserts both give the same bits. With ``--baseline REV`` it also times
+the same functions of hsa_cli/kinematics.py as of git revision REV (loaded from `git show`,
+run interleaved with the current code, both blocked) and prints the largest relative
+difference of their results (the kernels' rewrites stay within 1e-12; they are a few ulp).
 "yaw-aware" is kinematics.pose_from_lengths_yaw (lengths + yaw -> arc, position and, with
 rotation, R_arc Rz(psi)): Newton steps from the paper's closed form, in blocks of 16 k
 samples, on the lengths of the same angles with a yaw of 0.14 deg per deg of tau (up to
 +-50 deg, the real platform's range).
 
-Run: python bench/bench_kinematics.py [N]
+Run: python bench/bench_kinematics.py [N] [--baseline REV]
+  e.g. --baseline abc7fe3 (the kernels before the issue-16 rewrite: hypot, arctan2 and
+  masked divides)
 Targets: paper FK >= 5 million samples/s, yaw-aware FK >= 1 million samples/s, on one core.
 Pins BLAS to one thread and times CPU seconds, so the figures are per core.
 """
@@ -22,9 +27,14 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import argparse  # noqa: E402
+import importlib.util  # noqa: E402
 import math  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+import types  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -80,8 +90,59 @@ def best_of(fn, repeats: int) -> float:
     return min(times)
 
 
+def baseline_module(rev: str) -> types.ModuleType:
+    """hsa_cli/kinematics.py as of git revision ``rev``, imported as its own module."""
+    repo = Path(__file__).resolve().parents[1]
+    text = subprocess.run(
+        ["git", "show", f"{rev}:hsa_cli/kinematics.py"],
+        cwd=repo,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    spec = importlib.util.spec_from_loader("kinematics_baseline", loader=None)
+    assert spec is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    exec(compile(text, f"{rev}:hsa_cli/kinematics.py", "exec"), module.__dict__)
+    return module
+
+
+def max_rel_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest |a - b| / max(|a|, |b|) over the entries (0 where both are 0)."""
+    den = np.maximum(np.abs(a), np.abs(b))
+    diff = np.abs(a - b)
+    nz = den > 0
+    return float(np.max(diff[nz] / den[nz])) if nz.any() else 0.0
+
+
+def against_baseline(rev: str, cases: dict, repeats: int = 5) -> None:
+    """Each case ``fn(module)`` timed on the baseline and the current module, interleaved
+    (a load spike on the shared machine hits both), best CPU time of ``repeats``."""
+    import hsa_cli.kinematics as current
+
+    old = baseline_module(rev)
+    print(f"paper FK, current against {rev} (both blocked; best of {repeats}, interleaved)")
+    print(f"  {'function':22s} {rev[:10]:>10s} {'current':>10s} {'speed-up':>9s}  max rel diff")
+    for name, fn in cases.items():
+        diff = max(
+            max_rel_diff(np.asarray(x), np.asarray(y))
+            for x, y in zip(_arrays(fn(old)), _arrays(fn(current)), strict=True)
+        )
+        t_old, t_new = [], []
+        for _ in range(repeats):
+            t_old.append(best_of(lambda fn=fn: fn(old), 1))
+            t_new.append(best_of(lambda fn=fn: fn(current), 1))
+        a, b = min(t_old), min(t_new)
+        print(f"  {name:22s} {a * 1e3:7.0f} ms {b * 1e3:7.0f} ms {a / b:8.2f}x  {diff:.1e}")
+
+
 def main() -> None:
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 2_000_000
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("n", nargs="?", type=int, default=2_000_000, help="samples")
+    ap.add_argument("--baseline", metavar="REV", help="also time kinematics.py as of git REV")
+    args = ap.parse_args()
+    n = args.n
     model = load_model()
     rng = np.random.default_rng(0)
     theta = rng.uniform(0, 180, (n, 4))
@@ -142,6 +203,18 @@ def main() -> None:
         print(
             f"  {name:22s} {t_before * 1e3:8.0f} ms {t_after * 1e3:8.0f} ms "
             f"{t_before / t_after:8.2f}x  {'yes' if same else 'NO'}"
+        )
+
+    if args.baseline:
+        against_baseline(
+            args.baseline,
+            {
+                "predict": lambda k: k.predict(theta, model),
+                "position_from_lengths": lambda k: k.position_from_lengths(L, model.d_mm),
+                "arc_from_lengths": lambda k: k.arc_from_lengths(L, model.d_mm),
+                "position_from_arc": lambda k: k.position_from_arc(k_, p_, s_),
+                "rotation_from_arc": lambda k: k.rotation_from_arc(k_, p_, s_),
+            },
         )
 
     # yaw-aware forward kinematics: lengths + yaw -> arc, position (and rotation)

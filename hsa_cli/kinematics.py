@@ -44,6 +44,7 @@ _SIGN_DIAGONAL = np.array([1.0, -1.0, 1.0, -1.0])  # A, C vs B, D (the two diago
 # (16 k,) float arrays) stay in the CPU cache, 3.6-4.2x faster than whole-array passes on
 # millions of samples (bench/bench_kinematics.py); results are the same bits.
 FK_BLOCK = 16_384
+_TINY = float(np.finfo(float).tiny)  # the smallest normal double
 
 
 # ---------------------------------------------------------------------------------------
@@ -54,7 +55,16 @@ def _sinc(x: np.ndarray) -> np.ndarray:
     """sin(x)/x, exactly 1 at 0. No cancellation: sin(x) keeps full relative precision
     near 0, so the plain ratio is accurate; only x == 0 needs the limit."""
     x = np.asarray(x, dtype=float)
-    return np.divide(np.sin(x), x, out=np.ones_like(x), where=x != 0)
+    return _sin_over(np.sin(x), x)
+
+
+def _sin_over(sin_x: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """sin(x)/x from sin(x), 1 where x == 0: the same bits as a masked divide, without its
+    slow masked loop (sin(x) / 1 is 0 there, and adding the mask makes it 1)."""
+    zero = x == 0
+    out = np.divide(sin_x, np.where(zero, 1.0, x))
+    out += zero
+    return out
 
 
 def _asin_over_x(u: np.ndarray) -> np.ndarray:
@@ -110,38 +120,69 @@ def _arc_block(
 ) -> None:
     """The kernel of :func:`arc_from_lengths` on a block: lengths (4, b) rows A..D, results
     written into ``kappa``, ``phi``, ``s`` (b,)."""
-    a, b, l_s = _pair_terms(lt)
-    _arc_from_terms(a, b, l_s, d_mm, kappa, phi, s)
+    _arc_from_terms(_chord_terms(lt), d_mm, kappa, phi, s)
 
 
-def _pair_terms(lt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """a = (lC-lA)/(lC+lA), b = (lD-lB)/(lD+lB) and l_S of lengths (4, b) rows A..D."""
+def _chord_terms(lt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The terms the arc and the position share, from lengths (4, b) rows A..D: with
+    a = (lC-lA)/(lC+lA), b = (lD-lB)/(lD+lB), returns (a + b, a - b, a^2 + b^2, l_S), (b,)
+    each."""
     lA, lB, lC, lD = lt
-    a = (lC - lA) / (lC + lA)
-    b = (lD - lB) / (lD + lB)
+    a = lC - lA
+    a /= lC + lA
+    b = lD - lB
+    b /= lD + lB
     l_s = lA + lB
     l_s += lC
     l_s += lD
     l_s *= 0.25  # == (lA + lC)/2 == (lB + lD)/2 for consistent chords
-    return a, b, l_s
+    q = a * a
+    a_plus_b = b * b
+    q += a_plus_b
+    np.add(a, b, out=a_plus_b)
+    a -= b  # a - b from here on
+    return a_plus_b, a, q, l_s
 
 
 def _arc_from_terms(
-    a: np.ndarray,
-    b: np.ndarray,
-    l_s: np.ndarray,
+    terms: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     d_mm: float,
     kappa: np.ndarray,
     phi: np.ndarray,
     s: np.ndarray,
 ) -> None:
-    np.hypot(a, b, out=kappa)
+    """kappa, phi, s (b,) from :func:`_chord_terms` into ``kappa``, ``phi``, ``s``.
+
+    The same quantities as hypot(a, b) / d, arctan2(a - b, a + b) and l_S asin(u)/u to a
+    few ulp, in fewer, cheaper passes (numpy's hypot and arctan2 are scalar libm loops, 3-4x
+    slower than sqrt and arctan): a and b are ratios in [-1, 1] of lengths at any scale, so
+    a^2 + b^2 neither overflows nor loses precision to underflow; arctan2(y, x) is
+    arctan(y/x), plus copysign(pi, y) where x < 0, and arctan2 itself where x == 0 (the
+    straight platform, phi 0). asin(u)/u: u clipped to [tiny, 1], since asin(u) == u for
+    every u below ~1e-8, so u = 0 gives exactly 1 with no masked divide.
+    """
+    x, y, q, l_s = terms
+    np.sqrt(q, out=kappa)
     kappa /= d_mm
-    np.arctan2(a - b, a + b, out=phi)
-    u = kappa * l_s
+    on_axis = x == 0
+    any_on_axis = bool(on_axis.any())
+    if any_on_axis:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(y, x, out=phi)
+    else:
+        np.divide(y, x, out=phi)
+    np.arctan(phi, out=phi)
+    quadrant = np.copysign(np.pi, y)
+    quadrant *= x < 0
+    phi += quadrant
+    if any_on_axis:
+        phi[on_axis] = np.arctan2(y[on_axis], x[on_axis])
+    u = np.multiply(kappa, l_s, out=quadrant)
     u *= 0.5
-    np.clip(u, 0.0, 1.0, out=u)
-    np.multiply(_asin_over_x(u), l_s, out=s)
+    np.clip(u, _TINY, 1.0, out=u)
+    np.arcsin(u, out=s)
+    s /= u
+    s *= l_s
 
 
 def _blocks(n: int, block: int = FK_BLOCK):
@@ -176,19 +217,21 @@ def arc_from_lengths(
 def _position_block(lt: np.ndarray, d_mm: float, out: np.ndarray) -> None:
     """The kernel of :func:`position_from_lengths`: lengths (4, b) rows A..D -> ``out``
     (3, b) rows x, y, z."""
-    _position_from_terms(*_pair_terms(lt), d_mm, out)
+    _position_from_terms(_chord_terms(lt), d_mm, out)
 
 
 def _position_from_terms(
-    a: np.ndarray, b: np.ndarray, l_s: np.ndarray, d_mm: float, out: np.ndarray
+    terms: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], d_mm: float, out: np.ndarray
 ) -> None:
-    c = l_s * l_s
-    c *= 1.0 / (2.0 * np.sqrt(2.0) * d_mm)
-    np.multiply(c, a + b, out=out[0])
-    np.multiply(c, a - b, out=out[1])
-    u2 = a * a
-    u2 += b * b
-    u2 *= c * c * (2.0 / (l_s * l_s))  # (kappa l_S / 2)^2 = (a^2 + b^2) l_S^2 / (4 d^2)
+    """Position (3, b) rows x, y, z into ``out`` from :func:`_chord_terms` (which it
+    leaves as they are)."""
+    a_plus_b, a_minus_b, q, l_s = terms
+    ll = l_s * l_s
+    c = ll * (1.0 / (2.0 * np.sqrt(2.0) * d_mm))
+    np.multiply(c, a_plus_b, out=out[0])
+    np.multiply(c, a_minus_b, out=out[1])
+    u2 = np.multiply(q, ll, out=c)
+    u2 *= 1.0 / (4.0 * d_mm * d_mm)  # (kappa l_S / 2)^2 = (a^2 + b^2) l_S^2 / (4 d^2)
     np.subtract(1.0, u2, out=u2)
     np.maximum(u2, 0.0, out=u2)  # chords no arc can span: the half circle, as elsewhere
     np.sqrt(u2, out=u2)
@@ -226,7 +269,7 @@ def _position_arc_block(kappa: np.ndarray, phi: np.ndarray, s: np.ndarray, out: 
     half = kappa * s
     half *= 0.5
     sin_h, cos_h = np.sin(half), np.cos(half)
-    s_sinc = np.divide(sin_h, half, out=np.ones_like(half), where=half != 0)
+    s_sinc = _sin_over(sin_h, half)
     s_sinc *= s
     # (1 - cos a)/k = s sin(a/2) sinc(a/2) and sin(a)/k = s sinc(a/2) cos(a/2): no 1 - cos
     radial = s_sinc * sin_h
@@ -258,16 +301,23 @@ def position_from_arc(
 
 
 def _rotation_arc_block(alpha: np.ndarray, phi: np.ndarray, R: np.ndarray) -> None:
+    """R (b, 3, 3) of angles (b,): each product computed once and written in place (the
+    trigonometry is most of the time; the rest is kept to one pass per entry)."""
     c, s_, cp, sp = np.cos(alpha), np.sin(alpha), np.cos(phi), np.sin(phi)
-    v = 1.0 - c
-    R[:, 0, 0] = c + v * sp * sp
-    R[:, 0, 1] = -v * cp * sp
-    R[:, 0, 2] = s_ * cp
-    R[:, 1, 0] = -v * cp * sp
-    R[:, 1, 1] = c + v * cp * cp
-    R[:, 1, 2] = s_ * sp
-    R[:, 2, 0] = -s_ * cp
-    R[:, 2, 1] = -s_ * sp
+    v = np.subtract(1.0, c)
+    t = v * sp
+    np.multiply(t, sp, out=R[:, 0, 0])
+    R[:, 0, 0] += c
+    t *= cp  # v cp sp
+    np.negative(t, out=R[:, 0, 1])
+    R[:, 1, 0] = R[:, 0, 1]
+    np.multiply(v, cp, out=t)
+    t *= cp
+    np.add(c, t, out=R[:, 1, 1])
+    np.multiply(s_, cp, out=R[:, 0, 2])
+    np.multiply(s_, sp, out=R[:, 1, 2])
+    np.negative(R[:, 0, 2], out=R[:, 2, 0])
+    np.negative(R[:, 1, 2], out=R[:, 2, 1])
     R[:, 2, 2] = c
 
 
@@ -348,12 +398,12 @@ def predict(theta_deg: np.ndarray, model: Model, *, block: int = FK_BLOCK) -> Pr
     kappa, phi, s = np.empty(n), np.empty(n), np.empty(n)
     pos_t = np.empty((3, n))
     for sl in _blocks(n, block):
-        lt = beta0 @ theta[sl].T  # (4, b), as lengths_from_angles
+        lt = lengths_t[:, sl]
+        np.matmul(beta0, theta[sl].T, out=lt)  # (4, b), as lengths_from_angles
         lt += beta1
-        lengths_t[:, sl] = lt
-        terms = _pair_terms(lt)  # shared by the arc and the position
-        _arc_from_terms(*terms, d, kappa[sl], phi[sl], s[sl])
-        _position_from_terms(*terms, d, pos_t[:, sl])
+        terms = _chord_terms(lt)  # shared by the arc and the position
+        _arc_from_terms(terms, d, kappa[sl], phi[sl], s[sl])
+        _position_from_terms(terms, d, pos_t[:, sl])
     return Prediction(theta, lengths_t.T, kappa, phi, s, pos_t.T, alpha_from_arc(kappa, s))
 
 

@@ -320,3 +320,54 @@ def test_empty_input_gives_empty_outputs(model):
     p = k.predict(np.zeros((0, 4)), model)
     assert p.position_mm.shape == (0, 3) and p.kappa_per_mm.shape == (0,)
     assert k.rotation_from_arc(np.zeros(0), np.zeros(0), np.zeros(0)).shape == (0, 3, 3)
+
+
+def _arc_reference(L: np.ndarray, d_mm: float):
+    """The arc formulas written with numpy's hypot, arctan2 and a masked asin(u)/u (the
+    kernels before they were rewritten for speed): the rewrite must agree to a few ulp."""
+    lA, lB, lC, lD = L.T
+    a, b = (lC - lA) / (lC + lA), (lD - lB) / (lD + lB)
+    l_s = (lA + lB + lC + lD) / 4
+    kappa = np.hypot(a, b) / d_mm
+    phi = np.arctan2(a - b, a + b)
+    u = np.clip(kappa * l_s / 2, 0.0, 1.0)
+    s = l_s * np.divide(np.arcsin(u), u, out=np.ones_like(u), where=u != 0)
+    return kappa, phi, s
+
+
+def test_arc_kernel_agrees_with_hypot_arctan2_in_every_quadrant_and_on_the_axes():
+    """arctan2 is arctan(y/x) with a quadrant term: check x < 0 with y = +0 (phi = pi),
+    x == 0 (a = -b: phi = +-pi/2), the straight platform (phi 0) and random lengths."""
+    special = np.array(
+        [
+            [123.0, 123.0, 123.0, 123.0],  # straight: x = y = 0 -> phi 0
+            [130.0, 130.0, 120.0, 120.0],  # a = b < 0: x < 0, y = +0 -> phi = pi
+            [120.0, 120.0, 130.0, 130.0],  # a = b > 0 -> phi 0
+            [120.0, 130.0, 130.0, 120.0],  # a = -b > 0: x = 0, y > 0 -> +pi/2
+            [130.0, 120.0, 120.0, 130.0],  # a = -b < 0: x = 0, y < 0 -> -pi/2
+            [123.0, 123.0, 124.0, 123.0],  # b = 0
+            [123.0, 124.0, 123.0, 123.0],  # a = 0, b < 0 -> phi = pi/4 (y = -b > 0)
+        ]
+    )
+    rng = np.random.default_rng(8)
+    L = np.vstack([special, rng.uniform(100, 160, (50_000, 4))])
+    kappa, phi, s = k.arc_from_lengths(L, D_MM, block=4096)
+    rk, rp, rs = _arc_reference(L, D_MM)
+    np.testing.assert_allclose(kappa, rk, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(phi, rp, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(s, rs, rtol=1e-14, atol=0)
+    assert phi[0] == 0.0 and phi[1] == math.pi and phi[2] == 0.0
+    assert phi[3] == math.pi / 2 and phi[4] == -math.pi / 2
+    # predict shares the kernel
+    pr = k.predict(rng.uniform(0, 180, (3000, 4)), load_model())
+    rk, rp, rs = _arc_reference(pr.lengths_mm, load_model().d_mm)
+    np.testing.assert_allclose(pr.phi_rad, rp, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(pr.s_mm, rs, rtol=1e-14, atol=0)
+
+
+def test_sinc_is_exactly_one_at_zero_and_the_plain_ratio_elsewhere():
+    x = np.array([0.0, -0.0, 1e-300, -1e-300, 0.5, -2.0, np.pi])
+    expected = np.ones_like(x)
+    nz = x != 0
+    expected[nz] = np.sin(x[nz]) / x[nz]
+    assert np.array_equal(k._sinc(x), expected)
