@@ -75,8 +75,8 @@ def bodies(
     Bodies come from NatNet's model definitions (MODELDEF; the simulated rig's own two
     with --mocap sim) and from the frames seen in --seconds. State: tracked (in the latest
     frame), lost (tracked earlier, not now), untracked (streamed, never tracked), not
-    streamed (described, in no frame). The rig's bodies ([mocap] base_body and
-    platform_body of --config) that are missing are named at the end.
+    streamed (described, in no frame). The rig's bodies (base_body and platform_body in
+    the mocap table of --config) that are missing are named at the end.
     """
     from hsa_cli.backends import open_rig
     from hsa_cli.mocap import BodySurvey

@@ -174,6 +174,18 @@ def test_tracked_models_changed_makes_the_client_reload_modeldef():
         client.poll()
         frames = collect(client, 2)
         assert "tool" in frames[-1].bodies
+        # the descriptions (hsa mocap bodies) follow the new MODELDEF too: ids, markers
+        descs = client.body_descriptions()
+        assert [(d.name, d.body_id, d.parent_id, d.markers) for d in descs] == [
+            ("base", 1, -1, 3),
+            ("platform", 2, -1, 3),
+            ("tool", 3, -1, 3),
+        ]
+
+
+def test_body_descriptions_before_connect_are_empty():
+    client = NatNetClient(parse_natnet_url("natnet://127.0.0.1?mode=unicast"))
+    assert client.body_descriptions() == []
 
 
 def test_multicast_round_trip_or_skip():
