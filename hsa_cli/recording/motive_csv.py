@@ -795,6 +795,21 @@ def _epoch(when: datetime, tz: tzinfo | None) -> float:
 # Writing
 
 
+def frame_step(take: MotiveTake) -> int:
+    """Capture frames per exported frame: Capture Frame Rate / Export Frame Rate when that
+    is a whole number (an export at a lower rate keeps every k-th frame), else 1."""
+    try:
+        capture = float(take.header.get("Capture Frame Rate", ""))
+        export = float(take.header.get("Export Frame Rate", ""))
+    except ValueError:
+        return 1
+    if not (math.isfinite(capture) and math.isfinite(export) and capture > 0 and export > 0):
+        return 1
+    ratio = capture / export
+    k = round(ratio)
+    return k if k >= 1 and abs(ratio - k) < 1e-6 and k <= 10_000 else 1
+
+
 def servo_overlap(take_t0_s: float, take_t1_s: float, servo_t_s: np.ndarray) -> float:
     """Seconds of the servo log's time span (``servo_t_s``, (M,) epoch s) inside the take's
     [t0, t1] (epoch s); 0 when they do not overlap (a wrong --utc-offset, or the wrong log)."""
@@ -870,7 +885,9 @@ def write_motive_recording(
     target's folder, renamed; an existing file is refused unless ``force``): one mocap
     frame per row with every body of ``bodies`` (recording name -> body), log time =
     ``start_s`` + Time (Seconds), motive_time_s = Time (Seconds), frame number = Motive's
-    Frame. Metadata say where it came from (the take and its export settings).
+    Frame // ``frame_step`` (so an export at half the capture rate does not read as every
+    other frame dropped; Motive's Frame is frame number x motive_frame_step). Metadata say
+    where it came from (the take and its export settings).
 
     ``servo`` / ``servo_targets`` (``ServoArrays`` from an hsa recording, epoch times):
     written as /servo/state and /servo/targets in time order with the frames, so the result
@@ -889,6 +906,7 @@ def write_motive_recording(
         "motive_rotation_type": h.get("Rotation Type", ""),
         "motive_coordinate_space": h.get("Coordinate Space", ""),
         "motive_header": h,
+        "motive_frame_step": frame_step(take),
         "start_utc": start_utc,
         "utc_offset": utc_offset or "local",
         "bodies": {new: b.name for new, b in bodies.items()},
@@ -898,6 +916,7 @@ def write_motive_recording(
         meta["servo_from"] = servo_source
     meta.update(extra_metadata or {})
     t = start_s + take.time_s
+    step = frame_step(take)  # frame numbers count exported frames: no gaps at a lower rate
     items = list(bodies.items())
     with (
         atomic_write(out, force=force, label=label or str(out), binary=True) as fh,
@@ -912,7 +931,7 @@ def write_motive_recording(
             quat = [b.quat_xyzw[lo:hi].tolist() for _, b in items]
             err = [np.nan_to_num(b.mean_error_m[lo:hi], nan=0.0).tolist() for _, b in items]
             ok = [b.tracked[lo:hi].tolist() for _, b in items]
-            frames = take.frame[lo:hi].tolist()
+            frames = (take.frame[lo:hi] // step).tolist()
             mt = take.time_s[lo:hi].tolist()
             for i, ti in enumerate(t[lo:hi].tolist()):
                 sv.until(ti)
@@ -954,6 +973,7 @@ __all__ = [
     "parse_body_map",
     "parse_capture_start",
     "parse_utc_offset",
+    "frame_step",
     "read_motive_csv",
     "rename_bodies",
     "servo_overlap",

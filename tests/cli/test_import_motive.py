@@ -86,6 +86,13 @@ def test_bodies_keep_their_names_without_mapping(tmp_path) -> None:
         p = rec.pose("RB Platform")
         np.testing.assert_allclose(p.time_s, 1800000000 + np.array([0, 0.02, 0.04, 0.06]))
         np.testing.assert_allclose(p.position_m[:, 1], [0.17122, 0.17132, 0.17142, 0.17152])
+        # exported at half the capture rate: Motive's frames 0 2 4 6 are frames 0..3 here
+        np.testing.assert_array_equal(p.frame_number, [0, 1, 2, 3])
+        assert rec.metadata["motive_frame_step"] == "2"
+    res = run("info", out, "--json")
+    assert res.exit_code == 0, res.output
+    (body,) = json.loads(res.stdout)["bodies"]
+    assert body["frames_missing"] == 0 and body["dropouts"] == 0  # no made-up dropouts
 
 
 def test_round_trip_through_export_csv_and_info(tmp_path) -> None:

@@ -364,6 +364,18 @@ def test_missing_or_odd_capture_start(tmp_path) -> None:
         M.start_epoch_s(take)
 
 
+def test_frame_step_from_the_rates(tmp_path) -> None:
+    assert M.frame_step(M.read_motive_csv(V123)) == 1  # 120 of 120 Hz
+    assert M.frame_step(M.read_motive_csv(V124)) == 2  # 50 of 100 Hz
+    for capture, export, step in (("240", "60", 4), ("120", "50", 1), ("x", "60", 1)):
+        body = (
+            text(V124)
+            .replace("Capture Frame Rate,100.000000", f"Capture Frame Rate,{capture}")
+            .replace("Export Frame Rate,50.000000", f"Export Frame Rate,{export}")
+        )
+        assert M.frame_step(M.read_motive_csv(write(tmp_path, body))) == step
+
+
 # --- body names ------------------------------------------------------------------------
 
 
