@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from hsa_cli.recording import Recording
 
 GAP_FACTOR = 3.0  # an interval this many times the median interval counts as a gap
 
@@ -40,7 +43,7 @@ def topic_stats(time_s: np.ndarray) -> dict[str, Any]:
     return out
 
 
-def recording_info(rec: Any) -> dict[str, Any]:
+def recording_info(rec: Recording) -> dict[str, Any]:
     """Everything ``hsa info`` shows, as one JSON-ready dict."""
     from hsa_cli.recording.layouts import SWEEP_STATE_TOPIC, pose_topic, tracking_topic
 
@@ -95,7 +98,7 @@ def recording_info(rec: Any) -> dict[str, Any]:
         "size_bytes": Path(rec.path).stat().st_size,
         "recording_format": rec.metadata.get("recording_format"),
         "finished": r is None,
-        "data_crc": getattr(rec, "data_crc", "absent"),
+        "data_crc": rec.data_crc,
         "recovered": None
         if r is None
         else {

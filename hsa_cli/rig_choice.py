@@ -17,12 +17,15 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hsa_cli.errors import ConfigError, FitError, RecordingError
 from hsa_cli.model import Rig, load_rig, parse_toml
+
+if TYPE_CHECKING:  # only its type: the rule itself needs no recording layer
+    from hsa_cli.recording import Recording
 
 
 def sha256_file(path: Path) -> str:
@@ -53,21 +56,22 @@ def rig_fingerprint(rig: Rig) -> dict[str, Any]:
     }
 
 
-def attached_label(rec: Any, path: Path | str | None = None) -> str:
+def attached_label(rec: Recording, path: Path | str | None = None) -> str:
     return f"{path if path is not None else rec.path} (attached rig.toml)"
 
 
-def attached_rig(rec: Any, path: Path | str | None = None) -> Rig | None:
-    """The rig.toml attached to ``rec``, or None when it has none; a ConfigError naming the
-    recording when the attachment is not a valid (bounded) rig config."""
-    text = getattr(rec, "rig_toml", None)
+def attached_rig(rec: Recording, path: Path | str | None = None) -> Rig | None:
+    """The rig.toml attached to ``rec`` (``Recording.rig_toml``), or None when it has none;
+    a ConfigError naming the recording when the attachment is not a valid (bounded) rig
+    config."""
+    text = rec.rig_toml
     if not text:
         return None
     label = attached_label(rec, path)
     return Rig.from_dict(parse_toml(text, label), label, text)
 
 
-def rig_for_recording(rec: Any | None, config: str | Path | None) -> Rig:
+def rig_for_recording(rec: Recording | None, config: str | Path | None) -> Rig:
     """`hsa evaluate` / `hsa export`: ``config`` when given, else the rig attached to
     ``rec`` (an attachment that does not parse counts as none), else the usual lookup."""
     if config is not None or rec is None:
@@ -104,7 +108,7 @@ def check_same_rig(rigs: list[tuple[Path, Rig]]) -> None:
             )
 
 
-def rig_for_sweep(recordings: list[tuple[Path, Any]], config: Path | None) -> RigChoice:
+def rig_for_sweep(recordings: list[tuple[Path, Recording]], config: Path | None) -> RigChoice:
     """`hsa fit`: the rig of every recording (attached, else ``config``/the lookup) must
     agree; an attachment that does not parse is a RecordingError. An explicit ``config``
     then wins over the attached rigs (as in evaluate and export), and ``origin`` says so."""

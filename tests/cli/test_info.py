@@ -39,6 +39,7 @@ def test_info_json(tmp_path):
     assert info["metadata"]["hsa"]["simulated"] == "true"
     assert info["attachments"]["rig.toml"] > 0
     assert abs(info["duration_s"] - 1.99) < 1e-3
+    assert info["data_crc"] == "ok"  # the reader's check of the DataEnd record
 
 
 def test_info_gaps_and_dropouts(tmp_path):
@@ -81,6 +82,7 @@ def test_info_truncated(tmp_path):
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     assert not info["finished"] and info["recovered"]["messages"] > 0
+    assert info["data_crc"] == "absent"  # cut before the DataEnd record
     res = runner.invoke(app, ["info", str(cut)])
     assert "not finished" in " ".join(res.stdout.split())
 
