@@ -196,6 +196,21 @@ def test_file_is_a_rosbag2_profile_mcap(tmp_path):
     assert meta["hsa_export"]["source"] == "p.mcap" and meta["hsa_export"]["up_axis"] == "y"
     assert meta["hsa_source"]["command"] == "test play"
     assert attached == {"rig.toml": read_recording(src).attachments["rig.toml"]}
+    # mcap-ros2-support's own decoder (what Foxglove's Python tools use) reads it too
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(out, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        decoded = [(c.topic, m) for _s, c, _m, m in reader.iter_decoded_messages()]
+    assert len(decoded) == sum(summary.statistics.channel_message_counts.values())
+    _types, bag = read_bag(out)
+    for topic, msgs in bag.items():  # the same messages as rosbags decodes
+        mine = [m for t, m in decoded if t == topic]
+        assert len(mine) == len(msgs), topic
+        if topic.endswith("/pose"):
+            p, q = mine[-1].pose.position, msgs[-1][1].pose.position
+            assert (p.x, p.y, p.z) == (q.x, q.y, q.z)
+            assert stamp_ns(mine[-1].header) == msgs[-1][0]
 
 
 def test_definitions_are_the_ros2_types():
