@@ -127,6 +127,8 @@ def test_quick_run_records_its_plan_and_resumes_its_own_states_only(tmp_path, fa
     a = tmp_path / "quick.mcap"
     r = _sweep(fast_sim, "--step", "45", "--plan", "quick", "--settle", "wait", "-o", str(a))
     assert r.exit_code == 0, r.output
+    assert "quick, 256 states" in r.stdout  # the result table's plan row
+    assert "sweep plan quick: 256 states (gray order)" in r.stderr
     states = _states(a)
     assert [s["index"] for s in states] == quick.tolist()
     meta = read_recording(a).metadata
