@@ -128,6 +128,8 @@ class BodySurvey:
 
     def __init__(self, described: Iterable[BodyDescription] = ()) -> None:
         self.frames = 0
+        self.first_host_time_s = math.nan  # receipt times of the first and last frame
+        self.last_host_time_s = math.nan
         self._bodies: dict[str, _Tally] = {}
         for d in described:
             self._bodies[d.name] = _Tally(d.body_id, True, d.markers, first_order=len(self._bodies))
@@ -147,6 +149,9 @@ class BodySurvey:
         """One frame: every body in it counted; a tracked sample's error and position kept."""
         k = self.frames
         self.frames += 1
+        if k == 0:
+            self.first_host_time_s = float(frame.host_time_s)
+        self.last_host_time_s = float(frame.host_time_s)
         for name, body in frame.bodies.items():
             t = self._bodies.get(name)
             if t is None:
@@ -162,6 +167,12 @@ class BodySurvey:
                 t.err_sum_m += err if math.isfinite(err) and err >= 0 else 0.0
                 t.last_position_m = (float(pos[0]), float(pos[1]), float(pos[2]))
                 t.last_frame = k
+
+    @property
+    def rate_hz(self) -> float | None:
+        """Frames per second from the receipt times (None for fewer than two frames)."""
+        span = self.last_host_time_s - self.first_host_time_s
+        return (self.frames - 1) / span if self.frames > 1 and span > 0 else None
 
     def extend(self, frames: Iterable[MocapFrame]) -> None:
         for f in frames:

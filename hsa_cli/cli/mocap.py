@@ -114,7 +114,7 @@ def bodies(
         "mocap": mocap,
         "seconds": seconds,
         "frames": survey.frames,
-        "rate_hz": survey.frames / seconds,
+        "rate_hz": survey.rate_hz,
         "server": None
         if server is None
         else {
@@ -145,7 +145,8 @@ def _print(
 
     srv = result["server"]
     head = f"{result['mocap']}: {result['frames']} frames in {result['seconds']:g} s"
-    head += f" ({result['rate_hz']:.1f} Hz)"
+    if result["rate_hz"] is not None:
+        head += f" ({result['rate_hz']:.1f} Hz)"
     if srv is not None:
         head += f"; {srv['application']} {srv['version']}, NatNet {srv['natnet']}"
     console.print(head, highlight=False, markup=False)

@@ -220,6 +220,8 @@ def test_existing_output_needs_force(tmp_path):
     r = run("merge", a, b, "-o", out, "--force")
     assert r.exit_code == 0, r.output
     assert read_recording(out).metadata["merged"] == "true"
+    r = run("info", out)
+    assert r.exit_code == 0 and "merged_from" in r.stdout
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp left
 
 

@@ -110,6 +110,7 @@ def test_simulated_rig_source(tmp_path):
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
     assert obj["frames"] == pytest.approx(2 * 120, abs=2)  # the twin's 120 Hz, virtual time
+    assert obj["rate_hz"] == pytest.approx(120.0, rel=0.01)
     got = {b["name"]: b for b in obj["bodies"]}
     assert got["base"]["id"] == 1 and got["platform"]["id"] == 2
     assert got["platform"]["role"] == "platform" and got["platform"]["fraction_tracked"] > 0.9
