@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 import typer
 
-from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
+from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, TfOpt, console, print_json
 
 import_app = typer.Typer(
     name="import",
@@ -135,6 +135,7 @@ def import_motive(
             show_default=False,
         ),
     ] = None,
+    tf: TfOpt = True,
     config: ConfigOpt = None,
     force: ForceOpt = False,
     json_out: JsonOpt = False,
@@ -198,6 +199,7 @@ def import_motive(
         servo_targets=servo_targets,
         servo_source=str(servo) if servo is not None else None,
         extra_metadata=extra,
+        tf=tf,
         force=force,
         label=label,
     )

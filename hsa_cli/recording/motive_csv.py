@@ -878,6 +878,7 @@ def write_motive_recording(
     servo_targets: Any = None,
     servo_source: str | None = None,
     extra_metadata: dict[str, Any] | None = None,
+    tf: bool = True,
     force: bool = False,
     label: str | None = None,
 ) -> MotiveImport:
@@ -891,7 +892,8 @@ def write_motive_recording(
 
     ``servo`` / ``servo_targets`` (``ServoArrays`` from an hsa recording, epoch times):
     written as /servo/state and /servo/targets in time order with the frames, so the result
-    is a run ``hsa evaluate`` takes; ``servo_source`` names their file in the metadata."""
+    is a run ``hsa evaluate`` takes; ``servo_source`` names their file in the metadata.
+    ``tf``: also /tf, as ``hsa log`` writes it (RecordingWriter's ``tf``)."""
     out = Path(out)
     h = take.header
     meta: dict[str, Any] = {
@@ -921,7 +923,13 @@ def write_motive_recording(
     with (
         atomic_write(out, force=force, label=label or str(out), binary=True) as fh,
         RecordingWriter(
-            out, stream=fh, rig=rig, command=command, metadata=meta, background_flush=False
+            out,
+            stream=fh,
+            rig=rig,
+            command=command,
+            metadata=meta,
+            background_flush=False,
+            tf=tf,
         ) as w,
     ):
         sv = _ServoFeed(w, servo, servo_targets)

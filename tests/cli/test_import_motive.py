@@ -179,6 +179,19 @@ def test_a_take_cut_short_is_imported_with_a_note(tmp_path) -> None:
     )
 
 
+def test_no_tf_leaves_out_the_transforms(tmp_path) -> None:
+    out = tmp_path / "take.mcap"
+    assert run("import", "motive", V121, "-o", out, "--no-tf").exit_code == 0
+    with read_recording(out) as rec:
+        topics = [t.topic for t in rec.topics()]
+        assert "/tf" not in topics and "/mocap/base/pose" in topics
+        assert rec.metadata["tf"] == "false"
+    out2 = tmp_path / "take2.mcap"
+    assert run("import", "motive", V121, "-o", out2).exit_code == 0
+    with read_recording(out2) as rec:
+        assert "/tf" in [t.topic for t in rec.topics()]
+
+
 def test_existing_output_needs_force(tmp_path) -> None:
     out = tmp_path / "take.mcap"
     out.write_bytes(b"keep me")
