@@ -248,6 +248,22 @@ def travel_order(theta_deg: np.ndarray, start_theta_deg: np.ndarray | None = Non
     return np.asarray(order, dtype=np.int64)
 
 
+def batches_in_order(
+    grid: Grid, first: np.ndarray, additions: np.ndarray, batch_states: int
+) -> np.ndarray:
+    """``first`` (visiting order) then ``additions`` in batches of ``batch_states``, each
+    batch in :func:`travel_order` from the last state before it: the adaptive plan's
+    visiting order when every batch runs (grid indices)."""
+    out = [np.asarray(first, dtype=np.int64)]
+    last = int(out[0][-1])
+    for b in range(0, len(additions), batch_states):
+        batch = np.asarray(additions[b : b + batch_states], dtype=np.int64)
+        batch = batch[travel_order(grid.theta_from_index(batch), grid.theta_from_index(last)[0])]
+        out.append(batch)
+        last = int(batch[-1])
+    return np.concatenate(out)
+
+
 def predicted_holdout_rmse_mm(
     theta_deg: np.ndarray,
     lengths_mm: np.ndarray,
@@ -542,7 +558,7 @@ def plan_prediction(
     variants = [("states", first)]
     if name == "adaptive":
         extra = d_optimal_sequence(grid, first, a.max_states - len(first), seed=a.seed)
-        variants.append(("max", np.concatenate([first, extra])))
+        variants.append(("max", batches_in_order(grid, first, extra, a.batch_states)))
     out: dict[str, Any] = {"plan": name}
     for key, idx in variants:
         plan = sweep_plan_of(grid, order, idx, completed)

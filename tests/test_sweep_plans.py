@@ -15,6 +15,7 @@ from hsa_cli.sweep_plans import (
     PLANS,
     AdaptiveSettings,
     PlanRun,
+    batches_in_order,
     coarse_indices,
     coarse_levels,
     coefficient_se,
@@ -298,6 +299,8 @@ def test_adaptive_needs_an_observe_function():
 
 
 def test_plan_prediction_has_both_ends_for_adaptive():
+    """The adaptive max row is the plan with every batch run, in its visiting order."""
+
     def durations(plan):
         return plan.n_states * 1.0, plan.n_states * 10.0
 
@@ -305,6 +308,17 @@ def test_plan_prediction_has_both_ends_for_adaptive():
     assert rep["states"]["states"] == 81 and rep["max"]["states"] == AdaptiveSettings().max_states
     assert rep["states"]["rig_time_s"] == {"min": 81.0, "max": 810.0}
     assert rep["max"]["coefficient_se"]["g_s"] < rep["states"]["coefficient_se"]["g_s"]
+    a = AdaptiveSettings()
+    coarse = coarse_indices(GRID, 3)
+    every = batches_in_order(
+        GRID, coarse, d_optimal_sequence(GRID, coarse, a.max_states - 81), a.batch_states
+    )
+    assert rep["max"]["travel_total_deg"] == pytest.approx(
+        travel_deg(GRID.theta_from_index(every)).sum()
+    )
+    # ... the order a run visits them in, as far as it goes
+    ran, _ = _run(PlanRun(GRID, "adaptive", observe=_linear_observe(0.2)))
+    assert len(ran) > 81 and ran == every[: len(ran)].tolist()
     q = plan_prediction(GRID, "quick", "gray", durations, completed=range(2401))
     assert q["states"]["states"] == 256 and q["states"]["to_run"] == 0 and "max" not in q
 
