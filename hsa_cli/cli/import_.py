@@ -100,6 +100,7 @@ def import_motive(
         str | None,
         typer.Option(
             "--bodies",
+            metavar="NAME=NEW,...",
             help="Rename rigid bodies: 'MOTIVE_NAME=base,OTHER=platform' (others keep "
             "their Motive names).",
             show_default=False,
@@ -109,6 +110,7 @@ def import_motive(
         str | None,
         typer.Option(
             "--utc-offset",
+            metavar="+HH:MM",
             help="Time zone the Capture Start Time was written in (Motive writes local "
             "time without a zone): +01:00, -05:00, Z, or local (default: this computer's "
             "zone).",
@@ -119,6 +121,7 @@ def import_motive(
         str | None,
         typer.Option(
             "--start",
+            metavar="TIME",
             help="Time of the take's first frame instead of its Capture Start Time: ISO "
             "8601 (2026-12-17T14:41:07.5+01:00; without a zone, --utc-offset applies) or "
             "epoch seconds.",
@@ -129,6 +132,7 @@ def import_motive(
         Path | None,
         typer.Option(
             "--servo",
+            metavar="REC.mcap",
             help="hsa recording whose servo angles (/servo/state, /servo/targets) to add, "
             "e.g. from hsa play or hsa log --port during the take: the result is a run "
             "hsa evaluate takes.",
