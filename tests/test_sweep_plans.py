@@ -7,10 +7,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hsa_cli import fitting
 from hsa_cli.errors import InputError
-from hsa_cli.sweep import grid_from_range, order_indices, travel_deg
+from hsa_cli.sweep import Grid, grid_from_range, order_indices, travel_deg
 from hsa_cli.sweep_plans import (
     PLANS,
     AdaptiveSettings,
@@ -57,6 +59,27 @@ def test_quick_plan_is_the_4x4x4x4_subgrid_in_gray_order_one_servo_per_move():
     assert theta[0].tolist() == [0, 0, 0, 0]
     # far less travel than the full grid (72,000 deg in Gray order)
     assert travel_deg(theta).sum() == pytest.approx(15_300)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(1, 9), min_size=4, max_size=4), st.integers(2, 5))
+def test_coarse_plans_of_any_grid_are_gray_ordered_sub_grids(radices, levels):
+    grid = Grid(tuple(np.arange(r) * 10.0 for r in radices))  # type: ignore[arg-type]
+    idx = coarse_indices(grid, levels)
+    sub = [coarse_levels(r, levels) for r in radices]
+    assert len(idx) == int(np.prod([len(x) for x in sub])) == len(set(idx.tolist()))
+    assert idx.min() >= 0 and idx.max() < grid.n_states
+    theta = grid.theta_from_index(idx)
+    for j in range(4):  # every servo visits exactly its coarse angles
+        assert set(np.unique(theta[:, j]).tolist()) == set((sub[j] * 10.0).tolist())
+    if len(idx) > 1:
+        d = np.diff(grid.index_from_theta(theta))  # (the state numbering is the grid's)
+        assert np.all(d != 0)
+        moved = np.diff(theta, axis=0) != 0
+        assert np.all(moved.sum(axis=1) == 1)  # one servo per move ...
+        for j in range(4):  # ... by one coarse step (to the next coarse angle)
+            level = np.searchsorted(sub[j] * 10.0, theta[:, j])
+            assert np.all(np.abs(np.diff(level))[moved[:, j]] == 1)
 
 
 def test_quick_plan_lex_order_is_the_same_set():
