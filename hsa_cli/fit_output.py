@@ -149,12 +149,12 @@ def decide_creep(data: SweepData, creep: str) -> CreepDecision:
     windows: list[creep_mod.DecayWindow] = []
     modes = set()
     for inp in data.inputs:
-        rec = read_recording(Path(inp["path"]))
-        mode = str(rec.metadata.get("sweep_log_frames", "") or "")
-        modes.add(mode)
-        if mode in ("none", "window"):
-            continue  # no frames after the moves (window: only the record windows)
-        windows += creep_mod.decay_windows(rec, data.rig)
+        with read_recording(Path(inp["path"])) as rec:
+            mode = str(rec.metadata.get("sweep_log_frames", "") or "")
+            modes.add(mode)
+            if mode in ("none", "window"):
+                continue  # no frames after the moves (window: only the record windows)
+            windows += creep_mod.decay_windows(rec, data.rig)
     if not windows:
         if modes <= {"none"}:
             why = "the sweep recordings have no mocap frames (--log-frames none)"
