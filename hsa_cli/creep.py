@@ -122,14 +122,22 @@ def lag_filter(
         raise ValueError("t_s has non-finite sample times")
     out = np.empty_like(u2)
     if segment is None:
-        groups = [np.arange(t.size)]
+        groups: list[np.ndarray | slice] = [slice(0, t.size)]
     else:
         seg = np.asarray(segment).ravel()
         if seg.size != t.size:
             raise ValueError(f"segment has {seg.size} labels, expected {t.size}")
-        groups = [np.flatnonzero(seg == g) for g in np.unique(seg)]
-    for idx in groups:
-        ti = t[idx]
+        groups = []
+        for g in np.unique(seg):
+            idx = np.flatnonzero(seg == g)
+            contiguous = idx[-1] - idx[0] + 1 == idx.size  # the usual: one recording's rows
+            groups.append(slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx)
+    for sel in groups:
+        ti = t[sel]
+        if np.all(ti[1:] >= ti[:-1]):  # in time order already (the usual): no reordering
+            out[sel] = _lag_one(ti, u2[sel], float(tau_s))
+            continue
+        idx = np.arange(t.size)[sel]
         order = np.argsort(ti, kind="stable")
         sorted_idx = idx[order]
         out[sorted_idx] = _lag_one(ti[order], u2[sorted_idx], float(tau_s))
