@@ -334,3 +334,67 @@ def test_cli_log_no_server(tmp_path):
     assert res.exit_code == 1 and "no NatNet server answered" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x.mcap").exists()
+
+
+# --------------------------------------------------------------------------- stop requests
+
+
+def test_the_log_loop_uses_the_shared_stop_requests():
+    """Issue 16 leftover: hsa log's stops are hsa_cli.run_stop's, with its policy: the first
+    signal is only noted (the loop ends at its next step), a second one raises at once."""
+    import os
+    import signal
+    import time
+
+    import pytest
+
+    from hsa_cli import run_stop
+    from hsa_cli.recording import logger
+    from hsa_cli.shutdown import Terminated
+
+    assert logger.StopRequests is run_stop.StopRequests
+    with logger.stop_requests() as stops:
+        assert not stops.requested and logger.stopped_by(stops) == ""
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)
+        assert stops.requested and logger.stopped_by(stops) == "SIGTERM"
+        with pytest.raises(Terminated):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises long before this ends
+    with logger.stop_requests() as stops:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        assert logger.stopped_by(stops) == "interrupt"
+
+
+def test_a_signal_while_the_file_is_finished_waits_for_it(tmp_path, monkeypatch):
+    """Ctrl-C stops the run; a second Ctrl-C while the file is being finished neither cuts
+    the file short nor raises: the file is whole and the run says how it stopped."""
+    import os
+    import signal
+
+    from hsa_cli.recording.writer import RecordingWriter
+
+    real_close = RecordingWriter.close
+
+    def close(self):
+        os.kill(os.getpid(), signal.SIGINT)  # the second Ctrl-C, in the middle of finishing
+        real_close(self)
+
+    monkeypatch.setattr(RecordingWriter, "close", close)
+
+    class Interrupting(FakeMocap):
+        def poll(self, timeout_s=0.0):
+            out = super().poll(timeout_s)
+            if self.given >= 40 and not getattr(self, "sent", False):
+                self.sent = True
+                os.kill(os.getpid(), signal.SIGINT)  # the first Ctrl-C
+            return out
+
+    clock = FastClock()
+    out = tmp_path / "twice.mcap"
+    res = run_log(out, Interrupting(clock), clock, load_rig(), duration_s=10.0, live=False)
+    assert res["stopped_by"] == "interrupt"
+    rec = read_recording(out)
+    assert rec.recovered is None and 40 <= len(rec.pose("base")) < 100
+    assert rec.metadata_records["hsa.log"]["stopped_by"] == "interrupt"
