@@ -276,3 +276,29 @@ def test_a_fifo_is_refused_without_blocking(tmp_path) -> None:
         res = run("import", sub, fifo, "-o", tmp_path / "o.mcap")
         one_line_error(res, "is a named pipe (FIFO)")
     assert not (tmp_path / "o.mcap").exists()
+
+
+def test_the_mcap_library_reads_it_and_every_message_fits_its_embedded_schema(tmp_path) -> None:
+    """What Foxglove's reader sees: a finished MCAP whose JSON messages (poses, tracking
+    with untracked samples, /tf, servo states) all validate against the schemas in the file."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    start = 1_800_000_000.0
+    log = _servo_log(tmp_path / "servo.mcap", start + 2.4, start + 2.6)
+    out = tmp_path / "run.mcap"
+    res = run("import", "motive", V121, "-o", out, "--start", str(start), "--servo", log)
+    assert res.exit_code == 0, res.output
+    validators: dict[int, jsonschema.Draft7Validator] = {}
+    topics: dict[str, int] = {}
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        for sch, ch, msg in reader.iter_messages():
+            assert ch.message_encoding == "json" and sch is not None
+            assert sch.encoding == "jsonschema"
+            if sch.id not in validators:
+                validators[sch.id] = jsonschema.Draft7Validator(json.loads(sch.data))
+            validators[sch.id].validate(json.loads(msg.data))
+            topics[ch.topic] = topics.get(ch.topic, 0) + 1
+    assert topics["/mocap/base/pose"] == topics["/mocap/platform/tracking"] == 6
+    assert topics["/tf"] == 6 and topics["/servo/state"] == 20
