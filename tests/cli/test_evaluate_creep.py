@@ -143,3 +143,23 @@ def test_sweep_states_are_settled_no_creep_there(twin):
     both = _json(twin["sweep"], twin["play"], "--model", twin["model"])
     n_run = _json(twin["play"], "--model", twin["model"])["models"]["model"]["n_samples"]
     assert both["creep"]["series_samples"] == n_run
+
+
+def test_fit_validate_judges_through_the_same_creep(twin):
+    """hsa fit --validate ranks the candidates through the creep it writes: the chosen
+    candidate's figure is what hsa evaluate then reports for the written model."""
+    out = twin["dir"] / "validated.toml"
+    r = run(
+        "fit", twin["sweep"], "--structure", "symmetric", "--twist", "off",
+        "--validate", twin["play"], "-o", out, "--json",
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    best = obj["validation"]["ranking"][0]
+    assert load_model(out).creep_tau_s == obj["creep"]["tau_s"]
+    got = _json(twin["play"], "--model", out)
+    assert best["position_mean_mm"] == pytest.approx(
+        got["models"]["model"]["position_error_mm"]["mean"], rel=1e-9
+    )
+    static = _json(twin["play"], "--model", out, "--no-creep")
+    assert best["position_mean_mm"] < static["models"]["model"]["position_error_mm"]["mean"]
