@@ -361,6 +361,7 @@ class PlanRun:
 
     @property
     def finished(self) -> bool:
+        """No further stage will be issued (full and quick: once their one stage is)."""
         return self._finished
 
     def as_plan(self) -> SweepPlan:
@@ -427,6 +428,8 @@ class PlanRun:
             self.stages.append(
                 StageRecord(label, [int(i) for i in indices], [int(i) for i in plan.indices])
             )
+            if self.name != "adaptive":  # a one-stage plan: nothing more to issue
+                self._finished = True
             if plan.n_states:
                 return plan
             # every state done before (resume): its stop check now, then the next stage

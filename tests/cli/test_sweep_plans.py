@@ -134,6 +134,7 @@ def test_quick_run_records_its_plan_and_resumes_its_own_states_only(tmp_path, fa
     meta = read_recording(a).metadata
     assert json.loads(meta["sweep_plan"])["name"] == "quick"
     assert json.loads(meta["sweep_plan"])["indices"] == quick.tolist()
+    assert json.loads(meta["sweep_plan"])["finished"]  # one stage: all of it planned
     assert meta["sweep_states_planned"] == "256" and meta["sweep_states_skipped"] == "0"
     assert json.loads(meta["sweep_settle"])["method"] == "wait"
     r = runner.invoke(app, ["fit", "recordings", str(a), "--json", "-o", str(tmp_path / "m.toml")])
