@@ -73,7 +73,7 @@ LiveOpt = Annotated[
         "--live",
         help="Also serve every message as it is recorded over the Foxglove WebSocket "
         "protocol on 127.0.0.1:8765 (open it in Foxglove: Open connection > Foxglove "
-        "WebSocket); needs pip install 'hsa[live]'.",
+        "WebSocket); needs pip install 'hsa\\[live]'.",
     ),
 ]
 LiveAtOpt = Annotated[

@@ -186,6 +186,7 @@ def test_without_the_extra_it_says_what_to_install(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("command", ["log", "play"])
 def test_help_shows_the_live_options(command):
-    r = _run(command, "--help")
+    r = CliRunner().invoke(app, [command, "--help"], terminal_width=200)
     assert r.exit_code == 0
     assert "--live " in r.stdout and "--live-at" in r.stdout and "[HOST:]PORT" in r.stdout
+    assert "pip install 'hsa[live]'" in r.stdout  # the brackets survive rich markup
