@@ -186,7 +186,8 @@ def test_without_the_extra_it_says_what_to_install(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("command", ["log", "play"])
 def test_help_shows_the_live_options(command):
-    r = CliRunner().invoke(app, [command, "--help"], terminal_width=200)
+    r = _run(command, "--help")
     assert r.exit_code == 0
     assert "--live " in r.stdout and "--live-at" in r.stdout and "[HOST:]PORT" in r.stdout
-    assert "pip install 'hsa[live]'" in r.stdout  # the brackets survive rich markup
+    words = " ".join(re.sub("[│╭╮╰╯─]", " ", r.stdout).split())  # unwrapped
+    assert "pip install 'hsa[live]'" in words  # the brackets survive rich markup
