@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from hsa_cli.errors import HsaError, InputError
+from hsa_cli.recording.layouts import TF_STATIC_TOPIC, ZUP_FRAME
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765  # Foxglove's usual WebSocket port
@@ -100,7 +101,6 @@ class LiveServer:
     """
 
     def __init__(self, fox: Any, address: LiveAddress, up_axis: str, name: str) -> None:
-        from hsa_cli.recording.layouts import TF_STATIC_TOPIC
         from hsa_cli.recording.writer import zup_message
 
         self._fox = fox
@@ -207,7 +207,7 @@ class LiveServer:
             "port": self.port,
             "messages": self.messages,
             "errors": self.errors,
-            "display_frame": "world_zup",
+            "display_frame": ZUP_FRAME,
         }
 
 
@@ -215,7 +215,7 @@ def announce(server: LiveServer) -> str:
     """The one line a command prints when its live view is up (stderr)."""
     return (
         f"live view: {server.url} (Foxglove: Open connection > Foxglove WebSocket; "
-        f"3D panel display frame world_zup)"
+        f"3D panel display frame {ZUP_FRAME})"
     )
 
 
