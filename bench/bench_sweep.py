@@ -27,17 +27,31 @@ creep tail adds about a second per state, which no sweep can avoid (shown with -
    CPU per update call in plain-line and bar mode, and what the runner's two updates per
    state cost a full 2401-state sweep.
 
+5. Predictive settle against waiting (issue 15), side by side in the same run: a
+   fast-clock sweep of the ``--compare-step`` grid (30: the full 2401 states) with
+   ``--settle wait`` and ``--settle model`` on the same twin (same seed), each fitted with
+   ``hsa fit`` (default model), both evaluated with ``hsa evaluate``'s library on the
+   same held-out ``hsa play composite`` runs: rig minutes (target: model <= 30 for the
+   full grid, from 76.9), how the states were decided, and the held-out mean position
+   error of each fit (target: model within 2 % of wait).
+
+The real-time sweep (2.) runs with both settle methods too, each against its own lower
+bound (the model's least dwell is the fit's start plus its shortest window).
+
 Run:  python bench/bench_sweep.py [--speed-rpm 2] [--max 30] [--step 30]
       [--settle-window 1.0] [--record-window 0.5] [--also-lex] [--fast-step 60]
-      [--no-real-time]
-(16 states at 2 rpm take about a minute of wall time per order.)
+      [--compare-step 30] [--play-speeds 5,30] [--no-compare] [--no-real-time]
+(16 states at 2 rpm take about a minute of wall time per order and method; the settle
+comparison on the full grid about two minutes.)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +70,7 @@ from hsa_cli.sweep import (
 )
 from hsa_cli.sweep_recording import state_summary
 
-TARGET_RATIO = 1.10
+TARGET_RATIO = 1.15  # issue 15 (today 1.45 at full speed)
 FULL_GRID_STATES = 2401
 
 
@@ -203,13 +217,16 @@ def travel_report(grid, label: str) -> None:
     )
 
 
-def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
+def timed_sweep(order: str, args: argparse.Namespace, tmp: Path, method: str = "wait") -> dict:
     rig = load_rig()
     grid = grid_from_range(0, args.max, args.step)
     plan = plan_sweep(grid, order)
     speed = None if args.speed_rpm == 0 else args.speed_rpm
     settle = SettleSettings(
-        window_s=args.settle_window, record_window_s=args.record_window, max_dwell_s=args.max_dwell
+        window_s=args.settle_window,
+        record_window_s=args.record_window,
+        max_dwell_s=args.max_dwell,
+        method=method,
     )
     handle = open_rig(rig_flag="sim", rig=rig, real_time=True, seed=args.seed)
     try:
@@ -219,7 +236,7 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
         clock.sleep(3.0)  # the twin's first settling after power-up is not sweep time
         start = handle.servos.positions_deg()
         lo, _hi = plan.duration_bounds_s(speed, settle, start)
-        path = tmp / f"bench_{order}.mcap"
+        path = tmp / f"bench_{order}_{method}.mcap"
         with RecordingWriter(path, rig=rig, simulated=True, clock=clock) as w:
             runner = SweepRunner(
                 plan,
@@ -246,6 +263,8 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
     ]
     return {
         "order": order,
+        "method": method,
+        "methods": dict(Counter(s.get("settle_method") for s in result.summaries)),
         "states": plan.n_states,
         "settled": result.count("settled"),
         "retried": result.retried,
@@ -258,6 +277,113 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path) -> dict:
         "recorded_travel_deg": measured_travel,
         "frames": len(rec.pose(rig.platform_body)),
     }
+
+
+def _hsa(args: list[str]) -> None:
+    """Run an hsa command in-process (as `hsa demo` does); raise on a non-zero exit."""
+    from typer.testing import CliRunner
+
+    from hsa_cli.cli.app import app
+
+    r = CliRunner().invoke(app, args)
+    if r.exit_code != 0:
+        raise SystemExit(f"hsa {' '.join(args)} failed ({r.exit_code}): {r.output[-400:]}")
+
+
+def settle_sweep(method: str, step_deg: float, tmp: Path, seed: int) -> dict:
+    """One fast-clock sweep with ``--settle method`` to an MCAP file: rig time and how
+    the states were decided."""
+    rig = load_rig()
+    plan = plan_sweep(grid_from_range(0, 180, step_deg), "gray")
+    handle = open_rig(rig_flag="sim", rig=rig, seed=seed)
+    path = tmp / f"sweep_{method}.mcap"
+    try:
+        with RecordingWriter(
+            path,
+            rig=rig,
+            simulated=True,
+            clock=handle.clock,
+            metadata={"sweep_grid": plan.grid.describe()},
+        ) as w:
+            runner = SweepRunner(
+                plan,
+                servos=handle.servos,
+                mocap=handle.mocap,
+                writer=w,
+                summarize=state_summary,
+                clock=handle.clock,
+                base_body=rig.base_body,
+                platform_body=rig.platform_body,
+                settle=dataclasses.replace(SettleSettings(), method=method),
+                settings=RunnerSettings(log_frames="none"),
+            )
+            t0 = time.perf_counter()
+            result = runner.run()
+            wall = time.perf_counter() - t0
+    finally:
+        handle.close()
+    return {
+        "path": path,
+        "states": plan.n_states,
+        "settled": result.count("settled"),
+        "rig_min": (result.t_end_s - result.t_start_s) / 60.0,
+        "wall_s": wall,
+        "methods": dict(Counter(s["settle_method"] for s in result.summaries)),
+        "tau_s": runner.creep.tau_s,
+    }
+
+
+def compare_report(args: argparse.Namespace, tmp: Path) -> None:
+    from hsa_cli.evaluation_run import run_evaluation
+
+    n = grid_from_range(0, 180, args.compare_step).n_states
+    print(
+        f"settle model vs wait: fast-clock sweeps of {n} states (step {args.compare_step:g}), "
+        f"hsa fit, held-out hsa play composite at {args.play_speeds} rpm, seed {args.seed}:"
+    )
+    plays = tmp / "plays"
+    _hsa(
+        [
+            "play",
+            "composite",
+            "--rig",
+            "sim",
+            "--seed",
+            str(args.seed + 100),
+            "--speeds",
+            args.play_speeds,
+            "--out",
+            str(plays),
+            "--quiet",
+        ]
+    )
+    rows = {}
+    for method in ("wait", "model"):
+        r = settle_sweep(method, args.compare_step, tmp, args.seed)
+        model_path = tmp / f"model_{method}.toml"
+        _hsa(["fit", "recordings", str(r["path"]), "--out", str(model_path)])
+        ev = run_evaluation([plays], model_path, "uncoupled", None, 2.0, 0.0)[0]
+        rep = ev.reports()["model"]
+        r["play_error_mm"] = rep.position_error_mm.mean
+        r["play_samples"] = len(ev.samples)
+        rows[method] = r
+    for method, r in rows.items():
+        decided = ", ".join(f"{k} {v}" for k, v in sorted(r["methods"].items()))
+        print(
+            f"  --settle {method:5s}: {r['rig_min']:6.1f} rig-min ({r['settled']}/{r['states']} "
+            f"settled; {decided}; wall {r['wall_s']:.0f} s); held-out play position error "
+            f"{r['play_error_mm']:.4f} mm mean over {r['play_samples']} samples"
+        )
+    w, m = rows["wait"], rows["model"]
+    rel = m["play_error_mm"] / w["play_error_mm"] - 1.0
+    scale = FULL_GRID_STATES / n
+    print(
+        f"  model/wait: rig time x{m['rig_min'] / w['rig_min']:.2f} "
+        f"({m['rig_min'] * scale:.1f} vs {w['rig_min'] * scale:.1f} rig-min for 2401 states; "
+        f"target <= 30: {'OK' if m['rig_min'] * scale <= 30 else 'ABOVE TARGET'}); play error "
+        f"{rel:+.2%} (target within 2 %: {'OK' if abs(rel) <= 0.02 else 'OUTSIDE TARGET'}); "
+        f"rig creep tau learnt {m['tau_s']:.3f} s"
+    )
 
 
 def main() -> None:
@@ -277,6 +403,15 @@ def main() -> None:
         help="grid step of the fast-clock sweep (30 = the full 2401 states)",
     )
     ap.add_argument("--no-real-time", action="store_true", help="skip the real-time sweep")
+    ap.add_argument(
+        "--compare-step",
+        type=float,
+        default=30.0,
+        help="grid step of the settle model-vs-wait comparison (30 = the full 2401 states)",
+    )
+    ap.add_argument("--play-speeds", default="5,30", help="held-out play speeds, rpm")
+    ap.add_argument("--no-compare", action="store_true", help="skip the settle comparison")
+    ap.add_argument("--skip-fast", action="store_true", help="skip the fast-clock CPU split")
     args = ap.parse_args()
 
     travel_report(grid_from_range(0, 180, 30), "default grid 0..180 step 30")
@@ -284,8 +419,12 @@ def main() -> None:
         grid_from_range(0, args.max, args.step), f"bench grid 0..{args.max:g} step {args.step:g}"
     )
     progress_report()
-    with tempfile.TemporaryDirectory() as d:
-        fast_report(args, Path(d))
+    if not args.skip_fast:
+        with tempfile.TemporaryDirectory() as d:
+            fast_report(args, Path(d))
+    if not args.no_compare:
+        with tempfile.TemporaryDirectory() as d:
+            compare_report(args, Path(d))
     if args.no_real_time:
         return
     speed = "full speed" if args.speed_rpm == 0 else f"{args.speed_rpm:g} rpm"
@@ -295,13 +434,23 @@ def main() -> None:
         f"{args.settle_window:g} + record {args.record_window:g}):"
     )
     with tempfile.TemporaryDirectory() as d:
-        for order in ("gray", "lex") if args.also_lex else ("gray",):
-            r = timed_sweep(order, args, Path(d))
+        runs = [
+            (o, m)
+            for o in (("gray", "lex") if args.also_lex else ("gray",))
+            for m in (
+                "wait",
+                "model",
+            )
+        ]
+        for order, method in runs:
+            r = timed_sweep(order, args, Path(d), method)
             verdict = "OK" if r["ratio"] <= TARGET_RATIO else "ABOVE TARGET"
+            decided = ", ".join(f"{k} {v}" for k, v in sorted(r["methods"].items()))
             print(
-                f"  {order}: {r['states']} states ({r['settled']} settled, {r['retried']} "
-                f"retried) in {r['wall_s']:.1f} s; lower bound {r['bound_s']:.1f} s; "
-                f"ratio {r['ratio']:.3f} (target <= {TARGET_RATIO:.2f}: {verdict})"
+                f"  {order} --settle {method}: {r['states']} states ({r['settled']} settled, "
+                f"{r['retried']} retried; {decided}) in {r['wall_s']:.1f} s; lower bound "
+                f"{r['bound_s']:.1f} s; ratio {r['ratio']:.3f} (target <= {TARGET_RATIO:.2f}: "
+                f"{verdict})"
             )
             print(
                 f"    overhead {r['overhead_per_state_s'] * 1000:.0f} ms/state; platform "

@@ -19,9 +19,9 @@ sample of the state (:func:`pose_channels`).
   squared residuals over a log-spaced grid of tau, refined by a parabola; with its
   standard error from the profile's curvature. Used to learn the rig's tau from the first
   states (long decays) and to check every state's decay against the rig's.
-* :class:`CreepEstimator` - the rig's running, robust estimate of tau (median of the
-  well-determined per-state values, with the median's standard error) and of the mocap
-  noise per coordinate (median of each state's first-difference noise).
+* :class:`CreepEstimator` - the rig's running estimate of tau (the minimum of the summed
+  chi^2 profiles of the states so far, with its standard error) and of the mocap noise
+  per coordinate (median of each state's second-difference noise).
 * :func:`predict_settled` - one decision: the estimate, its uncertainty, and whether the
   decay fits (else the reason to fall back to waiting).
 
@@ -41,7 +41,7 @@ from hsa_cli.rotations import quat_multiply, rotvec_relative
 # The tau grid of the free fit is TAU_GRID_N values log-spaced over [TAU_MIN_S, TAU_MAX_S].
 TAU_MIN_S = 0.02
 TAU_MAX_S = 20.0
-TAU_GRID_N = 64
+TAU_GRID_N = 256
 
 # A per-state tau feeds the rig's estimate only when determined to this relative sd.
 TAU_WELL_DETERMINED = 0.25
@@ -50,6 +50,11 @@ TAU_FAR_FACTOR = 2.0
 # The decay does not fit when the residual sd exceeds the noise by this factor (per
 # coordinate; the noise is the rig's first-difference noise, see CreepEstimator).
 RESIDUAL_FACTOR = 1.6
+# ... and the rig's tau is rejected for the state's own when the chi^2 difference of the
+# two fits exceeds this (3 sd for one parameter).
+LIKELIHOOD_RATIO_LIMIT = 9.0
+# A state's chi^2 profile over tau is clipped at this (5 sd) in the rig's running sum.
+PROFILE_CLIP = 25.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -87,13 +92,15 @@ def pose_from_channels(
 
 
 def difference_noise(x: np.ndarray) -> np.ndarray:
-    """Robust white-noise sd per coordinate (K,) of samples x (N, K) from their first
-    differences (1.4826 * median |dx| / sqrt 2): a smooth decay barely moves it, so it
-    measures the tracking noise even while the platform creeps. NaN with < 3 samples."""
+    """Robust white-noise sd per coordinate (K,) of samples x (N, K) from their second
+    differences (1.4826 * median |x[i-1] - 2 x[i] + x[i+1]| / sqrt 6): a smooth decay
+    barely moves it (2.5 mm at tau 0.3 s, 120 Hz: 0.002 mm per second difference), so it
+    measures the tracking noise even while the platform creeps. NaN with < 4 samples."""
     x = np.asarray(x, float)
-    if len(x) < 3:
+    if len(x) < 4:
         return np.full(x.shape[1], np.nan)
-    return 1.4826 * np.median(np.abs(np.diff(x, axis=0)), axis=0) / math.sqrt(2.0)
+    d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    return 1.4826 * np.median(np.abs(d2), axis=0) / math.sqrt(6.0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -155,12 +162,39 @@ def fit_fixed_tau(t_s: np.ndarray, x: np.ndarray, tau_s: float) -> DecayFit:
 class FreeTauFit:
     """tau free: its value and standard error (s; sd NaN when not determined: the best
     tau at an end of the grid, or a flat profile), the weighted sum of squared residuals
-    at the best grid point, and the number of samples."""
+    (chi^2 with the weights given) at the best tau, the number of samples, and the scale
+    of chi^2 (its reduced value at the best tau, at least 1)."""
 
     tau_s: float
     tau_sd_s: float
     sse: float
     n: int
+    scale: float = 1.0
+    # the profile (TAU_GRID_N,) over tau_grid_s(): chi^2 / scale minus its minimum
+    profile: np.ndarray | None = None
+
+
+def tau_grid_s() -> np.ndarray:
+    """The tau values (TAU_GRID_N,) s the free fit profiles over (log-spaced)."""
+    return np.exp(np.linspace(math.log(TAU_MIN_S), math.log(TAU_MAX_S), TAU_GRID_N))
+
+
+def _profile_minimum(prof: np.ndarray) -> tuple[float, float]:
+    """(tau s, sd s) at the minimum of a chi^2 profile over tau_grid_s() (parabola in log
+    tau through the lowest point and its neighbours; sd by the chi^2 + 1 rule); NaN sd
+    when the minimum is at an end or the profile is flat there."""
+    log_tau = np.log(tau_grid_s())
+    g = int(np.argmin(prof))
+    if g == 0 or g == len(prof) - 1:
+        return float(math.exp(log_tau[g])), math.nan
+    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
+    h = log_tau[1] - log_tau[0]
+    curv = (y0 - 2 * y1 + y2) / (h * h)
+    if curv <= 0:
+        return float(math.exp(log_tau[g])), math.nan
+    u = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0))
+    tau = math.exp(log_tau[g] + u * h)
+    return tau, tau * math.sqrt(2.0 / curv)
 
 
 def fit_free_tau(
@@ -184,18 +218,21 @@ def fit_free_tau(
     n_par = 2 * x.shape[1] + 1
     dof = max(len(t) * x.shape[1] - n_par, 1)
     scale = max(prof[g] / dof, 1.0)  # chi^2 units when the noise is right
+    rel = (prof - prof[g]) / scale
     if g == 0 or g == len(prof) - 1:
-        return FreeTauFit(float(math.exp(log_tau[g])), math.nan, float(prof[g]), len(t))
+        tau_g = float(math.exp(log_tau[g]))
+        return FreeTauFit(tau_g, math.nan, float(prof[g]), len(t), scale, rel)
     y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
     h = log_tau[1] - log_tau[0]
     curv = (y0 - 2 * y1 + y2) / (h * h)
     if curv <= 0:
-        return FreeTauFit(float(math.exp(log_tau[g])), math.nan, float(y1), len(t))
-    shift = float(np.clip(0.5 * h * (y0 - y2) / (y0 - 2 * y1 + y2), -h, h))
-    lt = log_tau[g] + shift
-    tau = math.exp(lt)
+        tau_g = float(math.exp(log_tau[g]))
+        return FreeTauFit(tau_g, math.nan, float(y1), len(t), scale, rel)
+    u = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0))  # in grid steps
+    tau = math.exp(log_tau[g] + u * h)
+    sse_min = float(y1 - 0.25 * (y0 - y2) * u)  # the parabola's minimum
     sd_log = math.sqrt(2.0 * scale / curv)  # d2(chi2)/d(log tau)^2 = 2 / var(log tau)
-    return FreeTauFit(tau, tau * sd_log, float(y1), len(t))
+    return FreeTauFit(tau, tau * sd_log, min(sse_min, float(y1)), len(t), scale, rel)
 
 
 # ---------------------------------------------------------------------------------------
@@ -206,51 +243,75 @@ def fit_free_tau(
 class CreepEstimator:
     """The rig's creep time constant and tracking noise, learnt as the sweep goes.
 
-    ``add_tau`` takes a per-state free-fit tau; only well-determined ones (relative sd
-    below TAU_WELL_DETERMINED) count. The estimate is the median of the last ``keep``
-    (robust to a few odd states), its sd the median's standard error (1.2533 * 1.4826 *
-    MAD / sqrt n), floored at 2 % of tau. ``add_noise`` takes a state's first-difference
-    noise (K,); the rig noise is the per-coordinate median. ``known`` once ``min_states``
-    taus are in.
+    ``add_tau`` takes a state's free fit (a decay that fitted); the rig's tau is the
+    minimum of the SUM of the last ``keep`` states' chi^2 profiles over tau (each in its
+    own chi^2 units, clipped at PROFILE_CLIP), so every state adds what it knows, a long
+    decay much, a short or small one little, and an odd state cannot outvote the rest; its
+    sd by the chi^2 + 1 rule on the sum, floored at 2 % of tau (the
+    first-order model is not exact). A fit without a profile counts as a parabola from
+    its tau and sd. ``known`` once ``min_states`` states with a well-determined tau of
+    their own (sd below TAU_WELL_DETERMINED of it) are in. ``add_noise`` takes a state's
+    second-difference noise (K,); the rig noise is the per-coordinate median.
     """
 
     min_states: int = 3
-    keep: int = 101
-    taus: deque = field(default_factory=lambda: deque(maxlen=101))
+    keep: int = 400
+    taus: list = field(default_factory=list)  # the well-determined per-state taus, s
+    profiles: deque = field(default_factory=lambda: deque(maxlen=400))
     noises: deque = field(default_factory=lambda: deque(maxlen=101))
+    _cache: tuple[float, float] | None = None
+    _noise_cache: np.ndarray | None = None
 
     def add_tau(self, fit: FreeTauFit) -> bool:
-        """Take a state's tau if well determined; returns whether it was taken."""
-        if not (math.isfinite(fit.tau_sd_s) and fit.tau_sd_s < TAU_WELL_DETERMINED * fit.tau_s):
+        """Take a state's free fit; returns whether its tau was well determined."""
+        if not (math.isfinite(fit.tau_sd_s) and TAU_MIN_S < fit.tau_s < TAU_MAX_S):
             return False
-        if not (TAU_MIN_S < fit.tau_s < TAU_MAX_S):
-            return False
-        self.taus.append(fit.tau_s)
-        return True
+        prof = fit.profile
+        if prof is None:
+            log_tau = np.log(tau_grid_s())
+            prof = ((log_tau - math.log(fit.tau_s)) / (fit.tau_sd_s / fit.tau_s)) ** 2
+        if self.profiles.maxlen != self.keep:
+            self.profiles = deque(self.profiles, maxlen=self.keep)
+        # clipped: beyond 5 sd a state says "not here" but no louder (one odd state
+        # cannot outvote the others)
+        self.profiles.append(np.minimum(np.asarray(prof, float), PROFILE_CLIP))
+        self._cache = None
+        good = fit.tau_sd_s < TAU_WELL_DETERMINED * fit.tau_s
+        if good:
+            self.taus.append(fit.tau_s)
+        return good
 
     def add_noise(self, noise: np.ndarray) -> None:
         if np.all(np.isfinite(noise)):
             self.noises.append(np.asarray(noise, float))
+            self._noise_cache = None
+
+    def _estimate(self) -> tuple[float, float]:
+        if self._cache is None:
+            if not self.profiles:
+                self._cache = (math.nan, math.nan)
+            else:
+                tau, sd = _profile_minimum(np.sum(np.stack(self.profiles), axis=0))
+                self._cache = (tau, max(sd, 0.02 * tau) if math.isfinite(sd) else math.nan)
+        return self._cache
 
     @property
     def known(self) -> bool:
-        return len(self.taus) >= self.min_states
+        return len(self.taus) >= self.min_states and math.isfinite(self._estimate()[1])
 
     @property
     def tau_s(self) -> float:
-        return float(np.median(self.taus)) if self.taus else math.nan
+        return self._estimate()[0]
 
     @property
     def tau_sd_s(self) -> float:
-        if not self.taus:
-            return math.nan
-        a = np.asarray(self.taus)
-        mad = float(np.median(np.abs(a - np.median(a))))
-        return max(1.2533 * 1.4826 * mad / math.sqrt(len(a)), 0.02 * float(np.median(a)))
+        return self._estimate()[1]
 
     def noise(self) -> np.ndarray | None:
         """Per-coordinate tracking noise (K,), or None before any state."""
-        return np.median(np.stack(self.noises), axis=0) if self.noises else None
+        if self._noise_cache is None and self.noises:
+            self._noise_cache = np.median(np.stack(self.noises), axis=0)
+        return self._noise_cache
 
 
 # ---------------------------------------------------------------------------------------
@@ -282,13 +343,19 @@ class SettlePrediction:
     rotation_rate_deg_s: float
 
 
-def predict_settled(t_s: np.ndarray, x: np.ndarray, creep: CreepEstimator) -> SettlePrediction:
+def predict_settled(
+    t_s: np.ndarray, x: np.ndarray, creep: CreepEstimator, *, checks: bool = True
+) -> SettlePrediction:
     """The settled pose from a window of one state's decay: t_s (N,) s (the window's
     first sample is t0), x (N, 6) (:func:`pose_channels`), the rig's ``creep`` (known).
 
+    ``checks=False`` skips the free fit and the checks below (``fits`` True, no tau_free):
+    the cheap estimate and uncertainty alone, for deciding whether to look closer yet.
+
     Falls back (``fits`` False, with the reason) when the residuals are above the noise
     (not a first-order decay), or the state's own tau is well determined and far from the
-    rig's (outside a factor TAU_FAR_FACTOR and more than 3 sd away)."""
+    rig's (outside a factor TAU_FAR_FACTOR, and the rig's tau rejected by the chi^2 ratio
+    of the two fits at LIKELIHOOD_RATIO_LIMIT)."""
     t = np.asarray(t_s, float)
     x = np.asarray(x, float)
     tau, tau_sd = creep.tau_s, creep.tau_sd_s
@@ -303,11 +370,40 @@ def predict_settled(t_s: np.ndarray, x: np.ndarray, creep: CreepEstimator) -> Se
     # not look more certain than the tracking allows
     c_sd = fit.c_sd * np.maximum(1.0, noise / np.maximum(fit.resid_sd, 1e-12))
     sd = np.sqrt(c_sd**2 + (0.5 * (hi - lo)) ** 2)
+    e_end = math.exp(-(t[-1] - t[0]) / tau)
+    rate = np.abs(fit.a) * e_end / tau
+    if not checks:
+        return SettlePrediction(
+            fit.c,
+            float(np.linalg.norm(sd[:3])),
+            float(np.linalg.norm(sd[3:])),
+            True,
+            "",
+            tau,
+            tau_sd,
+            None,
+            fit.resid_sd,
+            fit.n,
+            float(np.linalg.norm(rate[:3])),
+            float(np.linalg.norm(rate[3:])),
+        )
     free = fit_free_tau(t, x, noise)
     tau_free = free if math.isfinite(free.tau_sd_s) else None
-    reason = ""
+    # the likelihood ratio of the rig's tau against the state's best: rejected at about
+    # 3 sd (also when the best is "no decay at all", a straight drift, at the grid's end
+    # where tau has no sd)
+    w = 1.0 / np.maximum(noise, 1e-9) ** 2
+    chi2_rig = float((fit.resid_sd**2 * max(fit.n - 2, 1) * w).sum())
+    delta = (chi2_rig - free.sse) / free.scale
+    far = not (tau / TAU_FAR_FACTOR <= free.tau_s <= tau * TAU_FAR_FACTOR)
     ratio = fit.resid_sd / np.maximum(noise, 1e-9)
-    if np.any(ratio > RESIDUAL_FACTOR):
+    reason = ""
+    if far and delta > LIKELIHOOD_RATIO_LIMIT:
+        bound = f"sd {free.tau_sd_s:.2g} s" if tau_free is not None else "not bounded"
+        reason = (
+            f"decay time constant {free.tau_s:.3g} s ({bound}) is far from the rig's {tau:.3g} s"
+        )
+    elif np.any(ratio > RESIDUAL_FACTOR):
         k = int(np.argmax(ratio))
         unit = "mm" if k < 3 else "deg"
         reason = (
@@ -315,15 +411,6 @@ def predict_settled(t_s: np.ndarray, x: np.ndarray, creep: CreepEstimator) -> Se
             f"{ratio[k]:.1f}x the tracking noise ({'xyz'[k % 3]} "
             f"{'position' if k < 3 else 'rotation'})"
         )
-    elif tau_free is not None:
-        far = not (tau / TAU_FAR_FACTOR <= tau_free.tau_s <= tau * TAU_FAR_FACTOR)
-        if far and abs(tau_free.tau_s - tau) > 3 * math.hypot(tau_free.tau_sd_s, tau_sd):
-            reason = (
-                f"decay time constant {tau_free.tau_s:.3g} s (sd {tau_free.tau_sd_s:.2g}) "
-                f"is far from the rig's {tau:.3g} s"
-            )
-    e_end = math.exp(-(t[-1] - t[0]) / tau)
-    rate = np.abs(fit.a) * e_end / tau
     return SettlePrediction(
         fit.c,
         float(np.linalg.norm(sd[:3])),

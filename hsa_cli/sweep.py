@@ -47,6 +47,9 @@ from hsa_cli.rotations import rotvec_relative
 STATUSES = ("settled", "timeout", "bad")
 
 ORDERS = ("gray", "lex")
+# The model's estimate is accepted when this many standard deviations of its uncertainty
+# are within SettleSettings.model_tolerance (about 95 %).
+MODEL_CONFIDENCE_SD = 2.0
 # How a state's settled pose is found (SettleSettings.method): "model" predicts it from
 # the early creep decay (hsa_cli.settle_model), falling back to "wait" (the drift
 # criterion, SettleDetector) when the decay does not fit.
@@ -373,15 +376,15 @@ class SettleSettings:
             return min(self.min_dwell_s, self.model_start_s + self.model_min_window_s)
         return self.min_dwell_s
 
-    def model_tolerance(self, tau_s: float) -> tuple[float, float]:
-        """The largest uncertainty (position mm, rotation deg; 1 sd, norm over the three
-        axes) at which the model's estimate is accepted, for a rig time constant
-        ``tau_s``: the creep a first-order decay still has to go when its drift rate
-        meets the wait criterion (rate threshold x tau), so the estimate is as close to
-        the settled pose as waiting would get; tau floored at 0.2 s (below that the
-        wait's own noise-limited mean sets the scale)."""
-        tau = max(float(tau_s), 0.2) if math.isfinite(tau_s) else 0.2
-        return self.position_rate_mm_s * tau, self.rotation_rate_deg_s * tau
+    def model_tolerance(self) -> tuple[float, float]:
+        """How far (position mm, rotation deg) the model's estimate may be from the settled
+        pose, at about 95 % (MODEL_CONFIDENCE_SD standard deviations, norm over the three
+        axes): the drift the wait criterion lets through across its record window (rate
+        threshold x record window: 0.25 mm and 0.25 deg by default)."""
+        return (
+            self.position_rate_mm_s * self.record_window_s,
+            self.rotation_rate_deg_s * self.record_window_s,
+        )
 
 
 def dwell_settings(dwell: str, base: SettleSettings | None = None) -> SettleSettings:
@@ -892,10 +895,11 @@ class ModelSettle:
 
     ``t0_s`` is where the fit window starts (after the shaft arrived); decisions at
     t0 + model_min_window_s, then every model_step_s up to t0 + model_max_window_s.
-    ``decide(det)`` at a decision time returns a "settled" SettleOutcome when the estimate's
-    uncertainty is within SettleSettings.model_tolerance, else None: it either keeps going
-    (``active``) or has given up (the decay does not fit, or the window reached its
-    longest): then the attempt waits (SettleDetector) and ``record`` says why."""
+    ``decide(det)`` at a decision time returns a "settled" SettleOutcome when the
+    estimate's uncertainty (MODEL_CONFIDENCE_SD sd) is within
+    SettleSettings.model_tolerance and the decay fits (checked only then), else None: it
+    either keeps going (``active``) or has given up (the decay does not fit, or the
+    window reached its longest): then the attempt waits (SettleDetector) and ``record`` says why."""
 
     def __init__(self, settings: SettleSettings, creep: Any, t0_s: float) -> None:
         self.s = settings
@@ -923,13 +927,17 @@ class ModelSettle:
         self.next_s = t_dec + s.model_step_s
         last = self.next_s > self.t0_s + s.model_max_window_s + 1e-9
         i0, i1, t, pose = det.platform_samples(self.t0_s, t_dec)
-        tol_mm, tol_deg = s.model_tolerance(self.creep.tau_s)
+        tol_mm, tol_deg = s.model_tolerance()
         if len(t) < 8 or len(t) < s.min_valid_fraction * (i1 - i0):
             if last:
                 self._give_up(f"{len(t)} of {i1 - i0} samples tracked in the fit window")
             return None
         x = sm.pose_channels(pose[:, :3], pose[:, 3:], pose[0, :3], pose[0, 3:])
-        p = sm.predict_settled(t, x, self.creep)
+        k = MODEL_CONFIDENCE_SD
+        p = sm.predict_settled(t, x, self.creep, checks=False)
+        certain = k * p.position_sd_mm <= tol_mm and k * p.rotation_sd_deg <= tol_deg
+        if certain or last:  # only then is it worth checking that the decay fits
+            p = sm.predict_settled(t, x, self.creep)
         self.prediction = p
         self.record = {
             "tau_s": _num(p.tau_s),
@@ -946,11 +954,13 @@ class ModelSettle:
             "residual_sd": [_num(v) for v in p.resid_sd],
             "reason": "",
         }
-        self.creep.add_noise(sm.difference_noise(x))
+        if not (certain or last):
+            return None
+        self.creep.add_noise(sm.difference_noise(x))  # once per state
         if not p.fits:
             self._give_up(p.reason)
             return None
-        if p.position_sd_mm <= tol_mm and p.rotation_sd_deg <= tol_deg:
+        if certain:
             self.active = False
             if p.tau_free is not None:
                 self.creep.add_tau(p.tau_free)
@@ -969,8 +979,9 @@ class ModelSettle:
             )
         if last:
             self._give_up(
-                f"uncertainty {p.position_sd_mm:.3g} mm, {p.rotation_sd_deg:.3g} deg after "
-                f"{t[-1] - t[0]:.2f} s, above the tolerance {tol_mm:.3g} mm, {tol_deg:.3g} deg"
+                f"uncertainty {k * p.position_sd_mm:.3g} mm, {k * p.rotation_sd_deg:.3g} deg "
+                f"({k:g} sd) after {t[-1] - t[0]:.2f} s, above the tolerance {tol_mm:.3g} mm, "
+                f"{tol_deg:.3g} deg"
             )
         return None
 
