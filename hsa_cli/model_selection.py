@@ -197,7 +197,13 @@ def select_model(
     structures = [structure] if structure else list(fitting.STRUCTURES)
     if val is not None:
         judged = (
-            f"validation on {len(val.names)} recording(s) ({len(val.theta_deg)} samples): "
+            f"validation on {len(val.names)} recording(s) ({len(val.theta_deg)} samples"
+            + (
+                f", runs through creep tau {creep_tau_s:.4g} s"
+                if creep_tau_s is not None and creep_tau_s > 0
+                else ""
+            )
+            + "): "
             + ", ".join(Path(n).name for n in val.names)
         )
         ranking: list[Scored] = []

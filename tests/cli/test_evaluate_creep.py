@@ -156,6 +156,7 @@ def test_fit_validate_judges_through_the_same_creep(twin):
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
     best = obj["validation"]["ranking"][0]
+    assert f"runs through creep tau {obj['creep']['tau_s']:.4g} s" in obj["validation"]["judged_on"]
     assert load_model(out).creep_tau_s == obj["creep"]["tau_s"]
     got = _json(twin["play"], "--model", out)
     assert best["position_mean_mm"] == pytest.approx(

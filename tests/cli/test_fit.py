@@ -758,7 +758,7 @@ def twin_sweeps(tmp_path_factory):
     """The simulated rig's 16-state sweep, with every frame and with none."""
     folder = tmp_path_factory.mktemp("twin")
     paths = {}
-    for frames in ("all", "none"):
+    for frames in ("all", "none", "window"):
         p = folder / f"sweep_{frames}.mcap"
         r = run("sweep", "--rig", "sim", "--step", "180", "--log-frames", frames, "-o", p, "-q")
         assert r.exit_code == 0, r.output
@@ -797,6 +797,13 @@ def test_creep_without_frames_is_left_off_and_said(tmp_path, twin_sweeps):
     assert "[creep]" not in out.read_text().split("[provenance]")[0]
     r = run("fit", twin_sweeps["none"], "--structure", "uncoupled")
     assert "creep: off (not estimated: the sweep recordings have no mocap frames" in r.stdout
+
+
+def test_creep_with_record_windows_only_is_left_off_and_said(twin_sweeps):
+    r = run("fit", twin_sweeps["window"], "--structure", "uncoupled", "--json")
+    assert r.exit_code == 0, r.output
+    c = json.loads(r.stdout)["creep"]
+    assert c["tau_s"] is None and "only each state's record window" in c["reason"]
 
 
 def test_creep_off_and_set(tmp_path, twin_sweeps):
