@@ -14,8 +14,6 @@ from typing import Annotated
 
 import numpy as np
 import typer
-from rich.markup import escape
-from rich.table import Table
 
 from hsa_cli.cli.common import (
     ConfigOpt,
@@ -42,6 +40,8 @@ from hsa_cli.prediction import (
 
 
 def render(theta_deg: np.ndarray, pr: PoseEstimate, model: Model, extrap: np.ndarray) -> None:
+    from rich.table import Table  # here: --json, --out and the notice need no table
+
     kind = "twist-aware" if model.has_twist or model.rigid_end_mm else "paper kinematics"
     t = Table(title=f"Prediction ({model.source}; {kind})", show_header=True)
     t.add_column("quantity")
@@ -136,6 +136,8 @@ def register(app: typer.Typer) -> None:
             )
         notice = extrapolation_notice(model, extrap)
         if notice:
+            from rich.markup import escape
+
             err_console.print(f"[yellow]{escape(notice)}[/yellow]", soft_wrap=True)
         if as_json:
             if len(angles) == 1:
