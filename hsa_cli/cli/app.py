@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import sys
+import types
 from collections.abc import Iterator, Mapping, MutableMapping, Sequence
 from typing import Annotated, Any
 
@@ -132,6 +133,58 @@ def _drop_flag_metavars_root(group: Any) -> None:
             param.metavar = ""
 
 
+# typer's rich help formatter (typer.rich_utils) imports rich.markdown (markdown_it) and
+# rich.traceback (pygments) at its top, about half of `hsa --help`'s start-up, for help in
+# markdown mode and pretty tracebacks, neither of which hsa uses (rich markup; pretty
+# exceptions off). It is imported with those two names deferred: each stands for its class
+# and imports the real module on first use, so nothing is lost if one is ever needed.
+_DEFERRED_FOR_HELP = (("rich.markdown", "Markdown"), ("rich.traceback", "Traceback"))
+
+
+def _deferred_class(module: str, name: str) -> type:
+    """A stand-in for the class ``module.name``: calling it, its attributes (classmethods
+    such as ``Traceback.from_exception``) and isinstance checks import the real class."""
+
+    def real() -> Any:
+        return getattr(importlib.import_module(module), name)
+
+    class Deferred(type):
+        def __call__(cls, *args: Any, **kwargs: Any) -> Any:
+            return real()(*args, **kwargs)
+
+        def __getattr__(cls, attr: str) -> Any:
+            return getattr(real(), attr)
+
+        def __instancecheck__(cls, obj: Any) -> bool:
+            return isinstance(obj, real())
+
+    return Deferred(name, (), {"__module__": module})
+
+
+def import_help_formatter() -> None:
+    """Import typer.rich_utils (once) with rich.markdown and rich.traceback deferred."""
+    if "typer.rich_utils" in sys.modules:
+        return
+    stand_ins = {}
+    for module, name in _DEFERRED_FOR_HELP:
+        if module not in sys.modules:
+            stand_in = types.ModuleType(module)
+            setattr(stand_in, name, _deferred_class(module, name))
+            stand_ins[module] = stand_in
+    sys.modules.update(stand_ins)
+    try:
+        importlib.import_module("typer.rich_utils")
+    finally:
+        for module in stand_ins:  # a later import of either gets the real module
+            if sys.modules.get(module) is stand_ins[module]:
+                del sys.modules[module]
+
+
+def _asks_for_help(args: Sequence[str] | None) -> bool:
+    argv = sys.argv[1:] if args is None else list(args)
+    return not argv or any(a in ("-h", "--help") for a in argv)
+
+
 def load_command(name: str) -> Any:
     """Import command ``name``'s module and build its click command (a group for sub-apps)."""
     module = importlib.import_module(f"hsa_cli.cli.{COMMANDS[name][0]}")
@@ -186,6 +239,7 @@ class HsaGroup(TyperGroup):
         self.commands = _LazyCommands(self.commands)  # type: ignore[assignment]
 
     def format_help(self, ctx: Any, formatter: Any) -> None:
+        import_help_formatter()
         commands = self.commands
         if isinstance(commands, _LazyCommands):
             commands.listing = True
@@ -211,6 +265,8 @@ class HsaGroup(TyperGroup):
         **kwargs: Any,
     ) -> Any:
         """Parse errors in the same one-line ``error: …`` style as every other error."""
+        if _asks_for_help(args):  # a command's help is formatted by typer, not format_help
+            import_help_formatter()
         if not standalone_mode:
             return super().main(
                 args=args,

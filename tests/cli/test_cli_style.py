@@ -90,3 +90,65 @@ def test_root_help_imports_no_command_module() -> None:
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert "HEAVY []" in p.stdout, p.stdout[-500:] + p.stderr[-2000:]
+
+
+def test_predict_json_start_up_loads_no_pydantic_table_or_help_formatter() -> None:
+    """What `hsa predict ... --json` must not pay for at start-up (issue 16, bench/
+    bench_startup.py): typer 0.29+'s pydantic parameter conversion (~150 ms, hence the
+    bound in pyproject), rich's table (only the table output needs it), typer's rich help
+    formatter (markdown, tracebacks) and the heavy libraries of other commands."""
+    code = (
+        "import sys; from hsa_cli.cli.app import main\n"
+        "sys.argv = ['hsa', 'predict', '0', '90', '180', '45', '--json']\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        "heavy = ('pydantic', 'rich.table', 'typer.rich_utils', 'scipy', 'mcap', 'tomlkit')\n"
+        "print('LOADED', sorted(m for m in heavy if m in sys.modules))"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert '"position_mm"' in p.stdout
+    assert p.stdout.strip().splitlines()[-1] == "LOADED []", p.stdout[-300:]
+
+
+def _run_code(code: str) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return p
+
+
+HELP = (
+    "import sys; from hsa_cli.cli.app import main\n"
+    "sys.argv = ['hsa', *{argv!r}]\n"
+    "try:\n    main()\nexcept SystemExit:\n    pass\n"
+    "print('LOADED', sorted(m for m in ('rich.markdown', 'rich.traceback') if m in sys.modules))"
+)
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["predict", "--help"], ["fit", "-h"], []])
+def test_help_defers_markdown_and_tracebacks_and_reads_the_same(argv: list[str]) -> None:
+    """typer's help formatter is imported with rich.markdown / rich.traceback deferred
+    (half of `hsa --help`'s start-up); the help is the same as with both imported first."""
+    fast = _run_code(HELP.format(argv=argv))
+    out, loaded = fast.stdout.rsplit("LOADED", 1)
+    assert loaded.strip() == "[]"
+    assert "Usage: hsa" in out
+    full = _run_code("import rich.markdown, rich.traceback\n" + HELP.format(argv=argv))
+    assert full.stdout.rsplit("LOADED", 1)[0] == out
+
+
+def test_deferred_help_classes_load_the_real_ones_when_used() -> None:
+    code = (
+        "import sys\n"
+        "from hsa_cli.cli.app import import_help_formatter\n"
+        "import_help_formatter()\n"
+        "import typer.rich_utils as ru\n"
+        "assert 'rich.markdown' not in sys.modules and 'rich.traceback' not in sys.modules\n"
+        "md = ru.Markdown('*x*')\n"
+        "import rich.markdown, rich.traceback\n"
+        "assert type(md) is rich.markdown.Markdown and isinstance(md, ru.Markdown)\n"
+        "try:\n    1 / 0\nexcept ZeroDivisionError as e:\n"
+        "    tb = ru.Traceback.from_exception(type(e), e, e.__traceback__)\n"
+        "assert type(tb) is rich.traceback.Traceback\n"
+        "print('OK')"
+    )
+    assert _run_code(code).stdout.strip() == "OK"
