@@ -41,8 +41,10 @@ from hsa_cli.rotations import (  # noqa: F401  (re-exported: kinematics.matrix_f
 HSA_AZIMUTH_RAD = np.deg2rad(np.array([45.0, -45.0, -135.0, 135.0]))
 _SIGN_DIAGONAL = np.array([1.0, -1.0, 1.0, -1.0])  # A, C vs B, D (the two diagonal pairs)
 # Samples per block of the paper's forward kinematics: the temporaries of one block (a few
-# (16 k,) float arrays) stay in the CPU cache, 3.6-4.2x faster than whole-array passes on
-# millions of samples (bench/bench_kinematics.py); results are the same bits.
+# (16 k,) float arrays) stay in the CPU cache; results are the same bits for any block size.
+# The gain over whole-array passes on millions of samples is 1.1-1.7x here, not the 3.6-4.2x
+# a memory-bound kernel gets: most of the time is libm's arctan, arcsin, sin and cos, which
+# blocking cannot speed up (bench/bench_kinematics.py; docs in its header).
 FK_BLOCK = 16_384
 _TINY = float(np.finfo(float).tiny)  # the smallest normal double
 
