@@ -127,6 +127,33 @@ def test_simulated_rig_source(tmp_path):
     assert "are both streamed" in " ".join(r.stdout.split())
 
 
+def test_simulated_rig_served_over_natnet():
+    """The twin's frames through the NatNet emulator (what `hsa sim serve` does): the real
+    client lists the twin's bodies with the ids and names the frames carry."""
+    from hsa_cli.model import load_rig
+    from hsa_cli.sim.rig import SimRig
+
+    sim = SimRig(load_rig(None))
+
+    def latest():
+        got = sim.mocap.poll(1 / 120)
+        return got[-1] if got else None
+
+    try:
+        with NatNetServer(latest, bodies=[(1, "base"), (2, "platform")]) as server:
+            r = run("mocap", "bodies", "--mocap", server.url, "--seconds", 0.3, "--json")
+    finally:
+        sim.close()
+    assert r.exit_code == 0, r.output
+    obj = json.loads(r.stdout)
+    assert [(b["name"], b["id"], b["role"]) for b in obj["bodies"]] == [
+        ("base", 1, "base"),
+        ("platform", 2, "platform"),
+    ]
+    assert obj["frames"] > 5 and obj["missing"] == []
+    assert all(b["fraction_tracked"] > 0.5 for b in obj["bodies"])
+
+
 def _free_port():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
