@@ -269,8 +269,10 @@ def merge_recordings(
             )
     check_new_output(out, force=force, label=label)  # before the reading
     labels = [str(p) for p in paths]
-    recs = [R.read_recording(p) for p in paths]
+    recs: list[R.Recording] = []
     try:
+        for p in paths:
+            recs.append(R.read_recording(p))
         return _merge(paths, labels, recs, out, force, command, label, chunk_bytes)
     finally:
         for rec in recs:
