@@ -298,11 +298,29 @@ def test_a_foxglove_client_gets_poses_as_they_are_written(server, tmp_path):
             )
             pose_schema = json.loads(ch["schema"])
             assert pose_schema["title"] == "foxglove.PoseInFrame"
-            time.sleep(0.2)  # the subscription reaches the server
-            for i in range(1, 41):
+            i = 0
+            end = time.monotonic() + 10.0
+            while not client.got.get("/mocap/platform/pose"):  # the subscription is live
+                assert time.monotonic() < end, "no pose after subscribing"
+                i += 1
                 clock.sleep(1 / 120)
                 w.write_mocap_frame(_frame(i, clock.now()))
-            got = client.wait_messages("/mocap/platform/pose", 40)
+                with contextlib.suppress(TimeoutError):
+                    client._one(0.05)
+            before = len(client.got["/mocap/platform/pose"])
+            first = i + 1
+            for i in range(first, first + 40):
+                clock.sleep(1 / 120)
+                w.write_mocap_frame(_frame(i, clock.now()))
+            want = set(range(first, first + 40))
+
+            def frame_numbers() -> set[int]:
+                poses = client.got["/mocap/platform/pose"]
+                return {round(json.loads(d)["pose"]["position"]["x"] * 1000) for _t, d in poses}
+
+            client.pump_until(lambda: want <= frame_numbers(), "the 40 poses")
+            got = client.got["/mocap/platform/pose"]
+            assert len(got) >= before + 40
     assert set(client.channels) >= {"/mocap/base/pose", "/mocap/platform/tracking", "/tf"}
     rec = read_recording(p)
     t_file, raw_file = rec.raw_messages("/mocap/platform/pose")
@@ -312,8 +330,8 @@ def test_a_foxglove_client_gets_poses_as_they_are_written(server, tmp_path):
         msg = json.loads(data)
         assert msg["frame_id"] == "world"
         assert msg["timestamp"] == {"sec": t_ns // 10**9, "nsec": t_ns % 10**9}
-    xs = [json.loads(d)["pose"]["position"]["x"] for _t, d in got[-40:]]
-    np.testing.assert_allclose(xs, 0.001 * np.arange(1, 41), atol=1e-9)
+    xs = [json.loads(d)["pose"]["position"]["x"] for _t, d in got]
+    assert np.all(np.diff(xs) > 0)  # in order, none twice
     assert server.errors == 0 and server.messages >= rec.message_count
 
 
