@@ -47,7 +47,7 @@ from hsa_cli.rotations import quat_rotate
 class FoxgloveClient:
     """A minimal Foxglove WebSocket protocol client (subprotocol ``foxglove.sdk.v1``)."""
 
-    def __init__(self, url: str, subprotocol: str = SUBPROTOCOL, timeout_s: float = 10.0):
+    def __init__(self, url: str, subprotocol: str = SUBPROTOCOL, timeout_s: float = 30.0):
         self._cm = connect(url, subprotocols=[subprotocol], open_timeout=timeout_s)  # type: ignore[list-item]
         self.ws = self._cm.__enter__()
         self.timeout_s = timeout_s
