@@ -191,3 +191,38 @@ def test_help_shows_the_live_options(command):
     assert "--live " in r.stdout and "--live-at" in r.stdout and "[HOST:]PORT" in r.stdout
     words = " ".join(re.sub("[│╭╮╰╯─]", " ", r.stdout).split())  # unwrapped
     assert "pip install 'hsa[live]'" in words  # the brackets survive rich markup
+
+
+# --------------------------------------------------------------------------- hsa sweep
+
+
+def _sweep_has_live() -> bool:
+    r = _run("sweep", "--help")
+    return "--live-at" in r.stdout
+
+
+needs_sweep_live = pytest.mark.skipif(
+    not _sweep_has_live(), reason="--live on hsa sweep is wired by the lead (cli/sweep.py)"
+)
+
+
+@needs_sweep_live
+def test_sweep_live_serves_every_message_of_its_file(tmp_path):
+    out = tmp_path / "sweep.mcap"
+    r = _run(
+        "sweep", "--rig", "sim", "--step", 180, "-o", out, "--live-at", "127.0.0.1:0", "--json"
+    )
+    assert r.exit_code == 0, r.output
+    live = json.loads(r.stdout)["result"]["live"]
+    rec = read_recording(out)
+    assert len(rec.sweep_states) == 16 and rec.has_topic("/tf_static")
+    assert live["messages"] == rec.message_count and live["errors"] == 0
+
+
+@needs_sweep_live
+def test_sweep_live_on_a_taken_port_moves_nothing(tmp_path, taken_port):
+    out = tmp_path / "sweep.mcap"
+    r = _run("sweep", "--rig", "sim", "--step", 180, "-o", out, "--live-at", taken_port)
+    assert r.exit_code == 1, r.output
+    assert "cannot start the live view" in r.stderr and len(r.stderr.strip().splitlines()) <= 2
+    assert not out.exists()
