@@ -15,15 +15,8 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from hsa_cli.cli.common import (
-    ConfigOpt,
-    ForceOpt,
-    JsonOpt,
-    ModelOpt,
-    console,
-    err_console,
-    print_json,
-)
+from hsa_cli.cli import common  # its consoles are looked up when printing, not at import
+from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, ModelOpt, print_json
 from hsa_cli.errors import InputError
 from hsa_cli.files import check_new_output
 from hsa_cli.kinematics import PoseEstimate
@@ -51,7 +44,7 @@ def render(theta_deg: np.ndarray, pr: PoseEstimate, model: Model, extrap: np.nda
     t.add_column("D", justify="right")
     t.add_row("theta (deg)", *[f"{v:.2f}" for v in np.asarray(theta_deg)[0]])
     t.add_row("length (mm)", *[f"{v:.3f}" for v in pr.lengths_mm[0]])
-    console.print(t)
+    common.console.print(t)
     a = Table(show_header=True, title="Arc and platform pose (frame B)")
     a.add_column("quantity")
     a.add_column("value", justify="right")
@@ -68,7 +61,7 @@ def render(theta_deg: np.ndarray, pr: PoseEstimate, model: Model, extrap: np.nda
         if not model.has_range
         else ("no: extrapolating" if extrap[0] else "yes"),
     )
-    console.print(a)
+    common.console.print(a)
 
 
 def register(app: typer.Typer) -> None:
@@ -138,7 +131,7 @@ def register(app: typer.Typer) -> None:
         if notice:
             from rich.markup import escape
 
-            err_console.print(f"[yellow]{escape(notice)}[/yellow]", soft_wrap=True)
+            common.err_console.print(f"[yellow]{escape(notice)}[/yellow]", soft_wrap=True)
         if as_json:
             if len(angles) == 1:
                 print_json(prediction_json(angles, pr, extrap))
@@ -153,7 +146,7 @@ def register(app: typer.Typer) -> None:
         elif len(angles) == 1:
             render(angles, pr, model, extrap)
         else:
-            console.print(
+            common.console.print(
                 f"predicted {len(angles)} samples with {model.source}"
                 + (f" -> {output_csv}" if output_csv else "")
             )
