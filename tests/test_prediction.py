@@ -129,3 +129,12 @@ def test_series_with_creep_lags_the_static_lengths_and_yaw():
         ph = model_pose_series(th, hold, m)
         assert np.allclose(ph.position_mm[-1], model_pose(THETA[1:2], m).position_mm[0])
         assert not np.allclose(ph.position_mm[201], model_pose(THETA[1:2], m).position_mm[0])
+
+
+def test_a_single_state_is_settled_creep_does_not_change_model_pose():
+    """hsa predict / solve / workspace predict states without history: [creep] is ignored."""
+    for m in (coupled(), twisting()):
+        a = model_pose(THETA, m, rotation=False)
+        b = model_pose(THETA, m.replace(creep_tau_s=0.3), rotation=False)
+        assert np.array_equal(a.position_mm, b.position_mm)
+        assert np.array_equal(a.lengths_mm, b.lengths_mm)
