@@ -149,6 +149,7 @@ def import_motive(
     from hsa_cli.files import check_new_output
     from hsa_cli.model import load_rig
     from hsa_cli.recording.motive_csv import (
+        offset_used,
         parse_body_map,
         parse_utc_offset,
         read_motive_csv,
@@ -199,6 +200,7 @@ def import_motive(
         rig=rig,
         command=command,
         utc_offset=utc_offset,
+        utc_offset_note=offset_used(take, start, utc_offset),
         servo=servo_state,
         servo_targets=servo_targets,
         servo_source=str(servo) if servo is not None else None,

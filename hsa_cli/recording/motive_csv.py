@@ -785,6 +785,31 @@ def start_epoch_s(
     return epoch, iso
 
 
+def offset_used(take: MotiveTake, start: str | None, utc_offset: str | None) -> str:
+    """How the take's start was placed in UTC, for the metadata: ``from --start`` when
+    ``start`` carried its own zone (or was epoch seconds), else ``utc_offset`` as given, or
+    ``local (+01:00)``: this computer's offset at the take's date."""
+    when: datetime | None = None
+    if start is not None:
+        try:
+            when = datetime.fromisoformat(start.strip())
+        except ValueError:
+            return "from --start"  # epoch seconds (a bad time never gets this far)
+        if when.tzinfo is not None:
+            return "from --start"
+    if utc_offset is not None and utc_offset.strip().lower() not in ("", "local"):
+        return utc_offset.strip()
+    if when is None and take.capture_start is not None:
+        with contextlib.suppress(ValueError):
+            when = parse_capture_start(take.capture_start)
+    if when is None:
+        return "local"
+    off = when.astimezone().utcoffset() or timedelta(0)
+    minutes = int(off.total_seconds() // 60)
+    sign = "-" if minutes < 0 else "+"
+    return f"local ({sign}{abs(minutes) // 60:02d}:{abs(minutes) % 60:02d})"
+
+
 def _epoch(when: datetime, tz: tzinfo | None) -> float:
     if when.tzinfo is None:
         when = when.replace(tzinfo=tz) if tz is not None else when.astimezone()
@@ -879,6 +904,7 @@ def write_motive_recording(
     servo_source: str | None = None,
     extra_metadata: dict[str, Any] | None = None,
     tf: bool = True,
+    utc_offset_note: str | None = None,
     force: bool = False,
     label: str | None = None,
 ) -> MotiveImport:
@@ -893,7 +919,8 @@ def write_motive_recording(
     ``servo`` / ``servo_targets`` (``ServoArrays`` from an hsa recording, epoch times):
     written as /servo/state and /servo/targets in time order with the frames, so the result
     is a run ``hsa evaluate`` takes; ``servo_source`` names their file in the metadata.
-    ``tf``: also /tf, as ``hsa log`` writes it (RecordingWriter's ``tf``)."""
+    ``tf``: also /tf, as ``hsa log`` writes it (RecordingWriter's ``tf``).
+    ``utc_offset_note``: the metadata's ``utc_offset`` (default: :func:`offset_used`)."""
     out = Path(out)
     h = take.header
     meta: dict[str, Any] = {
@@ -910,7 +937,9 @@ def write_motive_recording(
         "motive_header": h,
         "motive_frame_step": frame_step(take),
         "start_utc": start_utc,
-        "utc_offset": utc_offset or "local",
+        "utc_offset": offset_used(take, None, utc_offset)
+        if utc_offset_note is None
+        else utc_offset_note,
         "bodies": {new: b.name for new, b in bodies.items()},
         "ignored_columns": take.ignored,
     }
@@ -980,6 +1009,7 @@ __all__ = [
     "is_motive_csv",
     "parse_body_map",
     "parse_capture_start",
+    "offset_used",
     "parse_utc_offset",
     "frame_step",
     "read_motive_csv",

@@ -89,6 +89,7 @@ def test_bodies_keep_their_names_without_mapping(tmp_path) -> None:
         # exported at half the capture rate: Motive's frames 0 2 4 6 are frames 0..3 here
         np.testing.assert_array_equal(p.frame_number, [0, 1, 2, 3])
         assert rec.metadata["motive_frame_step"] == "2"
+        assert rec.metadata["utc_offset"] == "from --start"
     res = run("info", out, "--json")
     assert res.exit_code == 0, res.output
     (body,) = json.loads(res.stdout)["bodies"]

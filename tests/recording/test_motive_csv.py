@@ -339,6 +339,19 @@ def test_start_epoch_from_capture_start_and_offset() -> None:
     )
 
 
+def test_offset_used_for_the_metadata() -> None:
+    take = M.read_motive_csv(V123)
+    assert M.offset_used(take, None, "+01:00") == "+01:00"
+    off = datetime(2026, 12, 17, 14, 41, 7).astimezone().utcoffset()
+    assert off is not None
+    m = int(off.total_seconds() // 60)
+    local = f"local ({'-' if m < 0 else '+'}{abs(m) // 60:02d}:{abs(m) % 60:02d})"
+    assert M.offset_used(take, None, None) == M.offset_used(take, None, "local") == local
+    assert M.offset_used(take, "2026-12-17T14:00:00+02:00", "-05:00") == "from --start"
+    assert M.offset_used(take, "1800000000", None) == "from --start"
+    assert M.offset_used(take, "2026-12-17 14:00:00", "-05:00") == "-05:00"
+
+
 def test_start_option_overrides() -> None:
     take = M.read_motive_csv(V121)
     e1, _ = M.start_epoch_s(take, start="2025-03-04T10:00:00+02:00")
