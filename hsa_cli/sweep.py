@@ -311,7 +311,7 @@ class SettleSettings:
     # ... over at least this window, lengthened in model_step_s steps until the estimate
     # is certain enough, at most model_max_window_s (then the state waits).
     model_min_window_s: float = 0.3
-    model_step_s: float = 0.05
+    model_step_s: float = 0.025
     model_max_window_s: float = 1.0
     # States waited for (and fitted with tau free) before the rig's time constant is known.
     model_learn_states: int = 3
@@ -1160,14 +1160,21 @@ class SweepRunner:
     (hsa_cli.protocols); ``summarize`` makes each state's hsa.SweepState message (a
     StateSummarizer: ``hsa_cli.sweep_recording.state_summary``).
 
-    For each state: command the targets, sample servo state until the Maestro reports no
-    motion, feed the live mocap frames to a SettleDetector, write the hsa.SweepState
-    summary and flush. Every mocap frame received is written. Faults (Maestro error bits,
-    serial timeouts, lost tracking, no settling, a silent stream) are retried
+    For each state: command the targets (then write and flush the previous state's
+    hsa.SweepState summary, while this move runs), sample servo state until the Maestro
+    reports no motion, then decide from the live mocap frames: with SettleSettings.method
+    "model" a ModelSettle predicts the settled pose from the early creep decay (the rig's
+    time constant learnt in ``creep``, a CreepEstimator that may be passed on to a later
+    run on the same rig), falling back to the SettleDetector's wait when the decay does
+    not fit; with "wait" the SettleDetector alone. ``step_offset`` numbers the summaries'
+    ``step`` on from an earlier run's (a plan run in stages on one writer). Every mocap
+    frame received is written (per log_frames). Faults (Maestro error bits, serial
+    timeouts, lost tracking, no settling, a silent stream) are retried
     ``settings.retries`` times, then the state is written as "bad" (or "timeout") with the
     reason. A port that fails outright (HardwareError other than a timeout or error bits)
     and Ctrl-C end the run at once: the state in flight gets no summary, so ``--resume``
-    does it again; every completed state is already on disk.
+    does it again; every completed state is written (after the servos stop, if it was
+    not yet).
     """
 
     def __init__(
@@ -1210,6 +1217,9 @@ class SweepRunner:
             if creep is not None
             else sm.CreepEstimator(min_states=self.settle.model_learn_states)
         )
+        # the last completed state's summary until written (see run) and the run's result
+        self._pending: dict[str, Any] | None = None
+        self._result = SweepResult()
         self._last_frame_t = math.nan  # silence of the stream is measured from here
         self.stop_requested = False
         self._stopping = False  # the stop has been raised: the run is winding down
@@ -1326,6 +1336,7 @@ class SweepRunner:
         finally:
             self._in_move = False
         self.writer.write_servo_targets(t_cmd, theta, pulses, st.speed_rpm)
+        self._write_pending()  # the previous state's summary, while this move runs
         # Wait for the Maestro to report no motion, recording as we go.
         deadline = self.clock.now() + expected_move_s * 1.5 + st.motion_timeout_s
         try:
@@ -1452,6 +1463,26 @@ class SweepRunner:
 
     # -- the run -------------------------------------------------------------------------
 
+    def _write_pending(self) -> None:
+        """Write (and on the wall clock flush) the summary of the last completed state, if
+        not yet written; it then counts in the result."""
+        summary, self._pending = self._pending, None
+        if summary is None:
+            return
+        self.writer.write_sweep_state(summary)
+        if self._flush_each_state:
+            self.writer.flush()  # a completed state survives even a kill -9
+        self._result.summaries.append(summary)
+
+    def _write_pending_after_stop(self, result: SweepResult) -> None:
+        """After an early end (servos already stopped): the completed state's summary
+        still goes to disk; a failure to write it becomes the run's error if it has none."""
+        try:
+            self._write_pending()
+        except (HsaError, OSError) as exc:
+            if result.error is None:
+                result.error = exc
+
     def _preflight(self) -> None:
         """Before anything moves: the stream must deliver frames with both rigid bodies
         (the commonest set-up mistake is a body named differently in Motive)."""
@@ -1513,38 +1544,45 @@ class SweepRunner:
                 if plan.n_states
                 else np.zeros(0)
             )
+            self._result = result
             for k in range(plan.n_states):
                 summary = self._run_state(
                     k, int(plan.indices[k]), plan.theta_deg[k], float(moves[k])
                 )
-                self.writer.write_sweep_state(summary)
-                if self._flush_each_state:
-                    self.writer.flush()  # a completed state survives even a kill -9
-                result.summaries.append(summary)
+                # Written once the next state's move is commanded (_attempt), so the write
+                # and flush overlap the move instead of delaying it; here when no command
+                # went out since (every attempt failed before it).
+                self._write_pending()
+                self._pending = summary
                 self.progress.state_done(k, summary)
                 consecutive_bad = consecutive_bad + 1 if summary["status"] == "bad" else 0
                 if consecutive_bad >= self.settings.max_consecutive_bad:
+                    self._write_pending()
                     k = -1  # this state has its summary: none is in flight
                     raise HardwareError(
                         f"{consecutive_bad} states in a row were bad (last: "
                         f"{self.last_reason}, after {summary['attempts']} attempts); "
                         "stopping the sweep: check the rig, then --resume"
                     )
+            self._write_pending()
         except KeyboardInterrupt:  # Ctrl-C, or request_stop() honoured at a safe point
             self._stopping = True
             result.interrupted = True
             self._stop_servos(result)
+            self._write_pending_after_stop(result)
         except (HsaError, OSError) as exc:
             # the port vanished, a safety refusal, the disk is full...: stop here. OSError:
             # a writer that does not turn its own write failures into HsaErrors.
             self._stopping = True
             result.error = exc
             self._stop_servos(result)
-        if 0 <= k < plan.n_states and len(result.summaries) == k:
+            self._write_pending_after_stop(result)
+        j = len(result.summaries)  # the first state of the plan without a summary on disk
+        if 0 <= k < plan.n_states and j <= k:
             result.stopped_at = {
-                "step": self.step_offset + k,
-                "index": int(plan.indices[k]),
-                "theta_deg": plan.theta_deg[k].tolist(),
+                "step": self.step_offset + j,
+                "index": int(plan.indices[j]),
+                "theta_deg": plan.theta_deg[j].tolist(),
             }
         result.t_end_s = self.clock.now()
         return result

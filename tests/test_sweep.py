@@ -804,6 +804,42 @@ def test_vanished_port_ends_run_without_summary_for_the_state_in_flight():
     assert len(writer.states) == 9 and all(s["status"] == "settled" for s in writer.states)
 
 
+def test_a_summary_is_written_while_the_next_move_runs():
+    """The write and flush of a state's summary overlap the next move: they come right
+    after its command, not before it (the last state's at the end of the run)."""
+    clock, servos, mocap, writer = _rig()
+    events = []
+    writer.write_servo_targets = lambda t, th, p, sp: events.append(("cmd", tuple(th)))
+    writer.write_sweep_state = lambda s: events.append(("state", tuple(s["theta_deg"])))
+    plan = plan_sweep(grid_from_range(0, 30, 30), "gray")
+    result = _runner(plan, clock, servos, mocap, writer, flush_each_state=True).run()
+    assert result.complete and len(result.summaries) == 16
+    want = [("cmd", tuple(plan.theta_deg[0]))]
+    for k in range(1, 16):
+        want += [("cmd", tuple(plan.theta_deg[k])), ("state", tuple(plan.theta_deg[k - 1]))]
+    assert events == [*want, ("state", tuple(plan.theta_deg[15]))]
+    assert writer.flushes == 16
+
+
+def test_a_summary_that_cannot_be_written_is_the_state_to_redo():
+    """The disk fills while the previous summary is written (after the next command): the
+    run ends, the servos stop, and stopped_at names the state without a summary."""
+    clock, servos, mocap, writer = _rig()
+    plan = plan_sweep(grid_from_range(0, 30, 30), "gray")
+    written = []
+
+    def write(s):
+        if len(written) == 5:
+            raise RecordingError("disk full")
+        written.append(s)
+
+    writer.write_sweep_state = write
+    result = _runner(plan, clock, servos, mocap, writer).run()
+    assert isinstance(result.error, RecordingError) and len(result.summaries) == 5
+    assert servos.stops and result.stopped_at["step"] == 5
+    assert result.stopped_at["index"] == int(plan.indices[5])
+
+
 def test_safety_refusal_ends_the_run():
     clock, servos, mocap, writer = _rig()
     plan = plan_sweep(grid_from_range(150, 210, 30), "gray")  # past the fake's 180 limit
