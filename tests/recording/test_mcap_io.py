@@ -257,7 +257,7 @@ def test_block_writes_read_by_the_mcap_library(tmp_path):
             (c.topic, m.log_time, m.sequence, json.loads(m.data))
             for _s, c, m in reader.iter_messages(log_time_order=False)
         ]
-    assert summary.statistics.message_count == len(got) == 200 * 5 + 50
+    assert summary.statistics.message_count == len(got) == 200 * 5 + 50 + 1  # + /tf_static
     assert summary.statistics.chunk_count > 3
     by_topic = {
         c.topic: summary.statistics.channel_message_counts[c.id] for c in summary.channels.values()
@@ -269,6 +269,7 @@ def test_block_writes_read_by_the_mcap_library(tmp_path):
         "/mocap/base/tracking": 200,
         "/mocap/platform/tracking": 200,
         "/servo/state": 50,
+        "/tf_static": 1,
     }
     pz = [m["pose"]["position"]["z"] for t, _l, _q, m in got if t == "/mocap/platform/pose"]
     np.testing.assert_allclose(pz, 0.45 + 1e-7 * np.arange(200), rtol=1e-10)
@@ -287,13 +288,13 @@ def test_without_tf_the_poses_are_the_same_and_the_file_smaller(tmp_path):
         p = tmp_path / f"tf_{tf}.mcap"
         clock = FastClock()
         with RecordingWriter(p, clock=clock, background_flush=False, tf=tf) as w:
-            for i in range(300):
+            for i in range(1200):  # 10 s: the fixed part (metadata, schemas) is small
                 clock.sleep(1 / 120)
                 w.write_mocap_frame(_frame(i, clock.now(), valid=i % 7 != 0))
         sizes[tf], recs[tf] = p.stat().st_size, read_recording(p)
     assert recs[True].has_topic("/tf") and not recs[False].has_topic("/tf")
     assert recs[False].metadata["tf"] == "false" and recs[True].metadata["tf"] == "true"
-    assert recs[False].message_count == recs[True].message_count - 300
+    assert recs[False].message_count == recs[True].message_count - 1200
     for body in ("base", "platform"):
         a, b = recs[True].pose(body), recs[False].pose(body)
         np.testing.assert_array_equal(a.position_m, b.position_m)
