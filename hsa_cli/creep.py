@@ -319,6 +319,7 @@ def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[De
     """
     from hsa_cli import kinematics
     from hsa_cli.evaluation import paired_indices
+    from hsa_cli.recording.merge import REPLACED_TOPIC
     from hsa_cli.sweep import NOMINAL_FULL_SPEED_RPM
 
     bodies = rec.bodies()
@@ -346,16 +347,26 @@ def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[De
         sp = rec.servo_targets.speed_rpm if len(rec.servo_targets) else np.array([])
         sp = sp[np.isfinite(sp) & (sp > 0)]
         speed_rpm = float(np.max(sp)) if sp.size else NOMINAL_FULL_SPEED_RPM
+    # every state that was run: in a merged file (hsa merge) the states a later piece
+    # re-recorded are on their own topic, and they rested (and crept) all the same
+    ran = list(rec.sweep_states)
+    if rec.has_topic(REPLACED_TOPIC):
+        ran += [m for m in rec.messages(REPLACED_TOPIC) if isinstance(m, dict)]
     states = [
         s
-        for s in rec.sweep_states
+        for s in ran
         if isinstance(s.get("t_start_s"), int | float) and isinstance(s.get("theta_deg"), list)
     ]
     states.sort(key=lambda s: float(s["t_start_s"]))
+    # a merged file (hsa merge): each piece's first state has no known previous pose and a
+    # piece's last rest ends with that piece, as in the piece read on its own
+    breaks = merged_piece_ends_s(rec.metadata)
     out: list[DecayWindow] = []
     prev: np.ndarray | None = None
     for k, st in enumerate(states):
         theta = np.asarray(st["theta_deg"], dtype=float)
+        if k and _crosses(breaks, states[k - 1], st):
+            prev = None
         if (
             prev is not None
             and st.get("status") == "settled"
@@ -365,7 +376,7 @@ def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[De
             t0 = move_end_s(st, prev, float(speed_rpm)) + MOVE_MARGIN_S
             # the platform rests until the next move is commanded (frames of "all")
             t1 = float(st["t_end_s"])
-            if k + 1 < len(states):
+            if k + 1 < len(states) and not _crosses(breaks, st, states[k + 1]):
                 t1 = max(t1, float(states[k + 1]["t_start_s"]))
             i0 = int(np.searchsorted(t, t0, side="left"))
             i1 = int(np.searchsorted(t, t1, side="left"))
@@ -374,6 +385,33 @@ def decay_windows(rec: Any, rig: Any, speed_rpm: float | None = None) -> list[De
         if theta.shape == (4,):
             prev = theta
     return out
+
+
+def merged_piece_ends_s(meta: dict[str, Any]) -> list[float]:
+    """The last log times (s) of a merged file's sweep pieces but the latest, from its
+    ``merged_from`` metadata (hsa merge); empty for any other file."""
+    import json
+
+    try:
+        pieces = json.loads(meta.get("merged_from", "[]"))
+    except ValueError:
+        return []
+    if not isinstance(pieces, list):
+        return []
+    ends = sorted(
+        float(p["last_time_s"])
+        for p in pieces
+        if isinstance(p, dict)
+        and p.get("sweep_piece")
+        and isinstance(p.get("last_time_s"), int | float)
+    )
+    return ends[:-1]
+
+
+def _crosses(breaks: list[float], a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether a piece of a merged file ends between states ``a`` and ``b``."""
+    ta, tb = float(a["t_start_s"]), float(b["t_start_s"])
+    return any(ta <= x < tb for x in breaks)
 
 
 def estimate_creep(windows: list[DecayWindow]) -> CreepEstimate:

@@ -24,24 +24,26 @@ def run(*args):
 
 # what necessarily differs between `hsa fit A B` and `hsa fit ALL`: the files named, and
 # the counts of raw /sweep/state records (ALL holds the replaced ones on another topic).
-# "creep" (the settle-decay estimate, when present) skips the first state of each file, so
-# in ALL it also takes the resumed piece's first state: compared apart, below.
-_NAMES = {"inputs", "rig", "coverage", "states", "outcome", "creep"}
+_NAMES = {"inputs", "rig", "coverage", "states", "outcome"}
 
 
-def _same_fit(pieces, merged):
+def _same_fit(pieces, merged, *, overlapping_times=False):
+    """``overlapping_times``: the pieces were recorded over the same times (synthetic), so
+    a state's rest in the merged file runs into the other piece's frames and the creep
+    decay windows differ; only whether creep is on is compared then."""
     assert set(pieces) == set(merged)
-    for key in set(pieces) - _NAMES:
+    names = _NAMES | {"creep"} if overlapping_times else _NAMES
+    for key in set(pieces) - names:
         assert pieces[key] == merged[key], key
+    if overlapping_times and "creep" in pieces:
+        assert pieces["creep"]["mode"] == merged["creep"]["mode"]
+        assert pieces["creep"].get("on") == merged["creep"].get("on")
     a, b = dict(pieces["states"]), dict(merged["states"])
     assert b["records"] == a["records"] - a["duplicates_replaced"]
     assert b["duplicates_replaced"] == 0
     for key in ("records", "duplicates_replaced"):
         a.pop(key), b.pop(key)
     assert a == b
-    if "creep" in pieces:
-        assert pieces["creep"]["mode"] == merged["creep"]["mode"]
-        assert pieces["creep"].get("on") == merged["creep"].get("on")
 
 
 def sweep_piece(path, first, last, t0, timeout=(), metadata=None, samples=6):
@@ -147,7 +149,7 @@ def test_interrupted_piece_is_flagged_like_the_fit_does(tmp_path):
     assert "recovered" in fit["inputs"][0]  # what the fit says of the piece...
     src = json.loads(read_recording(out).metadata["merged_from"])
     assert src[0]["recovered"] == fit["inputs"][0]["recovered"]  # ...the merge records
-    _same_fit(fit, json.loads(run("fit", out, "--json").stdout))
+    _same_fit(fit, json.loads(run("fit", out, "--json").stdout), overlapping_times=True)
 
 
 def test_take_and_servo_log_merge_into_one_evaluable_recording(tmp_path):
