@@ -231,7 +231,10 @@ def _print_plan(rep: dict[str, Any]) -> None:
         for n, v in vals.items():
             t.add_row(f"grid {n}", ", ".join(f"{x:g}" for x in v) + " deg")
     if "plan" in rep:
-        t.add_row("plan", rep["plan"])
+        more = (
+            " (its first, coarse stage below; batches follow)" if rep["plan"] == "adaptive" else ""
+        )
+        t.add_row("plan", rep["plan"] + more)
     t.add_row("order", rep["order"])
     t.add_row(
         "states to run",
