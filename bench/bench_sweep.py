@@ -36,13 +36,18 @@ creep tail adds about a second per state, which no sweep can avoid (shown with -
    error of each fit (target: model within 2 % of wait).
 
 The real-time sweep (2.) runs with both settle methods too, each against its own lower
-bound (the model's least dwell is the fit's start plus its shortest window).
+bound (the model's least dwell is the fit's start plus its shortest window), and the model
+once more with the rig's time constant known from that run (`SweepRunner(creep=)`, as a
+plan run in stages does): a short bench run is otherwise dominated by the first states,
+which wait while the time constant is learnt.
 
-Run:  python bench/bench_sweep.py [--speed-rpm 2] [--max 30] [--step 30]
-      [--settle-window 1.0] [--record-window 0.5] [--also-lex] [--fast-step 60]
+Run:  python bench/bench_sweep.py [--speed-rpm 0] [--max 30] [--step 30]
+      [--settle-window 0.5] [--record-window 0.5] [--also-lex] [--fast-step 60]
       [--compare-step 30] [--play-speeds 5,30] [--no-compare] [--no-real-time]
-(16 states at 2 rpm take about a minute of wall time per order and method; the settle
-comparison on the full grid about two minutes.)
+(Defaults: full speed and the sweep's default windows, the issue-15 target; the figures
+of issues 5/6 were taken with --speed-rpm 2 --settle-window 1.0. 16 states at full speed
+take ~30 s of wall time with wait and ~15 s with model; at 2 rpm about a minute each; the
+settle comparison on the full grid about two to three minutes.)
 """
 
 from __future__ import annotations
@@ -64,6 +69,7 @@ from hsa_cli.sweep import (
     SettleSettings,
     SweepRunner,
     grid_from_range,
+    move_times_s,
     order_indices,
     plan_sweep,
     travel_deg,
@@ -217,7 +223,11 @@ def travel_report(grid, label: str) -> None:
     )
 
 
-def timed_sweep(order: str, args: argparse.Namespace, tmp: Path, method: str = "wait") -> dict:
+def timed_sweep(
+    order: str, args: argparse.Namespace, tmp: Path, method: str = "wait", creep=None
+) -> dict:
+    """One real-time sweep; ``creep``: a CreepEstimator from an earlier run on the rig
+    (the model then needs no learning states)."""
     rig = load_rig()
     grid = grid_from_range(0, args.max, args.step)
     plan = plan_sweep(grid, order)
@@ -236,7 +246,7 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path, method: str = "
         clock.sleep(3.0)  # the twin's first settling after power-up is not sweep time
         start = handle.servos.positions_deg()
         lo, _hi = plan.duration_bounds_s(speed, settle, start)
-        path = tmp / f"bench_{order}_{method}.mcap"
+        path = tmp / f"bench_{order}_{method}{'_known' if creep is not None else ''}.mcap"
         with RecordingWriter(path, rig=rig, simulated=True, clock=clock) as w:
             runner = SweepRunner(
                 plan,
@@ -249,6 +259,7 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path, method: str = "
                 platform_body=rig.platform_body,
                 settle=settle,
                 settings=RunnerSettings(speed_rpm=speed),
+                creep=creep,
             )
             t0 = time.perf_counter()
             result = runner.run()
@@ -261,6 +272,16 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path, method: str = "
     settle_s = [
         s["t_settled_s"] - s["t_still_s"] for s in result.summaries if s["status"] == "settled"
     ]
+    # Per state: from the end of the previous state (the run's start for the first) to its
+    # own end, against its share of the bound (SweepPlan.state_bounds_s); "steady" = the
+    # states the model decided (the first few states of a run wait while the rig's time
+    # constant is learnt: a 16-state bench run is dominated by them, a 2401-state sweep not)
+    moves = move_times_s(plan.theta_deg, speed, start)
+    ends = [result.t_start_s] + [s["t_end_s"] for s in result.summaries]
+    dur = np.diff(np.asarray(ends, dtype=float))
+    share = plan.state_bounds_s(speed, settle, start)[: len(dur)]
+    steady = np.array([s.get("settle_method") == "model" for s in result.summaries])
+    wait_bound = float(moves.sum()) + plan.n_states * settle.min_dwell_s
     return {
         "order": order,
         "method": method,
@@ -276,6 +297,11 @@ def timed_sweep(order: str, args: argparse.Namespace, tmp: Path, method: str = "
         "plan_travel_deg": float(plan.travel_deg(start).sum()),
         "recorded_travel_deg": measured_travel,
         "frames": len(rec.pose(rig.platform_body)),
+        "wait_bound_s": wait_bound,
+        "ratio_to_wait_bound": wall / wait_bound,
+        "steady_states": int(steady.sum()),
+        "steady_ratio": float(dur[steady].sum() / share[steady].sum()) if steady.any() else None,
+        "creep": runner.creep,
     }
 
 
@@ -388,10 +414,10 @@ def compare_report(args: argparse.Namespace, tmp: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--speed-rpm", type=float, default=2.0, help="servo speed (0 = full)")
+    ap.add_argument("--speed-rpm", type=float, default=0.0, help="servo speed (0 = full)")
     ap.add_argument("--max", type=float, default=30.0, help="grid max, deg")
     ap.add_argument("--step", type=float, default=30.0, help="grid step, deg")
-    ap.add_argument("--settle-window", type=float, default=1.0, help="s")
+    ap.add_argument("--settle-window", type=float, default=0.5, help="s")
     ap.add_argument("--record-window", type=float, default=0.5, help="s")
     ap.add_argument("--max-dwell", type=float, default=10.0, help="s")
     ap.add_argument("--seed", type=int, default=1)
@@ -437,13 +463,16 @@ def main() -> None:
         runs = [
             (o, m)
             for o in (("gray", "lex") if args.also_lex else ("gray",))
-            for m in (
-                "wait",
-                "model",
-            )
+            for m in ("wait", "model", "model, tau known")
         ]
-        for order, method in runs:
-            r = timed_sweep(order, args, Path(d), method)
+        creep = None
+        for order, label in runs:
+            method = label.split(",")[0]
+            known = creep if label == "model, tau known" else None
+            r = timed_sweep(order, args, Path(d), method, known)
+            if method == "model":
+                creep = r["creep"]  # the next run on this rig starts from what it learnt
+            method = label
             verdict = "OK" if r["ratio"] <= TARGET_RATIO else "ABOVE TARGET"
             decided = ", ".join(f"{k} {v}" for k, v in sorted(r["methods"].items()))
             print(
@@ -452,6 +481,15 @@ def main() -> None:
                 f"{r['bound_s']:.1f} s; ratio {r['ratio']:.3f} (target <= {TARGET_RATIO:.2f}: "
                 f"{verdict})"
             )
+            if method.startswith("model"):
+                steady = f"{r['steady_ratio']:.3f}" if r["steady_ratio"] is not None else "n/a"
+                print(
+                    f"    against the wait's lower bound (moves + min dwell "
+                    f"{r['wait_bound_s']:.1f} s, the bound of --settle wait above): ratio "
+                    f"{r['ratio_to_wait_bound']:.3f}; the {r['steady_states']} states the "
+                    f"model decided, against their own share of the bound: ratio "
+                    f"{steady}"
+                )
             print(
                 f"    overhead {r['overhead_per_state_s'] * 1000:.0f} ms/state; platform "
                 f"settled {r['settle_after_stop_mean_s']:.2f} s after the servos stopped "

@@ -47,6 +47,9 @@ from hsa_cli.rotations import rotvec_relative
 STATUSES = ("settled", "timeout", "bad")
 
 ORDERS = ("gray", "lex")
+# The model's fit starts at least this long after the move's expected end (the shaft's
+# arrival; at full speed the Maestro reports "still" when the pulse is set).
+SHAFT_MARGIN_S = 0.03
 # The model's estimate is accepted when this many standard deviations of its uncertainty
 # are within SettleSettings.model_tolerance (about 95 %).
 MODEL_CONFIDENCE_SD = 2.0
@@ -434,14 +437,34 @@ class SweepPlan:
         """(lower, upper) bound of the run's duration, s: every move at ``speed_rpm`` plus
         the least dwell per state (lower; SettleSettings.least_dwell_s), or the maximum
         dwell plus the record window per state (upper: every state times out once).
-        Retries are not included."""
+        Retries are not included.
+
+        With the model at full speed (``speed_rpm`` None) the Maestro reports "still" at
+        the command while the shaft slews, and the fit starts once the shaft has arrived
+        (model_fit_start_s), so a state's least time is the later of the fit's start and
+        the move's end (+ SHAFT_MARGIN_S), plus the shortest fit window."""
         if self.n_states == 0:
             return 0.0, 0.0
         moves = float(move_times_s(self.theta_deg, speed_rpm, start_theta_deg).sum())
-        return (
-            moves + self.n_states * settle.least_dwell_s,
-            moves + self.n_states * (settle.max_dwell_s + settle.record_window_s),
-        )
+        upper = moves + self.n_states * (settle.max_dwell_s + settle.record_window_s)
+        return float(self.state_bounds_s(speed_rpm, settle, start_theta_deg).sum()), upper
+
+    def state_bounds_s(
+        self,
+        speed_rpm: float | None,
+        settle: SettleSettings,
+        start_theta_deg: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Each state's least time (N,) s from its command to its end (the terms of
+        duration_bounds_s' lower bound)."""
+        move = move_times_s(self.theta_deg, speed_rpm, start_theta_deg)
+        if settle.method == "model" and settle.least_dwell_s < settle.min_dwell_s:
+            if speed_rpm is None:
+                start = np.maximum(settle.model_start_s, move + SHAFT_MARGIN_S)
+            else:  # the Maestro ramps: "still" comes at the move's end
+                start = move + max(settle.model_start_s, SHAFT_MARGIN_S)
+            return start + settle.model_min_window_s
+        return move + settle.least_dwell_s
 
     def describe(self) -> dict[str, Any]:
         return {"order": self.order, "n_grid_states": self.grid.n_states, **self.grid.describe()}
@@ -1363,7 +1386,8 @@ class SweepRunner:
                 # the fit starts once the shaft has arrived: at full speed the Maestro
                 # reports "still" when the pulse is set, the shaft takes the move's time
                 t0 = t_still + max(
-                    self.settle.model_start_s, t_cmd + expected_move_s + 0.03 - t_still
+                    self.settle.model_start_s,
+                    t_cmd + expected_move_s + SHAFT_MARGIN_S - t_still,
                 )
                 model = ModelSettle(self.settle, self.creep, t0)
             while True:

@@ -191,6 +191,13 @@ def test_plan_duration_bounds_and_skip():
     assert model.least_dwell_s == pytest.approx(0.45)
     lo_m, hi_m = plan.duration_bounds_s(speed_rpm=5.0, settle=model)
     assert lo_m == pytest.approx(80 * 1.0 + 81 * 0.45) and hi_m == pytest.approx(hi)
+    # at full speed "still" comes at the command: the fit starts once the shaft is there
+    # (30 deg at 261 deg/s: 0.115 s + 30 ms margin < 0.15 s, so at 0.15 s), not after it
+    lo_f, _ = plan.duration_bounds_s(speed_rpm=None, settle=model)
+    assert lo_f == pytest.approx(81 * 0.45)
+    slow = plan_sweep(grid_from_range(0, 180, 90), "gray")  # 90 deg steps: 0.345 s moves
+    lo_90, _ = slow.duration_bounds_s(speed_rpm=None, settle=model)
+    assert lo_90 == pytest.approx(80 * (90 / 261.0 + 0.03 + 0.3) + (0.15 + 0.3), rel=1e-3)
     short = dataclasses.replace(model, window_s=0.1, record_window_s=0.1)
     assert short.least_dwell_s == pytest.approx(0.2)
     skipped = plan_sweep(grid, "gray", completed=plan.indices[:10].tolist())
