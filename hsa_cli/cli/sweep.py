@@ -26,6 +26,8 @@ from hsa_cli.cli.common import (
     ConfigOpt,
     ForceOpt,
     JsonOpt,
+    LiveAtOpt,
+    LiveOpt,
     MocapOpt,
     PortOpt,
     QuietOpt,
@@ -36,6 +38,7 @@ from hsa_cli.cli.common import (
     VerboseOpt,
     console,
     err_console,
+    live_address,
     print_json,
 )
 from hsa_cli.cli.progress import RunProgress, check_quiet_verbose, hms, progress_for
@@ -464,6 +467,7 @@ def run_sweep(
     bar: SweepBar | None = None,
     plan_run: PlanRun | None = None,
     done: dict[int, dict[str, Any]] | None = None,
+    live: Any = None,
 ) -> SweepResult:
     """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``.
 
@@ -527,6 +531,7 @@ def run_sweep(
             clock=clock,
             tf=tf,
             force=force,
+            live=live,  # the live view (hsa_cli.live.LiveServer) gets every message too
         )
         with bar.progress:
             stage: SweepPlan | None = plan
@@ -816,6 +821,8 @@ def register(app: typer.Typer) -> None:
             ),
         ] = RunnerSettings().servo_state_hz,
         tf: TfOpt = True,
+        live_flag: LiveOpt = False,
+        live_at: LiveAtOpt = None,
         force: ForceOpt = False,
         quiet: QuietOpt = False,
         verbose: VerboseOpt = False,
@@ -933,7 +940,14 @@ def register(app: typer.Typer) -> None:
                 highlight=False,
                 markup=False,
             )
-        with StopRequests() as stop:
+        from hsa_cli.live import live_view
+
+        address = live_address(live_flag, live_at)
+        # the live view before the rig: a taken port is one line before anything moves
+        with (
+            StopRequests() as stop,
+            live_view(address, up_axis=rig.up_axis, quiet=quiet or json_out) as server,
+        ):
             try:
                 # a signal while the rig opens raises at once: nothing is recorded yet
                 handle = open_rig(
@@ -959,6 +973,7 @@ def register(app: typer.Typer) -> None:
                     bar=bar,
                     plan_run=plan_run,
                     done=completed,
+                    live=server,
                 )
             except KeyboardInterrupt as exc:
                 err_console.print(
@@ -969,6 +984,8 @@ def register(app: typer.Typer) -> None:
                 exit_for(exc)
         plan = plan_run.as_plan()  # every stage that was issued
         report = result_report(result, plan, out) | {"plan": plan_run.describe()}
+        if server is not None:
+            report["live"] = server.summary()
         if json_out:
             print_json(
                 {

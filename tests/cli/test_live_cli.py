@@ -196,17 +196,6 @@ def test_help_shows_the_live_options(command):
 # --------------------------------------------------------------------------- hsa sweep
 
 
-def _sweep_has_live() -> bool:
-    r = _run("sweep", "--help")
-    return "--live-at" in r.stdout
-
-
-needs_sweep_live = pytest.mark.skipif(
-    not _sweep_has_live(), reason="--live on hsa sweep is wired by the lead (cli/sweep.py)"
-)
-
-
-@needs_sweep_live
 def test_sweep_live_serves_every_message_of_its_file(tmp_path):
     out = tmp_path / "sweep.mcap"
     r = _run(
@@ -219,7 +208,6 @@ def test_sweep_live_serves_every_message_of_its_file(tmp_path):
     assert live["messages"] == rec.message_count and live["errors"] == 0
 
 
-@needs_sweep_live
 def test_sweep_live_on_a_taken_port_moves_nothing(tmp_path, taken_port):
     out = tmp_path / "sweep.mcap"
     r = _run("sweep", "--rig", "sim", "--step", 180, "-o", out, "--live-at", taken_port)
