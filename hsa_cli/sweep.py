@@ -932,6 +932,7 @@ class ModelSettle:
         self.active = bool(creep.known)
         self.record: dict[str, Any] = {}
         self.prediction: Any = None
+        self.misfit = False  # gave up because the decay is not first order
         if not self.active:
             self.record = {
                 "reason": (
@@ -981,6 +982,7 @@ class ModelSettle:
             return None
         self.creep.add_noise(sm.difference_noise(x))  # once per state
         if not p.fits:
+            self.misfit = True  # its decay says nothing about the rig's tau
             self._give_up(p.reason)
             return None
         if certain:
@@ -1009,8 +1011,8 @@ class ModelSettle:
         return None
 
     def learn_from(self, det: SettleDetector, t_end_s: float) -> None:
-        """After waiting: fit tau free on everything from t0 to ``t_end_s`` (a long decay)
-        and feed the rig's estimate (only well-determined values count)."""
+        """After waiting (not for a decay that did not fit): fit tau free on everything
+        from t0 to ``t_end_s`` (a long decay) and feed the rig's estimate."""
         _i0, _i1, t, pose = det.platform_samples(self.t0_s, t_end_s)
         if len(t) < 20:
             return
@@ -1411,7 +1413,7 @@ class SweepRunner:
                 if out is not None:
                     if model is not None and out.settle_method != "model":
                         out.settle_method = "fallback"
-                        if out.status == "settled":
+                        if out.status == "settled" and not model.misfit:
                             model.learn_from(det, out.t_end_s)
                         out.settle_model = model.record
                     self._servo_sample()

@@ -241,10 +241,23 @@ SMALL = grid_from_range(0, 60, 30)  # 81 states
 def test_a_decay_that_is_not_first_order_falls_back_to_waiting(drift, why):
     plan = plan_sweep(SMALL, "gray")
     k_drift = 20
+    creep = CreepEstimator(min_states=3)
+    fitted = []  # states in the rig's tau estimate after each state
+
+    class Count(SweepProgress):
+        def state_done(self, k, summary):
+            fitted.append(len(creep.profiles))
+
     result, writer, _ = _fake_run(
-        plan, SettleSettings(), drift_theta=plan.theta_deg[k_drift], drift=drift
+        plan,
+        SettleSettings(),
+        drift_theta=plan.theta_deg[k_drift],
+        drift=drift,
+        creep=creep,
+        progress=Count(),
     )
     assert result.complete and result.count("settled") == 81
+    assert fitted[k_drift] == fitted[k_drift - 1]  # a decay that did not fit teaches nothing
     s = writer.states[k_drift]
     assert s["settle_method"] == "fallback" and s["status"] == "settled"
     assert any(w in s["settle_model"]["reason"] for w in why), s["settle_model"]
