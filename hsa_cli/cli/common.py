@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -146,3 +147,16 @@ def live_address(live: bool, live_at: str | None) -> Any:
     if live_at is not None:
         return parse_live_address(live_at, "--live-at")
     return LiveAddress() if live else None
+
+
+def check_not_an_input(out: Path, inputs: dict[str, Path | None], label: str) -> None:
+    """InputError when the output ``out`` is one of the command's input files (``inputs``:
+    option or argument name -> path, None for one not given), even with --force: replacing
+    it would destroy the data being converted (hsa merge refuses the same)."""
+    from hsa_cli.errors import InputError
+
+    if not out.exists():
+        return
+    for what, path in inputs.items():
+        if path is not None and path.exists() and os.path.samefile(path, out):
+            raise InputError(f"{label}: is also the {what} (expected a new path)")

@@ -24,7 +24,14 @@ from typing import Annotated
 
 import typer
 
-from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
+from hsa_cli.cli.common import (
+    ConfigOpt,
+    ForceOpt,
+    JsonOpt,
+    check_not_an_input,
+    console,
+    print_json,
+)
 
 export_app = typer.Typer(
     name="export",
@@ -60,6 +67,7 @@ def export_csv(
     from hsa_cli.rig_choice import rig_for_recording
 
     label = f"--out {out}"
+    check_not_an_input(out, {"recording": recording, "--config": config}, label)
     check_new_output(out, force=force, label=label)  # before the (long) read
     rec = read_recording(recording)
     rig = rig_for_recording(rec, config)
@@ -137,6 +145,7 @@ def export_ros2(
 
     label = f"--out {out}"
     require_ros2_writer()  # the extra, the output, then the (long) read
+    check_not_an_input(out, {"recording": recording}, label)
     check_new_output(out, force=force, label=label)
     rec = read_recording(recording)
     up_axis_for(rec, up_axis)  # a bad --up-axis or metadata value before any work

@@ -17,7 +17,15 @@ from typing import Annotated, Any
 
 import typer
 
-from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, TfOpt, console, print_json
+from hsa_cli.cli.common import (
+    ConfigOpt,
+    ForceOpt,
+    JsonOpt,
+    TfOpt,
+    check_not_an_input,
+    console,
+    print_json,
+)
 
 import_app = typer.Typer(
     name="import",
@@ -54,6 +62,7 @@ def import_csv(
     from hsa_cli.recording.motive_csv import is_motive_csv
 
     label = f"--out {out}"
+    check_not_an_input(out, {"CSV file": csv_file, "--config": config}, label)
     check_new_output(out, force=force, label=label)  # before reading the CSV
     if is_motive_csv(csv_file, "a samples-table CSV"):
         raise RecordingError(
@@ -160,6 +169,9 @@ def import_motive(
     )
 
     label = f"--out {out}"
+    check_not_an_input(
+        out, {"Motive take": take_csv, "--servo log": servo, "--config": config}, label
+    )
     check_new_output(out, force=force, label=label)  # before reading the take
     mapping = parse_body_map(bodies)
     parse_utc_offset(utc_offset)  # a bad option fails before the file is read

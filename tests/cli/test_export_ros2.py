@@ -157,3 +157,17 @@ def test_exporting_a_ros2_bag_again_is_one_line(tmp_path):
         f"error: {bag}: topic /mocap/base/pose is cdr-encoded; hsa reads JSON channels"
     )
     assert not (tmp_path / "again.mcap").exists()
+
+
+def test_the_recording_is_never_the_output_even_with_force(tmp_path):
+    """--force replaces an older output, never the recording being exported (export ros2
+    and export csv alike)."""
+    src = make_kind("log_no_servos", tmp_path / "r.mcap", n=20)
+    before = src.read_bytes()
+    for kind in ("ros2", "csv"):
+        res = runner.invoke(app, ["export", kind, str(src), "-o", str(src), "--force"])
+        assert res.exit_code == 2, res.output
+        assert (
+            res.stderr.strip() == f"error: --out {src}: is also the recording (expected a new path)"
+        )
+        assert src.read_bytes() == before

@@ -303,3 +303,31 @@ def test_the_mcap_library_reads_it_and_every_message_fits_its_embedded_schema(tm
             topics[ch.topic] = topics.get(ch.topic, 0) + 1
     assert topics["/mocap/base/pose"] == topics["/mocap/platform/tracking"] == 6
     assert topics["/tf"] == 6 and topics["/servo/state"] == 20
+
+
+def test_an_input_is_never_the_output_even_with_force(tmp_path) -> None:
+    """--force replaces an older output, never the take or the servo log being read (the
+    take would be lost: hsa merge refuses the same); a hard link is the same file too."""
+    import os
+    import shutil
+
+    take = tmp_path / "take.csv"
+    shutil.copy(V121, take)
+    before = take.read_bytes()
+    res = run("import", "motive", take, "-o", take, "--force")
+    one_line_error(res, f"--out {take}", "is also the Motive take", "expected a new path")
+    link = tmp_path / "link.csv"
+    os.link(take, link)
+    res = run("import", "motive", take, "-o", link, "--force")
+    one_line_error(res, "is also the Motive take")
+    start = 1_800_000_000.0
+    log = _servo_log(tmp_path / "servo.mcap", start + 2.0, start + 3.0)
+    log_bytes = log.read_bytes()
+    res = run("import", "motive", take, "-o", log, "--servo", log, "--start", str(start), "--force")
+    one_line_error(res, "is also the --servo log")
+    assert take.read_bytes() == before and log.read_bytes() == log_bytes
+    samples = tmp_path / "samples.csv"
+    samples.write_text("time_s\n")
+    res = run("import", "csv", samples, "-o", samples, "--force")
+    one_line_error(res, "is also the CSV file")
+    assert samples.read_text() == "time_s\n"
