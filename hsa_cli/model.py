@@ -19,7 +19,6 @@ import re
 import stat
 import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +65,8 @@ DEFAULT_HANDEDNESS = (1.0, -1.0, 1.0, -1.0)  # the paper's alternating arrangeme
 
 def builtin_text(name: str) -> str:
     """Text of a built-in default file shipped in ``hsa_cli/data`` (e.g. ``"rig.toml"``)."""
+    from importlib import resources  # only for the built-in copies: ~4 ms of every start
+
     return resources.files("hsa_cli").joinpath("data", name).read_text(encoding="utf-8")
 
 

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 
 from hsa_cli.jsonable import jsonable
 
@@ -131,8 +130,20 @@ SimConfigOpt = Annotated[
     ),
 ]
 
-console = Console()
-err_console = Console(stderr=True)
+_consoles: dict[str, Any] = {}
+
+
+def __getattr__(name: str) -> Any:
+    """``console`` and ``err_console``: rich Consoles made on first use, so that a command
+    printing only JSON or CSV (`hsa predict --json`) does not import rich.console (~0.15x
+    of `import numpy` at start-up; bench/bench_startup.py)."""
+    if name in ("console", "err_console"):
+        if name not in _consoles:
+            from rich.console import Console
+
+            _consoles[name] = Console(stderr=name == "err_console")
+        return _consoles[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def print_json(obj: Any) -> None:
