@@ -922,9 +922,10 @@ class ModelSettle:
     estimate's uncertainty (MODEL_CONFIDENCE_SD sd) is within
     SettleSettings.model_tolerance and the decay fits (checked only then), else None: it
     either keeps going (``active``) or has given up (the decay does not fit, or the
-    window reached its longest): then the attempt waits (SettleDetector) and ``record`` says why."""
+    window reached its longest): then the attempt waits (SettleDetector) and ``record``
+    says why."""
 
-    def __init__(self, settings: SettleSettings, creep: Any, t0_s: float) -> None:
+    def __init__(self, settings: SettleSettings, creep: sm.CreepEstimator, t0_s: float) -> None:
         self.s = settings
         self.creep = creep
         self.t0_s = float(t0_s)

@@ -63,6 +63,16 @@ class _Truth(SweepProgress):
         self.rows.append((summary, self.sim.mocap_model._platform_world(*twin.pose_in_base())))
 
 
+class _Rows(SweepProgress):
+    """The summaries, without the truth."""
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[dict, tuple | None]] = []
+
+    def state_done(self, k, summary):
+        self.rows.append((summary, None))
+
+
 def _errors(summary, truth, pose="platform"):
     """(position mm, rotation deg) of a summary's platform pose from the truth."""
     d = summary[pose] if pose == "platform" else summary["window_mean"]["platform"]
@@ -72,13 +82,14 @@ def _errors(summary, truth, pose="platform"):
     return e_pos, e_rot
 
 
-def _twin_sweep(tmp_path, method, grid=GRID90, seed=2):
+def _twin_sweep(tmp_path, method, grid=GRID90, seed=2, tick_by_tick=True):
     """A sweep of ``grid`` at full speed on the default twin (creep tau 0.3 s, 0.15 mm
-    noise, 120 Hz), tick by tick (no coasting), to an MCAP file."""
+    noise, 120 Hz), tick by tick (no coasting) and with the true settled pose of every
+    state, or (``tick_by_tick`` False) coasting and without, to an MCAP file."""
     rig = load_rig()
     handle = open_rig(rig_flag="sim", rig=rig, seed=seed)
-    handle.sim.twin.coasting = False
-    truth = _Truth(handle.sim)
+    handle.sim.twin.coasting = not tick_by_tick
+    truth = _Truth(handle.sim) if tick_by_tick else _Rows()
     plan = plan_sweep(grid, "gray")
     path = tmp_path / f"{method}.mcap"
     try:
@@ -143,8 +154,8 @@ def test_model_estimates_are_within_the_thresholds_of_the_twins_settled_pose(tmp
 
 
 def test_wait_is_todays_behaviour_and_the_model_is_faster(tmp_path):
-    wait, rows_w, _, runner_w = _twin_sweep(tmp_path, "wait")
-    model, _rows_m, _, _ = _twin_sweep(tmp_path, "model")
+    wait, rows_w, _, runner_w = _twin_sweep(tmp_path, "wait", tick_by_tick=False)
+    model, _rows_m, _, _ = _twin_sweep(tmp_path, "model", tick_by_tick=False)
     assert wait.complete and model.complete
     for s, _t in rows_w:
         assert s["settle_method"] == "wait" and s["settle_model"] is None
