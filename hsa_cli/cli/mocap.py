@@ -150,15 +150,18 @@ def _print(
     if srv is not None:
         head += f"; {srv['application']} {srv['version']}, NatNet {srv['natnet']}"
     console.print(head, highlight=False, markup=False)
+    # numbers never fold (a folded "850." over "1" reads as another number); the role
+    # column only when a role is not the body's own name, so 80 columns hold the table
     t = Table(title="rigid bodies")
     markers = any(b.markers is not None for b in listing)
+    roles = any(b.role is not None and b.role != b.name for b in listing)
     cols = [
         ("name", "left"),
         ("id", "right"),
-        ("role", "left"),
+        *([("role", "left")] if roles else []),
         ("state", "left"),
-        ("tracked %", "right"),
-        ("err mm", "right"),
+        ("tracked\n%", "right"),
+        ("err\nmm", "right"),
         ("x mm", "right"),
         ("y mm", "right"),
         ("z mm", "right"),
@@ -166,20 +169,21 @@ def _print(
     if markers:
         cols.append(("markers", "right"))
     for col, justify in cols:
-        # narrow terminals: names fold, states stay whole; never an ellipsis
+        # narrow terminals: names fold, states and numbers stay whole; never an ellipsis
+        whole = col not in ("name", "role")  # headers may still wrap
         t.add_column(
             col,
             justify=justify,  # type: ignore[arg-type]
             overflow="fold",
-            no_wrap=col == "state",
-            min_width=12 if col == "state" else None,
+            no_wrap=whole,
+            min_width=8 if col == "name" else None,
         )
     for b in listing:
         p = b.position_mm or (None, None, None)
         row = [
             b.name,
             "-" if b.body_id is None else str(b.body_id),
-            b.role or "",
+            *([b.role or ""] if roles else []),
             b.state,
             f"{100.0 * b.fraction_tracked:.1f}",
             _fmt(b.mean_error_mm, ".3f"),

@@ -243,3 +243,25 @@ def test_survey_of_real_motive_packets():
     assert (other.name, other.body_id, other.described, other.markers) == ("body_7", 7, False, None)
     assert other.state == "tracked" and other.fraction_tracked == 0.5
     assert survey.missing(["base", "RaceQuad"]) == ["base"]
+
+
+def test_table_keeps_names_and_numbers_whole_in_80_columns():
+    """The text table on an 80-column terminal (CliRunner's width), markers column
+    included: no number folds over two lines (a folded '-299.' over '8' reads as another
+    value) and the body names stay whole; the role column only when a role is not the
+    body's name."""
+    bodies = [(1, "base"), (2, "platform")]
+    with NatNetServer(Feed(), bodies=bodies, rate_hz=200.0) as server:
+        r = run("mocap", "bodies", "--mocap", server.url, "--seconds", 0.3)
+    assert r.exit_code == 0, r.output
+    rows = {ln.split("│")[1].strip(): ln for ln in r.stdout.splitlines() if ln.count("│") > 5}
+    assert set(rows) == {"base", "platform"}, r.stdout
+    for line in rows.values():
+        cells = [c.strip() for c in line.split("│")[2:-1]]
+        # id, state, tracked %, err mm, x, y, z mm, markers: each whole on its line
+        assert len(cells) == 8, line
+        for c in cells[2:7]:
+            float(c)
+        int(cells[7])
+    assert max(len(ln) for ln in r.stdout.splitlines()) <= 80
+    assert " role " not in r.stdout
