@@ -27,6 +27,7 @@ one-line :class:`LiveError` (exit 1) before anything moves; a bad address an
 from __future__ import annotations
 
 import contextlib
+import logging
 import re
 import sys
 import threading
@@ -43,6 +44,33 @@ DEFAULT_PORT = 8765  # Foxglove's usual WebSocket port
 SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 accepts (docs/live.md)
 EXTRA_HINT = "pip install 'hsa[live]'"
 BACKLOG = 4096  # messages queued per client before the oldest is dropped (~4 s of a rig)
+
+
+class _SdkLog(logging.Handler):
+    """foxglove-sdk's own log records (through Python logging: 'Error receiving from client
+    ...: Connection reset by peer' whenever a viewer tab closes) counted on the servers that
+    are up instead of printed amid a run's progress by logging's last-resort handler."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.servers: list[LiveServer] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        for server in list(self.servers):
+            server.sdk_notes += 1
+            with contextlib.suppress(Exception):
+                server.last_sdk_note = record.getMessage()
+
+
+_SDK_LOG = _SdkLog()
+
+
+def _watch_sdk_log(server: LiveServer) -> None:
+    log = logging.getLogger("foxglove")
+    if _SDK_LOG not in log.handlers:
+        log.addHandler(_SDK_LOG)
+        log.propagate = False  # hsa configures no logging: nothing else would print them
+    _SDK_LOG.servers.append(server)
 
 
 class LiveError(HsaError):
@@ -113,6 +141,8 @@ class LiveServer:
         self.messages = 0
         self.errors = 0
         self.last_error = ""
+        self.sdk_notes = 0  # foxglove-sdk's warnings and errors (clients gone, ...): _SdkLog
+        self.last_sdk_note = ""
         self._last_ns = 0
         self._closed = False
         self._static = self._channel(TF_STATIC_TOPIC, "foxglove.FrameTransforms")
@@ -138,6 +168,7 @@ class LiveServer:
             why = str(exc).removeprefix("FoxgloveError: ")
             raise LiveError(f"--live {address}: cannot start the live view ({why})") from None
         self.port = int(self._server.port)
+        _watch_sdk_log(self)
 
     @classmethod
     def start(cls, address: LiveAddress, *, up_axis: str = "y", name: str = "hsa") -> LiveServer:
@@ -190,6 +221,8 @@ class LiveServer:
             self._closed = True
         with contextlib.suppress(Exception):
             self._server.stop()
+        with contextlib.suppress(ValueError):
+            _SDK_LOG.servers.remove(self)
         for ch in self._channels.values():
             with contextlib.suppress(Exception):
                 ch.close()
@@ -207,6 +240,7 @@ class LiveServer:
             "port": self.port,
             "messages": self.messages,
             "errors": self.errors,
+            "sdk_notes": self.sdk_notes,
             "display_frame": ZUP_FRAME,
         }
 

@@ -374,3 +374,28 @@ def test_close_is_idempotent_and_later_messages_are_dropped(tmp_path):
     srv.close()
     srv.message("/new/topic", "hsa.Tracking", 1, b"{}")  # no channel made, nothing raised
     assert "/new/topic" not in srv._channels
+
+
+def test_a_viewer_that_goes_away_is_counted_not_printed(capfd):
+    """A viewer tab closed mid-run (the TCP connection reset) makes foxglove-sdk log
+    'Error receiving from client ...: Connection reset by peer': counted in the summary
+    (sdk_notes), never printed amid the run's progress on stderr."""
+    with LiveServer.start(LiveAddress("127.0.0.1", 0)) as live:
+        sock = socket.create_connection(("127.0.0.1", live.port), timeout=10)
+        sock.sendall(
+            b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+            b"Sec-WebSocket-Protocol: " + SUBPROTOCOL.encode() + b"\r\n\r\n"
+        )
+        reply = b""
+        while b"\r\n\r\n" not in reply:
+            reply += sock.recv(4096) or b"\r\n\r\n"
+        assert reply.startswith(b"HTTP/1.1 101"), reply
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        sock.close()  # a reset, not a close handshake
+        deadline = time.monotonic() + 30.0  # only a failing run waits that long
+        while live.sdk_notes == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert live.summary()["sdk_notes"] >= 1
+        assert "client" in live.last_sdk_note
+    assert "Error receiving" not in capfd.readouterr().err
