@@ -140,9 +140,9 @@ def _check_schemas(labels: list[str], recs: list[R.Recording]) -> None:
             seen = first.setdefault(ch.topic, (*kind, label))
             if seen[:2] != kind:
                 raise RecordingError(
-                    f"{label} has {ch.topic} as {kind[1] or 'no schema'} ({kind[0] or 'no '}"
-                    f"encoding), {seen[2]} as {seen[1] or 'no schema'} ({seen[0]}); expected "
-                    "one schema per topic"
+                    f"{label} has {ch.topic} as {kind[1] or 'no schema'} "
+                    f"({kind[0] or 'no'} encoding), {seen[2]} as {seen[1] or 'no schema'} "
+                    f"({seen[0] or 'no'} encoding); expected one schema per topic"
                 )
 
 

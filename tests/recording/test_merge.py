@@ -262,5 +262,9 @@ def test_a_topic_of_another_schema_in_another_file_is_refused(tmp_path):
     b = tmp_path / "b.mcap"
     with RecordingWriter(b, rig=RIG, command="x", background_flush=False) as w:
         w.write_json("/servo/state", "hsa.Tracking", T0 + 100.0, {"body": "x"})
-    with pytest.raises(RecordingError, match="expected one schema per topic"):
+    with pytest.raises(RecordingError, match="expected one schema per topic") as err:
         M.merge_recordings([a, b], tmp_path / "all.mcap")
+    assert str(err.value) == (
+        f"{b} has /servo/state as hsa.Tracking (json encoding), {a} as hsa.ServoState "
+        "(json encoding); expected one schema per topic"
+    )
