@@ -167,6 +167,35 @@ def _check_overlaps(labels: list[str], recs: list[R.Recording], sweep: list[bool
                     )
 
 
+def _overlap_notices(labels: list[str], recs: list[R.Recording], sweep: list[bool]) -> list[str]:
+    """One notice per pair of sweep pieces whose frames overlap in time (accepted, unlike
+    other files: a resumed sweep on the simulated rig, whose clock starts at the same
+    instant each run): their frames interleave in the merged file."""
+    spans = [_topic_spans(r) for r in recs]
+    out: list[str] = []
+    for i in range(len(recs)):
+        for j in range(i + 1, len(recs)):
+            if not (sweep[i] and sweep[j]):
+                continue
+            both = [
+                (spans[i][t], spans[j][t])
+                for t in sorted(set(spans[i]) & set(spans[j]))
+                if t.startswith("/mocap/")
+            ]
+            over = [(max(a[1], b[1]), min(a[2], b[2])) for a, b in both if a[1] <= b[2]]
+            over = [(lo, hi) for lo, hi in over if lo <= hi]
+            if over:
+                lo, hi = min(o[0] for o in over) * 1e-9, max(o[1] for o in over) * 1e-9
+                out.append(
+                    f"note: sweep pieces {labels[i]} and {labels[j]} hold frames at the same "
+                    f"times ({lo:.3f} to {hi:.3f} s epoch; the simulated rig's clock starts at "
+                    "the same instant each run): their frames interleave in the merged file, "
+                    "so a viewer shows both pieces at once and --raw windows and the creep "
+                    "estimate of hsa fit see the frames of both"
+                )
+    return out
+
+
 def _rig_text(labels: list[str], recs: list[R.Recording]) -> tuple[str | None, str | None]:
     """The rig.toml to attach (the first input's that has one) and whose it is; the rigs of
     all inputs that carry one must agree (``hsa fit``'s rule)."""
@@ -300,7 +329,7 @@ def _merge(
     _check_schemas(labels, recs)
     _check_overlaps(labels, recs, sweep)
     rig_text, rig_from = _rig_text(labels, recs)
-    notices: list[str] = []
+    notices: list[str] = _overlap_notices(labels, recs, sweep)
 
     # -- the sweep: fit's merge rule, and which summaries win ------------------------------
     sweep_info: dict[str, Any] | None = None

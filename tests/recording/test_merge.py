@@ -141,7 +141,16 @@ def test_sweep_pieces_later_wins_and_replaced_are_kept_apart(tmp_path):
     )
     b = write_sweep(tmp_path / "b.mcap", theta=GRID[40:], index_offset=40)
     out = tmp_path / "all.mcap"
-    res = M.merge_recordings([a, b], out)  # the pieces overlap in time: allowed
+    res = M.merge_recordings([a, b], out)  # the pieces overlap in time: allowed, said
+    ta, tb = (read_recording(p).times_s("/mocap/platform/pose") for p in (a, b))
+    lo, hi = max(ta[0], tb[0]), min(ta[-1], tb[-1])
+    assert [n for n in res.notices if "hold frames at the same times" in n] == [
+        f"note: sweep pieces {a} and {b} hold frames at the same times "
+        f"({lo:.3f} to {hi:.3f} s epoch; the "
+        "simulated rig's clock starts at the same instant each run): their frames "
+        "interleave in the merged file, so a viewer shows both pieces at once and --raw "
+        "windows and the creep estimate of hsa fit see the frames of both"
+    ]
     assert res.sweep is not None
     assert res.sweep["unique"] == 81 and res.sweep["duplicates_replaced"] == 10
     rec = read_recording(out)
