@@ -57,6 +57,10 @@ MODEL_CONFIDENCE_SD = 2.0
 # the early creep decay (hsa_cli.settle_model), falling back to "wait" (the drift
 # criterion, SettleDetector) when the decay does not fit.
 SETTLE_METHODS = ("model", "wait")
+# How a state's pose was obtained (its summary's settle_method): the model's estimate, the
+# drift criterion with --settle wait, or the drift criterion after the model could not be
+# used (hsa.SweepState.json lists the same).
+SETTLE_OUTCOMES = ("model", "wait", "fallback")
 LOG_FRAMES = ("all", "window", "none")
 
 # Speed assumed for planning when no --speed-rpm is given (the Maestro then does not limit
@@ -1732,6 +1736,31 @@ def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *, redo_bad: bool = Fa
                 continue
             done[idx] = s
     return out
+
+
+def creep_from_states(states: Iterable[Any], min_states: int = 3) -> sm.CreepEstimator:
+    """The rig's creep estimate as far as earlier sweep summaries tell it (``--resume``:
+    pass it as ``SweepRunner(creep=)`` so the resumed run need not learn the time
+    constant again): each summary's own free-fit time constant (``settle_model.tau_free_s``
+    and its sd) counts as one state's fit. Summaries without one (``--settle wait``,
+    recordings from before issue 15, malformed fields) or whose decay did not fit are
+    skipped."""
+    creep = sm.CreepEstimator(min_states=min_states)
+    for st in states:
+        m = st.get("settle_model") if isinstance(st, dict) else None
+        if not isinstance(m, dict) or st.get("settle_method") not in ("model", "fallback"):
+            continue
+        vals = [m.get("tau_free_s"), m.get("tau_free_sd_s")]
+        nums = [
+            float(v)
+            for v in vals
+            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+        ]
+        why = str(m.get("reason", ""))
+        misfit = "not a first-order" in why or "far from the rig's" in why
+        if len(nums) == 2 and not misfit:
+            creep.add_tau(sm.FreeTauFit(nums[0], nums[1], 0.0, 0))
+    return creep
 
 
 def completed_states(

@@ -7,9 +7,10 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from importlib import resources
 
 from hsa_cli.recording.summary import STATUSES as RECORDING_STATUSES
-from hsa_cli.sweep import STATUSES
+from hsa_cli.sweep import SETTLE_OUTCOMES, STATUSES
 
 
 def _modules_after_import(module: str) -> list[str]:
@@ -35,3 +36,13 @@ def test_run_loop_cores_import_no_recording_layer_no_mcap_no_cli_no_simulator():
 
 def test_sweep_statuses_are_the_recording_layers():
     assert STATUSES == RECORDING_STATUSES
+
+
+def test_settle_outcomes_are_the_schemas():
+    schema = json.loads(
+        resources.files("hsa_cli.recording")
+        .joinpath("schemas/hsa.SweepState.json")
+        .read_text(encoding="utf-8")
+    )
+    assert tuple(schema["properties"]["settle_method"]["enum"]) == SETTLE_OUTCOMES
+    assert tuple(schema["properties"]["status"]["enum"]) == STATUSES

@@ -27,6 +27,7 @@ from hsa_cli.sweep import (
     SweepProgress,
     SweepRunner,
     completed_states,
+    creep_from_states,
     grid_from_range,
     plan_sweep,
 )
@@ -363,6 +364,13 @@ def test_resume_a_model_sweep_and_fit_data_from_estimate_or_mean(tmp_path):
     finally:
         handle.close()
     assert second.complete and rest.skipped == 30
+    # the time constant of the first piece, for a resumed run to start from
+    creep = creep_from_states(done.values())
+    assert creep.known and creep.tau_s == pytest.approx(0.3, rel=0.1)
+    assert not creep_from_states([{"settle_method": "wait", "settle_model": None}]).known
+    assert not creep_from_states(
+        [{"settle_method": "model", "settle_model": {"tau_free_s": "x"}}]
+    ).profiles
     est = gather_states([a, b], None, False, 0.5)
     mean = gather_states([a, b], None, False, 0.5, pose_source="mean")
     assert est.counts.used == mean.counts.used == 81
