@@ -64,6 +64,7 @@ from hsa_cli.sweep import (
     SweepResult,
     SweepRunner,
     check_grid_safe,
+    creep_from_states,
     dwell_settings,
     grid_from_range,
     order_indices,
@@ -535,7 +536,8 @@ def run_sweep(
         )
         with bar.progress:
             stage: SweepPlan | None = plan
-            creep = None
+            # a resumed sweep starts from what the earlier pieces learnt of the rig's creep
+            creep = creep_from_states(done.values(), settle.model_learn_states) if done else None
             while stage is not None:
                 runner = SweepRunner(
                     stage,

@@ -273,3 +273,28 @@ def test_sigterm_inside_an_adaptive_batch_stops_there_and_resume_goes_on(
     rest = [s["index"] for s in _states(b)]
     assert rest[:29] == plan["indices"][100:129]
     assert not set(rest) & {s["index"] for s in rec.sweep_states}
+
+
+def test_a_resumed_model_sweep_keeps_the_creep_time_constant_its_pieces_learnt(tmp_path):
+    """--settle model learns the rig's tau on its first states (they wait); a --resume run
+    starts from the tau of the earlier pieces' summaries, so none of its states waits to
+    learn it again. The default twin: the quick one's 50 ms creep at 20 Hz has no decay to
+    learn from."""
+
+    def learning(states):
+        return [s for s in states if "learning" in str((s.get("settle_model") or {}).get("reason"))]
+
+    a = tmp_path / "a.mcap"
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--step", "90", "-q", "-o", str(a)])
+    assert r.exit_code == 0, r.output
+    assert learning(_states(a))  # a fresh sweep learns first
+    piece = _piece(a, tmp_path / "piece.mcap", 30)
+    b = tmp_path / "rest.mcap"
+    r = runner.invoke(
+        app,
+        ["sweep", "--rig", "sim", "--step", "90", "-q", "--resume", str(piece), "-o", str(b)],
+    )
+    assert r.exit_code == 0, r.output
+    rest = _states(b)
+    assert len(rest) == 81 - 30 and not learning(rest)
+    assert sum(s["settle_method"] == "model" for s in rest) >= len(rest) - 3
