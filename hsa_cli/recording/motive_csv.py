@@ -535,8 +535,12 @@ def _parse(p: Path, reader: Any) -> MotiveTake:
         convert()
     if not line_parts:
         raise RecordingError(f"{p}: no data rows after the heading rows (an empty take)")
-    data = [np.concatenate(v) for v in parts]
+    data: list[np.ndarray] = []
+    for v in parts:  # each column's blocks freed once joined (not two copies of the take)
+        data.append(np.concatenate(v))
+        v.clear()
     ln = np.concatenate(line_parts)
+    line_parts.clear()
     frame_f, t = data[0], data[1]
     _out_of_range(
         p,
