@@ -145,16 +145,20 @@ def comparison_table(rows: list[dict[str, Any]]) -> Table:
     t = Table(
         title=f"Held-out plays: default vs paper structure ({names})",
         title_justify="left",
+        caption="position: mean error (mm); yaw: RMS error (deg)",
+        caption_justify="left",
         box=box.SIMPLE_HEAD,
         pad_edge=False,
+        collapse_padding=True,
     )
-    t.add_column("plays")
+    # short headers and unwrapped labels: the table fits 80 columns whole
+    t.add_column("plays", no_wrap=True, min_width=max(len(str(r["plays"])) for r in rows))
     t.add_column("samples", justify="right")
     for _, short in COMPARED:
-        t.add_column(f"{short}\nposition mm", justify="right")
-    t.add_column("default /\npaper", justify="right")
+        t.add_column(f"position\n{short}", justify="right")
+    t.add_column("default\n/ paper", justify="right")
     for _, short in COMPARED[:2]:
-        t.add_column(f"{short}\nyaw rmse deg", justify="right")
+        t.add_column(f"yaw\n{short}", justify="right")
 
     def cell(row: dict[str, Any], short: str, key: str) -> str:
         v = row.get(short, {}).get(key)
@@ -266,7 +270,7 @@ def register(app: typer.Typer) -> None:
                     "--step",
                     f"{step_deg:g}",
                     "--log-frames",
-                    "window",
+                    "all",
                     "--out",
                     str(sweep_path),
                 ],

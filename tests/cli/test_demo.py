@@ -32,7 +32,10 @@ def test_demo_runs_every_step_and_leaves_its_files(tmp_path):
     assert default.structure == "symmetric"
     assert (out / "twist" / "twist_30rpm.mcap").is_file()
     # both evaluated on the held-out plays, the files named in the tables
-    assert r.stdout.count("--compare") == 2 and "compare_1: model_paper.toml" in r.stdout
+    assert (
+        sum("--compare" in ln for ln in r.stdout.splitlines() if ln.startswith("$ ")) == 2
+        and "compare_1: model_paper.toml" in r.stdout
+    )
     # ... ending with one comparison table whose numbers are evaluate's
     tail = r.stdout[r.stdout.index("Held-out plays: default vs paper structure") :]
     rows = demo.comparison_rows(
@@ -194,3 +197,32 @@ def test_sigterm_stops_the_demo_with_the_signal_status(tmp_path):
     assert stderr.count("stopped by SIGTERM") == 1 and "Traceback" not in stderr
     assert "failed with exit code" not in stderr and "demo stopped during" in stderr
     assert (out / "rig.toml").is_file() and sweep.is_file()
+
+
+def test_comparison_table_fits_80_columns_without_cutting_labels():
+    """The demo's last table, as a lab terminal shows it: no label cut to "composi…"."""
+    import io
+
+    from rich.console import Console
+
+    from hsa_cli.cli.demo import comparison_table
+
+    def side(name, pos, yaw=None):
+        return {"name": name, "position_error_mm": pos, "yaw_error_rmse_deg": yaw}
+
+    rows = [
+        {
+            "plays": plays,
+            "n_samples": 8176,
+            "default": side("model.toml", 1.26, 0.09),
+            "paper": side("model_paper.toml", 2.08, 1.36),
+            "uncoupled": side("uncoupled", 4.93),
+            "default_over_paper": 0.61,
+        }
+        for plays in ("composite", "twist")
+    ]
+    buf = io.StringIO()
+    Console(file=buf, width=80).print(comparison_table(rows))
+    text = buf.getvalue()
+    assert "…" not in text
+    assert "composite" in text and "uncoupled" in text and "default" in text
