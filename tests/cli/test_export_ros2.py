@@ -6,10 +6,12 @@ import inspect
 import json
 import sys
 
+import numpy as np
 from rosbags.highlevel import AnyReader
 from typer.testing import CliRunner
 
 from hsa_cli.cli.app import COMMANDS, app, load_command
+from hsa_cli.recording import read_recording
 from tests.conftest import REPO
 from tests.recording.kinds import make_kind
 from tests.recording.test_ros2 import check_against_source
@@ -46,12 +48,21 @@ def test_export_ros2_text_summary(tmp_path):
     assert res.exit_code == 0, res.output
     text = " ".join(res.stdout.split())  # rich wraps long lines
     assert f"to {out} (rosbag2 MCAP, CDR)" in text
-    assert "/mocap/base/pose: 2050 poses (16 untracked left out)" in text
-    assert "/mocap/platform/pose: 2066 poses (0 untracked left out)" in text
-    assert "/tf: 2066 frames; /servo/joint_states: 4175" in text
+    # the counts of the sample as it is (make_samples.sh regenerates it): tracked samples
+    # per body, frames with a tracked body, servo samples with an angle
+    with read_recording(src) as rec:
+        ok = {b: np.asarray(rec.pose(b).tracking_valid, bool) for b in ("base", "platform")}
+        frames = {int(f) for b in ok for f in np.asarray(rec.pose(b).frame_number)[ok[b]]}
+        theta = np.asarray(rec.servo_state.theta_deg, float)
+        servo = int(np.isfinite(theta).any(axis=1).sum())
+    for b, good in ok.items():
+        n_ok, n_bad = int(good.sum()), int((~good).sum())
+        assert f"/mocap/{b}/pose: {n_ok} poses ({n_bad} untracked left out)" in text
+    assert f"/tf: {len(frames)} frames; /servo/joint_states: {servo}" in text
     assert "world_zup -> world, +90 deg about x (Y-up world)" in text
     with AnyReader([out]) as reader:
-        assert {c.topic: c.msgcount for c in reader.connections}["/mocap/base/pose"] == 2050
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts["/mocap/base/pose"] == int(ok["base"].sum())
 
 
 def test_up_axis_option(tmp_path):
