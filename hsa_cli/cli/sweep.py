@@ -265,11 +265,17 @@ def _print_plan(rep: dict[str, Any]) -> None:
         else f"full speed (planned at {rep['planning_speed_rpm']:g} rpm, HS-785HB nominal)",
     )
     s = rep["settle"]
-    t.add_row(
-        "settle",
+    wait = (
         f"drift < {s['position_rate_mm_s']:g} mm/s and "
         f"{s['rotation_rate_deg_s']:g} deg/s over {s['window_s']:g} s; record "
-        f"{s['record_window_s']:g} s; max dwell {s['max_dwell_s']:g} s",
+        f"{s['record_window_s']:g} s; max dwell {s['max_dwell_s']:g} s"
+    )
+    t.add_row(
+        "settle",
+        "model: the settled pose estimated from the creep decay (docs/sweep.md); "
+        f"where it does not fit, wait: {wait}"
+        if s.get("method", "wait") == "model"
+        else f"wait: {wait}",
     )
     d = rep["expected_duration_s"]
     t.add_row(

@@ -693,3 +693,10 @@ def test_dead_serial_link_mid_sweep_gives_the_drivers_words_and_where(
     )
     states = _states(out)
     assert [s["status"] for s in states] == ["settled"] * 3 + ["bad"] * 5
+
+
+def test_dry_run_says_which_settle_method_the_plan_uses():
+    for method, said in (("model", "model: the settled pose estimated"), ("wait", "wait: drift")):
+        r = runner.invoke(app, ["sweep", "--dry-run", "--settle", method])
+        assert r.exit_code == 0, r.output
+        assert said in " ".join(r.stdout.replace("│", " ").split()), method
