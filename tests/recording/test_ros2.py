@@ -176,7 +176,9 @@ def test_committed_samples(tmp_path, sample):
         assert set(rep.poses) == {"base", "platform"} and counts["/tf"] > 2000
     else:  # a sweep with --log-frames none: servo angles and the static transform only
         assert rep.poses == {} and set(counts) == {"/tf_static", "/servo/joint_states"}
-        assert counts["/servo/joint_states"] == 7203
+        with read_recording(src) as rec:  # the sample as make_samples.sh last made it
+            theta = np.asarray(rec.servo_state.theta_deg, float)
+        assert counts["/servo/joint_states"] == int(np.isfinite(theta).any(axis=1).sum()) > 0
 
 
 def test_file_is_a_rosbag2_profile_mcap(tmp_path):
