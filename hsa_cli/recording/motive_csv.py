@@ -480,8 +480,13 @@ def read_motive_csv(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES) -> Mot
             try:
                 return _parse(p, reader)
             except csv.Error as exc:
+                why = str(exc)
+                if "new-line character seen in unquoted field" in why:
+                    # the csv module's advice (universal-newline mode) is about Python
+                    why = "a carriage return (CR) inside a cell that is not quoted"
                 raise RecordingError(
-                    f"{p}: line {lines_in.n}: {exc} (expected a Motive CSV export)"
+                    f"{p}: line {lines_in.n}: {why} (expected a Motive CSV export: one row "
+                    "per line, lines ending in CRLF or LF)"
                 ) from None
 
 

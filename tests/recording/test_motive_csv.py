@@ -126,6 +126,18 @@ def test_lf_line_ends_quoted_header_and_bom(tmp_path) -> None:
     assert len(take) == 4
 
 
+def test_a_bare_carriage_return_in_a_cell_is_named_as_such(tmp_path) -> None:
+    """A take note with a bare CR (not quoted): one line saying so, not the csv module's
+    advice to open the file in universal-newline mode."""
+    p = write(tmp_path, text(V123).replace("Take Notes,,", "Take Notes,one\rtwo,", 1))
+    with pytest.raises(RecordingError) as err:
+        M.read_motive_csv(p)
+    assert str(err.value) == (
+        f"{p}: line 1: a carriage return (CR) inside a cell that is not quoted (expected a "
+        "Motive CSV export: one row per line, lines ending in CRLF or LF)"
+    )
+
+
 def test_quaternion_within_tolerance_is_normalised(tmp_path) -> None:
     ls = lines(V124)
     cells = ls[8].split(",")
