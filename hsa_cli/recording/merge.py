@@ -159,11 +159,23 @@ def _check_overlaps(labels: list[str], recs: list[R.Recording], sweep: list[bool
                 _m, b0, b1 = spans[j][topic]
                 if a0 <= b1 and b0 <= a1:
                     lo, hi = max(a0, b0) * 1e-9, min(a1, b1) * 1e-9
+                    from hsa_cli.recording.motive_csv import MOTIVE_SOURCE
+
+                    take = [
+                        labels[k] for k in (i, j) if recs[k].metadata.get("source") == MOTIVE_SOURCE
+                    ]
+                    hint = (
+                        f" (a Motive take and a log that has poses of its own: hsa import "
+                        f"motive TAKE.csv --servo {labels[j if take[0] == labels[i] else i]} "
+                        "takes the log's servo angles)"
+                        if len(take) == 1 and topic.startswith("/mocap/")
+                        else ""
+                    )
                     raise InputError(
                         f"{labels[i]} and {labels[j]} both hold {topic} over overlapping "
                         f"times ({lo:.3f} to {hi:.3f} s epoch); expected recordings of "
                         "different topics, or at different times, or the pieces of one "
-                        "resumed sweep"
+                        f"resumed sweep{hint}"
                     )
 
 

@@ -72,6 +72,7 @@ _BLOCK_ROWS = 8192  # rows converted at a time ...
 _BLOCK_CHARS = 8 << 20  # ... or fewer, when their kept cells hold this much text
 
 # Length Units as Motive names them (its export dialog offers these three) -> metres.
+MOTIVE_SOURCE = "motive csv import"  # the recording's metadata source (hsa merge reads it)
 LENGTH_UNITS_M = {"meters": 1.0, "centimeters": 0.01, "millimeters": 0.001}
 SUPPORTED_FORMATS = "1.2x (Motive 2.0 and later)"
 FIRST_KEY = "Format Version"
@@ -933,7 +934,7 @@ def write_motive_recording(
     out = Path(out)
     h = take.header
     meta: dict[str, Any] = {
-        "source": "motive csv import",
+        "source": MOTIVE_SOURCE,
         "imported_from": str(take.path),
         "motive_take_name": take.take_name,
         "motive_format_version": take.format_version,
@@ -1011,6 +1012,7 @@ def write_motive_recording(
 
 __all__ = [
     "LENGTH_UNITS_M",
+    "MOTIVE_SOURCE",
     "MAX_FILE_BYTES",
     "MotiveBody",
     "MotiveImport",

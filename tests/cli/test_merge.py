@@ -242,3 +242,30 @@ def test_bad_arguments_are_one_line(tmp_path):
     r = run("merge", a, tmp_path / "junk.mcap", "-o", tmp_path / "out.mcap")
     assert r.exit_code == 2 and "not an MCAP file" in r.stderr
     assert not (tmp_path / "out.mcap").exists()
+
+
+def test_a_motive_take_and_a_log_with_poses_point_to_import_motive_servo(tmp_path):
+    """A Motive take (hsa import motive) and a play log that has poses of its own over the
+    same times: refused in one line that names the command doing what was meant."""
+    from tests.cli.test_evaluate import T0
+    from tests.cli.test_import_motive import V121
+
+    take = tmp_path / "take.mcap"  # its bodies are named base and platform
+    r = run("import", "motive", V121, "-o", take, "--start", T0)
+    assert r.exit_code == 0, r.output
+    log = tmp_path / "play.mcap"
+    write_run(log)
+    out = tmp_path / "all.mcap"
+    r = run("merge", take, log, "-o", out)
+    assert r.exit_code == 2 and not out.exists()
+    err = r.stderr.strip()
+    assert len(err.splitlines()) == 1 and "overlapping times" in err, err
+    assert err.endswith(
+        f"(a Motive take and a log that has poses of its own: hsa import motive TAKE.csv "
+        f"--servo {log} takes the log's servo angles)"
+    )
+    # two hsa logs: no such hint
+    other = tmp_path / "other.mcap"
+    write_run(other, start_s=2.0)
+    r = run("merge", log, other, "-o", out)
+    assert r.exit_code == 2 and "import motive" not in r.stderr
