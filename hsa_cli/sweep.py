@@ -1692,6 +1692,7 @@ class ResumePiece:
     label: str
     metadata: dict[str, Any]
     states: list[Any]
+    last_time_s: float | None = None  # its last message's log time (epoch s), if known
 
 
 def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *, redo_bad: bool = False) -> ResumeSet:

@@ -10,6 +10,7 @@ imports no recording and no mcap): what the CLI layer (and tests, benches) injec
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -90,8 +91,12 @@ def state_summary(
 
 def resume_piece(rec: Recording, label: str | None = None) -> ResumePiece:
     """A read recording as a ResumePiece (``label`` defaults to its path)."""
+    _first, last = rec.time_range_s
     return ResumePiece(
-        label if label is not None else str(rec.path), dict(rec.metadata), list(rec.sweep_states)
+        label if label is not None else str(rec.path),
+        dict(rec.metadata),
+        list(rec.sweep_states),
+        last_time_s=float(last) if math.isfinite(last) else None,
     )
 
 

@@ -456,6 +456,20 @@ def readable_states(path: Path) -> int | None:
         return None
 
 
+def resumed_sim_clock(
+    port: str | None, mocap: str | None, rig_flag: str | None, resume_end_s: float | None
+) -> Any:
+    """The simulated rig's fast clock for a ``--resume`` run: it starts after the pieces'
+    last message, as the wall clock would, so the pieces of a sweep never overlap in time
+    (a merged file shows them one after the other, and creep decays read each piece's own
+    frames). None otherwise (open_rig's default clock)."""
+    if resume_end_s is None or not (rig_flag == "sim" or (port == "sim" and mocap == "sim")):
+        return None
+    from hsa_cli.clock import FastClock
+
+    return FastClock(start_s=math.floor(resume_end_s) + 1.0)
+
+
 def run_sweep(
     handle: Any,
     plan: SweepPlan,
@@ -857,6 +871,7 @@ def register(app: typer.Typer) -> None:
         )
         resume = list(resume or [])
         completed: dict[int, dict[str, Any]] = {}
+        resume_end_s: float | None = None  # where the --resume pieces' recording ended
         if resume:
             from hsa_cli.sweep_recording import read_resume_pieces
 
@@ -882,6 +897,8 @@ def register(app: typer.Typer) -> None:
                 )
             resume = [p for p, label in zip(resume, labels, strict=True) if label in pieces.used]
             completed = pieces.done
+            ends = [piece.last_time_s for piece in read if piece.last_time_s is not None]
+            resume_end_s = max(ends) if ends else None
         plan_run = PlanRun(
             grid,
             plan_name,
@@ -965,6 +982,7 @@ def register(app: typer.Typer) -> None:
                     rig=rig,
                     seed=seed,
                     sim_config=sim_config,
+                    clock=resumed_sim_clock(port, mocap, rig_flag, resume_end_s),
                 )
                 result = run_sweep(
                     handle,

@@ -181,8 +181,8 @@ def _check_overlaps(labels: list[str], recs: list[R.Recording], sweep: list[bool
 
 def _overlap_notices(labels: list[str], recs: list[R.Recording], sweep: list[bool]) -> list[str]:
     """One notice per pair of sweep pieces whose frames overlap in time (accepted, unlike
-    other files: a resumed sweep on the simulated rig, whose clock starts at the same
-    instant each run): their frames interleave in the merged file."""
+    other files: synthetic pieces, or simulated ones made before a resumed run's clock
+    started after its pieces): their frames interleave in the merged file."""
     spans = [_topic_spans(r) for r in recs]
     out: list[str] = []
     for i in range(len(recs)):
@@ -200,8 +200,8 @@ def _overlap_notices(labels: list[str], recs: list[R.Recording], sweep: list[boo
                 lo, hi = min(o[0] for o in over) * 1e-9, max(o[1] for o in over) * 1e-9
                 out.append(
                     f"note: sweep pieces {labels[i]} and {labels[j]} hold frames at the same "
-                    f"times ({lo:.3f} to {hi:.3f} s epoch; the simulated rig's clock starts at "
-                    "the same instant each run): their frames interleave in the merged file, "
+                    f"times ({lo:.3f} to {hi:.3f} s epoch): their frames interleave in the merged "
+                    "file, "
                     "so a viewer shows both pieces at once and --raw windows and the creep "
                     "estimate of hsa fit see the frames of both"
                 )

@@ -298,3 +298,24 @@ def test_a_resumed_model_sweep_keeps_the_creep_time_constant_its_pieces_learnt(t
     rest = _states(b)
     assert len(rest) == 81 - 30 and not learning(rest)
     assert sum(s["settle_method"] == "model" for s in rest) >= len(rest) - 3
+
+
+def test_a_resumed_sim_sweep_runs_after_its_pieces_on_the_rig_clock(tmp_path, fast_sim):
+    """The simulated rig's fast clock starts at a fixed instant; a --resume run starts after
+    the pieces' last message instead, as the wall clock would, so the pieces of one sweep
+    never overlap in time (hsa merge then shows them one after the other)."""
+    a = tmp_path / "quick.mcap"
+    r = _sweep(fast_sim, "--step", "45", "--plan", "quick", "--settle", "wait", "-o", str(a))
+    assert r.exit_code == 0, r.output
+    b = tmp_path / "rest.mcap"
+    r = _sweep(
+        fast_sim, "--step", "45", "--settle", "wait", "--max-dwell", "2", "--resume", str(a),
+        "-o", str(b),
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    end_a = read_recording(a).time_range_s[1]
+    start_b = read_recording(b).time_range_s[0]
+    assert end_a < start_b < end_a + 2.0
+    r = runner.invoke(app, ["merge", str(a), str(b), "-o", str(tmp_path / "all.mcap")])
+    assert r.exit_code == 0, r.output
+    assert "same times" not in " ".join(r.stderr.split())

@@ -146,8 +146,7 @@ def test_sweep_pieces_later_wins_and_replaced_are_kept_apart(tmp_path):
     lo, hi = max(ta[0], tb[0]), min(ta[-1], tb[-1])
     assert [n for n in res.notices if "hold frames at the same times" in n] == [
         f"note: sweep pieces {a} and {b} hold frames at the same times "
-        f"({lo:.3f} to {hi:.3f} s epoch; the "
-        "simulated rig's clock starts at the same instant each run): their frames "
+        f"({lo:.3f} to {hi:.3f} s epoch): their frames "
         "interleave in the merged file, so a viewer shows both pieces at once and --raw "
         "windows and the creep estimate of hsa fit see the frames of both"
     ]
