@@ -38,7 +38,7 @@ from hsa_cli.errors import RecordingError
 from hsa_cli.files import atomic_write
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording.arrays import PoseArrays
-from hsa_cli.recording.inputs import open_input
+from hsa_cli.recording.inputs import BoundedLines, open_input
 from hsa_cli.recording.reader import Recording
 from hsa_cli.recording.summary import sweep_state_summary
 from hsa_cli.recording.writer import RecordingWriter
@@ -209,34 +209,6 @@ def _field_limit(limit: int) -> Iterator[None]:
         csv.field_size_limit(old)
 
 
-class _Lines:
-    """Physical lines of a UTF-8 file (a BOM is skipped), each at most MAX_LINE_BYTES:
-    a longer one is a one-line error after reading at most that much of it, as is a line
-    that is not UTF-8 (named by its number)."""
-
-    def __init__(self, raw: Any, path: Path) -> None:
-        self.raw, self.path, self.n = raw, path, 0
-
-    def __iter__(self) -> Iterator[str]:
-        while True:
-            line = self.raw.readline(MAX_LINE_BYTES + 1)
-            if not line:
-                return
-            self.n += 1
-            if len(line) > MAX_LINE_BYTES:
-                raise RecordingError(
-                    f"{self.path}: line {self.n} is longer than {MAX_LINE_BYTES:,} bytes "
-                    "(expected a samples-table row of numbers)"
-                )
-            try:
-                yield line.decode("utf-8-sig" if self.n == 1 else "utf-8")
-            except UnicodeDecodeError as exc:
-                raise RecordingError(
-                    f"{self.path}: line {self.n} is not UTF-8 text "
-                    f"({exc.reason}; expected a samples-table CSV)"
-                ) from None
-
-
 def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
     """One column of one block of rows -> float64 (NaN for an empty cell where allowed).
     Checked in bulk: one regex over the column's joined cells, numpy's C conversion; only
@@ -381,7 +353,9 @@ def read_samples_csv(path: str | Path) -> dict[str, np.ndarray]:
     """
     p = Path(path)
     with open_input(p, "a samples-table CSV") as raw, _field_limit(MAX_LINE_BYTES):
-        lines_in = _Lines(raw, p)
+        lines_in = BoundedLines(
+            raw, p, max_line_bytes=MAX_LINE_BYTES, expected="a samples-table CSV"
+        )
         reader = csv.reader(lines_in)
         try:
             return _parse(p, reader)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import stat
+from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -55,3 +56,54 @@ def open_input(path: str | Path, expected: str) -> BinaryIO:
 
 
 __all__ = ["open_input"]
+
+
+class BoundedLines:
+    """The physical lines of a text file opened with :func:`open_input`, each at most
+    ``max_line_bytes``: a longer one is a one-line RecordingError after reading at most
+    that much of it, as is a line that is not text. UTF-8 (a BOM on the first line is
+    skipped); ``fallback`` ("cp1252": what Windows tools may write) is tried for a line
+    that is not UTF-8. ``n`` is the number of the line last read (1-based); ``expected``
+    says in the errors what the file should have been."""
+
+    def __init__(
+        self,
+        raw: BinaryIO,
+        path: Path,
+        *,
+        max_line_bytes: int,
+        expected: str,
+        fallback: str | None = None,
+    ) -> None:
+        self.raw, self.path, self.n = raw, path, 0
+        self.max_line_bytes, self.expected, self.fallback = max_line_bytes, expected, fallback
+
+    def __iter__(self) -> Iterator[str]:
+        limit = self.max_line_bytes
+        while True:
+            line = self.raw.readline(limit + 1)
+            if not line:
+                return
+            self.n += 1
+            if len(line) > limit:
+                raise RecordingError(
+                    f"{self.path}: line {self.n} is longer than {limit:,} bytes "
+                    f"(expected {self.expected})"
+                )
+            text, reason = _decoded(line, "utf-8-sig" if self.n == 1 else "utf-8")
+            if text is None and self.fallback is not None:
+                text, reason = _decoded(line, self.fallback)
+            if text is None:
+                what = "text" if self.fallback is not None else "UTF-8 text"
+                raise RecordingError(
+                    f"{self.path}: line {self.n} is not {what} ({reason}; expected {self.expected})"
+                )
+            yield text
+
+
+def _decoded(line: bytes, encoding: str) -> tuple[str | None, str]:
+    """``line`` decoded, or None and why not."""
+    try:
+        return line.decode(encoding), ""
+    except UnicodeDecodeError as exc:
+        return None, exc.reason

@@ -54,7 +54,7 @@ from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.files import atomic_write
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording.arrays import ServoArrays
-from hsa_cli.recording.inputs import open_input
+from hsa_cli.recording.inputs import BoundedLines, open_input
 from hsa_cli.recording.writer import RecordingWriter
 
 # Bounds of an accepted file (docs/motive.md, "Limits").
@@ -164,37 +164,6 @@ def _field_limit(limit: int) -> Iterator[None]:
         yield
     finally:
         csv.field_size_limit(old)
-
-
-class _Lines:
-    """Physical lines (UTF-8, or Windows-1252 as Motive on Windows may write a take name),
-    each at most MAX_LINE_BYTES; a longer one is a one-line error after reading at most
-    that much of it."""
-
-    def __init__(self, raw: Any, path: Path) -> None:
-        self.raw, self.path, self.n = raw, path, 0
-
-    def __iter__(self) -> Iterator[str]:
-        while True:
-            line = self.raw.readline(MAX_LINE_BYTES + 1)
-            if not line:
-                return
-            self.n += 1
-            if len(line) > MAX_LINE_BYTES:
-                raise RecordingError(
-                    f"{self.path}: line {self.n} is longer than {MAX_LINE_BYTES:,} bytes "
-                    "(expected a Motive CSV export)"
-                )
-            try:
-                yield line.decode("utf-8-sig" if self.n == 1 else "utf-8")
-            except UnicodeDecodeError:
-                try:
-                    yield line.decode("cp1252")
-                except UnicodeDecodeError as exc:
-                    raise RecordingError(
-                        f"{self.path}: line {self.n} is not text ({exc.reason}; "
-                        "expected a Motive CSV export)"
-                    ) from None
 
 
 def is_motive_csv(path: str | Path, expected: str = "a CSV file") -> bool:
@@ -475,7 +444,14 @@ def read_motive_csv(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES) -> Mot
                 f"{p}: {size:,} bytes is more than the {max_bytes:,} a Motive CSV may have "
                 "here (export a shorter frame range, or fewer columns: markers off)"
             )
-        lines_in = _Lines(raw, p)
+        # UTF-8, or Windows-1252 as Motive on Windows may write a take name
+        lines_in = BoundedLines(
+            raw,
+            p,
+            max_line_bytes=MAX_LINE_BYTES,
+            expected="a Motive CSV export",
+            fallback="cp1252",
+        )
         with _field_limit(MAX_LINE_BYTES):
             reader = csv.reader(lines_in)
             try:
