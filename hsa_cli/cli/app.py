@@ -9,6 +9,7 @@ used.
 from __future__ import annotations
 
 import importlib
+import inspect
 import sys
 import types
 from collections.abc import Iterator, Mapping, MutableMapping, Sequence
@@ -64,7 +65,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "log": (
         "log",
         "Log every rigid body (and the servo positions with --port) to MCAP, "
-        "with\nprogress on stderr.",
+        "with progress on stderr.",
     ),
     "predict": (
         "predict",
@@ -185,6 +186,28 @@ def _asks_for_help(args: Sequence[str] | None) -> bool:
     return not argv or any(a in ("-h", "--help") for a in argv)
 
 
+def unwrapped_help(text: str) -> str:
+    """A docstring's paragraphs each on one line, so that the help formatter wraps them to
+    the terminal (typer's rich help keeps a docstring's own line breaks, which then fold a
+    second time at 80 columns: ragged one-word lines). A paragraph with a list item,
+    indented lines or click's no-rewrap mark is kept as written."""
+    out = []
+    for para in inspect.cleandoc(text).split("\n\n"):
+        lines = para.split("\n")
+        keep = para.startswith("\b") or any(
+            ln[:1].isspace() or ln.lstrip().startswith(("- ", "* ", "$ ")) for ln in lines
+        )
+        out.append(para if keep else " ".join(para.split()))
+    return "\n\n".join(out)
+
+
+def _unwrap_helps(command: Any) -> None:
+    if getattr(command, "help", None):
+        command.help = unwrapped_help(command.help)
+    for sub in getattr(command, "commands", {}).values():
+        _unwrap_helps(sub)
+
+
 def load_command(name: str) -> Any:
     """Import command ``name``'s module and build its click command (a group for sub-apps)."""
     module = importlib.import_module(f"hsa_cli.cli.{COMMANDS[name][0]}")
@@ -192,6 +215,7 @@ def load_command(name: str) -> Any:
     module.register(holder)
     command = typer.main.get_group(holder).commands[name]
     _drop_flag_metavars(command)
+    _unwrap_helps(command)
     return command
 
 

@@ -854,8 +854,11 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Sweep the servo-angle grid, recording motion capture and per-state summaries.
 
-        Each state is held until the platform settles; its record window's mean poses go
-        into an hsa.SweepState summary, and the frames into the MCAP file (--log-frames).
+        Each state is held until its settled pose is known: estimated from the platform's
+        creep decay (--settle model, the default) or waited for (--settle wait, and where
+        the decay does not fit). That pose and the plain mean of its record window go into
+        an hsa.SweepState summary, and the frames into the MCAP file (--log-frames).
+        --plan quick or adaptive visits fewer states; --dry-run compares the plans.
         """
         check_quiet_verbose(quiet, verbose)
         check_plan(plan_name)

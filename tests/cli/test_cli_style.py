@@ -77,7 +77,10 @@ def test_root_listing_matches_each_commands_own_help() -> None:
     for name, (_, listed) in COMMANDS.items():
         cmd = load_command(name)
         own = inspect.cleandoc(cmd.short_help or cmd.help or "").split("\n\n")[0]
-        assert listed == own, f"COMMANDS[{name!r}] should read {own!r}"
+        # a docstring wraps its lines; the listing is one line (a newline in it would show
+        # as a line break in `hsa --help`)
+        own = " ".join(own.split())
+        assert "\n" not in listed and listed == own, f"COMMANDS[{name!r}] should read {own!r}"
 
 
 def test_root_help_imports_no_command_module() -> None:
@@ -152,3 +155,27 @@ def test_deferred_help_classes_load_the_real_ones_when_used() -> None:
         "print('OK')"
     )
     assert _run_code(code).stdout.strip() == "OK"
+
+
+def test_command_help_paragraphs_wrap_to_the_terminal_not_to_the_docstring():
+    """A docstring's own line breaks used to survive into the help and fold again at 80
+    columns (`hsa merge --help` showed one-word lines). Lists stay as written."""
+    from hsa_cli.cli.app import unwrapped_help
+
+    text = """First line.
+
+    A paragraph wrapped
+    in the source.
+
+    - an item
+    - another
+    """
+    assert unwrapped_help(text) == (
+        "First line.\n\nA paragraph wrapped in the source.\n\n- an item\n- another"
+    )
+    for args in (["merge", "--help"], ["sweep", "--help"], ["mocap", "bodies", "--help"]):
+        r = runner.invoke(app, args, terminal_width=80, env={"COLUMNS": "80"})
+        assert r.exit_code == 0, r.output
+        intro = r.stdout.split("╭")[0].splitlines()[3:]  # after the usage line
+        words = [ln.split() for ln in intro if ln.strip()]
+        assert all(len(w) > 2 for w in words[:-1]), (args, intro)  # no ragged short lines
