@@ -397,5 +397,9 @@ def test_a_viewer_that_goes_away_is_counted_not_printed(capfd):
         while live.sdk_notes == 0 and time.monotonic() < deadline:
             time.sleep(0.01)
         assert live.summary()["sdk_notes"] >= 1
-        assert "client" in live.last_sdk_note
-    assert "Error receiving" not in capfd.readouterr().err
+        # which words depends on when the reset lands: while receiving from the client
+        # ("Error receiving from client ...") or while its server info goes out ("Failed
+        # to send required server info: ... Connection reset by peer")
+        assert "client" in live.last_sdk_note or "reset" in live.last_sdk_note
+    err = capfd.readouterr().err
+    assert "Error receiving" not in err and "Failed to send" not in err
