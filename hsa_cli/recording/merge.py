@@ -32,11 +32,9 @@ import json
 import math
 import os
 import struct
-import sys
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -48,12 +46,12 @@ from hsa_cli.files import atomic_write, check_new_output
 from hsa_cli.recording import reader as R
 from hsa_cli.recording.layouts import (
     META_NAME,
-    RECORDING_FORMAT,
     SCHEMA_NAMES,
     SWEEP_STATE_TOPIC,
     schema_text,
 )
 from hsa_cli.recording.mcap_file import McapFile, Sink
+from hsa_cli.recording.writer import producer_metadata
 
 REPLACED_TOPIC = "/sweep/state_replaced"  # sweep states a later piece re-recorded
 # Static transforms (the Z-up frame for viewers): every file has the same one at its start;
@@ -435,15 +433,8 @@ def _merged_metadata(
     sims = {rec.metadata.get("simulated") for rec in recs if rec.is_hsa}
     seeds = {rec.metadata.get("seed") for rec in recs if rec.is_hsa}
     base.update(
-        {
-            "recording_format": RECORDING_FORMAT,
-            "tool": "hsa",
-            "tool_version": __version__,
-            "command": command
-            if command is not None
-            else " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-            "python": sys.version.split()[0],
+        producer_metadata(command)
+        | {
             "simulated": "true" if "true" in sims else "false",
             "merged": "true",
             "merged_from": json.dumps(inputs, separators=(",", ":")),

@@ -116,6 +116,22 @@ def _four(values: Any, what: str) -> list[float]:
     return arr.tolist()
 
 
+def producer_metadata(command: str | None = None) -> dict[str, str]:
+    """What every file hsa writes says of what made it (the ``hsa`` metadata record's
+    first keys): format, tool and version, the command line (``command``, else this
+    process's), when (UTC) and the Python version."""
+    return {
+        "recording_format": RECORDING_FORMAT,
+        "tool": "hsa",
+        "tool_version": __version__,
+        "command": command
+        if command is not None
+        else " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "python": sys.version.split()[0],
+    }
+
+
 class RecordingWriter:
     """Write one recording; a context manager (the file is finished on exit, even on error).
 
@@ -248,16 +264,8 @@ class RecordingWriter:
         self._tf_cid = -1
         self._tf = bool(tf)
 
-        meta: dict[str, str] = {
-            "recording_format": RECORDING_FORMAT,
-            "tool": "hsa",
-            "tool_version": __version__,
-            "command": command
-            if command is not None
-            else " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        meta = producer_metadata(command) | {
             "simulated": "true" if simulated else "false",
-            "python": sys.version.split()[0],
             "tf": "true" if tf else "false",
             "up_axis": self.up_axis,
         }
