@@ -6,6 +6,7 @@ attachments. Topics that are not JSON are listed as foreign and not decoded."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -41,6 +42,24 @@ def topic_stats(time_s: np.ndarray) -> dict[str, Any]:
         big = dt > GAP_FACTOR * med
         out.update(gaps=int(big.sum()), gap_s=float(dt[big].sum()))
     return out
+
+
+def _plan_of(meta: dict[str, Any]) -> dict[str, Any] | None:
+    """The sweep plan a recording says it ran (metadata ``sweep_plan``: name, states), or
+    None (a sweep from before plans, or not a sweep)."""
+    try:
+        plan = json.loads(meta.get("sweep_plan", "null"))
+    except (TypeError, ValueError):
+        return None
+    if not isinstance(plan, dict) or not isinstance(plan.get("name"), str):
+        return None
+    n, indices = plan.get("states"), plan.get("indices")
+    if isinstance(indices, list):
+        n = len(indices)
+    return {
+        "name": plan["name"][:40],
+        "states": n if isinstance(n, int) and not isinstance(n, bool) else None,
+    }
 
 
 def recording_info(rec: Recording) -> dict[str, Any]:
@@ -91,6 +110,13 @@ def recording_info(rec: Recording) -> dict[str, Any]:
             "timeout": status.count("timeout"),
             "bad": status.count("bad"),
             "retried": sum(1 for s in states if int(s.get("attempts", 1) or 1) > 1),
+            # how each state was decided (--settle): the model's estimate, wait, fallback
+            "settle_methods": {
+                m: n
+                for m in ("model", "fallback", "wait")
+                if (n := sum(1 for s in states if s.get("settle_method") == m))
+            },
+            "plan": _plan_of(rec.metadata),
         }
     r = rec.recovered
     return {

@@ -107,6 +107,18 @@ def _render(info: dict[str, Any]) -> None:
             f"sweep states: {s['states']} ({s['distinct']} distinct): "
             f"{s['settled']} settled, {s['retried']} retried, {s['bad']} bad, "
             f"{s['timeout']} timeout"
+            + (
+                f"; plan {s['plan']['name']}"
+                + (f" ({s['plan']['states']} states)" if s["plan"]["states"] is not None else "")
+                if s["plan"]
+                else ""
+            )
+            + (
+                "; settled by " + ", ".join(f"{m} {n}" for m, n in s["settle_methods"].items())
+                if s["settle_methods"]
+                else ""
+            ),
+            highlight=False,
         )
     for name, data in info["metadata"].items():
         m = Table(title=escape(f"metadata '{name}'"), show_header=False)

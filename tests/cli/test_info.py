@@ -35,6 +35,8 @@ def test_info_json(tmp_path):
         "timeout": 0,
         "bad": 0,
         "retried": 0,
+        "settle_methods": {},  # summaries from before the predictive settle
+        "plan": None,
     }
     assert info["metadata"]["hsa"]["simulated"] == "true"
     assert info["attachments"]["rig.toml"] > 0
@@ -113,3 +115,22 @@ def test_info_shows_names_with_brackets_literally(tmp_path):
     res = runner.invoke(app, ["info", str(p)], env={"COLUMNS": "200"})
     assert res.exit_code == 0, res.output
     assert "[red]tool" in res.stdout and "'[/] [bold]x'" in res.stdout
+
+
+def test_info_says_the_sweep_plan_and_how_states_were_settled(tmp_path):
+    """`hsa info` of a sweep: which plan it ran and how many states the predictive settle
+    decided (model), waited for after all (fallback) or waited for (--settle wait)."""
+    p = tmp_path / "sweep.mcap"
+    r = runner.invoke(app, ["sweep", "--rig", "sim", "--step", "180", "-q", "-o", str(p)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["info", str(p), "--json"])
+    assert r.exit_code == 0, r.output
+    sweep = json.loads(r.stdout)["sweep"]
+    assert sweep["plan"] == {"name": "full", "states": 16}
+    methods = sweep["settle_methods"]
+    assert set(methods) <= {"model", "fallback"} and sum(methods.values()) == 16
+    assert methods["fallback"] >= 3  # the first states wait while tau is learnt
+    r = runner.invoke(app, ["info", str(p)])
+    flat = " ".join(r.stdout.split())
+    said = ", ".join(f"{m} {n}" for m, n in methods.items())
+    assert f"plan full (16 states); settled by {said}" in flat
