@@ -230,6 +230,7 @@ def import_motive(
         "length_units": take.length_units,
         "frames": rep.frames,
         "start_utc": rep.start_utc,
+        "utc_offset": rep.utc_offset,
         "bodies": rep.bodies,
         "untracked": rep.untracked,
         "ignored_columns": rep.ignored,

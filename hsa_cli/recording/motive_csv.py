@@ -873,6 +873,7 @@ class MotiveImport:
     untracked: dict[str, int]  # recording name -> untracked samples
     start_utc: str
     ignored: dict[str, int]
+    utc_offset: str = ""  # the zone the capture start was read in (metadata utc_offset)
 
 
 def write_motive_recording(
@@ -909,6 +910,7 @@ def write_motive_recording(
     ``utc_offset_note``: the metadata's ``utc_offset`` (default: :func:`offset_used`)."""
     out = Path(out)
     h = take.header
+    offset = offset_used(take, None, utc_offset) if utc_offset_note is None else utc_offset_note
     meta: dict[str, Any] = {
         "source": MOTIVE_SOURCE,
         "imported_from": str(take.path),
@@ -923,9 +925,7 @@ def write_motive_recording(
         "motive_header": h,
         "motive_frame_step": frame_step(take),
         "start_utc": start_utc,
-        "utc_offset": offset_used(take, None, utc_offset)
-        if utc_offset_note is None
-        else utc_offset_note,
+        "utc_offset": offset,
         "bodies": {new: b.name for new, b in bodies.items()},
         "ignored_columns": take.ignored,
     }
@@ -983,6 +983,7 @@ def write_motive_recording(
         untracked={new: int((~b.tracked).sum()) for new, b in items},
         start_utc=start_utc,
         ignored=take.ignored,
+        utc_offset=offset,
     )
 
 

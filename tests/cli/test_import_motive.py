@@ -331,3 +331,14 @@ def test_an_input_is_never_the_output_even_with_force(tmp_path) -> None:
     res = run("import", "csv", samples, "-o", samples, "--force")
     one_line_error(res, "is also the CSV file")
     assert samples.read_text() == "time_s\n"
+
+
+def test_json_says_which_zone_the_capture_start_was_read_in(tmp_path) -> None:
+    """--json carries the offset used, as the metadata does: a wrong zone is the usual
+    reason a take and a servo log do not line up."""
+    out = tmp_path / "take.mcap"
+    res = run("import", "motive", V121, "-o", out, "--utc-offset", "+01:00", "--json")
+    assert res.exit_code == 0, res.output
+    r = json.loads(res.stdout)
+    assert r["utc_offset"] == "+01:00" == read_recording(out).metadata["utc_offset"]
+    assert r["start_utc"].startswith("2025-03-04T10:58:40")
