@@ -179,21 +179,30 @@ def tau_grid_s() -> np.ndarray:
     return np.exp(np.linspace(math.log(TAU_MIN_S), math.log(TAU_MAX_S), TAU_GRID_N))
 
 
+def _parabola(prof: np.ndarray, log_tau: np.ndarray) -> tuple[int, float, float]:
+    """The lowest grid point g of a chi^2 profile over log tau, the parabola's minimum as
+    an offset u in grid steps (clipped to +-1) and its curvature per (log tau)^2; u and
+    the curvature NaN when the minimum is at an end or the profile is not convex there."""
+    g = int(np.argmin(prof))
+    if g == 0 or g == len(prof) - 1:
+        return g, math.nan, math.nan
+    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
+    h = log_tau[1] - log_tau[0]
+    curv = (y0 - 2 * y1 + y2) / (h * h)
+    if curv <= 0:
+        return g, math.nan, math.nan
+    return g, float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0)), float(curv)
+
+
 def _profile_minimum(prof: np.ndarray) -> tuple[float, float]:
     """(tau s, sd s) at the minimum of a chi^2 profile over tau_grid_s() (parabola in log
     tau through the lowest point and its neighbours; sd by the chi^2 + 1 rule); NaN sd
     when the minimum is at an end or the profile is flat there."""
     log_tau = np.log(tau_grid_s())
-    g = int(np.argmin(prof))
-    if g == 0 or g == len(prof) - 1:
+    g, u, curv = _parabola(prof, log_tau)
+    if math.isnan(u):
         return float(math.exp(log_tau[g])), math.nan
-    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
-    h = log_tau[1] - log_tau[0]
-    curv = (y0 - 2 * y1 + y2) / (h * h)
-    if curv <= 0:
-        return float(math.exp(log_tau[g])), math.nan
-    u = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0))
-    tau = math.exp(log_tau[g] + u * h)
+    tau = math.exp(log_tau[g] + u * (log_tau[1] - log_tau[0]))
     return tau, tau * math.sqrt(2.0 / curv)
 
 
@@ -214,22 +223,16 @@ def fit_free_tau(
     sums = _sums(t, x, e)
     _c, _a, sse, _ok, _det = _solve(*sums)
     prof = sse.sum(axis=1)  # (G,)
-    g = int(np.argmin(prof))
+    g, u, curv = _parabola(prof, log_tau)
     n_par = 2 * x.shape[1] + 1
     dof = max(len(t) * x.shape[1] - n_par, 1)
     scale = max(prof[g] / dof, 1.0)  # chi^2 units when the noise is right
     rel = (prof - prof[g]) / scale
-    if g == 0 or g == len(prof) - 1:
+    if math.isnan(u):  # at an end of the grid, or not convex there: tau undetermined
         tau_g = float(math.exp(log_tau[g]))
         return FreeTauFit(tau_g, math.nan, float(prof[g]), len(t), scale, rel)
     y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
-    h = log_tau[1] - log_tau[0]
-    curv = (y0 - 2 * y1 + y2) / (h * h)
-    if curv <= 0:
-        tau_g = float(math.exp(log_tau[g]))
-        return FreeTauFit(tau_g, math.nan, float(y1), len(t), scale, rel)
-    u = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0))  # in grid steps
-    tau = math.exp(log_tau[g] + u * h)
+    tau = math.exp(log_tau[g] + u * (log_tau[1] - log_tau[0]))
     sse_min = float(y1 - 0.25 * (y0 - y2) * u)  # the parabola's minimum
     sd_log = math.sqrt(2.0 * scale / curv)  # d2(chi2)/d(log tau)^2 = 2 / var(log tau)
     return FreeTauFit(tau, tau * sd_log, min(sse_min, float(y1)), len(t), scale, rel)
