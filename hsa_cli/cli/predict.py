@@ -20,7 +20,7 @@ from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, ModelOpt, print_jso
 from hsa_cli.errors import InputError
 from hsa_cli.files import check_new_output
 from hsa_cli.kinematics import PoseEstimate
-from hsa_cli.model import Model, load_model, load_rig
+from hsa_cli.model import HSA_NAMES, Model, load_model, load_rig
 from hsa_cli.prediction import (
     OUTPUT_COLUMNS,
     check_angles,
@@ -33,35 +33,38 @@ from hsa_cli.prediction import (
 
 
 def render(theta_deg: np.ndarray, pr: PoseEstimate, model: Model, extrap: np.ndarray) -> None:
-    from rich.table import Table  # here: --json, --out and the notice need no table
+    # text_table, not rich: predict is called once per sample from scripts, and rich's
+    # import and first render cost ~0.3x of `import numpy` (bench/bench_startup.py).
+    from hsa_cli.cli.text_table import print_table
 
     kind = "twist-aware" if model.has_twist or model.rigid_end_mm else "paper kinematics"
-    t = Table(title=f"Prediction ({model.source}; {kind})", show_header=True)
-    t.add_column("quantity")
-    t.add_column("A", justify="right")
-    t.add_column("B", justify="right")
-    t.add_column("C", justify="right")
-    t.add_column("D", justify="right")
-    t.add_row("theta (deg)", *[f"{v:.2f}" for v in np.asarray(theta_deg)[0]])
-    t.add_row("length (mm)", *[f"{v:.3f}" for v in pr.lengths_mm[0]])
-    common.console.print(t)
-    a = Table(show_header=True, title="Arc and platform pose (frame B)")
-    a.add_column("quantity")
-    a.add_column("value", justify="right")
-    a.add_row("curvature kappa (1/mm)", f"{pr.kappa_per_mm[0]:.6f}")
-    a.add_row("bending direction phi (deg)", f"{np.rad2deg(pr.phi_rad[0]):.2f}")
-    a.add_row("arc length s (mm)", f"{pr.s_mm[0]:.3f}")
-    x, y, z = pr.position_mm[0]
-    a.add_row("position x, y, z (mm)", f"{x:.3f}, {y:.3f}, {z:.3f}")
-    a.add_row("bending angle alpha (deg)", f"{np.rad2deg(pr.alpha_rad[0]):.3f}")
-    a.add_row("yaw about the normal (deg)", f"{np.rad2deg(pr.yaw_rad[0]):.3f}")
-    a.add_row(
-        "within the fitted range",
-        "unknown (no \\[range])"
-        if not model.has_range
-        else ("no: extrapolating" if extrap[0] else "yes"),
+    print_table(
+        [("quantity", "left")] + [(name, "right") for name in HSA_NAMES],
+        [
+            ["theta (deg)", *[f"{v:.2f}" for v in np.asarray(theta_deg)[0]]],
+            ["length (mm)", *[f"{v:.3f}" for v in pr.lengths_mm[0]]],
+        ],
+        title=f"Prediction ({model.source}; {kind})",
     )
-    common.console.print(a)
+    x, y, z = pr.position_mm[0]
+    in_range = (
+        "unknown (no [range])"
+        if not model.has_range
+        else ("no: extrapolating" if extrap[0] else "yes")
+    )
+    print_table(
+        [("quantity", "left"), ("value", "right")],
+        [
+            ["curvature kappa (1/mm)", f"{pr.kappa_per_mm[0]:.6f}"],
+            ["bending direction phi (deg)", f"{np.rad2deg(pr.phi_rad[0]):.2f}"],
+            ["arc length s (mm)", f"{pr.s_mm[0]:.3f}"],
+            ["position x, y, z (mm)", f"{x:.3f}, {y:.3f}, {z:.3f}"],
+            ["bending angle alpha (deg)", f"{np.rad2deg(pr.alpha_rad[0]):.3f}"],
+            ["yaw about the normal (deg)", f"{np.rad2deg(pr.yaw_rad[0]):.3f}"],
+            ["within the fitted range", in_range],
+        ],
+        title="Arc and platform pose (frame B)",
+    )
 
 
 def register(app: typer.Typer) -> None:
@@ -146,7 +149,8 @@ def register(app: typer.Typer) -> None:
         elif len(angles) == 1:
             render(angles, pr, model, extrap)
         else:
-            common.console.print(
+            # plain echo: a model path may hold "[...]", which rich would read as markup
+            typer.echo(
                 f"predicted {len(angles)} samples with {model.source}"
                 + (f" -> {output_csv}" if output_csv else "")
             )
