@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Annotated, Any
@@ -141,13 +140,16 @@ def __getattr__(name: str) -> Any:
         if name not in _consoles:
             from rich.console import Console
 
-            _consoles[name] = Console(stderr=name == "err_console")
+            # emoji off: a path like "run:ok:.mcap" is printed as it is, not as an emoji
+            _consoles[name] = Console(stderr=name == "err_console", emoji=False)
         return _consoles[name]
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def print_json(obj: Any) -> None:
     """Write one JSON object to stdout (nothing else may go to stdout with --json)."""
+    import json  # here: only --json needs it (start-up of every command)
+
     typer.echo(json.dumps(jsonable(obj), indent=2))
 
 
