@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import os
 import stat
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -123,6 +122,8 @@ def atomic_write(
     name = _label(path, label)
     check_new_output(path, force=force, label=name)
     folder = path.parent if str(path.parent) else Path(".")
+    import tempfile  # here, not at the top: ~4 ms of start-up only writing commands need
+
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     except OSError as exc:

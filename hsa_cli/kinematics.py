@@ -371,7 +371,7 @@ def arc_from_position(position_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return kappa, phi, s
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class Prediction:
     """Model prediction for N samples (mm, rad)."""
 
@@ -455,7 +455,7 @@ def relative_pose(
     return R, t
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class Observed:
     """What the motion capture says, per sample (mm, rad), in frame B."""
 
@@ -801,7 +801,7 @@ def _arc_mw_yaw_lsq(L, psi, d, tol_mm, max_iter):
 ESTIMATORS = ("paper", "least_squares")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class PoseEstimate:
     """Arc and platform pose for N samples (mm, rad): the yaw-aware forward kinematics."""
 
@@ -972,7 +972,7 @@ def predict_twist(
 # inverse kinematics: angles for a wanted pointing (alpha, phi) and height
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class Solution:
     """Result of ``angles_from_pointing``. Achieved values come from the forward model."""
 
@@ -1143,7 +1143,7 @@ def angles_from_pointing(
 # inverse kinematics with twist: angles for a wanted platform position and yaw
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class PoseSolution:
     """Result of ``angles_from_pose_twist``. Achieved values come from ``predict_twist``."""
 

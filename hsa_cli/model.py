@@ -283,7 +283,7 @@ class Twist:
     length_c_mm: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class Model:
     """The coupling model ``L = beta0 @ theta + beta1`` plus the geometry it was made for.
 
@@ -585,7 +585,7 @@ class ServoConfig:
         return (np.asarray(pulse_us, dtype=float) - self.pulse_at_0deg_us) / self.us_per_deg
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class Offset:
     """Pose of a model frame (B or P) in its rigid body's frame: mm and quaternion xyzw."""
 
@@ -593,7 +593,7 @@ class Offset:
     quat_xyzw: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
 class Rig:
     """Everything about the physical platform the tool needs (see configs/rig.toml)."""
 

@@ -12,7 +12,6 @@ first-order lag, then the same forward kinematics.
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -179,6 +178,8 @@ def check_angles(
 
 def read_theta_csv(path: Path) -> np.ndarray:
     """(N, 4) angles from a CSV with columns theta_A_deg..theta_D_deg (others ignored)."""
+    import csv  # here: the four-angle path of `hsa predict` reads no CSV (start-up)
+
     try:
         with path.open(newline="", encoding="utf-8") as fh:
             reader = csv.DictReader(fh)
@@ -264,6 +265,8 @@ def write_prediction_csv(
     """Write a CSV whole or not at all (hsa_cli.files.atomic_write); an existing file is
     refused unless ``force``. Numbers as repr (round trip exact); the flag column
     ``extrapolating`` as 1/0."""
+    import csv
+
     flag = [name == "extrapolating" for name in header]
     with atomic_write(path, force=force, label=f"--out {path}", newline="") as fh:
         w = csv.writer(fh)
