@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hsa_cli import kinematics as k
+from hsa_cli import solving as ik
 from hsa_cli.model import Model, Offset, load_model
 
 D_MM = 43.68 / math.sqrt(2)
@@ -204,7 +205,7 @@ def test_property_chords_invert(kappa, phi, s):
     "alpha_deg,phi_deg", [(0, 0), (5, 30), (10, 45), (12, -100), (8, 170), (15, -45)]
 )
 def test_ik_reachable_targets_are_exact(model, alpha_deg, phi_deg):
-    sol = k.angles_from_pointing(math.radians(alpha_deg), math.radians(phi_deg), model, 0, 180)
+    sol = ik.angles_from_pointing(math.radians(alpha_deg), math.radians(phi_deg), model, 0, 180)
     assert sol.reachable
     assert np.all((sol.theta_deg >= 0) & (sol.theta_deg <= 180))
     pr = k.predict(sol.theta_deg, model)
@@ -218,10 +219,10 @@ def test_ik_reachable_targets_are_exact(model, alpha_deg, phi_deg):
 
 
 def test_ik_with_height_and_closest_height(model):
-    sol = k.angles_from_pointing(math.radians(5), math.radians(30), model, 0, 180, 130.0)
+    sol = ik.angles_from_pointing(math.radians(5), math.radians(30), model, 0, 180, 130.0)
     assert sol.reachable and sol.position_mm[2] == pytest.approx(130.0, abs=1e-6)
     lo, hi = sol.height_range_mm
-    too_high = k.angles_from_pointing(math.radians(5), math.radians(30), model, 0, 180, hi + 10)
+    too_high = ik.angles_from_pointing(math.radians(5), math.radians(30), model, 0, 180, hi + 10)
     assert not too_high.reachable
     assert too_high.position_mm[2] == pytest.approx(hi, abs=1e-3)
     assert too_high.height_error_mm == pytest.approx(-10, abs=1e-3)
@@ -229,7 +230,7 @@ def test_ik_with_height_and_closest_height(model):
 
 
 def test_ik_unreachable_pointing_gives_closest(model):
-    sol = k.angles_from_pointing(math.radians(60), math.radians(30), model, 0, 180)
+    sol = ik.angles_from_pointing(math.radians(60), math.radians(30), model, 0, 180)
     assert not sol.reachable
     assert sol.pointing_error_rad > math.radians(20)
     assert np.all((sol.theta_deg >= 0) & (sol.theta_deg <= 180))
@@ -237,8 +238,8 @@ def test_ik_unreachable_pointing_gives_closest(model):
     axis = np.linspace(0, 180, 13)
     grid = np.stack(np.meshgrid(axis, axis, axis, axis, indexing="ij"), -1).reshape(-1, 4)
     pr = k.predict(grid, model)
-    want = k._normal(math.radians(60), math.radians(30))
-    got = k._normal(pr.alpha_rad, pr.phi_rad)
+    want = ik._normal(math.radians(60), math.radians(30))
+    got = ik._normal(pr.alpha_rad, pr.phi_rad)
     best = np.min(np.arccos(np.clip(got @ want, -1, 1)))
     assert sol.pointing_error_rad <= best + 1e-6
 
@@ -249,7 +250,7 @@ def test_ik_coupled_model_round_trip():
     m = Model(43.68, beta0, np.full(4, 122.0))
     theta = rng.uniform(20, 160, 4)
     pr = k.predict(theta, m)
-    sol = k.angles_from_pointing(
+    sol = ik.angles_from_pointing(
         pr.alpha_rad[0], pr.phi_rad[0], m, 0, 180, float(pr.position_mm[0, 2])
     )
     assert sol.reachable

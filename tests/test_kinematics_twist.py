@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from hsa_cli import kinematics as k
+from hsa_cli import solving as ik
 from hsa_cli.model import Model, load_model
 
 D_MM = 43.68 / math.sqrt(2)
@@ -288,14 +289,14 @@ def test_solve_predict_round_trip_with_twist(seed):
     m = Model(43.68, beta0, np.full(4, 120.0) + rng.uniform(-1, 1, 4))
     theta = rng.uniform(25, 155, 4)
     pe = k.predict_twist(theta, m, LAW)
-    sol = k.angles_from_pose_twist(pe.position_mm[0], pe.yaw_rad[0], m, LAW, 0, 180)
+    sol = ik.angles_from_pose_twist(pe.position_mm[0], pe.yaw_rad[0], m, LAW, 0, 180)
     assert sol.reachable, sol
     assert np.allclose(sol.theta_deg, theta, atol=1e-5)
     again = k.predict_twist(sol.theta_deg, m, LAW)
     assert np.allclose(again.position_mm, pe.position_mm, atol=1e-6)
     assert abs(again.yaw_rad[0] - pe.yaw_rad[0]) < 1e-8
     # the same target given as a pointing, a height and a yaw
-    p = k.position_from_pointing(
+    p = ik.position_from_pointing(
         pe.alpha_rad[0], pe.phi_rad[0], pe.position_mm[0, 2], LAW.rigid_end_mm
     )
     assert np.allclose(p, pe.position_mm[0], atol=1e-9)
@@ -303,7 +304,7 @@ def test_solve_predict_round_trip_with_twist(seed):
 
 def test_unreachable_pose_gives_the_closest(model):
     law = k.TwistLaw(yaw_deg_per_deg=0.1)
-    sol = k.angles_from_pose_twist([0.0, 0.0, 135.0], math.radians(80), model, law, 0, 180)
+    sol = ik.angles_from_pose_twist([0.0, 0.0, 135.0], math.radians(80), model, law, 0, 180)
     assert not sol.reachable
     assert np.all((sol.theta_deg >= 0) & (sol.theta_deg <= 180))
     assert abs(sol.yaw_error_rad) > math.radians(40)  # |psi| <= 36 deg in the servo box

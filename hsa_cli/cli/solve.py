@@ -6,7 +6,7 @@ must not mistake it for the target; 2 for bad input.
 
 A model file with a ``[twist]`` section (or rigid ends) is solved with its twist law: the
 paper's pointing IK gives the starting angles (most servo margin) and, unless ``--yaw``
-says otherwise, the yaw the law gives there; then ``kinematics.angles_from_pose_twist``
+says otherwise, the yaw the law gives there; then ``solving.angles_from_pose_twist``
 meets the platform centre of that pointing and height and that yaw exactly. Angles outside
 the model's fitted range are flagged (``extrapolating`` and a one-line notice on stderr).
 """
