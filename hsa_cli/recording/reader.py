@@ -13,6 +13,13 @@ decoded arrays are kept (each topic is decoded at most once per ``Recording``).
 
 The ``Recording`` holds the file open (the same file, whatever happens to its path) until
 ``close()`` or until it is garbage collected; it is also a context manager.
+
+For tools that copy messages rather than decode them (``hsa merge``), the first pass is
+public too: ``rec.channels()`` (``ChannelInfo`` per channel id: topic, encodings, schema,
+message count and time range), ``rec.chunks()`` (``ChunkInfo`` per chunk, in log-time
+order: which channels it holds, how many messages, first and last log time) and
+``rec.chunk_reader()``, a handle that loads any chunk on demand (``LoadedChunk``: its
+records and where each message's body lies in them).
 """
 
 from __future__ import annotations
@@ -23,11 +30,12 @@ import struct
 import weakref
 import zlib
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from types import MappingProxyType
+from typing import Any, NamedTuple
 
 import numpy as np
 import zstandard
@@ -61,6 +69,9 @@ _CHUNK = struct.Struct("<QQQI")
 
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
 OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA, OP_DATA_END = 7, 9, 12, 15
+# Bytes from a message record's opcode to its body: opcode 1, record length 8, channel id 2,
+# sequence 4, log time 8, publish time 8 (the MCAP message record).
+MESSAGE_BODY_OFFSET = 31
 
 # Bounds on what a chunk may claim. A zstd chunk of this writer inflates ~12x; a chunk
 # claiming more than _MAX_RATIO times its compressed size (plus a little, for tiny chunks),
@@ -114,7 +125,9 @@ def _gather(arr: np.ndarray, offs: np.ndarray, dtype: str) -> np.ndarray:
 
 
 @dataclass
-class _ChannelInfo:
+class _ChannelState:
+    """A channel as the first pass tallies it (``ChannelInfo`` is its public snapshot)."""
+
     topic: str
     schema_name: str
     encoding: str  # the message encoding; hsa decodes only "json"
@@ -136,6 +149,10 @@ class _Piece:
     index: list[tuple[int, np.ndarray]] = field(default_factory=list)
     channels: frozenset[int] = frozenset()
     indexed: bool = False  # the index accounted for every message (first pass)
+    # its messages (first pass): how many, first and last log time (epoch ns)
+    count: int = 0
+    first_ns: int = -1
+    last_ns: int = -1
 
 
 # spans of one decompressed piece: channel id -> (start (k,), end (k,), log_ns (k,))
@@ -147,7 +164,7 @@ class _Walker:
 
     def __init__(self) -> None:
         self.schemas: dict[int, tuple[str, str, bytes]] = {}  # id -> name, encoding, text
-        self.channels: dict[int, _ChannelInfo] = {}
+        self.channels: dict[int, _ChannelState] = {}
         self.last_indexed = False  # whether spans() took the message indexes
 
     def schema(self, buf: bytes, off: int, end: int) -> None:
@@ -167,7 +184,7 @@ class _Walker:
         enc, o = _str(buf, o, end)
         if cid not in self.channels:
             name, schema_enc, text = self.schemas.get(sid, ("", "", b""))
-            self.channels[cid] = _ChannelInfo(topic, name, enc, schema_enc, text)
+            self.channels[cid] = _ChannelState(topic, name, enc, schema_enc, text)
 
     def spans(self, raw: bytes, index: list[tuple[int, np.ndarray]]) -> _Spans:
         """The messages of one decompressed piece, per channel. With its message indexes
@@ -191,12 +208,16 @@ class _Walker:
             if c not in cids or pairs.shape[0] == 0:
                 continue
             o = pairs[:, 1].astype(np.int64)
-            if int(o.min()) < 0 or int(o.max()) + 31 > len(raw) or np.any(arr[o] != OP_MESSAGE):
+            if (
+                int(o.min()) < 0
+                or int(o.max()) + MESSAGE_BODY_OFFSET > len(raw)
+                or np.any(arr[o] != OP_MESSAGE)
+            ):
                 raise _Bad("message index does not match the chunk")
             length = _gather(arr, o + 1, "<u8").astype(np.int64)
             log_ns = _gather(arr, o + 15, "<u8").astype(np.int64)
             prev = out.get(c)
-            got = (o + 31, o + 9 + length, log_ns)
+            got = (o + MESSAGE_BODY_OFFSET, o + 9 + length, log_ns)
             out[c] = (
                 got
                 if prev is None
@@ -219,7 +240,7 @@ class _Walker:
             if nxt > stop:
                 raise _Bad("record past chunk end")
             if op == OP_MESSAGE:
-                if length < 22:
+                if length < MESSAGE_BODY_OFFSET - 9:
                     raise _Bad("message record too short")
                 append(off)
             elif op == OP_SCHEMA:
@@ -240,11 +261,11 @@ class _Walker:
             return None
         offs.sort()
         arr = np.frombuffer(raw, np.uint8)
-        if offs[0] < 0 or offs[-1] + 31 > size or np.any(arr[offs] != OP_MESSAGE):
+        if offs[0] < 0 or offs[-1] + MESSAGE_BODY_OFFSET > size or np.any(arr[offs] != OP_MESSAGE):
             return None
         length = _gather(arr, offs + 1, "<u8").astype(np.int64)
         ends = offs + 9 + length
-        if np.any(length < 22) or np.any(ends > size):
+        if np.any(length < MESSAGE_BODY_OFFSET - 9) or np.any(ends > size):
             return None
         prev_end = np.concatenate([[0], ends])
         next_start = np.concatenate([offs, [size]])
@@ -270,7 +291,7 @@ class _Walker:
     def _messages(self, arr: np.ndarray, o: np.ndarray, length: np.ndarray) -> _Spans:
         cid = _gather(arr, o + 9, "<u2")
         log_ns = _gather(arr, o + 15, "<u8").astype(np.int64)
-        body_start = o + 31
+        body_start = o + MESSAGE_BODY_OFFSET
         body_end = o + 9 + length
         out: _Spans = {}
         for c in np.unique(cid).tolist():
@@ -441,6 +462,124 @@ class _Filler:
         return self.t[: self.n], tuple(c[: self.n] for c in self.cols)
 
 
+@dataclass(frozen=True)
+class ChannelInfo:
+    """One channel of a recording as the first pass found it (a snapshot, read-only).
+
+    ``id``: the file's channel id (the keys of ``ChunkInfo.channels`` and
+    ``LoadedChunk.spans``); ``topic``; ``message_encoding`` ("json" for hsa's channels);
+    ``schema_name``, ``schema_encoding``, ``schema_data``: the schema the file embeds for it
+    ("", "", b"" when none); ``count``: the messages the reader kept on it (those of skipped
+    corrupt chunks not counted); ``first_ns``, ``last_ns``: their first and last log time,
+    epoch ns (-1 when ``count`` is 0).
+    """
+
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    count: int
+    first_ns: int
+    last_ns: int
+
+
+@dataclass(frozen=True)
+class ChunkInfo:
+    """One chunk of a recording that holds messages, as the first pass found it (read-only):
+    a chunk record, or in an unchunked file one top-level message record. Chunks skipped as
+    corrupt (``rec.recovered``) and chunks without messages are not listed.
+
+    ``position``: its place among the listed chunks in file order (0, 1, ...);
+    ``channels``: the ids of the channels it has messages on; ``count``: its messages;
+    ``first_ns``, ``last_ns``: their first and last log time, epoch ns (read from the
+    messages themselves, not from the chunk header or the message indexes, so exact even
+    for a chunk without indexes).
+    """
+
+    position: int
+    channels: frozenset[int]
+    count: int
+    first_ns: int
+    last_ns: int
+
+
+class MessageSpans(NamedTuple):
+    """Where one channel's messages lie in a loaded chunk's records, in stored order.
+
+    ``start`` (k,) int64: each body's first byte in ``LoadedChunk.raw``; ``end`` (k,) int64:
+    one past its last byte (``raw[start[i]:end[i]]`` is message i's body, and its message
+    record begins ``MESSAGE_BODY_OFFSET`` bytes before ``start[i]``); ``log_ns`` (k,) int64:
+    log times, epoch ns (in stored order, not sorted).
+    """
+
+    start: np.ndarray
+    end: np.ndarray
+    log_ns: np.ndarray
+
+
+@dataclass(frozen=True)
+class LoadedChunk:
+    """One chunk loaded by a ``ChunkReader``: ``raw``, its records (the decompressed chunk,
+    or the message record itself for an unchunked file), and ``spans``, per channel id that
+    was asked for and has messages in it, a ``MessageSpans`` (read-only mapping)."""
+
+    chunk: ChunkInfo
+    raw: bytes
+    spans: Mapping[int, MessageSpans]
+
+
+class ChunkReader:
+    """A reading handle of its own on a recording (``Recording.chunk_reader()``): loads one
+    chunk at a time, in any order the caller likes.
+
+    It reads the Recording's open file by offset (``os.pread``: no shared file position) and
+    walks records with a walker of its own, so it neither disturbs nor is disturbed by the
+    Recording's topic passes or other handles. Memory: the chunk being loaded, nothing kept.
+    Valid while the Recording is open (a RecordingError after ``close()``).
+    """
+
+    def __init__(self, rec: Recording) -> None:
+        rec._check_open()
+        self._rec = rec
+        self._reading = _Reading(rec.path, rec._fh.fileno())
+        self._walker = _Walker()  # the schemas and channels the first pass saw (shared)
+        self._walker.schemas, self._walker.channels = rec._walker.schemas, rec._walker.channels
+
+    def load(self, chunk: ChunkInfo, channels: Collection[int] | None = None) -> LoadedChunk:
+        """``chunk`` (one of this recording's ``chunks()``) read and decompressed, with the
+        spans of its messages on ``channels`` (channel ids; None: all of the chunk's).
+
+        RecordingError (one line) when the recording is closed or the file changed since the
+        first pass; ValueError for a ``ChunkInfo`` that is not this recording's.
+        """
+        piece = self._rec._piece_of(chunk)
+        self._rec._check_open()
+        cids = set(chunk.channels if channels is None else channels)
+        try:
+            raw = self._reading.load(piece)
+        except (_Bad, struct.error):
+            raise self._changed() from None
+        spans = self._spans(raw, piece, cids)
+        return LoadedChunk(
+            chunk,
+            raw,
+            MappingProxyType(
+                {c: MessageSpans(*v) for c, v in spans.items() if c in cids and v[0].shape[0]}
+            ),
+        )
+
+    def _changed(self) -> RecordingError:
+        return RecordingError(f"{self._rec.path}: the file changed while being read")
+
+    def _spans(self, raw: bytes, piece: _Piece, cids: set[int]) -> _Spans:
+        try:
+            return self._walker.spans_of(raw, piece, cids)
+        except (_Bad, struct.error, UnicodeDecodeError):
+            raise self._changed() from None
+
+
 class Recording:
     """One recording, read lazily: each topic is decoded into numpy arrays on first access
     (a pass over the chunks holding it) and kept."""
@@ -461,6 +600,10 @@ class Recording:
         self._finalizer = weakref.finalize(self, fh.close)
         self._walker = walker
         self._pieces = pieces
+        # the public views of the first pass, built when first asked for
+        self._channel_view: Mapping[int, ChannelInfo] | None = None
+        self._chunks_in_file: tuple[ChunkInfo, ...] | None = None
+        self._chunks_in_time: tuple[ChunkInfo, ...] | None = None
         self._topic_cids: dict[str, list[int]] = {}
         for cid, ch in walker.channels.items():
             self._topic_cids.setdefault(ch.topic, []).append(cid)
@@ -490,23 +633,73 @@ class Recording:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _check_open(self) -> None:
+        if not self._finalizer.alive:
+            raise RecordingError(f"{self.path}: recording already closed")
+
+    # -- the first pass, for tools that copy messages (hsa merge) ----------------------------
+    def channels(self) -> Mapping[int, ChannelInfo]:
+        """Every channel of the file by channel id, as ``ChannelInfo`` snapshots of the first
+        pass (a read-only mapping, built once; channels with no message kept included, with
+        ``count`` 0)."""
+        if self._channel_view is None:
+            self._channel_view = MappingProxyType(
+                {
+                    cid: ChannelInfo(
+                        cid,
+                        ch.topic,
+                        ch.encoding,
+                        ch.schema_name,
+                        ch.schema_encoding,
+                        ch.schema_data,
+                        ch.count,
+                        ch.first_ns,
+                        ch.last_ns,
+                    )
+                    for cid, ch in self._walker.channels.items()
+                }
+            )
+        return self._channel_view
+
+    def chunks(self) -> tuple[ChunkInfo, ...]:
+        """The chunks holding messages, in log-time order: by first log time, then file
+        order (``ChunkInfo.position``). Load them with ``chunk_reader()``."""
+        if self._chunks_in_time is None:
+            self._chunks_in_time = tuple(
+                sorted(self._file_chunks(), key=lambda c: (c.first_ns, c.position))
+            )
+        return self._chunks_in_time
+
+    def chunk_reader(self) -> ChunkReader:
+        """A new, independent handle that loads this recording's chunks on demand (see
+        ``ChunkReader``); RecordingError when the recording is closed."""
+        return ChunkReader(self)
+
+    def _file_chunks(self) -> tuple[ChunkInfo, ...]:
+        if self._chunks_in_file is None:
+            self._chunks_in_file = tuple(
+                ChunkInfo(k, p.channels, p.count, p.first_ns, p.last_ns)
+                for k, p in enumerate(self._pieces)
+            )
+        return self._chunks_in_file
+
+    def _piece_of(self, chunk: ChunkInfo) -> _Piece:
+        listed = self._file_chunks()
+        k = chunk.position
+        if not (0 <= k < len(listed)) or listed[k] is not chunk:
+            raise ValueError(f"{self.path}: chunk {k} is not one of this recording's chunks()")
+        return self._pieces[k]
+
     def _passes(self, topics: Iterable[str]) -> Iterator[tuple[bytes, _Spans, set[int]]]:
-        """(records, spans, wanted channel ids) of every piece holding ``topics``."""
+        """(records, spans, wanted channel ids) of every piece holding ``topics``, in file
+        order, a few read ahead."""
         cids = {c for t in topics for c in self._topic_cids.get(t, [])}
         if not cids:
             return
-        if not self._finalizer.alive:
-            raise RecordingError(f"{self.path}: recording already closed")
+        reader = ChunkReader(self)  # RecordingError when closed
         wanted = [p for p in self._pieces if p.channels & cids]
-        reading = _Reading(self.path, self._fh.fileno())
-        walker = _Walker()  # schemas/channels again, as the first pass saw them
-        walker.schemas, walker.channels = self._walker.schemas, self._walker.channels
-        for piece, raw in reading.pieces(wanted):
-            try:
-                spans = walker.spans_of(raw, piece, cids)
-            except (_Bad, struct.error, UnicodeDecodeError):
-                raise RecordingError(f"{self.path}: the file changed while being read") from None
-            yield raw, spans, cids
+        for piece, raw in reader._reading.pieces(wanted):
+            yield raw, reader._spans(raw, piece, cids), cids
 
     def _stream(
         self,
@@ -553,7 +746,7 @@ class Recording:
     def is_hsa(self) -> bool:
         return "recording_format" in self.metadata
 
-    def _info(self, topic: str) -> _ChannelInfo:
+    def _info(self, topic: str) -> _ChannelState:
         return self._walker.channels[self._topic_cids[topic][0]]
 
     def _count(self, topic: str) -> int:
@@ -850,6 +1043,9 @@ class _Scan:
             ch.count += int(t.shape[0])
             self.messages += int(t.shape[0])
             self.last_ns = max(self.last_ns, hi)
+            piece.first_ns = lo if piece.count == 0 else min(piece.first_ns, lo)
+            piece.last_ns = max(piece.last_ns, hi)
+            piece.count += int(t.shape[0])
 
 
 def _check(body: bytes) -> bytes | None:
@@ -1018,4 +1214,17 @@ def read_recordings(paths: Iterable[str | Path]) -> list[Recording]:
     return [read_recording(p) for p in paths]
 
 
-__all__ = ["OP_CHUNK", "Recording", "read_recording", "read_recordings"]
+__all__ = [
+    "MESSAGE_BODY_OFFSET",
+    "OP_CHUNK",
+    "OP_DATA_END",
+    "OP_FOOTER",
+    "ChannelInfo",
+    "ChunkInfo",
+    "ChunkReader",
+    "LoadedChunk",
+    "MessageSpans",
+    "Recording",
+    "read_recording",
+    "read_recordings",
+]
