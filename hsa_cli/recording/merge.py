@@ -20,10 +20,11 @@ recordings of one run made by different tools (a mocap-only take and a servo log
   rigs of all inputs that carry one must agree, as for ``hsa fit``).
 
 Streaming: chunks are loaded in order of their first log time across all inputs and their
-messages emitted in one time-ordered stream (a heap of chunk cursors), so memory is the
-chunks whose time spans overlap plus the sweep-state summaries, not the recordings. The
-output is written whole or not at all (``hsa_cli.files.atomic_write``) by the project's own
-MCAP writer (``mcap_file.McapFile``).
+messages emitted in one time-ordered stream, so memory is the chunks whose time spans
+overlap plus the sweep-state summaries, not the recordings. The inputs are read through the
+reader's public first-pass API only (``Recording.channels()``, ``chunks()``,
+``chunk_reader()``). The output is written whole or not at all
+(``hsa_cli.files.atomic_write``) by the project's own MCAP writer (``mcap_file.McapFile``).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import math
 import os
 import struct
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,7 +119,7 @@ def _is_sweep(rec: R.Recording) -> bool:
 def _topic_spans(rec: R.Recording) -> dict[str, tuple[int, int, int]]:
     """topic -> (messages, first log ns, last log ns), from the first pass (no decoding)."""
     out: dict[str, tuple[int, int, int]] = {}
-    for ch in rec._walker.channels.values():
+    for ch in rec.channels().values():
         if not ch.count:
             continue
         n, lo, hi = out.get(ch.topic, (0, ch.first_ns, ch.last_ns))
@@ -131,10 +132,10 @@ def _check_schemas(labels: list[str], recs: list[R.Recording]) -> None:
     another file (the merged topic would not decode as one)."""
     first: dict[str, tuple[str, str, str]] = {}
     for label, rec in zip(labels, recs, strict=True):
-        for ch in rec._walker.channels.values():
+        for ch in rec.channels().values():
             if not ch.count:
                 continue
-            kind = (ch.encoding, ch.schema_name)
+            kind = (ch.message_encoding, ch.schema_name)
             seen = first.setdefault(ch.topic, (*kind, label))
             if seen[:2] != kind:
                 raise RecordingError(
@@ -245,7 +246,7 @@ class _Chunk:
         self,
         fi: int,
         raw: bytes,
-        spans: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+        spans: Mapping[int, R.MessageSpans],
         out_cid: dict[int, int],
     ) -> None:
         self.fi = fi
@@ -259,13 +260,6 @@ class _Chunk:
         self.cid = np.concatenate(cids)[order]
         self.start = start[order]
         self.end = end[order]
-
-
-def _piece_start_ns(piece: Any, prev: int) -> int:
-    """A chunk's first log time from its message indexes (the first pass kept them); a
-    chunk without a usable index is taken to start where the one before it started."""
-    times = [int(a[:, 0].min()) for _c, a in piece.index if a.shape[0]]
-    return min(times) if piece.indexed and times else prev
 
 
 def merge_recordings(
@@ -510,11 +504,11 @@ def _write(
 
         for fi, rec in enumerate(recs):
             m: dict[int, int] = {}
-            for cid, ch in rec._walker.channels.items():
+            for cid, ch in rec.channels().items():
                 if not ch.count:
                     continue
                 key = _schema_key(rec, ch.topic)
-                m[cid] = channel(ch.topic, ch.encoding, key)
+                m[cid] = channel(ch.topic, ch.message_encoding, key)
                 if ch.topic == SWEEP_STATE_TOPIC and fi in winners:
                     replaced_of.setdefault(m[cid], -1)
             in_map.append(m)
@@ -525,32 +519,17 @@ def _write(
                 replaced_of[ocid] = channel(REPLACED_TOPIC, rec_key[1], rec_key[2])
             return replaced_of[ocid]
 
-        # chunks in order of their first log time, over all inputs
-        queue: list[tuple[int, int, int, Any]] = []
-        for fi, rec in enumerate(recs):
-            prev = 0
-            for k, piece in enumerate(rec._pieces):
-                prev = _piece_start_ns(piece, prev)
-                queue.append((prev, fi, k, piece))
+        # chunks in order of their first log time (exact, from the first pass), over all
+        # inputs; a tie goes to the input given first, then to file order
+        queue: list[tuple[int, int, int, R.ChunkInfo]] = [
+            (c.first_ns, fi, c.position, c) for fi, rec in enumerate(recs) for c in rec.chunks()
+        ]
         queue.sort(key=lambda q: (q[0], q[1], q[2]))
-        walkers = []
-        readers = []
-        for rec in recs:
-            wk = R._Walker()
-            wk.schemas, wk.channels = rec._walker.schemas, rec._walker.channels
-            walkers.append(wk)
-            readers.append(R._Reading(rec.path, rec._fh.fileno()))
+        readers = [rec.chunk_reader() for rec in recs]
 
-        def load(fi: int, piece: Any) -> _Chunk | None:
-            try:
-                raw = readers[fi].load(piece)
-                spans = walkers[fi].spans_of(raw, piece, set(in_map[fi]))
-            except (R._Bad, struct.error, UnicodeDecodeError):
-                raise RecordingError(
-                    f"{recs[fi].path}: the file changed while being read"
-                ) from None
-            spans = {c: v for c, v in spans.items() if c in in_map[fi] and v[0].shape[0]}
-            return _Chunk(fi, raw, spans, in_map[fi]) if spans else None
+        def load(fi: int, chunk: R.ChunkInfo) -> _Chunk | None:
+            got = readers[fi].load(chunk, in_map[fi])
+            return _Chunk(fi, got.raw, got.spans, in_map[fi]) if got.spans else None
 
         static_ids = {v for k, v in chan_ids.items() if k[0] == TF_STATIC}
         static_seen: set[tuple[int, bytes]] = set()
@@ -568,8 +547,8 @@ def _write(
             mark = queue[qi][0] if qi < len(queue) else None
             if mark is not None and (pt.size == 0 or pt[0] >= mark):
                 # the next chunk may hold messages as old as the oldest pending: load it
-                _t0, fi, _k, piece = queue[qi]
-                loaded = load(fi, piece)
+                _t0, fi, _k, chunk_info = queue[qi]
+                loaded = load(fi, chunk_info)
                 if loaded is not None:
                     live[qi] = loaded
                     t_all = np.concatenate([pt, loaded.t])
@@ -610,7 +589,7 @@ def _write(
                 # whole input records (header + body), header fields patched below; runs
                 # of records that lie back to back in one chunk are copied as one slice
                 raws = {q: live[q].raw for q in np.unique(bk).tolist()}
-                rec_start = ba - 31
+                rec_start = ba - R.MESSAGE_BODY_OFFSET
                 brk = np.ones(k, bool)
                 brk[1:] = (bk[1:] != bk[:-1]) | (rec_start[1:] != bb[:-1])
                 run0 = np.flatnonzero(brk)
@@ -628,7 +607,7 @@ def _write(
                         ]
                     )
                 )
-                rec_len = bb - ba + 31
+                rec_len = bb - ba + R.MESSAGE_BODY_OFFSET
                 off = np.cumsum(rec_len) - rec_len
                 # sequence numbers per output channel, in time order
                 order = np.argsort(bc, kind="stable")

@@ -214,6 +214,57 @@ def test_memory_is_the_overlapping_chunks_not_the_file(tmp_path, monkeypatch):
     assert len(read_recording(tmp_path / "all.mcap").servo_state) == 6000
 
 
+def _without_message_indexes(src, dst, chunk_size=2048):
+    """``src`` written again by the mcap library with no message indexes (the reader then
+    walks every chunk), small chunks."""
+    from mcap.writer import IndexType, Writer
+
+    rec = read_recording(src)
+    with open(dst, "wb") as fh:
+        w = Writer(fh, chunk_size=chunk_size, index_types=IndexType.NONE)
+        w.start()
+        for ti in rec.topics():
+            name, enc, text = rec.schema_of(ti.topic)
+            cid = w.register_channel(ti.topic, "json", w.register_schema(name, enc, text))
+            t, datas = rec.raw_messages(ti.topic)
+            for tt, d in zip(t.tolist(), datas, strict=True):
+                w.add_message(cid, tt, d, tt)
+        w.finish()
+    return dst
+
+
+def test_chunks_without_message_indexes_stream_too(tmp_path, monkeypatch):
+    """Chunks without message indexes are ordered by their messages' own first log time
+    (the reader's first pass has it): they too are loaded in time order and dropped when
+    spent, not all held at once (the merge used to place every such chunk at time 0 and so
+    loaded the whole file before writing anything)."""
+    a = _without_message_indexes(_servo_only(tmp_path / "a0.mcap", n=1500), tmp_path / "a.mcap")
+    b = _without_message_indexes(
+        _servo_only(tmp_path / "b0.mcap", start_s=100.0, n=1500), tmp_path / "b.mcap"
+    )
+    live = {"now": 0, "max": 0, "made": 0}
+
+    class Counted(M._Chunk):
+        def __init__(self, *args):
+            super().__init__(*args)
+            live["now"] += 1
+            live["made"] += 1
+            live["max"] = max(live["max"], live["now"])
+
+        def __del__(self):
+            live["now"] -= 1
+
+    monkeypatch.setattr(M, "_Chunk", Counted)
+    out = tmp_path / "all.mcap"
+    M.merge_recordings([b, a], out)  # given out of order: still time order
+    assert live["made"] > 40
+    assert live["max"] <= 3
+    times = _file_order_times(out)
+    assert len(times) == 3000 + 2 and times == sorted(times)  # + each file's /tf_static
+    theta = read_recording(out).servo_state.theta_deg[:, 0]
+    np.testing.assert_array_equal(theta, np.r_[np.arange(1500.0), np.arange(1500.0)])
+
+
 def test_truncated_piece_is_merged_and_flagged(tmp_path):
     a = write_sweep(tmp_path / "a.mcap", theta=GRID[:40], chunk_bytes=4096)
     data = a.read_bytes()

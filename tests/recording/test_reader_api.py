@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import struct
 from dataclasses import FrozenInstanceError
 from pathlib import Path
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, IndexType, Writer
 
+import hsa_cli
 from hsa_cli.errors import RecordingError
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.model import load_rig
@@ -209,3 +211,31 @@ def test_file_changed_after_the_first_pass_is_a_recording_error(run):
     with pytest.raises(RecordingError, match="changed while being read"):
         for c in rec.chunks():
             reader.load(c)
+
+
+def test_no_module_reaches_into_the_readers_private_state(run):
+    """Outside reader.py, nothing in the package uses a private name of the reader module or
+    of a Recording (``R._Walker``, ``rec._pieces``...): the public API above is the boundary.
+    The names are taken from the module and a live Recording, so a rename is still caught."""
+    from hsa_cli.recording import reader as R
+
+    rec = read_recording(run)
+    private = {n for n in vars(R) if n.startswith("_") and not n.startswith("__")}
+    private |= {n for n in [*vars(rec), *dir(R.Recording)] if n.startswith("_")}
+    private = {n for n in private if not n.startswith("__")}
+    assert {"_walker", "_pieces", "_fh", "_Reading", "_Walker", "_Bad"} <= private
+    root = Path(hsa_cli.__file__).parent
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        if path == root / "recording" / "reader.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            name = None
+            if isinstance(node, ast.Attribute) and node.attr in private:
+                if not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+                    name = node.attr
+            elif isinstance(node, ast.ImportFrom) and node.module == "hsa_cli.recording.reader":
+                name = next((a.name for a in node.names if a.name in private), None)
+            if name is not None:
+                found.append(f"{path.relative_to(root)}:{node.lineno} {name}")
+    assert found == []
