@@ -3,13 +3,13 @@ hsa-length`): read and checked here, fitted by :func:`hsa_cli.fitting.fit_hsa_le
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 
 from hsa_cli.config_check import number_cell
 from hsa_cli.errors import InputError
+from hsa_cli.inputs import csv_rows
 
 X_COLUMNS = ("displacement_mm", "length_mm")
 
@@ -20,40 +20,30 @@ def read_instron_csv(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, st
     Columns: ``angle_deg``, ``force_N`` and exactly one of ``displacement_mm`` /
     ``length_mm``; other columns are ignored; rows of one angle in test order.
     """
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as fh:
-            reader = csv.DictReader(fh)
-            header = [h.strip() for h in (reader.fieldnames or [])]
-            reader.fieldnames = header
-            xs = [c for c in X_COLUMNS if c in header]
-            missing = [c for c in ("angle_deg", "force_N") if c not in header]
-            if missing or len(xs) != 1:
-                what = (
-                    f"missing column(s) {', '.join(missing)}"
-                    if missing
-                    else "both displacement_mm and length_mm"
-                    if xs
-                    else "no displacement_mm or length_mm column"
-                )
-                raise InputError(
-                    f"{path}: {what} (expected columns angle_deg, "
-                    "displacement_mm or length_mm, force_N)"
-                )
-            cols = ("angle_deg", xs[0], "force_N")
-            rows = []
-            for line_no, row in enumerate(reader, start=2):
-                vals = []
-                for c in cols:
-                    cell = (row.get(c) or "").strip()
-                    v = number_cell(f"{path}: row {line_no}, column {c}", cell, finite=True)
-                    vals.append(v)
-                rows.append(vals)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a text CSV file (expected UTF-8 text)") from None
-    except csv.Error as exc:
-        raise InputError(f"{path}: malformed CSV ({exc})") from None
+    expected = "an Instron force-displacement CSV"
+    with csv_rows(path, expected) as (header, rows_in):
+        xs = [c for c in X_COLUMNS if c in header]
+        missing = [c for c in ("angle_deg", "force_N") if c not in header]
+        if missing or len(xs) != 1:
+            what = (
+                f"missing column(s) {', '.join(missing)}"
+                if missing
+                else "both displacement_mm and length_mm"
+                if xs
+                else "no displacement_mm or length_mm column"
+            )
+            raise InputError(
+                f"{path}: {what} (expected columns angle_deg, "
+                "displacement_mm or length_mm, force_N)"
+            )
+        cols = ("angle_deg", xs[0], "force_N")
+        rows = [
+            [
+                number_cell(f"{path}: row {line_no}, column {c}", row[c].strip(), finite=True)
+                for c in cols
+            ]
+            for line_no, row in rows_in
+        ]
     if not rows:
         raise InputError(f"{path}: no data rows (expected force-displacement samples)")
     arr = np.array(rows)

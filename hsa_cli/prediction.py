@@ -178,28 +178,23 @@ def check_angles(
 
 def read_theta_csv(path: Path) -> np.ndarray:
     """(N, 4) angles from a CSV with columns theta_A_deg..theta_D_deg (others ignored)."""
-    import csv  # here: the four-angle path of `hsa predict` reads no CSV (start-up)
+    from hsa_cli.inputs import csv_rows
 
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            reader = csv.DictReader(fh)
-            header = reader.fieldnames or []
-            missing = [c for c in THETA_COLUMNS if c not in header]
-            if missing:
-                raise InputError(
-                    f"{path}: missing column(s) {', '.join(missing)} (expected "
-                    f"{','.join(THETA_COLUMNS)})"
-                )
-            rows = []
-            for line_no, row in enumerate(reader, start=2):
-                vals = []
-                for c in THETA_COLUMNS:
-                    cell = (row.get(c) or "").strip()
-                    v = number_cell(f"{path}: row {line_no}, column {c}", cell)
-                    vals.append(v)
-                rows.append(vals)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    expected = f"a CSV with columns {','.join(THETA_COLUMNS)}"
+    with csv_rows(path, expected) as (header, rows_in):
+        missing = [c for c in THETA_COLUMNS if c not in header]
+        if missing:
+            raise InputError(
+                f"{path}: missing column(s) {', '.join(missing)} (expected "
+                f"{','.join(THETA_COLUMNS)})"
+            )
+        rows = [
+            [
+                number_cell(f"{path}: row {line_no}, column {c}", row[c].strip())
+                for c in THETA_COLUMNS
+            ]
+            for line_no, row in rows_in
+        ]
     if not rows:
         raise InputError(f"{path}: no data rows (expected one row of angles per sample)")
     return np.array(rows)

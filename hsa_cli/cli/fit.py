@@ -93,8 +93,6 @@ def hsa_length(
 
     The paper found alpha0 = 0.124 mm/deg, alpha1 = 0.119 mm, R^2 = 0.99.
     """
-    if not csv_path.is_file():
-        raise InputError(f"{csv_path}: no such file (expected an Instron force-displacement CSV)")
     angle, x, force, xcol = read_instron_csv(csv_path)
     try:
         res = fitting.fit_hsa_length(angle, x, force)
