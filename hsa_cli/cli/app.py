@@ -22,7 +22,14 @@ from typer.core import TyperGroup
 
 from hsa_cli import __version__
 from hsa_cli.errors import HsaError
-from hsa_cli.shutdown import Terminated, exit_code_for, stop_signals
+from hsa_cli.shutdown import (
+    PIPE_CLOSED_EXIT,
+    Terminated,
+    exit_code_for,
+    guard_output_pipes,
+    output_pipe_closed,
+    stop_signals,
+)
 
 # The parser's exception base, found through a public name: typer 0.26+ vendors click, older
 # typer uses click itself, and both raise subclasses of a class named ClickException.
@@ -369,9 +376,23 @@ def _root(
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point.
+
+    A stdout or stderr pipe whose reader went away (``hsa ... | head -1``) ends the command
+    as a stop signal would, through the same paths (servos stopped, recordings finished),
+    and the exit is then 141 (128 + SIGPIPE), with no traceback and no message; see
+    hsa_cli.shutdown.guard_output_pipes and docs/reliability.md ("Exit codes").
+    """
+    guard_output_pipes()
     try:
-        app(prog_name="hsa")
-    except HsaError as exc:  # raised outside a command (e.g. while parsing)
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(exc.exit_code)
+        try:
+            app(prog_name="hsa")
+        except HsaError as exc:  # raised outside a command (e.g. while parsing)
+            print(f"error: {exc}", file=sys.stderr)
+            sys.exit(exc.exit_code)
+    except SystemExit:
+        if output_pipe_closed():
+            sys.exit(PIPE_CLOSED_EXIT)
+        raise
+    if output_pipe_closed():
+        sys.exit(PIPE_CLOSED_EXIT)
