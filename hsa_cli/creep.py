@@ -11,7 +11,7 @@ applied wherever predictions are made on a time series with known sample times (
 evaluate` on a play; `hsa fit --validate` scoring). A single state (`hsa predict`) has no
 history: it is taken as settled (L_eff = L_static).
 
-Two parts, pure numpy:
+The parts, pure numpy:
 
 * :func:`lag_filter`: the exact discretisation of that lag for uneven sample spacing, with
   the input linear between samples (first-order hold; the servo angles of a run are
@@ -24,13 +24,19 @@ Two parts, pure numpy:
   the recurrence is the closed form y_k = e^-(T_k - T_s) (y_s + sum_j e^(T_j - T_s) b_j)
   (T = t / tau, one cumulative sum); blocks carry the exact end value to the next.
   Each segment (a recording) starts settled, y_0 = u_0.
+* :func:`fit_fixed_tau` and :func:`fit_free_tau`: THE fits of a decay
+  c_k + A_k exp(-(t - t0) / tau) (one tau, per coordinate c_k and A_k), for both users of
+  tau (``hsa fit --creep auto`` below, and ``hsa sweep --settle model`` through
+  :mod:`hsa_cli.settle_model`). With tau fixed the fit is linear in (c, A): closed-form
+  sums. With tau free, variable projection: that closed form on each tau of a log grid
+  (``TAU_GRID_S``), the summed (optionally noise-weighted) squared residuals profiled over
+  log tau, a parabola through the best three points; the standard error from the
+  profile's curvature.
 * :func:`fit_decay` and :func:`combine_taus`: tau from sweep states. After a move has
-  ended only creep moves the platform, so each coordinate of its position decays as
-  c_k + A_k exp(-(t - t0) / tau) with one tau; fitted per state by variable projection
-  (a grid of tau, closed-form least squares of (c_k, A_k), a parabola through the best
-  three grid points in log tau), its standard error from the Gauss-Newton curvature;
-  the states' estimates are combined by their median, with a robust standard error
-  (1.2533 * 1.4826 MAD / sqrt(n)).
+  ended only creep moves the platform, so each coordinate of its position decays with one
+  tau; :func:`fit_decay` is the free fit on one state plus the verdict whether the state
+  tells tau (amplitude, grid edge, relative SE); the states' estimates are combined by
+  their median, with a robust standard error (1.2533 * 1.4826 MAD / sqrt(n)).
 
 :func:`decay_windows` cuts the decay windows out of a sweep recording (a duck-typed
 :class:`hsa_cli.recording.Recording`, its frames and ``hsa.SweepState`` summaries).
@@ -48,8 +54,16 @@ import numpy as np
 # so e^(T_j - T_s) b_j stays far from overflow for any length in mm.
 _BLOCK_DECAY = 500.0
 
-# tau's search grid for a state's decay (s): 10 ms .. 20 s, 1.5 % apart
-TAU_GRID_S = np.geomspace(0.01, 20.0, 512)
+# tau's search grid of the free fit (both callers; the sweep's running estimate sums its
+# states' profiles over it): TAU_GRID_N values log-spaced over [TAU_MIN_S, TAU_MAX_S],
+# 3.0 % apart. The parabola through the best three points makes the step cheap: halving
+# it (512 values) moves hsa fit's median tau on the twin by 1e-4 s, 1/40 of its SE, and
+# doubles the cost of every free fit (the sweep runs one per state).
+TAU_MIN_S = 0.01
+TAU_MAX_S = 20.0
+TAU_GRID_N = 256
+TAU_GRID_S = np.geomspace(TAU_MIN_S, TAU_MAX_S, TAU_GRID_N)
+TAU_GRID_S.flags.writeable = False
 # A state's decay is used when its amplitude is at least this many noise SDs, tau lies
 # strictly inside the grid and its relative standard error is below MAX_REL_SE.
 MIN_AMPLITUDE_SNR = 8.0
@@ -145,7 +159,154 @@ def lag_filter(
 
 
 # ---------------------------------------------------------------------------------------
-# tau from decays
+# The decay c + A exp(-(t - t0)/tau): one fixed-tau fit and one free-tau fit, for both
+# callers (hsa fit --creep auto here, hsa sweep --settle model in hsa_cli.settle_model)
+
+
+@dataclass(frozen=True)
+class FixedTauFit:
+    """c + A exp(-(t - t0)/tau) fitted per coordinate with tau fixed: c, a, c_sd, resid_sd
+    (K,) in the coordinates' units (c_sd the standard error of c, resid_sd the residual
+    sd, N - 2 dof); tau_s the time constant used, s; n samples."""
+
+    c: np.ndarray
+    a: np.ndarray
+    c_sd: np.ndarray
+    resid_sd: np.ndarray
+    tau_s: float
+    n: int
+
+
+@dataclass(frozen=True)
+class FreeTauFit:
+    """tau free: its value and standard error (s; sd NaN when not determined: the best
+    tau at an end of the grid, or a profile not convex there), the weighted sum of squared
+    residuals (chi^2 with the weights given; plain RSS in the coordinates' units without
+    them) at the best tau, the number of samples, and the scale of chi^2 (its reduced value
+    at the best tau; at least 1 when the noise was given)."""
+
+    tau_s: float
+    tau_sd_s: float
+    sse: float
+    n: int
+    scale: float = 1.0
+    # the profile (G,) over the grid fitted on (TAU_GRID_S by default): chi^2 / scale
+    # minus its minimum
+    profile: np.ndarray | None = None
+
+
+def _linear_fits(e: np.ndarray, x: np.ndarray):
+    """The least squares of x (N, K) on [1, e_g] for every basis row e_g of e (G, N), in
+    closed form from sums (x centred on its mean first, so that large offsets such as a
+    position 120 mm up do not cancel in the sums).
+
+    Returns c, a, sse (G, K) in x's units, ok (G,) (False where the basis is (nearly)
+    constant: there c = the mean and a = 0) and var_c (G,), the variance of c per unit
+    residual variance."""
+    n = float(x.shape[0])
+    mean = x.mean(axis=0)
+    xc = x - mean
+    se, see = e.sum(axis=1), np.einsum("gn,gn->g", e, e)
+    sx, sxx = xc.sum(axis=0), (xc * xc).sum(axis=0)
+    sex = e @ xc  # (G, K)
+    det = n * see - se * se  # (G,)
+    ok = det > 1e-9 * np.maximum(n * see, 1e-300)
+    d = np.where(ok, det, 1.0)
+    a = np.where(ok[:, None], (n * sex - se[:, None] * sx) / d[:, None], 0.0)
+    c = (sx - a * se[:, None]) / n  # the normal equation of c (the mean where a = 0)
+    # at the least squares the residuals r satisfy sum r = sum r e = 0: RSS = sum r x
+    sse = sxx - c * sx - a * sex
+    var_c = np.where(ok, see / d, 1.0 / n)
+    return c + mean, a, np.maximum(sse, 0.0), ok, var_c
+
+
+def fit_fixed_tau(t_s: np.ndarray, x: np.ndarray, tau_s: float) -> FixedTauFit:
+    """The linear fit of c + A exp(-(t - t[0])/tau) per coordinate; t_s (N,) s, x (N, K)
+    (or (N,)), tau_s s. ``c_sd`` is the standard error of c from the residual spread
+    (N - 2 dof); a decay already over at t[0] (tau tiny against the window) fits c = the
+    mean of the later samples, a basis that does not change (no time span) c = the mean."""
+    t = np.asarray(t_s, dtype=float).ravel()
+    x2 = np.asarray(x, dtype=float).reshape(t.size, -1)
+    e = np.exp(-(t - t[0]) / max(float(tau_s), 1e-9))[None, :]
+    c, a, sse, ok, var_c = _linear_fits(e, x2)
+    dof = max(t.size - (2 if ok[0] else 1), 1)
+    resid_sd = np.sqrt(sse[0] / dof)
+    return FixedTauFit(c[0], a[0], resid_sd * math.sqrt(var_c[0]), resid_sd, float(tau_s), t.size)
+
+
+def _parabola(prof: np.ndarray, log_tau: np.ndarray) -> tuple[int, float, float]:
+    """The lowest grid point g of a chi^2 profile over log tau, the parabola's minimum as
+    an offset u in grid steps (clipped to +-1) and its curvature per (log tau)^2; u and
+    the curvature NaN when the minimum is at an end or the profile is not convex there."""
+    g = int(np.argmin(prof))
+    if g == 0 or g == len(prof) - 1:
+        return g, math.nan, math.nan
+    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
+    h = log_tau[1] - log_tau[0]
+    curv = (y0 - 2 * y1 + y2) / (h * h)
+    if not curv > 0:
+        return g, math.nan, math.nan
+    return g, float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0)), float(curv)
+
+
+def profile_minimum(prof: np.ndarray, tau_grid_s: np.ndarray = TAU_GRID_S) -> tuple[float, float]:
+    """(tau s, sd s) at the minimum of a chi^2 profile (G,) over ``tau_grid_s`` (G,),
+    log-spaced: a parabola in log tau through the lowest point and its neighbours, the sd
+    by the chi^2 + 1 rule; NaN sd when the minimum is at an end or the profile is not
+    convex there. The free fit's step, and the sweep's on its summed profiles."""
+    log_tau = np.log(np.asarray(tau_grid_s, dtype=float))
+    g, u, curv = _parabola(prof, log_tau)
+    if math.isnan(u):
+        return float(math.exp(log_tau[g])), math.nan
+    tau = math.exp(log_tau[g] + u * (log_tau[1] - log_tau[0]))
+    return tau, tau * math.sqrt(2.0 / curv)
+
+
+def fit_free_tau(
+    t_s: np.ndarray,
+    x: np.ndarray,
+    noise: np.ndarray | None = None,
+    tau_grid_s: np.ndarray = TAU_GRID_S,
+) -> FreeTauFit:
+    """One tau shared by all coordinates of x (N, K) (or (N,)) at times t_s (N,) s, by
+    variable projection: for each tau of the log-spaced ``tau_grid_s`` (G,) s the closed-form
+    (c, A) of every coordinate (:func:`fit_fixed_tau`'s sums), the squared residuals summed
+    over the coordinates, each weighted by 1/noise^2 (noise (K,) in x's units); the
+    minimum of that profile refined by a parabola in log tau. The standard error comes from
+    the profile's curvature (chi^2 + 1 rule: d2 chi^2 / d(log tau)^2 = 2 / var(log tau),
+    the same as the Gauss-Newton one to first order).
+
+    ``noise`` given (the sweep: the rig's tracking noise): chi^2 is in its units and scaled
+    by the reduced chi^2 only when that is above 1 (more scatter than the noise widens the
+    sd, a lucky quiet window never narrows it). ``noise`` None (hsa fit: positions of equal
+    noise, its size unknown): unit weights, and the residual variance estimated from the
+    fit sets the scale (the usual sigma^2 = RSS / dof)."""
+    t = np.asarray(t_s, dtype=float).ravel()
+    x2 = np.asarray(x, dtype=float).reshape(t.size, -1)
+    k = x2.shape[1]
+    if noise is not None:
+        x2 = x2 / np.maximum(np.asarray(noise, dtype=float), 1e-9)
+    grid = np.asarray(tau_grid_s, dtype=float)
+    log_tau = np.log(grid)
+    e = np.exp(-(t - t[0])[None, :] / grid[:, None])  # (G, N)
+    _c, _a, sse, _ok, _v = _linear_fits(e, x2)
+    prof = sse.sum(axis=1)  # (G,)
+    g, u, curv = _parabola(prof, log_tau)
+    dof = max(t.size * k - (2 * k + 1), 1)
+    reduced = float(prof[g]) / dof
+    scale = max(reduced, 1.0) if noise is not None else max(reduced, 1e-300)
+    rel = (prof - prof[g]) / scale
+    if math.isnan(u):  # at an end of the grid, or not convex there: tau undetermined
+        return FreeTauFit(float(grid[g]), math.nan, float(prof[g]), t.size, scale, rel)
+    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
+    tau = math.exp(log_tau[g] + u * (log_tau[1] - log_tau[0]))
+    sse_min = float(y1 - 0.25 * (y0 - y2) * u)  # the parabola's minimum
+    sd_log = math.sqrt(2.0 * scale / curv)
+    return FreeTauFit(tau, tau * sd_log, min(sse_min, float(y1)), t.size, scale, rel)
+
+
+# ---------------------------------------------------------------------------------------
+# tau from a sweep recording's decays (hsa fit --creep auto)
 
 
 @dataclass(frozen=True)
@@ -164,71 +325,26 @@ class DecayFit:
     reason: str = ""
 
 
-def _ls_rss(z: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each basis row z (G, n) the least squares of x (n, K) on [1, z]: RSS (G,),
-    intercepts c (G, K), amplitudes A (G, K)."""
-    n = x.shape[0]
-    sz, szz = z.sum(axis=1), np.einsum("gn,gn->g", z, z)
-    sx, sxx = x.sum(axis=0), float(np.sum(x * x))
-    szx = z @ x  # (G, K)
-    det = n * szz - sz * sz
-    det = np.where(np.abs(det) > 1e-300, det, np.nan)
-    A = (n * szx - sz[:, None] * sx[None, :]) / det[:, None]
-    c = (sx[None, :] - A * sz[:, None]) / n
-    # RSS = sum x^2 - (c sx + A szx) for the least-squares (c, A)
-    rss = sxx - np.sum(c * sx[None, :] + A * szx, axis=1)
-    return rss, c, A
-
-
 def fit_decay(t_s: np.ndarray, x: np.ndarray, tau_grid_s: np.ndarray = TAU_GRID_S) -> DecayFit:
     """Fit c_k + A_k exp(-(t - t0)/tau) (one tau, per coordinate c_k and A_k) to positions
-    x (n, K) mm at times t_s (n,) s, t0 = t_s[0]. See the module docstring."""
+    x (n, K) mm at times t_s (n,) s, t0 = t_s[0]: :func:`fit_free_tau` without weights
+    (the position coordinates share one tracking noise; its SD is estimated from the
+    residuals), then the verdict whether the state tells tau (module docstring)."""
     t = np.asarray(t_s, dtype=float).ravel()
     x2 = np.asarray(x, dtype=float).reshape(t.size, -1)
     n, k = x2.shape
     nan = math.nan
     if n < MIN_WINDOW_SAMPLES:
         return DecayFit(nan, nan, nan, nan, n, False, f"only {n} samples after the move")
-    dt = t - t[0]
-    grid = np.asarray(tau_grid_s, dtype=float)
-    z = np.exp(-dt[None, :] / grid[:, None])  # (G, n)
-    rss, c, A = _ls_rss(z, x2)
-    if not np.any(np.isfinite(rss)):
+    if not np.ptp(t) > 0:
         return DecayFit(nan, nan, nan, nan, n, False, "the samples span no time")
-    g = int(np.nanargmin(rss))
-    dof = n * k - (2 * k + 1)
-    sigma = math.sqrt(max(float(rss[g]), 0.0) / dof) if dof > 0 else nan
-    amp = float(np.linalg.norm(A[g]))
-    if g == 0 or g == grid.size - 1:
-        return DecayFit(
-            float(grid[g]), nan, amp, sigma, n, False, "tau at the edge of the search grid"
-        )
-    # parabola through the three best grid points in log tau
-    lg = np.log(grid[g - 1 : g + 2])
-    r = rss[g - 1 : g + 2]
-    den = r[0] - 2.0 * r[1] + r[2]
-    step = lg[1] - lg[0]
-    off = 0.5 * (r[0] - r[2]) / den * step if den > 0 else 0.0
-    tau = float(np.exp(lg[1] + np.clip(off, -step, step)))
-    # refit (c, A) at tau; Gauss-Newton covariance of (c_k, A_k, tau)
-    zt = np.exp(-dt / tau)
-    rss1, c1, A1 = _ls_rss(zt[None, :], x2)
-    a_vec = A1[0]
-    sigma = math.sqrt(max(float(rss1[0]), 0.0) / dof) if dof > 0 else nan
-    amp = float(np.linalg.norm(a_vec))
-    # Jacobian per coordinate block: d/dc = 1, d/dA = z, d/dtau = A (t - t0)/tau^2 z
-    dz = dt / (tau * tau) * zt  # (n,)
-    J = np.zeros((n * k, 2 * k + 1))
-    for j in range(k):
-        rows = slice(j * n, (j + 1) * n)
-        J[rows, 2 * j] = 1.0
-        J[rows, 2 * j + 1] = zt
-        J[rows, 2 * k] = a_vec[j] * dz
-    try:
-        cov = np.linalg.inv(J.T @ J)
-        se = float(math.sqrt(max(cov[-1, -1], 0.0)) * sigma)
-    except np.linalg.LinAlgError:
-        se = nan
+    free = fit_free_tau(t, x2, None, tau_grid_s)
+    sigma = math.sqrt(free.sse / (n * k - (2 * k + 1)))
+    amp = float(np.linalg.norm(fit_fixed_tau(t, x2, free.tau_s).a))
+    g = int(np.argmin(free.profile)) if free.profile is not None else 0
+    if g == 0 or g == len(tau_grid_s) - 1:
+        return DecayFit(free.tau_s, nan, amp, sigma, n, False, "tau at the edge of the search grid")
+    tau, se = free.tau_s, free.tau_sd_s
     if not (math.isfinite(sigma) and amp >= MIN_AMPLITUDE_SNR * sigma):
         return DecayFit(tau, se, amp, sigma, n, False, "decay amplitude within the noise")
     if not (math.isfinite(se) and se <= MAX_REL_SE * tau):
@@ -267,7 +383,16 @@ class CreepEstimate:
 
 def combine_taus(fits: list[DecayFit]) -> CreepEstimate:
     """The median tau of the fits that are ok, with its robust standard error
-    1.2533 * 1.4826 MAD / sqrt(n) (NaN with fewer than 3 usable states)."""
+    1.2533 * 1.4826 MAD / sqrt(n) (NaN with fewer than 3 usable states).
+
+    Not the sweep's rule (:class:`hsa_cli.settle_model.CreepEstimator`: the minimum of
+    the states' summed, clipped chi^2 profiles, sd floored at 2 %), on purpose: ``hsa fit``
+    has every state of the recording at once, each decay up to the next command, and
+    reports tau once, so it takes the plain robust location of the per-state values, an
+    uncertainty from their actual scatter (no floor, no noise model) and the count of the
+    states left out and why. The sweep needs an estimate after its first few states,
+    updated state by state, with an sd to propagate into each prediction. On the same
+    windows the two agree (the twin's 256-state sweep: 0.2980 s either way)."""
     left: dict[str, int] = {}
     for f in fits:
         if not f.ok:

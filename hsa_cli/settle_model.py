@@ -15,10 +15,14 @@ sample of the state (:func:`pose_channels`).
   closed-form sums, no iteration. It also gives the standard error of each ``c_k``, and
   with the uncertainty of ``tau`` propagated (the c of tau +- sd), the uncertainty of the
   predicted settled pose.
-* :func:`fit_free_tau` - ``tau`` free (one shared value): the profile of the summed
-  squared residuals over a log-spaced grid of tau, refined by a parabola; with its
-  standard error from the profile's curvature. Used to learn the rig's tau from the first
-  states (long decays) and to check every state's decay against the rig's.
+* :func:`fit_free_tau` - ``tau`` free (one shared value), weighted by the rig's tracking
+  noise: the profile of the summed chi^2 over a log-spaced grid of tau, refined by a
+  parabola; with its standard error from the profile's curvature. Used to learn the rig's
+  tau from the first states (long decays) and to check every state's decay against the
+  rig's.
+
+  Both fits are :mod:`hsa_cli.creep`'s (the ones ``hsa fit --creep auto`` runs on each
+  state's decay), imported here: one estimator of a decay for the whole tool.
 * :class:`CreepEstimator` - the rig's running estimate of tau (the minimum of the summed
   chi^2 profiles of the states so far, with its standard error) and of the mocap noise
   per coordinate (median of each state's second-difference noise).
@@ -36,12 +40,37 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hsa_cli.creep import (
+    TAU_GRID_N,
+    TAU_GRID_S,
+    TAU_MAX_S,
+    TAU_MIN_S,
+    FixedTauFit,
+    FreeTauFit,
+    fit_fixed_tau,
+    fit_free_tau,
+    profile_minimum,
+)
 from hsa_cli.rotations import quat_multiply, rotvec_relative
 
-# The tau grid of the free fit is TAU_GRID_N values log-spaced over [TAU_MIN_S, TAU_MAX_S].
-TAU_MIN_S = 0.02
-TAU_MAX_S = 20.0
-TAU_GRID_N = 256
+# The fits themselves (fit_fixed_tau, fit_free_tau, their results and the tau grid) are
+# hsa_cli.creep's, the same ones `hsa fit --creep auto` uses; named here too for the sweep.
+__all__ = [
+    "TAU_GRID_N",
+    "TAU_GRID_S",
+    "TAU_MAX_S",
+    "TAU_MIN_S",
+    "CreepEstimator",
+    "FixedTauFit",
+    "FreeTauFit",
+    "SettlePrediction",
+    "difference_noise",
+    "fit_fixed_tau",
+    "fit_free_tau",
+    "pose_channels",
+    "pose_from_channels",
+    "predict_settled",
+]
 
 # A per-state tau feeds the rig's estimate only when determined to this relative sd.
 TAU_WELL_DETERMINED = 0.25
@@ -104,141 +133,6 @@ def difference_noise(x: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------
-# Fits
-
-
-@dataclass(frozen=True)
-class DecayFit:
-    """c + A exp(-(t - t0)/tau) fitted per coordinate: c, a, c_sd, resid_sd (K,) in the
-    coordinates' units; tau_s the time constant used; n samples."""
-
-    c: np.ndarray
-    a: np.ndarray
-    c_sd: np.ndarray
-    resid_sd: np.ndarray
-    tau_s: float
-    n: int
-
-
-def _sums(t_s: np.ndarray, x: np.ndarray, e: np.ndarray):
-    """Sums for the linear fits on basis rows e (G, N): n, Se (G,), See (G,), Sx (K,),
-    Sex (G, K), Sxx (K,)."""
-    n = float(len(t_s))
-    return n, e.sum(axis=1), (e * e).sum(axis=1), x.sum(axis=0), e @ x, (x * x).sum(axis=0)
-
-
-def _solve(n, se, see, sx, sex, sxx):
-    """Least-squares (c, a, sse) per basis row and coordinate (G, K); rows whose basis is
-    (nearly) constant fall back to c = mean, a = 0."""
-    det = n * see - se * se  # (G,)
-    ok = det > 1e-9 * np.maximum(n * see, 1e-300)
-    d = np.where(ok, det, 1.0)[:, None]
-    c = np.where(ok[:, None], (see[:, None] * sx - se[:, None] * sex) / d, sx / n)
-    a = np.where(ok[:, None], (n * sex - se[:, None] * sx) / d, 0.0)
-    # sse = sum (x - c - a e)^2 expanded
-    sse = (
-        sxx - 2 * c * sx - 2 * a * sex + n * c * c + 2 * c * a * se[:, None] + a * a * see[:, None]
-    )
-    return c, a, np.maximum(sse, 0.0), ok, det
-
-
-def fit_fixed_tau(t_s: np.ndarray, x: np.ndarray, tau_s: float) -> DecayFit:
-    """The linear fit of c + A exp(-(t - t[0])/tau) per coordinate; t_s (N,) s, x (N, K).
-
-    ``c_sd`` is the standard error of c from the residual spread (N - 2 dof); a decay
-    already over at t[0] (tau tiny against the window) fits c = mean."""
-    t = np.asarray(t_s, float)
-    x = np.asarray(x, float)
-    e = np.exp(-(t - t[0]) / max(tau_s, 1e-9))[None, :]
-    n, se, see, sx, sex, sxx = _sums(t, x, e)
-    c, a, sse, ok, det = _solve(n, se, see, sx, sex, sxx)
-    dof = max(len(t) - (2 if ok[0] else 1), 1)
-    resid_sd = np.sqrt(sse[0] / dof)
-    var_c = see[0] / det[0] if ok[0] else 1.0 / n
-    return DecayFit(c[0], a[0], resid_sd * math.sqrt(var_c), resid_sd, float(tau_s), len(t))
-
-
-@dataclass(frozen=True)
-class FreeTauFit:
-    """tau free: its value and standard error (s; sd NaN when not determined: the best
-    tau at an end of the grid, or a flat profile), the weighted sum of squared residuals
-    (chi^2 with the weights given) at the best tau, the number of samples, and the scale
-    of chi^2 (its reduced value at the best tau, at least 1)."""
-
-    tau_s: float
-    tau_sd_s: float
-    sse: float
-    n: int
-    scale: float = 1.0
-    # the profile (TAU_GRID_N,) over tau_grid_s(): chi^2 / scale minus its minimum
-    profile: np.ndarray | None = None
-
-
-def tau_grid_s() -> np.ndarray:
-    """The tau values (TAU_GRID_N,) s the free fit profiles over (log-spaced)."""
-    return np.exp(np.linspace(math.log(TAU_MIN_S), math.log(TAU_MAX_S), TAU_GRID_N))
-
-
-def _parabola(prof: np.ndarray, log_tau: np.ndarray) -> tuple[int, float, float]:
-    """The lowest grid point g of a chi^2 profile over log tau, the parabola's minimum as
-    an offset u in grid steps (clipped to +-1) and its curvature per (log tau)^2; u and
-    the curvature NaN when the minimum is at an end or the profile is not convex there."""
-    g = int(np.argmin(prof))
-    if g == 0 or g == len(prof) - 1:
-        return g, math.nan, math.nan
-    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
-    h = log_tau[1] - log_tau[0]
-    curv = (y0 - 2 * y1 + y2) / (h * h)
-    if curv <= 0:
-        return g, math.nan, math.nan
-    return g, float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0)), float(curv)
-
-
-def _profile_minimum(prof: np.ndarray) -> tuple[float, float]:
-    """(tau s, sd s) at the minimum of a chi^2 profile over tau_grid_s() (parabola in log
-    tau through the lowest point and its neighbours; sd by the chi^2 + 1 rule); NaN sd
-    when the minimum is at an end or the profile is flat there."""
-    log_tau = np.log(tau_grid_s())
-    g, u, curv = _parabola(prof, log_tau)
-    if math.isnan(u):
-        return float(math.exp(log_tau[g])), math.nan
-    tau = math.exp(log_tau[g] + u * (log_tau[1] - log_tau[0]))
-    return tau, tau * math.sqrt(2.0 / curv)
-
-
-def fit_free_tau(
-    t_s: np.ndarray, x: np.ndarray, noise: np.ndarray, tau_bounds_s=(TAU_MIN_S, TAU_MAX_S)
-) -> FreeTauFit:
-    """One shared tau for all coordinates, by profiling: for each tau of a log grid the
-    per-coordinate linear fits, summed squared residuals weighted by 1/noise^2 (K,);
-    the minimum refined by a parabola in log tau. The standard error comes from the
-    profile's curvature (chi^2 + 1 rule, the weights scaled so the best fit's reduced
-    chi^2 is at least 1). t_s (N,) s, x (N, K)."""
-    t = np.asarray(t_s, float)
-    w = 1.0 / np.maximum(np.asarray(noise, float), 1e-9)
-    x = np.asarray(x, float) * w
-    lo, hi = tau_bounds_s
-    log_tau = np.linspace(math.log(lo), math.log(hi), TAU_GRID_N)
-    e = np.exp(-(t - t[0])[None, :] / np.exp(log_tau)[:, None])
-    sums = _sums(t, x, e)
-    _c, _a, sse, _ok, _det = _solve(*sums)
-    prof = sse.sum(axis=1)  # (G,)
-    g, u, curv = _parabola(prof, log_tau)
-    n_par = 2 * x.shape[1] + 1
-    dof = max(len(t) * x.shape[1] - n_par, 1)
-    scale = max(prof[g] / dof, 1.0)  # chi^2 units when the noise is right
-    rel = (prof - prof[g]) / scale
-    if math.isnan(u):  # at an end of the grid, or not convex there: tau undetermined
-        tau_g = float(math.exp(log_tau[g]))
-        return FreeTauFit(tau_g, math.nan, float(prof[g]), len(t), scale, rel)
-    y0, y1, y2 = prof[g - 1], prof[g], prof[g + 1]
-    tau = math.exp(log_tau[g] + u * (log_tau[1] - log_tau[0]))
-    sse_min = float(y1 - 0.25 * (y0 - y2) * u)  # the parabola's minimum
-    sd_log = math.sqrt(2.0 * scale / curv)  # d2(chi2)/d(log tau)^2 = 2 / var(log tau)
-    return FreeTauFit(tau, tau * sd_log, min(sse_min, float(y1)), len(t), scale, rel)
-
-
-# ---------------------------------------------------------------------------------------
 # The rig's running estimate
 
 
@@ -255,6 +149,13 @@ class CreepEstimator:
     its tau and sd. ``known`` once ``min_states`` states with a well-determined tau of
     their own (sd below TAU_WELL_DETERMINED of it) are in. ``add_noise`` takes a state's
     second-difference noise (K,); the rig noise is the per-coordinate median.
+
+    Why not ``hsa fit``'s median over states (:func:`hsa_cli.creep.combine_taus`): the
+    sweep must decide with the first few states and update after each one, cheaply (one
+    profile added, one parabola), from fit windows of 0.3 s to 2 s whose information
+    differs by orders of magnitude; a median would count a short small move's tau as much
+    as a long decay's, and it has no sd to propagate into each state's prediction. The
+    summed profiles give both.
     """
 
     min_states: int = 3
@@ -270,8 +171,8 @@ class CreepEstimator:
         if not (math.isfinite(fit.tau_sd_s) and TAU_MIN_S < fit.tau_s < TAU_MAX_S):
             return False
         prof = fit.profile
-        if prof is None:
-            log_tau = np.log(tau_grid_s())
+        if prof is None or len(prof) != TAU_GRID_N:  # no profile over the rig's grid
+            log_tau = np.log(TAU_GRID_S)
             prof = ((log_tau - math.log(fit.tau_s)) / (fit.tau_sd_s / fit.tau_s)) ** 2
         if self.profiles.maxlen != self.keep:
             self.profiles = deque(self.profiles, maxlen=self.keep)
@@ -294,7 +195,7 @@ class CreepEstimator:
             if not self.profiles:
                 self._cache = (math.nan, math.nan)
             else:
-                tau, sd = _profile_minimum(np.sum(np.stack(self.profiles), axis=0))
+                tau, sd = profile_minimum(np.sum(np.stack(self.profiles), axis=0))
                 self._cache = (tau, max(sd, 0.02 * tau) if math.isfinite(sd) else math.nan)
         return self._cache
 

@@ -1,6 +1,6 @@
-"""Creep (hsa_cli.creep): the exact first-order lag for uneven sample spacing, the decay fit
-that estimates its time constant, and the robust combination over states; the twin's creep
-recovered from a sweep recorded with frames."""
+"""Creep (hsa_cli.creep): the exact first-order lag for uneven sample spacing, the one
+fixed- and free-tau decay fit both users of tau share, the per-state verdict and the robust
+combination over states; the twin's creep recovered from a sweep recorded with frames."""
 
 from __future__ import annotations
 
@@ -165,3 +165,97 @@ def test_the_twins_creep_is_recovered_from_a_sweep(tmp_path):
     assert est.n_used >= 12
     assert est.tau_s == pytest.approx(0.3, abs=max(4 * est.se_s, 0.01))
     assert est.se_s < 0.01
+
+
+# ---------------------------------------------------------------------------------------
+# One estimator of a decay for both users of tau (hsa fit --creep auto, hsa sweep --settle
+# model through hsa_cli.settle_model)
+
+
+def decay6(tau, n=180, seed=0, noise=(0.15, 0.15, 0.15, 0.05, 0.05, 0.05)):
+    """A sweep-like state: 6 coordinates (mm, mm, mm, deg, deg, deg) at 120 Hz, offset far
+    from zero (positions in B ~120 mm up), c + A e^(-t/tau) + seeded white noise."""
+    rng = np.random.default_rng(seed)
+    t = 50.0 + np.arange(n) / 120.0
+    c = np.array([3.0, -2.0, 121.0, 0.4, -0.2, 0.1])
+    a = np.array([2.5, 1.0, -0.8, 1.5, 0.4, -0.3])
+    x = c + np.outer(np.exp(-(t - t[0]) / tau), a) + rng.normal(0, 1, (n, 6)) * noise
+    return t, x, c, a, np.asarray(noise)
+
+
+def test_the_fixed_tau_fit_is_the_least_squares_of_c_plus_a_decay():
+    """Against numpy's least squares on [1, e^-(t-t0)/tau], per coordinate, with a large
+    offset (the sums are centred) and for a decay over before the window (tau tiny)."""
+    t, x, _c, _a, _n = decay6(0.3, seed=1)
+    for tau in (0.3, 0.05, 2.0, 1e-4):
+        f = creep.fit_fixed_tau(t, x, tau)
+        basis = np.column_stack([np.ones(t.size), np.exp(-(t - t[0]) / tau)])
+        coef, rss, *_ = np.linalg.lstsq(basis, x, rcond=None)
+        assert np.allclose(f.c, coef[0], rtol=0, atol=1e-9)
+        assert np.allclose(f.a, coef[1], rtol=0, atol=1e-7)
+        assert np.allclose(f.resid_sd, np.sqrt(rss / (t.size - 2)), rtol=1e-7)
+        cov = np.linalg.inv(basis.T @ basis)  # c's sd = resid sd * sqrt((B'B)^-1 [0, 0])
+        assert np.allclose(f.c_sd, f.resid_sd * math.sqrt(cov[0, 0]), rtol=1e-7)
+    # one sample time only: no decay to fit, c is the mean, nothing is NaN
+    f = creep.fit_fixed_tau(np.full(10, 3.0), x[:10], 0.3)
+    assert np.allclose(f.c, x[:10].mean(axis=0)) and np.all(np.isfinite(f.c_sd))
+
+
+def test_the_free_fit_profiles_the_fixed_fit_over_the_grid():
+    """The free fit's profile is the fixed fit's chi^2 at each grid tau (relative to its
+    minimum, in its scale), and its tau lies within one grid step of the best point."""
+    t, x, _c, _a, noise = decay6(0.3, seed=2)
+    f = creep.fit_free_tau(t, x, noise)
+    assert f.profile is not None and f.profile.shape == creep.TAU_GRID_S.shape
+
+    def chi2(tau_s):
+        fx = creep.fit_fixed_tau(t, x, tau_s)
+        return float(np.sum(fx.resid_sd**2 * (t.size - 2) / noise**2))
+
+    best = int(np.argmin(f.profile))
+    assert creep.TAU_GRID_S[best - 1] < f.tau_s < creep.TAU_GRID_S[best + 1]
+    assert f.sse <= chi2(creep.TAU_GRID_S[best]) + 1e-9  # the parabola's minimum, below
+    G = creep.TAU_GRID_S.size
+    for g in (G // 12, best - 1, best + 1, G * 7 // 12, G - 1):
+        rel = (chi2(creep.TAU_GRID_S[g]) - chi2(creep.TAU_GRID_S[best])) / f.scale
+        assert rel == pytest.approx(f.profile[g], rel=1e-6, abs=1e-6)
+
+
+@pytest.mark.parametrize("tau", [0.1, 0.3, 1.0])
+def test_both_callers_agree_with_the_one_decay_fit(tau):
+    """hsa fit --creep auto (creep.fit_decay) and the sweep's predictive settle
+    (settle_model.predict_settled, and ModelSettle.learn_from through sm.fit_free_tau) are
+    the same fits on the same decay: fit_decay's tau and SE are fit_free_tau's unweighted,
+    the sweep's free tau is fit_free_tau's noise-weighted one and its settled pose
+    fit_fixed_tau's at the rig's tau. With one noise on the three positions weighted and
+    unweighted give one tau, and each recovers the true tau (seeded noise) within its SE."""
+    from hsa_cli import settle_model as sm
+
+    assert sm.fit_free_tau is creep.fit_free_tau and sm.fit_fixed_tau is creep.fit_fixed_tau
+    assert sm.FreeTauFit is creep.FreeTauFit
+    rig = sm.CreepEstimator(min_states=1)
+    rig.add_tau(creep.FreeTauFit(tau, 0.01 * tau, 0.0, 100))
+    z_fit, z_sweep = [], []
+    for seed in range(12):
+        t, x, c, _a, noise = decay6(tau, n=int(max(120, 5 * tau * 120)), seed=seed)
+        rig.noises.clear()
+        rig.add_noise(noise)  # the rig's tracking noise: the state's own
+        # hsa fit's caller, on the positions (mm) of the state
+        d = creep.fit_decay(t, x[:, :3])
+        free_unweighted = creep.fit_free_tau(t, x[:, :3])
+        assert d.ok, d
+        assert d.tau_s == free_unweighted.tau_s and d.se_s == free_unweighted.tau_sd_s
+        # one tracking noise on the three positions: the weights change no tau
+        free_weighted = creep.fit_free_tau(t, x[:, :3], noise[:3])
+        assert free_weighted.tau_s == pytest.approx(d.tau_s, rel=1e-9)
+        # the sweep's caller, on all six coordinates
+        p = sm.predict_settled(t, x - x[0], rig)
+        free6 = creep.fit_free_tau(t, x - x[0], noise)
+        assert p.tau_free is not None and p.tau_free.tau_s == free6.tau_s
+        assert p.tau_free.tau_sd_s == free6.tau_sd_s
+        assert np.array_equal(p.c, creep.fit_fixed_tau(t, x - x[0], p.tau_s).c)
+        assert p.fits and np.allclose(p.c + x[0], c, atol=5 * p.position_sd_mm)
+        z_fit.append((d.tau_s - tau) / d.se_s)
+        z_sweep.append((free6.tau_s - tau) / free6.tau_sd_s)
+    for z in (np.array(z_fit), np.array(z_sweep)):
+        assert np.all(np.abs(z) < 4.5) and abs(np.mean(z)) < 1.0, z
