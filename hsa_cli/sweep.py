@@ -18,7 +18,6 @@ and lex order (or resumed in pieces) name the same state by the same number.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -33,7 +32,6 @@ from hsa_cli.errors import (
     InputError,
     MaestroError,
     MocapError,
-    RecordingError,
     SafetyError,
     SerialTimeoutError,
 )
@@ -42,9 +40,10 @@ from hsa_cli.protocols import Clock, MocapSource, ServoPort, SweepSink, VirtualC
 from hsa_cli.recorder import Recorder
 from hsa_cli.rotations import rotvec_relative
 
-# The outcome of a state in its hsa.SweepState summary (the recording layer's
-# hsa_cli.recording.summary.STATUSES is the same tuple; tests/test_sweep_layers.py checks).
-STATUSES = ("settled", "timeout", "bad")
+# STATUSES: the outcome of a state in its hsa.SweepState summary; SweepPiece: one earlier
+# recording of a sweep, as --resume gives it (the one piece type and merge rule)
+from hsa_cli.sweep_pieces import STATUSES as STATUSES
+from hsa_cli.sweep_pieces import SweepPiece, merge_sweep_pieces
 
 ORDERS = ("gray", "lex")
 # The model's fit starts at least this long after the move's expected end (the shaft's
@@ -1635,108 +1634,25 @@ class ResumeSet:
     empty: list[str] = field(default_factory=list)
 
 
-MAX_SHOWN_CHARS = 40  # longest value quoted in an error message (files may hold anything)
-
-
-def shown(value: Any) -> str:
-    """``repr(value)``, cut to MAX_SHOWN_CHARS, for one-line errors about file contents."""
-    text = repr(value)
-    return text if len(text) <= MAX_SHOWN_CHARS else text[: MAX_SHOWN_CHARS - 3] + "..."
-
-
-def _checked_state(s: Any, n: int, label: str, grid: Grid) -> tuple[int, np.ndarray, str]:
-    """(index, theta_deg, status) of the ``n``-th (1-based) /sweep/state message, or a
-    one-line RecordingError naming the file, the message and the field."""
-    where = f"{label}: /sweep/state message {n}"
-    if not isinstance(s, dict):
-        raise RecordingError(f"{where}: {shown(s)} is not an object (expected an hsa.SweepState)")
-    idx = s.get("index")
-    if isinstance(idx, bool) or not isinstance(idx, int):
-        raise RecordingError(
-            f"{where}: field 'index' = {shown(idx)}, expected an integer "
-            f"state index 0..{grid.n_states - 1}"
-        )
-    if not 0 <= idx < grid.n_states:
-        raise RecordingError(
-            f"{where}: field 'index' = {idx} is not on this sweep's grid "
-            f"(expected 0..{grid.n_states - 1}: the same --min/--max/--step)"
-        )
-    theta = s.get("theta_deg")
-    ok = (
-        isinstance(theta, list)
-        and len(theta) == 4
-        and all(
-            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-            for x in theta
-        )
-    )
-    if not ok:
-        raise RecordingError(
-            f"{where}: field 'theta_deg' = {shown(theta)}, expected 4 finite angles in deg"
-        )
-    status = s.get("status")
-    if status not in STATUSES:
-        raise RecordingError(
-            f"{where}: field 'status' = {shown(status)}, expected one of {', '.join(STATUSES)}"
-        )
-    return idx, np.asarray(theta, dtype=float), status
-
-
-@dataclass(frozen=True)
-class ResumePiece:
-    """What one earlier recording of a sweep says, as plain data (the CLI layer reads the
-    files: ``hsa_cli.sweep_recording.resume_piece``): its ``label`` (the path, for
-    messages), its ``metadata`` (name -> text; ``sweep_grid`` is the grid's JSON) and its
-    hsa.SweepState messages in order."""
-
-    label: str
-    metadata: dict[str, Any]
-    states: list[Any]
-    last_time_s: float | None = None  # its last message's log time (epoch s), if known
-
-
-def resume_set(pieces: Sequence[ResumePiece], grid: Grid, *, redo_bad: bool = False) -> ResumeSet:
-    """The completed states of earlier recordings, checked against ``grid``: a recording of
-    another grid is an InputError; a summary whose angles are not that grid state's, or a
-    malformed summary, a RecordingError naming the file, the message and the field. With
+def resume_set(pieces: Sequence[SweepPiece], grid: Grid, *, redo_bad: bool = False) -> ResumeSet:
+    """The completed states of earlier recordings, merged by the one rule for the pieces of
+    a sweep (:func:`hsa_cli.sweep_pieces.merge_sweep_pieces`: a settled state beats an
+    unsettled one, else the later record wins) and checked against ``grid``: a recording
+    of another grid is an InputError; a summary whose angles are not that grid state's, or
+    a malformed summary, a RecordingError naming the file, the message and the field. With
     ``redo_bad`` only settled states count as done. A sweep recording without any summary
     is listed in ``empty`` (the caller says so), not refused: it is what a sweep killed
     before its first state leaves."""
-    out = ResumeSet()
-    want = grid.describe()["values_deg"]
-    done = out.done
-    for piece in pieces:
-        label, meta, states = piece.label, piece.metadata or {}, list(piece.states)
-        if "sweep_grid" in meta:
-            try:
-                theirs = json.loads(meta["sweep_grid"])["values_deg"]
-            except (ValueError, KeyError, TypeError):
-                raise RecordingError(f"{label}: metadata sweep_grid is not valid JSON") from None
-            if not _same_grid(theirs, want):
-                raise InputError(
-                    f"{label}: recorded with a different grid "
-                    f"({_grid_text(theirs)}); expected {_grid_text(want)}: "
-                    "give the same --min/--max/--step to resume"
-                )
-        if not states and "sweep_grid" not in meta:
-            raise RecordingError(
-                f"{label}: not a sweep recording (no /sweep/state messages and no sweep metadata)"
-            )
-        (out.used if states else out.empty).append(label)
-        for n, s in enumerate(states, start=1):
-            idx, theta, status = _checked_state(s, n, label, grid)
-            if not np.allclose(grid.theta_from_index(idx)[0], theta):
-                raise RecordingError(
-                    f"{label}: state {idx} at {theta.tolist()} deg is not "
-                    "on this sweep's grid (expected the same --min/--max/"
-                    "--step)"
-                )
-            if redo_bad and status != "settled":
-                continue
-            if idx in done and done[idx]["status"] == "settled":
-                continue
-            done[idx] = s
-    return out
+    merged = merge_sweep_pieces(pieces, empty_ok=True, grid=grid)
+    return ResumeSet(
+        done={
+            idx: st
+            for idx, (st, _pi) in merged.states.items()
+            if not redo_bad or st["status"] == "settled"
+        },
+        used=[pieces[i].label for i in merged.used],
+        empty=[pieces[i].label for i in merged.empty],
+    )
 
 
 def creep_from_states(states: Iterable[Any], min_states: int = 3) -> sm.CreepEstimator:
@@ -1765,27 +1681,8 @@ def creep_from_states(states: Iterable[Any], min_states: int = 3) -> sm.CreepEst
 
 
 def completed_states(
-    pieces: Sequence[ResumePiece], grid: Grid, *, redo_bad: bool = False
+    pieces: Sequence[SweepPiece], grid: Grid, *, redo_bad: bool = False
 ) -> dict[int, dict[str, Any]]:
     """Grid index -> summary of every state done in earlier recordings (:func:`resume_set`
     without the lists of files)."""
     return resume_set(pieces, grid, redo_bad=redo_bad).done
-
-
-def _same_grid(a: Any, b: Sequence[Sequence[float]]) -> bool:
-    try:
-        return len(a) == len(b) and all(
-            len(x) == len(y) and np.allclose(np.asarray(x, float), y)
-            for x, y in zip(a, b, strict=True)
-        )
-    except (TypeError, ValueError):
-        return False
-
-
-def _grid_text(values_deg: Sequence[Sequence[float]]) -> str:
-    v = values_deg
-    if all(list(a) == list(v[0]) for a in v):
-        a = v[0]
-        step = a[1] - a[0] if len(a) > 1 else 0
-        return f"{a[0]:g}..{a[-1]:g} step {step:g}, {len(a)}^4 states"
-    return "; ".join(f"{n}: {len(a)} angles" for n, a in zip("ABCD", v, strict=False))

@@ -3,10 +3,12 @@ index, left out when not settled or poorly tracked, and the observed HSA lengths
 platform poses in frame B (docs/fitting.md). Pure functions and small classes: nothing is
 printed; what a command should tell its user comes back as ``notices``.
 
-The merge rule for the pieces of a resumed sweep (:func:`merge_sweep_pieces`) is the one
-`hsa fit` and `hsa evaluate` use: pieces in the order given, the later piece wins for a state
-recorded twice, a sweep piece with no completed state is left out with a notice (when
-other pieces are given), and the same index at other angles is an error.
+The pieces of a resumed sweep are merged by THE rule :func:`merge_sweep_pieces` (defined in
+hsa_cli.sweep_pieces, re-exported here with :class:`SweepPiece` and :class:`MergedSweep`),
+the one `hsa fit`, `hsa merge` and `hsa sweep --resume` use: pieces in the order given, a
+settled state beats an unsettled one (timeout, bad), among equals the later record wins; a
+sweep piece with no completed state is left out with a notice (when other pieces are
+given), and the same index at other angles is an error.
 """
 
 from __future__ import annotations
@@ -23,13 +25,19 @@ from hsa_cli.errors import FitError, InputError, RecordingError
 from hsa_cli.model import Rig
 from hsa_cli.rig_choice import rig_for_sweep, sha256_file
 
+# the one piece type and merge rule of a sweep's pieces (hsa merge imports them from here)
+from hsa_cli.sweep_pieces import MergedSweep as MergedSweep
+from hsa_cli.sweep_pieces import SweepPiece as SweepPiece
+from hsa_cli.sweep_pieces import merge_sweep_pieces as merge_sweep_pieces
+
 
 @dataclass
 class StateCounts:
     """How many sweep-state records were seen and why some were left out."""
 
     records: int = 0  # sweep-state messages in all files
-    duplicates_replaced: int = 0  # earlier records of an index re-recorded later
+    # records that lost to another record of their index (merge_sweep_pieces' rule)
+    duplicates_replaced: int = 0
     unique: int = 0
     not_settled: int = 0  # status timeout / bad
     low_tracking: int = 0  # valid_fraction below the threshold or no pose
@@ -157,98 +165,6 @@ def coverage_line(data: SweepData, paths: list[str]) -> str | None:
 
 
 # ---------------------------------------------------------------------------------------
-# The merge rule for the pieces of a resumed sweep
-
-
-@dataclass
-class SweepPiece:
-    """One recording of a sweep: its label (the path as given), its hsa.SweepState
-    summaries in recorded order, and whether its metadata says it is a sweep's
-    (``sweep_grid``: a sweep piece that stopped before its first state has no summary)."""
-
-    label: str
-    states: Sequence[Any]
-    is_sweep: bool = True
-
-
-@dataclass
-class MergedSweep:
-    """The states of the pieces merged by index (``states``: index -> (summary, piece
-    number)), how many summaries there were and how many were replaced by a later piece,
-    the piece numbers that contributed (``used``) and were left out (``empty``), and one
-    notice per piece left out, for the caller to show."""
-
-    states: dict[int, tuple[dict[str, Any], int]] = field(default_factory=dict)
-    records: int = 0
-    duplicates_replaced: int = 0
-    used: list[int] = field(default_factory=list)
-    empty: list[int] = field(default_factory=list)
-    notices: list[str] = field(default_factory=list)
-
-
-def merge_sweep_pieces(pieces: Sequence[SweepPiece], *, empty_ok: bool = False) -> MergedSweep:
-    """Merge the pieces of one (resumed) sweep by state index.
-
-    - the later piece wins for an index recorded twice (counted in ``duplicates_replaced``);
-    - a sweep piece with no completed state is left out with a notice when other pieces are
-      given; a lone one, or a piece that is not a sweep's, is a RecordingError, and so is a
-      set of pieces none of which has a state;
-    - a state without an integer index or four finite angles is a RecordingError naming
-      the piece;
-    - the same index at other angles in two pieces is a FitError (not one sweep's grid).
-
-    ``empty_ok`` (`hsa sweep --resume`, which may resume from a lone piece that stopped
-    before its first state): every sweep piece without a state is left out with a notice,
-    even when it is the only one.
-    """
-    out = MergedSweep()
-    merged = out.states
-    for pi, piece in enumerate(pieces):
-        if not piece.states and piece.is_sweep and (len(pieces) > 1 or empty_ok):
-            out.empty.append(pi)
-            out.notices.append(
-                f"note: {piece.label}: a sweep piece with no completed state "
-                "(it stopped before its first one): left out"
-            )
-            continue
-        if not piece.states:
-            raise RecordingError(
-                f"{piece.label}: no sweep-state messages on /sweep/state "
-                "(expected a recording made by `hsa sweep`, or by `hsa "
-                "import csv` from a table with a state column)"
-            )
-        out.used.append(pi)
-        for st in piece.states:
-            out.records += 1
-            idx = st.get("index") if isinstance(st, dict) else None
-            theta = _vec(st, "theta_deg", 4)
-            if not isinstance(idx, int) or not np.all(np.isfinite(theta)):
-                raise RecordingError(
-                    f"{piece.label}: sweep state {repr(idx)[:40]} has no "
-                    "index or no finite theta_deg (expected an "
-                    "hsa.SweepState)"
-                )
-            if idx in merged:
-                old, old_pi = merged[idx]
-                if not np.allclose(_vec(old, "theta_deg", 4), theta, atol=1e-6):
-                    raise FitError(
-                        f"state {idx} is at {_vec(old, 'theta_deg', 4).tolist()} deg in "
-                        f"{pieces[old_pi].label} but at {theta.tolist()} deg in "
-                        f"{piece.label}: expected the files of one (resumed) sweep over the "
-                        "same grid"
-                    )
-                out.duplicates_replaced += 1
-            merged[idx] = (st, pi)
-    if out.empty and not out.used and not empty_ok:
-        raise RecordingError(
-            f"{', '.join(pieces[i].label for i in out.empty)}: no completed "
-            "sweep state in any of these sweep files (expected at least one "
-            "piece with states)"
-        )
-    return out
-
-
-# ---------------------------------------------------------------------------------------
 # Sweep recordings -> fit data
 
 
@@ -295,7 +211,7 @@ def gather_states(
             counts.planned = max(counts.planned or 0, n_planned)
     merged = merge_sweep_pieces(
         [
-            SweepPiece(str(p), rec.sweep_states, "sweep_grid" in rec.metadata)
+            SweepPiece.from_metadata(str(p), rec.metadata, rec.sweep_states)
             for p, rec in zip(paths, recs, strict=True)
         ]
     )

@@ -5,7 +5,7 @@ imports no recording and no mcap): what the CLI layer (and tests, benches) injec
   its recorded window of ``MocapFrame`` (hsa_cli.recording.summary's mean poses).
 * :func:`pose_arrays` - one body's samples in a list of frames as ``PoseArrays``.
 * :func:`resume_piece` / :func:`read_resume_pieces` - what ``--resume`` recordings hold,
-  as the plain :class:`hsa_cli.sweep.ResumePiece` data the core checks.
+  as the plain :class:`hsa_cli.sweep_pieces.SweepPiece` data the core checks and merges.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 
 from hsa_cli.mocap import MocapFrame
 from hsa_cli.recording import PoseArrays, Recording, read_recording, sweep_state_summary
-from hsa_cli.sweep import ResumePiece
+from hsa_cli.sweep_pieces import SweepPiece
 
 
 def pose_arrays(frames: Sequence[MocapFrame], body: str) -> PoseArrays:
@@ -89,10 +89,10 @@ def state_summary(
     return summary
 
 
-def resume_piece(rec: Recording, label: str | None = None) -> ResumePiece:
-    """A read recording as a ResumePiece (``label`` defaults to its path)."""
+def resume_piece(rec: Recording, label: str | None = None) -> SweepPiece:
+    """A read recording as a SweepPiece (``label`` defaults to its path)."""
     _first, last = rec.time_range_s
-    return ResumePiece(
+    return SweepPiece.from_metadata(
         label if label is not None else str(rec.path),
         dict(rec.metadata),
         list(rec.sweep_states),
@@ -100,6 +100,6 @@ def resume_piece(rec: Recording, label: str | None = None) -> ResumePiece:
     )
 
 
-def read_resume_pieces(paths: Sequence[Path]) -> list[ResumePiece]:
+def read_resume_pieces(paths: Sequence[Path]) -> list[SweepPiece]:
     """Read each ``--resume`` recording (labelled by its path as given)."""
     return [resume_piece(read_recording(p), str(p)) for p in paths]

@@ -30,7 +30,6 @@ from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 from hsa_cli.sweep import (
     SETTLE_METHODS,
-    ResumePiece,
     RunnerSettings,
     SettleDetector,
     SettleSettings,
@@ -51,6 +50,7 @@ from hsa_cli.sweep import (
     resume_set,
     travel_deg,
 )
+from hsa_cli.sweep_pieces import SweepPiece
 from hsa_cli.sweep_recording import resume_piece, state_summary
 from tests.sweep_reference import FrameSettleDetector
 
@@ -871,7 +871,8 @@ def test_kill_and_resume_at_random_points_never_repeats_or_loses_a_state(seed):
     clock, servos, mocap, writer = _rig(seed)
     for _piece in range(3):  # up to two interruptions, then run to the end
         completed = completed_states(
-            [ResumePiece(f"piece {i}", {}, w.states) for i, w in enumerate(done_recs)], SMALL
+            [SweepPiece.from_metadata(f"piece {i}", {}, w.states) for i, w in enumerate(done_recs)],
+            SMALL,
         )
         piece_plan = plan_sweep(SMALL, "gray", completed)
         writer = FakeWriter()
@@ -888,16 +889,18 @@ def test_completed_states_checks_grid_and_redo_bad():
     grid = SMALL
     good = {"index": 5, "theta_deg": grid.theta_from_index(5)[0].tolist(), "status": "settled"}
     bad = {"index": 6, "theta_deg": grid.theta_from_index(6)[0].tolist(), "status": "bad"}
-    rec = ResumePiece("r.mcap", {"sweep_grid": json.dumps(grid.describe())}, [good, bad])
+    rec = SweepPiece.from_metadata(
+        "r.mcap", {"sweep_grid": json.dumps(grid.describe())}, [good, bad]
+    )
     assert set(completed_states([rec], grid)) == {5, 6}
     assert set(completed_states([rec], grid, redo_bad=True)) == {5}
     with pytest.raises(InputError, match="different grid"):
         completed_states([rec], grid_from_range(0, 90, 30))
-    wrong = ResumePiece("w.mcap", {}, [{**good, "theta_deg": [1, 2, 3, 4]}])
+    wrong = SweepPiece.from_metadata("w.mcap", {}, [{**good, "theta_deg": [1, 2, 3, 4]}])
     with pytest.raises(RecordingError, match="not on this sweep's grid"):
         completed_states([wrong], grid)
-    with pytest.raises(RecordingError, match="not a sweep recording"):
-        completed_states([ResumePiece("x.mcap", {}, [])], grid)
+    with pytest.raises(RecordingError, match="x.mcap: no sweep-state messages"):
+        completed_states([SweepPiece.from_metadata("x.mcap", {}, [])], grid)
 
 
 def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
@@ -906,7 +909,7 @@ def test_resume_set_lists_empty_pieces_and_names_malformed_fields():
     good = {"index": 5, "theta_deg": grid.theta_from_index(5)[0].tolist(), "status": "settled"}
 
     def rec(label, *states):
-        return ResumePiece(label, meta, list(states))
+        return SweepPiece.from_metadata(label, meta, list(states))
 
     got = resume_set([rec("a.mcap", good), rec("empty.mcap")], grid)
     assert set(got.done) == {5} and got.used == ["a.mcap"] and got.empty == ["empty.mcap"]

@@ -1,6 +1,7 @@
 """The sweep core's layering (issue 16): hsa_cli.sweep and the run loop it is built on
 (hsa_cli.recorder, hsa_cli.protocols) import no recording layer and no mcap; the writer is
-an injected sink, summaries an injected StateSummarizer, resume data plain ResumePieces."""
+an injected sink, summaries an injected StateSummarizer, resume data plain SweepPieces
+(hsa_cli.sweep_pieces, the merge rule hsa fit and hsa merge share)."""
 
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ def test_run_loop_cores_import_no_recording_layer_no_mcap_no_cli_no_simulator():
         "hsa_cli.protocols",
         "hsa_cli.play",
         "hsa_cli.run_stop",
+        "hsa_cli.sweep_pieces",
     ):
         assert _modules_after_import(module) == [], module
 
