@@ -81,6 +81,10 @@ def child(impl: str, path: str, old_file: str) -> None:
         assert spec is not None and spec.loader is not None
         mod = importlib.util.module_from_spec(spec)
         sys.modules["old_mcap_io"] = mod  # dataclasses look their module up
+        # the old reader imports its clock from hsa_cli.sim.clock, since moved to hsa_cli.clock
+        import hsa_cli.clock
+
+        sys.modules.setdefault("hsa_cli.sim.clock", hsa_cli.clock)
         spec.loader.exec_module(mod)
         read = mod.read_recording
     else:
