@@ -130,6 +130,11 @@ class BodySurvey:
         self.frames = 0
         self.first_host_time_s = math.nan  # receipt times of the first and last frame
         self.last_host_time_s = math.nan
+        # The stream on the server's clock: frame-number steps and Motive-time steps summed
+        # over consecutive frames where both go forward (a restart's jump back is skipped).
+        self._last_stamp: tuple[int, float] | None = None
+        self._stream_frames = 0
+        self._stream_span_s = 0.0
         self._bodies: dict[str, _Tally] = {}
         for d in described:
             self._bodies[d.name] = _Tally(d.body_id, True, d.markers, first_order=len(self._bodies))
@@ -152,6 +157,14 @@ class BodySurvey:
         if k == 0:
             self.first_host_time_s = float(frame.host_time_s)
         self.last_host_time_s = float(frame.host_time_s)
+        stamp = (int(frame.frame_number), float(frame.motive_time_s))
+        if self._last_stamp is not None:
+            d_frames = stamp[0] - self._last_stamp[0]
+            d_s = stamp[1] - self._last_stamp[1]
+            if d_frames > 0 and 0.0 < d_s < math.inf:
+                self._stream_frames += d_frames
+                self._stream_span_s += d_s
+        self._last_stamp = stamp
         for name, body in frame.bodies.items():
             t = self._bodies.get(name)
             if t is None:
@@ -170,9 +183,22 @@ class BodySurvey:
 
     @property
     def rate_hz(self) -> float | None:
-        """Frames per second from the receipt times (None for fewer than two frames)."""
+        """The stream's frame rate (Hz) on the server's clock: frame-number steps over
+        Motive-timestamp steps, summed over consecutive frames (None for fewer than two).
+
+        Receipt times are not used while the server's timestamps go forward: frames that
+        arrive in a burst (a receiver scheduled late, a server catching up, frames queued
+        during the handshake) shorten the span of receipt times and raised the rate
+        (121.9 Hz for a 120 Hz stream). Lost frames do not lower it (the source's stats
+        count them). A source without timestamps of its own (all equal): the frames'
+        n - 1 intervals over the span of their receipt times.
+        """
+        if self.frames < 2:
+            return None
+        if self._stream_span_s > 0:
+            return self._stream_frames / self._stream_span_s
         span = self.last_host_time_s - self.first_host_time_s
-        return (self.frames - 1) / span if self.frames > 1 and span > 0 else None
+        return (self.frames - 1) / span if span > 0 else None
 
     def extend(self, frames: Iterable[MocapFrame]) -> None:
         for f in frames:

@@ -95,6 +95,7 @@ def bodies(
         need_mocap=True,
     ) as h:
         source = h.mocap
+        assert source is not None  # need_mocap=True: open_rig opens one or raises
         described = source.body_descriptions() if isinstance(source, DescribedMocapSource) else []
         survey = BodySurvey(described)
         watch(source, h.clock, seconds, survey)
@@ -145,8 +146,12 @@ def _print(
 
     srv = result["server"]
     head = f"{result['mocap']}: {result['frames']} frames in {result['seconds']:g} s"
-    if result["rate_hz"] is not None:
-        head += f" ({result['rate_hz']:.1f} Hz)"
+    dropped = result["stats"]["dropped_frames"]
+    notes = [] if result["rate_hz"] is None else [f"{result['rate_hz']:.1f} Hz"]
+    if dropped:  # the rate is the stream's (server clock): say what did not arrive
+        notes.append(f"{dropped} dropped")
+    if notes:
+        head += f" ({'; '.join(notes)})"
     if srv is not None:
         head += f"; {srv['application']} {srv['version']}, NatNet {srv['natnet']}"
     console.print(head, highlight=False, markup=False)

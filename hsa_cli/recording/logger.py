@@ -132,10 +132,19 @@ def stop_requests() -> Iterator[StopRequests]:
         yield stops
 
 
-def _rate(times: deque, now: float, window_s: float = 1.0) -> float:
-    while times and times[0] < now - window_s:
+def _rate(times: deque, now: float, t_start: float, window_s: float = 1.0) -> float:
+    """Samples per second (Hz) of the last ``window_s`` s: the samples timed in
+    (now - window_s, now] over window_s (half open: a grid of rate r puts r * window_s
+    samples in it, not one more). Until a whole window has passed since ``t_start``, the
+    n - 1 intervals of the window's samples over their span (a whole second's denominator
+    gave 12 fps for the first tenth of a second of 120 Hz); 0 for fewer than two.
+    ``times`` (a deque of sample times, s, in order) keeps only the last ``window_s``."""
+    while times and times[0] <= now - window_s:
         times.popleft()
-    return len(times) / window_s
+    if now - t_start >= window_s:
+        return len(times) / window_s
+    span = times[-1] - times[0] if len(times) > 1 else 0.0
+    return (len(times) - 1) / span if span > 0 else 0.0
 
 
 def _write_error(writer: Any, exc: OSError, st: LogStatus) -> HsaError:
@@ -267,7 +276,7 @@ def log_session(
 
 def _update(st: LogStatus, mocap: MocapSource, now: float) -> None:
     st.elapsed_s = now - st.t_start_s
-    st.frame_rate_hz = _rate(st._recent, now)
-    st.servo_rate_hz = _rate(st._servo_recent, now)
+    st.frame_rate_hz = _rate(st._recent, now, st.t_start_s)
+    st.servo_rate_hz = _rate(st._servo_recent, now, st.t_start_s)
     stats = mocap.stats
     st.source = {k: int(getattr(stats, k)) for k in SOURCE_COUNTERS}
