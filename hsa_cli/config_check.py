@@ -7,7 +7,12 @@ numbers (not bools, not strings), finite (NaN and inf refused) and inside the ra
 
 * :func:`check_number` - one value; :func:`range_text` - a range in words;
 * :class:`ConfigReader` - typed access to a parsed TOML table by dotted key
-  (``number``, ``integer``, ``string``, ``boolean``, ``array``), built on the same checks.
+  (``number``, ``integer``, ``string``, ``boolean``, ``array``), built on the same checks;
+* :func:`check_keys` - the one unknown-key check: a parsed table against a *schema* (the
+  sections and keys a file may have), so a misspelt ``[geometryy]`` or ``pulse_min_uss`` is
+  a ConfigError naming the file, the dotted key, the keys allowed there and, when one is
+  close, ``did you mean``. ``ConfigReader(data, label, schema)`` runs it first, and refuses
+  (as a bug) to read a key its schema does not declare, so schema and reader cannot drift.
 
 Ranges read ``lo..hi unit`` (``"1..1000 mm"``, ``"> 0 s"``); ``notation="interval"`` gives
 ``[lo, hi] unit`` / ``(lo, hi] unit`` instead (the sim config's documented messages).
@@ -15,8 +20,11 @@ Ranges read ``lo..hi unit`` (``"1..1000 mm"``, ``"> 0 s"``); ``notation="interva
 
 from __future__ import annotations
 
+import difflib
 import math
-from typing import Any
+import re
+from collections.abc import Mapping
+from typing import Any, Final, TypeAlias
 
 import numpy as np
 
@@ -116,15 +124,117 @@ def _short(v: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+# ---------------------------------------------------------------------------------------
+# Known sections and keys
+
+
+class _Free:
+    """Marker of a free-form table in a schema: any keys, any values, not checked."""
+
+    def __repr__(self) -> str:
+        return "FREE"
+
+
+VALUE: Final = None  # a schema leaf: one value (its type and range are the reader's checks)
+FREE: Final = _Free()  # a table whose contents are free-form (reports such as [fit])
+NOTES: Final = "notes"  # the free-form [notes] table every rig, model and sim file may have
+
+Schema: TypeAlias = Mapping[str, "Schema | _Free | None"]
+"""The sections and keys a config may have: ``{"geometry": {"hsa_spacing_mm": VALUE, ...},
+"schema_version": VALUE, "fit": FREE}``. A nested mapping is a table; ``VALUE`` any value."""
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def _key_text(parts: list[str]) -> str:
+    """A dotted key for a one-line message: bare parts as they are, others quoted like TOML
+    (a newline in a quoted key shows as \\n), cut to 80 characters."""
+    text = ".".join(
+        p if _BARE_KEY.fullmatch(p) else '"' + p.encode("unicode_escape").decode() + '"'
+        for p in parts
+    )
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _did_you_mean(key: str, allowed: list[str]) -> str | None:
+    """The allowed key closest to ``key`` (case-insensitive, difflib), or None."""
+    by_lower = {a.lower(): a for a in allowed}
+    best = difflib.get_close_matches(key.lower(), list(by_lower), n=1, cutoff=0.6)
+    return by_lower[best[0]] if best else None
+
+
+def check_keys(data: Mapping[str, Any], label: str, schema: Schema) -> None:
+    """Refuse a key of ``data`` (parsed TOML) that ``schema`` does not declare, at any depth
+    of declared tables; a declared table given as a plain value is refused too. The error is
+    one line naming ``label`` (the file; a trajectory passes "FILE: keyframe 3"), the dotted
+    key, the keys allowed there and the closest one when it is close (difflib)::
+
+        rig.toml: unknown section [servos.AA] (expected one of theta_min_deg, theta_max_deg,
+        on_interrupt, A, B, C, D; did you mean [servos.A]?)
+
+    (``unknown key 'servos.A.pulse_min_uss'`` for a value.) FREE tables and VALUE leaves are
+    not looked into."""
+    _check_table(data, label, schema, [])
+
+
+def _check_table(table: Mapping[str, Any], label: str, known: Schema, path: list[str]) -> None:
+    # recursion only into the schema's own tables: as deep as the schema (3 levels), no more
+    for key, value in table.items():
+        if key not in known:
+            raise ConfigError(_unknown(label, known, path, key, isinstance(value, dict)))
+        sub = known[key]
+        if isinstance(sub, Mapping):
+            if not isinstance(value, dict):
+                raise ConfigError(
+                    f"{label}: key '{_key_text([*path, key])}' = {_short(value)}, expected "
+                    f"a table (with keys {', '.join(sub)})"
+                )
+            _check_table(value, label, sub, [*path, key])
+
+
+def _unknown(label: str, known: Schema, path: list[str], key: str, is_table: bool) -> str:
+    """The message for ``key`` (a table when ``is_table``), unknown in table ``path``. The
+    "did you mean" is the closest known key of the same kind (a section for a section)."""
+    name = _key_text([*path, key])
+    same_kind = [k for k, v in known.items() if (v is not VALUE) == is_table]
+    close = _did_you_mean(key, same_kind)
+    hint = ""
+    if close is not None:
+        near = _key_text([*path, close])
+        hint = f"; did you mean [{near}]?" if is_table else f"; did you mean '{near}'?"
+    what = f"unknown section [{name}]" if is_table else f"unknown key '{name}'"
+    return f"{label}: {what} (expected one of {', '.join(known)}{hint})"
+
+
+def _declared(schema: Schema, key: str) -> bool:
+    node: Schema | _Free | None = schema
+    for part in key.split("."):
+        if isinstance(node, _Free):
+            return True
+        if not isinstance(node, Mapping) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
 class ConfigReader:
     """Typed access to parsed TOML by dotted key; every failure is a one-line ConfigError
-    naming the file (``label``), the key, the value and the expected type or range."""
+    naming the file (``label``), the key, the value and the expected type or range.
 
-    def __init__(self, data: dict[str, Any], label: str) -> None:
+    With a ``schema`` (:data:`Schema`), unknown sections and keys are refused at once
+    (:func:`check_keys`), and reading a key the schema does not declare is a bug
+    (LookupError): the schema is the complete list of what the reader reads."""
+
+    def __init__(self, data: dict[str, Any], label: str, schema: Schema | None = None) -> None:
         self.data = data
         self.label = label
+        self.schema = schema
+        if schema is not None:
+            check_keys(data, label, schema)
 
     def _get(self, key: str, default: Any = ...) -> Any:
+        if self.schema is not None and not _declared(self.schema, key):
+            raise LookupError(f"config key {key!r} is read but not in the reader's schema")
         node: Any = self.data
         parts = key.split(".")
         for i, part in enumerate(parts):

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from hsa_cli.config_check import check_number
+from hsa_cli.config_check import VALUE, Schema, check_keys, check_number
 from hsa_cli.errors import ConfigError, SafetyError
 from hsa_cli.model import (
     MAX_SEGMENT_S,
@@ -44,6 +44,14 @@ from hsa_cli.model import (
 )
 
 BUILTIN_DIR = ("data", "trajectories")
+# The keys a trajectory file may have (config_check.check_keys, as for rig/model/sim files);
+# each [[keyframe]] table is checked against KEYFRAME_KEYS, its label naming the keyframe.
+TRAJECTORY_KEYS: Schema = dict.fromkeys(
+    ("schema_version", "name", "description", "keyframe"), VALUE
+)
+KEYFRAME_KEYS: Schema = dict.fromkeys(
+    ("label", "theta_deg", "time_s", "duration_s", "hold_s"), VALUE
+)
 DEG_PER_S_PER_RPM = 6.0  # 1 RPM = 360 deg / 60 s
 
 
@@ -112,12 +120,7 @@ def trajectory_from_dict(
     version = data.get("schema_version", 1)
     if isinstance(version, bool) or not isinstance(version, int) or version != 1:
         raise ConfigError(f"{label}: key 'schema_version' = {version!r}, expected 1")
-    known = {"schema_version", "name", "description", "keyframe"}
-    for key in data:
-        if key not in known:
-            raise ConfigError(
-                f"{label}: unknown key '{key}' (expected one of {', '.join(sorted(known))})"
-            )
+    check_keys(data, label, TRAJECTORY_KEYS)
     name = data.get("name", default_name)
     desc = data.get("description", "")
     if not isinstance(name, str) or not isinstance(desc, str):
@@ -135,12 +138,7 @@ def trajectory_from_dict(
         where = f"{label}: keyframe {k + 1}"
         if not isinstance(kf, dict):
             raise ConfigError(f"{where}: expected a [[keyframe]] table")
-        for key in kf:
-            if key not in ("label", "theta_deg", "time_s", "duration_s", "hold_s"):
-                raise ConfigError(
-                    f"{where}: unknown key '{key}' (expected label, theta_deg, "
-                    "time_s or duration_s, hold_s)"
-                )
+        check_keys(kf, where, KEYFRAME_KEYS)
         kl = kf.get("label", f"keyframe {k + 1}")
         if not isinstance(kl, str):
             raise ConfigError(f"{where}: key 'label' = {kl!r}, expected a string")

@@ -77,3 +77,42 @@ def test_every_config_reader_uses_the_one_helper():
     assert trajectory.check_number is cc.check_number
     assert sim_config.ConfigReader is cc.ConfigReader
     assert not hasattr(sim_config, "_interval")  # no private range wording of its own
+    assert trajectory.check_keys is cc.check_keys  # the unknown-key check too
+
+
+SCHEMA = {
+    "top": cc.VALUE,
+    "geometry": {"hsa_spacing_mm": cc.VALUE, "inner": {"x_mm": cc.VALUE}},
+    "report": cc.FREE,
+}
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"tpo": 1}, "f.toml: unknown key 'tpo' (expected one of top, geometry, report; "
+         "did you mean 'top'?)"),
+        # a table: a section, and the guess is a section (not the closer value key 'top')
+        ({"tpo": {}}, "f.toml: unknown section [tpo] (expected one of top, geometry, report)"),
+        ({"Geometry": {}}, "f.toml: unknown section [Geometry] (expected one of top, "
+         "geometry, report; did you mean [geometry]?)"),
+        ({"geometry": {"inner": {"x_m": 1}}}, "f.toml: unknown key 'geometry.inner.x_m' "
+         "(expected one of x_mm; did you mean 'geometry.inner.x_mm'?)"),
+        ({"geometry": {"inner": 2}}, "f.toml: key 'geometry.inner' = 2, expected a table "
+         "(with keys x_mm)"),
+        # a quoted key with a newline stays one line; a long one is cut
+        ({"a\nb": 1}, "f.toml: unknown key '\"a\\nb\"' (expected one of top, geometry, report)"),
+        ({"k" * 100: 1}, "f.toml: unknown key '" + "k" * 77 + "...' (expected one of top, "
+         "geometry, report)"),
+    ],
+)  # fmt: skip
+def test_check_keys_one_line_names_file_key_allowed_and_guess(data, message):
+    with pytest.raises(ConfigError) as e:
+        cc.check_keys(data, "f.toml", SCHEMA)
+    assert str(e.value) == message and "\n" not in str(e.value)
+
+
+def test_check_keys_accepts_declared_keys_and_anything_in_a_free_table():
+    cc.check_keys({"top": {"a": 1}, "geometry": {"inner": {}}, "report": {"x": {"y": [1]}}},
+                  "f.toml", SCHEMA)  # fmt: skip
+    cc.check_keys({}, "f.toml", SCHEMA)
