@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from hsa_cli.config_check import FREE, NOTES, VALUE, Schema, _fmt, _short, check_number, range_text  # noqa: F401
 from hsa_cli.config_check import ConfigReader as _Reader  # noqa: F401  (sim/config imports it)
-from hsa_cli.config_check import _fmt, _short, check_number, range_text  # noqa: F401
 from hsa_cli.errors import ConfigError
 
 HSA_NAMES = ("A", "B", "C", "D")
@@ -61,6 +61,49 @@ TAU_RANGE_DEG = (-1440.0, 1440.0)  # tau = sum_i h_i theta_i: four turns at most
 CREEP_TAU_S = (0.0, 60.0)  # [creep] tau_s: the HSAs' first-order lag (0 = none)
 HAND_NAMES = ("right", "left")  # "right" = +1 in kinematics.twist_sum_deg
 DEFAULT_HANDEDNESS = (1.0, -1.0, 1.0, -1.0)  # the paper's alternating arrangement: A, C right
+
+
+# The sections and keys each file may have (config_check.check_keys): anything else, such as
+# a misspelt [creepp] or pulse_min_uss, is a one-line ConfigError with a "did you mean".
+_SERVO_KEYS: Schema = dict.fromkeys(
+    ("channel", "pulse_at_0deg_us", "us_per_deg", "pulse_min_us", "pulse_max_us"), VALUE
+)
+_OFFSET_KEYS: Schema = {"position_mm": VALUE, "quat_xyzw": VALUE}
+RIG_KEYS: Schema = {
+    "schema_version": VALUE,
+    "geometry": dict.fromkeys(
+        ("hsa_spacing_mm", "rest_length_mm", "handedness", "rigid_end_mm"), VALUE
+    ),
+    "hsa": {"alpha0_mm_per_deg": VALUE, "alpha1_mm": VALUE},
+    "servos": {
+        "theta_min_deg": VALUE,
+        "theta_max_deg": VALUE,
+        "on_interrupt": VALUE,
+        **{name: _SERVO_KEYS for name in HSA_NAMES},
+    },
+    "maestro": dict.fromkeys(("protocol", "device_number", "crc", "timeout_s"), VALUE),
+    "mocap": {
+        "base_body": VALUE,
+        "platform_body": VALUE,
+        "up_axis": VALUE,
+        "base_offset": _OFFSET_KEYS,
+        "platform_offset": _OFFSET_KEYS,
+    },
+    NOTES: FREE,  # the lab's own notes (who calibrated, when): free-form, never read
+}
+# [provenance] and [fit] are the reports `hsa fit` writes (hsa_cli/fit_output.py), [notes]
+# the user's: kept verbatim in Model.extra and written back, contents free-form.
+MODEL_FREE_SECTIONS = ("provenance", "fit", NOTES)
+MODEL_KEYS: Schema = {
+    "geometry": {"hsa_spacing_mm": VALUE, "rigid_end_mm": VALUE, "handedness": VALUE},
+    "coupling": {"structure": VALUE, "beta0_mm_per_deg": VALUE, "beta1_mm": VALUE},
+    "twist": dict.fromkeys(
+        ("yaw_deg_per_deg", "yaw0_deg", "tau_scale_deg", "length_e_mm", "length_c_mm"), VALUE
+    ),
+    "range": dict.fromkeys(("theta_min_deg", "theta_max_deg", "tau_min_deg", "tau_max_deg"), VALUE),
+    "creep": {"tau_s": VALUE},
+    **{name: FREE for name in MODEL_FREE_SECTIONS},
+}
 
 
 def builtin_text(name: str) -> str:
@@ -299,7 +342,7 @@ class Model:
     hsa_spacing_mm: float
     beta0_mm_per_deg: np.ndarray
     beta1_mm: np.ndarray
-    extra: dict[str, Any] = field(default_factory=dict)  # provenance, fit report...
+    extra: dict[str, Any] = field(default_factory=dict)  # [provenance], [fit], [notes]
     source: str = "<memory>"
     rigid_end_mm: float = 0.0
     handedness: tuple[float, float, float, float] = DEFAULT_HANDEDNESS
@@ -380,7 +423,9 @@ class Model:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> Model:
-        r = _Reader(data, label)
+        """The model in parsed TOML ``data``; ``label`` names it in errors. Sections and keys
+        outside :data:`MODEL_KEYS` are refused; [provenance], [fit], [notes] go to ``extra``."""
+        r = _Reader(data, label, MODEL_KEYS)
         spacing = r.number("geometry.hsa_spacing_mm", lo=SPACING_MM[0], hi=SPACING_MM[1], unit="mm")
         rigid_end = read_rigid_end(r, "geometry.rigid_end_mm")
         hands = read_handedness(r, "geometry.handedness")
@@ -396,11 +441,7 @@ class Model:
             r.string("coupling.structure", max_len=40) if "structure" in data["coupling"] else None
         )
         twist = None
-        if "twist" in data:
-            if not isinstance(data["twist"], dict):
-                raise ConfigError(
-                    f"{label}: key 'twist' = {_short(data['twist'])}, expected a table"
-                )
+        if "twist" in data:  # a table: check_keys refused anything else
             g = YAW_GAIN_MAX_DEG_PER_DEG
             twist = Twist(
                 yaw_deg_per_deg=r.number("twist.yaw_deg_per_deg", 0.0, lo=-g, hi=g, unit="deg/deg"),
@@ -438,10 +479,6 @@ class Model:
         tmin = tmax = None
         tau_lo = tau_hi = None
         if "range" in data:
-            if not isinstance(data["range"], dict):
-                raise ConfigError(
-                    f"{label}: key 'range' = {_short(data['range'])}, expected a table"
-                )
             lo, hi = THETA_RANGE_DEG
             tmin = r.array("range.theta_min_deg", (4,), lo=lo, hi=hi, unit="deg")
             tmax = r.array("range.theta_max_deg", (4,), lo=lo, hi=hi, unit="deg")
@@ -464,20 +501,12 @@ class Model:
                 )
         creep_tau = None
         if "creep" in data:
-            if not isinstance(data["creep"], dict):
-                raise ConfigError(
-                    f"{label}: key 'creep' = {_short(data['creep'])}, expected a table"
-                )
             creep_tau = r.number("creep.tau_s", lo=CREEP_TAU_S[0], hi=CREEP_TAU_S[1], unit="s")
         if structure is None:
             prov = data.get("provenance")
             if isinstance(prov, dict) and isinstance(prov.get("structure"), str):
                 structure = prov["structure"][:40]
-        extra = {
-            k: v
-            for k, v in data.items()
-            if k not in ("geometry", "coupling", "twist", "range", "creep")
-        }
+        extra = {k: data[k] for k in MODEL_FREE_SECTIONS if k in data}
         return cls(
             spacing,
             beta0,
@@ -645,7 +674,9 @@ class Rig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str, text: str = "") -> Rig:
-        r = _Reader(data, label)
+        """The rig in parsed TOML ``data`` (``text``: its source, kept for recordings);
+        sections and keys outside :data:`RIG_KEYS` are refused, like every bad value."""
+        r = _Reader(data, label, RIG_KEYS)
         r.integer("schema_version", 1, lo=1, hi=1)
         tlo, thi = THETA_RANGE_DEG
         tmin = r.number("servos.theta_min_deg", lo=tlo, hi=thi, unit="deg")

@@ -12,11 +12,75 @@ from typing import Any
 
 import numpy as np
 
-from hsa_cli.config_check import ConfigReader
+from hsa_cli.config_check import FREE, NOTES, VALUE, ConfigReader, Schema
 from hsa_cli.errors import ConfigError
 from hsa_cli.model import read_toml
 
 FRAME_PLACEMENTS = ("model", "motive")
+
+# The sections and keys a sim.toml may have (config_check.check_keys): a misspelt [noisee] or
+# position_noise_m is a one-line ConfigError with a "did you mean", not a silent default.
+SIM_KEYS: Schema = {
+    "schema_version": VALUE,
+    "seed": VALUE,
+    "geometry": {"hsa_spacing_mm": VALUE, "handedness": VALUE},
+    "hsa": dict.fromkeys(
+        (
+            "rest_length_mm",
+            "rest_length_sd_mm",
+            "slope_mm_per_deg",
+            "slope_rel_sd",
+            "offset_mm",
+            "offset_sd_mm",
+            "stiffness_n_per_mm",
+            "stiffness_rel_sd",
+            "stiffness_gain",
+            "bending_stiffness_n_mm2",
+            "twist_deg_per_mm",
+            "yaw_stretches_hsas",
+            "rigid_end_mm",
+            "length_bow_mm",
+            "creep_time_constant_s",
+            "hysteresis_mm",
+        ),
+        VALUE,
+    ),
+    "platform": {"mass_kg": VALUE, "com_offset_mm": VALUE, "gravity_m_s2": VALUE},
+    "servo": dict.fromkeys(
+        (
+            "pulse_at_0deg_us",
+            "us_per_deg",
+            "pulse_offset_sd_us",
+            "slope_rel_sd",
+            "seconds_per_turn",
+            "deadband_us",
+            "theta_limits_deg",
+            "initial_theta_deg",
+        ),
+        VALUE,
+    ),
+    "mocap": dict.fromkeys(
+        (
+            "rate_hz",
+            "latency_s",
+            "position_noise_mm",
+            "rotation_noise_deg",
+            "mean_error_mm",
+            "frame_drop_rate",
+            "untracked_fraction",
+            "untracked_mean_frames",
+            "frames",
+            "base_position_m",
+            "base_yaw_deg",
+            "base_tilt_deg",
+            "base_markers_centroid_mm",
+            "platform_markers_centroid_mm",
+        ),
+        VALUE,
+    ),
+    "physics": {"tick_hz": VALUE, "resolve_tolerance_mm": VALUE},
+    NOTES: FREE,  # the user's own notes: free-form, never read
+}
 
 
 HANDS = {"right": 1.0, "left": -1.0}
@@ -94,8 +158,9 @@ class SimConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], label: str) -> SimConfig:
         """Every number is checked against a physical range (NaN, inf and wrong types are
-        refused too): a bad value is one ConfigError naming the file, key, value, range."""
-        r = ConfigReader(data, label)
+        refused too): a bad value is one ConfigError naming the file, key, value, range.
+        Sections and keys outside :data:`SIM_KEYS` are refused first."""
+        r = ConfigReader(data, label, SIM_KEYS)
 
         def num(
             key: str,
