@@ -29,6 +29,7 @@ import numpy as np
 
 from hsa_cli.errors import FitError
 from hsa_cli.model import HSA_NAMES, Model, as_four
+from hsa_cli.pose_window import WindowPose, window_pose  # noqa: F401  (hsa fit --raw)
 from hsa_cli.rotations import mean_quat_xyzw  # noqa: F401  (fitting.mean_quat_xyzw)
 
 STRUCTURES = ("symmetric", "paper", "full", "circulant", "uncoupled")
@@ -989,51 +990,6 @@ def holdout_errors(
 
 
 RIGID_END_GRID_MM = tuple(float(a) for a in range(0, 31, 2))  # --rigid-end auto: 0..30 mm
-
-
-# ---------------------------------------------------------------------------------------
-# Recomputing a state from raw samples (``hsa fit --raw``)
-
-
-@dataclass(frozen=True)
-class WindowPose:
-    """One body's pose over a state's settled window: mean position (3,) m, mean
-    quaternion (4,) xyzw, number of valid samples used and the valid fraction."""
-
-    position_m: np.ndarray
-    quat_xyzw: np.ndarray
-    n_valid: int
-    valid_fraction: float
-
-
-def window_pose(
-    time_s: np.ndarray,
-    position_m: np.ndarray,
-    quat_xyzw: np.ndarray,
-    tracking_valid: np.ndarray,
-    t_from_s: float,
-    t_to_s: float,
-) -> WindowPose:
-    """Mean pose of the samples with ``t_from_s <= time_s <= t_to_s`` that are tracked.
-
-    time_s (N,), position_m (N, 3), quat_xyzw (N, 4), tracking_valid (N,) bool. With no valid
-    sample in the window the pose is NaN and n_valid 0 (the caller leaves the state out).
-    """
-    t = np.asarray(time_s, dtype=float)
-    inside = (t >= t_from_s) & (t <= t_to_s)
-    pos = np.asarray(position_m, dtype=float)[inside]
-    quat = np.asarray(quat_xyzw, dtype=float)[inside]
-    ok = (
-        np.asarray(tracking_valid, dtype=bool)[inside]
-        & np.all(np.isfinite(pos), axis=1)
-        & np.all(np.isfinite(quat), axis=1)
-    )
-    n_in = int(inside.sum())
-    n_ok = int(ok.sum())
-    frac = n_ok / n_in if n_in else 0.0
-    if n_ok == 0:
-        return WindowPose(np.full(3, np.nan), np.full(4, np.nan), 0, frac)
-    return WindowPose(pos[ok].mean(axis=0), mean_quat_xyzw(quat[ok]), n_ok, frac)
 
 
 # ---------------------------------------------------------------------------------------

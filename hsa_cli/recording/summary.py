@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from hsa_cli.pose_window import mean_pose
 from hsa_cli.recording.arrays import PoseArrays
 from hsa_cli.rotations import mean_quat_xyzw as mean_quaternion_xyzw
 from hsa_cli.rotations import rotation_angle_rad as rotation_angles_rad
@@ -28,40 +29,20 @@ STATUSES = ("settled", "timeout", "bad")
 
 
 def body_summary(pose: PoseArrays) -> dict[str, Any]:
-    """Mean and spread of one body's samples, using only tracking-valid finite samples.
+    """Mean and spread of one body's samples (``pose_window.mean_pose``: tracking-valid,
+    finite samples with a quaternion of norm > 0.5, the rule ``hsa fit --raw`` uses too).
 
     position_m (3,) mean; quat_xyzw (4,) eigenvector mean; position_sd_m (3,) sample
     standard deviation (ddof 1; 0 for one sample); rotation_sd_rad RMS angle from the
     mean; valid_fraction of all given samples. NaN where there is nothing to average.
     """
-    n = len(pose)
-    ok = (
-        np.asarray(pose.tracking_valid, bool)
-        & np.all(np.isfinite(pose.position_m), axis=1)
-        & np.all(np.isfinite(pose.quat_xyzw), axis=1)
-        & (np.linalg.norm(pose.quat_xyzw, axis=1) > 0.5)
-        if n
-        else np.zeros(0, bool)
-    )
-    k = int(ok.sum())
-    if k == 0:
-        return {
-            "position_m": [math.nan] * 3,
-            "quat_xyzw": [math.nan] * 4,
-            "position_sd_m": [math.nan] * 3,
-            "rotation_sd_rad": math.nan,
-            "valid_fraction": 0.0 if n else math.nan,
-        }
-    p = pose.position_m[ok]
-    q = pose.quat_xyzw[ok]
-    mean_q = mean_quaternion_xyzw(q)
-    ang = rotation_angles_rad(q, mean_q)
+    w = mean_pose(pose.position_m, pose.quat_xyzw, pose.tracking_valid)
     return {
-        "position_m": p.mean(axis=0).tolist(),
-        "quat_xyzw": mean_q.tolist(),
-        "position_sd_m": (p.std(axis=0, ddof=1) if k > 1 else np.zeros(3)).tolist(),
-        "rotation_sd_rad": float(np.sqrt(np.mean(ang**2))),
-        "valid_fraction": k / n,
+        "position_m": w.position_m.tolist(),
+        "quat_xyzw": w.quat_xyzw.tolist(),
+        "position_sd_m": w.position_sd_m.tolist(),
+        "rotation_sd_rad": w.rotation_sd_rad,
+        "valid_fraction": w.valid_fraction,
     }
 
 
