@@ -277,8 +277,11 @@ def read_toml(explicit: str | Path | None, name: str) -> tuple[dict[str, Any], s
 
 
 def as_four(v: Any) -> tuple[float, float, float, float]:
-    """Four floats (a length-4 sequence) as a typed 4-tuple."""
-    a, b, c, d = (float(x) for x in v)
+    """Four floats (a length-4 sequence) as a typed 4-tuple; another length is a ValueError."""
+    vals = [float(x) for x in v]
+    if len(vals) != 4:
+        raise ValueError(f"expected 4 numbers (HSAs A, B, C, D), got {len(vals)}")
+    a, b, c, d = vals
     return (a, b, c, d)
 
 
@@ -388,11 +391,13 @@ class Model:
         return TwistLaw(
             yaw_deg_per_deg=float(tw.yaw_deg_per_deg),
             yaw0_deg=float(tw.yaw0_deg),
-            e_mm=tuple(float(x) for x in tw.length_e_mm),
-            c_mm=tuple(float(x) for x in tw.length_c_mm),
+            # as_four: exactly four numbers, or a ValueError (a 1-tuple of terms would
+            # broadcast over all four HSAs in lengths_from_angles_twist, an empty one vanish)
+            e_mm=as_four(tw.length_e_mm),
+            c_mm=as_four(tw.length_c_mm),
             tau_scale_deg=float(tw.tau_scale_deg),
             rigid_end_mm=float(self.rigid_end_mm),
-            handedness=tuple(float(h) for h in self.handedness),
+            handedness=as_four(self.handedness),
         )
 
     def replace(self, **changes: Any) -> Model:

@@ -214,3 +214,12 @@ def test_rig_geometry_handedness_and_rigid_end(tmp_path):
         msg = str(exc.value)
         assert msg.startswith(f"{p}: ") and "\n" not in msg and message in msg, msg
         assert f"'geometry.{key}'" in msg, msg
+
+
+def test_law_refuses_twist_terms_that_are_not_four_numbers():
+    # mypy --check-untyped-defs: law() built its 4-tuples with tuple(generator); a Twist made
+    # in code with one term would broadcast it over all four HSAs, none would vanish
+    one = full_model().replace(twist=Twist(length_e_mm=(0.5,)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="expected 4 numbers"):
+        one.law()
+    assert full_model().law().e_mm == (0.1, -0.2, 0.3, -0.4)
