@@ -2,11 +2,12 @@
 recordings of one run made by different tools (a mocap-only take and a servo log).
 
 - Sweep pieces (a ``sweep_grid`` in the metadata, or /sweep/state messages) are merged with
-  the rule ``hsa fit`` uses (:func:`hsa_cli.sweep_data.merge_sweep_pieces`): pieces in the
-  order given, the later piece wins for a state recorded twice. The winning summaries go
-  to /sweep/state, the replaced ones to /sweep/state_replaced (same schema; nothing is
-  lost, and no reader takes them for states), so ``hsa fit ALL.mcap`` fits exactly what
-  ``hsa fit A.mcap B.mcap`` fits.
+  the rule ``hsa fit`` and ``hsa sweep --resume`` use
+  (:func:`hsa_cli.sweep_pieces.merge_sweep_pieces`): pieces in the order given; for a state
+  recorded twice a settled record beats an unsettled one, among equals the later wins. The
+  winning summaries go to /sweep/state, the set-aside ones to /sweep/state_replaced (same
+  schema; nothing is lost, and no reader takes them for states), so ``hsa fit ALL.mcap``
+  fits exactly what ``hsa fit A.mcap B.mcap`` fits.
 - Every other message (frames, tracking, /tf, servo state and targets, foreign channels)
   is copied as it is, all files interleaved by log time.
 - The same topic in two files over overlapping times is refused (one line), unless both
@@ -54,7 +55,7 @@ from hsa_cli.recording.layouts import (
 from hsa_cli.recording.mcap_file import McapFile, Sink
 from hsa_cli.recording.writer import producer_metadata
 
-REPLACED_TOPIC = "/sweep/state_replaced"  # sweep states a later piece re-recorded
+REPLACED_TOPIC = "/sweep/state_replaced"  # sweep states the merge rule set aside
 # Static transforms (the Z-up frame for viewers): every file has the same one at its start;
 # not two sources of one signal, so never an overlap, and an identical copy is kept once.
 TF_STATIC = "/tf_static"

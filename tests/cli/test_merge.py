@@ -125,13 +125,14 @@ def test_fit_of_the_merged_file_is_the_fit_of_the_pieces(tmp_path):
         merged = json.loads(run("fit", out, "--json", *extra).stdout)
         _same_fit(pieces, merged)
         assert merged["states"]["planned"] == 81 and merged["states"]["missing"] == 0
-    # the other order: the timed-out re-records win, in the pieces and in the merged file
+    # the other order: the settled records still beat the later timeouts (a settled state
+    # wins whichever piece holds it), in the pieces and in the merged file
     out2 = tmp_path / "ba.mcap"
     assert run("merge", b, a, "-o", out2).exit_code == 0
     pieces = json.loads(run("fit", b, a, "--json").stdout)
     merged = json.loads(run("fit", out2, "--json").stdout)
     _same_fit(pieces, merged)
-    assert merged["states"]["not_settled"] == 10
+    assert merged["states"]["not_settled"] == pieces["states"]["not_settled"] == 0
 
 
 def test_interrupted_piece_is_flagged_like_the_fit_does(tmp_path):

@@ -159,12 +159,14 @@ def test_sweep_pieces_later_wins_and_replaced_are_kept_apart(tmp_path):
     replaced = rec.messages(M.REPLACED_TOPIC)
     assert len(replaced) == 10 and {s["status"] for s in replaced} == {"timeout"}
     assert rec.metadata["sweep_states_replaced"] == "10"
-    # the other order: a's timed-out records win, b's settled ones are the replaced
+    # the other order: a settled state beats a timed-out one whichever piece holds it
+    # (hsa_cli.sweep_pieces): b's settled records still win, a's later timeouts are replaced
     M.merge_recordings([b, a], out, force=True)
     rec = read_recording(out)
-    timeouts = [s for s in rec.sweep_states if s["status"] == "timeout"]
-    assert len(timeouts) == 10
-    assert {s["status"] for s in rec.messages(M.REPLACED_TOPIC)} == {"settled"}
+    assert len(rec.sweep_states) == 81
+    assert all(s["status"] == "settled" for s in rec.sweep_states)
+    replaced = rec.messages(M.REPLACED_TOPIC)
+    assert len(replaced) == 10 and {s["status"] for s in replaced} == {"timeout"}
 
 
 def test_sweep_grids_that_disagree_are_refused(tmp_path):
