@@ -140,6 +140,7 @@ def decide_creep(data: SweepData, creep: str) -> CreepDecision:
     frames after each move of the sweep recordings (:mod:`hsa_cli.creep`), left off with
     the reason when the recordings have no such frames or no state's decay fits."""
     from hsa_cli import creep as creep_mod
+    from hsa_cli.creep_windows import decay_windows
     from hsa_cli.recording import read_recording
 
     if creep == "off":
@@ -154,7 +155,7 @@ def decide_creep(data: SweepData, creep: str) -> CreepDecision:
             modes.add(mode)
             if mode in ("none", "window"):
                 continue  # no frames after the moves (window: only the record windows)
-            windows += creep_mod.decay_windows(rec, data.rig)
+            windows += decay_windows(rec, data.rig)
     if not windows:
         if modes <= {"none"}:
             why = "the sweep recordings have no mocap frames (--log-frames none)"

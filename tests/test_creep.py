@@ -150,6 +150,7 @@ def test_the_twins_creep_is_recovered_from_a_sweep(tmp_path):
     from typer.testing import CliRunner
 
     from hsa_cli.cli.app import app
+    from hsa_cli.creep_windows import decay_windows
     from hsa_cli.model import load_rig
     from hsa_cli.recording import read_recording
 
@@ -159,7 +160,7 @@ def test_the_twins_creep_is_recovered_from_a_sweep(tmp_path):
     )
     assert r.exit_code == 0, r.output
     rec = read_recording(out)
-    windows = creep.decay_windows(rec, load_rig())
+    windows = decay_windows(rec, load_rig())
     assert len(windows) == 15  # 16 states, the first has no known previous position
     est = creep.estimate_creep(windows)
     assert est.n_used >= 12

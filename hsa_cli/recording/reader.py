@@ -41,6 +41,7 @@ import numpy as np
 import zstandard
 
 from hsa_cli.errors import RecordingError
+from hsa_cli.inputs import open_input
 from hsa_cli.recording.arrays import PoseArrays, RecoveryInfo, ServoArrays, TopicInfo
 from hsa_cli.recording.decode import (
     Bodies,
@@ -49,7 +50,6 @@ from hsa_cli.recording.decode import (
     decode_servo,
     decode_tracking,
 )
-from hsa_cli.recording.inputs import open_input
 from hsa_cli.recording.layouts import (
     JSON_ENCODING,
     META_NAME,
