@@ -35,6 +35,7 @@ from hsa_cli.protocols import (
 )
 from hsa_cli.recorder import Recorder
 from hsa_cli.run_stop import FIRST_ONLY, signal_name, signum_of
+from hsa_cli.servo_stop import stop_servos  # the stop after an early end (hsa sweep's too)
 from hsa_cli.trajectory import DEG_PER_S_PER_RPM, Trajectory
 
 TICK_S = 0.005  # longest wait between two looks at the mocap stream and the servo log
@@ -101,19 +102,6 @@ class PlayRun:
             f"keyframe {self.keyframe + 1}/{self.keyframes_total} ({self.label!r}) at "
             f"t = {self.t_s:.1f} s"
         )
-
-
-def stop_failure_text(stop_exc: BaseException, cause: BaseException | None) -> str:
-    """Why the servo stop after an early end failed, short: "the same fault" when it is
-    the error that ended the run again (a link that no longer answers)."""
-    if (
-        cause is not None
-        and type(stop_exc) is type(cause)
-        and not isinstance(cause, KeyboardInterrupt)
-    ):
-        return "the same fault"
-    text = str(stop_exc).split(";")[0].strip() or type(stop_exc).__name__
-    return text if len(text) <= 100 else text[:97] + "..."
 
 
 class PlayHooks:
@@ -316,12 +304,9 @@ def play_trajectory(
         run.complete = True
     except BaseException as exc:  # Ctrl-C/SIGTERM at a safe point, a rig fault, disk full
         pending = exc
-        try:
-            servos.stop(on_interrupt)
-            run.servos_stopped = True
-        except (Exception, KeyboardInterrupt) as stop_exc:  # e.g. the link itself is gone
-            run.servos_stopped = False
-            run.stop_failure = stop_failure_text(stop_exc, exc)
+        failure = stop_servos(servos, on_interrupt, exc)  # fails when the link is gone
+        run.servos_stopped = failure is None
+        run.stop_failure = failure or ""
         raise
     finally:
         if stop is not None:  # finishing the file: a signal now waits for it

@@ -39,6 +39,7 @@ from hsa_cli.mocap import MocapFrame
 from hsa_cli.protocols import Clock, MocapSource, ServoPort, SweepSink, VirtualClock
 from hsa_cli.recorder import Recorder
 from hsa_cli.rotations import rotvec_relative
+from hsa_cli.servo_stop import stop_servos
 
 # STATUSES: the outcome of a state in its hsa.SweepState summary; SweepPiece: one earlier
 # recording of a sweep, as --resume gives it (the one piece type and merge rule)
@@ -1543,17 +1544,9 @@ class SweepRunner:
         """Stop per on_interrupt after an early end; never raises (the link may be gone).
         ``result.stop_failure`` says why it failed, short ("the same fault" when it is the
         error that ended the run again)."""
-        try:
-            self.servos.stop(self.on_interrupt)
-            result.servos_stopped = True
-        except (Exception, KeyboardInterrupt) as exc:
-            result.servos_stopped = False
-            cause = result.error
-            if cause is not None and type(exc) is type(cause):
-                result.stop_failure = "the same fault"
-            else:
-                text = str(exc).split(";")[0].strip() or type(exc).__name__
-                result.stop_failure = text if len(text) <= 100 else text[:97] + "..."
+        failure = stop_servos(self.servos, self.on_interrupt, result.error)
+        result.servos_stopped = failure is None
+        result.stop_failure = failure or ""
 
     def run(self) -> SweepResult:
         """Run the plan; returns what happened (never raises for a per-state fault)."""

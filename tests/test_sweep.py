@@ -431,6 +431,10 @@ class FakeServos:
     def pulses_us(self):
         return 1442.4 + 0.64 * self.positions_deg()
 
+    def degrees_from_pulses(self, pulses_us):
+        p = np.asarray(pulses_us, dtype=float)
+        return np.where(p > 0, (p - 1442.4) / 0.64, np.nan)
+
     def set_speed_rpm(self, rpm):
         self.speed_rpm = rpm
 

@@ -52,6 +52,7 @@ from hsa_cli.cli.stopping import (
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.files import check_new_output
 from hsa_cli.model import load_rig
+from hsa_cli.servo_stop import stop_servos
 from hsa_cli.sweep import (
     LOG_FRAMES,
     NOMINAL_FULL_SPEED_RPM,
@@ -524,12 +525,6 @@ def run_sweep(
     }
     if plan_run is not None:
         metadata["sweep_plan"] = plan_run.describe()
-    slopes = np.array([s.us_per_deg for s in rig.servos])
-    zeros = np.array([s.pulse_at_0deg_us for s in rig.servos])
-
-    def pulse_to_theta(pulses_us: np.ndarray) -> np.ndarray:
-        return np.where(pulses_us > 0, (pulses_us - zeros) / slopes, np.nan)
-
     if bar is None:
         bar = SweepBar(
             plan,
@@ -571,7 +566,8 @@ def run_sweep(
                     settle=settle,
                     settings=settings,
                     progress=bar,
-                    pulse_to_theta=pulse_to_theta,
+                    # the servo array's own calibration (hsa play and hsa log use it too)
+                    pulse_to_theta=servos.degrees_from_pulses,
                     on_interrupt=rig.on_interrupt,
                     step_offset=0 if result is None else len(result.summaries),
                     creep=creep,  # what earlier stages learnt of the rig's creep
@@ -641,13 +637,9 @@ def run_sweep(
 def _stop_servos(servos: Any, rig: Any, result: SweepResult) -> None:
     """Stop the servos (rig.on_interrupt) after a run ended between two stages; never
     raises (the link may be gone): ``result`` says whether it went out."""
-    try:
-        servos.stop(rig.on_interrupt)
-        result.servos_stopped = True
-    except (Exception, KeyboardInterrupt) as exc:
-        result.servos_stopped = False
-        text = str(exc).split(";")[0].strip() or type(exc).__name__
-        result.stop_failure = text if len(text) <= 100 else text[:97] + "..."
+    failure = stop_servos(servos, rig.on_interrupt, result.error)
+    result.servos_stopped = failure is None
+    result.stop_failure = failure or ""
 
 
 def _deferral(runner: SweepRunner) -> Callable[[bool], bool]:
