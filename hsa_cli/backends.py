@@ -4,10 +4,14 @@ Every hardware command calls :func:`open_rig` with its ``--port``, ``--mocap`` a
 values and gets one handle::
 
     with open_rig(port=port, mocap=mocap, rig_flag=rig_flag, rig=rig) as h:
-        h.servos   # ServoArray or None
-        h.mocap    # MocapSource or None
+        h.servos   # ServoArray (or None with need_servos=False)
+        h.mocap    # MocapSource (or None with need_mocap=False)
         h.sim      # SimRig or None (ground truth for simulated runs)
         h.clock    # the clock every wait must use
+        h.emulator # the in-process Maestro behind the servos (an EmulatedDevice) or None
+
+The handle is typed by what was needed (``RigHandle[ServoArray, MocapSource]`` by default,
+``open_rig``'s overloads), so mypy checks a command's use of its servos and source.
 
 Back-ends by value:
 
@@ -36,11 +40,22 @@ import contextlib
 import importlib
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Generic, Literal, TypedDict, TypeVar, Unpack, overload
 
 from hsa_cli.clock import Clock, FastClock, RealClock
 from hsa_cli.errors import InputError
 from hsa_cli.model import Rig
+from hsa_cli.protocols import EmulatedDevice, MocapSource
+
+if TYPE_CHECKING:
+    from hsa_cli.hardware.servos import ServoArray
+    from hsa_cli.sim.config import SimConfig
+    from hsa_cli.sim.rig import SimRig
+
+# what a SERVO_PORTS opener returns: the pyserial URL the Maestro driver opens, and the
+# in-process device behind it (None for a real port)
+ServoPortOpener = Callable[[str, Rig, Clock], tuple[str, EmulatedDevice | None]]
+MocapSourceOpener = Callable[..., MocapSource]  # (url, clock=clock) -> a connected source
 
 # a name ("sim") or a URL scheme ("natnet://") -> "module:attribute" or a callable
 # (python-can's BACKENDS table)
@@ -81,31 +96,48 @@ def _resolve(entry: str | Callable[..., Any]) -> Callable[..., Any]:
     return obj
 
 
-def servo_port_opener(port: str) -> Callable[..., tuple[str, Any]] | None:
+def servo_port_opener(port: str) -> ServoPortOpener | None:
     """The registered opener for ``port`` (by name, e.g. "sim", or URL scheme), or None
     for a device path or pyserial URL the Maestro driver opens itself."""
     entry = _lookup(SERVO_PORTS, port)
     return None if entry is None else _resolve(entry)
 
 
-def mocap_source_opener(url: str) -> Callable[..., Any] | None:
+def mocap_source_opener(url: str) -> MocapSourceOpener | None:
     """The registered opener for a --mocap URL's scheme (``natnet``), or None."""
     entry = _lookup(MOCAP_SOURCES, url)
     return None if entry is None else _resolve(entry)
 
 
-class RigHandle:
-    """The opened back-ends of one command; closes all of them (also as a context manager)."""
+# What a handle holds: ServoArray, or ServoArray | None when the command did not need
+# servos (open_rig's overloads say which); the same for the motion capture.
+_Servos = TypeVar("_Servos", bound="ServoArray | None", covariant=True)
+_Mocap = TypeVar("_Mocap", bound="MocapSource | None", covariant=True)
+
+
+class RigHandle(Generic[_Servos, _Mocap]):
+    """The opened back-ends of one command; closes all of them (also as a context manager).
+
+    ``servos`` (a ServoArray) and ``mocap`` (a MocapSource) are typed by what
+    :func:`open_rig` guarantees: not None when the command needed them (``need_servos``,
+    ``need_mocap``, the defaults), else possibly None. ``sim``: the SimRig or None.
+    """
 
     def __init__(
-        self, servos: Any, mocap: Any, sim: Any, clock: Clock, emulator: Any = None
+        self,
+        servos: _Servos,
+        mocap: _Mocap,
+        sim: SimRig | None,
+        clock: Clock,
+        emulator: EmulatedDevice | None = None,
     ) -> None:
-        self.servos = servos
-        self.mocap = mocap
+        self.servos: _Servos = servos
+        self.mocap: _Mocap = mocap
         self.sim = sim
         self.clock = clock
-        # The Maestro emulator behind the servos when there is one (fault injection, tests).
-        self.emulator = emulator if emulator is not None else getattr(sim, "emulator", None)
+        # The Maestro emulator behind the servos when there is one (fault injection, tests):
+        # the simulated rig's under --rig sim, the servo back-end's under --port sim.
+        self.emulator = emulator
         self._closed = False
 
     @property
@@ -123,19 +155,24 @@ class RigHandle:
         if self._closed:
             return
         self._closed = True
-        for part in (self.servos, self.mocap, self.sim):
-            if part is not None:
-                with contextlib.suppress(Exception):
-                    part.close()
+        _close_all(self.servos, self.mocap, self.sim)
 
-    def __enter__(self) -> RigHandle:
+    def __enter__(self) -> RigHandle[_Servos, _Mocap]:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
 
-def _sim_config(sim_config: Any, seed: int | None):
+def _close_all(servos: ServoArray | None, mocap: MocapSource | None, sim: SimRig | None) -> None:
+    """Close each part that is open, best effort (the way out of a command or a failure)."""
+    for part in (servos, mocap, sim):
+        if part is not None:
+            with contextlib.suppress(Exception):
+                part.close()
+
+
+def _sim_config(sim_config: SimConfig | str | Path | None, seed: int | None) -> SimConfig:
     from hsa_cli.sim.config import SimConfig, load_sim_config
 
     cfg = (
@@ -150,6 +187,55 @@ def _sim_config(sim_config: Any, seed: int | None):
     return cfg
 
 
+class RigOptions(TypedDict, total=False):
+    """The keywords of :func:`open_rig` other than ``rig`` and the two ``need_*``."""
+
+    port: str | None
+    mocap: str | None
+    rig_flag: str | None
+    clock: Clock | None
+    sim_config: SimConfig | str | Path | None
+    seed: int | None
+    real_time: bool
+    frames: str | None
+
+
+@overload
+def open_rig(
+    *,
+    rig: Rig,
+    need_servos: Literal[True] = True,
+    need_mocap: Literal[True] = True,
+    **options: Unpack[RigOptions],
+) -> RigHandle[ServoArray, MocapSource]: ...
+
+
+@overload
+def open_rig(  # type: ignore[overload-overlap]  # both True: the first overload's
+    *,
+    rig: Rig,
+    need_servos: Literal[True] = True,
+    need_mocap: bool,
+    **options: Unpack[RigOptions],
+) -> RigHandle[ServoArray, MocapSource | None]: ...
+
+
+@overload
+def open_rig(
+    *,
+    rig: Rig,
+    need_servos: bool,
+    need_mocap: Literal[True] = True,
+    **options: Unpack[RigOptions],
+) -> RigHandle[ServoArray | None, MocapSource]: ...
+
+
+@overload
+def open_rig(
+    *, rig: Rig, need_servos: bool, need_mocap: bool, **options: Unpack[RigOptions]
+) -> RigHandle[ServoArray | None, MocapSource | None]: ...
+
+
 def open_rig(
     *,
     port: str | None = None,
@@ -157,13 +243,13 @@ def open_rig(
     rig_flag: str | None = None,
     rig: Rig,
     clock: Clock | None = None,
-    sim_config: Any = None,
+    sim_config: SimConfig | str | Path | None = None,
     seed: int | None = None,
     real_time: bool = False,
     frames: str | None = None,
     need_servos: bool = True,
     need_mocap: bool = True,
-) -> RigHandle:
+) -> RigHandle[ServoArray | None, MocapSource | None]:
     """Open servos and/or motion capture for a command (see the module doc for the values).
 
     ``sim_config``: a SimConfig, a path to a sim TOML, or None (./configs/sim.toml or the
@@ -208,7 +294,10 @@ def open_rig(
             "clock or use --rig sim"
         )
 
-    servos = mocap_source = sim = emulator = None
+    servos: ServoArray | None = None
+    mocap_source: MocapSource | None = None
+    sim: SimRig | None = None
+    emulator: EmulatedDevice | None = None
     try:
         if both_sim:
             from hsa_cli.hardware.servos import open_servos
@@ -217,12 +306,12 @@ def open_rig(
             sim = SimRig(rig, _sim_config(sim_config, seed), clock, frames=frames)
             servos = open_servos(sim.port_url, rig, clock)
             mocap_source = sim.mocap
-            return RigHandle(servos, mocap_source, sim, clock)
+            return RigHandle(servos, mocap_source, sim, clock, sim.emulator)
         if port is not None:
             from hsa_cli.hardware.servos import open_servos
 
             servos = open_servos(port, rig, clock)
-            emulator = getattr(servos, "emulator", None)
+            emulator = servos.emulator
         if mocap == "sim":
             from hsa_cli.sim.rig import SimRig
 
@@ -234,8 +323,5 @@ def open_rig(
             mocap_source = open_mocap(mocap, clock=clock)
         return RigHandle(servos, mocap_source, sim, clock, emulator)
     except BaseException:
-        for part in (servos, mocap_source, sim):
-            if part is not None:
-                with contextlib.suppress(Exception):
-                    part.close()
+        _close_all(servos, mocap_source, sim)
         raise

@@ -22,6 +22,12 @@ is a parameter (``Recorder(pulse_to_theta=...)``) or a protocol here
   ``write_servo_state``, ``write_servo_targets``, ``flush`` (a ``RecordingWriter``; tests
   use lists). :class:`SweepSink` adds ``write_sweep_state``; :class:`FinishingSink` adds
   ``add_metadata`` and ``close`` (what a run that finishes its own file needs).
+* :class:`FileSink`     - a :class:`RecordingSink` that is one file, named by ``path``
+  (``hsa log``'s loop names it when a write fails).
+* :class:`NetworkMocapSource` - a source over sockets (the NatNet client) that reports
+  what it noticed while connecting: ``warnings`` and ``rcvbuf_granted``.
+* :class:`EmulatedDevice` - the in-process far end of an emulated serial port (the Maestro
+  emulator): ``process(data) -> reply`` and ``vanished``.
 * :class:`StopControl`  - a run's stop requests: ``check()`` at safe points, ``defer_to``.
 * :class:`Clock` (from hsa_cli.clock) and :class:`VirtualClock` (``advance_to``: time
   that moves only when slept on, where waiting is free and each poll call costs).
@@ -30,6 +36,7 @@ is a parameter (``Recorder(pulse_to_theta=...)``) or a protocol here
 from __future__ import annotations
 
 from collections.abc import Callable
+from os import PathLike
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -42,8 +49,11 @@ if TYPE_CHECKING:
 __all__ = [
     "Clock",
     "DescribedMocapSource",
+    "EmulatedDevice",
+    "FileSink",
     "FinishingSink",
     "MocapSource",
+    "NetworkMocapSource",
     "OnTick",
     "RecordingSink",
     "ServoPort",
@@ -85,6 +95,17 @@ class DescribedMocapSource(MocapSource, Protocol):
     Motive id, parent, markers), the simulated rig's own two bodies."""
 
     def body_descriptions(self) -> list[BodyDescription]: ...
+
+
+@runtime_checkable
+class NetworkMocapSource(MocapSource, Protocol):
+    """A source over sockets (``hsa_cli.hardware.natnet.NatNetClient``) that reports what it
+    noticed while connecting: ``warnings`` (one line each: a unicast/multicast mismatch, a
+    receive buffer smaller than asked) and ``rcvbuf_granted`` (socket name -> receive buffer
+    bytes the OS granted). ``hsa log`` shows both and records the buffers."""
+
+    warnings: list[str]
+    rcvbuf_granted: dict[str, int]
 
 
 @runtime_checkable
@@ -136,6 +157,14 @@ class RecordingSink(Protocol):
 
 
 @runtime_checkable
+class FileSink(RecordingSink, Protocol):
+    """A sink that is one file (``RecordingWriter``): ``path`` names it in error messages."""
+
+    @property
+    def path(self) -> str | PathLike[str]: ...
+
+
+@runtime_checkable
 class SweepSink(RecordingSink, Protocol):
     """A sink for the sweep: commanded targets, per-state summaries, flushes."""
 
@@ -159,6 +188,18 @@ class FinishingSink(RecordingSink, Protocol):
     def add_metadata(self, name: str, data: dict[str, Any]) -> None: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class EmulatedDevice(Protocol):
+    """The far end of an in-process serial port (``hsa_cli.sim.MaestroEmulator``, behind the
+    ``hsasim://`` URL handler and ``ServoArray.emulator``): ``process(data)`` answers the
+    bytes written with the reply bytes (raising ``serial.SerialException`` once the device
+    has vanished); ``vanished`` is True once it has gone (unplugged)."""
+
+    vanished: bool
+
+    def process(self, data: bytes) -> bytes: ...
 
 
 @runtime_checkable

@@ -7,8 +7,15 @@ import pytest
 from hsa_cli.backends import open_rig
 from hsa_cli.clock import FastClock, RealClock
 from hsa_cli.errors import InputError
+from hsa_cli.hardware.natnet import NatNetClient, parse_natnet_url
 from hsa_cli.hardware.servos import ServoArray
 from hsa_cli.model import load_rig
+from hsa_cli.protocols import (
+    DescribedMocapSource,
+    EmulatedDevice,
+    NetworkMocapSource,
+    ServoPort,
+)
 from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.rig import SimRig
 
@@ -50,6 +57,23 @@ def test_mocap_sim_alone(rig):
     with open_rig(mocap="sim", rig=rig, need_servos=False) as h:
         assert h.servos is None and h.sim is not None
         assert h.mocap.poll(0.1)
+        # no servos, so no emulator behind them (the simulated rig's own is h.sim.emulator)
+        assert h.emulator is None and h.simulated
+
+
+def test_the_handle_holds_what_the_protocols_say(rig):
+    """The typed boundary: what open_rig hands a command satisfies the Protocols its
+    attributes are typed with (hsa_cli.protocols), on every back-end kind."""
+    with open_rig(rig_flag="sim", rig=rig) as h:
+        assert isinstance(h.servos, ServoPort) and isinstance(h.mocap, DescribedMocapSource)
+        assert isinstance(h.emulator, EmulatedDevice) and h.emulator is h.sim.emulator
+        assert h.servos.emulator is None  # the rig's emulator is behind the hsasim:// URL
+        assert not isinstance(h.mocap, NetworkMocapSource)  # no sockets, nothing to report
+    with open_rig(port="sim", rig=rig, need_mocap=False) as h:
+        assert isinstance(h.emulator, EmulatedDevice) and h.emulator is h.servos.emulator
+    client = NatNetClient(parse_natnet_url("natnet://127.0.0.1"))  # not connected
+    assert isinstance(client, NetworkMocapSource)
+    assert client.warnings == [] and client.rcvbuf_granted == {}
 
 
 def test_seed_and_config_reach_the_twin(rig, tmp_path):

@@ -59,8 +59,8 @@ import contextlib
 import math
 import signal
 import threading
-from collections.abc import Callable, Iterator
-from typing import Any
+from collections.abc import Iterator
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -80,6 +80,7 @@ from hsa_cli.hardware.maestro import (
     MaestroErrors,
 )
 from hsa_cli.model import Rig
+from hsa_cli.protocols import EmulatedDevice, OnTick  # on_tick(t_s) while a move blocks
 
 SPEED_TOLERANCE = 0.05
 DEFAULT_STEP_HZ = 50.0
@@ -95,8 +96,22 @@ SHIELDED_SIGNALS: tuple[signal.Signals, ...] = tuple(
     getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
 )
 
-OnTick = Callable[[float], None]
-"""``on_tick(t_s)``: called with ``clock.now()`` while a motion blocks (module doc)."""
+
+# floats (one servo, the twin's per-tick loop) or arrays of one shape ((4,): A..D)
+_Num = TypeVar("_Num", float, np.ndarray)
+
+
+def pulse_from_theta_us(theta_deg: _Num, pulse_at_0deg_us: _Num, us_per_deg: _Num) -> _Num:
+    """The linear servo calibration (``ServoConfig``): pulse_us = pulse_at_0deg_us +
+    us_per_deg * theta_deg, elementwise, unrounded and unchecked. The one formula the driver
+    and the simulated twin (with its units' true constants) both use."""
+    return pulse_at_0deg_us + us_per_deg * theta_deg
+
+
+def theta_from_pulse_deg(pulse_us: _Num, pulse_at_0deg_us: _Num, us_per_deg: _Num) -> _Num:
+    """The inverse of :func:`pulse_from_theta_us`: theta_deg = (pulse_us -
+    pulse_at_0deg_us) / us_per_deg, elementwise (a pulse of 0 is not special here)."""
+    return (pulse_us - pulse_at_0deg_us) / us_per_deg
 
 
 @contextlib.contextmanager
@@ -218,7 +233,9 @@ class ServoArray:
         self.pulse_min_us = np.array([s.pulse_min_us for s in rig.servos])
         self.pulse_max_us = np.array([s.pulse_max_us for s in rig.servos])
         self.speed_rpm: float | None = None
-        self.emulator: Any = None  # set by open_servos("sim"): the in-process Maestro
+        # set by open_servos for a back-end with an in-process device ("sim": the Maestro
+        # emulator), for fault injection and tests; None on a real port
+        self.emulator: EmulatedDevice | None = None
         self.last_mode = "none"  # how the last move was made (for logs and tests)
         self.target_deg: np.ndarray | None = None  # last commanded angles (4,)
         self._streaming = False  # a host-stepped ramp is being streamed (is_moving)
@@ -256,9 +273,14 @@ class ServoArray:
                     f"servo {name}: {t} deg is outside servos.theta_min_deg..theta_max_deg "
                     f"= {lo:g}..{hi:g} deg ({self.rig.source}); nothing was sent"
                 )
-        pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
+        pulses = self._quarter_pulses(theta)
         self._check_window(pulses, theta)
         return pulses
+
+    def _quarter_pulses(self, theta_deg: np.ndarray) -> np.ndarray:
+        """Pulses (4,) us for angles (4,) deg, rounded to the Maestro's quarter-us; unchecked."""
+        pulses = pulse_from_theta_us(theta_deg, self.pulse_at_0deg_us, self.us_per_deg)
+        return np.round(pulses * 4.0) / 4.0
 
     def _check_window(self, pulses: np.ndarray, theta: np.ndarray | None = None) -> None:
         for i, name in enumerate(self.names):
@@ -427,7 +449,7 @@ class ServoArray:
             else:
                 reach = np.minimum(np.abs(delta), omega_deg_s * k * dt)
                 theta = start + np.sign(delta) * reach
-            pulses = np.round((self.pulse_at_0deg_us + self.us_per_deg * theta) * 4.0) / 4.0
+            pulses = self._quarter_pulses(theta)
             self._check_window(pulses, theta)
             self._send_pulses(pulses)
             if k == n_steps:
@@ -543,7 +565,7 @@ class ServoArray:
         """Angles (4,) deg for output pulses (4,) us through the calibration (NaN where a
         pulse is 0, i.e. the channel is off); no I/O, so a logger reads the pulses once."""
         p = np.asarray(pulses_us, dtype=float)
-        theta = (p - self.pulse_at_0deg_us) / self.us_per_deg
+        theta = theta_from_pulse_deg(p, self.pulse_at_0deg_us, self.us_per_deg)
         return np.where(p > 0, theta, np.nan)
 
     def is_moving(self) -> bool:

@@ -14,9 +14,11 @@ from hsa_cli.hardware.servos import (
     ServoArray,
     open_servos,
     plan_speed,
+    pulse_from_theta_us,
     rpm_from_speed_units,
     sim_home_us,
     speed_units_exact,
+    theta_from_pulse_deg,
 )
 from hsa_cli.model import load_rig
 from hsa_cli.sim.maestro_emulator import MaestroEmulator
@@ -438,3 +440,37 @@ def test_error_register_still_read_with_on_tick(servos, clock):
     assert np.allclose(
         [emu.target_us(ch) for ch in range(4)], sim_home_us(servos.rig)[:4], atol=0.125
     )
+
+
+def test_one_calibration_formula_for_the_driver_the_config_and_the_twin(servos, rig):
+    """pulse_from_theta_us/theta_from_pulse_deg are ServoConfig's map, to the bit, on
+    floats and (4,) arrays; the array's conversions and the twin's true map are them."""
+    from hsa_cli.sim.config import load_sim_config
+    from hsa_cli.sim.twin import Twin
+
+    theta = np.array([0.0, 33.3, 97.25, 180.0])
+    for s in rig.servos:
+        for t in theta:
+            p = pulse_from_theta_us(float(t), s.pulse_at_0deg_us, s.us_per_deg)
+            assert isinstance(p, float) and p == s.pulse_from_theta(t)
+            assert theta_from_pulse_deg(p, s.pulse_at_0deg_us, s.us_per_deg) == (
+                s.theta_from_pulse(p)
+            )
+    p0 = np.array([s.pulse_at_0deg_us for s in rig.servos])
+    upd = np.array([s.us_per_deg for s in rig.servos])
+    pulses = pulse_from_theta_us(theta, p0, upd)
+    assert np.array_equal(
+        pulses, [s.pulse_from_theta(t) for s, t in zip(rig.servos, theta, strict=True)]
+    )
+    assert np.array_equal(servos.pulses_for(theta), np.round(pulses * 4.0) / 4.0)
+    back = servos.degrees_from_pulses(pulses)
+    assert np.array_equal(
+        back, [s.theta_from_pulse(p) for s, p in zip(rig.servos, pulses, strict=True)]
+    )
+    assert np.isnan(servos.degrees_from_pulses([0.0, *pulses[1:]])[0])  # off stays NaN
+    twin = Twin(load_sim_config().replace(seed=4), rig.channels)
+    for j in range(4):
+        c0, c1 = twin.servo_pulse_at_0deg_us[j], twin.servo_us_per_deg[j]
+        p = twin.true_pulse_from_theta(j, 77.7)
+        assert p == pulse_from_theta_us(77.7, c0, c1)
+        assert twin.true_theta_from_pulse(j, p) == theta_from_pulse_deg(p, c0, c1)
