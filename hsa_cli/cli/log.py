@@ -18,8 +18,9 @@ import math
 import shlex
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.table import Table
@@ -41,6 +42,19 @@ from hsa_cli.cli.common import (
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.shutdown import Terminated
 
+if TYPE_CHECKING:
+    from rich.live import Live
+
+    from hsa_cli.backends import RigHandle
+    from hsa_cli.clock import Clock
+    from hsa_cli.hardware.servos import ServoArray
+    from hsa_cli.live import LiveServer
+    from hsa_cli.model import Rig
+    from hsa_cli.protocols import MocapSource, ServoPort
+    from hsa_cli.recorder import PulseToTheta
+    from hsa_cli.recording import RecordingWriter
+    from hsa_cli.recording.logger import LogStatus
+
 PLAIN_PROGRESS_S = 5.0  # one progress line this often when stderr is not a terminal
 LIVE_PROGRESS_S = 0.25
 
@@ -48,11 +62,11 @@ LIVE_PROGRESS_S = 0.25
 def _open(
     port: str | None,
     mocap: str | None,
-    rig: Any,
+    rig: Rig,
     fast: bool,
     seed: int | None,
     rig_flag: str | None = None,
-) -> Any:
+) -> RigHandle[ServoArray | None, MocapSource]:
     from hsa_cli.backends import open_rig
 
     return open_rig(
@@ -67,7 +81,7 @@ def _open(
     )
 
 
-def _drops(st: Any) -> str:
+def _drops(st: LogStatus) -> str:
     src = st.source
     text = (
         f"dropped {st.dropped_frames}, kernel drops {src.get('kernel_drops', 0)}, "
@@ -77,7 +91,7 @@ def _drops(st: Any) -> str:
     return text
 
 
-def _status_table(st: Any, out: Path) -> Table:
+def _status_table(st: LogStatus, out: Path) -> Table:
     t = Table(title=f"hsa log -> {out}  ({st.elapsed_s:.1f} s)", title_justify="left")
     t.add_column("body")
     t.add_column("samples", justify="right")
@@ -93,14 +107,14 @@ def _status_table(st: Any, out: Path) -> Table:
     return t
 
 
-def _servo_text(st: Any) -> str:
+def _servo_text(st: LogStatus) -> str:
     if not (st.servo_samples or st.servo_errors):
         return ""
     errors = f", {st.servo_errors} read errors" if st.servo_errors else ""
     return f" | servos {st.servo_samples} ({st.servo_rate_hz:.0f} Hz{errors})"
 
 
-def progress_line(st: Any) -> str:
+def progress_line(st: LogStatus) -> str:
     """One line of progress for a log file or a pipe (no terminal control, no wrapping)."""
     tracked = " ".join(
         f"{name} {100.0 * b.tracked / b.samples:.0f}%"
@@ -122,7 +136,7 @@ class _Progress:
         self.verbose = verbose
         self.terminal = enabled and err_console.is_terminal
         self.interval_s = LIVE_PROGRESS_S if self.terminal else PLAIN_PROGRESS_S
-        self._live: Any = None
+        self._live: Live | None = None
         self._next_line_s = -math.inf
 
     def __enter__(self) -> _Progress:
@@ -139,7 +153,7 @@ class _Progress:
                 self._live.__exit__(None, None, None)
             self._live = None
 
-    def status(self, st: Any, final: bool = False) -> None:
+    def status(self, st: LogStatus, final: bool = False) -> None:
         if not self.enabled:
             return
         if self._live is not None:
@@ -161,7 +175,7 @@ def _line(text: str) -> None:
     sys.stderr.flush()
 
 
-def _writer(out: Path, force: bool, **kwargs: Any) -> Any:
+def _writer(out: Path, force: bool, **kwargs: Any) -> RecordingWriter:
     from hsa_cli.recording import RecordingWriter
 
     return RecordingWriter(out, force=force, label="--out", **kwargs)
@@ -169,11 +183,11 @@ def _writer(out: Path, force: bool, **kwargs: Any) -> Any:
 
 def run_log(
     out: Path,
-    mocap: Any,
-    clock: Any,
-    rig: Any,
+    mocap: MocapSource,
+    clock: Clock,
+    rig: Rig,
     *,
-    servos: Any = None,
+    servos: ServoPort | None = None,
     duration_s: float | None = None,
     servo_hz: float = 50.0,
     simulated: bool = False,
@@ -184,9 +198,9 @@ def run_log(
     force: bool = False,
     stream_timeout_s: float | None = None,
     verbose: bool = False,
-    should_stop: Any = None,
-    pulse_to_theta: Any = None,
-    live_server: Any = None,
+    should_stop: Callable[[], bool] | None = None,
+    pulse_to_theta: PulseToTheta | None = None,
+    live_server: LiveServer | None = None,
 ) -> dict[str, Any]:
     """Open the writer, run the logging loop, finish the file; returns the summary.
 
@@ -199,6 +213,7 @@ def run_log(
     ``live_server``: a ``hsa_cli.live.LiveServer`` the writer tees every message to (the
     live view, ``--live``); None: the file only.
     """
+    from hsa_cli.protocols import NetworkMocapSource
     from hsa_cli.recording.logger import (
         DEFAULT_STREAM_TIMEOUT_S,
         log_session,
@@ -209,9 +224,13 @@ def run_log(
     if stream_timeout_s is None:
         stream_timeout_s = DEFAULT_STREAM_TIMEOUT_S
     command = " ".join(["hsa", *(shlex.quote(a) for a in sys.argv[1:])])
-    st = None
+    st: LogStatus | None = None
     close_error: HsaError | None = None
-    rcvbuf = dict(getattr(mocap, "rcvbuf_granted", None) or {})
+    # what a socket source (NatNet) noticed while connecting; the simulated rig has none
+    rcvbuf: dict[str, int] = {}
+    warnings: list[str] = []
+    if isinstance(mocap, NetworkMocapSource):
+        rcvbuf, warnings = dict(mocap.rcvbuf_granted), list(mocap.warnings)
     with stop_requests() as stops:
         meta = {"servo_hz": servo_hz} if servos is not None else None
         w = _writer(
@@ -230,7 +249,7 @@ def run_log(
         try:
             progress = _Progress(out, live, verbose)
             with progress:
-                for text in getattr(mocap, "warnings", None) or []:
+                for text in warnings:
                     if live:
                         _line(f"warning: {text}")
                 for which, size in rcvbuf.items():
@@ -285,7 +304,7 @@ def run_log(
                             **{f"source_{k}": v for k, v in st.source.items()},
                         },
                     )
-            counts = dict(getattr(w, "message_counts", {}))
+            counts = dict(w.message_counts)
             try:
                 w.close()
             except OSError as exc:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hsa_cli.errors import HardwareError, HsaError, MocapError
-from hsa_cli.protocols import Clock, MocapSource, ServoReader
+from hsa_cli.protocols import Clock, FileSink, MocapSource, ServoReader
 from hsa_cli.recorder import PulseToTheta, Recorder
 from hsa_cli.run_stop import FIRST_ONLY, StopRequests
 from hsa_cli.shutdown import Terminated
@@ -147,17 +147,16 @@ def _rate(times: deque, now: float, t_start: float, window_s: float = 1.0) -> fl
     return (len(times) - 1) / span if span > 0 else 0.0
 
 
-def _write_error(writer: Any, exc: OSError, st: LogStatus) -> HsaError:
-    path = getattr(writer, "path", "the recording")
+def _write_error(writer: FileSink, exc: OSError, st: LogStatus) -> HsaError:
     return HsaError(
-        f"{path}: cannot write the recording ({exc.strerror or exc}); stopped "
+        f"{writer.path}: cannot write the recording ({exc.strerror or exc}); stopped "
         f"after {st.frames} frames and {st.servo_samples} servo samples, the "
         "file is finished up to there"
     )
 
 
 def log_session(
-    writer: Any,
+    writer: FileSink,
     mocap: MocapSource,
     clock: Clock,
     *,
@@ -176,6 +175,7 @@ def log_session(
     or a fault (see the module doc); never raises for those: the caller finishes the file,
     then raises ``status.error`` if set.
 
+    writer: a FileSink (``RecordingWriter``; its ``path`` names the file in a write error).
     servos: a ServoReader (``pulses_us()``, ``positions_deg()``, ``is_moving()``), sampled
     every 1/servo_hz s of clock time by a :class:`hsa_cli.recorder.Recorder`;
     ``pulse_to_theta(pulses)`` (the servo port's ``degrees_from_pulses``) saves the second

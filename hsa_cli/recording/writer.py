@@ -51,6 +51,7 @@ from hsa_cli.recording.layouts import (
 from hsa_cli.recording.mcap_file import MSG_HDR, OP_MESSAGE, McapFile, Sink
 
 if TYPE_CHECKING:
+    from hsa_cli.model import Rig
     from hsa_cli.recording.reader import Recording
 
 _MSG_HDR = MSG_HDR.pack
@@ -172,7 +173,7 @@ class RecordingWriter:
         self,
         path: str | Path,
         *,
-        rig: Any = None,
+        rig: Rig | None = None,
         command: str | None = None,
         metadata: dict[str, Any] | None = None,
         simulated: bool = False,
@@ -192,7 +193,7 @@ class RecordingWriter:
     ) -> None:
         self.path = Path(path)
         if up_axis is None:
-            up_axis = str(getattr(rig, "up_axis", "y")) if rig is not None else "y"
+            up_axis = rig.up_axis if rig is not None else "y"
         if up_axis not in UP_AXES:
             raise RecordingError(f"up_axis {up_axis!r}: expected one of {', '.join(UP_AXES)}")
         self.up_axis = up_axis
@@ -237,7 +238,7 @@ class RecordingWriter:
 
     def _start(
         self,
-        rig: Any,
+        rig: Rig | None,
         command: str | None,
         metadata: dict[str, Any] | None,
         simulated: bool,
@@ -276,14 +277,14 @@ class RecordingWriter:
         if source is not None:
             meta["source"] = source
         if rig is not None:
-            meta["rig_config"] = str(getattr(rig, "source", ""))
-            meta["base_body"] = str(getattr(rig, "base_body", ""))
-            meta["platform_body"] = str(getattr(rig, "platform_body", ""))
+            meta["rig_config"] = rig.source
+            meta["base_body"] = rig.base_body
+            meta["platform_body"] = rig.platform_body
         for key, value in (metadata or {}).items():
             meta[str(key)] = value if isinstance(value, str) else json.dumps(jsonable(value))
         self.metadata = meta
         self._mcap.add_metadata(META_NAME, meta)
-        rig_text = getattr(rig, "text", "") if rig is not None else ""
+        rig_text = rig.text if rig is not None else ""
         if rig_text:
             now_ns = _time_ns(self._clock.now())
             self._mcap.add_attachment(
