@@ -12,7 +12,7 @@ import contextlib
 import threading
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -20,7 +20,13 @@ from hsa_cli.cli.common import ConfigOpt, JsonOpt, console, print_json
 from hsa_cli.clock import RealClock
 from hsa_cli.errors import HardwareError, HsaError, InputError
 from hsa_cli.model import Rig, load_rig
-from hsa_cli.sim.config import load_sim_config
+from hsa_cli.sim.config import SimConfig, load_sim_config
+
+if TYPE_CHECKING:
+    from hsa_cli.mocap import MocapFrame
+    from hsa_cli.protocols import MocapSource
+    from hsa_cli.sim.natnet_server import NatNetServer
+    from hsa_cli.sim.serial_sim import PtyBridge
 
 sim_app = typer.Typer(help="The simulated rig (physical twin) as a service.", no_args_is_help=True)
 
@@ -57,11 +63,11 @@ class _FrameFeed:
 
     MAX_BEHIND = 4
 
-    def __init__(self, mocap: Any) -> None:
+    def __init__(self, mocap: MocapSource) -> None:
         self.mocap = mocap
-        self.buffer: collections.deque = collections.deque()
+        self.buffer: collections.deque[MocapFrame] = collections.deque()
 
-    def __call__(self) -> Any:
+    def __call__(self) -> MocapFrame | None:
         self.buffer.extend(self.mocap.poll(0.0))
         while len(self.buffer) > self.MAX_BEHIND:
             self.buffer.popleft()
@@ -78,9 +84,9 @@ class ServeSession:
     def __init__(
         self,
         rig: Rig,
-        sim_config: Any = None,
+        sim_config: SimConfig | None = None,
         *,
-        natnet_version=(4, 1),
+        natnet_version: tuple[int, int] = (4, 1),
         host: str = "127.0.0.1",
         command_port: int = 0,
         seed: int | None = None,
@@ -94,13 +100,13 @@ class ServeSession:
         if seed is not None:
             cfg = cfg.replace(seed=seed)
         self.sim = SimRig(rig, cfg, RealClock(), frames=frames)
-        self.bridge = None
-        self.server = None
+        self.bridge: PtyBridge | None = None
+        self.server: NatNetServer | None = None
         try:
             self.bridge = PtyBridge(self.sim.emulator)
             self.server = NatNetServer(
                 _FrameFeed(self.sim.mocap),
-                natnet_version=tuple(natnet_version),
+                natnet_version=natnet_version,
                 rate_hz=cfg.mocap_rate_hz,
                 host=host,
                 command_port=command_port,
@@ -115,10 +121,14 @@ class ServeSession:
         self.mocap_url = self.server.url
 
     def close(self) -> None:
-        for part in (self.server, self.bridge):
-            if part is not None:
-                with contextlib.suppress(Exception):  # best effort on the way out
-                    part.stop() if hasattr(part, "stop") else part.close()
+        # best effort on the way out: the server first (no client sees a dead Maestro
+        # while frames still flow), then the pseudo-terminal, then the rig
+        if self.server is not None:
+            with contextlib.suppress(Exception):
+                self.server.stop()
+        if self.bridge is not None:
+            with contextlib.suppress(Exception):
+                self.bridge.close()
         self.sim.close()
 
     def __enter__(self) -> ServeSession:

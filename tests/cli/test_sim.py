@@ -95,3 +95,15 @@ def test_a_failed_serving_thread_is_one_line_not_a_traceback():
     )
     with pytest.raises(HardwareError, match="pseudo-terminal Maestro stopped .*device gone"):
         _serve_until(session, 1.0)
+
+
+def test_close_stops_the_server_and_the_bridge_then_the_rig():
+    rig = load_rig()
+    session = ServeSession(rig, load_sim_config())
+    server, bridge = session.server, session.bridge
+    assert server is not None and bridge is not None and server._threads
+    session.close()
+    assert server._threads == [] and server._cmd_sock is None  # NatNetServer.stop()
+    assert bridge._stop.is_set()  # PtyBridge.close()
+    assert session.sim._closed
+    session.close()  # twice: nothing left to stop, no error

@@ -24,6 +24,22 @@ def test_url_handler_with_plain_pyserial():
     port.close()
 
 
+def test_url_port_of_a_vanished_device_hands_out_what_came_then_fails():
+    """protocol_hsasim reads the device's ``vanished`` (protocols.EmulatedDevice): bytes
+    already received are still read, then a read fails as pyserial's does on an unplugged
+    USB device; a write fails at once."""
+    emu = MaestroEmulator(FastClock())
+    port = serial.serial_for_url(register_emulator(emu), timeout=0.1)
+    port.write(bytes.fromhex("90 00"))  # Get Position: a 2-byte reply waits
+    emu.vanish()
+    assert port.read(2) != b""
+    with pytest.raises(serial.SerialException, match="readiness to read but returned no data"):
+        port.read(1)
+    with pytest.raises(serial.SerialException):
+        port.write(bytes.fromhex("90 00"))
+    port.close()
+
+
 def test_registered_names_are_unique_and_unregister():
     a = register_emulator(MaestroEmulator(FastClock()))
     b = register_emulator(MaestroEmulator(FastClock()))

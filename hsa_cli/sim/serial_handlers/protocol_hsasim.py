@@ -10,14 +10,19 @@ from __future__ import annotations
 
 import threading
 import urllib.parse
+from typing import TYPE_CHECKING
 
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
+if TYPE_CHECKING:
+    from hsa_cli.protocols import EmulatedDevice
+
 
 class Serial(SerialBase):
-    """A pyserial port whose far end is a ``MaestroEmulator`` (or anything with process())."""
+    """A pyserial port whose far end is a ``MaestroEmulator`` (any ``EmulatedDevice``)."""
 
     is_open: bool  # set by SerialBase.__init__ (pyserial has no type stubs)
+    _emulator: EmulatedDevice
 
     def open(self) -> None:
         if self._port is None:
@@ -29,7 +34,7 @@ class Serial(SerialBase):
         self._rx_lock = threading.Lock()
         self.is_open = True
 
-    def from_url(self, url: str):
+    def from_url(self, url: str) -> EmulatedDevice:
         from hsa_cli.sim.serial_sim import lookup_emulator
 
         parts = urllib.parse.urlsplit(url)
@@ -52,7 +57,7 @@ class Serial(SerialBase):
     def read(self, size: int = 1) -> bytes:
         if not self.is_open:
             raise PortNotOpenError()
-        if getattr(self._emulator, "vanished", False) and not self._rx:
+        if self._emulator.vanished and not self._rx:
             raise SerialException(
                 "device reports readiness to read but returned no data "
                 "(device disconnected or multiple access on port?)"
