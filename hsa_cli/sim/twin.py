@@ -26,9 +26,9 @@ While the servos are idle with unchanged pulses (most of a sweep) the twin *coas
 creep has a closed form and the equilibrium along it is interpolated from a few exact
 solves (see ``_Coast``), so a tick costs a few multiply-adds and the mocap model reads the
 platform's world pose from a table. ``Twin.coasting = False`` keeps the tick-by-tick path,
-the reference the tests compare the coasting path with.
-:func:`solve_equilibrium_scipy` is the independent reference (scipy on an energy written
-from the pose geometry) that tests compare it with.
+the reference the tests compare the coasting path with. The independent reference of the
+equilibrium (scipy on an energy written from the pose geometry) is test code:
+tests/sim/twin_reference.py.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from hsa_cli.errors import InputError
+from hsa_cli.hardware.servos import pulse_from_theta_us, theta_from_pulse_deg
 from hsa_cli.mocap import BodyPose
 from hsa_cli.rotations import matrix_from_quat_tuple as matrix_from_quat
 from hsa_cli.rotations import quat_conj, quat_mul, quat_multiply, quat_rotate
@@ -356,68 +357,6 @@ def chord_step(
     return a - da, b - db, s - ds, max(abs(ds), 100.0 * abs(da), 100.0 * abs(db))
 
 
-def energy_reference(q, free_mm, stiffness_n_per_mm, geo: Geometry) -> float:
-    """Total energy (N mm) written from the pose geometry with closed-form trigonometry:
-    an implementation independent of :func:`solve_equilibrium`'s series and Hessian."""
-    a, b, s = (float(x) for x in q)
-    alpha = math.hypot(a, b)
-    kappa = alpha / s
-    phi = math.atan2(b, a)
-    bx = np.array(geo.bx_mm)
-    by = np.array(geo.by_mm)
-    delta = bx * math.cos(phi) + by * math.sin(phi)
-    arcs = s * (1.0 - kappa * delta)
-    T = transform_from_arc(kappa, phi, s)
-    com = T[:3, :3] @ np.array(geo.com_mm) + T[:3, 3]
-    elastic = 0.5 * float(np.sum(np.asarray(stiffness_n_per_mm) * (arcs - free_mm) ** 2))
-    return elastic + geo.weight_n * float(com[2]) + 0.5 * geo.bending_n_mm2 * kappa**2 * s
-
-
-def solve_equilibrium_scipy(
-    free_mm, stiffness_n_per_mm, geo: Geometry
-) -> tuple[float, float, float]:
-    """Reference solution: scipy.optimize.minimize on :func:`energy_reference`."""
-    from scipy.optimize import minimize
-
-    free = np.asarray(free_mm, dtype=float)
-    k = np.asarray(stiffness_n_per_mm, dtype=float)
-    x0 = np.array([1e-3, 1e-3, float(np.mean(free))])
-    scale = np.array([1e-2, 1e-2, 1.0])  # a, b ~ 0.1 rad; sigma ~ 100 mm
-    res = minimize(
-        lambda z: energy_reference(z * scale, free, k, geo),
-        x0 / scale,
-        method="Nelder-Mead",
-        options={"xatol": 1e-9, "fatol": 1e-13, "maxiter": 20000, "maxfev": 40000},
-    )
-    res = minimize(
-        lambda z: energy_reference(z * scale, free, k, geo),
-        res.x,
-        method="BFGS",
-        options={"gtol": 1e-10},
-    )
-    a, b, s = res.x * scale
-    return float(a), float(b), float(s)
-
-
-def transform_from_arc(kappa: float, phi: float, s_mm: float, psi: float = 0.0) -> np.ndarray:
-    """4x4 T_BP (mm) of the constant-curvature pose (DESIGN.md), then a twist psi about P's z."""
-    ks = kappa * s_mm
-    if kappa * s_mm < 1e-9:
-        p = np.array([0.0, 0.0, s_mm])
-    else:
-        p = np.array(
-            [
-                math.cos(phi) * (1 - math.cos(ks)) / kappa,
-                math.sin(phi) * (1 - math.cos(ks)) / kappa,
-                math.sin(ks) / kappa,
-            ]
-        )
-    T = np.eye(4)
-    T[:3, :3] = _rz(phi) @ _ry(ks) @ _rz(-phi) @ _rz(psi)
-    T[:3, 3] = p
-    return T
-
-
 def _rz(t: float) -> np.ndarray:
     c, s = math.cos(t), math.sin(t)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -594,11 +533,17 @@ class Twin:
         return [k * (1.0 + g * t) for k, t in zip(self.k0_n_per_mm, theta_deg, strict=True)]
 
     def true_theta_from_pulse(self, hsa: int, pulse_us: float) -> float:
-        """The angle (deg, unclamped) the shaft of HSA index ``hsa`` goes to for a pulse."""
-        return (pulse_us - self.servo_pulse_at_0deg_us[hsa]) / self.servo_us_per_deg[hsa]
+        """The angle (deg, unclamped) the shaft of HSA index ``hsa`` goes to for a pulse:
+        the driver's calibration formula with this unit's true constants."""
+        return theta_from_pulse_deg(
+            pulse_us, self.servo_pulse_at_0deg_us[hsa], self.servo_us_per_deg[hsa]
+        )
 
     def true_pulse_from_theta(self, hsa: int, theta_deg: float) -> float:
-        return self.servo_pulse_at_0deg_us[hsa] + self.servo_us_per_deg[hsa] * theta_deg
+        """The pulse (us) that sends the shaft of HSA index ``hsa`` to ``theta_deg``."""
+        return pulse_from_theta_us(
+            theta_deg, self.servo_pulse_at_0deg_us[hsa], self.servo_us_per_deg[hsa]
+        )
 
     def hsa_index(self, channel: int) -> int:
         try:
@@ -705,7 +650,7 @@ class Twin:
             if p <= 0:  # no pulse: the servo is limp and stays where it is
                 mv[j] = False
                 continue
-            tgt = (p - p0[j]) / upd[j]
+            tgt = theta_from_pulse_deg(p, p0[j], upd[j])
             tgt = lo if tgt < lo else (hi if tgt > hi else tgt)
             err = tgt - th[j]
             if mv[j] or abs(err * upd[j]) > hdb:
@@ -1310,10 +1255,7 @@ class MocapModel:
             if twin.pose_version != self._cache_version:
                 self.world_poses(twin)
             (px, py, pz), (x, y, z, w) = self._plat_world
-        rx = w * qx + x * qw + y * qz - z * qy
-        ry = w * qy - x * qz + y * qw + z * qx
-        rz = w * qz + x * qy - y * qx + z * qw
-        rw = w * qw - x * qx - y * qy - z * qz
+        rx, ry, rz, rw = quat_mul((x, y, z, w), (qx, qy, qz, qw))  # the noise after the pose
         o = _new(BodyPose)
         _set_name(o, self.platform_name)
         _set_id(o, 2)

@@ -12,10 +12,12 @@ from hsa_cli.sim.config import load_sim_config
 from hsa_cli.sim.twin import (
     MocapModel,
     Twin,
-    energy_reference,
     matrix_from_quat,
     pose_from_configuration,
     solve_equilibrium,
+)
+from tests.sim.twin_reference import (
+    energy_reference,
     solve_equilibrium_scipy,
     transform_from_arc,
 )
