@@ -92,6 +92,7 @@ MAX_SPEED_UNITS = 3968  # beyond this the Maestro is effectively unlimited anywa
 # once it is above bit 6, and the small ones cannot leave the window by much).
 AGREE_US = 25.0
 POSITION_READS = 3  # reads of one channel before an implausible position is an error
+# a legitimate probe: the platform's signals (Windows has no SIGHUP)
 SHIELDED_SIGNALS: tuple[signal.Signals, ...] = tuple(
     getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
 )

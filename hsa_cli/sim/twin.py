@@ -52,16 +52,19 @@ HANDEDNESS = (1.0, -1.0, 1.0, -1.0)  # A/C one hand, B/D the other
 
 
 # BodyPose is a frozen dataclass whose __init__ costs ~4 us; at 120 Hz over a 2401-state
-# sweep that is a large share of the budget. Its slots' descriptors fill it in ~1 us with
-# exactly the same result (frozenness only guards __setattr__).
+# sweep that is a large share of the budget. Its slots' descriptors (hsa_cli.mocap declares
+# it slots=True) fill it in ~1 us with exactly the same result (frozenness only guards
+# __setattr__). The setters are inlined in the per-frame hot path (MocapModel.sample).
+_new = object.__new__
+(_set_name, _set_id, _set_pos, _set_quat, _set_valid, _set_err) = (
+    getattr(BodyPose, n).__set__
+    for n in ("name", "body_id", "position_m", "quat_xyzw", "tracking_valid", "mean_error_m")
+)
+
+
 def _make_body_pose_factory():
-    names = ("name", "body_id", "position_m", "quat_xyzw", "tracking_valid", "mean_error_m")
-    try:
-        setters = [getattr(BodyPose, n).__set__ for n in names]
-    except AttributeError:  # not slotted: use the constructor
-        return BodyPose
-    s0, s1, s2, s3, s4, s5 = setters
-    new = object.__new__
+    s0, s1, s2, s3, s4, s5 = _set_name, _set_id, _set_pos, _set_quat, _set_valid, _set_err
+    new = _new
 
     def make(name, body_id, position_m, quat_xyzw, tracking_valid=True, mean_error_m=0.0):
         o = new(BodyPose)
@@ -76,13 +79,7 @@ def _make_body_pose_factory():
     return make
 
 
-_body_pose = _make_body_pose_factory()
-# the same slot setters, inlined in the per-frame hot path (MocapModel.sample)
-_new = object.__new__
-(_set_name, _set_id, _set_pos, _set_quat, _set_valid, _set_err) = (
-    getattr(BodyPose, n).__set__
-    for n in ("name", "body_id", "position_m", "quat_xyzw", "tracking_valid", "mean_error_m")
-)
+_body_pose = _make_body_pose_factory()  # BodyPose(...), without its __init__
 
 # ---------------------------------------------------------------------------------------
 # Series of the functions of w = alpha^2 the pose needs; smooth at alpha = 0 (no NaN), and
