@@ -1183,6 +1183,9 @@ class SweepProgress:
     def state_done(self, k: int, summary: dict[str, Any]) -> None:
         pass
 
+    def add_stage(self, stage: SweepPlan) -> None:
+        """A further stage of the plan joins the run (hsa_cli.sweep_run.run_stages)."""
+
 
 class SweepRunner:
     """Drive ``plan`` on injected ``servos`` (a ServoPort: a ServoArray or a fake),
@@ -1620,11 +1623,14 @@ class ResumeSet:
     """What earlier recordings of a sweep hold: ``done`` (grid index -> summary of every
     completed state), ``used`` (labels of the recordings that hold at least one state) and
     ``empty`` (labels of sweep recordings with no state at all: a sweep stopped or killed
-    before its first state was written; there is nothing to resume from them)."""
+    before its first state was written; there is nothing to resume from them) and
+    ``end_s``, the latest last-message time of all of them (epoch s; None if none says):
+    a resumed run on the simulated rig starts after it."""
 
     done: dict[int, dict[str, Any]] = field(default_factory=dict)
     used: list[str] = field(default_factory=list)
     empty: list[str] = field(default_factory=list)
+    end_s: float | None = None
 
 
 def resume_set(pieces: Sequence[SweepPiece], grid: Grid, *, redo_bad: bool = False) -> ResumeSet:
@@ -1637,6 +1643,7 @@ def resume_set(pieces: Sequence[SweepPiece], grid: Grid, *, redo_bad: bool = Fal
     is listed in ``empty`` (the caller says so), not refused: it is what a sweep killed
     before its first state leaves."""
     merged = merge_sweep_pieces(pieces, empty_ok=True, grid=grid)
+    ends = [p.last_time_s for p in pieces if p.last_time_s is not None]
     return ResumeSet(
         done={
             idx: st
@@ -1645,6 +1652,7 @@ def resume_set(pieces: Sequence[SweepPiece], grid: Grid, *, redo_bad: bool = Fal
         },
         used=[pieces[i].label for i in merged.used],
         empty=[pieces[i].label for i in merged.empty],
+        end_s=max(ends) if ends else None,
     )
 
 

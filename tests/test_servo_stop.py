@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import pytest
 
-from hsa_cli.cli.sweep import _stop_servos as stop_between_stages
 from hsa_cli.errors import HardwareError, SerialTimeoutError
 from hsa_cli.servo_stop import MAX_FAILURE_CHARS, stop_failure_text, stop_servos
 from hsa_cli.sweep import SweepResult
+from hsa_cli.sweep_run import stop_after_stage
 
 
 class Servos:
@@ -41,10 +41,6 @@ def test_stop_servos_never_raises():
     assert stop_servos(Servos(HardwareError("again")), "hold", cause) == "the same fault"
 
 
-class _Rig:
-    on_interrupt = "hold"
-
-
 @pytest.mark.parametrize(
     ("cause", "want"),
     [(None, "no reply"), (HardwareError("choosing the stage failed"), "the same fault")],
@@ -54,8 +50,8 @@ def test_the_stop_between_plan_stages_words_it_as_the_runner_does(cause, want):
     failed with the error that ended the run; the runner and hsa play say 'the same
     fault' there."""
     result = SweepResult(error=cause)
-    stop_between_stages(Servos(HardwareError("no reply; check the cable")), _Rig(), result)
+    stop_after_stage(Servos(HardwareError("no reply; check the cable")), "hold", result)
     assert result.servos_stopped is False and result.stop_failure == want
     result = SweepResult(error=cause)
-    stop_between_stages(Servos(), _Rig(), result)
+    stop_after_stage(Servos(), "hold", result)
     assert result.servos_stopped is True and result.stop_failure == ""

@@ -32,6 +32,8 @@ def test_run_loop_cores_import_no_recording_layer_no_mcap_no_cli_no_simulator():
         "hsa_cli.play",
         "hsa_cli.run_stop",
         "hsa_cli.sweep_pieces",
+        "hsa_cli.sweep_run",
+        "hsa_cli.servo_stop",
     ):
         assert _modules_after_import(module) == [], module
 

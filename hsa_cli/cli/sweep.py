@@ -1,10 +1,11 @@
 """`hsa sweep`: drive every state of the servo-angle grid, wait for each to settle, record.
 
 Thin: parse the options, build the plan (hsa_cli.sweep_plans: full, quick, adaptive) and
-the settle criterion (hsa_cli.sweep), open the rig back-ends (hsa_cli.backends), run
-``SweepRunner`` once per stage of the plan on one writer with a progress bar, print what
-happened. ``--dry-run`` prints the plan, its servo travel and expected duration, and every
-plan's rig time and predicted fit uncertainty side by side; it opens nothing.
+the settle criterion (hsa_cli.sweep), open the rig back-ends (hsa_cli.backends) and the
+recording writer, run the plan's stages on it with a progress bar (hsa_cli.sweep_run:
+one SweepRunner per stage, the metadata), print what happened. ``--dry-run`` prints the
+plan, its servo travel and expected duration, and every plan's rig time and predicted fit
+uncertainty side by side; it opens nothing.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -52,7 +52,6 @@ from hsa_cli.cli.stopping import (
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.files import check_new_output
 from hsa_cli.model import load_rig
-from hsa_cli.servo_stop import stop_servos
 from hsa_cli.sweep import (
     LOG_FRAMES,
     NOMINAL_FULL_SPEED_RPM,
@@ -63,9 +62,7 @@ from hsa_cli.sweep import (
     SweepPlan,
     SweepProgress,
     SweepResult,
-    SweepRunner,
     check_grid_safe,
-    creep_from_states,
     dwell_settings,
     grid_from_range,
     order_indices,
@@ -83,6 +80,7 @@ from hsa_cli.sweep_plans import (
     recorded_plan,
     sweep_plan_of,
 )
+from hsa_cli.sweep_run import RigBodies, final_plan_metadata, run_stages, sweep_metadata
 
 MAX_BAD_ROWS = 20
 
@@ -491,7 +489,9 @@ def run_sweep(
     done: dict[int, dict[str, Any]] | None = None,
     live: Any = None,
 ) -> SweepResult:
-    """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``.
+    """Run ``plan`` on an opened rig ``handle`` (servos, mocap, sim, clock) into ``out``: the
+    writer (metadata from :func:`hsa_cli.sweep_run.sweep_metadata`) around
+    :func:`hsa_cli.sweep_run.run_stages`.
 
     ``plan_run``: the plan's stages (hsa_cli.sweep_plans), ``plan`` being its first; each
     further stage (adaptive) is asked for with every state completed so far (``done``:
@@ -512,19 +512,7 @@ def run_sweep(
             "hsa sweep needs both servos and motion capture: expected --rig sim "
             "or --port PORT --mocap URL"
         )
-    metadata = {
-        "sweep_grid": plan.grid.describe(),
-        "sweep_order": plan.order,
-        "sweep_settle": dataclasses.asdict(settle),
-        "sweep_retries": settings.retries,
-        "sweep_log_frames": settings.log_frames,
-        "sweep_servo_hz": settings.servo_state_hz,
-        "sweep_states_planned": plan.n_states,
-        "sweep_states_skipped": plan.skipped,
-        "resumed_from": [str(p) for p in resume],
-    }
-    if plan_run is not None:
-        metadata["sweep_plan"] = plan_run.describe()
+    metadata = sweep_metadata(plan, settle, settings, [str(p) for p in resume], plan_run)
     if bar is None:
         bar = SweepBar(
             plan,
@@ -535,7 +523,6 @@ def run_sweep(
     writer = None
     closed = False
     result: SweepResult | None = None
-    done = dict(done or {})
     try:
         writer = RecordingWriter(
             out,
@@ -550,66 +537,24 @@ def run_sweep(
             live=live,  # the live view (hsa_cli.live.LiveServer) gets every message too
         )
         with bar.progress:
-            stage: SweepPlan | None = plan
-            # a resumed sweep starts from what the earlier pieces learnt of the rig's creep
-            creep = creep_from_states(done.values(), settle.model_learn_states) if done else None
-            while stage is not None:
-                runner = SweepRunner(
-                    stage,
-                    servos=servos,
-                    mocap=mocap,
-                    writer=writer,
-                    clock=clock,
-                    summarize=state_summary,
-                    base_body=rig.base_body,
-                    platform_body=rig.platform_body,
-                    settle=settle,
-                    settings=settings,
-                    progress=bar,
-                    # the servo array's own calibration (hsa play and hsa log use it too)
-                    pulse_to_theta=servos.degrees_from_pulses,
-                    on_interrupt=rig.on_interrupt,
-                    step_offset=0 if result is None else len(result.summaries),
-                    creep=creep,  # what earlier stages learnt of the rig's creep
-                )
-                creep = runner.creep
-                if stop is not None:
-                    if stop.requested:  # a signal between two stages: stop at once
-                        runner.request_stop()
-                    stop.defer_to(_deferral(runner))
-                try:
-                    part = runner.run()
-                finally:
-                    if stop is not None:  # between stages / finishing: a signal waits
-                        stop.defer_to(lambda first: True)
-                result = part if result is None else _joined(result, part)
-                if not part.complete or plan_run is None:
-                    break
-                done.update({int(s["index"]): s for s in part.summaries})
-                try:
-                    stage = plan_run.next_stage(done)
-                except (KeyboardInterrupt, HsaError, OSError) as exc:
-                    # choosing the next stage failed or was stopped: end like a stop
-                    if isinstance(exc, KeyboardInterrupt):
-                        result.interrupted = True
-                    else:
-                        result.error = exc
-                    _stop_servos(servos, rig, result)
-                    break
-                if stage is not None:
-                    bar.add_stage(stage)
-        if plan_run is not None and plan_run.name == "adaptive":
-            # the adaptive plan's states are known only now: a later record of the same
-            # name updates the keys (the reader merges records of one name in order)
-            whole = plan_run.as_plan()
-            writer.add_metadata(
-                META_NAME,
-                {
-                    "sweep_plan": plan_run.describe(),
-                    "sweep_states_planned": whole.n_states,
-                    "sweep_states_skipped": whole.skipped,
-                },
+            result = run_stages(
+                plan,
+                servos=servos,
+                mocap=mocap,
+                writer=writer,
+                clock=clock,
+                summarize=state_summary,
+                rig=RigBodies(rig.base_body, rig.platform_body, rig.on_interrupt),
+                settle=settle,
+                settings=settings,
+                progress=bar,
+                plan_run=plan_run,
+                done=done,
+                stop=stop,
             )
+        final = final_plan_metadata(plan_run)
+        if final is not None:
+            writer.add_metadata(META_NAME, final)
         closed = True
         try:
             writer.close()
@@ -632,30 +577,6 @@ def run_sweep(
             out.unlink(missing_ok=True)
     assert result is not None
     return result
-
-
-def _stop_servos(servos: Any, rig: Any, result: SweepResult) -> None:
-    """Stop the servos (rig.on_interrupt) after a run ended between two stages; never
-    raises (the link may be gone): ``result`` says whether it went out."""
-    failure = stop_servos(servos, rig.on_interrupt, result.error)
-    result.servos_stopped = failure is None
-    result.stop_failure = failure or ""
-
-
-def _deferral(runner: SweepRunner) -> Callable[[bool], bool]:
-    """A signal during ``runner``'s run stops it at its next safe point (False: at once)."""
-    return lambda first: not runner.request_stop()
-
-
-def _joined(first: SweepResult, then: SweepResult) -> SweepResult:
-    """Two stages' results as one run's: the summaries in order, the later stage's end
-    (its stop or error, and where: its steps are numbered on, ``step_offset``)."""
-    return dataclasses.replace(
-        then,
-        summaries=first.summaries + then.summaries,
-        planned=first.planned + then.planned,
-        t_start_s=first.t_start_s,
-    )
 
 
 def register(app: typer.Typer) -> None:
@@ -892,8 +813,7 @@ def register(app: typer.Typer) -> None:
                 )
             resume = [p for p, label in zip(resume, labels, strict=True) if label in pieces.used]
             completed = pieces.done
-            ends = [piece.last_time_s for piece in read if piece.last_time_s is not None]
-            resume_end_s = max(ends) if ends else None
+            resume_end_s = pieces.end_s
         plan_run = PlanRun(
             grid,
             plan_name,
