@@ -263,8 +263,8 @@ def render_report(
     c = data.counts
     console.print(
         f"[bold]hsa fit[/bold]: {len(data.inputs)} file(s), {c.records} state "
-        f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded, later "
-        f"file kept); used {c.used}, left out {c.not_settled} not settled and "
+        f"record(s), {c.unique} unique ({c.duplicates_replaced} re-recorded: settled "
+        f"kept, else the later); used {c.used}, left out {c.not_settled} not settled and "
         f"{c.low_tracking} with lost tracking"
     )
     coverage = coverage_line(data, recordings)
@@ -441,7 +441,8 @@ def fit_recordings(
             metavar="REC.mcap...",
             show_default=False,
             help="Sweep recordings (hsa sweep, or hsa import csv with a state column); several "
-            "files of one resumed sweep are merged by state index, the later file winning.",
+            "files of one resumed sweep are merged by state index (a settled record beats a "
+            "timed-out or bad one; among equals the later file wins).",
         ),
     ],
     config: ConfigOpt = None,

@@ -1,9 +1,10 @@
 """``hsa merge A.mcap B.mcap ... -o ALL.mcap``: one recording from several.
 
-The pieces of a resumed sweep are merged with ``hsa fit``'s rule (the later piece wins for a
-state recorded twice), so ``hsa fit ALL.mcap`` fits what ``hsa fit A.mcap B.mcap`` fits;
-recordings of one run with different topics (a Motive take and a servo log) are
-interleaved by log time. The work is ``hsa_cli.recording.merge`` (docs/merge.md).
+The pieces of a resumed sweep are merged with ``hsa fit``'s rule (for a state recorded
+twice a settled record beats a timed-out or bad one, among equals the later piece wins), so
+``hsa fit ALL.mcap`` fits what ``hsa fit A.mcap B.mcap`` fits; recordings of one run with
+different topics (a Motive take and a servo log) are interleaved by log time. The work is
+``hsa_cli.recording.merge`` (docs/merge.md).
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ def register(app: typer.Typer) -> None:
             list[Path],
             typer.Argument(
                 help="Recordings (.mcap) to merge: a resumed sweep's pieces in the order "
-                "they were recorded (the later wins for a state recorded twice), or "
-                "recordings of one run with different topics.",
+                "they were recorded (for a state recorded twice a settled record beats a "
+                "timed-out or bad one, among equals the later wins), or recordings of one "
+                "run with different topics.",
                 show_default=False,
             ),
         ],
@@ -44,11 +46,12 @@ def register(app: typer.Typer) -> None:
         """Merge a resumed sweep's pieces (or other recordings) into one recording file.
 
         Sweep pieces: the states are merged as `hsa fit` merges them (pieces in the order
-        given, the later wins for a state recorded twice; replaced states are kept on
-        /sweep/state_replaced). Everything else (frames, servo state and targets) is kept
-        and interleaved by log time. The same topic in two files over overlapping times is
-        refused unless the files are pieces of one sweep. The metadata says the file was
-        merged and from which files (name, SHA-256, data CRC).
+        given; for a state recorded twice a settled record beats a timed-out or bad one,
+        among equals the later wins; replaced states are kept on /sweep/state_replaced).
+        Everything else (frames, servo state and targets) is kept and interleaved by log
+        time. The same topic in two files over overlapping times is refused unless the
+        files are pieces of one sweep. The metadata says the file was merged and from which
+        files (name, SHA-256, data CRC).
         """
         from hsa_cli.recording.merge import merge_recordings
 
@@ -64,8 +67,8 @@ def register(app: typer.Typer) -> None:
         if sw is not None:
             what = (
                 f"{sw['unique']} sweep states from {len(sw['pieces']) - len(sw['left_out'])} "
-                f"piece(s) ({sw['duplicates_replaced']} re-recorded state(s) replaced by a "
-                "later piece)"
+                f"piece(s) ({sw['duplicates_replaced']} re-recorded state(s) replaced: settled "
+                "kept, else the later)"
             )
             if sw.get("planned") is not None:
                 what += f"; {sw['unique']} of {sw['planned']} planned states" + (

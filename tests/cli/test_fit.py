@@ -348,7 +348,7 @@ def test_bad_and_untracked_states_are_left_out_and_counted(tmp_path):
     assert _states(json.loads(r.stdout))["low_tracking"] == 0
 
 
-def test_resumed_sweep_later_file_wins(tmp_path):
+def test_resumed_sweep_settled_record_wins(tmp_path):
     # first file: states 0..49, the last ten timed out (the sweep was interrupted)
     a = write_sweep(
         tmp_path / "a.mcap", theta=GRID[:50], status={i: "timeout" for i in range(40, 50)}
@@ -363,9 +363,11 @@ def test_resumed_sweep_later_file_wins(tmp_path):
     assert st["not_settled"] == 0 and st["used"] == 81
     assert len(obj["inputs"]) == 2
     np.testing.assert_allclose(obj["beta0"], true_beta0(), atol=1e-6)
-    # the other order: the timed-out records win and are left out
+    # the other order: a settled record beats a timed-out one whichever file holds it
+    # (the one merge rule, hsa_cli.sweep_pieces): the same 81 states are used
     obj = json.loads(run("fit", b, a, "--structure", "full", "--json").stdout)
-    assert _states(obj)["not_settled"] == 10 and _states(obj)["used"] == 71
+    st = _states(obj)
+    assert st["not_settled"] == 0 and st["used"] == 81 and st["duplicates_replaced"] == 10
 
 
 def test_raw_recomputes_states_from_samples(tmp_path):
