@@ -282,6 +282,7 @@ def sim_reference(rig: Rig, port: str | None) -> tuple[Any, Reference, Any, Cloc
 
     handle = open_rig(port="sim", rig_flag="sim", rig=rig, need_mocap=False)
     sim = handle.sim
+    assert sim is not None  # rig_flag="sim" opens the simulated rig
     return handle.servos, sim.true_shaft_angle_deg, handle, handle.clock
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -80,13 +80,14 @@ def move(
         pulses = servos.move(theta, speed_rpm=speed_rpm, wait=wait or sim_rig)
         mode = servos.last_mode
         if sim_rig:
+            assert handle.sim is not None  # --rig sim opens the simulated rig
             handle.clock.sleep(SIM_SETTLE_S)
             truth = handle.sim.ground_truth()
         reached = servos.positions_deg() if wait or sim_rig or mode == "host" else None
         link = servos.link_stats()
     where = port if rig_flag is None else "the simulated rig"
     if json_out:
-        out = {
+        out: dict[str, Any] = {
             "port": port,
             "rig": rig_flag,
             "theta_deg": theta,

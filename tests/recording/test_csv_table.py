@@ -408,13 +408,11 @@ def test_a_hostile_attached_rig_counts_as_none(tmp_path, hostile):
     """export reads the recording's own rig.toml through hsa_cli.model.parse_toml: one
     nested 50 000 deep (tomllib: RecursionError) or with a 400 kB dotted key (quadratic
     memory) falls back to the usual lookup, like one that does not parse."""
-    from types import SimpleNamespace
+    import dataclasses
 
     from hsa_cli.rig_choice import rig_for_recording
 
-    rig = SimpleNamespace(
-        text=hostile, source="hostile", base_body="base", platform_body="platform"
-    )
+    rig = dataclasses.replace(load_rig(None), text=hostile, source="hostile")
     p = tmp_path / "h.mcap"
     with RecordingWriter(p, rig=rig, clock=FastClock(T0), background_flush=False) as w:
         w.write_mocap_frame(
