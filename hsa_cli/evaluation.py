@@ -44,6 +44,15 @@ from hsa_cli.model import HSA_NAMES, Model, Offset
 
 DEFAULT_PHI_MIN_ALPHA_DEG = 2.0
 UNKNOWN_SPEED = "unknown"
+# Samples per block of the evaluation (observe, predict, errors): the temporaries of a block
+# stay small whatever the recording's length. A multiple of kinematics.FK_BLOCK and
+# YAW_BLOCK (tests pin it), so the forward kinematics' own blocks fall where one call on
+# the whole array puts them and the numbers are the same bits.
+EVAL_BLOCK = 16_384
+# What an Evaluation keeps per sample (see evaluate): "stats" the errors and what groups
+# them (all the statistics need), "rows" also each sample's time and servo angles (the
+# --csv table), "all" also the observed and predicted quantities (the --plot figures).
+KEEP_LEVELS = ("stats", "rows", "all")
 
 # ---------------------------------------------------------------------------------------
 # Statistics
@@ -83,13 +92,18 @@ def stats_of(values: np.ndarray) -> Stats:
     if n == 0:
         nan = math.nan
         return Stats(nan, nan, nan, nan, nan, nan, 0)
+    # one scratch array for x*x and then |x| (the percentile partitions it in place): the
+    # same numbers as np.mean(x * x) and np.percentile(np.abs(x), 95), one copy fewer
+    scratch = np.multiply(x, x)
+    rmse = float(np.sqrt(np.mean(scratch)))
+    p95 = float(np.percentile(np.abs(x, out=scratch), 95.0, overwrite_input=True))
     return Stats(
         mean=float(np.mean(x)),
         sd=float(np.std(x, ddof=1)) if n > 1 else math.nan,
         min=float(np.min(x)),
         max=float(np.max(x)),
-        rmse=float(np.sqrt(np.mean(x * x))),
-        p95=float(np.percentile(np.abs(x), 95.0)),
+        rmse=rmse,
+        p95=p95,
         n=n,
     )
 
@@ -157,15 +171,19 @@ def aligned_angles(
             f"angles {ts[0]:.3f}..{ts[-1]:.3f} s (lag {lag_s:g} s); expected poses logged "
             "while the servos were"
         )
-    tk = tq[kept]
+    tk = tq[kept] if n_kept < t.size else tq
     if ts.size == 1:
         out = np.repeat(th, tk.size, axis=0)
     else:
-        # One searchsorted for all four channels (np.interp would search four times).
-        i = np.clip(np.searchsorted(ts, tk, side="right") - 1, 0, ts.size - 2)
-        span = ts[i + 1] - ts[i]
-        w = np.divide(tk - ts[i], span, out=np.zeros_like(tk), where=span > 0)
-        out = th[i] + w[:, None] * (th[i + 1] - th[i])
+        # One searchsorted for all four channels (np.interp would search four times), in
+        # blocks of EVAL_BLOCK samples: the temporaries stay small (same numbers).
+        out = np.empty((tk.size, 4))
+        for i0 in range(0, tk.size, EVAL_BLOCK):
+            tb = tk[i0 : i0 + EVAL_BLOCK]
+            i = np.clip(np.searchsorted(ts, tb, side="right") - 1, 0, ts.size - 2)
+            span = ts[i + 1] - ts[i]
+            w = np.divide(tb - ts[i], span, out=np.zeros_like(tb), where=span > 0)
+            out[i0 : i0 + EVAL_BLOCK] = th[i] + w[:, None] * (th[i + 1] - th[i])
     return Alignment(out, kept, int(t.size - n_kept))
 
 
@@ -208,8 +226,8 @@ class Samples:
     def __len__(self) -> int:
         return int(self.time_s.size)
 
-    def take(self, index: np.ndarray) -> Samples:
-        """The rows selected by a bool mask or integer index array."""
+    def take(self, index: np.ndarray | slice) -> Samples:
+        """The rows selected by a bool mask, integer index array or slice (a view)."""
         return Samples(*(getattr(self, f)[index] for f in _SAMPLE_FIELDS))
 
     @classmethod
@@ -230,6 +248,133 @@ _SAMPLE_FIELDS = (
     "speed_rpm",
     "source",
 )
+
+
+class SampleRows:
+    """What an :class:`Evaluation` keeps of its samples, one row per sample: the recording
+    index ``source`` (N,) int, the servo speed ``speed_rpm`` (N,) rpm (NaN unknown; stored
+    as a small table and an index), and, when kept (``keep`` "rows" or "all"), ``time_s``
+    (N,) s and ``theta_deg`` (N, 4). Asking for what was not kept is a ValueError.
+    """
+
+    __slots__ = ("_speed_index", "_speed_values", "_theta_deg", "_time_s", "source")
+
+    def __init__(
+        self,
+        source: np.ndarray,
+        speed_rpm: np.ndarray,
+        time_s: np.ndarray | None = None,
+        theta_deg: np.ndarray | None = None,
+    ) -> None:
+        speed = np.asarray(speed_rpm, dtype=float).reshape(-1)
+        values: np.ndarray
+        index: np.ndarray
+        if speed.size and (np.all(speed == speed[0]) or np.all(np.isnan(speed))):
+            values, index = speed[:1].copy(), np.zeros(speed.size, np.uint8)
+        else:  # np.unique: one NaN for all the unknown speeds
+            values, index = np.unique(speed, return_inverse=True)
+        self._set(source, values, index, time_s, theta_deg)
+
+    def _set(
+        self,
+        source: np.ndarray,
+        speed_values: np.ndarray,
+        speed_index: np.ndarray,
+        time_s: np.ndarray | None,
+        theta_deg: np.ndarray | None,
+    ) -> None:
+        src = np.asarray(source).reshape(-1)
+        self.source = src.astype(_small_int(src), copy=False)
+        index = np.asarray(speed_index).reshape(-1)
+        self._speed_values = speed_values
+        self._speed_index = index.astype(_small_int(index), copy=False)
+        if (time_s is None) != (theta_deg is None):
+            raise ValueError("time_s and theta_deg are kept together or not at all")
+        self._time_s = time_s
+        self._theta_deg = theta_deg
+
+    @classmethod
+    def of(cls, samples: Samples, keep: str = "all") -> SampleRows:
+        """The rows of ``samples`` an evaluation with ``keep`` holds."""
+        inputs = keep != "stats"
+        return cls(
+            samples.source,
+            samples.speed_rpm,
+            samples.time_s if inputs else None,
+            samples.theta_deg if inputs else None,
+        )
+
+    def __len__(self) -> int:
+        return int(self.source.size)
+
+    @property
+    def has_inputs(self) -> bool:
+        """Whether each sample's time and servo angles were kept."""
+        return self._time_s is not None
+
+    @property
+    def speed_rpm(self) -> np.ndarray:
+        """(N,) servo speed of each sample's run, rpm (NaN unknown); a new array."""
+        return self._speed_values[self._speed_index]
+
+    @property
+    def time_s(self) -> np.ndarray:
+        """(N,) sample times, s."""
+        return self._inputs("time_s", self._time_s)
+
+    @property
+    def theta_deg(self) -> np.ndarray:
+        """(N, 4) servo angles aligned to each sample, deg."""
+        return self._inputs("theta_deg", self._theta_deg)
+
+    def _inputs(self, name: str, a: np.ndarray | None) -> np.ndarray:
+        if a is None:
+            raise ValueError(
+                f"the samples' {name} were not kept (evaluate with keep='rows' or 'all')"
+            )
+        return a
+
+    def take(self, index: np.ndarray | slice) -> SampleRows:
+        """The rows selected by a bool mask, integer index array or slice."""
+        out = SampleRows.__new__(SampleRows)
+        out._set(
+            self.source[index],
+            self._speed_values,
+            self._speed_index[index],
+            None if self._time_s is None else self._time_s[index],
+            None if self._theta_deg is None else self._theta_deg[index],
+        )
+        return out
+
+    @classmethod
+    def concat(cls, parts: Sequence[SampleRows]) -> SampleRows:
+        """Rows of several evaluations stacked in order (inputs kept only if every part
+        kept them)."""
+        inputs = all(p.has_inputs for p in parts)
+        # one table of speeds for all, each part's index mapped into it (sorted, NaN last)
+        values = np.unique(np.concatenate([p._speed_values for p in parts]))
+        small = np.min_scalar_type(values.size)
+        out = cls.__new__(cls)
+        out._set(
+            np.concatenate([p.source for p in parts]),
+            values,
+            np.concatenate(
+                [
+                    np.searchsorted(values, p._speed_values).astype(small)[p._speed_index]
+                    for p in parts
+                ]
+            ),
+            np.concatenate([p.time_s for p in parts]) if inputs else None,
+            np.concatenate([p.theta_deg for p in parts]) if inputs else None,
+        )
+        return out
+
+
+def _small_int(a: np.ndarray) -> np.dtype:
+    """The smallest integer dtype that holds every value of ``a`` (int64 when empty)."""
+    if a.size == 0:
+        return np.dtype(np.int64)
+    return np.result_type(np.min_scalar_type(int(a.min())), np.min_scalar_type(int(a.max())))
 
 
 @dataclass(frozen=True)
@@ -266,14 +411,24 @@ def samples_from_streams(
     servo (M,), (M, 4).
     """
     ib, ip = paired_indices(base_frame, platform_frame)
-    t = np.asarray(base_time_s, dtype=float)[ib]
-    bp = np.asarray(base_position_m, dtype=float)[ib]
-    bq = np.asarray(base_quat_xyzw, dtype=float)[ib]
-    pp = np.asarray(platform_position_m, dtype=float)[ip]
-    pq = np.asarray(platform_quat_xyzw, dtype=float)[ip]
+    cols = [
+        np.asarray(base_time_s, dtype=float),
+        np.asarray(base_position_m, dtype=float),
+        np.asarray(base_quat_xyzw, dtype=float),
+        np.asarray(platform_position_m, dtype=float),
+        np.asarray(platform_quat_xyzw, dtype=float),
+    ]
+    bv = np.asarray(base_valid, dtype=bool)
+    pv = np.asarray(platform_valid, dtype=bool)
+    if not (ib is ip and ib.size == cols[0].shape[0] == cols[3].shape[0]):
+        # frames one body lacks: the paired rows, copied once (usually every frame has both:
+        # paired_indices gives one arange for both, the arrays are used as given)
+        cols = [c[ib] for c in cols[:3]] + [c[ip] for c in cols[3:]]
+        bv, pv = bv[ib], pv[ip]
+    t, bp, bq, pp, pq = cols
     good = (
-        np.asarray(base_valid, dtype=bool)[ib]
-        & np.asarray(platform_valid, dtype=bool)[ip]
+        bv
+        & pv
         & np.isfinite(bp).all(1)
         & np.isfinite(bq).all(1)
         & np.isfinite(pp).all(1)
@@ -281,25 +436,34 @@ def samples_from_streams(
         & np.isfinite(t)
     )
     n_untracked = int(good.size - np.count_nonzero(good))
-    if not good.all():
-        t, bp, bq, pp, pq = t[good], bp[good], bq[good], pp[good], pq[good]
-    if t.size == 0:
+    rows = None if n_untracked == 0 else np.flatnonzero(good)  # None: every row
+    if rows is not None and rows.size == 0:
         raise RecordingError(
             "no sample with both bodies tracked; expected the base and "
             "platform rigid bodies in the same frames"
         )
-    al = aligned_angles(t, servo_time_s, servo_theta_deg, lag_s)
-    k = al.kept
+    al = aligned_angles(t if rows is None else t[rows], servo_time_s, servo_theta_deg, lag_s)
     if al.n_dropped:
-        t, bp, bq, pp, pq = t[k], bp[k], bq[k], pp[k], pq[k]
-    n = t.size
+        rows = np.flatnonzero(al.kept) if rows is None else rows[al.kept]
+
+    def mm(a: np.ndarray) -> np.ndarray:  # the kept rows in mm (one new array)
+        if rows is None:
+            return a * 1000.0
+        out = a[rows]
+        out *= 1000.0
+        return out
+
+    def kept(a: np.ndarray) -> np.ndarray:
+        return a if rows is None else a[rows]
+
+    n = al.theta_deg.shape[0]
     samples = Samples(
-        t,
+        kept(t),
         al.theta_deg,
-        bp * 1000.0,
-        bq,
-        pp * 1000.0,
-        pq,
+        mm(bp),
+        kept(bq),
+        mm(pp),
+        kept(pq),
         np.full(n, float(speed_rpm)),
         np.full(n, int(source), dtype=np.int64),
     )
@@ -350,6 +514,26 @@ class Quantities:
     alpha_deg: np.ndarray
     phi_deg: np.ndarray
     yaw_deg: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> Quantities:
+        """Room for n samples (filled block by block)."""
+        return cls(np.empty((n, 4)), np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n))
+
+    def take(self, index: np.ndarray | slice) -> Quantities:
+        return Quantities(*(getattr(self, f)[index] for f in _QUANTITY_FIELDS))
+
+    def put(self, index: slice, q: Quantities) -> None:
+        """Write ``q`` into the rows ``index``."""
+        for f in _QUANTITY_FIELDS:
+            getattr(self, f)[index] = getattr(q, f)
+
+    @classmethod
+    def concat(cls, parts: Sequence[Quantities]) -> Quantities:
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in _QUANTITY_FIELDS))
+
+
+_QUANTITY_FIELDS = ("lengths_mm", "position_mm", "alpha_deg", "phi_deg", "yaw_deg")
 
 
 def observed_quantities(
@@ -472,29 +656,50 @@ def wrapped_deg(x_deg: np.ndarray) -> np.ndarray:
 class Errors:
     """Per-sample errors, estimated - observed.
 
-    length_mm (N, 4); position_mm (N,) distance; position_pct (N,) distance in % of the
-    model's rest length; alpha_deg (N,); phi_deg (N,) wrapped, NaN where not evaluated;
-    phi_valid (N,) bool (observed alpha > threshold); yaw_deg (N,) wrapped.
+    length_mm (N, 4); position_mm (N,) distance; alpha_deg (N,); phi_deg (N,) wrapped, NaN
+    where not evaluated; phi_valid (N,) bool (observed alpha > threshold); yaw_deg (N,)
+    wrapped; pct_per_mm = 100 / the model's rest length, so that ``position_pct`` (N,), the
+    distance in % of the rest length, is computed when asked for, not stored.
     """
 
     length_mm: np.ndarray
     position_mm: np.ndarray
-    position_pct: np.ndarray
     alpha_deg: np.ndarray
     phi_deg: np.ndarray
     phi_valid: np.ndarray
     yaw_deg: np.ndarray
+    pct_per_mm: float
 
-    def take(self, index: np.ndarray) -> Errors:
+    @property
+    def position_pct(self) -> np.ndarray:
+        """(N,) position error in % of the model's rest length (a new array)."""
+        return self.position_mm * self.pct_per_mm
+
+    def take(self, index: np.ndarray | slice) -> Errors:
         return Errors(
             self.length_mm[index],
             self.position_mm[index],
-            self.position_pct[index],
             self.alpha_deg[index],
             self.phi_deg[index],
             self.phi_valid[index],
             self.yaw_deg[index],
+            self.pct_per_mm,
         )
+
+    @classmethod
+    def empty(cls, n: int, pct_per_mm: float, phi_valid: np.ndarray) -> Errors:
+        """Room for n samples (filled block by block); ``phi_valid`` (n,) may be shared."""
+        e = np.empty
+        return cls(e((n, 4)), e(n), e(n), e(n), phi_valid, e(n), pct_per_mm)
+
+    def put(self, index: slice, e: Errors) -> None:
+        """Write the errors ``e`` into the rows ``index`` (phi_valid included)."""
+        self.length_mm[index] = e.length_mm
+        self.position_mm[index] = e.position_mm
+        self.alpha_deg[index] = e.alpha_deg
+        self.phi_deg[index] = e.phi_deg
+        self.phi_valid[index] = e.phi_valid
+        self.yaw_deg[index] = e.yaw_deg
 
 
 def errors_of(
@@ -512,11 +717,11 @@ def errors_of(
     return Errors(
         predicted.lengths_mm - observed.lengths_mm,
         dist,
-        dist * (100.0 / rest_length_mm),
         predicted.alpha_deg - observed.alpha_deg,
         phi,
         valid,
         wrapped_deg(predicted.yaw_deg - observed.yaw_deg),
+        100.0 / rest_length_mm,
     )
 
 
@@ -650,13 +855,16 @@ def check_geometry(model: Model, rig_spacing_mm: float, tol_mm: float = 1e-6) ->
 
 @dataclass
 class Evaluation:
-    """Everything ``hsa evaluate`` reports: the samples, what was observed, and per model
-    role (``model``, ``baseline``, ``compare_1``, ...) its prediction, per-sample errors,
-    name (file name), the samples outside its fitted range (None: no range known) and,
-    for a model with rigid ends, the observed lengths of its bending middles."""
+    """Everything ``hsa evaluate`` reports: per model role (``model``, ``baseline``,
+    ``compare_1``, ...) its per-sample errors, name (file name) and the samples outside its
+    fitted range (None: no range known); per sample its recording and speed
+    (:class:`SampleRows`). What else is kept depends on :func:`evaluate`'s ``keep``: with
+    "rows" each sample's time and servo angles, with "all" also what was observed and each
+    model's prediction (``observed`` None and ``predicted`` empty otherwise), and for a
+    model with rigid ends the observed lengths of its bending middles."""
 
-    samples: Samples
-    observed: Quantities
+    samples: SampleRows
+    observed: Quantities | None
     predicted: dict[str, Quantities]
     errors: dict[str, Errors]
     rest_length_mm: dict[str, float]
@@ -673,7 +881,10 @@ class Evaluation:
 
     def observed_for(self, role: str) -> Quantities:
         """What was observed, with the lengths as that model defines them (rigid ends)."""
-        return self.observed_by_model.get(role, self.observed)
+        q = self.observed_by_model.get(role, self.observed)
+        if q is None:
+            raise ValueError("the observed quantities were not kept (evaluate with keep='all')")
+        return q
 
     def reports(self, index: np.ndarray | None = None) -> dict[str, ModelReport]:
         """Statistics per model over all samples, or over the selected ones."""
@@ -734,6 +945,7 @@ def evaluate(
     names: Mapping[str, str] | None = None,
     creep_tau_s: Mapping[str, float | None] | None = None,
     series: np.ndarray | None = None,
+    keep: str = "all",
 ) -> Evaluation:
     """Observe the samples once, predict with every model, and compute their errors.
 
@@ -743,43 +955,73 @@ def evaluate(
     ``creep_tau_s``: role -> the creep time constant applied to that model's predictions
     (s; None or absent: none) on the samples that are time series (``series`` (N,) bool,
     default all), each recording (``samples.source``) starting settled.
+
+    ``keep`` (``KEEP_LEVELS``): what the result holds per sample besides the errors and
+    the fitted-range masks, "stats" nothing more (what the statistics need), "rows" each
+    sample's time and servo angles (``error_columns``), "all" also the observed and
+    predicted quantities (the figures). The work goes in blocks of ``EVAL_BLOCK`` samples
+    (a creep model's time series whole: its lag runs through the series), so that beside
+    the samples only what is kept grows with their number.
     """
-    if len(samples) == 0:
+    if keep not in KEEP_LEVELS:
+        raise ValueError(f"keep={keep!r}, expected one of {', '.join(KEEP_LEVELS)}")
+    n = len(samples)
+    if n == 0:
         raise InputError("no samples to evaluate")
     if not math.isfinite(phi_min_alpha_deg) or phi_min_alpha_deg < 0:
         raise InputError(f"phi threshold {phi_min_alpha_deg} deg, expected >= 0 degrees")
-    observed = observed_quantities(samples, d_mm, base_offset, platform_offset)
-    by_end: dict[float, Quantities] = {0.0: observed}
-    observed_by_model: dict[str, Quantities] = {}
-    for role, m in models.items():
-        a = float(m.rigid_end_mm)
-        if a:
-            if a not in by_end:
-                by_end[a] = observed_quantities(
-                    samples, d_mm, base_offset, platform_offset, rigid_end_mm=a
-                )
-            observed_by_model[role] = by_end[a]
+    for m in models.values():
+        if not m.rest_length_mm > 0:
+            raise InputError(f"rest length {m.rest_length_mm} mm, expected a positive length")
     taus = dict(creep_tau_s or {})
-    predicted = {
-        name: predicted_quantities(
+    ends = {role: float(m.rigid_end_mm) for role, m in models.items()}
+    # Predictions through the creep lag need the whole series at once (one call, as before).
+    sel = np.ones(n, bool) if series is None else np.asarray(series, bool)
+    whole = {
+        role: predicted_quantities(
             samples.theta_deg,
             m,
-            tau_s=taus.get(name),
+            tau_s=taus.get(role),
             time_s=samples.time_s,
             segment=samples.source,
             series=series,
         )
-        for name, m in models.items()
+        for role, m in models.items()
+        if (taus.get(role) or 0) > 0 and sel.any()
     }
+    phi_valid = np.empty(n, bool)  # the observed alpha's: one mask for every model
     errors = {
-        name: errors_of(
-            predicted[name],
-            observed_by_model.get(name, observed),
-            m.rest_length_mm,
-            phi_min_alpha_deg,
-        )
-        for name, m in models.items()
+        role: Errors.empty(n, 100.0 / m.rest_length_mm, phi_valid) for role, m in models.items()
     }
+    outside = {role: np.empty(n, bool) if m.has_range else None for role, m in models.items()}
+    everything = keep == "all"
+    observed_by_end = {a: Quantities.empty(n) for a in {0.0, *ends.values()}} if everything else {}
+    predicted = (
+        {role: whole[role] if role in whole else Quantities.empty(n) for role in models}
+        if everything
+        else {}
+    )
+    for i0 in range(0, n, EVAL_BLOCK):
+        sl = slice(i0, min(n, i0 + EVAL_BLOCK))
+        block = samples.take(sl)  # views
+        obs = {0.0: observed_quantities(block, d_mm, base_offset, platform_offset)}
+        for a in sorted(set(ends.values()) - {0.0}):
+            obs[a] = observed_quantities(block, d_mm, base_offset, platform_offset, rigid_end_mm=a)
+        for role, m in models.items():
+            pred = (
+                whole[role].take(sl) if role in whole else predicted_quantities(block.theta_deg, m)
+            )
+            errors[role].put(
+                sl, errors_of(pred, obs[ends[role]], m.rest_length_mm, phi_min_alpha_deg)
+            )
+            mask = outside[role]
+            if mask is not None:
+                mask[sl] = extrapolating(block.theta_deg, m)
+            if everything and role not in whole:
+                predicted[role].put(sl, pred)
+        for a, q in observed_by_end.items():
+            q.put(sl, obs[a])
+    whole.clear()
     shown = {role: (names or {}).get(role) or model_name(m) for role, m in models.items()}
     info = {
         role: {
@@ -792,21 +1034,94 @@ def evaluate(
         for role, m in models.items()
     }
     return Evaluation(
-        samples,
-        observed,
+        SampleRows.of(samples, keep),
+        observed_by_end.get(0.0),
         predicted,
         errors,
         {name: m.rest_length_mm for name, m in models.items()},
         float(phi_min_alpha_deg),
         names=shown,
-        outside_range={role: extrapolating(samples.theta_deg, m) for role, m in models.items()},
+        outside_range=outside,
         info=info,
-        observed_by_model=observed_by_model,
+        observed_by_model={r: observed_by_end[a] for r, a in ends.items() if a and everything},
     )
 
 
-def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
-    """Per-sample table for ``--csv``: header names and an (N, C) float array.
+def concat_evaluations(parts: list[Evaluation]) -> Evaluation:
+    """One evaluation of the samples of ``parts`` (evaluations of consecutive recordings
+    with the same models, thresholds and ``keep``), in order.
+
+    The parts are emptied as they are joined (each role's arrays released once copied), so
+    that joining needs little more than the result: do not use them afterwards.
+    """
+    if not parts:
+        raise InputError("no samples to evaluate")
+    first = parts[0]
+    if len(parts) == 1:
+        return first
+    roles = list(first.errors)
+    if any(list(p.errors) != roles for p in parts):
+        raise ValueError("evaluations of different models cannot be joined")
+    rows = SampleRows.concat([p.samples for p in parts])
+    errors: dict[str, Errors] = {}
+    outside: dict[str, np.ndarray | None] = {}
+    phi_valid = np.concatenate([p.errors[roles[0]].phi_valid for p in parts])
+    for role in roles:
+        es = [p.errors.pop(role) for p in parts]
+        errors[role] = Errors(
+            np.concatenate([e.length_mm for e in es]),
+            np.concatenate([e.position_mm for e in es]),
+            np.concatenate([e.alpha_deg for e in es]),
+            np.concatenate([e.phi_deg for e in es]),
+            phi_valid,
+            np.concatenate([e.yaw_deg for e in es]),
+            es[0].pct_per_mm,
+        )
+        del es
+        masks = [m for p in parts if (m := p.outside_range.pop(role, None)) is not None]
+        outside[role] = np.concatenate(masks) if len(masks) == len(parts) else None
+    predicted: dict[str, Quantities] = {}
+    if all(p.predicted for p in parts):
+        for role in roles:
+            predicted[role] = Quantities.concat([p.predicted.pop(role) for p in parts])
+    observed = None
+    kept = [p.observed for p in parts if p.observed is not None]
+    if len(kept) == len(parts):
+        observed = Quantities.concat(kept)
+        for p in parts:
+            p.observed = None
+    del kept
+    by_model: dict[str, Quantities] = {}
+    by_end: dict[float, Quantities] = {}  # models with the same rigid ends share theirs
+    if all(p.observed_by_model for p in parts):
+        for role in first.observed_by_model:
+            a = float(first.info.get(role, {}).get("rigid_end_mm", role))
+            if a not in by_end:
+                by_end[a] = Quantities.concat([p.observed_by_model[role] for p in parts])
+            by_model[role] = by_end[a]
+        for p in parts:
+            p.observed_by_model = {}
+    return Evaluation(
+        rows,
+        observed,
+        predicted,
+        errors,
+        dict(first.rest_length_mm),
+        first.phi_min_alpha_deg,
+        counts=dict(first.counts),
+        names=dict(first.names),
+        outside_range=outside,
+        info=dict(first.info),
+        observed_by_model=by_model,
+    )
+
+
+def error_columns(
+    evaluation: Evaluation, rows: slice | None = None
+) -> tuple[list[str], np.ndarray]:
+    """Per-sample table for ``--csv``: header names and an (N, C) float array (of the
+    samples ``rows`` only, when given: the CSV is written block by block). Needs the
+    samples' times and angles (``evaluate(..., keep="rows")`` or "all").
 
     Columns: source, time_s, speed_rpm, theta_A..D_deg, then per model role NAME:
     NAME_length_A..D_error_mm, NAME_position_error_mm, NAME_position_error_pct,
@@ -814,10 +1129,11 @@ def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
     NAME_yaw_error_deg, NAME_extrapolating (1 outside the model's fitted range, 0 within,
     NaN when the model has no range).
     """
-    s = evaluation.samples
+    sl = slice(None) if rows is None else rows
+    s = evaluation.samples.take(sl)
     names = ["source", "time_s", "speed_rpm"] + [f"theta_{h}_deg" for h in HSA_NAMES]
     cols = [s.source.astype(float)[:, None], s.time_s[:, None], s.speed_rpm[:, None], s.theta_deg]
-    n = len(s)
+    n = cols[0].shape[0]
     for name, e in evaluation.errors.items():
         names += [f"{name}_length_{h}_error_mm" for h in HSA_NAMES]
         names += [
@@ -829,14 +1145,15 @@ def error_columns(evaluation: Evaluation) -> tuple[list[str], np.ndarray]:
             f"{name}_extrapolating",
         ]
         mask = evaluation.outside_range.get(name)
-        extra = np.full(n, np.nan) if mask is None else mask.astype(float)
+        extra = np.full(n, np.nan) if mask is None else mask[sl].astype(float)
+        position_mm = e.position_mm[sl]
         cols += [
-            e.length_mm,
-            e.position_mm[:, None],
-            e.position_pct[:, None],
-            e.alpha_deg[:, None],
-            e.phi_deg[:, None],
-            e.yaw_deg[:, None],
+            e.length_mm[sl],
+            position_mm[:, None],
+            (position_mm * e.pct_per_mm)[:, None],
+            e.alpha_deg[sl, None],
+            e.phi_deg[sl, None],
+            e.yaw_deg[sl, None],
             extra[:, None],
         ]
     return names, np.hstack(cols)

@@ -18,7 +18,12 @@ from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.files import atomic_write
 from hsa_cli.model import Model, Rig, load_model
 from hsa_cli.rig_choice import rig_for_recording
-from hsa_cli.samples import incomplete_reason, recording_paths, samples_from_recording
+from hsa_cli.samples import (
+    incomplete_reason,
+    recording_paths,
+    run_arrays,
+    samples_from_recording,
+)
 
 
 def _read_recording(path: Path) -> Any:
@@ -53,24 +58,29 @@ def write_error_csv(
     one row at a time with one format string: csv.writer on every cell was 7 times slower
     (3.4 s against 0.5 s to write 432 000 rows), numpy's per-cell char.mod 3 times.
     """
-    names, table = ev.error_columns(result)
+    names, _ = ev.error_columns(result, slice(0, 0))
     complete = [True] * len(sources) if complete is None else complete
-    prefix = np.asarray(
-        [
-            f"{csv_field(name)},{'1' if ok else '0'},"
-            for name, ok in zip(sources, complete, strict=True)
-        ],
-        dtype=object,
-    )[result.samples.source]
+    prefix = [
+        f"{csv_field(name)},{'1' if ok else '0'},"
+        for name, ok in zip(sources, complete, strict=True)
+    ]
+    source = result.samples.source
     # epoch seconds need microseconds, far beyond 9 significant digits
-    row_fmt = ",".join(["%.6f"] + ["%.9g"] * (table.shape[1] - 2))
+    row_fmt = ",".join(["%.6f"] + ["%.9g"] * (len(names) - 2))
     with atomic_write(path, force=force, label=f"--csv {path}", newline="") as fh:
         csv.writer(fh, lineterminator="\n").writerow(["recording", "complete", *names[1:]])
-        # %g writes NaN as "nan" (no other cell has those letters): an empty cell
-        fh.writelines(
-            p + (row_fmt % tuple(row)).replace("nan", "") + "\n"
-            for p, row in zip(prefix.tolist(), table[:, 1:].tolist(), strict=True)
-        )
+        # CSV_BLOCK rows at a time: a block's table and Python floats, not the whole run's
+        for i0 in range(0, len(result.samples), CSV_BLOCK):
+            rows = slice(i0, i0 + CSV_BLOCK)
+            _, table = ev.error_columns(result, rows)
+            # %g writes NaN as "nan" (no other cell has those letters): an empty cell
+            fh.writelines(
+                prefix[k] + (row_fmt % tuple(row)).replace("nan", "") + "\n"
+                for k, row in zip(source[rows].tolist(), table[:, 1:].tolist(), strict=True)
+            )
+
+
+CSV_BLOCK = 16_384  # rows of the --csv table formatted at a time
 
 
 def csv_field(text: str) -> str:
@@ -148,6 +158,7 @@ def run_evaluation(
     include_incomplete: bool = False,
     compare: list[Path] | None = None,
     creep: bool = True,
+    keep: str = "all",
 ) -> tuple[ev.Evaluation, bool, list[str], dict[str, Any]]:
     """Read, align and evaluate; returns (result, folder given, source names, counts).
 
@@ -159,76 +170,121 @@ def run_evaluation(
     incomplete_reason, included) and ``counts["left_out"]`` the ones left out.
     ``creep``: apply the models' creep (:func:`creep_plan`) to the samples of runs (not to
     sweep states, which are settled); ``counts["creep"]`` says what was applied.
+
+    One recording at a time: each is read, turned into samples and closed, and its samples
+    are evaluated before the next is opened; of each only what ``keep`` asks for is kept
+    (``evaluation.KEEP_LEVELS``: "stats" for the tables and --json, "rows" also for the
+    --csv table, "all", the default, also for the --plot figures). Memory is then what is
+    kept (docs/evaluation.md, "Memory") plus the one recording being read.
     """
+    if keep not in ev.KEEP_LEVELS:
+        raise ValueError(f"keep={keep!r}, expected one of {', '.join(ev.KEEP_LEVELS)}")
     paths, folder = recording_paths(recordings)
-    all_recs = [_read_recording(p) for p in paths]
     infos: list[dict[str, Any]] = []
-    recs, kept_paths = [], []
-    for p, rec in zip(paths, all_recs, strict=True):
-        reason = incomplete_reason(rec)
-        included = reason is None or include_incomplete
-        infos.append(
-            {
-                "name": p.name,
-                "path": str(p),
-                "kind": "sweep" if rec.sweep_states else "run",
-                "complete": reason is None,
-                "incomplete_reason": reason,
-                "included": included,
-            }
+    kept_paths: list[Path] = []
+    parts: list[ev.Evaluation] = []
+    totals = {"recordings": 0, "sweep_recordings": 0, "untracked": 0, "outside_servo_range": 0}
+    rig: Rig | None = None
+    setup: _Setup | None = None
+    n_series = 0
+    for p in paths:
+        rec = _read_recording(p)
+        try:
+            reason = incomplete_reason(rec)
+            included = reason is None or include_incomplete
+            infos.append(
+                {
+                    "name": p.name,
+                    "path": str(p),
+                    "kind": "sweep" if rec.sweep_states else "run",
+                    "complete": reason is None,
+                    "incomplete_reason": reason,
+                    "included": included,
+                }
+            )
+            if rig is None:  # the first recording's (rig_choice)
+                rig = rig_for_recording(rec, config)
+            if not included:
+                continue
+            if setup is None:  # the models, once a recording is to be evaluated
+                setup = _Setup.load(rig, model_path, baseline, compare, creep)
+            if rec.sweep_states:  # one sample per settled state: a few thousand at most
+                s, c, kind = samples_from_recording(rec, rig, len(kept_paths), lag_s)
+                run = None
+            else:  # a run: the arrays its samples need, then the recording goes
+                run, kind = run_arrays(rec, rig), "run"
+        finally:
+            rec.close()
+            del rec  # its index and decoded topics go now
+        if run is not None:  # built once the recording is gone (docs/evaluation.md, Memory)
+            s, c = run.samples(len(kept_paths), lag_s)
+            del run
+        kept_paths.append(p)
+        totals["recordings"] += 1
+        totals["sweep_recordings"] += kind == "sweep"
+        totals["untracked"] += c.untracked
+        totals["outside_servo_range"] += c.outside_servo_range
+        n_series += len(s) if kind == "run" else 0
+        parts.append(
+            ev.evaluate(
+                s,
+                setup.models,
+                rig.d_mm,
+                rig.base_offset,
+                rig.platform_offset,
+                phi_min_alpha_deg,
+                creep_tau_s=setup.taus,
+                series=np.full(len(s), kind == "run"),
+                keep=keep,
+            )
         )
-        if included:
-            recs.append(rec)
-            kept_paths.append(p)
+        del s
     left_out = [i for i in infos if not i["included"]]
-    if not recs:
+    if setup is None:
         raise RecordingError(
             "every recording given is an incomplete run ("
             + "; ".join(f"{i['name']}: {i['incomplete_reason']}" for i in left_out)
             + "); expected a completed hsa play run, or --include-incomplete to evaluate "
             "them anyway"
         )
-    paths = kept_paths
-    rig = rig_for_recording(all_recs[0] if all_recs else None, config)
-    model = load_model(model_path)
-    base = baseline_model(baseline, rig)
-    models = {
-        "model": model,
-        "baseline": base,
-        **dict(zip(compare_roles(len(compare or [])), _compare_models(compare), strict=True)),
-    }
-    for m in models.values():
-        ev.check_geometry(m, rig.hsa_spacing_mm)
-    plan = creep_plan(models, creep)
-    parts, totals = (
-        [],
-        {"recordings": len(recs), "sweep_recordings": 0, "untracked": 0, "outside_servo_range": 0},
-    )
-    kinds: list[str] = []
-    for i, rec in enumerate(recs):
-        s, c, kind = samples_from_recording(rec, rig, i, lag_s)
-        parts.append(s)
-        kinds.append(kind)
-        totals["sweep_recordings"] += kind == "sweep"
-        totals["untracked"] += c.untracked
-        totals["outside_servo_range"] += c.outside_servo_range
-    samples = ev.Samples.concat(parts)
-    series = np.asarray([k == "run" for k in kinds], dtype=bool)[samples.source]
-    result = ev.evaluate(
-        samples,
-        models,
-        rig.d_mm,
-        rig.base_offset,
-        rig.platform_offset,
-        phi_min_alpha_deg,
-        creep_tau_s={role: r["tau_s"] for role, r in plan["roles"].items()},
-        series=series,
-    )
-    plan["series_samples"] = int(np.count_nonzero(series))
+    result = ev.concat_evaluations(parts)  # empties the parts as it joins them
+    parts.clear()
+    plan = setup.plan
+    plan["series_samples"] = n_series
     result.counts.update(totals)
-    totals["model_source"] = model.source  # type: ignore[assignment]
-    totals["recordings_info"] = infos  # type: ignore[assignment]
-    totals["left_out"] = left_out  # type: ignore[assignment]
-    totals["complete"] = [i["complete"] for i in infos if i["included"]]  # type: ignore
-    totals["creep"] = plan  # type: ignore[assignment]
-    return result, folder, [p.name for p in paths], totals
+    out: dict[str, Any] = dict(totals)
+    out["model_source"] = setup.models["model"].source
+    out["recordings_info"] = infos
+    out["left_out"] = left_out
+    out["complete"] = [i["complete"] for i in infos if i["included"]]
+    out["creep"] = plan
+    return result, folder, [p.name for p in kept_paths], out
+
+
+class _Setup:
+    """The models of an evaluation (checked against the rig) and their creep plan."""
+
+    def __init__(self, models: dict[str, Model], plan: dict[str, Any]) -> None:
+        self.models = models
+        self.plan = plan
+        self.taus = {role: r["tau_s"] for role, r in plan["roles"].items()}
+
+    @classmethod
+    def load(
+        cls,
+        rig: Rig,
+        model_path: Path | None,
+        baseline: str,
+        compare: list[Path] | None,
+        creep: bool,
+    ) -> _Setup:
+        model = load_model(model_path)
+        base = baseline_model(baseline, rig)
+        models = {
+            "model": model,
+            "baseline": base,
+            **dict(zip(compare_roles(len(compare or [])), _compare_models(compare), strict=True)),
+        }
+        for m in models.values():
+            ev.check_geometry(m, rig.hsa_spacing_mm)
+        return cls(models, creep_plan(models, creep))

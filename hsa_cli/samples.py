@@ -6,6 +6,7 @@ of a sweep). Shared by `hsa evaluate` and `hsa fit --validate`."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -109,14 +110,55 @@ def state_samples(rec: Any, speed: float, source: int) -> ev.Samples:
     )
 
 
-def samples_from_recording(
-    rec: Any, rig: Rig, source: int, lag_s: float = 0.0
-) -> tuple[ev.Samples, ev.SampleCounts, str]:
-    """Samples of one recording and how many were left out; kind is 'sweep' or 'run'."""
-    speed = speed_of(rec)
-    if rec.sweep_states:
-        s = state_samples(rec, speed, source)
-        return s, ev.SampleCounts(paired=len(s)), "sweep"
+@dataclass(frozen=True, eq=False)  # arrays: == is identity
+class RunArrays:
+    """What the samples of a run (a play or log recording) are made of, taken out of its
+    :class:`~hsa_cli.recording.Recording`: the base and platform poses (time (N,) s, pairing
+    key (N,), position (N, 3) m, quaternion (N, 4) xyzw, tracking valid (N,)) and the servo
+    angles (time (M,) s, theta (M, 4) deg). With these in hand the recording can be closed,
+    its index and decoded topics (and the columns the samples do not need) dropped, before
+    :meth:`samples` builds the samples."""
+
+    path: Path
+    speed_rpm: float
+    base_time_s: np.ndarray
+    base_key: np.ndarray
+    base_position_m: np.ndarray
+    base_quat_xyzw: np.ndarray
+    base_valid: np.ndarray
+    platform_key: np.ndarray
+    platform_position_m: np.ndarray
+    platform_quat_xyzw: np.ndarray
+    platform_valid: np.ndarray
+    servo_time_s: np.ndarray
+    servo_theta_deg: np.ndarray
+
+    def samples(self, source: int, lag_s: float = 0.0) -> tuple[ev.Samples, ev.SampleCounts]:
+        """``evaluation.samples_from_streams`` of these arrays (errors name the file)."""
+        try:
+            return ev.samples_from_streams(
+                self.base_time_s,
+                self.base_key,
+                self.base_position_m,
+                self.base_quat_xyzw,
+                self.base_valid,
+                self.platform_key,
+                self.platform_position_m,
+                self.platform_quat_xyzw,
+                self.platform_valid,
+                self.servo_time_s,
+                self.servo_theta_deg,
+                speed_rpm=self.speed_rpm,
+                source=source,
+                lag_s=lag_s,
+            )
+        except HsaError as exc:
+            raise type(exc)(f"{self.path}: {exc}") from None
+
+
+def run_arrays(rec: Any, rig: Rig) -> RunArrays:
+    """The arrays of a run recording's samples (:class:`RunArrays`); refuses a recording
+    without both of the rig's bodies or without servo angles."""
     for body in (rig.base_body, rig.platform_body):
         if body not in rec.bodies():
             raise RecordingError(
@@ -134,23 +176,29 @@ def samples_from_recording(
     bkey, pkey = b.frame_number, p.frame_number
     if np.any(bkey < 0) or np.any(pkey < 0):  # no frame numbers: pair by receive time
         bkey, pkey = np.round(b.time_s * 1e6), np.round(p.time_s * 1e6)
-    try:
-        s, counts = ev.samples_from_streams(
-            b.time_s,
-            bkey,
-            b.position_m,
-            b.quat_xyzw,
-            b.tracking_valid,
-            pkey,
-            p.position_m,
-            p.quat_xyzw,
-            p.tracking_valid,
-            servo.time_s,
-            servo.theta_deg,
-            speed_rpm=speed,
-            source=source,
-            lag_s=lag_s,
-        )
-    except HsaError as exc:
-        raise type(exc)(f"{rec.path}: {exc}") from None
+    return RunArrays(
+        Path(rec.path),
+        speed_of(rec),
+        b.time_s,
+        bkey,
+        b.position_m,
+        b.quat_xyzw,
+        b.tracking_valid,
+        pkey,
+        p.position_m,
+        p.quat_xyzw,
+        p.tracking_valid,
+        servo.time_s,
+        servo.theta_deg,
+    )
+
+
+def samples_from_recording(
+    rec: Any, rig: Rig, source: int, lag_s: float = 0.0
+) -> tuple[ev.Samples, ev.SampleCounts, str]:
+    """Samples of one recording and how many were left out; kind is 'sweep' or 'run'."""
+    if rec.sweep_states:
+        s = state_samples(rec, speed_of(rec), source)
+        return s, ev.SampleCounts(paired=len(s)), "sweep"
+    s, counts = run_arrays(rec, rig).samples(source, lag_s)
     return s, counts, "run"
