@@ -22,7 +22,7 @@ import numpy as np
 
 from hsa_cli import files
 from hsa_cli.errors import ConfigError, FitError, InputError
-from hsa_cli.model import HSA_NAMES, Rig, parse_toml
+from hsa_cli.model import HSA_NAMES, Rig, parse_toml, pulse_from_theta_us
 
 DEFAULT_MARGIN_DEG = 5.0
 CAL_KEYS = ("pulse_at_0deg_us", "us_per_deg", "pulse_min_us", "pulse_max_us")
@@ -64,7 +64,9 @@ class CalibrationFit:
         return float(np.max(np.abs(self.residuals_us)))
 
     def pulse_from_theta(self, theta_deg: np.ndarray | float) -> np.ndarray:
-        return self.pulse_at_0deg_us + self.us_per_deg * np.asarray(theta_deg, dtype=float)
+        return pulse_from_theta_us(
+            np.asarray(theta_deg, dtype=float), self.pulse_at_0deg_us, self.us_per_deg
+        )
 
 
 @dataclass(frozen=True)

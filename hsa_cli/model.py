@@ -20,7 +20,7 @@ import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
@@ -597,6 +597,33 @@ def load_model(path: str | Path | None = None) -> Model:
 # Rig
 
 
+# floats (one servo, the twin's per-tick loop) or arrays ((4,): A..D); coefficients alike
+@overload
+def pulse_from_theta_us(theta_deg: float, pulse_at_0deg_us: float, us_per_deg: float) -> float: ...
+@overload
+def pulse_from_theta_us(
+    theta_deg: np.ndarray, pulse_at_0deg_us: float | np.ndarray, us_per_deg: float | np.ndarray
+) -> np.ndarray: ...
+def pulse_from_theta_us(theta_deg, pulse_at_0deg_us, us_per_deg):
+    """The linear servo calibration: pulse_us = pulse_at_0deg_us + us_per_deg * theta_deg,
+    elementwise, unrounded and unchecked. The one copy of the formula: ServoConfig, the
+    driver, the calibration fit and the simulated twin (with its units' true constants)
+    all use it."""
+    return pulse_at_0deg_us + us_per_deg * theta_deg
+
+
+@overload
+def theta_from_pulse_deg(pulse_us: float, pulse_at_0deg_us: float, us_per_deg: float) -> float: ...
+@overload
+def theta_from_pulse_deg(
+    pulse_us: np.ndarray, pulse_at_0deg_us: float | np.ndarray, us_per_deg: float | np.ndarray
+) -> np.ndarray: ...
+def theta_from_pulse_deg(pulse_us, pulse_at_0deg_us, us_per_deg):
+    """The inverse of :func:`pulse_from_theta_us`: theta_deg = (pulse_us -
+    pulse_at_0deg_us) / us_per_deg, elementwise (a pulse of 0 is not special here)."""
+    return (pulse_us - pulse_at_0deg_us) / us_per_deg
+
+
 @dataclass(frozen=True)
 class ServoConfig:
     """One servo: its Maestro channel, linear calibration and safe pulse window.
@@ -613,10 +640,14 @@ class ServoConfig:
     pulse_max_us: float
 
     def pulse_from_theta(self, theta_deg: np.ndarray | float) -> np.ndarray:
-        return self.pulse_at_0deg_us + self.us_per_deg * np.asarray(theta_deg, dtype=float)
+        return pulse_from_theta_us(
+            np.asarray(theta_deg, dtype=float), self.pulse_at_0deg_us, self.us_per_deg
+        )
 
     def theta_from_pulse(self, pulse_us: np.ndarray | float) -> np.ndarray:
-        return (np.asarray(pulse_us, dtype=float) - self.pulse_at_0deg_us) / self.us_per_deg
+        return theta_from_pulse_deg(
+            np.asarray(pulse_us, dtype=float), self.pulse_at_0deg_us, self.us_per_deg
+        )
 
 
 @dataclass(frozen=True, eq=False)  # arrays: == is identity

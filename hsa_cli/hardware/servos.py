@@ -60,7 +60,7 @@ import math
 import signal
 import threading
 from collections.abc import Iterator
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
@@ -79,7 +79,7 @@ from hsa_cli.hardware.maestro import (
     Maestro,
     MaestroErrors,
 )
-from hsa_cli.model import Rig
+from hsa_cli.model import Rig, pulse_from_theta_us, theta_from_pulse_deg  # noqa: F401  (re-exported)
 from hsa_cli.protocols import EmulatedDevice, OnTick  # on_tick(t_s) while a move blocks
 
 SPEED_TOLERANCE = 0.05
@@ -96,23 +96,6 @@ POSITION_READS = 3  # reads of one channel before an implausible position is an 
 SHIELDED_SIGNALS: tuple[signal.Signals, ...] = tuple(
     getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
 )
-
-
-# floats (one servo, the twin's per-tick loop) or arrays of one shape ((4,): A..D)
-_Num = TypeVar("_Num", float, np.ndarray)
-
-
-def pulse_from_theta_us(theta_deg: _Num, pulse_at_0deg_us: _Num, us_per_deg: _Num) -> _Num:
-    """The linear servo calibration (``ServoConfig``): pulse_us = pulse_at_0deg_us +
-    us_per_deg * theta_deg, elementwise, unrounded and unchecked. The one formula the driver
-    and the simulated twin (with its units' true constants) both use."""
-    return pulse_at_0deg_us + us_per_deg * theta_deg
-
-
-def theta_from_pulse_deg(pulse_us: _Num, pulse_at_0deg_us: _Num, us_per_deg: _Num) -> _Num:
-    """The inverse of :func:`pulse_from_theta_us`: theta_deg = (pulse_us -
-    pulse_at_0deg_us) / us_per_deg, elementwise (a pulse of 0 is not special here)."""
-    return (pulse_us - pulse_at_0deg_us) / us_per_deg
 
 
 @contextlib.contextmanager

@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 
 from hsa_cli.errors import InputError
-from hsa_cli.hardware.servos import pulse_from_theta_us, theta_from_pulse_deg
 from hsa_cli.mocap import BodyPose
+from hsa_cli.model import pulse_from_theta_us, theta_from_pulse_deg
 from hsa_cli.rotations import matrix_from_quat_tuple as matrix_from_quat
 from hsa_cli.rotations import quat_conj, quat_mul, quat_multiply, quat_rotate
 from hsa_cli.rotations import quat_tuple_from_matrix as quat_from_matrix
