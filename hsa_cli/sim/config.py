@@ -87,7 +87,7 @@ HANDS = {"right": 1.0, "left": -1.0}
 DEFAULT_HANDEDNESS = ("right", "left", "right", "left")  # the paper's: A/C one hand, B/D other
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # arrays: == is identity (it raised)
 class SimConfig:
     """Every parameter of the twin (units in the names). Arrays are per HSA A, B, C, D."""
 

@@ -64,3 +64,11 @@ def test_notes_are_free_form(tmp_path):
     for f in fields(cfg):  # the notes change nothing
         if f.name != "source":
             assert np.array_equal(getattr(cfg, f.name), getattr(plain, f.name)), f.name
+
+
+def test_configs_compare_and_hash_by_identity():
+    # the default dataclass == compared array fields and raised ValueError ("truth value of
+    # an array ... is ambiguous"); a config in a set or dict raised TypeError
+    a, b = load_sim_config(None), load_sim_config(None)
+    assert a == a and a != b
+    assert len({a, b}) == 2
