@@ -26,22 +26,18 @@ import numpy as np
 import typer
 
 from hsa_cli.calibration import (
-    CalibrationFit,
     CalPoint,
-    ServoCalibration,
-    calibration_from_fit,
-    fit_pulse_vs_angle,
     group_points,
     parse_channels,
     parse_point,
     write_rig_calibration,
 )
+from hsa_cli.calibration_run import Reference, fits_and_calibrations, reference_points
 from hsa_cli.cli.common import ConfigOpt, ForceOpt, JsonOpt, console, print_json
 from hsa_cli.clock import Clock
 from hsa_cli.errors import HsaError, InputError
 from hsa_cli.model import HSA_NAMES, Rig, load_rig
 
-Reference = Callable[[int], float]  # Maestro channel -> true shaft angle in deg
 KeyReader = Callable[[], str]
 
 # Tests (and other front-ends) may set this to a function returning key names.
@@ -228,49 +224,6 @@ def interactive_points(
     return points
 
 
-def reference_points(
-    servos: Any,
-    rig: Rig,
-    names: Sequence[str],
-    angles: Sequence[float],
-    reference: Reference,
-    clock: Clock,
-    *,
-    settle_s: float = 1.0,
-    max_iterations: int = 12,
-) -> list[CalPoint]:
-    """Find, by secant iteration on the pulse, where each servo's true angle (from
-    ``reference``) meets each wanted angle; record (true angle, pulse) points."""
-    points: list[CalPoint] = []
-    for name in names:
-        s = rig.servo(name)
-        tol_deg = 0.125 / abs(s.us_per_deg)  # half a quarter-us
-        for angle in angles:
-            slope = s.us_per_deg
-            pulse = float(np.clip(s.pulse_from_theta(angle), s.pulse_min_us, s.pulse_max_us))
-            prev: tuple[float, float] | None = None
-            for _ in range(max_iterations):
-                sent = servos.jog_pulse(name, pulse)
-                servos.wait_until_still(30.0)
-                clock.sleep(settle_s)  # let the shaft itself arrive
-                true_deg = float(reference(s.channel))
-                if abs(true_deg - angle) <= tol_deg:
-                    break
-                if prev is not None and prev[1] != true_deg and prev[0] != sent:
-                    secant = (sent - prev[0]) / (true_deg - prev[1])
-                    if np.sign(secant) == np.sign(s.us_per_deg):
-                        slope = secant
-                prev = (sent, true_deg)
-                pulse = float(
-                    np.clip(sent + (angle - true_deg) * slope, s.pulse_min_us, s.pulse_max_us)
-                )
-                if round(pulse * 4) == round(sent * 4):
-                    break  # a quarter-us is the Maestro's resolution
-            # The point is what was measured at the pulse last sent, wherever it landed.
-            points.append(CalPoint(name, true_deg, sent))
-    return points
-
-
 def sim_reference(rig: Rig, port: str | None) -> tuple[Any, Reference, Any, Clock]:
     """Open the simulated rig: (servos, reference, handle to close, clock)."""
     if port not in (None, "sim"):
@@ -335,24 +288,6 @@ def _output_path(out: Path | None, config: Path | None, force: bool) -> Path:
         files.ensure_output_dir(DEFAULT_OUT.parent, label="calibrated rig")
     files.check_new_output(path, force=force, label="calibrated rig")
     return path
-
-
-def fits_and_calibrations(
-    points: Sequence[CalPoint], names: Sequence[str], rig: Rig, margin_deg: float, keep_window: bool
-) -> tuple[dict[str, CalibrationFit], dict[str, ServoCalibration]]:
-    grouped = group_points(points)
-    fits: dict[str, CalibrationFit] = {}
-    cals: dict[str, ServoCalibration] = {}
-    for name in names:
-        pts = grouped.get(name, [])
-        fit = fit_pulse_vs_angle([p.theta_deg for p in pts], [p.pulse_us for p in pts], name)
-        s = rig.servo(name)
-        window = (s.pulse_min_us, s.pulse_max_us) if keep_window else None
-        fits[name] = fit
-        cals[name] = calibration_from_fit(
-            fit, rig.theta_min_deg, rig.theta_max_deg, margin_deg, window
-        )
-    return fits, cals
 
 
 def calibrate(
@@ -582,7 +517,6 @@ __all__ = [
     "CalibrationAborted",
     "TtyKeyReader",
     "interactive_points",
-    "reference_points",
     "register",
     "sim_reference",
 ]

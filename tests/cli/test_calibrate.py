@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from hsa_cli import calibration_run
 from hsa_cli.cli import calibrate as cal_mod
 from hsa_cli.cli.app import app
 from hsa_cli.clock import FastClock, RealClock
@@ -266,10 +267,10 @@ def test_reference_points_recover_true_calibration():
     def reference(channel):
         return (emu.position_us(channel) - true_p0[channel]) / true_slope[channel]
 
-    pts = cal_mod.reference_points(
+    pts = calibration_run.reference_points(
         servos, rig, ("A", "B"), [0, 90, 150], reference, clock, settle_s=0.1
     )
-    fits, _ = cal_mod.fits_and_calibrations(pts, ("A", "B"), rig, 5.0, False)
+    fits, _ = calibration_run.fits_and_calibrations(pts, ("A", "B"), rig, 5.0, False)
     for name, ch in (("A", 0), ("B", 1)):
         assert fits[name].pulse_at_0deg_us == pytest.approx(true_p0[ch], abs=1e-6)
         assert fits[name].us_per_deg == pytest.approx(true_slope[ch], abs=1e-6)
