@@ -5,7 +5,8 @@ Writes (once, cached in /tmp) two recordings of 120 Hz two-body mocap frames plu
 servo states with the real RecordingWriter: ``--frames`` frames and 4x as many. Each
 measurement runs in a fresh subprocess, which reads the file the way ``hsa evaluate`` does
 (``read_recording``, then ``pose()`` of both bodies and ``servo_state``) and reports its
-peak RSS (``resource.getrusage``, ru_maxrss) and the size of the arrays it got.
+peak RSS (VmHWM of /proc/self/status, counted from its exec: a child's ru_maxrss can start
+at its parent's RSS, which grows while it writes the files) and the size of the arrays.
 
 * old: the monolithic reader (``hsa_cli/recording/mcap_io.py`` at git revision ``--old``,
   which held the whole file and every decompressed chunk);
@@ -21,7 +22,6 @@ import importlib.util
 import json
 import math
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 OLD_REV = "98e9a1f"  # the last commit with the monolithic mcap_io reader
+# modules it imports that have moved since: old name -> new
+MOVED = {"hsa_cli.sim.clock": "hsa_cli.clock", "hsa_cli.recording.inputs": "hsa_cli.inputs"}
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -81,10 +83,8 @@ def child(impl: str, path: str, old_file: str) -> None:
         assert spec is not None and spec.loader is not None
         mod = importlib.util.module_from_spec(spec)
         sys.modules["old_mcap_io"] = mod  # dataclasses look their module up
-        # the old reader imports its clock from hsa_cli.sim.clock, since moved to hsa_cli.clock
-        import hsa_cli.clock
-
-        sys.modules.setdefault("hsa_cli.sim.clock", hsa_cli.clock)
+        for was, now in MOVED.items():  # modules the old reader imports by their old names
+            sys.modules.setdefault(was, importlib.import_module(now))
         spec.loader.exec_module(mod)
         read = mod.read_recording
     else:
@@ -98,7 +98,8 @@ def child(impl: str, path: str, old_file: str) -> None:
     s = rec.servo_state
     arrays += sum(getattr(s, f).nbytes for f in s.__dataclass_fields__)
     dt = time.perf_counter() - t
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    with open("/proc/self/status") as f:
+        peak_kib = int(next(line for line in f if line.startswith("VmHWM:")).split()[1])
     print(json.dumps({"peak_mb": peak_kib / 1024, "arrays_mb": arrays / 2**20, "s": dt}))
 
 

@@ -408,7 +408,8 @@ def samples_from_streams(
     Pairs base and platform by frame number, drops untracked or non-finite poses, aligns
     the servo angles to each sample time (see :func:`aligned_angles`) and converts the
     recording's metres to mm. Shapes: per body (N,), (N,), (N, 3), (N, 4), (N,) bool;
-    servo (M,), (M, 4).
+    servo (M,), (M, 4). When every frame is kept, the samples' times and quaternions are
+    the arrays given (not copies: do not modify them).
     """
     ib, ip = paired_indices(base_frame, platform_frame)
     cols = [
