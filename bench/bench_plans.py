@@ -56,7 +56,7 @@ def hsa(*args: str) -> str:
 
 def position_error_mm(plays: Path, model: Path, rig: Path) -> float:
     """Mean platform position error (mm) of ``model`` over every play in ``plays``."""
-    ev = run_evaluation([plays], model, "uncoupled", rig, 2.0, 0.0)[0]
+    ev = run_evaluation([plays], model, "uncoupled", rig, 2.0, 0.0, keep="stats")[0]
     return float(ev.reports()["model"].position_error_mm.mean)
 
 

@@ -388,7 +388,7 @@ def compare_report(args: argparse.Namespace, tmp: Path) -> None:
         r = settle_sweep(method, args.compare_step, tmp, args.seed)
         model_path = tmp / f"model_{method}.toml"
         _hsa(["fit", "recordings", str(r["path"]), "--out", str(model_path)])
-        ev = run_evaluation([plays], model_path, "uncoupled", None, 2.0, 0.0)[0]
+        ev = run_evaluation([plays], model_path, "uncoupled", None, 2.0, 0.0, keep="stats")[0]
         rep = ev.reports()["model"]
         r["play_error_mm"] = rep.position_error_mm.mean
         r["play_samples"] = len(ev.samples)

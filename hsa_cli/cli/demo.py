@@ -384,7 +384,14 @@ def register(app: typer.Typer) -> None:
                 (
                     label,
                     run_evaluation(
-                        [where], model_path, "uncoupled", rig_path, 2.0, 0.0, compare=[paper_path]
+                        [where],
+                        model_path,
+                        "uncoupled",
+                        rig_path,
+                        2.0,
+                        0.0,
+                        compare=[paper_path],
+                        keep="stats",  # the reports only: no per-sample quantities kept
                     )[0],
                 )
                 for label, where in evaluations

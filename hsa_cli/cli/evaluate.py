@@ -308,6 +308,8 @@ def evaluate_command(
 
         plots.require_matplotlib()  # fail before the work, with the install hint
         plots.check_figure_folder(plot_dir)
+    # keep per sample only what the outputs asked for need (docs/evaluation.md, "Memory")
+    keep = "all" if plot_dir is not None else "rows" if csv_path is not None else "stats"
     result, folder, sources, counts = run_evaluation(
         recordings,
         model,
@@ -318,6 +320,7 @@ def evaluate_command(
         include_incomplete,
         compare,
         creep=not no_creep,
+        keep=keep,
     )
     left_out = counts["left_out"]
     if left_out:
