@@ -92,6 +92,5 @@ def test_fit_hsa_length_reads_the_same_numbers(tmp_path):
 
 
 def test_missing_file_is_an_input_error(tmp_path):
-    with pytest.raises(InputError, match="no such file"):
-        with csv_rows(tmp_path / "nope.csv", "a table"):
-            pass
+    with pytest.raises(InputError, match="no such file"), csv_rows(tmp_path / "nope.csv", "x"):
+        pass

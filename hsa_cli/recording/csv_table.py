@@ -36,9 +36,9 @@ import numpy as np
 
 from hsa_cli.errors import RecordingError
 from hsa_cli.files import atomic_write
+from hsa_cli.inputs import BoundedLines, open_input
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording.arrays import PoseArrays
-from hsa_cli.inputs import BoundedLines, open_input
 from hsa_cli.recording.reader import Recording
 from hsa_cli.recording.summary import sweep_state_summary
 from hsa_cli.recording.writer import RecordingWriter

@@ -52,9 +52,9 @@ import numpy as np
 
 from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.files import atomic_write
+from hsa_cli.inputs import BoundedLines, open_input
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording.arrays import ServoArrays
-from hsa_cli.inputs import BoundedLines, open_input
 from hsa_cli.recording.writer import RecordingWriter
 
 # Bounds of an accepted file (docs/motive.md, "Limits").
