@@ -13,7 +13,12 @@ folder; PYTHONDONTWRITEBYTECODE dropped for them), whatever this shell sets; the
 gets no __pycache__. `--no-bytecode` measures an editable tree with no cache instead (every
 hsa module compiled from source on every run).
 
-Usage: python bench/bench_startup.py [--runs 21] [--no-bytecode]
+BLAS threads: numpy's OpenBLAS starts a worker thread per core at import, and it spins while
+idle, so the baseline's CPU time is more than its wall time and swings with the machine's
+load. `--blas-threads 1` sets OPENBLAS_NUM_THREADS (and OMP_NUM_THREADS) for every command
+alike, taking that spin out of the CPU comparison; the wall times hardly change.
+
+Usage: python bench/bench_startup.py [--runs 21] [--no-bytecode] [--blas-threads 1]
 To try another typer without touching the environment:
   pip install --no-deps --target /tmp/typer-X typer==X; PYTHONPATH=/tmp/typer-X python bench/...
 """
@@ -57,8 +62,16 @@ def main() -> None:
         action="store_true",
         help="no bytecode cache: hsa's modules compiled from source on every run",
     )
+    ap.add_argument(
+        "--blas-threads",
+        type=int,
+        default=None,
+        help="OPENBLAS_NUM_THREADS / OMP_NUM_THREADS for every command (default: as set)",
+    )
     args = ap.parse_args()
     env = dict(os.environ)
+    if args.blas_threads is not None:
+        env["OPENBLAS_NUM_THREADS"] = env["OMP_NUM_THREADS"] = str(args.blas_threads)
     with tempfile.TemporaryDirectory(prefix="hsa-bench-pyc-") as cache:
         if args.no_bytecode:
             env["PYTHONDONTWRITEBYTECODE"] = "1"
@@ -78,7 +91,9 @@ def main() -> None:
 
     print(
         f"python {sys.version.split()[0]}, typer {typer.__version__}, {args.runs} rounds, "
-        f"bytecode {'off' if args.no_bytecode else 'cached'}, load {os.getloadavg()[0]:.2f}"
+        f"bytecode {'off' if args.no_bytecode else 'cached'}, "
+        f"BLAS threads {env.get('OPENBLAS_NUM_THREADS', 'default')}, "
+        f"load {os.getloadavg()[0]:.2f}"
     )
     print(
         "wall = elapsed time (the user's wait; inflated by other jobs on a loaded machine); "
