@@ -75,15 +75,22 @@ def test_a_foxglove_client_watches_hsa_log_on_the_simulated_rig(tmp_path):
         (line,) = [x for x in lines if x.startswith("live view: ")]
         m = re.match(r"live view: (ws://127\.0\.0\.1:(\d+)) \(.*display frame world_zup\)", line)
         assert m is not None, line
-        with FoxgloveClient(m.group(1)) as client:
-            assert client.server_info["op"] == "serverInfo"
-            for topic in ("/tf_static", "/mocap/platform/pose", "/mocap/base/pose"):
-                client.subscribe(topic)
-            client.subscribe("/servo/state")
-            poses = client.wait_messages("/mocap/platform/pose", 20)
-            bases = client.wait_messages("/mocap/base/pose", 1)
-            states = client.wait_messages("/servo/state", 3)
-            static = client.wait_messages("/tf_static", 1)
+        with FoxgloveClient(m.group(1), timeout_s=60.0) as client:
+            try:
+                assert client.server_info["op"] == "serverInfo"
+                for topic in ("/tf_static", "/mocap/platform/pose", "/mocap/base/pose"):
+                    client.subscribe(topic)
+                client.subscribe("/servo/state")
+                poses = client.wait_messages("/mocap/platform/pose", 20)
+                bases = client.wait_messages("/mocap/base/pose", 1)
+                states = client.wait_messages("/servo/state", 3)
+                static = client.wait_messages("/tf_static", 1)
+            except AssertionError as exc:  # once in CI no pose came in 30 s: say what hsa did
+                got = {t: len(v) for t, v in client.got.items()}
+                raise AssertionError(
+                    f"{exc}; got {got}; child alive: {proc.poll() is None}; "
+                    f"hsa log said: {''.join(lines)[-3000:]!r}"
+                ) from None
             assert client.channels["/mocap/platform/pose"]["schemaName"] == "foxglove.PoseInFrame"
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=30)
