@@ -32,7 +32,7 @@ import re
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -191,6 +191,23 @@ class LiveServer:
         self._channels[topic] = ch
         return ch
 
+    def declare_bodies(self, bodies: Sequence[str]) -> None:
+        """Make the channels of the rig's bodies now (pose and tracking per body, and /tf),
+        before any client connects and before the first frame: a viewer then sees them in
+        the first advertise. Made on the first frame instead, all at once, a client that
+        subscribed the moment they were advertised once got no message on one of them for
+        a whole run (foxglove-sdk 0.30; CI, tests/cli/test_live_cli.py)."""
+        from hsa_cli.recording.layouts import TF_TOPIC, pose_topic, tracking_topic
+
+        with self._lock:
+            for topic, schema_name in (
+                *((pose_topic(b), "foxglove.PoseInFrame") for b in bodies),
+                *((tracking_topic(b), "hsa.Tracking") for b in bodies),
+                (TF_TOPIC, "foxglove.FrameTransforms"),
+            ):
+                if topic not in self._channels:
+                    self._channel(topic, schema_name)
+
     def _send_static(self) -> None:
         """The Z-up frame again (for a client that just subscribed), at the latest time."""
         t_ns = self._last_ns or time.time_ns()
@@ -255,15 +272,22 @@ def announce(server: LiveServer) -> str:
 
 @contextlib.contextmanager
 def live_view(
-    address: LiveAddress | None, *, up_axis: str = "y", quiet: bool = False, name: str = "hsa"
+    address: LiveAddress | None,
+    *,
+    up_axis: str = "y",
+    quiet: bool = False,
+    name: str = "hsa",
+    bodies: Sequence[str] = (),
 ) -> Iterator[LiveServer | None]:
-    """A LiveServer for the block (None when ``address`` is None), announced on stderr
-    unless ``quiet``, stopped on the way out whatever happens."""
+    """A LiveServer for the block (None when ``address`` is None), with the channels of
+    ``bodies`` made at once (:meth:`LiveServer.declare_bodies`), announced on stderr unless
+    ``quiet``, stopped on the way out whatever happens."""
     if address is None:
         yield None
         return
     server = LiveServer.start(address, up_axis=up_axis, name=name)
     try:
+        server.declare_bodies(bodies)
         if not quiet:
             sys.stderr.write(announce(server) + "\n")
             sys.stderr.flush()

@@ -31,6 +31,7 @@ from hsa_cli.live import (
     LiveAddress,
     LiveError,
     LiveServer,
+    live_view,
     parse_live_address,
 )
 from hsa_cli.mocap import BodyPose, MocapFrame
@@ -55,6 +56,7 @@ class FoxgloveClient:
         self.channels: dict[str, dict[str, Any]] = {}
         self.subs: dict[int, str] = {}
         self.got: dict[str, list[tuple[int, bytes]]] = {}
+        self.notes: list[dict[str, Any]] = []  # status and unadvertise ops
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -77,6 +79,8 @@ class FoxgloveClient:
         if msg["op"] == "advertise":
             for ch in msg["channels"]:
                 self.channels[ch["topic"]] = ch
+        elif msg["op"] in ("status", "unadvertise"):
+            self.notes.append(msg)  # the server's complaints (a refused subscribe, ...)
 
     def pump_until(self, done: Any, what: str) -> None:
         end = time.monotonic() + self.timeout_s
@@ -333,6 +337,37 @@ def test_a_foxglove_client_gets_poses_as_they_are_written(server, tmp_path):
     xs = [json.loads(d)["pose"]["position"]["x"] for _t, d in got]
     assert np.all(np.diff(xs) > 0)  # in order, none twice
     assert server.errors == 0 and server.messages >= rec.message_count
+
+
+def test_the_rigs_body_channels_are_advertised_before_the_first_frame(tmp_path):
+    """live_view(bodies=...) makes the pose, tracking and /tf channels at start: a viewer
+    that connects before the rig moves sees them at once, and the first frame's messages
+    go out on those same channels (no second channel per topic)."""
+    with live_view(LiveAddress("127.0.0.1", 0), quiet=True, bodies=("base", "platform")) as srv:
+        assert srv is not None
+        with FoxgloveClient(srv.url) as client:
+            want = {
+                "/mocap/base/pose",
+                "/mocap/platform/pose",
+                "/mocap/base/tracking",
+                "/mocap/platform/tracking",
+                "/tf",
+            }
+            client.pump_until(lambda: want <= set(client.channels), "the declared channels")
+            assert client.channels["/mocap/platform/pose"]["schemaName"] == "foxglove.PoseInFrame"
+            assert client.channels["/mocap/base/tracking"]["schemaName"] == "hsa.Tracking"
+            ids = {t: c["id"] for t, c in client.channels.items()}
+            client.subscribe("/mocap/platform/pose")
+            clock = FastClock()
+            with RecordingWriter(
+                tmp_path / "r.mcap", clock=clock, background_flush=False, live=srv
+            ) as w:
+                for i in range(5):
+                    clock.sleep(0.01)
+                    w.write_mocap_frame(_frame(i, clock.now()))
+                got = client.wait_messages("/mocap/platform/pose", 5)
+            assert len(got) == 5
+            assert {t: c["id"] for t, c in client.channels.items()} == ids  # the same channels
 
 
 def test_the_old_subprotocol_alone_is_refused(server):

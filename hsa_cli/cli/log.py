@@ -454,7 +454,12 @@ def register(app: typer.Typer) -> None:
         rig = load_rig(config)
         # the live view first: a port that is taken is an error before anything opens
         with (
-            live_view(address, up_axis=rig.up_axis, quiet=quiet) as server,
+            live_view(
+                address,
+                up_axis=rig.up_axis,
+                quiet=quiet,
+                bodies=(rig.base_body, rig.platform_body),
+            ) as server,
             _open(port, mocap, rig, fast, seed, rig_flag) as handle,
         ):
             source = (

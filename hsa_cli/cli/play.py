@@ -442,7 +442,12 @@ def play_command(
         try:
             # the live view first: a port that is taken is an error before anything moves
             with (
-                live_view(address, up_axis=rig.up_axis, quiet=quiet or json_out) as server,
+                live_view(
+                    address,
+                    up_axis=rig.up_axis,
+                    quiet=quiet or json_out,
+                    bodies=(rig.base_body, rig.platform_body),
+                ) as server,
                 open_rig(
                     port=port,
                     mocap=mocap,

@@ -886,7 +886,12 @@ def register(app: typer.Typer) -> None:
         # the live view before the rig: a taken port is one line before anything moves
         with (
             StopRequests() as stop,
-            live_view(address, up_axis=rig.up_axis, quiet=quiet or json_out) as server,
+            live_view(
+                address,
+                up_axis=rig.up_axis,
+                quiet=quiet or json_out,
+                bodies=(rig.base_body, rig.platform_body),
+            ) as server,
         ):
             try:
                 # a signal while the rig opens raises at once: nothing is recorded yet

@@ -87,6 +87,9 @@ def test_a_foxglove_client_watches_hsa_log_on_the_simulated_rig(tmp_path):
                 static = client.wait_messages("/tf_static", 1)
             except AssertionError as exc:  # once in CI no pose came in 30 s: say what hsa did
                 got = {t: len(v) for t, v in client.got.items()}
+                got["channels"] = {t: c["id"] for t, c in client.channels.items()}  # type: ignore[assignment]
+                got["subs"] = dict(client.subs)  # type: ignore[assignment]
+                got["notes"] = client.notes[-5:]  # type: ignore[assignment]
                 raise AssertionError(
                     f"{exc}; got {got}; child alive: {proc.poll() is None}; "
                     f"hsa log said: {''.join(lines)[-3000:]!r}"
