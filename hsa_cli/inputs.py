@@ -112,6 +112,24 @@ def _decoded(line: bytes, encoding: str) -> tuple[str | None, str]:
 MAX_CSV_LINE_BYTES = 1 << 16  # a row of a few dozen numbers needs < 1 KiB
 
 
+def shown_cell(cell: str) -> str:
+    """A CSV cell for a one-line error: repr, cut to 40 characters."""
+    return repr(cell if len(cell) <= 40 else cell[:40] + "...")
+
+
+@contextlib.contextmanager
+def field_limit(limit: int) -> Iterator[None]:
+    """csv's field size limit set to ``limit`` for the block (one field may fill a line
+    of BoundedLines), the old limit back after it."""
+    import csv
+
+    old = csv.field_size_limit(limit)
+    try:
+        yield
+    finally:
+        csv.field_size_limit(old)
+
+
 @contextlib.contextmanager
 def csv_rows(
     path: str | Path, expected: str, *, max_line_bytes: int = MAX_CSV_LINE_BYTES
@@ -127,7 +145,6 @@ def csv_rows(
     with open_input(p, expected) as raw:
         lines = BoundedLines(raw, p, max_line_bytes=max_line_bytes, expected=expected)
         reader = csv.reader(lines, strict=True)  # a stray quote is an error, not a field
-        old_limit = csv.field_size_limit(max_line_bytes)  # one field may fill a line
 
         def rows(header: list[str]) -> Iterator[tuple[int, dict[str, str]]]:
             try:
@@ -140,11 +157,9 @@ def csv_rows(
             except OSError as exc:
                 raise InputError(f"{p}: cannot read ({exc.strerror or exc})") from None
 
-        try:
+        with field_limit(max_line_bytes):
             try:
                 header = [h.strip() for h in next(reader, [])]
             except csv.Error as exc:
                 raise InputError(f"{p}: malformed CSV ({exc}; expected {expected})") from None
             yield header, rows(header)
-        finally:
-            csv.field_size_limit(old_limit)

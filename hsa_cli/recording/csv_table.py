@@ -23,11 +23,9 @@ Both directions write whole or not at all (``hsa_cli.files.atomic_write``).
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 import re
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +34,7 @@ import numpy as np
 
 from hsa_cli.errors import RecordingError
 from hsa_cli.files import atomic_write
-from hsa_cli.inputs import BoundedLines, open_input
+from hsa_cli.inputs import BoundedLines, field_limit, open_input, shown_cell
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording.arrays import PoseArrays
 from hsa_cli.recording.reader import Recording
@@ -196,19 +194,6 @@ _NUMBER_LINES = re.compile(r"(?:[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?\n)*")
 _EMPTY_OK = {*THETA_COLS, *(c for c in HEADER if c.startswith(("base_", "platform_"))), *OPTIONAL}
 
 
-def _show(cell: str) -> str:
-    return repr(cell if len(cell) <= 40 else cell[:40] + "...")
-
-
-@contextlib.contextmanager
-def _field_limit(limit: int) -> Iterator[None]:
-    old = csv.field_size_limit(limit)
-    try:
-        yield
-    finally:
-        csv.field_size_limit(old)
-
-
 def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarray:
     """One column of one block of rows -> float64 (NaN for an empty cell where allowed).
     Checked in bulk: one regex over the column's joined cells, numpy's C conversion; only
@@ -221,7 +206,7 @@ def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarr
         for k, c in enumerate(stripped):
             if (c or col not in _EMPTY_OK) and not _NUMBER.fullmatch(c):
                 raise RecordingError(
-                    f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
+                    f"{p}: line {lines[k]}, column {col}: {shown_cell(cells[k])} "
                     "is not a number (expected a finite decimal number"
                     + (", or an empty cell" if col in _EMPTY_OK else "")
                     + ")"
@@ -238,14 +223,14 @@ def _convert(p: Path, col: str, cells: list[str], lines: np.ndarray) -> np.ndarr
         except ValueError:  # e.g. a quoted cell holding a newline between two numbers
             k = next(k for k, c in enumerate(stripped) if c and not _NUMBER.fullmatch(c))
             raise RecordingError(
-                f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} "
+                f"{p}: line {lines[k]}, column {col}: {shown_cell(cells[k])} "
                 "is not a number (expected a finite decimal number)"
             ) from None
         inf = np.flatnonzero(~empty & ~np.isfinite(vals))
         if inf.size:
             k = int(inf[0])
             raise RecordingError(
-                f"{p}: line {lines[k]}, column {col}: {_show(cells[k])} is "
+                f"{p}: line {lines[k]}, column {col}: {shown_cell(cells[k])} is "
                 "not a finite number (expected a finite decimal number)"
             )
     return vals
@@ -352,7 +337,7 @@ def read_samples_csv(path: str | Path) -> dict[str, np.ndarray]:
     ``inf`` included), values out of bounds, ragged rows, decreasing times, huge cells.
     """
     p = Path(path)
-    with open_input(p, "a samples-table CSV") as raw, _field_limit(MAX_LINE_BYTES):
+    with open_input(p, "a samples-table CSV") as raw, field_limit(MAX_LINE_BYTES):
         lines_in = BoundedLines(
             raw, p, max_line_bytes=MAX_LINE_BYTES, expected="a samples-table CSV"
         )

@@ -42,7 +42,7 @@ import math
 import operator
 import os
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, timezone, tzinfo
 from pathlib import Path
@@ -52,7 +52,7 @@ import numpy as np
 
 from hsa_cli.errors import InputError, RecordingError
 from hsa_cli.files import atomic_write
-from hsa_cli.inputs import BoundedLines, open_input
+from hsa_cli.inputs import BoundedLines, field_limit, open_input, shown_cell
 from hsa_cli.mocap import BodyPose, MocapFrame
 from hsa_cli.recording.arrays import ServoArrays
 from hsa_cli.recording.writer import RecordingWriter
@@ -151,19 +151,6 @@ class MotiveTake:
 
 # ---------------------------------------------------------------------------------------
 # Reading
-
-
-def _show(cell: str) -> str:
-    return repr(cell if len(cell) <= 40 else cell[:40] + "...")
-
-
-@contextlib.contextmanager
-def _field_limit(limit: int) -> Iterator[None]:
-    old = csv.field_size_limit(limit)
-    try:
-        yield
-    finally:
-        csv.field_size_limit(old)
 
 
 def is_motive_csv(path: str | Path, expected: str = "a CSV file") -> bool:
@@ -277,7 +264,7 @@ def _headings(p: Path, reader: Any) -> tuple[_Columns, int]:
     if len(axis) < 2 or axis[1] != "Time (Seconds)":
         raise RecordingError(
             f"{p}: line {line}: the Frame row's second cell is "
-            f"{_show(axis[1] if len(axis) > 1 else '')} (expected 'Time (Seconds)')"
+            f"{shown_cell(axis[1] if len(axis) > 1 else '')} (expected 'Time (Seconds)')"
         )
     for need in ("Type", "Name"):
         if need not in rows:
@@ -379,7 +366,7 @@ def _walk(
             continue
         if not _NUMBER.fullmatch(c):
             raise RecordingError(
-                f"{p}: line {lines[k]}, column {col + 1} ({what}): {_show(cells[k])} "
+                f"{p}: line {lines[k]}, column {col + 1} ({what}): {shown_cell(cells[k])} "
                 "is not a number (expected a finite decimal number"
                 + (", or an empty cell" if empty_ok else "")
                 + ")"
@@ -412,7 +399,7 @@ def _convert(
     if inf.size:
         k = int(inf[0])
         raise RecordingError(
-            f"{p}: line {lines[k]}, column {col + 1} ({what}): {_show(cells[k])} is not "
+            f"{p}: line {lines[k]}, column {col + 1} ({what}): {shown_cell(cells[k])} is not "
             "a finite number (expected a finite decimal number)"
         )
     return vals
@@ -452,7 +439,7 @@ def read_motive_csv(path: str | Path, *, max_bytes: int = MAX_FILE_BYTES) -> Mot
             expected="a Motive CSV export",
             fallback="cp1252",
         )
-        with _field_limit(MAX_LINE_BYTES):
+        with field_limit(MAX_LINE_BYTES):
             reader = csv.reader(lines_in)
             try:
                 return _parse(p, reader)
@@ -660,7 +647,7 @@ def parse_body_map(text: str | None) -> dict[str, str]:
 def _check_name(name: str, what: str) -> None:
     if not name or len(name) > MAX_NAME_CHARS or _BAD_NAME.search(name):
         raise InputError(
-            f"{what}: {_show(name)} cannot name a body in a recording (expected 1.."
+            f"{what}: {shown_cell(name)} cannot name a body in a recording (expected 1.."
             f"{MAX_NAME_CHARS} characters without '/' or control characters; rename it "
             "with --bodies NAME=new)"
         )
@@ -756,7 +743,7 @@ def start_epoch_s(
             when = parse_capture_start(take.capture_start)
         except ValueError:
             raise RecordingError(
-                f"{take.path}: line 1: Capture Start Time {_show(take.capture_start)} is not "
+                f"{take.path}: line 1: Capture Start Time {shown_cell(take.capture_start)} is not "
                 "a time Motive writes (expected e.g. 2026-12-17 02.41.07.512 PM; or give "
                 "--start)"
             ) from None

@@ -192,11 +192,8 @@ def test_rigs_that_disagree_are_refused(tmp_path):
     assert not (tmp_path / "all.mcap").exists()
 
 
-def test_memory_is_the_overlapping_chunks_not_the_file(tmp_path, monkeypatch):
-    """Two long inputs of many small chunks, one after the other in time: at most a couple
-    of chunks are held at once (chunks are loaded in time order and dropped when spent)."""
-    a = _servo_only(tmp_path / "a.mcap", n=3000, chunk_bytes=2048)
-    b = _servo_only(tmp_path / "b.mcap", start_s=100.0, n=3000, chunk_bytes=2048)
+def _count_chunks(monkeypatch) -> dict[str, int]:
+    """Counts merge's loaded chunks: made in all, held now, most held at once."""
     live = {"now": 0, "max": 0, "made": 0}
 
     class Counted(M._Chunk):
@@ -210,6 +207,15 @@ def test_memory_is_the_overlapping_chunks_not_the_file(tmp_path, monkeypatch):
             live["now"] -= 1
 
     monkeypatch.setattr(M, "_Chunk", Counted)
+    return live
+
+
+def test_memory_is_the_overlapping_chunks_not_the_file(tmp_path, monkeypatch):
+    """Two long inputs of many small chunks, one after the other in time: at most a couple
+    of chunks are held at once (chunks are loaded in time order and dropped when spent)."""
+    a = _servo_only(tmp_path / "a.mcap", n=3000, chunk_bytes=2048)
+    b = _servo_only(tmp_path / "b.mcap", start_s=100.0, n=3000, chunk_bytes=2048)
+    live = _count_chunks(monkeypatch)
     M.merge_recordings([a, b], tmp_path / "all.mcap")
     assert live["made"] > 40
     assert live["max"] <= 3
@@ -244,19 +250,7 @@ def test_chunks_without_message_indexes_stream_too(tmp_path, monkeypatch):
     b = _without_message_indexes(
         _servo_only(tmp_path / "b0.mcap", start_s=100.0, n=1500), tmp_path / "b.mcap"
     )
-    live = {"now": 0, "max": 0, "made": 0}
-
-    class Counted(M._Chunk):
-        def __init__(self, *args):
-            super().__init__(*args)
-            live["now"] += 1
-            live["made"] += 1
-            live["max"] = max(live["max"], live["now"])
-
-        def __del__(self):
-            live["now"] -= 1
-
-    monkeypatch.setattr(M, "_Chunk", Counted)
+    live = _count_chunks(monkeypatch)
     out = tmp_path / "all.mcap"
     M.merge_recordings([b, a], out)  # given out of order: still time order
     assert live["made"] > 40
