@@ -40,8 +40,8 @@ FAST_SETTLE = [
 ]
 
 
-@pytest.fixture
-def fast_sim(tmp_path) -> Path:
+def fast_sim_text() -> str:
+    """The built-in twin, cheaper to run: 20 Hz mocap, 40 Hz ticks, short creep, low noise."""
     text = builtin_text("sim.toml")
     for a, b in (
         ("rate_hz = 120.0", "rate_hz = 20.0"),
@@ -52,8 +52,13 @@ def fast_sim(tmp_path) -> Path:
     ):
         assert a in text
         text = text.replace(a, b)
+    return text
+
+
+@pytest.fixture
+def fast_sim(tmp_path) -> Path:
     path = tmp_path / "fast_sim.toml"
-    path.write_text(text)
+    path.write_text(fast_sim_text())
     return path
 
 

@@ -16,10 +16,11 @@ import pytest
 from typer.testing import CliRunner
 
 from hsa_cli.cli.app import app
-from hsa_cli.model import builtin_text, load_rig
+from hsa_cli.model import load_rig
 from hsa_cli.recording import RecordingWriter, read_recording
 from hsa_cli.recording.layouts import SWEEP_STATE_TOPIC
 from hsa_cli.sweep import grid_from_range
+from tests.cli.test_sweep import fast_sim_text
 
 runner = CliRunner()
 
@@ -49,17 +50,8 @@ NEVER_SETTLES = [
 def pieces(tmp_path_factory) -> tuple[Path, Path, Path]:
     """(folder, A: every state settled, B: every state timed out), one simulated rig."""
     tmp = tmp_path_factory.mktemp("pieces")
-    text = builtin_text("sim.toml")
-    for a, b in (
-        ("rate_hz = 120.0", "rate_hz = 20.0"),
-        ("tick_hz = 120.0", "tick_hz = 40.0"),
-        ("creep_time_constant_s = 0.3", "creep_time_constant_s = 0.05"),
-        ("position_noise_mm = 0.15", "position_noise_mm = 0.02"),
-    ):
-        assert a in text
-        text = text.replace(a, b)
     sim = tmp / "fast_sim.toml"
-    sim.write_text(text)
+    sim.write_text(fast_sim_text())
     a, b = tmp / "a.mcap", tmp / "b.mcap"
     for out, settle in ((a, SETTLE), (b, NEVER_SETTLES)):
         r = runner.invoke(
